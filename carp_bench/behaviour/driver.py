@@ -1,0 +1,209 @@
+"""The simulated driver ``pi_driver`` of SPEC section 4.
+
+A driver has three traits, fixed for an episode:
+
+* instruction noise ``k ~ N(0, noise_std^2)`` [m/s], redrawn every step (``noise_std`` = 1);
+* reaction time ``sigma`` [s] in {2, 3, 4, 5, 6}: it acts on the advice it saw ``sigma``
+  seconds ago; until advice has reached it, it drives as a human (IDM with the humans'
+  acceleration noise);
+* intentional offset ``m`` [m/s] in {-7.5, -5, -2.5, 0, 2.5, 5, 7.5}.
+
+Commanded speed ``a_driver(t) = advice(t - sigma) + m + k``, clipped to ``[0, v_max]``.
+The command then goes through the safety rule (:mod:`carp_bench.behaviour.safety`), which
+the environment applies to every driver, simulated or not.
+
+The driver observes ``(v_ego / v_max, v_leader / v_max, h_leader / h_max, advice / v_max,
+advice_active)``: advice in force as of the previous step (``advice_active`` is 0 when
+there is none, and then the advice entry is 0).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from carp_bench.behaviour.idm import idm_next_speed
+from carp_bench.scenarios import Scenario
+
+__all__ = [
+    "REACTION_TIMES_S",
+    "OFFSETS_MPS",
+    "INSTRUCTION_NOISE_STD_MPS",
+    "DriverTraits",
+    "TraitDistribution",
+    "SimulatedDriver",
+    "DRIVER_OBS_DIM",
+]
+
+REACTION_TIMES_S: tuple[float, ...] = (2.0, 3.0, 4.0, 5.0, 6.0)
+OFFSETS_MPS: tuple[float, ...] = (-7.5, -5.0, -2.5, 0.0, 2.5, 5.0, 7.5)
+INSTRUCTION_NOISE_STD_MPS: float = 1.0
+DRIVER_OBS_DIM = 5
+
+#: Steps of noise drawn at once per driver; only speeds things up, never changes values.
+_NOISE_BLOCK = 256
+
+
+@dataclass(frozen=True)
+class DriverTraits:
+    """The traits of one simulated driver."""
+
+    reaction_time_s: float = 2.0
+    offset_mps: float = 0.0
+    instruction_noise_std_mps: float = INSTRUCTION_NOISE_STD_MPS
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{f.name}={value!r} is invalid; allowed: a finite number")
+        if self.reaction_time_s < 0:
+            raise ValueError(f"reaction_time_s={self.reaction_time_s!r} is invalid; "
+                             "allowed: a number >= 0")
+        if self.instruction_noise_std_mps < 0:
+            raise ValueError(f"instruction_noise_std_mps={self.instruction_noise_std_mps!r}"
+                             " is invalid; allowed: a number >= 0")
+
+    def normalised(self) -> np.ndarray:
+        """``(reaction_time / 6 s, (offset + 7.5) / 15)``: the spec's sets map into [0, 1]."""
+        return np.array([self.reaction_time_s / max(REACTION_TIMES_S),
+                         (self.offset_mps - min(OFFSETS_MPS)) / (max(OFFSETS_MPS) - min(OFFSETS_MPS))])
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class TraitDistribution:
+    """Uniform distribution over each trait's set of values (SPEC's sets by default).
+
+    Passing a custom distribution is how a caller opts into trait values outside the
+    spec's sets.
+    """
+
+    reaction_times_s: tuple[float, ...] = REACTION_TIMES_S
+    offsets_mps: tuple[float, ...] = OFFSETS_MPS
+    instruction_noise_std_mps: tuple[float, ...] = (INSTRUCTION_NOISE_STD_MPS,)
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            values = tuple(float(v) for v in getattr(self, f.name))
+            if not values:
+                raise ValueError(f"{f.name} is empty; allowed: one or more values")
+            object.__setattr__(self, f.name, values)
+        # Each value must itself be a valid trait.
+        for r in self.reaction_times_s:
+            DriverTraits(reaction_time_s=r)
+        for s in self.instruction_noise_std_mps:
+            DriverTraits(instruction_noise_std_mps=s)
+
+    def sample(self, rng: np.random.Generator) -> DriverTraits:
+        return DriverTraits(
+            reaction_time_s=float(rng.choice(self.reaction_times_s)),
+            offset_mps=float(rng.choice(self.offsets_mps)),
+            instruction_noise_std_mps=float(rng.choice(self.instruction_noise_std_mps)),
+        )
+
+    def validate(self, traits: DriverTraits) -> DriverTraits:
+        """Raise unless every trait value lies in this distribution's sets."""
+        if not isinstance(traits, DriverTraits):
+            raise TypeError(f"driver_traits must be DriverTraits, got {type(traits).__name__}")
+        for name, allowed in (("reaction_time_s", self.reaction_times_s),
+                              ("offset_mps", self.offsets_mps),
+                              ("instruction_noise_std_mps", self.instruction_noise_std_mps)):
+            value = getattr(traits, name)
+            if not any(math.isclose(value, a) for a in allowed):
+                raise ValueError(
+                    f"{name}={value!r} is invalid; allowed: {list(allowed)} "
+                    "(pass trait_distribution=TraitDistribution(...) for other values)"
+                )
+        return traits
+
+    def __len__(self) -> int:  # pragma: no cover - convenience
+        return len(self.reaction_times_s) * len(self.offsets_mps)
+
+
+DEFAULT_TRAITS = TraitDistribution()
+
+
+class SimulatedDriver:
+    """A batch of ``n`` simulated drivers, each with its traits and its own generator.
+
+    Call :meth:`act` once per simulation step with the drivers' observations
+    ``(n, DRIVER_OBS_DIM)`` (or a subset via ``index``); it returns the commanded speeds
+    [m/s]. Stateful: each driver remembers the advice it has seen (for its reaction
+    time). :meth:`assign` gives drivers new traits and generators and starts them afresh,
+    at the start of an episode.
+    """
+
+    def __init__(self, scenario: Scenario, n: int) -> None:
+        self.scenario = scenario
+        self.n = int(n)
+        self.traits: list[DriverTraits] = [DriverTraits()] * self.n
+        self._rngs: list[np.random.Generator | None] = [None] * self.n
+        self.lag_steps = np.zeros(self.n, dtype=np.intp)
+        self.offset_mps = np.zeros(self.n)
+        self.noise_std_mps = np.zeros(self.n)
+        width = int(round(max(REACTION_TIMES_S) / scenario.step_s)) + 1
+        self._history = np.full((self.n, width), np.nan)
+        self._t = np.zeros(self.n, dtype=np.int64)
+        self._block = np.zeros((self.n, _NOISE_BLOCK, 2))
+
+    def assign(self, index, traits: Sequence[DriverTraits],
+               rngs: Sequence[np.random.Generator]) -> None:
+        """Give drivers ``index`` these traits and generators, and reset them."""
+        index = np.atleast_1d(np.asarray(index, dtype=np.intp))
+        if not len(index) == len(traits) == len(rngs):
+            raise ValueError("index, traits and rngs must have the same length")
+        dt = self.scenario.step_s
+        for i, t, rng in zip(index, traits, rngs):
+            lag = t.reaction_time_s / dt
+            if abs(lag - round(lag)) > 1e-9:
+                raise ValueError(f"reaction_time_s={t.reaction_time_s!r} is invalid; allowed:"
+                                 f" a multiple of the step ({dt} s)")
+            self.traits[i] = t
+            self._rngs[i] = rng
+            self.lag_steps[i] = int(round(lag))
+            self.offset_mps[i] = t.offset_mps
+            self.noise_std_mps[i] = t.instruction_noise_std_mps
+        width = int(self.lag_steps.max()) + 1
+        if width > self._history.shape[1]:
+            grown = np.full((self.n, width), np.nan)
+            # Only custom reaction times above 6 s get here; all drivers restart memory.
+            self._history = grown
+            self._t[...] = 0
+        self._history[index] = np.nan
+        self._t[index] = 0
+
+    def _noise(self, index: np.ndarray) -> np.ndarray:
+        """Standard normal draws ``(len(index), 2)``: instruction noise, IDM noise."""
+        k = self._t[index] % _NOISE_BLOCK
+        for i in index[k == 0]:
+            self._block[i] = self._rngs[i].standard_normal((_NOISE_BLOCK, 2))
+        return self._block[index, k, :]
+
+    def act(self, obs: np.ndarray, index=None) -> np.ndarray:
+        """Commanded speeds [m/s] of drivers ``index`` (all by default) for this step."""
+        sc = self.scenario
+        index = np.arange(self.n) if index is None else np.atleast_1d(np.asarray(index, np.intp))
+        obs = np.asarray(obs, dtype=float).reshape(len(index), DRIVER_OBS_DIM)
+        speed = obs[:, 0] * sc.v_max_mps
+        leader = obs[:, 1] * sc.v_max_mps
+        gap = obs[:, 2] * sc.h_max_m
+        advice = np.where(obs[:, 4] > 0.5, obs[:, 3] * sc.v_max_mps, np.nan)
+        width = self._history.shape[1]
+        t = self._t[index]
+        lag = self.lag_steps[index]
+        self._history[index, t % width] = advice
+        delayed = np.where(t >= lag, self._history[index, (t - lag) % width], np.nan)
+        z = self._noise(index)
+        self._t[index] += 1
+        following = delayed + self.offset_mps[index] + self.noise_std_mps[index] * z[:, 0]
+        human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,
+                               sc.accel_noise_std_mps2 * z[:, 1])
+        command = np.where(np.isnan(delayed), human, following)
+        return np.clip(command, 0.0, sc.v_max_mps)

@@ -1,0 +1,40 @@
+"""The Intelligent Driver Model (Treiber, Hennecke & Helbing, Phys. Rev. E 62, 2000).
+
+    a = a_max * (1 - (v / v0)^delta - (s* / s)^2),
+    s* = s0 + max(0, v T + v (v - v_lead) / (2 sqrt(a_max b)))
+
+All functions are elementwise over arrays of any (broadcastable) shape.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from carp_bench.scenarios import IDMParams
+
+__all__ = ["idm_acceleration", "idm_next_speed"]
+
+#: Gaps below this are treated as this, so the interaction term stays finite [m].
+_MIN_GAP_FOR_IDM_M = 1e-3
+
+
+def idm_acceleration(speed_mps, leader_speed_mps, gap_m, params: IDMParams) -> np.ndarray:
+    """IDM acceleration [m/s^2] of a follower with speed ``speed_mps`` behind a leader."""
+    v = np.asarray(speed_mps, dtype=float)
+    dv = v - leader_speed_mps
+    desired_gap = params.min_gap_m + np.maximum(
+        0.0,
+        v * params.time_headway_s
+        + v * dv / (2.0 * np.sqrt(params.max_accel_mps2 * params.comfort_decel_mps2)),
+    )
+    gap = np.maximum(gap_m, _MIN_GAP_FOR_IDM_M)
+    return params.max_accel_mps2 * (
+        1.0 - (v / params.desired_speed_mps) ** params.exponent - (desired_gap / gap) ** 2
+    )
+
+
+def idm_next_speed(speed_mps, leader_speed_mps, gap_m, params: IDMParams, step_s: float,
+                   accel_noise_mps2=0.0) -> np.ndarray:
+    """End-of-step speed of a human: ``max(0, v + (a_IDM + noise) dt)`` [m/s]."""
+    accel = idm_acceleration(speed_mps, leader_speed_mps, gap_m, params) + accel_noise_mps2
+    return np.maximum(0.0, speed_mps + accel * step_s)

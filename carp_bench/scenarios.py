@@ -1,0 +1,187 @@
+"""Scenarios as data: a frozen dataclass per scenario and a registry of versioned ids.
+
+A :class:`Scenario` fully describes a ring world: geometry, vehicle count, the human
+driver model, time step, warm-up and horizon, the advice range and the normalisers of the
+observation. Nothing about a scenario lives anywhere else, so two runs of the same
+scenario id are the same experiment.
+
+Register a new scenario with :func:`register_scenario`; look one up with
+:func:`get_scenario`. Ids follow Gymnasium's ``namespace/Name-vN`` convention; a change
+that alters results must get a new version.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+from dataclasses import dataclass, field
+
+__all__ = [
+    "IDMParams",
+    "Scenario",
+    "register_scenario",
+    "get_scenario",
+    "scenario_ids",
+]
+
+
+def _require(condition: bool, name: str, value, allowed: str) -> None:
+    if not condition:
+        raise ValueError(f"{name}={value!r} is invalid; allowed: {allowed}")
+
+
+@dataclass(frozen=True)
+class IDMParams:
+    """Intelligent Driver Model parameters (Treiber, Hennecke & Helbing 2000)."""
+
+    desired_speed_mps: float = 30.0  # v0 [m/s]
+    time_headway_s: float = 1.0  # T [s]
+    max_accel_mps2: float = 1.0  # a [m/s^2]
+    comfort_decel_mps2: float = 1.5  # b [m/s^2]
+    exponent: float = 4.0  # delta [-]
+    min_gap_m: float = 2.0  # s0 [m]
+
+    def __post_init__(self) -> None:
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            _require(math.isfinite(value) and value > 0, f.name, value, "a finite number > 0")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A single-lane ring road with human (IDM + noise) drivers.
+
+    Every number of SPEC section 2 is a field here; derived values are properties.
+
+    Initial state ("queue start", SPEC Decision 4): all vehicles start at rest, bunched
+    one behind the other with bumper gaps drawn uniformly from
+    ``initial_gap_range_m`` (seeded), as if a queue were released from a stop. From even
+    spacing the paper's parameters need 6000-9000 steps to form stop-and-go waves; the
+    released queue reaches the ring's stop-and-go limit cycle within the 900 warm-up
+    steps in every seed we tried (speed spread about 5-6 m/s, vehicles at standstill).
+    """
+
+    id: str
+    ring_length_m: float = 641.0
+    num_vehicles: int = 40
+    vehicle_length_m: float = 5.0
+    step_s: float = 0.1
+    warmup_steps: int = 900
+    horizon_steps: int = 3000
+    hold_steps_allowed: tuple[int, ...] = (50, 70, 100)
+    max_advice_mps: float = 35.0
+    v_max_mps: float = 35.0
+    h_max_m: float = 654.0
+    idm: IDMParams = field(default_factory=IDMParams)
+    accel_noise_std_mps2: float = 0.2
+    initial_gap_range_m: tuple[float, float] = (2.5, 3.5)
+    # Kinematic limits of an advised vehicle (SUMO's passenger-car defaults).
+    ego_max_accel_mps2: float = 2.6
+    ego_max_decel_mps2: float = 4.5
+    # Safety rule of an advised vehicle: Krauss safe speed with this reaction time.
+    ego_safety_tau_s: float = 1.0
+    description: str = ""
+
+    def __post_init__(self) -> None:
+        _require(
+            bool(re.fullmatch(r"[A-Za-z0-9_]+/[A-Za-z0-9_]+-v\d+", self.id)),
+            "id",
+            self.id,
+            "'namespace/Name-vN'",
+        )
+        _require(isinstance(self.num_vehicles, int) and self.num_vehicles >= 2,
+                 "num_vehicles", self.num_vehicles, "an int >= 2")
+        for name in ("ring_length_m", "vehicle_length_m", "step_s", "max_advice_mps",
+                     "v_max_mps", "h_max_m", "ego_max_accel_mps2", "ego_max_decel_mps2",
+                     "ego_safety_tau_s"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
+        _require(self.accel_noise_std_mps2 >= 0, "accel_noise_std_mps2",
+                 self.accel_noise_std_mps2, "a number >= 0")
+        for name in ("warmup_steps", "horizon_steps"):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and value >= 0, name, value, "an int >= 0")
+        _require(self.horizon_steps >= 1, "horizon_steps", self.horizon_steps, "an int >= 1")
+        lo, hi = self.initial_gap_range_m
+        _require(0 < lo <= hi, "initial_gap_range_m", self.initial_gap_range_m,
+                 "0 < low <= high")
+        _require(self.num_vehicles * (self.vehicle_length_m + hi) < self.ring_length_m,
+                 "num_vehicles", self.num_vehicles,
+                 "few enough that the initial queue fits on the ring")
+        _require(len(self.hold_steps_allowed) >= 1
+                 and all(isinstance(h, int) and h >= 1 for h in self.hold_steps_allowed),
+                 "hold_steps_allowed", self.hold_steps_allowed, "a tuple of ints >= 1")
+
+    @property
+    def total_steps(self) -> int:
+        """Warm-up plus horizon, in simulation steps."""
+        return self.warmup_steps + self.horizon_steps
+
+    @property
+    def road_gap_total_m(self) -> float:
+        """Sum of all bumper-to-bumper gaps; constant on a single-lane ring [m]."""
+        return self.ring_length_m - self.num_vehicles * self.vehicle_length_m
+
+    @property
+    def mean_gap_m(self) -> float:
+        """Mean bumper-to-bumper gap, the (constant) headway term of R_RP [m]."""
+        return self.road_gap_total_m / self.num_vehicles
+
+    def replace(self, **changes) -> "Scenario":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+_REGISTRY: dict[str, Scenario] = {}
+
+
+def register_scenario(scenario: Scenario, *, overwrite: bool = False) -> Scenario:
+    """Add ``scenario`` to the registry under ``scenario.id``."""
+    if not isinstance(scenario, Scenario):
+        raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
+    if scenario.id in _REGISTRY and not overwrite:
+        raise ValueError(f"scenario {scenario.id!r} is already registered")
+    _REGISTRY[scenario.id] = scenario
+    return scenario
+
+
+def get_scenario(scenario: str | Scenario) -> Scenario:
+    """The registered scenario with this id (a :class:`Scenario` passes through)."""
+    if isinstance(scenario, Scenario):
+        return scenario
+    try:
+        return _REGISTRY[scenario]
+    except (KeyError, TypeError):
+        raise ValueError(
+            f"scenario={scenario!r} is unknown; registered scenarios: {scenario_ids()}"
+        ) from None
+
+
+def scenario_ids() -> list[str]:
+    """Ids of all registered scenarios, sorted."""
+    return sorted(_REGISTRY)
+
+
+register_scenario(
+    Scenario(
+        id="carp/Ring-v0",
+        description=(
+            "The paper's ring: 40 vehicles on a 641 m single-lane ring (lane centre), "
+            "IDM humans with N(0, 0.2^2) m/s^2 acceleration noise, 0.1 s steps, 900 "
+            "warm-up steps and a 3000-step scored horizon."
+        ),
+    )
+)
+register_scenario(
+    Scenario(
+        id="carp/Ring22-v0",
+        ring_length_m=230.0,
+        num_vehicles=22,
+        h_max_m=230.0,
+        description=(
+            "Sugiyama et al. (2008)'s experiment: 22 vehicles on a 230 m ring, otherwise "
+            "as carp/Ring-v0."
+        ),
+    )
+)

@@ -1,0 +1,120 @@
+"""The simulation interface: kinematics of a batch of single-lane rings.
+
+A backend owns positions and speeds of ``batch_size`` independent rings of
+``num_vehicles`` vehicles each and nothing else. Behaviour (IDM humans, the simulated
+driver, the safety rule) lives in :mod:`carp_bench.behaviour` and is computed above the
+backend from the state the backend reports, so every backend simulates the same traffic.
+
+Conventions, shared by every backend:
+
+* Vehicle ``i`` of a ring follows vehicle ``(i + 1) % num_vehicles``; vehicles are
+  indexed in driving order and never overtake (single lane).
+* ``positions_m`` are front-bumper positions along the lane, in ``[0, ring_length_m)``.
+* ``gaps_m[b, i]`` is the bumper-to-bumper gap from vehicle ``i`` to its leader:
+  ``(x[i+1] - x[i]) mod L - vehicle_length``. A gap ``<= 0`` is a collision.
+* One :meth:`RingSimulation.step` is one simulation step of ``step_s`` seconds with
+  SUMO's default semi-implicit Euler update: the caller supplies the speeds ``v'`` the
+  vehicles will have at the end of the step (already ``>= 0``), and the backend moves
+  them ``x' = x + v' * step_s``.
+"""
+
+from __future__ import annotations
+
+import abc
+
+import numpy as np
+
+from carp_bench.scenarios import Scenario
+
+__all__ = ["RingSimulation", "ring_gaps"]
+
+
+def ring_gaps(positions_m: np.ndarray, ring_length_m: float, vehicle_length_m: float) -> np.ndarray:
+    """Bumper-to-bumper gap of every vehicle to its leader, shape like ``positions_m``."""
+    x = np.asarray(positions_m, dtype=float)
+    gaps = np.empty_like(x)
+    np.subtract(x[..., 1:], x[..., :-1], out=gaps[..., :-1])
+    np.subtract(x[..., :1], x[..., -1:], out=gaps[..., -1:])
+    np.mod(gaps, ring_length_m, out=gaps)
+    gaps -= vehicle_length_m
+    return gaps
+
+
+class RingSimulation(abc.ABC):
+    """A batch of ``batch_size`` independent single-lane rings of one scenario."""
+
+    #: Name used by ``backend=...`` to select this implementation.
+    name: str = "abstract"
+
+    def __init__(self, scenario: Scenario, batch_size: int = 1) -> None:
+        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
+            raise ValueError(f"batch_size={batch_size!r} is invalid; allowed: an int >= 1")
+        self.scenario = scenario
+        self.batch_size = int(batch_size)
+        self.num_vehicles = scenario.num_vehicles
+
+    @abc.abstractmethod
+    def reset(self, rings: np.ndarray, positions_m: np.ndarray, speeds_mps: np.ndarray) -> None:
+        """Place the vehicles of the rings with indices ``rings`` (shape ``(R,)``).
+
+        ``positions_m`` and ``speeds_mps`` have shape ``(R, num_vehicles)``.
+        """
+
+    @abc.abstractmethod
+    def step(self, next_speeds_mps: np.ndarray, active: np.ndarray | None = None) -> None:
+        """Advance one step with end-of-step speeds ``next_speeds_mps`` ``(B, N)``.
+
+        ``active`` is an optional boolean mask ``(B,)``; inactive rings do not move.
+        """
+
+    @property
+    @abc.abstractmethod
+    def positions_m(self) -> np.ndarray:
+        """Front-bumper positions ``(B, N)`` in ``[0, ring_length_m)`` [m]."""
+
+    @property
+    @abc.abstractmethod
+    def speeds_mps(self) -> np.ndarray:
+        """Speeds ``(B, N)`` [m/s]."""
+
+    # Derived arrays are computed once per state; subclasses call _state_changed().
+    _derived: dict | None = None
+
+    def _state_changed(self) -> None:
+        self._derived = None
+
+    def _cached(self, name: str, compute):
+        if self._derived is None:
+            self._derived = {}
+        value = self._derived.get(name)
+        if value is None:
+            value = self._derived[name] = compute()
+        return value
+
+    @property
+    def gaps_m(self) -> np.ndarray:
+        """Bumper-to-bumper gaps to the leader ``(B, N)`` [m] (read-only)."""
+        return self._cached("gaps", lambda: ring_gaps(
+            self.positions_m, self.scenario.ring_length_m, self.scenario.vehicle_length_m))
+
+    @property
+    def leader_speeds_mps(self) -> np.ndarray:
+        """Speed of each vehicle's leader ``(B, N)`` [m/s] (read-only)."""
+        return self._cached("leader", lambda: np.roll(self.speeds_mps, -1, axis=-1))
+
+    def collisions(self) -> np.ndarray:
+        """Boolean ``(B,)``: does any vehicle of the ring overlap its leader?"""
+        return self._cached("collisions", lambda: (self.gaps_m <= 0.0).any(axis=-1))
+
+    def extra_metrics(self) -> dict[str, np.ndarray]:
+        """Backend-specific per-step measurements (e.g. fuel from SUMO); none here."""
+        return {}
+
+    def close(self) -> None:
+        """Release backend resources. Safe to call twice."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
