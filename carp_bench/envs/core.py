@@ -167,17 +167,34 @@ class RingCore:
         self.last_terms: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ reset
-    def reset(self, rings, seeds, driver_traits=None) -> None:
-        """Start new episodes on ``rings`` with ``seeds``; runs the warm-up."""
+    def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
+              ring_traits=None):
+        """Start new episodes on ``rings`` with ``seeds``; runs the warm-up.
+
+        ``driver_traits`` fixes the traits of every reset ring (as the constructor's
+        argument does); ``ring_traits`` gives them per reset ring (None entries: sampled).
+
+        With ``record_warmup`` returns ``{"positions_m", "speeds_mps"}`` of the warm-up,
+        each ``(warmup_steps + 1, len(rings), N)``; otherwise ``None``.
+        """
         rings = np.atleast_1d(np.asarray(rings, dtype=np.intp))
         seeds = np.atleast_1d(np.asarray(seeds))
         if len(seeds) != len(rings):
             raise ValueError("one seed per reset ring is required")
         sc, k, N = self.scenario, self.num_advised, self.scenario.num_vehicles
-        fixed = (resolve_traits(driver_traits, k, self.trait_distribution)
-                 if driver_traits is not None else self.driver_traits)
+        if ring_traits is not None:
+            if len(ring_traits) != len(rings):
+                raise ValueError(f"ring_traits has {len(ring_traits)} entries; allowed: one "
+                                 f"per reset ring ({len(rings)})")
+            per_ring = [resolve_traits(t, k, self.trait_distribution) if t is not None
+                        else self.driver_traits for t in ring_traits]
+        else:
+            fixed = (resolve_traits(driver_traits, k, self.trait_distribution)
+                     if driver_traits is not None else self.driver_traits)
+            per_ring = [fixed] * len(rings)
         positions = np.zeros((len(rings), N))
         for r, (b, seed) in enumerate(zip(rings, seeds)):
+            fixed = per_ring[r]
             seed = int(seed)
             if seed < 0:
                 raise ValueError(f"seed={seed!r} is invalid; allowed: an int >= 0")
@@ -210,11 +227,21 @@ class RingCore:
         active = np.zeros(self.batch_size, dtype=bool)
         active[rings] = True
         self._record(0, active)
-        for w in range(sc.warmup_steps):
+        warm = None
+        if record_warmup:
+            warm = {"positions_m": np.zeros((sc.warmup_steps + 1, len(rings), N)),
+                    "speeds_mps": np.zeros((sc.warmup_steps + 1, len(rings), N))}
+        for w in range(sc.warmup_steps + 1):
+            if warm is not None:
+                warm["positions_m"][w] = self.world.positions_m[rings]
+                warm["speeds_mps"][w] = self.world.speeds_mps[rings]
+            if w == sc.warmup_steps:
+                break
             self._advance(active, ego_commands=None)
             self._record(w + 1, active)
             self.collided |= self.world.collisions() & active
         self.done[rings] = self.collided[rings]
+        return warm
 
     # ------------------------------------------------------------------ observations
     def _ego(self, array: np.ndarray) -> np.ndarray:
@@ -243,12 +270,14 @@ class RingCore:
     def simulated_commands(self, active: np.ndarray | None = None) -> np.ndarray:
         """Commands ``(B, k)`` of the built-in simulated drivers for this step."""
         k = self.num_advised
+        # Drivers see float32 observations, exactly what the PettingZoo env hands out.
+        obs = self.driver_obs().astype(np.float32)
         if active is None or active.all():
-            return self.drivers.act(self.driver_obs().reshape(-1, DRIVER_OBS_DIM)).reshape(-1, k)
+            return self.drivers.act(obs.reshape(-1, DRIVER_OBS_DIM)).reshape(-1, k)
         commands = np.zeros((self.batch_size, k))
         rings = np.flatnonzero(active)
         index = (rings[:, None] * k + np.arange(k)).ravel()
-        obs = self.driver_obs()[rings].reshape(-1, DRIVER_OBS_DIM)
+        obs = obs[rings].reshape(-1, DRIVER_OBS_DIM)
         commands[rings] = self.drivers.act(obs, index).reshape(-1, k)
         return commands
 

@@ -1,0 +1,46 @@
+"""carp-bench: a benchmark for cooperative advisory driving on a ring road.
+
+``carp_bench.parallel_env(...)`` gives the PettingZoo env (advisor and driver agents);
+``gymnasium.make("carp/Ring-v0")`` (after ``import carp_bench``, or as
+``"carp_bench:carp/Ring-v0"``) gives the advisor as a single Gymnasium agent.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+from carp_bench.scenarios import Scenario, get_scenario, register_scenario, scenario_ids
+from carp_bench.behaviour.driver import DriverTraits, TraitDistribution
+from carp_bench.envs.carp_ring_v0 import env, parallel_env, raw_env
+
+__all__ = [
+    "__version__",
+    "Scenario",
+    "get_scenario",
+    "register_scenario",
+    "scenario_ids",
+    "DriverTraits",
+    "TraitDistribution",
+    "env",
+    "raw_env",
+    "parallel_env",
+    "register_gym_envs",
+]
+
+
+def register_gym_envs() -> None:
+    """Register a Gymnasium id for every registered scenario (idempotent)."""
+    import gymnasium
+
+    for scenario_id in scenario_ids():
+        if scenario_id in gymnasium.registry:
+            continue
+        gymnasium.register(
+            id=scenario_id,
+            entry_point="carp_bench.envs.gym_env:RingAdvisorEnv",
+            vector_entry_point="carp_bench.envs.gym_env:RingAdvisorVectorEnv",
+            kwargs={"scenario": scenario_id},
+        )
+
+
+register_gym_envs()

@@ -1,0 +1,26 @@
+"""PettingZoo module shape for the ring: ``env``, ``raw_env``, ``parallel_env``.
+
+``parallel_env(**kwargs)`` is the native :class:`CarpRingParallelEnv`; ``raw_env`` and
+``env`` are its AEC conversion (PettingZoo's ``parallel_to_aec``, which adds order
+enforcement). Arguments: see :class:`CarpRingParallelEnv`.
+"""
+
+from __future__ import annotations
+
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from carp_bench.envs.parallel import CarpRingParallelEnv
+
+__all__ = ["env", "raw_env", "parallel_env"]
+
+
+def parallel_env(scenario="carp/Ring-v0", **kwargs) -> CarpRingParallelEnv:
+    return CarpRingParallelEnv(scenario=scenario, **kwargs)
+
+
+def raw_env(scenario="carp/Ring-v0", **kwargs):
+    return parallel_to_aec(parallel_env(scenario=scenario, **kwargs))
+
+
+def env(scenario="carp/Ring-v0", **kwargs):
+    return raw_env(scenario=scenario, **kwargs)

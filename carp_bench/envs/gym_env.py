@@ -1,0 +1,264 @@
+"""The advisor as a single Gymnasium agent, with the simulated driver inside."""
+
+from __future__ import annotations
+
+import numpy as np
+import gymnasium as gym
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from carp_bench.behaviour.driver import TraitDistribution
+from carp_bench.envs.core import RingCore
+from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
+
+__all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
+
+_SEED_SPACE = 2**31 - 1
+
+
+class _AdvisorView:
+    """What the single and the vector env share: one RingCore, holds, observations."""
+
+    def _setup(self, num_envs: int, scenario, hold_steps, reward, driver_traits,
+               observe_traits, advice_levels, backend, trait_distribution, record,
+               world=None) -> None:
+        self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
+                             hold_steps=hold_steps, reward=reward, backend=backend,
+                             driver_traits=driver_traits, trait_distribution=trait_distribution,
+                             record=record, world=world)
+        self.scenario = self.core.scenario
+        self.hold_steps = self.core.hold_steps
+        self.observe_traits = bool(observe_traits)
+        self.codec = AdviceCodec(self.scenario, advice_levels)
+        self._single_obs_space = advisor_observation_space(self.observe_traits)
+
+    def _observe(self) -> np.ndarray:
+        obs = self.core.advisor_obs()[:, 0, :]
+        if self.observe_traits:
+            traits = np.array([t[0].normalised() for t in self.core.traits])
+            obs = np.concatenate([obs, np.clip(traits, 0.0, 1.0)], axis=1)
+        return obs.astype(np.float32)
+
+    def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray):
+        """Advise ``rings`` and simulate one hold; mean reward and mean terms per ring."""
+        core = self.core
+        core.set_advice(advice_mps[:, None], rings)
+        steps = np.where(rings, core.remaining_in_hold(), 0)
+        sums: dict[str, np.ndarray] = {}
+        taken = np.zeros(core.batch_size)
+        for s in range(int(steps.max(initial=0))):
+            active = rings & (steps > s) & ~core.done
+            if not active.any():
+                break
+            commands = core.simulated_commands(active)
+            terms = core.step(commands, active)
+            taken += active
+            for name, value in terms.items():
+                sums.setdefault(name, np.zeros(core.batch_size))[active] += value[active, 0]
+        means = {name: total / np.maximum(taken, 1) for name, total in sums.items()}
+        reward = means.get("reward", np.zeros(core.batch_size))
+        return reward, means
+
+    def _info(self, b: int, means: dict | None, advice: float | None) -> dict:
+        core = self.core
+        info = {"traits": core.traits[b][0].as_dict(), "seed": int(core.seeds[b]),
+                "hold_steps": self.hold_steps, "horizon_step": int(core.t[b])}
+        if means is not None:
+            info["reward_terms"] = {k: float(v[b]) for k, v in means.items()
+                                    if k not in ("reward", "pc", "rp")}
+            info["advice_mps"] = advice
+        if core.done[b] and core.t[b] > 0 or core.collided[b]:
+            info["metrics"] = core.episode_metrics(b)[0]
+        return info
+
+
+class RingAdvisorEnv(_AdvisorView, gym.Env):
+    """## Description
+    The advisor of one advised ("ego") vehicle on the ring of a registered scenario
+    (default ``carp/Ring-v0``: 40 vehicles on 641 m), as a single Gymnasium agent. The
+    ego's driver is the simulated driver of SPEC section 4 (reaction time, intentional
+    offset, instruction noise); all other vehicles are IDM humans with acceleration noise.
+    One ``step`` is one hold: the advice is held for ``hold_steps`` simulation steps of
+    0.1 s (the last hold of the horizon is shorter when ``hold_steps`` does not divide it).
+
+    ## Action Space
+    ``Discrete(36)``: action ``i`` advises ``i`` m/s (0..35). With ``advice_levels=n``,
+    ``Discrete(n)`` over ``linspace(0, 35, n)``; ``advice_levels=None`` gives
+    ``Box(0, 35, (1,))`` m/s. Invalid actions raise ``ValueError``.
+
+    ## Observation Space
+    ``Box(0, 1, (3,), float32)``: ``(v_ego / 35, v_leader / 35, h_leader / 654)`` with speeds
+    in m/s and the bumper-to-bumper gap in m. With ``observe_traits=True`` (TA-RP) two more
+    entries: ``reaction_time / 6 s`` and ``(offset + 7.5) / 15``.
+
+    ## Rewards
+    The mean over the hold's simulation steps of ``R_PC = v_ego`` [m/s] (``reward="pc"``)
+    or ``R_RP = mean_i(v_i) - mean_i(h_i) - 0.5 |a_t - a_{t-delta}|`` (``reward="rp"``;
+    the headway term is constant on a single-lane ring, SPEC Decision 2, and the first
+    hold has no change penalty). ``info["reward_terms"]`` has each term.
+
+    ## Starting State
+    ``reset`` places the vehicles as a queue at rest (seeded random gaps of 2.5-3.5 m) and
+    runs the 900-step warm-up with every vehicle on IDM, which ends in stop-and-go waves.
+    Driver traits are sampled uniformly per episode unless ``driver_traits`` fixes them
+    (or ``reset(options={"driver_traits": ...})``).
+
+    ## Episode End
+    Truncation after the 3000-step horizon; termination on a collision (which the
+    safety rule and IDM make practically impossible). The final ``info["metrics"]`` holds
+    the episode's ego ``cf``, ``mu``, ``sigma`` and system figures.
+
+    ## Arguments
+    ``scenario`` (id or :class:`~carp_bench.scenarios.Scenario`), ``hold_steps`` (int, default
+    50), ``reward`` ("pc" | "rp"), ``driver_traits`` (None = sampled, or a
+    :class:`~carp_bench.behaviour.DriverTraits`), ``observe_traits`` (bool),
+    ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
+    ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
+    trajectory, see :meth:`trajectory`).
+
+    ## Version History
+    * v0: initial release.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, reward: str = "pc",
+                 driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
+                 backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
+                 record: bool = False, render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
+        self._setup(1, scenario, hold_steps, reward, driver_traits, observe_traits,
+                    advice_levels, backend, trait_distribution, record)
+        self.observation_space = self._single_obs_space
+        self.action_space = self.codec.space
+        self.render_mode = render_mode
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        options = options or {}
+        episode_seed = seed if seed is not None else int(self.np_random.integers(_SEED_SPACE))
+        warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
+                               record_warmup=bool(options.get("record_warmup", False)))
+        info = self._info(0, None, None)
+        if warm is not None:
+            info["warmup"] = {k: v[:, 0] for k, v in warm.items()}
+        return self._observe()[0], info
+
+    def step(self, action):
+        if self.core.done[0]:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        advice = self.codec.decode(action)
+        reward, means = self._run_hold(np.array([advice]), np.array([True]))
+        core = self.core
+        terminated = bool(core.collided[0])
+        truncated = bool(core.done[0] and not terminated)
+        return (self._observe()[0], float(reward[0]), terminated, truncated,
+                self._info(0, means, advice))
+
+    def trajectory(self) -> dict:
+        """The recorded episode (``record=True``): positions, speeds, advice."""
+        return self.core.trajectory(0)
+
+    def close(self) -> None:
+        self.core.close()
+
+
+class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
+    """``num_envs`` advisor envs stepped as one batch of rings in one call.
+
+    Registered as the ``vector_entry_point`` of ``carp/Ring-v0``: ``gymnasium.make_vec(
+    "carp/Ring-v0", num_envs=B)`` simulates all B rings with one batched world, not B
+    Python copies. Same arguments as :class:`RingAdvisorEnv`. Autoreset mode
+    ``NEXT_STEP``: the step after an episode ends resets that env (its action is ignored,
+    reward 0). ``reset(seed=s)`` seeds env ``i`` with ``s + i`` (or ``seed`` may be a list
+    of ``num_envs`` episode seeds); later episodes draw their seeds from per-env generators
+    seeded the same way. ``reset(options={"ring_traits": [...]})`` fixes traits per env.
+    """
+
+    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+
+    def __init__(self, num_envs: int = 1, scenario="carp/Ring-v0", hold_steps: int = 50,
+                 reward: str = "pc", driver_traits=None, observe_traits: bool = False,
+                 advice_levels: int | None = 36, backend: str = "numpy",
+                 trait_distribution: TraitDistribution | None = None, record: bool = False,
+                 render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
+        self._setup(num_envs, scenario, hold_steps, reward, driver_traits, observe_traits,
+                    advice_levels, backend, trait_distribution, record)
+        self.num_envs = self.core.batch_size
+        self.single_observation_space = self._single_obs_space
+        self.single_action_space = self.codec.space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.render_mode = None
+        self._seeders: list[np.random.Generator] = [np.random.default_rng() for _ in range(self.num_envs)]
+        self._needs_reset = np.zeros(self.num_envs, dtype=bool)
+
+    def _next_seeds(self, rings: np.ndarray) -> np.ndarray:
+        return np.array([int(self._seeders[b].integers(_SEED_SPACE)) for b in rings])
+
+    def reset(self, *, seed=None, options: dict | None = None):
+        options = options or {}
+        rings = np.arange(self.num_envs)
+        if seed is not None:
+            seeds = ([seed + i for i in rings] if isinstance(seed, (int, np.integer))
+                     else [int(s) for s in seed])
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"seed has {len(seeds)} entries; allowed: an int or "
+                                 f"num_envs={self.num_envs} ints")
+            self._seeders = [np.random.default_rng(s) for s in seeds]
+        else:
+            seeds = self._next_seeds(rings)
+        self.core.reset(rings, seeds, driver_traits=options.get("driver_traits"),
+                        ring_traits=options.get("ring_traits"))
+        self._needs_reset[:] = False
+        infos = self._batch_infos([self._info(b, None, None) for b in rings])
+        return self._observe(), infos
+
+    def step(self, actions):
+        return self.advise(self.codec.decode_batch(actions, self.num_envs))
+
+    def advise(self, advice_mps):
+        """:meth:`step` with advised speeds ``(num_envs,)`` [m/s] instead of actions.
+
+        NaN means "no advice" for that hold (the driver keeps what it had, and drives as a
+        human until advice reaches it). Used by the evaluation harness, whose policies
+        output speeds. Speeds outside ``[0, max_advice]`` raise ``ValueError``.
+        """
+        core = self.core
+        advice = np.asarray(advice_mps, dtype=float).reshape(-1)
+        if advice.shape != (self.num_envs,):
+            raise ValueError(f"advice_mps has shape {np.shape(advice_mps)}; allowed: "
+                             f"({self.num_envs},)")
+        bad = ~np.isnan(advice) & ~((advice >= 0) & (advice <= self.scenario.max_advice_mps))
+        if bad.any():
+            raise ValueError(f"advice_mps={advice[bad][0]!r} is invalid; allowed: a speed in "
+                             f"[0, {self.scenario.max_advice_mps}] m/s, or NaN for no advice")
+        resetting = self._needs_reset.copy()
+        stepping = ~resetting
+        reward, means = self._run_hold(advice, stepping)
+        reward = np.where(stepping, reward, 0.0)
+        terminated = stepping & core.collided
+        truncated = stepping & core.done & ~core.collided
+        infos = [self._info(b, means if stepping[b] else None,
+                            float(advice[b]) if stepping[b] else None)
+                 for b in range(self.num_envs)]
+        if resetting.any():
+            rings = np.flatnonzero(resetting)
+            core.reset(rings, self._next_seeds(rings))
+            for b in rings:
+                infos[b] = self._info(b, None, None)
+        self._needs_reset = terminated | truncated
+        return (self._observe(), reward.astype(np.float64), terminated, truncated,
+                self._batch_infos(infos))
+
+    def _batch_infos(self, infos: list[dict]) -> dict:
+        out: dict = {}
+        for i, info in enumerate(infos):
+            out = self._add_info(out, info, i)
+        return out
+
+    def close_extras(self, **kwargs) -> None:
+        self.core.close()

@@ -1,0 +1,249 @@
+"""The ring as a PettingZoo ``ParallelEnv`` with separate advisor and driver agents."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from carp_bench.behaviour.driver import TraitDistribution
+from carp_bench.envs.core import RingCore
+from carp_bench.envs.spaces import (
+    AdviceCodec,
+    advisor_observation_space,
+    decode_driver_action,
+    driver_action_space,
+    driver_observation_space,
+)
+
+__all__ = ["CarpRingParallelEnv", "SimulatedDriverPolicy"]
+
+_SEED_SPACE = 2**31 - 1
+
+
+class SimulatedDriverPolicy:
+    """The env's simulated driver for one driver agent, as a ready policy object.
+
+    ``policy(observation) -> action``: feed it the agent's observation every step (it
+    remembers advice for its reaction time). Its traits and noise come from the env's
+    episode seed, so the env with these policies reproduces the Gymnasium view exactly.
+    """
+
+    def __init__(self, core: RingCore, index: int) -> None:
+        self._core = core
+        self._index = index
+
+    @property
+    def traits(self):
+        return self._core.drivers.traits[self._index]
+
+    def __call__(self, observation) -> np.ndarray:
+        return self._core.drivers.act(np.asarray(observation)[None, :], [self._index])
+
+
+class CarpRingParallelEnv(ParallelEnv):
+    """## Description
+    A ring road (default ``carp/Ring-v0``: 40 vehicles on 641 m) where ``num_advised``
+    vehicles each have an **advisor** agent (``advisor_j``), which advises a speed, and a
+    **driver** agent (``driver_j``), which turns the advice into the speed it commands.
+    All other vehicles are IDM humans with acceleration noise. One ``step`` is one
+    simulation step of 0.1 s. Advised vehicles are spread evenly round the ring
+    (``placement="even"``; also ``"platoon"`` and ``"random"``), each driver with its own
+    traits.
+
+    ## Agents
+    ``advisor_0 .. advisor_{k-1}`` and ``driver_0 .. driver_{k-1}``; ``driver_j`` drives the
+    vehicle that ``advisor_j`` advises.
+
+    ## Action Spaces
+    Advisor: ``Discrete(36)`` (action ``i`` advises ``i`` m/s; see ``advice_levels``). It is
+    read only at hold boundaries, every ``hold_steps`` steps, when
+    ``infos[advisor]["advice_due"]`` was True in the previous return; at other steps the
+    advisor's action may be omitted and is ignored. Driver: ``Box(0, 35, (1,))``, the
+    commanded speed [m/s], required every step. The vehicle then moves toward the command
+    under the safety rule (it never collides). Invalid actions raise ``ValueError``.
+
+    ## Observation Spaces
+    Advisor: ``(v_ego/35, v_leader/35, h_leader/654)`` in [0, 1] (float32), plus normalised
+    traits with ``observe_traits``. Driver: the same three entries, ``advice/35`` and
+    ``advice_active`` (advice in force as of the previous step; new advice shows in the
+    drivers' observations one step after the advisor gives it).
+
+    ## Rewards
+    Each advisor gets ``R_PC = v_ego`` [m/s] of its vehicle (``reward="pc"``) or ``R_RP =
+    mean_i(v_i) - mean_i(h_i) - 0.5 |a_t - a_{t-delta}|`` with its own advice change
+    (``reward="rp"``). Drivers share their advisor's reward (the team is cooperative).
+    ``infos[agent]["reward_terms"]`` has each term of the step.
+
+    ## Starting State
+    As the Gymnasium view: a queue at rest, then the 900-step warm-up (inside ``reset``;
+    ``options={"record_warmup": True}`` puts it in ``infos[agent]["warmup"]``), ending in
+    stop-and-go waves. Before advice reaches a simulated driver it drives as a human.
+
+    ## Episode End
+    All agents are truncated after the 3000-step horizon and terminated on a collision.
+    The last ``infos[agent]["metrics"]`` holds the episode figures of that agent's vehicle
+    (``cf``, ``mu``, ``sigma``, ...) and the system's.
+
+    ## Arguments
+    ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1), ``reward``,
+    ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
+    one per driver), ``observe_traits``, ``advice_levels``, ``placement``, ``backend``,
+    ``trait_distribution``, ``record``.
+
+    ## Version History
+    * v0: initial release.
+    """
+
+    metadata = {"name": "carp_ring_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, num_advised: int = 1,
+                 reward: str = "pc", driver_traits=None, observe_traits: bool = False,
+                 advice_levels: int | None = 36, placement: str = "even",
+                 backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
+                 record: bool = False, render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
+        self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
+                             hold_steps=hold_steps, reward=reward, placement=placement,
+                             backend=backend, driver_traits=driver_traits,
+                             trait_distribution=trait_distribution, record=record)
+        self.scenario = self.core.scenario
+        self.hold_steps = self.core.hold_steps
+        self.num_advised = k = self.core.num_advised
+        self.observe_traits = bool(observe_traits)
+        self.codec = AdviceCodec(self.scenario, advice_levels)
+        self.advisors = [f"advisor_{j}" for j in range(k)]
+        self.driver_agents = [f"driver_{j}" for j in range(k)]
+        self.possible_agents = self.advisors + self.driver_agents
+        self.agents: list[str] = []
+        self.render_mode = render_mode
+        self._advisor_obs_space = advisor_observation_space(self.observe_traits)
+        self._driver_obs_space = driver_observation_space()
+        self._driver_act_space = driver_action_space(self.scenario)
+        self._np_random = np.random.default_rng()
+        self._policies = {d: SimulatedDriverPolicy(self.core, j)
+                          for j, d in enumerate(self.driver_agents)}
+
+    # -------------------------------------------------------------- spaces
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent):
+        self._check_agent(agent)
+        return self._advisor_obs_space if agent.startswith("advisor") else self._driver_obs_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent):
+        self._check_agent(agent)
+        return self.codec.space if agent.startswith("advisor") else self._driver_act_space
+
+    def _check_agent(self, agent) -> None:
+        if agent not in self.possible_agents:
+            raise ValueError(f"agent={agent!r} is unknown; allowed: {self.possible_agents}")
+
+    def simulated_driver(self, agent: str) -> SimulatedDriverPolicy:
+        """The simulated driver of ``agent`` (a driver agent) as a policy object."""
+        if agent not in self.driver_agents:
+            raise ValueError(f"agent={agent!r} is not a driver; allowed: {self.driver_agents}")
+        return self._policies[agent]
+
+    # -------------------------------------------------------------- API
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        options = options or {}
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+            episode_seed = seed
+        else:
+            episode_seed = int(self._np_random.integers(_SEED_SPACE))
+        warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
+                               record_warmup=bool(options.get("record_warmup", False)))
+        self.agents = list(self.possible_agents)
+        infos = self._infos(terms=None)
+        if warm is not None:
+            for info in infos.values():
+                info["warmup"] = {key: value[:, 0] for key, value in warm.items()}
+        return self._observations(), infos
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        if not isinstance(actions, dict):
+            raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
+        unknown = set(actions) - set(self.possible_agents)
+        if unknown:
+            raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
+                             f"{self.possible_agents}")
+        core, k = self.core, self.num_advised
+        due = bool(core.advice_due()[0])
+        if due:
+            missing = [a for a in self.advisors if a not in actions]
+            if missing:
+                raise ValueError(f"advice is due but actions lack {missing}; each advisor must "
+                                 "act when infos[advisor]['advice_due'] is True")
+            advice = np.array([[self.codec.decode(actions[a], f"actions[{a!r}]")
+                                for a in self.advisors]])
+        missing = [d for d in self.driver_agents if d not in actions]
+        if missing:
+            raise ValueError(f"actions lack {missing}; drivers act every step (use "
+                             "env.simulated_driver(agent) for the simulated driver)")
+        commands = np.array([[decode_driver_action(actions[d], self.scenario, f"actions[{d!r}]")
+                              for d in self.driver_agents]])
+        if due:
+            core.set_advice(advice, np.array([True]))
+        terms = core.step(commands)
+        rewards = {}
+        for j in range(k):
+            r = float(terms["reward"][0, j])
+            rewards[self.advisors[j]] = r
+            rewards[self.driver_agents[j]] = r
+        terminated = bool(core.collided[0])
+        truncated = bool(core.done[0] and not terminated)
+        observations = self._observations()
+        infos = self._infos(terms)
+        terminations = dict.fromkeys(self.agents, terminated)
+        truncations = dict.fromkeys(self.agents, truncated)
+        if core.done[0]:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    # -------------------------------------------------------------- helpers
+    def _observations(self) -> dict:
+        core = self.core
+        adv = core.advisor_obs()[0]
+        if self.observe_traits:
+            traits = np.array([t.normalised() for t in core.traits[0]])
+            adv = np.concatenate([adv, np.clip(traits, 0.0, 1.0)], axis=1)
+        drv = core.driver_obs()[0]
+        obs = {a: adv[j].astype(np.float32) for j, a in enumerate(self.advisors)}
+        obs.update({d: drv[j].astype(np.float32) for j, d in enumerate(self.driver_agents)})
+        return obs
+
+    def _infos(self, terms) -> dict:
+        core = self.core
+        due = bool(core.advice_due()[0])
+        metrics = core.episode_metrics(0) if core.done[0] and terms is not None else None
+        infos = {}
+        for j in range(self.num_advised):
+            advice = float(core.advice[0, j])
+            base = {"advice_mps": None if np.isnan(advice) else advice,
+                    "horizon_step": int(core.t[0]), "traits": core.traits[0][j].as_dict()}
+            if terms is not None:
+                base["reward_terms"] = {name: float(terms[name][0, j]) for name in
+                                        ("ego_speed", "speed_term", "headway_term", "action_term")}
+            if metrics is not None:
+                base["metrics"] = metrics[j]
+            infos[self.advisors[j]] = dict(base, advice_due=due)
+            infos[self.driver_agents[j]] = dict(base)
+        return infos
+
+    def state(self) -> np.ndarray:
+        """Global state: positions [m] and speeds [m/s] of all vehicles, ``(2, N)``."""
+        w = self.core.world
+        return np.stack([w.positions_m[0], w.speeds_mps[0]])
+
+    def trajectory(self) -> dict:
+        """The recorded episode (``record=True``)."""
+        return self.core.trajectory(0)
+
+    def close(self) -> None:
+        self.core.close()

@@ -1,0 +1,114 @@
+"""Spaces of the advisor and the driver, and strict decoding of their actions.
+
+Bad actions are errors, never silently clipped: a wrong shape, a NaN, a value outside
+the space all raise ``ValueError`` naming the agent and the allowed values.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+from carp_bench.behaviour.driver import DRIVER_OBS_DIM
+from carp_bench.envs.core import ADVISOR_OBS_DIM
+from carp_bench.scenarios import Scenario
+
+__all__ = ["AdviceCodec", "advisor_observation_space", "driver_observation_space",
+           "driver_action_space", "decode_driver_action", "TRAIT_OBS_DIM"]
+
+TRAIT_OBS_DIM = 2
+
+
+def advisor_observation_space(observe_traits: bool) -> spaces.Box:
+    """PC state ``(v_ego/v_max, v_leader/v_max, h_leader/h_max)``, plus normalised
+    ``(reaction_time/6 s, (offset+7.5)/15)`` with ``observe_traits``; all in [0, 1]."""
+    dim = ADVISOR_OBS_DIM + (TRAIT_OBS_DIM if observe_traits else 0)
+    return spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
+
+
+def driver_observation_space() -> spaces.Box:
+    """PC state, ``advice / v_max`` and ``advice_active`` (0/1), all in [0, 1]."""
+    return spaces.Box(0.0, 1.0, shape=(DRIVER_OBS_DIM,), dtype=np.float32)
+
+
+def driver_action_space(scenario: Scenario) -> spaces.Box:
+    """The commanded speed ``[0, v_max]`` [m/s], shape ``(1,)``."""
+    return spaces.Box(0.0, scenario.v_max_mps, shape=(1,), dtype=np.float32)
+
+
+def _as_array(action, name: str) -> np.ndarray:
+    try:
+        return np.asarray(action, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={action!r} is invalid; allowed: a number") from None
+
+
+def decode_driver_action(action, scenario: Scenario, name: str = "driver action") -> float:
+    """The commanded speed [m/s] of one driver action, validated."""
+    a = _as_array(action, name)
+    if a.shape not in ((), (1,)):
+        raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
+    value = float(a.reshape(()))
+    if not np.isfinite(value) or not 0.0 <= value <= scenario.v_max_mps:
+        raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
+                         f"[0, {scenario.v_max_mps}] m/s")
+    return value
+
+
+class AdviceCodec:
+    """Maps advisor actions to advised speeds [m/s].
+
+    ``advice_levels=n`` (default 36): ``Discrete(n)``, action ``i`` advises
+    ``i * max_advice / (n - 1)`` m/s (36 levels: 0, 1, ..., 35 m/s, SPEC section 3).
+    ``advice_levels=None``: ``Box(0, max_advice, (1,))``, the speed itself.
+    """
+
+    def __init__(self, scenario: Scenario, advice_levels: int | None = 36) -> None:
+        self.max_advice = scenario.max_advice_mps
+        if advice_levels is None:
+            self.space = spaces.Box(0.0, self.max_advice, shape=(1,), dtype=np.float32)
+            self.levels = None
+        else:
+            if (isinstance(advice_levels, bool) or not isinstance(advice_levels, (int, np.integer))
+                    or advice_levels < 2):
+                raise ValueError(f"advice_levels={advice_levels!r} is invalid; allowed: an int "
+                                 ">= 2, or None for continuous advice")
+            self.levels = int(advice_levels)
+            self.space = spaces.Discrete(self.levels)
+            self.speeds = np.linspace(0.0, self.max_advice, self.levels)
+
+    def decode(self, action, name: str = "action") -> float:
+        """One advisor action -> advised speed [m/s]."""
+        if self.levels is None:
+            a = _as_array(action, name)
+            if a.shape not in ((), (1,)):
+                raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
+            value = float(a.reshape(()))
+            if not np.isfinite(value) or not 0.0 <= value <= self.max_advice:
+                raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
+                                 f"[0, {self.max_advice}] m/s")
+            return value
+        a = np.asarray(action)
+        if a.shape not in ((), (1,)):
+            raise ValueError(f"{name} has shape {a.shape}; allowed: a scalar in "
+                             f"{{0, ..., {self.levels - 1}}}")
+        value = a.reshape(())
+        if not np.issubdtype(value.dtype, np.integer) and not (
+                np.issubdtype(value.dtype, np.floating) and np.isfinite(value)
+                and float(value).is_integer()):
+            raise ValueError(f"{name}={action!r} is invalid; allowed: an int in "
+                             f"{{0, ..., {self.levels - 1}}}")
+        i = int(value)
+        if not 0 <= i < self.levels:
+            raise ValueError(f"{name}={i} is invalid; allowed: an int in "
+                             f"{{0, ..., {self.levels - 1}}}")
+        return float(self.speeds[i])
+
+    def decode_batch(self, actions, batch_size: int, name: str = "actions") -> np.ndarray:
+        """``batch_size`` advisor actions -> advised speeds ``(batch_size,)`` [m/s]."""
+        a = np.asarray(actions)
+        shape = (batch_size,) if self.levels is not None else (batch_size, 1)
+        if a.shape not in (shape, (batch_size,)):
+            raise ValueError(f"{name} has shape {a.shape}; allowed: {shape}")
+        flat = a.reshape(batch_size, -1)
+        return np.array([self.decode(flat[i], f"{name}[{i}]") for i in range(batch_size)])

@@ -1,0 +1,154 @@
+"""Run an advisor for N episodes and collect one record per episode.
+
+Episodes run in batches of rings on one batched world (the vector env), so scoring 100
+episodes costs little more than scoring one. Each episode is fully determined by its
+seed, its traits and its arguments, whatever batch it shares.
+
+Seeds: ``episode_seeds(seed, n)`` expands a run seed into ``n`` episode seeds with
+``numpy.random.SeedSequence(seed).generate_state(n)``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+from carp_bench.behaviour.driver import DriverTraits
+from carp_bench.envs.gym_env import RingAdvisorVectorEnv
+from carp_bench.policies import Advisor
+from carp_bench.scenarios import Scenario, get_scenario
+
+__all__ = ["episode_seeds", "evaluate", "osl_sweep", "summarise", "EvaluationResult", "SUMMARY_KEYS"]
+
+SUMMARY_KEYS = ("cf", "mu", "sigma", "system_mean_speed_mps", "system_speed_spread_mps",
+                "advice_mean_abs_change_mps", "advice_jumps")
+
+
+def episode_seeds(seed: int, n: int) -> list[int]:
+    """``n`` episode seeds derived from the run seed ``seed``."""
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seed={seed!r} is invalid; allowed: an int >= 0")
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
+        raise ValueError(f"episodes={n!r} is invalid; allowed: an int >= 1")
+    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(int(n))]
+
+
+@dataclass
+class EvaluationResult:
+    policy: dict
+    scenario: str
+    hold_steps: int
+    backend: str
+    episodes: list[dict] = field(default_factory=list)
+
+    @property
+    def summary(self) -> dict:
+        return summarise(self.episodes)
+
+    def to_dict(self) -> dict:
+        return {"policy": self.policy, "scenario": self.scenario, "hold_steps": self.hold_steps,
+                "backend": self.backend, "summary": self.summary, "episodes": self.episodes}
+
+
+def summarise(episodes: Sequence[dict]) -> dict:
+    """Mean and population std over episodes of each figure, plus counts."""
+    out: dict = {"episodes": len(episodes)}
+    for key in SUMMARY_KEYS:
+        values = np.array([e[key] for e in episodes if key in e], dtype=float)
+        if values.size:
+            out[key] = {"mean": float(values.mean()), "std": float(values.std())}
+    out["collisions"] = int(sum(bool(e.get("collided")) for e in episodes))
+    out["sigma_floored"] = int(sum(bool(e.get("sigma_floored")) for e in episodes))
+    return out
+
+
+def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
+             episodes: int = 20, seed: int = 0, *, seeds: Sequence[int] | None = None,
+             traits: Sequence[DriverTraits | None] | DriverTraits | None = None,
+             backend: str = "numpy", batch_size: int | None = None,
+             progress: bool = True) -> EvaluationResult:
+    """Score ``policy`` on ``episodes`` episodes (traits sampled unless ``traits`` is given).
+
+    ``seeds`` overrides the seeds derived from ``seed``; ``traits`` is one DriverTraits for
+    every episode or one entry per episode (None entries: sampled from the seed).
+    """
+    scenario = get_scenario(scenario)
+    seeds = list(seeds) if seeds is not None else episode_seeds(seed, episodes)
+    if isinstance(traits, (DriverTraits, dict)) or traits is None:
+        traits = [traits] * len(seeds)
+    if len(traits) != len(seeds):
+        raise ValueError(f"traits has {len(traits)} entries; allowed: one per episode "
+                         f"({len(seeds)})")
+    if batch_size is None:
+        batch_size = 1 if backend != "numpy" else min(len(seeds), 100)
+    result = EvaluationResult(policy=policy.describe(), scenario=scenario.id,
+                              hold_steps=hold_steps, backend=backend)
+    env = None
+    holds = -(-scenario.horizon_steps // hold_steps)
+    bar = _progress(len(seeds) * holds, progress, f"{policy.name} δ={hold_steps}")
+    try:
+        for start in range(0, len(seeds), batch_size):
+            batch = seeds[start:start + batch_size]
+            if env is None or env.num_envs != len(batch):
+                if env is not None:
+                    env.close()
+                env = RingAdvisorVectorEnv(num_envs=len(batch), scenario=scenario,
+                                           hold_steps=hold_steps, backend=backend,
+                                           observe_traits=policy.observe_traits,
+                                           advice_levels=None)
+            obs, _ = env.reset(seed=batch, options={"ring_traits": traits[start:start + len(batch)]})
+            policy.reset(len(batch))
+            done = np.zeros(len(batch), dtype=bool)
+            while not done.all():
+                advice = np.asarray(policy.advise(obs), dtype=float).reshape(-1)
+                obs, _, terminated, truncated, _ = env.advise(advice)
+                done |= terminated | truncated
+                bar.update(len(batch))
+            for b in range(len(batch)):
+                record = env.core.episode_metrics(b)[0]
+                record.update(episode=start + b, hold_steps=hold_steps, scenario=scenario.id,
+                              backend=backend)
+                result.episodes.append(record)
+    finally:
+        bar.close()
+        if env is not None:
+            env.close()
+    return result
+
+
+def _progress(total: int, enabled: bool, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, desc=desc, unit="hold", disable=not enabled, file=sys.stderr,
+                leave=False)
+
+
+def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
+              speeds_mps: Sequence[float] = tuple(np.arange(4.0, 14.01, 0.25)),
+              episodes: int = 10, seed: int = 0, backend: str = "numpy",
+              progress: bool = True) -> list[dict]:
+    """Score constant advice at each speed; the OSL is the one with the highest all-vehicle
+    mean speed.
+
+    Drivers have offset 0 (the advice is followed up to instruction noise), reaction times
+    cycling through the spec's set, so the sweep measures the advice, not the offsets.
+    Every speed sees the same episode seeds.
+    """
+    from carp_bench.behaviour.driver import REACTION_TIMES_S
+    from carp_bench.policies import ConstantAdvice
+
+    traits = [DriverTraits(reaction_time_s=REACTION_TIMES_S[i % len(REACTION_TIMES_S)])
+              for i in range(episodes)]
+    curve = []
+    for speed in speeds_mps:
+        res = evaluate(ConstantAdvice(float(speed)), scenario, hold_steps, episodes, seed,
+                       traits=traits, backend=backend, progress=progress)
+        s = res.summary
+        curve.append({"speed_mps": float(speed),
+                      "system_mean_speed_mps": s["system_mean_speed_mps"]["mean"],
+                      "system_mean_speed_std": s["system_mean_speed_mps"]["std"],
+                      "cf": s["cf"]["mean"], "mu": s["mu"]["mean"], "sigma": s["sigma"]["mean"]})
+    return curve

@@ -1,0 +1,73 @@
+"""Figures: speed-time diagrams and curves (matplotlib, the ``viz`` extra)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["speed_time_diagram", "plot_osl_curve"]
+
+
+def _pyplot():
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError as err:  # pragma: no cover - depends on the install
+        raise ImportError("plots need matplotlib: pip install 'carp-bench[viz]'") from err
+    return plt
+
+
+def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> Path:
+    """The paper's speed-time diagram: every vehicle's speed over time (others in black,
+    advised vehicles in red, advice in blue, the end of warm-up dashed)."""
+    plt = _pyplot()
+    speeds = np.asarray(trajectory["speeds_mps"])
+    dt = trajectory["step_s"]
+    warm = trajectory["warmup_steps"]
+    t = np.arange(len(speeds)) * dt
+    advised = set(int(i) for i in trajectory.get("advised_vehicles", []))
+    fig, ax = plt.subplots(figsize=(10, 4))
+    for i in range(speeds.shape[1]):
+        if i not in advised:
+            ax.plot(t, speeds[:, i], color="0.15", lw=0.4, alpha=0.5)
+    for j, i in enumerate(sorted(advised)):
+        ax.plot(t, speeds[:, i], color="red", lw=1.2, label="advised vehicle" if j == 0 else None)
+    advice = np.asarray(trajectory.get("advice_mps", np.zeros((0, 1))))
+    if advice.size:
+        ta = (warm + 1 + np.arange(len(advice))) * dt
+        ax.step(ta, advice[:, 0], where="post", color="blue", lw=1.2, label="advice")
+    ax.axvline(warm * dt, color="goldenrod", ls="--", lw=1.2, label="end of warm-up")
+    ax.set_xlabel("time [s]")
+    ax.set_ylabel("speed [m/s]")
+    ax.set_title(title)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_osl_curve(curve: Sequence[dict], best: dict, path: str | Path, title: str = "") -> Path:
+    """All-vehicle mean speed against the constant advice, with ±1 std across episodes."""
+    plt = _pyplot()
+    x = np.array([c["speed_mps"] for c in curve])
+    y = np.array([c["system_mean_speed_mps"] for c in curve])
+    s = np.array([c["system_mean_speed_std"] for c in curve])
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(x, y, marker="o", ms=3)
+    ax.fill_between(x, y - s, y + s, alpha=0.2)
+    ax.axvline(best["speed_mps"], color="red", ls="--", label=f"best {best['speed_mps']:.2f} m/s")
+    ax.set_xlabel("constant advice [m/s]")
+    ax.set_ylabel("all-vehicle mean speed [m/s]")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

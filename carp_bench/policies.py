@@ -1,0 +1,103 @@
+"""Advisor policies the harness can score, and the registry of built-in ones.
+
+An advisor maps a batch of advisor observations ``(B, obs_dim)`` to advised speeds
+``(B,)`` [m/s], once per hold. ``NaN`` means "no advice" (used by :class:`NoAdvice`, the
+``idm`` reference). Policies may keep state across the holds of an episode; the harness
+calls :meth:`Advisor.reset` at the start of each batch of episodes.
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from carp_bench.scenarios import Scenario
+
+__all__ = ["Advisor", "ConstantAdvice", "NoAdvice", "make_policy", "register_policy",
+           "policy_names", "OSL_SPEED_MPS"]
+
+#: Best constant advice found by ``carp-bench osl-sweep`` on each scenario [m/s] (all
+#: vehicles' mean speed over the horizon, offset-0 drivers; see README). The paper's
+#: network gave 8.65 m/s.
+OSL_SPEED_MPS: dict[str, float] = {
+    "carp/Ring-v0": 7.5,
+}
+
+
+class Advisor:
+    """Base class: override :meth:`advise`."""
+
+    name: str = "advisor"
+    #: Whether the policy observes the true traits (TA-RP); the harness then appends them.
+    observe_traits: bool = False
+
+    def reset(self, num_envs: int) -> None:
+        """Start ``num_envs`` new episodes (stateless policies ignore this)."""
+
+    def advise(self, observations: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        """Parameters recorded with results."""
+        return {"name": self.name}
+
+
+class ConstantAdvice(Advisor):
+    """OSL: the same speed at every hold (the paper's optimal speed limit baseline)."""
+
+    name = "osl"
+
+    def __init__(self, speed_mps: float) -> None:
+        speed_mps = float(speed_mps)
+        if not np.isfinite(speed_mps) or speed_mps < 0:
+            raise ValueError(f"speed_mps={speed_mps!r} is invalid; allowed: a speed >= 0 m/s")
+        self.speed_mps = speed_mps
+
+    def advise(self, observations):
+        return np.full(len(observations), self.speed_mps)
+
+    def describe(self):
+        return {"name": self.name, "speed_mps": self.speed_mps}
+
+
+class NoAdvice(Advisor):
+    """The ``idm`` reference: no advice at all, the ego drives as a human."""
+
+    name = "idm"
+
+    def advise(self, observations):
+        return np.full(len(observations), np.nan)
+
+
+_Factory = Callable[..., Advisor]
+_POLICIES: dict[str, _Factory] = {}
+
+
+def register_policy(name: str, factory: _Factory) -> None:
+    """Make ``factory(scenario=..., hold_steps=..., **options)`` scorable by ``name``."""
+    _POLICIES[name] = factory
+
+
+def policy_names() -> list[str]:
+    return sorted(_POLICIES)
+
+
+def make_policy(name: str, scenario: Scenario, hold_steps: int, **options) -> Advisor:
+    """The policy registered as ``name`` for this scenario and hold length."""
+    if name not in _POLICIES:
+        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
+    return _POLICIES[name](scenario=scenario, hold_steps=hold_steps, **options)
+
+
+def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None, **_) -> Advisor:
+    if speed_mps is None:
+        if scenario.id not in OSL_SPEED_MPS:
+            raise ValueError(f"no OSL speed is known for scenario {scenario.id!r}; pass "
+                             "--speed, or find one with `carp-bench osl-sweep`")
+        speed_mps = OSL_SPEED_MPS[scenario.id]
+    return ConstantAdvice(speed_mps)
+
+
+register_policy("osl", _osl)
+register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())
