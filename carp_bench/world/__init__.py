@@ -11,6 +11,8 @@ __all__ = ["RingSimulation", "NumpyRingWorld", "make_world", "BACKENDS", "ring_g
 #: Backend name -> "module:Class"; imported lazily so optional backends cost nothing.
 BACKENDS: dict[str, str] = {
     "numpy": "carp_bench.world.numpy_world:NumpyRingWorld",
+    "sumo": "carp_bench.world.sumo_world:SumoRingWorld",
+    "traci": "carp_bench.world.sumo_world:TraciRingWorld",
 }
 
 

@@ -1,0 +1,593 @@
+"""SUMO backends: the ring simulated by a real SUMO, through libsumo or TraCI.
+
+Two backends share one implementation:
+
+* ``backend="sumo"`` (:class:`SumoRingWorld`): SUMO linked into the process through
+  ``libsumo`` (fast). libsumo holds **one simulation per process**: a second live
+  ``sumo`` world in the same process raises :class:`RuntimeError`. Run several with
+  ``backend="traci"``, or one per process (e.g. ``gymnasium.make_vec(...,
+  vectorization_mode="async")``). ``batch_size`` must be 1.
+* ``backend="traci"`` (:class:`TraciRingWorld`): each ring is its own ``sumo`` process
+  driven over a TraCI socket (slower; one TraCI round trip per vehicle and step). Any
+  number per process, and ``batch_size > 1`` (one SUMO process per ring).
+
+What SUMO does and does not decide. Behaviour (IDM humans with noise, the simulated
+driver, the safety rule) is computed above the backend, from the state SUMO reports, by
+the same code as for the numpy backend. Every step each vehicle gets its end-of-step
+speed with ``vehicle.setSpeed`` under speed mode :data:`SPEED_MODE` (= 32, "all checks
+off" in SUMO's TraCI documentation: SUMO neither caps the speed at its own safe speed nor
+at its acceleration limits), lane-change mode 0, and SUMO moves it with its default
+semi-implicit Euler update (``--step-method.ballistic false``), ``x' = x + v' dt``. After
+each step the world checks that SUMO applied exactly the commanded speeds.
+
+SUMO's own checks stay on: collision detection (``--collision.action warn``, with
+``--collision.mingap-factor 0`` so only a real overlap is a collision, as for the numpy
+backend); collisions SUMO detects are reported by :meth:`collisions` together with the
+gap check. Teleports are disabled (``--time-to-teleport -1``).
+
+Network. A single-lane ring of four edges whose lengths (set explicitly, not from the
+drawn shape) sum to exactly ``ring_length_m``, without internal junction lanes, built
+with ``netconvert`` found through ``sumolib``/the ``eclipse-sumo`` wheel and cached per
+geometry in :func:`cache_dir`. A vehicle's ring position is the start offset of its edge
+plus its lane position, so positions match the numpy backend's to rounding (about
+1e-12 m). Vehicles loop on a route that repeats the ring (far more laps than any episode
+drives); each reset reloads the simulation with freshly placed vehicles.
+
+Failures. Anything SUMO raises, a teleport, a vehicle leaving the network or SUMO not
+applying a commanded speed raises :class:`SimulationError` (a ``RuntimeError``) from
+:meth:`~SumoRingWorld.reset`/:meth:`~SumoRingWorld.step`; it propagates out of
+``RingCore.step``/``reset`` and the env's ``step``/``reset``. Catch it (it is importable
+without SUMO installed) to flag the episode; the world stays usable after the next reset.
+
+Emissions. :meth:`extra_metrics` gives each vehicle's fuel and CO2 of the last step
+[mg], from SUMO's default emission model (HBEFA4, class ``HBEFA4/PC_petrol_Euro-4``):
+``getFuelConsumption``/``getCO2Emission`` [mg/s] times ``step_s``.
+
+GUI. ``gui=True`` runs ``sumo-gui`` (through TraCI, for both backends: libsumo cannot
+drive the GUI). It needs a display (``$DISPLAY`` or ``$WAYLAND_DISPLAY``); without one it
+raises :class:`RuntimeError`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import os
+import shutil
+import subprocess
+import tempfile
+import weakref
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from carp_bench.scenarios import Scenario
+from carp_bench.world.base import RingSimulation
+
+__all__ = [
+    "SimulationError",
+    "SumoRingWorld",
+    "TraciRingWorld",
+    "RingNetwork",
+    "build_ring_network",
+    "cache_dir",
+    "sumo_binary",
+    "SUMO_VERSION",
+    "SPEED_MODE",
+    "LANE_CHANGE_MODE",
+    "EMISSION_CLASS",
+]
+
+#: The SUMO release the backends are pinned to (``carp-bench[sumo]``).
+SUMO_VERSION = "1.28.0"
+#: TraCI speed mode: 32 = every check off (safe speed, acceleration and deceleration
+#: bounds, right of way), so ``setSpeed`` values are applied exactly.
+SPEED_MODE = 32
+#: TraCI lane-change mode: no lane changes of any kind (single lane anyway).
+LANE_CHANGE_MODE = 0
+#: SUMO emission class of every vehicle (SUMO 1.28's default passenger car).
+EMISSION_CLASS = "HBEFA4/PC_petrol_Euro-4"
+#: Edges the ring is cut into.
+NUM_EDGES = 4
+#: Bumped when the generated network changes (part of the cache key).
+_GENERATOR_VERSION = 1
+#: Lane speed limit and vehicle maximum speed in SUMO, far above any commanded speed so
+#: SUMO never caps one [m/s].
+_SUMO_SPEED_CAP_MPS = 100.0
+#: Episodes can run this many times the scenario's steps before the route runs out.
+_ROUTE_MARGIN = 20
+_SPEED_TOLERANCE_MPS = 1e-9
+
+_STEP_VARS = None  # filled lazily with TraCI constants
+
+
+class SimulationError(RuntimeError):
+    """SUMO failed: it raised, a vehicle teleported or left the network, or it did not
+    apply a commanded speed. The episode cannot go on; reset the world."""
+
+
+# ---------------------------------------------------------------------- files and binaries
+def cache_dir() -> Path:
+    """Where generated SUMO networks are cached.
+
+    ``$CARP_BENCH_CACHE`` if set, else ``$XDG_CACHE_HOME/carp-bench``, else
+    ``~/.cache/carp-bench``.
+    """
+    explicit = os.environ.get("CARP_BENCH_CACHE")
+    if explicit:
+        return Path(explicit).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "carp-bench"
+
+
+def sumo_binary(name: str) -> str:
+    """Path of the SUMO executable ``name`` (``sumo``, ``sumo-gui``, ``netconvert``).
+
+    Looked up with ``sumolib.checkBinary`` (``<NAME>_BINARY``, ``$SUMO_HOME/bin``, then the
+    ``eclipse-sumo`` wheel's ``bin``); no reliance on ``$PATH``.
+    """
+    try:
+        import sumolib
+    except ImportError as exc:  # pragma: no cover - depends on the install
+        raise ImportError("the SUMO backends need the SUMO wheels: pip install "
+                          "'carp-bench[sumo]'") from exc
+    binary = sumolib.checkBinary(name)
+    if not os.path.isfile(binary):
+        try:  # the eclipse-sumo wheel, explicitly
+            import sumo
+
+            candidate = os.path.join(sumo.SUMO_HOME, "bin", name)
+            if os.path.isfile(candidate):
+                return candidate
+        except (ImportError, AttributeError):
+            pass
+        raise FileNotFoundError(
+            f"SUMO executable {name!r} not found (sumolib.checkBinary gave {binary!r}); "
+            f"install the pinned wheels: pip install 'carp-bench[sumo]'")
+    return binary
+
+
+@dataclass(frozen=True)
+class RingNetwork:
+    """A generated ring network: its file and the edges in driving order."""
+
+    net_file: Path
+    edge_ids: tuple[str, ...]
+    edge_lengths_m: tuple[float, ...]
+    edge_offsets_m: tuple[float, ...]  # ring position where each edge starts
+    ring_length_m: float
+
+
+def _edge_lengths(ring_length_m: float) -> list[float]:
+    """Edge lengths summing to exactly ``ring_length_m`` in floating point.
+
+    The first edges are multiples of 1/64 m (exact in binary), the last one takes the
+    rest, so every partial sum and the total are exact.
+    """
+    quarter = math.floor(ring_length_m / NUM_EDGES * 64.0) / 64.0
+    lengths = [quarter] * (NUM_EDGES - 1)
+    lengths.append(ring_length_m - sum(lengths))
+    if sum(lengths) != ring_length_m or min(lengths) <= 0:
+        raise ValueError(f"ring_length_m={ring_length_m!r} cannot be cut into {NUM_EDGES} "
+                         f"edges exactly; allowed: a length > 1 m")
+    return lengths
+
+
+def _network_key(scenario: Scenario) -> dict:
+    return {"generator": _GENERATOR_VERSION, "sumo": SUMO_VERSION, "edges": NUM_EDGES,
+            "ring_length_m": repr(float(scenario.ring_length_m)),
+            "lane_speed_mps": repr(_SUMO_SPEED_CAP_MPS)}
+
+
+def build_ring_network(scenario: Scenario) -> RingNetwork:
+    """The ring network of ``scenario``, generated with netconvert or taken from the cache.
+
+    Safe when several processes build the same network at once (each builds in its own
+    temporary folder; the first to finish publishes it).
+    """
+    L = float(scenario.ring_length_m)
+    lengths = _edge_lengths(L)
+    offsets = [0.0] + list(itertools.accumulate(lengths))[:-1]
+    edge_ids = tuple(f"e{k}" for k in range(NUM_EDGES))
+    key = _network_key(scenario)
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    root = cache_dir() / f"sumo-{SUMO_VERSION}"
+    final = root / f"ring-{digest}"
+    net_file = final / "ring.net.xml"
+    if not net_file.is_file():
+        root.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=root))
+        try:
+            _write_ring_sources(tmp, L, lengths)
+            result = subprocess.run(
+                [sumo_binary("netconvert"), "--node-files", str(tmp / "ring.nod.xml"),
+                 "--edge-files", str(tmp / "ring.edg.xml"), "--output-file",
+                 str(tmp / "ring.net.xml"), "--no-internal-links", "true",
+                 "--no-turnarounds", "true", "--offset.disable-normalization", "true",
+                 "--precision", "17", "--no-warnings", "true"],
+                capture_output=True, text=True)
+            if result.returncode != 0 or not (tmp / "ring.net.xml").is_file():
+                raise SimulationError(f"netconvert failed for the ring of {L} m:\n"
+                                      f"{result.stdout}\n{result.stderr}")
+            (tmp / "key.json").write_text(json.dumps(key, indent=1, sort_keys=True))
+            try:
+                os.replace(tmp, final)  # atomic; fails if another process won the race
+            except OSError:
+                if not net_file.is_file():
+                    raise
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+    return RingNetwork(net_file, edge_ids, tuple(lengths), tuple(offsets), L)
+
+
+def _write_ring_sources(folder: Path, L: float, lengths: list[float]) -> None:
+    """Plain-XML nodes and edges of the ring (a circle of circumference ``L``)."""
+    radius = L / (2.0 * math.pi)
+    bounds = [0.0] + list(itertools.accumulate(lengths))
+
+    def point(s: float) -> tuple[float, float]:
+        a = 2.0 * math.pi * s / L
+        return radius * math.cos(a), radius * math.sin(a)
+
+    nodes = ["<nodes>"]
+    for k in range(NUM_EDGES):
+        x, y = point(bounds[k])
+        nodes.append(f'    <node id="n{k}" x="{x:.6f}" y="{y:.6f}" type="priority"/>')
+    nodes.append("</nodes>\n")
+    (folder / "ring.nod.xml").write_text("\n".join(nodes))
+    edges = ["<edges>"]
+    for k in range(NUM_EDGES):
+        shape = " ".join("%.6f,%.6f" % point(bounds[k] + (bounds[k + 1] - bounds[k]) * j / 16)
+                         for j in range(17))
+        edges.append(f'    <edge id="e{k}" from="n{k}" to="n{(k + 1) % NUM_EDGES}" '
+                     f'numLanes="1" speed="{_SUMO_SPEED_CAP_MPS!r}" '
+                     f'length="{lengths[k]!r}" shape="{shape}"/>')
+    edges.append("</edges>\n")
+    (folder / "ring.edg.xml").write_text("\n".join(edges))
+
+
+# ---------------------------------------------------------------------- the worlds
+_libsumo_owner: "weakref.ref[SumoRingWorld] | None" = None
+_libsumo_owner_pid: int | None = None
+_instance_counter = itertools.count()
+
+
+def _claim_libsumo(world: "SumoRingWorld") -> None:
+    global _libsumo_owner, _libsumo_owner_pid
+    owner = _libsumo_owner() if _libsumo_owner is not None else None
+    if owner is not None and _libsumo_owner_pid == os.getpid() and not owner._closed:
+        raise RuntimeError(
+            "libsumo runs one simulation per process and a backend='sumo' world is still "
+            "open in this one. Close it first (env.close() / world.close()), or use "
+            "backend='traci' (several simulations per process, slower), or run each env "
+            "in its own process, e.g. gymnasium.make_vec(..., vectorization_mode='async').")
+    import libsumo
+
+    if _libsumo_owner_pid not in (None, os.getpid()) or owner is None:
+        # a copy inherited through fork, or a simulation whose world was collected
+        if libsumo.isLoaded():
+            try:
+                libsumo.close()
+            except Exception:  # noqa: BLE001 - best effort on a stale copy
+                pass
+    if libsumo.isLoaded():
+        raise RuntimeError(
+            "libsumo already has a simulation loaded in this process (started outside "
+            "carp-bench?); libsumo runs one simulation per process. Call libsumo.close() "
+            "first, or use backend='traci'.")
+    _libsumo_owner = weakref.ref(world)
+    _libsumo_owner_pid = os.getpid()
+
+
+def _release_libsumo(world: "SumoRingWorld") -> None:
+    global _libsumo_owner, _libsumo_owner_pid
+    if _libsumo_owner is not None and _libsumo_owner() is world:
+        _libsumo_owner = None
+        _libsumo_owner_pid = None
+
+
+def _step_vars():
+    global _STEP_VARS
+    if _STEP_VARS is None:
+        import traci.constants as tc
+
+        _STEP_VARS = (
+            (tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED, tc.VAR_FUELCONSUMPTION,
+             tc.VAR_CO2EMISSION),
+            (tc.VAR_COLLIDING_VEHICLES_NUMBER, tc.VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
+             tc.VAR_ARRIVED_VEHICLES_NUMBER),
+        )
+    return _STEP_VARS
+
+
+class _SumoWorldBase(RingSimulation):
+    """Shared implementation; see the module docstring. ``_use_libsumo`` picks the link."""
+
+    name = "sumo-base"
+    _use_libsumo = False
+
+    def __init__(self, scenario: Scenario, batch_size: int = 1, *, gui: bool = False,
+                 sumo_args: tuple[str, ...] = ()) -> None:
+        self._closed = True  # until fully constructed (close() and __del__ stay safe)
+        self._conns: list = []
+        self._tmp: Path | None = None
+        super().__init__(scenario, batch_size)
+        self.gui = bool(gui)
+        self._libsumo = self._use_libsumo and not self.gui
+        if self._libsumo and self.batch_size != 1:
+            raise ValueError(
+                f"batch_size={batch_size!r} is invalid for backend='sumo'; allowed: 1 "
+                "(libsumo runs one simulation per process). Use backend='traci' for "
+                "batch_size > 1, or one env per process (vectorization_mode='async').")
+        step_ms = scenario.step_s * 1000.0
+        if abs(step_ms - round(step_ms)) > 1e-9 or round(step_ms) < 1:
+            raise ValueError(f"step_s={scenario.step_s!r} is invalid for SUMO; allowed: a "
+                             "whole number of milliseconds")
+        if self.gui and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            raise RuntimeError("gui=True (render_mode='human') needs a display, and neither "
+                               "$DISPLAY nor $WAYLAND_DISPLAY is set; run without the GUI "
+                               "or under a display (e.g. xvfb-run)")
+        self.network = build_ring_network(scenario)
+        self._offsets = dict(zip(self.network.edge_ids, self.network.edge_offsets_m))
+        self._binary = sumo_binary("sumo-gui" if self.gui else "sumo")
+        self.sumo_args = tuple(sumo_args)
+        if self._libsumo:
+            _claim_libsumo(self)
+        self._closed = False
+        B, N = self.batch_size, self.num_vehicles
+        self._tmp = Path(tempfile.mkdtemp(prefix="carp-sumo-"))
+        self._conns = [None] * B
+        self._ready = np.zeros(B, dtype=bool)  # reset and not failed since
+        self._ids = [f"v{i}" for i in range(N)]
+        self._x = np.zeros((B, N))
+        self._v = np.zeros((B, N))
+        self._fuel = np.zeros((B, N))  # mg/s of the last step
+        self._co2 = np.zeros((B, N))
+        self._sumo_collisions = np.zeros(B, dtype=np.int64)
+        self._steps = np.zeros(B, dtype=np.int64)
+        self._laps = math.ceil(_ROUTE_MARGIN * scenario.total_steps * scenario.step_s
+                               * _SUMO_SPEED_CAP_MPS / scenario.ring_length_m) + 2
+        self._max_steps = (self._laps - 2) * scenario.ring_length_m / (
+            _SUMO_SPEED_CAP_MPS * scenario.step_s)
+        self._label = f"carp-{os.getpid()}-{next(_instance_counter)}"
+
+    # ------------------------------------------------------------------ SUMO plumbing
+    def _options(self, route_file: Path) -> list[str]:
+        sc = self.scenario
+        opts = ["--net-file", str(self.network.net_file), "--route-files", str(route_file),
+                "--step-length", repr(sc.step_s), "--begin", "0",
+                "--step-method.ballistic", "false", "--time-to-teleport", "-1",
+                "--collision.action", "warn", "--collision.mingap-factor", "0",
+                "--collision.check-junctions", "true", "--no-internal-links", "true",
+                "--emergencydecel.warning-threshold", "1e9", "--seed", "0",
+                "--no-step-log", "true", "--duration-log.disable", "true"]
+        if self.gui:
+            opts += ["--start", "true", "--quit-on-end", "true"]
+        return opts + list(self.sumo_args)
+
+    def _write_routes(self, b: int, positions: np.ndarray, speeds: np.ndarray) -> Path:
+        sc, net = self.scenario, self.network
+        K = len(net.edge_ids)
+        lines = ["<routes>",
+                 f'    <vType id="carp" length="{sc.vehicle_length_m!r}" '
+                 f'minGap="{sc.idm.min_gap_m!r}" maxSpeed="{_SUMO_SPEED_CAP_MPS!r}" '
+                 f'accel="{sc.ego_max_accel_mps2!r}" decel="{sc.ego_max_decel_mps2!r}" '
+                 f'emergencyDecel="{max(9.0, sc.ego_max_decel_mps2)!r}" '
+                 f'tau="{sc.ego_safety_tau_s!r}" sigma="0" speedFactor="1" speedDev="0" '
+                 f'emissionClass="{EMISSION_CLASS}"/>']
+        for k in range(K):
+            edges = " ".join(net.edge_ids[(k + j) % K] for j in range(K))
+            lines.append(f'    <route id="r{k}" edges="{edges}" repeat="{self._laps}"/>')
+        starts = np.asarray(net.edge_offsets_m)
+        for i, (x, v) in enumerate(zip(positions, speeds)):
+            k = int(np.searchsorted(starts, x, side="right") - 1)
+            lane_pos = float(x - starts[k])
+            lines.append(f'    <vehicle id="{self._ids[i]}" type="carp" route="r{k}" '
+                         f'depart="0" departLane="0" departPos="{lane_pos!r}" '
+                         f'departSpeed="{float(v)!r}" insertionChecks="none"/>')
+        lines.append("</routes>\n")
+        path = self._tmp / f"ring{b}.rou.xml"
+        path.write_text("\n".join(lines))
+        return path
+
+    def _open(self, b: int, options: list[str]):
+        if self._libsumo:
+            import libsumo
+
+            libsumo.start([self._binary] + options)
+            return libsumo
+        import traci
+
+        label = f"{self._label}-{b}"
+        traci.start([self._binary] + options, label=label, doSwitch=False,
+                    stdout=subprocess.DEVNULL)
+        return traci.getConnection(label)
+
+    def _fail(self, b: int, message: str, exc: BaseException | None = None):
+        self._ready[b] = False
+        if exc is not None:
+            # the simulation may be dead after an error: start afresh on the next reset
+            self._drop_connection(b)
+        raise SimulationError(f"ring {b}: {message}") from exc
+
+    def _drop_connection(self, b: int) -> None:
+        conn, self._conns[b] = self._conns[b], None
+        if conn is None:
+            return
+        try:
+            conn.close()
+        except Exception:  # noqa: BLE001 - already broken
+            pass
+
+    def _read_state(self, b: int, conn) -> None:
+        vehicle_vars, sim_vars = _step_vars()
+        road, lane_pos, speed, fuel, co2 = vehicle_vars
+        colliding, teleporting, arrived = sim_vars
+        results = conn.vehicle.getAllSubscriptionResults()
+        sim = conn.simulation.getSubscriptionResults()
+        if sim.get(teleporting, 0):
+            self._fail(b, f"{sim[teleporting]} vehicle(s) teleported")
+        if sim.get(arrived, 0) or len(results) != self.num_vehicles:
+            self._fail(b, f"vehicles left the network ({len(results)} of "
+                          f"{self.num_vehicles} remain)")
+        offsets = self._offsets
+        x, v, f, c = self._x[b], self._v[b], self._fuel[b], self._co2[b]
+        for i, vid in enumerate(self._ids):
+            r = results.get(vid)
+            if r is None:
+                self._fail(b, f"vehicle {vid} left the network")
+            edge = r[road]
+            if edge not in offsets:
+                self._fail(b, f"vehicle {vid} is on {edge!r}, not on the ring")
+            x[i] = offsets[edge] + r[lane_pos]
+            v[i] = r[speed]
+            f[i] = r[fuel]
+            c[i] = r[co2]
+        np.mod(x, self.scenario.ring_length_m, out=x)
+        self._sumo_collisions[b] = sim.get(colliding, 0)
+
+    # ------------------------------------------------------------------ interface
+    def reset(self, rings, positions_m, speeds_mps) -> None:
+        self._check_open()
+        rings = np.atleast_1d(np.asarray(rings, dtype=np.intp))
+        positions = np.mod(np.asarray(positions_m, dtype=float), self.scenario.ring_length_m)
+        speeds = np.asarray(speeds_mps, dtype=float)
+        vehicle_vars, sim_vars = _step_vars()
+        for r, b in enumerate(rings):
+            self._ready[b] = False
+            route_file = self._write_routes(int(b), positions[r], speeds[r])
+            options = self._options(route_file)
+            try:
+                if self._conns[b] is None:
+                    self._conns[b] = self._open(int(b), options)
+                else:
+                    self._conns[b].load(options)
+                conn = self._conns[b]
+                conn.simulationStep()  # inserts the vehicles; they do not move in it
+                for vid in self._ids:
+                    conn.vehicle.setSpeedMode(vid, SPEED_MODE)
+                    conn.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE)
+                    conn.vehicle.subscribe(vid, vehicle_vars)
+                conn.simulation.subscribe(sim_vars)
+                present = set(conn.vehicle.getIDList())
+                inserted = [(conn.vehicle.getRoadID(vid), conn.vehicle.getLanePosition(vid),
+                             conn.vehicle.getSpeed(vid)) if vid in present else None
+                            for vid in self._ids]
+            except Exception as exc:  # noqa: BLE001 - anything SUMO raises
+                self._fail(int(b), f"SUMO failed to start the episode: {exc}", exc)
+            self._load_inserted(int(b), inserted)
+            if not np.allclose(self._x[b], positions[r], rtol=0.0, atol=1e-9):
+                self._fail(int(b), "SUMO did not place the vehicles where asked")
+            self._ready[b] = True
+            self._steps[b] = 0
+        self._state_changed()
+
+    def _load_inserted(self, b: int, inserted: list) -> None:
+        for i, (vid, state) in enumerate(zip(self._ids, inserted)):
+            if state is None or state[0] not in self._offsets:
+                self._fail(b, f"SUMO did not insert vehicle {vid} on the ring")
+            edge, lane_pos, speed = state
+            self._x[b, i] = self._offsets[edge] + lane_pos
+            self._v[b, i] = speed
+        np.mod(self._x[b], self.scenario.ring_length_m, out=self._x[b])
+        self._fuel[b] = 0.0
+        self._co2[b] = 0.0
+        self._sumo_collisions[b] = 0
+
+    def step(self, next_speeds_mps, active=None) -> None:
+        self._check_open()
+        next_speeds = np.asarray(next_speeds_mps, dtype=float)
+        for b in range(self.batch_size):
+            if active is not None and not active[b]:
+                self._fuel[b] = 0.0
+                self._co2[b] = 0.0
+                continue
+            if not self._ready[b]:
+                raise SimulationError(f"ring {b}: step() before a successful reset()")
+            if self._steps[b] >= self._max_steps:
+                self._fail(b, "the episode outran the vehicles' looping route; reset()")
+            conn = self._conns[b]
+            target = next_speeds[b]
+            try:
+                set_speed = conn.vehicle.setSpeed
+                for vid, value in zip(self._ids, target.tolist()):
+                    set_speed(vid, value)
+                conn.simulationStep()
+            except Exception as exc:  # noqa: BLE001 - anything SUMO raises
+                self._fail(b, f"SUMO raised during a step: {exc}", exc)
+            self._read_state(b, conn)
+            self._steps[b] += 1
+            error = np.abs(self._v[b] - target).max()
+            if not error <= _SPEED_TOLERANCE_MPS:
+                i = int(np.abs(self._v[b] - target).argmax())
+                self._fail(b, f"SUMO did not apply the commanded speed of vehicle {i} "
+                              f"({target[i]!r} m/s commanded, {self._v[b, i]!r} m/s applied)")
+        self._state_changed()
+
+    @property
+    def positions_m(self) -> np.ndarray:
+        return self._x
+
+    @property
+    def speeds_mps(self) -> np.ndarray:
+        return self._v
+
+    @property
+    def sumo_collisions(self) -> np.ndarray:
+        """``(B,)``: number of vehicles SUMO reported colliding in the last step."""
+        return self._sumo_collisions
+
+    def collisions(self) -> np.ndarray:
+        """Gap overlap (as every backend) or a collision detected by SUMO, per ring."""
+        return self._cached("collisions", lambda: (self.gaps_m <= 0.0).any(axis=-1)
+                            | (self._sumo_collisions > 0))
+
+    def extra_metrics(self) -> dict[str, np.ndarray]:
+        """Fuel ``fuel_mg`` and CO2 ``co2_mg`` of each vehicle in the last step ``(B, N)``."""
+        dt = self.scenario.step_s
+        return {"fuel_mg": self._fuel * dt, "co2_mg": self._co2 * dt}
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise RuntimeError(f"this {self.name} world is closed")
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for b in range(len(self._conns)):
+            self._drop_connection(b)
+        if self._libsumo:
+            _release_libsumo(self)
+        if self._tmp is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            self._tmp = None
+
+    def __del__(self) -> None:
+        try:
+            self.close()
+        except Exception:  # noqa: BLE001 - interpreter shutdown
+            pass
+
+
+class SumoRingWorld(_SumoWorldBase):
+    """The ring in SUMO through libsumo (``backend="sumo"``); one per process.
+
+    ``gui=True`` shows it in ``sumo-gui`` (needs a display; runs over TraCI).
+    ``sumo_args`` are appended to SUMO's command line.
+    """
+
+    name = "sumo"
+    _use_libsumo = True
+
+
+class TraciRingWorld(_SumoWorldBase):
+    """The ring in SUMO through TraCI (``backend="traci"``): one ``sumo`` process per
+    ring, any number per process, ``batch_size >= 1``. Slower than libsumo."""
+
+    name = "traci"
+    _use_libsumo = False
