@@ -56,7 +56,9 @@ class Scenario:
 
     Initial state ("queue start", SPEC Decision 4): all vehicles start at rest, bunched
     one behind the other with bumper gaps drawn uniformly from
-    ``initial_gap_range_m`` (seeded), as if a queue were released from a stop. From even
+    ``initial_gap_range_m`` (seeded), as if a queue were released from a stop; which
+    vehicle is the queue's tail is drawn too (seeded), so the advised vehicles meet the
+    wave at a random phase when the warm-up ends. From even
     spacing the paper's parameters need 6000-9000 steps to form stop-and-go waves; the
     released queue reaches the ring's stop-and-go limit cycle within the 900 warm-up
     steps in every seed we tried (speed spread about 5-6 m/s, vehicles at standstill).

@@ -202,7 +202,11 @@ class RingCore:
             rng = np.random.Generator(np.random.PCG64(world_ss))
             self._rngs[b] = rng
             gaps = rng.uniform(*sc.initial_gap_range_m, size=N)
-            positions[r, 1:] = np.cumsum(gaps[:-1] + sc.vehicle_length_m)
+            queue = np.zeros(N)
+            queue[1:] = np.cumsum(gaps[:-1] + sc.vehicle_length_m)
+            # The queue's tail is a random vehicle, so the advised vehicles meet the wave
+            # at a random phase when the warm-up ends.
+            positions[r] = np.roll(queue, int(rng.integers(N)))
             trait_rng = np.random.Generator(np.random.PCG64(trait_ss))
             traits = fixed or [self.trait_distribution.sample(trait_rng) for _ in range(k)]
             self.traits[b] = list(traits)

@@ -42,15 +42,18 @@ class _AdvisorView:
     def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray):
         """Advise ``rings`` and simulate one hold; mean reward and mean terms per ring."""
         core = self.core
-        core.set_advice(advice_mps[:, None], rings)
-        steps = np.where(rings, core.remaining_in_hold(), 0)
+        steps = np.where(rings & ~core.done, core.remaining_in_hold(), 0)
         sums: dict[str, np.ndarray] = {}
         taken = np.zeros(core.batch_size)
         for s in range(int(steps.max(initial=0))):
             active = rings & (steps > s) & ~core.done
             if not active.any():
                 break
+            # Drivers act on what they saw before this step (as in the PettingZoo env):
+            # the new advice reaches their observations one step after it is given.
             commands = core.simulated_commands(active)
+            if s == 0:
+                core.set_advice(advice_mps[:, None], rings)
             terms = core.step(commands, active)
             taken += active
             for name, value in terms.items():
@@ -234,7 +237,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
                              f"({self.num_envs},)")
         bad = ~np.isnan(advice) & ~((advice >= 0) & (advice <= self.scenario.max_advice_mps))
         if bad.any():
-            raise ValueError(f"advice_mps={advice[bad][0]!r} is invalid; allowed: a speed in "
+            raise ValueError(f"advice_mps={float(advice[bad][0])!r} is invalid; allowed: a speed in "
                              f"[0, {self.scenario.max_advice_mps}] m/s, or NaN for no advice")
         resetting = self._needs_reset.copy()
         stepping = ~resetting

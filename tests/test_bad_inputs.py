@@ -1,0 +1,114 @@
+"""Bad input gets a clear error naming the parameter and the allowed values."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import carp_bench
+from carp_bench.envs.gym_env import RingAdvisorVectorEnv
+
+
+@pytest.fixture
+def par():
+    env = carp_bench.parallel_env(num_advised=2)
+    env.reset(seed=0)
+    return env
+
+
+def _drivers(value=5.0):
+    return {"driver_0": np.array([value], np.float32), "driver_1": np.array([value], np.float32)}
+
+
+@pytest.mark.parametrize("action, match", [
+    (np.nan, "advisor_0.*invalid; allowed: an int in"),
+    (36, "advisor_0'\\]=36 is invalid; allowed: an int in \\{0, ..., 35\\}"),
+    (-1, "invalid; allowed: an int in"),
+    (2.5, "invalid; allowed: an int in"),
+    (np.array([1, 2]), "shape \\(2,\\)"),
+    ("fast", "invalid"),
+])
+def test_bad_advisor_actions(par, action, match):
+    with pytest.raises(ValueError, match=match):
+        par.step({"advisor_0": action, "advisor_1": 3, **_drivers()})
+
+
+@pytest.mark.parametrize("value, match", [
+    (np.nan, "driver_0.*invalid; allowed: a speed in \\[0, 35.0\\]"),
+    (35.5, "35.5 is invalid; allowed: a speed in"),
+    (-0.1, "invalid; allowed: a speed in"),
+])
+def test_bad_driver_actions(par, value, match):
+    actions = {"advisor_0": 3, "advisor_1": 3, **_drivers()}
+    actions["driver_0"] = np.array([value])
+    with pytest.raises(ValueError, match=match):
+        par.step(actions)
+
+
+def test_wrong_shape_driver_action_and_unknown_agent(par):
+    with pytest.raises(ValueError, match="shape \\(2,\\); allowed: \\(\\) or \\(1,\\)"):
+        par.step({"advisor_0": 3, "advisor_1": 3, **_drivers(), "driver_1": np.ones(2)})
+    with pytest.raises(ValueError, match="unknown agents \\['advisor_7'\\]"):
+        par.step({"advisor_7": 3, **_drivers()})
+    with pytest.raises(ValueError, match="advice is due"):
+        par.step(_drivers())
+
+
+def test_bad_gym_actions():
+    env = gym.make("carp/Ring-v0")
+    env.reset(seed=0)
+    for bad in (np.nan, 99, np.zeros((2, 2))):
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+    cont = gym.make("carp/Ring-v0", advice_levels=None)
+    cont.reset(seed=0)
+    with pytest.raises(ValueError, match="allowed: a speed in \\[0, 35.0\\] m/s"):
+        cont.step(np.array([40.0], np.float32))
+    with pytest.raises(ValueError, match="allowed: a speed in"):
+        cont.step(np.array([np.nan], np.float32))
+
+
+def test_bad_vector_actions():
+    vec = RingAdvisorVectorEnv(num_envs=2)
+    vec.reset(seed=0)
+    with pytest.raises(ValueError, match="actions has shape \\(3,\\); allowed: \\(2,\\)"):
+        vec.step(np.array([1, 2, 3]))
+    with pytest.raises(ValueError, match="advice_mps=-1.0 is invalid"):
+        vec.advise(np.array([-1.0, 5.0]))
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(scenario="carp/Nope-v0"), "scenario='carp/Nope-v0' is unknown; registered scenarios: \\["),
+    (dict(hold_steps=0), "hold_steps=0 is invalid; allowed: an int in \\[1, 3000\\]"),
+    (dict(hold_steps=50.0), "hold_steps=50.0 is invalid"),
+    (dict(hold_steps=3001), "hold_steps=3001 is invalid"),
+    (dict(reward="speed"), "reward='speed' is invalid; allowed: \\['pc', 'rp'\\]"),
+    (dict(num_advised=0), "num_advised=0 is invalid; allowed: an int in \\[1, 40\\]"),
+    (dict(num_advised=41), "num_advised=41 is invalid"),
+    (dict(placement="clustered"), "placement='clustered' is invalid; allowed: \\['even'"),
+    (dict(advice_levels=1), "advice_levels=1 is invalid"),
+    (dict(backend="carla"), "backend='carla' is unknown"),
+])
+def test_bad_config_values(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        carp_bench.parallel_env(**kwargs)
+
+
+def test_bad_gym_config_and_seed():
+    with pytest.raises(ValueError, match="hold_steps=-5 is invalid"):
+        gym.make("carp/Ring-v0", hold_steps=-5)
+    with pytest.raises(ValueError, match="scenario='x/Ring-v9' is unknown"):
+        gym.make("carp/Ring-v0", scenario="x/Ring-v9")
+    env = gym.make("carp/Ring-v0")
+    with pytest.raises((ValueError, gym.error.Error), match="(?i)seed must be"):
+        env.reset(seed=-1)
+
+
+def test_bad_scenario_definition():
+    from carp_bench.scenarios import Scenario
+
+    with pytest.raises(ValueError, match="ring_length_m=-1 is invalid"):
+        Scenario(id="test/Bad-v0", ring_length_m=-1)
+    with pytest.raises(ValueError, match="id='nonsense' is invalid"):
+        Scenario(id="nonsense")
+    with pytest.raises(ValueError, match="num_vehicles=100 is invalid"):
+        Scenario(id="test/Crowded-v0", num_vehicles=100)

@@ -1,0 +1,68 @@
+"""Same seed, same numbers: whole episodes, across processes."""
+
+import hashlib
+import subprocess
+import sys
+
+import numpy as np
+
+import carp_bench
+
+EPISODE_CODE = """
+import hashlib, numpy as np, carp_bench
+env = carp_bench.parallel_env(num_advised=2, hold_steps=70, reward="rp")
+obs, _ = env.reset(seed={seed})
+rng = np.random.default_rng(123)
+h = hashlib.sha256()
+while env.agents:
+    actions = {{d: env.simulated_driver(d)(obs[d]) for d in env.driver_agents}}
+    actions.update({{a: int(rng.integers(36)) for a in env.advisors}})
+    obs, rew, term, trunc, infos = env.step(actions)
+    for a in sorted(obs):
+        h.update(obs[a].tobytes())
+    h.update(np.array([rew[a] for a in sorted(rew)]).tobytes())
+print(h.hexdigest())
+"""
+
+
+def _episode_digest(seed: int) -> str:
+    namespace: dict = {}
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        exec(EPISODE_CODE.format(seed=seed), namespace)
+    return buf.getvalue().strip()
+
+
+def test_whole_episode_same_seed_identical_different_seed_differs():
+    a, b, c = _episode_digest(4), _episode_digest(4), _episode_digest(5)
+    assert a == b
+    assert a != c
+
+
+def test_episode_identical_across_processes():
+    out = subprocess.run([sys.executable, "-c", EPISODE_CODE.format(seed=4)],
+                         capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == _episode_digest(4)
+
+
+def test_unseeded_resets_follow_the_first_seed():
+    env = carp_bench.parallel_env()
+    env.reset(seed=9)
+    first = [env.reset()[1]["advisor_0"]["traits"] for _ in range(5)]
+    env.reset(seed=9)
+    again = [env.reset()[1]["advisor_0"]["traits"] for _ in range(5)]
+    assert first == again
+
+
+def test_episode_does_not_depend_on_its_batch():
+    from carp_bench.envs.core import RingCore
+
+    solo = RingCore(batch_size=1)
+    solo.reset([0], [42])
+    batch = RingCore(batch_size=3)
+    batch.reset([0, 1, 2], [7, 42, 8])
+    np.testing.assert_array_equal(solo.world.positions_m[0], batch.world.positions_m[1])
+    np.testing.assert_array_equal(solo.world.speeds_mps[0], batch.world.speeds_mps[1])
