@@ -335,7 +335,8 @@ class RingCore:
         mean_v = s1 / N
         self._sum_spread[rows] += np.sqrt(np.maximum(s2 / N - mean_v * mean_v, 0.0))[rows]
         for name, value in w.extra_metrics().items():
-            self._extra_sums.setdefault(name, np.zeros(self.batch_size))[rows] += value[rows].sum(axis=1)
+            # per vehicle, so the ego's share is known (episode_metrics sums the rings)
+            self._extra_sums.setdefault(name, np.zeros((self.batch_size, N)))[rows] += value[rows]
         if self.record:
             self._record(sc.warmup_steps + self.t, active)
             idx = np.flatnonzero(active)
@@ -402,13 +403,25 @@ class RingCore:
             "steps": t,
             "seed": int(self.seeds[b]),
         }
+        # Backend extras (SUMO: fuel_mg, co2_mg per vehicle and step), summed over the
+        # horizon: system_<name> over all vehicles, ego_<name> for each advised vehicle.
+        # Fuel per km divides by the distance driven (x' = x + v' dt, so sum of v' dt).
+        dt = self.scenario.step_s
         for name, total in self._extra_sums.items():
-            system[f"system_{name}"] = float(total[b])
+            system[f"system_{name}"] = float(total[b].sum())
+        if "fuel_mg" in self._extra_sums:
+            km = self._sum_v[b] * dt / 1000.0
+            system["system_fuel_per_km_mg"] = system["system_fuel_mg"] / km if km > 0 else math.nan
         out = []
         for j in range(self.num_advised):
             speeds = self.ego_speed_log[:t, b, j] if t else np.zeros(1)
             m = ego_metrics(speeds, self.advice_log[b, :, j])
             m.update(system)
+            for name, total in self._extra_sums.items():
+                m[f"ego_{name}"] = float(total[b, self.ego_idx[b, j]])
+            if "fuel_mg" in self._extra_sums:
+                km = float(speeds.sum()) * dt / 1000.0
+                m["ego_fuel_per_km_mg"] = m["ego_fuel_mg"] / km if km > 0 else math.nan
             m["traits"] = self.traits[b][j].as_dict()
             m["vehicle_index"] = int(self.ego_idx[b, j])
             out.append(m)

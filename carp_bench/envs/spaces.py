@@ -43,16 +43,21 @@ def _as_array(action, name: str) -> np.ndarray:
         raise ValueError(f"{name}={action!r} is invalid; allowed: a number") from None
 
 
-def decode_driver_action(action, scenario: Scenario, name: str = "driver action") -> float:
-    """The commanded speed [m/s] of one driver action, validated."""
+def _decode_speed(action, high_mps: float, name: str) -> float:
+    """One speed of shape () or (1,), finite and within ``[0, high_mps]``, as a float."""
     a = _as_array(action, name)
     if a.shape not in ((), (1,)):
         raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
     value = float(a.reshape(()))
-    if not np.isfinite(value) or not 0.0 <= value <= scenario.v_max_mps:
+    if not np.isfinite(value) or not 0.0 <= value <= high_mps:
         raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
-                         f"[0, {scenario.v_max_mps}] m/s")
+                         f"[0, {high_mps}] m/s")
     return value
+
+
+def decode_driver_action(action, scenario: Scenario, name: str = "driver action") -> float:
+    """The commanded speed [m/s] of one driver action, validated."""
+    return _decode_speed(action, scenario.v_max_mps, name)
 
 
 class AdviceCodec:
@@ -80,14 +85,7 @@ class AdviceCodec:
     def decode(self, action, name: str = "action") -> float:
         """One advisor action -> advised speed [m/s]."""
         if self.levels is None:
-            a = _as_array(action, name)
-            if a.shape not in ((), (1,)):
-                raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
-            value = float(a.reshape(()))
-            if not np.isfinite(value) or not 0.0 <= value <= self.max_advice:
-                raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
-                                 f"[0, {self.max_advice}] m/s")
-            return value
+            return _decode_speed(action, self.max_advice, name)
         a = np.asarray(action)
         if a.shape not in ((), (1,)):
             raise ValueError(f"{name} has shape {a.shape}; allowed: a scalar in "
