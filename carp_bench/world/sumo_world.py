@@ -290,6 +290,37 @@ def _release_libsumo(world: "SumoRingWorld") -> None:
         _libsumo_owner_pid = None
 
 
+def _start_traci(cmd: list[str], timeout_s: float = 60.0):
+    """Start ``cmd`` as a TraCI server on a free port and connect to it.
+
+    Like ``traci.start`` but polls the port every 20 ms instead of sleeping a second
+    first, registers no global label (so any number coexist), and retries with another
+    port if the chosen one was taken meanwhile.
+    """
+    import time
+
+    import traci
+    from sumolib.miscutils import getFreeSocketPort
+
+    last_error = None
+    for _attempt in range(5):
+        port = getFreeSocketPort()
+        proc = subprocess.Popen(cmd + ["--remote-port", str(port)], stdout=subprocess.DEVNULL)
+        deadline = time.monotonic() + timeout_s
+        while proc.poll() is None and time.monotonic() < deadline:
+            try:
+                return traci.connect(port, numRetries=0, proc=proc)
+            except (traci.exceptions.FatalTraCIError, traci.exceptions.TraCIException) as exc:
+                last_error = exc
+                time.sleep(0.02)
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+            raise SimulationError(f"SUMO did not accept a TraCI connection within {timeout_s} s")
+        last_error = f"SUMO exited with code {proc.returncode} (see its messages above)"
+    raise SimulationError(f"could not start SUMO for TraCI: {last_error}")
+
+
 def _step_vars():
     global _STEP_VARS
     if _STEP_VARS is None:
@@ -362,7 +393,7 @@ class _SumoWorldBase(RingSimulation):
                 "--step-length", repr(sc.step_s), "--begin", "0",
                 "--step-method.ballistic", "false", "--time-to-teleport", "-1",
                 "--collision.action", "warn", "--collision.mingap-factor", "0",
-                "--collision.check-junctions", "true", "--no-internal-links", "true",
+                "--collision.check-junctions", "true",
                 "--emergencydecel.warning-threshold", "1e9", "--seed", "0",
                 "--no-step-log", "true", "--duration-log.disable", "true"]
         if self.gui:
@@ -400,12 +431,7 @@ class _SumoWorldBase(RingSimulation):
 
             libsumo.start([self._binary] + options)
             return libsumo
-        import traci
-
-        label = f"{self._label}-{b}"
-        traci.start([self._binary] + options, label=label, doSwitch=False,
-                    stdout=subprocess.DEVNULL)
-        return traci.getConnection(label)
+        return _start_traci([self._binary] + options)
 
     def _fail(self, b: int, message: str, exc: BaseException | None = None):
         self._ready[b] = False
