@@ -17,6 +17,7 @@ from typing import Sequence
 import numpy as np
 
 from carp_bench.behaviour.driver import DriverTraits
+from carp_bench.envs.core import validate_hold_steps
 from carp_bench.envs.gym_env import RingAdvisorVectorEnv
 from carp_bench.policies import Advisor
 from carp_bench.scenarios import Scenario, get_scenario
@@ -76,6 +77,7 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
     every episode or one entry per episode (None entries: sampled from the seed).
     """
     scenario = get_scenario(scenario)
+    hold_steps = validate_hold_steps(hold_steps, scenario)
     seeds = list(seeds) if seeds is not None else episode_seeds(seed, episodes)
     if isinstance(traits, (DriverTraits, dict)) or traits is None:
         traits = [traits] * len(seeds)

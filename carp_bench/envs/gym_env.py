@@ -14,6 +14,7 @@ from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
 
 _SEED_SPACE = 2**31 - 1
+_HOLD_TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
 
 
 class _AdvisorView:
@@ -56,8 +57,13 @@ class _AdvisorView:
                 core.set_advice(advice_mps[:, None], rings)
             terms = core.step(commands, active)
             taken += active
-            for name, value in terms.items():
-                sums.setdefault(name, np.zeros(core.batch_size))[active] += value[active, 0]
+            every = active.all()
+            for name in _HOLD_TERMS:
+                total = sums.setdefault(name, np.zeros(core.batch_size))
+                if every:
+                    total += terms[name][:, 0]
+                else:
+                    total[active] += terms[name][active, 0]
         means = {name: total / np.maximum(taken, 1) for name, total in sums.items()}
         reward = means.get("reward", np.zeros(core.batch_size))
         return reward, means
@@ -67,8 +73,7 @@ class _AdvisorView:
         info = {"traits": core.traits[b][0].as_dict(), "seed": int(core.seeds[b]),
                 "hold_steps": self.hold_steps, "horizon_step": int(core.t[b])}
         if means is not None:
-            info["reward_terms"] = {k: float(v[b]) for k, v in means.items()
-                                    if k not in ("reward", "pc", "rp")}
+            info["reward_terms"] = {k: float(v[b]) for k, v in means.items() if k != "reward"}
             info["advice_mps"] = advice
         if core.done[b] and core.t[b] > 0 or core.collided[b]:
             info["metrics"] = core.episode_metrics(b)[0]

@@ -1,0 +1,71 @@
+"""The carp-bench command: evaluate, osl-sweep, list."""
+
+import json
+import os
+import sys
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+
+from carp_bench.cli import main
+from carp_bench.evaluation import episode_seeds, evaluate
+from carp_bench.policies import ConstantAdvice, make_policy
+from carp_bench.scenarios import get_scenario
+
+
+def test_evaluate_writes_per_episode_records(tmp_path, capsys):
+    out = tmp_path / "osl.json"
+    assert main(["evaluate", "osl", "--hold-steps", "70", "--episodes", "3", "--seed", "2",
+                 "--json", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "CF" in printed and "osl" in printed
+    data = json.loads(out.read_text())
+    assert len(data["episodes"]) == 3
+    seeds = episode_seeds(2, 3)
+    for rec, seed in zip(data["episodes"], seeds):
+        assert rec["seed"] == seed and rec["hold_steps"] == 70
+        assert {"reaction_time_s", "offset_mps"} <= set(rec["traits"])
+        assert {"cf", "mu", "sigma"} <= set(rec)
+    cfs = [r["cf"] for r in data["episodes"]]
+    assert data["summary"]["cf"]["mean"] == pytest.approx(np.mean(cfs))
+    # the table's CF is the JSON's, to two decimals
+    assert f"{np.mean(cfs):.2f} ± {np.std(cfs):.2f}" in printed
+
+
+def test_evaluate_idm_and_fixed_offset(capsys):
+    assert main(["evaluate", "idm", "--episodes", "2", "--offset", "0", "--no-progress"]) == 0
+    assert "idm" in capsys.readouterr().out
+
+
+def test_evaluation_is_reproducible_and_batch_independent():
+    policy = ConstantAdvice(8.0)
+    a = evaluate(policy, "carp/Ring-v0", 100, episodes=4, seed=1, progress=False)
+    b = evaluate(policy, "carp/Ring-v0", 100, episodes=4, seed=1, progress=False, batch_size=3)
+    assert [e["cf"] for e in a.episodes] == [e["cf"] for e in b.episodes]
+
+
+def test_osl_sweep_prints_the_curve(capsys):
+    assert main(["osl-sweep", "--episodes", "2", "--speeds", "6,7.5,10", "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "best constant advice:" in out and "<- best" in out
+    assert out.count("\n6.00 ") + out.count("\n7.50 ") + out.count("\n10.00") == 3
+
+
+def test_cli_errors_are_clear(capsys):
+    assert main(["evaluate", "nonexistent", "--no-progress"]) == 2
+    assert "policy='nonexistent' is unknown; allowed: [" in capsys.readouterr().err
+    assert main(["evaluate", "osl", "--scenario", "carp/Ring22-v0", "--no-progress"]) == 2
+    assert "no OSL speed is known" in capsys.readouterr().err
+    assert main(["evaluate", "osl", "--hold-steps", "0", "--no-progress"]) == 2
+    assert "hold_steps=0 is invalid" in capsys.readouterr().err
+
+
+SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shutil.which("carp-bench")
+
+
+@pytest.mark.skipif(SCRIPT is None, reason="console script not installed (pip install .)")
+def test_console_script():
+    out = subprocess.run([SCRIPT, "list"], capture_output=True, text=True, check=True)
+    assert "carp/Ring-v0" in out.stdout and "osl" in out.stdout
