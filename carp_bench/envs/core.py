@@ -410,7 +410,7 @@ class RingCore:
         for name, total in self._extra_sums.items():
             system[f"system_{name}"] = float(total[b].sum())
         if "fuel_mg" in self._extra_sums:
-            km = self._sum_v[b] * dt / 1000.0
+            km = float(self._sum_v[b]) * dt / 1000.0
             system["system_fuel_per_km_mg"] = system["system_fuel_mg"] / km if km > 0 else math.nan
         out = []
         for j in range(self.num_advised):

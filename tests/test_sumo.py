@@ -1,0 +1,359 @@
+"""The SUMO backends (libsumo ``sumo`` and TraCI ``traci``) held to the numpy world.
+
+Needs the SUMO wheels (``pip install 'carp-bench[sumo]'``); skipped without libsumo.
+Networks are built into a temporary cache (``CARP_BENCH_CACHE``) for this module.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import subprocess
+import sys
+import textwrap
+
+import numpy as np
+import pytest
+
+from carp_bench.behaviour.driver import DriverTraits
+from carp_bench.envs.core import RingCore
+from carp_bench.scenarios import get_scenario
+from carp_bench.world.sumo_world import SimulationError
+
+try:
+    import libsumo  # noqa: F401
+
+    HAVE_LIBSUMO = True
+except ImportError:  # pragma: no cover - depends on the install
+    HAVE_LIBSUMO = False
+
+pytestmark = [
+    pytest.mark.sumo,
+    pytest.mark.skipif(not HAVE_LIBSUMO, reason="libsumo is not importable; "
+                       "pip install 'carp-bench[sumo]' to run the SUMO tests"),
+]
+
+TRAITS = DriverTraits(reaction_time_s=3.0, offset_mps=2.5)
+ADVICE_MPS = 8.0
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _private_cache(tmp_path_factory):
+    old = os.environ.get("CARP_BENCH_CACHE")
+    os.environ["CARP_BENCH_CACHE"] = str(tmp_path_factory.mktemp("carp-cache"))
+    yield
+    if old is None:
+        os.environ.pop("CARP_BENCH_CACHE", None)
+    else:
+        os.environ["CARP_BENCH_CACHE"] = old
+
+
+def short(scenario_id="carp/Ring-v0", warmup=100, horizon=100):
+    """A scenario with a short warm-up and horizon (for the slow TraCI link)."""
+    return get_scenario(scenario_id).replace(id="carp/ShortTest-v0", warmup_steps=warmup,
+                                             horizon_steps=horizon)
+
+
+def run_episode(backend, seed=0, scenario="carp/Ring-v0", **kwargs):
+    """One episode with constant advice; every state of every vehicle, warm-up included.
+
+    Returns ``(positions, speeds, metrics)`` with ``(steps + 1, B, N)`` arrays.
+    """
+    core = RingCore(scenario, backend=backend, driver_traits=TRAITS, **kwargs)
+    states = []
+    world_step = core.world.step
+
+    def recording_step(next_speeds, active=None):
+        world_step(next_speeds, active)
+        states.append((core.world.positions_m.copy(), core.world.speeds_mps.copy()))
+
+    core.world.step = recording_step
+    try:
+        B = core.batch_size
+        core.reset(np.arange(B), seed + np.arange(B))
+        states.insert(0, None)  # placeholder for the initial state (not recorded)
+        while not core.done.all():
+            commands = core.simulated_commands()
+            core.set_advice(np.full((B, 1), ADVICE_MPS), ~core.done)
+            core.step(commands)
+        metrics = [core.episode_metrics(b)[0] for b in range(B)]
+    finally:
+        core.close()
+    states = states[1:]
+    return (np.array([s[0] for s in states]), np.array([s[1] for s in states]), metrics)
+
+
+def ring_distance(a, b, length):
+    return np.abs((a - b + length / 2) % length - length / 2)
+
+
+# ---------------------------------------------------------------------- network
+def test_network_lengths_sum_exactly_and_are_cached():
+    import sumolib
+
+    from carp_bench.world.sumo_world import build_ring_network, cache_dir
+
+    for L in (641.0, 230.0, 333.3):
+        sc = get_scenario("carp/Ring22-v0").replace(ring_length_m=L, h_max_m=L)
+        net = build_ring_network(sc)
+        assert str(net.net_file).startswith(str(cache_dir()))
+        lanes = [sumolib.net.readNet(str(net.net_file)).getEdge(e).getLanes()[0].getLength()
+                 for e in net.edge_ids]
+        assert list(lanes) == list(net.edge_lengths_m)
+        assert sum(lanes) == L  # exactly, in floating point
+        assert net.edge_offsets_m[-1] + net.edge_lengths_m[-1] == L
+        mtime = net.net_file.stat().st_mtime_ns
+        assert build_ring_network(sc).net_file.stat().st_mtime_ns == mtime  # reused
+
+
+# ---------------------------------------------------------------------- parity
+def test_parity_with_numpy_over_a_full_episode():
+    """Same seed, constant advice, simulated driver: 3900 steps of all 40 vehicles."""
+    x_np, v_np, m_np = run_episode("numpy", seed=3)
+    x_sumo, v_sumo, m_sumo = run_episode("sumo", seed=3)
+    sc = get_scenario("carp/Ring-v0")
+    assert v_np.shape == v_sumo.shape == (sc.total_steps, 1, sc.num_vehicles)
+    assert np.abs(v_np - v_sumo).max() < 1e-3
+    assert ring_distance(x_np, x_sumo, sc.ring_length_m).max() < 1e-3
+    # in fact they agree to rounding
+    assert np.abs(v_np - v_sumo).max() < 1e-9
+    for key in ("cf", "mu", "sigma", "system_mean_speed_mps"):
+        assert abs(m_np[0][key] - m_sumo[0][key]) < 1e-3, key
+    assert m_np[0]["steps"] == m_sumo[0]["steps"] == sc.horizon_steps
+    assert not m_sumo[0]["collided"]
+    assert np.ptp(v_sumo[-1]) > 1.0  # the traffic is not trivially uniform
+
+
+def test_reset_places_vehicles_exactly_and_moves_with_semi_implicit_euler():
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    sc = get_scenario("carp/Ring-v0")
+    x = np.mod(np.arange(40) * 16.0 + 3.25, sc.ring_length_m)
+    v = np.linspace(0.0, 12.0, 40)
+    with SumoRingWorld(sc) as w:
+        w.reset([0], x[None], v[None])
+        np.testing.assert_array_equal(w.positions_m[0], x)
+        np.testing.assert_array_equal(w.speeds_mps[0], v)
+        v_next = np.full((1, 40), 10.0)
+        w.step(v_next)
+        np.testing.assert_allclose(w.positions_m[0], np.mod(x + 1.0, sc.ring_length_m),
+                                   rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(w.speeds_mps, v_next)
+        w.step(v_next, active=np.array([False]))  # an inactive ring does not move
+        np.testing.assert_allclose(w.positions_m[0], np.mod(x + 1.0, sc.ring_length_m),
+                                   rtol=0, atol=1e-9)
+
+
+# ---------------------------------------------------------------------- one per process
+def test_second_live_libsumo_world_is_a_clear_error():
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    sc = get_scenario("carp/Ring-v0")
+    first = SumoRingWorld(sc)
+    try:
+        with pytest.raises(RuntimeError, match="one simulation per process.*backend='traci'"):
+            SumoRingWorld(sc)
+        with pytest.raises(RuntimeError, match="one simulation per process"):
+            RingCore(sc, backend="sumo")
+    finally:
+        first.close()
+    with SumoRingWorld(sc) as again:  # closing frees the slot
+        again.reset([0], (np.arange(40) * 16.0)[None], np.zeros((1, 40)))
+
+
+def test_libsumo_batch_size_above_one_is_rejected():
+    with pytest.raises(ValueError, match="batch_size=2 is invalid for backend='sumo'"):
+        RingCore("carp/Ring-v0", backend="sumo", batch_size=2)
+
+
+# ---------------------------------------------------------------------- determinism
+_DETERMINISM_SCRIPT = textwrap.dedent("""
+    import hashlib, numpy as np
+    from carp_bench.envs.core import RingCore
+    core = RingCore("carp/Ring-v0", backend="sumo")
+    core.reset([0], [11])
+    digest = hashlib.sha256()
+    for _ in range(200):
+        commands = core.simulated_commands()
+        core.set_advice(np.full((1, 1), 9.0), np.array([True]))
+        core.step(commands)
+        digest.update(core.world.positions_m.tobytes())
+        digest.update(core.world.speeds_mps.tobytes())
+    m = core.episode_metrics(0)[0]
+    digest.update(repr((m["mu"], m["system_fuel_mg"])).encode())
+    core.close()
+    print(digest.hexdigest())
+""")
+
+
+def test_same_seed_same_trajectory_across_processes():
+    digests = [subprocess.run([sys.executable, "-c", _DETERMINISM_SCRIPT], check=True,
+                              capture_output=True, text=True, env=dict(os.environ)
+                              ).stdout.strip().splitlines()[-1] for _ in range(2)]
+    assert len(digests[0]) == 64
+    assert digests[0] == digests[1]
+
+
+# ---------------------------------------------------------------------- other scenario
+def test_ring22_builds_and_runs_like_numpy():
+    sc = short("carp/Ring22-v0", warmup=300, horizon=300)
+    x_np, v_np, _ = run_episode("numpy", seed=5, scenario=sc)
+    x_s, v_s, m = run_episode("sumo", seed=5, scenario=sc)
+    assert v_s.shape == (600, 1, 22)
+    assert ((x_s >= 0) & (x_s < 230.0)).all()
+    assert np.abs(v_np - v_s).max() < 1e-9
+    assert ring_distance(x_np, x_s, 230.0).max() < 1e-9
+    assert m[0]["steps"] == 300 and not m[0]["collided"]
+
+
+# ---------------------------------------------------------------------- emissions
+def test_emissions_present_and_positive():
+    sc = short(warmup=100, horizon=200)
+    core = RingCore(sc, backend="sumo", driver_traits=TRAITS)
+    try:
+        core.reset([0], [2])
+        while not core.done[0]:
+            commands = core.simulated_commands()
+            core.set_advice(np.full((1, 1), ADVICE_MPS), np.array([True]))
+            core.step(commands)
+            extra = core.world.extra_metrics()
+            assert set(extra) == {"fuel_mg", "co2_mg"}
+            assert extra["fuel_mg"].shape == (1, sc.num_vehicles)
+            # HBEFA cuts fuel to 0 while a vehicle decelerates; never negative
+            assert (extra["fuel_mg"] >= 0).all() and (extra["co2_mg"] >= 0).all()
+            assert extra["fuel_mg"].sum() > 0 and extra["co2_mg"].sum() > 0
+        m = core.episode_metrics(0)[0]
+    finally:
+        core.close()
+    for key in ("system_fuel_mg", "system_co2_mg", "ego_fuel_mg", "ego_co2_mg",
+                "system_fuel_per_km_mg", "ego_fuel_per_km_mg"):
+        assert math.isfinite(m[key]) and m[key] > 0, key
+    assert m["system_co2_mg"] > m["system_fuel_mg"]  # ~3.1 g CO2 per g petrol
+    assert m["ego_fuel_mg"] < m["system_fuel_mg"]
+    km = m["system_mean_speed_mps"] * sc.num_vehicles * m["steps"] * sc.step_s / 1000
+    assert m["system_fuel_per_km_mg"] == pytest.approx(m["system_fuel_mg"] / km)
+
+
+# ---------------------------------------------------------------------- TraCI
+def test_traci_two_worlds_in_one_process_and_batches():
+    sc = short()
+    _, v_np, m_np = run_episode("numpy", seed=7, scenario=sc, batch_size=2)
+    from carp_bench.world.sumo_world import TraciRingWorld
+
+    # two single-ring TraCI worlds open and stepping side by side
+    a, b = RingCore(sc, backend="traci", driver_traits=TRAITS), RingCore(
+        sc, backend="traci", driver_traits=TRAITS)
+    try:
+        assert isinstance(a.world, TraciRingWorld)
+        a.reset([0], [7])
+        b.reset([0], [8])
+        for _ in range(sc.horizon_steps):
+            for core in (a, b):
+                commands = core.simulated_commands()
+                core.set_advice(np.full((1, 1), ADVICE_MPS), np.array([True]))
+                core.step(commands)
+        np.testing.assert_allclose(a.world.speeds_mps[0], v_np[-1, 0], rtol=0, atol=1e-9)
+        np.testing.assert_allclose(b.world.speeds_mps[0], v_np[-1, 1], rtol=0, atol=1e-9)
+        assert abs(a.episode_metrics(0)[0]["cf"] - m_np[0]["cf"]) < 1e-9
+    finally:
+        a.close()
+        b.close()
+    # one TraCI world with a batch of two rings (one SUMO process per ring)
+    _, v_traci, m_traci = run_episode("traci", seed=7, scenario=sc, batch_size=2)
+    assert np.abs(v_traci - v_np).max() < 1e-9
+    assert [m["cf"] for m in m_traci] == pytest.approx([m["cf"] for m in m_np], abs=1e-9)
+
+
+def test_traci_and_libsumo_coexist():
+    from carp_bench.world.sumo_world import SumoRingWorld, TraciRingWorld
+
+    sc = get_scenario("carp/Ring-v0")
+    x = (np.arange(40) * 16.0)[None]
+    with SumoRingWorld(sc) as s, TraciRingWorld(sc) as t:
+        s.reset([0], x, np.zeros((1, 40)))
+        t.reset([0], x, np.zeros((1, 40)))
+        for w in (s, t):
+            w.step(np.full((1, 40), 5.0))
+        np.testing.assert_array_equal(s.positions_m, t.positions_m)
+
+
+# ---------------------------------------------------------------------- failures, checks
+def test_sumo_reports_collisions_itself():
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    sc = get_scenario("carp/Ring-v0")
+    x = np.arange(40) * 16.0
+    x[1] = x[0] + 6.0  # 1 m gap behind vehicle 1
+    with SumoRingWorld(sc) as w:
+        w.reset([0], x[None], np.zeros((1, 40)))
+        assert not w.collisions()[0]
+        v = np.zeros((1, 40))
+        v[0, 0] = 20.0  # 2 m in one step: into vehicle 1
+        w.step(v)
+        assert w.sumo_collisions[0] > 0
+        assert w.collisions()[0]
+
+
+def test_sumo_failure_raises_simulation_error_and_reset_recovers():
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    assert issubclass(SimulationError, RuntimeError)
+    sc = get_scenario("carp/Ring-v0")
+    x = (np.arange(40) * 16.0)[None]
+    with SumoRingWorld(sc) as w:
+        with pytest.raises(SimulationError, match="before a successful reset"):
+            w.step(np.zeros((1, 40)))
+        w.reset([0], x, np.zeros((1, 40)))
+        released = np.zeros((1, 40))
+        released[0, 5] = -5.0  # setSpeed(< 0) hands the vehicle back to SUMO's model
+        with pytest.raises(SimulationError, match="did not apply the commanded speed of "
+                                                  "vehicle 5"):
+            w.step(released)
+        with pytest.raises(SimulationError):
+            w.step(np.zeros((1, 40)))  # the episode is over until the next reset
+        w.reset([0], x, np.zeros((1, 40)))
+        w.step(np.full((1, 40), 1.0))
+        np.testing.assert_allclose(w.positions_m, x + 0.1, rtol=0, atol=1e-9)
+        # a route that runs out: the vehicles leave the network
+        w._laps = 0  # the route is the ring once
+        w.reset([0], x, np.zeros((1, 40)))
+        with pytest.raises(SimulationError, match="left the network"):
+            for _ in range(300):
+                w.step(np.full((1, 40), 30.0))
+
+
+def test_gui_without_display_is_a_clear_error(monkeypatch):
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match="needs a display"):
+        SumoRingWorld(get_scenario("carp/Ring-v0"), gui=True)
+
+
+# ---------------------------------------------------------------------- vector envs
+def test_async_vector_env_with_libsumo_matches_numpy():
+    gymnasium = pytest.importorskip("gymnasium")
+    import carp_bench  # noqa: F401  (registers the Gymnasium ids)
+
+    if "carp/Ring-v0" not in gymnasium.registry:
+        pytest.skip("the Gymnasium env carp/Ring-v0 is not registered yet")
+    kwargs = dict(driver_traits=TRAITS)
+    envs = gymnasium.make_vec("carp/Ring-v0", num_envs=2, vectorization_mode="async",
+                              backend="sumo", **kwargs)
+    ref = gymnasium.make_vec("carp/Ring-v0", num_envs=2, vectorization_mode="sync",
+                             backend="numpy", **kwargs)
+    try:
+        obs, _ = envs.reset(seed=21)
+        obs_ref, _ = ref.reset(seed=21)
+        np.testing.assert_allclose(obs, obs_ref, rtol=0, atol=1e-6)
+        for action in ([8, 10], [12, 6]):
+            obs, reward, term, trunc, _ = envs.step(np.array(action))
+            obs_ref, reward_ref, term_ref, trunc_ref, _ = ref.step(np.array(action))
+            np.testing.assert_allclose(obs, obs_ref, rtol=0, atol=1e-6)
+            np.testing.assert_allclose(reward, reward_ref, rtol=0, atol=1e-6)
+            assert term.tolist() == term_ref.tolist() and trunc.tolist() == trunc_ref.tolist()
+    finally:
+        envs.close()
+        ref.close()
