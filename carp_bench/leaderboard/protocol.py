@@ -1,0 +1,220 @@
+"""The scoring protocol of a scenario, as versioned data.
+
+A protocol fixes everything that decides a leaderboard number except the policy: the
+scenario, the hold lengths, the episodes (seed and driver traits of each), how episodes
+are grouped into batches of rings, the per-step time budget of a policy and the bootstrap
+of the confidence intervals. It lives in ``carp_bench/leaderboard/protocols/*.json``; a
+change that alters results gets a new ``version``.
+
+Episodes (the same list at every hold length, so hold lengths are compared on common
+random numbers). Episode ``i`` has seed ``SeedSequence(seed_root).generate_state(n)[i]``,
+reaction time ``REACTION[i % 5]`` and offset ``OFFSET_ORDER[i % 7]``. Because 5 and 7 are
+coprime, every run of 35 consecutive episodes holds each of the 35 (reaction time, offset)
+pairs exactly once. With 100 episodes: every reaction time gets exactly 20 episodes; 100
+is not a multiple of 7, so offsets get 14 episodes each plus one extra for the first two
+values of ``OFFSET_ORDER``, which is chosen as ``(-7.5, 7.5, ...)`` so the two extras are
+the symmetric pair and the mean offset stays exactly 0. Pairs occur 3 times (30 pairs) or
+2 times (5 pairs). The bootstrap is stratified by pair, so every resample keeps the design.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass, field, replace
+from importlib import resources
+from typing import Sequence
+
+import numpy as np
+
+from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
+from carp_bench.scenarios import Scenario, get_scenario
+
+__all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
+           "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT"]
+
+PROTOCOL_FORMAT = "carp-bench-protocol/1"
+#: Order in which episode ``i`` cycles through the offsets (``i % 7``): symmetric pairs
+#: first, so a count of episodes that is not a multiple of 7 keeps the mean offset at 0
+#: whenever the remainder is even.
+OFFSET_ORDER_MPS: tuple[float, ...] = (-7.5, 7.5, -5.0, 5.0, -2.5, 2.5, 0.0)
+assert sorted(OFFSET_ORDER_MPS) == sorted(OFFSETS_MPS)
+
+
+@dataclass(frozen=True)
+class ProtocolEpisode:
+    """One scored episode: its index, seed and the simulated driver's traits."""
+
+    index: int
+    seed: int
+    reaction_time_s: float
+    offset_mps: float
+
+    @property
+    def traits(self) -> DriverTraits:
+        return DriverTraits(reaction_time_s=self.reaction_time_s, offset_mps=self.offset_mps)
+
+    @property
+    def stratum(self) -> str:
+        """The (reaction time, offset) pair, the bootstrap stratum."""
+        return f"{self.reaction_time_s:g}s/{self.offset_mps:+g}mps"
+
+    def as_dict(self) -> dict:
+        return {"index": self.index, "seed": self.seed, "reaction_time_s": self.reaction_time_s,
+                "offset_mps": self.offset_mps}
+
+
+@dataclass(frozen=True)
+class Protocol:
+    """A scenario's scoring protocol (see the module docstring)."""
+
+    id: str
+    version: int
+    scenario: Scenario
+    hold_steps: tuple[int, ...]
+    episodes: tuple[ProtocolEpisode, ...]
+    batch_size: int = 25  # rings per batch; fixed, since batching is part of the arithmetic
+    step_time_budget_s: float = 1.0  # wall time of one policy call (one hold, one batch)
+    bootstrap_reps: int = 2000
+    bootstrap_seed: int = 0
+    confidence: float = 0.95
+    backend: str = "numpy"
+    seed_root: int | None = None
+    description: str = ""
+    #: Non-empty when this is a reduced or altered copy of a published protocol; results
+    #: of such runs are not ranked on the board.
+    modified: tuple[str, ...] = field(default=())
+
+    def __post_init__(self) -> None:
+        if not self.hold_steps or any(h not in self.scenario.hold_steps_allowed
+                                      and not 1 <= h <= self.scenario.horizon_steps
+                                      for h in self.hold_steps):
+            raise ValueError(f"hold_steps={self.hold_steps!r} is invalid; allowed: "
+                             f"values in [1, {self.scenario.horizon_steps}]")
+        if not self.episodes:
+            raise ValueError("a protocol needs at least one episode")
+        if [e.index for e in self.episodes] != list(range(len(self.episodes))):
+            raise ValueError("protocol episodes must be indexed 0, 1, ..., n-1")
+        if self.batch_size < 1:
+            raise ValueError(f"batch_size={self.batch_size!r} is invalid; allowed: an int >= 1")
+        if not self.step_time_budget_s > 0:
+            raise ValueError(f"step_time_budget_s={self.step_time_budget_s!r} is invalid; "
+                             "allowed: a number > 0")
+
+    @property
+    def full_id(self) -> str:
+        return f"{self.id}@{self.version}" + ("+" + "+".join(self.modified) if self.modified else "")
+
+    @property
+    def is_published(self) -> bool:
+        return not self.modified
+
+    def to_dict(self) -> dict:
+        """The protocol as data (what the JSON file holds; the scenario by id)."""
+        return {"format": PROTOCOL_FORMAT, "id": self.id, "version": self.version,
+                "scenario": self.scenario.id, "hold_steps": list(self.hold_steps),
+                "batch_size": self.batch_size, "step_time_budget_s": self.step_time_budget_s,
+                "bootstrap_reps": self.bootstrap_reps, "bootstrap_seed": self.bootstrap_seed,
+                "confidence": self.confidence, "backend": self.backend,
+                "seed_root": self.seed_root, "description": self.description,
+                "modified": list(self.modified),
+                "episodes": [e.as_dict() for e in self.episodes]}
+
+    @property
+    def hash(self) -> str:
+        """sha256 of the protocol's data and its scenario's fields."""
+        import dataclasses
+
+        payload = {"protocol": self.to_dict(), "scenario": dataclasses.asdict(self.scenario)}
+        return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
+
+    def subset(self, episodes: int | None = None, hold_steps: Sequence[int] | None = None,
+               step_time_budget_s: float | None = None) -> "Protocol":
+        """A reduced copy (first ``episodes`` episodes, some hold lengths), marked modified."""
+        changes: dict = {}
+        marks = list(self.modified)
+        if episodes is not None and episodes != len(self.episodes):
+            if not 1 <= episodes <= len(self.episodes):
+                raise ValueError(f"episodes={episodes!r} is invalid; allowed: 1..{len(self.episodes)}")
+            changes["episodes"] = self.episodes[:episodes]
+            marks.append(f"episodes={episodes}")
+        if hold_steps is not None and tuple(hold_steps) != self.hold_steps:
+            bad = [h for h in hold_steps if h not in self.hold_steps]
+            if bad:
+                raise ValueError(f"hold_steps={bad} is invalid; allowed: {list(self.hold_steps)}")
+            changes["hold_steps"] = tuple(int(h) for h in hold_steps)
+            marks.append("hold_steps=" + ",".join(str(h) for h in hold_steps))
+        if step_time_budget_s is not None and step_time_budget_s != self.step_time_budget_s:
+            changes["step_time_budget_s"] = float(step_time_budget_s)
+            marks.append(f"step_time_budget_s={step_time_budget_s:g}")
+        if not changes:
+            return self
+        return replace(self, modified=tuple(marks), **changes)
+
+
+def stratified_episodes(seed_root: int, n: int,
+                        reaction_times_s: Sequence[float] = REACTION_TIMES_S,
+                        offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS) -> list[ProtocolEpisode]:
+    """The episode list of the module docstring (how the published data was made)."""
+    seeds = np.random.SeedSequence(int(seed_root)).generate_state(int(n))
+    return [ProtocolEpisode(index=i, seed=int(seeds[i]),
+                            reaction_time_s=float(reaction_times_s[i % len(reaction_times_s)]),
+                            offset_mps=float(offset_order_mps[i % len(offset_order_mps)]))
+            for i in range(int(n))]
+
+
+def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol:
+    """Inverse of :meth:`Protocol.to_dict`."""
+    if data.get("format") != PROTOCOL_FORMAT:
+        raise ValueError(f"protocol format {data.get('format')!r} is unknown; allowed: "
+                         f"{PROTOCOL_FORMAT!r}")
+    scenario = scenario or get_scenario(data["scenario"])
+    return Protocol(
+        id=data["id"], version=int(data["version"]), scenario=scenario,
+        hold_steps=tuple(int(h) for h in data["hold_steps"]),
+        episodes=tuple(ProtocolEpisode(index=int(e["index"]), seed=int(e["seed"]),
+                                       reaction_time_s=float(e["reaction_time_s"]),
+                                       offset_mps=float(e["offset_mps"]))
+                       for e in data["episodes"]),
+        batch_size=int(data["batch_size"]), step_time_budget_s=float(data["step_time_budget_s"]),
+        bootstrap_reps=int(data["bootstrap_reps"]), bootstrap_seed=int(data["bootstrap_seed"]),
+        confidence=float(data["confidence"]), backend=data["backend"],
+        seed_root=data.get("seed_root"), description=data.get("description", ""),
+        modified=tuple(data.get("modified", ())))
+
+
+def _published() -> dict[str, dict]:
+    out = {}
+    for entry in resources.files("carp_bench.leaderboard").joinpath("protocols").iterdir():
+        if entry.name.endswith(".json"):
+            data = json.loads(entry.read_text())
+            out[data["scenario"]] = data
+    return out
+
+
+def protocol_ids() -> list[str]:
+    """Scenario ids that have a published protocol."""
+    return sorted(_published())
+
+
+def get_protocol(scenario: str | Scenario) -> Protocol:
+    """The published protocol of ``scenario`` (an id or a registered Scenario)."""
+    sid = scenario.id if isinstance(scenario, Scenario) else scenario
+    published = _published()
+    if sid not in published:
+        raise ValueError(f"scenario {sid!r} has no published protocol; allowed: {sorted(published)}")
+    return protocol_from_dict(published[sid])
+
+
+def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,
+                        episodes: int = 100) -> dict:
+    """The data of a published protocol file (used once to write it; kept for review)."""
+    sc = get_scenario(scenario_id)
+    p = Protocol(id=f"{scenario_id}/leaderboard", version=version, scenario=sc,
+                 hold_steps=tuple(sc.hold_steps_allowed),
+                 episodes=tuple(stratified_episodes(seed_root, episodes)), seed_root=seed_root,
+                 description=("100 episodes per hold length, the same at every hold length; "
+                              "traits stratified: reaction time i % 5, offset i % 7 in the "
+                              "order (-7.5, 7.5, -5, 5, -2.5, 2.5, 0); see "
+                              "carp_bench/leaderboard/protocol.py"))
+    return p.to_dict()

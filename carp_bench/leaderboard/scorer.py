@@ -1,0 +1,356 @@
+"""Score a submission under its scenario's protocol, write the result, verify one.
+
+A result file (``leaderboards/<scenario>/<name>.json``) holds: the protocol (id, version,
+hash), the submission (manifest fields and hash), the package and dependency versions,
+one record per episode and, per hold length, the aggregates of SPEC section 8
+(:func:`carp_bench.leaderboard.stats.aggregate`). The aggregates are a pure function of
+the records, so the same records always give byte-identical aggregates.
+
+Resuming: while a run is going, every finished batch is appended (and fsync'ed) to
+``<result>.partial.jsonl``; a run that finds one for the same protocol, submission and
+settings skips the batches it holds. The partial file is removed once the result is
+written.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+from dataclasses import dataclass, field
+from importlib import metadata
+from pathlib import Path
+from typing import Callable
+
+from carp_bench.leaderboard.executors import Task, run_tasks
+from carp_bench.leaderboard.protocol import Protocol, get_protocol
+from carp_bench.leaderboard.stats import aggregate
+from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
+
+__all__ = ["score", "result_path", "dumps_result", "verify", "VerifyReport", "RESULT_FORMAT",
+           "recompute_aggregates", "protocol_of_result", "environment"]
+
+RESULT_FORMAT = "carp-bench-result/1"
+_DEPENDENCIES = ("numpy", "gymnasium", "pettingzoo", "onnx", "onnxruntime", "safetensors",
+                 "torch", "stable-baselines3", "ray", "libsumo", "eclipse-sumo")
+
+
+def environment() -> dict:
+    """Package, Python, dependency versions and platform of this machine."""
+    from carp_bench import __version__
+
+    deps = {}
+    for name in _DEPENDENCIES:
+        try:
+            deps[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            pass
+    return {"carp_bench": __version__, "python": platform.python_version(),
+            "platform": f"{platform.system()}-{platform.machine()}", "dependencies": deps}
+
+
+def result_path(leaderboard_dir: str | Path, scenario_id: str, name: str) -> Path:
+    """``<dir>/<scenario>/<name>.json`` (the scenario id's ``/`` makes a sub-directory)."""
+    return Path(leaderboard_dir) / scenario_id / f"{name}.json"
+
+
+def plan(sub: Submission, protocol: Protocol) -> list[Task]:
+    """The protocol's batches for the hold lengths the submission covers."""
+    holds = [h for h in protocol.hold_steps if h in sub.hold_steps]
+    if not holds:
+        raise SubmissionError(f"submission hold_steps {list(sub.hold_steps)} share none with the "
+                              f"protocol's {list(protocol.hold_steps)}")
+    tasks = []
+    eps = protocol.episodes
+    for h in holds:
+        for start in range(0, len(eps), protocol.batch_size):
+            batch = eps[start:start + protocol.batch_size]
+            tasks.append(Task(key=f"h{h}-e{start:04d}", submission_root=str(sub.root),
+                              submission_hash=sub.hash, trust_code=sub.trust_code,
+                              scenario=protocol.scenario, hold_steps=h, episodes=tuple(batch),
+                              budget_s=protocol.step_time_budget_s, backend=protocol.backend))
+    return tasks
+
+
+def _header(sub: Submission, protocol: Protocol) -> dict:
+    return {"partial": RESULT_FORMAT, "protocol_hash": protocol.hash, "submission_hash": sub.hash,
+            "protocol": protocol.full_id}
+
+
+def _load_partial(path: Path, header: dict) -> dict[str, dict]:
+    if not path.exists():
+        return {}
+    done: dict[str, dict] = {}
+    with open(path) as f:
+        lines = f.read().splitlines()
+    if not lines or json.loads(lines[0]) != header:
+        return {}
+    for line in lines[1:]:
+        try:
+            chunk = json.loads(line)
+        except json.JSONDecodeError:  # a line cut short by the interruption
+            break
+        done[chunk["key"]] = chunk
+    return done
+
+
+def _portable_path(path: Path) -> str:
+    try:
+        return path.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return str(path.resolve())
+
+
+def assemble(sub: Submission, protocol: Protocol, chunks: dict[str, dict],
+             env: dict | None = None) -> dict:
+    """The result document from every batch's output."""
+    holds = sorted({c["records"][0]["hold_steps"] for c in chunks.values()})
+    records = sorted((r for c in chunks.values() for r in c["records"]),
+                     key=lambda r: (r["hold_steps"], r["episode"]))
+    per_hold = {}
+    for h in holds:
+        first = min((k for k, c in chunks.items() if c["records"][0]["hold_steps"] == h))
+        per_hold[str(h)] = {
+            "policy": chunks[first]["policy"],
+            "aggregates": aggregate([r for r in records if r["hold_steps"] == h],
+                                    reps=protocol.bootstrap_reps, confidence=protocol.confidence,
+                                    seed=protocol.bootstrap_seed)}
+    complete = all(v["aggregates"]["complete"] for v in per_hold.values())
+    return {
+        "format": RESULT_FORMAT,
+        "scenario": protocol.scenario.id,
+        "protocol": {"id": protocol.id, "version": protocol.version, "full_id": protocol.full_id,
+                     "hash": protocol.hash, "published": protocol.is_published,
+                     "modified": list(protocol.modified), "backend": protocol.backend,
+                     "step_time_budget_s": protocol.step_time_budget_s},
+        "submission": {**sub.public_info(), "path": _portable_path(sub.root),
+                       "hold_steps": list(sub.hold_steps),
+                       "observe_traits": sub.observe_traits},
+        "environment": env if env is not None else environment(),
+        "complete": complete,
+        "failed_episodes": sum(1 for r in records if r["status"] != "ok"),
+        "hold_steps": holds,
+        "results": per_hold,
+        "episodes": records,
+    }
+
+
+def dumps_result(result: dict) -> str:
+    """Canonical text of a result: sorted keys, one line per episode record."""
+    head = dict(result)
+    episodes = head.pop("episodes")
+    text = json.dumps({**head, "episodes": "@EPISODES@"}, indent=1, sort_keys=True,
+                      allow_nan=False)
+    lines = ",\n  ".join(json.dumps(e, sort_keys=True, allow_nan=False) for e in episodes)
+    return text.replace('"@EPISODES@"', "[\n  " + lines + "\n ]") + "\n"
+
+
+def dumps_aggregates(result: dict) -> str:
+    """Canonical text of the aggregates alone (what must be byte-identical)."""
+    return json.dumps({h: v["aggregates"] for h, v in result["results"].items()},
+                      sort_keys=True, allow_nan=False)
+
+
+def score(submission: Submission | str | Path, protocol: Protocol | None = None, *,
+          executor: str = "local", workers: int | None = None, address: str | None = None,
+          out: str | Path | None = None, resume: bool = True, trust_code: bool = False,
+          stop_after: int | None = None,
+          on_chunk: Callable[[dict, int, int], None] | None = None) -> dict:
+    """Run the protocol for ``submission``; return the result (and write it to ``out``).
+
+    ``stop_after`` stops after that many new batches (as an interruption would), leaving
+    the partial file; ``on_chunk(chunk, done, total)`` is called as batches finish.
+    """
+    sub = (submission if isinstance(submission, Submission)
+           else load_submission(submission, trust_code=trust_code))
+    protocol = protocol or get_protocol(sub.scenario_id)
+    if sub.scenario_id != protocol.scenario.id:
+        raise SubmissionError(f"submission is for scenario {sub.scenario_id!r}, the protocol for "
+                              f"{protocol.scenario.id!r}")
+    if sub.kind == "entry_point" and not sub.trust_code:
+        sub.make_policy(protocol.scenario, sub.hold_steps[0])  # raises with the explanation
+    tasks = plan(sub, protocol)
+    out = Path(out) if out is not None else None
+    partial = out.with_name(out.name + ".partial.jsonl") if out is not None else None
+    header = _header(sub, protocol)
+    done: dict[str, dict] = {}
+    if partial is not None:
+        partial.parent.mkdir(parents=True, exist_ok=True)
+        done = _load_partial(partial, header) if resume else {}
+        with open(partial, "w") as f:  # rewrite what survives, then append as we go
+            f.write(json.dumps(header, sort_keys=True) + "\n")
+            for chunk in done.values():
+                f.write(json.dumps(chunk, sort_keys=True, allow_nan=False) + "\n")
+    todo = [t for t in tasks if t.key not in done]
+    if stop_after is not None:
+        todo = todo[:stop_after]
+    handle = open(partial, "a") if partial is not None else None
+    try:
+        for chunk in run_tasks(todo, executor=executor, workers=workers, address=address):
+            done[chunk["key"]] = chunk
+            if handle is not None:
+                handle.write(json.dumps(chunk, sort_keys=True, allow_nan=False) + "\n")
+                handle.flush()
+                os.fsync(handle.fileno())
+            if on_chunk is not None:
+                on_chunk(chunk, len(done), len(tasks))
+    finally:
+        if handle is not None:
+            handle.close()
+    if len(done) < len(tasks):
+        return {"interrupted": True, "batches_done": len(done), "batches": len(tasks),
+                "partial": str(partial) if partial else None}
+    result = assemble(sub, protocol, {t.key: done[t.key] for t in tasks})
+    if out is not None:
+        tmp = out.with_name(out.name + ".tmp")
+        tmp.write_text(dumps_result(result))
+        tmp.replace(out)
+        partial.unlink(missing_ok=True)
+    return result
+
+
+# ---------------------------------------------------------------------- verification
+def protocol_of_result(result: dict) -> Protocol:
+    """The protocol a result was scored under (the published one, reduced as recorded)."""
+    base = get_protocol(result["scenario"])
+    if base.id != result["protocol"]["id"] or base.version != result["protocol"]["version"]:
+        raise ValueError(f"result was scored under {result['protocol']['full_id']}; this package "
+                         f"publishes {base.full_id}")
+    kw: dict = {}
+    for mark in result["protocol"].get("modified", []):
+        key, _, value = mark.partition("=")
+        if key == "episodes":
+            kw["episodes"] = int(value)
+        elif key == "hold_steps":
+            kw["hold_steps"] = [int(v) for v in value.split(",")]
+        elif key == "step_time_budget_s":
+            kw["step_time_budget_s"] = float(value)
+        else:
+            raise ValueError(f"unknown protocol modification {mark!r}")
+    return base.subset(**kw)
+
+
+def recompute_aggregates(result: dict, protocol: Protocol) -> dict:
+    """Aggregates per hold length recomputed from the result's own records."""
+    return {str(h): aggregate([r for r in result["episodes"] if r["hold_steps"] == h],
+                              reps=protocol.bootstrap_reps, confidence=protocol.confidence,
+                              seed=protocol.bootstrap_seed)
+            for h in result["hold_steps"]}
+
+
+@dataclass
+class VerifyReport:
+    path: str
+    checks: list[tuple[str, bool, str]] = field(default_factory=list)
+
+    @property
+    def ok(self) -> bool:
+        return all(passed for _, passed, _ in self.checks)
+
+    def add(self, name: str, passed: bool, detail: str = "") -> None:
+        self.checks.append((name, bool(passed), detail))
+
+    def __str__(self) -> str:
+        lines = [f"{self.path}: {'OK' if self.ok else 'FAILED'}"]
+        lines += [f"  [{'ok' if p else 'FAIL'}] {n}" + (f": {d}" if d else "")
+                  for n, p, d in self.checks]
+        return "\n".join(lines)
+
+
+def _numbers_differ(a, b, tol: float, path: str = "") -> list[tuple[str, float]]:
+    """Paths where ``a`` and ``b`` differ (numbers by more than ``tol``, else any change)."""
+    if isinstance(a, bool) or isinstance(b, bool) or isinstance(a, str) or a is None:
+        return [] if a == b else [(path, float("inf"))]
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)):
+        d = abs(float(a) - float(b))
+        return [] if d <= tol * max(1.0, abs(float(a))) else [(path, d)]
+    if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) != set(b):
+            return [(f"{path} keys", float("inf"))]
+        return [x for k in sorted(a) for x in _numbers_differ(a[k], b[k], tol, f"{path}.{k}")]
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return [(f"{path} length", float("inf"))]
+        return [x for i, (p, q) in enumerate(zip(a, b)) for x in _numbers_differ(p, q, tol, f"{path}[{i}]")]
+    return [] if a == b else [(path, float("inf"))]
+
+
+def _find_submission(result: dict, result_file: Path) -> Path:
+    rel = Path(result["submission"]["path"])
+    candidates = [rel] + [parent / rel for parent in result_file.resolve().parents]
+    for c in candidates:
+        if (c / "manifest.json").is_file():
+            return c
+    raise SubmissionError(f"submission {rel} of {result_file} not found; pass --submission PATH")
+
+
+def verify(path: str | Path, *, submission: str | Path | None = None, trust_code: bool = False,
+           rescore: bool = True, executor: str = "local", workers: int | None = None,
+           address: str | None = None, protocol: Protocol | None = None,
+           tol: float = 1e-9) -> VerifyReport:
+    """Check a result file: format, protocol, submission hash, aggregates, and (with
+    ``rescore``) that scoring the submission again gives the same records.
+
+    Numbers must agree to ``tol`` (relative); the report says whether they are
+    bit-identical (expected on the same platform and versions).
+    """
+    path = Path(path)
+    report = VerifyReport(str(path))
+    try:
+        text = path.read_text()
+        result = json.loads(text)
+    except (OSError, json.JSONDecodeError) as err:
+        report.add("readable JSON", False, str(err))
+        return report
+    report.add("format", result.get("format") == RESULT_FORMAT, str(result.get("format")))
+    if not report.ok:
+        return report
+    try:
+        protocol = protocol or protocol_of_result(result)
+    except ValueError as err:
+        report.add("protocol known", False, str(err))
+        return report
+    report.add("protocol hash", protocol.hash == result["protocol"]["hash"],
+               f"{protocol.full_id} {protocol.hash[:12]}")
+    expected_eps = len(protocol.episodes) * len(result["hold_steps"])
+    report.add("one record per protocol episode", len(result["episodes"]) == expected_eps,
+               f"{len(result['episodes'])} records, expected {expected_eps}")
+    for r in result["episodes"]:
+        ep = protocol.episodes[r["episode"]] if r["episode"] < len(protocol.episodes) else None
+        if ep is None or r["seed"] != ep.seed or r["traits"] != {
+                "reaction_time_s": ep.reaction_time_s, "offset_mps": ep.offset_mps}:
+            report.add("episode seeds and traits are the protocol's", False,
+                       f"episode {r['episode']} at hold {r['hold_steps']}")
+            break
+    else:
+        report.add("episode seeds and traits are the protocol's", True)
+    recomputed = recompute_aggregates(result, protocol)
+    recorded = {h: v["aggregates"] for h, v in result["results"].items()}
+    diffs = _numbers_differ(recorded, recomputed, 0.0)
+    report.add("aggregates match the records", not diffs,
+               "bit-identical" if not diffs else f"{len(diffs)} differ, first {diffs[0][0]}")
+    report.add("canonical text", dumps_result(result) == text,
+               "" if dumps_result(result) == text else "file was edited by hand or by another tool")
+    try:
+        sub_path = Path(submission) if submission else _find_submission(result, path)
+        sub = load_submission(sub_path, trust_code=trust_code)
+    except SubmissionError as err:
+        report.add("submission found", False, str(err))
+        return report
+    report.add("submission hash", sub.hash == result["submission"]["hash"],
+               f"{sub.hash[:12]} vs recorded {result['submission']['hash'][:12]}")
+    if not rescore or not report.ok:
+        return report
+    fresh = score(sub, protocol, executor=executor, workers=workers, address=address)
+    diffs = _numbers_differ(result["episodes"], fresh["episodes"], tol)
+    exact = dumps_aggregates(fresh) == dumps_aggregates(result) and not _numbers_differ(
+        result["episodes"], fresh["episodes"], 0.0)
+    report.add("re-scored records match", not diffs,
+               ("bit-identical" if exact else f"equal within {tol:g} (not bit-identical)")
+               if not diffs else f"{len(diffs)} differ, first {diffs[0][0]} by {diffs[0][1]:.3g}")
+    return report
+
+
+def _stderr(msg: str) -> None:  # pragma: no cover - CLI helper
+    print(msg, file=sys.stderr)

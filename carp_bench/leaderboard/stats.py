@@ -1,0 +1,130 @@
+"""Statistics of SPEC section 8 as pure functions over arrays (no I/O, no plotting).
+
+* :func:`iqm` - interquartile mean: the mean of the middle 50 % of the values (the lowest
+  and highest ``floor(n / 4)`` dropped), as in Agarwal et al. (2021), "Deep RL at the
+  edge of the statistical precipice".
+* :func:`stratified_bootstrap_ci` - percentile confidence interval of a statistic, the
+  resamples drawn with replacement *within* each stratum (here: each (reaction time,
+  offset) pair of the protocol), so every resample keeps the protocol's trait design.
+* :func:`aggregate` - every figure of one (submission, hold length): mean and population
+  std over episodes, IQM with its CI, per-trait rows, collisions and advice smoothness.
+
+Everything is deterministic: the bootstrap draws from ``PCG64(seed)``; the same inputs
+give the same floats.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Mapping, Sequence
+
+import numpy as np
+
+__all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "aggregate", "METRICS"]
+
+#: Per-episode figures summarised with mean, std, IQM and CI.
+METRICS = ("cf", "mu", "sigma")
+#: Per-episode figures summarised with mean and std only.
+EXTRA_METRICS = ("system_mean_speed_mps", "system_speed_spread_mps",
+                 "advice_mean_abs_change_mps", "advice_jumps")
+
+
+def iqm(values, axis: int = -1) -> np.ndarray | float:
+    """Interquartile mean along ``axis``: mean after dropping ``floor(n/4)`` from each end."""
+    x = np.sort(np.asarray(values, dtype=float), axis=axis)
+    n = x.shape[axis]
+    if n == 0:
+        raise ValueError("iqm of no values; allowed: one or more values")
+    cut = n // 4
+    middle = np.take(x, np.arange(cut, n - cut), axis=axis)
+    out = middle.mean(axis=axis)
+    return float(out) if np.ndim(out) == 0 else out
+
+
+def mean_std(values) -> dict[str, float]:
+    """``{"mean", "std"}`` with the population std (ddof 0), as the paper reports."""
+    x = np.asarray(values, dtype=float)
+    return {"mean": float(x.mean()), "std": float(x.std())}
+
+
+def stratified_bootstrap_ci(values, strata, statistic: Callable = iqm, reps: int = 2000,
+                            confidence: float = 0.95, seed: int = 0) -> tuple[float, float]:
+    """Percentile CI of ``statistic`` with resampling within each stratum.
+
+    ``values`` ``(n,)``; ``strata`` ``(n,)`` labels; ``statistic`` maps ``(reps, n)`` to
+    ``(reps,)`` along the last axis. Strata are visited in sorted label order, so the
+    result does not depend on the order of the episodes within a stratum's label set.
+    """
+    x = np.asarray(values, dtype=float)
+    labels = np.asarray(strata)
+    if x.ndim != 1 or labels.shape != x.shape:
+        raise ValueError("values and strata must be 1-d and of the same length")
+    if x.size == 0:
+        raise ValueError("no values to bootstrap")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence={confidence!r} is invalid; allowed: in (0, 1)")
+    rng = np.random.Generator(np.random.PCG64(seed))
+    columns = []
+    for label in sorted(set(labels.tolist())):
+        members = x[labels == label]
+        pick = rng.integers(0, members.size, size=(reps, members.size))
+        columns.append(members[pick])
+    resampled = np.concatenate(columns, axis=1)
+    stats = np.asarray(statistic(resampled, axis=-1), dtype=float)
+    alpha = (1.0 - confidence) / 2.0
+    lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
+    return float(lo), float(hi)
+
+
+def _summary(x: np.ndarray, strata: np.ndarray, reps: int, confidence: float, seed: int) -> dict:
+    out = mean_std(x)
+    out["iqm"] = iqm(x)
+    out["median"] = float(np.median(x))
+    lo, hi = stratified_bootstrap_ci(x, strata, iqm, reps, confidence, seed)
+    out["iqm_ci"] = [lo, hi]
+    return out
+
+
+def aggregate(records: Sequence[Mapping], *, reps: int = 2000, confidence: float = 0.95,
+              seed: int = 0) -> dict:
+    """The aggregates of one hold length from its per-episode records.
+
+    A record has ``status`` ("ok" or "failed"), ``traits`` (``reaction_time_s``,
+    ``offset_mps``) and, when ok, the figures of :data:`METRICS` and
+    :data:`EXTRA_METRICS`, ``collided`` and ``sigma_floored``. Only ok episodes enter the
+    statistics; failed ones are counted.
+    """
+    ok = [r for r in records if r["status"] == "ok"]
+    out: dict = {"episodes": len(records), "episodes_ok": len(ok),
+                 "episodes_failed": len(records) - len(ok),
+                 "complete": len(ok) == len(records) and len(records) > 0,
+                 "confidence": confidence, "bootstrap_reps": reps}
+    if not ok:
+        return out
+    strata = np.array([f"{r['traits']['reaction_time_s']:g}/{r['traits']['offset_mps']:g}"
+                       for r in ok])
+    for i, key in enumerate(METRICS):
+        x = np.array([r[key] for r in ok], dtype=float)
+        # A distinct stream per metric, derived from the protocol's seed.
+        out[key] = _summary(x, strata, reps, confidence, seed + i)
+    for key in EXTRA_METRICS:
+        out[key] = mean_std([r[key] for r in ok])
+    out["advice_jumps"]["total"] = int(sum(r["advice_jumps"] for r in ok))
+    out["collisions"] = int(sum(bool(r["collided"]) for r in ok))
+    out["sigma_floored"] = int(sum(bool(r["sigma_floored"]) for r in ok))
+    out["per_trait"] = {name: _per_trait(ok, name) for name in ("reaction_time_s", "offset_mps")}
+    return out
+
+
+def _per_trait(ok: Sequence[Mapping], trait: str) -> list[dict]:
+    values = sorted({float(r["traits"][trait]) for r in ok})
+    rows = []
+    for v in values:
+        group = [r for r in ok if float(r["traits"][trait]) == v]
+        row: dict = {trait: v, "episodes": len(group)}
+        for key in METRICS:
+            x = np.array([r[key] for r in group], dtype=float)
+            row[key] = {**mean_std(x), "iqm": iqm(x)}
+        row["collisions"] = int(sum(bool(r["collided"]) for r in group))
+        row["advice_jumps"] = mean_std([r["advice_jumps"] for r in group])
+        rows.append(row)
+    return rows
