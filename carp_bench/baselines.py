@@ -1,0 +1,499 @@
+"""The paper's learned baselines (PCP, RP, TA-RP, PeRP) and model-based advisors.
+
+Importing this module registers these policies with :func:`carp_bench.policies.make_policy`
+(the CLI imports it for you):
+
+* ``pcp``: the piecewise-constant policy (SPEC section 6), one speed in {0..35} m/s per hold;
+* ``rp``: residual over the frozen PCP of the same hold length;
+* ``ta-rp``: RP that also observes the driver's true (normalised) traits;
+* ``perp``: RP that also observes the latents of two Driver Trait Inference encoders;
+* ``followerstopper`` and ``pi-saturation``: the wave-dampening controllers of Stern et
+  al. (2018), used as speed advice held for the hold.
+
+The learned ones are shipped inside the package under ``carp_bench/_baselines/<name>/
+d<hold_steps>/`` (``policy.safetensors`` + ``config.json``), so a pip-installed user can
+score them by name. Inference is plain numpy: no torch needed to evaluate. The weights are
+safetensors files, read here by a small reader of that format (no pickles).
+
+The residual arithmetic (SPEC section 3): action ``j`` of ``Discrete(2 n + 1)`` is the
+offset ``(j - n) * eps`` m/s (``n = 10``, ``eps = 1``), and the advice is
+``clip(a_PC + offset, 0, A_max)``.
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from carp_bench.policies import OSL_SPEED_MPS, Advisor, register_policy
+from carp_bench.scenarios import Scenario, get_scenario
+
+__all__ = [
+    "MLPPolicyNet", "LSTMEncoder", "HoldHistory", "ResidualObserver", "PCPAdvisor",
+    "ResidualAdvisor", "FollowerStopper", "PISaturation", "residual_offsets",
+    "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
+    "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
+    "DTI_TRAITS",
+]
+
+#: The learned baselines shipped with the package, and the scenario they were trained on.
+LEARNED_BASELINES = ("pcp", "rp", "ta-rp", "perp")
+SHIPPED_SCENARIO = "carp/Ring-v0"
+RESIDUAL_VARIANTS = ("rp", "ta-rp", "perp")
+#: The two DTI models PeRP observes, in the order their latents are appended.
+DTI_TRAITS = ("reaction", "offset")
+
+# ---------------------------------------------------------------------------- safetensors
+_DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8"), "I64": np.dtype("<i8"),
+           "I32": np.dtype("<i4")}
+
+
+def save_safetensors(path: str | Path, tensors: dict[str, np.ndarray],
+                     metadata: dict[str, str] | None = None) -> Path:
+    """Write ``tensors`` in the safetensors format (8-byte header size, JSON header, data)."""
+    names = {v: k for k, v in _DTYPES.items()}
+    header: dict = {"__metadata__": dict(metadata)} if metadata else {}
+    blobs, offset = [], 0
+    for name in sorted(tensors):
+        a = np.ascontiguousarray(tensors[name])
+        if a.dtype.newbyteorder("<") not in names:
+            a = a.astype("<f4")
+        a = a.astype(a.dtype.newbyteorder("<"), copy=False)
+        raw = a.tobytes()
+        header[name] = {"dtype": names[a.dtype], "shape": list(a.shape),
+                        "data_offsets": [offset, offset + len(raw)]}
+        blobs.append(raw)
+        offset += len(raw)
+    text = json.dumps(header, separators=(",", ":")).encode()
+    text += b" " * (-len(text) % 8)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(len(text).to_bytes(8, "little") + text + b"".join(blobs))
+    return path
+
+
+def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """``(tensors, metadata)`` of a safetensors file, as numpy arrays."""
+    data = Path(path).read_bytes()
+    size = int.from_bytes(data[:8], "little")
+    header = json.loads(data[8:8 + size])
+    metadata = header.pop("__metadata__", {}) or {}
+    base = 8 + size
+    out = {}
+    for name, info in header.items():
+        if info["dtype"] not in _DTYPES:
+            raise ValueError(f"{path}: tensor {name!r} has dtype {info['dtype']}; allowed: "
+                             f"{sorted(_DTYPES)}")
+        start, end = info["data_offsets"]
+        out[name] = np.frombuffer(data[base + start:base + end],
+                                  dtype=_DTYPES[info["dtype"]]).reshape(info["shape"]).copy()
+    return out, metadata
+
+
+# ---------------------------------------------------------------------------- networks
+class MLPPolicyNet:
+    """A tanh MLP giving action logits: the policy head of SB3's ``MlpPolicy``.
+
+    Tensors ``pi.{i}.weight`` ``(out, in)`` and ``pi.{i}.bias``; tanh after every layer but
+    the last. ``act`` is the greedy (deterministic) action: the argmax of the logits.
+    """
+
+    def __init__(self, tensors: dict[str, np.ndarray]) -> None:
+        n = len([k for k in tensors if k.startswith("pi.") and k.endswith(".weight")])
+        if n == 0:
+            raise ValueError("no 'pi.{i}.weight' tensors: not an MLP policy file")
+        self.layers = [(tensors[f"pi.{i}.weight"].astype(np.float64),
+                        tensors[f"pi.{i}.bias"].astype(np.float64)) for i in range(n)]
+
+    @property
+    def obs_dim(self) -> int:
+        return self.layers[0][0].shape[1]
+
+    @property
+    def n_actions(self) -> int:
+        return self.layers[-1][0].shape[0]
+
+    def logits(self, obs: np.ndarray) -> np.ndarray:
+        x = np.asarray(obs, dtype=np.float32).astype(np.float64)
+        for i, (w, b) in enumerate(self.layers):
+            x = x @ w.T + b
+            if i < len(self.layers) - 1:
+                x = np.tanh(x)
+        return x
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        return np.argmax(self.logits(obs), axis=-1)
+
+
+class LSTMEncoder:
+    """The DTI encoder in numpy: one-layer LSTM, then a linear map of the last hidden state
+    to the latent mean (torch's gate order i, f, g, o). Inputs are standardised with the
+    dataset statistics stored with the weights."""
+
+    def __init__(self, tensors: dict[str, np.ndarray]) -> None:
+        t = {k: v.astype(np.float64) for k, v in tensors.items()}
+        self.w_ih, self.w_hh = t["enc.lstm.weight_ih_l0"], t["enc.lstm.weight_hh_l0"]
+        self.b = t["enc.lstm.bias_ih_l0"] + t["enc.lstm.bias_hh_l0"]
+        self.w_mu, self.b_mu = t["enc.mu.weight"], t["enc.mu.bias"]
+        self.mean, self.std = t["feature_mean"], t["feature_std"]
+        self.hidden = self.w_hh.shape[1]
+
+    @property
+    def latent_dim(self) -> int:
+        return self.w_mu.shape[0]
+
+    def encode(self, sequences: np.ndarray) -> np.ndarray:
+        """Latent means ``(B, latent)`` of sequences ``(B, T, features)``."""
+        x = (np.asarray(sequences, dtype=np.float32).astype(np.float64) - self.mean) / self.std
+        B, T, _ = x.shape
+        H = self.hidden
+        h = np.zeros((B, H))
+        c = np.zeros((B, H))
+        for s in range(T):
+            g = x[:, s] @ self.w_ih.T + h @ self.w_hh.T + self.b
+            i, f = _sigmoid(g[:, :H]), _sigmoid(g[:, H:2 * H])
+            cell, o = np.tanh(g[:, 2 * H:3 * H]), _sigmoid(g[:, 3 * H:])
+            c = f * c + i * cell
+            h = o * np.tanh(c)
+        return h @ self.w_mu.T + self.b_mu
+
+
+def _sigmoid(x):
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+# ---------------------------------------------------------------------------- residual
+def residual_offsets(n_actions: int = 10, eps_mps: float = 1.0) -> np.ndarray:
+    """Offsets [m/s] of the residual's ``Discrete(2 n + 1)`` actions: ``(j - n) * eps``."""
+    return eps_mps * (np.arange(2 * n_actions + 1) - n_actions)
+
+
+def residual_advice(base_mps, actions, scenario: Scenario, n_actions: int = 10,
+                    eps_mps: float = 1.0) -> np.ndarray:
+    """``clip(a_PC + offset(action), 0, A_max)`` [m/s] for a batch."""
+    offsets = residual_offsets(n_actions, eps_mps)
+    a = np.asarray(actions, dtype=np.int64).reshape(-1)
+    if ((a < 0) | (a >= len(offsets))).any():
+        raise ValueError(f"residual action out of range; allowed: ints in [0, {len(offsets) - 1}]")
+    return np.clip(np.asarray(base_mps, dtype=float).reshape(-1) + offsets[a], 0.0,
+                   scenario.max_advice_mps)
+
+
+class HoldHistory:
+    """Per-ring window of the last ``window`` hold-boundary features, for DTI.
+
+    Feature at hold ``j``: ``(v_ego / v_max, v_leader / v_max, h_leader / h_max,
+    a_{j-1} / v_max)``, the PC state the advisor sees plus the advice it gave at the
+    previous hold (0 before any). The advice is included because the offset is not
+    identifiable from speeds alone. Only hold-boundary samples are used because that is
+    all an advisor observes in the harness (one observation per hold). A ring's first
+    feature fills its whole window.
+    """
+
+    FEATURES = 4
+
+    def __init__(self, num_envs: int, window: int, scenario: Scenario) -> None:
+        self.window = int(window)
+        self.v_max = scenario.v_max_mps
+        self.buffer = np.zeros((num_envs, self.window, self.FEATURES))
+        self.fresh = np.ones(num_envs, dtype=bool)
+        self.last_advice = np.zeros(num_envs)
+
+    def reset(self, rings=None) -> None:
+        rings = slice(None) if rings is None else rings
+        self.fresh[rings] = True
+        self.last_advice[rings] = 0.0
+
+    def push(self, pc_obs: np.ndarray, rings: np.ndarray | None = None) -> np.ndarray:
+        """Append this hold's feature for ``rings`` (bool mask; default all); the windows
+        ``(B, window, 4)`` of every ring."""
+        f = np.concatenate([pc_obs[:, :3], np.clip(self.last_advice / self.v_max, 0, 1)[:, None]],
+                           axis=1)
+        rows = np.ones(len(f), dtype=bool) if rings is None else np.asarray(rings, dtype=bool)
+        self.buffer[rows, :-1] = self.buffer[rows, 1:]
+        self.buffer[rows, -1] = f[rows]
+        fresh = self.fresh & rows
+        self.buffer[fresh] = f[fresh][:, None, :]
+        self.fresh[rows] = False
+        return self.buffer.copy()
+
+    def record(self, advice_mps: np.ndarray) -> None:
+        a = np.asarray(advice_mps, dtype=float)
+        self.last_advice = np.where(np.isnan(a), 0.0, a)
+
+
+class ResidualObserver:
+    """Builds a residual policy's observation from the PC state (SPEC section 3).
+
+    ``(PC state, a_PC / v_max)``; TA-RP appends the normalised true traits; PeRP appends
+    the latent mean of each DTI encoder over the ring's :class:`HoldHistory`. ``a_PC`` is
+    the frozen base PCP's greedy advice. Stateful (PeRP's history): call :meth:`reset` at
+    episode starts and :meth:`record` with the advice actually given.
+    """
+
+    def __init__(self, base: MLPPolicyNet, scenario: Scenario, variant: str = "rp",
+                 dti: Sequence[LSTMEncoder] = (), dti_window: int = 8) -> None:
+        if variant not in RESIDUAL_VARIANTS:
+            raise ValueError(f"variant={variant!r} is invalid; allowed: {list(RESIDUAL_VARIANTS)}")
+        if variant == "perp" and not dti:
+            raise ValueError("variant='perp' needs the DTI encoders")
+        self.base = base
+        self.scenario = get_scenario(scenario)
+        self.variant = variant
+        self.dti = list(dti) if variant == "perp" else []
+        self.dti_window = int(dti_window)
+        self.base_speeds = np.linspace(0.0, self.scenario.max_advice_mps, base.n_actions)
+        self.history: HoldHistory | None = None
+
+    @property
+    def obs_dim(self) -> int:
+        extra = {"rp": 0, "ta-rp": 2, "perp": sum(m.latent_dim for m in self.dti)}[self.variant]
+        return 4 + extra
+
+    def reset(self, num_envs: int, rings=None) -> None:
+        if self.history is None or self.history.buffer.shape[0] != num_envs:
+            self.history = HoldHistory(num_envs, self.dti_window, self.scenario)
+        self.history.reset(rings)
+
+    def base_advice(self, pc_obs: np.ndarray) -> np.ndarray:
+        """The base PCP's greedy advice [m/s]."""
+        return self.base_speeds[self.base.act(pc_obs[:, :3])]
+
+    def observe(self, pc_obs: np.ndarray, traits: np.ndarray | None = None,
+                rings: np.ndarray | None = None):
+        """``(residual observation (B, obs_dim) float32, a_PC (B,) m/s)``; only ``rings``
+        (bool mask, default all) advance their history."""
+        pc = np.asarray(pc_obs, dtype=np.float32)[:, :3]
+        if self.history is None:
+            self.reset(len(pc))
+        a_pc = self.base_advice(pc)
+        parts = [pc, (a_pc / self.scenario.v_max_mps)[:, None]]
+        if self.variant == "ta-rp":
+            if traits is None:
+                raise ValueError("ta-rp needs the normalised traits")
+            parts.append(np.asarray(traits)[:, :2])
+        windows = self.history.push(pc, rings)
+        if self.variant == "perp":
+            parts.extend(m.encode(windows) for m in self.dti)
+        return np.concatenate(parts, axis=1).astype(np.float32), a_pc
+
+    def record(self, advice_mps: np.ndarray) -> None:
+        self.history.record(advice_mps)
+
+
+# ---------------------------------------------------------------------------- advisors
+class PCPAdvisor(Advisor):
+    """A piecewise-constant policy: greedy speed index -> speed ``i * A_max / (n - 1)``."""
+
+    name = "pcp"
+
+    def __init__(self, net: MLPPolicyNet, scenario: Scenario, config: dict | None = None) -> None:
+        self.net = net
+        self.speeds = np.linspace(0.0, get_scenario(scenario).max_advice_mps, net.n_actions)
+        self.config = config or {}
+
+    def advise(self, observations):
+        return self.speeds[self.net.act(np.asarray(observations)[:, :3])]
+
+    def describe(self):
+        return {"name": self.name, "hold_steps": self.config.get("hold_steps"),
+                "seed": self.config.get("seed")}
+
+
+class ResidualAdvisor(Advisor):
+    """RP / TA-RP / PeRP: greedy residual offset over the frozen base PCP."""
+
+    def __init__(self, net: MLPPolicyNet, observer: ResidualObserver, n_actions: int = 10,
+                 eps_mps: float = 1.0, config: dict | None = None) -> None:
+        self.net = net
+        self.observer = observer
+        self.name = observer.variant
+        self.observe_traits = observer.variant == "ta-rp"
+        self.n_actions, self.eps_mps = n_actions, eps_mps
+        self.config = config or {}
+        if net.obs_dim != observer.obs_dim:
+            raise ValueError(f"residual net expects {net.obs_dim} inputs; the observer gives "
+                             f"{observer.obs_dim}")
+
+    def reset(self, num_envs):
+        self.observer.reset(num_envs)
+
+    def advise(self, observations):
+        obs = np.asarray(observations)
+        traits = obs[:, 3:5] if self.observe_traits else None
+        robs, a_pc = self.observer.observe(obs[:, :3], traits)
+        advice = residual_advice(a_pc, self.net.act(robs), self.observer.scenario,
+                                 self.n_actions, self.eps_mps)
+        self.observer.record(advice)
+        return advice
+
+    def describe(self):
+        return {"name": self.name, "hold_steps": self.config.get("hold_steps"),
+                "seed": self.config.get("seed")}
+
+
+def _pc_state(obs: np.ndarray, scenario: Scenario):
+    """``(v_ego, v_leader, gap)`` in m/s and m from normalised observations."""
+    obs = np.asarray(obs, dtype=float)
+    return obs[:, 0] * scenario.v_max_mps, obs[:, 1] * scenario.v_max_mps, obs[:, 2] * scenario.h_max_m
+
+
+class FollowerStopper(Advisor):
+    """Stern et al. (2018)'s FollowerStopper, evaluated once per hold, as advice.
+
+    The command is the desired speed ``U`` when the gap is large, the leader's speed when
+    it is small, zero when it is very small, interpolated between three gap thresholds
+    ``dx_k = dx0_k + (dv_-)^2 / (2 d_k)`` that grow with the closing speed ``dv_- =
+    min(v_leader - v_ego, 0)``:
+
+    ``0`` if gap <= dx_1; ``v (gap - dx_1) / (dx_2 - dx_1)`` up to dx_2; ``v + (U - v)
+    (gap - dx_2) / (dx_3 - dx_2)`` up to dx_3; ``U`` beyond, with ``v = min(max(v_leader,
+    0), U)``. Stateless; it sees only the PC state at each hold boundary (the original runs
+    at 20 Hz). ``U`` defaults to the scenario's OSL speed (7.5 m/s on carp/Ring-v0; Stern et
+    al. used 6.5-7.5 m/s on their 260 m ring).
+    """
+
+    name = "followerstopper"
+
+    def __init__(self, scenario: Scenario, desired_speed_mps: float,
+                 dx0_m: tuple[float, float, float] = (4.5, 5.25, 6.0),
+                 decel_mps2: tuple[float, float, float] = (1.5, 1.0, 0.5)) -> None:
+        self.scenario = get_scenario(scenario)
+        self.desired_speed_mps = float(desired_speed_mps)
+        self.dx0_m, self.decel_mps2 = tuple(dx0_m), tuple(decel_mps2)
+
+    def advise(self, observations):
+        v_ego, v_lead, gap = _pc_state(observations, self.scenario)
+        U = self.desired_speed_mps
+        dv = np.minimum(v_lead - v_ego, 0.0)
+        dx1, dx2, dx3 = (x0 + dv ** 2 / (2 * d) for x0, d in zip(self.dx0_m, self.decel_mps2))
+        v = np.clip(v_lead, 0.0, U)
+        cmd = np.where(gap <= dx1, 0.0,
+              np.where(gap <= dx2, v * (gap - dx1) / (dx2 - dx1),
+              np.where(gap <= dx3, v + (U - v) * (gap - dx2) / (dx3 - dx2), U)))
+        return np.clip(cmd, 0.0, self.scenario.max_advice_mps)
+
+    def describe(self):
+        return {"name": self.name, "desired_speed_mps": self.desired_speed_mps}
+
+
+class PISaturation(Advisor):
+    """Stern et al. (2018)'s proportional-integral controller with saturation, as advice.
+
+    ``U`` is the average ego speed over the last ``memory_s`` seconds (38 s in the paper),
+    here the mean of the ego speeds seen at hold boundaries in that window (all the
+    advisor observes). Target ``v_target = U + v_catch * clip((gap - g_l) / (g_u - g_l),
+    0, 1)``; weight ``alpha = clip((gap - dx_s) / gamma, 0, 1)`` with ``dx_s = max(2 s *
+    (v_ego - v_leader), 4 m)``, ``beta = 1 - alpha / 2``; command ``v_cmd <- beta (alpha
+    v_target + (1 - alpha) v_leader) + (1 - beta) v_cmd`` (the filter state is kept across
+    holds; it starts at the ego's speed). Constants as in the paper: g_l = 7 m, g_u = 30 m,
+    v_catch = 1 m/s, gamma = 2 m.
+    """
+
+    name = "pi-saturation"
+
+    def __init__(self, scenario: Scenario, hold_steps: int, memory_s: float = 38.0,
+                 gap_lower_m: float = 7.0, gap_upper_m: float = 30.0,
+                 catch_up_mps: float = 1.0, gamma_m: float = 2.0) -> None:
+        self.scenario = get_scenario(scenario)
+        self.hold_s = hold_steps * self.scenario.step_s
+        self.memory_holds = max(1, int(round(memory_s / self.hold_s)))
+        self.memory_s = memory_s
+        self.g_l, self.g_u, self.v_catch, self.gamma = gap_lower_m, gap_upper_m, catch_up_mps, gamma_m
+        self.reset(1)
+
+    def reset(self, num_envs):
+        self._speeds: list[np.ndarray] = []
+        self._cmd: np.ndarray | None = None
+
+    def advise(self, observations):
+        v_ego, v_lead, gap = _pc_state(observations, self.scenario)
+        self._speeds = (self._speeds + [v_ego])[-self.memory_holds:]
+        U = np.mean(self._speeds, axis=0)
+        v_target = U + self.v_catch * np.clip((gap - self.g_l) / (self.g_u - self.g_l), 0, 1)
+        dx_s = np.maximum(2.0 * (v_ego - v_lead), 4.0)
+        alpha = np.clip((gap - dx_s) / self.gamma, 0.0, 1.0)
+        beta = 1.0 - 0.5 * alpha
+        prev = v_ego if self._cmd is None else self._cmd
+        self._cmd = beta * (alpha * v_target + (1 - alpha) * v_lead) + (1 - beta) * prev
+        return np.clip(self._cmd, 0.0, self.scenario.max_advice_mps)
+
+    def describe(self):
+        return {"name": self.name, "memory_s": self.memory_s}
+
+
+# ---------------------------------------------------------------------------- shipped
+def baseline_dir(name: str, hold_steps: int) -> Path:
+    """Folder of a shipped baseline inside the installed package."""
+    root = resources.files("carp_bench") / "_baselines" / name / f"d{int(hold_steps)}"
+    return Path(str(root))
+
+
+def _load_dir(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    weights = path / "policy.safetensors"
+    if not weights.is_file():
+        raise ValueError(f"no weights at {weights}; train them with `carp-bench train`")
+    tensors, _ = load_safetensors(weights)
+    config = json.loads((path / "config.json").read_text())
+    return tensors, config
+
+
+def load_dti(trait: str, hold_steps: int, path: str | Path | None = None) -> LSTMEncoder:
+    """A DTI encoder (``trait`` in reaction, offset): shipped, or from ``path``."""
+    folder = Path(path) if path is not None else baseline_dir(f"dti-{trait}", hold_steps)
+    tensors, _ = _load_dir(folder)
+    return LSTMEncoder(tensors)
+
+
+def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED_SCENARIO,
+                  path: str | Path | None = None) -> Advisor:
+    """The learned baseline ``name`` for ``hold_steps``: shipped, or from a folder ``path``
+    holding ``policy.safetensors`` and ``config.json`` (what training writes)."""
+    scenario = get_scenario(scenario)
+    if path is None and scenario.id != SHIPPED_SCENARIO:
+        raise ValueError(f"shipped {name} weights exist for {SHIPPED_SCENARIO} only; pass "
+                         f"path= to weights trained on {scenario.id}")
+    folder = Path(path) if path is not None else baseline_dir(name, hold_steps)
+    tensors, config = _load_dir(folder)
+    net = MLPPolicyNet(tensors)
+    if name == "pcp" or config.get("kind") == "pcp":
+        return PCPAdvisor(net, scenario, config)
+    base_path = config.get("base_path")
+    base_dir = (folder / base_path) if base_path else baseline_dir("pcp", hold_steps)
+    base = MLPPolicyNet(_load_dir(base_dir.resolve())[0])
+    dti = []
+    if config["variant"] == "perp":
+        dti_paths = config.get("dti_paths") or {}
+        dti = [load_dti(t, hold_steps, (folder / dti_paths[t]).resolve() if t in dti_paths
+                        else None) for t in DTI_TRAITS]
+    observer = ResidualObserver(base, scenario, config["variant"], dti,
+                                config.get("dti_window", 8))
+    return ResidualAdvisor(net, observer, config.get("n_actions", 10),
+                           config.get("eps_mps", 1.0), config)
+
+
+def _learned(name: str):
+    def factory(scenario, hold_steps, path=None, **_):
+        return load_baseline(name, hold_steps, scenario, path)
+
+    return factory
+
+
+def _osl_speed(scenario: Scenario, speed_mps: float | None) -> float:
+    if speed_mps is not None:
+        return float(speed_mps)
+    if scenario.id not in OSL_SPEED_MPS:
+        raise ValueError(f"no OSL speed is known for {scenario.id!r}; pass --speed")
+    return OSL_SPEED_MPS[scenario.id]
+
+
+for _name in LEARNED_BASELINES:
+    register_policy(_name, _learned(_name))
+register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None, **_:
+                FollowerStopper(scenario, _osl_speed(get_scenario(scenario), speed_mps)))
+register_policy("pi-saturation", lambda scenario, hold_steps, **_:
+                PISaturation(scenario, hold_steps))

@@ -1,0 +1,162 @@
+"""Typed training configs, one dataclass per trainer, a docstring per field.
+
+Defaults follow SPEC section 6 and the paper's appendix A (TRPO, MLP 2x64, lr 1e-4,
+gamma 0.99; DTI: LSTM 1 layer hidden 32, latent 2, beta_recon 1, beta_KL 1e-6, lr 1e-3,
+batch 16). Every departure is marked ``CHANGED`` in its field's docstring with the reason;
+the main one is the budget: the paper trained on a cluster, we train each policy in a few
+minutes on 2 shared CPU cores, with 64 rings stepped as one batch.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+__all__ = ["RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
+           "DEFAULT_RUN_DIR"]
+
+#: Where runs (checkpoints, logs) go by default: gitignored.
+DEFAULT_RUN_DIR = Path("runs")
+
+
+@dataclass
+class RLConfig:
+    """Shared fields of the SB3 trainers."""
+
+    hold_steps: int = 50
+    """Hold length delta [simulation steps of 0.1 s]; the paper's: 50, 70, 100."""
+    seed: int = 0
+    """Run seed: network init, SB3 sampling, and the episode seeds of the training rings."""
+    scenario: str = "carp/Ring-v0"
+    """Registered scenario id."""
+    algo: str = "trpo"
+    """``trpo`` (sb3-contrib; the paper's) or ``ppo`` (stable-baselines3)."""
+    num_envs: int = 64
+    """Rings stepped as one batch by :class:`~carp_bench.training.vec_env.RingVecEnv`
+    (one numpy call steps them all). CHANGED from the paper's (unstated, one SUMO process
+    per env) for speed: 64 rings cost about as much as 2 single rings."""
+    total_timesteps: int = 200_000
+    """Advisor decisions (holds) to train on, summed over rings. CHANGED: the paper's
+    "1000 steps" of an unstated unit; sized here to a few minutes on 2 cores."""
+    learning_rate: float = 1e-3
+    """Adam learning rate. With TRPO it drives only the value function (the policy step is
+    set by ``target_kl``). CHANGED from the paper's 1e-4: at our budget (tens of updates)
+    a 1e-4 critic cannot fit returns of O(100) and the advantages stay noise."""
+    gamma: float = 0.99
+    """Discount per hold (the paper's)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (SB3 default; the paper does not say)."""
+    n_steps: int | None = None
+    """Holds per ring per update; ``None`` = one whole episode (ceil(3000 / delta)), so
+    every update sees complete episodes of all rings."""
+    batch_size: int = 256
+    """Minibatch of the value-function (TRPO) or PPO updates."""
+    net_arch: tuple[int, ...] = (64, 64)
+    """Hidden layers of policy and value MLPs (tanh), the paper's 2x64."""
+    target_kl: float = 0.01
+    """TRPO's trust-region size (SB3-contrib default)."""
+    n_critic_updates: int = 10
+    """TRPO value-function epochs per update (SB3-contrib default)."""
+    ent_coef: float = 0.0
+    """PPO entropy bonus (SB3 default; unused by TRPO)."""
+    reward_scale: float = 0.1
+    """Rewards are multiplied by this for learning only (logged returns are unscaled).
+    Added: keeps value targets O(10) so the critic's lr need not be tuned per reward."""
+    checkpoint_every: int = 10
+    """Save a resumable SB3 checkpoint every this many updates (and at the end)."""
+    eval_episodes: int = 20
+    """Validation episodes scored after training (seeds disjoint from
+    ``carp-bench reproduce``'s), used to pick the best PCP seed."""
+
+
+@dataclass
+class PCPConfig(RLConfig):
+    """The piecewise-constant policy: ``Discrete(36)`` speeds, ``R_PC = v_ego``."""
+
+    advice_levels: int = 36
+    """Speeds {0, 1, ..., 35} m/s (SPEC section 3)."""
+    driver: str = "ideal"
+    """``ideal``: the ego follows the advice at once, with no offset and no noise (a PCP
+    as in Sridhar et al. 2021, for an automated follower); ``simulated``: the simulated
+    driver with sampled traits. The paper trains its residuals, not its PCPs, "with
+    robust driver modelling", so the PCP default is the ideal driver."""
+
+
+@dataclass
+class ResidualConfig(RLConfig):
+    """RP / TA-RP / PeRP over a frozen base PCP, ``R_RP``, the simulated driver."""
+
+    variant: str = "rp"
+    """``rp``, ``ta-rp`` (observes the normalised true traits) or ``perp`` (observes the
+    two DTI latents)."""
+    n_actions: int = 10
+    """Offsets {-n, ..., n} x eps (SPEC section 3: n = 10)."""
+    eps_mps: float = 1.0
+    """Offset step epsilon [m/s] (the paper's 1)."""
+    base_path: str | None = None
+    """Folder with the base PCP (``policy.safetensors``); ``None`` = the shipped PCP of
+    this hold length."""
+    dti_paths: dict[str, str] = field(default_factory=dict)
+    """PeRP: folders of the DTI encoders by trait (``reaction``, ``offset``); missing ones
+    = the shipped DTI models of this hold length."""
+    dti_window: int = 8
+    """Hold-boundary observations each DTI encoder reads (see DTIConfig.window)."""
+
+
+@dataclass
+class DTIConfig:
+    """Driver Trait Inference: an LSTM VAE over windows of hold-boundary features."""
+
+    trait: str = "reaction"
+    """Which trait varies across the dataset: ``reaction`` (5 values; offset fixed at 0
+    m/s) or ``offset`` (7 values; reaction time fixed at 4 s, the middle). One model per
+    trait, as in the paper; fixing the other trait makes the two models differ."""
+    hold_steps: int = 50
+    """Hold length of the PCP advice in the dataset."""
+    seed: int = 0
+    """Dataset episode seeds, split and network init."""
+    scenario: str = "carp/Ring-v0"
+    """Registered scenario id."""
+    base_path: str | None = None
+    """Folder of the PCP giving the advice; ``None`` = the shipped PCP of this delta."""
+    episodes_per_value: int = 40
+    """Episodes per trait value (equal counts). CHANGED from the paper's 100 000
+    trajectories in all: each episode yields one window per hold, about 50 at delta=50,
+    so ~10 000 windows, which trains here in about a minute."""
+    window: int = 8
+    """Hold-boundary features per sequence (T). The paper's T is unstated; 8 holds are
+    40-80 s of driving, several advice changes for the reaction time to show."""
+    hidden: int = 32
+    """LSTM hidden and cell size, encoder and decoder (the paper's 32)."""
+    latent: int = 2
+    """Latent size (the paper's 2)."""
+    beta_recon: float = 1.0
+    """Weight of the reconstruction (MSE) term (the paper's 1)."""
+    beta_kl: float = 1e-6
+    """Weight of the KL term (the paper's 1e-6)."""
+    learning_rate: float = 1e-3
+    """Adam learning rate (the paper's 1e-3)."""
+    batch_size: int = 16
+    """Minibatch (the paper's 16)."""
+    epochs: int = 15
+    """Passes over the training split. CHANGED from the paper's 100 for the budget; the
+    loss has flattened by then on our data."""
+    test_fraction: float = 0.2
+    """Held-out share of *episodes* (the paper's 80-20 split; by episode so no window of
+    a test episode is seen in training)."""
+
+
+def config_from_dict(cls, data: dict):
+    """``cls(**data)`` keeping only known fields (tuples restored from JSON lists)."""
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for k, v in data.items():
+        if k in names:
+            kwargs[k] = tuple(v) if k == "net_arch" else v
+    return cls(**kwargs)
+
+
+def config_to_json(cfg) -> str:
+    return json.dumps({"kind": type(cfg).__name__, **dataclasses.asdict(cfg)}, indent=1)

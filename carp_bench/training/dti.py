@@ -1,0 +1,233 @@
+"""Driver Trait Inference (DTI): dataset, LSTM VAE, latent classifier (SPEC section 6).
+
+Dataset: simulated episodes of the ego driven by the simulated driver under the base PCP's
+advice, equal numbers of episodes per value of the trait the model is for (the other
+trait fixed, see :class:`~carp_bench.training.configs.DTIConfig`). Each hold boundary of
+each episode gives one sequence: the window of the last ``T`` hold-boundary features of
+:class:`~carp_bench.baselines.HoldHistory` (PC state plus the previous advice), exactly
+what PeRP's observer feeds the encoder at run time.
+
+Model: an LSTM VAE. Encoder: 1-layer LSTM (hidden 32) over the standardised window, its
+last hidden state mapped to the latent mean and log-variance (latent 2). Decoder: the
+sampled latent repeated ``T`` times into a 1-layer LSTM (hidden 32) and a linear map back
+to the features. Loss ``beta_recon * MSE + beta_kl * KL``. PeRP uses the latent mean.
+
+The latent is unsupervised; how much it says about the trait is measured by simple
+classifiers of the true trait from the 2-D latent on held-out episodes (nearest centroid
+and multinomial logistic regression, both in numpy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from carp_bench.baselines import (
+    HoldHistory, LSTMEncoder, MLPPolicyNet, PCPAdvisor, baseline_dir, load_safetensors,
+    save_safetensors,
+)
+from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
+from carp_bench.envs.core import RingCore
+from carp_bench.scenarios import get_scenario
+from carp_bench.training.configs import DTIConfig, config_to_json
+
+__all__ = ["trait_values", "generate_dataset", "train_dti", "nearest_centroid_accuracy",
+           "logistic_regression_accuracy", "FIXED_OTHER_TRAIT"]
+
+#: The fixed value of the other trait in each model's dataset.
+FIXED_OTHER_TRAIT = {"reaction": {"offset_mps": 0.0}, "offset": {"reaction_time_s": 4.0}}
+
+
+def trait_values(trait: str) -> tuple[float, ...]:
+    if trait == "reaction":
+        return REACTION_TIMES_S
+    if trait == "offset":
+        return OFFSETS_MPS
+    raise ValueError(f"trait={trait!r} is invalid; allowed: ['reaction', 'offset']")
+
+
+def _traits(trait: str, value: float) -> DriverTraits:
+    key = "reaction_time_s" if trait == "reaction" else "offset_mps"
+    return DriverTraits(**{key: value, **FIXED_OTHER_TRAIT[trait]})
+
+
+def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
+                     batch_size: int = 140) -> dict[str, np.ndarray]:
+    """``{"windows" (N, T, 4), "labels" (N,), "episodes" (N,)}`` under the PCP's advice."""
+    scenario = get_scenario(cfg.scenario)
+    if base is None:
+        folder = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
+        base = PCPAdvisor(MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0]), scenario)
+    values = trait_values(cfg.trait)
+    labels = np.repeat(np.asarray(values), cfg.episodes_per_value)
+    seeds = np.random.SeedSequence([cfg.seed, 7]).generate_state(len(labels))
+    windows, ys, eps = [], [], []
+    for start in range(0, len(labels), batch_size):
+        idx = np.arange(start, min(start + batch_size, len(labels)))
+        B = len(idx)
+        core = RingCore(scenario, batch_size=B, hold_steps=cfg.hold_steps)
+        core.reset(np.arange(B), seeds[idx], ring_traits=[_traits(cfg.trait, v) for v in labels[idx]])
+        history = HoldHistory(B, cfg.window, scenario)
+        every = np.ones(B, dtype=bool)
+        while not core.done.all():
+            obs = core.advisor_obs()[:, 0, :].astype(np.float32)
+            windows.append(history.push(obs).astype(np.float32))
+            ys.append(labels[idx])
+            eps.append(idx)
+            advice = base.advise(obs)
+            history.record(advice)
+            core.set_advice(advice[:, None], every)
+            for _ in range(int(core.remaining_in_hold().max())):
+                active = ~core.done
+                if not active.any():
+                    break
+                core.step(core.simulated_commands(active), active)
+        core.close()
+    return {"windows": np.concatenate(windows), "labels": np.concatenate(ys).astype(np.float32),
+            "episodes": np.concatenate(eps).astype(np.int64)}
+
+
+def _split(episodes: np.ndarray, test_fraction: float, seed: int) -> np.ndarray:
+    """Boolean test mask: a seeded ``test_fraction`` of episodes, stratification left to
+    the equal counts per trait value."""
+    ids = np.unique(episodes)
+    rng = np.random.default_rng([seed, 11])
+    test_ids = rng.choice(ids, size=max(1, int(round(test_fraction * len(ids)))), replace=False)
+    return np.isin(episodes, test_ids)
+
+
+def _model(cfg: DTIConfig):
+    import torch
+    from torch import nn
+
+    class Encoder(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.lstm = nn.LSTM(HoldHistory.FEATURES, cfg.hidden, batch_first=True)
+            self.mu = nn.Linear(cfg.hidden, cfg.latent)
+            self.logvar = nn.Linear(cfg.hidden, cfg.latent)
+
+        def forward(self, x):
+            h = self.lstm(x)[1][0][-1]
+            return self.mu(h), self.logvar(h)
+
+    class VAE(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.enc = Encoder()
+            self.dec = nn.LSTM(cfg.latent, cfg.hidden, batch_first=True)
+            self.out = nn.Linear(cfg.hidden, HoldHistory.FEATURES)
+
+        def forward(self, x):
+            mu, logvar = self.enc(x)
+            z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
+            y = self.out(self.dec(z[:, None, :].expand(-1, x.shape[1], -1))[0])
+            recon = ((y - x) ** 2).mean()
+            kl = (-0.5 * (1 + logvar - mu ** 2 - logvar.exp()).sum(dim=1)).mean()
+            return cfg.beta_recon * recon + cfg.beta_kl * kl, recon, kl
+
+    return VAE()
+
+
+def nearest_centroid_accuracy(z_train, y_train, z_test, y_test) -> float:
+    """Held-out accuracy of the nearest class centroid (standardised latent)."""
+    mean, std = z_train.mean(0), z_train.std(0) + 1e-9
+    a, b = (z_train - mean) / std, (z_test - mean) / std
+    classes = np.unique(y_train)
+    centroids = np.stack([a[y_train == c].mean(0) for c in classes])
+    pred = classes[np.argmin(((b[:, None, :] - centroids[None]) ** 2).sum(-1), axis=1)]
+    return float((pred == y_test).mean())
+
+
+def logistic_regression_accuracy(z_train, y_train, z_test, y_test, steps: int = 2000,
+                                 lr: float = 0.5) -> float:
+    """Held-out accuracy of multinomial logistic regression on the standardised latent
+    and its squares (full-batch gradient descent, numpy)."""
+    mean, std = z_train.mean(0), z_train.std(0) + 1e-9
+
+    def feats(z):
+        s = (z - mean) / std
+        return np.concatenate([s, s ** 2, np.ones((len(s), 1))], axis=1)
+
+    X, Xt = feats(z_train), feats(z_test)
+    classes = np.unique(y_train)
+    Y = (y_train[:, None] == classes[None]).astype(float)
+    W = np.zeros((X.shape[1], len(classes)))
+    for _ in range(steps):
+        logits = X @ W
+        logits -= logits.max(1, keepdims=True)
+        p = np.exp(logits)
+        p /= p.sum(1, keepdims=True)
+        W -= lr * X.T @ (p - Y) / len(X)
+    pred = classes[np.argmax(Xt @ W, axis=1)]
+    return float((pred == y_test).mean())
+
+
+def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
+              base: PCPAdvisor | None = None) -> dict:
+    """Generate the dataset, train the VAE, write ``policy.safetensors`` (encoder and
+    decoder weights, feature statistics), ``latents.safetensors`` (held-out latents and
+    labels, for the plot) and ``config.json`` (with the classifier accuracies) to ``out``."""
+    import torch
+    from tqdm.auto import tqdm
+
+    torch.set_num_threads(1)
+    torch.manual_seed(cfg.seed)
+    t0 = time.time()
+    data = generate_dataset(cfg, base)
+    t_data = time.time() - t0
+    test = _split(data["episodes"], cfg.test_fraction, cfg.seed)
+    x = data["windows"]
+    mean = x[~test].reshape(-1, x.shape[-1]).mean(0)
+    std = x[~test].reshape(-1, x.shape[-1]).std(0) + 1e-6
+    xs = torch.tensor((x - mean) / std, dtype=torch.float32)
+    model = _model(cfg)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
+    train_idx = np.flatnonzero(~test)
+    rng = np.random.default_rng([cfg.seed, 13])
+    history = []
+    bar = tqdm(range(cfg.epochs), desc=f"dti-{cfg.trait} δ={cfg.hold_steps}", disable=not progress)
+    for epoch in bar:
+        order = rng.permutation(train_idx)
+        total, n = 0.0, 0
+        for s in range(0, len(order), cfg.batch_size):
+            batch = xs[order[s:s + cfg.batch_size]]
+            loss, recon, _ = model(batch)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(recon) * len(batch)
+            n += len(batch)
+        with torch.no_grad():
+            test_loss = float(model(xs[test])[1])
+        history.append({"epoch": epoch + 1, "train_recon": total / n, "test_recon": test_loss})
+        bar.set_postfix(train=f"{total / n:.4f}", test=f"{test_loss:.4f}")
+    seconds = time.time() - t0
+    tensors = {k: v.detach().numpy().astype(np.float32) for k, v in model.state_dict().items()}
+    tensors["feature_mean"] = mean.astype(np.float32)
+    tensors["feature_std"] = std.astype(np.float32)
+    out.mkdir(parents=True, exist_ok=True)
+    save_safetensors(out / "policy.safetensors", tensors, {"format": "carp-bench dti-vae"})
+    encoder = LSTMEncoder(tensors)
+    z = encoder.encode(x)
+    y = data["labels"]
+    acc = {
+        "nearest_centroid": nearest_centroid_accuracy(z[~test], y[~test], z[test], y[test]),
+        "logistic_regression": logistic_regression_accuracy(z[~test], y[~test], z[test], y[test]),
+        "chance": 1.0 / len(trait_values(cfg.trait)),
+        "test_windows": int(test.sum()), "train_windows": int((~test).sum()),
+        "test_episodes": int(len(np.unique(data["episodes"][test]))),
+    }
+    save_safetensors(out / "latents.safetensors",
+                     {"latent": z[test].astype(np.float32), "label": y[test],
+                      "episode": data["episodes"][test]})
+    config = json.loads(config_to_json(cfg))
+    config.update(kind="dti", accuracy=acc, history=history, train_seconds=round(seconds, 1),
+                  dataset_seconds=round(t_data, 1), base_path=None,
+                  trained_base_path=cfg.base_path)
+    (out / "config.json").write_text(json.dumps(config, indent=1))
+    return config

@@ -1,0 +1,249 @@
+"""Training the PCP and the residual policies with SB3 (TRPO by default).
+
+A run lives in ``<run_dir>/<name>/d<delta>/seed<k>/``: ``checkpoint.zip`` (SB3's own
+format, resumable; never shipped), ``progress.json`` (per update: timesteps, mean return,
+mean CF of the episodes that ended), ``policy.safetensors`` + ``config.json`` (what is
+shipped) and TensorBoard logs under ``tb/`` when asked for.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+from carp_bench.baselines import (
+    MLPPolicyNet, PCPAdvisor, ResidualAdvisor, ResidualObserver, baseline_dir, load_dti,
+    load_safetensors, save_safetensors, DTI_TRAITS,
+)
+from carp_bench.scenarios import get_scenario
+from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_json
+from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
+
+__all__ = ["make_env", "train_rl", "export_policy", "run_path", "validate", "VALIDATION_SEED",
+           "select_best"]
+
+#: Run seed of validation episodes (``carp-bench reproduce`` uses seed 0).
+VALIDATION_SEED = 10_000
+
+
+def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
+    return Path(run_dir) / name / f"d{hold_steps}" / f"seed{seed}"
+
+
+def _observer(cfg: ResidualConfig) -> ResidualObserver:
+    scenario = get_scenario(cfg.scenario)
+    base_dir = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
+    base = MLPPolicyNet(load_safetensors(base_dir / "policy.safetensors")[0])
+    dti = []
+    if cfg.variant == "perp":
+        dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t)) for t in DTI_TRAITS]
+    return ResidualObserver(base, scenario, cfg.variant, dti, cfg.dti_window)
+
+
+def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEnv:
+    """The training VecEnv of a config."""
+    if isinstance(cfg, PCPConfig):
+        if cfg.driver not in ("ideal", "simulated"):
+            raise ValueError(f"driver={cfg.driver!r} is invalid; allowed: ['ideal', 'simulated']")
+        return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward="pc",
+                          advice_levels=cfg.advice_levels,
+                          trait_distribution=IDEAL_DRIVER if cfg.driver == "ideal" else None,
+                          seed=cfg.seed + seed_offset)
+    return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward="rp",
+                      observer=_observer(cfg), n_actions=cfg.n_actions, eps_mps=cfg.eps_mps,
+                      seed=cfg.seed + seed_offset)
+
+
+class _Progress(BaseCallback):
+    """tqdm bar, per-update log (mean return and CF of finished episodes), checkpoints."""
+
+    def __init__(self, total: int, run: Path | None, every: int, reward_scale: float,
+                 show: bool) -> None:
+        super().__init__()
+        from tqdm.auto import tqdm
+
+        self.bar = tqdm(total=total, unit="hold", desc="train", disable=not show,
+                        dynamic_ncols=True)
+        self.run, self.every, self.scale = run, every, reward_scale
+        self.returns: list[float] = []
+        self.cfs: list[float] = []
+        self.history: list[dict] = []
+        self.updates = 0
+        self._last = 0
+
+    def _on_training_start(self) -> None:
+        self._last = self.model.num_timesteps
+        if self.run is not None and (self.run / "progress.json").is_file():
+            self.history = json.loads((self.run / "progress.json").read_text())
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", []):
+            if "episode" in info:
+                self.returns.append(info["episode"]["r"])
+                self.cfs.append(info["metrics"]["cf"])
+        self.bar.update(self.model.num_timesteps - self._last)
+        self._last = self.model.num_timesteps
+        return True
+
+    def _on_rollout_end(self) -> None:
+        self.updates += 1
+        if self.returns:
+            row = {"timesteps": int(self.model.num_timesteps), "time_s": time.time(),
+                   "episode_return": float(np.mean(self.returns)),
+                   "episode_cf": float(np.mean(self.cfs)), "episodes": len(self.returns)}
+            self.history.append(row)
+            self.logger.record("rollout/episode_cf", row["episode_cf"])
+            self.bar.set_postfix(ret=f"{row['episode_return']:.1f}", cf=f"{row['episode_cf']:.2f}")
+            self.returns, self.cfs = [], []
+        if self.run is not None and self.updates % self.every == 0:
+            self.save()
+
+    def save(self) -> None:
+        self.model.save(self.run / "checkpoint.zip")
+        (self.run / "progress.json").write_text(json.dumps(self.history, indent=0))
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def _model(cfg, env, tensorboard: str | None):
+    import torch
+
+    # Tiny nets: one thread is ~4x faster than torch's default on a shared 2-core box.
+    torch.set_num_threads(1)
+    common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps or _holds(cfg),
+                  batch_size=cfg.batch_size, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                  seed=cfg.seed, verbose=0, tensorboard_log=tensorboard,
+                  policy_kwargs=dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)),
+                                     activation_fn=torch.nn.Tanh))
+    if cfg.algo == "trpo":
+        from sb3_contrib import TRPO
+
+        return TRPO("MlpPolicy", env, target_kl=cfg.target_kl,
+                    n_critic_updates=cfg.n_critic_updates, **common)
+    if cfg.algo == "ppo":
+        from stable_baselines3 import PPO
+
+        return PPO("MlpPolicy", env, ent_coef=cfg.ent_coef, **common)
+    raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+
+
+def _holds(cfg) -> int:
+    return -(-get_scenario(cfg.scenario).horizon_steps // cfg.hold_steps)
+
+
+class _ScaledReward:
+    """Multiplies the env's rewards by ``scale`` for learning (episode infos unscaled)."""
+
+    def __new__(cls, env: RingVecEnv, scale: float):
+        from stable_baselines3.common.vec_env import VecEnvWrapper
+
+        class Scaled(VecEnvWrapper):
+            def reset(self):
+                return self.venv.reset()
+
+            def step_wait(self):
+                obs, reward, done, infos = self.venv.step_wait()
+                return obs, reward * scale, done, infos
+
+        return Scaled(env)
+
+
+def export_policy(model, path: Path, cfg, extra: dict | None = None) -> Path:
+    """The greedy policy head as ``policy.safetensors`` + ``config.json`` in ``path``."""
+    sd = {k: v.detach().cpu().numpy().astype(np.float32)
+          for k, v in model.policy.state_dict().items()}
+    tensors = {}
+    n_hidden = len(cfg.net_arch)
+    for i in range(n_hidden):
+        tensors[f"pi.{i}.weight"] = sd[f"mlp_extractor.policy_net.{2 * i}.weight"]
+        tensors[f"pi.{i}.bias"] = sd[f"mlp_extractor.policy_net.{2 * i}.bias"]
+    tensors[f"pi.{n_hidden}.weight"] = sd["action_net.weight"]
+    tensors[f"pi.{n_hidden}.bias"] = sd["action_net.bias"]
+    path.mkdir(parents=True, exist_ok=True)
+    save_safetensors(path / "policy.safetensors", tensors, {"format": "carp-bench mlp-policy"})
+    config = json.loads(config_to_json(cfg))
+    config["kind"] = "pcp" if isinstance(cfg, PCPConfig) else "residual"
+    config.update(extra or {})
+    (path / "config.json").write_text(json.dumps(config, indent=1))
+    return path
+
+
+def advisor_from_run(path: Path, cfg) -> PCPAdvisor | ResidualAdvisor:
+    net = MLPPolicyNet(load_safetensors(path / "policy.safetensors")[0])
+    if isinstance(cfg, PCPConfig):
+        return PCPAdvisor(net, get_scenario(cfg.scenario), dataclasses.asdict(cfg))
+    return ResidualAdvisor(net, _observer(cfg), cfg.n_actions, cfg.eps_mps,
+                           dataclasses.asdict(cfg))
+
+
+def validate(advisor, cfg, episodes: int | None = None) -> dict:
+    """Score ``advisor`` on validation episodes (sampled traits; seeds disjoint from the
+    reproduction's)."""
+    from carp_bench.evaluation import evaluate
+
+    res = evaluate(advisor, cfg.scenario, cfg.hold_steps, episodes or cfg.eval_episodes,
+                   VALIDATION_SEED, progress=False)
+    s = res.summary
+    return {k: s[k] for k in ("cf", "mu", "sigma")}
+
+
+def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = False,
+             tensorboard: bool = False, progress: bool = True) -> dict:
+    """Train one policy; returns ``{"path", "seconds", "validation", "history"}``."""
+    name = "pcp" if isinstance(cfg, PCPConfig) else cfg.variant
+    run = run_path(run_dir, name, cfg.hold_steps, cfg.seed)
+    run.mkdir(parents=True, exist_ok=True)
+    (run / "train_config.json").write_text(config_to_json(cfg))
+    env = _ScaledReward(make_env(cfg), cfg.reward_scale)
+    tb = str(run / "tb") if tensorboard else None
+    ckpt = run / "checkpoint.zip"
+    if resume and ckpt.is_file():
+        algo = _model(cfg, env, tb).__class__
+        model = algo.load(ckpt, env=env, tensorboard_log=tb)
+    else:
+        model = _model(cfg, env, tb)
+    done_steps = model.num_timesteps
+    callback = _Progress(cfg.total_timesteps, run, cfg.checkpoint_every, cfg.reward_scale,
+                         progress)
+    callback.bar.update(done_steps)
+    start = time.time()
+    model.learn(total_timesteps=max(cfg.total_timesteps - done_steps, 0), callback=callback,
+                reset_num_timesteps=not (resume and ckpt.is_file()))
+    seconds = time.time() - start
+    callback.save()
+    env.close()
+    extra = {"train_seconds": round(seconds, 1), "timesteps": int(model.num_timesteps)}
+    if not isinstance(cfg, PCPConfig):
+        # Shipped residuals resolve their base PCP and DTI models to the shipped ones of
+        # the same delta at load time; record what training used.
+        extra.update(base_path=None, dti_paths={}, trained_base_path=cfg.base_path,
+                     trained_dti_paths=cfg.dti_paths)
+    export_policy(model, run, cfg, extra)
+    advisor = advisor_from_run(run, cfg)
+    val = validate(advisor, cfg) if cfg.eval_episodes else {}
+    summary = {"path": str(run), "seconds": seconds, "validation": val,
+               "history": callback.history, "timesteps": int(model.num_timesteps)}
+    (run / "summary.json").write_text(json.dumps(summary, indent=1))
+    return summary
+
+
+def select_best(runs: list[dict]) -> dict:
+    """The run with the highest validation mean CF (the paper keeps the best of 5 seeds)."""
+    return max(runs, key=lambda r: r["validation"]["cf"]["mean"])
+
+
+def ship(run: Path, name: str, hold_steps: int, dest_root: Path | None = None) -> Path:
+    """Copy a run's ``policy.safetensors`` and ``config.json`` to the shipped baselines."""
+    dest = Path(dest_root) / name / f"d{hold_steps}" if dest_root else baseline_dir(name, hold_steps)
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in ("policy.safetensors", "config.json", "summary.json"):
+        if (Path(run) / f).is_file():
+            shutil.copy2(Path(run) / f, dest / f)
+    return dest

@@ -1,0 +1,183 @@
+"""An SB3 ``VecEnv`` over the batched ring engine: B rings, one numpy call per step.
+
+:class:`RingVecEnv` drives :class:`~carp_bench.envs.core.RingCore` directly (not B Python
+copies of an env). One ``step`` is one hold for every ring. All rings share the fixed
+horizon, so they end together; SB3's auto-reset semantics hold: a finished ring is reset
+within the same ``step``, the returned observation is the new episode's first, and
+``infos[i]["terminal_observation"]`` the last one of the finished episode (with
+``TimeLimit.truncated=True``, since the horizon is a time limit: SB3 then bootstraps from
+the terminal observation's value). ``infos[i]["episode"]`` carries ``{"r", "l", "t"}``
+like SB3's Monitor, and ``infos[i]["metrics"]`` the finished episode's CF / mu / sigma.
+
+Two action heads:
+
+* ``pcp``: ``Discrete(levels)``, action ``i`` advises ``i * A_max / (levels - 1)`` m/s;
+  observation the PC state ``Box(0, 1, (3,))``.
+* residual (``rp``, ``ta-rp``, ``perp``): ``Discrete(2 n + 1)`` offsets over a frozen base
+  PCP (:class:`~carp_bench.baselines.ResidualObserver` builds the observation, exactly as
+  at evaluation time).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv
+
+from carp_bench.baselines import ResidualObserver, residual_advice
+from carp_bench.behaviour.driver import TraitDistribution
+from carp_bench.envs.core import RingCore
+from carp_bench.scenarios import get_scenario
+
+__all__ = ["RingVecEnv", "IDEAL_DRIVER"]
+
+#: A driver that follows the advice at once, exactly: reaction 0 s, no offset, no noise.
+IDEAL_DRIVER = TraitDistribution(reaction_times_s=(0.0,), offsets_mps=(0.0,),
+                                 instruction_noise_std_mps=(0.0,))
+
+
+class RingVecEnv(VecEnv):
+    """``num_envs`` advisor envs of one scenario for SB3 (see the module docstring).
+
+    Arguments: ``scenario``, ``hold_steps``, ``reward`` ("pc" | "rp"), ``observer`` (a
+    :class:`ResidualObserver` for residual policies; ``None`` = the PCP head),
+    ``advice_levels`` (PCP head), ``n_actions`` / ``eps_mps`` (residual head),
+    ``trait_distribution`` (``None`` = SPEC's sampled traits; :data:`IDEAL_DRIVER`),
+    ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``).
+    """
+
+    def __init__(self, num_envs: int = 64, scenario="carp/Ring-v0", hold_steps: int = 50,
+                 reward: str = "pc", observer: ResidualObserver | None = None,
+                 advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
+                 trait_distribution: TraitDistribution | None = None, seed: int = 0) -> None:
+        self.scenario = get_scenario(scenario)
+        self.core = RingCore(self.scenario, batch_size=num_envs, hold_steps=hold_steps,
+                             reward=reward, trait_distribution=trait_distribution)
+        self.hold_steps = self.core.hold_steps
+        self.observer = observer
+        self.n_actions, self.eps_mps = n_actions, eps_mps
+        if observer is None:
+            self.speeds = np.linspace(0.0, self.scenario.max_advice_mps, advice_levels)
+            obs_space = spaces.Box(0.0, 1.0, shape=(3,), dtype=np.float32)
+            act_space = spaces.Discrete(advice_levels)
+        else:
+            obs_space = spaces.Box(-np.inf, np.inf, shape=(observer.obs_dim,), dtype=np.float32)
+            act_space = spaces.Discrete(2 * n_actions + 1)
+        super().__init__(num_envs, obs_space, act_space)
+        self._seeders = [np.random.default_rng([int(seed), i]) for i in range(num_envs)]
+        self._actions = np.zeros(num_envs, dtype=np.int64)
+        self._a_pc = np.zeros(num_envs)
+        self._returns = np.zeros(num_envs)
+        self._lengths = np.zeros(num_envs, dtype=np.int64)
+        self._t0 = time.time()
+
+    # ------------------------------------------------------------------ helpers
+    def _traits(self) -> np.ndarray:
+        return np.array([np.clip(t[0].normalised(), 0.0, 1.0) for t in self.core.traits])
+
+    def _observe(self, rings: np.ndarray | None = None) -> np.ndarray:
+        pc = self.core.advisor_obs()[:, 0, :].astype(np.float32)
+        if self.observer is None:
+            return pc
+        obs, a_pc = self.observer.observe(pc, self._traits(), rings)
+        if rings is None:
+            self._a_pc = a_pc
+        else:
+            self._a_pc[rings] = a_pc[rings]
+        return obs
+
+    def _reset_rings(self, rings: np.ndarray) -> None:
+        seeds = [int(self._seeders[b].integers(2**31 - 1)) for b in rings]
+        self.core.reset(rings, seeds)
+        if self.observer is not None:
+            mask = np.zeros(self.num_envs, dtype=bool)
+            mask[rings] = True
+            self.observer.reset(self.num_envs, mask)
+
+    def advice_for(self, actions: np.ndarray) -> np.ndarray:
+        """Advised speeds [m/s] of a batch of actions, given the last observation."""
+        a = np.asarray(actions).reshape(-1).astype(np.int64)
+        if self.observer is None:
+            return self.speeds[a]
+        return residual_advice(self._a_pc, a, self.scenario, self.n_actions, self.eps_mps)
+
+    def _run_hold(self, advice: np.ndarray) -> np.ndarray:
+        core = self.core
+        every = np.ones(self.num_envs, dtype=bool)
+        core.set_advice(advice[:, None], every)
+        steps = core.remaining_in_hold()
+        total = np.zeros(self.num_envs)
+        taken = np.zeros(self.num_envs)
+        for s in range(int(steps.max(initial=0))):
+            active = (steps > s) & ~core.done
+            if not active.any():
+                break
+            terms = core.step(core.simulated_commands(active), active)
+            total[active] += terms["reward"][active, 0]
+            taken += active
+        return total / np.maximum(taken, 1)
+
+    # ------------------------------------------------------------------ VecEnv API
+    def reset(self):
+        if self.observer is not None:
+            self.observer.reset(self.num_envs)
+        rings = np.arange(self.num_envs)
+        self._reset_rings(rings)
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
+        self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._observe()
+
+    def step_async(self, actions) -> None:
+        self._actions = np.asarray(actions).reshape(-1)
+
+    def step_wait(self):
+        advice = self.advice_for(self._actions)
+        if self.observer is not None:
+            self.observer.record(advice)
+        reward = self._run_hold(advice)
+        self._returns += reward
+        self._lengths += 1
+        core = self.core
+        done = core.done.copy()
+        infos: list[dict] = [{} for _ in range(self.num_envs)]
+        obs = self._observe()
+        if done.any():
+            rings = np.flatnonzero(done)
+            for b in rings:
+                infos[b]["terminal_observation"] = obs[b].copy()
+                infos[b]["TimeLimit.truncated"] = not bool(core.collided[b])
+                infos[b]["episode"] = {"r": float(self._returns[b]), "l": int(self._lengths[b]),
+                                       "t": round(time.time() - self._t0, 6)}
+                m = core.episode_metrics(b)[0]
+                infos[b]["metrics"] = {k: m[k] for k in ("cf", "mu", "sigma",
+                                                          "system_mean_speed_mps")}
+            self._returns[rings] = 0.0
+            self._lengths[rings] = 0
+            self._reset_rings(rings)
+            fresh = self._observe(done)
+            obs[rings] = fresh[rings]
+        return obs, reward.astype(np.float32), done, infos
+
+    def close(self) -> None:
+        self.core.close()
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *method_args, indices=None, **method_kwargs):
+        return [getattr(self, method_name)(*method_args, **method_kwargs)
+                for _ in self._get_indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
+
+    def seed(self, seed=None):
+        if seed is not None:
+            self._seeders = [np.random.default_rng([int(seed), i]) for i in range(self.num_envs)]
+        return [seed] * self.num_envs
