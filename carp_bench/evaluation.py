@@ -145,12 +145,16 @@ def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
     traits = [DriverTraits(reaction_time_s=REACTION_TIMES_S[i % len(REACTION_TIMES_S)])
               for i in range(episodes)]
     curve = []
+    bar = _progress(len(speeds_mps), progress, "osl sweep")
+    bar.unit = "speed"
     for speed in speeds_mps:
         res = evaluate(ConstantAdvice(float(speed)), scenario, hold_steps, episodes, seed,
-                       traits=traits, backend=backend, progress=progress)
+                       traits=traits, backend=backend, progress=False)
+        bar.update(1)
         s = res.summary
         curve.append({"speed_mps": float(speed),
                       "system_mean_speed_mps": s["system_mean_speed_mps"]["mean"],
                       "system_mean_speed_std": s["system_mean_speed_mps"]["std"],
                       "cf": s["cf"]["mean"], "mu": s["mu"]["mean"], "sigma": s["sigma"]["mean"]})
+    bar.close()
     return curve

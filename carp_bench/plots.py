@@ -25,10 +25,11 @@ def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> P
     """The paper's speed-time diagram: every vehicle's speed over time (others in black,
     advised vehicles in red, advice in blue, the end of warm-up dashed)."""
     plt = _pyplot()
-    speeds = np.asarray(trajectory["speeds_mps"])
     dt = trajectory["step_s"]
     warm = trajectory["warmup_steps"]
-    t = np.arange(len(speeds)) * dt
+    every = max(1, int(round(0.5 / dt)))  # one sample per 0.5 s keeps the file small
+    speeds = np.asarray(trajectory["speeds_mps"])[::every]
+    t = np.arange(len(speeds)) * dt * every
     advised = set(int(i) for i in trajectory.get("advised_vehicles", []))
     fig, ax = plt.subplots(figsize=(10, 4))
     for i in range(speeds.shape[1]):
@@ -47,7 +48,7 @@ def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> P
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     path = Path(path)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
 
