@@ -28,9 +28,14 @@ def idm_acceleration(speed_mps, leader_speed_mps, gap_m, params: IDMParams) -> n
         + v * dv / (2.0 * np.sqrt(params.max_accel_mps2 * params.comfort_decel_mps2)),
     )
     gap = np.maximum(gap_m, _MIN_GAP_FOR_IDM_M)
-    return params.max_accel_mps2 * (
-        1.0 - (v / params.desired_speed_mps) ** params.exponent - (desired_gap / gap) ** 2
-    )
+    ratio = v / params.desired_speed_mps
+    if params.exponent == 4.0:  # the usual exponent: two multiplications, not a power
+        ratio = ratio * ratio
+        free = ratio * ratio
+    else:
+        free = ratio ** params.exponent
+    interaction = desired_gap / gap
+    return params.max_accel_mps2 * (1.0 - free - interaction * interaction)
 
 
 def idm_next_speed(speed_mps, leader_speed_mps, gap_m, params: IDMParams, step_s: float,

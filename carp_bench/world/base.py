@@ -100,7 +100,8 @@ class RingSimulation(abc.ABC):
     @property
     def leader_speeds_mps(self) -> np.ndarray:
         """Speed of each vehicle's leader ``(B, N)`` [m/s] (read-only)."""
-        return self._cached("leader", lambda: np.roll(self.speeds_mps, -1, axis=-1))
+        return self._cached("leader", lambda: np.concatenate(
+            (self.speeds_mps[..., 1:], self.speeds_mps[..., :1]), axis=-1))
 
     def collisions(self) -> np.ndarray:
         """Boolean ``(B,)``: does any vehicle of the ring overlap its leader?"""
