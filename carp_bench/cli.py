@@ -21,7 +21,8 @@ __all__ = ["main", "build_parser", "format_table", "SUBCOMMANDS"]
 #: Extra subcommands other modules add: name -> (configure(parser), run(args) -> int).
 SUBCOMMANDS: dict[str, tuple[Callable, Callable]] = {}
 #: Modules imported by :func:`main` that register subcommands and policies on import.
-EXTENSION_MODULES: list[str] = ["carp_bench.baselines", "carp_bench.training.cli"]
+EXTENSION_MODULES: list[str] = ["carp_bench.baselines", "carp_bench.training.cli",
+                                "carp_bench.leaderboard.cli"]
 
 
 def register_subcommand(name: str, configure: Callable, run: Callable) -> None:

@@ -46,8 +46,29 @@ def environment() -> dict:
             deps[name] = metadata.version(name)
         except metadata.PackageNotFoundError:
             pass
-    return {"carp_bench": __version__, "python": platform.python_version(),
-            "platform": f"{platform.system()}-{platform.machine()}", "dependencies": deps}
+    out = {"carp_bench": __version__, "python": platform.python_version(),
+           "platform": f"{platform.system()}-{platform.machine()}", "dependencies": deps}
+    commit = _git_commit()
+    if commit:
+        out["git_commit"] = commit
+    return out
+
+
+def _git_commit() -> str | None:
+    """``HEAD`` of the package's checkout (``+dirty`` if carp_bench/ has changes), if any."""
+    import subprocess
+
+    here = Path(__file__).resolve().parents[1]
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True,
+                              text=True, timeout=5)
+        if head.returncode != 0:
+            return None
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], cwd=here,
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
 def result_path(leaderboard_dir: str | Path, scenario_id: str, name: str) -> Path:

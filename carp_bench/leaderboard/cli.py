@@ -1,0 +1,262 @@
+"""``carp-bench submit | leaderboard | verify | plot | export-sb3`` (registered on import).
+
+    carp-bench submit path/to/submission [--trust-code] [--executor local|ray|serial]
+    carp-bench submit --builtin osl          # a policy registered in the package
+    carp-bench leaderboard                   # re-render leaderboards/README.md
+    carp-bench verify leaderboards/carp/Ring-v0/osl.json
+    carp-bench plot speed-time leaderboards/carp/Ring-v0/osl.json --episode 3 --hold-steps 50
+    carp-bench export-sb3 model.zip my-sub --name mine --authors "A. B." --contact a@b.c
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from carp_bench.cli import register_subcommand
+
+__all__ = []
+
+_DEFAULT_DIR = Path("leaderboards")
+
+
+def _add_executor(p: argparse.ArgumentParser) -> None:
+    from carp_bench.leaderboard.executors import EXECUTORS
+
+    p.add_argument("--executor", choices=EXECUTORS, default="local",
+                   help="local: worker processes on this machine (default, one per core); "
+                        "ray: Ray tasks (a local Ray instance, or --address); serial: this process")
+    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores)")
+    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    p.add_argument("--trust-code", action="store_true",
+                   help="allow Python entry-point submissions (runs their code)")
+
+
+def _configure_submit(p: argparse.ArgumentParser) -> None:
+    p.description = "Score submissions under their scenario's protocol and write the results."
+    p.add_argument("paths", nargs="*", type=Path, help="submission directories")
+    p.add_argument("--builtin", action="append", default=[], metavar="NAME",
+                   help="score the registered policy NAME (writes its manifest under "
+                        "LEADERBOARD_DIR/submissions/NAME if missing)")
+    p.add_argument("--scenario", default="carp/Ring-v0", help="scenario of --builtin manifests")
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
+    p.add_argument("--episodes", type=int, default=None,
+                   help="score only the first N protocol episodes (a trial run, not ranked)")
+    p.add_argument("--hold-steps", type=int, nargs="+", default=None,
+                   help="score only these hold lengths (not ranked)")
+    p.add_argument("--step-budget-s", type=float, default=None,
+                   help="override the per-call time budget (not ranked)")
+    p.add_argument("--no-resume", action="store_true", help="ignore a partial run and start over")
+    p.add_argument("--no-render", action="store_true", help="do not re-render the board")
+    p.add_argument("--no-progress", action="store_true")
+    _add_executor(p)
+
+
+def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path:
+    from carp_bench.leaderboard.submission import write_manifest
+    from carp_bench.policies import policy_names
+    from carp_bench.scenarios import get_scenario
+
+    if name not in policy_names():
+        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
+    sub = root / "submissions" / name
+    if not (sub / "manifest.json").exists():
+        sc = get_scenario(scenario_id)
+        write_manifest(sub, name=name, authors=["carp-bench developers"],
+                       contact="https://github.com/carp-bench/carp-bench/issues",
+                       scenario=sc.id, hold_steps=list(sc.hold_steps_allowed), kind="builtin",
+                       policy={"name": name}, description=f"The built-in policy {name!r}.")
+        print(f"wrote {sub / 'manifest.json'}")
+    return sub
+
+
+def _summary_lines(result: dict) -> list[str]:
+    from carp_bench.cli import format_table
+
+    rows = []
+    for h in result["hold_steps"]:
+        a = result["results"][str(h)]["aggregates"]
+        if "cf" in a:
+            lo, hi = a["cf"]["iqm_ci"]
+            rows.append({"h": str(h), "cf": f"{a['cf']['mean']:.2f} ± {a['cf']['std']:.2f}",
+                         "iqm": f"{a['cf']['iqm']:.2f} [{lo:.2f}, {hi:.2f}]",
+                         "mu": f"{a['mu']['mean']:.2f} ± {a['mu']['std']:.2f}",
+                         "sigma": f"{a['sigma']['mean']:.2f} ± {a['sigma']['std']:.2f}",
+                         "coll": str(a["collisions"]),
+                         "jumps": f"{a['advice_jumps']['mean']:.1f}",
+                         "n": f"{a['episodes_ok']}/{a['episodes']}"})
+        else:
+            rows.append({"h": str(h), "n": f"0/{a['episodes']}"})
+    return [format_table(rows, [("h", "δ"), ("cf", "CF"), ("iqm", "IQM CF [95% CI]"),
+                                ("mu", "μ [m/s]"), ("sigma", "σ [m/s]"), ("coll", "collisions"),
+                                ("jumps", "jumps>4"), ("n", "episodes ok")])]
+
+
+def _run_submit(args) -> int:
+    from tqdm.auto import tqdm
+
+    from carp_bench.leaderboard.protocol import get_protocol
+    from carp_bench.leaderboard.render import render_leaderboard
+    from carp_bench.leaderboard.scorer import result_path, score
+    from carp_bench.leaderboard.submission import load_submission
+
+    paths = list(args.paths) + [_builtin_manifest(n, args.scenario, args.leaderboard_dir)
+                                for n in args.builtin]
+    if not paths:
+        raise ValueError("nothing to submit; give submission directories or --builtin NAME")
+    if args.out is not None and len(paths) > 1:
+        raise ValueError("--out takes one submission only")
+    status, rendered = 0, False
+    for path in paths:
+        sub = load_submission(path, trust_code=args.trust_code)
+        protocol = get_protocol(sub.scenario_id).subset(args.episodes, args.hold_steps,
+                                                        args.step_budget_s)
+        base = args.leaderboard_dir if protocol.is_published else Path("runs") / "leaderboard"
+        out = args.out or result_path(base, sub.scenario_id, sub.name)
+        holds = [h for h in protocol.hold_steps if h in sub.hold_steps]
+        print(f"scoring {sub.name!r} ({sub.kind}, sha256 {sub.hash[:12]}) on {protocol.full_id}: "
+              f"{len(holds)} hold lengths x {len(protocol.episodes)} episodes, executor "
+              f"{args.executor}", file=sys.stderr)
+        bar = tqdm(total=None, unit="batch", disable=args.no_progress, file=sys.stderr, leave=False)
+
+        def on_chunk(chunk, done, total):
+            bar.total = total
+            bar.n = done
+            bar.refresh()
+
+        start = time.perf_counter()
+        try:
+            result = score(sub, protocol, executor=args.executor, workers=args.workers,
+                           address=args.address, out=out, resume=not args.no_resume,
+                           on_chunk=on_chunk)
+        finally:
+            bar.close()
+        seconds = time.perf_counter() - start
+        n = len(result["episodes"])
+        print(f"{sub.name}: {n} episodes in {seconds:.1f} s; wrote {out}")
+        print("\n".join(_summary_lines(result)))
+        if not result["complete"]:
+            failed = [r for r in result["episodes"] if r["status"] != "ok"]
+            print(f"INCOMPLETE: {len(failed)} episode(s) failed, e.g. episode "
+                  f"{failed[0]['episode']} (δ={failed[0]['hold_steps']}): {failed[0]['reason']}")
+            status = 1
+        if not protocol.is_published:
+            print(f"(reduced protocol {protocol.full_id}: not ranked on the board)")
+        elif not args.no_render:
+            rendered = True
+    if rendered:
+        print(f"rendered {render_leaderboard(args.leaderboard_dir)}")
+    return status
+
+
+def _configure_leaderboard(p: argparse.ArgumentParser) -> None:
+    p.description = "Render LEADERBOARD_DIR/README.md and the CF plots from the result files."
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--no-plot", action="store_true")
+
+
+def _run_leaderboard(args) -> int:
+    from carp_bench.leaderboard.render import render_leaderboard
+
+    readme = render_leaderboard(args.leaderboard_dir, plot=not args.no_plot)
+    print(readme.read_text())
+    print(f"wrote {readme}")
+    return 0
+
+
+def _configure_verify(p: argparse.ArgumentParser) -> None:
+    p.description = ("Check result files: protocol, submission hash, aggregates, and that "
+                     "re-scoring gives the same numbers.")
+    p.add_argument("files", nargs="*", type=Path,
+                   help="result files (default: every one under --leaderboard-dir)")
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--submission", type=Path, default=None,
+                   help="the submission directory (default: the path recorded in the result)")
+    p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
+    _add_executor(p)
+
+
+def _run_verify(args) -> int:
+    from carp_bench.leaderboard.render import load_results
+    from carp_bench.leaderboard.scorer import verify
+
+    files = args.files or [args.leaderboard_dir / r["_path"] for r in load_results(args.leaderboard_dir)]
+    if not files:
+        raise ValueError(f"no result files under {args.leaderboard_dir}")
+    ok = True
+    for f in files:
+        start = time.perf_counter()
+        report = verify(f, submission=args.submission, trust_code=args.trust_code,
+                        rescore=not args.no_rescore, executor=args.executor,
+                        workers=args.workers, address=args.address)
+        print(f"{report}  ({time.perf_counter() - start:.1f} s)")
+        ok &= report.ok
+    return 0 if ok else 1
+
+
+def _configure_plot(p: argparse.ArgumentParser) -> None:
+    from carp_bench.leaderboard.diagrams import DIAGRAMS
+
+    p.description = ("Draw an episode of a result (re-simulated from its seed with the "
+                     "trajectory recorded).")
+    p.add_argument("diagram", choices=DIAGRAMS)
+    p.add_argument("result", type=Path)
+    p.add_argument("--episode", type=int, required=True, help="protocol episode index")
+    p.add_argument("--hold-steps", type=int, default=None, help="default: the first scored")
+    p.add_argument("--out", type=Path, default=None, help="PNG path")
+    p.add_argument("--submission", type=Path, default=None)
+    p.add_argument("--trust-code", action="store_true")
+
+
+def _run_plot(args) -> int:
+    import json
+
+    from carp_bench.leaderboard.diagrams import episode_diagram, records_agree
+
+    result = json.loads(args.result.read_text())
+    hold = args.hold_steps or result["hold_steps"][0]
+    out = args.out or Path(f"{result['submission']['name']}_{args.diagram}_d{hold}_ep{args.episode}.png")
+    png, record, fresh = episode_diagram(args.diagram, args.result, args.episode, out, hold,
+                                         args.submission, args.trust_code)
+    if not records_agree(record, fresh):
+        print(f"warning: the re-simulated episode differs from the record (recorded CF "
+              f"{record.get('cf')}, now {fresh.get('cf')})", file=sys.stderr)
+    print(f"wrote {png}")
+    return 0
+
+
+def _configure_export(p: argparse.ArgumentParser) -> None:
+    p.description = ("Export a Stable-Baselines3 model (your own: loading it unpickles it) "
+                     "to a safe submission directory.")
+    p.add_argument("model", type=Path, help="SB3 .zip")
+    p.add_argument("out_dir", type=Path)
+    p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx")
+    p.add_argument("--name", required=True)
+    p.add_argument("--authors", nargs="+", required=True)
+    p.add_argument("--contact", required=True)
+    p.add_argument("--scenario", default="carp/Ring-v0")
+    p.add_argument("--hold-steps", type=int, nargs="+", default=[50])
+    p.add_argument("--algo", default=None, help="PPO, A2C, DQN, TRPO (default: try each)")
+    p.add_argument("--observe-traits", action="store_true")
+    p.add_argument("--description", default="")
+
+
+def _run_export(args) -> int:
+    from carp_bench.leaderboard.export import export_sb3
+
+    out = export_sb3(args.model, args.out_dir, name=args.name, authors=args.authors,
+                     contact=args.contact, scenario=args.scenario, hold_steps=args.hold_steps,
+                     fmt=args.format, algo=args.algo, observe_traits=args.observe_traits,
+                     description=args.description)
+    print(f"wrote {out / 'manifest.json'}; score it with `carp-bench submit {out}`")
+    return 0
+
+
+register_subcommand("submit", _configure_submit, _run_submit)
+register_subcommand("leaderboard", _configure_leaderboard, _run_leaderboard)
+register_subcommand("verify", _configure_verify, _run_verify)
+register_subcommand("plot", _configure_plot, _run_plot)
+register_subcommand("export-sb3", _configure_export, _run_export)
