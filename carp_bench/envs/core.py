@@ -43,10 +43,12 @@ from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring import ego_metrics
 from carp_bench.world import RingSimulation, make_world
 
-__all__ = ["RingCore", "RewardWeights", "REWARDS", "PLACEMENTS", "ADVISOR_OBS_DIM",
+__all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "PLACEMENTS", "ADVISOR_OBS_DIM",
            "validate_hold_steps", "resolve_traits"]
 
 REWARDS = ("pc", "rp")
+#: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
+HOLD_TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
 PLACEMENTS = ("even", "random", "platoon")
 ADVISOR_OBS_DIM = 3
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
@@ -293,6 +295,44 @@ class RingCore:
         """Steps until the next hold boundary or the horizon end ``(B,)``."""
         to_boundary = self.hold_steps - self.t % self.hold_steps
         return np.minimum(to_boundary, self.scenario.horizon_steps - self.t)
+
+    def advisor_obs_with_traits(self) -> np.ndarray:
+        """:meth:`advisor_obs` plus each driver's normalised traits ``(B, k, 5)`` (TA-RP)."""
+        traits = np.array([[t.normalised() for t in ring] for ring in self.traits])
+        return np.concatenate([self.advisor_obs(), np.clip(traits, 0.0, 1.0)], axis=-1)
+
+    def run_hold(self, advice_mps: np.ndarray, rings: np.ndarray | None = None) -> dict:
+        """Advise ``rings`` (bool ``(B,)``, default all) and simulate one hold with the
+        simulated drivers; returns the mean of each reward term over the hold ``(B, k)``.
+
+        The hold ends at the next hold boundary or the horizon, so the last hold of the
+        horizon may be shorter. Drivers act on what they saw before each step, as in the
+        PettingZoo env: new advice reaches their observations one step after it is given.
+        ``advice_mps`` ``(B, k)`` may hold NaN (no advice for that hold).
+        """
+        if rings is None:
+            rings = np.ones(self.batch_size, dtype=bool)
+        steps = np.where(rings & ~self.done, self.remaining_in_hold(), 0)
+        shape = (self.batch_size, self.num_advised)
+        sums = {name: np.zeros(shape) for name in HOLD_TERMS}
+        taken = np.zeros(self.batch_size)
+        for s in range(int(steps.max(initial=0))):
+            active = rings & (steps > s) & ~self.done
+            if not active.any():
+                break
+            commands = self.simulated_commands(active)
+            if s == 0:
+                self.set_advice(advice_mps, rings)
+            terms = self.step(commands, active)
+            taken += active
+            every = active.all()
+            for name, total in sums.items():
+                if every:
+                    total += terms[name]
+                else:
+                    total[active] += terms[name][active]
+        divisor = np.maximum(taken, 1)[:, None]
+        return {name: total / divisor for name, total in sums.items()}
 
     # ------------------------------------------------------------------ step
     def set_advice(self, advice_mps: np.ndarray, rings: np.ndarray) -> None:

@@ -14,7 +14,6 @@ from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
 
 _SEED_SPACE = 2**31 - 1
-_HOLD_TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
 
 
 class _AdvisorView:
@@ -34,39 +33,15 @@ class _AdvisorView:
         self._single_obs_space = advisor_observation_space(self.observe_traits)
 
     def _observe(self) -> np.ndarray:
-        obs = self.core.advisor_obs()[:, 0, :]
-        if self.observe_traits:
-            traits = np.array([t[0].normalised() for t in self.core.traits])
-            obs = np.concatenate([obs, np.clip(traits, 0.0, 1.0)], axis=1)
-        return obs.astype(np.float32)
+        core = self.core
+        obs = core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs()
+        return obs[:, 0, :].astype(np.float32)
 
     def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray):
         """Advise ``rings`` and simulate one hold; mean reward and mean terms per ring."""
-        core = self.core
-        steps = np.where(rings & ~core.done, core.remaining_in_hold(), 0)
-        sums: dict[str, np.ndarray] = {}
-        taken = np.zeros(core.batch_size)
-        for s in range(int(steps.max(initial=0))):
-            active = rings & (steps > s) & ~core.done
-            if not active.any():
-                break
-            # Drivers act on what they saw before this step (as in the PettingZoo env):
-            # the new advice reaches their observations one step after it is given.
-            commands = core.simulated_commands(active)
-            if s == 0:
-                core.set_advice(advice_mps[:, None], rings)
-            terms = core.step(commands, active)
-            taken += active
-            every = active.all()
-            for name in _HOLD_TERMS:
-                total = sums.setdefault(name, np.zeros(core.batch_size))
-                if every:
-                    total += terms[name][:, 0]
-                else:
-                    total[active] += terms[name][active, 0]
-        means = {name: total / np.maximum(taken, 1) for name, total in sums.items()}
-        reward = means.get("reward", np.zeros(core.batch_size))
-        return reward, means
+        means = {name: value[:, 0] for name, value in
+                 self.core.run_hold(advice_mps[:, None], rings).items()}
+        return means["reward"], means
 
     def _info(self, b: int, means: dict | None, advice: float | None) -> dict:
         core = self.core

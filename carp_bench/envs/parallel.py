@@ -209,10 +209,7 @@ class CarpRingParallelEnv(ParallelEnv):
     # -------------------------------------------------------------- helpers
     def _observations(self) -> dict:
         core = self.core
-        adv = core.advisor_obs()[0]
-        if self.observe_traits:
-            traits = np.array([t.normalised() for t in core.traits[0]])
-            adv = np.concatenate([adv, np.clip(traits, 0.0, 1.0)], axis=1)
+        adv = (core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs())[0]
         drv = core.driver_obs()[0]
         obs = {a: adv[j].astype(np.float32) for j, a in enumerate(self.advisors)}
         obs.update({d: drv[j].astype(np.float32) for j, d in enumerate(self.driver_agents)})
