@@ -66,6 +66,14 @@ class RLConfig:
     Added: keeps value targets O(10) so the critic's lr need not be tuned per reward."""
     checkpoint_every: int = 10
     """Save a resumable SB3 checkpoint every this many updates (and at the end)."""
+    init_spread_mps: float | None = 2.0
+    """ADDED: the initial policy is a discretised Gaussian of this std [m/s] over the
+    advice, centred on ``PCPConfig.init_advice_mps`` (PCP) or on offset 0 (residuals:
+    the standard zero-residual start, so training begins at the base policy). ``None`` =
+    SB3's default init (near-uniform). Why: from a near-uniform start TRPO's PCP converges
+    to "advise ~30 m/s" (follow the leader, as IDM does; see README), because R_PC =
+    v_ego rewards speed within a hold and the benefit of damping waves is delayed and
+    collective; per-hold exploration never finds it at our budget."""
     eval_episodes: int = 20
     """Validation episodes scored after training (seeds disjoint from
     ``carp-bench reproduce``'s), used to pick the best PCP seed."""
@@ -77,6 +85,9 @@ class PCPConfig(RLConfig):
 
     advice_levels: int = 36
     """Speeds {0, 1, ..., 35} m/s (SPEC section 3)."""
+    init_advice_mps: float = 7.5
+    """Centre of the initial policy [m/s] (see ``init_spread_mps``): the scenario's OSL
+    speed, so the PCP starts as OSL and learns state-dependent deviations from it."""
     driver: str = "ideal"
     """``ideal``: the ego follows the advice at once, with no offset and no noise (a PCP
     as in Sridhar et al. 2021, for an automated follower); ``simulated``: the simulated

@@ -125,13 +125,37 @@ def _model(cfg, env, tensorboard: str | None):
     if cfg.algo == "trpo":
         from sb3_contrib import TRPO
 
-        return TRPO("MlpPolicy", env, target_kl=cfg.target_kl,
-                    n_critic_updates=cfg.n_critic_updates, **common)
-    if cfg.algo == "ppo":
+        model = TRPO("MlpPolicy", env, target_kl=cfg.target_kl,
+                     n_critic_updates=cfg.n_critic_updates, **common)
+    elif cfg.algo == "ppo":
         from stable_baselines3 import PPO
 
-        return PPO("MlpPolicy", env, ent_coef=cfg.ent_coef, **common)
-    raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+        model = PPO("MlpPolicy", env, ent_coef=cfg.ent_coef, **common)
+    else:
+        raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+    if cfg.init_spread_mps is not None:
+        _init_policy(model, cfg)
+    return model
+
+
+def initial_logits(cfg) -> np.ndarray:
+    """Logits of the initial policy: a discretised Gaussian (see ``init_spread_mps``)."""
+    if isinstance(cfg, PCPConfig):
+        values = np.linspace(0.0, get_scenario(cfg.scenario).max_advice_mps, cfg.advice_levels)
+        centre = cfg.init_advice_mps
+    else:
+        values = cfg.eps_mps * (np.arange(2 * cfg.n_actions + 1) - cfg.n_actions)
+        centre = 0.0
+    return -0.5 * ((values - centre) / cfg.init_spread_mps) ** 2
+
+
+def _init_policy(model, cfg) -> None:
+    import torch
+
+    net = model.policy.action_net
+    with torch.no_grad():
+        net.weight.mul_(0.01)  # near state-independent at first; still learns
+        net.bias.copy_(torch.as_tensor(initial_logits(cfg), dtype=net.bias.dtype))
 
 
 def _holds(cfg) -> int:
@@ -171,8 +195,23 @@ def export_policy(model, path: Path, cfg, extra: dict | None = None) -> Path:
     config = json.loads(config_to_json(cfg))
     config["kind"] = "pcp" if isinstance(cfg, PCPConfig) else "residual"
     config.update(extra or {})
+    config["check"] = reference_actions(model)
     (path / "config.json").write_text(json.dumps(config, indent=1))
     return path
+
+
+def reference_actions(model, n: int = 16) -> dict:
+    """Fixed observations and the SB3 model's own greedy actions on them, stored with the
+    shipped weights so a test can check the numpy loader reproduces the trained policy."""
+    dim = model.observation_space.shape[0]
+    rng = np.random.default_rng(1234)
+    obs = rng.uniform(0.0, 1.0, (n, dim)) * 0.4
+    obs[:, 2] = rng.uniform(0.0, 0.05, n)  # gaps are small fractions of h_max
+    if dim > 6:  # PeRP: DTI latents are unbounded
+        obs[:, 4:] = rng.normal(0.0, 1.0, (n, dim - 4))
+    obs = obs.astype(np.float32).round(6)
+    actions, _ = model.predict(obs, deterministic=True)
+    return {"observations": obs.tolist(), "actions": np.asarray(actions).tolist()}
 
 
 def advisor_from_run(path: Path, cfg) -> PCPAdvisor | ResidualAdvisor:

@@ -48,6 +48,8 @@ class RingVecEnv(VecEnv):
     ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``).
     """
 
+    render_mode = None
+
     def __init__(self, num_envs: int = 64, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", observer: ResidualObserver | None = None,
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,

@@ -1,0 +1,200 @@
+"""Shipped baselines, residual arithmetic, numpy inference and the model-based advisors."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from carp_bench.baselines import (
+    LEARNED_BASELINES, FollowerStopper, HoldHistory, LSTMEncoder, MLPPolicyNet, PISaturation,
+    ResidualObserver, baseline_dir, load_baseline, load_safetensors, residual_advice,
+    residual_offsets, save_safetensors,
+)
+from carp_bench.policies import make_policy
+from carp_bench.scenarios import get_scenario
+
+RING = get_scenario("carp/Ring-v0")
+HOLDS = (50, 70, 100)
+
+
+def _obs(n=64, seed=0):
+    return np.random.default_rng(seed).uniform(0, 1, (n, 3)).astype(np.float32) * [0.4, 0.4, 0.05]
+
+
+def test_residual_offsets_are_the_specs():
+    assert residual_offsets().tolist() == list(range(-10, 11))
+    assert residual_offsets(2, 0.5).tolist() == [-1.0, -0.5, 0.0, 0.5, 1.0]
+
+
+@pytest.mark.parametrize("base, action, expected", [
+    (8.0, 10, 8.0),     # offset 0
+    (8.0, 0, 0.0),      # 8 - 10 clipped at 0
+    (8.0, 20, 18.0),    # 8 + 10
+    (30.0, 20, 35.0),   # 30 + 10 clipped at A_max
+    (0.0, 3, 0.0),      # 0 - 7 clipped
+    (5.0, 13, 8.0),     # 5 + 3
+])
+def test_residual_advice_arithmetic_and_clipping(base, action, expected):
+    assert residual_advice([base], [action], RING).tolist() == [expected]
+
+
+def test_residual_advice_rejects_bad_actions():
+    with pytest.raises(ValueError, match="residual action"):
+        residual_advice([8.0], [21], RING)
+    with pytest.raises(ValueError, match="residual action"):
+        residual_advice([8.0], [-1], RING)
+
+
+def test_safetensors_round_trip_and_library_compatibility(tmp_path):
+    tensors = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.array([1.5, -2.0])}
+    path = save_safetensors(tmp_path / "x.safetensors", tensors, {"k": "v"})
+    back, meta = load_safetensors(path)
+    assert meta == {"k": "v"}
+    for k in tensors:
+        np.testing.assert_array_equal(back[k], tensors[k])
+    st = pytest.importorskip("safetensors.numpy")
+    lib = st.load_file(str(path))
+    for k in tensors:
+        np.testing.assert_array_equal(lib[k], tensors[k])
+    st.save_file({"c": np.ones((2, 2), dtype=np.float32)}, str(tmp_path / "y.safetensors"))
+    np.testing.assert_array_equal(load_safetensors(tmp_path / "y.safetensors")[0]["c"],
+                                  np.ones((2, 2)))
+
+
+def test_mlp_policy_net_matches_sb3_greedy_actions():
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("sb3_contrib")
+    from carp_bench.training.configs import PCPConfig
+    from carp_bench.training.rl import _model, export_policy
+    from carp_bench.training.vec_env import RingVecEnv
+
+    cfg = PCPConfig(num_envs=2)
+    env = RingVecEnv(2, hold_steps=50)
+    model = _model(cfg, env, None)
+    with torch.no_grad():  # make the logits far from uniform so argmax is decisive
+        for p in model.policy.parameters():
+            p.mul_(5.0)
+    obs = _obs()
+    sb3, _ = model.predict(obs, deterministic=True)
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        export_policy(model, Path(d), cfg)
+        net = MLPPolicyNet(load_safetensors(Path(d) / "policy.safetensors")[0])
+    np.testing.assert_array_equal(net.act(obs), sb3)
+    env.close()
+
+
+def test_lstm_encoder_matches_torch():
+    torch = pytest.importorskip("torch")
+    from carp_bench.training.configs import DTIConfig
+    from carp_bench.training.dti import _model
+
+    cfg = DTIConfig()
+    model = _model(cfg)
+    tensors = {k: v.detach().numpy() for k, v in model.state_dict().items()}
+    tensors["feature_mean"] = np.zeros(4, dtype=np.float32)
+    tensors["feature_std"] = np.ones(4, dtype=np.float32)
+    x = np.random.default_rng(0).normal(size=(5, 8, 4)).astype(np.float32)
+    with torch.no_grad():
+        mu, _ = model.enc(torch.tensor(x))
+    np.testing.assert_allclose(LSTMEncoder(tensors).encode(x), mu.numpy(), atol=1e-5)
+
+
+def test_hold_history_window_and_advice_feature():
+    h = HoldHistory(2, 3, RING)
+    pc = np.array([[0.1, 0.2, 0.01], [0.3, 0.3, 0.02]])
+    w = h.push(pc)
+    assert (w[:, :, :3] == pc[:, None, :]).all() and (w[:, :, 3] == 0).all()  # first fills
+    h.record(np.array([7.0, np.nan]))
+    w = h.push(pc * 2, rings=np.array([True, False]))
+    assert w[0, -1, 3] == pytest.approx(0.2) and w[0, -1, 0] == pytest.approx(0.2)
+    assert (w[1, :, :3] == pc[1]).all() and (w[1, :, 3] == 0).all()  # ring 1 did not advance
+    h.reset(np.array([True, False]))
+    w = h.push(pc)
+    assert (w[0] == np.concatenate([pc[0], [0.0]])).all()
+
+
+def test_followerstopper_regions():
+    fs = FollowerStopper(RING, desired_speed_mps=7.5)
+    v, h = RING.v_max_mps, RING.h_max_m
+    # equal speeds (no closing): thresholds 4.5, 5.25, 6.0 m
+    obs = np.array([[5 / v, 5 / v, 3 / h], [5 / v, 5 / v, 5 / h], [5 / v, 5 / v, 5.625 / h],
+                    [5 / v, 5 / v, 50 / h]])
+    np.testing.assert_allclose(fs.advise(obs), [0.0, 5 * (0.5 / 0.75), 6.25, 7.5], atol=1e-6)
+    # closing fast on a slow leader at a moderate gap: stop
+    assert fs.advise(np.array([[15 / v, 0.0, 20 / h]]))[0] == 0.0
+
+
+def test_pi_saturation_keeps_state_and_saturates():
+    pi = PISaturation(RING, hold_steps=50)
+    v, h = RING.v_max_mps, RING.h_max_m
+    big_gap = np.array([[6 / v, 6 / v, 60 / h]])
+    a1 = pi.advise(big_gap)
+    assert a1[0] == pytest.approx(0.5 * 7.0 + 0.5 * 6.0)  # beta=0.5 filter from v_ego
+    pi.reset(1)
+    tiny_gap = np.array([[6 / v, 3 / v, 3 / h]])  # alpha = 0: follow the leader
+    assert pi.advise(tiny_gap)[0] == pytest.approx(3.0)
+
+
+def test_model_based_advisors_are_registered():
+    for name in ("followerstopper", "pi-saturation"):
+        policy = make_policy(name, RING, 50)
+        assert policy.advise(_obs(4)).shape == (4,)
+
+
+@pytest.mark.parametrize("hold", HOLDS)
+@pytest.mark.parametrize("name", LEARNED_BASELINES)
+def test_shipped_baselines_load_and_reproduce_recorded_actions(name, hold):
+    folder = baseline_dir(name, hold)
+    assert (folder / "policy.safetensors").is_file(), f"{name} d{hold} is not shipped"
+    config = json.loads((folder / "config.json").read_text())
+    policy = make_policy(name, RING, hold)
+    check = config["check"]
+    obs = np.asarray(check["observations"], dtype=np.float32)
+    net = policy.net
+    if name == "pcp":
+        np.testing.assert_array_equal(net.act(obs), check["actions"])
+    else:
+        # residual nets see the observer's inputs, recorded with the actions
+        np.testing.assert_array_equal(net.act(obs), check["actions"])
+    assert config["hold_steps"] == hold
+    advice = policy.advise(np.asarray(check["pc_observations"], dtype=np.float32)
+                           if "pc_observations" in check else _obs(8)[:, :3])
+    assert ((advice >= 0) & (advice <= RING.max_advice_mps)).all()
+
+
+@pytest.mark.parametrize("hold", HOLDS)
+@pytest.mark.parametrize("trait", ["reaction", "offset"])
+def test_shipped_dti_models(trait, hold):
+    folder = baseline_dir(f"dti-{trait}", hold)
+    config = json.loads((folder / "config.json").read_text())
+    enc = LSTMEncoder(load_safetensors(folder / "policy.safetensors")[0])
+    assert enc.latent_dim == 2
+    assert enc.encode(np.zeros((3, config["window"], 4))).shape == (3, 2)
+    assert (folder / "latents.safetensors").is_file()
+
+
+def test_residual_observer_shapes():
+    rng = np.random.default_rng(0)
+    base = MLPPolicyNet({"pi.0.weight": rng.normal(size=(36, 3)), "pi.0.bias": np.zeros(36)})
+    obs = _obs(5)
+    rp = ResidualObserver(base, RING, "rp")
+    o, a_pc = rp.observe(obs)
+    assert o.shape == (5, 4) and np.allclose(o[:, 3], a_pc / 35.0)
+    ta = ResidualObserver(base, RING, "ta-rp")
+    o, _ = ta.observe(obs, traits=np.full((5, 2), 0.5))
+    assert o.shape == (5, 6) and (o[:, 4:] == 0.5).all()
+    with pytest.raises(ValueError):
+        ResidualObserver(base, RING, "perp")
+
+
+@pytest.mark.slow
+def test_evaluate_cli_scores_a_shipped_baseline(capsys):
+    from carp_bench.cli import main
+
+    assert main(["evaluate", "pcp", "--hold-steps", "50", "--episodes", "2", "--no-progress"]) == 0
+    assert "pcp" in capsys.readouterr().out

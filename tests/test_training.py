@@ -1,0 +1,188 @@
+"""The SB3 VecEnv over the batched world, tiny-budget training runs, DTI, the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+pytest.importorskip("sb3_contrib")
+
+from carp_bench.baselines import MLPPolicyNet, ResidualObserver, load_safetensors, save_safetensors  # noqa: E402
+from carp_bench.scenarios import Scenario  # noqa: E402
+from carp_bench.training.configs import DTIConfig, PCPConfig, ResidualConfig  # noqa: E402
+from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv  # noqa: E402
+
+#: A small, fast ring: 22 vehicles, 30 s warm-up, 60 s horizon (12 holds of 5 s).
+TINY = Scenario(id="test/Tiny-v0", ring_length_m=230.0, num_vehicles=22, h_max_m=230.0,
+                warmup_steps=300, horizon_steps=600)
+
+
+def _constant_base(tmp_path, speed_index: int = 8):
+    """A 'PCP' whose greedy action is always ``speed_index`` m/s."""
+    bias = np.full(36, -5.0)
+    bias[speed_index] = 5.0
+    tensors = {"pi.0.weight": np.zeros((36, 3), dtype=np.float32), "pi.0.bias": bias.astype(np.float32)}
+    folder = tmp_path / "base"
+    save_safetensors(folder / "policy.safetensors", tensors)
+    return folder
+
+
+def test_vec_env_sb3_semantics():
+    from stable_baselines3.common.env_checker import check_env  # noqa: F401  (import works)
+
+    env = RingVecEnv(3, TINY, hold_steps=100, trait_distribution=IDEAL_DRIVER, seed=0)
+    obs = env.reset()
+    assert obs.shape == (3, 3) and obs.dtype == np.float32
+    holds = 0
+    while True:
+        env.step_async(np.array([8, 8, 8]))
+        obs, reward, done, infos = env.step_wait()
+        holds += 1
+        assert reward.shape == (3,) and obs.shape == (3, 3)
+        if done.any():
+            break
+    assert holds == 6 and done.all()
+    for info in infos:
+        assert info["terminal_observation"].shape == (3,)
+        assert info["TimeLimit.truncated"] is True
+        assert info["episode"]["l"] == 6
+        assert {"cf", "mu", "sigma"} <= set(info["metrics"])
+    # the returned observation is the new episode's first (auto-reset)
+    assert env.core.t.tolist() == [0, 0, 0]
+    env.close()
+
+
+def test_vec_env_pcp_speeds_and_residual_head(tmp_path):
+    env = RingVecEnv(2, TINY, hold_steps=100, trait_distribution=IDEAL_DRIVER)
+    env.reset()
+    assert env.advice_for([0, 35]).tolist() == [0.0, 35.0]
+    base = MLPPolicyNet(load_safetensors(_constant_base(tmp_path) / "policy.safetensors")[0])
+    res = RingVecEnv(2, TINY, hold_steps=100, reward="rp",
+                     observer=ResidualObserver(base, TINY, "rp"))
+    obs = res.reset()
+    assert obs.shape == (2, 4) and np.allclose(obs[:, 3], 8 / 35)
+    assert res.advice_for([0, 20]).tolist() == [0.0, 18.0]
+    res.step_async(np.array([10, 10]))
+    _, reward, _, _ = res.step_wait()
+    assert np.isfinite(reward).all()
+
+
+def test_vec_env_is_deterministic_per_seed():
+    def run(seed):
+        env = RingVecEnv(2, TINY, hold_steps=100, trait_distribution=IDEAL_DRIVER, seed=seed)
+        env.reset()
+        env.step_async(np.array([5, 9]))
+        return env.step_wait()[1]
+
+    np.testing.assert_array_equal(run(3), run(3))
+    assert not np.array_equal(run(3), run(4))
+
+
+def _random_return(cfg, episodes_seed: int = 99) -> float:
+    from carp_bench.training.rl import make_env
+
+    env = make_env(cfg, seed_offset=episodes_seed)
+    env.reset()
+    rng = np.random.default_rng(0)
+    total = np.zeros(env.num_envs)
+    while True:
+        env.step_async(rng.integers(0, env.action_space.n, env.num_envs))
+        _, r, done, _ = env.step_wait()
+        total += r
+        if done.all():
+            return float(total.mean())
+
+
+def _policy_return(model, cfg, episodes_seed: int = 99, deterministic: bool = True) -> float:
+    from carp_bench.training.rl import make_env
+
+    env = make_env(cfg, seed_offset=episodes_seed)
+    obs = env.reset()
+    total = np.zeros(env.num_envs)
+    while True:
+        actions, _ = model.predict(obs, deterministic=deterministic)
+        env.step_async(actions)
+        obs, r, done, _ = env.step_wait()
+        total += r
+        if done.all():
+            return float(total.mean())
+
+
+@pytest.mark.slow
+def test_tiny_residual_training_shows_a_learning_signal(tmp_path):
+    """A residual over a constant base, trained a few updates on a small ring: its
+    stochastic return improves over training and beats a uniformly random residual."""
+    from sb3_contrib import TRPO
+
+    from carp_bench.training.rl import train_rl
+
+    cfg = ResidualConfig(hold_steps=50, scenario=TINY, base_path=str(_constant_base(tmp_path)),
+                         num_envs=16, total_timesteps=16 * 12 * 12, eval_episodes=0,
+                         target_kl=0.05)
+    res = train_rl(cfg, tmp_path / "runs", progress=False)
+    returns = [h["episode_return"] for h in res["history"]]
+    assert len(returns) == 12
+    assert np.mean(returns[-3:]) > returns[0] + 1.0, returns
+    model = TRPO.load(tmp_path / "runs" / "rp" / "d50" / "seed0" / "checkpoint.zip")
+    assert _policy_return(model, cfg, deterministic=False) > _random_return(cfg) + 1.0
+    # what was exported reproduces the SB3 policy's greedy actions
+    folder = tmp_path / "runs" / "rp" / "d50" / "seed0"
+    net = MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0])
+    check = json.loads((folder / "config.json").read_text())["check"]
+    np.testing.assert_array_equal(net.act(np.asarray(check["observations"])), check["actions"])
+    obs = np.asarray(check["observations"], dtype=np.float32)
+    np.testing.assert_array_equal(net.act(obs), model.predict(obs, deterministic=True)[0])
+
+
+@pytest.mark.slow
+def test_pcp_training_runs_checkpoints_and_resumes(tmp_path):
+    from carp_bench.training.rl import train_rl
+
+    cfg = PCPConfig(hold_steps=100, scenario=TINY, num_envs=8, total_timesteps=8 * 6 * 2,
+                    eval_episodes=0, checkpoint_every=1)
+    train_rl(cfg, tmp_path, progress=False)
+    run = tmp_path / "pcp" / "d100" / "seed0"
+    assert (run / "checkpoint.zip").is_file() and (run / "policy.safetensors").is_file()
+    cfg.total_timesteps = 8 * 6 * 4
+    res = train_rl(cfg, tmp_path, resume=True, progress=False)
+    assert res["timesteps"] == 8 * 6 * 4
+    assert len(json.loads((run / "progress.json").read_text())) == 4
+
+
+@pytest.mark.slow
+def test_dti_tiny_training(tmp_path):
+    from carp_bench.baselines import PCPAdvisor
+    from carp_bench.training.dti import generate_dataset, train_dti
+
+    base = PCPAdvisor(MLPPolicyNet(load_safetensors(_constant_base(tmp_path) / "policy.safetensors")[0]), TINY)
+    cfg = DTIConfig(trait="offset", hold_steps=50, scenario=TINY, episodes_per_value=2,
+                    epochs=3, window=4)
+    data = generate_dataset(cfg, base)
+    assert data["windows"].shape == (7 * 2 * 12, 4, 4)
+    counts = np.unique(data["labels"], return_counts=True)[1]
+    assert (counts == counts[0]).all()  # equal counts per trait value
+    out = train_dti(cfg, tmp_path / "dti", progress=False, base=base)
+    assert out["history"][-1]["train_recon"] < out["history"][0]["train_recon"]
+    assert 0.0 <= out["accuracy"]["nearest_centroid"] <= 1.0
+    assert (tmp_path / "dti" / "latents.safetensors").is_file()
+
+
+def test_configs_document_every_field():
+    import ast
+    import inspect
+
+    from carp_bench.training import configs
+
+    tree = ast.parse(inspect.getsource(configs))
+    for node in tree.body:
+        if isinstance(node, ast.ClassDef) and node.name.endswith("Config"):
+            body = node.body
+            for i, stmt in enumerate(body):
+                if isinstance(stmt, ast.AnnAssign):
+                    nxt = body[i + 1] if i + 1 < len(body) else None
+                    assert (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
+                            and isinstance(nxt.value.value, str)), \
+                        f"{node.name}.{stmt.target.id} has no docstring"
