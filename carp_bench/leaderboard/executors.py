@@ -86,6 +86,7 @@ def run_task(task: Task) -> dict:
     from carp_bench.leaderboard.submission import SubmissionError, load_submission
 
     _load_extensions()
+    _know_scenario(task.scenario)
     root = task.submission_root if task.files is None else _materialise(task)
     sub_key = (root, task.submission_hash, task.trust_code)
     if sub_key not in _SUBMISSIONS:
@@ -105,20 +106,29 @@ def run_task(task: Task) -> dict:
     return {"key": task.key, "policy": describe, "records": records}
 
 
+def _know_scenario(scenario: Scenario) -> None:
+    """Register the task's scenario in this worker if it is not (a user's own scenario)."""
+    from carp_bench.scenarios import get_scenario, register_scenario
+
+    try:
+        known = get_scenario(scenario.id)
+    except ValueError:
+        register_scenario(scenario)
+        return
+    if known != scenario:
+        raise ValueError(f"scenario {scenario.id!r} differs between the scorer and this worker")
+
+
 def default_workers() -> int:
     return max(1, min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
                       else (os.cpu_count() or 1), 8))
 
 
 def _worker_init() -> None:
+    # One thread per worker (the workers already use every core). torch, if a policy
+    # brings it, reads OMP_NUM_THREADS when it is imported.
     for var in _THREAD_VARS:
         os.environ.setdefault(var, "1")
-    try:  # a policy that brings torch must not spread over every core
-        import torch
-
-        torch.set_num_threads(1)
-    except ImportError:
-        pass
 
 
 def run_tasks(tasks: Iterable[Task], executor: str = "local", workers: int | None = None,

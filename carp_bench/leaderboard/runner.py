@@ -130,7 +130,7 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: Sequence[P
                 bad &= ~np.isnan(advice)
             for b in np.flatnonzero(bad & ~done):
                 if b not in failed:
-                    failed[int(b)] = (f"advise() returned {advice[b]!r}; allowed: a finite "
+                    failed[int(b)] = (f"advise() returned {float(advice[b])!r}; allowed: a finite "
                                       f"speed [m/s]", hold)
             for b in failed:
                 advice[b] = np.nan  # the failed episode runs on without advice, unscored

@@ -1,0 +1,238 @@
+"""Leaderboard: protocol data, statistics, determinism, resume, executors, verify, board."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from carp_bench.leaderboard.protocol import (OFFSET_ORDER_MPS, get_protocol, stratified_episodes,
+                                             write_protocol_file)
+from carp_bench.leaderboard.scorer import dumps_aggregates, dumps_result, score, verify
+from carp_bench.leaderboard.stats import aggregate, iqm, stratified_bootstrap_ci
+from test_leaderboard_support import read, safetensors_submission, tiny_protocol
+
+REPO = Path(__file__).resolve().parents[1]
+BOARD = REPO / "leaderboards"
+
+
+# ---------------------------------------------------------------------- protocol
+def test_published_protocol_is_the_documented_derivation():
+    p = get_protocol("carp/Ring-v0")
+    assert p.hold_steps == (50, 70, 100) and len(p.episodes) == 100
+    assert p.to_dict() == write_protocol_file("carp/Ring-v0")
+    assert list(p.episodes) == stratified_episodes(p.seed_root, 100)
+    assert len({e.seed for e in p.episodes}) == 100
+
+
+def test_protocol_traits_are_stratified():
+    eps = get_protocol("carp/Ring-v0").episodes
+    rt = [e.reaction_time_s for e in eps]
+    off = [e.offset_mps for e in eps]
+    assert {r: rt.count(r) for r in set(rt)} == {2.0: 20, 3.0: 20, 4.0: 20, 5.0: 20, 6.0: 20}
+    counts = {o: off.count(o) for o in set(off)}
+    assert counts == {o: (15 if abs(o) == 7.5 else 14) for o in OFFSET_ORDER_MPS}
+    assert np.mean(off) == 0.0
+    # Every block of 35 consecutive episodes holds each (reaction, offset) pair once.
+    pairs = [(e.reaction_time_s, e.offset_mps) for e in eps[:35]]
+    assert len(set(pairs)) == 35
+
+
+def test_protocol_subset_is_marked_and_hash_changes():
+    p = get_protocol("carp/Ring-v0")
+    q = p.subset(episodes=10, hold_steps=[50])
+    assert not q.is_published and q.full_id.endswith("+episodes=10+hold_steps=50")
+    assert q.hash != p.hash and p.subset() is p
+
+
+# ---------------------------------------------------------------------- statistics
+def test_iqm_and_bootstrap_are_pure_and_deterministic():
+    assert iqm(np.arange(8.0)) == pytest.approx(3.5)  # mean of 2, 3, 4, 5
+    assert iqm([1.0, 2.0, 3.0]) == 2.0
+    np.testing.assert_allclose(iqm(np.array([[0, 1, 2, 3], [4, 4, 4, 100.0]])), [1.5, 4.0])
+    x = np.random.default_rng(0).normal(size=60)
+    strata = np.arange(60) % 5
+    a = stratified_bootstrap_ci(x, strata, seed=3)
+    assert a == stratified_bootstrap_ci(x, strata, seed=3)
+    assert a[0] < iqm(x) < a[1]
+    # Constant strata: every resample equals the data, so the interval collapses.
+    y = np.repeat([1.0, 2.0, 3.0, 4.0], 5)
+    lo, hi = stratified_bootstrap_ci(y, y)
+    assert lo == hi == iqm(y)
+
+
+def test_aggregate_counts_failures_and_traits():
+    def rec(i, status="ok"):
+        r = {"status": status, "traits": {"reaction_time_s": 2.0 + i % 2, "offset_mps": 0.0}}
+        if status == "ok":
+            r.update(cf=float(i), mu=float(i), sigma=1.0, system_mean_speed_mps=1.0,
+                     system_speed_spread_mps=0.5, advice_mean_abs_change_mps=0.1,
+                     advice_jumps=i % 3, collided=False, sigma_floored=False)
+        return r
+
+    agg = aggregate([rec(i) for i in range(9)] + [rec(9, "failed")], reps=100)
+    assert (agg["episodes"], agg["episodes_ok"], agg["complete"]) == (10, 9, False)
+    assert agg["cf"]["mean"] == 4.0 and agg["advice_jumps"]["total"] == 9
+    rows = {r["reaction_time_s"]: r["episodes"] for r in agg["per_trait"]["reaction_time_s"]}
+    assert rows == {2.0: 5, 3.0: 4}
+
+
+# ---------------------------------------------------------------------- determinism, resume
+@pytest.fixture(scope="module")
+def mlp_sub(tmp_path_factory):
+    return safetensors_submission(tmp_path_factory.mktemp("sub") / "mlp")
+
+
+@pytest.fixture(scope="module")
+def reference(mlp_sub, tmp_path_factory):
+    out = tmp_path_factory.mktemp("ref") / "mlp.json"
+    score(mlp_sub, tiny_protocol(), executor="serial", out=out)
+    return out
+
+
+def test_scoring_twice_is_byte_identical(mlp_sub, reference, tmp_path):
+    out = tmp_path / "again.json"
+    score(mlp_sub, tiny_protocol(), executor="serial", out=out)
+    first, second = read(reference), read(out)
+    assert dumps_aggregates(first) == dumps_aggregates(second)
+    assert reference.read_bytes() == out.read_bytes()
+
+
+def test_local_processes_give_the_same_result(mlp_sub, reference):
+    result = score(mlp_sub, tiny_protocol(), executor="local", workers=2)
+    assert dumps_result(result) == reference.read_text()
+
+
+def test_interrupted_run_resumes_without_losing_batches(mlp_sub, reference, tmp_path):
+    out = tmp_path / "mlp.json"
+    partial = tmp_path / "mlp.json.partial.jsonl"
+    first = score(mlp_sub, tiny_protocol(), executor="serial", out=out, stop_after=1)
+    assert first["interrupted"] and not out.exists()
+    assert len(partial.read_text().splitlines()) == 2  # header + one batch
+    with open(partial, "a") as f:
+        f.write('{"key": "h50-e0003", "records": [')  # a line cut short by the kill
+    ran = []
+    score(mlp_sub, tiny_protocol(), executor="serial", out=out,
+          on_chunk=lambda chunk, done, total: ran.append(chunk["key"]))
+    assert ran == ["h50-e0003"] and not partial.exists()
+    assert out.read_bytes() == reference.read_bytes()
+
+
+def test_resume_ignores_a_partial_run_of_another_submission(mlp_sub, tmp_path):
+    out = tmp_path / "mlp.json"
+    partial = tmp_path / "mlp.json.partial.jsonl"
+    partial.write_text(json.dumps({"partial": "x"}) + "\n" + json.dumps({"key": "h50-e0000"}) + "\n")
+    ran = []
+    score(mlp_sub, tiny_protocol(), executor="serial", out=out,
+          on_chunk=lambda chunk, done, total: ran.append(chunk["key"]))
+    assert ran == ["h50-e0000", "h50-e0003"]
+
+
+# ---------------------------------------------------------------------- verify
+def test_verify_passes_on_a_fresh_result(mlp_sub, reference):
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial")
+    assert report.ok, str(report)
+    assert "bit-identical" in str(report)
+
+
+@pytest.mark.parametrize("tamper", ["episode", "aggregate", "submission"])
+def test_verify_fails_on_a_tampered_result(mlp_sub, reference, tmp_path, tamper):
+    data = read(reference)
+    sub = mlp_sub
+    if tamper == "episode":  # a better CF for one episode, aggregates left alone
+        data["episodes"][2]["cf"] += 0.5
+    elif tamper == "aggregate":  # a better mean CF, records left alone
+        data["results"]["50"]["aggregates"]["cf"]["mean"] += 0.01
+    else:  # the policy swapped after scoring
+        sub = tmp_path / "other"
+        shutil.copytree(mlp_sub, sub)
+        safetensors_submission(sub, seed=99)
+    bad = tmp_path / "tampered.json"
+    bad.write_text(dumps_result(data))
+    report = verify(bad, submission=sub, protocol=tiny_protocol(), executor="serial")
+    assert not report.ok
+    failed = {name for name, ok, _ in report.checks if not ok}
+    expected = {"episode": "aggregates match the records", "aggregate": "aggregates match the records",
+                "submission": "submission hash"}[tamper]
+    assert expected in failed, str(report)
+
+
+def test_verify_with_rescore_catches_edited_records_with_consistent_aggregates(
+        mlp_sub, reference, tmp_path):
+    from carp_bench.leaderboard.scorer import recompute_aggregates
+
+    data = read(reference)
+    data["episodes"][0]["cf"] += 1.0
+    for h, agg in recompute_aggregates(data, tiny_protocol()).items():
+        data["results"][h]["aggregates"] = agg  # a careful forger
+    bad = tmp_path / "forged.json"
+    bad.write_text(dumps_result(data))
+    report = verify(bad, submission=mlp_sub, protocol=tiny_protocol(), executor="serial")
+    assert not report.ok
+    assert [n for n, ok, _ in report.checks if not ok] == ["re-scored records match"]
+
+
+def _committed_results():
+    return sorted(p for p in BOARD.rglob("*.json") if "submissions" not in p.parts)
+
+
+def test_committed_board_holds_osl_and_idm():
+    names = {read(p)["submission"]["name"] for p in _committed_results()
+             if read(p)["scenario"] == "carp/Ring-v0"}
+    assert {"osl", "idm"} <= names
+    readme = (BOARD / "README.md").read_text()
+    for name in names:
+        assert f"[{name}](carp/Ring-v0/{name}.json)" in readme
+
+
+@pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
+def test_committed_results_verify_without_rescore(path):
+    report = verify(path, rescore=False)
+    assert report.ok, str(report)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
+def test_committed_results_verify_with_rescore(path, monkeypatch):
+    monkeypatch.chdir(REPO)
+    report = verify(path, rescore=True, executor="local")
+    assert report.ok, str(report)
+
+
+# ---------------------------------------------------------------------- CLI, board, diagrams
+def test_cli_submit_verify_leaderboard_and_plots(tmp_path, monkeypatch, capsys):
+    from carp_bench.cli import main
+
+    monkeypatch.chdir(REPO)
+    board = tmp_path / "board"
+    out = board / "carp" / "Ring-v0" / "osl.json"
+    assert main(["submit", "leaderboards/submissions/osl", "--episodes", "2", "--hold-steps",
+                 "50", "--executor", "serial", "--out", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "reduced protocol" in text and "2 episodes in" in text
+    assert main(["verify", str(out), "--executor", "serial"]) == 0
+    assert "bit-identical" in capsys.readouterr().out
+    for diagram in ("speed-time", "position-time"):
+        png = tmp_path / f"{diagram}.png"
+        assert main(["plot", diagram, str(out), "--episode", "1", "--out", str(png)]) == 0
+        assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    assert "differs" not in capsys.readouterr().err
+    # A reduced-protocol result is not ranked; a published one is.
+    shutil.copy(BOARD / "carp" / "Ring-v0" / "idm.json", board / "carp" / "Ring-v0" / "idm.json")
+    assert main(["leaderboard", "--leaderboard-dir", str(board)]) == 0
+    readme = (board / "README.md").read_text()
+    assert "| 1 | [idm](carp/Ring-v0/idm.json)" in readme and "[osl]" not in readme
+    assert (board / "carp" / "Ring-v0" / "cf_ci.png").exists()
+
+
+def test_rendering_is_deterministic_and_ranked_by_cf():
+    from carp_bench.leaderboard.render import load_results, ranked, render_markdown
+
+    results = load_results(BOARD)
+    assert render_markdown(results) == render_markdown(results)
+    for hold in (50, 70, 100):
+        cfs = [a["cf"]["mean"] for _, a in ranked(results, "carp/Ring-v0", hold)]
+        assert cfs == sorted(cfs, reverse=True) and len(cfs) >= 2

@@ -1,0 +1,259 @@
+"""Submissions as a new user makes them: every kind, every refusal, every policy failure."""
+
+from __future__ import annotations
+
+import json
+import pickle
+
+import numpy as np
+import pytest
+
+from carp_bench.leaderboard.scorer import score
+from carp_bench.leaderboard.submission import (PICKLE_MESSAGE, SubmissionError, load_submission,
+                                               write_manifest)
+from test_leaderboard_support import (entry_point_submission, first_observation, manifest_fields,
+                                      onnx_submission, safetensors_submission, tiny_protocol,
+                                      tiny_scenario)
+
+
+@pytest.fixture(scope="module")
+def protocol():
+    return tiny_protocol(episodes=6, batch_size=3)
+
+
+def _statuses(result):
+    return [r["status"] for r in result["episodes"]]
+
+
+# ---------------------------------------------------------------------- safe formats
+def test_safetensors_mlp_scores(tmp_path, protocol):
+    result = score(safetensors_submission(tmp_path / "sub"), protocol, executor="serial")
+    assert result["complete"] and _statuses(result) == ["ok"] * 6
+    assert result["results"]["50"]["policy"]["name"] == "safetensors-mlp"
+    assert result["results"]["50"]["aggregates"]["cf"]["iqm_ci"][0] <= \
+        result["results"]["50"]["aggregates"]["cf"]["iqm_ci"][1]
+
+
+def test_onnx_from_trained_sb3_model_matches_sb3_and_scores(tmp_path, protocol):
+    """Train a tiny PPO, save it, export it (as a user would), check and score it."""
+    from stable_baselines3 import PPO
+
+    from carp_bench.envs.gym_env import RingAdvisorEnv
+    from carp_bench.leaderboard.export import export_sb3
+
+    env = RingAdvisorEnv(scenario=tiny_scenario(), hold_steps=50)
+    model = PPO("MlpPolicy", env, n_steps=32, batch_size=32, n_epochs=1, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [16, 16]})
+    model.learn(32)
+    model.save(tmp_path / "ppo.zip")
+    out = export_sb3(tmp_path / "ppo.zip", tmp_path / "sub", name="ppo-tiny", authors=["T"],
+                     contact="t@example.org", scenario=tiny_scenario().id, hold_steps=[50])
+    sub = load_submission(out)
+    assert sub.kind == "onnx"
+    policy = sub.make_policy(tiny_scenario(), 50)
+    obs = np.random.default_rng(1).random((64, 3)).astype(np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(policy.advise(obs), np.linspace(0, 35, 36)[actions])
+    result = score(sub, protocol, executor="serial")
+    assert result["complete"]
+    # The same model exported as safetensors advises the same speeds.
+    st = export_sb3(tmp_path / "ppo.zip", tmp_path / "sub-st", name="ppo-st", authors=["T"],
+                    contact="t@example.org", scenario=tiny_scenario().id, fmt="safetensors")
+    np.testing.assert_array_equal(
+        load_submission(st).make_policy(tiny_scenario(), 50).advise(obs), policy.advise(obs))
+
+
+def test_onnx_and_safetensors_of_one_mlp_score_the_same(tmp_path, protocol):
+    from carp_bench.leaderboard.mlp import mlp_to_onnx, save_safetensors
+    from test_leaderboard_support import random_mlp
+
+    mlp = random_mlp(3, output="argmax")
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    save_safetensors(mlp, a / "p.safetensors")
+    mlp_to_onnx(mlp, b / "p.onnx")
+    write_manifest(a, **manifest_fields("a", "safetensors", {"file": "p.safetensors"}))
+    write_manifest(b, **manifest_fields("b", "onnx", {"file": "p.onnx"}))
+    ra, rb = (score(x, protocol, executor="serial") for x in (a, b))
+    assert [r["cf"] for r in ra["episodes"]] == [r["cf"] for r in rb["episodes"]]
+
+
+# ---------------------------------------------------------------------- entry points
+def test_entry_point_needs_trust_code(tmp_path, protocol):
+    root = entry_point_submission(tmp_path / "ep", "ep", "ep_const_a",
+                                  "return np.full(len(obs), 8.0)")
+    with pytest.raises(SubmissionError, match="--trust-code"):
+        score(root, protocol, executor="serial")
+    result = score(root, protocol, executor="serial", trust_code=True)
+    assert result["complete"]
+
+
+def test_entry_point_without_trust_code_via_cli(tmp_path, capsys):
+    from carp_bench.cli import main
+
+    root = entry_point_submission(tmp_path / "ep", "ep", "ep_const_cli",
+                                  "return np.full(len(obs), 8.0)")
+    manifest = json.loads((root / "manifest.json").read_text())
+    manifest["scenario"] = "carp/Ring-v0"
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    assert main(["submit", str(root), "--episodes", "1", "--out", str(tmp_path / "r.json")]) == 2
+    assert "--trust-code" in capsys.readouterr().err
+    assert not (tmp_path / "r.json").exists()
+
+
+# ---------------------------------------------------------------------- refusals
+def test_pickle_is_refused_with_why_and_what_instead(tmp_path):
+    root = tmp_path / "pkl"
+    root.mkdir()
+    (root / "policy.pkl").write_bytes(pickle.dumps({"weights": [1, 2, 3]}))
+    write_manifest(root, **manifest_fields("pkl", "onnx", {"file": "policy.pkl"}))
+    with pytest.raises(SubmissionError) as err:
+        load_submission(root)
+    assert "runs whatever code" in str(err.value) and "export-sb3" in str(err.value)
+    # A pickle without a telling suffix is recognised by its bytes; kind "pickle" too.
+    (root / "policy.pkl").rename(root / "policy.onnx")
+    write_manifest(root, **manifest_fields("pkl", "onnx", {"file": "policy.onnx"}))
+    with pytest.raises(SubmissionError, match="pickle"):
+        load_submission(root)
+    write_manifest(root, **manifest_fields("pkl", "pickle", {"file": "policy.onnx"}))
+    with pytest.raises(SubmissionError, match="pickle"):
+        load_submission(root)
+    assert "ONNX" in PICKLE_MESSAGE and "safetensors" in PICKLE_MESSAGE
+
+
+def test_sb3_zip_is_refused(tmp_path):
+    import zipfile
+
+    root = tmp_path / "zip"
+    root.mkdir()
+    with zipfile.ZipFile(root / "model.zip", "w") as z:  # the layout of an SB3 save
+        z.writestr("data", "{}")
+        z.writestr("policy.pth", b"\x80\x02")
+    write_manifest(root, **manifest_fields("zip", "onnx", {"file": "model.zip"}))
+    with pytest.raises(SubmissionError, match="pickle"):
+        load_submission(root)
+
+
+@pytest.mark.parametrize("kind,file", [("onnx", "policy.onnx"), ("safetensors", "p.safetensors")])
+def test_corrupt_file_is_refused(tmp_path, kind, file):
+    root = tmp_path / "bad"
+    root.mkdir()
+    (root / file).write_bytes(b"this is not a model \x00\x01\x02" * 10)
+    write_manifest(root, **manifest_fields("bad", kind, {"file": file}))
+    with pytest.raises(SubmissionError, match="not a (valid ONNX|readable safetensors)"):
+        load_submission(root)
+
+
+def test_truncated_safetensors_is_refused(tmp_path):
+    root = safetensors_submission(tmp_path / "t")
+    data = (root / "policy.safetensors").read_bytes()
+    (root / "policy.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(SubmissionError, match="safetensors"):
+        load_submission(root)
+
+
+def test_wrong_mlp_shape_is_refused(tmp_path):
+    from carp_bench.leaderboard.mlp import mlp_from_layers, save_safetensors
+
+    root = tmp_path / "shape"
+    root.mkdir()
+    save_safetensors(mlp_from_layers([(np.ones((1, 7)), np.zeros(1))]), root / "p.safetensors")
+    write_manifest(root, **manifest_fields("shape", "safetensors", {"file": "p.safetensors"}))
+    with pytest.raises(SubmissionError, match="takes 7 inputs; allowed: 3"):
+        load_submission(root)
+
+
+@pytest.mark.parametrize("missing", ["name", "authors", "contact", "scenario", "hold_steps",
+                                     "kind", "policy"])
+def test_manifest_missing_a_field_is_refused(tmp_path, missing):
+    root = safetensors_submission(tmp_path / "m")
+    manifest = json.loads((root / "manifest.json").read_text())
+    del manifest[missing]
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SubmissionError, match=f"lacks the field\\(s\\) \\['{missing}'\\]"):
+        load_submission(root)
+
+
+def test_bad_manifest_values_are_refused(tmp_path):
+    root = safetensors_submission(tmp_path / "m")
+    good = json.loads((root / "manifest.json").read_text())
+    for change, match in (({"name": "../evil"}, "name="), ({"hold_steps": [50.5]}, "hold_steps="),
+                          ({"kind": "exe"}, "kind="), ({"authors": []}, "authors")):
+        manifest = {**good, **change}
+        (root / "manifest.json").write_text(json.dumps(manifest))
+        with pytest.raises(SubmissionError, match=match):
+            load_submission(root)
+    (root / "manifest.json").write_text("{not json")
+    with pytest.raises(SubmissionError, match="not valid JSON"):
+        load_submission(root)
+
+
+# ---------------------------------------------------------------------- policy failures
+def test_policy_raising_on_episode_3_fails_only_that_episode(tmp_path, protocol):
+    poison = first_observation(protocol, 3)
+    root = entry_point_submission(tmp_path / "r", "raiser", "ep_raiser", """
+        if self.poisoned(obs).any():
+            raise RuntimeError("boom on this episode")
+        return np.full(len(obs), 8.0)
+        """, options={"poison": poison})
+    clean = entry_point_submission(tmp_path / "c", "clean", "ep_clean",
+                                   "return np.full(len(obs), 8.0)")
+    result = score(root, protocol, executor="serial", trust_code=True)
+    assert _statuses(result) == ["ok", "ok", "ok", "failed", "ok", "ok"]
+    failed = result["episodes"][3]
+    assert failed["reason"] == "advise() raised RuntimeError: boom on this episode"
+    assert failed["failed_at_hold"] == 0
+    assert not result["complete"] and result["failed_episodes"] == 1
+    agg = result["results"]["50"]["aggregates"]
+    assert (agg["episodes"], agg["episodes_ok"], agg["complete"]) == (6, 5, False)
+    # The other episodes of the failing batch (re-run alone) score as in a clean run.
+    reference = score(clean, protocol, executor="serial", trust_code=True)
+    for i in (0, 1, 2, 4, 5):
+        assert result["episodes"][i]["cf"] == reference["episodes"][i]["cf"]
+
+
+def test_policy_returning_nan_fails_that_episode(tmp_path, protocol):
+    poison = first_observation(protocol, 1)
+    root = entry_point_submission(tmp_path / "n", "nan", "ep_nan", """
+        out = np.full(len(obs), 8.0)
+        out[self.poisoned(obs)] = np.nan
+        return out
+        """, options={"poison": poison})
+    result = score(root, protocol, executor="serial", trust_code=True)
+    assert _statuses(result) == ["ok", "failed", "ok", "ok", "ok", "ok"]
+    assert "returned nan" in result["episodes"][1]["reason"]
+
+
+def test_policy_sleeping_past_the_budget_fails(tmp_path):
+    protocol = tiny_protocol(episodes=2, batch_size=2, budget_s=0.1)
+    root = entry_point_submission(tmp_path / "s", "sleeper", "ep_sleeper", """
+        time.sleep(5.0)
+        return np.full(len(obs), 8.0)
+        """)
+    import time
+
+    start = time.perf_counter()
+    result = score(root, protocol, executor="serial", trust_code=True)
+    assert time.perf_counter() - start < 4.0  # cut off at the budget, not slept out
+    assert _statuses(result) == ["failed", "failed"]
+    assert result["episodes"][0]["reason"] == "advise() exceeded the time budget of 0.1 s per call"
+
+
+def test_policy_sleeping_past_the_budget_in_worker_processes(tmp_path):
+    protocol = tiny_protocol(episodes=2, batch_size=1, budget_s=0.1)
+    root = entry_point_submission(tmp_path / "s", "sleeper2", "ep_sleeper2", """
+        time.sleep(5.0)
+        return np.full(len(obs), 8.0)
+        """)
+    result = score(root, protocol, executor="local", workers=2, trust_code=True)
+    assert _statuses(result) == ["failed", "failed"]
+
+
+def test_policy_returning_wrong_shape_fails(tmp_path, protocol):
+    root = entry_point_submission(tmp_path / "w", "shape", "ep_shape",
+                                  "return np.full((len(obs), 2), 8.0)")
+    result = score(root, tiny_protocol(episodes=2, batch_size=2), executor="serial",
+                   trust_code=True)
+    assert _statuses(result) == ["failed", "failed"]
+    assert "returned shape (2, 2)" in result["episodes"][0]["reason"] or \
+        "returned shape (1, 2)" in result["episodes"][0]["reason"]
