@@ -11,7 +11,7 @@ __version__ = "0.1.0"
 
 from carp_bench.scenarios import Scenario, get_scenario, register_scenario, scenario_ids
 from carp_bench.behaviour.driver import DriverTraits, TraitDistribution
-from carp_bench.envs.carp_ring_v0 import env, parallel_env, raw_env
+from carp_bench.envs.carp_ring_v0 import advisors_parallel_env, env, parallel_env, raw_env
 
 __all__ = [
     "__version__",
@@ -24,6 +24,7 @@ __all__ = [
     "env",
     "raw_env",
     "parallel_env",
+    "advisors_parallel_env",
     "register_gym_envs",
 ]
 

@@ -17,12 +17,11 @@ from typing import Sequence
 import numpy as np
 
 from carp_bench.behaviour.driver import DriverTraits
-from carp_bench.envs.core import validate_hold_steps
-from carp_bench.envs.gym_env import RingAdvisorVectorEnv
+from carp_bench.envs.core import RingCore, validate_hold_steps
 from carp_bench.policies import Advisor
 from carp_bench.scenarios import Scenario, get_scenario
 
-__all__ = ["episode_seeds", "evaluate", "osl_sweep", "summarise", "EvaluationResult", "SUMMARY_KEYS"]
+__all__ = ["episode_seeds", "evaluate", "play", "osl_sweep", "summarise", "EvaluationResult", "SUMMARY_KEYS"]
 
 SUMMARY_KEYS = ("cf", "mu", "sigma", "system_mean_speed_mps", "system_speed_spread_mps",
                 "advice_mean_abs_change_mps", "advice_jumps")
@@ -88,37 +87,57 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
         batch_size = 1 if backend != "numpy" else min(len(seeds), 100)
     result = EvaluationResult(policy=policy.describe(), scenario=scenario.id,
                               hold_steps=hold_steps, backend=backend)
-    env = None
+    core = None
     holds = -(-scenario.horizon_steps // hold_steps)
     bar = _progress(len(seeds) * holds, progress, f"{policy.name} δ={hold_steps}")
     try:
         for start in range(0, len(seeds), batch_size):
             batch = seeds[start:start + batch_size]
-            if env is None or env.num_envs != len(batch):
-                if env is not None:
-                    env.close()
-                env = RingAdvisorVectorEnv(num_envs=len(batch), scenario=scenario,
-                                           hold_steps=hold_steps, backend=backend,
-                                           observe_traits=policy.observe_traits,
-                                           advice_levels=None)
-            obs, _ = env.reset(seed=batch, options={"ring_traits": traits[start:start + len(batch)]})
-            policy.reset(len(batch))
-            done = np.zeros(len(batch), dtype=bool)
-            while not done.all():
-                advice = np.asarray(policy.advise(obs), dtype=float).reshape(-1)
-                obs, _, terminated, truncated, _ = env.advise(advice)
-                done |= terminated | truncated
-                bar.update(len(batch))
+            if core is None or core.batch_size != len(batch):
+                if core is not None:
+                    core.close()
+                core = RingCore(scenario, batch_size=len(batch), hold_steps=hold_steps,
+                                backend=backend)
+            core.reset(np.arange(len(batch)), batch, ring_traits=traits[start:start + len(batch)])
+            play(policy, core, on_hold=lambda: bar.update(len(batch)))
             for b in range(len(batch)):
-                record = env.core.episode_metrics(b)[0]
+                record = core.episode_metrics(b)[0]
                 record.update(episode=start + b, hold_steps=hold_steps, scenario=scenario.id,
                               backend=backend)
                 result.episodes.append(record)
     finally:
         bar.close()
-        if env is not None:
-            env.close()
+        if core is not None:
+            core.close()
     return result
+
+
+def play(policy: Advisor, core: RingCore, on_hold=None) -> None:
+    """Run every ring of ``core`` (already reset) to the end of its episode, ``policy``
+    advising every advised vehicle at every hold.
+
+    The policy sees the observations of all ``B x k`` advised vehicles as one batch
+    (with the true traits appended when ``policy.observe_traits``) and returns one speed
+    each [m/s]; NaN means no advice. Anything else outside ``[0, max_advice]``, or a
+    wrong shape, raises ``ValueError``.
+    """
+    B, k = core.batch_size, core.num_advised
+    high = core.scenario.max_advice_mps
+    policy.reset(B * k)
+    while not core.done.all():
+        obs = core.advisor_obs_with_traits() if policy.observe_traits else core.advisor_obs()
+        advice = np.asarray(policy.advise(obs.reshape(B * k, -1).astype(np.float32)), dtype=float)
+        if advice.size != B * k:
+            raise ValueError(f"{policy.name} returned advice of shape {advice.shape}; allowed: "
+                             f"({B * k},), one speed per advised vehicle")
+        advice = advice.reshape(B, k)
+        bad = ~np.isnan(advice) & ~((advice >= 0.0) & (advice <= high))
+        if bad.any():
+            raise ValueError(f"{policy.name} advised {float(advice[bad][0])!r} m/s; allowed: a "
+                             f"speed in [0, {high}] m/s, or NaN for no advice")
+        core.run_hold(advice, ~core.done)
+        if on_hold is not None:
+            on_hold()
 
 
 def _progress(total: int, enabled: bool, desc: str):

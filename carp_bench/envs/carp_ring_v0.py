@@ -9,9 +9,10 @@ from __future__ import annotations
 
 from pettingzoo.utils.conversions import parallel_to_aec
 
+from carp_bench.envs.advisors import CarpRingAdvisorsParallelEnv
 from carp_bench.envs.parallel import CarpRingParallelEnv
 
-__all__ = ["env", "raw_env", "parallel_env"]
+__all__ = ["env", "raw_env", "parallel_env", "advisors_parallel_env"]
 
 
 def parallel_env(scenario="carp/Ring-v0", **kwargs) -> CarpRingParallelEnv:
@@ -24,3 +25,9 @@ def raw_env(scenario="carp/Ring-v0", **kwargs):
 
 def env(scenario="carp/Ring-v0", **kwargs):
     return raw_env(scenario=scenario, **kwargs)
+
+
+def advisors_parallel_env(scenario="carp/Ring-v0", **kwargs) -> CarpRingAdvisorsParallelEnv:
+    """Advisors only (drivers simulated inside), one step per hold; see
+    :class:`CarpRingAdvisorsParallelEnv`."""
+    return CarpRingAdvisorsParallelEnv(scenario=scenario, **kwargs)

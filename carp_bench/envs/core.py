@@ -44,7 +44,7 @@ from carp_bench.scoring import ego_metrics
 from carp_bench.world import RingSimulation, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "PLACEMENTS", "ADVISOR_OBS_DIM",
-           "validate_hold_steps", "resolve_traits"]
+           "validate_hold_steps", "resolve_traits", "resolve_num_advised", "advised_indices"]
 
 REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
@@ -88,6 +88,25 @@ def resolve_traits(driver_traits, num_advised: int,
         raise ValueError(f"driver_traits has {len(traits)} entries; allowed: one DriverTraits "
                          f"or a sequence of num_advised={num_advised}")
     return [distribution.validate(t) for t in traits]
+
+
+def resolve_num_advised(num_advised, penetration, num_vehicles: int) -> int:
+    """The number of advised vehicles from ``num_advised`` or ``penetration``.
+
+    ``penetration`` is the fraction of vehicles advised, in ``(0, 1]``; it is rounded to
+    the nearest count (halves up) and never below one vehicle: on ``carp/Ring-v0``'s 40
+    vehicles 0.025 -> 1, 0.05 -> 2, 0.1 -> 4, 0.25 -> 10, 0.5 -> 20, 1.0 -> 40. Give one of
+    the two; with neither, one vehicle is advised.
+    """
+    if penetration is None:
+        return 1 if num_advised is None else num_advised
+    if num_advised is not None:
+        raise ValueError("give num_advised or penetration, not both "
+                         f"(num_advised={num_advised!r}, penetration={penetration!r})")
+    if (isinstance(penetration, bool) or not isinstance(penetration, (int, float, np.floating))
+            or not 0.0 < penetration <= 1.0):
+        raise ValueError(f"penetration={penetration!r} is invalid; allowed: a fraction in (0, 1]")
+    return max(1, int(math.floor(penetration * num_vehicles + 0.5)))
 
 
 def advised_indices(placement: str, num_vehicles: int, num_advised: int,

@@ -8,7 +8,8 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore
+from carp_bench.envs.core import RingCore, resolve_num_advised
+from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
     advisor_observation_space,
@@ -87,7 +88,9 @@ class CarpRingParallelEnv(ParallelEnv):
     (``cf``, ``mu``, ``sigma``, ...) and the system's.
 
     ## Arguments
-    ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1), ``reward``,
+    ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1) or
+    ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
+    one), ``reward``,
     ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
     one per driver), ``observe_traits``, ``advice_levels``, ``placement``, ``backend``,
     ``trait_distribution``, ``record``.
@@ -98,13 +101,16 @@ class CarpRingParallelEnv(ParallelEnv):
 
     metadata = {"name": "carp_ring_v0", "render_modes": [], "is_parallelizable": True}
 
-    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, num_advised: int = 1,
-                 reward: str = "pc", driver_traits=None, observe_traits: bool = False,
-                 advice_levels: int | None = 36, placement: str = "even",
-                 backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
-                 record: bool = False, render_mode: str | None = None) -> None:
+    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
+                 num_advised: int | None = None, reward: str = "pc", driver_traits=None,
+                 observe_traits: bool = False, advice_levels: int | None = 36,
+                 placement: str = "even", backend: str = "numpy",
+                 trait_distribution: TraitDistribution | None = None, record: bool = False,
+                 render_mode: str | None = None, penetration: float | None = None) -> None:
         if render_mode is not None:
             raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
+        num_advised = resolve_num_advised(num_advised, penetration,
+                                          get_scenario(scenario).num_vehicles)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,

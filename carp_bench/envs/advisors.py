@@ -1,0 +1,140 @@
+"""Advisors only, drivers simulated inside: the view for shared-parameter training.
+
+Every agent has the same observation and action space, so SuperSuit's
+``pettingzoo_env_to_vec_env_v1`` turns the env into a vector env over the advised
+vehicles, and one policy can be trained on all of them with SB3
+(:func:`carp_bench.envs.supersuit_compat.shared_advisor_vec_env`).
+"""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+from pettingzoo import ParallelEnv
+
+from carp_bench.behaviour.driver import TraitDistribution
+from carp_bench.envs.core import RingCore, resolve_num_advised
+from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
+from carp_bench.scenarios import get_scenario
+
+__all__ = ["CarpRingAdvisorsParallelEnv"]
+
+_SEED_SPACE = 2**31 - 1
+
+
+class CarpRingAdvisorsParallelEnv(ParallelEnv):
+    """## Description
+    ``k`` advised vehicles on the ring, each with an advisor agent ``advisor_j``; their
+    drivers are the simulated drivers of SPEC section 4 (own traits each). One ``step`` is
+    one hold for every advisor (``hold_steps`` simulation steps; the last hold of the
+    horizon may be shorter).
+
+    ## Agents, spaces
+    ``advisor_0 .. advisor_{k-1}``, all with the observation space and the action space
+    of :class:`~carp_bench.envs.gym_env.RingAdvisorEnv` (PC state, ``Discrete(36)``).
+    ``k`` is ``num_advised`` or ``penetration`` (fraction of vehicles, rounded, at least 1).
+
+    ## Rewards
+    Each advisor's reward averaged over the hold: ``R_PC`` of its own vehicle or ``R_RP``
+    (system speed and headway terms shared, its own advice-change penalty).
+
+    ## Episode End
+    All agents are truncated together at the horizon (terminated on a collision); there
+    is no agent death, so SuperSuit's ``black_death`` wrapper is not needed.
+
+    ## Arguments
+    As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options.
+    """
+
+    metadata = {"name": "carp_ring_advisors_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
+                 num_advised: int | None = None, penetration: float | None = None,
+                 reward: str = "pc", driver_traits=None, observe_traits: bool = False,
+                 advice_levels: int | None = 36, placement: str = "even",
+                 backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
+                 render_mode: str | None = None) -> None:
+        if render_mode is not None:
+            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
+        num_advised = resolve_num_advised(num_advised, penetration,
+                                          get_scenario(scenario).num_vehicles)
+        self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
+                             hold_steps=hold_steps, reward=reward, placement=placement,
+                             backend=backend, driver_traits=driver_traits,
+                             trait_distribution=trait_distribution)
+        self.scenario = self.core.scenario
+        self.hold_steps = self.core.hold_steps
+        self.num_advised = self.core.num_advised
+        self.observe_traits = bool(observe_traits)
+        self.codec = AdviceCodec(self.scenario, advice_levels)
+        self.possible_agents = [f"advisor_{j}" for j in range(self.num_advised)]
+        self.agents: list[str] = []
+        self.render_mode = None
+        self._obs_space = advisor_observation_space(self.observe_traits)
+        self._np_random = np.random.default_rng()
+
+    @functools.lru_cache(maxsize=None)
+    def observation_space(self, agent):
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)
+    def action_space(self, agent):
+        return self.codec.space
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        options = options or {}
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+            episode_seed = seed
+        else:
+            episode_seed = int(self._np_random.integers(_SEED_SPACE))
+        self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"))
+        self.agents = list(self.possible_agents)
+        return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}
+
+    def step(self, actions: dict):
+        if not self.agents:
+            raise RuntimeError("step() called after the episode ended; call reset()")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"actions lack {missing}; every advisor acts every step (one hold)")
+        unknown = set(actions) - set(self.possible_agents)
+        if unknown:
+            raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
+                             f"{self.possible_agents}")
+        advice = np.array([[self.codec.decode(actions[a], f"actions[{a!r}]")
+                            for a in self.possible_agents]])
+        means = self.core.run_hold(advice)
+        core = self.core
+        terminated = bool(core.collided[0])
+        truncated = bool(core.done[0] and not terminated)
+        agents = self.agents
+        rewards = {a: float(means["reward"][0, j]) for j, a in enumerate(agents)}
+        metrics = core.episode_metrics(0) if core.done[0] else None
+        infos = {a: self._info(j, means, metrics) for j, a in enumerate(agents)}
+        observations = self._observations()
+        terminations = dict.fromkeys(agents, terminated)
+        truncations = dict.fromkeys(agents, truncated)
+        if core.done[0]:
+            self.agents = []
+        return observations, rewards, terminations, truncations, infos
+
+    def _observations(self) -> dict:
+        core = self.core
+        obs = (core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs())[0]
+        return {a: obs[j].astype(np.float32) for j, a in enumerate(self.possible_agents)}
+
+    def _info(self, j: int, means: dict | None, metrics: list | None = None) -> dict:
+        core = self.core
+        info = {"traits": core.traits[0][j].as_dict(), "vehicle_index": int(core.ego_idx[0, j]),
+                "horizon_step": int(core.t[0])}
+        if means is not None:
+            info["reward_terms"] = {k: float(v[0, j]) for k, v in means.items() if k != "reward"}
+            info["advice_mps"] = float(core.advice[0, j])
+        if metrics is not None:
+            info["metrics"] = metrics[j]
+        return info
+
+    def close(self) -> None:
+        self.core.close()
