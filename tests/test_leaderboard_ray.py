@@ -1,0 +1,32 @@
+"""The Ray executor on a local Ray instance gives the local executor's results."""
+
+from __future__ import annotations
+
+import pytest
+
+from carp_bench.leaderboard.scorer import dumps_result, score
+from test_leaderboard_support import entry_point_submission, safetensors_submission, tiny_protocol
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.mark.slow
+def test_ray_executor_equals_local_and_serial(tmp_path):
+    protocol = tiny_protocol(episodes=4, batch_size=2)
+    mlp = safetensors_submission(tmp_path / "mlp")
+    # An entry point travels to the Ray workers as files, and its failures too.
+    raiser = entry_point_submission(tmp_path / "ep", "ep", "ep_ray_raiser", """
+        raise ValueError("no advice today")
+        """)
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        on_ray = score(mlp, protocol, executor="ray")
+        failing = score(raiser, tiny_protocol(episodes=2, batch_size=2), executor="ray",
+                        trust_code=True)
+    finally:
+        ray.shutdown()
+    local = score(mlp, protocol, executor="local", workers=2)
+    serial = score(mlp, protocol, executor="serial")
+    assert dumps_result(on_ray) == dumps_result(local) == dumps_result(serial)
+    assert [r["reason"] for r in failing["episodes"]] == \
+        ["advise() raised ValueError: no advice today"] * 2
