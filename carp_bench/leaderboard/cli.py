@@ -39,7 +39,11 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     p.add_argument("paths", nargs="*", type=Path, help="submission directories")
     p.add_argument("--builtin", action="append", default=[], metavar="NAME",
                    help="score the registered policy NAME (writes its manifest under "
-                        "LEADERBOARD_DIR/submissions/NAME if missing)")
+                        "LEADERBOARD_DIR/submissions/NAME if missing); 'all': every registered "
+                        "policy that loads (learned baselines without weights are skipped)")
+    p.add_argument("--only-missing", action="store_true",
+                   help="skip submissions whose result exists for the same submission and "
+                        "protocol hashes")
     p.add_argument("--scenario", default="carp/Ring-v0", help="scenario of --builtin manifests")
     p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
     p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
@@ -103,19 +107,33 @@ def _run_submit(args) -> int:
     from carp_bench.leaderboard.scorer import result_path, score
     from carp_bench.leaderboard.submission import load_submission
 
+    from carp_bench.leaderboard.submission import SubmissionError
+    from carp_bench.policies import policy_names
+
+    names = [n for b in args.builtin for n in (policy_names() if b == "all" else [b])]
+    optional = {n for n in names if "all" in args.builtin and n not in args.builtin}
     paths = list(args.paths) + [_builtin_manifest(n, args.scenario, args.leaderboard_dir)
-                                for n in args.builtin]
+                                for n in dict.fromkeys(names)]
     if not paths:
         raise ValueError("nothing to submit; give submission directories or --builtin NAME")
     if args.out is not None and len(paths) > 1:
         raise ValueError("--out takes one submission only")
     status, rendered = 0, False
     for path in paths:
-        sub = load_submission(path, trust_code=args.trust_code)
+        try:
+            sub = load_submission(path, trust_code=args.trust_code)
+        except SubmissionError as err:
+            if Path(path).name in optional:
+                print(f"skipped {Path(path).name}: {err}")
+                continue
+            raise
         protocol = get_protocol(sub.scenario_id).subset(args.episodes, args.hold_steps,
                                                         args.step_budget_s)
         base = args.leaderboard_dir if protocol.is_published else Path("runs") / "leaderboard"
         out = args.out or result_path(base, sub.scenario_id, sub.name)
+        if args.only_missing and _up_to_date(out, sub.hash, protocol.hash):
+            print(f"{sub.name}: {out} is up to date (same submission and protocol)")
+            continue
         holds = [h for h in protocol.hold_steps if h in sub.hold_steps]
         print(f"scoring {sub.name!r} ({sub.kind}, sha256 {sub.hash[:12]}) on {protocol.full_id}: "
               f"{len(holds)} hold lengths x {len(protocol.episodes)} episodes, executor "
@@ -150,6 +168,17 @@ def _run_submit(args) -> int:
     if rendered:
         print(f"rendered {render_leaderboard(args.leaderboard_dir)}")
     return status
+
+
+def _up_to_date(out: Path, submission_hash: str, protocol_hash: str) -> bool:
+    import json
+
+    try:
+        old = json.loads(out.read_text())
+    except (OSError, ValueError):
+        return False
+    return (old.get("submission", {}).get("hash") == submission_hash
+            and old.get("protocol", {}).get("hash") == protocol_hash)
 
 
 def _configure_leaderboard(p: argparse.ArgumentParser) -> None:

@@ -49,15 +49,11 @@ _EXTENSIONS_LOADED = False
 def _load_extensions() -> None:
     """Import the modules that register policies (baselines), as the CLI does."""
     global _EXTENSIONS_LOADED
-    if _EXTENSIONS_LOADED:
-        return
-    import importlib
+    if not _EXTENSIONS_LOADED:
+        from carp_bench.leaderboard.submission import _import_policy_modules
 
-    from carp_bench import cli
-
-    for module in cli.EXTENSION_MODULES:
-        importlib.import_module(module)
-    _EXTENSIONS_LOADED = True
+        _import_policy_modules()
+        _EXTENSIONS_LOADED = True
 
 
 def _materialise(task: Task) -> str:

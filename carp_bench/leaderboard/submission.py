@@ -33,7 +33,8 @@ code the file names, so scoring one would let a submission take over the machine
 to ONNX or safetensors instead (``carp-bench export-sb3``).
 
 The submission hash (sha256 over every file's relative path and bytes, ``__pycache__``
-excluded) is recorded with the result, so a result names exactly what was scored.
+excluded; for a ``builtin`` with shipped weights also over ``carp_bench/_baselines/``) is
+recorded with the result, so a result names exactly what was scored.
 """
 
 from __future__ import annotations
@@ -271,9 +272,11 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
         for p in _files(root):
             if _is_pickle(p):
                 raise SubmissionError(f"{p.relative_to(root)} {PICKLE_MESSAGE}")
-    sub = Submission(root=root, manifest=manifest, hash=submission_hash(root),
-                     trust_code=bool(trust_code))
-    if sub.kind in ("onnx", "safetensors"):
+    digest = submission_hash(root)
+    if manifest["kind"] == "builtin":
+        digest = _builtin_hash(digest, manifest["policy"])
+    sub = Submission(root=root, manifest=manifest, hash=digest, trust_code=bool(trust_code))
+    if sub.kind in ("onnx", "safetensors", "builtin"):
         # Open every policy file now, so a corrupt one is refused before any episode runs.
         from carp_bench.scenarios import get_scenario
 
@@ -281,9 +284,33 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
             scenario = get_scenario(sub.scenario_id)
         except ValueError as err:
             raise SubmissionError(str(err)) from None
+        if sub.kind == "builtin":
+            _import_policy_modules()
         for h in sub.hold_steps:
             sub.make_policy(scenario, h)
     return sub
+
+
+def _import_policy_modules() -> None:
+    """Import the modules that register built-in policies (the baselines), as the CLI does."""
+    from carp_bench import cli
+
+    for module in cli.EXTENSION_MODULES:
+        importlib.import_module(module)
+
+
+def _builtin_hash(files_hash: str, policy: dict) -> str:
+    """A builtin's hash: its manifest, and the weights the package ships for it.
+
+    When ``carp_bench/_baselines/<name>/`` exists (a learned baseline), every file under
+    ``carp_bench/_baselines/`` is covered (residual policies also load the PCP and DTI
+    weights), so retrained weights give a new hash.
+    """
+    names = [policy.get("name")] if "name" in policy else [v.get("name") for v in policy.values()]
+    shipped = Path(__file__).resolve().parents[1] / "_baselines"
+    if not any(isinstance(n, str) and (shipped / n).is_dir() for n in names):
+        return files_hash
+    return hashlib.sha256((files_hash + submission_hash(shipped)).encode()).hexdigest()
 
 
 def write_manifest(root: str | Path, **fields) -> Path:
