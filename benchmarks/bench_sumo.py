@@ -9,6 +9,9 @@ each with its ratio to numpy:
 * ``episode`` (with ``--episode``): one whole episode (reset + 900 warm-up + 3000
   steps) through RingCore, wall time.
 
+The TraCI backend sends one ``setSpeed`` round trip per vehicle whose speed changed, so
+it is the slowest; libsumo makes the same calls in-process.
+
 Usage: python benchmarks/bench_sumo.py [--quick] [--episode] [--scenario ID]
 Needs the SUMO wheels: pip install 'carp-bench[sumo]'.
 """
@@ -40,15 +43,17 @@ def _timed(fn, min_seconds: float) -> tuple[float, int]:
 
 
 def bench_world(backend: str, scenario, seconds: float) -> float:
-    """Bare world steps/s: everyone at a fixed 5 m/s, evenly spaced."""
+    """Bare world steps/s: evenly spaced, every speed changes every step (5 or 5.1 m/s)."""
     world = make_world(backend, scenario, 1)
     try:
         N, L = scenario.num_vehicles, scenario.ring_length_m
         world.reset([0], (np.arange(N) * L / N)[None], np.full((1, N), 5.0))
-        speeds = np.full((1, N), 5.0)
+        speeds = [np.full((1, N), 5.0), np.full((1, N), 5.1)]
+        turn = [0]
 
         def one():
-            world.step(speeds)
+            turn[0] ^= 1
+            world.step(speeds[turn[0]])
             world.gaps_m  # what every caller reads next
 
         elapsed, calls = _timed(one, seconds)
@@ -107,8 +112,8 @@ def main() -> None:
     if args.episode:
         times = {b: bench_episode(b, scenario) for b in BACKENDS}
         for b in BACKENDS:
-            print(f"{'episode':<8} {b:<7} {times[b]:>9.2f}s {times[b] / times['numpy']:>8.2f}x "
-                  f"slower")
+            print(f"{'episode':<8} {b:<7} {times[b]:>9.2f}s  ({times[b] / times['numpy']:.2f}x "
+                  f"the numpy time)")
 
 
 if __name__ == "__main__":

@@ -316,11 +316,26 @@ def test_sumo_failure_raises_simulation_error_and_reset_recovers():
         w.step(np.full((1, 40), 1.0))
         np.testing.assert_allclose(w.positions_m, x + 0.1, rtol=0, atol=1e-9)
         # a route that runs out: the vehicles leave the network
-        w._laps = 0  # the route is the ring once
+        w._laps = 0  # the route is the ring once ...
+        w._renew_route = lambda *args: None  # ... and is not renewed
         w.reset([0], x, np.zeros((1, 40)))
         with pytest.raises(SimulationError, match="left the network"):
             for _ in range(300):
                 w.step(np.full((1, 40), 30.0))
+
+
+def test_routes_are_renewed_so_vehicles_loop_forever():
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    sc = get_scenario("carp/Ring22-v0")
+    x = np.arange(22) * 10.0
+    with SumoRingWorld(sc) as w:
+        w._laps = 2  # renewed after every lap instead of every 199
+        w.reset([0], x[None], np.zeros((1, 22)))
+        for _ in range(400):  # 1200 m: more than 5 laps of 230 m
+            w.step(np.full((1, 22), 30.0))
+        expected = np.mod(x + 400 * 3.0, 230.0)
+        assert ring_distance(w.positions_m[0], expected, 230.0).max() < 1e-9
 
 
 def test_gui_without_display_is_a_clear_error(monkeypatch):

@@ -30,8 +30,9 @@ drawn shape) sum to exactly ``ring_length_m``, without internal junction lanes, 
 with ``netconvert`` found through ``sumolib``/the ``eclipse-sumo`` wheel and cached per
 geometry in :func:`cache_dir`. A vehicle's ring position is the start offset of its edge
 plus its lane position, so positions match the numpy backend's to rounding (about
-1e-12 m). Vehicles loop on a route that repeats the ring (far more laps than any episode
-drives); each reset reloads the simulation with freshly placed vehicles.
+1e-12 m). Vehicles loop on a route that repeats the ring 200 times (more than an episode drives);
+a vehicle two laps from its route's end gets the route afresh, so any episode length
+works. Each reset reloads the simulation with freshly placed vehicles.
 
 Failures. Anything SUMO raises, a teleport, a vehicle leaving the network or SUMO not
 applying a commanded speed raises :class:`SimulationError` (a ``RuntimeError``) from
@@ -97,8 +98,9 @@ _GENERATOR_VERSION = 1
 #: Lane speed limit and vehicle maximum speed in SUMO, far above any commanded speed so
 #: SUMO never caps one [m/s].
 _SUMO_SPEED_CAP_MPS = 100.0
-#: Episodes can run this many times the scenario's steps before the route runs out.
-_ROUTE_MARGIN = 20
+#: Laps of the looping route beyond the first (SUMO's route ``repeat``). A vehicle
+#: within two laps of the route's end gets the route afresh, so episodes of any length run.
+_ROUTE_REPEATS = 200
 _SPEED_TOLERANCE_MPS = 1e-9
 
 _STEP_VARS = None  # filled lazily with TraCI constants
@@ -328,7 +330,7 @@ def _step_vars():
 
         _STEP_VARS = (
             (tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED, tc.VAR_FUELCONSUMPTION,
-             tc.VAR_CO2EMISSION),
+             tc.VAR_CO2EMISSION, tc.VAR_ROUTE_INDEX),
             (tc.VAR_COLLIDING_VEHICLES_NUMBER, tc.VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
              tc.VAR_ARRIVED_VEHICLES_NUMBER),
         )
@@ -379,11 +381,11 @@ class _SumoWorldBase(RingSimulation):
         self._fuel = np.zeros((B, N))  # mg/s of the last step
         self._co2 = np.zeros((B, N))
         self._sumo_collisions = np.zeros(B, dtype=np.int64)
+        # speeds last given to SUMO (NaN: none); setSpeed holds until changed, so only
+        # changed speeds are sent (stopped vehicles cost nothing)
+        self._commanded = np.full((B, N), np.nan)
         self._steps = np.zeros(B, dtype=np.int64)
-        self._laps = math.ceil(_ROUTE_MARGIN * scenario.total_steps * scenario.step_s
-                               * _SUMO_SPEED_CAP_MPS / scenario.ring_length_m) + 2
-        self._max_steps = (self._laps - 2) * scenario.ring_length_m / (
-            _SUMO_SPEED_CAP_MPS * scenario.step_s)
+        self._laps = _ROUTE_REPEATS
         self._label = f"carp-{os.getpid()}-{next(_instance_counter)}"
 
     # ------------------------------------------------------------------ SUMO plumbing
@@ -451,7 +453,7 @@ class _SumoWorldBase(RingSimulation):
 
     def _read_state(self, b: int, conn) -> None:
         vehicle_vars, sim_vars = _step_vars()
-        road, lane_pos, speed, fuel, co2 = vehicle_vars
+        road, lane_pos, speed, fuel, co2, route_index = vehicle_vars
         colliding, teleporting, arrived = sim_vars
         results = conn.vehicle.getAllSubscriptionResults()
         sim = conn.simulation.getSubscriptionResults()
@@ -462,6 +464,7 @@ class _SumoWorldBase(RingSimulation):
                           f"{self.num_vehicles} remain)")
         offsets = self._offsets
         x, v, f, c = self._x[b], self._v[b], self._fuel[b], self._co2[b]
+        renew_after = len(self.network.edge_ids) * (self._laps - 1)
         for i, vid in enumerate(self._ids):
             r = results.get(vid)
             if r is None:
@@ -473,8 +476,20 @@ class _SumoWorldBase(RingSimulation):
             v[i] = r[speed]
             f[i] = r[fuel]
             c[i] = r[co2]
+            if r[route_index] >= renew_after:
+                self._renew_route(b, conn, vid, edge)
         np.mod(x, self.scenario.ring_length_m, out=x)
         self._sumo_collisions[b] = sim.get(colliding, 0)
+
+    def _renew_route(self, b: int, conn, vid: str, edge: str) -> None:
+        """Give a vehicle near the end of its looping route the whole route again."""
+        ids = self.network.edge_ids
+        k = ids.index(edge)
+        ring = [ids[(k + j) % len(ids)] for j in range(len(ids))]
+        try:
+            conn.vehicle.setRoute(vid, ring * (self._laps + 1))
+        except Exception as exc:  # noqa: BLE001 - anything SUMO raises
+            self._fail(b, f"SUMO could not renew the route of {vid}: {exc}", exc)
 
     # ------------------------------------------------------------------ interface
     def reset(self, rings, positions_m, speeds_mps) -> None:
@@ -485,6 +500,7 @@ class _SumoWorldBase(RingSimulation):
         vehicle_vars, sim_vars = _step_vars()
         for r, b in enumerate(rings):
             self._ready[b] = False
+            self._commanded[b] = np.nan
             route_file = self._write_routes(int(b), positions[r], speeds[r])
             options = self._options(route_file)
             try:
@@ -534,18 +550,20 @@ class _SumoWorldBase(RingSimulation):
                 continue
             if not self._ready[b]:
                 raise SimulationError(f"ring {b}: step() before a successful reset()")
-            if self._steps[b] >= self._max_steps:
-                self._fail(b, "the episode outran the vehicles' looping route; reset()")
             conn = self._conns[b]
             target = next_speeds[b]
+            changed = np.flatnonzero(target != self._commanded[b])
+            self._commanded[b] = np.nan  # unknown until the step succeeded
             try:
                 set_speed = conn.vehicle.setSpeed
-                for vid, value in zip(self._ids, target.tolist()):
-                    set_speed(vid, value)
+                ids = self._ids
+                for i, value in zip(changed.tolist(), target[changed].tolist()):
+                    set_speed(ids[i], value)
                 conn.simulationStep()
             except Exception as exc:  # noqa: BLE001 - anything SUMO raises
                 self._fail(b, f"SUMO raised during a step: {exc}", exc)
             self._read_state(b, conn)
+            self._commanded[b] = target
             self._steps[b] += 1
             error = np.abs(self._v[b] - target).max()
             if not error <= _SPEED_TOLERANCE_MPS:
