@@ -22,7 +22,16 @@ __all__ = ["main", "build_parser", "format_table", "SUBCOMMANDS"]
 SUBCOMMANDS: dict[str, tuple[Callable, Callable]] = {}
 #: Modules imported by :func:`main` that register subcommands and policies on import.
 EXTENSION_MODULES: list[str] = ["carp_bench.baselines", "carp_bench.training.cli",
-                                "carp_bench.leaderboard.cli"]
+                                "carp_bench.leaderboard.cli", "carp_bench.penetration"]
+
+
+def load_extensions() -> None:
+    """Import :data:`EXTENSION_MODULES` (they register policies and subcommands); a worker
+    process calls this too, so it knows the same policies as the command line."""
+    import importlib
+
+    for module in EXTENSION_MODULES:
+        importlib.import_module(module)
 
 
 def register_subcommand(name: str, configure: Callable, run: Callable) -> None:
@@ -203,10 +212,7 @@ def _cmd_list(args) -> int:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import importlib
-
-    for module in EXTENSION_MODULES:
-        importlib.import_module(module)
+    load_extensions()
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {"evaluate": _cmd_evaluate, "osl-sweep": _cmd_osl_sweep, "list": _cmd_list}

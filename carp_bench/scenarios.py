@@ -81,8 +81,10 @@ class Scenario:
     # Kinematic limits of an advised vehicle (SUMO's passenger-car defaults).
     ego_max_accel_mps2: float = 2.6
     ego_max_decel_mps2: float = 4.5
-    # Safety rule of an advised vehicle: Krauss safe speed with this reaction time.
-    ego_safety_tau_s: float = 1.0
+    # Safety rule of an advised vehicle: Krauss safe speed with this reaction time and
+    # standstill margin, chosen so that an IDM human never triggers it (tested).
+    ego_safety_tau_s: float = 0.5
+    ego_safety_margin_m: float = 1.0
     description: str = ""
 
     def __post_init__(self) -> None:
@@ -96,7 +98,7 @@ class Scenario:
                  "num_vehicles", self.num_vehicles, "an int >= 2")
         for name in ("ring_length_m", "vehicle_length_m", "step_s", "max_advice_mps",
                      "v_max_mps", "h_max_m", "ego_max_accel_mps2", "ego_max_decel_mps2",
-                     "ego_safety_tau_s"):
+                     "ego_safety_tau_s", "ego_safety_margin_m"):
             value = getattr(self, name)
             _require(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
         _require(self.accel_noise_std_mps2 >= 0, "accel_noise_std_mps2",

@@ -38,9 +38,9 @@ def test_next_speed_semi_implicit_euler_and_floor():
 
 
 def test_safe_speed_krauss_and_hard_bound():
-    sc = get_scenario("carp/Ring-v0")  # b = 4.5, tau = 1, s0 = 2, dt = 0.1
-    # Krauss: -4.5 + sqrt(4.5^2 + 9^2 + 2*4.5*(11-2)) = -4.5 + sqrt(182.25) = 9.0
-    assert safe_speed(9.0, 11.0, sc) == pytest.approx(9.0)
+    sc = get_scenario("carp/Ring-v0")  # b = 4.5, tau = 0.5, margin = 1, dt = 0.1
+    # Krauss: -2.25 + sqrt(2.25^2 + 9^2 + 2*4.5*(11-1)) = -2.25 + sqrt(176.0625)
+    assert safe_speed(9.0, 11.0, sc) == pytest.approx(-2.25 + 176.0625 ** 0.5)
     # Inside s0 the Krauss speed is v_lead - ... and the hard bound (gap-0.1)/dt caps it:
     assert safe_speed(30.0, 0.5, sc) == pytest.approx((0.5 - 0.1) / 0.1)
     assert safe_speed(0.0, 0.05, sc) == 0.0
@@ -53,6 +53,27 @@ def test_advised_vehicle_tracks_command_within_limits():
     assert advised_next_speed(0.0, 10.0, 30.0, far, sc) == pytest.approx(9.55)
     assert advised_next_speed(10.1, 10.0, 30.0, far, sc) == pytest.approx(10.1)
     # Safety overrides the deceleration limit: 0.3 m behind a stopped car it stops at once;
-    # behind a 3 m/s leader it may go -4.5 + sqrt(4.5^2 + 3^2) (Krauss with no room left).
+    # behind a 3 m/s leader it may go -2.25 + sqrt(2.25^2 + 3^2) = 1.5 (no room left).
     assert advised_next_speed(35.0, 10.0, 0.0, 0.3, sc) == 0.0
-    assert advised_next_speed(35.0, 10.0, 3.0, 0.3, sc) == pytest.approx(-4.5 + 29.25 ** 0.5)
+    assert advised_next_speed(35.0, 10.0, 3.0, 0.3, sc) == pytest.approx(1.5)
+
+
+def test_safety_rule_never_constrains_an_idm_human():
+    """A driver who drives as a human moves exactly as one: over whole episodes of the
+    stop-and-go ring, no human's IDM speed ever exceeds the safety rule's bounds."""
+    import numpy as np
+
+    from carp_bench.envs.core import RingCore
+
+    sc = get_scenario("carp/Ring-v0")
+    core = RingCore(batch_size=8)
+    core.reset(np.arange(8), np.arange(8))
+    w = core.world
+    active = np.ones(8, dtype=bool)
+    for _ in range(sc.horizon_steps):
+        v, lead, gaps = w.speeds_mps.copy(), w.leader_speeds_mps.copy(), w.gaps_m.copy()
+        core._advance(active, ego_commands=None)  # everyone an IDM human
+        v_next = w.speeds_mps
+        assert (v_next <= safe_speed(lead, gaps, sc) + 1e-12).all()
+        assert (v_next >= v - sc.ego_max_decel_mps2 * sc.step_s - 1e-12).all()
+        assert (v_next <= v + sc.ego_max_accel_mps2 * sc.step_s + 1e-12).all()

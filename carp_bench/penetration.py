@@ -1,0 +1,261 @@
+"""Penetration-rate experiments: many advised vehicles, one sweep, a CSV and a plot.
+
+``carp-bench penetration --policy rp,osl,idm --rates 0.025,0.05,0.1,0.25,0.5,1.0
+--hold-steps 50 --episodes 20 --out DIR`` runs, for every policy and rate, ``episodes``
+episodes in which ``round(rate x N)`` vehicles (at least one, placed as ``--placement``)
+each get the single-vehicle policy's advice for their own vehicle and have their own
+simulated driver (traits sampled per driver). ``idm`` gives no advice, so its curve is
+the unadvised ring. The same episode seeds are used for every policy and rate.
+
+Figures per episode: all vehicles' mean speed, speed spread across vehicles and time
+(the std of all vehicles' speeds over the horizon), the mean ego CF over the advised
+vehicles, collisions, and with the SUMO backend fuel per km. The CSV has one row per
+(policy, rate) with the mean and a 95 % bootstrap confidence interval of the mean
+(2000 resamples, seeded) of each figure; ``episodes.csv`` has every episode.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
+           "summarise_sweep", "write_csv", "plot_sweep", "FIGURES"]
+
+#: Per-episode figures the sweep reports: key -> label.
+FIGURES = {
+    "system_mean_speed_mps": "all-vehicle mean speed [m/s]",
+    "system_speed_std_mps": "speed spread across vehicles and time [m/s]",
+    "ego_cf_mean": "mean ego CF",
+    "collisions": "collisions per episode",
+}
+
+
+@dataclass(frozen=True)
+class PenetrationTask:
+    """A chunk of episodes of one (policy, rate); plain data, so any executor can run it."""
+
+    policy: str
+    scenario_id: str
+    hold_steps: int
+    rate: float
+    placement: str
+    seeds: tuple[int, ...]
+    first_episode: int
+    backend: str = "numpy"
+
+
+def run_penetration_task(task: PenetrationTask) -> list[dict]:
+    """Run one task; one record per episode."""
+    from carp_bench import cli
+    from carp_bench.envs.core import RingCore, resolve_num_advised
+    from carp_bench.evaluation import play
+    from carp_bench.policies import make_policy
+    from carp_bench.scenarios import get_scenario
+
+    cli.load_extensions()
+    scenario = get_scenario(task.scenario_id)
+    k = resolve_num_advised(None, task.rate, scenario.num_vehicles)
+    policy = make_policy(task.policy, scenario, task.hold_steps)
+    records = []
+    batch = 1 if task.backend != "numpy" else len(task.seeds)
+    for start in range(0, len(task.seeds), batch):
+        seeds = task.seeds[start:start + batch]
+        core = RingCore(scenario, batch_size=len(seeds), num_advised=k,
+                        hold_steps=task.hold_steps, placement=task.placement,
+                        backend=task.backend)
+        try:
+            core.reset(np.arange(len(seeds)), seeds)
+            play(policy, core)
+            for b, seed in enumerate(seeds):
+                egos = core.episode_metrics(b)
+                m = egos[0]
+                rec = {"policy": task.policy, "rate": task.rate, "num_advised": k,
+                       "episode": task.first_episode + start + b, "seed": int(seed),
+                       "hold_steps": task.hold_steps, "placement": task.placement,
+                       "backend": task.backend,
+                       "system_mean_speed_mps": m["system_mean_speed_mps"],
+                       "system_speed_std_mps": m["system_speed_std_mps"],
+                       "system_speed_spread_mps": m["system_speed_spread_mps"],
+                       "ego_cf_mean": float(np.mean([e["cf"] for e in egos])),
+                       "ego_mu_mean": float(np.mean([e["mu"] for e in egos])),
+                       "collisions": int(m["collided"])}
+                if "system_fuel_per_km_mg" in m:
+                    rec["system_fuel_per_km_mg"] = m["system_fuel_per_km_mg"]
+                records.append(rec)
+        finally:
+            core.close()
+    return records
+
+
+def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_steps: int = 50,
+                      episodes: int = 20, seed: int = 0, scenario: str = "carp/Ring-v0",
+                      placement: str = "even", backend: str = "numpy",
+                      executor: str = "local", workers: int | None = None,
+                      address: str | None = None, chunk: int = 10,
+                      progress: bool = True) -> list[dict]:
+    """Every policy at every rate; records sorted by (policy, rate, episode)."""
+    from tqdm.auto import tqdm
+
+    from carp_bench.envs.core import PLACEMENTS, resolve_num_advised, validate_hold_steps
+    from carp_bench.evaluation import episode_seeds
+    from carp_bench.executors import map_unordered
+    from carp_bench.scenarios import get_scenario
+
+    sc = get_scenario(scenario)
+    validate_hold_steps(hold_steps, sc)
+    if placement not in PLACEMENTS:
+        raise ValueError(f"placement={placement!r} is invalid; allowed: {list(PLACEMENTS)}")
+    for rate in rates:
+        resolve_num_advised(None, rate, sc.num_vehicles)  # validates the rate
+    if not policies:
+        raise ValueError("policies is empty; allowed: one or more policy names")
+    seeds = episode_seeds(seed, episodes)
+    tasks = [PenetrationTask(p, sc.id, hold_steps, float(r), placement,
+                             tuple(seeds[i:i + chunk]), i, backend)
+             for p in policies for r in rates for i in range(0, len(seeds), chunk)]
+    records: list[dict] = []
+    with tqdm(total=len(tasks) * 1, desc="penetration sweep", unit="task",
+              disable=not progress) as bar:
+        for result in map_unordered(run_penetration_task, tasks, executor, workers, address):
+            records.extend(result)
+            bar.update(1)
+    records.sort(key=lambda r: (r["policy"], r["rate"], r["episode"]))
+    return records
+
+
+def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) -> list[dict]:
+    """One row per (policy, rate): mean and 95 % bootstrap CI of each figure."""
+    from carp_bench.leaderboard.stats import stratified_bootstrap_ci
+
+    rows = []
+    keys = sorted({(r["policy"], r["rate"]) for r in records})
+    for policy, rate in keys:
+        group = [r for r in records if r["policy"] == policy and r["rate"] == rate]
+        row = {"policy": policy, "rate": rate, "num_advised": group[0]["num_advised"],
+               "episodes": len(group)}
+        figures = list(FIGURES) + (["system_fuel_per_km_mg"]
+                                   if "system_fuel_per_km_mg" in group[0] else [])
+        for key in figures:
+            x = np.array([r[key] for r in group], dtype=float)
+            lo, hi = stratified_bootstrap_ci(x, np.zeros(len(x)), statistic=np.mean,
+                                             reps=reps, seed=seed)
+            row[f"{key}_mean"] = float(x.mean())
+            row[f"{key}_ci_low"] = lo
+            row[f"{key}_ci_high"] = hi
+        rows.append(row)
+    return rows
+
+
+def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
+    path = Path(path)
+    columns = list(dict.fromkeys(k for row in rows for k in row))
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=columns)
+        writer.writeheader()
+        for row in rows:
+            writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.items()})
+    return path
+
+
+def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
+    """Four panels against the penetration rate (log axis), mean with 95 % CI bands."""
+    from carp_bench.plots import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(FIGURES), figsize=(4.2 * len(FIGURES), 3.6))
+    policies = list(dict.fromkeys(r["policy"] for r in rows))
+    for ax, (key, label) in zip(axes, FIGURES.items()):
+        for policy in policies:
+            rs = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["rate"])
+            x = np.array([r["rate"] for r in rs])
+            y = np.array([r[f"{key}_mean"] for r in rs])
+            ax.plot(x, y, marker="o", ms=3, label=policy)
+            ax.fill_between(x, [r[f"{key}_ci_low"] for r in rs],
+                            [r[f"{key}_ci_high"] for r in rs], alpha=0.2)
+        ax.set_xscale("log")
+        ax.set_xlabel("penetration rate")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+# ---------------------------------------------------------------------- CLI
+def _rates(text: str) -> list[float]:
+    import argparse
+
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--rates {text!r} is invalid; allowed: a comma list of fractions in (0, 1]") from None
+
+
+def configure(p) -> None:
+    p.description = __doc__.split("\n\n")[1]
+    p.add_argument("--policy", default="osl,idm",
+                   help="comma list of policy names (see `carp-bench list`)")
+    p.add_argument("--rates", type=_rates, default=_rates("0.025,0.05,0.1,0.25,0.5,1.0"))
+    p.add_argument("--hold-steps", type=int, default=50)
+    p.add_argument("--episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--scenario", default="carp/Ring-v0")
+    p.add_argument("--placement", default="even", help="even, random or platoon")
+    p.add_argument("--backend", default="numpy")
+    p.add_argument("--executor", default="local", help="local, serial or ray")
+    p.add_argument("--workers", type=int, default=None)
+    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    p.add_argument("--out", type=Path, required=True, help="directory for the CSV and PNG")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    from carp_bench.cli import format_table
+
+    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
+    records = penetration_sweep(policies, args.rates, args.hold_steps, args.episodes,
+                                args.seed, args.scenario, args.placement, args.backend,
+                                args.executor, args.workers, args.address,
+                                progress=not args.no_progress)
+    rows = summarise_sweep(records)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_csv(records, args.out / "episodes.csv")
+    csv_path = write_csv(rows, args.out / "penetration.csv")
+    png = plot_sweep(rows, args.out / "penetration.png",
+                     f"{args.scenario}, δ={args.hold_steps}, {args.episodes} episodes, "
+                     f"{args.placement} placement")
+
+    def cell(row, key, digits=2):
+        return (f"{row[key + '_mean']:.{digits}f} [{row[key + '_ci_low']:.{digits}f}, "
+                f"{row[key + '_ci_high']:.{digits}f}]")
+
+    table = [{"policy": r["policy"], "rate": f"{r['rate']:g}", "k": str(r["num_advised"]),
+              "speed": cell(r, "system_mean_speed_mps"), "spread": cell(r, "system_speed_std_mps"),
+              "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
+    print(format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
+                               ("speed", "all-vehicle μ [m/s] (95% CI)"),
+                               ("spread", "speed spread [m/s]"), ("cf", "mean ego CF"),
+                               ("coll", "collisions/ep")]))
+    print(f"wrote {csv_path}, {args.out / 'episodes.csv'} and {png}")
+    return 0
+
+
+def _register() -> None:
+    from carp_bench.cli import register_subcommand
+
+    register_subcommand("penetration", configure, run)
+
+
+_register()
