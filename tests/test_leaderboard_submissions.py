@@ -257,3 +257,20 @@ def test_policy_returning_wrong_shape_fails(tmp_path, protocol):
     assert _statuses(result) == ["failed", "failed"]
     assert "returned shape (2, 2)" in result["episodes"][0]["reason"] or \
         "returned shape (1, 2)" in result["episodes"][0]["reason"]
+
+
+@pytest.mark.parametrize("algo,levels", [("DQN", 36), ("A2C", 36), ("PPO", None)])
+def test_exported_mlp_advises_what_the_sb3_model_would(algo, levels):
+    import stable_baselines3 as sb3
+
+    from carp_bench.envs.gym_env import RingAdvisorEnv
+    from carp_bench.leaderboard.export import sb3_policy_to_mlp
+
+    env = RingAdvisorEnv(scenario=tiny_scenario(), hold_steps=50, advice_levels=levels)
+    model = getattr(sb3, algo)("MlpPolicy", env, seed=0, device="cpu")
+    mlp = sb3_policy_to_mlp(model, env.scenario.max_advice_mps)
+    obs = np.random.default_rng(2).random((64, 3)).astype(np.float32)
+    actions, _ = model.predict(obs, deterministic=True)
+    expected = np.linspace(0, 35, 36)[actions] if levels else actions[:, 0]
+    # SB3 clips Box actions to the space; the harness clips advice to [0, A_max] likewise.
+    np.testing.assert_allclose(np.clip(mlp(obs), 0, 35), expected, atol=1e-6)

@@ -4,7 +4,9 @@ Loading an SB3 ``.zip`` unpickles it, so run the exporter on *your own* models o
 point of exporting is that nobody else ever has to load that pickle.
 
 Supported: on-policy actor-critics (PPO, A2C, TRPO from sb3-contrib) and DQN with an MLP
-on a flat ``Box`` observation (the advisor envs of this package). Discrete actions map to
+on a flat ``Box`` observation (the advisor envs of this package): one network that maps
+the advisor's observation to its advice, as a PCP does. A residual policy needs its base
+policy's advice as input; score those as a ``builtin`` or an ``entry_point`` instead. Discrete actions map to
 advised speeds with the env's :class:`~carp_bench.envs.spaces.AdviceCodec` levels
 (``linspace(0, max_advice, n)``), so the exported policy outputs ``advice_levels[argmax]``;
 a ``Box(0, max_advice, (1,))`` action is exported as the (clipped) speed itself.
@@ -51,18 +53,17 @@ def load_sb3(path: str | Path, algo: str | None = None):
     raise ValueError(f"could not load {path} as any of {names}: " + "; ".join(errors))
 
 
-def _linears(module, activation_of) -> list:
+def _linears(module, activation_of) -> tuple[list, set]:
+    """The Linear layers of an MLP body, in order, and the set of its activations."""
     import torch.nn as nn
 
     layers, acts = [], set()
     for m in module.modules():
         if isinstance(m, nn.Linear):
             layers.append(m)
-        elif isinstance(m, (nn.Tanh, nn.ReLU)):
+        elif type(m) in activation_of:
             acts.add(activation_of[type(m)])
-        elif isinstance(m, nn.Sequential) or m is module:
-            continue
-        elif len(list(m.children())) == 0 and not isinstance(m, (nn.Identity, nn.Flatten)):
+        elif not list(m.children()) and not isinstance(m, (nn.Identity, nn.Flatten)):
             raise ValueError(f"cannot export layer {type(m).__name__}; allowed: Linear, Tanh, ReLU")
     return layers, acts
 
@@ -85,8 +86,6 @@ def sb3_policy_to_mlp(model, max_advice_mps: float) -> MLP:
         body = policy.q_net.q_net
         head_layers, acts = _linears(body, activation_of)
     else:
-        if getattr(policy, "share_features_extractor", True) is False and fe is None:
-            pass
         body_layers, acts = _linears(policy.mlp_extractor.policy_net, activation_of)
         head_layers = body_layers + [policy.action_net]
     if len(acts) > 1:
