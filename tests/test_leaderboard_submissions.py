@@ -274,3 +274,10 @@ def test_exported_mlp_advises_what_the_sb3_model_would(algo, levels):
     expected = np.linspace(0, 35, 36)[actions] if levels else actions[:, 0]
     # SB3 clips Box actions to the space; the harness clips advice to [0, A_max] likewise.
     np.testing.assert_allclose(np.clip(mlp(obs), 0, 35), expected, atol=1e-6)
+
+
+def test_policy_returning_garbage_fails(tmp_path):
+    root = entry_point_submission(tmp_path / "g", "garbage", "ep_garbage", "return 'fast'")
+    result = score(root, tiny_protocol(episodes=1, batch_size=1), executor="serial",
+                   trust_code=True)
+    assert "not numbers" in result["episodes"][0]["reason"]

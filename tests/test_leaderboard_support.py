@@ -34,6 +34,7 @@ def tiny_protocol(episodes: int = 6, batch_size: int = 3, budget_s: float = 1.0)
 
 
 def manifest_fields(name: str, kind: str, policy: dict, **extra) -> dict:
+    tiny_scenario()  # registered, so the manifest's scenario is known
     return dict(name=name, authors=["Test User"], contact="test@example.org", scenario=TINY_ID,
                 hold_steps=[50], kind=kind, policy=policy, **extra)
 

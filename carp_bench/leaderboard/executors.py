@@ -98,7 +98,10 @@ def run_task(task: Task) -> dict:
     policy = _POLICIES[pol_key]
     records = run_episodes(policy, task.scenario, task.hold_steps, task.episodes, task.budget_s,
                            task.backend)
-    describe = policy.describe() if callable(getattr(policy, "describe", None)) else {}
+    try:
+        describe = policy.describe() if callable(getattr(policy, "describe", None)) else {}
+    except Exception as err:  # a policy's own bug must not stop the run
+        describe = {"describe_error": f"{type(err).__name__}: {err}"}
     return {"key": task.key, "policy": describe, "records": records}
 
 

@@ -120,7 +120,11 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: Sequence[P
         hold = 0
         while not done.all():
             out = _call(policy.advise, (obs,), budget_s, "advise()", hold)
-            advice = np.asarray(out, dtype=float) if out is not None else np.zeros(0)
+            try:
+                advice = np.asarray(out, dtype=float)
+            except (TypeError, ValueError):
+                raise PolicyCallFailed(f"advise() returned {type(out).__name__}, not numbers; "
+                                       f"allowed: an array of {n} speeds [m/s]", hold) from None
             if advice.shape not in ((n,), (n, 1)):
                 raise PolicyCallFailed(f"advise() returned shape {np.shape(out)} for {n} "
                                        f"observations; allowed: ({n},) or ({n}, 1)", hold)
