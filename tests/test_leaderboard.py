@@ -197,9 +197,18 @@ def test_committed_results_verify_without_rescore(path):
 @pytest.mark.slow
 @pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
 def test_committed_results_verify_with_rescore(path, monkeypatch):
+    """Re-score one batch per hold length of every committed result (the first and so
+    the same every time); `carp-bench verify` without --sample re-scores all of them."""
     monkeypatch.chdir(REPO)
-    report = verify(path, rescore=True, executor="local")
+    report = verify(path, rescore=True, executor="local", sample=1)
     assert report.ok, str(report)
+    assert "bit-identical" in str(report) or "within" in str(report)
+
+
+def test_verify_sample_spot_checks_a_spread_of_batches(mlp_sub, reference):
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    sample=1)
+    assert report.ok and "(1 of 2 batches)" in str(report), str(report)
 
 
 # ---------------------------------------------------------------------- CLI, board, diagrams

@@ -205,6 +205,8 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.add_argument("--submission", type=Path, default=None,
                    help="the submission directory (default: the path recorded in the result)")
     p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
+    p.add_argument("--sample", type=int, default=None, metavar="K",
+                   help="re-score only K batches per hold length (a quick spot check)")
     _add_executor(p)
 
 
@@ -220,7 +222,7 @@ def _run_verify(args) -> int:
         start = time.perf_counter()
         report = verify(f, submission=args.submission, trust_code=args.trust_code,
                         rescore=not args.no_rescore, executor=args.executor,
-                        workers=args.workers, address=args.address)
+                        workers=args.workers, address=args.address, sample=args.sample)
         print(f"{report}  ({time.perf_counter() - start:.1f} s)")
         ok &= report.ok
     return 0 if ok else 1

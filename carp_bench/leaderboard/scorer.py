@@ -309,10 +309,12 @@ def _find_submission(result: dict, result_file: Path) -> Path:
 def verify(path: str | Path, *, submission: str | Path | None = None, trust_code: bool = False,
            rescore: bool = True, executor: str = "local", workers: int | None = None,
            address: str | None = None, protocol: Protocol | None = None,
-           tol: float = 1e-9) -> VerifyReport:
+           tol: float = 1e-9, sample: int | None = None) -> VerifyReport:
     """Check a result file: format, protocol, submission hash, aggregates, and (with
     ``rescore``) that scoring the submission again gives the same records.
 
+    ``sample=k`` re-scores only ``k`` batches per hold length (spread evenly over the
+    protocol, always including the first): a spot check in a fraction of the time.
     Numbers must agree to ``tol`` (relative); the report says whether they are
     bit-identical (expected on the same platform and versions).
     """
@@ -363,14 +365,37 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
                f"{sub.hash[:12]} vs recorded {result['submission']['hash'][:12]}")
     if not rescore or not report.ok:
         return report
-    fresh = score(sub, protocol, executor=executor, workers=workers, address=address)
-    diffs = _numbers_differ(result["episodes"], fresh["episodes"], tol)
-    exact = dumps_aggregates(fresh) == dumps_aggregates(result) and not _numbers_differ(
-        result["episodes"], fresh["episodes"], 0.0)
-    report.add("re-scored records match", not diffs,
+    if sample is None:
+        fresh = score(sub, protocol, executor=executor, workers=workers, address=address)
+        recorded_eps, fresh_eps = result["episodes"], fresh["episodes"]
+        what = "re-scored records match"
+    else:
+        tasks = _sample_tasks(plan(sub, protocol), sample)
+        chunks = list(run_tasks(tasks, executor=executor, workers=workers, address=address))
+        fresh_eps = sorted((r for c in chunks for r in c["records"]),
+                           key=lambda r: (r["hold_steps"], r["episode"]))
+        wanted = {(r["hold_steps"], r["episode"]) for r in fresh_eps}
+        recorded_eps = [r for r in result["episodes"] if (r["hold_steps"], r["episode"]) in wanted]
+        what = f"re-scored records match ({len(tasks)} of {len(plan(sub, protocol))} batches)"
+    diffs = _numbers_differ(recorded_eps, fresh_eps, tol)
+    exact = not _numbers_differ(recorded_eps, fresh_eps, 0.0)
+    report.add(what, not diffs,
                ("bit-identical" if exact else f"equal within {tol:g} (not bit-identical)")
                if not diffs else f"{len(diffs)} differ, first {diffs[0][0]} by {diffs[0][1]:.3g}")
     return report
+
+
+def _sample_tasks(tasks: list[Task], per_hold: int) -> list[Task]:
+    """``per_hold`` batches of each hold length, evenly spread, the first included."""
+    import numpy as np
+
+    out = []
+    for h in sorted({t.hold_steps for t in tasks}):
+        mine = [t for t in tasks if t.hold_steps == h]
+        k = max(1, min(per_hold, len(mine)))
+        picks = sorted({int(i) for i in np.linspace(0, len(mine) - 1, k).round()})
+        out += [mine[i] for i in picks]
+    return out
 
 
 def _stderr(msg: str) -> None:  # pragma: no cover - CLI helper
