@@ -162,6 +162,35 @@ def test_second_live_libsumo_world_is_a_clear_error():
         again.reset([0], (np.arange(40) * 16.0)[None], np.zeros((1, 40)))
 
 
+def _child_steps(queue):
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    with SumoRingWorld(get_scenario("carp/Ring-v0")) as w:
+        w.reset([0], (np.arange(40) * 16.0)[None], np.zeros((1, 40)))
+        w.step(np.full((1, 40), 2.0))
+        queue.put(w.positions_m.copy())
+
+
+def test_forked_child_gets_its_own_libsumo():
+    import multiprocessing
+
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    x = (np.arange(40) * 16.0)[None]
+    with SumoRingWorld(get_scenario("carp/Ring-v0")) as parent:
+        parent.reset([0], x, np.zeros((1, 40)))
+        ctx = multiprocessing.get_context("fork")
+        queue = ctx.Queue()
+        child = ctx.Process(target=_child_steps, args=(queue,))
+        child.start()
+        child_x = queue.get(timeout=60)
+        child.join(timeout=60)
+        assert child.exitcode == 0
+        np.testing.assert_allclose(child_x, x + 0.2, rtol=0, atol=1e-9)
+        parent.step(np.full((1, 40), 1.0))  # the parent's simulation is untouched
+        np.testing.assert_allclose(parent.positions_m, x + 0.1, rtol=0, atol=1e-9)
+
+
 def test_libsumo_batch_size_above_one_is_rejected():
     with pytest.raises(ValueError, match="batch_size=2 is invalid for backend='sumo'"):
         RingCore("carp/Ring-v0", backend="sumo", batch_size=2)
@@ -345,6 +374,25 @@ def test_gui_without_display_is_a_clear_error(monkeypatch):
     monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
     with pytest.raises(RuntimeError, match="needs a display"):
         SumoRingWorld(get_scenario("carp/Ring-v0"), gui=True)
+
+
+@pytest.mark.skipif(not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")),
+                    reason="sumo-gui needs a display (try xvfb-run)")
+def test_gui_runs_where_a_display_exists():
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    sc = short(warmup=20, horizon=50)
+    world = SumoRingWorld(sc, gui=True)
+    try:
+        core = RingCore(sc, world=world, driver_traits=TRAITS)
+        core.reset([0], [1])
+        while not core.done[0]:
+            commands = core.simulated_commands()
+            core.set_advice(np.full((1, 1), ADVICE_MPS), np.array([True]))
+            core.step(commands)
+        assert core.world.gui and core.episode_metrics(0)[0]["steps"] == 50
+    finally:
+        world.close()
 
 
 # ---------------------------------------------------------------------- vector envs

@@ -269,8 +269,10 @@ def _claim_libsumo(world: "SumoRingWorld") -> None:
             "in its own process, e.g. gymnasium.make_vec(..., vectorization_mode='async').")
     import libsumo
 
-    if _libsumo_owner_pid not in (None, os.getpid()) or owner is None:
-        # a copy inherited through fork, or a simulation whose world was collected
+    stale = _libsumo_owner is not None and (owner is None or owner._closed
+                                            or _libsumo_owner_pid != os.getpid())
+    if stale:
+        # ours, but its world was collected, or a copy inherited through fork
         if libsumo.isLoaded():
             try:
                 libsumo.close()
@@ -346,6 +348,7 @@ class _SumoWorldBase(RingSimulation):
     def __init__(self, scenario: Scenario, batch_size: int = 1, *, gui: bool = False,
                  sumo_args: tuple[str, ...] = ()) -> None:
         self._closed = True  # until fully constructed (close() and __del__ stay safe)
+        self._pid = os.getpid()
         self._conns: list = []
         self._tmp: Path | None = None
         super().__init__(scenario, batch_size)
@@ -603,6 +606,9 @@ class _SumoWorldBase(RingSimulation):
         if self._closed:
             return
         self._closed = True
+        if os.getpid() != self._pid:
+            # a copy inherited through fork: the simulations belong to the parent
+            return
         for b in range(len(self._conns)):
             self._drop_connection(b)
         if self._libsumo:
