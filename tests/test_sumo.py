@@ -6,7 +6,6 @@ Networks are built into a temporary cache (``CARP_BENCH_CACHE``) for this module
 
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 import subprocess

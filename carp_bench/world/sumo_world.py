@@ -8,8 +8,8 @@ Two backends share one implementation:
   ``backend="traci"``, or one per process (e.g. ``gymnasium.make_vec(...,
   vectorization_mode="async")``). ``batch_size`` must be 1.
 * ``backend="traci"`` (:class:`TraciRingWorld`): each ring is its own ``sumo`` process
-  driven over a TraCI socket (slower; one TraCI round trip per vehicle and step). Any
-  number per process, and ``batch_size > 1`` (one SUMO process per ring).
+  driven over a TraCI socket (slower: one round trip per vehicle whose speed changed, per
+  step). Any number per process, and ``batch_size > 1`` (one SUMO process per ring).
 
 What SUMO does and does not decide. Behaviour (IDM humans with noise, the simulated
 driver, the safety rule) is computed above the backend, from the state SUMO reports, by
@@ -17,8 +17,9 @@ the same code as for the numpy backend. Every step each vehicle gets its end-of-
 speed with ``vehicle.setSpeed`` under speed mode :data:`SPEED_MODE` (= 32, "all checks
 off" in SUMO's TraCI documentation: SUMO neither caps the speed at its own safe speed nor
 at its acceleration limits), lane-change mode 0, and SUMO moves it with its default
-semi-implicit Euler update (``--step-method.ballistic false``), ``x' = x + v' dt``. After
-each step the world checks that SUMO applied exactly the commanded speeds.
+semi-implicit Euler update (``--step-method.ballistic false``), ``x' = x + v' dt``. A
+speed set this way holds until changed, so only changed speeds are sent. After each step
+the world checks that SUMO applied exactly the commanded speeds.
 
 SUMO's own checks stay on: collision detection (``--collision.action warn``, with
 ``--collision.mingap-factor 0`` so only a real overlap is a collision, as for the numpy
@@ -29,10 +30,11 @@ Network. A single-lane ring of four edges whose lengths (set explicitly, not fro
 drawn shape) sum to exactly ``ring_length_m``, without internal junction lanes, built
 with ``netconvert`` found through ``sumolib``/the ``eclipse-sumo`` wheel and cached per
 geometry in :func:`cache_dir`. A vehicle's ring position is the start offset of its edge
-plus its lane position, so positions match the numpy backend's to rounding (about
-1e-12 m). Vehicles loop on a route that repeats the ring 200 times (more than an episode drives);
-a vehicle two laps from its route's end gets the route afresh, so any episode length
-works. Each reset reloads the simulation with freshly placed vehicles.
+plus its lane position, so positions match the numpy backend's to rounding (measured:
+2e-11 m and 3e-12 m/s after a whole carp/Ring-v0 episode). Vehicles loop on a route
+that repeats the ring 200 times (more than an episode drives); a vehicle two laps from
+its route's end gets the route afresh, so any episode length works. Each reset reloads
+the simulation with freshly placed vehicles.
 
 Failures. Anything SUMO raises, a teleport, a vehicle leaving the network or SUMO not
 applying a commanded speed raises :class:`SimulationError` (a ``RuntimeError``) from
@@ -95,8 +97,8 @@ EMISSION_CLASS = "HBEFA4/PC_petrol_Euro-4"
 NUM_EDGES = 4
 #: Bumped when the generated network changes (part of the cache key).
 _GENERATOR_VERSION = 1
-#: Lane speed limit and vehicle maximum speed in SUMO, far above any commanded speed so
-#: SUMO never caps one [m/s].
+#: Lane speed limit and vehicle maximum speed in SUMO [m/s], far above any commanded
+#: speed (under speed mode 32 SUMO does not cap at them anyway: 500 m/s is applied).
 _SUMO_SPEED_CAP_MPS = 100.0
 #: Laps of the looping route beyond the first (SUMO's route ``repeat``). A vehicle
 #: within two laps of the route's end gets the route afresh, so episodes of any length run.
