@@ -77,6 +77,20 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path:
     return sub
 
 
+def _unloadable(name: str, scenario_id: str) -> str | None:
+    """Why the registered policy ``name`` cannot be made at the scenario's hold lengths."""
+    from carp_bench.policies import make_policy
+    from carp_bench.scenarios import get_scenario
+
+    sc = get_scenario(scenario_id)
+    try:
+        for h in sc.hold_steps_allowed:
+            make_policy(name, sc, h)
+    except Exception as err:  # whatever the factory raises: the policy is not ready
+        return f"{type(err).__name__}: {err}"
+    return None
+
+
 def _summary_lines(result: dict) -> list[str]:
     from carp_bench.cli import format_table
 
@@ -112,8 +126,15 @@ def _run_submit(args) -> int:
 
     names = [n for b in args.builtin for n in (policy_names() if b == "all" else [b])]
     optional = {n for n in names if "all" in args.builtin and n not in args.builtin}
-    paths = list(args.paths) + [_builtin_manifest(n, args.scenario, args.leaderboard_dir)
-                                for n in dict.fromkeys(names)]
+    paths = list(args.paths)
+    for n in dict.fromkeys(names):
+        sub_dir = args.leaderboard_dir / "submissions" / n
+        if n in optional and not (sub_dir / "manifest.json").exists():
+            reason = _unloadable(n, args.scenario)
+            if reason:
+                print(f"skipped {n}: {reason}")
+                continue
+        paths.append(_builtin_manifest(n, args.scenario, args.leaderboard_dir))
     if not paths:
         raise ValueError("nothing to submit; give submission directories or --builtin NAME")
     if args.out is not None and len(paths) > 1:
