@@ -55,9 +55,10 @@ def short(scenario_id="carp/Ring-v0", warmup=100, horizon=100):
 
 
 def run_episode(backend, seed=0, scenario="carp/Ring-v0", **kwargs):
-    """One episode with constant advice; every state of every vehicle, warm-up included.
+    """One episode with constant advice; the state of every vehicle after every step,
+    warm-up included (the initial state is checked by the world's reset itself).
 
-    Returns ``(positions, speeds, metrics)`` with ``(steps + 1, B, N)`` arrays.
+    Returns ``(positions, speeds, metrics)`` with ``(steps, B, N)`` arrays.
     """
     core = RingCore(scenario, backend=backend, driver_traits=TRAITS, **kwargs)
     states = []
@@ -71,7 +72,6 @@ def run_episode(backend, seed=0, scenario="carp/Ring-v0", **kwargs):
     try:
         B = core.batch_size
         core.reset(np.arange(B), seed + np.arange(B))
-        states.insert(0, None)  # placeholder for the initial state (not recorded)
         while not core.done.all():
             commands = core.simulated_commands()
             core.set_advice(np.full((B, 1), ADVICE_MPS), ~core.done)
@@ -79,7 +79,6 @@ def run_episode(backend, seed=0, scenario="carp/Ring-v0", **kwargs):
         metrics = [core.episode_metrics(b)[0] for b in range(B)]
     finally:
         core.close()
-    states = states[1:]
     return (np.array([s[0] for s in states]), np.array([s[1] for s in states]), metrics)
 
 
