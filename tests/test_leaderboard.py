@@ -245,3 +245,14 @@ def test_rendering_is_deterministic_and_ranked_by_cf():
     for hold in (50, 70, 100):
         cfs = [a["cf"]["mean"] for _, a in ranked(results, "carp/Ring-v0", hold)]
         assert cfs == sorted(cfs, reverse=True) and len(cfs) >= 2
+
+
+def test_board_flags_results_of_another_scenario_version():
+    from carp_bench.leaderboard.protocol import get_protocol
+    from carp_bench.leaderboard.render import load_results, render_markdown
+
+    results = load_results(BOARD)
+    protocols = {"carp/Ring-v0": get_protocol("carp/Ring-v0")}
+    assert "stale" not in render_markdown(results, protocols=protocols)
+    results[0]["protocol"] = {**results[0]["protocol"], "hash": "0" * 64}
+    assert "⚠ stale" in render_markdown(results, protocols=protocols)

@@ -18,13 +18,21 @@ def test_ray_executor_equals_local_and_serial(tmp_path):
     raiser = entry_point_submission(tmp_path / "ep", "ep", "ep_ray_raiser", """
         raise ValueError("no advice today")
         """)
+    sleeper = entry_point_submission(tmp_path / "sl", "sl", "ep_ray_sleeper", """
+        time.sleep(5.0)
+        return np.full(len(obs), 8.0)
+        """)
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         on_ray = score(mlp, protocol, executor="ray")
         failing = score(raiser, tiny_protocol(episodes=2, batch_size=2), executor="ray",
                         trust_code=True)
+        slow = score(sleeper, tiny_protocol(episodes=2, batch_size=1, budget_s=0.1),
+                     executor="ray", trust_code=True)
     finally:
         ray.shutdown()
+    assert [r["reason"] for r in slow["episodes"]] == \
+        ["advise() exceeded the time budget of 0.1 s per call"] * 2
     local = score(mlp, protocol, executor="local", workers=2)
     serial = score(mlp, protocol, executor="serial")
     assert dumps_result(on_ray) == dumps_result(local) == dumps_result(serial)

@@ -118,10 +118,13 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                     "| rank | policy | CF | IQM CF [95 % CI] | μ [m/s] | σ [m/s] | all-vehicle μ "
                     "[m/s] | collisions | \\|Δa\\| [m/s] | jumps > 4 m/s | episodes | authors |",
                     "|---:|---|---|---|---|---|---|---:|---|---|---:|---|"]
+            current = protocols[sc].hash if sc in protocols else None
             for rank, (r, a) in enumerate(rows, 1):
                 sub = r["submission"]
                 name = f"[{sub['name']}]({r['_path']})" if "_path" in r else sub["name"]
                 flag = "" if a["complete"] else " ⚠ incomplete"
+                if current and r["protocol"]["hash"] != current:
+                    flag += " ⚠ stale: scored under another version of the scenario; re-submit"
                 out.append(
                     f"| {rank if a['complete'] else '–'} | {name}{flag} | {_pm(a['cf'])} | "
                     f"{_iqm(a['cf'])} | {_pm(a['mu'])} | {_pm(a['sigma'])} | "
