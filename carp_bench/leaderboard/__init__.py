@@ -1,0 +1,39 @@
+"""The leaderboard harness: a fixed protocol, safe submissions, scoring, published boards.
+
+Layout (each module one job; pure statistics apart from I/O and plotting):
+
+* :mod:`~carp_bench.leaderboard.protocol` - the protocol of a scenario as versioned data
+  (``protocols/*.json``): hold lengths, episodes, seeds, stratified traits, batching,
+  time budget, bootstrap;
+* :mod:`~carp_bench.leaderboard.stats` - IQM, stratified bootstrap CI, the aggregates of
+  SPEC section 8, as pure functions over arrays;
+* :mod:`~carp_bench.leaderboard.submission` - submission directories and their manifest;
+  ONNX, safetensors MLP, Python entry point (``trust_code`` only), built-in policies;
+  pickles refused; :mod:`~carp_bench.leaderboard.mlp` the safe MLP formats and
+  :mod:`~carp_bench.leaderboard.export` the SB3 exporter;
+* :mod:`~carp_bench.leaderboard.runner` - one batch of episodes, a failing policy failing
+  its episodes (with the reason), never the run;
+* :mod:`~carp_bench.leaderboard.executors` - serial, local processes, Ray;
+* :mod:`~carp_bench.leaderboard.scorer` - the result file, resuming, ``verify``;
+* :mod:`~carp_bench.leaderboard.render` and :mod:`~carp_bench.leaderboard.diagrams` -
+  the Markdown board, the CF/CI plot, speed-time and position-time diagrams;
+* :mod:`~carp_bench.leaderboard.cli` - ``carp-bench submit | leaderboard | verify | plot |
+  export-sb3``.
+
+Typical use from Python::
+
+    from carp_bench.leaderboard import score, verify
+    result = score("my-submission/", out="leaderboards/carp/Ring-v0/mine.json")
+    print(verify("leaderboards/carp/Ring-v0/mine.json"))
+"""
+
+from __future__ import annotations
+
+from carp_bench.leaderboard.protocol import Protocol, ProtocolEpisode, get_protocol, protocol_ids
+from carp_bench.leaderboard.scorer import score, verify
+from carp_bench.leaderboard.stats import aggregate, iqm, stratified_bootstrap_ci
+from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
+
+__all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "score", "verify",
+           "aggregate", "iqm", "stratified_bootstrap_ci", "Submission", "SubmissionError",
+           "load_submission"]

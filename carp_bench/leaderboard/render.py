@@ -160,6 +160,13 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
             "3. `carp-bench leaderboard` re-renders this page; `carp-bench verify FILE` checks a "
             "result.",
             "",
+            "A result file records the protocol (id, version, sha256 of the protocol data and "
+            "the scenario's fields), the submission (manifest fields, sha256 of its files), the "
+            "package, Python and dependency versions and the git commit, one record per episode "
+            "(seed, traits, status, and CF, μ, σ, smoothness, collisions, or the failure's "
+            "reason) and per hold length the aggregates. No trajectories: `carp-bench plot "
+            "speed-time|position-time RESULT --episode N` re-simulates an episode from its seed.",
+            "",
             "A baseline registered in the package (`carp_bench.policies.register_policy`) is "
             "added with one command: `carp-bench submit --builtin NAME` (writes "
             "`leaderboards/submissions/NAME/manifest.json`, scores it, re-renders this page).",

@@ -295,8 +295,7 @@ def _import_policy_modules() -> None:
     """Import the modules that register built-in policies (the baselines), as the CLI does."""
     from carp_bench import cli
 
-    for module in cli.EXTENSION_MODULES:
-        importlib.import_module(module)
+    cli.load_extensions()
 
 
 def _builtin_hash(files_hash: str, policy: dict) -> str:
