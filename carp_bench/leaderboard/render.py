@@ -214,11 +214,12 @@ def render_leaderboard(leaderboard_dir: str | Path = "leaderboards", plot: bool 
     root = Path(leaderboard_dir)
     results = load_results(root)
     plots = {}
-    if plot:
-        for sc in sorted({r["scenario"] for r in results}):
-            if any(ranked(results, sc, h) for h in _holds(results, sc)):
-                rel = f"{sc}/cf_ci.png"
+    for sc in sorted({r["scenario"] for r in results}):
+        if any(ranked(results, sc, h) for h in _holds(results, sc)):
+            rel = f"{sc}/cf_ci.png"
+            if plot:
                 plot_cf_intervals(results, sc, root / rel)
+            if (root / rel).exists():  # without plot=True, link the one already there
                 plots[sc] = rel
     from carp_bench.leaderboard.protocol import get_protocol, protocol_ids
 
