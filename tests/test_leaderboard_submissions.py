@@ -56,9 +56,13 @@ def test_onnx_from_trained_sb3_model_matches_sb3_and_scores(tmp_path, protocol):
     np.testing.assert_array_equal(policy.advise(obs), np.linspace(0, 35, 36)[actions])
     result = score(sub, protocol, executor="serial")
     assert result["complete"]
-    # The same model exported as safetensors advises the same speeds.
-    st = export_sb3(tmp_path / "ppo.zip", tmp_path / "sub-st", name="ppo-st", authors=["T"],
-                    contact="t@example.org", scenario=tiny_scenario().id, fmt="safetensors")
+    # The same model exported as safetensors on the command line advises the same speeds.
+    from carp_bench.cli import main
+
+    st = tmp_path / "sub-st"
+    assert main(["export-sb3", str(tmp_path / "ppo.zip"), str(st), "--format", "safetensors",
+                 "--name", "ppo-st", "--authors", "T", "--contact", "t@example.org",
+                 "--scenario", tiny_scenario().id, "--hold-steps", "50"]) == 0
     np.testing.assert_array_equal(
         load_submission(st).make_policy(tiny_scenario(), 50).advise(obs), policy.advise(obs))
 
