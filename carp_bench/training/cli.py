@@ -236,6 +236,81 @@ def format_table1(ours: dict, holds=HOLDS, markdown: bool = False) -> str:
     return "\n".join(lines)
 
 
+_DESCRIPTIONS = {
+    "pcp": ("Piecewise-constant policy (PCP)",
+            "TRPO on R_PC = v_ego with an ideal driver (follows advice at once), Discrete(36) "
+            "speeds 0..35 m/s, MLP 2x64 tanh, started at the OSL speed; the best of seeds 0 "
+            "and 1 on 20 validation episodes (sampled traits) is shipped.",
+            "carp-bench train pcp --hold-steps {d} --seeds 0 1 --updates 40 --ship"),
+    "rp": ("Residual policy (RP)",
+           "TRPO on R_RP over the frozen shipped PCP of the same hold length, simulated driver "
+           "with sampled traits; observation (PC state, a_PC / v_max); Discrete(21) offsets "
+           "-10..+10 m/s; advice clip(a_PC + offset, 0, 35); started at offset 0.",
+           "carp-bench train rp --hold-steps {d} --seed 0 --updates 50 --ship"),
+    "ta-rp": ("Trait-aware residual policy (TA-RP)",
+              "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
+              "(offset + 7.5) / 15): an oracle.",
+              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates 50 --ship"),
+    "perp": ("Personalised residual policy (PeRP)",
+             "As RP, and it also observes the latent means of the two shipped DTI encoders "
+             "(dti-reaction, dti-offset) over the last 8 hold-boundary observations.",
+             "carp-bench train perp --hold-steps {d} --seed 0 --updates 50 --ship"),
+    "dti-reaction": ("Driver Trait Inference, reaction time",
+                     "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
+                     "(PC state, previous advice) of drivers under the shipped PCP's advice; "
+                     "reaction time varies (2..6 s, equal counts), offset fixed at 0.",
+                     "carp-bench train dti --trait reaction --hold-steps {d} --ship"),
+    "dti-offset": ("Driver Trait Inference, intentional offset",
+                   "As dti-reaction, with the offset varying (-7.5..7.5 m/s, equal counts) "
+                   "and the reaction time fixed at 4 s.",
+                   "carp-bench train dti --trait offset --hold-steps {d} --ship"),
+}
+
+
+def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -> list[Path]:
+    """A README per shipped baseline (what it is, how it was trained, its scores)."""
+    from carp_bench.baselines import baseline_dir
+
+    written = []
+    for name, (title, what, command) in _DESCRIPTIONS.items():
+        root = baseline_dir(name, holds[0]).parent
+        lines = [f"# {name}: {title}", "", what, "",
+                 "Weights: `d<δ>/policy.safetensors` (numpy-loadable, no pickles); config and "
+                 "training record: `d<δ>/config.json`.", "", "## Training", "",
+                 "| δ | command | wall time (2 shared cores) |", "|---|---|---|"]
+        for d in holds:
+            cfg_path = baseline_dir(name, d) / "config.json"
+            secs = json.loads(cfg_path.read_text()).get("train_seconds") if cfg_path.is_file() else None
+            lines.append(f"| {d} | `{command.format(d=d)}` | "
+                         f"{'-' if secs is None else f'{secs / 60:.1f} min'} |")
+        if name in ours:
+            lines += ["", f"## Scores on carp/Ring-v0 ({episodes} episodes, run seed {seed}, "
+                      "sampled traits; `carp-bench reproduce table1`)", "",
+                      "| δ | CF | μ [m/s] | σ [m/s] | paper CF / μ / σ |", "|---|---|---|---|---|"]
+            for d in holds:
+                s = ours[name][d]
+                paper = PAPER_TABLE1.get(name, {}).get(d)
+                lines.append(f"| {d} | {_pm(s['cf']['mean'], s['cf']['std'])} | "
+                             f"{_pm(s['mu']['mean'], s['mu']['std'])} | "
+                             f"{_pm(s['sigma']['mean'], s['sigma']['std'])} | "
+                             f"{' / '.join(_pm(*x) for x in paper) if paper else '-'} |")
+        if name.startswith("dti-"):
+            lines += ["", "## Held-out trait classification from the 2-D latent", "",
+                      "| δ | nearest centroid | logistic regression | chance | test windows |",
+                      "|---|---|---|---|---|"]
+            for d in holds:
+                cfg_path = baseline_dir(name, d) / "config.json"
+                if cfg_path.is_file():
+                    a = json.loads(cfg_path.read_text())["accuracy"]
+                    lines.append(f"| {d} | {a['nearest_centroid']:.3f} | "
+                                 f"{a['logistic_regression']:.3f} | {a['chance']:.3f} | "
+                                 f"{a['test_windows']} |")
+        root.mkdir(parents=True, exist_ok=True)
+        (root / "README.md").write_text("\n".join(lines) + "\n")
+        written.append(root / "README.md")
+    return written
+
+
 def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.add_argument("table", choices=["table1"])
     p.add_argument("--episodes", type=int, default=100)
@@ -244,6 +319,8 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policies", nargs="+", default=list(TABLE1_POLICIES))
     p.add_argument("--json", type=Path, default=None)
     p.add_argument("--markdown", type=Path, default=None, help="write the table as Markdown")
+    p.add_argument("--write-readmes", action="store_true",
+                   help="write each shipped baseline's README with these scores")
     p.add_argument("--no-progress", action="store_true")
 
 
@@ -272,6 +349,9 @@ def _run_reproduce(args) -> int:
                                          "seed": args.seed}, indent=1))
     if args.markdown:
         args.markdown.write_text(format_table1(ours, tuple(args.hold_steps), markdown=True) + "\n")
+    if args.write_readmes:
+        for path in write_readmes(ours, tuple(args.hold_steps), args.episodes, args.seed):
+            print(f"wrote {path}")
     return 0
 
 

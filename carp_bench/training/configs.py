@@ -46,8 +46,11 @@ class RLConfig:
     a 1e-4 critic cannot fit returns of O(100) and the advantages stay noise."""
     gamma: float = 0.99
     """Discount per hold (the paper's)."""
-    gae_lambda: float = 0.95
-    """GAE lambda (SB3 default; the paper does not say)."""
+    gae_lambda: float = 1.0
+    """GAE lambda. CHANGED from SB3's 0.95 (the paper does not say) to 1 (Monte-Carlo
+    advantages): the critic sees only the ego's PC state, not the wave, so bootstrapped
+    advantages favour myopic high advice; with 0.95, TRPO *lowered* the PCP's return from
+    its OSL start (401 -> 379 in 40 updates at delta=50), with 1 it rose (401 -> 405)."""
     n_steps: int | None = None
     """Holds per ring per update; ``None`` = one whole episode (ceil(3000 / delta)), so
     every update sees complete episodes of all rings."""
