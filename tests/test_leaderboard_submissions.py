@@ -285,3 +285,13 @@ def test_policy_returning_garbage_fails(tmp_path):
     result = score(root, tiny_protocol(episodes=1, batch_size=1), executor="serial",
                    trust_code=True)
     assert "not numbers" in result["episodes"][0]["reason"]
+
+
+def test_safetensors_whose_header_looks_like_a_pickle_is_accepted(tmp_path):
+    """A safetensors header of 640 bytes starts with b"\\x80\\x02", like a pickle."""
+    from carp_bench.leaderboard.submission import _is_pickle
+
+    path = tmp_path / "p.safetensors"
+    path.write_bytes((640).to_bytes(8, "little") + b"{}")
+    assert path.read_bytes()[:2] == b"\x80\x02" and not _is_pickle(path)
+    assert _is_pickle(path.rename(tmp_path / "p.bin"))

@@ -75,8 +75,13 @@ class SubmissionError(ValueError):
 
 
 def _is_pickle(path: Path) -> bool:
+    """A pickle by its name, its first bytes (protocol 2-5 opcode) or, for a zip (SB3,
+    torch.save), its members. ``.safetensors`` is exempt from the byte test: its 8-byte
+    header length can start like a pickle, and it is never unpickled."""
     if path.suffix.lower() in _PICKLE_SUFFIXES:
         return True
+    if path.suffix.lower() == ".safetensors":
+        return False
     try:
         with open(path, "rb") as f:
             head = f.read(2)
