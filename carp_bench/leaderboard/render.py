@@ -169,7 +169,10 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
             "",
             "A baseline registered in the package (`carp_bench.policies.register_policy`) is "
             "added with one command: `carp-bench submit --builtin NAME` (writes "
-            "`leaderboards/submissions/NAME/manifest.json`, scores it, re-renders this page).",
+            "`leaderboards/submissions/NAME/manifest.json`, scores it, re-renders this page); "
+            "`carp-bench submit --builtin all --only-missing` adds every registered policy that "
+            "loads and has no up-to-date result (learned baselines appear once their weights "
+            "ship).",
             ""]
     return "\n".join(out)
 
