@@ -59,32 +59,51 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     _add_executor(p)
 
 
-def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path:
+def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
+    """Write (or refresh) ``root/submissions/NAME/manifest.json`` for a registered policy.
+
+    ``hold_steps`` is refreshed to the hold lengths the policy can be made for now (a
+    learned baseline may ship weights for some first); other fields of an existing
+    manifest are kept. None (and a message) if it can be made for none.
+    """
+    import json
+
     from carp_bench.leaderboard.submission import write_manifest
     from carp_bench.policies import policy_names
     from carp_bench.scenarios import get_scenario
 
     if name not in policy_names():
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
+    sc = get_scenario(scenario_id)
+    holds, reasons = [], []
+    for h in sc.hold_steps_allowed:
+        reason = _unloadable(name, sc.id, (h,))
+        (reasons.append(f"δ={h}: {reason}") if reason else holds.append(h))
+    if not holds:
+        print(f"skipped {name}: " + "; ".join(reasons))
+        return None
     sub = root / "submissions" / name
-    if not (sub / "manifest.json").exists():
-        sc = get_scenario(scenario_id)
-        write_manifest(sub, name=name, authors=["carp-bench developers"],
-                       contact="https://github.com/carp-bench/carp-bench/issues",
-                       scenario=sc.id, hold_steps=list(sc.hold_steps_allowed), kind="builtin",
-                       policy={"name": name}, description=f"The built-in policy {name!r}.")
-        print(f"wrote {sub / 'manifest.json'}")
+    path = sub / "manifest.json"
+    fields = json.loads(path.read_text()) if path.exists() else dict(
+        name=name, authors=["carp-bench developers"],
+        contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
+        kind="builtin", policy={"name": name}, description=f"The built-in policy {name!r}.")
+    if fields.get("hold_steps") != holds or not path.exists():
+        fields["hold_steps"] = holds
+        write_manifest(sub, **fields)
+        print(f"wrote {path} (hold_steps {holds})")
     return sub
 
 
-def _unloadable(name: str, scenario_id: str) -> str | None:
-    """Why the registered policy ``name`` cannot be made at the scenario's hold lengths."""
+def _unloadable(name: str, scenario_id: str, holds=None) -> str | None:
+    """Why the registered policy ``name`` cannot be made at ``holds`` (default: all the
+    scenario's hold lengths), or None."""
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
 
     sc = get_scenario(scenario_id)
     try:
-        for h in sc.hold_steps_allowed:
+        for h in holds or sc.hold_steps_allowed:
             make_policy(name, sc, h)
     except Exception as err:  # whatever the factory raises: the policy is not ready
         return f"{type(err).__name__}: {err}"
@@ -128,13 +147,11 @@ def _run_submit(args) -> int:
     optional = {n for n in names if "all" in args.builtin and n not in args.builtin}
     paths = list(args.paths)
     for n in dict.fromkeys(names):
-        sub_dir = args.leaderboard_dir / "submissions" / n
-        if n in optional and not (sub_dir / "manifest.json").exists():
-            reason = _unloadable(n, args.scenario)
-            if reason:
-                print(f"skipped {n}: {reason}")
-                continue
-        paths.append(_builtin_manifest(n, args.scenario, args.leaderboard_dir))
+        sub_dir = _builtin_manifest(n, args.scenario, args.leaderboard_dir)
+        if sub_dir is not None:
+            paths.append(sub_dir)
+        elif n not in optional:
+            raise ValueError(f"policy {n!r} cannot be made for any hold length of {args.scenario}")
     if not paths:
         raise ValueError("nothing to submit; give submission directories or --builtin NAME")
     if args.out is not None and len(paths) > 1:
