@@ -33,7 +33,8 @@ code the file names, so scoring one would let a submission take over the machine
 to ONNX or safetensors instead (``carp-bench export-sb3``).
 
 The submission hash (sha256 over every file's relative path and bytes, ``__pycache__``
-excluded; for a ``builtin`` with shipped weights also over ``carp_bench/_baselines/``) is
+excluded; for a ``builtin`` with shipped weights also over the folders it loads from
+``carp_bench/_baselines/``) is
 recorded with the result, so a result names exactly what was scored.
 """
 
@@ -303,18 +304,40 @@ def _import_policy_modules() -> None:
     cli.load_extensions()
 
 
+def _shipped_dirs(name: str) -> list[str]:
+    """The folders under ``carp_bench/_baselines/`` a learned baseline loads: its own, the
+    PCP's for a residual policy, the DTI encoders' for PeRP."""
+    try:
+        from carp_bench.baselines import DTI_TRAITS, RESIDUAL_VARIANTS
+    except ImportError:  # pragma: no cover - the baselines module is part of the package
+        return [name]
+    dirs = [name]
+    if name in RESIDUAL_VARIANTS:
+        dirs.append("pcp")
+    if name == "perp":
+        dirs += [f"dti-{t}" for t in DTI_TRAITS]
+    return dirs
+
+
 def _builtin_hash(files_hash: str, policy: dict) -> str:
     """A builtin's hash: its manifest, and the weights the package ships for it.
 
-    When ``carp_bench/_baselines/<name>/`` exists (a learned baseline), every file under
-    ``carp_bench/_baselines/`` is covered (residual policies also load the PCP and DTI
-    weights), so retrained weights give a new hash.
+    When ``carp_bench/_baselines/<name>/`` exists (a learned baseline), the files of the
+    folders it loads (:func:`_shipped_dirs`) are covered too, so retrained weights give a
+    new hash, and weights of other baselines do not.
     """
     names = [policy.get("name")] if "name" in policy else [v.get("name") for v in policy.values()]
     shipped = Path(__file__).resolve().parents[1] / "_baselines"
-    if not any(isinstance(n, str) and (shipped / n).is_dir() for n in names):
-        return files_hash
-    return hashlib.sha256((files_hash + submission_hash(shipped)).encode()).hexdigest()
+    h = hashlib.sha256(files_hash.encode())
+    found = False
+    for name in names:
+        if not isinstance(name, str) or not (shipped / name).is_dir():
+            continue
+        for d in _shipped_dirs(name):
+            if (shipped / d).is_dir():
+                h.update(f"{d}:{submission_hash(shipped / d)}".encode())
+                found = True
+    return h.hexdigest() if found else files_hash
 
 
 def write_manifest(root: str | Path, **fields) -> Path:
