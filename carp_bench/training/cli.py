@@ -146,11 +146,13 @@ def _run_plot(args) -> int:
     from carp_bench.baselines import baseline_dir, load_safetensors
     from carp_bench.plots import _pyplot
 
+    hold = args.hold_steps or 50
+    out = args.out or Path(f"dti-latents-d{hold}.png")
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
     for ax, trait, folder in zip(axes, ("reaction", "offset"),
-                                 args.path or [baseline_dir(f"dti-{t}", args.hold_steps)
-                                               for t in ("reaction", "offset")]):
+                                 getattr(args, "path", None)
+                                 or [baseline_dir(f"dti-{t}", hold) for t in ("reaction", "offset")]):
         data, _ = load_safetensors(Path(folder) / "latents.safetensors")
         acc = json.loads((Path(folder) / "config.json").read_text())["accuracy"]
         z, y = data["latent"], data["label"]
@@ -168,11 +170,69 @@ def _run_plot(args) -> int:
         ax.set_ylabel("z2")
         ax.legend(markerscale=3, fontsize=7, loc="best")
     fig.tight_layout()
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(args.out, dpi=120)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
     plt.close(fig)
-    print(f"wrote {args.out}")
+    print(f"wrote {out}")
     return 0
+
+
+def _register_plot() -> None:
+    """``carp-bench plot dti-latents`` beside any other ``plot`` figures.
+
+    The leaderboard registers ``carp-bench plot {speed-time,position-time} RESULT
+    --episode N``; rather than replace it, its parser is extended with the
+    ``dti-latents`` choice (its required arguments become required only for its own
+    figures) and each run goes to the owner of the chosen figure."""
+    from carp_bench.cli import SUBCOMMANDS
+
+    try:
+        import carp_bench.leaderboard.cli  # noqa: F401  (registers its `plot` first)
+    except Exception:  # pragma: no cover - the leaderboard is optional here
+        pass
+    prev = SUBCOMMANDS.get("plot")
+    if prev is None:
+        register_subcommand("plot", _configure_plot, _run_plot)
+        return
+    prev_configure, prev_run = prev
+
+    def configure(p: argparse.ArgumentParser) -> None:
+        prev_configure(p)
+        figure, required = None, []
+        for action in p._actions:
+            if action.option_strings:
+                if action.required:
+                    action.required = False
+                    required.append(action.dest)
+            elif figure is None and action.choices is not None:
+                figure = action.dest
+                action.choices = list(action.choices) + ["dti-latents"]
+            elif figure is not None:
+                action.nargs = "?"
+                required.append(action.dest)
+        if figure is None:  # not a figure-choice parser: leave it alone
+            raise RuntimeError("cannot extend `carp-bench plot`")
+        if "--path" not in p._option_string_actions:
+            p.add_argument("--path", type=Path, nargs=2, default=None,
+                           metavar=("REACTION", "OFFSET"),
+                           help="dti-latents: folders of the two DTI models (default: shipped)")
+        for opt, kw in (("--hold-steps", dict(type=int, default=None)),
+                        ("--out", dict(type=Path, default=None))):
+            if opt not in p._option_string_actions:
+                p.add_argument(opt, **kw)
+        p.set_defaults(_plot_figure=figure, _plot_required=required)
+        p.description = (p.description or "") + " `dti-latents`: the DTI latent spaces."
+
+    def run(args) -> int:
+        if getattr(args, args._plot_figure) == "dti-latents":
+            return _run_plot(args)
+        missing = [d for d in args._plot_required if getattr(args, d, None) is None]
+        if missing:
+            raise ValueError(f"plot {getattr(args, args._plot_figure)} needs: "
+                             + ", ".join(missing))
+        return prev_run(args)
+
+    register_subcommand("plot", configure, run)
 
 
 # ---------------------------------------------------------------------------- reproduce
@@ -356,5 +416,5 @@ def _run_reproduce(args) -> int:
 
 
 register_subcommand("train", _configure_train, _run_train)
-register_subcommand("plot", _configure_plot, _run_plot)
+_register_plot()
 register_subcommand("reproduce", _configure_reproduce, _run_reproduce)

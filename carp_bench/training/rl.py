@@ -256,6 +256,8 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
     model.learn(total_timesteps=max(cfg.total_timesteps - done_steps, 0), callback=callback,
                 reset_num_timesteps=not (resume and ckpt.is_file()))
     seconds = time.time() - start
+    if resume and (run / "summary.json").is_file():  # a resumed run's time is the sum
+        seconds += json.loads((run / "summary.json").read_text()).get("seconds", 0.0)
     callback.save()
     env.close()
     extra = {"train_seconds": round(seconds, 1), "timesteps": int(model.num_timesteps)}
