@@ -256,3 +256,37 @@ def test_board_flags_results_of_another_scenario_version():
     assert "stale" not in render_markdown(results, protocols=protocols)
     results[0]["protocol"] = {**results[0]["protocol"], "hash": "0" * 64}
     assert "⚠ stale" in render_markdown(results, protocols=protocols)
+
+
+@pytest.mark.slow
+def test_killed_submit_resumes_from_its_partial_file(tmp_path):
+    """`carp-bench submit` killed (SIGKILL) after its first batch; the rerun scores only
+    the rest, and the result equals an uninterrupted run's."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "osl.json"
+    partial = tmp_path / "osl.json.partial.jsonl"
+    entry = "import sys; from carp_bench.cli import main; sys.exit(main())"
+    cmd = [sys.executable, "-c", entry, "submit", str(REPO / "leaderboards/submissions/osl"),
+           "--episodes", "75", "--hold-steps", "50", "--executor", "serial", "--no-progress",
+           "--out", str(out)]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if partial.exists() and len(partial.read_text().splitlines()) >= 2:
+            break
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    kept = len(partial.read_text().splitlines()) - 1
+    assert 1 <= kept < 3 and not out.exists()
+    done = subprocess.run(cmd, cwd=tmp_path, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert f"resuming: {kept} of 3 batches already scored" in done.stdout
+    again = tmp_path / "again.json"
+    subprocess.run(cmd[:-1] + [str(again)], cwd=tmp_path, check=True, capture_output=True)
+    assert read(out)["episodes"] == read(again)["episodes"]
+    assert dumps_aggregates(read(out)) == dumps_aggregates(read(again))

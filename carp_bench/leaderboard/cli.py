@@ -137,7 +137,7 @@ def _run_submit(args) -> int:
 
     from carp_bench.leaderboard.protocol import get_protocol
     from carp_bench.leaderboard.render import render_leaderboard
-    from carp_bench.leaderboard.scorer import result_path, score
+    from carp_bench.leaderboard.scorer import plan, result_path, resumable, score
     from carp_bench.leaderboard.submission import load_submission
 
     from carp_bench.leaderboard.submission import SubmissionError
@@ -176,6 +176,9 @@ def _run_submit(args) -> int:
         print(f"scoring {sub.name!r} ({sub.kind}, sha256 {sub.hash[:12]}) on {protocol.full_id}: "
               f"{len(holds)} hold lengths x {len(protocol.episodes)} episodes, executor "
               f"{args.executor}", file=sys.stderr)
+        if not args.no_resume and (kept := resumable(sub, protocol, out)):
+            print(f"resuming: {kept} of {len(plan(sub, protocol))} batches already scored "
+                  f"in {out.name}.partial.jsonl")
         bar = tqdm(total=None, unit="batch", disable=args.no_progress, file=sys.stderr, leave=False)
 
         def on_chunk(chunk, done, total):

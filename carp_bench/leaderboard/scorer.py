@@ -116,6 +116,12 @@ def _load_partial(path: Path, header: dict) -> dict[str, dict]:
     return done
 
 
+def resumable(sub: Submission, protocol: Protocol, out: str | Path) -> int:
+    """How many batches a run writing ``out`` would take from its partial file."""
+    out = Path(out)
+    return len(_load_partial(out.with_name(out.name + ".partial.jsonl"), _header(sub, protocol)))
+
+
 def _portable_path(path: Path) -> str:
     try:
         return path.resolve().relative_to(Path.cwd().resolve()).as_posix()
