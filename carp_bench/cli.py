@@ -22,7 +22,8 @@ __all__ = ["main", "build_parser", "format_table", "SUBCOMMANDS"]
 SUBCOMMANDS: dict[str, tuple[Callable, Callable]] = {}
 #: Modules imported by :func:`main` that register subcommands and policies on import.
 EXTENSION_MODULES: list[str] = ["carp_bench.baselines", "carp_bench.training.cli",
-                                "carp_bench.leaderboard.cli", "carp_bench.penetration"]
+                                "carp_bench.leaderboard.cli", "carp_bench.penetration",
+                                "carp_bench.shared_advisor"]
 
 
 def load_extensions() -> None:
@@ -75,12 +76,12 @@ def summary_row(label: str, hold_steps: int, summary: dict) -> dict:
             "sigma": _pm(summary.get("sigma")),
             "sys": _pm(summary.get("system_mean_speed_mps")),
             "jumps": _pm(summary.get("advice_jumps"), 1),
-            "coll": str(summary["collisions"])}
+            "coll": str(summary["collisions"]), "failed": str(summary.get("failed", 0))}
 
 
 SUMMARY_COLUMNS = [("policy", "policy"), ("hold", "δ"), ("n", "episodes"), ("cf", "CF"),
                    ("mu", "μ [m/s]"), ("sigma", "σ [m/s]"), ("sys", "all-vehicle μ [m/s]"),
-                   ("jumps", "jumps>4"), ("coll", "collisions")]
+                   ("jumps", "jumps>4"), ("coll", "collisions"), ("failed", "failed")]
 
 
 def _add_common(p: argparse.ArgumentParser) -> None:

@@ -20,6 +20,7 @@ from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore, validate_hold_steps
 from carp_bench.policies import Advisor
 from carp_bench.scenarios import Scenario, get_scenario
+from carp_bench.world import SimulationError
 
 __all__ = ["episode_seeds", "evaluate", "play", "osl_sweep", "summarise", "EvaluationResult", "SUMMARY_KEYS"]
 
@@ -54,8 +55,12 @@ class EvaluationResult:
 
 
 def summarise(episodes: Sequence[dict]) -> dict:
-    """Mean and population std over episodes of each figure, plus counts."""
+    """Mean and population std over the episodes that did not fail, plus counts (failed
+    episodes, flagged by the simulator, are counted and left out of the means)."""
     out: dict = {"episodes": len(episodes)}
+    failed = [e for e in episodes if e.get("failed")]
+    episodes = [e for e in episodes if not e.get("failed")]
+    out["failed"] = len(failed)
     for key in SUMMARY_KEYS:
         values = np.array([e[key] for e in episodes if key in e], dtype=float)
         if values.size:
@@ -98,8 +103,21 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
                     core.close()
                 core = RingCore(scenario, batch_size=len(batch), hold_steps=hold_steps,
                                 backend=backend)
-            core.reset(np.arange(len(batch)), batch, ring_traits=traits[start:start + len(batch)])
-            play(policy, core, on_hold=lambda: bar.update(len(batch)))
+            try:
+                core.reset(np.arange(len(batch)), batch,
+                           ring_traits=traits[start:start + len(batch)])
+                play(policy, core, on_hold=lambda: bar.update(len(batch)))
+            except SimulationError as err:
+                # The simulator failed (e.g. SUMO): flag these episodes, keep going.
+                for b, s in enumerate(batch):
+                    result.episodes.append({
+                        "episode": start + b, "seed": int(s), "hold_steps": hold_steps,
+                        "scenario": scenario.id, "backend": backend, "failed": True,
+                        "error": f"{type(err).__name__}: {err}",
+                        "traits": core.traits[b][0].as_dict()})
+                core.close()
+                core = None
+                continue
             for b in range(len(batch)):
                 record = core.episode_metrics(b)[0]
                 record.update(episode=start + b, hold_steps=hold_steps, scenario=scenario.id,

@@ -112,3 +112,17 @@ def test_bad_scenario_definition():
         Scenario(id="nonsense")
     with pytest.raises(ValueError, match="num_vehicles=100 is invalid"):
         Scenario(id="test/Crowded-v0", num_vehicles=100)
+
+
+def test_render_mode_human_needs_a_sumo_backend():
+    with pytest.raises(ValueError, match="render_mode='human' shows sumo-gui and needs backend"):
+        gym.make("carp/Ring-v0", render_mode="human")
+    with pytest.raises(ValueError, match="render_mode='rgb_array' is invalid; allowed: \\[None, 'human'\\]"):
+        carp_bench.parallel_env(render_mode="rgb_array")
+
+
+def test_penetration_and_num_advised_are_exclusive():
+    with pytest.raises(ValueError, match="give num_advised or penetration, not both"):
+        carp_bench.parallel_env(num_advised=2, penetration=0.1)
+    with pytest.raises(ValueError, match="penetration=1.5 is invalid; allowed: a fraction in \\(0, 1\\]"):
+        carp_bench.advisors_parallel_env(penetration=1.5)

@@ -418,3 +418,32 @@ def test_async_vector_env_with_libsumo_matches_numpy():
     finally:
         envs.close()
         ref.close()
+
+
+@pytest.mark.sumo
+def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
+    """A SUMO failure fails that episode with the reason; the others are scored."""
+    pytest.importorskip("libsumo")
+    from carp_bench.evaluation import evaluate
+    from carp_bench.policies import ConstantAdvice
+    from carp_bench.world import SimulationError
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    original = SumoRingWorld.step
+    calls = {"n": 0}
+
+    def flaky(self, next_speeds, active=None):
+        calls["n"] += 1
+        if calls["n"] == 950:  # inside the first episode's horizon
+            raise SimulationError("vehicle v3 teleported (injected)")
+        return original(self, next_speeds, active)
+
+    monkeypatch.setattr(SumoRingWorld, "step", flaky)
+    short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumo-v0", horizon_steps=200)
+    res = evaluate(ConstantAdvice(8.0), short, 50, episodes=2, seed=0, backend="sumo",
+                   progress=False)
+    first, second = res.episodes
+    assert first["failed"] and "teleported (injected)" in first["error"]
+    assert not second.get("failed") and second["steps"] == 200
+    assert res.summary["failed"] == 1 and res.summary["episodes"] == 2
+    assert res.summary["cf"]["mean"] == pytest.approx(second["cf"])

@@ -44,7 +44,10 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
     is no agent death, so SuperSuit's ``black_death`` wrapper is not needed.
 
     ## Arguments
-    As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options.
+    As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options;
+    ``observe_previous_advice=True`` appends the advisor's advice in force / 35 (0 before
+    the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
+    observation.
     """
 
     metadata = {"name": "carp_ring_advisors_v0", "render_modes": [], "is_parallelizable": True}
@@ -54,6 +57,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, placement: str = "even",
                  backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
+                 observe_previous_advice: bool = False,
                  render_mode: str | None = None) -> None:
         if render_mode is not None:
             raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
@@ -71,7 +75,11 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         self.possible_agents = [f"advisor_{j}" for j in range(self.num_advised)]
         self.agents: list[str] = []
         self.render_mode = None
-        self._obs_space = advisor_observation_space(self.observe_traits)
+        self.observe_previous_advice = bool(observe_previous_advice)
+        base = advisor_observation_space(self.observe_traits)
+        if self.observe_previous_advice:
+            base = type(base)(0.0, 1.0, shape=(base.shape[0] + 1,), dtype=np.float32)
+        self._obs_space = base
         self._np_random = np.random.default_rng()
 
     @functools.lru_cache(maxsize=None)
@@ -123,6 +131,9 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
     def _observations(self) -> dict:
         core = self.core
         obs = (core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs())[0]
+        if self.observe_previous_advice:
+            previous = np.nan_to_num(core.advice[0], nan=0.0) / self.scenario.max_advice_mps
+            obs = np.concatenate([obs, previous[:, None]], axis=1)
         return {a: obs[j].astype(np.float32) for j, a in enumerate(self.possible_agents)}
 
     def _info(self, j: int, means: dict | None, metrics: list | None = None) -> dict:

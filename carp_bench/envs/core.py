@@ -44,7 +44,7 @@ from carp_bench.scoring import ego_metrics
 from carp_bench.world import RingSimulation, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "PLACEMENTS", "ADVISOR_OBS_DIM",
-           "validate_hold_steps", "resolve_traits", "resolve_num_advised", "advised_indices"]
+           "validate_hold_steps", "resolve_traits", "render_gui", "RENDER_MODES", "resolve_num_advised", "advised_indices"]
 
 REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
@@ -72,6 +72,20 @@ def validate_hold_steps(hold_steps, scenario: Scenario) -> int:
             f"[1, {scenario.horizon_steps}] (the paper's: {list(scenario.hold_steps_allowed)})"
         )
     return int(hold_steps)
+
+
+RENDER_MODES = (None, "human")
+_GUI_BACKENDS = ("sumo", "traci")
+
+
+def render_gui(render_mode, backend: str) -> bool:
+    """Whether ``render_mode`` asks for SUMO's GUI; ``ValueError`` if it is not allowed."""
+    if render_mode not in RENDER_MODES:
+        raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: {list(RENDER_MODES)}")
+    if render_mode == "human" and backend not in _GUI_BACKENDS:
+        raise ValueError(f"render_mode='human' shows sumo-gui and needs backend in "
+                         f"{list(_GUI_BACKENDS)}; got backend={backend!r}")
+    return render_mode == "human"
 
 
 def resolve_traits(driver_traits, num_advised: int,
@@ -135,7 +149,7 @@ class RingCore:
                  placement: str = "even", backend: str = "numpy",
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
-                 world: RingSimulation | None = None) -> None:
+                 world: RingSimulation | None = None, gui: bool = False) -> None:
         self.scenario = sc = get_scenario(scenario)
         self.hold_steps = validate_hold_steps(hold_steps, sc)
         if reward not in REWARDS:
@@ -155,7 +169,8 @@ class RingCore:
         self.driver_traits = resolve_traits(driver_traits, k, self.trait_distribution)
         self.weights = reward_weights
         self.record = bool(record)
-        self.world = world if world is not None else make_world(backend, sc, batch_size)
+        options = {"gui": True} if gui else {}
+        self.world = world if world is not None else make_world(backend, sc, batch_size, **options)
         self.backend = self.world.name
         self.batch_size = B = self.world.batch_size
         N, H = sc.num_vehicles, sc.horizon_steps

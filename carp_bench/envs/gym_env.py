@@ -8,7 +8,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore
+from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
@@ -21,11 +21,13 @@ class _AdvisorView:
 
     def _setup(self, num_envs: int, scenario, hold_steps, reward, driver_traits,
                observe_traits, advice_levels, backend, trait_distribution, record,
-               world=None) -> None:
+               render_mode=None) -> None:
+        gui = render_gui(render_mode, backend)
         self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
                              hold_steps=hold_steps, reward=reward, backend=backend,
                              driver_traits=driver_traits, trait_distribution=trait_distribution,
-                             record=record, world=world)
+                             record=record, gui=gui)
+        self.render_mode = render_mode
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.observe_traits = bool(observe_traits)
@@ -97,25 +99,26 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     :class:`~carp_bench.behaviour.DriverTraits`), ``observe_traits`` (bool),
     ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
     ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
-    trajectory, see :meth:`trajectory`).
+    trajectory, see :meth:`trajectory`), ``render_mode`` (None, or "human": sumo-gui shows
+    the ring live; needs ``backend="sumo"`` or ``"traci"`` and a display).
 
     ## Version History
     * v0: initial release.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["human"]}
 
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, reward: str = "pc",
                  driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
                  backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
                  record: bool = False, render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
         self._setup(1, scenario, hold_steps, reward, driver_traits, observe_traits,
-                    advice_levels, backend, trait_distribution, record)
+                    advice_levels, backend, trait_distribution, record, render_mode)
         self.observation_space = self._single_obs_space
         self.action_space = self.codec.space
-        self.render_mode = render_mode
+
+    def render(self) -> None:
+        """With ``render_mode="human"`` sumo-gui shows the ring live; nothing to return."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -159,23 +162,20 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
     seeded the same way. ``reset(options={"ring_traits": [...]})`` fixes traits per env.
     """
 
-    metadata = {"render_modes": [], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": ["human"], "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, backend: str = "numpy",
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
                  render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
         self._setup(num_envs, scenario, hold_steps, reward, driver_traits, observe_traits,
-                    advice_levels, backend, trait_distribution, record)
+                    advice_levels, backend, trait_distribution, record, render_mode)
         self.num_envs = self.core.batch_size
         self.single_observation_space = self._single_obs_space
         self.single_action_space = self.codec.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self.render_mode = None
         self._seeders: list[np.random.Generator] = [np.random.default_rng() for _ in range(self.num_envs)]
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
 

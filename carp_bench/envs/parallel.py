@@ -8,7 +8,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, resolve_num_advised
+from carp_bench.envs.core import RingCore, render_gui, resolve_num_advised
 from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
@@ -90,7 +90,7 @@ class CarpRingParallelEnv(ParallelEnv):
     ## Arguments
     ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1) or
     ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
-    one), ``reward``,
+    one), ``reward``, ``render_mode`` (None, or "human": sumo-gui, with a SUMO backend),
     ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
     one per driver), ``observe_traits``, ``advice_levels``, ``placement``, ``backend``,
     ``trait_distribution``, ``record``.
@@ -99,7 +99,7 @@ class CarpRingParallelEnv(ParallelEnv):
     * v0: initial release.
     """
 
-    metadata = {"name": "carp_ring_v0", "render_modes": [], "is_parallelizable": True}
+    metadata = {"name": "carp_ring_v0", "render_modes": ["human"], "is_parallelizable": True}
 
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
                  num_advised: int | None = None, reward: str = "pc", driver_traits=None,
@@ -107,14 +107,13 @@ class CarpRingParallelEnv(ParallelEnv):
                  placement: str = "even", backend: str = "numpy",
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
                  render_mode: str | None = None, penetration: float | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
         num_advised = resolve_num_advised(num_advised, penetration,
                                           get_scenario(scenario).num_vehicles)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,
-                             trait_distribution=trait_distribution, record=record)
+                             trait_distribution=trait_distribution, record=record,
+                             gui=render_gui(render_mode, backend))
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = k = self.core.num_advised
@@ -238,6 +237,9 @@ class CarpRingParallelEnv(ParallelEnv):
             infos[self.advisors[j]] = dict(base, advice_due=due)
             infos[self.driver_agents[j]] = dict(base)
         return infos
+
+    def render(self) -> None:
+        """With ``render_mode="human"`` sumo-gui shows the ring live; nothing to return."""
 
     def state(self) -> np.ndarray:
         """Global state: positions [m] and speeds [m/s] of all vehicles, ``(2, N)``."""

@@ -26,7 +26,12 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 
-__all__ = ["RingSimulation", "ring_gaps"]
+__all__ = ["RingSimulation", "ring_gaps", "SimulationError"]
+
+
+class SimulationError(RuntimeError):
+    """The simulator failed (e.g. SUMO raised, a vehicle teleported or left the network,
+    or a commanded speed was not applied). The episode cannot go on; reset the world."""
 
 
 def ring_gaps(positions_m: np.ndarray, ring_length_m: float, vehicle_length_m: float) -> np.ndarray:

@@ -68,7 +68,7 @@ from pathlib import Path
 import numpy as np
 
 from carp_bench.scenarios import Scenario
-from carp_bench.world.base import RingSimulation
+from carp_bench.world.base import RingSimulation, SimulationError
 
 __all__ = [
     "SimulationError",
@@ -108,9 +108,7 @@ _SPEED_TOLERANCE_MPS = 1e-9
 _STEP_VARS = None  # filled lazily with TraCI constants
 
 
-class SimulationError(RuntimeError):
-    """SUMO failed: it raised, a vehicle teleported or left the network, or it did not
-    apply a commanded speed. The episode cannot go on; reset the world."""
+# SimulationError lives in world.base (any backend may raise it); re-exported here.
 
 
 # ---------------------------------------------------------------------- files and binaries
