@@ -1,0 +1,227 @@
+"""One advisor shared by every advised vehicle, trained at a penetration rate.
+
+``carp-bench train-shared --penetration 0.1 --hold-steps 50`` trains a single policy with
+TRPO (sb3-contrib; PPO with ``algo="ppo"``) on the SuperSuit pipeline (:mod:`carp_bench.envs.supersuit_compat`): the
+advisors-only env at the given penetration (4 of 40 vehicles at 10 %), every advised
+vehicle of ``n_copies`` rings one entry of the vector env, the same parameters for all.
+The policy observes the PC state and its own advice in force (``a / 35``, 0 before the
+first hold; without it ``R_RP``'s advice-change penalty is not predictable from the
+observation), acts in ``Discrete(36)`` speeds, and is trained on ``R_PC`` (its own
+vehicle's speed, as the paper's PCP; ``reward="rp"`` is available), with simulated
+drivers of sampled traits.
+
+The trained policy is shipped as ``carp_bench/_baselines/shared-p10/d50/`` (safetensors
++ config, the same format as the other learned baselines) and scored as the policy
+``shared``: in the penetration sweep it advises every advised vehicle, whatever the rate.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from carp_bench.policies import Advisor, register_policy
+
+__all__ = ["SharedAdvisorConfig", "train_shared_advisor", "SHIPPED_NAME"]
+
+SHIPPED_NAME = "shared-p10"
+
+
+@dataclass
+class SharedAdvisorConfig:
+    """Training configuration of the shared advisor (SB3 defaults unless noted)."""
+
+    #: Fraction of vehicles advised during training (10 %: 4 of 40).
+    penetration: float = 0.1
+    #: Hold length delta [simulation steps].
+    hold_steps: int = 50
+    #: Reward: "pc" (own ego speed, as the PCP) or "rp". With "rp" and these budgets the
+    #: return fell during training (the advice-change penalty dominates a young policy),
+    #: with "pc" it rises within ten updates (tested).
+    reward: str = "pc"
+    #: Rings simulated side by side (vector-env entries = n_copies x advised vehicles).
+    n_copies: int = 8
+    #: Total samples (one sample = one advisor's hold).
+    total_timesteps: int = 96_000
+    #: Seed of the policy initialisation and of the episode seeds.
+    seed: int = 0
+    #: Algorithm: "trpo" (sb3-contrib, as the paper's PCP) or "ppo".
+    algo: str = "trpo"
+    #: Learning rate (TRPO: of the value function; PPO: of both).
+    learning_rate: float = 1e-3
+    #: TRPO's trust region (KL divergence per update).
+    target_kl: float = 0.05
+    #: Holds collected per vector-env entry per update (the episode has 60 at delta=50).
+    n_steps: int = 120
+    #: Minibatch size of the value (and PPO policy) updates.
+    batch_size: int = 480
+    #: PPO epochs per update (PPO only).
+    n_epochs: int = 10
+    #: Discount factor per hold.
+    gamma: float = 0.99
+    #: GAE lambda. 1 = Monte-Carlo advantages: with SB3's 0.95 the bootstrapped advantages
+    #: of a young value function made training *lower* the return here (as for the PCP).
+    gae_lambda: float = 1.0
+    #: Hidden layers of the policy and value MLPs (the paper's 2 x 64).
+    net_arch: tuple[int, ...] = (64, 64)
+    #: Rewards are multiplied by this before learning (keeps value targets near 1).
+    reward_scale: float = 0.1
+    scenario: str = "carp/Ring-v0"
+    extra: dict = field(default_factory=dict)
+
+
+def _make_env(cfg: SharedAdvisorConfig, seed: int):
+    from carp_bench.envs.supersuit_compat import shared_advisor_vec_env
+
+    return shared_advisor_vec_env(num_copies=cfg.n_copies, seed=seed, scenario=cfg.scenario,
+                                  penetration=cfg.penetration, hold_steps=cfg.hold_steps,
+                                  reward=cfg.reward, observe_previous_advice=True)
+
+
+def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = None,
+                         progress: bool = True):
+    """Train; returns ``(model, history)`` where ``history`` is the mean (unscaled) reward
+    of each rollout. With ``out_dir``, exports the greedy policy there."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    torch.set_num_threads(1)
+    scale = cfg.reward_scale
+
+    class Scaled(VecEnvWrapper):
+        def reset(self):
+            return self.venv.reset()
+
+        def step_wait(self):
+            obs, reward, done, infos = self.venv.step_wait()
+            return obs, reward * scale, done, infos
+
+    env = Scaled(_make_env(cfg, cfg.seed))
+    history: list[float] = []
+
+    class Rollouts(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=cfg.total_timesteps, desc="shared advisor", unit="sample",
+                            disable=not progress)
+
+        def _on_step(self) -> bool:
+            self.bar.update(self.training_env.num_envs)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            history.append(float(np.mean(self.model.rollout_buffer.rewards)) / scale)
+            self.bar.set_postfix(reward=f"{history[-1]:.2f}")
+
+        def _on_training_end(self) -> None:
+            self.bar.close()
+
+    common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps,
+                  batch_size=cfg.batch_size, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
+                  seed=cfg.seed, verbose=0,
+                  policy_kwargs={"net_arch": list(cfg.net_arch)}, device="cpu")
+    if cfg.algo == "trpo":
+        from sb3_contrib import TRPO
+
+        model = TRPO("MlpPolicy", env, target_kl=cfg.target_kl, **common)
+    elif cfg.algo == "ppo":
+        model = PPO("MlpPolicy", env, n_epochs=cfg.n_epochs, **common)
+    else:
+        raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+    start = time.perf_counter()
+    model.learn(total_timesteps=cfg.total_timesteps, callback=Rollouts())
+    elapsed = time.perf_counter() - start
+    if out_dir is not None:
+        from carp_bench.training.rl import export_policy
+
+        export_policy(model, Path(out_dir), cfg,
+                      {"kind": "pcp", "algo": cfg.algo, "train_seconds": round(elapsed, 1),
+                       "rollout_rewards": [round(r, 4) for r in history],
+                       "command": f"carp-bench train-shared --penetration {cfg.penetration} "
+                                  f"--hold-steps {cfg.hold_steps} --seed {cfg.seed} "
+                                  f"--timesteps {cfg.total_timesteps}"})
+    env.close()
+    return model, history
+
+
+def _shared_policy(scenario, hold_steps, path=None, **_):
+    from carp_bench.baselines import baseline_dir, load_baseline
+
+    folder = Path(path) if path else baseline_dir(SHIPPED_NAME, hold_steps)
+    if not (folder / "policy.safetensors").is_file():
+        raise ValueError(f"no shared advisor for hold_steps={hold_steps} at {folder}; train "
+                         "one with `carp-bench train-shared --hold-steps ...`")
+    return SharedAdvisor(load_baseline(SHIPPED_NAME, hold_steps, scenario, path=folder))
+
+
+class SharedAdvisor(Advisor):
+    """The shipped shared advisor: a PC policy that also sees its own advice in force."""
+
+    name = "shared"
+
+    def __init__(self, pcp) -> None:
+        self.net, self.speeds, self.config = pcp.net, pcp.speeds, pcp.config
+        self._last = np.zeros(0)
+
+    def reset(self, num_envs: int) -> None:
+        self._last = np.zeros(num_envs)
+
+    def advise(self, observations):
+        obs = np.asarray(observations, dtype=np.float32)[:, :3]
+        if self._last.shape != (len(obs),):
+            self._last = np.zeros(len(obs))
+        x = np.concatenate([obs, (self._last / self.speeds[-1])[:, None]], axis=1)
+        self._last = self.speeds[self.net.act(x.astype(np.float32))]
+        return self._last
+
+    def describe(self):
+        return {"name": self.name, "penetration": self.config.get("penetration"),
+                "hold_steps": self.config.get("hold_steps")}
+
+
+register_policy("shared", _shared_policy)
+
+
+# ---------------------------------------------------------------------- CLI
+def configure(p) -> None:
+    p.description = __doc__.split("\n\n")[0]
+    d = SharedAdvisorConfig()
+    p.add_argument("--penetration", type=float, default=d.penetration)
+    p.add_argument("--hold-steps", type=int, default=d.hold_steps)
+    p.add_argument("--timesteps", type=int, default=d.total_timesteps)
+    p.add_argument("--copies", type=int, default=d.n_copies)
+    p.add_argument("--seed", type=int, default=d.seed)
+    p.add_argument("--out", type=Path, default=None,
+                   help="export folder (default: runs/shared-p<rate>/d<hold>)")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run(args) -> int:
+    cfg = SharedAdvisorConfig(penetration=args.penetration, hold_steps=args.hold_steps,
+                              total_timesteps=args.timesteps, n_copies=args.copies,
+                              seed=args.seed)
+    out = args.out or Path("runs") / f"shared-p{round(args.penetration * 100)}" / f"d{args.hold_steps}"
+    start = time.perf_counter()
+    _, history = train_shared_advisor(cfg, out, progress=not args.no_progress)
+    print(f"trained in {time.perf_counter() - start:.0f} s; mean reward per hold: first "
+          f"rollout {history[0]:.3f}, last {history[-1]:.3f}")
+    print(f"wrote {out}")
+    print(json.dumps(asdict(cfg), default=str))
+    return 0
+
+
+def _register() -> None:
+    from carp_bench.cli import register_subcommand
+
+    register_subcommand("train-shared", configure, run)
+
+
+_register()
