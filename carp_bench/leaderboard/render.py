@@ -123,6 +123,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 sub = r["submission"]
                 name = f"[{sub['name']}]({r['_path']})" if "_path" in r else sub["name"]
                 flag = "" if a["complete"] else " ⚠ incomplete"
+                if a.get("sigma_floored"):
+                    flag += f" (σ floored at 0.01 m/s in {a['sigma_floored']} episodes)"
                 if current and r["protocol"]["hash"] != current:
                     flag += " ⚠ stale: scored under another version of the scenario; re-submit"
                 out.append(
