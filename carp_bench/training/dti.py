@@ -200,7 +200,7 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(recon) * len(batch)
+            total += float(recon.detach()) * len(batch)
             n += len(batch)
         with torch.no_grad():
             test_loss = float(model(xs[test])[1])
