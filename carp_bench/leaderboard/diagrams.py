@@ -26,7 +26,7 @@ DIAGRAMS = ("speed-time", "position-time")
 def resimulate(result_file: str | Path, episode: int, hold_steps: int | None = None,
                submission: str | Path | None = None, trust_code: bool = False):
     """``(record, fresh_record, trajectory, ring_length_m)`` of one episode of a result."""
-    from carp_bench.leaderboard.runner import simulate_episode
+    from carp_bench.leaderboard.runner import PolicyCallFailed, simulate_episode
     from carp_bench.leaderboard.scorer import _find_submission, protocol_of_result
     from carp_bench.leaderboard.submission import load_submission
 
@@ -41,9 +41,13 @@ def resimulate(result_file: str | Path, episode: int, hold_steps: int | None = N
     record = next(r for r in result["episodes"] if r["hold_steps"] == hold and r["episode"] == episode)
     sub = load_submission(submission or _find_submission(result, path), trust_code=trust_code)
     policy = sub.make_policy(protocol.scenario, hold)
-    fresh, trajectory = simulate_episode(policy, protocol.scenario, hold,
-                                         protocol.episodes[episode], protocol.backend,
-                                         protocol.step_time_budget_s)
+    try:
+        fresh, trajectory = simulate_episode(policy, protocol.scenario, hold,
+                                             protocol.episodes[episode], protocol.backend,
+                                             protocol.step_time_budget_s)
+    except PolicyCallFailed as err:
+        raise ValueError(f"episode {episode} (δ={hold}) cannot be drawn: the policy failed at "
+                         f"hold {err.hold}: {err.reason}") from None
     return record, fresh, trajectory, protocol.scenario.ring_length_m
 
 

@@ -86,8 +86,7 @@ class Protocol:
     modified: tuple[str, ...] = field(default=())
 
     def __post_init__(self) -> None:
-        if not self.hold_steps or any(h not in self.scenario.hold_steps_allowed
-                                      and not 1 <= h <= self.scenario.horizon_steps
+        if not self.hold_steps or any(not 1 <= h <= self.scenario.horizon_steps
                                       for h in self.hold_steps):
             raise ValueError(f"hold_steps={self.hold_steps!r} is invalid; allowed: "
                              f"values in [1, {self.scenario.horizon_steps}]")
