@@ -15,6 +15,13 @@ is not a multiple of 7, so offsets get 14 episodes each plus one extra for the f
 values of ``OFFSET_ORDER``, which is chosen as ``(-7.5, 7.5, ...)`` so the two extras are
 the symmetric pair and the mean offset stays exactly 0. Pairs occur 3 times (30 pairs) or
 2 times (5 pairs). The bootstrap is stratified by pair, so every resample keeps the design.
+
+Versioning. A protocol's hash covers its data and every field of its scenario, so a result
+scored before a scenario change no longer verifies and the board marks it stale. A new
+scenario version (``carp/Ring-v1``) gets its own file, written once with::
+
+    python -c "import json; from carp_bench.leaderboard.protocol import write_protocol_file as w; \
+    print(json.dumps(w('carp/Ring-v1'), indent=1))" > carp_bench/leaderboard/protocols/carp_Ring-v1.json
 """
 
 from __future__ import annotations
