@@ -20,8 +20,11 @@ Versioning. A protocol's hash covers its data and every field of its scenario, s
 scored before a scenario change no longer verifies and the board marks it stale. A new
 scenario version (``carp/Ring-v1``) gets its own file, written once with::
 
-    python -c "import json; from carp_bench.leaderboard.protocol import write_protocol_file as w; \
-    print(json.dumps(w('carp/Ring-v1'), indent=1))" > carp_bench/leaderboard/protocols/carp_Ring-v1.json
+    import json
+    from carp_bench.leaderboard.protocol import write_protocol_file
+    data = write_protocol_file("carp/Ring-v1")
+    open("carp_bench/leaderboard/protocols/carp_Ring-v1.json", "w").write(
+        json.dumps(data, indent=1) + "\n")
 """
 
 from __future__ import annotations
