@@ -24,7 +24,7 @@ scenario version (``carp/Ring-v1``) gets its own file, written once with::
     from carp_bench.leaderboard.protocol import write_protocol_file
     data = write_protocol_file("carp/Ring-v1")
     open("carp_bench/leaderboard/protocols/carp_Ring-v1.json", "w").write(
-        json.dumps(data, indent=1) + "\n")
+        json.dumps(data, indent=1) + "\\n")
 """
 
 from __future__ import annotations
