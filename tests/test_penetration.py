@@ -1,0 +1,175 @@
+"""Penetration-rate experiments: many advised vehicles, the SuperSuit pipeline, sweeps."""
+
+import numpy as np
+import pytest
+
+import carp_bench
+from carp_bench.behaviour.driver import DriverTraits
+from carp_bench.envs.core import RingCore, resolve_num_advised
+from carp_bench.evaluation import play
+from carp_bench.policies import ConstantAdvice, NoAdvice
+
+
+@pytest.mark.parametrize("rate, k", [(0.025, 1), (0.05, 2), (0.1, 4), (0.25, 10), (0.5, 20), (1.0, 40)])
+def test_agents_and_spaces_for_penetration_rates(rate, k):
+    assert resolve_num_advised(None, rate, 40) == k
+    par = carp_bench.parallel_env(penetration=rate)
+    assert par.possible_agents == [f"advisor_{j}" for j in range(k)] + [f"driver_{j}" for j in range(k)]
+    adv = carp_bench.advisors_parallel_env(penetration=rate)
+    assert adv.possible_agents == [f"advisor_{j}" for j in range(k)]
+    first = adv.possible_agents[0]
+    assert all(adv.observation_space(a) == adv.observation_space(first) for a in adv.possible_agents)
+    assert all(adv.action_space(a) == adv.action_space(first) for a in adv.possible_agents)
+    obs, infos = adv.reset(seed=0)
+    assert set(obs) == set(adv.possible_agents) and obs["advisor_0"].shape == (3,)
+    assert len({info["vehicle_index"] for info in infos.values()}) == k
+
+
+def test_placements_as_documented():
+    even = RingCore(num_advised=4, placement="even")
+    even.reset([0], [0])
+    assert even.ego_idx[0].tolist() == [0, 10, 20, 30]
+    platoon = RingCore(num_advised=3, placement="platoon")
+    platoon.reset([0], [0])
+    assert platoon.ego_idx[0].tolist() == [0, 1, 2]
+    rnd = RingCore(num_advised=5, placement="random", batch_size=3)
+    rnd.reset([0, 1, 2], [7, 7, 8])
+    a, b, c = (rnd.ego_idx[i].tolist() for i in range(3))
+    assert a == b != c  # drawn per episode from its seed
+    assert len(set(a)) == 5 and a == sorted(a)
+
+
+def test_advisors_env_matches_the_core_hold_for_hold():
+    env = carp_bench.advisors_parallel_env(num_advised=2, hold_steps=70, reward="rp")
+    obs, _ = env.reset(seed=3)
+    core = RingCore(num_advised=2, hold_steps=70, reward="rp")
+    core.reset([0], [3])
+    rng = np.random.default_rng(0)
+    while env.agents:
+        a = rng.integers(0, 36, 2)
+        _, rewards, _, trunc, infos = env.step({"advisor_0": a[0], "advisor_1": a[1]})
+        means = core.run_hold(a[None, :].astype(float))
+        assert rewards["advisor_1"] == means["reward"][0, 1]
+    assert all(trunc.values()) and infos["advisor_0"]["metrics"]["steps"] == 3000
+
+
+# ---------------------------------------------------------------- SuperSuit pitfalls
+def _vec(**kw):
+    from carp_bench.envs.supersuit_compat import shared_advisor_vec_env
+
+    return shared_advisor_vec_env(**{"num_copies": 2, "seed": 5, "penetration": 0.05,
+                                     "hold_steps": 100, **kw})
+
+
+def _rollout(env, steps):
+    obs = [env.reset()]
+    for _ in range(steps):
+        o, *_ = env.step(np.full(env.num_envs, 8))
+        obs.append(o)
+    return np.array(obs)
+
+
+def test_supersuit_copies_get_distinct_seeds_and_runs_reproduce():
+    a = _rollout(_vec(), 3)
+    # copies are clones of one env: unseeded they would run identical episodes
+    assert not np.array_equal(a[:, 0:2], a[:, 2:4])
+    np.testing.assert_array_equal(a, _rollout(_vec(), 3))
+    assert not np.array_equal(a, _rollout(_vec(seed=6), 3))
+    # SB3 seeds through env.seed() before its first reset: that must take effect too
+    env = _vec(seed=0)
+    env.seed(5)
+    np.testing.assert_array_equal(_rollout(env, 3), a)
+
+
+def test_supersuit_truncation_reaches_sb3_as_truncation():
+    env = _vec()
+    env.reset()
+    for _ in range(30):  # 30 holds of 100 steps: the horizon
+        obs, rewards, dones, infos = env.step(np.full(env.num_envs, 8))
+    assert dones.all()
+    assert all(info["TimeLimit.truncated"] for info in infos)
+    assert all(info["terminal_observation"].shape == (3,) for info in infos)
+    # and the episode after it starts afresh
+    _, _, dones, _ = env.step(np.full(env.num_envs, 8))
+    assert not dones.any()
+
+
+def test_black_death_is_not_in_the_pipeline_and_why():
+    """The installed black_death_v3 ends an episode only when every agent is terminated
+    AND truncated; a pipeline using it would never see the horizon."""
+    import supersuit as ss
+
+    env = carp_bench.advisors_parallel_env(num_advised=2, hold_steps=1000)
+    wrapped = ss.black_death_v3(env)
+    wrapped.reset(seed=0)
+    for _ in range(3):
+        _, _, terms, truncs, _ = wrapped.step({a: 8 for a in wrapped.possible_agents})
+    assert env.core.done[0]  # our env ended at the horizon (3 holds of 1000 steps)
+    # The pitfall in the installed SuperSuit: the wrapper swallows that ending. If this
+    # fails, black_death_v3 was fixed upstream and could be used again.
+    assert not any(truncs.values()) and wrapped.agents, "black_death_v3 now reports truncation"
+    vec = _vec()
+    layers, v = [], vec.venv
+    while v is not None:
+        layers.append(type(v).__name__)
+        v = getattr(v, "venv", None) or getattr(v, "par_env", None)
+    assert not any("black_death" in name for name in layers), layers
+
+
+@pytest.mark.slow
+def test_supersuit_pipeline_trains_a_shared_advisor_with_a_learning_signal():
+    from carp_bench.shared_advisor import SharedAdvisorConfig, train_shared_advisor
+
+    cfg = SharedAdvisorConfig(n_copies=2, n_steps=60, batch_size=240, total_timesteps=4800)
+    _, history = train_shared_advisor(cfg, progress=False)
+    assert len(history) == 10
+    # mean ego speed per hold of the stochastic policy, first vs last rollouts [m/s]
+    assert np.mean(history[-3:]) > history[0] + 1.0, history
+
+
+# ---------------------------------------------------------------- physics and sweeps
+def test_everyone_advised_at_osl_dissolves_the_waves():
+    seeds = np.arange(4)
+    all_advised = RingCore(batch_size=4, num_advised=40, driver_traits=DriverTraits(offset_mps=0.0))
+    all_advised.reset(np.arange(4), seeds)
+    play(ConstantAdvice(7.5), all_advised)
+    humans = RingCore(batch_size=4, num_advised=1)
+    humans.reset(np.arange(4), seeds)
+    play(NoAdvice(), humans)
+    spread_advised = [all_advised.episode_metrics(b)[0]["system_speed_std_mps"] for b in range(4)]
+    spread_idm = [humans.episode_metrics(b)[0]["system_speed_std_mps"] for b in range(4)]
+    assert np.mean(spread_idm) > 5.0  # the unadvised ring is stop-and-go
+    assert np.mean(spread_advised) < 0.4 * np.mean(spread_idm)
+    assert not any(all_advised.collided)
+
+
+@pytest.mark.slow
+def test_sweep_same_numbers_local_and_ray(tmp_path):
+    pytest.importorskip("ray")
+    from carp_bench.penetration import penetration_sweep
+
+    kw = dict(policies=["osl", "idm"], rates=[0.05, 0.5], hold_steps=100, episodes=2, seed=1,
+              scenario="carp/Ring22-v0", chunk=1, progress=False, workers=2)
+    kw22 = dict(kw)
+    # Ring22 has no OSL speed of its own: use a policy that needs none
+    kw22["policies"] = ["idm"]
+    serial = penetration_sweep(executor="serial", **kw22)
+    local = penetration_sweep(executor="local", **kw22)
+    ray = penetration_sweep(executor="ray", **kw22)
+    assert serial == local == ray
+    assert len(serial) == 4 and {r["num_advised"] for r in serial} == {1, 11}
+
+
+def test_sweep_cli_writes_csv_and_png(tmp_path, capsys):
+    from carp_bench.cli import main
+
+    out = tmp_path / "pen"
+    assert main(["penetration", "--policy", "osl,idm", "--rates", "0.025,1.0",
+                 "--episodes", "2", "--hold-steps", "100", "--executor", "serial",
+                 "--out", str(out), "--no-progress"]) == 0
+    text = (out / "penetration.csv").read_text().splitlines()
+    assert text[0].startswith("policy,rate,num_advised,episodes,system_mean_speed_mps_mean")
+    assert len(text) == 1 + 4
+    assert (out / "penetration.png").stat().st_size > 10_000
+    assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 8
+    assert "mean ego CF" in capsys.readouterr().out
