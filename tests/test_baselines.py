@@ -155,15 +155,16 @@ def test_shipped_baselines_load_and_reproduce_recorded_actions(name, hold):
     policy = make_policy(name, RING, hold)
     check = config["check"]
     obs = np.asarray(check["observations"], dtype=np.float32)
-    net = policy.net
-    if name == "pcp":
-        np.testing.assert_array_equal(net.act(obs), check["actions"])
-    else:
-        # residual nets see the observer's inputs, recorded with the actions
-        np.testing.assert_array_equal(net.act(obs), check["actions"])
+    # the net's inputs (for residuals: what the observer builds), with the actions the
+    # trained SB3 policy chose on them, recorded at export
+    np.testing.assert_array_equal(policy.net.act(obs), check["actions"])
     assert config["hold_steps"] == hold
-    advice = policy.advise(np.asarray(check["pc_observations"], dtype=np.float32)
-                           if "pc_observations" in check else _obs(8)[:, :3])
+    harness_obs = _obs(8)
+    if policy.observe_traits:  # the harness appends the normalised traits
+        harness_obs = np.concatenate([harness_obs, np.full((8, 2), 0.5, np.float32)], axis=1)
+    policy.reset(8)
+    advice = policy.advise(harness_obs)
+    assert advice.shape == (8,)
     assert ((advice >= 0) & (advice <= RING.max_advice_mps)).all()
 
 

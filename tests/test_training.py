@@ -113,21 +113,23 @@ def _policy_return(model, cfg, episodes_seed: int = 99, deterministic: bool = Tr
 
 @pytest.mark.slow
 def test_tiny_residual_training_shows_a_learning_signal(tmp_path):
-    """A residual over a constant base, trained a few updates on a small ring: its
-    stochastic return improves over training and beats a uniformly random residual."""
+    """A residual over a constant base, trained 12 updates on a small ring from SB3's
+    near-uniform init (not the zero-residual start, which would begin far above random):
+    its return improves over training (measured here: -73 -> -62) and the trained
+    stochastic policy beats a uniformly random residual (-57 vs -73)."""
     from sb3_contrib import TRPO
 
     from carp_bench.training.rl import train_rl
 
     cfg = ResidualConfig(hold_steps=50, scenario=TINY, base_path=str(_constant_base(tmp_path)),
                          num_envs=16, total_timesteps=16 * 12 * 12, eval_episodes=0,
-                         target_kl=0.05)
+                         target_kl=0.05, init_spread_mps=None)
     res = train_rl(cfg, tmp_path / "runs", progress=False)
     returns = [h["episode_return"] for h in res["history"]]
     assert len(returns) == 12
-    assert np.mean(returns[-3:]) > returns[0] + 1.0, returns
+    assert np.mean(returns[-3:]) > returns[0] + 5.0, returns
     model = TRPO.load(tmp_path / "runs" / "rp" / "d50" / "seed0" / "checkpoint.zip")
-    assert _policy_return(model, cfg, deterministic=False) > _random_return(cfg) + 1.0
+    assert _policy_return(model, cfg, deterministic=False) > _random_return(cfg) + 5.0
     # what was exported reproduces the SB3 policy's greedy actions
     folder = tmp_path / "runs" / "rp" / "d50" / "seed0"
     net = MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0])
