@@ -295,3 +295,18 @@ def test_safetensors_whose_header_looks_like_a_pickle_is_accepted(tmp_path):
     path.write_bytes((640).to_bytes(8, "little") + b"{}")
     assert path.read_bytes()[:2] == b"\x80\x02" and not _is_pickle(path)
     assert _is_pickle(path.rename(tmp_path / "p.bin"))
+
+
+def test_policy_per_hold_length(tmp_path):
+    from carp_bench.leaderboard.mlp import save_safetensors
+    from test_leaderboard_support import random_mlp
+
+    root = tmp_path / "per-hold"
+    root.mkdir()
+    save_safetensors(random_mlp(1), root / "d50.safetensors")
+    fields = manifest_fields("per-hold", "safetensors", {"50": {"file": "d50.safetensors"}})
+    write_manifest(root, **fields)
+    assert load_submission(root).policy_spec(50) == {"file": "d50.safetensors"}
+    write_manifest(root, **{**fields, "hold_steps": [50, 70]})
+    with pytest.raises(SubmissionError, match=r"missing \[70\]"):
+        load_submission(root)

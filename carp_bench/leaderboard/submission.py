@@ -46,7 +46,7 @@ import json
 import re
 import sys
 import zipfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -123,7 +123,6 @@ class Submission:
     manifest: dict
     hash: str
     trust_code: bool = False
-    _cache: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def name(self) -> str:
@@ -252,6 +251,13 @@ def _check_manifest(m: dict, root: Path) -> None:
     if not isinstance(m["policy"], dict) or not m["policy"]:
         raise SubmissionError("policy is invalid; allowed: an object such as {\"file\": "
                               "\"policy.onnx\"} (or one per hold length)")
+    policy = m["policy"]
+    if all(str(k).isdigit() for k in policy):  # one entry per hold length
+        missing = [h for h in holds if str(h) not in policy]
+        if missing or not all(isinstance(v, dict) for v in policy.values()):
+            raise SubmissionError(f"policy has entries for hold lengths {sorted(policy)}; "
+                                  f"allowed: one object per hold length in hold_steps {holds}"
+                                  + (f" (missing {missing})" if missing else ""))
 
 
 def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
