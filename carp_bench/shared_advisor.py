@@ -89,20 +89,12 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
-    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    from carp_bench.training.rl import _ScaledReward
 
     torch.set_num_threads(1)
     scale = cfg.reward_scale
-
-    class Scaled(VecEnvWrapper):
-        def reset(self):
-            return self.venv.reset()
-
-        def step_wait(self):
-            obs, reward, done, infos = self.venv.step_wait()
-            return obs, reward * scale, done, infos
-
-    env = Scaled(_make_env(cfg, cfg.seed))
+    env = _ScaledReward(_make_env(cfg, cfg.seed), scale)
     history: list[float] = []
 
     class Rollouts(BaseCallback):

@@ -14,13 +14,11 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, resolve_num_advised
+from carp_bench.envs.core import EpisodeSeeder, RingCore, resolve_num_advised
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["CarpRingAdvisorsParallelEnv"]
-
-_SEED_SPACE = 2**31 - 1
 
 
 class CarpRingAdvisorsParallelEnv(ParallelEnv):
@@ -80,7 +78,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         if self.observe_previous_advice:
             base = type(base)(0.0, 1.0, shape=(base.shape[0] + 1,), dtype=np.float32)
         self._obs_space = base
-        self._np_random = np.random.default_rng()
+        self._seeder = EpisodeSeeder()
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
@@ -92,11 +90,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         options = options or {}
-        if seed is not None:
-            self._np_random = np.random.default_rng(seed)
-            episode_seed = seed
-        else:
-            episode_seed = int(self._np_random.integers(_SEED_SPACE))
+        episode_seed = self._seeder(seed)
         self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"))
         self.agents = list(self.possible_agents)
         return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}

@@ -43,8 +43,9 @@ from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring import ego_metrics
 from carp_bench.world import RingSimulation, make_world
 
-__all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "PLACEMENTS", "ADVISOR_OBS_DIM",
-           "validate_hold_steps", "resolve_traits", "render_gui", "RENDER_MODES", "resolve_num_advised", "advised_indices"]
+__all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "PLACEMENTS",
+           "ADVISOR_OBS_DIM", "validate_hold_steps", "resolve_traits", "EpisodeSeeder",
+           "render_gui", "RENDER_MODES", "resolve_num_advised", "advised_indices"]
 
 REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
@@ -136,6 +137,23 @@ def advised_indices(placement: str, num_vehicles: int, num_advised: int,
     if placement == "platoon":
         return np.arange(num_advised, dtype=np.intp)
     return np.sort(rng.choice(num_vehicles, size=num_advised, replace=False)).astype(np.intp)
+
+
+class EpisodeSeeder:
+    """Episode seeds for ``reset(seed=...)``: an explicit seed is the episode's seed and
+    reseeds the generator from which unseeded resets draw theirs, so a run is fixed by
+    its first seed."""
+
+    SPACE = 2**31 - 1
+
+    def __init__(self) -> None:
+        self._rng = np.random.default_rng()
+
+    def __call__(self, seed: int | None) -> int:
+        if seed is not None:
+            self._rng = np.random.default_rng(seed)
+            return seed
+        return int(self._rng.integers(self.SPACE))
 
 
 class RingCore:

@@ -8,12 +8,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.core import EpisodeSeeder, RingCore, render_gui
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
 
-_SEED_SPACE = 2**31 - 1
+_SEED_SPACE = EpisodeSeeder.SPACE
 
 
 class _AdvisorView:

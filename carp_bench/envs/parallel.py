@@ -8,7 +8,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, render_gui, resolve_num_advised
+from carp_bench.envs.core import EpisodeSeeder, RingCore, render_gui, resolve_num_advised
 from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
@@ -19,8 +19,6 @@ from carp_bench.envs.spaces import (
 )
 
 __all__ = ["CarpRingParallelEnv", "SimulatedDriverPolicy"]
-
-_SEED_SPACE = 2**31 - 1
 
 
 class SimulatedDriverPolicy:
@@ -127,7 +125,7 @@ class CarpRingParallelEnv(ParallelEnv):
         self._advisor_obs_space = advisor_observation_space(self.observe_traits)
         self._driver_obs_space = driver_observation_space()
         self._driver_act_space = driver_action_space(self.scenario)
-        self._np_random = np.random.default_rng()
+        self._seeder = EpisodeSeeder()
         self._policies = {d: SimulatedDriverPolicy(self.core, j)
                           for j, d in enumerate(self.driver_agents)}
 
@@ -155,11 +153,7 @@ class CarpRingParallelEnv(ParallelEnv):
     # -------------------------------------------------------------- API
     def reset(self, seed: int | None = None, options: dict | None = None):
         options = options or {}
-        if seed is not None:
-            self._np_random = np.random.default_rng(seed)
-            episode_seed = seed
-        else:
-            episode_seed = int(self._np_random.integers(_SEED_SPACE))
+        episode_seed = self._seeder(seed)
         warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
                                record_warmup=bool(options.get("record_warmup", False)))
         self.agents = list(self.possible_agents)
