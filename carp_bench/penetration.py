@@ -164,13 +164,17 @@ def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
 
 
 def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
-    """Four panels against the penetration rate (log axis), mean with 95 % CI bands."""
+    """A panel per figure against the penetration rate (log axis), mean with 95 % CI
+    bands; with the SUMO backend also fuel per km."""
     from carp_bench.plots import _pyplot
 
     plt = _pyplot()
-    fig, axes = plt.subplots(1, len(FIGURES), figsize=(4.2 * len(FIGURES), 3.6))
+    figures = dict(FIGURES)
+    if rows and "system_fuel_per_km_mg_mean" in rows[0]:  # SUMO's emission model
+        figures["system_fuel_per_km_mg"] = "fuel per km, all vehicles [mg/km]"
+    fig, axes = plt.subplots(1, len(figures), figsize=(4.2 * len(figures), 3.6))
     policies = list(dict.fromkeys(r["policy"] for r in rows))
-    for ax, (key, label) in zip(axes, FIGURES.items()):
+    for ax, (key, label) in zip(axes, figures.items()):
         for policy in policies:
             rs = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["rate"])
             x = np.array([r["rate"] for r in rs])

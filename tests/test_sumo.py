@@ -447,3 +447,17 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
     assert not second.get("failed") and second["steps"] == 200
     assert res.summary["failed"] == 1 and res.summary["episodes"] == 2
     assert res.summary["cf"]["mean"] == pytest.approx(second["cf"])
+
+
+@pytest.mark.sumo
+def test_penetration_sweep_reports_fuel_with_sumo(tmp_path):
+    pytest.importorskip("libsumo")
+    from carp_bench.penetration import penetration_sweep, plot_sweep, summarise_sweep
+
+    records = penetration_sweep(["idm"], [0.1], hold_steps=100, episodes=1, seed=0,
+                                scenario="carp/Ring22-v0", backend="sumo", executor="serial",
+                                progress=False)
+    assert records[0]["system_fuel_per_km_mg"] > 0
+    rows = summarise_sweep(records, reps=50)
+    assert rows[0]["system_fuel_per_km_mg_mean"] == records[0]["system_fuel_per_km_mg"]
+    assert plot_sweep(rows, tmp_path / "p.png").stat().st_size > 5_000
