@@ -226,4 +226,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    # Run the imported module's main, not this __main__ copy, so that the extension
+    # modules register their subcommands where main() looks for them.
+    from carp_bench.cli import main as _main
+
+    sys.exit(_main())

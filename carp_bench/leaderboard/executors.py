@@ -8,19 +8,16 @@ carries its files (Ray, whose workers may be on other machines).
 
 from __future__ import annotations
 
-import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Iterable, Iterator
 
+from carp_bench.executors import EXECUTORS, default_workers, map_unordered
 from carp_bench.leaderboard.protocol import ProtocolEpisode
 from carp_bench.scenarios import Scenario
 
 __all__ = ["Task", "run_task", "EXECUTORS", "run_tasks", "default_workers"]
-
-EXECUTORS = ("local", "serial", "ray")
-_THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 
 @dataclass(frozen=True)
@@ -50,9 +47,9 @@ def _load_extensions() -> None:
     """Import the modules that register policies (baselines), as the CLI does."""
     global _EXTENSIONS_LOADED
     if not _EXTENSIONS_LOADED:
-        from carp_bench.leaderboard.submission import _import_policy_modules
+        from carp_bench import cli
 
-        _import_policy_modules()
+        cli.load_extensions()
         _EXTENSIONS_LOADED = True
 
 
@@ -118,62 +115,16 @@ def _know_scenario(scenario: Scenario) -> None:
         raise ValueError(f"scenario {scenario.id!r} differs between the scorer and this worker")
 
 
-def default_workers() -> int:
-    return max(1, min(len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                      else (os.cpu_count() or 1), 8))
-
-
-def _worker_init() -> None:
-    # One thread per worker (the workers already use every core). torch, if a policy
-    # brings it, reads OMP_NUM_THREADS when it is imported.
-    for var in _THREAD_VARS:
-        os.environ.setdefault(var, "1")
-
-
 def run_tasks(tasks: Iterable[Task], executor: str = "local", workers: int | None = None,
               address: str | None = None) -> Iterator[dict]:
-    """Run ``tasks``; yield each task's result as it finishes."""
+    """Run ``tasks``; yield each task's result as it finishes (see
+    :func:`carp_bench.executors.map_unordered`). Ray tasks carry the submission's files,
+    since Ray workers may be on other machines."""
     tasks = list(tasks)
-    if executor not in EXECUTORS:
-        raise ValueError(f"executor={executor!r} is invalid; allowed: {list(EXECUTORS)}")
-    if not tasks:
-        return
-    if executor == "serial" or (executor == "local" and (workers == 1 or len(tasks) == 1)):
-        for task in tasks:
-            yield run_task(task)
-    elif executor == "local":
-        yield from _run_local(tasks, workers or default_workers())
-    else:
-        yield from _run_ray(tasks, workers, address)
-
-
-def _run_local(tasks: list[Task], workers: int) -> Iterator[dict]:
-    import multiprocessing as mp
-    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-
-    saved = {v: os.environ.get(v) for v in _THREAD_VARS}
-    for v in _THREAD_VARS:  # inherited by the spawned workers before numpy loads
-        os.environ[v] = "1"
-    try:
-        with ProcessPoolExecutor(max_workers=min(workers, len(tasks)),
-                                 mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init) as pool:
-            pending = {pool.submit(run_task, t) for t in tasks}
-            try:
-                while pending:
-                    done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                    for fut in done:
-                        yield fut.result()
-            except BaseException:
-                for fut in pending:
-                    fut.cancel()
-                raise
-    finally:
-        for v, value in saved.items():
-            if value is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = value
+    if executor == "ray" and tasks:
+        bundle = _bundle(tasks[0])  # small: a manifest and a few weight or code files
+        tasks = [replace(t, files=bundle) for t in tasks]
+    yield from map_unordered(run_task, tasks, executor, workers, address)
 
 
 def _bundle(task: Task) -> tuple[tuple[str, bytes], ...]:
@@ -181,33 +132,3 @@ def _bundle(task: Task) -> tuple[tuple[str, bytes], ...]:
 
     root = Path(task.submission_root)
     return tuple((p.relative_to(root).as_posix(), p.read_bytes()) for p in _files(root))
-
-
-def _run_ray(tasks: list[Task], workers: int | None, address: str | None) -> Iterator[dict]:
-    try:
-        import ray
-    except ImportError as err:  # pragma: no cover - depends on the install
-        raise ValueError("--executor ray needs Ray: pip install 'carp-bench[ray]'") from err
-    from dataclasses import replace
-
-    started = False
-    if not ray.is_initialized():
-        kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-        if address:
-            ray.init(address=address, **kwargs)
-        else:
-            ray.init(num_cpus=workers or default_workers(),
-                     runtime_env={"env_vars": {v: "1" for v in _THREAD_VARS}}, **kwargs)
-        started = True
-    try:
-        bundle = _bundle(tasks[0])  # small: a manifest and a few weight or code files
-        remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
-        pending = [remote.remote(replace(t, files=bundle)) for t in tasks]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            for ref in done:
-                yield ray.get(ref)
-    finally:
-        if started:
-            ray.shutdown()
-
