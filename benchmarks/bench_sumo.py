@@ -19,7 +19,9 @@ Needs the SUMO wheels: pip install 'carp-bench[sumo]'.
 from __future__ import annotations
 
 import argparse
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -27,19 +29,10 @@ from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import make_world
 
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_envs import _timed  # noqa: E402  (the same timing loop for every benchmark)
+
 BACKENDS = ("numpy", "sumo", "traci")
-
-
-def _timed(fn, min_seconds: float) -> tuple[float, int]:
-    """Call ``fn`` until ``min_seconds`` have passed; (seconds, calls)."""
-    fn()  # warm caches
-    start, calls = time.perf_counter(), 0
-    while True:
-        fn()
-        calls += 1
-        elapsed = time.perf_counter() - start
-        if elapsed >= min_seconds:
-            return elapsed, calls
 
 
 def bench_world(backend: str, scenario, seconds: float) -> float:
