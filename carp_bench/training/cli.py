@@ -306,15 +306,15 @@ _DESCRIPTIONS = {
            "TRPO on R_RP over the frozen shipped PCP of the same hold length, simulated driver "
            "with sampled traits; observation (PC state, a_PC / v_max); Discrete(21) offsets "
            "-10..+10 m/s; advice clip(a_PC + offset, 0, 35); started at offset 0.",
-           "carp-bench train rp --hold-steps {d} --seed 0 --updates 50 --ship"),
+           "carp-bench train rp --hold-steps {d} --seed 0 --updates 100 --ship"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
               "(offset + 7.5) / 15): an oracle.",
-              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates 50 --ship"),
+              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates 100 --ship"),
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
              "(dti-reaction, dti-offset) over the last 8 hold-boundary observations.",
-             "carp-bench train perp --hold-steps {d} --seed 0 --updates 50 --ship"),
+             "carp-bench train perp --hold-steps {d} --seed 0 --updates 100 --ship"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
                      "(PC state, previous advice) of drivers under the shipped PCP's advice; "
