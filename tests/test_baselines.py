@@ -199,3 +199,29 @@ def test_evaluate_cli_scores_a_shipped_baseline(capsys):
 
     assert main(["evaluate", "pcp", "--hold-steps", "50", "--episodes", "2", "--no-progress"]) == 0
     assert "pcp" in capsys.readouterr().out
+
+
+def test_plot_dti_latents_from_shipped_models(tmp_path, capsys):
+    pytest.importorskip("matplotlib")
+    from carp_bench.cli import main
+
+    png = tmp_path / "dti.png"
+    assert main(["plot", "dti-latents", "--hold-steps", "70", "--out", str(png)]) == 0
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    # the leaderboard's figures keep their required arguments
+    assert main(["plot", "speed-time"]) == 2
+    assert "needs: result, episode" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_reproduce_table1_prints_ours_beside_the_papers(tmp_path, capsys):
+    from carp_bench.cli import main
+
+    out = tmp_path / "t1.json"
+    assert main(["reproduce", "table1", "--episodes", "2", "--hold-steps", "50",
+                 "--policies", "osl", "pcp", "rp", "--json", str(out), "--no-progress"]) == 0
+    text = capsys.readouterr().out
+    assert "7.42 ± 0.34 / 7.86 ± 0.31 / 3.26 ± 0.85" in text  # the paper's RP at δ=50
+    assert "RP vs PCP CF" in text
+    data = json.loads(out.read_text())
+    assert set(data["ours"]) == {"osl", "pcp", "rp"} and len(data["claims"]) == 1
