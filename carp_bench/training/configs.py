@@ -50,7 +50,7 @@ class RLConfig:
     """GAE lambda. CHANGED from SB3's 0.95 (the paper does not say) to 1 (Monte-Carlo
     advantages): the critic sees only the ego's PC state, not the wave, so bootstrapped
     advantages favour myopic high advice; with 0.95, TRPO *lowered* the PCP's return from
-    its OSL start (401 -> 379 in 40 updates at delta=50), with 1 it rose (401 -> 405)."""
+    its OSL start (401 -> 378 in 40 updates at delta=50), with 1 it rose (401 -> 405)."""
     n_steps: int | None = None
     """Holds per ring per update; ``None`` = one whole episode (ceil(3000 / delta)), so
     every update sees complete episodes of all rings."""
