@@ -117,6 +117,11 @@ class ResidualConfig(RLConfig):
     = the shipped DTI models of this hold length."""
     dti_window: int = 8
     """Hold-boundary observations each DTI encoder reads (see DTIConfig.window)."""
+    init_spread_mps: float | None = None
+    """Residuals start from SB3's near-uniform init (not the zero-residual start that
+    ``RLConfig.init_spread_mps`` offers): on the 20 validation episodes at delta=50 the
+    uniform start reached CF 5.82 +- 0.37 after 100 updates, the zero-residual start 5.48
+    +- 0.88 (its output layer starts at 1 % scale and explores little)."""
 
 
 @dataclass
