@@ -305,7 +305,8 @@ _DESCRIPTIONS = {
     "rp": ("Residual policy (RP)",
            "TRPO on R_RP over the frozen shipped PCP of the same hold length, simulated driver "
            "with sampled traits; observation (PC state, a_PC / v_max); Discrete(21) offsets "
-           "-10..+10 m/s; advice clip(a_PC + offset, 0, 35); started at offset 0.",
+           "-10..+10 m/s; advice clip(a_PC + offset, 0, 35); SB3's default (near-uniform) "
+           "initial policy.",
            "carp-bench train rp --hold-steps {d} --seed 0 --updates 100 --ship"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
