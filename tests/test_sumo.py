@@ -461,3 +461,31 @@ def test_penetration_sweep_reports_fuel_with_sumo(tmp_path):
     rows = summarise_sweep(records, reps=50)
     assert rows[0]["system_fuel_per_km_mg_mean"] == records[0]["system_fuel_per_km_mg"]
     assert plot_sweep(rows, tmp_path / "p.png").stat().st_size > 5_000
+
+
+@pytest.mark.sumo
+def test_leaderboard_runner_records_a_simulator_failure_and_goes_on(monkeypatch):
+    pytest.importorskip("libsumo")
+    from carp_bench.leaderboard.protocol import ProtocolEpisode
+    from carp_bench.leaderboard.runner import run_episodes
+    from carp_bench.policies import ConstantAdvice
+    from carp_bench.world import SimulationError
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    original = SumoRingWorld.step
+    calls = {"n": 0}
+
+    def flaky(self, next_speeds, active=None):
+        calls["n"] += 1
+        if calls["n"] == 950:
+            raise SimulationError("vehicle v7 left the network (injected)")
+        return original(self, next_speeds, active)
+
+    monkeypatch.setattr(SumoRingWorld, "step", flaky)
+    short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumoBoard-v0", horizon_steps=200)
+    episodes = [ProtocolEpisode(0, 11, 2.0, 0.0), ProtocolEpisode(1, 12, 3.0, 2.5)]
+    records = run_episodes(ConstantAdvice(8.0), short, 50, episodes, budget_s=5.0,
+                           backend="sumo")
+    assert records[0]["status"] == "failed"
+    assert "simulator failed" in records[0]["reason"] and "(injected)" in records[0]["reason"]
+    assert records[1]["status"] != "failed" and "cf" in records[1]

@@ -26,6 +26,7 @@ from carp_bench.envs.gym_env import RingAdvisorVectorEnv
 from carp_bench.leaderboard.protocol import ProtocolEpisode
 from carp_bench.leaderboard.submission import allows_no_advice
 from carp_bench.scenarios import Scenario
+from carp_bench.world.base import SimulationError
 
 __all__ = ["run_episodes", "PolicyCallFailed"]
 
@@ -157,19 +158,34 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: Sequence[P
 
 def run_episodes(policy, scenario: Scenario, hold_steps: int, episodes: Sequence[ProtocolEpisode],
                  budget_s: float, backend: str = "numpy") -> list[dict]:
-    """One record per episode, in order; failures recorded, never raised."""
+    """One record per episode, in order; failures recorded, never raised.
+
+    A failing policy call, or the simulator failing (:class:`SimulationError`, e.g. SUMO
+    teleporting a vehicle), fails the batch; its episodes are then run one by one so that
+    only those that fail are recorded as failed, with the reason. With libsumo (one
+    simulation per process) the episodes run one at a time.
+    """
+    if backend == "sumo" and len(episodes) > 1:
+        return [r for ep in episodes
+                for r in run_episodes(policy, scenario, hold_steps, [ep], budget_s, backend)]
     try:
         return _run_batch(policy, scenario, hold_steps, episodes, budget_s, backend)
-    except PolicyCallFailed as whole:
+    except (PolicyCallFailed, SimulationError) as whole:
         if len(episodes) == 1:
-            return [_failed_record(episodes[0], hold_steps, whole.reason, whole.hold)]
+            return [_failed_record(episodes[0], hold_steps, *_reason(whole))]
     records = []
     for ep in episodes:  # isolate the episodes whose calls fail
         try:
             records += _run_batch(policy, scenario, hold_steps, [ep], budget_s, backend)
-        except PolicyCallFailed as err:
-            records.append(_failed_record(ep, hold_steps, err.reason, err.hold))
+        except (PolicyCallFailed, SimulationError) as err:
+            records.append(_failed_record(ep, hold_steps, *_reason(err)))
     return records
+
+
+def _reason(err: Exception) -> tuple[str, int]:
+    if isinstance(err, PolicyCallFailed):
+        return err.reason, err.hold
+    return f"simulator failed: {err}", -1
 
 
 def simulate_episode(policy, scenario: Scenario, hold_steps: int, episode: ProtocolEpisode,
