@@ -80,12 +80,7 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
             eps.append(idx)
             advice = base.advise(obs)
             history.record(advice)
-            core.set_advice(advice[:, None], every)
-            for _ in range(int(core.remaining_in_hold().max())):
-                active = ~core.done
-                if not active.any():
-                    break
-                core.step(core.simulated_commands(active), active)
+            core.run_hold(advice[:, None], every)
         core.close()
     return {"windows": np.concatenate(windows), "labels": np.concatenate(ys).astype(np.float32),
             "episodes": np.concatenate(eps).astype(np.int64)}

@@ -106,20 +106,8 @@ class RingVecEnv(VecEnv):
         return residual_advice(self._a_pc, a, self.scenario, self.n_actions, self.eps_mps)
 
     def _run_hold(self, advice: np.ndarray) -> np.ndarray:
-        core = self.core
-        every = np.ones(self.num_envs, dtype=bool)
-        core.set_advice(advice[:, None], every)
-        steps = core.remaining_in_hold()
-        total = np.zeros(self.num_envs)
-        taken = np.zeros(self.num_envs)
-        for s in range(int(steps.max(initial=0))):
-            active = (steps > s) & ~core.done
-            if not active.any():
-                break
-            terms = core.step(core.simulated_commands(active), active)
-            total[active] += terms["reward"][active, 0]
-            taken += active
-        return total / np.maximum(taken, 1)
+        """Mean reward of one hold per ring (the engine's hold loop, as every env uses)."""
+        return self.core.run_hold(advice[:, None])["reward"][:, 0]
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self):
