@@ -420,12 +420,8 @@ def test_async_vector_env_with_libsumo_matches_numpy():
         ref.close()
 
 
-@pytest.mark.sumo
-def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
-    """A SUMO failure fails that episode with the reason; the others are scored."""
-    pytest.importorskip("libsumo")
-    from carp_bench.evaluation import evaluate
-    from carp_bench.policies import ConstantAdvice
+def _fail_sumo_step(monkeypatch, at_call: int, message: str) -> None:
+    """Make the libsumo world raise SimulationError on its ``at_call``-th step."""
     from carp_bench.world import SimulationError
     from carp_bench.world.sumo_world import SumoRingWorld
 
@@ -434,11 +430,21 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
 
     def flaky(self, next_speeds, active=None):
         calls["n"] += 1
-        if calls["n"] == 950:  # inside the first episode's horizon
-            raise SimulationError("vehicle v3 teleported (injected)")
+        if calls["n"] == at_call:
+            raise SimulationError(message)
         return original(self, next_speeds, active)
 
     monkeypatch.setattr(SumoRingWorld, "step", flaky)
+
+
+@pytest.mark.sumo
+def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
+    """A SUMO failure fails that episode with the reason; the others are scored."""
+    pytest.importorskip("libsumo")
+    from carp_bench.evaluation import evaluate
+    from carp_bench.policies import ConstantAdvice
+
+    _fail_sumo_step(monkeypatch, 950, "vehicle v3 teleported (injected)")  # in episode 1
     short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumo-v0", horizon_steps=200)
     res = evaluate(ConstantAdvice(8.0), short, 50, episodes=2, seed=0, backend="sumo",
                    progress=False)
@@ -469,19 +475,8 @@ def test_leaderboard_runner_records_a_simulator_failure_and_goes_on(monkeypatch)
     from carp_bench.leaderboard.protocol import ProtocolEpisode
     from carp_bench.leaderboard.runner import run_episodes
     from carp_bench.policies import ConstantAdvice
-    from carp_bench.world import SimulationError
-    from carp_bench.world.sumo_world import SumoRingWorld
 
-    original = SumoRingWorld.step
-    calls = {"n": 0}
-
-    def flaky(self, next_speeds, active=None):
-        calls["n"] += 1
-        if calls["n"] == 950:
-            raise SimulationError("vehicle v7 left the network (injected)")
-        return original(self, next_speeds, active)
-
-    monkeypatch.setattr(SumoRingWorld, "step", flaky)
+    _fail_sumo_step(monkeypatch, 950, "vehicle v7 left the network (injected)")
     short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumoBoard-v0", horizon_steps=200)
     episodes = [ProtocolEpisode(0, 11, 2.0, 0.0), ProtocolEpisode(1, 12, 3.0, 2.5)]
     records = run_episodes(ConstantAdvice(8.0), short, 50, episodes, budget_s=5.0,
