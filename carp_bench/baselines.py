@@ -13,7 +13,7 @@ Importing this module registers these policies with :func:`carp_bench.policies.m
 The learned ones are shipped inside the package under ``carp_bench/_baselines/<name>/
 d<hold_steps>/`` (``policy.safetensors`` + ``config.json``), so a pip-installed user can
 score them by name. Inference is plain numpy: no torch needed to evaluate. The weights are
-safetensors files, read here by a small reader of that format (no pickles).
+safetensors files (the ``safetensors`` package, no pickles).
 
 The residual arithmetic (SPEC section 3): action ``j`` of ``Discrete(2 n + 1)`` is the
 offset ``(j - n) * eps`` m/s (``n = 10``, ``eps = 1``), and the advice is
@@ -48,50 +48,27 @@ RESIDUAL_VARIANTS = ("rp", "ta-rp", "perp")
 DTI_TRAITS = ("reaction", "offset")
 
 # ---------------------------------------------------------------------------- safetensors
-_DTYPES = {"F32": np.dtype("<f4"), "F64": np.dtype("<f8"), "I64": np.dtype("<i8"),
-           "I32": np.dtype("<i4")}
-
-
 def save_safetensors(path: str | Path, tensors: dict[str, np.ndarray],
                      metadata: dict[str, str] | None = None) -> Path:
-    """Write ``tensors`` in the safetensors format (8-byte header size, JSON header, data)."""
-    names = {v: k for k, v in _DTYPES.items()}
-    header: dict = {"__metadata__": dict(metadata)} if metadata else {}
-    blobs, offset = [], 0
-    for name in sorted(tensors):
-        a = np.ascontiguousarray(tensors[name])
-        if a.dtype.newbyteorder("<") not in names:
-            a = a.astype("<f4")
-        a = a.astype(a.dtype.newbyteorder("<"), copy=False)
-        raw = a.tobytes()
-        header[name] = {"dtype": names[a.dtype], "shape": list(a.shape),
-                        "data_offsets": [offset, offset + len(raw)]}
-        blobs.append(raw)
-        offset += len(raw)
-    text = json.dumps(header, separators=(",", ":")).encode()
-    text += b" " * (-len(text) % 8)
+    """Write ``tensors`` (numpy arrays) as a safetensors file, with string ``metadata``."""
+    from safetensors.numpy import save_file
+
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(len(text).to_bytes(8, "little") + text + b"".join(blobs))
+    save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, str(path),
+              metadata=dict(metadata) if metadata else None)
     return path
 
 
 def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """``(tensors, metadata)`` of a safetensors file, as numpy arrays."""
-    data = Path(path).read_bytes()
-    size = int.from_bytes(data[:8], "little")
-    header = json.loads(data[8:8 + size])
-    metadata = header.pop("__metadata__", {}) or {}
-    base = 8 + size
-    out = {}
-    for name, info in header.items():
-        if info["dtype"] not in _DTYPES:
-            raise ValueError(f"{path}: tensor {name!r} has dtype {info['dtype']}; allowed: "
-                             f"{sorted(_DTYPES)}")
-        start, end = info["data_offsets"]
-        out[name] = np.frombuffer(data[base + start:base + end],
-                                  dtype=_DTYPES[info["dtype"]]).reshape(info["shape"]).copy()
-    return out, metadata
+    """``(tensors, metadata)`` of a safetensors file, as numpy arrays (no pickle, no torch)."""
+    from safetensors import safe_open
+
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
+    except Exception as err:  # safetensors raises its own error types
+        raise ValueError(f"{path} is not a readable safetensors file: {err}") from None
 
 
 # ---------------------------------------------------------------------------- networks
