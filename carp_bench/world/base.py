@@ -72,15 +72,19 @@ class RingSimulation(abc.ABC):
         ``active`` is an optional boolean mask ``(B,)``; inactive rings do not move.
         """
 
-    @property
-    @abc.abstractmethod
-    def positions_m(self) -> np.ndarray:
-        """Front-bumper positions ``(B, N)`` in ``[0, ring_length_m)`` [m]."""
+    # Backends keep the state in these two (B, N) arrays, updated in place.
+    _x: np.ndarray
+    _v: np.ndarray
 
     @property
-    @abc.abstractmethod
+    def positions_m(self) -> np.ndarray:
+        """Front-bumper positions ``(B, N)`` in ``[0, ring_length_m)`` [m]."""
+        return self._x
+
+    @property
     def speeds_mps(self) -> np.ndarray:
         """Speeds ``(B, N)`` [m/s]."""
+        return self._v
 
     # Derived arrays are computed once per state; subclasses call _state_changed().
     _derived: dict | None = None

@@ -38,10 +38,3 @@ class NumpyRingWorld(RingSimulation):
             self._x[active] = np.mod(self._x[active] + self._v[active] * dt, length)
         self._state_changed()
 
-    @property
-    def positions_m(self) -> np.ndarray:
-        return self._x
-
-    @property
-    def speeds_mps(self) -> np.ndarray:
-        return self._v

@@ -575,13 +575,6 @@ class _SumoWorldBase(RingSimulation):
                               f"({target[i]!r} m/s commanded, {self._v[b, i]!r} m/s applied)")
         self._state_changed()
 
-    @property
-    def positions_m(self) -> np.ndarray:
-        return self._x
-
-    @property
-    def speeds_mps(self) -> np.ndarray:
-        return self._v
 
     @property
     def sumo_collisions(self) -> np.ndarray:
