@@ -15,7 +15,7 @@ from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import EpisodeSeeder, RingCore, resolve_num_advised
-from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
+from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space, check_action_dict
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["CarpRingAdvisorsParallelEnv"]
@@ -96,15 +96,10 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}
 
     def step(self, actions: dict):
-        if not self.agents:
-            raise RuntimeError("step() called after the episode ended; call reset()")
+        check_action_dict(actions, self.possible_agents, self.agents)
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions lack {missing}; every advisor acts every step (one hold)")
-        unknown = set(actions) - set(self.possible_agents)
-        if unknown:
-            raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
-                             f"{self.possible_agents}")
         advice = np.array([[self.codec.decode(actions[a], f"actions[{a!r}]")
                             for a in self.possible_agents]])
         means = self.core.run_hold(advice)

@@ -13,6 +13,7 @@ from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
     advisor_observation_space,
+    check_action_dict,
     decode_driver_action,
     driver_action_space,
     driver_observation_space,
@@ -164,14 +165,7 @@ class CarpRingParallelEnv(ParallelEnv):
         return self._observations(), infos
 
     def step(self, actions: dict):
-        if not self.agents:
-            raise RuntimeError("step() called after the episode ended; call reset()")
-        if not isinstance(actions, dict):
-            raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
-        unknown = set(actions) - set(self.possible_agents)
-        if unknown:
-            raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
-                             f"{self.possible_agents}")
+        check_action_dict(actions, self.possible_agents, self.agents)
         core, k = self.core, self.num_advised
         due = bool(core.advice_due()[0])
         if due:

@@ -13,7 +13,7 @@ from carp_bench.behaviour.driver import DRIVER_OBS_DIM
 from carp_bench.envs.core import ADVISOR_OBS_DIM
 from carp_bench.scenarios import Scenario
 
-__all__ = ["AdviceCodec", "advisor_observation_space", "driver_observation_space",
+__all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space", "driver_observation_space",
            "driver_action_space", "decode_driver_action", "TRAIT_OBS_DIM"]
 
 TRAIT_OBS_DIM = 2
@@ -34,6 +34,18 @@ def driver_observation_space() -> spaces.Box:
 def driver_action_space(scenario: Scenario) -> spaces.Box:
     """The commanded speed ``[0, v_max]`` [m/s], shape ``(1,)``."""
     return spaces.Box(0.0, scenario.v_max_mps, shape=(1,), dtype=np.float32)
+
+
+def check_action_dict(actions, possible_agents, live_agents) -> None:
+    """The checks every PettingZoo view makes of ``step(actions)`` before decoding."""
+    if not live_agents:
+        raise RuntimeError("step() called after the episode ended; call reset()")
+    if not isinstance(actions, dict):
+        raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
+    unknown = set(actions) - set(possible_agents)
+    if unknown:
+        raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
+                         f"{list(possible_agents)}")
 
 
 def _as_array(action, name: str) -> np.ndarray:
