@@ -136,8 +136,8 @@ def play(policy: Advisor, core: RingCore, on_hold=None) -> None:
 
     The policy sees the observations of all ``B x k`` advised vehicles as one batch
     (with the true traits appended when ``policy.observe_traits``) and returns one speed
-    each [m/s]; NaN means no advice. Anything else outside ``[0, max_advice]``, or a
-    wrong shape, raises ``ValueError``.
+    each [m/s], clipped to ``[0, max_advice]`` as SPEC section 3 says; NaN means no
+    advice. An infinite speed or a wrong shape raises ``ValueError``.
     """
     B, k = core.batch_size, core.num_advised
     high = core.scenario.max_advice_mps
@@ -149,10 +149,11 @@ def play(policy: Advisor, core: RingCore, on_hold=None) -> None:
             raise ValueError(f"{policy.name} returned advice of shape {advice.shape}; allowed: "
                              f"({B * k},), one speed per advised vehicle")
         advice = advice.reshape(B, k)
-        bad = ~np.isnan(advice) & ~((advice >= 0.0) & (advice <= high))
-        if bad.any():
-            raise ValueError(f"{policy.name} advised {float(advice[bad][0])!r} m/s; allowed: a "
-                             f"speed in [0, {high}] m/s, or NaN for no advice")
+        if np.isinf(advice).any():
+            raise ValueError(f"{policy.name} advised an infinite speed; allowed: a finite "
+                             "speed [m/s], or NaN for no advice")
+        # SPEC section 3: advice is clipped to [0, A_max] (as the leaderboard runner does).
+        advice = np.clip(advice, 0.0, high)
         core.run_hold(advice, ~core.done)
         if on_hold is not None:
             on_hold()
