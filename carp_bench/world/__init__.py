@@ -1,13 +1,26 @@
-"""Simulation backends behind one interface (:class:`RingSimulation`)."""
+"""Simulation backends behind one interface (:class:`RingSimulation`).
+
+A backend is one module with a :class:`RingSimulation` subclass, which declares its
+capabilities as class attributes (``max_batch_size``, ``supports_gui``,
+``measures_emissions``; see :mod:`carp_bench.world.base`), plus one registry line::
+
+    register_backend("mine", "my_package.my_world:MyRingWorld")
+
+after which ``backend="mine"`` works in every env, ``evaluate`` and the leaderboard.
+:func:`backend_class` gives the class (and so the capabilities) without building a world.
+"""
 
 from __future__ import annotations
+
+import importlib
+import re
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation, SimulationError, ring_gaps
 from carp_bench.world.numpy_world import NumpyRingWorld
 
 __all__ = ["RingSimulation", "NumpyRingWorld", "make_world", "BACKENDS", "ring_gaps",
-           "SimulationError"]
+           "SimulationError", "register_backend", "backend_class", "backend_names"]
 
 #: Backend name -> "module:Class"; imported lazily so optional backends cost nothing.
 BACKENDS: dict[str, str] = {
@@ -17,14 +30,59 @@ BACKENDS: dict[str, str] = {
 }
 
 
+def register_backend(name: str, target: str, *, overwrite: bool = False) -> None:
+    """Make ``backend=name`` build the class at ``target`` (``"package.module:Class"``,
+    imported on first use). ``ValueError`` for a malformed target or a name taken already
+    (unless ``overwrite``)."""
+    if not isinstance(name, str) or not name:
+        raise ValueError(f"name={name!r} is invalid; allowed: a non-empty string")
+    if not isinstance(target, str) or not re.fullmatch(r"[\w.]+:\w+", target):
+        raise ValueError(f"target={target!r} is invalid; allowed: 'package.module:Class'")
+    if name in BACKENDS and not overwrite:
+        raise ValueError(f"backend {name!r} is already registered (as {BACKENDS[name]!r})")
+    BACKENDS[name] = target
+
+
+def backend_names() -> list[str]:
+    """Names of the registered backends, sorted."""
+    return sorted(BACKENDS)
+
+
+def backend_class(backend: str) -> type[RingSimulation]:
+    """The :class:`RingSimulation` subclass registered as ``backend``; read its
+    capabilities from it (e.g. ``backend_class("sumo").max_batch_size == 1``).
+
+    Imports the backend's module, not the simulator: SUMO need not be installed to ask
+    what the ``sumo`` backend can do.
+    """
+    if not isinstance(backend, str) or backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} is unknown; allowed: {backend_names()}")
+    module_name, class_name = BACKENDS[backend].split(":")
+    cls = getattr(importlib.import_module(module_name), class_name)
+    if not (isinstance(cls, type) and issubclass(cls, RingSimulation)):
+        raise TypeError(f"backend {backend!r} is {BACKENDS[backend]!r}, which is not a "
+                        "RingSimulation subclass")
+    return cls
+
+
 def make_world(backend: str, scenario: Scenario, batch_size: int = 1,
                **options) -> RingSimulation:
     """Instantiate the backend called ``backend`` for ``scenario`` (``options``, e.g.
-    ``gui=True`` for SUMO, go to its constructor)."""
-    if backend not in BACKENDS:
-        raise ValueError(f"backend={backend!r} is unknown; allowed: {sorted(BACKENDS)}")
-    import importlib
-
-    module_name, class_name = BACKENDS[backend].split(":")
-    cls = getattr(importlib.import_module(module_name), class_name)
+    ``gui=True`` for a backend that ``supports_gui``, go to its constructor)."""
+    cls = backend_class(backend)
+    if options.get("gui") and not cls.supports_gui:
+        raise ValueError(f"gui=True needs a backend that supports a GUI; allowed: "
+                         f"{gui_backends()}, got backend={backend!r}")
     return cls(scenario, batch_size, **options)
+
+
+def gui_backends() -> list[str]:
+    """Names of the registered backends whose worlds can show a GUI."""
+    out = []
+    for name in backend_names():
+        try:
+            if backend_class(name).supports_gui:
+                out.append(name)
+        except ImportError:  # an optional backend whose module cannot be imported here
+            continue
+    return out

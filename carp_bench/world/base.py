@@ -16,6 +16,15 @@ Conventions, shared by every backend:
   SUMO's default semi-implicit Euler update: the caller supplies the speeds ``v'`` the
   vehicles will have at the end of the step (already ``>= 0``), and the backend moves
   them ``x' = x + v' * step_s``.
+
+Capabilities. A backend declares what it can do as class attributes, read without
+building a world through :func:`carp_bench.world.backend_class`; code above the world
+consults these, never a backend's name:
+
+* ``max_batch_size`` - the most rings one world can hold (``None``: no limit);
+* ``supports_gui`` - whether ``gui=True`` (``render_mode="human"``) shows the ring live;
+* ``measures_emissions`` - whether :meth:`RingSimulation.extra_metrics` gives each
+  vehicle's ``fuel_mg`` and ``co2_mg`` of the last step [mg].
 """
 
 from __future__ import annotations
@@ -50,10 +59,22 @@ class RingSimulation(abc.ABC):
 
     #: Name used by ``backend=...`` to select this implementation.
     name: str = "abstract"
+    #: The most rings one world can hold; ``None``: no limit.
+    max_batch_size: int | None = None
+    #: Whether the constructor takes ``gui=True`` and shows the ring live.
+    supports_gui: bool = False
+    #: Whether :meth:`extra_metrics` gives per-vehicle ``fuel_mg`` and ``co2_mg``.
+    measures_emissions: bool = False
+    #: Why ``max_batch_size`` is what it is, and what to do instead (error messages).
+    batch_limit_note: str = ""
 
     def __init__(self, scenario: Scenario, batch_size: int = 1) -> None:
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is invalid; allowed: an int >= 1")
+        if self.max_batch_size is not None and batch_size > self.max_batch_size:
+            raise ValueError(f"batch_size={batch_size!r} is invalid for backend={self.name!r}; "
+                             f"allowed: an int in [1, {self.max_batch_size}]"
+                             + (f" ({self.batch_limit_note})" if self.batch_limit_note else ""))
         self.scenario = scenario
         self.batch_size = int(batch_size)
         self.num_vehicles = scenario.num_vehicles

@@ -344,6 +344,8 @@ class _SumoWorldBase(RingSimulation):
 
     name = "sumo-base"
     _use_libsumo = False
+    supports_gui = True
+    measures_emissions = True
 
     def __init__(self, scenario: Scenario, batch_size: int = 1, *, gui: bool = False,
                  sumo_args: tuple[str, ...] = ()) -> None:
@@ -354,11 +356,6 @@ class _SumoWorldBase(RingSimulation):
         super().__init__(scenario, batch_size)
         self.gui = bool(gui)
         self._libsumo = self._use_libsumo and not self.gui
-        if self._libsumo and self.batch_size != 1:
-            raise ValueError(
-                f"batch_size={batch_size!r} is invalid for backend='sumo'; allowed: 1 "
-                "(libsumo runs one simulation per process). Use backend='traci' for "
-                "batch_size > 1, or one env per process (vectorization_mode='async').")
         step_ms = scenario.step_s * 1000.0
         if abs(step_ms - round(step_ms)) > 1e-9 or round(step_ms) < 1:
             raise ValueError(f"step_s={scenario.step_s!r} is invalid for SUMO; allowed: a "
@@ -626,6 +623,10 @@ class SumoRingWorld(_SumoWorldBase):
 
     name = "sumo"
     _use_libsumo = True
+    #: libsumo runs one simulation per process, so one ring per world.
+    max_batch_size = 1
+    batch_limit_note = ("libsumo runs one simulation per process. Use backend='traci' for "
+                        "batch_size > 1, or one env per process (vectorization_mode='async')")
 
 
 class TraciRingWorld(_SumoWorldBase):
