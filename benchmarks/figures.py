@@ -17,7 +17,7 @@ from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.gym_env import RingAdvisorVectorEnv
 from carp_bench.evaluation import osl_sweep
 from carp_bench.plots import plot_osl_curve, speed_time_diagram
-from carp_bench.policies import OSL_SPEED_MPS
+from carp_bench.scenarios import get_scenario
 
 OUT = Path(__file__).parent / "figures"
 
@@ -35,7 +35,7 @@ def episode(advice_mps: float, seed: int = 0) -> dict:
 
 def main() -> None:
     OUT.mkdir(exist_ok=True)
-    osl = OSL_SPEED_MPS["carp/Ring-v0"]
+    osl = get_scenario("carp/Ring-v0").osl_speed_mps
     speed_time_diagram(episode(np.nan), OUT / "speed_time_idm.png",
                        "carp/Ring-v0, no advice (idm): stop-and-go waves")
     speed_time_diagram(episode(osl), OUT / "speed_time_osl.png",

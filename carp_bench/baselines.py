@@ -29,7 +29,7 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.policies import OSL_SPEED_MPS, Advisor, register_policy
+from carp_bench.policies import Advisor, osl_speed, register_policy
 from carp_bench.scenarios import Scenario, get_scenario
 
 __all__ = [
@@ -460,17 +460,9 @@ def _learned(name: str):
     return factory
 
 
-def _osl_speed(scenario: Scenario, speed_mps: float | None) -> float:
-    if speed_mps is not None:
-        return float(speed_mps)
-    if scenario.id not in OSL_SPEED_MPS:
-        raise ValueError(f"no OSL speed is known for {scenario.id!r}; pass --speed")
-    return OSL_SPEED_MPS[scenario.id]
-
-
 for _name in LEARNED_BASELINES:
     register_policy(_name, _learned(_name))
 register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None, **_:
-                FollowerStopper(scenario, _osl_speed(get_scenario(scenario), speed_mps)))
+                FollowerStopper(scenario, osl_speed(get_scenario(scenario), speed_mps)))
 register_policy("pi-saturation", lambda scenario, hold_steps, **_:
                 PISaturation(scenario, hold_steps))

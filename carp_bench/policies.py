@@ -15,14 +15,7 @@ import numpy as np
 from carp_bench.scenarios import Scenario
 
 __all__ = ["Advisor", "ConstantAdvice", "NoAdvice", "make_policy", "register_policy",
-           "policy_names", "OSL_SPEED_MPS"]
-
-#: Best constant advice found by ``carp-bench osl-sweep`` on each scenario [m/s] (all
-#: vehicles' mean speed over the horizon, offset-0 drivers; see README). The paper's
-#: network gave 8.65 m/s.
-OSL_SPEED_MPS: dict[str, float] = {
-    "carp/Ring-v0": 7.5,
-}
+           "policy_names", "osl_speed"]
 
 
 class Advisor:
@@ -90,13 +83,22 @@ def make_policy(name: str, scenario: Scenario, hold_steps: int, **options) -> Ad
     return _POLICIES[name](scenario=scenario, hold_steps=hold_steps, **options)
 
 
+def osl_speed(scenario: Scenario, speed_mps: float | None = None) -> float:
+    """``speed_mps`` if given, else the scenario's :attr:`~Scenario.osl_speed_mps` [m/s].
+
+    Raises ``ValueError`` when neither is known.
+    """
+    if speed_mps is not None:
+        return float(speed_mps)
+    if scenario.osl_speed_mps is None:
+        raise ValueError(f"no OSL speed is known for scenario {scenario.id!r} (its "
+                         "osl_speed_mps is None); pass --speed, or find one with "
+                         "`carp-bench osl-sweep`")
+    return float(scenario.osl_speed_mps)
+
+
 def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None, **_) -> Advisor:
-    if speed_mps is None:
-        if scenario.id not in OSL_SPEED_MPS:
-            raise ValueError(f"no OSL speed is known for scenario {scenario.id!r}; pass "
-                             "--speed, or find one with `carp-bench osl-sweep`")
-        speed_mps = OSL_SPEED_MPS[scenario.id]
-    return ConstantAdvice(speed_mps)
+    return ConstantAdvice(osl_speed(scenario, speed_mps))
 
 
 register_policy("osl", _osl)

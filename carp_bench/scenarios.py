@@ -8,6 +8,21 @@ scenario id are the same experiment.
 Register a new scenario with :func:`register_scenario`; look one up with
 :func:`get_scenario`. Ids follow Gymnasium's ``namespace/Name-vN`` convention; a change
 that alters results must get a new version.
+
+Adding a scenario is one :class:`Scenario` plus :func:`register_scenario`::
+
+    register_scenario(Scenario(id="me/Ring30-v0", ring_length_m=300.0, num_vehicles=30,
+                               h_max_m=300.0, osl_speed_mps=6.0))
+
+For a leaderboard add one protocol file and name it in the scenario
+(``protocol_id="me/Ring30-v0/leaderboard"``); the file is found through
+:func:`carp_bench.leaderboard.protocol.register_protocol_file` (the package's own
+``leaderboard/protocols/*.json`` are known already).
+
+Two fields say how the benchmark *uses* a scenario rather than what is simulated:
+``osl_speed_mps`` and ``protocol_id``. They are listed in :data:`USAGE_FIELDS` and left
+out of :meth:`Scenario.simulation_dict`, the part a protocol's hash covers, so setting
+them never makes a published result stale.
 """
 
 from __future__ import annotations
@@ -23,7 +38,12 @@ __all__ = [
     "register_scenario",
     "get_scenario",
     "scenario_ids",
+    "USAGE_FIELDS",
 ]
+
+#: Fields of :class:`Scenario` that describe how the benchmark uses a scenario (its OSL
+#: baseline, its leaderboard), not the simulated world; not part of a protocol's hash.
+USAGE_FIELDS: tuple[str, ...] = ("osl_speed_mps", "protocol_id")
 
 
 def _require(condition: bool, name: str, value, allowed: str) -> None:
@@ -86,6 +106,14 @@ class Scenario:
     ego_safety_tau_s: float = 0.5
     ego_safety_margin_m: float = 1.0
     description: str = ""
+    #: The OSL baseline's constant advice [m/s]: the best constant advice found by
+    #: ``carp-bench osl-sweep`` (all vehicles' mean speed over the horizon, offset-0
+    #: drivers; see README). ``None``: not known; the ``osl`` and ``followerstopper``
+    #: policies then need an explicit speed.
+    osl_speed_mps: float | None = None
+    #: Id of the scenario's leaderboard protocol (the ``id`` inside its protocol file,
+    #: e.g. ``"carp/Ring-v0/leaderboard"``); ``None``: the scenario has no board.
+    protocol_id: str | None = None
 
     def __post_init__(self) -> None:
         _require(
@@ -116,6 +144,16 @@ class Scenario:
         _require(len(self.hold_steps_allowed) >= 1
                  and all(isinstance(h, int) and h >= 1 for h in self.hold_steps_allowed),
                  "hold_steps_allowed", self.hold_steps_allowed, "a tuple of ints >= 1")
+        if self.osl_speed_mps is not None:
+            _require(isinstance(self.osl_speed_mps, (int, float))
+                     and not isinstance(self.osl_speed_mps, bool)
+                     and math.isfinite(self.osl_speed_mps)
+                     and 0 <= self.osl_speed_mps <= self.max_advice_mps,
+                     "osl_speed_mps", self.osl_speed_mps,
+                     f"None or a speed in [0, max_advice_mps={self.max_advice_mps}] m/s")
+        _require(self.protocol_id is None or (isinstance(self.protocol_id, str)
+                                              and bool(self.protocol_id)),
+                 "protocol_id", self.protocol_id, "None or a non-empty protocol id")
 
     @property
     def total_steps(self) -> int:
@@ -131,6 +169,14 @@ class Scenario:
     def mean_gap_m(self) -> float:
         """Mean bumper-to-bumper gap, the (constant) headway term of R_RP [m]."""
         return self.road_gap_total_m / self.num_vehicles
+
+    def simulation_dict(self) -> dict:
+        """Every field as plain data (``dataclasses.asdict``) less :data:`USAGE_FIELDS`:
+        what decides the simulated episodes, and what a protocol's hash covers."""
+        data = dataclasses.asdict(self)
+        for name in USAGE_FIELDS:
+            del data[name]
+        return data
 
     def replace(self, **changes) -> "Scenario":
         """A copy with some fields changed (validated again)."""
@@ -175,6 +221,9 @@ register_scenario(
             "IDM humans with N(0, 0.2^2) m/s^2 acceleration noise, 0.1 s steps, 900 "
             "warm-up steps and a 3000-step scored horizon."
         ),
+        # The paper's network gave 8.65 m/s; this ring's sweep peaks at 7.5 m/s.
+        osl_speed_mps=7.5,
+        protocol_id="carp/Ring-v0/leaderboard",
     )
 )
 register_scenario(
