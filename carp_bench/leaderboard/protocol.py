@@ -16,9 +16,17 @@ values of ``OFFSET_ORDER``, which is chosen as ``(-7.5, 7.5, ...)`` so the two e
 the symmetric pair and the mean offset stays exactly 0. Pairs occur 3 times (30 pairs) or
 2 times (5 pairs). The bootstrap is stratified by pair, so every resample keeps the design.
 
-Versioning. A protocol's hash covers its data and every field of its scenario, so a result
-scored before a scenario change no longer verifies and the board marks it stale. A new
-scenario version (``carp/Ring-v1``) gets its own file, written once with::
+Finding a scenario's protocol. A scenario names its protocol
+(:attr:`~carp_bench.scenarios.Scenario.protocol_id`); :func:`get_protocol` looks that id up
+among the known protocol files: the package's ``protocols/*.json`` and any file given to
+:func:`register_protocol_file`. So a board for a new scenario is its ``Scenario(...,
+protocol_id=...)`` plus one protocol file (and, outside the package, one
+``register_protocol_file(path)`` call).
+
+Versioning. A protocol's hash covers its data and every field of its scenario that
+decides the simulation (:meth:`~carp_bench.scenarios.Scenario.simulation_dict`), so a
+result scored before a scenario change no longer verifies and the board marks it stale. A
+new scenario version (``carp/Ring-v1``) gets its own file, written once with::
 
     import json
     from carp_bench.leaderboard.protocol import write_protocol_file
@@ -33,15 +41,17 @@ import hashlib
 import json
 from dataclasses import dataclass, field, replace
 from importlib import resources
+from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
-from carp_bench.scenarios import Scenario, get_scenario
+from carp_bench.envs.seeding import episode_seeds
+from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
-           "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT"]
+           "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT"]
 
 PROTOCOL_FORMAT = "carp-bench-protocol/1"
 #: Order in which episode ``i`` cycles through the offsets (``i % 7``): symmetric pairs
@@ -131,10 +141,8 @@ class Protocol:
 
     @property
     def hash(self) -> str:
-        """sha256 of the protocol's data and its scenario's fields."""
-        import dataclasses
-
-        payload = {"protocol": self.to_dict(), "scenario": dataclasses.asdict(self.scenario)}
+        """sha256 of the protocol's data and its scenario's simulation fields."""
+        payload = {"protocol": self.to_dict(), "scenario": self.scenario.simulation_dict()}
         return hashlib.sha256(json.dumps(payload, sort_keys=True).encode()).hexdigest()
 
     def subset(self, episodes: int | None = None, hold_steps: Sequence[int] | None = None,
@@ -165,8 +173,8 @@ def stratified_episodes(seed_root: int, n: int,
                         reaction_times_s: Sequence[float] = REACTION_TIMES_S,
                         offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS) -> list[ProtocolEpisode]:
     """The episode list of the module docstring (how the published data was made)."""
-    seeds = np.random.SeedSequence(int(seed_root)).generate_state(int(n))
-    return [ProtocolEpisode(index=i, seed=int(seeds[i]),
+    seeds = episode_seeds(int(seed_root), int(n))
+    return [ProtocolEpisode(index=i, seed=seeds[i],
                             reaction_time_s=float(reaction_times_s[i % len(reaction_times_s)]),
                             offset_mps=float(offset_order_mps[i % len(offset_order_mps)]))
             for i in range(int(n))]
@@ -192,27 +200,74 @@ def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol
         modified=tuple(data.get("modified", ())))
 
 
-def _published() -> dict[str, dict]:
+#: Protocol files given to :func:`register_protocol_file`, by protocol id.
+_EXTRA_FILES: dict[str, dict] = {}
+
+
+def register_protocol_file(path: str | Path, *, overwrite: bool = False) -> str:
+    """Make the protocol file at ``path`` known; returns its protocol ``id``.
+
+    The package's own ``leaderboard/protocols/*.json`` need no registration. A scenario
+    whose ``protocol_id`` is this id then has this protocol (:func:`get_protocol`).
+    Raises ``ValueError`` for a file that is not a protocol, or whose id is known already
+    (unless ``overwrite``).
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise ValueError(f"path={str(path)!r} is not a readable protocol file: {err}") from None
+    if not isinstance(data, dict) or data.get("format") != PROTOCOL_FORMAT:
+        raise ValueError(f"path={str(path)!r} is not a protocol file; allowed: a JSON file "
+                         f"with format {PROTOCOL_FORMAT!r}")
+    pid = data["id"]
+    if not overwrite and (pid in _EXTRA_FILES or pid in _builtin()):
+        raise ValueError(f"protocol id {pid!r} (from {str(path)!r}) is already known")
+    _EXTRA_FILES[pid] = data
+    return pid
+
+
+def _builtin() -> dict[str, dict]:
     out = {}
     for entry in resources.files("carp_bench.leaderboard").joinpath("protocols").iterdir():
         if entry.name.endswith(".json"):
             data = json.loads(entry.read_text())
-            out[data["scenario"]] = data
+            out[data["id"]] = data
     return out
 
 
+def _known() -> dict[str, dict]:
+    """Protocol data by protocol id: the package's files, then the registered ones."""
+    return {**_builtin(), **_EXTRA_FILES}
+
+
+def _protocol_data(scenario: Scenario, known: dict[str, dict]) -> dict | None:
+    data = known.get(scenario.protocol_id) if scenario.protocol_id is not None else None
+    if data is not None and data["scenario"] != scenario.id:
+        raise ValueError(f"protocol {scenario.protocol_id!r} is for scenario "
+                         f"{data['scenario']!r}, but scenario {scenario.id!r} names it")
+    return data
+
+
 def protocol_ids() -> list[str]:
-    """Scenario ids that have a published protocol."""
-    return sorted(_published())
+    """Ids of the registered scenarios that have a protocol (a known protocol file with
+    their ``protocol_id``), sorted."""
+    known = _known()
+    return [sid for sid in scenario_ids() if _protocol_data(get_scenario(sid), known)]
 
 
 def get_protocol(scenario: str | Scenario) -> Protocol:
-    """The published protocol of ``scenario`` (an id or a registered Scenario)."""
-    sid = scenario.id if isinstance(scenario, Scenario) else scenario
-    published = _published()
-    if sid not in published:
-        raise ValueError(f"scenario {sid!r} has no published protocol; allowed: {sorted(published)}")
-    return protocol_from_dict(published[sid])
+    """The protocol of ``scenario`` (an id or a :class:`Scenario`), found through the
+    scenario's ``protocol_id``; ``ValueError`` if it has none."""
+    sc = get_scenario(scenario)
+    data = _protocol_data(sc, _known())
+    if data is None:
+        why = ("names no protocol (protocol_id=None)" if sc.protocol_id is None else
+               f"names protocol {sc.protocol_id!r}, which no known protocol file holds "
+               "(see register_protocol_file)")
+        raise ValueError(f"scenario {sc.id!r} {why}; scenarios with a protocol: "
+                         f"{protocol_ids()}")
+    return protocol_from_dict(data)
 
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,
