@@ -179,7 +179,15 @@ class Scenario:
         return data
 
     def replace(self, **changes) -> "Scenario":
-        """A copy with some fields changed (validated again)."""
+        """A copy with some fields changed (validated again).
+
+        A copy under a new ``id`` is another scenario: its :data:`USAGE_FIELDS` (OSL speed,
+        protocol) are ``None`` unless ``changes`` sets them, since they were found for, or
+        published with, this scenario.
+        """
+        if changes.get("id", self.id) != self.id:
+            for name in USAGE_FIELDS:
+                changes.setdefault(name, None)
         return dataclasses.replace(self, **changes)
 
 

@@ -253,7 +253,13 @@ def protocol_ids() -> list[str]:
     """Ids of the registered scenarios that have a protocol (a known protocol file with
     their ``protocol_id``), sorted."""
     known = _known()
-    return [sid for sid in scenario_ids() if _protocol_data(get_scenario(sid), known)]
+    out = []
+    for sid in scenario_ids():
+        sc = get_scenario(sid)
+        data = known.get(sc.protocol_id) if sc.protocol_id is not None else None
+        if data is not None and data["scenario"] == sid:
+            out.append(sid)
+    return out
 
 
 def get_protocol(scenario: str | Scenario) -> Protocol:
