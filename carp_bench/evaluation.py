@@ -4,8 +4,9 @@ Episodes run in batches of rings on one batched world (the vector env), so scori
 episodes costs little more than scoring one. Each episode is fully determined by its
 seed, its traits and its arguments, whatever batch it shares.
 
-Seeds: ``episode_seeds(seed, n)`` expands a run seed into ``n`` episode seeds with
-``numpy.random.SeedSequence(seed).generate_state(n)``.
+Seeds: :func:`~carp_bench.envs.seeding.episode_seeds` expands a run seed into ``n``
+episode seeds with ``numpy.random.SeedSequence(seed).generate_state(n)``. The summary is
+:func:`~carp_bench.scoring.metrics.summarise`, over the metrics table.
 """
 
 from __future__ import annotations
@@ -18,23 +19,13 @@ import numpy as np
 
 from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore, validate_hold_steps
+from carp_bench.envs.seeding import episode_seeds
 from carp_bench.policies import Advisor
 from carp_bench.scenarios import Scenario, get_scenario
-from carp_bench.world import SimulationError
+from carp_bench.scoring.metrics import summarise
+from carp_bench.world import SimulationError, backend_class
 
-__all__ = ["episode_seeds", "evaluate", "play", "osl_sweep", "summarise", "EvaluationResult", "SUMMARY_KEYS"]
-
-SUMMARY_KEYS = ("cf", "mu", "sigma", "system_mean_speed_mps", "system_speed_spread_mps",
-                "advice_mean_abs_change_mps", "advice_jumps")
-
-
-def episode_seeds(seed: int, n: int) -> list[int]:
-    """``n`` episode seeds derived from the run seed ``seed``."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed={seed!r} is invalid; allowed: an int >= 0")
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"episodes={n!r} is invalid; allowed: an int >= 1")
-    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(int(n))]
+__all__ = ["evaluate", "play", "osl_sweep", "EvaluationResult"]
 
 
 @dataclass
@@ -54,22 +45,6 @@ class EvaluationResult:
                 "backend": self.backend, "summary": self.summary, "episodes": self.episodes}
 
 
-def summarise(episodes: Sequence[dict]) -> dict:
-    """Mean and population std over the episodes that did not fail, plus counts (failed
-    episodes, flagged by the simulator, are counted and left out of the means)."""
-    out: dict = {"episodes": len(episodes)}
-    failed = [e for e in episodes if e.get("failed")]
-    episodes = [e for e in episodes if not e.get("failed")]
-    out["failed"] = len(failed)
-    for key in SUMMARY_KEYS:
-        values = np.array([e[key] for e in episodes if key in e], dtype=float)
-        if values.size:
-            out[key] = {"mean": float(values.mean()), "std": float(values.std())}
-    out["collisions"] = int(sum(bool(e.get("collided")) for e in episodes))
-    out["sigma_floored"] = int(sum(bool(e.get("sigma_floored")) for e in episodes))
-    return out
-
-
 def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
              episodes: int = 20, seed: int = 0, *, seeds: Sequence[int] | None = None,
              traits: Sequence[DriverTraits | None] | DriverTraits | None = None,
@@ -79,6 +54,8 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
 
     ``seeds`` overrides the seeds derived from ``seed``; ``traits`` is one DriverTraits for
     every episode or one entry per episode (None entries: sampled from the seed).
+    ``batch_size`` is the number of rings simulated at once (default: all episodes, at most
+    100, and at most the backend's ``max_batch_size``); it never changes the results.
     """
     scenario = get_scenario(scenario)
     hold_steps = validate_hold_steps(hold_steps, scenario)
@@ -89,7 +66,8 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
         raise ValueError(f"traits has {len(traits)} entries; allowed: one per episode "
                          f"({len(seeds)})")
     if batch_size is None:
-        batch_size = 1 if backend != "numpy" else min(len(seeds), 100)
+        limit = backend_class(backend).max_batch_size
+        batch_size = min(len(seeds), 100, limit if limit is not None else len(seeds))
     result = EvaluationResult(policy=policy.describe(), scenario=scenario.id,
                               hold_steps=hold_steps, backend=backend)
     core = None

@@ -53,17 +53,19 @@ class PenetrationTask:
 def run_penetration_task(task: PenetrationTask) -> list[dict]:
     """Run one task; one record per episode."""
     from carp_bench import cli
-    from carp_bench.envs.core import RingCore, resolve_num_advised
+    from carp_bench.envs.core import RingCore
+    from carp_bench.envs.placement import resolve_num_advised
     from carp_bench.evaluation import play
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
+    from carp_bench.world import backend_class
 
     cli.load_extensions()
     scenario = get_scenario(task.scenario_id)
     k = resolve_num_advised(None, task.rate, scenario.num_vehicles)
     policy = make_policy(task.policy, scenario, task.hold_steps)
     records = []
-    batch = 1 if task.backend != "numpy" else len(task.seeds)
+    batch = min(len(task.seeds), backend_class(task.backend).max_batch_size or len(task.seeds))
     for start in range(0, len(task.seeds), batch):
         seeds = task.seeds[start:start + batch]
         core = RingCore(scenario, batch_size=len(seeds), num_advised=k,
@@ -102,8 +104,9 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
     """Every policy at every rate; records sorted by (policy, rate, episode)."""
     from tqdm.auto import tqdm
 
-    from carp_bench.envs.core import PLACEMENTS, resolve_num_advised, validate_hold_steps
-    from carp_bench.evaluation import episode_seeds
+    from carp_bench.envs.core import validate_hold_steps
+    from carp_bench.envs.placement import PLACEMENTS, resolve_num_advised
+    from carp_bench.envs.seeding import episode_seeds
     from carp_bench.executors import map_unordered
     from carp_bench.scenarios import get_scenario
 
@@ -131,7 +134,7 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
 
 def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) -> list[dict]:
     """One row per (policy, rate): mean and 95 % bootstrap CI of each figure."""
-    from carp_bench.leaderboard.stats import stratified_bootstrap_ci
+    from carp_bench.scoring.stats import stratified_bootstrap_ci
 
     rows = []
     keys = sorted({(r["policy"], r["rate"]) for r in records})

@@ -114,8 +114,9 @@ def test_bad_scenario_definition():
         Scenario(id="test/Crowded-v0", num_vehicles=100)
 
 
-def test_render_mode_human_needs_a_sumo_backend():
-    with pytest.raises(ValueError, match="render_mode='human' shows sumo-gui and needs backend"):
+def test_render_mode_human_needs_a_backend_with_a_gui():
+    with pytest.raises(ValueError, match="render_mode='human' shows the simulator's GUI and needs "
+                                         "a backend that supports one; allowed: \\['sumo', 'traci'\\]"):
         gym.make("carp/Ring-v0", render_mode="human")
     with pytest.raises(ValueError, match="render_mode='rgb_array' is invalid; allowed: \\[None, 'human'\\]"):
         carp_bench.parallel_env(render_mode="rgb_array")

@@ -12,7 +12,7 @@ import pytest
 from carp_bench.leaderboard.protocol import (OFFSET_ORDER_MPS, get_protocol, stratified_episodes,
                                              write_protocol_file)
 from carp_bench.leaderboard.scorer import dumps_aggregates, dumps_result, score, verify
-from carp_bench.leaderboard.stats import aggregate, iqm, stratified_bootstrap_ci
+from carp_bench.scoring.stats import aggregate, iqm, stratified_bootstrap_ci
 from test_leaderboard_support import read, safetensors_submission, tiny_protocol
 
 REPO = Path(__file__).resolve().parents[1]

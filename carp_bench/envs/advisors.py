@@ -14,7 +14,9 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import EpisodeSeeder, RingCore, resolve_num_advised
+from carp_bench.envs.core import RingCore
+from carp_bench.envs.placement import resolve_num_advised
+from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space, check_action_dict
 from carp_bench.scenarios import get_scenario
 

@@ -6,11 +6,15 @@ under the safety rule, advice holds, reward terms and episode metrics. The Petti
 env, the Gymnasium env and the Gymnasium vector env are thin views over it, so a given
 seed gives the same trajectory in each.
 
-Seeding. An episode seed ``s`` is expanded with ``numpy.random.SeedSequence(s).spawn(4)``
-into independent streams: world (initial gaps and the humans' acceleration noise),
-traits, drivers (one child per advised vehicle: instruction noise and human-mode noise),
-placement. An episode depends only on its seed and its arguments, never on which other
-rings share the batch or on global random state.
+Its parts live in small modules of their own: which vehicles are advised in
+:mod:`~carp_bench.envs.placement`, the seed streams in :mod:`~carp_bench.envs.seeding` (an
+episode seed ``s`` is split with ``numpy.random.SeedSequence(s).spawn(4)`` into world,
+traits, drivers and placement streams, so an episode depends only on its seed and its
+arguments, never on which other rings share the batch), the observation layout in
+:mod:`~carp_bench.envs.observations`, and the metric running sums in
+:class:`~carp_bench.scoring.accumulator.EpisodeAccumulator`. Nothing here tests a
+backend's name: what a backend can do is read from its class
+(:func:`carp_bench.world.backend_class`).
 
 Order within one simulation step (all rings at once):
 
@@ -26,7 +30,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -39,19 +42,19 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
+from carp_bench.envs.observations import advisor_observation, driver_observation, with_traits
+from carp_bench.envs.placement import advised_indices, validate_placement
+from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import Scenario, get_scenario
-from carp_bench.scoring import ego_metrics
-from carp_bench.world import RingSimulation, make_world
+from carp_bench.scoring.accumulator import EpisodeAccumulator
+from carp_bench.world import RingSimulation, backend_class, gui_backends, make_world
 
-__all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "PLACEMENTS",
-           "ADVISOR_OBS_DIM", "validate_hold_steps", "resolve_traits", "EpisodeSeeder",
-           "render_gui", "RENDER_MODES", "resolve_num_advised", "advised_indices"]
+__all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",
+           "resolve_traits", "render_gui", "RENDER_MODES"]
 
 REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
 HOLD_TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
-PLACEMENTS = ("even", "random", "platoon")
-ADVISOR_OBS_DIM = 3
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
 
 
@@ -76,16 +79,16 @@ def validate_hold_steps(hold_steps, scenario: Scenario) -> int:
 
 
 RENDER_MODES = (None, "human")
-_GUI_BACKENDS = ("sumo", "traci")
 
 
 def render_gui(render_mode, backend: str) -> bool:
-    """Whether ``render_mode`` asks for SUMO's GUI; ``ValueError`` if it is not allowed."""
+    """Whether ``render_mode`` asks for the simulator's GUI; ``ValueError`` if it is not
+    allowed (``"human"`` needs a backend whose class ``supports_gui``)."""
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: {list(RENDER_MODES)}")
-    if render_mode == "human" and backend not in _GUI_BACKENDS:
-        raise ValueError(f"render_mode='human' shows sumo-gui and needs backend in "
-                         f"{list(_GUI_BACKENDS)}; got backend={backend!r}")
+    if render_mode == "human" and not backend_class(backend).supports_gui:
+        raise ValueError(f"render_mode='human' shows the simulator's GUI and needs a backend "
+                         f"that supports one; allowed: {gui_backends()}; got backend={backend!r}")
     return render_mode == "human"
 
 
@@ -105,57 +108,6 @@ def resolve_traits(driver_traits, num_advised: int,
     return [distribution.validate(t) for t in traits]
 
 
-def resolve_num_advised(num_advised, penetration, num_vehicles: int) -> int:
-    """The number of advised vehicles from ``num_advised`` or ``penetration``.
-
-    ``penetration`` is the fraction of vehicles advised, in ``(0, 1]``; it is rounded to
-    the nearest count (halves up) and never below one vehicle: on ``carp/Ring-v0``'s 40
-    vehicles 0.025 -> 1, 0.05 -> 2, 0.1 -> 4, 0.25 -> 10, 0.5 -> 20, 1.0 -> 40. Give one of
-    the two; with neither, one vehicle is advised.
-    """
-    if penetration is None:
-        return 1 if num_advised is None else num_advised
-    if num_advised is not None:
-        raise ValueError("give num_advised or penetration, not both "
-                         f"(num_advised={num_advised!r}, penetration={penetration!r})")
-    if (isinstance(penetration, bool) or not isinstance(penetration, (int, float, np.floating))
-            or not 0.0 < penetration <= 1.0):
-        raise ValueError(f"penetration={penetration!r} is invalid; allowed: a fraction in (0, 1]")
-    return max(1, int(math.floor(penetration * num_vehicles + 0.5)))
-
-
-def advised_indices(placement: str, num_vehicles: int, num_advised: int,
-                    rng: np.random.Generator | None = None) -> np.ndarray:
-    """Indices of the advised vehicles (vehicle 0 is the tail of the initial queue).
-
-    ``even``: ``round(j N / k)``, spread evenly round the ring; ``platoon``: ``0 .. k-1``,
-    one behind the other; ``random``: ``k`` distinct vehicles drawn per episode.
-    """
-    if placement == "even":
-        idx = np.floor(np.arange(num_advised) * num_vehicles / num_advised + 0.5)
-        return idx.astype(np.intp)
-    if placement == "platoon":
-        return np.arange(num_advised, dtype=np.intp)
-    return np.sort(rng.choice(num_vehicles, size=num_advised, replace=False)).astype(np.intp)
-
-
-class EpisodeSeeder:
-    """Episode seeds for ``reset(seed=...)``: an explicit seed is the episode's seed and
-    reseeds the generator from which unseeded resets draw theirs, so a run is fixed by
-    its first seed."""
-
-    SPACE = 2**31 - 1
-
-    def __init__(self) -> None:
-        self._rng = np.random.default_rng()
-
-    def __call__(self, seed: int | None) -> int:
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-            return seed
-        return int(self._rng.integers(self.SPACE))
-
-
 class RingCore:
     """``batch_size`` episodes of ``scenario`` with ``num_advised`` advised vehicles each.
 
@@ -172,8 +124,7 @@ class RingCore:
         self.hold_steps = validate_hold_steps(hold_steps, sc)
         if reward not in REWARDS:
             raise ValueError(f"reward={reward!r} is invalid; allowed: {list(REWARDS)}")
-        if placement not in PLACEMENTS:
-            raise ValueError(f"placement={placement!r} is invalid; allowed: {list(PLACEMENTS)}")
+        validate_placement(placement)
         if (isinstance(num_advised, bool) or not isinstance(num_advised, (int, np.integer))
                 or not 1 <= num_advised <= sc.num_vehicles):
             raise ValueError(f"num_advised={num_advised!r} is invalid; allowed: an int in "
@@ -203,12 +154,9 @@ class RingCore:
         self.collided = np.zeros(B, dtype=bool)
         self.advice = np.full((B, k), np.nan)
         self.prev_advice = np.full((B, k), np.nan)
-        self.advice_log = np.full((B, self.num_holds, k), np.nan)
-        self.ego_speed_log = np.zeros((H, B, k))
-        self._sum_v = np.zeros(B)
-        self._sum_v2 = np.zeros(B)
-        self._sum_spread = np.zeros(B)
-        self._extra_sums: dict[str, np.ndarray] = {}
+        #: The episode metrics' running sums (see :mod:`carp_bench.scoring.accumulator`).
+        self.accumulator = EpisodeAccumulator(B, N, k, H, self.num_holds, sc.step_s,
+                                              emissions=self.world.measures_emissions)
         self._rngs: list[np.random.Generator | None] = [None] * B
         self._noise = np.zeros((B, _NOISE_BLOCK, N))
         self._noise_t = np.zeros(B, dtype=np.int64)
@@ -250,10 +198,8 @@ class RingCore:
         for r, (b, seed) in enumerate(zip(rings, seeds)):
             fixed = per_ring[r]
             seed = int(seed)
-            if seed < 0:
-                raise ValueError(f"seed={seed!r} is invalid; allowed: an int >= 0")
-            world_ss, trait_ss, driver_ss, place_ss = np.random.SeedSequence(seed).spawn(4)
-            rng = np.random.Generator(np.random.PCG64(world_ss))
+            streams = episode_streams(seed, k)
+            rng = streams.world
             self._rngs[b] = rng
             gaps = rng.uniform(*sc.initial_gap_range_m, size=N)
             queue = np.zeros(N)
@@ -261,13 +207,10 @@ class RingCore:
             # The queue's tail is a random vehicle, so the advised vehicles meet the wave
             # at a random phase when the warm-up ends.
             positions[r] = np.roll(queue, int(rng.integers(N)))
-            trait_rng = np.random.Generator(np.random.PCG64(trait_ss))
-            traits = fixed or [self.trait_distribution.sample(trait_rng) for _ in range(k)]
+            traits = fixed or [self.trait_distribution.sample(streams.traits) for _ in range(k)]
             self.traits[b] = list(traits)
-            driver_rngs = [np.random.Generator(np.random.PCG64(s)) for s in driver_ss.spawn(k)]
-            self.drivers.assign(b * k + np.arange(k), traits, driver_rngs)
-            self.ego_idx[b] = advised_indices(self.placement, N, k,
-                                              np.random.Generator(np.random.PCG64(place_ss)))
+            self.drivers.assign(b * k + np.arange(k), traits, streams.drivers)
+            self.ego_idx[b] = advised_indices(self.placement, N, k, streams.placement)
             self.seeds[b] = seed
         self.world.reset(rings, positions, np.zeros((len(rings), N)))
         self._noise_t[rings] = 0
@@ -276,12 +219,7 @@ class RingCore:
         self.collided[rings] = False
         self.advice[rings] = np.nan
         self.prev_advice[rings] = np.nan
-        self.advice_log[rings] = np.nan
-        self._sum_v[rings] = 0.0
-        self._sum_v2[rings] = 0.0
-        self._sum_spread[rings] = 0.0
-        for v in self._extra_sums.values():
-            v[rings] = 0.0
+        self.accumulator.reset(rings)
         active = np.zeros(self.batch_size, dtype=bool)
         active[rings] = True
         self._record(0, active)
@@ -306,24 +244,16 @@ class RingCore:
         return array[self._rows, self.ego_idx]
 
     def advisor_obs(self) -> np.ndarray:
-        """PC state of each advised vehicle ``(B, k, 3)``, normalised and clipped to [0, 1]."""
-        sc = self.scenario
+        """PC state of each advised vehicle ``(B, k, 3)``, normalised and clipped to [0, 1]
+        (:func:`~carp_bench.envs.observations.advisor_observation`)."""
         w = self.world
-        obs = np.empty(self.ego_idx.shape + (ADVISOR_OBS_DIM,))
-        obs[..., 0] = self._ego(w.speeds_mps)
-        obs[..., 1] = self._ego(w.leader_speeds_mps)
-        obs[..., :2] *= 1.0 / sc.v_max_mps
-        obs[..., 2] = self._ego(w.gaps_m) * (1.0 / sc.h_max_m)
-        return np.clip(obs, 0.0, 1.0, out=obs)
+        return advisor_observation(self._ego(w.speeds_mps), self._ego(w.leader_speeds_mps),
+                                   self._ego(w.gaps_m), self.scenario)
 
     def driver_obs(self) -> np.ndarray:
-        """Each driver's observation ``(B, k, 5)``: PC state, advice / v_max, advice active."""
-        active = ~np.isnan(self.advice)
-        obs = np.empty(self.ego_idx.shape + (DRIVER_OBS_DIM,))
-        obs[..., :ADVISOR_OBS_DIM] = self.advisor_obs()
-        obs[..., 3] = np.clip(np.where(active, self.advice, 0.0) / self.scenario.v_max_mps, 0, 1)
-        obs[..., 4] = active
-        return obs
+        """Each driver's observation ``(B, k, 5)``: PC state, advice / v_max, advice active
+        (:func:`~carp_bench.envs.observations.driver_observation`)."""
+        return driver_observation(self.advisor_obs(), self.advice, self.scenario)
 
     def simulated_commands(self, active: np.ndarray | None = None) -> np.ndarray:
         """Commands ``(B, k)`` of the built-in simulated drivers for this step."""
@@ -350,8 +280,7 @@ class RingCore:
 
     def advisor_obs_with_traits(self) -> np.ndarray:
         """:meth:`advisor_obs` plus each driver's normalised traits ``(B, k, 5)`` (TA-RP)."""
-        traits = np.array([[t.normalised() for t in ring] for ring in self.traits])
-        return np.concatenate([self.advisor_obs(), np.clip(traits, 0.0, 1.0)], axis=-1)
+        return with_traits(self.advisor_obs(), self.traits)
 
     def run_hold(self, advice_mps: np.ndarray, rings: np.ndarray | None = None) -> dict:
         """Advise ``rings`` (bool ``(B,)``, default all) and simulate one hold with the
@@ -395,7 +324,7 @@ class RingCore:
         self.advice[rings] = a[rings]
         hold = self.t // self.hold_steps
         b = np.flatnonzero(rings)
-        self.advice_log[b, hold[b]] = a[b]
+        self.accumulator.log_advice(b, hold[b], a[b])
 
     def step(self, commands: np.ndarray, active: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """One simulation step of the rings ``active`` (default: all not done).
@@ -414,21 +343,8 @@ class RingCore:
         self.t[rows] += 1
         v, gaps = w.speeds_mps, w.gaps_m
         ego_v = self._ego(v)
-        if isinstance(rows, slice) and (t == t[0]).all():
-            self.ego_speed_log[t[0]] = ego_v
-        else:
-            idx = np.flatnonzero(active)
-            self.ego_speed_log[self.t[idx] - 1, idx] = ego_v[idx]
         N = sc.num_vehicles
-        s1 = v.sum(axis=1)
-        s2 = np.einsum("bi,bi->b", v, v)
-        self._sum_v[rows] += s1[rows]
-        self._sum_v2[rows] += s2[rows]
-        mean_v = s1 / N
-        self._sum_spread[rows] += np.sqrt(np.maximum(s2 / N - mean_v * mean_v, 0.0))[rows]
-        for name, value in w.extra_metrics().items():
-            # per vehicle, so the ego's share is known (episode_metrics sums the rings)
-            self._extra_sums.setdefault(name, np.zeros((self.batch_size, N)))[rows] += value[rows]
+        mean_v = self.accumulator.add_step(rows, t, v, ego_v, w.extra_metrics())
         if self.record:
             self._record(sc.warmup_steps + self.t, active)
             idx = np.flatnonzero(active)
@@ -483,41 +399,21 @@ class RingCore:
 
     # ------------------------------------------------------------------ results
     def episode_metrics(self, b: int) -> list[dict]:
-        """Metrics of ring ``b``'s episode so far, one dict per advised vehicle."""
-        t = int(self.t[b])
-        count = max(t, 1) * self.scenario.num_vehicles
-        mean = self._sum_v[b] / count
-        system = {
-            "system_mean_speed_mps": float(mean),
-            "system_speed_std_mps": float(math.sqrt(max(self._sum_v2[b] / count - mean * mean, 0.0))),
-            "system_speed_spread_mps": float(self._sum_spread[b] / max(t, 1)),
-            "collided": bool(self.collided[b]),
-            "steps": t,
-            "seed": int(self.seeds[b]),
-        }
-        # Backend extras (SUMO: fuel_mg, co2_mg per vehicle and step), summed over the
-        # horizon: system_<name> over all vehicles, ego_<name> for each advised vehicle.
-        # Fuel per km divides by the distance driven (x' = x + v' dt, so sum of v' dt).
-        dt = self.scenario.step_s
-        for name, total in self._extra_sums.items():
-            system[f"system_{name}"] = float(total[b].sum())
-        if "fuel_mg" in self._extra_sums:
-            km = float(self._sum_v[b]) * dt / 1000.0
-            system["system_fuel_per_km_mg"] = system["system_fuel_mg"] / km if km > 0 else math.nan
-        out = []
-        for j in range(self.num_advised):
-            speeds = self.ego_speed_log[:t, b, j] if t else np.zeros(1)
-            m = ego_metrics(speeds, self.advice_log[b, :, j])
-            m.update(system)
-            for name, total in self._extra_sums.items():
-                m[f"ego_{name}"] = float(total[b, self.ego_idx[b, j]])
-            if "fuel_mg" in self._extra_sums:
-                km = float(speeds.sum()) * dt / 1000.0
-                m["ego_fuel_per_km_mg"] = m["ego_fuel_mg"] / km if km > 0 else math.nan
-            m["traits"] = self.traits[b][j].as_dict()
-            m["vehicle_index"] = int(self.ego_idx[b, j])
-            out.append(m)
-        return out
+        """Metrics of ring ``b``'s episode so far, one dict per advised vehicle
+        (:meth:`~carp_bench.scoring.accumulator.EpisodeAccumulator.episode_metrics`)."""
+        return self.accumulator.episode_metrics(
+            b, int(self.t[b]), collided=bool(self.collided[b]), seed=int(self.seeds[b]),
+            ego_vehicles=self.ego_idx[b], traits=[t.as_dict() for t in self.traits[b]])
+
+    @property
+    def advice_log(self) -> np.ndarray:
+        """Advice given at each hold ``(B, holds, k)`` [m/s] (NaN: none); read-only."""
+        return self.accumulator.advice_log
+
+    @property
+    def ego_speed_log(self) -> np.ndarray:
+        """Advised vehicles' speeds after each horizon step ``(H, B, k)`` [m/s]; read-only."""
+        return self.accumulator.ego_speed_log
 
     def trajectory(self, b: int = 0) -> dict[str, np.ndarray]:
         """Recorded positions/speeds ``(steps + 1, N)`` incl. warm-up, and advice ``(H, k)``."""

@@ -8,7 +8,9 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import EpisodeSeeder, RingCore, render_gui, resolve_num_advised
+from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.placement import resolve_num_advised
+from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,

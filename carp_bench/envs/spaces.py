@@ -9,14 +9,11 @@ from __future__ import annotations
 import numpy as np
 from gymnasium import spaces
 
-from carp_bench.behaviour.driver import DRIVER_OBS_DIM
-from carp_bench.envs.core import ADVISOR_OBS_DIM
+from carp_bench.envs.observations import ADVISOR_OBS_DIM, DRIVER_OBS_DIM, TRAIT_OBS_DIM
 from carp_bench.scenarios import Scenario
 
 __all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space", "driver_observation_space",
            "driver_action_space", "decode_driver_action", "TRAIT_OBS_DIM"]
-
-TRAIT_OBS_DIM = 2
 
 
 def advisor_observation_space(observe_traits: bool) -> spaces.Box:

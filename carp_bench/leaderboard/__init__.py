@@ -5,8 +5,8 @@ Layout (each module one job; pure statistics apart from I/O and plotting):
 * :mod:`~carp_bench.leaderboard.protocol` - the protocol of a scenario as versioned data
   (``protocols/*.json``): hold lengths, episodes, seeds, stratified traits, batching,
   time budget, bootstrap;
-* :mod:`~carp_bench.leaderboard.stats` - IQM, stratified bootstrap CI, the aggregates of
-  SPEC section 8, as pure functions over arrays;
+* :mod:`carp_bench.scoring.stats` (beside the rest of scoring) - IQM, stratified
+  bootstrap CI, the aggregates of SPEC section 8, as pure functions over arrays;
 * :mod:`~carp_bench.leaderboard.submission` - submission directories and their manifest;
   ONNX, safetensors MLP, Python entry point (``trust_code`` only), built-in policies;
   pickles refused; :mod:`~carp_bench.leaderboard.mlp` the safe MLP formats and
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from carp_bench.leaderboard.protocol import Protocol, ProtocolEpisode, get_protocol, protocol_ids
 from carp_bench.leaderboard.scorer import score, verify
-from carp_bench.leaderboard.stats import aggregate, iqm, stratified_bootstrap_ci
+from carp_bench.scoring.stats import aggregate, iqm, stratified_bootstrap_ci
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "score", "verify",

@@ -12,7 +12,36 @@ import json
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard"]
+from carp_bench.scoring.metrics import metric
+
+__all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
+           "BOARD_COLUMNS"]
+
+#: The board's metric columns: (metric name, how shown). ``"pm"``: mean ± std; ``"iqm"``:
+#: IQM [CI]; ``"count"``: the count. Headings and decimals come from the metrics table.
+BOARD_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("cf", "pm"), ("cf", "iqm"), ("mu", "pm"), ("sigma", "pm"),
+    ("system_mean_speed_mps", "pm"), ("collided", "count"),
+    ("advice_mean_abs_change_mps", "pm"), ("advice_jumps", "pm"))
+
+
+def _md(text: str) -> str:
+    return text.replace("|", "\\|")
+
+
+def _heading(name: str, shown: str) -> str:
+    label = _md(metric(name).label)
+    return f"IQM {label} [95 % CI]" if shown == "iqm" else label
+
+
+def _cell(aggregates: dict, name: str, shown: str) -> str:
+    m = metric(name)
+    stat = aggregates.get(m.aggregate_key)
+    if shown == "iqm":
+        return _iqm(stat)
+    if shown == "count":
+        return str(stat)
+    return _pm(stat, m.digits)
 
 
 def load_results(leaderboard_dir: str | Path) -> list[dict]:
@@ -115,9 +144,10 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
             if not rows:
                 continue
             out += [f"### δ = {hold}", "",
-                    "| rank | policy | CF | IQM CF [95 % CI] | μ [m/s] | σ [m/s] | all-vehicle μ "
-                    "[m/s] | collisions | \\|Δa\\| [m/s] | jumps > 4 m/s | episodes | authors |",
-                    "|---:|---|---|---|---|---|---|---:|---|---|---:|---|"]
+                    "| rank | policy | " + " | ".join(_heading(n, how) for n, how in BOARD_COLUMNS)
+                    + " | episodes | authors |",
+                    "|---:|---|" + "".join("---:|" if how == "count" else "---|"
+                                            for _, how in BOARD_COLUMNS) + "---:|---|"]
             current = protocols[sc].hash if sc in protocols else None
             for rank, (r, a) in enumerate(rows, 1):
                 sub = r["submission"]
@@ -128,10 +158,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 if current and r["protocol"]["hash"] != current:
                     flag += " ⚠ stale: scored under another version of the scenario; re-submit"
                 out.append(
-                    f"| {rank if a['complete'] else '–'} | {name}{flag} | {_pm(a['cf'])} | "
-                    f"{_iqm(a['cf'])} | {_pm(a['mu'])} | {_pm(a['sigma'])} | "
-                    f"{_pm(a['system_mean_speed_mps'])} | {a['collisions']} | "
-                    f"{_pm(a['advice_mean_abs_change_mps'])} | {_pm(a['advice_jumps'], 1)} | "
+                    f"| {rank if a['complete'] else '–'} | {name}{flag} | "
+                    + " | ".join(_cell(a, n, how) for n, how in BOARD_COLUMNS) + " | "
                     f"{a['episodes_ok']} / {a['episodes']} | {', '.join(sub['authors'])} |")
             out.append("")
             for trait, label, unit in (("offset_mps", "offset", "m/s"),

@@ -26,7 +26,7 @@ from carp_bench.envs.gym_env import RingAdvisorVectorEnv
 from carp_bench.leaderboard.protocol import ProtocolEpisode
 from carp_bench.leaderboard.submission import allows_no_advice
 from carp_bench.scenarios import Scenario
-from carp_bench.world.base import SimulationError
+from carp_bench.world import SimulationError, backend_class
 
 __all__ = ["run_episodes", "PolicyCallFailed"]
 
@@ -162,12 +162,15 @@ def run_episodes(policy, scenario: Scenario, hold_steps: int, episodes: Sequence
 
     A failing policy call, or the simulator failing (:class:`SimulationError`, e.g. SUMO
     teleporting a vehicle), fails the batch; its episodes are then run one by one so that
-    only those that fail are recorded as failed, with the reason. With libsumo (one
-    simulation per process) the episodes run one at a time.
+    only those that fail are recorded as failed, with the reason. A backend with a
+    ``max_batch_size`` (libsumo: one simulation per process) gets the episodes in chunks
+    of at most that many.
     """
-    if backend == "sumo" and len(episodes) > 1:
-        return [r for ep in episodes
-                for r in run_episodes(policy, scenario, hold_steps, [ep], budget_s, backend)]
+    limit = backend_class(backend).max_batch_size
+    if limit is not None and len(episodes) > limit:
+        return [r for i in range(0, len(episodes), limit)
+                for r in run_episodes(policy, scenario, hold_steps, episodes[i:i + limit],
+                                      budget_s, backend)]
     try:
         return _run_batch(policy, scenario, hold_steps, episodes, budget_s, backend)
     except (PolicyCallFailed, SimulationError) as whole:

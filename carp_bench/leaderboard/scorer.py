@@ -3,7 +3,7 @@
 A result file (``leaderboards/<scenario>/<name>.json``) holds: the protocol (id, version,
 hash), the submission (manifest fields and hash), the package and dependency versions,
 one record per episode and, per hold length, the aggregates of SPEC section 8
-(:func:`carp_bench.leaderboard.stats.aggregate`). The aggregates are a pure function of
+(:func:`carp_bench.scoring.stats.aggregate`). The aggregates are a pure function of
 the records, so the same records always give byte-identical aggregates.
 
 Resuming: while a run is going, every finished batch is appended (and fsync'ed) to
@@ -25,7 +25,7 @@ from typing import Callable
 
 from carp_bench.leaderboard.executors import Task, run_tasks
 from carp_bench.leaderboard.protocol import Protocol, get_protocol
-from carp_bench.leaderboard.stats import aggregate
+from carp_bench.scoring.stats import aggregate
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
 
 __all__ = ["score", "result_path", "dumps_result", "verify", "VerifyReport", "RESULT_FORMAT",

@@ -1,4 +1,10 @@
-"""Scoring as pure functions over arrays (SPEC sections 5 and 8).
+"""Scoring as pure functions over arrays (SPEC sections 5 and 8); no I/O.
+
+The package: this module holds the ego metric functions below;
+:mod:`~carp_bench.scoring.metrics` the metrics table (name, unit, how each aggregates) and
+``summarise``; :mod:`~carp_bench.scoring.accumulator` the per-episode running sums that
+:class:`~carp_bench.envs.core.RingCore` feeds step by step; :mod:`~carp_bench.scoring.stats`
+IQM, the stratified bootstrap and the leaderboard's aggregates.
 
 Ego metrics over the scored horizon: ``mu`` (mean speed), ``sigma`` (population standard
 deviation of speed) and ``CF = mu - log10(max(sigma, SIGMA_FLOOR))`` (Decision 3: CF is

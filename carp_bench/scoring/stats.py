@@ -7,7 +7,9 @@
   resamples drawn with replacement *within* each stratum (here: each (reaction time,
   offset) pair of the protocol), so every resample keeps the protocol's trait design.
 * :func:`aggregate` - every figure of one (submission, hold length): mean and population
-  std over episodes, IQM with its CI, per-trait rows, collisions and advice smoothness.
+  std over episodes, IQM with its CI, per-trait rows, collisions and advice smoothness;
+  which metric gets which statistic is the metrics table's
+  (:data:`carp_bench.scoring.metrics.METRICS`).
 
 Everything is deterministic: the bootstrap draws from ``PCG64(seed)``; the same inputs
 give the same floats.
@@ -19,13 +21,9 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-__all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "aggregate", "METRICS"]
+from carp_bench.scoring.metrics import summary_metrics
 
-#: Per-episode figures summarised with mean, std, IQM and CI.
-METRICS = ("cf", "mu", "sigma")
-#: Per-episode figures summarised with mean and std only.
-EXTRA_METRICS = ("system_mean_speed_mps", "system_speed_spread_mps",
-                 "advice_mean_abs_change_mps", "advice_jumps")
+__all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "aggregate"]
 
 
 def iqm(values, axis: int = -1) -> np.ndarray | float:
@@ -89,9 +87,12 @@ def aggregate(records: Sequence[Mapping], *, reps: int = 2000, confidence: float
     """The aggregates of one hold length from its per-episode records.
 
     A record has ``status`` ("ok" or "failed"), ``traits`` (``reaction_time_s``,
-    ``offset_mps``) and, when ok, the figures of :data:`METRICS` and
-    :data:`EXTRA_METRICS`, ``collided`` and ``sigma_floored``. Only ok episodes enter the
-    statistics; failed ones are counted.
+    ``offset_mps``) and, when ok, every summary metric of the metrics table
+    (:func:`~carp_bench.scoring.metrics.summary_metrics`). Only ok episodes enter the
+    statistics; failed ones are counted. Per metric, by its aggregation: ``"iqm_ci"`` mean,
+    std, median, IQM and its CI (the ``i``-th such metric bootstrapped with seed
+    ``seed + i``); ``"mean_std"`` mean and std (and ``total``, the sum, where the metric
+    asks for it); ``"count"`` the number of true values.
     """
     ok = [r for r in records if r["status"] == "ok"]
     out: dict = {"episodes": len(records), "episodes_ok": len(ok),
@@ -102,29 +103,38 @@ def aggregate(records: Sequence[Mapping], *, reps: int = 2000, confidence: float
         return out
     strata = np.array([f"{r['traits']['reaction_time_s']:g}/{r['traits']['offset_mps']:g}"
                        for r in ok])
-    for i, key in enumerate(METRICS):
-        x = np.array([r[key] for r in ok], dtype=float)
-        # A distinct stream per metric, derived from the protocol's seed.
-        out[key] = _summary(x, strata, reps, confidence, seed + i)
-    for key in EXTRA_METRICS:
-        out[key] = mean_std([r[key] for r in ok])
-    out["advice_jumps"]["total"] = int(sum(r["advice_jumps"] for r in ok))
-    out["collisions"] = int(sum(bool(r["collided"]) for r in ok))
-    out["sigma_floored"] = int(sum(bool(r["sigma_floored"]) for r in ok))
+    bootstrapped = 0
+    for m in summary_metrics():
+        key = m.aggregate_key
+        if m.aggregation == "iqm_ci":
+            x = np.array([r[m.name] for r in ok], dtype=float)
+            # A distinct stream per metric, derived from the protocol's seed.
+            out[key] = _summary(x, strata, reps, confidence, seed + bootstrapped)
+            bootstrapped += 1
+        elif m.aggregation == "mean_std":
+            out[key] = mean_std([r[m.name] for r in ok])
+            if m.total:
+                out[key]["total"] = int(sum(r[m.name] for r in ok))
+        else:
+            out[key] = int(sum(bool(r[m.name]) for r in ok))
     out["per_trait"] = {name: _per_trait(ok, name) for name in ("reaction_time_s", "offset_mps")}
     return out
 
 
 def _per_trait(ok: Sequence[Mapping], trait: str) -> list[dict]:
     values = sorted({float(r["traits"][trait]) for r in ok})
+    shown = [m for m in summary_metrics() if m.per_trait]
     rows = []
     for v in values:
         group = [r for r in ok if float(r["traits"][trait]) == v]
         row: dict = {trait: v, "episodes": len(group)}
-        for key in METRICS:
-            x = np.array([r[key] for r in group], dtype=float)
-            row[key] = {**mean_std(x), "iqm": iqm(x)}
-        row["collisions"] = int(sum(bool(r["collided"]) for r in group))
-        row["advice_jumps"] = mean_std([r["advice_jumps"] for r in group])
+        for m in shown:
+            if m.aggregation == "iqm_ci":
+                x = np.array([r[m.name] for r in group], dtype=float)
+                row[m.aggregate_key] = {**mean_std(x), "iqm": iqm(x)}
+            elif m.aggregation == "mean_std":
+                row[m.aggregate_key] = mean_std([r[m.name] for r in group])
+            else:
+                row[m.aggregate_key] = int(sum(bool(r[m.name]) for r in group))
         rows.append(row)
     return rows

@@ -1,0 +1,67 @@
+"""The layout of the advisor's and the driver's observations (SPEC section 3).
+
+Every view builds its observations here, from the state the world reports at the advised
+vehicles (arrays of any leading shape, usually ``(B, k)``: rings x advised vehicles):
+
+* advisor, :func:`advisor_observation` - the PC state, ``ADVISOR_OBS_DIM = 3`` entries:
+  ``(v_ego / v_max, v_leader / v_max, h_leader / h_max)``, speeds in m/s, ``h_leader``
+  the bumper-to-bumper gap in m, each clipped to ``[0, 1]``;
+* advisor with traits (TA-RP), :func:`with_traits` - the PC state plus
+  ``TRAIT_OBS_DIM = 2`` entries ``(reaction_time / 6 s, (offset + 7.5 m/s) / 15 m/s)``,
+  clipped to ``[0, 1]``;
+* driver, :func:`driver_observation` - the PC state plus ``advice / v_max`` (0 without
+  advice) and ``advice_active`` (0/1): ``DRIVER_OBS_DIM = 5`` entries, the layout that
+  :class:`~carp_bench.behaviour.driver.SimulatedDriver` reads.
+"""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+import numpy as np
+
+from carp_bench.behaviour.driver import DRIVER_OBS_DIM, DriverTraits
+from carp_bench.scenarios import Scenario
+
+__all__ = ["ADVISOR_OBS_DIM", "TRAIT_OBS_DIM", "DRIVER_OBS_DIM", "advisor_observation",
+           "trait_features", "with_traits", "driver_observation"]
+
+ADVISOR_OBS_DIM = 3
+TRAIT_OBS_DIM = 2
+
+
+def advisor_observation(speeds_mps: np.ndarray, leader_speeds_mps: np.ndarray,
+                        gaps_m: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """The PC state ``(..., 3)`` (float64) of vehicles with these speeds [m/s], leader
+    speeds [m/s] and gaps to the leader [m], each of shape ``(...)``."""
+    obs = np.empty(np.shape(speeds_mps) + (ADVISOR_OBS_DIM,))
+    obs[..., 0] = speeds_mps
+    obs[..., 1] = leader_speeds_mps
+    obs[..., :2] *= 1.0 / scenario.v_max_mps
+    obs[..., 2] = gaps_m * (1.0 / scenario.h_max_m)
+    return np.clip(obs, 0.0, 1.0, out=obs)
+
+
+def trait_features(traits: Sequence[Sequence[DriverTraits]]) -> np.ndarray:
+    """Normalised traits ``(B, k, 2)`` of ``traits[b][j]``, clipped to ``[0, 1]``."""
+    features = np.array([[t.normalised() for t in ring] for ring in traits])
+    return np.clip(features, 0.0, 1.0)
+
+
+def with_traits(advisor_obs: np.ndarray, traits: Sequence[Sequence[DriverTraits]]) -> np.ndarray:
+    """The TA-RP observation ``(B, k, 5)``: ``advisor_obs`` ``(B, k, 3)`` and
+    :func:`trait_features`."""
+    return np.concatenate([advisor_obs, trait_features(traits)], axis=-1)
+
+
+def driver_observation(advisor_obs: np.ndarray, advice_mps: np.ndarray,
+                       scenario: Scenario) -> np.ndarray:
+    """The driver's observation ``(..., 5)``: ``advisor_obs`` ``(..., 3)``, the advice in
+    force ``(...)`` [m/s] (NaN: none yet) as ``advice / v_max`` clipped to ``[0, 1]``
+    (0 without advice), and whether advice is in force (0/1)."""
+    active = ~np.isnan(advice_mps)
+    obs = np.empty(np.shape(advice_mps) + (DRIVER_OBS_DIM,))
+    obs[..., :ADVISOR_OBS_DIM] = advisor_obs
+    obs[..., 3] = np.clip(np.where(active, advice_mps, 0.0) / scenario.v_max_mps, 0, 1)
+    obs[..., 4] = active
+    return obs
