@@ -8,12 +8,11 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import EpisodeSeeder, RingCore, render_gui
+from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
-
-_SEED_SPACE = EpisodeSeeder.SPACE
 
 
 class _AdvisorView:
@@ -116,14 +115,15 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
                     advice_levels, backend, trait_distribution, record, render_mode)
         self.observation_space = self._single_obs_space
         self.action_space = self.codec.space
+        self._seeder = EpisodeSeeder()
 
     def render(self) -> None:
         """With ``render_mode="human"`` sumo-gui shows the ring live; nothing to return."""
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=seed)  # seeds self.np_random, as Gymnasium specifies
         options = options or {}
-        episode_seed = seed if seed is not None else int(self.np_random.integers(_SEED_SPACE))
+        episode_seed = self._seeder(seed)
         warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
                                record_warmup=bool(options.get("record_warmup", False)))
         info = self._info(0, None, None)
@@ -176,11 +176,11 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         self.single_action_space = self.codec.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._seeders: list[np.random.Generator] = [np.random.default_rng() for _ in range(self.num_envs)]
+        self._seeders = [EpisodeSeeder() for _ in range(self.num_envs)]
         self._needs_reset = np.zeros(self.num_envs, dtype=bool)
 
     def _next_seeds(self, rings: np.ndarray) -> np.ndarray:
-        return np.array([int(self._seeders[b].integers(_SEED_SPACE)) for b in rings])
+        return np.array([self._seeders[b]() for b in rings])
 
     def reset(self, *, seed=None, options: dict | None = None):
         options = options or {}
@@ -191,7 +191,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
             if len(seeds) != self.num_envs:
                 raise ValueError(f"seed has {len(seeds)} entries; allowed: an int or "
                                  f"num_envs={self.num_envs} ints")
-            self._seeders = [np.random.default_rng(s) for s in seeds]
+            seeds = [self._seeders[b](s) for b, s in zip(rings, seeds)]
         else:
             seeds = self._next_seeds(rings)
         self.core.reset(rings, seeds, driver_traits=options.get("driver_traits"),

@@ -29,6 +29,7 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from carp_bench.baselines import ResidualObserver, residual_advice
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore
+from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["RingVecEnv", "IDEAL_DRIVER"]
@@ -68,7 +69,7 @@ class RingVecEnv(VecEnv):
             obs_space = spaces.Box(-np.inf, np.inf, shape=(observer.obs_dim,), dtype=np.float32)
             act_space = spaces.Discrete(2 * n_actions + 1)
         super().__init__(num_envs, obs_space, act_space)
-        self._seeders = [np.random.default_rng([int(seed), i]) for i in range(num_envs)]
+        self._seeders = [EpisodeSeeder((int(seed), i)) for i in range(num_envs)]
         self._actions = np.zeros(num_envs, dtype=np.int64)
         self._a_pc = np.zeros(num_envs)
         self._returns = np.zeros(num_envs)
@@ -91,7 +92,7 @@ class RingVecEnv(VecEnv):
         return obs
 
     def _reset_rings(self, rings: np.ndarray) -> None:
-        seeds = [int(self._seeders[b].integers(2**31 - 1)) for b in rings]
+        seeds = [self._seeders[b]() for b in rings]
         self.core.reset(rings, seeds)
         if self.observer is not None:
             mask = np.zeros(self.num_envs, dtype=bool)
@@ -169,5 +170,5 @@ class RingVecEnv(VecEnv):
 
     def seed(self, seed=None):
         if seed is not None:
-            self._seeders = [np.random.default_rng([int(seed), i]) for i in range(self.num_envs)]
+            self._seeders = [EpisodeSeeder((int(seed), i)) for i in range(self.num_envs)]
         return [seed] * self.num_envs
