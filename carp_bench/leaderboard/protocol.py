@@ -26,7 +26,8 @@ protocol_id=...)`` plus one protocol file (and, outside the package, one
 Versioning. A protocol's hash covers its data and every field of its scenario that
 decides the simulation (:meth:`~carp_bench.scenarios.Scenario.simulation_dict`), so a
 result scored before a scenario change no longer verifies and the board marks it stale. A
-new scenario version (``carp/Ring-v1``) gets its own file, written once with::
+new scenario version (``carp/Ring-v1``, registered with
+``protocol_id="carp/Ring-v1/leaderboard"``) gets its own file, written once with::
 
     import json
     from carp_bench.leaderboard.protocol import write_protocol_file
@@ -43,8 +44,6 @@ from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Sequence
-
-import numpy as np
 
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
 from carp_bench.envs.seeding import episode_seeds
@@ -278,9 +277,13 @@ def get_protocol(scenario: str | Scenario) -> Protocol:
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,
                         episodes: int = 100) -> dict:
-    """The data of a published protocol file (used once to write it; kept for review)."""
+    """The data of a published protocol file (used once to write it; kept for review).
+
+    Its id is the scenario's ``protocol_id`` (``"<scenario id>/leaderboard"`` if unset, the
+    convention; set the scenario's ``protocol_id`` to it so :func:`get_protocol` finds it).
+    """
     sc = get_scenario(scenario_id)
-    p = Protocol(id=f"{scenario_id}/leaderboard", version=version, scenario=sc,
+    p = Protocol(id=sc.protocol_id or f"{scenario_id}/leaderboard", version=version, scenario=sc,
                  hold_steps=tuple(sc.hold_steps_allowed),
                  episodes=tuple(stratified_episodes(seed_root, episodes)), seed_root=seed_root,
                  description=("100 episodes per hold length, the same at every hold length; "

@@ -14,6 +14,9 @@ class NumpyRingWorld(RingSimulation):
     """Positions and speeds as ``(B, N)`` float64 arrays, updated in place."""
 
     name = "numpy"
+    max_batch_size = None  # any number of rings in one set of arrays
+    supports_gui = False
+    measures_emissions = False
 
     def __init__(self, scenario: Scenario, batch_size: int = 1) -> None:
         super().__init__(scenario, batch_size)
