@@ -309,6 +309,9 @@ def test_metrics_table_api():
         "advice_mean_abs_change_mps", "advice_jumps", "collided", "sigma_floored"]
     assert metric("collided").aggregate_key == "collisions"
     assert metric("mu").unit == "m/s" and metric("cf").higher_is_better is True
+    assert metric("advice_jumps").format({"mean": 1.26, "std": 0.5}) == "1.3 ± 0.5"
+    assert metric("cf").format({"mean": 1.0, "std": 0.25}) == "1.00 ± 0.25"
+    assert metric("collided").format(0) == "0" and metric("cf").format(None) == "–"
     assert metric_names() == [m.name for m in METRICS]
     with pytest.raises(ValueError, match="metric='speed' is unknown; allowed: \\['cf', 'mu'"):
         metric("speed")

@@ -37,11 +37,7 @@ def _heading(name: str, shown: str) -> str:
 def _cell(aggregates: dict, name: str, shown: str) -> str:
     m = metric(name)
     stat = aggregates.get(m.aggregate_key)
-    if shown == "iqm":
-        return _iqm(stat)
-    if shown == "count":
-        return str(stat)
-    return _pm(stat, m.digits)
+    return _iqm(stat) if shown == "iqm" else m.format(stat)
 
 
 def load_results(leaderboard_dir: str | Path) -> list[dict]:

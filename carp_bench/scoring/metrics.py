@@ -70,6 +70,16 @@ class Metric:
         """The key of this metric in ``summarise``'s and ``aggregate``'s output."""
         return self.key or self.name
 
+    def format(self, stat) -> str:
+        """A table cell for this metric's aggregate ``stat`` (``summarise``'s or
+        ``aggregate``'s value): ``"mean ± std"`` with :attr:`digits` decimals, a count as
+        an integer, ``"–"`` when missing."""
+        if stat is None or stat == {}:
+            return "–"
+        if isinstance(stat, dict):
+            return f"{stat['mean']:.{self.digits}f} ± {stat['std']:.{self.digits}f}"
+        return str(stat)
+
 
 METRICS: tuple[Metric, ...] = (
     Metric("cf", "1", "CF", "iqm_ci", per_trait=True, higher_is_better=True,
