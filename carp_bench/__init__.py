@@ -2,7 +2,9 @@
 
 ``carp_bench.parallel_env(...)`` gives the PettingZoo env (advisor and driver agents);
 ``gymnasium.make("carp/Ring-v0")`` (after ``import carp_bench``, or as
-``"carp_bench:carp/Ring-v0"``) gives the advisor as a single Gymnasium agent.
+``"carp_bench:carp/Ring-v0"``) gives the advisor as a single Gymnasium agent;
+``carp_bench.load_builtin_policies()`` registers the built-in policies by name for
+:func:`carp_bench.policies.make_policy`.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ __version__ = "0.1.0"
 from carp_bench.scenarios import Scenario, get_scenario, register_scenario, scenario_ids
 from carp_bench.behaviour.driver import DriverTraits, TraitDistribution
 from carp_bench.envs.carp_ring_v0 import advisors_parallel_env, env, parallel_env, raw_env
+from carp_bench.baselines import load_builtin_policies
 
 __all__ = [
     "__version__",
@@ -26,6 +29,7 @@ __all__ = [
     "parallel_env",
     "advisors_parallel_env",
     "register_gym_envs",
+    "load_builtin_policies",
 ]
 
 

@@ -1,14 +1,17 @@
 """The paper's learned baselines (PCP, RP, TA-RP, PeRP) and model-based advisors.
 
-Importing this module registers these policies with :func:`carp_bench.policies.make_policy`
-(the CLI imports it for you):
+:func:`load_builtin_policies` registers these policies (and ``osl``, ``idm`` from
+:mod:`carp_bench.policies`) with :func:`carp_bench.policies.make_policy`; the CLI and every
+worker process call it, and so should a script that makes built-in policies by name:
 
 * ``pcp``: the piecewise-constant policy (SPEC section 6), one speed in {0..35} m/s per hold;
 * ``rp``: residual over the frozen PCP of the same hold length;
 * ``ta-rp``: RP that also observes the driver's true (normalised) traits;
 * ``perp``: RP that also observes the latents of two Driver Trait Inference encoders;
 * ``followerstopper`` and ``pi-saturation``: the wave-dampening controllers of Stern et
-  al. (2018), used as speed advice held for the hold.
+  al. (2018), used as speed advice held for the hold;
+* ``shared``: one advisor shared by every advised vehicle, trained at 10 % penetration
+  (:mod:`carp_bench.training.shared`).
 
 The learned ones are shipped inside the package under ``carp_bench/_baselines/<name>/
 d<hold_steps>/`` (``policy.safetensors`` + ``config.json``), so a pip-installed user can
@@ -29,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.policies import OSL_SPEED_MPS, Advisor, register_policy
+from carp_bench.policies import OSL_SPEED_MPS, Advisor, register_policy, register_reference_policies
 from carp_bench.scenarios import Scenario, get_scenario
 
 __all__ = [
@@ -37,7 +40,7 @@ __all__ = [
     "ResidualAdvisor", "FollowerStopper", "PISaturation", "residual_offsets",
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
-    "DTI_TRAITS",
+    "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies",
 ]
 
 #: The learned baselines shipped with the package, and the scenario they were trained on.
@@ -468,9 +471,56 @@ def _osl_speed(scenario: Scenario, speed_mps: float | None) -> float:
     return OSL_SPEED_MPS[scenario.id]
 
 
-for _name in LEARNED_BASELINES:
-    register_policy(_name, _learned(_name))
-register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None, **_:
-                FollowerStopper(scenario, _osl_speed(get_scenario(scenario), speed_mps)))
-register_policy("pi-saturation", lambda scenario, hold_steps, **_:
-                PISaturation(scenario, hold_steps))
+class SharedAdvisor(Advisor):
+    """The shipped shared advisor: a PC policy that also sees its own advice in force
+    (``a / 35``, 0 before the first hold); trained by :mod:`carp_bench.training.shared`."""
+
+    name = "shared"
+
+    def __init__(self, pcp: PCPAdvisor) -> None:
+        self.net, self.speeds, self.config = pcp.net, pcp.speeds, pcp.config
+        self._last = np.zeros(0)
+
+    def reset(self, num_envs: int) -> None:
+        self._last = np.zeros(num_envs)
+
+    def advise(self, observations):
+        obs = np.asarray(observations, dtype=np.float32)[:, :3]
+        if self._last.shape != (len(obs),):
+            self._last = np.zeros(len(obs))
+        x = np.concatenate([obs, (self._last / self.speeds[-1])[:, None]], axis=1)
+        self._last = self.speeds[self.net.act(x.astype(np.float32))]
+        return self._last
+
+    def describe(self):
+        return {"name": self.name, "penetration": self.config.get("penetration"),
+                "hold_steps": self.config.get("hold_steps")}
+
+
+#: Folder name of the shipped shared advisor under ``carp_bench/_baselines/``.
+SHARED_ADVISOR_NAME = "shared-p10"
+
+
+def _shared_policy(scenario, hold_steps, path=None, **_):
+    folder = Path(path) if path else baseline_dir(SHARED_ADVISOR_NAME, hold_steps)
+    if not (folder / "policy.safetensors").is_file():
+        raise ValueError(f"no shared advisor for hold_steps={hold_steps} at {folder}; train "
+                         "one with `carp-bench train-shared --hold-steps ...`")
+    return SharedAdvisor(load_baseline(SHARED_ADVISOR_NAME, hold_steps, scenario, path=folder))
+
+
+def load_builtin_policies() -> None:
+    """Register every built-in policy by name (idempotent): ``osl``, ``idm``, the learned
+    baselines, ``followerstopper``, ``pi-saturation`` and ``shared``.
+
+    Nothing registers on import: the CLI, the leaderboard's workers and the experiment
+    workers call this, so every process knows the same policies.
+    """
+    register_reference_policies()
+    for name in LEARNED_BASELINES:
+        register_policy(name, _learned(name))
+    register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None, **_:
+                    FollowerStopper(scenario, _osl_speed(get_scenario(scenario), speed_mps)))
+    register_policy("pi-saturation", lambda scenario, hold_steps, **_:
+                    PISaturation(scenario, hold_steps))
+    register_policy("shared", _shared_policy)

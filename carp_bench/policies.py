@@ -15,7 +15,7 @@ import numpy as np
 from carp_bench.scenarios import Scenario
 
 __all__ = ["Advisor", "ConstantAdvice", "NoAdvice", "make_policy", "register_policy",
-           "policy_names", "OSL_SPEED_MPS"]
+           "policy_names", "OSL_SPEED_MPS", "register_reference_policies"]
 
 #: Best constant advice found by ``carp-bench osl-sweep`` on each scenario [m/s] (all
 #: vehicles' mean speed over the horizon, offset-0 drivers; see README). The paper's
@@ -86,7 +86,8 @@ def policy_names() -> list[str]:
 def make_policy(name: str, scenario: Scenario, hold_steps: int, **options) -> Advisor:
     """The policy registered as ``name`` for this scenario and hold length."""
     if name not in _POLICIES:
-        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
+        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()} (the "
+                         "built-in policies are registered by carp_bench.load_builtin_policies())")
     return _POLICIES[name](scenario=scenario, hold_steps=hold_steps, **options)
 
 
@@ -99,5 +100,8 @@ def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None, **
     return ConstantAdvice(speed_mps)
 
 
-register_policy("osl", _osl)
-register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())
+def register_reference_policies() -> None:
+    """Register ``osl`` (constant advice at the scenario's OSL speed) and ``idm`` (no
+    advice). :func:`carp_bench.baselines.load_builtin_policies` calls this."""
+    register_policy("osl", _osl)
+    register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())

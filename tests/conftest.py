@@ -1,7 +1,15 @@
 import numpy as np
 import pytest
 
+import carp_bench
 from carp_bench.envs.core import RingCore
+
+
+@pytest.fixture(autouse=True, scope="session")
+def builtin_policies():
+    """Policies by name (``make_policy("rp", ...)``) need the built-ins registered, as the
+    CLI and the worker processes do."""
+    carp_bench.load_builtin_policies()
 
 
 @pytest.fixture

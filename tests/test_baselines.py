@@ -210,7 +210,7 @@ def test_plot_dti_latents_from_shipped_models(tmp_path, capsys):
     assert png.read_bytes()[:4] == b"\x89PNG"
     # the leaderboard's figures keep their required arguments
     assert main(["plot", "speed-time"]) == 2
-    assert "needs: result, episode" in capsys.readouterr().err
+    assert "needs: RESULT, --episode" in capsys.readouterr().err
 
 
 @pytest.mark.slow

@@ -58,8 +58,16 @@ def test_cli_errors_are_clear(capsys):
     assert "policy='nonexistent' is unknown; allowed: [" in capsys.readouterr().err
     assert main(["evaluate", "osl", "--scenario", "carp/Ring22-v0", "--no-progress"]) == 2
     assert "no OSL speed is known" in capsys.readouterr().err
-    assert main(["evaluate", "osl", "--hold-steps", "0", "--no-progress"]) == 2
-    assert "hold_steps=0 is invalid" in capsys.readouterr().err
+    # the shared arguments are validated by the parser, naming the allowed values
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", "osl", "--hold-steps", "0", "--no-progress"])
+    assert exit_.value.code == 2
+    assert "--hold-steps: '0' is invalid; allowed: an int >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["evaluate", "osl", "--scenario", "carp/Nope-v0"])
+    assert "scenario='carp/Nope-v0' is unknown; registered scenarios:" in capsys.readouterr().err
+    assert main(["evaluate", "osl", "--hold-steps", "5000", "--no-progress"]) == 2
+    assert "hold_steps=5000 is invalid; allowed: an int in [1, 3000]" in capsys.readouterr().err
 
 
 SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shutil.which("carp-bench")

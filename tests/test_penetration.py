@@ -118,7 +118,7 @@ def test_black_death_is_not_in_the_pipeline_and_why():
 
 @pytest.mark.slow
 def test_supersuit_pipeline_trains_a_shared_advisor_with_a_learning_signal():
-    from carp_bench.shared_advisor import SharedAdvisorConfig, train_shared_advisor
+    from carp_bench.training.shared import SharedAdvisorConfig, train_shared_advisor
 
     cfg = SharedAdvisorConfig(n_copies=2, n_steps=60, batch_size=240, total_timesteps=4800)
     _, history = train_shared_advisor(cfg, progress=False)
@@ -146,7 +146,7 @@ def test_everyone_advised_at_osl_dissolves_the_waves():
 @pytest.mark.slow
 def test_sweep_same_numbers_local_and_ray(tmp_path):
     pytest.importorskip("ray")
-    from carp_bench.penetration import penetration_sweep
+    from carp_bench.experiments.penetration import penetration_sweep
 
     kw = dict(policies=["osl", "idm"], rates=[0.05, 0.5], hold_steps=100, episodes=2, seed=1,
               scenario="carp/Ring22-v0", chunk=1, progress=False, workers=2)

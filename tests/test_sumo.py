@@ -458,7 +458,7 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
 @pytest.mark.sumo
 def test_penetration_sweep_reports_fuel_with_sumo(tmp_path):
     pytest.importorskip("libsumo")
-    from carp_bench.penetration import penetration_sweep, plot_sweep, summarise_sweep
+    from carp_bench.experiments.penetration import penetration_sweep, plot_sweep, summarise_sweep
 
     records = penetration_sweep(["idm"], [0.1], hold_steps=100, episodes=1, seed=0,
                                 scenario="carp/Ring22-v0", backend="sumo", executor="serial",

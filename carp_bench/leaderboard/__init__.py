@@ -16,9 +16,11 @@ Layout (each module one job; pure statistics apart from I/O and plotting):
 * :mod:`~carp_bench.leaderboard.executors` - serial, local processes, Ray;
 * :mod:`~carp_bench.leaderboard.scorer` - the result file, resuming, ``verify``;
 * :mod:`~carp_bench.leaderboard.render` and :mod:`~carp_bench.leaderboard.diagrams` -
-  the Markdown board, the CF/CI plot, speed-time and position-time diagrams;
-* :mod:`~carp_bench.leaderboard.cli` - ``carp-bench submit | leaderboard | verify | plot |
-  export-sb3``.
+  the Markdown board, the CF/CI plot, speed-time and position-time diagrams.
+
+The commands ``carp-bench submit | leaderboard | verify | plot | export-sb3`` live in
+:mod:`carp_bench.cli.leaderboard` and :mod:`carp_bench.cli.plot` (the CLI is the top
+layer; nothing here imports it).
 
 Typical use from Python::
 

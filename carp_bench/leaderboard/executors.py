@@ -40,17 +40,6 @@ class Task:
 
 _SUBMISSIONS: dict = {}
 _POLICIES: dict = {}
-_EXTENSIONS_LOADED = False
-
-
-def _load_extensions() -> None:
-    """Import the modules that register policies (baselines), as the CLI does."""
-    global _EXTENSIONS_LOADED
-    if not _EXTENSIONS_LOADED:
-        from carp_bench import cli
-
-        cli.load_extensions()
-        _EXTENSIONS_LOADED = True
 
 
 def _materialise(task: Task) -> str:
@@ -75,10 +64,11 @@ def _mkdir(path: Path) -> Path:
 
 def run_task(task: Task) -> dict:
     """Run one task: ``{"key", "policy" (its describe()), "records"}``."""
+    from carp_bench.baselines import load_builtin_policies
     from carp_bench.leaderboard.runner import run_episodes
     from carp_bench.leaderboard.submission import SubmissionError, load_submission
 
-    _load_extensions()
+    load_builtin_policies()  # a worker process knows the same policies as the CLI
     _know_scenario(task.scenario)
     root = task.submission_root if task.files is None else _materialise(task)
     sub_key = (root, task.submission_hash, task.trust_code)

@@ -304,10 +304,10 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
 
 
 def _import_policy_modules() -> None:
-    """Import the modules that register built-in policies (the baselines), as the CLI does."""
-    from carp_bench import cli
+    """Register the built-in policies (the baselines), as the CLI does."""
+    from carp_bench.baselines import load_builtin_policies
 
-    cli.load_extensions()
+    load_builtin_policies()
 
 
 def _shipped_dirs(name: str) -> list[str]:

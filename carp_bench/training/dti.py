@@ -36,7 +36,7 @@ from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import DTIConfig, config_to_json
 
 __all__ = ["trait_values", "generate_dataset", "train_dti", "nearest_centroid_accuracy",
-           "logistic_regression_accuracy", "FIXED_OTHER_TRAIT"]
+           "logistic_regression_accuracy", "plot_latents", "FIXED_OTHER_TRAIT"]
 
 #: The fixed value of the other trait in each model's dataset.
 FIXED_OTHER_TRAIT = {"reaction": {"offset_mps": 0.0}, "offset": {"reaction_time_s": 4.0}}
@@ -226,3 +226,36 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
                   trained_base_path=cfg.base_path)
     (out / "config.json").write_text(json.dumps(config, indent=1))
     return config
+
+
+def plot_latents(folders, hold_steps: int, out: str | Path) -> Path:
+    """Scatter the held-out latents of the two DTI models (reaction time, offset) coloured
+    by the true trait, with their classification accuracy; ``folders`` are the two model
+    folders (each with ``latents.safetensors`` and ``config.json``)."""
+    from carp_bench.plots import _pyplot
+
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
+    for ax, trait, folder in zip(axes, ("reaction", "offset"), folders):
+        data, _ = load_safetensors(Path(folder) / "latents.safetensors")
+        acc = json.loads((Path(folder) / "config.json").read_text())["accuracy"]
+        z, y = data["latent"], data["label"]
+        values = sorted(set(y.tolist()))
+        cmap = plt.get_cmap("viridis", len(values))
+        for i, v in enumerate(values):
+            m = y == v
+            ax.scatter(z[m, 0], z[m, 1], s=4, alpha=0.5, color=cmap(i),
+                       label=f"{v:g} {'s' if trait == 'reaction' else 'm/s'}")
+        ax.set_title(f"DTI latent, {'reaction time' if trait == 'reaction' else 'offset'}, "
+                     f"δ={hold_steps}\nheld-out accuracy: centroid "
+                     f"{acc['nearest_centroid']:.2f}, logistic {acc['logistic_regression']:.2f}"
+                     f" (chance {acc['chance']:.2f})", fontsize=9)
+        ax.set_xlabel("z1")
+        ax.set_ylabel("z2")
+        ax.legend(markerscale=3, fontsize=7, loc="best")
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    plt.close(fig)
+    return out

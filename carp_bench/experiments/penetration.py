@@ -52,13 +52,13 @@ class PenetrationTask:
 
 def run_penetration_task(task: PenetrationTask) -> list[dict]:
     """Run one task; one record per episode."""
-    from carp_bench import cli
+    from carp_bench.baselines import load_builtin_policies
     from carp_bench.envs.core import RingCore, resolve_num_advised
     from carp_bench.evaluation import play
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
 
-    cli.load_extensions()
+    load_builtin_policies()  # a worker process knows the same policies as its parent
     scenario = get_scenario(task.scenario_id)
     k = resolve_num_advised(None, task.rate, scenario.num_vehicles)
     policy = make_policy(task.policy, scenario, task.hold_steps)
@@ -194,72 +194,3 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
-
-
-# ---------------------------------------------------------------------- CLI
-def _rates(text: str) -> list[float]:
-    import argparse
-
-    try:
-        return [float(x) for x in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--rates {text!r} is invalid; allowed: a comma list of fractions in (0, 1]") from None
-
-
-def configure(p) -> None:
-    p.description = __doc__.split("\n\n")[1]
-    p.add_argument("--policy", default="osl,idm",
-                   help="comma list of policy names (see `carp-bench list`)")
-    p.add_argument("--rates", type=_rates, default=_rates("0.025,0.05,0.1,0.25,0.5,1.0"))
-    p.add_argument("--hold-steps", type=int, default=50)
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--scenario", default="carp/Ring-v0")
-    p.add_argument("--placement", default="even", help="even, random or platoon")
-    p.add_argument("--backend", default="numpy")
-    p.add_argument("--executor", default="local", help="local, serial or ray")
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
-    p.add_argument("--out", type=Path, required=True, help="directory for the CSV and PNG")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args) -> int:
-    from carp_bench.cli import format_table
-
-    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
-    records = penetration_sweep(policies, args.rates, args.hold_steps, args.episodes,
-                                args.seed, args.scenario, args.placement, args.backend,
-                                args.executor, args.workers, args.address,
-                                progress=not args.no_progress)
-    rows = summarise_sweep(records)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_csv(records, args.out / "episodes.csv")
-    csv_path = write_csv(rows, args.out / "penetration.csv")
-    png = plot_sweep(rows, args.out / "penetration.png",
-                     f"{args.scenario}, δ={args.hold_steps}, {args.episodes} episodes, "
-                     f"{args.placement} placement")
-
-    def cell(row, key, digits=2):
-        return (f"{row[key + '_mean']:.{digits}f} [{row[key + '_ci_low']:.{digits}f}, "
-                f"{row[key + '_ci_high']:.{digits}f}]")
-
-    table = [{"policy": r["policy"], "rate": f"{r['rate']:g}", "k": str(r["num_advised"]),
-              "speed": cell(r, "system_mean_speed_mps"), "spread": cell(r, "system_speed_std_mps"),
-              "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
-    print(format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
-                               ("speed", "all-vehicle μ [m/s] (95% CI)"),
-                               ("spread", "speed spread [m/s]"), ("cf", "mean ego CF"),
-                               ("coll", "collisions/ep")]))
-    print(f"wrote {csv_path}, {args.out / 'episodes.csv'} and {png}")
-    return 0
-
-
-def _register() -> None:
-    from carp_bench.cli import register_subcommand
-
-    register_subcommand("penetration", configure, run)
-
-
-_register()

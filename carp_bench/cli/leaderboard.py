@@ -1,12 +1,5 @@
-"""``carp-bench submit | leaderboard | verify | plot | export-sb3`` (registered on import).
-
-    carp-bench submit path/to/submission [--trust-code] [--executor local|ray|serial]
-    carp-bench submit --builtin osl          # a policy registered in the package
-    carp-bench leaderboard                   # re-render leaderboards/README.md
-    carp-bench verify leaderboards/carp/Ring-v0/osl.json
-    carp-bench plot speed-time leaderboards/carp/Ring-v0/osl.json --episode 3 --hold-steps 50
-    carp-bench export-sb3 model.zip my-sub --name mine --authors "A. B." --contact a@b.c
-"""
+"""``carp-bench submit | leaderboard | verify | export-sb3``: the leaderboard's commands
+(``carp-bench plot`` draws a result's episodes, see :mod:`carp_bench.cli.plot`)."""
 
 from __future__ import annotations
 
@@ -15,21 +8,15 @@ import sys
 import time
 from pathlib import Path
 
-from carp_bench.cli import register_subcommand
+from carp_bench.cli.common import Command, add_executor, add_progress, add_scenario, format_table
 
-__all__ = []
+__all__ = ["COMMANDS"]
 
 _DEFAULT_DIR = Path("leaderboards")
 
 
 def _add_executor(p: argparse.ArgumentParser) -> None:
-    from carp_bench.leaderboard.executors import EXECUTORS
-
-    p.add_argument("--executor", choices=EXECUTORS, default="local",
-                   help="local: worker processes on this machine (default, one per core); "
-                        "ray: Ray tasks (a local Ray instance, or --address); serial: this process")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores)")
-    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+    add_executor(p)
     p.add_argument("--trust-code", action="store_true",
                    help="allow Python entry-point submissions (runs their code)")
 
@@ -44,7 +31,7 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     p.add_argument("--only-missing", action="store_true",
                    help="skip submissions whose result exists for the same submission and "
                         "protocol hashes")
-    p.add_argument("--scenario", default="carp/Ring-v0", help="scenario of --builtin manifests")
+    add_scenario(p, help="scenario of --builtin manifests")
     p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
     p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
     p.add_argument("--episodes", type=int, default=None,
@@ -55,7 +42,7 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                    help="override the per-call time budget (not ranked)")
     p.add_argument("--no-resume", action="store_true", help="ignore a partial run and start over")
     p.add_argument("--no-render", action="store_true", help="do not re-render the board")
-    p.add_argument("--no-progress", action="store_true")
+    add_progress(p)
     _add_executor(p)
 
 
@@ -111,8 +98,6 @@ def _unloadable(name: str, scenario_id: str, holds=None) -> str | None:
 
 
 def _summary_lines(result: dict) -> list[str]:
-    from carp_bench.cli import format_table
-
     rows = []
     for h in result["hold_steps"]:
         a = result["results"][str(h)]["aggregates"]
@@ -269,37 +254,6 @@ def _run_verify(args) -> int:
     return 0 if ok else 1
 
 
-def _configure_plot(p: argparse.ArgumentParser) -> None:
-    from carp_bench.leaderboard.diagrams import DIAGRAMS
-
-    p.description = ("Draw an episode of a result (re-simulated from its seed with the "
-                     "trajectory recorded).")
-    p.add_argument("diagram", choices=DIAGRAMS)
-    p.add_argument("result", type=Path)
-    p.add_argument("--episode", type=int, required=True, help="protocol episode index")
-    p.add_argument("--hold-steps", type=int, default=None, help="default: the first scored")
-    p.add_argument("--out", type=Path, default=None, help="PNG path")
-    p.add_argument("--submission", type=Path, default=None)
-    p.add_argument("--trust-code", action="store_true")
-
-
-def _run_plot(args) -> int:
-    import json
-
-    from carp_bench.leaderboard.diagrams import episode_diagram, records_agree
-
-    result = json.loads(args.result.read_text())
-    hold = args.hold_steps or result["hold_steps"][0]
-    out = args.out or Path(f"{result['submission']['name']}_{args.diagram}_d{hold}_ep{args.episode}.png")
-    png, record, fresh = episode_diagram(args.diagram, args.result, args.episode, out, hold,
-                                         args.submission, args.trust_code)
-    if not records_agree(record, fresh):
-        print(f"warning: the re-simulated episode differs from the record (recorded CF "
-              f"{record.get('cf')}, now {fresh.get('cf')})", file=sys.stderr)
-    print(f"wrote {png}")
-    return 0
-
-
 def _configure_export(p: argparse.ArgumentParser) -> None:
     p.description = ("Export a Stable-Baselines3 model (your own: loading it unpickles it) "
                      "to a safe submission directory.")
@@ -309,7 +263,7 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--name", required=True)
     p.add_argument("--authors", nargs="+", required=True)
     p.add_argument("--contact", required=True)
-    p.add_argument("--scenario", default="carp/Ring-v0")
+    add_scenario(p)
     p.add_argument("--hold-steps", type=int, nargs="+", default=[50])
     p.add_argument("--algo", default=None, help="PPO, A2C, DQN, TRPO (default: try each)")
     p.add_argument("--observe-traits", action="store_true")
@@ -327,8 +281,21 @@ def _run_export(args) -> int:
     return 0
 
 
-register_subcommand("submit", _configure_submit, _run_submit)
-register_subcommand("leaderboard", _configure_leaderboard, _run_leaderboard)
-register_subcommand("verify", _configure_verify, _run_verify)
-register_subcommand("plot", _configure_plot, _run_plot)
-register_subcommand("export-sb3", _configure_export, _run_export)
+COMMANDS = (
+    Command("submit", "score submissions under their scenario's protocol and write the results",
+            "carp-bench submit path/to/my-submission\n"
+            "carp-bench submit --builtin osl --builtin rp\n"
+            "carp-bench submit my-sub --episodes 20 --hold-steps 50   # a trial run, not ranked",
+            _configure_submit, _run_submit),
+    Command("leaderboard", "render leaderboards/README.md and the CF plots from the results",
+            "carp-bench leaderboard --leaderboard-dir leaderboards",
+            _configure_leaderboard, _run_leaderboard),
+    Command("verify", "check result files and re-score them",
+            "carp-bench verify leaderboards/carp/Ring-v0/osl.json\n"
+            "carp-bench verify --sample 2          # every result, a spot check of 2 batches",
+            _configure_verify, _run_verify),
+    Command("export-sb3", "export a Stable-Baselines3 model to a safe submission directory",
+            'carp-bench export-sb3 model.zip my-sub --name mine --authors "A. B." '
+            "--contact a@b.c",
+            _configure_export, _run_export),
+)

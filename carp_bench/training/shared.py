@@ -12,23 +12,19 @@ drivers of sampled traits.
 
 The trained policy is shipped as ``carp_bench/_baselines/shared-p10/d50/`` (safetensors
 + config, the same format as the other learned baselines) and scored as the policy
-``shared``: in the penetration sweep it advises every advised vehicle, whatever the rate.
+``shared`` (:class:`carp_bench.baselines.SharedAdvisor`): in the penetration sweep it
+advises every advised vehicle, whatever the rate.
 """
 
 from __future__ import annotations
 
-import json
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from carp_bench.policies import Advisor, register_policy
-
-__all__ = ["SharedAdvisorConfig", "train_shared_advisor", "SHIPPED_NAME"]
-
-SHIPPED_NAME = "shared-p10"
+__all__ = ["SharedAdvisorConfig", "train_shared_advisor"]
 
 
 @dataclass
@@ -142,78 +138,3 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
                                   f"--timesteps {cfg.total_timesteps}"})
     env.close()
     return model, history
-
-
-def _shared_policy(scenario, hold_steps, path=None, **_):
-    from carp_bench.baselines import baseline_dir, load_baseline
-
-    folder = Path(path) if path else baseline_dir(SHIPPED_NAME, hold_steps)
-    if not (folder / "policy.safetensors").is_file():
-        raise ValueError(f"no shared advisor for hold_steps={hold_steps} at {folder}; train "
-                         "one with `carp-bench train-shared --hold-steps ...`")
-    return SharedAdvisor(load_baseline(SHIPPED_NAME, hold_steps, scenario, path=folder))
-
-
-class SharedAdvisor(Advisor):
-    """The shipped shared advisor: a PC policy that also sees its own advice in force."""
-
-    name = "shared"
-
-    def __init__(self, pcp) -> None:
-        self.net, self.speeds, self.config = pcp.net, pcp.speeds, pcp.config
-        self._last = np.zeros(0)
-
-    def reset(self, num_envs: int) -> None:
-        self._last = np.zeros(num_envs)
-
-    def advise(self, observations):
-        obs = np.asarray(observations, dtype=np.float32)[:, :3]
-        if self._last.shape != (len(obs),):
-            self._last = np.zeros(len(obs))
-        x = np.concatenate([obs, (self._last / self.speeds[-1])[:, None]], axis=1)
-        self._last = self.speeds[self.net.act(x.astype(np.float32))]
-        return self._last
-
-    def describe(self):
-        return {"name": self.name, "penetration": self.config.get("penetration"),
-                "hold_steps": self.config.get("hold_steps")}
-
-
-register_policy("shared", _shared_policy)
-
-
-# ---------------------------------------------------------------------- CLI
-def configure(p) -> None:
-    p.description = __doc__.split("\n\n")[0]
-    d = SharedAdvisorConfig()
-    p.add_argument("--penetration", type=float, default=d.penetration)
-    p.add_argument("--hold-steps", type=int, default=d.hold_steps)
-    p.add_argument("--timesteps", type=int, default=d.total_timesteps)
-    p.add_argument("--copies", type=int, default=d.n_copies)
-    p.add_argument("--seed", type=int, default=d.seed)
-    p.add_argument("--out", type=Path, default=None,
-                   help="export folder (default: runs/shared-p<rate>/d<hold>)")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args) -> int:
-    cfg = SharedAdvisorConfig(penetration=args.penetration, hold_steps=args.hold_steps,
-                              total_timesteps=args.timesteps, n_copies=args.copies,
-                              seed=args.seed)
-    out = args.out or Path("runs") / f"shared-p{round(args.penetration * 100)}" / f"d{args.hold_steps}"
-    start = time.perf_counter()
-    _, history = train_shared_advisor(cfg, out, progress=not args.no_progress)
-    print(f"trained in {time.perf_counter() - start:.0f} s; mean reward per hold: first "
-          f"rollout {history[0]:.3f}, last {history[-1]:.3f}")
-    print(f"wrote {out}")
-    print(json.dumps(asdict(cfg), default=str))
-    return 0
-
-
-def _register() -> None:
-    from carp_bench.cli import register_subcommand
-
-    register_subcommand("train-shared", configure, run)
-
-
-_register()

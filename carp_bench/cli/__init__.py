@@ -1,0 +1,64 @@
+"""The ``carp-bench`` command line: the top layer, imported by nothing in the package.
+
+    carp-bench evaluate osl --scenario carp/Ring-v0 --hold-steps 50 --episodes 20 --seed 0
+    carp-bench submit --builtin rp
+    carp-bench reproduce table1
+    carp-bench list
+
+:func:`build_parser` builds the parser from the explicit list :data:`COMMAND_MODULES`
+(each module's ``COMMANDS``, see :class:`carp_bench.cli.common.Command`); :func:`main`
+registers the built-in policies (:func:`carp_bench.load_builtin_policies`), parses and
+runs. A ``ValueError`` or ``TypeError`` from a command is printed as
+``carp-bench: error: ...`` with exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Sequence
+
+from carp_bench.cli import evaluate, experiments, leaderboard, plot, training
+from carp_bench.cli.common import Command
+
+__all__ = ["main", "build_parser", "COMMAND_MODULES", "commands"]
+
+#: The command groups, in the order ``carp-bench --help`` lists them.
+COMMAND_MODULES = (evaluate, leaderboard, plot, training, experiments)
+
+
+def commands() -> list[Command]:
+    """Every subcommand, in :data:`COMMAND_MODULES` order."""
+    return [c for module in COMMAND_MODULES for c in module.COMMANDS]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from carp_bench import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="carp-bench", formatter_class=argparse.RawDescriptionHelpFormatter,
+        description="Score, train and compare advisors for cooperative advisory driving "
+                    "(`carp-bench COMMAND --help` for each command's arguments and an example).",
+        epilog="examples:\n" + "\n".join(f"  {c.example.splitlines()[0]}" for c in commands()))
+    parser.add_argument("--version", action="version", version=f"carp-bench {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for cmd in commands():
+        p = sub.add_parser(cmd.name, help=cmd.help,
+                           description=cmd.description or cmd.help[:1].upper() + cmd.help[1:] + ".",
+                           epilog="example:\n  " + cmd.example.replace("\n", "\n  "),
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        cmd.configure(p)
+        p.set_defaults(_run=cmd.run)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from carp_bench.baselines import load_builtin_policies
+
+    load_builtin_policies()
+    args = build_parser().parse_args(argv)
+    try:
+        return args._run(args)
+    except (ValueError, TypeError) as err:
+        print(f"carp-bench: error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,128 @@
+"""What every command shares: the :class:`Command` record, the common arguments (one
+meaning and one validation each) and the CLI's result tables."""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+from carp_bench.tables import format_table, plus_minus
+
+__all__ = ["Command", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
+           "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int",
+           "summary_row", "SUMMARY_COLUMNS", "format_table"]
+
+
+@dataclass(frozen=True)
+class Command:
+    """One ``carp-bench NAME`` subcommand.
+
+    ``help`` is its line in ``carp-bench --help``; ``example`` (one or more command lines)
+    is shown at the end of ``carp-bench NAME --help``; ``configure(parser)`` adds its
+    arguments and ``run(args)`` runs it, returning the exit status.
+    """
+
+    name: str
+    help: str
+    example: str
+    configure: Callable[[argparse.ArgumentParser], None]
+    run: Callable[[argparse.Namespace], int]
+    description: str | None = None
+
+
+def _int_type(minimum: int, what: str):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            value = None
+        if value is None or value < minimum:
+            raise argparse.ArgumentTypeError(f"{text!r} is invalid; allowed: {what}")
+        return value
+
+    parse.__name__ = "int"
+    return parse
+
+
+positive_int = _int_type(1, "an int >= 1")
+nonnegative_int = _int_type(0, "an int >= 0")
+
+
+def _scenario_id(text: str) -> str:
+    from carp_bench.scenarios import get_scenario
+
+    try:
+        return get_scenario(text).id
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
+def _backend(text: str) -> str:
+    from carp_bench.world import BACKENDS
+
+    if text not in BACKENDS:
+        raise argparse.ArgumentTypeError(f"{text!r} is unknown; allowed: {sorted(BACKENDS)}")
+    return text
+
+
+def add_scenario(p: argparse.ArgumentParser, default: str = "carp/Ring-v0",
+                 help: str = "registered scenario id (see `carp-bench list`)") -> None:
+    p.add_argument("--scenario", type=_scenario_id, default=default, help=help)
+
+
+def add_seed(p: argparse.ArgumentParser, default: int = 0,
+             help: str = "run seed; the episode seeds derive from it") -> None:
+    p.add_argument("--seed", type=nonnegative_int, default=default, help=help)
+
+
+def add_hold_steps(p: argparse.ArgumentParser, default, many: bool = False,
+                   help: str | None = None) -> None:
+    """``--hold-steps``: the hold length δ in simulation steps (one, or ``many``)."""
+    help = help or ("hold length(s) δ in simulation steps (e.g. 50 70 100)" if many
+                    else "hold length δ in simulation steps")
+    p.add_argument("--hold-steps", type=positive_int, nargs="+" if many else None,
+                   default=default, help=help)
+
+
+def add_episodes(p: argparse.ArgumentParser, default: int | None,
+                 help: str = "episodes per hold length") -> None:
+    p.add_argument("--episodes", type=positive_int, default=default, help=help)
+
+
+def add_backend(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--backend", type=_backend, default="numpy",
+                   help="simulation backend (numpy, sumo, traci)")
+
+
+def add_executor(p: argparse.ArgumentParser) -> None:
+    """``--executor``, ``--workers`` and ``--address``: where batches of episodes run."""
+    from carp_bench.executors import EXECUTORS
+
+    p.add_argument("--executor", choices=EXECUTORS, default="local",
+                   help="local: worker processes on this machine (default, one per core); "
+                        "ray: Ray tasks (a local Ray instance, or --address); serial: this "
+                        "process")
+    p.add_argument("--workers", type=positive_int, default=None,
+                   help="worker processes (default: cores)")
+    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
+
+
+def add_progress(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+
+
+def summary_row(label: str, hold_steps: int, summary: dict) -> dict:
+    """One row of :data:`SUMMARY_COLUMNS` from :func:`carp_bench.evaluation.summarise`."""
+    return {"policy": label, "hold": str(hold_steps), "n": str(summary["episodes"]),
+            "cf": plus_minus(summary.get("cf")), "mu": plus_minus(summary.get("mu")),
+            "sigma": plus_minus(summary.get("sigma")),
+            "sys": plus_minus(summary.get("system_mean_speed_mps")),
+            "jumps": plus_minus(summary.get("advice_jumps"), 1),
+            "coll": str(summary["collisions"]), "failed": str(summary.get("failed", 0))}
+
+
+SUMMARY_COLUMNS: Sequence[tuple[str, str]] = (
+    ("policy", "policy"), ("hold", "δ"), ("n", "episodes"), ("cf", "CF"),
+    ("mu", "μ [m/s]"), ("sigma", "σ [m/s]"), ("sys", "all-vehicle μ [m/s]"),
+    ("jumps", "jumps>4"), ("coll", "collisions"), ("failed", "failed"))

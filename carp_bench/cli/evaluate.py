@@ -1,0 +1,157 @@
+"""``carp-bench evaluate | osl-sweep | list``: score a policy, find the OSL speed, list
+what is registered."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+
+from carp_bench.cli.common import (
+    SUMMARY_COLUMNS, Command, add_backend, add_episodes, add_hold_steps, add_progress,
+    add_scenario, add_seed, format_table, summary_row,
+)
+
+__all__ = ["COMMANDS"]
+
+
+def _speeds(text: str) -> list[float]:
+    """``"4:14:0.5"`` (start:stop:step, inclusive) or ``"7,8,9"``."""
+    try:
+        if ":" in text:
+            start, stop, step = (float(x) for x in text.split(":"))
+            if step <= 0:
+                raise ValueError
+            return [float(x) for x in np.arange(start, stop + step / 2, step)]
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--speeds {text!r} is invalid; allowed: START:STOP:STEP or a comma list") from None
+
+
+def _configure_evaluate(p: argparse.ArgumentParser) -> None:
+    p.add_argument("policy", help="policy name (see `carp-bench list`)")
+    add_hold_steps(p, [50], many=True)
+    add_episodes(p, 20)
+    p.add_argument("--speed", type=float, default=None, help="osl: the constant advice [m/s]")
+    p.add_argument("--offset", type=float, default=None,
+                   help="fix every driver's intentional offset [m/s] (default: sampled)")
+    p.add_argument("--reaction-time", type=float, default=None,
+                   help="fix every driver's reaction time [s] (default: sampled)")
+    p.add_argument("--json", type=Path, default=None, help="write per-episode records here")
+    add_scenario(p)
+    add_backend(p)
+    add_seed(p)
+    add_progress(p)
+
+
+def _fixed_traits(args, rng_seed: int, episodes: int):
+    """Per-episode traits when the user fixed some trait values, else None (sampled)."""
+    if args.offset is None and args.reaction_time is None:
+        return None
+    from carp_bench.behaviour.driver import DEFAULT_TRAITS, DriverTraits
+
+    rng = np.random.default_rng(rng_seed)
+    out = []
+    for _ in range(episodes):
+        sampled = DEFAULT_TRAITS.sample(rng)
+        t = DriverTraits(
+            reaction_time_s=args.reaction_time if args.reaction_time is not None
+            else sampled.reaction_time_s,
+            offset_mps=args.offset if args.offset is not None else sampled.offset_mps)
+        out.append(DEFAULT_TRAITS.validate(t))
+    return out
+
+
+def _run_evaluate(args) -> int:
+    from carp_bench.evaluation import evaluate
+    from carp_bench.policies import make_policy
+    from carp_bench.scenarios import get_scenario
+
+    scenario = get_scenario(args.scenario)
+    rows, results = [], []
+    for hold in args.hold_steps:
+        options = {"speed_mps": args.speed} if args.speed is not None else {}
+        policy = make_policy(args.policy, scenario, hold, **options)
+        traits = _fixed_traits(args, args.seed, args.episodes)
+        res = evaluate(policy, scenario, hold, args.episodes, args.seed, traits=traits,
+                       backend=args.backend, progress=not args.no_progress)
+        rows.append(summary_row(args.policy, hold, res.summary))
+        results.append(res.to_dict())
+    print(f"{scenario.id}  backend={args.backend}  seed={args.seed}")
+    print(format_table(rows, SUMMARY_COLUMNS))
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        payload = results[0] if len(results) == 1 else {"runs": results}
+        if len(results) > 1:  # one flat list as well, so every record is easy to find
+            payload["episodes"] = [e for r in results for e in r["episodes"]]
+        args.json.write_text(json.dumps(payload, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
+    add_hold_steps(p, 50)
+    add_episodes(p, 10, help="episodes per speed")
+    p.add_argument("--speeds", type=_speeds, default=_speeds("4:14:0.25"),
+                   help="START:STOP:STEP or a comma list [m/s]")
+    p.add_argument("--json", type=Path, default=None, help="write the curve here")
+    p.add_argument("--plot", type=Path, default=None, help="PNG of the curve (needs matplotlib)")
+    add_scenario(p)
+    add_backend(p)
+    add_seed(p)
+    add_progress(p)
+
+
+def _run_osl_sweep(args) -> int:
+    from carp_bench.evaluation import osl_sweep
+
+    curve = osl_sweep(args.scenario, args.hold_steps, args.speeds, args.episodes, args.seed,
+                      backend=args.backend, progress=not args.no_progress)
+    best = max(curve, key=lambda c: c["system_mean_speed_mps"])
+    rows = [{"speed": f"{c['speed_mps']:.2f}",
+             "sys": f"{c['system_mean_speed_mps']:.3f} ± {c['system_mean_speed_std']:.3f}",
+             "cf": f"{c['cf']:.2f}", "mu": f"{c['mu']:.2f}", "sigma": f"{c['sigma']:.2f}",
+             "best": "<- best" if c is best else ""} for c in curve]
+    print(f"OSL sweep on {args.scenario}, δ={args.hold_steps}, {args.episodes} episodes per "
+          "speed, offset-0 drivers")
+    print(format_table(rows, [("speed", "advice [m/s]"), ("sys", "all-vehicle μ [m/s]"),
+                              ("cf", "ego CF"), ("mu", "ego μ"), ("sigma", "ego σ"),
+                              ("best", "")]))
+    print(f"best constant advice: {best['speed_mps']:.2f} m/s "
+          f"(all-vehicle mean speed {best['system_mean_speed_mps']:.3f} m/s)")
+    if args.json:
+        args.json.write_text(json.dumps({"curve": curve, "best_speed_mps": best["speed_mps"]},
+                                        indent=1))
+    if args.plot:
+        from carp_bench.plots import plot_osl_curve
+
+        plot_osl_curve(curve, best, args.plot, title=f"OSL sweep, {args.scenario}")
+        print(f"wrote {args.plot}")
+    return 0
+
+
+def _run_list(args) -> int:
+    from carp_bench.policies import policy_names
+    from carp_bench.scenarios import get_scenario, scenario_ids
+
+    print("scenarios:")
+    for sid in scenario_ids():
+        print(f"  {sid}: {get_scenario(sid).description}")
+    print("policies: " + ", ".join(policy_names()))
+    return 0
+
+
+COMMANDS = (
+    Command("evaluate", "score a policy and print CF / μ / σ",
+            "carp-bench evaluate osl --hold-steps 50 70 100 --episodes 20 --seed 0\n"
+            "carp-bench evaluate rp --offset -5 --json runs/rp.json",
+            _configure_evaluate, _run_evaluate),
+    Command("osl-sweep", "find the best constant advice (OSL) by sweep",
+            "carp-bench osl-sweep --speeds 6:9:0.5 --episodes 10 --plot osl.png",
+            _configure_osl_sweep, _run_osl_sweep),
+    Command("list", "list the registered scenarios and policies", "carp-bench list",
+            lambda p: None, _run_list),
+)

@@ -1,0 +1,137 @@
+"""``carp-bench reproduce | penetration``: the paper's Table 1 and the penetration-rate
+sweep (:mod:`carp_bench.experiments`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+from carp_bench.cli.common import (
+    Command, add_backend, add_episodes, add_executor, add_hold_steps, add_progress,
+    add_scenario, add_seed, format_table,
+)
+
+__all__ = ["COMMANDS"]
+
+
+def _configure_reproduce(p: argparse.ArgumentParser) -> None:
+    from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
+
+    p.add_argument("table", choices=["table1"])
+    add_episodes(p, 100)
+    add_seed(p)
+    add_hold_steps(p, list(HOLDS), many=True)
+    p.add_argument("--policies", nargs="+", default=list(TABLE1_POLICIES),
+                   help="rows of the table (policy names)")
+    p.add_argument("--json", type=Path, default=None, help="write the table and claims here")
+    p.add_argument("--markdown", type=Path, default=None, help="write the table as Markdown")
+    p.add_argument("--write-readmes", action="store_true",
+                   help="write each shipped baseline's README with these scores")
+    add_progress(p)
+
+
+def _run_reproduce(args) -> int:
+    from carp_bench.experiments.table1 import claims, format_table1, reproduce_table1, write_readmes
+
+    t = time.time()
+    ours = reproduce_table1(args.episodes, args.seed, tuple(args.hold_steps), args.policies,
+                            progress=not args.no_progress)
+    print(f"Table 1 on carp/Ring-v0 (numpy backend): CF / μ / σ, mean ± std over "
+          f"{args.episodes} episodes (run seed {args.seed}, sampled traits), ours beside the "
+          "paper's (SUMO)")
+    print(format_table1(ours, tuple(args.hold_steps)))
+    checks = []
+    if all(p in ours for p in ("rp", "pcp", "osl")):
+        checks = claims(ours, tuple(args.hold_steps))
+        print("\nthe paper's claims on our table:")
+        for c in checks:
+            print(f"  δ={c['hold']}: RP vs PCP CF {c['rp_vs_pcp_pct']:+.1f}% "
+                  f"({'ok' if c['rp_gain_ok'] else 'NOT'} ≥ 8%); CF std RP {c['rp_std']:.2f} vs "
+                  f"PCP {c['pcp_std']:.2f} ({'ok' if c['spread_ok'] else 'NOT'} smaller); RP − "
+                  f"OSL {c['rp_vs_osl']:+.2f} ({'ok' if c['osl_ok'] else 'NOT'} > 0)")
+    print(f"\n{time.time() - t:.0f} s")
+    if args.json:
+        args.json.write_text(json.dumps({"ours": {k: {str(d): v for d, v in per.items()}
+                                                  for k, per in ours.items()},
+                                         "claims": checks, "episodes": args.episodes,
+                                         "seed": args.seed}, indent=1))
+    if args.markdown:
+        args.markdown.write_text(format_table1(ours, tuple(args.hold_steps), markdown=True) + "\n")
+    if args.write_readmes:
+        for path in write_readmes(ours, tuple(args.hold_steps), args.episodes, args.seed):
+            print(f"wrote {path}")
+    return 0
+
+
+def _rates(text: str) -> list[float]:
+    try:
+        return [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"--rates {text!r} is invalid; allowed: a comma list of fractions in (0, 1]") from None
+
+
+def _configure_penetration(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--policy", default="osl,idm",
+                   help="comma list of policy names (see `carp-bench list`)")
+    p.add_argument("--rates", type=_rates, default=_rates("0.025,0.05,0.1,0.25,0.5,1.0"),
+                   help="comma list of penetration rates in (0, 1]")
+    add_hold_steps(p, 50)
+    add_episodes(p, 20, help="episodes per (policy, rate)")
+    add_seed(p)
+    add_scenario(p)
+    p.add_argument("--placement", default="even", help="even, random or platoon")
+    add_backend(p)
+    add_executor(p)
+    p.add_argument("--out", type=Path, required=True, help="directory for the CSV and PNG")
+    add_progress(p)
+
+
+def _run_penetration(args) -> int:
+    from carp_bench.experiments.penetration import (
+        penetration_sweep, plot_sweep, summarise_sweep, write_csv,
+    )
+
+    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
+    records = penetration_sweep(policies, args.rates, args.hold_steps, args.episodes,
+                                args.seed, args.scenario, args.placement, args.backend,
+                                args.executor, args.workers, args.address,
+                                progress=not args.no_progress)
+    rows = summarise_sweep(records)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_csv(records, args.out / "episodes.csv")
+    csv_path = write_csv(rows, args.out / "penetration.csv")
+    png = plot_sweep(rows, args.out / "penetration.png",
+                     f"{args.scenario}, δ={args.hold_steps}, {args.episodes} episodes, "
+                     f"{args.placement} placement")
+
+    def cell(row, key, digits=2):
+        return (f"{row[key + '_mean']:.{digits}f} [{row[key + '_ci_low']:.{digits}f}, "
+                f"{row[key + '_ci_high']:.{digits}f}]")
+
+    table = [{"policy": r["policy"], "rate": f"{r['rate']:g}", "k": str(r["num_advised"]),
+              "speed": cell(r, "system_mean_speed_mps"), "spread": cell(r, "system_speed_std_mps"),
+              "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
+    print(format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
+                               ("speed", "all-vehicle μ [m/s] (95% CI)"),
+                               ("spread", "speed spread [m/s]"), ("cf", "mean ego CF"),
+                               ("coll", "collisions/ep")]))
+    print(f"wrote {csv_path}, {args.out / 'episodes.csv'} and {png}")
+    return 0
+
+
+COMMANDS = (
+    Command("reproduce", "score every baseline at δ = 50, 70, 100 beside the paper's Table 1",
+            "carp-bench reproduce table1 --episodes 100 --json runs/table1.json",
+            _configure_reproduce, _run_reproduce),
+    Command("penetration", "sweep the penetration rate: many advised vehicles, a CSV and a plot",
+            "carp-bench penetration --policy rp,osl,idm --rates 0.025,0.1,0.5 --hold-steps 50 "
+            "--episodes 20 --out runs/penetration",
+            _configure_penetration, _run_penetration,
+            description="For every policy and rate, run episodes in which round(rate x N) "
+                        "vehicles (at least one, placed as --placement) each get the "
+                        "single-vehicle policy's advice and have their own simulated driver. "
+                        "The same episode seeds are used for every policy and rate."),
+)

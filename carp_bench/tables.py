@@ -1,0 +1,31 @@
+"""Plain-text and Markdown tables of result rows (what the CLI and the experiments print)."""
+
+from __future__ import annotations
+
+from typing import Sequence
+
+__all__ = ["format_table", "markdown_table", "plus_minus"]
+
+
+def plus_minus(stat: dict | None, digits: int = 2) -> str:
+    """``"mean ± std"`` of a ``{"mean", "std"}`` summary; ``"-"`` when there is none."""
+    if not stat:
+        return "-"
+    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+
+
+def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]]) -> str:
+    """A plain-text table; ``columns`` are ``(key, header)`` pairs; cells are strings."""
+    widths = [max(len(h), *(len(str(r.get(k, ""))) for r in rows)) for k, h in columns]
+    line = "  ".join(h.ljust(w) for (_, h), w in zip(columns, widths))
+    out = [line, "  ".join("-" * w for w in widths)]
+    for r in rows:
+        out.append("  ".join(str(r.get(k, "")).ljust(w) for (k, _), w in zip(columns, widths)))
+    return "\n".join(out)
+
+
+def markdown_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]]) -> str:
+    """The same rows as a Markdown table."""
+    lines = ["| " + " | ".join(h for _, h in columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(str(r.get(k, "")) for k, _ in columns) + " |" for r in rows]
+    return "\n".join(lines)
