@@ -32,7 +32,7 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.policies import OSL_SPEED_MPS, Advisor, register_policy, register_reference_policies
+from carp_bench.policies import Advisor, osl_speed, register_policy, register_reference_policies
 from carp_bench.scenarios import Scenario, get_scenario
 
 __all__ = [
@@ -463,14 +463,6 @@ def _learned(name: str):
     return factory
 
 
-def _osl_speed(scenario: Scenario, speed_mps: float | None) -> float:
-    if speed_mps is not None:
-        return float(speed_mps)
-    if scenario.id not in OSL_SPEED_MPS:
-        raise ValueError(f"no OSL speed is known for {scenario.id!r}; pass --speed")
-    return OSL_SPEED_MPS[scenario.id]
-
-
 class SharedAdvisor(Advisor):
     """The shipped shared advisor: a PC policy that also sees its own advice in force
     (``a / 35``, 0 before the first hold); trained by :mod:`carp_bench.training.shared`."""
@@ -520,7 +512,7 @@ def load_builtin_policies() -> None:
     for name in LEARNED_BASELINES:
         register_policy(name, _learned(name))
     register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None, **_:
-                    FollowerStopper(scenario, _osl_speed(get_scenario(scenario), speed_mps)))
+                    FollowerStopper(scenario, osl_speed(get_scenario(scenario), speed_mps)))
     register_policy("pi-saturation", lambda scenario, hold_steps, **_:
                     PISaturation(scenario, hold_steps))
     register_policy("shared", _shared_policy)
