@@ -51,45 +51,39 @@ class PenetrationTask:
 
 
 def run_penetration_task(task: PenetrationTask) -> list[dict]:
-    """Run one task; one record per episode."""
+    """Run one task through :func:`carp_bench.runner.run_episodes`; one record per episode
+    (``status`` ``"failed"`` with the ``reason`` when the policy or the simulator failed)."""
     from carp_bench.baselines import load_builtin_policies
-    from carp_bench.envs.core import RingCore, resolve_num_advised
-    from carp_bench.evaluation import play
+    from carp_bench.envs.core import resolve_num_advised
     from carp_bench.policies import make_policy
+    from carp_bench.runner import EpisodeSpec, run_episodes
     from carp_bench.scenarios import get_scenario
 
     load_builtin_policies()  # a worker process knows the same policies as its parent
     scenario = get_scenario(task.scenario_id)
     k = resolve_num_advised(None, task.rate, scenario.num_vehicles)
     policy = make_policy(task.policy, scenario, task.hold_steps)
+    specs = [EpisodeSpec(task.first_episode + i, int(seed)) for i, seed in enumerate(task.seeds)]
     records = []
-    batch = 1 if task.backend != "numpy" else len(task.seeds)
-    for start in range(0, len(task.seeds), batch):
-        seeds = task.seeds[start:start + batch]
-        core = RingCore(scenario, batch_size=len(seeds), num_advised=k,
-                        hold_steps=task.hold_steps, placement=task.placement,
-                        backend=task.backend)
-        try:
-            core.reset(np.arange(len(seeds)), seeds)
-            play(policy, core)
-            for b, seed in enumerate(seeds):
-                egos = core.episode_metrics(b)
-                m = egos[0]
-                rec = {"policy": task.policy, "rate": task.rate, "num_advised": k,
-                       "episode": task.first_episode + start + b, "seed": int(seed),
-                       "hold_steps": task.hold_steps, "placement": task.placement,
-                       "backend": task.backend,
-                       "system_mean_speed_mps": m["system_mean_speed_mps"],
-                       "system_speed_std_mps": m["system_speed_std_mps"],
-                       "system_speed_spread_mps": m["system_speed_spread_mps"],
-                       "ego_cf_mean": float(np.mean([e["cf"] for e in egos])),
-                       "ego_mu_mean": float(np.mean([e["mu"] for e in egos])),
-                       "collisions": int(m["collided"])}
-                if "system_fuel_per_km_mg" in m:
-                    rec["system_fuel_per_km_mg"] = m["system_fuel_per_km_mg"]
-                records.append(rec)
-        finally:
-            core.close()
+    for run in run_episodes(policy, scenario, task.hold_steps, specs, num_advised=k,
+                            placement=task.placement, backend=task.backend):
+        rec = {"policy": task.policy, "rate": task.rate, "num_advised": k,
+               "episode": run["episode"], "seed": run["seed"], "hold_steps": task.hold_steps,
+               "placement": task.placement, "backend": task.backend, "status": run["status"]}
+        if run["status"] != "ok":
+            rec["reason"] = run["reason"]
+            records.append(rec)
+            continue
+        egos = run.get("advised", [run])
+        rec.update({"system_mean_speed_mps": run["system_mean_speed_mps"],
+                    "system_speed_std_mps": run["system_speed_std_mps"],
+                    "system_speed_spread_mps": run["system_speed_spread_mps"],
+                    "ego_cf_mean": float(np.mean([e["cf"] for e in egos])),
+                    "ego_mu_mean": float(np.mean([e["mu"] for e in egos])),
+                    "collisions": int(run["collided"])})
+        if "system_fuel_per_km_mg" in run:
+            rec["system_fuel_per_km_mg"] = run["system_fuel_per_km_mg"]
+        records.append(rec)
     return records
 
 
@@ -130,15 +124,20 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
 
 
 def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) -> list[dict]:
-    """One row per (policy, rate): mean and 95 % bootstrap CI of each figure."""
+    """One row per (policy, rate): mean and 95 % bootstrap CI of each figure over the
+    episodes that did not fail (``failed`` counts the others)."""
     from carp_bench.leaderboard.stats import stratified_bootstrap_ci
 
     rows = []
     keys = sorted({(r["policy"], r["rate"]) for r in records})
     for policy, rate in keys:
-        group = [r for r in records if r["policy"] == policy and r["rate"] == rate]
-        row = {"policy": policy, "rate": rate, "num_advised": group[0]["num_advised"],
-               "episodes": len(group)}
+        everyone = [r for r in records if r["policy"] == policy and r["rate"] == rate]
+        group = [r for r in everyone if r.get("status", "ok") == "ok"]
+        row = {"policy": policy, "rate": rate, "num_advised": everyone[0]["num_advised"],
+               "episodes": len(group), "failed": len(everyone) - len(group)}
+        if not group:
+            rows.append(row)
+            continue
         figures = list(FIGURES) + (["system_fuel_per_km_mg"]
                                    if "system_fuel_per_km_mg" in group[0] else [])
         for key in figures:
@@ -176,7 +175,8 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     for ax, (key, label) in zip(axes, figures.items()):
         for policy in policies:
-            rs = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["rate"])
+            rs = sorted((r for r in rows if r["policy"] == policy and f"{key}_mean" in r),
+                        key=lambda r: r["rate"])  # a (policy, rate) whose episodes all failed has none
             x = np.array([r["rate"] for r in rs])
             y = np.array([r[f"{key}_mean"] for r in rs])
             ax.plot(x, y, marker="o", ms=3, label=policy)

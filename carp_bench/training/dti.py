@@ -31,7 +31,6 @@ from carp_bench.baselines import (
     save_safetensors,
 )
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
-from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import DTIConfig, config_to_json
 
@@ -55,9 +54,30 @@ def _traits(trait: str, value: float) -> DriverTraits:
     return DriverTraits(**{key: value, **FIXED_OTHER_TRAIT[trait]})
 
 
+class _RecordingAdvisor:
+    """The base PCP's advice, recording each hold's window of hold-boundary features (what
+    PeRP's observer feeds the encoder at run time) as the runner calls it."""
+
+    def __init__(self, base: PCPAdvisor, window: int, scenario) -> None:
+        self.base, self.window, self.scenario = base, window, scenario
+        self.windows: list[np.ndarray] = []
+
+    def reset(self, num_envs: int) -> None:
+        self.history = HoldHistory(num_envs, self.window, self.scenario)
+
+    def advise(self, obs: np.ndarray) -> np.ndarray:
+        self.windows.append(self.history.push(obs).astype(np.float32))
+        advice = self.base.advise(obs)
+        self.history.record(advice)
+        return advice
+
+
 def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
                      batch_size: int = 140) -> dict[str, np.ndarray]:
-    """``{"windows" (N, T, 4), "labels" (N,), "episodes" (N,)}`` under the PCP's advice."""
+    """``{"windows" (N, T, 4), "labels" (N,), "episodes" (N,)}`` under the PCP's advice,
+    simulated by :func:`carp_bench.runner.run_episodes` in batches of ``batch_size``."""
+    from carp_bench.runner import EpisodeSpec, run_episodes
+
     scenario = get_scenario(cfg.scenario)
     if base is None:
         folder = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
@@ -68,20 +88,17 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
     windows, ys, eps = [], [], []
     for start in range(0, len(labels), batch_size):
         idx = np.arange(start, min(start + batch_size, len(labels)))
-        B = len(idx)
-        core = RingCore(scenario, batch_size=B, hold_steps=cfg.hold_steps)
-        core.reset(np.arange(B), seeds[idx], ring_traits=[_traits(cfg.trait, v) for v in labels[idx]])
-        history = HoldHistory(B, cfg.window, scenario)
-        every = np.ones(B, dtype=bool)
-        while not core.done.all():
-            obs = core.advisor_obs()[:, 0, :].astype(np.float32)
-            windows.append(history.push(obs).astype(np.float32))
-            ys.append(labels[idx])
-            eps.append(idx)
-            advice = base.advise(obs)
-            history.record(advice)
-            core.run_hold(advice[:, None], every)
-        core.close()
+        recorder = _RecordingAdvisor(base, cfg.window, scenario)
+        records = run_episodes(recorder, scenario, cfg.hold_steps,
+                               [EpisodeSpec(int(i), int(seeds[i]), _traits(cfg.trait, labels[i]))
+                                for i in idx])
+        failed = [r for r in records if r["status"] != "ok"]
+        if failed:
+            raise RuntimeError(f"DTI data: episode {failed[0]['episode']} failed: "
+                               f"{failed[0]['reason']}")
+        windows += recorder.windows
+        ys += [labels[idx]] * len(recorder.windows)
+        eps += [idx] * len(recorder.windows)
     return {"windows": np.concatenate(windows), "labels": np.concatenate(ys).astype(np.float32),
             "episodes": np.concatenate(eps).astype(np.int64)}
 
