@@ -24,6 +24,9 @@ class Advisor:
     name: str = "advisor"
     #: Whether the policy observes the true traits (TA-RP); the harness then appends them.
     observe_traits: bool = False
+    #: Whether ``NaN`` advice means "no advice" (the ``idm`` reference); otherwise a
+    #: non-finite speed fails the episode.
+    nan_means_no_advice: bool = False
 
     def reset(self, num_envs: int) -> None:
         """Start ``num_envs`` new episodes (stateless policies ignore this)."""
@@ -58,6 +61,7 @@ class NoAdvice(Advisor):
     """The ``idm`` reference: no advice at all, the ego drives as a human."""
 
     name = "idm"
+    nan_means_no_advice = True
 
     def advise(self, observations):
         return np.full(len(observations), np.nan)

@@ -24,7 +24,7 @@ import numpy as np
 
 from carp_bench.envs.gym_env import RingAdvisorVectorEnv
 from carp_bench.leaderboard.protocol import ProtocolEpisode
-from carp_bench.leaderboard.submission import allows_no_advice
+from carp_bench.runner import allows_no_advice
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import SimulationError
 

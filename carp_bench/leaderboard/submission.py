@@ -51,7 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carp_bench.policies import Advisor, NoAdvice, make_policy as make_builtin_policy
+from carp_bench.policies import Advisor, make_policy as make_builtin_policy
 from carp_bench.scenarios import Scenario
 
 __all__ = ["Submission", "SubmissionError", "load_submission", "KINDS", "REQUIRED_FIELDS",
@@ -426,7 +426,3 @@ class MlpAdvisor(Advisor):
                 "activation": self.mlp.activation, "output": self.mlp.output,
                 "layers": [list(w.shape) for w in self.mlp.weights]}
 
-
-def allows_no_advice(policy) -> bool:
-    """Whether NaN from ``policy`` means "no advice" (the ``idm`` reference) not a failure."""
-    return bool(getattr(policy, "nan_means_no_advice", isinstance(policy, NoAdvice)))
