@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
 pytest.importorskip("torch")
 pytest.importorskip("sb3_contrib")
 
-from carp_bench.baselines import MLPPolicyNet, ResidualObserver, load_safetensors, save_safetensors  # noqa: E402
+from carp_bench.baselines import (LSTMEncoder, MLPPolicyNet, ResidualObserver,  # noqa: E402
+                                  load_safetensors, save_safetensors)
 from carp_bench.scenarios import Scenario  # noqa: E402
 from carp_bench.training.configs import DTIConfig, PCPConfig, ResidualConfig  # noqa: E402
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv  # noqa: E402
@@ -30,9 +32,62 @@ def _constant_base(tmp_path, speed_index: int = 8):
     return folder
 
 
-def test_vec_env_sb3_semantics():
-    from stable_baselines3.common.env_checker import check_env  # noqa: F401  (import works)
+class _OneRing(gym.Env):
+    """A one-ring :class:`RingVecEnv` seen as a ``gymnasium.Env``, so that Gymnasium's and
+    SB3's env checkers can inspect what the VecEnv gives SB3: spaces, dtypes, observations
+    inside the declared space, seeding, and the end of an episode."""
 
+    metadata = {"render_modes": []}
+
+    def __init__(self, vec_env: RingVecEnv) -> None:
+        assert vec_env.num_envs == 1
+        self.vec = vec_env
+        self.observation_space = vec_env.observation_space
+        self.action_space = vec_env.action_space
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.vec.seed(seed)
+        return self.vec.reset()[0], {}
+
+    def step(self, action):
+        self.vec.step_async(np.array([action]))
+        obs, reward, done, infos = self.vec.step_wait()
+        info = infos[0]
+        truncated = bool(done[0] and info.get("TimeLimit.truncated", False))
+        terminated = bool(done[0]) and not truncated
+        if done[0]:  # the VecEnv auto-resets: the episode's last observation is in info
+            obs = info["terminal_observation"][None]
+        return obs[0], float(reward[0]), terminated, truncated, info
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is -?infinity")  # residual head
+@pytest.mark.parametrize("head", ["pcp", "rp"])
+def test_vec_env_passes_the_env_checkers(tmp_path, head):
+    """Gymnasium's and SB3's checkers on what :class:`RingVecEnv` hands SB3 (one ring)."""
+    from gymnasium.utils.env_checker import check_env as gym_check_env
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+    def make():
+        if head == "pcp":
+            return RingVecEnv(1, TINY, hold_steps=100, seed=0)
+        base = MLPPolicyNet(load_safetensors(_constant_base(tmp_path) / "policy.safetensors")[0])
+        return RingVecEnv(1, TINY, hold_steps=100, reward="rp", seed=0,
+                          observer=ResidualObserver(base, TINY, "rp"))
+
+    gym_check_env(_OneRing(make()), skip_render_check=True)  # incl. reset(seed=) determinism
+    sb3_check_env(_OneRing(make()), warn=False)
+    env = _OneRing(make())
+    obs, _ = env.reset(seed=5)
+    for _ in range(TINY.horizon_steps // 100):  # every observation of an episode in the space
+        assert env.observation_space.contains(obs), obs
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert np.isfinite(reward)
+    assert env.observation_space.contains(obs) and truncated and not terminated
+
+
+def test_vec_env_sb3_semantics():
     env = RingVecEnv(3, TINY, hold_steps=100, trait_distribution=IDEAL_DRIVER, seed=0)
     obs = env.reset()
     assert obs.shape == (3, 3) and obs.dtype == np.float32
@@ -168,8 +223,46 @@ def test_dti_tiny_training(tmp_path):
     assert (counts == counts[0]).all()  # equal counts per trait value
     out = train_dti(cfg, tmp_path / "dti", progress=False, base=base)
     assert out["history"][-1]["train_recon"] < out["history"][0]["train_recon"]
-    assert 0.0 <= out["accuracy"]["nearest_centroid"] <= 1.0
-    assert (tmp_path / "dti" / "latents.safetensors").is_file()
+    # The reported accuracy, recomputed by hand from what was written: the held-out latents
+    # are the shipped encoder's of the held-out episodes' windows, and the accuracy is the
+    # nearest-centroid classifier's (standardised by the training latents) on them.
+    acc = out["accuracy"]
+    assert acc["chance"] == pytest.approx(1 / 7)
+    assert acc["test_windows"] + acc["train_windows"] == len(data["windows"])
+    held, _ = load_safetensors(tmp_path / "dti" / "latents.safetensors")
+    test = np.isin(data["episodes"], held["episode"])
+    assert acc["test_windows"] == int(test.sum()) == len(held["latent"]) > 0
+    assert acc["test_episodes"] == len(np.unique(held["episode"]))
+    enc = LSTMEncoder(load_safetensors(tmp_path / "dti" / "policy.safetensors")[0])
+    z = enc.encode(data["windows"])
+    np.testing.assert_allclose(held["latent"], z[test], atol=1e-5)
+    np.testing.assert_array_equal(held["label"], data["labels"][test])
+    mean, std = z[~test].mean(0), z[~test].std(0)
+    a, b = (z[~test] - mean) / std, (z[test] - mean) / std
+    y_train, y_test = data["labels"][~test], data["labels"][test]
+    classes = np.unique(y_train)
+    centroids = np.array([a[y_train == c].mean(0) for c in classes])
+    nearest = classes[np.linalg.norm(b[:, None] - centroids[None], axis=-1).argmin(1)]
+    assert acc["nearest_centroid"] == pytest.approx(np.mean(nearest == y_test))
+
+
+def test_latent_classifiers_on_known_clusters():
+    """Both DTI classifiers on latents whose answer is known: well-separated clusters are
+    classified perfectly, and shifted labels are all wrong."""
+    from carp_bench.training.dti import logistic_regression_accuracy, nearest_centroid_accuracy
+
+    rng = np.random.default_rng(0)
+    centres = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+    y_train, y_test = np.repeat(np.arange(4), 30), np.repeat(np.arange(4), 10)
+    z_train = centres[y_train] + rng.normal(0, 0.5, (120, 2))
+    z_test = centres[y_test] + rng.normal(0, 0.5, (40, 2))
+    for classify in (nearest_centroid_accuracy, logistic_regression_accuracy):
+        assert classify(z_train, y_train, z_test, y_test) == 1.0, classify.__name__
+        assert classify(z_train, y_train, z_test, (y_test + 1) % 4) == 0.0, classify.__name__
+        # one test point in four mislabelled: exactly 3/4 right
+        wrong = y_test.copy()
+        wrong[::4] = (wrong[::4] + 1) % 4
+        assert classify(z_train, y_train, z_test, wrong) == 0.75, classify.__name__
 
 
 def test_configs_document_every_field():
