@@ -30,8 +30,54 @@ def test_safetensors_mlp_scores(tmp_path, protocol):
     result = score(safetensors_submission(tmp_path / "sub"), protocol, executor="serial")
     assert result["complete"] and _statuses(result) == ["ok"] * 6
     assert result["results"]["50"]["policy"]["name"] == "safetensors-mlp"
-    assert result["results"]["50"]["aggregates"]["cf"]["iqm_ci"][0] <= \
-        result["results"]["50"]["aggregates"]["cf"]["iqm_ci"][1]
+    # The CF aggregates, recomputed by hand from the episode records: the IQM drops the
+    # floor(n/4) lowest and highest values. The protocol's six episodes are six distinct
+    # (reaction, offset) strata, so a bootstrap that resamples within strata has nothing to
+    # resample: its CI must collapse onto the IQM (a pooled bootstrap would not).
+    cf = np.sort([r["cf"] for r in result["episodes"]])
+    strata = {(r["traits"]["reaction_time_s"], r["traits"]["offset_mps"])
+              for r in result["episodes"]}
+    assert len(strata) == len(cf) == 6
+    agg = result["results"]["50"]["aggregates"]["cf"]
+    hand_iqm = float(np.mean(cf[1:-1]))
+    assert agg["iqm"] == pytest.approx(hand_iqm, abs=1e-12)
+    assert agg["mean"] == pytest.approx(cf.mean(), abs=1e-12)
+    assert agg["iqm_ci"] == pytest.approx([hand_iqm, hand_iqm], abs=1e-12)
+
+
+def test_stratified_ci_by_hand():
+    """The CI of the board's aggregates against a hand-written stratified percentile
+    bootstrap (SPEC section 8: PCG64(seed), strata in sorted label order, resampled with
+    replacement within each, the IQM of each resample, 2.5 / 97.5 % percentiles), on records
+    with two episodes per stratum, where the interval is not degenerate."""
+    from carp_bench.leaderboard.stats import aggregate
+
+    rng = np.random.default_rng(3)
+    traits = [(2.0, -7.5), (2.0, 7.5), (4.0, 0.0), (6.0, -2.5), (6.0, 5.0)]
+    records = [{"status": "ok", "traits": {"reaction_time_s": r, "offset_mps": o},
+                "cf": float(rng.normal(5, 1)), "mu": float(rng.normal(7, 1)),
+                "sigma": float(rng.uniform(0.1, 2)), "system_mean_speed_mps": 6.0,
+                "system_speed_spread_mps": 1.0, "advice_mean_abs_change_mps": 0.0,
+                "advice_jumps": 0, "collided": False, "sigma_floored": False}
+               for (r, o) in traits for _ in range(2)]
+    reps, seed = 500, 7
+    out = aggregate(records, reps=reps, seed=seed)
+    labels = [f"{r['traits']['reaction_time_s']:g}/{r['traits']['offset_mps']:g}" for r in records]
+    for i, key in enumerate(("cf", "mu", "sigma")):
+        x = np.array([r[key] for r in records])
+        gen = np.random.Generator(np.random.PCG64(seed + i))
+        columns = []
+        for label in sorted(set(labels)):
+            members = x[np.array(labels) == label]
+            columns.append(members[gen.integers(0, len(members), size=(reps, len(members)))])
+        resampled = np.sort(np.concatenate(columns, axis=1), axis=1)
+        cut = resampled.shape[1] // 4
+        iqms = resampled[:, cut:resampled.shape[1] - cut].mean(axis=1)
+        lo, hi = np.quantile(iqms, [0.025, 0.975])
+        xs = np.sort(x)
+        assert out[key]["iqm"] == pytest.approx(xs[2:-2].mean(), abs=1e-12), key
+        assert out[key]["iqm_ci"] == pytest.approx([lo, hi], abs=1e-12), key
+        assert lo < out[key]["iqm"] < hi, key
 
 
 def test_onnx_from_trained_sb3_model_matches_sb3_and_scores(tmp_path, protocol):
