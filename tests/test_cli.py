@@ -34,8 +34,34 @@ def test_evaluate_writes_per_episode_records(tmp_path, capsys):
     assert f"{np.mean(cfs):.2f} ± {np.std(cfs):.2f}" in printed
 
 
-def test_evaluate_idm_and_fixed_offset(capsys):
-    assert main(["evaluate", "idm", "--episodes", "2", "--offset", "0", "--no-progress"]) == 0
+def _evaluate_json(tmp_path, *args) -> dict:
+    out = tmp_path / f"run{len(list(tmp_path.iterdir()))}.json"
+    assert main(["evaluate", *args, "--hold-steps", "50", "--episodes", "3", "--seed", "4",
+                 "--json", str(out), "--no-progress"]) == 0
+    return json.loads(out.read_text())
+
+
+def test_evaluate_idm_and_fixed_offset(tmp_path, capsys):
+    """``--offset`` reaches every episode's driver (its recorded traits) and moves the ego as
+    an offset should: under constant advice at the OSL, drivers 5 m/s below the advice are
+    slower, by about 5 m/s; with no advice (idm) the offset has nothing to add to."""
+    data = {off: _evaluate_json(tmp_path, "osl", "--offset", off) for off in ("-5", "0", "5")}
+    osl = data["0"]["policy"]["speed_mps"]
+    runs = {off: d["episodes"] for off, d in data.items()}
+    for off, episodes in runs.items():
+        assert [e["traits"]["offset_mps"] for e in episodes] == [float(off)] * 3
+    # the other traits are still sampled from the seed, the same for every offset
+    reactions = [e["traits"]["reaction_time_s"] for e in runs["0"]]
+    assert len(set(reactions)) > 1
+    assert all([e["traits"]["reaction_time_s"] for e in r] == reactions for r in runs.values())
+    mu = {off: np.array([e["mu"] for e in episodes]) for off, episodes in runs.items()}
+    assert (mu["-5"] < mu["0"] - 3.0).all(), mu
+    np.testing.assert_allclose(mu["-5"], osl - 5.0, atol=1.0)  # it follows advice - 5 m/s
+    assert not np.allclose(mu["5"], mu["0"])
+    # idm gives no advice: the fixed offset is recorded but changes nothing
+    idm = {off: _evaluate_json(tmp_path, "idm", "--offset", off)["episodes"] for off in ("-5", "5")}
+    assert [e["traits"]["offset_mps"] for e in idm["-5"]] == [-5.0] * 3
+    assert [e["cf"] for e in idm["-5"]] == [e["cf"] for e in idm["5"]]
     assert "idm" in capsys.readouterr().out
 
 
