@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import struct
 
 import numpy as np
 import pytest
@@ -47,20 +48,106 @@ def test_residual_advice_rejects_bad_actions():
         residual_advice([8.0], [-1], RING)
 
 
-def test_safetensors_round_trip_and_library_compatibility(tmp_path):
-    tensors = {"a": np.arange(6, dtype=np.float32).reshape(2, 3), "b": np.array([1.5, -2.0])}
+# The safetensors format by hand (https://github.com/huggingface/safetensors#format): an
+# 8-byte little-endian header length, a JSON header {name: {dtype, shape, data_offsets}} with
+# an optional "__metadata__" of strings, then the raw little-endian C-order bytes.
+_ST_DTYPES = {"F32": "<f4", "F64": "<f8", "I64": "<i8", "I32": "<i4", "F16": "<f2"}
+
+
+def _read_safetensors_by_hand(path):
+    raw = open(path, "rb").read()
+    (n,) = struct.unpack("<Q", raw[:8])
+    header = json.loads(raw[8:8 + n])
+    meta = header.pop("__metadata__", {})
+    body = raw[8 + n:]
+    tensors, end = {}, 0
+    for name, info in sorted(header.items(), key=lambda kv: kv[1]["data_offsets"]):
+        lo, hi = info["data_offsets"]
+        assert lo == end, f"{name}: tensors are not packed back to back"
+        end = hi
+        tensors[name] = np.frombuffer(body[lo:hi], dtype=_ST_DTYPES[info["dtype"]]).reshape(
+            info["shape"])
+    assert end == len(body), "trailing bytes after the last tensor"
+    return tensors, meta
+
+
+def _write_safetensors_by_hand(path, tensors, metadata):
+    codes = {v: k for k, v in _ST_DTYPES.items()}
+    header, chunks, offset = {"__metadata__": metadata}, [], 0
+    for name, arr in tensors.items():
+        data = np.ascontiguousarray(arr).astype(np.dtype(arr.dtype).newbyteorder("<")).tobytes()
+        header[name] = {"dtype": codes[np.dtype(arr.dtype).newbyteorder("<").str],
+                        "shape": list(arr.shape), "data_offsets": [offset, offset + len(data)]}
+        chunks.append(data)
+        offset += len(data)
+    text = json.dumps(header).encode()
+    text += b" " * (-len(text) % 8)
+    path.write_bytes(struct.pack("<Q", len(text)) + text + b"".join(chunks))
+    return path
+
+
+def test_safetensors_files_follow_the_format(tmp_path):
+    """save/load_safetensors against a reader and a writer of the format written here from
+    its description, not against the safetensors package they call."""
+    tensors = {"a": np.arange(6, dtype=np.float32).reshape(2, 3) - 2.5,
+               "b": np.array([1.5, -2.0]), "c": np.arange(-3, 9, dtype=np.int64).reshape(3, 2, 2)}
     path = save_safetensors(tmp_path / "x.safetensors", tensors, {"k": "v"})
+    by_hand, meta = _read_safetensors_by_hand(path)
+    assert meta == {"k": "v"} and set(by_hand) == set(tensors)
+    for k, v in tensors.items():
+        assert by_hand[k].dtype == v.dtype and by_hand[k].shape == v.shape, k
+        np.testing.assert_array_equal(by_hand[k], v)
     back, meta = load_safetensors(path)
     assert meta == {"k": "v"}
-    for k in tensors:
-        np.testing.assert_array_equal(back[k], tensors[k])
-    st = pytest.importorskip("safetensors.numpy")
-    lib = st.load_file(str(path))
-    for k in tensors:
-        np.testing.assert_array_equal(lib[k], tensors[k])
-    st.save_file({"c": np.ones((2, 2), dtype=np.float32)}, str(tmp_path / "y.safetensors"))
-    np.testing.assert_array_equal(load_safetensors(tmp_path / "y.safetensors")[0]["c"],
-                                  np.ones((2, 2)))
+    for k, v in tensors.items():
+        assert back[k].dtype == v.dtype, k
+        np.testing.assert_array_equal(back[k], v)
+    # a file written by hand is read as written
+    rng = np.random.default_rng(0)
+    hand = {"w": rng.normal(size=(4, 3)).astype(np.float32), "i": np.array([7, -1], np.int64),
+            "d": rng.normal(size=(2, 2, 2))}
+    back, meta = load_safetensors(_write_safetensors_by_hand(tmp_path / "h.safetensors", hand,
+                                                             {"format": "hand"}))
+    assert meta == {"format": "hand"}
+    for k, v in hand.items():
+        assert back[k].dtype == v.dtype and back[k].shape == v.shape, k
+        np.testing.assert_array_equal(back[k], v)
+    bad = tmp_path / "t.safetensors"
+    bad.write_bytes(b"\x00" * 3)
+    with pytest.raises(ValueError, match="not a readable safetensors file"):
+        load_safetensors(bad)
+
+
+def _torch_logits(tensors, obs):
+    """SB3's MlpPolicy action head written out in torch: Linear, Tanh, ..., Linear."""
+    torch = pytest.importorskip("torch")
+    x = torch.as_tensor(np.asarray(obs, dtype=np.float64))
+    n = sum(1 for k in tensors if k.endswith(".weight"))
+    for i in range(n):
+        w = torch.as_tensor(np.array(tensors[f"pi.{i}.weight"], dtype=np.float64))
+        b = torch.as_tensor(np.array(tensors[f"pi.{i}.bias"], dtype=np.float64))
+        x = torch.nn.functional.linear(x, w, b)
+        if i < n - 1:
+            x = torch.tanh(x)
+    return x.numpy()
+
+
+@pytest.mark.parametrize("name", LEARNED_BASELINES)
+def test_shipped_weights_give_a_hand_written_forward_pass(name):
+    """The shipped weights, read by hand from the file and run through a torch forward pass
+    written here, give the logits and greedy actions of the loaded baseline's net, and the
+    actions SB3 chose on the recorded observations at export."""
+    folder = baseline_dir(name, 50)
+    tensors, _ = _read_safetensors_by_hand(folder / "policy.safetensors")
+    check = json.loads((folder / "config.json").read_text())["check"]
+    obs = np.asarray(check["observations"], dtype=np.float32)
+    logits = _torch_logits(tensors, obs)
+    np.testing.assert_array_equal(logits.argmax(1), check["actions"])
+    net = make_policy(name, RING, 50).net
+    np.testing.assert_allclose(net.logits(obs), logits, rtol=1e-9, atol=1e-9)
+    wide = np.random.default_rng(1).uniform(0, 1, (256, obs.shape[1])).astype(np.float32)
+    np.testing.assert_allclose(net.logits(wide), _torch_logits(tensors, wide), rtol=1e-9,
+                               atol=1e-9)
 
 
 def test_mlp_policy_net_matches_sb3_greedy_actions():
@@ -194,11 +281,37 @@ def test_residual_observer_shapes():
 
 
 @pytest.mark.slow
-def test_evaluate_cli_scores_a_shipped_baseline(capsys):
+def test_evaluate_cli_scores_a_shipped_baseline(tmp_path, capsys):
+    """``carp-bench evaluate pcp`` scores the shipped δ=50 weights: its episodes are those of
+    a PCP written here from the weights read by hand, on the same seeds, and the advice it
+    gave varied (not a constant or no advice)."""
     from carp_bench.cli import main
+    from carp_bench.evaluation import episode_seeds, evaluate
+    from carp_bench.policies import Advisor
 
-    assert main(["evaluate", "pcp", "--hold-steps", "50", "--episodes", "2", "--no-progress"]) == 0
-    assert "pcp" in capsys.readouterr().out
+    out = tmp_path / "pcp.json"
+    assert main(["evaluate", "pcp", "--hold-steps", "50", "--episodes", "3", "--seed", "5",
+                 "--json", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    data = json.loads(out.read_text())
+    config = json.loads((baseline_dir("pcp", 50) / "config.json").read_text())
+    assert data["policy"] == {"name": "pcp", "hold_steps": 50, "seed": config["seed"]}
+    tensors, _ = _read_safetensors_by_hand(baseline_dir("pcp", 50) / "policy.safetensors")
+
+    class HandPCP(Advisor):
+        name = "hand-pcp"
+
+        def advise(self, observations):
+            logits = _torch_logits(tensors, np.asarray(observations)[:, :3])
+            return np.linspace(0.0, RING.max_advice_mps, logits.shape[1])[logits.argmax(1)]
+
+    hand = evaluate(HandPCP(), RING, 50, seeds=episode_seeds(5, 3), progress=False)
+    cli = data["episodes"]
+    assert [e["seed"] for e in cli] == [e["seed"] for e in hand.episodes]
+    for key in ("cf", "mu", "sigma", "advice_mean_abs_change_mps"):
+        assert [e[key] for e in cli] == pytest.approx([e[key] for e in hand.episodes]), key
+    assert all(e["advice_mean_abs_change_mps"] > 0 for e in cli)
+    assert f"{np.mean([e['cf'] for e in cli]):.2f}" in printed
 
 
 def test_plot_dti_latents_from_shipped_models(tmp_path, capsys):
