@@ -145,19 +145,43 @@ def test_everyone_advised_at_osl_dissolves_the_waves():
 
 @pytest.mark.slow
 def test_sweep_same_numbers_local_and_ray(tmp_path):
+    """Every executor gives the same records, on policies where the worker matters: OSL
+    (advice, so the drivers' sampled offsets and noise act) and PeRP (shipped weights,
+    DTI encoders, a per-vehicle hold history). A worker that loads another policy, samples
+    other traits or seeds the episodes differently changes these numbers; ``idm`` would
+    hide most of that (no advice: the advised drivers' traits do nothing)."""
     pytest.importorskip("ray")
+    from carp_bench.evaluation import episode_seeds
     from carp_bench.penetration import penetration_sweep
+    from carp_bench.policies import make_policy
+    from carp_bench.scenarios import get_scenario
 
-    kw = dict(policies=["osl", "idm"], rates=[0.05, 0.5], hold_steps=100, episodes=2, seed=1,
-              scenario="carp/Ring22-v0", chunk=1, progress=False, workers=2)
-    kw22 = dict(kw)
-    # Ring22 has no OSL speed of its own: use a policy that needs none
-    kw22["policies"] = ["idm"]
-    serial = penetration_sweep(executor="serial", **kw22)
-    local = penetration_sweep(executor="local", **kw22)
-    ray = penetration_sweep(executor="ray", **kw22)
+    kw = dict(policies=["osl", "perp"], rates=[0.05, 0.5], hold_steps=100, episodes=2, seed=1,
+              scenario="carp/Ring-v0", chunk=1, progress=False, workers=2)
+    serial = penetration_sweep(executor="serial", **kw)
+    local = penetration_sweep(executor="local", **kw)
+    ray = penetration_sweep(executor="ray", **kw)
     assert serial == local == ray
-    assert len(serial) == 4 and {r["num_advised"] for r in serial} == {1, 11}
+    assert len(serial) == 8 and {r["num_advised"] for r in serial} == {2, 20}
+    assert [r["seed"] for r in serial] == episode_seeds(1, 2) * 4
+    # the chunking of episodes into tasks does not matter either (PeRP's state is per ring)
+    assert penetration_sweep(executor="serial", **{**kw, "chunk": 2}) == serial
+    # the two policies really differ on the same episodes, at every rate
+    by = {(r["policy"], r["rate"], r["episode"]): r for r in serial}
+    for rate in (0.05, 0.5):
+        for ep in range(2):
+            assert by["osl", rate, ep]["ego_cf_mean"] != by["perp", rate, ep]["ego_cf_mean"]
+    # and the records are those of the episodes run here by hand
+    scenario = get_scenario("carp/Ring-v0")
+    for name in ("osl", "perp"):
+        core = RingCore(scenario, batch_size=2, num_advised=20, hold_steps=100, placement="even")
+        core.reset(np.arange(2), episode_seeds(1, 2))
+        play(make_policy(name, scenario, 100), core)
+        for b in range(2):
+            egos = core.episode_metrics(b)
+            rec = by[name, 0.5, b]
+            assert rec["ego_cf_mean"] == pytest.approx(np.mean([e["cf"] for e in egos]))
+            assert rec["system_mean_speed_mps"] == pytest.approx(egos[0]["system_mean_speed_mps"])
 
 
 def test_sweep_cli_writes_csv_and_png(tmp_path, capsys):
