@@ -15,7 +15,7 @@ import numpy as np
 from carp_bench.scenarios import Scenario
 
 __all__ = ["Advisor", "ConstantAdvice", "NoAdvice", "make_policy", "register_policy",
-           "policy_names", "osl_speed"]
+           "policy_names", "osl_speed", "register_reference_policies"]
 
 
 class Advisor:
@@ -24,6 +24,9 @@ class Advisor:
     name: str = "advisor"
     #: Whether the policy observes the true traits (TA-RP); the harness then appends them.
     observe_traits: bool = False
+    #: Whether ``NaN`` advice means "no advice" (the ``idm`` reference); otherwise a
+    #: non-finite speed fails the episode.
+    nan_means_no_advice: bool = False
 
     def reset(self, num_envs: int) -> None:
         """Start ``num_envs`` new episodes (stateless policies ignore this)."""
@@ -58,6 +61,7 @@ class NoAdvice(Advisor):
     """The ``idm`` reference: no advice at all, the ego drives as a human."""
 
     name = "idm"
+    nan_means_no_advice = True
 
     def advise(self, observations):
         return np.full(len(observations), np.nan)
@@ -79,7 +83,8 @@ def policy_names() -> list[str]:
 def make_policy(name: str, scenario: Scenario, hold_steps: int, **options) -> Advisor:
     """The policy registered as ``name`` for this scenario and hold length."""
     if name not in _POLICIES:
-        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
+        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()} (the "
+                         "built-in policies are registered by carp_bench.load_builtin_policies())")
     return _POLICIES[name](scenario=scenario, hold_steps=hold_steps, **options)
 
 
@@ -101,5 +106,8 @@ def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None, **
     return ConstantAdvice(osl_speed(scenario, speed_mps))
 
 
-register_policy("osl", _osl)
-register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())
+def register_reference_policies() -> None:
+    """Register ``osl`` (constant advice at the scenario's OSL speed) and ``idm`` (no
+    advice). :func:`carp_bench.baselines.load_builtin_policies` calls this."""
+    register_policy("osl", _osl)
+    register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())

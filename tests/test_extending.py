@@ -221,7 +221,7 @@ def test_max_batch_size_makes_the_leaderboard_runner_run_one_episode_at_a_time(r
 
 
 def test_max_batch_size_makes_penetration_tasks_run_one_episode_at_a_time(registries):
-    from carp_bench.penetration import PenetrationTask, run_penetration_task
+    from carp_bench.experiments.penetration import PenetrationTask, run_penetration_task
 
     register_backend("toy", "toy_backend:ToyRingWorld")
     register_scenario(toy_scenario())

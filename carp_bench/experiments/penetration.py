@@ -51,47 +51,39 @@ class PenetrationTask:
 
 
 def run_penetration_task(task: PenetrationTask) -> list[dict]:
-    """Run one task; one record per episode."""
-    from carp_bench import cli
-    from carp_bench.envs.core import RingCore
+    """Run one task through :func:`carp_bench.runner.run_episodes`; one record per episode
+    (``status`` ``"failed"`` with the ``reason`` when the policy or the simulator failed)."""
+    from carp_bench.baselines import load_builtin_policies
     from carp_bench.envs.placement import resolve_num_advised
-    from carp_bench.evaluation import play
     from carp_bench.policies import make_policy
+    from carp_bench.runner import EpisodeSpec, run_episodes
     from carp_bench.scenarios import get_scenario
-    from carp_bench.world import backend_class
 
-    cli.load_extensions()
+    load_builtin_policies()  # a worker process knows the same policies as its parent
     scenario = get_scenario(task.scenario_id)
     k = resolve_num_advised(None, task.rate, scenario.num_vehicles)
     policy = make_policy(task.policy, scenario, task.hold_steps)
+    specs = [EpisodeSpec(task.first_episode + i, int(seed)) for i, seed in enumerate(task.seeds)]
     records = []
-    batch = min(len(task.seeds), backend_class(task.backend).max_batch_size or len(task.seeds))
-    for start in range(0, len(task.seeds), batch):
-        seeds = task.seeds[start:start + batch]
-        core = RingCore(scenario, batch_size=len(seeds), num_advised=k,
-                        hold_steps=task.hold_steps, placement=task.placement,
-                        backend=task.backend)
-        try:
-            core.reset(np.arange(len(seeds)), seeds)
-            play(policy, core)
-            for b, seed in enumerate(seeds):
-                egos = core.episode_metrics(b)
-                m = egos[0]
-                rec = {"policy": task.policy, "rate": task.rate, "num_advised": k,
-                       "episode": task.first_episode + start + b, "seed": int(seed),
-                       "hold_steps": task.hold_steps, "placement": task.placement,
-                       "backend": task.backend,
-                       "system_mean_speed_mps": m["system_mean_speed_mps"],
-                       "system_speed_std_mps": m["system_speed_std_mps"],
-                       "system_speed_spread_mps": m["system_speed_spread_mps"],
-                       "ego_cf_mean": float(np.mean([e["cf"] for e in egos])),
-                       "ego_mu_mean": float(np.mean([e["mu"] for e in egos])),
-                       "collisions": int(m["collided"])}
-                if "system_fuel_per_km_mg" in m:
-                    rec["system_fuel_per_km_mg"] = m["system_fuel_per_km_mg"]
-                records.append(rec)
-        finally:
-            core.close()
+    for run in run_episodes(policy, scenario, task.hold_steps, specs, num_advised=k,
+                            placement=task.placement, backend=task.backend):
+        rec = {"policy": task.policy, "rate": task.rate, "num_advised": k,
+               "episode": run["episode"], "seed": run["seed"], "hold_steps": task.hold_steps,
+               "placement": task.placement, "backend": task.backend, "status": run["status"]}
+        if run["status"] != "ok":
+            rec["reason"] = run["reason"]
+            records.append(rec)
+            continue
+        egos = run.get("advised", [run])
+        rec.update({"system_mean_speed_mps": run["system_mean_speed_mps"],
+                    "system_speed_std_mps": run["system_speed_std_mps"],
+                    "system_speed_spread_mps": run["system_speed_spread_mps"],
+                    "ego_cf_mean": float(np.mean([e["cf"] for e in egos])),
+                    "ego_mu_mean": float(np.mean([e["mu"] for e in egos])),
+                    "collisions": int(run["collided"])})
+        if "system_fuel_per_km_mg" in run:
+            rec["system_fuel_per_km_mg"] = run["system_fuel_per_km_mg"]
+        records.append(rec)
     return records
 
 
@@ -133,15 +125,20 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
 
 
 def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) -> list[dict]:
-    """One row per (policy, rate): mean and 95 % bootstrap CI of each figure."""
+    """One row per (policy, rate): mean and 95 % bootstrap CI of each figure over the
+    episodes that did not fail (``failed`` counts the others)."""
     from carp_bench.scoring.stats import stratified_bootstrap_ci
 
     rows = []
     keys = sorted({(r["policy"], r["rate"]) for r in records})
     for policy, rate in keys:
-        group = [r for r in records if r["policy"] == policy and r["rate"] == rate]
-        row = {"policy": policy, "rate": rate, "num_advised": group[0]["num_advised"],
-               "episodes": len(group)}
+        everyone = [r for r in records if r["policy"] == policy and r["rate"] == rate]
+        group = [r for r in everyone if r.get("status", "ok") == "ok"]
+        row = {"policy": policy, "rate": rate, "num_advised": everyone[0]["num_advised"],
+               "episodes": len(group), "failed": len(everyone) - len(group)}
+        if not group:
+            rows.append(row)
+            continue
         figures = list(FIGURES) + (["system_fuel_per_km_mg"]
                                    if "system_fuel_per_km_mg" in group[0] else [])
         for key in figures:
@@ -179,7 +176,8 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     policies = list(dict.fromkeys(r["policy"] for r in rows))
     for ax, (key, label) in zip(axes, figures.items()):
         for policy in policies:
-            rs = sorted((r for r in rows if r["policy"] == policy), key=lambda r: r["rate"])
+            rs = sorted((r for r in rows if r["policy"] == policy and f"{key}_mean" in r),
+                        key=lambda r: r["rate"])  # a (policy, rate) whose episodes all failed has none
             x = np.array([r["rate"] for r in rs])
             y = np.array([r[f"{key}_mean"] for r in rs])
             ax.plot(x, y, marker="o", ms=3, label=policy)
@@ -197,72 +195,3 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
-
-
-# ---------------------------------------------------------------------- CLI
-def _rates(text: str) -> list[float]:
-    import argparse
-
-    try:
-        return [float(x) for x in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"--rates {text!r} is invalid; allowed: a comma list of fractions in (0, 1]") from None
-
-
-def configure(p) -> None:
-    p.description = __doc__.split("\n\n")[1]
-    p.add_argument("--policy", default="osl,idm",
-                   help="comma list of policy names (see `carp-bench list`)")
-    p.add_argument("--rates", type=_rates, default=_rates("0.025,0.05,0.1,0.25,0.5,1.0"))
-    p.add_argument("--hold-steps", type=int, default=50)
-    p.add_argument("--episodes", type=int, default=20)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--scenario", default="carp/Ring-v0")
-    p.add_argument("--placement", default="even", help="even, random or platoon")
-    p.add_argument("--backend", default="numpy")
-    p.add_argument("--executor", default="local", help="local, serial or ray")
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
-    p.add_argument("--out", type=Path, required=True, help="directory for the CSV and PNG")
-    p.add_argument("--no-progress", action="store_true")
-
-
-def run(args) -> int:
-    from carp_bench.cli import format_table
-
-    policies = [p.strip() for p in args.policy.split(",") if p.strip()]
-    records = penetration_sweep(policies, args.rates, args.hold_steps, args.episodes,
-                                args.seed, args.scenario, args.placement, args.backend,
-                                args.executor, args.workers, args.address,
-                                progress=not args.no_progress)
-    rows = summarise_sweep(records)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_csv(records, args.out / "episodes.csv")
-    csv_path = write_csv(rows, args.out / "penetration.csv")
-    png = plot_sweep(rows, args.out / "penetration.png",
-                     f"{args.scenario}, δ={args.hold_steps}, {args.episodes} episodes, "
-                     f"{args.placement} placement")
-
-    def cell(row, key, digits=2):
-        return (f"{row[key + '_mean']:.{digits}f} [{row[key + '_ci_low']:.{digits}f}, "
-                f"{row[key + '_ci_high']:.{digits}f}]")
-
-    table = [{"policy": r["policy"], "rate": f"{r['rate']:g}", "k": str(r["num_advised"]),
-              "speed": cell(r, "system_mean_speed_mps"), "spread": cell(r, "system_speed_std_mps"),
-              "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
-    print(format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
-                               ("speed", "all-vehicle μ [m/s] (95% CI)"),
-                               ("spread", "speed spread [m/s]"), ("cf", "mean ego CF"),
-                               ("coll", "collisions/ep")]))
-    print(f"wrote {csv_path}, {args.out / 'episodes.csv'} and {png}")
-    return 0
-
-
-def _register() -> None:
-    from carp_bench.cli import register_subcommand
-
-    register_subcommand("penetration", configure, run)
-
-
-_register()
