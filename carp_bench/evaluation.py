@@ -1,7 +1,7 @@
 """Run an advisor for N episodes and collect one record per episode.
 
-Episodes run in batches of rings on one batched world (the vector env), so scoring 100
-episodes costs little more than scoring one. Each episode is fully determined by its
+Episodes run through :func:`carp_bench.runner.run_episodes` in batches of rings on one
+batched world, so scoring 100 episodes costs little more than scoring one. Each episode is fully determined by its
 seed, its traits and its arguments, whatever batch it shares.
 
 Seeds: :func:`~carp_bench.envs.seeding.episode_seeds` expands a run seed into ``n``
@@ -18,14 +18,14 @@ from typing import Sequence
 import numpy as np
 
 from carp_bench.behaviour.driver import DriverTraits
-from carp_bench.envs.core import RingCore, validate_hold_steps
+from carp_bench.envs.core import validate_hold_steps
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.policies import Advisor
+from carp_bench.runner import EpisodeSpec, run_episodes
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.metrics import summarise
-from carp_bench.world import SimulationError, backend_class
 
-__all__ = ["evaluate", "play", "osl_sweep", "EvaluationResult"]
+__all__ = ["evaluate", "osl_sweep", "EvaluationResult"]
 
 
 @dataclass
@@ -50,7 +50,9 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
              traits: Sequence[DriverTraits | None] | DriverTraits | None = None,
              backend: str = "numpy", batch_size: int | None = None,
              progress: bool = True) -> EvaluationResult:
-    """Score ``policy`` on ``episodes`` episodes (traits sampled unless ``traits`` is given).
+    """Score ``policy`` on ``episodes`` episodes (traits sampled unless ``traits`` is given)
+    with :func:`carp_bench.runner.run_episodes`: one record per episode (see there), a
+    failing policy call or simulator failing its episodes with the reason.
 
     ``seeds`` overrides the seeds derived from ``seed``; ``traits`` is one DriverTraits for
     every episode or one entry per episode (None entries: sampled from the seed).
@@ -66,75 +68,18 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
         raise ValueError(f"traits has {len(traits)} entries; allowed: one per episode "
                          f"({len(seeds)})")
     if batch_size is None:
-        limit = backend_class(backend).max_batch_size
-        batch_size = min(len(seeds), 100, limit if limit is not None else len(seeds))
+        batch_size = min(len(seeds), 100)
     result = EvaluationResult(policy=policy.describe(), scenario=scenario.id,
                               hold_steps=hold_steps, backend=backend)
-    core = None
     holds = -(-scenario.horizon_steps // hold_steps)
     bar = _progress(len(seeds) * holds, progress, f"{policy.name} δ={hold_steps}")
+    specs = [EpisodeSpec(i, int(s), t) for i, (s, t) in enumerate(zip(seeds, traits))]
     try:
-        for start in range(0, len(seeds), batch_size):
-            batch = seeds[start:start + batch_size]
-            if core is None or core.batch_size != len(batch):
-                if core is not None:
-                    core.close()
-                core = RingCore(scenario, batch_size=len(batch), hold_steps=hold_steps,
-                                backend=backend)
-            try:
-                core.reset(np.arange(len(batch)), batch,
-                           ring_traits=traits[start:start + len(batch)])
-                play(policy, core, on_hold=lambda: bar.update(len(batch)))
-            except SimulationError as err:
-                # The simulator failed (e.g. SUMO): flag these episodes, keep going.
-                for b, s in enumerate(batch):
-                    result.episodes.append({
-                        "episode": start + b, "seed": int(s), "hold_steps": hold_steps,
-                        "scenario": scenario.id, "backend": backend, "failed": True,
-                        "error": f"{type(err).__name__}: {err}",
-                        "traits": core.traits[b][0].as_dict()})
-                core.close()
-                core = None
-                continue
-            for b in range(len(batch)):
-                record = core.episode_metrics(b)[0]
-                record.update(episode=start + b, hold_steps=hold_steps, scenario=scenario.id,
-                              backend=backend)
-                result.episodes.append(record)
+        result.episodes = run_episodes(policy, scenario, hold_steps, specs, backend=backend,
+                                       batch_size=batch_size, on_hold=bar.update)
     finally:
         bar.close()
-        if core is not None:
-            core.close()
     return result
-
-
-def play(policy: Advisor, core: RingCore, on_hold=None) -> None:
-    """Run every ring of ``core`` (already reset) to the end of its episode, ``policy``
-    advising every advised vehicle at every hold.
-
-    The policy sees the observations of all ``B x k`` advised vehicles as one batch
-    (with the true traits appended when ``policy.observe_traits``) and returns one speed
-    each [m/s], clipped to ``[0, max_advice]`` as SPEC section 3 says; NaN means no
-    advice. An infinite speed or a wrong shape raises ``ValueError``.
-    """
-    B, k = core.batch_size, core.num_advised
-    high = core.scenario.max_advice_mps
-    policy.reset(B * k)
-    while not core.done.all():
-        obs = core.advisor_obs_with_traits() if policy.observe_traits else core.advisor_obs()
-        advice = np.asarray(policy.advise(obs.reshape(B * k, -1).astype(np.float32)), dtype=float)
-        if advice.size != B * k:
-            raise ValueError(f"{policy.name} returned advice of shape {advice.shape}; allowed: "
-                             f"({B * k},), one speed per advised vehicle")
-        advice = advice.reshape(B, k)
-        if np.isinf(advice).any():
-            raise ValueError(f"{policy.name} advised an infinite speed; allowed: a finite "
-                             "speed [m/s], or NaN for no advice")
-        # SPEC section 3: advice is clipped to [0, A_max] (as the leaderboard runner does).
-        advice = np.clip(advice, 0.0, high)
-        core.run_hold(advice, ~core.done)
-        if on_hold is not None:
-            on_hold()
 
 
 def _progress(total: int, enabled: bool, desc: str):

@@ -94,13 +94,15 @@ def run_episodes(policy, scenario: str | Scenario, hold_steps: int,
                  episodes: Sequence[EpisodeSpec], *, num_advised: int = 1,
                  placement: str = "even", backend: str = "numpy",
                  batch_size: int | None = None, call: PolicyCaller = direct_call,
-                 on_hold: Callable[[int], None] | None = None) -> list[dict]:
+                 on_hold: Callable[[int], None] | None = None,
+                 trajectories: list | None = None) -> list[dict]:
     """One record per episode, in the order of ``episodes``; failures are recorded, never
     raised (see the module docstring).
 
     ``batch_size`` caps the rings simulated side by side (default: all the episodes, at
     most the backend's ``max_batch_size``); ``on_hold(n)`` is called after every hold with
-    the number of rings that advanced.
+    the number of rings that advanced; given a list, ``trajectories`` gets each episode's
+    recorded trajectory (:meth:`RingCore.trajectory`; ``None`` for a failed one).
     """
     scenario = get_scenario(scenario)
     limit = _max_batch_size(backend)
@@ -110,7 +112,7 @@ def run_episodes(policy, scenario: str | Scenario, hold_steps: int,
     for start in range(0, len(episodes), size):
         batch = list(episodes[start:start + size])
         records += _run_isolated(policy, scenario, hold_steps, batch, num_advised, placement,
-                                 backend, call, on_hold)
+                                 backend, call, on_hold, trajectories)
     return records
 
 
@@ -121,22 +123,31 @@ def _max_batch_size(backend: str) -> int | None:
 
 
 def _run_isolated(policy, scenario, hold_steps, batch, num_advised, placement, backend,
-                  call, on_hold) -> list[dict]:
+                  call, on_hold, trajectories) -> list[dict]:
     """The batch, or (when a whole call fails) each of its episodes alone."""
-    run = lambda eps: _run_batch(policy, scenario, hold_steps, eps, num_advised,  # noqa: E731
-                                 placement, backend, call, on_hold)
+    def run(eps):
+        return _run_batch(policy, scenario, hold_steps, eps, num_advised, placement, backend,
+                          call, on_hold, trajectories)
+
     try:
         return run(batch)
     except (PolicyCallFailed, SimulationError) as whole:
         if len(batch) == 1:
+            _no_trajectories(trajectories, 1)
             return [_failed_record(batch[0], hold_steps, *_reason(whole), _sampled(whole, 0))]
     records = []
     for ep in batch:
         try:
             records += run([ep])
         except (PolicyCallFailed, SimulationError) as err:
+            _no_trajectories(trajectories, 1)
             records.append(_failed_record(ep, hold_steps, *_reason(err), _sampled(err, 0)))
     return records
+
+
+def _no_trajectories(trajectories: list | None, n: int) -> None:
+    if trajectories is not None:
+        trajectories += [None] * n
 
 
 def _sampled(err: Exception, b: int):
@@ -147,13 +158,13 @@ def _sampled(err: Exception, b: int):
 
 def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[EpisodeSpec],
                num_advised: int, placement: str, backend: str, call: PolicyCaller,
-               on_hold) -> list[dict]:
+               on_hold, trajectories) -> list[dict]:
     """Every episode of the batch; raises PolicyCallFailed / SimulationError if a whole
     call fails."""
     B, k = len(episodes), num_advised
     n = B * k
     core = RingCore(scenario, batch_size=B, num_advised=k, hold_steps=hold_steps,
-                    placement=placement, backend=backend)
+                    placement=placement, backend=backend, record=trajectories is not None)
     try:
         core.reset(np.arange(B), [ep.seed for ep in episodes],
                    ring_traits=[ep.traits for ep in episodes])
@@ -187,6 +198,8 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[Episo
             if on_hold is not None:
                 on_hold(int(active.sum()))
             hold += 1
+        if trajectories is not None:
+            trajectories += [None if b in failed else core.trajectory(b) for b in range(B)]
         return [_failed_record(ep, hold_steps, *failed[b], core.traits[b][0]) if b in failed
                 else _ok_record(ep, hold_steps, core.episode_metrics(b))
                 for b, ep in enumerate(episodes)]

@@ -103,25 +103,3 @@ SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shu
 def test_console_script():
     out = subprocess.run([SCRIPT, "list"], capture_output=True, text=True, check=True)
     assert "carp/Ring-v0" in out.stdout and "osl" in out.stdout
-
-
-def test_play_clips_advice_as_the_spec_and_the_leaderboard_do():
-    from carp_bench.envs.core import RingCore
-    from carp_bench.evaluation import play
-
-    class TooFast(ConstantAdvice):
-        def advise(self, observations):
-            return np.full(len(observations), 99.0)
-
-    core = RingCore(hold_steps=1000)
-    core.reset([0], [0])
-    play(TooFast(0.0), core)
-    assert np.nanmax(core.advice_log) == 35.0
-
-    class Broken(ConstantAdvice):
-        def advise(self, observations):
-            return np.full(len(observations), np.inf)
-
-    core.reset([0], [0])
-    with pytest.raises(ValueError, match="infinite speed"):
-        play(Broken(0.0), core)

@@ -7,7 +7,7 @@ import carp_bench
 from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.placement import resolve_num_advised
-from carp_bench.evaluation import play
+from hand_run import play
 from carp_bench.policies import ConstantAdvice, NoAdvice
 
 

@@ -449,8 +449,8 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
     res = evaluate(ConstantAdvice(8.0), short, 50, episodes=2, seed=0, backend="sumo",
                    progress=False)
     first, second = res.episodes
-    assert first["failed"] and "teleported (injected)" in first["error"]
-    assert not second.get("failed") and second["steps"] == 200
+    assert first["status"] == "failed" and "teleported (injected)" in first["reason"]
+    assert second["status"] == "ok" and second["steps"] == 200
     assert res.summary["failed"] == 1 and res.summary["episodes"] == 2
     assert res.summary["cf"]["mean"] == pytest.approx(second["cf"])
 

@@ -162,13 +162,14 @@ def summarise(episodes: Sequence[Mapping]) -> dict:
     """Mean and population std of each summary metric over the episodes that did not fail,
     and the count of each ``"count"`` metric; plus ``episodes`` and ``failed`` counts.
 
-    An episode record is failed when ``record["failed"]`` is true (the simulator failed);
-    failed episodes are counted and left out of the statistics. A metric absent from every
+    An episode record is failed when its ``status`` is not ``"ok"`` (the policy or the
+    simulator failed, see :mod:`carp_bench.runner`); failed episodes are counted and left
+    out of the statistics. A metric absent from every
     episode is left out; an ``"iqm_ci"`` metric gets mean and std here (no bootstrap).
     """
     out: dict = {"episodes": len(episodes)}
-    failed = [e for e in episodes if e.get("failed")]
-    episodes = [e for e in episodes if not e.get("failed")]
+    failed = [e for e in episodes if e.get("status", "ok") != "ok"]
+    episodes = [e for e in episodes if e.get("status", "ok") == "ok"]
     out["failed"] = len(failed)
     for m in summary_metrics():
         if m.aggregation == "count":
