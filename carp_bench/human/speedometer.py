@@ -61,6 +61,7 @@ class Speedometer:
         if not self.max_speed_mps > 0:
             raise ValueError(f"max_speed_mps={self.max_speed_mps!r} is invalid; allowed: > 0")
         self._fonts: dict[int, object] = {}
+        self._layer = None
 
     # ------------------------------------------------------------------ geometry
     @property
@@ -120,6 +121,33 @@ class Speedometer:
         a = math.radians(angle_deg)
         return (self.center_px[0] + radius * math.cos(a), self.center_px[1] - radius * math.sin(a))
 
+    def _static_layer(self):
+        """Face, track, ticks and labels: drawn once, blitted every frame."""
+        import pygame
+
+        if getattr(self, "_layer", None) is None:
+            factor, _ = UNITS[self.units]
+            R = self.radius_px
+            layer = pygame.Surface((2 * R + 2, 2 * R + 2), pygame.SRCALPHA)
+            gauge = Speedometer((R + 1, R + 1), R, self.max_speed_mps, self.band_halfwidth_mps,
+                                self.units)
+            gauge._fonts = self._fonts
+            pygame.draw.circle(layer, _FACE, gauge.center_px, R)
+            gauge._sector(layer, 0.0, self.max_speed_mps, self.band_inner_px,
+                          self.band_outer_px, _TRACK)
+            top = self.max_speed_mps * factor
+            step = 10 if top <= 100 else 20  # ticks every 10 display units, labels every 20
+            for i in range(int(top // step) + 1):
+                s = i * step / factor
+                long = i % 2 == 0
+                pygame.draw.line(layer, _TICK, gauge.point_at(s, R * (0.60 if long else 0.66)),
+                                 gauge.point_at(s, R * 0.71), 3 if long else 2)
+                if long:
+                    text = self._font(int(R * 0.16)).render(str(i * step), True, _TICK)
+                    layer.blit(text, text.get_rect(center=gauge.point_at(s, R * 0.51)))
+            self._layer = layer
+        return self._layer
+
     def draw(self, surface, speed_mps: float, advice_mps: float | None) -> None:
         """Draw the gauge for this speed and advice (None or NaN: no advice)."""
         import pygame
@@ -128,24 +156,11 @@ class Speedometer:
             advice_mps = None
         factor, label = UNITS[self.units]
         R = self.radius_px
-        pygame.draw.circle(surface, _FACE, self.center_px, R)
-        self._sector(surface, 0.0, self.max_speed_mps, self.band_inner_px, self.band_outer_px,
-                     _TRACK)
+        surface.blit(self._static_layer(), (self.center_px[0] - R - 1, self.center_px[1] - R - 1))
         if advice_mps is not None:
             hw = self.band_halfwidth_mps
             self._sector(surface, max(advice_mps - hw, 0.0), min(advice_mps + hw,
                          self.max_speed_mps), self.band_inner_px, self.band_outer_px, BAND_GREEN)
-        # Ticks every 10 display units, labels every 20.
-        top = self.max_speed_mps * factor
-        step = 10 if top <= 100 else 20
-        for i in range(int(top // step) + 1):
-            s = i * step / factor
-            long = i % 2 == 0
-            pygame.draw.line(surface, _TICK, self.point_at(s, R * (0.60 if long else 0.66)),
-                             self.point_at(s, R * 0.71), 3 if long else 2)
-            if long:
-                text = self._font(int(R * 0.16)).render(str(i * step), True, _TICK)
-                surface.blit(text, text.get_rect(center=self.point_at(s, R * 0.51)))
         if advice_mps is not None:
             pygame.draw.line(surface, RED, self.point_at(advice_mps, self.band_inner_px - 4),
                              self.point_at(advice_mps, self.band_outer_px + 4), 5)
