@@ -68,6 +68,8 @@ def test_unknown_joystick_index(capsys):
      "--input keyboard needs a window and a person; allowed with --headless: --input scripted"),
     (["drive", "--policy", "rp", "--units", "knots", "--headless"], "units='knots' is invalid"),
     (["study", "analyze", "/nonexistent/study"], "DIR '/nonexistent/study' is invalid"),
+    (["drive", "--policy", "rp", "--hold-steps", "0"], "hold_steps=0 is invalid; allowed: an int >= 1"),
+    (["drive", "--policy", "rp", "--scenario", "nowhere/Ring-v9"], "scenario='nowhere/Ring-v9' is unknown"),
 ])
 def test_bad_input_names_the_parameter(argv, message, capsys):
     assert main(argv) == 2

@@ -56,7 +56,8 @@ def _speedup(text: str) -> float:
 
 def _add_input_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--input", choices=("keyboard", "joystick", "scripted"), default=None,
-                   help="pedal input (default: keyboard; scripted with --headless)")
+                   help="pedal input (default: joystick 0 plus the keyboard when a joystick or "
+                   "wheel is connected, else the keyboard; scripted with --headless)")
     p.add_argument("--joystick", type=int, default=None, metavar="INDEX",
                    help="use pygame joystick/wheel INDEX (implies --input joystick)")
     p.add_argument("--headless", action="store_true",
@@ -128,10 +129,13 @@ def _input_kind(args) -> str:
 
 def _devices(args, kind: str, seed: int):
     """``(pedal device, scripted participant or None)``."""
-    from carp_bench.human.input import JoystickInput, KeyboardInput, ScriptedParticipant
+    from carp_bench.human.input import (CombinedInput, JoystickInput, KeyboardInput,
+                                        ScriptedParticipant, joystick_count)
 
     if kind == "joystick":
         return JoystickInput(0 if args.joystick is None else args.joystick), None
+    if kind == "keyboard" and args.input is None and joystick_count() > 0:
+        return CombinedInput(JoystickInput(0), KeyboardInput()), None
     if kind == "scripted":
         return KeyboardInput(), ScriptedParticipant(reaction_s=args.scripted_reaction_s,
                                                     offset_mps=args.scripted_offset, seed=seed)

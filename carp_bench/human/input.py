@@ -25,8 +25,8 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 
-__all__ = ["Pedals", "PedalMap", "KeyboardInput", "JoystickInput", "ScriptedParticipant",
-           "SeenState", "INPUT_KINDS", "joystick_count"]
+__all__ = ["Pedals", "PedalMap", "KeyboardInput", "JoystickInput", "CombinedInput",
+           "ScriptedParticipant", "SeenState", "INPUT_KINDS", "joystick_count"]
 
 INPUT_KINDS = ("keyboard", "joystick", "scripted")
 
@@ -150,6 +150,19 @@ class JoystickInput:
         if abs(v) < self.DEADZONE:
             return Pedals()
         return Pedals(min(max(-v, 0.0), 1.0), min(max(v, 0.0), 1.0))
+
+
+class CombinedInput:
+    """Several devices at once (a wheel and the keyboard): the strongest press wins."""
+
+    def __init__(self, *devices) -> None:
+        self.devices = devices
+
+    def poll(self, events) -> Pedals:
+        pedals = [d.poll(events) for d in self.devices]
+        throttle = max(p.throttle for p in pedals)
+        brake = max(p.brake for p in pedals)
+        return Pedals(0.0 if brake else throttle, brake)
 
 
 @dataclass(frozen=True)

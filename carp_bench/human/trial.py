@@ -80,6 +80,10 @@ class TrialConfig:
                 raise ValueError(f"{name}={value!r} is invalid; allowed: a number of seconds >= 0")
         if self.trial_s <= 0:
             raise ValueError(f"trial_s={self.trial_s!r} is invalid; allowed: seconds > 0")
+        if (isinstance(self.hold_steps, bool) or not isinstance(self.hold_steps, int)
+                or self.hold_steps < 1):
+            raise ValueError(f"hold_steps={self.hold_steps!r} is invalid; allowed: an int >= 1 "
+                             f"(the paper's: {list(self.base_scenario.hold_steps_allowed)})")
         if not (isinstance(self.speedup, (int, float)) and self.speedup > 0):
             raise ValueError(f"speedup={self.speedup!r} is invalid; allowed: a number > 0 or inf")
 
