@@ -97,3 +97,28 @@ def test_scripted_participant_keeps_its_distance():
         events = [_key(k, key) for k, key in p.act(SeenState(t * 0.1, v, 6.0, 12.0))]
         v = pm.command_mps(kb.poll(events), v, SC)
     assert v < 4.0  # (6 m - 2 m) / 1.6 s = 2.5 m/s, within its dead band
+
+
+class _FakeStick:
+    def __init__(self, axes):
+        self.axes = axes
+
+    def get_axis(self, i):
+        return self.axes[i]
+
+
+def _stick(axes, **kwargs):
+    j = object.__new__(JoystickInput)
+    j.joystick = _FakeStick(axes)
+    j.combined_axis = kwargs.get("combined_axis", 1)
+    j.throttle_axis, j.brake_axis = kwargs.get("throttle_axis"), kwargs.get("brake_axis")
+    j.released, j.pressed = -1.0, 1.0
+    return j
+
+
+def test_joystick_axes_map_to_pedals():
+    assert _stick([0.0, -1.0]).poll([]) == Pedals(1.0, 0.0)  # stick forward: full throttle
+    assert _stick([0.0, 0.5]).poll([]) == Pedals(0.0, 0.5)
+    assert _stick([0.0, 0.02]).poll([]) == Pedals(0.0, 0.0)  # dead zone
+    wheel = _stick([0.3, 0.0, 0.0, -1.0], throttle_axis=2, brake_axis=3)  # pedals: -1 up, +1 floored
+    assert wheel.poll([]) == Pedals(0.5, 0.0)

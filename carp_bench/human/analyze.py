@@ -126,11 +126,12 @@ def format_questionnaire_table(table) -> str:
 
 
 def _complete_cases(df, dv, within):
-    cells = df.groupby(list(within)).ngroups
-    counts = df.dropna(subset=[dv]).groupby("participant").apply(
-        lambda g: g.groupby(list(within)).ngroups, include_groups=False)
-    keep = counts[counts == cells].index
-    return df[df["participant"].isin(keep)], sorted(set(df["participant"]) - set(keep))
+    """Only participants with every cell of ``within`` (and the names of those dropped)."""
+    d = df.dropna(subset=[dv])
+    cells = d.drop_duplicates(list(within)).shape[0]
+    per = d.drop_duplicates(["participant", *within]).groupby("participant").size()
+    keep = per[per == cells].index
+    return d[d["participant"].isin(keep)], sorted(set(df["participant"]) - set(keep))
 
 
 def rm_anova(df, dv: str = "cf", within=("policy", "hold_steps")):

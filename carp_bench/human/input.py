@@ -198,6 +198,7 @@ class ScriptedParticipant:
     _advice: deque = field(default_factory=deque, init=False, repr=False)
     _pressing: str = field(default="", init=False, repr=False)
     _wander: float = field(default=0.0, init=False, repr=False)
+    _last_s: float | None = field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         for name in ("reaction_s", "deadband_mps", "wander_std_mps", "headway_s"):
@@ -213,7 +214,8 @@ class ScriptedParticipant:
         t0, advice = self._advice[0]
         if t0 > seen.time_s - self.reaction_s:
             advice = None  # nothing seen long enough ago yet
-        dt = 0.1
+        dt = 0.0 if self._last_s is None else max(seen.time_s - self._last_s, 0.0)
+        self._last_s = seen.time_s
         tau = 20.0
         self._wander += (-self._wander * dt / tau
                          + self.wander_std_mps * math.sqrt(2 * dt / tau) * self._rng.standard_normal())

@@ -45,6 +45,7 @@ import os
 import re
 import time
 import tomllib
+import warnings
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
@@ -122,6 +123,10 @@ class StudyDesign:
                              "int >= 0 (0: no breaks)")
         if self.practice is not None:
             check_policy_name(self.practice.policy, "design.practice.policy")
+            if self.practice.policy in self.policies:
+                warnings.warn(f"design.practice.policy={self.practice.policy!r} is also evaluated; "
+                              "the paper practised with a policy it did not evaluate",
+                              stacklevel=3)
 
     @property
     def conditions(self) -> list[tuple[str, int]]:

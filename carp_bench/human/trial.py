@@ -303,7 +303,8 @@ def run_trial(config: TrialConfig, advisor, device, *, participant=None, surface
     core = env.core
     ego = int(core.ego_idx[0, 0])
     N, H = sc.num_vehicles, int(math.ceil(S / delta))
-    latent_dim = len(dti_latents(advisor)) if dti_latents(advisor) is not None else 0
+    probe = dti_latents(advisor)  # None unless the advisor infers driver traits (PeRP)
+    latent_dim = 0 if probe is None else len(probe)
     log = TrialLog(
         meta={"config": asdict(config), "scenario_horizon_steps": S, "warmup_steps": W,
               "hold_steps": delta, "trial_steps": config.trial_steps, "ego_index": ego,
