@@ -65,6 +65,9 @@ def test_tables_have_the_papers_shape():
     assert r["cf_ci_low"] < r["cf_mean"] < r["cf_ci_high"]
     # 95 % t-interval with 15 degrees of freedom: t = 2.131
     assert r["cf_ci_high"] - r["cf_mean"] == pytest.approx(2.1314 * cf.std(ddof=1) / 4, rel=1e-3)
+    assert list(dict.fromkeys(cond["policy"])) == ["pcp", "perp", "rp"]  # alphabetical
+    ordered = condition_table(df, policies=["pcp", "rp", "perp"])
+    assert list(dict.fromkeys(ordered["policy"])) == ["pcp", "rp", "perp"]
     text = format_condition_table(cond)
     assert text.splitlines()[0].count("δ = 50") == 3 and len(text.splitlines()) == 2 + 3
     q = format_questionnaire_table(questionnaire_table(df))

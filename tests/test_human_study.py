@@ -71,8 +71,10 @@ def test_schedule_practice_first_breaks_and_a_paper_sized_study(design_file):
     assert len(set(orders)) == 16  # 16 participants, 16 different orders of the 9 conditions
     first = Counter(o[0] for o in orders)
     assert max(first.values()) - min(first.values()) <= 1
-    # the traffic depends on the position only
-    assert schedule(paper, "P01")[3].seed == schedule(paper, "P05")[3].seed
+    # each trial its own traffic, fixed by the design seed, the participant and the position
+    seeds = [t.seed for k in range(1, 17) for t in schedule(paper, f"P{k:02d}")]
+    assert len(set(seeds)) == len(seeds)
+    assert [t.seed for t in schedule(paper, "P03")] == [t.seed for t in schedule(paper, "P03")]
 
 
 @pytest.mark.parametrize("change,message", [

@@ -60,7 +60,7 @@ def mean_ci(values, level: float = 0.95) -> dict:
     return {"n": int(n), "mean": mean, "std": std, "ci_low": mean - half, "ci_high": mean + half}
 
 
-def _by_condition(df, columns, level):
+def _by_condition(df, columns, level, policies=None):
     import pandas as pd
 
     rows = []
@@ -72,11 +72,13 @@ def _by_condition(df, columns, level):
                         f"{c}_ci_low": s["ci_low"], f"{c}_ci_high": s["ci_high"]})
         rows.append(row)
     out = pd.DataFrame(rows)
-    return out.sort_values(["policy", "hold_steps"], key=_policy_order(df)).reset_index(drop=True)
+    return out.sort_values(["policy", "hold_steps"], key=_policy_order(df, policies)).reset_index(drop=True)
 
 
-def _policy_order(df):
-    order = {p: i for i, p in enumerate(dict.fromkeys(df["policy"]))}
+def _policy_order(df, policies=None):
+    """Policies in the design's order (``policies``), else alphabetically."""
+    names = list(policies or []) + sorted(set(df["policy"]) - set(policies or []))
+    order = {p: i for i, p in enumerate(names)}
 
     def key(col):
         return col.map(order) if col.name == "policy" else col
@@ -84,14 +86,23 @@ def _policy_order(df):
     return key
 
 
-def condition_table(df, level: float = 0.95):
-    """Per policy x delta: n, and mean / std / CI of CF, mu and sigma."""
-    return _by_condition(df, ["cf", "mu", "sigma"], level)
+def condition_table(df, level: float = 0.95, policies=None):
+    """Per policy x delta: n, and mean / std / CI of CF, mu and sigma; rows in the order of
+    ``policies`` (the design's), else alphabetical."""
+    return _by_condition(df, ["cf", "mu", "sigma"], level, policies)
 
 
-def questionnaire_table(df, level: float = 0.95):
+def questionnaire_table(df, level: float = 0.95, policies=None):
     """Per policy x delta: Raw TLX (0-20), SUS (0-100) and likelihood (1-5)."""
-    return _by_condition(df, ["tlx_raw", "sus", "likelihood"], level)
+    return _by_condition(df, ["tlx_raw", "sus", "likelihood"], level, policies)
+
+
+def design_policies(study_dir) -> list[str] | None:
+    """The policies in the design's order, from a participant's ``plan.json``."""
+    plans = sorted(Path(study_dir).glob("participants/*/plan.json"))
+    if not plans:
+        return None
+    return list(json.loads(plans[0].read_text())["design"]["policies"])
 
 
 def _format(table, columns, labels) -> str:
@@ -320,8 +331,9 @@ def plot_latents(logs: dict, out_path) -> Path:
     for i, ax in enumerate(axes):
         ax.set_title(names[i] if names and i < len(names) else f"z{i}")
         ax.set_xlabel("time [s]")
-    axes[0].legend(fontsize=6)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.tight_layout(rect=(0, 0, 0.8, 1))
+    fig.legend(handles, labels, loc="center right", fontsize=7)
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out_path, dpi=80)
@@ -338,8 +350,9 @@ def analyze_study(study_dir, out_dir=None, alpha: float = 0.05, figures: bool = 
         raise ValueError(f"DIR {str(study_dir)!r} has no finished experimental trials yet")
     out_dir = Path(out_dir) if out_dir else (study_dir if study_dir.is_dir() else study_dir.parent) / "analysis"
     out_dir.mkdir(parents=True, exist_ok=True)
-    cond = condition_table(df)
-    quest = questionnaire_table(df) if df["tlx_raw"].notna().any() else None
+    policies = design_policies(study_dir) if study_dir.is_dir() else None
+    cond = condition_table(df, policies=policies)
+    quest = questionnaire_table(df, policies=policies) if df["tlx_raw"].notna().any() else None
     report = {"participants": int(df["participant"].nunique()), "trials": len(df),
               "alpha": alpha, "conditions": cond.to_dict("records")}
     lines = [f"# {df['study'].iloc[0] if 'study' in df else 'study'}: "

@@ -25,8 +25,9 @@ A design is a TOML file (every key optional except ``policies`` and ``hold_steps
 each condition appears once in each position and follows every other condition equally
 often (odd numbers of conditions use the square and its mirror, 2 n orders); participant
 ``P<k>`` gets order ``(k - 1) mod (number of orders)``. ``"random"`` shuffles per
-participant. The traffic seed depends only on the trial's position, so every condition
-meets the same traffic equally often.
+participant. Every trial gets its own traffic seed, drawn from (design seed, participant,
+position): the traffic is then independent of both the condition and the position (a seed
+tied to the position made the order-effects test measure the traffic instead).
 
 **Files** (under ``OUT``): ``participants/<id>/plan.json`` (the schedule, fixed on the
 first run), ``trial_<nn>.npz`` (the trial log), ``trial_<nn>.json`` (metrics, answers,
@@ -227,8 +228,10 @@ class PlannedTrial:
         return f"trial_{self.index:02d}"
 
 
-def _position_seeds(design: StudyDesign, count: int) -> list[int]:
-    return [int(s) for s in np.random.SeedSequence(design.seed).generate_state(count)]
+def _trial_seeds(design: StudyDesign, participant: int, count: int) -> list[int]:
+    """Traffic seeds of a participant's trials, by position (0: practice)."""
+    ss = np.random.SeedSequence([design.seed, participant])
+    return [int(s) for s in ss.generate_state(count)]
 
 
 def schedule(design: StudyDesign, participant: str) -> list[PlannedTrial]:
@@ -242,16 +245,16 @@ def schedule(design: StudyDesign, participant: str) -> list[PlannedTrial]:
     else:
         rng = np.random.default_rng([design.seed, k])
         order = list(rng.permutation(n))
-    seeds = _position_seeds(design, n + 1)
+    seeds = _trial_seeds(design, k, n + 1)
     out = []
     if design.practice is not None:
         p = design.practice
-        out.append(PlannedTrial(0, p.policy, p.hold_steps, True, seeds[n], p.trial_s, p.warmup_s,
+        out.append(PlannedTrial(0, p.policy, p.hold_steps, True, seeds[0], p.trial_s, p.warmup_s,
                                 False, 0))
     for pos, c in enumerate(order, start=1):
         policy, hold = conditions[c]
         brk = bool(design.break_every) and pos % design.break_every == 0 and pos < n
-        out.append(PlannedTrial(len(out), policy, hold, False, seeds[pos - 1], design.trial_s,
+        out.append(PlannedTrial(len(out), policy, hold, False, seeds[pos], design.trial_s,
                                 design.warmup_s, brk, pos))
     return out
 
