@@ -112,3 +112,18 @@ def test_study_run_then_analyze(tmp_path, capsys):
     assert main(["study", "analyze", str(tmp_path / "s"), "--no-figures"]) == 0
     out = capsys.readouterr().out
     assert "Repeated-measures ANOVA on CF" in out and "| osl |" in out and "| rp |" in out
+
+
+def test_quitting_a_study_says_how_to_resume(tmp_path, capsys, monkeypatch):
+    from carp_bench.human import study
+
+    def quit_now(*args, **kwargs):
+        from carp_bench.human.trial import TrialAborted
+
+        raise TrialAborted("the participant quit the trial")
+
+    monkeypatch.setattr(study, "run_study", quit_now)
+    design = tmp_path / "d.toml"
+    design.write_text('policies = ["rp"]\nhold_steps = [50]\n')
+    code = main(["study", "run", "--participant", "P01", "--design", str(design), "--headless"])
+    assert code == 130 and "Rerun the same command to resume" in capsys.readouterr().out

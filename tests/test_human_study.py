@@ -47,6 +47,17 @@ def design_file(tmp_path):
     return path
 
 
+def test_the_papers_design_loads(tmp_path):
+    from carp_bench.human.study import PAPER_DESIGN_TOML
+
+    path = tmp_path / "paper.toml"
+    path.write_text(PAPER_DESIGN_TOML)
+    d = load_design(path)
+    assert len(d.conditions) == 9 and d.trial_s == 300 and d.practice.policy == "osl"
+    plan = schedule(d, "P16")
+    assert len(plan) == 10 and [t.position for t in plan if t.break_after] == [3, 6]
+
+
 @pytest.mark.parametrize("n", [2, 3, 4, 6, 9])
 def test_balanced_latin_square(n):
     rows = balanced_latin_square(n)
@@ -89,6 +100,11 @@ def test_bad_designs_name_the_key_and_the_allowed_values(change, message):
     raw.update(change)
     with pytest.raises(ValueError, match=message):
         design_from_dict(raw)
+
+
+def test_practising_with_an_evaluated_policy_warns():
+    with pytest.warns(UserWarning, match="practice.policy='rp' is also evaluated"):
+        design_from_dict({"policies": ["rp"], "hold_steps": [50], "practice": {"policy": "rp"}})
 
 
 def test_bad_design_file_and_participant(tmp_path):

@@ -144,8 +144,9 @@ def _devices(args, kind: str, seed: int):
 
 def _run_drive(args) -> int:
     from carp_bench.human.policies import make_advisor
-    from carp_bench.human.questionnaires import ScriptedAnswers, ask, plausible_answers, score_answers
-    from carp_bench.human.trial import TrialConfig, run_trial
+    from carp_bench.human.questionnaires import (QuestionnaireAborted, ScriptedAnswers, ask,
+                                                 plausible_answers, score_answers)
+    from carp_bench.human.trial import TrialAborted, TrialConfig, run_trial
     from carp_bench.human.view import DriveView, open_window
 
     config = TrialConfig(args.policy, args.hold_steps, args.scenario, args.trial_s, args.warmup_s,
@@ -160,8 +161,12 @@ def _run_drive(args) -> int:
     try:
         seed = args.scripted_seed if args.scripted_seed is not None else args.seed
         device, participant = _devices(args, kind, seed)
-        log = run_trial(config, advisor, device, participant=participant, surface=surface,
-                        view=view_check)
+        try:
+            log = run_trial(config, advisor, device, participant=participant, surface=surface,
+                            view=view_check)
+        except TrialAborted:
+            print("stopped: the drive was quit; nothing saved")
+            return 130
         out = args.out or Path("runs/drive") / f"{args.policy}-d{args.hold_steps}-{time.strftime('%Y%m%d-%H%M%S')}.npz"
         log.save(out)
         m, rt = log.metrics, log.meta["realtime"]
@@ -174,7 +179,11 @@ def _run_drive(args) -> int:
         print(f"wrote {out}")
         if args.questionnaire:
             answerer = ScriptedAnswers(plausible_answers(seed)) if kind == "scripted" else None
-            answers = ask(surface, answerer=answerer, fps=0 if math.isinf(args.speedup) else 30)
+            try:
+                answers = ask(surface, answerer=answerer, fps=0 if math.isinf(args.speedup) else 30)
+            except QuestionnaireAborted:
+                print("stopped: the questionnaire was quit; the drive's log is saved")
+                return 130
             scores = score_answers(answers)
             q = out.with_suffix(".answers.json")
             q.write_text(json.dumps({"answers": answers, "scores": scores}, indent=1))
@@ -200,6 +209,9 @@ def _run_study(args) -> int:
     import pygame
 
     base_seed = args.scripted_seed if args.scripted_seed is not None else number
+    from carp_bench.human.questionnaires import QuestionnaireAborted
+    from carp_bench.human.trial import TrialAborted
+
     try:
         run_study(design, args.participant, out, surface=surface,
                   device_factory=lambda: _devices(args, kind, base_seed)[0],
@@ -208,6 +220,10 @@ def _run_study(args) -> int:
                   answers_factory=(lambda t: ScriptedAnswers(plausible_answers(base_seed * 1000 + t.index)))
                   if kind == "scripted" else None,
                   speedup=args.speedup, interactive=not (args.no_wait or kind == "scripted"))
+    except (TrialAborted, QuestionnaireAborted) as err:
+        print(f"{args.participant}: stopped ({err}); finished trials are saved. Rerun the same "
+              "command to resume.")
+        return 130
     finally:
         pygame.quit()
     print(f"{args.participant}: all trials done; results in {out / 'results.csv'}")

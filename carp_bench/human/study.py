@@ -57,11 +57,33 @@ from carp_bench.human.questionnaires import ALL_ITEMS, COMMENTS_KEY, score_answe
 from carp_bench.human.speedometer import UNITS
 from carp_bench.scenarios import get_scenario
 
-__all__ = ["StudyDesign", "PracticeTrial", "PlannedTrial", "load_design", "balanced_latin_square",
+__all__ = ["PAPER_DESIGN_TOML", "StudyDesign", "PracticeTrial", "PlannedTrial", "load_design", "balanced_latin_square",
            "participant_number", "schedule", "run_study", "write_results_csv", "RESULT_COLUMNS",
            "COUNTERBALANCING"]
 
 COUNTERBALANCING = ("latin", "random")
+
+#: The paper's study: PCP, RP and PeRP at delta = 50, 70, 100 (9 trials of at most 5
+#: minutes, breaks after every 3), a practice drive with a policy it did not evaluate.
+PAPER_DESIGN_TOML = """\
+name = "carp-user-study"
+scenario = "carp/Ring-v0"
+policies = ["pcp", "rp", "perp"]
+hold_steps = [50, 70, 100]
+trial_s = 300
+warmup_s = 30
+break_every = 3
+break_s = 300
+counterbalance = "latin"
+units = "mph"
+band_halfwidth_mps = 1.0
+
+[practice]
+policy = "osl"
+hold_steps = 50
+trial_s = 60
+warmup_s = 10
+"""
 
 
 @dataclass(frozen=True)
