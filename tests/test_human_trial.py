@@ -72,9 +72,9 @@ def test_pedals_go_through_the_envs_safety_rule(rp_trial):
     leader = (ego + 1) % sc.num_vehicles
     for t in range(log.steps_done):
         command = pm.command_mps(Pedals(log.throttle[t], log.brake[t]), float(v[t, ego]), sc)
-        assert command == pytest.approx(log.command_mps[t], abs=1e-4)
+        assert command == pytest.approx(log.command_mps[t], abs=1e-5)  # float32, as the env takes it
         expected = advised_next_speed(log.command_mps[t], v[t, ego], v[t, leader], gaps[t, ego], sc)
-        assert v[t + 1, ego] == pytest.approx(float(expected), abs=1e-4)
+        assert v[t + 1, ego] == pytest.approx(float(expected), abs=1e-4)  # float32 state
     # the participant really pressed both pedals, and the safety rule is not idle code here:
     assert log.throttle.max() == 1.0 and log.brake.max() > 0
 
@@ -160,6 +160,16 @@ def test_step_rate_with_an_accelerated_clock(surface):
     rt = realtime_stats(log)
     assert rt["mean_period_s"] == pytest.approx(0.01, abs=0.001)
     assert rt["late_holds"] == 0
+
+
+def test_advice_outside_the_range_is_clipped(surface):
+    class Wild(Advisor):
+        def advise(self, observations):
+            return np.full(len(observations), 99.0)
+
+    cfg = TrialConfig("osl", 10, trial_s=2.0, warmup_s=0.0, speedup=math.inf)
+    log = run_trial(cfg, Wild(), KeyboardInput())
+    assert (log.advice_mps == 35.0).all()
 
 
 def test_policies_that_need_true_traits_are_refused():

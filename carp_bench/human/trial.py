@@ -318,12 +318,12 @@ def run_trial(config: TrialConfig, advisor, device, *, participant=None, surface
         command_mps=np.zeros(S), hold_advice_mps=np.full(H, np.nan),
         hold_status=np.full(H, "none", dtype="<U4"), hold_compute_s=np.full(H, np.nan),
         latents=np.full((H, latent_dim), np.nan))
-    # float64 copies for the simulation's own arithmetic; the log keeps float32
     positions, speeds = env.state()
     log.positions_m[0], log.speeds_mps[0] = positions, speeds
     worker = AdviceWorker(advisor, config.advice_budget_s)
     clock = StepClock(sc.step_s, config.speedup)
-    advice: float | None = None
+    advice: float | None = None  # in force this step
+    shown: float | None = None  # on the last frame drawn
     speed = float(speeds[ego])
     try:
         clock.start()
@@ -334,7 +334,10 @@ def run_trial(config: TrialConfig, advisor, device, *, participant=None, surface
                 hold = t // delta
                 new, status, latents, compute_s = worker.request(core.advisor_obs()[0, 0])
                 if status in ("ok", "none"):
-                    advice = new
+                    # clipped to [0, A_max] as SPEC section 3 and `evaluate` do; float32 is
+                    # what the env's Box action holds, so the log equals the env's advice
+                    advice = None if new is None else float(np.float32(
+                        min(max(new, 0.0), sc.max_advice_mps)))
                 log.hold_status[hold] = status
                 log.hold_compute_s[hold] = compute_s
                 log.hold_advice_mps[hold] = math.nan if advice is None else advice
@@ -343,13 +346,13 @@ def run_trial(config: TrialConfig, advisor, device, *, participant=None, surface
             log.phase[t] = _PHASE_ADVICE if t >= W else _PHASE_WARMUP
             if advice is not None:
                 log.advice_mps[t] = advice
-            if participant is not None:
+            if participant is not None:  # it reacts to the last frame drawn
                 _post(participant.act(SeenState(t * sc.step_s, speed, _gap(positions, ego, sc),
-                                                advice)))
+                                                shown)))
             events = _pygame_events()
             _check_quit(events)
             pedals: Pedals = device.poll(events)
-            command = pedal_map.command_mps(pedals, speed, sc)
+            command = float(np.float32(pedal_map.command_mps(pedals, speed, sc)))
             log.throttle[t], log.brake[t], log.command_mps[t] = pedals.throttle, pedals.brake, command
             if advice is None:
                 core.step(np.array([[command]]))
@@ -365,6 +368,7 @@ def run_trial(config: TrialConfig, advisor, device, *, participant=None, surface
 
                 view.draw(surface, _frame(config, log, t, positions, speeds, ego, advice, S))
                 pygame.display.flip()
+            shown = advice
             if on_step is not None:
                 on_step(t, log)
     except TrialAborted as err:
