@@ -81,6 +81,7 @@ def test_mean_ci_small_samples():
 
 
 def test_analyze_a_synthetic_study_folder(tmp_path):
+    pytest.importorskip("matplotlib")
     df = synthetic_results(policy_effect={"rp": 1.0, "perp": 0.8}, seed=5)
     df.to_csv(tmp_path / "results.csv", index=False)
     report = analyze_study(tmp_path, figures=True)

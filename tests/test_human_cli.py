@@ -10,8 +10,7 @@ import pytest
 
 pytest.importorskip("pygame")
 
-from carp_bench.human import _cli_draft
-from carp_bench.human._cli_draft import COMMANDS, build_parser, main
+from carp_bench.human._cli_draft import COMMANDS, main
 from carp_bench.human.trial import TrialLog
 
 HUMAN = Path(__file__).resolve().parents[1] / "carp_bench" / "human"
@@ -72,6 +71,8 @@ def test_unknown_joystick_index(capsys):
     (["drive", "--policy", "rp", "--scenario", "nowhere/Ring-v9"], "scenario='nowhere/Ring-v9' is unknown"),
 ])
 def test_bad_input_names_the_parameter(argv, message, capsys):
+    if argv[0] == "study":
+        pytest.importorskip("pandas")
     assert main(argv) == 2
     assert message in capsys.readouterr().err
 
@@ -103,6 +104,7 @@ def test_drive_headless_writes_a_log_and_answers(tmp_path, capsys):
 
 
 def test_study_run_then_analyze(tmp_path, capsys):
+    pytest.importorskip("statsmodels")
     design = tmp_path / "d.toml"
     design.write_text('name = "cli"\npolicies = ["osl", "rp"]\nhold_steps = [50]\ntrial_s = 8\n'
                       'warmup_s = 0\nbreak_every = 0\npractice = false\n')

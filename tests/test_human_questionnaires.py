@@ -68,7 +68,7 @@ def test_missing_and_unknown_items_are_errors():
 
 
 def test_the_form_records_what_the_keys_say():
-    pygame = pytest.importorskip("pygame")
+    pytest.importorskip("pygame")
     from carp_bench.human.view import open_window
 
     surface = open_window(headless=True)
