@@ -103,3 +103,20 @@ SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shu
 def test_console_script():
     out = subprocess.run([SCRIPT, "list"], capture_output=True, text=True, check=True)
     assert "carp/Ring-v0" in out.stdout and "osl" in out.stdout
+
+
+def test_every_command_has_a_help_line_and_an_example(capsys):
+    import argparse
+
+    from carp_bench.cli import build_parser, commands
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    listed = {c.dest: c.help for c in sub._choices_actions}
+    assert sorted(listed) == sorted(c.name for c in commands())
+    for cmd in commands():
+        assert listed[cmd.name], cmd.name
+        with pytest.raises(SystemExit):
+            main([cmd.name, "--help"])
+        text = capsys.readouterr().out
+        assert "example:" in text and f"carp-bench {cmd.name}" in text.split("example:")[-1], cmd.name

@@ -10,16 +10,15 @@ import pytest
 
 pytest.importorskip("pygame")
 
-from carp_bench.human._cli_draft import COMMANDS, main
+from carp_bench.cli import main
+from carp_bench.cli.human import COMMANDS
 from carp_bench.human.trial import TrialLog
 
 HUMAN = Path(__file__).resolve().parents[1] / "carp_bench" / "human"
 
 
 def test_commands_shape():
-    assert [c[0] for c in COMMANDS] == ["drive", "study"]
-    for name, help_text, configure, run in COMMANDS:
-        assert help_text and callable(configure) and callable(run)
+    assert [c.name for c in COMMANDS] == ["drive", "study"]
 
 
 @pytest.mark.parametrize("argv,example", [

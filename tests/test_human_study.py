@@ -195,7 +195,7 @@ def test_a_changed_design_is_refused_on_resume(design_file, tmp_path):
 
 def test_the_runner_resumes_after_a_kill(design_file, tmp_path):
     out = tmp_path / "study"
-    cmd = [sys.executable, "-m", "carp_bench.human._cli_draft", "study", "run", "--participant",
+    cmd = [sys.executable, "-m", "carp_bench", "study", "run", "--participant",
            "P04", "--design", str(design_file), "--out", str(out), "--headless", "--speedup", "inf"]
     env = dict(os.environ, PYTHONPATH=str(REPO), SDL_VIDEODRIVER="dummy")
     pdir = out / "participants" / "P04"

@@ -18,13 +18,13 @@ import argparse
 import sys
 from typing import Sequence
 
-from carp_bench.cli import evaluate, experiments, leaderboard, plot, training
+from carp_bench.cli import evaluate, experiments, human, leaderboard, plot, training
 from carp_bench.cli.common import Command
 
 __all__ = ["main", "build_parser", "COMMAND_MODULES", "commands"]
 
 #: The command groups, in the order ``carp-bench --help`` lists them.
-COMMAND_MODULES = (evaluate, leaderboard, plot, training, experiments)
+COMMAND_MODULES = (evaluate, leaderboard, plot, training, experiments, human)
 
 
 def commands() -> list[Command]:

@@ -4,20 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from carp_bench.baselines import load_builtin_policies
 from carp_bench.policies import Advisor, make_policy, policy_names
 from carp_bench.scenarios import get_scenario
 
-__all__ = ["load_builtin_policies", "make_advisor", "check_policy_name", "dti_latents"]
-
-
-def load_builtin_policies() -> None:
-    """Register the shipped baselines with the policy registry.
-
-    ``osl`` and ``idm`` register with :mod:`carp_bench.policies`; importing
-    :mod:`carp_bench.baselines` registers pcp, rp, ta-rp, perp, followerstopper and
-    pi-saturation. (To be replaced by the package-wide ``load_builtin_policies()``.)
-    """
-    import carp_bench.baselines  # noqa: F401
+__all__ = ["make_advisor", "check_policy_name", "dti_latents"]
 
 
 def check_policy_name(name: str, parameter: str = "policy") -> str:

@@ -1,10 +1,7 @@
-"""Draft of the ``carp-bench drive`` and ``carp-bench study`` commands (to become
-``carp_bench/cli/human.py``).
+"""``carp-bench drive | study``: a human drives the advised vehicle (:mod:`carp_bench.human`).
 
-``COMMANDS`` lists ``(name, help, configure(parser), run(args) -> int)``; the CLI adds a
-subparser per entry with ``help``, calls ``configure`` on it and dispatches to ``run``.
-``run`` raises ``ValueError`` for bad input (the CLI prints it and exits 2). :func:`main`
-does the same for tests, without the package CLI.
+``run`` raises ``ValueError`` for bad input (the CLI prints it and exits 2); quitting a
+drive or a study returns 130.
 
     carp-bench drive --policy rp --hold-steps 100
     carp-bench study run --participant P07 --design study.toml --out runs/study
@@ -21,7 +18,9 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["COMMANDS", "main", "build_parser"]
+from carp_bench.cli.common import Command
+
+__all__ = ["COMMANDS"]
 
 _DRIVE_EXAMPLE = """example:
   carp-bench drive --policy rp --hold-steps 100
@@ -240,32 +239,9 @@ def _run_analyze(args) -> int:
     return 0
 
 
-COMMANDS = [
-    ("drive", "drive the advised vehicle yourself (pygame window, speedometer)",
-     _configure_drive, _run_drive),
-    ("study", "run or analyse a within-subject user study (study run | study analyze)",
-     _configure_study, _run_study),
-]
-
-
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="carp-bench")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, help_text, configure, _ in COMMANDS:
-        configure(sub.add_parser(name, help=help_text))
-    return parser
-
-
-def main(argv: Sequence[str] | None = None) -> int:
-    """Parse ``argv`` with :data:`COMMANDS` and run it, as the package CLI will."""
-    args = build_parser().parse_args(argv)
-    run = {name: run for name, _, _, run in COMMANDS}[args.command]
-    try:
-        return run(args)
-    except (ValueError, TypeError) as err:
-        print(f"carp-bench: error: {err}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+COMMANDS = (
+    Command("drive", "drive the advised vehicle yourself (pygame window, speedometer)",
+            _DRIVE_EXAMPLE.split("\n", 1)[1].strip(), _configure_drive, _run_drive),
+    Command("study", "run or analyse a within-subject user study (study run | study analyze)",
+            _STUDY_EXAMPLE.split("\n", 1)[1].strip(), _configure_study, _run_study),
+)
