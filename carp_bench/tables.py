@@ -4,14 +4,7 @@ from __future__ import annotations
 
 from typing import Sequence
 
-__all__ = ["format_table", "markdown_table", "plus_minus"]
-
-
-def plus_minus(stat: dict | None, digits: int = 2) -> str:
-    """``"mean ± std"`` of a ``{"mean", "std"}`` summary; ``"-"`` when there is none."""
-    if not stat:
-        return "-"
-    return f"{stat['mean']:.{digits}f} ± {stat['std']:.{digits}f}"
+__all__ = ["format_table", "markdown_table"]
 
 
 def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]]) -> str:

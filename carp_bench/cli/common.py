@@ -7,11 +7,11 @@ import argparse
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
-from carp_bench.tables import format_table, plus_minus
+from carp_bench.tables import format_table
 
 __all__ = ["Command", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
            "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int",
-           "summary_row", "SUMMARY_COLUMNS", "format_table"]
+           "summary_row", "summary_columns", "TABLE_METRICS", "format_table"]
 
 
 @dataclass(frozen=True)
@@ -112,17 +112,27 @@ def add_progress(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
 
+#: The metrics (names in :data:`carp_bench.scoring.metrics.METRICS`) of the CLI's result
+#: tables, in column order; headings and cells come from the metrics table.
+TABLE_METRICS = ("cf", "mu", "sigma", "system_mean_speed_mps", "advice_jumps", "collided")
+
+
+def summary_columns() -> list[tuple[str, str]]:
+    """``(key, heading)`` of the CLI's summary table (:func:`summary_row`)."""
+    from carp_bench.scoring.metrics import metric
+
+    return ([("policy", "policy"), ("hold", "δ"), ("n", "episodes")]
+            + [(name, metric(name).label) for name in TABLE_METRICS] + [("failed", "failed")])
+
+
 def summary_row(label: str, hold_steps: int, summary: dict) -> dict:
-    """One row of :data:`SUMMARY_COLUMNS` from :func:`carp_bench.evaluation.summarise`."""
-    return {"policy": label, "hold": str(hold_steps), "n": str(summary["episodes"]),
-            "cf": plus_minus(summary.get("cf")), "mu": plus_minus(summary.get("mu")),
-            "sigma": plus_minus(summary.get("sigma")),
-            "sys": plus_minus(summary.get("system_mean_speed_mps")),
-            "jumps": plus_minus(summary.get("advice_jumps"), 1),
-            "coll": str(summary["collisions"]), "failed": str(summary.get("failed", 0))}
+    """One row of :func:`summary_columns` from :func:`carp_bench.scoring.metrics.summarise`
+    (or the leaderboard's aggregates, which share the keys)."""
+    from carp_bench.scoring.metrics import metric
 
-
-SUMMARY_COLUMNS: Sequence[tuple[str, str]] = (
-    ("policy", "policy"), ("hold", "δ"), ("n", "episodes"), ("cf", "CF"),
-    ("mu", "μ [m/s]"), ("sigma", "σ [m/s]"), ("sys", "all-vehicle μ [m/s]"),
-    ("jumps", "jumps>4"), ("coll", "collisions"), ("failed", "failed"))
+    row = {"policy": label, "hold": str(hold_steps), "n": str(summary["episodes"]),
+           "failed": str(summary.get("failed", 0))}
+    for name in TABLE_METRICS:
+        m = metric(name)
+        row[name] = m.format(summary.get(m.aggregate_key))
+    return row

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from carp_bench.cli.common import (
-    SUMMARY_COLUMNS, Command, add_backend, add_episodes, add_hold_steps, add_progress,
-    add_scenario, add_seed, format_table, summary_row,
+    Command, add_backend, add_episodes, add_hold_steps, add_progress, add_scenario, add_seed,
+    format_table, summary_columns, summary_row,
 )
 
 __all__ = ["COMMANDS"]
@@ -81,7 +81,11 @@ def _run_evaluate(args) -> int:
         rows.append(summary_row(args.policy, hold, res.summary))
         results.append(res.to_dict())
     print(f"{scenario.id}  backend={args.backend}  seed={args.seed}")
-    print(format_table(rows, SUMMARY_COLUMNS))
+    print(format_table(rows, summary_columns()))
+    failed = [e for r in results for e in r["episodes"] if e["status"] != "ok"]
+    if failed:
+        print(f"{len(failed)} episode(s) failed, e.g. episode {failed[0]['episode']} "
+              f"(δ={failed[0]['hold_steps']}): {failed[0]['reason']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         payload = results[0] if len(results) == 1 else {"runs": results}

@@ -98,23 +98,23 @@ def _unloadable(name: str, scenario_id: str, holds=None) -> str | None:
 
 
 def _summary_lines(result: dict) -> list[str]:
+    """The result's table: per hold length, the CLI's metrics (from the metrics table) and
+    the IQM of CF with its confidence interval."""
+    from carp_bench.scoring.metrics import metric
+
+    names = ("cf", "mu", "sigma", "collided", "advice_jumps")
     rows = []
     for h in result["hold_steps"]:
         a = result["results"][str(h)]["aggregates"]
+        row = {"h": str(h), "n": f"{a['episodes_ok']}/{a['episodes']}"}
         if "cf" in a:
             lo, hi = a["cf"]["iqm_ci"]
-            rows.append({"h": str(h), "cf": f"{a['cf']['mean']:.2f} ± {a['cf']['std']:.2f}",
-                         "iqm": f"{a['cf']['iqm']:.2f} [{lo:.2f}, {hi:.2f}]",
-                         "mu": f"{a['mu']['mean']:.2f} ± {a['mu']['std']:.2f}",
-                         "sigma": f"{a['sigma']['mean']:.2f} ± {a['sigma']['std']:.2f}",
-                         "coll": str(a["collisions"]),
-                         "jumps": f"{a['advice_jumps']['mean']:.1f}",
-                         "n": f"{a['episodes_ok']}/{a['episodes']}"})
-        else:
-            rows.append({"h": str(h), "n": f"0/{a['episodes']}"})
-    return [format_table(rows, [("h", "δ"), ("cf", "CF"), ("iqm", "IQM CF [95% CI]"),
-                                ("mu", "μ [m/s]"), ("sigma", "σ [m/s]"), ("coll", "collisions"),
-                                ("jumps", "jumps>4"), ("n", "episodes ok")])]
+            row["iqm"] = f"{a['cf']['iqm']:.2f} [{lo:.2f}, {hi:.2f}]"
+            row.update((n, metric(n).format(a.get(metric(n).aggregate_key))) for n in names)
+        rows.append(row)
+    columns = [("h", "δ"), ("cf", metric("cf").label), ("iqm", "IQM CF [95% CI]")]
+    columns += [(n, metric(n).label) for n in names[1:]] + [("n", "episodes ok")]
+    return [format_table(rows, columns)]
 
 
 def _run_submit(args) -> int:

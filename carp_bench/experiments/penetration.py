@@ -25,15 +25,25 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
-           "summarise_sweep", "write_csv", "plot_sweep", "FIGURES"]
+           "summarise_sweep", "write_csv", "plot_sweep", "figures", "FIGURES"]
 
-#: Per-episode figures the sweep reports: key -> label.
-FIGURES = {
-    "system_mean_speed_mps": "all-vehicle mean speed [m/s]",
-    "system_speed_std_mps": "speed spread across vehicles and time [m/s]",
-    "ego_cf_mean": "mean ego CF",
-    "collisions": "collisions per episode",
-}
+def figures(measures_emissions: bool = False) -> dict[str, str]:
+    """The per-episode figures the sweep reports, key -> label (labels from the metrics
+    table, :data:`carp_bench.scoring.metrics.METRICS`); fuel per km where the backend
+    ``measures_emissions``."""
+    from carp_bench.scoring.metrics import metric
+
+    out = {"system_mean_speed_mps": metric("system_mean_speed_mps").label,
+           "system_speed_std_mps": metric("system_speed_std_mps").label,
+           "ego_cf_mean": f"{metric('cf').label}, mean over the advised vehicles",
+           "collisions": f"{metric('collided').label} per episode"}
+    if measures_emissions:
+        out["system_fuel_per_km_mg"] = metric("system_fuel_per_km_mg").label
+    return out
+
+
+#: The figures on a backend without an emission model.
+FIGURES = figures()
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,7 @@ def run_penetration_task(task: PenetrationTask) -> list[dict]:
     from carp_bench.policies import make_policy
     from carp_bench.runner import EpisodeSpec, run_episodes
     from carp_bench.scenarios import get_scenario
+    from carp_bench.world import backend_class
 
     load_builtin_policies()  # a worker process knows the same policies as its parent
     scenario = get_scenario(task.scenario_id)
@@ -81,7 +92,7 @@ def run_penetration_task(task: PenetrationTask) -> list[dict]:
                     "ego_cf_mean": float(np.mean([e["cf"] for e in egos])),
                     "ego_mu_mean": float(np.mean([e["mu"] for e in egos])),
                     "collisions": int(run["collided"])})
-        if "system_fuel_per_km_mg" in run:
+        if backend_class(task.backend).measures_emissions:
             rec["system_fuel_per_km_mg"] = run["system_fuel_per_km_mg"]
         records.append(rec)
     return records
@@ -128,6 +139,7 @@ def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) ->
     """One row per (policy, rate): mean and 95 % bootstrap CI of each figure over the
     episodes that did not fail (``failed`` counts the others)."""
     from carp_bench.scoring.stats import stratified_bootstrap_ci
+    from carp_bench.world import backend_class
 
     rows = []
     keys = sorted({(r["policy"], r["rate"]) for r in records})
@@ -139,9 +151,7 @@ def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) ->
         if not group:
             rows.append(row)
             continue
-        figures = list(FIGURES) + (["system_fuel_per_km_mg"]
-                                   if "system_fuel_per_km_mg" in group[0] else [])
-        for key in figures:
+        for key in figures(backend_class(group[0]["backend"]).measures_emissions):
             x = np.array([r[key] for r in group], dtype=float)
             lo, hi = stratified_bootstrap_ci(x, np.zeros(len(x)), statistic=np.mean,
                                              reps=reps, seed=seed)
@@ -169,12 +179,11 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     from carp_bench.plots import _pyplot
 
     plt = _pyplot()
-    figures = dict(FIGURES)
-    if rows and "system_fuel_per_km_mg_mean" in rows[0]:  # SUMO's emission model
-        figures["system_fuel_per_km_mg"] = "fuel per km, all vehicles [mg/km]"
-    fig, axes = plt.subplots(1, len(figures), figsize=(4.2 * len(figures), 3.6))
+    shown = {key: label for key, label in figures(measures_emissions=True).items()
+             if any(f"{key}_mean" in r for r in rows)}
+    fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.6))
     policies = list(dict.fromkeys(r["policy"] for r in rows))
-    for ax, (key, label) in zip(axes, figures.items()):
+    for ax, (key, label) in zip(axes, shown.items()):
         for policy in policies:
             rs = sorted((r for r in rows if r["policy"] == policy and f"{key}_mean" in r),
                         key=lambda r: r["rate"])  # a (policy, rate) whose episodes all failed has none
