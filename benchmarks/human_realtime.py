@@ -4,7 +4,7 @@
 
 Drives 30 s of warm-up and 270 s of advice (3000 steps of 0.1 s) with the scripted
 participant at real time (speed-up 1), drawing every frame, and writes the loop's timing
-(period, lateness, late advice) to ``benchmarks/human_realtime.json``.
+(period, lateness, late advice) and writes them to ``runs/human_realtime.json``.
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--policy", default="perp")
     ap.add_argument("--hold-steps", type=int, default=50)
-    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parent / "human_realtime.json")
+    ap.add_argument("--out", type=Path, default=Path("runs") / "human_realtime.json")
     args = ap.parse_args()
     surface = open_window(headless=False)
     cfg = TrialConfig(args.policy, args.hold_steps, trial_s=270.0, warmup_s=30.0, seed=0)
@@ -49,6 +49,7 @@ def main() -> int:
               "advisor_compute_mean_ms": float(compute.mean() * 1000),
               "advisor_compute_max_ms": float(compute.max() * 1000),
               "metrics": log.metrics}
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=1))
     print(json.dumps(report, indent=1))
     pygame.quit()
