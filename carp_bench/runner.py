@@ -15,10 +15,12 @@ section 3). ``NaN`` means "no advice" for a policy that declares
 episode alone (it runs on without advice, unscored).
 
 Failures. A policy call that raises, returns something that is not numbers or has the
-wrong shape fails the whole batch call (:class:`PolicyCallFailed`); so does the simulator
-failing (:class:`~carp_bench.world.SimulationError`, e.g. SUMO teleporting a vehicle).
-The batch is then run again one episode at a time, so that only the episodes whose calls
-fail are recorded as failed, with the reason. Nothing is raised to the caller.
+wrong shape (:class:`PolicyCallFailed`), or the simulator failing
+(:class:`~carp_bench.world.SimulationError`, e.g. SUMO teleporting a vehicle), fails every
+episode the call covered: all the episodes of the batch, each recorded as ``"failed"``
+with the reason and the hold. The batch is not run again: a failure that would not recur
+(a transient error, a policy that fails one call in many) is recorded, never hidden, and
+a failing batch costs no more time than a clean one. Nothing is raised to the caller.
 
 The record of an episode (a dict; JSON-ready):
 
@@ -111,7 +113,7 @@ def run_episodes(policy, scenario: str | Scenario, hold_steps: int,
     records: list[dict] = []
     for start in range(0, len(episodes), size):
         batch = list(episodes[start:start + size])
-        records += _run_isolated(policy, scenario, hold_steps, batch, num_advised, placement,
+        records += _run_batch_or_fail(policy, scenario, hold_steps, batch, num_advised, placement,
                                  backend, call, on_hold, trajectories)
     return records
 
@@ -122,27 +124,17 @@ def _max_batch_size(backend: str) -> int | None:
     return backend_class(backend).max_batch_size
 
 
-def _run_isolated(policy, scenario, hold_steps, batch, num_advised, placement, backend,
+def _run_batch_or_fail(policy, scenario, hold_steps, batch, num_advised, placement, backend,
                   call, on_hold, trajectories) -> list[dict]:
-    """The batch, or (when a whole call fails) each of its episodes alone."""
-    def run(eps):
-        return _run_batch(policy, scenario, hold_steps, eps, num_advised, placement, backend,
-                          call, on_hold, trajectories)
-
+    """The batch; when a whole call fails, every episode of the batch as failed (the call
+    covered them all), with the reason."""
     try:
-        return run(batch)
-    except (PolicyCallFailed, SimulationError) as whole:
-        if len(batch) == 1:
-            _no_trajectories(trajectories, 1)
-            return [_failed_record(batch[0], hold_steps, *_reason(whole), _sampled(whole, 0))]
-    records = []
-    for ep in batch:
-        try:
-            records += run([ep])
-        except (PolicyCallFailed, SimulationError) as err:
-            _no_trajectories(trajectories, 1)
-            records.append(_failed_record(ep, hold_steps, *_reason(err), _sampled(err, 0)))
-    return records
+        return _run_batch(policy, scenario, hold_steps, batch, num_advised, placement, backend,
+                          call, on_hold, trajectories)
+    except (PolicyCallFailed, SimulationError) as err:
+        _no_trajectories(trajectories, len(batch))
+        return [_failed_record(ep, hold_steps, *_reason(err), _sampled(err, b))
+                for b, ep in enumerate(batch)]
 
 
 def _no_trajectories(trajectories: list | None, n: int) -> None:
@@ -153,7 +145,7 @@ def _no_trajectories(trajectories: list | None, n: int) -> None:
 def _sampled(err: Exception, b: int):
     """The traits the failed batch's ring ``b`` had (sampled from its seed), if known."""
     traits = getattr(err, "ring_traits", None)
-    return traits[b] if traits else None
+    return traits[b] if traits and b < len(traits) else None
 
 
 def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[EpisodeSpec],
@@ -204,7 +196,7 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[Episo
                 else _ok_record(ep, hold_steps, core.episode_metrics(b))
                 for b, ep in enumerate(episodes)]
     except (PolicyCallFailed, SimulationError) as err:
-        err.ring_traits = [ring[0] for ring in core.traits]  # for the failed records
+        err.ring_traits = [ring[0] for ring in getattr(core, "traits", None) or []]  # for the records
         raise
     finally:
         core.close()

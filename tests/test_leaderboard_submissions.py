@@ -239,7 +239,7 @@ def test_bad_manifest_values_are_refused(tmp_path):
 
 
 # ---------------------------------------------------------------------- policy failures
-def test_policy_raising_on_episode_3_fails_only_that_episode(tmp_path, protocol):
+def test_policy_raising_on_episode_3_fails_the_episodes_of_that_call(tmp_path, protocol):
     poison = first_observation(protocol, 3)
     root = entry_point_submission(tmp_path / "r", "raiser", "ep_raiser", """
         if self.poisoned(obs).any():
@@ -249,16 +249,17 @@ def test_policy_raising_on_episode_3_fails_only_that_episode(tmp_path, protocol)
     clean = entry_point_submission(tmp_path / "c", "clean", "ep_clean",
                                    "return np.full(len(obs), 8.0)")
     result = score(root, protocol, executor="serial", trust_code=True)
-    assert _statuses(result) == ["ok", "ok", "ok", "failed", "ok", "ok"]
-    failed = result["episodes"][3]
-    assert failed["reason"] == "advise() raised RuntimeError: boom on this episode"
-    assert failed["failed_at_hold"] == 0
-    assert not result["complete"] and result["failed_episodes"] == 1
+    # the call that raised advised the whole batch (episodes 3-5): all three are failed
+    assert _statuses(result) == ["ok", "ok", "ok", "failed", "failed", "failed"]
+    for failed in result["episodes"][3:]:
+        assert failed["reason"] == "advise() raised RuntimeError: boom on this episode"
+        assert failed["failed_at_hold"] == 0
+    assert not result["complete"] and result["failed_episodes"] == 3
     agg = result["results"]["50"]["aggregates"]
-    assert (agg["episodes"], agg["episodes_ok"], agg["complete"]) == (6, 5, False)
-    # The other episodes of the failing batch (re-run alone) score as in a clean run.
+    assert (agg["episodes"], agg["episodes_ok"], agg["complete"]) == (6, 3, False)
+    # The episodes of the clean batch score as in a clean run.
     reference = score(clean, protocol, executor="serial", trust_code=True)
-    for i in (0, 1, 2, 4, 5):
+    for i in (0, 1, 2):
         assert result["episodes"][i]["cf"] == reference["episodes"][i]["cf"]
 
 

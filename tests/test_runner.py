@@ -1,4 +1,4 @@
-"""The one episode runner: records, failure isolation, the advice contract."""
+"""The one episode runner: records, failures recorded, the advice contract."""
 
 import numpy as np
 import pytest
@@ -72,9 +72,41 @@ class _RaisesOnBatches(ConstantAdvice):
         return super().advise(observations)
 
 
-def test_a_failing_batch_call_is_rerun_one_episode_at_a_time(clean):
+def test_a_failing_batch_call_fails_every_episode_it_covered(clean):
     records = run_episodes(_RaisesOnBatches(8.0), "carp/Ring-v0", HOLD, SPECS)
-    assert records == clean
+    assert [r["status"] for r in records] == ["failed"] * 3
+    assert {r["reason"] for r in records} == {"advise() raised RuntimeError: batches are beyond me"}
+    assert [r["traits"] for r in records] == [c["traits"] for c in clean]
+
+
+class _RaisesOnCall(ConstantAdvice):
+    """Raises on its ``n``-th advise() call only (a transient error), counting its calls."""
+
+    def __init__(self, n):
+        super().__init__(8.0)
+        self.n, self.calls, self.resets = n, 0, 0
+
+    def reset(self, num_advised):
+        self.resets += 1
+        super().reset(num_advised)
+
+    def advise(self, observations):
+        self.calls += 1
+        if self.calls == self.n:
+            raise RuntimeError(f"transient failure on call {self.calls}")
+        return super().advise(observations)
+
+
+def test_a_transient_failure_is_recorded_against_its_batch_not_rerun_away():
+    policy = _RaisesOnCall(3)
+    records = run_episodes(policy, "carp/Ring-v0", HOLD, SPECS + [
+        EpisodeSpec(index=20, seed=200)], batch_size=3)
+    assert [r["status"] for r in records] == ["failed"] * 3 + ["ok"]
+    for r in records[:3]:
+        assert r["reason"] == "advise() raised RuntimeError: transient failure on call 3"
+        assert r["failed_at_hold"] == 2 and "cf" not in r
+    # the failing batch was not run again: one reset per batch, 6 holds for the second one
+    assert policy.resets == 2 and policy.calls == 3 + 6
 
 
 class _WrongShape(ConstantAdvice):
@@ -85,8 +117,8 @@ class _WrongShape(ConstantAdvice):
 def test_a_wrong_shape_fails_every_episode_with_the_contract():
     records = run_episodes(_WrongShape(8.0), "carp/Ring-v0", HOLD, SPECS)
     assert [r["status"] for r in records] == ["failed"] * 3
-    assert records[0]["reason"] == ("advise() returned shape (1, 2) for 1 observations; "
-                                    "allowed: (1,) or (1, 1)")
+    assert records[0]["reason"] == ("advise() returned shape (3, 2) for 3 observations; "
+                                    "allowed: (3,) or (3, 1)")
     # sampled traits are recorded from the seed even when the episode failed
     assert records[0]["traits"] == clean_traits(SPECS[0])
 
@@ -151,10 +183,15 @@ def toy_backends():
     BACKENDS.pop("one-at-a-time")
 
 
-def test_a_simulator_failure_is_isolated_like_a_policy_failure(toy_backends, clean):
+def test_a_simulator_failure_fails_its_batch_like_a_policy_failure(toy_backends, clean):
     records = run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, SPECS,
                            backend="fails-in-batches")
-    assert records == clean
+    assert [r["status"] for r in records] == ["failed"] * 3
+    assert all(r["reason"].startswith("simulator failed: ") for r in records)
+    assert [r["failed_at_hold"] for r in records] == [-1] * 3
+    alone = run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, SPECS,
+                         backend="fails-in-batches", batch_size=1)
+    assert alone == clean
 
 
 def test_the_backends_max_batch_size_is_honoured(toy_backends, clean):

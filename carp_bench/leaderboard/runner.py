@@ -1,7 +1,7 @@
 """Protocol episodes for a policy under the leaderboard's per-call time budget.
 
 The episodes run through the one runner, :func:`carp_bench.runner.run_episodes`, which
-clips advice, isolates failures (a failing call fails its episodes with the reason, never
+clips advice, records failures (a failing call fails its episodes with the reason, never
 the run) and writes the records; this module adds the time budget: a policy call
 (``reset`` or ``advise``) that takes longer than ``budget_s`` fails like one that raises.
 
