@@ -9,7 +9,8 @@
 (each module's ``COMMANDS``, see :class:`carp_bench.cli.common.Command`); :func:`main`
 registers the built-in policies (:func:`carp_bench.load_builtin_policies`), parses and
 runs. A ``ValueError`` or ``TypeError`` from a command is printed as
-``carp-bench: error: ...`` with exit status 2.
+``carp-bench: error: ...`` with exit status 2; Ctrl-C as ``carp-bench: interrupted``
+with exit status 130 (SIGTERM exits with 143), after the command has stopped its workers.
 """
 
 from __future__ import annotations
@@ -62,3 +63,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ValueError, TypeError) as err:
         print(f"carp-bench: error: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C: the command has stopped its workers and kept its files
+        print("carp-bench: interrupted", file=sys.stderr)
+        return 130

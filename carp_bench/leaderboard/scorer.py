@@ -188,6 +188,9 @@ def score(submission: Submission | str | Path, protocol: Protocol | None = None,
 
     ``stop_after`` stops after that many new batches (as an interruption would), leaving
     the partial file; ``on_chunk(chunk, done, total)`` is called as batches finish.
+    Interrupted (``KeyboardInterrupt``, or ``SystemExit`` on SIGTERM with the ``local``
+    executor), the workers are stopped, every finished batch stays in the partial file
+    and the exception goes on to the caller; the next run resumes from the file.
     """
     sub = (submission if isinstance(submission, Submission)
            else load_submission(submission, trust_code=trust_code))
@@ -205,16 +208,21 @@ def score(submission: Submission | str | Path, protocol: Protocol | None = None,
     if partial is not None:
         partial.parent.mkdir(parents=True, exist_ok=True)
         done = _load_partial(partial, header) if resume else {}
-        with open(partial, "w") as f:  # rewrite what survives, then append as we go
+        fresh = partial.with_name(partial.name + ".tmp")
+        with open(fresh, "w") as f:  # rewrite what survives, then append as we go
             f.write(json.dumps(header, sort_keys=True) + "\n")
             for chunk in done.values():
                 f.write(json.dumps(chunk, sort_keys=True, allow_nan=False) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        fresh.replace(partial)  # atomic: an interruption here loses no finished batch
     todo = [t for t in tasks if t.key not in done]
     if stop_after is not None:
         todo = todo[:stop_after]
     handle = open(partial, "a") if partial is not None else None
-    try:
-        for chunk in run_tasks(todo, executor=executor, workers=workers, address=address):
+    chunks = run_tasks(todo, executor=executor, workers=workers, address=address)
+    try:  # closing the chunks on any exit stops the workers (Ctrl-C, SIGTERM, an error)
+        for chunk in chunks:
             done[chunk["key"]] = chunk
             if handle is not None:
                 handle.write(json.dumps(chunk, sort_keys=True, allow_nan=False) + "\n")
@@ -223,6 +231,7 @@ def score(submission: Submission | str | Path, protocol: Protocol | None = None,
             if on_chunk is not None:
                 on_chunk(chunk, len(done), len(tasks))
     finally:
+        chunks.close()
         if handle is not None:
             handle.close()
     if len(done) < len(tasks):

@@ -1,0 +1,147 @@
+"""Ctrl-C and SIGTERM to a real ``carp-bench submit`` process tree, at random moments."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+TRIES = 10
+BATCHES = 4  # 100 episodes in batches of 25
+
+
+def _proc_table() -> dict[int, tuple[int, str, str]]:
+    """``pid -> (ppid, state, start time)`` of every process, from /proc."""
+    table = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry}/stat") as f:
+                stat = f.read()
+        except OSError:
+            continue
+        fields = stat[stat.rindex(")") + 2:].split()  # after "pid (comm) "
+        table[int(entry)] = (int(fields[1]), fields[0], fields[19])
+    return table
+
+
+def _descendants(root: int) -> dict[int, str]:
+    """``pid -> start time`` of every live descendant of ``root``."""
+    table = _proc_table()
+    found, frontier = {}, [root]
+    while frontier:
+        parent = frontier.pop()
+        for pid, (ppid, state, start) in table.items():
+            if ppid == parent and pid not in found and state != "Z":
+                found[pid] = start
+                frontier.append(pid)
+    return found
+
+
+def _alive(procs: dict[int, str]) -> list[int]:
+    table = _proc_table()
+    return [pid for pid, start in procs.items()
+            if pid in table and table[pid][2] == start and table[pid][1] != "Z"]
+
+
+def _batches(partial: Path) -> int:
+    if not partial.exists():
+        return 0
+    lines = partial.read_text().splitlines()
+    good = 0
+    for line in lines[1:]:
+        try:
+            json.loads(line)
+        except ValueError:
+            break
+        good += 1
+    return good
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads the process tree from /proc")
+def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(tmp_path):
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+    out, reference = tmp_path / "osl.json", tmp_path / "reference.json"
+    partial = tmp_path / "osl.json.partial.jsonl"
+
+    def command(result: Path) -> list[str]:
+        return [sys.executable, "-m", "carp_bench", "submit", "--builtin", "osl",
+                "--episodes", "100", "--hold-steps", "50", "--executor", "local",
+                "--workers", "2", "--leaderboard-dir", str(tmp_path / "lb"), "--no-progress",
+                "--out", str(result)]
+
+    start = time.perf_counter()
+    subprocess.run(command(reference), cwd=tmp_path, env=env, check=True, capture_output=True,
+                   timeout=120)
+    full = time.perf_counter() - start
+    rng = random.Random(14)
+    completed = resumed = mid_run = 0
+    for attempt in range(TRIES):
+        sig = (signal.SIGINT, signal.SIGTERM)[attempt % 2]
+        before = _batches(partial)
+        log = tmp_path / f"stderr-{attempt}.txt"
+        with open(log, "w") as stderr:
+            proc = subprocess.Popen(command(out), cwd=tmp_path, env=env,
+                                    stdout=subprocess.DEVNULL, stderr=stderr)
+        tree: dict[int, str] = {}
+        start_try = time.perf_counter()
+        # a moment in what is left of the run (start-up, then the batches not yet kept)
+        fire = start_try + rng.uniform(0.2, 0.6 + (full - 0.6) * (BATCHES - before) / BATCHES)
+        while time.perf_counter() < fire and proc.poll() is None:
+            tree.update(_descendants(proc.pid))
+            time.sleep(0.02)
+        proc.send_signal(sig)
+        signalled = time.perf_counter()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            for pid in [proc.pid, *tree]:
+                with contextlib.suppress(OSError):
+                    os.kill(pid, signal.SIGKILL)
+            pytest.fail(f"try {attempt}: {sig.name} did not stop carp-bench submit in 10 s")
+        while _alive(tree) and time.perf_counter() < signalled + 10:
+            time.sleep(0.05)
+        left = _alive(tree)
+        for pid in left:  # clean up before failing
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+        err = log.read_text()
+        assert not left, f"try {attempt}: {sig.name} left processes {left} behind"
+        what = f"try {attempt} ({sig.name} after {fire - start_try:.2f} s): rc {proc.returncode}"
+        assert proc.returncode in (0, 130, 143, -signal.SIGINT, -signal.SIGTERM), what + err
+        assert "Traceback" not in err or proc.returncode < 0, what + err
+        if out.exists():  # finished before the signal: the result, and no partial file
+            assert proc.returncode == 0 and not partial.exists(), what
+            completed += 1
+            resumed += before > 0
+            _assert_same_result(out, reference)
+            out.unlink()
+        else:  # the finished batches are all kept
+            assert _batches(partial) >= before, what
+            mid_run += len(tree) >= 2  # the workers were running
+    assert mid_run >= TRIES // 2, f"only {mid_run} signals reached running workers"
+    kept = _batches(partial)
+    done = subprocess.run(command(out), cwd=tmp_path, env=env, capture_output=True, text=True,
+                          timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert ("resuming:" in done.stdout) == (kept > 0)
+    resumed += kept > 0
+    _assert_same_result(out, reference)
+    assert resumed >= 1
+
+
+def _assert_same_result(out: Path, reference: Path) -> None:
+    mine, theirs = json.loads(out.read_text()), json.loads(reference.read_text())
+    assert mine["episodes"] == theirs["episodes"] and mine["results"] == theirs["results"]
