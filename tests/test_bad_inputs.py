@@ -115,11 +115,14 @@ def test_bad_scenario_definition():
 
 
 def test_render_mode_human_needs_a_backend_with_a_gui():
-    with pytest.raises(ValueError, match="render_mode='human' shows the simulator's GUI and needs "
-                                         "a backend that supports one; allowed: \\['sumo', 'traci'\\]"):
+    with pytest.raises(ValueError, match="render_mode='human' is invalid for backend='numpy'; "
+                                         "allowed: \\[None, 'rgb_array'\\]; 'human' is the "
+                                         "simulator's GUI, on a backend with one: "
+                                         "\\['sumo', 'traci'\\]"):
         gym.make("carp/Ring-v0", render_mode="human")
-    with pytest.raises(ValueError, match="render_mode='rgb_array' is invalid; allowed: \\[None, 'human'\\]"):
-        carp_bench.parallel_env(render_mode="rgb_array")
+    with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numpy'; "
+                                         "allowed: \\[None, 'rgb_array'\\]"):
+        carp_bench.parallel_env(render_mode="ansi")
 
 
 def test_penetration_and_num_advised_are_exclusive():

@@ -66,7 +66,7 @@ def test_advisor_may_skip_action_between_holds():
 def test_gymnasium_check_env_and_sb3_check_env():
     for kwargs in (dict(), dict(hold_steps=70, reward="rp"), dict(observe_traits=True),
                    dict(advice_levels=None)):
-        gym_check_env(gym.make("carp/Ring-v0", **kwargs).unwrapped, skip_render_check=True)
+        gym_check_env(gym.make("carp/Ring-v0", **kwargs).unwrapped)
     sb3_check_env(gym.make("carp/Ring-v0", hold_steps=100), warn=True)
 
 

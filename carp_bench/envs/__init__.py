@@ -5,6 +5,7 @@
 * :mod:`~carp_bench.envs.seeding` - run seed -> episode seeds -> per-episode streams;
 * :mod:`~carp_bench.envs.observations` - the advisor's and the driver's observation layout;
 * :mod:`~carp_bench.envs.spaces` - the spaces and strict action decoding;
+* :mod:`~carp_bench.envs.render` - each view's render modes and the ring drawn from above;
 * the views: :mod:`~carp_bench.envs.parallel` (PettingZoo, advisors and drivers),
   :mod:`~carp_bench.envs.advisors` (PettingZoo, advisors only),
   :mod:`~carp_bench.envs.gym_env` (Gymnasium single and vector),

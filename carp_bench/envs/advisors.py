@@ -14,10 +14,12 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore
+from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
+from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes, ring_frame
 from carp_bench.envs.seeding import EpisodeSeeder
-from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space, check_action_dict
+from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
+                                    check_max_cycles)
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["CarpRingAdvisorsParallelEnv"]
@@ -40,17 +42,28 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
     (system speed and headway terms shared, its own advice-change penalty).
 
     ## Episode End
-    All agents are truncated together at the horizon (terminated on a collision); there
-    is no agent death, so SuperSuit's ``black_death`` wrapper is not needed.
+    All agents are truncated together at the horizon, or after ``max_cycles`` holds when
+    that comes first (terminated on a collision); there is no agent death, so
+    SuperSuit's ``black_death`` wrapper is not needed.
+
+    ## Rendering
+    As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`: ``"rgb_array"`` on every
+    backend, ``"human"`` (sumo-gui) on a backend with a GUI; ``metadata["render_modes"]``
+    is this instance's.
 
     ## Arguments
     As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options;
     ``observe_previous_advice=True`` appends the advisor's advice in force / 35 (0 before
     the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
-    observation.
+    observation; ``max_cycles`` (holds after which every agent is truncated, int >= 1;
+    None: the horizon); ``render_mode`` (None, "rgb_array", or "human" with a SUMO
+    backend).
     """
 
-    metadata = {"name": "carp_ring_advisors_v0", "render_modes": [], "is_parallelizable": True}
+    #: Class-level: every render mode some backend has; each instance's ``metadata``
+    #: lists its own backend's (and ``render_fps``: holds per second of simulated time).
+    metadata = {"name": "carp_ring_advisors_v0", "render_modes": list(ALL_RENDER_MODES),
+                "is_parallelizable": True}
 
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
                  num_advised: int | None = None, penetration: float | None = None,
@@ -58,15 +71,17 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
                  advice_levels: int | None = 36, placement: str = "even",
                  backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
                  observe_previous_advice: bool = False,
-                 render_mode: str | None = None) -> None:
-        if render_mode is not None:
-            raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: None")
+                 render_mode: str | None = None, max_cycles: int | None = None) -> None:
+        check_render_mode(render_mode, backend)
+        self.max_cycles = check_max_cycles(max_cycles)
         num_advised = resolve_num_advised(num_advised, penetration,
                                           get_scenario(scenario).num_vehicles)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,
-                             trait_distribution=trait_distribution)
+                             trait_distribution=trait_distribution,
+                             gui=render_gui("human" if render_mode == "human" else None, backend))
+        self._cycles = 0
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = self.core.num_advised
@@ -74,7 +89,9 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self.possible_agents = [f"advisor_{j}" for j in range(self.num_advised)]
         self.agents: list[str] = []
-        self.render_mode = None
+        self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
+                         "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
         self.observe_previous_advice = bool(observe_previous_advice)
         base = advisor_observation_space(self.observe_traits)
         if self.observe_previous_advice:
@@ -95,6 +112,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         episode_seed = self._seeder(seed)
         self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"))
         self.agents = list(self.possible_agents)
+        self._cycles = 0
         return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}
 
     def step(self, actions: dict):
@@ -105,17 +123,20 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         advice = np.array([[self.codec.decode(actions[a], f"actions[{a!r}]")
                             for a in self.possible_agents]])
         means = self.core.run_hold(advice)
+        self._cycles += 1
         core = self.core
         terminated = bool(core.collided[0])
-        truncated = bool(core.done[0] and not terminated)
+        ended = bool(core.done[0]) or (self.max_cycles is not None
+                                       and self._cycles >= self.max_cycles)
+        truncated = ended and not terminated
         agents = self.agents
         rewards = {a: float(means["reward"][0, j]) for j, a in enumerate(agents)}
-        metrics = core.episode_metrics(0) if core.done[0] else None
+        metrics = core.episode_metrics(0) if ended else None
         infos = {a: self._info(j, means, metrics) for j, a in enumerate(agents)}
         observations = self._observations()
         terminations = dict.fromkeys(agents, terminated)
         truncations = dict.fromkeys(agents, truncated)
-        if core.done[0]:
+        if ended:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
@@ -137,6 +158,15 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         if metrics is not None:
             info["metrics"] = metrics[j]
         return info
+
+    def render(self) -> np.ndarray | None:
+        """``render_mode="rgb_array"``: the ring from above, ``(256, 256, 3)`` ``uint8``,
+        the advised vehicles highlighted; otherwise None (``"human"``: sumo-gui is live)."""
+        if self.render_mode != "rgb_array":
+            return None
+        w = self.core.world
+        return ring_frame(w.positions_m[0], self.scenario.ring_length_m, self.core.ego_idx[0],
+                          w.speeds_mps[0], self.scenario.v_max_mps)
 
     def close(self) -> None:
         self.core.close()

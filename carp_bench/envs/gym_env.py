@@ -9,6 +9,7 @@ from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes, ring_frame
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 
@@ -21,7 +22,8 @@ class _AdvisorView:
     def _setup(self, num_envs: int, scenario, hold_steps, reward, driver_traits,
                observe_traits, advice_levels, backend, trait_distribution, record,
                render_mode=None) -> None:
-        gui = render_gui(render_mode, backend)
+        check_render_mode(render_mode, backend)
+        gui = render_gui("human" if render_mode == "human" else None, backend)
         self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
                              hold_steps=hold_steps, reward=reward, backend=backend,
                              driver_traits=driver_traits, trait_distribution=trait_distribution,
@@ -32,6 +34,14 @@ class _AdvisorView:
         self.observe_traits = bool(observe_traits)
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self._single_obs_space = advisor_observation_space(self.observe_traits)
+        self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
+                         "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
+
+    def _frame(self, b: int) -> np.ndarray:
+        """Ring ``b`` from above (:func:`~carp_bench.envs.render.ring_frame`)."""
+        w = self.core.world
+        return ring_frame(w.positions_m[b], self.scenario.ring_length_m, self.core.ego_idx[b],
+                          w.speeds_mps[b], self.scenario.v_max_mps)
 
     def _observe(self) -> np.ndarray:
         core = self.core
@@ -98,14 +108,18 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     :class:`~carp_bench.behaviour.DriverTraits`), ``observe_traits`` (bool),
     ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
     ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
-    trajectory, see :meth:`trajectory`), ``render_mode`` (None, or "human": sumo-gui shows
-    the ring live; needs ``backend="sumo"`` or ``"traci"`` and a display).
+    trajectory, see :meth:`trajectory`), ``render_mode`` (None; "rgb_array": a top-down
+    picture of the ring, on every backend; or "human": sumo-gui shows the ring live, which
+    needs ``backend="sumo"`` or ``"traci"`` and a display). ``metadata["render_modes"]``
+    lists what this instance's backend can do; ``metadata["render_fps"]`` is steps (holds)
+    per second of simulated time.
 
     ## Version History
     * v0: initial release.
     """
 
-    metadata = {"render_modes": ["human"]}
+    #: Class-level: every render mode some backend has (each instance's lists its own).
+    metadata = {"render_modes": list(ALL_RENDER_MODES)}
 
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, reward: str = "pc",
                  driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
@@ -117,8 +131,11 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         self.action_space = self.codec.space
         self._seeder = EpisodeSeeder()
 
-    def render(self) -> None:
-        """With ``render_mode="human"`` sumo-gui shows the ring live; nothing to return."""
+    def render(self) -> np.ndarray | None:
+        """``render_mode="rgb_array"``: the ring from above, ``(256, 256, 3)`` ``uint8``,
+        the advised vehicle highlighted. ``"human"``: sumo-gui shows the ring live, and
+        this returns None; so does ``render_mode=None``."""
+        return self._frame(0) if self.render_mode == "rgb_array" else None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)  # seeds self.np_random, as Gymnasium specifies
@@ -162,7 +179,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
     seeded the same way. ``reset(options={"ring_traits": [...]})`` fixes traits per env.
     """
 
-    metadata = {"render_modes": ["human"], "autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata = {"render_modes": list(ALL_RENDER_MODES), "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int = 1, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
@@ -242,6 +259,13 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         for i, info in enumerate(infos):
             out = self._add_info(out, info, i)
         return out
+
+    def render(self) -> tuple[np.ndarray, ...] | None:
+        """``render_mode="rgb_array"``: one top-down picture per env (``(256, 256, 3)``
+        ``uint8`` each); otherwise None."""
+        if self.render_mode != "rgb_array":
+            return None
+        return tuple(self._frame(b) for b in range(self.num_envs))
 
     def close_extras(self, **kwargs) -> None:
         self.core.close()

@@ -10,12 +10,14 @@ from pettingzoo import ParallelEnv
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
+from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes, ring_frame
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
     advisor_observation_space,
     check_action_dict,
+    check_max_cycles,
     decode_driver_action,
     driver_action_space,
     driver_observation_space,
@@ -84,14 +86,24 @@ class CarpRingParallelEnv(ParallelEnv):
     stop-and-go waves. Before advice reaches a simulated driver it drives as a human.
 
     ## Episode End
-    All agents are truncated after the 3000-step horizon and terminated on a collision.
-    The last ``infos[agent]["metrics"]`` holds the episode figures of that agent's vehicle
+    All agents are truncated after the 3000-step horizon, or after ``max_cycles`` steps
+    when that comes first, and terminated on a collision. The last
+    ``infos[agent]["metrics"]`` holds the episode figures so far of that agent's vehicle
     (``cf``, ``mu``, ``sigma``, ...) and the system's.
+
+    ## Rendering
+    ``render_mode="rgb_array"`` (every backend): ``render()`` returns a top-down picture
+    of the ring, ``(256, 256, 3)`` ``uint8``, the advised vehicles highlighted
+    (:func:`carp_bench.envs.render.ring_frame`). ``render_mode="human"``: sumo-gui shows
+    the ring live, on a backend that has a GUI (``"sumo"``, ``"traci"``).
+    ``metadata["render_modes"]`` lists what this instance's backend can do.
 
     ## Arguments
     ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1) or
     ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
-    one), ``reward``, ``render_mode`` (None, or "human": sumo-gui, with a SUMO backend),
+    one), ``reward``, ``render_mode`` (None, "rgb_array", or "human" with a SUMO backend),
+    ``max_cycles`` (steps of 0.1 s after which every agent is truncated, int >= 1; None:
+    the scenario's horizon),
     ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
     one per driver), ``observe_traits``, ``advice_levels``, ``placement``, ``backend``,
     ``trait_distribution``, ``record``.
@@ -100,21 +112,28 @@ class CarpRingParallelEnv(ParallelEnv):
     * v0: initial release.
     """
 
-    metadata = {"name": "carp_ring_v0", "render_modes": ["human"], "is_parallelizable": True}
+    #: Class-level: every render mode some backend has; each instance's ``metadata``
+    #: lists its own backend's (and ``render_fps``: steps per second of simulated time).
+    metadata = {"name": "carp_ring_v0", "render_modes": list(ALL_RENDER_MODES),
+                "is_parallelizable": True}
 
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
                  num_advised: int | None = None, reward: str = "pc", driver_traits=None,
                  observe_traits: bool = False, advice_levels: int | None = 36,
                  placement: str = "even", backend: str = "numpy",
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
-                 render_mode: str | None = None, penetration: float | None = None) -> None:
+                 render_mode: str | None = None, penetration: float | None = None,
+                 max_cycles: int | None = None) -> None:
         num_advised = resolve_num_advised(num_advised, penetration,
                                           get_scenario(scenario).num_vehicles)
+        check_render_mode(render_mode, backend)
+        self.max_cycles = check_max_cycles(max_cycles)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,
                              trait_distribution=trait_distribution, record=record,
-                             gui=render_gui(render_mode, backend))
+                             gui=render_gui("human" if render_mode == "human" else None, backend))
+        self._cycles = 0
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = k = self.core.num_advised
@@ -125,6 +144,8 @@ class CarpRingParallelEnv(ParallelEnv):
         self.possible_agents = self.advisors + self.driver_agents
         self.agents: list[str] = []
         self.render_mode = render_mode
+        self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
+                         "render_fps": 1.0 / self.scenario.step_s}
         self._advisor_obs_space = advisor_observation_space(self.observe_traits)
         self._driver_obs_space = driver_observation_space()
         self._driver_act_space = driver_action_space(self.scenario)
@@ -160,6 +181,7 @@ class CarpRingParallelEnv(ParallelEnv):
         warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
                                record_warmup=bool(options.get("record_warmup", False)))
         self.agents = list(self.possible_agents)
+        self._cycles = 0
         infos = self._infos(terms=None)
         if warm is not None:
             for info in infos.values():
@@ -186,18 +208,21 @@ class CarpRingParallelEnv(ParallelEnv):
         if due:
             core.set_advice(advice, np.array([True]))
         terms = core.step(commands)
+        self._cycles += 1
         rewards = {}
         for j in range(k):
             r = float(terms["reward"][0, j])
             rewards[self.advisors[j]] = r
             rewards[self.driver_agents[j]] = r
         terminated = bool(core.collided[0])
-        truncated = bool(core.done[0] and not terminated)
+        ended = bool(core.done[0]) or (self.max_cycles is not None
+                                       and self._cycles >= self.max_cycles)
+        truncated = ended and not terminated
         observations = self._observations()
-        infos = self._infos(terms)
+        infos = self._infos(terms, ended)
         terminations = dict.fromkeys(self.agents, terminated)
         truncations = dict.fromkeys(self.agents, truncated)
-        if core.done[0]:
+        if ended:
             self.agents = []
         return observations, rewards, terminations, truncations, infos
 
@@ -210,10 +235,10 @@ class CarpRingParallelEnv(ParallelEnv):
         obs.update({d: drv[j].astype(np.float32) for j, d in enumerate(self.driver_agents)})
         return obs
 
-    def _infos(self, terms) -> dict:
+    def _infos(self, terms, ended: bool = False) -> dict:
         core = self.core
         due = bool(core.advice_due()[0])
-        metrics = core.episode_metrics(0) if core.done[0] and terms is not None else None
+        metrics = core.episode_metrics(0) if ended and terms is not None else None
         infos = {}
         for j in range(self.num_advised):
             advice = float(core.advice[0, j])
@@ -228,8 +253,15 @@ class CarpRingParallelEnv(ParallelEnv):
             infos[self.driver_agents[j]] = dict(base)
         return infos
 
-    def render(self) -> None:
-        """With ``render_mode="human"`` sumo-gui shows the ring live; nothing to return."""
+    def render(self) -> np.ndarray | None:
+        """``render_mode="rgb_array"``: the ring from above, ``(256, 256, 3)`` ``uint8``,
+        the advised vehicles highlighted. ``"human"``: sumo-gui shows the ring live, and
+        this returns None; so does ``render_mode=None``."""
+        if self.render_mode != "rgb_array":
+            return None
+        w = self.core.world
+        return ring_frame(w.positions_m[0], self.scenario.ring_length_m, self.core.ego_idx[0],
+                          w.speeds_mps[0], self.scenario.v_max_mps)
 
     def state(self) -> np.ndarray:
         """Global state: positions [m] and speeds [m/s] of all vehicles, ``(2, N)``."""

@@ -13,7 +13,7 @@ from carp_bench.envs.observations import ADVISOR_OBS_DIM, DRIVER_OBS_DIM, TRAIT_
 from carp_bench.scenarios import Scenario
 
 __all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space", "driver_observation_space",
-           "driver_action_space", "decode_driver_action", "TRAIT_OBS_DIM"]
+           "driver_action_space", "decode_driver_action", "TRAIT_OBS_DIM", "check_max_cycles"]
 
 
 def advisor_observation_space(observe_traits: bool) -> spaces.Box:
@@ -119,3 +119,14 @@ class AdviceCodec:
             raise ValueError(f"{name} has shape {a.shape}; allowed: {shape}")
         flat = a.reshape(batch_size, -1)
         return np.array([self.decode(flat[i], f"{name}[{i}]") for i in range(batch_size)])
+
+
+def check_max_cycles(max_cycles) -> int | None:
+    """``max_cycles`` (a PettingZoo view's episode cap, in its steps) as an int, or None (no
+    cap but the horizon); ``ValueError`` unless None or an int >= 1."""
+    if max_cycles is None:
+        return None
+    if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) \
+            or max_cycles < 1:
+        raise ValueError(f"max_cycles={max_cycles!r} is invalid; allowed: None or an int >= 1")
+    return int(max_cycles)

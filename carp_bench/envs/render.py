@@ -1,0 +1,124 @@
+"""Render modes of the views, and a top-down picture of a ring drawn with numpy alone.
+
+Every view renders ``"rgb_array"`` on every backend: :func:`ring_frame` draws the ring
+seen from above, each vehicle a dot on a circle (coloured by its speed, red at
+standstill to blue at the speed limit) and the advised vehicles larger, black with a
+yellow ring. ``"human"`` is the simulator's own live GUI (sumo-gui) and exists only on a
+backend whose class ``supports_gui``, with a display to show it on (``$DISPLAY`` or
+``$WAYLAND_DISPLAY``). A view's ``metadata["render_modes"]`` is therefore set per
+instance from its backend and this machine (:func:`render_modes`); the class-level
+metadata lists
+every mode some backend has (:data:`ALL_RENDER_MODES`), so ``gymnasium.make`` passes
+``render_mode="human"`` on to the view, which refuses it where the backend has no GUI.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+__all__ = ["ALL_RENDER_MODES", "render_modes", "check_render_mode", "ring_frame",
+           "FRAME_SIZE_PX", "display_available"]
+
+#: Every render mode some backend supports (the views' class-level metadata).
+ALL_RENDER_MODES = ("human", "rgb_array")
+#: Width and height of a :func:`ring_frame` image [px].
+FRAME_SIZE_PX = 256
+
+_BACKGROUND = (255, 255, 255)
+_ROAD = (190, 190, 190)
+_SLOW = np.array([214.0, 39.0, 40.0])  # at standstill
+_FAST = np.array([31.0, 119.0, 180.0])  # at the speed limit
+_ADVISED = (0, 0, 0)
+_HIGHLIGHT = (255, 200, 0)
+
+
+def display_available() -> bool:
+    """Whether a GUI can open here (``$DISPLAY`` or ``$WAYLAND_DISPLAY`` is set)."""
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+def render_modes(backend: str) -> list[str]:
+    """The render modes a view on ``backend`` can do here: ``["rgb_array"]``, plus
+    ``"human"`` where the backend's class ``supports_gui`` and a display is available."""
+    from carp_bench.world import backend_class
+
+    human = backend_class(backend).supports_gui and display_available()
+    return ["rgb_array"] + (["human"] if human else [])
+
+
+def check_render_mode(render_mode, backend: str) -> str | None:
+    """``render_mode`` if a view on ``backend`` can do it here; ``ValueError`` naming the
+    allowed modes otherwise (``None`` is always allowed: no rendering)."""
+    from carp_bench.world import backend_class, gui_backends
+
+    allowed = render_modes(backend)
+    if render_mode is not None and render_mode not in allowed:
+        hint = ""
+        if render_mode == "human" and not backend_class(backend).supports_gui:
+            hint = f"; 'human' is the simulator's GUI, on a backend with one: {gui_backends()}"
+        elif render_mode == "human":
+            hint = "; 'human' needs a display ($DISPLAY or $WAYLAND_DISPLAY; e.g. xvfb-run)"
+        raise ValueError(f"render_mode={render_mode!r} is invalid for backend={backend!r}; "
+                         f"allowed: {[None] + allowed}{hint}")
+    return render_mode
+
+
+def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
+               max_speed_mps: float = 35.0, size_px: int = FRAME_SIZE_PX) -> np.ndarray:
+    """A top-down picture of one ring.
+
+    Args:
+        positions_m: the vehicles' positions along the ring, shape ``(N,)`` [m]; position
+            0 is at the top and the traffic goes clockwise.
+        ring_length_m: the ring's length [m].
+        advised: indices of the advised vehicles (drawn larger, black with a yellow ring).
+        speeds_mps: the vehicles' speeds ``(N,)`` [m/s], which colour the dots (None: all
+            drawn as at half the speed limit).
+        max_speed_mps: the speed drawn in the fastest colour [m/s].
+        size_px: the image's width and height [px], at least 32.
+
+    Returns:
+        An ``(size_px, size_px, 3)`` ``uint8`` RGB image.
+    """
+    if isinstance(size_px, bool) or not isinstance(size_px, (int, np.integer)) or size_px < 32:
+        raise ValueError(f"size_px={size_px!r} is invalid; allowed: an int >= 32")
+    if not ring_length_m > 0:
+        raise ValueError(f"ring_length_m={ring_length_m!r} is invalid; allowed: a length > 0 m")
+    x = np.asarray(positions_m, dtype=float).reshape(-1)
+    v = (np.full_like(x, 0.5 * max_speed_mps) if speeds_mps is None
+         else np.asarray(speeds_mps, dtype=float).reshape(-1))
+    size = int(size_px)
+    img = np.empty((size, size, 3), dtype=np.uint8)
+    img[:] = _BACKGROUND
+    centre = (size - 1) / 2.0
+    radius = 0.40 * size
+    rows, cols = np.mgrid[0:size, 0:size]
+    dist = np.hypot(rows - centre, cols - centre)
+    img[np.abs(dist - radius) <= max(1.0, size / 128)] = _ROAD
+    angle = 2.0 * np.pi * np.mod(x, ring_length_m) / ring_length_m
+    ys, xs = centre - radius * np.cos(angle), centre + radius * np.sin(angle)
+    frac = np.clip(np.nan_to_num(v / max_speed_mps, nan=0.0), 0.0, 1.0)[:, None]
+    colours = np.rint((1.0 - frac) * _SLOW + frac * _FAST).astype(np.uint8)
+    dot = max(2.0, size / 80)
+    advised = {int(i) for i in np.asarray(advised, dtype=int).reshape(-1)}
+    for i in range(len(x)):
+        if i not in advised:
+            _disk(img, ys[i], xs[i], dot, colours[i])
+    for i in sorted(advised):  # on top of the others
+        _disk(img, ys[i], xs[i], 2.2 * dot, _HIGHLIGHT)
+        _disk(img, ys[i], xs[i], 1.4 * dot, _ADVISED)
+    return img
+
+
+def _disk(img: np.ndarray, y: float, x: float, r: float, colour) -> None:
+    """Fill the disk of radius ``r`` [px] at ``(y, x)`` [px], clipped to the image."""
+    h, w = img.shape[:2]
+    top, bottom = max(0, int(np.floor(y - r))), min(h, int(np.ceil(y + r)) + 1)
+    left, right = max(0, int(np.floor(x - r))), min(w, int(np.ceil(x + r)) + 1)
+    if top >= bottom or left >= right:
+        return
+    yy, xx = np.mgrid[top:bottom, left:right]
+    inside = (yy - y) ** 2 + (xx - x) ** 2 <= r * r
+    img[top:bottom, left:right][inside] = colour

@@ -1,0 +1,201 @@
+"""Gymnasium's and PettingZoo's own checkers, with their default arguments, on every
+registered scenario and every backend that runs here (short horizons, so it stays fast)."""
+
+from __future__ import annotations
+
+import importlib.util
+import shutil
+import types
+import warnings
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import (api_test, max_cycles_test, parallel_api_test, parallel_seed_test,
+                             render_test, seed_test)
+from pettingzoo.utils.conversions import parallel_to_aec
+
+import carp_bench
+from carp_bench.envs import carp_ring_v0
+from carp_bench.envs.render import render_modes, ring_frame
+from carp_bench.scenarios import get_scenario, scenario_ids
+
+
+def _runnable_backends() -> list[str]:
+    out = ["numpy"]
+    if importlib.util.find_spec("libsumo") is not None:
+        out.append("sumo")
+    if importlib.util.find_spec("traci") is not None and shutil.which("sumo"):
+        out.append("traci")
+    return out
+
+
+BACKENDS = _runnable_backends()
+CASES = [(s, b) for s in scenario_ids() for b in BACKENDS]
+IDS = [f"{s}-{b}" for s, b in CASES]
+
+
+def _short(scenario_id: str):
+    """The scenario with a 20-step warm-up and a 3-hold horizon (δ = 50)."""
+    return get_scenario(scenario_id).replace(warmup_steps=20, horizon_steps=150)
+
+
+def _env_fn(make, backend: str, **kwargs):
+    """``make(backend=backend, **kwargs, render_mode=...)`` for the PettingZoo tests that
+    make envs one after another.
+
+    PettingZoo's ``render_test`` first opens the env with ``render_mode="human"`` only to
+    read its metadata; where this instance cannot do "human" (numpy; a GUI backend
+    without a display) that probe gets ``render_mode=None``, and every mode the instance
+    then lists is rendered and checked. With libsumo (one simulation per process) the
+    env made before is closed first; the checkers here drop it unclosed."""
+
+    def env_fn(render_mode=None, **more):
+        if render_mode == "human" and "human" not in render_modes(backend):
+            render_mode = None
+        if backend == "sumo":
+            _close_live()
+        env = make(render_mode=render_mode, backend=backend, **kwargs, **more)
+        _LIVE.append(env)
+        return env
+
+    return env_fn
+
+
+_LIVE: list = []
+
+
+def _close_live() -> None:
+    while _LIVE:
+        _LIVE.pop().close()
+
+
+@pytest.fixture(autouse=True)
+def _close_envs():
+    yield
+    _close_live()
+
+
+#: libsumo runs one simulation per process, and some checkers keep two envs open at once
+#: (check_env opens one per render mode beside the one it checks; the seed tests step two
+#: side by side): on "sumo" those run on "traci" instead, the same SUMO world over TraCI.
+def _skip_two_at_once(backend: str) -> None:
+    if backend == "sumo":
+        pytest.skip("libsumo runs one simulation per process and this checker keeps two "
+                    "open; the same SUMO world is checked with backend='traci'")
+
+
+@pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
+def test_gymnasium_check_env_with_default_arguments(scenario_id, backend):
+    _skip_two_at_once(backend)
+    env = gym.make(scenario_id, scenario=_short(scenario_id), backend=backend).unwrapped
+    assert env.metadata["render_modes"] == render_modes(backend)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # not even a warning
+        check_env(env)
+    env.close()
+
+
+@pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
+def test_pettingzoo_checkers(scenario_id, backend):
+    kw = dict(scenario=_short(scenario_id))
+    env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
+                                                                     backend, **kw)
+    api_test(env(), num_cycles=60)
+    parallel_api_test(parallel(), num_cycles=60)
+    max_cycles_test(types.SimpleNamespace(env=env, parallel_env=parallel))
+    render_test(env)
+    _skip_two_at_once(backend)
+    seed_test(env, num_cycles=20)
+    parallel_seed_test(parallel)
+
+
+def _advisors_aec(**kwargs):
+    return parallel_to_aec(carp_bench.advisors_parallel_env(**kwargs))
+
+
+@pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
+def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend):
+    kw = dict(scenario=_short(scenario_id), num_advised=2)
+    aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
+                     _env_fn(carp_bench.advisors_parallel_env, backend, **kw))
+    api_test(aec(), num_cycles=10)
+    parallel_api_test(parallel(), num_cycles=10)
+    render_test(aec)
+    env = parallel(max_cycles=2)
+    env.reset(seed=0)
+    for cycle in (1, 2):
+        _, _, term, trunc, infos = env.step({a: 8 for a in env.agents})
+    assert all(trunc.values()) and not any(term.values()) and env.agents == []
+    assert infos["advisor_0"]["metrics"]["steps"] == 100  # two holds of 50 steps
+    env.close()
+    _skip_two_at_once(backend)
+    seed_test(aec, num_cycles=5)
+    parallel_seed_test(parallel)
+
+
+def test_max_cycles_test_on_the_module_itself():
+    max_cycles_test(carp_ring_v0)
+    max_cycles_test(carp_bench)
+
+
+def test_max_cycles_caps_the_parallel_episode_and_reports_metrics_so_far():
+    env = carp_bench.parallel_env(scenario=_short("carp/Ring-v0"), max_cycles=7)
+    obs, _ = env.reset(seed=3)
+    for t in range(7):
+        actions = {d: env.simulated_driver(d)(obs[d]) for d in env.driver_agents}
+        obs, _, term, trunc, infos = env.step({**actions, "advisor_0": 8})
+    assert all(trunc.values()) and not any(term.values()) and env.agents == []
+    assert infos["advisor_0"]["metrics"]["steps"] == 7
+    env.reset(seed=3)  # a new episode has its full cap again
+    assert env.agents and env._cycles == 0
+
+
+@pytest.mark.parametrize("bad", [0, -1, 2.5, True, "4"])
+def test_max_cycles_is_validated(bad):
+    with pytest.raises(ValueError, match=r"max_cycles=.* is invalid; allowed: None or an int >= 1"):
+        carp_bench.parallel_env(max_cycles=bad)
+    with pytest.raises(ValueError, match=r"max_cycles=.* is invalid"):
+        carp_bench.advisors_parallel_env(max_cycles=bad)
+
+
+def test_render_modes_are_per_instance_and_human_needs_a_gui_backend():
+    assert carp_bench.parallel_env().metadata["render_modes"] == ["rgb_array"]
+    assert gym.make("carp/Ring-v0").unwrapped.metadata["render_modes"] == ["rgb_array"]
+    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numpy'; "
+                                         r"allowed: \[None, 'rgb_array'\]"):
+        carp_bench.parallel_env(render_mode="human")
+    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid"):
+        carp_bench.advisors_parallel_env(render_mode="ansi")
+
+
+def test_rgb_array_is_the_ring_from_above_with_the_advised_vehicle_highlighted():
+    env = gym.make("carp/Ring-v0", render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.shape == (256, 256, 3) and frame.dtype == np.uint8
+    core = env.unwrapped.core
+    x = core.world.positions_m[0]
+    ego = int(core.ego_idx[0, 0])
+    # the advised vehicle: black at its place on the circle, radius 0.4 * 256 from the centre
+    angle = 2 * np.pi * x[ego] / core.scenario.ring_length_m
+    row, col = 127.5 - 102.4 * np.cos(angle), 127.5 + 102.4 * np.sin(angle)
+    assert frame[int(round(row)), int(round(col))].tolist() == [0, 0, 0]
+    assert (frame == [255, 200, 0]).all(axis=2).sum() > 0  # its yellow ring
+    # every human vehicle is a coloured dot: the picture changes when they move
+    env.step(8)
+    assert not np.array_equal(env.render(), frame)
+    vec = gym.make_vec("carp/Ring-v0", num_envs=2, render_mode="rgb_array")
+    vec.reset(seed=0)
+    frames = vec.render()
+    assert len(frames) == 2 and all(f.shape == (256, 256, 3) for f in frames)
+
+
+def test_ring_frame_validates_its_arguments():
+    with pytest.raises(ValueError, match=r"size_px=8 is invalid; allowed: an int >= 32"):
+        ring_frame([0.0], 100.0, size_px=8)
+    with pytest.raises(ValueError, match=r"ring_length_m=0.0 is invalid"):
+        ring_frame([0.0], 0.0)
+    img = ring_frame(np.linspace(0, 90, 10), 100.0, advised=[3], size_px=64)
+    assert img.shape == (64, 64, 3)
