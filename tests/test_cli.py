@@ -29,9 +29,26 @@ def test_evaluate_writes_per_episode_records(tmp_path, capsys):
         assert {"reaction_time_s", "offset_mps"} <= set(rec["traits"])
         assert {"cf", "mu", "sigma"} <= set(rec)
     cfs = [r["cf"] for r in data["episodes"]]
-    assert data["summary"]["cf"]["mean"] == pytest.approx(np.mean(cfs))
+    assert data["runs"][0]["summary"]["cf"]["mean"] == pytest.approx(np.mean(cfs))
     # the table's CF is the JSON's, to two decimals
     assert f"{np.mean(cfs):.2f} ± {np.std(cfs):.2f}" in printed
+
+
+def test_evaluate_json_has_one_shape_whatever_the_number_of_hold_lengths(tmp_path):
+    shapes = {}
+    for holds in (["70"], ["50", "100"]):
+        out = tmp_path / f"h{len(holds)}.json"
+        assert main(["evaluate", "osl", "--hold-steps", *holds, "--episodes", "2", "--seed", "1",
+                     "--json", str(out), "--no-progress"]) == 0
+        data = json.loads(out.read_text())
+        shapes[len(holds)] = data
+        assert set(data) == {"format", "scenario", "backend", "seed", "policy", "runs",
+                             "episodes"}
+        assert data["format"] == "carp-bench-evaluate/1" and data["policy"] == "osl"
+        assert [r["hold_steps"] for r in data["runs"]] == [int(h) for h in holds]
+        assert all(set(r) == {"hold_steps", "policy", "summary", "episodes"} for r in data["runs"])
+        assert [e["hold_steps"] for e in data["episodes"]] == [int(h) for h in holds for _ in "ab"]
+    assert shapes[1]["runs"][0]["summary"].keys() == shapes[2]["runs"][1]["summary"].keys()
 
 
 def _evaluate_json(tmp_path, *args) -> dict:
@@ -46,7 +63,7 @@ def test_evaluate_idm_and_fixed_offset(tmp_path, capsys):
     an offset should: under constant advice at the OSL, drivers 5 m/s below the advice are
     slower, by about 5 m/s; with no advice (idm) the offset has nothing to add to."""
     data = {off: _evaluate_json(tmp_path, "osl", "--offset", off) for off in ("-5", "0", "5")}
-    osl = data["0"]["policy"]["speed_mps"]
+    osl = data["0"]["runs"][0]["policy"]["speed_mps"]
     runs = {off: d["episodes"] for off, d in data.items()}
     for off, episodes in runs.items():
         assert [e["traits"]["offset_mps"] for e in episodes] == [float(off)] * 3

@@ -40,7 +40,9 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
                    help="fix every driver's intentional offset [m/s] (default: sampled)")
     p.add_argument("--reaction-time", type=float, default=None,
                    help="fix every driver's reaction time [s] (default: sampled)")
-    p.add_argument("--json", type=Path, default=None, help="write per-episode records here")
+    p.add_argument("--json", type=Path, default=None,
+                   help="write the summaries and per-episode records here (one shape for any "
+                        "number of hold lengths: runs[] and episodes[])")
     add_scenario(p)
     add_backend(p)
     add_seed(p)
@@ -88,12 +90,27 @@ def _run_evaluate(args) -> int:
               f"(δ={failed[0]['hold_steps']}): {failed[0]['reason']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        payload = results[0] if len(results) == 1 else {"runs": results}
-        if len(results) > 1:  # one flat list as well, so every record is easy to find
-            payload["episodes"] = [e for r in results for e in r["episodes"]]
-        args.json.write_text(json.dumps(payload, indent=1))
+        args.json.write_text(json.dumps(evaluate_json(args, scenario.id, results), indent=1))
         print(f"wrote {args.json}")
     return 0
+
+
+#: The ``format`` of ``carp-bench evaluate --json`` files.
+EVALUATE_FORMAT = "carp-bench-evaluate/1"
+
+
+def evaluate_json(args, scenario_id: str, results: list[dict]) -> dict:
+    """What ``evaluate --json`` writes, one shape whatever the number of hold lengths:
+    ``format``, ``scenario``, ``backend``, ``seed``, ``policy`` (the name asked for),
+    ``runs`` (one per hold length, in the order given: ``hold_steps``, ``policy`` (its
+    ``describe()``), ``summary``, ``episodes`` (how many)) and ``episodes`` (every
+    record of every run, each with its ``hold_steps``)."""
+    return {"format": EVALUATE_FORMAT, "scenario": scenario_id, "backend": args.backend,
+            "seed": args.seed, "policy": args.policy,
+            "runs": [{"hold_steps": r["hold_steps"], "policy": r["policy"],
+                      "summary": r["summary"], "episodes": len(r["episodes"])}
+                     for r in results],
+            "episodes": [e for r in results for e in r["episodes"]]}
 
 
 def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
