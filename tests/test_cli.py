@@ -137,3 +137,27 @@ def test_every_command_has_a_help_line_and_an_example(capsys):
             main([cmd.name, "--help"])
         text = capsys.readouterr().out
         assert "example:" in text and f"carp-bench {cmd.name}" in text.split("example:")[-1], cmd.name
+
+
+def test_train_dti_with_too_little_data_says_so(tmp_path, capsys):
+    """One episode per trait value cannot give a held-out accuracy (it reported 0.000):
+    refused before any simulation, naming the argument and what is allowed."""
+    status = main(["train", "dti", "--trait", "offset", "--episodes-per-value", "1",
+                   "--epochs", "1", "--run-dir", str(tmp_path), "--no-progress"])
+    captured = capsys.readouterr()
+    assert status == 2 and "accuracy" not in captured.out
+    assert ("episodes_per_value=1 (--episodes-per-value) is too little data for dti-offset: "
+            "each of its 7 trait values needs episodes") in captured.err
+    assert "allowed: an int >= 2" in captured.err
+    assert not any(tmp_path.iterdir())  # nothing trained, nothing written
+
+
+def test_dti_split_that_leaves_a_trait_value_untrained_is_refused():
+    from carp_bench.training.configs import DTIConfig
+    from carp_bench.training.dti import NotEnoughData, _check_split
+
+    cfg = DTIConfig(trait="reaction", episodes_per_value=2)
+    data = {"labels": np.array([1.0, 1.0, 2.0, 2.0]), "episodes": np.arange(4)}
+    _check_split(cfg, data, np.array([True, False, True, False]))  # both values trained
+    with pytest.raises(NotEnoughData, match=r"took every episode of trait value\(s\) \[2.0\]"):
+        _check_split(cfg, data, np.array([False, False, True, True]))

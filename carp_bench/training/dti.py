@@ -34,7 +34,8 @@ from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTra
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import DTIConfig, config_to_json
 
-__all__ = ["trait_values", "generate_dataset", "train_dti", "nearest_centroid_accuracy",
+__all__ = ["trait_values", "generate_dataset", "train_dti", "check_enough_data", "NotEnoughData",
+           "nearest_centroid_accuracy",
            "logistic_regression_accuracy", "plot_latents", "FIXED_OTHER_TRAIT"]
 
 #: The fixed value of the other trait in each model's dataset.
@@ -112,6 +113,41 @@ def _split(episodes: np.ndarray, test_fraction: float, seed: int) -> np.ndarray:
     return np.isin(episodes, test_ids)
 
 
+class NotEnoughData(ValueError):
+    """The DTI dataset is too small for a held-out accuracy to mean anything."""
+
+
+def check_enough_data(cfg: DTIConfig) -> None:
+    """Refuse, before any simulation, a dataset too small to train and test on:
+    ``NotEnoughData`` (a ``ValueError``) naming ``episodes_per_value`` or ``test_fraction``
+    and what is allowed. Every trait value needs at least one training episode and the
+    held-out share at least one episode."""
+    n_values = len(trait_values(cfg.trait))
+    per_value = cfg.episodes_per_value
+    if isinstance(per_value, bool) or not isinstance(per_value, int) or per_value < 2:
+        raise NotEnoughData(
+            f"episodes_per_value={per_value!r} (--episodes-per-value) is too little data for "
+            f"dti-{cfg.trait}: each of "
+            f"its {n_values} trait values needs episodes to train on and to hold out; allowed: "
+            "an int >= 2 (the default is 40)")
+    if not 0.0 < cfg.test_fraction < 1.0:
+        raise NotEnoughData(f"test_fraction={cfg.test_fraction!r} is invalid; allowed: a share "
+                            "of the episodes in (0, 1)")
+
+
+def _check_split(cfg: DTIConfig, data: dict, test: np.ndarray) -> None:
+    """``NotEnoughData`` when the seeded split left a trait value without a training
+    episode (its held-out windows could only be misclassified)."""
+    labels = data["labels"]
+    missing = sorted(set(labels[test].tolist()) - set(labels[~test].tolist()))
+    if missing:
+        raise NotEnoughData(
+            f"episodes_per_value={cfg.episodes_per_value} (--episodes-per-value) is too little "
+            f"data for dti-{cfg.trait}: the held-out {cfg.test_fraction:.0%} of the episodes took every "
+            f"episode of trait value(s) {missing}, so nothing could learn them; allowed: more "
+            "episodes per value (--episodes-per-value; the default is 40)")
+
+
 def _model(cfg: DTIConfig):
     import torch
     from torch import nn
@@ -183,16 +219,23 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
               base: PCPAdvisor | None = None) -> dict:
     """Generate the dataset, train the VAE, write ``policy.safetensors`` (encoder and
     decoder weights, feature statistics), ``latents.safetensors`` (held-out latents and
-    labels, for the plot) and ``config.json`` (with the classifier accuracies) to ``out``."""
+    labels, for the plot) and ``config.json`` (with the classifier accuracies) to ``out``.
+
+    Raises :class:`NotEnoughData` (a ``ValueError``) instead of reporting a meaningless
+    accuracy when the dataset is too small (:func:`check_enough_data`): before simulating
+    for ``episodes_per_value < 2``, after the split when a trait value has no training
+    episode."""
     import torch
     from tqdm.auto import tqdm
 
+    check_enough_data(cfg)
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     data = generate_dataset(cfg, base)
     t_data = time.time() - t0
     test = _split(data["episodes"], cfg.test_fraction, cfg.seed)
+    _check_split(cfg, data, test)
     x = data["windows"]
     mean = x[~test].reshape(-1, x.shape[-1]).mean(0)
     std = x[~test].reshape(-1, x.shape[-1]).std(0) + 1e-6
