@@ -148,10 +148,13 @@ def _sigterm_exits():
 def _stop(pool) -> None:
     """Terminate every worker of ``pool`` and their process groups, without waiting for
     the items they run; SIGINT and SIGTERM wait until this is done (a few seconds)."""
-    masked = hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread()
+    masked = (hasattr(signal, "pthread_sigmask")
+              and threading.current_thread() is threading.main_thread())
     if masked:
         old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
     try:
+        # ProcessPoolExecutor has no public way to stop workers that are running an item
+        # (shutdown waits for them), so its process table is read directly.
         procs = list((getattr(pool, "_processes", None) or {}).values())
         pool.shutdown(wait=False, cancel_futures=True)
         for proc in procs:

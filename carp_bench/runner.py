@@ -196,7 +196,8 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[Episo
                 else _ok_record(ep, hold_steps, core.episode_metrics(b))
                 for b, ep in enumerate(episodes)]
     except (PolicyCallFailed, SimulationError) as err:
-        err.ring_traits = [ring[0] for ring in getattr(core, "traits", None) or []]  # for the records
+        # the traits sampled for each ring, for the failed records
+        err.ring_traits = [ring[0] for ring in getattr(core, "traits", None) or []]
         raise
     finally:
         core.close()

@@ -145,3 +145,67 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
 def _assert_same_result(out: Path, reference: Path) -> None:
     mine, theirs = json.loads(out.read_text()), json.loads(reference.read_text())
     assert mine["episodes"] == theirs["episodes"] and mine["results"] == theirs["results"]
+
+
+SLOW_POLICY = """
+import time
+import numpy as np
+from carp_bench.policies import Advisor
+
+
+class Slow(Advisor):
+    name = "slow"
+
+    def advise(self, obs):
+        time.sleep(0.2)  # 60 holds: 12 s a batch
+        return np.full(len(obs), 8.0)
+
+
+def make(scenario, hold_steps, **options):
+    return Slow()
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not os.path.isdir("/proc"), reason="reads the process tree from /proc")
+def test_workers_of_a_parent_killed_with_sigkill_exit_by_themselves(tmp_path):
+    """SIGKILL cannot be handled: the workers, mid-batch of a slow policy, notice that
+    their parent is gone and exit, instead of running their batch out."""
+    from carp_bench.leaderboard.submission import write_manifest
+
+    sub = tmp_path / "slow"
+    sub.mkdir()
+    (sub / "slow_policy.py").write_text(SLOW_POLICY)
+    write_manifest(sub, name="slow", authors=["Test User"], contact="test@example.org",
+                   scenario="carp/Ring-v0", hold_steps=[50], kind="entry_point",
+                   policy={"entry_point": "slow_policy:make", "path": ".", "options": {}})
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(
+        [str(REPO)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])}
+    cmd = [sys.executable, "-m", "carp_bench", "submit", str(sub), "--trust-code",
+           "--episodes", "50", "--hold-steps", "50", "--executor", "local", "--workers", "2",
+           "--no-progress", "--out", str(tmp_path / "slow.json")]
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    tree: dict[int, str] = {}
+    partial = tmp_path / "slow.json.partial.jsonl"
+    deadline = time.perf_counter() + 30
+    while proc.poll() is None and time.perf_counter() < deadline:
+        tree.update(_descendants(proc.pid))
+        if len(tree) >= 3 and partial.exists():  # scoring, two workers (and a tracker) up
+            break
+        time.sleep(0.02)
+    time.sleep(4.0)  # well into their first batch (of 12 s)
+    tree.update(_descendants(proc.pid))
+    assert proc.poll() is None, "submit ended before it could be killed"
+    proc.kill()
+    proc.wait()
+    killed = time.perf_counter()
+    assert len(tree) >= 2, "the workers never started"
+    while _alive(tree) and time.perf_counter() < killed + 8:
+        time.sleep(0.05)
+    left = _alive(tree)
+    for pid in left:
+        with contextlib.suppress(OSError):
+            os.kill(pid, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their parent"
+    assert time.perf_counter() - killed < 5

@@ -12,8 +12,9 @@ from gymnasium import spaces
 from carp_bench.envs.observations import ADVISOR_OBS_DIM, DRIVER_OBS_DIM, TRAIT_OBS_DIM
 from carp_bench.scenarios import Scenario
 
-__all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space", "driver_observation_space",
-           "driver_action_space", "decode_driver_action", "TRAIT_OBS_DIM", "check_max_cycles"]
+__all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space",
+           "driver_observation_space", "driver_action_space", "decode_driver_action",
+           "TRAIT_OBS_DIM", "check_max_cycles"]
 
 
 def advisor_observation_space(observe_traits: bool) -> spaces.Box:
