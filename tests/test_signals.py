@@ -97,8 +97,14 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
                                     stdout=subprocess.DEVNULL, stderr=stderr)
         tree: dict[int, str] = {}
         start_try = time.perf_counter()
-        # a moment in what is left of the run (start-up, then the batches not yet kept)
-        fire = start_try + rng.uniform(0.2, 0.6 + (full - 0.6) * (BATCHES - before) / BATCHES)
+        if attempt < 2:  # during start-up: imports, the pool starting
+            fire = start_try + rng.uniform(0.1, 1.0)
+        else:  # once the workers are up, a moment in what is left of the run
+            while len(tree) < 2 and proc.poll() is None and time.perf_counter() < start_try + 30:
+                tree.update(_descendants(proc.pid))
+                time.sleep(0.01)
+            left_s = max(0.3, (full - 1.0) * (BATCHES - before) / BATCHES)
+            fire = time.perf_counter() + rng.uniform(0.0, left_s)
         while time.perf_counter() < fire and proc.poll() is None:
             tree.update(_descendants(proc.pid))
             time.sleep(0.02)
