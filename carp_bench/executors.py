@@ -13,7 +13,8 @@ Stopping. The ``local`` pool never outlives the generator: when the caller stops
 (Ctrl-C's ``KeyboardInterrupt``, an exception, ``close()``), and on ``SIGTERM`` (turned
 into ``SystemExit(143)`` while the pool runs, where this is the main thread and SIGTERM
 has its default action), every worker and what it started is terminated (``SIGTERM``,
-then ``SIGKILL`` after :data:`STOP_GRACE_S`) instead of waiting for the running items.
+then ``SIGKILL`` after :data:`STOP_GRACE_S`) instead of waiting for the running items;
+further SIGINT/SIGTERM are ignored until that is done.
 Each worker is its own process group (so a terminal's Ctrl-C reaches the parent only,
 which then stops them) and exits by itself if its parent dies (checked every
 :data:`ORPHAN_CHECK_S`), so even a parent killed with ``SIGKILL`` leaves no worker behind.
@@ -101,8 +102,9 @@ def _local(fn, items, workers: int):
         os.environ[v] = "1"
     pool = None
     finished = False
-    try:
-        with _sigterm_exits():
+    before = set(mp.active_children())
+    with _stop_signals_once():  # around the clean-up too: a second signal cannot cut it short
+        try:
             pool = ProcessPoolExecutor(max_workers=min(workers, len(items)),
                                        mp_context=mp.get_context("spawn"),
                                        initializer=_worker_init, initargs=(os.getpid(),))
@@ -112,63 +114,84 @@ def _local(fn, items, workers: int):
                 for fut in done:
                     yield fut.result()
             finished = True
-    finally:
-        if pool is not None:
-            if finished:
-                pool.shutdown(wait=True)
-            else:
-                _stop(pool)
-        for v, value in saved.items():
-            if value is None:
-                os.environ.pop(v, None)
-            else:
-                os.environ[v] = value
+        finally:
+            if pool is not None:
+                if finished:
+                    pool.shutdown(wait=True)
+                else:
+                    _stop(pool, [p for p in mp.active_children() if p not in before])
+            for v, value in saved.items():
+                if value is None:
+                    os.environ.pop(v, None)
+                else:
+                    os.environ[v] = value
 
 
 @contextlib.contextmanager
-def _sigterm_exits():
-    """While inside, SIGTERM raises ``SystemExit(143)`` (so ``finally`` blocks run and the
-    workers are stopped), where this is the main thread and SIGTERM has its default
-    action; elsewhere nothing changes."""
-    if (threading.current_thread() is not threading.main_thread()
-            or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL):
+def _stop_signals_once():
+    """While inside (on the main thread, for the signals left at their defaults): the first
+    SIGINT raises ``KeyboardInterrupt`` and the first SIGTERM ``SystemExit(143)``, so the
+    ``finally`` blocks run and stop the workers; any later SIGINT or SIGTERM is ignored
+    until they have (``timeout -s INT`` sends two at once: to the process, then to its
+    group), so the clean-up is never cut short. Elsewhere nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
+    fired = []
 
-    def _exit(signum, frame):
+    def _once(signum, frame):
+        if fired:
+            return  # already stopping
+        fired.append(signum)
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
         raise SystemExit(128 + signum)
 
-    signal.signal(signal.SIGTERM, _exit)
+    previous = {}
+    for sig, default in ((signal.SIGINT, signal.default_int_handler),
+                         (signal.SIGTERM, signal.SIG_DFL)):
+        if signal.getsignal(sig) is default:
+            previous[sig] = signal.signal(sig, _once)
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
-def _stop(pool) -> None:
-    """Terminate every worker of ``pool`` and their process groups, without waiting for
-    the items they run; SIGINT and SIGTERM wait until this is done (a few seconds)."""
-    masked = (hasattr(signal, "pthread_sigmask")
-              and threading.current_thread() is threading.main_thread())
-    if masked:
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})
-    try:
-        # ProcessPoolExecutor has no public way to stop workers that are running an item
-        # (shutdown waits for them), so its process table is read directly.
-        procs = list((getattr(pool, "_processes", None) or {}).values())
-        pool.shutdown(wait=False, cancel_futures=True)
-        for proc in procs:
-            _signal_worker(proc, signal.SIGTERM)
-        deadline = time.monotonic() + STOP_GRACE_S
-        for proc in procs:
-            proc.join(max(0.0, deadline - time.monotonic()))
-        for proc in procs:
-            if proc.is_alive():
-                _signal_worker(proc, signal.SIGKILL)
-                proc.join(1.0)
-    finally:
-        if masked:
-            signal.pthread_sigmask(signal.SIG_SETMASK, old)
+def _stop(pool, children) -> None:
+    """Terminate every worker of ``pool`` (and their process groups) without waiting for
+    the items they run: the pool's processes and ``children`` (the processes started
+    while it ran, which include a worker interrupted before the pool recorded it)."""
+    # ProcessPoolExecutor has no public way to stop workers that are running an item
+    # (shutdown waits for them), so its process table is read directly.
+    procs = {p.pid: p for p in (getattr(pool, "_processes", None) or {}).values()}
+    procs.update((p.pid, p) for p in children)
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in procs.values():
+        _signal_worker(proc, signal.SIGTERM)
+    deadline = time.monotonic() + STOP_GRACE_S
+    for proc in procs.values():
+        proc.join(max(0.0, deadline - time.monotonic()))
+    for proc in procs.values():
+        if proc.is_alive():
+            _signal_worker(proc, signal.SIGKILL)
+            proc.join(1.0)
+    _release_manager(pool)
+
+
+def _release_manager(pool) -> None:
+    """Let the pool's manager thread end; if it still waits after :data:`STOP_GRACE_S`
+    (on workers that are gone), take it off the list that ``concurrent.futures`` joins
+    at interpreter exit, so the exit cannot hang on it."""
+    thread = getattr(pool, "_executor_manager_thread", None)
+    if thread is None:
+        return
+    thread.join(STOP_GRACE_S)
+    if thread.is_alive():
+        from concurrent.futures import process
+
+        getattr(process, "_threads_wakeups", {}).pop(thread, None)
 
 
 def _signal_worker(proc, sig: int) -> None:
