@@ -66,13 +66,23 @@ def test_unknown_joystick_index(capsys):
      "--input keyboard needs a window and a person; allowed with --headless: --input scripted"),
     (["drive", "--policy", "rp", "--units", "knots", "--headless"], "units='knots' is invalid"),
     (["study", "analyze", "/nonexistent/study"], "DIR '/nonexistent/study' is invalid"),
-    (["drive", "--policy", "rp", "--hold-steps", "0"], "hold_steps=0 is invalid; allowed: an int >= 1"),
-    (["drive", "--policy", "rp", "--scenario", "nowhere/Ring-v9"], "scenario='nowhere/Ring-v9' is unknown"),
 ])
 def test_bad_input_names_the_parameter(argv, message, capsys):
     if argv[0] == "study":
         pytest.importorskip("pandas")
     assert main(argv) == 2
+    assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["drive", "--policy", "rp", "--hold-steps", "0"], "--hold-steps: '0' is invalid; allowed: an int >= 1"),
+    (["drive", "--policy", "rp", "--scenario", "nowhere/Ring-v9"], "scenario='nowhere/Ring-v9' is unknown"),
+    (["drive", "--policy", "rp", "--seed", "-1"], "--seed: '-1' is invalid; allowed: an int >= 0"),
+])
+def test_the_shared_arguments_are_validated_by_the_parser(argv, message, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        main(argv)
+    assert exit_.value.code == 2
     assert message in capsys.readouterr().err
 
 

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from carp_bench.cli.common import Command
+from carp_bench.cli.common import Command, add_hold_steps, add_scenario, add_seed
 
 __all__ = ["COMMANDS"]
 
@@ -76,11 +76,11 @@ def _configure_drive(p: argparse.ArgumentParser) -> None:
     p.epilog = _DRIVE_EXAMPLE
     p.formatter_class = argparse.RawDescriptionHelpFormatter
     p.add_argument("--policy", required=True, help="advisor (a registered policy, e.g. rp, perp)")
-    p.add_argument("--hold-steps", type=int, default=100, help="hold length δ [steps]")
-    p.add_argument("--scenario", default="carp/Ring-v0", help="registered scenario id")
+    add_hold_steps(p, 100)
+    add_scenario(p)
     p.add_argument("--trial-s", type=float, default=300.0, help="advised driving [s]")
     p.add_argument("--warmup-s", type=float, default=30.0, help="driving without advice first [s]")
-    p.add_argument("--seed", type=int, default=0, help="traffic seed")
+    add_seed(p, help="traffic seed")
     p.add_argument("--units", default="mph", help="speedometer units: mps, kmh, mph")
     p.add_argument("--band", type=float, default=1.0, help="green band half-width [m/s]")
     p.add_argument("--questionnaire", action="store_true",
