@@ -11,7 +11,9 @@ worker process call it, and so should a script that makes built-in policies by n
 * ``followerstopper`` and ``pi-saturation``: the wave-dampening controllers of Stern et
   al. (2018), used as speed advice held for the hold;
 * ``shared``: one advisor shared by every advised vehicle, trained at 10 % penetration
-  (:mod:`carp_bench.training.shared`).
+  (:mod:`carp_bench.training.shared`);
+* ``oracle-offset`` and ``adaptive-offset``: the reference advisors of SPEC section 10
+  (constant advice ``v* - m`` from the true offset; the same from an estimate of it).
 
 The learned ones are shipped inside the package under ``carp_bench/_baselines/<name>/
 d<hold_steps>/`` (``policy.safetensors`` + ``config.json``), so a pip-installed user can
@@ -41,6 +43,7 @@ __all__ = [
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies",
+    "OracleOffset", "AdaptiveOffset",
 ]
 
 #: The learned baselines shipped with the package, and the scenario they were trained on.
@@ -406,6 +409,86 @@ class PISaturation(Advisor):
         return {"name": self.name, "memory_s": self.memory_s}
 
 
+# ---------------------------------------------------------------------------- references
+def _offsets_from_traits(obs: np.ndarray) -> np.ndarray:
+    """The true offsets [m/s] from TA-RP observations (the normalised offset is entry 4:
+    ``(m - min) / (max - min)`` over the spec's offsets)."""
+    from carp_bench.behaviour.driver import OFFSETS_MPS
+
+    lo, hi = min(OFFSETS_MPS), max(OFFSETS_MPS)
+    return np.asarray(obs, dtype=float)[:, 4] * (hi - lo) + lo
+
+
+class OracleOffset(Advisor):
+    """SPEC section 10's ``oracle-offset``: constant advice ``clip(v* - m, 0, A_max)``, with
+    ``v*`` the scenario's OSL speed and ``m`` the driver's true intentional offset, so that
+    the driver drives at ``v*``. It observes the true traits: privileged, a yardstick
+    rather than an upper bound (advice that changes over time can beat it)."""
+
+    name = "oracle-offset"
+    observe_traits = True
+
+    def __init__(self, scenario: Scenario, osl_speed_mps: float) -> None:
+        self.scenario = get_scenario(scenario)
+        self.osl_speed_mps = float(osl_speed_mps)
+
+    def advise(self, observations):
+        offset = _offsets_from_traits(observations)
+        return np.clip(self.osl_speed_mps - offset, 0.0, self.scenario.max_advice_mps)
+
+    def describe(self):
+        return {"name": self.name, "osl_speed_mps": self.osl_speed_mps}
+
+
+class AdaptiveOffset(Advisor):
+    """A no-trait adaptive rule (SPEC section 10): estimate the driver's offset from what
+    the advisor sees, and advise ``clip(v* - m_hat, 0, A_max)``.
+
+    At each hold boundary, if the ego drove freely during the hold (gap to the leader
+    above ``free_gap_m`` and the leader not slower than the speed the ego aimed at, less
+    ``tolerance_mps``), the ego's speed minus the advice of the last hold is a sample of
+    the driver's offset: ``m_hat <- m_hat + gain * (v_ego - a_prev - m_hat)``. Otherwise
+    (held up by traffic) the estimate is kept. ``m_hat`` starts at 0, so the first advice
+    is the OSL speed. It sees only the PC state at hold boundaries and its own advice.
+
+    Constants (``gain = 0.8``, ``free_gap_m = 10``, ``tolerance_mps = 2``) were chosen on
+    60 episodes of run seed 3 (``carp-bench evaluate`` at δ = 50, 70, 100), not on the
+    seeds of Table 1 (run seed 0) or of the board's protocol.
+    """
+
+    name = "adaptive-offset"
+
+    def __init__(self, scenario: Scenario, osl_speed_mps: float, gain: float = 0.8,
+                 free_gap_m: float = 10.0, tolerance_mps: float = 2.0) -> None:
+        if not 0.0 < gain <= 1.0:
+            raise ValueError(f"gain={gain!r} is invalid; allowed: a number in (0, 1]")
+        self.scenario = get_scenario(scenario)
+        self.osl_speed_mps = float(osl_speed_mps)
+        self.gain, self.free_gap_m, self.tolerance_mps = float(gain), float(free_gap_m), float(tolerance_mps)
+        self.reset(0)
+
+    def reset(self, num_envs: int) -> None:
+        self.offset_estimate_mps = np.zeros(num_envs)
+        self._previous = np.full(num_envs, np.nan)
+
+    def advise(self, observations):
+        v_ego, v_lead, gap = _pc_state(observations, self.scenario)
+        if self._previous.shape != v_ego.shape:
+            self.reset(len(v_ego))
+        aimed = self._previous + self.offset_estimate_mps
+        free = ~np.isnan(self._previous) & (gap > self.free_gap_m) & (v_lead > aimed - self.tolerance_mps)
+        error = v_ego - aimed
+        self.offset_estimate_mps = np.where(free, self.offset_estimate_mps + self.gain * error,
+                                            self.offset_estimate_mps)
+        self._previous = np.clip(self.osl_speed_mps - self.offset_estimate_mps, 0.0,
+                                 self.scenario.max_advice_mps)
+        return self._previous.copy()
+
+    def describe(self):
+        return {"name": self.name, "osl_speed_mps": self.osl_speed_mps, "gain": self.gain,
+                "free_gap_m": self.free_gap_m, "tolerance_mps": self.tolerance_mps}
+
+
 # ---------------------------------------------------------------------------- shipped
 def baseline_dir(name: str, hold_steps: int) -> Path:
     """Folder of a shipped baseline inside the installed package."""
@@ -503,7 +586,8 @@ def _shared_policy(scenario, hold_steps, path=None, **_):
 
 def load_builtin_policies() -> None:
     """Register every built-in policy by name (idempotent): ``osl``, ``idm``, the learned
-    baselines, ``followerstopper``, ``pi-saturation`` and ``shared``.
+    baselines, ``followerstopper``, ``pi-saturation``, ``shared`` and the reference
+    advisors ``oracle-offset`` and ``adaptive-offset``.
 
     Nothing registers on import: the CLI, the leaderboard's workers and the experiment
     workers call this, so every process knows the same policies.
@@ -516,3 +600,7 @@ def load_builtin_policies() -> None:
     register_policy("pi-saturation", lambda scenario, hold_steps, **_:
                     PISaturation(scenario, hold_steps))
     register_policy("shared", _shared_policy)
+    register_policy("oracle-offset", lambda scenario, hold_steps, speed_mps=None, **_:
+                    OracleOffset(scenario, osl_speed(get_scenario(scenario), speed_mps)))
+    register_policy("adaptive-offset", lambda scenario, hold_steps, speed_mps=None, **_:
+                    AdaptiveOffset(scenario, osl_speed(get_scenario(scenario), speed_mps)))

@@ -12,7 +12,7 @@ from typing import Callable
 
 import numpy as np
 
-from carp_bench.scenarios import Scenario
+from carp_bench.scenarios import Scenario, get_scenario
 
 __all__ = ["Advisor", "ConstantAdvice", "NoAdvice", "make_policy", "register_policy",
            "policy_names", "osl_speed", "register_reference_policies"]
@@ -80,12 +80,13 @@ def policy_names() -> list[str]:
     return sorted(_POLICIES)
 
 
-def make_policy(name: str, scenario: Scenario, hold_steps: int, **options) -> Advisor:
-    """The policy registered as ``name`` for this scenario and hold length."""
+def make_policy(name: str, scenario: str | Scenario, hold_steps: int, **options) -> Advisor:
+    """The policy registered as ``name`` for this scenario (an id or a :class:`Scenario`)
+    and hold length."""
     if name not in _POLICIES:
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()} (the "
                          "built-in policies are registered by carp_bench.load_builtin_policies())")
-    return _POLICIES[name](scenario=scenario, hold_steps=hold_steps, **options)
+    return _POLICIES[name](scenario=get_scenario(scenario), hold_steps=hold_steps, **options)
 
 
 def osl_speed(scenario: Scenario, speed_mps: float | None = None) -> float:

@@ -33,9 +33,11 @@ PAPER_TABLE1: dict[str, dict[int, tuple[tuple[float, float], ...]]] = {
              70: ((7.15, 0.91), (7.55, 0.95), (2.83, 1.07)),
              100: ((7.36, 0.44), (7.80, 0.50), (3.16, 1.04))},
 }
-#: Rows of our Table 1: the paper's, then references and the model-based advisors.
-TABLE1_POLICIES = ("osl", "pcp", "ta-rp", "rp", "perp", "idm", "followerstopper",
-                   "pi-saturation")
+#: Rows of our Table 1: the paper's, then the references of SPEC section 10 (``idm``,
+#: ``oracle-offset``, which observes the true traits, and the no-trait ``adaptive-offset``)
+#: and the model-based advisors.
+TABLE1_POLICIES = ("osl", "pcp", "ta-rp", "rp", "perp", "idm", "oracle-offset",
+                   "adaptive-offset", "followerstopper", "pi-saturation")
 HOLDS = (50, 70, 100)
 
 
