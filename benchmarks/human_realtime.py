@@ -4,7 +4,7 @@
 
 Drives 30 s of warm-up and 270 s of advice (3000 steps of 0.1 s) with the scripted
 participant at real time (speed-up 1), drawing every frame, and writes the loop's timing
-(period, lateness, late advice) and writes them to ``runs/human_realtime.json``.
+(period, lateness, late advice) to ``runs/human_realtime.json``.
 """
 
 from __future__ import annotations

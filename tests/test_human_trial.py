@@ -152,14 +152,19 @@ def test_perp_logs_the_humans_latents_per_hold(surface):
     assert np.ptp(lat[first:], axis=0).max() > 1e-3  # they follow the human's trajectory
 
 
-def test_step_rate_with_an_accelerated_clock(surface):
-    cfg = TrialConfig("rp", 50, trial_s=20.0, warmup_s=0.0, speedup=10.0)
+def test_the_loop_never_runs_ahead_of_its_clock(surface):
+    """Pacing, not speed (the step rate is measured by benchmarks/human_realtime.py): no
+    step starts before its tick is due, and the lateness logged is the time past it."""
+    cfg = TrialConfig("rp", 50, trial_s=10.0, warmup_s=0.0, speedup=20.0)
     log = run_trial(cfg, make_advisor("rp", cfg.scenario, 50), KeyboardInput(),
                     participant=ScriptedParticipant(), surface=surface,
                     view=DriveView(cfg.env_scenario))
-    rt = realtime_stats(log)
-    assert rt["mean_period_s"] == pytest.approx(0.01, abs=0.001)
-    assert rt["late_holds"] == 0
+    n = log.steps_done
+    due = np.arange(n) * cfg.env_scenario.step_s / 20.0
+    assert n == 100
+    assert (log.wall_s[:n] >= due - 1e-9).all()
+    assert (log.lateness_s[:n] >= 0).all()
+    assert realtime_stats(log)["wall_s"] >= due[-1] - due[0] - 1e-9
 
 
 def test_advice_outside_the_range_is_clipped(surface):
