@@ -1,6 +1,8 @@
 """The safe policy formats: an MLP as numbers, written as safetensors or as ONNX.
 
-**safetensors MLP** (kind ``safetensors``). Tensors, all float32:
+**safetensors MLP** (kind ``safetensors``). Tensors, float32 (float64 is accepted and
+converted to float32 on load: the forward pass runs in float32, so float64 adds size, not
+precision; any other dtype is refused):
 
 * ``layers.{i}.weight`` of shape ``(out_i, in_i)`` and ``layers.{i}.bias`` ``(out_i,)``
   for ``i = 0 .. L-1``; ``in_0`` is the observation size (3, or 5 when the manifest says
@@ -128,10 +130,14 @@ def load_safetensors(path: str | Path, activation: str | None = None,
     expected = {f"layers.{i}.{p}" for i in range(n) for p in ("weight", "bias")}
     if output == "argmax":
         expected.add("advice_levels_mps")
+    for key, t in tensors.items():
+        if t.dtype not in (np.float32, np.float64):
+            raise ValueError(f"{path.name}: tensor {key!r} has dtype {t.dtype}; allowed: float32 "
+                             "(float64 is converted to float32)")
     missing, extra = expected - set(tensors), set(tensors) - expected
     if missing or extra:
         raise ValueError(f"{path.name}: missing tensors {sorted(missing)}, unexpected "
-                         f"{sorted(extra)}")
+                         f"{sorted(extra)[:10]}" + (f" and {len(extra) - 10} more" if len(extra) > 10 else ""))
     f32 = lambda a: np.asarray(a, dtype=np.float32)  # noqa: E731
     return MLP(weights=tuple(f32(tensors[f"layers.{i}.weight"]) for i in range(n)),
                biases=tuple(f32(tensors[f"layers.{i}.bias"]) for i in range(n)),
