@@ -15,7 +15,7 @@ from typing import Sequence
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
-           "BOARD_COLUMNS"]
+           "render_board", "BOARD_COLUMNS"]
 
 #: The board's metric columns: (metric name, how shown). ``"pm"``: mean ± std; ``"iqm"``:
 #: IQM [CI]; ``"count"``: the count. Headings and decimals come from the metrics table.
@@ -25,8 +25,35 @@ BOARD_COLUMNS: tuple[tuple[str, str], ...] = (
     ("advice_mean_abs_change_mps", "pm"), ("advice_jumps", "pm"))
 
 
-def _md(text: str) -> str:
-    return text.replace("|", "\\|")
+#: Characters with a meaning in Markdown or HTML, escaped with a backslash in a cell.
+_MD_SPECIAL = set("\\`*_{}[]()#+!|~:")
+_HTML = {"<": "&lt;", ">": "&gt;", "&": "&amp;", '"': "&quot;"}
+
+
+def _md(text) -> str:
+    """Any value as the text of one Markdown table cell: newlines and other control
+    characters become spaces, HTML is entity-escaped, and every Markdown punctuation
+    character (``|`` included, so a cell never splits a row) is backslash-escaped, so
+    that a submitter's text shows as typed and never as a link, heading, image or tag."""
+    out = []
+    for ch in str(text):
+        if ch in "\r\n\t" or ord(ch) < 32 or 0x7f <= ord(ch) <= 0x9f or ch in "\u2028\u2029":
+            out.append(" ")
+        elif ch in _HTML:
+            out.append(_HTML[ch])
+        elif ch in _MD_SPECIAL:
+            out.append("\\" + ch)
+        else:
+            out.append(ch)
+    return "".join(out).strip()
+
+
+def _link_target(path: str) -> str:
+    """A relative link target: percent-encoded, so it can close no link and start no
+    scheme (``javascript:`` cannot survive: ``:`` is encoded)."""
+    from urllib.parse import quote
+
+    return quote(str(path), safe="/-_.~")
 
 
 def _heading(name: str, shown: str) -> str:
@@ -40,10 +67,24 @@ def _cell(aggregates: dict, name: str, shown: str) -> str:
     return _iqm(stat) if shown == "iqm" else m.format(stat)
 
 
-def load_results(leaderboard_dir: str | Path) -> list[dict]:
-    """Every result file under ``leaderboard_dir`` (submissions/ excluded), sorted by path."""
+def _authors(authors) -> str:
+    """The authors' cell: each name escaped (:func:`_md`), at most 100 characters each."""
+    if isinstance(authors, str):
+        authors = [authors]
+    if not isinstance(authors, list):
+        return "–"
+    return ", ".join(_md(str(a)[:100]) for a in authors[:20])
+
+
+def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> list[dict]:
+    """Every result file under ``leaderboard_dir`` (submissions/ excluded), sorted by path.
+
+    A file that is not a result, or a result too malformed to render (missing or mistyped
+    fields), is left out; its path and why go to ``skipped`` when a list is given.
+    """
     root = Path(leaderboard_dir)
     out = []
+    skipped = skipped if skipped is not None else []
     for path in sorted(root.rglob("*.json")):
         if "submissions" in path.relative_to(root).parts:
             continue
@@ -51,8 +92,17 @@ def load_results(leaderboard_dir: str | Path) -> list[dict]:
             data = json.loads(path.read_text())
         except json.JSONDecodeError:
             continue
-        if isinstance(data, dict) and data.get("format", "").startswith("carp-bench-result/"):
+        if isinstance(data, dict) and str(data.get("format", "")).startswith("carp-bench-result/"):
             data["_path"] = path.relative_to(root).as_posix()
+            try:  # a result that cannot be rendered alone is left out, not the whole board
+                render_markdown([data])
+                plot_rows = [ranked([data], data["scenario"], h) for h in data["hold_steps"]]
+                for rows in plot_rows:
+                    for _, a in rows:
+                        [float(x) for x in (a["cf"]["iqm"], a["cf"]["mean"], *a["cf"]["iqm_ci"])]
+            except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+                skipped.append((data["_path"], f"{type(err).__name__}: {str(err)[:100]}"))
+                continue
             out.append(data)
     return out
 
@@ -126,15 +176,15 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
     for sc in scenarios:
         mine = [r for r in results if r["scenario"] == sc]
         proto = next((r["protocol"] for r in mine if r["protocol"].get("published")), None)
-        out += [f"## {sc}", ""]
+        out += [f"## {_md(sc)}", ""]
         if proto:
-            out += [f"Protocol `{proto['full_id']}` (sha256 `{proto['hash'][:12]}`), backend "
-                    f"`{proto['backend']}`, policy time budget {proto['step_time_budget_s']:g} s "
-                    "per call.", ""]
+            out += [f"Protocol {_md(proto['full_id'])} (sha256 {_md(str(proto['hash'])[:12])}), "
+                    f"backend {_md(proto['backend'])}, policy time budget "
+                    f"{float(proto['step_time_budget_s']):g} s per call.", ""]
         if sc in protocols:
             out += [protocol_paragraph(protocols[sc]), ""]
         if sc in plots:
-            out += [f"![CF with 95 % CI]({plots[sc]})", ""]
+            out += [f"![CF with 95 % CI]({_link_target(plots[sc])})", ""]
         for hold in _holds(mine, sc):
             rows = ranked(mine, sc, hold)
             if not rows:
@@ -147,7 +197,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
             current = protocols[sc].hash if sc in protocols else None
             for rank, (r, a) in enumerate(rows, 1):
                 sub = r["submission"]
-                name = f"[{sub['name']}]({r['_path']})" if "_path" in r else sub["name"]
+                name = (f"[{_md(sub['name'])}]({_link_target(r['_path'])})" if "_path" in r
+                        else _md(sub["name"]))
                 flag = "" if a["complete"] else " ⚠ incomplete"
                 if a.get("sigma_floored"):
                     flag += f" (σ floored at 0.01 m/s in {a['sigma_floored']} episodes)"
@@ -156,7 +207,7 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 out.append(
                     f"| {rank if a['complete'] else '–'} | {name}{flag} | "
                     + " | ".join(_cell(a, n, how) for n, how in BOARD_COLUMNS) + " | "
-                    f"{a['episodes_ok']} / {a['episodes']} | {', '.join(sub['authors'])} |")
+                    f"{a['episodes_ok']} / {a['episodes']} | {_authors(sub.get('authors'))} |")
             out.append("")
             for trait, label, unit in (("offset_mps", "offset", "m/s"),
                                        ("reaction_time_s", "reaction time", "s")):
@@ -168,21 +219,25 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                         "|---|" + "---|" * len(values)]
                 for r, a in rows:
                     cells = {row[trait]: row for row in a["per_trait"][trait]}
-                    out.append(f"| {r['submission']['name']} | " + " | ".join(
+                    out.append(f"| {_md(r['submission']['name'])} | " + " | ".join(
                         f"{_pm(cells[v]['cf'])} ({cells[v]['episodes']})" if v in cells else "–"
                         for v in values) + " |")
                 out.append("")
     if not scenarios:
         out += ["No results yet.", ""]
     out += ["## Submitting", "",
+            "The submitter's contract (the observation's layout and units, the output, the "
+            "limits, torch → ONNX and safetensors examples) is [SUBMITTING.md](../SUBMITTING.md).",
+            "",
             "1. Make a directory with `manifest.json` (name, authors, contact, scenario, "
             "hold_steps, kind, policy) and the policy: ONNX, a safetensors MLP, or a Python "
-            "entry point (scored only with `--trust-code`); see "
-            "`carp_bench/leaderboard/submission.py`. A Stable-Baselines3 model: `carp-bench "
-            "export-sb3 MODEL.zip DIR --name NAME --authors ... --contact ...`. Pickles are "
-            "refused.",
+            "entry point (scored only with `--trust-code`). A Stable-Baselines3 model: "
+            "`carp-bench export-sb3 MODEL.zip DIR --name NAME --authors ... --contact ...`. "
+            "Pickles are refused; the files may hold 32 MiB in all.",
             "2. `carp-bench submit DIR` runs the protocol and writes "
-            "`leaderboards/<scenario>/<name>.json` (interrupted runs resume).",
+            "`leaderboards/<scenario>/<name>.json` (interrupted runs resume). A name on the "
+            "board belongs to its submission: another submission under it is refused unless "
+            "`--replace` is given, and the built-ins' names are theirs alone.",
             "3. `carp-bench leaderboard` re-renders this page; `carp-bench verify FILE` checks a "
             "result.",
             "",
@@ -240,14 +295,23 @@ def plot_cf_intervals(results: Sequence[dict], scenario: str, path: str | Path) 
 
 def render_leaderboard(leaderboard_dir: str | Path = "leaderboards", plot: bool = True) -> Path:
     """Write ``<dir>/README.md`` and ``<dir>/<scenario>/cf_ci.png``; return the README path."""
+    return render_board(leaderboard_dir, plot)["readme"]
+
+
+def render_board(leaderboard_dir: str | Path = "leaderboards", plot: bool = True) -> dict:
+    """Write the board (as :func:`render_leaderboard`) and say what was written:
+    ``{"readme": Path, "plots": [Path], "results": n, "ranked": {scenario: {hold: n}},
+    "skipped": [(path, why)]}``."""
     root = Path(leaderboard_dir)
-    results = load_results(root)
+    skipped: list = []
+    results = load_results(root, skipped)
     plots = {}
+    written = []
     for sc in sorted({r["scenario"] for r in results}):
         if any(ranked(results, sc, h) for h in _holds(results, sc)):
             rel = f"{sc}/cf_ci.png"
             if plot:
-                plot_cf_intervals(results, sc, root / rel)
+                written.append(plot_cf_intervals(results, sc, root / rel))
             if (root / rel).exists():  # without plot=True, link the one already there
                 plots[sc] = rel
     from carp_bench.leaderboard.protocol import get_protocol, protocol_ids
@@ -256,4 +320,7 @@ def render_leaderboard(leaderboard_dir: str | Path = "leaderboards", plot: bool 
                  if sc in protocol_ids()}
     readme = root / "README.md"
     readme.write_text(render_markdown(results, plots, protocols))
-    return readme
+    counts = {sc: {h: len(ranked(results, sc, h)) for h in _holds(results, sc)}
+              for sc in sorted({r["scenario"] for r in results})}
+    return {"readme": readme, "plots": written, "results": len(results), "ranked": counts,
+            "skipped": skipped}
