@@ -122,16 +122,31 @@ def resumable(sub: Submission, protocol: Protocol, out: str | Path) -> int:
     return len(_load_partial(out.with_name(out.name + ".partial.jsonl"), _header(sub, protocol)))
 
 
-def _portable_path(path: Path) -> str:
+def board_root(result_file: str | Path, scenario_id: str) -> Path:
+    """The board a result file belongs to: ``<board>`` of ``<board>/<scenario>/<name>.json``
+    (the scenario id's ``/`` makes sub-directories), else the file's own directory."""
+    parent = Path(result_file).resolve().parent
+    parts = scenario_id.split("/")
+    if len(parent.parts) > len(parts) and list(parent.parts[-len(parts):]) == parts:
+        return parent.parents[len(parts) - 1]
+    return parent
+
+
+def _portable_path(path: Path, base: Path | None = None) -> str:
+    """``path`` relative to ``base`` (the board; default the working directory), with
+    ``..`` where it lies outside; never absolute (a result names no one's home folder)."""
+    base = (base or Path.cwd()).resolve()
     try:
-        return path.resolve().relative_to(Path.cwd().resolve()).as_posix()
-    except ValueError:
-        return str(path.resolve())
+        return Path(os.path.relpath(path.resolve(), base)).as_posix()
+    except ValueError:  # another drive (Windows): the folder's name is all that is portable
+        return path.resolve().name
 
 
 def assemble(sub: Submission, protocol: Protocol, chunks: dict[str, dict],
-             env: dict | None = None) -> dict:
-    """The result document from every batch's output."""
+             env: dict | None = None, result_file: str | Path | None = None) -> dict:
+    """The result document from every batch's output. ``submission.path`` is the
+    submission's folder relative to the board of ``result_file`` (:func:`board_root`;
+    without one, to the working directory)."""
     holds = sorted({c["records"][0]["hold_steps"] for c in chunks.values()})
     records = sorted((r for c in chunks.values() for r in c["records"]),
                      key=lambda r: (r["hold_steps"], r["episode"]))
@@ -151,7 +166,9 @@ def assemble(sub: Submission, protocol: Protocol, chunks: dict[str, dict],
                      "hash": protocol.hash, "published": protocol.is_published,
                      "modified": list(protocol.modified), "backend": protocol.backend,
                      "step_time_budget_s": protocol.step_time_budget_s},
-        "submission": {**sub.public_info(), "path": _portable_path(sub.root),
+        "submission": {**sub.public_info(),
+                       "path": _portable_path(sub.root, None if result_file is None else
+                                              board_root(result_file, protocol.scenario.id)),
                        "hold_steps": list(sub.hold_steps),
                        "observe_traits": sub.observe_traits},
         "environment": env if env is not None else environment(),
@@ -228,7 +245,7 @@ def score(submission: Submission | str | Path, protocol: Protocol | None = None,
     if len(done) < len(tasks):
         return {"interrupted": True, "batches_done": len(done), "batches": len(tasks),
                 "partial": str(partial) if partial else None}
-    result = assemble(sub, protocol, {t.key: done[t.key] for t in tasks})
+    result = assemble(sub, protocol, {t.key: done[t.key] for t in tasks}, result_file=out)
     if out is not None:
         tmp = out.with_name(out.name + ".tmp")
         tmp.write_text(dumps_result(result))
@@ -276,7 +293,8 @@ class VerifyReport:
         return all(passed for _, passed, _ in self.checks)
 
     def add(self, name: str, passed: bool, detail: str = "") -> None:
-        self.checks.append((name, bool(passed), detail))
+        """Record a check; ``detail`` is cut to 300 characters (it may quote the file)."""
+        self.checks.append((name, bool(passed), _short(str(detail), 300)))
 
     def __str__(self) -> str:
         lines = [f"{self.path}: {'OK' if self.ok else 'FAILED'}"]
@@ -304,8 +322,11 @@ def _numbers_differ(a, b, tol: float, path: str = "") -> list[tuple[str, float]]
 
 
 def _find_submission(result: dict, result_file: Path) -> Path:
+    """The recorded submission folder: relative to the result's board, or (results of
+    older versions) to the working directory or a folder above the result."""
     rel = Path(result["submission"]["path"])
-    candidates = [rel] + [parent / rel for parent in result_file.resolve().parents]
+    candidates = [board_root(result_file, result["scenario"]) / rel, rel]
+    candidates += [parent / rel for parent in result_file.resolve().parents]
     for c in candidates:
         if (c / "manifest.json").is_file():
             return c
@@ -329,12 +350,101 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
     try:
         text = path.read_text()
         result = json.loads(text)
-    except (OSError, json.JSONDecodeError) as err:
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         report.add("readable JSON", False, str(err))
         return report
-    report.add("format", result.get("format") == RESULT_FORMAT, str(result.get("format")))
+    if not isinstance(result, dict):
+        report.add("format", False, f"a JSON {type(result).__name__}, not a result object")
+        return report
+    report.add("format", result.get("format") == RESULT_FORMAT,
+               _short(result.get("format"), 60))
     if not report.ok:
         return report
+    problems = result_structure_problems(result)
+    report.add("result structure", not problems,
+               "; ".join(problems[:5]) + (f" (and {len(problems) - 5} more)"
+                                           if len(problems) > 5 else ""))
+    if problems:
+        return report
+    try:
+        return _verify_checks(result, text, path, report, submission=submission,
+                              trust_code=trust_code, rescore=rescore, executor=executor,
+                              workers=workers, address=address, protocol=protocol, tol=tol,
+                              sample=sample)
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
+        # A field the structure check does not cover (e.g. an aggregate of the wrong type).
+        report.add("result readable", False,
+                   f"malformed result: {type(err).__name__}: {_short(str(err), 200)}")
+        return report
+
+
+def _short(value, limit: int) -> str:
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+#: The fields a result must hold for ``verify`` to check it: (path, type).
+_RESULT_FIELDS = (("scenario", str), ("protocol", dict), ("protocol.id", str),
+                  ("protocol.version", int), ("protocol.hash", str), ("protocol.full_id", str),
+                  ("submission", dict), ("submission.name", str), ("submission.hash", str),
+                  ("submission.path", str), ("hold_steps", list), ("results", dict),
+                  ("episodes", list))
+_RECORD_FIELDS = (("episode", int), ("seed", int), ("hold_steps", int), ("traits", dict),
+                  ("status", str))
+
+
+def result_structure_problems(result: dict) -> list[str]:
+    """What a result lacks or holds with the wrong type, as short sentences (empty: it
+    can be checked). Covers the fields :func:`verify` reads: the protocol and submission
+    fields, ``hold_steps``, ``results`` with their ``aggregates``, and every episode
+    record's ``episode``, ``seed``, ``hold_steps``, ``traits`` and ``status``."""
+    problems = []
+
+    def get(obj, dotted):
+        for part in dotted.split("."):
+            if not isinstance(obj, dict) or part not in obj:
+                return _MISSING
+            obj = obj[part]
+        return obj
+
+    for dotted, typ in _RESULT_FIELDS:
+        value = get(result, dotted)
+        if value is _MISSING:
+            problems.append(f"missing {dotted!r}")
+        elif not isinstance(value, typ) or isinstance(value, bool):
+            problems.append(f"{dotted!r} is a {type(value).__name__}; allowed: {typ.__name__}")
+    if problems:
+        return problems
+    if not all(isinstance(h, int) and not isinstance(h, bool) for h in result["hold_steps"]):
+        problems.append("'hold_steps' holds non-integers")
+    modified = result["protocol"].get("modified", [])
+    if not isinstance(modified, list) or not all(isinstance(m, str) for m in modified):
+        problems.append("'protocol.modified' is not a list of strings")
+    for h in result["hold_steps"]:
+        entry = result["results"].get(str(h))
+        if not isinstance(entry, dict):
+            problems.append(f"missing 'results.{h}'")
+        elif not isinstance(entry.get("aggregates"), dict):
+            problems.append(f"missing 'results.{h}.aggregates'")
+    for i, r in enumerate(result["episodes"]):
+        if not isinstance(r, dict):
+            problems.append(f"'episodes[{i}]' is not an object")
+            break
+        bad = [k for k, typ in _RECORD_FIELDS
+               if not isinstance(r.get(k), typ) or isinstance(r.get(k), bool)]
+        if bad:
+            problems.append(f"'episodes[{i}]' lacks or mistypes {bad}")
+            break
+    return problems
+
+
+_MISSING = object()
+
+
+def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *, submission,
+                   trust_code, rescore, executor, workers, address, protocol, tol,
+                   sample) -> VerifyReport:
+    """The checks of :func:`verify` on a result whose structure is sound."""
     try:
         protocol = protocol or protocol_of_result(result)
     except ValueError as err:
@@ -346,7 +456,8 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
     report.add("one record per protocol episode", len(result["episodes"]) == expected_eps,
                f"{len(result['episodes'])} records, expected {expected_eps}")
     for r in result["episodes"]:
-        ep = protocol.episodes[r["episode"]] if r["episode"] < len(protocol.episodes) else None
+        ep = (protocol.episodes[r["episode"]] if 0 <= r["episode"] < len(protocol.episodes)
+              else None)
         if ep is None or r["seed"] != ep.seed or r["traits"] != {
                 "reaction_time_s": ep.reaction_time_s, "offset_mps": ep.offset_mps}:
             report.add("episode seeds and traits are the protocol's", False,
@@ -365,7 +476,7 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
         sub_path = Path(submission) if submission else _find_submission(result, path)
         sub = load_submission(sub_path, trust_code=trust_code)
     except SubmissionError as err:
-        report.add("submission found", False, str(err))
+        report.add("submission found", False, _short(str(err), 300))
         return report
     report.add("submission hash", sub.hash == result["submission"]["hash"],
                f"{sub.hash[:12]} vs recorded {result['submission']['hash'][:12]}")
