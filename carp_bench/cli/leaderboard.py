@@ -40,6 +40,9 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                    help="score only these hold lengths (not ranked)")
     p.add_argument("--step-budget-s", type=float, default=None,
                    help="override the per-call time budget (not ranked)")
+    p.add_argument("--replace", action="store_true",
+                   help="replace a board entry of the same name that holds a different "
+                        "submission (another hash or other authors); without it that is refused")
     p.add_argument("--no-resume", action="store_true", help="ignore a partial run and start over")
     p.add_argument("--no-render", action="store_true", help="do not re-render the board")
     add_progress(p)
@@ -121,13 +124,14 @@ def _run_submit(args) -> int:
     from tqdm.auto import tqdm
 
     from carp_bench.leaderboard.protocol import get_protocol
-    from carp_bench.leaderboard.render import render_leaderboard
+    from carp_bench.leaderboard.render import render_board
     from carp_bench.leaderboard.scorer import plan, result_path, resumable, score
     from carp_bench.leaderboard.submission import load_submission
 
-    from carp_bench.leaderboard.submission import SubmissionError
+    from carp_bench.leaderboard.submission import SubmissionError, check_board_entry
     from carp_bench.policies import policy_names
 
+    fresh_board = not args.leaderboard_dir.is_dir()
     names = [n for b in args.builtin for n in (policy_names() if b == "all" else [b])]
     optional = {n for n in names if "all" in args.builtin and n not in args.builtin}
     paths = list(args.paths)
@@ -141,7 +145,9 @@ def _run_submit(args) -> int:
         raise ValueError("nothing to submit; give submission directories or --builtin NAME")
     if args.out is not None and len(paths) > 1:
         raise ValueError("--out takes one submission only")
-    status, rendered = 0, False
+    # Every submission is loaded and its name checked before any is scored, so a refusal
+    # never comes after a long run of the others.
+    jobs = []
     for path in paths:
         try:
             sub = load_submission(path, trust_code=args.trust_code)
@@ -154,9 +160,20 @@ def _run_submit(args) -> int:
                                                         args.step_budget_s)
         base = args.leaderboard_dir if protocol.is_published else Path("runs") / "leaderboard"
         out = args.out or result_path(base, sub.scenario_id, sub.name)
+        note = check_board_entry(sub, out, replace=args.replace)
+        jobs.append((sub, protocol, out, note))
+    if jobs and fresh_board:
+        print(f"note: {args.leaderboard_dir.resolve()} does not exist and will be created: the "
+              "current directory is not a carp-bench checkout (no leaderboards/ here). Results "
+              "go to --leaderboard-dir (default ./leaderboards; trial runs with --episodes "
+              "or --hold-steps to ./runs/leaderboard).")
+    status, rendered = 0, False
+    for sub, protocol, out, note in jobs:
         if args.only_missing and _up_to_date(out, sub.hash, protocol.hash):
             print(f"{sub.name}: {out} is up to date (same submission and protocol)")
             continue
+        if note:
+            print(note)
         holds = [h for h in protocol.hold_steps if h in sub.hold_steps]
         print(f"scoring {sub.name!r} ({sub.kind}, sha256 {sub.hash[:12]}) on {protocol.full_id}: "
               f"{len(holds)} hold lengths x {len(protocol.episodes)} episodes, executor "
@@ -180,7 +197,8 @@ def _run_submit(args) -> int:
             bar.close()
         seconds = time.perf_counter() - start
         n = len(result["episodes"])
-        print(f"{sub.name}: {n} episodes in {seconds:.1f} s; wrote {out}")
+        shown = str(out.resolve()) if fresh_board else _shown(out)  # outside a checkout: in full
+        print(f"{sub.name}: {n} episodes in {seconds:.1f} s; wrote {shown}")
         print("\n".join(_summary_lines(result)))
         if not result["complete"]:
             failed = [r for r in result["episodes"] if r["status"] != "ok"]
@@ -192,8 +210,28 @@ def _run_submit(args) -> int:
         elif not args.no_render:
             rendered = True
     if rendered:
-        print(f"rendered {render_leaderboard(args.leaderboard_dir)}")
+        print(_board_summary(render_board(args.leaderboard_dir)))
     return status
+
+
+def _shown(path: Path) -> str:
+    """A path as printed: relative inside the working directory, else absolute."""
+    try:
+        return path.resolve().relative_to(Path.cwd().resolve()).as_posix()
+    except ValueError:
+        return str(path.resolve())
+
+
+def _board_summary(summary: dict) -> str:
+    """A few lines: what was ranked, what was skipped, the paths written."""
+    lines = []
+    for sc, holds in summary["ranked"].items():
+        lines.append(f"{sc}: " + ", ".join(f"δ={h}: {n} ranked" for h, n in holds.items()))
+    lines.append(f"{summary['results']} result file(s) rendered")
+    for path, why in summary["skipped"]:
+        lines.append(f"skipped {path} (cannot be rendered: {why})")
+    lines += [f"wrote {_shown(p)}" for p in [summary["readme"], *summary["plots"]]]
+    return "\n".join(lines)
 
 
 def _up_to_date(out: Path, submission_hash: str, protocol_hash: str) -> bool:
@@ -214,11 +252,9 @@ def _configure_leaderboard(p: argparse.ArgumentParser) -> None:
 
 
 def _run_leaderboard(args) -> int:
-    from carp_bench.leaderboard.render import render_leaderboard
+    from carp_bench.leaderboard.render import render_board
 
-    readme = render_leaderboard(args.leaderboard_dir, plot=not args.no_plot)
-    print(readme.read_text())
-    print(f"wrote {readme}")
+    print(_board_summary(render_board(args.leaderboard_dir, plot=not args.no_plot)))
     return 0
 
 
@@ -264,7 +300,9 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--authors", nargs="+", required=True)
     p.add_argument("--contact", required=True)
     add_scenario(p)
-    p.add_argument("--hold-steps", type=int, nargs="+", default=[50])
+    p.add_argument("--hold-steps", type=int, nargs="+", default=None,
+                   help="hold lengths the exported policy is scored at (default: the "
+                        "scenario's protocol's, e.g. 50 70 100)")
     p.add_argument("--algo", default=None, help="PPO, A2C, DQN, TRPO (default: try each)")
     p.add_argument("--observe-traits", action="store_true")
     p.add_argument("--description", default="")

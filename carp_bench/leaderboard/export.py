@@ -109,13 +109,26 @@ def sb3_policy_to_mlp(model, max_advice_mps: float) -> MLP:
 
 
 def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, authors: Sequence[str],
-               contact: str, scenario: str = "carp/Ring-v0", hold_steps: Sequence[int] = (50,),
+               contact: str, scenario: str = "carp/Ring-v0",
+               hold_steps: Sequence[int] | None = None,
                fmt: str = "onnx", algo: str | None = None, observe_traits: bool = False,
                description: str = "") -> Path:
-    """Write a submission directory (manifest + policy file) from an SB3 model."""
+    """Write a submission directory (manifest + policy file) from an SB3 model.
+
+    ``hold_steps`` [simulation steps]: the hold lengths the policy is scored at; default
+    the scenario's protocol's (all of them, e.g. 50, 70, 100), else the scenario's allowed
+    ones. One network serves every hold length.
+    """
     if fmt not in ("onnx", "safetensors"):
         raise ValueError(f"format={fmt!r} is invalid; allowed: 'onnx', 'safetensors'")
     sc = get_scenario(scenario)
+    if hold_steps is None:
+        try:
+            from carp_bench.leaderboard.protocol import get_protocol
+
+            hold_steps = get_protocol(sc).hold_steps
+        except ValueError:  # a scenario without a board
+            hold_steps = sc.hold_steps_allowed
     mlp = sb3_policy_to_mlp(load_sb3(model_path, algo), sc.max_advice_mps)
     expected = 3 + (2 if observe_traits else 0)
     if mlp.obs_dim != expected:
