@@ -101,9 +101,12 @@ def test_scoring_twice_is_byte_identical(mlp_sub, reference, tmp_path):
     assert reference.read_bytes() == out.read_bytes()
 
 
-def test_local_processes_give_the_same_result(mlp_sub, reference):
-    result = score(mlp_sub, tiny_protocol(), executor="local", workers=2)
-    assert dumps_result(result) == reference.read_text()
+def test_local_processes_give_the_same_result(mlp_sub, reference, tmp_path):
+    # Written beside the reference (a sibling folder), so the recorded submission path,
+    # relative to the result's folder, is the same too.
+    out = tmp_path / "mlp.json"
+    result = score(mlp_sub, tiny_protocol(), executor="local", workers=2, out=out)
+    assert dumps_result(result) == reference.read_text() == out.read_text()
 
 
 def test_interrupted_run_resumes_without_losing_batches(mlp_sub, reference, tmp_path):
