@@ -56,8 +56,16 @@ def _link_target(path: str) -> str:
     return quote(str(path), safe="/-_.~")
 
 
+def _code(text) -> str:
+    """A value as an inline code span (shown literally: HTML and Markdown do not apply in
+    one); backticks and control characters are dropped so it cannot close early."""
+    clean = "".join(" " if ord(ch) < 32 or 0x7f <= ord(ch) <= 0x9f else ch
+                    for ch in str(text) if ch != "`")
+    return f"`{clean.strip()[:200]}`"
+
+
 def _heading(name: str, shown: str) -> str:
-    label = _md(metric(name).label)
+    label = metric(name).label.replace("|", "\\|")  # the metrics table's own text
     return f"IQM {label} [95 % CI]" if shown == "iqm" else label
 
 
@@ -178,8 +186,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
         proto = next((r["protocol"] for r in mine if r["protocol"].get("published")), None)
         out += [f"## {_md(sc)}", ""]
         if proto:
-            out += [f"Protocol {_md(proto['full_id'])} (sha256 {_md(str(proto['hash'])[:12])}), "
-                    f"backend {_md(proto['backend'])}, policy time budget "
+            out += [f"Protocol {_code(proto['full_id'])} (sha256 {_code(str(proto['hash'])[:12])}), "
+                    f"backend {_code(proto['backend'])}, policy time budget "
                     f"{float(proto['step_time_budget_s']):g} s per call.", ""]
         if sc in protocols:
             out += [protocol_paragraph(protocols[sc]), ""]
