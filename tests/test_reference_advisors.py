@@ -62,3 +62,23 @@ def test_adaptive_rule_learns_the_drivers_offset_on_the_ring(offset):
         assert mean(records, "cf") > mean(blind, "cf") + 3.0
     else:
         assert mean(records, "sigma") < 0.7 * mean(blind, "sigma")
+
+
+def test_policies_that_observe_true_traits_are_marked_privileged_on_the_board(tmp_path):
+    from pathlib import Path
+
+    from carp_bench.cli.leaderboard import _builtin_manifest
+    from carp_bench.leaderboard.render import PRIVILEGED_MARK, load_results, render_markdown
+    from carp_bench.leaderboard.submission import load_submission
+
+    # a built-in's manifest says whether the policy observes the traits ...
+    for name, privileged in (("ta-rp", True), ("oracle-offset", True), ("rp", False),
+                             ("adaptive-offset", False)):
+        sub = load_submission(_builtin_manifest(name, "carp/Ring-v0", tmp_path))
+        assert sub.observe_traits is privileged, name
+    # ... and the committed board marks exactly those policies
+    board = render_markdown(load_results(Path(__file__).resolve().parents[1] / "leaderboards"))
+    rows = [line for line in board.splitlines() if line.startswith("| ") and "](carp/" in line]
+    marked = {line.split("[")[1].split("]")[0] for line in rows if PRIVILEGED_MARK in line}
+    listed = {line.split("[")[1].split("]")[0] for line in rows}
+    assert marked == {"ta-rp", "oracle-offset"} and {"rp", "perp", "adaptive-offset"} <= listed

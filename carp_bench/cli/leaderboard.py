@@ -53,13 +53,15 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     """Write (or refresh) ``root/submissions/NAME/manifest.json`` for a registered policy.
 
     ``hold_steps`` is refreshed to the hold lengths the policy can be made for now (a
-    learned baseline may ship weights for some first); other fields of an existing
-    manifest are kept. None (and a message) if it can be made for none.
+    learned baseline may ship weights for some first), and ``observe_traits`` to whether
+    the policy observes the true traits (the board marks such a policy privileged); other
+    fields of an existing manifest are kept. None (and a message) if it can be made for
+    none.
     """
     import json
 
     from carp_bench.leaderboard.submission import write_manifest
-    from carp_bench.policies import policy_names
+    from carp_bench.policies import make_policy, policy_names
     from carp_bench.scenarios import get_scenario
 
     if name not in policy_names():
@@ -78,10 +80,16 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
         name=name, authors=["carp-bench developers"],
         contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
         kind="builtin", policy={"name": name}, description=f"The built-in policy {name!r}.")
-    if fields.get("hold_steps") != holds or not path.exists():
+    privileged = bool(getattr(make_policy(name, sc, holds[0]), "observe_traits", False))
+    if (fields.get("hold_steps") != holds or not path.exists()
+            or bool(fields.get("observe_traits", False)) != privileged):
         fields["hold_steps"] = holds
+        if privileged:
+            fields["observe_traits"] = True
+        else:
+            fields.pop("observe_traits", None)
         write_manifest(sub, **fields)
-        print(f"wrote {path} (hold_steps {holds})")
+        print(f"wrote {path} (hold_steps {holds}{', observes the true traits' if privileged else ''})")
     return sub
 
 

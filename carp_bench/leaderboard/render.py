@@ -15,10 +15,14 @@ from typing import Sequence
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
-           "render_board", "BOARD_COLUMNS"]
+           "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK"]
+
+#: After the name of a policy that observes the true traits (TA-RP, oracle-offset).
+PRIVILEGED_MARK = " 🔑 privileged"
 
 #: The board's metric columns: (metric name, how shown). ``"pm"``: mean ± std; ``"iqm"``:
 #: IQM [CI]; ``"count"``: the count. Headings and decimals come from the metrics table.
+
 BOARD_COLUMNS: tuple[tuple[str, str], ...] = (
     ("cf", "pm"), ("cf", "iqm"), ("mu", "pm"), ("sigma", "pm"),
     ("system_mean_speed_mps", "pm"), ("collided", "count"),
@@ -180,7 +184,10 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
            "(resampled within each (reaction time, offset) pair, so it reflects the run-to-run "
            "noise given the protocol's trait mix, and is narrower than the spread across "
            "episodes, which mostly comes from the traits). |Δa|: mean change of advice "
-           "between holds; jumps: changes above 4 m/s per episode. Episodes: scored / run.", ""]
+           "between holds; jumps: changes above 4 m/s per episode. Episodes: scored / run. "
+           f"{PRIVILEGED_MARK.strip()}: the policy observes the driver's true traits "
+           "(reaction time, offset), which no real advisor has; such a policy is a yardstick "
+           "(SPEC section 10), ranked with the others but not comparable to them.", ""]
     for sc in scenarios:
         mine = [r for r in results if r["scenario"] == sc]
         proto = next((r["protocol"] for r in mine if r["protocol"].get("published")), None)
@@ -207,7 +214,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 sub = r["submission"]
                 name = (f"[{_md(sub['name'])}]({_link_target(r['_path'])})" if "_path" in r
                         else _md(sub["name"]))
-                flag = "" if a["complete"] else " ⚠ incomplete"
+                flag = PRIVILEGED_MARK if sub.get("observe_traits") else ""
+                flag += "" if a["complete"] else " ⚠ incomplete"
                 if a.get("sigma_floored"):
                     flag += f" (σ floored at 0.01 m/s in {a['sigma_floored']} episodes)"
                 if current and r["protocol"]["hash"] != current:
