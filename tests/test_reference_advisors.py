@@ -82,3 +82,24 @@ def test_policies_that_observe_true_traits_are_marked_privileged_on_the_board(tm
     marked = {line.split("[")[1].split("]")[0] for line in rows if PRIVILEGED_MARK in line}
     listed = {line.split("[")[1].split("]")[0] for line in rows}
     assert marked == {"ta-rp", "oracle-offset"} and {"rp", "perp", "adaptive-offset"} <= listed
+
+
+def test_cf_by_offset_agrees_with_each_results_overall_cf():
+    from pathlib import Path
+
+    from carp_bench.experiments.table1 import PAPER_CF_BY_OFFSET, cf_by_offset, format_cf_by_offset
+    from carp_bench.leaderboard.render import load_results
+
+    results = load_results(Path(__file__).resolve().parents[1] / "leaderboards")
+    table = cf_by_offset(results)
+    for r in results:
+        for d in (50, 70, 100):
+            cells = table[r["submission"]["name"]][d]
+            assert sorted(cells) == sorted(OFFSETS_MPS)
+            n = sum(c["episodes"] for c in cells.values())
+            weighted = sum(c["mean"] * c["episodes"] for c in cells.values()) / n
+            assert n == 100
+            assert weighted == pytest.approx(r["results"][str(d)]["aggregates"]["cf"]["mean"])
+    text = format_cf_by_offset(table)
+    rp_row = next(line for line in text.splitlines() if line.startswith("| rp |"))
+    assert f"({PAPER_CF_BY_OFFSET['rp'][-7.5][0][0]:.2f})" in rp_row  # the paper's 6.75

@@ -19,7 +19,11 @@ __all__ = ["COMMANDS"]
 def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
-    p.add_argument("table", choices=["table1"])
+    p.add_argument("table", choices=["table1", "per-offset"],
+                   help="table1: score every baseline; per-offset: CF per driver offset from "
+                        "the leaderboard's results, beside the paper's per-intent table")
+    p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
+                   help="per-offset: where the results are")
     add_episodes(p, 100)
     add_seed(p)
     add_hold_steps(p, list(HOLDS), many=True)
@@ -34,6 +38,23 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
 
 def _run_reproduce(args) -> int:
     from carp_bench.experiments.table1 import claims, format_table1, reproduce_table1, write_readmes
+
+    if args.table == "per-offset":
+        from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
+        from carp_bench.leaderboard.render import load_results
+
+        results = [r for r in load_results(args.leaderboard_dir)
+                   if r["scenario"] == "carp/Ring-v0" and r["protocol"].get("published")]
+        if not results:
+            raise ValueError(f"no published carp/Ring-v0 results under {args.leaderboard_dir}")
+        table = format_cf_by_offset(cf_by_offset(results, tuple(args.hold_steps)),
+                                    tuple(args.hold_steps), args.policies)
+        print("CF by driver offset on the board's protocol (mean ± std; the paper's mean in "
+              "parentheses):\n")
+        print(table)
+        if args.markdown:
+            args.markdown.write_text(table + "\n")
+        return 0
 
     t = time.time()
     ours = reproduce_table1(args.episodes, args.seed, tuple(args.hold_steps), args.policies,
@@ -124,7 +145,8 @@ def _run_penetration(args) -> int:
 
 COMMANDS = (
     Command("reproduce", "score every baseline at δ = 50, 70, 100 beside the paper's Table 1",
-            "carp-bench reproduce table1 --episodes 100 --json runs/table1.json",
+            "carp-bench reproduce table1 --episodes 100 --json runs/table1.json\n"
+            "carp-bench reproduce per-offset    # CF per driver offset, from the board",
             _configure_reproduce, _run_reproduce),
     Command("penetration", "sweep the penetration rate: many advised vehicles, a CSV and a plot",
             "carp-bench penetration --policy rp,osl,idm --rates 0.025,0.1,0.5 --hold-steps 50 "

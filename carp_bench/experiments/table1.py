@@ -14,8 +14,9 @@ from pathlib import Path
 
 from carp_bench.tables import format_table, markdown_table
 
-__all__ = ["PAPER_TABLE1", "TABLE1_POLICIES", "HOLDS", "reproduce_table1", "claims",
-           "format_table1", "write_readmes"]
+__all__ = ["PAPER_TABLE1", "PAPER_CF_BY_OFFSET", "TABLE1_POLICIES", "HOLDS",
+           "reproduce_table1", "claims", "format_table1", "write_readmes", "cf_by_offset",
+           "format_cf_by_offset"]
 
 #: SPEC section 7 (the paper's Table 1): (CF, mu, sigma) as (mean, std) per hold length.
 PAPER_TABLE1: dict[str, dict[int, tuple[tuple[float, float], ...]]] = {
@@ -33,6 +34,48 @@ PAPER_TABLE1: dict[str, dict[int, tuple[tuple[float, float], ...]]] = {
              70: ((7.15, 0.91), (7.55, 0.95), (2.83, 1.07)),
              100: ((7.36, 0.44), (7.80, 0.50), (3.16, 1.04))},
 }
+#: The paper's CF by intentional offset (its per-intent table in the appendix), mean ± std,
+#: per policy -> offset [m/s] -> (δ = 50, 70, 100).
+PAPER_CF_BY_OFFSET: dict[str, dict[float, tuple[tuple[float, float], ...]]] = {
+    "pcp": {
+        -7.5: ((3.34, 0.86), (1.73, 0.25), (1.04, 0.5)),
+        -5.0: ((4.47, 0.38), (4.58, 0.23), (3.37, 0.31)),
+        -2.5: ((6.8, 0.33), (7.04, 0.64), (5.7, 0.23)),
+        0.0: ((7.45, 0.86), (6.95, 1.35), (7.5, 1.19)),
+        2.5: ((7.61, 0.29), (7.59, 0.15), (7.72, 0.13)),
+        5.0: ((7.5, 0.18), (7.43, 0.15), (7.62, 0.24)),
+        7.5: ((7.4, 0.15), (7.52, 0.25), (7.49, 0.26)),
+    },
+    "ta-rp": {
+        -7.5: ((5.68, 0.52), (3.78, 0.55), (5.75, 0.1)),
+        -5.0: ((7.3, 0.14), (5.21, 0.66), (7.98, 0.17)),
+        -2.5: ((7.49, 0.17), (6.48, 0.53), (7.64, 0.17)),
+        0.0: ((7.63, 0.16), (7.1, 0.57), (7.23, 0.49)),
+        2.5: ((7.6, 0.24), (7.71, 0.27), (7.69, 0.19)),
+        5.0: ((7.57, 0.2), (7.47, 0.18), (7.54, 0.18)),
+        7.5: ((7.46, 0.14), (7.62, 0.23), (7.53, 0.2)),
+    },
+    "rp": {
+        -7.5: ((6.75, 0.23), (5.98, 0.35), (5.57, 0.21)),
+        -5.0: ((7.6, 0.34), (7.56, 0.24), (7.75, 0.33)),
+        -2.5: ((7.59, 0.26), (7.43, 0.39), (7.54, 0.34)),
+        0.0: ((7.51, 0.34), (7.44, 0.17), (7.47, 0.37)),
+        2.5: ((7.45, 0.21), (7.6, 0.24), (7.45, 0.18)),
+        5.0: ((7.45, 0.17), (7.59, 0.25), (7.6, 0.29)),
+        7.5: ((7.43, 0.19), (7.61, 0.21), (7.51, 0.22)),
+    },
+    "perp": {
+        -7.5: ((5.71, 0.61), (4.63, 0.39), (6.41, 0.36)),
+        -5.0: ((7.2, 0.31), (6.66, 0.48), (7.54, 0.46)),
+        -2.5: ((7.69, 0.19), (7.6, 0.64), (7.54, 0.28)),
+        0.0: ((7.48, 0.33), (7.22, 0.61), (7.47, 0.31)),
+        2.5: ((7.53, 0.28), (7.45, 0.19), (7.47, 0.26)),
+        5.0: ((7.55, 0.24), (7.55, 0.24), (7.54, 0.22)),
+        7.5: ((7.52, 0.21), (7.52, 0.23), (7.53, 0.27)),
+    },
+}
+
+
 #: Rows of our Table 1: the paper's, then the references of SPEC section 10 (``idm``,
 #: ``oracle-offset``, which observes the true traits, and the no-trait ``adaptive-offset``)
 #: and the model-based advisors.
@@ -171,3 +214,45 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -
         (root / "README.md").write_text("\n".join(lines) + "\n")
         written.append(root / "README.md")
     return written
+
+
+def cf_by_offset(results: list[dict], holds=HOLDS) -> dict:
+    """``{policy: {delta: {offset: {"mean", "std", "episodes"}}}}``: CF per driver offset,
+    from the per-trait aggregates of leaderboard results (one result per policy, e.g.
+    :func:`carp_bench.leaderboard.render.load_results`)."""
+    out: dict = {}
+    for r in results:
+        name = r["submission"]["name"]
+        for d in holds:
+            entry = r["results"].get(str(d))
+            if entry is None:
+                continue
+            rows = entry["aggregates"]["per_trait"]["offset_mps"]
+            out.setdefault(name, {})[d] = {
+                float(row["offset_mps"]): {"mean": row["cf"]["mean"], "std": row["cf"]["std"],
+                                           "episodes": row["episodes"]}
+                for row in rows if row.get("cf")}
+    return out
+
+
+def format_cf_by_offset(ours: dict, holds=HOLDS, policies=TABLE1_POLICIES) -> str:
+    """A Markdown table per hold length: rows policies, columns offsets, cells our mean CF
+    ± std and, where the paper has one, its figure in parentheses."""
+    offsets = sorted({o for per in ours.values() for d in per.values() for o in d})
+    parts = []
+    for d in holds:
+        rows = []
+        for name in [p for p in policies if p in ours and d in ours[p]]:
+            row = {"policy": name}
+            paper = PAPER_CF_BY_OFFSET.get(name, {})
+            for o in offsets:
+                cell = ours[name][d].get(o)
+                text = "–" if cell is None else f"{cell['mean']:.2f} ± {cell['std']:.2f}"
+                if o in paper:
+                    mean, _ = paper[o][holds.index(d)]
+                    text += f" ({mean:.2f})"
+                row[o] = text
+            rows.append(row)
+        columns = [("policy", f"δ = {d}: policy")] + [(o, f"{o:+g} m/s") for o in offsets]
+        parts.append(markdown_table(rows, columns))
+    return "\n\n".join(parts)
