@@ -42,9 +42,9 @@ def test_evaluate_json_has_one_shape_whatever_the_number_of_hold_lengths(tmp_pat
                      "--json", str(out), "--no-progress"]) == 0
         data = json.loads(out.read_text())
         shapes[len(holds)] = data
-        assert set(data) == {"format", "scenario", "backend", "seed", "policy", "runs",
-                             "episodes"}
-        assert data["format"] == "carp-bench-evaluate/1" and data["policy"] == "osl"
+        assert set(data) == {"format", "scenario", "backend", "seed", "runs", "episodes"}
+        assert data["format"] == "carp-bench-evaluate/1"
+        assert all(r["policy"]["name"] == "osl" for r in data["runs"])
         assert [r["hold_steps"] for r in data["runs"]] == [int(h) for h in holds]
         assert all(set(r) == {"hold_steps", "policy", "summary", "episodes"} for r in data["runs"])
         assert [e["hold_steps"] for e in data["episodes"]] == [int(h) for h in holds for _ in "ab"]

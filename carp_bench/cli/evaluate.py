@@ -101,12 +101,11 @@ EVALUATE_FORMAT = "carp-bench-evaluate/1"
 
 def evaluate_json(args, scenario_id: str, results: list[dict]) -> dict:
     """What ``evaluate --json`` writes, one shape whatever the number of hold lengths:
-    ``format``, ``scenario``, ``backend``, ``seed``, ``policy`` (the name asked for),
-    ``runs`` (one per hold length, in the order given: ``hold_steps``, ``policy`` (its
+    ``format``, ``scenario``, ``backend``, ``seed``, ``runs`` (one per hold length, in the order given: ``hold_steps``, ``policy`` (its
     ``describe()``), ``summary``, ``episodes`` (how many)) and ``episodes`` (every
     record of every run, each with its ``hold_steps``)."""
     return {"format": EVALUATE_FORMAT, "scenario": scenario_id, "backend": args.backend,
-            "seed": args.seed, "policy": args.policy,
+            "seed": args.seed,
             "runs": [{"hold_steps": r["hold_steps"], "policy": r["policy"],
                       "summary": r["summary"], "episodes": len(r["episodes"])}
                      for r in results],
