@@ -4,9 +4,13 @@ registered scenario and every backend that runs here (short horizons, so it stay
 from __future__ import annotations
 
 import importlib.util
+import os
 import shutil
+import subprocess
+import time
 import types
 import warnings
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -46,10 +50,10 @@ def _env_fn(make, backend: str, **kwargs):
     make envs one after another.
 
     PettingZoo's ``render_test`` first opens the env with ``render_mode="human"`` only to
-    read its metadata; where this instance cannot do "human" (numpy; a GUI backend
-    without a display) that probe gets ``render_mode=None``, and every mode the instance
-    then lists is rendered and checked. With libsumo (one simulation per process) the
-    env made before is closed first; the checkers here drop it unclosed."""
+    read its metadata; where the backend has no "human" mode (numpy) that probe gets
+    ``render_mode=None``, and every mode the instance then lists is rendered and checked.
+    With libsumo (one simulation per process) the env made before is closed first; the
+    checkers here drop it unclosed."""
 
     def env_fn(render_mode=None, **more):
         if render_mode == "human" and "human" not in render_modes(backend):
@@ -61,6 +65,42 @@ def _env_fn(make, backend: str, **kwargs):
         return env
 
     return env_fn
+
+
+@pytest.fixture(scope="module")
+def display():
+    """A display for sumo-gui ("human" mode): ``$DISPLAY`` if set, else a private Xvfb
+    server for this module; None when neither can be had."""
+    if os.environ.get("DISPLAY"):
+        yield os.environ["DISPLAY"]
+        return
+    if not shutil.which("Xvfb"):
+        yield None
+        return
+    number = 90 + os.getpid() % 500
+    server = subprocess.Popen(["Xvfb", f":{number}", "-nolisten", "tcp", "-screen", "0",
+                               "1024x768x24"], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    socket = Path(f"/tmp/.X11-unix/X{number}")
+    deadline = time.monotonic() + 10
+    while not socket.exists() and server.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    if not socket.exists():
+        server.kill()
+        yield None
+        return
+    os.environ["DISPLAY"] = f":{number}"
+    try:
+        yield os.environ["DISPLAY"]
+    finally:
+        os.environ.pop("DISPLAY", None)
+        server.terminate()
+        server.wait(5)
+
+
+def _needs_display(backend: str, display) -> None:
+    if "human" in render_modes(backend) and display is None:
+        pytest.skip("'human' mode is sumo-gui, which needs a display (no $DISPLAY, no Xvfb)")
 
 
 _LIVE: list = []
@@ -87,8 +127,9 @@ def _skip_two_at_once(backend: str) -> None:
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
-def test_gymnasium_check_env_with_default_arguments(scenario_id, backend):
+def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display):
     _skip_two_at_once(backend)
+    _needs_display(backend, display)
     env = gym.make(scenario_id, scenario=_short(scenario_id), backend=backend).unwrapped
     assert env.metadata["render_modes"] == render_modes(backend)
     with warnings.catch_warnings():
@@ -98,13 +139,14 @@ def test_gymnasium_check_env_with_default_arguments(scenario_id, backend):
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
-def test_pettingzoo_checkers(scenario_id, backend):
+def test_pettingzoo_checkers(scenario_id, backend, display):
     kw = dict(scenario=_short(scenario_id))
     env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
                                                                      backend, **kw)
     api_test(env(), num_cycles=60)
     parallel_api_test(parallel(), num_cycles=60)
     max_cycles_test(types.SimpleNamespace(env=env, parallel_env=parallel))
+    _needs_display(backend, display)
     render_test(env)
     _skip_two_at_once(backend)
     seed_test(env, num_cycles=20)
@@ -116,13 +158,12 @@ def _advisors_aec(**kwargs):
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
-def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend):
+def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display):
     kw = dict(scenario=_short(scenario_id), num_advised=2)
     aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
                      _env_fn(carp_bench.advisors_parallel_env, backend, **kw))
     api_test(aec(), num_cycles=10)
     parallel_api_test(parallel(), num_cycles=10)
-    render_test(aec)
     env = parallel(max_cycles=2)
     env.reset(seed=0)
     for cycle in (1, 2):
@@ -130,6 +171,8 @@ def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend):
     assert all(trunc.values()) and not any(term.values()) and env.agents == []
     assert infos["advisor_0"]["metrics"]["steps"] == 100  # two holds of 50 steps
     env.close()
+    _needs_display(backend, display)
+    render_test(aec)
     _skip_two_at_once(backend)
     seed_test(aec, num_cycles=5)
     parallel_seed_test(parallel)

@@ -3,23 +3,20 @@
 Every view renders ``"rgb_array"`` on every backend: :func:`ring_frame` draws the ring
 seen from above, each vehicle a dot on a circle (coloured by its speed, red at
 standstill to blue at the speed limit) and the advised vehicles larger, black with a
-yellow ring. ``"human"`` is the simulator's own live GUI (sumo-gui) and exists only on a
-backend whose class ``supports_gui``, with a display to show it on (``$DISPLAY`` or
-``$WAYLAND_DISPLAY``). A view's ``metadata["render_modes"]`` is therefore set per
-instance from its backend and this machine (:func:`render_modes`); the class-level
-metadata lists
+yellow ring. ``"human"`` is the simulator's own live GUI (sumo-gui, which needs a
+display: ``$DISPLAY``, e.g. under ``xvfb-run``) and exists only on a backend whose class
+``supports_gui``. A view's ``metadata["render_modes"]`` is therefore set per instance
+from its backend (:func:`render_modes`); the class-level metadata lists
 every mode some backend has (:data:`ALL_RENDER_MODES`), so ``gymnasium.make`` passes
 ``render_mode="human"`` on to the view, which refuses it where the backend has no GUI.
 """
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 
 __all__ = ["ALL_RENDER_MODES", "render_modes", "check_render_mode", "ring_frame",
-           "FRAME_SIZE_PX", "display_available"]
+           "FRAME_SIZE_PX"]
 
 #: Every render mode some backend supports (the views' class-level metadata).
 ALL_RENDER_MODES = ("human", "rgb_array")
@@ -34,32 +31,24 @@ _ADVISED = (0, 0, 0)
 _HIGHLIGHT = (255, 200, 0)
 
 
-def display_available() -> bool:
-    """Whether a GUI can open here (``$DISPLAY`` or ``$WAYLAND_DISPLAY`` is set)."""
-    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-
-
 def render_modes(backend: str) -> list[str]:
-    """The render modes a view on ``backend`` can do here: ``["rgb_array"]``, plus
-    ``"human"`` where the backend's class ``supports_gui`` and a display is available."""
+    """The render modes a view on ``backend`` can do: ``["rgb_array"]``, plus ``"human"``
+    where the backend's class ``supports_gui``."""
     from carp_bench.world import backend_class
 
-    human = backend_class(backend).supports_gui and display_available()
-    return ["rgb_array"] + (["human"] if human else [])
+    return ["rgb_array"] + (["human"] if backend_class(backend).supports_gui else [])
 
 
 def check_render_mode(render_mode, backend: str) -> str | None:
-    """``render_mode`` if a view on ``backend`` can do it here; ``ValueError`` naming the
+    """``render_mode`` if a view on ``backend`` can do it; ``ValueError`` naming the
     allowed modes otherwise (``None`` is always allowed: no rendering)."""
-    from carp_bench.world import backend_class, gui_backends
+    from carp_bench.world import gui_backends
 
     allowed = render_modes(backend)
     if render_mode is not None and render_mode not in allowed:
         hint = ""
-        if render_mode == "human" and not backend_class(backend).supports_gui:
+        if render_mode == "human":
             hint = f"; 'human' is the simulator's GUI, on a backend with one: {gui_backends()}"
-        elif render_mode == "human":
-            hint = "; 'human' needs a display ($DISPLAY or $WAYLAND_DISPLAY; e.g. xvfb-run)"
         raise ValueError(f"render_mode={render_mode!r} is invalid for backend={backend!r}; "
                          f"allowed: {[None] + allowed}{hint}")
     return render_mode
