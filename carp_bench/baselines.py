@@ -43,7 +43,7 @@ __all__ = [
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies",
-    "OracleOffset", "AdaptiveOffset",
+    "OracleOffset", "AdaptiveOffset", "load_trained",
 ]
 
 #: The learned baselines shipped with the package, and the scenario they were trained on.
@@ -537,6 +537,54 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
                                 config.get("dti_window", 8))
     return ResidualAdvisor(net, observer, config.get("n_actions", 10),
                            config.get("eps_mps", 1.0), config)
+
+
+def load_trained(folder: str | Path, hold_steps: int, scenario: str | Scenario = SHIPPED_SCENARIO,
+                 within: str | Path | None = None) -> Advisor:
+    """A learned policy from a folder that training wrote: ``folder/d<hold_steps>/`` (or
+    ``folder`` itself) holding ``policy.safetensors`` and ``config.json``, as ``carp-bench
+    train`` and ``carp-bench reproduce table1 --from-scratch`` write them. The config says
+    which baseline it is (``kind`` pcp, or a residual ``variant``).
+
+    With ``within``, every file the policy loads (its weights, a residual's base PCP and
+    DTI encoders, given in the config relative to the folder) must lie inside ``within``:
+    a leaderboard submission then covers, and hashes, all of them.
+    """
+    folder = Path(folder)
+    if (folder / f"d{int(hold_steps)}" / "config.json").is_file():
+        folder = folder / f"d{int(hold_steps)}"
+    config_path = folder / "config.json"
+    if not config_path.is_file():
+        raise ValueError(f"no trained policy at {folder} for hold_steps={hold_steps}; allowed: a "
+                         "folder with d<δ>/policy.safetensors and config.json (carp-bench train "
+                         "or reproduce --from-scratch writes them)")
+    config = json.loads(config_path.read_text())
+    name = "pcp" if config.get("kind") == "pcp" else config.get("variant")
+    if name not in LEARNED_BASELINES:
+        raise ValueError(f"{config_path} describes kind={config.get('kind')!r}, "
+                         f"variant={config.get('variant')!r}; allowed: a PCP or a residual "
+                         f"variant in {list(RESIDUAL_VARIANTS)}")
+    if within is not None:
+        _check_within(folder, config, name, config_path, Path(within))
+    return load_baseline(name, hold_steps, scenario, path=folder)
+
+
+def _check_within(folder: Path, config: dict, name: str, config_path: Path, within: Path) -> None:
+    """Every folder the policy of ``config`` loads lies inside ``within``."""
+    needed = {"weights": folder}
+    if name != "pcp":
+        needed["base PCP (config base_path)"] = (folder / config["base_path"]
+                                                 if config.get("base_path") else None)
+    if name == "perp":
+        dti = config.get("dti_paths") or {}
+        needed.update({f"dti-{t} (config dti_paths)": folder / dti[t] if t in dti else None
+                       for t in DTI_TRAITS})
+    root = within.resolve()
+    for what, path in needed.items():
+        if path is None or not (path.resolve() == root or root in path.resolve().parents):
+            raise ValueError(f"{config_path}: its {what} is {'the shipped one' if path is None else path}, "
+                             f"outside {within}; allowed: a self-contained folder (base PCP and "
+                             "DTI models inside it, given relative to it in config.json)")
 
 
 def _learned(name: str):

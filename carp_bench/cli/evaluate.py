@@ -32,7 +32,8 @@ def _speeds(text: str) -> list[float]:
 
 
 def _configure_evaluate(p: argparse.ArgumentParser) -> None:
-    p.add_argument("policy", help="policy name (see `carp-bench list`)")
+    p.add_argument("policy", help="policy name (see `carp-bench list`), or a folder of a trained "
+                                   "baseline (d<δ>/policy.safetensors + config.json)")
     add_hold_steps(p, [50], many=True)
     add_episodes(p, 20)
     p.add_argument("--speed", type=float, default=None, help="osl: the constant advice [m/s]")
@@ -74,7 +75,12 @@ def _run_evaluate(args) -> int:
     rows, results = [], []
     for hold in args.hold_steps:
         options = {"speed_mps": args.speed} if args.speed is not None else {}
-        policy = make_policy(args.policy, scenario, hold, **options)
+        if Path(args.policy).is_dir():
+            from carp_bench.baselines import load_trained
+
+            policy = load_trained(args.policy, hold, scenario)
+        else:
+            policy = make_policy(args.policy, scenario, hold, **options)
         traits = _fixed_traits(args, args.seed, args.episodes)
         res = evaluate(policy, scenario, hold, args.episodes, args.seed, traits=traits,
                        backend=args.backend, progress=not args.no_progress)

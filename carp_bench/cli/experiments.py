@@ -24,6 +24,13 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                         "the leaderboard's results, beside the paper's per-intent table")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
                    help="per-offset: where the results are")
+    p.add_argument("--from-scratch", action="store_true",
+                   help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
+                        "--out only; an interrupted run resumes with the same command")
+    p.add_argument("--out", type=Path, default=None, help="--from-scratch: the run's directory")
+    p.add_argument("--budget", choices=["shipped", "tiny"], default="shipped",
+                   help="--from-scratch: the shipped baselines' training budgets, or a tiny "
+                        "smoke run")
     add_episodes(p, 100)
     add_seed(p)
     add_hold_steps(p, list(HOLDS), many=True)
@@ -39,6 +46,8 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
 def _run_reproduce(args) -> int:
     from carp_bench.experiments.table1 import claims, format_table1, reproduce_table1, write_readmes
 
+    if args.from_scratch:
+        return _run_from_scratch(args)
     if args.table == "per-offset":
         from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
         from carp_bench.leaderboard.render import load_results
@@ -83,6 +92,45 @@ def _run_reproduce(args) -> int:
     if args.write_readmes:
         for path in write_readmes(ours, tuple(args.hold_steps), args.episodes, args.seed):
             print(f"wrote {path}")
+    return 0
+
+
+def _run_from_scratch(args) -> int:
+    from carp_bench.experiments.from_scratch import BUDGETS, LEARNED, run_from_scratch
+    from carp_bench.experiments.table1 import PAPER_TABLE1
+
+    if args.table != "table1" or args.out is None:
+        raise ValueError("--from-scratch needs `reproduce table1` and --out DIR")
+    budget = BUDGETS[args.budget]
+    if args.episodes != 100:
+        import dataclasses
+
+        budget = dataclasses.replace(budget, score_episodes=args.episodes)
+    start = time.time()
+    state = run_from_scratch(args.out, tuple(args.hold_steps), budget,
+                             progress=not args.no_progress)
+    score = state["done"]["score"]
+    rows = []
+    for name, per in score["ours"].items():
+        for d, s in per.items():
+            paper = PAPER_TABLE1.get(name, {}).get(int(d))
+            shipped = score["shipped"].get(name, {}).get(d)
+            rows.append({"policy": name, "hold": d,
+                         "ours": f"{s['cf']['mean']:.2f} ± {s['cf']['std']:.2f}",
+                         "shipped": (f"{shipped['cf']['mean']:.2f} ± {shipped['cf']['std']:.2f}"
+                                     if shipped else "-"),
+                         "paper": f"{paper[0][0]:.2f} ± {paper[0][1]:.2f}" if paper else "-"})
+    train_s = sum(v["seconds"] for k, v in state["done"].items() if k != "score")
+    print(f"Table 1 from scratch in {args.out} ({args.budget} budget; trained in "
+          f"{train_s / 60:.1f} min, scored in {score['seconds']:.0f} s; this call "
+          f"{time.time() - start:.0f} s). Mean CF ± std over {budget.score_episodes} episodes "
+          "(run seed 0):")
+    print(format_table(rows, [("policy", "policy"), ("hold", "δ"), ("ours", "CF (from scratch)"),
+                              ("shipped", "CF (shipped)"), ("paper", "CF (paper)")]))
+    print(f"evaluate or submit a trained one: carp-bench evaluate {args.out / LEARNED[2]} "
+          f"--hold-steps {' '.join(map(str, args.hold_steps))}")
+    if args.json:
+        args.json.write_text(json.dumps(state, indent=1))
     return 0
 
 
@@ -146,7 +194,8 @@ def _run_penetration(args) -> int:
 COMMANDS = (
     Command("reproduce", "score every baseline at δ = 50, 70, 100 beside the paper's Table 1",
             "carp-bench reproduce table1 --episodes 100 --json runs/table1.json\n"
-            "carp-bench reproduce per-offset    # CF per driver offset, from the board",
+            "carp-bench reproduce per-offset    # CF per driver offset, from the board\n"
+            "carp-bench reproduce table1 --from-scratch --out runs/scratch   # train, then score",
             _configure_reproduce, _run_reproduce),
     Command("penetration", "sweep the penetration rate: many advised vehicles, a CSV and a plot",
             "carp-bench penetration --policy rp,osl,idm --rates 0.025,0.1,0.5 --hold-steps 50 "

@@ -93,6 +93,30 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     return sub
 
 
+def _trained_manifest(root: Path) -> None:
+    """A folder of a trained baseline (``d<δ>/config.json``, as ``reproduce table1
+    --from-scratch`` writes) without a manifest gets one of kind ``trained``, named after
+    the folder and its parent (e.g. ``scratch-rp``), for the hold lengths it holds."""
+    import re
+
+    from carp_bench.leaderboard.submission import write_manifest
+
+    if (root / "manifest.json").exists() or not root.is_dir():
+        return
+    holds = sorted(int(p.parent.name[1:]) for p in root.glob("d*/config.json")
+                   if p.parent.name[1:].isdigit())
+    if not holds:
+        return
+    name = re.sub(r"[^A-Za-z0-9_.-]", "-", f"{root.resolve().parent.name}-{root.name}")[:64]
+    write_manifest(root, name=name, authors=["carp-bench user"],
+                   contact="https://github.com/carp-bench/carp-bench", scenario="carp/Ring-v0",
+                   hold_steps=holds, kind="trained",
+                   policy={str(h): {"path": f"d{h}"} for h in holds},
+                   description=f"Trained from scratch ({root.name}); edit this manifest's "
+                               "name, authors and contact before publishing it.")
+    print(f"wrote {root / 'manifest.json'} (kind trained, name {name!r}, hold_steps {holds})")
+
+
 def _unloadable(name: str, scenario_id: str, holds=None) -> str | None:
     """Why the registered policy ``name`` cannot be made at ``holds`` (default: all the
     scenario's hold lengths), or None."""
@@ -157,6 +181,7 @@ def _run_submit(args) -> int:
     # never comes after a long run of the others.
     jobs = []
     for path in paths:
+        _trained_manifest(Path(path))
         try:
             sub = load_submission(path, trust_code=args.trust_code)
         except SubmissionError as err:

@@ -8,7 +8,7 @@
       "contact": "ada@example.org",      # an e-mail address or an http(s) URL, <= 200 chars
       "scenario": "carp/Ring-v0",
       "hold_steps": [50, 70, 100],       # hold lengths the policy is scored at
-      "kind": "onnx",                    # onnx | safetensors | entry_point | builtin
+      "kind": "onnx",                    # onnx | safetensors | entry_point | builtin | trained
       "policy": {"file": "policy.onnx"}, # or per hold length: {"50": {...}, "70": {...}}
       "observe_traits": false,           # optional: append the true traits (oracle)
       "description": "...", "url": "..." # optional: <= 500 chars; an http(s) URL
@@ -44,6 +44,10 @@ Kinds and their ``policy`` entries:
   arbitrary code, so it is loaded only with ``trust_code=True`` (``--trust-code``).
 * ``builtin`` - ``{"name": "osl", "options": {}}``: a policy registered in the package
   (``carp_bench.policies.register_policy``), e.g. the shipped baselines.
+* ``trained`` - ``{"path": "d50"}`` (default ``d<δ>``): a learned baseline as training
+  writes it (``policy.safetensors`` + ``config.json``; a residual's base PCP and DTI
+  models inside the submission, given relative to the folder in its config), e.g. a
+  folder of ``carp-bench reproduce table1 --from-scratch``.
 
 Pickles (``.pkl``, ``.pt``, an SB3 ``.zip``, ...) are refused: unpickling runs whatever
 code the file names, so scoring one would let a submission take over the machine. Export
@@ -76,7 +80,7 @@ __all__ = ["Submission", "SubmissionError", "load_submission", "KINDS", "REQUIRE
            "MAX_SUBMISSION_BYTES", "MAX_SUBMISSION_FILES", "MAX_MANIFEST_BYTES",
            "OUTPUT_CONTRACT", "check_board_entry", "reserved_names", "shorten"]
 
-KINDS = ("onnx", "safetensors", "entry_point", "builtin")
+KINDS = ("onnx", "safetensors", "entry_point", "builtin", "trained")
 REQUIRED_FIELDS = ("name", "authors", "contact", "scenario", "hold_steps", "kind", "policy")
 OPTIONAL_FIELDS = ("observe_traits", "description", "url")
 #: Total size of a submission's files [bytes]; an advisor MLP needs a few kB.
@@ -254,6 +258,14 @@ class Submission:
             policy = MlpAdvisor(self._file(spec), obs_dim, spec.get("activation"), spec.get("output"))
         elif kind == "entry_point":
             policy = self._entry_point(spec, scenario, hold_steps)
+        elif kind == "trained":
+            from carp_bench.baselines import load_trained
+
+            folder = self.root / spec.get("path", f"d{int(hold_steps)}")
+            try:
+                policy = load_trained(folder, hold_steps, scenario, within=self.root)
+            except ValueError as err:
+                raise SubmissionError(f"trained policy: {err}") from None
         else:
             try:
                 policy = make_builtin_policy(spec["name"], scenario, hold_steps,
@@ -373,7 +385,8 @@ def _check_manifest(m: dict, root: Path) -> None:
 
 #: The keys a ``policy`` object of each kind may hold.
 _SPEC_KEYS = {"onnx": ("file",), "safetensors": ("file", "activation", "output"),
-              "entry_point": ("entry_point", "path", "options"), "builtin": ("name", "options")}
+              "entry_point": ("entry_point", "path", "options"), "builtin": ("name", "options"),
+              "trained": ("path",)}
 
 
 def _check_policy_spec(spec: dict, kind: str, field: str) -> None:
@@ -460,7 +473,7 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
     if manifest["kind"] == "builtin":
         digest = _builtin_hash(digest, manifest["policy"])
     sub = Submission(root=root, manifest=manifest, hash=digest, trust_code=bool(trust_code))
-    if sub.kind in ("onnx", "safetensors", "builtin"):
+    if sub.kind in ("onnx", "safetensors", "builtin", "trained"):
         # Open every policy file now, so a corrupt one is refused before any episode runs.
         from carp_bench.scenarios import get_scenario
 

@@ -1,0 +1,227 @@
+"""Table 1 from scratch: train every learned baseline in dependency order, then score it.
+
+``carp-bench reproduce table1 --from-scratch --out DIR`` runs, for each hold length δ:
+
+1. the PCP, one run per seed of :attr:`ScratchBudget.pcp_seeds`, the best on validation
+   episodes kept (``DIR/pcp/d<δ>/``);
+2. the two DTI models (reaction time, offset) on episodes under that PCP's advice
+   (``DIR/dti-reaction/d<δ>/``, ``DIR/dti-offset/d<δ>/``);
+3. the residuals RP, TA-RP and PeRP over that PCP (PeRP with those DTI models), each
+   folder self-contained: its base PCP (``base/``) and DTI models (``dti-*/``) copied in
+   and named relative to it in ``config.json``, so ``carp-bench evaluate DIR/rp`` and
+   ``carp-bench submit DIR/rp`` take it as it is;
+
+and finally scores everything on Table 1's episodes (run seed 0, sampled traits) beside
+the references. Training checkpoints and logs go to ``DIR/runs/``; nothing is written
+outside ``DIR``. ``DIR/progress.json`` records each finished step (and its wall time): a
+run that is interrupted resumes with the same command, skipping finished steps and
+continuing an unfinished training run from its last checkpoint.
+
+The budgets are those of the shipped baselines (:data:`SHIPPED_BUDGET`); :data:`TINY_BUDGET`
+is for tests and smoke runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+__all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
+           "run_from_scratch", "LEARNED", "REFERENCES"]
+
+#: The learned baselines of Table 1, and the references scored beside them.
+LEARNED = ("pcp", "ta-rp", "rp", "perp")
+REFERENCES = ("osl", "idm", "oracle-offset", "adaptive-offset")
+_DTI = ("reaction", "offset")
+
+
+@dataclass(frozen=True)
+class ScratchBudget:
+    """How much each step trains (the shipped baselines' budgets by default)."""
+
+    #: PCP training, in updates of one episode on each of ``num_envs`` rings.
+    pcp_updates: int = 40
+    #: PCP seeds; the best on validation CF is kept.
+    pcp_seeds: tuple[int, ...] = (0, 1)
+    #: Residual (RP, TA-RP, PeRP) training, in updates.
+    residual_updates: int = 100
+    #: Rings per training batch.
+    num_envs: int = 64
+    #: Validation episodes per trained policy (picks the best PCP seed).
+    validation_episodes: int = 20
+    #: DTI data: episodes per value of the trait.
+    dti_episodes_per_value: int = 40
+    #: DTI training epochs.
+    dti_epochs: int = 15
+    #: Scored episodes per (policy, δ): Table 1's 100.
+    score_episodes: int = 100
+
+
+SHIPPED_BUDGET = ScratchBudget()
+TINY_BUDGET = ScratchBudget(pcp_updates=1, pcp_seeds=(0,), residual_updates=1, num_envs=4,
+                            validation_episodes=2, dti_episodes_per_value=6, dti_epochs=1,
+                            score_episodes=2)
+BUDGETS = {"shipped": SHIPPED_BUDGET, "tiny": TINY_BUDGET}
+
+
+def plan_steps(holds) -> list[tuple[str, str, int]]:
+    """``(key, what, δ)`` of every step in dependency order, then the scoring."""
+    steps = []
+    for d in holds:
+        steps.append((f"pcp-d{d}", "pcp", d))
+        steps += [(f"dti-{t}-d{d}", f"dti-{t}", d) for t in _DTI]
+        steps += [(f"{v}-d{d}", v, d) for v in ("rp", "ta-rp", "perp")]
+    steps.append(("score", "score", 0))
+    return steps
+
+
+def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None) -> int:
+    return updates * num_envs * (n_steps or math.ceil(3000 / hold_steps))
+
+
+def _train_pcp(out: Path, d: int, budget: ScratchBudget, progress: bool) -> dict:
+    from carp_bench.training.configs import PCPConfig
+    from carp_bench.training.rl import select_best, ship, train_rl
+
+    runs = []
+    for seed in budget.pcp_seeds:
+        cfg = PCPConfig(hold_steps=d, seed=seed, num_envs=budget.num_envs,
+                        eval_episodes=budget.validation_episodes)
+        cfg.total_timesteps = _timesteps(budget.pcp_updates, cfg.num_envs, d, cfg.n_steps)
+        runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
+    best = select_best(runs)
+    ship(Path(best["path"]), "pcp", d, dest_root=out)
+    return {"best": Path(best["path"]).name, "validation_cf": best["validation"]["cf"]}
+
+
+def _train_dti(out: Path, trait: str, d: int, budget: ScratchBudget, progress: bool) -> dict:
+    from carp_bench.training.configs import DTIConfig
+    from carp_bench.training.dti import train_dti
+    from carp_bench.training.rl import ship
+
+    cfg = DTIConfig(trait=trait, hold_steps=d, base_path=str(out / "pcp" / f"d{d}"),
+                    episodes_per_value=budget.dti_episodes_per_value, epochs=budget.dti_epochs)
+    run = out / "runs" / f"dti-{trait}" / f"d{d}" / "seed0"
+    res = train_dti(cfg, run, progress=progress)
+    dest = ship(run, f"dti-{trait}", d, dest_root=out)
+    shutil.copy2(run / "latents.safetensors", dest / "latents.safetensors")
+    return {"accuracy": res["accuracy"]}
+
+
+def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
+                    progress: bool) -> dict:
+    from carp_bench.training.configs import ResidualConfig
+    from carp_bench.training.rl import ship, train_rl
+
+    dti = {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
+    cfg = ResidualConfig(variant=variant, hold_steps=d, seed=0, num_envs=budget.num_envs,
+                         base_path=str(out / "pcp" / f"d{d}"), dti_paths=dti,
+                         eval_episodes=budget.validation_episodes)
+    cfg.total_timesteps = _timesteps(budget.residual_updates, cfg.num_envs, d, cfg.n_steps)
+    res = train_rl(cfg, out / "runs", resume=True, progress=progress)
+    dest = ship(Path(res["path"]), variant, d, dest_root=out)
+    # Self-contained: the base PCP and the DTI models inside the folder, named relative
+    # to it, so the folder is a complete (and hashable) leaderboard submission.
+    _copy_dir(out / "pcp" / f"d{d}", dest / "base")
+    config = json.loads((dest / "config.json").read_text())
+    config["base_path"] = "base"
+    config["dti_paths"] = {}
+    for t in dti:
+        _copy_dir(Path(dti[t]), dest / f"dti-{t}")
+        config["dti_paths"][t] = f"dti-{t}"
+    (dest / "config.json").write_text(json.dumps(config, indent=1))
+    return {"validation_cf": res["validation"].get("cf")}
+
+
+def _copy_dir(src: Path, dest: Path) -> None:
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(src, dest, ignore=shutil.ignore_patterns("latents.safetensors"))
+
+
+def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:
+    from carp_bench.baselines import load_builtin_policies, load_trained
+    from carp_bench.evaluation import evaluate
+    from carp_bench.experiments.table1 import reproduce_table1
+    from carp_bench.policies import make_policy
+
+    load_builtin_policies()
+    ours: dict = {}
+    for name in LEARNED + REFERENCES:
+        for d in holds:
+            policy = (load_trained(out / name, d) if name in LEARNED
+                      else make_policy(name, "carp/Ring-v0", d))
+            s = evaluate(policy, "carp/Ring-v0", d, budget.score_episodes, 0,
+                         progress=progress).summary
+            ours.setdefault(name, {})[str(d)] = {k: s[k] for k in ("cf", "mu", "sigma")}
+    shipped = reproduce_table1(budget.score_episodes, 0, tuple(holds), LEARNED, progress=False)
+    shipped = {n: {str(d): {k: v[k] for k in ("cf", "mu", "sigma")} for d, v in per.items()}
+               for n, per in shipped.items()}
+    return {"ours": ours, "shipped": shipped}
+
+
+def _load_state(path: Path, header: dict) -> dict:
+    if not path.is_file():
+        return {**header, "done": {}}
+    state = json.loads(path.read_text())
+    if {k: state.get(k) for k in header} != header:
+        raise ValueError(f"{path} is from a run with other settings ({ {k: state.get(k) for k in header} }); "
+                         f"allowed: the same budget and hold lengths ({header}), or a new --out")
+    return state
+
+
+def _save_state(path: Path, state: dict) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(state, indent=1))
+    tmp.replace(path)
+
+
+def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget = SHIPPED_BUDGET,
+                     progress: bool = True,
+                     on_step: Callable[[str, int, int], None] | None = None) -> dict:
+    """Run (or resume) every step of :func:`plan_steps` into ``out``; returns the state
+    (``done``: per step its result and ``seconds``; the ``score`` step holds ``ours`` and
+    ``shipped``: ``{policy: {"δ": {"cf", "mu", "sigma"}}}``). ``on_step(key, i, n)`` is
+    called before each step runs."""
+    from tqdm.auto import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    holds = tuple(int(d) for d in holds)
+    header = {"format": "carp-bench-from-scratch/1", "holds": list(holds),
+              "budget": dataclasses.asdict(budget)}
+    header["budget"]["pcp_seeds"] = list(budget.pcp_seeds)
+    state_path = out / "progress.json"
+    state = _load_state(state_path, header)
+    steps = plan_steps(holds)
+    bar = tqdm(total=len(steps), initial=sum(k in state["done"] for k, _, _ in steps),
+               desc="from scratch", unit="step", disable=not progress)
+    try:
+        for i, (key, what, d) in enumerate(steps):
+            if key in state["done"]:
+                continue
+            if on_step is not None:
+                on_step(key, i, len(steps))
+            bar.set_postfix_str(key)
+            start = time.perf_counter()
+            if what == "pcp":
+                result = _train_pcp(out, d, budget, False)
+            elif what.startswith("dti-"):
+                result = _train_dti(out, what[4:], d, budget, False)
+            elif what == "score":
+                result = _score(out, holds, budget, False)
+            else:
+                result = _train_residual(out, what, d, budget, False)
+            result["seconds"] = round(time.perf_counter() - start, 1)
+            state["done"][key] = result
+            _save_state(state_path, state)
+            bar.update(1)
+    finally:
+        bar.close()
+    return state

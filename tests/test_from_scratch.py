@@ -1,0 +1,104 @@
+"""Table 1 from scratch: the pipeline's order, its resume, and that it writes only into DIR."""
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+from carp_bench.experiments.from_scratch import TINY_BUDGET, plan_steps, run_from_scratch
+
+PACKAGE = Path(__file__).resolve().parents[1] / "carp_bench"
+
+
+def _tree_digest(root: Path) -> str:
+    h = hashlib.sha256()
+    for p in sorted(root.rglob("*")):
+        if p.is_file() and "__pycache__" not in p.parts:
+            h.update(str(p.relative_to(root)).encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+def test_steps_come_in_dependency_order():
+    keys = [k for k, _, _ in plan_steps((50, 100))]
+    for d in (50, 100):
+        pcp, perp = keys.index(f"pcp-d{d}"), keys.index(f"perp-d{d}")
+        assert pcp < keys.index(f"dti-reaction-d{d}") < perp
+        assert pcp < keys.index(f"dti-offset-d{d}") < perp
+        assert pcp < keys.index(f"rp-d{d}") and pcp < keys.index(f"ta-rp-d{d}")
+    assert keys[-1] == "score"
+
+
+@pytest.mark.slow
+def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tmp_path, monkeypatch):
+    work = tmp_path / "cwd"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    out = tmp_path / "scratch"
+    shipped_before = _tree_digest(PACKAGE / "_baselines")
+
+    class Interrupt(Exception):
+        pass
+
+    def stop_at_rp(key, i, n):
+        if key == "rp-d100":
+            raise Interrupt
+
+    with pytest.raises(Interrupt):
+        run_from_scratch(out, (100,), TINY_BUDGET, progress=False, on_step=stop_at_rp)
+    state = json.loads((out / "progress.json").read_text())
+    assert list(state["done"]) == ["pcp-d100", "dti-reaction-d100", "dti-offset-d100"]
+    pcp_weights = (out / "pcp" / "d100" / "policy.safetensors").read_bytes()
+    started = []
+    state = run_from_scratch(out, (100,), TINY_BUDGET, progress=False,
+                             on_step=lambda key, i, n: started.append(key))
+    # the finished steps are not run again, the rest are
+    assert started == ["rp-d100", "ta-rp-d100", "perp-d100", "score"]
+    assert (out / "pcp" / "d100" / "policy.safetensors").read_bytes() == pcp_weights
+    ours = state["done"]["score"]["ours"]
+    assert set(ours) == {"pcp", "ta-rp", "rp", "perp", "osl", "idm", "oracle-offset",
+                         "adaptive-offset"}
+    # self-contained residual folders: base PCP and DTI models inside, named relative
+    perp = json.loads((out / "perp" / "d100" / "config.json").read_text())
+    assert perp["base_path"] == "base" and perp["dti_paths"] == {"reaction": "dti-reaction",
+                                                                 "offset": "dti-offset"}
+    # nothing outside DIR: not the working directory, not the package's shipped weights
+    assert os.listdir(work) == []
+    assert _tree_digest(PACKAGE / "_baselines") == shipped_before
+    # a run with other settings refuses to mix into this DIR
+    with pytest.raises(ValueError, match="other settings"):
+        run_from_scratch(out, (50,), TINY_BUDGET, progress=False)
+
+
+@pytest.mark.slow
+def test_a_trained_folder_is_evaluated_and_submitted_as_it_is(tmp_path, monkeypatch, capsys):
+    from carp_bench.baselines import load_trained
+    from carp_bench.cli import main
+    from carp_bench.leaderboard.submission import SubmissionError, load_submission
+
+    out = tmp_path / "scratch"
+    run_from_scratch(out, (100,), TINY_BUDGET, progress=False)
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", str(out / "perp"), "--hold-steps", "100", "--episodes", "2",
+                 "--no-progress"]) == 0
+    assert main(["submit", str(out / "perp"), "--episodes", "2", "--hold-steps", "100",
+                 "--leaderboard-dir", str(tmp_path / "board"), "--no-progress"]) == 0
+    sub = load_submission(out / "perp")
+    assert sub.kind == "trained" and sub.name == "scratch-perp"
+    # the hash covers the base PCP and the DTI models inside the folder
+    (out / "perp" / "d100" / "base" / "summary.json").write_text('{"touched": 1}')
+    assert load_submission(out / "perp").hash != sub.hash
+    # a folder whose base PCP lies outside it is refused
+    cfg_path = out / "rp" / "d100" / "config.json"
+    cfg = json.loads(cfg_path.read_text())
+    cfg["base_path"] = "../../pcp/d100"
+    cfg_path.write_text(json.dumps(cfg))
+    with pytest.raises(ValueError, match="outside"):
+        load_trained(out / "rp", 100, within=out / "rp")
+    capsys.readouterr()
+    assert main(["submit", str(out / "rp"), "--episodes", "2", "--hold-steps", "100",
+                 "--leaderboard-dir", str(tmp_path / "board"), "--no-progress"]) == 2
+    assert "outside" in capsys.readouterr().err
+    with pytest.raises(SubmissionError, match="outside"):
+        load_submission(out / "rp")  # the manifest the submit wrote, refused the same way
