@@ -42,6 +42,7 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
+from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, run_fused_hold
 from carp_bench.envs.observations import advisor_observation, driver_observation, with_traits
 from carp_bench.envs.placement import advised_indices, validate_placement
 from carp_bench.envs.seeding import episode_streams
@@ -54,7 +55,7 @@ __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_
 
 REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
-HOLD_TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
+HOLD_TERMS = KERNEL_TERMS
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
 
 
@@ -167,6 +168,8 @@ class RingCore:
             self.rec_speeds = np.zeros((T, B, N), dtype=np.float32)
             self.rec_advice = np.full((H, B, k), np.nan, dtype=np.float32)
         self.last_terms: dict[str, np.ndarray] = {}
+        self._all_rings = np.ones(B, dtype=bool)
+        self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
 
     # ------------------------------------------------------------------ reset
     def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
@@ -224,6 +227,11 @@ class RingCore:
         active[rings] = True
         self._record(0, active)
         warm = None
+        if self._fused and not record_warmup:
+            steps = np.where(active, sc.warmup_steps, 0)
+            run_fused_hold(self, self.advice, steps, warmup=True)
+            self.done[rings] = self.collided[rings]
+            return None
         if record_warmup:
             warm = {"positions_m": np.zeros((sc.warmup_steps + 1, len(rings), N)),
                     "speeds_mps": np.zeros((sc.warmup_steps + 1, len(rings), N))}
@@ -292,8 +300,13 @@ class RingCore:
         ``advice_mps`` ``(B, k)`` may hold NaN (no advice for that hold).
         """
         if rings is None:
-            rings = np.ones(self.batch_size, dtype=bool)
+            rings = self._all_rings
         steps = np.where(rings & ~self.done, self.remaining_in_hold(), 0)
+        if self._fused and steps.any():
+            # the whole hold in one compiled call (carp_bench.envs.kernel)
+            before = self.advice.copy()
+            self.set_advice(advice_mps, rings)
+            return run_fused_hold(self, before, steps)
         shape = (self.batch_size, self.num_advised)
         sums = {name: np.zeros(shape) for name in HOLD_TERMS}
         taken = np.zeros(self.batch_size)

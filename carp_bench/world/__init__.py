@@ -27,6 +27,7 @@ BACKENDS: dict[str, str] = {
     "numpy": "carp_bench.world.numpy_world:NumpyRingWorld",
     "sumo": "carp_bench.world.sumo_world:SumoRingWorld",
     "traci": "carp_bench.world.sumo_world:TraciRingWorld",
+    "numba": "carp_bench.world.numba_world:NumbaRingWorld",
 }
 
 

@@ -65,6 +65,9 @@ class RingSimulation(abc.ABC):
     supports_gui: bool = False
     #: Whether :meth:`extra_metrics` gives per-vehicle ``fuel_mg`` and ``co2_mg``.
     measures_emissions: bool = False
+    #: Whether RingCore may run a whole hold in one compiled call on ``_x`` / ``_v``
+    #: (:mod:`carp_bench.envs.kernel`); the world's arrays must be numpy float64.
+    fused_hold: bool = False
     #: Why ``max_batch_size`` is what it is, and what to do instead (error messages).
     batch_limit_note: str = ""
 

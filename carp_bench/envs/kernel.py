@@ -1,0 +1,324 @@
+"""The fused hold: one compiled call runs every step of a hold for a batch of rings.
+
+:meth:`RingCore.run_hold <carp_bench.envs.core.RingCore.run_hold>` takes this path when
+its world declares ``fused_hold = True`` (the ``numba`` backend,
+:class:`carp_bench.world.numba_world.NumbaRingWorld`) and nothing per step is recorded.
+Within one call, for each ring and each step of the hold, it does what the numpy path does
+with a dozen array calls: the simulated drivers' commands (from the float32 observation
+the PettingZoo view would hand out, with their advice memory and noise), IDM + noise for
+the humans, the safety rule for the advised vehicles, the semi-implicit Euler update, the
+gaps, the collision check, the accumulator's running sums and the reward terms.
+
+Every elementwise operation is the numpy path's, in the same order, so the trajectories
+(positions, speeds) are the same numbers; only the sums over vehicles (the metrics'
+running sums, the reward's mean speed) add in plain order instead of numpy's pairwise
+order, so metrics may differ in the last bits (``tests/test_kernel.py`` checks speeds
+to 1e-9 m/s and metrics to 1e-9 relative over a whole episode). Hence it is a backend
+one opts into (``backend="numba"``); numpy stays the default and the reference.
+
+Random numbers are still drawn in Python, by the same generators in the same order: the
+kernel stops a ring when its next step needs a fresh block of noise (every 256 steps), the
+caller draws it, and the kernel goes on (:func:`run_fused_hold`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from carp_bench.behaviour.safety import HARD_MIN_GAP_M
+
+__all__ = ["available", "run_fused_hold"]
+
+
+#: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
+TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
+#: Steps per noise block; the same constant as the numpy path's (core and driver).
+NOISE_BLOCK = 256
+
+
+def available() -> bool:
+    """Whether numba is installed, so the fused hold can run."""
+    import importlib.util
+    return importlib.util.find_spec("numba") is not None
+
+
+def _npmod(a, b):
+    # numpy's float remainder (npy_divmod): the result takes the divisor's sign.
+    m = np.fmod(a, b)
+    if m != 0.0:
+        if (b < 0.0) != (m < 0.0):
+            m += b
+    else:
+        m = math.copysign(0.0, b)
+    return m
+
+
+def _clip(x, lo, hi):
+    # np.clip on floats: min(max(x, lo), hi), NaN propagates.
+    if x != x:
+        return x
+    if x < lo:
+        x = lo
+    if x > hi:
+        x = hi
+    return x
+
+
+def _idm_next(v, lead, gap, p, noise):
+    # carp_bench.behaviour.idm.idm_next_speed, term by term in numpy's order.
+    # p: v0, T, a, s0, exponent, two_sqrt_ab, dt, min_gap
+    dv = v - lead
+    extra = v * p[1] + (v * dv) / p[5]
+    if extra < 0.0:
+        extra = 0.0
+    desired = p[3] + extra
+    if gap < p[7]:
+        gap = p[7]
+    ratio = v / p[0]
+    if p[4] == 4.0:
+        r2 = ratio * ratio
+        free = r2 * r2
+    else:
+        free = ratio ** p[4]
+    inter = desired / gap
+    accel = p[2] * (1.0 - free - inter * inter) + noise
+    nv = v + accel * p[6]
+    return nv if nv > 0.0 or nv != nv else 0.0
+
+
+def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_advice,
+                 t, done, collided, horizon, noise, noise_t, noise_fresh, need_noise,
+                 hist, drv_t, lag, offset, nstd, block, drv_fresh, need_drv,
+                 ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup):
+    # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched.
+    # q: L, veh_len, dt, accel_std, v_max, inv_vmax, inv_hmax, h_max, ego_decel_dt,
+    #    ego_accel_dt, neg_btau, btau2, two_b, margin, hard_gap, w_speed, neg_wh_over_n,
+    #    w_action, reward_rp
+    B, N = x.shape
+    k = ego_idx.shape[1]
+    width = hist.shape[1]
+    L, vlen, dt, astd = q[0], q[1], q[2], q[3]
+    v_max, inv_vmax, inv_hmax, h_max = q[4], q[5], q[6], q[7]
+    blocked = False
+    g = np.empty(N)
+    nv = np.empty(N)
+    cmd = np.empty(k)
+    for b in range(B):
+        if steps_left[b] <= 0:
+            continue
+        for i in range(N):
+            d = _npmod(x[b, (i + 1) % N] - x[b, i], L) - vlen
+            g[i] = d
+        while steps_left[b] > 0:
+            if done[b] and not warmup:
+                steps_left[b] = 0
+                break
+            # fresh noise needed before this step? (the caller draws it)
+            stop = False
+            if noise_t[b] % NOISE_BLOCK == 0 and not noise_fresh[b]:
+                need_noise[b] = True
+                stop = True
+            for j in range(0 if warmup else k):
+                di = b * k + j
+                if drv_t[di] % NOISE_BLOCK == 0 and not drv_fresh[di]:
+                    need_drv[di] = True
+                    stop = True
+            if stop:
+                blocked = True
+                break
+            if noise_t[b] % NOISE_BLOCK == 0:
+                noise_fresh[b] = False
+            # 1. the drivers' commands, from what they saw before this step
+            for j in range(0 if warmup else k):
+                di = b * k + j
+                e = ego_idx[b, j]
+                le = e + 1 if e + 1 < N else 0
+                a_seen = advice_before[b, j] if taken[b] == 0 else advice[b, j]
+                o0 = np.float64(np.float32(_clip(v[b, e] * inv_vmax, 0.0, 1.0)))
+                o1 = np.float64(np.float32(_clip(v[b, le] * inv_vmax, 0.0, 1.0)))
+                o2 = np.float64(np.float32(_clip(g[e] * inv_hmax, 0.0, 1.0)))
+                if a_seen == a_seen:
+                    o3 = np.float64(np.float32(_clip(a_seen / v_max, 0.0, 1.0)))
+                    seen = o3 * v_max
+                else:
+                    seen = np.nan
+                tt = drv_t[di]
+                if tt % NOISE_BLOCK == 0:
+                    drv_fresh[di] = False
+                hist[di, tt % width] = seen
+                delayed = hist[di, (tt - lag[di]) % width] if tt >= lag[di] else np.nan
+                z0 = block[di, tt % NOISE_BLOCK, 0]
+                z1 = block[di, tt % NOISE_BLOCK, 1]
+                drv_t[di] = tt + 1
+                if delayed != delayed:
+                    c = _idm_next(o0 * v_max, o1 * v_max, o2 * h_max, idm, astd * z1)
+                else:
+                    c = delayed + offset[di] + nstd[di] * z0
+                cmd[j] = _clip(c, 0.0, v_max)
+            # 2. humans: IDM + noise (every vehicle draws, as in the numpy path)
+            nj = noise_t[b] % NOISE_BLOCK
+            for i in range(N):
+                lead = v[b, i + 1] if i + 1 < N else v[b, 0]
+                nv[i] = _idm_next(v[b, i], lead, g[i], idm, astd * noise[b, nj, i])
+            noise_t[b] += 1
+            # 3. advised vehicles: the safety rule's speed toward the command
+            for j in range(0 if warmup else k):
+                e = ego_idx[b, j]
+                ve = v[b, e]
+                lv = v[b, e + 1] if e + 1 < N else v[b, 0]
+                ge = g[e]
+                lo = ve - q[8]
+                if lo < 0.0:
+                    lo = 0.0
+                hi = ve + q[9]
+                tracked = _clip(cmd[j], lo, hi)
+                room = ge - q[13]
+                if room < 0.0:
+                    room = 0.0
+                krauss = q[10] + math.sqrt(q[11] + lv * lv + q[12] * room)
+                hard = (ge - q[14]) / dt
+                safe = krauss if krauss < hard else hard
+                if safe < 0.0:
+                    safe = 0.0
+                nv[e] = tracked if tracked < safe else safe
+            # 4. the update, the new gaps, the sums
+            s1 = 0.0
+            s2 = 0.0
+            for i in range(N):
+                vi = nv[i]
+                v[b, i] = vi
+                x[b, i] = _npmod(x[b, i] + vi * dt, L)
+                s1 += vi
+                s2 += vi * vi
+            hit = False
+            gsum = 0.0
+            for i in range(N):
+                d = _npmod(x[b, (i + 1) % N] - x[b, i], L) - vlen
+                g[i] = d
+                gsum += d
+                if d <= 0.0:
+                    hit = True
+            if warmup:
+                if hit:
+                    collided[b] = True
+                taken[b] += 1
+                steps_left[b] -= 1
+                continue
+            t0 = t[b]
+            t[b] = t0 + 1
+            mean_v = s1 / N
+            sum_v[b] += s1
+            sum_v2[b] += s2
+            spread = s2 / N - mean_v * mean_v
+            sum_spread[b] += math.sqrt(spread if spread > 0.0 else 0.0)
+            if hit:
+                collided[b] = True
+            if collided[b] or t[b] >= horizon:
+                done[b] = True
+            speed_term = q[15] * mean_v
+            headway_term = q[16] * gsum
+            for j in range(k):
+                ev = v[b, ego_idx[b, j]]
+                ego_log[t0, b, j] = ev
+                change = abs(advice[b, j] - prev_advice[b, j])
+                if change != change:
+                    change = 0.0
+                action_term = -q[17] * change
+                rp = speed_term + headway_term + action_term
+                sums[0, b, j] += rp if q[18] > 0.5 else ev
+                sums[1, b, j] += ev
+                sums[2, b, j] += speed_term
+                sums[3, b, j] += headway_term
+                sums[4, b, j] += action_term
+            taken[b] += 1
+            steps_left[b] -= 1
+    return blocked
+
+
+_COMPILED = None
+
+
+def _kernel():
+    """The compiled kernel (numba imported, and the kernel compiled or loaded from its
+    cache, on first use: importing carp_bench never imports numba)."""
+    global _COMPILED, _npmod, _clip, _idm_next
+    if _COMPILED is None:
+        try:  # numba is optional: pip install numba (or carp-bench[fast])
+            import numba
+        except ImportError as exc:
+            raise RuntimeError("the fused hold needs numba: pip install numba") from exc
+        jit = numba.njit(cache=True, nogil=True)
+        _npmod, _clip, _idm_next = jit(_npmod), jit(_clip), jit(_idm_next)
+        _COMPILED = jit(_hold_kernel)
+    return _COMPILED
+
+
+def _params(core) -> tuple[np.ndarray, np.ndarray]:
+    sc, w = core.scenario, core.weights
+    p = sc.idm
+    idm = np.array([p.desired_speed_mps, p.time_headway_s, p.max_accel_mps2, p.min_gap_m,
+                    float(p.exponent),
+                    2.0 * np.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2),
+                    sc.step_s, 1e-3], dtype=np.float64)
+    b, tau = sc.ego_max_decel_mps2, sc.ego_safety_tau_s
+    q = np.array([sc.ring_length_m, sc.vehicle_length_m, sc.step_s, sc.accel_noise_std_mps2,
+                  sc.v_max_mps, 1.0 / sc.v_max_mps, 1.0 / sc.h_max_m, sc.h_max_m,
+                  sc.ego_max_decel_mps2 * sc.step_s, sc.ego_max_accel_mps2 * sc.step_s,
+                  -b * tau, (b * tau) ** 2, 2.0 * b, sc.ego_safety_margin_m, HARD_MIN_GAP_M,
+                  w.speed, -w.headway / sc.num_vehicles, w.action,
+                  1.0 if core.reward == "rp" else 0.0], dtype=np.float64)
+    return idm, q
+
+
+def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
+                   warmup: bool = False) -> dict | None:
+    """Run ``steps[b]`` steps of ``core``'s rings in compiled code; the advice of the hold
+    is already set (``advice_before``: what was in force before it, which the drivers see
+    at the hold's first step). Returns the mean of each reward term over the hold
+    ``(B, k)``, as :meth:`RingCore.run_hold` does. With ``warmup`` the steps are warm-up
+    steps (every vehicle on IDM, nothing scored) and it returns None."""
+    kernel = _kernel()
+    cache = getattr(core, "_fused_cache", None)
+    if cache is None:
+        B, k = core.batch_size, core.num_advised
+        cache = core._fused_cache = {
+            "params": _params(core),
+            "noise_fresh": np.zeros(B, dtype=bool),
+            "need_noise": np.zeros(B, dtype=bool),
+            "drv_fresh": np.zeros(B * k, dtype=bool),
+            "need_drv": np.zeros(B * k, dtype=bool),
+            "sums": np.zeros((5, B, k)),
+            "taken": np.zeros(B, dtype=np.int64),
+        }
+    idm, q = cache["params"]
+    sums, taken = cache["sums"], cache["taken"]
+    sums[...] = 0.0
+    taken[...] = 0
+    steps_left = np.ascontiguousarray(steps, dtype=np.int64).copy()
+    w, drv, acc = core.world, core.drivers, core.accumulator
+    noise_fresh, need_noise = cache["noise_fresh"], cache["need_noise"]
+    drv_fresh, need_drv = cache["drv_fresh"], cache["need_drv"]
+    N = core.scenario.num_vehicles
+    while kernel(w._x, w._v, core.ego_idx, steps_left, taken, advice_before,
+                       core.advice, core.prev_advice, core.t, core.done, core.collided,
+                       core.scenario.horizon_steps, core._noise, core._noise_t, noise_fresh,
+                       need_noise, drv._history, drv._t, drv.lag_steps, drv.offset_mps,
+                       drv.noise_std_mps, drv._block, drv_fresh, need_drv,
+                       acc.ego_speed_log, acc._sum_v, acc._sum_v2, acc._sum_spread, sums,
+                       idm, q, warmup):
+        # draw the next blocks with the same generators, in the numpy path's order
+        for b in np.flatnonzero(need_noise):
+            core._noise[b] = core._rngs[b].standard_normal((NOISE_BLOCK, N))
+            noise_fresh[b] = True
+        need_noise[...] = False
+        for i in np.flatnonzero(need_drv):
+            drv._block[i] = drv._rngs[i].standard_normal((NOISE_BLOCK, 2))
+            drv_fresh[i] = True
+        need_drv[...] = False
+    w._state_changed()
+    if warmup:
+        return None
+    divisor = np.maximum(taken, 1)[:, None]
+    return {name: sums[i] / divisor for i, name in enumerate(TERMS)}
