@@ -74,7 +74,10 @@ class DriverTraits:
                          (self.offset_mps - min(OFFSETS_MPS)) / (max(OFFSETS_MPS) - min(OFFSETS_MPS))])
 
     def as_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
+        # what dataclasses.asdict gives (flat floats), without its recursive copy: views
+        # put it in every info
+        return {"reaction_time_s": self.reaction_time_s, "offset_mps": self.offset_mps,
+                "instruction_noise_std_mps": self.instruction_noise_std_mps}
 
 
 @dataclass(frozen=True)

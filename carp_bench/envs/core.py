@@ -162,6 +162,8 @@ class RingCore:
         self._noise = np.zeros((B, _NOISE_BLOCK, N))
         self._noise_t = np.zeros(B, dtype=np.int64)
         self._rows = np.arange(B)[:, None]
+        #: ego_idx as indices into a flattened (B, N) array: one take, not a 2-D gather
+        self._ego_flat = self._rows * N + self.ego_idx
         if self.record:
             T = sc.total_steps + 1
             self.rec_positions = np.zeros((T, B, N), dtype=np.float32)
@@ -215,6 +217,7 @@ class RingCore:
             self.drivers.assign(b * k + np.arange(k), traits, streams.drivers)
             self.ego_idx[b] = advised_indices(self.placement, N, k, streams.placement)
             self.seeds[b] = seed
+        self._ego_flat = self._rows * N + self.ego_idx
         self.world.reset(rings, positions, np.zeros((len(rings), N)))
         self._noise_t[rings] = 0
         self.t[rings] = 0
@@ -249,7 +252,7 @@ class RingCore:
 
     # ------------------------------------------------------------------ observations
     def _ego(self, array: np.ndarray) -> np.ndarray:
-        return array[self._rows, self.ego_idx]
+        return array.take(self._ego_flat)
 
     def advisor_obs(self) -> np.ndarray:
         """PC state of each advised vehicle ``(B, k, 3)``, normalised and clipped to [0, 1]
@@ -258,10 +261,13 @@ class RingCore:
         return advisor_observation(self._ego(w.speeds_mps), self._ego(w.leader_speeds_mps),
                                    self._ego(w.gaps_m), self.scenario)
 
-    def driver_obs(self) -> np.ndarray:
+    def driver_obs(self, advisor_obs: np.ndarray | None = None) -> np.ndarray:
         """Each driver's observation ``(B, k, 5)``: PC state, advice / v_max, advice active
-        (:func:`~carp_bench.envs.observations.driver_observation`)."""
-        return driver_observation(self.advisor_obs(), self.advice, self.scenario)
+        (:func:`~carp_bench.envs.observations.driver_observation`); ``advisor_obs``: the
+        :meth:`advisor_obs` of this state, if the caller has it already."""
+        if advisor_obs is None:
+            advisor_obs = self.advisor_obs()
+        return driver_observation(advisor_obs, self.advice, self.scenario)
 
     def simulated_commands(self, active: np.ndarray | None = None) -> np.ndarray:
         """Commands ``(B, k)`` of the built-in simulated drivers for this step."""

@@ -90,11 +90,17 @@ class AdviceCodec:
             self.levels = int(advice_levels)
             self.space = spaces.Discrete(self.levels)
             self.speeds = np.linspace(0.0, self.max_advice, self.levels)
+            self._speeds_list = [float(v) for v in self.speeds]
 
     def decode(self, action, name: str = "action") -> float:
         """One advisor action -> advised speed [m/s]."""
         if self.levels is None:
             return _decode_speed(action, self.max_advice, name)
+        if type(action) is int or isinstance(action, np.integer):  # the usual case, fast
+            if 0 <= action < self.levels:
+                return self._speeds_list[action]
+            raise ValueError(f"{name}={int(action)} is invalid; allowed: an int in "
+                             f"{{0, ..., {self.levels - 1}}}")
         a = np.asarray(action)
         if a.shape not in ((), (1,)):
             raise ValueError(f"{name} has shape {a.shape}; allowed: a scalar in "
@@ -109,7 +115,7 @@ class AdviceCodec:
         if not 0 <= i < self.levels:
             raise ValueError(f"{name}={i} is invalid; allowed: an int in "
                              f"{{0, ..., {self.levels - 1}}}")
-        return float(self.speeds[i])
+        return self._speeds_list[i]
 
     def decode_batch(self, actions, batch_size: int, name: str = "actions") -> np.ndarray:
         """``batch_size`` advisor actions -> advised speeds ``(batch_size,)`` [m/s]."""

@@ -46,7 +46,9 @@ class RingVecEnv(VecEnv):
     :class:`ResidualObserver` for residual policies; ``None`` = the PCP head),
     ``advice_levels`` (PCP head), ``n_actions`` / ``eps_mps`` (residual head),
     ``trait_distribution`` (``None`` = SPEC's sampled traits; :data:`IDEAL_DRIVER`),
-    ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``).
+    ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``),
+    ``backend`` (the world: ``"numpy"``, the reference; ``"numba"`` runs each hold
+    compiled, same trajectories, metrics to ~1e-15).
     """
 
     render_mode = None
@@ -54,10 +56,12 @@ class RingVecEnv(VecEnv):
     def __init__(self, num_envs: int = 64, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", observer: ResidualObserver | None = None,
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
-                 trait_distribution: TraitDistribution | None = None, seed: int = 0) -> None:
+                 trait_distribution: TraitDistribution | None = None, seed: int = 0,
+                 backend: str = "numpy") -> None:
         self.scenario = get_scenario(scenario)
         self.core = RingCore(self.scenario, batch_size=num_envs, hold_steps=hold_steps,
-                             reward=reward, trait_distribution=trait_distribution)
+                             reward=reward, trait_distribution=trait_distribution,
+                             backend=backend)
         self.hold_steps = self.core.hold_steps
         self.observer = observer
         self.n_actions, self.eps_mps = n_actions, eps_mps
@@ -74,11 +78,13 @@ class RingVecEnv(VecEnv):
         self._a_pc = np.zeros(num_envs)
         self._returns = np.zeros(num_envs)
         self._lengths = np.zeros(num_envs, dtype=np.int64)
+        # normalised traits per ring, refreshed when a ring resets (not every step)
+        self._trait_obs = np.zeros((num_envs, 2))
         self._t0 = time.time()
 
     # ------------------------------------------------------------------ helpers
     def _traits(self) -> np.ndarray:
-        return np.array([np.clip(t[0].normalised(), 0.0, 1.0) for t in self.core.traits])
+        return self._trait_obs
 
     def _observe(self, rings: np.ndarray | None = None) -> np.ndarray:
         pc = self.core.advisor_obs()[:, 0, :].astype(np.float32)
@@ -94,6 +100,9 @@ class RingVecEnv(VecEnv):
     def _reset_rings(self, rings: np.ndarray) -> None:
         seeds = [self._seeders[b]() for b in rings]
         self.core.reset(rings, seeds)
+        traits = self.core.traits
+        for b in rings:
+            self._trait_obs[b] = np.clip(traits[b][0].normalised(), 0.0, 1.0)
         if self.observer is not None:
             mask = np.zeros(self.num_envs, dtype=bool)
             mask[rings] = True

@@ -1,0 +1,356 @@
+"""carp-bench beside its peers, timed in one run on this machine, with ratios.
+
+Each figure is the best of ``--repeats`` timings (the machine is shared, so the best is
+the least disturbed), and every ratio divides two figures of the same run:
+
+* ``kernel``: a bare numpy IDM kernel of the same ring (the same IDM, noise and
+  semi-implicit Euler update, noise drawn in blocks as the world does; no driver, no
+  safety rule, no scoring), f64, B = 1 and 1024 rings; the floor of what numpy can do.
+* ``world``: ``RingCore.run_hold`` (what every view asks for): IDM humans, noise, the
+  simulated driver, the safety rule, the update and the running sums; numpy backend (the
+  default and the reference) and the ``numba`` backend (a compiled hold, opt-in).
+* ``world/step``: ``RingCore.step`` one simulation step per call (what the PettingZoo view
+  asks for), numpy.
+* ``gymnasium`` / ``vector`` / ``pettingzoo``: the views over the same world, ratio to
+  the world they wrap (same backend, same B).
+* ``libsumo`` / ``traci``: SUMO moving the same ring (the ``sumo`` / ``traci`` backends'
+  ``world.step`` with given speeds, then the gaps), one ring; and one whole episode
+  (reset + 900 warm-up + 3000 steps, constant advice) through ``gymnasium.make`` on each
+  backend.
+* ``highway-fast-v0``: highway-env's fast config (20 vehicles, 3 lanes, 5 Hz simulation,
+  1 Hz policy), steps/s and simulated seconds per wall second with the IDLE action.
+* ``training``: advisor decisions/s through the SB3 VecEnv (``RingVecEnv``) at 64 rings,
+  PCP and RP heads; the env's share of an RP (TRPO) training run's wall time from
+  cProfile, with the breakdown (``--train-updates`` updates of 64 rings x 60 holds).
+* ``leaderboard``: wall time of ``carp-bench submit --builtin osl`` (the whole protocol,
+  fresh process) into a temporary directory (``--no-submit`` skips it).
+
+Usage: python benchmarks/bench_peers.py [--quick] [--repeats N] [--no-submit]
+Needs: carp-bench[sumo,train,fast,bench] (numba, SUMO wheels, highway-env).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import os
+import pstats
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+
+import carp_bench
+from carp_bench.envs.core import RingCore
+from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
+from carp_bench.scenarios import get_scenario
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_envs import _timed  # noqa: E402  (the same timing loop for every benchmark)
+
+RING = get_scenario("carp/Ring-v0")
+N = RING.num_vehicles
+
+
+def timing(B: int):
+    """The ring without warm-up and with a horizon long enough for the timing (the
+    per-step work is the same); the advised speeds' log is (horizon, B), so it shrinks
+    with B."""
+    return RING.replace(id="bench/Peers-v0", warmup_steps=0,
+                        horizon_steps=max(50_000, 20_000_000 // B))
+
+
+TIMING = timing(1)
+HOLD = 50
+
+
+def best(fn, repeats: int) -> float:
+    """The best (highest) of ``repeats`` rates."""
+    return max(fn() for _ in range(repeats))
+
+
+# --------------------------------------------------------------------------- kernel
+def bare_kernel(B: int, seconds: float, dtype=np.float64) -> float:
+    """Ring-steps/s of a bare numpy IDM ring: the same maths as the world's humans."""
+    sc, p = RING, RING.idm
+    L, length, dt = sc.ring_length_m, sc.vehicle_length_m, sc.step_s
+    rng = np.random.default_rng(0)
+    x = np.tile(np.arange(N) * (L / N), (B, 1)).astype(dtype)
+    v = np.zeros((B, N), dtype)
+    noise = np.zeros((B, 256, N), dtype)
+    two_sqrt_ab = 2.0 * np.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2)
+    t = [0]
+
+    def one():
+        j = t[0] % 256
+        if j == 0:
+            noise[...] = rng.standard_normal((B, 256, N))
+        t[0] += 1
+        lead_x = np.concatenate((x[:, 1:], x[:, :1]), axis=1)
+        gap = np.mod(lead_x - x, L) - length
+        lead_v = np.concatenate((v[:, 1:], v[:, :1]), axis=1)
+        s_star = p.min_gap_m + np.maximum(0.0, v * p.time_headway_s
+                                          + v * (v - lead_v) / two_sqrt_ab)
+        r = v / p.desired_speed_mps
+        r = r * r
+        inter = s_star / np.maximum(gap, 1e-3)
+        a = p.max_accel_mps2 * (1.0 - r * r - inter * inter)
+        np.maximum(0.0, v + (a + sc.accel_noise_std_mps2 * noise[:, j]) * dt, out=v)
+        x[...] = np.mod(x + v * dt, L)
+
+    elapsed, calls = _timed(one, seconds)
+    return B * calls / elapsed
+
+
+# --------------------------------------------------------------------------- world, views
+def world_hold(B: int, seconds: float, backend: str = "numpy") -> float:
+    core = RingCore(timing(B), batch_size=B, backend=backend)
+    core.reset(np.arange(B), np.arange(B))
+    advice = np.full((B, 1), 8.0)
+    elapsed, calls = _timed(lambda: core.run_hold(advice), seconds)
+    assert not core.done.any(), "horizon too short for the timing"
+    return B * HOLD * calls / elapsed
+
+
+def world_step(seconds: float, backend: str = "numpy") -> float:
+    core = RingCore(TIMING, backend=backend)
+    core.reset([0], [0])
+    core.set_advice(np.full((1, 1), 8.0), np.ones(1, bool))
+    elapsed, calls = _timed(lambda: core.step(core.simulated_commands()), seconds)
+    return calls / elapsed
+
+
+def gym_view(B: int, seconds: float, backend: str = "numpy") -> float:
+    if B == 1:
+        env = RingAdvisorEnv(TIMING, hold_steps=HOLD, backend=backend)
+        env.reset(seed=0)
+        one = lambda: env.step(8)  # noqa: E731
+    else:
+        env = RingAdvisorVectorEnv(num_envs=B, scenario=timing(B), hold_steps=HOLD,
+                                   backend=backend)
+        env.reset(seed=0)
+        actions = np.full(B, 8)
+        one = lambda: env.step(actions)  # noqa: E731
+    elapsed, calls = _timed(one, seconds)
+    assert not env.unwrapped.core.done.any(), "horizon too short for the timing"
+    return B * HOLD * calls / elapsed
+
+
+def pettingzoo_view(seconds: float, backend: str = "numpy") -> float:
+    env = carp_bench.parallel_env(TIMING, hold_steps=HOLD, backend=backend)
+    obs = [env.reset(seed=0)[0]]
+    driver = env.simulated_driver("driver_0")
+
+    def one():
+        obs[0] = env.step({"advisor_0": 8, "driver_0": driver(obs[0]["driver_0"])})[0]
+
+    elapsed, calls = _timed(one, seconds)
+    return calls / elapsed
+
+
+def episode_time(backend: str = "numpy") -> float:
+    """Wall time [s] of one whole carp/Ring-v0 episode through gymnasium.make."""
+    env = gym.make("carp/Ring-v0", backend=backend)
+    try:
+        start = time.perf_counter()
+        env.reset(seed=0)
+        done = False
+        while not done:
+            _, _, term, trunc, _ = env.step(8)
+            done = term or trunc
+        return time.perf_counter() - start
+    finally:
+        env.close()
+
+
+# --------------------------------------------------------------------------- peers
+def sumo_world(backend: str, seconds: float) -> float:
+    from bench_sumo import bench_world
+    return bench_world(backend, RING, seconds)
+
+
+def highway(seconds: float) -> tuple[float, float]:
+    """highway-fast-v0 env steps/s and simulated seconds per wall second."""
+    import highway_env  # noqa: F401
+    gym.register_envs(highway_env)
+    env = gym.make("highway-fast-v0")
+    env.reset(seed=0)
+    idle = 1  # DiscreteMetaAction: IDLE
+
+    def one():
+        _, _, term, trunc, _ = env.step(idle)
+        if term or trunc:
+            env.reset()
+
+    elapsed, calls = _timed(one, seconds)
+    rate = calls / elapsed
+    return rate, rate / env.unwrapped.config["policy_frequency"]
+
+
+# --------------------------------------------------------------------------- training
+def _rp_env(num_envs: int, backend: str):
+    from carp_bench.training.rl import _observer
+    from carp_bench.training.configs import ResidualConfig
+    from carp_bench.training.vec_env import RingVecEnv
+    cfg = ResidualConfig(hold_steps=HOLD, num_envs=num_envs)
+    env = RingVecEnv(num_envs, cfg.scenario, HOLD, reward="rp", observer=_observer(cfg),
+                     n_actions=cfg.n_actions, eps_mps=cfg.eps_mps, seed=0, backend=backend)
+    return cfg, env
+
+
+def vec_decisions(head: str, seconds: float, backend: str) -> float:
+    from carp_bench.training.vec_env import RingVecEnv
+    if head == "pcp":
+        env = RingVecEnv(64, hold_steps=HOLD, backend=backend)
+    else:
+        env = _rp_env(64, backend)[1]
+    env.reset()
+    rng = np.random.default_rng(0)
+    actions = rng.integers(env.action_space.n, size=(256, 64))
+    i = [0]
+
+    def one():
+        env.step(actions[i[0] % 256])
+        i[0] += 1
+
+    elapsed, calls = _timed(one, seconds)
+    return 64 * calls / elapsed
+
+
+def training_profile(updates: int, backend: str) -> dict:
+    """cProfile an RP training run (TRPO, 64 rings); the env's share of its wall time."""
+    from carp_bench.training.rl import _model, _ScaledReward
+    cfg, env = _rp_env(64, backend)
+    n_steps = -(-RING.horizon_steps // HOLD)
+    wrapped = _ScaledReward(env, cfg.reward_scale)
+    model = _model(cfg, wrapped, None)
+    prof = cProfile.Profile()
+    start = time.perf_counter()
+    prof.enable()
+    model.learn(total_timesteps=updates * n_steps * 64)
+    prof.disable()
+    wall = time.perf_counter() - start
+    stats = pstats.Stats(prof)
+
+    def cum(file_part: str, func: str) -> float:
+        return sum(v[3] for k, v in stats.stats.items()
+                   if k[2] == func and file_part in k[0])
+
+    parts = {
+        "env: world (RingCore.run_hold)": cum("envs/core.py", "run_hold"),
+        "env: resets (warm-up)": cum("training/vec_env.py", "_reset_rings"),
+        "env: observations (base PCP, observer)": cum("training/vec_env.py", "_observe"),
+        "env: all (VecEnv.reset + step_wait)": cum("training/vec_env.py", "step_wait")
+        + cum("training/vec_env.py", "reset"),
+        "SB3: rollout policy (obs_as_tensor, forward)": cum("policies.py", "forward"),
+        "SB3: TRPO update (train)": cum("trpo.py", "train"),
+    }
+    return {"wall_s": wall, "parts": parts, "decisions": updates * n_steps * 64}
+
+
+def submit_time() -> float:
+    with tempfile.TemporaryDirectory() as tmp:
+        env = dict(os.environ)
+        root = str(Path(__file__).resolve().parents[1])
+        env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+        start = time.perf_counter()
+        subprocess.run([sys.executable, "-m", "carp_bench", "submit", "--builtin", "osl",
+                        "--leaderboard-dir", tmp, "--no-progress", "--no-render"],
+                       check=True, env=env, cwd=tmp, stdout=subprocess.DEVNULL)
+        return time.perf_counter() - start
+
+
+# --------------------------------------------------------------------------- main
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="shorter measurements")
+    parser.add_argument("--repeats", type=int, default=3, help="timings per figure (best)")
+    parser.add_argument("--train-updates", type=int, default=2)
+    parser.add_argument("--no-submit", action="store_true", help="skip the leaderboard run")
+    args = parser.parse_args()
+    s = 0.3 if args.quick else 1.0
+    R = args.repeats
+    # compile / load the numba kernel before timing
+    world_hold(1, 0.01, "numba")
+
+    print(f"carp/Ring-v0: {N} vehicles on {RING.ring_length_m} m; hold {HOLD} steps; "
+          f"best of {R}; one run, one machine ({os.cpu_count()} cores)")
+    rows: list[tuple[str, float, str]] = []
+
+    def row(name: str, value: float, unit: str, ref: float | None = None, ref_name: str = ""):
+        ratio = f"{value / ref:8.2f}x {ref_name}" if ref else ""
+        print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio}")
+        rows.append((name, value, ratio))
+
+    print("one ring (B = 1), ring-steps/s")
+    kernel1 = best(lambda: bare_kernel(1, s), R)
+    libsumo = best(lambda: sumo_world("sumo", s), R)
+    traci = best(lambda: sumo_world("traci", s), R)
+    w1 = best(lambda: world_hold(1, s), R)
+    w1n = best(lambda: world_hold(1, s, "numba"), R)
+    ws = best(lambda: world_step(s), R)
+    row("bare numpy IDM kernel f64", kernel1, "ring-steps/s", libsumo, "libsumo")
+    row("libsumo (SUMO moves the ring)", libsumo, "ring-steps/s")
+    row("TraCI (SUMO moves the ring)", traci, "ring-steps/s", libsumo, "libsumo")
+    row("world with drivers, numpy (default)", w1, "ring-steps/s", libsumo, "libsumo")
+    row("world with drivers, numba", w1n, "ring-steps/s", libsumo, "libsumo")
+    row("  ... numba vs bare numpy kernel", w1n, "ring-steps/s", kernel1, "kernel")
+    row("world one step per call, numpy", ws, "ring-steps/s", libsumo, "libsumo")
+    for backend, ref in (("numpy", w1), ("numba", w1n)):
+        g = best(lambda: gym_view(1, s, backend), R)
+        row(f"Gymnasium view, {backend}", g, "ring-steps/s", ref, "its world")
+    pz = best(lambda: pettingzoo_view(s), R)
+    row("PettingZoo view (one step per call), numpy", pz, "ring-steps/s", ws, "world/step")
+
+    print("batches, vehicle-steps/s")
+    for B in (64, 1024):
+        k = best(lambda: bare_kernel(B, s), R) * N
+        wn = best(lambda: world_hold(B, s), R) * N
+        wb = best(lambda: world_hold(B, s, "numba"), R) * N
+        row(f"B={B} bare numpy IDM kernel f64", k, "veh-steps/s")
+        row(f"B={B} world, numpy", wn, "veh-steps/s", k, "kernel")
+        row(f"B={B} world, numba", wb, "veh-steps/s", k, "kernel")
+        for backend, ref in (("numpy", wn), ("numba", wb)):
+            v = best(lambda: gym_view(B, s, backend), R) * N
+            row(f"B={B} vector env, {backend}", v, "veh-steps/s", ref, "its world")
+
+    print("one whole episode (reset, 900 warm-up + 3000 steps) via gymnasium.make, seconds")
+    times = {b: min(episode_time(b) for _ in range(R)) for b in ("numpy", "numba", "sumo", "traci")}
+    for b, t in times.items():
+        print(f"  {'episode, backend=' + b:<44} {t:>14.3f} s{'':<15}"
+              f"{times['sumo'] / t:8.2f}x faster than libsumo's")
+
+    print("highway-env highway-fast-v0 (IDLE action)")
+    hw_steps, hw_sim = max((highway(s) for _ in range(R)), key=lambda r: r[0])
+    print(f"  {'highway-fast-v0 env steps/s':<44} {hw_steps:>14,.1f}")
+    print(f"  {'highway-fast-v0 simulated s per wall s':<44} {hw_sim:>14,.1f}")
+    ours = best(lambda: gym_view(1, s), R) / HOLD * (HOLD * RING.step_s)
+    print(f"  {'carp Gymnasium env simulated s per wall s':<44} {ours:>14,.1f} "
+          f"{ours / hw_sim:8.2f}x highway-fast (numpy)")
+
+    print("training: advisor decisions/s through RingVecEnv, 64 rings")
+    for head in ("pcp", "rp"):
+        for backend in ("numpy", "numba"):
+            d = best(lambda: vec_decisions(head, s, backend), R)
+            print(f"  {head + ' head, ' + backend:<44} {d:>14,.0f} decisions/s")
+    for backend in ("numpy", "numba"):
+        prof = training_profile(args.train_updates, backend)
+        wall = prof["wall_s"]
+        env_all = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
+        print(f"  RP training profile, {backend}: {prof['decisions']:,} decisions in "
+              f"{wall:.1f} s (cProfile on); env share {env_all / wall:.0%}")
+        for name, value in prof["parts"].items():
+            print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
+
+    if not args.no_submit:
+        t = submit_time()
+        print(f"leaderboard: carp-bench submit --builtin osl (whole protocol, fresh process): "
+              f"{t:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
