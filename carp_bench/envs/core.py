@@ -256,10 +256,17 @@ class RingCore:
 
     def advisor_obs(self) -> np.ndarray:
         """PC state of each advised vehicle ``(B, k, 3)``, normalised and clipped to [0, 1]
-        (:func:`~carp_bench.envs.observations.advisor_observation`)."""
+        (:func:`~carp_bench.envs.observations.advisor_observation`); read-only, computed
+        once per state of the world."""
+        return self.world._cached("advisor_obs", self._advisor_obs)
+
+    def _advisor_obs(self) -> np.ndarray:
+        # computed once per world state (the world's cache); read-only, as it is shared
         w = self.world
-        return advisor_observation(self._ego(w.speeds_mps), self._ego(w.leader_speeds_mps),
-                                   self._ego(w.gaps_m), self.scenario)
+        obs = advisor_observation(self._ego(w.speeds_mps), self._ego(w.leader_speeds_mps),
+                                  self._ego(w.gaps_m), self.scenario)
+        obs.flags.writeable = False
+        return obs
 
     def driver_obs(self, advisor_obs: np.ndarray | None = None) -> np.ndarray:
         """Each driver's observation ``(B, k, 5)``: PC state, advice / v_max, advice active

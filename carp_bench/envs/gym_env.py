@@ -135,7 +135,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         if self.core.done[0]:
             raise RuntimeError("step() called after the episode ended; call reset()")
         advice = self.codec.decode(action)
-        reward, means = self._run_hold(np.array([advice]), np.array([True]))
+        reward, means = self._run_hold(np.array([advice]), None)  # None: the one ring
         core = self.core
         terminated = bool(core.collided[0])
         truncated = bool(core.done[0] and not terminated)

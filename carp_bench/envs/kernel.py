@@ -91,7 +91,7 @@ def _idm_next(v, lead, gap, p, noise):
 def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_advice,
                  t, done, collided, horizon, noise, noise_t, noise_fresh, need_noise,
                  hist, drv_t, lag, offset, nstd, block, drv_fresh, need_drv,
-                 ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup):
+                 ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup, gaps_out, pc_out):
     # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched.
     # q: L, veh_len, dt, accel_std, v_max, inv_vmax, inv_hmax, h_max, ego_decel_dt,
     #    ego_accel_dt, neg_btau, btau2, two_b, margin, hard_gap, w_speed, neg_wh_over_n,
@@ -106,8 +106,6 @@ def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_a
     nv = np.empty(N)
     cmd = np.empty(k)
     for b in range(B):
-        if steps_left[b] <= 0:
-            continue
         for i in range(N):
             d = _npmod(x[b, (i + 1) % N] - x[b, i], L) - vlen
             g[i] = d
@@ -234,6 +232,16 @@ def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_a
                 sums[4, b, j] += action_term
             taken[b] += 1
             steps_left[b] -= 1
+        # the state the caller reads next: gaps, and the PC state of the advised vehicles
+        # (advisor_observation's arithmetic)
+        for i in range(N):
+            gaps_out[b, i] = g[i]
+        for j in range(k):
+            e = ego_idx[b, j]
+            le = e + 1 if e + 1 < N else 0
+            pc_out[b, j, 0] = _clip(v[b, e] * inv_vmax, 0.0, 1.0)
+            pc_out[b, j, 1] = _clip(v[b, le] * inv_vmax, 0.0, 1.0)
+            pc_out[b, j, 2] = _clip(g[e] * inv_hmax, 0.0, 1.0)
     return blocked
 
 
@@ -296,18 +304,20 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
     sums, taken = cache["sums"], cache["taken"]
     sums[...] = 0.0
     taken[...] = 0
-    steps_left = np.ascontiguousarray(steps, dtype=np.int64).copy()
+    steps_left = steps.astype(np.int64)
     w, drv, acc = core.world, core.drivers, core.accumulator
     noise_fresh, need_noise = cache["noise_fresh"], cache["need_noise"]
     drv_fresh, need_drv = cache["drv_fresh"], cache["need_drv"]
     N = core.scenario.num_vehicles
+    gaps = np.empty((core.batch_size, N))
+    pc = np.empty((core.batch_size, core.num_advised, 3))
     while kernel(w._x, w._v, core.ego_idx, steps_left, taken, advice_before,
                        core.advice, core.prev_advice, core.t, core.done, core.collided,
                        core.scenario.horizon_steps, core._noise, core._noise_t, noise_fresh,
                        need_noise, drv._history, drv._t, drv.lag_steps, drv.offset_mps,
                        drv.noise_std_mps, drv._block, drv_fresh, need_drv,
                        acc.ego_speed_log, acc._sum_v, acc._sum_v2, acc._sum_spread, sums,
-                       idm, q, warmup):
+                       idm, q, warmup, gaps, pc):
         # draw the next blocks with the same generators, in the numpy path's order
         for b in np.flatnonzero(need_noise):
             core._noise[b] = core._rngs[b].standard_normal((NOISE_BLOCK, N))
@@ -318,6 +328,9 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
             drv_fresh[i] = True
         need_drv[...] = False
     w._state_changed()
+    # what the kernel computed of the new state: the views read it next, for free
+    gaps.flags.writeable = pc.flags.writeable = False
+    w._derived = {"gaps": gaps, "advisor_obs": pc}
     if warmup:
         return None
     divisor = np.maximum(taken, 1)[:, None]

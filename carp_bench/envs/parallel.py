@@ -131,6 +131,7 @@ class CarpRingParallelEnv(ParallelEnv):
         self._seeder = EpisodeSeeder()
         self._policies = {d: SimulatedDriverPolicy(self.core, j)
                           for j, d in enumerate(self.driver_agents)}
+        self._one_ring = np.ones(1, dtype=bool)
 
     # -------------------------------------------------------------- spaces
     @functools.lru_cache(maxsize=None)
@@ -169,7 +170,7 @@ class CarpRingParallelEnv(ParallelEnv):
     def step(self, actions: dict):
         check_action_dict(actions, self.possible_agents, self.agents)
         core, k = self.core, self.num_advised
-        due = bool(core.advice_due()[0])
+        due = not core.done[0] and core.t[0] % self.hold_steps == 0  # core.advice_due()[0]
         if due:
             missing = [a for a in self.advisors if a not in actions]
             if missing:
@@ -184,11 +185,10 @@ class CarpRingParallelEnv(ParallelEnv):
         commands = np.array([[decode_driver_action(actions[d], self.scenario, f"actions[{d!r}]")
                               for d in self.driver_agents]])
         if due:
-            core.set_advice(advice, np.array([True]))
+            core.set_advice(advice, self._one_ring)
         terms = core.step(commands)
         rewards = {}
-        for j in range(k):
-            r = float(terms["reward"][0, j])
+        for j, r in enumerate(terms["reward"][0].tolist()):
             rewards[self.advisors[j]] = r
             rewards[self.driver_agents[j]] = r
         terminated = bool(core.collided[0])
@@ -204,27 +204,32 @@ class CarpRingParallelEnv(ParallelEnv):
     # -------------------------------------------------------------- helpers
     def _observations(self) -> dict:
         core = self.core
-        adv = (core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs())[0]
-        drv = core.driver_obs()[0]
-        obs = {a: adv[j].astype(np.float32) for j, a in enumerate(self.advisors)}
-        obs.update({d: drv[j].astype(np.float32) for j, d in enumerate(self.driver_agents)})
+        pc = core.advisor_obs()
+        adv = (core.advisor_obs_with_traits() if self.observe_traits else pc)[0].astype(np.float32)
+        drv = core.driver_obs(pc)[0].astype(np.float32)  # one cast each, then rows (copies)
+        obs = {a: adv[j].copy() for j, a in enumerate(self.advisors)}
+        obs.update({d: drv[j].copy() for j, d in enumerate(self.driver_agents)})
         return obs
 
     def _infos(self, terms) -> dict:
         core = self.core
-        due = bool(core.advice_due()[0])
+        due = not core.done[0] and core.t[0] % self.hold_steps == 0  # core.advice_due()[0]
         metrics = core.episode_metrics(0) if core.done[0] and terms is not None else None
         infos = {}
+        advice_now = core.advice[0].tolist()
+        t = int(core.t[0])
+        if terms is not None:
+            rows = {name: terms[name][0].tolist() for name in
+                    ("ego_speed", "speed_term", "headway_term", "action_term")}
         for j in range(self.num_advised):
-            advice = float(core.advice[0, j])
-            base = {"advice_mps": None if np.isnan(advice) else advice,
-                    "horizon_step": int(core.t[0]), "traits": core.traits[0][j].as_dict()}
+            advice = advice_now[j]
+            base = {"advice_mps": None if advice != advice else advice,
+                    "horizon_step": t, "traits": core.traits[0][j].as_dict()}
             if terms is not None:
-                base["reward_terms"] = {name: float(terms[name][0, j]) for name in
-                                        ("ego_speed", "speed_term", "headway_term", "action_term")}
+                base["reward_terms"] = {name: row[j] for name, row in rows.items()}
             if metrics is not None:
                 base["metrics"] = metrics[j]
-            infos[self.advisors[j]] = dict(base, advice_due=due)
+            infos[self.advisors[j]] = dict(base, advice_due=bool(due))
             infos[self.driver_agents[j]] = dict(base)
         return infos
 

@@ -6,6 +6,8 @@ the space all raise ``ValueError`` naming the agent and the allowed values.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from gymnasium import spaces
 
@@ -58,7 +60,7 @@ def _decode_speed(action, high_mps: float, name: str) -> float:
     if a.shape not in ((), (1,)):
         raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
     value = float(a.reshape(()))
-    if not np.isfinite(value) or not 0.0 <= value <= high_mps:
+    if not math.isfinite(value) or not 0.0 <= value <= high_mps:
         raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
                          f"[0, {high_mps}] m/s")
     return value
