@@ -206,7 +206,9 @@ class SimulatedDriver:
         z = self._noise(index)
         self._t[index] += 1
         following = delayed + self.offset_mps[index] + self.noise_std_mps[index] * z[:, 0]
-        human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,
-                               sc.accel_noise_std_mps2 * z[:, 1])
-        command = np.where(np.isnan(delayed), human, following)
-        return np.clip(command, 0.0, sc.v_max_mps)
+        waiting = np.isnan(delayed)  # no advice has reached these drivers yet
+        if waiting.any():  # only then is the human speed needed (the same numbers either way)
+            human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,
+                                   sc.accel_noise_std_mps2 * z[:, 1])
+            following = np.where(waiting, human, following)
+        return np.clip(following, 0.0, sc.v_max_mps)

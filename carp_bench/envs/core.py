@@ -408,6 +408,14 @@ class RingCore:
 
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
         j = self._noise_t % _NOISE_BLOCK
+        if self.batch_size == 1:  # one ring: no masks, no gathers
+            j0 = int(j[0])
+            if active[0]:
+                if j0 == 0:
+                    self._noise[0] = self._rngs[0].standard_normal(
+                        (_NOISE_BLOCK, self.scenario.num_vehicles))
+                self._noise_t[0] += 1
+            return self._noise[:, j0]
         for b in np.flatnonzero(active & (j == 0)):
             self._noise[b] = self._rngs[b].standard_normal((_NOISE_BLOCK, self.scenario.num_vehicles))
         self._noise_t[active] += 1
