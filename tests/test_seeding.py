@@ -5,6 +5,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 import carp_bench
 
@@ -36,16 +37,22 @@ def _episode_digest(seed: int) -> str:
     return buf.getvalue().strip()
 
 
-def test_whole_episode_same_seed_identical_different_seed_differs():
-    a, b, c = _episode_digest(4), _episode_digest(4), _episode_digest(5)
+@pytest.fixture(scope="module")
+def digest_4() -> str:
+    """The in-process digest of seed 4, run once for the tests that compare with it."""
+    return _episode_digest(4)
+
+
+def test_whole_episode_same_seed_identical_different_seed_differs(digest_4):
+    a, b, c = digest_4, _episode_digest(4), _episode_digest(5)  # two independent runs of 4
     assert a == b
     assert a != c
 
 
-def test_episode_identical_across_processes():
+def test_episode_identical_across_processes(digest_4):
     out = subprocess.run([sys.executable, "-c", EPISODE_CODE.format(seed=4)],
                          capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == _episode_digest(4)
+    assert out.stdout.strip() == digest_4
 
 
 def test_unseeded_resets_follow_the_first_seed():

@@ -225,6 +225,12 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         reward = np.where(stepping, reward, 0.0)
         terminated = stepping & core.collided
         truncated = stepping & core.done & ~core.collided
+        if not resetting.any() and not (core.done.any() or core.collided.any()):
+            # the usual step: every env has the same keys, batched at once as
+            # _batch_infos would batch the per-env infos
+            self._needs_reset = terminated | truncated
+            return (self._observe(), reward.astype(np.float64), terminated, truncated,
+                    self._step_infos(means, advice))
         infos = [self._info(b, means if stepping[b] else None,
                             float(advice[b]) if stepping[b] else None)
                  for b in range(self.num_envs)]
@@ -236,6 +242,32 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         self._needs_reset = terminated | truncated
         return (self._observe(), reward.astype(np.float64), terminated, truncated,
                 self._batch_infos(infos))
+
+    def _step_infos(self, means: dict, advice: np.ndarray) -> dict:
+        """What ``_batch_infos([self._info(b, means, advice[b]) ...])`` gives when every
+        env stepped and none ended, built from the arrays (one pass, not B dicts)."""
+        core, n = self.core, self.num_envs
+        mask = np.ones(n, dtype=np.bool_)
+
+        def column(values):
+            return np.array(values, dtype=type(values[0]))
+
+        first = [ring[0] for ring in core.traits]
+        traits = {}
+        for key in ("reaction_time_s", "offset_mps", "instruction_noise_std_mps"):
+            traits[key] = column([getattr(t, key) for t in first])
+            traits[f"_{key}"] = mask.copy()
+        terms = {}
+        for key, value in means.items():
+            if key != "reward":
+                terms[key] = np.array(value, dtype=float)
+                terms[f"_{key}"] = mask.copy()
+        return {"traits": traits, "_traits": mask.copy(),
+                "seed": core.seeds.astype(int), "_seed": mask.copy(),
+                "hold_steps": np.full(n, self.hold_steps, dtype=int), "_hold_steps": mask.copy(),
+                "horizon_step": core.t.astype(int), "_horizon_step": mask.copy(),
+                "reward_terms": terms, "_reward_terms": mask.copy(),
+                "advice_mps": np.array(advice, dtype=float), "_advice_mps": mask.copy()}
 
     def _batch_infos(self, infos: list[dict]) -> dict:
         out: dict = {}

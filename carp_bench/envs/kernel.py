@@ -55,6 +55,26 @@ def _npmod(a, b):
     return m
 
 
+def _wrap_position(y, L):
+    # _npmod(y, L) for a position moved forward by less than a lap (0 <= y < 2L): there
+    # fmod is y or y - L, both exact (Sterbenz), so no library call is needed
+    if 0.0 <= y < L:
+        return y
+    if L <= y < 2.0 * L:
+        return y - L
+    return _npmod(y, L)
+
+
+def _wrap_gap(d, L):
+    # _npmod(d, L) for the difference of two positions in [0, L): fmod(d, L) is d, and
+    # numpy adds L to a negative remainder
+    if 0.0 < d < L:
+        return d
+    if -L < d < 0.0:
+        return d + L
+    return _npmod(d, L)
+
+
 def _clip(x, lo, hi):
     # np.clip on floats: min(max(x, lo), hi), NaN propagates.
     if x != x:
@@ -107,7 +127,7 @@ def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_a
     cmd = np.empty(k)
     for b in range(B):
         for i in range(N):
-            d = _npmod(x[b, (i + 1) % N] - x[b, i], L) - vlen
+            d = _wrap_gap(x[b, (i + 1) % N] - x[b, i], L) - vlen
             g[i] = d
         while steps_left[b] > 0:
             if done[b] and not warmup:
@@ -187,13 +207,13 @@ def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_a
             for i in range(N):
                 vi = nv[i]
                 v[b, i] = vi
-                x[b, i] = _npmod(x[b, i] + vi * dt, L)
+                x[b, i] = _wrap_position(x[b, i] + vi * dt, L)
                 s1 += vi
                 s2 += vi * vi
             hit = False
             gsum = 0.0
             for i in range(N):
-                d = _npmod(x[b, (i + 1) % N] - x[b, i], L) - vlen
+                d = _wrap_gap(x[b, (i + 1) % N] - x[b, i], L) - vlen
                 g[i] = d
                 gsum += d
                 if d <= 0.0:
@@ -251,7 +271,7 @@ _COMPILED = None
 def _kernel():
     """The compiled kernel (numba imported, and the kernel compiled or loaded from its
     cache, on first use: importing carp_bench never imports numba)."""
-    global _COMPILED, _npmod, _clip, _idm_next
+    global _COMPILED, _npmod, _wrap_position, _wrap_gap, _clip, _idm_next
     if _COMPILED is None:
         try:  # numba is optional: pip install numba (or carp-bench[fast])
             import numba
@@ -259,6 +279,7 @@ def _kernel():
             raise RuntimeError("the fused hold needs numba: pip install numba") from exc
         jit = numba.njit(cache=True, nogil=True)
         _npmod, _clip, _idm_next = jit(_npmod), jit(_clip), jit(_idm_next)
+        _wrap_position, _wrap_gap = jit(_wrap_position), jit(_wrap_gap)
         _COMPILED = jit(_hold_kernel)
     return _COMPILED
 

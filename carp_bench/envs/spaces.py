@@ -126,4 +126,12 @@ class AdviceCodec:
         if a.shape not in (shape, (batch_size,)):
             raise ValueError(f"{name} has shape {a.shape}; allowed: {shape}")
         flat = a.reshape(batch_size, -1)
+        if self.levels is not None and np.issubdtype(a.dtype, np.integer):
+            # integer actions (the usual case): checked and looked up at once
+            i = flat[:, 0]
+            ok = (i >= 0) & (i < self.levels)
+            if ok.all():
+                return self.speeds[i]
+            bad = int(np.flatnonzero(~ok)[0])
+            self.decode(flat[bad], f"{name}[{bad}]")  # raises the one-action error
         return np.array([self.decode(flat[i], f"{name}[{i}]") for i in range(batch_size)])
