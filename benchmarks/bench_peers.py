@@ -73,6 +73,16 @@ def best(fn, repeats: int) -> float:
     return max(fn() for _ in range(repeats))
 
 
+def paired(fa, fb, repeats: int) -> tuple[float, float]:
+    """The best of ``repeats`` rates of each, timed alternately (a, b, a, b, ...) so that
+    a change in the machine's load hits both sides of a ratio alike."""
+    a, b = [], []
+    for _ in range(repeats):
+        a.append(fa())
+        b.append(fb())
+    return max(a), max(b)
+
+
 # --------------------------------------------------------------------------- kernel
 def bare_kernel(B: int, seconds: float, dtype=np.float64) -> float:
     """Ring-steps/s of a bare numpy IDM ring: the same maths as the world's humans."""
@@ -175,6 +185,7 @@ def sumo_world(backend: str, seconds: float) -> float:
 
 def highway(seconds: float) -> tuple[float, float]:
     """highway-fast-v0 env steps/s and simulated seconds per wall second."""
+    # its config: simulation_frequency 5 Hz, policy_frequency 1 Hz, 20 vehicles
     import highway_env  # noqa: F401
     gym.register_envs(highway_env)
     env = gym.make("highway-fast-v0")
@@ -272,7 +283,7 @@ def main() -> None:
     parser.add_argument("--train-updates", type=int, default=2)
     parser.add_argument("--no-submit", action="store_true", help="skip the leaderboard run")
     args = parser.parse_args()
-    s = 0.3 if args.quick else 1.0
+    s = base_s = 0.3 if args.quick else 1.0
     R = args.repeats
     # compile / load the numba kernel before timing
     world_hold(1, 0.01, "numba")
@@ -287,48 +298,53 @@ def main() -> None:
         rows.append((name, value, ratio))
 
     print("one ring (B = 1), ring-steps/s")
-    kernel1 = best(lambda: bare_kernel(1, s), R)
-    libsumo = best(lambda: sumo_world("sumo", s), R)
+    libsumo, kernel1 = paired(lambda: sumo_world("sumo", s), lambda: bare_kernel(1, s), R)
     traci = best(lambda: sumo_world("traci", s), R)
-    w1 = best(lambda: world_hold(1, s), R)
-    w1n = best(lambda: world_hold(1, s, "numba"), R)
-    ws = best(lambda: world_step(s), R)
+    w1, w1n = paired(lambda: world_hold(1, s), lambda: world_hold(1, s, "numba"), R)
     row("bare numpy IDM kernel f64", kernel1, "ring-steps/s", libsumo, "libsumo")
     row("libsumo (SUMO moves the ring)", libsumo, "ring-steps/s")
     row("TraCI (SUMO moves the ring)", traci, "ring-steps/s", libsumo, "libsumo")
     row("world with drivers, numpy (default)", w1, "ring-steps/s", libsumo, "libsumo")
     row("world with drivers, numba", w1n, "ring-steps/s", libsumo, "libsumo")
     row("  ... numba vs bare numpy kernel", w1n, "ring-steps/s", kernel1, "kernel")
+    for backend in ("numpy", "numba"):
+        ref, g = paired(lambda: world_hold(1, s, backend), lambda: gym_view(1, s, backend), R)
+        row(f"Gymnasium view, {backend}", g, "ring-steps/s", ref, "its world (same run)")
+    ws, pz = paired(lambda: world_step(s), lambda: pettingzoo_view(s), R)
     row("world one step per call, numpy", ws, "ring-steps/s", libsumo, "libsumo")
-    for backend, ref in (("numpy", w1), ("numba", w1n)):
-        g = best(lambda: gym_view(1, s, backend), R)
-        row(f"Gymnasium view, {backend}", g, "ring-steps/s", ref, "its world")
-    pz = best(lambda: pettingzoo_view(s), R)
     row("PettingZoo view (one step per call), numpy", pz, "ring-steps/s", ws, "world/step")
 
     print("batches, vehicle-steps/s")
     for B in (64, 1024):
-        k = best(lambda: bare_kernel(B, s), R) * N
-        wn = best(lambda: world_hold(B, s), R) * N
-        wb = best(lambda: world_hold(B, s, "numba"), R) * N
-        row(f"B={B} bare numpy IDM kernel f64", k, "veh-steps/s")
-        row(f"B={B} world, numpy", wn, "veh-steps/s", k, "kernel")
-        row(f"B={B} world, numba", wb, "veh-steps/s", k, "kernel")
-        for backend, ref in (("numpy", wn), ("numba", wb)):
-            v = best(lambda: gym_view(B, s, backend), R) * N
-            row(f"B={B} vector env, {backend}", v, "veh-steps/s", ref, "its world")
+        # noise is drawn every 256 steps (5 holds): long windows average over the draws
+        s = (1 if B == 64 else 3) * base_s
+        k, wn = paired(lambda: bare_kernel(B, s), lambda: world_hold(B, s), R)
+        wb = best(lambda: world_hold(B, s, "numba"), R)
+        row(f"B={B} bare numpy IDM kernel f64", k * N, "veh-steps/s")
+        row(f"B={B} world, numpy", wn * N, "veh-steps/s", k * N, "kernel")
+        row(f"B={B} world, numba", wb * N, "veh-steps/s", k * N, "kernel")
+        for backend in ("numpy", "numba"):
+            ref, v = paired(lambda: world_hold(B, s, backend), lambda: gym_view(B, s, backend), R)
+            row(f"B={B} vector env, {backend}", v * N, "veh-steps/s", ref * N,
+                "its world (same run)")
 
+    s = base_s
     print("one whole episode (reset, 900 warm-up + 3000 steps) via gymnasium.make, seconds")
-    times = {b: min(episode_time(b) for _ in range(R)) for b in ("numpy", "numba", "sumo", "traci")}
+    times = {b: float("inf") for b in ("numpy", "numba", "sumo", "traci")}
+    for _ in range(R):  # alternately, as paired() does
+        for b in times:
+            times[b] = min(times[b], episode_time(b))
     for b, t in times.items():
         print(f"  {'episode, backend=' + b:<44} {t:>14.3f} s{'':<15}"
               f"{times['sumo'] / t:8.2f}x faster than libsumo's")
 
     print("highway-env highway-fast-v0 (IDLE action)")
-    hw_steps, hw_sim = max((highway(s) for _ in range(R)), key=lambda r: r[0])
+    hw, ours = paired(lambda: highway(s)[0], lambda: gym_view(1, s), R)
+    hw_steps = hw
+    hw_sim = hw / 1.0  # one env step = 1 s (policy_frequency 1 Hz)
     print(f"  {'highway-fast-v0 env steps/s':<44} {hw_steps:>14,.1f}")
     print(f"  {'highway-fast-v0 simulated s per wall s':<44} {hw_sim:>14,.1f}")
-    ours = best(lambda: gym_view(1, s), R) / HOLD * (HOLD * RING.step_s)
+    ours = ours * RING.step_s  # ring-steps/s x 0.1 s
     print(f"  {'carp Gymnasium env simulated s per wall s':<44} {ours:>14,.1f} "
           f"{ours / hw_sim:8.2f}x highway-fast (numpy)")
 
