@@ -155,6 +155,7 @@ class SimulatedDriver:
         self._history = np.full((self.n, width), np.nan)
         self._t = np.zeros(self.n, dtype=np.int64)
         self._block = np.zeros((self.n, _NOISE_BLOCK, 2))
+        self._every = np.arange(self.n)
 
     def assign(self, index, traits: Sequence[DriverTraits],
                rngs: Sequence[np.random.Generator]) -> None:
@@ -192,7 +193,11 @@ class SimulatedDriver:
     def act(self, obs: np.ndarray, index=None) -> np.ndarray:
         """Commanded speeds [m/s] of drivers ``index`` (all by default) for this step."""
         sc = self.scenario
-        index = np.arange(self.n) if index is None else np.atleast_1d(np.asarray(index, np.intp))
+        if index is None:  # every driver: slices, not gathers (the same numbers)
+            index = self._every if len(self._every) == self.n else np.arange(self.n)
+            pick = slice(None)
+        else:
+            index = pick = np.atleast_1d(np.asarray(index, np.intp))
         obs = np.asarray(obs, dtype=float).reshape(len(index), DRIVER_OBS_DIM)
         speed = obs[:, 0] * sc.v_max_mps
         leader = obs[:, 1] * sc.v_max_mps
@@ -200,12 +205,12 @@ class SimulatedDriver:
         advice = np.where(obs[:, 4] > 0.5, obs[:, 3] * sc.v_max_mps, np.nan)
         width = self._history.shape[1]
         t = self._t[index]
-        lag = self.lag_steps[index]
+        lag = self.lag_steps[pick]
         self._history[index, t % width] = advice
         delayed = np.where(t >= lag, self._history[index, (t - lag) % width], np.nan)
         z = self._noise(index)
-        self._t[index] += 1
-        following = delayed + self.offset_mps[index] + self.noise_std_mps[index] * z[:, 0]
+        self._t[pick] += 1
+        following = delayed + self.offset_mps[pick] + self.noise_std_mps[pick] * z[:, 0]
         waiting = np.isnan(delayed)  # no advice has reached these drivers yet
         if waiting.any():  # only then is the human speed needed (the same numbers either way)
             human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,

@@ -171,6 +171,7 @@ class RingCore:
             self.rec_advice = np.full((H, B, k), np.nan, dtype=np.float32)
         self.last_terms: dict[str, np.ndarray] = {}
         self._all_rings = np.ones(B, dtype=bool)
+        self._update_action_term()
         self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
 
     # ------------------------------------------------------------------ reset
@@ -225,6 +226,7 @@ class RingCore:
         self.collided[rings] = False
         self.advice[rings] = np.nan
         self.prev_advice[rings] = np.nan
+        self._update_action_term()
         self.accumulator.reset(rings)
         active = np.zeros(self.batch_size, dtype=bool)
         active[rings] = True
@@ -348,9 +350,16 @@ class RingCore:
         a = np.clip(np.asarray(advice_mps, dtype=float), 0.0, self.scenario.max_advice_mps)
         self.prev_advice[rings] = self.advice[rings]
         self.advice[rings] = a[rings]
+        self._update_action_term()
         hold = self.t // self.hold_steps
         b = np.flatnonzero(rings)
         self.accumulator.log_advice(b, hold[b], a[b])
+
+    def _update_action_term(self) -> None:
+        # R_RP's advice-change penalty (B, k): it changes only when advice is given
+        change = np.abs(self.advice - self.prev_advice)
+        change[np.isnan(change)] = 0.0
+        self._action_term = -self.weights.action * change
 
     def step(self, commands: np.ndarray, active: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """One simulation step of the rings ``active`` (default: all not done).
@@ -377,11 +386,9 @@ class RingCore:
             self.rec_advice[self.t[idx] - 1, idx] = self.advice[idx]
         self.collided |= w.collisions() & active
         self.done |= active & (self.collided | (self.t >= sc.horizon_steps))
-        change = np.abs(self.advice - self.prev_advice)
-        change[np.isnan(change)] = 0.0
         speed_term = self.weights.speed * mean_v[:, None]
         headway_term = (-self.weights.headway / N) * gaps.sum(axis=1)[:, None]
-        action_term = -self.weights.action * change
+        action_term = self._action_term.copy()  # changes only when advice is given
         terms = {
             "ego_speed": ego_v,
             "speed_term": speed_term + 0.0 * ego_v,
