@@ -74,7 +74,10 @@ class DriverTraits:
                          (self.offset_mps - min(OFFSETS_MPS)) / (max(OFFSETS_MPS) - min(OFFSETS_MPS))])
 
     def as_dict(self) -> dict[str, float]:
-        return dataclasses.asdict(self)
+        # what dataclasses.asdict gives (flat floats), without its recursive copy: views
+        # put it in every info
+        return {"reaction_time_s": self.reaction_time_s, "offset_mps": self.offset_mps,
+                "instruction_noise_std_mps": self.instruction_noise_std_mps}
 
 
 @dataclass(frozen=True)
@@ -152,6 +155,7 @@ class SimulatedDriver:
         self._history = np.full((self.n, width), np.nan)
         self._t = np.zeros(self.n, dtype=np.int64)
         self._block = np.zeros((self.n, _NOISE_BLOCK, 2))
+        self._every = np.arange(self.n)
 
     def assign(self, index, traits: Sequence[DriverTraits],
                rngs: Sequence[np.random.Generator]) -> None:
@@ -189,7 +193,11 @@ class SimulatedDriver:
     def act(self, obs: np.ndarray, index=None) -> np.ndarray:
         """Commanded speeds [m/s] of drivers ``index`` (all by default) for this step."""
         sc = self.scenario
-        index = np.arange(self.n) if index is None else np.atleast_1d(np.asarray(index, np.intp))
+        if index is None:  # every driver: slices, not gathers (the same numbers)
+            index = self._every if len(self._every) == self.n else np.arange(self.n)
+            pick = slice(None)
+        else:
+            index = pick = np.atleast_1d(np.asarray(index, np.intp))
         obs = np.asarray(obs, dtype=float).reshape(len(index), DRIVER_OBS_DIM)
         speed = obs[:, 0] * sc.v_max_mps
         leader = obs[:, 1] * sc.v_max_mps
@@ -197,13 +205,15 @@ class SimulatedDriver:
         advice = np.where(obs[:, 4] > 0.5, obs[:, 3] * sc.v_max_mps, np.nan)
         width = self._history.shape[1]
         t = self._t[index]
-        lag = self.lag_steps[index]
+        lag = self.lag_steps[pick]
         self._history[index, t % width] = advice
         delayed = np.where(t >= lag, self._history[index, (t - lag) % width], np.nan)
         z = self._noise(index)
-        self._t[index] += 1
-        following = delayed + self.offset_mps[index] + self.noise_std_mps[index] * z[:, 0]
-        human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,
-                               sc.accel_noise_std_mps2 * z[:, 1])
-        command = np.where(np.isnan(delayed), human, following)
-        return np.clip(command, 0.0, sc.v_max_mps)
+        self._t[pick] += 1
+        following = delayed + self.offset_mps[pick] + self.noise_std_mps[pick] * z[:, 0]
+        waiting = np.isnan(delayed)  # no advice has reached these drivers yet
+        if waiting.any():  # only then is the human speed needed (the same numbers either way)
+            human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,
+                                   sc.accel_noise_std_mps2 * z[:, 1])
+            following = np.where(waiting, human, following)
+        return np.clip(following, 0.0, sc.v_max_mps)

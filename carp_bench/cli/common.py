@@ -92,7 +92,7 @@ def add_episodes(p: argparse.ArgumentParser, default: int | None,
 
 def add_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", type=_backend, default="numpy",
-                   help="simulation backend (numpy, sumo, traci)")
+                   help="simulation backend (numpy, numba, sumo, traci; see carp_bench.world)")
 
 
 def add_executor(p: argparse.ArgumentParser) -> None:

@@ -42,6 +42,7 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
+from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, run_fused_hold
 from carp_bench.envs.observations import advisor_observation, driver_observation, with_traits
 from carp_bench.envs.placement import advised_indices, validate_placement
 from carp_bench.envs.seeding import episode_streams
@@ -54,7 +55,7 @@ __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_
 
 REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
-HOLD_TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
+HOLD_TERMS = KERNEL_TERMS
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
 
 
@@ -161,12 +162,17 @@ class RingCore:
         self._noise = np.zeros((B, _NOISE_BLOCK, N))
         self._noise_t = np.zeros(B, dtype=np.int64)
         self._rows = np.arange(B)[:, None]
+        #: ego_idx as indices into a flattened (B, N) array: one take, not a 2-D gather
+        self._ego_flat = self._rows * N + self.ego_idx
         if self.record:
             T = sc.total_steps + 1
             self.rec_positions = np.zeros((T, B, N), dtype=np.float32)
             self.rec_speeds = np.zeros((T, B, N), dtype=np.float32)
             self.rec_advice = np.full((H, B, k), np.nan, dtype=np.float32)
         self.last_terms: dict[str, np.ndarray] = {}
+        self._all_rings = np.ones(B, dtype=bool)
+        self._update_action_term()
+        self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
 
     # ------------------------------------------------------------------ reset
     def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
@@ -212,6 +218,7 @@ class RingCore:
             self.drivers.assign(b * k + np.arange(k), traits, streams.drivers)
             self.ego_idx[b] = advised_indices(self.placement, N, k, streams.placement)
             self.seeds[b] = seed
+        self._ego_flat = self._rows * N + self.ego_idx
         self.world.reset(rings, positions, np.zeros((len(rings), N)))
         self._noise_t[rings] = 0
         self.t[rings] = 0
@@ -219,11 +226,17 @@ class RingCore:
         self.collided[rings] = False
         self.advice[rings] = np.nan
         self.prev_advice[rings] = np.nan
+        self._update_action_term()
         self.accumulator.reset(rings)
         active = np.zeros(self.batch_size, dtype=bool)
         active[rings] = True
         self._record(0, active)
         warm = None
+        if self._fused and not record_warmup:
+            steps = np.where(active, sc.warmup_steps, 0)
+            run_fused_hold(self, self.advice, steps, warmup=True)
+            self.done[rings] = self.collided[rings]
+            return None
         if record_warmup:
             warm = {"positions_m": np.zeros((sc.warmup_steps + 1, len(rings), N)),
                     "speeds_mps": np.zeros((sc.warmup_steps + 1, len(rings), N))}
@@ -241,19 +254,29 @@ class RingCore:
 
     # ------------------------------------------------------------------ observations
     def _ego(self, array: np.ndarray) -> np.ndarray:
-        return array[self._rows, self.ego_idx]
+        return array.take(self._ego_flat)
 
     def advisor_obs(self) -> np.ndarray:
         """PC state of each advised vehicle ``(B, k, 3)``, normalised and clipped to [0, 1]
-        (:func:`~carp_bench.envs.observations.advisor_observation`)."""
-        w = self.world
-        return advisor_observation(self._ego(w.speeds_mps), self._ego(w.leader_speeds_mps),
-                                   self._ego(w.gaps_m), self.scenario)
+        (:func:`~carp_bench.envs.observations.advisor_observation`); read-only, computed
+        once per state of the world."""
+        return self.world._cached("advisor_obs", self._advisor_obs)
 
-    def driver_obs(self) -> np.ndarray:
+    def _advisor_obs(self) -> np.ndarray:
+        # computed once per world state (the world's cache); read-only, as it is shared
+        w = self.world
+        obs = advisor_observation(self._ego(w.speeds_mps), self._ego(w.leader_speeds_mps),
+                                  self._ego(w.gaps_m), self.scenario)
+        obs.flags.writeable = False
+        return obs
+
+    def driver_obs(self, advisor_obs: np.ndarray | None = None) -> np.ndarray:
         """Each driver's observation ``(B, k, 5)``: PC state, advice / v_max, advice active
-        (:func:`~carp_bench.envs.observations.driver_observation`)."""
-        return driver_observation(self.advisor_obs(), self.advice, self.scenario)
+        (:func:`~carp_bench.envs.observations.driver_observation`); ``advisor_obs``: the
+        :meth:`advisor_obs` of this state, if the caller has it already."""
+        if advisor_obs is None:
+            advisor_obs = self.advisor_obs()
+        return driver_observation(advisor_obs, self.advice, self.scenario)
 
     def simulated_commands(self, active: np.ndarray | None = None) -> np.ndarray:
         """Commands ``(B, k)`` of the built-in simulated drivers for this step."""
@@ -292,8 +315,13 @@ class RingCore:
         ``advice_mps`` ``(B, k)`` may hold NaN (no advice for that hold).
         """
         if rings is None:
-            rings = np.ones(self.batch_size, dtype=bool)
+            rings = self._all_rings
         steps = np.where(rings & ~self.done, self.remaining_in_hold(), 0)
+        if self._fused and steps.any():
+            # the whole hold in one compiled call (carp_bench.envs.kernel)
+            before = self.advice.copy()
+            self.set_advice(advice_mps, rings)
+            return run_fused_hold(self, before, steps)
         shape = (self.batch_size, self.num_advised)
         sums = {name: np.zeros(shape) for name in HOLD_TERMS}
         taken = np.zeros(self.batch_size)
@@ -322,9 +350,16 @@ class RingCore:
         a = np.clip(np.asarray(advice_mps, dtype=float), 0.0, self.scenario.max_advice_mps)
         self.prev_advice[rings] = self.advice[rings]
         self.advice[rings] = a[rings]
+        self._update_action_term()
         hold = self.t // self.hold_steps
         b = np.flatnonzero(rings)
         self.accumulator.log_advice(b, hold[b], a[b])
+
+    def _update_action_term(self) -> None:
+        # R_RP's advice-change penalty (B, k): it changes only when advice is given
+        change = np.abs(self.advice - self.prev_advice)
+        change[np.isnan(change)] = 0.0
+        self._action_term = -self.weights.action * change
 
     def step(self, commands: np.ndarray, active: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """One simulation step of the rings ``active`` (default: all not done).
@@ -351,11 +386,9 @@ class RingCore:
             self.rec_advice[self.t[idx] - 1, idx] = self.advice[idx]
         self.collided |= w.collisions() & active
         self.done |= active & (self.collided | (self.t >= sc.horizon_steps))
-        change = np.abs(self.advice - self.prev_advice)
-        change[np.isnan(change)] = 0.0
         speed_term = self.weights.speed * mean_v[:, None]
         headway_term = (-self.weights.headway / N) * gaps.sum(axis=1)[:, None]
-        action_term = -self.weights.action * change
+        action_term = self._action_term.copy()  # changes only when advice is given
         terms = {
             "ego_speed": ego_v,
             "speed_term": speed_term + 0.0 * ego_v,
@@ -382,6 +415,14 @@ class RingCore:
 
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
         j = self._noise_t % _NOISE_BLOCK
+        if self.batch_size == 1:  # one ring: no masks, no gathers
+            j0 = int(j[0])
+            if active[0]:
+                if j0 == 0:
+                    self._noise[0] = self._rngs[0].standard_normal(
+                        (_NOISE_BLOCK, self.scenario.num_vehicles))
+                self._noise_t[0] += 1
+            return self._noise[:, j0]
         for b in np.flatnonzero(active & (j == 0)):
             self._noise[b] = self._rngs[b].standard_normal((_NOISE_BLOCK, self.scenario.num_vehicles))
         self._noise_t[active] += 1

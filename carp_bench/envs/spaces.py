@@ -6,6 +6,8 @@ the space all raise ``ValueError`` naming the agent and the allowed values.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from gymnasium import spaces
 
@@ -59,7 +61,7 @@ def _decode_speed(action, high_mps: float, name: str) -> float:
     if a.shape not in ((), (1,)):
         raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
     value = float(a.reshape(()))
-    if not np.isfinite(value) or not 0.0 <= value <= high_mps:
+    if not math.isfinite(value) or not 0.0 <= value <= high_mps:
         raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
                          f"[0, {high_mps}] m/s")
     return value
@@ -91,11 +93,17 @@ class AdviceCodec:
             self.levels = int(advice_levels)
             self.space = spaces.Discrete(self.levels)
             self.speeds = np.linspace(0.0, self.max_advice, self.levels)
+            self._speeds_list = [float(v) for v in self.speeds]
 
     def decode(self, action, name: str = "action") -> float:
         """One advisor action -> advised speed [m/s]."""
         if self.levels is None:
             return _decode_speed(action, self.max_advice, name)
+        if type(action) is int or isinstance(action, np.integer):  # the usual case, fast
+            if 0 <= action < self.levels:
+                return self._speeds_list[action]
+            raise ValueError(f"{name}={int(action)} is invalid; allowed: an int in "
+                             f"{{0, ..., {self.levels - 1}}}")
         a = np.asarray(action)
         if a.shape not in ((), (1,)):
             raise ValueError(f"{name} has shape {a.shape}; allowed: a scalar in "
@@ -110,7 +118,7 @@ class AdviceCodec:
         if not 0 <= i < self.levels:
             raise ValueError(f"{name}={i} is invalid; allowed: an int in "
                              f"{{0, ..., {self.levels - 1}}}")
-        return float(self.speeds[i])
+        return self._speeds_list[i]
 
     def decode_batch(self, actions, batch_size: int, name: str = "actions") -> np.ndarray:
         """``batch_size`` advisor actions -> advised speeds ``(batch_size,)`` [m/s]."""
@@ -119,6 +127,14 @@ class AdviceCodec:
         if a.shape not in (shape, (batch_size,)):
             raise ValueError(f"{name} has shape {a.shape}; allowed: {shape}")
         flat = a.reshape(batch_size, -1)
+        if self.levels is not None and np.issubdtype(a.dtype, np.integer):
+            # integer actions (the usual case): checked and looked up at once
+            i = flat[:, 0]
+            ok = (i >= 0) & (i < self.levels)
+            if ok.all():
+                return self.speeds[i]
+            bad = int(np.flatnonzero(~ok)[0])
+            self.decode(flat[bad], f"{name}[{bad}]")  # raises the one-action error
         return np.array([self.decode(flat[i], f"{name}[{i}]") for i in range(batch_size)])
 
 
