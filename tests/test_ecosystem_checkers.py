@@ -28,6 +28,8 @@ from carp_bench.scenarios import get_scenario, scenario_ids
 
 def _runnable_backends() -> list[str]:
     out = ["numpy"]
+    if importlib.util.find_spec("numba") is not None:
+        out.append("numba")
     if importlib.util.find_spec("libsumo") is not None:
         out.append("sumo")
     if importlib.util.find_spec("traci") is not None and shutil.which("sumo"):
