@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from carp_bench.human.fonts import font
+
 __all__ = ["Item", "TLX_ITEMS", "SUS_ITEMS", "LIKELIHOOD_ITEM", "ALL_ITEMS", "COMMENTS_KEY",
            "validate_answers", "raw_tlx", "sus_score", "score_answers", "QuestionnaireForm",
            "ScriptedAnswers", "ask", "QuestionnaireAborted", "plausible_answers"]
@@ -164,7 +166,6 @@ class QuestionnaireForm:
         self.selection: int | None = None
         self.comment_text = ""
         self.done = False
-        self._fonts: dict[int, object] = {}
 
     @property
     def in_comments(self) -> bool:
@@ -235,13 +236,7 @@ class QuestionnaireForm:
             self.selection = self._stored()
 
     def _font(self, size: int):
-        import pygame
-
-        if size not in self._fonts:
-            if not pygame.font.get_init():
-                pygame.font.init()
-            self._fonts[size] = pygame.font.Font(None, size)
-        return self._fonts[size]
+        return font(size, self.__dict__.setdefault("_fonts", {}))
 
     def draw(self, surface) -> None:
         import pygame

@@ -16,6 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from carp_bench.human.fonts import font
+
 __all__ = ["Speedometer", "UNITS", "GREEN", "RED", "WHITE", "BAND_GREEN", "in_band"]
 
 #: Display units: name -> (factor from m/s, label).
@@ -60,7 +62,6 @@ class Speedometer:
                              "allowed: a number > 0")
         if not self.max_speed_mps > 0:
             raise ValueError(f"max_speed_mps={self.max_speed_mps!r} is invalid; allowed: > 0")
-        self._fonts: dict[int, object] = {}
         self._layer = None
 
     # ------------------------------------------------------------------ geometry
@@ -99,13 +100,7 @@ class Speedometer:
 
     # ------------------------------------------------------------------ drawing
     def _font(self, size: int):
-        import pygame
-
-        if size not in self._fonts:
-            if not pygame.font.get_init():
-                pygame.font.init()
-            self._fonts[size] = pygame.font.Font(None, size)
-        return self._fonts[size]
+        return font(size, self.__dict__.setdefault("_fonts", {}))
 
     def _sector(self, surface, lo_mps: float, hi_mps: float, r_in: float, r_out: float,
                 colour) -> None:
@@ -131,7 +126,6 @@ class Speedometer:
             layer = pygame.Surface((2 * R + 2, 2 * R + 2), pygame.SRCALPHA)
             gauge = Speedometer((R + 1, R + 1), R, self.max_speed_mps, self.band_halfwidth_mps,
                                 self.units)
-            gauge._fonts = self._fonts
             pygame.draw.circle(layer, _FACE, gauge.center_px, R)
             gauge._sector(layer, 0.0, self.max_speed_mps, self.band_inner_px,
                           self.band_outer_px, _TRACK)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from carp_bench.human.fonts import font
 from carp_bench.human.speedometer import Speedometer
 from carp_bench.scenarios import Scenario
 
@@ -104,16 +105,9 @@ class DriveView:
         self.speedometer = Speedometer(center_px=(640, 445), radius_px=180,
                                        max_speed_mps=scenario.max_advice_mps,
                                        band_halfwidth_mps=band_halfwidth_mps, units=units)
-        self._fonts: dict[int, object] = {}
 
     def _font(self, size: int):
-        import pygame
-
-        if size not in self._fonts:
-            if not pygame.font.get_init():
-                pygame.font.init()
-            self._fonts[size] = pygame.font.Font(None, size)
-        return self._fonts[size]
+        return font(size, self.__dict__.setdefault("_fonts", {}))
 
     def _text(self, surface, text: str, pos, size: int = 26, colour=_TEXT) -> None:
         surface.blit(self._font(size).render(text, True, colour), pos)
