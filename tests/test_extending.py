@@ -164,7 +164,7 @@ def test_capabilities_read_without_building_a_world():
     assert backend_class("numpy").max_batch_size is None
     sumo, traci = backend_class("sumo"), backend_class("traci")
     assert (sumo.max_batch_size, sumo.supports_gui, sumo.measures_emissions) == (1, True, True)
-    assert (traci.max_batch_size, traci.supports_gui, traci.measures_emissions) == (None, True, True)
+    assert (traci.max_batch_size, traci.supports_gui, traci.measures_emissions) == (16, True, True)
     numpy_world = backend_class("numpy")
     assert not numpy_world.supports_gui and not numpy_world.measures_emissions
     with pytest.raises(ValueError, match="backend='nope' is unknown; allowed: \\['numba', "

@@ -631,7 +631,12 @@ class SumoRingWorld(_SumoWorldBase):
 
 class TraciRingWorld(_SumoWorldBase):
     """The ring in SUMO through TraCI (``backend="traci"``): one ``sumo`` process per
-    ring, any number per process, ``batch_size >= 1``. Slower than libsumo."""
+    ring, several per process, ``1 <= batch_size <= 16``. Slower than libsumo."""
 
     name = "traci"
     _use_libsumo = False
+    #: One ``sumo`` process per ring: ``evaluate``'s default batch of 100 episodes would
+    #: start 100 of them on a small machine, so a world holds at most 16.
+    max_batch_size = 16
+    batch_limit_note = ("TraCI starts one sumo process per ring; run more rings in several "
+                        "worlds (evaluate and the leaderboard batch them for you)")
