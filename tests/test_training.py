@@ -281,3 +281,23 @@ def test_configs_document_every_field():
                     assert (isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant)
                             and isinstance(nxt.value.value, str)), \
                         f"{node.name}.{stmt.target.id} has no docstring"
+
+
+def test_training_rings_can_run_on_the_numba_backend():
+    """``backend`` in a training config reaches the VecEnv's world, and the compiled world
+    hands the trainer the same observations and rewards as the numpy reference."""
+    pytest.importorskip("numba")
+    from carp_bench.training.configs import PCPConfig
+    from carp_bench.training.rl import make_env
+
+    envs = {b: make_env(PCPConfig(hold_steps=500, num_envs=2, backend=b)) for b in ("numpy", "numba")}
+    assert {b: e.core.world.name for b, e in envs.items()} == {"numpy": "numpy", "numba": "numba"}
+    first = {b: e.reset() for b, e in envs.items()}
+    np.testing.assert_array_equal(first["numpy"], first["numba"])
+    for b, e in envs.items():
+        e.step_async(np.array([10, 20]))
+    out = {b: e.step_wait() for b, e in envs.items()}
+    np.testing.assert_array_equal(out["numpy"][0], out["numba"][0])
+    np.testing.assert_allclose(out["numpy"][1], out["numba"][1], rtol=1e-12)
+    for e in envs.values():
+        e.close()

@@ -27,6 +27,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
     p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
     p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
+    p.add_argument("--backend", choices=["numpy", "numba"], default="numpy",
+                   help="world of the training rings: numpy (the reference) or numba (faster; "
+                        "pip install 'carp-bench[fast]')")
     p.add_argument("--trait", choices=["reaction", "offset", "both"], default="both",
                    help="dti: which model(s)")
     p.add_argument("--epochs", type=int, default=None, help="dti: epochs")
@@ -75,7 +78,7 @@ def _run_train(args) -> int:
     seeds = args.seeds or [args.seed]
     results = []
     for seed in seeds:
-        kw = dict(hold_steps=args.hold_steps, seed=seed)
+        kw = dict(hold_steps=args.hold_steps, seed=seed, backend=args.backend)
         if args.num_envs:
             kw["num_envs"] = args.num_envs
         if args.algo:

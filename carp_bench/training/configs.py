@@ -33,6 +33,11 @@ class RLConfig:
     """Registered scenario id."""
     algo: str = "trpo"
     """``trpo`` (sb3-contrib; the paper's) or ``ppo`` (stable-baselines3)."""
+    backend: str = "numpy"
+    """World backend of the training rings: ``numpy`` (the reference) or ``numba`` (each
+    hold in one compiled call, about 3x the training throughput; the same trajectories,
+    rewards equal to ~1e-15, so a run is not bit-identical to numpy's). Validation always
+    runs on numpy."""
     num_envs: int = 64
     """Rings stepped as one batch by :class:`~carp_bench.training.vec_env.RingVecEnv`
     (one numpy call steps them all). CHANGED from the paper's (unstated, one SUMO process

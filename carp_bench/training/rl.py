@@ -54,10 +54,10 @@ def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEn
         return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward="pc",
                           advice_levels=cfg.advice_levels,
                           trait_distribution=IDEAL_DRIVER if cfg.driver == "ideal" else None,
-                          seed=cfg.seed + seed_offset)
+                          seed=cfg.seed + seed_offset, backend=cfg.backend)
     return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward="rp",
                       observer=_observer(cfg), n_actions=cfg.n_actions, eps_mps=cfg.eps_mps,
-                      seed=cfg.seed + seed_offset)
+                      seed=cfg.seed + seed_offset, backend=cfg.backend)
 
 
 class _Progress(BaseCallback):
