@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["speed_time_diagram", "plot_osl_curve"]
+__all__ = ["speed_time_diagram", "plot_osl_curve", "save_figure"]
 
 
 def _pyplot():
@@ -19,6 +19,15 @@ def _pyplot():
     except ImportError as err:  # pragma: no cover - depends on the install
         raise ImportError("plots need matplotlib: pip install 'carp-bench[viz]'") from err
     return plt
+
+
+def save_figure(fig, path: str | Path, dpi: int, **savefig_kwargs) -> Path:
+    """Write ``fig`` to ``path`` (its folder made if missing) and close it; the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi, **savefig_kwargs)
+    _pyplot().close(fig)
+    return path
 
 
 def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> Path:
@@ -47,10 +56,7 @@ def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> P
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)
 
 
 def plot_osl_curve(curve: Sequence[dict], best: dict, path: str | Path, title: str = "") -> Path:
@@ -68,7 +74,4 @@ def plot_osl_curve(curve: Sequence[dict], best: dict, path: str | Path, title: s
     ax.set_title(title)
     ax.legend()
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)

@@ -176,7 +176,7 @@ def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
 def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     """A panel per figure against the penetration rate (log axis), mean with 95 % CI
     bands; with the SUMO backend also fuel per km."""
-    from carp_bench.plots import _pyplot
+    from carp_bench.plots import _pyplot, save_figure
 
     plt = _pyplot()
     shown = {key: label for key, label in figures(measures_emissions=True).items()
@@ -200,7 +200,4 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=90)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=90)

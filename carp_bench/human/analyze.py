@@ -238,10 +238,9 @@ def _trial_arrays(npz_path):
 def plot_trial(log, out_path, title: str = "") -> Path:
     """Speed-time (all vehicles grey, the participant red) and position-time (colour: speed)
     of one trial, each with the advice above as bars; the warm-up's end dashed."""
-    import matplotlib
+    from carp_bench.plots import _pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     meta = log.meta
     done = log.steps_done
@@ -275,19 +274,14 @@ def plot_trial(log, out_path, title: str = "") -> Path:
     axes[-1].set_xlabel("time [s] (dashed: the advice starts)")
     fig.suptitle(title or f"{meta.get('participant', '')} {meta['config']['policy']} "
                  f"δ = {meta['hold_steps']}")
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=70)
-    plt.close(fig)
-    return out_path
+    return save_figure(fig, out_path, dpi=70)
 
 
 def plot_conditions(table, out_path, column: str = "cf", label: str = "CF") -> Path:
     """Mean and 95 % CI of ``column`` per policy (groups) and delta (bars)."""
-    import matplotlib
+    from carp_bench.plots import _pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     policies = list(dict.fromkeys(table["policy"]))
     holds = sorted(table["hold_steps"].unique())
@@ -304,19 +298,14 @@ def plot_conditions(table, out_path, column: str = "cf", label: str = "CF") -> P
     ax.set_ylabel(f"{label} (mean, 95 % CI)")
     ax.legend()
     fig.tight_layout()
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=80)
-    plt.close(fig)
-    return out_path
+    return save_figure(fig, out_path, dpi=80)
 
 
 def plot_latents(logs: dict, out_path) -> Path:
     """PeRP's inferred DTI latents per hold, one line per participant's trial."""
-    import matplotlib
+    from carp_bench.plots import _pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _pyplot()
 
     names = None
     fig, axes = plt.subplots(1, 4, figsize=(12, 3), sharex=True)
@@ -334,11 +323,7 @@ def plot_latents(logs: dict, out_path) -> Path:
     handles, labels = axes[0].get_legend_handles_labels()
     fig.tight_layout(rect=(0, 0, 0.8, 1))
     fig.legend(handles, labels, loc="center right", fontsize=7)
-    out_path = Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out_path, dpi=80)
-    plt.close(fig)
-    return out_path
+    return save_figure(fig, out_path, dpi=80)
 
 
 def analyze_study(study_dir, out_dir=None, alpha: float = 0.05, figures: bool = True) -> dict:

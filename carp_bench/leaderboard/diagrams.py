@@ -54,7 +54,7 @@ def resimulate(result_file: str | Path, episode: int, hold_steps: int | None = N
 def position_time_diagram(trajectory: dict, ring_length_m: float, path: str | Path,
                           title: str = "") -> Path:
     """Position on the ring [m] against time [s]; advised vehicle red, advice blue."""
-    from carp_bench.plots import _pyplot
+    from carp_bench.plots import _pyplot, save_figure
 
     plt = _pyplot()
     pos = np.mod(np.asarray(trajectory["positions_m"], dtype=float), ring_length_m)
@@ -92,11 +92,7 @@ def position_time_diagram(trajectory: dict, ring_length_m: float, path: str | Pa
     ax.legend(handles, labels, loc="upper left", fontsize=8)
     ax.set_title(title)
     fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=110)
 
 
 def episode_diagram(kind: str, result_file: str | Path, episode: int, out: str | Path,

@@ -276,7 +276,7 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
 
 def plot_cf_intervals(results: Sequence[dict], scenario: str, path: str | Path) -> Path:
     """IQM CF with its 95 % CI (bars) and mean CF (dots), per policy and hold length."""
-    from carp_bench.plots import _pyplot
+    from carp_bench.plots import _pyplot, save_figure
 
     plt = _pyplot()
     holds = _holds(results, scenario)
@@ -302,11 +302,7 @@ def plot_cf_intervals(results: Sequence[dict], scenario: str, path: str | Path) 
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)
     fig.suptitle(scenario)
     fig.tight_layout(rect=(0, 0.08, 1, 1))
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100, metadata={"Software": None})
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=100, metadata={"Software": None})
 
 
 def render_leaderboard(leaderboard_dir: str | Path = "leaderboards", plot: bool = True) -> Path:

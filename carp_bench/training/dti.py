@@ -292,7 +292,7 @@ def plot_latents(folders, hold_steps: int, out: str | Path) -> Path:
     """Scatter the held-out latents of the two DTI models (reaction time, offset) coloured
     by the true trait, with their classification accuracy; ``folders`` are the two model
     folders (each with ``latents.safetensors`` and ``config.json``)."""
-    from carp_bench.plots import _pyplot
+    from carp_bench.plots import _pyplot, save_figure
 
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
@@ -314,8 +314,4 @@ def plot_latents(folders, hold_steps: int, out: str | Path) -> Path:
         ax.set_ylabel("z2")
         ax.legend(markerscale=3, fontsize=7, loc="best")
     fig.tight_layout()
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out, dpi=120)
-    plt.close(fig)
-    return out
+    return save_figure(fig, out, dpi=120)
