@@ -67,10 +67,15 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     if name not in policy_names():
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
     sc = get_scenario(scenario_id)
-    holds, reasons = [], []
+    holds, reasons, privileged = [], [], False
     for h in sc.hold_steps_allowed:
-        reason = _unloadable(name, sc.id, (h,))
-        (reasons.append(f"δ={h}: {reason}") if reason else holds.append(h))
+        try:
+            policy = make_policy(name, sc, h)
+        except Exception as err:  # whatever the factory raises: the policy is not ready
+            reasons.append(f"δ={h}: {type(err).__name__}: {err}")
+            continue
+        holds.append(h)
+        privileged |= bool(getattr(policy, "observe_traits", False))
     if not holds:
         print(f"skipped {name}: " + "; ".join(reasons))
         return None
@@ -80,7 +85,6 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
         name=name, authors=["carp-bench developers"],
         contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
         kind="builtin", policy={"name": name}, description=f"The built-in policy {name!r}.")
-    privileged = bool(getattr(make_policy(name, sc, holds[0]), "observe_traits", False))
     if (fields.get("hold_steps") != holds or not path.exists()
             or bool(fields.get("observe_traits", False)) != privileged):
         fields["hold_steps"] = holds
@@ -115,21 +119,6 @@ def _trained_manifest(root: Path) -> None:
                    description=f"Trained from scratch ({root.name}); edit this manifest's "
                                "name, authors and contact before publishing it.")
     print(f"wrote {root / 'manifest.json'} (kind trained, name {name!r}, hold_steps {holds})")
-
-
-def _unloadable(name: str, scenario_id: str, holds=None) -> str | None:
-    """Why the registered policy ``name`` cannot be made at ``holds`` (default: all the
-    scenario's hold lengths), or None."""
-    from carp_bench.policies import make_policy
-    from carp_bench.scenarios import get_scenario
-
-    sc = get_scenario(scenario_id)
-    try:
-        for h in holds or sc.hold_steps_allowed:
-            make_policy(name, sc, h)
-    except Exception as err:  # whatever the factory raises: the policy is not ready
-        return f"{type(err).__name__}: {err}"
-    return None
 
 
 def _summary_lines(result: dict) -> list[str]:
