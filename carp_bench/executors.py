@@ -116,10 +116,14 @@ def _local(fn, items, workers: int):
             finished = True
         finally:
             if pool is not None:
-                if finished:
-                    pool.shutdown(wait=True)
-                else:
-                    _stop(pool, [p for p in mp.active_children() if p not in before])
+                shut = False
+                try:
+                    if finished:
+                        pool.shutdown(wait=True)
+                        shut = True
+                finally:  # stopped early, or a signal cut the shutdown short
+                    if not shut:
+                        _stop(pool, [p for p in mp.active_children() if p not in before])
             for v, value in saved.items():
                 if value is None:
                     os.environ.pop(v, None)
@@ -167,6 +171,7 @@ def _stop(pool, children) -> None:
     # (shutdown waits for them), so its process table is read directly.
     procs = {p.pid: p for p in (getattr(pool, "_processes", None) or {}).values()}
     procs.update((p.pid, p) for p in children)
+    manager = getattr(pool, "_executor_manager_thread", None)  # shutdown() forgets it
     pool.shutdown(wait=False, cancel_futures=True)
     for proc in procs.values():
         _signal_worker(proc, signal.SIGTERM)
@@ -177,21 +182,23 @@ def _stop(pool, children) -> None:
         if proc.is_alive():
             _signal_worker(proc, signal.SIGKILL)
             proc.join(1.0)
-    _release_manager(pool)
+    _release_manager(manager)
 
 
-def _release_manager(pool) -> None:
-    """Let the pool's manager thread end; if it still waits after :data:`STOP_GRACE_S`
-    (on workers that are gone), take it off the list that ``concurrent.futures`` joins
-    at interpreter exit, so the exit cannot hang on it."""
-    thread = getattr(pool, "_executor_manager_thread", None)
+def _release_manager(thread) -> None:
+    """Wait (at most :data:`STOP_GRACE_S`) for the pool's manager thread to end, then take
+    it off the table that ``concurrent.futures`` wakes and joins at interpreter exit.
+
+    That exit hook writes to the thread's wake-up pipe without the lock the thread takes
+    to close it, so a manager still closing down at exit could make the interpreter
+    print an ``OSError: [Errno 9]`` traceback; one still waiting on gone workers would
+    hang the exit."""
     if thread is None:
         return
     thread.join(STOP_GRACE_S)
-    if thread.is_alive():
-        from concurrent.futures import process
+    from concurrent.futures import process
 
-        getattr(process, "_threads_wakeups", {}).pop(thread, None)
+    getattr(process, "_threads_wakeups", {}).pop(thread, None)
 
 
 def _signal_worker(proc, sig: int) -> None:

@@ -1,0 +1,48 @@
+"""The local process pool: results, and what stopping it early leaves behind."""
+
+from __future__ import annotations
+
+import time
+from concurrent.futures import process
+
+import pytest
+
+from carp_bench.executors import map_unordered
+
+
+def _square_slowly(x: int) -> int:
+    time.sleep(0.05 if x == 0 else 5.0)
+    return x * x
+
+
+def _square(x: int) -> int:
+    return x * x
+
+
+def test_local_and_serial_give_the_same_results():
+    items = list(range(7))
+    assert (sorted(map_unordered(_square, items, "local", workers=2))
+            == sorted(map_unordered(_square, items, "serial")) == [x * x for x in items])
+
+
+def test_stopping_early_leaves_no_worker_and_no_manager_for_the_exit_hook():
+    """Closing the generator mid-run stops the workers at once (not after their 5 s
+    items) and ends the pool's manager thread, so interpreter exit neither waits on it
+    nor races it for its wake-up pipe (which printed an ``OSError`` traceback)."""
+    import multiprocessing as mp
+
+    before = set(mp.active_children())
+    results = map_unordered(_square_slowly, [0, 1, 2], "local", workers=2)
+    assert next(results) == 0
+    start = time.monotonic()
+    results.close()
+    assert time.monotonic() - start < 4.0
+    assert [p for p in mp.active_children() if p not in before and p.is_alive()] == []
+    assert [t for t in process._threads_wakeups if t.is_alive()] == []
+
+
+def test_bad_executor_and_workers_name_the_parameter():
+    with pytest.raises(ValueError, match="executor='threads' is invalid"):
+        list(map_unordered(_square, [1], "threads"))
+    with pytest.raises(ValueError, match="workers=0 is invalid"):
+        list(map_unordered(_square, [1], "local", workers=0))
