@@ -34,12 +34,18 @@ from dataclasses import dataclass, field
 
 __all__ = [
     "IDMParams",
+    "LaneChangeParams",
     "Scenario",
     "register_scenario",
     "get_scenario",
     "scenario_ids",
     "USAGE_FIELDS",
 ]
+
+#: Fields of :class:`Scenario` that only matter on a road of more than one lane; left out of
+#: a single-lane scenario's :meth:`Scenario.simulation_dict`, so the hashes of the rings
+#: published before lanes existed are unchanged.
+LANE_FIELDS: tuple[str, ...] = ("num_lanes", "lane_change")
 
 #: Fields of :class:`Scenario` that describe how the benchmark uses a scenario (its OSL
 #: baseline, its leaderboard), not the simulated world; not part of a protocol's hash.
@@ -69,10 +75,43 @@ class IDMParams:
 
 
 @dataclass(frozen=True)
+class LaneChangeParams:
+    """MOBIL lane changes (Kesting, Treiber & Helbing 2007) of the human drivers.
+
+    A human in lane ``l`` moves to a neighbour lane ``l'`` when it is safe, the new
+    follower's IDM acceleration after the change is ``>= -max_braking_imposed_mps2``, and
+    it pays: ``a~_c - a_c + politeness * ((a~_n - a_n) + (a~_o - a_o)) > min_accel_gain_mps2``
+    (``c`` the changer, ``n`` its new follower, ``o`` its old follower; ``~`` after the
+    change; IDM accelerations without noise). Each human considers a change once every
+    ``decision_interval_s``, staggered across vehicles, and keeps its new lane at least
+    that long. The defaults are highway-env's ``IDMVehicle`` values (politeness 0, gain
+    0.2 m/s^2, imposed braking 2 m/s^2, delay 1 s).
+    """
+
+    politeness: float = 0.0  # p [-]
+    min_accel_gain_mps2: float = 0.2  # Delta a_th [m/s^2]
+    max_braking_imposed_mps2: float = 2.0  # b_safe [m/s^2]
+    decision_interval_s: float = 1.0  # [s]
+
+    def __post_init__(self) -> None:
+        _require(math.isfinite(self.politeness) and 0 <= self.politeness <= 1, "politeness",
+                 self.politeness, "a number in [0, 1]")
+        for name in ("min_accel_gain_mps2", "max_braking_imposed_mps2", "decision_interval_s"):
+            value = getattr(self, name)
+            _require(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
+
+
+@dataclass(frozen=True)
 class Scenario:
-    """A single-lane ring road with human (IDM + noise) drivers.
+    """A ring road of one or more lanes with human (IDM + noise) drivers.
 
     Every number of SPEC section 2 is a field here; derived values are properties.
+
+    Lanes. With ``num_lanes > 1`` the road is periodic and its lanes share one
+    longitudinal coordinate (a straight multi-lane road whose end joins its start), so
+    every lane is ``ring_length_m`` long; humans change lanes by MOBIL
+    (:class:`LaneChangeParams`), advised vehicles keep their lane (the advice is a
+    speed). Vehicle ``i`` starts in lane ``i % num_lanes``.
 
     Initial state ("queue start", SPEC Decision 4): all vehicles start at rest, bunched
     one behind the other with bumper gaps drawn uniformly from
@@ -105,6 +144,10 @@ class Scenario:
     # standstill margin, chosen so that an IDM human never triggers it (tested).
     ego_safety_tau_s: float = 0.5
     ego_safety_margin_m: float = 1.0
+    #: Number of lanes (1: the paper's single-lane ring).
+    num_lanes: int = 1
+    #: How humans change lanes when ``num_lanes > 1`` (unused on one lane).
+    lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
     description: str = ""
     #: The OSL baseline's constant advice [m/s]: the best constant advice found by
     #: ``carp-bench osl-sweep`` (all vehicles' mean speed over the horizon, offset-0
@@ -138,9 +181,14 @@ class Scenario:
         lo, hi = self.initial_gap_range_m
         _require(0 < lo <= hi, "initial_gap_range_m", self.initial_gap_range_m,
                  "0 < low <= high")
-        _require(self.num_vehicles * (self.vehicle_length_m + hi) < self.ring_length_m,
+        _require(isinstance(self.num_lanes, int) and not isinstance(self.num_lanes, bool)
+                 and self.num_lanes >= 1, "num_lanes", self.num_lanes, "an int >= 1")
+        _require(isinstance(self.lane_change, LaneChangeParams), "lane_change",
+                 self.lane_change, "a LaneChangeParams")
+        _require(self.vehicles_per_lane * (self.vehicle_length_m + hi) < self.ring_length_m,
                  "num_vehicles", self.num_vehicles,
-                 "few enough that the initial queue fits on the ring")
+                 "few enough that the initial queue fits on the ring (ceil(num_vehicles / "
+                 "num_lanes) * (vehicle_length_m + the largest initial gap) < ring_length_m)")
         _require(len(self.hold_steps_allowed) >= 1
                  and all(isinstance(h, int) and h >= 1 for h in self.hold_steps_allowed),
                  "hold_steps_allowed", self.hold_steps_allowed, "a tuple of ints >= 1")
@@ -161,9 +209,15 @@ class Scenario:
         return self.warmup_steps + self.horizon_steps
 
     @property
+    def vehicles_per_lane(self) -> int:
+        """Vehicles in the most crowded lane of the initial queue."""
+        return -(-self.num_vehicles // self.num_lanes)
+
+    @property
     def road_gap_total_m(self) -> float:
-        """Sum of all bumper-to-bumper gaps; constant on a single-lane ring [m]."""
-        return self.ring_length_m - self.num_vehicles * self.vehicle_length_m
+        """Sum of all bumper-to-bumper gaps while every lane holds a vehicle; constant on
+        a single-lane ring [m]."""
+        return self.num_lanes * self.ring_length_m - self.num_vehicles * self.vehicle_length_m
 
     @property
     def mean_gap_m(self) -> float:
@@ -171,10 +225,11 @@ class Scenario:
         return self.road_gap_total_m / self.num_vehicles
 
     def simulation_dict(self) -> dict:
-        """Every field as plain data (``dataclasses.asdict``) less :data:`USAGE_FIELDS`:
-        what decides the simulated episodes, and what a protocol's hash covers."""
+        """Every field as plain data (``dataclasses.asdict``) less :data:`USAGE_FIELDS`
+        (and :data:`LANE_FIELDS` on one lane, where they decide nothing): what decides the
+        simulated episodes, and what a protocol's hash covers."""
         data = dataclasses.asdict(self)
-        for name in USAGE_FIELDS:
+        for name in USAGE_FIELDS + (LANE_FIELDS if self.num_lanes == 1 else ()):
             del data[name]
         return data
 
@@ -243,6 +298,33 @@ register_scenario(
         description=(
             "Sugiyama et al. (2008)'s experiment: 22 vehicles on a 230 m ring, otherwise "
             "as carp/Ring-v0."
+        ),
+    )
+)
+register_scenario(
+    Scenario(
+        id="carp/RingTwoLane-v0",
+        num_lanes=2,
+        num_vehicles=80,
+        description=(
+            "carp/Ring-v0 with a second lane: 80 vehicles (Ring-v0's 40 per lane) on a "
+            "641 m two-lane ring; humans change lanes by MOBIL with highway-env's "
+            "parameters; the lanes' queues start half a ring apart, so their waves are "
+            "out of phase when the warm-up begins."
+        ),
+    )
+)
+register_scenario(
+    Scenario(
+        id="carp/Highway-v0",
+        num_lanes=3,
+        num_vehicles=180,
+        ring_length_m=1000.0,
+        h_max_m=1000.0,
+        description=(
+            "A dense three-lane highway, 1 km long and periodic (its end joins its start): "
+            "180 vehicles, 60 per lane and km (Ring-v0's density), MOBIL lane changes; "
+            "stop-and-go by the end of the warm-up."
         ),
     )
 )

@@ -24,6 +24,7 @@ import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
 from carp_bench.scenarios import get_scenario, scenario_ids
+from carp_bench.world import lane_backends
 
 
 def _runnable_backends() -> list[str]:
@@ -38,7 +39,9 @@ def _runnable_backends() -> list[str]:
 
 
 BACKENDS = _runnable_backends()
-CASES = [(s, b) for s in scenario_ids() for b in BACKENDS]
+# every scenario on every backend here that can simulate its lanes
+CASES = [(s, b) for s in scenario_ids() for b in BACKENDS
+         if b in lane_backends(get_scenario(s).num_lanes)]
 IDS = [f"{s}-{b}" for s, b in CASES]
 
 

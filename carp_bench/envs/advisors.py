@@ -16,7 +16,7 @@ from pettingzoo import ParallelEnv
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
-from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes, ring_frame
+from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
                                     check_max_cycles)
@@ -164,9 +164,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         the advised vehicles highlighted; otherwise None (``"human"``: sumo-gui is live)."""
         if self.render_mode != "rgb_array":
             return None
-        w = self.core.world
-        return ring_frame(w.positions_m[0], self.scenario.ring_length_m, self.core.ego_idx[0],
-                          w.speeds_mps[0], self.scenario.v_max_mps)
+        return self.core.frame(0)
 
     def close(self) -> None:
         self.core.close()

@@ -43,8 +43,9 @@ from carp_bench.behaviour.driver import (
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
 from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, run_fused_hold
+from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import advisor_observation, driver_observation, with_traits
-from carp_bench.envs.placement import advised_indices, validate_placement
+from carp_bench.envs.placement import advised_indices, initial_queue, validate_placement
 from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.accumulator import EpisodeAccumulator
@@ -201,25 +202,27 @@ class RingCore:
                      if driver_traits is not None else self.driver_traits)
             per_ring = [fixed] * len(rings)
         positions = np.zeros((len(rings), N))
+        lanes = np.zeros((len(rings), N), dtype=np.intp)
         for r, (b, seed) in enumerate(zip(rings, seeds)):
             fixed = per_ring[r]
             seed = int(seed)
             streams = episode_streams(seed, k)
             rng = streams.world
             self._rngs[b] = rng
-            gaps = rng.uniform(*sc.initial_gap_range_m, size=N)
-            queue = np.zeros(N)
-            queue[1:] = np.cumsum(gaps[:-1] + sc.vehicle_length_m)
-            # The queue's tail is a random vehicle, so the advised vehicles meet the wave
-            # at a random phase when the warm-up ends.
-            positions[r] = np.roll(queue, int(rng.integers(N)))
+            positions[r], lanes[r] = initial_queue(sc, rng)
             traits = fixed or [self.trait_distribution.sample(streams.traits) for _ in range(k)]
             self.traits[b] = list(traits)
             self.drivers.assign(b * k + np.arange(k), traits, streams.drivers)
             self.ego_idx[b] = advised_indices(self.placement, N, k, streams.placement)
             self.seeds[b] = seed
         self._ego_flat = self._rows * N + self.ego_idx
-        self.world.reset(rings, positions, np.zeros((len(rings), N)))
+        if sc.num_lanes == 1:
+            self.world.reset(rings, positions, np.zeros((len(rings), N)))
+        else:  # advised vehicles keep their lane: their advice is a speed
+            keep = np.zeros((len(rings), N), dtype=bool)
+            keep[np.arange(len(rings))[:, None], self.ego_idx[rings]] = True
+            self.world.reset(rings, positions, np.zeros((len(rings), N)), lanes=lanes,
+                             lane_keeping=keep)
         self._noise_t[rings] = 0
         self.t[rings] = 0
         self.done[rings] = False
@@ -467,6 +470,13 @@ class RingCore:
                 "advised_vehicles": self.ego_idx[b].copy(),
                 "warmup_steps": self.scenario.warmup_steps,
                 "step_s": self.scenario.step_s}
+
+    def frame(self, b: int = 0) -> np.ndarray:
+        """Ring ``b`` from above (:func:`~carp_bench.envs.render.ring_frame`), the advised
+        vehicles highlighted."""
+        w, sc = self.world, self.scenario
+        return ring_frame(w.positions_m[b], sc.ring_length_m, self.ego_idx[b], w.speeds_mps[b],
+                          sc.v_max_mps, lanes=w.lanes[b], num_lanes=sc.num_lanes)
 
     def close(self) -> None:
         self.world.close()

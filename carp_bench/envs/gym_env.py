@@ -9,7 +9,7 @@ from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
-from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes, ring_frame
+from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 
@@ -39,9 +39,7 @@ class _AdvisorView:
 
     def _frame(self, b: int) -> np.ndarray:
         """Ring ``b`` from above (:func:`~carp_bench.envs.render.ring_frame`)."""
-        w = self.core.world
-        return ring_frame(w.positions_m[b], self.scenario.ring_length_m, self.core.ego_idx[b],
-                          w.speeds_mps[b], self.scenario.v_max_mps)
+        return self.core.frame(b)
 
     def _observe(self) -> np.ndarray:
         core = self.core

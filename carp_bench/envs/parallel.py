@@ -10,7 +10,7 @@ from pettingzoo import ParallelEnv
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
-from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes, ring_frame
+from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
@@ -264,9 +264,7 @@ class CarpRingParallelEnv(ParallelEnv):
         this returns None; so does ``render_mode=None``."""
         if self.render_mode != "rgb_array":
             return None
-        w = self.core.world
-        return ring_frame(w.positions_m[0], self.scenario.ring_length_m, self.core.ego_idx[0],
-                          w.speeds_mps[0], self.scenario.v_max_mps)
+        return self.core.frame(0)
 
     def state(self) -> np.ndarray:
         """Global state: positions [m] and speeds [m/s] of all vehicles, ``(2, N)``."""

@@ -1,7 +1,8 @@
-"""Which vehicles of a ring are advised: how many (``num_advised`` or ``penetration``) and
-where (``placement``).
+"""Where the vehicles of a ring start (:func:`initial_queue`), and which of them are
+advised: how many (``num_advised`` or ``penetration``) and where (``placement``).
 
-Vehicle ``0`` is the tail of the initial queue; vehicle ``i`` follows vehicle ``i + 1``.
+On one lane vehicle ``i`` follows vehicle ``i + 1``; on several, vehicle ``i`` starts in
+lane ``i % num_lanes`` behind vehicle ``i + num_lanes``.
 """
 
 from __future__ import annotations
@@ -10,10 +11,34 @@ import math
 
 import numpy as np
 
-__all__ = ["PLACEMENTS", "validate_placement", "resolve_num_advised", "advised_indices"]
+__all__ = ["PLACEMENTS", "validate_placement", "resolve_num_advised", "advised_indices",
+           "initial_queue"]
 
 #: Allowed ``placement`` values (see :func:`advised_indices`).
 PLACEMENTS = ("even", "random", "platoon")
+
+
+def initial_queue(scenario, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Positions [m] and lanes ``(N,)`` of the initial queue (SPEC Decision 4), from the
+    episode's world stream ``rng``.
+
+    Every lane holds a queue at rest with bumper gaps drawn from
+    ``scenario.initial_gap_range_m``; lane ``l``'s tail is at ``l * L / num_lanes`` (so
+    the lanes' waves are out of phase and lane changes pay); then the vehicle indices are rotated
+    by a random count, so which vehicle (and so which advised vehicle) is a queue's tail is
+    random, and the advised vehicles meet the wave at a random phase when the warm-up ends.
+    On one lane this is the queue of every carp-bench release, to the bit.
+    """
+    N, lanes = scenario.num_vehicles, scenario.num_lanes
+    gaps = rng.uniform(*scenario.initial_gap_range_m, size=N)
+    queue = np.zeros(N)
+    for lane in range(lanes):
+        members = np.arange(lane, N, lanes)
+        queue[members[1:]] = np.cumsum(gaps[members[:-1]] + scenario.vehicle_length_m)
+        # the lanes' queues are spread round the ring, so their waves are out of phase
+        queue[members] += lane * scenario.ring_length_m / lanes
+    tail = int(rng.integers(N))
+    return np.roll(queue, tail), np.roll(np.arange(N) % lanes, tail)
 
 
 def validate_placement(placement) -> str:

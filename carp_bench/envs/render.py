@@ -1,7 +1,7 @@
 """Render modes of the views, and a top-down picture of a ring drawn with numpy alone.
 
 Every view renders ``"rgb_array"`` on every backend: :func:`ring_frame` draws the ring
-seen from above, each vehicle a dot on a circle (coloured by its speed, red at
+seen from above, each vehicle a dot on a circle (one circle a lane) (coloured by its speed, red at
 standstill to blue at the speed limit) and the advised vehicles larger, black with a
 yellow ring. ``"human"`` is the simulator's own live GUI (sumo-gui, which needs a
 display: ``$DISPLAY``, e.g. under ``xvfb-run``) and exists only on a backend whose class
@@ -55,7 +55,8 @@ def check_render_mode(render_mode, backend: str) -> str | None:
 
 
 def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
-               max_speed_mps: float = 35.0, size_px: int = FRAME_SIZE_PX) -> np.ndarray:
+               max_speed_mps: float = 35.0, size_px: int = FRAME_SIZE_PX, lanes=None,
+               num_lanes: int = 1) -> np.ndarray:
     """A top-down picture of one ring.
 
     Args:
@@ -67,6 +68,9 @@ def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
             drawn as at half the speed limit).
         max_speed_mps: the speed drawn in the fastest colour [m/s].
         size_px: the image's width and height [px], at least 32.
+        lanes: each vehicle's lane ``(N,)`` (None: all in lane 0); lane 0 is the outer
+            circle, each further lane a circle further in.
+        num_lanes: the road's lanes (circles drawn).
 
     Returns:
         An ``(size_px, size_px, 3)`` ``uint8`` RGB image.
@@ -82,10 +86,13 @@ def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
     img = np.empty((size, size, 3), dtype=np.uint8)
     img[:] = _BACKGROUND
     centre = (size - 1) / 2.0
-    radius = 0.40 * size
+    lane_px = size / 32
     rows, cols = np.mgrid[0:size, 0:size]
     dist = np.hypot(rows - centre, cols - centre)
-    img[np.abs(dist - radius) <= max(1.0, size / 128)] = _ROAD
+    for lane in range(num_lanes):
+        img[np.abs(dist - (0.40 * size - lane * lane_px)) <= max(1.0, size / 128)] = _ROAD
+    lane_of = np.zeros(len(x)) if lanes is None else np.asarray(lanes, dtype=float).reshape(-1)
+    radius = 0.40 * size - lane_of * lane_px
     angle = 2.0 * np.pi * np.mod(x, ring_length_m) / ring_length_m
     ys, xs = centre - radius * np.cos(angle), centre + radius * np.sin(angle)
     frac = np.clip(np.nan_to_num(v / max_speed_mps, nan=0.0), 0.0, 1.0)[:, None]

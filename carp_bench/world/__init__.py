@@ -20,7 +20,8 @@ from carp_bench.world.base import RingSimulation, SimulationError, ring_gaps
 from carp_bench.world.numpy_world import NumpyRingWorld
 
 __all__ = ["RingSimulation", "NumpyRingWorld", "make_world", "BACKENDS", "ring_gaps",
-           "SimulationError", "register_backend", "backend_class", "backend_names"]
+           "SimulationError", "register_backend", "backend_class", "backend_names",
+           "lane_backends", "gui_backends"]
 
 #: Backend name -> "module:Class"; imported lazily so optional backends cost nothing.
 BACKENDS: dict[str, str] = {
@@ -71,19 +72,30 @@ def make_world(backend: str, scenario: Scenario, batch_size: int = 1,
     """Instantiate the backend called ``backend`` for ``scenario`` (``options``, e.g.
     ``gui=True`` for a backend that ``supports_gui``, go to its constructor)."""
     cls = backend_class(backend)
+    if cls.max_lanes is not None and scenario.num_lanes > cls.max_lanes:
+        raise ValueError(f"backend={backend!r} is invalid for scenario {scenario.id!r} "
+                         f"(num_lanes={scenario.num_lanes}); allowed: "
+                         f"{lane_backends(scenario.num_lanes)}")
     if options.get("gui") and not cls.supports_gui:
         raise ValueError(f"gui=True needs a backend that supports a GUI; allowed: "
                          f"{gui_backends()}, got backend={backend!r}")
     return cls(scenario, batch_size, **options)
 
 
-def gui_backends() -> list[str]:
-    """Names of the registered backends whose worlds can show a GUI."""
-    out = []
+def lane_backends(num_lanes: int) -> list[str]:
+    """Names of the registered backends that simulate roads of ``num_lanes`` lanes."""
+    return [name for name, cls in _importable_classes()
+            if cls.max_lanes is None or num_lanes <= cls.max_lanes]
+
+
+def _importable_classes():
     for name in backend_names():
         try:
-            if backend_class(name).supports_gui:
-                out.append(name)
+            yield name, backend_class(name)
         except ImportError:  # an optional backend whose module cannot be imported here
             continue
-    return out
+
+
+def gui_backends() -> list[str]:
+    """Names of the registered backends whose worlds can show a GUI."""
+    return [name for name, cls in _importable_classes() if cls.supports_gui]

@@ -1,4 +1,4 @@
-"""The simulation interface: kinematics of a batch of single-lane rings.
+"""The simulation interface: kinematics of a batch of rings (one lane, or several).
 
 A backend owns positions and speeds of ``batch_size`` independent rings of
 ``num_vehicles`` vehicles each and nothing else. Behaviour (IDM humans, the simulated
@@ -17,12 +17,20 @@ Conventions, shared by every backend:
   vehicles will have at the end of the step (already ``>= 0``), and the backend moves
   them ``x' = x + v' * step_s``.
 
+Several lanes (``scenario.num_lanes > 1``, a backend whose ``max_lanes`` allows it): the
+lanes share the longitudinal coordinate; the backend also keeps each vehicle's lane
+(:attr:`RingSimulation.lanes`), decides the humans' lane changes in :meth:`step` with its
+own lane-change model, and takes ``reset(..., lanes=, lane_keeping=)``. Indices no
+longer follow driving order; ``gaps_m`` and ``leader_speeds_mps`` are to the leader in
+the vehicle's lane (:mod:`carp_bench.world.lanes`).
+
 Capabilities. A backend declares what it can do as class attributes, read without
 building a world through :func:`carp_bench.world.backend_class`; code above the world
 consults these, never a backend's name:
 
 * ``max_batch_size`` - the most rings one world can hold (``None``: no limit);
 * ``supports_gui`` - whether ``gui=True`` (``render_mode="human"``) shows the ring live;
+* ``max_lanes`` - the most lanes a scenario may have on it (``None``: no limit);
 * ``measures_emissions`` - whether :meth:`RingSimulation.extra_metrics` gives each
   vehicle's ``fuel_mg`` and ``co2_mg`` of the last step [mg].
 """
@@ -34,6 +42,7 @@ import abc
 import numpy as np
 
 from carp_bench.scenarios import Scenario
+from carp_bench.world.lanes import lane_gaps
 
 __all__ = ["RingSimulation", "ring_gaps", "SimulationError"]
 
@@ -55,12 +64,14 @@ def ring_gaps(positions_m: np.ndarray, ring_length_m: float, vehicle_length_m: f
 
 
 class RingSimulation(abc.ABC):
-    """A batch of ``batch_size`` independent single-lane rings of one scenario."""
+    """A batch of ``batch_size`` independent rings of one scenario."""
 
     #: Name used by ``backend=...`` to select this implementation.
     name: str = "abstract"
     #: The most rings one world can hold; ``None``: no limit.
     max_batch_size: int | None = None
+    #: The most lanes a scenario on this backend may have; ``None``: no limit.
+    max_lanes: int | None = 1
     #: Whether the constructor takes ``gui=True`` and shows the ring live.
     supports_gui: bool = False
     #: Whether :meth:`extra_metrics` gives per-vehicle ``fuel_mg`` and ``co2_mg``.
@@ -78,9 +89,15 @@ class RingSimulation(abc.ABC):
             raise ValueError(f"batch_size={batch_size!r} is invalid for backend={self.name!r}; "
                              f"allowed: an int in [1, {self.max_batch_size}]"
                              + (f" ({self.batch_limit_note})" if self.batch_limit_note else ""))
+        if self.max_lanes is not None and scenario.num_lanes > self.max_lanes:
+            raise ValueError(f"scenario {scenario.id!r} has num_lanes={scenario.num_lanes}, "
+                             f"which backend={self.name!r} cannot simulate; allowed: "
+                             f"num_lanes <= {self.max_lanes} on this backend (see "
+                             "carp_bench.world.backend_names() for the others)")
         self.scenario = scenario
         self.batch_size = int(batch_size)
         self.num_vehicles = scenario.num_vehicles
+        self.multilane = scenario.num_lanes > 1
 
     @abc.abstractmethod
     def reset(self, rings: np.ndarray, positions_m: np.ndarray, speeds_mps: np.ndarray) -> None:
@@ -96,9 +113,11 @@ class RingSimulation(abc.ABC):
         ``active`` is an optional boolean mask ``(B,)``; inactive rings do not move.
         """
 
-    # Backends keep the state in these two (B, N) arrays, updated in place.
+    # Backends keep the state in these two (B, N) arrays, updated in place (and, on
+    # several lanes, each vehicle's lane in the int array _lane).
     _x: np.ndarray
     _v: np.ndarray
+    _lane: np.ndarray | None = None
 
     @property
     def positions_m(self) -> np.ndarray:
@@ -109,6 +128,13 @@ class RingSimulation(abc.ABC):
     def speeds_mps(self) -> np.ndarray:
         """Speeds ``(B, N)`` [m/s]."""
         return self._v
+
+    @property
+    def lanes(self) -> np.ndarray:
+        """Lane of each vehicle ``(B, N)`` (int, 0 = the first lane; all 0 on one lane)."""
+        if self._lane is None:
+            self._lane = np.zeros((self.batch_size, self.num_vehicles), dtype=np.intp)
+        return self._lane
 
     # Derived arrays are computed once per state; subclasses call _state_changed().
     _derived: dict | None = None
@@ -127,14 +153,25 @@ class RingSimulation(abc.ABC):
     @property
     def gaps_m(self) -> np.ndarray:
         """Bumper-to-bumper gaps to the leader ``(B, N)`` [m] (read-only)."""
+        if self.multilane:
+            return self._lane_leaders()[1]
         return self._cached("gaps", lambda: ring_gaps(
             self.positions_m, self.scenario.ring_length_m, self.scenario.vehicle_length_m))
 
     @property
     def leader_speeds_mps(self) -> np.ndarray:
         """Speed of each vehicle's leader ``(B, N)`` [m/s] (read-only)."""
+        if self.multilane:
+            return self._cached("leader", lambda: np.take_along_axis(
+                self.speeds_mps, self._lane_leaders()[0], axis=1))
         return self._cached("leader", lambda: np.concatenate(
             (self.speeds_mps[..., 1:], self.speeds_mps[..., :1]), axis=-1))
+
+    def _lane_leaders(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(leader, gap_m)`` in each vehicle's lane, once per state."""
+        return self._cached("lane_leaders", lambda: lane_gaps(
+            self.positions_m, self.lanes, self.scenario.ring_length_m,
+            self.scenario.vehicle_length_m))
 
     def collisions(self) -> np.ndarray:
         """Boolean ``(B,)``: does any vehicle of the ring overlap its leader?"""

@@ -22,6 +22,8 @@ class NumbaRingWorld(NumpyRingWorld):
     name = "numba"
     #: RingCore.run_hold may run a whole hold in one compiled call on this world's arrays.
     fused_hold = True
+    #: The compiled hold knows one lane only (its leader is the next index).
+    max_lanes = 1
 
     def __init__(self, scenario, batch_size: int = 1) -> None:
         try:

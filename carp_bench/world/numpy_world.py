@@ -1,4 +1,4 @@
-"""The embedded backend: the batch of rings as numpy arrays."""
+"""The embedded backend: the batch of rings as numpy arrays (one lane, or several)."""
 
 from __future__ import annotations
 
@@ -6,15 +6,25 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
+from carp_bench.world.lanes import decision_period_steps, mobil_lane_changes
 
 __all__ = ["NumpyRingWorld"]
 
 
 class NumpyRingWorld(RingSimulation):
-    """Positions and speeds as ``(B, N)`` float64 arrays, updated in place."""
+    """Positions and speeds as ``(B, N)`` float64 arrays, updated in place.
+
+    On several lanes the humans change lanes by MOBIL (:mod:`carp_bench.world.lanes`):
+    after each step's move, every human whose turn it is (once per
+    ``lane_change.decision_interval_s``, staggered by vehicle index and counted from the
+    ring's reset, so an episode never depends on the rest of its batch) may move to a
+    neighbour lane at once; vehicles marked ``lane_keeping`` at reset never do.
+    :attr:`lane_changes` counts each ring's changes since its reset.
+    """
 
     name = "numpy"
     max_batch_size = None  # any number of rings in one set of arrays
+    max_lanes = None
     supports_gui = False
     measures_emissions = False
 
@@ -23,11 +33,24 @@ class NumpyRingWorld(RingSimulation):
         shape = (self.batch_size, self.num_vehicles)
         self._x = np.zeros(shape)
         self._v = np.zeros(shape)
+        if self.multilane:
+            self._lane = np.zeros(shape, dtype=np.intp)
+            self._keep = np.zeros(shape, dtype=bool)
+            self._steps = np.zeros(self.batch_size, dtype=np.int64)
+            self._period = decision_period_steps(scenario)
+            self._turn = np.arange(self.num_vehicles) % self._period
+            #: Lane changes of each ring since its reset.
+            self.lane_changes = np.zeros(self.batch_size, dtype=np.int64)
 
-    def reset(self, rings, positions_m, speeds_mps) -> None:
+    def reset(self, rings, positions_m, speeds_mps, lanes=None, lane_keeping=None) -> None:
         rings = np.asarray(rings, dtype=np.intp)
         self._x[rings] = np.mod(positions_m, self.scenario.ring_length_m)
         self._v[rings] = speeds_mps
+        if self.multilane:
+            self._lane[rings] = 0 if lanes is None else lanes
+            self._keep[rings] = False if lane_keeping is None else lane_keeping
+            self._steps[rings] = 0
+            self.lane_changes[rings] = 0
         self._state_changed()
 
     def step(self, next_speeds_mps, active=None) -> None:
@@ -39,5 +62,17 @@ class NumpyRingWorld(RingSimulation):
         else:
             self._v[active] = next_speeds_mps[active]
             self._x[active] = np.mod(self._x[active] + self._v[active] * dt, length)
+        if self.multilane:
+            self._change_lanes(np.ones(self.batch_size, dtype=bool) if active is None
+                               else np.asarray(active, dtype=bool))
         self._state_changed()
 
+    def _change_lanes(self, active: np.ndarray) -> None:
+        self._steps[active] += 1
+        turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
+        deciders = turn & active[:, None] & ~self._keep
+        if not deciders.any():
+            return
+        new = mobil_lane_changes(self._x, self._v, self._lane, deciders, self.scenario)
+        self.lane_changes += (new != self._lane).sum(axis=1)
+        self._lane[...] = new
