@@ -305,12 +305,13 @@ register_scenario(
     Scenario(
         id="carp/RingTwoLane-v0",
         num_lanes=2,
-        num_vehicles=80,
+        num_vehicles=88,
         description=(
-            "carp/Ring-v0 with a second lane: 80 vehicles (Ring-v0's 40 per lane) on a "
-            "641 m two-lane ring; humans change lanes by MOBIL with highway-env's "
-            "parameters; the lanes' queues start half a ring apart, so their waves are "
-            "out of phase when the warm-up begins."
+            "carp/Ring-v0 with a second lane: 88 vehicles (44 a lane, 10 % denser than "
+            "Ring-v0, since lane changes smooth the queue's release and 40 a lane form "
+            "waves only after about 3000 steps) on a 641 m two-lane ring; humans change "
+            "lanes by MOBIL with highway-env's parameters; the lanes' queues start half a "
+            "ring apart, so their waves are out of phase."
         ),
     )
 )

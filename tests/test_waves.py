@@ -1,13 +1,16 @@
-"""The warm-up ends in stop-and-go waves (SPEC Decision 4)."""
+"""The warm-up ends in stop-and-go waves (SPEC Decision 4), on every road."""
 
 import numpy as np
+import pytest
 
 from carp_bench.envs.core import RingCore
 
 
-def test_warmup_ends_in_stop_and_go_over_many_seeds():
+@pytest.mark.parametrize("scenario_id", ["carp/Ring-v0", "carp/RingTwoLane-v0",
+                                         "carp/Highway-v0"])
+def test_warmup_ends_in_stop_and_go_over_many_seeds(scenario_id):
     seeds = np.arange(30)
-    core = RingCore(batch_size=len(seeds))
+    core = RingCore(scenario_id, batch_size=len(seeds))
     warm = core.reset(np.arange(len(seeds)), seeds, record_warmup=True)
     v = core.world.speeds_mps
     spread = v.std(axis=1)
