@@ -45,7 +45,7 @@ __all__ = [
 #: Fields of :class:`Scenario` that only matter on a road of more than one lane; left out of
 #: a single-lane scenario's :meth:`Scenario.simulation_dict`, so the hashes of the rings
 #: published before lanes existed are unchanged.
-LANE_FIELDS: tuple[str, ...] = ("num_lanes", "lane_change")
+LANE_FIELDS: tuple[str, ...] = ("num_lanes", "lane_change", "merge_lane_m", "ramp_share")
 
 #: Fields of :class:`Scenario` that describe how the benchmark uses a scenario (its OSL
 #: baseline, its leaderboard), not the simulated world; not part of a protocol's hash.
@@ -148,6 +148,16 @@ class Scenario:
     num_lanes: int = 1
     #: How humans change lanes when ``num_lanes > 1`` (unused on one lane).
     lane_change: LaneChangeParams = field(default_factory=LaneChangeParams)
+    #: ``(start, end)`` [m]: the last lane exists only from ``start`` to ``end`` (an
+    #: acceleration lane that ends in a merge; vehicles in it see its end as a standing
+    #: obstacle and must change lanes before it; nobody starts in it); ``None``: every lane
+    #: runs all round the ring.
+    merge_lane_m: tuple[float, float] | None = None
+    #: With a merge lane: the share of the humans that take it on every lap (an off-ramp
+    #: loop feeding the on-ramp): each such human moves into the merge lane where it
+    #: begins (when that place is free) and must merge back before its end. Every
+    #: ``round(1 / ramp_share)``-th vehicle by index is one; advised vehicles never are.
+    ramp_share: float = 0.0
     description: str = ""
     #: The OSL baseline's constant advice [m/s]: the best constant advice found by
     #: ``carp-bench osl-sweep`` (all vehicles' mean speed over the horizon, offset-0
@@ -185,6 +195,15 @@ class Scenario:
                  and self.num_lanes >= 1, "num_lanes", self.num_lanes, "an int >= 1")
         _require(isinstance(self.lane_change, LaneChangeParams), "lane_change",
                  self.lane_change, "a LaneChangeParams")
+        if self.merge_lane_m is not None:
+            _require(self.num_lanes >= 2 and len(self.merge_lane_m) == 2
+                     and 0 <= self.merge_lane_m[0] < self.merge_lane_m[1] <= self.ring_length_m,
+                     "merge_lane_m", self.merge_lane_m,
+                     "None, or (start, end) with 0 <= start < end <= ring_length_m on a road "
+                     "of num_lanes >= 2")
+        _require(isinstance(self.ramp_share, (int, float)) and 0 <= self.ramp_share <= 1
+                 and (self.ramp_share == 0 or self.merge_lane_m is not None), "ramp_share",
+                 self.ramp_share, "a fraction in [0, 1], above 0 only with a merge lane")
         _require(self.vehicles_per_lane * (self.vehicle_length_m + hi) < self.ring_length_m,
                  "num_vehicles", self.num_vehicles,
                  "few enough that the initial queue fits on the ring (ceil(num_vehicles / "
@@ -209,9 +228,14 @@ class Scenario:
         return self.warmup_steps + self.horizon_steps
 
     @property
+    def start_lanes(self) -> int:
+        """Lanes the initial queue fills: all but a merge lane."""
+        return self.num_lanes - (self.merge_lane_m is not None)
+
+    @property
     def vehicles_per_lane(self) -> int:
         """Vehicles in the most crowded lane of the initial queue."""
-        return -(-self.num_vehicles // self.num_lanes)
+        return -(-self.num_vehicles // self.start_lanes)
 
     @property
     def road_gap_total_m(self) -> float:
@@ -326,6 +350,23 @@ register_scenario(
             "A dense three-lane highway, 1 km long and periodic (its end joins its start): "
             "180 vehicles, 60 per lane and km (Ring-v0's density), MOBIL lane changes; "
             "stop-and-go by the end of the warm-up."
+        ),
+    )
+)
+register_scenario(
+    Scenario(
+        id="carp/Merge-v0",
+        num_lanes=2,
+        num_vehicles=30,
+        merge_lane_m=(300.0, 450.0),
+        ramp_share=0.25,
+        warmup_steps=1500,
+        description=(
+            "An on-ramp merge on carp/Ring-v0's 641 m ring: 30 vehicles (too few for waves "
+            "on the plain ring: none below 3 m/s after 1500 steps), a 150 m merge lane from "
+            "300 m to 450 m, and every 4th human driving an off-ramp loop into it each lap; "
+            "humans beside it let mergers in. The merge is the bottleneck: stop-and-go by "
+            "the end of a 1500-step warm-up."
         ),
     )
 )

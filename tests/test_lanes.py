@@ -13,7 +13,7 @@ from carp_bench.scenarios import LaneChangeParams, get_scenario
 from carp_bench.world import lane_backends, make_world, ring_gaps
 from carp_bench.world.lanes import lane_leaders, mobil_lane_changes
 
-MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0")
+MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
 
 
 def _brute_leaders(x, lanes, L):
@@ -114,7 +114,8 @@ def test_initial_queue_fills_every_lane_without_overlap(scenario_id):
     sc = get_scenario(scenario_id)
     x, lanes = initial_queue(sc, np.random.default_rng(0))
     counts = np.bincount(lanes, minlength=sc.num_lanes)
-    assert counts.max() - counts.min() <= 1
+    assert counts[:sc.start_lanes].max() - counts[:sc.start_lanes].min() <= 1
+    assert counts[sc.start_lanes:].sum() == 0  # nobody starts in a merge lane
     _, dist = lane_leaders(x[None], lanes[None], sc.ring_length_m)
     assert (dist - sc.vehicle_length_m >= sc.initial_gap_range_m[0] - 1e-9).all()
 
@@ -171,3 +172,34 @@ def test_every_view_renders_the_multilane_road(scenario_id):
     par.reset(seed=0)
     np.testing.assert_array_equal(par.render(), gym_frame)  # same seed, same picture
     assert gym_frame.shape == (256, 256, 3) and (gym_frame == 0).all(axis=2).any()  # advised
+
+
+def test_merge_lane_users_take_it_and_every_merger_leaves_before_its_end():
+    sc = get_scenario("carp/Merge-v0")
+    core = RingCore(sc, batch_size=4, num_advised=2)
+    core.reset(np.arange(4), np.arange(4))
+    start, end = sc.merge_lane_m
+    seen_in_ramp = np.zeros((4, sc.num_vehicles), dtype=bool)
+    for _ in range(1500):
+        core.step(np.full((4, 2), 9.0))
+        w = core.world
+        ramp = w.lanes == sc.num_lanes - 1
+        seen_in_ramp |= ramp
+        x = w.positions_m[ramp]
+        assert ((x >= start) & (x < end)).all()  # the merge lane is only where it exists
+    assert not core.collided.any()
+    users = core.world._ramp
+    # in 150 s of stop-and-go a user passes the ramp's start once or twice, and skips it
+    # when the place there is taken
+    assert users.sum(axis=1).min() >= 5 and seen_in_ramp[users].mean() >= 0.8
+    assert not seen_in_ramp[np.arange(4)[:, None], core.ego_idx].any()  # advised: keep lane
+
+
+def test_bad_merge_lane_values_name_the_parameter():
+    base = get_scenario("carp/Ring-v0")
+    with pytest.raises(ValueError, match=r"merge_lane_m=\(300.0, 100.0\) is invalid; allowed"):
+        base.replace(id="test/Bad-v0", num_lanes=2, merge_lane_m=(300.0, 100.0))
+    with pytest.raises(ValueError, match=r"merge_lane_m=\(0.0, 50.0\) is invalid"):
+        base.replace(id="test/Bad-v0", merge_lane_m=(0.0, 50.0))  # one lane: no merge lane
+    with pytest.raises(ValueError, match=r"ramp_share=0.5 is invalid; allowed: a fraction"):
+        base.replace(id="test/Bad-v0", num_lanes=2, ramp_share=0.5)

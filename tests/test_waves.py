@@ -7,7 +7,7 @@ from carp_bench.envs.core import RingCore
 
 
 @pytest.mark.parametrize("scenario_id", ["carp/Ring-v0", "carp/RingTwoLane-v0",
-                                         "carp/Highway-v0"])
+                                         "carp/Highway-v0", "carp/Merge-v0"])
 def test_warmup_ends_in_stop_and_go_over_many_seeds(scenario_id):
     seeds = np.arange(30)
     core = RingCore(scenario_id, batch_size=len(seeds))
@@ -34,3 +34,15 @@ def test_even_spacing_would_not_have_waves():
     for _ in range(sc.warmup_steps):
         core._advance(active, ego_commands=None)
     assert (core.world.speeds_mps.std(axis=1) < 1.5).all()
+
+
+def test_the_merge_is_the_bottleneck():
+    """carp/Merge-v0's waves come from its merge: the same ring and warm-up without the
+    merge lane keeps every vehicle above 3 m/s."""
+    from carp_bench.scenarios import get_scenario
+
+    plain = get_scenario("carp/Merge-v0").replace(id="test/NoMerge-v0", num_lanes=1,
+                                                  merge_lane_m=None, ramp_share=0.0)
+    core = RingCore(plain, batch_size=30)
+    core.reset(np.arange(30), np.arange(30))
+    assert core.world.speeds_mps.min() > 3.0

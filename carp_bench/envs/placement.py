@@ -2,7 +2,8 @@
 advised: how many (``num_advised`` or ``penetration``) and where (``placement``).
 
 On one lane vehicle ``i`` follows vehicle ``i + 1``; on several, vehicle ``i`` starts in
-lane ``i % num_lanes`` behind vehicle ``i + num_lanes``.
+lane ``i % num_lanes`` behind vehicle ``i + num_lanes`` (``num_lanes - 1`` in both where
+the last lane is a merge lane, which nobody starts in).
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ def initial_queue(scenario, rng: np.random.Generator) -> tuple[np.ndarray, np.nd
     random, and the advised vehicles meet the wave at a random phase when the warm-up ends.
     On one lane this is the queue of every carp-bench release, to the bit.
     """
-    N, lanes = scenario.num_vehicles, scenario.num_lanes
+    N, lanes = scenario.num_vehicles, scenario.start_lanes
     gaps = rng.uniform(*scenario.initial_gap_range_m, size=N)
     queue = np.zeros(N)
     for lane in range(lanes):

@@ -160,18 +160,23 @@ class RingSimulation(abc.ABC):
 
     @property
     def leader_speeds_mps(self) -> np.ndarray:
-        """Speed of each vehicle's leader ``(B, N)`` [m/s] (read-only)."""
+        """Speed of each vehicle's leader ``(B, N)`` [m/s] (read-only; 0 where the end of
+        a merge lane is ahead)."""
         if self.multilane:
-            return self._cached("leader", lambda: np.take_along_axis(
-                self.speeds_mps, self._lane_leaders()[0], axis=1))
+            return self._cached("leader", self._lane_leader_speeds)
         return self._cached("leader", lambda: np.concatenate(
             (self.speeds_mps[..., 1:], self.speeds_mps[..., :1]), axis=-1))
 
-    def _lane_leaders(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(leader, gap_m)`` in each vehicle's lane, once per state."""
+    def _lane_leaders(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(leader, gap_m, at_lane_end)`` in each vehicle's lane, once per state."""
         return self._cached("lane_leaders", lambda: lane_gaps(
-            self.positions_m, self.lanes, self.scenario.ring_length_m,
-            self.scenario.vehicle_length_m))
+            self.positions_m, self.lanes, self.scenario))
+
+    def _lane_leader_speeds(self) -> np.ndarray:
+        leader, _, at_end = self._lane_leaders()
+        speeds = np.take_along_axis(self.speeds_mps, leader, axis=1)
+        speeds[at_end] = 0.0
+        return speeds
 
     def collisions(self) -> np.ndarray:
         """Boolean ``(B,)``: does any vehicle of the ring overlap its leader?"""

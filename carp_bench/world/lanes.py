@@ -9,6 +9,12 @@ Leaders. A vehicle's leader is the nearest vehicle ahead *in its lane* (wrapping
 the ring); a vehicle alone in its lane leads itself at distance ``L``, which gives the
 single-lane ring's ``gap = L - vehicle_length`` for a ring of one vehicle.
 
+A merge lane (``scenario.merge_lane_m``): the last lane exists only on ``[start, end)``;
+its vehicles see its end as a standing obstacle, and nobody changes into it elsewhere.
+Vehicles in the lane beside it yield: each follows the nearest vehicle ahead of it in the
+last third of the merge lane when that is nearer than its own leader (a courtesy gap,
+as in zipper merging), so merges do not deadlock when the main lane is dense.
+
 Lane changes (:func:`mobil_lane_changes`): MOBIL (Kesting, Treiber & Helbing, 2007,
 "General lane-changing model MOBIL for car-following models", TRR 1999) with the
 scenario's IDM and :class:`~carp_bench.scenarios.LaneChangeParams`; the decisions of one
@@ -23,7 +29,8 @@ import numpy as np
 from carp_bench.behaviour.idm import idm_acceleration
 from carp_bench.scenarios import Scenario
 
-__all__ = ["lane_leaders", "lane_gaps", "mobil_lane_changes", "decision_period_steps"]
+__all__ = ["lane_leaders", "lane_gaps", "mobil_lane_changes", "decision_period_steps",
+           "ramp_users", "take_the_ramp"]
 
 
 def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
@@ -52,11 +59,44 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     return leader, distance
 
 
-def lane_gaps(positions_m, lanes, ring_length_m: float,
-              vehicle_length_m: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(leader, gap_m)``: the leader in the lane and the bumper-to-bumper gap to it."""
-    leader, distance = lane_leaders(positions_m, lanes, ring_length_m)
-    return leader, distance - vehicle_length_m
+def lane_gaps(positions_m, lanes, scenario: Scenario) -> tuple[np.ndarray, np.ndarray,
+                                                                  np.ndarray]:
+    """``(leader, gap_m, at_lane_end)``: the leader in the lane, the bumper-to-bumper gap
+    to what is ahead, and where that is the end of a merge lane (a standing obstacle, so
+    the leader's speed is 0 there; ``scenario.merge_lane_m``)."""
+    leader, distance = lane_leaders(positions_m, lanes, scenario.ring_length_m)
+    gap = distance - scenario.vehicle_length_m
+    if scenario.merge_lane_m is None:
+        return leader, gap, np.zeros(gap.shape, dtype=bool)
+    x, L, length = positions_m, scenario.ring_length_m, scenario.vehicle_length_m
+    to_end = _to_lane_end(x, scenario)
+    ramp = lanes == scenario.num_lanes - 1
+    at_end = ramp & (to_end < gap)
+    gap = np.where(at_end, to_end, gap)
+    # Yielding: a human beside the merge lane lets in the nearest merger ahead of it in
+    # the last third of the merge lane (it follows that merger), so a merge never waits
+    # for ever on a dense main lane.
+    start, end = scenario.merge_lane_m
+    waiting = ramp & (to_end < (end - start) / 3.0)
+    if waiting.any():
+        ahead = np.mod(x[:, None, :] - x[:, :, None], L) - length  # [b, i, j]: i to j
+        ahead = np.where(waiting[:, None, :] & (ahead > 0), ahead, np.inf)
+        merger = np.argmin(ahead, axis=2)
+        yield_gap = np.take_along_axis(ahead, merger[:, :, None], axis=2)[:, :, 0]
+        yields = (lanes == scenario.num_lanes - 2) & (yield_gap < gap)
+        leader = np.where(yields, merger, leader)
+        gap = np.where(yields, yield_gap, gap)
+    return leader, gap, at_end
+
+
+def _to_lane_end(positions_m, scenario: Scenario) -> np.ndarray:
+    """Distance from each position forward to the merge lane's end [m]."""
+    return np.mod(scenario.merge_lane_m[1] - positions_m, scenario.ring_length_m)
+
+
+def _in_merge_lane_span(positions_m, scenario: Scenario) -> np.ndarray:
+    start, end = scenario.merge_lane_m
+    return (positions_m >= start) & (positions_m < end)
 
 
 def decision_period_steps(scenario: Scenario) -> int:
@@ -81,13 +121,15 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     b, i = np.nonzero(deciders)
     if len(b) == 0 or sc.num_lanes == 1:
         return new_lanes
-    leader, gap = lane_gaps(x, lanes, L, length)
-    accel = idm_acceleration(v, np.take_along_axis(v, leader, axis=1), gap, sc.idm)
+    # What each vehicle reacts to now (a merge lane's end, a merger it yields to) ...
+    ahead, gap, at_end = lane_gaps(x, lanes, sc)
+    accel = idm_acceleration(v, np.where(at_end, 0.0, np.take_along_axis(v, ahead, axis=1)),
+                             gap, sc.idm)
+    # ... and the order within each lane, a permutation: who follows whom.
+    leader, _ = lane_leaders(x, lanes, L)
     follower = np.empty_like(leader)
     np.put_along_axis(follower, leader, np.broadcast_to(np.arange(lanes.shape[1]),
                                                         leader.shape), axis=1)
-    alone = leader == np.arange(lanes.shape[1])
-    follower[alone] = np.nonzero(alone)[1]
 
     xc, vc, lc = x[b, i], v[b, i], lanes[b, i]
     # The old follower's view once the changer has gone: the changer's leader ahead.
@@ -95,7 +137,12 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     has_o = o != i
     lead_c = leader[b, i]
     o_gap_after = np.where(lead_c == o, L, np.mod(x[b, lead_c] - x[b, o], L)) - length
-    o_gain = np.where(has_o, idm_acceleration(v[b, o], v[b, lead_c], o_gap_after, sc.idm)
+    o_lead_v = v[b, lead_c]
+    if sc.merge_lane_m is not None:  # an old follower in the merge lane may see its end
+        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(x[b, o], sc), np.inf)
+        o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
+        o_gap_after = np.minimum(o_gap_after, o_end)
+    o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
                       - accel[b, o], 0.0)
     rows_x, rows_v, rows_lane, rows_accel = x[b], v[b], lanes[b], accel[b]
     fwd = np.mod(rows_x - xc[:, None], L)  # (M, N): from the changer forward to each
@@ -105,6 +152,8 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     for direction in (-1, 1):
         target = lc + direction
         exists = (target >= 0) & (target < sc.num_lanes)
+        if sc.merge_lane_m is not None:  # the merge lane is there only on its span
+            exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(xc, sc)
         in_target = rows_lane == target[:, None]
         any_there = in_target.any(axis=1)
         m = np.arange(len(b))
@@ -112,29 +161,34 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         nf = np.argmin(np.where(in_target, bwd, np.inf), axis=1)
         lead_gap = np.where(any_there, fwd[m, nl] - length, L - length)
         lead_v = np.where(any_there, rows_v[m, nl], vc)
+        if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
+            end = np.where(target == sc.num_lanes - 1, _to_lane_end(xc, sc), np.inf)
+            lead_v = np.where(end < lead_gap, 0.0, lead_v)
+            lead_gap = np.minimum(lead_gap, end)
         c_gain = idm_acceleration(vc, lead_v, lead_gap, sc.idm) - accel[b, i]
         n_gap = bwd[m, nf] - length
         n_after = idm_acceleration(rows_v[m, nf], vc, n_gap, sc.idm)
         n_gain = np.where(any_there, n_after - rows_accel[m, nf], 0.0)
-        safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & (
-            n_after >= -mobil.max_braking_imposed_mps2)))
+        # a new follower that yields to the changer already follows it: it has let it in
+        accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[b, nf] == i)
+        safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
         gain = c_gain + mobil.politeness * (n_gain + o_gain)
         take = safe & (gain > mobil.min_accel_gain_mps2) & (gain > best_gain)
         best_gain = np.where(take, gain, best_gain)
         best_lane = np.where(take, target, best_lane)
     moved = best_lane != lc
     new_lanes[b[moved], i[moved]] = best_lane[moved]
-    return _undo_overlaps(x, new_lanes, lanes, L, length)
+    return _undo_overlaps(x, new_lanes, lanes, sc)
 
 
-def _undo_overlaps(x, new_lanes, old_lanes, L: float, length: float) -> np.ndarray:
+def _undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
     """Undo the changes of vehicles that overlap a vehicle (or are overlapped) in their
     new lane; repeat until none does (at worst every change of the step is undone)."""
     while True:
         changed = new_lanes != old_lanes
         if not changed.any():
             return new_lanes
-        leader, gap = lane_gaps(x, new_lanes, L, length)
+        leader, gap, _ = lane_gaps(x, new_lanes, scenario)
         bad = gap <= 0.0  # i overlaps its leader: undo i if it changed, else the leader
         culprit = changed & bad
         hit = np.zeros_like(changed)
@@ -144,3 +198,28 @@ def _undo_overlaps(x, new_lanes, old_lanes, L: float, length: float) -> np.ndarr
         if not culprit.any():
             return new_lanes
         new_lanes = np.where(culprit, old_lanes, new_lanes)
+
+
+def ramp_users(scenario: Scenario, lane_keeping: np.ndarray) -> np.ndarray:
+    """Which vehicles ``(R, N)`` take the merge lane every lap: every
+    ``round(1 / ramp_share)``-th by index, never one that keeps its lane."""
+    users = np.zeros(lane_keeping.shape, dtype=bool)
+    if scenario.merge_lane_m is not None and scenario.ramp_share > 0:
+        users[:, ::max(1, int(round(1.0 / scenario.ramp_share)))] = True
+    return users & ~lane_keeping
+
+
+def take_the_ramp(before_m: np.ndarray, positions_m: np.ndarray, lanes: np.ndarray,
+                  users: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """The lanes after ramp users in the lane beside the merge lane that passed its start
+    this step (from ``before_m`` to ``positions_m``) moved into it; a move that would
+    overlap a vehicle there is skipped (that user goes round once more)."""
+    start = scenario.merge_lane_m[0]
+    ramp, main = scenario.num_lanes - 1, scenario.num_lanes - 2
+    passed = np.mod(positions_m - start, scenario.ring_length_m) < np.mod(
+        positions_m - before_m, scenario.ring_length_m)
+    movers = users & passed & (lanes == main)
+    if not movers.any():
+        return lanes
+    new = np.where(movers, ramp, lanes)
+    return _undo_overlaps(positions_m, new, lanes, scenario)

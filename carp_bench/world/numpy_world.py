@@ -6,7 +6,8 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
-from carp_bench.world.lanes import decision_period_steps, mobil_lane_changes
+from carp_bench.world.lanes import (decision_period_steps, mobil_lane_changes, ramp_users,
+                                    take_the_ramp)
 
 __all__ = ["NumpyRingWorld"]
 
@@ -18,7 +19,8 @@ class NumpyRingWorld(RingSimulation):
     after each step's move, every human whose turn it is (once per
     ``lane_change.decision_interval_s``, staggered by vehicle index and counted from the
     ring's reset, so an episode never depends on the rest of its batch) may move to a
-    neighbour lane at once; vehicles marked ``lane_keeping`` at reset never do.
+    neighbour lane at once; vehicles marked ``lane_keeping`` at reset never do. Ramp users
+    (``scenario.ramp_share``) move into a merge lane where it begins.
     :attr:`lane_changes` counts each ring's changes since its reset.
     """
 
@@ -36,6 +38,7 @@ class NumpyRingWorld(RingSimulation):
         if self.multilane:
             self._lane = np.zeros(shape, dtype=np.intp)
             self._keep = np.zeros(shape, dtype=bool)
+            self._ramp = np.zeros(shape, dtype=bool)
             self._steps = np.zeros(self.batch_size, dtype=np.int64)
             self._period = decision_period_steps(scenario)
             self._turn = np.arange(self.num_vehicles) % self._period
@@ -49,12 +52,14 @@ class NumpyRingWorld(RingSimulation):
         if self.multilane:
             self._lane[rings] = 0 if lanes is None else lanes
             self._keep[rings] = False if lane_keeping is None else lane_keeping
+            self._ramp[rings] = ramp_users(self.scenario, self._keep[rings])
             self._steps[rings] = 0
             self.lane_changes[rings] = 0
         self._state_changed()
 
     def step(self, next_speeds_mps, active=None) -> None:
         dt, length = self.scenario.step_s, self.scenario.ring_length_m
+        before = self._x.copy() if self._ramp_on else None
         if active is None:
             self._v[...] = next_speeds_mps
             self._x += self._v * dt
@@ -64,10 +69,19 @@ class NumpyRingWorld(RingSimulation):
             self._x[active] = np.mod(self._x[active] + self._v[active] * dt, length)
         if self.multilane:
             self._change_lanes(np.ones(self.batch_size, dtype=bool) if active is None
-                               else np.asarray(active, dtype=bool))
+                               else np.asarray(active, dtype=bool), before)
         self._state_changed()
 
-    def _change_lanes(self, active: np.ndarray) -> None:
+    @property
+    def _ramp_on(self) -> bool:
+        return self.multilane and self.scenario.ramp_share > 0
+
+    def _change_lanes(self, active: np.ndarray, before: np.ndarray | None) -> None:
+        if before is not None:
+            new = take_the_ramp(before, self._x, self._lane, self._ramp & active[:, None],
+                                self.scenario)
+            self.lane_changes += (new != self._lane).sum(axis=1)
+            self._lane[...] = new
         self._steps[active] += 1
         turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
         deciders = turn & active[:, None] & ~self._keep
