@@ -3,6 +3,7 @@
 import hashlib
 import json
 import os
+import shutil
 from pathlib import Path
 
 import pytest
@@ -30,33 +31,51 @@ def test_steps_come_in_dependency_order():
     assert keys[-1] == "score"
 
 
-@pytest.mark.slow
-def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tmp_path, monkeypatch):
-    work = tmp_path / "cwd"
-    work.mkdir()
-    monkeypatch.chdir(work)
-    out = tmp_path / "scratch"
-    shipped_before = _tree_digest(PACKAGE / "_baselines")
+class Interrupt(Exception):
+    pass
 
-    class Interrupt(Exception):
-        pass
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    """One tiny run from scratch (δ = 100), interrupted before its RP step and resumed,
+    from an empty working directory: what each step saw and left, for the tests below
+    (the run trains PCP, two DTI models, RP, TA-RP and PeRP: it is done once)."""
+    root = tmp_path_factory.mktemp("scratch")
+    work = root / "cwd"
+    work.mkdir()
+    out = root / "scratch"
+    shipped_before = _tree_digest(PACKAGE / "_baselines")
 
     def stop_at_rp(key, i, n):
         if key == "rp-d100":
             raise Interrupt
 
-    with pytest.raises(Interrupt):
-        run_from_scratch(out, (100,), TINY_BUDGET, progress=False, on_step=stop_at_rp)
-    state = json.loads((out / "progress.json").read_text())
+    run = {"work": work, "out": out, "shipped_before": shipped_before, "started": []}
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(work)
+        try:
+            run_from_scratch(out, (100,), TINY_BUDGET, progress=False, on_step=stop_at_rp)
+        except Interrupt:
+            run["interrupted"] = True
+        run["state_after_interrupt"] = json.loads((out / "progress.json").read_text())
+        run["pcp_weights"] = (out / "pcp" / "d100" / "policy.safetensors").read_bytes()
+        run["state"] = run_from_scratch(out, (100,), TINY_BUDGET, progress=False,
+                                        on_step=lambda key, i, n: run["started"].append(key))
+        run["cwd_after"] = os.listdir(work)
+    run["shipped_after"] = _tree_digest(PACKAGE / "_baselines")
+    return run
+
+
+@pytest.mark.slow
+def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tiny_run):
+    out = tiny_run["out"]
+    assert tiny_run.get("interrupted"), "the interrupt in on_step did not propagate"
+    state = tiny_run["state_after_interrupt"]
     assert list(state["done"]) == ["pcp-d100", "dti-reaction-d100", "dti-offset-d100"]
-    pcp_weights = (out / "pcp" / "d100" / "policy.safetensors").read_bytes()
-    started = []
-    state = run_from_scratch(out, (100,), TINY_BUDGET, progress=False,
-                             on_step=lambda key, i, n: started.append(key))
     # the finished steps are not run again, the rest are
-    assert started == ["rp-d100", "ta-rp-d100", "perp-d100", "score"]
-    assert (out / "pcp" / "d100" / "policy.safetensors").read_bytes() == pcp_weights
-    ours = state["done"]["score"]["ours"]
+    assert tiny_run["started"] == ["rp-d100", "ta-rp-d100", "perp-d100", "score"]
+    assert (out / "pcp" / "d100" / "policy.safetensors").read_bytes() == tiny_run["pcp_weights"]
+    ours = tiny_run["state"]["done"]["score"]["ours"]
     assert set(ours) == {"pcp", "ta-rp", "rp", "perp", "osl", "idm", "oracle-offset",
                          "adaptive-offset"}
     # self-contained residual folders: base PCP and DTI models inside, named relative
@@ -64,21 +83,22 @@ def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tmp_path, 
     assert perp["base_path"] == "base" and perp["dti_paths"] == {"reaction": "dti-reaction",
                                                                  "offset": "dti-offset"}
     # nothing outside DIR: not the working directory, not the package's shipped weights
-    assert os.listdir(work) == []
-    assert _tree_digest(PACKAGE / "_baselines") == shipped_before
+    assert tiny_run["cwd_after"] == []
+    assert tiny_run["shipped_after"] == tiny_run["shipped_before"]
     # a run with other settings refuses to mix into this DIR
     with pytest.raises(ValueError, match="other settings"):
         run_from_scratch(out, (50,), TINY_BUDGET, progress=False)
 
 
 @pytest.mark.slow
-def test_a_trained_folder_is_evaluated_and_submitted_as_it_is(tmp_path, monkeypatch, capsys):
+def test_a_trained_folder_is_evaluated_and_submitted_as_it_is(tiny_run, tmp_path, monkeypatch,
+                                                              capsys):
     from carp_bench.baselines import load_trained
     from carp_bench.cli import main
     from carp_bench.leaderboard.submission import SubmissionError, load_submission
 
-    out = tmp_path / "scratch"
-    run_from_scratch(out, (100,), TINY_BUDGET, progress=False)
+    out = tmp_path / "scratch"  # a copy of the finished run: this test edits its files
+    shutil.copytree(tiny_run["out"], out)
     monkeypatch.chdir(tmp_path)
     assert main(["evaluate", str(out / "perp"), "--hold-steps", "100", "--episodes", "2",
                  "--no-progress"]) == 0

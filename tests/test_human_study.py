@@ -3,6 +3,7 @@
 import csv
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -45,6 +46,24 @@ def design_file(tmp_path):
     path = tmp_path / "study.toml"
     path.write_text(DESIGN)
     return path
+
+
+@pytest.fixture(scope="module")
+def finished_study(tmp_path_factory):
+    """P03's whole tiny study, run once headless: ``(design, folder, records)``. Tests
+    that change the folder work on a copy (:func:`_copy_of`)."""
+    root = tmp_path_factory.mktemp("finished")
+    path = root / "study.toml"
+    path.write_text(DESIGN)
+    d = load_design(path)
+    out = root / "study"
+    return d, out, _run(d, out)
+
+
+def _copy_of(study: Path, tmp_path: Path) -> Path:
+    out = tmp_path / "study"
+    shutil.copytree(study, out)
+    return out
 
 
 def test_the_papers_design_loads(tmp_path):
@@ -133,10 +152,8 @@ def _rows(out):
         return list(csv.DictReader(f))
 
 
-def test_study_runs_headless_and_writes_one_tidy_csv(design_file, tmp_path):
-    d = load_design(design_file)
-    out = tmp_path / "study"
-    records = _run(d, out)
+def test_study_runs_headless_and_writes_one_tidy_csv(finished_study):
+    d, out, records = finished_study
     assert len(records) == 5
     rows = _rows(out)
     assert [r["trial"] for r in rows] == ["0", "1", "2", "3", "4"]
@@ -172,10 +189,9 @@ def test_quit_mid_trial_keeps_the_partial_log_and_resume_restarts_it(design_file
     assert len(_rows(out)) == 5
 
 
-def test_resume_asks_only_the_questionnaire_when_the_drive_was_done(design_file, tmp_path):
-    d = load_design(design_file)
-    out = tmp_path / "study"
-    _run(d, out)
+def test_resume_asks_only_the_questionnaire_when_the_drive_was_done(finished_study, tmp_path):
+    d, study, _ = finished_study
+    out = _copy_of(study, tmp_path)
     pdir = out / "participants" / "P03"
     drive = (pdir / "trial_03.npz").stat().st_mtime_ns
     (pdir / "trial_03.json").unlink()
@@ -184,9 +200,8 @@ def test_resume_asks_only_the_questionnaire_when_the_drive_was_done(design_file,
     assert json.loads((pdir / "trial_03.json").read_text())["scores"]["sus"] >= 0
 
 
-def test_a_changed_design_is_refused_on_resume(design_file, tmp_path):
-    out = tmp_path / "study"
-    _run(load_design(design_file), out)
+def test_a_changed_design_is_refused_on_resume(finished_study, tmp_path):
+    out = _copy_of(finished_study[1], tmp_path)
     changed = design_from_dict({"policies": ["osl", "rp"], "hold_steps": [50, 100], "trial_s": 99,
                                 "practice": {"policy": "idm"}})
     with pytest.raises(ValueError, match="--design differs from the one P03 started with"):

@@ -7,10 +7,15 @@ from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore
 from carp_bench.policies import ConstantAdvice, NoAdvice
 from carp_bench.runner import EpisodeSpec, run_episodes
+from carp_bench.scenarios import get_scenario
 from carp_bench.world import BACKENDS, SimulationError, register_backend
 from carp_bench.world.numpy_world import NumpyRingWorld
 
-HOLD = 500  # 6 holds an episode: whole episodes in a fraction of a second
+#: Ring-v0's ring and drivers with a shorter warm-up and horizon (the runner does not care
+#: how long an episode is): 6 holds an episode, whole episodes in a fraction of a second
+RING = get_scenario("carp/Ring-v0").replace(id="test/ShortRunnerRing-v0", warmup_steps=200,
+                                            horizon_steps=600)
+HOLD = 100
 TRAITS = DriverTraits(reaction_time_s=2.0, offset_mps=-2.5)
 SPECS = [EpisodeSpec(index=10 + i, seed=100 + i, traits=TRAITS if i == 1 else None)
          for i in range(3)]
@@ -18,7 +23,7 @@ SPECS = [EpisodeSpec(index=10 + i, seed=100 + i, traits=TRAITS if i == 1 else No
 
 def _by_hand(policy, spec, k=1):
     """The episode run directly on a RingCore, advice clipped as SPEC section 3 says."""
-    core = RingCore(batch_size=1, num_advised=k, hold_steps=HOLD)
+    core = RingCore(RING, batch_size=1, num_advised=k, hold_steps=HOLD)
     core.reset([0], [spec.seed], ring_traits=[spec.traits])
     policy.reset(k)
     while not core.done.all():
@@ -29,7 +34,7 @@ def _by_hand(policy, spec, k=1):
 
 @pytest.fixture(scope="module")
 def clean():
-    return run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, SPECS)
+    return run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS)
 
 
 def test_records_are_the_episodes_run_by_hand_in_order(clean):
@@ -57,7 +62,7 @@ class _InfOnRow(ConstantAdvice):
 
 
 def test_a_non_finite_speed_fails_that_episode_alone(clean):
-    records = run_episodes(_InfOnRow(1), "carp/Ring-v0", HOLD, SPECS)
+    records = run_episodes(_InfOnRow(1), RING, HOLD, SPECS)
     assert [r["status"] for r in records] == ["ok", "failed", "ok"]
     assert records[1]["reason"] == "advise() returned inf; allowed: a finite speed [m/s]"
     assert records[1]["failed_at_hold"] == 0
@@ -73,7 +78,7 @@ class _RaisesOnBatches(ConstantAdvice):
 
 
 def test_a_failing_batch_call_fails_every_episode_it_covered(clean):
-    records = run_episodes(_RaisesOnBatches(8.0), "carp/Ring-v0", HOLD, SPECS)
+    records = run_episodes(_RaisesOnBatches(8.0), RING, HOLD, SPECS)
     assert [r["status"] for r in records] == ["failed"] * 3
     assert {r["reason"] for r in records} == {"advise() raised RuntimeError: batches are beyond me"}
     assert [r["traits"] for r in records] == [c["traits"] for c in clean]
@@ -99,7 +104,7 @@ class _RaisesOnCall(ConstantAdvice):
 
 def test_a_transient_failure_is_recorded_against_its_batch_not_rerun_away():
     policy = _RaisesOnCall(3)
-    records = run_episodes(policy, "carp/Ring-v0", HOLD, SPECS + [
+    records = run_episodes(policy, RING, HOLD, SPECS + [
         EpisodeSpec(index=20, seed=200)], batch_size=3)
     assert [r["status"] for r in records] == ["failed"] * 3 + ["ok"]
     for r in records[:3]:
@@ -115,7 +120,7 @@ class _WrongShape(ConstantAdvice):
 
 
 def test_a_wrong_shape_fails_every_episode_with_the_contract():
-    records = run_episodes(_WrongShape(8.0), "carp/Ring-v0", HOLD, SPECS)
+    records = run_episodes(_WrongShape(8.0), RING, HOLD, SPECS)
     assert [r["status"] for r in records] == ["failed"] * 3
     assert records[0]["reason"] == ("advise() returned shape (3, 2) for 3 observations; "
                                     "allowed: (3,) or (3, 1)")
@@ -134,20 +139,20 @@ class _NaN(ConstantAdvice):
 
 
 def test_nan_is_no_advice_only_for_policies_that_declare_it():
-    assert [r["status"] for r in run_episodes(_NaN(0.0), "carp/Ring-v0", HOLD, SPECS[:1])] == ["failed"]
-    records = run_episodes(NoAdvice(), "carp/Ring-v0", HOLD, SPECS[:1])
+    assert [r["status"] for r in run_episodes(_NaN(0.0), RING, HOLD, SPECS[:1])] == ["failed"]
+    records = run_episodes(NoAdvice(), RING, HOLD, SPECS[:1])
     assert records[0]["status"] == "ok"
     assert records[0]["advice_jumps"] == 0 and np.isfinite(records[0]["cf"])
 
 
 def test_advice_above_the_range_is_clipped(clean):
-    records = run_episodes(ConstantAdvice(99.0), "carp/Ring-v0", HOLD, SPECS[:1])
+    records = run_episodes(ConstantAdvice(99.0), RING, HOLD, SPECS[:1])
     assert records[0]["cf"] == _by_hand(ConstantAdvice(35.0), SPECS[0])[0]["cf"]
 
 
 def test_several_advised_vehicles_are_each_recorded():
     spec = EpisodeSpec(0, 7)
-    rec = run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, [spec], num_advised=3)[0]
+    rec = run_episodes(ConstantAdvice(8.0), RING, HOLD, [spec], num_advised=3)[0]
     egos = _by_hand(ConstantAdvice(8.0), spec, k=3)
     assert len(rec["advised"]) == 3
     assert [a["cf"] for a in rec["advised"]] == [e["cf"] for e in egos]
@@ -160,7 +165,7 @@ class FailsInBatches(NumpyRingWorld):
 
     def step(self, next_speeds_mps, active=None):
         self._steps = getattr(self, "_steps", 0) + 1
-        if self.batch_size > 1 and self._steps == 1200:
+        if self.batch_size > 1 and self._steps == 100:  # in the warm-up
             raise SimulationError("vehicle teleported")
         super().step(next_speeds_mps, active)
 
@@ -184,18 +189,18 @@ def toy_backends():
 
 
 def test_a_simulator_failure_fails_its_batch_like_a_policy_failure(toy_backends, clean):
-    records = run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, SPECS,
+    records = run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS,
                            backend="fails-in-batches")
     assert [r["status"] for r in records] == ["failed"] * 3
     assert all(r["reason"].startswith("simulator failed: ") for r in records)
     assert [r["failed_at_hold"] for r in records] == [-1] * 3
-    alone = run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, SPECS,
+    alone = run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS,
                          backend="fails-in-batches", batch_size=1)
     assert alone == clean
 
 
 def test_the_backends_max_batch_size_is_honoured(toy_backends, clean):
     OneAtATime.sizes.clear()
-    records = run_episodes(ConstantAdvice(8.0), "carp/Ring-v0", HOLD, SPECS, backend="one-at-a-time")
+    records = run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS, backend="one-at-a-time")
     assert OneAtATime.sizes == [1, 1, 1]
     assert records == clean
