@@ -29,3 +29,23 @@ def run_core():
         return core
 
     return run
+
+
+@pytest.fixture
+def short_ring(monkeypatch):
+    """``short_ring(base="carp/Ring-v0", warmup=100, horizon=300)``: the base scenario's ring,
+    vehicles, drivers and OSL speed with a shorter warm-up and horizon, registered under a
+    test id for this test only (for code that looks scenarios up by id, e.g. the CLI).
+    For tests whose point is not a property of the full-length scenario."""
+    import carp_bench.scenarios as scenarios
+
+    def make(base="carp/Ring-v0", warmup=100, horizon=300):
+        ring = scenarios.get_scenario(base)
+        name = base.split("/")[-1].split("-")[0]  # "Ring22" for "carp/Ring22-v0"
+        sc = ring.replace(id=f"test/Short{name}W{warmup}H{horizon}-v0",
+                          warmup_steps=warmup, horizon_steps=horizon,
+                          osl_speed_mps=ring.osl_speed_mps, description="tests only")
+        monkeypatch.setitem(scenarios._REGISTRY, sc.id, sc)
+        return sc
+
+    return make

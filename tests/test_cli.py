@@ -34,11 +34,13 @@ def test_evaluate_writes_per_episode_records(tmp_path, capsys):
     assert f"{np.mean(cfs):.2f} ± {np.std(cfs):.2f}" in printed
 
 
-def test_evaluate_json_has_one_shape_whatever_the_number_of_hold_lengths(tmp_path):
+def test_evaluate_json_has_one_shape_whatever_the_number_of_hold_lengths(tmp_path, short_ring):
+    short = short_ring(horizon=700)  # the JSON's shape is the point, not Ring-v0's episodes
     shapes = {}
     for holds in (["70"], ["50", "100"]):
         out = tmp_path / f"h{len(holds)}.json"
         assert main(["evaluate", "osl", "--hold-steps", *holds, "--episodes", "2", "--seed", "1",
+                     "--scenario", short.id,
                      "--json", str(out), "--no-progress"]) == 0
         data = json.loads(out.read_text())
         shapes[len(holds)] = data
@@ -82,15 +84,17 @@ def test_evaluate_idm_and_fixed_offset(tmp_path, capsys):
     assert "idm" in capsys.readouterr().out
 
 
-def test_evaluation_is_reproducible_and_batch_independent():
-    policy = ConstantAdvice(8.0)
-    a = evaluate(policy, "carp/Ring-v0", 100, episodes=4, seed=1, progress=False)
-    b = evaluate(policy, "carp/Ring-v0", 100, episodes=4, seed=1, progress=False, batch_size=3)
+def test_evaluation_is_reproducible_and_batch_independent(short_ring):
+    policy, short = ConstantAdvice(8.0), short_ring(horizon=500)
+    a = evaluate(policy, short, 100, episodes=4, seed=1, progress=False)
+    b = evaluate(policy, short, 100, episodes=4, seed=1, progress=False, batch_size=3)
+    assert len({e["cf"] for e in a.episodes}) == 4  # four different episodes
     assert [e["cf"] for e in a.episodes] == [e["cf"] for e in b.episodes]
 
 
-def test_osl_sweep_prints_the_curve(capsys):
-    assert main(["osl-sweep", "--episodes", "2", "--speeds", "6,7.5,10", "--no-progress"]) == 0
+def test_osl_sweep_prints_the_curve(capsys, short_ring):
+    assert main(["osl-sweep", "--episodes", "2", "--speeds", "6,7.5,10", "--no-progress",
+                 "--scenario", short_ring().id]) == 0
     out = capsys.readouterr().out
     assert "best constant advice:" in out and "<- best" in out
     assert out.count("\n6.00 ") + out.count("\n7.50 ") + out.count("\n10.00") == 3

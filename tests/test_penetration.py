@@ -185,12 +185,14 @@ def test_sweep_same_numbers_local_and_ray(tmp_path):
             assert rec["system_mean_speed_mps"] == pytest.approx(egos[0]["system_mean_speed_mps"])
 
 
-def test_sweep_cli_writes_csv_and_png(tmp_path, capsys):
+def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):
     from carp_bench.cli import main
 
+    short = short_ring()  # Ring-v0's 40 vehicles, 400 steps an episode: the files are the point
     out = tmp_path / "pen"
     assert main(["penetration", "--policy", "osl,idm", "--rates", "0.025,1.0",
                  "--episodes", "2", "--hold-steps", "100", "--executor", "serial",
+                 "--scenario", short.id,
                  "--out", str(out), "--no-progress"]) == 0
     text = (out / "penetration.csv").read_text().splitlines()
     assert text[0].startswith("policy,rate,num_advised,episodes,failed,system_mean_speed_mps_mean")

@@ -456,12 +456,13 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
 
 
 @pytest.mark.sumo
-def test_penetration_sweep_reports_fuel_with_sumo(tmp_path):
+def test_penetration_sweep_reports_fuel_with_sumo(tmp_path, short_ring):
     pytest.importorskip("libsumo")
     from carp_bench.experiments.penetration import penetration_sweep, plot_sweep, summarise_sweep
 
+    ring22 = short_ring("carp/Ring22-v0", warmup=100, horizon=200)  # looked up by id
     records = penetration_sweep(["idm"], [0.1], hold_steps=100, episodes=1, seed=0,
-                                scenario="carp/Ring22-v0", backend="sumo", executor="serial",
+                                scenario=ring22.id, backend="sumo", executor="serial",
                                 progress=False)
     assert records[0]["system_fuel_per_km_mg"] > 0
     rows = summarise_sweep(records, reps=50)
