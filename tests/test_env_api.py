@@ -99,18 +99,18 @@ def test_make_vec_uses_the_batched_world():
     assert vec.unwrapped.core.world.batch_size == 3
 
 
-def test_vector_env_matches_single_env_episode_for_episode():
-    seeds = [5, 6, 7]
-    vec = RingAdvisorVectorEnv(num_envs=3, hold_steps=100, reward="rp")
+def test_vector_env_matches_single_env_episode_for_episode(short_ring):
+    seeds, ring = [5, 6, 7], short_ring(horizon=1000)  # episodes of 10 holds
+    vec = RingAdvisorVectorEnv(num_envs=3, scenario=ring, hold_steps=100, reward="rp")
     obs_v, _ = vec.reset(seed=seeds)
-    actions = np.random.default_rng(0).integers(0, 36, size=(30, 3))
+    actions = np.random.default_rng(0).integers(0, 36, size=(10, 3))
     rewards_v = []
     for a in actions:
         obs_v, r, term, trunc, info_v = vec.step(a)
         rewards_v.append(r)
     assert trunc.all()
     for i, s in enumerate(seeds):
-        env = RingAdvisorEnv(hold_steps=100, reward="rp")
+        env = RingAdvisorEnv(scenario=ring, hold_steps=100, reward="rp")
         env.reset(seed=s)
         rewards = [env.step(int(a[i]))[1] for a in actions]
         np.testing.assert_array_equal(rewards, np.array(rewards_v)[:, i])

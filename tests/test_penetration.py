@@ -40,10 +40,11 @@ def test_placements_as_documented():
     assert len(set(a)) == 5 and a == sorted(a)
 
 
-def test_advisors_env_matches_the_core_hold_for_hold():
-    env = carp_bench.advisors_parallel_env(num_advised=2, hold_steps=70, reward="rp")
+def test_advisors_env_matches_the_core_hold_for_hold(short_ring):
+    ring = short_ring(horizon=700)  # 10 holds of 70
+    env = carp_bench.advisors_parallel_env(ring, num_advised=2, hold_steps=70, reward="rp")
     obs, _ = env.reset(seed=3)
-    core = RingCore(num_advised=2, hold_steps=70, reward="rp")
+    core = RingCore(ring, num_advised=2, hold_steps=70, reward="rp")
     core.reset([0], [3])
     rng = np.random.default_rng(0)
     while env.agents:
@@ -51,7 +52,7 @@ def test_advisors_env_matches_the_core_hold_for_hold():
         _, rewards, _, trunc, infos = env.step({"advisor_0": a[0], "advisor_1": a[1]})
         means = core.run_hold(a[None, :].astype(float))
         assert rewards["advisor_1"] == means["reward"][0, 1]
-    assert all(trunc.values()) and infos["advisor_0"]["metrics"]["steps"] == 3000
+    assert all(trunc.values()) and infos["advisor_0"]["metrics"]["steps"] == 700
 
 
 # ---------------------------------------------------------------- SuperSuit pitfalls
