@@ -40,10 +40,11 @@ def test_placements_as_documented():
     assert len(set(a)) == 5 and a == sorted(a)
 
 
-def test_advisors_env_matches_the_core_hold_for_hold():
-    env = carp_bench.advisors_parallel_env(num_advised=2, hold_steps=70, reward="rp")
+def test_advisors_env_matches_the_core_hold_for_hold(short_ring):
+    ring = short_ring(horizon=700)  # 10 holds of 70
+    env = carp_bench.advisors_parallel_env(ring, num_advised=2, hold_steps=70, reward="rp")
     obs, _ = env.reset(seed=3)
-    core = RingCore(num_advised=2, hold_steps=70, reward="rp")
+    core = RingCore(ring, num_advised=2, hold_steps=70, reward="rp")
     core.reset([0], [3])
     rng = np.random.default_rng(0)
     while env.agents:
@@ -51,7 +52,7 @@ def test_advisors_env_matches_the_core_hold_for_hold():
         _, rewards, _, trunc, infos = env.step({"advisor_0": a[0], "advisor_1": a[1]})
         means = core.run_hold(a[None, :].astype(float))
         assert rewards["advisor_1"] == means["reward"][0, 1]
-    assert all(trunc.values()) and infos["advisor_0"]["metrics"]["steps"] == 3000
+    assert all(trunc.values()) and infos["advisor_0"]["metrics"]["steps"] == 700
 
 
 # ---------------------------------------------------------------- SuperSuit pitfalls
@@ -185,12 +186,14 @@ def test_sweep_same_numbers_local_and_ray(tmp_path):
             assert rec["system_mean_speed_mps"] == pytest.approx(egos[0]["system_mean_speed_mps"])
 
 
-def test_sweep_cli_writes_csv_and_png(tmp_path, capsys):
+def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):
     from carp_bench.cli import main
 
+    short = short_ring()  # Ring-v0's 40 vehicles, 400 steps an episode: the files are the point
     out = tmp_path / "pen"
     assert main(["penetration", "--policy", "osl,idm", "--rates", "0.025,1.0",
                  "--episodes", "2", "--hold-steps", "100", "--executor", "serial",
+                 "--scenario", short.id,
                  "--out", str(out), "--no-progress"]) == 0
     text = (out / "penetration.csv").read_text().splitlines()
     assert text[0].startswith("policy,rate,num_advised,episodes,failed,system_mean_speed_mps_mean")
