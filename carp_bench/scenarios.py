@@ -328,6 +328,7 @@ register_scenario(
 register_scenario(
     Scenario(
         id="carp/RingTwoLane-v0",
+        protocol_id="carp/RingTwoLane-v0/leaderboard",
         num_lanes=2,
         num_vehicles=88,
         description=(
@@ -342,6 +343,7 @@ register_scenario(
 register_scenario(
     Scenario(
         id="carp/Highway-v0",
+        protocol_id="carp/Highway-v0/leaderboard",
         num_lanes=3,
         num_vehicles=180,
         ring_length_m=1000.0,
@@ -356,6 +358,7 @@ register_scenario(
 register_scenario(
     Scenario(
         id="carp/Merge-v0",
+        protocol_id="carp/Merge-v0/leaderboard",
         num_lanes=2,
         num_vehicles=30,
         merge_lane_m=(300.0, 450.0),

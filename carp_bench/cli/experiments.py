@@ -19,11 +19,12 @@ __all__ = ["COMMANDS"]
 def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
-    p.add_argument("table", choices=["table1", "per-offset"],
+    p.add_argument("table", choices=["table1", "per-offset", "transfer"],
                    help="table1: score every baseline; per-offset: CF per driver offset from "
-                        "the leaderboard's results, beside the paper's per-intent table")
+                        "the leaderboard's results, beside the paper's per-intent table; "
+                        "transfer: every policy on every road, from the scenarios' boards")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
-                   help="per-offset: where the results are")
+                   help="per-offset, transfer: where the results are")
     p.add_argument("--from-scratch", action="store_true",
                    help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
                         "--out only; an interrupted run resumes with the same command")
@@ -48,6 +49,22 @@ def _run_reproduce(args) -> int:
 
     if args.from_scratch:
         return _run_from_scratch(args)
+    if args.table == "transfer":
+        from carp_bench.experiments.transfer import format_transfer_table, transfer_table
+        from carp_bench.leaderboard.render import load_results
+
+        results = load_results(args.leaderboard_dir)
+        for hold in args.hold_steps:
+            table = transfer_table(results, hold)
+            if not table:
+                raise ValueError(f"no published results at δ={hold} under "
+                                 f"{args.leaderboard_dir}")
+            text = format_transfer_table(table, hold, markdown=args.markdown is not None)
+            print(text + "\n")
+            if args.markdown:
+                with open(args.markdown, "a") as f:
+                    f.write(text + "\n\n")
+        return 0
     if args.table == "per-offset":
         from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
         from carp_bench.leaderboard.render import load_results
@@ -195,6 +212,7 @@ COMMANDS = (
     Command("reproduce", "score every baseline at δ = 50, 70, 100 beside the paper's Table 1",
             "carp-bench reproduce table1 --episodes 100 --json runs/table1.json\n"
             "carp-bench reproduce per-offset    # CF per driver offset, from the board\n"
+            "carp-bench reproduce transfer --hold-steps 50   # every policy on every road\n"
             "carp-bench reproduce table1 --from-scratch --out runs/scratch   # train, then score",
             _configure_reproduce, _run_reproduce),
     Command("penetration", "sweep the penetration rate: many advised vehicles, a CSV and a plot",

@@ -26,8 +26,10 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     p.add_argument("paths", nargs="*", type=Path, help="submission directories")
     p.add_argument("--builtin", action="append", default=[], metavar="NAME",
                    help="score the registered policy NAME (writes its manifest under "
-                        "LEADERBOARD_DIR/submissions/NAME if missing); 'all': every registered "
-                        "policy that loads (learned baselines without weights are skipped)")
+                        "LEADERBOARD_DIR/submissions/NAME for carp/Ring-v0, "
+                        "LEADERBOARD_DIR/submissions/SCENARIO/NAME for another, if "
+                        "missing); 'all': every registered policy that loads (learned "
+                        "baselines without weights are skipped)")
     p.add_argument("--only-missing", action="store_true",
                    help="skip submissions whose result exists for the same submission and "
                         "protocol hashes")
@@ -49,8 +51,21 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     _add_executor(p)
 
 
+#: The scenario whose built-in manifests sit at ``submissions/NAME`` (where they were first
+#: published; their results name that path); every other scenario's at
+#: ``submissions/<scenario id>/NAME``.
+FIRST_BOARD = "carp/Ring-v0"
+
+
+def builtin_submission_dir(root: Path, name: str, scenario_id: str) -> Path:
+    """Where the built-in policy ``name``'s manifest for ``scenario_id`` lives."""
+    base = Path(root) / "submissions"
+    return base / name if scenario_id == FIRST_BOARD else base / scenario_id / name
+
+
 def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
-    """Write (or refresh) ``root/submissions/NAME/manifest.json`` for a registered policy.
+    """Write (or refresh) the manifest of a registered policy for ``scenario_id`` (at
+    :func:`builtin_submission_dir`).
 
     ``hold_steps`` is refreshed to the hold lengths the policy can be made for now (a
     learned baseline may ship weights for some first), and ``observe_traits`` to whether
@@ -79,7 +94,7 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     if not holds:
         print(f"skipped {name}: " + "; ".join(reasons))
         return None
-    sub = root / "submissions" / name
+    sub = builtin_submission_dir(root, name, sc.id)
     path = sub / "manifest.json"
     fields = json.loads(path.read_text()) if path.exists() else dict(
         name=name, authors=["carp-bench developers"],

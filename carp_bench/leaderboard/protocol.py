@@ -286,8 +286,8 @@ def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 202
     p = Protocol(id=sc.protocol_id or f"{scenario_id}/leaderboard", version=version, scenario=sc,
                  hold_steps=tuple(sc.hold_steps_allowed),
                  episodes=tuple(stratified_episodes(seed_root, episodes)), seed_root=seed_root,
-                 description=("100 episodes per hold length, the same at every hold length; "
-                              "traits stratified: reaction time i % 5, offset i % 7 in the "
-                              "order (-7.5, 7.5, -5, 5, -2.5, 2.5, 0); see "
+                 description=(f"{episodes} episodes per hold length, the same at every hold "
+                              "length; traits stratified: reaction time i % 5, offset i % 7 "
+                              "in the order (-7.5, 7.5, -5, 5, -2.5, 2.5, 0); see "
                               "carp_bench/leaderboard/protocol.py"))
     return p.to_dict()
