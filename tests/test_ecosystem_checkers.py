@@ -35,6 +35,8 @@ def _runnable_backends() -> list[str]:
         out.append("sumo")
     if importlib.util.find_spec("traci") is not None and shutil.which("sumo"):
         out.append("traci")
+    if importlib.util.find_spec("highway_env") is not None:
+        out.append("highway")
     return out
 
 

@@ -167,8 +167,8 @@ def test_capabilities_read_without_building_a_world():
     assert (traci.max_batch_size, traci.supports_gui, traci.measures_emissions) == (16, True, True)
     numpy_world = backend_class("numpy")
     assert not numpy_world.supports_gui and not numpy_world.measures_emissions
-    with pytest.raises(ValueError, match="backend='nope' is unknown; allowed: \\['numba', "
-                                         "'numpy', 'sumo', 'traci'\\]"):
+    with pytest.raises(ValueError, match="backend='nope' is unknown; allowed: \\['highway', "
+                                         "'numba', 'numpy', 'sumo', 'traci'\\]"):
         backend_class("nope")
 
 

@@ -29,6 +29,7 @@ BACKENDS: dict[str, str] = {
     "sumo": "carp_bench.world.sumo_world:SumoRingWorld",
     "traci": "carp_bench.world.sumo_world:TraciRingWorld",
     "numba": "carp_bench.world.numba_world:NumbaRingWorld",
+    "highway": "carp_bench.world.highway_world:HighwayRingWorld",
 }
 
 

@@ -1,0 +1,166 @@
+"""backend="highway": highway-env's road, vehicles and MOBIL under RingCore, and its
+agreement with the numpy backend (the point of a reference backend)."""
+
+from __future__ import annotations
+
+import importlib.util
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import carp_bench  # noqa: F401  (registers the Gymnasium ids)
+import carp_bench.world.numpy_world as numpy_world
+from carp_bench.envs.core import RingCore
+from carp_bench.scenarios import get_scenario
+from carp_bench.world import backend_class, lane_backends, make_world
+
+pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
+                                reason="highway-env is not installed (carp-bench[highway])")
+
+TWO_LANE = get_scenario("carp/RingTwoLane-v0")
+
+
+def test_the_gymnasium_env_runs_on_highway_env():
+    env = gym.make("carp/RingTwoLane-v0", backend="highway",
+                   scenario=TWO_LANE.replace(warmup_steps=100, horizon_steps=200))
+    obs, _ = env.reset(seed=3)
+    assert env.observation_space.contains(obs) and np.isfinite(obs).all()
+    for _ in range(4):
+        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+        assert env.observation_space.contains(obs) and np.isfinite(obs).all()
+        assert np.isfinite(reward) and not terminated
+    env.close()
+    assert backend_class("highway").max_lanes is None and "highway" in lane_backends(3)
+
+
+def _trajectory(seed: int, steps: int):
+    sc = TWO_LANE.replace(warmup_steps=0, horizon_steps=steps)
+    core = RingCore(sc, backend="highway", num_advised=2)
+    core.reset(np.arange(1), np.array([seed]))
+    out = []
+    for _ in range(steps):
+        core.step(np.full((1, 2), 9.0))
+        w = core.world
+        out.append((w.positions_m.copy(), w.speeds_mps.copy(), w.lanes.copy()))
+    return out, int(core.world.lane_changes[0])
+
+
+def test_the_same_seed_gives_the_same_episode():
+    (a, changes), (b, _) = _trajectory(5, 300), _trajectory(5, 300)
+    assert changes > 0  # the comparison covers lane changes
+    for (xa, va, la), (xb, vb, lb) in zip(a, b):
+        np.testing.assert_array_equal(xa, xb)
+        np.testing.assert_array_equal(va, vb)
+        np.testing.assert_array_equal(la, lb)
+
+
+def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
+    core = RingCore("carp/RingTwoLane-v0", batch_size=3, num_advised=4, backend="highway")
+    rings = np.arange(3)
+    core.reset(rings, rings)
+    start = core.world.lanes[rings[:, None], core.ego_idx].copy()
+    assert (core.world.lane_changes > 0).all()
+    for _ in range(300):
+        core.step(np.full((3, 4), 9.0))
+        assert (core.world.gaps_m > 0).all()
+    np.testing.assert_array_equal(core.world.lanes[rings[:, None], core.ego_idx], start)
+    assert not core.collided.any()
+    roads = core.world._roads
+    for b in rings:  # the lane highway-env steers to is the reported one
+        assert [v.target_lane_index[2] for v in roads[b].vehicles] == list(core.world.lanes[b])
+
+
+def test_a_ring_that_is_not_active_does_not_move_and_bad_lanes_are_refused():
+    world = make_world("highway", TWO_LANE, batch_size=2)
+    x = np.tile(np.arange(80) * 8.0, (2, 1))
+    world.reset(np.arange(2), x, np.full((2, 80), 5.0), lanes=np.tile(np.arange(80) % 2, (2, 1)))
+    world.step(np.full((2, 80), 5.0), active=np.array([True, False]))
+    np.testing.assert_allclose(world.positions_m[0], (x[0] + 0.5) % TWO_LANE.ring_length_m)
+    np.testing.assert_array_equal(world.positions_m[1], x[1])
+    with pytest.raises(ValueError, match=r"lanes=\[2\] \(some of them\) is invalid; "
+                                         r"allowed: ints in \[0, 2\)"):
+        world.reset(np.arange(1), x[:1], np.zeros((1, 80)), lanes=np.full((1, 80), 2))
+    with pytest.raises(ValueError, match=r"batch_size=33 is invalid for backend='highway'; "
+                                         r"allowed: an int in \[1, 32\] \(each ring"):
+        make_world("highway", TWO_LANE, batch_size=33)
+
+
+SEEDS = np.arange(4)
+HORIZON = 300
+
+
+def _statistics(backend: str) -> dict[str, np.ndarray]:
+    """Per seed: at the end of the warm-up and as means over a 300-step horizon (one
+    advised vehicle held at 9 m/s), the mean speed, the speed spread (std across the
+    vehicles), the fraction of vehicles below 0.5 m/s, and lane changes per vehicle and
+    minute (warm-up and horizon separately)."""
+    sc = TWO_LANE
+    core = RingCore(sc, batch_size=len(SEEDS), backend=backend)
+    core.reset(np.arange(len(SEEDS)), SEEDS)
+    w = core.world
+    minutes_warm = sc.warmup_steps * sc.step_s / 60
+    stats = {"end_mean": w.speeds_mps.mean(1), "end_spread": w.speeds_mps.std(1),
+             "end_stopped": (w.speeds_mps < 0.5).mean(1),
+             "warm_lc_rate": w.lane_changes / sc.num_vehicles / minutes_warm}
+    warm_changes = w.lane_changes.copy()
+    mean, spread, stopped = [], [], []
+    for _ in range(HORIZON):
+        core.step(np.full((len(SEEDS), 1), 9.0))
+        mean.append(w.speeds_mps.mean(1))
+        spread.append(w.speeds_mps.std(1))
+        stopped.append((w.speeds_mps < 0.5).mean(1))
+    assert not core.collided.any()
+    stats.update(mean=np.mean(mean, 0), spread=np.mean(spread, 0),
+                 stopped=np.mean(stopped, 0),
+                 lc_rate=(w.lane_changes - warm_changes) / sc.num_vehicles
+                 / (HORIZON * sc.step_s / 60))
+    return {k: np.asarray(v, dtype=float) for k, v in stats.items()}
+
+
+def _assert_agree(ref: dict, hw: dict) -> None:
+    """Seed means of the two backends: mean speeds within 1 m/s, spreads within 1.5 m/s,
+    standstill fractions within 0.12, warm-up lane-change rates within a factor 2, and
+    the horizon's lane-change rates both below 0.3 per vehicle and minute (after the
+    warm-up hardly anyone changes lanes on either)."""
+    m = {k: (ref[k].mean(), hw[k].mean()) for k in ref}
+    for key, tol in (("end_mean", 1.0), ("mean", 1.0), ("end_spread", 1.5),
+                     ("spread", 1.5), ("end_stopped", 0.12), ("stopped", 0.12)):
+        assert abs(m[key][0] - m[key][1]) <= tol, (key, m)
+    assert 0.5 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 2.0, m
+    assert m["lc_rate"][0] < 0.3 and m["lc_rate"][1] < 0.3, m
+
+
+@pytest.fixture(scope="module")
+def highway_stats():
+    return _statistics("highway")
+
+
+@pytest.mark.slow
+def test_highway_env_agrees_with_numpy_mobil_given_highway_envs_start_rule(
+        highway_stats, monkeypatch):
+    """The numpy world with highway-env's one rule that it lacks (``change_lane_policy``:
+    no lane change below 1 m/s) and highway-env's MOBIL give the same traffic on
+    carp/RingTwoLane-v0, within the tolerances of :func:`_assert_agree`. Measured (4 seeds,
+    seed means; numpy+rule / highway): end-of-warm-up spread about 4.8 / 5.1 m/s,
+    standstill 0.08 / 0.15, warm-up lane changes 0.48 / 0.42 per vehicle and minute.
+    The remaining differences: highway-env takes the last acceptable side lane, not the
+    better one, and a vehicle decides again only when its (continuous) change is done."""
+    real = numpy_world.mobil_lane_changes
+    monkeypatch.setattr(numpy_world, "mobil_lane_changes",
+                        lambda x, v, lanes, deciders, sc: real(x, v, lanes,
+                                                               deciders & (v >= 1.0), sc))
+    _assert_agree(_statistics("numpy"), highway_stats)
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason=(
+    "known disagreement: the numpy world's MOBIL lets vehicles at standstill change lanes "
+    "(highway-env: not below 1 m/s), so the released queues swap lanes about twice per "
+    "vehicle in the first 10 s (1.4 changes per vehicle and minute over the warm-up, "
+    "highway-env 0.4), which scrambles the queues and delays the waves: at the end of "
+    "the warm-up the numpy ring's speed spread is about 1.4 m/s and nobody stands, "
+    "highway-env's 5 m/s with 15 % standing. Strict: when the numpy world gets the rule "
+    "this passes and must be made a plain test"))
+def test_highway_env_agrees_with_the_numpy_backend(highway_stats):
+    _assert_agree(_statistics("numpy"), highway_stats)
