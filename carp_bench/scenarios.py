@@ -92,6 +92,9 @@ class LaneChangeParams:
     min_accel_gain_mps2: float = 0.2  # Delta a_th [m/s^2]
     max_braking_imposed_mps2: float = 2.0  # b_safe [m/s^2]
     decision_interval_s: float = 1.0  # [s]
+    #: A human slower than this starts no lane change (highway-env's rule; a queue at
+    #: rest does not reshuffle), except a merger leaving a merge lane [m/s].
+    min_speed_mps: float = 1.0
 
     def __post_init__(self) -> None:
         _require(math.isfinite(self.politeness) and 0 <= self.politeness <= 1, "politeness",
@@ -99,6 +102,8 @@ class LaneChangeParams:
         for name in ("min_accel_gain_mps2", "max_braking_imposed_mps2", "decision_interval_s"):
             value = getattr(self, name)
             _require(math.isfinite(value) and value > 0, name, value, "a finite number > 0")
+        _require(math.isfinite(self.min_speed_mps) and self.min_speed_mps >= 0,
+                 "min_speed_mps", self.min_speed_mps, "a finite number >= 0")
 
 
 @dataclass(frozen=True)
@@ -333,10 +338,10 @@ register_scenario(
         num_vehicles=88,
         description=(
             "carp/Ring-v0 with a second lane: 88 vehicles (44 a lane, 10 % denser than "
-            "Ring-v0, since lane changes smooth the queue's release and 40 a lane form "
-            "waves only after about 3000 steps) on a 641 m two-lane ring; humans change "
-            "lanes by MOBIL with highway-env's parameters; the lanes' queues start half a "
-            "ring apart, so their waves are out of phase."
+            "Ring-v0: at 40 a lane only about 3 seeds in 4 have a vehicle near standstill "
+            "at the end of the warm-up) on a 641 m two-lane ring; humans change lanes by "
+            "MOBIL with highway-env's parameters; the lanes' queues start half a ring "
+            "apart, so their waves are out of phase."
         ),
     )
 )

@@ -24,7 +24,7 @@ import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
 from carp_bench.scenarios import get_scenario, scenario_ids
-from carp_bench.world import lane_backends
+from carp_bench.world import scenario_backends
 
 
 def _runnable_backends() -> list[str]:
@@ -43,7 +43,7 @@ def _runnable_backends() -> list[str]:
 BACKENDS = _runnable_backends()
 # every scenario on every backend here that can simulate its lanes
 CASES = [(s, b) for s in scenario_ids() for b in BACKENDS
-         if b in lane_backends(get_scenario(s).num_lanes)]
+         if b in scenario_backends(s)]
 IDS = [f"{s}-{b}" for s, b in CASES]
 
 

@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 
 import carp_bench  # noqa: F401  (registers the Gymnasium ids)
-import carp_bench.world.numpy_world as numpy_world
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
-from carp_bench.world import backend_class, lane_backends, make_world
+from carp_bench.world import backend_class, scenario_backends, make_world
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
                                 reason="highway-env is not installed (carp-bench[highway])")
@@ -31,7 +30,8 @@ def test_the_gymnasium_env_runs_on_highway_env():
         assert env.observation_space.contains(obs) and np.isfinite(obs).all()
         assert np.isfinite(reward) and not terminated
     env.close()
-    assert backend_class("highway").max_lanes is None and "highway" in lane_backends(3)
+    assert backend_class("highway").max_lanes is None and "highway" in scenario_backends("carp/Highway-v0")
+    assert "highway" not in scenario_backends("carp/Merge-v0")  # no merge lane there
 
 
 def _trajectory(seed: int, steps: int):
@@ -72,15 +72,16 @@ def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
 
 
 def test_a_ring_that_is_not_active_does_not_move_and_bad_lanes_are_refused():
+    N = TWO_LANE.num_vehicles
     world = make_world("highway", TWO_LANE, batch_size=2)
-    x = np.tile(np.arange(80) * 8.0, (2, 1))
-    world.reset(np.arange(2), x, np.full((2, 80), 5.0), lanes=np.tile(np.arange(80) % 2, (2, 1)))
-    world.step(np.full((2, 80), 5.0), active=np.array([True, False]))
+    x = np.tile(np.arange(N) * 7.0, (2, 1))
+    world.reset(np.arange(2), x, np.full((2, N), 5.0), lanes=np.tile(np.arange(N) % 2, (2, 1)))
+    world.step(np.full((2, N), 5.0), active=np.array([True, False]))
     np.testing.assert_allclose(world.positions_m[0], (x[0] + 0.5) % TWO_LANE.ring_length_m)
     np.testing.assert_array_equal(world.positions_m[1], x[1])
     with pytest.raises(ValueError, match=r"lanes=\[2\] \(some of them\) is invalid; "
                                          r"allowed: ints in \[0, 2\)"):
-        world.reset(np.arange(1), x[:1], np.zeros((1, 80)), lanes=np.full((1, 80), 2))
+        world.reset(np.arange(1), x[:1], np.zeros((1, N)), lanes=np.full((1, N), 2))
     with pytest.raises(ValueError, match=r"batch_size=33 is invalid for backend='highway'; "
                                          r"allowed: an int in \[1, 32\] \(each ring"):
         make_world("highway", TWO_LANE, batch_size=33)
@@ -137,30 +138,12 @@ def highway_stats():
 
 
 @pytest.mark.slow
-def test_highway_env_agrees_with_numpy_mobil_given_highway_envs_start_rule(
-        highway_stats, monkeypatch):
-    """The numpy world with highway-env's one rule that it lacks (``change_lane_policy``:
-    no lane change below 1 m/s) and highway-env's MOBIL give the same traffic on
-    carp/RingTwoLane-v0, within the tolerances of :func:`_assert_agree`. Measured (4 seeds,
-    seed means; numpy+rule / highway): end-of-warm-up spread about 4.8 / 5.1 m/s,
-    standstill 0.08 / 0.15, warm-up lane changes 0.48 / 0.42 per vehicle and minute.
-    The remaining differences: highway-env takes the last acceptable side lane, not the
-    better one, and a vehicle decides again only when its (continuous) change is done."""
-    real = numpy_world.mobil_lane_changes
-    monkeypatch.setattr(numpy_world, "mobil_lane_changes",
-                        lambda x, v, lanes, deciders, sc: real(x, v, lanes,
-                                                               deciders & (v >= 1.0), sc))
-    _assert_agree(_statistics("numpy"), highway_stats)
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason=(
-    "known disagreement: the numpy world's MOBIL lets vehicles at standstill change lanes "
-    "(highway-env: not below 1 m/s), so the released queues swap lanes about twice per "
-    "vehicle in the first 10 s (1.4 changes per vehicle and minute over the warm-up, "
-    "highway-env 0.4), which scrambles the queues and delays the waves: at the end of "
-    "the warm-up the numpy ring's speed spread is about 1.4 m/s and nobody stands, "
-    "highway-env's 5 m/s with 15 % standing. Strict: when the numpy world gets the rule "
-    "this passes and must be made a plain test"))
 def test_highway_env_agrees_with_the_numpy_backend(highway_stats):
+    """highway-env's MOBIL and the numpy world's give the same traffic on
+    carp/RingTwoLane-v0, within the tolerances of :func:`_assert_agree`. The one rule the
+    numpy world first lacked, highway-env's "no lane change below 1 m/s"
+    (``LaneChangeParams.min_speed_mps``), made them disagree badly: the released queues
+    swapped lanes about twice per vehicle in the first 10 s and the waves came late. The
+    remaining differences: highway-env takes the last acceptable side lane, not the better
+    one, and a vehicle decides again only when its (continuous) change is done."""
     _assert_agree(_statistics("numpy"), highway_stats)

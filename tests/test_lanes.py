@@ -10,7 +10,7 @@ import carp_bench  # noqa: F401  (registers the Gymnasium ids)
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.placement import initial_queue
 from carp_bench.scenarios import LaneChangeParams, get_scenario
-from carp_bench.world import lane_backends, make_world, ring_gaps
+from carp_bench.world import scenario_backends, make_world, ring_gaps
 from carp_bench.world.lanes import lane_leaders, mobil_lane_changes
 
 MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
@@ -129,7 +129,8 @@ def test_bad_lane_inputs_name_the_parameter_and_the_allowed_values():
     with pytest.raises(ValueError, match=r"num_vehicles=300 is invalid; allowed: few enough"):
         base.replace(id="test/Bad-v0", num_lanes=2, num_vehicles=300)
     with pytest.raises(ValueError, match=r"backend='sumo' is invalid for scenario "
-                                         r"'carp/RingTwoLane-v0' \(num_lanes=2\); allowed: \["):
+                                         r"'carp/RingTwoLane-v0' \(num_lanes=2, merge lane "
+                                         r"None\); allowed: \["):
         make_world("sumo", get_scenario("carp/RingTwoLane-v0"))
     with pytest.raises(ValueError, match=r"backend='numba' is invalid"):
         gym.make("carp/Highway-v0", backend="numba")
@@ -137,7 +138,8 @@ def test_bad_lane_inputs_name_the_parameter_and_the_allowed_values():
         RingCore("carp/Highway-v0", num_advised=181)
     with pytest.raises(ValueError, match=r"penetration=1.5 is invalid"):
         carp_bench.parallel_env("carp/Highway-v0", penetration=1.5)
-    assert "numpy" in lane_backends(3) and "sumo" not in lane_backends(2)
+    assert "numpy" in scenario_backends("carp/Highway-v0")
+    assert "sumo" not in scenario_backends("carp/RingTwoLane-v0")
 
 
 def test_single_lane_scenarios_hash_as_before():

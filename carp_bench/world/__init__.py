@@ -21,7 +21,7 @@ from carp_bench.world.numpy_world import NumpyRingWorld
 
 __all__ = ["RingSimulation", "NumpyRingWorld", "make_world", "BACKENDS", "ring_gaps",
            "SimulationError", "register_backend", "backend_class", "backend_names",
-           "lane_backends", "gui_backends"]
+           "scenario_backends", "gui_backends"]
 
 #: Backend name -> "module:Class"; imported lazily so optional backends cost nothing.
 BACKENDS: dict[str, str] = {
@@ -73,20 +73,23 @@ def make_world(backend: str, scenario: Scenario, batch_size: int = 1,
     """Instantiate the backend called ``backend`` for ``scenario`` (``options``, e.g.
     ``gui=True`` for a backend that ``supports_gui``, go to its constructor)."""
     cls = backend_class(backend)
-    if cls.max_lanes is not None and scenario.num_lanes > cls.max_lanes:
+    if not cls.simulates(scenario):
         raise ValueError(f"backend={backend!r} is invalid for scenario {scenario.id!r} "
-                         f"(num_lanes={scenario.num_lanes}); allowed: "
-                         f"{lane_backends(scenario.num_lanes)}")
+                         f"(num_lanes={scenario.num_lanes}, merge lane "
+                         f"{scenario.merge_lane_m}); allowed: {scenario_backends(scenario)}")
     if options.get("gui") and not cls.supports_gui:
         raise ValueError(f"gui=True needs a backend that supports a GUI; allowed: "
                          f"{gui_backends()}, got backend={backend!r}")
     return cls(scenario, batch_size, **options)
 
 
-def lane_backends(num_lanes: int) -> list[str]:
-    """Names of the registered backends that simulate roads of ``num_lanes`` lanes."""
-    return [name for name, cls in _importable_classes()
-            if cls.max_lanes is None or num_lanes <= cls.max_lanes]
+def scenario_backends(scenario: Scenario | str) -> list[str]:
+    """Names of the registered backends (importable here) that can simulate
+    ``scenario``'s road: its lanes and any merge lane."""
+    from carp_bench.scenarios import get_scenario
+
+    sc = get_scenario(scenario)
+    return [name for name, cls in _importable_classes() if cls.simulates(sc)]
 
 
 def _importable_classes():

@@ -31,6 +31,7 @@ consults these, never a backend's name:
 * ``max_batch_size`` - the most rings one world can hold (``None``: no limit);
 * ``supports_gui`` - whether ``gui=True`` (``render_mode="human"``) shows the ring live;
 * ``max_lanes`` - the most lanes a scenario may have on it (``None``: no limit);
+* ``supports_merge_lane`` - whether it simulates a merge lane (``Scenario.merge_lane_m``);
 * ``measures_emissions`` - whether :meth:`RingSimulation.extra_metrics` gives each
   vehicle's ``fuel_mg`` and ``co2_mg`` of the last step [mg].
 """
@@ -72,6 +73,8 @@ class RingSimulation(abc.ABC):
     max_batch_size: int | None = None
     #: The most lanes a scenario on this backend may have; ``None``: no limit.
     max_lanes: int | None = 1
+    #: Whether a scenario's merge lane (``merge_lane_m``, ``ramp_share``) is simulated.
+    supports_merge_lane: bool = False
     #: Whether the constructor takes ``gui=True`` and shows the ring live.
     supports_gui: bool = False
     #: Whether :meth:`extra_metrics` gives per-vehicle ``fuel_mg`` and ``co2_mg``.
@@ -82,6 +85,12 @@ class RingSimulation(abc.ABC):
     #: Why ``max_batch_size`` is what it is, and what to do instead (error messages).
     batch_limit_note: str = ""
 
+    @classmethod
+    def simulates(cls, scenario: Scenario) -> bool:
+        """Whether this backend can simulate ``scenario``'s road (lanes, merge lane)."""
+        lanes_ok = cls.max_lanes is None or scenario.num_lanes <= cls.max_lanes
+        return lanes_ok and (scenario.merge_lane_m is None or cls.supports_merge_lane)
+
     def __init__(self, scenario: Scenario, batch_size: int = 1) -> None:
         if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
             raise ValueError(f"batch_size={batch_size!r} is invalid; allowed: an int >= 1")
@@ -89,11 +98,12 @@ class RingSimulation(abc.ABC):
             raise ValueError(f"batch_size={batch_size!r} is invalid for backend={self.name!r}; "
                              f"allowed: an int in [1, {self.max_batch_size}]"
                              + (f" ({self.batch_limit_note})" if self.batch_limit_note else ""))
-        if self.max_lanes is not None and scenario.num_lanes > self.max_lanes:
-            raise ValueError(f"scenario {scenario.id!r} has num_lanes={scenario.num_lanes}, "
-                             f"which backend={self.name!r} cannot simulate; allowed: "
-                             f"num_lanes <= {self.max_lanes} on this backend (see "
-                             "carp_bench.world.backend_names() for the others)")
+        if not type(self).simulates(scenario):
+            raise ValueError(f"backend={self.name!r} is invalid for scenario {scenario.id!r} "
+                             f"(num_lanes={scenario.num_lanes}, merge lane "
+                             f"{scenario.merge_lane_m}); this backend simulates "
+                             f"num_lanes <= {self.max_lanes}"
+                             + ("" if self.supports_merge_lane else " and no merge lane"))
         self.scenario = scenario
         self.batch_size = int(batch_size)
         self.num_vehicles = scenario.num_vehicles

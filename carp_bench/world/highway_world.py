@@ -63,7 +63,7 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
-from carp_bench.world.lanes import _undo_overlaps
+from carp_bench.world.lanes import undo_overlaps
 
 __all__ = ["HighwayRingWorld"]
 
@@ -234,8 +234,7 @@ class HighwayRingWorld(RingSimulation):
             lanes[i] = veh.target_lane_index[2]  # seen by those deciding after it
         old = self._lane[b]
         if (lanes != old).any():
-            kept = _undo_overlaps(x[None], lanes[None], old[None], self.scenario.ring_length_m,
-                                  self.scenario.vehicle_length_m)[0]
+            kept = undo_overlaps(x[None], lanes[None], old[None], self.scenario)[0]
             for i in np.flatnonzero(kept != lanes):
                 road.vehicles[i].target_lane_index = ("a", "b", int(kept[i]))
             lanes[...] = kept

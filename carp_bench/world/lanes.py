@@ -30,7 +30,7 @@ from carp_bench.behaviour.idm import idm_acceleration
 from carp_bench.scenarios import Scenario
 
 __all__ = ["lane_leaders", "lane_gaps", "mobil_lane_changes", "decision_period_steps",
-           "ramp_users", "take_the_ramp"]
+           "ramp_users", "take_the_ramp", "undo_overlaps"]
 
 
 def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
@@ -118,7 +118,10 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     x, v = positions_m, speeds_mps
     lanes = np.asarray(lanes)
     new_lanes = lanes.copy()
-    b, i = np.nonzero(deciders)
+    moving = v >= mobil.min_speed_mps
+    if sc.merge_lane_m is not None:  # a merger must leave, even from rest
+        moving |= lanes == sc.num_lanes - 1
+    b, i = np.nonzero(deciders & moving)
     if len(b) == 0 or sc.num_lanes == 1:
         return new_lanes
     # What each vehicle reacts to now (a merge lane's end, a merger it yields to) ...
@@ -178,10 +181,10 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         best_lane = np.where(take, target, best_lane)
     moved = best_lane != lc
     new_lanes[b[moved], i[moved]] = best_lane[moved]
-    return _undo_overlaps(x, new_lanes, lanes, sc)
+    return undo_overlaps(x, new_lanes, lanes, sc)
 
 
-def _undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
+def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
     """Undo the changes of vehicles that overlap a vehicle (or are overlapped) in their
     new lane; repeat until none does (at worst every change of the step is undone)."""
     while True:
@@ -222,4 +225,4 @@ def take_the_ramp(before_m: np.ndarray, positions_m: np.ndarray, lanes: np.ndarr
     if not movers.any():
         return lanes
     new = np.where(movers, ramp, lanes)
-    return _undo_overlaps(positions_m, new, lanes, scenario)
+    return undo_overlaps(positions_m, new, lanes, scenario)

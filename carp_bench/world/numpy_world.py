@@ -27,6 +27,7 @@ class NumpyRingWorld(RingSimulation):
     name = "numpy"
     max_batch_size = None  # any number of rings in one set of arrays
     max_lanes = None
+    supports_merge_lane = True
     supports_gui = False
     measures_emissions = False
 
