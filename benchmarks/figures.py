@@ -4,7 +4,11 @@
 
 * ``speed_time_idm.png`` / ``speed_time_osl.png``: speed-time diagrams of one episode
   (seed 0) with no advice and with constant advice (the OSL speed, offset-0 driver);
-* ``osl_sweep.png``: the OSL sweep curve (10 episodes per speed).
+* ``osl_sweep.png``: the OSL sweep curve (10 episodes per speed);
+* ``speed_time_<Scenario>.png`` for the roads of several lanes (no advice, seed 0) and
+  ``roads.png``: each road from above at the end of its warm-up (the ``rgb_array`` frame).
+
+``python benchmarks/figures.py roads`` makes only the last two kinds.
 """
 
 from __future__ import annotations
@@ -22,8 +26,12 @@ from carp_bench.scenarios import get_scenario
 OUT = Path(__file__).parent / "figures"
 
 
-def episode(advice_mps: float, seed: int = 0) -> dict:
-    env = RingAdvisorVectorEnv(num_envs=1, hold_steps=50, record=True, advice_levels=None,
+ROADS = ("carp/Ring-v0", "carp/RingTwoLane-v0", "carp/Merge-v0", "carp/Highway-v0")
+
+
+def episode(advice_mps: float, seed: int = 0, scenario: str = "carp/Ring-v0") -> dict:
+    env = RingAdvisorVectorEnv(num_envs=1, scenario=scenario, hold_steps=50, record=True,
+                               advice_levels=None,
                                driver_traits=DriverTraits(reaction_time_s=2.0, offset_mps=0.0))
     env.reset(seed=[seed])
     done = False
@@ -33,7 +41,34 @@ def episode(advice_mps: float, seed: int = 0) -> dict:
     return env.core.trajectory(0)
 
 
+def roads() -> None:
+    """A speed-time diagram of each road of several lanes, and all roads from above."""
+    from PIL import Image
+
+    from carp_bench.envs.core import RingCore
+
+    OUT.mkdir(exist_ok=True)
+    frames = []
+    for sid in ROADS:
+        sc = get_scenario(sid)
+        if sc.num_lanes > 1:
+            speed_time_diagram(episode(np.nan, scenario=sid),
+                               OUT / f"speed_time_{sid.split('/')[1]}.png",
+                               f"{sid}, no advice (idm): {sc.num_vehicles} vehicles, "
+                               f"{sc.num_lanes} lanes")
+        core = RingCore(sid)
+        core.reset([0], [0])
+        frames.append(core.frame(0))
+    Image.fromarray(np.concatenate(frames, axis=1)).save(OUT / "roads.png", optimize=True)
+
+
 def main() -> None:
+    import sys
+
+    if sys.argv[1:] == ["roads"]:
+        roads()
+        print(f"wrote figures to {OUT}")
+        return
     OUT.mkdir(exist_ok=True)
     osl = get_scenario("carp/Ring-v0").osl_speed_mps
     speed_time_diagram(episode(np.nan), OUT / "speed_time_idm.png",
@@ -43,6 +78,7 @@ def main() -> None:
     curve = osl_sweep("carp/Ring-v0", 50, list(np.arange(4.0, 14.01, 0.25)), 10, 0)
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])
     plot_osl_curve(curve, best, OUT / "osl_sweep.png", "OSL sweep, carp/Ring-v0")
+    roads()
     print(f"wrote figures to {OUT}")
 
 

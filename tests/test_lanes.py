@@ -205,3 +205,18 @@ def test_bad_merge_lane_values_name_the_parameter():
         base.replace(id="test/Bad-v0", merge_lane_m=(0.0, 50.0))  # one lane: no merge lane
     with pytest.raises(ValueError, match=r"ramp_share=0.5 is invalid; allowed: a fraction"):
         base.replace(id="test/Bad-v0", num_lanes=2, ramp_share=0.5)
+
+
+def test_ring_frame_draws_a_merge_lane_on_its_span_only():
+    from carp_bench.envs.render import ring_frame
+
+    img = ring_frame(np.array([]), 1000.0, num_lanes=2, merge_lane_m=(400.0, 600.0))
+    road = (img == (190, 190, 190)).all(axis=2)
+    inner_r = 0.40 * 256 - 256 / 32  # the second lane's circle
+    c = 127.5
+
+    def at(position_m):  # the inner circle's pixel at this position (0 at the top)
+        a = 2 * np.pi * position_m / 1000.0
+        return road[int(round(c - inner_r * np.cos(a))), int(round(c + inner_r * np.sin(a)))]
+
+    assert at(500.0) and not at(0.0) and not at(250.0) and not at(750.0)

@@ -476,7 +476,8 @@ class RingCore:
         vehicles highlighted."""
         w, sc = self.world, self.scenario
         return ring_frame(w.positions_m[b], sc.ring_length_m, self.ego_idx[b], w.speeds_mps[b],
-                          sc.v_max_mps, lanes=w.lanes[b], num_lanes=sc.num_lanes)
+                          sc.v_max_mps, lanes=w.lanes[b], num_lanes=sc.num_lanes,
+                          merge_lane_m=sc.merge_lane_m)
 
     def close(self) -> None:
         self.world.close()

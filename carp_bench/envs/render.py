@@ -56,7 +56,7 @@ def check_render_mode(render_mode, backend: str) -> str | None:
 
 def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
                max_speed_mps: float = 35.0, size_px: int = FRAME_SIZE_PX, lanes=None,
-               num_lanes: int = 1) -> np.ndarray:
+               num_lanes: int = 1, merge_lane_m=None) -> np.ndarray:
     """A top-down picture of one ring.
 
     Args:
@@ -71,6 +71,8 @@ def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
         lanes: each vehicle's lane ``(N,)`` (None: all in lane 0); lane 0 is the outer
             circle, each further lane a circle further in.
         num_lanes: the road's lanes (circles drawn).
+        merge_lane_m: ``(start, end)`` [m] of a merge lane (the last lane, drawn on that
+            arc only), or None.
 
     Returns:
         An ``(size_px, size_px, 3)`` ``uint8`` RGB image.
@@ -89,8 +91,12 @@ def ring_frame(positions_m, ring_length_m: float, advised=(), speeds_mps=None,
     lane_px = size / 32
     rows, cols = np.mgrid[0:size, 0:size]
     dist = np.hypot(rows - centre, cols - centre)
+    along = np.mod(np.arctan2(cols - centre, centre - rows), 2 * np.pi) / (2 * np.pi) * ring_length_m
     for lane in range(num_lanes):
-        img[np.abs(dist - (0.40 * size - lane * lane_px)) <= max(1.0, size / 128)] = _ROAD
+        road = np.abs(dist - (0.40 * size - lane * lane_px)) <= max(1.0, size / 128)
+        if merge_lane_m is not None and lane == num_lanes - 1:
+            road &= (along >= merge_lane_m[0]) & (along < merge_lane_m[1])
+        img[road] = _ROAD
     lane_of = np.zeros(len(x)) if lanes is None else np.asarray(lanes, dtype=float).reshape(-1)
     radius = 0.40 * size - lane_of * lane_px
     angle = 2.0 * np.pi * np.mod(x, ring_length_m) / ring_length_m
