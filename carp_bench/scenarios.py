@@ -363,6 +363,9 @@ register_scenario(
 register_scenario(
     Scenario(
         id="carp/Merge-v0",
+        # OSL sweep, 4-30 m/s: the all-vehicle mean speed is flat from 14 m/s up (a
+        # constant advice cannot help at a merge); 16 m/s is the sweep's best.
+        osl_speed_mps=16.0,
         protocol_id="carp/Merge-v0/leaderboard",
         num_lanes=2,
         num_vehicles=30,

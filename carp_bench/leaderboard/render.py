@@ -159,9 +159,10 @@ def protocol_paragraph(protocol) -> str:
             "the same seeds and driver traits at every δ. Traits are stratified: episode i has the "
             "(i mod 5)-th reaction time (2, 3, 4, 5, 6 s) and the (i mod 7)-th offset in the order "
             "(−7.5, +7.5, −5, +5, −2.5, +2.5, 0 m/s), "
-            f"so episodes per reaction time are {rt_counts}; per offset [m/s] {off_counts} "
-            f"(100 is not a multiple of 7; the two extras are the symmetric pair ±7.5, so the "
-            f"mean offset is 0). Episodes run in batches of {protocol.batch_size} rings; a "
+            f"so episodes per reaction time are {rt_counts}; per offset [m/s] {off_counts}"
+            + (f" ({len(eps)} is not a multiple of 7; the extras are symmetric pairs first "
+               "(±7.5, then ±5, ...), so the mean offset is 0)" if len(eps) % 7 else "")
+            + f". Episodes run in batches of {protocol.batch_size} rings; a "
             f"policy call may take {protocol.step_time_budget_s:g} s; the CI uses "
             f"{protocol.bootstrap_reps} bootstrap resamples drawn within each (reaction time, "
             "offset) pair. The protocol is data: `carp_bench/leaderboard/protocols/`.")
@@ -179,7 +180,7 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
            "a result and checks it.", "",
            "Per scenario and hold length δ (simulation steps of 0.1 s), ranked by mean CF "
            "(`CF = μ − log10(max(σ, 0.01))` of the advised vehicle over the 3000-step horizon; "
-           "higher is better). CF, μ, σ: mean ± std over the protocol's 100 episodes; IQM: "
+           "higher is better). CF, μ, σ: mean ± std over the protocol's episodes; IQM: "
            "interquartile mean with its 95 % stratified-bootstrap confidence interval "
            "(resampled within each (reaction time, offset) pair, so it reflects the run-to-run "
            "noise given the protocol's trait mix, and is narrower than the spread across "
