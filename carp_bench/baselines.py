@@ -512,14 +512,31 @@ def load_dti(trait: str, hold_steps: int, path: str | Path | None = None) -> LST
     return LSTMEncoder(tensors)
 
 
-def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED_SCENARIO,
-                  path: str | Path | None = None) -> Advisor:
-    """The learned baseline ``name`` for ``hold_steps``: shipped, or from a folder ``path``
-    holding ``policy.safetensors`` and ``config.json`` (what training writes)."""
-    scenario = get_scenario(scenario)
-    if path is None and scenario.id != SHIPPED_SCENARIO:
+def _check_weights_of(name: str, scenario: Scenario, weights_of) -> None:
+    """The shipped weights were trained on :data:`SHIPPED_SCENARIO`; on another scenario
+    they are used only when asked for by ``weights_of=SHIPPED_SCENARIO`` (a transfer)."""
+    if weights_of not in (None, SHIPPED_SCENARIO):
+        raise ValueError(f"weights_of={weights_of!r} is invalid; allowed: None or "
+                         f"{SHIPPED_SCENARIO!r} (the scenario the shipped weights were trained on)")
+    if scenario.id != SHIPPED_SCENARIO and weights_of is None:
         raise ValueError(f"shipped {name} weights exist for {SHIPPED_SCENARIO} only; pass "
-                         f"path= to weights trained on {scenario.id}")
+                         f"path= to weights trained on {scenario.id}, or "
+                         f"weights_of={SHIPPED_SCENARIO!r} to score the ring's weights on "
+                         f"{scenario.id} (a transfer)")
+
+
+def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED_SCENARIO,
+                  path: str | Path | None = None, weights_of: str | None = None) -> Advisor:
+    """The learned baseline ``name`` for ``hold_steps``: shipped, or from a folder ``path``
+    holding ``policy.safetensors`` and ``config.json`` (what training writes).
+
+    The shipped weights on a scenario other than ``carp/Ring-v0`` need
+    ``weights_of="carp/Ring-v0"``: the same weights, observing through that scenario's own
+    normalisers (``h_max_m``, ``v_max_mps``), as the README's transfer table scores them.
+    """
+    scenario = get_scenario(scenario)
+    if path is None:
+        _check_weights_of(name, scenario, weights_of)
     folder = Path(path) if path is not None else baseline_dir(name, hold_steps)
     tensors, config = _load_dir(folder)
     net = MLPPolicyNet(tensors)
@@ -588,8 +605,8 @@ def _check_within(folder: Path, config: dict, name: str, config_path: Path, with
 
 
 def _learned(name: str):
-    def factory(scenario, hold_steps, path=None, **_):
-        return load_baseline(name, hold_steps, scenario, path)
+    def factory(scenario, hold_steps, path=None, weights_of=None, **_):
+        return load_baseline(name, hold_steps, scenario, path, weights_of)
 
     return factory
 
@@ -624,7 +641,9 @@ class SharedAdvisor(Advisor):
 SHARED_ADVISOR_NAME = "shared-p10"
 
 
-def _shared_policy(scenario, hold_steps, path=None, **_):
+def _shared_policy(scenario, hold_steps, path=None, weights_of=None, **_):
+    if not path:
+        _check_weights_of("shared", get_scenario(scenario), weights_of)
     folder = Path(path) if path else baseline_dir(SHARED_ADVISOR_NAME, hold_steps)
     if not (folder / "policy.safetensors").is_file():
         raise ValueError(f"no shared advisor for hold_steps={hold_steps} at {folder}; train "

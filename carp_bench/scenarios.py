@@ -333,6 +333,9 @@ register_scenario(
 register_scenario(
     Scenario(
         id="carp/RingTwoLane-v0",
+        # OSL sweep, 1-13 m/s: slow advice (others pass the advised vehicle in the other
+        # lane) gives the best all-vehicle mean speed, 6.11 m/s at 3 m/s vs 5.77 at 10.
+        osl_speed_mps=3.0,
         protocol_id="carp/RingTwoLane-v0/leaderboard",
         num_lanes=2,
         num_vehicles=88,

@@ -81,11 +81,16 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
 
     if name not in policy_names():
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
+    from carp_bench.baselines import LEARNED_BASELINES, SHIPPED_SCENARIO
+
     sc = get_scenario(scenario_id)
+    # the shipped learned baselines off their ring: its weights, scored as a transfer
+    transfer = sc.id != SHIPPED_SCENARIO and name in (*LEARNED_BASELINES, "shared")
+    options = {"weights_of": SHIPPED_SCENARIO} if transfer else {}
     holds, reasons, privileged = [], [], False
     for h in sc.hold_steps_allowed:
         try:
-            policy = make_policy(name, sc, h)
+            policy = make_policy(name, sc, h, **options)
         except Exception as err:  # whatever the factory raises: the policy is not ready
             reasons.append(f"δ={h}: {type(err).__name__}: {err}")
             continue
@@ -99,7 +104,9 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     fields = json.loads(path.read_text()) if path.exists() else dict(
         name=name, authors=["carp-bench developers"],
         contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
-        kind="builtin", policy={"name": name}, description=f"The built-in policy {name!r}.")
+        kind="builtin", policy={"name": name, **({"options": options} if options else {})},
+        description=f"The built-in policy {name!r}" + (
+            f" with its {SHIPPED_SCENARIO} weights (a transfer)." if transfer else "."))
     if (fields.get("hold_steps") != holds or not path.exists()
             or bool(fields.get("observe_traits", False)) != privileged):
         fields["hold_steps"] = holds

@@ -276,15 +276,16 @@ def get_protocol(scenario: str | Scenario) -> Protocol:
 
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,
-                        episodes: int = 100) -> dict:
+                        episodes: int = 100, hold_steps: Sequence[int] | None = None) -> dict:
     """The data of a published protocol file (used once to write it; kept for review).
 
-    Its id is the scenario's ``protocol_id`` (``"<scenario id>/leaderboard"`` if unset, the
+    ``hold_steps``: the hold lengths scored (default: all the scenario allows). Its id is
+    the scenario's ``protocol_id`` (``"<scenario id>/leaderboard"`` if unset, the
     convention; set the scenario's ``protocol_id`` to it so :func:`get_protocol` finds it).
     """
     sc = get_scenario(scenario_id)
     p = Protocol(id=sc.protocol_id or f"{scenario_id}/leaderboard", version=version, scenario=sc,
-                 hold_steps=tuple(sc.hold_steps_allowed),
+                 hold_steps=tuple(hold_steps or sc.hold_steps_allowed),
                  episodes=tuple(stratified_episodes(seed_root, episodes)), seed_root=seed_root,
                  description=(f"{episodes} episodes per hold length, the same at every hold "
                               "length; traits stratified: reaction time i % 5, offset i % 7 "
