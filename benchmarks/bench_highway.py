@@ -6,9 +6,9 @@
   the timing), on each backend; best of ``--repeats``, timed alternately.
 * ``highway-fast-v0``: highway-env's own env with its fast config
   (:func:`bench_peers.highway`, the same timing as there), steps/s.
-* the ratios, and the estimated wall time of one leaderboard protocol on each backend:
-  100 episodes at each of the 3 hold lengths, each ``warmup_steps + horizon_steps``
-  steps at the measured one-ring rate (the protocol runs rings in batches; numpy's batch
+* the ratios, and the estimated wall time of the scenario's leaderboard protocol on each
+  backend: its episodes at each of its hold lengths, each ``warmup_steps +
+  horizon_steps`` steps at the measured one-ring rate (the protocol runs rings in batches; numpy's batch
   is faster per ring than this, highway's is not, so numpy's figure is an upper bound).
 
 Usage: python benchmarks/bench_highway.py [--steps 500] [--repeats 3] [--seconds 3]
@@ -32,7 +32,6 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_peers import highway  # noqa: E402  (highway-fast-v0, timed as bench_peers does)
 
 SCENARIO = get_scenario("carp/RingTwoLane-v0")
-EPISODES_PER_HOLD = 100
 
 
 def ring_rate(backend: str, steps: int, seed: int = 0) -> float:
@@ -71,9 +70,12 @@ def main(argv=None) -> None:
     print(f"ratios: numpy/highway {best['numpy'] / best['highway']:.1f}x, "
           f"highway/highway-fast-v0 {best['highway'] / peer_rate:.2f}x, "
           f"numpy/highway-fast-v0 {best['numpy'] / peer_rate:.1f}x")
-    holds = len(SCENARIO.hold_steps_allowed)
-    steps = EPISODES_PER_HOLD * holds * SCENARIO.total_steps
-    print(f"one protocol ({EPISODES_PER_HOLD} episodes x {holds} hold lengths x "
+    from carp_bench.leaderboard.protocol import get_protocol
+
+    protocol = get_protocol(SCENARIO)
+    episodes, holds = len(protocol.episodes), len(protocol.hold_steps)
+    steps = episodes * holds * SCENARIO.total_steps
+    print(f"its protocol ({episodes} episodes x {holds} hold length(s) x "
           f"{SCENARIO.total_steps} steps, one ring at a time):")
     for backend, rate in best.items():
         print(f"  backend={backend:8s} about {steps / rate / 60:7.1f} min")

@@ -351,6 +351,9 @@ register_scenario(
 register_scenario(
     Scenario(
         id="carp/Highway-v0",
+        # OSL sweep, 2-13 m/s: 7.78 m/s all-vehicle mean speed at 8 m/s, within noise of
+        # 7-10 m/s (7.72-7.76).
+        osl_speed_mps=8.0,
         protocol_id="carp/Highway-v0/leaderboard",
         num_lanes=3,
         num_vehicles=180,

@@ -11,6 +11,7 @@ import pytest
 
 import carp_bench  # noqa: F401  (registers the Gymnasium ids)
 from carp_bench.envs.core import RingCore
+from carp_bench.experiments.lanes import traffic_statistics
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, scenario_backends, make_world
 
@@ -88,35 +89,10 @@ def test_a_ring_that_is_not_active_does_not_move_and_bad_lanes_are_refused():
 
 
 SEEDS = np.arange(4)
-HORIZON = 300
 
 
 def _statistics(backend: str) -> dict[str, np.ndarray]:
-    """Per seed: at the end of the warm-up and as means over a 300-step horizon (one
-    advised vehicle held at 9 m/s), the mean speed, the speed spread (std across the
-    vehicles), the fraction of vehicles below 0.5 m/s, and lane changes per vehicle and
-    minute (warm-up and horizon separately)."""
-    sc = TWO_LANE
-    core = RingCore(sc, batch_size=len(SEEDS), backend=backend)
-    core.reset(np.arange(len(SEEDS)), SEEDS)
-    w = core.world
-    minutes_warm = sc.warmup_steps * sc.step_s / 60
-    stats = {"end_mean": w.speeds_mps.mean(1), "end_spread": w.speeds_mps.std(1),
-             "end_stopped": (w.speeds_mps < 0.5).mean(1),
-             "warm_lc_rate": w.lane_changes / sc.num_vehicles / minutes_warm}
-    warm_changes = w.lane_changes.copy()
-    mean, spread, stopped = [], [], []
-    for _ in range(HORIZON):
-        core.step(np.full((len(SEEDS), 1), 9.0))
-        mean.append(w.speeds_mps.mean(1))
-        spread.append(w.speeds_mps.std(1))
-        stopped.append((w.speeds_mps < 0.5).mean(1))
-    assert not core.collided.any()
-    stats.update(mean=np.mean(mean, 0), spread=np.mean(spread, 0),
-                 stopped=np.mean(stopped, 0),
-                 lc_rate=(w.lane_changes - warm_changes) / sc.num_vehicles
-                 / (HORIZON * sc.step_s / 60))
-    return {k: np.asarray(v, dtype=float) for k, v in stats.items()}
+    return traffic_statistics(TWO_LANE, backend, SEEDS, horizon_steps=300)
 
 
 def _assert_agree(ref: dict, hw: dict) -> None:

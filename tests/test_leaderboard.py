@@ -257,7 +257,8 @@ def test_board_flags_results_of_another_scenario_version():
     results = load_results(BOARD)
     protocols = {"carp/Ring-v0": get_protocol("carp/Ring-v0")}
     assert "stale" not in render_markdown(results, protocols=protocols)
-    results[0]["protocol"] = {**results[0]["protocol"], "hash": "0" * 64}
+    ring = next(r for r in results if r["scenario"] == "carp/Ring-v0")
+    ring["protocol"] = {**ring["protocol"], "hash": "0" * 64}
     assert "⚠ stale" in render_markdown(results, protocols=protocols)
 
 
