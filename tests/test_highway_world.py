@@ -13,6 +13,8 @@ import carp_bench  # noqa: F401  (registers the Gymnasium ids)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, scenario_backends, make_world
+from lane_agreement import (assert_same_traffic, lane_statistics, seed_means,
+                            step_the_env_a_little)
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
                                 reason="highway-env is not installed (carp-bench[highway])")
@@ -21,15 +23,9 @@ TWO_LANE = get_scenario("carp/RingTwoLane-v0")
 
 
 def test_the_gymnasium_env_runs_on_highway_env():
-    env = gym.make("carp/RingTwoLane-v0", backend="highway",
-                   scenario=TWO_LANE.replace(warmup_steps=100, horizon_steps=200))
-    obs, _ = env.reset(seed=3)
-    assert env.observation_space.contains(obs) and np.isfinite(obs).all()
-    for _ in range(4):
-        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
-        assert env.observation_space.contains(obs) and np.isfinite(obs).all()
-        assert np.isfinite(reward) and not terminated
-    env.close()
+    step_the_env_a_little(gym.make("carp/RingTwoLane-v0", backend="highway",
+                                   scenario=TWO_LANE.replace(warmup_steps=100,
+                                                             horizon_steps=200)))
     assert backend_class("highway").max_lanes is None and "highway" in scenario_backends("carp/Highway-v0")
     assert "highway" not in scenario_backends("carp/Merge-v0")  # no merge lane there
 
@@ -88,35 +84,6 @@ def test_a_ring_that_is_not_active_does_not_move_and_bad_lanes_are_refused():
 
 
 SEEDS = np.arange(4)
-HORIZON = 300
-
-
-def _statistics(backend: str) -> dict[str, np.ndarray]:
-    """Per seed: at the end of the warm-up and as means over a 300-step horizon (one
-    advised vehicle held at 9 m/s), the mean speed, the speed spread (std across the
-    vehicles), the fraction of vehicles below 0.5 m/s, and lane changes per vehicle and
-    minute (warm-up and horizon separately)."""
-    sc = TWO_LANE
-    core = RingCore(sc, batch_size=len(SEEDS), backend=backend)
-    core.reset(np.arange(len(SEEDS)), SEEDS)
-    w = core.world
-    minutes_warm = sc.warmup_steps * sc.step_s / 60
-    stats = {"end_mean": w.speeds_mps.mean(1), "end_spread": w.speeds_mps.std(1),
-             "end_stopped": (w.speeds_mps < 0.5).mean(1),
-             "warm_lc_rate": w.lane_changes / sc.num_vehicles / minutes_warm}
-    warm_changes = w.lane_changes.copy()
-    mean, spread, stopped = [], [], []
-    for _ in range(HORIZON):
-        core.step(np.full((len(SEEDS), 1), 9.0))
-        mean.append(w.speeds_mps.mean(1))
-        spread.append(w.speeds_mps.std(1))
-        stopped.append((w.speeds_mps < 0.5).mean(1))
-    assert not core.collided.any()
-    stats.update(mean=np.mean(mean, 0), spread=np.mean(spread, 0),
-                 stopped=np.mean(stopped, 0),
-                 lc_rate=(w.lane_changes - warm_changes) / sc.num_vehicles
-                 / (HORIZON * sc.step_s / 60))
-    return {k: np.asarray(v, dtype=float) for k, v in stats.items()}
 
 
 def _assert_agree(ref: dict, hw: dict) -> None:
@@ -124,17 +91,14 @@ def _assert_agree(ref: dict, hw: dict) -> None:
     standstill fractions within 0.12, warm-up lane-change rates within a factor 2, and
     the horizon's lane-change rates both below 0.3 per vehicle and minute (after the
     warm-up hardly anyone changes lanes on either)."""
-    m = {k: (ref[k].mean(), hw[k].mean()) for k in ref}
-    for key, tol in (("end_mean", 1.0), ("mean", 1.0), ("end_spread", 1.5),
-                     ("spread", 1.5), ("end_stopped", 0.12), ("stopped", 0.12)):
-        assert abs(m[key][0] - m[key][1]) <= tol, (key, m)
+    m = seed_means(ref, hw)
+    assert_same_traffic(m)
     assert 0.5 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 2.0, m
-    assert m["lc_rate"][0] < 0.3 and m["lc_rate"][1] < 0.3, m
 
 
 @pytest.fixture(scope="module")
 def highway_stats():
-    return _statistics("highway")
+    return lane_statistics("highway", TWO_LANE, SEEDS)
 
 
 @pytest.mark.slow
@@ -146,4 +110,4 @@ def test_highway_env_agrees_with_the_numpy_backend(highway_stats):
     swapped lanes about twice per vehicle in the first 10 s and the waves came late. The
     remaining differences: highway-env takes the last acceptable side lane, not the better
     one, and a vehicle decides again only when its (continuous) change is done."""
-    _assert_agree(_statistics("numpy"), highway_stats)
+    _assert_agree(lane_statistics("numpy", TWO_LANE, SEEDS), highway_stats)

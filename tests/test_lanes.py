@@ -129,9 +129,9 @@ def test_bad_lane_inputs_name_the_parameter_and_the_allowed_values():
     with pytest.raises(ValueError, match=r"num_vehicles=300 is invalid; allowed: few enough"):
         base.replace(id="test/Bad-v0", num_lanes=2, num_vehicles=300)
     with pytest.raises(ValueError, match=r"backend='sumo' is invalid for scenario "
-                                         r"'carp/RingTwoLane-v0' \(num_lanes=2, merge lane "
-                                         r"None\); allowed: \["):
-        make_world("sumo", get_scenario("carp/RingTwoLane-v0"))
+                                         r"'carp/Merge-v0' \(num_lanes=2, merge lane "
+                                         r"\(300.0, 450.0\)\); allowed: \["):
+        make_world("sumo", get_scenario("carp/Merge-v0"))  # SUMO has no merge lane
     with pytest.raises(ValueError, match=r"backend='numba' is invalid"):
         gym.make("carp/Highway-v0", backend="numba")
     with pytest.raises(ValueError, match=r"num_advised=181 is invalid; allowed: an int in \[1, 180\]"):
@@ -139,7 +139,8 @@ def test_bad_lane_inputs_name_the_parameter_and_the_allowed_values():
     with pytest.raises(ValueError, match=r"penetration=1.5 is invalid"):
         carp_bench.parallel_env("carp/Highway-v0", penetration=1.5)
     assert "numpy" in scenario_backends("carp/Highway-v0")
-    assert "sumo" not in scenario_backends("carp/RingTwoLane-v0")
+    assert "sumo" in scenario_backends("carp/RingTwoLane-v0")
+    assert "sumo" not in scenario_backends("carp/Merge-v0")
 
 
 def test_single_lane_scenarios_hash_as_before():

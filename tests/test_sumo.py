@@ -1,4 +1,5 @@
-"""The SUMO backends (libsumo ``sumo`` and TraCI ``traci``) held to the numpy world.
+"""The SUMO backends (libsumo ``sumo`` and TraCI ``traci``) held to the numpy world, on
+one lane (to rounding) and on several (SUMO's own lane changes, LC2013).
 
 Needs the SUMO wheels (``pip install 'carp-bench[sumo]'``); skipped without libsumo.
 Networks are built into a temporary cache (``CARP_BENCH_CACHE``) for this module.
@@ -12,13 +13,18 @@ import subprocess
 import sys
 import textwrap
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
+import carp_bench  # noqa: F401  (registers the Gymnasium ids)
 from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
+from carp_bench.world import backend_class, make_world, scenario_backends
 from carp_bench.world.sumo_world import SimulationError
+from lane_agreement import (assert_same_traffic, lane_statistics, seed_means,
+                            step_the_env_a_little)
 
 try:
     import libsumo  # noqa: F401
@@ -485,3 +491,145 @@ def test_leaderboard_runner_records_a_simulator_failure_and_goes_on(monkeypatch)
     assert records[0]["status"] == "failed"
     assert "simulator failed" in records[0]["reason"] and "(injected)" in records[0]["reason"]
     assert records[1]["status"] != "failed" and "cf" in records[1]
+
+
+# ---------------------------------------------------------------------- several lanes
+TWO_LANE = get_scenario("carp/RingTwoLane-v0")
+
+
+def test_capabilities_and_the_merge_lane_is_refused():
+    for name in ("sumo", "traci"):
+        cls = backend_class(name)
+        assert cls.max_lanes is None and not cls.supports_merge_lane
+        assert cls.simulates(TWO_LANE) and cls.simulates(get_scenario("carp/Highway-v0"))
+        assert name in scenario_backends("carp/RingTwoLane-v0")
+        assert name not in scenario_backends("carp/Merge-v0")
+    with pytest.raises(ValueError, match=r"backend='sumo' is invalid for scenario "
+                                         r"'carp/Merge-v0' .*allowed: \[.*'numpy'"):
+        make_world("sumo", get_scenario("carp/Merge-v0"))
+
+
+def test_the_network_has_the_lanes_and_the_single_lane_key_is_unchanged():
+    import sumolib
+
+    from carp_bench.world.sumo_world import _network_key, build_ring_network
+
+    for lanes in (2, 3):
+        sc = TWO_LANE.replace(num_lanes=lanes, num_vehicles=lanes * 10)
+        net = build_ring_network(sc)
+        read = sumolib.net.readNet(str(net.net_file))
+        for edge_id, length in zip(net.edge_ids, net.edge_lengths_m):
+            edge_lanes = read.getEdge(edge_id).getLanes()
+            assert len(edge_lanes) == lanes
+            assert [lane.getLength() for lane in edge_lanes] == [length] * lanes
+        assert _network_key(sc)["lanes"] == lanes
+    one = get_scenario("carp/Ring-v0")
+    assert "lanes" not in _network_key(one)  # the single-lane ring keeps its cache entry
+    assert build_ring_network(one).net_file != build_ring_network(TWO_LANE).net_file
+
+
+def test_the_gymnasium_env_runs_on_sumo_with_two_lanes():
+    step_the_env_a_little(gym.make("carp/RingTwoLane-v0", backend="sumo",
+                                   scenario=TWO_LANE.replace(warmup_steps=100,
+                                                             horizon_steps=200)))
+
+
+def _trajectory(backend: str, seed: int, steps: int, batch_size: int = 1):
+    sc = TWO_LANE.replace(warmup_steps=0, horizon_steps=steps)
+    core = RingCore(sc, backend=backend, num_advised=2, batch_size=batch_size)
+    try:
+        core.reset(np.arange(batch_size), seed + np.arange(batch_size))
+        out = []
+        for _ in range(steps):
+            core.step(np.full((batch_size, 2), 9.0))
+            w = core.world
+            out.append((w.positions_m.copy(), w.speeds_mps.copy(), w.lanes.copy()))
+        return out, core.world.lane_changes.copy()
+    finally:
+        core.close()
+
+
+def _assert_same(a, b):
+    for (xa, va, la), (xb, vb, lb) in zip(a, b):
+        np.testing.assert_array_equal(xa, xb)
+        np.testing.assert_array_equal(va, vb)
+        np.testing.assert_array_equal(la, lb)
+
+
+def test_the_same_seed_gives_the_same_episode_on_libsumo_and_traci():
+    (a, changes), (b, _) = _trajectory("sumo", 5, 300), _trajectory("sumo", 5, 300)
+    assert changes[0] > 0  # the comparison covers lane changes
+    _assert_same(a, b)
+    # TraCI drives the same SUMO: a batch of two rings, the first with the same seed
+    c, traci_changes = _trajectory("traci", 5, 300, batch_size=2)
+    _assert_same(a, [(x[:1], v[:1], lane[:1]) for x, v, lane in c])
+    assert traci_changes[0] == changes[0]
+
+
+def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
+    for seed in range(2):
+        core = RingCore("carp/RingTwoLane-v0", num_advised=4, backend="sumo")
+        try:
+            core.reset(np.arange(1), np.array([seed]))
+            w = core.world
+            start = w.lanes[0, core.ego_idx[0]].copy()
+            assert w.lane_changes[0] > 0  # in the warm-up
+            humans = np.setdiff1d(np.arange(TWO_LANE.num_vehicles), core.ego_idx[0])
+            for _ in range(300):
+                core.step(np.full((1, 4), 9.0))
+                assert (w.gaps_m > 0).all() and not w.sumo_collisions.any()
+            np.testing.assert_array_equal(w.lanes[0, core.ego_idx[0]], start)
+            assert not core.collided.any()
+            assert set(np.unique(w.lanes[0, humans])) == {0, 1}
+            assert (w.lanes[0] >= 0).all() and (w.lanes[0] < 2).all()
+        finally:
+            core.close()
+
+
+def test_bad_lanes_are_refused_and_lanes_are_placed_as_asked():
+    N = TWO_LANE.num_vehicles
+    world = make_world("sumo", TWO_LANE)
+    try:
+        x = np.arange(N)[None] * 7.0
+        lanes = (np.arange(N) % 2)[None]
+        world.reset(np.arange(1), x, np.full((1, N), 5.0), lanes=lanes,
+                    lane_keeping=np.ones((1, N), dtype=bool))
+        np.testing.assert_array_equal(world.lanes, lanes)
+        for _ in range(20):  # nobody may change: everyone keeps its lane
+            world.step(np.full((1, N), 5.0))
+        np.testing.assert_array_equal(world.lanes, lanes)
+        assert world.lane_changes[0] == 0
+        np.testing.assert_allclose(world.positions_m, (x + 20 * 0.5) % TWO_LANE.ring_length_m)
+        with pytest.raises(ValueError, match=r"lanes=\[2\] \(some of them\) is invalid; "
+                                             r"allowed: ints in \[0, 2\)"):
+            world.reset(np.arange(1), x, np.zeros((1, N)), lanes=np.full((1, N), 2))
+    finally:
+        world.close()
+
+
+# ---------------------------------------------------------------------- agreement
+@pytest.mark.slow
+def test_sumo_lane_changes_agree_with_the_numpy_backend_where_they_do():
+    """SUMO's LC2013 and the numpy world's MOBIL on carp/RingTwoLane-v0, seeds 0-3, by
+    ``tests/lane_agreement.py``'s statistics: the traffic agrees within the tolerances of
+    the highway-env agreement test (seed means: mean speeds within 1 m/s, spreads within
+    1.5 m/s, standstill fractions within 0.12; the horizon's lane-change rates both
+    below 0.3 per vehicle and minute).
+
+    The lane-change *rate* does not: in the warm-up SUMO changes about half as often as
+    MOBIL (measured 0.17 vs 0.37 changes per vehicle and minute on these seeds; 8 seeds:
+    0.16 vs 0.36), outside the highway-env test's factor 2. On both nearly all of them
+    come in the first 10 s, as the queues are released (seeds 0-3: numpy 190 of 197,
+    SUMO 80 of 90), where LC2013 changes for speed gain only once a gain has persisted
+    (its speed-gain "probability" accumulates the relative gain over time) and MOBIL at
+    the first decision that pays 0.2 m/s^2; LC2013 has no "none below 1 m/s" rule
+    (``LaneChangeParams.min_speed_mps``): 52 of SUMO's 90 changes were by vehicles below
+    1 m/s. The parameters are SUMO's defaults, not fitted
+    (``sumo_world.LC2013_PARAMS``). So the
+    test asserts the difference as measured, SUMO's rate between 0.3 and 0.8 times
+    numpy's, rather than a band wide enough to call it agreement."""
+    seeds = np.arange(4)
+    m = seed_means(lane_statistics("numpy", TWO_LANE, seeds),
+                   lane_statistics("sumo", TWO_LANE, seeds, rings_per_world=1))
+    assert_same_traffic(m)
+    assert 0.3 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 0.8, m

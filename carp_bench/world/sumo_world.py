@@ -16,7 +16,7 @@ driver, the safety rule) is computed above the backend, from the state SUMO repo
 the same code as for the numpy backend. Every step each vehicle gets its end-of-step
 speed with ``vehicle.setSpeed`` under speed mode :data:`SPEED_MODE` (= 32, "all checks
 off" in SUMO's TraCI documentation: SUMO neither caps the speed at its own safe speed nor
-at its acceleration limits), lane-change mode 0, and SUMO moves it with its default
+at its acceleration limits), lane-change mode 0 on one lane, and SUMO moves it with its default
 semi-implicit Euler update (``--step-method.ballistic false``), ``x' = x + v' dt``. A
 speed set this way holds until changed, so only changed speeds are sent. After each step
 the world checks that SUMO applied exactly the commanded speeds.
@@ -26,18 +26,39 @@ SUMO's own checks stay on: collision detection (``--collision.action warn``, wit
 backend); collisions SUMO detects are reported by :meth:`collisions` together with the
 gap check. Teleports are disabled (``--time-to-teleport -1``).
 
-Network. A single-lane ring of four edges whose lengths (set explicitly, not from the
-drawn shape) sum to exactly ``ring_length_m``, without internal junction lanes, built
+Several lanes (``scenario.num_lanes > 1``). The humans' lane changes are SUMO's own,
+by its default model LC2013 (lane-change mode :data:`HUMAN_LANE_CHANGE_MODE`: strategic,
+cooperative and speed-gain changes, no keep-right changes; parameters
+:data:`LC2013_PARAMS`); advised vehicles (reset's ``lane_keeping``) get lane-change mode
+0. Speeds stay imposed as above, so LC2013 only picks lanes: SUMO's car-following model,
+which it consults for the speeds it anticipates in each lane and for the gaps it deems
+safe, is SUMO's IDM with the humans' IDM parameters and desired speed
+(``desiredMaxSpeed``). Changes are instantaneous (no sublane model, no
+``--lanechange.duration``) and happen in SUMO's step after the move, as in the numpy
+world. Initial lanes come from reset's ``lanes`` (``departLane``; SUMO's lane 0 is the
+rightmost); :attr:`~RingSimulation.lanes` is ``vehicle.getLaneIndex`` after each step and
+``lane_changes`` ``(B,)`` counts each ring's changes since its reset. The lanes of an
+edge have one length, so the lanes share the longitudinal coordinate as in the numpy
+world. No merge lane (``supports_merge_lane = False``). Measured on
+carp/RingTwoLane-v0 (``tests/test_sumo.py``): speeds, spreads and standstill
+fractions as with the numpy world's MOBIL, but about half as many lane changes (almost
+all as the initial queues are released; LC2013, unlike ``LaneChangeParams.min_speed_mps``,
+also changes lanes below 1 m/s).
+
+Network. A ring of four edges of ``num_lanes`` lanes whose lengths (set explicitly, not
+from the drawn shape) sum to exactly ``ring_length_m``, without internal junction lanes, built
 with ``netconvert`` found through ``sumolib``/the ``eclipse-sumo`` wheel and cached per
-geometry in :func:`cache_dir`. A vehicle's ring position is the start offset of its edge
+geometry and lane count in :func:`cache_dir` (the single-lane ring's cache key is that
+of every release before lanes). A vehicle's ring position is the start offset of its edge
 plus its lane position, so positions match the numpy backend's to rounding (measured:
 2e-11 m and 3e-12 m/s after a whole carp/Ring-v0 episode). Vehicles loop on a route
 that repeats the ring 200 times (more than an episode drives); a vehicle two laps from
 its route's end gets the route afresh, so any episode length works. Each reset reloads
 the simulation with freshly placed vehicles.
 
-Failures. Anything SUMO raises, a teleport, a vehicle leaving the network or SUMO not
-applying a commanded speed raises :class:`SimulationError` (a ``RuntimeError``) from
+Failures. Anything SUMO raises, a teleport, a vehicle leaving the network, SUMO not
+applying a commanded speed or moving a vehicle that keeps its lane raises
+:class:`SimulationError` (a ``RuntimeError``) from
 :meth:`~SumoRingWorld.reset`/:meth:`~SumoRingWorld.step`; it propagates out of
 ``RingCore.step``/``reset`` and the env's ``step``/``reset``. Catch it (it is importable
 without SUMO installed) to flag the episode; the world stays usable after the next reset.
@@ -81,6 +102,8 @@ __all__ = [
     "SUMO_VERSION",
     "SPEED_MODE",
     "LANE_CHANGE_MODE",
+    "HUMAN_LANE_CHANGE_MODE",
+    "LC2013_PARAMS",
     "EMISSION_CLASS",
 ]
 
@@ -89,8 +112,28 @@ SUMO_VERSION = "1.28.0"
 #: TraCI speed mode: 32 = every check off (safe speed, acceleration and deceleration
 #: bounds, right of way), so ``setSpeed`` values are applied exactly.
 SPEED_MODE = 32
-#: TraCI lane-change mode: no lane changes of any kind (single lane anyway).
+#: TraCI lane-change mode of a vehicle that keeps its lane: no lane changes of any kind
+#: (every vehicle on one lane; advised vehicles, ``lane_keeping``, on several).
 LANE_CHANGE_MODE = 0
+#: TraCI lane-change mode of a human on several lanes (bits as in SUMO's TraCI
+#: documentation, "lane change mode 0xb6"): strategic (bits 0-1), cooperative (2-3) and
+#: speed-gain (4-5) changes each 01, "if not in conflict with a TraCI request"; no
+#: keep-right changes (6-7 = 00: the ring's lanes are symmetric, as for MOBIL here);
+#: bits 8-9 = 10 (respect the speed/brake gaps of others; they only concern changes
+#: asked for over TraCI, and none are); no sublane changes (10-11 = 00). SUMO's default,
+#: 1621 = 0b011001010101, differs in the keep-right and sublane bits. The speed mode
+#: (:data:`SPEED_MODE`) still imposes every speed: LC2013's own speed adaptations (to
+#: open a gap, to avoid overtaking on the right) are overridden, and the world checks
+#: every step that the commanded speeds were applied.
+HUMAN_LANE_CHANGE_MODE = 0b0010_0001_0101  # = 533
+#: LC2013 parameters of the humans on several lanes, the closest to the scenario's MOBIL
+#: (:class:`~carp_bench.scenarios.LaneChangeParams`: symmetric lanes, changes for speed):
+#: SUMO's defaults for strategic, cooperative and speed-gain changes, no keep-right
+#: motive (``lcKeepRight=0``), the same deliberation for speed gain to either side
+#: (``lcSpeedGainRight=1``; SUMO's default 0.1 makes right changes rarer) and overtaking
+#: on either side allowed (``lcOvertakeRight=1``).
+LC2013_PARAMS = {"lcStrategic": 1.0, "lcCooperative": 1.0, "lcSpeedGain": 1.0,
+                 "lcKeepRight": 0.0, "lcSpeedGainRight": 1.0, "lcOvertakeRight": 1.0}
 #: SUMO emission class of every vehicle (SUMO 1.28's default passenger car).
 EMISSION_CLASS = "HBEFA4/PC_petrol_Euro-4"
 #: Edges the ring is cut into.
@@ -179,9 +222,12 @@ def _edge_lengths(ring_length_m: float) -> list[float]:
 
 
 def _network_key(scenario: Scenario) -> dict:
-    return {"generator": _GENERATOR_VERSION, "sumo": SUMO_VERSION, "edges": NUM_EDGES,
-            "ring_length_m": repr(float(scenario.ring_length_m)),
-            "lane_speed_mps": repr(_SUMO_SPEED_CAP_MPS)}
+    key = {"generator": _GENERATOR_VERSION, "sumo": SUMO_VERSION, "edges": NUM_EDGES,
+           "ring_length_m": repr(float(scenario.ring_length_m)),
+           "lane_speed_mps": repr(_SUMO_SPEED_CAP_MPS)}
+    if scenario.num_lanes > 1:  # absent on one lane: that network keeps its cache entry
+        key["lanes"] = int(scenario.num_lanes)
+    return key
 
 
 def build_ring_network(scenario: Scenario) -> RingNetwork:
@@ -203,7 +249,7 @@ def build_ring_network(scenario: Scenario) -> RingNetwork:
         root.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=".build-", dir=root))
         try:
-            _write_ring_sources(tmp, L, lengths)
+            _write_ring_sources(tmp, L, lengths, int(scenario.num_lanes))
             result = subprocess.run(
                 [sumo_binary("netconvert"), "--node-files", str(tmp / "ring.nod.xml"),
                  "--edge-files", str(tmp / "ring.edg.xml"), "--output-file",
@@ -212,7 +258,8 @@ def build_ring_network(scenario: Scenario) -> RingNetwork:
                  "--precision", "17", "--no-warnings", "true"],
                 capture_output=True, text=True)
             if result.returncode != 0 or not (tmp / "ring.net.xml").is_file():
-                raise SimulationError(f"netconvert failed for the ring of {L} m:\n"
+                raise SimulationError(f"netconvert failed for the ring of {L} m and "
+                                      f"{scenario.num_lanes} lane(s):\n"
                                       f"{result.stdout}\n{result.stderr}")
             (tmp / "key.json").write_text(json.dumps(key, indent=1, sort_keys=True))
             try:
@@ -226,8 +273,10 @@ def build_ring_network(scenario: Scenario) -> RingNetwork:
     return RingNetwork(net_file, edge_ids, tuple(lengths), tuple(offsets), L)
 
 
-def _write_ring_sources(folder: Path, L: float, lengths: list[float]) -> None:
-    """Plain-XML nodes and edges of the ring (a circle of circumference ``L``)."""
+def _write_ring_sources(folder: Path, L: float, lengths: list[float],
+                        num_lanes: int = 1) -> None:
+    """Plain-XML nodes and edges of the ring (a circle of circumference ``L``) of
+    ``num_lanes`` lanes; an edge's explicit ``length`` is that of each of its lanes."""
     radius = L / (2.0 * math.pi)
     bounds = [0.0] + list(itertools.accumulate(lengths))
 
@@ -246,7 +295,7 @@ def _write_ring_sources(folder: Path, L: float, lengths: list[float]) -> None:
         shape = " ".join("%.6f,%.6f" % point(bounds[k] + (bounds[k + 1] - bounds[k]) * j / 16)
                          for j in range(17))
         edges.append(f'    <edge id="e{k}" from="n{k}" to="n{(k + 1) % NUM_EDGES}" '
-                     f'numLanes="1" speed="{_SUMO_SPEED_CAP_MPS!r}" '
+                     f'numLanes="{num_lanes}" speed="{_SUMO_SPEED_CAP_MPS!r}" '
                      f'length="{lengths[k]!r}" shape="{shape}"/>')
     edges.append("</edges>\n")
     (folder / "ring.edg.xml").write_text("\n".join(edges))
@@ -335,6 +384,7 @@ def _step_vars():
              tc.VAR_CO2EMISSION, tc.VAR_ROUTE_INDEX),
             (tc.VAR_COLLIDING_VEHICLES_NUMBER, tc.VAR_TELEPORT_STARTING_VEHICLES_NUMBER,
              tc.VAR_ARRIVED_VEHICLES_NUMBER),
+            tc.VAR_LANE_INDEX,
         )
     return _STEP_VARS
 
@@ -346,6 +396,10 @@ class _SumoWorldBase(RingSimulation):
     _use_libsumo = False
     supports_gui = True
     measures_emissions = True
+    #: Any number of lanes: the humans change lanes by SUMO's LC2013 (module docstring).
+    max_lanes = None
+    #: A merge lane (an edge's lane that ends) is not built.
+    supports_merge_lane = False
 
     def __init__(self, scenario: Scenario, batch_size: int = 1, *, gui: bool = False,
                  sumo_args: tuple[str, ...] = ()) -> None:
@@ -384,6 +438,11 @@ class _SumoWorldBase(RingSimulation):
         # speeds last given to SUMO (NaN: none); setSpeed holds until changed, so only
         # changed speeds are sent (stopped vehicles cost nothing)
         self._commanded = np.full((B, N), np.nan)
+        if self.multilane:
+            self._lane = np.zeros((B, N), dtype=np.intp)
+            self._keep = np.zeros((B, N), dtype=bool)
+            #: Lane changes of each ring since its reset.
+            self.lane_changes = np.zeros(B, dtype=np.int64)
         self._steps = np.zeros(B, dtype=np.int64)
         self._laps = _ROUTE_REPEATS
         self._label = f"carp-{os.getpid()}-{next(_instance_counter)}"
@@ -402,25 +461,44 @@ class _SumoWorldBase(RingSimulation):
             opts += ["--start", "true", "--quit-on-end", "true"]
         return opts + list(self.sumo_args)
 
-    def _write_routes(self, b: int, positions: np.ndarray, speeds: np.ndarray) -> Path:
-        sc, net = self.scenario, self.network
+    def _vtype(self) -> str:
+        """The vehicle type. On several lanes SUMO's car-following model matters for
+        LC2013's decisions (the speeds it anticipates in each lane, the gaps it deems
+        safe), though never for the motion: it is SUMO's IDM with the humans' IDM
+        parameters and desired speed, so LC2013 judges lanes by the model the humans
+        drive by (as MOBIL does)."""
+        sc, idm = self.scenario, self.scenario.idm
+        if not self.multilane:  # as in every release before lanes (bit-identical runs)
+            return (f'    <vType id="carp" length="{sc.vehicle_length_m!r}" '
+                    f'minGap="{sc.idm.min_gap_m!r}" maxSpeed="{_SUMO_SPEED_CAP_MPS!r}" '
+                    f'accel="{sc.ego_max_accel_mps2!r}" decel="{sc.ego_max_decel_mps2!r}" '
+                    f'emergencyDecel="{max(9.0, sc.ego_max_decel_mps2)!r}" '
+                    f'tau="{sc.ego_safety_tau_s!r}" sigma="0" speedFactor="1" speedDev="0" '
+                    f'emissionClass="{EMISSION_CLASS}"/>')
+        lc = " ".join(f'{k}="{v!r}"' for k, v in LC2013_PARAMS.items())
+        return (f'    <vType id="carp" length="{sc.vehicle_length_m!r}" '
+                f'minGap="{idm.min_gap_m!r}" maxSpeed="{_SUMO_SPEED_CAP_MPS!r}" '
+                f'desiredMaxSpeed="{idm.desired_speed_mps!r}" carFollowModel="IDM" '
+                f'accel="{idm.max_accel_mps2!r}" decel="{idm.comfort_decel_mps2!r}" '
+                f'emergencyDecel="{max(9.0, sc.ego_max_decel_mps2)!r}" '
+                f'tau="{idm.time_headway_s!r}" delta="{idm.exponent!r}" speedFactor="1" '
+                f'speedDev="0" emissionClass="{EMISSION_CLASS}" laneChangeModel="LC2013" '
+                f'{lc}/>')
+
+    def _write_routes(self, b: int, positions: np.ndarray, speeds: np.ndarray,
+                      lanes: np.ndarray) -> Path:
+        net = self.network
         K = len(net.edge_ids)
-        lines = ["<routes>",
-                 f'    <vType id="carp" length="{sc.vehicle_length_m!r}" '
-                 f'minGap="{sc.idm.min_gap_m!r}" maxSpeed="{_SUMO_SPEED_CAP_MPS!r}" '
-                 f'accel="{sc.ego_max_accel_mps2!r}" decel="{sc.ego_max_decel_mps2!r}" '
-                 f'emergencyDecel="{max(9.0, sc.ego_max_decel_mps2)!r}" '
-                 f'tau="{sc.ego_safety_tau_s!r}" sigma="0" speedFactor="1" speedDev="0" '
-                 f'emissionClass="{EMISSION_CLASS}"/>']
+        lines = ["<routes>", self._vtype()]
         for k in range(K):
             edges = " ".join(net.edge_ids[(k + j) % K] for j in range(K))
             lines.append(f'    <route id="r{k}" edges="{edges}" repeat="{self._laps}"/>')
         starts = np.asarray(net.edge_offsets_m)
-        for i, (x, v) in enumerate(zip(positions, speeds)):
+        for i, (x, v, lane) in enumerate(zip(positions, speeds, lanes)):
             k = int(np.searchsorted(starts, x, side="right") - 1)
             lane_pos = float(x - starts[k])
             lines.append(f'    <vehicle id="{self._ids[i]}" type="carp" route="r{k}" '
-                         f'depart="0" departLane="0" departPos="{lane_pos!r}" '
+                         f'depart="0" departLane="{int(lane)}" departPos="{lane_pos!r}" '
                          f'departSpeed="{float(v)!r}" insertionChecks="none"/>')
         lines.append("</routes>\n")
         path = self._tmp / f"ring{b}.rou.xml"
@@ -452,7 +530,7 @@ class _SumoWorldBase(RingSimulation):
             pass
 
     def _read_state(self, b: int, conn) -> None:
-        vehicle_vars, sim_vars = _step_vars()
+        vehicle_vars, sim_vars, _ = _step_vars()
         road, lane_pos, speed, fuel, co2, route_index = vehicle_vars
         colliding, teleporting, arrived = sim_vars
         results = conn.vehicle.getAllSubscriptionResults()
@@ -464,6 +542,9 @@ class _SumoWorldBase(RingSimulation):
                           f"{self.num_vehicles} remain)")
         offsets = self._offsets
         x, v, f, c = self._x[b], self._v[b], self._fuel[b], self._co2[b]
+        if self.multilane:
+            lane_index, lanes = _step_vars()[2], self._lane[b]
+            before = lanes.copy()
         renew_after = len(self.network.edge_ids) * (self._laps - 1)
         for i, vid in enumerate(self._ids):
             r = results.get(vid)
@@ -476,10 +557,18 @@ class _SumoWorldBase(RingSimulation):
             v[i] = r[speed]
             f[i] = r[fuel]
             c[i] = r[co2]
+            if self.multilane:
+                lanes[i] = r[lane_index]
             if r[route_index] >= renew_after:
                 self._renew_route(b, conn, vid, edge)
         np.mod(x, self.scenario.ring_length_m, out=x)
         self._sumo_collisions[b] = sim.get(colliding, 0)
+        if self.multilane:
+            self.lane_changes[b] += int((lanes != before).sum())
+            moved = self._keep[b] & (lanes != before)
+            if moved.any():
+                self._fail(b, f"vehicle {int(np.flatnonzero(moved)[0])} changed lanes "
+                              "although it keeps its lane (lane-change mode 0)")
 
     def _renew_route(self, b: int, conn, vid: str, edge: str) -> None:
         """Give a vehicle near the end of its looping route the whole route again."""
@@ -492,16 +581,32 @@ class _SumoWorldBase(RingSimulation):
             self._fail(b, f"SUMO could not renew the route of {vid}: {exc}", exc)
 
     # ------------------------------------------------------------------ interface
-    def reset(self, rings, positions_m, speeds_mps) -> None:
+    def reset(self, rings, positions_m, speeds_mps, lanes=None, lane_keeping=None) -> None:
+        """Start the rings ``rings`` afresh (SUMO reloads them). On several lanes
+        ``lanes`` ``(R, N)`` (default 0) are the vehicles' lanes (SUMO's ``departLane``)
+        and the vehicles of ``lane_keeping`` ``(R, N)`` never change lanes."""
         self._check_open()
         rings = np.atleast_1d(np.asarray(rings, dtype=np.intp))
         positions = np.mod(np.asarray(positions_m, dtype=float), self.scenario.ring_length_m)
         speeds = np.asarray(speeds_mps, dtype=float)
-        vehicle_vars, sim_vars = _step_vars()
+        shape = positions.shape
+        start_lanes = np.zeros(shape, dtype=np.intp)
+        keep = np.ones(shape, dtype=bool)  # one lane: nobody changes lanes
+        if self.multilane:
+            if lanes is not None:
+                start_lanes[...] = lanes
+            bad = start_lanes[(start_lanes < 0) | (start_lanes >= self.scenario.num_lanes)]
+            if bad.size:
+                raise ValueError(f"lanes={sorted(set(bad.tolist()))} (some of them) is "
+                                 f"invalid; allowed: ints in [0, {self.scenario.num_lanes})")
+            keep[...] = False if lane_keeping is None else lane_keeping
+        vehicle_vars, sim_vars, lane_index = _step_vars()
+        if self.multilane:
+            vehicle_vars = vehicle_vars + (lane_index,)
         for r, b in enumerate(rings):
             self._ready[b] = False
             self._commanded[b] = np.nan
-            route_file = self._write_routes(int(b), positions[r], speeds[r])
+            route_file = self._write_routes(int(b), positions[r], speeds[r], start_lanes[r])
             options = self._options(route_file)
             try:
                 if self._conns[b] is None:
@@ -510,20 +615,26 @@ class _SumoWorldBase(RingSimulation):
                     self._conns[b].load(options)
                 conn = self._conns[b]
                 conn.simulationStep()  # inserts the vehicles; they do not move in it
-                for vid in self._ids:
+                for vid, keeps in zip(self._ids, keep[r].tolist()):
                     conn.vehicle.setSpeedMode(vid, SPEED_MODE)
-                    conn.vehicle.setLaneChangeMode(vid, LANE_CHANGE_MODE)
+                    conn.vehicle.setLaneChangeMode(
+                        vid, LANE_CHANGE_MODE if keeps else HUMAN_LANE_CHANGE_MODE)
                     conn.vehicle.subscribe(vid, vehicle_vars)
                 conn.simulation.subscribe(sim_vars)
                 present = set(conn.vehicle.getIDList())
                 inserted = [(conn.vehicle.getRoadID(vid), conn.vehicle.getLanePosition(vid),
-                             conn.vehicle.getSpeed(vid)) if vid in present else None
-                            for vid in self._ids]
+                             conn.vehicle.getSpeed(vid), conn.vehicle.getLaneIndex(vid))
+                            if vid in present else None for vid in self._ids]
             except Exception as exc:  # noqa: BLE001 - anything SUMO raises
                 self._fail(int(b), f"SUMO failed to start the episode: {exc}", exc)
             self._load_inserted(int(b), inserted)
             if not np.allclose(self._x[b], positions[r], rtol=0.0, atol=1e-9):
                 self._fail(int(b), "SUMO did not place the vehicles where asked")
+            if self.multilane:
+                if not np.array_equal(self._lane[b], start_lanes[r]):
+                    self._fail(int(b), "SUMO did not place the vehicles in the lanes asked")
+                self._keep[b] = keep[r]
+                self.lane_changes[b] = 0
             self._ready[b] = True
             self._steps[b] = 0
         self._state_changed()
@@ -532,9 +643,11 @@ class _SumoWorldBase(RingSimulation):
         for i, (vid, state) in enumerate(zip(self._ids, inserted)):
             if state is None or state[0] not in self._offsets:
                 self._fail(b, f"SUMO did not insert vehicle {vid} on the ring")
-            edge, lane_pos, speed = state
+            edge, lane_pos, speed, lane = state
             self._x[b, i] = self._offsets[edge] + lane_pos
             self._v[b, i] = speed
+            if self.multilane:
+                self._lane[b, i] = lane
         np.mod(self._x[b], self.scenario.ring_length_m, out=self._x[b])
         self._fuel[b] = 0.0
         self._co2[b] = 0.0
