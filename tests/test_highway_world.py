@@ -11,9 +11,10 @@ import pytest
 
 import carp_bench  # noqa: F401  (registers the Gymnasium ids)
 from carp_bench.envs.core import RingCore
-from carp_bench.experiments.lanes import traffic_statistics
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, scenario_backends, make_world
+from lane_agreement import (assert_same_traffic, lane_statistics, seed_means,
+                            step_the_env_a_little)
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
                                 reason="highway-env is not installed (carp-bench[highway])")
@@ -22,15 +23,9 @@ TWO_LANE = get_scenario("carp/RingTwoLane-v0")
 
 
 def test_the_gymnasium_env_runs_on_highway_env():
-    env = gym.make("carp/RingTwoLane-v0", backend="highway",
-                   scenario=TWO_LANE.replace(warmup_steps=100, horizon_steps=200))
-    obs, _ = env.reset(seed=3)
-    assert env.observation_space.contains(obs) and np.isfinite(obs).all()
-    for _ in range(4):
-        obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
-        assert env.observation_space.contains(obs) and np.isfinite(obs).all()
-        assert np.isfinite(reward) and not terminated
-    env.close()
+    step_the_env_a_little(gym.make("carp/RingTwoLane-v0", backend="highway",
+                                   scenario=TWO_LANE.replace(warmup_steps=100,
+                                                             horizon_steps=200)))
     assert backend_class("highway").max_lanes is None and "highway" in scenario_backends("carp/Highway-v0")
     assert "highway" not in scenario_backends("carp/Merge-v0")  # no merge lane there
 
@@ -91,26 +86,19 @@ def test_a_ring_that_is_not_active_does_not_move_and_bad_lanes_are_refused():
 SEEDS = np.arange(4)
 
 
-def _statistics(backend: str) -> dict[str, np.ndarray]:
-    return traffic_statistics(TWO_LANE, backend, SEEDS, horizon_steps=300)
-
-
 def _assert_agree(ref: dict, hw: dict) -> None:
     """Seed means of the two backends: mean speeds within 1 m/s, spreads within 1.5 m/s,
     standstill fractions within 0.12, warm-up lane-change rates within a factor 2, and
     the horizon's lane-change rates both below 0.3 per vehicle and minute (after the
     warm-up hardly anyone changes lanes on either)."""
-    m = {k: (ref[k].mean(), hw[k].mean()) for k in ref}
-    for key, tol in (("end_mean", 1.0), ("mean", 1.0), ("end_spread", 1.5),
-                     ("spread", 1.5), ("end_stopped", 0.12), ("stopped", 0.12)):
-        assert abs(m[key][0] - m[key][1]) <= tol, (key, m)
+    m = seed_means(ref, hw)
+    assert_same_traffic(m)
     assert 0.5 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 2.0, m
-    assert m["lc_rate"][0] < 0.3 and m["lc_rate"][1] < 0.3, m
 
 
 @pytest.fixture(scope="module")
 def highway_stats():
-    return _statistics("highway")
+    return lane_statistics("highway", TWO_LANE, SEEDS)
 
 
 @pytest.mark.slow
@@ -122,4 +110,4 @@ def test_highway_env_agrees_with_the_numpy_backend(highway_stats):
     swapped lanes about twice per vehicle in the first 10 s and the waves came late. The
     remaining differences: highway-env takes the last acceptable side lane, not the better
     one, and a vehicle decides again only when its (continuous) change is done."""
-    _assert_agree(_statistics("numpy"), highway_stats)
+    _assert_agree(lane_statistics("numpy", TWO_LANE, SEEDS), highway_stats)

@@ -35,34 +35,48 @@ def traffic_statistics(scenario, backend: str, seeds: Sequence[int], horizon_ste
     from carp_bench.envs.core import RingCore
     from carp_bench.scenarios import get_scenario
 
+    from carp_bench.world import backend_class
+
     sc = get_scenario(scenario)
     seeds = np.asarray(seeds)
     start = time.perf_counter()
-    core = RingCore(sc, batch_size=len(seeds), backend=backend)
-    core.reset(np.arange(len(seeds)), seeds)
-    w = core.world
-    v = w.speeds_mps
-    stats = {"end_mean": v.mean(1), "end_spread": v.std(1), "end_stopped": (v < 0.5).mean(1),
-             "warm_lc_rate": w.lane_changes / sc.num_vehicles
-             / (sc.warmup_steps * sc.step_s / 60)}
-    warm_changes = w.lane_changes.copy()
-    mean, spread, stopped = [], [], []
-    for _ in range(horizon_steps):
-        core.step(np.full((len(seeds), 1), advice_mps))
-        v = w.speeds_mps
-        mean.append(v.mean(1))
-        spread.append(v.std(1))
-        stopped.append((v < 0.5).mean(1))
-    if core.collided.any():
-        raise RuntimeError(f"collisions on backend={backend!r} in seeds "
-                           f"{list(seeds[core.collided])}")
-    stats.update(mean=np.mean(mean, 0), spread=np.mean(spread, 0), stopped=np.mean(stopped, 0),
-                 lc_rate=(w.lane_changes - warm_changes) / sc.num_vehicles
-                 / (horizon_steps * sc.step_s / 60))
-    core.close()
-    out = {k: np.asarray(v, dtype=float) for k, v in stats.items()}
+    per_world = backend_class(backend).max_batch_size or len(seeds)  # libsumo: one ring
+    parts = [_statistics(RingCore(sc, batch_size=len(chunk), backend=backend), chunk,
+                         horizon_steps, advice_mps)
+             for chunk in np.array_split(seeds, -(-len(seeds) // per_world))]
+    out = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
     out["wall_s"] = np.asarray(time.perf_counter() - start)
     return out
+
+
+def _statistics(core, seeds: np.ndarray, horizon_steps: int,
+                advice_mps: float) -> dict[str, np.ndarray]:
+    sc, w = core.scenario, core.world
+    try:
+        core.reset(np.arange(len(seeds)), seeds)
+        v = w.speeds_mps
+        stats = {"end_mean": v.mean(1), "end_spread": v.std(1),
+                 "end_stopped": (v < 0.5).mean(1),
+                 "warm_lc_rate": w.lane_changes / sc.num_vehicles
+                 / (sc.warmup_steps * sc.step_s / 60)}
+        warm_changes = w.lane_changes.copy()
+        mean, spread, stopped = [], [], []
+        for _ in range(horizon_steps):
+            core.step(np.full((len(seeds), 1), advice_mps))
+            v = w.speeds_mps
+            mean.append(v.mean(1))
+            spread.append(v.std(1))
+            stopped.append((v < 0.5).mean(1))
+        if core.collided.any():
+            raise RuntimeError(f"collisions on backend={core.backend!r} in seeds "
+                               f"{list(seeds[core.collided])}")
+        stats.update(mean=np.mean(mean, 0), spread=np.mean(spread, 0),
+                     stopped=np.mean(stopped, 0),
+                     lc_rate=(w.lane_changes - warm_changes) / sc.num_vehicles
+                     / (horizon_steps * sc.step_s / 60))
+    finally:
+        core.close()
+    return {k: np.asarray(v, dtype=float) for k, v in stats.items()}
 
 
 def format_statistics(per_backend: dict[str, dict[str, np.ndarray]]) -> str:
@@ -81,8 +95,8 @@ def main() -> None:
     sid, seeds = "carp/RingTwoLane-v0", range(8)
     results = {}
     for backend in scenario_backends(sid):
-        if backend in ("traci",):
-            continue  # the same SUMO as "sumo", one process per ring
+        if backend == "traci":
+            continue  # the same SUMO as "sumo", over a socket
         results[backend] = traffic_statistics(sid, backend, seeds)
         print(f"{backend}: {float(results[backend]['wall_s']):.1f} s", flush=True)
     print(f"\n{sid}, seeds 0-7, 300 horizon steps with one advised vehicle at 9 m/s\n")

@@ -1,0 +1,47 @@
+"""Traffic statistics of a multi-lane scenario on one backend, for the tests that hold a
+backend's lane changes to the numpy world's (``tests/test_highway_world.py``,
+``tests/test_sumo.py``; no tests here)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from carp_bench.experiments.lanes import traffic_statistics
+
+#: Mean speed, spread and standstill fraction, at the end of the warm-up and over the
+#: horizon: the largest difference of seed means two backends may show [m/s, m/s, -].
+TRAFFIC_TOLERANCES = (("end_mean", 1.0), ("mean", 1.0), ("end_spread", 1.5),
+                      ("spread", 1.5), ("end_stopped", 0.12), ("stopped", 0.12))
+
+
+def lane_statistics(backend: str, scenario, seeds, horizon: int = 300) -> dict[str, np.ndarray]:
+    """:func:`carp_bench.experiments.lanes.traffic_statistics` (per seed, at the end of the
+    warm-up and over ``horizon`` steps with one advised vehicle at 9 m/s)."""
+    return traffic_statistics(scenario, backend, seeds, horizon_steps=horizon)
+
+
+def seed_means(ref: dict, other: dict) -> dict[str, tuple[float, float]]:
+    """``{statistic: (mean over ref's seeds, mean over other's seeds)}``."""
+    return {k: (float(ref[k].mean()), float(other[k].mean())) for k in ref}
+
+
+def assert_same_traffic(m: dict[str, tuple[float, float]]) -> None:
+    """The seed means of :data:`TRAFFIC_TOLERANCES` agree, and after the warm-up both
+    backends change lanes rarely (below 0.3 changes per vehicle and minute)."""
+    for key, tol in TRAFFIC_TOLERANCES:
+        assert abs(m[key][0] - m[key][1]) <= tol, (key, m)
+    assert m["lc_rate"][0] < 0.3 and m["lc_rate"][1] < 0.3, m
+
+
+def step_the_env_a_little(env, seed: int = 3, steps: int = 4) -> None:
+    """Reset a Gymnasium env and take ``steps`` random actions: observations in the space
+    and finite, rewards finite, no termination; the env is closed afterwards."""
+    try:
+        obs, _ = env.reset(seed=seed)
+        assert env.observation_space.contains(obs) and np.isfinite(obs).all()
+        for _ in range(steps):
+            obs, reward, terminated, _truncated, _ = env.step(env.action_space.sample())
+            assert env.observation_space.contains(obs) and np.isfinite(obs).all()
+            assert np.isfinite(reward) and not terminated
+    finally:
+        env.close()
