@@ -121,8 +121,10 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
 
 def _trained_manifest(root: Path) -> None:
     """A folder of a trained baseline (``d<δ>/config.json``, as ``reproduce table1
-    --from-scratch`` writes) without a manifest gets one of kind ``trained``, named after
-    the folder and its parent (e.g. ``scratch-rp``), for the hold lengths it holds."""
+    --from-scratch`` and ``train --out`` write) without a manifest gets one of kind
+    ``trained``, named after the folder and its parent (e.g. ``scratch-rp``), for the hold
+    lengths it holds and the scenario it was trained on."""
+    import json
     import re
 
     from carp_bench.leaderboard.submission import write_manifest
@@ -134,8 +136,10 @@ def _trained_manifest(root: Path) -> None:
     if not holds:
         return
     name = re.sub(r"[^A-Za-z0-9_.-]", "-", f"{root.resolve().parent.name}-{root.name}")[:64]
+    config = json.loads((root / f"d{holds[0]}" / "config.json").read_text())
     write_manifest(root, name=name, authors=["carp-bench user"],
-                   contact="https://github.com/carp-bench/carp-bench", scenario="carp/Ring-v0",
+                   contact="https://github.com/carp-bench/carp-bench",
+                   scenario=config.get("scenario", "carp/Ring-v0"),
                    hold_steps=holds, kind="trained",
                    policy={str(h): {"path": f"d{h}"} for h in holds},
                    description=f"Trained from scratch ({root.name}); edit this manifest's "

@@ -10,7 +10,8 @@ from dataclasses import asdict
 from pathlib import Path
 
 from carp_bench.cli.common import (
-    Command, add_hold_steps, add_progress, add_seed, nonnegative_int, positive_int,
+    Command, add_hold_steps, add_progress, add_scenario, add_seed, nonnegative_int,
+    positive_int,
 )
 
 __all__ = ["COMMANDS"]
@@ -41,7 +42,13 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs")
     p.add_argument("--ship", action="store_true",
-                   help="copy the result into the package's shipped baselines")
+                   help="copy the result into the package's shipped baselines (carp/Ring-v0 "
+                        "only: the shipped weights are the ring's)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="also write the result as a self-contained folder OUT/d<δ>/ (base "
+                        "PCP inside): what `carp-bench evaluate --trained` and a leaderboard "
+                        "submission of kind trained take")
+    add_scenario(p, help="scenario of the training rings (pcp, rp, ta-rp, perp)")
     add_progress(p)
 
 
@@ -75,10 +82,16 @@ def _run_train(args) -> int:
                 print(f"shipped to {dest}")
         return 0
 
+    from carp_bench.baselines import SHIPPED_SCENARIO
+
+    if args.ship and args.scenario != SHIPPED_SCENARIO:
+        raise ValueError(f"--ship is for {SHIPPED_SCENARIO} only (got --scenario "
+                         f"{args.scenario}); use --out DIR for a trained folder")
     seeds = args.seeds or [args.seed]
     results = []
     for seed in seeds:
-        kw = dict(hold_steps=args.hold_steps, seed=seed, backend=args.backend)
+        kw = dict(hold_steps=args.hold_steps, seed=seed, backend=args.backend,
+                  scenario=args.scenario)
         if args.num_envs:
             kw["num_envs"] = args.num_envs
         if args.algo:
@@ -104,6 +117,12 @@ def _run_train(args) -> int:
         print(f"best seed: {best['path']}")
     if args.ship:
         print(f"shipped to {ship(Path(best['path']), args.what, args.hold_steps)}")
+    if args.out:
+        from carp_bench.training.rl import export_self_contained
+
+        dest = export_self_contained(Path(best["path"]), args.out / f"d{args.hold_steps}",
+                                     Path(args.base) if args.base else None)
+        print(f"wrote {dest}")
     return 0
 
 

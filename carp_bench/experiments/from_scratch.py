@@ -117,7 +117,7 @@ def _train_dti(out: Path, trait: str, d: int, budget: ScratchBudget, progress: b
 def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
                     progress: bool) -> dict:
     from carp_bench.training.configs import ResidualConfig
-    from carp_bench.training.rl import ship, train_rl
+    from carp_bench.training.rl import export_self_contained, train_rl
 
     dti = {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
     cfg = ResidualConfig(variant=variant, hold_steps=d, seed=0, num_envs=budget.num_envs,
@@ -125,24 +125,10 @@ def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
                          eval_episodes=budget.validation_episodes)
     cfg.total_timesteps = _timesteps(budget.residual_updates, cfg.num_envs, d, cfg.n_steps)
     res = train_rl(cfg, out / "runs", resume=True, progress=progress)
-    dest = ship(Path(res["path"]), variant, d, dest_root=out)
     # Self-contained: the base PCP and the DTI models inside the folder, named relative
     # to it, so the folder is a complete (and hashable) leaderboard submission.
-    _copy_dir(out / "pcp" / f"d{d}", dest / "base")
-    config = json.loads((dest / "config.json").read_text())
-    config["base_path"] = "base"
-    config["dti_paths"] = {}
-    for t in dti:
-        _copy_dir(Path(dti[t]), dest / f"dti-{t}")
-        config["dti_paths"][t] = f"dti-{t}"
-    (dest / "config.json").write_text(json.dumps(config, indent=1))
+    export_self_contained(Path(res["path"]), out / variant / f"d{d}", out / "pcp" / f"d{d}", dti)
     return {"validation_cf": res["validation"].get("cf")}
-
-
-def _copy_dir(src: Path, dest: Path) -> None:
-    if dest.exists():
-        shutil.rmtree(dest)
-    shutil.copytree(src, dest, ignore=shutil.ignore_patterns("latents.safetensors"))
 
 
 def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:

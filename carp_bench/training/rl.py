@@ -280,6 +280,36 @@ def select_best(runs: list[dict]) -> dict:
     return max(runs, key=lambda r: r["validation"]["cf"]["mean"])
 
 
+def export_self_contained(run: Path, dest: Path, base_dir: Path | None = None,
+                          dti_dirs: dict[str, str] | None = None) -> Path:
+    """Copy a run's policy to ``dest`` with the base PCP (a residual's; ``base_dir``, default
+    the shipped one of its δ) and DTI models (``dti_dirs`` by trait) inside it, named
+    relative to it in ``config.json``: a complete, hashable folder that ``carp-bench
+    evaluate --trained`` and a leaderboard submission of kind ``trained`` take."""
+    dest = Path(dest)
+    dest.mkdir(parents=True, exist_ok=True)
+    for f in ("policy.safetensors", "config.json", "summary.json"):
+        if (Path(run) / f).is_file():
+            shutil.copy2(Path(run) / f, dest / f)
+    config = json.loads((dest / "config.json").read_text())
+    if config.get("kind") != "pcp":
+        base = Path(base_dir) if base_dir else baseline_dir("pcp", int(config["hold_steps"]))
+        _copy_dir(base, dest / "base")
+        config["base_path"] = "base"
+        config["dti_paths"] = {}
+        for t, folder in (dti_dirs or {}).items():
+            _copy_dir(Path(folder), dest / f"dti-{t}")
+            config["dti_paths"][t] = f"dti-{t}"
+    (dest / "config.json").write_text(json.dumps(config, indent=1))
+    return dest
+
+
+def _copy_dir(src: Path, dest: Path) -> None:
+    if dest.exists():
+        shutil.rmtree(dest)
+    shutil.copytree(src, dest, ignore=shutil.ignore_patterns("latents.safetensors"))
+
+
 def ship(run: Path, name: str, hold_steps: int, dest_root: Path | None = None) -> Path:
     """Copy a run's ``policy.safetensors`` and ``config.json`` to the shipped baselines."""
     dest = Path(dest_root) / name / f"d{hold_steps}" if dest_root else baseline_dir(name, hold_steps)
