@@ -91,8 +91,10 @@ def test_cf_by_offset_agrees_with_each_results_overall_cf():
     from carp_bench.leaderboard.render import load_results
 
     results = load_results(Path(__file__).resolve().parents[1] / "leaderboards")
-    table = cf_by_offset(results)
-    for r in results:
+    table = cf_by_offset(results)  # carp/Ring-v0's, the only board with the paper's table
+    ring = [r for r in results if r["scenario"] == "carp/Ring-v0"]
+    assert len(ring) >= 8 and len(ring) < len(results)  # the other boards are left out
+    for r in ring:
         for d in (50, 70, 100):
             cells = table[r["submission"]["name"]][d]
             assert sorted(cells) == sorted(OFFSETS_MPS)

@@ -216,12 +216,15 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -
     return written
 
 
-def cf_by_offset(results: list[dict], holds=HOLDS) -> dict:
+def cf_by_offset(results: list[dict], holds=HOLDS, scenario: str = "carp/Ring-v0") -> dict:
     """``{policy: {delta: {offset: {"mean", "std", "episodes"}}}}``: CF per driver offset,
-    from the per-trait aggregates of leaderboard results (one result per policy, e.g.
-    :func:`carp_bench.leaderboard.render.load_results`)."""
+    from the per-trait aggregates of ``scenario``'s leaderboard results (one result per
+    policy, e.g. :func:`carp_bench.leaderboard.render.load_results`; other scenarios'
+    results are left out)."""
     out: dict = {}
     for r in results:
+        if r["scenario"] != scenario:
+            continue
         name = r["submission"]["name"]
         for d in holds:
             entry = r["results"].get(str(d))
