@@ -6,9 +6,13 @@
   (seed 0) with no advice and with constant advice (the OSL speed, offset-0 driver);
 * ``osl_sweep.png``: the OSL sweep curve (10 episodes per speed);
 * ``speed_time_<Scenario>.png`` for the roads of several lanes (no advice, seed 0) and
-  ``roads.png``: each road from above at the end of its warm-up (the ``rgb_array`` frame).
+  ``roads.png``: each road from above at the end of its warm-up (the ``rgb_array`` frame);
+* ``highway_render.png``: carp/RingTwoLane-v0 on ``backend="highway"`` drawn by
+  highway-env's renderer (its ``rgb_array`` frame) after the warm-up and 6 holds (300
+  steps) of constant OSL advice, the advised vehicle green, its speed and advice written on it.
 
-``python benchmarks/figures.py roads`` makes only the last two kinds.
+``python benchmarks/figures.py roads`` makes only the last three kinds;
+``python benchmarks/figures.py highway`` only the last (it needs carp-bench[highway]).
 """
 
 from __future__ import annotations
@@ -62,11 +66,34 @@ def roads() -> None:
     Image.fromarray(np.concatenate(frames, axis=1)).save(OUT / "roads.png", optimize=True)
 
 
+def highway_render(holds: int = 6, seed: int = 0) -> None:
+    """highway-env's picture of carp/RingTwoLane-v0 on backend highway (seed ``seed``)
+    after the warm-up and ``holds`` holds of 50 steps of 0.1 s of constant advice at
+    the OSL speed, offset-0 driver."""
+    from PIL import Image
+
+    sid = "carp/RingTwoLane-v0"
+    OUT.mkdir(exist_ok=True)
+    env = RingAdvisorVectorEnv(num_envs=1, scenario=sid, hold_steps=50, advice_levels=None,
+                               backend="highway", render_mode="rgb_array",
+                               driver_traits=DriverTraits(reaction_time_s=2.0, offset_mps=0.0))
+    env.reset(seed=[seed])
+    for _ in range(holds):
+        env.advise(np.array([get_scenario(sid).osl_speed_mps]))
+    Image.fromarray(env.render()[0]).save(OUT / "highway_render.png", optimize=True)
+    env.close()
+
+
 def main() -> None:
     import sys
 
+    if sys.argv[1:] == ["highway"]:
+        highway_render()
+        print(f"wrote figures to {OUT}")
+        return
     if sys.argv[1:] == ["roads"]:
         roads()
+        highway_render()
         print(f"wrote figures to {OUT}")
         return
     OUT.mkdir(exist_ok=True)
@@ -79,6 +106,7 @@ def main() -> None:
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])
     plot_osl_curve(curve, best, OUT / "osl_sweep.png", "OSL sweep, carp/Ring-v0")
     roads()
+    highway_render()
     print(f"wrote figures to {OUT}")
 
 

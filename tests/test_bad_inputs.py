@@ -118,7 +118,7 @@ def test_render_mode_human_needs_a_backend_with_a_gui():
     with pytest.raises(ValueError, match="render_mode='human' is invalid for backend='numpy'; "
                                          "allowed: \\[None, 'rgb_array'\\]; 'human' is the "
                                          "simulator's GUI, on a backend with one: "
-                                         "\\['sumo', 'traci'\\]"):
+                                         "\\['highway', 'sumo', 'traci'\\]"):
         gym.make("carp/Ring-v0", render_mode="human")
     with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numpy'; "
                                          "allowed: \\[None, 'rgb_array'\\]"):

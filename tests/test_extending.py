@@ -168,6 +168,9 @@ def test_capabilities_read_without_building_a_world():
     assert (traci.max_batch_size, traci.supports_gui, traci.measures_emissions) == (16, True, True)
     numpy_world = backend_class("numpy")
     assert not numpy_world.supports_gui and not numpy_world.measures_emissions
+    assert numpy_world.frame_shape is None  # the views draw ring_frame
+    highway = backend_class("highway")  # highway-env's own picture, and its window
+    assert (highway.supports_gui, highway.frame_shape) == (True, (150, 600, 3))
     with pytest.raises(ValueError, match="backend='nope' is unknown; allowed: \\['highway', "
                                          "'numba', 'numpy', 'sumo', 'traci'\\]"):
         backend_class("nope")
@@ -248,7 +251,8 @@ def test_gui_follows_supports_gui(registries):
     register_backend("toy-gui", "toy_backend:GuiToyRingWorld")
     assert render_gui(None, "toy") is False
     with pytest.raises(ValueError, match="needs a backend that supports one; allowed: "
-                                         "\\['sumo', 'toy-gui', 'traci'\\]; got backend='toy'"):
+                                         "\\['highway', 'sumo', 'toy-gui', 'traci'\\]; "
+                                         "got backend='toy'"):
         render_gui("human", "toy")
     with pytest.raises(ValueError, match="gui=True needs a backend that supports a GUI"):
         make_world("toy", short_ring(), gui=True)

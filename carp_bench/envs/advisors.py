@@ -48,15 +48,15 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
 
     ## Rendering
     As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`: ``"rgb_array"`` on every
-    backend, ``"human"`` (sumo-gui) on a backend with a GUI; ``metadata["render_modes"]``
-    is this instance's.
+    backend, ``"human"`` (sumo-gui, highway's pygame window) on a backend with a GUI;
+    ``metadata["render_modes"]`` is this instance's.
 
     ## Arguments
     As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options;
     ``observe_previous_advice=True`` appends the advisor's advice in force / 35 (0 before
     the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
     observation; ``max_cycles`` (holds after which every agent is truncated, int >= 1;
-    None: the horizon); ``render_mode`` (None, "rgb_array", or "human" with a SUMO
+    None: the horizon); ``render_mode`` (None, "rgb_array", or "human" with a GUI
     backend).
     """
 
@@ -160,8 +160,10 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         return info
 
     def render(self) -> np.ndarray | None:
-        """``render_mode="rgb_array"``: the ring from above, ``(256, 256, 3)`` ``uint8``,
-        the advised vehicles highlighted; otherwise None (``"human"``: sumo-gui is live)."""
+        """``render_mode="rgb_array"``: ring 0's picture, as
+        :meth:`~carp_bench.envs.parallel.CarpRingParallelEnv.render`'s (``(256, 256, 3)``,
+        or the backend's own shape: :func:`carp_bench.envs.render.frame_shape`);
+        otherwise None (``"human"``: the GUI is live)."""
         if self.render_mode != "rgb_array":
             return None
         return self.core.frame(0)

@@ -174,6 +174,9 @@ class RingCore:
         self._all_rings = np.ones(B, dtype=bool)
         self._update_action_term()
         self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
+        #: With gui=True on a backend that draws its own pictures (``frame_shape``), ring
+        #: 0's picture is redrawn into the backend's window after the reset and every step.
+        self._live = bool(gui) and type(self.world).frame_shape is not None
 
     # ------------------------------------------------------------------ reset
     def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
@@ -239,6 +242,7 @@ class RingCore:
             steps = np.where(active, sc.warmup_steps, 0)
             run_fused_hold(self, self.advice, steps, warmup=True)
             self.done[rings] = self.collided[rings]
+            self._show()
             return None
         if record_warmup:
             warm = {"positions_m": np.zeros((sc.warmup_steps + 1, len(rings), N)),
@@ -253,6 +257,7 @@ class RingCore:
             self._record(w + 1, active)
             self.collided |= self.world.collisions() & active
         self.done[rings] = self.collided[rings]
+        self._show()
         return warm
 
     # ------------------------------------------------------------------ observations
@@ -324,7 +329,9 @@ class RingCore:
             # the whole hold in one compiled call (carp_bench.envs.kernel)
             before = self.advice.copy()
             self.set_advice(advice_mps, rings)
-            return run_fused_hold(self, before, steps)
+            terms = run_fused_hold(self, before, steps)
+            self._show()
+            return terms
         shape = (self.batch_size, self.num_advised)
         sums = {name: np.zeros(shape) for name in HOLD_TERMS}
         taken = np.zeros(self.batch_size)
@@ -402,6 +409,7 @@ class RingCore:
         terms["pc"] = terms["ego_speed"]
         terms["reward"] = terms[self.reward]
         self.last_terms = terms
+        self._show()
         return terms
 
     def _advance(self, active: np.ndarray, ego_commands: np.ndarray | None) -> None:
@@ -472,12 +480,22 @@ class RingCore:
                 "step_s": self.scenario.step_s}
 
     def frame(self, b: int = 0) -> np.ndarray:
-        """Ring ``b`` from above (:func:`~carp_bench.envs.render.ring_frame`), the advised
-        vehicles highlighted."""
+        """Ring ``b``'s picture, the advised vehicles highlighted: the backend's own
+        (:meth:`~carp_bench.world.RingSimulation.render_frame`, told the advised vehicles
+        and the advice in force) where its class has a ``frame_shape``, else the ring from
+        above (:func:`~carp_bench.envs.render.ring_frame`, ``(256, 256, 3)``). The shape is
+        :func:`~carp_bench.envs.render.frame_shape` of the backend."""
         w, sc = self.world, self.scenario
+        if type(w).frame_shape is not None:
+            return w.render_frame(b, self.ego_idx[b], self.advice[b])
         return ring_frame(w.positions_m[b], sc.ring_length_m, self.ego_idx[b], w.speeds_mps[b],
                           sc.v_max_mps, lanes=w.lanes[b], num_lanes=sc.num_lanes,
                           merge_lane_m=sc.merge_lane_m)
+
+    def _show(self) -> None:
+        """Redraw ring 0 into the backend's window (gui=True on a backend that draws)."""
+        if self._live:
+            self.frame(0)
 
     def close(self) -> None:
         self.world.close()

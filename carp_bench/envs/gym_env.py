@@ -38,7 +38,7 @@ class _AdvisorView:
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
 
     def _frame(self, b: int) -> np.ndarray:
-        """Ring ``b`` from above (:func:`~carp_bench.envs.render.ring_frame`)."""
+        """Ring ``b``'s picture (:meth:`~carp_bench.envs.core.RingCore.frame`)."""
         return self.core.frame(b)
 
     def _observe(self) -> np.ndarray:
@@ -106,9 +106,10 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     :class:`~carp_bench.behaviour.DriverTraits`), ``observe_traits`` (bool),
     ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
     ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
-    trajectory, see :meth:`trajectory`), ``render_mode`` (None; "rgb_array": a top-down
-    picture of the ring, on every backend; or "human": sumo-gui shows the ring live, which
-    needs ``backend="sumo"`` or ``"traci"`` and a display). ``metadata["render_modes"]``
+    trajectory, see :meth:`trajectory`), ``render_mode`` (None; "rgb_array": a picture of
+    the ring, on every backend (see :meth:`render`); or "human": the simulator's GUI shows
+    the ring live, which needs a backend with one, ``"sumo"``, ``"traci"`` (sumo-gui) or
+    ``"highway"`` (a pygame window), and a display). ``metadata["render_modes"]``
     lists what this instance's backend can do; ``metadata["render_fps"]`` is steps (holds)
     per second of simulated time.
 
@@ -130,9 +131,12 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         self._seeder = EpisodeSeeder()
 
     def render(self) -> np.ndarray | None:
-        """``render_mode="rgb_array"``: the ring from above, ``(256, 256, 3)`` ``uint8``,
-        the advised vehicle highlighted. ``"human"``: sumo-gui shows the ring live, and
-        this returns None; so does ``render_mode=None``."""
+        """``render_mode="rgb_array"``: ring 0's picture, ``uint8``, the advised vehicle
+        highlighted: ``(256, 256, 3)`` from above, or the backend's own where it draws one
+        (highway: highway-env's, ``(150, 600, 3)``; see
+        :func:`carp_bench.envs.render.frame_shape`).
+        ``"human"``: the backend's GUI shows the ring live (sumo-gui, or highway's pygame
+        window), and this returns None; so does ``render_mode=None``."""
         return self._frame(0) if self.render_mode == "rgb_array" else None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -291,8 +295,9 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         return out
 
     def render(self) -> tuple[np.ndarray, ...] | None:
-        """``render_mode="rgb_array"``: one top-down picture per env (``(256, 256, 3)``
-        ``uint8`` each); otherwise None."""
+        """``render_mode="rgb_array"``: one picture per env, each as
+        :class:`RingAdvisorEnv`'s (``(256, 256, 3)`` ``uint8``, or the backend's own
+        shape, :func:`carp_bench.envs.render.frame_shape`); otherwise None."""
         if self.render_mode != "rgb_array":
             return None
         return tuple(self._frame(b) for b in range(self.num_envs))

@@ -92,16 +92,20 @@ class CarpRingParallelEnv(ParallelEnv):
     (``cf``, ``mu``, ``sigma``, ...) and the system's.
 
     ## Rendering
-    ``render_mode="rgb_array"`` (every backend): ``render()`` returns a top-down picture
-    of the ring, ``(256, 256, 3)`` ``uint8``, the advised vehicles highlighted
-    (:func:`carp_bench.envs.render.ring_frame`). ``render_mode="human"``: sumo-gui shows
-    the ring live, on a backend that has a GUI (``"sumo"``, ``"traci"``).
+    ``render_mode="rgb_array"`` (every backend): ``render()`` returns a picture of the
+    ring, ``uint8``, the advised vehicles highlighted: from above, ``(256, 256, 3)``
+    (:func:`carp_bench.envs.render.ring_frame`), or the backend's own where it draws one
+    (``"highway"``: highway-env's renderer following the first advised vehicle, its
+    advice and speed written on it, ``(150, 600, 3)``); the shape is
+    :func:`carp_bench.envs.render.frame_shape`. ``render_mode="human"``: the simulator's
+    GUI shows the ring live, on a backend that has one (``"sumo"``, ``"traci"``: sumo-gui;
+    ``"highway"``: a pygame window of the ``rgb_array`` picture, redrawn every step).
     ``metadata["render_modes"]`` lists what this instance's backend can do.
 
     ## Arguments
     ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1) or
     ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
-    one), ``reward``, ``render_mode`` (None, "rgb_array", or "human" with a SUMO backend),
+    one), ``reward``, ``render_mode`` (None, "rgb_array", or "human" with a GUI backend),
     ``max_cycles`` (steps of 0.1 s after which every agent is truncated, int >= 1; None:
     the scenario's horizon),
     ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
@@ -259,9 +263,12 @@ class CarpRingParallelEnv(ParallelEnv):
         return infos
 
     def render(self) -> np.ndarray | None:
-        """``render_mode="rgb_array"``: the ring from above, ``(256, 256, 3)`` ``uint8``,
-        the advised vehicles highlighted. ``"human"``: sumo-gui shows the ring live, and
-        this returns None; so does ``render_mode=None``."""
+        """``render_mode="rgb_array"``: ring 0's picture, ``uint8``, the advised vehicles
+        highlighted: ``(256, 256, 3)`` from above, or the backend's own where it draws one
+        (highway: highway-env's, ``(150, 600, 3)``; see
+        :func:`carp_bench.envs.render.frame_shape`).
+        ``"human"``: the backend's GUI shows the ring live (sumo-gui, or highway's pygame
+        window), and this returns None; so does ``render_mode=None``."""
         if self.render_mode != "rgb_array":
             return None
         return self.core.frame(0)

@@ -1,11 +1,22 @@
 """Render modes of the views, and a top-down picture of a ring drawn with numpy alone.
 
-Every view renders ``"rgb_array"`` on every backend: :func:`ring_frame` draws the ring
-seen from above, each vehicle a dot on a circle (one circle a lane) (coloured by its speed, red at
-standstill to blue at the speed limit) and the advised vehicles larger, black with a
-yellow ring. ``"human"`` is the simulator's own live GUI (sumo-gui, which needs a
-display: ``$DISPLAY``, e.g. under ``xvfb-run``) and exists only on a backend whose class
-``supports_gui``. A view's ``metadata["render_modes"]`` is therefore set per instance
+Every view renders ``"rgb_array"`` on every backend, one picture of ring 0 (the vector
+env: one per ring) of the shape :func:`frame_shape` gives for the backend:
+
+* where the backend's class has a ``frame_shape`` (``backend="highway"``: ``(150, 600,
+  3)``), the backend's own picture, told the advised vehicles and the advice in force
+  (:meth:`carp_bench.world.RingSimulation.render_frame`; on highway, highway-env's road
+  and vehicle graphics following the advised vehicle, the advised vehicles green, the
+  advice and its speed written at the top: :mod:`carp_bench.world.highway_graphics`);
+* elsewhere :func:`ring_frame`, ``(256, 256, 3)``: the ring seen from above, each vehicle
+  a dot on a circle (one circle a lane) (coloured by its speed, red at standstill to blue
+  at the speed limit) and the advised vehicles larger, black with a yellow ring.
+
+``"human"`` is the simulator's own live GUI and exists only on a backend whose class
+``supports_gui``: sumo-gui on ``sumo``/``traci``, a pygame window of the same picture as
+``rgb_array`` on ``highway`` (redrawn after every step). Both need a display
+(``$DISPLAY``, e.g. under ``xvfb-run``; pygame also draws into none with
+``SDL_VIDEODRIVER=dummy``). A view's ``metadata["render_modes"]`` is therefore set per instance
 from its backend (:func:`render_modes`); the class-level metadata lists
 every mode some backend has (:data:`ALL_RENDER_MODES`), so ``gymnasium.make`` passes
 ``render_mode="human"`` on to the view, which refuses it where the backend has no GUI.
@@ -16,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["ALL_RENDER_MODES", "render_modes", "check_render_mode", "ring_frame",
-           "FRAME_SIZE_PX"]
+           "FRAME_SIZE_PX", "frame_shape"]
 
 #: Every render mode some backend supports (the views' class-level metadata).
 ALL_RENDER_MODES = ("human", "rgb_array")
@@ -37,6 +48,15 @@ def render_modes(backend: str) -> list[str]:
     from carp_bench.world import backend_class
 
     return ["rgb_array"] + (["human"] if backend_class(backend).supports_gui else [])
+
+
+def frame_shape(backend: str) -> tuple[int, int, int]:
+    """``(height, width, 3)`` of a view's ``rgb_array`` picture on ``backend``: its class's
+    ``frame_shape`` where it draws its own, else :func:`ring_frame`'s ``(256, 256, 3)``."""
+    from carp_bench.world import backend_class
+
+    own = backend_class(backend).frame_shape
+    return tuple(own) if own is not None else (FRAME_SIZE_PX, FRAME_SIZE_PX, 3)
 
 
 def check_render_mode(render_mode, backend: str) -> str | None:

@@ -33,7 +33,10 @@ consults these, never a backend's name:
 * ``max_lanes`` - the most lanes a scenario may have on it (``None``: no limit);
 * ``supports_merge_lane`` - whether it simulates a merge lane (``Scenario.merge_lane_m``);
 * ``measures_emissions`` - whether :meth:`RingSimulation.extra_metrics` gives each
-  vehicle's ``fuel_mg`` and ``co2_mg`` of the last step [mg].
+  vehicle's ``fuel_mg`` and ``co2_mg`` of the last step [mg];
+* ``frame_shape`` - the ``(height, width, 3)`` of the backend's own picture of a ring
+  (:meth:`RingSimulation.render_frame`, the views' ``rgb_array``); ``None``: it draws none,
+  and the views draw :func:`carp_bench.envs.render.ring_frame` instead.
 """
 
 from __future__ import annotations
@@ -84,6 +87,9 @@ class RingSimulation(abc.ABC):
     fused_hold: bool = False
     #: Why ``max_batch_size`` is what it is, and what to do instead (error messages).
     batch_limit_note: str = ""
+    #: ``(height, width, 3)`` of :meth:`render_frame`'s pictures; ``None``: no picture of
+    #: its own (the views draw :func:`carp_bench.envs.render.ring_frame`).
+    frame_shape: tuple[int, int, int] | None = None
 
     @classmethod
     def simulates(cls, scenario: Scenario) -> bool:
@@ -122,6 +128,17 @@ class RingSimulation(abc.ABC):
 
         ``active`` is an optional boolean mask ``(B,)``; inactive rings do not move.
         """
+
+    def render_frame(self, b: int, advised, advice_mps) -> np.ndarray:
+        """The backend's own picture of ring ``b`` (only where ``frame_shape`` is set),
+        ``frame_shape`` ``uint8`` RGB; with ``gui=True`` it is also shown in the window.
+
+        The world knows no advice, so the caller says what to mark: ``advised``, the
+        indices of the advised vehicles ``(k,)``, and ``advice_mps``, the advice in force
+        for each ``(k,)`` [m/s] (NaN: none).
+        """
+        raise NotImplementedError(f"backend={self.name!r} draws no picture of its own "
+                                  "(frame_shape is None)")
 
     # Backends keep the state in these two (B, N) arrays, updated in place (and, on
     # several lanes, each vehicle's lane in the int array _lane).

@@ -55,6 +55,14 @@ onto or under another vehicle of its new lane in the shared coordinate is undone
 of the reported lane since each ring's reset (an abort counts as a change back).
 
 Nothing here draws a random number: one state gives one next state.
+
+Pictures. :meth:`HighwayRingWorld.render_frame` draws a ring with highway-env's renderer
+(:mod:`carp_bench.world.highway_graphics`: its road and vehicle graphics, pygame, offscreen),
+``(150, 600, 3)``, following the first advised vehicle, the advised vehicles green, the
+advice in force written at the top; that is the views' ``rgb_array`` on this backend. With
+``gui=True`` (``render_mode="human"``) the constructor opens a pygame window and every
+:meth:`render_frame` of ring 0 is shown in it; :meth:`close` closes it. pygame needs a
+display for the window (``$DISPLAY``, or ``SDL_VIDEODRIVER=dummy`` to draw into none).
 """
 
 from __future__ import annotations
@@ -146,11 +154,15 @@ class HighwayRingWorld(RingSimulation):
                         "of many rings is no faster than as many one-ring worlds; for "
                         "more rings run several worlds, e.g. one per process")
     max_lanes = None
-    supports_gui = False
+    supports_gui = True
     measures_emissions = False
+    frame_shape = (150, 600, 3)
 
-    def __init__(self, scenario: Scenario, batch_size: int = 1) -> None:
+    def __init__(self, scenario: Scenario, batch_size: int = 1, *, gui: bool = False) -> None:
         super().__init__(scenario, batch_size)
+        #: Whether ring 0's pictures are shown in a pygame window (opened here).
+        self.gui = bool(gui)
+        self._picture = None
         self._network, self._road_cls, self._vehicle_cls, self._kinematics = _classes(scenario)
         shape = (self.batch_size, self.num_vehicles)
         self._x = np.zeros(shape)
@@ -160,6 +172,35 @@ class HighwayRingWorld(RingSimulation):
         #: Lane changes of each ring since its reset.
         self.lane_changes = np.zeros(self.batch_size, dtype=np.int64)
         self._roads: list = [None] * self.batch_size
+        if self.gui:
+            self._painter()
+
+    def _painter(self):
+        if self._picture is None:
+            from carp_bench.world.highway_graphics import RingPicture
+
+            self._picture = RingPicture(self.scenario, LANE_WIDTH_M, gui=self.gui)
+        return self._picture
+
+    def render_frame(self, b: int, advised, advice_mps) -> np.ndarray:
+        """Ring ``b`` drawn by highway-env's renderer, ``(150, 600, 3)`` ``uint8`` RGB,
+        centred on ``advised[0]`` (see :mod:`carp_bench.world.highway_graphics`); with
+        ``gui=True`` ring 0's picture is also shown in the window.
+
+        Args:
+            b: the ring's index in ``[0, batch_size)``.
+            advised: indices of the advised vehicles ``(k,)`` (drawn green).
+            advice_mps: the advice in force for each ``(k,)`` [m/s] (NaN: none), written
+                at the top with the first advised vehicle's speed.
+        """
+        if (isinstance(b, bool) or not isinstance(b, (int, np.integer))
+                or not 0 <= b < self.batch_size):
+            raise ValueError(f"b={b!r} is invalid; allowed: an int in [0, {self.batch_size})")
+        if self._roads[b] is None:
+            raise RuntimeError(f"ring {b} was drawn before its reset; call reset(rings=...) "
+                               "with it first")
+        return self._painter().draw(self._roads[b], self.gaps_m[b], self._v[b], advised,
+                                    advice_mps, show=self.gui and b == 0)
 
     def reset(self, rings, positions_m, speeds_mps, lanes=None, lane_keeping=None) -> None:
         rings = np.asarray(rings, dtype=np.intp)
@@ -243,3 +284,6 @@ class HighwayRingWorld(RingSimulation):
 
     def close(self) -> None:
         self._roads = [None] * self.batch_size
+        if self._picture is not None:
+            self._picture.close()  # the window, with gui=True
+            self._picture = None
