@@ -73,3 +73,39 @@ def test_episode_does_not_depend_on_its_batch():
     batch.reset([0, 1, 2], [7, 42, 8])
     np.testing.assert_array_equal(solo.world.positions_m[0], batch.world.positions_m[1])
     np.testing.assert_array_equal(solo.world.speeds_mps[0], batch.world.speeds_mps[1])
+
+
+ROADS_CODE = """
+import hashlib, numpy as np, gymnasium as gym, carp_bench
+from carp_bench.scenarios import get_scenario
+for sid in ("carp/RingTwoLane-v0", "carp/Merge-v0", "carp/Highway-v0"):
+    env = gym.make(sid, hold_steps=50, scenario=get_scenario(sid).replace(horizon_steps=500))
+    obs, _ = env.reset(seed={seed})
+    rng = np.random.default_rng(1)
+    h = hashlib.sha256(obs.tobytes())
+    done = False
+    while not done:
+        obs, rew, term, trunc, _ = env.step(int(rng.integers(env.action_space.n)))
+        done = term or trunc
+        h.update(obs.tobytes())
+        h.update(np.float64(rew).tobytes())
+    world = env.unwrapped.core.world
+    h.update(world.lanes.tobytes())
+    print(sid, int(world.lane_changes[0]), h.hexdigest())
+"""
+
+
+def test_roads_of_several_lanes_are_identical_across_processes():
+    """gymnasium.make of each multi-lane road, seeded, in this process and in a fresh one:
+    the same observations, rewards, lanes and lane changes under the same random advice."""
+    import contextlib
+    import io
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        exec(ROADS_CODE.format(seed=7), {})
+    out = subprocess.run([sys.executable, "-c", ROADS_CODE.format(seed=7)],
+                         capture_output=True, text=True, check=True)
+    here = buf.getvalue().strip().splitlines()
+    assert out.stdout.strip().splitlines() == here
+    assert len(here) == 3 and all(int(line.split()[1]) > 0 for line in here)  # lanes changed
