@@ -138,6 +138,19 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
             assert _batches(partial) >= before, what
             mid_run += len(tree) >= 2  # the workers were running
     assert mid_run >= TRIES // 2, f"only {mid_run} signals reached running workers"
+    if _batches(partial) == 0:
+        # The random moments above may all have come before any batch was done (a fast,
+        # idle machine): one more Ctrl-C, once a batch is in the partial file, so that the
+        # resume below is always exercised.
+        proc = subprocess.Popen(command(out), cwd=tmp_path, env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.perf_counter() + 60
+        while _batches(partial) == 0 and proc.poll() is None and time.perf_counter() < deadline:
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
+        assert not out.exists(), "the run finished within milliseconds of its first batch"
+        assert proc.returncode in (130, -signal.SIGINT) and _batches(partial) >= 1
     kept = _batches(partial)
     done = subprocess.run(command(out), cwd=tmp_path, env=env, capture_output=True, text=True,
                           timeout=120)
