@@ -59,12 +59,15 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     return leader, distance
 
 
-def lane_gaps(positions_m, lanes, scenario: Scenario) -> tuple[np.ndarray, np.ndarray,
-                                                                  np.ndarray]:
+def lane_gaps(positions_m, lanes, scenario: Scenario,
+              in_lane: tuple[np.ndarray, np.ndarray] | None = None
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(leader, gap_m, at_lane_end)``: the leader in the lane, the bumper-to-bumper gap
     to what is ahead, and where that is the end of a merge lane (a standing obstacle, so
-    the leader's speed is 0 there; ``scenario.merge_lane_m``)."""
-    leader, distance = lane_leaders(positions_m, lanes, scenario.ring_length_m)
+    the leader's speed is 0 there; ``scenario.merge_lane_m``). ``in_lane``: the
+    :func:`lane_leaders` of this state, if the caller has them already."""
+    leader, distance = (lane_leaders(positions_m, lanes, scenario.ring_length_m)
+                        if in_lane is None else in_lane)
     gap = distance - scenario.vehicle_length_m
     if scenario.merge_lane_m is None:
         return leader, gap, np.zeros(gap.shape, dtype=bool)
@@ -124,12 +127,13 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     b, i = np.nonzero(deciders & moving)
     if len(b) == 0 or sc.num_lanes == 1:
         return new_lanes
-    # What each vehicle reacts to now (a merge lane's end, a merger it yields to) ...
-    ahead, gap, at_end = lane_gaps(x, lanes, sc)
+    # The order within each lane, a permutation: who follows whom; and what each vehicle
+    # reacts to now (that leader, a merge lane's end, a merger it yields to).
+    in_lane = lane_leaders(x, lanes, L)
+    leader = in_lane[0]
+    ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane)
     accel = idm_acceleration(v, np.where(at_end, 0.0, np.take_along_axis(v, ahead, axis=1)),
                              gap, sc.idm)
-    # ... and the order within each lane, a permutation: who follows whom.
-    leader, _ = lane_leaders(x, lanes, L)
     follower = np.empty_like(leader)
     np.put_along_axis(follower, leader, np.broadcast_to(np.arange(lanes.shape[1]),
                                                         leader.shape), axis=1)
