@@ -54,16 +54,16 @@ def _run_reproduce(args) -> int:
         from carp_bench.leaderboard.render import load_results
 
         results = load_results(args.leaderboard_dir)
+        texts = []
         for hold in args.hold_steps:
             table = transfer_table(results, hold)
             if not table:
                 raise ValueError(f"no published results at δ={hold} under "
                                  f"{args.leaderboard_dir}")
-            text = format_transfer_table(table, hold, markdown=args.markdown is not None)
-            print(text + "\n")
-            if args.markdown:
-                with open(args.markdown, "a") as f:
-                    f.write(text + "\n\n")
+            texts.append(format_transfer_table(table, hold, markdown=args.markdown is not None))
+            print(texts[-1] + "\n")
+        if args.markdown:
+            args.markdown.write_text("\n\n".join(texts) + "\n")
         return 0
     if args.table == "per-offset":
         from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
