@@ -43,11 +43,19 @@ __all__ = [
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies",
-    "OracleOffset", "AdaptiveOffset", "load_trained",
+    "OracleOffset", "AdaptiveOffset", "load_trained", "offset_indices", "residual_indices",
+    "PCP_NAMES", "RESIDUAL_BASE",
 ]
 
 #: The learned baselines shipped with the package, and the scenario they were trained on.
-LEARNED_BASELINES = ("pcp", "rp", "ta-rp", "perp")
+LEARNED_BASELINES = ("pcp", "pcp-osl", "rp", "ta-rp", "perp")
+#: The piecewise-constant policies: ``pcp`` by the paper's recipe (TRPO from SB3's
+#: near-uniform init), ``pcp-osl`` started at the OSL speed; both kind ``pcp``.
+PCP_NAMES = ("pcp", "pcp-osl")
+#: The PCP the residuals (and the DTI data) are built on. Not ``pcp``: the paper's recipe
+#: gives a constant advice of 17-33 m/s, and a residual of at most 10 m/s below it cannot
+#: reach the advice the drivers need (README, "Why the residuals sit on pcp-osl").
+RESIDUAL_BASE = "pcp-osl"
 SHIPPED_SCENARIO = "carp/Ring-v0"
 RESIDUAL_VARIANTS = ("rp", "ta-rp", "perp")
 #: The two DTI models PeRP observes, in the order their latents are appended.
@@ -153,6 +161,24 @@ def _sigmoid(x):
 def residual_offsets(n_actions: int = 10, eps_mps: float = 1.0) -> np.ndarray:
     """Offsets [m/s] of the residual's ``Discrete(2 n + 1)`` actions: ``(j - n) * eps``."""
     return eps_mps * (np.arange(2 * n_actions + 1) - n_actions)
+
+
+def offset_indices(offsets, n_actions: int = 10) -> np.ndarray:
+    """Action indices ``j`` of Discrete(2 n + 1) for residuals given as numbers in units of
+    ``eps`` (the ``offset`` head): the nearest integer in ``[-n, n]``, plus ``n``."""
+    n = int(n_actions)
+    return (np.clip(np.rint(np.asarray(offsets, dtype=float)), -n, n) + n).astype(np.int64)
+
+
+def residual_indices(net: MLPPolicyNet, observations: np.ndarray, n_actions: int = 10) -> np.ndarray:
+    """The greedy residual action indices of ``net``: the argmax of ``2 n + 1`` logits, or,
+    for a net with one output (the ``offset`` head), that number rounded into ``[-n, n]``."""
+    if net.n_actions == 1:
+        return offset_indices(net.logits(observations)[:, 0], n_actions)
+    if net.n_actions != 2 * n_actions + 1:
+        raise ValueError(f"residual net has {net.n_actions} outputs; allowed: 1 (offset head) "
+                         f"or {2 * n_actions + 1} (logits head, n_actions={n_actions})")
+    return net.act(observations)
 
 
 def residual_advice(base_mps, actions, scenario: Scenario, n_actions: int = 10,
@@ -309,8 +335,8 @@ class ResidualAdvisor(Advisor):
         obs = np.asarray(observations)
         traits = obs[:, 3:5] if self.observe_traits else None
         robs, a_pc = self.observer.observe(obs[:, :3], traits)
-        advice = residual_advice(a_pc, self.net.act(robs), self.observer.scenario,
-                                 self.n_actions, self.eps_mps)
+        advice = residual_advice(a_pc, residual_indices(self.net, robs, self.n_actions),
+                                 self.observer.scenario, self.n_actions, self.eps_mps)
         self.observer.record(advice)
         return advice
 
@@ -540,10 +566,12 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     folder = Path(path) if path is not None else baseline_dir(name, hold_steps)
     tensors, config = _load_dir(folder)
     net = MLPPolicyNet(tensors)
-    if name == "pcp" or config.get("kind") == "pcp":
-        return PCPAdvisor(net, scenario, config)
+    if name in PCP_NAMES or config.get("kind") == "pcp":
+        advisor = PCPAdvisor(net, scenario, config)
+        advisor.name = name if name in PCP_NAMES else advisor.name
+        return advisor
     base_path = config.get("base_path")
-    base_dir = (folder / base_path) if base_path else baseline_dir("pcp", hold_steps)
+    base_dir = (folder / base_path) if base_path else baseline_dir(RESIDUAL_BASE, hold_steps)
     base = MLPPolicyNet(_load_dir(base_dir.resolve())[0])
     dti = []
     if config["variant"] == "perp":

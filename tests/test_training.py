@@ -167,31 +167,46 @@ def _policy_return(model, cfg, episodes_seed: int = 99, deterministic: bool = Tr
 
 
 @pytest.mark.slow
-def test_tiny_residual_training_shows_a_learning_signal(tmp_path):
-    """A residual over a constant base, trained 12 updates on a small ring from SB3's
-    near-uniform init (not the zero-residual start, which would begin far above random):
-    its return improves over training (measured here: -73 -> -62) and the trained
-    stochastic policy beats a uniformly random residual (-57 vs -73)."""
-    from sb3_contrib import TRPO
+@pytest.mark.parametrize("head", ["logits", "offset"])
+def test_tiny_residual_training_shows_a_learning_signal(tmp_path, head):
+    """A residual over a constant base, trained 12 updates on a small ring from a start
+    that is not the answer (SB3's near-uniform init with the paper's TRPO and ``logits``
+    head; a residual near 0 over a base advising 0 m/s, with PPO + gSDE and the ``offset``
+    head): its return improves
+    over training, the trained stochastic policy beats a uniformly random residual, and the
+    exported net reproduces SB3's greedy action indices."""
+    import dataclasses
 
+    from sb3_contrib import TRPO
+    from stable_baselines3 import PPO
+
+    from carp_bench.baselines import residual_indices
     from carp_bench.training.rl import train_rl
 
-    cfg = ResidualConfig(hold_steps=50, scenario=TINY, base_path=str(_constant_base(tmp_path)),
+    algo = {"logits": dict(algo="trpo", learning_rate=1e-3, gae_lambda=1.0, target_kl=0.05),
+            "offset": dict(algo="ppo", learning_rate=3e-3, log_std_init=1.0)}[head]
+    base = _constant_base(tmp_path, speed_index=8 if head == "logits" else 0)
+    cfg = ResidualConfig(hold_steps=50, scenario=TINY, base_path=str(base),
                          num_envs=16, total_timesteps=16 * 12 * 12, eval_episodes=0,
-                         target_kl=0.05, init_spread_mps=None)
+                         action_head=head, batch_size=192, **algo)
     res = train_rl(cfg, tmp_path / "runs", progress=False)
     returns = [h["episode_return"] for h in res["history"]]
     assert len(returns) == 12
     assert np.mean(returns[-3:]) > returns[0] + 5.0, returns
-    model = TRPO.load(tmp_path / "runs" / "rp" / "d50" / "seed0" / "checkpoint.zip")
-    assert _policy_return(model, cfg, deterministic=False) > _random_return(cfg) + 5.0
-    # what was exported reproduces the SB3 policy's greedy actions
+    model = {"logits": TRPO, "offset": PPO}[head].load(
+        tmp_path / "runs" / "rp" / "d50" / "seed0" / "checkpoint.zip")
+    uniform = dataclasses.replace(cfg, action_head="logits")
+    assert _policy_return(model, cfg, deterministic=False) > _random_return(uniform) + 5.0
+    # what was exported reproduces the SB3 policy's greedy action indices
     folder = tmp_path / "runs" / "rp" / "d50" / "seed0"
     net = MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0])
     check = json.loads((folder / "config.json").read_text())["check"]
-    np.testing.assert_array_equal(net.act(np.asarray(check["observations"])), check["actions"])
     obs = np.asarray(check["observations"], dtype=np.float32)
-    np.testing.assert_array_equal(net.act(obs), model.predict(obs, deterministic=True)[0])
+    np.testing.assert_array_equal(residual_indices(net, obs), check["actions"])
+    greedy = model.predict(obs, deterministic=True)[0]
+    if head == "offset":
+        greedy = np.clip(np.rint(greedy[:, 0]), -10, 10) + 10
+    np.testing.assert_array_equal(residual_indices(net, obs), greedy)
 
 
 @pytest.mark.slow

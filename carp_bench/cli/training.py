@@ -18,7 +18,7 @@ __all__ = ["COMMANDS"]
 
 
 def _configure_train(p: argparse.ArgumentParser) -> None:
-    p.add_argument("what", choices=["pcp", "rp", "ta-rp", "perp", "dti"])
+    p.add_argument("what", choices=["pcp", "pcp-osl", "rp", "ta-rp", "perp", "dti"])
     add_hold_steps(p, 50)
     add_seed(p, help="run seed (one run)")
     p.add_argument("--seeds", type=nonnegative_int, nargs="+", default=None,
@@ -53,7 +53,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args) -> int:
-    from carp_bench.training.configs import DTIConfig, PCPConfig, ResidualConfig
+    from carp_bench.training.configs import (
+        PCP_OSL_SPREAD_MPS, DTIConfig, PCPConfig, ResidualConfig,
+    )
     from carp_bench.training.rl import run_path, select_best, ship, train_rl
 
     if args.what == "dti":
@@ -98,6 +100,8 @@ def _run_train(args) -> int:
             kw["algo"] = args.algo
         if args.what == "pcp":
             cfg = PCPConfig(**kw)
+        elif args.what == "pcp-osl":
+            cfg = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS, **kw)
         else:
             cfg = ResidualConfig(variant=args.what, base_path=args.base, **kw)
         holds = cfg.n_steps or -(-3000 // cfg.hold_steps)

@@ -621,12 +621,12 @@ def _shipped_dirs(name: str) -> list[str]:
     """The folders under ``carp_bench/_baselines/`` a learned baseline loads: its own, the
     PCP's for a residual policy, the DTI encoders' for PeRP."""
     try:
-        from carp_bench.baselines import DTI_TRAITS, RESIDUAL_VARIANTS
+        from carp_bench.baselines import DTI_TRAITS, RESIDUAL_BASE, RESIDUAL_VARIANTS
     except ImportError:  # pragma: no cover - the baselines module is part of the package
         return [name]
     dirs = [name]
     if name in RESIDUAL_VARIANTS:
-        dirs.append("pcp")
+        dirs.append(RESIDUAL_BASE)
     if name == "perp":
         dirs += [f"dti-{t}" for t in DTI_TRAITS]
     return dirs

@@ -14,8 +14,11 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
+__all__ = ["PCP_OSL_SPREAD_MPS", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
            "DEFAULT_RUN_DIR"]
+
+#: ``pcp-osl``'s initial spread [m/s] around the OSL speed (``RLConfig.init_spread_mps``).
+PCP_OSL_SPREAD_MPS = 2.0
 
 #: Where runs (checkpoints, logs) go by default: gitignored.
 DEFAULT_RUN_DIR = Path("runs")
@@ -74,14 +77,14 @@ class RLConfig:
     Added: keeps value targets O(10) so the critic's lr need not be tuned per reward."""
     checkpoint_every: int = 10
     """Save a resumable SB3 checkpoint every this many updates (and at the end)."""
-    init_spread_mps: float | None = 2.0
-    """ADDED: the initial policy is a discretised Gaussian of this std [m/s] over the
-    advice, centred on ``PCPConfig.init_advice_mps`` (PCP) or on offset 0 (residuals:
-    the standard zero-residual start, so training begins at the base policy). ``None`` =
-    SB3's default init (near-uniform). Why: from a near-uniform start TRPO's PCP converges
-    to "advise ~30 m/s" (follow the leader, as IDM does; see README), because R_PC =
-    v_ego rewards speed within a hold and the benefit of damping waves is delayed and
-    collective; per-hold exploration never finds it at our budget."""
+    init_spread_mps: float | None = None
+    """``None`` = SB3's default init (near-uniform over the actions): the paper's recipe.
+    A number: the initial policy is a discretised Gaussian of this std [m/s] over the
+    advice, centred on ``PCPConfig.init_advice_mps`` (``pcp-osl``) or on offset 0
+    (residuals with the ``logits`` head). Why ``pcp-osl`` needs it: from the near-uniform
+    start TRPO's PCP stays at a constant high advice (17-33 m/s, the ego follows its
+    leader as IDM does; README), because R_PC = v_ego rewards speed within a hold while
+    the benefit of damping waves is delayed and collective."""
     eval_episodes: int = 20
     """Validation episodes scored after training (seeds disjoint from
     ``carp-bench reproduce``'s), used to pick the best PCP seed."""
@@ -93,9 +96,10 @@ class PCPConfig(RLConfig):
 
     advice_levels: int = 36
     """Speeds {0, 1, ..., 35} m/s (SPEC section 3)."""
-    init_advice_mps: float = 7.5
-    """Centre of the initial policy [m/s] (see ``init_spread_mps``): the scenario's OSL
-    speed, so the PCP starts as OSL and learns state-dependent deviations from it."""
+    init_advice_mps: float | None = None
+    """Centre of the initial policy [m/s] when ``init_spread_mps`` is set; ``None`` = the
+    scenario's OSL speed (``pcp-osl``: the PCP starts as OSL and learns state-dependent
+    deviations from it)."""
     driver: str = "ideal"
     """``ideal``: the ego follows the advice at once, with no offset and no noise (a PCP
     as in Sridhar et al. 2021, for an automated follower); ``simulated``: the simulated
@@ -115,18 +119,42 @@ class ResidualConfig(RLConfig):
     eps_mps: float = 1.0
     """Offset step epsilon [m/s] (the paper's 1)."""
     base_path: str | None = None
-    """Folder with the base PCP (``policy.safetensors``); ``None`` = the shipped PCP of
-    this hold length."""
+    """Folder with the base PCP (``policy.safetensors``); ``None`` = the shipped
+    ``pcp-osl`` of this hold length (``baselines.RESIDUAL_BASE``)."""
     dti_paths: dict[str, str] = field(default_factory=dict)
     """PeRP: folders of the DTI encoders by trait (``reaction``, ``offset``); missing ones
     = the shipped DTI models of this hold length."""
     dti_window: int = 8
     """Hold-boundary observations each DTI encoder reads (see DTIConfig.window)."""
+    algo: str = "ppo"
+    """CHANGED for residuals: PPO (stable-baselines3) with gSDE exploration (see
+    ``action_head``). TRPO with the discrete head found only the "ride the wave" plateau
+    (TA-RP 5.70-5.78 CF at delta=50, 0.8 below ``oracle-offset``; README)."""
+    learning_rate: float = 3e-4
+    """PPO's Adam learning rate (SB3's default)."""
+    gae_lambda: float = 0.95
+    """GAE lambda (SB3's default; the per-hold reward of a residual responds to its own
+    advice within a hold or two, so bootstrapping helps here)."""
+    action_head: str = "offset"
+    """``offset``: the policy outputs one number, the residual in units of ``eps_mps``,
+    rounded to the nearest integer in ``[-n, n]``: the same action set as SPEC section 3's
+    ``Discrete(2 n + 1)``, with a Gaussian over it for learning. ``logits``: the
+    ``Discrete(2 n + 1)`` head (the paper's). ADDED because of what R_RP looks like: for a
+    driver of offset m the return is a narrow peak at constant advice ``v* - m`` (-251 at
+    delta=50), flat above it (about -278, the ego rides the wave) and falling below it
+    (-338 two m/s lower); a policy that explores afresh at every hold changes its advice,
+    pays the advice-change penalty and breaks the smooth flow the peak needs, so it never
+    sees the peak. The offset head with ``use_sde`` explores with noise drawn once per
+    rollout (one episode per ring): each ring tries one consistent residual policy."""
+    use_sde: bool = True
+    """Generalised state-dependent exploration (Raffin et al. 2022; SB3's ``use_sde``), its
+    noise sampled once per rollout (``sde_sample_freq=-1``). ``offset`` head only."""
+    log_std_init: float = -1.0
+    """Initial log std of the gSDE exploration (``offset`` head)."""
     init_spread_mps: float | None = None
-    """Residuals start from SB3's near-uniform init (not the zero-residual start that
-    ``RLConfig.init_spread_mps`` offers): on the 20 validation episodes at delta=50 the
-    uniform start reached CF 5.82 +- 0.37 after 100 updates, the zero-residual start 5.48
-    +- 0.88 (its output layer starts at 1 % scale and explores little)."""
+    """Unused by the ``offset`` head (it starts at a residual near 0, the base's advice).
+    With the ``logits`` head: ``None`` = SB3's near-uniform init; a number = the
+    discretised-Gaussian start of ``RLConfig.init_spread_mps`` centred on 0."""
 
 
 @dataclass
@@ -144,7 +172,8 @@ class DTIConfig:
     scenario: str = "carp/Ring-v0"
     """Registered scenario id."""
     base_path: str | None = None
-    """Folder of the PCP giving the advice; ``None`` = the shipped PCP of this delta."""
+    """Folder of the PCP giving the advice; ``None`` = the shipped ``pcp-osl`` of this
+    delta (the residuals' base, so PeRP's encoders see the advice they will see)."""
     episodes_per_value: int = 40
     """Episodes per trait value (equal counts). CHANGED from the paper's 100 000
     trajectories in all: each episode yields one window per hold, about 50 at delta=50,

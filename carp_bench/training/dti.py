@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 
 from carp_bench.baselines import (
-    HoldHistory, LSTMEncoder, MLPPolicyNet, PCPAdvisor, baseline_dir, load_safetensors,
-    save_safetensors,
+    RESIDUAL_BASE, HoldHistory, LSTMEncoder, MLPPolicyNet, PCPAdvisor, baseline_dir,
+    load_safetensors, save_safetensors,
 )
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
 from carp_bench.scenarios import get_scenario
@@ -81,7 +81,7 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
 
     scenario = get_scenario(cfg.scenario)
     if base is None:
-        folder = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
+        folder = Path(cfg.base_path) if cfg.base_path else baseline_dir(RESIDUAL_BASE, cfg.hold_steps)
         base = PCPAdvisor(MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0]), scenario)
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)

@@ -15,17 +15,19 @@ import time
 from pathlib import Path
 
 import numpy as np
+from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 
 from carp_bench.baselines import (
     MLPPolicyNet, PCPAdvisor, ResidualAdvisor, ResidualObserver, baseline_dir, load_dti,
-    load_safetensors, save_safetensors, DTI_TRAITS,
+    load_safetensors, save_safetensors, DTI_TRAITS, RESIDUAL_BASE, offset_indices,
 )
+from carp_bench.policies import osl_speed
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_json
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
 
-__all__ = ["make_env", "train_rl", "export_policy", "run_path", "validate", "VALIDATION_SEED",
+__all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate", "VALIDATION_SEED",
            "select_best"]
 
 #: Run seed of validation episodes (``carp-bench reproduce`` uses seed 0).
@@ -38,12 +40,20 @@ def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
 
 def _observer(cfg: ResidualConfig) -> ResidualObserver:
     scenario = get_scenario(cfg.scenario)
-    base_dir = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
+    base_dir = Path(cfg.base_path) if cfg.base_path else baseline_dir(RESIDUAL_BASE, cfg.hold_steps)
     base = MLPPolicyNet(load_safetensors(base_dir / "policy.safetensors")[0])
     dti = []
     if cfg.variant == "perp":
         dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t)) for t in DTI_TRAITS]
     return ResidualObserver(base, scenario, cfg.variant, dti, cfg.dti_window)
+
+
+def baseline_name(cfg: PCPConfig | ResidualConfig) -> str:
+    """``pcp`` (the paper's recipe: SB3's init), ``pcp-osl`` (started at the OSL speed) or
+    the residual's variant."""
+    if isinstance(cfg, PCPConfig):
+        return "pcp" if cfg.init_spread_mps is None else "pcp-osl"
+    return cfg.variant
 
 
 def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEnv:
@@ -57,7 +67,8 @@ def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEn
                           seed=cfg.seed + seed_offset, backend=cfg.backend)
     return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward="rp",
                       observer=_observer(cfg), n_actions=cfg.n_actions, eps_mps=cfg.eps_mps,
-                      seed=cfg.seed + seed_offset, backend=cfg.backend)
+                      action_head=cfg.action_head, seed=cfg.seed + seed_offset,
+                      backend=cfg.backend)
 
 
 class _Progress(BaseCallback):
@@ -122,6 +133,9 @@ def _model(cfg, env, tensorboard: str | None):
                   seed=cfg.seed, verbose=0, tensorboard_log=tensorboard,
                   policy_kwargs=dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)),
                                      activation_fn=torch.nn.Tanh))
+    if _offset_head(cfg):
+        common.update(use_sde=cfg.use_sde, sde_sample_freq=-1)
+        common["policy_kwargs"]["log_std_init"] = cfg.log_std_init
     if cfg.algo == "trpo":
         from sb3_contrib import TRPO
 
@@ -133,19 +147,29 @@ def _model(cfg, env, tensorboard: str | None):
         model = PPO("MlpPolicy", env, ent_coef=cfg.ent_coef, **common)
     else:
         raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
-    if cfg.init_spread_mps is not None:
+    if cfg.init_spread_mps is not None and not _offset_head(cfg):
         _init_policy(model, cfg)
     return model
+
+
+def _offset_head(cfg) -> bool:
+    """A residual config with the one-number ``offset`` head (a Box action for SB3)."""
+    if isinstance(cfg, PCPConfig):
+        return False
+    if cfg.action_head not in ("offset", "logits"):
+        raise ValueError(f"action_head={cfg.action_head!r} is invalid; allowed: ['offset', 'logits']")
+    return cfg.action_head == "offset"
 
 
 def initial_logits(cfg) -> np.ndarray:
     """Logits of the initial policy: a discretised Gaussian (see ``init_spread_mps``)."""
     if isinstance(cfg, PCPConfig):
-        values = np.linspace(0.0, get_scenario(cfg.scenario).max_advice_mps, cfg.advice_levels)
-        centre = cfg.init_advice_mps
+        scenario = get_scenario(cfg.scenario)
+        values = np.linspace(0.0, scenario.max_advice_mps, cfg.advice_levels)
+        centre = osl_speed(scenario, cfg.init_advice_mps)
     else:
         values = cfg.eps_mps * (np.arange(2 * cfg.n_actions + 1) - cfg.n_actions)
-        centre = 0.0
+        centre = cfg.init_offset_mps
     return -0.5 * ((values - centre) / cfg.init_spread_mps) ** 2
 
 
@@ -211,6 +235,8 @@ def reference_actions(model, n: int = 16) -> dict:
         obs[:, 4:] = rng.normal(0.0, 1.0, (n, dim - 4))
     obs = obs.astype(np.float32).round(6)
     actions, _ = model.predict(obs, deterministic=True)
+    if isinstance(model.action_space, spaces.Box):  # the offset head: as action indices
+        actions = offset_indices(np.asarray(actions)[:, 0], model.action_space.high[0])
     return {"observations": obs.tolist(), "actions": np.asarray(actions).tolist()}
 
 
@@ -236,8 +262,7 @@ def validate(advisor, cfg, episodes: int | None = None) -> dict:
 def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = False,
              tensorboard: bool = False, progress: bool = True) -> dict:
     """Train one policy; returns ``{"path", "seconds", "validation", "history"}``."""
-    name = "pcp" if isinstance(cfg, PCPConfig) else cfg.variant
-    run = run_path(run_dir, name, cfg.hold_steps, cfg.seed)
+    run = run_path(run_dir, baseline_name(cfg), cfg.hold_steps, cfg.seed)
     run.mkdir(parents=True, exist_ok=True)
     (run / "train_config.json").write_text(config_to_json(cfg))
     env = _ScaledReward(make_env(cfg), cfg.reward_scale)
@@ -293,7 +318,7 @@ def export_self_contained(run: Path, dest: Path, base_dir: Path | None = None,
             shutil.copy2(Path(run) / f, dest / f)
     config = json.loads((dest / "config.json").read_text())
     if config.get("kind") != "pcp":
-        base = Path(base_dir) if base_dir else baseline_dir("pcp", int(config["hold_steps"]))
+        base = Path(base_dir) if base_dir else baseline_dir(RESIDUAL_BASE, int(config["hold_steps"]))
         _copy_dir(base, dest / "base")
         config["base_path"] = "base"
         config["dti_paths"] = {}

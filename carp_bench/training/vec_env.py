@@ -13,7 +13,8 @@ Two action heads:
 
 * ``pcp``: ``Discrete(levels)``, action ``i`` advises ``i * A_max / (levels - 1)`` m/s;
   observation the PC state ``Box(0, 1, (3,))``.
-* residual (``rp``, ``ta-rp``, ``perp``): ``Discrete(2 n + 1)`` offsets over a frozen base
+* residual (``rp``, ``ta-rp``, ``perp``): ``Discrete(2 n + 1)`` offsets (or one number
+  rounded to them, ``action_head="offset"``) over a frozen base
   PCP (:class:`~carp_bench.baselines.ResidualObserver` builds the observation, exactly as
   at evaluation time).
 """
@@ -26,7 +27,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from carp_bench.baselines import ResidualObserver, residual_advice
+from carp_bench.baselines import ResidualObserver, offset_indices, residual_advice
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.seeding import EpisodeSeeder
@@ -45,6 +46,9 @@ class RingVecEnv(VecEnv):
     Arguments: ``scenario``, ``hold_steps``, ``reward`` ("pc" | "rp"), ``observer`` (a
     :class:`ResidualObserver` for residual policies; ``None`` = the PCP head),
     ``advice_levels`` (PCP head), ``n_actions`` / ``eps_mps`` (residual head),
+    ``action_head`` (residuals: ``"logits"``, ``Discrete(2 n + 1)``; or ``"offset"``,
+    ``Box(-n, n, (1,))``, the residual in units of ``eps_mps`` rounded to the nearest
+    integer: the same action set),
     ``trait_distribution`` (``None`` = SPEC's sampled traits; :data:`IDEAL_DRIVER`),
     ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``),
     ``backend`` (the world: ``"numpy"``, the reference; ``"numba"`` runs each hold
@@ -56,7 +60,7 @@ class RingVecEnv(VecEnv):
     def __init__(self, num_envs: int = 64, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", observer: ResidualObserver | None = None,
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
-                 trait_distribution: TraitDistribution | None = None, seed: int = 0,
+                 action_head: str = "logits", trait_distribution: TraitDistribution | None = None, seed: int = 0,
                  backend: str = "numpy") -> None:
         self.scenario = get_scenario(scenario)
         self.core = RingCore(self.scenario, batch_size=num_envs, hold_steps=hold_steps,
@@ -71,7 +75,12 @@ class RingVecEnv(VecEnv):
             act_space = spaces.Discrete(advice_levels)
         else:
             obs_space = spaces.Box(-np.inf, np.inf, shape=(observer.obs_dim,), dtype=np.float32)
-            act_space = spaces.Discrete(2 * n_actions + 1)
+            if action_head not in ("logits", "offset"):
+                raise ValueError(f"action_head={action_head!r} is invalid; allowed: "
+                                 "['logits', 'offset']")
+            act_space = (spaces.Discrete(2 * n_actions + 1) if action_head == "logits" else
+                         spaces.Box(-n_actions, n_actions, shape=(1,), dtype=np.float32))
+        self.action_head = action_head
         super().__init__(num_envs, obs_space, act_space)
         self._seeders = [EpisodeSeeder((int(seed), i)) for i in range(num_envs)]
         self._actions = np.zeros(num_envs, dtype=np.int64)
@@ -110,7 +119,10 @@ class RingVecEnv(VecEnv):
 
     def advice_for(self, actions: np.ndarray) -> np.ndarray:
         """Advised speeds [m/s] of a batch of actions, given the last observation."""
-        a = np.asarray(actions).reshape(-1).astype(np.int64)
+        if self.observer is not None and self.action_head == "offset":
+            a = offset_indices(np.asarray(actions, dtype=float).reshape(-1), self.n_actions)
+        else:
+            a = np.asarray(actions).reshape(-1).astype(np.int64)
         if self.observer is None:
             return self.speeds[a]
         return residual_advice(self._a_pc, a, self.scenario, self.n_actions, self.eps_mps)
