@@ -24,6 +24,10 @@ class Advisor:
     name: str = "advisor"
     #: Whether the policy observes the true traits (TA-RP); the harness then appends them.
     observe_traits: bool = False
+    #: Whether the policy observes the last hold's per-step states (SPEC section 10); the
+    #: harness then appends them after the traits. Only a protocol that allows it scores
+    #: such a policy.
+    observe_history: bool = False
     #: Whether ``NaN`` advice means "no advice" (the ``idm`` reference); otherwise a
     #: non-finite speed fails the episode.
     nan_means_no_advice: bool = False

@@ -8,7 +8,9 @@ handled and episodes are recorded in one way.
 
 The policy contract. At each hold the policy gets the observations of all ``B x k``
 advised vehicles of the batch as one ``float32`` array ``(B k, obs_dim)`` (the true
-traits appended when ``policy.observe_traits``) and returns one advised speed each [m/s],
+traits appended when ``policy.observe_traits``, then the last hold's per-step history
+when ``policy.observe_history``: :meth:`~carp_bench.envs.core.RingCore.observation`) and
+returns one advised speed each [m/s],
 shape ``(B k,)`` or ``(B k, 1)``. Finite advice is clipped to ``[0, max_advice]`` (SPEC
 section 3). ``NaN`` means "no advice" for a policy that declares
 ``nan_means_no_advice`` (the ``idm`` reference); otherwise a non-finite speed fails that
@@ -156,7 +158,8 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[Episo
     B, k = len(episodes), num_advised
     n = B * k
     core = RingCore(scenario, batch_size=B, num_advised=k, hold_steps=hold_steps,
-                    placement=placement, backend=backend, record=trajectories is not None)
+                    placement=placement, backend=backend, record=trajectories is not None,
+                    observe_history=bool(getattr(policy, "observe_history", False)))
     try:
         core.reset(np.arange(B), [ep.seed for ep in episodes],
                    ring_traits=[ep.traits for ep in episodes])
@@ -168,7 +171,7 @@ def _run_batch(policy, scenario: Scenario, hold_steps: int, episodes: list[Episo
         high = scenario.max_advice_mps
         hold = 0
         while not core.done.all():
-            obs = core.advisor_obs_with_traits() if observe_traits else core.advisor_obs()
+            obs = core.observation(observe_traits)
             out = call(policy.advise, (obs.reshape(n, -1).astype(np.float32),), "advise()", hold)
             advice = _as_advice(out, n, hold)
             bad = ~np.isfinite(advice)

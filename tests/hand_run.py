@@ -10,6 +10,6 @@ def play(policy, core):
     B, k = core.batch_size, core.num_advised
     policy.reset(B * k)
     while not core.done.all():
-        obs = core.advisor_obs_with_traits() if policy.observe_traits else core.advisor_obs()
+        obs = core.observation(policy.observe_traits)
         advice = np.asarray(policy.advise(obs.reshape(B * k, -1).astype(np.float32)), dtype=float)
         core.run_hold(np.clip(advice.reshape(B, k), 0.0, core.scenario.max_advice_mps), ~core.done)

@@ -53,8 +53,10 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
 
     ## Arguments
     As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options;
-    ``observe_previous_advice=True`` appends the advisor's advice in force / 35 (0 before
-    the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
+    ``observe_history=True`` appends the last hold's per-step states and advice (as
+    :class:`~carp_bench.envs.gym_env.RingAdvisorEnv`'s);
+    ``observe_previous_advice=True`` appends (last) the advisor's advice in force / 35 (0
+    before the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
     observation; ``max_cycles`` (holds after which every agent is truncated, int >= 1;
     None: the horizon); ``render_mode`` (None, "rgb_array", or "human" with a GUI
     backend).
@@ -71,7 +73,8 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
                  advice_levels: int | None = 36, placement: str = "even",
                  backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
                  observe_previous_advice: bool = False,
-                 render_mode: str | None = None, max_cycles: int | None = None) -> None:
+                 render_mode: str | None = None, max_cycles: int | None = None,
+                 observe_history: bool = False) -> None:
         check_render_mode(render_mode, backend)
         self.max_cycles = check_max_cycles(max_cycles)
         num_advised = resolve_num_advised(num_advised, penetration,
@@ -80,12 +83,14 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,
                              trait_distribution=trait_distribution,
-                             gui=render_gui("human" if render_mode == "human" else None, backend))
+                             gui=render_gui("human" if render_mode == "human" else None, backend),
+                             observe_history=observe_history)
         self._cycles = 0
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = self.core.num_advised
         self.observe_traits = bool(observe_traits)
+        self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self.possible_agents = [f"advisor_{j}" for j in range(self.num_advised)]
         self.agents: list[str] = []
@@ -93,7 +98,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
         self.observe_previous_advice = bool(observe_previous_advice)
-        base = advisor_observation_space(self.observe_traits)
+        base = advisor_observation_space(self.observe_traits, self.core.history_steps)
         if self.observe_previous_advice:
             base = type(base)(0.0, 1.0, shape=(base.shape[0] + 1,), dtype=np.float32)
         self._obs_space = base
@@ -142,7 +147,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
 
     def _observations(self) -> dict:
         core = self.core
-        obs = (core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs())[0]
+        obs = core.observation(self.observe_traits)[0]
         if self.observe_previous_advice:
             previous = np.nan_to_num(core.advice[0], nan=0.0) / self.scenario.max_advice_mps
             obs = np.concatenate([obs, previous[:, None]], axis=1)

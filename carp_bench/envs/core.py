@@ -44,7 +44,9 @@ from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
 from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, run_fused_hold
 from carp_bench.envs.render import ring_frame
-from carp_bench.envs.observations import advisor_observation, driver_observation, with_traits
+from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
+                                          driver_observation, history_step, with_history,
+                                          with_traits)
 from carp_bench.envs.placement import advised_indices, initial_queue, validate_placement
 from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import Scenario, get_scenario
@@ -114,6 +116,10 @@ class RingCore:
     """``batch_size`` episodes of ``scenario`` with ``num_advised`` advised vehicles each.
 
     Arguments are validated here once for every view; see the env docstrings.
+    ``observe_history=True`` keeps each advised vehicle's last ``hold_steps`` steps (PC
+    state after the step, advice in force) for :meth:`observation`; it costs nothing when
+    off, and when on the holds take the numpy path even on a ``fused_hold`` backend (the
+    compiled hold does not record per-step states).
     """
 
     def __init__(self, scenario: str | Scenario = "carp/Ring-v0", *, batch_size: int = 1,
@@ -121,7 +127,8 @@ class RingCore:
                  placement: str = "even", backend: str = "numpy",
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
-                 world: RingSimulation | None = None, gui: bool = False) -> None:
+                 world: RingSimulation | None = None, gui: bool = False,
+                 observe_history: bool = False) -> None:
         self.scenario = sc = get_scenario(scenario)
         self.hold_steps = validate_hold_steps(hold_steps, sc)
         if reward not in REWARDS:
@@ -174,6 +181,12 @@ class RingCore:
         self._all_rings = np.ones(B, dtype=bool)
         self._update_action_term()
         self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
+        self.observe_history = bool(observe_history)
+        #: the last hold_steps steps of each advised vehicle, (B, k, hold_steps, 4): step
+        #: ``t`` (0-based, of the horizon) in slot ``t % hold_steps``; None when off
+        self._history = (np.zeros((B, k, self.hold_steps, HISTORY_STEP_DIM))
+                         if self.observe_history else None)
+        self._fused_hold = self._fused and not self.observe_history
         #: With gui=True on a backend that draws its own pictures (``frame_shape``), ring
         #: 0's picture is redrawn into the backend's window after the reset and every step.
         self._live = bool(gui) and type(self.world).frame_shape is not None
@@ -232,6 +245,8 @@ class RingCore:
         self.collided[rings] = False
         self.advice[rings] = np.nan
         self.prev_advice[rings] = np.nan
+        if self._history is not None:
+            self._history[rings] = 0.0
         self._update_action_term()
         self.accumulator.reset(rings)
         active = np.zeros(self.batch_size, dtype=bool)
@@ -313,6 +328,33 @@ class RingCore:
         """:meth:`advisor_obs` plus each driver's normalised traits ``(B, k, 5)`` (TA-RP)."""
         return with_traits(self.advisor_obs(), self.traits)
 
+    @property
+    def history_steps(self) -> int:
+        """Steps of history in :meth:`observation`: ``hold_steps`` with ``observe_history``,
+        else 0."""
+        return self.hold_steps if self.observe_history else 0
+
+    def advisor_history(self) -> np.ndarray:
+        """The last ``hold_steps`` steps of each advised vehicle ``(B, k, hold_steps, 4)``,
+        oldest first (:func:`~carp_bench.envs.observations.history_step`; steps before the
+        horizon began are 0). At a hold boundary it is the hold just run (after a shorter
+        last hold of the horizon, its oldest steps are from the hold before)."""
+        if self._history is None:
+            raise RuntimeError("the history is kept only with observe_history=True")
+        d = self.hold_steps
+        order = (self.t[:, None] + np.arange(d)) % d  # slot of the oldest kept step first
+        return np.take_along_axis(self._history, order[:, None, :, None], axis=2)
+
+    def observation(self, observe_traits: bool = False) -> np.ndarray:
+        """What an advisor observes ``(B, k, 3 [+2] [+4 hold_steps])``: the PC state, the
+        normalised traits with ``observe_traits``, and :meth:`advisor_history` flattened
+        when the core keeps it (``observe_history``). Every view and the runner build the
+        advisor observation here."""
+        obs = self.advisor_obs_with_traits() if observe_traits else self.advisor_obs()
+        if self._history is not None:
+            obs = with_history(obs, self.advisor_history())
+        return obs
+
     def run_hold(self, advice_mps: np.ndarray, rings: np.ndarray | None = None) -> dict:
         """Advise ``rings`` (bool ``(B,)``, default all) and simulate one hold with the
         simulated drivers; returns the mean of each reward term over the hold ``(B, k)``.
@@ -325,7 +367,7 @@ class RingCore:
         if rings is None:
             rings = self._all_rings
         steps = np.where(rings & ~self.done, self.remaining_in_hold(), 0)
-        if self._fused and steps.any():
+        if self._fused_hold and steps.any():
             # the whole hold in one compiled call (carp_bench.envs.kernel)
             before = self.advice.copy()
             self.set_advice(advice_mps, rings)
@@ -390,6 +432,8 @@ class RingCore:
         ego_v = self._ego(v)
         N = sc.num_vehicles
         mean_v = self.accumulator.add_step(rows, t, v, ego_v, w.extra_metrics())
+        if self._history is not None:
+            self._log_history(rows, t)
         if self.record:
             self._record(sc.warmup_steps + self.t, active)
             idx = np.flatnonzero(active)
@@ -411,6 +455,13 @@ class RingCore:
         self.last_terms = terms
         self._show()
         return terms
+
+    def _log_history(self, rows, t: np.ndarray) -> None:
+        """Keep the step just taken by rings ``rows`` (their horizon step was ``t``): the PC
+        state now and the advice in force during it."""
+        step = history_step(self.advisor_obs()[rows], self.advice[rows], self.scenario)
+        rings = np.arange(self.batch_size)[rows]
+        self._history[rings, :, t % self.hold_steps] = step
 
     def _advance(self, active: np.ndarray, ego_commands: np.ndarray | None) -> None:
         """Move the ``active`` rings one step; advised vehicles follow ``ego_commands``."""

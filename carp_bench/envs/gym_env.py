@@ -21,19 +21,21 @@ class _AdvisorView:
 
     def _setup(self, num_envs: int, scenario, hold_steps, reward, driver_traits,
                observe_traits, advice_levels, backend, trait_distribution, record,
-               render_mode=None) -> None:
+               render_mode=None, observe_history: bool = False) -> None:
         check_render_mode(render_mode, backend)
         gui = render_gui("human" if render_mode == "human" else None, backend)
         self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
                              hold_steps=hold_steps, reward=reward, backend=backend,
                              driver_traits=driver_traits, trait_distribution=trait_distribution,
-                             record=record, gui=gui)
+                             record=record, gui=gui, observe_history=observe_history)
         self.render_mode = render_mode
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.observe_traits = bool(observe_traits)
+        self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
-        self._single_obs_space = advisor_observation_space(self.observe_traits)
+        self._single_obs_space = advisor_observation_space(self.observe_traits,
+                                                           self.core.history_steps)
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
 
@@ -43,8 +45,7 @@ class _AdvisorView:
 
     def _observe(self) -> np.ndarray:
         core = self.core
-        obs = core.advisor_obs_with_traits() if self.observe_traits else core.advisor_obs()
-        return obs[:, 0, :].astype(np.float32)
+        return core.observation(self.observe_traits)[:, 0, :].astype(np.float32)
 
     def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray):
         """Advise ``rings`` and simulate one hold; mean reward and mean terms per ring."""
@@ -81,7 +82,12 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     ## Observation Space
     ``Box(0, 1, (3,), float32)``: ``(v_ego / 35, v_leader / 35, h_leader / 654)`` with speeds
     in m/s and the bumper-to-bumper gap in m. With ``observe_traits=True`` (TA-RP) two more
-    entries: ``reaction_time / 6 s`` and ``(offset + 7.5) / 15``.
+    entries: ``reaction_time / 6 s`` and ``(offset + 7.5) / 15``. With
+    ``observe_history=True`` (SPEC section 10; off in the paper's protocol) then
+    ``4 * hold_steps`` more: for each 0.1 s step of the last hold, oldest first, ``(v_ego /
+    35, v_leader / 35, h_leader / 654, advice_in_force / 35)``, the state right after the
+    step and the advice in force during it (0 for none); all 0 before the first hold has
+    run (after ``reset``). Shape ``(3 [+2] + 4 * hold_steps,)``, all in [0, 1].
 
     ## Rewards
     The mean over the hold's simulation steps of ``R_PC = v_ego`` [m/s] (``reward="pc"``)
@@ -104,7 +110,8 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     ``scenario`` (id or :class:`~carp_bench.scenarios.Scenario`), ``hold_steps`` (int, default
     50), ``reward`` ("pc" | "rp"), ``driver_traits`` (None = sampled, or a
     :class:`~carp_bench.behaviour.DriverTraits`), ``observe_traits`` (bool),
-    ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
+    ``observe_history`` (bool, default False: the last hold's per-step states in the
+    observation), ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
     ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
     trajectory, see :meth:`trajectory`), ``render_mode`` (None; "rgb_array": a picture of
     the ring, on every backend (see :meth:`render`); or "human": the simulator's GUI shows
@@ -114,7 +121,8 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     per second of simulated time.
 
     ## Version History
-    * v0: initial release.
+    * v0: initial release (``observe_history`` added later, off by default: the default
+      observation is unchanged).
     """
 
     #: Class-level: every render mode some backend has (each instance's lists its own).
@@ -123,9 +131,11 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, reward: str = "pc",
                  driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
                  backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
-                 record: bool = False, render_mode: str | None = None) -> None:
+                 record: bool = False, render_mode: str | None = None,
+                 observe_history: bool = False) -> None:
         self._setup(1, scenario, hold_steps, reward, driver_traits, observe_traits,
-                    advice_levels, backend, trait_distribution, record, render_mode)
+                    advice_levels, backend, trait_distribution, record, render_mode,
+                    observe_history)
         self.observation_space = self._single_obs_space
         self.action_space = self.codec.space
         self._seeder = EpisodeSeeder()
@@ -187,9 +197,10 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, backend: str = "numpy",
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, observe_history: bool = False) -> None:
         self._setup(num_envs, scenario, hold_steps, reward, driver_traits, observe_traits,
-                    advice_levels, backend, trait_distribution, record, render_mode)
+                    advice_levels, backend, trait_distribution, record, render_mode,
+                    observe_history)
         self.num_envs = self.core.batch_size
         self.single_observation_space = self._single_obs_space
         self.single_action_space = self.codec.space

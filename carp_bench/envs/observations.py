@@ -9,9 +9,20 @@ vehicles (arrays of any leading shape, usually ``(B, k)``: rings x advised vehic
 * advisor with traits (TA-RP), :func:`with_traits` - the PC state plus
   ``TRAIT_OBS_DIM = 2`` entries ``(reaction_time / 6 s, (offset + 7.5 m/s) / 15 m/s)``,
   clipped to ``[0, 1]``;
+* advisor with history (SPEC section 10; off in the paper's protocol),
+  :func:`with_history` - the above followed by the ego's last ``hold_steps`` simulation
+  steps, ``HISTORY_STEP_DIM = 4`` entries per step, oldest first:
+  ``(v_ego / v_max, v_leader / v_max, h_leader / h_max, advice_in_force / v_max)``, each
+  the state right after that step and the advice in force during it (0 where none was),
+  clipped to ``[0, 1]``; steps before the horizon began (the first hold) are all 0;
 * driver, :func:`driver_observation` - the PC state plus ``advice / v_max`` (0 without
   advice) and ``advice_active`` (0/1): ``DRIVER_OBS_DIM = 5`` entries, the layout that
   :class:`~carp_bench.behaviour.driver.SimulatedDriver` reads.
+
+The advisor's layout is prefix-stable: the PC state is always entries 0-2, the traits
+(when observed) 3-4, the history last. A policy that reads only the leading entries it
+needs (every built-in does: ``obs[:, :3]``, ``obs[:, 3:5]``) therefore accepts the longer
+observation unchanged; :func:`advisor_obs_dim` gives the length.
 """
 
 from __future__ import annotations
@@ -23,11 +34,19 @@ import numpy as np
 from carp_bench.behaviour.driver import DRIVER_OBS_DIM, DriverTraits
 from carp_bench.scenarios import Scenario
 
-__all__ = ["ADVISOR_OBS_DIM", "TRAIT_OBS_DIM", "DRIVER_OBS_DIM", "advisor_observation",
-           "trait_features", "with_traits", "driver_observation"]
+__all__ = ["ADVISOR_OBS_DIM", "TRAIT_OBS_DIM", "HISTORY_STEP_DIM", "DRIVER_OBS_DIM",
+           "advisor_observation", "trait_features", "with_traits", "history_step",
+           "with_history", "advisor_obs_dim", "driver_observation"]
 
 ADVISOR_OBS_DIM = 3
 TRAIT_OBS_DIM = 2
+HISTORY_STEP_DIM = 4
+
+
+def advisor_obs_dim(observe_traits: bool = False, history_steps: int = 0) -> int:
+    """Length of the advisor observation: ``3 (+2 traits) + 4 * history_steps``."""
+    return ADVISOR_OBS_DIM + (TRAIT_OBS_DIM if observe_traits else 0) \
+        + HISTORY_STEP_DIM * int(history_steps)
 
 
 def advisor_observation(speeds_mps: np.ndarray, leader_speeds_mps: np.ndarray,
@@ -52,6 +71,25 @@ def with_traits(advisor_obs: np.ndarray, traits: Sequence[Sequence[DriverTraits]
     """The TA-RP observation ``(B, k, 5)``: ``advisor_obs`` ``(B, k, 3)`` and
     :func:`trait_features`."""
     return np.concatenate([advisor_obs, trait_features(traits)], axis=-1)
+
+
+def history_step(advisor_obs: np.ndarray, advice_mps: np.ndarray,
+                 scenario: Scenario) -> np.ndarray:
+    """One step of the history ``(..., 4)``: the PC state ``advisor_obs`` ``(..., 3)`` after
+    the step and the advice in force during it ``(...)`` [m/s] as ``advice / v_max``,
+    clipped to ``[0, 1]`` (NaN, no advice: 0)."""
+    out = np.empty(np.shape(advice_mps) + (HISTORY_STEP_DIM,))
+    out[..., :ADVISOR_OBS_DIM] = advisor_obs
+    advice = np.where(np.isnan(advice_mps), 0.0, advice_mps) * (1.0 / scenario.v_max_mps)
+    out[..., 3] = np.clip(advice, 0.0, 1.0)
+    return out
+
+
+def with_history(advisor_obs: np.ndarray, history: np.ndarray) -> np.ndarray:
+    """``advisor_obs`` ``(B, k, d)`` followed by ``history`` ``(B, k, steps, 4)`` (oldest
+    step first), flattened: ``(B, k, d + 4 * steps)``."""
+    B, k = advisor_obs.shape[:2]
+    return np.concatenate([advisor_obs, history.reshape(B, k, -1)], axis=-1)
 
 
 def driver_observation(advisor_obs: np.ndarray, advice_mps: np.ndarray,

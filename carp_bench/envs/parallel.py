@@ -70,9 +70,14 @@ class CarpRingParallelEnv(ParallelEnv):
 
     ## Observation Spaces
     Advisor: ``(v_ego/35, v_leader/35, h_leader/654)`` in [0, 1] (float32), plus normalised
-    traits with ``observe_traits``. Driver: the same three entries, ``advice/35`` and
-    ``advice_active`` (advice in force as of the previous step; new advice shows in the
-    drivers' observations one step after the advisor gives it).
+    traits with ``observe_traits``, plus with ``observe_history`` the vehicle's last
+    ``hold_steps`` simulation steps, oldest first, ``4 * hold_steps`` entries: per step
+    ``(v_ego/35, v_leader/35, h_leader/654, advice_in_force/35)`` after that step (0 for no
+    advice; steps before the horizon began are all 0). The window moves with every step;
+    at a hold boundary, when the advisor acts, it is exactly the hold just run. Driver: the
+    same three entries, ``advice/35`` and ``advice_active`` (advice in force as of the
+    previous step; new advice shows in the drivers' observations one step after the
+    advisor gives it).
 
     ## Rewards
     Each advisor gets ``R_PC = v_ego`` [m/s] of its vehicle (``reward="pc"``) or ``R_RP =
@@ -109,7 +114,8 @@ class CarpRingParallelEnv(ParallelEnv):
     ``max_cycles`` (steps of 0.1 s after which every agent is truncated, int >= 1; None:
     the scenario's horizon),
     ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
-    one per driver), ``observe_traits``, ``advice_levels``, ``placement``, ``backend``,
+    one per driver), ``observe_traits``, ``observe_history`` (default False; SPEC section
+    10), ``advice_levels``, ``placement``, ``backend``,
     ``trait_distribution``, ``record``.
 
     ## Version History
@@ -127,7 +133,7 @@ class CarpRingParallelEnv(ParallelEnv):
                  placement: str = "even", backend: str = "numpy",
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
                  render_mode: str | None = None, penetration: float | None = None,
-                 max_cycles: int | None = None) -> None:
+                 max_cycles: int | None = None, observe_history: bool = False) -> None:
         num_advised = resolve_num_advised(num_advised, penetration,
                                           get_scenario(scenario).num_vehicles)
         check_render_mode(render_mode, backend)
@@ -136,12 +142,14 @@ class CarpRingParallelEnv(ParallelEnv):
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,
                              trait_distribution=trait_distribution, record=record,
-                             gui=render_gui("human" if render_mode == "human" else None, backend))
+                             gui=render_gui("human" if render_mode == "human" else None, backend),
+                             observe_history=observe_history)
         self._cycles = 0
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = k = self.core.num_advised
         self.observe_traits = bool(observe_traits)
+        self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self.advisors = [f"advisor_{j}" for j in range(k)]
         self.driver_agents = [f"driver_{j}" for j in range(k)]
@@ -150,7 +158,8 @@ class CarpRingParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / self.scenario.step_s}
-        self._advisor_obs_space = advisor_observation_space(self.observe_traits)
+        self._advisor_obs_space = advisor_observation_space(self.observe_traits,
+                                                            self.core.history_steps)
         self._driver_obs_space = driver_observation_space()
         self._driver_act_space = driver_action_space(self.scenario)
         self._seeder = EpisodeSeeder()
@@ -234,7 +243,7 @@ class CarpRingParallelEnv(ParallelEnv):
     def _observations(self) -> dict:
         core = self.core
         pc = core.advisor_obs()
-        adv = (core.advisor_obs_with_traits() if self.observe_traits else pc)[0].astype(np.float32)
+        adv = core.observation(self.observe_traits)[0].astype(np.float32)
         drv = core.driver_obs(pc)[0].astype(np.float32)  # one cast each, then rows (copies)
         obs = {a: adv[j].copy() for j, a in enumerate(self.advisors)}
         obs.update({d: drv[j].copy() for j, d in enumerate(self.driver_agents)})

@@ -11,7 +11,7 @@ import math
 import numpy as np
 from gymnasium import spaces
 
-from carp_bench.envs.observations import ADVISOR_OBS_DIM, DRIVER_OBS_DIM, TRAIT_OBS_DIM
+from carp_bench.envs.observations import DRIVER_OBS_DIM, TRAIT_OBS_DIM, advisor_obs_dim
 from carp_bench.scenarios import Scenario
 
 __all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space",
@@ -19,10 +19,12 @@ __all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space",
            "TRAIT_OBS_DIM", "check_max_cycles"]
 
 
-def advisor_observation_space(observe_traits: bool) -> spaces.Box:
+def advisor_observation_space(observe_traits: bool, history_steps: int = 0) -> spaces.Box:
     """PC state ``(v_ego/v_max, v_leader/v_max, h_leader/h_max)``, plus normalised
-    ``(reaction_time/6 s, (offset+7.5)/15)`` with ``observe_traits``; all in [0, 1]."""
-    dim = ADVISOR_OBS_DIM + (TRAIT_OBS_DIM if observe_traits else 0)
+    ``(reaction_time/6 s, (offset+7.5)/15)`` with ``observe_traits``, plus
+    ``history_steps`` steps of ``(v_ego/v_max, v_leader/v_max, h_leader/h_max,
+    advice/v_max)``, oldest first (:mod:`carp_bench.envs.observations`); all in [0, 1]."""
+    dim = advisor_obs_dim(observe_traits, history_steps)
     return spaces.Box(0.0, 1.0, shape=(dim,), dtype=np.float32)
 
 
