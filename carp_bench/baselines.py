@@ -653,8 +653,9 @@ def _shared_policy(scenario, hold_steps, path=None, weights_of=None, **_):
 
 def load_builtin_policies() -> None:
     """Register every built-in policy by name (idempotent): ``osl``, ``idm``, the learned
-    baselines, ``followerstopper``, ``pi-saturation``, ``shared`` and the reference
-    advisors ``oracle-offset`` and ``adaptive-offset``.
+    baselines, ``followerstopper``, ``pi-saturation``, ``shared``, the reference
+    advisors ``oracle-offset`` and ``adaptive-offset``, and ``reaction-offset`` (which
+    observes the history: :mod:`carp_bench.history_advisor`).
 
     Nothing registers on import: the CLI, the leaderboard's workers and the experiment
     workers call this, so every process knows the same policies.
@@ -671,3 +672,8 @@ def load_builtin_policies() -> None:
                     OracleOffset(scenario, osl_speed(get_scenario(scenario), speed_mps)))
     register_policy("adaptive-offset", lambda scenario, hold_steps, speed_mps=None, **_:
                     AdaptiveOffset(scenario, osl_speed(get_scenario(scenario), speed_mps)))
+    from carp_bench.history_advisor import ReactionOffset
+
+    register_policy("reaction-offset", lambda scenario, hold_steps, speed_mps=None, **_:
+                    ReactionOffset(scenario, hold_steps,
+                                   osl_speed(get_scenario(scenario), speed_mps)))

@@ -67,10 +67,11 @@ def _run_reproduce(args) -> int:
         return 0
     if args.table == "per-offset":
         from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
+        from carp_bench.leaderboard.protocol import board_of
         from carp_bench.leaderboard.render import load_results
 
         results = [r for r in load_results(args.leaderboard_dir)
-                   if r["scenario"] == "carp/Ring-v0" and r["protocol"].get("published")]
+                   if board_of(r) == "carp/Ring-v0" and r["protocol"].get("published")]
         if not results:
             raise ValueError(f"no published carp/Ring-v0 results under {args.leaderboard_dir}")
         table = format_cf_by_offset(cf_by_offset(results, tuple(args.hold_steps)),

@@ -34,6 +34,11 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                    help="skip submissions whose result exists for the same submission and "
                         "protocol hashes")
     add_scenario(p, help="scenario of --builtin manifests")
+    p.add_argument("--protocol", default=None, metavar="ID",
+                   help="score under this protocol of the submission's scenario (default: "
+                        "the scenario's own, e.g. carp/Ring-v0/leaderboard; "
+                        "carp/Ring-v0/history-leaderboard allows observe_history); its "
+                        "results go to its own board")
     p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
     p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
     p.add_argument("--episodes", type=int, default=None,
@@ -68,8 +73,9 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     :func:`builtin_submission_dir`).
 
     ``hold_steps`` is refreshed to the hold lengths the policy can be made for now (a
-    learned baseline may ship weights for some first), and ``observe_traits`` to whether
-    the policy observes the true traits (the board marks such a policy privileged); other
+    learned baseline may ship weights for some first), ``observe_traits`` to whether
+    the policy observes the true traits (the board marks such a policy privileged), and
+    ``observe_history`` to whether it observes the last hold's per-step states; other
     fields of an existing manifest are kept. None (and a message) if it can be made for
     none.
     """
@@ -87,7 +93,7 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
     # the shipped learned baselines off their ring: its weights, scored as a transfer
     transfer = sc.id != SHIPPED_SCENARIO and name in (*LEARNED_BASELINES, "shared")
     options = {"weights_of": SHIPPED_SCENARIO} if transfer else {}
-    holds, reasons, privileged = [], [], False
+    holds, reasons, privileged, history = [], [], False, False
     for h in sc.hold_steps_allowed:
         try:
             policy = make_policy(name, sc, h, **options)
@@ -96,6 +102,7 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
             continue
         holds.append(h)
         privileged |= bool(getattr(policy, "observe_traits", False))
+        history |= bool(getattr(policy, "observe_history", False))
     if not holds:
         print(f"skipped {name}: " + "; ".join(reasons))
         return None
@@ -108,12 +115,14 @@ def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
         description=f"The built-in policy {name!r}" + (
             f" with its {SHIPPED_SCENARIO} weights (a transfer)." if transfer else "."))
     if (fields.get("hold_steps") != holds or not path.exists()
-            or bool(fields.get("observe_traits", False)) != privileged):
+            or bool(fields.get("observe_traits", False)) != privileged
+            or bool(fields.get("observe_history", False)) != history):
         fields["hold_steps"] = holds
-        if privileged:
-            fields["observe_traits"] = True
-        else:
-            fields.pop("observe_traits", None)
+        for flag, on in (("observe_traits", privileged), ("observe_history", history)):
+            if on:
+                fields[flag] = True
+            else:
+                fields.pop(flag, None)
         write_manifest(sub, **fields)
         print(f"wrote {path} (hold_steps {holds}{', observes the true traits' if privileged else ''})")
     return sub
@@ -172,7 +181,7 @@ def _run_submit(args) -> int:
 
     from carp_bench.leaderboard.protocol import get_protocol
     from carp_bench.leaderboard.render import render_board
-    from carp_bench.leaderboard.scorer import plan, result_path, resumable, score
+    from carp_bench.leaderboard.scorer import check_protocol, plan, result_path, resumable, score
     from carp_bench.leaderboard.submission import load_submission
 
     from carp_bench.leaderboard.submission import SubmissionError, check_board_entry
@@ -204,10 +213,17 @@ def _run_submit(args) -> int:
                 print(f"skipped {Path(path).name}: {err}")
                 continue
             raise
-        protocol = get_protocol(sub.scenario_id).subset(args.episodes, args.hold_steps,
-                                                        args.step_budget_s)
+        protocol = get_protocol(sub.scenario_id, args.protocol).subset(
+            args.episodes, args.hold_steps, args.step_budget_s)
+        try:
+            check_protocol(sub, protocol)
+        except SubmissionError as err:
+            if Path(path).name in optional:  # --builtin all: one for another board
+                print(f"skipped {Path(path).name}: {err}")
+                continue
+            raise
         base = args.leaderboard_dir if protocol.is_published else Path("runs") / "leaderboard"
-        out = args.out or result_path(base, sub.scenario_id, sub.name)
+        out = args.out or result_path(base, protocol.board, sub.name)
         note = check_board_entry(sub, out, replace=args.replace)
         jobs.append((sub, protocol, out, note))
     if jobs and fresh_board:
@@ -371,7 +387,8 @@ COMMANDS = (
     Command("submit", "score submissions under their scenario's protocol and write the results",
             "carp-bench submit path/to/my-submission\n"
             "carp-bench submit --builtin osl --builtin rp\n"
-            "carp-bench submit my-sub --episodes 20 --hold-steps 50   # a trial run, not ranked",
+            "carp-bench submit my-sub --episodes 20 --hold-steps 50   # a trial run, not ranked\n"
+            "carp-bench submit --builtin reaction-offset --protocol carp/Ring-v0/history-leaderboard",
             _configure_submit, _run_submit),
     Command("leaderboard", "render leaderboards/README.md and the CF plots from the results",
             "carp-bench leaderboard --leaderboard-dir leaderboards",

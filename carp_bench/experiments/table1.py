@@ -220,10 +220,12 @@ def cf_by_offset(results: list[dict], holds=HOLDS, scenario: str = "carp/Ring-v0
     """``{policy: {delta: {offset: {"mean", "std", "episodes"}}}}``: CF per driver offset,
     from the per-trait aggregates of ``scenario``'s leaderboard results (one result per
     policy, e.g. :func:`carp_bench.leaderboard.render.load_results`; other scenarios'
-    results are left out)."""
+    results, and those of its other boards such as the history board, are left out)."""
+    from carp_bench.leaderboard.protocol import board_of
+
     out: dict = {}
     for r in results:
-        if r["scenario"] != scenario:
+        if board_of(r) != scenario:
             continue
         name = r["submission"]["name"]
         for d in holds:

@@ -23,10 +23,13 @@ TRANSFER_SCENARIOS: tuple[str, ...] = ("carp/Ring-v0", "carp/RingTwoLane-v0", "c
 def transfer_table(results: Sequence[dict], hold: int = 50,
                    scenarios: Sequence[str] = TRANSFER_SCENARIOS) -> dict[str, dict[str, dict]]:
     """``{policy: {scenario: {"iqm", "lo", "hi", "mean", "system_mu", "privileged"}}}`` from the
-    published, complete results at hold length ``hold``."""
+    published, complete results at hold length ``hold`` of each scenario's own board (not
+    a further protocol's, such as the history board)."""
+    from carp_bench.leaderboard.protocol import board_of
+
     table: dict[str, dict[str, dict]] = {}
     for r in results:
-        if (r["scenario"] not in scenarios or not r["protocol"].get("published")
+        if (board_of(r) not in scenarios or not r["protocol"].get("published")
                 or not r.get("complete") or str(hold) not in r["results"]):
             continue
         agg = r["results"][str(hold)]["aggregates"]

@@ -23,6 +23,17 @@ among the known protocol files: the package's ``protocols/*.json`` and any file 
 protocol_id=...)`` plus one protocol file (and, outside the package, one
 ``register_protocol_file(path)`` call).
 
+Variants. A scenario may have further protocols besides its own: a file whose
+``"scenario"`` is the scenario's id and which names a ``"variant"`` (e.g. ``"history"``).
+A variant has its own id, version and hash and its own board,
+``leaderboards/<scenario id>/<variant>/`` (:attr:`Protocol.board`). The one variant
+shipped, ``carp/Ring-v0/history-leaderboard`` (``protocols/carp_Ring-v0_history.json``),
+is the paper protocol's episodes with ``"observe_history": true``: a submission may
+declare ``observe_history`` and then observes the ego's last hold of per-step states
+(SPEC section 10). :func:`get_protocol` with ``protocol_id`` picks one;
+:func:`scenario_protocols` lists a scenario's. The two fields are written only when set,
+so the hashes of protocols without them are what they were before the fields existed.
+
 Versioning. A protocol's hash covers its data and every field of its scenario that
 decides the simulation (:meth:`~carp_bench.scenarios.Scenario.simulation_dict`), so a
 result scored before a scenario change no longer verifies and the board marks it stale. A
@@ -50,7 +61,8 @@ from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
-           "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT"]
+           "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT",
+           "scenario_protocols", "known_protocols", "board_of", "board_protocols"]
 
 PROTOCOL_FORMAT = "carp-bench-protocol/1"
 #: Order in which episode ``i`` cycles through the offsets (``i % 7``): symmetric pairs
@@ -103,6 +115,12 @@ class Protocol:
     #: Non-empty when this is a reduced or altered copy of a published protocol; results
     #: of such runs are not ranked on the board.
     modified: tuple[str, ...] = field(default=())
+    #: The name of a further protocol of the scenario (its board's folder); "" for the
+    #: scenario's own protocol.
+    variant: str = ""
+    #: Whether a submission may observe the ego's last hold of per-step states (SPEC
+    #: section 10; off in the paper's protocol).
+    observe_history: bool = False
 
     def __post_init__(self) -> None:
         if not self.hold_steps or any(not 1 <= h <= self.scenario.horizon_steps
@@ -118,6 +136,15 @@ class Protocol:
         if not self.step_time_budget_s > 0:
             raise ValueError(f"step_time_budget_s={self.step_time_budget_s!r} is invalid; "
                              "allowed: a number > 0")
+        if self.variant and not all(c.isalnum() or c in "-_." for c in self.variant):
+            raise ValueError(f"variant={self.variant!r} is invalid; allowed: letters, digits, "
+                             "'-', '_', '.' (a folder name)")
+
+    @property
+    def board(self) -> str:
+        """The board its results go to (under the leaderboard folder): the scenario id, or
+        ``<scenario id>/<variant>`` for a variant."""
+        return f"{self.scenario.id}/{self.variant}" if self.variant else self.scenario.id
 
     @property
     def full_id(self) -> str:
@@ -136,6 +163,8 @@ class Protocol:
                 "confidence": self.confidence, "backend": self.backend,
                 "seed_root": self.seed_root, "description": self.description,
                 "modified": list(self.modified),
+                **({"variant": self.variant} if self.variant else {}),
+                **({"observe_history": True} if self.observe_history else {}),
                 "episodes": [e.as_dict() for e in self.episodes]}
 
     @property
@@ -196,7 +225,8 @@ def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol
         bootstrap_reps=int(data["bootstrap_reps"]), bootstrap_seed=int(data["bootstrap_seed"]),
         confidence=float(data["confidence"]), backend=data["backend"],
         seed_root=data.get("seed_root"), description=data.get("description", ""),
-        modified=tuple(data.get("modified", ())))
+        modified=tuple(data.get("modified", ())), variant=data.get("variant", ""),
+        observe_history=bool(data.get("observe_history", False)))
 
 
 #: Protocol files given to :func:`register_protocol_file`, by protocol id.
@@ -261,10 +291,30 @@ def protocol_ids() -> list[str]:
     return out
 
 
-def get_protocol(scenario: str | Scenario) -> Protocol:
-    """The protocol of ``scenario`` (an id or a :class:`Scenario`), found through the
-    scenario's ``protocol_id``; ``ValueError`` if it has none."""
+def known_protocols() -> list[str]:
+    """Ids of every known protocol file (the package's and the registered ones), sorted."""
+    return sorted(_known())
+
+
+def scenario_protocols(scenario: str | Scenario) -> list[str]:
+    """Ids of the protocols of ``scenario``: its own first, then its variants, sorted."""
     sc = get_scenario(scenario)
+    mine = sorted(pid for pid, d in _known().items() if d["scenario"] == sc.id)
+    return sorted(mine, key=lambda pid: pid != sc.protocol_id)
+
+
+def get_protocol(scenario: str | Scenario, protocol_id: str | None = None) -> Protocol:
+    """The protocol of ``scenario`` (an id or a :class:`Scenario`), found through the
+    scenario's ``protocol_id``; ``ValueError`` if it has none. With ``protocol_id``, that
+    protocol of the scenario (its own or a variant); ``ValueError`` naming the allowed
+    ids if the scenario has none of that id."""
+    sc = get_scenario(scenario)
+    if protocol_id is not None and protocol_id != sc.protocol_id:
+        data = _known().get(protocol_id)
+        if data is None or data["scenario"] != sc.id:
+            raise ValueError(f"protocol={protocol_id!r} is not a protocol of {sc.id!r}; "
+                             f"allowed: {scenario_protocols(sc)}")
+        return protocol_from_dict(data, sc)
     data = _protocol_data(sc, _known())
     if data is None:
         why = ("names no protocol (protocol_id=None)" if sc.protocol_id is None else
@@ -273,6 +323,26 @@ def get_protocol(scenario: str | Scenario) -> Protocol:
         raise ValueError(f"scenario {sc.id!r} {why}; scenarios with a protocol: "
                          f"{protocol_ids()}")
     return protocol_from_dict(data)
+
+
+def board_of(result: dict) -> str:
+    """The board of a result document: its ``board`` (written for a variant protocol's
+    results), else its scenario."""
+    return result.get("board", result["scenario"])
+
+
+def board_protocols() -> dict[str, Protocol]:
+    """Every known protocol of a registered scenario, by its board
+    (:attr:`Protocol.board`)."""
+    out = {}
+    for sid in scenario_ids():
+        for pid in scenario_protocols(sid):
+            try:
+                p = get_protocol(sid, pid)
+            except ValueError:  # a scenario naming a protocol of another scenario
+                continue
+            out[p.board] = p
+    return out
 
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,

@@ -1,6 +1,9 @@
-"""Render the published results as ``leaderboards/README.md`` and a CF plot per scenario.
+"""Render the published results as ``leaderboards/README.md`` and a CF plot per board.
 
-Reads every result file under the leaderboard directory; ranks, per scenario and hold
+A board is a scenario's own protocol (``leaderboards/<scenario id>/``) or a further
+protocol of the scenario (``leaderboards/<scenario id>/<variant>/``, e.g. the history
+board ``carp/Ring-v0/history``; :attr:`~carp_bench.leaderboard.protocol.Protocol.board`).
+Reads every result file under the leaderboard directory; ranks, per board and hold
 length, the results of the published protocol by mean CF (ties: IQM); results of a
 reduced protocol are left out, incomplete ones are shown but marked and ranked below the
 complete ones. Pure text formatting over the loaded results; the plot is separate.
@@ -12,13 +15,16 @@ import json
 from pathlib import Path
 from typing import Sequence
 
+from carp_bench.leaderboard.protocol import board_of
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
-           "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK"]
+           "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK", "HISTORY_MARK"]
 
 #: After the name of a policy that observes the true traits (TA-RP, oracle-offset).
 PRIVILEGED_MARK = " 🔑 privileged"
+#: After the name of a policy that observes the last hold's per-step states.
+HISTORY_MARK = " ⏱ history"
 
 #: The board's metric columns: (metric name, how shown). ``"pm"``: mean ± std; ``"iqm"``:
 #: IQM [CI]; ``"count"``: the count. Headings and decimals come from the metrics table.
@@ -108,7 +114,7 @@ def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> li
             data["_path"] = path.relative_to(root).as_posix()
             try:  # a result that cannot be rendered alone is left out, not the whole board
                 render_markdown([data])
-                plot_rows = [ranked([data], data["scenario"], h) for h in data["hold_steps"]]
+                plot_rows = [ranked([data], board_of(data), h) for h in data["hold_steps"]]
                 for rows in plot_rows:
                     for _, a in rows:
                         [float(x) for x in (a["cf"]["iqm"], a["cf"]["mean"], *a["cf"]["iqm_ci"])]
@@ -130,11 +136,12 @@ def _iqm(stat: dict | None) -> str:
     return f"{stat['iqm']:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
-def ranked(results: Sequence[dict], scenario: str, hold: int) -> list[tuple[dict, dict]]:
-    """``(result, aggregates)`` of the published-protocol results at ``hold``, best first."""
+def ranked(results: Sequence[dict], board: str, hold: int) -> list[tuple[dict, dict]]:
+    """``(result, aggregates)`` of the published-protocol results of ``board`` (a scenario
+    id, or ``<scenario id>/<variant>``) at ``hold``, best first."""
     rows = []
     for r in results:
-        if r["scenario"] != scenario or not r["protocol"].get("published", False):
+        if board_of(r) != board or not r["protocol"].get("published", False):
             continue
         entry = r["results"].get(str(hold))
         if entry is None or "cf" not in entry["aggregates"]:
@@ -144,8 +151,8 @@ def ranked(results: Sequence[dict], scenario: str, hold: int) -> list[tuple[dict
                                         -ra[1]["cf"]["iqm"], ra[0]["submission"]["name"]))
 
 
-def _holds(results: Sequence[dict], scenario: str) -> list[int]:
-    return sorted({h for r in results if r["scenario"] == scenario for h in r["hold_steps"]})
+def _holds(results: Sequence[dict], board: str) -> list[int]:
+    return sorted({h for r in results if board_of(r) == board for h in r["hold_steps"]})
 
 
 def protocol_paragraph(protocol) -> str:
@@ -168,12 +175,26 @@ def protocol_paragraph(protocol) -> str:
             "offset) pair. The protocol is data: `carp_bench/leaderboard/protocols/`.")
 
 
+def _variant_paragraph(protocol) -> str:
+    """What sets a variant protocol's board apart from its scenario's own board."""
+    text = (f"A second protocol of {_md(protocol.scenario.id)}, with its own id, version and "
+            "hash; results are ranked here, apart from the scenario's own board.")
+    if protocol.observe_history:
+        text += (" **History observation allowed** (SPEC section 10): a submission that "
+                 "declares `observe_history` observes, after the PC state (and traits), the "
+                 "ego's `(v_ego, v_leader, h_leader, advice in force)` at every 0.1 s step of "
+                 "the last hold. The episodes are the paper protocol's (same seeds and "
+                 "traits), so a policy that does not observe the history scores here what it "
+                 "scores on the scenario's own board.")
+    return text
+
+
 def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None,
                     protocols: dict | None = None) -> str:
     """The board as Markdown (deterministic for the same results)."""
     plots = plots or {}
     protocols = protocols or {}
-    scenarios = sorted({r["scenario"] for r in results})
+    scenarios = sorted({board_of(r) for r in results})
     out = ["# carp-bench leaderboard", "",
            "Generated by `carp-bench leaderboard` from the result files in this directory; do "
            "not edit by hand. Every number is reproducible: `carp-bench verify FILE` re-scores "
@@ -188,9 +209,11 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
            "between holds; jumps: changes above 4 m/s per episode. Episodes: scored / run. "
            f"{PRIVILEGED_MARK.strip()}: the policy observes the driver's true traits "
            "(reaction time, offset), which no real advisor has; such a policy is a yardstick "
-           "(SPEC section 10), ranked with the others but not comparable to them.", ""]
+           "(SPEC section 10), ranked with the others but not comparable to them. "
+           f"{HISTORY_MARK.strip()}: the policy observes the ego's state at every 0.1 s step of "
+           "the last hold (allowed only on a board whose protocol allows it).", ""]
     for sc in scenarios:
-        mine = [r for r in results if r["scenario"] == sc]
+        mine = [r for r in results if board_of(r) == sc]
         proto = next((r["protocol"] for r in mine if r["protocol"].get("published")), None)
         out += [f"## {_md(sc)}", ""]
         if proto:
@@ -198,6 +221,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                     f"backend {_code(proto['backend'])}, policy time budget "
                     f"{float(proto['step_time_budget_s']):g} s per call.", ""]
         if sc in protocols:
+            if protocols[sc].variant:
+                out += [_variant_paragraph(protocols[sc]), ""]
             out += [protocol_paragraph(protocols[sc]), ""]
         if sc in plots:
             out += [f"![CF with 95 % CI]({_link_target(plots[sc])})", ""]
@@ -216,6 +241,7 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 name = (f"[{_md(sub['name'])}]({_link_target(r['_path'])})" if "_path" in r
                         else _md(sub["name"]))
                 flag = PRIVILEGED_MARK if sub.get("observe_traits") else ""
+                flag += HISTORY_MARK if sub.get("observe_history") else ""
                 flag += "" if a["complete"] else " ⚠ incomplete"
                 if a.get("sigma_floored"):
                     flag += f" (σ floored at 0.01 m/s in {a['sigma_floored']} episodes)"
@@ -320,20 +346,21 @@ def render_board(leaderboard_dir: str | Path = "leaderboards", plot: bool = True
     results = load_results(root, skipped)
     plots = {}
     written = []
-    for sc in sorted({r["scenario"] for r in results}):
+    boards = sorted({board_of(r) for r in results})
+    for sc in boards:
         if any(ranked(results, sc, h) for h in _holds(results, sc)):
             rel = f"{sc}/cf_ci.png"
             if plot:
                 written.append(plot_cf_intervals(results, sc, root / rel))
             if (root / rel).exists():  # without plot=True, link the one already there
                 plots[sc] = rel
-    from carp_bench.leaderboard.protocol import get_protocol, protocol_ids
+    from carp_bench.leaderboard.protocol import board_protocols
 
-    protocols = {sc: get_protocol(sc) for sc in sorted({r["scenario"] for r in results})
-                 if sc in protocol_ids()}
+    known = board_protocols()
+    protocols = {sc: known[sc] for sc in boards if sc in known}
     readme = root / "README.md"
     readme.write_text(render_markdown(results, plots, protocols))
     counts = {sc: {h: len(ranked(results, sc, h)) for h in _holds(results, sc)}
-              for sc in sorted({r["scenario"] for r in results})}
+              for sc in boards}
     return {"readme": readme, "plots": written, "results": len(results), "ranked": counts,
             "skipped": skipped}

@@ -1,6 +1,8 @@
 """Score a submission under its scenario's protocol, write the result, verify one.
 
-A result file (``leaderboards/<scenario>/<name>.json``) holds: the protocol (id, version,
+A result file (``leaderboards/<board>/<name>.json``; the board is the scenario id, or
+``<scenario id>/<variant>`` for a further protocol of the scenario such as
+``carp/Ring-v0/history``) holds: the protocol (id, version,
 hash), the submission (manifest fields and hash), the package and dependency versions,
 one record per episode and, per hold length, the aggregates of SPEC section 8
 (:func:`carp_bench.scoring.stats.aggregate`). The aggregates are a pure function of
@@ -24,12 +26,12 @@ from pathlib import Path
 from typing import Callable
 
 from carp_bench.leaderboard.executors import Task, run_tasks
-from carp_bench.leaderboard.protocol import Protocol, get_protocol
+from carp_bench.leaderboard.protocol import Protocol, board_of, get_protocol
 from carp_bench.scoring.stats import aggregate
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
 
 __all__ = ["score", "result_path", "dumps_result", "verify", "VerifyReport", "RESULT_FORMAT",
-           "recompute_aggregates", "protocol_of_result", "environment"]
+           "recompute_aggregates", "protocol_of_result", "environment", "check_protocol"]
 
 RESULT_FORMAT = "carp-bench-result/1"
 _DEPENDENCIES = ("numpy", "gymnasium", "pettingzoo", "onnx", "onnxruntime", "safetensors",
@@ -71,13 +73,30 @@ def _git_commit() -> str | None:
     return head.stdout.strip() + ("+dirty" if dirty else "")
 
 
-def result_path(leaderboard_dir: str | Path, scenario_id: str, name: str) -> Path:
-    """``<dir>/<scenario>/<name>.json`` (the scenario id's ``/`` makes a sub-directory)."""
-    return Path(leaderboard_dir) / scenario_id / f"{name}.json"
+def result_path(leaderboard_dir: str | Path, board: str, name: str) -> Path:
+    """``<dir>/<board>/<name>.json`` (the board, :attr:`Protocol.board`, is the scenario id
+    or ``<scenario id>/<variant>``; its ``/`` make sub-directories)."""
+    return Path(leaderboard_dir) / board / f"{name}.json"
+
+
+def check_protocol(sub: Submission, protocol: Protocol) -> None:
+    """Refuse a submission the protocol does not allow: one that observes the history
+    on a protocol without ``observe_history`` (SPEC section 10)."""
+    if sub.observe_history and not protocol.observe_history:
+        from carp_bench.leaderboard.protocol import scenario_protocols
+
+        sc = protocol.scenario
+        allowed = [pid for pid in scenario_protocols(sc) if get_protocol(sc, pid).observe_history]
+        raise SubmissionError(
+            f"submission {sub.name!r} declares observe_history=true, which protocol "
+            f"{protocol.full_id!r} does not allow (the paper's protocol shows the advisor the "
+            f"PC state at hold boundaries only); allowed: protocol in {allowed} (carp-bench "
+            "submit --protocol ID), or observe_history=false")
 
 
 def plan(sub: Submission, protocol: Protocol) -> list[Task]:
     """The protocol's batches for the hold lengths the submission covers."""
+    check_protocol(sub, protocol)
     holds = [h for h in protocol.hold_steps if h in sub.hold_steps]
     if not holds:
         raise SubmissionError(f"submission hold_steps {list(sub.hold_steps)} share none with the "
@@ -159,18 +178,24 @@ def assemble(sub: Submission, protocol: Protocol, chunks: dict[str, dict],
                                     reps=protocol.bootstrap_reps, confidence=protocol.confidence,
                                     seed=protocol.bootstrap_seed)}
     complete = all(v["aggregates"]["complete"] for v in per_hold.values())
+    # a variant protocol's fields are written only for it, so that the scorer writes the
+    # results of the scenario's own protocol as it did before variants existed
+    variant = ({"board": protocol.board} if protocol.variant else {})
     return {
         "format": RESULT_FORMAT,
         "scenario": protocol.scenario.id,
+        **variant,
         "protocol": {"id": protocol.id, "version": protocol.version, "full_id": protocol.full_id,
                      "hash": protocol.hash, "published": protocol.is_published,
                      "modified": list(protocol.modified), "backend": protocol.backend,
-                     "step_time_budget_s": protocol.step_time_budget_s},
+                     "step_time_budget_s": protocol.step_time_budget_s,
+                     **({"observe_history": True} if protocol.observe_history else {})},
         "submission": {**sub.public_info(),
                        "path": _portable_path(sub.root, None if result_file is None else
-                                              board_root(result_file, protocol.scenario.id)),
+                                              board_root(result_file, protocol.board)),
                        "hold_steps": list(sub.hold_steps),
-                       "observe_traits": sub.observe_traits},
+                       "observe_traits": sub.observe_traits,
+                       **({"observe_history": True} if sub.observe_history else {})},
         "environment": env if env is not None else environment(),
         "complete": complete,
         "failed_episodes": sum(1 for r in records if r["status"] != "ok"),
@@ -265,9 +290,14 @@ def score(submission: Submission | str | Path, protocol: Protocol | None = None,
 
 # ---------------------------------------------------------------------- verification
 def protocol_of_result(result: dict) -> Protocol:
-    """The protocol a result was scored under (the published one, reduced as recorded)."""
-    base = get_protocol(result["scenario"])
-    if base.id != result["protocol"]["id"] or base.version != result["protocol"]["version"]:
+    """The protocol a result was scored under (the published one, reduced as recorded): the
+    scenario's own, or the variant of the scenario that the result names."""
+    from carp_bench.leaderboard.protocol import scenario_protocols
+
+    pid = result["protocol"]["id"]
+    base = get_protocol(result["scenario"],
+                        pid if pid in scenario_protocols(result["scenario"]) else None)
+    if base.id != pid or base.version != result["protocol"]["version"]:
         raise ValueError(f"result was scored under {result['protocol']['full_id']}; this package "
                          f"publishes {base.full_id}")
     kw: dict = {}
@@ -334,7 +364,7 @@ def _find_submission(result: dict, result_file: Path) -> Path:
     """The recorded submission folder: relative to the result's board, or (results of
     older versions) to the working directory or a folder above the result."""
     rel = Path(result["submission"]["path"])
-    candidates = [board_root(result_file, result["scenario"]) / rel, rel]
+    candidates = [board_root(result_file, board_of(result)) / rel, rel]
     candidates += [parent / rel for parent in result_file.resolve().parents]
     for c in candidates:
         if (c / "manifest.json").is_file():
@@ -461,6 +491,8 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
         return report
     report.add("protocol hash", protocol.hash == result["protocol"]["hash"],
                f"{protocol.full_id} {protocol.hash[:12]}")
+    report.add("board is the protocol's", board_of(result) == protocol.board,
+               f"{_short(board_of(result), 80)} vs {protocol.board}")
     expected_eps = len(protocol.episodes) * len(result["hold_steps"])
     report.add("one record per protocol episode", len(result["episodes"]) == expected_eps,
                f"{len(result['episodes'])} records, expected {expected_eps}")

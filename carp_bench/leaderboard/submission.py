@@ -11,6 +11,8 @@
       "kind": "onnx",                    # onnx | safetensors | entry_point | builtin | trained
       "policy": {"file": "policy.onnx"}, # or per hold length: {"50": {...}, "70": {...}}
       "observe_traits": false,           # optional: append the true traits (oracle)
+      "observe_history": false,          # optional: append the last hold's per-step states
+                                         # (scored only on a protocol that allows it)
       "description": "...", "url": "..." # optional: <= 500 chars; an http(s) URL
     }
 
@@ -82,7 +84,7 @@ __all__ = ["Submission", "SubmissionError", "load_submission", "KINDS", "REQUIRE
 
 KINDS = ("onnx", "safetensors", "entry_point", "builtin", "trained")
 REQUIRED_FIELDS = ("name", "authors", "contact", "scenario", "hold_steps", "kind", "policy")
-OPTIONAL_FIELDS = ("observe_traits", "description", "url")
+OPTIONAL_FIELDS = ("observe_traits", "observe_history", "description", "url")
 #: Total size of a submission's files [bytes]; an advisor MLP needs a few kB.
 MAX_SUBMISSION_BYTES = 32 * 1024 * 1024
 #: Number of files in a submission directory.
@@ -229,6 +231,18 @@ class Submission:
     def observe_traits(self) -> bool:
         return bool(self.manifest.get("observe_traits", False))
 
+    @property
+    def observe_history(self) -> bool:
+        """Whether the policy observes the ego's last hold of per-step states (SPEC
+        section 10); only a protocol with ``observe_history`` scores it."""
+        return bool(self.manifest.get("observe_history", False))
+
+    def obs_dim(self, hold_steps: int) -> int:
+        """Length of the observation the policy gets at ``hold_steps``."""
+        from carp_bench.envs.observations import advisor_obs_dim
+
+        return advisor_obs_dim(self.observe_traits, hold_steps if self.observe_history else 0)
+
     def policy_spec(self, hold_steps: int) -> dict:
         spec = self.manifest["policy"]
         if all(str(k).isdigit() for k in spec):
@@ -251,7 +265,7 @@ class Submission:
         """The policy for one hold length, loaded from the submission's files."""
         spec = self.policy_spec(hold_steps)
         kind = self.kind
-        obs_dim = 3 + (2 if self.observe_traits else 0)
+        obs_dim = self.obs_dim(hold_steps)
         if kind == "onnx":
             policy: Advisor = OnnxAdvisor(self._file(spec), obs_dim)
         elif kind == "safetensors":
@@ -277,6 +291,17 @@ class Submission:
                 policy.observe_traits = True
             except AttributeError:
                 pass
+        if self.observe_history and not getattr(policy, "observe_history", False):
+            try:
+                policy.observe_history = True
+            except AttributeError:
+                pass
+        elif getattr(policy, "observe_history", False) and not self.observe_history:
+            raise SubmissionError(
+                f"the {kind} policy of {self.name!r} observes the history (its "
+                "observe_history is true) but the manifest does not declare it; allowed: "
+                "\"observe_history\": true in manifest.json (scored on a protocol that "
+                "allows it, e.g. carp/Ring-v0/history-leaderboard)")
         return policy
 
     def _file(self, spec: dict) -> Path:
@@ -353,9 +378,10 @@ def _check_manifest(m: dict, root: Path) -> None:
         _text(m["description"], "description", what="one line of text")
     if "url" in m:
         _url(m["url"], "url")
-    if "observe_traits" in m and not isinstance(m["observe_traits"], bool):
-        raise SubmissionError(f"observe_traits={shorten(m['observe_traits'], 40)} is invalid; "
-                              "allowed: true or false")
+    for flag in ("observe_traits", "observe_history"):
+        if flag in m and not isinstance(m[flag], bool):
+            raise SubmissionError(f"{flag}={shorten(m[flag], 40)} is invalid; "
+                                  "allowed: true or false")
     holds = m["hold_steps"]
     if (not isinstance(holds, list) or not holds or len(holds) > 100
             or not all(isinstance(h, int) and not isinstance(h, bool) and h > 0 for h in holds)):
@@ -487,7 +513,8 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
             policy = sub.make_policy(scenario, h)
             probe_policy(policy, scenario,
                          sub.observe_traits or bool(getattr(policy, "observe_traits", False)),
-                         f"{sub.kind} policy at hold length {h}")
+                         f"{sub.kind} policy at hold length {h}",
+                         history_steps=h if sub.observe_history else 0)
     return sub
 
 
@@ -497,12 +524,13 @@ PROBE_BATCHES = (1, 7)
 
 
 def probe_observations(scenario: Scenario, observe_traits: bool, n: int,
-                       seed: int = 0) -> np.ndarray:
+                       seed: int = 0, history_steps: int = 0) -> np.ndarray:
     """``n`` valid advisor observations ``(n, obs_dim)`` float32, drawn from the scenario's
-    observation space (every entry in [0, 1]; the first row all 0, the last all 1)."""
+    observation space (every entry in [0, 1]; the first row all 0, the last all 1), with
+    ``history_steps`` steps of history."""
     from carp_bench.envs.spaces import advisor_observation_space
 
-    space = advisor_observation_space(observe_traits)
+    space = advisor_observation_space(observe_traits, history_steps)
     space.seed(seed)
     obs = np.stack([space.sample() for _ in range(n)]).astype(np.float32)
     obs[0] = 0.0
@@ -511,7 +539,8 @@ def probe_observations(scenario: Scenario, observe_traits: bool, n: int,
     return obs
 
 
-def probe_policy(policy: Advisor, scenario: Scenario, observe_traits: bool, what: str) -> None:
+def probe_policy(policy: Advisor, scenario: Scenario, observe_traits: bool, what: str,
+                 history_steps: int = 0) -> None:
     """Call ``policy.advise`` on batches of valid observations and refuse an answer that
     breaks the output contract (:data:`OUTPUT_CONTRACT`) before any episode runs.
 
@@ -520,7 +549,7 @@ def probe_policy(policy: Advisor, scenario: Scenario, observe_traits: bool, what
     speeds from a policy that does not declare ``nan_means_no_advice``.
     """
     for n in PROBE_BATCHES:
-        obs = probe_observations(scenario, observe_traits, n)
+        obs = probe_observations(scenario, observe_traits, n, history_steps=history_steps)
         try:
             policy.reset(n)
             out = policy.advise(obs)
