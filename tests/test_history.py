@@ -255,5 +255,13 @@ def test_protocol_hashes_old_unchanged_new_distinct():
         board = path.parent.relative_to(REPO / "leaderboards").as_posix()
         assert result["protocol"]["hash"] == get_protocol(result["scenario"]).hash, path
         assert result.get("board", result["scenario"]) == board
+    paired = []
     for path in sorted((REPO / "leaderboards" / "carp" / "Ring-v0" / "history").glob("*.json")):
-        assert json.loads(path.read_text())["protocol"]["hash"] == history.hash
+        result = json.loads(path.read_text())
+        assert result["protocol"]["hash"] == history.hash
+        paper_file = path.parents[1] / path.name
+        if not result["submission"].get("observe_history") and paper_file.exists():
+            # the same episodes: a policy that ignores the history scores the same here
+            assert json.loads(paper_file.read_text())["episodes"] == result["episodes"]
+            paired.append(path.stem)
+    assert {"idm", "osl", "oracle-offset", "adaptive-offset"} <= set(paired)
