@@ -92,7 +92,9 @@ def test_cf_by_offset_agrees_with_each_results_overall_cf():
 
     results = load_results(Path(__file__).resolve().parents[1] / "leaderboards")
     table = cf_by_offset(results)  # carp/Ring-v0's, the only board with the paper's table
-    ring = [r for r in results if r["scenario"] == "carp/Ring-v0"]
+    from carp_bench.leaderboard.protocol import board_of
+
+    ring = [r for r in results if board_of(r) == "carp/Ring-v0"]  # not its history board
     assert len(ring) >= 8 and len(ring) < len(results)  # the other boards are left out
     for r in ring:
         for d in (50, 70, 100):
