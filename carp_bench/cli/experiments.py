@@ -114,7 +114,7 @@ def _run_reproduce(args) -> int:
 
 
 def _run_from_scratch(args) -> int:
-    from carp_bench.experiments.from_scratch import BUDGETS, LEARNED, run_from_scratch
+    from carp_bench.experiments.from_scratch import BUDGETS, run_from_scratch
     from carp_bench.experiments.table1 import PAPER_TABLE1
 
     if args.table != "table1" or args.out is None:
@@ -145,7 +145,7 @@ def _run_from_scratch(args) -> int:
           "(run seed 0):")
     print(format_table(rows, [("policy", "policy"), ("hold", "δ"), ("ours", "CF (from scratch)"),
                               ("shipped", "CF (shipped)"), ("paper", "CF (paper)")]))
-    print(f"evaluate or submit a trained one: carp-bench evaluate {args.out / LEARNED[2]} "
+    print(f"evaluate or submit a trained one: carp-bench evaluate {args.out / 'rp'} "
           f"--hold-steps {' '.join(map(str, args.hold_steps))}")
     if args.json:
         args.json.write_text(json.dumps(state, indent=1))

@@ -2,11 +2,13 @@
 
 ``carp-bench reproduce table1 --from-scratch --out DIR`` runs, for each hold length δ:
 
-1. the PCP, one run per seed of :attr:`ScratchBudget.pcp_seeds`, the best on validation
-   episodes kept (``DIR/pcp/d<δ>/``);
-2. the two DTI models (reaction time, offset) on episodes under that PCP's advice
+1. the PCP by the paper's recipe, one run per seed of :attr:`ScratchBudget.pcp_seeds`, the
+   best on validation episodes kept (``DIR/pcp/d<δ>/``);
+2. ``pcp-osl``, the PCP started at the OSL speed, the same way (``DIR/pcp-osl/d<δ>/``): the
+   residuals' base (see :data:`carp_bench.baselines.RESIDUAL_BASE`);
+3. the two DTI models (reaction time, offset) on episodes under ``pcp-osl``'s advice
    (``DIR/dti-reaction/d<δ>/``, ``DIR/dti-offset/d<δ>/``);
-3. the residuals RP, TA-RP and PeRP over that PCP (PeRP with those DTI models), each
+4. the residuals RP, TA-RP and PeRP over ``pcp-osl`` (PeRP with those DTI models), each
    folder self-contained: its base PCP (``base/``) and DTI models (``dti-*/``) copied in
    and named relative to it in ``config.json``, so ``carp-bench evaluate DIR/rp`` and
    ``carp-bench submit DIR/rp`` take it as it is;
@@ -32,11 +34,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from carp_bench.baselines import RESIDUAL_BASE
+
 __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
            "run_from_scratch", "LEARNED", "REFERENCES"]
 
 #: The learned baselines of Table 1, and the references scored beside them.
-LEARNED = ("pcp", "ta-rp", "rp", "perp")
+LEARNED = ("pcp", "pcp-osl", "ta-rp", "rp", "perp")
 REFERENCES = ("osl", "idm", "oracle-offset", "adaptive-offset")
 _DTI = ("reaction", "offset")
 
@@ -45,12 +49,21 @@ _DTI = ("reaction", "offset")
 class ScratchBudget:
     """How much each step trains (the shipped baselines' budgets by default)."""
 
-    #: PCP training, in updates of one episode on each of ``num_envs`` rings.
+    #: PCP training (``pcp`` and ``pcp-osl``), in updates of one episode on each of
+    #: ``num_envs`` rings.
     pcp_updates: int = 40
-    #: PCP seeds; the best on validation CF is kept.
-    pcp_seeds: tuple[int, ...] = (0, 1)
-    #: Residual (RP, TA-RP, PeRP) training, in updates.
-    residual_updates: int = 100
+    #: ``pcp`` seeds (the paper's 5); the best on validation CF is kept.
+    pcp_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
+    #: ``pcp-osl`` seeds; the best on validation CF is kept.
+    pcp_osl_seeds: tuple[int, ...] = (0, 1)
+    #: RP training (TRPO, logits head), in updates.
+    rp_updates: int = 100
+    #: TA-RP and PeRP training (PPO + gSDE, offset head), in updates: they climb a narrow
+    #: peak of R_RP and keep gaining up to 300 (TA-RP at delta=50: CF 6.43 after 100).
+    informed_updates: int = 300
+    #: World of the training rings: ``numba`` (the same trajectories as numpy, about 3x
+    #: faster; needs the ``fast`` extra, else numpy is used) or ``numpy``.
+    backend: str = "numba"
     #: Rings per training batch.
     num_envs: int = 64
     #: Validation episodes per trained policy (picks the best PCP seed).
@@ -64,9 +77,10 @@ class ScratchBudget:
 
 
 SHIPPED_BUDGET = ScratchBudget()
-TINY_BUDGET = ScratchBudget(pcp_updates=1, pcp_seeds=(0,), residual_updates=1, num_envs=4,
-                            validation_episodes=2, dti_episodes_per_value=6, dti_epochs=1,
-                            score_episodes=2)
+TINY_BUDGET = ScratchBudget(pcp_updates=1, pcp_seeds=(0,), pcp_osl_seeds=(0,), rp_updates=1,
+                            informed_updates=1, num_envs=4, validation_episodes=2,
+                            dti_episodes_per_value=6, dti_epochs=1, score_episodes=2,
+                            backend="numpy")
 BUDGETS = {"shipped": SHIPPED_BUDGET, "tiny": TINY_BUDGET}
 
 
@@ -75,6 +89,7 @@ def plan_steps(holds) -> list[tuple[str, str, int]]:
     steps = []
     for d in holds:
         steps.append((f"pcp-d{d}", "pcp", d))
+        steps.append((f"pcp-osl-d{d}", "pcp-osl", d))
         steps += [(f"dti-{t}-d{d}", f"dti-{t}", d) for t in _DTI]
         steps += [(f"{v}-d{d}", v, d) for v in ("rp", "ta-rp", "perp")]
     steps.append(("score", "score", 0))
@@ -85,18 +100,30 @@ def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None
     return updates * num_envs * (n_steps or math.ceil(3000 / hold_steps))
 
 
-def _train_pcp(out: Path, d: int, budget: ScratchBudget, progress: bool) -> dict:
-    from carp_bench.training.configs import PCPConfig
+def _backend(budget: ScratchBudget) -> str:
+    if budget.backend == "numba":
+        import importlib.util
+
+        if importlib.util.find_spec("numba") is None:  # the ``fast`` extra is missing
+            return "numpy"
+    return budget.backend
+
+
+def _train_pcp(out: Path, name: str, d: int, budget: ScratchBudget, progress: bool) -> dict:
+    from carp_bench.training.configs import PCP_OSL_SPREAD_MPS, PCPConfig
     from carp_bench.training.rl import select_best, ship, train_rl
 
+    seeds = budget.pcp_seeds if name == "pcp" else budget.pcp_osl_seeds
+    spread = None if name == "pcp" else PCP_OSL_SPREAD_MPS
     runs = []
-    for seed in budget.pcp_seeds:
+    for seed in seeds:
         cfg = PCPConfig(hold_steps=d, seed=seed, num_envs=budget.num_envs,
-                        eval_episodes=budget.validation_episodes)
+                        eval_episodes=budget.validation_episodes, init_spread_mps=spread,
+                        backend=_backend(budget))
         cfg.total_timesteps = _timesteps(budget.pcp_updates, cfg.num_envs, d, cfg.n_steps)
         runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
     best = select_best(runs)
-    ship(Path(best["path"]), "pcp", d, dest_root=out)
+    ship(Path(best["path"]), name, d, dest_root=out)
     return {"best": Path(best["path"]).name, "validation_cf": best["validation"]["cf"]}
 
 
@@ -105,7 +132,7 @@ def _train_dti(out: Path, trait: str, d: int, budget: ScratchBudget, progress: b
     from carp_bench.training.dti import train_dti
     from carp_bench.training.rl import ship
 
-    cfg = DTIConfig(trait=trait, hold_steps=d, base_path=str(out / "pcp" / f"d{d}"),
+    cfg = DTIConfig(trait=trait, hold_steps=d, base_path=str(out / RESIDUAL_BASE / f"d{d}"),
                     episodes_per_value=budget.dti_episodes_per_value, epochs=budget.dti_epochs)
     run = out / "runs" / f"dti-{trait}" / f"d{d}" / "seed0"
     res = train_dti(cfg, run, progress=progress)
@@ -120,14 +147,16 @@ def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
     from carp_bench.training.rl import export_self_contained, train_rl
 
     dti = {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
+    base = out / RESIDUAL_BASE / f"d{d}"
     cfg = ResidualConfig(variant=variant, hold_steps=d, seed=0, num_envs=budget.num_envs,
-                         base_path=str(out / "pcp" / f"d{d}"), dti_paths=dti,
-                         eval_episodes=budget.validation_episodes)
-    cfg.total_timesteps = _timesteps(budget.residual_updates, cfg.num_envs, d, cfg.n_steps)
+                         base_path=str(base), dti_paths=dti,
+                         eval_episodes=budget.validation_episodes, backend=_backend(budget))
+    updates = budget.rp_updates if variant == "rp" else budget.informed_updates
+    cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
     res = train_rl(cfg, out / "runs", resume=True, progress=progress)
     # Self-contained: the base PCP and the DTI models inside the folder, named relative
     # to it, so the folder is a complete (and hashable) leaderboard submission.
-    export_self_contained(Path(res["path"]), out / variant / f"d{d}", out / "pcp" / f"d{d}", dti)
+    export_self_contained(Path(res["path"]), out / variant / f"d{d}", base, dti)
     return {"validation_cf": res["validation"].get("cf")}
 
 
@@ -183,6 +212,7 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     header = {"format": "carp-bench-from-scratch/1", "holds": list(holds),
               "budget": dataclasses.asdict(budget)}
     header["budget"]["pcp_seeds"] = list(budget.pcp_seeds)
+    header["budget"]["pcp_osl_seeds"] = list(budget.pcp_osl_seeds)
     state_path = out / "progress.json"
     state = _load_state(state_path, header)
     steps = plan_steps(holds)
@@ -196,8 +226,8 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
                 on_step(key, i, len(steps))
             bar.set_postfix_str(key)
             start = time.perf_counter()
-            if what == "pcp":
-                result = _train_pcp(out, d, budget, False)
+            if what in ("pcp", "pcp-osl"):
+                result = _train_pcp(out, what, d, budget, False)
             elif what.startswith("dti-"):
                 result = _train_dti(out, what[4:], d, budget, False)
             elif what == "score":

@@ -79,7 +79,7 @@ PAPER_CF_BY_OFFSET: dict[str, dict[float, tuple[tuple[float, float], ...]]] = {
 #: Rows of our Table 1: the paper's, then the references of SPEC section 10 (``idm``,
 #: ``oracle-offset``, which observes the true traits, and the no-trait ``adaptive-offset``)
 #: and the model-based advisors.
-TABLE1_POLICIES = ("osl", "pcp", "ta-rp", "rp", "perp", "idm", "oracle-offset",
+TABLE1_POLICIES = ("osl", "pcp", "pcp-osl", "ta-rp", "rp", "perp", "idm", "oracle-offset",
                    "adaptive-offset", "followerstopper", "pi-saturation")
 HOLDS = (50, 70, 100)
 
@@ -141,28 +141,38 @@ def format_table1(ours: dict, holds=HOLDS, markdown: bool = False) -> str:
 
 
 _DESCRIPTIONS = {
-    "pcp": ("Piecewise-constant policy (PCP)",
+    "pcp": ("Piecewise-constant policy (PCP), the paper's recipe",
             "TRPO on R_PC = v_ego with an ideal driver (follows advice at once), Discrete(36) "
-            "speeds 0..35 m/s, MLP 2x64 tanh, started at the OSL speed; the best of seeds 0 "
-            "and 1 on 20 validation episodes (sampled traits) is shipped.",
-            "carp-bench train pcp --hold-steps {d} --seeds 0 1 --updates 40 --ship"),
+            "speeds 0..35 m/s, MLP 2x64 tanh, from SB3's default (near-uniform) initial "
+            "policy; the best of seeds 0-4 on 20 validation episodes (sampled traits) is "
+            "shipped. It settles on one high constant advice (README: the PCP's advice).",
+            "carp-bench train pcp --hold-steps {d} --seeds 0 1 2 3 4 --updates 40 --backend numba --ship"),
+    "pcp-osl": ("Piecewise-constant policy started at the OSL speed (the residuals' base)",
+                "As pcp, but the initial policy is a discretised Gaussian (std 2 m/s) around "
+                "the scenario's OSL speed; the best of seeds 0 and 1 is shipped. RP, TA-RP, "
+                "PeRP and the DTI data are built on it (README: why the residuals sit on "
+                "pcp-osl).",
+                "carp-bench train pcp-osl --hold-steps {d} --seeds 0 1 --updates 40 --backend numba --ship"),
     "rp": ("Residual policy (RP)",
-           "TRPO on R_RP over the frozen shipped PCP of the same hold length, simulated driver "
-           "with sampled traits; observation (PC state, a_PC / v_max); Discrete(21) offsets "
-           "-10..+10 m/s; advice clip(a_PC + offset, 0, 35); SB3's default (near-uniform) "
-           "initial policy.",
-           "carp-bench train rp --hold-steps {d} --seed 0 --updates 100 --ship"),
+           "TRPO on R_RP over the frozen shipped pcp-osl of the same hold length, simulated "
+           "driver with sampled traits; observation (PC state, a_PC / v_max); Discrete(21) "
+           "offsets -10..+10 m/s; advice clip(a_PC + offset, 0, 35); SB3's default "
+           "(near-uniform) initial policy.",
+           "carp-bench train rp --hold-steps {d} --seed 0 --updates 100 --backend numba --ship"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
-              "(offset + 7.5) / 15): an oracle.",
-              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates 100 --ship"),
+              "(offset + 7.5) / 15): an oracle. Learner: PPO with gSDE exploration drawn "
+              "once per episode, one output rounded to the same 21 offsets "
+              "(ResidualConfig.action_head='offset').",
+              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates 300 --backend numba --ship"),
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
-             "(dti-reaction, dti-offset) over the last 8 hold-boundary observations.",
-             "carp-bench train perp --hold-steps {d} --seed 0 --updates 100 --ship"),
+             "(dti-reaction, dti-offset) over the last 8 hold-boundary observations. Learner "
+             "as TA-RP's.",
+             "carp-bench train perp --hold-steps {d} --seed 0 --updates 300 --backend numba --ship"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
-                     "(PC state, previous advice) of drivers under the shipped PCP's advice; "
+                     "(PC state, previous advice) of drivers under the shipped pcp-osl's advice; "
                      "reaction time varies (2..6 s, equal counts), offset fixed at 0.",
                      "carp-bench train dti --trait reaction --hold-steps {d} --ship"),
     "dti-offset": ("Driver Trait Inference, intentional offset",

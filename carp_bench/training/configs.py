@@ -14,7 +14,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-__all__ = ["PCP_OSL_SPREAD_MPS", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
+__all__ = ["PCP_OSL_SPREAD_MPS", "RESIDUAL_RECIPES", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
            "DEFAULT_RUN_DIR"]
 
 #: ``pcp-osl``'s initial spread [m/s] around the OSL speed (``RLConfig.init_spread_mps``).
@@ -107,6 +107,18 @@ class PCPConfig(RLConfig):
     robust driver modelling", so the PCP default is the ideal driver."""
 
 
+#: The learner of each residual variant (fields of :class:`ResidualConfig` left ``None``).
+#: TA-RP and PeRP, which can tell drivers apart, climb the R_RP peak with the offset head
+#: and PPO + gSDE. RP cannot tell a driver of offset -7.5 from one of +7.5, so its best is a
+#: hedge; the offset head led it to a low residual that is good for m >= 0 and poor below
+#: (CF 4.95 at delta=50 after 200 updates) while TRPO's logits head finds the hedge (5.76).
+RESIDUAL_RECIPES = {
+    "rp": dict(action_head="logits", algo="trpo", learning_rate=1e-3, gae_lambda=1.0),
+    "ta-rp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95),
+    "perp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95),
+}
+
+
 @dataclass
 class ResidualConfig(RLConfig):
     """RP / TA-RP / PeRP over a frozen base PCP, ``R_RP``, the simulated driver."""
@@ -126,26 +138,26 @@ class ResidualConfig(RLConfig):
     = the shipped DTI models of this hold length."""
     dti_window: int = 8
     """Hold-boundary observations each DTI encoder reads (see DTIConfig.window)."""
-    algo: str = "ppo"
-    """CHANGED for residuals: PPO (stable-baselines3) with gSDE exploration (see
-    ``action_head``). TRPO with the discrete head found only the "ride the wave" plateau
-    (TA-RP 5.70-5.78 CF at delta=50, 0.8 below ``oracle-offset``; README)."""
-    learning_rate: float = 3e-4
-    """PPO's Adam learning rate (SB3's default)."""
-    gae_lambda: float = 0.95
-    """GAE lambda (SB3's default; the per-hold reward of a residual responds to its own
-    advice within a hold or two, so bootstrapping helps here)."""
-    action_head: str = "offset"
+    algo: str | None = None
+    """``None`` = the variant's recipe (:data:`RESIDUAL_RECIPES`)."""
+    learning_rate: float | None = None
+    """``None`` = the variant's recipe."""
+    gae_lambda: float | None = None
+    """``None`` = the variant's recipe."""
+    action_head: str | None = None
     """``offset``: the policy outputs one number, the residual in units of ``eps_mps``,
     rounded to the nearest integer in ``[-n, n]``: the same action set as SPEC section 3's
     ``Discrete(2 n + 1)``, with a Gaussian over it for learning. ``logits``: the
-    ``Discrete(2 n + 1)`` head (the paper's). ADDED because of what R_RP looks like: for a
-    driver of offset m the return is a narrow peak at constant advice ``v* - m`` (-251 at
-    delta=50), flat above it (about -278, the ego rides the wave) and falling below it
-    (-338 two m/s lower); a policy that explores afresh at every hold changes its advice,
-    pays the advice-change penalty and breaks the smooth flow the peak needs, so it never
-    sees the peak. The offset head with ``use_sde`` explores with noise drawn once per
-    rollout (one episode per ring): each ring tries one consistent residual policy."""
+    ``Discrete(2 n + 1)`` head (the paper's). ``None`` = the variant's recipe.
+
+    ADDED because of what R_RP looks like: for a driver of offset m the return is a narrow
+    peak at constant advice ``v* - m`` (-251 at delta=50), flat above it (about -278, the
+    ego rides the wave) and falling below it (-338 two m/s lower). A policy that explores
+    afresh at every hold changes its advice, pays the advice-change penalty and breaks the
+    smooth flow the peak needs, so it never sees the peak: TRPO with the logits head left
+    TA-RP at +5..+8 m/s residuals for every offset (CF 5.70-5.82, 0.8 below
+    ``oracle-offset``). The offset head with ``use_sde`` explores with noise drawn once
+    per rollout (one episode per ring), so each ring tries one consistent policy."""
     use_sde: bool = True
     """Generalised state-dependent exploration (Raffin et al. 2022; SB3's ``use_sde``), its
     noise sampled once per rollout (``sde_sample_freq=-1``). ``offset`` head only."""
@@ -155,6 +167,15 @@ class ResidualConfig(RLConfig):
     """Unused by the ``offset`` head (it starts at a residual near 0, the base's advice).
     With the ``logits`` head: ``None`` = SB3's near-uniform init; a number = the
     discretised-Gaussian start of ``RLConfig.init_spread_mps`` centred on 0."""
+
+    def __post_init__(self) -> None:
+        recipe = RESIDUAL_RECIPES.get(self.variant)
+        if recipe is None:
+            raise ValueError(f"variant={self.variant!r} is invalid; allowed: "
+                             f"{list(RESIDUAL_RECIPES)}")
+        for name, value in recipe.items():
+            if getattr(self, name) is None:
+                setattr(self, name, value)
 
 
 @dataclass
