@@ -338,3 +338,34 @@ def test_reproduce_table1_prints_ours_beside_the_papers(tmp_path, capsys):
     assert "RP vs PCP CF" in text
     data = json.loads(out.read_text())
     assert set(data["ours"]) == {"osl", "pcp", "rp"} and len(data["claims"]) == 1
+
+
+def test_offset_head_rounds_to_the_residual_action_set():
+    """The one-number residual head gives the same action set as Discrete(2 n + 1): the
+    nearest integer offset, clipped to [-n, n], as an index."""
+    from carp_bench.baselines import MLPPolicyNet, offset_indices, residual_indices
+
+    assert offset_indices([-12.0, -10.4, -0.6, -0.4, 0.0, 2.5, 3.5, 9.6, 30.0], 10).tolist() == [
+        0, 0, 9, 10, 10, 12, 14, 20, 20]
+    net = MLPPolicyNet({"pi.0.weight": np.array([[10.0, 0.0]], dtype=np.float32),
+                        "pi.0.bias": np.array([-3.0], dtype=np.float32)})
+    obs = np.array([[0.0, 0.0], [0.26, 0.0], [2.0, 0.0]], dtype=np.float32)
+    assert residual_indices(net, obs, 10).tolist() == [7, 10, 20]
+    wrong = MLPPolicyNet({"pi.0.weight": np.zeros((5, 2), dtype=np.float32),
+                          "pi.0.bias": np.zeros(5, dtype=np.float32)})
+    with pytest.raises(ValueError, match="outputs; allowed: 1"):
+        residual_indices(wrong, obs, 10)
+
+
+@pytest.mark.parametrize("name", ["rp", "ta-rp", "perp"])
+def test_shipped_residuals_sit_on_pcp_osl(name):
+    """A shipped residual's base is the shipped pcp-osl of its δ, not the paper-recipe pcp:
+    the base advice it observes is pcp-osl's."""
+    from carp_bench.baselines import RESIDUAL_BASE
+
+    assert RESIDUAL_BASE == "pcp-osl"
+    residual = make_policy(name, RING, 50)
+    base = make_policy("pcp-osl", RING, 50)
+    obs = np.random.default_rng(3).uniform(0, 0.4, (64, 3)).astype(np.float32)
+    np.testing.assert_array_equal(residual.observer.base_advice(obs), base.advise(obs))
+    assert base.name == "pcp-osl" and make_policy("pcp", RING, 50).name == "pcp"

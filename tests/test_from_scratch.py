@@ -24,10 +24,12 @@ def _tree_digest(root: Path) -> str:
 def test_steps_come_in_dependency_order():
     keys = [k for k, _, _ in plan_steps((50, 100))]
     for d in (50, 100):
-        pcp, perp = keys.index(f"pcp-d{d}"), keys.index(f"perp-d{d}")
-        assert pcp < keys.index(f"dti-reaction-d{d}") < perp
-        assert pcp < keys.index(f"dti-offset-d{d}") < perp
-        assert pcp < keys.index(f"rp-d{d}") and pcp < keys.index(f"ta-rp-d{d}")
+        # the residuals and the DTI data sit on pcp-osl; the paper-recipe pcp comes first
+        assert keys.index(f"pcp-d{d}") < keys.index(f"pcp-osl-d{d}")
+        base, perp = keys.index(f"pcp-osl-d{d}"), keys.index(f"perp-d{d}")
+        assert base < keys.index(f"dti-reaction-d{d}") < perp
+        assert base < keys.index(f"dti-offset-d{d}") < perp
+        assert base < keys.index(f"rp-d{d}") and base < keys.index(f"ta-rp-d{d}")
     assert keys[-1] == "score"
 
 
@@ -71,13 +73,17 @@ def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tiny_run):
     out = tiny_run["out"]
     assert tiny_run.get("interrupted"), "the interrupt in on_step did not propagate"
     state = tiny_run["state_after_interrupt"]
-    assert list(state["done"]) == ["pcp-d100", "dti-reaction-d100", "dti-offset-d100"]
+    assert list(state["done"]) == ["pcp-d100", "pcp-osl-d100", "dti-reaction-d100",
+                                   "dti-offset-d100"]
     # the finished steps are not run again, the rest are
     assert tiny_run["started"] == ["rp-d100", "ta-rp-d100", "perp-d100", "score"]
     assert (out / "pcp" / "d100" / "policy.safetensors").read_bytes() == tiny_run["pcp_weights"]
     ours = tiny_run["state"]["done"]["score"]["ours"]
-    assert set(ours) == {"pcp", "ta-rp", "rp", "perp", "osl", "idm", "oracle-offset",
-                         "adaptive-offset"}
+    assert set(ours) == {"pcp", "pcp-osl", "ta-rp", "rp", "perp", "osl", "idm",
+                         "oracle-offset", "adaptive-offset"}
+    # the residuals were trained on, and carry, pcp-osl (not the paper-recipe pcp)
+    base = out / "rp" / "d100" / "base" / "policy.safetensors"
+    assert base.read_bytes() == (out / "pcp-osl" / "d100" / "policy.safetensors").read_bytes()
     # self-contained residual folders: base PCP and DTI models inside, named relative
     perp = json.loads((out / "perp" / "d100" / "config.json").read_text())
     assert perp["base_path"] == "base" and perp["dti_paths"] == {"reaction": "dti-reaction",
