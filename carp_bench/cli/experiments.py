@@ -19,12 +19,14 @@ __all__ = ["COMMANDS"]
 def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
-    p.add_argument("table", choices=["table1", "per-offset", "transfer"],
+    p.add_argument("table", choices=["table1", "per-offset", "transfer", "targets"],
                    help="table1: score every baseline; per-offset: CF per driver offset from "
                         "the leaderboard's results, beside the paper's per-intent table; "
-                        "transfer: every policy on every road, from the scenarios' boards")
+                        "transfer: every policy on every road, from the scenarios' boards; "
+                        "targets: do the learned baselines beat the rules with the same "
+                        "information, from the carp/Ring-v0 board")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
-                   help="per-offset, transfer: where the results are")
+                   help="per-offset, transfer, targets: where the results are")
     p.add_argument("--from-scratch", action="store_true",
                    help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
                         "--out only; an interrupted run resumes with the same command")
@@ -65,7 +67,7 @@ def _run_reproduce(args) -> int:
         if args.markdown:
             args.markdown.write_text("\n\n".join(texts) + "\n")
         return 0
-    if args.table == "per-offset":
+    if args.table in ("per-offset", "targets"):
         from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
         from carp_bench.leaderboard.protocol import board_of
         from carp_bench.leaderboard.render import load_results
@@ -74,6 +76,18 @@ def _run_reproduce(args) -> int:
                    if board_of(r) == "carp/Ring-v0" and r["protocol"].get("published")]
         if not results:
             raise ValueError(f"no published carp/Ring-v0 results under {args.leaderboard_dir}")
+        if args.table == "targets":
+            from carp_bench.experiments.targets import check_targets, format_targets
+
+            rows = check_targets(results, tuple(args.hold_steps))
+            table = format_targets(rows, markdown=args.markdown is not None)
+            print("The learned baselines against the rules with the same information, on the "
+                  "board's episodes (disjoint from training and selection):\n")
+            print(table)
+            print(f"\n{sum(r['holds'] for r in rows)} of {len(rows)} targets hold")
+            if args.markdown:
+                args.markdown.write_text(table + "\n")
+            return 0
         table = format_cf_by_offset(cf_by_offset(results, tuple(args.hold_steps)),
                                     tuple(args.hold_steps), args.policies)
         print("CF by driver offset on the board's protocol (mean ± std; the paper's mean in "

@@ -1,0 +1,118 @@
+"""Do the learned baselines beat the rules with the same information? (issue 10's targets)
+
+Read from the carp/Ring-v0 board's results (``leaderboards/carp/Ring-v0/*.json``): its
+episodes (run seed root of the protocol, 100 per δ, traits stratified) are disjoint from
+every seed of training and selection (training rings draw theirs from
+``EpisodeSeeder((run_seed, ring))``, validation uses run seed 10 000; a test checks the
+board's seeds against both). For each hold length δ:
+
+* **TA-RP vs oracle-offset** (both see the true traits): TA-RP's mean CF at least the
+  oracle's minus 0.1, and at every offset at least the oracle's minus 0.3;
+* **PeRP vs adaptive-offset** (neither sees the traits; PeRP infers them through DTI):
+  PeRP's mean CF above the rule's;
+* **RP and PeRP vs idm** (no advice): mean CF above idm's overall and at every offset.
+
+Each check gives the figures and whether it holds; CIs are the board's IQM bootstrap
+intervals (overall) and mean ± 1.96 std / sqrt(n) (per offset).
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["TARGETS", "check_targets", "format_targets"]
+
+#: ``(policy, reference, kind, margin)``: ``kind`` "mean" compares mean CFs, "offsets"
+#: compares every offset's mean CF; the policy must reach ``reference + margin`` (the
+#: margin is negative for "within").
+TARGETS = (
+    ("ta-rp", "oracle-offset", "mean", -0.1),
+    ("ta-rp", "oracle-offset", "offsets", -0.3),
+    ("perp", "adaptive-offset", "mean", 0.0),
+    ("rp", "idm", "mean", 0.0),
+    ("rp", "idm", "offsets", 0.0),
+    ("perp", "idm", "mean", 0.0),
+    ("perp", "idm", "offsets", 0.0),
+)
+
+
+def _offsets(entry: dict) -> dict[float, dict]:
+    rows = entry["aggregates"]["per_trait"]["offset_mps"]
+    return {float(r["offset_mps"]): r for r in rows if r.get("cf")}
+
+
+def _half_width(row: dict) -> float:
+    return 1.96 * row["cf"]["std"] / math.sqrt(max(row["episodes"], 1))
+
+
+def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "carp/Ring-v0"
+                  ) -> list[dict]:
+    """One row per (target, δ): ``policy``, ``reference``, ``kind``, ``hold``, ``margin``,
+    ``policy_cf``/``reference_cf`` (mean, or the worst offset's), ``worst_offset``,
+    ``policy_ci``/``reference_ci`` ((IQM, low, high) for "mean"; the 95 % half-width of
+    the offset's mean for "offsets"), ``gap`` (policy − reference − margin at its worst;
+    >= 0 holds, > 0 for a strict "beats") and ``holds``. Targets whose policies have no result are left out."""
+    from carp_bench.leaderboard.protocol import board_of
+
+    by_name = {r["submission"]["name"]: r for r in results if board_of(r) == scenario}
+    rows = []
+    for policy, reference, kind, margin in TARGETS:
+        if policy not in by_name or reference not in by_name:
+            continue
+        for d in holds:
+            p = by_name[policy]["results"].get(str(d))
+            q = by_name[reference]["results"].get(str(d))
+            if p is None or q is None:
+                continue
+            row = {"policy": policy, "reference": reference, "kind": kind, "hold": d,
+                   "margin": margin}
+            if kind == "mean":
+                pc, qc = p["aggregates"]["cf"], q["aggregates"]["cf"]
+                row.update(policy_cf=pc["mean"], reference_cf=qc["mean"],
+                           policy_ci=(pc["iqm"], *pc["iqm_ci"]),
+                           reference_ci=(qc["iqm"], *qc["iqm_ci"]),
+                           worst_offset=None, gap=pc["mean"] - qc["mean"] - margin)
+            else:
+                po, qo = _offsets(p), _offsets(q)
+                gaps = {o: po[o]["cf"]["mean"] - qo[o]["cf"]["mean"] - margin
+                        for o in po if o in qo}
+                worst = min(gaps, key=gaps.get)
+                row.update(policy_cf=po[worst]["cf"]["mean"], reference_cf=qo[worst]["cf"]["mean"],
+                           policy_ci=_half_width(po[worst]), reference_ci=_half_width(qo[worst]),
+                           worst_offset=worst, gap=gaps[worst])
+            strict = margin == 0.0  # "beats" is strict; "within" admits equality
+            row["holds"] = row["gap"] > 0 if strict else row["gap"] >= 0
+            rows.append(row)
+    return rows
+
+
+def _statement(row: dict) -> str:
+    p, r = row["policy"], row["reference"]
+    if row["kind"] == "mean":
+        return (f"{p} ≥ {r} − {-row['margin']:g}" if row["margin"] < 0 else f"{p} > {r}") + \
+            " (mean CF)"
+    return (f"{p} ≥ {r} − {-row['margin']:g}" if row["margin"] < 0 else f"{p} > {r}") + \
+        " at every offset"
+
+
+def _cell(cf: float, ci) -> str:
+    if ci is None:
+        return f"{cf:.2f}"
+    if isinstance(ci, (list, tuple)):
+        return f"{cf:.2f} (IQM {ci[0]:.2f} [{ci[1]:.2f}, {ci[2]:.2f}])"
+    return f"{cf:.2f} ± {ci:.2f}"
+
+
+def format_targets(rows: list[dict], markdown: bool = False) -> str:
+    from carp_bench.tables import format_table, markdown_table
+
+    table = []
+    for r in rows:
+        where = "" if r["worst_offset"] is None else f"worst offset {r['worst_offset']:+g} m/s: "
+        table.append({"target": _statement(r), "hold": str(r["hold"]),
+                      "figures": where + f"{_cell(r['policy_cf'], r['policy_ci'])} vs "
+                                         f"{_cell(r['reference_cf'], r['reference_ci'])}",
+                      "gap": f"{r['gap']:+.2f}", "holds": "yes" if r["holds"] else "no"})
+    cols = [("target", "target"), ("hold", "δ"), ("figures", "policy vs reference CF"),
+            ("gap", "margin to the target"), ("holds", "holds")]
+    return markdown_table(table, cols) if markdown else format_table(table, cols)

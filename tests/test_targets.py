@@ -1,0 +1,56 @@
+"""The targets check of issue 10 (``carp-bench reproduce targets``) on hand-made results."""
+
+from __future__ import annotations
+
+import pytest
+
+from carp_bench.experiments.targets import check_targets, format_targets
+
+OFFSETS = (-7.5, 0.0, 7.5)
+
+
+def _result(name: str, mean: float, per_offset: dict[float, float], board="carp/Ring-v0"):
+    rows = [{"offset_mps": o, "episodes": 10, "cf": {"mean": cf, "std": 0.1}}
+            for o, cf in per_offset.items()]
+    entry = {"aggregates": {"cf": {"mean": mean, "iqm": mean, "iqm_ci": [mean - 0.1, mean + 0.1]},
+                            "per_trait": {"offset_mps": rows}}}
+    return {"submission": {"name": name}, "scenario": "carp/Ring-v0", "board": board,
+            "results": {"50": entry}}
+
+
+def _rows(**results):
+    return {(r["policy"], r["reference"], r["kind"]): r
+            for r in check_targets(list(results.values()), holds=(50,))}
+
+
+def test_each_target_compares_the_right_pair_with_its_margin():
+    rows = _rows(
+        ta=_result("ta-rp", 6.46, {-7.5: 6.3, 0.0: 6.4, 7.5: 6.21}),
+        oracle=_result("oracle-offset", 6.55, {-7.5: 6.5, 0.0: 6.5, 7.5: 6.5}),
+        perp=_result("perp", 6.2, {-7.5: 5.3, 0.0: 6.4, 7.5: 6.0}),
+        adaptive=_result("adaptive-offset", 6.3, {-7.5: 6.0, 0.0: 6.5, 7.5: 6.0}),
+        rp=_result("rp", 5.8, {-7.5: 5.6, 0.0: 5.7, 7.5: 5.50}),
+        idm=_result("idm", 5.5, {-7.5: 5.4, 0.0: 5.5, 7.5: 5.5}))
+    # TA-RP: 6.46 >= 6.55 - 0.1 holds; its worst offset is 0.29 below: within 0.3
+    assert rows["ta-rp", "oracle-offset", "mean"]["holds"]
+    offs = rows["ta-rp", "oracle-offset", "offsets"]
+    assert offs["worst_offset"] == 7.5 and offs["gap"] == pytest.approx(0.01) and offs["holds"]
+    # PeRP below the adaptive rule fails; above idm on the mean, but not at -7.5
+    assert not rows["perp", "adaptive-offset", "mean"]["holds"]
+    assert rows["perp", "idm", "mean"]["holds"]
+    assert rows["perp", "idm", "offsets"]["worst_offset"] == -7.5
+    assert not rows["perp", "idm", "offsets"]["holds"]
+    # "beats" is strict: RP equal to idm at +7.5 does not beat it
+    assert rows["rp", "idm", "offsets"]["worst_offset"] == 7.5
+    assert not rows["rp", "idm", "offsets"]["holds"]
+    text = format_targets(list(rows.values()), markdown=True)
+    assert text.count("\n") == len(rows) + 1 and "| no |" in text and "| yes |" in text
+
+
+def test_results_of_other_boards_and_missing_policies_are_left_out():
+    rows = check_targets([_result("ta-rp", 7.0, {0.0: 7.0}, board="carp/Ring-v0/history"),
+                          _result("oracle-offset", 6.5, {0.0: 6.5}),
+                          _result("rp", 5.8, {0.0: 5.8}), _result("idm", 5.5, {0.0: 5.5})],
+                         holds=(50, 70))
+    assert {(r["policy"], r["reference"]) for r in rows} == {("rp", "idm")}
+    assert {r["hold"] for r in rows} == {50}
