@@ -54,3 +54,24 @@ def test_results_of_other_boards_and_missing_policies_are_left_out():
                          holds=(50, 70))
     assert {(r["policy"], r["reference"]) for r in rows} == {("rp", "idm")}
     assert {r["hold"] for r in rows} == {50}
+
+
+def test_the_boards_episodes_are_disjoint_from_training_and_selection_seeds():
+    """The targets are read from the board's episodes: none of them is an episode a shipped
+    baseline was trained or selected on (training rings of run seeds 0-4, 64 rings, up to
+    400 episodes each; the 20 validation episodes; the DTI datasets of 7 x 40 episodes)."""
+    import numpy as np
+
+    from carp_bench.envs.seeding import EpisodeSeeder, episode_seeds
+    from carp_bench.leaderboard.protocol import get_protocol
+    from carp_bench.training.rl import VALIDATION_SEED
+
+    used = set(episode_seeds(VALIDATION_SEED, 20))
+    for run_seed in range(5):
+        for ring in range(64):
+            seeder = EpisodeSeeder((run_seed, ring))
+            used.update(seeder() for _ in range(400))
+        used.update(int(s) for s in np.random.SeedSequence([run_seed, 7]).generate_state(7 * 40))
+    board = {e.seed for e in get_protocol("carp/Ring-v0").episodes}
+    assert len(board) == len(get_protocol("carp/Ring-v0").episodes)
+    assert not board & used
