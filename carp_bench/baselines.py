@@ -17,8 +17,11 @@ worker process call it, and so should a script that makes built-in policies by n
 
 The learned ones are shipped inside the package under ``carp_bench/_baselines/<name>/
 d<hold_steps>/`` (``policy.safetensors`` + ``config.json``), so a pip-installed user can
-score them by name. Inference is plain numpy: no torch needed to evaluate. The weights are
-safetensors files (the ``safetensors`` package, no pickles).
+score them by name. Inference is plain numpy: no torch needed to evaluate. The policies'
+weights are safetensors files (no pickles) in the one MLP format of :mod:`carp_bench.mlp`,
+the leaderboard's safetensors kind: a PCP's has ``output="argmax"`` over its speed levels
+(it is a valid leaderboard submission by itself), a residual's ``output="logits"`` over
+its offsets. The DTI encoders are LSTMs (:class:`LSTMEncoder`).
 
 The residual arithmetic (SPEC section 3): action ``j`` of ``Discrete(2 n + 1)`` is the
 offset ``(j - n) * eps`` m/s (``n = 10``, ``eps = 1``), and the advice is
@@ -34,15 +37,16 @@ from typing import Sequence
 
 import numpy as np
 
+from carp_bench.mlp import MLP, load_mlp
 from carp_bench.policies import Advisor, osl_speed, register_policy, register_reference_policies
 from carp_bench.scenarios import Scenario, get_scenario
 
 __all__ = [
-    "MLPPolicyNet", "LSTMEncoder", "HoldHistory", "ResidualObserver", "PCPAdvisor",
+    "LSTMEncoder", "HoldHistory", "ResidualObserver", "PCPAdvisor",
     "ResidualAdvisor", "FollowerStopper", "PISaturation", "residual_offsets",
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
-    "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies",
+    "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies", "pcp_speeds",
     "OracleOffset", "AdaptiveOffset", "load_trained",
 ]
 
@@ -78,38 +82,12 @@ def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str,
 
 
 # ---------------------------------------------------------------------------- networks
-class MLPPolicyNet:
-    """A tanh MLP giving action logits: the policy head of SB3's ``MlpPolicy``.
-
-    Tensors ``pi.{i}.weight`` ``(out, in)`` and ``pi.{i}.bias``; tanh after every layer but
-    the last. ``act`` is the greedy (deterministic) action: the argmax of the logits.
-    """
-
-    def __init__(self, tensors: dict[str, np.ndarray]) -> None:
-        n = len([k for k in tensors if k.startswith("pi.") and k.endswith(".weight")])
-        if n == 0:
-            raise ValueError("no 'pi.{i}.weight' tensors: not an MLP policy file")
-        self.layers = [(tensors[f"pi.{i}.weight"].astype(np.float64),
-                        tensors[f"pi.{i}.bias"].astype(np.float64)) for i in range(n)]
-
-    @property
-    def obs_dim(self) -> int:
-        return self.layers[0][0].shape[1]
-
-    @property
-    def n_actions(self) -> int:
-        return self.layers[-1][0].shape[0]
-
-    def logits(self, obs: np.ndarray) -> np.ndarray:
-        x = np.asarray(obs, dtype=np.float32).astype(np.float64)
-        for i, (w, b) in enumerate(self.layers):
-            x = x @ w.T + b
-            if i < len(self.layers) - 1:
-                x = np.tanh(x)
-        return x
-
-    def act(self, obs: np.ndarray) -> np.ndarray:
-        return np.argmax(self.logits(obs), axis=-1)
+def pcp_speeds(net: MLP, scenario: Scenario) -> np.ndarray:
+    """The speed [m/s] of each action of a PCP net: its ``advice_levels_mps`` (``output=
+    "argmax"``), or for a net of logits (a legacy file) ``linspace(0, A_max, n)``."""
+    if net.output == "argmax":
+        return np.asarray(net.advice_levels_mps, dtype=np.float64)
+    return np.linspace(0.0, get_scenario(scenario).max_advice_mps, net.n_out)
 
 
 class LSTMEncoder:
@@ -218,7 +196,7 @@ class ResidualObserver:
     episode starts and :meth:`record` with the advice actually given.
     """
 
-    def __init__(self, base: MLPPolicyNet, scenario: Scenario, variant: str = "rp",
+    def __init__(self, base: MLP, scenario: Scenario, variant: str = "rp",
                  dti: Sequence[LSTMEncoder] = (), dti_window: int = 8) -> None:
         if variant not in RESIDUAL_VARIANTS:
             raise ValueError(f"variant={variant!r} is invalid; allowed: {list(RESIDUAL_VARIANTS)}")
@@ -229,7 +207,7 @@ class ResidualObserver:
         self.variant = variant
         self.dti = list(dti) if variant == "perp" else []
         self.dti_window = int(dti_window)
-        self.base_speeds = np.linspace(0.0, self.scenario.max_advice_mps, base.n_actions)
+        self.base_speeds = pcp_speeds(base, self.scenario)
         self.history: HoldHistory | None = None
 
     @property
@@ -270,13 +248,14 @@ class ResidualObserver:
 
 # ---------------------------------------------------------------------------- advisors
 class PCPAdvisor(Advisor):
-    """A piecewise-constant policy: greedy speed index -> speed ``i * A_max / (n - 1)``."""
+    """A piecewise-constant policy: greedy speed index ``i`` -> speed ``i * A_max / (n - 1)``
+    (the net's :func:`pcp_speeds`)."""
 
     name = "pcp"
 
-    def __init__(self, net: MLPPolicyNet, scenario: Scenario, config: dict | None = None) -> None:
+    def __init__(self, net: MLP, scenario: Scenario, config: dict | None = None) -> None:
         self.net = net
-        self.speeds = np.linspace(0.0, get_scenario(scenario).max_advice_mps, net.n_actions)
+        self.speeds = pcp_speeds(net, scenario)
         self.config = config or {}
 
     def advise(self, observations):
@@ -290,7 +269,7 @@ class PCPAdvisor(Advisor):
 class ResidualAdvisor(Advisor):
     """RP / TA-RP / PeRP: greedy residual offset over the frozen base PCP."""
 
-    def __init__(self, net: MLPPolicyNet, observer: ResidualObserver, n_actions: int = 10,
+    def __init__(self, net: MLP, observer: ResidualObserver, n_actions: int = 10,
                  eps_mps: float = 1.0, config: dict | None = None) -> None:
         self.net = net
         self.observer = observer
@@ -496,20 +475,18 @@ def baseline_dir(name: str, hold_steps: int) -> Path:
     return Path(str(root))
 
 
-def _load_dir(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+def _weights_of_dir(path: Path) -> tuple[Path, dict]:
+    """``(path/policy.safetensors, the config.json beside it)`` of a trained folder."""
     weights = path / "policy.safetensors"
     if not weights.is_file():
         raise ValueError(f"no weights at {weights}; train them with `carp-bench train`")
-    tensors, _ = load_safetensors(weights)
-    config = json.loads((path / "config.json").read_text())
-    return tensors, config
+    return weights, json.loads((path / "config.json").read_text())
 
 
 def load_dti(trait: str, hold_steps: int, path: str | Path | None = None) -> LSTMEncoder:
     """A DTI encoder (``trait`` in reaction, offset): shipped, or from ``path``."""
     folder = Path(path) if path is not None else baseline_dir(f"dti-{trait}", hold_steps)
-    tensors, _ = _load_dir(folder)
-    return LSTMEncoder(tensors)
+    return LSTMEncoder(load_safetensors(_weights_of_dir(folder)[0])[0])
 
 
 def _check_weights_of(name: str, scenario: Scenario, weights_of) -> None:
@@ -538,13 +515,13 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     if path is None:
         _check_weights_of(name, scenario, weights_of)
     folder = Path(path) if path is not None else baseline_dir(name, hold_steps)
-    tensors, config = _load_dir(folder)
-    net = MLPPolicyNet(tensors)
+    weights, config = _weights_of_dir(folder)
+    net = load_mlp(weights)
     if name == "pcp" or config.get("kind") == "pcp":
         return PCPAdvisor(net, scenario, config)
     base_path = config.get("base_path")
     base_dir = (folder / base_path) if base_path else baseline_dir("pcp", hold_steps)
-    base = MLPPolicyNet(_load_dir(base_dir.resolve())[0])
+    base = load_mlp(_weights_of_dir(base_dir.resolve())[0])
     dti = []
     if config["variant"] == "perp":
         dti_paths = config.get("dti_paths") or {}

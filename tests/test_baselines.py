@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from carp_bench.baselines import (
-    LEARNED_BASELINES, FollowerStopper, HoldHistory, LSTMEncoder, MLPPolicyNet, PISaturation,
+    LEARNED_BASELINES, FollowerStopper, HoldHistory, LSTMEncoder, PISaturation,
     ResidualObserver, baseline_dir, load_baseline, load_safetensors, residual_advice,
     residual_offsets, save_safetensors,
 )
+from carp_bench.mlp import load_mlp, mlp_from_layers
 from carp_bench.policies import make_policy
 from carp_bench.scenarios import get_scenario
 
@@ -124,8 +125,8 @@ def _torch_logits(tensors, obs):
     x = torch.as_tensor(np.asarray(obs, dtype=np.float64))
     n = sum(1 for k in tensors if k.endswith(".weight"))
     for i in range(n):
-        w = torch.as_tensor(np.array(tensors[f"pi.{i}.weight"], dtype=np.float64))
-        b = torch.as_tensor(np.array(tensors[f"pi.{i}.bias"], dtype=np.float64))
+        w = torch.as_tensor(np.array(tensors[f"layers.{i}.weight"], dtype=np.float64))
+        b = torch.as_tensor(np.array(tensors[f"layers.{i}.bias"], dtype=np.float64))
         x = torch.nn.functional.linear(x, w, b)
         if i < n - 1:
             x = torch.tanh(x)
@@ -150,7 +151,7 @@ def test_shipped_weights_give_a_hand_written_forward_pass(name):
                                atol=1e-9)
 
 
-def test_mlp_policy_net_matches_sb3_greedy_actions():
+def test_exported_mlp_matches_sb3_greedy_actions():
     torch = pytest.importorskip("torch")
     pytest.importorskip("sb3_contrib")
     from carp_bench.training.configs import PCPConfig
@@ -170,7 +171,7 @@ def test_mlp_policy_net_matches_sb3_greedy_actions():
 
     with tempfile.TemporaryDirectory() as d:
         export_policy(model, Path(d), cfg)
-        net = MLPPolicyNet(load_safetensors(Path(d) / "policy.safetensors")[0])
+        net = load_mlp(Path(d) / "policy.safetensors")
     np.testing.assert_array_equal(net.act(obs), sb3)
     env.close()
 
@@ -268,7 +269,8 @@ def test_shipped_dti_models(trait, hold):
 
 def test_residual_observer_shapes():
     rng = np.random.default_rng(0)
-    base = MLPPolicyNet({"pi.0.weight": rng.normal(size=(36, 3)), "pi.0.bias": np.zeros(36)})
+    base = mlp_from_layers([(rng.normal(size=(36, 3)), np.zeros(36))], output="argmax",
+                           advice_levels_mps=np.linspace(0.0, 35.0, 36))
     obs = _obs(5)
     rp = ResidualObserver(base, RING, "rp")
     o, a_pc = rp.observe(obs)

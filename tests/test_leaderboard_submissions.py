@@ -114,13 +114,13 @@ def test_onnx_from_trained_sb3_model_matches_sb3_and_scores(tmp_path, protocol):
 
 
 def test_onnx_and_safetensors_of_one_mlp_score_the_same(tmp_path, protocol):
-    from carp_bench.leaderboard.mlp import mlp_to_onnx, save_safetensors
+    from carp_bench.mlp import mlp_to_onnx, save_mlp
     from test_leaderboard_support import random_mlp
 
     mlp = random_mlp(3, output="argmax")
     a, b = tmp_path / "a", tmp_path / "b"
     a.mkdir(), b.mkdir()
-    save_safetensors(mlp, a / "p.safetensors")
+    save_mlp(mlp, a / "p.safetensors")
     mlp_to_onnx(mlp, b / "p.onnx")
     write_manifest(a, **manifest_fields("a", "safetensors", {"file": "p.safetensors"}))
     write_manifest(b, **manifest_fields("b", "onnx", {"file": "p.onnx"}))
@@ -203,11 +203,11 @@ def test_truncated_safetensors_is_refused(tmp_path):
 
 
 def test_wrong_mlp_shape_is_refused(tmp_path):
-    from carp_bench.leaderboard.mlp import mlp_from_layers, save_safetensors
+    from carp_bench.mlp import mlp_from_layers, save_mlp
 
     root = tmp_path / "shape"
     root.mkdir()
-    save_safetensors(mlp_from_layers([(np.ones((1, 7)), np.zeros(1))]), root / "p.safetensors")
+    save_mlp(mlp_from_layers([(np.ones((1, 7)), np.zeros(1))]), root / "p.safetensors")
     write_manifest(root, **manifest_fields("shape", "safetensors", {"file": "p.safetensors"}))
     with pytest.raises(SubmissionError, match="takes 7 inputs; allowed: 3"):
         load_submission(root)
@@ -345,12 +345,12 @@ def test_safetensors_whose_header_looks_like_a_pickle_is_accepted(tmp_path):
 
 
 def test_policy_per_hold_length(tmp_path):
-    from carp_bench.leaderboard.mlp import save_safetensors
+    from carp_bench.mlp import save_mlp
     from test_leaderboard_support import random_mlp
 
     root = tmp_path / "per-hold"
     root.mkdir()
-    save_safetensors(random_mlp(1), root / "d50.safetensors")
+    save_mlp(random_mlp(1), root / "d50.safetensors")
     fields = manifest_fields("per-hold", "safetensors", {"50": {"file": "d50.safetensors"}})
     write_manifest(root, **fields)
     assert load_submission(root).policy_spec(50) == {"file": "d50.safetensors"}

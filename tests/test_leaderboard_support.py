@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from carp_bench.leaderboard.mlp import mlp_from_layers, mlp_to_onnx, save_safetensors
+from carp_bench.mlp import mlp_from_layers, mlp_to_onnx, save_mlp
 from carp_bench.leaderboard.protocol import Protocol, stratified_episodes
 from carp_bench.leaderboard.submission import write_manifest
 from carp_bench.scenarios import Scenario, get_scenario, register_scenario
@@ -52,7 +52,7 @@ def random_mlp(seed: int = 0, output: str = "argmax"):
 
 def safetensors_submission(root: Path, name: str = "mlp", seed: int = 0) -> Path:
     root.mkdir(parents=True, exist_ok=True)
-    save_safetensors(random_mlp(seed), root / "policy.safetensors")
+    save_mlp(random_mlp(seed), root / "policy.safetensors")
     write_manifest(root, **manifest_fields(name, "safetensors", {
         "file": "policy.safetensors", "activation": "tanh", "output": "argmax"}))
     return root

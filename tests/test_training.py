@@ -11,8 +11,8 @@ import pytest
 pytest.importorskip("torch")
 pytest.importorskip("sb3_contrib")
 
-from carp_bench.baselines import (LSTMEncoder, MLPPolicyNet, ResidualObserver,  # noqa: E402
-                                  load_safetensors, save_safetensors)
+from carp_bench.baselines import LSTMEncoder, ResidualObserver, load_safetensors  # noqa: E402
+from carp_bench.mlp import load_mlp, mlp_from_layers, save_mlp  # noqa: E402
 from carp_bench.scenarios import Scenario  # noqa: E402
 from carp_bench.training.configs import DTIConfig, PCPConfig, ResidualConfig  # noqa: E402
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv  # noqa: E402
@@ -26,9 +26,10 @@ def _constant_base(tmp_path, speed_index: int = 8):
     """A 'PCP' whose greedy action is always ``speed_index`` m/s."""
     bias = np.full(36, -5.0)
     bias[speed_index] = 5.0
-    tensors = {"pi.0.weight": np.zeros((36, 3), dtype=np.float32), "pi.0.bias": bias.astype(np.float32)}
+    mlp = mlp_from_layers([(np.zeros((36, 3)), bias)], output="argmax",
+                          advice_levels_mps=np.linspace(0.0, 35.0, 36))
     folder = tmp_path / "base"
-    save_safetensors(folder / "policy.safetensors", tensors)
+    save_mlp(mlp, folder / "policy.safetensors")
     return folder
 
 
@@ -72,7 +73,7 @@ def test_vec_env_passes_the_env_checkers(tmp_path, head):
     def make():
         if head == "pcp":
             return RingVecEnv(1, TINY, hold_steps=100, seed=0)
-        base = MLPPolicyNet(load_safetensors(_constant_base(tmp_path) / "policy.safetensors")[0])
+        base = load_mlp(_constant_base(tmp_path) / "policy.safetensors")
         return RingVecEnv(1, TINY, hold_steps=100, reward="rp", seed=0,
                           observer=ResidualObserver(base, TINY, "rp"))
 
@@ -114,7 +115,7 @@ def test_vec_env_pcp_speeds_and_residual_head(tmp_path):
     env = RingVecEnv(2, TINY, hold_steps=100, trait_distribution=IDEAL_DRIVER)
     env.reset()
     assert env.advice_for([0, 35]).tolist() == [0.0, 35.0]
-    base = MLPPolicyNet(load_safetensors(_constant_base(tmp_path) / "policy.safetensors")[0])
+    base = load_mlp(_constant_base(tmp_path) / "policy.safetensors")
     res = RingVecEnv(2, TINY, hold_steps=100, reward="rp",
                      observer=ResidualObserver(base, TINY, "rp"))
     obs = res.reset()
@@ -187,7 +188,7 @@ def test_tiny_residual_training_shows_a_learning_signal(tmp_path):
     assert _policy_return(model, cfg, deterministic=False) > _random_return(cfg) + 5.0
     # what was exported reproduces the SB3 policy's greedy actions
     folder = tmp_path / "runs" / "rp" / "d50" / "seed0"
-    net = MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0])
+    net = load_mlp(folder / "policy.safetensors")
     check = json.loads((folder / "config.json").read_text())["check"]
     np.testing.assert_array_equal(net.act(np.asarray(check["observations"])), check["actions"])
     obs = np.asarray(check["observations"], dtype=np.float32)
@@ -214,7 +215,7 @@ def test_dti_tiny_training(tmp_path):
     from carp_bench.baselines import PCPAdvisor
     from carp_bench.training.dti import generate_dataset, train_dti
 
-    base = PCPAdvisor(MLPPolicyNet(load_safetensors(_constant_base(tmp_path) / "policy.safetensors")[0]), TINY)
+    base = PCPAdvisor(load_mlp(_constant_base(tmp_path) / "policy.safetensors"), TINY)
     cfg = DTIConfig(trait="offset", hold_steps=50, scenario=TINY, episodes_per_value=2,
                     epochs=3, window=4)
     data = generate_dataset(cfg, base)

@@ -9,8 +9,9 @@ Layout (each module one job; pure statistics apart from I/O and plotting):
   bootstrap CI, the aggregates of SPEC section 8, as pure functions over arrays;
 * :mod:`~carp_bench.leaderboard.submission` - submission directories and their manifest;
   ONNX, safetensors MLP, Python entry point (``trust_code`` only), built-in policies;
-  pickles refused; :mod:`~carp_bench.leaderboard.mlp` the safe MLP formats and
-  :mod:`~carp_bench.leaderboard.export` the SB3 exporter;
+  pickles refused; the safetensors and ONNX MLP are :mod:`carp_bench.mlp` (the shipped
+  baselines' format too) and :mod:`~carp_bench.leaderboard.export` makes a submission of
+  an SB3 model;
 * :mod:`~carp_bench.leaderboard.runner` - one batch of episodes, a failing policy failing
   its episodes (with the reason), never the run;
 * :mod:`~carp_bench.leaderboard.executors` - serial, local processes, Ray;

@@ -1,5 +1,8 @@
 """Export a Stable-Baselines3 model to a safe submission (ONNX or safetensors MLP).
 
+The network is read by :func:`carp_bench.mlp.mlp_from_sb3`, the exporter training uses
+for the shipped baselines too, so a submission and a shipped PCP are the same format.
+
 Loading an SB3 ``.zip`` unpickles it, so run the exporter on *your own* models only; the
 point of exporting is that nobody else ever has to load that pickle.
 
@@ -21,8 +24,8 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.leaderboard.mlp import MLP, mlp_to_onnx, save_safetensors
 from carp_bench.leaderboard.submission import write_manifest
+from carp_bench.mlp import MLP, mlp_from_sb3, mlp_to_onnx, save_mlp
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["sb3_policy_to_mlp", "export_sb3", "load_sb3"]
@@ -53,59 +56,15 @@ def load_sb3(path: str | Path, algo: str | None = None):
     raise ValueError(f"could not load {path} as any of {names}: " + "; ".join(errors))
 
 
-def _linears(module, activation_of) -> tuple[list, set]:
-    """The Linear layers of an MLP body, in order, and the set of its activations."""
-    import torch.nn as nn
-
-    layers, acts = [], set()
-    for m in module.modules():
-        if isinstance(m, nn.Linear):
-            layers.append(m)
-        elif type(m) in activation_of:
-            acts.add(activation_of[type(m)])
-        elif not list(m.children()) and not isinstance(m, (nn.Identity, nn.Flatten)):
-            raise ValueError(f"cannot export layer {type(m).__name__}; allowed: Linear, Tanh, ReLU")
-    return layers, acts
-
-
 def sb3_policy_to_mlp(model, max_advice_mps: float) -> MLP:
-    """The deterministic advisor of an SB3 model as an :class:`MLP`."""
-    import torch.nn as nn
+    """The deterministic advisor of an SB3 model as an advising :class:`MLP`: a
+    ``Discrete(n)`` action is the speed level ``linspace(0, max_advice_mps, n)[action]``."""
     from gymnasium import spaces
 
-    activation_of = {nn.Tanh: "tanh", nn.ReLU: "relu"}
-    policy = model.policy
-    if not isinstance(model.observation_space, spaces.Box) or len(model.observation_space.shape) != 1:
-        raise ValueError("only flat Box observations can be exported")
-    fe = getattr(policy, "features_extractor", None)
-    if fe is not None and not isinstance(getattr(fe, "flatten", None), nn.Flatten) and \
-            type(fe).__name__ != "FlattenExtractor":
-        raise ValueError(f"features extractor {type(fe).__name__} cannot be exported; "
-                         "allowed: FlattenExtractor (the MlpPolicy default)")
-    if hasattr(policy, "q_net"):  # DQN
-        body = policy.q_net.q_net
-        head_layers, acts = _linears(body, activation_of)
-    else:
-        body_layers, acts = _linears(policy.mlp_extractor.policy_net, activation_of)
-        head_layers = body_layers + [policy.action_net]
-    if len(acts) > 1:
-        raise ValueError(f"mixed activations {sorted(acts)} cannot be exported")
-    activation = acts.pop() if acts else "tanh"
-    layers = [(m.weight.detach().cpu().numpy(), m.bias.detach().cpu().numpy()) for m in head_layers]
     space = model.action_space
-    if isinstance(space, spaces.Discrete):
-        levels = np.linspace(0.0, max_advice_mps, int(space.n))
-        return MLP(weights=tuple(np.asarray(w, np.float32) for w, _ in layers),
-                   biases=tuple(np.asarray(b, np.float32) for _, b in layers),
-                   activation=activation, output="argmax", advice_levels_mps=levels)
-    if isinstance(space, spaces.Box) and space.shape == (1,):
-        if getattr(policy, "squash_output", False):
-            raise ValueError("squashed (tanh) outputs cannot be exported as a speed")
-        return MLP(weights=tuple(np.asarray(w, np.float32) for w, _ in layers),
-                   biases=tuple(np.asarray(b, np.float32) for _, b in layers),
-                   activation=activation, output="speed_mps")
-    raise ValueError(f"action space {space} cannot be exported; allowed: Discrete(n) advice "
-                     "levels or Box(0, max_advice, (1,))")
+    levels = (np.linspace(0.0, max_advice_mps, int(space.n))
+              if isinstance(space, spaces.Discrete) else None)
+    return mlp_from_sb3(model, advice_levels_mps=levels)
 
 
 def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, authors: Sequence[str],
@@ -140,7 +99,7 @@ def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, author
         mlp_to_onnx(mlp, out / "policy.onnx")
         policy = {"file": "policy.onnx"}
     else:
-        save_safetensors(mlp, out / "policy.safetensors")
+        save_mlp(mlp, out / "policy.safetensors")
         policy = {"file": "policy.safetensors", "activation": mlp.activation, "output": mlp.output}
     fields = dict(name=name, authors=list(authors), contact=contact, scenario=sc.id,
                   hold_steps=[int(h) for h in hold_steps], kind=fmt, policy=policy,

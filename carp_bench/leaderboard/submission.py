@@ -37,7 +37,8 @@ Kinds and their ``policy`` entries:
   float32 ``(batch, obs_dim)`` (a float64 input is refused), first output the advised
   speed [m/s], float32 or float64, ``(batch,)`` or ``(batch, 1)``.
 * ``safetensors`` - ``{"file": "x.safetensors", "activation": "tanh", "output":
-  "argmax"}``: the MLP layout of :mod:`carp_bench.leaderboard.mlp`.
+  "argmax"}``: the MLP layout of :mod:`carp_bench.mlp` (the shipped baselines' format),
+  with an output that advises a speed (``speed_mps`` or ``argmax``).
 * ``entry_point`` - ``{"entry_point": "module:callable", "path": ".", "options": {}}``:
   ``path`` (relative to the submission) goes on ``sys.path``; ``callable(scenario=...,
   hold_steps=..., **options)`` returns an :class:`~carp_bench.policies.Advisor`. It runs
@@ -390,7 +391,7 @@ _SPEC_KEYS = {"onnx": ("file",), "safetensors": ("file", "activation", "output")
 
 
 def _check_policy_spec(spec: dict, kind: str, field: str) -> None:
-    from carp_bench.leaderboard.mlp import ACTIVATIONS, OUTPUTS
+    from carp_bench.mlp import ACTIVATIONS, ADVICE_OUTPUTS
 
     unknown = sorted(str(k) for k in spec if k not in _SPEC_KEYS[kind])
     if unknown:
@@ -398,7 +399,7 @@ def _check_policy_spec(spec: dict, kind: str, field: str) -> None:
                               f"allowed for kind {kind!r}: {list(_SPEC_KEYS[kind])}")
     if "file" in spec:
         _text(spec["file"], f"{field}.file", "file", "a path relative to the submission")
-    for key, allowed in (("activation", ACTIVATIONS), ("output", OUTPUTS)):
+    for key, allowed in (("activation", ACTIVATIONS), ("output", ADVICE_OUTPUTS)):
         if key in spec and spec[key] not in allowed:
             raise SubmissionError(f"{field}.{key}={shorten(spec[key], 40)} is invalid; "
                                   f"allowed: {list(allowed)}")
@@ -716,18 +717,23 @@ class OnnxAdvisor(Advisor):
 
 
 class MlpAdvisor(Advisor):
-    """The safetensors MLP of :mod:`carp_bench.leaderboard.mlp`, run with numpy."""
+    """The safetensors MLP of :mod:`carp_bench.mlp`, run with numpy."""
 
     name = "safetensors-mlp"
 
     def __init__(self, path: Path, obs_dim: int, activation: str | None = None,
                  output: str | None = None) -> None:
-        from carp_bench.leaderboard.mlp import load_safetensors
+        from carp_bench.mlp import ADVICE_OUTPUTS, load_mlp
 
         try:
-            self.mlp = load_safetensors(path, activation, output)
+            self.mlp = load_mlp(path, activation, output)
         except ValueError as err:
             raise SubmissionError(str(err)) from None
+        if self.mlp.output not in ADVICE_OUTPUTS:
+            raise SubmissionError(f"{path.name} has output={self.mlp.output!r} (action indices, "
+                                  f"e.g. a residual policy or the legacy pi.{{i}} layout); allowed: "
+                                  f"{list(ADVICE_OUTPUTS)}, in the layout layers.{{i}}.weight / "
+                                  "layers.{i}.bias (see carp_bench/mlp.py)")
         if self.mlp.obs_dim != obs_dim:
             raise SubmissionError(f"{path.name}: layers.0.weight takes {self.mlp.obs_dim} inputs; "
                                   f"allowed: {obs_dim} (the observation size)")

@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 
 from carp_bench.baselines import (
-    HoldHistory, LSTMEncoder, MLPPolicyNet, PCPAdvisor, baseline_dir, load_safetensors,
-    save_safetensors,
+    HoldHistory, LSTMEncoder, PCPAdvisor, baseline_dir, load_safetensors, save_safetensors,
 )
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
+from carp_bench.mlp import load_mlp
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import DTIConfig, config_to_json
 
@@ -82,7 +82,7 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
     scenario = get_scenario(cfg.scenario)
     if base is None:
         folder = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
-        base = PCPAdvisor(MLPPolicyNet(load_safetensors(folder / "policy.safetensors")[0]), scenario)
+        base = PCPAdvisor(load_mlp(folder / "policy.safetensors"), scenario)
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)
     seeds = np.random.SeedSequence([cfg.seed, 7]).generate_state(len(labels))

@@ -18,9 +18,9 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from carp_bench.baselines import (
-    MLPPolicyNet, PCPAdvisor, ResidualAdvisor, ResidualObserver, baseline_dir, load_dti,
-    load_safetensors, save_safetensors, DTI_TRAITS,
+    PCPAdvisor, ResidualAdvisor, ResidualObserver, baseline_dir, load_dti, DTI_TRAITS,
 )
+from carp_bench.mlp import load_mlp, mlp_from_sb3, save_mlp
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_json
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
@@ -39,7 +39,7 @@ def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
 def _observer(cfg: ResidualConfig) -> ResidualObserver:
     scenario = get_scenario(cfg.scenario)
     base_dir = Path(cfg.base_path) if cfg.base_path else baseline_dir("pcp", cfg.hold_steps)
-    base = MLPPolicyNet(load_safetensors(base_dir / "policy.safetensors")[0])
+    base = load_mlp(base_dir / "policy.safetensors")
     dti = []
     if cfg.variant == "perp":
         dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t)) for t in DTI_TRAITS]
@@ -180,21 +180,16 @@ class _ScaledReward:
 
 
 def export_policy(model, path: Path, cfg, extra: dict | None = None) -> Path:
-    """The greedy policy head as ``policy.safetensors`` + ``config.json`` in ``path``."""
-    sd = {k: v.detach().cpu().numpy().astype(np.float32)
-          for k, v in model.policy.state_dict().items()}
-    tensors = {}
-    n_hidden = len(cfg.net_arch)
-    for i in range(n_hidden):
-        tensors[f"pi.{i}.weight"] = sd[f"mlp_extractor.policy_net.{2 * i}.weight"]
-        tensors[f"pi.{i}.bias"] = sd[f"mlp_extractor.policy_net.{2 * i}.bias"]
-    tensors[f"pi.{n_hidden}.weight"] = sd["action_net.weight"]
-    tensors[f"pi.{n_hidden}.bias"] = sd["action_net.bias"]
-    path.mkdir(parents=True, exist_ok=True)
-    save_safetensors(path / "policy.safetensors", tensors, {"format": "carp-bench mlp-policy"})
+    """The greedy policy as ``policy.safetensors`` (:mod:`carp_bench.mlp`: a PCP's with
+    its speed levels, ``output="argmax"``; a residual's ``output="logits"``) and
+    ``config.json`` in ``path``."""
     config = json.loads(config_to_json(cfg))
     config["kind"] = "pcp" if isinstance(cfg, PCPConfig) else "residual"
     config.update(extra or {})
+    levels = None
+    if config["kind"] == "pcp":
+        levels = np.linspace(0.0, get_scenario(cfg.scenario).max_advice_mps, model.action_space.n)
+    save_mlp(mlp_from_sb3(model, advice_levels_mps=levels), path / "policy.safetensors")
     config["check"] = reference_actions(model)
     (path / "config.json").write_text(json.dumps(config, indent=1))
     return path
@@ -215,7 +210,7 @@ def reference_actions(model, n: int = 16) -> dict:
 
 
 def advisor_from_run(path: Path, cfg) -> PCPAdvisor | ResidualAdvisor:
-    net = MLPPolicyNet(load_safetensors(path / "policy.safetensors")[0])
+    net = load_mlp(path / "policy.safetensors")
     if isinstance(cfg, PCPConfig):
         return PCPAdvisor(net, get_scenario(cfg.scenario), dataclasses.asdict(cfg))
     return ResidualAdvisor(net, _observer(cfg), cfg.n_actions, cfg.eps_mps,
