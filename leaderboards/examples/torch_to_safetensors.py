@@ -3,7 +3,7 @@
     python leaderboards/examples/torch_to_safetensors.py my-mlp
     carp-bench submit my-mlp --episodes 5 --hold-steps 50
 
-The safetensors kind is an MLP as numbers (carp_bench/leaderboard/mlp.py, SUBMITTING.md):
+The safetensors kind is an MLP as numbers (carp_bench/mlp.py, SUBMITTING.md):
 tensors ``layers.{i}.weight`` ``(out, in)`` and ``layers.{i}.bias`` ``(out,)``, float32
 (float64 is converted to float32 on load); ``tanh`` or ``relu`` between layers, the last
 layer linear; ``output = "speed_mps"`` (one unit: the advised speed in m/s) or
