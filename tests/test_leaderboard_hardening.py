@@ -362,7 +362,7 @@ def test_oversized_submission_is_refused_before_loading(tmp_path):
 
 def test_float64_safetensors_are_accepted_as_float32(tmp_path):
     """The contract: float64 tensors are accepted and converted to float32 on load (the
-    MLP runs in float32), so they advise exactly what the float32 file does."""
+    MLP keeps float32 weights), so they advise exactly what the float32 file does."""
     from safetensors.numpy import load_file, save_file
 
     root = safetensors_submission(tmp_path / "f32")
