@@ -9,10 +9,11 @@ import numpy as np
 import pytest
 
 from carp_bench.baselines import (
-    LEARNED_BASELINES, FollowerStopper, HoldHistory, LSTMEncoder, MLPPolicyNet, PISaturation,
+    LEARNED_BASELINES, FollowerStopper, HoldHistory, LSTMEncoder, PISaturation,
     ResidualObserver, baseline_dir, load_baseline, load_safetensors, residual_advice,
     residual_offsets, save_safetensors,
 )
+from carp_bench.mlp import load_mlp, mlp_from_layers
 from carp_bench.policies import make_policy
 from carp_bench.scenarios import get_scenario
 
@@ -124,8 +125,8 @@ def _torch_logits(tensors, obs):
     x = torch.as_tensor(np.asarray(obs, dtype=np.float64))
     n = sum(1 for k in tensors if k.endswith(".weight"))
     for i in range(n):
-        w = torch.as_tensor(np.array(tensors[f"pi.{i}.weight"], dtype=np.float64))
-        b = torch.as_tensor(np.array(tensors[f"pi.{i}.bias"], dtype=np.float64))
+        w = torch.as_tensor(np.array(tensors[f"layers.{i}.weight"], dtype=np.float64))
+        b = torch.as_tensor(np.array(tensors[f"layers.{i}.bias"], dtype=np.float64))
         x = torch.nn.functional.linear(x, w, b)
         if i < n - 1:
             x = torch.tanh(x)
@@ -150,7 +151,7 @@ def test_shipped_weights_give_a_hand_written_forward_pass(name):
                                atol=1e-9)
 
 
-def test_mlp_policy_net_matches_sb3_greedy_actions():
+def test_exported_mlp_matches_sb3_greedy_actions():
     torch = pytest.importorskip("torch")
     pytest.importorskip("sb3_contrib")
     from carp_bench.training.configs import PCPConfig
@@ -170,7 +171,7 @@ def test_mlp_policy_net_matches_sb3_greedy_actions():
 
     with tempfile.TemporaryDirectory() as d:
         export_policy(model, Path(d), cfg)
-        net = MLPPolicyNet(load_safetensors(Path(d) / "policy.safetensors")[0])
+        net = load_mlp(Path(d) / "policy.safetensors")
     np.testing.assert_array_equal(net.act(obs), sb3)
     env.close()
 
@@ -268,7 +269,8 @@ def test_shipped_dti_models(trait, hold):
 
 def test_residual_observer_shapes():
     rng = np.random.default_rng(0)
-    base = MLPPolicyNet({"pi.0.weight": rng.normal(size=(36, 3)), "pi.0.bias": np.zeros(36)})
+    base = mlp_from_layers([(rng.normal(size=(36, 3)), np.zeros(36))], output="argmax",
+                           advice_levels_mps=np.linspace(0.0, 35.0, 36))
     obs = _obs(5)
     rp = ResidualObserver(base, RING, "rp")
     o, a_pc = rp.observe(obs)
@@ -343,17 +345,18 @@ def test_reproduce_table1_prints_ours_beside_the_papers(tmp_path, capsys):
 def test_offset_head_rounds_to_the_residual_action_set():
     """The one-number residual head gives the same action set as Discrete(2 n + 1): the
     nearest integer offset, clipped to [-n, n], as an index."""
-    from carp_bench.baselines import MLPPolicyNet, offset_indices, residual_indices
+    from carp_bench.baselines import offset_indices, residual_indices
+    from carp_bench.mlp import mlp_from_layers
 
     assert offset_indices([-12.0, -10.4, -0.6, -0.4, 0.0, 2.5, 3.5, 9.6, 30.0], 10).tolist() == [
         0, 0, 9, 10, 10, 12, 14, 20, 20]
-    net = MLPPolicyNet({"pi.0.weight": np.array([[10.0, 0.0]], dtype=np.float32),
-                        "pi.0.bias": np.array([-3.0], dtype=np.float32)})
+    net = mlp_from_layers([(np.array([[10.0, 0.0]], dtype=np.float32),
+                            np.array([-3.0], dtype=np.float32))], output="offset")
     obs = np.array([[0.0, 0.0], [0.26, 0.0], [2.0, 0.0]], dtype=np.float32)
     assert residual_indices(net, obs, 10).tolist() == [7, 10, 20]
-    wrong = MLPPolicyNet({"pi.0.weight": np.zeros((5, 2), dtype=np.float32),
-                          "pi.0.bias": np.zeros(5, dtype=np.float32)})
-    with pytest.raises(ValueError, match="outputs; allowed: 1"):
+    wrong = mlp_from_layers([(np.zeros((5, 2), dtype=np.float32), np.zeros(5, dtype=np.float32))],
+                            output="logits")
+    with pytest.raises(ValueError, match="allowed: 'offset' with 1 unit"):
         residual_indices(wrong, obs, 10)
 
 
