@@ -6,6 +6,7 @@ import os
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from carp_bench.experiments.from_scratch import TINY_BUDGET, plan_steps, run_from_scratch
@@ -128,3 +129,27 @@ def test_a_trained_folder_is_evaluated_and_submitted_as_it_is(tiny_run, tmp_path
     assert "outside" in capsys.readouterr().err
     with pytest.raises(SubmissionError, match="outside"):
         load_submission(out / "rp")  # the manifest the submit wrote, refused the same way
+
+
+@pytest.mark.slow
+def test_a_finished_run_ships_in_the_current_layout(tiny_run, tmp_path):
+    """``--ship`` (a maintainer's step): every learned baseline and DTI model is copied,
+    the weights in the current MLP layout with the same numbers, a residual pointed at the
+    shipped pcp-osl; an unfinished run is refused."""
+    from carp_bench.experiments.from_scratch import ship_from_scratch
+    from carp_bench.mlp import load_mlp
+
+    out = tiny_run["out"]
+    written = ship_from_scratch(out, (100,), dest_root=tmp_path / "shipped")
+    assert {p.parent.name for p in written} == {"pcp", "pcp-osl", "rp", "ta-rp", "perp",
+                                                 "dti-reaction", "dti-offset"}
+    pcp = load_mlp(tmp_path / "shipped" / "pcp" / "d100" / "policy.safetensors")
+    trained = load_mlp(out / "pcp" / "d100" / "policy.safetensors")
+    assert pcp.output == "argmax" and len(pcp.advice_levels_mps) == 36
+    for a, b in zip(pcp.weights, trained.weights):
+        np.testing.assert_array_equal(a, b)
+    perp = json.loads((tmp_path / "shipped" / "perp" / "d100" / "config.json").read_text())
+    assert perp["base_path"] is None and perp["dti_paths"] == {}
+    assert (tmp_path / "shipped" / "dti-offset" / "d100" / "latents.safetensors").is_file()
+    with pytest.raises(ValueError, match="not finished"):
+        ship_from_scratch(out, (50, 100), dest_root=tmp_path / "other")

@@ -31,6 +31,9 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                    help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
                         "--out only; an interrupted run resumes with the same command")
     p.add_argument("--out", type=Path, default=None, help="--from-scratch: the run's directory")
+    p.add_argument("--ship", action="store_true",
+                   help="--from-scratch, maintainers: afterwards make the run's policies the "
+                        "package's shipped baselines (writes into carp_bench/_baselines/)")
     p.add_argument("--budget", choices=["shipped", "tiny"], default="shipped",
                    help="--from-scratch: the shipped baselines' training budgets, or a tiny "
                         "smoke run")
@@ -163,6 +166,11 @@ def _run_from_scratch(args) -> int:
           f"--hold-steps {' '.join(map(str, args.hold_steps))}")
     if args.json:
         args.json.write_text(json.dumps(state, indent=1))
+    if args.ship:
+        from carp_bench.experiments.from_scratch import ship_from_scratch
+
+        for dest in ship_from_scratch(args.out, tuple(args.hold_steps)):
+            print(f"shipped {dest}")
     return 0
 
 

@@ -37,7 +37,7 @@ from typing import Callable
 from carp_bench.baselines import RESIDUAL_BASE
 
 __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
-           "run_from_scratch", "LEARNED", "REFERENCES"]
+           "run_from_scratch", "ship_from_scratch", "LEARNED", "REFERENCES"]
 
 #: The learned baselines of Table 1, and the references scored beside them.
 LEARNED = ("pcp", "pcp-osl", "ta-rp", "rp", "perp")
@@ -241,3 +241,47 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     finally:
         bar.close()
     return state
+
+
+def ship_from_scratch(out: str | Path, holds=(50, 70, 100), dest_root: Path | None = None
+                      ) -> list[Path]:
+    """Make a finished run's policies the package's shipped baselines (a maintainer's
+    step, never part of ``--from-scratch`` itself): every learned baseline and DTI model of
+    ``out`` is copied to ``dest_root`` (default ``carp_bench/_baselines/``), its weights
+    rewritten in the current MLP layout (:mod:`carp_bench.mlp`; a PCP with its speed
+    levels, ``output="argmax"``) with the same numbers, and a residual's config pointed at
+    the shipped ``pcp-osl`` and DTI models (``base_path: null``, ``dti_paths: {}``; what it
+    was trained on stays in ``trained_base_path`` / ``trained_dti_paths``)."""
+    import dataclasses as dc
+
+    import numpy as np
+
+    from carp_bench.mlp import load_mlp, save_mlp
+    from carp_bench.scenarios import get_scenario
+    from carp_bench.training.rl import ship
+
+    out = Path(out)
+    state = json.loads((out / "progress.json").read_text())
+    missing = [k for k, _, d in plan_steps(holds) if d in holds and k not in state["done"]]
+    if missing:
+        raise ValueError(f"{out} is not finished (missing steps {missing}); allowed: a run "
+                         "whose every step is done")
+    written = []
+    for name in LEARNED + tuple(f"dti-{t}" for t in _DTI):
+        for d in holds:
+            src = out / name / f"d{d}"
+            dest = ship(src, name, d, dest_root)
+            if name.startswith("dti-"):
+                shutil.copy2(src / "latents.safetensors", dest / "latents.safetensors")
+            else:
+                mlp = load_mlp(src / "policy.safetensors")
+                if name in ("pcp", "pcp-osl") and mlp.output == "logits":
+                    levels = np.linspace(0.0, get_scenario("carp/Ring-v0").max_advice_mps, mlp.n_out)
+                    mlp = dc.replace(mlp, output="argmax", advice_levels_mps=levels)
+                save_mlp(mlp, dest / "policy.safetensors")
+                config = json.loads((dest / "config.json").read_text())
+                if config.get("kind") != "pcp":
+                    config.update(base_path=None, dti_paths={})
+                (dest / "config.json").write_text(json.dumps(config, indent=1))
+            written.append(dest)
+    return written
