@@ -244,10 +244,16 @@ def test_rendering_is_deterministic_and_ranked_by_cf():
     from carp_bench.leaderboard.render import load_results, ranked, render_markdown
 
     results = load_results(BOARD)
-    assert render_markdown(results) == render_markdown(results)
+    text = render_markdown(results)
+    assert text == render_markdown(results)
     for hold in (50, 70, 100):
         cfs = [a["cf"]["mean"] for _, a in ranked(results, "carp/Ring-v0", hold)]
         assert cfs == sorted(cfs, reverse=True) and len(cfs) >= 2
+    # the paper's ring and its variants come first, then the other roads by id
+    heads = [line for line in text.splitlines() if line.startswith("## ")]
+    firsts = [next(i for i, h in enumerate(heads) if b in h)
+              for b in ("carp/Ring-v0", "carp/Highway-v0", "carp/Merge-v0")]
+    assert firsts == sorted(firsts), heads
 
 
 def test_board_flags_results_of_another_scenario_version():

@@ -56,14 +56,12 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     _add_executor(p)
 
 
-#: The scenario whose built-in manifests sit at ``submissions/NAME`` (where they were first
-#: published; their results name that path); every other scenario's at
-#: ``submissions/<scenario id>/NAME``.
-FIRST_BOARD = "carp/Ring-v0"
-
-
 def builtin_submission_dir(root: Path, name: str, scenario_id: str) -> Path:
-    """Where the built-in policy ``name``'s manifest for ``scenario_id`` lives."""
+    """Where the built-in policy ``name``'s manifest for ``scenario_id`` lives:
+    ``submissions/NAME`` for ``carp/Ring-v0`` (where they were first published; their
+    results name that path), ``submissions/<scenario id>/NAME`` for every other."""
+    from carp_bench.leaderboard.render import FIRST_BOARD
+
     base = Path(root) / "submissions"
     return base / name if scenario_id == FIRST_BOARD else base / scenario_id / name
 
