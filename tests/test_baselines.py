@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from carp_bench.baselines import (
-    LEARNED_BASELINES, FollowerStopper, HoldHistory, LSTMEncoder, PISaturation,
-    ResidualObserver, baseline_dir, load_baseline, load_safetensors, residual_advice,
-    residual_offsets, save_safetensors,
+    LEARNED_BASELINES, RESIDUAL_VARIANTS, FollowerStopper, HoldHistory, LSTMEncoder,
+    PISaturation, ResidualObserver, baseline_dir, load_baseline, load_safetensors,
+    offset_indices, residual_advice, residual_indices, residual_offsets, save_safetensors,
 )
 from carp_bench.mlp import load_mlp, mlp_from_layers
 from carp_bench.policies import make_policy
@@ -143,7 +143,10 @@ def test_shipped_weights_give_a_hand_written_forward_pass(name):
     check = json.loads((folder / "config.json").read_text())["check"]
     obs = np.asarray(check["observations"], dtype=np.float32)
     logits = _torch_logits(tensors, obs)
-    np.testing.assert_array_equal(logits.argmax(1), check["actions"])
+    # the greedy action: the argmax of the logits, or a residual's one output rounded into
+    # the offsets (the offset head)
+    greedy = offset_indices(logits[:, 0]) if logits.shape[1] == 1 else logits.argmax(1)
+    np.testing.assert_array_equal(greedy, check["actions"])
     net = make_policy(name, RING, 50).net
     np.testing.assert_allclose(net.logits(obs), logits, rtol=1e-9, atol=1e-9)
     wide = np.random.default_rng(1).uniform(0, 1, (256, obs.shape[1])).astype(np.float32)
@@ -245,7 +248,9 @@ def test_shipped_baselines_load_and_reproduce_recorded_actions(name, hold):
     obs = np.asarray(check["observations"], dtype=np.float32)
     # the net's inputs (for residuals: what the observer builds), with the actions the
     # trained SB3 policy chose on them, recorded at export
-    np.testing.assert_array_equal(policy.net.act(obs), check["actions"])
+    actions = (residual_indices(policy.net, obs) if name in RESIDUAL_VARIANTS
+               else policy.net.act(obs))
+    np.testing.assert_array_equal(actions, check["actions"])
     assert config["hold_steps"] == hold
     harness_obs = _obs(8)
     if policy.observe_traits:  # the harness appends the normalised traits
@@ -284,21 +289,22 @@ def test_residual_observer_shapes():
 
 @pytest.mark.slow
 def test_evaluate_cli_scores_a_shipped_baseline(tmp_path, capsys):
-    """``carp-bench evaluate pcp`` scores the shipped δ=50 weights: its episodes are those of
-    a PCP written here from the weights read by hand, on the same seeds, and the advice it
-    gave varied (not a constant or no advice)."""
+    """``carp-bench evaluate pcp-osl`` scores the shipped δ=50 weights: its episodes are
+    those of a PCP written here from the weights read by hand, on the same seeds, and the
+    advice it gave varied (not a constant or no advice; the paper-recipe ``pcp`` of δ=50
+    advises one constant speed, so ``pcp-osl`` is the one that shows it)."""
     from carp_bench.cli import main
     from carp_bench.evaluation import episode_seeds, evaluate
     from carp_bench.policies import Advisor
 
     out = tmp_path / "pcp.json"
-    assert main(["evaluate", "pcp", "--hold-steps", "50", "--episodes", "3", "--seed", "5",
+    assert main(["evaluate", "pcp-osl", "--hold-steps", "50", "--episodes", "3", "--seed", "5",
                  "--json", str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
-    config = json.loads((baseline_dir("pcp", 50) / "config.json").read_text())
-    assert data["runs"][0]["policy"] == {"name": "pcp", "hold_steps": 50, "seed": config["seed"]}
-    tensors, _ = _read_safetensors_by_hand(baseline_dir("pcp", 50) / "policy.safetensors")
+    config = json.loads((baseline_dir("pcp-osl", 50) / "config.json").read_text())
+    assert data["runs"][0]["policy"] == {"name": "pcp-osl", "hold_steps": 50, "seed": config["seed"]}
+    tensors, _ = _read_safetensors_by_hand(baseline_dir("pcp-osl", 50) / "policy.safetensors")
 
     class HandPCP(Advisor):
         name = "hand-pcp"

@@ -64,9 +64,11 @@ def test_shipped_weights_are_in_the_one_layout(path):
     with safe_open(str(path), framework="numpy") as f:
         meta, names = f.metadata(), set(f.keys())
         dtypes = {f.get_tensor(k).dtype for k in names}
-    kind = json.loads((path.parent / "config.json").read_text())["kind"]
+    config = json.loads((path.parent / "config.json").read_text())
+    kind = config["kind"]
+    residual_output = "offset" if config.get("action_head") == "offset" else "logits"
     assert meta == {"format": FORMAT, "activation": "tanh",
-                    "output": "argmax" if kind == "pcp" else "logits"}
+                    "output": "argmax" if kind == "pcp" else residual_output}
     n = len([k for k in names if k.endswith(".weight")])
     expected = {f"layers.{i}.{p}" for i in range(n) for p in ("weight", "bias")}
     assert names == expected | ({"advice_levels_mps"} if kind == "pcp" else set())
