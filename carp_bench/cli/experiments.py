@@ -108,10 +108,14 @@ def _run_reproduce(args) -> int:
           "paper's (SUMO)")
     print(format_table1(ours, tuple(args.hold_steps)))
     checks = []
-    if all(p in ours for p in ("rp", "pcp", "osl")):
-        checks = claims(ours, tuple(args.hold_steps))
-        print("\nthe paper's claims on our table:")
-        for c in checks:
+    for pcp in ("pcp", "pcp-osl"):
+        if not all(p in ours for p in ("rp", pcp, "osl")):
+            continue
+        rows = claims(ours, tuple(args.hold_steps), pcp)
+        checks += rows
+        label = {"pcp": "the paper's recipe", "pcp-osl": "RP's base"}[pcp]
+        print(f"\nthe paper's claims on our table, RP against {pcp} ({label}):")
+        for c in rows:
             print(f"  δ={c['hold']}: RP vs PCP CF {c['rp_vs_pcp_pct']:+.1f}% "
                   f"({'ok' if c['rp_gain_ok'] else 'NOT'} ≥ 8%); CF std RP {c['rp_std']:.2f} vs "
                   f"PCP {c['pcp_std']:.2f} ({'ok' if c['spread_ok'] else 'NOT'} smaller); RP − "

@@ -109,14 +109,15 @@ def reproduce_table1(episodes: int = 100, seed: int = 0, holds=HOLDS,
     return out
 
 
-def claims(ours: dict, holds=HOLDS) -> list[dict]:
+def claims(ours: dict, holds=HOLDS, pcp_name: str = "pcp") -> list[dict]:
     """The paper's claims checked on our table: RP beats PCP by at least 8 % CF with a
-    smaller spread, and beats OSL."""
+    smaller spread, and beats OSL. ``pcp_name``: the PCP compared with, ``pcp`` (the
+    paper's recipe) or ``pcp-osl`` (the PCP our residuals sit on)."""
     rows = []
     for d in holds:
-        rp, pcp, osl = ours["rp"][d]["cf"], ours["pcp"][d]["cf"], ours["osl"][d]["cf"]
+        rp, pcp, osl = ours["rp"][d]["cf"], ours[pcp_name][d]["cf"], ours["osl"][d]["cf"]
         gain = (rp["mean"] - pcp["mean"]) / abs(pcp["mean"]) * 100
-        rows.append({"hold": d, "rp_vs_pcp_pct": gain, "rp_gain_ok": gain >= 8.0,
+        rows.append({"hold": d, "pcp": pcp_name, "rp_vs_pcp_pct": gain, "rp_gain_ok": gain >= 8.0,
                      "rp_std": rp["std"], "pcp_std": pcp["std"],
                      "spread_ok": rp["std"] < pcp["std"],
                      "rp_vs_osl": rp["mean"] - osl["mean"], "osl_ok": rp["mean"] > osl["mean"]})
