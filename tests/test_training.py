@@ -317,3 +317,21 @@ def test_training_rings_can_run_on_the_numba_backend():
     np.testing.assert_allclose(out["numpy"][1], out["numba"][1], rtol=1e-12)
     for e in envs.values():
         e.close()
+
+
+def test_initial_policies_centre_where_their_configs_say():
+    """``pcp-osl`` starts at the scenario's OSL speed, a logits-head residual with a spread
+    at offset 0; ``pcp`` (the paper's recipe) and the offset head use SB3's own init."""
+    from carp_bench.training.configs import PCP_OSL_SPREAD_MPS
+    from carp_bench.training.rl import _offset_head, baseline_name, initial_logits
+
+    osl = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS)
+    assert baseline_name(osl) == "pcp-osl" and baseline_name(PCPConfig()) == "pcp"
+    assert abs(np.linspace(0, 35, 36)[initial_logits(osl).argmax()] - 7.5) <= 0.5
+    residual = ResidualConfig(variant="rp", init_spread_mps=1.0)
+    assert initial_logits(residual).argmax() == residual.n_actions
+    assert not _offset_head(residual) and _offset_head(ResidualConfig(variant="ta-rp"))
+    with pytest.raises(ValueError, match="variant='x' is invalid"):
+        ResidualConfig(variant="x")
+    with pytest.raises(ValueError, match="action_head='y' is invalid"):
+        _offset_head(ResidualConfig(variant="rp", action_head="y"))

@@ -170,7 +170,7 @@ def initial_logits(cfg) -> np.ndarray:
         centre = osl_speed(scenario, cfg.init_advice_mps)
     else:
         values = cfg.eps_mps * (np.arange(2 * cfg.n_actions + 1) - cfg.n_actions)
-        centre = cfg.init_offset_mps
+        centre = 0.0
     return -0.5 * ((values - centre) / cfg.init_spread_mps) ** 2
 
 
