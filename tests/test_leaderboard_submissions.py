@@ -357,3 +357,28 @@ def test_policy_per_hold_length(tmp_path):
     write_manifest(root, **{**fields, "hold_steps": [50, 70]})
     with pytest.raises(SubmissionError, match=r"missing \[70\]"):
         load_submission(root)
+
+
+def test_a_builtins_hash_covers_its_shipped_weights_but_not_their_readmes(tmp_path, monkeypatch):
+    """A learned built-in's hash covers the files of the folders it loads (retrained
+    weights give a new hash) but not their README.md, which describes them."""
+    import shutil
+
+    import carp_bench.leaderboard.submission as sub
+
+    shipped = tmp_path / "carp_bench" / "_baselines"
+    real = sub.Path(sub.__file__).resolve().parents[1] / "_baselines"
+    for name in ("rp", "pcp-osl"):
+        shutil.copytree(real / name, shipped / name)
+    fake_module = tmp_path / "carp_bench" / "leaderboard" / "submission.py"
+    fake_module.parent.mkdir(parents=True)
+    fake_module.write_text("")
+    monkeypatch.setattr(sub, "__file__", str(fake_module))
+    before = sub._builtin_hash("files", {"name": "rp"})
+    assert before != "files"
+    (shipped / "rp" / "README.md").write_text("rewritten scores")
+    (shipped / "pcp-osl" / "README.md").write_text("rewritten scores")
+    assert sub._builtin_hash("files", {"name": "rp"}) == before
+    weights = shipped / "pcp-osl" / "d50" / "policy.safetensors"  # the residual's base
+    weights.write_bytes(weights.read_bytes() + b" ")
+    assert sub._builtin_hash("files", {"name": "rp"}) != before

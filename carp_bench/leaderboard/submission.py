@@ -193,11 +193,14 @@ def _files(root: Path) -> list[Path]:
                   and p.suffix != ".pyc")
 
 
-def submission_hash(root: str | Path) -> str:
-    """sha256 over the sorted (relative path, sha256 of bytes) of every file."""
+def submission_hash(root: str | Path, skip: tuple[str, ...] = ()) -> str:
+    """sha256 over the sorted (relative path, sha256 of bytes) of every file (but those
+    named in ``skip``)."""
     root = Path(root)
     h = hashlib.sha256()
     for p in _files(root):
+        if p.name in skip:
+            continue
         h.update(p.relative_to(root).as_posix().encode() + b"\0")
         h.update(hashlib.sha256(p.read_bytes()).hexdigest().encode() + b"\n")
     return h.hexdigest()
@@ -667,7 +670,9 @@ def _builtin_hash(files_hash: str, policy: dict) -> str:
 
     When ``carp_bench/_baselines/<name>/`` exists (a learned baseline), the files of the
     folders it loads (:func:`_shipped_dirs`) are covered too, so retrained weights give a
-    new hash, and weights of other baselines do not.
+    new hash, and weights of other baselines do not. Their ``README.md`` files are not:
+    they describe the weights (``reproduce table1 --write-readmes`` rewrites them from
+    scores) and do not change what the policy does.
     """
     names = [policy.get("name")] if "name" in policy else [v.get("name") for v in policy.values()]
     shipped = Path(__file__).resolve().parents[1] / "_baselines"
@@ -678,7 +683,7 @@ def _builtin_hash(files_hash: str, policy: dict) -> str:
             continue
         for d in _shipped_dirs(name):
             if (shipped / d).is_dir():
-                h.update(f"{d}:{submission_hash(shipped / d)}".encode())
+                h.update(f"{d}:{submission_hash(shipped / d, skip=('README.md',))}".encode())
                 found = True
     return h.hexdigest() if found else files_hash
 
