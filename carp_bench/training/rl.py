@@ -28,8 +28,8 @@ from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_json
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
 
-__all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate", "VALIDATION_SEED",
-           "select_best"]
+__all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate",
+           "VALIDATION_SEED", "select_best"]
 
 #: Run seed of validation episodes (``carp-bench reproduce`` uses seed 0).
 VALIDATION_SEED = 10_000
@@ -207,8 +207,7 @@ class _ScaledReward:
 def export_policy(model, path: Path, cfg, extra: dict | None = None) -> Path:
     """The greedy policy as ``policy.safetensors`` (:mod:`carp_bench.mlp`: a PCP's with
     its speed levels, ``output="argmax"``; a residual's ``output="logits"``, or
-    ``"offset"`` for the offset head) and
-    ``config.json`` in ``path``."""
+    ``"offset"`` for the offset head) and ``config.json`` in ``path``."""
     config = json.loads(config_to_json(cfg))
     config["kind"] = "pcp" if isinstance(cfg, PCPConfig) else "residual"
     config.update(extra or {})
