@@ -183,12 +183,17 @@ def _committed_results():
 
 
 def test_committed_board_holds_osl_and_idm():
-    names = {read(p)["submission"]["name"] for p in _committed_results()
-             if read(p)["scenario"] == "carp/Ring-v0"}
-    assert {"osl", "idm"} <= names
+    """The carp/Ring-v0 board holds osl and idm, and the README links every committed
+    result, on every board (the history board's results sit in their own folder)."""
+    from carp_bench.leaderboard.protocol import board_of
+
+    results = {p: read(p) for p in _committed_results()}
+    assert {"osl", "idm"} <= {r["submission"]["name"] for r in results.values()
+                              if board_of(r) == "carp/Ring-v0"}
     readme = (BOARD / "README.md").read_text()
-    for name in names:
-        assert f"[{name}](carp/Ring-v0/{name}.json)" in readme
+    for path, r in results.items():
+        link = f"[{r['submission']['name']}]({path.relative_to(BOARD).as_posix()})"
+        assert link in readme, link
 
 
 @pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
