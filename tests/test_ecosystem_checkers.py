@@ -107,7 +107,8 @@ def display():
 
 def _needs_display(backend: str, display) -> None:
     if "human" in render_modes(backend) and display is None:
-        pytest.skip("'human' mode is sumo-gui, which needs a display (no $DISPLAY, no Xvfb)")
+        pytest.skip(f"backend={backend!r} has a 'human' render mode (a sumo-gui or pygame "
+                    "window), which needs a display (no $DISPLAY, no Xvfb)")
 
 
 _LIVE: list = []
