@@ -101,11 +101,10 @@ def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None
 
 
 def _backend(budget: ScratchBudget) -> str:
-    if budget.backend == "numba":
-        import importlib.util
+    from carp_bench.envs import kernel
 
-        if importlib.util.find_spec("numba") is None:  # the ``fast`` extra is missing
-            return "numpy"
+    if budget.backend == "numba" and not kernel.available():  # the ``fast`` extra is missing
+        return "numpy"
     return budget.backend
 
 

@@ -88,11 +88,8 @@ def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "car
 
 def _statement(row: dict) -> str:
     p, r = row["policy"], row["reference"]
-    if row["kind"] == "mean":
-        return (f"{p} ≥ {r} − {-row['margin']:g}" if row["margin"] < 0 else f"{p} > {r}") + \
-            " (mean CF)"
-    return (f"{p} ≥ {r} − {-row['margin']:g}" if row["margin"] < 0 else f"{p} > {r}") + \
-        " at every offset"
+    claim = f"{p} ≥ {r} − {-row['margin']:g}" if row["margin"] < 0 else f"{p} > {r}"
+    return claim + (" (mean CF)" if row["kind"] == "mean" else " at every offset")
 
 
 def _cell(cf: float, ci) -> str:
