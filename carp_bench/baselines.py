@@ -546,7 +546,8 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     net = load_mlp(weights)
     if name in PCP_NAMES or config.get("kind") == "pcp":
         advisor = PCPAdvisor(net, scenario, config)
-        advisor.name = name if name in PCP_NAMES else advisor.name
+        if name in PCP_NAMES:  # pcp or pcp-osl; a trained folder keeps "pcp"
+            advisor.name = name
         return advisor
     base_path = config.get("base_path")
     base_dir = (folder / base_path) if base_path else baseline_dir(RESIDUAL_BASE, hold_steps)

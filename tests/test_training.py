@@ -334,4 +334,4 @@ def test_initial_policies_centre_where_their_configs_say():
     with pytest.raises(ValueError, match="variant='x' is invalid"):
         ResidualConfig(variant="x")
     with pytest.raises(ValueError, match="action_head='y' is invalid"):
-        _offset_head(ResidualConfig(variant="rp", action_head="y"))
+        ResidualConfig(variant="rp", action_head="y")

@@ -176,6 +176,9 @@ class ResidualConfig(RLConfig):
         for name, value in recipe.items():
             if getattr(self, name) is None:
                 setattr(self, name, value)
+        if self.action_head not in ("logits", "offset"):
+            raise ValueError(f"action_head={self.action_head!r} is invalid; allowed: "
+                             "['logits', 'offset']")
 
 
 @dataclass

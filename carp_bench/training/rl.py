@@ -155,11 +155,7 @@ def _model(cfg, env, tensorboard: str | None):
 
 def _offset_head(cfg) -> bool:
     """A residual config with the one-number ``offset`` head (a Box action for SB3)."""
-    if isinstance(cfg, PCPConfig):
-        return False
-    if cfg.action_head not in ("offset", "logits"):
-        raise ValueError(f"action_head={cfg.action_head!r} is invalid; allowed: ['offset', 'logits']")
-    return cfg.action_head == "offset"
+    return not isinstance(cfg, PCPConfig) and cfg.action_head == "offset"
 
 
 def initial_logits(cfg) -> np.ndarray:

@@ -60,7 +60,8 @@ class RingVecEnv(VecEnv):
     def __init__(self, num_envs: int = 64, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", observer: ResidualObserver | None = None,
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
-                 action_head: str = "logits", trait_distribution: TraitDistribution | None = None, seed: int = 0,
+                 action_head: str = "logits",
+                 trait_distribution: TraitDistribution | None = None, seed: int = 0,
                  backend: str = "numpy") -> None:
         self.scenario = get_scenario(scenario)
         self.core = RingCore(self.scenario, batch_size=num_envs, hold_steps=hold_steps,
