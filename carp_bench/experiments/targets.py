@@ -36,13 +36,8 @@ TARGETS = (
 )
 
 
-def _offsets(entry: dict) -> dict[float, dict]:
-    rows = entry["aggregates"]["per_trait"]["offset_mps"]
-    return {float(r["offset_mps"]): r for r in rows if r.get("cf")}
-
-
-def _half_width(row: dict) -> float:
-    return 1.96 * row["cf"]["std"] / math.sqrt(max(row["episodes"], 1))
+def _half_width(cell: dict) -> float:
+    return 1.96 * cell["std"] / math.sqrt(max(cell["episodes"], 1))
 
 
 def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "carp/Ring-v0"
@@ -52,9 +47,11 @@ def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "car
     ``policy_ci``/``reference_ci`` ((IQM, low, high) for "mean"; the 95 % half-width of
     the offset's mean for "offsets"), ``gap`` (policy − reference − margin at its worst;
     >= 0 holds, > 0 for a strict "beats") and ``holds``. Targets whose policies have no result are left out."""
+    from carp_bench.experiments.table1 import cf_by_offset
     from carp_bench.leaderboard.protocol import board_of
 
     by_name = {r["submission"]["name"]: r for r in results if board_of(r) == scenario}
+    by_offset = cf_by_offset(results, holds, scenario)
     rows = []
     for policy, reference, kind, margin in TARGETS:
         if policy not in by_name or reference not in by_name:
@@ -73,11 +70,10 @@ def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "car
                            reference_ci=(qc["iqm"], *qc["iqm_ci"]),
                            worst_offset=None, gap=pc["mean"] - qc["mean"] - margin)
             else:
-                po, qo = _offsets(p), _offsets(q)
-                gaps = {o: po[o]["cf"]["mean"] - qo[o]["cf"]["mean"] - margin
-                        for o in po if o in qo}
+                po, qo = by_offset[policy][d], by_offset[reference][d]
+                gaps = {o: po[o]["mean"] - qo[o]["mean"] - margin for o in po if o in qo}
                 worst = min(gaps, key=gaps.get)
-                row.update(policy_cf=po[worst]["cf"]["mean"], reference_cf=qo[worst]["cf"]["mean"],
+                row.update(policy_cf=po[worst]["mean"], reference_cf=qo[worst]["mean"],
                            policy_ci=_half_width(po[worst]), reference_ci=_half_width(qo[worst]),
                            worst_offset=worst, gap=gaps[worst])
             strict = margin == 0.0  # "beats" is strict; "within" admits equality
