@@ -335,3 +335,22 @@ def test_initial_policies_centre_where_their_configs_say():
         ResidualConfig(variant="x")
     with pytest.raises(ValueError, match="action_head='y' is invalid"):
         ResidualConfig(variant="rp", action_head="y")
+
+
+def test_dti_trait_term_is_the_weighted_error_of_the_first_latent_coordinate():
+    """``beta_trait`` adds ``beta_trait * mean((mu_1 - trait)^2)`` to the VAE loss and
+    nothing else: the same model and noise with and without the trait labels differ by
+    exactly that term."""
+    torch = pytest.importorskip("torch")
+    from carp_bench.training.dti import _model
+
+    torch.manual_seed(0)
+    model = _model(DTIConfig(beta_trait=2.5))
+    x, trait = torch.randn(6, 5, 4), torch.randn(6)
+    torch.manual_seed(1)
+    supervised = model(x, trait)[0]
+    torch.manual_seed(1)
+    plain = model(x)[0]
+    mu = model.enc(x)[0][:, 0]
+    assert float(supervised - plain) == pytest.approx(float(2.5 * ((mu - trait) ** 2).mean()), rel=1e-5)
+    assert float(supervised - plain) > 0

@@ -213,6 +213,13 @@ class DTIConfig:
     """Weight of the reconstruction (MSE) term (the paper's 1)."""
     beta_kl: float = 1e-6
     """Weight of the KL term (the paper's 1e-6)."""
+    beta_trait: float = 1.0
+    """Weight of a supervised term, the mean squared error between the latent mean's first
+    coordinate and the standardised true trait of the window's episode (a semi-supervised
+    VAE; the second coordinate stays free). ADDED; 0 is the paper's unsupervised DTI. With
+    0 the offset latent classified the offset at 0.35-0.63 (chance 0.14) while the
+    ``adaptive-offset`` rule's running estimate is near exact after a few holds, and PeRP
+    lost to that rule at every delta."""
     learning_rate: float = 1e-3
     """Adam learning rate (the paper's 1e-3)."""
     batch_size: int = 16

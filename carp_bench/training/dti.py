@@ -171,13 +171,16 @@ def _model(cfg: DTIConfig):
             self.dec = nn.LSTM(cfg.latent, cfg.hidden, batch_first=True)
             self.out = nn.Linear(cfg.hidden, HoldHistory.FEATURES)
 
-        def forward(self, x):
+        def forward(self, x, trait=None):
             mu, logvar = self.enc(x)
             z = mu + torch.randn_like(mu) * torch.exp(0.5 * logvar)
             y = self.out(self.dec(z[:, None, :].expand(-1, x.shape[1], -1))[0])
             recon = ((y - x) ** 2).mean()
             kl = (-0.5 * (1 + logvar - mu ** 2 - logvar.exp()).sum(dim=1)).mean()
-            return cfg.beta_recon * recon + cfg.beta_kl * kl, recon, kl
+            loss = cfg.beta_recon * recon + cfg.beta_kl * kl
+            if trait is not None and cfg.beta_trait:
+                loss = loss + cfg.beta_trait * ((mu[:, 0] - trait) ** 2).mean()
+            return loss, recon, kl
 
     return VAE()
 
@@ -241,6 +244,8 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
     mean = x[~test].reshape(-1, x.shape[-1]).mean(0)
     std = x[~test].reshape(-1, x.shape[-1]).std(0) + 1e-6
     xs = torch.tensor((x - mean) / std, dtype=torch.float32)
+    values = np.asarray(trait_values(cfg.trait))
+    trait = torch.tensor((data["labels"] - values.mean()) / values.std(), dtype=torch.float32)
     model = _model(cfg)
     opt = torch.optim.Adam(model.parameters(), lr=cfg.learning_rate)
     train_idx = np.flatnonzero(~test)
@@ -251,13 +256,13 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
         order = rng.permutation(train_idx)
         total, n = 0.0, 0
         for s in range(0, len(order), cfg.batch_size):
-            batch = xs[order[s:s + cfg.batch_size]]
-            loss, recon, _ = model(batch)
+            rows = order[s:s + cfg.batch_size]
+            loss, recon, _ = model(xs[rows], trait[rows])
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(recon.detach()) * len(batch)
-            n += len(batch)
+            total += float(recon.detach()) * len(rows)
+            n += len(rows)
         with torch.no_grad():
             test_loss = float(model(xs[test])[1])
         history.append({"epoch": epoch + 1, "train_recon": total / n, "test_recon": test_loss})
