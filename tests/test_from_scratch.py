@@ -38,6 +38,22 @@ class Interrupt(Exception):
     pass
 
 
+def test_residual_budgets_give_every_hold_length_the_same_decisions():
+    """The residuals train on as many advisor decisions at delta = 70 and 100 as at 50 (an
+    update is one episode per ring, ceil(3000 / delta) decisions), not on fewer."""
+    import math
+
+    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
+
+    for variant in ("rp", "ta-rp", "perp"):
+        at50 = SHIPPED_BUDGET.updates(variant, 50) * 60
+        for d in (70, 100):
+            decisions = SHIPPED_BUDGET.updates(variant, d) * math.ceil(3000 / d)
+            assert abs(decisions - at50) <= math.ceil(3000 / d) / 2, (variant, d)
+    assert SHIPPED_BUDGET.updates("rp", 100) == 2 * SHIPPED_BUDGET.rp_updates
+    assert SHIPPED_BUDGET.updates("ta-rp", 100) == 2 * SHIPPED_BUDGET.informed_updates
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """One tiny run from scratch (δ = 100), interrupted before its RP step and resumed,

@@ -328,7 +328,7 @@ def test_initial_policies_centre_where_their_configs_say():
     osl = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS)
     assert baseline_name(osl) == "pcp-osl" and baseline_name(PCPConfig()) == "pcp"
     assert abs(np.linspace(0, 35, 36)[initial_logits(osl).argmax()] - 7.5) <= 0.5
-    residual = ResidualConfig(variant="rp", init_spread_mps=1.0)
+    residual = ResidualConfig(variant="rp", action_head="logits", init_spread_mps=1.0)
     assert initial_logits(residual).argmax() == residual.n_actions
     assert not _offset_head(residual) and _offset_head(ResidualConfig(variant="ta-rp"))
     with pytest.raises(ValueError, match="variant='x' is invalid"):

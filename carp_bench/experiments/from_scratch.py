@@ -56,11 +56,14 @@ class ScratchBudget:
     pcp_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     #: ``pcp-osl`` seeds; the best on validation CF is kept.
     pcp_osl_seeds: tuple[int, ...] = (0, 1)
-    #: RP training (TRPO, logits head), in updates.
-    rp_updates: int = 100
-    #: TA-RP and PeRP training (PPO + gSDE, offset head), in updates: they climb a narrow
-    #: peak of R_RP and keep gaining up to 300 (TA-RP at delta=50: CF 6.43 after 100).
+    #: RP training, in updates at delta = 50 (see :meth:`updates`).
+    rp_updates: int = 300
+    #: TA-RP and PeRP training (PPO + gSDE, offset head), in updates at delta = 50 (see
+    #: :meth:`updates`): they climb a narrow peak of R_RP and keep gaining up to 300
+    #: (TA-RP at delta=50: CF 6.43 after 100).
     informed_updates: int = 300
+    #: Residual seeds (RP, TA-RP, PeRP); the best on validation CF is kept.
+    residual_seeds: tuple[int, ...] = (0,)
     #: World of the training rings: ``numba`` (the same trajectories as numpy, about 3x
     #: faster; needs the ``fast`` extra, else numpy is used) or ``numpy``.
     backend: str = "numba"
@@ -74,6 +77,13 @@ class ScratchBudget:
     dti_epochs: int = 15
     #: Scored episodes per (policy, δ): Table 1's 100.
     score_episodes: int = 100
+
+    def updates(self, variant: str, hold_steps: int) -> int:
+        """A residual's updates at ``hold_steps``: as many as give the advisor decisions of
+        its budget at delta = 50 (an update is one episode per ring, ceil(3000 / delta)
+        decisions), so a longer hold does not mean less training."""
+        base = self.rp_updates if variant == "rp" else self.informed_updates
+        return max(1, round(base * math.ceil(3000 / 50) / math.ceil(3000 / hold_steps)))
 
 
 SHIPPED_BUDGET = ScratchBudget()
@@ -143,20 +153,22 @@ def _train_dti(out: Path, trait: str, d: int, budget: ScratchBudget, progress: b
 def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
                     progress: bool) -> dict:
     from carp_bench.training.configs import ResidualConfig
-    from carp_bench.training.rl import export_self_contained, train_rl
+    from carp_bench.training.rl import export_self_contained, select_best, train_rl
 
     dti = {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
     base = out / RESIDUAL_BASE / f"d{d}"
-    cfg = ResidualConfig(variant=variant, hold_steps=d, seed=0, num_envs=budget.num_envs,
-                         base_path=str(base), dti_paths=dti,
-                         eval_episodes=budget.validation_episodes, backend=_backend(budget))
-    updates = budget.rp_updates if variant == "rp" else budget.informed_updates
-    cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
-    res = train_rl(cfg, out / "runs", resume=True, progress=progress)
+    runs = []
+    for seed in budget.residual_seeds:
+        cfg = ResidualConfig(variant=variant, hold_steps=d, seed=seed, num_envs=budget.num_envs,
+                             base_path=str(base), dti_paths=dti,
+                             eval_episodes=budget.validation_episodes, backend=_backend(budget))
+        cfg.total_timesteps = _timesteps(budget.updates(variant, d), cfg.num_envs, d, cfg.n_steps)
+        runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
+    res = select_best(runs)
     # Self-contained: the base PCP and the DTI models inside the folder, named relative
     # to it, so the folder is a complete (and hashable) leaderboard submission.
     export_self_contained(Path(res["path"]), out / variant / f"d{d}", base, dti)
-    return {"validation_cf": res["validation"].get("cf")}
+    return {"best": Path(res["path"]).name, "validation_cf": res["validation"].get("cf")}
 
 
 def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:
@@ -208,10 +220,9 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     holds = tuple(int(d) for d in holds)
-    header = {"format": "carp-bench-from-scratch/1", "holds": list(holds),
-              "budget": dataclasses.asdict(budget)}
-    header["budget"]["pcp_seeds"] = list(budget.pcp_seeds)
-    header["budget"]["pcp_osl_seeds"] = list(budget.pcp_osl_seeds)
+    # As progress.json stores it (tuples become lists), so a resume compares like with like.
+    header = json.loads(json.dumps({"format": "carp-bench-from-scratch/1", "holds": holds,
+                                    "budget": dataclasses.asdict(budget)}))
     state_path = out / "progress.json"
     state = _load_state(state_path, header)
     steps = plan_steps(holds)

@@ -155,32 +155,41 @@ _DESCRIPTIONS = {
                 "pcp-osl).",
                 "carp-bench train pcp-osl --hold-steps {d} --seeds 0 1 --updates 40 --backend numba --ship"),
     "rp": ("Residual policy (RP)",
-           "TRPO on R_RP over the frozen shipped pcp-osl of the same hold length, simulated "
-           "driver with sampled traits; observation (PC state, a_PC / v_max); Discrete(21) "
-           "offsets -10..+10 m/s; advice clip(a_PC + offset, 0, 35); SB3's default "
-           "(near-uniform) initial policy.",
-           "carp-bench train rp --hold-steps {d} --seed 0 --updates 100 --backend numba --ship"),
+           "R_RP over the frozen shipped pcp-osl of the same hold length, simulated driver "
+           "with sampled traits; observation (PC state, a_PC / v_max); the 21 offsets "
+           "-10..+10 m/s; advice clip(a_PC + offset, 0, 35). Learner: PPO with gSDE "
+           "exploration drawn once per episode (initial log std -0.5), one output rounded "
+           "to the 21 offsets (ResidualConfig.action_head='offset'); the same number of "
+           "advisor decisions at every hold length.",
+           "carp-bench train rp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
-              "(offset + 7.5) / 15): an oracle. Learner: PPO with gSDE exploration drawn "
-              "once per episode, one output rounded to the same 21 offsets "
-              "(ResidualConfig.action_head='offset').",
-              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates 300 --backend numba --ship"),
+              "(offset + 7.5) / 15): an oracle. Learner as RP's, initial log std -1.",
+              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
              "(dti-reaction, dti-offset) over the last 8 hold-boundary observations. Learner "
              "as TA-RP's.",
-             "carp-bench train perp --hold-steps {d} --seed 0 --updates 300 --backend numba --ship"),
+             "carp-bench train perp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
                      "(PC state, previous advice) of drivers under the shipped pcp-osl's advice; "
-                     "reaction time varies (2..6 s, equal counts), offset fixed at 0.",
+                     "reaction time varies (2..6 s, equal counts), offset fixed at 0. The "
+                     "latent's first coordinate is also fitted to the standardised true trait "
+                     "(DTIConfig.beta_trait = 1; the paper's VAE is unsupervised).",
                      "carp-bench train dti --trait reaction --hold-steps {d} --ship"),
     "dti-offset": ("Driver Trait Inference, intentional offset",
                    "As dti-reaction, with the offset varying (-7.5..7.5 m/s, equal counts) "
                    "and the reaction time fixed at 4 s.",
                    "carp-bench train dti --trait offset --hold-steps {d} --ship"),
 }
+
+
+def _updates(name: str, d: int) -> int | None:
+    """The shipped training budget of a residual at hold length ``d``."""
+    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
+
+    return SHIPPED_BUDGET.updates(name, d) if name in ("rp", "ta-rp", "perp") else None
 
 
 def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -> list[Path]:
@@ -197,7 +206,7 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -
         for d in holds:
             cfg_path = baseline_dir(name, d) / "config.json"
             secs = json.loads(cfg_path.read_text()).get("train_seconds") if cfg_path.is_file() else None
-            lines.append(f"| {d} | `{command.format(d=d)}` | "
+            lines.append(f"| {d} | `{command.format(d=d, updates=_updates(name, d))}` | "
                          f"{'-' if secs is None else f'{secs / 60:.1f} min'} |")
         if name in ours:
             lines += ["", f"## Scores on carp/Ring-v0 ({episodes} episodes, run seed {seed}, "

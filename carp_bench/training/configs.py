@@ -108,14 +108,19 @@ class PCPConfig(RLConfig):
 
 
 #: The learner of each residual variant (fields of :class:`ResidualConfig` left ``None``).
-#: TA-RP and PeRP, which can tell drivers apart, climb the R_RP peak with the offset head
-#: and PPO + gSDE. RP cannot tell a driver of offset -7.5 from one of +7.5, so its best is a
-#: hedge; the offset head led it to a low residual that is good for m >= 0 and poor below
-#: (CF 4.95 at delta=50 after 200 updates) while TRPO's logits head finds the hedge (5.76).
+#: All three climb R_RP with the offset head and PPO + gSDE. RP cannot tell a driver of
+#: offset -7.5 from one of +7.5, so its best is one hedge for all: with wider exploration
+#: (``log_std_init`` -0.5) it finds a high residual that serves every offset (delta=50: CF
+#: 5.71, above idm at every offset), where TRPO's logits head stopped at a +5 m/s hedge that
+#: stalls drivers of offset -7.5 (CF 4.31 there against idm's 5.39) and the offset head with
+#: -1 at a low residual (4.95).
 RESIDUAL_RECIPES = {
-    "rp": dict(action_head="logits", algo="trpo", learning_rate=1e-3, gae_lambda=1.0),
-    "ta-rp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95),
-    "perp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95),
+    "rp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
+               log_std_init=-0.5),
+    "ta-rp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
+                  log_std_init=-1.0),
+    "perp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
+                 log_std_init=-1.0),
 }
 
 
@@ -161,8 +166,9 @@ class ResidualConfig(RLConfig):
     use_sde: bool = True
     """Generalised state-dependent exploration (Raffin et al. 2022; SB3's ``use_sde``), its
     noise sampled once per rollout (``sde_sample_freq=-1``). ``offset`` head only."""
-    log_std_init: float = -1.0
-    """Initial log std of the gSDE exploration (``offset`` head)."""
+    log_std_init: float | None = None
+    """Initial log std of the gSDE exploration (``offset`` head); ``None`` = the variant's
+    recipe."""
     init_spread_mps: float | None = None
     """Unused by the ``offset`` head (it starts at a residual near 0, the base's advice).
     With the ``logits`` head: ``None`` = SB3's near-uniform init; a number = the
