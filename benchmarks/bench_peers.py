@@ -20,7 +20,7 @@ the least disturbed), and every ratio divides two figures of the same run:
 * ``highway-fast-v0``: highway-env's fast config (20 vehicles, 3 lanes, 5 Hz simulation,
   1 Hz policy), steps/s and simulated seconds per wall second with the IDLE action.
 * ``training``: advisor decisions/s through the SB3 VecEnv (``RingVecEnv``) at 64 rings,
-  PCP and RP heads; the env's share of an RP (TRPO) training run's wall time from
+  PCP and RP heads; the env's share of an RP training run (its recipe: PPO + gSDE)'s wall time from
   cProfile, with the breakdown (``--train-updates`` updates of 64 rings x 60 holds).
 * ``leaderboard``: wall time of ``carp-bench submit --builtin osl`` (the whole protocol,
   fresh process) into a temporary directory (``--no-submit`` skips it).
@@ -204,13 +204,11 @@ def highway(seconds: float) -> tuple[float, float]:
 
 # --------------------------------------------------------------------------- training
 def _rp_env(num_envs: int, backend: str):
-    from carp_bench.training.rl import _observer
+    """RP's training VecEnv as ``train_rl`` builds it (its recipe's action head)."""
     from carp_bench.training.configs import ResidualConfig
-    from carp_bench.training.vec_env import RingVecEnv
-    cfg = ResidualConfig(hold_steps=HOLD, num_envs=num_envs)
-    env = RingVecEnv(num_envs, cfg.scenario, HOLD, reward="rp", observer=_observer(cfg),
-                     n_actions=cfg.n_actions, eps_mps=cfg.eps_mps, seed=0, backend=backend)
-    return cfg, env
+    from carp_bench.training.rl import make_env
+    cfg = ResidualConfig(hold_steps=HOLD, num_envs=num_envs, backend=backend)
+    return cfg, make_env(cfg)
 
 
 def vec_decisions(head: str, seconds: float, backend: str) -> float:
@@ -220,8 +218,8 @@ def vec_decisions(head: str, seconds: float, backend: str) -> float:
     else:
         env = _rp_env(64, backend)[1]
     env.reset()
-    rng = np.random.default_rng(0)
-    actions = rng.integers(env.action_space.n, size=(256, 64))
+    env.action_space.seed(0)
+    actions = [np.stack([env.action_space.sample() for _ in range(64)]) for _ in range(256)]
     i = [0]
 
     def one():
@@ -233,12 +231,14 @@ def vec_decisions(head: str, seconds: float, backend: str) -> float:
 
 
 def training_profile(updates: int, backend: str) -> dict:
-    """cProfile an RP training run (TRPO, 64 rings); the env's share of its wall time."""
+    """cProfile an RP training run (its recipe's learner, 64 rings); the env's share of
+    its wall time."""
     from carp_bench.training.rl import _model, _ScaledReward
     cfg, env = _rp_env(64, backend)
     n_steps = -(-RING.horizon_steps // HOLD)
     wrapped = _ScaledReward(env, cfg.reward_scale)
     model = _model(cfg, wrapped, None)
+    env.reset()  # compiles the numba kernels (cached on disk after the first run) unprofiled
     prof = cProfile.Profile()
     start = time.perf_counter()
     prof.enable()
@@ -258,7 +258,7 @@ def training_profile(updates: int, backend: str) -> dict:
         "env: all (VecEnv.reset + step_wait)": cum("training/vec_env.py", "step_wait")
         + cum("training/vec_env.py", "reset"),
         "SB3: rollout policy (obs_as_tensor, forward)": cum("policies.py", "forward"),
-        "SB3: TRPO update (train)": cum("trpo.py", "train"),
+        f"SB3: {cfg.algo.upper()} update (train)": cum(f"{cfg.algo}.py", "train"),
     }
     return {"wall_s": wall, "parts": parts, "decisions": updates * n_steps * 64}
 
