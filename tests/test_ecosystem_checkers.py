@@ -1,5 +1,6 @@
 """Gymnasium's and PettingZoo's own checkers, with their default arguments, on every
-registered scenario and every backend that runs here (short horizons, so it stays fast)."""
+registered scenario and every backend that runs here (short warm-ups, holds and horizons,
+so it stays fast: the API does not depend on their lengths)."""
 
 from __future__ import annotations
 
@@ -47,9 +48,14 @@ CASES = [(s, b) for s in scenario_ids() for b in BACKENDS
 IDS = [f"{s}-{b}" for s, b in CASES]
 
 
+#: the hold length the checkers run with: episodes of three holds, as with δ = 50 and a
+#: 150-step horizon, at a tenth of the simulated steps (TraCI pays a round trip a step)
+HOLD = 5
+
+
 def _short(scenario_id: str):
-    """The scenario with a 20-step warm-up and a 3-hold horizon (δ = 50)."""
-    return get_scenario(scenario_id).replace(warmup_steps=20, horizon_steps=150)
+    """The scenario with a 2-step warm-up and a horizon of 3 holds of :data:`HOLD`."""
+    return get_scenario(scenario_id).replace(warmup_steps=2, horizon_steps=3 * HOLD)
 
 
 def _env_fn(make, backend: str, **kwargs):
@@ -138,7 +144,8 @@ def _skip_two_at_once(backend: str) -> None:
 def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display):
     _skip_two_at_once(backend)
     _needs_display(backend, display)
-    env = gym.make(scenario_id, scenario=_short(scenario_id), backend=backend).unwrapped
+    env = gym.make(scenario_id, scenario=_short(scenario_id), hold_steps=HOLD,
+                   backend=backend).unwrapped
     assert env.metadata["render_modes"] == render_modes(backend)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # not even a warning
@@ -148,7 +155,7 @@ def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, displa
 
 @pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
 def test_pettingzoo_checkers(scenario_id, backend, display):
-    kw = dict(scenario=_short(scenario_id))
+    kw = dict(scenario=_short(scenario_id), hold_steps=HOLD)
     env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
                                                                      backend, **kw)
     api_test(env(), num_cycles=60)
@@ -167,7 +174,7 @@ def _advisors_aec(**kwargs):
 
 @pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
 def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display):
-    kw = dict(scenario=_short(scenario_id), num_advised=2)
+    kw = dict(scenario=_short(scenario_id), hold_steps=HOLD, num_advised=2)
     aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
                      _env_fn(carp_bench.advisors_parallel_env, backend, **kw))
     api_test(aec(), num_cycles=10)
@@ -177,7 +184,7 @@ def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display)
     for cycle in (1, 2):
         _, _, term, trunc, infos = env.step({a: 8 for a in env.agents})
     assert all(trunc.values()) and not any(term.values()) and env.agents == []
-    assert infos["advisor_0"]["metrics"]["steps"] == 100  # two holds of 50 steps
+    assert infos["advisor_0"]["metrics"]["steps"] == 2 * HOLD  # two holds
     env.close()
     _needs_display(backend, display)
     render_test(aec)
@@ -192,7 +199,8 @@ def test_max_cycles_test_on_the_module_itself():
 
 
 def test_max_cycles_caps_the_parallel_episode_and_reports_metrics_so_far():
-    env = carp_bench.parallel_env(scenario=_short("carp/Ring-v0"), max_cycles=7)
+    env = carp_bench.parallel_env(scenario=_short("carp/Ring-v0"), hold_steps=HOLD,
+                                  max_cycles=7)
     obs, _ = env.reset(seed=3)
     for t in range(7):
         actions = {d: env.simulated_driver(d)(obs[d]) for d in env.driver_agents}
