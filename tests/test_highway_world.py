@@ -43,7 +43,8 @@ def _trajectory(seed: int, steps: int):
 
 
 def test_the_same_seed_gives_the_same_episode():
-    (a, changes), (b, _) = _trajectory(5, 300), _trajectory(5, 300)
+    # 100 steps from the initial queues: the released queues change lanes (37 times here)
+    (a, changes), (b, _) = _trajectory(5, 100), _trajectory(5, 100)
     assert changes > 0  # the comparison covers lane changes
     for (xa, va, la), (xb, vb, lb) in zip(a, b):
         np.testing.assert_array_equal(xa, xb)

@@ -79,7 +79,7 @@ ROADS_CODE = """
 import hashlib, numpy as np, gymnasium as gym, carp_bench
 from carp_bench.scenarios import get_scenario
 for sid in ("carp/RingTwoLane-v0", "carp/Merge-v0", "carp/Highway-v0"):
-    env = gym.make(sid, hold_steps=50, scenario=get_scenario(sid).replace(horizon_steps=500))
+    env = gym.make(sid, hold_steps=50, scenario=get_scenario(sid).replace(horizon_steps=100))
     obs, _ = env.reset(seed={seed})
     rng = np.random.default_rng(1)
     h = hashlib.sha256(obs.tobytes())

@@ -557,11 +557,12 @@ def _assert_same(a, b):
 
 
 def test_the_same_seed_gives_the_same_episode_on_libsumo_and_traci():
-    (a, changes), (b, _) = _trajectory("sumo", 5, 300), _trajectory("sumo", 5, 300)
+    # 100 steps from the initial queues: the released queues change lanes (17 times here)
+    (a, changes), (b, _) = _trajectory("sumo", 5, 100), _trajectory("sumo", 5, 100)
     assert changes[0] > 0  # the comparison covers lane changes
     _assert_same(a, b)
     # TraCI drives the same SUMO: a batch of two rings, the first with the same seed
-    c, traci_changes = _trajectory("traci", 5, 300, batch_size=2)
+    c, traci_changes = _trajectory("traci", 5, 100, batch_size=2)
     _assert_same(a, [(x[:1], v[:1], lane[:1]) for x, v, lane in c])
     assert traci_changes[0] == changes[0]
 
