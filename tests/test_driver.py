@@ -55,7 +55,8 @@ def test_trait_outside_spec_set_is_an_error_unless_custom():
 
 
 def test_traits_sampled_uniformly_from_the_spec_sets():
-    core = RingCore(batch_size=350)
+    # traits are drawn at reset from their own stream, before the warm-up: a 1-step one
+    core = RingCore(SC.replace(warmup_steps=1), batch_size=350)
     core.reset(np.arange(350), np.arange(350))
     offsets = [t[0].offset_mps for t in core.traits]
     reactions = [t[0].reaction_time_s for t in core.traits]

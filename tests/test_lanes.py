@@ -167,11 +167,14 @@ def test_ring_frame_draws_a_circle_per_lane_and_each_vehicle_on_its_own():
 
 @pytest.mark.parametrize("scenario_id", MULTILANE)
 def test_every_view_renders_the_multilane_road(scenario_id):
-    env = gym.make(scenario_id, hold_steps=50, render_mode="rgb_array")
+    # a 100-step warm-up: the released queues have spread over the lanes (the full
+    # warm-up's waves are not what is drawn differently)
+    sc = get_scenario(scenario_id).replace(warmup_steps=100)
+    env = gym.make(scenario_id, scenario=sc, hold_steps=50, render_mode="rgb_array")
     env.reset(seed=0)
     gym_frame = env.render()
     env.close()
-    par = carp_bench.parallel_env(scenario_id, render_mode="rgb_array")
+    par = carp_bench.parallel_env(sc, render_mode="rgb_array")
     par.reset(seed=0)
     np.testing.assert_array_equal(par.render(), gym_frame)  # same seed, same picture
     assert gym_frame.shape == (256, 256, 3) and (gym_frame == 0).all(axis=2).any()  # advised
