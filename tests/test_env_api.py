@@ -13,6 +13,11 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 import carp_bench
 from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
 from carp_bench.envs.parallel import CarpRingParallelEnv
+from carp_bench.scenarios import get_scenario
+
+#: Ring-v0 with a 20-step warm-up: the API sweeps below reset several times each, and the
+#: 900-step warm-up is not what they check
+RING = get_scenario("carp/Ring-v0").replace(warmup_steps=20)
 
 SWEEP = [
     dict(hold_steps=h, num_advised=k, reward=r)
@@ -22,7 +27,7 @@ SWEEP = [
 
 @pytest.mark.parametrize("kwargs", SWEEP, ids=lambda kw: "-".join(map(str, kw.values())))
 def test_parallel_api(kwargs):
-    parallel_api_test(carp_bench.parallel_env(**kwargs), num_cycles=300)
+    parallel_api_test(carp_bench.parallel_env(RING, **kwargs), num_cycles=300)
 
 
 @pytest.mark.parametrize("kwargs", [dict(hold_steps=50, num_advised=1, reward="pc"),
@@ -30,7 +35,7 @@ def test_parallel_api(kwargs):
                                     dict(hold_steps=100, num_advised=2, reward="rp",
                                          observe_traits=True, placement="platoon")])
 def test_aec_api(kwargs):
-    api_test(carp_bench.env(**kwargs), num_cycles=150)
+    api_test(carp_bench.env(RING, **kwargs), num_cycles=150)
 
 
 def test_agents_spaces_and_advice_due():
