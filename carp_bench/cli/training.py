@@ -17,6 +17,15 @@ from carp_bench.cli.common import (
 __all__ = ["COMMANDS"]
 
 
+def _shipped_updates(what: str, hold_steps: int) -> int:
+    """The shipped baselines' training budget, in updates, of ``what`` at ``hold_steps``."""
+    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
+
+    if what in ("pcp", "pcp-osl"):
+        return SHIPPED_BUDGET.pcp_updates
+    return SHIPPED_BUDGET.updates(what, hold_steps)
+
+
 def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("what", choices=["pcp", "pcp-osl", "rp", "ta-rp", "perp", "dti"])
     add_hold_steps(p, 50)
@@ -24,7 +33,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", type=nonnegative_int, nargs="+", default=None,
                    help="several seeds; the best on validation CF is kept (and shipped)")
     p.add_argument("--updates", type=int, default=None,
-                   help="RL budget in updates of one episode per ring (sets total timesteps)")
+                   help="RL budget in updates of one episode per ring (sets total timesteps; "
+                        "default: the shipped baselines' budget for this δ, "
+                        "ScratchBudget in carp_bench/experiments/from_scratch.py)")
     p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
     p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
     p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
@@ -105,8 +116,8 @@ def _run_train(args) -> int:
         else:
             cfg = ResidualConfig(variant=args.what, base_path=args.base, **kw)
         holds = cfg.n_steps or -(-3000 // cfg.hold_steps)
-        if args.updates:
-            cfg.total_timesteps = args.updates * cfg.num_envs * holds
+        updates = args.updates or _shipped_updates(args.what, cfg.hold_steps)
+        cfg.total_timesteps = updates * cfg.num_envs * holds
         if args.timesteps:
             cfg.total_timesteps = args.timesteps
         res = train_rl(cfg, args.run_dir, resume=args.resume, tensorboard=args.tensorboard,
