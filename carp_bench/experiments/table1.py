@@ -9,6 +9,7 @@ README with its scores. ``carp-bench reproduce table1`` runs it.
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -185,11 +186,13 @@ _DESCRIPTIONS = {
 }
 
 
-def _updates(name: str, d: int) -> int | None:
-    """The shipped training budget of a residual at hold length ``d``."""
-    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
-
-    return SHIPPED_BUDGET.updates(name, d) if name in ("rp", "ta-rp", "perp") else None
+def _updates(config: dict) -> int | None:
+    """The updates a shipped policy was trained for, from its ``config.json`` (an update is
+    one episode on each ring)."""
+    if "total_timesteps" not in config:
+        return None
+    holds = config.get("n_steps") or math.ceil(3000 / config["hold_steps"])
+    return round(config["total_timesteps"] / (config["num_envs"] * holds))
 
 
 def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -> list[Path]:
@@ -205,8 +208,9 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -
                  "| δ | command | wall time (2 shared cores) |", "|---|---|---|"]
         for d in holds:
             cfg_path = baseline_dir(name, d) / "config.json"
-            secs = json.loads(cfg_path.read_text()).get("train_seconds") if cfg_path.is_file() else None
-            lines.append(f"| {d} | `{command.format(d=d, updates=_updates(name, d))}` | "
+            config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+            secs = config.get("train_seconds")
+            lines.append(f"| {d} | `{command.format(d=d, updates=_updates(config))}` | "
                          f"{'-' if secs is None else f'{secs / 60:.1f} min'} |")
         if name in ours:
             lines += ["", f"## Scores on carp/Ring-v0 ({episodes} episodes, run seed {seed}, "
