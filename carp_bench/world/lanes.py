@@ -108,13 +108,25 @@ def decision_period_steps(scenario: Scenario) -> int:
 
 
 def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: np.ndarray,
-                       deciders: np.ndarray, scenario: Scenario) -> np.ndarray:
+                       deciders: np.ndarray, scenario: Scenario,
+                       in_lane: tuple[np.ndarray, np.ndarray] | None = None,
+                       gaps: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                       ) -> np.ndarray:
     """The lanes after this step's MOBIL decisions of the vehicles ``deciders`` ``(B, N)``.
 
-    A decider looks at both neighbour lanes (those that exist); it moves to the one with
-    the larger advantage if that lane's change is safe and pays (see
-    :class:`~carp_bench.scenarios.LaneChangeParams`). Returns a new ``(B, N)`` int array;
-    the inputs are not changed.
+    ``positions_m`` ``(B, N)`` [m] in ``[0, ring_length_m)``, ``speeds_mps`` ``(B, N)``
+    [m/s], ``lanes`` ``(B, N)`` int, ``deciders`` ``(B, N)`` bool: whose turn it is;
+    ``in_lane`` and ``gaps``: the :func:`lane_leaders` and :func:`lane_gaps` of this
+    state, if the caller has them already. A decider looks at both neighbour lanes (those
+    that exist); it moves to the one with the larger advantage if that lane's change is
+    safe and pays (see :class:`~carp_bench.scenarios.LaneChangeParams`). Returns a new
+    ``(B, N)`` int array; the inputs are not changed.
+
+    A decider's new leader and follower in a neighbour lane are found by binary search
+    in its ring's vehicles sorted by lane and position (:class:`_LaneIndex`), both
+    neighbour lanes of every decider in one set of array operations; the decisions and
+    every float are those of a scan of the whole ring per decider, which this replaces
+    (``tests/test_lanes_fast.py`` holds the two equal).
     """
     sc, mobil = scenario, scenario.lane_change
     L, length = sc.ring_length_m, sc.vehicle_length_m
@@ -129,9 +141,10 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         return new_lanes
     # The order within each lane, a permutation: who follows whom; and what each vehicle
     # reacts to now (that leader, a merge lane's end, a merger it yields to).
-    in_lane = lane_leaders(x, lanes, L)
+    if in_lane is None:
+        in_lane = lane_leaders(x, lanes, L)
     leader = in_lane[0]
-    ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane)
+    ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane) if gaps is None else gaps
     accel = idm_acceleration(v, np.where(at_end, 0.0, np.take_along_axis(v, ahead, axis=1)),
                              gap, sc.idm)
     follower = np.empty_like(leader)
@@ -151,41 +164,117 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         o_gap_after = np.minimum(o_gap_after, o_end)
     o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
                       - accel[b, o], 0.0)
-    rows_x, rows_v, rows_lane, rows_accel = x[b], v[b], lanes[b], accel[b]
-    fwd = np.mod(rows_x - xc[:, None], L)  # (M, N): from the changer forward to each
-    bwd = np.mod(xc[:, None] - rows_x, L)
-    best_gain = np.full(len(b), -np.inf)
-    best_lane = lc.copy()
-    for direction in (-1, 1):
-        target = lc + direction
-        exists = (target >= 0) & (target < sc.num_lanes)
-        if sc.merge_lane_m is not None:  # the merge lane is there only on its span
-            exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(xc, sc)
-        in_target = rows_lane == target[:, None]
-        any_there = in_target.any(axis=1)
-        m = np.arange(len(b))
-        nl = np.argmin(np.where(in_target, fwd, np.inf), axis=1)
-        nf = np.argmin(np.where(in_target, bwd, np.inf), axis=1)
-        lead_gap = np.where(any_there, fwd[m, nl] - length, L - length)
-        lead_v = np.where(any_there, rows_v[m, nl], vc)
-        if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
-            end = np.where(target == sc.num_lanes - 1, _to_lane_end(xc, sc), np.inf)
-            lead_v = np.where(end < lead_gap, 0.0, lead_v)
-            lead_gap = np.minimum(lead_gap, end)
-        c_gain = idm_acceleration(vc, lead_v, lead_gap, sc.idm) - accel[b, i]
-        n_gap = bwd[m, nf] - length
-        n_after = idm_acceleration(rows_v[m, nf], vc, n_gap, sc.idm)
-        n_gain = np.where(any_there, n_after - rows_accel[m, nf], 0.0)
-        # a new follower that yields to the changer already follows it: it has let it in
-        accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[b, nf] == i)
-        safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
-        gain = c_gain + mobil.politeness * (n_gain + o_gain)
-        take = safe & (gain > mobil.min_accel_gain_mps2) & (gain > best_gain)
-        best_gain = np.where(take, gain, best_gain)
-        best_lane = np.where(take, target, best_lane)
-    moved = best_lane != lc
-    new_lanes[b[moved], i[moved]] = best_lane[moved]
+    # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
+    # M + k the same decider's lane to the right (+1).
+    M = len(b)
+    target = np.concatenate((lc - 1, lc + 1))
+    b, i = np.concatenate((b, b)), np.concatenate((i, i))
+    xc, vc = np.concatenate((xc, xc)), np.concatenate((vc, vc))
+    exists = (target >= 0) & (target < sc.num_lanes)
+    if sc.merge_lane_m is not None:  # the merge lane is there only on its span
+        exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(xc, sc)
+    any_there, nl, nf = _LaneIndex(x, lanes, sc.num_lanes, L).nearest(b, i, target)
+    lead_gap = np.where(any_there, np.mod(x[b, nl] - xc, L) - length, L - length)
+    lead_v = np.where(any_there, v[b, nl], vc)
+    if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
+        end = np.where(target == sc.num_lanes - 1, _to_lane_end(xc, sc), np.inf)
+        lead_v = np.where(end < lead_gap, 0.0, lead_v)
+        lead_gap = np.minimum(lead_gap, end)
+    c_gain = idm_acceleration(vc, lead_v, lead_gap, sc.idm) - accel[b, i]
+    n_gap = np.mod(xc - x[b, nf], L) - length
+    n_after = idm_acceleration(v[b, nf], vc, n_gap, sc.idm)
+    n_gain = np.where(any_there, n_after - accel[b, nf], 0.0)
+    # a new follower that yields to the changer already follows it: it has let it in
+    accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[b, nf] == i)
+    safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
+    gain = c_gain + mobil.politeness * (n_gain + np.concatenate((o_gain, o_gain)))
+    pays = safe & (gain > mobil.min_accel_gain_mps2)
+    # Left first; right where it pays more than left (or left does not pay at all).
+    left = pays[:M]
+    right = pays[M:] & (gain[M:] > np.where(left, gain[:M], -np.inf))
+    moved = left | right
+    b, i = b[:M][moved], i[:M][moved]
+    new_lanes[b, i] = np.where(right, target[M:], target[:M])[moved]
     return undo_overlaps(x, new_lanes, lanes, sc)
+
+
+class _LaneIndex:
+    """The vehicles of a batch of rings in the order (ring, lane, position), to find the
+    nearest vehicles of a lane ahead of and behind a point by binary search.
+
+    Slot ``s`` of the flat order holds vehicle ``perm[s]`` (a flat index ``ring * N +
+    vehicle``) with the int key ``keys[s] = (ring * num_lanes + lane) * N + rank``,
+    ``rank`` the dense rank of the vehicle's position in its ring (equal positions, equal
+    ranks), so ``keys`` is sorted and orders positions exactly as their floats compare.
+    ``positions_m`` ``(B, N)`` [m], ``lanes`` ``(B, N)`` ints in ``[0, num_lanes)``.
+    """
+
+    def __init__(self, positions_m: np.ndarray, lanes: np.ndarray, num_lanes: int,
+                 ring_length_m: float) -> None:
+        x = positions_m
+        B, N = x.shape
+        by_x = np.argsort(x, axis=1)
+        x_sorted = np.take_along_axis(x, by_x, axis=1)
+        dense = np.zeros((B, N), dtype=np.intp)
+        np.cumsum(x_sorted[:, 1:] != x_sorted[:, :-1], axis=1, out=dense[:, 1:])
+        self.rank = np.empty((B, N), dtype=np.intp)
+        np.put_along_axis(self.rank, by_x, dense, axis=1)
+        # then by lane, keeping the position order within a lane (a stable radix sort)
+        lane_by_x = np.take_along_axis(lanes, by_x, axis=1).astype(np.int16)
+        by_lane = np.argsort(lane_by_x, axis=1, kind="stable")
+        rings = np.arange(B)[:, None]
+        lane = np.take_along_axis(lane_by_x, by_lane, axis=1).astype(np.intp)
+        self.keys = ((rings * num_lanes + lane) * N
+                     + np.take_along_axis(dense, by_lane, axis=1)).ravel()
+        self.perm = (np.take_along_axis(by_x, by_lane, axis=1) + rings * N).ravel()
+        self.x, self.lanes, self.num_lanes, self.L = x, lanes, num_lanes, ring_length_m
+
+    def nearest(self, b: np.ndarray, i: np.ndarray, target: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(any_there, leader, follower)`` ``(M,)`` of vehicles ``(b, i)`` (ring and
+        vehicle indices ``(M,)``) in lanes ``target`` ``(M,)`` (which may not exist):
+        whether that lane of the ring holds a vehicle, and the indices of the one that
+        minimises ``(x_j - x_i) mod L`` (ahead) and of the one that minimises ``(x_i -
+        x_j) mod L`` (behind), the lowest index on a tie, as an ``argmin`` over the ring
+        would find them; 0 where the lane is empty."""
+        x, L, keys, N = self.x, self.L, self.keys, self.x.shape[1]
+        lane_ok = (target >= 0) & (target < self.num_lanes)
+        start = (b * self.num_lanes + np.clip(target, 0, self.num_lanes - 1)) * N
+        query = start + self.rank[b, i]
+        lo = np.searchsorted(keys, start)
+        hi = np.searchsorted(keys, start + N)
+        a = np.searchsorted(keys, query, side="left")
+        p = np.searchsorted(keys, query, side="right") - 1
+        any_there = lane_ok & (hi > lo)
+        # Ahead: the first at or after x_i in the lane, else (wrapping) the lane's first;
+        # behind: the last at or before x_i, else the lane's last; and the slots after
+        # (before) those in the lane's cyclic order.
+        a = np.where(a == hi, lo, a)
+        p = np.where(p < lo, hi - 1, p)
+        a2 = np.where(a + 1 == hi, lo, a + 1)
+        p2 = np.where(p == lo, hi - 1, p - 1)
+        row0 = b * N
+
+        def vehicle(slot):
+            return np.where(any_there, self.perm[np.where(any_there, slot, 0)] - row0, 0)
+
+        lead, follow, a2, p2 = vehicle(a), vehicle(p), vehicle(a2), vehicle(p2)
+        # (x_j - x_i) mod L does not decrease along the lane's cyclic order from x_i on
+        # (nor (x_i - x_j) mod L backwards), so the first slot holds the minimum; where
+        # the next slot holds it too (equal positions, or rounding at the wrap) argmin's
+        # lowest-index rule decides: those rows scan their ring.
+        xc = x[b, i]
+        tie = any_there & (hi - lo > 1) & (
+            (np.mod(x[b, a2] - xc, L) == np.mod(x[b, lead] - xc, L))
+            | (np.mod(xc - x[b, p2], L) == np.mod(xc - x[b, follow], L)))
+        if tie.any():
+            rows_x = x[b[tie]]
+            in_target = self.lanes[b[tie]] == target[tie, None]
+            lead[tie] = np.argmin(np.where(in_target, np.mod(rows_x - xc[tie, None], L),
+                                           np.inf), axis=1)
+            follow[tie] = np.argmin(np.where(in_target, np.mod(xc[tie, None] - rows_x, L),
+                                             np.inf), axis=1)
+        return any_there, lead, follow
 
 
 def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:

@@ -1,0 +1,118 @@
+"""The MOBIL lane-change step as it was before the sorted-lane search (commit 7dbeb57):
+every decider scanned its whole ring, an ``(M, N)`` array per neighbour lane.
+
+Kept, unchanged, as the reference the fast :func:`carp_bench.world.lanes.mobil_lane_changes`
+must equal to the bit (``tests/test_lanes_fast.py``) and the baseline of
+``benchmarks/bench_lanes.py``; the committed multi-lane leaderboard results were made
+with it. No tests here.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from carp_bench.behaviour.idm import idm_acceleration
+from carp_bench.scenarios import Scenario
+from carp_bench.world.lanes import _in_merge_lane_span, _to_lane_end, lane_gaps, lane_leaders
+
+__all__ = ["reference_mobil_lane_changes", "reference_undo_overlaps"]
+
+
+def reference_mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: np.ndarray,
+                       deciders: np.ndarray, scenario: Scenario) -> np.ndarray:
+    """The lanes after this step's MOBIL decisions of the vehicles ``deciders`` ``(B, N)``.
+
+    A decider looks at both neighbour lanes (those that exist); it moves to the one with
+    the larger advantage if that lane's change is safe and pays (see
+    :class:`~carp_bench.scenarios.LaneChangeParams`). Returns a new ``(B, N)`` int array;
+    the inputs are not changed.
+    """
+    sc, mobil = scenario, scenario.lane_change
+    L, length = sc.ring_length_m, sc.vehicle_length_m
+    x, v = positions_m, speeds_mps
+    lanes = np.asarray(lanes)
+    new_lanes = lanes.copy()
+    moving = v >= mobil.min_speed_mps
+    if sc.merge_lane_m is not None:  # a merger must leave, even from rest
+        moving |= lanes == sc.num_lanes - 1
+    b, i = np.nonzero(deciders & moving)
+    if len(b) == 0 or sc.num_lanes == 1:
+        return new_lanes
+    # The order within each lane, a permutation: who follows whom; and what each vehicle
+    # reacts to now (that leader, a merge lane's end, a merger it yields to).
+    in_lane = lane_leaders(x, lanes, L)
+    leader = in_lane[0]
+    ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane)
+    accel = idm_acceleration(v, np.where(at_end, 0.0, np.take_along_axis(v, ahead, axis=1)),
+                             gap, sc.idm)
+    follower = np.empty_like(leader)
+    np.put_along_axis(follower, leader, np.broadcast_to(np.arange(lanes.shape[1]),
+                                                        leader.shape), axis=1)
+
+    xc, vc, lc = x[b, i], v[b, i], lanes[b, i]
+    # The old follower's view once the changer has gone: the changer's leader ahead.
+    o = follower[b, i]
+    has_o = o != i
+    lead_c = leader[b, i]
+    o_gap_after = np.where(lead_c == o, L, np.mod(x[b, lead_c] - x[b, o], L)) - length
+    o_lead_v = v[b, lead_c]
+    if sc.merge_lane_m is not None:  # an old follower in the merge lane may see its end
+        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(x[b, o], sc), np.inf)
+        o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
+        o_gap_after = np.minimum(o_gap_after, o_end)
+    o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
+                      - accel[b, o], 0.0)
+    rows_x, rows_v, rows_lane, rows_accel = x[b], v[b], lanes[b], accel[b]
+    fwd = np.mod(rows_x - xc[:, None], L)  # (M, N): from the changer forward to each
+    bwd = np.mod(xc[:, None] - rows_x, L)
+    best_gain = np.full(len(b), -np.inf)
+    best_lane = lc.copy()
+    for direction in (-1, 1):
+        target = lc + direction
+        exists = (target >= 0) & (target < sc.num_lanes)
+        if sc.merge_lane_m is not None:  # the merge lane is there only on its span
+            exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(xc, sc)
+        in_target = rows_lane == target[:, None]
+        any_there = in_target.any(axis=1)
+        m = np.arange(len(b))
+        nl = np.argmin(np.where(in_target, fwd, np.inf), axis=1)
+        nf = np.argmin(np.where(in_target, bwd, np.inf), axis=1)
+        lead_gap = np.where(any_there, fwd[m, nl] - length, L - length)
+        lead_v = np.where(any_there, rows_v[m, nl], vc)
+        if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
+            end = np.where(target == sc.num_lanes - 1, _to_lane_end(xc, sc), np.inf)
+            lead_v = np.where(end < lead_gap, 0.0, lead_v)
+            lead_gap = np.minimum(lead_gap, end)
+        c_gain = idm_acceleration(vc, lead_v, lead_gap, sc.idm) - accel[b, i]
+        n_gap = bwd[m, nf] - length
+        n_after = idm_acceleration(rows_v[m, nf], vc, n_gap, sc.idm)
+        n_gain = np.where(any_there, n_after - rows_accel[m, nf], 0.0)
+        # a new follower that yields to the changer already follows it: it has let it in
+        accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[b, nf] == i)
+        safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
+        gain = c_gain + mobil.politeness * (n_gain + o_gain)
+        take = safe & (gain > mobil.min_accel_gain_mps2) & (gain > best_gain)
+        best_gain = np.where(take, gain, best_gain)
+        best_lane = np.where(take, target, best_lane)
+    moved = best_lane != lc
+    new_lanes[b[moved], i[moved]] = best_lane[moved]
+    return reference_undo_overlaps(x, new_lanes, lanes, sc)
+
+
+def reference_undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
+    """Undo the changes of vehicles that overlap a vehicle (or are overlapped) in their
+    new lane; repeat until none does (at worst every change of the step is undone)."""
+    while True:
+        changed = new_lanes != old_lanes
+        if not changed.any():
+            return new_lanes
+        leader, gap, _ = lane_gaps(x, new_lanes, scenario)
+        bad = gap <= 0.0  # i overlaps its leader: undo i if it changed, else the leader
+        culprit = changed & bad
+        hit = np.zeros_like(changed)
+        rows, cols = np.nonzero(bad & ~changed)
+        hit[rows, leader[rows, cols]] = True
+        culprit |= changed & hit
+        if not culprit.any():
+            return new_lanes
+        new_lanes = np.where(culprit, old_lanes, new_lanes)

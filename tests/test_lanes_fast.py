@@ -1,0 +1,103 @@
+"""The sorted-lane MOBIL step equals the whole-ring scan it replaced, to the bit.
+
+``tests/mobil_reference.py`` holds that scan (the committed multi-lane leaderboard
+results were made with it); here both decide on the same random multi-lane states, on
+states with exact ties (equal positions, vehicles at 0 and near ``L``), and along whole
+episodes of the multi-lane scenarios.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import carp_bench  # noqa: F401  (registers the scenarios)
+from carp_bench.envs.core import RingCore
+from carp_bench.scenarios import get_scenario
+from carp_bench.world import lanes as lanes_module
+from carp_bench.world import numpy_world
+from carp_bench.world.lanes import mobil_lane_changes
+from mobil_reference import reference_mobil_lane_changes
+
+MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
+
+
+def _random_state(rng, scenario, B, *, ties: bool):
+    """Positions, speeds, lanes and deciders ``(B, N)`` of a random multi-lane state;
+    with ``ties``, positions on a coarse grid (many equal, some at 0), so nearest-vehicle
+    ties are frequent."""
+    N, L = scenario.num_vehicles, scenario.ring_length_m
+    if ties:
+        x = rng.integers(0, 40, size=(B, N)) * (L / 40.0)
+        x[:, :3] = np.nextafter(L, 0.0)  # just short of the wrap, beside those at 0
+    else:
+        x = rng.uniform(0.0, L, size=(B, N))
+    v = rng.uniform(0.0, 1.3 * scenario.idm.desired_speed_mps, size=(B, N))
+    v[rng.random((B, N)) < 0.1] = 0.0
+    lanes = rng.integers(0, scenario.num_lanes, size=(B, N))
+    lanes[0] = 0  # a ring with every other lane empty
+    if B > 1:
+        lanes[1, :] = 0
+        lanes[1, 5] = scenario.num_lanes - 1  # one vehicle alone in its lane
+    deciders = rng.random((B, N)) < 0.5
+    return x, v, lanes, deciders
+
+
+@pytest.mark.parametrize("scenario_id", MULTILANE)
+@pytest.mark.parametrize("ties", [False, True])
+def test_fast_mobil_decides_as_the_ring_scan_on_random_states(scenario_id, ties):
+    scenario = get_scenario(scenario_id)
+    rng = np.random.default_rng(11)
+    changes = 0
+    for _ in range(30):
+        x, v, lanes, deciders = _random_state(rng, scenario, 6, ties=ties)
+        before = [a.copy() for a in (x, v, lanes, deciders)]
+        got = mobil_lane_changes(x, v, lanes, deciders, scenario)
+        want = reference_mobil_lane_changes(x, v, lanes, deciders, scenario)
+        np.testing.assert_array_equal(got, want)
+        assert got.dtype == want.dtype
+        for a, b in zip((x, v, lanes, deciders), before):
+            np.testing.assert_array_equal(a, b)  # the inputs are not changed
+        changes += int((want != lanes).sum())
+    assert changes > 0  # the states are ones where vehicles do change lanes
+
+
+def test_fast_mobil_with_politeness_weighs_the_same_followers():
+    # politeness > 0: the new and old followers' gains enter the decision, so a wrong
+    # follower would show as another decision
+    scenario = get_scenario("carp/Highway-v0")
+    polite = scenario.replace(id="test/Polite-v0", lane_change=scenario.lane_change.__class__(
+        politeness=0.5, min_accel_gain_mps2=0.05))
+    rng = np.random.default_rng(5)
+    for ties in (False, True):
+        for _ in range(20):
+            state = _random_state(rng, polite, 4, ties=ties)
+            np.testing.assert_array_equal(mobil_lane_changes(*state, polite),
+                                          reference_mobil_lane_changes(*state, polite))
+
+
+def _episode(scenario_id, steps, mobil):
+    """Lanes, positions and speeds after ``steps`` steps of 3 rings of ``scenario_id``
+    with the numpy world's lane changes taken by ``mobil``."""
+    scenario = get_scenario(scenario_id).replace(id="test/Episode-v0", warmup_steps=0,
+                                                 horizon_steps=steps)
+    saved = numpy_world.mobil_lane_changes
+    numpy_world.mobil_lane_changes = mobil
+    try:
+        core = RingCore(scenario, batch_size=3)
+        core.reset(np.arange(3), np.arange(3))
+        for _ in range(steps):
+            core.step(core.simulated_commands())
+        w = core.world
+        return w.lanes.copy(), w.positions_m.copy(), w.speeds_mps.copy(), w.lane_changes.copy()
+    finally:
+        numpy_world.mobil_lane_changes = saved
+
+
+@pytest.mark.parametrize("scenario_id", MULTILANE)
+def test_an_episode_with_the_fast_mobil_is_the_ring_scans_to_the_bit(scenario_id):
+    got = _episode(scenario_id, 400, lanes_module.mobil_lane_changes)
+    want = _episode(scenario_id, 400, reference_mobil_lane_changes)
+    for a, b in zip(got, want):
+        np.testing.assert_array_equal(a, b)  # exact: the same floats, not close ones
+    assert want[3].sum() > 0  # lanes did change along the way
