@@ -4,7 +4,8 @@ every decider scanned its whole ring, an ``(M, N)`` array per neighbour lane.
 Kept, unchanged, as the reference the fast :func:`carp_bench.world.lanes.mobil_lane_changes`
 must equal to the bit (``tests/test_lanes_fast.py``) and the baseline of
 ``benchmarks/bench_lanes.py``; the committed multi-lane leaderboard results were made
-with it. No tests here.
+with it. :class:`ReferenceNumpyRingWorld` is the numpy world of that commit: its step
+with this lane-change step, the leaders computed again after the move. No tests here.
 """
 
 from __future__ import annotations
@@ -13,9 +14,12 @@ import numpy as np
 
 from carp_bench.behaviour.idm import idm_acceleration
 from carp_bench.scenarios import Scenario
-from carp_bench.world.lanes import _in_merge_lane_span, _to_lane_end, lane_gaps, lane_leaders
+from carp_bench.world.lanes import (_in_merge_lane_span, _to_lane_end, lane_gaps,
+                                    lane_leaders, take_the_ramp)
+from carp_bench.world.numpy_world import NumpyRingWorld
 
-__all__ = ["reference_mobil_lane_changes", "reference_undo_overlaps"]
+__all__ = ["ReferenceNumpyRingWorld", "reference_mobil_lane_changes",
+           "reference_undo_overlaps"]
 
 
 def reference_mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: np.ndarray,
@@ -116,3 +120,30 @@ def reference_undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.n
         if not culprit.any():
             return new_lanes
         new_lanes = np.where(culprit, old_lanes, new_lanes)
+
+
+class ReferenceNumpyRingWorld(NumpyRingWorld):
+    """The numpy world's lane changes of commit 7dbeb57, with
+    :func:`reference_mobil_lane_changes` and the leaders computed again after the move
+    (pass it to ``RingCore(world=...)``)."""
+
+    name = "numpy-reference"
+
+    def _change_lanes(self, active: np.ndarray, before: np.ndarray | None) -> None:
+        # The step of 7dbeb57 forgot the derived arrays after its lane changes; today's
+        # step forgets them before, so this forgets them after, and nothing is reused.
+        if before is not None:
+            new = take_the_ramp(before, self._x, self._lane, self._ramp & active[:, None],
+                                self.scenario)
+            self.lane_changes += (new != self._lane).sum(axis=1)
+            self._lane[...] = new
+        self._steps[active] += 1
+        turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
+        deciders = turn & active[:, None] & ~self._keep
+        if not deciders.any():
+            return self._state_changed()
+        new = reference_mobil_lane_changes(self._x, self._v, self._lane, deciders,
+                                           self.scenario)
+        self.lane_changes += (new != self._lane).sum(axis=1)
+        self._lane[...] = new
+        self._state_changed()

@@ -14,10 +14,8 @@ import pytest
 import carp_bench  # noqa: F401  (registers the scenarios)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
-from carp_bench.world import lanes as lanes_module
-from carp_bench.world import numpy_world
 from carp_bench.world.lanes import mobil_lane_changes
-from mobil_reference import reference_mobil_lane_changes
+from mobil_reference import ReferenceNumpyRingWorld, reference_mobil_lane_changes
 
 MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
 
@@ -76,28 +74,24 @@ def test_fast_mobil_with_politeness_weighs_the_same_followers():
                                           reference_mobil_lane_changes(*state, polite))
 
 
-def _episode(scenario_id, steps, mobil):
-    """Lanes, positions and speeds after ``steps`` steps of 3 rings of ``scenario_id``
-    with the numpy world's lane changes taken by ``mobil``."""
+def _episode(scenario_id, steps, reference: bool):
+    """Lanes, positions, speeds and lane-change counts after ``steps`` steps of 3 rings of
+    ``scenario_id`` on the numpy world, or on the world of the ring scan (``reference``)."""
     scenario = get_scenario(scenario_id).replace(id="test/Episode-v0", warmup_steps=0,
                                                  horizon_steps=steps)
-    saved = numpy_world.mobil_lane_changes
-    numpy_world.mobil_lane_changes = mobil
-    try:
-        core = RingCore(scenario, batch_size=3)
-        core.reset(np.arange(3), np.arange(3))
-        for _ in range(steps):
-            core.step(core.simulated_commands())
-        w = core.world
-        return w.lanes.copy(), w.positions_m.copy(), w.speeds_mps.copy(), w.lane_changes.copy()
-    finally:
-        numpy_world.mobil_lane_changes = saved
+    world = ReferenceNumpyRingWorld(scenario, 3) if reference else None
+    core = RingCore(scenario, batch_size=3, world=world)
+    core.reset(np.arange(3), np.arange(3))
+    for _ in range(steps):
+        core.step(core.simulated_commands())
+    w = core.world
+    return w.lanes.copy(), w.positions_m.copy(), w.speeds_mps.copy(), w.lane_changes.copy()
 
 
 @pytest.mark.parametrize("scenario_id", MULTILANE)
 def test_an_episode_with_the_fast_mobil_is_the_ring_scans_to_the_bit(scenario_id):
-    got = _episode(scenario_id, 400, lanes_module.mobil_lane_changes)
-    want = _episode(scenario_id, 400, reference_mobil_lane_changes)
+    got = _episode(scenario_id, 400, reference=False)
+    want = _episode(scenario_id, 400, reference=True)
     for a, b in zip(got, want):
         np.testing.assert_array_equal(a, b)  # exact: the same floats, not close ones
     assert want[3].sum() > 0  # lanes did change along the way

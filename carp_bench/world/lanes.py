@@ -124,9 +124,10 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
 
     A decider's new leader and follower in a neighbour lane are found by binary search
     in its ring's vehicles sorted by lane and position (:class:`_LaneIndex`), both
-    neighbour lanes of every decider in one set of array operations; the decisions and
-    every float are those of a scan of the whole ring per decider, which this replaces
-    (``tests/test_lanes_fast.py`` holds the two equal).
+    neighbour lanes of every decider in one set of array operations, and IDM
+    accelerations are computed for the vehicles the decisions weigh only; the decisions
+    and every float are those of the scan of the whole ring per decider that this
+    replaces (``tests/test_lanes_fast.py`` holds the two equal).
     """
     sc, mobil = scenario, scenario.lane_change
     L, length = sc.ring_length_m, sc.vehicle_length_m
@@ -145,12 +146,14 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         in_lane = lane_leaders(x, lanes, L)
     leader = in_lane[0]
     ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane) if gaps is None else gaps
-    accel = idm_acceleration(v, np.where(at_end, 0.0, np.take_along_axis(v, ahead, axis=1)),
-                             gap, sc.idm)
+
+    def accel(rings, who):  # IDM acceleration now of vehicles (rings, who) [m/s^2]
+        lead_v = np.where(at_end[rings, who], 0.0, v[rings, ahead[rings, who]])
+        return idm_acceleration(v[rings, who], lead_v, gap[rings, who], sc.idm)
+
     follower = np.empty_like(leader)
     np.put_along_axis(follower, leader, np.broadcast_to(np.arange(lanes.shape[1]),
                                                         leader.shape), axis=1)
-
     xc, vc, lc = x[b, i], v[b, i], lanes[b, i]
     # The old follower's view once the changer has gone: the changer's leader ahead.
     o = follower[b, i]
@@ -162,39 +165,44 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(x[b, o], sc), np.inf)
         o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
         o_gap_after = np.minimum(o_gap_after, o_end)
-    o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
-                      - accel[b, o], 0.0)
-    # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
-    # M + k the same decider's lane to the right (+1).
     M = len(b)
+    c_accel, o_accel = np.split(accel(np.concatenate((b, b)), np.concatenate((i, o))), 2)
+    o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
+                      - o_accel, 0.0)
+    # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
+    # M + k the same decider's lane to the right (+1); only rows of lanes that are
+    # there are worked out (a lane that is not there is never taken).
     target = np.concatenate((lc - 1, lc + 1))
-    b, i = np.concatenate((b, b)), np.concatenate((i, i))
-    xc, vc = np.concatenate((xc, xc)), np.concatenate((vc, vc))
     exists = (target >= 0) & (target < sc.num_lanes)
     if sc.merge_lane_m is not None:  # the merge lane is there only on its span
-        exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(xc, sc)
-    any_there, nl, nf = _LaneIndex(x, lanes, sc.num_lanes, L).nearest(b, i, target)
-    lead_gap = np.where(any_there, np.mod(x[b, nl] - xc, L) - length, L - length)
-    lead_v = np.where(any_there, v[b, nl], vc)
+        exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(np.tile(xc, 2), sc)
+    rows = np.flatnonzero(exists)
+    k = rows % M  # the decider of each row
+    rb, ri, rx, rv, target = b[k], i[k], xc[k], vc[k], target[rows]
+    any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L).nearest(
+        rb, ri, target)
+    lead_gap = np.where(any_there, lead_gap - length, L - length)
+    lead_v = np.where(any_there, v[rb, nl], rv)
     if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
-        end = np.where(target == sc.num_lanes - 1, _to_lane_end(xc, sc), np.inf)
+        end = np.where(target == sc.num_lanes - 1, _to_lane_end(rx, sc), np.inf)
         lead_v = np.where(end < lead_gap, 0.0, lead_v)
         lead_gap = np.minimum(lead_gap, end)
-    c_gain = idm_acceleration(vc, lead_v, lead_gap, sc.idm) - accel[b, i]
-    n_gap = np.mod(xc - x[b, nf], L) - length
-    n_after = idm_acceleration(v[b, nf], vc, n_gap, sc.idm)
-    n_gain = np.where(any_there, n_after - accel[b, nf], 0.0)
+    c_gain = idm_acceleration(rv, lead_v, lead_gap, sc.idm) - c_accel[k]
+    n_gap = n_gap - length
+    n_after = idm_acceleration(v[rb, nf], rv, n_gap, sc.idm)
+    n_gain = np.where(any_there, n_after - accel(rb, nf), 0.0)
     # a new follower that yields to the changer already follows it: it has let it in
-    accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[b, nf] == i)
-    safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
-    gain = c_gain + mobil.politeness * (n_gain + np.concatenate((o_gain, o_gain)))
-    pays = safe & (gain > mobil.min_accel_gain_mps2)
+    accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[rb, nf] == ri)
+    safe = (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
+    gain = np.full(2 * M, -np.inf)
+    gain[rows] = c_gain + mobil.politeness * (n_gain + o_gain[k])
+    pays = np.zeros(2 * M, dtype=bool)
+    pays[rows] = safe & (gain[rows] > mobil.min_accel_gain_mps2)
     # Left first; right where it pays more than left (or left does not pay at all).
     left = pays[:M]
     right = pays[M:] & (gain[M:] > np.where(left, gain[:M], -np.inf))
     moved = left | right
-    b, i = b[:M][moved], i[:M][moved]
-    new_lanes[b, i] = np.where(right, target[M:], target[:M])[moved]
+    new_lanes[b[moved], i[moved]] = (lc + np.where(right, 1, -1))[moved]
     return undo_overlaps(x, new_lanes, lanes, sc)
 
 
@@ -202,11 +210,13 @@ class _LaneIndex:
     """The vehicles of a batch of rings in the order (ring, lane, position), to find the
     nearest vehicles of a lane ahead of and behind a point by binary search.
 
-    Slot ``s`` of the flat order holds vehicle ``perm[s]`` (a flat index ``ring * N +
-    vehicle``) with the int key ``keys[s] = (ring * num_lanes + lane) * N + rank``,
-    ``rank`` the dense rank of the vehicle's position in its ring (equal positions, equal
-    ranks), so ``keys`` is sorted and orders positions exactly as their floats compare.
-    ``positions_m`` ``(B, N)`` [m], ``lanes`` ``(B, N)`` ints in ``[0, num_lanes)``.
+    ``positions_m`` ``(B, N)`` [m] in ``[0, ring_length_m)``, ``lanes`` ``(B, N)`` ints
+    in ``[0, num_lanes)``. Slot ``s`` of the flat order holds vehicle ``perm[s]`` (a flat
+    index ``ring * N + vehicle``) with the int key ``keys[s] = (ring * num_lanes + lane)
+    * N + rank``, ``rank`` the dense rank of the vehicle's position in its ring (equal
+    positions, equal ranks): ``keys`` is sorted and orders positions exactly as their
+    floats compare. Lane ``l`` of ring ``r`` fills slots ``start[r * num_lanes + l]`` up
+    to ``start[r * num_lanes + l + 1]``.
     """
 
     def __init__(self, positions_m: np.ndarray, lanes: np.ndarray, num_lanes: int,
@@ -223,50 +233,48 @@ class _LaneIndex:
         lane_by_x = np.take_along_axis(lanes, by_x, axis=1).astype(np.int16)
         by_lane = np.argsort(lane_by_x, axis=1, kind="stable")
         rings = np.arange(B)[:, None]
-        lane = np.take_along_axis(lane_by_x, by_lane, axis=1).astype(np.intp)
-        self.keys = ((rings * num_lanes + lane) * N
-                     + np.take_along_axis(dense, by_lane, axis=1)).ravel()
+        segment = (rings * num_lanes + np.take_along_axis(lane_by_x, by_lane, axis=1)).ravel()
+        self.keys = segment * N + np.take_along_axis(dense, by_lane, axis=1).ravel()
         self.perm = (np.take_along_axis(by_x, by_lane, axis=1) + rings * N).ravel()
+        self.start = np.zeros(B * num_lanes + 1, dtype=np.intp)
+        np.cumsum(np.bincount(segment, minlength=B * num_lanes), out=self.start[1:])
         self.x, self.lanes, self.num_lanes, self.L = x, lanes, num_lanes, ring_length_m
 
     def nearest(self, b: np.ndarray, i: np.ndarray, target: np.ndarray
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """``(any_there, leader, follower)`` ``(M,)`` of vehicles ``(b, i)`` (ring and
-        vehicle indices ``(M,)``) in lanes ``target`` ``(M,)`` (which may not exist):
-        whether that lane of the ring holds a vehicle, and the indices of the one that
-        minimises ``(x_j - x_i) mod L`` (ahead) and of the one that minimises ``(x_i -
-        x_j) mod L`` (behind), the lowest index on a tie, as an ``argmin`` over the ring
-        would find them; 0 where the lane is empty."""
-        x, L, keys, N = self.x, self.L, self.keys, self.x.shape[1]
-        lane_ok = (target >= 0) & (target < self.num_lanes)
-        start = (b * self.num_lanes + np.clip(target, 0, self.num_lanes - 1)) * N
-        query = start + self.rank[b, i]
-        lo = np.searchsorted(keys, start)
-        hi = np.searchsorted(keys, start + N)
-        a = np.searchsorted(keys, query, side="left")
-        p = np.searchsorted(keys, query, side="right") - 1
-        any_there = lane_ok & (hi > lo)
+                ) -> tuple[np.ndarray, ...]:
+        """``(any_there, leader, follower, ahead_m, behind_m)`` ``(M,)`` of vehicles
+        ``(b, i)`` (ring and vehicle indices ``(M,)``) in lanes ``target`` ``(M,)`` (in
+        ``[0, num_lanes)``): whether that lane of the ring holds a vehicle; the indices of
+        the one that minimises ``(x_j - x_i) mod L`` (ahead) and of the one that
+        minimises ``(x_i - x_j) mod L`` (behind), the lowest index on a tie, as an
+        ``argmin`` over the ring finds them (0 where the lane is empty); and those two
+        minima [m] (meaningless where the lane is empty)."""
+        x, L, N = self.x, self.L, self.x.shape[1]
+        segment = b * self.num_lanes + target
+        lo, hi = self.start[segment], self.start[segment + 1]
+        any_there = hi > lo
+        query = segment * N + self.rank[b, i]
         # Ahead: the first at or after x_i in the lane, else (wrapping) the lane's first;
-        # behind: the last at or before x_i, else the lane's last; and the slots after
-        # (before) those in the lane's cyclic order.
+        # behind: the last at or before x_i, else the lane's last (keys are ints: the
+        # last <= q is the one before the first >= q + 1).
+        a, p = np.split(np.searchsorted(self.keys, np.concatenate((query, query + 1))), 2)
+        p = p - 1
         a = np.where(a == hi, lo, a)
         p = np.where(p < lo, hi - 1, p)
+        # and the slots after (before) those in the lane's cyclic order
         a2 = np.where(a + 1 == hi, lo, a + 1)
         p2 = np.where(p == lo, hi - 1, p - 1)
-        row0 = b * N
-
-        def vehicle(slot):
-            return np.where(any_there, self.perm[np.where(any_there, slot, 0)] - row0, 0)
-
-        lead, follow, a2, p2 = vehicle(a), vehicle(p), vehicle(a2), vehicle(p2)
+        row0 = np.where(any_there, b * N, 0)
+        lead, follow, a2, p2 = (np.where(any_there, self.perm[np.where(any_there, s, 0)], 0)
+                                - row0 for s in (a, p, a2, p2))
         # (x_j - x_i) mod L does not decrease along the lane's cyclic order from x_i on
         # (nor (x_i - x_j) mod L backwards), so the first slot holds the minimum; where
         # the next slot holds it too (equal positions, or rounding at the wrap) argmin's
         # lowest-index rule decides: those rows scan their ring.
         xc = x[b, i]
-        tie = any_there & (hi - lo > 1) & (
-            (np.mod(x[b, a2] - xc, L) == np.mod(x[b, lead] - xc, L))
-            | (np.mod(xc - x[b, p2], L) == np.mod(xc - x[b, follow], L)))
+        ahead_m, behind_m = np.mod(x[b, lead] - xc, L), np.mod(xc - x[b, follow], L)
+        tie = any_there & (hi - lo > 1) & ((np.mod(x[b, a2] - xc, L) == ahead_m)
+                                           | (np.mod(xc - x[b, p2], L) == behind_m))
         if tie.any():
             rows_x = x[b[tie]]
             in_target = self.lanes[b[tie]] == target[tie, None]
@@ -274,7 +282,9 @@ class _LaneIndex:
                                            np.inf), axis=1)
             follow[tie] = np.argmin(np.where(in_target, np.mod(xc[tie, None] - rows_x, L),
                                              np.inf), axis=1)
-        return any_there, lead, follow
+            ahead_m[tie] = np.mod(x[b[tie], lead[tie]] - xc[tie], L)
+            behind_m[tie] = np.mod(xc[tie] - x[b[tie], follow[tie]], L)
+        return any_there, lead, follow, ahead_m, behind_m
 
 
 def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
