@@ -46,7 +46,7 @@ import abc
 import numpy as np
 
 from carp_bench.scenarios import Scenario
-from carp_bench.world.lanes import lane_gaps
+from carp_bench.world.lanes import lane_gaps, lane_leaders
 
 __all__ = ["RingSimulation", "ring_gaps", "SimulationError"]
 
@@ -197,7 +197,13 @@ class RingSimulation(abc.ABC):
     def _lane_leaders(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(leader, gap_m, at_lane_end)`` in each vehicle's lane, once per state."""
         return self._cached("lane_leaders", lambda: lane_gaps(
-            self.positions_m, self.lanes, self.scenario))
+            self.positions_m, self.lanes, self.scenario, self._in_lane()))
+
+    def _in_lane(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(leader, distance_m)`` of :func:`~carp_bench.world.lanes.lane_leaders`: the
+        nearest vehicle ahead in the same lane (no yielding), once per state."""
+        return self._cached("in_lane", lambda: lane_leaders(
+            self.positions_m, self.lanes, self.scenario.ring_length_m))
 
     def _lane_leader_speeds(self) -> np.ndarray:
         leader, _, at_end = self._lane_leaders()

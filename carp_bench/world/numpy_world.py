@@ -68,26 +68,36 @@ class NumpyRingWorld(RingSimulation):
         else:
             self._v[active] = next_speeds_mps[active]
             self._x[active] = np.mod(self._x[active] + self._v[active] * dt, length)
+        self._state_changed()
         if self.multilane:
             self._change_lanes(np.ones(self.batch_size, dtype=bool) if active is None
                                else np.asarray(active, dtype=bool), before)
-        self._state_changed()
 
     @property
     def _ramp_on(self) -> bool:
         return self.multilane and self.scenario.ramp_share > 0
 
     def _change_lanes(self, active: np.ndarray, before: np.ndarray | None) -> None:
+        """The lane changes after the move of the rings ``active`` ``(B,)`` (their
+        positions ``before`` it ``(B, N)`` [m], ``None`` without ramp users). MOBIL takes
+        the leaders of the moved state from the cache; the next step reads them from
+        there too unless a lane changed."""
         if before is not None:
-            new = take_the_ramp(before, self._x, self._lane, self._ramp & active[:, None],
-                                self.scenario)
-            self.lane_changes += (new != self._lane).sum(axis=1)
-            self._lane[...] = new
+            self._set_lanes(take_the_ramp(before, self._x, self._lane,
+                                          self._ramp & active[:, None], self.scenario))
         self._steps[active] += 1
         turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
         deciders = turn & active[:, None] & ~self._keep
         if not deciders.any():
             return
-        new = mobil_lane_changes(self._x, self._v, self._lane, deciders, self.scenario)
-        self.lane_changes += (new != self._lane).sum(axis=1)
-        self._lane[...] = new
+        self._set_lanes(mobil_lane_changes(self._x, self._v, self._lane, deciders,
+                                           self.scenario, in_lane=self._in_lane(),
+                                           gaps=self._lane_leaders()))
+
+    def _set_lanes(self, new: np.ndarray) -> None:
+        """Take the lanes ``new`` ``(B, N)``, counting each ring's changes."""
+        changes = (new != self._lane).sum(axis=1)
+        if changes.any():
+            self.lane_changes += changes
+            self._lane[...] = new
+            self._state_changed()
