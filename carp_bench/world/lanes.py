@@ -129,6 +129,14 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     and every float are those of the scan of the whole ring per decider that this
     replaces (``tests/test_lanes_fast.py`` holds the two equal).
     """
+    return _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario,
+                               in_lane, gaps)[0]
+
+
+def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scenario,
+                        in_lane=None, gaps=None):
+    """:func:`mobil_lane_changes`, and ``(in_lane, gaps)`` of the lanes it returns where
+    it computed them (see :func:`_undo_overlaps`)."""
     sc, mobil = scenario, scenario.lane_change
     L, length = sc.ring_length_m, sc.vehicle_length_m
     x, v = positions_m, speeds_mps
@@ -139,7 +147,7 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
         moving |= lanes == sc.num_lanes - 1
     b, i = np.nonzero(deciders & moving)
     if len(b) == 0 or sc.num_lanes == 1:
-        return new_lanes
+        return new_lanes, None
     # The order within each lane, a permutation: who follows whom; and what each vehicle
     # reacts to now (that leader, a merge lane's end, a merger it yields to).
     if in_lane is None:
@@ -203,7 +211,7 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     right = pays[M:] & (gain[M:] > np.where(left, gain[:M], -np.inf))
     moved = left | right
     new_lanes[b[moved], i[moved]] = (lc + np.where(right, 1, -1))[moved]
-    return undo_overlaps(x, new_lanes, lanes, sc)
+    return _undo_overlaps(x, new_lanes, lanes, sc)
 
 
 class _LaneIndex:
@@ -289,12 +297,22 @@ class _LaneIndex:
 
 def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
     """Undo the changes of vehicles that overlap a vehicle (or are overlapped) in their
-    new lane; repeat until none does (at worst every change of the step is undone)."""
+    new lane; repeat until none does (at worst every change of the step is undone).
+    ``x`` ``(B, N)`` positions [m], ``new_lanes`` and ``old_lanes`` ``(B, N)`` ints."""
+    return _undo_overlaps(x, new_lanes, old_lanes, scenario)[0]
+
+
+def _undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario):
+    """:func:`undo_overlaps`, and ``(in_lane, gaps)``, the :func:`lane_leaders` and
+    :func:`lane_gaps` of the lanes it returns where it computed them (``None`` where it
+    returns ``old_lanes``' values)."""
     while True:
         changed = new_lanes != old_lanes
         if not changed.any():
-            return new_lanes
-        leader, gap, _ = lane_gaps(x, new_lanes, scenario)
+            return new_lanes, None
+        in_lane = lane_leaders(x, new_lanes, scenario.ring_length_m)
+        gaps = lane_gaps(x, new_lanes, scenario, in_lane)
+        leader, gap, _ = gaps
         bad = gap <= 0.0  # i overlaps its leader: undo i if it changed, else the leader
         culprit = changed & bad
         hit = np.zeros_like(changed)
@@ -302,7 +320,7 @@ def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
         hit[rows, leader[rows, cols]] = True
         culprit |= changed & hit
         if not culprit.any():
-            return new_lanes
+            return new_lanes, (in_lane, gaps)
         new_lanes = np.where(culprit, old_lanes, new_lanes)
 
 
@@ -319,13 +337,22 @@ def take_the_ramp(before_m: np.ndarray, positions_m: np.ndarray, lanes: np.ndarr
                   users: np.ndarray, scenario: Scenario) -> np.ndarray:
     """The lanes after ramp users in the lane beside the merge lane that passed its start
     this step (from ``before_m`` to ``positions_m``) moved into it; a move that would
-    overlap a vehicle there is skipped (that user goes round once more)."""
+    overlap a vehicle there is skipped (that user goes round once more).
+
+    ``before_m`` and ``positions_m`` ``(B, N)`` [m], ``lanes`` ``(B, N)`` ints, ``users``
+    ``(B, N)`` bool: who may take the merge lane now."""
+    return _take_the_ramp(before_m, positions_m, lanes, users, scenario)[0]
+
+
+def _take_the_ramp(before_m, positions_m, lanes, users, scenario: Scenario):
+    """:func:`take_the_ramp`, and ``(in_lane, gaps)`` of the lanes it returns where it
+    computed them (see :func:`_undo_overlaps`)."""
     start = scenario.merge_lane_m[0]
     ramp, main = scenario.num_lanes - 1, scenario.num_lanes - 2
     passed = np.mod(positions_m - start, scenario.ring_length_m) < np.mod(
         positions_m - before_m, scenario.ring_length_m)
     movers = users & passed & (lanes == main)
     if not movers.any():
-        return lanes
+        return lanes, None
     new = np.where(movers, ramp, lanes)
-    return undo_overlaps(positions_m, new, lanes, scenario)
+    return _undo_overlaps(positions_m, new, lanes, scenario)

@@ -6,8 +6,8 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
-from carp_bench.world.lanes import (decision_period_steps, mobil_lane_changes, ramp_users,
-                                    take_the_ramp)
+from carp_bench.world.lanes import (_mobil_lane_changes, _take_the_ramp,
+                                    decision_period_steps, ramp_users)
 
 __all__ = ["NumpyRingWorld"]
 
@@ -80,24 +80,28 @@ class NumpyRingWorld(RingSimulation):
     def _change_lanes(self, active: np.ndarray, before: np.ndarray | None) -> None:
         """The lane changes after the move of the rings ``active`` ``(B,)`` (their
         positions ``before`` it ``(B, N)`` [m], ``None`` without ramp users). MOBIL takes
-        the leaders of the moved state from the cache; the next step reads them from
-        there too unless a lane changed."""
+        the leaders of the moved state from the cache, and the leaders of the lanes after
+        each change (computed to check it) go into the cache for what comes next."""
         if before is not None:
-            self._set_lanes(take_the_ramp(before, self._x, self._lane,
-                                          self._ramp & active[:, None], self.scenario))
+            self._set_lanes(*_take_the_ramp(before, self._x, self._lane,
+                                            self._ramp & active[:, None], self.scenario))
         self._steps[active] += 1
         turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
         deciders = turn & active[:, None] & ~self._keep
         if not deciders.any():
             return
-        self._set_lanes(mobil_lane_changes(self._x, self._v, self._lane, deciders,
-                                           self.scenario, in_lane=self._in_lane(),
-                                           gaps=self._lane_leaders()))
+        self._set_lanes(*_mobil_lane_changes(self._x, self._v, self._lane, deciders,
+                                             self.scenario, self._in_lane(),
+                                             self._lane_leaders()))
 
-    def _set_lanes(self, new: np.ndarray) -> None:
-        """Take the lanes ``new`` ``(B, N)``, counting each ring's changes."""
+    def _set_lanes(self, new: np.ndarray, leaders) -> None:
+        """Take the lanes ``new`` ``(B, N)``, counting each ring's changes; ``leaders``:
+        their ``(in_lane, gaps)`` (:func:`~carp_bench.world.lanes.lane_leaders`,
+        :func:`~carp_bench.world.lanes.lane_gaps`) at the current positions, or None."""
         changes = (new != self._lane).sum(axis=1)
         if changes.any():
             self.lane_changes += changes
             self._lane[...] = new
             self._state_changed()
+            if leaders is not None:
+                self._derived = {"in_lane": leaders[0], "lane_leaders": leaders[1]}
