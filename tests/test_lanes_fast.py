@@ -14,8 +14,9 @@ import pytest
 import carp_bench  # noqa: F401  (registers the scenarios)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
-from carp_bench.world.lanes import mobil_lane_changes
-from mobil_reference import ReferenceNumpyRingWorld, reference_mobil_lane_changes
+from carp_bench.world.lanes import lane_gaps, mobil_lane_changes
+from mobil_reference import (ReferenceNumpyRingWorld, reference_lane_gaps,
+                             reference_mobil_lane_changes)
 
 MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
 
@@ -58,6 +59,23 @@ def test_fast_mobil_decides_as_the_ring_scan_on_random_states(scenario_id, ties)
             np.testing.assert_array_equal(a, b)  # the inputs are not changed
         changes += int((want != lanes).sum())
     assert changes > 0  # the states are ones where vehicles do change lanes
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_lane_gaps_with_yielding_to_mergers_are_the_old_ones(ties):
+    # the yielding search now looks at waiting mergers only; leaders, gaps and lane ends
+    # must be the full search's
+    scenario = get_scenario("carp/Merge-v0")
+    rng = np.random.default_rng(2)
+    yielded = 0
+    for _ in range(30):
+        x, _, lanes, _ = _random_state(rng, scenario, 6, ties=ties)
+        got, want = lane_gaps(x, lanes, scenario), reference_lane_gaps(x, lanes, scenario)
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+        yielded += int((want[0] != reference_lane_gaps(x, lanes, scenario.replace(
+            id="test/NoMerge-v0", merge_lane_m=None, ramp_share=0.0))[0]).sum())
+    assert yielded > 0  # some humans did yield to a merger
 
 
 def test_fast_mobil_with_politeness_weighs_the_same_followers():

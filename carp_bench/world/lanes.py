@@ -82,10 +82,14 @@ def lane_gaps(positions_m, lanes, scenario: Scenario,
     start, end = scenario.merge_lane_m
     waiting = ramp & (to_end < (end - start) / 3.0)
     if waiting.any():
-        ahead = np.mod(x[:, None, :] - x[:, :, None], L) - length  # [b, i, j]: i to j
-        ahead = np.where(waiting[:, None, :] & (ahead > 0), ahead, np.inf)
-        merger = np.argmin(ahead, axis=2)
-        yield_gap = np.take_along_axis(ahead, merger[:, :, None], axis=2)[:, :, 0]
+        # only the vehicles that wait in some ring can be followed (columns in index
+        # order, so argmin's lowest-index rule picks the same merger)
+        cols = np.flatnonzero(waiting.any(axis=0))
+        ahead = np.mod(x[:, None, cols] - x[:, :, None], L) - length  # [b, i, c]: i to c
+        ahead = np.where(waiting[:, None, cols] & (ahead > 0), ahead, np.inf)
+        nearest = np.argmin(ahead, axis=2)
+        yield_gap = np.take_along_axis(ahead, nearest[:, :, None], axis=2)[:, :, 0]
+        merger = cols[nearest]
         yields = (lanes == scenario.num_lanes - 2) & (yield_gap < gap)
         leader = np.where(yields, merger, leader)
         gap = np.where(yields, yield_gap, gap)
