@@ -14,9 +14,9 @@ import pytest
 import carp_bench  # noqa: F401  (registers the scenarios)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
-from carp_bench.world.lanes import lane_gaps, mobil_lane_changes
+from carp_bench.world.lanes import lane_gaps, lane_leaders, mobil_lane_changes
 from mobil_reference import (ReferenceNumpyRingWorld, reference_lane_gaps,
-                             reference_mobil_lane_changes)
+                             reference_lane_leaders, reference_mobil_lane_changes)
 
 MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
 
@@ -59,6 +59,20 @@ def test_fast_mobil_decides_as_the_ring_scan_on_random_states(scenario_id, ties)
             np.testing.assert_array_equal(a, b)  # the inputs are not changed
         changes += int((want != lanes).sum())
     assert changes > 0  # the states are ones where vehicles do change lanes
+
+
+@pytest.mark.parametrize("ties", [False, True])
+def test_lane_leaders_are_the_stable_sorts(ties):
+    # equal sort keys (equal positions in a lane, or positions a rounding apart once the
+    # lane's offset is added) must keep the stable sort's index order
+    scenario = get_scenario("carp/Highway-v0")
+    L = scenario.ring_length_m
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        x, _, lanes, _ = _random_state(rng, scenario, 5, ties=ties)
+        x[2, 10], x[2, 11], lanes[2, 10:12] = 500.0, np.nextafter(500.0, L), 2  # one key
+        for a, b in zip(lane_leaders(x, lanes, L), reference_lane_leaders(x, lanes, L)):
+            np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("ties", [False, True])

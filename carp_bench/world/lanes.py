@@ -43,8 +43,16 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     """
     x = np.asarray(positions_m, dtype=float)
     B, N = x.shape
-    order = np.argsort(lanes * (2.0 * ring_length_m) + x, axis=1, kind="stable")
-    sorted_lanes = np.take_along_axis(lanes, order, axis=1)
+    key = lanes * (2.0 * ring_length_m) + x
+    row0 = np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
+    # Sorted by lane, then position, then index (a stable sort). Where no two keys of a
+    # ring are equal the order is unique, so the faster unstable sort finds the same.
+    order = np.argsort(key, axis=1)
+    sorted_key = key.ravel()[order + row0]
+    if (sorted_key[:, 1:] == sorted_key[:, :-1]).any():
+        order = np.argsort(key, axis=1, kind="stable")
+    flat = order + row0
+    sorted_lanes = np.asarray(lanes).ravel()[flat]
     starts = np.ones((B, N), dtype=bool)
     starts[:, 1:] = sorted_lanes[:, 1:] != sorted_lanes[:, :-1]
     slot = np.broadcast_to(np.arange(N), (B, N))
@@ -52,9 +60,10 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     last = np.ones((B, N), dtype=bool)
     last[:, :-1] = starts[:, 1:]
     ahead = np.where(last, first, np.minimum(slot + 1, N - 1))  # slot of the leader
-    leader = np.empty((B, N), dtype=np.intp)
-    np.put_along_axis(leader, order, np.take_along_axis(order, ahead, axis=1), axis=1)
-    distance = np.mod(np.take_along_axis(x, leader, axis=1) - x, ring_length_m)
+    leader = np.empty(B * N, dtype=np.intp)
+    leader[flat] = order.ravel()[ahead + row0]
+    leader = leader.reshape(B, N)
+    distance = np.mod(x.ravel()[leader + row0] - x, ring_length_m)
     distance[leader == np.arange(N)] = ring_length_m
     return leader, distance
 
@@ -235,21 +244,22 @@ class _LaneIndex:
                  ring_length_m: float) -> None:
         x = positions_m
         B, N = x.shape
-        by_x = np.argsort(x, axis=1)
-        x_sorted = np.take_along_axis(x, by_x, axis=1)
+        row0 = np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
+        by_x = np.argsort(x, axis=1) + row0
+        x_sorted = x.ravel()[by_x]
         dense = np.zeros((B, N), dtype=np.intp)
         np.cumsum(x_sorted[:, 1:] != x_sorted[:, :-1], axis=1, out=dense[:, 1:])
-        self.rank = np.empty((B, N), dtype=np.intp)
-        np.put_along_axis(self.rank, by_x, dense, axis=1)
-        # then by lane, keeping the position order within a lane (a stable radix sort)
-        lane_by_x = np.take_along_axis(lanes, by_x, axis=1).astype(np.int16)
-        by_lane = np.argsort(lane_by_x, axis=1, kind="stable")
-        rings = np.arange(B)[:, None]
-        segment = (rings * num_lanes + np.take_along_axis(lane_by_x, by_lane, axis=1)).ravel()
-        self.keys = segment * N + np.take_along_axis(dense, by_lane, axis=1).ravel()
-        self.perm = (np.take_along_axis(by_x, by_lane, axis=1) + rings * N).ravel()
+        self.rank = np.empty(B * N, dtype=np.intp)
+        self.rank[by_x] = dense
+        self.rank = self.rank.reshape(B, N)
+        # (equal keys are equal positions in one lane: their order does not matter)
+        within = lanes * N + self.rank
+        order = np.argsort(within, axis=1) + row0
+        self.keys = (within + row0 * num_lanes).ravel()[order.ravel()]
+        self.perm = order.ravel()
         self.start = np.zeros(B * num_lanes + 1, dtype=np.intp)
-        np.cumsum(np.bincount(segment, minlength=B * num_lanes), out=self.start[1:])
+        np.cumsum(np.bincount((lanes + row0 // N * num_lanes).ravel(),
+                              minlength=B * num_lanes), out=self.start[1:])
         self.x, self.lanes, self.num_lanes, self.L = x, lanes, num_lanes, ring_length_m
 
     def nearest(self, b: np.ndarray, i: np.ndarray, target: np.ndarray
