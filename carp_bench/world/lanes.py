@@ -158,37 +158,40 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     moving = v >= mobil.min_speed_mps
     if sc.merge_lane_m is not None:  # a merger must leave, even from rest
         moving |= lanes == sc.num_lanes - 1
-    b, i = np.nonzero(deciders & moving)
-    if len(b) == 0 or sc.num_lanes == 1:
+    me = np.flatnonzero(deciders & moving)  # the deciders, as flat indices b * N + i
+    if len(me) == 0 or sc.num_lanes == 1:
         return new_lanes, None
     # The order within each lane, a permutation: who follows whom; and what each vehicle
-    # reacts to now (that leader, a merge lane's end, a merger it yields to).
+    # reacts to now (that leader, a merge lane's end, a merger it yields to). Vehicles
+    # are flat indices ring * N + vehicle from here on (the same values, faster gathers).
     if in_lane is None:
         in_lane = lane_leaders(x, lanes, L)
-    leader = in_lane[0]
     ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane) if gaps is None else gaps
-
-    def accel(rings, who):  # IDM acceleration now of vehicles (rings, who) [m/s^2]
-        lead_v = np.where(at_end[rings, who], 0.0, v[rings, ahead[rings, who]])
-        return idm_acceleration(v[rings, who], lead_v, gap[rings, who], sc.idm)
-
+    B, N = lanes.shape
+    row0 = np.arange(B)[:, None] * N
+    xf, vf, gap, at_end = x.ravel(), v.ravel(), gap.ravel(), at_end.ravel()
+    leader, ahead = (in_lane[0] + row0).ravel(), (ahead + row0).ravel()
     follower = np.empty_like(leader)
-    np.put_along_axis(follower, leader, np.broadcast_to(np.arange(lanes.shape[1]),
-                                                        leader.shape), axis=1)
-    xc, vc, lc = x[b, i], v[b, i], lanes[b, i]
+    follower[leader] = np.arange(B * N)
+
+    def accel(j):  # IDM acceleration now of vehicles j [m/s^2]
+        return idm_acceleration(vf[j], np.where(at_end[j], 0.0, vf[ahead[j]]), gap[j],
+                                sc.idm)
+
+    xc, vc, lc = xf[me], vf[me], lanes.ravel()[me]
     # The old follower's view once the changer has gone: the changer's leader ahead.
-    o = follower[b, i]
-    has_o = o != i
-    lead_c = leader[b, i]
-    o_gap_after = np.where(lead_c == o, L, np.mod(x[b, lead_c] - x[b, o], L)) - length
-    o_lead_v = v[b, lead_c]
+    o = follower[me]
+    has_o = o != me
+    lead_c = leader[me]
+    o_gap_after = np.where(lead_c == o, L, np.mod(xf[lead_c] - xf[o], L)) - length
+    o_lead_v = vf[lead_c]
     if sc.merge_lane_m is not None:  # an old follower in the merge lane may see its end
-        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(x[b, o], sc), np.inf)
+        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(xf[o], sc), np.inf)
         o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
         o_gap_after = np.minimum(o_gap_after, o_end)
-    M = len(b)
-    c_accel, o_accel = np.split(accel(np.concatenate((b, b)), np.concatenate((i, o))), 2)
-    o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
+    M = len(me)
+    c_accel, o_accel = np.split(accel(np.concatenate((me, o))), 2)
+    o_gain = np.where(has_o, idm_acceleration(vf[o], o_lead_v, o_gap_after, sc.idm)
                       - o_accel, 0.0)
     # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
     # M + k the same decider's lane to the right (+1); only rows of lanes that are
@@ -199,21 +202,21 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
         exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(np.tile(xc, 2), sc)
     rows = np.flatnonzero(exists)
     k = rows % M  # the decider of each row
-    rb, ri, rx, rv, target = b[k], i[k], xc[k], vc[k], target[rows]
+    rme, rx, rv, target = me[k], xc[k], vc[k], target[rows]
     any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L).nearest(
-        rb, ri, target)
+        rme, target)
     lead_gap = np.where(any_there, lead_gap - length, L - length)
-    lead_v = np.where(any_there, v[rb, nl], rv)
+    lead_v = np.where(any_there, vf[nl], rv)
     if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
         end = np.where(target == sc.num_lanes - 1, _to_lane_end(rx, sc), np.inf)
         lead_v = np.where(end < lead_gap, 0.0, lead_v)
         lead_gap = np.minimum(lead_gap, end)
     c_gain = idm_acceleration(rv, lead_v, lead_gap, sc.idm) - c_accel[k]
     n_gap = n_gap - length
-    n_after = idm_acceleration(v[rb, nf], rv, n_gap, sc.idm)
-    n_gain = np.where(any_there, n_after - accel(rb, nf), 0.0)
+    n_after = idm_acceleration(vf[nf], rv, n_gap, sc.idm)
+    n_gain = np.where(any_there, n_after - accel(nf), 0.0)
     # a new follower that yields to the changer already follows it: it has let it in
-    accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[rb, nf] == ri)
+    accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[nf] == rme)
     safe = (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
     gain = np.full(2 * M, -np.inf)
     gain[rows] = c_gain + mobil.politeness * (n_gain + o_gain[k])
@@ -223,7 +226,7 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     left = pays[:M]
     right = pays[M:] & (gain[M:] > np.where(left, gain[:M], -np.inf))
     moved = left | right
-    new_lanes[b[moved], i[moved]] = (lc + np.where(right, 1, -1))[moved]
+    new_lanes.reshape(-1)[me[moved]] = (lc + np.where(right, 1, -1))[moved]
     return _undo_overlaps(x, new_lanes, lanes, sc)
 
 
@@ -232,12 +235,12 @@ class _LaneIndex:
     nearest vehicles of a lane ahead of and behind a point by binary search.
 
     ``positions_m`` ``(B, N)`` [m] in ``[0, ring_length_m)``, ``lanes`` ``(B, N)`` ints
-    in ``[0, num_lanes)``. Slot ``s`` of the flat order holds vehicle ``perm[s]`` (a flat
-    index ``ring * N + vehicle``) with the int key ``keys[s] = (ring * num_lanes + lane)
-    * N + rank``, ``rank`` the dense rank of the vehicle's position in its ring (equal
-    positions, equal ranks): ``keys`` is sorted and orders positions exactly as their
-    floats compare. Lane ``l`` of ring ``r`` fills slots ``start[r * num_lanes + l]`` up
-    to ``start[r * num_lanes + l + 1]``.
+    in ``[0, num_lanes)``. Vehicles are flat indices ``ring * N + vehicle``. Slot ``s``
+    of the order holds vehicle ``perm[s]`` with the int key ``keys[s] = (ring *
+    num_lanes + lane) * N + rank``, ``rank`` the dense rank of the vehicle's position in
+    its ring (equal positions, equal ranks): ``keys`` is sorted and orders positions
+    exactly as their floats compare. Lane ``l`` of ring ``r`` fills slots ``start[r *
+    num_lanes + l]`` up to ``start[r * num_lanes + l + 1]``.
     """
 
     def __init__(self, positions_m: np.ndarray, lanes: np.ndarray, num_lanes: int,
@@ -251,31 +254,31 @@ class _LaneIndex:
         np.cumsum(x_sorted[:, 1:] != x_sorted[:, :-1], axis=1, out=dense[:, 1:])
         self.rank = np.empty(B * N, dtype=np.intp)
         self.rank[by_x] = dense
-        self.rank = self.rank.reshape(B, N)
         # (equal keys are equal positions in one lane: their order does not matter)
-        within = lanes * N + self.rank
+        within = lanes * N + self.rank.reshape(B, N)
         order = np.argsort(within, axis=1) + row0
         self.keys = (within + row0 * num_lanes).ravel()[order.ravel()]
         self.perm = order.ravel()
         self.start = np.zeros(B * num_lanes + 1, dtype=np.intp)
         np.cumsum(np.bincount((lanes + row0 // N * num_lanes).ravel(),
                               minlength=B * num_lanes), out=self.start[1:])
-        self.x, self.lanes, self.num_lanes, self.L = x, lanes, num_lanes, ring_length_m
+        self.x, self.lanes = x.ravel(), lanes
+        self.num_lanes, self.L = num_lanes, ring_length_m
 
-    def nearest(self, b: np.ndarray, i: np.ndarray, target: np.ndarray
-                ) -> tuple[np.ndarray, ...]:
+    def nearest(self, me: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(any_there, leader, follower, ahead_m, behind_m)`` ``(M,)`` of vehicles
-        ``(b, i)`` (ring and vehicle indices ``(M,)``) in lanes ``target`` ``(M,)`` (in
-        ``[0, num_lanes)``): whether that lane of the ring holds a vehicle; the indices of
-        the one that minimises ``(x_j - x_i) mod L`` (ahead) and of the one that
-        minimises ``(x_i - x_j) mod L`` (behind), the lowest index on a tie, as an
-        ``argmin`` over the ring finds them (0 where the lane is empty); and those two
-        minima [m] (meaningless where the lane is empty)."""
-        x, L, N = self.x, self.L, self.x.shape[1]
-        segment = b * self.num_lanes + target
+        ``me`` ``(M,)`` in lanes ``target`` ``(M,)`` (in ``[0, num_lanes)``): whether
+        that lane of the vehicle's ring holds a vehicle; the one that minimises ``(x_j -
+        x_i) mod L`` (ahead) and the one that minimises ``(x_i - x_j) mod L`` (behind),
+        the lowest index on a tie, as an ``argmin`` over the ring finds them (the ring's
+        vehicle 0 where the lane is empty); and those two minima [m] (meaningless where
+        the lane is empty)."""
+        x, L, N = self.x, self.L, self.lanes.shape[1]
+        ring0 = me - me % N
+        segment = ring0 // N * self.num_lanes + target
         lo, hi = self.start[segment], self.start[segment + 1]
         any_there = hi > lo
-        query = segment * N + self.rank[b, i]
+        query = segment * N + self.rank[me]
         # Ahead: the first at or after x_i in the lane, else (wrapping) the lane's first;
         # behind: the last at or before x_i, else the lane's last (keys are ints: the
         # last <= q is the one before the first >= q + 1).
@@ -286,26 +289,26 @@ class _LaneIndex:
         # and the slots after (before) those in the lane's cyclic order
         a2 = np.where(a + 1 == hi, lo, a + 1)
         p2 = np.where(p == lo, hi - 1, p - 1)
-        row0 = np.where(any_there, b * N, 0)
-        lead, follow, a2, p2 = (np.where(any_there, self.perm[np.where(any_there, s, 0)], 0)
-                                - row0 for s in (a, p, a2, p2))
+        slots = np.where(any_there, np.stack((a, p, a2, p2)), 0)
+        lead, follow, lead2, follow2 = np.where(any_there, self.perm[slots], ring0)
         # (x_j - x_i) mod L does not decrease along the lane's cyclic order from x_i on
         # (nor (x_i - x_j) mod L backwards), so the first slot holds the minimum; where
         # the next slot holds it too (equal positions, or rounding at the wrap) argmin's
         # lowest-index rule decides: those rows scan their ring.
-        xc = x[b, i]
-        ahead_m, behind_m = np.mod(x[b, lead] - xc, L), np.mod(xc - x[b, follow], L)
-        tie = any_there & (hi - lo > 1) & ((np.mod(x[b, a2] - xc, L) == ahead_m)
-                                           | (np.mod(xc - x[b, p2], L) == behind_m))
+        xc = x[me]
+        ahead_m, behind_m = np.mod(x[lead] - xc, L), np.mod(xc - x[follow], L)
+        tie = any_there & (hi - lo > 1) & ((np.mod(x[lead2] - xc, L) == ahead_m)
+                                           | (np.mod(xc - x[follow2], L) == behind_m))
         if tie.any():
-            rows_x = x[b[tie]]
-            in_target = self.lanes[b[tie]] == target[tie, None]
-            lead[tie] = np.argmin(np.where(in_target, np.mod(rows_x - xc[tie, None], L),
-                                           np.inf), axis=1)
-            follow[tie] = np.argmin(np.where(in_target, np.mod(xc[tie, None] - rows_x, L),
-                                             np.inf), axis=1)
-            ahead_m[tie] = np.mod(x[b[tie], lead[tie]] - xc[tie], L)
-            behind_m[tie] = np.mod(xc[tie] - x[b[tie], follow[tie]], L)
+            rings, xt = me[tie] // N, xc[tie, None]
+            rows_x = x.reshape(-1, N)[rings]
+            in_target = self.lanes[rings] == target[tie, None]
+            lead[tie] = ring0[tie] + np.argmin(
+                np.where(in_target, np.mod(rows_x - xt, L), np.inf), axis=1)
+            follow[tie] = ring0[tie] + np.argmin(
+                np.where(in_target, np.mod(xt - rows_x, L), np.inf), axis=1)
+            ahead_m[tie] = np.mod(x[lead[tie]] - xc[tie], L)
+            behind_m[tie] = np.mod(xc[tie] - x[follow[tie]], L)
         return any_there, lead, follow, ahead_m, behind_m
 
 
