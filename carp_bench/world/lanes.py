@@ -189,13 +189,10 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
         o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(xf[o], sc), np.inf)
         o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
         o_gap_after = np.minimum(o_gap_after, o_end)
-    M = len(me)
-    c_accel, o_accel = np.split(accel(np.concatenate((me, o))), 2)
-    o_gain = np.where(has_o, idm_acceleration(vf[o], o_lead_v, o_gap_after, sc.idm)
-                      - o_accel, 0.0)
     # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
     # M + k the same decider's lane to the right (+1); only rows of lanes that are
     # there are worked out (a lane that is not there is never taken).
+    M = len(me)
     target = np.concatenate((lc - 1, lc + 1))
     exists = (target >= 0) & (target < sc.num_lanes)
     if sc.merge_lane_m is not None:  # the merge lane is there only on its span
@@ -211,10 +208,16 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
         end = np.where(target == sc.num_lanes - 1, _to_lane_end(rx, sc), np.inf)
         lead_v = np.where(end < lead_gap, 0.0, lead_v)
         lead_gap = np.minimum(lead_gap, end)
-    c_gain = idm_acceleration(rv, lead_v, lead_gap, sc.idm) - c_accel[k]
     n_gap = n_gap - length
-    n_after = idm_acceleration(vf[nf], rv, n_gap, sc.idm)
-    n_gain = np.where(any_there, n_after - accel(nf), 0.0)
+    # IDM accelerations, elementwise, in two calls: now (changers, old and new
+    # followers), and after the change (old follower, changer, new follower)
+    c_accel, o_accel, n_accel = np.split(accel(np.concatenate((me, o, nf))), [M, 2 * M])
+    o_after, c_after, n_after = np.split(idm_acceleration(
+        np.concatenate((vf[o], rv, vf[nf])), np.concatenate((o_lead_v, lead_v, rv)),
+        np.concatenate((o_gap_after, lead_gap, n_gap)), sc.idm), [M, M + len(rows)])
+    o_gain = np.where(has_o, o_after - o_accel, 0.0)
+    c_gain = c_after - c_accel[k]
+    n_gain = np.where(any_there, n_after - n_accel, 0.0)
     # a new follower that yields to the changer already follows it: it has let it in
     accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[nf] == rme)
     safe = (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
