@@ -61,6 +61,19 @@ def test_fast_mobil_decides_as_the_ring_scan_on_random_states(scenario_id, ties)
     assert changes > 0  # the states are ones where vehicles do change lanes
 
 
+def test_fast_mobil_takes_lanes_of_a_small_int_type():
+    # lanes as int8 (lane * N overflows int8 at N = 180): the same decisions, same dtype
+    scenario = get_scenario("carp/Highway-v0")
+    rng = np.random.default_rng(8)
+    for _ in range(5):
+        x, v, lanes, deciders = _random_state(rng, scenario, 3, ties=False)
+        small = lanes.astype(np.int8)
+        got = mobil_lane_changes(x, v, small, deciders, scenario)
+        assert got.dtype == np.int8
+        np.testing.assert_array_equal(got, reference_mobil_lane_changes(x, v, lanes, deciders,
+                                                                        scenario))
+
+
 @pytest.mark.parametrize("ties", [False, True])
 def test_lane_leaders_are_the_stable_sorts(ties):
     # equal sort keys (equal positions in a lane, or positions a rounding apart once the

@@ -258,7 +258,7 @@ class _LaneIndex:
         self.rank = np.empty(B * N, dtype=np.intp)
         self.rank[by_x] = dense
         # (equal keys are equal positions in one lane: their order does not matter)
-        within = lanes * N + self.rank.reshape(B, N)
+        within = np.asarray(lanes, dtype=np.intp) * N + self.rank.reshape(B, N)
         order = np.argsort(within, axis=1) + row0
         self.keys = (within + row0 * num_lanes).ravel()[order.ravel()]
         self.perm = order.ravel()
