@@ -14,7 +14,8 @@ import pytest
 import carp_bench  # noqa: F401  (registers the scenarios)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
-from carp_bench.world.lanes import lane_gaps, lane_leaders, mobil_lane_changes
+from carp_bench.world.lanes import (_mod_ring, _on_ring, lane_gaps, lane_leaders,
+                                    mobil_lane_changes)
 from mobil_reference import (ReferenceNumpyRingWorld, reference_lane_gaps,
                              reference_lane_leaders, reference_mobil_lane_changes)
 
@@ -59,6 +60,24 @@ def test_fast_mobil_decides_as_the_ring_scan_on_random_states(scenario_id, ties)
             np.testing.assert_array_equal(a, b)  # the inputs are not changed
         changes += int((want != lanes).sum())
     assert changes > 0  # the states are ones where vehicles do change lanes
+
+
+@pytest.mark.parametrize("L", [641.0, 1000.0, 0.3])
+def test_the_division_free_mod_is_np_mod_to_the_bit(L):
+    rng = np.random.default_rng(1)
+    edges = [0.0, -0.0, 5e-324, 1e-300, 1e-17, L / 3, L / 2, np.nextafter(L, 0.0)]
+    x = np.concatenate((rng.uniform(0.0, L, 2000), rng.uniform(0.0, 1e-12, 50),
+                        L - rng.uniform(0.0, 1e-12, 50), edges))
+    x = x[(x >= 0.0) & (x < L)]
+    assert _on_ring(x, L)
+    d = x[:, None] - x[None, :]
+    np.testing.assert_array_equal(_mod_ring(d, L, True).view(np.uint64),
+                                  np.mod(d, L).view(np.uint64))  # signs of zeros too
+    off = np.append(x, [L, -1e-9])  # positions off [0, L): np.mod's own answers
+    assert not _on_ring(off, L)
+    d = off[:, None] - off[None, :]
+    np.testing.assert_array_equal(_mod_ring(d, L, False).view(np.uint64),
+                                  np.mod(d, L).view(np.uint64))
 
 
 def test_fast_mobil_takes_lanes_of_a_small_int_type():

@@ -63,7 +63,8 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     leader = np.empty(B * N, dtype=np.intp)
     leader[flat] = order.ravel()[ahead + row0]
     leader = leader.reshape(B, N)
-    distance = np.mod(x.ravel()[leader + row0] - x, ring_length_m)
+    distance = _mod_ring(x.ravel()[leader + row0] - x, ring_length_m,
+                         _on_ring(x, ring_length_m))
     distance[leader == np.arange(N)] = ring_length_m
     return leader, distance
 
@@ -91,18 +92,38 @@ def lane_gaps(positions_m, lanes, scenario: Scenario,
     start, end = scenario.merge_lane_m
     waiting = ramp & (to_end < (end - start) / 3.0)
     if waiting.any():
-        # only the vehicles that wait in some ring can be followed (columns in index
-        # order, so argmin's lowest-index rule picks the same merger)
-        cols = np.flatnonzero(waiting.any(axis=0))
-        ahead = np.mod(x[:, None, cols] - x[:, :, None], L) - length  # [b, i, c]: i to c
-        ahead = np.where(waiting[:, None, cols] & (ahead > 0), ahead, np.inf)
+        # Each ring's waiting mergers, in index order (so argmin's lowest-index rule picks
+        # the same merger), padded to the most any ring has: [b, i, w] is i to merger w.
+        B, N = x.shape
+        count = waiting.sum(axis=1)
+        wait = np.argsort(~waiting, axis=1, kind="stable")[:, :count.max()]
+        row0 = np.arange(B)[:, None] * N
+        ahead = _mod_ring(x.ravel()[wait + row0][:, None, :] - x[:, :, None], L,
+                          _on_ring(x, L)) - length
+        valid = np.arange(wait.shape[1]) < count[:, None]
+        ahead = np.where(valid[:, None, :] & (ahead > 0), ahead, np.inf)
         nearest = np.argmin(ahead, axis=2)
         yield_gap = np.take_along_axis(ahead, nearest[:, :, None], axis=2)[:, :, 0]
-        merger = cols[nearest]
+        merger = wait.ravel()[nearest + np.arange(B)[:, None] * wait.shape[1]]
         yields = (lanes == scenario.num_lanes - 2) & (yield_gap < gap)
         leader = np.where(yields, merger, leader)
         gap = np.where(yields, yield_gap, gap)
     return leader, gap, at_end
+
+
+def _on_ring(positions_m: np.ndarray, ring_length_m: float) -> bool:
+    """Whether every position [m] lies in ``[0, ring_length_m)`` (see :func:`_mod_ring`)."""
+    return bool(positions_m.min() >= 0.0) and bool(positions_m.max() < ring_length_m)
+
+
+def _mod_ring(d: np.ndarray, ring_length_m: float, on_ring: bool) -> np.ndarray:
+    """``np.mod(d, L)`` to the bit for differences ``d`` [m] of two positions, without its
+    division where the positions are all in ``[0, L)`` (``on_ring``, :func:`_on_ring`):
+    then ``-L < d < L``, and the remainder is ``d`` (``+0.0`` for ``-0.0``) or, below 0,
+    ``d + L`` rounded once, as ``np.mod`` rounds it. Otherwise ``np.mod`` itself."""
+    if on_ring:
+        return np.where(d < 0.0, d + ring_length_m, d) + 0.0
+    return np.mod(d, ring_length_m)
 
 
 def _to_lane_end(positions_m, scenario: Scenario) -> np.ndarray:
@@ -183,7 +204,9 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     o = follower[me]
     has_o = o != me
     lead_c = leader[me]
-    o_gap_after = np.where(lead_c == o, L, np.mod(xf[lead_c] - xf[o], L)) - length
+    on_ring = _on_ring(x, L)
+    o_gap_after = np.where(lead_c == o, L,
+                           _mod_ring(xf[lead_c] - xf[o], L, on_ring)) - length
     o_lead_v = vf[lead_c]
     if sc.merge_lane_m is not None:  # an old follower in the merge lane may see its end
         o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(xf[o], sc), np.inf)
@@ -200,8 +223,8 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     rows = np.flatnonzero(exists)
     k = rows % M  # the decider of each row
     rme, rx, rv, target = me[k], xc[k], vc[k], target[rows]
-    any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L).nearest(
-        rme, target)
+    any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L,
+                                                    on_ring).nearest(rme, target)
     lead_gap = np.where(any_there, lead_gap - length, L - length)
     lead_v = np.where(any_there, vf[nl], rv)
     if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
@@ -237,17 +260,17 @@ class _LaneIndex:
     """The vehicles of a batch of rings in the order (ring, lane, position), to find the
     nearest vehicles of a lane ahead of and behind a point by binary search.
 
-    ``positions_m`` ``(B, N)`` [m] in ``[0, ring_length_m)``, ``lanes`` ``(B, N)`` ints
-    in ``[0, num_lanes)``. Vehicles are flat indices ``ring * N + vehicle``. Slot ``s``
-    of the order holds vehicle ``perm[s]`` with the int key ``keys[s] = (ring *
-    num_lanes + lane) * N + rank``, ``rank`` the dense rank of the vehicle's position in
-    its ring (equal positions, equal ranks): ``keys`` is sorted and orders positions
-    exactly as their floats compare. Lane ``l`` of ring ``r`` fills slots ``start[r *
-    num_lanes + l]`` up to ``start[r * num_lanes + l + 1]``.
+    ``positions_m`` ``(B, N)`` [m], ``lanes`` ``(B, N)`` ints in ``[0, num_lanes)``,
+    ``on_ring``: :func:`_on_ring` of the positions. Vehicles are flat indices ``ring * N
+    + vehicle``. Slot ``s`` of the order holds vehicle ``perm[s]`` with the int key
+    ``keys[s] = (ring * num_lanes + lane) * N + rank``, ``rank`` the dense rank of the
+    vehicle's position in its ring (equal positions, equal ranks): ``keys`` is sorted and
+    orders positions exactly as their floats compare. Lane ``l`` of ring ``r`` fills
+    slots ``start[r * num_lanes + l]`` up to ``start[r * num_lanes + l + 1]``.
     """
 
     def __init__(self, positions_m: np.ndarray, lanes: np.ndarray, num_lanes: int,
-                 ring_length_m: float) -> None:
+                 ring_length_m: float, on_ring: bool) -> None:
         x = positions_m
         B, N = x.shape
         row0 = np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
@@ -266,7 +289,7 @@ class _LaneIndex:
         np.cumsum(np.bincount((lanes + row0 // N * num_lanes).ravel(),
                               minlength=B * num_lanes), out=self.start[1:])
         self.x, self.lanes = x.ravel(), lanes
-        self.num_lanes, self.L = num_lanes, ring_length_m
+        self.num_lanes, self.L, self.on_ring = num_lanes, ring_length_m, on_ring
 
     def nearest(self, me: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
         """``(any_there, leader, follower, ahead_m, behind_m)`` ``(M,)`` of vehicles
@@ -299,9 +322,10 @@ class _LaneIndex:
         # the next slot holds it too (equal positions, or rounding at the wrap) argmin's
         # lowest-index rule decides: those rows scan their ring.
         xc = x[me]
-        ahead_m, behind_m = np.mod(x[lead] - xc, L), np.mod(xc - x[follow], L)
-        tie = any_there & (hi - lo > 1) & ((np.mod(x[lead2] - xc, L) == ahead_m)
-                                           | (np.mod(xc - x[follow2], L) == behind_m))
+        ahead_m, behind_m, ahead2, behind2 = _mod_ring(
+            np.stack((x[lead] - xc, xc - x[follow], x[lead2] - xc, xc - x[follow2])), L,
+            self.on_ring)
+        tie = any_there & (hi - lo > 1) & ((ahead2 == ahead_m) | (behind2 == behind_m))
         if tie.any():
             rings, xt = me[tie] // N, xc[tie, None]
             rows_x = x.reshape(-1, N)[rings]
