@@ -1,9 +1,12 @@
-"""The sorted-lane MOBIL step equals the whole-ring scan it replaced, to the bit.
+"""The fast lane code equals the code it replaced (commit 7dbeb57), to the bit.
 
-``tests/mobil_reference.py`` holds that scan (the committed multi-lane leaderboard
-results were made with it); here both decide on the same random multi-lane states, on
-states with exact ties (equal positions, vehicles at 0 and near ``L``), and along whole
-episodes of the multi-lane scenarios.
+``tests/mobil_reference.py`` holds the old code (the committed multi-lane leaderboard
+results were made with it). Here the MOBIL step (its decisions), ``lane_leaders`` and
+``lane_gaps`` (leaders and float gaps) are compared with it on random multi-lane
+states, on states with exact ties (equal positions, vehicles at 0 and near ``L``, sort
+keys a rounding apart), and whole worlds along episodes of the three multi-lane roads
+(positions, speeds, lanes, lane-change counts); the division-free ring distance is
+compared with ``np.mod`` bit for bit. No timings here: ``benchmarks/bench_lanes.py``.
 """
 
 from __future__ import annotations
@@ -13,7 +16,7 @@ import pytest
 
 import carp_bench  # noqa: F401  (registers the scenarios)
 from carp_bench.envs.core import RingCore
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import LaneChangeParams, get_scenario
 from carp_bench.world.lanes import (_mod_ring, _on_ring, lane_gaps, lane_leaders,
                                     mobil_lane_changes)
 from mobil_reference import (ReferenceNumpyRingWorld, reference_lane_gaps,
@@ -128,7 +131,7 @@ def test_fast_mobil_with_politeness_weighs_the_same_followers():
     # politeness > 0: the new and old followers' gains enter the decision, so a wrong
     # follower would show as another decision
     scenario = get_scenario("carp/Highway-v0")
-    polite = scenario.replace(id="test/Polite-v0", lane_change=scenario.lane_change.__class__(
+    polite = scenario.replace(id="test/Polite-v0", lane_change=LaneChangeParams(
         politeness=0.5, min_accel_gain_mps2=0.05))
     rng = np.random.default_rng(5)
     for ties in (False, True):
