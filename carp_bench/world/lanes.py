@@ -43,8 +43,16 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     """
     x = np.asarray(positions_m, dtype=float)
     B, N = x.shape
-    order = np.argsort(lanes * (2.0 * ring_length_m) + x, axis=1, kind="stable")
-    sorted_lanes = np.take_along_axis(lanes, order, axis=1)
+    key = lanes * (2.0 * ring_length_m) + x
+    row0 = np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
+    # Sorted by lane, then position, then index (a stable sort). Where no two keys of a
+    # ring are equal the order is unique, so the faster unstable sort finds the same.
+    order = np.argsort(key, axis=1)
+    sorted_key = key.ravel()[order + row0]
+    if (sorted_key[:, 1:] == sorted_key[:, :-1]).any():
+        order = np.argsort(key, axis=1, kind="stable")
+    flat = order + row0
+    sorted_lanes = np.asarray(lanes).ravel()[flat]
     starts = np.ones((B, N), dtype=bool)
     starts[:, 1:] = sorted_lanes[:, 1:] != sorted_lanes[:, :-1]
     slot = np.broadcast_to(np.arange(N), (B, N))
@@ -52,9 +60,11 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     last = np.ones((B, N), dtype=bool)
     last[:, :-1] = starts[:, 1:]
     ahead = np.where(last, first, np.minimum(slot + 1, N - 1))  # slot of the leader
-    leader = np.empty((B, N), dtype=np.intp)
-    np.put_along_axis(leader, order, np.take_along_axis(order, ahead, axis=1), axis=1)
-    distance = np.mod(np.take_along_axis(x, leader, axis=1) - x, ring_length_m)
+    leader = np.empty(B * N, dtype=np.intp)
+    leader[flat] = order.ravel()[ahead + row0]
+    leader = leader.reshape(B, N)
+    distance = _mod_ring(x.ravel()[leader + row0] - x, ring_length_m,
+                         _on_ring(x, ring_length_m))
     distance[leader == np.arange(N)] = ring_length_m
     return leader, distance
 
@@ -82,14 +92,38 @@ def lane_gaps(positions_m, lanes, scenario: Scenario,
     start, end = scenario.merge_lane_m
     waiting = ramp & (to_end < (end - start) / 3.0)
     if waiting.any():
-        ahead = np.mod(x[:, None, :] - x[:, :, None], L) - length  # [b, i, j]: i to j
-        ahead = np.where(waiting[:, None, :] & (ahead > 0), ahead, np.inf)
-        merger = np.argmin(ahead, axis=2)
-        yield_gap = np.take_along_axis(ahead, merger[:, :, None], axis=2)[:, :, 0]
+        # Each ring's waiting mergers, in index order (so argmin's lowest-index rule picks
+        # the same merger), padded to the most any ring has: [b, i, w] is i to merger w.
+        B, N = x.shape
+        count = waiting.sum(axis=1)
+        wait = np.argsort(~waiting, axis=1, kind="stable")[:, :count.max()]
+        row0 = np.arange(B)[:, None] * N
+        ahead = _mod_ring(x.ravel()[wait + row0][:, None, :] - x[:, :, None], L,
+                          _on_ring(x, L)) - length
+        valid = np.arange(wait.shape[1]) < count[:, None]
+        ahead = np.where(valid[:, None, :] & (ahead > 0), ahead, np.inf)
+        nearest = np.argmin(ahead, axis=2)
+        yield_gap = np.take_along_axis(ahead, nearest[:, :, None], axis=2)[:, :, 0]
+        merger = wait.ravel()[nearest + np.arange(B)[:, None] * wait.shape[1]]
         yields = (lanes == scenario.num_lanes - 2) & (yield_gap < gap)
         leader = np.where(yields, merger, leader)
         gap = np.where(yields, yield_gap, gap)
     return leader, gap, at_end
+
+
+def _on_ring(positions_m: np.ndarray, ring_length_m: float) -> bool:
+    """Whether every position [m] lies in ``[0, ring_length_m)`` (see :func:`_mod_ring`)."""
+    return bool(positions_m.min() >= 0.0) and bool(positions_m.max() < ring_length_m)
+
+
+def _mod_ring(d: np.ndarray, ring_length_m: float, on_ring: bool) -> np.ndarray:
+    """``np.mod(d, L)`` to the bit for differences ``d`` [m] of two positions, without its
+    division where the positions are all in ``[0, L)`` (``on_ring``, :func:`_on_ring`):
+    then ``-L < d < L``, and the remainder is ``d`` (``+0.0`` for ``-0.0``) or, below 0,
+    ``d + L`` rounded once, as ``np.mod`` rounds it. Otherwise ``np.mod`` itself."""
+    if on_ring:
+        return np.where(d < 0.0, d + ring_length_m, d) + 0.0
+    return np.mod(d, ring_length_m)
 
 
 def _to_lane_end(positions_m, scenario: Scenario) -> np.ndarray:
@@ -108,14 +142,35 @@ def decision_period_steps(scenario: Scenario) -> int:
 
 
 def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: np.ndarray,
-                       deciders: np.ndarray, scenario: Scenario) -> np.ndarray:
+                       deciders: np.ndarray, scenario: Scenario,
+                       in_lane: tuple[np.ndarray, np.ndarray] | None = None,
+                       gaps: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+                       ) -> np.ndarray:
     """The lanes after this step's MOBIL decisions of the vehicles ``deciders`` ``(B, N)``.
 
-    A decider looks at both neighbour lanes (those that exist); it moves to the one with
-    the larger advantage if that lane's change is safe and pays (see
-    :class:`~carp_bench.scenarios.LaneChangeParams`). Returns a new ``(B, N)`` int array;
-    the inputs are not changed.
+    ``positions_m`` ``(B, N)`` [m] in ``[0, ring_length_m)``, ``speeds_mps`` ``(B, N)``
+    [m/s], ``lanes`` ``(B, N)`` int, ``deciders`` ``(B, N)`` bool: whose turn it is;
+    ``in_lane`` and ``gaps``: the :func:`lane_leaders` and :func:`lane_gaps` of this
+    state, if the caller has them already. A decider looks at both neighbour lanes (those
+    that exist); it moves to the one with the larger advantage if that lane's change is
+    safe and pays (see :class:`~carp_bench.scenarios.LaneChangeParams`). Returns a new
+    ``(B, N)`` int array; the inputs are not changed.
+
+    A decider's new leader and follower in a neighbour lane are found by binary search
+    in its ring's vehicles sorted by lane and position (:class:`_LaneIndex`), both
+    neighbour lanes of every decider in one set of array operations, and IDM
+    accelerations are computed for the vehicles the decisions weigh only; the decisions
+    and every float are those of the scan of the whole ring per decider that this
+    replaces (``tests/test_lanes_fast.py`` holds the two equal).
     """
+    return _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario,
+                               in_lane, gaps)[0]
+
+
+def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scenario,
+                        in_lane=None, gaps=None):
+    """:func:`mobil_lane_changes`, and ``(in_lane, gaps)`` of the lanes it returns where
+    it computed them (see :func:`_undo_overlaps`)."""
     sc, mobil = scenario, scenario.lane_change
     L, length = sc.ring_length_m, sc.vehicle_length_m
     x, v = positions_m, speeds_mps
@@ -124,78 +179,184 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     moving = v >= mobil.min_speed_mps
     if sc.merge_lane_m is not None:  # a merger must leave, even from rest
         moving |= lanes == sc.num_lanes - 1
-    b, i = np.nonzero(deciders & moving)
-    if len(b) == 0 or sc.num_lanes == 1:
-        return new_lanes
+    me = np.flatnonzero(deciders & moving)  # the deciders, as flat indices b * N + i
+    if len(me) == 0 or sc.num_lanes == 1:
+        return new_lanes, None
     # The order within each lane, a permutation: who follows whom; and what each vehicle
-    # reacts to now (that leader, a merge lane's end, a merger it yields to).
-    in_lane = lane_leaders(x, lanes, L)
-    leader = in_lane[0]
-    ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane)
-    accel = idm_acceleration(v, np.where(at_end, 0.0, np.take_along_axis(v, ahead, axis=1)),
-                             gap, sc.idm)
+    # reacts to now (that leader, a merge lane's end, a merger it yields to). Vehicles
+    # are flat indices ring * N + vehicle from here on (the same values, faster gathers).
+    if in_lane is None:
+        in_lane = lane_leaders(x, lanes, L)
+    ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane) if gaps is None else gaps
+    B, N = lanes.shape
+    row0 = np.arange(B)[:, None] * N
+    xf, vf, gap, at_end = x.ravel(), v.ravel(), gap.ravel(), at_end.ravel()
+    leader, ahead = (in_lane[0] + row0).ravel(), (ahead + row0).ravel()
     follower = np.empty_like(leader)
-    np.put_along_axis(follower, leader, np.broadcast_to(np.arange(lanes.shape[1]),
-                                                        leader.shape), axis=1)
+    follower[leader] = np.arange(B * N)
 
-    xc, vc, lc = x[b, i], v[b, i], lanes[b, i]
+    def accel(j):  # IDM acceleration now of vehicles j [m/s^2]
+        return idm_acceleration(vf[j], np.where(at_end[j], 0.0, vf[ahead[j]]), gap[j],
+                                sc.idm)
+
+    xc, vc, lc = xf[me], vf[me], lanes.ravel()[me]
     # The old follower's view once the changer has gone: the changer's leader ahead.
-    o = follower[b, i]
-    has_o = o != i
-    lead_c = leader[b, i]
-    o_gap_after = np.where(lead_c == o, L, np.mod(x[b, lead_c] - x[b, o], L)) - length
-    o_lead_v = v[b, lead_c]
+    o = follower[me]
+    has_o = o != me
+    lead_c = leader[me]
+    on_ring = _on_ring(x, L)
+    o_gap_after = np.where(lead_c == o, L,
+                           _mod_ring(xf[lead_c] - xf[o], L, on_ring)) - length
+    o_lead_v = vf[lead_c]
     if sc.merge_lane_m is not None:  # an old follower in the merge lane may see its end
-        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(x[b, o], sc), np.inf)
+        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(xf[o], sc), np.inf)
         o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
         o_gap_after = np.minimum(o_gap_after, o_end)
-    o_gain = np.where(has_o, idm_acceleration(v[b, o], o_lead_v, o_gap_after, sc.idm)
-                      - accel[b, o], 0.0)
-    rows_x, rows_v, rows_lane, rows_accel = x[b], v[b], lanes[b], accel[b]
-    fwd = np.mod(rows_x - xc[:, None], L)  # (M, N): from the changer forward to each
-    bwd = np.mod(xc[:, None] - rows_x, L)
-    best_gain = np.full(len(b), -np.inf)
-    best_lane = lc.copy()
-    for direction in (-1, 1):
-        target = lc + direction
-        exists = (target >= 0) & (target < sc.num_lanes)
-        if sc.merge_lane_m is not None:  # the merge lane is there only on its span
-            exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(xc, sc)
-        in_target = rows_lane == target[:, None]
-        any_there = in_target.any(axis=1)
-        m = np.arange(len(b))
-        nl = np.argmin(np.where(in_target, fwd, np.inf), axis=1)
-        nf = np.argmin(np.where(in_target, bwd, np.inf), axis=1)
-        lead_gap = np.where(any_there, fwd[m, nl] - length, L - length)
-        lead_v = np.where(any_there, rows_v[m, nl], vc)
-        if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
-            end = np.where(target == sc.num_lanes - 1, _to_lane_end(xc, sc), np.inf)
-            lead_v = np.where(end < lead_gap, 0.0, lead_v)
-            lead_gap = np.minimum(lead_gap, end)
-        c_gain = idm_acceleration(vc, lead_v, lead_gap, sc.idm) - accel[b, i]
-        n_gap = bwd[m, nf] - length
-        n_after = idm_acceleration(rows_v[m, nf], vc, n_gap, sc.idm)
-        n_gain = np.where(any_there, n_after - rows_accel[m, nf], 0.0)
-        # a new follower that yields to the changer already follows it: it has let it in
-        accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[b, nf] == i)
-        safe = exists & (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
-        gain = c_gain + mobil.politeness * (n_gain + o_gain)
-        take = safe & (gain > mobil.min_accel_gain_mps2) & (gain > best_gain)
-        best_gain = np.where(take, gain, best_gain)
-        best_lane = np.where(take, target, best_lane)
-    moved = best_lane != lc
-    new_lanes[b[moved], i[moved]] = best_lane[moved]
-    return undo_overlaps(x, new_lanes, lanes, sc)
+    # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
+    # M + k the same decider's lane to the right (+1); only rows of lanes that are
+    # there are worked out (a lane that is not there is never taken).
+    M = len(me)
+    target = np.concatenate((lc - 1, lc + 1))
+    exists = (target >= 0) & (target < sc.num_lanes)
+    if sc.merge_lane_m is not None:  # the merge lane is there only on its span
+        exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(np.tile(xc, 2), sc)
+    rows = np.flatnonzero(exists)
+    k = rows % M  # the decider of each row
+    rme, rx, rv, target = me[k], xc[k], vc[k], target[rows]
+    any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L,
+                                                    on_ring).nearest(rme, target)
+    lead_gap = np.where(any_there, lead_gap - length, L - length)
+    lead_v = np.where(any_there, vf[nl], rv)
+    if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
+        end = np.where(target == sc.num_lanes - 1, _to_lane_end(rx, sc), np.inf)
+        lead_v = np.where(end < lead_gap, 0.0, lead_v)
+        lead_gap = np.minimum(lead_gap, end)
+    n_gap = n_gap - length
+    # IDM accelerations, elementwise, in two calls: now (changers, old and new
+    # followers), and after the change (old follower, changer, new follower)
+    c_accel, o_accel, n_accel = np.split(accel(np.concatenate((me, o, nf))), [M, 2 * M])
+    o_after, c_after, n_after = np.split(idm_acceleration(
+        np.concatenate((vf[o], rv, vf[nf])), np.concatenate((o_lead_v, lead_v, rv)),
+        np.concatenate((o_gap_after, lead_gap, n_gap)), sc.idm), [M, M + len(rows)])
+    o_gain = np.where(has_o, o_after - o_accel, 0.0)
+    c_gain = c_after - c_accel[k]
+    n_gain = np.where(any_there, n_after - n_accel, 0.0)
+    # a new follower that yields to the changer already follows it: it has let it in
+    accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[nf] == rme)
+    safe = (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
+    gain = np.full(2 * M, -np.inf)
+    gain[rows] = c_gain + mobil.politeness * (n_gain + o_gain[k])
+    pays = np.zeros(2 * M, dtype=bool)
+    pays[rows] = safe & (gain[rows] > mobil.min_accel_gain_mps2)
+    # Left first; right where it pays more than left (or left does not pay at all).
+    left = pays[:M]
+    right = pays[M:] & (gain[M:] > np.where(left, gain[:M], -np.inf))
+    moved = left | right
+    new_lanes.reshape(-1)[me[moved]] = (lc + np.where(right, 1, -1))[moved]
+    return _undo_overlaps(x, new_lanes, lanes, sc)
+
+
+class _LaneIndex:
+    """The vehicles of a batch of rings in the order (ring, lane, position), to find the
+    nearest vehicles of a lane ahead of and behind a point by binary search.
+
+    ``positions_m`` ``(B, N)`` [m], ``lanes`` ``(B, N)`` ints in ``[0, num_lanes)``,
+    ``on_ring``: :func:`_on_ring` of the positions. Vehicles are flat indices ``ring * N
+    + vehicle``. Slot ``s`` of the order holds vehicle ``perm[s]`` with the int key
+    ``keys[s] = (ring * num_lanes + lane) * N + rank``, ``rank`` the dense rank of the
+    vehicle's position in its ring (equal positions, equal ranks): ``keys`` is sorted and
+    orders positions exactly as their floats compare. Lane ``l`` of ring ``r`` fills
+    slots ``start[r * num_lanes + l]`` up to ``start[r * num_lanes + l + 1]``.
+    """
+
+    def __init__(self, positions_m: np.ndarray, lanes: np.ndarray, num_lanes: int,
+                 ring_length_m: float, on_ring: bool) -> None:
+        x = positions_m
+        B, N = x.shape
+        row0 = np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
+        by_x = np.argsort(x, axis=1) + row0
+        x_sorted = x.ravel()[by_x]
+        dense = np.zeros((B, N), dtype=np.intp)
+        np.cumsum(x_sorted[:, 1:] != x_sorted[:, :-1], axis=1, out=dense[:, 1:])
+        self.rank = np.empty(B * N, dtype=np.intp)
+        self.rank[by_x] = dense
+        # (equal keys are equal positions in one lane: their order does not matter)
+        within = np.asarray(lanes, dtype=np.intp) * N + self.rank.reshape(B, N)
+        order = np.argsort(within, axis=1) + row0
+        self.keys = (within + row0 * num_lanes).ravel()[order.ravel()]
+        self.perm = order.ravel()
+        self.start = np.zeros(B * num_lanes + 1, dtype=np.intp)
+        np.cumsum(np.bincount((lanes + row0 // N * num_lanes).ravel(),
+                              minlength=B * num_lanes), out=self.start[1:])
+        self.x, self.lanes = x.ravel(), lanes
+        self.num_lanes, self.L, self.on_ring = num_lanes, ring_length_m, on_ring
+
+    def nearest(self, me: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, ...]:
+        """``(any_there, leader, follower, ahead_m, behind_m)`` ``(M,)`` of vehicles
+        ``me`` ``(M,)`` in lanes ``target`` ``(M,)`` (in ``[0, num_lanes)``): whether
+        that lane of the vehicle's ring holds a vehicle; the one that minimises ``(x_j -
+        x_i) mod L`` (ahead) and the one that minimises ``(x_i - x_j) mod L`` (behind),
+        the lowest index on a tie, as an ``argmin`` over the ring finds them (the ring's
+        vehicle 0 where the lane is empty); and those two minima [m] (meaningless where
+        the lane is empty)."""
+        x, L, N = self.x, self.L, self.lanes.shape[1]
+        ring0 = me - me % N
+        segment = ring0 // N * self.num_lanes + target
+        lo, hi = self.start[segment], self.start[segment + 1]
+        any_there = hi > lo
+        query = segment * N + self.rank[me]
+        # Ahead: the first at or after x_i in the lane, else (wrapping) the lane's first;
+        # behind: the last at or before x_i, else the lane's last (keys are ints: the
+        # last <= q is the one before the first >= q + 1).
+        a, p = np.split(np.searchsorted(self.keys, np.concatenate((query, query + 1))), 2)
+        p = p - 1
+        a = np.where(a == hi, lo, a)
+        p = np.where(p < lo, hi - 1, p)
+        # and the slots after (before) those in the lane's cyclic order
+        a2 = np.where(a + 1 == hi, lo, a + 1)
+        p2 = np.where(p == lo, hi - 1, p - 1)
+        slots = np.where(any_there, np.stack((a, p, a2, p2)), 0)
+        lead, follow, lead2, follow2 = np.where(any_there, self.perm[slots], ring0)
+        # (x_j - x_i) mod L does not decrease along the lane's cyclic order from x_i on
+        # (nor (x_i - x_j) mod L backwards), so the first slot holds the minimum; where
+        # the next slot holds it too (equal positions, or rounding at the wrap) argmin's
+        # lowest-index rule decides: those rows scan their ring.
+        xc = x[me]
+        ahead_m, behind_m, ahead2, behind2 = _mod_ring(
+            np.stack((x[lead] - xc, xc - x[follow], x[lead2] - xc, xc - x[follow2])), L,
+            self.on_ring)
+        tie = any_there & (hi - lo > 1) & ((ahead2 == ahead_m) | (behind2 == behind_m))
+        if tie.any():
+            rings, xt = me[tie] // N, xc[tie, None]
+            rows_x = x.reshape(-1, N)[rings]
+            in_target = self.lanes[rings] == target[tie, None]
+            lead[tie] = ring0[tie] + np.argmin(
+                np.where(in_target, np.mod(rows_x - xt, L), np.inf), axis=1)
+            follow[tie] = ring0[tie] + np.argmin(
+                np.where(in_target, np.mod(xt - rows_x, L), np.inf), axis=1)
+            ahead_m[tie] = np.mod(x[lead[tie]] - xc[tie], L)
+            behind_m[tie] = np.mod(xc[tie] - x[follow[tie]], L)
+        return any_there, lead, follow, ahead_m, behind_m
 
 
 def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
     """Undo the changes of vehicles that overlap a vehicle (or are overlapped) in their
-    new lane; repeat until none does (at worst every change of the step is undone)."""
+    new lane; repeat until none does (at worst every change of the step is undone).
+    ``x`` ``(B, N)`` positions [m], ``new_lanes`` and ``old_lanes`` ``(B, N)`` ints."""
+    return _undo_overlaps(x, new_lanes, old_lanes, scenario)[0]
+
+
+def _undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario):
+    """:func:`undo_overlaps`, and ``(in_lane, gaps)``, the :func:`lane_leaders` and
+    :func:`lane_gaps` of the lanes it returns where it computed them (``None`` where it
+    returns ``old_lanes``' values)."""
     while True:
         changed = new_lanes != old_lanes
         if not changed.any():
-            return new_lanes
-        leader, gap, _ = lane_gaps(x, new_lanes, scenario)
+            return new_lanes, None
+        in_lane = lane_leaders(x, new_lanes, scenario.ring_length_m)
+        gaps = lane_gaps(x, new_lanes, scenario, in_lane)
+        leader, gap, _ = gaps
         bad = gap <= 0.0  # i overlaps its leader: undo i if it changed, else the leader
         culprit = changed & bad
         hit = np.zeros_like(changed)
@@ -203,7 +364,7 @@ def undo_overlaps(x, new_lanes, old_lanes, scenario: Scenario) -> np.ndarray:
         hit[rows, leader[rows, cols]] = True
         culprit |= changed & hit
         if not culprit.any():
-            return new_lanes
+            return new_lanes, (in_lane, gaps)
         new_lanes = np.where(culprit, old_lanes, new_lanes)
 
 
@@ -220,13 +381,22 @@ def take_the_ramp(before_m: np.ndarray, positions_m: np.ndarray, lanes: np.ndarr
                   users: np.ndarray, scenario: Scenario) -> np.ndarray:
     """The lanes after ramp users in the lane beside the merge lane that passed its start
     this step (from ``before_m`` to ``positions_m``) moved into it; a move that would
-    overlap a vehicle there is skipped (that user goes round once more)."""
+    overlap a vehicle there is skipped (that user goes round once more).
+
+    ``before_m`` and ``positions_m`` ``(B, N)`` [m], ``lanes`` ``(B, N)`` ints, ``users``
+    ``(B, N)`` bool: who may take the merge lane now."""
+    return _take_the_ramp(before_m, positions_m, lanes, users, scenario)[0]
+
+
+def _take_the_ramp(before_m, positions_m, lanes, users, scenario: Scenario):
+    """:func:`take_the_ramp`, and ``(in_lane, gaps)`` of the lanes it returns where it
+    computed them (see :func:`_undo_overlaps`)."""
     start = scenario.merge_lane_m[0]
     ramp, main = scenario.num_lanes - 1, scenario.num_lanes - 2
     passed = np.mod(positions_m - start, scenario.ring_length_m) < np.mod(
         positions_m - before_m, scenario.ring_length_m)
     movers = users & passed & (lanes == main)
     if not movers.any():
-        return lanes
+        return lanes, None
     new = np.where(movers, ramp, lanes)
-    return undo_overlaps(positions_m, new, lanes, scenario)
+    return _undo_overlaps(positions_m, new, lanes, scenario)

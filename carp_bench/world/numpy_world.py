@@ -6,8 +6,8 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
-from carp_bench.world.lanes import (decision_period_steps, mobil_lane_changes, ramp_users,
-                                    take_the_ramp)
+from carp_bench.world.lanes import (_mobil_lane_changes, _take_the_ramp,
+                                    decision_period_steps, ramp_users)
 
 __all__ = ["NumpyRingWorld"]
 
@@ -68,26 +68,40 @@ class NumpyRingWorld(RingSimulation):
         else:
             self._v[active] = next_speeds_mps[active]
             self._x[active] = np.mod(self._x[active] + self._v[active] * dt, length)
+        self._state_changed()
         if self.multilane:
             self._change_lanes(np.ones(self.batch_size, dtype=bool) if active is None
                                else np.asarray(active, dtype=bool), before)
-        self._state_changed()
 
     @property
     def _ramp_on(self) -> bool:
         return self.multilane and self.scenario.ramp_share > 0
 
     def _change_lanes(self, active: np.ndarray, before: np.ndarray | None) -> None:
+        """The lane changes after the move of the rings ``active`` ``(B,)`` (their
+        positions ``before`` it ``(B, N)`` [m], ``None`` without ramp users). MOBIL takes
+        the leaders of the moved state from the cache, and the leaders of the lanes after
+        each change (computed to check it) go into the cache for what comes next."""
         if before is not None:
-            new = take_the_ramp(before, self._x, self._lane, self._ramp & active[:, None],
-                                self.scenario)
-            self.lane_changes += (new != self._lane).sum(axis=1)
-            self._lane[...] = new
+            self._set_lanes(*_take_the_ramp(before, self._x, self._lane,
+                                            self._ramp & active[:, None], self.scenario))
         self._steps[active] += 1
         turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
         deciders = turn & active[:, None] & ~self._keep
         if not deciders.any():
             return
-        new = mobil_lane_changes(self._x, self._v, self._lane, deciders, self.scenario)
-        self.lane_changes += (new != self._lane).sum(axis=1)
-        self._lane[...] = new
+        self._set_lanes(*_mobil_lane_changes(self._x, self._v, self._lane, deciders,
+                                             self.scenario, self._in_lane(),
+                                             self._lane_leaders()))
+
+    def _set_lanes(self, new: np.ndarray, leaders) -> None:
+        """Take the lanes ``new`` ``(B, N)``, counting each ring's changes; ``leaders``:
+        their ``(in_lane, gaps)`` (:func:`~carp_bench.world.lanes.lane_leaders`,
+        :func:`~carp_bench.world.lanes.lane_gaps`) at the current positions, or None."""
+        changes = (new != self._lane).sum(axis=1)
+        if changes.any():
+            self.lane_changes += changes
+            self._lane[...] = new
+            self._state_changed()
+            if leaders is not None:
+                self._derived = {"in_lane": leaders[0], "lane_leaders": leaders[1]}
