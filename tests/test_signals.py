@@ -76,11 +76,11 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
     out, reference = tmp_path / "osl.json", tmp_path / "reference.json"
     partial = tmp_path / "osl.json.partial.jsonl"
 
-    def command(result: Path) -> list[str]:
+    def command(result: Path, workers: int = 2) -> list[str]:
         return [sys.executable, "-m", "carp_bench", "submit", "--builtin", "osl",
                 "--episodes", "100", "--hold-steps", "50", "--executor", "local",
-                "--workers", "2", "--leaderboard-dir", str(tmp_path / "lb"), "--no-progress",
-                "--out", str(result)]
+                "--workers", str(workers), "--leaderboard-dir", str(tmp_path / "lb"),
+                "--no-progress", "--out", str(result)]
 
     start = time.perf_counter()
     subprocess.run(command(reference), cwd=tmp_path, env=env, check=True, capture_output=True,
@@ -141,8 +141,11 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
     if _batches(partial) == 0:
         # The random moments above may all have come before any batch was done (a fast,
         # idle machine): one more Ctrl-C, once a batch is in the partial file, so that the
-        # resume below is always exercised.
-        proc = subprocess.Popen(command(out), cwd=tmp_path, env=env,
+        # resume below is always exercised. One worker: with two, batches are written in
+        # order, so a slow first batch lands together with the rest and the run may be over
+        # by then; one at a time, three batches are still to run when the first lands. (The
+        # resume below runs with two workers: the result must not depend on that.)
+        proc = subprocess.Popen(command(out, workers=1), cwd=tmp_path, env=env,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         deadline = time.perf_counter() + 60
         while _batches(partial) == 0 and proc.poll() is None and time.perf_counter() < deadline:
