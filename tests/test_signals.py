@@ -141,18 +141,27 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
     if _batches(partial) == 0:
         # The random moments above may all have come before any batch was done (a fast,
         # idle machine): one more Ctrl-C, once a batch is in the partial file, so that the
-        # resume below is always exercised. One worker: with two, batches are written in
-        # order, so a slow first batch lands together with the rest and the run may be over
-        # by then; one at a time, three batches are still to run when the first lands. (The
-        # resume below runs with two workers: the result must not depend on that.)
-        proc = subprocess.Popen(command(out, workers=1), cwd=tmp_path, env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        deadline = time.perf_counter() + 60
-        while _batches(partial) == 0 and proc.poll() is None and time.perf_counter() < deadline:
-            time.sleep(0.005)
-        proc.send_signal(signal.SIGINT)
-        proc.wait(timeout=10)
-        assert not out.exists(), "the run finished within milliseconds of its first batch"
+        # resume below is always exercised. One worker, so that three batches are still to
+        # run when the first lands (the resume below runs with two: the result must not
+        # depend on that). In CI, after the Ray and penetration tests, such a run was once
+        # over before the signal came (cause not found); it is then tried again.
+        interrupted = False
+        for retry in range(3):
+            proc = subprocess.Popen(command(out, workers=1), cwd=tmp_path, env=env,
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            deadline = time.perf_counter() + 60
+            while _batches(partial) == 0 and proc.poll() is None and time.perf_counter() < deadline:
+                time.sleep(0.005)
+            seen = _batches(partial)
+            proc.send_signal(signal.SIGINT)
+            stdout, stderr = proc.communicate(timeout=10)
+            if not out.exists():
+                interrupted = True
+                break
+            out.unlink()
+        assert interrupted, (f"three runs finished before a Ctrl-C after their first "
+                                  f"batch (batches seen: {seen}); stdout: {stdout[-600:]} "
+                                  f"stderr: {stderr[-600:]}")
         assert proc.returncode in (130, -signal.SIGINT) and _batches(partial) >= 1
     kept = _batches(partial)
     done = subprocess.run(command(out), cwd=tmp_path, env=env, capture_output=True, text=True,
