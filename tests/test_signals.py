@@ -54,6 +54,14 @@ def _alive(procs: dict[int, str]) -> list[int]:
             if pid in table and table[pid][2] == start and table[pid][1] != "Z"]
 
 
+def _default_sigint() -> None:
+    """In the child before it runs Python: Ctrl-C's default action. A shell that starts a
+    job in the background without job control (``cmd &`` in a script, as a CI runner or
+    ``nohup`` may) makes it ignore SIGINT, the child inherits that, and Python then leaves
+    SIGINT ignored, so the test's Ctrl-C would not reach the run it interrupts."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _batches(partial: Path) -> int:
     if not partial.exists():
         return 0
@@ -76,11 +84,11 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
     out, reference = tmp_path / "osl.json", tmp_path / "reference.json"
     partial = tmp_path / "osl.json.partial.jsonl"
 
-    def command(result: Path, workers: int = 2) -> list[str]:
+    def command(result: Path) -> list[str]:
         return [sys.executable, "-m", "carp_bench", "submit", "--builtin", "osl",
                 "--episodes", "100", "--hold-steps", "50", "--executor", "local",
-                "--workers", str(workers), "--leaderboard-dir", str(tmp_path / "lb"),
-                "--no-progress", "--out", str(result)]
+                "--workers", "2", "--leaderboard-dir", str(tmp_path / "lb"), "--no-progress",
+                "--out", str(result)]
 
     start = time.perf_counter()
     subprocess.run(command(reference), cwd=tmp_path, env=env, check=True, capture_output=True,
@@ -93,7 +101,7 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
         before = _batches(partial)
         log = tmp_path / f"stderr-{attempt}.txt"
         with open(log, "w") as stderr:
-            proc = subprocess.Popen(command(out), cwd=tmp_path, env=env,
+            proc = subprocess.Popen(command(out), cwd=tmp_path, env=env, preexec_fn=_default_sigint,
                                     stdout=subprocess.DEVNULL, stderr=stderr)
         tree: dict[int, str] = {}
         start_try = time.perf_counter()
@@ -141,27 +149,15 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
     if _batches(partial) == 0:
         # The random moments above may all have come before any batch was done (a fast,
         # idle machine): one more Ctrl-C, once a batch is in the partial file, so that the
-        # resume below is always exercised. One worker, so that three batches are still to
-        # run when the first lands (the resume below runs with two: the result must not
-        # depend on that). In CI, after the Ray and penetration tests, such a run was once
-        # over before the signal came (cause not found); it is then tried again.
-        interrupted = False
-        for retry in range(3):
-            proc = subprocess.Popen(command(out, workers=1), cwd=tmp_path, env=env,
-                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-            deadline = time.perf_counter() + 60
-            while _batches(partial) == 0 and proc.poll() is None and time.perf_counter() < deadline:
-                time.sleep(0.005)
-            seen = _batches(partial)
-            proc.send_signal(signal.SIGINT)
-            stdout, stderr = proc.communicate(timeout=10)
-            if not out.exists():
-                interrupted = True
-                break
-            out.unlink()
-        assert interrupted, (f"three runs finished before a Ctrl-C after their first "
-                                  f"batch (batches seen: {seen}); stdout: {stdout[-600:]} "
-                                  f"stderr: {stderr[-600:]}")
+        # resume below is always exercised.
+        proc = subprocess.Popen(command(out), cwd=tmp_path, env=env, preexec_fn=_default_sigint,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.perf_counter() + 60
+        while _batches(partial) == 0 and proc.poll() is None and time.perf_counter() < deadline:
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=10)
+        assert not out.exists(), "the run finished within milliseconds of its first batch"
         assert proc.returncode in (130, -signal.SIGINT) and _batches(partial) >= 1
     kept = _batches(partial)
     done = subprocess.run(command(out), cwd=tmp_path, env=env, capture_output=True, text=True,
@@ -215,7 +211,8 @@ def test_workers_of_a_parent_killed_with_sigkill_exit_by_themselves(tmp_path):
     cmd = [sys.executable, "-m", "carp_bench", "submit", str(sub), "--trust-code",
            "--episodes", "50", "--hold-steps", "50", "--executor", "local", "--workers", "2",
            "--no-progress", "--out", str(tmp_path / "slow.json")]
-    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen(cmd, cwd=tmp_path, env=env, preexec_fn=_default_sigint,
+                            stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     tree: dict[int, str] = {}
     partial = tmp_path / "slow.json.partial.jsonl"
