@@ -354,3 +354,61 @@ def test_dti_trait_term_is_the_weighted_error_of_the_first_latent_coordinate():
     mu = model.enc(x)[0][:, 0]
     assert float(supervised - plain) == pytest.approx(float(2.5 * ((mu - trait) ** 2).mean()), rel=1e-5)
     assert float(supervised - plain) > 0
+
+
+def test_dti_dataset_advice_is_the_base_plus_one_residual_per_episode(tmp_path):
+    """The dataset's advice (the window's last feature, times v_max) is the base PCP's 8 m/s
+    plus a constant residual per episode drawn from the integers in [-R, R]: several
+    values across episodes, one within each; with R = 0, the base alone (the paper's)."""
+    from carp_bench.baselines import PCPAdvisor
+    from carp_bench.training.dti import generate_dataset
+
+    base = PCPAdvisor(load_mlp(_constant_base(tmp_path) / "policy.safetensors"), TINY)
+
+    def advice_by_episode(spread):
+        cfg = DTIConfig(trait="offset", hold_steps=100, scenario=TINY, episodes_per_value=2,
+                        window=2, advice_residual_mps=spread)
+        data = generate_dataset(cfg, base)
+        advice = data["windows"][:, -1, 3] * TINY.v_max_mps
+        later = np.ones(len(advice), dtype=bool)  # the first hold has no previous advice
+        for e in np.unique(data["episodes"]):
+            later[np.flatnonzero(data["episodes"] == e)[0]] = False
+        return {int(e): np.unique(np.round(advice[later & (data["episodes"] == e)], 4))
+                for e in np.unique(data["episodes"])}
+
+    spread = advice_by_episode(3.0)
+    assert all(len(v) == 1 for v in spread.values())  # one residual per episode
+    residuals = np.array([v[0] for v in spread.values()]) - 8.0
+    np.testing.assert_allclose(residuals, np.round(residuals), atol=1e-4)
+    assert residuals.min() >= -3 and residuals.max() <= 3 and len(np.unique(residuals)) >= 3
+    assert {float(v[0]) for v in advice_by_episode(0.0).values()} == {8.0}
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is -?infinity")
+def test_a_residual_run_can_start_from_another_runs_checkpoint(tmp_path):
+    """``start_from`` copies the checkpoint's whole policy (actor, critic, exploration std)
+    into the new run's model before it trains, also across hold lengths; a checkpoint
+    whose observation differs (TA-RP's into RP) is refused, naming the parameter."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from carp_bench.training.rl import _model, _start_from, make_env, train_rl
+
+    base = str(_constant_base(tmp_path))
+    cfg = ResidualConfig(variant="ta-rp", hold_steps=100, scenario=TINY, base_path=base,
+                         num_envs=2, total_timesteps=2 * 6, eval_episodes=0, batch_size=12)
+    train_rl(cfg, tmp_path / "runs", progress=False)
+    ckpt = tmp_path / "runs" / "ta-rp" / "d100" / "seed0" / "checkpoint.zip"
+    source = PPO.load(ckpt).policy.state_dict()
+    other = ResidualConfig(variant="ta-rp", hold_steps=50, seed=3, scenario=TINY,
+                           base_path=base, num_envs=2, log_std_init=2.0)
+    model = _model(other, make_env(other), None)
+    assert not torch.equal(model.policy.log_std, source["log_std"])
+    _start_from(model, ckpt)
+    for name, tensor in model.policy.state_dict().items():
+        assert torch.equal(tensor, source[name]), name
+    rp = ResidualConfig(variant="rp", hold_steps=100, scenario=TINY, base_path=base, num_envs=2)
+    with pytest.raises(ValueError, match="start_from="):
+        _start_from(_model(rp, make_env(rp), None), ckpt)
+    with pytest.raises(ValueError, match="start_from="):
+        _start_from(model, tmp_path / "missing.zip")

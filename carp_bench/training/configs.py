@@ -169,6 +169,13 @@ class ResidualConfig(RLConfig):
     log_std_init: float | None = None
     """Initial log std of the gSDE exploration (``offset`` head); ``None`` = the variant's
     recipe."""
+    start_from: str | None = None
+    """An SB3 checkpoint (``checkpoint.zip`` of a run of the same variant, at another hold
+    length) whose policy this run starts from: actor, critic and exploration std; the
+    optimiser starts afresh. ``None`` = a fresh policy. A curriculum over hold lengths: the
+    observation and the action do not depend on delta, and a policy learned at delta = 50
+    (60 decisions an episode) is a start at delta = 100 that a fresh policy with half as
+    many decisions an episode does not reach (see ``ScratchBudget.start_from``)."""
     init_spread_mps: float | None = None
     """Unused by the ``offset`` head (it starts at a residual near 0, the base's advice).
     With the ``logits`` head: ``None`` = SB3's near-uniform init; a number = the
@@ -204,6 +211,14 @@ class DTIConfig:
     base_path: str | None = None
     """Folder of the PCP giving the advice; ``None`` = the shipped ``pcp-osl`` of this
     delta (the residuals' base, so PeRP's encoders see the advice they will see)."""
+    advice_residual_mps: float = 8.0
+    """Each dataset episode's advice is the base PCP's plus a constant residual drawn
+    uniformly from the integers in ``[-R, R]`` m/s (seeded per episode). ADDED; 0 is the
+    paper's dataset (the base PCP's advice alone). Under one advice for every episode the
+    ego's speed alone tells the offset, so the encoder learns ``v_ego - 7.5`` rather than
+    ``v_ego - advice``; under PeRP's own, varying advice that latent is then wrong (a
+    linear read-out of it, advised as ``v* - m_hat``, scored CF 2.2 at delta = 100).
+    R = 8 covers the residuals ``v* - m - a_PC`` that the oracle would give."""
     episodes_per_value: int = 40
     """Episodes per trait value (equal counts). CHANGED from the paper's 100 000
     trajectories in all: each episode yields one window per hold, about 50 at delta=50,

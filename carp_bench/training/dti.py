@@ -57,11 +57,14 @@ def _traits(trait: str, value: float) -> DriverTraits:
 
 
 class _RecordingAdvisor:
-    """The base PCP's advice, recording each hold's window of hold-boundary features (what
-    PeRP's observer feeds the encoder at run time) as the runner calls it."""
+    """The base PCP's advice plus each episode's constant residual [m/s] (clipped to
+    ``[0, A_max]``), recording each hold's window of hold-boundary features (what PeRP's
+    observer feeds the encoder at run time) as the runner calls it."""
 
-    def __init__(self, base: PCPAdvisor, window: int, scenario) -> None:
+    def __init__(self, base: PCPAdvisor, window: int, scenario,
+                 residuals_mps: np.ndarray) -> None:
         self.base, self.window, self.scenario = base, window, scenario
+        self.residuals_mps = np.asarray(residuals_mps, dtype=float)
         self.windows: list[np.ndarray] = []
 
     def reset(self, num_envs: int) -> None:
@@ -69,15 +72,17 @@ class _RecordingAdvisor:
 
     def advise(self, obs: np.ndarray) -> np.ndarray:
         self.windows.append(self.history.push(obs).astype(np.float32))
-        advice = self.base.advise(obs)
+        advice = np.clip(self.base.advise(obs) + self.residuals_mps, 0.0,
+                         self.scenario.max_advice_mps)
         self.history.record(advice)
         return advice
 
 
 def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
                      batch_size: int = 140) -> dict[str, np.ndarray]:
-    """``{"windows" (N, T, 4), "labels" (N,), "episodes" (N,)}`` under the PCP's advice,
-    simulated by :func:`carp_bench.runner.run_episodes` in batches of ``batch_size``."""
+    """``{"windows" (N, T, 4), "labels" (N,), "episodes" (N,)}`` under the PCP's advice
+    plus a per-episode residual (``cfg.advice_residual_mps``), simulated by
+    :func:`carp_bench.runner.run_episodes` in batches of ``batch_size``."""
     from carp_bench.runner import EpisodeSpec, run_episodes
 
     scenario = get_scenario(cfg.scenario)
@@ -87,10 +92,12 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)
     seeds = np.random.SeedSequence([cfg.seed, 7]).generate_state(len(labels))
+    spread = int(round(cfg.advice_residual_mps))
+    residuals = np.random.default_rng([cfg.seed, 17]).integers(-spread, spread + 1, len(labels))
     windows, ys, eps = [], [], []
     for start in range(0, len(labels), batch_size):
         idx = np.arange(start, min(start + batch_size, len(labels)))
-        recorder = _RecordingAdvisor(base, cfg.window, scenario)
+        recorder = _RecordingAdvisor(base, cfg.window, scenario, residuals[idx])
         records = run_episodes(recorder, scenario, cfg.hold_steps,
                                [EpisodeSpec(int(i), int(seeds[i]), _traits(cfg.trait, labels[i]))
                                 for i in idx])

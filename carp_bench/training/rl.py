@@ -179,6 +179,20 @@ def _init_policy(model, cfg) -> None:
         net.bias.copy_(torch.as_tensor(initial_logits(cfg), dtype=net.bias.dtype))
 
 
+def _start_from(model, checkpoint: Path) -> None:
+    """Copy the policy (actor, critic, exploration std) of ``checkpoint`` into ``model``."""
+    if not checkpoint.is_file():
+        raise ValueError(f"start_from={str(checkpoint)!r} is not a file; allowed: the "
+                         "checkpoint.zip of a run of the same variant")
+    source = model.__class__.load(checkpoint, device="cpu")
+    if (source.observation_space.shape != model.observation_space.shape
+            or source.action_space != model.action_space):
+        raise ValueError(f"start_from={str(checkpoint)!r} observes {source.observation_space} "
+                         f"and acts in {source.action_space}; allowed: a run with "
+                         f"{model.observation_space} and {model.action_space}")
+    model.policy.load_state_dict(source.policy.state_dict())
+
+
 def _holds(cfg) -> int:
     return -(-get_scenario(cfg.scenario).horizon_steps // cfg.hold_steps)
 
@@ -266,6 +280,8 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
         model = algo.load(ckpt, env=env, tensorboard_log=tb)
     else:
         model = _model(cfg, env, tb)
+        if getattr(cfg, "start_from", None):
+            _start_from(model, Path(cfg.start_from))
     done_steps = model.num_timesteps
     callback = _Progress(cfg.total_timesteps, run, cfg.checkpoint_every, cfg.reward_scale,
                          progress)
