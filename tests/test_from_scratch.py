@@ -54,6 +54,22 @@ def test_residual_budgets_give_every_hold_length_the_same_decisions():
     assert SHIPPED_BUDGET.updates("ta-rp", 100) == 2 * SHIPPED_BUDGET.informed_updates
 
 
+def test_the_curriculum_starts_a_later_hold_from_the_first_holds_best_run(tmp_path):
+    """A curriculum variant at a later hold length starts from the checkpoint of its best
+    run (by validation) at the first hold length; the first hold length and the other
+    variants start afresh."""
+    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET, _curriculum_start
+
+    assert SHIPPED_BUDGET.curriculum == ("ta-rp",)
+    state = {"done": {"ta-rp-d50": {"best": "seed3"}, "rp-d50": {"best": "seed0"}}}
+    holds = (50, 70, 100)
+    for d in (70, 100):
+        assert _curriculum_start(tmp_path, state, "ta-rp", d, holds, SHIPPED_BUDGET) == (
+            tmp_path / "runs" / "ta-rp" / "d50" / "seed3" / "checkpoint.zip")
+        assert _curriculum_start(tmp_path, state, "rp", d, holds, SHIPPED_BUDGET) is None
+    assert _curriculum_start(tmp_path, state, "ta-rp", 50, holds, SHIPPED_BUDGET) is None
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory):
     """One tiny run from scratch (δ = 100), interrupted before its RP step and resumed,

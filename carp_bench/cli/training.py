@@ -48,6 +48,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--episodes-per-value", type=int, default=None, help="dti: dataset size")
     p.add_argument("--base", type=str, default=None,
                    help="folder of the base PCP (default: the shipped one of this delta)")
+    p.add_argument("--start-from", type=str, default=None,
+                   help="rp, ta-rp, perp: the checkpoint.zip of a run of the same variant (e.g. at "
+                        "another δ) whose policy this run starts from")
     p.add_argument("--run-dir", type=Path, default=Path("runs"),
                    help="checkpoints and logs (default runs/, gitignored)")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
@@ -114,7 +117,8 @@ def _run_train(args) -> int:
         elif args.what == "pcp-osl":
             cfg = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS, **kw)
         else:
-            cfg = ResidualConfig(variant=args.what, base_path=args.base, **kw)
+            cfg = ResidualConfig(variant=args.what, base_path=args.base,
+                                 start_from=args.start_from, **kw)
         holds = cfg.n_steps or -(-3000 // cfg.hold_steps)
         updates = args.updates or _shipped_updates(args.what, cfg.hold_steps)
         cfg.total_timesteps = updates * cfg.num_envs * holds

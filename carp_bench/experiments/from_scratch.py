@@ -8,10 +8,11 @@
    residuals' base (see :data:`carp_bench.baselines.RESIDUAL_BASE`);
 3. the two DTI models (reaction time, offset) on episodes under ``pcp-osl``'s advice
    (``DIR/dti-reaction/d<δ>/``, ``DIR/dti-offset/d<δ>/``);
-4. the residuals RP, TA-RP and PeRP over ``pcp-osl`` (PeRP with those DTI models), each
-   folder self-contained: its base PCP (``base/``) and DTI models (``dti-*/``) copied in
-   and named relative to it in ``config.json``, so ``carp-bench evaluate DIR/rp`` and
-   ``carp-bench submit DIR/rp`` take it as it is;
+4. the residuals RP, TA-RP and PeRP over ``pcp-osl`` (PeRP with those DTI models; at a
+   longer hold, the variants of :attr:`ScratchBudget.curriculum` start from their policy
+   of the first hold length), each folder self-contained: its base PCP (``base/``) and
+   DTI models (``dti-*/``) copied in and named relative to it in ``config.json``, so
+   ``carp-bench evaluate DIR/rp`` and ``carp-bench submit DIR/rp`` take it as it is;
 
 and finally scores everything on Table 1's episodes (run seed 0, sampled traits) beside
 the references. Training checkpoints and logs go to ``DIR/runs/``; nothing is written
@@ -62,6 +63,15 @@ class ScratchBudget:
     #: :meth:`updates`): they climb a narrow peak of R_RP and keep gaining up to 300
     #: (TA-RP at delta=50: CF 6.43 after 100).
     informed_updates: int = 300
+    #: Residual variants whose runs at the later hold lengths start from their best run at
+    #: the first (``ResidualConfig.start_from``: a curriculum over hold lengths). TA-RP:
+    #: trained afresh at delta = 100 it scored 6.45 on the board against a threshold of
+    #: 6.45; its delta = 50 policy scores 6.66 there as it is, and 6.98 fine-tuned for half
+    #: the budget (70 fresh episodes, oracle 6.59). PeRP's DTI latents differ between hold
+    #: lengths (its delta = 50 policy scores 5.76 / 5.45 at 70 / 100), so it starts afresh.
+    curriculum: tuple[str, ...] = ("ta-rp",)
+    #: Share of :meth:`updates` that a run started from the first hold length trains.
+    curriculum_share: float = 0.5
     #: Residual seeds (RP, TA-RP, PeRP); the best on validation CF is kept.
     residual_seeds: tuple[int, ...] = (0,)
     #: World of the training rings: ``numba`` (the same trajectories as numpy, about 3x
@@ -151,7 +161,7 @@ def _train_dti(out: Path, trait: str, d: int, budget: ScratchBudget, progress: b
 
 
 def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
-                    progress: bool) -> dict:
+                    progress: bool, start_from: Path | None = None) -> dict:
     from carp_bench.training.configs import ResidualConfig
     from carp_bench.training.rl import export_self_contained, select_best, train_rl
 
@@ -161,14 +171,28 @@ def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
     for seed in budget.residual_seeds:
         cfg = ResidualConfig(variant=variant, hold_steps=d, seed=seed, num_envs=budget.num_envs,
                              base_path=str(base), dti_paths=dti,
-                             eval_episodes=budget.validation_episodes, backend=_backend(budget))
-        cfg.total_timesteps = _timesteps(budget.updates(variant, d), cfg.num_envs, d, cfg.n_steps)
+                             eval_episodes=budget.validation_episodes, backend=_backend(budget),
+                             start_from=str(start_from) if start_from else None)
+        updates = budget.updates(variant, d)
+        if start_from is not None:
+            updates = max(1, round(updates * budget.curriculum_share))
+        cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
         runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
     res = select_best(runs)
     # Self-contained: the base PCP and the DTI models inside the folder, named relative
     # to it, so the folder is a complete (and hashable) leaderboard submission.
     export_self_contained(Path(res["path"]), out / variant / f"d{d}", base, dti)
     return {"best": Path(res["path"]).name, "validation_cf": res["validation"].get("cf")}
+
+
+def _curriculum_start(out: Path, state: dict, variant: str, d: int, holds, budget: ScratchBudget
+                      ) -> Path | None:
+    """The checkpoint a curriculum variant starts from at ``d``: its best run at the first
+    hold length; ``None`` at the first hold length and for other variants."""
+    if variant not in budget.curriculum or d == holds[0]:
+        return None
+    best = state["done"][f"{variant}-d{holds[0]}"]["best"]
+    return out / "runs" / variant / f"d{holds[0]}" / best / "checkpoint.zip"
 
 
 def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:
@@ -243,7 +267,8 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
             elif what == "score":
                 result = _score(out, holds, budget, False)
             else:
-                result = _train_residual(out, what, d, budget, False)
+                result = _train_residual(out, what, d, budget, False,
+                                         _curriculum_start(out, state, what, d, holds, budget))
             result["seconds"] = round(time.perf_counter() - start, 1)
             state["done"][key] = result
             _save_state(state_path, state)

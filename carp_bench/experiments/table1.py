@@ -165,16 +165,20 @@ _DESCRIPTIONS = {
            "carp-bench train rp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
-              "(offset + 7.5) / 15): an oracle. Learner as RP's, initial log std -1.",
+              "(offset + 7.5) / 15): an oracle. Learner as RP's, initial log std -1; at "
+              "delta = 70 and 100 it starts from its delta = 50 policy (a curriculum over "
+              "hold lengths) and trains half the decisions.",
               "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
              "(dti-reaction, dti-offset) over the last 8 hold-boundary observations. Learner "
-             "as TA-RP's.",
+             "as RP's, initial log std -1.5.",
              "carp-bench train perp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
-                     "(PC state, previous advice) of drivers under the shipped pcp-osl's advice; "
+                     "(PC state, previous advice) of drivers under the shipped pcp-osl's advice "
+                     "plus a constant residual per episode drawn from -8..8 m/s "
+                     "(DTIConfig.advice_residual_mps); "
                      "reaction time varies (2..6 s, equal counts), offset fixed at 0. The "
                      "latent's first coordinate is also fitted to the standardised true trait "
                      "(DTIConfig.beta_trait = 1; the paper's VAE is unsupervised).",
@@ -195,6 +199,15 @@ def _updates(config: dict) -> int | None:
     return round(config["total_timesteps"] / (config["num_envs"] * holds))
 
 
+def _start_from(config: dict) -> str:
+    """The ``--start-from`` option of a run that started from another run's checkpoint,
+    with the checkpoint named as ``carp-bench train`` writes it (``runs/<name>/d<δ>/...``)."""
+    start = config.get("start_from")
+    if not start:
+        return ""
+    return " --start-from " + "/".join(["runs", *Path(start).parts[-4:]])
+
+
 def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -> list[Path]:
     """A README per shipped baseline (what it is, how it was trained, its scores)."""
     from carp_bench.baselines import baseline_dir
@@ -210,7 +223,8 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -
             cfg_path = baseline_dir(name, d) / "config.json"
             config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
             secs = config.get("train_seconds")
-            lines.append(f"| {d} | `{command.format(d=d, updates=_updates(config))}` | "
+            run = command.format(d=d, updates=_updates(config)) + _start_from(config)
+            lines.append(f"| {d} | `{run}` | "
                          f"{'-' if secs is None else f'{secs / 60:.1f} min'} |")
         if name in ours:
             lines += ["", f"## Scores on carp/Ring-v0 ({episodes} episodes, run seed {seed}, "

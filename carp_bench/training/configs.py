@@ -119,8 +119,10 @@ RESIDUAL_RECIPES = {
                log_std_init=-0.5),
     "ta-rp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
                   log_std_init=-1.0),
+    # PeRP explores less: 70 fresh episodes vs adaptive-offset, DTI of advice_residual_mps=8,
+    # log std -1.5 / -1: delta=70 6.44 / 6.33 (adaptive 6.33); delta=50 6.81 (6.34) at -1.5.
     "perp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
-                 log_std_init=-1.0),
+                 log_std_init=-1.5),
 }
 
 
