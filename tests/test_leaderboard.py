@@ -178,6 +178,48 @@ def test_verify_with_rescore_catches_edited_records_with_consistent_aggregates(
     assert [n for n, ok, _ in report.checks if not ok] == ["re-scored records match"]
 
 
+def test_verify_episodes_per_batch_rescores_the_first_episodes_of_each_batch(mlp_sub, reference):
+    """Episodes 0 and 3 (the first of each batch of three), run as batches of one, give
+    the records stored from the batches of three."""
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    episodes_per_batch=1)
+    assert report.ok, str(report)
+    assert "(2 of 2 batches; the first 1 episode(s) of each, 2 in all)" in str(report)
+    assert "bit-identical" in str(report)
+
+
+@pytest.mark.parametrize("episode", [0, 3])
+def test_verify_episodes_per_batch_catches_a_tampered_episode_record(mlp_sub, reference,
+                                                                     tmp_path, episode):
+    """A forged record of a re-scored episode (the first of its batch), with aggregates
+    recomputed to match, fails the re-score check."""
+    from carp_bench.leaderboard.scorer import recompute_aggregates
+
+    data = read(reference)
+    data["episodes"][episode]["mu"] += 0.25
+    for h, agg in recompute_aggregates(data, tiny_protocol()).items():
+        data["results"][h]["aggregates"] = agg  # a careful forger
+    bad = tmp_path / "forged.json"
+    bad.write_text(dumps_result(data))
+    report = verify(bad, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    episodes_per_batch=1)
+    assert not report.ok
+    assert [n for n, ok, _ in report.checks if not ok] == [
+        "re-scored records match (2 of 2 batches; the first 1 episode(s) of each, 2 in all)"]
+    assert f"[{episode // 3}].mu" in str(report), str(report)
+
+
+def test_verify_cli_takes_episodes_per_batch(mlp_sub, reference, capsys):
+    from carp_bench.cli import main
+
+    args = ["verify", str(reference), "--submission", str(mlp_sub), "--executor", "serial"]
+    with pytest.raises(SystemExit):
+        main(args + ["--episodes-per-batch", "0"])
+    assert "--episodes-per-batch: '0' is invalid; allowed: an int >= 1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="episodes_per_batch=0 is invalid"):
+        verify(reference, submission=mlp_sub, protocol=tiny_protocol(), episodes_per_batch=0)
+
+
 def _committed_results():
     return sorted(p for p in BOARD.rglob("*.json") if "submissions" not in p.parts)
 
@@ -205,11 +247,14 @@ def test_committed_results_verify_without_rescore(path):
 @pytest.mark.slow
 @pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
 def test_committed_results_verify_with_rescore(path, monkeypatch):
-    """Re-score one batch per hold length of every committed result (the first and so
-    the same every time); `carp-bench verify` without --sample re-scores all of them."""
+    """Re-score the first episode of the first batch per hold length of every committed
+    result (the same every time), alone, against its stored record; `carp-bench verify`
+    without --sample and --episodes-per-batch re-scores every batch in full. That the
+    local worker processes give the same records as this process is tested above."""
     monkeypatch.chdir(REPO)
-    report = verify(path, rescore=True, executor="local", sample=1)
+    report = verify(path, rescore=True, executor="serial", sample=1, episodes_per_batch=1)
     assert report.ok, str(report)
+    assert "the first 1 episode(s) of each" in str(report)
     assert "bit-identical" in str(report) or "within" in str(report)
 
 
@@ -232,6 +277,9 @@ def test_cli_submit_verify_leaderboard_and_plots(tmp_path, monkeypatch, capsys):
     assert "reduced protocol" in text and "2 episodes in" in text
     assert main(["verify", str(out), "--executor", "serial"]) == 0
     assert "bit-identical" in capsys.readouterr().out
+    assert main(["verify", str(out), "--executor", "serial", "--episodes-per-batch", "1"]) == 0
+    assert ("re-scored records match (1 of 1 batches; the first 1 episode(s) of each, 1 in "
+            "all): bit-identical") in capsys.readouterr().out
     for diagram in ("speed-time", "position-time"):
         png = tmp_path / f"{diagram}.png"
         assert main(["plot", diagram, str(out), "--episode", "1", "--out", str(png)]) == 0

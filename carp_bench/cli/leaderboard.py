@@ -8,7 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from carp_bench.cli.common import Command, add_executor, add_progress, add_scenario, format_table
+from carp_bench.cli.common import (Command, add_executor, add_progress, add_scenario, format_table,
+                                   positive_int)
 
 __all__ = ["COMMANDS"]
 
@@ -331,6 +332,11 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
     p.add_argument("--sample", type=int, default=None, metavar="K",
                    help="re-score only K batches per hold length (a quick spot check)")
+    p.add_argument("--episodes-per-batch", type=positive_int, default=None, metavar="N",
+                   help="re-score only the first N episodes of each re-scored batch (every "
+                        "batch, or the --sample ones) and compare them with their stored "
+                        "records (a quicker spot check; an episode's record does not depend "
+                        "on the batch it shares). Default: every episode")
     _add_executor(p)
 
 
@@ -346,7 +352,8 @@ def _run_verify(args) -> int:
         start = time.perf_counter()
         report = verify(f, submission=args.submission, trust_code=args.trust_code,
                         rescore=not args.no_rescore, executor=args.executor,
-                        workers=args.workers, address=args.address, sample=args.sample)
+                        workers=args.workers, address=args.address, sample=args.sample,
+                        episodes_per_batch=args.episodes_per_batch)
         print(f"{report}  ({time.perf_counter() - start:.1f} s)")
         ok &= report.ok
     return 0 if ok else 1
@@ -393,7 +400,8 @@ COMMANDS = (
             _configure_leaderboard, _run_leaderboard),
     Command("verify", "check result files and re-score them",
             "carp-bench verify leaderboards/carp/Ring-v0/osl.json\n"
-            "carp-bench verify --sample 2          # every result, a spot check of 2 batches",
+            "carp-bench verify --sample 2          # every result, a spot check of 2 batches\n"
+            "carp-bench verify --sample 1 --episodes-per-batch 2   # 2 episodes of 1 batch per δ",
             _configure_verify, _run_verify),
     Command("export-sb3", "export a Stable-Baselines3 model to a safe submission directory",
             'carp-bench export-sb3 model.zip my-sub --name mine --authors "A. B." '

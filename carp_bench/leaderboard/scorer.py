@@ -20,7 +20,7 @@ import json
 import os
 import platform
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from importlib import metadata
 from pathlib import Path
 from typing import Callable
@@ -375,15 +375,27 @@ def _find_submission(result: dict, result_file: Path) -> Path:
 def verify(path: str | Path, *, submission: str | Path | None = None, trust_code: bool = False,
            rescore: bool = True, executor: str = "local", workers: int | None = None,
            address: str | None = None, protocol: Protocol | None = None,
-           tol: float = 1e-9, sample: int | None = None) -> VerifyReport:
+           tol: float = 1e-9, sample: int | None = None,
+           episodes_per_batch: int | None = None) -> VerifyReport:
     """Check a result file: format, protocol, submission hash, aggregates, and (with
     ``rescore``) that scoring the submission again gives the same records.
 
     ``sample=k`` re-scores only ``k`` batches per hold length (spread evenly over the
     protocol, always including the first): a spot check in a fraction of the time.
+    ``episodes_per_batch=n`` re-scores only the first ``n`` episodes of each batch it
+    re-scores (every batch, or the sampled ones with ``sample``), side by side as a batch
+    of ``n`` rings, and compares them with their stored records: a quicker spot check,
+    sound because an episode's record is decided by its seed, its traits and the policy
+    alone, whatever batch it shares (each ring draws from its own episode seed). A policy
+    whose advice depends on the other rings of its batch fails it.
     Numbers must agree to ``tol`` (relative); the report says whether they are
     bit-identical (expected on the same platform and versions).
     """
+    if episodes_per_batch is not None and (isinstance(episodes_per_batch, bool)
+                                           or not isinstance(episodes_per_batch, int)
+                                           or episodes_per_batch < 1):
+        raise ValueError(f"episodes_per_batch={episodes_per_batch!r} is invalid; allowed: "
+                         "an int >= 1, or None for every episode")
     path = Path(path)
     report = VerifyReport(str(path))
     try:
@@ -409,7 +421,7 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
         return _verify_checks(result, text, path, report, submission=submission,
                               trust_code=trust_code, rescore=rescore, executor=executor,
                               workers=workers, address=address, protocol=protocol, tol=tol,
-                              sample=sample)
+                              sample=sample, episodes_per_batch=episodes_per_batch)
     except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
         # A field the structure check does not cover (e.g. an aggregate of the wrong type).
         report.add("result readable", False,
@@ -482,7 +494,7 @@ _MISSING = object()
 
 def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *, submission,
                    trust_code, rescore, executor, workers, address, protocol, tol,
-                   sample) -> VerifyReport:
+                   sample, episodes_per_batch=None) -> VerifyReport:
     """The checks of :func:`verify` on a result whose structure is sound."""
     try:
         protocol = protocol or protocol_of_result(result)
@@ -523,18 +535,24 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
                f"{sub.hash[:12]} vs recorded {result['submission']['hash'][:12]}")
     if not rescore or not report.ok:
         return report
-    if sample is None:
+    if sample is None and episodes_per_batch is None:
         fresh = score(sub, protocol, executor=executor, workers=workers, address=address)
         recorded_eps, fresh_eps = result["episodes"], fresh["episodes"]
         what = "re-scored records match"
     else:
-        tasks = _sample_tasks(plan(sub, protocol), sample)
+        every = plan(sub, protocol)
+        tasks = every if sample is None else _sample_tasks(every, sample)
+        parts = [f"{len(tasks)} of {len(every)} batches"]
+        if episodes_per_batch is not None:
+            tasks = [replace(t, episodes=t.episodes[:episodes_per_batch]) for t in tasks]
+            parts.append(f"the first {episodes_per_batch} episode(s) of each, "
+                         f"{sum(len(t.episodes) for t in tasks)} in all")
         chunks = list(run_tasks(tasks, executor=executor, workers=workers, address=address))
         fresh_eps = sorted((r for c in chunks for r in c["records"]),
                            key=lambda r: (r["hold_steps"], r["episode"]))
         wanted = {(r["hold_steps"], r["episode"]) for r in fresh_eps}
         recorded_eps = [r for r in result["episodes"] if (r["hold_steps"], r["episode"]) in wanted]
-        what = f"re-scored records match ({len(tasks)} of {len(plan(sub, protocol))} batches)"
+        what = f"re-scored records match ({'; '.join(parts)})"
     diffs = _numbers_differ(recorded_eps, fresh_eps, tol)
     exact = not _numbers_differ(recorded_eps, fresh_eps, 0.0)
     report.add(what, not diffs,
