@@ -146,25 +146,30 @@ def test_everyone_advised_at_osl_dissolves_the_waves():
 
 
 @pytest.mark.slow
-def test_sweep_same_numbers_local_and_ray(tmp_path):
+def test_sweep_same_numbers_local_and_ray(tmp_path, short_ring):
     """Every executor gives the same records, on policies where the worker matters: OSL
     (advice, so the drivers' sampled offsets and noise act) and PeRP (shipped weights,
     DTI encoders, a per-vehicle hold history). A worker that loads another policy, samples
     other traits or seeds the episodes differently changes these numbers; ``idm`` would
-    hide most of that (no advice: the advised drivers' traits do nothing)."""
+    hide most of that (no advice: the advised drivers' traits do nothing). On Ring-v0's
+    ring cut to 600 steps (5 holds), registered in this process only: the tasks carry
+    the scenario to the workers."""
     pytest.importorskip("ray")
     from carp_bench.evaluation import episode_seeds
     from carp_bench.experiments.penetration import penetration_sweep
     from carp_bench.policies import make_policy
-    from carp_bench.scenarios import get_scenario
 
+    scenario = short_ring(horizon=500)
+    ring_weights = {"weights_of": "carp/Ring-v0"}  # PeRP's shipped weights on the short ring
     kw = dict(policies=["osl", "perp"], rates=[0.05, 0.5], hold_steps=100, episodes=2, seed=1,
-              scenario="carp/Ring-v0", chunk=1, progress=False, workers=2)
+              scenario=scenario.id, chunk=1, progress=False, workers=2,
+              policy_options={"perp": ring_weights})
     serial = penetration_sweep(executor="serial", **kw)
     local = penetration_sweep(executor="local", **kw)
     ray = penetration_sweep(executor="ray", **kw)
     assert serial == local == ray
     assert len(serial) == 8 and {r["num_advised"] for r in serial} == {2, 20}
+    assert all(r["status"] == "ok" for r in serial), serial
     assert [r["seed"] for r in serial] == episode_seeds(1, 2) * 4
     # the chunking of episodes into tasks does not matter either (PeRP's state is per ring)
     assert penetration_sweep(executor="serial", **{**kw, "chunk": 2}) == serial
@@ -174,16 +179,24 @@ def test_sweep_same_numbers_local_and_ray(tmp_path):
         for ep in range(2):
             assert by["osl", rate, ep]["ego_cf_mean"] != by["perp", rate, ep]["ego_cf_mean"]
     # and the records are those of the episodes run here by hand
-    scenario = get_scenario("carp/Ring-v0")
     for name in ("osl", "perp"):
         core = RingCore(scenario, batch_size=2, num_advised=20, hold_steps=100, placement="even")
         core.reset(np.arange(2), episode_seeds(1, 2))
-        play(make_policy(name, scenario, 100), core)
+        play(make_policy(name, scenario, 100, **(ring_weights if name == "perp" else {})), core)
         for b in range(2):
             egos = core.episode_metrics(b)
             rec = by[name, 0.5, b]
             assert rec["ego_cf_mean"] == pytest.approx(np.mean([e["cf"] for e in egos]))
             assert rec["system_mean_speed_mps"] == pytest.approx(egos[0]["system_mean_speed_mps"])
+
+
+def test_sweep_policy_options_must_name_a_swept_policy():
+    from carp_bench.experiments.penetration import penetration_sweep
+
+    with pytest.raises(ValueError, match=r"policy_options names \['perp'\], not among the "
+                                         r"policies; allowed: \['osl'\]"):
+        penetration_sweep(["osl"], [0.1], episodes=1, policy_options={"perp": {}},
+                          executor="serial", progress=False)
 
 
 def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):

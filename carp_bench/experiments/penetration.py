@@ -20,9 +20,11 @@ import csv
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import Mapping, Sequence
 
 import numpy as np
+
+from carp_bench.scenarios import Scenario
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
            "summarise_sweep", "write_csv", "plot_sweep", "figures", "FIGURES"]
@@ -48,16 +50,21 @@ FIGURES = figures()
 
 @dataclass(frozen=True)
 class PenetrationTask:
-    """A chunk of episodes of one (policy, rate); plain data, so any executor can run it."""
+    """A chunk of episodes of one (policy, rate); plain data, so any executor can run it.
+
+    ``scenario`` is the scenario itself (so a worker runs it whether or not it has it
+    registered: a user's or a test's own scenario) or a registered id; ``options`` are
+    the policy's ``make_policy`` options as ``(name, value)`` pairs."""
 
     policy: str
-    scenario_id: str
+    scenario: Scenario | str
     hold_steps: int
     rate: float
     placement: str
     seeds: tuple[int, ...]
     first_episode: int
     backend: str = "numpy"
+    options: tuple[tuple[str, object], ...] = ()
 
 
 def run_penetration_task(task: PenetrationTask) -> list[dict]:
@@ -71,9 +78,9 @@ def run_penetration_task(task: PenetrationTask) -> list[dict]:
     from carp_bench.world import backend_class
 
     load_builtin_policies()  # a worker process knows the same policies as its parent
-    scenario = get_scenario(task.scenario_id)
+    scenario = get_scenario(task.scenario)
     k = resolve_num_advised(None, task.rate, scenario.num_vehicles)
-    policy = make_policy(task.policy, scenario, task.hold_steps)
+    policy = make_policy(task.policy, scenario, task.hold_steps, **dict(task.options))
     specs = [EpisodeSpec(task.first_episode + i, int(seed)) for i, seed in enumerate(task.seeds)]
     records = []
     for run in run_episodes(policy, scenario, task.hold_steps, specs, num_advised=k,
@@ -103,8 +110,14 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
                       placement: str = "even", backend: str = "numpy",
                       executor: str = "local", workers: int | None = None,
                       address: str | None = None, chunk: int = 10,
-                      progress: bool = True) -> list[dict]:
-    """Every policy at every rate; records sorted by (policy, rate, episode)."""
+                      progress: bool = True,
+                      policy_options: Mapping[str, Mapping] | None = None) -> list[dict]:
+    """Every policy at every rate; records sorted by (policy, rate, episode).
+
+    ``scenario`` is a registered id or a :class:`~carp_bench.scenarios.Scenario` (the
+    tasks carry it, so the workers need not have it registered); ``policy_options`` maps
+    a policy name to its ``make_policy`` options, e.g. ``{"perp": {"weights_of":
+    "carp/Ring-v0"}}`` to run the ring's shipped weights on another scenario."""
     from tqdm.auto import tqdm
 
     from carp_bench.envs.core import validate_hold_steps
@@ -121,9 +134,15 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
         resolve_num_advised(None, rate, sc.num_vehicles)  # validates the rate
     if not policies:
         raise ValueError("policies is empty; allowed: one or more policy names")
+    policy_options = dict(policy_options or {})
+    unknown = sorted(set(policy_options) - set(policies))
+    if unknown:
+        raise ValueError(f"policy_options names {unknown}, not among the policies; allowed: "
+                         f"{list(policies)}")
     seeds = episode_seeds(seed, episodes)
-    tasks = [PenetrationTask(p, sc.id, hold_steps, float(r), placement,
-                             tuple(seeds[i:i + chunk]), i, backend)
+    tasks = [PenetrationTask(p, sc, hold_steps, float(r), placement,
+                             tuple(seeds[i:i + chunk]), i, backend,
+                             tuple(sorted(policy_options.get(p, {}).items())))
              for p in policies for r in rates for i in range(0, len(seeds), chunk)]
     records: list[dict] = []
     with tqdm(total=len(tasks) * 1, desc="penetration sweep", unit="task",
