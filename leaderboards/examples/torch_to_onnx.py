@@ -49,6 +49,10 @@ def fit(model: Advisor, steps: int = 300, seed: int = 0) -> Advisor:
     """Fit ``model`` to "advise the leader's speed, at most 7.5 m/s" (a stand-in for your
     training)."""
     torch.manual_seed(seed)
+    # One thread: on a network this small, more only wait on each other (300 steps take
+    # about a second on one thread, and ten times that on two threads of a busy 2-core
+    # machine).
+    torch.set_num_threads(1)
     obs = torch.rand(2048, 3)
     target = torch.clamp(obs[:, 1] * V_MAX_MPS, max=7.5)
     opt = torch.optim.Adam(model.parameters(), lr=0.02)
