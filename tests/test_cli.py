@@ -60,11 +60,14 @@ def _evaluate_json(tmp_path, *args) -> dict:
     return json.loads(out.read_text())
 
 
-def test_evaluate_idm_and_fixed_offset(tmp_path, capsys):
+def test_evaluate_idm_and_fixed_offset(tmp_path, capsys, short_ring):
     """``--offset`` reaches every episode's driver (its recorded traits) and moves the ego as
     an offset should: under constant advice at the OSL, drivers 5 m/s below the advice are
-    slower, by about 5 m/s; with no advice (idm) the offset has nothing to add to."""
-    data = {off: _evaluate_json(tmp_path, "osl", "--offset", off) for off in ("-5", "0", "5")}
+    slower, by about 5 m/s; with no advice (idm) the offset has nothing to add to. On
+    Ring-v0's ring with a 30 s warm-up and 100 s scored (a third of the steps): the
+    drivers' response is the point, not the full episode's waves."""
+    ring = ["--scenario", short_ring(warmup=300, horizon=1000).id]
+    data = {off: _evaluate_json(tmp_path, "osl", "--offset", off, *ring) for off in ("-5", "0", "5")}
     osl = data["0"]["runs"][0]["policy"]["speed_mps"]
     runs = {off: d["episodes"] for off, d in data.items()}
     for off, episodes in runs.items():
@@ -78,7 +81,8 @@ def test_evaluate_idm_and_fixed_offset(tmp_path, capsys):
     np.testing.assert_allclose(mu["-5"], osl - 5.0, atol=1.0)  # it follows advice - 5 m/s
     assert not np.allclose(mu["5"], mu["0"])
     # idm gives no advice: the fixed offset is recorded but changes nothing
-    idm = {off: _evaluate_json(tmp_path, "idm", "--offset", off)["episodes"] for off in ("-5", "5")}
+    idm = {off: _evaluate_json(tmp_path, "idm", "--offset", off, *ring)["episodes"]
+           for off in ("-5", "5")}
     assert [e["traits"]["offset_mps"] for e in idm["-5"]] == [-5.0] * 3
     assert [e["cf"] for e in idm["-5"]] == [e["cf"] for e in idm["5"]]
     assert "idm" in capsys.readouterr().out

@@ -324,7 +324,8 @@ def test_board_flags_results_of_another_scenario_version():
 @pytest.mark.slow
 def test_killed_submit_resumes_from_its_partial_file(tmp_path):
     """`carp-bench submit` killed (SIGKILL) after its first batch; the rerun scores only
-    the rest, and the result equals an uninterrupted run's."""
+    the rest, and the result equals an uninterrupted run's. 51 episodes: batches of 25, 25
+    and a last one of 1 (a full batch to kill the run in, and less to score again)."""
     import signal
     import subprocess
     import sys
@@ -334,7 +335,7 @@ def test_killed_submit_resumes_from_its_partial_file(tmp_path):
     partial = tmp_path / "osl.json.partial.jsonl"
     entry = "import sys; from carp_bench.cli import main; sys.exit(main())"
     cmd = [sys.executable, "-c", entry, "submit", str(REPO / "leaderboards/submissions/osl"),
-           "--episodes", "75", "--hold-steps", "50", "--executor", "serial", "--no-progress",
+           "--episodes", "51", "--hold-steps", "50", "--executor", "serial", "--no-progress",
            "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120

@@ -7,11 +7,12 @@ import pytest
 from carp_bench.leaderboard.scorer import dumps_result, score
 from test_leaderboard_support import entry_point_submission, safetensors_submission, tiny_protocol
 
-ray = pytest.importorskip("ray")
 
 
 @pytest.mark.slow
 def test_ray_executor_equals_local_and_serial(tmp_path):
+    # imported here, not at collection: `pytest -m "not slow"` need not pay for it
+    ray = pytest.importorskip("ray")
     protocol = tiny_protocol(episodes=4, batch_size=2)
     mlp = safetensors_submission(tmp_path / "mlp")
     # An entry point travels to the Ray workers as files, and its failures too.
