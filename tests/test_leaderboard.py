@@ -220,6 +220,52 @@ def test_verify_cli_takes_episodes_per_batch(mlp_sub, reference, capsys):
         verify(reference, submission=mlp_sub, protocol=tiny_protocol(), episodes_per_batch=0)
 
 
+def test_verify_many_reports_each_file_as_verify_does(mlp_sub, reference, tmp_path):
+    from carp_bench.leaderboard.scorer import verify_many
+
+    data = read(reference)
+    data["episodes"][4]["cf"] += 0.5  # the aggregates no longer match, nor the re-score
+    bad = tmp_path / "tampered.json"
+    bad.write_text(dumps_result(data))
+    kw = dict(submission=mlp_sub, protocol=tiny_protocol(), executor="serial")
+    shown = []
+    reports = verify_many([reference, bad, reference], on_report=shown.append, **kw)
+    assert [r.ok for r in reports] == [True, False, True] and shown == reports
+    for path, report in zip([reference, bad], reports):
+        assert report.checks == verify(path, **kw).checks
+
+
+def test_verify_many_keeps_a_rescoring_that_raises_to_its_own_file(mlp_sub, reference, tmp_path,
+                                                                  monkeypatch):
+    """A re-scoring that raises (here: the worker cannot run one submission's batches)
+    fails that file's report; the files before and after it are checked as usual."""
+    import carp_bench.leaderboard.executors as executors
+    from carp_bench.leaderboard.scorer import verify_many
+
+    other = tmp_path / "other"
+    shutil.copytree(mlp_sub, other)
+    broken = tmp_path / "board" / "other.json"
+    score(other, tiny_protocol(), executor="serial", out=broken)
+    run_task, ran = executors.run_task, []
+
+    def failing(task):
+        ran.append(task.submission_root)
+        if Path(task.submission_root).resolve() == other.resolve():
+            raise ValueError("this worker cannot run it")
+        return run_task(task)
+
+    monkeypatch.setattr(executors, "run_task", failing)
+    reports = verify_many([reference, broken, reference], protocol=tiny_protocol(),
+                          executor="serial")
+    assert [r.ok for r in reports] == [True, False, True], [str(r) for r in reports]
+    failed = [(n, d) for n, ok, d in reports[1].checks if not ok]
+    assert failed == [("result readable", "malformed result: ValueError: this worker cannot run it")]
+    assert "bit-identical" in str(reports[2])
+    # the shared run stopped at the first failing batch; then each file not yet done ran
+    # alone (the broken one failing at its first batch again)
+    assert [Path(r).resolve() == other.resolve() for r in ran].count(True) == 2
+
+
 def _committed_results():
     return sorted(p for p in BOARD.rglob("*.json") if "submissions" not in p.parts)
 
@@ -244,15 +290,29 @@ def test_committed_results_verify_without_rescore(path):
     assert report.ok, str(report)
 
 
+@pytest.fixture(scope="module")
+def committed_reports():
+    """Every committed result verified with the first episode of the first batch per hold
+    length re-scored (the same every time), alone, against its stored record, all of
+    them in one pool of workers; `carp-bench verify` without --sample and
+    --episodes-per-batch re-scores every batch in full."""
+    from carp_bench.leaderboard.scorer import verify_many
+
+    paths = _committed_results()
+    shown = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(REPO)
+        reports = verify_many(paths, rescore=True, executor="local", sample=1,
+                              episodes_per_batch=1, on_report=shown.append)
+    assert shown == reports  # each shown once, in order
+    return dict(zip(paths, reports))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
-def test_committed_results_verify_with_rescore(path, monkeypatch):
-    """Re-score the first episode of the first batch per hold length of every committed
-    result (the same every time), alone, against its stored record; `carp-bench verify`
-    without --sample and --episodes-per-batch re-scores every batch in full. That the
-    local worker processes give the same records as this process is tested above."""
-    monkeypatch.chdir(REPO)
-    report = verify(path, rescore=True, executor="serial", sample=1, episodes_per_batch=1)
+def test_committed_results_verify_with_rescore(path, committed_reports):
+    report = committed_reports[path]
+    assert report.path == str(path)
     assert report.ok, str(report)
     assert "the first 1 episode(s) of each" in str(report)
     assert "bit-identical" in str(report) or "within" in str(report)

@@ -323,7 +323,8 @@ def _run_leaderboard(args) -> int:
 
 def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.description = ("Check result files: protocol, submission hash, aggregates, and that "
-                     "re-scoring gives the same numbers.")
+                     "re-scoring gives the same numbers (the re-scoring of all the files runs "
+                     "in one set of workers).")
     p.add_argument("files", nargs="*", type=Path,
                    help="result files (default: every one under --leaderboard-dir)")
     p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
@@ -342,21 +343,22 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
 
 def _run_verify(args) -> int:
     from carp_bench.leaderboard.render import load_results
-    from carp_bench.leaderboard.scorer import verify
+    from carp_bench.leaderboard.scorer import verify_many
 
     files = args.files or [args.leaderboard_dir / r["_path"] for r in load_results(args.leaderboard_dir)]
     if not files:
         raise ValueError(f"no result files under {args.leaderboard_dir}")
-    ok = True
-    for f in files:
-        start = time.perf_counter()
-        report = verify(f, submission=args.submission, trust_code=args.trust_code,
-                        rescore=not args.no_rescore, executor=args.executor,
-                        workers=args.workers, address=args.address, sample=args.sample,
-                        episodes_per_batch=args.episodes_per_batch)
-        print(f"{report}  ({time.perf_counter() - start:.1f} s)")
-        ok &= report.ok
-    return 0 if ok else 1
+    start = time.perf_counter()
+    # one set of re-scoring tasks for all the files: the workers start once
+    reports = verify_many(files, submission=args.submission, trust_code=args.trust_code,
+                          rescore=not args.no_rescore, executor=args.executor,
+                          workers=args.workers, address=args.address, sample=args.sample,
+                          episodes_per_batch=args.episodes_per_batch,
+                          on_report=lambda report: print(report, flush=True))
+    failed = sum(not r.ok for r in reports)
+    print(f"{len(reports)} result file(s) checked in {time.perf_counter() - start:.1f} s"
+          + (f"; {failed} FAILED" if failed else ": all OK"))
+    return 1 if failed else 0
 
 
 def _configure_export(p: argparse.ArgumentParser) -> None:

@@ -107,13 +107,16 @@ def _know_scenario(scenario: Scenario) -> None:
 
 def run_tasks(tasks: Iterable[Task], executor: str = "local", workers: int | None = None,
               address: str | None = None) -> Iterator[dict]:
-    """Run ``tasks``; yield each task's result as it finishes (see
-    :func:`carp_bench.executors.map_unordered`). Ray tasks carry the submission's files,
-    since Ray workers may be on other machines."""
+    """Run ``tasks`` (of one submission or several); yield each task's result as it
+    finishes (see :func:`carp_bench.executors.map_unordered`). Ray tasks carry their
+    submission's files, since Ray workers may be on other machines."""
     tasks = list(tasks)
     if executor == "ray" and tasks:
-        bundle = _bundle(tasks[0])  # small: a manifest and a few weight or code files
-        tasks = [replace(t, files=bundle) for t in tasks]
+        bundles: dict[str, tuple] = {}  # small: a manifest and a few weight or code files
+        for t in tasks:
+            if t.submission_root not in bundles:
+                bundles[t.submission_root] = _bundle(t)
+        tasks = [replace(t, files=bundles[t.submission_root]) for t in tasks]
     yield from map_unordered(run_task, tasks, executor, workers, address)
 
 

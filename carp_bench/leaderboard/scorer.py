@@ -23,15 +23,16 @@ import sys
 from dataclasses import dataclass, field, replace
 from importlib import metadata
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Iterator, Sequence
 
 from carp_bench.leaderboard.executors import Task, run_tasks
 from carp_bench.leaderboard.protocol import Protocol, board_of, get_protocol
 from carp_bench.scoring.stats import aggregate
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
 
-__all__ = ["score", "result_path", "dumps_result", "verify", "VerifyReport", "RESULT_FORMAT",
-           "recompute_aggregates", "protocol_of_result", "environment", "check_protocol"]
+__all__ = ["score", "result_path", "dumps_result", "verify", "verify_many", "VerifyReport",
+           "RESULT_FORMAT", "recompute_aggregates", "protocol_of_result", "environment",
+           "check_protocol"]
 
 RESULT_FORMAT = "carp-bench-result/1"
 _DEPENDENCIES = ("numpy", "gymnasium", "pettingzoo", "onnx", "onnxruntime", "safetensors",
@@ -92,6 +93,16 @@ def check_protocol(sub: Submission, protocol: Protocol) -> None:
             f"{protocol.full_id!r} does not allow (the paper's protocol shows the advisor the "
             f"PC state at hold boundaries only); allowed: protocol in {allowed} (carp-bench "
             "submit --protocol ID), or observe_history=false")
+
+
+def _check_scorable(sub: Submission, protocol: Protocol) -> None:
+    """Refuse, before any batch runs, a submission of another scenario than the
+    protocol's, and an entry point whose code is not trusted."""
+    if sub.scenario_id != protocol.scenario.id:
+        raise SubmissionError(f"submission is for scenario {sub.scenario_id!r}, the protocol for "
+                              f"{protocol.scenario.id!r}")
+    if sub.kind == "entry_point" and not sub.trust_code:
+        sub.make_policy(protocol.scenario, sub.hold_steps[0])  # raises with the explanation
 
 
 def plan(sub: Submission, protocol: Protocol) -> list[Task]:
@@ -237,11 +248,7 @@ def score(submission: Submission | str | Path, protocol: Protocol | None = None,
     sub = (submission if isinstance(submission, Submission)
            else load_submission(submission, trust_code=trust_code))
     protocol = protocol or get_protocol(sub.scenario_id)
-    if sub.scenario_id != protocol.scenario.id:
-        raise SubmissionError(f"submission is for scenario {sub.scenario_id!r}, the protocol for "
-                              f"{protocol.scenario.id!r}")
-    if sub.kind == "entry_point" and not sub.trust_code:
-        sub.make_policy(protocol.scenario, sub.hold_steps[0])  # raises with the explanation
+    _check_scorable(sub, protocol)
     tasks = plan(sub, protocol)
     out = Path(out) if out is not None else None
     partial = out.with_name(out.name + ".partial.jsonl") if out is not None else None
@@ -391,42 +398,144 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
     Numbers must agree to ``tol`` (relative); the report says whether they are
     bit-identical (expected on the same platform and versions).
     """
+    return verify_many([path], submission=submission, trust_code=trust_code, rescore=rescore,
+                       executor=executor, workers=workers, address=address, protocol=protocol,
+                       tol=tol, sample=sample, episodes_per_batch=episodes_per_batch)[0]
+
+
+def verify_many(paths: Sequence[str | Path], *, submission: str | Path | None = None,
+                trust_code: bool = False, rescore: bool = True, executor: str = "local",
+                workers: int | None = None, address: str | None = None,
+                protocol: Protocol | None = None, tol: float = 1e-9, sample: int | None = None,
+                episodes_per_batch: int | None = None,
+                on_report: Callable[[VerifyReport], None] | None = None) -> list[VerifyReport]:
+    """:func:`verify` of each file of ``paths`` (the same arguments for every file), one
+    report per file in order. The re-scoring of all the files runs as one set of tasks,
+    so one pool of local workers (or one Ray session) serves every file, instead of one
+    each that waits on its last batch before the next file starts. ``on_report(report)``
+    is called with each report, in order, as soon as it and those before it are done."""
     if episodes_per_batch is not None and (isinstance(episodes_per_batch, bool)
                                            or not isinstance(episodes_per_batch, int)
                                            or episodes_per_batch < 1):
         raise ValueError(f"episodes_per_batch={episodes_per_batch!r} is invalid; allowed: "
                          "an int >= 1, or None for every episode")
-    path = Path(path)
+    checked = [_checked(Path(p), submission=submission, trust_code=trust_code, rescore=rescore,
+                        protocol=protocol, sample=sample, episodes_per_batch=episodes_per_batch)
+               for p in paths]
+    reports = [report for report, _ in checked]
+    done = [rescoring is None for _, rescoring in checked]
+    shown = 0
+
+    def show() -> None:
+        nonlocal shown
+        while shown < len(reports) and done[shown]:
+            if on_report is not None:
+                on_report(reports[shown])
+            shown += 1
+
+    show()
+    todo = {i: rescoring for i, (_, rescoring) in enumerate(checked) if rescoring is not None}
+    for i, outcome in _run_rescorings(todo, executor, workers, address):
+        try:
+            if isinstance(outcome, Exception):
+                raise outcome
+            _compare(reports[i], todo[i], outcome, tol)
+        except _MALFORMED as err:
+            _malformed(reports[i], err)
+        done[i] = True
+        show()
+    return reports
+
+
+@dataclass
+class _Rescoring:
+    """What is left to check of a result whose other checks passed: its records, the
+    tasks that re-score them, and the check's name in the report."""
+
+    records: list[dict]
+    tasks: list[Task]
+    what: str
+    every_record: bool  # compare all of ``records``, not only those re-scored
+
+
+def _malformed(report: VerifyReport, err: Exception) -> None:
+    # A field the structure check does not cover (e.g. an aggregate of the wrong type).
+    report.add("result readable", False,
+               f"malformed result: {type(err).__name__}: {_short(str(err), 200)}")
+
+
+#: What reading a result the structure check passed may still raise: the result is malformed.
+_MALFORMED = (KeyError, TypeError, ValueError, IndexError, AttributeError)
+
+
+def _checked(path: Path, **kw) -> tuple[VerifyReport, _Rescoring | None]:
+    """The report of every check of ``path`` but the re-scoring, and the re-scoring still
+    to run (None: none, because ``rescore`` is off or a check failed)."""
     report = VerifyReport(str(path))
     try:
         text = path.read_text()
         result = json.loads(text)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         report.add("readable JSON", False, str(err))
-        return report
+        return report, None
     if not isinstance(result, dict):
         report.add("format", False, f"a JSON {type(result).__name__}, not a result object")
-        return report
+        return report, None
     report.add("format", result.get("format") == RESULT_FORMAT,
                _short(result.get("format"), 60))
     if not report.ok:
-        return report
+        return report, None
     problems = result_structure_problems(result)
     report.add("result structure", not problems,
                "; ".join(problems[:5]) + (f" (and {len(problems) - 5} more)"
                                            if len(problems) > 5 else ""))
     if problems:
-        return report
+        return report, None
     try:
-        return _verify_checks(result, text, path, report, submission=submission,
-                              trust_code=trust_code, rescore=rescore, executor=executor,
-                              workers=workers, address=address, protocol=protocol, tol=tol,
-                              sample=sample, episodes_per_batch=episodes_per_batch)
-    except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
-        # A field the structure check does not cover (e.g. an aggregate of the wrong type).
-        report.add("result readable", False,
-                   f"malformed result: {type(err).__name__}: {_short(str(err), 200)}")
-        return report
+        return report, _verify_checks(result, text, path, report, **kw)
+    except _MALFORMED as err:
+        _malformed(report, err)
+        return report, None
+
+
+def _run_rescorings(todo: dict[int, _Rescoring], executor: str, workers: int | None,
+                    address: str | None) -> Iterator[tuple[int, list[dict] | Exception]]:
+    """``(i, chunks)`` of each re-scoring as its last task comes back, all tasks run
+    together. Where that raises what a malformed result may raise, each re-scoring not
+    yet done runs again on its own, so the error is its file's: ``(i, exception)``."""
+    if not todo:
+        return
+    left = {i: len(r.tasks) for i, r in todo.items()}
+    got: dict[int, list[dict]] = {i: [] for i in todo}
+    tasks = [replace(t, key=f"{i}/{t.key}") for i, r in todo.items() for t in r.tasks]
+    chunks = run_tasks(tasks, executor=executor, workers=workers, address=address)
+    try:  # closing the chunks on any exit stops the workers (Ctrl-C, an error)
+        for chunk in chunks:
+            index, _, key = chunk["key"].partition("/")
+            i = int(index)
+            got[i].append({**chunk, "key": key})
+            left[i] -= 1
+            if left[i] == 0:
+                del left[i]
+                yield i, got[i]
+        return
+    except _MALFORMED as err:
+        if len(todo) == 1:
+            yield next(iter(todo)), err
+            return
+    finally:
+        chunks.close()
+    for i in list(left):
+        yield i, _alone(todo[i], executor, workers, address)
+
+
+def _alone(rescoring: _Rescoring, executor: str, workers: int | None,
+           address: str | None) -> list[dict] | Exception:
+    try:
+        return list(run_tasks(rescoring.tasks, executor=executor, workers=workers,
+                              address=address))
+    except _MALFORMED as err:
+        return err
 
 
 def _short(value, limit: int) -> str:
@@ -493,14 +602,15 @@ _MISSING = object()
 
 
 def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *, submission,
-                   trust_code, rescore, executor, workers, address, protocol, tol,
-                   sample, episodes_per_batch=None) -> VerifyReport:
-    """The checks of :func:`verify` on a result whose structure is sound."""
+                   trust_code, rescore, protocol, sample,
+                   episodes_per_batch) -> _Rescoring | None:
+    """The checks of :func:`verify` on a result whose structure is sound, but the
+    re-scoring: that is returned (None where there is none to run)."""
     try:
         protocol = protocol or protocol_of_result(result)
     except ValueError as err:
         report.add("protocol known", False, str(err))
-        return report
+        return None
     report.add("protocol hash", protocol.hash == result["protocol"]["hash"],
                f"{protocol.full_id} {protocol.hash[:12]}")
     report.add("board is the protocol's", board_of(result) == protocol.board,
@@ -530,35 +640,38 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
         sub = load_submission(sub_path, trust_code=trust_code)
     except SubmissionError as err:
         report.add("submission found", False, _short(str(err), 300))
-        return report
+        return None
     report.add("submission hash", sub.hash == result["submission"]["hash"],
                f"{sub.hash[:12]} vs recorded {result['submission']['hash'][:12]}")
     if not rescore or not report.ok:
-        return report
+        return None
+    _check_scorable(sub, protocol)
+    every = plan(sub, protocol)
     if sample is None and episodes_per_batch is None:
-        fresh = score(sub, protocol, executor=executor, workers=workers, address=address)
-        recorded_eps, fresh_eps = result["episodes"], fresh["episodes"]
-        what = "re-scored records match"
-    else:
-        every = plan(sub, protocol)
-        tasks = every if sample is None else _sample_tasks(every, sample)
-        parts = [f"{len(tasks)} of {len(every)} batches"]
-        if episodes_per_batch is not None:
-            tasks = [replace(t, episodes=t.episodes[:episodes_per_batch]) for t in tasks]
-            parts.append(f"the first {episodes_per_batch} episode(s) of each, "
-                         f"{sum(len(t.episodes) for t in tasks)} in all")
-        chunks = list(run_tasks(tasks, executor=executor, workers=workers, address=address))
-        fresh_eps = sorted((r for c in chunks for r in c["records"]),
-                           key=lambda r: (r["hold_steps"], r["episode"]))
+        return _Rescoring(result["episodes"], every, "re-scored records match", True)
+    tasks = every if sample is None else _sample_tasks(every, sample)
+    parts = [f"{len(tasks)} of {len(every)} batches"]
+    if episodes_per_batch is not None:
+        tasks = [replace(t, episodes=t.episodes[:episodes_per_batch]) for t in tasks]
+        parts.append(f"the first {episodes_per_batch} episode(s) of each, "
+                     f"{sum(len(t.episodes) for t in tasks)} in all")
+    return _Rescoring(result["episodes"], tasks, f"re-scored records match ({'; '.join(parts)})",
+                      False)
+
+
+def _compare(report: VerifyReport, rescoring: _Rescoring, chunks: list[dict], tol: float) -> None:
+    """The re-scoring's check: its fresh records against the result's."""
+    fresh_eps = sorted((r for c in chunks for r in c["records"]),
+                       key=lambda r: (r["hold_steps"], r["episode"]))
+    recorded_eps = rescoring.records
+    if not rescoring.every_record:
         wanted = {(r["hold_steps"], r["episode"]) for r in fresh_eps}
-        recorded_eps = [r for r in result["episodes"] if (r["hold_steps"], r["episode"]) in wanted]
-        what = f"re-scored records match ({'; '.join(parts)})"
+        recorded_eps = [r for r in recorded_eps if (r["hold_steps"], r["episode"]) in wanted]
     diffs = _numbers_differ(recorded_eps, fresh_eps, tol)
     exact = not _numbers_differ(recorded_eps, fresh_eps, 0.0)
-    report.add(what, not diffs,
+    report.add(rescoring.what, not diffs,
                ("bit-identical" if exact else f"equal within {tol:g} (not bit-identical)")
                if not diffs else f"{len(diffs)} differ, first {diffs[0][0]} by {diffs[0][1]:.3g}")
-    return report
 
 
 def _sample_tasks(tasks: list[Task], per_hold: int) -> list[Task]:
