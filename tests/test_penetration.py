@@ -122,9 +122,10 @@ def test_black_death_is_not_in_the_pipeline_and_why():
 def test_supersuit_pipeline_trains_a_shared_advisor_with_a_learning_signal():
     from carp_bench.training.shared import SharedAdvisorConfig, train_shared_advisor
 
-    cfg = SharedAdvisorConfig(n_copies=2, n_steps=60, batch_size=240, total_timesteps=4800)
+    # 7 rollouts of 60 holds on 8 vector-env entries (2 rings x 4 advised vehicles)
+    cfg = SharedAdvisorConfig(n_copies=2, n_steps=60, batch_size=240, total_timesteps=3360)
     _, history = train_shared_advisor(cfg, progress=False)
-    assert len(history) == 10
+    assert len(history) == 7
     # mean ego speed per hold of the stochastic policy, first vs last rollouts [m/s]
     assert np.mean(history[-3:]) > history[0] + 1.0, history
 
