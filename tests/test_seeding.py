@@ -79,7 +79,9 @@ ROADS_CODE = """
 import hashlib, numpy as np, gymnasium as gym, carp_bench
 from carp_bench.scenarios import get_scenario
 for sid in ("carp/RingTwoLane-v0", "carp/Merge-v0", "carp/Highway-v0"):
-    env = gym.make(sid, hold_steps=50, scenario=get_scenario(sid).replace(horizon_steps=100))
+    # 30 s of warm-up (lanes are changed by then on every road) and 2 holds scored
+    scenario = get_scenario(sid).replace(warmup_steps=300, horizon_steps=100)
+    env = gym.make(sid, hold_steps=50, scenario=scenario)
     obs, _ = env.reset(seed={seed})
     rng = np.random.default_rng(1)
     h = hashlib.sha256(obs.tobytes())
