@@ -25,18 +25,21 @@ layer; nothing here imports it).
 
 Typical use from Python::
 
-    from carp_bench.leaderboard import score, verify
+    from carp_bench.leaderboard import score, verify, verify_many
     result = score("my-submission/", out="leaderboards/carp/Ring-v0/mine.json")
     print(verify("leaderboards/carp/Ring-v0/mine.json"))
+    # several results, re-scored in one set of workers: a spot check of each
+    for report in verify_many(["a.json", "b.json"], sample=1, episodes_per_batch=2):
+        print(report)
 """
 
 from __future__ import annotations
 
 from carp_bench.leaderboard.protocol import Protocol, ProtocolEpisode, get_protocol, protocol_ids
-from carp_bench.leaderboard.scorer import score, verify
+from carp_bench.leaderboard.scorer import score, verify, verify_many
 from carp_bench.scoring.stats import aggregate, iqm, stratified_bootstrap_ci
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "score", "verify",
-           "aggregate", "iqm", "stratified_bootstrap_ci", "Submission", "SubmissionError",
-           "load_submission"]
+           "verify_many", "aggregate", "iqm", "stratified_bootstrap_ci", "Submission",
+           "SubmissionError", "load_submission"]
