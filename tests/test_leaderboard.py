@@ -178,6 +178,94 @@ def test_verify_with_rescore_catches_edited_records_with_consistent_aggregates(
     assert [n for n, ok, _ in report.checks if not ok] == ["re-scored records match"]
 
 
+def test_verify_episodes_per_batch_rescores_the_first_episodes_of_each_batch(mlp_sub, reference):
+    """Episodes 0 and 3 (the first of each batch of three), run as batches of one, give
+    the records stored from the batches of three."""
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    episodes_per_batch=1)
+    assert report.ok, str(report)
+    assert "(2 of 2 batches; the first 1 episode(s) of each, 2 in all)" in str(report)
+    assert "bit-identical" in str(report)
+
+
+@pytest.mark.parametrize("episode", [0, 3])
+def test_verify_episodes_per_batch_catches_a_tampered_episode_record(mlp_sub, reference,
+                                                                     tmp_path, episode):
+    """A forged record of a re-scored episode (the first of its batch), with aggregates
+    recomputed to match, fails the re-score check."""
+    from carp_bench.leaderboard.scorer import recompute_aggregates
+
+    data = read(reference)
+    data["episodes"][episode]["mu"] += 0.25
+    for h, agg in recompute_aggregates(data, tiny_protocol()).items():
+        data["results"][h]["aggregates"] = agg  # a careful forger
+    bad = tmp_path / "forged.json"
+    bad.write_text(dumps_result(data))
+    report = verify(bad, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    episodes_per_batch=1)
+    assert not report.ok
+    assert [n for n, ok, _ in report.checks if not ok] == [
+        "re-scored records match (2 of 2 batches; the first 1 episode(s) of each, 2 in all)"]
+    assert f"[{episode // 3}].mu" in str(report), str(report)
+
+
+def test_verify_cli_takes_episodes_per_batch(mlp_sub, reference, capsys):
+    from carp_bench.cli import main
+
+    args = ["verify", str(reference), "--submission", str(mlp_sub), "--executor", "serial"]
+    with pytest.raises(SystemExit):
+        main(args + ["--episodes-per-batch", "0"])
+    assert "--episodes-per-batch: '0' is invalid; allowed: an int >= 1" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="episodes_per_batch=0 is invalid"):
+        verify(reference, submission=mlp_sub, protocol=tiny_protocol(), episodes_per_batch=0)
+
+
+def test_verify_many_reports_each_file_as_verify_does(mlp_sub, reference, tmp_path):
+    from carp_bench.leaderboard.scorer import verify_many
+
+    data = read(reference)
+    data["episodes"][4]["cf"] += 0.5  # the aggregates no longer match, nor the re-score
+    bad = tmp_path / "tampered.json"
+    bad.write_text(dumps_result(data))
+    kw = dict(submission=mlp_sub, protocol=tiny_protocol(), executor="serial")
+    shown = []
+    reports = verify_many([reference, bad, reference], on_report=shown.append, **kw)
+    assert [r.ok for r in reports] == [True, False, True] and shown == reports
+    for path, report in zip([reference, bad], reports):
+        assert report.checks == verify(path, **kw).checks
+
+
+def test_verify_many_keeps_a_rescoring_that_raises_to_its_own_file(mlp_sub, reference, tmp_path,
+                                                                  monkeypatch):
+    """A re-scoring that raises (here: the worker cannot run one submission's batches)
+    fails that file's report; the files before and after it are checked as usual."""
+    import carp_bench.leaderboard.executors as executors
+    from carp_bench.leaderboard.scorer import verify_many
+
+    other = tmp_path / "other"
+    shutil.copytree(mlp_sub, other)
+    broken = tmp_path / "board" / "other.json"
+    score(other, tiny_protocol(), executor="serial", out=broken)
+    run_task, ran = executors.run_task, []
+
+    def failing(task):
+        ran.append(task.submission_root)
+        if Path(task.submission_root).resolve() == other.resolve():
+            raise ValueError("this worker cannot run it")
+        return run_task(task)
+
+    monkeypatch.setattr(executors, "run_task", failing)
+    reports = verify_many([reference, broken, reference], protocol=tiny_protocol(),
+                          executor="serial")
+    assert [r.ok for r in reports] == [True, False, True], [str(r) for r in reports]
+    failed = [(n, d) for n, ok, d in reports[1].checks if not ok]
+    assert failed == [("result readable", "malformed result: ValueError: this worker cannot run it")]
+    assert "bit-identical" in str(reports[2])
+    # the shared run stopped at the first failing batch; then each file not yet done ran
+    # alone (the broken one failing at its first batch again)
+    assert [Path(r).resolve() == other.resolve() for r in ran].count(True) == 2
+
+
 def _committed_results():
     return sorted(p for p in BOARD.rglob("*.json") if "submissions" not in p.parts)
 
@@ -202,14 +290,31 @@ def test_committed_results_verify_without_rescore(path):
     assert report.ok, str(report)
 
 
+@pytest.fixture(scope="module")
+def committed_reports():
+    """Every committed result verified with the first episode of the first batch per hold
+    length re-scored (the same every time), alone, against its stored record, all of
+    them in one pool of workers; `carp-bench verify` without --sample and
+    --episodes-per-batch re-scores every batch in full."""
+    from carp_bench.leaderboard.scorer import verify_many
+
+    paths = _committed_results()
+    shown = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.chdir(REPO)
+        reports = verify_many(paths, rescore=True, executor="local", sample=1,
+                              episodes_per_batch=1, on_report=shown.append)
+    assert shown == reports  # each shown once, in order
+    return dict(zip(paths, reports))
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
-def test_committed_results_verify_with_rescore(path, monkeypatch):
-    """Re-score one batch per hold length of every committed result (the first and so
-    the same every time); `carp-bench verify` without --sample re-scores all of them."""
-    monkeypatch.chdir(REPO)
-    report = verify(path, rescore=True, executor="local", sample=1)
+def test_committed_results_verify_with_rescore(path, committed_reports):
+    report = committed_reports[path]
+    assert report.path == str(path)
     assert report.ok, str(report)
+    assert "the first 1 episode(s) of each" in str(report)
     assert "bit-identical" in str(report) or "within" in str(report)
 
 
@@ -232,6 +337,9 @@ def test_cli_submit_verify_leaderboard_and_plots(tmp_path, monkeypatch, capsys):
     assert "reduced protocol" in text and "2 episodes in" in text
     assert main(["verify", str(out), "--executor", "serial"]) == 0
     assert "bit-identical" in capsys.readouterr().out
+    assert main(["verify", str(out), "--executor", "serial", "--episodes-per-batch", "1"]) == 0
+    assert ("re-scored records match (1 of 1 batches; the first 1 episode(s) of each, 1 in "
+            "all): bit-identical") in capsys.readouterr().out
     for diagram in ("speed-time", "position-time"):
         png = tmp_path / f"{diagram}.png"
         assert main(["plot", diagram, str(out), "--episode", "1", "--out", str(png)]) == 0
@@ -276,7 +384,8 @@ def test_board_flags_results_of_another_scenario_version():
 @pytest.mark.slow
 def test_killed_submit_resumes_from_its_partial_file(tmp_path):
     """`carp-bench submit` killed (SIGKILL) after its first batch; the rerun scores only
-    the rest, and the result equals an uninterrupted run's."""
+    the rest, and the result equals an uninterrupted run's. 51 episodes: batches of 25, 25
+    and a last one of 1 (a full batch to kill the run in, and less to score again)."""
     import signal
     import subprocess
     import sys
@@ -286,7 +395,7 @@ def test_killed_submit_resumes_from_its_partial_file(tmp_path):
     partial = tmp_path / "osl.json.partial.jsonl"
     entry = "import sys; from carp_bench.cli import main; sys.exit(main())"
     cmd = [sys.executable, "-c", entry, "submit", str(REPO / "leaderboards/submissions/osl"),
-           "--episodes", "75", "--hold-steps", "50", "--executor", "serial", "--no-progress",
+           "--episodes", "51", "--hold-steps", "50", "--executor", "serial", "--no-progress",
            "--out", str(out)]
     proc = subprocess.Popen(cmd, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120

@@ -8,7 +8,8 @@ import sys
 import time
 from pathlib import Path
 
-from carp_bench.cli.common import Command, add_executor, add_progress, add_scenario, format_table
+from carp_bench.cli.common import (Command, add_executor, add_progress, add_scenario, format_table,
+                                   positive_int)
 
 __all__ = ["COMMANDS"]
 
@@ -322,7 +323,8 @@ def _run_leaderboard(args) -> int:
 
 def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.description = ("Check result files: protocol, submission hash, aggregates, and that "
-                     "re-scoring gives the same numbers.")
+                     "re-scoring gives the same numbers (the re-scoring of all the files runs "
+                     "in one set of workers).")
     p.add_argument("files", nargs="*", type=Path,
                    help="result files (default: every one under --leaderboard-dir)")
     p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
@@ -331,25 +333,32 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
     p.add_argument("--sample", type=int, default=None, metavar="K",
                    help="re-score only K batches per hold length (a quick spot check)")
+    p.add_argument("--episodes-per-batch", type=positive_int, default=None, metavar="N",
+                   help="re-score only the first N episodes of each re-scored batch (every "
+                        "batch, or the --sample ones) and compare them with their stored "
+                        "records (a quicker spot check; an episode's record does not depend "
+                        "on the batch it shares). Default: every episode")
     _add_executor(p)
 
 
 def _run_verify(args) -> int:
     from carp_bench.leaderboard.render import load_results
-    from carp_bench.leaderboard.scorer import verify
+    from carp_bench.leaderboard.scorer import verify_many
 
     files = args.files or [args.leaderboard_dir / r["_path"] for r in load_results(args.leaderboard_dir)]
     if not files:
         raise ValueError(f"no result files under {args.leaderboard_dir}")
-    ok = True
-    for f in files:
-        start = time.perf_counter()
-        report = verify(f, submission=args.submission, trust_code=args.trust_code,
-                        rescore=not args.no_rescore, executor=args.executor,
-                        workers=args.workers, address=args.address, sample=args.sample)
-        print(f"{report}  ({time.perf_counter() - start:.1f} s)")
-        ok &= report.ok
-    return 0 if ok else 1
+    start = time.perf_counter()
+    # one set of re-scoring tasks for all the files: the workers start once
+    reports = verify_many(files, submission=args.submission, trust_code=args.trust_code,
+                          rescore=not args.no_rescore, executor=args.executor,
+                          workers=args.workers, address=args.address, sample=args.sample,
+                          episodes_per_batch=args.episodes_per_batch,
+                          on_report=lambda report: print(report, flush=True))
+    failed = sum(not r.ok for r in reports)
+    print(f"{len(reports)} result file(s) checked in {time.perf_counter() - start:.1f} s"
+          + (f"; {failed} FAILED" if failed else ": all OK"))
+    return 1 if failed else 0
 
 
 def _configure_export(p: argparse.ArgumentParser) -> None:
@@ -393,7 +402,8 @@ COMMANDS = (
             _configure_leaderboard, _run_leaderboard),
     Command("verify", "check result files and re-score them",
             "carp-bench verify leaderboards/carp/Ring-v0/osl.json\n"
-            "carp-bench verify --sample 2          # every result, a spot check of 2 batches",
+            "carp-bench verify --sample 2          # every result, a spot check of 2 batches\n"
+            "carp-bench verify --sample 1 --episodes-per-batch 2   # 2 episodes of 1 batch per δ",
             _configure_verify, _run_verify),
     Command("export-sb3", "export a Stable-Baselines3 model to a safe submission directory",
             'carp-bench export-sb3 model.zip my-sub --name mine --authors "A. B." '
