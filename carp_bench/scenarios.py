@@ -232,6 +232,11 @@ class Scenario:
         """Warm-up plus horizon, in simulation steps."""
         return self.warmup_steps + self.horizon_steps
 
+    def holds(self, hold_steps: int) -> int:
+        """Advisor decisions (holds) in one episode: ``ceil(horizon_steps / hold_steps)`` (the
+        last hold is shorter when ``hold_steps`` does not divide the horizon)."""
+        return -(-self.horizon_steps // int(hold_steps))
+
     @property
     def start_lanes(self) -> int:
         """Lanes the initial queue fills: all but a merge lane."""

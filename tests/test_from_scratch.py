@@ -185,3 +185,14 @@ def test_a_finished_run_ships_in_the_current_layout(tiny_run, tmp_path):
     assert (tmp_path / "shipped" / "dti-offset" / "d100" / "latents.safetensors").is_file()
     with pytest.raises(ValueError, match="not finished"):
         ship_from_scratch(out, (50, 100), dest_root=tmp_path / "other")
+
+
+def test_holds_per_episode_come_from_the_scenario_horizon():
+    """An update is one episode per ring: ``Scenario.holds`` decisions, the last hold
+    shorter when the hold does not divide the horizon."""
+    from carp_bench.scenarios import Scenario, get_scenario
+
+    ring = get_scenario("carp/Ring-v0")
+    assert [ring.holds(d) for d in (50, 70, 100)] == [60, 43, 30]
+    short = Scenario(id="test/Holds-v0", horizon_steps=600)
+    assert short.holds(50) == 12 and short.holds(70) == 9

@@ -70,6 +70,7 @@ def _run_train(args) -> int:
     from carp_bench.training.configs import (
         PCP_OSL_SPREAD_MPS, DTIConfig, PCPConfig, ResidualConfig,
     )
+    from carp_bench.scenarios import get_scenario
     from carp_bench.training.rl import run_path, select_best, ship, train_rl
 
     if args.what == "dti":
@@ -119,7 +120,7 @@ def _run_train(args) -> int:
         else:
             cfg = ResidualConfig(variant=args.what, base_path=args.base,
                                  start_from=args.start_from, **kw)
-        holds = cfg.n_steps or -(-3000 // cfg.hold_steps)
+        holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
         updates = args.updates or _shipped_updates(args.what, cfg.hold_steps)
         cfg.total_timesteps = updates * cfg.num_envs * holds
         if args.timesteps:

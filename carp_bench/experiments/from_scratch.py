@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import math
 import shutil
 import time
 from dataclasses import dataclass
@@ -36,6 +35,7 @@ from pathlib import Path
 from typing import Callable
 
 from carp_bench.baselines import RESIDUAL_BASE
+from carp_bench.scenarios import get_scenario
 
 __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
            "run_from_scratch", "ship_from_scratch", "LEARNED", "REFERENCES"]
@@ -44,6 +44,8 @@ __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_st
 LEARNED = ("pcp", "pcp-osl", "ta-rp", "rp", "perp")
 REFERENCES = ("osl", "idm", "oracle-offset", "adaptive-offset")
 _DTI = ("reaction", "offset")
+#: Table 1's road: every step trains and scores on it.
+_SCENARIO = "carp/Ring-v0"
 
 
 @dataclass(frozen=True)
@@ -90,10 +92,11 @@ class ScratchBudget:
 
     def updates(self, variant: str, hold_steps: int) -> int:
         """A residual's updates at ``hold_steps``: as many as give the advisor decisions of
-        its budget at delta = 50 (an update is one episode per ring, ceil(3000 / delta)
+        its budget at delta = 50 (an update is one episode per ring, ``Scenario.holds``
         decisions), so a longer hold does not mean less training."""
         base = self.rp_updates if variant == "rp" else self.informed_updates
-        return max(1, round(base * math.ceil(3000 / 50) / math.ceil(3000 / hold_steps)))
+        ring = get_scenario(_SCENARIO)
+        return max(1, round(base * ring.holds(50) / ring.holds(hold_steps)))
 
 
 SHIPPED_BUDGET = ScratchBudget()
@@ -117,7 +120,7 @@ def plan_steps(holds) -> list[tuple[str, str, int]]:
 
 
 def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None) -> int:
-    return updates * num_envs * (n_steps or math.ceil(3000 / hold_steps))
+    return updates * num_envs * (n_steps or get_scenario(_SCENARIO).holds(hold_steps))
 
 
 def _backend(budget: ScratchBudget) -> str:

@@ -9,7 +9,6 @@ README with its scores. ``carp-bench reproduce table1`` runs it.
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
@@ -195,7 +194,10 @@ def _updates(config: dict) -> int | None:
     one episode on each ring)."""
     if "total_timesteps" not in config:
         return None
-    holds = config.get("n_steps") or math.ceil(3000 / config["hold_steps"])
+    from carp_bench.scenarios import get_scenario
+
+    holds = config.get("n_steps") or get_scenario(
+        config.get("scenario", "carp/Ring-v0")).holds(config["hold_steps"])
     return round(config["total_timesteps"] / (config["num_envs"] * holds))
 
 

@@ -60,7 +60,7 @@ class RLConfig:
     advantages favour myopic high advice; with 0.95, TRPO *lowered* the PCP's return from
     its OSL start (401 -> 378 in 40 updates at delta=50), with 1 it rose (401 -> 405)."""
     n_steps: int | None = None
-    """Holds per ring per update; ``None`` = one whole episode (ceil(3000 / delta)), so
+    """Holds per ring per update; ``None`` = one whole episode (``Scenario.holds``), so
     every update sees complete episodes of all rings."""
     batch_size: int = 256
     """Minibatch of the value-function (TRPO) or PPO updates."""

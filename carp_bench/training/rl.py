@@ -129,7 +129,7 @@ def _model(cfg, env, tensorboard: str | None):
 
     # Tiny nets: one thread is ~4x faster than torch's default on a shared 2-core box.
     torch.set_num_threads(1)
-    common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps or _holds(cfg),
+    common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps),
                   batch_size=cfg.batch_size, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
                   seed=cfg.seed, verbose=0, tensorboard_log=tensorboard,
                   policy_kwargs=dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)),
@@ -191,10 +191,6 @@ def _start_from(model, checkpoint: Path) -> None:
                          f"and acts in {source.action_space}; allowed: a run with "
                          f"{model.observation_space} and {model.action_space}")
     model.policy.load_state_dict(source.policy.state_dict())
-
-
-def _holds(cfg) -> int:
-    return -(-get_scenario(cfg.scenario).horizon_steps // cfg.hold_steps)
 
 
 class _ScaledReward:
