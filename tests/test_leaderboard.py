@@ -216,6 +216,9 @@ def test_verify_cli_takes_episodes_per_batch(mlp_sub, reference, capsys):
     with pytest.raises(SystemExit):
         main(args + ["--episodes-per-batch", "0"])
     assert "--episodes-per-batch: '0' is invalid; allowed: an int >= 1" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(args + ["--sample", "0"])
+    assert "--sample: '0' is invalid; allowed: an int >= 1" in capsys.readouterr().err
     with pytest.raises(ValueError, match="episodes_per_batch=0 is invalid"):
         verify(reference, submission=mlp_sub, protocol=tiny_protocol(), episodes_per_batch=0)
 

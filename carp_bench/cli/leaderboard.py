@@ -331,7 +331,7 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.add_argument("--submission", type=Path, default=None,
                    help="the submission directory (default: the path recorded in the result)")
     p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
-    p.add_argument("--sample", type=int, default=None, metavar="K",
+    p.add_argument("--sample", type=positive_int, default=None, metavar="K",
                    help="re-score only K batches per hold length (a quick spot check)")
     p.add_argument("--episodes-per-batch", type=positive_int, default=None, metavar="N",
                    help="re-score only the first N episodes of each re-scored batch (every "

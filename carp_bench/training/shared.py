@@ -37,7 +37,7 @@ class SharedAdvisorConfig:
     hold_steps: int = 50
     #: Reward: "pc" (own ego speed, as the PCP) or "rp". With "rp" and these budgets the
     #: return fell during training (the advice-change penalty dominates a young policy),
-    #: with "pc" it rises within ten updates (tested).
+    #: with "pc" it rises within seven updates (tested).
     reward: str = "pc"
     #: Rings simulated side by side (vector-env entries = n_copies x advised vehicles).
     n_copies: int = 8
