@@ -47,6 +47,33 @@ def test_each_target_compares_the_right_pair_with_its_margin():
     assert text.count("\n") == len(rows) + 1 and "| no |" in text and "| yes |" in text
 
 
+def test_a_mean_target_gives_the_paired_difference_over_shared_episodes():
+    """The paired difference averages policy minus reference CF over the episode seeds both
+    played at that hold (others and failed episodes left out); its bootstrap interval is
+    seeded and contains the mean, and is a point when every difference is equal."""
+    from carp_bench.experiments.targets import paired_difference
+
+    def episodes(cfs, hold=50, first_seed=0):
+        return [{"seed": first_seed + i, "hold_steps": hold, "cf": c, "status": "ok"}
+                for i, c in enumerate(cfs)]
+
+    perp = _result("perp", 6.4, {0.0: 6.4})
+    adaptive = _result("adaptive-offset", 6.3, {0.0: 6.3})
+    perp["episodes"] = episodes([6.5, 6.1, 6.9, 6.0]) + episodes([1.0], hold=70)
+    adaptive["episodes"] = (episodes([6.3, 6.2, 6.4]) + episodes([9.0], first_seed=10)
+                            + [{"seed": 3, "hold_steps": 50, "cf": None, "status": "failed"}])
+    mean, low, high = paired_difference(perp, adaptive, 50)
+    assert mean == pytest.approx((0.2 - 0.1 + 0.5) / 3)  # seeds 0-2; 3 failed, 10 unshared
+    assert low <= mean <= high and low < high
+    assert paired_difference(perp, adaptive, 50) == (mean, low, high)
+    adaptive["episodes"] = episodes([6.4, 6.0, 6.8, 5.9])
+    assert paired_difference(perp, adaptive, 50) == pytest.approx((0.1, 0.1, 0.1))
+    assert paired_difference(perp, adaptive, 100) is None
+    row = _rows(perp=perp, adaptive=adaptive)["perp", "adaptive-offset", "mean"]
+    assert row["paired"] == pytest.approx((0.1, 0.1, 0.1))
+    assert "+0.10 [+0.10, +0.10]" in format_targets([row], markdown=True)
+
+
 def test_results_of_other_boards_and_missing_policies_are_left_out():
     rows = check_targets([_result("ta-rp", 7.0, {0.0: 7.0}, board="carp/Ring-v0/history"),
                           _result("oracle-offset", 6.5, {0.0: 6.5}),

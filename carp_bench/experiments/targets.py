@@ -13,7 +13,10 @@ board's seeds against both). For each hold length δ:
 * **RP and PeRP vs idm** (no advice): mean CF above idm's overall and at every offset.
 
 Each check gives the figures and whether it holds; CIs are the board's IQM bootstrap
-intervals (overall) and mean ± 1.96 std / sqrt(n) (per offset).
+intervals (overall) and mean ± 1.96 std / sqrt(n) (per offset). A mean check also gives
+the paired difference: every policy on the board plays the same episode seeds, so the
+per-episode differences of CF, averaged, with a 95 % bootstrap interval over episodes,
+say whether a "beats" is more than noise.
 """
 
 from __future__ import annotations
@@ -36,6 +39,31 @@ TARGETS = (
 )
 
 
+#: Bootstrap resamples of the paired difference (seeded: the same interval every run).
+PAIRED_RESAMPLES = 4000
+
+
+def paired_difference(policy: dict, reference: dict, hold: int):
+    """``(mean, low, high)``: the mean over the episodes both results played at ``hold``
+    (matched by episode seed) of policy CF minus reference CF, with a 95 % percentile
+    bootstrap interval; ``None`` when they share no scored episode."""
+    import numpy as np
+
+    def cf(result):
+        return {e["seed"]: e["cf"] for e in result.get("episodes", [])
+                if e.get("hold_steps") == hold and e.get("status", "ok") == "ok"}
+
+    a, b = cf(policy), cf(reference)
+    seeds = sorted(set(a) & set(b))
+    if not seeds:
+        return None
+    diff = np.array([a[k] - b[k] for k in seeds])
+    rng = np.random.default_rng(0)
+    means = diff[rng.integers(0, len(diff), (PAIRED_RESAMPLES, len(diff)))].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(diff.mean()), float(low), float(high)
+
+
 def _half_width(cell: dict) -> float:
     return 1.96 * cell["std"] / math.sqrt(max(cell["episodes"], 1))
 
@@ -46,7 +74,8 @@ def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "car
     ``policy_cf``/``reference_cf`` (mean, or the worst offset's), ``worst_offset``,
     ``policy_ci``/``reference_ci`` ((IQM, low, high) for "mean"; the 95 % half-width of
     the offset's mean for "offsets"), ``gap`` (policy − reference − margin at its worst;
-    >= 0 holds, > 0 for a strict "beats") and ``holds``. Targets whose policies have no result are left out."""
+    >= 0 holds, > 0 for a strict "beats"), ``paired`` (:func:`paired_difference` for
+    "mean"; ``None`` for "offsets" or without episode records) and ``holds``. Targets whose policies have no result are left out."""
     from carp_bench.experiments.table1 import cf_by_offset
     from carp_bench.leaderboard.protocol import board_of
 
@@ -68,14 +97,15 @@ def check_targets(results: list[dict], holds=(50, 70, 100), scenario: str = "car
                 row.update(policy_cf=pc["mean"], reference_cf=qc["mean"],
                            policy_ci=(pc["iqm"], *pc["iqm_ci"]),
                            reference_ci=(qc["iqm"], *qc["iqm_ci"]),
-                           worst_offset=None, gap=pc["mean"] - qc["mean"] - margin)
+                           worst_offset=None, gap=pc["mean"] - qc["mean"] - margin,
+                           paired=paired_difference(by_name[policy], by_name[reference], d))
             else:
                 po, qo = by_offset[policy][d], by_offset[reference][d]
                 gaps = {o: po[o]["mean"] - qo[o]["mean"] - margin for o in po if o in qo}
                 worst = min(gaps, key=gaps.get)
                 row.update(policy_cf=po[worst]["mean"], reference_cf=qo[worst]["mean"],
                            policy_ci=_half_width(po[worst]), reference_ci=_half_width(qo[worst]),
-                           worst_offset=worst, gap=gaps[worst])
+                           worst_offset=worst, gap=gaps[worst], paired=None)
             strict = margin == 0.0  # "beats" is strict; "within" admits equality
             row["holds"] = row["gap"] > 0 if strict else row["gap"] >= 0
             rows.append(row)
@@ -105,7 +135,10 @@ def format_targets(rows: list[dict], markdown: bool = False) -> str:
         table.append({"target": _statement(r), "hold": str(r["hold"]),
                       "figures": where + f"{_cell(r['policy_cf'], r['policy_ci'])} vs "
                                          f"{_cell(r['reference_cf'], r['reference_ci'])}",
+                      "paired": ("—" if r.get("paired") is None else
+                                 "{:+.2f} [{:+.2f}, {:+.2f}]".format(*r["paired"])),
                       "gap": f"{r['gap']:+.2f}", "holds": "yes" if r["holds"] else "no"})
     cols = [("target", "target"), ("hold", "δ"), ("figures", "policy vs reference CF"),
-            ("gap", "margin to the target"), ("holds", "holds")]
+            ("paired", "paired difference [95 % CI]"), ("gap", "margin to the target"),
+            ("holds", "holds")]
     return markdown_table(table, cols) if markdown else format_table(table, cols)
