@@ -382,6 +382,9 @@ def test_dti_dataset_advice_is_the_base_plus_one_residual_per_episode(tmp_path):
     np.testing.assert_allclose(residuals, np.round(residuals), atol=1e-4)
     assert residuals.min() >= -3 and residuals.max() <= 3 and len(np.unique(residuals)) >= 3
     assert {float(v[0]) for v in advice_by_episode(0.0).values()} == {8.0}
+    for bad in (-1.0, float("nan"), "8"):
+        with pytest.raises(ValueError, match="advice_residual_mps="):
+            DTIConfig(advice_residual_mps=bad)
 
 
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is -?infinity")

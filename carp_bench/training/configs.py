@@ -174,10 +174,10 @@ class ResidualConfig(RLConfig):
     start_from: str | None = None
     """An SB3 checkpoint (``checkpoint.zip`` of a run of the same variant, at another hold
     length) whose policy this run starts from: actor, critic and exploration std; the
-    optimiser starts afresh. ``None`` = a fresh policy. A curriculum over hold lengths: the
-    observation and the action do not depend on delta, and a policy learned at delta = 50
-    (60 decisions an episode) is a start at delta = 100 that a fresh policy with half as
-    many decisions an episode does not reach (see ``ScratchBudget.start_from``)."""
+    optimiser starts afresh. ``None`` = a fresh policy. ADDED, for a curriculum over hold
+    lengths: the observation and the action do not depend on delta, and TA-RP's delta = 50
+    policy (60 decisions an episode) is a better start at delta = 100 than a fresh policy
+    (see ``ScratchBudget.curriculum``)."""
     init_spread_mps: float | None = None
     """Unused by the ``offset`` head (it starts at a residual near 0, the base's advice).
     With the ``logits`` head: ``None`` = SB3's near-uniform init; a number = the
@@ -253,6 +253,12 @@ class DTIConfig:
     test_fraction: float = 0.2
     """Held-out share of *episodes* (the paper's 80-20 split; by episode so no window of
     a test episode is seen in training)."""
+
+    def __post_init__(self) -> None:
+        r = self.advice_residual_mps
+        if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 35.0:
+            raise ValueError(f"advice_residual_mps={r!r} is invalid; allowed: a number of m/s "
+                             "in [0, 35] (0 is the paper's data)")
 
 
 def config_from_dict(cls, data: dict):
