@@ -415,3 +415,34 @@ def test_a_residual_run_can_start_from_another_runs_checkpoint(tmp_path):
         _start_from(_model(rp, make_env(rp), None), ckpt)
     with pytest.raises(ValueError, match="start_from="):
         _start_from(model, tmp_path / "missing.zip")
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is -?infinity")
+def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path):
+    """A residual run (PPO + gSDE) stopped after 2 of 4 updates and resumed from its
+    checkpoint ends with the same weights and the same per-update returns as one that ran
+    all 4: the checkpoint keeps the random generators and the rings' episodes."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from carp_bench.training.rl import train_rl
+
+    base = str(_constant_base(tmp_path))
+    holds = 6  # TINY at delta = 100: 600 steps, 6 holds an episode
+
+    def run(root, steps, resume=False):
+        cfg = ResidualConfig(variant="ta-rp", hold_steps=100, scenario=TINY, base_path=base,
+                             num_envs=2, total_timesteps=2 * holds * steps, eval_episodes=0,
+                             batch_size=12, checkpoint_every=1)
+        return train_rl(cfg, root, resume=resume, progress=False)
+
+    whole = run(tmp_path / "whole", 4)
+    run(tmp_path / "stopped", 2)
+    resumed = run(tmp_path / "stopped", 4, resume=True)
+    assert resumed["timesteps"] == whole["timesteps"] == 2 * holds * 4
+    assert [h["episode_return"] for h in resumed["history"]] == [
+        h["episode_return"] for h in whole["history"]]
+    a, b = (PPO.load(tmp_path / r / "ta-rp" / "d100" / "seed0" / "checkpoint.zip")
+            for r in ("whole", "stopped"))
+    for name, tensor in a.policy.state_dict().items():
+        assert torch.equal(tensor, b.policy.state_dict()[name]), name

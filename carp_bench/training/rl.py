@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import random
 import shutil
 import time
 from pathlib import Path
@@ -76,8 +77,9 @@ class _Progress(BaseCallback):
     """tqdm bar, per-update log (mean return and CF of finished episodes), checkpoints."""
 
     def __init__(self, total: int, run: Path | None, every: int, reward_scale: float,
-                 show: bool) -> None:
+                 show: bool, exact: bool = False) -> None:
         super().__init__()
+        self.exact = exact
         from tqdm.auto import tqdm
 
         self.bar = tqdm(total=total, unit="hold", desc="train", disable=not show,
@@ -104,6 +106,11 @@ class _Progress(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
+        import torch
+
+        # The next rollout's first draw from torch is its gSDE noise, taken before
+        # _on_rollout_start; the update in between draws nothing from torch.
+        self._torch_rng = torch.get_rng_state()
         self.updates += 1
         if self.returns:
             row = {"timesteps": int(self.model.num_timesteps), "time_s": time.time(),
@@ -113,12 +120,25 @@ class _Progress(BaseCallback):
             self.logger.record("rollout/episode_cf", row["episode_cf"])
             self.bar.set_postfix(ret=f"{row['episode_return']:.1f}", cf=f"{row['episode_cf']:.2f}")
             self.returns, self.cfs = [], []
-        if self.run is not None and self.updates % self.every == 0:
+
+    def _on_rollout_start(self) -> None:
+        # After the previous rollout's update: the checkpoint has its weights.
+        if self.run is not None and self.updates and self.updates % self.every == 0:
             self.save()
 
     def save(self) -> None:
+        import torch
+
         self.model.save(self.run / "checkpoint.zip")
         (self.run / "progress.json").write_text(json.dumps(self.history, indent=0))
+        env = self.model.get_env()
+        while hasattr(env, "venv"):
+            env = env.venv
+        if self.exact and self.updates:
+            # every ring is at the start of an episode: save what continues the run exactly
+            torch.save({"torch": self._torch_rng, "numpy": np.random.get_state(),
+                        "python": random.getstate(), "env": env.episode_state()},
+                       self.run / _RESUME_STATE)
 
     def _on_training_end(self) -> None:
         self.bar.close()
@@ -177,6 +197,28 @@ def _init_policy(model, cfg) -> None:
     with torch.no_grad():
         net.weight.mul_(0.01)  # near state-independent at first; still learns
         net.bias.copy_(torch.as_tensor(initial_logits(cfg), dtype=net.bias.dtype))
+
+
+#: Beside ``checkpoint.zip``: the random states and the rings' episodes at that update.
+_RESUME_STATE = "resume_state.pt"
+
+
+def _restore(model, env, path: Path) -> None:
+    """Continue a loaded checkpoint exactly as the run that wrote it would have: the random
+    generators as they were, every ring back at the start of the episode it was on. Without
+    the file (a run whose updates are not whole episodes) SB3 resets the env afresh."""
+    import torch
+
+    if not path.is_file():
+        return
+    state = torch.load(path, weights_only=False)
+    torch.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    while hasattr(env, "venv"):
+        env = env.venv
+    model._last_obs = env.restore_episodes(state["env"])
+    model._last_episode_starts = np.ones(env.num_envs, dtype=bool)
 
 
 def _start_from(model, checkpoint: Path) -> None:
@@ -274,13 +316,14 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
     if resume and ckpt.is_file():
         algo = _model(cfg, env, tb).__class__
         model = algo.load(ckpt, env=env, tensorboard_log=tb)
+        _restore(model, env, run / _RESUME_STATE)
     else:
         model = _model(cfg, env, tb)
         if getattr(cfg, "start_from", None):
             _start_from(model, Path(cfg.start_from))
     done_steps = model.num_timesteps
     callback = _Progress(cfg.total_timesteps, run, cfg.checkpoint_every, cfg.reward_scale,
-                         progress)
+                         progress, exact=cfg.n_steps is None)
     callback.bar.update(done_steps)
     start = time.time()
     model.learn(total_timesteps=max(cfg.total_timesteps - done_steps, 0), callback=callback,

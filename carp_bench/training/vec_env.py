@@ -107,8 +107,9 @@ class RingVecEnv(VecEnv):
             self._a_pc[rings] = a_pc[rings]
         return obs
 
-    def _reset_rings(self, rings: np.ndarray) -> None:
-        seeds = [self._seeders[b]() for b in rings]
+    def _reset_rings(self, rings: np.ndarray, seeds=None) -> None:
+        if seeds is None:
+            seeds = [self._seeders[b]() for b in rings]
         self.core.reset(rings, seeds)
         traits = self.core.traits
         for b in rings:
@@ -141,6 +142,29 @@ class RingVecEnv(VecEnv):
         self._returns[:] = 0.0
         self._lengths[:] = 0
         self.reset_infos = [{} for _ in range(self.num_envs)]
+        return self._observe()
+
+    def episode_state(self) -> dict:
+        """What continues this env's episodes exactly after a restart: the seeds of the
+        episodes the rings are on and each ring's seeder. Taken at an episode boundary
+        (every ring just reset), :meth:`restore_episodes` with it gives the same rings and
+        the same seeds afterwards."""
+        return {"seeds": [int(s) for s in self.core.seeds],
+                "seeders": [sd._rng.bit_generator.state for sd in self._seeders]}
+
+    def restore_episodes(self, state: dict) -> np.ndarray:
+        """Restart every ring on the episode of :meth:`episode_state` (its seed, from its
+        first hold) and put the seeders back; returns the first observations."""
+        if len(state["seeds"]) != self.num_envs:
+            raise ValueError(f"state has {len(state['seeds'])} rings; allowed: "
+                             f"num_envs={self.num_envs}")
+        for seeder, bits in zip(self._seeders, state["seeders"]):
+            seeder._rng.bit_generator.state = bits
+        if self.observer is not None:
+            self.observer.reset(self.num_envs)
+        self._reset_rings(np.arange(self.num_envs), state["seeds"])
+        self._returns[:] = 0.0
+        self._lengths[:] = 0
         return self._observe()
 
     def step_async(self, actions) -> None:
