@@ -417,3 +417,27 @@ def test_killed_submit_resumes_from_its_partial_file(tmp_path):
     subprocess.run(cmd[:-1] + [str(again)], cwd=tmp_path, check=True, capture_output=True)
     assert read(out)["episodes"] == read(again)["episodes"]
     assert dumps_aggregates(read(out)) == dumps_aggregates(read(again))
+
+
+def test_a_worker_rewrites_a_cached_copy_of_a_submission_that_holds_other_files(
+        mlp_sub, tmp_path, monkeypatch):
+    """A Ray-style task (the submission's files travel with it) whose cached copy in the
+    worker's temp folder, named by the hash, holds another submission's files (a copy
+    from an earlier, buggy run) writes the copy again and scores the right policy."""
+    import dataclasses
+    import tempfile
+
+    from carp_bench.leaderboard.executors import _bundle, run_task
+    from carp_bench.leaderboard.scorer import plan
+    from carp_bench.leaderboard.submission import load_submission
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    task = plan(load_submission(mlp_sub), tiny_protocol())[0]
+    task = dataclasses.replace(task, files=_bundle(task))
+    other = safetensors_submission(tmp_path / "other", name="other", seed=1)
+    stale = tmp_path / "tmp" / "carp-bench-submissions" / task.submission_hash
+    shutil.copytree(other, stale)
+    assert load_submission(stale).hash != task.submission_hash
+    expected = run_task(dataclasses.replace(task, files=None))["records"]
+    assert run_task(task)["records"] == expected
+    assert load_submission(stale).hash == task.submission_hash

@@ -8,6 +8,7 @@ carries its files (Ray, whose workers may be on other machines).
 
 from __future__ import annotations
 
+import shutil
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -42,8 +43,12 @@ _SUBMISSIONS: dict = {}
 _POLICIES: dict = {}
 
 
-def _materialise(task: Task) -> str:
+def _materialise(task: Task, fresh: bool = False) -> str:
+    """The task's submission files in a folder of this worker named by their hash (written
+    once, shared by the worker's tasks); ``fresh`` writes it again first."""
     root = Path(tempfile.gettempdir()) / "carp-bench-submissions" / task.submission_hash
+    if fresh:
+        shutil.rmtree(root, ignore_errors=True)
     if not (root / "manifest.json").exists():
         tmp = Path(tempfile.mkdtemp(prefix="sub-", dir=_mkdir(root.parent)))
         for rel, data in task.files:
@@ -74,6 +79,10 @@ def run_task(task: Task) -> dict:
     sub_key = (root, task.submission_hash, task.trust_code)
     if sub_key not in _SUBMISSIONS:
         sub = load_submission(root, trust_code=task.trust_code)
+        if sub.hash != task.submission_hash and task.files is not None:
+            # a copy under this name from another run holds other files: write it again
+            root = _materialise(task, fresh=True)
+            sub = load_submission(root, trust_code=task.trust_code)
         if sub.hash != task.submission_hash:
             raise SubmissionError(f"submission {root} changed while it was being scored "
                                   f"(hash {sub.hash[:12]} != {task.submission_hash[:12]})")
