@@ -61,6 +61,15 @@ class EpisodeSeeder:
             entropy = [int(e) for e in entropy]
         self._rng = np.random.default_rng(entropy)
 
+    @property
+    def state(self) -> dict:
+        """The generator's state: setting it back makes the seeder draw the same seeds again."""
+        return self._rng.bit_generator.state
+
+    @state.setter
+    def state(self, value: dict) -> None:
+        self._rng.bit_generator.state = value
+
     def __call__(self, seed: int | None = None) -> int:
         if seed is not None:
             self._rng = np.random.default_rng(seed)

@@ -49,6 +49,8 @@ def paired_difference(policy: dict, reference: dict, hold: int):
     bootstrap interval; ``None`` when they share no scored episode."""
     import numpy as np
 
+    from carp_bench.scoring.stats import stratified_bootstrap_ci
+
     def cf(result):
         return {e["seed"]: e["cf"] for e in result.get("episodes", [])
                 if e.get("hold_steps") == hold and e.get("status", "ok") == "ok"}
@@ -58,9 +60,8 @@ def paired_difference(policy: dict, reference: dict, hold: int):
     if not seeds:
         return None
     diff = np.array([a[k] - b[k] for k in seeds])
-    rng = np.random.default_rng(0)
-    means = diff[rng.integers(0, len(diff), (PAIRED_RESAMPLES, len(diff)))].mean(axis=1)
-    low, high = np.percentile(means, [2.5, 97.5])
+    low, high = stratified_bootstrap_ci(diff, np.zeros(len(diff)), statistic=np.mean,
+                                        reps=PAIRED_RESAMPLES, seed=0)
     return float(diff.mean()), float(low), float(high)
 
 

@@ -131,9 +131,7 @@ class _Progress(BaseCallback):
 
         self.model.save(self.run / "checkpoint.zip")
         (self.run / "progress.json").write_text(json.dumps(self.history, indent=0))
-        env = self.model.get_env()
-        while hasattr(env, "venv"):
-            env = env.venv
+        env = _rings(self.model.get_env())
         if self.exact and self.updates:
             # every ring is at the start of an episode: save what continues the run exactly
             torch.save({"torch": self._torch_rng, "numpy": np.random.get_state(),
@@ -199,6 +197,13 @@ def _init_policy(model, cfg) -> None:
         net.bias.copy_(torch.as_tensor(initial_logits(cfg), dtype=net.bias.dtype))
 
 
+def _rings(env) -> RingVecEnv:
+    """The :class:`RingVecEnv` under the training wrappers (reward scaling)."""
+    while hasattr(env, "venv"):
+        env = env.venv
+    return env
+
+
 #: Beside ``checkpoint.zip``: the random states and the rings' episodes at that update.
 _RESUME_STATE = "resume_state.pt"
 
@@ -215,8 +220,7 @@ def _restore(model, env, path: Path) -> None:
     torch.set_rng_state(state["torch"])
     np.random.set_state(state["numpy"])
     random.setstate(state["python"])
-    while hasattr(env, "venv"):
-        env = env.venv
+    env = _rings(env)
     model._last_obs = env.restore_episodes(state["env"])
     model._last_episode_starts = np.ones(env.num_envs, dtype=bool)
 

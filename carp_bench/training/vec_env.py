@@ -135,10 +135,14 @@ class RingVecEnv(VecEnv):
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self):
+        return self._start_all()
+
+    def _start_all(self, seeds=None) -> np.ndarray:
+        """New episodes on every ring (``seeds``, or drawn from the seeders); the first
+        observations."""
         if self.observer is not None:
             self.observer.reset(self.num_envs)
-        rings = np.arange(self.num_envs)
-        self._reset_rings(rings)
+        self._reset_rings(np.arange(self.num_envs), seeds)
         self._returns[:] = 0.0
         self._lengths[:] = 0
         self.reset_infos = [{} for _ in range(self.num_envs)]
@@ -150,7 +154,7 @@ class RingVecEnv(VecEnv):
         (every ring just reset), :meth:`restore_episodes` with it gives the same rings and
         the same seeds afterwards."""
         return {"seeds": [int(s) for s in self.core.seeds],
-                "seeders": [sd._rng.bit_generator.state for sd in self._seeders]}
+                "seeders": [seeder.state for seeder in self._seeders]}
 
     def restore_episodes(self, state: dict) -> np.ndarray:
         """Restart every ring on the episode of :meth:`episode_state` (its seed, from its
@@ -159,13 +163,8 @@ class RingVecEnv(VecEnv):
             raise ValueError(f"state has {len(state['seeds'])} rings; allowed: "
                              f"num_envs={self.num_envs}")
         for seeder, bits in zip(self._seeders, state["seeders"]):
-            seeder._rng.bit_generator.state = bits
-        if self.observer is not None:
-            self.observer.reset(self.num_envs)
-        self._reset_rings(np.arange(self.num_envs), state["seeds"])
-        self._returns[:] = 0.0
-        self._lengths[:] = 0
-        return self._observe()
+            seeder.state = bits
+        return self._start_all(state["seeds"])
 
     def step_async(self, actions) -> None:
         self._actions = np.asarray(actions).reshape(-1)
