@@ -52,6 +52,10 @@ def test_residual_budgets_give_every_hold_length_the_same_decisions():
             assert abs(decisions - at50) <= math.ceil(3000 / d) / 2, (variant, d)
     assert SHIPPED_BUDGET.updates("rp", 100) == 2 * SHIPPED_BUDGET.rp_updates
     assert SHIPPED_BUDGET.updates("ta-rp", 100) == 2 * SHIPPED_BUDGET.informed_updates
+    # A run started from another hold's policy trains curriculum_share of that.
+    share = SHIPPED_BUDGET.curriculum_share
+    assert SHIPPED_BUDGET.updates("ta-rp", 100, started_from=True) == \
+        round(2 * SHIPPED_BUDGET.informed_updates * share)
 
 
 def test_the_curriculum_starts_a_later_hold_from_the_first_holds_best_run(tmp_path):

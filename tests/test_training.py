@@ -14,7 +14,9 @@ pytest.importorskip("sb3_contrib")
 from carp_bench.baselines import LSTMEncoder, ResidualObserver, load_safetensors  # noqa: E402
 from carp_bench.mlp import load_mlp, mlp_from_layers, save_mlp  # noqa: E402
 from carp_bench.scenarios import Scenario  # noqa: E402
-from carp_bench.training.configs import DTIConfig, PCPConfig, ResidualConfig  # noqa: E402
+from carp_bench.training.configs import (  # noqa: E402
+    RESIDUAL_RECIPES, DTIConfig, PCPConfig, ResidualConfig,
+)
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv  # noqa: E402
 
 #: A small, fast ring: 22 vehicles, 30 s warm-up, 60 s horizon (12 holds of 5 s).
@@ -335,6 +337,21 @@ def test_initial_policies_centre_where_their_configs_say():
         ResidualConfig(variant="x")
     with pytest.raises(ValueError, match="action_head='y' is invalid"):
         ResidualConfig(variant="rp", action_head="y")
+
+
+def test_a_recipe_value_by_hold_length_is_that_of_the_nearest_listed_hold():
+    """PeRP's exploration std is chosen per hold length; another delta takes the nearest
+    listed one, and a value set by the caller wins over the recipe."""
+    by_hold = RESIDUAL_RECIPES["perp"]["log_std_init"]
+    assert isinstance(by_hold, dict) and len(set(by_hold.values())) > 1
+    for d, value in by_hold.items():
+        assert ResidualConfig(variant="perp", hold_steps=d).log_std_init == value
+    nearest = min(by_hold, key=lambda d: abs(d - 90))
+    assert ResidualConfig(variant="perp", hold_steps=90).log_std_init == by_hold[nearest]
+    assert ResidualConfig(variant="perp", hold_steps=1000).log_std_init == by_hold[max(by_hold)]
+    assert ResidualConfig(variant="perp", hold_steps=70, log_std_init=0.5).log_std_init == 0.5
+    assert ResidualConfig(variant="rp", hold_steps=100).log_std_init == \
+        RESIDUAL_RECIPES["rp"]["log_std_init"]
 
 
 def test_dti_trait_term_is_the_weighted_error_of_the_first_latent_coordinate():

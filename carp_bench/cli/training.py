@@ -17,13 +17,14 @@ from carp_bench.cli.common import (
 __all__ = ["COMMANDS"]
 
 
-def _shipped_updates(what: str, hold_steps: int) -> int:
-    """The shipped baselines' training budget, in updates, of ``what`` at ``hold_steps``."""
+def _shipped_updates(what: str, hold_steps: int, started_from: bool) -> int:
+    """The shipped baselines' training budget, in updates, of ``what`` at ``hold_steps``
+    (a share of it for a run ``started_from`` another run's policy, as in the curriculum)."""
     from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
 
     if what in ("pcp", "pcp-osl"):
         return SHIPPED_BUDGET.pcp_updates
-    return SHIPPED_BUDGET.updates(what, hold_steps)
+    return SHIPPED_BUDGET.updates(what, hold_steps, started_from)
 
 
 def _configure_train(p: argparse.ArgumentParser) -> None:
@@ -34,8 +35,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="several seeds; the best on validation CF is kept (and shipped)")
     p.add_argument("--updates", type=int, default=None,
                    help="RL budget in updates of one episode per ring (sets total timesteps; "
-                        "default: the shipped baselines' budget for this δ, "
-                        "ScratchBudget in carp_bench/experiments/from_scratch.py)")
+                        "default: the shipped baselines' budget for this δ, a share of it "
+                        "with --start-from; ScratchBudget in "
+                        "carp_bench/experiments/from_scratch.py)")
     p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
     p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
     p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
@@ -121,7 +123,8 @@ def _run_train(args) -> int:
             cfg = ResidualConfig(variant=args.what, base_path=args.base,
                                  start_from=args.start_from, **kw)
         holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
-        updates = args.updates or _shipped_updates(args.what, cfg.hold_steps)
+        updates = args.updates or _shipped_updates(args.what, cfg.hold_steps,
+                                                   args.start_from is not None)
         cfg.total_timesteps = updates * cfg.num_envs * holds
         if args.timesteps:
             cfg.total_timesteps = args.timesteps

@@ -90,13 +90,15 @@ class ScratchBudget:
     #: Scored episodes per (policy, δ): Table 1's 100.
     score_episodes: int = 100
 
-    def updates(self, variant: str, hold_steps: int) -> int:
+    def updates(self, variant: str, hold_steps: int, started_from: bool = False) -> int:
         """A residual's updates at ``hold_steps``: as many as give the advisor decisions of
         its budget at delta = 50 (an update is one episode per ring, ``Scenario.holds``
-        decisions), so a longer hold does not mean less training."""
+        decisions), so a longer hold does not mean less training; ``curriculum_share`` of
+        that for a run ``started_from`` another run's policy."""
         base = self.rp_updates if variant == "rp" else self.informed_updates
         ring = get_scenario(_SCENARIO)
-        return max(1, round(base * ring.holds(50) / ring.holds(hold_steps)))
+        updates = max(1, round(base * ring.holds(50) / ring.holds(hold_steps)))
+        return max(1, round(updates * self.curriculum_share)) if started_from else updates
 
 
 SHIPPED_BUDGET = ScratchBudget()
@@ -176,9 +178,7 @@ def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
                              base_path=str(base), dti_paths=dti,
                              eval_episodes=budget.validation_episodes, backend=_backend(budget),
                              start_from=str(start_from) if start_from else None)
-        updates = budget.updates(variant, d)
-        if start_from is not None:
-            updates = max(1, round(updates * budget.curriculum_share))
+        updates = budget.updates(variant, d, started_from=start_from is not None)
         cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
         runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
     res = select_best(runs)

@@ -107,7 +107,8 @@ class PCPConfig(RLConfig):
     robust driver modelling", so the PCP default is the ideal driver."""
 
 
-#: The learner of each residual variant (fields of :class:`ResidualConfig` left ``None``).
+#: The learner of each residual variant (fields of :class:`ResidualConfig` left ``None``;
+#: a ``{delta: value}`` entry is by hold length, the nearest listed one for another delta).
 #: All three climb R_RP with the offset head and PPO + gSDE. RP cannot tell a driver of
 #: offset -7.5 from one of +7.5, so its best is one hedge for all: with wider exploration
 #: (``log_std_init`` -0.5) it finds a high residual that serves every offset (delta=50: CF
@@ -119,11 +120,21 @@ RESIDUAL_RECIPES = {
                log_std_init=-0.5),
     "ta-rp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
                   log_std_init=-1.0),
-    # PeRP explores less: 70 fresh episodes vs adaptive-offset, DTI of advice_residual_mps=8,
-    # log std -1.5 / -1: delta=70 6.44 / 6.33 (adaptive 6.33); delta=50 6.81 (6.34) at -1.5.
+    # PeRP explores less, by hold length (runs over the same base and DTI models, mean CF
+    # on 70 fresh episodes against adaptive-offset's; validation CF in brackets):
+    # log std -1.5 / -1 at delta=70: 6.44 / 6.33 (adaptive 6.33); at delta=100: validation
+    # 6.41 / 6.52, fresh - / 6.50 (adaptive 6.40); delta=50 at -1.5: 6.81 (6.34).
     "perp": dict(action_head="offset", algo="ppo", learning_rate=3e-4, gae_lambda=0.95,
-                 log_std_init=-1.5),
+                 log_std_init={50: -1.5, 70: -1.5, 100: -1.0}),
 }
+
+
+def _at_hold(value, hold_steps: int):
+    """A recipe value; one given by hold length (``{delta: value}``) is that of the listed
+    hold length nearest ``hold_steps`` (the shorter on a tie)."""
+    if not isinstance(value, dict):
+        return value
+    return value[min(value, key=lambda d: (abs(d - hold_steps), d))]
 
 
 @dataclass
@@ -190,7 +201,7 @@ class ResidualConfig(RLConfig):
                              f"{list(RESIDUAL_RECIPES)}")
         for name, value in recipe.items():
             if getattr(self, name) is None:
-                setattr(self, name, value)
+                setattr(self, name, _at_hold(value, self.hold_steps))
         if self.action_head not in ("logits", "offset"):
             raise ValueError(f"action_head={self.action_head!r} is invalid; allowed: "
                              "['logits', 'offset']")
