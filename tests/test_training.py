@@ -435,23 +435,29 @@ def test_a_residual_run_can_start_from_another_runs_checkpoint(tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is -?infinity")
-def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path):
-    """A residual run (PPO + gSDE) stopped after 2 of 4 updates and resumed from its
-    checkpoint ends with the same weights and the same per-update returns as one that ran
-    all 4: the checkpoint keeps the random generators and the rings' episodes."""
+@pytest.mark.parametrize("what", ["ta-rp", "pcp"])
+def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path, what):
+    """A run stopped after 2 of 4 updates and resumed from its checkpoint ends with the
+    same weights and the same per-update returns as one that ran all 4: the checkpoint
+    keeps the random generators and the rings' episodes. Both learners: a residual's PPO +
+    gSDE (which draws its noise before a rollout starts) and the PCP's TRPO (whose update
+    draws from torch's generator)."""
     import torch
-    from stable_baselines3 import PPO
 
-    from carp_bench.training.rl import train_rl
+    from carp_bench.training.rl import _model, make_env, train_rl
 
     base = str(_constant_base(tmp_path))
     holds = 6  # TINY at delta = 100: 600 steps, 6 holds an episode
 
+    def config(steps):
+        common = dict(hold_steps=100, scenario=TINY, num_envs=2, eval_episodes=0,
+                      total_timesteps=2 * holds * steps, batch_size=12, checkpoint_every=1)
+        if what == "pcp":
+            return PCPConfig(**common)
+        return ResidualConfig(variant=what, base_path=base, **common)
+
     def run(root, steps, resume=False):
-        cfg = ResidualConfig(variant="ta-rp", hold_steps=100, scenario=TINY, base_path=base,
-                             num_envs=2, total_timesteps=2 * holds * steps, eval_episodes=0,
-                             batch_size=12, checkpoint_every=1)
-        return train_rl(cfg, root, resume=resume, progress=False)
+        return train_rl(config(steps), root, resume=resume, progress=False)
 
     whole = run(tmp_path / "whole", 4)
     run(tmp_path / "stopped", 2)
@@ -459,7 +465,8 @@ def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path):
     assert resumed["timesteps"] == whole["timesteps"] == 2 * holds * 4
     assert [h["episode_return"] for h in resumed["history"]] == [
         h["episode_return"] for h in whole["history"]]
-    a, b = (PPO.load(tmp_path / r / "ta-rp" / "d100" / "seed0" / "checkpoint.zip")
+    algo = _model(config(1), make_env(config(1)), None).__class__
+    a, b = (algo.load(tmp_path / r / what / "d100" / "seed0" / "checkpoint.zip")
             for r in ("whole", "stopped"))
     for name, tensor in a.policy.state_dict().items():
         assert torch.equal(tensor, b.policy.state_dict()[name]), name

@@ -95,6 +95,23 @@ class _Progress(BaseCallback):
         self._last = self.model.num_timesteps
         if self.run is not None and (self.run / "progress.json").is_file():
             self.history = json.loads((self.run / "progress.json").read_text())
+        if self.exact:
+            self._keep_rng_after_updates()
+
+    def _keep_rng_after_updates(self) -> None:
+        """Keep the torch generator's state right after each update: the next rollout
+        starts from it. Its first draw is the gSDE noise, taken before _on_rollout_start,
+        and TRPO's update draws from it too, so neither the rollout's end nor its start
+        has the state that the next rollout starts from."""
+        import torch
+
+        update = self.model.train
+
+        def update_then_keep_rng() -> None:
+            update()
+            self._torch_rng = torch.get_rng_state()
+
+        self.model.train = update_then_keep_rng
 
     def _on_step(self) -> bool:
         for info in self.locals.get("infos", []):
@@ -106,11 +123,6 @@ class _Progress(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:
-        import torch
-
-        # The next rollout's first draw from torch is its gSDE noise, taken before
-        # _on_rollout_start; the update in between draws nothing from torch.
-        self._torch_rng = torch.get_rng_state()
         self.updates += 1
         if self.returns:
             row = {"timesteps": int(self.model.num_timesteps), "time_s": time.time(),
@@ -129,7 +141,7 @@ class _Progress(BaseCallback):
     def save(self) -> None:
         import torch
 
-        self.model.save(self.run / "checkpoint.zip")
+        self.model.save(self.run / "checkpoint.zip", exclude=["train"])  # not the wrapper
         (self.run / "progress.json").write_text(json.dumps(self.history, indent=0))
         env = _rings(self.model.get_env())
         if self.exact and self.updates:
