@@ -101,8 +101,9 @@ class _Progress(BaseCallback):
     def _keep_rng_after_updates(self) -> None:
         """Keep the torch generator's state right after each update: the next rollout
         starts from it. Its first draw is the gSDE noise, taken before _on_rollout_start,
-        and TRPO's update draws from it too, so neither the rollout's end nor its start
-        has the state that the next rollout starts from."""
+        and TRPO's update draws from it too (sb3-contrib's conjugate-gradient solver starts
+        from a random vector), so neither the rollout's end nor its start has the state
+        that the next rollout starts from."""
         import torch
 
         update = self.model.train
