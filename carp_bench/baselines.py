@@ -37,7 +37,7 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.mlp import MLP, load_mlp
+from carp_bench.mlp import MLP, load_mlp, save_safetensors
 from carp_bench.policies import Advisor, osl_speed, register_policy, register_reference_policies
 from carp_bench.scenarios import Scenario, get_scenario
 
@@ -66,18 +66,6 @@ RESIDUAL_VARIANTS = ("rp", "ta-rp", "perp")
 DTI_TRAITS = ("reaction", "offset")
 
 # ---------------------------------------------------------------------------- safetensors
-def save_safetensors(path: str | Path, tensors: dict[str, np.ndarray],
-                     metadata: dict[str, str] | None = None) -> Path:
-    """Write ``tensors`` (numpy arrays) as a safetensors file, with string ``metadata``."""
-    from safetensors.numpy import save_file
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_file({k: np.ascontiguousarray(v) for k, v in tensors.items()}, str(path),
-              metadata=dict(metadata) if metadata else None)
-    return path
-
-
 def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
     """``(tensors, metadata)`` of a safetensors file, as numpy arrays (no pickle, no torch)."""
     from safetensors import safe_open

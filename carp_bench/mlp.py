@@ -54,7 +54,7 @@ from typing import Sequence
 import numpy as np
 
 __all__ = ["MLP", "ACTIVATIONS", "OUTPUTS", "ADVICE_OUTPUTS", "FORMAT", "save_mlp", "load_mlp",
-           "mlp_from_layers", "mlp_from_sb3", "mlp_to_onnx"]
+           "save_safetensors", "mlp_from_layers", "mlp_from_sb3", "mlp_to_onnx"]
 
 ACTIVATIONS = ("tanh", "relu")
 OUTPUTS = ("speed_mps", "argmax", "logits", "offset")
@@ -146,21 +146,41 @@ def mlp_from_layers(layers: Sequence[tuple[np.ndarray, np.ndarray]], **kwargs) -
 
 
 # ---------------------------------------------------------------------------- files
+def save_safetensors(path: str | Path, tensors: dict[str, np.ndarray],
+                     metadata: dict[str, str] | None = None) -> Path:
+    """Write ``tensors`` (numpy arrays) as a safetensors file, with string ``metadata``.
+
+    The same tensors and metadata give the same bytes: safetensors writes its JSON header
+    in a per-process random key order (a hash map), so the header is written again with
+    sorted keys, at the same length (the data offsets do not move). A policy trained again
+    to the same numbers is then the same file, which a checksum or ``git diff`` shows."""
+    import json
+
+    from safetensors.numpy import save
+
+    blob = save({k: np.ascontiguousarray(v) for k, v in tensors.items()},
+                metadata=dict(metadata) if metadata else None)
+    n = int.from_bytes(blob[:8], "little")
+    header = json.dumps(json.loads(blob[8:8 + n]), sort_keys=True, separators=(",", ":"),
+                        ensure_ascii=False).encode()
+    if len(header) > n:  # safetensors' header is compact JSON padded with spaces
+        raise RuntimeError(f"safetensors header of {len(header)} bytes does not fit {n}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(blob[:8] + header.ljust(n) + blob[8 + n:])
+    return path
+
+
 def save_mlp(mlp: MLP, path: str | Path) -> Path:
     """Write ``mlp`` in the layout above (float32)."""
-    from safetensors.numpy import save_file
-
     tensors = {}
     for i, (w, b) in enumerate(zip(mlp.weights, mlp.biases)):
         tensors[f"layers.{i}.weight"] = np.ascontiguousarray(w, dtype=np.float32)
         tensors[f"layers.{i}.bias"] = np.ascontiguousarray(b, dtype=np.float32)
     if mlp.output == "argmax":
         tensors["advice_levels_mps"] = np.asarray(mlp.advice_levels_mps, dtype=np.float32)
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    save_file(tensors, str(path), metadata={"format": FORMAT, "activation": mlp.activation,
+    return save_safetensors(path, tensors, {"format": FORMAT, "activation": mlp.activation,
                                             "output": mlp.output})
-    return path
 
 
 def _legacy_layout(tensors: dict[str, np.ndarray], meta: dict[str, str]):

@@ -77,6 +77,43 @@ def test_shipped_weights_are_in_the_one_layout(path):
         np.testing.assert_array_equal(load_mlp(path).advice_levels_mps, np.arange(36.0))
 
 
+def _header(path: Path) -> str:
+    blob = path.read_bytes()
+    return blob[8:8 + int.from_bytes(blob[:8], "little")].decode()
+
+
+def test_the_same_weights_are_written_as_the_same_bytes(tmp_path):
+    """safetensors orders its header by a random hash per process; the files here are
+    canonical (sorted header, same length), so the same weights are the same file, and
+    they still load as what was saved."""
+    from safetensors.numpy import load_file
+
+    from carp_bench.mlp import save_safetensors
+
+    tensors = {f"t{i}": np.full(i + 1, i, np.float32) for i in range(6)}
+    meta = {f"key{i}": str(i) for i in range(8)}
+    a = save_safetensors(tmp_path / "a.safetensors", tensors, meta)
+    b = save_safetensors(tmp_path / "b.safetensors", dict(reversed(tensors.items())),
+                         dict(reversed(meta.items())))
+    assert a.read_bytes() == b.read_bytes()
+    header = json.loads(_header(a))
+    assert list(header) == sorted(header) and list(header["__metadata__"]) == sorted(meta)
+    loaded = load_file(str(a))
+    assert loaded.keys() == tensors.keys()
+    for k, v in tensors.items():
+        np.testing.assert_array_equal(loaded[k], v)
+    mlp = random_mlp(0)
+    assert save_mlp(mlp, tmp_path / "m1.safetensors").read_bytes() == \
+        save_mlp(mlp, tmp_path / "m2.safetensors").read_bytes()
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: f"{p.parts[-3]}-{p.parts[-2]}")
+def test_shipped_weights_have_a_canonical_header(path):
+    header = json.loads(_header(path))
+    assert list(header) == sorted(header)
+    assert list(header["__metadata__"]) == sorted(header["__metadata__"])
+
+
 def _legacy_file(path: Path, layers) -> Path:
     from safetensors.numpy import save_file
 
