@@ -103,12 +103,14 @@ def _local(fn, items, workers: int):
     pool = None
     finished = False
     before = set(mp.active_children())
-    with _stop_signals_once():  # around the clean-up too: a second signal cannot cut it short
+    # around the clean-up too: a second signal cannot cut it short
+    with _stop_signals_once() as deferred:
         try:
             pool = ProcessPoolExecutor(max_workers=min(workers, len(items)),
                                        mp_context=mp.get_context("spawn"),
                                        initializer=_worker_init, initargs=(os.getpid(),))
-            pending = {pool.submit(fn, item) for item in items}
+            with deferred():  # submit() spawns the workers
+                pending = {pool.submit(fn, item) for item in items}
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
@@ -137,19 +139,40 @@ def _stop_signals_once():
     SIGINT raises ``KeyboardInterrupt`` and the first SIGTERM ``SystemExit(143)``, so the
     ``finally`` blocks run and stop the workers; any later SIGINT or SIGTERM is ignored
     until they have (``timeout -s INT`` sends two at once: to the process, then to its
-    group), so the clean-up is never cut short. Elsewhere nothing changes."""
+    group), so the clean-up is never cut short. Elsewhere nothing changes.
+
+    It yields ``deferred``: inside ``with deferred():`` the first signal is raised only
+    when the block ends. Around spawning the workers: a spawned worker reads its start data
+    from the parent after the parent's ``fork_exec`` returns, where Python runs a pending
+    signal handler; raised there, the data is never written, and the worker prints an
+    ``EOFError`` traceback (seen about once in 15 SIGTERMs during a pool's start-up)."""
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield contextlib.nullcontext
         return
     fired = []
+    holding = []
+
+    def _raise(signum):
+        if signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        raise SystemExit(128 + signum)
 
     def _once(signum, frame):
         if fired:
             return  # already stopping
         fired.append(signum)
-        if signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        raise SystemExit(128 + signum)
+        if not holding:
+            _raise(signum)
+
+    @contextlib.contextmanager
+    def deferred():
+        holding.append(True)
+        try:
+            yield
+        finally:
+            holding.pop()
+        if fired and not holding:
+            _raise(fired[0])
 
     previous = {}
     for sig, default in ((signal.SIGINT, signal.default_int_handler),
@@ -157,7 +180,7 @@ def _stop_signals_once():
         if signal.getsignal(sig) is default:
             previous[sig] = signal.signal(sig, _once)
     try:
-        yield
+        yield deferred
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
