@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import select
 import shutil
 import subprocess
 import time
 import types
 import warnings
-from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -90,16 +90,17 @@ def display():
     if not shutil.which("Xvfb"):
         yield None
         return
-    number = 90 + os.getpid() % 500
-    server = subprocess.Popen(["Xvfb", f":{number}", "-nolisten", "tcp", "-screen", "0",
-                               "1024x768x24"], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    socket = Path(f"/tmp/.X11-unix/X{number}")
-    deadline = time.monotonic() + 10
-    while not socket.exists() and server.poll() is None and time.monotonic() < deadline:
-        time.sleep(0.05)
-    if not socket.exists():
+    # -displayfd: the server takes a free display number and writes it to the pipe, so
+    # servers of concurrent runs (xdist workers) or a stale lock file cannot collide
+    read_end, write_end = os.pipe()
+    server = subprocess.Popen(["Xvfb", "-displayfd", str(write_end), "-nolisten", "tcp",
+                               "-screen", "0", "1024x768x24"], pass_fds=(write_end,),
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    os.close(write_end)
+    number = _read_display_number(read_end, timeout_s=10)
+    if number is None:
         server.kill()
+        server.wait(5)
         yield None
         return
     os.environ["DISPLAY"] = f":{number}"
@@ -109,6 +110,22 @@ def display():
         os.environ.pop("DISPLAY", None)
         server.terminate()
         server.wait(5)
+
+
+def _read_display_number(fd: int, timeout_s: float) -> str | None:
+    """The display number Xvfb writes to ``fd`` (a line) once it is ready; None if it
+    exits or says nothing in ``timeout_s``. Closes ``fd``."""
+    text, deadline = b"", time.monotonic() + timeout_s
+    with os.fdopen(fd, "rb", buffering=0) as pipe:
+        while not text.endswith(b"\n"):
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([pipe], [], [], left)[0]:
+                return None
+            chunk = pipe.read(16)
+            if not chunk:  # the server exited
+                return None
+            text += chunk
+    return text.decode().strip() or None
 
 
 def _needs_display(backend: str, display) -> None:

@@ -105,6 +105,11 @@ def tiny_run(tmp_path_factory):
     return run
 
 
+#: The tests of one module-scoped run go to one xdist worker, so that it runs once.
+SHARES_TINY_RUN = pytest.mark.xdist_group("from-scratch-tiny-run")
+
+
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tiny_run):
     out = tiny_run["out"]
@@ -133,6 +138,7 @@ def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tiny_run):
         run_from_scratch(out, (50,), TINY_BUDGET, progress=False)
 
 
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_a_trained_folder_is_evaluated_and_submitted_as_it_is(tiny_run, tmp_path, monkeypatch,
                                                               capsys):
@@ -167,6 +173,7 @@ def test_a_trained_folder_is_evaluated_and_submitted_as_it_is(tiny_run, tmp_path
         load_submission(out / "rp")  # the manifest the submit wrote, refused the same way
 
 
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_a_finished_run_ships_in_the_current_layout(tiny_run, tmp_path):
     """``--ship`` (a maintainer's step): every learned baseline and DTI model is copied,

@@ -48,6 +48,10 @@ def design_file(tmp_path):
     return path
 
 
+#: The tests of the module-scoped study go to one xdist worker, so that it runs once.
+SHARES_FINISHED_STUDY = pytest.mark.xdist_group("human-finished-study")
+
+
 @pytest.fixture(scope="module")
 def finished_study(tmp_path_factory):
     """P03's whole tiny study, run once headless: ``(design, folder, records)``. Tests
@@ -152,6 +156,7 @@ def _rows(out):
         return list(csv.DictReader(f))
 
 
+@SHARES_FINISHED_STUDY
 def test_study_runs_headless_and_writes_one_tidy_csv(finished_study):
     d, out, records = finished_study
     assert len(records) == 5
@@ -189,6 +194,7 @@ def test_quit_mid_trial_keeps_the_partial_log_and_resume_restarts_it(design_file
     assert len(_rows(out)) == 5
 
 
+@SHARES_FINISHED_STUDY
 def test_resume_asks_only_the_questionnaire_when_the_drive_was_done(finished_study, tmp_path):
     d, study, _ = finished_study
     out = _copy_of(study, tmp_path)
@@ -200,6 +206,7 @@ def test_resume_asks_only_the_questionnaire_when_the_drive_was_done(finished_stu
     assert json.loads((pdir / "trial_03.json").read_text())["scores"]["sus"] >= 0
 
 
+@SHARES_FINISHED_STUDY
 def test_a_changed_design_is_refused_on_resume(finished_study, tmp_path):
     out = _copy_of(finished_study[1], tmp_path)
     changed = design_from_dict({"policies": ["osl", "rp"], "hold_steps": [50, 100], "trial_s": 99,

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -293,28 +294,52 @@ def test_committed_results_verify_without_rescore(path):
     assert report.ok, str(report)
 
 
+def _rescore_shares() -> int:
+    """Into how many shares the committed results' re-scoring is cut: one per xdist
+    worker (each share is an xdist group, so one worker re-scores it, once), else one."""
+    return int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+
+
+def _rescore_share(path: Path) -> int:
+    # every n-th result: each share gets its part of every board (the multi-lane ones cost most)
+    return _committed_results().index(path) % _rescore_shares()
+
+
 @pytest.fixture(scope="module")
 def committed_reports():
-    """Every committed result verified with the first episode of the first batch per hold
-    length re-scored (the same every time), alone, against its stored record, all of
-    them in one pool of workers; `carp-bench verify` without --sample and
+    """``committed_reports(path)``: the committed result verified with the first episode
+    of the first batch per hold length re-scored (the same every time), alone, against its
+    stored record. The results of a share (all of them, outside xdist) are verified
+    together, in one pool of workers (the cores this xdist worker may take: 1 under
+    ``-n auto``, so in this process); `carp-bench verify` without --sample and
     --episodes-per-batch re-scores every batch in full."""
+    from carp_bench.executors import default_workers
     from carp_bench.leaderboard.scorer import verify_many
 
-    paths = _committed_results()
-    shown = []
-    with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(REPO)
-        reports = verify_many(paths, rescore=True, executor="local", sample=1,
-                              episodes_per_batch=1, on_report=shown.append)
-    assert shown == reports  # each shown once, in order
-    return dict(zip(paths, reports))
+    workers = max(1, default_workers() // _rescore_shares())
+    reports: dict[Path, object] = {}
+
+    def report_of(path: Path):
+        if path not in reports:
+            paths = [p for p in _committed_results() if _rescore_share(p) == _rescore_share(path)]
+            shown = []
+            with pytest.MonkeyPatch.context() as mp:
+                mp.chdir(REPO)
+                done = verify_many(paths, rescore=True, executor="local", workers=workers,
+                                   sample=1, episodes_per_batch=1, on_report=shown.append)
+            assert shown == done  # each shown once, in order
+            reports.update(zip(paths, done))
+        return reports[path]
+
+    return report_of
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("path", _committed_results(), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", [
+    pytest.param(p, marks=pytest.mark.xdist_group(f"committed-rescore-{_rescore_share(p)}"))
+    for p in _committed_results()], ids=lambda p: p.name)
 def test_committed_results_verify_with_rescore(path, committed_reports):
-    report = committed_reports[path]
+    report = committed_reports(path)
     assert report.path == str(path)
     assert report.ok, str(report)
     assert "the first 1 episode(s) of each" in str(report)

@@ -10,7 +10,8 @@ from carp_bench.leaderboard.scorer import dumps_result, score, verify_many
 from test_leaderboard_support import entry_point_submission, safetensors_submission, tiny_protocol
 
 
-
+# one local Ray instance at a time on this machine (under xdist, both Ray tests run in one worker)
+@pytest.mark.xdist_group("ray")
 @pytest.mark.slow
 def test_ray_executor_equals_local_and_serial(tmp_path):
     # imported here, not at collection: `pytest -m "not slow"` need not pay for it

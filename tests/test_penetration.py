@@ -146,6 +146,8 @@ def test_everyone_advised_at_osl_dissolves_the_waves():
     assert not any(all_advised.collided)
 
 
+# one local Ray instance at a time on this machine (under xdist, both Ray tests run in one worker)
+@pytest.mark.xdist_group("ray")
 @pytest.mark.slow
 def test_sweep_same_numbers_local_and_ray(tmp_path, short_ring):
     """Every executor gives the same records, on policies where the worker matters: OSL
