@@ -5,6 +5,19 @@ import carp_bench
 from carp_bench.envs.core import RingCore
 
 
+def pytest_addoption(parser, pluginmanager):
+    """Without pytest-xdist (not installed, or ``-p no:xdist``), the ``--numprocesses``
+    and ``--dist`` that pyproject.toml's addopts pass are taken and ignored, so ``pytest``
+    still runs, in this one process (the dev extra installs pytest-xdist)."""
+    if pluginmanager.hasplugin("xdist"):
+        return
+    group = parser.getgroup("xdist", "pytest-xdist is not loaded: these are ignored")
+    group.addoption("--numprocesses", dest="numprocesses", default=None,
+                    help="ignored (no pytest-xdist): the tests run in this process")
+    group.addoption("--dist", dest="dist", default="no",
+                    help="ignored (no pytest-xdist)")
+
+
 @pytest.fixture(autouse=True, scope="session")
 def builtin_policies():
     """Policies by name (``make_policy("rp", ...)``) need the built-ins registered, as the
