@@ -1,3 +1,5 @@
+import os
+
 import numpy as np
 import pytest
 
@@ -16,6 +18,20 @@ def pytest_addoption(parser, pluginmanager):
                     help="ignored (no pytest-xdist): the tests run in this process")
     group.addoption("--dist", dest="dist", default="no",
                     help="ignored (no pytest-xdist)")
+
+
+def pytest_configure(config):
+    """Under pytest-xdist (here, before it starts its workers, which inherit the
+    environment): BLAS and OpenMP (numpy, torch) in each worker get that worker's share of
+    the cores, not every core each; threads that wait on a busy core spin, which cost the
+    suite about a third more CPU time than it needed in one process. A value already set
+    is kept."""
+    workers = getattr(config.option, "numprocesses", None)
+    if isinstance(workers, int) and workers > 1 and "PYTEST_XDIST_WORKER" not in os.environ:
+        from carp_bench.executors import THREAD_VARS, default_workers
+
+        for var in THREAD_VARS:
+            os.environ.setdefault(var, str(max(1, default_workers() // workers)))
 
 
 @pytest.fixture(autouse=True, scope="session")
