@@ -64,3 +64,116 @@ def test_numba_backend_through_gymnasium():
         env.close()
     np.testing.assert_allclose(results["numba"][0], results["numpy"][0], rtol=1e-9)
     assert results["numba"][1]["cf"] == pytest.approx(results["numpy"][1]["cf"], rel=1e-9)
+
+
+# --------------------------------------------------------------------------- threads
+def _threaded_episode(threads, B, k, hold, reward):
+    """One episode with the hold's rings split over ``threads`` (every hold, however
+    short: the test lowers MIN_THREADED_STEPS), as _episode runs it, plus the warm-up."""
+    core = RingCore("carp/Ring-v0", batch_size=B, num_advised=k, hold_steps=hold,
+                    reward=reward, backend="numba", threads=threads)
+    core.reset(np.arange(B), np.arange(B) + 10)
+    warm = (core.world.positions_m.copy(), core.world.speeds_mps.copy())
+    holds, h = [], 0
+    while not core.done.all():
+        advice = np.full((B, k), 6.0 + h % 5)
+        if h == 0:
+            advice[:] = np.nan
+        rings = np.ones(B, dtype=bool)
+        if h % 7 == 3:
+            rings[0] = False  # the rings drift out of step: ranges of unequal work
+        if h % 5 == 1:
+            rings[-1] = False
+        holds.append(core.run_hold(advice, rings))
+        h += 1
+    return core, warm, holds
+
+
+@pytest.mark.parametrize("B,k,hold,reward", [(5, 1, 50, "rp"), (3, 2, 70, "pc")])
+def test_threaded_hold_equals_one_thread_to_the_bit(monkeypatch, B, k, hold, reward):
+    from carp_bench.envs import kernel
+    monkeypatch.setattr(kernel, "MIN_THREADED_STEPS", 1)
+    used = []
+    pool = kernel._pool
+    monkeypatch.setattr(kernel, "_pool", lambda n: used.append(n) or pool(n))
+    one, warm1, holds1 = _threaded_episode(1, B, k, hold, reward)
+    assert not used
+    for threads in (2, 3):
+        many, warm, holds = _threaded_episode(threads, B, k, hold, reward)
+        assert used and max(used) == threads - 1
+        used.clear()
+        for a, b in zip(warm1, warm):
+            assert np.array_equal(a, b)
+        assert np.array_equal(one.world.positions_m, many.world.positions_m)
+        assert np.array_equal(one.world.speeds_mps, many.world.speeds_mps)
+        assert np.array_equal(one.ego_speed_log, many.ego_speed_log)
+        assert (one.t == many.t).all() and (one.done == many.done).all()
+        assert len(holds1) == len(holds)
+        for a, b in zip(holds1, holds):
+            assert a.keys() == b.keys()
+            for name in a:
+                assert np.array_equal(a[name], b[name]), name
+        for ring in range(B):
+            assert one.episode_metrics(ring) == many.episode_metrics(ring)
+
+
+def test_ring_ranges_cover_the_batch_with_equal_work(monkeypatch):
+    from carp_bench.envs import kernel
+    monkeypatch.setattr(kernel, "MIN_THREADED_STEPS", 10)
+    assert kernel.ring_ranges(np.full(8, 50), 1) == [(0, 8)]
+    assert kernel.ring_ranges(np.full(8, 50), 2) == [(0, 4), (4, 8)]
+    assert kernel.ring_ranges(np.full(7, 50), 2) in ([(0, 3), (3, 7)], [(0, 4), (4, 7)])
+    assert kernel.ring_ranges(np.array([50, 0, 50, 50, 50]), 2) == [(0, 3), (3, 5)]
+    assert kernel.ring_ranges(np.array([0, 0, 0, 50]), 2) == [(0, 4)]  # one ring has work
+    assert kernel.ring_ranges(np.full(4, 4), 2) == [(0, 4)]  # too little work to split
+    for steps in (np.arange(13) % 4 * 10, np.full(3, 900), np.array([900, 1, 1, 1])):
+        ranges = kernel.ring_ranges(steps, 3)
+        assert ranges[0][0] == 0 and ranges[-1][1] == len(steps)
+        assert all(a < b for a, b in ranges)
+        assert all(r[1] == s[0] for r, s in zip(ranges, ranges[1:]))
+
+
+def test_thread_count_from_the_argument_or_the_environment(monkeypatch):
+    import os
+    from carp_bench.envs import kernel
+    monkeypatch.delenv(kernel.THREADS_ENV, raising=False)
+    assert kernel.default_threads() == min(2, os.cpu_count())
+    assert RingCore(batch_size=2, backend="numba").threads == min(2, os.cpu_count())
+    monkeypatch.setenv(kernel.THREADS_ENV, "3")
+    assert RingCore(batch_size=2, backend="numba").threads == 3
+    assert RingCore(batch_size=2, backend="numba", threads=1).threads == 1
+    for bad in ("0", "two", "1.5"):
+        monkeypatch.setenv(kernel.THREADS_ENV, bad)
+        with pytest.raises(ValueError, match="CARP_BENCH_THREADS.*allowed: an int >= 1"):
+            RingCore(batch_size=2, backend="numba")
+    for bad in (0, -1, 1.5, True, "x"):
+        with pytest.raises(ValueError, match="threads=.*allowed: an int >= 1"):
+            RingCore(batch_size=2, backend="numba", threads=bad)
+
+
+def _forked_reset(queue):
+    core = RingCore("carp/Ring-v0", batch_size=4, backend="numba", threads=2)
+    core.reset(np.arange(4), np.arange(4))
+    queue.put(core.world.positions_m.copy())
+
+
+def test_a_forked_child_makes_its_own_threads():
+    """A child forked after the parent's pool started (e.g. a worker pool) gets threads of
+    its own, not the parent's copy, which has none and would wait forever."""
+    import multiprocessing as mp
+    core = RingCore("carp/Ring-v0", batch_size=4, backend="numba", threads=2)
+    core.reset(np.arange(4), np.arange(4))  # 3,600 warm-up steps: split in two
+    from carp_bench.envs import kernel
+    assert kernel._POOL is not None
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_forked_reset, args=(queue,), daemon=True)
+    child.start()
+    try:
+        positions = queue.get(timeout=60)
+        child.join(timeout=60)
+    finally:
+        if child.is_alive():
+            child.kill()
+    assert child.exitcode == 0
+    assert np.array_equal(positions, core.world.positions_m)

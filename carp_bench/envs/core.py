@@ -42,7 +42,8 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
-from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, run_fused_hold
+from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, default_threads, run_fused_hold,
+                                   validate_threads)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -120,6 +121,10 @@ class RingCore:
     state after the step, advice in force) for :meth:`observation`; it costs nothing when
     off, and when on the holds take the numpy path even on a ``fused_hold`` backend (the
     compiled hold does not record per-step states).
+
+    ``threads``: how many threads a compiled hold (and warm-up) may split its rings over
+    (``None``: ``$CARP_BENCH_THREADS``, else ``min(2, os.cpu_count())``); the results are
+    the same to the bit for any count (:func:`carp_bench.envs.kernel.run_fused_hold`).
     """
 
     def __init__(self, scenario: str | Scenario = "carp/Ring-v0", *, batch_size: int = 1,
@@ -128,8 +133,9 @@ class RingCore:
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
                  world: RingSimulation | None = None, gui: bool = False,
-                 observe_history: bool = False) -> None:
+                 observe_history: bool = False, threads: int | None = None) -> None:
         self.scenario = sc = get_scenario(scenario)
+        self.threads = default_threads() if threads is None else validate_threads(threads)
         self.hold_steps = validate_hold_steps(hold_steps, sc)
         if reward not in REWARDS:
             raise ValueError(f"reward={reward!r} is invalid; allowed: {list(REWARDS)}")

@@ -19,17 +19,25 @@ one opts into (``backend="numba"``); numpy stays the default and the reference.
 Random numbers are still drawn in Python, by the same generators in the same order: the
 kernel stops a ring when its next step needs a fresh block of noise (every 256 steps), the
 caller draws it, and the kernel goes on (:func:`run_fused_hold`).
+
+Rings are independent (each has its own arrays' rows and its own generators), so a hold
+with enough work is split into contiguous ranges of rings, each run (kernel and draws) in
+its own thread: the kernel is compiled ``nogil`` and numpy's generators release the GIL
+while they fill an array, so the threads use as many cores, with the same numbers as one
+thread (:func:`ring_ranges`, :func:`default_threads`, ``$CARP_BENCH_THREADS``).
 """
 
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
 from carp_bench.behaviour.safety import HARD_MIN_GAP_M
 
-__all__ = ["available", "run_fused_hold"]
+__all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges", "THREADS_ENV"]
 
 
 #: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
@@ -108,15 +116,17 @@ def _idm_next(v, lead, gap, p, noise):
     return nv if nv > 0.0 or nv != nv else 0.0
 
 
-def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_advice,
+def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice, prev_advice,
                  t, done, collided, horizon, noise, noise_t, noise_fresh, need_noise,
                  hist, drv_t, lag, offset, nstd, block, drv_fresh, need_drv,
                  ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup, gaps_out, pc_out):
+    # rings b0 <= b < b1 only (each ring's arrays are its own: two calls on disjoint
+    # ranges may run at once, in two threads);
     # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched.
     # q: L, veh_len, dt, accel_std, v_max, inv_vmax, inv_hmax, h_max, ego_decel_dt,
     #    ego_accel_dt, neg_btau, btau2, two_b, margin, hard_gap, w_speed, neg_wh_over_n,
     #    w_action, reward_rp
-    B, N = x.shape
+    N = x.shape[1]
     k = ego_idx.shape[1]
     width = hist.shape[1]
     L, vlen, dt, astd = q[0], q[1], q[2], q[3]
@@ -125,9 +135,9 @@ def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_a
     g = np.empty(N)
     nv = np.empty(N)
     cmd = np.empty(k)
-    for b in range(B):
+    for b in range(b0, b1):
         for i in range(N):
-            d = _wrap_gap(x[b, (i + 1) % N] - x[b, i], L) - vlen
+            d = _wrap_gap(x[b, i + 1 if i + 1 < N else 0] - x[b, i], L) - vlen
             g[i] = d
         while steps_left[b] > 0:
             if done[b] and not warmup:
@@ -213,7 +223,7 @@ def _hold_kernel(x, v, ego_idx, steps_left, taken, advice_before, advice, prev_a
             hit = False
             gsum = 0.0
             for i in range(N):
-                d = _wrap_gap(x[b, (i + 1) % N] - x[b, i], L) - vlen
+                d = _wrap_gap(x[b, i + 1 if i + 1 < N else 0] - x[b, i], L) - vlen
                 g[i] = d
                 gsum += d
                 if d <= 0.0:
@@ -307,7 +317,12 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
     is already set (``advice_before``: what was in force before it, which the drivers see
     at the hold's first step). Returns the mean of each reward term over the hold
     ``(B, k)``, as :meth:`RingCore.run_hold` does. With ``warmup`` the steps are warm-up
-    steps (every vehicle on IDM, nothing scored) and it returns None."""
+    steps (every vehicle on IDM, nothing scored) and it returns None.
+
+    With ``core.threads`` > 1 and enough work (:data:`MIN_THREADED_STEPS`), the rings are
+    split into contiguous ranges of about equal steps, each run (kernel and its rings'
+    noise draws) in its own thread (:func:`ring_ranges`); every ring's numbers are the
+    same as in one thread, since a ring touches only its own arrays and generators."""
     kernel = _kernel()
     cache = getattr(core, "_fused_cache", None)
     if cache is None:
@@ -329,25 +344,42 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
     w, drv, acc = core.world, core.drivers, core.accumulator
     noise_fresh, need_noise = cache["noise_fresh"], cache["need_noise"]
     drv_fresh, need_drv = cache["drv_fresh"], cache["need_drv"]
-    N = core.scenario.num_vehicles
+    N, k = core.scenario.num_vehicles, core.num_advised
     gaps = np.empty((core.batch_size, N))
-    pc = np.empty((core.batch_size, core.num_advised, 3))
-    while kernel(w._x, w._v, core.ego_idx, steps_left, taken, advice_before,
-                       core.advice, core.prev_advice, core.t, core.done, core.collided,
-                       core.scenario.horizon_steps, core._noise, core._noise_t, noise_fresh,
-                       need_noise, drv._history, drv._t, drv.lag_steps, drv.offset_mps,
-                       drv.noise_std_mps, drv._block, drv_fresh, need_drv,
-                       acc.ego_speed_log, acc._sum_v, acc._sum_v2, acc._sum_spread, sums,
-                       idm, q, warmup, gaps, pc):
-        # draw the next blocks with the same generators, in the numpy path's order
-        for b in np.flatnonzero(need_noise):
-            core._noise[b] = core._rngs[b].standard_normal((NOISE_BLOCK, N))
-            noise_fresh[b] = True
-        need_noise[...] = False
-        for i in np.flatnonzero(need_drv):
-            drv._block[i] = drv._rngs[i].standard_normal((NOISE_BLOCK, 2))
-            drv_fresh[i] = True
-        need_drv[...] = False
+    pc = np.empty((core.batch_size, k, 3))
+    args = (w._x, w._v, core.ego_idx, steps_left, taken, advice_before,
+            core.advice, core.prev_advice, core.t, core.done, core.collided,
+            core.scenario.horizon_steps, core._noise, core._noise_t, noise_fresh,
+            need_noise, drv._history, drv._t, drv.lag_steps, drv.offset_mps,
+            drv.noise_std_mps, drv._block, drv_fresh, need_drv,
+            acc.ego_speed_log, acc._sum_v, acc._sum_v2, acc._sum_spread, sums,
+            idm, q, warmup, gaps, pc)
+
+    def run(b0: int, b1: int) -> None:
+        # rings [b0, b1): the kernel until every ring is through, drawing each blocked
+        # ring's next blocks with its own generators, in the numpy path's order
+        while kernel(b0, b1, *args):
+            for b in np.flatnonzero(need_noise[b0:b1]) + b0:
+                core._rngs[b].standard_normal(out=core._noise[b])
+                noise_fresh[b] = True
+            need_noise[b0:b1] = False
+            for i in np.flatnonzero(need_drv[b0 * k:b1 * k]) + b0 * k:
+                drv._rngs[i].standard_normal(out=drv._block[i])
+                drv_fresh[i] = True
+            need_drv[b0 * k:b1 * k] = False
+
+    threads = getattr(core, "threads", 1)
+    ranges = ring_ranges(steps_left, threads) if threads > 1 else None
+    if ranges is None or len(ranges) == 1:
+        run(0, core.batch_size)
+    else:
+        pool = _pool(len(ranges) - 1)
+        futures = [pool.submit(run, b0, b1) for b0, b1 in ranges[1:]]
+        try:
+            run(*ranges[0])
+        finally:
+            for f in futures:
+                f.result()
     w._state_changed()
     # what the kernel computed of the new state: the views read it next, for free
     gaps.flags.writeable = pc.flags.writeable = False
@@ -356,3 +388,69 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
         return None
     divisor = np.maximum(taken, 1)[:, None]
     return {name: sums[i] / divisor for i, name in enumerate(TERMS)}
+
+
+# --------------------------------------------------------------------------- threads
+#: Ring-steps a thread must get before a hold is split over threads: below it, handing
+#: a range to another thread costs more than it saves (measured: benchmarks/bench_threads.py).
+MIN_THREADED_STEPS = 1000
+#: The environment variable that sets the default thread count of the compiled hold.
+THREADS_ENV = "CARP_BENCH_THREADS"
+
+
+def default_threads() -> int:
+    """Threads of the compiled hold when a core is not told: ``$CARP_BENCH_THREADS`` if
+    set (an int >= 1), else ``min(2, os.cpu_count())``."""
+    value = os.environ.get(THREADS_ENV)
+    if value is None or value.strip() == "":
+        return max(1, min(2, os.cpu_count() or 1))
+    return validate_threads(value.strip(), THREADS_ENV)
+
+
+def validate_threads(threads, name: str = "threads") -> int:
+    """``threads`` as an int >= 1, or a ValueError naming the allowed values."""
+    try:
+        n = int(threads)
+    except (TypeError, ValueError):
+        n = 0
+    if isinstance(threads, bool) or isinstance(threads, float) or n < 1:
+        raise ValueError(f"{name}={threads!r} is invalid; allowed: an int >= 1")
+    return n
+
+
+def ring_ranges(steps: np.ndarray, threads: int) -> list[tuple[int, int]]:
+    """Contiguous ring ranges ``[(b0, b1), ...]`` covering ``0..B``, one per thread, of
+    about equal total ``steps``; one range (no threads) when ``threads`` is 1 or there
+    is less than :data:`MIN_THREADED_STEPS` of work per thread."""
+    B = len(steps)
+    total = int(steps.sum())
+    n = min(threads, int(np.count_nonzero(steps)), total // MIN_THREADED_STEPS)
+    if n <= 1:
+        return [(0, B)]
+    cum = np.cumsum(steps)
+    # the ring after which each range ends: where the running total passes i/n of it
+    cuts = np.searchsorted(cum, total * np.arange(1, n) / n, side="left") + 1
+    bounds = [0]
+    for c in cuts:
+        c = int(min(max(c, bounds[-1] + 1), B - (n - len(bounds))))
+        bounds.append(c)
+    bounds.append(B)
+    return [(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_OWNER = (0, 0)  # (pid, workers) of _POOL
+
+
+def _pool(workers: int) -> ThreadPoolExecutor:
+    """The process's worker threads (created on first use, grown if more are asked for,
+    made anew in a forked child, whose copy has no threads)."""
+    global _POOL, _POOL_OWNER
+    pid = os.getpid()
+    if _POOL is None or _POOL_OWNER[0] != pid or _POOL_OWNER[1] < workers:
+        old = _POOL if _POOL is not None and _POOL_OWNER[0] == pid else None
+        _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="carp-hold")
+        _POOL_OWNER = (pid, workers)
+        if old is not None:
+            old.shutdown(wait=False)
+    return _POOL
