@@ -196,6 +196,8 @@ class RingCore:
         #: With gui=True on a backend that draws its own pictures (``frame_shape``), ring
         #: 0's picture is redrawn into the backend's window after the reset and every step.
         self._live = bool(gui) and type(self.world).frame_shape is not None
+        #: how many times :meth:`reset` has run (views rebuild what depends on traits)
+        self.resets = 0
 
     # ------------------------------------------------------------------ reset
     def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
@@ -213,6 +215,7 @@ class RingCore:
         if len(seeds) != len(rings):
             raise ValueError("one seed per reset ring is required")
         sc, k, N = self.scenario, self.num_advised, self.scenario.num_vehicles
+        self.resets += 1
         if ring_traits is not None:
             if len(ring_traits) != len(rings):
                 raise ValueError(f"ring_traits has {len(ring_traits)} entries; allowed: one "

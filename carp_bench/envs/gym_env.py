@@ -38,29 +38,43 @@ class _AdvisorView:
                                                            self.core.history_steps)
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
+        self._traits_dicts: dict[int, tuple] = {}  # ring -> (its traits, their as_dict())
 
     def _frame(self, b: int) -> np.ndarray:
         """Ring ``b``'s picture (:meth:`~carp_bench.envs.core.RingCore.frame`)."""
         return self.core.frame(b)
 
-    def _observe(self) -> np.ndarray:
+    def _observe(self, ring=slice(None)) -> np.ndarray:
+        """The observations ``(B, dim)`` float32 (``ring``: an int, that ring's ``(dim,)``):
+        a new array, which later steps leave alone."""
         core = self.core
-        return core.observation(self.observe_traits)[:, 0, :].astype(np.float32)
+        if not (self.observe_traits or self.observe_history):  # the PC state alone
+            return core.advisor_obs()[ring, 0].astype(np.float32)
+        return core.observation(self.observe_traits)[ring, 0].astype(np.float32)
 
-    def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray):
-        """Advise ``rings`` and simulate one hold; mean reward and mean terms per ring."""
-        means = {name: value[:, 0] for name, value in
-                 self.core.run_hold(advice_mps[:, None], rings).items()}
-        return means["reward"], means
+    def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray | None):
+        """Advise ``rings`` (``advice_mps`` ``(B, 1)``) and simulate one hold; the mean of
+        each reward term over it, ``(B, 1)`` (:meth:`RingCore.run_hold`)."""
+        return self.core.run_hold(advice_mps, rings)
 
-    def _info(self, b: int, means: dict | None, advice: float | None) -> dict:
+    def _traits_info(self, b: int) -> dict:
+        """``info["traits"]`` of ring ``b``: a new dict each call, made from one built when
+        the ring's traits last changed (at a reset)."""
+        traits = self.core.traits[b][0]
+        cached = self._traits_dicts.get(b)
+        if cached is None or cached[0] is not traits:
+            cached = self._traits_dicts[b] = (traits, traits.as_dict())
+        return dict(cached[1])
+
+    def _info(self, b: int, terms: dict | None, advice: float | None) -> dict:
         core = self.core
-        info = {"traits": core.traits[b][0].as_dict(), "seed": int(core.seeds[b]),
-                "hold_steps": self.hold_steps, "horizon_step": int(core.t[b])}
-        if means is not None:
-            info["reward_terms"] = {k: float(v[b]) for k, v in means.items() if k != "reward"}
+        t = int(core.t[b])
+        info = {"traits": self._traits_info(b), "seed": int(core.seeds[b]),
+                "hold_steps": self.hold_steps, "horizon_step": t}
+        if terms is not None:
+            info["reward_terms"] = {k: float(v[b, 0]) for k, v in terms.items() if k != "reward"}
             info["advice_mps"] = advice
-        if core.done[b] and core.t[b] > 0 or core.collided[b]:
+        if core.done[b] and t > 0 or core.collided[b]:
             info["metrics"] = core.episode_metrics(b)[0]
         return info
 
@@ -139,6 +153,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         self.observation_space = self._single_obs_space
         self.action_space = self.codec.space
         self._seeder = EpisodeSeeder()
+        self._advice = np.zeros((1, 1))  # step's advice, handed to run_hold (which copies it)
 
     def render(self) -> np.ndarray | None:
         """``render_mode="rgb_array"``: ring 0's picture, ``uint8``, the advised vehicle
@@ -158,18 +173,19 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         info = self._info(0, None, None)
         if warm is not None:
             info["warmup"] = {k: v[:, 0] for k, v in warm.items()}
-        return self._observe()[0], info
+        return self._observe(0), info
 
     def step(self, action):
         if self.core.done[0]:
             raise RuntimeError("step() called after the episode ended; call reset()")
-        advice = self.codec.decode(action)
-        reward, means = self._run_hold(np.array([advice]), None)  # None: the one ring
+        advice = self.codec.decode(action)  # validated here, once
+        self._advice[0, 0] = advice
+        terms = self._run_hold(self._advice, None)  # None: the one ring
         core = self.core
         terminated = bool(core.collided[0])
-        truncated = bool(core.done[0] and not terminated)
-        return (self._observe()[0], float(reward[0]), terminated, truncated,
-                self._info(0, means, advice))
+        truncated = bool(core.done[0]) and not terminated
+        return (self._observe(0), float(terms["reward"][0, 0]), terminated, truncated,
+                self._info(0, terms, advice))
 
     def trajectory(self) -> dict:
         """The recorded episode (``record=True``): positions, speeds, advice."""
@@ -231,7 +247,8 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         return self._observe(), infos
 
     def step(self, actions):
-        return self.advise(self.codec.decode_batch(actions, self.num_envs))
+        # decode_batch validates the actions; their speeds need no second check
+        return self._advise(self.codec.decode_batch(actions, self.num_envs))
 
     def advise(self, advice_mps):
         """:meth:`step` with advised speeds ``(num_envs,)`` [m/s] instead of actions.
@@ -240,7 +257,6 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         human until advice reaches it). Used by the evaluation harness, whose policies
         output speeds. Speeds outside ``[0, max_advice]`` raise ``ValueError``.
         """
-        core = self.core
         advice = np.asarray(advice_mps, dtype=float).reshape(-1)
         if advice.shape != (self.num_envs,):
             raise ValueError(f"advice_mps has shape {np.shape(advice_mps)}; allowed: "
@@ -249,10 +265,17 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         if bad.any():
             raise ValueError(f"advice_mps={float(advice[bad][0])!r} is invalid; allowed: a speed in "
                              f"[0, {self.scenario.max_advice_mps}] m/s, or NaN for no advice")
+        return self._advise(advice)
+
+    def _advise(self, advice: np.ndarray):
+        """:meth:`advise` with speeds ``(num_envs,)`` already checked."""
+        core = self.core
         resetting = self._needs_reset.copy()
         stepping = ~resetting
-        reward, means = self._run_hold(advice, stepping)
-        reward = np.where(stepping, reward, 0.0)
+        terms = self._run_hold(advice[:, None], None if not resetting.any() else stepping)
+        reward = terms["reward"][:, 0]
+        if resetting.any():
+            reward = np.where(stepping, reward, 0.0)
         terminated = stepping & core.collided
         truncated = stepping & core.done & ~core.collided
         if not resetting.any() and not (core.done.any() or core.collided.any()):
@@ -260,8 +283,8 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
             # _batch_infos would batch the per-env infos
             self._needs_reset = terminated | truncated
             return (self._observe(), reward.astype(np.float64), terminated, truncated,
-                    self._step_infos(means, advice))
-        infos = [self._info(b, means if stepping[b] else None,
+                    self._step_infos(terms, advice))
+        infos = [self._info(b, terms if stepping[b] else None,
                             float(advice[b]) if stepping[b] else None)
                  for b in range(self.num_envs)]
         if resetting.any():
@@ -273,30 +296,41 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         return (self._observe(), reward.astype(np.float64), terminated, truncated,
                 self._batch_infos(infos))
 
-    def _step_infos(self, means: dict, advice: np.ndarray) -> dict:
-        """What ``_batch_infos([self._info(b, means, advice[b]) ...])`` gives when every
+    _TRAIT_KEYS = ("reaction_time_s", "offset_mps", "instruction_noise_std_mps")
+
+    def _trait_columns(self) -> dict:
+        """Each trait of every env's driver ``(num_envs,)``, built again only after a reset
+        (``RingCore.resets`` counts them); the caller copies the arrays."""
+        core = self.core
+        cached = getattr(self, "_trait_cache", None)
+        if cached is None or cached[0] != core.resets:
+            first = [ring[0] for ring in core.traits]
+            columns = {}
+            for key in self._TRAIT_KEYS:
+                values = [getattr(t, key) for t in first]
+                columns[key] = np.array(values, dtype=type(values[0]))
+            cached = self._trait_cache = (core.resets, columns)
+        return cached[1]
+
+    def _step_infos(self, terms: dict, advice: np.ndarray) -> dict:
+        """What ``_batch_infos([self._info(b, terms, advice[b]) ...])`` gives when every
         env stepped and none ended, built from the arrays (one pass, not B dicts)."""
         core, n = self.core, self.num_envs
         mask = np.ones(n, dtype=np.bool_)
-
-        def column(values):
-            return np.array(values, dtype=type(values[0]))
-
-        first = [ring[0] for ring in core.traits]
         traits = {}
-        for key in ("reaction_time_s", "offset_mps", "instruction_noise_std_mps"):
-            traits[key] = column([getattr(t, key) for t in first])
+        for key, column in self._trait_columns().items():
+            traits[key] = column.copy()
             traits[f"_{key}"] = mask.copy()
-        terms = {}
-        for key, value in means.items():
+        terms_info = {}
+        for key, value in terms.items():
             if key != "reward":
-                terms[key] = np.array(value, dtype=float)
-                terms[f"_{key}"] = mask.copy()
+                terms_info[key] = np.array(value[:, 0], dtype=float)
+                terms_info[f"_{key}"] = mask.copy()
         return {"traits": traits, "_traits": mask.copy(),
                 "seed": core.seeds.astype(int), "_seed": mask.copy(),
                 "hold_steps": np.full(n, self.hold_steps, dtype=int), "_hold_steps": mask.copy(),
                 "horizon_step": core.t.astype(int), "_horizon_step": mask.copy(),
-                "reward_terms": terms, "_reward_terms": mask.copy(),
+                "reward_terms": terms_info, "_reward_terms": mask.copy(),
                 "advice_mps": np.array(advice, dtype=float), "_advice_mps": mask.copy()}
 
     def _batch_infos(self, infos: list[dict]) -> dict:

@@ -1,0 +1,80 @@
+"""The Gymnasium views' step path: what is built once per reset (the traits' info dict
+and columns) and what each step hands out (a new observation, new info dicts)."""
+
+import numpy as np
+import pytest
+
+from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
+from carp_bench.scenarios import get_scenario
+
+SHORT = get_scenario("carp/Ring-v0").replace(id="test/ViewStep-v0", warmup_steps=60,
+                                             horizon_steps=250)
+BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
+    __import__("importlib").util.find_spec("numba") is None, reason="needs numba"))]
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_single_env_step_hands_out_new_objects(backend):
+    env = RingAdvisorEnv(SHORT, hold_steps=50, backend=backend)
+    obs0, info0 = env.reset(seed=4)
+    traits = env.core.traits[0][0].as_dict()
+    assert info0["traits"] == traits
+    info0["traits"]["offset_mps"] = 99.0  # the caller's to change
+    kept_obs = obs0.copy()
+    done, steps = False, 0
+    while not done:
+        obs, reward, term, trunc, info = env.step(steps % 20)
+        steps += 1
+        done = term or trunc
+        assert info["traits"] == traits and info["traits"] is not info0["traits"]
+        assert info["seed"] == 4 and info["hold_steps"] == 50
+        assert info["horizon_step"] == min(50 * steps, SHORT.horizon_steps)
+        assert set(info["reward_terms"]) == {"ego_speed", "speed_term", "headway_term",
+                                             "action_term"}
+        assert all(type(v) is float for v in info["reward_terms"].values())
+        assert type(reward) is float and info["advice_mps"] == float(steps - 1)
+        assert obs.dtype == np.float32 and obs.shape == (3,)
+        np.testing.assert_array_equal(obs0, kept_obs)  # earlier observations stay
+        obs0, kept_obs = obs, obs.copy()
+    assert steps == 5 and trunc and "metrics" in info
+    env.reset(seed=5)  # new traits, a new dict
+    assert env.step(8)[4]["traits"] == env.core.traits[0][0].as_dict()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_single_env_bad_actions_still_raise(backend):
+    env = RingAdvisorEnv(SHORT, hold_steps=50, backend=backend)
+    env.reset(seed=0)
+    for bad in (36, -1, np.nan, 1.5, [1, 2]):
+        with pytest.raises(ValueError, match="action"):
+            env.step(bad)
+    box = RingAdvisorEnv(SHORT, hold_steps=50, backend=backend, advice_levels=None)
+    box.reset(seed=0)
+    for bad in (np.array([np.nan]), np.array([36.0]), np.array([-0.5]), np.zeros(2)):
+        with pytest.raises(ValueError, match="action"):
+            box.step(bad)
+    assert box.step(np.array([8.0]))[4]["advice_mps"] == 8.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_vector_env_step_infos_follow_resets(backend):
+    env = RingAdvisorVectorEnv(3, SHORT, hold_steps=50, backend=backend)
+    env.reset(seed=7)
+    seen = set()
+    for h in range(14):  # three episodes: autoresets bring new traits
+        actions = np.array([h % 30, 5, 9])
+        obs, reward, term, trunc, infos = env.step(actions)
+        core = env.core
+        expected = [t[0].as_dict() for t in core.traits]
+        for key in ("reaction_time_s", "offset_mps", "instruction_noise_std_mps"):
+            assert infos["traits"][key].tolist() == [e[key] for e in expected]
+        assert infos["seed"].tolist() == core.seeds.tolist()
+        seen.add(tuple(infos["seed"].tolist()))
+        infos["traits"]["offset_mps"][:] = 99.0  # the caller's arrays, not the cache's
+    assert len(seen) >= 3
+    with pytest.raises(ValueError, match="actions"):
+        env.step(np.array([36, 0, 0]))
+    with pytest.raises(ValueError, match="advice_mps"):
+        env.advise(np.array([np.nan, 40.0, 1.0]))
+    with pytest.raises(ValueError, match="shape"):
+        env.step(np.array([1, 2]))
