@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from carp_bench.envs.core import RingCore
+from carp_bench.scenarios import get_scenario
 
 pytest.importorskip("numba")
 
@@ -164,7 +165,7 @@ def test_a_forked_child_makes_its_own_threads():
     core = RingCore("carp/Ring-v0", batch_size=4, backend="numba", threads=2)
     core.reset(np.arange(4), np.arange(4))  # 3,600 warm-up steps: split in two
     from carp_bench.envs import kernel
-    assert kernel._POOL is not None
+    assert "hold" in kernel._POOLS
     ctx = mp.get_context("fork")
     queue = ctx.Queue()
     child = ctx.Process(target=_forked_reset, args=(queue,), daemon=True)
@@ -177,3 +178,31 @@ def test_a_forked_child_makes_its_own_threads():
             child.kill()
     assert child.exitcode == 0
     assert np.array_equal(positions, core.world.positions_m)
+
+
+# --------------------------------------------------------------------------- noise width
+_SHORT = get_scenario("carp/Ring-v0").replace(id="test/NoiseWidth-v0", warmup_steps=120, horizon_steps=200)
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_noise_width_changes_no_number(backend):
+    def episode(width):
+        core = RingCore(_SHORT, batch_size=2, num_advised=2, hold_steps=30, reward="rp",
+                        backend=backend, noise_steps=width)
+        core.reset([0, 1], [3, 4])
+        terms = []
+        while not core.done.all():
+            rings = np.array([True, len(terms) % 3 != 1])  # ring 1 falls out of step
+            terms.append(core.run_hold(np.full((2, 2), 7.0 + len(terms) % 4), rings))
+        return core, terms
+
+    ref, ref_terms = episode(256)
+    for width in (1, 37, _SHORT.warmup_steps + _SHORT.horizon_steps):
+        core, terms = episode(width)
+        assert np.array_equal(core.world.positions_m, ref.world.positions_m)
+        assert np.array_equal(core.ego_speed_log, ref.ego_speed_log)
+        assert len(terms) == len(ref_terms)
+        for a, b in zip(terms, ref_terms):
+            assert all(np.array_equal(a[n], b[n]) for n in a)
+        assert [core.episode_metrics(b) for b in (0, 1)] == \
+            [ref.episode_metrics(b) for b in (0, 1)]

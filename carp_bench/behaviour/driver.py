@@ -143,7 +143,7 @@ class SimulatedDriver:
     at the start of an episode.
     """
 
-    def __init__(self, scenario: Scenario, n: int) -> None:
+    def __init__(self, scenario: Scenario, n: int, noise_steps: int = _NOISE_BLOCK) -> None:
         self.scenario = scenario
         self.n = int(n)
         self.traits: list[DriverTraits] = [DriverTraits()] * self.n
@@ -154,7 +154,9 @@ class SimulatedDriver:
         width = int(round(max(REACTION_TIMES_S) / scenario.step_s)) + 1
         self._history = np.full((self.n, width), np.nan)
         self._t = np.zeros(self.n, dtype=np.int64)
-        self._block = np.zeros((self.n, _NOISE_BLOCK, 2))
+        #: each driver's next ``noise_steps`` steps of draws (the width changes no number:
+        #: a driver's draws are one stream, two a step, whatever the block size)
+        self._block = np.zeros((self.n, int(noise_steps), 2))
         self._every = np.arange(self.n)
 
     def assign(self, index, traits: Sequence[DriverTraits],
@@ -185,9 +187,9 @@ class SimulatedDriver:
 
     def _noise(self, index: np.ndarray) -> np.ndarray:
         """Standard normal draws ``(len(index), 2)``: instruction noise, IDM noise."""
-        k = self._t[index] % _NOISE_BLOCK
+        k = self._t[index] % self._block.shape[1]
         for i in index[k == 0]:
-            self._block[i] = self._rngs[i].standard_normal((_NOISE_BLOCK, 2))
+            self._rngs[i].standard_normal(out=self._block[i])
         return self._block[index, k, :]
 
     def act(self, obs: np.ndarray, index=None) -> np.ndarray:

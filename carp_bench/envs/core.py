@@ -63,6 +63,13 @@ HOLD_TERMS = KERNEL_TERMS
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
 
 
+def _noise_steps(noise_steps) -> int:
+    if (isinstance(noise_steps, bool) or not isinstance(noise_steps, (int, np.integer))
+            or noise_steps < 1):
+        raise ValueError(f"noise_steps={noise_steps!r} is invalid; allowed: an int >= 1")
+    return int(noise_steps)
+
+
 @dataclass(frozen=True)
 class RewardWeights:
     """Weights of ``R_RP`` (SPEC section 3; the action term is a penalty, Decision 1)."""
@@ -125,6 +132,10 @@ class RingCore:
     ``threads``: how many threads a compiled hold (and warm-up) may split its rings over
     (``None``: ``$CARP_BENCH_THREADS``, else ``min(2, os.cpu_count())``); the results are
     the same to the bit for any count (:func:`carp_bench.envs.kernel.run_fused_hold`).
+    ``noise_steps``: steps of noise each ring (and driver) draws at once (default 256);
+    the numbers do not depend on it (each ring's humans take N normals a step from its
+    stream, each driver two), only when and how much memory: ``warmup_steps +
+    horizon_steps`` draws a whole episode's at its reset.
     """
 
     def __init__(self, scenario: str | Scenario = "carp/Ring-v0", *, batch_size: int = 1,
@@ -133,7 +144,8 @@ class RingCore:
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
                  world: RingSimulation | None = None, gui: bool = False,
-                 observe_history: bool = False, threads: int | None = None) -> None:
+                 observe_history: bool = False, threads: int | None = None,
+                 noise_steps: int = _NOISE_BLOCK) -> None:
         self.scenario = sc = get_scenario(scenario)
         self.threads = default_threads() if threads is None else validate_threads(threads)
         self.hold_steps = validate_hold_steps(hold_steps, sc)
@@ -160,7 +172,8 @@ class RingCore:
         N, H = sc.num_vehicles, sc.horizon_steps
         self.num_holds = math.ceil(H / self.hold_steps)
 
-        self.drivers = SimulatedDriver(sc, B * k)
+        self.noise_steps = _noise_steps(noise_steps)
+        self.drivers = SimulatedDriver(sc, B * k, self.noise_steps)
         self.ego_idx = np.zeros((B, k), dtype=np.intp)
         self.traits: list[list[DriverTraits]] = [[DriverTraits()] * k for _ in range(B)]
         self.seeds = np.zeros(B, dtype=np.int64)
@@ -173,7 +186,7 @@ class RingCore:
         self.accumulator = EpisodeAccumulator(B, N, k, H, self.num_holds, sc.step_s,
                                               emissions=self.world.measures_emissions)
         self._rngs: list[np.random.Generator | None] = [None] * B
-        self._noise = np.zeros((B, _NOISE_BLOCK, N))
+        self._noise = np.zeros((B, self.noise_steps, N))
         self._noise_t = np.zeros(B, dtype=np.int64)
         self._rows = np.arange(B)[:, None]
         #: ego_idx as indices into a flattened (B, N) array: one take, not a 2-D gather
@@ -485,17 +498,16 @@ class RingCore:
         w.step(next_v, None if active.all() else active)
 
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
-        j = self._noise_t % _NOISE_BLOCK
+        j = self._noise_t % self.noise_steps
         if self.batch_size == 1:  # one ring: no masks, no gathers
             j0 = int(j[0])
             if active[0]:
                 if j0 == 0:
-                    self._noise[0] = self._rngs[0].standard_normal(
-                        (_NOISE_BLOCK, self.scenario.num_vehicles))
+                    self._rngs[0].standard_normal(out=self._noise[0])
                 self._noise_t[0] += 1
             return self._noise[:, j0]
         for b in np.flatnonzero(active & (j == 0)):
-            self._noise[b] = self._rngs[b].standard_normal((_NOISE_BLOCK, self.scenario.num_vehicles))
+            self._rngs[b].standard_normal(out=self._noise[b])
         self._noise_t[active] += 1
         if (j == j[0]).all():  # rings in step: a strided view, no gather
             return self._noise[:, j[0]]

@@ -17,8 +17,9 @@ to 1e-9 m/s and metrics to 1e-9 relative over a whole episode). Hence it is a ba
 one opts into (``backend="numba"``); numpy stays the default and the reference.
 
 Random numbers are still drawn in Python, by the same generators in the same order: the
-kernel stops a ring when its next step needs a fresh block of noise (every 256 steps), the
-caller draws it, and the kernel goes on (:func:`run_fused_hold`).
+kernel stops a ring when its next step needs a fresh block of noise (every 256 steps, or
+``RingCore(noise_steps=...)``), the caller draws it, and the kernel goes on
+(:func:`run_fused_hold`).
 
 Rings are independent (each has its own arrays' rows and its own generators), so a hold
 with enough work is split into contiguous ranges of rings, each run (kernel and draws) in
@@ -42,7 +43,8 @@ __all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges", "THR
 
 #: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
 TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
-#: Steps per noise block; the same constant as the numpy path's (core and driver).
+#: Steps per noise block by default; the same as the numpy path's (core and driver). The
+#: kernel reads the width from the blocks' arrays (``RingCore(noise_steps=...)``).
 NOISE_BLOCK = 256
 
 
@@ -129,6 +131,7 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
     N = x.shape[1]
     k = ego_idx.shape[1]
     width = hist.shape[1]
+    W, WD = noise.shape[1], block.shape[1]  # steps of noise drawn at once (rings, drivers)
     L, vlen, dt, astd = q[0], q[1], q[2], q[3]
     v_max, inv_vmax, inv_hmax, h_max = q[4], q[5], q[6], q[7]
     blocked = False
@@ -145,18 +148,18 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
                 break
             # fresh noise needed before this step? (the caller draws it)
             stop = False
-            if noise_t[b] % NOISE_BLOCK == 0 and not noise_fresh[b]:
+            if noise_t[b] % W == 0 and not noise_fresh[b]:
                 need_noise[b] = True
                 stop = True
             for j in range(0 if warmup else k):
                 di = b * k + j
-                if drv_t[di] % NOISE_BLOCK == 0 and not drv_fresh[di]:
+                if drv_t[di] % WD == 0 and not drv_fresh[di]:
                     need_drv[di] = True
                     stop = True
             if stop:
                 blocked = True
                 break
-            if noise_t[b] % NOISE_BLOCK == 0:
+            if noise_t[b] % W == 0:
                 noise_fresh[b] = False
             # 1. the drivers' commands, from what they saw before this step
             for j in range(0 if warmup else k):
@@ -173,12 +176,12 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
                 else:
                     seen = np.nan
                 tt = drv_t[di]
-                if tt % NOISE_BLOCK == 0:
+                if tt % WD == 0:
                     drv_fresh[di] = False
                 hist[di, tt % width] = seen
                 delayed = hist[di, (tt - lag[di]) % width] if tt >= lag[di] else np.nan
-                z0 = block[di, tt % NOISE_BLOCK, 0]
-                z1 = block[di, tt % NOISE_BLOCK, 1]
+                z0 = block[di, tt % WD, 0]
+                z1 = block[di, tt % WD, 1]
                 drv_t[di] = tt + 1
                 if delayed != delayed:
                     c = _idm_next(o0 * v_max, o1 * v_max, o2 * h_max, idm, astd * z1)
@@ -186,7 +189,7 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
                     c = delayed + offset[di] + nstd[di] * z0
                 cmd[j] = _clip(c, 0.0, v_max)
             # 2. humans: IDM + noise (every vehicle draws, as in the numpy path)
-            nj = noise_t[b] % NOISE_BLOCK
+            nj = noise_t[b] % W
             for i in range(N):
                 lead = v[b, i + 1] if i + 1 < N else v[b, 0]
                 nv[i] = _idm_next(v[b, i], lead, g[i], idm, astd * noise[b, nj, i])
@@ -438,19 +441,24 @@ def ring_ranges(steps: np.ndarray, threads: int) -> list[tuple[int, int]]:
     return [(a, b) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-_POOL: ThreadPoolExecutor | None = None
-_POOL_OWNER = (0, 0)  # (pid, workers) of _POOL
+#: name -> (pid, workers, executor): the process's thread pools (see :func:`thread_pool`)
+_POOLS: dict[str, tuple[int, int, ThreadPoolExecutor]] = {}
+
+
+def thread_pool(name: str, workers: int) -> ThreadPoolExecutor:
+    """The process's pool ``name`` of at least ``workers`` threads: made on first use,
+    made larger if more are asked for, and made anew in a forked child (whose copy of
+    the parent's pool has no threads, and would wait forever)."""
+    pid = os.getpid()
+    owner = _POOLS.get(name)
+    if owner is None or owner[0] != pid or owner[1] < workers:
+        _POOLS[name] = (pid, workers, ThreadPoolExecutor(
+            max_workers=workers, thread_name_prefix=f"carp-{name}"))
+        if owner is not None and owner[0] == pid:
+            owner[2].shutdown(wait=False)
+    return _POOLS[name][2]
 
 
 def _pool(workers: int) -> ThreadPoolExecutor:
-    """The process's worker threads (created on first use, grown if more are asked for,
-    made anew in a forked child, whose copy has no threads)."""
-    global _POOL, _POOL_OWNER
-    pid = os.getpid()
-    if _POOL is None or _POOL_OWNER[0] != pid or _POOL_OWNER[1] < workers:
-        old = _POOL if _POOL is not None and _POOL_OWNER[0] == pid else None
-        _POOL = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="carp-hold")
-        _POOL_OWNER = (pid, workers)
-        if old is not None:
-            old.shutdown(wait=False)
-    return _POOL
+    """The hold's worker threads (:func:`thread_pool` ``"hold"``)."""
+    return thread_pool("hold", workers)
