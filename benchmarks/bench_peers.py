@@ -20,12 +20,15 @@ the least disturbed), and every ratio divides two figures of the same run:
 * ``highway-fast-v0``: highway-env's fast config (20 vehicles, 3 lanes, 5 Hz simulation,
   1 Hz policy), steps/s and simulated seconds per wall second with the IDLE action.
 * ``training``: advisor decisions/s through the SB3 VecEnv (``RingVecEnv``) at 64 rings,
-  PCP and RP heads; the env's share of an RP training run (its recipe: PPO + gSDE)'s wall time from
-  cProfile, with the breakdown (``--train-updates`` updates of 64 rings x 60 holds).
+  PCP and RP heads; the env's share of an RP training run (its recipe: PPO + gSDE)'s wall
+  time over ``--train-updates`` updates of 64 rings x 60 holds after one untimed update
+  (the steady state of a long run), twice: from cProfile (which inflates Python-heavy
+  parts) and from ``time.perf_counter`` around the VecEnv's calls (no profiler), each
+  with the breakdown (``--training-only``: just these).
 * ``leaderboard``: wall time of ``carp-bench submit --builtin osl`` (the whole protocol,
   fresh process) into a temporary directory (``--no-submit`` skips it).
 
-Usage: python benchmarks/bench_peers.py [--quick] [--repeats N] [--no-submit]
+Usage: python benchmarks/bench_peers.py [--quick] [--repeats N] [--no-submit] [--training-only]
 Needs: carp-bench[sumo,train,fast,bench] (numba, SUMO wheels, highway-env).
 """
 
@@ -230,19 +233,67 @@ def vec_decisions(head: str, seconds: float, backend: str) -> float:
     return 64 * calls / elapsed
 
 
-def training_profile(updates: int, backend: str) -> dict:
-    """cProfile an RP training run (its recipe's learner, 64 rings); the env's share of
-    its wall time."""
+def _rp_model(backend: str):
+    """RP's training env (64 rings) and its recipe's model, as ``train_rl`` builds them,
+    after one update (untimed: the numba kernels compiled, the first episodes started,
+    as in the steady state of a long run); and the decisions of one PPO update (one
+    episode of every ring). Continue with ``model.learn(..., reset_num_timesteps=False)``."""
     from carp_bench.training.rl import _model, _ScaledReward
     cfg, env = _rp_env(64, backend)
     n_steps = -(-RING.horizon_steps // HOLD)
     wrapped = _ScaledReward(env, cfg.reward_scale)
     model = _model(cfg, wrapped, None)
-    env.reset()  # compiles the numba kernels (cached on disk after the first run) unprofiled
+    model.learn(total_timesteps=n_steps * 64)
+    return cfg, env, model, n_steps * 64
+
+
+def training_timers(updates: int, backend: str) -> dict:
+    """The env's share of an RP training run's wall time without a profiler:
+    ``time.perf_counter`` around the VecEnv's ``reset`` and ``step_wait`` (and, inside
+    them, the world's holds, the resets and the observations) while ``model.learn`` runs."""
+    cfg, env, model, per_update = _rp_model(backend)
+    spent: dict[str, float] = {}
+
+    def timed(obj, name: str, part: str) -> None:
+        fn = getattr(obj, name)
+
+        def wrapper(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[part] = spent.get(part, 0.0) + time.perf_counter() - start
+
+        setattr(obj, name, wrapper)
+
+    timed(env, "_run_hold", "env: world (RingCore.run_hold)")  # whichever core is on
+    timed(env, "_reset_rings", "env: resets (warm-up)")
+    timed(env, "_observe", "env: observations (base PCP, observer)")
+    timed(env, "step_wait", "env: step_wait")
+    timed(env, "reset", "env: reset")
+    timed(model.policy, "forward", "SB3: rollout policy (obs_as_tensor, forward)")
+    timed(model, "train", f"SB3: {cfg.algo.upper()} update (train)")
+    start = time.perf_counter()
+    model.learn(total_timesteps=updates * per_update, reset_num_timesteps=False)
+    wall = time.perf_counter() - start
+    spent["env: all (VecEnv.reset + step_wait)"] = (spent.pop("env: step_wait", 0.0)
+                                                    + spent.pop("env: reset", 0.0))
+    first = ["env: world (RingCore.run_hold)", "env: resets (warm-up)",
+             "env: observations (base PCP, observer)", "env: all (VecEnv.reset + step_wait)",
+             "SB3: rollout policy (obs_as_tensor, forward)"]
+    parts = {name: spent.pop(name, 0.0) for name in first}
+    parts.update(spent)  # the update
+    return {"wall_s": wall, "parts": parts, "decisions": updates * per_update}
+
+
+def training_profile(updates: int, backend: str) -> dict:
+    """cProfile an RP training run (its recipe's learner, 64 rings); the env's share of
+    its wall time."""
+    cfg, env, model, per_update = _rp_model(backend)
     prof = cProfile.Profile()
     start = time.perf_counter()
     prof.enable()
-    model.learn(total_timesteps=updates * n_steps * 64)
+    model.learn(total_timesteps=updates * per_update, reset_num_timesteps=False)
     prof.disable()
     wall = time.perf_counter() - start
     stats = pstats.Stats(prof)
@@ -260,7 +311,21 @@ def training_profile(updates: int, backend: str) -> dict:
         "SB3: rollout policy (obs_as_tensor, forward)": cum("policies.py", "forward"),
         f"SB3: {cfg.algo.upper()} update (train)": cum(f"{cfg.algo}.py", "train"),
     }
-    return {"wall_s": wall, "parts": parts, "decisions": updates * n_steps * 64}
+    return {"wall_s": wall, "parts": parts, "decisions": updates * per_update}
+
+
+def training_shares(updates: int) -> None:
+    """Print the env's share of an RP training run, with cProfile and with timers only."""
+    for backend in ("numpy", "numba"):
+        for how, measure in (("cProfile on", training_profile), ("timers, no profiler",
+                                                                 training_timers)):
+            prof = measure(updates, backend)
+            wall = prof["wall_s"]
+            env_all = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
+            print(f"  RP training, {backend}: {prof['decisions']:,} decisions in "
+                  f"{wall:.1f} s ({how}); env share {env_all / wall:.0%}", flush=True)
+            for name, value in prof["parts"].items():
+                print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
 
 
 def submit_time() -> float:
@@ -282,7 +347,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3, help="timings per figure (best)")
     parser.add_argument("--train-updates", type=int, default=2)
     parser.add_argument("--no-submit", action="store_true", help="skip the leaderboard run")
+    parser.add_argument("--training-only", action="store_true",
+                        help="only the env's share of an RP training run")
     args = parser.parse_args()
+    if args.training_only:
+        world_hold(1, 0.01, "numba")  # compile / load the numba kernel
+        training_shares(args.train_updates)
+        return
     s = base_s = 0.3 if args.quick else 1.0
     R = args.repeats
     # compile / load the numba kernel before timing
@@ -353,14 +424,7 @@ def main() -> None:
         for backend in ("numpy", "numba"):
             d = best(lambda: vec_decisions(head, s, backend), R)
             print(f"  {head + ' head, ' + backend:<44} {d:>14,.0f} decisions/s")
-    for backend in ("numpy", "numba"):
-        prof = training_profile(args.train_updates, backend)
-        wall = prof["wall_s"]
-        env_all = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
-        print(f"  RP training profile, {backend}: {prof['decisions']:,} decisions in "
-              f"{wall:.1f} s (cProfile on); env share {env_all / wall:.0%}")
-        for name, value in prof["parts"].items():
-            print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
+    training_shares(args.train_updates)
 
     if not args.no_submit:
         t = submit_time()

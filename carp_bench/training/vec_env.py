@@ -9,6 +9,13 @@ within the same ``step``, the returned observation is the new episode's first, a
 the terminal observation's value). ``infos[i]["episode"]`` carries ``{"r", "l", "t"}``
 like SB3's Monitor, and ``infos[i]["metrics"]`` the finished episode's CF / mu / sigma.
 
+On a compiled backend (``numba``) the next episodes are made ahead (``prefetch``): when
+every ring has just started an episode, a second core of rings starts the following ones
+(their seeds, the 900-step warm-up and the whole episode's noise) in a background
+thread, which runs while SB3 updates the policy on one core; at the next boundary the two
+cores swap. The episodes are the same to the bit (each depends only on its seed, and
+the seeds are drawn when they would be without it).
+
 Two action heads:
 
 * ``pcp``: ``Discrete(levels)``, action ``i`` advises ``i * A_max / (levels - 1)`` m/s;
@@ -21,6 +28,7 @@ Two action heads:
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -30,10 +38,16 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 from carp_bench.baselines import ResidualObserver, offset_indices, residual_advice
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore
+from carp_bench.envs.kernel import thread_pool
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
+from carp_bench.world import backend_class
 
 __all__ = ["RingVecEnv", "IDEAL_DRIVER"]
+
+#: The most memory the noise of one batch's whole episodes may take for ``prefetch`` to be
+#: on by default (each ring draws ``(warmup + horizon) x N`` normals at its reset).
+PREFETCH_MAX_BYTES = 256 * 2**20
 
 #: A driver that follows the advice at once, exactly: reaction 0 s, no offset, no noise.
 IDEAL_DRIVER = TraitDistribution(reaction_times_s=(0.0,), offsets_mps=(0.0,),
@@ -52,7 +66,10 @@ class RingVecEnv(VecEnv):
     ``trait_distribution`` (``None`` = SPEC's sampled traits; :data:`IDEAL_DRIVER`),
     ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``),
     ``backend`` (the world: ``"numpy"``, the reference; ``"numba"`` runs each hold
-    compiled, same trajectories, metrics to ~1e-15).
+    compiled, same trajectories, metrics to ~1e-15), ``prefetch`` (make the next
+    episodes in a background thread, see the module docstring; ``None``: on for a
+    compiled backend on a machine of two cores or more whose batch's episode noise fits
+    in :data:`PREFETCH_MAX_BYTES`).
     """
 
     render_mode = None
@@ -62,11 +79,22 @@ class RingVecEnv(VecEnv):
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
                  action_head: str = "logits",
                  trait_distribution: TraitDistribution | None = None, seed: int = 0,
-                 backend: str = "numpy") -> None:
-        self.scenario = get_scenario(scenario)
-        self.core = RingCore(self.scenario, batch_size=num_envs, hold_steps=hold_steps,
-                             reward=reward, trait_distribution=trait_distribution,
-                             backend=backend)
+                 backend: str = "numpy", prefetch: bool | None = None) -> None:
+        self.scenario = sc = get_scenario(scenario)
+        episode_steps = sc.warmup_steps + sc.horizon_steps
+        if prefetch is None:
+            noise_bytes = int(num_envs) * episode_steps * sc.num_vehicles * 8
+            prefetch = (bool(getattr(backend_class(backend), "fused_hold", False))
+                        and (os.cpu_count() or 1) > 1 and noise_bytes <= PREFETCH_MAX_BYTES)
+        self.prefetch = bool(prefetch)
+        args = dict(batch_size=num_envs, hold_steps=hold_steps, reward=reward,
+                    trait_distribution=trait_distribution, backend=backend)
+        if self.prefetch:  # a whole episode's noise at its reset: the rollout draws none
+            args["noise_steps"] = episode_steps
+        self.core = RingCore(sc, **args)
+        #: the core that makes the next episodes (prefetch), and its job: Future -> seeds
+        self._standby = RingCore(sc, **args) if self.prefetch else None
+        self._pending = None
         self.hold_steps = self.core.hold_steps
         self.observer = observer
         self.n_actions, self.eps_mps = n_actions, eps_mps
@@ -110,7 +138,12 @@ class RingVecEnv(VecEnv):
     def _reset_rings(self, rings: np.ndarray, seeds=None) -> None:
         if seeds is None:
             seeds = [self._seeders[b]() for b in rings]
-        self.core.reset(rings, seeds)
+        seeds = [int(s) for s in seeds]
+        every = len(rings) == self.num_envs
+        if not (every and self._take_prefetched(seeds)):
+            self.core.reset(rings, seeds)
+        if every and self.prefetch:
+            self._prefetch_next()
         traits = self.core.traits
         for b in rings:
             self._trait_obs[b] = np.clip(traits[b][0].normalised(), 0.0, 1.0)
@@ -118,6 +151,41 @@ class RingVecEnv(VecEnv):
             mask = np.zeros(self.num_envs, dtype=bool)
             mask[rings] = True
             self.observer.reset(self.num_envs, mask)
+
+    def _wait_prefetched(self) -> list[int] | None:
+        """The seeds of the episodes the standby core has made (None: none asked for),
+        once it is done; the standby is idle afterwards."""
+        pending, self._pending = self._pending, None
+        return pending.result() if pending is not None else None
+
+    def _take_prefetched(self, seeds: list[int]) -> bool:
+        """Swap in the standby core if it has started exactly these episodes on every
+        ring; otherwise (seeds drawn another way since: a partial reset, ``seed()``,
+        ``restore_episodes``) leave it, to be made again."""
+        if self._wait_prefetched() != seeds:
+            return False
+        threads = self.core.threads
+        self.core, self._standby = self._standby, self.core
+        self.core.threads = threads
+        return True
+
+    def _prefetch_next(self) -> None:
+        """Start the episodes after these on the standby core, in the background: the
+        seeds each ring's seeder will give next (drawn from copies; the seeders are
+        untouched until those resets)."""
+        seeds = []
+        for seeder in self._seeders:
+            probe = EpisodeSeeder(0)
+            probe.state = seeder.state
+            seeds.append(probe())
+        standby = self._standby
+
+        def make() -> list[int]:
+            standby.threads = 1  # beside the policy update, not against the rollout's two
+            standby.reset(np.arange(self.num_envs), seeds)
+            return seeds
+
+        self._pending = thread_pool("prefetch", 1).submit(make)
 
     def advice_for(self, actions: np.ndarray) -> np.ndarray:
         """Advised speeds [m/s] of a batch of actions, given the last observation."""
@@ -198,7 +266,12 @@ class RingVecEnv(VecEnv):
         return obs, reward.astype(np.float32), done, infos
 
     def close(self) -> None:
+        if self._pending is not None and not self._pending.cancel():
+            self._wait_prefetched()  # the standby is closed below: let its job end first
+        self._pending = None
         self.core.close()
+        if self._standby is not None:
+            self._standby.close()
 
     def get_attr(self, attr_name, indices=None):
         return [getattr(self, attr_name)] * len(self._get_indices(indices))
