@@ -75,3 +75,34 @@ def test_prefetch_default_and_noise_width():
     assert not RingVecEnv(2, SHORT, backend="numpy").prefetch
     with pytest.raises(ValueError, match="noise_steps=0 is invalid; allowed: an int >= 1"):
         RingCore(SHORT, noise_steps=0)
+
+
+def _forked_steps(env, queue):
+    env.step_async(np.full(3, 4))
+    env.step_wait()
+    for _ in range(4):  # across the boundary: the parent's job is not waited for
+        env.step_async(np.full(3, 4))
+        obs = env.step_wait()[0]
+    queue.put(obs)
+
+
+def test_a_forked_copy_does_not_wait_for_its_parents_job():
+    import multiprocessing as mp
+    env = RingVecEnv(3, SHORT, hold_steps=50, seed=2, backend="numba", prefetch=True)
+    ref = RingVecEnv(3, SHORT, hold_steps=50, seed=2, backend="numba", prefetch=False)
+    env.reset(), ref.reset()
+    ctx = mp.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_forked_steps, args=(env, queue), daemon=True)
+    child.start()
+    try:
+        obs = queue.get(timeout=60)
+        child.join(timeout=60)
+    finally:
+        if child.is_alive():
+            child.kill()
+    for _ in range(5):
+        ref.step_async(np.full(3, 4))
+        expected = ref.step_wait()[0]
+    assert np.array_equal(obs, expected)
+    env.close(), ref.close()

@@ -92,7 +92,8 @@ class RingVecEnv(VecEnv):
         if self.prefetch:  # a whole episode's noise at its reset: the rollout draws none
             args["noise_steps"] = episode_steps
         self.core = RingCore(sc, **args)
-        #: the core that makes the next episodes (prefetch), and its job: Future -> seeds
+        #: the core that makes the next episodes (prefetch), and its job: (the pid that
+        #: started it, a Future of the episodes' seeds)
         self._standby = RingCore(sc, **args) if self.prefetch else None
         self._pending = None
         self.hold_steps = self.core.hold_steps
@@ -156,7 +157,9 @@ class RingVecEnv(VecEnv):
         """The seeds of the episodes the standby core has made (None: none asked for),
         once it is done; the standby is idle afterwards."""
         pending, self._pending = self._pending, None
-        return pending.result() if pending is not None else None
+        if pending is None or pending[0] != os.getpid():
+            return None  # none, or a forked child's copy of a job that runs in its parent
+        return pending[1].result()
 
     def _take_prefetched(self, seeds: list[int]) -> bool:
         """Swap in the standby core if it has started exactly these episodes on every
@@ -185,7 +188,7 @@ class RingVecEnv(VecEnv):
             standby.reset(np.arange(self.num_envs), seeds)
             return seeds
 
-        self._pending = thread_pool("prefetch", 1).submit(make)
+        self._pending = (os.getpid(), thread_pool("prefetch", 1).submit(make))
 
     def advice_for(self, actions: np.ndarray) -> np.ndarray:
         """Advised speeds [m/s] of a batch of actions, given the last observation."""
@@ -266,7 +269,7 @@ class RingVecEnv(VecEnv):
         return obs, reward.astype(np.float32), done, infos
 
     def close(self) -> None:
-        if self._pending is not None and not self._pending.cancel():
+        if self._pending is not None and not self._pending[1].cancel():
             self._wait_prefetched()  # the standby is closed below: let its job end first
         self._pending = None
         self.core.close()
