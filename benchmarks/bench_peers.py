@@ -276,6 +276,7 @@ def training_timers(updates: int, backend: str) -> dict:
     start = time.perf_counter()
     model.learn(total_timesteps=updates * per_update, reset_num_timesteps=False)
     wall = time.perf_counter() - start
+    env.close()  # its next episodes' background job ends here, not in the next timing
     spent["env: all (VecEnv.reset + step_wait)"] = (spent.pop("env: step_wait", 0.0)
                                                     + spent.pop("env: reset", 0.0))
     first = ["env: world (RingCore.run_hold)", "env: resets (warm-up)",
@@ -296,6 +297,7 @@ def training_profile(updates: int, backend: str) -> dict:
     model.learn(total_timesteps=updates * per_update, reset_num_timesteps=False)
     prof.disable()
     wall = time.perf_counter() - start
+    env.close()
     stats = pstats.Stats(prof)
 
     def cum(file_part: str, func: str) -> float:

@@ -68,11 +68,11 @@ class _AdvisorView:
 
     def _info(self, b: int, terms: dict | None, advice: float | None) -> dict:
         core = self.core
-        t = int(core.t[b])
-        info = {"traits": self._traits_info(b), "seed": int(core.seeds[b]),
+        t = core.t.item(b)  # .item(): a Python int / float, without a numpy scalar
+        info = {"traits": self._traits_info(b), "seed": core.seeds.item(b),
                 "hold_steps": self.hold_steps, "horizon_step": t}
         if terms is not None:
-            info["reward_terms"] = {k: float(v[b, 0]) for k, v in terms.items() if k != "reward"}
+            info["reward_terms"] = {k: v.item(b, 0) for k, v in terms.items() if k != "reward"}
             info["advice_mps"] = advice
         if core.done[b] and t > 0 or core.collided[b]:
             info["metrics"] = core.episode_metrics(b)[0]
@@ -184,7 +184,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         core = self.core
         terminated = bool(core.collided[0])
         truncated = bool(core.done[0]) and not terminated
-        return (self._observe(0), float(terms["reward"][0, 0]), terminated, truncated,
+        return (self._observe(0), terms["reward"].item(0, 0), terminated, truncated,
                 self._info(0, terms, advice))
 
     def trajectory(self) -> dict:

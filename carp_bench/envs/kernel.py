@@ -395,8 +395,10 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
 
 # --------------------------------------------------------------------------- threads
 #: Ring-steps a thread must get before a hold is split over threads: below it, handing
-#: a range to another thread costs more than it saves (measured: benchmarks/bench_threads.py).
-MIN_THREADED_STEPS = 1000
+#: a range to another thread costs more than it saves (benchmarks/bench_threads.py on
+#: 2 cores, quiet: 50-step holds on two threads 1.01x one at 300 ring-steps a thread,
+#: 1.17x at 400, 1.35x at 500, 1.67x at 1,600; 0.47x at 50).
+MIN_THREADED_STEPS = 400
 #: The environment variable that sets the default thread count of the compiled hold.
 THREADS_ENV = "CARP_BENCH_THREADS"
 
