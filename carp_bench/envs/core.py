@@ -42,7 +42,8 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
-from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, run_fused_hold
+from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, default_threads, run_fused_hold,
+                                   validate_threads)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -60,6 +61,13 @@ REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
 HOLD_TERMS = KERNEL_TERMS
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
+
+
+def _noise_steps(noise_steps) -> int:
+    if (isinstance(noise_steps, bool) or not isinstance(noise_steps, (int, np.integer))
+            or noise_steps < 1):
+        raise ValueError(f"noise_steps={noise_steps!r} is invalid; allowed: an int >= 1")
+    return int(noise_steps)
 
 
 @dataclass(frozen=True)
@@ -120,6 +128,14 @@ class RingCore:
     state after the step, advice in force) for :meth:`observation`; it costs nothing when
     off, and when on the holds take the numpy path even on a ``fused_hold`` backend (the
     compiled hold does not record per-step states).
+
+    ``threads``: how many threads a compiled hold (and warm-up) may split its rings over
+    (``None``: ``$CARP_BENCH_THREADS``, else ``min(2, os.cpu_count())``); the results are
+    the same to the bit for any count (:func:`carp_bench.envs.kernel.run_fused_hold`).
+    ``noise_steps``: steps of noise each ring (and driver) draws at once (default 256);
+    the numbers do not depend on it (each ring's humans take N normals a step from its
+    stream, each driver two), only when and how much memory: ``warmup_steps +
+    horizon_steps`` draws a whole episode's at its reset.
     """
 
     def __init__(self, scenario: str | Scenario = "carp/Ring-v0", *, batch_size: int = 1,
@@ -128,8 +144,10 @@ class RingCore:
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
                  world: RingSimulation | None = None, gui: bool = False,
-                 observe_history: bool = False) -> None:
+                 observe_history: bool = False, threads: int | None = None,
+                 noise_steps: int = _NOISE_BLOCK) -> None:
         self.scenario = sc = get_scenario(scenario)
+        self.threads = default_threads() if threads is None else validate_threads(threads)
         self.hold_steps = validate_hold_steps(hold_steps, sc)
         if reward not in REWARDS:
             raise ValueError(f"reward={reward!r} is invalid; allowed: {list(REWARDS)}")
@@ -154,7 +172,8 @@ class RingCore:
         N, H = sc.num_vehicles, sc.horizon_steps
         self.num_holds = math.ceil(H / self.hold_steps)
 
-        self.drivers = SimulatedDriver(sc, B * k)
+        self.noise_steps = _noise_steps(noise_steps)
+        self.drivers = SimulatedDriver(sc, B * k, self.noise_steps)
         self.ego_idx = np.zeros((B, k), dtype=np.intp)
         self.traits: list[list[DriverTraits]] = [[DriverTraits()] * k for _ in range(B)]
         self.seeds = np.zeros(B, dtype=np.int64)
@@ -167,7 +186,7 @@ class RingCore:
         self.accumulator = EpisodeAccumulator(B, N, k, H, self.num_holds, sc.step_s,
                                               emissions=self.world.measures_emissions)
         self._rngs: list[np.random.Generator | None] = [None] * B
-        self._noise = np.zeros((B, _NOISE_BLOCK, N))
+        self._noise = np.zeros((B, self.noise_steps, N))
         self._noise_t = np.zeros(B, dtype=np.int64)
         self._rows = np.arange(B)[:, None]
         #: ego_idx as indices into a flattened (B, N) array: one take, not a 2-D gather
@@ -190,6 +209,8 @@ class RingCore:
         #: With gui=True on a backend that draws its own pictures (``frame_shape``), ring
         #: 0's picture is redrawn into the backend's window after the reset and every step.
         self._live = bool(gui) and type(self.world).frame_shape is not None
+        #: how many times :meth:`reset` has run (views rebuild what depends on traits)
+        self.resets = 0
 
     # ------------------------------------------------------------------ reset
     def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
@@ -207,6 +228,7 @@ class RingCore:
         if len(seeds) != len(rings):
             raise ValueError("one seed per reset ring is required")
         sc, k, N = self.scenario, self.num_advised, self.scenario.num_vehicles
+        self.resets += 1
         if ring_traits is not None:
             if len(ring_traits) != len(rings):
                 raise ValueError(f"ring_traits has {len(ring_traits)} entries; allowed: one "
@@ -476,17 +498,16 @@ class RingCore:
         w.step(next_v, None if active.all() else active)
 
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
-        j = self._noise_t % _NOISE_BLOCK
+        j = self._noise_t % self.noise_steps
         if self.batch_size == 1:  # one ring: no masks, no gathers
             j0 = int(j[0])
             if active[0]:
                 if j0 == 0:
-                    self._noise[0] = self._rngs[0].standard_normal(
-                        (_NOISE_BLOCK, self.scenario.num_vehicles))
+                    self._rngs[0].standard_normal(out=self._noise[0])
                 self._noise_t[0] += 1
             return self._noise[:, j0]
         for b in np.flatnonzero(active & (j == 0)):
-            self._noise[b] = self._rngs[b].standard_normal((_NOISE_BLOCK, self.scenario.num_vehicles))
+            self._rngs[b].standard_normal(out=self._noise[b])
         self._noise_t[active] += 1
         if (j == j[0]).all():  # rings in step: a strided view, no gather
             return self._noise[:, j[0]]
