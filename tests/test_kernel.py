@@ -161,22 +161,14 @@ def _forked_reset(queue):
 def test_a_forked_child_makes_its_own_threads():
     """A child forked after the parent's pool started (e.g. a worker pool) gets threads of
     its own, not the parent's copy, which has none and would wait forever."""
-    import multiprocessing as mp
+    from forked import run_forked
+
     core = RingCore("carp/Ring-v0", batch_size=4, backend="numba", threads=2)
     core.reset(np.arange(4), np.arange(4))  # 3,600 warm-up steps: split in two
     from carp_bench.envs import kernel
     assert "hold" in kernel._POOLS
-    ctx = mp.get_context("fork")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_forked_reset, args=(queue,), daemon=True)
-    child.start()
-    try:
-        positions = queue.get(timeout=60)
-        child.join(timeout=60)
-    finally:
-        if child.is_alive():
-            child.kill()
-    assert child.exitcode == 0
+    positions, exitcode = run_forked(_forked_reset)
+    assert exitcode == 0
     assert np.array_equal(positions, core.world.positions_m)
 
 

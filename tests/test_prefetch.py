@@ -87,20 +87,13 @@ def _forked_steps(env, queue):
 
 
 def test_a_forked_copy_does_not_wait_for_its_parents_job():
-    import multiprocessing as mp
+    from forked import run_forked
+
     env = RingVecEnv(3, SHORT, hold_steps=50, seed=2, backend="numba", prefetch=True)
     ref = RingVecEnv(3, SHORT, hold_steps=50, seed=2, backend="numba", prefetch=False)
     env.reset(), ref.reset()
-    ctx = mp.get_context("fork")
-    queue = ctx.Queue()
-    child = ctx.Process(target=_forked_steps, args=(env, queue), daemon=True)
-    child.start()
-    try:
-        obs = queue.get(timeout=60)
-        child.join(timeout=60)
-    finally:
-        if child.is_alive():
-            child.kill()
+    obs, exitcode = run_forked(_forked_steps, env)
+    assert exitcode == 0
     for _ in range(5):
         ref.step_async(np.full(3, 4))
         expected = ref.step_wait()[0]
