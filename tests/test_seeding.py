@@ -111,3 +111,15 @@ def test_roads_of_several_lanes_are_identical_across_processes():
     here = buf.getvalue().strip().splitlines()
     assert out.stdout.strip().splitlines() == here
     assert len(here) == 3 and all(int(line.split()[1]) > 0 for line in here)  # lanes changed
+
+
+def test_a_seeders_peek_is_its_next_seed_and_leaves_it_as_it_was():
+    from carp_bench.envs.seeding import EpisodeSeeder
+
+    seeder, twin = EpisodeSeeder((3, 1)), EpisodeSeeder((3, 1))
+    seeder()
+    twin()
+    ahead = seeder.peek()
+    assert seeder.peek() == ahead  # peeking draws nothing
+    assert seeder() == ahead == twin()
+    assert seeder() == twin()

@@ -444,7 +444,7 @@ def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path, what):
     draws from torch's generator)."""
     import torch
 
-    from carp_bench.training.rl import _model, make_env, train_rl
+    from carp_bench.training.rl import algo_class, train_rl
 
     base = str(_constant_base(tmp_path))
     holds = 6  # TINY at delta = 100: 600 steps, 6 holds an episode
@@ -465,7 +465,7 @@ def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path, what):
     assert resumed["timesteps"] == whole["timesteps"] == 2 * holds * 4
     assert [h["episode_return"] for h in resumed["history"]] == [
         h["episode_return"] for h in whole["history"]]
-    algo = _model(config(1), make_env(config(1)), None).__class__
+    algo = algo_class(config(1))
     a, b = (algo.load(tmp_path / r / what / "d100" / "seed0" / "checkpoint.zip")
             for r in ("whole", "stopped"))
     for name, tensor in a.policy.state_dict().items():

@@ -70,6 +70,13 @@ class EpisodeSeeder:
     def state(self, value: dict) -> None:
         self._rng.bit_generator.state = value
 
+    def peek(self) -> int:
+        """The seed the next ``self()`` will give, drawn from a copy (this seeder is left
+        as it was)."""
+        probe = EpisodeSeeder(0)
+        probe.state = self.state
+        return probe()
+
     def __call__(self, seed: int | None = None) -> int:
         if seed is not None:
             self._rng = np.random.default_rng(seed)

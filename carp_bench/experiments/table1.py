@@ -171,7 +171,7 @@ _DESCRIPTIONS = {
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
              "(dti-reaction, dti-offset) over the last 8 hold-boundary observations. Learner "
-             "as RP's, initial log std -1.5.",
+             "as RP's, initial log std -1.5 at delta = 50 and 70, -1 at 100 (RESIDUAL_RECIPES).",
              "carp-bench train perp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "

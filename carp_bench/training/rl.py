@@ -30,7 +30,7 @@ from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_jso
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
 
 __all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate",
-           "VALIDATION_SEED", "select_best"]
+           "VALIDATION_SEED", "select_best", "algo_class"]
 
 #: Run seed of validation episodes (``carp-bench reproduce`` uses seed 0).
 VALIDATION_SEED = 10_000
@@ -155,12 +155,32 @@ class _Progress(BaseCallback):
         self.bar.close()
 
 
-def _model(cfg, env, tensorboard: str | None):
+def _one_torch_thread() -> None:
     import torch
 
     # Tiny nets: one thread is ~4x faster than torch's default on a shared 2-core box.
     torch.set_num_threads(1)
-    common = dict(learning_rate=cfg.learning_rate, n_steps=cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps),
+
+
+def algo_class(cfg):
+    """The SB3 class of ``cfg.algo`` (``trpo``: sb3-contrib's TRPO; ``ppo``: SB3's PPO)."""
+    if cfg.algo == "trpo":
+        from sb3_contrib import TRPO
+
+        return TRPO
+    if cfg.algo == "ppo":
+        from stable_baselines3 import PPO
+
+        return PPO
+    raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+
+
+def _model(cfg, env, tensorboard: str | None):
+    import torch
+
+    _one_torch_thread()
+    holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
+    common = dict(learning_rate=cfg.learning_rate, n_steps=holds,
                   batch_size=cfg.batch_size, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
                   seed=cfg.seed, verbose=0, tensorboard_log=tensorboard,
                   policy_kwargs=dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)),
@@ -168,17 +188,10 @@ def _model(cfg, env, tensorboard: str | None):
     if _offset_head(cfg):
         common.update(use_sde=cfg.use_sde, sde_sample_freq=-1)
         common["policy_kwargs"]["log_std_init"] = cfg.log_std_init
-    if cfg.algo == "trpo":
-        from sb3_contrib import TRPO
-
-        model = TRPO("MlpPolicy", env, target_kl=cfg.target_kl,
-                     n_critic_updates=cfg.n_critic_updates, **common)
-    elif cfg.algo == "ppo":
-        from stable_baselines3 import PPO
-
-        model = PPO("MlpPolicy", env, ent_coef=cfg.ent_coef, **common)
-    else:
-        raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+    algo = algo_class(cfg)
+    own = (dict(target_kl=cfg.target_kl, n_critic_updates=cfg.n_critic_updates)
+           if cfg.algo == "trpo" else dict(ent_coef=cfg.ent_coef))
+    model = algo("MlpPolicy", env, **own, **common)
     if cfg.init_spread_mps is not None and not _offset_head(cfg):
         _init_policy(model, cfg)
     return model
@@ -331,8 +344,8 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
     tb = str(run / "tb") if tensorboard else None
     ckpt = run / "checkpoint.zip"
     if resume and ckpt.is_file():
-        algo = _model(cfg, env, tb).__class__
-        model = algo.load(ckpt, env=env, tensorboard_log=tb)
+        _one_torch_thread()
+        model = algo_class(cfg).load(ckpt, env=env, tensorboard_log=tb)
         _restore(model, env, run / _RESUME_STATE)
     else:
         model = _model(cfg, env, tb)

@@ -176,11 +176,7 @@ class RingVecEnv(VecEnv):
         """Start the episodes after these on the standby core, in the background: the
         seeds each ring's seeder will give next (drawn from copies; the seeders are
         untouched until those resets)."""
-        seeds = []
-        for seeder in self._seeders:
-            probe = EpisodeSeeder(0)
-            probe.state = seeder.state
-            seeds.append(probe())
+        seeds = [seeder.peek() for seeder in self._seeders]
         standby = self._standby
 
         def make() -> list[int]:
