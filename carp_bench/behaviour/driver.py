@@ -201,9 +201,6 @@ class SimulatedDriver:
         else:
             index = pick = np.atleast_1d(np.asarray(index, np.intp))
         obs = np.asarray(obs, dtype=float).reshape(len(index), DRIVER_OBS_DIM)
-        speed = obs[:, 0] * sc.v_max_mps
-        leader = obs[:, 1] * sc.v_max_mps
-        gap = obs[:, 2] * sc.h_max_m
         advice = np.where(obs[:, 4] > 0.5, obs[:, 3] * sc.v_max_mps, np.nan)
         width = self._history.shape[1]
         t = self._t[index]
@@ -215,7 +212,10 @@ class SimulatedDriver:
         following = delayed + self.offset_mps[pick] + self.noise_std_mps[pick] * z[:, 0]
         waiting = np.isnan(delayed)  # no advice has reached these drivers yet
         if waiting.any():  # only then is the human speed needed (the same numbers either way)
+            speed = obs[:, 0] * sc.v_max_mps
+            leader = obs[:, 1] * sc.v_max_mps
+            gap = obs[:, 2] * sc.h_max_m
             human = idm_next_speed(speed, leader, gap, sc.idm, sc.step_s,
                                    sc.accel_noise_std_mps2 * z[:, 1])
             following = np.where(waiting, human, following)
-        return np.clip(following, 0.0, sc.v_max_mps)
+        return following.clip(0.0, sc.v_max_mps)  # np.clip, without its wrappers

@@ -8,6 +8,8 @@ All functions are elementwise over arrays of any (broadcastable) shape.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from carp_bench.scenarios import IDMParams
@@ -25,7 +27,8 @@ def idm_acceleration(speed_mps, leader_speed_mps, gap_m, params: IDMParams) -> n
     desired_gap = params.min_gap_m + np.maximum(
         0.0,
         v * params.time_headway_s
-        + v * dv / (2.0 * np.sqrt(params.max_accel_mps2 * params.comfort_decel_mps2)),
+        # math.sqrt of a float: the same correctly rounded root as np.sqrt, cheaper
+        + v * dv / (2.0 * math.sqrt(params.max_accel_mps2 * params.comfort_decel_mps2)),
     )
     gap = np.maximum(gap_m, _MIN_GAP_FOR_IDM_M)
     ratio = v / params.desired_speed_mps

@@ -42,5 +42,5 @@ def advised_next_speed(command_mps, speed_mps, leader_speed_mps, gap_m,
     dt = scenario.step_s
     lo = np.maximum(0.0, speed_mps - scenario.ego_max_decel_mps2 * dt)
     hi = speed_mps + scenario.ego_max_accel_mps2 * dt
-    tracked = np.clip(command_mps, lo, hi)
+    tracked = np.asarray(command_mps, dtype=float).clip(lo, hi)
     return np.minimum(tracked, safe_speed(leader_speed_mps, gap_m, scenario))

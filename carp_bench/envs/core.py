@@ -401,14 +401,14 @@ class RingCore:
         taken = np.zeros(self.batch_size)
         for s in range(int(steps.max(initial=0))):
             active = rings & (steps > s) & ~self.done
-            if not active.any():
+            every = active.all()  # the usual step: no masks (the same numbers)
+            if not every and not active.any():
                 break
-            commands = self.simulated_commands(active)
+            commands = self.simulated_commands(None if every else active)
             if s == 0:
                 self.set_advice(advice_mps, rings)
-            terms = self.step(commands, active)
+            terms = self.step(commands, None if every else active)
             taken += active
-            every = active.all()
             for name, total in sums.items():
                 if every:
                     total += terms[name]
@@ -445,9 +445,10 @@ class RingCore:
             active = ~self.done
         else:
             active = active & ~self.done
-        self._advance(active, ego_commands=commands)
+        every = active.all()
+        self._advance(active, ego_commands=commands, every=every)
         sc, w = self.scenario, self.world
-        rows = slice(None) if active.all() else np.flatnonzero(active)
+        rows = slice(None) if every else np.flatnonzero(active)
         t = self.t[rows].copy()
         self.t[rows] += 1
         v, gaps = w.speeds_mps, w.gaps_m
@@ -485,8 +486,12 @@ class RingCore:
         rings = np.arange(self.batch_size)[rows]
         self._history[rings, :, t % self.hold_steps] = step
 
-    def _advance(self, active: np.ndarray, ego_commands: np.ndarray | None) -> None:
-        """Move the ``active`` rings one step; advised vehicles follow ``ego_commands``."""
+    def _advance(self, active: np.ndarray, ego_commands: np.ndarray | None,
+                 every: bool | None = None) -> None:
+        """Move the ``active`` rings one step; advised vehicles follow ``ego_commands``.
+        ``every``: ``active.all()``, if the caller knows it."""
+        if every is None:
+            every = active.all()
         sc, w = self.scenario, self.world
         v, lead, gaps = w.speeds_mps, w.leader_speeds_mps, w.gaps_m
         next_v = idm_next_speed(v, lead, gaps, sc.idm, sc.step_s,
@@ -495,7 +500,7 @@ class RingCore:
             ego_next = advised_next_speed(ego_commands, self._ego(v), self._ego(lead),
                                           self._ego(gaps), sc)
             next_v[self._rows, self.ego_idx] = ego_next
-        w.step(next_v, None if active.all() else active)
+        w.step(next_v, None if every else active)
 
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
         j = self._noise_t % self.noise_steps

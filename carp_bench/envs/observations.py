@@ -58,7 +58,7 @@ def advisor_observation(speeds_mps: np.ndarray, leader_speeds_mps: np.ndarray,
     obs[..., 1] = leader_speeds_mps
     obs[..., :2] *= 1.0 / scenario.v_max_mps
     obs[..., 2] = gaps_m * (1.0 / scenario.h_max_m)
-    return np.clip(obs, 0.0, 1.0, out=obs)
+    return obs.clip(0.0, 1.0, out=obs)  # np.clip's ufunc, without its wrappers
 
 
 def trait_features(traits: Sequence[Sequence[DriverTraits]]) -> np.ndarray:
@@ -100,6 +100,6 @@ def driver_observation(advisor_obs: np.ndarray, advice_mps: np.ndarray,
     active = ~np.isnan(advice_mps)
     obs = np.empty(np.shape(advice_mps) + (DRIVER_OBS_DIM,))
     obs[..., :ADVISOR_OBS_DIM] = advisor_obs
-    obs[..., 3] = np.clip(np.where(active, advice_mps, 0.0) / scenario.v_max_mps, 0, 1)
+    obs[..., 3] = (np.where(active, advice_mps, 0.0) / scenario.v_max_mps).clip(0, 1)
     obs[..., 4] = active
     return obs
