@@ -162,3 +162,36 @@ def test_an_episode_with_the_fast_mobil_is_the_ring_scans_to_the_bit(scenario_id
     for a, b in zip(got, want):
         np.testing.assert_array_equal(a, b)  # exact: the same floats, not close ones
     assert want[3].sum() > 0  # lanes did change along the way
+
+
+@pytest.mark.parametrize("scenario_id", MULTILANE)
+@pytest.mark.parametrize("ties", [False, True])
+def test_the_ring_scan_and_the_lane_index_find_the_same(scenario_id, ties, monkeypatch):
+    # _SCAN_CELLS only chooses how the nearest vehicles are found: all rows scanning
+    # their rings, or all searching the sorted index, the same decisions to the bit
+    from carp_bench.world import lanes as lane_module
+    scenario = get_scenario(scenario_id)
+    rng = np.random.default_rng(3)
+    for B in (1, 4):
+        for _ in range(15):
+            state = _random_state(rng, scenario, B, ties=ties)
+            want = reference_mobil_lane_changes(*state, scenario)
+            for cells in (0, 10 ** 9):
+                monkeypatch.setattr(lane_module, "_SCAN_CELLS", cells)
+                np.testing.assert_array_equal(mobil_lane_changes(*state, scenario), want)
+
+
+@pytest.mark.parametrize("B", [1, 3, 30])
+def test_lane_leaders_of_small_and_large_batches_are_the_stable_sorts(B):
+    # the stable sort at once (few vehicles) or the unstable one checked for equal keys,
+    # np.mod or the division-free mod: the same leaders and distances to the bit
+    scenario = get_scenario("carp/Highway-v0")
+    rng = np.random.default_rng(6)
+    for ties in (False, True):
+        x, _, lanes, _ = _random_state(rng, scenario, B, ties=ties)
+        got = lane_leaders(x, lanes, scenario.ring_length_m)
+        want = reference_lane_leaders(x, lanes, scenario.ring_length_m)
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+            assert a.dtype == b.dtype
+        np.testing.assert_array_equal(got[1].view(np.uint64), want[1].view(np.uint64))

@@ -24,6 +24,8 @@ change of the same step is undone.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from carp_bench.behaviour.idm import idm_acceleration
@@ -42,31 +44,51 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     vehicle alone in its lane (its own leader).
     """
     x = np.asarray(positions_m, dtype=float)
+    lanes = np.asarray(lanes)
     B, N = x.shape
     key = lanes * (2.0 * ring_length_m) + x
-    row0 = np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
+    row0 = 0 if B == 1 else np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
     # Sorted by lane, then position, then index (a stable sort). Where no two keys of a
-    # ring are equal the order is unique, so the faster unstable sort finds the same.
-    order = np.argsort(key, axis=1)
-    sorted_key = key.ravel()[order + row0]
-    if (sorted_key[:, 1:] == sorted_key[:, :-1]).any():
+    # ring are equal the order is unique, so the faster unstable sort finds the same
+    # (on few vehicles the stable sort costs less than looking for equal keys).
+    if x.size <= _STABLE_SORT_SIZE:
         order = np.argsort(key, axis=1, kind="stable")
+    else:
+        order = np.argsort(key, axis=1)
+        sorted_key = key.ravel()[order + row0]
+        if (sorted_key[:, 1:] == sorted_key[:, :-1]).any():
+            order = np.argsort(key, axis=1, kind="stable")
     flat = order + row0
-    sorted_lanes = np.asarray(lanes).ravel()[flat]
-    starts = np.ones((B, N), dtype=bool)
-    starts[:, 1:] = sorted_lanes[:, 1:] != sorted_lanes[:, :-1]
-    slot = np.broadcast_to(np.arange(N), (B, N))
+    sorted_lanes = lanes.ravel()[flat]
+    starts = np.empty((B, N), dtype=bool)  # the first slot of each lane
+    starts[:, 0] = True
+    np.not_equal(sorted_lanes[:, 1:], sorted_lanes[:, :-1], out=starts[:, 1:])
+    slot, next_slot = _slots(N)
     first = np.maximum.accumulate(np.where(starts, slot, 0), axis=1)
-    last = np.ones((B, N), dtype=bool)
-    last[:, :-1] = starts[:, 1:]
-    ahead = np.where(last, first, np.minimum(slot + 1, N - 1))  # slot of the leader
+    last = np.concatenate((starts[:, 1:], starts[:, :1]), axis=1)  # each lane's last
+    ahead = np.where(last, first, next_slot)  # slot of the leader
     leader = np.empty(B * N, dtype=np.intp)
     leader[flat] = order.ravel()[ahead + row0]
     leader = leader.reshape(B, N)
     distance = _mod_ring(x.ravel()[leader + row0] - x, ring_length_m,
-                         _on_ring(x, ring_length_m))
-    distance[leader == np.arange(N)] = ring_length_m
+                         x.size >= _MOD_PASSES_SIZE and _on_ring(x, ring_length_m))
+    distance[leader == slot] = ring_length_m
     return leader, distance
+
+
+#: Batches of at most this many vehicles are sorted stably at once in
+#: :func:`lane_leaders` (a speed choice only: the order is the stable sort's either way).
+_STABLE_SORT_SIZE = 1024
+
+
+@functools.lru_cache(maxsize=16)
+def _slots(N: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(arange(N), minimum(arange(N) + 1, N - 1))``, read-only: the slots of a ring's
+    sorted order and the slot after each (the last one's own)."""
+    slot = np.arange(N)
+    next_slot = np.minimum(slot + 1, N - 1)
+    slot.flags.writeable = next_slot.flags.writeable = False
+    return slot, next_slot
 
 
 def lane_gaps(positions_m, lanes, scenario: Scenario,
@@ -116,12 +138,18 @@ def _on_ring(positions_m: np.ndarray, ring_length_m: float) -> bool:
     return bool(positions_m.min() >= 0.0) and bool(positions_m.max() < ring_length_m)
 
 
+#: Below this many elements one ``np.mod`` costs less than :func:`_mod_ring`'s three
+#: passes without division (a speed choice only: the two are equal to the bit).
+_MOD_PASSES_SIZE = 256
+
+
 def _mod_ring(d: np.ndarray, ring_length_m: float, on_ring: bool) -> np.ndarray:
     """``np.mod(d, L)`` to the bit for differences ``d`` [m] of two positions, without its
     division where the positions are all in ``[0, L)`` (``on_ring``, :func:`_on_ring`):
     then ``-L < d < L``, and the remainder is ``d`` (``+0.0`` for ``-0.0``) or, below 0,
-    ``d + L`` rounded once, as ``np.mod`` rounds it. Otherwise ``np.mod`` itself."""
-    if on_ring:
+    ``d + L`` rounded once, as ``np.mod`` rounds it. Otherwise, or for a small ``d``
+    (fewer than ``_MOD_PASSES_SIZE`` elements), ``np.mod`` itself."""
+    if on_ring and d.size >= _MOD_PASSES_SIZE:
         return np.where(d < 0.0, d + ring_length_m, d) + 0.0
     return np.mod(d, ring_length_m)
 
@@ -157,31 +185,35 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     ``(B, N)`` int array; the inputs are not changed.
 
     A decider's new leader and follower in a neighbour lane are found by binary search
-    in its ring's vehicles sorted by lane and position (:class:`_LaneIndex`), both
-    neighbour lanes of every decider in one set of array operations, and IDM
-    accelerations are computed for the vehicles the decisions weigh only; the decisions
-    and every float are those of the scan of the whole ring per decider that this
-    replaces (``tests/test_lanes_fast.py`` holds the two equal).
+    in its ring's vehicles sorted by lane and position (:class:`_LaneIndex`), or, where
+    the deciders' rows and their rings are few (``_SCAN_CELLS``), by that scan of the
+    whole ring (:func:`_scan_nearest`), both neighbour lanes of every decider in one set
+    of array operations, and IDM accelerations are computed, in one call, for the
+    vehicles the decisions weigh only; the decisions and every float are those of the
+    scan of the whole ring per decider that this replaces (``tests/test_lanes_fast.py``
+    holds them equal).
     """
-    return _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario,
-                               in_lane, gaps)[0]
+    new = _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario,
+                              in_lane, gaps)[0]
+    return new.copy() if new is lanes else new
 
 
 def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scenario,
                         in_lane=None, gaps=None):
     """:func:`mobil_lane_changes`, and ``(in_lane, gaps)`` of the lanes it returns where
-    it computed them (see :func:`_undo_overlaps`)."""
+    it computed them (see :func:`_undo_overlaps`). Where no vehicle changes lanes, the
+    lanes returned are ``lanes`` itself (not a copy), with ``None``."""
     sc, mobil = scenario, scenario.lane_change
-    L, length = sc.ring_length_m, sc.vehicle_length_m
+    L, length, top = sc.ring_length_m, sc.vehicle_length_m, sc.num_lanes - 1
+    merge = sc.merge_lane_m is not None
     x, v = positions_m, speeds_mps
     lanes = np.asarray(lanes)
-    new_lanes = lanes.copy()
     moving = v >= mobil.min_speed_mps
-    if sc.merge_lane_m is not None:  # a merger must leave, even from rest
-        moving |= lanes == sc.num_lanes - 1
+    if merge:  # a merger must leave, even from rest
+        moving |= lanes == top
     me = np.flatnonzero(deciders & moving)  # the deciders, as flat indices b * N + i
-    if len(me) == 0 or sc.num_lanes == 1:
-        return new_lanes, None
+    if len(me) == 0 or top == 0:
+        return lanes, None
     # The order within each lane, a permutation: who follows whom; and what each vehicle
     # reacts to now (that leader, a merge lane's end, a merger it yields to). Vehicles
     # are flat indices ring * N + vehicle from here on (the same values, faster gathers).
@@ -189,27 +221,24 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
         in_lane = lane_leaders(x, lanes, L)
     ahead, gap, at_end = lane_gaps(x, lanes, sc, in_lane) if gaps is None else gaps
     B, N = lanes.shape
-    row0 = np.arange(B)[:, None] * N
-    xf, vf, gap, at_end = x.ravel(), v.ravel(), gap.ravel(), at_end.ravel()
-    leader, ahead = (in_lane[0] + row0).ravel(), (ahead + row0).ravel()
+    xf, vf, lf, gap, at_end = x.ravel(), v.ravel(), lanes.ravel(), gap.ravel(), at_end.ravel()
+    if B == 1:
+        leader, ahead = in_lane[0].ravel(), ahead.ravel()
+    else:
+        row0 = np.arange(B)[:, None] * N
+        leader, ahead = (in_lane[0] + row0).ravel(), (ahead + row0).ravel()
     follower = np.empty_like(leader)
     follower[leader] = np.arange(B * N)
-
-    def accel(j):  # IDM acceleration now of vehicles j [m/s^2]
-        return idm_acceleration(vf[j], np.where(at_end[j], 0.0, vf[ahead[j]]), gap[j],
-                                sc.idm)
-
-    xc, vc, lc = xf[me], vf[me], lanes.ravel()[me]
+    on_ring = _on_ring(x, L)
+    xc, vc, lc = xf[me], vf[me], lf[me]
     # The old follower's view once the changer has gone: the changer's leader ahead.
     o = follower[me]
-    has_o = o != me
     lead_c = leader[me]
-    on_ring = _on_ring(x, L)
-    o_gap_after = np.where(lead_c == o, L,
-                           _mod_ring(xf[lead_c] - xf[o], L, on_ring)) - length
+    xo = xf[o]
+    o_gap_after = np.where(lead_c == o, L, _mod_ring(xf[lead_c] - xo, L, on_ring)) - length
     o_lead_v = vf[lead_c]
-    if sc.merge_lane_m is not None:  # an old follower in the merge lane may see its end
-        o_end = np.where(lc == sc.num_lanes - 1, _to_lane_end(xf[o], sc), np.inf)
+    if merge:  # an old follower in the merge lane may see its end
+        o_end = np.where(lc == top, _to_lane_end(xo, sc), np.inf)
         o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
         o_gap_after = np.minimum(o_gap_after, o_end)
     # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
@@ -217,43 +246,85 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     # there are worked out (a lane that is not there is never taken).
     M = len(me)
     target = np.concatenate((lc - 1, lc + 1))
-    exists = (target >= 0) & (target < sc.num_lanes)
-    if sc.merge_lane_m is not None:  # the merge lane is there only on its span
-        exists &= (target != sc.num_lanes - 1) | _in_merge_lane_span(np.tile(xc, 2), sc)
+    exists = (target >= 0) & (target <= top)
+    if merge:  # the merge lane is there only on its span
+        span = _in_merge_lane_span(xc, sc)
+        exists &= (target != top) | np.concatenate((span, span))
     rows = np.flatnonzero(exists)
     k = rows % M  # the decider of each row
     rme, rx, rv, target = me[k], xc[k], vc[k], target[rows]
-    any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L,
-                                                    on_ring).nearest(rme, target)
+    R = len(rows)
+    if R * N <= _SCAN_CELLS:  # small: each row scans its ring, as the old code did
+        any_there, nl, nf, lead_gap, n_gap = _scan_nearest(x, lanes, rme, rx, target, L,
+                                                           on_ring)
+    else:
+        any_there, nl, nf, lead_gap, n_gap = _LaneIndex(x, lanes, sc.num_lanes, L,
+                                                        on_ring).nearest(rme, target)
     lead_gap = np.where(any_there, lead_gap - length, L - length)
     lead_v = np.where(any_there, vf[nl], rv)
-    if sc.merge_lane_m is not None:  # into the merge lane: its end is ahead
-        end = np.where(target == sc.num_lanes - 1, _to_lane_end(rx, sc), np.inf)
+    if merge:  # into the merge lane: its end is ahead
+        end = np.where(target == top, _to_lane_end(rx, sc), np.inf)
         lead_v = np.where(end < lead_gap, 0.0, lead_v)
         lead_gap = np.minimum(lead_gap, end)
     n_gap = n_gap - length
-    # IDM accelerations, elementwise, in two calls: now (changers, old and new
+    # IDM accelerations, elementwise, in one call: now (changers, old and new
     # followers), and after the change (old follower, changer, new follower)
-    c_accel, o_accel, n_accel = np.split(accel(np.concatenate((me, o, nf))), [M, 2 * M])
-    o_after, c_after, n_after = np.split(idm_acceleration(
-        np.concatenate((vf[o], rv, vf[nf])), np.concatenate((o_lead_v, lead_v, rv)),
-        np.concatenate((o_gap_after, lead_gap, n_gap)), sc.idm), [M, M + len(rows)])
-    o_gain = np.where(has_o, o_after - o_accel, 0.0)
+    now = np.concatenate((me, o, nf))
+    v_nf = vf[nf]
+    a = idm_acceleration(
+        np.concatenate((vf[now], vf[o], rv, v_nf)),
+        np.concatenate((np.where(at_end[now], 0.0, vf[ahead[now]]), o_lead_v, lead_v, rv)),
+        np.concatenate((gap[now], o_gap_after, lead_gap, n_gap)), sc.idm)
+    c_accel, o_accel, n_accel = a[:M], a[M:2 * M], a[2 * M:2 * M + R]
+    o_after, c_after, n_after = a[2 * M + R:3 * M + R], a[3 * M + R:3 * M + 2 * R], a[3 * M + 2 * R:]
+    o_gain = np.where(o != me, o_after - o_accel, 0.0)
     c_gain = c_after - c_accel[k]
     n_gain = np.where(any_there, n_after - n_accel, 0.0)
     # a new follower that yields to the changer already follows it: it has let it in
     accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[nf] == rme)
     safe = (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
+    gain_rows = c_gain + mobil.politeness * (n_gain + o_gain[k])
+    pays_rows = safe & (gain_rows > mobil.min_accel_gain_mps2)
+    if not pays_rows.any():
+        return lanes, None
     gain = np.full(2 * M, -np.inf)
-    gain[rows] = c_gain + mobil.politeness * (n_gain + o_gain[k])
+    gain[rows] = gain_rows
     pays = np.zeros(2 * M, dtype=bool)
-    pays[rows] = safe & (gain[rows] > mobil.min_accel_gain_mps2)
+    pays[rows] = pays_rows
     # Left first; right where it pays more than left (or left does not pay at all).
     left = pays[:M]
     right = pays[M:] & (gain[M:] > np.where(left, gain[:M], -np.inf))
     moved = left | right
+    new_lanes = lanes.copy()
     new_lanes.reshape(-1)[me[moved]] = (lc + np.where(right, 1, -1))[moved]
     return _undo_overlaps(x, new_lanes, lanes, sc)
+
+
+#: The most (rows x vehicles of a ring) cells that :func:`_mobil_lane_changes` scans
+#: whole rings for rather than building a :class:`_LaneIndex` (a speed choice only:
+#: both find the same vehicles and distances, to the bit).
+_SCAN_CELLS = 8192
+
+
+def _scan_nearest(x, lanes, me, xc, target, L, on_ring):
+    """:meth:`_LaneIndex.nearest` by the whole-ring scan of the old code, for few rows:
+    vehicles ``me`` ``(R,)`` (flat indices) at ``xc`` ``(R,)`` [m], lanes ``target``
+    ``(R,)``; ``x``, ``lanes`` ``(B, N)``. The same ``(any_there, leader, follower,
+    ahead_m, behind_m)`` (the lowest index on a tie, by ``argmin``); where the lane is
+    empty: the ring's vehicle 0 and distances ``inf``."""
+    B, N = x.shape
+    if B == 1:  # (1, N) broadcasts against the rows
+        rows_x, rows_lane, ring0 = x, lanes, 0
+    else:
+        ring = me // N
+        rows_x, rows_lane, ring0 = x[ring], lanes[ring], ring * N
+    in_target = rows_lane == target[:, None]
+    fwd = np.where(in_target, _mod_ring(rows_x - xc[:, None], L, on_ring), np.inf)
+    bwd = np.where(in_target, _mod_ring(xc[:, None] - rows_x, L, on_ring), np.inf)
+    ahead_m = np.minimum.reduce(fwd, axis=1)  # (no NaN: the values argmin picks)
+    behind_m = np.minimum.reduce(bwd, axis=1)
+    return (ahead_m < np.inf, fwd.argmin(axis=1) + ring0, bwd.argmin(axis=1) + ring0,
+            ahead_m, behind_m)
 
 
 class _LaneIndex:

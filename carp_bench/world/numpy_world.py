@@ -97,7 +97,10 @@ class NumpyRingWorld(RingSimulation):
     def _set_lanes(self, new: np.ndarray, leaders) -> None:
         """Take the lanes ``new`` ``(B, N)``, counting each ring's changes; ``leaders``:
         their ``(in_lane, gaps)`` (:func:`~carp_bench.world.lanes.lane_leaders`,
-        :func:`~carp_bench.world.lanes.lane_gaps`) at the current positions, or None."""
+        :func:`~carp_bench.world.lanes.lane_gaps`) at the current positions, or None.
+        ``new`` may be ``self._lane`` itself (nothing changed)."""
+        if new is self._lane:
+            return
         changes = (new != self._lane).sum(axis=1)
         if changes.any():
             self.lane_changes += changes
