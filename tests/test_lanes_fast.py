@@ -195,3 +195,22 @@ def test_lane_leaders_of_small_and_large_batches_are_the_stable_sorts(B):
             np.testing.assert_array_equal(a, b)
             assert a.dtype == b.dtype
         np.testing.assert_array_equal(got[1].view(np.uint64), want[1].view(np.uint64))
+
+
+def test_lane_gaps_of_one_ring_yield_as_the_old_ones():
+    # one ring takes its waiting mergers without padding: the same leaders, gaps, ends
+    scenario = get_scenario("carp/Merge-v0")
+    no_merge = scenario.replace(id="test/NoMerge-v0", merge_lane_m=None, ramp_share=0.0)
+    rng = np.random.default_rng(9)
+    yielded = 0
+    for ties in (False, True):
+        for _ in range(20):
+            x, _, lanes, _ = _random_state(rng, scenario, 4, ties=ties)
+            for b in (2, 3):  # rings of both lanes (rings 0 and 1 keep to lane 0)
+                one = x[b:b + 1], lanes[b:b + 1]
+                want = reference_lane_gaps(*one, scenario)
+                for got, ref in zip(lane_gaps(*one, scenario), want):
+                    np.testing.assert_array_equal(got, ref)
+                    assert got.dtype == ref.dtype
+                yielded += int((want[0] != reference_lane_gaps(*one, no_merge)[0]).sum())
+    assert yielded > 0

@@ -207,7 +207,9 @@ class RingSimulation(abc.ABC):
 
     def _lane_leader_speeds(self) -> np.ndarray:
         leader, _, at_end = self._lane_leaders()
-        speeds = np.take_along_axis(self.speeds_mps, leader, axis=1)
+        v = self.speeds_mps
+        # (one ring: a plain gather, the same values without take_along_axis's set-up)
+        speeds = v[0][leader] if v.shape[0] == 1 else np.take_along_axis(v, leader, axis=1)
         speeds[at_end] = 0.0
         return speeds
 

@@ -117,16 +117,24 @@ def lane_gaps(positions_m, lanes, scenario: Scenario,
         # Each ring's waiting mergers, in index order (so argmin's lowest-index rule picks
         # the same merger), padded to the most any ring has: [b, i, w] is i to merger w.
         B, N = x.shape
-        count = waiting.sum(axis=1)
-        wait = np.argsort(~waiting, axis=1, kind="stable")[:, :count.max()]
-        row0 = np.arange(B)[:, None] * N
-        ahead = _mod_ring(x.ravel()[wait + row0][:, None, :] - x[:, :, None], L,
-                          _on_ring(x, L)) - length
-        valid = np.arange(wait.shape[1]) < count[:, None]
-        ahead = np.where(valid[:, None, :] & (ahead > 0), ahead, np.inf)
-        nearest = np.argmin(ahead, axis=2)
-        yield_gap = np.take_along_axis(ahead, nearest[:, :, None], axis=2)[:, :, 0]
-        merger = wait.ravel()[nearest + np.arange(B)[:, None] * wait.shape[1]]
+        if B == 1:  # one ring: no padding
+            wait = np.flatnonzero(waiting)[None, :]
+            x_wait = x[:, wait[0]]
+        else:
+            count = waiting.sum(axis=1)
+            wait = np.argsort(~waiting, axis=1, kind="stable")[:, :count.max()]
+            x_wait = x.ravel()[wait + np.arange(B)[:, None] * N]
+        d = x_wait[:, None, :] - x[:, :, None]
+        ahead = _mod_ring(d, L, d.size >= _MOD_PASSES_SIZE and _on_ring(x, L)) - length
+        valid = ahead > 0
+        if B > 1:
+            valid &= (np.arange(wait.shape[1]) < count[:, None])[:, None, :]
+        ahead = np.where(valid, ahead, np.inf)
+        nearest = ahead.argmin(axis=2)
+        # the value at argmin (where a row holds a NaN, both are NaN: then nobody yields)
+        yield_gap = np.minimum.reduce(ahead, axis=2)
+        merger = (wait[0][nearest] if B == 1
+                  else wait.ravel()[nearest + np.arange(B)[:, None] * wait.shape[1]])
         yields = (lanes == scenario.num_lanes - 2) & (yield_gap < gap)
         leader = np.where(yields, merger, leader)
         gap = np.where(yields, yield_gap, gap)
