@@ -43,6 +43,11 @@ class NumpyRingWorld(RingSimulation):
             self._steps = np.zeros(self.batch_size, dtype=np.int64)
             self._period = decision_period_steps(scenario)
             self._turn = np.arange(self.num_vehicles) % self._period
+            # whose turn it is at each step of the period: [s % period, i] for vehicle i
+            # at step s, as (s + _turn[i]) % period == 0; and who may change lanes at all
+            self._turns = (np.arange(self._period)[:, None] + self._turn) % self._period == 0
+            self._free = np.ones(shape, dtype=bool)  # ~_keep
+            self._all = np.ones(self.batch_size, dtype=bool)  # active: every ring
             #: Lane changes of each ring since its reset.
             self.lane_changes = np.zeros(self.batch_size, dtype=np.int64)
 
@@ -53,6 +58,7 @@ class NumpyRingWorld(RingSimulation):
         if self.multilane:
             self._lane[rings] = 0 if lanes is None else lanes
             self._keep[rings] = False if lane_keeping is None else lane_keeping
+            self._free[rings] = ~self._keep[rings]
             self._ramp[rings] = ramp_users(self.scenario, self._keep[rings])
             self._steps[rings] = 0
             self.lane_changes[rings] = 0
@@ -70,7 +76,7 @@ class NumpyRingWorld(RingSimulation):
             self._x[active] = np.mod(self._x[active] + self._v[active] * dt, length)
         self._state_changed()
         if self.multilane:
-            self._change_lanes(np.ones(self.batch_size, dtype=bool) if active is None
+            self._change_lanes(self._all if active is None
                                else np.asarray(active, dtype=bool), before)
 
     @property
@@ -82,12 +88,18 @@ class NumpyRingWorld(RingSimulation):
         positions ``before`` it ``(B, N)`` [m], ``None`` without ramp users). MOBIL takes
         the leaders of the moved state from the cache, and the leaders of the lanes after
         each change (computed to check it) go into the cache for what comes next."""
+        every = active is self._all  # (every ring moved: no masks)
         if before is not None:
-            self._set_lanes(*_take_the_ramp(before, self._x, self._lane,
-                                            self._ramp & active[:, None], self.scenario))
-        self._steps[active] += 1
-        turn = (self._steps[:, None] + self._turn[None, :]) % self._period == 0
-        deciders = turn & active[:, None] & ~self._keep
+            users = self._ramp if every else self._ramp & active[:, None]
+            self._set_lanes(*_take_the_ramp(before, self._x, self._lane, users,
+                                            self.scenario))
+        if every:
+            self._steps += 1
+            deciders = self._turns[self._steps % self._period] & self._free
+        else:
+            self._steps[active] += 1
+            deciders = (self._turns[self._steps % self._period] & active[:, None]
+                        & self._free)
         if not deciders.any():
             return
         self._set_lanes(*_mobil_lane_changes(self._x, self._v, self._lane, deciders,
