@@ -214,3 +214,37 @@ def test_lane_gaps_of_one_ring_yield_as_the_old_ones():
                     assert got.dtype == ref.dtype
                 yielded += int((want[0] != reference_lane_gaps(*one, no_merge)[0]).sum())
     assert yielded > 0
+
+
+@pytest.mark.parametrize("scenario_id", MULTILANE)
+def test_at_politeness_0_skipping_the_followers_gains_decides_the_same(scenario_id,
+                                                                        monkeypatch):
+    # the followers' gains (weighed 0) are skipped where _gains_finite proves them
+    # finite; weighing them (as where it cannot) must decide the same
+    from carp_bench.world import lanes as lane_module
+    scenario = get_scenario(scenario_id)
+    assert scenario.lane_change.politeness == 0.0
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        state = _random_state(rng, scenario, 4, ties=False)
+        assert lane_module._gains_finite(state[1].ravel(), scenario.idm)
+        skipped = mobil_lane_changes(*state, scenario)
+        monkeypatch.setattr(lane_module, "_gains_finite", lambda *a: False)
+        weighed = mobil_lane_changes(*state, scenario)
+        monkeypatch.undo()
+        np.testing.assert_array_equal(skipped, weighed)
+        np.testing.assert_array_equal(skipped, reference_mobil_lane_changes(*state, scenario))
+
+
+def test_gains_finite_bounds_the_speeds():
+    from carp_bench.world.lanes import _gains_finite
+    idm = get_scenario("carp/Highway-v0").idm
+    assert _gains_finite(np.array([0.0, 12.0, 45.0]), idm)
+    assert not _gains_finite(np.array([0.0, np.nan]), idm)
+    assert not _gains_finite(np.array([-1.0, 3.0]), idm)
+    assert not _gains_finite(np.array([0.0, 1e160]), idm)  # (v / v0)^4 would overflow
+    assert not _gains_finite(np.array([0.0, 1e80]), idm)  # (s* / s_min)^2 would
+    with np.errstate(over="ignore", invalid="ignore"):
+        from carp_bench.behaviour.idm import idm_acceleration
+        a = idm_acceleration(np.array([1e80]), np.array([0.0]), np.array([1e-3]), idm)
+    assert not np.isfinite(a).all()

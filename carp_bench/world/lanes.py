@@ -25,11 +25,12 @@ change of the same step is undone.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 
-from carp_bench.behaviour.idm import idm_acceleration
-from carp_bench.scenarios import Scenario
+from carp_bench.behaviour.idm import _MIN_GAP_FOR_IDM_M, idm_acceleration
+from carp_bench.scenarios import IDMParams, Scenario
 
 __all__ = ["lane_leaders", "lane_gaps", "mobil_lane_changes", "decision_period_steps",
            "ramp_users", "take_the_ramp", "undo_overlaps"]
@@ -197,9 +198,11 @@ def mobil_lane_changes(positions_m: np.ndarray, speeds_mps: np.ndarray, lanes: n
     the deciders' rows and their rings are few (``_SCAN_CELLS``), by that scan of the
     whole ring (:func:`_scan_nearest`), both neighbour lanes of every decider in one set
     of array operations, and IDM accelerations are computed, in one call, for the
-    vehicles the decisions weigh only; the decisions and every float are those of the
-    scan of the whole ring per decider that this replaces (``tests/test_lanes_fast.py``
-    holds them equal).
+    vehicles the decisions weigh only (at politeness 0 not the followers' gains, where
+    they are provably finite, :func:`_gains_finite`: then ``0 * gain`` changes no
+    decision); the decisions and every float they compare are those of the scan of the
+    whole ring per decider that this replaces (``tests/test_lanes_fast.py`` holds them
+    equal).
     """
     new = _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario,
                               in_lane, gaps)[0]
@@ -235,24 +238,29 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     else:
         row0 = np.arange(B)[:, None] * N
         leader, ahead = (in_lane[0] + row0).ravel(), (ahead + row0).ravel()
-    follower = np.empty_like(leader)
-    follower[leader] = np.arange(B * N)
     on_ring = _on_ring(x, L)
+    # At politeness 0 the followers' gains change no decision where they are finite
+    # (0 * a finite gain is +-0, and the gains are only compared): then they are skipped.
+    polite = not (mobil.politeness == 0.0 and on_ring and _gains_finite(vf, sc.idm))
+    M = len(me)
     xc, vc, lc = xf[me], vf[me], lf[me]
-    # The old follower's view once the changer has gone: the changer's leader ahead.
-    o = follower[me]
-    lead_c = leader[me]
-    xo = xf[o]
-    o_gap_after = np.where(lead_c == o, L, _mod_ring(xf[lead_c] - xo, L, on_ring)) - length
-    o_lead_v = vf[lead_c]
-    if merge:  # an old follower in the merge lane may see its end
-        o_end = np.where(lc == top, _to_lane_end(xo, sc), np.inf)
-        o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
-        o_gap_after = np.minimum(o_gap_after, o_end)
+    if polite:
+        # The old follower's view once the changer has gone: the changer's leader ahead.
+        follower = np.empty_like(leader)
+        follower[leader] = np.arange(B * N)
+        o = follower[me]
+        lead_c = leader[me]
+        xo = xf[o]
+        o_gap_after = np.where(lead_c == o, L,
+                               _mod_ring(xf[lead_c] - xo, L, on_ring)) - length
+        o_lead_v = vf[lead_c]
+        if merge:  # an old follower in the merge lane may see its end
+            o_end = np.where(lc == top, _to_lane_end(xo, sc), np.inf)
+            o_lead_v = np.where(o_end < o_gap_after, 0.0, o_lead_v)
+            o_gap_after = np.minimum(o_gap_after, o_end)
     # Both neighbour lanes at once: row k < M is decider k's lane to the left (-1), row
     # M + k the same decider's lane to the right (+1); only rows of lanes that are
     # there are worked out (a lane that is not there is never taken).
-    M = len(me)
     target = np.concatenate((lc - 1, lc + 1))
     exists = (target >= 0) & (target <= top)
     if merge:  # the merge lane is there only on its span
@@ -262,7 +270,7 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     k = rows % M  # the decider of each row
     rme, rx, rv, target = me[k], xc[k], vc[k], target[rows]
     R = len(rows)
-    if R * N <= _SCAN_CELLS:  # small: each row scans its ring, as the old code did
+    if R * N <= _SCAN_CELLS:  # few: each row scans its ring, as the old code did
         any_there, nl, nf, lead_gap, n_gap = _scan_nearest(x, lanes, rme, rx, target, L,
                                                            on_ring)
     else:
@@ -275,23 +283,28 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
         lead_v = np.where(end < lead_gap, 0.0, lead_v)
         lead_gap = np.minimum(lead_gap, end)
     n_gap = n_gap - length
-    # IDM accelerations, elementwise, in one call: now (changers, old and new
-    # followers), and after the change (old follower, changer, new follower)
-    now = np.concatenate((me, o, nf))
+    # IDM accelerations, elementwise, in one call: now (changers [, old and new
+    # followers]), and after the change ([old follower,] changer, new follower)
     v_nf = vf[nf]
+    now = np.concatenate((me, o, nf)) if polite else me
     a = idm_acceleration(
-        np.concatenate((vf[now], vf[o], rv, v_nf)),
-        np.concatenate((np.where(at_end[now], 0.0, vf[ahead[now]]), o_lead_v, lead_v, rv)),
-        np.concatenate((gap[now], o_gap_after, lead_gap, n_gap)), sc.idm)
-    c_accel, o_accel, n_accel = a[:M], a[M:2 * M], a[2 * M:2 * M + R]
-    o_after, c_after, n_after = a[2 * M + R:3 * M + R], a[3 * M + R:3 * M + 2 * R], a[3 * M + 2 * R:]
-    o_gain = np.where(o != me, o_after - o_accel, 0.0)
-    c_gain = c_after - c_accel[k]
-    n_gain = np.where(any_there, n_after - n_accel, 0.0)
+        np.concatenate((vf[now], vf[o], rv, v_nf) if polite else (vc, rv, v_nf)),
+        np.concatenate((np.where(at_end[now], 0.0, vf[ahead[now]]),)
+                       + ((o_lead_v,) if polite else ()) + (lead_v, rv)),
+        np.concatenate((gap[now],) + ((o_gap_after,) if polite else ()) + (lead_gap, n_gap)),
+        sc.idm)
+    c_accel, a = a[:M], a[M:]
+    if polite:
+        o_accel, n_accel, o_after, a = a[:M], a[M:M + R], a[M + R:2 * M + R], a[2 * M + R:]
+    c_after, n_after = a[:R], a[R:]
+    gain_rows = c_after - c_accel[k]
+    if polite:
+        o_gain = np.where(o != me, o_after - o_accel, 0.0)
+        n_gain = np.where(any_there, n_after - n_accel, 0.0)
+        gain_rows = gain_rows + mobil.politeness * (n_gain + o_gain[k])
     # a new follower that yields to the changer already follows it: it has let it in
     accepted = (n_after >= -mobil.max_braking_imposed_mps2) | (ahead[nf] == rme)
     safe = (lead_gap > 0) & (~any_there | ((n_gap > 0) & accepted))
-    gain_rows = c_gain + mobil.politeness * (n_gain + o_gain[k])
     pays_rows = safe & (gain_rows > mobil.min_accel_gain_mps2)
     if not pays_rows.any():
         return lanes, None
@@ -306,6 +319,28 @@ def _mobil_lane_changes(positions_m, speeds_mps, lanes, deciders, scenario: Scen
     new_lanes = lanes.copy()
     new_lanes.reshape(-1)[me[moved]] = (lc + np.where(right, 1, -1))[moved]
     return _undo_overlaps(x, new_lanes, lanes, sc)
+
+
+def _gains_finite(speeds_mps: np.ndarray, idm: IDMParams) -> bool:
+    """Whether every IDM acceleration :func:`_mobil_lane_changes` weighs is finite, and
+    so every gain (a difference of two) and every sum of two gains: the speeds
+    ``speeds_mps`` [m/s] (of the followers, and of their leaders, or 0) lie in ``[0,
+    hi]``, the gaps are finite or ``inf`` (below ``_MIN_GAP_FOR_IDM_M`` they are that),
+    so ``|a| <= a_max (1 + (hi / v0)^delta + (s*_max / _MIN_GAP_FOR_IDM_M)^2)``, and
+    that bound is below ``1e300`` (a sum of four such stays below the largest float).
+    False where a speed is NaN."""
+    lo = float(np.minimum.reduce(speeds_mps))
+    hi = float(np.maximum.reduce(speeds_mps))
+    if not (lo >= 0.0 and hi < 1e100):
+        return False
+    ratio = hi / idm.desired_speed_mps
+    if ratio > 1.0 and idm.exponent * math.log(ratio) > 600.0:
+        return False
+    free = max(ratio, 1.0) ** idm.exponent
+    desired = idm.min_gap_m + hi * idm.time_headway_s + hi * hi / (
+        2.0 * math.sqrt(idm.max_accel_mps2 * idm.comfort_decel_mps2))
+    interaction = desired / _MIN_GAP_FOR_IDM_M
+    return idm.max_accel_mps2 * (1.0 + free + interaction * interaction) < 1e300
 
 
 #: The most (rows x vehicles of a ring) cells that :func:`_mobil_lane_changes` scans
