@@ -248,3 +248,12 @@ def test_gains_finite_bounds_the_speeds():
         from carp_bench.behaviour.idm import idm_acceleration
         a = idm_acceleration(np.array([1e80]), np.array([0.0]), np.array([1e-3]), idm)
     assert not np.isfinite(a).all()
+
+
+def test_gains_finite_with_extreme_idm_parameters():
+    from carp_bench.scenarios import IDMParams
+    from carp_bench.world.lanes import _gains_finite
+    v = np.array([0.0, 30.0])
+    assert not _gains_finite(v, IDMParams(max_accel_mps2=1e-200, comfort_decel_mps2=1e-200))
+    assert not _gains_finite(v, IDMParams(max_accel_mps2=1e300))
+    assert _gains_finite(v, IDMParams(exponent=7.5))

@@ -337,8 +337,10 @@ def _gains_finite(speeds_mps: np.ndarray, idm: IDMParams) -> bool:
     if ratio > 1.0 and idm.exponent * math.log(ratio) > 600.0:
         return False
     free = max(ratio, 1.0) ** idm.exponent
-    desired = idm.min_gap_m + hi * idm.time_headway_s + hi * hi / (
-        2.0 * math.sqrt(idm.max_accel_mps2 * idm.comfort_decel_mps2))
+    root = 2.0 * math.sqrt(idm.max_accel_mps2 * idm.comfort_decel_mps2)
+    if not root > 0.0:  # (a product of two tiny parameters that underflows)
+        return False
+    desired = idm.min_gap_m + hi * idm.time_headway_s + hi * hi / root
     interaction = desired / _MIN_GAP_FOR_IDM_M
     return idm.max_accel_mps2 * (1.0 + free + interaction * interaction) < 1e300
 
@@ -357,17 +359,20 @@ def _scan_nearest(x, lanes, me, xc, target, L, on_ring):
     empty: the ring's vehicle 0 and distances ``inf``."""
     B, N = x.shape
     if B == 1:  # (1, N) broadcasts against the rows
-        rows_x, rows_lane, ring0 = x, lanes, 0
+        rows_x, rows_lane = x, lanes
     else:
         ring = me // N
         rows_x, rows_lane, ring0 = x[ring], lanes[ring], ring * N
     in_target = rows_lane == target[:, None]
     fwd = np.where(in_target, _mod_ring(rows_x - xc[:, None], L, on_ring), np.inf)
     bwd = np.where(in_target, _mod_ring(xc[:, None] - rows_x, L, on_ring), np.inf)
-    ahead_m = np.minimum.reduce(fwd, axis=1)  # (no NaN: the values argmin picks)
-    behind_m = np.minimum.reduce(bwd, axis=1)
-    return (ahead_m < np.inf, fwd.argmin(axis=1) + ring0, bwd.argmin(axis=1) + ring0,
-            ahead_m, behind_m)
+    lead, follow = fwd.argmin(axis=1), bwd.argmin(axis=1)
+    if B > 1:
+        lead += ring0
+        follow += ring0
+    # the minima are the values at argmin (a row holding a NaN: NaN either way)
+    return (in_target.any(axis=1), lead, follow, np.minimum.reduce(fwd, axis=1),
+            np.minimum.reduce(bwd, axis=1))
 
 
 class _LaneIndex:
