@@ -257,3 +257,15 @@ def test_gains_finite_with_extreme_idm_parameters():
     assert not _gains_finite(v, IDMParams(max_accel_mps2=1e-200, comfort_decel_mps2=1e-200))
     assert not _gains_finite(v, IDMParams(max_accel_mps2=1e300))
     assert _gains_finite(v, IDMParams(exponent=7.5))
+
+
+def test_the_mod_without_the_sign_of_zero_is_np_mod_as_a_number():
+    L = 641.0
+    rng = np.random.default_rng(2)
+    x = np.concatenate((rng.uniform(0.0, L, 400), [0.0, 1e-300, np.nextafter(L, 0.0)]))
+    d = x[:, None] - x[None, :]
+    got, want = _mod_ring(d, L, True, zero_sign=False), np.mod(d, L)
+    np.testing.assert_array_equal(got, want)  # -0.0 == 0.0
+    nonzero = want != 0.0
+    np.testing.assert_array_equal(got[nonzero].view(np.uint64), want[nonzero].view(np.uint64))
+    np.testing.assert_array_equal((got + 0.0).view(np.uint64), want.view(np.uint64))

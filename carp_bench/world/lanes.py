@@ -48,7 +48,8 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     lanes = np.asarray(lanes)
     B, N = x.shape
     key = lanes * (2.0 * ring_length_m) + x
-    row0 = 0 if B == 1 else np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
+    one = B == 1  # (then flat indices are the ring's: no offsets to add)
+    row0 = 0 if one else np.arange(B)[:, None] * N  # flat index of each ring's vehicle 0
     # Sorted by lane, then position, then index (a stable sort). Where no two keys of a
     # ring are equal the order is unique, so the faster unstable sort finds the same
     # (on few vehicles the stable sort costs less than looking for equal keys).
@@ -59,7 +60,7 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
         sorted_key = key.ravel()[order + row0]
         if (sorted_key[:, 1:] == sorted_key[:, :-1]).any():
             order = np.argsort(key, axis=1, kind="stable")
-    flat = order + row0
+    flat = order if one else order + row0
     sorted_lanes = lanes.ravel()[flat]
     starts = np.empty((B, N), dtype=bool)  # the first slot of each lane
     starts[:, 0] = True
@@ -69,9 +70,9 @@ def lane_leaders(positions_m: np.ndarray, lanes: np.ndarray,
     last = np.concatenate((starts[:, 1:], starts[:, :1]), axis=1)  # each lane's last
     ahead = np.where(last, first, next_slot)  # slot of the leader
     leader = np.empty(B * N, dtype=np.intp)
-    leader[flat] = order.ravel()[ahead + row0]
+    leader[flat] = order.ravel()[ahead if one else ahead + row0]
     leader = leader.reshape(B, N)
-    distance = _mod_ring(x.ravel()[leader + row0] - x, ring_length_m,
+    distance = _mod_ring(x.ravel()[leader if one else leader + row0] - x, ring_length_m,
                          x.size >= _MOD_PASSES_SIZE and _on_ring(x, ring_length_m))
     distance[leader == slot] = ring_length_m
     return leader, distance
@@ -152,14 +153,18 @@ def _on_ring(positions_m: np.ndarray, ring_length_m: float) -> bool:
 _MOD_PASSES_SIZE = 256
 
 
-def _mod_ring(d: np.ndarray, ring_length_m: float, on_ring: bool) -> np.ndarray:
+def _mod_ring(d: np.ndarray, ring_length_m: float, on_ring: bool,
+              zero_sign: bool = True) -> np.ndarray:
     """``np.mod(d, L)`` to the bit for differences ``d`` [m] of two positions, without its
     division where the positions are all in ``[0, L)`` (``on_ring``, :func:`_on_ring`):
     then ``-L < d < L``, and the remainder is ``d`` (``+0.0`` for ``-0.0``) or, below 0,
     ``d + L`` rounded once, as ``np.mod`` rounds it. Otherwise, or for a small ``d``
-    (fewer than ``_MOD_PASSES_SIZE`` elements), ``np.mod`` itself."""
+    (fewer than ``_MOD_PASSES_SIZE`` elements), ``np.mod`` itself. Without
+    ``zero_sign`` a remainder 0 may be ``-0.0`` (equal as a number: for a caller that
+    only compares the remainders, or adds ``0.0`` to those it keeps)."""
     if on_ring and d.size >= _MOD_PASSES_SIZE:
-        return np.where(d < 0.0, d + ring_length_m, d) + 0.0
+        r = np.where(d < 0.0, d + ring_length_m, d)
+        return r + 0.0 if zero_sign else r
     return np.mod(d, ring_length_m)
 
 
@@ -364,15 +369,16 @@ def _scan_nearest(x, lanes, me, xc, target, L, on_ring):
         ring = me // N
         rows_x, rows_lane, ring0 = x[ring], lanes[ring], ring * N
     in_target = rows_lane == target[:, None]
-    fwd = np.where(in_target, _mod_ring(rows_x - xc[:, None], L, on_ring), np.inf)
-    bwd = np.where(in_target, _mod_ring(xc[:, None] - rows_x, L, on_ring), np.inf)
+    # (a distance 0 may be -0.0 here: argmin takes it as 0, and the two kept get + 0.0)
+    fwd = np.where(in_target, _mod_ring(rows_x - xc[:, None], L, on_ring, False), np.inf)
+    bwd = np.where(in_target, _mod_ring(xc[:, None] - rows_x, L, on_ring, False), np.inf)
     lead, follow = fwd.argmin(axis=1), bwd.argmin(axis=1)
+    r = np.arange(len(me))
+    ahead_m, behind_m = fwd[r, lead] + 0.0, bwd[r, follow] + 0.0
     if B > 1:
         lead += ring0
         follow += ring0
-    # the minima are the values at argmin (a row holding a NaN: NaN either way)
-    return (in_target.any(axis=1), lead, follow, np.minimum.reduce(fwd, axis=1),
-            np.minimum.reduce(bwd, axis=1))
+    return in_target.any(axis=1), lead, follow, ahead_m, behind_m
 
 
 class _LaneIndex:
