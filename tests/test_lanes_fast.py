@@ -162,3 +162,110 @@ def test_an_episode_with_the_fast_mobil_is_the_ring_scans_to_the_bit(scenario_id
     for a, b in zip(got, want):
         np.testing.assert_array_equal(a, b)  # exact: the same floats, not close ones
     assert want[3].sum() > 0  # lanes did change along the way
+
+
+@pytest.mark.parametrize("scenario_id", MULTILANE)
+@pytest.mark.parametrize("ties", [False, True])
+def test_the_ring_scan_and_the_lane_index_find_the_same(scenario_id, ties, monkeypatch):
+    # _SCAN_CELLS only chooses how the nearest vehicles are found: all rows scanning
+    # their rings, or all searching the sorted index, the same decisions to the bit
+    from carp_bench.world import lanes as lane_module
+    scenario = get_scenario(scenario_id)
+    rng = np.random.default_rng(3)
+    for B in (1, 4):
+        for _ in range(15):
+            state = _random_state(rng, scenario, B, ties=ties)
+            want = reference_mobil_lane_changes(*state, scenario)
+            for cells in (0, 10 ** 9):
+                monkeypatch.setattr(lane_module, "_SCAN_CELLS", cells)
+                np.testing.assert_array_equal(mobil_lane_changes(*state, scenario), want)
+
+
+@pytest.mark.parametrize("B", [1, 3, 30])
+def test_lane_leaders_of_small_and_large_batches_are_the_stable_sorts(B):
+    # the stable sort at once (few vehicles) or the unstable one checked for equal keys,
+    # np.mod or the division-free mod: the same leaders and distances to the bit
+    scenario = get_scenario("carp/Highway-v0")
+    rng = np.random.default_rng(6)
+    for ties in (False, True):
+        x, _, lanes, _ = _random_state(rng, scenario, B, ties=ties)
+        got = lane_leaders(x, lanes, scenario.ring_length_m)
+        want = reference_lane_leaders(x, lanes, scenario.ring_length_m)
+        for a, b in zip(got, want):
+            np.testing.assert_array_equal(a, b)
+            assert a.dtype == b.dtype
+        np.testing.assert_array_equal(got[1].view(np.uint64), want[1].view(np.uint64))
+
+
+def test_lane_gaps_of_one_ring_yield_as_the_old_ones():
+    # one ring takes its waiting mergers without padding: the same leaders, gaps, ends
+    scenario = get_scenario("carp/Merge-v0")
+    no_merge = scenario.replace(id="test/NoMerge-v0", merge_lane_m=None, ramp_share=0.0)
+    rng = np.random.default_rng(9)
+    yielded = 0
+    for ties in (False, True):
+        for _ in range(20):
+            x, _, lanes, _ = _random_state(rng, scenario, 4, ties=ties)
+            for b in (2, 3):  # rings of both lanes (rings 0 and 1 keep to lane 0)
+                one = x[b:b + 1], lanes[b:b + 1]
+                want = reference_lane_gaps(*one, scenario)
+                for got, ref in zip(lane_gaps(*one, scenario), want):
+                    np.testing.assert_array_equal(got, ref)
+                    assert got.dtype == ref.dtype
+                yielded += int((want[0] != reference_lane_gaps(*one, no_merge)[0]).sum())
+    assert yielded > 0
+
+
+@pytest.mark.parametrize("scenario_id", MULTILANE)
+def test_at_politeness_0_skipping_the_followers_gains_decides_the_same(scenario_id,
+                                                                        monkeypatch):
+    # the followers' gains (weighed 0) are skipped where _gains_finite proves them
+    # finite; weighing them (as where it cannot) must decide the same
+    from carp_bench.world import lanes as lane_module
+    scenario = get_scenario(scenario_id)
+    assert scenario.lane_change.politeness == 0.0
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        state = _random_state(rng, scenario, 4, ties=False)
+        assert lane_module._gains_finite(state[1].ravel(), scenario.idm)
+        skipped = mobil_lane_changes(*state, scenario)
+        monkeypatch.setattr(lane_module, "_gains_finite", lambda *a: False)
+        weighed = mobil_lane_changes(*state, scenario)
+        monkeypatch.undo()
+        np.testing.assert_array_equal(skipped, weighed)
+        np.testing.assert_array_equal(skipped, reference_mobil_lane_changes(*state, scenario))
+
+
+def test_gains_finite_bounds_the_speeds():
+    from carp_bench.world.lanes import _gains_finite
+    idm = get_scenario("carp/Highway-v0").idm
+    assert _gains_finite(np.array([0.0, 12.0, 45.0]), idm)
+    assert not _gains_finite(np.array([0.0, np.nan]), idm)
+    assert not _gains_finite(np.array([-1.0, 3.0]), idm)
+    assert not _gains_finite(np.array([0.0, 1e160]), idm)  # (v / v0)^4 would overflow
+    assert not _gains_finite(np.array([0.0, 1e80]), idm)  # (s* / s_min)^2 would
+    with np.errstate(over="ignore", invalid="ignore"):
+        from carp_bench.behaviour.idm import idm_acceleration
+        a = idm_acceleration(np.array([1e80]), np.array([0.0]), np.array([1e-3]), idm)
+    assert not np.isfinite(a).all()
+
+
+def test_gains_finite_with_extreme_idm_parameters():
+    from carp_bench.scenarios import IDMParams
+    from carp_bench.world.lanes import _gains_finite
+    v = np.array([0.0, 30.0])
+    assert not _gains_finite(v, IDMParams(max_accel_mps2=1e-200, comfort_decel_mps2=1e-200))
+    assert not _gains_finite(v, IDMParams(max_accel_mps2=1e300))
+    assert _gains_finite(v, IDMParams(exponent=7.5))
+
+
+def test_the_mod_without_the_sign_of_zero_is_np_mod_as_a_number():
+    L = 641.0
+    rng = np.random.default_rng(2)
+    x = np.concatenate((rng.uniform(0.0, L, 400), [0.0, 1e-300, np.nextafter(L, 0.0)]))
+    d = x[:, None] - x[None, :]
+    got, want = _mod_ring(d, L, True, zero_sign=False), np.mod(d, L)
+    np.testing.assert_array_equal(got, want)  # -0.0 == 0.0
+    nonzero = want != 0.0
+    np.testing.assert_array_equal(got[nonzero].view(np.uint64), want[nonzero].view(np.uint64))
+    np.testing.assert_array_equal((got + 0.0).view(np.uint64), want.view(np.uint64))
