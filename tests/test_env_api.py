@@ -15,8 +15,8 @@ from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
 from carp_bench.envs.parallel import CarpRingParallelEnv
 from carp_bench.scenarios import get_scenario
 
-#: Ring-v0 with a 20-step warm-up: the API sweeps below reset several times each, and the
-#: 900-step warm-up is not what they check
+#: Ring-v0 with a 20-step warm-up (and its full horizon): the API tests below reset, some
+#: several times, and the 900-step warm-up is not what they check
 RING = get_scenario("carp/Ring-v0").replace(warmup_steps=20)
 
 SWEEP = [
@@ -39,7 +39,7 @@ def test_aec_api(kwargs):
 
 
 def test_agents_spaces_and_advice_due():
-    env = carp_bench.parallel_env(num_advised=4, hold_steps=70)
+    env = carp_bench.parallel_env(RING, num_advised=4, hold_steps=70)
     assert env.possible_agents == [f"advisor_{j}" for j in range(4)] + [f"driver_{j}" for j in range(4)]
     assert env.action_space("advisor_0") == gym.spaces.Discrete(36)
     assert env.action_space("driver_3").shape == (1,) and env.action_space("driver_3").high[0] == 35
@@ -59,7 +59,7 @@ def test_agents_spaces_and_advice_due():
 
 
 def test_advisor_may_skip_action_between_holds():
-    env = carp_bench.parallel_env(hold_steps=50)
+    env = carp_bench.parallel_env(RING, hold_steps=50)
     obs, _ = env.reset(seed=1)
     drive = lambda o: {"driver_0": env.simulated_driver("driver_0")(o["driver_0"])}
     obs, *_ = env.step({"advisor_0": 10, **drive(obs)})
@@ -71,8 +71,8 @@ def test_advisor_may_skip_action_between_holds():
 def test_gymnasium_check_env_and_sb3_check_env():
     for kwargs in (dict(), dict(hold_steps=70, reward="rp"), dict(observe_traits=True),
                    dict(advice_levels=None)):
-        gym_check_env(gym.make("carp/Ring-v0", **kwargs).unwrapped)
-    sb3_check_env(gym.make("carp/Ring-v0", hold_steps=100), warn=True)
+        gym_check_env(gym.make("carp/Ring-v0", scenario=RING, **kwargs).unwrapped)
+    sb3_check_env(gym.make("carp/Ring-v0", scenario=RING, hold_steps=100), warn=True)
 
 
 def test_make_without_prior_import():
@@ -83,7 +83,7 @@ def test_make_without_prior_import():
 
 
 def test_gym_episode_shape_and_metrics():
-    env = gym.make("carp/Ring-v0", hold_steps=70)
+    env = gym.make("carp/Ring-v0", scenario=RING, hold_steps=70)  # the full horizon
     obs, info = env.reset(seed=0)
     assert obs.shape == (3,) and obs.dtype == np.float32
     steps, done = 0, False
@@ -126,8 +126,8 @@ def test_vector_env_matches_single_env_episode_for_episode(short_ring):
 
 
 def test_pettingzoo_with_simulated_driver_reproduces_gymnasium():
-    par = CarpRingParallelEnv(hold_steps=50, reward="rp")
-    gen = RingAdvisorEnv(hold_steps=50, reward="rp")
+    par = CarpRingParallelEnv(RING, hold_steps=50, reward="rp")
+    gen = RingAdvisorEnv(scenario=RING, hold_steps=50, reward="rp")
     obs, _ = par.reset(seed=11)
     gen.reset(seed=11)
     advice = np.random.default_rng(1).integers(0, 36, size=60)
