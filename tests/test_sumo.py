@@ -204,7 +204,10 @@ def test_libsumo_batch_size_above_one_is_rejected():
 _DETERMINISM_SCRIPT = textwrap.dedent("""
     import hashlib, numpy as np
     from carp_bench.envs.core import RingCore
-    core = RingCore("carp/Ring-v0", backend="sumo")
+    from carp_bench.scenarios import get_scenario
+    # a 100-step warm-up: the point is the equality of the two runs, not their length
+    core = RingCore(get_scenario("carp/Ring-v0").replace(id="carp/ShortTest-v0",
+                                                         warmup_steps=100), backend="sumo")
     core.reset([0], [11])
     digest = hashlib.sha256()
     for _ in range(200):
@@ -406,7 +409,8 @@ def test_async_vector_env_with_libsumo_matches_numpy():
 
     if "carp/Ring-v0" not in gymnasium.registry:
         pytest.skip("the Gymnasium env carp/Ring-v0 is not registered yet")
-    kwargs = dict(driver_traits=TRAITS)
+    # a 100-step warm-up: the two steps compared are mid-episode all the same
+    kwargs = dict(driver_traits=TRAITS, scenario=short(warmup=100, horizon=300))
     envs = gymnasium.make_vec("carp/Ring-v0", num_envs=2, vectorization_mode="async",
                               backend="sumo", **kwargs)
     ref = gymnasium.make_vec("carp/Ring-v0", num_envs=2, vectorization_mode="sync",
@@ -450,8 +454,9 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
     from carp_bench.evaluation import evaluate
     from carp_bench.policies import ConstantAdvice
 
-    _fail_sumo_step(monkeypatch, 950, "vehicle v3 teleported (injected)")  # in episode 1
-    short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumo-v0", horizon_steps=200)
+    _fail_sumo_step(monkeypatch, 150, "vehicle v3 teleported (injected)")  # in episode 1
+    short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumo-v0", warmup_steps=100,
+                                                 horizon_steps=200)
     res = evaluate(ConstantAdvice(8.0), short, 50, episodes=2, seed=0, backend="sumo",
                    progress=False)
     first, second = res.episodes
@@ -483,8 +488,9 @@ def test_leaderboard_runner_records_a_simulator_failure_and_goes_on(monkeypatch)
     from carp_bench.leaderboard.runner import run_episodes
     from carp_bench.policies import ConstantAdvice
 
-    _fail_sumo_step(monkeypatch, 950, "vehicle v7 left the network (injected)")
-    short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumoBoard-v0", horizon_steps=200)
+    _fail_sumo_step(monkeypatch, 150, "vehicle v7 left the network (injected)")  # episode 0
+    short = get_scenario("carp/Ring-v0").replace(id="test/ShortSumoBoard-v0", warmup_steps=100,
+                                                 horizon_steps=200)
     episodes = [ProtocolEpisode(0, 11, 2.0, 0.0), ProtocolEpisode(1, 12, 3.0, 2.5)]
     records = run_episodes(ConstantAdvice(8.0), short, 50, episodes, budget_s=5.0,
                            backend="sumo")
@@ -568,8 +574,10 @@ def test_the_same_seed_gives_the_same_episode_on_libsumo_and_traci():
 
 
 def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
+    # a 20 s warm-up: the released queues change lanes in their first 10 s
+    sc = TWO_LANE.replace(warmup_steps=200)
     for seed in range(2):
-        core = RingCore("carp/RingTwoLane-v0", num_advised=4, backend="sumo")
+        core = RingCore(sc, num_advised=4, backend="sumo")
         try:
             core.reset(np.arange(1), np.array([seed]))
             w = core.world
