@@ -53,7 +53,9 @@ def test_the_same_seed_gives_the_same_episode():
 
 
 def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
-    core = RingCore("carp/RingTwoLane-v0", batch_size=3, num_advised=4, backend="highway")
+    # a 20 s warm-up: the released queues change lanes in their first 10 s
+    core = RingCore(TWO_LANE.replace(warmup_steps=200), batch_size=3, num_advised=4,
+                    backend="highway")
     rings = np.arange(3)
     core.reset(rings, rings)
     start = core.world.lanes[rings[:, None], core.ego_idx].copy()
