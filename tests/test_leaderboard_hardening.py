@@ -25,11 +25,29 @@ RING = "carp/Ring-v0"
 
 
 def _cli(*argv: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
-    """``carp-bench ARGV`` in a fresh process, importing this checkout's package."""
-    entry = (f"import sys; sys.path.insert(0, {str(REPO)!r}); "
-             "from carp_bench.cli import main; sys.exit(main())")
-    return subprocess.run([sys.executable, "-c", entry, *argv], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
+    """``carp-bench ARGV`` run in ``cwd``, in this process (the CLI's ``main``, as the
+    console script calls it; a fresh interpreter per call cost about half a second of
+    imports, and what these tests check is the CLI's answer): its exit status and what it
+    printed, as ``subprocess.run`` gives them. An exception the CLI does not turn into an
+    exit status propagates (a traceback a user would see fails the test)."""
+    import contextlib
+    import io
+    import os
+
+    from carp_bench.cli import main
+
+    out, err, here = io.StringIO(), io.StringIO(), os.getcwd()
+    try:
+        os.chdir(cwd)
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                code = main(list(argv))
+            except SystemExit as exit_:  # argparse's usage errors
+                code = exit_.code if isinstance(exit_.code, int) else 1
+    finally:
+        os.chdir(here)
+    return subprocess.CompletedProcess(["carp-bench", *argv], code, out.getvalue(),
+                                       err.getvalue())
 
 
 def _ring_onnx(root: Path, name: str, seed: int = 0) -> Path:
@@ -493,11 +511,23 @@ def test_the_torch_onnx_example_runs_through_submit(tmp_path, exporter):
 
 def test_the_torch_safetensors_example_loads_and_scores(tmp_path):
     pytest.importorskip("torch")
+    import runpy
+
+    import torch
+
     sub = tmp_path / "my-mlp"
     script = BOARD / "examples" / "torch_to_safetensors.py"
-    done = subprocess.run([sys.executable, str(script), str(sub)], capture_output=True,
-                          text=True, timeout=300)
-    assert done.returncode == 0, done.stderr
+    # run as `python SCRIPT OUT` runs it, in this process (which has torch imported
+    # already: a fresh one spent a second importing it); torch's global RNG, which the
+    # script seeds, is left as it was for the tests after this one
+    argv = sys.argv
+    try:
+        sys.argv = [str(script), str(sub)]
+        with torch.random.fork_rng(), pytest.raises(SystemExit) as done:
+            runpy.run_path(str(script), run_name="__main__")
+    finally:
+        sys.argv = argv
+    assert done.value.code == 0
     loaded = load_submission(sub)
     from carp_bench.scenarios import get_scenario
 
