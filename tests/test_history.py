@@ -26,6 +26,7 @@ from carp_bench.leaderboard.scorer import check_protocol, plan, score
 from carp_bench.leaderboard.submission import SubmissionError, load_submission, write_manifest
 from carp_bench.policies import make_policy, policy_names
 from carp_bench.runner import EpisodeSpec, run_episodes
+from carp_bench.scenarios import get_scenario
 from test_leaderboard_support import manifest_fields, tiny_protocol
 
 REPO = Path(__file__).resolve().parents[1]
@@ -140,15 +141,21 @@ def test_spaces_of_every_view(short_ring, hold_steps):
         assert obs["advisor_0"][-1] == pytest.approx(8 / 35) == obs["advisor_0"][-2]
 
 
+#: Ring-v0 with a 20-step warm-up for the API checkers, which reset a dozen times each: the
+#: history is of the scored steps, and the 900-step warm-up is not what they check
+SHORT_WARMUP = get_scenario("carp/Ring-v0").replace(warmup_steps=20)
+
+
 def test_gymnasium_check_env_with_history():
-    check_env(RingAdvisorEnv(hold_steps=100, observe_history=True), skip_render_check=True)
-    check_env(RingAdvisorEnv(hold_steps=50, observe_history=True, observe_traits=True),
+    check_env(RingAdvisorEnv(scenario=SHORT_WARMUP, hold_steps=100, observe_history=True),
               skip_render_check=True)
+    check_env(RingAdvisorEnv(scenario=SHORT_WARMUP, hold_steps=50, observe_history=True,
+                             observe_traits=True), skip_render_check=True)
 
 
 @pytest.mark.parametrize("num_advised", [1, 3])
 def test_pettingzoo_parallel_api_with_history(num_advised):
-    parallel_api_test(CarpRingParallelEnv(hold_steps=50, num_advised=num_advised,
+    parallel_api_test(CarpRingParallelEnv(SHORT_WARMUP, hold_steps=50, num_advised=num_advised,
                                           observe_history=True), num_cycles=120)
 
 
