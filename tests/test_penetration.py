@@ -83,10 +83,11 @@ def test_supersuit_copies_get_distinct_seeds_and_runs_reproduce():
     np.testing.assert_array_equal(_rollout(env, 3), a)
 
 
-def test_supersuit_truncation_reaches_sb3_as_truncation():
-    env = _vec()
+def test_supersuit_truncation_reaches_sb3_as_truncation(short_ring):
+    # Ring-v0's ring with a horizon of 5 holds: the horizon's end is the point, not its length
+    env = _vec(scenario=short_ring(horizon=500))
     env.reset()
-    for _ in range(30):  # 30 holds of 100 steps: the horizon
+    for _ in range(5):  # 5 holds of 100 steps: the horizon
         obs, rewards, dones, infos = env.step(np.full(env.num_envs, 8))
     assert dones.all()
     assert all(info["TimeLimit.truncated"] for info in infos)
@@ -96,17 +97,19 @@ def test_supersuit_truncation_reaches_sb3_as_truncation():
     assert not dones.any()
 
 
-def test_black_death_is_not_in_the_pipeline_and_why():
+def test_black_death_is_not_in_the_pipeline_and_why(short_ring):
     """The installed black_death_v3 ends an episode only when every agent is terminated
     AND truncated; a pipeline using it would never see the horizon."""
     import supersuit as ss
 
-    env = carp_bench.advisors_parallel_env(num_advised=2, hold_steps=1000)
+    # Ring-v0's ring with a horizon of 3 holds: the horizon's end is the point, not its length
+    env = carp_bench.advisors_parallel_env(short_ring(horizon=300), num_advised=2,
+                                           hold_steps=100)
     wrapped = ss.black_death_v3(env)
     wrapped.reset(seed=0)
     for _ in range(3):
         _, _, terms, truncs, _ = wrapped.step({a: 8 for a in wrapped.possible_agents})
-    assert env.core.done[0]  # our env ended at the horizon (3 holds of 1000 steps)
+    assert env.core.done[0]  # our env ended at the horizon (3 holds of 100 steps)
     # The pitfall in the installed SuperSuit: the wrapper swallows that ending. If this
     # fails, black_death_v3 was fixed upstream and could be used again.
     assert not any(truncs.values()) and wrapped.agents, "black_death_v3 now reports truncation"
