@@ -30,6 +30,10 @@ def surface():
     return open_window(headless=True)
 
 
+#: The tests of :func:`rp_trial` go to one xdist worker, so that its trial runs once.
+SHARES_RP_TRIAL = pytest.mark.xdist_group("human-rp-trial")
+
+
 @pytest.fixture(scope="module")
 def rp_trial(surface, tmp_path_factory):
     cfg = TrialConfig("rp", 50, seed=3, **FAST)
@@ -40,6 +44,7 @@ def rp_trial(surface, tmp_path_factory):
     return cfg, log, path
 
 
+@SHARES_RP_TRIAL
 def test_log_reproduces_the_trial_metrics(rp_trial):
     cfg, log, path = rp_trial
     loaded = TrialLog.load(path)
@@ -51,6 +56,7 @@ def test_log_reproduces_the_trial_metrics(rp_trial):
     assert again["advised_steps"] == cfg.trial_steps == 300
 
 
+@SHARES_RP_TRIAL
 def test_log_reproduces_the_envs_own_episode_figures(rp_trial):
     # The env computes these from its own state; the log is float32, hence the tolerance.
     _, log, path = rp_trial
@@ -62,6 +68,7 @@ def test_log_reproduces_the_envs_own_episode_figures(rp_trial):
     assert env["steps"] == log.steps_done and not env["collided"]
 
 
+@SHARES_RP_TRIAL
 def test_pedals_go_through_the_envs_safety_rule(rp_trial):
     cfg, log, _ = rp_trial
     sc = cfg.env_scenario
@@ -79,6 +86,7 @@ def test_pedals_go_through_the_envs_safety_rule(rp_trial):
     assert log.throttle.max() == 1.0 and log.brake.max() > 0
 
 
+@SHARES_RP_TRIAL
 def test_warmup_shows_no_advice_then_the_advisor_starts(rp_trial):
     cfg, log, _ = rp_trial
     W = cfg.warmup_steps

@@ -43,12 +43,18 @@ def digest_4() -> str:
     return _episode_digest(4)
 
 
+#: The tests of :func:`digest_4` go to one xdist worker, so that its episode runs once.
+SHARES_DIGEST_4 = pytest.mark.xdist_group("seeding-digest-4")
+
+
+@SHARES_DIGEST_4
 def test_whole_episode_same_seed_identical_different_seed_differs(digest_4):
     a, b, c = digest_4, _episode_digest(4), _episode_digest(5)  # two independent runs of 4
     assert a == b
     assert a != c
 
 
+@SHARES_DIGEST_4
 def test_episode_identical_across_processes(digest_4):
     out = subprocess.run([sys.executable, "-c", EPISODE_CODE.format(seed=4)],
                          capture_output=True, text=True, check=True)
