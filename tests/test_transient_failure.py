@@ -42,7 +42,9 @@ def test_submit_records_a_transient_failure_and_exits_non_zero(tmp_path, monkeyp
     out = tmp_path / "flaky.json"
     monkeypatch.chdir(tmp_path)
     start = time.perf_counter()
-    status = main(["submit", str(root), "--trust-code", "--episodes", "50", "--hold-steps", "50",
+    # 26 episodes: the protocol's first batch of 25, where the failure is, and one more
+    # batch (of 1) scored after it
+    status = main(["submit", str(root), "--trust-code", "--episodes", "26", "--hold-steps", "50",
                    "--executor", "serial", "--no-progress", "--out", str(out)])
     seconds = time.perf_counter() - start
     printed = capsys.readouterr().out
