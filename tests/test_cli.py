@@ -15,10 +15,11 @@ from carp_bench.policies import ConstantAdvice, make_policy
 from carp_bench.scenarios import get_scenario
 
 
-def test_evaluate_writes_per_episode_records(tmp_path, capsys):
+def test_evaluate_writes_per_episode_records(tmp_path, capsys, short_ring):
     out = tmp_path / "osl.json"
+    short = short_ring(horizon=700)  # the records are the point, not Ring-v0's episodes
     assert main(["evaluate", "osl", "--hold-steps", "70", "--episodes", "3", "--seed", "2",
-                 "--json", str(out), "--no-progress"]) == 0
+                 "--scenario", short.id, "--json", str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
     assert "CF" in printed and "osl" in printed
     data = json.loads(out.read_text())

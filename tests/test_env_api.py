@@ -27,7 +27,10 @@ SWEEP = [
 
 @pytest.mark.parametrize("kwargs", SWEEP, ids=lambda kw: "-".join(map(str, kw.values())))
 def test_parallel_api(kwargs):
-    parallel_api_test(carp_bench.parallel_env(RING, **kwargs), num_cycles=300)
+    # two holds and the first step of a third: the advisors act three times, the drivers
+    # every step (300 cycles checked 3 to 6 holds of the same conformance)
+    parallel_api_test(carp_bench.parallel_env(RING, **kwargs),
+                      num_cycles=2 * kwargs["hold_steps"] + 1)
 
 
 @pytest.mark.parametrize("kwargs", [dict(hold_steps=50, num_advised=1, reward="pc"),
@@ -126,13 +129,15 @@ def test_vector_env_matches_single_env_episode_for_episode(short_ring):
 
 
 def test_pettingzoo_with_simulated_driver_reproduces_gymnasium():
-    par = CarpRingParallelEnv(RING, hold_steps=50, reward="rp")
-    gen = RingAdvisorEnv(scenario=RING, hold_steps=50, reward="rp")
+    # an episode of 20 holds: the equality hold for hold is the point, not Ring-v0's length
+    ring = RING.replace(horizon_steps=1000)
+    par = CarpRingParallelEnv(ring, hold_steps=50, reward="rp")
+    gen = RingAdvisorEnv(scenario=ring, hold_steps=50, reward="rp")
     obs, _ = par.reset(seed=11)
     gen.reset(seed=11)
-    advice = np.random.default_rng(1).integers(0, 36, size=60)
+    advice = np.random.default_rng(1).integers(0, 36, size=20)
     par_rewards = []
-    for h in range(60):
+    for h in range(20):
         total = 0.0
         for s in range(50):
             actions = {"driver_0": par.simulated_driver("driver_0")(obs["driver_0"])}

@@ -62,7 +62,10 @@ def test_episode_identical_across_processes(digest_4):
 
 
 def test_unseeded_resets_follow_the_first_seed():
-    env = carp_bench.parallel_env()
+    from carp_bench.scenarios import get_scenario
+
+    # the traits are drawn at reset, before the warm-up: a 1-step warm-up for its 12 resets
+    env = carp_bench.parallel_env(get_scenario("carp/Ring-v0").replace(warmup_steps=1))
     env.reset(seed=9)
     first = [env.reset()[1]["advisor_0"]["traits"] for _ in range(5)]
     env.reset(seed=9)
