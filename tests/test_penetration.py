@@ -71,14 +71,16 @@ def _rollout(env, steps):
     return np.array(obs)
 
 
-def test_supersuit_copies_get_distinct_seeds_and_runs_reproduce():
-    a = _rollout(_vec(), 3)
+def test_supersuit_copies_get_distinct_seeds_and_runs_reproduce(short_ring):
+    # Ring-v0's ring with a 100-step warm-up: the seeding is the point, not the warm-up
+    ring = short_ring(horizon=500)
+    a = _rollout(_vec(scenario=ring), 3)
     # copies are clones of one env: unseeded they would run identical episodes
     assert not np.array_equal(a[:, 0:2], a[:, 2:4])
-    np.testing.assert_array_equal(a, _rollout(_vec(), 3))
-    assert not np.array_equal(a, _rollout(_vec(seed=6), 3))
+    np.testing.assert_array_equal(a, _rollout(_vec(scenario=ring), 3))
+    assert not np.array_equal(a, _rollout(_vec(scenario=ring, seed=6), 3))
     # SB3 seeds through env.seed() before its first reset: that must take effect too
-    env = _vec(seed=0)
+    env = _vec(scenario=ring, seed=0)
     env.seed(5)
     np.testing.assert_array_equal(_rollout(env, 3), a)
 

@@ -224,9 +224,17 @@ _DETERMINISM_SCRIPT = textwrap.dedent("""
 
 
 def test_same_seed_same_trajectory_across_processes():
-    digests = [subprocess.run([sys.executable, "-c", _DETERMINISM_SCRIPT], check=True,
-                              capture_output=True, text=True, env=dict(os.environ)
-                              ).stdout.strip().splitlines()[-1] for _ in range(2)]
+    """The script's digest in this process (whose libsumo has no other simulation open:
+    the tests close theirs) and in a fresh one."""
+    import contextlib
+    import io
+
+    here = io.StringIO()
+    with contextlib.redirect_stdout(here):
+        exec(_DETERMINISM_SCRIPT, {})
+    there = subprocess.run([sys.executable, "-c", _DETERMINISM_SCRIPT], check=True,
+                           capture_output=True, text=True, env=dict(os.environ)).stdout
+    digests = [out.strip().splitlines()[-1] for out in (here.getvalue(), there)]
     assert len(digests[0]) == 64
     assert digests[0] == digests[1]
 
