@@ -43,12 +43,18 @@ def digest_4() -> str:
     return _episode_digest(4)
 
 
+#: The tests of :func:`digest_4` go to one xdist worker, so that its episode runs once.
+SHARES_DIGEST_4 = pytest.mark.xdist_group("seeding-digest-4")
+
+
+@SHARES_DIGEST_4
 def test_whole_episode_same_seed_identical_different_seed_differs(digest_4):
     a, b, c = digest_4, _episode_digest(4), _episode_digest(5)  # two independent runs of 4
     assert a == b
     assert a != c
 
 
+@SHARES_DIGEST_4
 def test_episode_identical_across_processes(digest_4):
     out = subprocess.run([sys.executable, "-c", EPISODE_CODE.format(seed=4)],
                          capture_output=True, text=True, check=True)
@@ -56,7 +62,10 @@ def test_episode_identical_across_processes(digest_4):
 
 
 def test_unseeded_resets_follow_the_first_seed():
-    env = carp_bench.parallel_env()
+    from carp_bench.scenarios import get_scenario
+
+    # the traits are drawn at reset, before the warm-up: a 1-step warm-up for its 12 resets
+    env = carp_bench.parallel_env(get_scenario("carp/Ring-v0").replace(warmup_steps=1))
     env.reset(seed=9)
     first = [env.reset()[1]["advisor_0"]["traits"] for _ in range(5)]
     env.reset(seed=9)
