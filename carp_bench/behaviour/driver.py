@@ -185,9 +185,10 @@ class SimulatedDriver:
         self._history[index] = np.nan
         self._t[index] = 0
 
-    def _noise(self, index: np.ndarray) -> np.ndarray:
-        """Standard normal draws ``(len(index), 2)``: instruction noise, IDM noise."""
-        k = self._t[index] % self._block.shape[1]
+    def _noise(self, index: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Standard normal draws ``(len(index), 2)``: instruction noise, IDM noise
+        (``t``: the drivers' step counts, ``self._t[index]``)."""
+        k = t % self._block.shape[1]
         for i in index[k == 0]:
             self._rngs[i].standard_normal(out=self._block[i])
         return self._block[index, k, :]
@@ -207,7 +208,7 @@ class SimulatedDriver:
         lag = self.lag_steps[pick]
         self._history[index, t % width] = advice
         delayed = np.where(t >= lag, self._history[index, (t - lag) % width], np.nan)
-        z = self._noise(index)
+        z = self._noise(index, t)
         self._t[pick] += 1
         following = delayed + self.offset_mps[pick] + self.noise_std_mps[pick] * z[:, 0]
         waiting = np.isnan(delayed)  # no advice has reached these drivers yet

@@ -315,19 +315,19 @@ class RingCore:
         obs.flags.writeable = False
         return obs
 
-    def driver_obs(self, advisor_obs: np.ndarray | None = None) -> np.ndarray:
+    def driver_obs(self, advisor_obs: np.ndarray | None = None, dtype=np.float64) -> np.ndarray:
         """Each driver's observation ``(B, k, 5)``: PC state, advice / v_max, advice active
-        (:func:`~carp_bench.envs.observations.driver_observation`); ``advisor_obs``: the
-        :meth:`advisor_obs` of this state, if the caller has it already."""
+        (:func:`~carp_bench.envs.observations.driver_observation`), as ``dtype``;
+        ``advisor_obs``: the :meth:`advisor_obs` of this state, if the caller has it already."""
         if advisor_obs is None:
             advisor_obs = self.advisor_obs()
-        return driver_observation(advisor_obs, self.advice, self.scenario)
+        return driver_observation(advisor_obs, self.advice, self.scenario, dtype)
 
     def simulated_commands(self, active: np.ndarray | None = None) -> np.ndarray:
         """Commands ``(B, k)`` of the built-in simulated drivers for this step."""
         k = self.num_advised
         # Drivers see float32 observations, exactly what the PettingZoo env hands out.
-        obs = self.driver_obs().astype(np.float32)
+        obs = self.driver_obs(dtype=np.float32)
         if active is None or active.all():
             return self.drivers.act(obs.reshape(-1, DRIVER_OBS_DIM)).reshape(-1, k)
         commands = np.zeros((self.batch_size, k))
@@ -466,10 +466,11 @@ class RingCore:
         speed_term = self.weights.speed * mean_v[:, None]
         headway_term = (-self.weights.headway / N) * gaps.sum(axis=1)[:, None]
         action_term = self._action_term.copy()  # changes only when advice is given
+        zero = 0.0 * ego_v  # (B, k): the ring terms broadcast to every advised vehicle
         terms = {
             "ego_speed": ego_v,
-            "speed_term": speed_term + 0.0 * ego_v,
-            "headway_term": headway_term + 0.0 * ego_v,
+            "speed_term": speed_term + zero,
+            "headway_term": headway_term + zero,
             "action_term": action_term,
         }
         terms["rp"] = terms["speed_term"] + terms["headway_term"] + terms["action_term"]

@@ -93,12 +93,13 @@ def with_history(advisor_obs: np.ndarray, history: np.ndarray) -> np.ndarray:
 
 
 def driver_observation(advisor_obs: np.ndarray, advice_mps: np.ndarray,
-                       scenario: Scenario) -> np.ndarray:
+                       scenario: Scenario, dtype=np.float64) -> np.ndarray:
     """The driver's observation ``(..., 5)``: ``advisor_obs`` ``(..., 3)``, the advice in
     force ``(...)`` [m/s] (NaN: none yet) as ``advice / v_max`` clipped to ``[0, 1]``
-    (0 without advice), and whether advice is in force (0/1)."""
+    (0 without advice), and whether advice is in force (0/1). Computed in float64 and
+    stored as ``dtype`` (float32: the same numbers as casting the float64 result)."""
     active = ~np.isnan(advice_mps)
-    obs = np.empty(np.shape(advice_mps) + (DRIVER_OBS_DIM,))
+    obs = np.empty(np.shape(advice_mps) + (DRIVER_OBS_DIM,), dtype=dtype)
     obs[..., :ADVISOR_OBS_DIM] = advisor_obs
     obs[..., 3] = (np.where(active, advice_mps, 0.0) / scenario.v_max_mps).clip(0, 1)
     obs[..., 4] = active

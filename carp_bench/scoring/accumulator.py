@@ -79,11 +79,16 @@ class EpisodeAccumulator:
         v = speeds_mps
         s1 = v.sum(axis=1)
         s2 = np.einsum("bi,bi->b", v, v)
-        self._sum_v[rows] += s1[rows]
-        self._sum_v2[rows] += s2[rows]
         mean_v = s1 / self.num_vehicles
-        self._sum_spread[rows] += np.sqrt(np.maximum(s2 / self.num_vehicles - mean_v * mean_v,
-                                                     0.0))[rows]
+        spread = np.sqrt(np.maximum(s2 / self.num_vehicles - mean_v * mean_v, 0.0))
+        if isinstance(rows, slice):  # every ring: no gathers (the same sums)
+            self._sum_v += s1
+            self._sum_v2 += s2
+            self._sum_spread += spread
+        else:
+            self._sum_v[rows] += s1[rows]
+            self._sum_v2[rows] += s2[rows]
+            self._sum_spread[rows] += spread[rows]
         for name, value in extras.items():
             # per vehicle, so the ego's share is known (episode_metrics sums the rings)
             self._extra_sums.setdefault(
