@@ -70,6 +70,7 @@ def _ego_speeds(core):
     return core.ego_speed_log[: core.t[0], 0, 0]
 
 
+@pytest.mark.slow  # whole episodes
 def test_offset_shifts_the_mean_speed(run_core):
     means = {}
     for m in (-5.0, 0.0):
@@ -96,6 +97,7 @@ def test_reaction_time_delays_the_response(run_core):
     assert vf[59] == pytest.approx(0.0, abs=0.5)
 
 
+@pytest.mark.slow  # whole episodes
 @pytest.mark.parametrize("num_advised", [1, 4])
 def test_adversarial_driver_never_collides(num_advised):
     env = carp_bench.parallel_env(num_advised=num_advised, hold_steps=50)

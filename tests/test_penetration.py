@@ -135,6 +135,7 @@ def test_supersuit_pipeline_trains_a_shared_advisor_with_a_learning_signal():
     assert np.mean(history[-3:]) > history[0] + 1.0, history
 
 
+@pytest.mark.slow  # whole episodes
 # ---------------------------------------------------------------- physics and sweeps
 def test_everyone_advised_at_osl_dissolves_the_waves():
     seeds = np.arange(4)

@@ -45,6 +45,7 @@ def test_adaptive_rule_updates_only_on_free_holds():
     assert rule.advise(_obs(6.5, 8.0, 30.0)) == pytest.approx([6.3], abs=1e-5)
 
 
+@pytest.mark.slow  # whole episodes
 @pytest.mark.parametrize("offset", [-5.0, 5.0])
 def test_adaptive_rule_learns_the_drivers_offset_on_the_ring(offset):
     rule = make_policy("adaptive-offset", RING, 100)

@@ -47,6 +47,7 @@ def digest_4() -> str:
 SHARES_DIGEST_4 = pytest.mark.xdist_group("seeding-digest-4")
 
 
+@pytest.mark.slow  # whole episodes
 @SHARES_DIGEST_4
 def test_whole_episode_same_seed_identical_different_seed_differs(digest_4):
     a, b, c = digest_4, _episode_digest(4), _episode_digest(5)  # two independent runs of 4
@@ -54,6 +55,7 @@ def test_whole_episode_same_seed_identical_different_seed_differs(digest_4):
     assert a != c
 
 
+@pytest.mark.slow  # a whole episode, in a fresh process too
 @SHARES_DIGEST_4
 def test_episode_identical_across_processes(digest_4):
     out = subprocess.run([sys.executable, "-c", EPISODE_CODE.format(seed=4)],

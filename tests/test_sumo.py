@@ -111,6 +111,7 @@ def test_network_lengths_sum_exactly_and_are_cached():
         assert build_ring_network(sc).net_file.stat().st_mtime_ns == mtime  # reused
 
 
+@pytest.mark.slow  # a whole episode on each of two backends
 # ---------------------------------------------------------------------- parity
 def test_parity_with_numpy_over_a_full_episode():
     """Same seed, constant advice, simulated driver: 3900 steps of all 40 vehicles."""

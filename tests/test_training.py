@@ -434,6 +434,7 @@ def test_a_residual_run_can_start_from_another_runs_checkpoint(tmp_path):
         _start_from(model, tmp_path / "missing.zip")
 
 
+@pytest.mark.slow  # trains (twice)
 @pytest.mark.filterwarnings("ignore:.*Box observation space (minimum|maximum) value is -?infinity")
 @pytest.mark.parametrize("what", ["ta-rp", "pcp"])
 def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path, what):
