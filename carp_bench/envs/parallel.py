@@ -37,13 +37,15 @@ class SimulatedDriverPolicy:
     def __init__(self, core: RingCore, index: int) -> None:
         self._core = core
         self._index = index
+        # the drivers it acts for: all of them (slices) when the core has one, else its own
+        self._act_index = None if core.drivers.n == 1 else np.array([index], dtype=np.intp)
 
     @property
     def traits(self):
         return self._core.drivers.traits[self._index]
 
     def __call__(self, observation) -> np.ndarray:
-        return self._core.drivers.act(np.asarray(observation)[None, :], [self._index])
+        return self._core.drivers.act(np.asarray(observation)[None, :], self._act_index)
 
 
 class CarpRingParallelEnv(ParallelEnv):
@@ -166,6 +168,8 @@ class CarpRingParallelEnv(ParallelEnv):
         self._policies = {d: SimulatedDriverPolicy(self.core, j)
                           for j, d in enumerate(self.driver_agents)}
         self._one_ring = np.ones(1, dtype=bool)
+        #: how a bad action's error names it (made once, not per step)
+        self._action_names = {a: f"actions[{a!r}]" for a in self.possible_agents}
 
     # -------------------------------------------------------------- spaces
     @functools.lru_cache(maxsize=None)
@@ -205,19 +209,20 @@ class CarpRingParallelEnv(ParallelEnv):
     def step(self, actions: dict):
         check_action_dict(actions, self.possible_agents, self.agents)
         core, k = self.core, self.num_advised
-        due = not core.done[0] and core.t[0] % self.hold_steps == 0  # core.advice_due()[0]
+        due = self._advice_due()
         if due:
             missing = [a for a in self.advisors if a not in actions]
             if missing:
                 raise ValueError(f"advice is due but actions lack {missing}; each advisor must "
                                  "act when infos[advisor]['advice_due'] is True")
-            advice = np.array([[self.codec.decode(actions[a], f"actions[{a!r}]")
+            advice = np.array([[self.codec.decode(actions[a], self._action_names[a])
                                 for a in self.advisors]])
         missing = [d for d in self.driver_agents if d not in actions]
         if missing:
             raise ValueError(f"actions lack {missing}; drivers act every step (use "
                              "env.simulated_driver(agent) for the simulated driver)")
-        commands = np.array([[decode_driver_action(actions[d], self.scenario, f"actions[{d!r}]")
+        names = self._action_names
+        commands = np.array([[decode_driver_action(actions[d], self.scenario, names[d])
                               for d in self.driver_agents]])
         if due:
             core.set_advice(advice, self._one_ring)
@@ -227,8 +232,8 @@ class CarpRingParallelEnv(ParallelEnv):
         for j, r in enumerate(terms["reward"][0].tolist()):
             rewards[self.advisors[j]] = r
             rewards[self.driver_agents[j]] = r
-        terminated = bool(core.collided[0])
-        ended = bool(core.done[0]) or (self.max_cycles is not None
+        terminated = core.collided.item(0)
+        ended = core.done.item(0) or (self.max_cycles is not None
                                        and self._cycles >= self.max_cycles)
         truncated = ended and not terminated
         observations = self._observations()
@@ -240,22 +245,28 @@ class CarpRingParallelEnv(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     # -------------------------------------------------------------- helpers
+    def _advice_due(self) -> bool:
+        """``core.advice_due()[0]``, without arrays: does the next step start a hold?"""
+        core = self.core
+        return not core.done.item(0) and core.t.item(0) % self.hold_steps == 0
+
     def _observations(self) -> dict:
         core = self.core
         pc = core.advisor_obs()
         adv = core.observation(self.observe_traits)[0].astype(np.float32)
-        drv = core.driver_obs(pc)[0].astype(np.float32)  # one cast each, then rows (copies)
-        obs = {a: adv[j].copy() for j, a in enumerate(self.advisors)}
-        obs.update({d: drv[j].copy() for j, d in enumerate(self.driver_agents)})
+        drv = core.driver_obs(pc, np.float32)[0]
+        # rows of two arrays made for this step alone: no later step writes into them
+        obs = {a: adv[j] for j, a in enumerate(self.advisors)}
+        obs.update({d: drv[j] for j, d in enumerate(self.driver_agents)})
         return obs
 
     def _infos(self, terms, ended: bool = False) -> dict:
         core = self.core
-        due = not core.done[0] and core.t[0] % self.hold_steps == 0  # core.advice_due()[0]
+        due = self._advice_due()
         metrics = core.episode_metrics(0) if ended and terms is not None else None
         infos = {}
         advice_now = core.advice[0].tolist()
-        t = int(core.t[0])
+        t = core.t.item(0)
         if terms is not None:
             rows = {name: terms[name][0].tolist() for name in
                     ("ego_speed", "speed_term", "headway_term", "action_term")}

@@ -44,7 +44,7 @@ def check_action_dict(actions, possible_agents, live_agents) -> None:
         raise RuntimeError("step() called after the episode ended; call reset()")
     if not isinstance(actions, dict):
         raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
-    unknown = set(actions) - set(possible_agents)
+    unknown = actions.keys() - possible_agents
     if unknown:
         raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
                          f"{list(possible_agents)}")
@@ -59,10 +59,13 @@ def _as_array(action, name: str) -> np.ndarray:
 
 def _decode_speed(action, high_mps: float, name: str) -> float:
     """One speed of shape () or (1,), finite and within ``[0, high_mps]``, as a float."""
-    a = _as_array(action, name)
-    if a.shape not in ((), (1,)):
-        raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
-    value = float(a.reshape(()))
+    if type(action) is np.ndarray and action.shape == (1,) and action.dtype.kind == "f":
+        value = action.item()  # the usual case (a Box action): no conversion to make
+    else:
+        a = _as_array(action, name)
+        if a.shape not in ((), (1,)):
+            raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
+        value = float(a.reshape(()))
     if not math.isfinite(value) or not 0.0 <= value <= high_mps:
         raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
                          f"[0, {high_mps}] m/s")
