@@ -42,8 +42,8 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
-from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, default_threads, run_fused_hold,
-                                   validate_threads)
+from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, default_threads, positive_int,
+                                   run_fused_hold)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -61,13 +61,6 @@ REWARDS = ("pc", "rp")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
 HOLD_TERMS = KERNEL_TERMS
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
-
-
-def _noise_steps(noise_steps) -> int:
-    if (isinstance(noise_steps, bool) or not isinstance(noise_steps, (int, np.integer))
-            or noise_steps < 1):
-        raise ValueError(f"noise_steps={noise_steps!r} is invalid; allowed: an int >= 1")
-    return int(noise_steps)
 
 
 @dataclass(frozen=True)
@@ -147,7 +140,7 @@ class RingCore:
                  observe_history: bool = False, threads: int | None = None,
                  noise_steps: int = _NOISE_BLOCK) -> None:
         self.scenario = sc = get_scenario(scenario)
-        self.threads = default_threads() if threads is None else validate_threads(threads)
+        self.threads = default_threads() if threads is None else positive_int(threads, "threads")
         self.hold_steps = validate_hold_steps(hold_steps, sc)
         if reward not in REWARDS:
             raise ValueError(f"reward={reward!r} is invalid; allowed: {list(REWARDS)}")
@@ -172,7 +165,7 @@ class RingCore:
         N, H = sc.num_vehicles, sc.horizon_steps
         self.num_holds = math.ceil(H / self.hold_steps)
 
-        self.noise_steps = _noise_steps(noise_steps)
+        self.noise_steps = positive_int(noise_steps, "noise_steps")
         self.drivers = SimulatedDriver(sc, B * k, self.noise_steps)
         self.ego_idx = np.zeros((B, k), dtype=np.intp)
         self.traits: list[list[DriverTraits]] = [[DriverTraits()] * k for _ in range(B)]

@@ -47,15 +47,7 @@ class _AdvisorView:
     def _observe(self, ring=slice(None)) -> np.ndarray:
         """The observations ``(B, dim)`` float32 (``ring``: an int, that ring's ``(dim,)``):
         a new array, which later steps leave alone."""
-        core = self.core
-        if not (self.observe_traits or self.observe_history):  # the PC state alone
-            return core.advisor_obs()[ring, 0].astype(np.float32)
-        return core.observation(self.observe_traits)[ring, 0].astype(np.float32)
-
-    def _run_hold(self, advice_mps: np.ndarray, rings: np.ndarray | None):
-        """Advise ``rings`` (``advice_mps`` ``(B, 1)``) and simulate one hold; the mean of
-        each reward term over it, ``(B, 1)`` (:meth:`RingCore.run_hold`)."""
-        return self.core.run_hold(advice_mps, rings)
+        return self.core.observation(self.observe_traits)[ring, 0].astype(np.float32)
 
     def _traits_info(self, b: int) -> dict:
         """``info["traits"]`` of ring ``b``: a new dict each call, made from one built when
@@ -180,7 +172,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
             raise RuntimeError("step() called after the episode ended; call reset()")
         advice = self.codec.decode(action)  # validated here, once
         self._advice[0, 0] = advice
-        terms = self._run_hold(self._advice, None)  # None: the one ring
+        terms = self.core.run_hold(self._advice)  # the one ring
         core = self.core
         terminated = bool(core.collided[0])
         truncated = bool(core.done[0]) and not terminated
@@ -272,7 +264,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         core = self.core
         resetting = self._needs_reset.copy()
         stepping = ~resetting
-        terms = self._run_hold(advice[:, None], None if not resetting.any() else stepping)
+        terms = core.run_hold(advice[:, None], None if not resetting.any() else stepping)
         reward = terms["reward"][:, 0]
         if resetting.any():
             reward = np.where(stepping, reward, 0.0)

@@ -38,7 +38,8 @@ import numpy as np
 
 from carp_bench.behaviour.safety import HARD_MIN_GAP_M
 
-__all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges", "THREADS_ENV"]
+__all__ = ["available", "run_fused_hold", "default_threads", "positive_int", "ring_ranges",
+           "THREADS_ENV"]
 
 
 #: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
@@ -371,9 +372,8 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
                 drv_fresh[i] = True
             need_drv[b0 * k:b1 * k] = False
 
-    threads = getattr(core, "threads", 1)
-    ranges = ring_ranges(steps_left, threads) if threads > 1 else None
-    if ranges is None or len(ranges) == 1:
+    ranges = ring_ranges(steps_left, getattr(core, "threads", 1))
+    if len(ranges) == 1:
         run(0, core.batch_size)
     else:
         pool = _pool(len(ranges) - 1)
@@ -406,21 +406,18 @@ THREADS_ENV = "CARP_BENCH_THREADS"
 def default_threads() -> int:
     """Threads of the compiled hold when a core is not told: ``$CARP_BENCH_THREADS`` if
     set (an int >= 1), else ``min(2, os.cpu_count())``."""
-    value = os.environ.get(THREADS_ENV)
-    if value is None or value.strip() == "":
+    value = os.environ.get(THREADS_ENV, "").strip()
+    if not value:
         return max(1, min(2, os.cpu_count() or 1))
-    return validate_threads(value.strip(), THREADS_ENV)
+    return positive_int(int(value) if value.isdigit() else value, THREADS_ENV)
 
 
-def validate_threads(threads, name: str = "threads") -> int:
-    """``threads`` as an int >= 1, or a ValueError naming the allowed values."""
-    try:
-        n = int(threads)
-    except (TypeError, ValueError):
-        n = 0
-    if isinstance(threads, bool) or isinstance(threads, float) or n < 1:
-        raise ValueError(f"{name}={threads!r} is invalid; allowed: an int >= 1")
-    return n
+def positive_int(value, name: str) -> int:
+    """``value`` (an int or a numpy integer, not a bool) as an int >= 1, or a ValueError
+    naming ``name`` and the allowed values."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        raise ValueError(f"{name}={value!r} is invalid; allowed: an int >= 1")
+    return int(value)
 
 
 def ring_ranges(steps: np.ndarray, threads: int) -> list[tuple[int, int]]:
@@ -428,6 +425,8 @@ def ring_ranges(steps: np.ndarray, threads: int) -> list[tuple[int, int]]:
     about equal total ``steps``; one range (no threads) when ``threads`` is 1 or there
     is less than :data:`MIN_THREADED_STEPS` of work per thread."""
     B = len(steps)
+    if threads <= 1 or B <= 1:  # (the usual one ring: no sums to take)
+        return [(0, B)]
     total = int(steps.sum())
     n = min(threads, int(np.count_nonzero(steps)), total // MIN_THREADED_STEPS)
     if n <= 1:

@@ -37,8 +37,7 @@ class SimulatedDriverPolicy:
     def __init__(self, core: RingCore, index: int) -> None:
         self._core = core
         self._index = index
-        # the drivers it acts for: all of them (slices) when the core has one, else its own
-        self._act_index = None if core.drivers.n == 1 else np.array([index], dtype=np.intp)
+        self._act_index = np.array([index], dtype=np.intp)  # the one driver it acts for
 
     @property
     def traits(self):
