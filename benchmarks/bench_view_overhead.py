@@ -94,8 +94,8 @@ def pettingzoo(rounds: int, calls: int) -> None:
     terms = env.core.last_terms
 
     def checks():
-        check_action_dict(actions, env.possible_agents, env.agents)
-        np.array([[decode_driver_action(actions["driver_0"], env.scenario, "x")]])
+        check_action_dict(actions, env.possible_agents, env.agents, env._agent_set)
+        env._commands[0, 0] = decode_driver_action(actions["driver_0"], env.scenario, "x")
 
     # (the observations include the drivers' observation, which the world's loop makes too)
     parts = best({"checks + decode": checks, "observations (with the drivers')": env._observations,

@@ -193,14 +193,19 @@ class SimulatedDriver:
             self._rngs[i].standard_normal(out=self._block[i])
         return self._block[index, k, :]
 
-    def act(self, obs: np.ndarray, index=None) -> np.ndarray:
-        """Commanded speeds [m/s] of drivers ``index`` (all by default) for this step."""
+    def act(self, obs: np.ndarray, index=None, pick: slice | None = None) -> np.ndarray:
+        """Commanded speeds [m/s] of drivers ``index`` (all by default) for this step;
+        ``pick``: the same drivers as a slice, where they are a contiguous range (what a
+        one-driver policy passes: its per-driver reads are then views, not gathers)."""
         sc = self.scenario
         if index is None:  # every driver: slices, not gathers (the same numbers)
             index = self._every if len(self._every) == self.n else np.arange(self.n)
             pick = slice(None)
         else:
-            index = pick = np.atleast_1d(np.asarray(index, np.intp))
+            if type(index) is not np.ndarray or index.dtype != np.intp or index.ndim != 1:
+                index = np.atleast_1d(np.asarray(index, np.intp))
+            if pick is None:
+                pick = index
         obs = np.asarray(obs, dtype=float).reshape(len(index), DRIVER_OBS_DIM)
         advice = np.where(obs[:, 4] > 0.5, obs[:, 3] * sc.v_max_mps, np.nan)
         width = self._history.shape[1]

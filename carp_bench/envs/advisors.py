@@ -93,6 +93,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self.possible_agents = [f"advisor_{j}" for j in range(self.num_advised)]
+        self._agent_set = frozenset(self.possible_agents)
         self.agents: list[str] = []
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
@@ -121,7 +122,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}
 
     def step(self, actions: dict):
-        check_action_dict(actions, self.possible_agents, self.agents)
+        check_action_dict(actions, self.possible_agents, self.agents, self._agent_set)
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions lack {missing}; every advisor acts every step (one hold)")

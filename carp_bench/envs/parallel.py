@@ -37,14 +37,15 @@ class SimulatedDriverPolicy:
     def __init__(self, core: RingCore, index: int) -> None:
         self._core = core
         self._index = index
-        self._act_index = np.array([index], dtype=np.intp)  # the one driver it acts for
+        # the one driver it acts for, as an index and as a slice
+        self._act_index, self._act_slice = np.array([index], dtype=np.intp), slice(index, index + 1)
 
     @property
     def traits(self):
         return self._core.drivers.traits[self._index]
 
     def __call__(self, observation) -> np.ndarray:
-        return self._core.drivers.act(np.asarray(observation)[None, :], self._act_index)
+        return self._core.drivers.act(observation, self._act_index, self._act_slice)
 
 
 class CarpRingParallelEnv(ParallelEnv):
@@ -167,6 +168,9 @@ class CarpRingParallelEnv(ParallelEnv):
         self._policies = {d: SimulatedDriverPolicy(self.core, j)
                           for j, d in enumerate(self.driver_agents)}
         self._one_ring = np.ones(1, dtype=bool)
+        self._agent_set = frozenset(self.possible_agents)
+        self._advisor_set, self._driver_set = frozenset(self.advisors), frozenset(self.driver_agents)
+        self._commands = np.zeros((1, k))  # the drivers' commands of a step, written in place
         #: how a bad action's error names it (made once, not per step)
         self._action_names = {a: f"actions[{a!r}]" for a in self.possible_agents}
 
@@ -199,44 +203,43 @@ class CarpRingParallelEnv(ParallelEnv):
                                record_warmup=bool(options.get("record_warmup", False)))
         self.agents = list(self.possible_agents)
         self._cycles = 0
-        infos = self._infos(terms=None)
+        infos = self._infos(None)
         if warm is not None:
             for info in infos.values():
                 info["warmup"] = {key: value[:, 0] for key, value in warm.items()}
         return self._observations(), infos
 
     def step(self, actions: dict):
-        check_action_dict(actions, self.possible_agents, self.agents)
-        core, k = self.core, self.num_advised
+        check_action_dict(actions, self.possible_agents, self.agents, self._agent_set)
+        core = self.core
         due = self._advice_due()
+        keys = actions.keys()
         if due:
-            missing = [a for a in self.advisors if a not in actions]
-            if missing:
+            if not keys >= self._advisor_set:
+                missing = [a for a in self.advisors if a not in actions]
                 raise ValueError(f"advice is due but actions lack {missing}; each advisor must "
                                  "act when infos[advisor]['advice_due'] is True")
             advice = np.array([[self.codec.decode(actions[a], self._action_names[a])
                                 for a in self.advisors]])
-        missing = [d for d in self.driver_agents if d not in actions]
-        if missing:
+        if not keys >= self._driver_set:
+            missing = [d for d in self.driver_agents if d not in actions]
             raise ValueError(f"actions lack {missing}; drivers act every step (use "
                              "env.simulated_driver(agent) for the simulated driver)")
-        names = self._action_names
-        commands = np.array([[decode_driver_action(actions[d], self.scenario, names[d])
-                              for d in self.driver_agents]])
+        names, commands = self._action_names, self._commands  # RingCore.step keeps no reference
+        for j, d in enumerate(self.driver_agents):
+            commands[0, j] = decode_driver_action(actions[d], self.scenario, names[d])
         if due:
             core.set_advice(advice, self._one_ring)
         terms = core.step(commands)
         self._cycles += 1
-        rewards = {}
-        for j, r in enumerate(terms["reward"][0].tolist()):
-            rewards[self.advisors[j]] = r
-            rewards[self.driver_agents[j]] = r
+        reward = terms["reward"][0].tolist()
+        rewards = dict(zip(self.possible_agents, reward + reward))  # advisors, then drivers
         terminated = core.collided.item(0)
         ended = core.done.item(0) or (self.max_cycles is not None
                                        and self._cycles >= self.max_cycles)
         truncated = ended and not terminated
         observations = self._observations()
-        infos = self._infos(terms, ended)
+        infos = self._infos(terms, core.episode_metrics(0) if ended else None)
         terminations = dict.fromkeys(self.agents, terminated)
         truncations = dict.fromkeys(self.agents, truncated)
         if ended:
@@ -255,30 +258,32 @@ class CarpRingParallelEnv(ParallelEnv):
         adv = core.observation(self.observe_traits)[0].astype(np.float32)
         drv = core.driver_obs(pc, np.float32)[0]
         # rows of two arrays made for this step alone: no later step writes into them
-        obs = {a: adv[j] for j, a in enumerate(self.advisors)}
-        obs.update({d: drv[j] for j, d in enumerate(self.driver_agents)})
-        return obs
+        return dict(zip(self.possible_agents, [*adv, *drv]))
 
-    def _infos(self, terms, ended: bool = False) -> dict:
+    _TERM_NAMES = ("ego_speed", "speed_term", "headway_term", "action_term")
+
+    def _infos(self, terms, metrics=None) -> dict:
+        """Each agent's info after a reset (``terms`` None) or a step: the advice in force,
+        the horizon step, the traits, the step's reward terms, the episode's ``metrics``
+        (at its end), and for advisors ``advice_due``."""
         core = self.core
-        due = self._advice_due()
-        metrics = core.episode_metrics(0) if ended and terms is not None else None
-        infos = {}
-        advice_now = core.advice[0].tolist()
         t = core.t.item(0)
+        due = not core.done.item(0) and t % self.hold_steps == 0  # as _advice_due
+        advice_now = core.advice[0].tolist()
+        traits = core.traits[0]
         if terms is not None:
-            rows = {name: terms[name][0].tolist() for name in
-                    ("ego_speed", "speed_term", "headway_term", "action_term")}
-        for j in range(self.num_advised):
+            rows = [terms[name][0].tolist() for name in self._TERM_NAMES]
+        infos = {}
+        for j, (advisor, driver) in enumerate(zip(self.advisors, self.driver_agents)):
             advice = advice_now[j]
             base = {"advice_mps": None if advice != advice else advice,
-                    "horizon_step": t, "traits": core.traits[0][j].as_dict()}
+                    "horizon_step": t, "traits": traits[j].as_dict()}
             if terms is not None:
-                base["reward_terms"] = {name: row[j] for name, row in rows.items()}
+                base["reward_terms"] = dict(zip(self._TERM_NAMES, [row[j] for row in rows]))
             if metrics is not None:
                 base["metrics"] = metrics[j]
-            infos[self.advisors[j]] = dict(base, advice_due=bool(due))
-            infos[self.driver_agents[j]] = dict(base)
+            infos[advisor] = dict(base, advice_due=due)
+            infos[driver] = base
         return infos
 
     def render(self) -> np.ndarray | None:

@@ -6,7 +6,6 @@ the space all raise ``ValueError`` naming the agent and the allowed values.
 
 from __future__ import annotations
 
-import math
 
 import numpy as np
 from gymnasium import spaces
@@ -38,14 +37,15 @@ def driver_action_space(scenario: Scenario) -> spaces.Box:
     return spaces.Box(0.0, scenario.v_max_mps, shape=(1,), dtype=np.float32)
 
 
-def check_action_dict(actions, possible_agents, live_agents) -> None:
-    """The checks every PettingZoo view makes of ``step(actions)`` before decoding."""
+def check_action_dict(actions, possible_agents, live_agents, agent_set: frozenset) -> None:
+    """The checks every PettingZoo view makes of ``step(actions)`` before decoding
+    (``agent_set``: ``frozenset(possible_agents)``, made once by the view)."""
     if not live_agents:
         raise RuntimeError("step() called after the episode ended; call reset()")
     if not isinstance(actions, dict):
         raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
-    unknown = actions.keys() - possible_agents
-    if unknown:
+    if not actions.keys() <= agent_set:  # a subset test: no set is built
+        unknown = actions.keys() - agent_set
         raise ValueError(f"actions for unknown agents {sorted(unknown)}; allowed: "
                          f"{list(possible_agents)}")
 
@@ -66,7 +66,7 @@ def _decode_speed(action, high_mps: float, name: str) -> float:
         if a.shape not in ((), (1,)):
             raise ValueError(f"{name} has shape {a.shape}; allowed: () or (1,)")
         value = float(a.reshape(()))
-    if not math.isfinite(value) or not 0.0 <= value <= high_mps:
+    if not 0.0 <= value <= high_mps:  # False for NaN and infinities too
         raise ValueError(f"{name}={value!r} is invalid; allowed: a speed in "
                          f"[0, {high_mps}] m/s")
     return value
