@@ -66,7 +66,7 @@ class _AdvisorView:
         if terms is not None:
             info["reward_terms"] = {k: v.item(b, 0) for k, v in terms.items() if k != "reward"}
             info["advice_mps"] = advice
-        if core.done[b] and t > 0 or core.collided[b]:
+        if core.done.item(b) and t > 0 or core.collided.item(b):  # Python bools, no numpy scalars
             info["metrics"] = core.episode_metrics(b)[0]
         return info
 
@@ -168,14 +168,14 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         return self._observe(0), info
 
     def step(self, action):
-        if self.core.done[0]:
+        core = self.core
+        if core.done.item(0):
             raise RuntimeError("step() called after the episode ended; call reset()")
         advice = self.codec.decode(action)  # validated here, once
         self._advice[0, 0] = advice
-        terms = self.core.run_hold(self._advice)  # the one ring
-        core = self.core
-        terminated = bool(core.collided[0])
-        truncated = bool(core.done[0]) and not terminated
+        terms = core.run_hold(self._advice)  # the one ring
+        terminated = core.collided.item(0)
+        truncated = core.done.item(0) and not terminated
         return (self._observe(0), terms["reward"].item(0, 0), terminated, truncated,
                 self._info(0, terms, advice))
 
