@@ -12,7 +12,11 @@ the least disturbed), and every ratio divides two figures of the same run:
 * ``world/step``: ``RingCore.step`` one simulation step per call (what the PettingZoo view
   asks for), numpy.
 * ``gymnasium`` / ``vector`` / ``pettingzoo``: the views over the same world, ratio to
-  the world they wrap (same backend, same B).
+  the world they wrap (same backend, same B). Each view and its world are built once,
+  started at the same step with the same seeds, and timed in alternate windows
+  (``view_over_world``): both sides of a window pair do the same steps and the same noise
+  draws, so the ratio (the median over the pairs) is the view's own cost, and the rate is
+  the view's best window.
 * ``libsumo`` / ``traci``: SUMO moving the same ring (the ``sumo`` / ``traci`` backends'
   ``world.step`` with given speeds, then the gaps), one ring; and one whole episode
   (reset + 900 warm-up + 3000 steps, constant advice) through ``gymnasium.make`` on each
@@ -86,6 +90,34 @@ def paired(fa, fb, repeats: int) -> tuple[float, float]:
     return max(a), max(b)
 
 
+def alternate(fa, fb, calls: int, rounds: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seconds of ``calls`` calls of ``fa`` and of ``fb``, in ``rounds`` windows timed
+    alternately (a, b, a, b, ...), after one untimed window of each."""
+    ta, tb = [], []
+    for i in range(rounds + 1):
+        for f, times in ((fa, ta), (fb, tb)):
+            start = time.perf_counter()
+            for _ in range(calls):
+                f()
+            if i:
+                times.append(time.perf_counter() - start)
+    return np.array(ta), np.array(tb)
+
+
+def view_over_world(world_call, view_call, calls: int, rounds: int,
+                    ring_steps: int) -> tuple[float, float, float]:
+    """(world, view, ratio) of a view and the world it wraps, each built once and started
+    at the same step: ring-steps/s of each side's best window (``ring_steps`` per call),
+    and the median over the windows of the world's time / the view's time in the same
+    window pair. The two sides of a pair do the same steps and the same noise draws (in
+    phase, each ring drawing its block every 256 steps) one after the other, so a pair's
+    ratio is the view's overhead alone, and the median keeps a window the machine
+    disturbed from deciding it."""
+    tw, tv = alternate(world_call, view_call, calls, rounds)
+    per = ring_steps * calls
+    return per / tw.min(), per / tv.min(), float(np.median(tw / tv))
+
+
 # --------------------------------------------------------------------------- kernel
 def bare_kernel(B: int, seconds: float, dtype=np.float64) -> float:
     """Ring-steps/s of a bare numpy IDM ring: the same maths as the world's humans."""
@@ -129,14 +161,6 @@ def world_hold(B: int, seconds: float, backend: str = "numpy") -> float:
     return B * HOLD * calls / elapsed
 
 
-def world_step(seconds: float, backend: str = "numpy") -> float:
-    core = RingCore(TIMING, backend=backend)
-    core.reset([0], [0])
-    core.set_advice(np.full((1, 1), 8.0), np.ones(1, bool))
-    elapsed, calls = _timed(lambda: core.step(core.simulated_commands()), seconds)
-    return calls / elapsed
-
-
 def gym_view(B: int, seconds: float, backend: str = "numpy") -> float:
     if B == 1:
         env = RingAdvisorEnv(TIMING, hold_steps=HOLD, backend=backend)
@@ -153,16 +177,40 @@ def gym_view(B: int, seconds: float, backend: str = "numpy") -> float:
     return B * HOLD * calls / elapsed
 
 
-def pettingzoo_view(seconds: float, backend: str = "numpy") -> float:
-    env = carp_bench.parallel_env(TIMING, hold_steps=HOLD, backend=backend)
+def world_and_view_calls(B: int, backend: str):
+    """One ``RingCore.run_hold`` call of a world and one ``step`` of the Gymnasium view
+    (B = 1: ``RingAdvisorEnv``; B > 1: the vector env) on the same rings, both reset at
+    step 0 with episode seeds 0 .. B - 1."""
+    core = RingCore(timing(B), batch_size=B, backend=backend)
+    core.reset(np.arange(B), np.arange(B))
+    advice = np.full((B, 1), 8.0)
+    if B == 1:
+        env = RingAdvisorEnv(TIMING, hold_steps=HOLD, backend=backend)
+        env.reset(seed=0)
+        view = lambda: env.step(8)  # noqa: E731
+    else:
+        env = RingAdvisorVectorEnv(num_envs=B, scenario=timing(B), hold_steps=HOLD,
+                                   backend=backend)
+        env.reset(seed=list(range(B)))
+        actions = np.full(B, 8)
+        view = lambda: env.step(actions)  # noqa: E731
+    return (lambda: core.run_hold(advice)), view
+
+
+def world_step_and_pettingzoo_calls():
+    """One ``RingCore.step`` with the simulated drivers, and one step of the PettingZoo
+    view with the simulated-driver policy object, on the same ring from step 0."""
+    core = RingCore(TIMING)
+    core.reset([0], [0])
+    core.set_advice(np.full((1, 1), 8.0), np.ones(1, bool))
+    env = carp_bench.parallel_env(TIMING, hold_steps=HOLD)
     obs = [env.reset(seed=0)[0]]
     driver = env.simulated_driver("driver_0")
 
-    def one():
+    def view():
         obs[0] = env.step({"advisor_0": 8, "driver_0": driver(obs[0]["driver_0"])})[0]
 
-    elapsed, calls = _timed(one, seconds)
-    return calls / elapsed
+    return (lambda: core.step(core.simulated_commands())), view
 
 
 def episode_time(backend: str = "numpy") -> float:
@@ -370,6 +418,11 @@ def main() -> None:
         print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio}")
         rows.append((name, value, ratio))
 
+    def view_row(name: str, value: float, unit: str, ratio: float, ref_name: str):
+        # a view's rate (its best window) and its median window-pair ratio to its world
+        print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio:8.2f}x {ref_name} (paired)")
+        rows.append((name, value, f"{ratio:.2f}x"))
+
     print("one ring (B = 1), ring-steps/s")
     libsumo, kernel1 = paired(lambda: sumo_world("sumo", s), lambda: bare_kernel(1, s), R)
     traci = best(lambda: sumo_world("traci", s), R)
@@ -380,12 +433,16 @@ def main() -> None:
     row("world with drivers, numpy (default)", w1, "ring-steps/s", libsumo, "libsumo")
     row("world with drivers, numba", w1n, "ring-steps/s", libsumo, "libsumo")
     row("  ... numba vs bare numpy kernel", w1n, "ring-steps/s", kernel1, "kernel")
+    # the views: each beside its own world, in alternate windows of the same steps
+    # (view_over_world); the ratio is the median of the window pairs'
     for backend in ("numpy", "numba"):
-        ref, g = paired(lambda: world_hold(1, s, backend), lambda: gym_view(1, s, backend), R)
-        row(f"Gymnasium view, {backend}", g, "ring-steps/s", ref, "its world (same run)")
-    ws, pz = paired(lambda: world_step(s), lambda: pettingzoo_view(s), R)
+        calls = 128 if backend == "numba" else 16  # holds per window: ~10 ms / ~0.1 s
+        _, g, ratio = view_over_world(*world_and_view_calls(1, backend), calls, 5 * R, HOLD)
+        view_row(f"Gymnasium view, {backend}", g, "ring-steps/s", ratio, "its world")
+    ws, pz, ratio = view_over_world(*world_step_and_pettingzoo_calls(), 800, 5 * R, 1)
     row("world one step per call, numpy", ws, "ring-steps/s", libsumo, "libsumo")
-    row("PettingZoo view (one step per call), numpy", pz, "ring-steps/s", ws, "world/step")
+    view_row("PettingZoo view (one step per call), numpy", pz, "ring-steps/s", ratio,
+             "world/step")
 
     print("batches, vehicle-steps/s")
     for B in (64, 1024):
@@ -397,9 +454,10 @@ def main() -> None:
         row(f"B={B} world, numpy", wn * N, "veh-steps/s", k * N, "kernel")
         row(f"B={B} world, numba", wb * N, "veh-steps/s", k * N, "kernel")
         for backend in ("numpy", "numba"):
-            ref, v = paired(lambda: world_hold(B, s, backend), lambda: gym_view(B, s, backend), R)
-            row(f"B={B} vector env, {backend}", v * N, "veh-steps/s", ref * N,
-                "its world (same run)")
+            calls, rounds = 16, (5 if B == 64 else 2) * R  # holds per window, windows
+            _, v, ratio = view_over_world(*world_and_view_calls(B, backend), calls, rounds,
+                                          B * HOLD)
+            view_row(f"B={B} vector env, {backend}", v * N, "veh-steps/s", ratio, "its world")
 
     s = base_s
     print("one whole episode (reset, 900 warm-up + 3000 steps) via gymnasium.make, seconds")
