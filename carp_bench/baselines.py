@@ -207,8 +207,8 @@ class ResidualObserver:
 
     ``(PC state, a_PC / v_max)``; TA-RP appends the normalised true traits; PeRP appends
     the latent mean of each DTI encoder over the ring's :class:`HoldHistory`. ``a_PC`` is
-    the frozen base PCP's greedy advice. Stateful (PeRP's history): call :meth:`reset` at
-    episode starts and :meth:`record` with the advice actually given.
+    the frozen base PCP's greedy advice. Stateful (PeRP's history, which only PeRP keeps):
+    call :meth:`reset` at episode starts and :meth:`record` with the advice actually given.
     """
 
     def __init__(self, base: MLP, scenario: Scenario, variant: str = "rp",
@@ -231,6 +231,8 @@ class ResidualObserver:
         return 4 + extra
 
     def reset(self, num_envs: int, rings=None) -> None:
+        if not self.dti:
+            return  # only PeRP's encoders read the history: rp and ta-rp keep none
         if self.history is None or self.history.buffer.shape[0] != num_envs:
             self.history = HoldHistory(num_envs, self.dti_window, self.scenario)
         self.history.reset(rings)
@@ -244,21 +246,22 @@ class ResidualObserver:
         """``(residual observation (B, obs_dim) float32, a_PC (B,) m/s)``; only ``rings``
         (bool mask, default all) advance their history."""
         pc = np.asarray(pc_obs, dtype=np.float32)[:, :3]
-        if self.history is None:
-            self.reset(len(pc))
         a_pc = self.base_advice(pc)
         parts = [pc, (a_pc / self.scenario.v_max_mps)[:, None]]
         if self.variant == "ta-rp":
             if traits is None:
                 raise ValueError("ta-rp needs the normalised traits")
             parts.append(np.asarray(traits)[:, :2])
-        windows = self.history.push(pc, rings)
-        if self.variant == "perp":
+        if self.dti:  # PeRP: the encoders' latents over the history window
+            if self.history is None:
+                self.reset(len(pc))
+            windows = self.history.push(pc, rings)
             parts.extend(m.encode(windows) for m in self.dti)
         return np.concatenate(parts, axis=1).astype(np.float32), a_pc
 
     def record(self, advice_mps: np.ndarray) -> None:
-        self.history.record(advice_mps)
+        if self.history is not None:
+            self.history.record(advice_mps)
 
 
 # ---------------------------------------------------------------------------- advisors
