@@ -161,17 +161,21 @@ def world_hold(B: int, seconds: float, backend: str = "numpy") -> float:
     return B * HOLD * calls / elapsed
 
 
-def gym_view(B: int, seconds: float, backend: str = "numpy") -> float:
+def gym_view_call(B: int, backend: str = "numpy"):
+    """(the env, one ``step`` of it): the Gymnasium view of B rings (B = 1:
+    ``RingAdvisorEnv``; B > 1: the vector env), reset with episode seeds 0 .. B - 1."""
     if B == 1:
         env = RingAdvisorEnv(TIMING, hold_steps=HOLD, backend=backend)
         env.reset(seed=0)
-        one = lambda: env.step(8)  # noqa: E731
-    else:
-        env = RingAdvisorVectorEnv(num_envs=B, scenario=timing(B), hold_steps=HOLD,
-                                   backend=backend)
-        env.reset(seed=0)
-        actions = np.full(B, 8)
-        one = lambda: env.step(actions)  # noqa: E731
+        return env, lambda: env.step(8)
+    env = RingAdvisorVectorEnv(num_envs=B, scenario=timing(B), hold_steps=HOLD, backend=backend)
+    env.reset(seed=0)  # env i: seed i
+    actions = np.full(B, 8)
+    return env, lambda: env.step(actions)
+
+
+def gym_view(B: int, seconds: float, backend: str = "numpy") -> float:
+    env, one = gym_view_call(B, backend)
     elapsed, calls = _timed(one, seconds)
     assert not env.unwrapped.core.done.any(), "horizon too short for the timing"
     return B * HOLD * calls / elapsed
@@ -179,22 +183,11 @@ def gym_view(B: int, seconds: float, backend: str = "numpy") -> float:
 
 def world_and_view_calls(B: int, backend: str):
     """One ``RingCore.run_hold`` call of a world and one ``step`` of the Gymnasium view
-    (B = 1: ``RingAdvisorEnv``; B > 1: the vector env) on the same rings, both reset at
-    step 0 with episode seeds 0 .. B - 1."""
+    (:func:`gym_view_call`) on the same rings, both at step 0 with seeds 0 .. B - 1."""
     core = RingCore(timing(B), batch_size=B, backend=backend)
     core.reset(np.arange(B), np.arange(B))
     advice = np.full((B, 1), 8.0)
-    if B == 1:
-        env = RingAdvisorEnv(TIMING, hold_steps=HOLD, backend=backend)
-        env.reset(seed=0)
-        view = lambda: env.step(8)  # noqa: E731
-    else:
-        env = RingAdvisorVectorEnv(num_envs=B, scenario=timing(B), hold_steps=HOLD,
-                                   backend=backend)
-        env.reset(seed=list(range(B)))
-        actions = np.full(B, 8)
-        view = lambda: env.step(actions)  # noqa: E731
-    return (lambda: core.run_hold(advice)), view
+    return (lambda: core.run_hold(advice)), gym_view_call(B, backend)[1]
 
 
 def world_step_and_pettingzoo_calls():
