@@ -9,8 +9,8 @@ from carp_bench.scenarios import get_scenario
 pytest.importorskip("numba")
 
 
-def _episode(backend, B, k, hold, reward, skip_first):
-    core = RingCore("carp/Ring-v0", batch_size=B, num_advised=k, hold_steps=hold,
+def _episode(backend, B, k, hold, reward, skip_first, scenario="carp/Ring-v0"):
+    core = RingCore(scenario, batch_size=B, num_advised=k, hold_steps=hold,
                     reward=reward, backend=backend)
     core.reset(np.arange(B), np.arange(B) + 10)
     holds = []
@@ -47,6 +47,24 @@ def test_fused_hold_matches_numpy_over_an_episode(B, k, hold, reward, skip_first
                     assert m_fast[key] == pytest.approx(value, rel=1e-9, abs=1e-12, nan_ok=True)
                 else:
                     assert m_fast[key] == value
+
+
+def test_fused_hold_matches_numpy_with_another_idm_exponent():
+    # the kernel's humans loop has a second version for an exponent other than 4 (a power,
+    # where 4 takes two multiplications): the same numbers as numpy there too
+    from dataclasses import replace
+
+    ring = get_scenario("carp/Ring-v0")
+    sc = ring.replace(id="test/Exponent-v0", idm=replace(ring.idm, exponent=3.5),
+                      warmup_steps=200, horizon_steps=600)
+    ref, _ = _episode("numpy", 2, 1, 50, "pc", True, sc)
+    fast, _ = _episode("numba", 2, 1, 50, "pc", True, sc)
+    assert (ref.world.speeds_mps == fast.world.speeds_mps).all()
+    assert (ref.world.positions_m == fast.world.positions_m).all()
+    assert (ref.ego_speed_log == fast.ego_speed_log).all()
+    # and the exponent is used: the same seeds with exponent 4 end elsewhere
+    four, _ = _episode("numba", 2, 1, 50, "pc", True, sc.replace(idm=ring.idm))
+    assert not np.allclose(four.world.speeds_mps, fast.world.speeds_mps)
 
 
 def test_numba_backend_through_gymnasium():

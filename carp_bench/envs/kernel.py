@@ -97,9 +97,11 @@ def _clip(x, lo, hi):
     return x
 
 
-def _idm_next(v, lead, gap, p, noise):
+def _idm_next(v, lead, gap, p, noise, quartic):
     # carp_bench.behaviour.idm.idm_next_speed, term by term in numpy's order.
-    # p: v0, T, a, s0, exponent, two_sqrt_ab, dt, min_gap
+    # p: v0, T, a, s0, exponent, two_sqrt_ab, dt, min_gap (a tuple); quartic: exponent 4,
+    # passed as a constant where the call is in a loop, so that the loop has no branch to
+    # a power (then it vectorizes)
     dv = v - lead
     extra = v * p[1] + (v * dv) / p[5]
     if extra < 0.0:
@@ -108,7 +110,7 @@ def _idm_next(v, lead, gap, p, noise):
     if gap < p[7]:
         gap = p[7]
     ratio = v / p[0]
-    if p[4] == 4.0:
+    if quartic:  # the usual exponent, 4: two multiplications, as the numpy path
         r2 = ratio * ratio
         free = r2 * r2
     else:
@@ -135,6 +137,10 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
     W, WD = noise.shape[1], block.shape[1]  # steps of noise drawn at once (rings, drivers)
     L, vlen, dt, astd = q[0], q[1], q[2], q[3]
     v_max, inv_vmax, inv_hmax, h_max = q[4], q[5], q[6], q[7]
+    # the IDM parameters as a tuple of scalars, not array reads: in the humans' loop the
+    # compiler then knows the stores to nv cannot change them (and vectorizes the loop)
+    pidm = (idm[0], idm[1], idm[2], idm[3], idm[4], idm[5], idm[6], idm[7])
+    quartic = idm[4] == 4.0
     blocked = False
     g = np.empty(N)
     nv = np.empty(N)
@@ -185,15 +191,24 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
                 z1 = block[di, tt % WD, 1]
                 drv_t[di] = tt + 1
                 if delayed != delayed:
-                    c = _idm_next(o0 * v_max, o1 * v_max, o2 * h_max, idm, astd * z1)
+                    c = _idm_next(o0 * v_max, o1 * v_max, o2 * h_max, pidm, astd * z1,
+                                  quartic)
                 else:
                     c = delayed + offset[di] + nstd[di] * z0
                 cmd[j] = _clip(c, 0.0, v_max)
             # 2. humans: IDM + noise (every vehicle draws, as in the numpy path)
             nj = noise_t[b] % W
-            for i in range(N):
-                lead = v[b, i + 1] if i + 1 < N else v[b, 0]
-                nv[i] = _idm_next(v[b, i], lead, g[i], idm, astd * noise[b, nj, i])
+            # (the leader is the next vehicle, but for the last; one loop per exponent case)
+            if quartic:
+                for i in range(N - 1):
+                    nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pidm,
+                                      astd * noise[b, nj, i], True)
+            else:
+                for i in range(N - 1):
+                    nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pidm,
+                                      astd * noise[b, nj, i], False)
+            nv[N - 1] = _idm_next(v[b, N - 1], v[b, 0], g[N - 1], pidm,
+                                  astd * noise[b, nj, N - 1], quartic)
             noise_t[b] += 1
             # 3. advised vehicles: the safety rule's speed toward the command
             for j in range(0 if warmup else k):
@@ -292,7 +307,11 @@ def _kernel():
         except ImportError as exc:
             raise RuntimeError("the fused hold needs numba: pip install numba") from exc
         jit = numba.njit(cache=True, nogil=True)
-        _npmod, _clip, _idm_next = jit(_npmod), jit(_clip), jit(_idm_next)
+        _npmod, _clip = jit(_npmod), jit(_clip)
+        # IEEE division (no zero check, which numba's default adds and which keeps a loop
+        # from vectorizing): its divisors, v0, 2 sqrt(ab) and the gap (at least 1 mm),
+        # are never 0, so it changes no number
+        _idm_next = numba.njit(cache=True, nogil=True, error_model="numpy")(_idm_next)
         _wrap_position, _wrap_gap = jit(_wrap_position), jit(_wrap_gap)
         _COMPILED = jit(_hold_kernel)
     return _COMPILED
