@@ -29,6 +29,8 @@ import threading
 import time
 from typing import Callable, Iterable, Iterator, TypeVar
 
+from carp_bench.validation import positive_int
+
 __all__ = ["EXECUTORS", "map_unordered", "default_workers", "THREAD_VARS", "STOP_GRACE_S",
            "ORPHAN_CHECK_S"]
 
@@ -79,9 +81,7 @@ def map_unordered(fn: Callable[[T], R], items: Iterable[T], executor: str = "loc
     items = list(items)
     if executor not in EXECUTORS:
         raise ValueError(f"executor={executor!r} is invalid; allowed: {list(EXECUTORS)}")
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int)
-                                or workers < 1):
-        raise ValueError(f"workers={workers!r} is invalid; allowed: an int >= 1")
+    workers = positive_int(workers, "workers", none_means="(the executor's choice)")
     if not items:
         return
     if executor == "serial" or (executor == "local" and (workers == 1 or len(items) == 1)):

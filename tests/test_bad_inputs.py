@@ -6,6 +6,8 @@ import pytest
 
 import carp_bench
 from carp_bench.envs.gym_env import RingAdvisorVectorEnv
+from carp_bench.envs.seeding import episode_seeds
+from carp_bench.envs.supersuit_compat import shared_advisor_vec_env
 
 
 @pytest.fixture
@@ -130,3 +132,25 @@ def test_penetration_and_num_advised_are_exclusive():
         carp_bench.parallel_env(num_advised=2, penetration=0.1)
     with pytest.raises(ValueError, match="penetration=1.5 is invalid; allowed: a fraction in \\(0, 1\\]"):
         carp_bench.advisors_parallel_env(penetration=1.5)
+
+
+@pytest.mark.parametrize("make", [
+    lambda bad: RingAdvisorVectorEnv(num_envs=bad),  # the world's batch_size
+    lambda bad: episode_seeds(0, bad),
+    lambda bad: shared_advisor_vec_env(num_copies=bad),
+])
+@pytest.mark.parametrize("bad", [0, True, 2.0, None])
+def test_counts_share_one_check(make, bad):
+    # bools, floats, None and numbers below 1 are refused by the one shared check, which
+    # names the parameter and the allowed values
+    with pytest.raises(ValueError, match=r"=.* is invalid; allowed: an int >= 1$"):
+        make(bad)
+
+
+def test_a_count_that_may_be_none_says_what_none_means():
+    from carp_bench.validation import positive_int
+
+    assert positive_int(None, "n", none_means="for all") is None
+    assert positive_int(np.int64(3), "n") == 3 and type(positive_int(np.int64(3), "n")) is int
+    with pytest.raises(ValueError, match=r"^n=0 is invalid; allowed: an int >= 1, or None for all$"):
+        positive_int(0, "n", none_means="for all")

@@ -230,7 +230,7 @@ def test_max_cycles_caps_the_parallel_episode_and_reports_metrics_so_far():
 
 @pytest.mark.parametrize("bad", [0, -1, 2.5, True, "4"])
 def test_max_cycles_is_validated(bad):
-    with pytest.raises(ValueError, match=r"max_cycles=.* is invalid; allowed: None or an int >= 1"):
+    with pytest.raises(ValueError, match=r"max_cycles=.* is invalid; allowed: an int >= 1, or None \(no cap"):
         carp_bench.parallel_env(max_cycles=bad)
     with pytest.raises(ValueError, match=r"max_cycles=.* is invalid"):
         carp_bench.advisors_parallel_env(max_cycles=bad)

@@ -42,8 +42,7 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
-from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, default_threads, positive_int,
-                                   run_fused_hold)
+from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, default_threads, run_fused_hold
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -52,6 +51,7 @@ from carp_bench.envs.placement import advised_indices, initial_queue, validate_p
 from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.accumulator import EpisodeAccumulator
+from carp_bench.validation import positive_int
 from carp_bench.world import RingSimulation, backend_class, gui_backends, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",

@@ -37,8 +37,9 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from carp_bench.behaviour.safety import HARD_MIN_GAP_M
+from carp_bench.validation import positive_int
 
-__all__ = ["available", "run_fused_hold", "default_threads", "positive_int", "ring_ranges",
+__all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges",
            "THREADS_ENV"]
 
 
@@ -429,14 +430,6 @@ def default_threads() -> int:
     if not value:
         return max(1, min(2, os.cpu_count() or 1))
     return positive_int(int(value) if value.isdigit() else value, THREADS_ENV)
-
-
-def positive_int(value, name: str) -> int:
-    """``value`` (an int or a numpy integer, not a bool) as an int >= 1, or a ValueError
-    naming ``name`` and the allowed values."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name}={value!r} is invalid; allowed: an int >= 1")
-    return int(value)
 
 
 def ring_ranges(steps: np.ndarray, threads: int) -> list[tuple[int, int]]:

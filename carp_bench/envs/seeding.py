@@ -24,6 +24,8 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
+from carp_bench.validation import positive_int
+
 __all__ = ["SEED_SPACE", "episode_seeds", "EpisodeSeeder", "EpisodeStreams", "episode_streams"]
 
 #: Unseeded resets draw their episode seed uniformly from ``[0, SEED_SPACE)``.
@@ -35,9 +37,8 @@ def episode_seeds(seed: int, n: int) -> list[int]:
     ``n >= 1``), each in ``[0, 2**32)``."""
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"seed={seed!r} is invalid; allowed: an int >= 0")
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"episodes={n!r} is invalid; allowed: an int >= 1")
-    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(int(n))]
+    n = positive_int(n, "episodes")
+    return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(n)]
 
 
 class EpisodeSeeder:

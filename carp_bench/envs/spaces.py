@@ -12,6 +12,7 @@ from gymnasium import spaces
 
 from carp_bench.envs.observations import DRIVER_OBS_DIM, TRAIT_OBS_DIM, advisor_obs_dim
 from carp_bench.scenarios import Scenario
+from carp_bench.validation import positive_int
 
 __all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space",
            "driver_observation_space", "driver_action_space", "decode_driver_action",
@@ -146,9 +147,4 @@ class AdviceCodec:
 def check_max_cycles(max_cycles) -> int | None:
     """``max_cycles`` (a PettingZoo view's episode cap, in its steps) as an int, or None (no
     cap but the horizon); ``ValueError`` unless None or an int >= 1."""
-    if max_cycles is None:
-        return None
-    if isinstance(max_cycles, bool) or not isinstance(max_cycles, (int, np.integer)) \
-            or max_cycles < 1:
-        raise ValueError(f"max_cycles={max_cycles!r} is invalid; allowed: None or an int >= 1")
-    return int(max_cycles)
+    return positive_int(max_cycles, "max_cycles", none_means="(no cap but the horizon)")

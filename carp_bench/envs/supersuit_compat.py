@@ -27,6 +27,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from carp_bench.validation import positive_int
+
 __all__ = ["shared_advisor_vec_env", "SeededSB3VecEnv"]
 
 
@@ -70,12 +72,11 @@ def shared_advisor_vec_env(num_copies: int = 1, seed: int = 0, **env_kwargs) -> 
     """An SB3 VecEnv with ``num_copies x k`` entries: every advised vehicle of
     ``num_copies`` rings (``env_kwargs`` go to :class:`CarpRingAdvisorsParallelEnv`,
     e.g. ``penetration=0.1``)."""
+    num_copies = positive_int(num_copies, "num_copies")  # before the optional import
     import supersuit as ss
 
     from carp_bench.envs.advisors import CarpRingAdvisorsParallelEnv
 
-    if isinstance(num_copies, bool) or not isinstance(num_copies, int) or num_copies < 1:
-        raise ValueError(f"num_copies={num_copies!r} is invalid; allowed: an int >= 1")
     env = CarpRingAdvisorsParallelEnv(**env_kwargs)
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     vec = ss.concat_vec_envs_v1(vec, num_copies, num_cpus=0, base_class="gymnasium")

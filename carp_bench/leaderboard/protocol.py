@@ -59,6 +59,7 @@ from typing import Sequence
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
+from carp_bench.validation import positive_int
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
            "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT",
@@ -131,8 +132,7 @@ class Protocol:
             raise ValueError("a protocol needs at least one episode")
         if [e.index for e in self.episodes] != list(range(len(self.episodes))):
             raise ValueError("protocol episodes must be indexed 0, 1, ..., n-1")
-        if self.batch_size < 1:
-            raise ValueError(f"batch_size={self.batch_size!r} is invalid; allowed: an int >= 1")
+        positive_int(self.batch_size, "batch_size")
         if not self.step_time_budget_s > 0:
             raise ValueError(f"step_time_budget_s={self.step_time_budget_s!r} is invalid; "
                              "allowed: a number > 0")

@@ -29,6 +29,7 @@ from carp_bench.leaderboard.executors import Task, run_tasks
 from carp_bench.leaderboard.protocol import Protocol, board_of, get_protocol
 from carp_bench.scoring.stats import aggregate
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
+from carp_bench.validation import positive_int
 
 __all__ = ["score", "result_path", "dumps_result", "verify", "verify_many", "VerifyReport",
            "RESULT_FORMAT", "recompute_aggregates", "protocol_of_result", "environment",
@@ -414,11 +415,7 @@ def verify_many(paths: Sequence[str | Path], *, submission: str | Path | None = 
     so one pool of local workers (or one Ray session) serves every file, instead of one
     each that waits on its last batch before the next file starts. ``on_report(report)``
     is called with each report, in order, as soon as it and those before it are done."""
-    if episodes_per_batch is not None and (isinstance(episodes_per_batch, bool)
-                                           or not isinstance(episodes_per_batch, int)
-                                           or episodes_per_batch < 1):
-        raise ValueError(f"episodes_per_batch={episodes_per_batch!r} is invalid; allowed: "
-                         "an int >= 1, or None for every episode")
+    positive_int(episodes_per_batch, "episodes_per_batch", none_means="for every episode")
     checked = [_checked(Path(p), submission=submission, trust_code=trust_code, rescore=rescore,
                         protocol=protocol, sample=sample, episodes_per_batch=episodes_per_batch)
                for p in paths]

@@ -46,6 +46,7 @@ import abc
 import numpy as np
 
 from carp_bench.scenarios import Scenario
+from carp_bench.validation import positive_int
 from carp_bench.world.lanes import lane_gaps, lane_leaders
 
 __all__ = ["RingSimulation", "ring_gaps", "SimulationError"]
@@ -98,8 +99,7 @@ class RingSimulation(abc.ABC):
         return lanes_ok and (scenario.merge_lane_m is None or cls.supports_merge_lane)
 
     def __init__(self, scenario: Scenario, batch_size: int = 1) -> None:
-        if not isinstance(batch_size, (int, np.integer)) or batch_size < 1:
-            raise ValueError(f"batch_size={batch_size!r} is invalid; allowed: an int >= 1")
+        batch_size = positive_int(batch_size, "batch_size")
         if self.max_batch_size is not None and batch_size > self.max_batch_size:
             raise ValueError(f"batch_size={batch_size!r} is invalid for backend={self.name!r}; "
                              f"allowed: an int in [1, {self.max_batch_size}]"

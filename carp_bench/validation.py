@@ -1,0 +1,23 @@
+"""Checks of arguments that many parts of the package take: one check, one message.
+
+Bad input gets a ``ValueError`` naming the parameter and the values it allows.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["positive_int"]
+
+
+def positive_int(value, name: str, *, none_means: str | None = None) -> int | None:
+    """``value`` (an int or a numpy integer, not a bool) as an int >= 1; with
+    ``none_means``, None is allowed too and returned as is (the error says what it means:
+    ``"for every episode"``). Otherwise a ``ValueError`` naming ``name`` and the allowed
+    values."""
+    if value is None and none_means is not None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+        allowed = "an int >= 1" + (f", or None {none_means}" if none_means else "")
+        raise ValueError(f"{name}={value!r} is invalid; allowed: {allowed}")
+    return int(value)
