@@ -231,23 +231,35 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
                 if safe < 0.0:
                     safe = 0.0
                 nv[e] = tracked if tracked < safe else safe
-            # 4. the update, the new gaps, the sums
-            s1 = 0.0
-            s2 = 0.0
-            for i in range(N):
+            # 4. the update, the new gaps, the sums, in one pass: vehicle i's move gives
+            # the gap of vehicle i - 1, so the three running sums (each in plain order, as
+            # before) advance side by side instead of in two passes one after the other
+            vi = nv[0]
+            v[b, 0] = vi
+            x_prev = _wrap_position(x[b, 0] + vi * dt, L)
+            x[b, 0] = x_prev
+            s1 = 0.0 + vi  # as the sums began at 0 (the same bits, -0.0 included)
+            s2 = 0.0 + vi * vi
+            gsum = 0.0
+            hit = False
+            for i in range(1, N):
                 vi = nv[i]
                 v[b, i] = vi
-                x[b, i] = _wrap_position(x[b, i] + vi * dt, L)
+                xi = _wrap_position(x[b, i] + vi * dt, L)
+                x[b, i] = xi
                 s1 += vi
                 s2 += vi * vi
-            hit = False
-            gsum = 0.0
-            for i in range(N):
-                d = _wrap_gap(x[b, i + 1 if i + 1 < N else 0] - x[b, i], L) - vlen
-                g[i] = d
+                d = _wrap_gap(xi - x_prev, L) - vlen
+                g[i - 1] = d
                 gsum += d
                 if d <= 0.0:
                     hit = True
+                x_prev = xi
+            d = _wrap_gap(x[b, 0] - x_prev, L) - vlen
+            g[N - 1] = d
+            gsum += d
+            if d <= 0.0:
+                hit = True
             if warmup:
                 if hit:
                     collided[b] = True
