@@ -38,7 +38,8 @@ class SimulatedDriverPolicy:
         self._core = core
         self._index = index
         # the one driver it acts for, as an index and as a slice
-        self._act_index, self._act_slice = np.array([index], dtype=np.intp), slice(index, index + 1)
+        self._act_index = np.array([index], dtype=np.intp)
+        self._act_slice = slice(index, index + 1)
 
     @property
     def traits(self):
@@ -169,7 +170,8 @@ class CarpRingParallelEnv(ParallelEnv):
                           for j, d in enumerate(self.driver_agents)}
         self._one_ring = np.ones(1, dtype=bool)
         self._agent_set = frozenset(self.possible_agents)
-        self._advisor_set, self._driver_set = frozenset(self.advisors), frozenset(self.driver_agents)
+        self._advisor_set = frozenset(self.advisors)
+        self._driver_set = frozenset(self.driver_agents)
         self._commands = np.zeros((1, k))  # the drivers' commands of a step, written in place
         #: how a bad action's error names it (made once, not per step)
         self._action_names = {a: f"actions[{a!r}]" for a in self.possible_agents}
@@ -268,7 +270,7 @@ class CarpRingParallelEnv(ParallelEnv):
         (at its end), and for advisors ``advice_due``."""
         core = self.core
         t = core.t.item(0)
-        due = not core.done.item(0) and t % self.hold_steps == 0  # as _advice_due
+        due = self._advice_due()
         advice_now = core.advice[0].tolist()
         traits = core.traits[0]
         if terms is not None:

@@ -6,7 +6,6 @@ the space all raise ``ValueError`` naming the agent and the allowed values.
 
 from __future__ import annotations
 
-
 import numpy as np
 from gymnasium import spaces
 
