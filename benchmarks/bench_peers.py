@@ -10,7 +10,7 @@ the least disturbed), and every ratio divides two figures of the same run:
   simulated driver, the safety rule, the update and the running sums; numpy backend (the
   default and the reference) and the ``numba`` backend (a compiled hold, opt-in).
 * ``world/step``: ``RingCore.step`` one simulation step per call (what the PettingZoo view
-  asks for), numpy.
+  asks for) with the simulated drivers' commands, numpy and numba (a compiled step).
 * ``gymnasium`` / ``vector`` / ``pettingzoo``: the views over the same world, ratio to
   the world they wrap (same backend, same B). Each view and its world are built once,
   started at the same step with the same seeds, and timed in alternate windows
@@ -190,13 +190,13 @@ def world_and_view_calls(B: int, backend: str):
     return (lambda: core.run_hold(advice)), gym_view_call(B, backend)[1]
 
 
-def world_step_and_pettingzoo_calls():
+def world_step_and_pettingzoo_calls(backend: str = "numpy"):
     """One ``RingCore.step`` with the simulated drivers, and one step of the PettingZoo
     view with the simulated-driver policy object, on the same ring from step 0."""
-    core = RingCore(TIMING)
+    core = RingCore(TIMING, backend=backend)
     core.reset([0], [0])
     core.set_advice(np.full((1, 1), 8.0), np.ones(1, bool))
-    env = carp_bench.parallel_env(TIMING, hold_steps=HOLD)
+    env = carp_bench.parallel_env(TIMING, hold_steps=HOLD, backend=backend)
     obs = [env.reset(seed=0)[0]]
     driver = env.simulated_driver("driver_0")
 
@@ -432,10 +432,12 @@ def main() -> None:
         calls = 128 if backend == "numba" else 16  # holds per window: ~10 ms / ~0.1 s
         _, g, ratio = view_over_world(*world_and_view_calls(1, backend), calls, 5 * R, HOLD)
         view_row(f"Gymnasium view, {backend}", g, "ring-steps/s", ratio, "its world")
-    ws, pz, ratio = view_over_world(*world_step_and_pettingzoo_calls(), 800, 5 * R, 1)
-    row("world one step per call, numpy", ws, "ring-steps/s", libsumo, "libsumo")
-    view_row("PettingZoo view (one step per call), numpy", pz, "ring-steps/s", ratio,
-             "world/step")
+    for backend in ("numpy", "numba"):
+        ws, pz, ratio = view_over_world(*world_step_and_pettingzoo_calls(backend), 800,
+                                        5 * R, 1)
+        row(f"world one step per call, {backend}", ws, "ring-steps/s", libsumo, "libsumo")
+        view_row(f"PettingZoo view (one step per call), {backend}", pz, "ring-steps/s",
+                 ratio, "world/step")
 
     print("batches, vehicle-steps/s")
     for B in (64, 1024):

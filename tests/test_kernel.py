@@ -216,3 +216,38 @@ def test_noise_width_changes_no_number(backend):
             assert all(np.array_equal(a[n], b[n]) for n in a)
         assert [core.episode_metrics(b) for b in (0, 1)] == \
             [ref.episode_metrics(b) for b in (0, 1)]
+
+
+def test_pettingzoo_steps_on_numba_match_numpy():
+    # RingCore.step of every ring on a fused world is one compiled call with the given
+    # commands: the PettingZoo view's episode is the same as on numpy (trajectories and
+    # observations to the bit, rewards and metrics to rounding)
+    import carp_bench
+
+    sc = get_scenario("carp/Ring-v0").replace(id="test/PZKernel-v0", warmup_steps=100,
+                                               horizon_steps=400)
+    runs = {}
+    for backend in ("numpy", "numba"):
+        env = carp_bench.parallel_env(sc, hold_steps=50, num_advised=2, backend=backend,
+                                      reward="rp")
+        obs, infos = env.reset(seed=4)
+        drivers = {d: env.simulated_driver(d) for d in env.driver_agents}
+        rewards, speeds, h = [], [], 0
+        while env.agents:
+            actions = {d: drivers[d](obs[d]) for d in env.driver_agents}
+            if infos["advisor_0"]["advice_due"]:
+                actions.update({a: (7 + 3 * h + j) % 20 for j, a in enumerate(env.advisors)})
+                h += 1
+            obs, r, _, _, infos = env.step(actions)
+            rewards.append([r[a] for a in env.possible_agents])
+            speeds.append(env.core.world.speeds_mps.copy())
+        runs[backend] = (np.array(rewards), np.array(speeds), obs, infos)
+    (r0, v0, o0, i0), (r1, v1, o1, i1) = runs["numpy"], runs["numba"]
+    assert len(r0) == len(r1) == 400 and (v0 == v1).all()
+    assert all((o0[a] == o1[a]).all() for a in o0)
+    np.testing.assert_allclose(r1, r0, rtol=1e-12, atol=1e-12)
+    assert not np.allclose(r0[:, 0], r0[0, 0])  # the rewards move (the check has teeth)
+    for agent in ("advisor_0", "advisor_1"):
+        m0, m1 = i0[agent]["metrics"], i1[agent]["metrics"]
+        assert m1["cf"] == pytest.approx(m0["cf"], rel=1e-9)
+        assert m1["mu"] == pytest.approx(m0["mu"], rel=1e-9)

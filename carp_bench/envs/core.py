@@ -191,6 +191,7 @@ class RingCore:
             self.rec_advice = np.full((H, B, k), np.nan, dtype=np.float32)
         self.last_terms: dict[str, np.ndarray] = {}
         self._all_rings = np.ones(B, dtype=bool)
+        self._one_step = np.ones(B, dtype=np.int64)  # a fused step: one step for each ring
         self._update_action_term()
         self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
         self.observe_history = bool(observe_history)
@@ -432,13 +433,17 @@ class RingCore:
         """One simulation step of the rings ``active`` (default: all not done).
 
         ``commands`` ``(B, k)`` are the drivers' speed commands [m/s]. Returns the reward
-        terms ``(B, k)`` of this step.
+        terms ``(B, k)`` of this step. On a ``fused_hold`` world (numba) a step of every
+        ring is one compiled call (the kernel's step with these commands); otherwise, or
+        for some rings only, the numpy step.
         """
         if active is None:
             active = ~self.done
         else:
             active = active & ~self.done
         every = active.all()
+        if every and self._fused_hold:
+            return self._fused_step(commands)
         self._advance(active, ego_commands=commands, every=every)
         sc, w = self.scenario, self.world
         rows = slice(None) if every else np.flatnonzero(active)
@@ -466,6 +471,20 @@ class RingCore:
             "headway_term": headway_term + zero,
             "action_term": action_term,
         }
+        terms["rp"] = terms["speed_term"] + terms["headway_term"] + terms["action_term"]
+        terms["pc"] = terms["ego_speed"]
+        terms["reward"] = terms[self.reward]
+        self.last_terms = terms
+        self._show()
+        return terms
+
+    def _fused_step(self, commands: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`step` of every ring in one compiled call: the same trajectories as the
+        numpy step; the terms from the kernel's sums, which add over vehicles in plain
+        order (the last bits of the speed and headway terms may differ, as for holds)."""
+        commands = np.ascontiguousarray(commands, dtype=np.float64)  # one compiled version
+        means = run_fused_hold(self, self.advice, self._one_step, commands=commands)
+        terms = {name: means[name] for name in HOLD_TERMS if name != "reward"}
         terms["rp"] = terms["speed_term"] + terms["headway_term"] + terms["action_term"]
         terms["pc"] = terms["ego_speed"]
         terms["reward"] = terms[self.reward]

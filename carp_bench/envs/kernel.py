@@ -2,7 +2,10 @@
 
 :meth:`RingCore.run_hold <carp_bench.envs.core.RingCore.run_hold>` takes this path when
 its world declares ``fused_hold = True`` (the ``numba`` backend,
-:class:`carp_bench.world.numba_world.NumbaRingWorld`) and nothing per step is recorded.
+:class:`carp_bench.world.numba_world.NumbaRingWorld`) and nothing per step is recorded;
+so does :meth:`RingCore.step <carp_bench.envs.core.RingCore.step>` for a step of every
+ring, with the drivers' commands given (``commands``: the PettingZoo view's driver
+agents) instead of the simulated drivers'.
 Within one call, for each ring and each step of the hold, it does what the numpy path does
 with a dozen array calls: the simulated drivers' commands (from the float32 observation
 the PettingZoo view would hand out, with their advice memory and noise), IDM + noise for
@@ -125,10 +128,13 @@ def _idm_next(v, lead, gap, p, noise, quartic):
 def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice, prev_advice,
                  t, done, collided, horizon, noise, noise_t, noise_fresh, need_noise,
                  hist, drv_t, lag, offset, nstd, block, drv_fresh, need_drv,
-                 ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup, gaps_out, pc_out):
+                 ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup, gaps_out, pc_out,
+                 commands, external):
     # rings b0 <= b < b1 only (each ring's arrays are its own: two calls on disjoint
     # ranges may run at once, in two threads);
-    # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched.
+    # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched;
+    # external: the advised vehicles follow ``commands`` (B, k) [m/s], given by the caller
+    # (RingCore.step: the PettingZoo view's driver agents), and the simulated drivers rest.
     # q: L, veh_len, dt, accel_std, v_max, inv_vmax, inv_hmax, h_max, ego_decel_dt,
     #    ego_accel_dt, neg_btau, btau2, two_b, margin, hard_gap, w_speed, neg_wh_over_n,
     #    w_action, reward_rp
@@ -146,6 +152,7 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
     g = np.empty(N)
     nv = np.empty(N)
     cmd = np.empty(k)
+    simulated = 0 if warmup or external else k  # the simulated drivers that act
     for b in range(b0, b1):
         for i in range(N):
             d = _wrap_gap(x[b, i + 1 if i + 1 < N else 0] - x[b, i], L) - vlen
@@ -159,7 +166,7 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
             if noise_t[b] % W == 0 and not noise_fresh[b]:
                 need_noise[b] = True
                 stop = True
-            for j in range(0 if warmup else k):
+            for j in range(simulated):
                 di = b * k + j
                 if drv_t[di] % WD == 0 and not drv_fresh[di]:
                     need_drv[di] = True
@@ -170,7 +177,10 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
             if noise_t[b] % W == 0:
                 noise_fresh[b] = False
             # 1. the drivers' commands, from what they saw before this step
-            for j in range(0 if warmup else k):
+            if external:
+                for j in range(k):
+                    cmd[j] = commands[b, j]
+            for j in range(simulated):
                 di = b * k + j
                 e = ego_idx[b, j]
                 le = e + 1 if e + 1 < N else 0
@@ -348,12 +358,14 @@ def _params(core) -> tuple[np.ndarray, np.ndarray]:
 
 
 def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
-                   warmup: bool = False) -> dict | None:
+                   warmup: bool = False, commands: np.ndarray | None = None) -> dict | None:
     """Run ``steps[b]`` steps of ``core``'s rings in compiled code; the advice of the hold
     is already set (``advice_before``: what was in force before it, which the drivers see
     at the hold's first step). Returns the mean of each reward term over the hold
     ``(B, k)``, as :meth:`RingCore.run_hold` does. With ``warmup`` the steps are warm-up
-    steps (every vehicle on IDM, nothing scored) and it returns None.
+    steps (every vehicle on IDM, nothing scored) and it returns None. With ``commands``
+    ``(B, k)`` [m/s] the advised vehicles follow them instead of the simulated drivers
+    (one step, for :meth:`RingCore.step`).
 
     With ``core.threads`` > 1 and enough work (:data:`MIN_THREADED_STEPS`), the rings are
     split into contiguous ranges of about equal steps, each run (kernel and its rings'
@@ -371,6 +383,7 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
             "need_drv": np.zeros(B * k, dtype=bool),
             "sums": np.zeros((5, B, k)),
             "taken": np.zeros(B, dtype=np.int64),
+            "no_commands": np.zeros((B, k)),
         }
     idm, q = cache["params"]
     sums, taken = cache["sums"], cache["taken"]
@@ -389,7 +402,8 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
             need_noise, drv._history, drv._t, drv.lag_steps, drv.offset_mps,
             drv.noise_std_mps, drv._block, drv_fresh, need_drv,
             acc.ego_speed_log, acc._sum_v, acc._sum_v2, acc._sum_spread, sums,
-            idm, q, warmup, gaps, pc)
+            idm, q, warmup, gaps, pc,
+            cache["no_commands"] if commands is None else commands, commands is not None)
 
     def run(b0: int, b1: int) -> None:
         # rings [b0, b1): the kernel until every ring is through, drawing each blocked
