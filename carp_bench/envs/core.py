@@ -465,18 +465,12 @@ class RingCore:
         headway_term = (-self.weights.headway / N) * gaps.sum(axis=1)[:, None]
         action_term = self._action_term.copy()  # changes only when advice is given
         zero = 0.0 * ego_v  # (B, k): the ring terms broadcast to every advised vehicle
-        terms = {
+        return self._step_terms({
             "ego_speed": ego_v,
             "speed_term": speed_term + zero,
             "headway_term": headway_term + zero,
             "action_term": action_term,
-        }
-        terms["rp"] = terms["speed_term"] + terms["headway_term"] + terms["action_term"]
-        terms["pc"] = terms["ego_speed"]
-        terms["reward"] = terms[self.reward]
-        self.last_terms = terms
-        self._show()
-        return terms
+        })
 
     def _fused_step(self, commands: np.ndarray) -> dict[str, np.ndarray]:
         """:meth:`step` of every ring in one compiled call: the same trajectories as the
@@ -484,7 +478,11 @@ class RingCore:
         order (the last bits of the speed and headway terms may differ, as for holds)."""
         commands = np.ascontiguousarray(commands, dtype=np.float64)  # one compiled version
         means = run_fused_hold(self, self.advice, self._one_step, commands=commands)
-        terms = {name: means[name] for name in HOLD_TERMS if name != "reward"}
+        return self._step_terms({name: means[name] for name in HOLD_TERMS if name != "reward"})
+
+    def _step_terms(self, terms: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """A step's ``ego_speed``, ``speed_term``, ``headway_term`` and ``action_term``
+        completed with ``rp``, ``pc`` and ``reward``; kept as ``last_terms``, the GUI shown."""
         terms["rp"] = terms["speed_term"] + terms["headway_term"] + terms["action_term"]
         terms["pc"] = terms["ego_speed"]
         terms["reward"] = terms[self.reward]
