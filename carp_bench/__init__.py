@@ -11,7 +11,8 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from carp_bench.scenarios import Scenario, get_scenario, register_scenario, scenario_ids
+from carp_bench.scenarios import (Scenario, get_scenario, on_register, register_scenario,
+                                  scenario_ids)
 from carp_bench.behaviour.driver import DriverTraits, TraitDistribution
 from carp_bench.envs.carp_ring_v0 import advisors_parallel_env, env, parallel_env, raw_env
 from carp_bench.baselines import load_builtin_policies
@@ -33,13 +34,10 @@ __all__ = [
 ]
 
 
-def register_gym_envs() -> None:
-    """Register a Gymnasium id for every registered scenario (idempotent)."""
+def _register_gym_env(scenario_id: str) -> None:
     import gymnasium
 
-    for scenario_id in scenario_ids():
-        if scenario_id in gymnasium.registry:
-            continue
+    if scenario_id not in gymnasium.registry:
         gymnasium.register(
             id=scenario_id,
             entry_point="carp_bench.envs.gym_env:RingAdvisorEnv",
@@ -48,4 +46,12 @@ def register_gym_envs() -> None:
         )
 
 
+def register_gym_envs() -> None:
+    """Register a Gymnasium id for every registered scenario (idempotent). Scenarios
+    registered after ``import carp_bench`` get theirs as they are registered."""
+    for scenario_id in scenario_ids():
+        _register_gym_env(scenario_id)
+
+
 register_gym_envs()
+on_register(lambda scenario: _register_gym_env(scenario.id))

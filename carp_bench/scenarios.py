@@ -37,6 +37,7 @@ __all__ = [
     "LaneChangeParams",
     "Scenario",
     "register_scenario",
+    "on_register",
     "get_scenario",
     "scenario_ids",
     "USAGE_FIELDS",
@@ -283,13 +284,26 @@ class Scenario:
 _REGISTRY: dict[str, Scenario] = {}
 
 
+#: Called with every scenario :func:`register_scenario` adds from then on
+#: (``carp_bench`` adds the one that gives the scenario its Gymnasium id).
+_ON_REGISTER: list = []
+
+
+def on_register(callback) -> None:
+    """Call ``callback(scenario)`` for each scenario registered from now on."""
+    _ON_REGISTER.append(callback)
+
+
 def register_scenario(scenario: Scenario, *, overwrite: bool = False) -> Scenario:
-    """Add ``scenario`` to the registry under ``scenario.id``."""
+    """Add ``scenario`` to the registry under ``scenario.id`` (and, once ``carp_bench`` is
+    imported, as a Gymnasium id: ``gymnasium.make(scenario.id)``)."""
     if not isinstance(scenario, Scenario):
         raise TypeError(f"scenario must be a Scenario, got {type(scenario).__name__}")
     if scenario.id in _REGISTRY and not overwrite:
         raise ValueError(f"scenario {scenario.id!r} is already registered")
     _REGISTRY[scenario.id] = scenario
+    for callback in _ON_REGISTER:
+        callback(scenario)
     return scenario
 
 

@@ -62,6 +62,10 @@ def test_a_scenario_is_one_Scenario_and_a_board_one_protocol_file(registries, tm
     env = gym.make("carp/Ring-v0", scenario=TOY_ID)
     obs, info = env.reset(seed=1)
     assert env.unwrapped.core.world.positions_m.shape == (1, 10) and obs.shape == (3,)
+    own = gym.make(TOY_ID)  # and it is a Gymnasium id of its own, from that line on
+    own.reset(seed=1)
+    assert own.unwrapped.scenario.id == TOY_ID
+    assert own.unwrapped.core.world.positions_m.shape == (1, 10)
     assert make_policy("osl", get_scenario(TOY_ID), 50).speed_mps == 5.0  # its OSL speed
 
     # No board until its protocol file is known.
