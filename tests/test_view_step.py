@@ -78,3 +78,30 @@ def test_vector_env_step_infos_follow_resets(backend):
         env.advise(np.array([np.nan, 40.0, 1.0]))
     with pytest.raises(ValueError, match="shape"):
         env.step(np.array([1, 2]))
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_vector_env_fast_step_infos_equal_the_batched_per_env_infos(backend):
+    # the usual step builds its infos from the arrays at once; they must be exactly what
+    # batching every env's info the generic way gives (keys, values, dtypes, masks)
+    env = RingAdvisorVectorEnv(3, SHORT, hold_steps=50, backend=backend)
+    env.reset(seed=3)
+    advice = np.array([4.0, 9.0, 12.0])
+    terms = env.core.run_hold(advice[:, None])
+    fast = env._step_infos(terms, advice)
+    slow = env._batch_infos([env._info(b, terms, float(advice[b])) for b in range(3)])
+
+    def flat(d, prefix=""):
+        for key, value in d.items():
+            if isinstance(value, dict):
+                yield from flat(value, prefix + key + ".")
+            else:
+                yield prefix + key, value
+
+    fast, slow = dict(flat(fast)), dict(flat(slow))
+    assert fast.keys() == slow.keys()
+    for key in slow:
+        assert fast[key].dtype == slow[key].dtype, key
+        assert fast[key].tolist() == slow[key].tolist(), key
+    fast["_seed"][0] = False  # one mask written: the others keep their values
+    assert fast["_traits"].all() and fast["reward_terms._ego_speed"].all()
