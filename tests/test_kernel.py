@@ -251,3 +251,18 @@ def test_pettingzoo_steps_on_numba_match_numpy():
         m0, m1 = i0[agent]["metrics"], i1[agent]["metrics"]
         assert m1["cf"] == pytest.approx(m0["cf"], rel=1e-9)
         assert m1["mu"] == pytest.approx(m0["mu"], rel=1e-9)
+
+
+def test_a_fused_step_takes_the_commands_the_numpy_step_takes():
+    # (1, 1) broadcasts to every ring, as in the numpy step; a shape that does not
+    # broadcast is refused (the kernel would read past the array)
+    cores = {}
+    for backend in ("numpy", "numba"):
+        core = cores[backend] = RingCore("carp/Ring-v0", batch_size=2, backend=backend)
+        core.reset([0, 1], [0, 1])
+        core.set_advice(np.full((2, 1), 8.0), np.ones(2, dtype=bool))
+        for _ in range(5):
+            core.step(np.full((1, 1), 8.0))
+    assert (cores["numpy"].world.speeds_mps == cores["numba"].world.speeds_mps).all()
+    with pytest.raises(ValueError, match=r"commands has shape \(3, 1\); allowed: \(2, 1\)"):
+        cores["numba"].step(np.full((3, 1), 8.0))

@@ -476,7 +476,15 @@ class RingCore:
         """:meth:`step` of every ring in one compiled call: the same trajectories as the
         numpy step; the terms from the kernel's sums, which add over vehicles in plain
         order (the last bits of the speed and headway terms may differ, as for holds)."""
-        commands = np.ascontiguousarray(commands, dtype=np.float64)  # one compiled version
+        shape = self.advice.shape  # (rings, advised vehicles): the kernel reads it unchecked
+        if not (type(commands) is np.ndarray and commands.shape == shape
+                and commands.dtype == np.float64 and commands.flags.c_contiguous):
+            try:  # broadcast as the numpy step does; one dtype and layout, one compiled version
+                commands = np.ascontiguousarray(np.broadcast_to(commands, shape),
+                                                dtype=np.float64)
+            except ValueError:
+                raise ValueError(f"commands has shape {np.shape(commands)}; allowed: {shape} "
+                                 "(rings, advised vehicles) or one that broadcasts to it") from None
         means = run_fused_hold(self, self.advice, self._one_step, commands=commands)
         return self._step_terms({name: means[name] for name in HOLD_TERMS if name != "reward"})
 
