@@ -42,8 +42,7 @@ import numpy as np
 from carp_bench.behaviour.safety import HARD_MIN_GAP_M
 from carp_bench.validation import positive_int
 
-__all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges",
-           "THREADS_ENV"]
+__all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges", "THREADS_ENV"]
 
 
 #: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
