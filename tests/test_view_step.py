@@ -1,4 +1,4 @@
-"""The Gymnasium views' step path: what is built once per reset (the traits' info dict
+"""The views' step path: what is built once per reset (the traits' info dict
 and columns) and what each step hands out (a new observation, new info dicts)."""
 
 import numpy as np
@@ -105,3 +105,36 @@ def test_vector_env_fast_step_infos_equal_the_batched_per_env_infos(backend):
         assert fast[key].tolist() == slow[key].tolist(), key
     fast["_seed"][0] = False  # one mask written: the others keep their values
     assert fast["_traits"].all() and fast["reward_terms._ego_speed"].all()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_pettingzoo_step_infos_follow_resets_and_hand_out_new_dicts(backend):
+    # the view keeps the traits' dicts per episode and the next step's advice_due between
+    # steps; what it hands out must still be new each step and follow every reset
+    from carp_bench.envs.parallel import CarpRingParallelEnv
+
+    env = CarpRingParallelEnv(SHORT, hold_steps=50, num_advised=2, backend=backend)
+    obs, infos = env.reset(seed=1)
+    drivers = {d: env.simulated_driver(d) for d in env.driver_agents}
+    assert list(obs) == env.possible_agents  # advisors, then drivers
+    seen = []
+    for episode_seed in (1, 2):
+        expected = [t.as_dict() for t in env.core.traits[0]]
+        seen.append(expected)
+        for step in range(120):
+            assert infos["advisor_1"]["advice_due"] == (step % 50 == 0)
+            actions = {d: drivers[d](obs[d]) for d in env.driver_agents}
+            actions.update({a: 7 for a in env.advisors} if step % 50 == 0 else {})
+            previous = infos
+            obs, rewards, _, _, infos = env.step(actions)
+            for j in range(2):
+                for agent in (f"advisor_{j}", f"driver_{j}"):
+                    assert infos[agent]["traits"] == expected[j]
+                    assert infos[agent]["horizon_step"] == step + 1
+                    assert infos[agent]["reward_terms"]["ego_speed"] == rewards[agent]
+                assert infos[f"advisor_{j}"]["traits"] is not previous[f"advisor_{j}"]["traits"]
+                np.testing.assert_array_equal(obs[f"advisor_{j}"], obs[f"driver_{j}"][:3])
+            infos["advisor_0"]["traits"]["offset_mps"] = 99.0  # the caller's to change
+        obs, infos = env.reset(seed=episode_seed + 10)  # mid-hold: the next step is due again
+        assert infos["advisor_0"]["advice_due"] and infos["advisor_0"]["horizon_step"] == 0
+    assert seen[0] != seen[1]  # the second episode's traits differ: the cache followed

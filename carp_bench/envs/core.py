@@ -205,6 +205,7 @@ class RingCore:
         self._live = bool(gui) and type(self.world).frame_shape is not None
         #: how many times :meth:`reset` has run (views rebuild what depends on traits)
         self.resets = 0
+        self._trait_dicts: tuple = (None, {})  # (resets when made, ring -> its dicts)
 
     # ------------------------------------------------------------------ reset
     def reset(self, rings, seeds, driver_traits=None, record_warmup: bool = False,
@@ -339,6 +340,17 @@ class RingCore:
         """Steps until the next hold boundary or the horizon end ``(B,)``."""
         to_boundary = self.hold_steps - self.t % self.hold_steps
         return np.minimum(to_boundary, self.scenario.horizon_steps - self.t)
+
+    def trait_dicts(self, ring: int) -> list[dict]:
+        """Ring ``ring``'s drivers' traits as dicts (``DriverTraits.as_dict``), made once per
+        reset: what the views put in every info. Shared: a view copies them per step."""
+        made, rings = self._trait_dicts
+        if made != self.resets:
+            made, rings = self._trait_dicts = (self.resets, {})
+        dicts = rings.get(ring)
+        if dicts is None:
+            dicts = rings[ring] = [t.as_dict() for t in self.traits[ring]]
+        return dicts
 
     def advisor_obs_with_traits(self) -> np.ndarray:
         """:meth:`advisor_obs` plus each driver's normalised traits ``(B, k, 5)`` (TA-RP)."""

@@ -38,7 +38,6 @@ class _AdvisorView:
                                                            self.core.history_steps)
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
-        self._traits_dicts: dict[int, tuple] = {}  # ring -> (its traits, their as_dict())
 
     def _frame(self, b: int) -> np.ndarray:
         """Ring ``b``'s picture (:meth:`~carp_bench.envs.core.RingCore.frame`)."""
@@ -50,13 +49,9 @@ class _AdvisorView:
         return self.core.observation(self.observe_traits)[ring, 0].astype(np.float32)
 
     def _traits_info(self, b: int) -> dict:
-        """``info["traits"]`` of ring ``b``: a new dict each call, made from one built when
-        the ring's traits last changed (at a reset)."""
-        traits = self.core.traits[b][0]
-        cached = self._traits_dicts.get(b)
-        if cached is None or cached[0] is not traits:
-            cached = self._traits_dicts[b] = (traits, traits.as_dict())
-        return dict(cached[1])
+        """``info["traits"]`` of ring ``b``: a new dict each call, copied from the one the
+        core made at the ring's last reset (:meth:`RingCore.trait_dicts`)."""
+        return dict(self.core.trait_dicts(b)[0])
 
     def _info(self, b: int, terms: dict | None, advice: float | None) -> dict:
         core = self.core

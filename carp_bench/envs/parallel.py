@@ -172,6 +172,10 @@ class CarpRingParallelEnv(ParallelEnv):
         self._agent_set = frozenset(self.possible_agents)
         self._advisor_set = frozenset(self.advisors)
         self._driver_set = frozenset(self.driver_agents)
+        self._advisor_rows = list(enumerate(self.advisors))  # (row of the arrays, agent)
+        self._driver_rows = list(enumerate(self.driver_agents))
+        self._pairs = list(enumerate(zip(self.advisors, self.driver_agents)))
+        self._due = False  # is advice due at the next step (set by every _infos)
         self._commands = np.zeros((1, k))  # the drivers' commands of a step, written in place
         #: how a bad action's error names it (made once, not per step)
         self._action_names = {a: f"actions[{a!r}]" for a in self.possible_agents}
@@ -214,7 +218,7 @@ class CarpRingParallelEnv(ParallelEnv):
     def step(self, actions: dict):
         check_action_dict(actions, self.possible_agents, self.agents, self._agent_set)
         core = self.core
-        due = self._advice_due()
+        due = self._due
         keys = actions.keys()
         if due:
             if not keys >= self._advisor_set:
@@ -228,7 +232,7 @@ class CarpRingParallelEnv(ParallelEnv):
             raise ValueError(f"actions lack {missing}; drivers act every step (use "
                              "env.simulated_driver(agent) for the simulated driver)")
         names, commands = self._action_names, self._commands  # RingCore.step keeps no reference
-        for j, d in enumerate(self.driver_agents):
+        for j, d in self._driver_rows:
             commands[0, j] = decode_driver_action(actions[d], self.scenario, names[d])
         if due:
             core.set_advice(advice, self._one_ring)
@@ -249,39 +253,41 @@ class CarpRingParallelEnv(ParallelEnv):
         return observations, rewards, terminations, truncations, infos
 
     # -------------------------------------------------------------- helpers
-    def _advice_due(self) -> bool:
-        """``core.advice_due()[0]``, without arrays: does the next step start a hold?"""
-        core = self.core
-        return not core.done.item(0) and core.t.item(0) % self.hold_steps == 0
-
     def _observations(self) -> dict:
         core = self.core
         pc = core.advisor_obs()
         adv = core.observation(self.observe_traits)[0].astype(np.float32)
         drv = core.driver_obs(pc, np.float32)[0]
         # rows of two arrays made for this step alone: no later step writes into them
-        return dict(zip(self.possible_agents, [*adv, *drv]))
-
-    _TERM_NAMES = ("ego_speed", "speed_term", "headway_term", "action_term")
+        # (indexed, not iterated: an array's iterator costs more than the rows)
+        observations = {agent: adv[j] for j, agent in self._advisor_rows}
+        for j, agent in self._driver_rows:
+            observations[agent] = drv[j]
+        return observations
 
     def _infos(self, terms, metrics=None) -> dict:
         """Each agent's info after a reset (``terms`` None) or a step: the advice in force,
         the horizon step, the traits, the step's reward terms, the episode's ``metrics``
-        (at its end), and for advisors ``advice_due``."""
+        (at its end), and for advisors ``advice_due`` (kept as ``_due``: the next step's)."""
         core = self.core
         t = core.t.item(0)
-        due = self._advice_due()
+        # core.advice_due()[0] without arrays: does the next step start a hold?
+        due = self._due = not core.done.item(0) and t % self.hold_steps == 0
         advice_now = core.advice[0].tolist()
-        traits = core.traits[0]
+        traits = core.trait_dicts(0)  # made once per reset; copied below
         if terms is not None:
-            rows = [terms[name][0].tolist() for name in self._TERM_NAMES]
+            ego, speed, headway, action = (terms["ego_speed"][0].tolist(),
+                                           terms["speed_term"][0].tolist(),
+                                           terms["headway_term"][0].tolist(),
+                                           terms["action_term"][0].tolist())
         infos = {}
-        for j, (advisor, driver) in enumerate(zip(self.advisors, self.driver_agents)):
+        for j, (advisor, driver) in self._pairs:
             advice = advice_now[j]
             base = {"advice_mps": None if advice != advice else advice,
-                    "horizon_step": t, "traits": traits[j].as_dict()}
+                    "horizon_step": t, "traits": dict(traits[j])}
             if terms is not None:
-                base["reward_terms"] = dict(zip(self._TERM_NAMES, [row[j] for row in rows]))
+                base["reward_terms"] = {"ego_speed": ego[j], "speed_term": speed[j],
+                                        "headway_term": headway[j], "action_term": action[j]}
             if metrics is not None:
                 base["metrics"] = metrics[j]
             infos[advisor] = dict(base, advice_due=due)
