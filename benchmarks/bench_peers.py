@@ -191,19 +191,25 @@ def world_and_view_calls(B: int, backend: str):
 
 
 def world_step_and_pettingzoo_calls(backend: str = "numpy"):
-    """One ``RingCore.step`` with the simulated drivers, and one step of the PettingZoo
-    view with the simulated-driver policy object, on the same ring from step 0."""
-    core = RingCore(TIMING, backend=backend)
+    """One ``RingCore.step`` with the simulated drivers (advice set at each hold boundary,
+    as the view's advisor gives it), and one step of the PettingZoo view with the
+    simulated-driver policy object, on the same ring from step 0."""
+    core = RingCore(TIMING, hold_steps=HOLD, backend=backend)
     core.reset([0], [0])
-    core.set_advice(np.full((1, 1), 8.0), np.ones(1, bool))
+    advice, ring = np.full((1, 1), 8.0), np.ones(1, bool)
     env = carp_bench.parallel_env(TIMING, hold_steps=HOLD, backend=backend)
     obs = [env.reset(seed=0)[0]]
     driver = env.simulated_driver("driver_0")
 
+    def world():
+        if core.t.item(0) % HOLD == 0:
+            core.set_advice(advice, ring)
+        core.step(core.simulated_commands())
+
     def view():
         obs[0] = env.step({"advisor_0": 8, "driver_0": driver(obs[0]["driver_0"])})[0]
 
-    return (lambda: core.step(core.simulated_commands())), view
+    return world, view
 
 
 def episode_time(backend: str = "numpy") -> float:
