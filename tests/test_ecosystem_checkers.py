@@ -42,10 +42,11 @@ def _runnable_backends() -> list[str]:
 
 
 BACKENDS = _runnable_backends()
-# every scenario on every backend here that can simulate its lanes
-CASES = [(s, b) for s in scenario_ids() for b in BACKENDS
-         if b in scenario_backends(s)]
-IDS = [f"{s}-{b}" for s, b in CASES]
+# every scenario on every backend here that can simulate its lanes; the TraCI cases are
+# marked slow (a socket round trip to a SUMO process per call: integration tests, still
+# run by the whole suite and CI)
+CASES = [pytest.param(s, b, id=f"{s}-{b}", marks=[pytest.mark.slow] if b == "traci" else [])
+         for s in scenario_ids() for b in BACKENDS if b in scenario_backends(s)]
 
 
 #: the hold length the checkers run with: episodes of three holds, as with δ = 50 and a
@@ -157,7 +158,7 @@ def _skip_two_at_once(backend: str) -> None:
                     "open; the same SUMO world is checked with backend='traci'")
 
 
-@pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
+@pytest.mark.parametrize("scenario_id,backend", CASES)
 def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display):
     _skip_two_at_once(backend)
     _needs_display(backend, display)
@@ -170,7 +171,7 @@ def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, displa
     env.close()
 
 
-@pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
+@pytest.mark.parametrize("scenario_id,backend", CASES)
 def test_pettingzoo_checkers(scenario_id, backend, display):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD)
     env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
@@ -189,7 +190,7 @@ def _advisors_aec(**kwargs):
     return parallel_to_aec(carp_bench.advisors_parallel_env(**kwargs))
 
 
-@pytest.mark.parametrize("scenario_id,backend", CASES, ids=IDS)
+@pytest.mark.parametrize("scenario_id,backend", CASES)
 def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD, num_advised=2)
     aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
