@@ -410,17 +410,15 @@ def main() -> None:
 
     print(f"carp/Ring-v0: {N} vehicles on {RING.ring_length_m} m; hold {HOLD} steps; "
           f"best of {R}; one run, one machine ({os.cpu_count()} cores)")
-    rows: list[tuple[str, float, str]] = []
 
     def row(name: str, value: float, unit: str, ref: float | None = None, ref_name: str = ""):
         ratio = f"{value / ref:8.2f}x {ref_name}" if ref else ""
         print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio}")
-        rows.append((name, value, ratio))
 
     def view_row(name: str, value: float, unit: str, ratio: float, ref_name: str):
         # a view's rate (its best window) and its median window-pair ratio to its world
-        print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio:8.2f}x {ref_name} (paired)")
-        rows.append((name, value, f"{ratio:.2f}x"))
+        # (three decimals: the targets' lines are at 0.85 and 0.95)
+        print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio:8.3f}x {ref_name} (paired)")
 
     print("one ring (B = 1), ring-steps/s")
     libsumo, kernel1 = paired(lambda: sumo_world("sumo", s), lambda: bare_kernel(1, s), R)
