@@ -59,7 +59,11 @@ class _AdvisorView:
         info = {"traits": self._traits_info(b), "seed": core.seeds.item(b),
                 "hold_steps": self.hold_steps, "horizon_step": t}
         if terms is not None:
-            info["reward_terms"] = {k: v.item(b, 0) for k, v in terms.items() if k != "reward"}
+            # the four terms by name (a literal, not a loop over ``terms``: a per-hold cost)
+            info["reward_terms"] = {"ego_speed": terms["ego_speed"].item(b, 0),
+                                    "speed_term": terms["speed_term"].item(b, 0),
+                                    "headway_term": terms["headway_term"].item(b, 0),
+                                    "action_term": terms["action_term"].item(b, 0)}
             info["advice_mps"] = advice
         if core.done.item(b) and t > 0 or core.collided.item(b):  # Python bools, no numpy scalars
             info["metrics"] = core.episode_metrics(b)[0]
