@@ -191,9 +191,9 @@ def world_and_view_calls(B: int, backend: str):
 
 
 def world_step_and_pettingzoo_calls(backend: str = "numpy"):
-    """One ``RingCore.step`` with the simulated drivers (advice set at each hold boundary,
-    as the view's advisor gives it), and one step of the PettingZoo view with the
-    simulated-driver policy object, on the same ring from step 0."""
+    """(world, view, env): one ``RingCore.step`` with the simulated drivers (advice set at
+    each hold boundary, as the view's advisor gives it), one step of the PettingZoo view
+    ``env`` with the simulated-driver policy object, on the same ring from step 0."""
     core = RingCore(TIMING, hold_steps=HOLD, backend=backend)
     core.reset([0], [0])
     advice, ring = np.full((1, 1), 8.0), np.ones(1, bool)
@@ -209,7 +209,7 @@ def world_step_and_pettingzoo_calls(backend: str = "numpy"):
     def view():
         obs[0] = env.step({"advisor_0": 8, "driver_0": driver(obs[0]["driver_0"])})[0]
 
-    return world, view
+    return world, view, env
 
 
 def episode_time(backend: str = "numpy") -> float:
@@ -437,7 +437,7 @@ def main() -> None:
         _, g, ratio = view_over_world(*world_and_view_calls(1, backend), calls, 5 * R, HOLD)
         view_row(f"Gymnasium view, {backend}", g, "ring-steps/s", ratio, "its world")
     for backend in ("numpy", "numba"):
-        ws, pz, ratio = view_over_world(*world_step_and_pettingzoo_calls(backend), 800,
+        ws, pz, ratio = view_over_world(*world_step_and_pettingzoo_calls(backend)[:2], 800,
                                         5 * R, 1)
         row(f"world one step per call, {backend}", ws, "ring-steps/s", libsumo, "libsumo")
         view_row(f"PettingZoo view (one step per call), {backend}", pz, "ring-steps/s",

@@ -30,9 +30,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_peers import HOLD, TIMING  # noqa: E402  (the same timing ring)
+from bench_peers import HOLD, TIMING, world_step_and_pettingzoo_calls  # noqa: E402
 
-import carp_bench  # noqa: E402
 from carp_bench.envs import kernel  # noqa: E402
 from carp_bench.envs.core import RingCore  # noqa: E402
 from carp_bench.envs.gym_env import RingAdvisorEnv  # noqa: E402
@@ -78,19 +77,11 @@ def gymnasium(rounds: int, calls: int) -> None:
 
 
 def pettingzoo(rounds: int, calls: int) -> None:
-    world = RingCore(TIMING)
-    world.reset([0], [0])
-    world.set_advice(np.full((1, 1), 8.0), np.ones(1, bool))
-    env = carp_bench.parallel_env(TIMING, hold_steps=HOLD)
-    obs = [env.reset(seed=0)[0]]
+    world, view, env = world_step_and_pettingzoo_calls()  # bench_peers' pair
+    t = best({"world": world, "view": view}, rounds, calls)
     driver = env.simulated_driver("driver_0")
-
-    def view():
-        obs[0] = env.step({"advisor_0": 8, "driver_0": driver(obs[0]["driver_0"])})[0]
-
-    t = best({"world": lambda: world.step(world.simulated_commands()), "view": view},
-             rounds, calls)
-    actions = {"advisor_0": 8, "driver_0": driver(obs[0]["driver_0"])}
+    obs = env._observations()
+    actions = {"advisor_0": 8, "driver_0": driver(obs["driver_0"])}
     terms = env.core.last_terms
 
     def checks():
@@ -99,7 +90,7 @@ def pettingzoo(rounds: int, calls: int) -> None:
 
     # (the observations include the drivers' observation, which the world's loop makes too)
     parts = best({"checks + decode": checks, "observations (with the drivers')": env._observations,
-                  "infos": lambda: env._infos(terms, False)}, rounds, calls * 10)
+                  "infos": lambda: env._infos(terms)}, rounds, calls * 10)
     report("PettingZoo view, numpy (one step per step)", t, parts)
 
 
