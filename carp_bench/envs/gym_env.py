@@ -287,18 +287,17 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         return (self._observe(), reward.astype(np.float64), terminated, truncated,
                 self._batch_infos(infos))
 
-    _TRAIT_KEYS = ("reaction_time_s", "offset_mps", "instruction_noise_std_mps")
-
     def _trait_columns(self) -> dict:
         """Each trait of every env's driver ``(num_envs,)``, built again only after a reset
-        (``RingCore.resets`` counts them); the caller copies the arrays."""
+        (``RingCore.resets`` counts them) from the core's traits dicts (the ones every
+        info copies, :meth:`RingCore.trait_dicts`); the caller copies the arrays."""
         core = self.core
         cached = getattr(self, "_trait_cache", None)
         if cached is None or cached[0] != core.resets:
-            first = [ring[0] for ring in core.traits]
+            first = [core.trait_dicts(b)[0] for b in range(self.num_envs)]
             columns = {}
-            for key in self._TRAIT_KEYS:
-                values = [getattr(t, key) for t in first]
+            for key in first[0]:
+                values = [d[key] for d in first]
                 columns[key] = np.array(values, dtype=type(values[0]))
             cached = self._trait_cache = (core.resets, columns)
         return cached[1]
