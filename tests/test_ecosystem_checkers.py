@@ -158,6 +158,13 @@ def _skip_two_at_once(backend: str) -> None:
                     "open; the same SUMO world is checked with backend='traci'")
 
 
+def _one_env_checkers_ran_on_libsumo(backend: str) -> bool:
+    """On "traci", the checkers of one env at a time already ran on "sumo" when libsumo is
+    here: the same SUMO world and env code (tests/test_sumo.py holds the two backends to
+    the same episodes), so TraCI runs only the checkers that keep two envs open."""
+    return backend == "traci" and "sumo" in BACKENDS
+
+
 @pytest.mark.parametrize("scenario_id,backend", CASES)
 def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display):
     _skip_two_at_once(backend)
@@ -176,11 +183,12 @@ def test_pettingzoo_checkers(scenario_id, backend, display):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD)
     env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
                                                                      backend, **kw)
-    api_test(env(), num_cycles=60)
-    parallel_api_test(parallel(), num_cycles=60)
-    max_cycles_test(types.SimpleNamespace(env=env, parallel_env=parallel))
-    _needs_display(backend, display)
-    render_test(env)
+    if not _one_env_checkers_ran_on_libsumo(backend):
+        api_test(env(), num_cycles=60)
+        parallel_api_test(parallel(), num_cycles=60)
+        max_cycles_test(types.SimpleNamespace(env=env, parallel_env=parallel))
+        _needs_display(backend, display)
+        render_test(env)
     _skip_two_at_once(backend)
     seed_test(env, num_cycles=20)
     parallel_seed_test(parallel)
@@ -195,17 +203,18 @@ def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display)
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD, num_advised=2)
     aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
                      _env_fn(carp_bench.advisors_parallel_env, backend, **kw))
-    api_test(aec(), num_cycles=10)
-    parallel_api_test(parallel(), num_cycles=10)
-    env = parallel(max_cycles=2)
-    env.reset(seed=0)
-    for cycle in (1, 2):
-        _, _, term, trunc, infos = env.step({a: 8 for a in env.agents})
-    assert all(trunc.values()) and not any(term.values()) and env.agents == []
-    assert infos["advisor_0"]["metrics"]["steps"] == 2 * HOLD  # two holds
-    env.close()
-    _needs_display(backend, display)
-    render_test(aec)
+    if not _one_env_checkers_ran_on_libsumo(backend):
+        api_test(aec(), num_cycles=10)
+        parallel_api_test(parallel(), num_cycles=10)
+        env = parallel(max_cycles=2)
+        env.reset(seed=0)
+        for cycle in (1, 2):
+            _, _, term, trunc, infos = env.step({a: 8 for a in env.agents})
+        assert all(trunc.values()) and not any(term.values()) and env.agents == []
+        assert infos["advisor_0"]["metrics"]["steps"] == 2 * HOLD  # two holds
+        env.close()
+        _needs_display(backend, display)
+        render_test(aec)
     _skip_two_at_once(backend)
     seed_test(aec, num_cycles=5)
     parallel_seed_test(parallel)
