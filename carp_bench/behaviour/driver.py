@@ -185,12 +185,26 @@ class SimulatedDriver:
         self._history[index] = np.nan
         self._t[index] = 0
 
+    def kernel_arrays(self) -> dict[str, np.ndarray]:
+        """The drivers' live memory by name, for the compiled execution
+        (:class:`~carp_bench.envs.kernel.DriverArrays`), which updates it in place:
+        ``history`` (the advice each has seen, ``(n, width)`` [m/s], NaN: none), ``t``
+        (steps since :meth:`assign`), ``lag_steps``, ``offset_mps``, ``noise_std_mps``
+        ``(n,)`` and ``block``, the next draws ``(n, W, 2)`` (:meth:`refill`)."""
+        return {"history": self._history, "t": self._t, "lag_steps": self.lag_steps,
+                "offset_mps": self.offset_mps, "noise_std_mps": self.noise_std_mps,
+                "block": self._block}
+
+    def refill(self, i: int) -> None:
+        """Draw driver ``i``'s next block of standard normals from its generator."""
+        self._rngs[i].standard_normal(out=self._block[i])
+
     def _noise(self, index: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Standard normal draws ``(len(index), 2)``: instruction noise, IDM noise
         (``t``: the drivers' step counts, ``self._t[index]``)."""
         k = t % self._block.shape[1]
         for i in index[k == 0]:
-            self._rngs[i].standard_normal(out=self._block[i])
+            self.refill(i)
         return self._block[index, k, :]
 
     def act(self, obs: np.ndarray, index=None, pick: slice | None = None) -> np.ndarray:

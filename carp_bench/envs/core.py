@@ -42,7 +42,9 @@ from carp_bench.behaviour.driver import (
 )
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
-from carp_bench.envs.kernel import TERMS as KERNEL_TERMS, default_threads, run_fused_hold
+from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, DriverArrays, EpisodeArrays,
+                                    FusedState, SumArrays, WorldArrays, default_threads,
+                                    kernel_params, run_fused_hold)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -203,6 +205,7 @@ class RingCore:
         #: With gui=True on a backend that draws its own pictures (``frame_shape``), ring
         #: 0's picture is redrawn into the backend's window after the reset and every step.
         self._live = bool(gui) and type(self.world).frame_shape is not None
+        self._fused_state: FusedState | None = None  # made on first use after a reset
         #: how many times :meth:`reset` has run (views rebuild what depends on traits)
         self.resets = 0
         self._trait_dicts: tuple = (None, {})  # (resets when made, ring -> its dicts)
@@ -257,6 +260,7 @@ class RingCore:
             self.world.reset(rings, positions, np.zeros((len(rings), N)), lanes=lanes,
                              lane_keeping=keep)
         self._noise_t[rings] = 0
+        self._fused_state = None  # (the drivers' memory may have been made anew)
         self.t[rings] = 0
         self.done[rings] = False
         self.collided[rings] = False
@@ -272,7 +276,7 @@ class RingCore:
         warm = None
         if self._fused and not record_warmup:
             steps = np.where(active, sc.warmup_steps, 0)
-            run_fused_hold(self, self.advice, steps, warmup=True)
+            self._run_compiled(self.advice, steps, warmup=True)
             self.done[rings] = self.collided[rings]
             self._show()
             return None
@@ -300,7 +304,7 @@ class RingCore:
         """PC state of each advised vehicle ``(B, k, 3)``, normalised and clipped to [0, 1]
         (:func:`~carp_bench.envs.observations.advisor_observation`); read-only, computed
         once per state of the world."""
-        return self.world._cached("advisor_obs", self._advisor_obs)
+        return self.world.derived("advisor_obs", self._advisor_obs)
 
     def _advisor_obs(self) -> np.ndarray:
         # computed once per world state (the world's cache); read-only, as it is shared
@@ -399,7 +403,7 @@ class RingCore:
             # the whole hold in one compiled call (carp_bench.envs.kernel)
             before = self.advice.copy()
             self.set_advice(advice_mps, rings)
-            terms = run_fused_hold(self, before, steps)
+            terms = self._run_compiled(before, steps)
             self._show()
             return terms
         shape = (self.batch_size, self.num_advised)
@@ -497,7 +501,7 @@ class RingCore:
             except ValueError:
                 raise ValueError(f"commands has shape {np.shape(commands)}; allowed: {shape} "
                                  "(rings, advised vehicles) or one that broadcasts to it") from None
-        means = run_fused_hold(self, self.advice, self._one_step, commands=commands)
+        means = self._run_compiled(self.advice, self._one_step, commands=commands)
         return self._step_terms({name: means[name] for name in HOLD_TERMS if name != "reward"})
 
     def _step_terms(self, terms: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -533,17 +537,46 @@ class RingCore:
             next_v[self._rows, self.ego_idx] = ego_next
         w.step(next_v, None if every else active)
 
+    def _compiled_state(self) -> FusedState:
+        """What the compiled execution reads and writes: this core's arrays and those of
+        its world, drivers and accumulator (each through its ``kernel_arrays``)."""
+        if self._fused_state is None:
+            self._fused_state = FusedState(
+                WorldArrays(**self.world.kernel_arrays()),
+                EpisodeArrays(self.ego_idx, self.t, self.done, self.collided, self.advice,
+                              self.advice, self.prev_advice),
+                self._noise, self._noise_t, DriverArrays(**self.drivers.kernel_arrays()),
+                SumArrays(**self.accumulator.kernel_arrays()),
+                kernel_params(self.scenario, self.weights, self.reward),
+                self._refill_noise, self.drivers.refill)
+        return self._fused_state
+
+    def _run_compiled(self, advice_before, steps, warmup: bool = False, commands=None):
+        """:func:`~carp_bench.envs.kernel.run_fused_hold` on this core; the world is told
+        what the kernel computed of its new state (the views read it next, for free)."""
+        terms, gaps, pc = run_fused_hold(self._compiled_state(), advice_before, steps,
+                                         self.threads, warmup, commands)
+        if self.scenario.num_lanes == 1:
+            self.world.state_changed(gaps=gaps, advisor_obs=pc)
+        else:
+            self.world.state_changed(advisor_obs=pc)
+        return terms
+
+    def _refill_noise(self, b: int) -> None:
+        """Draw ring ``b``'s next block of the humans' noise from its generator."""
+        self._rngs[b].standard_normal(out=self._noise[b])
+
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
         j = self._noise_t % self.noise_steps
         if self.batch_size == 1:  # one ring: no masks, no gathers
             j0 = int(j[0])
             if active[0]:
                 if j0 == 0:
-                    self._rngs[0].standard_normal(out=self._noise[0])
+                    self._refill_noise(0)
                 self._noise_t[0] += 1
             return self._noise[:, j0]
         for b in np.flatnonzero(active & (j == 0)):
-            self._rngs[b].standard_normal(out=self._noise[b])
+            self._refill_noise(b)
         self._noise_t[active] += 1
         if (j == j[0]).all():  # rings in step: a strided view, no gather
             return self._noise[:, j[0]]

@@ -35,14 +35,22 @@ from __future__ import annotations
 
 import math
 import os
+from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from carp_bench.behaviour.idm import _MIN_GAP_FOR_IDM_M
 from carp_bench.behaviour.safety import HARD_MIN_GAP_M
+from carp_bench.envs import kernel_lanes
+from carp_bench.envs.kernel_lanes import (LaneScratch, _change_lanes, _idm_accel, _leaders,
+                                          _npmod, _ring_mod)
 from carp_bench.validation import positive_int
+from carp_bench.world.lanes import decision_period_steps
 
-__all__ = ["available", "run_fused_hold", "default_threads", "ring_ranges", "THREADS_ENV"]
+__all__ = ["available", "run_fused_hold", "FusedState", "kernel_params", "KernelParams",
+           "IDMConsts", "WorldArrays", "DriverArrays", "SumArrays", "EpisodeArrays",
+           "default_threads", "ring_ranges", "THREADS_ENV"]
 
 
 #: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
@@ -58,35 +66,86 @@ def available() -> bool:
     return importlib.util.find_spec("numba") is not None
 
 
-def _npmod(a, b):
-    # numpy's float remainder (npy_divmod): the result takes the divisor's sign.
-    m = np.fmod(a, b)
-    if m != 0.0:
-        if (b < 0.0) != (m < 0.0):
-            m += b
-    else:
-        m = math.copysign(0.0, b)
-    return m
+# ------------------------------------------------------------------------ named records
+#: The IDM constants of the humans' loop, a tuple of scalars (in a loop the compiler then
+#: knows the stores to the new speeds cannot change them, and vectorizes it).
+IDMConsts = namedtuple("IDMConsts", ["v0", "T", "a", "s0", "exponent", "two_sqrt_ab", "dt",
+                                     "min_gap"])
+#: Every constant the kernel reads, by name, derived from the Scenario, the reward
+#: weights and the reward (:func:`kernel_params`).
+KernelParams = namedtuple("KernelParams", [
+    "ring_length_m", "vehicle_length_m", "step_s", "accel_noise_std_mps2", "v_max_mps",
+    "inv_v_max", "inv_h_max", "h_max_m", "ego_decel_dt", "ego_accel_dt", "neg_b_tau",
+    "b_tau_sq", "two_b", "safety_margin_m", "hard_gap_m", "w_speed", "neg_w_headway_over_n",
+    "w_action", "reward_rp", "horizon_steps",
+    # roads of several lanes (carp_bench.envs.kernel_lanes)
+    "num_lanes", "merge", "merge_start", "merge_end", "ramp_on", "politeness",
+    "min_accel_gain", "max_braking_imposed", "min_lane_speed", "period"])
+#: A world's state as the kernel reads and writes it: positions, speeds ``(B, N)``; on
+#: several lanes each vehicle's lane, lane keeping and ramp use ``(B, N)``, and each
+#: ring's steps since reset and lane changes ``(B,)`` (``RingSimulation.kernel_arrays``).
+WorldArrays = namedtuple("WorldArrays", ["x", "v", "lane", "keep", "ramp", "lane_steps",
+                                         "lane_changes"])
+#: The simulated drivers' memory (``SimulatedDriver.kernel_arrays``): the advice each has
+#: seen ``(n, width)``, steps since reset ``(n,)``, lag [steps], offset [m/s], noise std
+#: [m/s] ``(n,)``, and the next block of draws ``(n, W, 2)``.
+DriverArrays = namedtuple("DriverArrays", ["history", "t", "lag_steps", "offset_mps",
+                                           "noise_std_mps", "block"])
+#: The episode's running sums (``EpisodeAccumulator.kernel_arrays``).
+SumArrays = namedtuple("SumArrays", ["ego_speed_log", "sum_v", "sum_v2", "sum_spread"])
+#: What RingCore keeps of its episodes: advised vehicles ``(B, k)``, horizon step, done
+#: and collided ``(B,)``, the advice before this hold, in force, and before it ``(B, k)``.
+EpisodeArrays = namedtuple("EpisodeArrays", ["ego_idx", "t", "done", "collided",
+                                             "advice_before", "advice", "prev_advice"])
+#: The humans' noise blocks ``(B, W, N)`` and cursors ``(B,)``, and the flags by which the
+#: kernel and its caller hand blocks over (rings ``(B,)``, drivers ``(B k,)``).
+NoiseArrays = namedtuple("NoiseArrays", ["block", "t", "fresh", "need", "drv_fresh",
+                                         "drv_need"])
+#: One call's work and results: steps left and taken ``(B,)``, the reward terms' sums
+#: ``(5, B, k)``, the gaps ``(B, N)`` and PC states ``(B, k, 3)`` after it, the given
+#: commands ``(B, k)``.
+HoldArrays = namedtuple("HoldArrays", ["steps_left", "taken", "sums", "gaps", "pc",
+                                       "commands"])
 
 
+def kernel_params(scenario, weights, reward: str) -> tuple:
+    """``(KernelParams, IDMConsts)`` of a scenario, reward weights and reward name."""
+    sc, p = scenario, scenario.idm
+    b, tau = sc.ego_max_decel_mps2, sc.ego_safety_tau_s
+    merge = sc.merge_lane_m is not None
+    mobil = sc.lane_change
+    params = KernelParams(
+        ring_length_m=sc.ring_length_m, vehicle_length_m=sc.vehicle_length_m,
+        step_s=sc.step_s, accel_noise_std_mps2=sc.accel_noise_std_mps2,
+        v_max_mps=sc.v_max_mps, inv_v_max=1.0 / sc.v_max_mps, inv_h_max=1.0 / sc.h_max_m,
+        h_max_m=sc.h_max_m, ego_decel_dt=sc.ego_max_decel_mps2 * sc.step_s,
+        ego_accel_dt=sc.ego_max_accel_mps2 * sc.step_s, neg_b_tau=-b * tau,
+        b_tau_sq=(b * tau) ** 2, two_b=2.0 * b, safety_margin_m=sc.ego_safety_margin_m,
+        hard_gap_m=HARD_MIN_GAP_M, w_speed=weights.speed,
+        neg_w_headway_over_n=-weights.headway / sc.num_vehicles, w_action=weights.action,
+        reward_rp=reward == "rp", horizon_steps=sc.horizon_steps,
+        num_lanes=sc.num_lanes, merge=merge,
+        merge_start=float(sc.merge_lane_m[0]) if merge else 0.0,
+        merge_end=float(sc.merge_lane_m[1]) if merge else 0.0,
+        ramp_on=sc.num_lanes > 1 and sc.ramp_share > 0,
+        politeness=mobil.politeness, min_accel_gain=mobil.min_accel_gain_mps2,
+        max_braking_imposed=mobil.max_braking_imposed_mps2,
+        min_lane_speed=mobil.min_speed_mps, period=decision_period_steps(sc))
+    idm = IDMConsts(p.desired_speed_mps, p.time_headway_s, p.max_accel_mps2, p.min_gap_m,
+                    float(p.exponent), 2.0 * math.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2),
+                    sc.step_s, _MIN_GAP_FOR_IDM_M)
+    return params, idm
+
+
+# ------------------------------------------------------------------------ scalar model
 def _wrap_position(y, L):
-    # _npmod(y, L) for a position moved forward by less than a lap (0 <= y < 2L): there
+    # np.mod(y, L) for a position moved forward by less than a lap (0 <= y < 2L): there
     # fmod is y or y - L, both exact (Sterbenz), so no library call is needed
     if 0.0 <= y < L:
         return y
     if L <= y < 2.0 * L:
         return y - L
     return _npmod(y, L)
-
-
-def _wrap_gap(d, L):
-    # _npmod(d, L) for the difference of two positions in [0, L): fmod(d, L) is d, and
-    # numpy adds L to a negative remainder
-    if 0.0 < d < L:
-        return d
-    if -L < d < 0.0:
-        return d + L
-    return _npmod(d, L)
 
 
 def _clip(x, lo, hi):
@@ -101,202 +160,222 @@ def _clip(x, lo, hi):
 
 
 def _idm_next(v, lead, gap, p, noise, quartic):
-    # carp_bench.behaviour.idm.idm_next_speed, term by term in numpy's order.
-    # p: v0, T, a, s0, exponent, two_sqrt_ab, dt, min_gap (a tuple); quartic: exponent 4,
-    # passed as a constant where the call is in a loop, so that the loop has no branch to
-    # a power (then it vectorizes)
-    dv = v - lead
-    extra = v * p[1] + (v * dv) / p[5]
-    if extra < 0.0:
-        extra = 0.0
-    desired = p[3] + extra
-    if gap < p[7]:
-        gap = p[7]
-    ratio = v / p[0]
-    if quartic:  # the usual exponent, 4: two multiplications, as the numpy path
-        r2 = ratio * ratio
-        free = r2 * r2
-    else:
-        free = ratio ** p[4]
-    inter = desired / gap
-    accel = p[2] * (1.0 - free - inter * inter) + noise
-    nv = v + accel * p[6]
+    # carp_bench.behaviour.idm.idm_next_speed: max(0, v + (a_IDM + noise) dt), NaN kept.
+    # quartic (exponent 4) is passed as a constant where the call is in a loop, so that
+    # the loop has no branch to a power (then it vectorizes)
+    nv = v + (_idm_accel(v, lead, gap, p, quartic) + noise) * p.dt
     return nv if nv > 0.0 or nv != nv else 0.0
 
 
-def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice, prev_advice,
-                 t, done, collided, horizon, noise, noise_t, noise_fresh, need_noise,
-                 hist, drv_t, lag, offset, nstd, block, drv_fresh, need_drv,
-                 ego_log, sum_v, sum_v2, sum_spread, sums, idm, q, warmup, gaps_out, pc_out,
-                 commands, external):
+def _advised_next(command, v, lead_v, gap, p):
+    # carp_bench.behaviour.safety.advised_next_speed: toward the command within the
+    # acceleration limits, never above the Krauss safe speed nor the hard bound
+    lo = v - p.ego_decel_dt
+    if lo < 0.0:
+        lo = 0.0
+    tracked = _clip(command, lo, v + p.ego_accel_dt)
+    room = gap - p.safety_margin_m
+    if room < 0.0:
+        room = 0.0
+    krauss = p.neg_b_tau + math.sqrt(p.b_tau_sq + lead_v * lead_v + p.two_b * room)
+    hard = (gap - p.hard_gap_m) / p.step_s
+    safe = krauss if krauss < hard else hard
+    if safe < 0.0:
+        safe = 0.0
+    return tracked if tracked < safe else safe
+
+
+def _driver_command(di, e_v, lead_v, gap, a_seen, drv, ctl, p, pi):
+    # carp_bench.behaviour.driver.SimulatedDriver.act for driver di, from the float32
+    # observation the PettingZoo view would hand out
+    o0 = np.float64(np.float32(_clip(e_v * p.inv_v_max, 0.0, 1.0)))
+    o1 = np.float64(np.float32(_clip(lead_v * p.inv_v_max, 0.0, 1.0)))
+    o2 = np.float64(np.float32(_clip(gap * p.inv_h_max, 0.0, 1.0)))
+    if a_seen == a_seen:
+        seen = np.float64(np.float32(_clip(a_seen / p.v_max_mps, 0.0, 1.0))) * p.v_max_mps
+    else:
+        seen = np.nan
+    width, WD = drv.history.shape[1], drv.block.shape[1]
+    tt = drv.t[di]
+    if tt % WD == 0:
+        ctl.drv_fresh[di] = False
+    lag = drv.lag_steps[di]
+    drv.history[di, tt % width] = seen
+    delayed = drv.history[di, (tt - lag) % width] if tt >= lag else np.nan
+    z0 = drv.block[di, tt % WD, 0]
+    z1 = drv.block[di, tt % WD, 1]
+    drv.t[di] = tt + 1
+    if delayed != delayed:  # no advice has reached the driver: it drives as a human
+        c = _idm_next(o0 * p.v_max_mps, o1 * p.v_max_mps, o2 * p.h_max_m, pi,
+                      p.accel_noise_std_mps2 * z1, pi.exponent == 4.0)
+    else:
+        c = delayed + drv.offset_mps[di] + drv.noise_std_mps[di] * z0
+    return _clip(c, 0.0, p.v_max_mps)
+
+
+def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, p, pi, warmup, external):
     # rings b0 <= b < b1 only (each ring's arrays are its own: two calls on disjoint
     # ranges may run at once, in two threads);
     # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched;
-    # external: the advised vehicles follow ``commands`` (B, k) [m/s], given by the caller
-    # (RingCore.step: the PettingZoo view's driver agents), and the simulated drivers rest.
-    # q: L, veh_len, dt, accel_std, v_max, inv_vmax, inv_hmax, h_max, ego_decel_dt,
-    #    ego_accel_dt, neg_btau, btau2, two_b, margin, hard_gap, w_speed, neg_wh_over_n,
-    #    w_action, reward_rp
+    # external: the advised vehicles follow ``hold.commands`` (B, k) [m/s], given by the
+    # caller (RingCore.step: the PettingZoo view's driver agents), and the simulated
+    # drivers rest. Returns whether a ring stopped for a fresh block of noise.
+    x, v = w.x, w.v
     N = x.shape[1]
-    k = ego_idx.shape[1]
-    width = hist.shape[1]
-    W, WD = noise.shape[1], block.shape[1]  # steps of noise drawn at once (rings, drivers)
-    L, vlen, dt, astd = q[0], q[1], q[2], q[3]
-    v_max, inv_vmax, inv_hmax, h_max = q[4], q[5], q[6], q[7]
-    # the IDM parameters as a tuple of scalars, not array reads: in the humans' loop the
-    # compiler then knows the stores to nv cannot change them (and vectorizes the loop)
-    pidm = (idm[0], idm[1], idm[2], idm[3], idm[4], idm[5], idm[6], idm[7])
-    quartic = idm[4] == 4.0
+    k = ep.ego_idx.shape[1]
+    W, WD = ctl.block.shape[1], drv.block.shape[1]  # steps of noise drawn at once
+    L, dt, astd = p.ring_length_m, p.step_s, p.accel_noise_std_mps2
+    vlen = p.vehicle_length_m
+    lanes = p.num_lanes > 1
+    quartic = pi.exponent == 4.0
     blocked = False
     g = np.empty(N)
     nv = np.empty(N)
     cmd = np.empty(k)
+    s = LaneScratch(np.arange(N), np.zeros(N), np.zeros(N, np.int64), np.zeros(N),
+                    np.zeros(N, np.int64), np.zeros(N), np.zeros(N, np.bool_), np.zeros(N),
+                    np.zeros(N, np.int64), np.zeros(N, np.int64), np.zeros(N),
+                    np.zeros(N, np.bool_), np.zeros(N, np.bool_))
+    lead_v = s.lead_v  # on several lanes the leaders' speeds (0 at a merge lane's end)
     simulated = 0 if warmup or external else k  # the simulated drivers that act
+    steps_left, taken, sums = hold.steps_left, hold.taken, hold.sums
     for b in range(b0, b1):
-        for i in range(N):
-            d = _wrap_gap(x[b, i + 1 if i + 1 < N else 0] - x[b, i], L) - vlen
-            g[i] = d
+        if lanes:  # the leaders, gaps and leader speeds of the state the ring is in
+            _leaders(x[b], v[b], w.lane[b], p, s)
+            for i in range(N):
+                g[i] = s.gap[i]
+        else:
+            for i in range(N):
+                g[i] = _ring_mod(x[b, i + 1 if i + 1 < N else 0] - x[b, i], L) - vlen
         while steps_left[b] > 0:
-            if done[b] and not warmup:
+            if ep.done[b] and not warmup:
                 steps_left[b] = 0
                 break
             # fresh noise needed before this step? (the caller draws it)
             stop = False
-            if noise_t[b] % W == 0 and not noise_fresh[b]:
-                need_noise[b] = True
+            if ctl.t[b] % W == 0 and not ctl.fresh[b]:
+                ctl.need[b] = True
                 stop = True
             for j in range(simulated):
                 di = b * k + j
-                if drv_t[di] % WD == 0 and not drv_fresh[di]:
-                    need_drv[di] = True
+                if drv.t[di] % WD == 0 and not ctl.drv_fresh[di]:
+                    ctl.drv_need[di] = True
                     stop = True
             if stop:
                 blocked = True
                 break
-            if noise_t[b] % W == 0:
-                noise_fresh[b] = False
+            if ctl.t[b] % W == 0:
+                ctl.fresh[b] = False
             # 1. the drivers' commands, from what they saw before this step
             if external:
                 for j in range(k):
-                    cmd[j] = commands[b, j]
+                    cmd[j] = hold.commands[b, j]
             for j in range(simulated):
-                di = b * k + j
-                e = ego_idx[b, j]
-                le = e + 1 if e + 1 < N else 0
-                a_seen = advice_before[b, j] if taken[b] == 0 else advice[b, j]
-                o0 = np.float64(np.float32(_clip(v[b, e] * inv_vmax, 0.0, 1.0)))
-                o1 = np.float64(np.float32(_clip(v[b, le] * inv_vmax, 0.0, 1.0)))
-                o2 = np.float64(np.float32(_clip(g[e] * inv_hmax, 0.0, 1.0)))
-                if a_seen == a_seen:
-                    o3 = np.float64(np.float32(_clip(a_seen / v_max, 0.0, 1.0)))
-                    seen = o3 * v_max
-                else:
-                    seen = np.nan
-                tt = drv_t[di]
-                if tt % WD == 0:
-                    drv_fresh[di] = False
-                hist[di, tt % width] = seen
-                delayed = hist[di, (tt - lag[di]) % width] if tt >= lag[di] else np.nan
-                z0 = block[di, tt % WD, 0]
-                z1 = block[di, tt % WD, 1]
-                drv_t[di] = tt + 1
-                if delayed != delayed:
-                    c = _idm_next(o0 * v_max, o1 * v_max, o2 * h_max, pidm, astd * z1,
-                                  quartic)
-                else:
-                    c = delayed + offset[di] + nstd[di] * z0
-                cmd[j] = _clip(c, 0.0, v_max)
+                e = ep.ego_idx[b, j]
+                lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+                a_seen = ep.advice_before[b, j] if taken[b] == 0 else ep.advice[b, j]
+                cmd[j] = _driver_command(b * k + j, v[b, e], lv, g[e], a_seen, drv, ctl,
+                                         p, pi)
             # 2. humans: IDM + noise (every vehicle draws, as in the numpy path)
-            nj = noise_t[b] % W
-            # (the leader is the next vehicle, but for the last; one loop per exponent case)
-            if quartic:
-                for i in range(N - 1):
-                    nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pidm,
-                                      astd * noise[b, nj, i], True)
+            nj = ctl.t[b] % W
+            if lanes:
+                for i in range(N):
+                    nv[i] = _idm_next(v[b, i], lead_v[i], g[i], pi,
+                                      astd * ctl.block[b, nj, i], quartic)
+            elif quartic:  # (the leader is the next vehicle but for the last; one loop
+                for i in range(N - 1):  # per exponent case)
+                    nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pi,
+                                      astd * ctl.block[b, nj, i], True)
             else:
                 for i in range(N - 1):
-                    nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pidm,
-                                      astd * noise[b, nj, i], False)
-            nv[N - 1] = _idm_next(v[b, N - 1], v[b, 0], g[N - 1], pidm,
-                                  astd * noise[b, nj, N - 1], quartic)
-            noise_t[b] += 1
+                    nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pi,
+                                      astd * ctl.block[b, nj, i], False)
+            if not lanes:
+                nv[N - 1] = _idm_next(v[b, N - 1], v[b, 0], g[N - 1], pi,
+                                      astd * ctl.block[b, nj, N - 1], quartic)
+            ctl.t[b] += 1
             # 3. advised vehicles: the safety rule's speed toward the command
             for j in range(0 if warmup else k):
-                e = ego_idx[b, j]
-                ve = v[b, e]
-                lv = v[b, e + 1] if e + 1 < N else v[b, 0]
-                ge = g[e]
-                lo = ve - q[8]
-                if lo < 0.0:
-                    lo = 0.0
-                hi = ve + q[9]
-                tracked = _clip(cmd[j], lo, hi)
-                room = ge - q[13]
-                if room < 0.0:
-                    room = 0.0
-                krauss = q[10] + math.sqrt(q[11] + lv * lv + q[12] * room)
-                hard = (ge - q[14]) / dt
-                safe = krauss if krauss < hard else hard
-                if safe < 0.0:
-                    safe = 0.0
-                nv[e] = tracked if tracked < safe else safe
-            # 4. the update, the new gaps, the sums, in one pass: vehicle i's move gives
-            # the gap of vehicle i - 1, so the three running sums (each in plain order, as
-            # before) advance side by side instead of in two passes one after the other
-            vi = nv[0]
-            v[b, 0] = vi
-            x_prev = _wrap_position(x[b, 0] + vi * dt, L)
-            x[b, 0] = x_prev
-            s1 = 0.0 + vi  # as the sums began at 0 (the same bits, -0.0 included)
-            s2 = 0.0 + vi * vi
-            gsum = 0.0
+                e = ep.ego_idx[b, j]
+                lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+                nv[e] = _advised_next(cmd[j], v[b, e], lv, g[e], p)
+            # 4. the update, the new gaps (on several lanes after the lane changes), the
+            # sums: on one lane in one pass (vehicle i's move gives vehicle i - 1's gap)
             hit = False
-            for i in range(1, N):
-                vi = nv[i]
-                v[b, i] = vi
-                xi = _wrap_position(x[b, i] + vi * dt, L)
-                x[b, i] = xi
-                s1 += vi
-                s2 += vi * vi
-                d = _wrap_gap(xi - x_prev, L) - vlen
-                g[i - 1] = d
+            gsum = 0.0
+            if lanes:
+                s1 = 0.0
+                s2 = 0.0
+                for i in range(N):
+                    vi = nv[i]
+                    s.before[i] = x[b, i]
+                    v[b, i] = vi
+                    x[b, i] = _wrap_position(x[b, i] + vi * dt, L)
+                    s1 += vi
+                    s2 += vi * vi
+                w.lane_steps[b] += 1
+                w.lane_changes[b] += _change_lanes(x[b], v[b], w.lane[b], w.keep[b],
+                                                   w.ramp[b], w.lane_steps[b], p, s, pi,
+                                                   quartic)
+                for i in range(N):
+                    d = s.gap[i]
+                    g[i] = d
+                    gsum += d
+                    if d <= 0.0:
+                        hit = True
+            else:
+                vi = nv[0]
+                v[b, 0] = vi
+                x_prev = _wrap_position(x[b, 0] + vi * dt, L)
+                x[b, 0] = x_prev
+                s1 = 0.0 + vi  # as the sums began at 0 (the same bits, -0.0 included)
+                s2 = 0.0 + vi * vi
+                for i in range(1, N):
+                    vi = nv[i]
+                    v[b, i] = vi
+                    xi = _wrap_position(x[b, i] + vi * dt, L)
+                    x[b, i] = xi
+                    s1 += vi
+                    s2 += vi * vi
+                    d = _ring_mod(xi - x_prev, L) - vlen
+                    g[i - 1] = d
+                    gsum += d
+                    if d <= 0.0:
+                        hit = True
+                    x_prev = xi
+                d = _ring_mod(x[b, 0] - x_prev, L) - vlen
+                g[N - 1] = d
                 gsum += d
                 if d <= 0.0:
                     hit = True
-                x_prev = xi
-            d = _wrap_gap(x[b, 0] - x_prev, L) - vlen
-            g[N - 1] = d
-            gsum += d
-            if d <= 0.0:
-                hit = True
             if warmup:
                 if hit:
-                    collided[b] = True
+                    ep.collided[b] = True
                 taken[b] += 1
                 steps_left[b] -= 1
                 continue
-            t0 = t[b]
-            t[b] = t0 + 1
+            t0 = ep.t[b]
+            ep.t[b] = t0 + 1
             mean_v = s1 / N
-            sum_v[b] += s1
-            sum_v2[b] += s2
+            acc.sum_v[b] += s1
+            acc.sum_v2[b] += s2
             spread = s2 / N - mean_v * mean_v
-            sum_spread[b] += math.sqrt(spread if spread > 0.0 else 0.0)
+            acc.sum_spread[b] += math.sqrt(spread if spread > 0.0 else 0.0)
             if hit:
-                collided[b] = True
-            if collided[b] or t[b] >= horizon:
-                done[b] = True
-            speed_term = q[15] * mean_v
-            headway_term = q[16] * gsum
+                ep.collided[b] = True
+            if ep.collided[b] or ep.t[b] >= p.horizon_steps:
+                ep.done[b] = True
+            speed_term = p.w_speed * mean_v
+            headway_term = p.neg_w_headway_over_n * gsum
             for j in range(k):
-                ev = v[b, ego_idx[b, j]]
-                ego_log[t0, b, j] = ev
-                change = abs(advice[b, j] - prev_advice[b, j])
+                ev = v[b, ep.ego_idx[b, j]]
+                acc.ego_speed_log[t0, b, j] = ev
+                change = abs(ep.advice[b, j] - ep.prev_advice[b, j])
                 if change != change:
                     change = 0.0
-                action_term = -q[17] * change
+                action_term = -p.w_action * change
                 rp = speed_term + headway_term + action_term
-                sums[0, b, j] += rp if q[18] > 0.5 else ev
+                sums[0, b, j] += rp if p.reward_rp else ev
                 sums[1, b, j] += ev
                 sums[2, b, j] += speed_term
                 sums[3, b, j] += headway_term
@@ -306,13 +385,13 @@ def _hold_kernel(b0, b1, x, v, ego_idx, steps_left, taken, advice_before, advice
         # the state the caller reads next: gaps, and the PC state of the advised vehicles
         # (advisor_observation's arithmetic)
         for i in range(N):
-            gaps_out[b, i] = g[i]
+            hold.gaps[b, i] = g[i]
         for j in range(k):
-            e = ego_idx[b, j]
-            le = e + 1 if e + 1 < N else 0
-            pc_out[b, j, 0] = _clip(v[b, e] * inv_vmax, 0.0, 1.0)
-            pc_out[b, j, 1] = _clip(v[b, le] * inv_vmax, 0.0, 1.0)
-            pc_out[b, j, 2] = _clip(g[e] * inv_hmax, 0.0, 1.0)
+            e = ep.ego_idx[b, j]
+            lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+            hold.pc[b, j, 0] = _clip(v[b, e] * p.inv_v_max, 0.0, 1.0)
+            hold.pc[b, j, 1] = _clip(lv * p.inv_v_max, 0.0, 1.0)
+            hold.pc[b, j, 2] = _clip(g[e] * p.inv_h_max, 0.0, 1.0)
     return blocked
 
 
@@ -322,104 +401,96 @@ _COMPILED = None
 def _kernel():
     """The compiled kernel (numba imported, and the kernel compiled or loaded from its
     cache, on first use: importing carp_bench never imports numba)."""
-    global _COMPILED, _npmod, _wrap_position, _wrap_gap, _clip, _idm_next
+    global _COMPILED
     if _COMPILED is None:
-        try:  # numba is optional: pip install numba (or carp-bench[fast])
-            import numba
-        except ImportError as exc:
-            raise RuntimeError("the fused hold needs numba: pip install numba") from exc
+        import numba
+
         jit = numba.njit(cache=True, nogil=True)
-        _npmod, _clip = jit(_npmod), jit(_clip)
         # IEEE division (no zero check, which numba's default adds and which keeps a loop
-        # from vectorizing): its divisors, v0, 2 sqrt(ab) and the gap (at least 1 mm),
-        # are never 0, so it changes no number
-        _idm_next = numba.njit(cache=True, nogil=True, error_model="numpy")(_idm_next)
-        _wrap_position, _wrap_gap = jit(_wrap_position), jit(_wrap_gap)
+        # from vectorizing): the IDM's divisors, v0, 2 sqrt(ab) and the gap (at least
+        # 1 mm), are never 0, so it changes no number
+        ieee = numba.njit(cache=True, nogil=True, error_model="numpy")
+        for name in kernel_lanes.FUNCTIONS:  # the callees first: numba binds globals
+            compiled = (ieee if name == "_idm_accel" else jit)(getattr(kernel_lanes, name))
+            setattr(kernel_lanes, name, compiled)
+            globals()[name] = compiled
+        g = globals()
+        g["_idm_next"] = ieee(_idm_next)
+        for name in ("_wrap_position", "_clip", "_advised_next", "_driver_command"):
+            g[name] = jit(g[name])
         _COMPILED = jit(_hold_kernel)
     return _COMPILED
 
 
-def _params(core) -> tuple[np.ndarray, np.ndarray]:
-    sc, w = core.scenario, core.weights
-    p = sc.idm
-    idm = np.array([p.desired_speed_mps, p.time_headway_s, p.max_accel_mps2, p.min_gap_m,
-                    float(p.exponent),
-                    2.0 * np.sqrt(p.max_accel_mps2 * p.comfort_decel_mps2),
-                    sc.step_s, 1e-3], dtype=np.float64)
-    b, tau = sc.ego_max_decel_mps2, sc.ego_safety_tau_s
-    q = np.array([sc.ring_length_m, sc.vehicle_length_m, sc.step_s, sc.accel_noise_std_mps2,
-                  sc.v_max_mps, 1.0 / sc.v_max_mps, 1.0 / sc.h_max_m, sc.h_max_m,
-                  sc.ego_max_decel_mps2 * sc.step_s, sc.ego_max_accel_mps2 * sc.step_s,
-                  -b * tau, (b * tau) ** 2, 2.0 * b, sc.ego_safety_margin_m, HARD_MIN_GAP_M,
-                  w.speed, -w.headway / sc.num_vehicles, w.action,
-                  1.0 if core.reward == "rp" else 0.0], dtype=np.float64)
-    return idm, q
+class FusedState:
+    """Everything one RingCore hands the kernel, gathered once (the arrays are the
+    owners' own, through their public ``kernel_arrays``), and the generators that refill
+    noise blocks. ``refill_noise(b)`` and ``refill_driver(i)`` draw ring ``b``'s and
+    driver ``i``'s next block in place."""
+
+    def __init__(self, world, episode: EpisodeArrays, noise_block, noise_t, drivers,
+                 accumulator, params: tuple, refill_noise, refill_driver) -> None:
+        B, k = episode.ego_idx.shape
+        N = world.x.shape[1]
+        self.world, self.drivers, self.sums = world, drivers, accumulator
+        self.episode = episode
+        self.noise = NoiseArrays(noise_block, noise_t, np.zeros(B, dtype=bool),
+                                 np.zeros(B, dtype=bool), np.zeros(B * k, dtype=bool),
+                                 np.zeros(B * k, dtype=bool))
+        self.params, self.idm = params
+        self.refill_noise, self.refill_driver = refill_noise, refill_driver
+        self.batch_size, self.num_advised, self.num_vehicles = B, k, N
+        self.term_sums = np.zeros((5, B, k))
+        self.taken = np.zeros(B, dtype=np.int64)
+        self.no_commands = np.zeros((B, k))
+
+    def with_advice_before(self, advice_before: np.ndarray) -> EpisodeArrays:
+        return self.episode._replace(advice_before=advice_before)
 
 
-def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
-                   warmup: bool = False, commands: np.ndarray | None = None) -> dict | None:
-    """Run ``steps[b]`` steps of ``core``'s rings in compiled code; the advice of the hold
-    is already set (``advice_before``: what was in force before it, which the drivers see
-    at the hold's first step). Returns the mean of each reward term over the hold
-    ``(B, k)``, as :meth:`RingCore.run_hold` does. With ``warmup`` the steps are warm-up
-    steps (every vehicle on IDM, nothing scored) and it returns None. With ``commands``
-    ``(B, k)`` [m/s] the advised vehicles follow them instead of the simulated drivers
-    (one step, for :meth:`RingCore.step`).
+def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarray,
+                   threads: int = 1, warmup: bool = False,
+                   commands: np.ndarray | None = None) -> tuple:
+    """Run ``steps[b]`` steps of every ring in compiled code; the advice of the hold is
+    already set (``advice_before``: what was in force before it, which the drivers see at
+    the hold's first step). Returns ``(terms, gaps, pc)``: the mean of each reward term
+    over the hold ``(B, k)`` (None with ``warmup``: every vehicle on IDM, nothing
+    scored), and the gaps ``(B, N)`` and PC states ``(B, k, 3)`` of the state reached.
+    With ``commands`` ``(B, k)`` [m/s] the advised vehicles follow them instead of the
+    simulated drivers (one step, for :meth:`RingCore.step`).
 
-    With ``core.threads`` > 1 and enough work (:data:`MIN_THREADED_STEPS`), the rings are
+    With ``threads`` > 1 and enough work (:data:`MIN_THREADED_STEPS`), the rings are
     split into contiguous ranges of about equal steps, each run (kernel and its rings'
     noise draws) in its own thread (:func:`ring_ranges`); every ring's numbers are the
     same as in one thread, since a ring touches only its own arrays and generators."""
     kernel = _kernel()
-    cache = getattr(core, "_fused_cache", None)
-    if cache is None:
-        B, k = core.batch_size, core.num_advised
-        cache = core._fused_cache = {
-            "params": _params(core),
-            "noise_fresh": np.zeros(B, dtype=bool),
-            "need_noise": np.zeros(B, dtype=bool),
-            "drv_fresh": np.zeros(B * k, dtype=bool),
-            "need_drv": np.zeros(B * k, dtype=bool),
-            "sums": np.zeros((5, B, k)),
-            "taken": np.zeros(B, dtype=np.int64),
-            "no_commands": np.zeros((B, k)),
-        }
-    idm, q = cache["params"]
-    sums, taken = cache["sums"], cache["taken"]
+    st = state
+    sums, taken = st.term_sums, st.taken
     sums[...] = 0.0
     taken[...] = 0
-    steps_left = steps.astype(np.int64)
-    w, drv, acc = core.world, core.drivers, core.accumulator
-    noise_fresh, need_noise = cache["noise_fresh"], cache["need_noise"]
-    drv_fresh, need_drv = cache["drv_fresh"], cache["need_drv"]
-    N, k = core.scenario.num_vehicles, core.num_advised
-    gaps = np.empty((core.batch_size, N))
-    pc = np.empty((core.batch_size, k, 3))
-    args = (w._x, w._v, core.ego_idx, steps_left, taken, advice_before,
-            core.advice, core.prev_advice, core.t, core.done, core.collided,
-            core.scenario.horizon_steps, core._noise, core._noise_t, noise_fresh,
-            need_noise, drv._history, drv._t, drv.lag_steps, drv.offset_mps,
-            drv.noise_std_mps, drv._block, drv_fresh, need_drv,
-            acc.ego_speed_log, acc._sum_v, acc._sum_v2, acc._sum_spread, sums,
-            idm, q, warmup, gaps, pc,
-            cache["no_commands"] if commands is None else commands, commands is not None)
+    B, k = st.batch_size, st.num_advised
+    hold = HoldArrays(steps.astype(np.int64), taken, sums, np.empty((B, st.num_vehicles)),
+                      np.empty((B, k, 3)), st.no_commands if commands is None else commands)
+    ep, ctl = st.with_advice_before(advice_before), st.noise
+    args = (st.world, ep, ctl, st.drivers, st.sums, hold, st.params, st.idm, warmup,
+            commands is not None)
 
     def run(b0: int, b1: int) -> None:
         # rings [b0, b1): the kernel until every ring is through, drawing each blocked
         # ring's next blocks with its own generators, in the numpy path's order
         while kernel(b0, b1, *args):
-            for b in np.flatnonzero(need_noise[b0:b1]) + b0:
-                core._rngs[b].standard_normal(out=core._noise[b])
-                noise_fresh[b] = True
-            need_noise[b0:b1] = False
-            for i in np.flatnonzero(need_drv[b0 * k:b1 * k]) + b0 * k:
-                drv._rngs[i].standard_normal(out=drv._block[i])
-                drv_fresh[i] = True
-            need_drv[b0 * k:b1 * k] = False
+            for b in np.flatnonzero(ctl.need[b0:b1]) + b0:
+                st.refill_noise(b)
+                ctl.fresh[b] = True
+            ctl.need[b0:b1] = False
+            for i in np.flatnonzero(ctl.drv_need[b0 * k:b1 * k]) + b0 * k:
+                st.refill_driver(i)
+                ctl.drv_fresh[i] = True
+            ctl.drv_need[b0 * k:b1 * k] = False
 
-    ranges = ring_ranges(steps_left, getattr(core, "threads", 1))
+    ranges = ring_ranges(hold.steps_left, threads)
     if len(ranges) == 1:
-        run(0, core.batch_size)
+        run(0, B)
     else:
         pool = _pool(len(ranges) - 1)
         futures = [pool.submit(run, b0, b1) for b0, b1 in ranges[1:]]
@@ -428,14 +499,11 @@ def run_fused_hold(core, advice_before: np.ndarray, steps: np.ndarray,
         finally:
             for f in futures:
                 f.result()
-    w._state_changed()
-    # what the kernel computed of the new state: the views read it next, for free
-    gaps.flags.writeable = pc.flags.writeable = False
-    w._derived = {"gaps": gaps, "advisor_obs": pc}
+    hold.gaps.flags.writeable = hold.pc.flags.writeable = False
     if warmup:
-        return None
+        return None, hold.gaps, hold.pc
     divisor = np.maximum(taken, 1)[:, None]
-    return {name: sums[i] / divisor for i, name in enumerate(TERMS)}
+    return {name: sums[i] / divisor for i, name in enumerate(TERMS)}, hold.gaps, hold.pc
 
 
 # --------------------------------------------------------------------------- threads

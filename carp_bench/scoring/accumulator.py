@@ -58,6 +58,14 @@ class EpisodeAccumulator:
         for v in self._extra_sums.values():
             v[rings] = 0.0
 
+    def kernel_arrays(self) -> dict[str, np.ndarray]:
+        """The live running sums by name, for the compiled execution
+        (:class:`~carp_bench.envs.kernel.SumArrays`), which adds its steps in place:
+        ``ego_speed_log`` ``(H, B, k)`` and ``sum_v``, ``sum_v2``, ``sum_spread``
+        ``(B,)``. (A world that measures extras is never compiled.)"""
+        return {"ego_speed_log": self.ego_speed_log, "sum_v": self._sum_v,
+                "sum_v2": self._sum_v2, "sum_spread": self._sum_spread}
+
     def log_advice(self, rings: np.ndarray, holds: np.ndarray, advice_mps: np.ndarray) -> None:
         """The advice ``(len(rings), k)`` [m/s] given to ``rings`` at their holds ``holds``."""
         self.advice_log[rings, holds] = advice_mps

@@ -169,6 +169,17 @@ class RingSimulation(abc.ABC):
     def _state_changed(self) -> None:
         self._derived = None
 
+    def state_changed(self, **known: np.ndarray) -> None:
+        """The state was changed in place from outside (the compiled execution writes
+        :meth:`kernel_arrays`): forget what was derived from it, and take ``known``
+        (name -> array: ``gaps``, ``advisor_obs``) as derived from the new state."""
+        self._derived = dict(known) if known else None
+
+    def derived(self, name: str, compute):
+        """``compute()``, computed once per state and kept under ``name`` (read-only
+        arrays that several readers share, such as the advisors' observation)."""
+        return self._cached(name, compute)
+
     def _cached(self, name: str, compute):
         if self._derived is None:
             self._derived = {}

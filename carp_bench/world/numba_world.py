@@ -22,8 +22,10 @@ class NumbaRingWorld(NumpyRingWorld):
     name = "numba"
     #: RingCore.run_hold may run a whole hold in one compiled call on this world's arrays.
     fused_hold = True
-    #: The compiled hold knows one lane only (its leader is the next index).
-    max_lanes = 1
+    #: The compiled execution simulates every road the numpy world does: several lanes,
+    #: MOBIL, a merge lane (carp_bench.envs.kernel_lanes).
+    max_lanes = None
+    supports_merge_lane = True
 
     def __init__(self, scenario, batch_size: int = 1) -> None:
         try:

@@ -79,6 +79,28 @@ class NumpyRingWorld(RingSimulation):
             self._change_lanes(self._all if active is None
                                else np.asarray(active, dtype=bool), before)
 
+    def kernel_arrays(self) -> dict[str, np.ndarray]:
+        """The live state by name, for the compiled execution
+        (:class:`~carp_bench.envs.kernel.WorldArrays`), which updates it in place and
+        then calls :meth:`state_changed`: ``x``, ``v`` ``(B, N)`` float64; ``lane``,
+        ``keep`` (lane keeping), ``ramp`` (ramp users) ``(B, N)``; ``lane_steps`` (steps
+        since reset, which set whose turn it is to decide a lane change) and
+        ``lane_changes`` ``(B,)``. On one lane the lane arrays are zeros nobody reads."""
+        if not self.multilane:
+            shape = (self.batch_size, self.num_vehicles)
+            if self._one_lane is None:
+                self._one_lane = {"lane": np.zeros(shape, dtype=np.intp),
+                                  "keep": np.zeros(shape, dtype=bool),
+                                  "ramp": np.zeros(shape, dtype=bool),
+                                  "lane_steps": np.zeros(self.batch_size, dtype=np.int64),
+                                  "lane_changes": np.zeros(self.batch_size, dtype=np.int64)}
+            return {"x": self._x, "v": self._v, **self._one_lane}
+        return {"x": self._x, "v": self._v, "lane": self._lane, "keep": self._keep,
+                "ramp": self._ramp, "lane_steps": self._steps,
+                "lane_changes": self.lane_changes}
+
+    _one_lane: dict | None = None
+
     @property
     def _ramp_on(self) -> bool:
         return self.multilane and self.scenario.ramp_share > 0
