@@ -17,6 +17,7 @@ from typing import Sequence
 
 import numpy as np
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import validate_hold_steps
 from carp_bench.envs.seeding import episode_seeds
@@ -48,7 +49,7 @@ class EvaluationResult:
 def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
              episodes: int = 20, seed: int = 0, *, seeds: Sequence[int] | None = None,
              traits: Sequence[DriverTraits | None] | DriverTraits | None = None,
-             backend: str = "numpy", batch_size: int | None = None,
+             backend: str = DEFAULT_BACKEND, batch_size: int | None = None,
              progress: bool = True) -> EvaluationResult:
     """Score ``policy`` on ``episodes`` episodes (traits sampled unless ``traits`` is given)
     with :func:`carp_bench.runner.run_episodes`: one record per episode (see there), a
@@ -91,7 +92,7 @@ def _progress(total: int, enabled: bool, desc: str):
 
 def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
               speeds_mps: Sequence[float] = tuple(np.arange(4.0, 14.01, 0.25)),
-              episodes: int = 10, seed: int = 0, backend: str = "numpy",
+              episodes: int = 10, seed: int = 0, backend: str = DEFAULT_BACKEND,
               progress: bool = True) -> list[dict]:
     """Score constant advice at each speed; the OSL is the one with the highest all-vehicle
     mean speed.

@@ -44,6 +44,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import Scenario, get_scenario
@@ -96,7 +97,7 @@ def allows_no_advice(policy) -> bool:
 
 def run_episodes(policy, scenario: str | Scenario, hold_steps: int,
                  episodes: Sequence[EpisodeSpec], *, num_advised: int = 1,
-                 placement: str = "even", backend: str = "numpy",
+                 placement: str = "even", backend: str = DEFAULT_BACKEND,
                  batch_size: int | None = None, call: PolicyCaller = direct_call,
                  on_hold: Callable[[int], None] | None = None,
                  trajectories: list | None = None) -> list[dict]:

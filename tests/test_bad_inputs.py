@@ -117,12 +117,12 @@ def test_bad_scenario_definition():
 
 
 def test_render_mode_human_needs_a_backend_with_a_gui():
-    with pytest.raises(ValueError, match="render_mode='human' is invalid for backend='numpy'; "
+    with pytest.raises(ValueError, match="render_mode='human' is invalid for backend='numba'; "
                                          "allowed: \\[None, 'rgb_array'\\]; 'human' is the "
                                          "simulator's GUI, on a backend with one: "
                                          "\\['highway', 'sumo', 'traci'\\]"):
         gym.make("carp/Ring-v0", render_mode="human")
-    with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numpy'; "
+    with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numba'; "
                                          "allowed: \\[None, 'rgb_array'\\]"):
         carp_bench.parallel_env(render_mode="ansi")
 

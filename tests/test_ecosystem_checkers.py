@@ -249,7 +249,7 @@ def test_max_cycles_is_validated(bad):
 def test_render_modes_are_per_instance_and_human_needs_a_gui_backend():
     assert carp_bench.parallel_env().metadata["render_modes"] == ["rgb_array"]
     assert gym.make("carp/Ring-v0").unwrapped.metadata["render_modes"] == ["rgb_array"]
-    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numpy'; "
+    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numba'; "
                                          r"allowed: \[None, 'rgb_array'\]"):
         carp_bench.parallel_env(render_mode="human")
     with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid"):

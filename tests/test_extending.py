@@ -197,7 +197,9 @@ def test_max_batch_size_makes_evaluate_run_one_episode_at_a_time(registries):
     toy = evaluate(ConstantAdvice(6.0), sc, 50, episodes=3, seed=2, backend="toy",
                    progress=False)
     assert toy_backend.ToyRingWorld.resets == [1, 1, 1]  # one ring per reset, one at a time
-    ref = evaluate(ConstantAdvice(6.0), sc, 50, episodes=3, seed=2, progress=False)
+    # (the toy world is numpy's: the reference is the numpy execution)
+    ref = evaluate(ConstantAdvice(6.0), sc, 50, episodes=3, seed=2, progress=False,
+                   backend="numpy")
     for a, b in zip(ref.episodes, toy.episodes, strict=True):
         assert {k: b[k] for k in a if k != "backend"} == {k: v for k, v in a.items()
                                                           if k != "backend"}
@@ -222,7 +224,7 @@ def test_max_batch_size_makes_the_leaderboard_runner_run_one_episode_at_a_time(r
     episodes = get_protocol("carp/Ring-v0").episodes[:3]
     toy = run_episodes(NoAdvice(), sc, 50, episodes, budget_s=10.0, backend="toy")
     assert toy_backend.ToyRingWorld.resets == [1, 1, 1]
-    ref = run_episodes(NoAdvice(), sc, 50, episodes, budget_s=10.0)
+    ref = run_episodes(NoAdvice(), sc, 50, episodes, budget_s=10.0, backend="numpy")
     assert [r["status"] for r in toy] == ["ok"] * 3
     for a, b in zip(ref, toy, strict=True):
         assert {k: b[k] for k in a} == a
@@ -237,7 +239,8 @@ def test_max_batch_size_makes_penetration_tasks_run_one_episode_at_a_time(regist
     task = PenetrationTask("idm", TOY_ID, 50, 0.2, "even", seeds, 0, backend="toy")
     toy = run_penetration_task(task)
     assert toy_backend.ToyRingWorld.resets == [1, 1, 1]
-    ref = run_penetration_task(PenetrationTask("idm", TOY_ID, 50, 0.2, "even", seeds, 0))
+    ref = run_penetration_task(PenetrationTask("idm", TOY_ID, 50, 0.2, "even", seeds, 0,
+                                               backend="numpy"))
     assert [r["num_advised"] for r in toy] == [2, 2, 2]
     register_backend("toy-wide", "toy_backend:WideToyRingWorld")
     toy_backend.ToyRingWorld.resets.clear()

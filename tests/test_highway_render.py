@@ -139,7 +139,7 @@ def test_bad_render_modes_still_name_the_allowed_ones():
     with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid"):
         carp_bench.parallel_env(scenario="carp/RingTwoLane-v0", backend="highway",
                                 render_mode="ansi")
-    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numpy'"):
+    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numba'"):
         gym.make("carp/RingTwoLane-v0", render_mode="human")
 
 

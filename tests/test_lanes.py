@@ -132,8 +132,8 @@ def test_bad_lane_inputs_name_the_parameter_and_the_allowed_values():
                                          r"'carp/Merge-v0' \(num_lanes=2, merge lane "
                                          r"\(300.0, 450.0\)\); allowed: \["):
         make_world("sumo", get_scenario("carp/Merge-v0"))  # SUMO has no merge lane
-    with pytest.raises(ValueError, match=r"backend='numba' is invalid"):
-        gym.make("carp/Highway-v0", backend="numba")
+    # (the compiled execution simulates every road: numba is no longer refused here)
+    assert "numba" in scenario_backends("carp/Highway-v0")
     with pytest.raises(ValueError, match=r"num_advised=181 is invalid; allowed: an int in \[1, 180\]"):
         RingCore("carp/Highway-v0", num_advised=181)
     with pytest.raises(ValueError, match=r"penetration=1.5 is invalid"):

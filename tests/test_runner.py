@@ -37,6 +37,12 @@ def clean():
     return run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS)
 
 
+@pytest.fixture(scope="module")
+def clean_numpy():
+    # the same episodes on the numpy execution: the toy backends below are numpy worlds
+    return run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS, backend="numpy")
+
+
 def test_records_are_the_episodes_run_by_hand_in_order(clean):
     assert [r["episode"] for r in clean] == [10, 11, 12]
     for rec, spec in zip(clean, SPECS):
@@ -188,7 +194,8 @@ def toy_backends():
     BACKENDS.pop("one-at-a-time")
 
 
-def test_a_simulator_failure_fails_its_batch_like_a_policy_failure(toy_backends, clean):
+def test_a_simulator_failure_fails_its_batch_like_a_policy_failure(toy_backends,
+                                                                    clean_numpy):
     records = run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS,
                            backend="fails-in-batches")
     assert [r["status"] for r in records] == ["failed"] * 3
@@ -196,11 +203,11 @@ def test_a_simulator_failure_fails_its_batch_like_a_policy_failure(toy_backends,
     assert [r["failed_at_hold"] for r in records] == [-1] * 3
     alone = run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS,
                          backend="fails-in-batches", batch_size=1)
-    assert alone == clean
+    assert alone == clean_numpy
 
 
-def test_the_backends_max_batch_size_is_honoured(toy_backends, clean):
+def test_the_backends_max_batch_size_is_honoured(toy_backends, clean_numpy):
     OneAtATime.sizes.clear()
     records = run_episodes(ConstantAdvice(8.0), RING, HOLD, SPECS, backend="one-at-a-time")
     assert OneAtATime.sizes == [1, 1, 1]
-    assert records == clean
+    assert records == clean_numpy

@@ -7,6 +7,7 @@ import argparse
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.tables import format_table
 
 __all__ = ["Command", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
@@ -91,8 +92,9 @@ def add_episodes(p: argparse.ArgumentParser, default: int | None,
 
 
 def add_backend(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", type=_backend, default="numpy",
-                   help="simulation backend (numpy, numba, sumo, traci; see carp_bench.world)")
+    p.add_argument("--backend", type=_backend, default=DEFAULT_BACKEND,
+                   help="simulation backend: numba (compiled, the default), numpy (the "
+                        "reference), sumo, traci, highway (see carp_bench.world)")
 
 
 def add_executor(p: argparse.ArgumentParser) -> None:

@@ -9,6 +9,7 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.cli.common import (
     Command, add_hold_steps, add_progress, add_scenario, add_seed, nonnegative_int,
     positive_int,
@@ -41,9 +42,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
     p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
     p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
-    p.add_argument("--backend", choices=["numpy", "numba"], default="numpy",
-                   help="world of the training rings: numpy (the reference) or numba (faster; "
-                        "pip install 'carp-bench[fast]')")
+    p.add_argument("--backend", choices=["numpy", "numba"], default=DEFAULT_BACKEND,
+                   help="world of the training rings: numba (compiled, the default) or numpy "
+                        "(the reference: the same trajectories, rewards to ~1e-15)")
     p.add_argument("--trait", choices=["reaction", "offset", "both"], default="both",
                    help="dti: which model(s)")
     p.add_argument("--epochs", type=int, default=None, help="dti: epochs")

@@ -13,6 +13,7 @@ import functools
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
@@ -71,7 +72,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
                  num_advised: int | None = None, penetration: float | None = None,
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, placement: str = "even",
-                 backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
+                 backend: str = DEFAULT_BACKEND, trait_distribution: TraitDistribution | None = None,
                  observe_previous_advice: bool = False,
                  render_mode: str | None = None, max_cycles: int | None = None,
                  observe_history: bool = False) -> None:

@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import (
     DEFAULT_TRAITS,
     DRIVER_OBS_DIM,
@@ -43,7 +44,8 @@ from carp_bench.behaviour.driver import (
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
 from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, DriverArrays, EpisodeArrays,
-                                    FusedState, SumArrays, WorldArrays, default_threads,
+                                    FusedState, RecordArrays, SumArrays, WorldArrays,
+                                    default_threads,
                                     kernel_params, run_fused_hold)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
@@ -135,7 +137,7 @@ class RingCore:
 
     def __init__(self, scenario: str | Scenario = "carp/Ring-v0", *, batch_size: int = 1,
                  num_advised: int = 1, hold_steps: int = 50, reward: str = "pc",
-                 placement: str = "even", backend: str = "numpy",
+                 placement: str = "even", backend: str = DEFAULT_BACKEND,
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
                  world: RingSimulation | None = None, gui: bool = False,
@@ -195,13 +197,11 @@ class RingCore:
         self._all_rings = np.ones(B, dtype=bool)
         self._one_step = np.ones(B, dtype=np.int64)  # a fused step: one step for each ring
         self._update_action_term()
-        self._fused = bool(getattr(self.world, "fused_hold", False)) and not self.record
         self.observe_history = bool(observe_history)
         #: the last hold_steps steps of each advised vehicle, (B, k, hold_steps, 4): step
         #: ``t`` (0-based, of the horizon) in slot ``t % hold_steps``; None when off
         self._history = (np.zeros((B, k, self.hold_steps, HISTORY_STEP_DIM))
                          if self.observe_history else None)
-        self._fused_hold = self._fused and not self.observe_history
         #: With gui=True on a backend that draws its own pictures (``frame_shape``), ring
         #: 0's picture is redrawn into the backend's window after the reset and every step.
         self._live = bool(gui) and type(self.world).frame_shape is not None
@@ -274,7 +274,7 @@ class RingCore:
         active[rings] = True
         self._record(0, active)
         warm = None
-        if self._fused and not record_warmup:
+        if self.world.fused_hold and not record_warmup:
             steps = np.where(active, sc.warmup_steps, 0)
             self._run_compiled(self.advice, steps, warmup=True)
             self.done[rings] = self.collided[rings]
@@ -399,7 +399,7 @@ class RingCore:
         if rings is None:
             rings = self._all_rings
         steps = np.where(rings & ~self.done, self.remaining_in_hold(), 0)
-        if self._fused_hold and steps.any():
+        if self.world.fused_hold:
             # the whole hold in one compiled call (carp_bench.envs.kernel)
             before = self.advice.copy()
             self.set_advice(advice_mps, rings)
@@ -417,13 +417,14 @@ class RingCore:
             commands = self.simulated_commands(None if every else active)
             if s == 0:
                 self.set_advice(advice_mps, rings)
-            terms = self.step(commands, None if every else active)
+            terms = self._step(commands, None if every else active)
             taken += active
             for name, total in sums.items():
                 if every:
                     total += terms[name]
                 else:
                     total[active] += terms[name][active]
+        self._show()
         divisor = np.maximum(taken, 1)[:, None]
         return {name: total / divisor for name, total in sums.items()}
 
@@ -449,17 +450,24 @@ class RingCore:
         """One simulation step of the rings ``active`` (default: all not done).
 
         ``commands`` ``(B, k)`` are the drivers' speed commands [m/s]. Returns the reward
-        terms ``(B, k)`` of this step. On a ``fused_hold`` world (numba) a step of every
-        ring is one compiled call (the kernel's step with these commands); otherwise, or
-        for some rings only, the numpy step.
+        terms ``(B, k)`` of this step (of the rings that stepped; 0 for the others on a
+        compiled world). On a ``fused_hold`` world (numba) the step is one compiled call
+        (the kernel with these commands); otherwise the numpy step. A live window
+        (``gui``) is redrawn after it.
         """
+        terms = self._step(commands, active)
+        self._show()
+        return terms
+
+    def _step(self, commands: np.ndarray, active: np.ndarray | None = None) -> dict:
+        # :meth:`step`, without the redraw (a hold's steps draw nothing)
         if active is None:
             active = ~self.done
         else:
             active = active & ~self.done
+        if self.world.fused_hold:
+            return self._fused_step(commands, active)
         every = active.all()
-        if every and self._fused_hold:
-            return self._fused_step(commands)
         self._advance(active, ego_commands=commands, every=every)
         sc, w = self.scenario, self.world
         rows = slice(None) if every else np.flatnonzero(active)
@@ -488,10 +496,11 @@ class RingCore:
             "action_term": action_term,
         })
 
-    def _fused_step(self, commands: np.ndarray) -> dict[str, np.ndarray]:
-        """:meth:`step` of every ring in one compiled call: the same trajectories as the
-        numpy step; the terms from the kernel's sums, which add over vehicles in plain
-        order (the last bits of the speed and headway terms may differ, as for holds)."""
+    def _fused_step(self, commands: np.ndarray, active: np.ndarray) -> dict[str, np.ndarray]:
+        """:meth:`step` of the rings ``active`` in one compiled call: the same
+        trajectories as the numpy step; the terms from the kernel's sums, which add over
+        vehicles in plain order (the last bits of the speed and headway terms may differ
+        from numpy's, as for holds)."""
         shape = self.advice.shape  # (rings, advised vehicles): the kernel reads it unchecked
         if not (type(commands) is np.ndarray and commands.shape == shape
                 and commands.dtype == np.float64 and commands.flags.c_contiguous):
@@ -501,7 +510,8 @@ class RingCore:
             except ValueError:
                 raise ValueError(f"commands has shape {np.shape(commands)}; allowed: {shape} "
                                  "(rings, advised vehicles) or one that broadcasts to it") from None
-        means = self._run_compiled(self.advice, self._one_step, commands=commands)
+        steps = self._one_step if active.all() else active.astype(np.int64)
+        means = self._run_compiled(self.advice, steps, commands=commands)
         return self._step_terms({name: means[name] for name in HOLD_TERMS if name != "reward"})
 
     def _step_terms(self, terms: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -511,7 +521,6 @@ class RingCore:
         terms["pc"] = terms["ego_speed"]
         terms["reward"] = terms[self.reward]
         self.last_terms = terms
-        self._show()
         return terms
 
     def _log_history(self, rows, t: np.ndarray) -> None:
@@ -547,9 +556,20 @@ class RingCore:
                               self.advice, self.prev_advice),
                 self._noise, self._noise_t, DriverArrays(**self.drivers.kernel_arrays()),
                 SumArrays(**self.accumulator.kernel_arrays()),
-                kernel_params(self.scenario, self.weights, self.reward),
+                self._record_arrays(), kernel_params(self.scenario, self.weights, self.reward),
                 self._refill_noise, self.drivers.refill)
         return self._fused_state
+
+    def _record_arrays(self) -> RecordArrays:
+        """What the kernel records per step: the history (``observe_history``) and the
+        trajectories (``record``), or empty arrays where it records nothing."""
+        none3, none4 = np.zeros((0, 0, 0), np.float32), np.zeros((0, 0, 0, 0))
+        history = self._history if self._history is not None else none4
+        if self.record:
+            return RecordArrays(self._history is not None, history, True, self.rec_positions,
+                                self.rec_speeds, self.rec_advice, self.scenario.warmup_steps)
+        return RecordArrays(self._history is not None, history, False, none3, none3, none3,
+                            self.scenario.warmup_steps)
 
     def _run_compiled(self, advice_before, steps, warmup: bool = False, commands=None):
         """:func:`~carp_bench.envs.kernel.run_fused_hold` on this core; the world is told

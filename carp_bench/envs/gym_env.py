@@ -7,6 +7,7 @@ import gymnasium as gym
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
@@ -135,7 +136,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
 
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, reward: str = "pc",
                  driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
-                 backend: str = "numpy", trait_distribution: TraitDistribution | None = None,
+                 backend: str = DEFAULT_BACKEND, trait_distribution: TraitDistribution | None = None,
                  record: bool = False, render_mode: str | None = None,
                  observe_history: bool = False) -> None:
         self._setup(1, scenario, hold_steps, reward, driver_traits, observe_traits,
@@ -202,7 +203,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
 
     def __init__(self, num_envs: int = 1, scenario="carp/Ring-v0", hold_steps: int = 50,
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
-                 advice_levels: int | None = 36, backend: str = "numpy",
+                 advice_levels: int | None = 36, backend: str = DEFAULT_BACKEND,
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
                  render_mode: str | None = None, observe_history: bool = False) -> None:
         self._setup(num_envs, scenario, hold_steps, reward, driver_traits, observe_traits,

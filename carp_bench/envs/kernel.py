@@ -49,7 +49,7 @@ from carp_bench.validation import positive_int
 from carp_bench.world.lanes import decision_period_steps
 
 __all__ = ["available", "run_fused_hold", "FusedState", "kernel_params", "KernelParams",
-           "IDMConsts", "WorldArrays", "DriverArrays", "SumArrays", "EpisodeArrays",
+           "IDMConsts", "WorldArrays", "DriverArrays", "SumArrays", "EpisodeArrays", "RecordArrays",
            "default_threads", "ring_ranges", "THREADS_ENV"]
 
 
@@ -101,6 +101,12 @@ EpisodeArrays = namedtuple("EpisodeArrays", ["ego_idx", "t", "done", "collided",
 #: kernel and its caller hand blocks over (rings ``(B,)``, drivers ``(B k,)``).
 NoiseArrays = namedtuple("NoiseArrays", ["block", "t", "fresh", "need", "drv_fresh",
                                          "drv_need"])
+#: What RingCore records per step, when it does: the advised vehicles' last hold of PC
+#: states and advice ``(B, k, hold_steps, 4)`` (``observe_history``), and positions and
+#: speeds ``(T + 1, B, N)`` and advice ``(H, B, k)`` as float32 (``record``); a record
+#: that is off is an empty array (``history_on`` / ``record_on`` False).
+RecordArrays = namedtuple("RecordArrays", ["history_on", "history", "record_on", "positions",
+                                           "speeds", "advice", "warmup_steps"])
 #: One call's work and results: steps left and taken ``(B,)``, the reward terms' sums
 #: ``(5, B, k)``, the gaps ``(B, N)`` and PC states ``(B, k, 3)`` after it, the given
 #: commands ``(B, k)``.
@@ -213,7 +219,7 @@ def _driver_command(di, e_v, lead_v, gap, a_seen, drv, ctl, p, pi):
     return _clip(c, 0.0, p.v_max_mps)
 
 
-def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, p, pi, warmup, external):
+def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, external):
     # rings b0 <= b < b1 only (each ring's arrays are its own: two calls on disjoint
     # ranges may run at once, in two threads);
     # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched;
@@ -353,9 +359,26 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, p, pi, warmup, external):
                     ep.collided[b] = True
                 taken[b] += 1
                 steps_left[b] -= 1
+                if rec.record_on:  # (warm-up step s is row s + 1; taken counts from 0)
+                    _record_state(rec, b, taken[b], x, v)
                 continue
             t0 = ep.t[b]
             ep.t[b] = t0 + 1
+            if rec.record_on:
+                _record_state(rec, b, rec.warmup_steps + t0 + 1, x, v)
+                for j in range(k):
+                    rec.advice[t0, b, j] = ep.advice[b, j]
+            if rec.history_on:  # the PC state after the step, the advice during it
+                d = rec.history.shape[2]
+                for j in range(k):
+                    e = ep.ego_idx[b, j]
+                    lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+                    a = ep.advice[b, j]
+                    slot = rec.history[b, j, t0 % d]
+                    slot[0] = _clip(v[b, e] * p.inv_v_max, 0.0, 1.0)
+                    slot[1] = _clip(lv * p.inv_v_max, 0.0, 1.0)
+                    slot[2] = _clip(g[e] * p.inv_h_max, 0.0, 1.0)
+                    slot[3] = _clip((0.0 if a != a else a) * p.inv_v_max, 0.0, 1.0)
             mean_v = s1 / N
             acc.sum_v[b] += s1
             acc.sum_v2[b] += s2
@@ -395,6 +418,13 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, p, pi, warmup, external):
     return blocked
 
 
+def _record_state(rec, b, row, x, v):
+    # RingCore._record: ring b's positions and speeds, as float32, in row ``row``
+    for i in range(x.shape[1]):
+        rec.positions[row, b, i] = x[b, i]
+        rec.speeds[row, b, i] = v[b, i]
+
+
 _COMPILED = None
 
 
@@ -416,7 +446,8 @@ def _kernel():
             globals()[name] = compiled
         g = globals()
         g["_idm_next"] = ieee(_idm_next)
-        for name in ("_wrap_position", "_clip", "_advised_next", "_driver_command"):
+        for name in ("_wrap_position", "_clip", "_advised_next", "_driver_command",
+                     "_record_state"):
             g[name] = jit(g[name])
         _COMPILED = jit(_hold_kernel)
     return _COMPILED
@@ -429,11 +460,12 @@ class FusedState:
     driver ``i``'s next block in place."""
 
     def __init__(self, world, episode: EpisodeArrays, noise_block, noise_t, drivers,
-                 accumulator, params: tuple, refill_noise, refill_driver) -> None:
+                 accumulator, record: RecordArrays, params: tuple, refill_noise,
+                 refill_driver) -> None:
         B, k = episode.ego_idx.shape
         N = world.x.shape[1]
         self.world, self.drivers, self.sums = world, drivers, accumulator
-        self.episode = episode
+        self.episode, self.record = episode, record
         self.noise = NoiseArrays(noise_block, noise_t, np.zeros(B, dtype=bool),
                                  np.zeros(B, dtype=bool), np.zeros(B * k, dtype=bool),
                                  np.zeros(B * k, dtype=bool))
@@ -472,8 +504,8 @@ def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarr
     hold = HoldArrays(steps.astype(np.int64), taken, sums, np.empty((B, st.num_vehicles)),
                       np.empty((B, k, 3)), st.no_commands if commands is None else commands)
     ep, ctl = st.with_advice_before(advice_before), st.noise
-    args = (st.world, ep, ctl, st.drivers, st.sums, hold, st.params, st.idm, warmup,
-            commands is not None)
+    args = (st.world, ep, ctl, st.drivers, st.sums, hold, st.record, st.params, st.idm,
+            warmup, commands is not None)
 
     def run(b0: int, b1: int) -> None:
         # rings [b0, b1): the kernel until every ring is through, drawing each blocked

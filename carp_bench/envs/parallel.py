@@ -7,6 +7,7 @@ import functools
 import numpy as np
 from pettingzoo import ParallelEnv
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
@@ -133,7 +134,7 @@ class CarpRingParallelEnv(ParallelEnv):
     def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
                  num_advised: int | None = None, reward: str = "pc", driver_traits=None,
                  observe_traits: bool = False, advice_levels: int | None = 36,
-                 placement: str = "even", backend: str = "numpy",
+                 placement: str = "even", backend: str = DEFAULT_BACKEND,
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
                  render_mode: str | None = None, penetration: float | None = None,
                  max_cycles: int | None = None, observe_history: bool = False) -> None:

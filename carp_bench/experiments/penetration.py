@@ -24,6 +24,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.scenarios import Scenario
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
@@ -63,7 +64,7 @@ class PenetrationTask:
     placement: str
     seeds: tuple[int, ...]
     first_episode: int
-    backend: str = "numpy"
+    backend: str = DEFAULT_BACKEND
     options: tuple[tuple[str, object], ...] = ()
 
 
@@ -107,7 +108,7 @@ def run_penetration_task(task: PenetrationTask) -> list[dict]:
 
 def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_steps: int = 50,
                       episodes: int = 20, seed: int = 0, scenario: str = "carp/Ring-v0",
-                      placement: str = "even", backend: str = "numpy",
+                      placement: str = "even", backend: str = DEFAULT_BACKEND,
                       executor: str = "local", workers: int | None = None,
                       address: str | None = None, chunk: int = 10,
                       progress: bool = True,

@@ -18,6 +18,7 @@ import threading
 import time
 from typing import Sequence
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.leaderboard.protocol import ProtocolEpisode
 from carp_bench.runner import EpisodeSpec, PolicyCallFailed
 from carp_bench.runner import run_episodes as _run
@@ -75,7 +76,7 @@ def _specs(episodes: Sequence[ProtocolEpisode]) -> list[EpisodeSpec]:
 
 
 def run_episodes(policy, scenario: Scenario, hold_steps: int, episodes: Sequence[ProtocolEpisode],
-                 budget_s: float, backend: str = "numpy") -> list[dict]:
+                 budget_s: float, backend: str = DEFAULT_BACKEND) -> list[dict]:
     """One record per protocol episode, in order (:mod:`carp_bench.runner`'s schema);
     failures recorded, never raised. The episodes run side by side (at most the backend's
     ``max_batch_size`` at once)."""
@@ -84,7 +85,7 @@ def run_episodes(policy, scenario: Scenario, hold_steps: int, episodes: Sequence
 
 
 def simulate_episode(policy, scenario: Scenario, hold_steps: int, episode: ProtocolEpisode,
-                     backend: str = "numpy", budget_s: float = 60.0) -> tuple[dict, dict]:
+                     backend: str = DEFAULT_BACKEND, budget_s: float = 60.0) -> tuple[dict, dict]:
     """Re-run one episode alone with the trajectory recorded: ``(record, trajectory)``;
     :class:`PolicyCallFailed` if the episode failed."""
     trajectories: list = []

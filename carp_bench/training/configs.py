@@ -14,6 +14,8 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from carp_bench.world import DEFAULT_BACKEND
+
 __all__ = ["PCP_OSL_SPREAD_MPS", "RESIDUAL_RECIPES", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
            "DEFAULT_RUN_DIR"]
 
@@ -36,11 +38,10 @@ class RLConfig:
     """Registered scenario id."""
     algo: str = "trpo"
     """``trpo`` (sb3-contrib; the paper's) or ``ppo`` (stable-baselines3)."""
-    backend: str = "numpy"
-    """World backend of the training rings: ``numpy`` (the reference) or ``numba`` (each
-    hold in one compiled call, about 3x the training throughput; the same trajectories,
-    rewards equal to ~1e-15, so a run is not bit-identical to numpy's). Validation always
-    runs on numpy."""
+    backend: str = DEFAULT_BACKEND
+    """World backend of the training rings: ``numba`` (the default: each hold in one
+    compiled call) or ``numpy`` (the reference; the same trajectories, rewards equal to
+    ~1e-15, so a run is not bit-identical to numpy's). Validation always runs on numpy."""
     num_envs: int = 64
     """Rings stepped as one batch by :class:`~carp_bench.training.vec_env.RingVecEnv`
     (one numpy call steps them all). CHANGED from the paper's (unstated, one SUMO process

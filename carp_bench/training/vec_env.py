@@ -35,6 +35,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
+from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.baselines import ResidualObserver, offset_indices, residual_advice
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore
@@ -79,7 +80,7 @@ class RingVecEnv(VecEnv):
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
                  action_head: str = "logits",
                  trait_distribution: TraitDistribution | None = None, seed: int = 0,
-                 backend: str = "numpy", prefetch: bool | None = None) -> None:
+                 backend: str = DEFAULT_BACKEND, prefetch: bool | None = None) -> None:
         self.scenario = sc = get_scenario(scenario)
         episode_steps = sc.warmup_steps + sc.horizon_steps
         if prefetch is None:

@@ -19,7 +19,7 @@ from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation, SimulationError, ring_gaps
 from carp_bench.world.numpy_world import NumpyRingWorld
 
-__all__ = ["RingSimulation", "NumpyRingWorld", "make_world", "BACKENDS", "ring_gaps",
+__all__ = ["RingSimulation", "NumpyRingWorld", "make_world", "BACKENDS", "DEFAULT_BACKEND", "ring_gaps",
            "SimulationError", "register_backend", "backend_class", "backend_names",
            "scenario_backends", "gui_backends"]
 
@@ -31,6 +31,12 @@ BACKENDS: dict[str, str] = {
     "numba": "carp_bench.world.numba_world:NumbaRingWorld",
     "highway": "carp_bench.world.highway_world:HighwayRingWorld",
 }
+
+
+#: The backend every env, command and experiment uses unless told otherwise: the compiled
+#: execution of the model (numba), on every road; ``"numpy"`` is the reference execution,
+#: the same trajectories to the bit (``tests/test_conformance.py``).
+DEFAULT_BACKEND = "numba"
 
 
 def register_backend(name: str, target: str, *, overwrite: bool = False) -> None:
