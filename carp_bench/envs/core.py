@@ -489,12 +489,13 @@ class RingCore:
         headway_term = (-self.weights.headway / N) * gaps.sum(axis=1)[:, None]
         action_term = self._action_term.copy()  # changes only when advice is given
         zero = 0.0 * ego_v  # (B, k): the ring terms broadcast to every advised vehicle
-        return self._step_terms({
-            "ego_speed": ego_v,
-            "speed_term": speed_term + zero,
-            "headway_term": headway_term + zero,
-            "action_term": action_term,
-        })
+        terms = {"ego_speed": ego_v, "speed_term": speed_term + zero,
+                 "headway_term": headway_term + zero, "action_term": action_term}
+        if not every:  # the rings that did not step have no terms (as in the kernel)
+            still = ~active
+            for value in terms.values():
+                value[still] = 0.0
+        return self._step_terms(terms)
 
     def _fused_step(self, commands: np.ndarray, active: np.ndarray) -> dict[str, np.ndarray]:
         """:meth:`step` of the rings ``active`` in one compiled call: the same
