@@ -3,7 +3,7 @@
 For each multi-lane road (carp/RingTwoLane-v0, carp/Merge-v0, carp/Highway-v0), with its
 leaderboard protocol's batch of rings (25) and the simulated drivers:
 
-* ``mobil``: milliseconds per call of :func:`carp_bench.world.lanes.mobil_lane_changes`
+* ``mobil``: milliseconds per call of :func:`carp_bench.behaviour.lanes.mobil_lane_changes`
   beside the whole-ring scan it replaced (``tests/mobil_reference.py``), on the same
   recorded states (the calls of ``--states`` steps after ``--settle`` steps from
   reset), each implementation timed over all of them, alternately, best of
@@ -35,7 +35,7 @@ from carp_bench.envs.core import RingCore
 from carp_bench.leaderboard.protocol import get_protocol
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import numpy_world
-from carp_bench.world.lanes import mobil_lane_changes
+from carp_bench.behaviour.lanes import mobil_lane_changes
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "tests"))
 from mobil_reference import (ReferenceNumpyRingWorld,  # noqa: E402  (the old step)

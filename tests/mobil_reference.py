@@ -3,7 +3,7 @@
 neighbour lane, and the world computed each state's leaders again after the move.
 
 Kept, unchanged (only renamed ``reference_*``), as the reference the fast
-:mod:`carp_bench.world.lanes` and :class:`~carp_bench.world.numpy_world.NumpyRingWorld`
+:mod:`carp_bench.behaviour.lanes` and :class:`~carp_bench.world.numpy_world.NumpyRingWorld`
 must equal to the bit (``tests/test_lanes_fast.py``) and the baseline of
 ``benchmarks/bench_lanes.py``; the committed multi-lane leaderboard results were made
 with it. :class:`ReferenceNumpyRingWorld` is the numpy world with these functions. No
@@ -16,7 +16,7 @@ import numpy as np
 
 from carp_bench.behaviour.idm import idm_acceleration
 from carp_bench.scenarios import Scenario
-from carp_bench.world.lanes import _in_merge_lane_span, _to_lane_end
+from carp_bench.behaviour.lanes import _in_merge_lane_span, _to_lane_end
 from carp_bench.world.numpy_world import NumpyRingWorld
 
 __all__ = ["ReferenceNumpyRingWorld", "reference_lane_gaps", "reference_lane_leaders",

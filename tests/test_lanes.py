@@ -11,7 +11,7 @@ from carp_bench.envs.core import RingCore
 from carp_bench.envs.placement import initial_queue
 from carp_bench.scenarios import LaneChangeParams, get_scenario
 from carp_bench.world import scenario_backends, make_world, ring_gaps
-from carp_bench.world.lanes import lane_leaders, mobil_lane_changes
+from carp_bench.behaviour.lanes import lane_leaders, mobil_lane_changes
 
 MULTILANE = ("carp/RingTwoLane-v0", "carp/Highway-v0", "carp/Merge-v0")
 

@@ -17,7 +17,7 @@ import pytest
 import carp_bench  # noqa: F401  (registers the scenarios)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import LaneChangeParams, get_scenario
-from carp_bench.world.lanes import (_mod_ring, _on_ring, lane_gaps, lane_leaders,
+from carp_bench.behaviour.lanes import (_mod_ring, _on_ring, lane_gaps, lane_leaders,
                                     mobil_lane_changes)
 from mobil_reference import (ReferenceNumpyRingWorld, reference_lane_gaps,
                              reference_lane_leaders, reference_mobil_lane_changes)
@@ -169,7 +169,7 @@ def test_an_episode_with_the_fast_mobil_is_the_ring_scans_to_the_bit(scenario_id
 def test_the_ring_scan_and_the_lane_index_find_the_same(scenario_id, ties, monkeypatch):
     # _SCAN_CELLS only chooses how the nearest vehicles are found: all rows scanning
     # their rings, or all searching the sorted index, the same decisions to the bit
-    from carp_bench.world import lanes as lane_module
+    from carp_bench.behaviour import lanes as lane_module
     scenario = get_scenario(scenario_id)
     rng = np.random.default_rng(3)
     for B in (1, 4):
@@ -221,7 +221,7 @@ def test_at_politeness_0_skipping_the_followers_gains_decides_the_same(scenario_
                                                                         monkeypatch):
     # the followers' gains (weighed 0) are skipped where _gains_finite proves them
     # finite; weighing them (as where it cannot) must decide the same
-    from carp_bench.world import lanes as lane_module
+    from carp_bench.behaviour import lanes as lane_module
     scenario = get_scenario(scenario_id)
     assert scenario.lane_change.politeness == 0.0
     rng = np.random.default_rng(12)
@@ -237,7 +237,7 @@ def test_at_politeness_0_skipping_the_followers_gains_decides_the_same(scenario_
 
 
 def test_gains_finite_bounds_the_speeds():
-    from carp_bench.world.lanes import _gains_finite
+    from carp_bench.behaviour.lanes import _gains_finite
     idm = get_scenario("carp/Highway-v0").idm
     assert _gains_finite(np.array([0.0, 12.0, 45.0]), idm)
     assert not _gains_finite(np.array([0.0, np.nan]), idm)
@@ -252,7 +252,7 @@ def test_gains_finite_bounds_the_speeds():
 
 def test_gains_finite_with_extreme_idm_parameters():
     from carp_bench.scenarios import IDMParams
-    from carp_bench.world.lanes import _gains_finite
+    from carp_bench.behaviour.lanes import _gains_finite
     v = np.array([0.0, 30.0])
     assert not _gains_finite(v, IDMParams(max_accel_mps2=1e-200, comfort_decel_mps2=1e-200))
     assert not _gains_finite(v, IDMParams(max_accel_mps2=1e300))

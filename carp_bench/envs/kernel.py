@@ -46,7 +46,7 @@ from carp_bench.envs import kernel_lanes
 from carp_bench.envs.kernel_lanes import (LaneScratch, _change_lanes, _idm_accel, _leaders,
                                           _npmod, _ring_mod)
 from carp_bench.validation import positive_int
-from carp_bench.world.lanes import decision_period_steps
+from carp_bench.behaviour.lanes import decision_period_steps
 
 __all__ = ["available", "run_fused_hold", "FusedState", "kernel_params", "KernelParams",
            "IDMConsts", "WorldArrays", "DriverArrays", "SumArrays", "EpisodeArrays", "RecordArrays",

@@ -22,7 +22,7 @@ lanes share the longitudinal coordinate; the backend also keeps each vehicle's l
 (:attr:`RingSimulation.lanes`), decides the humans' lane changes in :meth:`step` with its
 own lane-change model, and takes ``reset(..., lanes=, lane_keeping=)``. Indices no
 longer follow driving order; ``gaps_m`` and ``leader_speeds_mps`` are to the leader in
-the vehicle's lane (:mod:`carp_bench.world.lanes`).
+the vehicle's lane (:mod:`carp_bench.behaviour.lanes`).
 
 Capabilities. A backend declares what it can do as class attributes, read without
 building a world through :func:`carp_bench.world.backend_class`; code above the world
@@ -47,7 +47,7 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.validation import positive_int
-from carp_bench.world.lanes import lane_gaps, lane_leaders
+from carp_bench.behaviour.lanes import lane_gaps, lane_leaders
 
 __all__ = ["RingSimulation", "ring_gaps", "SimulationError"]
 
@@ -211,7 +211,7 @@ class RingSimulation(abc.ABC):
             self.positions_m, self.lanes, self.scenario, self._in_lane()))
 
     def _in_lane(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(leader, distance_m)`` of :func:`~carp_bench.world.lanes.lane_leaders`: the
+        """``(leader, distance_m)`` of :func:`~carp_bench.behaviour.lanes.lane_leaders`: the
         nearest vehicle ahead in the same lane (no yielding), once per state."""
         return self._cached("in_lane", lambda: lane_leaders(
             self.positions_m, self.lanes, self.scenario.ring_length_m))

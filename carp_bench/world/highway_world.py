@@ -3,7 +3,7 @@
 ``backend="highway"`` moves the rings' vehicles the way every backend does (the caller
 gives the end-of-step speeds; ``x' = x + v' * step_s``) and leaves the humans' lane
 changes to highway-env (``highway_env.vehicle.behavior.IDMVehicle.change_lane_policy``
-and ``mobil``) instead of :func:`carp_bench.world.lanes.mobil_lane_changes`, so a result
+and ``mobil``) instead of :func:`carp_bench.behaviour.lanes.mobil_lane_changes`, so a result
 on a multi-lane scenario can be checked against an independent lane-change
 implementation.
 
@@ -51,7 +51,7 @@ the step MOBIL takes it (as the numpy world changes lanes at once), so the calle
 leaders and MOBIL's safety check are about the same lane; the steering only decides when
 the vehicle may decide again. A change (or an abort back) that would put the vehicle
 onto or under another vehicle of its new lane in the shared coordinate is undone
-(:func:`carp_bench.world.lanes` does the same). :attr:`lane_changes` counts the changes
+(:func:`carp_bench.behaviour.lanes` does the same). :attr:`lane_changes` counts the changes
 of the reported lane since each ring's reset (an abort counts as a change back).
 
 Nothing here draws a random number: one state gives one next state.
@@ -71,7 +71,7 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
-from carp_bench.world.lanes import undo_overlaps
+from carp_bench.behaviour.lanes import undo_overlaps
 
 __all__ = ["HighwayRingWorld"]
 

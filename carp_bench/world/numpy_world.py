@@ -6,7 +6,7 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario
 from carp_bench.world.base import RingSimulation
-from carp_bench.world.lanes import (_mobil_lane_changes, _take_the_ramp,
+from carp_bench.behaviour.lanes import (_mobil_lane_changes, _take_the_ramp,
                                     decision_period_steps, ramp_users)
 
 __all__ = ["NumpyRingWorld"]
@@ -15,7 +15,7 @@ __all__ = ["NumpyRingWorld"]
 class NumpyRingWorld(RingSimulation):
     """Positions and speeds as ``(B, N)`` float64 arrays, updated in place.
 
-    On several lanes the humans change lanes by MOBIL (:mod:`carp_bench.world.lanes`):
+    On several lanes the humans change lanes by MOBIL (:mod:`carp_bench.behaviour.lanes`):
     after each step's move, every human whose turn it is (once per
     ``lane_change.decision_interval_s``, staggered by vehicle index and counted from the
     ring's reset, so an episode never depends on the rest of its batch) may move to a
@@ -130,8 +130,8 @@ class NumpyRingWorld(RingSimulation):
 
     def _set_lanes(self, new: np.ndarray, leaders) -> None:
         """Take the lanes ``new`` ``(B, N)``, counting each ring's changes; ``leaders``:
-        their ``(in_lane, gaps)`` (:func:`~carp_bench.world.lanes.lane_leaders`,
-        :func:`~carp_bench.world.lanes.lane_gaps`) at the current positions, or None.
+        their ``(in_lane, gaps)`` (:func:`~carp_bench.behaviour.lanes.lane_leaders`,
+        :func:`~carp_bench.behaviour.lanes.lane_gaps`) at the current positions, or None.
         ``new`` may be ``self._lane`` itself (nothing changed)."""
         if new is self._lane:
             return
