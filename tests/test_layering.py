@@ -1,8 +1,9 @@
 """The layering of carp_bench, read from the source with ``ast`` (nothing is imported).
 
-Layers import downwards only (README, issue 9): no import cycle among carp_bench modules,
-and nothing below the CLI, the experiments or the leaderboard imports them. An import is
-any of
+Layers import downwards only: no import cycle among carp_bench modules, and every module
+imports only modules of its own layer or of the layers below it in ARCHITECTURE.md's
+layer table (read from that file: its order is the rule, and every module must sit in
+one of its rows). An import is any of
 
 * ``import x`` / ``from x import y`` (absolute or relative), at module level or inside a
   function or method;
@@ -36,11 +37,54 @@ PACKAGE = "carp_bench"
 SOURCE_ROOT = Path(__file__).resolve().parents[1] / PACKAGE
 
 #: (target, modules that may import it): a target is a module and everything under it.
+#: (The scanner's toy tests use these; carp_bench itself is held to ARCHITECTURE.md's
+#: whole table, :func:`architecture_layers`.)
 LAYER_RULES = (
     ("cli", ("cli", "__main__")),
     ("experiments", ("cli", "experiments")),
     ("leaderboard", ("cli", "experiments", "leaderboard")),
 )
+ARCHITECTURE = SOURCE_ROOT.parent / "ARCHITECTURE.md"
+
+
+def architecture_layers(text: str) -> list[tuple[str, list[str]]]:
+    """``[(layer, [module or package, ...]), ...]`` from the layer table of
+    ARCHITECTURE.md, lowest layer first: each row's second column names its modules
+    (``scenarios.py``) and packages (``scoring/``); what a package holds, listed in
+    parentheses after it, is left out (the package covers it)."""
+    layers = []
+    for line in text.splitlines():
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if len(cells) < 3 or cells[0] in ("layer", "") or set(cells[0]) <= set("-: "):
+            continue
+        listed = re.sub(r"\([^()]*\)", "", cells[1])
+        names = []
+        for token in re.findall(r"`([^`]+)`", listed):
+            token = token.strip()
+            names.append(token[:-1].replace("/", ".") if token.endswith("/")
+                         else token.removesuffix(".py").replace("/", "."))
+        if names:
+            layers.append((cells[0], names))
+    return layers
+
+
+def layer_of(module: str, package: str, layers) -> int | None:
+    """Index of the layer that holds ``module`` (the longest match), or None."""
+    best, depth = None, -1
+    for i, (_, names) in enumerate(layers):
+        for name in names:
+            full = f"{package}.{name}"
+            if _within(module, full) and full.count(".") > depth:
+                best, depth = i, full.count(".")
+    return best
+
+
+def upward_edges(edges, package: str, layers) -> list:
+    """Edges from a module to a module of a higher layer of ``layers``."""
+    return [e for e in edges
+            if (a := layer_of(e.source, package, layers)) is not None
+            and (b := layer_of(e.target, package, layers)) is not None and b > a]
+
 
 _IMPORT_FUNCTIONS = {"import_module", "__import__"}
 
@@ -301,6 +345,42 @@ def test_no_import_cycles(edges):
     cycles = import_cycles(edges)
     assert not cycles, (f"{len(cycles)} group(s) of carp_bench modules import each other:\n"
                         + "\n".join(_cycle_message(g, c, edges) for g, c in cycles))
+
+
+def test_every_module_sits_in_one_layer_of_the_architecture_table():
+    layers = architecture_layers(ARCHITECTURE.read_text(encoding="utf-8"))
+    assert [name for name, _ in layers][:3] == ["data", "scoring", "behaviour"]
+    assert len(layers) >= 12
+    # the package's own __init__ is its public face: it may import any layer (and no
+    # module imports it, but through the parent edges the scan leaves out)
+    modules = [m for m in module_files(SOURCE_ROOT, PACKAGE) if m != PACKAGE]
+    missing = [m for m in modules if layer_of(m, PACKAGE, layers) is None]
+    assert not missing, f"modules in no layer of ARCHITECTURE.md's table: {missing}"
+    for _, names in layers:  # and the table names no module that is not there
+        for name in names:
+            assert any(_within(m, f"{PACKAGE}.{name}") for m in modules), name
+
+
+def test_every_layer_imports_only_its_own_and_the_layers_below(edges):
+    layers = architecture_layers(ARCHITECTURE.read_text(encoding="utf-8"))
+    bad = upward_edges(edges, PACKAGE, layers)
+    lines = [f"  [{layers[layer_of(e.source, PACKAGE, layers)][0]} -> "
+             f"{layers[layer_of(e.target, PACKAGE, layers)][0]}] {e}" for e in bad]
+    assert not bad, (f"{len(bad)} import edge(s) reach up ARCHITECTURE.md's layer table "
+                     "(a layer imports only from itself and the layers above it in the "
+                     "table):\n" + "\n".join(lines))
+
+
+def test_architecture_rows_are_read_as_layers(tmp_path):
+    text = ("| layer | modules | owns |\n|---|---|---|\n"
+            "| low | `a.py`, `b/` (`x.py`, `y.py`) | stuff |\n"
+            "| high | `c.py`, `d/e.py` | more |\n")
+    layers = architecture_layers(text)
+    assert layers == [("low", ["a", "b"]), ("high", ["c", "d.e"])]
+    assert layer_of("pkg.b.x", "pkg", layers) == 0 and layer_of("pkg.d.e", "pkg", layers) == 1
+    edges = [Edge("pkg.a", "pkg.c", "pkg/a.py", 1, "import pkg.c"),
+             Edge("pkg.c", "pkg.b.x", "pkg/c.py", 1, "import pkg.b.x")]
+    assert upward_edges(edges, "pkg", layers) == edges[:1]
 
 
 def test_lower_layers_do_not_import_cli_experiments_or_leaderboard(edges):
