@@ -7,8 +7,8 @@ the least disturbed), and every ratio divides two figures of the same run:
   semi-implicit Euler update, noise drawn in blocks as the world does; no driver, no
   safety rule, no scoring), f64, B = 1 and 1024 rings; the floor of what numpy can do.
 * ``world``: ``RingCore.run_hold`` (what every view asks for): IDM humans, noise, the
-  simulated driver, the safety rule, the update and the running sums; numpy backend (the
-  default and the reference) and the ``numba`` backend (a compiled hold, opt-in).
+  simulated driver, the safety rule, the update and the running sums; the ``numba``
+  backend (the compiled execution, the default) and numpy (the reference).
 * ``world/step``: ``RingCore.step`` one simulation step per call (what the PettingZoo view
   asks for) with the simulated drivers' commands, numpy and numba (a compiled step).
 * ``gymnasium`` / ``vector`` / ``pettingzoo``: the views over the same world, ratio to
@@ -17,6 +17,9 @@ the least disturbed), and every ratio divides two figures of the same run:
   (``view_over_world``): both sides of a window pair do the same steps and the same noise
   draws, so the ratio (the median over the pairs) is the view's own cost, and the rate is
   the view's best window.
+* ``carp/Highway-v0``: one whole episode on the default backend, numpy and libsumo, and
+  the env's share of RP training there (the issue targets of the default backend are
+  printed last, each with its figure; ``--highway-only``: just these).
 * ``libsumo`` / ``traci``: SUMO moving the same ring (the ``sumo`` / ``traci`` backends'
   ``world.step`` with given speeds, then the gaps), one ring; and one whole episode
   (reset + 900 warm-up + 3000 steps, constant advice) through ``gymnasium.make`` on each
@@ -55,6 +58,7 @@ import carp_bench
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
 from carp_bench.scenarios import get_scenario
+from carp_bench.world import DEFAULT_BACKEND
 
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_envs import _timed  # noqa: E402  (the same timing loop for every benchmark)
@@ -212,9 +216,9 @@ def world_step_and_pettingzoo_calls(backend: str = "numpy"):
     return world, view, env
 
 
-def episode_time(backend: str = "numpy") -> float:
-    """Wall time [s] of one whole carp/Ring-v0 episode through gymnasium.make."""
-    env = gym.make("carp/Ring-v0", backend=backend)
+def episode_time(backend: str = "numpy", scenario: str = RING.id) -> float:
+    """Wall time [s] of one whole episode (seed 0) through gymnasium.make."""
+    env = gym.make(scenario, backend=backend)
     try:
         start = time.perf_counter()
         env.reset(seed=0)
@@ -253,11 +257,12 @@ def highway(seconds: float) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------- training
-def _rp_env(num_envs: int, backend: str):
+def _rp_env(num_envs: int, backend: str, scenario: str = RING.id):
     """RP's training VecEnv as ``train_rl`` builds it (its recipe's action head)."""
     from carp_bench.training.configs import ResidualConfig
     from carp_bench.training.rl import make_env
-    cfg = ResidualConfig(hold_steps=HOLD, num_envs=num_envs, backend=backend)
+    cfg = ResidualConfig(scenario=scenario, hold_steps=HOLD, num_envs=num_envs,
+                         backend=backend)
     return cfg, make_env(cfg)
 
 
@@ -280,25 +285,25 @@ def vec_decisions(head: str, seconds: float, backend: str) -> float:
     return 64 * calls / elapsed
 
 
-def _rp_model(backend: str):
+def _rp_model(backend: str, scenario: str = RING.id):
     """RP's training env (64 rings) and its recipe's model, as ``train_rl`` builds them,
     after one update (untimed: the numba kernels compiled, the first episodes started,
     as in the steady state of a long run); and the decisions of one PPO update (one
     episode of every ring). Continue with ``model.learn(..., reset_num_timesteps=False)``."""
     from carp_bench.training.rl import _model, _ScaledReward
-    cfg, env = _rp_env(64, backend)
-    n_steps = -(-RING.horizon_steps // HOLD)
+    cfg, env = _rp_env(64, backend, scenario)
+    n_steps = get_scenario(scenario).holds(HOLD)
     wrapped = _ScaledReward(env, cfg.reward_scale)
     model = _model(cfg, wrapped, None)
     model.learn(total_timesteps=n_steps * 64)
     return cfg, env, model, n_steps * 64
 
 
-def training_timers(updates: int, backend: str) -> dict:
+def training_timers(updates: int, backend: str, scenario: str = RING.id) -> dict:
     """The env's share of an RP training run's wall time without a profiler:
     ``time.perf_counter`` around the VecEnv's ``reset`` and ``step_wait`` (and, inside
     them, the world's holds, the resets and the observations) while ``model.learn`` runs."""
-    cfg, env, model, per_update = _rp_model(backend)
+    cfg, env, model, per_update = _rp_model(backend, scenario)
     spent: dict[str, float] = {}
 
     def timed(obj, name: str, part: str) -> None:
@@ -334,10 +339,10 @@ def training_timers(updates: int, backend: str) -> dict:
     return {"wall_s": wall, "parts": parts, "decisions": updates * per_update}
 
 
-def training_profile(updates: int, backend: str) -> dict:
+def training_profile(updates: int, backend: str, scenario: str = RING.id) -> dict:
     """cProfile an RP training run (its recipe's learner, 64 rings); the env's share of
     its wall time."""
-    cfg, env, model, per_update = _rp_model(backend)
+    cfg, env, model, per_update = _rp_model(backend, scenario)
     prof = cProfile.Profile()
     start = time.perf_counter()
     prof.enable()
@@ -363,18 +368,28 @@ def training_profile(updates: int, backend: str) -> dict:
     return {"wall_s": wall, "parts": parts, "decisions": updates * per_update}
 
 
-def training_shares(updates: int) -> None:
-    """Print the env's share of an RP training run, with cProfile and with timers only."""
-    for backend in ("numpy", "numba"):
+def training_shares(updates: int, scenario: str = RING.id,
+                    backends=("numpy", DEFAULT_BACKEND)) -> dict:
+    """Print the env's share of an RP training run on ``scenario``, with cProfile and
+    with timers only; returns the shares by (backend, how)."""
+    shares = {}
+    for backend in backends:
         for how, measure in (("cProfile on", training_profile), ("timers, no profiler",
                                                                  training_timers)):
-            prof = measure(updates, backend)
+            prof = measure(updates, backend, scenario)
             wall = prof["wall_s"]
             env_all = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
-            print(f"  RP training, {backend}: {prof['decisions']:,} decisions in "
-                  f"{wall:.1f} s ({how}); env share {env_all / wall:.0%}", flush=True)
+            shares[backend, how] = env_all / wall
+            print(f"  RP training on {scenario}, {_label(backend)}: {prof['decisions']:,} "
+                  f"decisions in {wall:.1f} s ({how}); env share {env_all / wall:.0%}",
+                  flush=True)
             for name, value in prof["parts"].items():
                 print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
+    return shares
+
+
+def _label(backend: str) -> str:
+    return f"{backend} (default)" if backend == DEFAULT_BACKEND else backend
 
 
 def submit_time() -> float:
@@ -389,6 +404,54 @@ def submit_time() -> float:
         return time.perf_counter() - start
 
 
+# --------------------------------------------------------------------------- roads of lanes
+HIGHWAY = "carp/Highway-v0"
+
+
+def highway_figures(repeats: int, train_updates: int) -> dict:
+    """carp/Highway-v0: one whole episode on the default backend, on numpy and on libsumo
+    (the same road: 180 vehicles, 3 lanes, lane changes), best of ``repeats`` taken in
+    turn; and the env's share of RP training there on the default backend."""
+    sc = get_scenario(HIGHWAY)
+    print(f"{HIGHWAY}: {sc.num_vehicles} vehicles, {sc.num_lanes} lanes, "
+          f"{sc.ring_length_m} m; one whole episode (reset, {sc.warmup_steps} warm-up + "
+          f"{sc.horizon_steps} steps) via gymnasium.make, seconds")
+    times = {b: float("inf") for b in (DEFAULT_BACKEND, "numpy", "sumo")}
+    for _ in range(repeats):
+        for b in times:
+            times[b] = min(times[b], episode_time(b, HIGHWAY))
+    for b, t in times.items():
+        print(f"  {'episode, backend=' + _label(b):<44} {t:>14.3f} s{'':<15}"
+              f"{times['numpy'] / t:8.2f}x numpy's, {times['sumo'] / t:8.2f}x libsumo's")
+    shares = training_shares(train_updates, HIGHWAY, backends=(DEFAULT_BACKEND,))
+    return {"highway_numpy": times["numpy"] / times[DEFAULT_BACKEND],
+            "highway_sumo": times["sumo"] / times[DEFAULT_BACKEND],
+            "highway_share": max(shares.values())}
+
+
+#: (key, what, the line, whether the figure must be at least it): issue targets
+TARGETS = [
+    ("ring_episode", "one Ring-v0 episode vs the libsumo loop of the ring", 50.0, True),
+    ("batch", "1024 rings vs the bare f64 numpy kernel", 1.0, True),
+    ("highway_numpy", "one Highway-v0 episode vs the numpy backend", 20.0, True),
+    ("highway_sumo", "one Highway-v0 episode vs libsumo, the same road", 10.0, True),
+    ("highway_share", "env share of RP training on Highway-v0 (the larger)", 0.25, False),
+]
+
+
+def print_targets(figures: dict) -> None:
+    """The targets of the default backend, each with its figure of this run."""
+    print(f"targets, on the default backend ({DEFAULT_BACKEND}), this run")
+    for key, what, line, at_least in TARGETS:
+        if key not in figures:
+            continue
+        value = figures[key]
+        met = value >= line if at_least else value <= line
+        shown = f"{value:.0%}" if key.endswith("share") else f"{value:.2f}x"
+        need = (f">= {line:g}x" if at_least else f"<= {line:.0%}")
+        print(f"  {what:<56} {shown:>9}  (target {need}: {'met' if met else 'MISSED'})")
+
+
 # --------------------------------------------------------------------------- main
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -398,10 +461,16 @@ def main() -> None:
     parser.add_argument("--no-submit", action="store_true", help="skip the leaderboard run")
     parser.add_argument("--training-only", action="store_true",
                         help="only the env's share of an RP training run")
+    parser.add_argument("--highway-only", action="store_true",
+                        help="only the carp/Highway-v0 figures and their targets")
     args = parser.parse_args()
     if args.training_only:
         world_hold(1, 0.01, "numba")  # compile / load the numba kernel
         training_shares(args.train_updates)
+        return
+    if args.highway_only:
+        episode_time(DEFAULT_BACKEND, HIGHWAY)  # compile / load the kernel
+        print_targets(highway_figures(args.repeats, args.train_updates))
         return
     s = base_s = 0.3 if args.quick else 1.0
     R = args.repeats
@@ -451,7 +520,9 @@ def main() -> None:
         wb = best(lambda: world_hold(B, s, "numba"), R)
         row(f"B={B} bare numpy IDM kernel f64", k * N, "veh-steps/s")
         row(f"B={B} world, numpy", wn * N, "veh-steps/s", k * N, "kernel")
-        row(f"B={B} world, numba", wb * N, "veh-steps/s", k * N, "kernel")
+        row(f"B={B} world, numba (default)", wb * N, "veh-steps/s", k * N, "kernel")
+        if B == 1024:
+            batch_ratio = wb / k
         for backend in ("numpy", "numba"):
             calls, rounds = 16, (5 if B == 64 else 2) * R  # holds per window, windows
             _, v, ratio = view_over_world(*world_and_view_calls(B, backend), calls, rounds,
@@ -464,9 +535,11 @@ def main() -> None:
     for _ in range(R):  # alternately, as paired() does
         for b in times:
             times[b] = min(times[b], episode_time(b))
+    loop = RING.total_steps / libsumo  # libsumo moving the same ring as many steps
     for b, t in times.items():
-        print(f"  {'episode, backend=' + b:<44} {t:>14.3f} s{'':<15}"
-              f"{times['sumo'] / t:8.2f}x faster than libsumo's")
+        print(f"  {'episode, backend=' + _label(b):<44} {t:>14.3f} s{'':<15}"
+              f"{times['sumo'] / t:8.2f}x libsumo's episode, {loop / t:8.2f}x the libsumo loop")
+    targets = {"ring_episode": loop / times[DEFAULT_BACKEND]}
 
     print("highway-env highway-fast-v0 (IDLE action)")
     hw, ours = paired(lambda: highway(s)[0], lambda: gym_view(1, s), R)
@@ -484,11 +557,14 @@ def main() -> None:
             d = best(lambda: vec_decisions(head, s, backend), R)
             print(f"  {head + ' head, ' + backend:<44} {d:>14,.0f} decisions/s")
     training_shares(args.train_updates)
+    targets["batch"] = batch_ratio
+    targets.update(highway_figures(R, args.train_updates))
 
     if not args.no_submit:
         t = submit_time()
         print(f"leaderboard: carp-bench submit --builtin osl (whole protocol, fresh process): "
               f"{t:.1f} s")
+    print_targets(targets)
 
 
 if __name__ == "__main__":

@@ -241,7 +241,7 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
     s = LaneScratch(np.arange(N), np.zeros(N), np.zeros(N, np.int64), np.zeros(N),
                     np.zeros(N, np.int64), np.zeros(N), np.zeros(N, np.bool_), np.zeros(N),
                     np.zeros(N, np.int64), np.zeros(N, np.int64), np.zeros(N),
-                    np.zeros(N, np.bool_), np.zeros(N, np.bool_))
+                    np.zeros(N, np.bool_), np.zeros(N, np.bool_), np.zeros(N + 1, np.int64))
     lead_v = s.lead_v  # on several lanes the leaders' speeds (0 at a merge lane's end)
     simulated = 0 if warmup or external else k  # the simulated drivers that act
     steps_left, taken, sums = hold.steps_left, hold.taken, hold.sums
@@ -284,10 +284,14 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
                                          p, pi)
             # 2. humans: IDM + noise (every vehicle draws, as in the numpy path)
             nj = ctl.t[b] % W
-            if lanes:
+            if lanes and quartic:  # (one loop per exponent case, as on one lane)
                 for i in range(N):
                     nv[i] = _idm_next(v[b, i], lead_v[i], g[i], pi,
-                                      astd * ctl.block[b, nj, i], quartic)
+                                      astd * ctl.block[b, nj, i], True)
+            elif lanes:
+                for i in range(N):
+                    nv[i] = _idm_next(v[b, i], lead_v[i], g[i], pi,
+                                      astd * ctl.block[b, nj, i], False)
             elif quartic:  # (the leader is the next vehicle but for the last; one loop
                 for i in range(N - 1):  # per exponent case)
                     nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pi,

@@ -33,10 +33,12 @@ __all__ = ["LaneScratch", "lane_scratch", "FUNCTIONS"]
 
 #: The per-vehicle work arrays of one ring (``N`` each): the sorted order and its keys,
 #: in-lane leaders and distances, the leaders, gaps and lane-end flags that IDM reads,
-#: leader speeds, followers, candidate lanes, and two flag arrays.
+#: leader speeds, followers, candidate lanes, two flag arrays, and where each lane's
+#: vehicles begin in the order (``N + 1``: lane ``l`` fills ``lane_start[l]`` up to
+#: ``lane_start[l + 1]``).
 LaneScratch = namedtuple("LaneScratch", ["order", "key", "in_leader", "dist", "leader", "gap",
                                          "at_end", "lead_v", "follower", "new_lane",
-                                         "before", "flag", "hit"])
+                                         "before", "flag", "hit", "lane_start"])
 
 
 def lane_scratch(N: int) -> LaneScratch:
@@ -45,7 +47,7 @@ def lane_scratch(N: int) -> LaneScratch:
     return LaneScratch(np.arange(N, dtype=i8), np.zeros(N, f8), np.zeros(N, i8),
                        np.zeros(N, f8), np.zeros(N, i8), np.zeros(N, f8), np.zeros(N, b1),
                        np.zeros(N, f8), np.zeros(N, i8), np.zeros(N, i8), np.zeros(N, f8),
-                       np.zeros(N, b1), np.zeros(N, b1))
+                       np.zeros(N, b1), np.zeros(N, b1), np.zeros(N + 1, i8))
 
 
 def _npmod(a, b):
@@ -112,9 +114,13 @@ def _lane_leaders(x, lane, p, s):
             order[u + 1] = order[u]
             u -= 1
         order[u + 1] = j
+    starts = s.lane_start
+    for ln in range(p.num_lanes + 1):
+        starts[ln] = N
     start = 0
     while start < N:
         ln = lane[order[start]]
+        starts[ln] = start
         end = start
         while end + 1 < N and lane[order[end + 1]] == ln:
             end += 1
@@ -124,6 +130,9 @@ def _lane_leaders(x, lane, p, s):
             s.in_leader[i] = j
             s.dist[i] = L if j == i else _ring_mod(x[j] - x[i], L)
         start = end + 1
+    for ln in range(p.num_lanes - 1, -1, -1):  # an empty lane starts where the next does
+        if starts[ln] > starts[ln + 1]:
+            starts[ln] = starts[ln + 1]
 
 
 def _lane_gaps(x, v, lane, p, s):
@@ -204,41 +213,67 @@ def _undo_overlaps(x, v, new, old, p, s):
             return True
 
 
-def _mobil(x, v, lane, deciders, p, s, pi, quartic):
-    """The lanes after this step's MOBIL decisions of ``deciders`` into ``s.new_lane``,
-    from the leaders and gaps in ``s`` (of ``lane``); returns whether any decider moves.
-    Left first; right where it pays more than left (or left does not pay)."""
+def _gains_finite(v, pi):
+    # carp_bench.behaviour.lanes._gains_finite of one ring's speeds: is every IDM
+    # acceleration MOBIL weighs finite? (then, at politeness 0, the followers' gains,
+    # 0 * a finite gain, change no decision, and are not computed, as in numpy)
+    lo, hi = np.inf, -np.inf
+    for i in range(v.shape[0]):
+        if v[i] != v[i]:  # a NaN speed (numpy's min and max are NaN then)
+            return False
+        lo = min(lo, v[i])
+        hi = max(hi, v[i])
+    if not (lo >= 0.0 and hi < 1e100):
+        return False
+    ratio = hi / pi.v0
+    if ratio > 1.0 and pi.exponent * math.log(ratio) > 600.0:
+        return False
+    free = max(ratio, 1.0) ** pi.exponent
+    if not pi.two_sqrt_ab > 0.0:
+        return False
+    desired = pi.s0 + hi * pi.T + hi * hi / pi.two_sqrt_ab
+    interaction = desired / pi.min_gap
+    return pi.a * (1.0 + free + interaction * interaction) < 1e300
+
+
+def _mobil(x, v, lane, keep, first, p, s, pi, quartic):
+    """The lanes after this step's MOBIL decisions into ``s.new_lane``, from the leaders
+    and gaps in ``s`` (of ``lane``); returns whether any decider moves. The deciders are
+    the vehicles ``first, first + period, ...`` (whose turn it is) that do not keep their
+    lane. Left first; right where it pays more than left (or left does not pay)."""
     N = x.shape[0]
     L, length = p.ring_length_m, p.vehicle_length_m
     top = p.num_lanes - 1
     new, follower = s.new_lane, s.follower
     for i in range(N):
         new[i] = lane[i]
-    for j in range(N):
-        follower[s.in_leader[j]] = j
+    polite = not (p.politeness == 0.0 and _gains_finite(v, pi))
+    if polite:
+        for j in range(N):
+            follower[s.in_leader[j]] = j
     moved = False
-    for c in range(N):
-        if not deciders[c]:
+    for c in range(first, N, p.period):
+        if keep[c]:
             continue
         xc, vc, lc = x[c], v[c], lane[c]
         if not (vc >= p.min_lane_speed or (p.merge and lc == top)):
             continue
         c_accel = _idm_accel(vc, s.lead_v[c], s.gap[c], pi, quartic)
-        # the old follower once the changer has gone: the changer's leader ahead
-        o = follower[c]
-        lead_c = s.in_leader[c]
-        xo = x[o]
-        o_gap_after = (L if lead_c == o else _ring_mod(x[lead_c] - xo, L)) - length
-        o_lead_v = v[lead_c]
-        if p.merge and lc == top:
-            o_end = _ring_mod(p.merge_end - xo, L)
-            if o_end < o_gap_after:
-                o_lead_v = 0.0
-                o_gap_after = o_end
         o_gain = 0.0
-        if o != c:
-            o_gain = (_idm_accel(v[o], o_lead_v, o_gap_after, pi, quartic)
-                      - _idm_accel(v[o], s.lead_v[o], s.gap[o], pi, quartic))
+        if polite:  # the old follower once the changer has gone: the changer's leader ahead
+            o = follower[c]
+            lead_c = s.in_leader[c]
+            xo = x[o]
+            o_gap_after = (L if lead_c == o else _ring_mod(x[lead_c] - xo, L)) - length
+            o_lead_v = v[lead_c]
+            if p.merge and lc == top:
+                o_end = _ring_mod(p.merge_end - xo, L)
+                if o_end < o_gap_after:
+                    o_lead_v = 0.0
+                    o_gap_after = o_end
+            if o != c:
+                o_gain = (_idm_accel(v[o], o_lead_v, o_gap_after, pi, quartic)
+                          - _idm_accel(v[o], s.lead_v[o], s.gap[o], pi, quartic))
         gain_l, gain_r = -np.inf, -np.inf
         pays_l, pays_r = False, False
         for side in range(2):
@@ -247,18 +282,7 @@ def _mobil(x, v, lane, deciders, p, s, pi, quartic):
                 continue
             if p.merge and target == top and not (p.merge_start <= xc < p.merge_end):
                 continue
-            any_there = False
-            nl, nf = 0, 0
-            ahead_m, behind_m = np.inf, np.inf
-            for j in range(N):
-                if lane[j] == target:
-                    any_there = True
-                    f = _ring_mod(x[j] - xc, L)
-                    if f < ahead_m:
-                        ahead_m, nl = f, j
-                    r = _ring_mod(xc - x[j], L)
-                    if r < behind_m:
-                        behind_m, nf = r, j
+            any_there, nl, nf, ahead_m, behind_m = _nearest(x, xc, target, p, s)
             if any_there:
                 lead_gap, lead_v = ahead_m - length, v[nl]
             else:
@@ -271,11 +295,13 @@ def _mobil(x, v, lane, deciders, p, s, pi, quartic):
             n_gap = behind_m - length
             v_nf = v[nf]
             n_after = _idm_accel(v_nf, vc, n_gap, pi, quartic)
-            n_gain = 0.0
-            if any_there:
-                n_gain = n_after - _idm_accel(v_nf, s.lead_v[nf], s.gap[nf], pi, quartic)
-            gain = (_idm_accel(vc, lead_v, lead_gap, pi, quartic) - c_accel
-                    + p.politeness * (n_gain + o_gain))
+            gain = _idm_accel(vc, lead_v, lead_gap, pi, quartic) - c_accel
+            if polite:
+                n_gain = 0.0
+                if any_there:
+                    n_gain = n_after - _idm_accel(v_nf, s.lead_v[nf], s.gap[nf], pi,
+                                                  quartic)
+                gain = gain + p.politeness * (n_gain + o_gain)
             accepted = n_after >= -p.max_braking_imposed or s.leader[nf] == c
             safe = lead_gap > 0.0 and (not any_there or (n_gap > 0.0 and accepted))
             pays = safe and gain > p.min_accel_gain
@@ -291,6 +317,61 @@ def _mobil(x, v, lane, deciders, p, s, pi, quartic):
             new[c] = lc - 1
             moved = True
     return moved
+
+
+def _scan_lane(x, xc, lo, hi, order, L):
+    # the whole lane (slots lo..hi of the order): the vehicle that minimises
+    # (x_j - x_c) mod L and the one that minimises (x_c - x_j) mod L, the lowest index on
+    # a tie (numpy's argmin over the ring), and those minima
+    nl, nf = N_NONE, N_NONE
+    ahead_m, behind_m = np.inf, np.inf
+    for t in range(lo, hi):
+        j = order[t]
+        f = _ring_mod(x[j] - xc, L)
+        if f < ahead_m or (f == ahead_m and j < nl):
+            ahead_m, nl = f, j
+        r = _ring_mod(xc - x[j], L)
+        if r < behind_m or (r == behind_m and j < nf):
+            behind_m, nf = r, j
+    return nl, nf, ahead_m, behind_m
+
+
+def _nearest(x, xc, target, p, s):
+    """``(any_there, leader, follower, ahead_m, behind_m)`` of a vehicle at ``xc`` in lane
+    ``target``: the numpy scan's nearest vehicles ahead and behind (the ring's vehicle 0
+    and ``inf`` where the lane is empty), found by binary search in the lane's slots of
+    the order (sorted by position); where the slot after the one found (before, behind)
+    holds an equal key or distance, the lane is scanned as numpy does (argmin's
+    lowest-index rule decides)."""
+    L = p.ring_length_m
+    order, key = s.order, s.key
+    lo, hi = s.lane_start[target], s.lane_start[target + 1]
+    if hi <= lo:
+        return False, 0, 0, np.inf, np.inf
+    q = target * (2.0 * L) + xc
+    a, b = lo, hi
+    while a < b:  # the first slot whose key is >= q
+        m = (a + b) // 2
+        if key[order[m]] < q:
+            a = m + 1
+        else:
+            b = m
+    ca = a if a < hi else lo
+    cb = a - 1 if a > lo else hi - 1
+    nl, nf = order[ca], order[cb]
+    ahead_m, behind_m = _ring_mod(x[nl] - xc, L), _ring_mod(xc - x[nf], L)
+    if hi - lo > 1:
+        na = order[ca + 1 if ca + 1 < hi else lo]
+        nb = order[cb - 1 if cb > lo else hi - 1]
+        if ((a < hi and key[order[a]] == q) or key[na] == key[nl] or key[nb] == key[nf]
+                or _ring_mod(x[na] - xc, L) == ahead_m
+                or _ring_mod(xc - x[nb], L) == behind_m):
+            nl, nf, ahead_m, behind_m = _scan_lane(x, xc, lo, hi, order, L)
+    return True, nl, nf, ahead_m, behind_m
+
+
+#: (an index above every vehicle's, for the scan's lowest-index rule)
+N_NONE = 1 << 62
 
 
 def _take_the_ramp(x, before, lane, ramp, p, s):
@@ -330,21 +411,16 @@ def _change_lanes(x, v, lane, keep, ramp, step, p, s, pi, quartic):
     if p.ramp_on and _take_the_ramp(x, s.before, lane, ramp, p, s):
         _undo_overlaps(x, v, s.new_lane, lane, p, s)
         changes += _set_lanes(lane, s.new_lane, N)
-    deciders = s.hit  # (reused: _mobil reads it, and only _undo_overlaps after it writes it)
-    phase = step % p.period
-    any_decider = False
-    for i in range(N):
-        turn = (phase + i % p.period) % p.period == 0
-        deciders[i] = turn and not keep[i]
-        any_decider = any_decider or deciders[i]
-    if any_decider and p.num_lanes > 1:
-        if _mobil(x, v, lane, deciders, p, s, pi, quartic):
+    # whose turn it is: vehicle i where (step + i) % period == 0
+    first = (p.period - step % p.period) % p.period
+    if first < N:
+        if _mobil(x, v, lane, keep, first, p, s, pi, quartic):
             _undo_overlaps(x, v, s.new_lane, lane, p, s)  # (s: the leaders of its lanes)
             changes += _set_lanes(lane, s.new_lane, N)
     return changes
 
 
 #: The functions the kernel compiles, in the order they call each other.
-FUNCTIONS = ("_npmod", "_ring_mod", "_idm_accel", "_after", "_lane_leaders", "_lane_gaps",
-             "_leaders", "_undo_overlaps", "_mobil", "_take_the_ramp", "_set_lanes",
+FUNCTIONS = ("_npmod", "_ring_mod", "_idm_accel", "_gains_finite", "_after", "_lane_leaders", "_scan_lane",
+             "_nearest", "_lane_gaps", "_leaders", "_undo_overlaps", "_mobil", "_take_the_ramp", "_set_lanes",
              "_change_lanes")
