@@ -43,8 +43,8 @@ import numpy as np
 from carp_bench.behaviour.idm import _MIN_GAP_FOR_IDM_M
 from carp_bench.behaviour.safety import HARD_MIN_GAP_M
 from carp_bench.envs import kernel_lanes
-from carp_bench.envs.kernel_lanes import (LaneScratch, _change_lanes, _idm_accel, _leaders,
-                                          _npmod, _ring_mod)
+from carp_bench.envs.kernel_lanes import (_change_lanes, _idm_accel, _leaders, _npmod,
+                                          _ring_mod, lane_scratch)
 from carp_bench.validation import positive_int
 from carp_bench.behaviour.lanes import decision_period_steps
 
@@ -219,9 +219,11 @@ def _driver_command(di, e_v, lead_v, gap, a_seen, drv, ctl, p, pi):
     return _clip(c, 0.0, p.v_max_mps)
 
 
-def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, external):
+def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, external, s):
     # rings b0 <= b < b1 only (each ring's arrays are its own: two calls on disjoint
-    # ranges may run at once, in two threads);
+    # ranges may run at once, in two threads, each with its own scratch);
+    # s: the LaneScratch of a road of several lanes, None on one lane (numba then prunes
+    # every lanes branch before it types them: a ring compiles no lane code);
     # warmup: every vehicle on IDM, nothing scored, ``done`` and ``t`` untouched;
     # external: the advised vehicles follow ``hold.commands`` (B, k) [m/s], given by the
     # caller (RingCore.step: the PettingZoo view's driver agents), and the simulated
@@ -232,21 +234,15 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
     W, WD = ctl.block.shape[1], drv.block.shape[1]  # steps of noise drawn at once
     L, dt, astd = p.ring_length_m, p.step_s, p.accel_noise_std_mps2
     vlen = p.vehicle_length_m
-    lanes = p.num_lanes > 1
     quartic = pi.exponent == 4.0
     blocked = False
     g = np.empty(N)
     nv = np.empty(N)
     cmd = np.empty(k)
-    s = LaneScratch(np.arange(N), np.zeros(N), np.zeros(N, np.int64), np.zeros(N),
-                    np.zeros(N, np.int64), np.zeros(N), np.zeros(N, np.bool_), np.zeros(N),
-                    np.zeros(N, np.int64), np.zeros(N, np.int64), np.zeros(N),
-                    np.zeros(N, np.bool_), np.zeros(N, np.bool_), np.zeros(N + 1, np.int64))
-    lead_v = s.lead_v  # on several lanes the leaders' speeds (0 at a merge lane's end)
     simulated = 0 if warmup or external else k  # the simulated drivers that act
     steps_left, taken, sums = hold.steps_left, hold.taken, hold.sums
     for b in range(b0, b1):
-        if lanes:  # the leaders, gaps and leader speeds of the state the ring is in
+        if s is not None:  # the leaders, gaps and leader speeds of the state the ring is in
             _leaders(x[b], v[b], w.lane[b], p, s)
             for i in range(N):
                 g[i] = s.gap[i]
@@ -278,19 +274,19 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
                     cmd[j] = hold.commands[b, j]
             for j in range(simulated):
                 e = ep.ego_idx[b, j]
-                lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+                lv = s.lead_v[e] if s is not None else v[b, e + 1 if e + 1 < N else 0]
                 a_seen = ep.advice_before[b, j] if taken[b] == 0 else ep.advice[b, j]
                 cmd[j] = _driver_command(b * k + j, v[b, e], lv, g[e], a_seen, drv, ctl,
                                          p, pi)
             # 2. humans: IDM + noise (every vehicle draws, as in the numpy path)
             nj = ctl.t[b] % W
-            if lanes and quartic:  # (one loop per exponent case, as on one lane)
+            if s is not None and quartic:  # (one loop per exponent case, as on one lane)
                 for i in range(N):
-                    nv[i] = _idm_next(v[b, i], lead_v[i], g[i], pi,
+                    nv[i] = _idm_next(v[b, i], s.lead_v[i], g[i], pi,
                                       astd * ctl.block[b, nj, i], True)
-            elif lanes:
+            elif s is not None:
                 for i in range(N):
-                    nv[i] = _idm_next(v[b, i], lead_v[i], g[i], pi,
+                    nv[i] = _idm_next(v[b, i], s.lead_v[i], g[i], pi,
                                       astd * ctl.block[b, nj, i], False)
             elif quartic:  # (the leader is the next vehicle but for the last; one loop
                 for i in range(N - 1):  # per exponent case)
@@ -300,20 +296,20 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
                 for i in range(N - 1):
                     nv[i] = _idm_next(v[b, i], v[b, i + 1], g[i], pi,
                                       astd * ctl.block[b, nj, i], False)
-            if not lanes:
+            if s is None:
                 nv[N - 1] = _idm_next(v[b, N - 1], v[b, 0], g[N - 1], pi,
                                       astd * ctl.block[b, nj, N - 1], quartic)
             ctl.t[b] += 1
             # 3. advised vehicles: the safety rule's speed toward the command
             for j in range(0 if warmup else k):
                 e = ep.ego_idx[b, j]
-                lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+                lv = s.lead_v[e] if s is not None else v[b, e + 1 if e + 1 < N else 0]
                 nv[e] = _advised_next(cmd[j], v[b, e], lv, g[e], p)
             # 4. the update, the new gaps (on several lanes after the lane changes), the
             # sums: on one lane in one pass (vehicle i's move gives vehicle i - 1's gap)
             hit = False
             gsum = 0.0
-            if lanes:
+            if s is not None:
                 s1 = 0.0
                 s2 = 0.0
                 for i in range(N):
@@ -376,7 +372,7 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
                 d = rec.history.shape[2]
                 for j in range(k):
                     e = ep.ego_idx[b, j]
-                    lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+                    lv = s.lead_v[e] if s is not None else v[b, e + 1 if e + 1 < N else 0]
                     a = ep.advice[b, j]
                     slot = rec.history[b, j, t0 % d]
                     slot[0] = _clip(v[b, e] * p.inv_v_max, 0.0, 1.0)
@@ -415,7 +411,7 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
             hold.gaps[b, i] = g[i]
         for j in range(k):
             e = ep.ego_idx[b, j]
-            lv = lead_v[e] if lanes else v[b, e + 1 if e + 1 < N else 0]
+            lv = s.lead_v[e] if s is not None else v[b, e + 1 if e + 1 < N else 0]
             hold.pc[b, j, 0] = _clip(v[b, e] * p.inv_v_max, 0.0, 1.0)
             hold.pc[b, j, 1] = _clip(lv * p.inv_v_max, 0.0, 1.0)
             hold.pc[b, j, 2] = _clip(g[e] * p.inv_h_max, 0.0, 1.0)
@@ -510,11 +506,13 @@ def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarr
     ep, ctl = st.with_advice_before(advice_before), st.noise
     args = (st.world, ep, ctl, st.drivers, st.sums, hold, st.record, st.params, st.idm,
             warmup, commands is not None)
+    lanes = st.params.num_lanes > 1
 
     def run(b0: int, b1: int) -> None:
         # rings [b0, b1): the kernel until every ring is through, drawing each blocked
         # ring's next blocks with its own generators, in the numpy path's order
-        while kernel(b0, b1, *args):
+        scratch = lane_scratch(st.num_vehicles) if lanes else None
+        while kernel(b0, b1, *args, scratch):
             for b in np.flatnonzero(ctl.need[b0:b1]) + b0:
                 st.refill_noise(b)
                 ctl.fresh[b] = True
