@@ -1,23 +1,42 @@
-"""The fused hold: one compiled call runs every step of a hold for a batch of rings.
+"""The compiled execution of the model: one call runs many steps of a batch of rings.
 
-:meth:`RingCore.run_hold <carp_bench.envs.core.RingCore.run_hold>` takes this path when
-its world declares ``fused_hold = True`` (the ``numba`` backend,
-:class:`carp_bench.world.numba_world.NumbaRingWorld`) and nothing per step is recorded;
-so does :meth:`RingCore.step <carp_bench.envs.core.RingCore.step>` for a step of every
-ring, with the drivers' commands given (``commands``: the PettingZoo view's driver
-agents) instead of the simulated drivers'.
-Within one call, for each ring and each step of the hold, it does what the numpy path does
-with a dozen array calls: the simulated drivers' commands (from the float32 observation
-the PettingZoo view would hand out, with their advice memory and noise), IDM + noise for
-the humans, the safety rule for the advised vehicles, the semi-implicit Euler update, the
-gaps, the collision check, the accumulator's running sums and the reward terms.
+The model (what the world does in a step) has two executions: the numpy reference
+(:mod:`carp_bench.behaviour`, :class:`~carp_bench.world.numpy_world.NumpyRingWorld`,
+:class:`~carp_bench.scoring.accumulator.EpisodeAccumulator` and the order of a step in
+:class:`~carp_bench.envs.core.RingCore`), and this one, which numba compiles. A world
+that declares ``fused_hold = True`` (the ``numba`` backend, the default) has all its
+steps run here: :meth:`RingCore.reset`'s warm-up, :meth:`RingCore.run_hold` and
+:meth:`RingCore.step` (with the drivers' commands given: the PettingZoo view's driver
+agents), with the trajectories and the advisors' history recorded here when the core
+records them. Within one call, for each ring and step, it does what the numpy execution
+does with a dozen array calls, term by term:
 
-Every elementwise operation is the numpy path's, in the same order, so the trajectories
-(positions, speeds) are the same numbers; only the sums over vehicles (the metrics'
-running sums, the reward's mean speed) add in plain order instead of numpy's pairwise
-order, so metrics may differ in the last bits (``tests/test_kernel.py`` checks speeds
-to 1e-9 m/s and metrics to 1e-9 relative over a whole episode). Hence it is a backend
-one opts into (``backend="numba"``); numpy stays the default and the reference.
+==============================  ===========================================  ==============
+term                            numpy execution                              here
+==============================  ===========================================  ==============
+simulated driver                ``behaviour.driver.SimulatedDriver.act``     ``_driver_command``
+IDM + noise (humans)            ``behaviour.idm.idm_next_speed``             ``_idm_next``
+safety rule (advised vehicles)  ``behaviour.safety.advised_next_speed``      ``_advised_next``
+Euler update, gaps, collisions  ``world.numpy_world.NumpyRingWorld.step``    ``_hold_kernel``
+leaders, merge lane, MOBIL      ``behaviour.lanes``                          :mod:`.kernel_lanes`
+running sums                    ``scoring.accumulator.EpisodeAccumulator``   ``_hold_kernel``
+reward terms                    ``envs.core.RingCore.step``                  ``_hold_kernel``
+history, recorded trajectories  ``envs.core.RingCore._log_history/_record``  ``_hold_kernel``
+==============================  ===========================================  ==============
+
+Every elementwise operation is the numpy execution's, in the same order, so positions,
+speeds, lanes, lane changes, the speed log, the history and the recorded trajectories
+are the same numbers; only the sums over vehicles (the metrics' running sums, the
+reward's mean speed and headway) add in index order where numpy adds pairwise, so those
+may differ in the last bits (``tests/test_conformance.py`` holds the two executions
+together on every road: the state to the bit, sums, rewards and metrics to 1e-12
+relative; ``tests/conformance_mutations.py`` shows that it catches a planted change to any
+single term of either). Board protocols name ``numpy``, the reference, and score there.
+
+The constants are one named record (:class:`KernelParams`, :func:`kernel_params`, derived
+from the Scenario), the arrays named records of their owners' live arrays
+(:class:`WorldArrays`, :class:`DriverArrays`, :class:`SumArrays`, each from the owner's
+public ``kernel_arrays()``), gathered once per reset by :class:`FusedState`.
 
 Random numbers are still drawn in Python, by the same generators in the same order: the
 kernel stops a ring when its next step needs a fresh block of noise (every 256 steps, or
@@ -29,6 +48,11 @@ with enough work is split into contiguous ranges of rings, each run (kernel and 
 its own thread: the kernel is compiled ``nogil`` and numpy's generators release the GIL
 while they fill an array, so the threads use as many cores, with the same numbers as one
 thread (:func:`ring_ranges`, :func:`default_threads`, ``$CARP_BENCH_THREADS``).
+
+Compilation: on first use in a process the kernel is compiled, or loaded from numba's
+cache (``__pycache__`` beside this module, or ``$NUMBA_CACHE_DIR``): the first run on a
+machine compiles for a few seconds (a one-lane ring compiles no lane code), later runs
+load it in well under a second.
 """
 
 from __future__ import annotations

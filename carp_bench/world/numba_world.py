@@ -1,12 +1,12 @@
-"""The numpy world with a compiled hold: ``backend="numba"`` (needs ``pip install numba``).
+"""The compiled world, the default backend: ``backend="numba"``.
 
-The state is the numpy backend's ``(B, N)`` float64 arrays; what differs is that
-:meth:`RingCore.run_hold <carp_bench.envs.core.RingCore.run_hold>` runs each hold in one
-compiled call (:mod:`carp_bench.envs.kernel`) instead of a dozen numpy calls per step, which
-is what costs time at small batches. Per-step calls (the PettingZoo view, the warm-up)
-take the numpy path on the same arrays. Trajectories equal the numpy backend's; metrics
-agree to about 1e-15 relative (sums over vehicles add in another order), so results
-made with it are not the numpy backend's to the bit, and it is not the default.
+The state is the numpy backend's ``(B, N)`` arrays (and, on several lanes, each
+vehicle's lane); what differs is that every step of it, on every road (one lane or
+several, MOBIL lane changes, a merge lane), runs in the compiled execution of the model
+(:mod:`carp_bench.envs.kernel`, :mod:`carp_bench.envs.kernel_lanes`) instead of a dozen
+numpy calls per step. Trajectories and lanes equal the numpy backend's to the bit; sums
+over vehicles (metrics, rewards) agree to about 1e-15 relative (they add in another
+order), so board protocols, which name ``numpy``, score on the reference.
 """
 
 from __future__ import annotations
