@@ -17,15 +17,15 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.behaviour.driver import DriverTraits
+from carp_bench.behaviour.driver import DEFAULT_TRAITS, DriverTraits, TraitDistribution
 from carp_bench.envs.core import validate_hold_steps
-from carp_bench.envs.seeding import episode_seeds
+from carp_bench.envs.seeding import episode_seeds, episode_streams
 from carp_bench.policies import Advisor
 from carp_bench.runner import EpisodeSpec, run_episodes
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.metrics import summarise
 
-__all__ = ["evaluate", "osl_sweep", "EvaluationResult"]
+__all__ = ["evaluate", "osl_sweep", "EvaluationResult", "fixed_traits"]
 
 
 @dataclass
@@ -80,6 +80,34 @@ def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_st
     finally:
         bar.close()
     return result
+
+
+def fixed_traits(seeds: Sequence[int], *, reaction_time_s: float | None = None,
+                 offset_mps: float | None = None, num_advised: int = 1,
+                 distribution: TraitDistribution = DEFAULT_TRAITS) -> list[list[DriverTraits]] | None:
+    """Per-episode traits with some trait values fixed, the rest as the episode draws them.
+
+    For each episode seed, the ``num_advised`` drivers' traits are drawn as
+    :meth:`carp_bench.envs.core.RingCore.reset` draws them (``distribution.sample`` on the
+    episode's traits stream, :func:`~carp_bench.envs.seeding.episode_streams`), then
+    ``reaction_time_s`` [s] and ``offset_mps`` [m/s] replace the drawn values where given.
+    So an episode with a fixed offset keeps the reaction time (and instruction noise) it
+    has when nothing is fixed: the one seeding path of every episode. Returns one list of
+    ``num_advised`` traits per seed (what :func:`evaluate`'s ``traits`` takes), or None
+    when nothing is fixed (sample every trait). A fixed value outside ``distribution``'s
+    sets raises ``ValueError``.
+    """
+    if reaction_time_s is None and offset_mps is None:
+        return None
+    fixed = {k: float(v) for k, v in (("reaction_time_s", reaction_time_s),
+                                      ("offset_mps", offset_mps)) if v is not None}
+    out = []
+    for seed in seeds:
+        stream = episode_streams(int(seed), num_advised).traits
+        drawn = [distribution.sample(stream) for _ in range(num_advised)]
+        out.append([distribution.validate(DriverTraits(**{**t.as_dict(), **fixed}))
+                    for t in drawn])
+    return out
 
 
 def _progress(total: int, enabled: bool, desc: str):

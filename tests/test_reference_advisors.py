@@ -68,14 +68,14 @@ def test_adaptive_rule_learns_the_drivers_offset_on_the_ring(offset):
 def test_policies_that_observe_true_traits_are_marked_privileged_on_the_board(tmp_path):
     from pathlib import Path
 
-    from carp_bench.cli.leaderboard import _builtin_manifest
+    from carp_bench.leaderboard.board import builtin_manifest
     from carp_bench.leaderboard.render import PRIVILEGED_MARK, load_results, render_markdown
     from carp_bench.leaderboard.submission import load_submission
 
     # a built-in's manifest says whether the policy observes the traits ...
     for name, privileged in (("ta-rp", True), ("oracle-offset", True), ("rp", False),
                              ("adaptive-offset", False)):
-        sub = load_submission(_builtin_manifest(name, "carp/Ring-v0", tmp_path))
+        sub = load_submission(builtin_manifest(name, "carp/Ring-v0", tmp_path))
         assert sub.observe_traits is privileged, name
     # ... and the committed board marks exactly those policies
     board = render_markdown(load_results(Path(__file__).resolve().parents[1] / "leaderboards"))

@@ -38,9 +38,11 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
     add_episodes(p, 20)
     p.add_argument("--speed", type=float, default=None, help="osl: the constant advice [m/s]")
     p.add_argument("--offset", type=float, default=None,
-                   help="fix every driver's intentional offset [m/s] (default: sampled)")
+                   help="fix every driver's intentional offset [m/s] (default: sampled; "
+                        "the other traits stay those each episode's seed draws)")
     p.add_argument("--reaction-time", type=float, default=None,
-                   help="fix every driver's reaction time [s] (default: sampled)")
+                   help="fix every driver's reaction time [s] (default: sampled; the other "
+                        "traits stay those each episode's seed draws)")
     p.add_argument("--json", type=Path, default=None,
                    help="write the summaries and per-episode records here (one shape for any "
                         "number of hold lengths: runs[] and episodes[])")
@@ -50,26 +52,9 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
     add_progress(p)
 
 
-def _fixed_traits(args, rng_seed: int, episodes: int):
-    """Per-episode traits when the user fixed some trait values, else None (sampled)."""
-    if args.offset is None and args.reaction_time is None:
-        return None
-    from carp_bench.behaviour.driver import DEFAULT_TRAITS, DriverTraits
-
-    rng = np.random.default_rng(rng_seed)
-    out = []
-    for _ in range(episodes):
-        sampled = DEFAULT_TRAITS.sample(rng)
-        t = DriverTraits(
-            reaction_time_s=args.reaction_time if args.reaction_time is not None
-            else sampled.reaction_time_s,
-            offset_mps=args.offset if args.offset is not None else sampled.offset_mps)
-        out.append(DEFAULT_TRAITS.validate(t))
-    return out
-
-
 def _run_evaluate(args) -> int:
-    from carp_bench.evaluation import evaluate
+    from carp_bench.envs.seeding import episode_seeds
+    from carp_bench.evaluation import evaluate, fixed_traits
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
 
@@ -83,7 +68,9 @@ def _run_evaluate(args) -> int:
             policy = load_trained(args.policy, hold, scenario)
         else:
             policy = make_policy(args.policy, scenario, hold, **options)
-        traits = _fixed_traits(args, args.seed, args.episodes)
+        # the traits not fixed are the ones the episode's own seed draws
+        traits = fixed_traits(episode_seeds(args.seed, args.episodes),
+                              reaction_time_s=args.reaction_time, offset_mps=args.offset)
         res = evaluate(policy, scenario, hold, args.episodes, args.seed, traits=traits,
                        backend=args.backend, progress=not args.no_progress)
         rows.append(summary_row(args.policy, hold, res.summary))

@@ -13,7 +13,7 @@ from carp_bench.cli.common import (Command, add_executor, add_progress, add_scen
 
 __all__ = ["COMMANDS"]
 
-_DEFAULT_DIR = Path("leaderboards")
+_DEFAULT_DIR = Path("leaderboards")  # leaderboard.board.DEFAULT_LEADERBOARD_DIR, not imported here
 
 
 def _add_executor(p: argparse.ArgumentParser) -> None:
@@ -57,104 +57,6 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
     _add_executor(p)
 
 
-def builtin_submission_dir(root: Path, name: str, scenario_id: str) -> Path:
-    """Where the built-in policy ``name``'s manifest for ``scenario_id`` lives:
-    ``submissions/NAME`` for ``carp/Ring-v0`` (where they were first published; their
-    results name that path), ``submissions/<scenario id>/NAME`` for every other."""
-    from carp_bench.leaderboard.render import FIRST_BOARD
-
-    base = Path(root) / "submissions"
-    return base / name if scenario_id == FIRST_BOARD else base / scenario_id / name
-
-
-def _builtin_manifest(name: str, scenario_id: str, root: Path) -> Path | None:
-    """Write (or refresh) the manifest of a registered policy for ``scenario_id`` (at
-    :func:`builtin_submission_dir`).
-
-    ``hold_steps`` is refreshed to the hold lengths the policy can be made for now (a
-    learned baseline may ship weights for some first), ``observe_traits`` to whether
-    the policy observes the true traits (the board marks such a policy privileged), and
-    ``observe_history`` to whether it observes the last hold's per-step states; other
-    fields of an existing manifest are kept. None (and a message) if it can be made for
-    none.
-    """
-    import json
-
-    from carp_bench.leaderboard.submission import write_manifest
-    from carp_bench.policies import make_policy, policy_names
-    from carp_bench.scenarios import get_scenario
-
-    if name not in policy_names():
-        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
-    from carp_bench.baselines import LEARNED_BASELINES, SHIPPED_SCENARIO
-
-    sc = get_scenario(scenario_id)
-    # the shipped learned baselines off their ring: its weights, scored as a transfer
-    transfer = sc.id != SHIPPED_SCENARIO and name in (*LEARNED_BASELINES, "shared")
-    options = {"weights_of": SHIPPED_SCENARIO} if transfer else {}
-    holds, reasons, privileged, history = [], [], False, False
-    for h in sc.hold_steps_allowed:
-        try:
-            policy = make_policy(name, sc, h, **options)
-        except Exception as err:  # whatever the factory raises: the policy is not ready
-            reasons.append(f"δ={h}: {type(err).__name__}: {err}")
-            continue
-        holds.append(h)
-        privileged |= bool(getattr(policy, "observe_traits", False))
-        history |= bool(getattr(policy, "observe_history", False))
-    if not holds:
-        print(f"skipped {name}: " + "; ".join(reasons))
-        return None
-    sub = builtin_submission_dir(root, name, sc.id)
-    path = sub / "manifest.json"
-    fields = json.loads(path.read_text()) if path.exists() else dict(
-        name=name, authors=["carp-bench developers"],
-        contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
-        kind="builtin", policy={"name": name, **({"options": options} if options else {})},
-        description=f"The built-in policy {name!r}" + (
-            f" with its {SHIPPED_SCENARIO} weights (a transfer)." if transfer else "."))
-    if (fields.get("hold_steps") != holds or not path.exists()
-            or bool(fields.get("observe_traits", False)) != privileged
-            or bool(fields.get("observe_history", False)) != history):
-        fields["hold_steps"] = holds
-        for flag, on in (("observe_traits", privileged), ("observe_history", history)):
-            if on:
-                fields[flag] = True
-            else:
-                fields.pop(flag, None)
-        write_manifest(sub, **fields)
-        print(f"wrote {path} (hold_steps {holds}{', observes the true traits' if privileged else ''})")
-    return sub
-
-
-def _trained_manifest(root: Path) -> None:
-    """A folder of a trained baseline (``d<δ>/config.json``, as ``reproduce table1
-    --from-scratch`` and ``train --out`` write) without a manifest gets one of kind
-    ``trained``, named after the folder and its parent (e.g. ``scratch-rp``), for the hold
-    lengths it holds and the scenario it was trained on."""
-    import json
-    import re
-
-    from carp_bench.leaderboard.submission import write_manifest
-
-    if (root / "manifest.json").exists() or not root.is_dir():
-        return
-    holds = sorted(int(p.parent.name[1:]) for p in root.glob("d*/config.json")
-                   if p.parent.name[1:].isdigit())
-    if not holds:
-        return
-    name = re.sub(r"[^A-Za-z0-9_.-]", "-", f"{root.resolve().parent.name}-{root.name}")[:64]
-    config = json.loads((root / f"d{holds[0]}" / "config.json").read_text())
-    write_manifest(root, name=name, authors=["carp-bench user"],
-                   contact="https://github.com/carp-bench/carp-bench",
-                   scenario=config.get("scenario", "carp/Ring-v0"),
-                   hold_steps=holds, kind="trained",
-                   policy={str(h): {"path": f"d{h}"} for h in holds},
-                   description=f"Trained from scratch ({root.name}); edit this manifest's "
-                               "name, authors and contact before publishing it.")
-    print(f"wrote {root / 'manifest.json'} (kind trained, name {name!r}, hold_steps {holds})")
-
-
 def _summary_lines(result: dict) -> list[str]:
     """The result's table: per hold length, the CLI's metrics (from the metrics table) and
     the IQM of CF with its confidence interval."""
@@ -178,103 +80,56 @@ def _summary_lines(result: dict) -> list[str]:
 def _run_submit(args) -> int:
     from tqdm.auto import tqdm
 
-    from carp_bench.leaderboard.protocol import get_protocol
-    from carp_bench.leaderboard.render import render_board
-    from carp_bench.leaderboard.scorer import check_protocol, plan, result_path, resumable, score
-    from carp_bench.leaderboard.submission import load_submission
-
-    from carp_bench.leaderboard.submission import SubmissionError, check_board_entry
-    from carp_bench.policies import policy_names
+    from carp_bench.leaderboard.board import submit
 
     fresh_board = not args.leaderboard_dir.is_dir()
-    names = [n for b in args.builtin for n in (policy_names() if b == "all" else [b])]
-    optional = {n for n in names if "all" in args.builtin and n not in args.builtin}
-    paths = list(args.paths)
-    for n in dict.fromkeys(names):
-        sub_dir = _builtin_manifest(n, args.scenario, args.leaderboard_dir)
-        if sub_dir is not None:
-            paths.append(sub_dir)
-        elif n not in optional:
-            raise ValueError(f"policy {n!r} cannot be made for any hold length of {args.scenario}")
-    if not paths:
-        raise ValueError("nothing to submit; give submission directories or --builtin NAME")
-    if args.out is not None and len(paths) > 1:
-        raise ValueError("--out takes one submission only")
-    # Every submission is loaded and its name checked before any is scored, so a refusal
-    # never comes after a long run of the others.
-    jobs = []
-    for path in paths:
-        _trained_manifest(Path(path))
-        try:
-            sub = load_submission(path, trust_code=args.trust_code)
-        except SubmissionError as err:
-            if Path(path).name in optional:
-                print(f"skipped {Path(path).name}: {err}")
-                continue
-            raise
-        protocol = get_protocol(sub.scenario_id, args.protocol).subset(
-            args.episodes, args.hold_steps, args.step_budget_s)
-        try:
-            check_protocol(sub, protocol)
-        except SubmissionError as err:
-            if Path(path).name in optional:  # --builtin all: one for another board
-                print(f"skipped {Path(path).name}: {err}")
-                continue
-            raise
-        base = args.leaderboard_dir if protocol.is_published else Path("runs") / "leaderboard"
-        out = args.out or result_path(base, protocol.board, sub.name)
-        note = check_board_entry(sub, out, replace=args.replace)
-        jobs.append((sub, protocol, out, note))
-    if jobs and fresh_board:
-        print(f"note: {args.leaderboard_dir.resolve()} does not exist and will be created: the "
-              "current directory is not a carp-bench checkout (no leaderboards/ here). Results "
-              "go to --leaderboard-dir (default ./leaderboards; trial runs with --episodes "
-              "or --hold-steps to ./runs/leaderboard).")
-    status, rendered = 0, False
-    for sub, protocol, out, note in jobs:
-        if args.only_missing and _up_to_date(out, sub.hash, protocol.hash):
-            print(f"{sub.name}: {out} is up to date (same submission and protocol)")
-            continue
-        if note:
-            print(note)
-        holds = [h for h in protocol.hold_steps if h in sub.hold_steps]
-        print(f"scoring {sub.name!r} ({sub.kind}, sha256 {sub.hash[:12]}) on {protocol.full_id}: "
-              f"{len(holds)} hold lengths x {len(protocol.episodes)} episodes, executor "
-              f"{args.executor}", file=sys.stderr)
-        if not args.no_resume and (kept := resumable(sub, protocol, out)):
-            print(f"resuming: {kept} of {len(plan(sub, protocol))} batches already scored "
-                  f"in {out.name}.partial.jsonl")
-        bar = tqdm(total=None, unit="batch", disable=args.no_progress, file=sys.stderr, leave=False)
+    bar = None
 
-        def on_chunk(chunk, done, total):
-            bar.total = total
-            bar.n = done
-            bar.refresh()
+    def on_start(job):
+        nonlocal bar
+        print(f"scoring {job.submission.name!r} ({job.submission.kind}, sha256 "
+              f"{job.submission.hash[:12]}) on {job.protocol.full_id}: {len(job.hold_steps)} "
+              f"hold lengths x {len(job.protocol.episodes)} episodes, executor {args.executor}",
+              file=sys.stderr)
+        bar = tqdm(total=None, unit="batch", disable=args.no_progress, file=sys.stderr,
+                   leave=False)
 
-        start = time.perf_counter()
-        try:
-            result = score(sub, protocol, executor=args.executor, workers=args.workers,
-                           address=args.address, out=out, resume=not args.no_resume,
-                           on_chunk=on_chunk)
-        finally:
-            bar.close()
-        seconds = time.perf_counter() - start
-        n = len(result["episodes"])
+    def on_chunk(chunk, done, total):
+        bar.total = total
+        bar.n = done
+        bar.refresh()
+
+    def on_outcome(outcome):
+        if outcome.skipped:
+            return
+        bar.close()
+        result, out = outcome.result, outcome.out
         shown = str(out.resolve()) if fresh_board else _shown(out)  # outside a checkout: in full
-        print(f"{sub.name}: {n} episodes in {seconds:.1f} s; wrote {shown}")
+        print(f"{outcome.job.submission.name}: {len(result['episodes'])} episodes in "
+              f"{outcome.seconds:.1f} s; wrote {shown}")
         print("\n".join(_summary_lines(result)))
-        if not result["complete"]:
-            failed = [r for r in result["episodes"] if r["status"] != "ok"]
+        if not outcome.complete:
+            failed = outcome.failed
             print(f"INCOMPLETE: {len(failed)} episode(s) failed, e.g. episode "
                   f"{failed[0]['episode']} (δ={failed[0]['hold_steps']}): {failed[0]['reason']}")
-            status = 1
-        if not protocol.is_published:
-            print(f"(reduced protocol {protocol.full_id}: not ranked on the board)")
-        elif not args.no_render:
-            rendered = True
-    if rendered:
-        print(_board_summary(render_board(args.leaderboard_dir)))
-    return status
+        if not outcome.ranked:
+            print(f"(reduced protocol {outcome.job.protocol.full_id}: not ranked on the board)")
+
+    try:
+        report = submit(args.paths, args.builtin, scenario=args.scenario, protocol=args.protocol,
+                        leaderboard_dir=args.leaderboard_dir, out=args.out,
+                        episodes=args.episodes, hold_steps=args.hold_steps,
+                        step_budget_s=args.step_budget_s, replace=args.replace,
+                        only_missing=args.only_missing, resume=not args.no_resume,
+                        render=not args.no_render, trust_code=args.trust_code,
+                        executor=args.executor, workers=args.workers, address=args.address,
+                        on_start=on_start, on_chunk=on_chunk, on_outcome=on_outcome)
+    finally:
+        if bar is not None:
+            bar.close()
+    if report.board is not None:
+        print(_board_summary(report.board))
+    return report.status
 
 
 def _shown(path: Path) -> str:
@@ -295,17 +150,6 @@ def _board_summary(summary: dict) -> str:
         lines.append(f"skipped {path} (cannot be rendered: {why})")
     lines += [f"wrote {_shown(p)}" for p in [summary["readme"], *summary["plots"]]]
     return "\n".join(lines)
-
-
-def _up_to_date(out: Path, submission_hash: str, protocol_hash: str) -> bool:
-    import json
-
-    try:
-        old = json.loads(out.read_text())
-    except (OSError, ValueError):
-        return False
-    return (old.get("submission", {}).get("hash") == submission_hash
-            and old.get("protocol", {}).get("hash") == protocol_hash)
 
 
 def _configure_leaderboard(p: argparse.ArgumentParser) -> None:

@@ -27,7 +27,8 @@ import numpy as np
 from carp_bench.scenarios import Scenario
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
-           "summarise_sweep", "write_csv", "plot_sweep", "figures", "FIGURES"]
+           "summarise_sweep", "write_csv", "plot_sweep", "figures", "FIGURES", "PenetrationRun",
+           "run_penetration", "format_sweep"]
 
 def figures(measures_emissions: bool = False) -> dict[str, str]:
     """The per-episode figures the sweep reports, key -> label (labels from the metrics
@@ -220,3 +221,55 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
         fig.suptitle(title)
     fig.tight_layout()
     return save_figure(fig, path, dpi=90)
+
+
+@dataclass(frozen=True)
+class PenetrationRun:
+    """What :func:`run_penetration` did: every episode's record, one summary row per
+    (policy, rate) (:func:`summarise_sweep`) and the files written."""
+
+    records: list
+    rows: list
+    csv: Path
+    episodes_csv: Path
+    png: Path
+
+
+def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | Path,
+                    hold_steps: int = 50, episodes: int = 20, seed: int = 0,
+                    scenario: str = "carp/Ring-v0", placement: str = "even",
+                    backend: str = "numpy", executor: str = "local", workers: int | None = None,
+                    address: str | None = None, progress: bool = True) -> PenetrationRun:
+    """What ``carp-bench penetration`` does: :func:`penetration_sweep` (arguments as
+    there), then ``out/episodes.csv`` (every episode), ``out/penetration.csv`` (the
+    summary rows) and ``out/penetration.png`` (:func:`plot_sweep`)."""
+    records = penetration_sweep(policies, rates, hold_steps, episodes, seed, scenario,
+                                placement, backend, executor, workers, address,
+                                progress=progress)
+    rows = summarise_sweep(records)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    episodes_csv = write_csv(records, out / "episodes.csv")
+    csv_path = write_csv(rows, out / "penetration.csv")
+    png = plot_sweep(rows, out / "penetration.png",
+                     f"{scenario}, δ={hold_steps}, {episodes} episodes, {placement} placement")
+    return PenetrationRun(records, rows, csv_path, episodes_csv, png)
+
+
+def format_sweep(rows: Sequence[dict]) -> str:
+    """The summary rows as the CLI's table: per (policy, rate) the advised vehicles, the
+    all-vehicle mean speed and speed spread, the mean ego CF (each with its 95 % CI) and
+    collisions per episode."""
+    from carp_bench.tables import format_table
+
+    def cell(row, key, digits=2):
+        return (f"{row[key + '_mean']:.{digits}f} [{row[key + '_ci_low']:.{digits}f}, "
+                f"{row[key + '_ci_high']:.{digits}f}]")
+
+    table = [{"policy": r["policy"], "rate": f"{r['rate']:g}", "k": str(r["num_advised"]),
+              "speed": cell(r, "system_mean_speed_mps"), "spread": cell(r, "system_speed_std_mps"),
+              "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
+    return format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
+                                ("speed", "all-vehicle μ [m/s] (95% CI)"),
+                                ("spread", "speed spread [m/s]"), ("cf", "mean ego CF"),
+                                ("coll", "collisions/ep")])

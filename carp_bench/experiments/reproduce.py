@@ -1,0 +1,243 @@
+"""``carp-bench reproduce`` from Python: one function per table, and :func:`reproduce`,
+which picks one by name as the command does.
+
+Each returns a :class:`Reproduction`: the report the command prints (``text``), the
+numbers behind it (``data``) and the files it wrote. Nothing here prints.
+
+Example::
+
+    from carp_bench.experiments.reproduce import reproduce
+    rep = reproduce("targets", leaderboard_dir="leaderboards")
+    print(rep.text)
+    rows = rep.data        # one row per target: policy, reference, paired CI, holds
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
+
+__all__ = ["TABLES", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
+           "transfer_report", "targets_report", "from_scratch_report"]
+
+#: The tables :func:`reproduce` knows, as ``carp-bench reproduce`` names them.
+TABLES = ("table1", "per-offset", "transfer", "targets")
+
+
+@dataclass(frozen=True)
+class Reproduction:
+    """A reproduced table: ``text`` (what ``carp-bench reproduce`` prints), ``data`` (its
+    numbers; the shape is the table's, see each function) and ``written`` (the files
+    written, in order)."""
+
+    table: str
+    text: str
+    data: object
+    written: tuple[Path, ...] = ()
+
+
+def _board_results(leaderboard_dir: str | Path, ring_only: bool) -> list[dict]:
+    from carp_bench.leaderboard.protocol import board_of
+    from carp_bench.leaderboard.render import load_results
+
+    results = load_results(leaderboard_dir)
+    if not ring_only:
+        return results
+    results = [r for r in results
+               if board_of(r) == "carp/Ring-v0" and r["protocol"].get("published")]
+    if not results:
+        raise ValueError(f"no published carp/Ring-v0 results under {leaderboard_dir}")
+    return results
+
+
+def _write(path: str | Path | None, text: str) -> tuple[Path, ...]:
+    if path is None:
+        return ()
+    Path(path).write_text(text)
+    return (Path(path),)
+
+
+def transfer_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
+                    markdown_path: str | Path | None = None) -> Reproduction:
+    """Every policy on every road, from the boards' published results, one table per hold
+    length (Markdown tables where ``markdown_path`` is given, also written there).
+    ``data``: ``{δ: transfer_table}`` (:func:`~carp_bench.experiments.transfer.transfer_table`)."""
+    from carp_bench.experiments.transfer import format_transfer_table, transfer_table
+
+    results = _board_results(leaderboard_dir, ring_only=False)
+    texts, data = [], {}
+    for hold in holds:
+        table = transfer_table(results, hold)
+        if not table:
+            raise ValueError(f"no published results at δ={hold} under {leaderboard_dir}")
+        data[hold] = table
+        texts.append(format_transfer_table(table, hold, markdown=markdown_path is not None))
+    written = _write(markdown_path, "\n\n".join(texts) + "\n")
+    return Reproduction("transfer", "".join(t + "\n\n" for t in texts).rstrip("\n") + "\n",
+                        data, written)
+
+
+def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
+                   markdown_path: str | Path | None = None) -> Reproduction:
+    """Whether the learned baselines beat the rules with the same information, on the
+    carp/Ring-v0 board's episodes. ``data``: the rows of
+    :func:`~carp_bench.experiments.targets.check_targets`."""
+    from carp_bench.experiments.targets import check_targets, format_targets
+
+    rows = check_targets(_board_results(leaderboard_dir, ring_only=True), tuple(holds))
+    table = format_targets(rows, markdown=markdown_path is not None)
+    text = ("The learned baselines against the rules with the same information, on the "
+            "board's episodes (disjoint from training and selection):\n\n" + table
+            + f"\n\n{sum(r['holds'] for r in rows)} of {len(rows)} targets hold")
+    return Reproduction("targets", text, rows, _write(markdown_path, table + "\n"))
+
+
+def per_offset_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
+                      policies: Sequence[str] = TABLE1_POLICIES,
+                      markdown_path: str | Path | None = None) -> Reproduction:
+    """CF per driver offset from the carp/Ring-v0 board, beside the paper's per-intent
+    table. ``data``: :func:`~carp_bench.experiments.table1.cf_by_offset`."""
+    from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
+
+    data = cf_by_offset(_board_results(leaderboard_dir, ring_only=True), tuple(holds))
+    table = format_cf_by_offset(data, tuple(holds), policies)
+    text = ("CF by driver offset on the board's protocol (mean ± std; the paper's mean in "
+            "parentheses):\n\n" + table)
+    return Reproduction("per-offset", text, data, _write(markdown_path, table + "\n"))
+
+
+def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[int] = HOLDS,
+                            policies: Sequence[str] = TABLE1_POLICIES, *,
+                            json_path: str | Path | None = None,
+                            markdown_path: str | Path | None = None,
+                            write_readmes: bool = False, progress: bool = True) -> Reproduction:
+    """Score every baseline (``policies``) at each hold length on ``episodes`` episodes of
+    run seed ``seed`` and check the paper's claims on the table. ``data``: ``{"ours":
+    {policy: {δ: {"cf", "mu", "sigma", "seconds"}}}, "claims": [...]}``. ``json_path``
+    gets the table and claims, ``markdown_path`` the table in Markdown;
+    ``write_readmes`` rewrites each shipped baseline's README with these scores."""
+    from carp_bench.experiments.table1 import claims, format_table1, reproduce_table1, write_readmes as readmes
+
+    holds = tuple(holds)
+    t = time.time()
+    ours = reproduce_table1(episodes, seed, holds, policies, progress=progress)
+    lines = [f"Table 1 on carp/Ring-v0 (numpy backend): CF / μ / σ, mean ± std over "
+             f"{episodes} episodes (run seed {seed}, sampled traits), ours beside the "
+             "paper's (SUMO)", format_table1(ours, holds)]
+    checks = []
+    for pcp in ("pcp", "pcp-osl"):
+        if not all(p in ours for p in ("rp", pcp, "osl")):
+            continue
+        rows = claims(ours, holds, pcp)
+        checks += rows
+        label = {"pcp": "the paper's recipe", "pcp-osl": "RP's base"}[pcp]
+        lines.append(f"\nthe paper's claims on our table, RP against {pcp} ({label}):")
+        for c in rows:
+            lines.append(
+                f"  δ={c['hold']}: RP vs PCP CF {c['rp_vs_pcp_pct']:+.1f}% "
+                f"({'ok' if c['rp_gain_ok'] else 'NOT'} ≥ 8%); CF std RP {c['rp_std']:.2f} vs "
+                f"PCP {c['pcp_std']:.2f} ({'ok' if c['spread_ok'] else 'NOT'} smaller); RP − "
+                f"OSL {c['rp_vs_osl']:+.2f} ({'ok' if c['osl_ok'] else 'NOT'} > 0)")
+    lines.append(f"\n{time.time() - t:.0f} s")
+    written = _write(json_path, json.dumps(
+        {"ours": {k: {str(d): v for d, v in per.items()} for k, per in ours.items()},
+         "claims": checks, "episodes": episodes, "seed": seed}, indent=1))
+    written += _write(markdown_path, format_table1(ours, holds, markdown=True) + "\n")
+    if write_readmes:
+        paths = readmes(ours, holds, episodes, seed)
+        lines += [f"wrote {p}" for p in paths]
+        written += tuple(paths)
+    return Reproduction("table1", "\n".join(lines), {"ours": ours, "claims": checks}, written)
+
+
+def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="shipped", *,
+                        episodes: int | None = None, json_path: str | Path | None = None,
+                        ship: bool = False, progress: bool = True) -> Reproduction:
+    """Table 1 trained from scratch into ``out`` (or resumed there), then scored:
+    :func:`~carp_bench.experiments.from_scratch.run_from_scratch` with ``budget`` (a
+    :class:`~carp_bench.experiments.from_scratch.ScratchBudget`, or ``"shipped"`` /
+    ``"tiny"``; ``episodes`` overrides its scored episodes). ``data``: the run's state
+    (``progress.json``); ``json_path`` gets it too. ``ship`` (maintainers) then makes
+    the run's policies the package's shipped baselines."""
+    from carp_bench.experiments.from_scratch import BUDGETS, run_from_scratch, ship_from_scratch
+    from carp_bench.experiments.table1 import PAPER_TABLE1
+    from carp_bench.tables import format_table
+
+    label = budget if isinstance(budget, str) else "custom"
+    if isinstance(budget, str):
+        if budget not in BUDGETS:
+            raise ValueError(f"budget={budget!r} is invalid; allowed: {sorted(BUDGETS)} or a "
+                             "ScratchBudget")
+        budget = BUDGETS[budget]
+    if episodes is not None and episodes != budget.score_episodes:
+        budget = dataclasses.replace(budget, score_episodes=episodes)
+    out, holds = Path(out), tuple(holds)
+    start = time.time()
+    state = run_from_scratch(out, holds, budget, progress=progress)
+    score = state["done"]["score"]
+    rows = []
+    for name, per in score["ours"].items():
+        for d, s in per.items():
+            paper = PAPER_TABLE1.get(name, {}).get(int(d))
+            shipped = score["shipped"].get(name, {}).get(d)
+            rows.append({"policy": name, "hold": d,
+                         "ours": f"{s['cf']['mean']:.2f} ± {s['cf']['std']:.2f}",
+                         "shipped": (f"{shipped['cf']['mean']:.2f} ± {shipped['cf']['std']:.2f}"
+                                     if shipped else "-"),
+                         "paper": f"{paper[0][0]:.2f} ± {paper[0][1]:.2f}" if paper else "-"})
+    train_s = sum(v["seconds"] for k, v in state["done"].items() if k != "score")
+    lines = [f"Table 1 from scratch in {out} ({label} budget; trained in {train_s / 60:.1f} "
+             f"min, scored in {score['seconds']:.0f} s; this call {time.time() - start:.0f} s). "
+             f"Mean CF ± std over {budget.score_episodes} episodes (run seed 0):",
+             format_table(rows, [("policy", "policy"), ("hold", "δ"),
+                                 ("ours", "CF (from scratch)"), ("shipped", "CF (shipped)"),
+                                 ("paper", "CF (paper)")]),
+             f"evaluate or submit a trained one: carp-bench evaluate {out / 'rp'} "
+             f"--hold-steps {' '.join(map(str, holds))}"]
+    written = _write(json_path, json.dumps(state, indent=1))
+    if ship:
+        shipped_to = ship_from_scratch(out, holds)
+        lines += [f"shipped {dest}" for dest in shipped_to]
+        written += tuple(shipped_to)
+    return Reproduction("table1", "\n".join(lines), state, written)
+
+
+def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
+              holds: Sequence[int] = HOLDS, episodes: int = 100, seed: int = 0,
+              policies: Sequence[str] = TABLE1_POLICIES, from_scratch: bool = False,
+              out: str | Path | None = None, budget="shipped", ship: bool = False,
+              json_path: str | Path | None = None, markdown_path: str | Path | None = None,
+              write_readmes: bool = False, progress: bool = True) -> Reproduction:
+    """What ``carp-bench reproduce TABLE`` does, by the table's name (:data:`TABLES`):
+
+    * ``table1``: :func:`reproduce_table1_report` (``episodes``, ``seed``, ``holds``,
+      ``policies``); with ``from_scratch``, :func:`from_scratch_report` into ``out``
+      (needed) with ``budget`` and ``ship``
+      (``episodes`` other than 100 overrides the budget's scored episodes);
+    * ``per-offset``, ``transfer``, ``targets``: from the results under ``leaderboard_dir``
+      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`).
+
+    ``json_path`` and ``markdown_path`` are written where the table has them.
+    """
+    if table not in TABLES:
+        raise ValueError(f"table={table!r} is invalid; allowed: {list(TABLES)}")
+    if from_scratch:
+        if table != "table1" or out is None:
+            raise ValueError("--from-scratch needs `reproduce table1` and --out DIR")
+        return from_scratch_report(out, holds, budget, episodes=None if episodes == 100 else episodes,
+                                   json_path=json_path, ship=ship, progress=progress)
+    if table == "transfer":
+        return transfer_report(leaderboard_dir, holds, markdown_path)
+    if table == "targets":
+        return targets_report(leaderboard_dir, holds, markdown_path)
+    if table == "per-offset":
+        return per_offset_report(leaderboard_dir, holds, policies, markdown_path)
+    return reproduce_table1_report(episodes, seed, holds, policies, json_path=json_path,
+                                   markdown_path=markdown_path, write_readmes=write_readmes,
+                                   progress=progress)
