@@ -95,14 +95,17 @@ def add_backend(p: argparse.ArgumentParser) -> None:
                    help="simulation backend (numpy, numba, sumo, traci; see carp_bench.world)")
 
 
-def add_executor(p: argparse.ArgumentParser) -> None:
-    """``--executor``, ``--workers`` and ``--address``: where batches of episodes run."""
+def add_executor(p: argparse.ArgumentParser, default: str = "local",
+                 what: str = "batches of episodes") -> None:
+    """``--executor``, ``--workers`` and ``--address``: where ``what`` runs
+    (:func:`carp_bench.executors.map_unordered`); ``default`` is ``--executor``'s."""
     from carp_bench.executors import EXECUTORS
 
-    p.add_argument("--executor", choices=EXECUTORS, default="local",
-                   help="local: worker processes on this machine (default, one per core); "
-                        "ray: Ray tasks (a local Ray instance, or --address); serial: this "
-                        "process")
+    marks = {name: " (default)" if name == default else "" for name in EXECUTORS}
+    p.add_argument("--executor", choices=EXECUTORS, default=default,
+                   help=f"where {what} run: local: worker processes on this machine{marks['local']}"
+                        f" (one per core); ray: Ray tasks (a local Ray instance, or --address)"
+                        f"{marks['ray']}; serial: this process{marks['serial']}")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes (default: cores)")
     p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")

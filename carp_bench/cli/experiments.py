@@ -44,6 +44,8 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.add_argument("--markdown", type=Path, default=None, help="write the table as Markdown")
     p.add_argument("--write-readmes", action="store_true",
                    help="write each shipped baseline's README with these scores")
+    add_executor(p, default="serial",
+                 what="--from-scratch: the training runs (seeds, hold lengths, DTI models)")
     add_progress(p)
 
 
@@ -54,7 +56,8 @@ def _run_reproduce(args) -> int:
                     episodes=args.episodes, seed=args.seed, policies=args.policies,
                     from_scratch=args.from_scratch, out=args.out, budget=args.budget,
                     ship=args.ship, json_path=args.json, markdown_path=args.markdown,
-                    write_readmes=args.write_readmes, progress=not args.no_progress)
+                    write_readmes=args.write_readmes, executor=args.executor,
+                    workers=args.workers, address=args.address, progress=not args.no_progress)
     print(rep.text)
     return 0
 
@@ -101,7 +104,9 @@ COMMANDS = (
             "carp-bench reproduce table1 --episodes 100 --json runs/table1.json\n"
             "carp-bench reproduce per-offset    # CF per driver offset, from the board\n"
             "carp-bench reproduce transfer --hold-steps 50   # every policy on every road\n"
-            "carp-bench reproduce table1 --from-scratch --out runs/scratch   # train, then score",
+            "carp-bench reproduce table1 --from-scratch --out runs/scratch   # train, then score\n"
+            "carp-bench reproduce table1 --from-scratch --out runs/scratch --executor ray "
+            "--address HOST:6379",
             _configure_reproduce, _run_reproduce),
     Command("penetration", "sweep the penetration rate: many advised vehicles, a CSV and a plot",
             "carp-bench penetration --policy rp,osl,idm --rates 0.025,0.1,0.5 --hold-steps 50 "

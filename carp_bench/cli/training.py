@@ -10,26 +10,17 @@ from dataclasses import asdict
 from pathlib import Path
 
 from carp_bench.cli.common import (
-    Command, add_hold_steps, add_progress, add_scenario, add_seed, nonnegative_int,
-    positive_int,
+    Command, add_executor, add_hold_steps, add_progress, add_scenario, add_seed,
+    nonnegative_int, positive_int,
 )
 
 __all__ = ["COMMANDS"]
 
 
-def _shipped_updates(what: str, hold_steps: int, started_from: bool) -> int:
-    """The shipped baselines' training budget, in updates, of ``what`` at ``hold_steps``
-    (a share of it for a run ``started_from`` another run's policy, as in the curriculum)."""
-    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
-
-    if what in ("pcp", "pcp-osl"):
-        return SHIPPED_BUDGET.pcp_updates
-    return SHIPPED_BUDGET.updates(what, hold_steps, started_from)
-
-
 def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("what", choices=["pcp", "pcp-osl", "rp", "ta-rp", "perp", "dti"])
-    add_hold_steps(p, 50)
+    add_hold_steps(p, [50], many=True,
+                   help="hold length(s) δ in simulation steps; one run per δ and seed")
     add_seed(p, help="run seed (one run)")
     p.add_argument("--seeds", type=nonnegative_int, nargs="+", default=None,
                    help="several seeds; the best on validation CF is kept (and shipped)")
@@ -55,7 +46,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "another δ) whose policy this run starts from")
     p.add_argument("--run-dir", type=Path, default=Path("runs"),
                    help="checkpoints and logs (default runs/, gitignored)")
-    p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
+    p.add_argument("--resume", action="store_true",
+                   help="skip runs that finished with the same config, continue the others "
+                        "from their checkpoints (without it every run starts afresh)")
     p.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs")
     p.add_argument("--ship", action="store_true",
                    help="copy the result into the package's shipped baselines (carp/Ring-v0 "
@@ -65,86 +58,42 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "PCP inside): what `carp-bench evaluate --trained` and a leaderboard "
                         "submission of kind trained take")
     add_scenario(p, help="scenario of the training rings (pcp, rp, ta-rp, perp)")
+    add_executor(p, default="serial", what="the runs (seeds, hold lengths, DTI traits)")
     add_progress(p)
 
 
 def _run_train(args) -> int:
-    from carp_bench.training.configs import (
-        PCP_OSL_SPREAD_MPS, DTIConfig, PCPConfig, ResidualConfig,
-    )
-    from carp_bench.scenarios import get_scenario
-    from carp_bench.training.rl import run_path, select_best, ship, train_rl
+    from carp_bench.experiments.train import train
 
-    if args.what == "dti":
-        from carp_bench.training.dti import train_dti
-
-        traits = ["reaction", "offset"] if args.trait == "both" else [args.trait]
-        for trait in traits:
-            kw = dict(trait=trait, hold_steps=args.hold_steps, seed=args.seed,
-                      base_path=args.base)
-            if args.epochs:
-                kw["epochs"] = args.epochs
-            if args.episodes_per_value:
-                kw["episodes_per_value"] = args.episodes_per_value
-            cfg = DTIConfig(**kw)
-            out = args.run_dir / f"dti-{trait}" / f"d{args.hold_steps}" / f"seed{args.seed}"
-            res = train_dti(cfg, out, progress=not args.no_progress)
+    seeds = [args.seed] if args.what == "dti" or not args.seeds else args.seeds
+    report = train(args.what, args.hold_steps, seeds, scenario=args.scenario,
+                   updates=args.updates, timesteps=args.timesteps, num_envs=args.num_envs,
+                   algo=args.algo, backend=args.backend, base=args.base,
+                   start_from=args.start_from, trait=args.trait, epochs=args.epochs,
+                   episodes_per_value=args.episodes_per_value, run_dir=args.run_dir,
+                   resume=args.resume, tensorboard=args.tensorboard, ship=args.ship,
+                   out=args.out, executor=args.executor, workers=args.workers,
+                   address=args.address, progress=not args.no_progress)
+    for job, run in zip(report.jobs, report.runs):
+        res, again = run["summary"], "" if run["ran"] else " (finished before: not trained again)"
+        hold = job.config.hold_steps
+        if args.what == "dti":
             acc = res["accuracy"]
-            print(f"dti-{trait} δ={args.hold_steps}: {res['train_seconds']:.0f} s; held-out "
-                  f"accuracy nearest-centroid {acc['nearest_centroid']:.3f}, logistic "
-                  f"{acc['logistic_regression']:.3f} (chance {acc['chance']:.3f}); {out}")
-            if args.ship:
-                import shutil
-
-                dest = ship(out, f"dti-{trait}", args.hold_steps)
-                shutil.copy2(out / "latents.safetensors", dest / "latents.safetensors")
-                print(f"shipped to {dest}")
-        return 0
-
-    from carp_bench.baselines import SHIPPED_SCENARIO
-
-    if args.ship and args.scenario != SHIPPED_SCENARIO:
-        raise ValueError(f"--ship is for {SHIPPED_SCENARIO} only (got --scenario "
-                         f"{args.scenario}); use --out DIR for a trained folder")
-    seeds = args.seeds or [args.seed]
-    results = []
-    for seed in seeds:
-        kw = dict(hold_steps=args.hold_steps, seed=seed, backend=args.backend,
-                  scenario=args.scenario)
-        if args.num_envs:
-            kw["num_envs"] = args.num_envs
-        if args.algo:
-            kw["algo"] = args.algo
-        if args.what == "pcp":
-            cfg = PCPConfig(**kw)
-        elif args.what == "pcp-osl":
-            cfg = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS, **kw)
-        else:
-            cfg = ResidualConfig(variant=args.what, base_path=args.base,
-                                 start_from=args.start_from, **kw)
-        holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
-        updates = args.updates or _shipped_updates(args.what, cfg.hold_steps,
-                                                   args.start_from is not None)
-        cfg.total_timesteps = updates * cfg.num_envs * holds
-        if args.timesteps:
-            cfg.total_timesteps = args.timesteps
-        res = train_rl(cfg, args.run_dir, resume=args.resume, tensorboard=args.tensorboard,
-                       progress=not args.no_progress)
+            print(f"{job.name} δ={hold}: {res['train_seconds']:.0f} s; held-out accuracy "
+                  f"nearest-centroid {acc['nearest_centroid']:.3f}, logistic "
+                  f"{acc['logistic_regression']:.3f} (chance {acc['chance']:.3f}); "
+                  f"{run['path']}{again}")
+            continue
         v = res["validation"]["cf"]
-        print(f"{args.what} δ={args.hold_steps} seed={seed}: {res['seconds']:.0f} s, "
+        print(f"{args.what} δ={hold} seed={job.config.seed}: {res['seconds']:.0f} s, "
               f"{res['timesteps']} holds; validation CF {v['mean']:.2f} ± {v['std']:.2f}; "
-              f"{res['path']}")
-        results.append(res)
-    best = select_best(results)
-    if len(results) > 1:
-        print(f"best seed: {best['path']}")
-    if args.ship:
-        print(f"shipped to {ship(Path(best['path']), args.what, args.hold_steps)}")
-    if args.out:
-        from carp_bench.training.rl import export_self_contained
-
-        dest = export_self_contained(Path(best["path"]), args.out / f"d{args.hold_steps}",
-                                     Path(args.base) if args.base else None)
+              f"{res['path']}{again}")
+    if len(seeds) > 1:
+        for hold, best in report.best.items():
+            print(f"best seed{f' at δ={hold}' if len(report.best) > 1 else ''}: {best['path']}")
+    for dest in report.shipped:
+        print(f"shipped to {dest}")
+    for dest in report.exported:
         print(f"wrote {dest}")
     return 0
 
@@ -186,7 +135,8 @@ COMMANDS = (
     Command("train", "train a learned baseline (pcp, rp, ta-rp, perp) or the DTI models",
             "carp-bench train pcp --hold-steps 50 --seeds 0 1 --updates 60\n"
             "carp-bench train rp --hold-steps 50 --seed 0 --updates 80 --ship\n"
-            "carp-bench train dti --trait offset --hold-steps 50",
+            "carp-bench train dti --trait offset --hold-steps 50\n"
+            "carp-bench train pcp --hold-steps 50 70 100 --seeds 0 1 2 --executor ray --resume",
             _configure_train, _run_train),
     Command("train-shared", "train one advisor shared by every advised vehicle at a "
                             "penetration rate",

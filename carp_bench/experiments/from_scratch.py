@@ -20,6 +20,14 @@ outside ``DIR``. ``DIR/progress.json`` records each finished step (and its wall 
 run that is interrupted resumes with the same command, skipping finished steps and
 continuing an unfinished training run from its last checkpoint.
 
+``--executor local`` or ``--executor ray`` (``--address`` of a cluster) runs the
+independent training runs side by side: the seeds of a step, the same step at every hold
+length, and steps that need the same finished ones (the DTI models, RP and TA-RP on
+``pcp-osl``). Each run is a :class:`~carp_bench.training.jobs.TrainJob` that writes its
+own folder under ``DIR/runs/`` and marks it finished atomically, so the weights are those
+of a serial run, and a rerun trains only the runs that are not finished. On a Ray
+cluster ``DIR`` must be on a filesystem every node sees.
+
 The budgets are those of the shipped baselines (:data:`SHIPPED_BUDGET`); :data:`TINY_BUDGET`
 is for tests and smoke runs.
 """
@@ -38,6 +46,7 @@ from carp_bench.baselines import RESIDUAL_BASE
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
+           "step_dependencies",
            "run_from_scratch", "ship_from_scratch", "LEARNED", "REFERENCES"]
 
 #: The learned baselines of Table 1, and the references scored beside them.
@@ -133,59 +142,99 @@ def _backend(budget: ScratchBudget) -> str:
     return budget.backend
 
 
-def _train_pcp(out: Path, name: str, d: int, budget: ScratchBudget, progress: bool) -> dict:
+def _pcp_jobs(out: Path, name: str, d: int, budget: ScratchBudget) -> list:
     from carp_bench.training.configs import PCP_OSL_SPREAD_MPS, PCPConfig
-    from carp_bench.training.rl import select_best, ship, train_rl
+    from carp_bench.training.jobs import TrainJob
 
     seeds = budget.pcp_seeds if name == "pcp" else budget.pcp_osl_seeds
     spread = None if name == "pcp" else PCP_OSL_SPREAD_MPS
-    runs = []
+    jobs = []
     for seed in seeds:
         cfg = PCPConfig(hold_steps=d, seed=seed, num_envs=budget.num_envs,
                         eval_episodes=budget.validation_episodes, init_spread_mps=spread,
                         backend=_backend(budget))
         cfg.total_timesteps = _timesteps(budget.pcp_updates, cfg.num_envs, d, cfg.n_steps)
-        runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
+        jobs.append(TrainJob(cfg, str(out / "runs")))
+    return jobs
+
+
+def _finish_pcp(out: Path, name: str, d: int, runs: list[dict]) -> dict:
+    from carp_bench.training.rl import select_best, ship
+
     best = select_best(runs)
     ship(Path(best["path"]), name, d, dest_root=out)
     return {"best": Path(best["path"]).name, "validation_cf": best["validation"]["cf"]}
 
 
-def _train_dti(out: Path, trait: str, d: int, budget: ScratchBudget, progress: bool) -> dict:
+def _dti_jobs(out: Path, trait: str, d: int, budget: ScratchBudget) -> list:
     from carp_bench.training.configs import DTIConfig
-    from carp_bench.training.dti import train_dti
-    from carp_bench.training.rl import ship
+    from carp_bench.training.jobs import TrainJob
 
     cfg = DTIConfig(trait=trait, hold_steps=d, base_path=str(out / RESIDUAL_BASE / f"d{d}"),
                     episodes_per_value=budget.dti_episodes_per_value, epochs=budget.dti_epochs)
+    return [TrainJob(cfg, str(out / "runs"))]  # into runs/dti-<trait>/d<δ>/seed0
+
+
+def _finish_dti(out: Path, trait: str, d: int, runs: list[dict]) -> dict:
+    from carp_bench.training.rl import ship
+
     run = out / "runs" / f"dti-{trait}" / f"d{d}" / "seed0"
-    res = train_dti(cfg, run, progress=progress)
     dest = ship(run, f"dti-{trait}", d, dest_root=out)
     shutil.copy2(run / "latents.safetensors", dest / "latents.safetensors")
-    return {"accuracy": res["accuracy"]}
+    return {"accuracy": runs[0]["accuracy"]}
 
 
-def _train_residual(out: Path, variant: str, d: int, budget: ScratchBudget,
-                    progress: bool, start_from: Path | None = None) -> dict:
+def _dti_dirs(out: Path, variant: str, d: int) -> dict[str, str]:
+    return {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
+
+
+def _residual_jobs(out: Path, variant: str, d: int, budget: ScratchBudget,
+                   start_from: Path | None = None) -> list:
     from carp_bench.training.configs import ResidualConfig
-    from carp_bench.training.rl import export_self_contained, select_best, train_rl
+    from carp_bench.training.jobs import TrainJob
 
-    dti = {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
-    base = out / RESIDUAL_BASE / f"d{d}"
-    runs = []
+    jobs = []
     for seed in budget.residual_seeds:
         cfg = ResidualConfig(variant=variant, hold_steps=d, seed=seed, num_envs=budget.num_envs,
-                             base_path=str(base), dti_paths=dti,
+                             base_path=str(out / RESIDUAL_BASE / f"d{d}"),
+                             dti_paths=_dti_dirs(out, variant, d),
                              eval_episodes=budget.validation_episodes, backend=_backend(budget),
                              start_from=str(start_from) if start_from else None)
         updates = budget.updates(variant, d, started_from=start_from is not None)
         cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
-        runs.append(train_rl(cfg, out / "runs", resume=True, progress=progress))
+        jobs.append(TrainJob(cfg, str(out / "runs")))
+    return jobs
+
+
+def _finish_residual(out: Path, variant: str, d: int, runs: list[dict]) -> dict:
+    from carp_bench.training.rl import export_self_contained, select_best
+
     res = select_best(runs)
     # Self-contained: the base PCP and the DTI models inside the folder, named relative
     # to it, so the folder is a complete (and hashable) leaderboard submission.
-    export_self_contained(Path(res["path"]), out / variant / f"d{d}", base, dti)
+    export_self_contained(Path(res["path"]), out / variant / f"d{d}",
+                          out / RESIDUAL_BASE / f"d{d}", _dti_dirs(out, variant, d))
     return {"best": Path(res["path"]).name, "validation_cf": res["validation"].get("cf")}
+
+
+def step_dependencies(key: str, holds, budget: ScratchBudget = SHIPPED_BUDGET) -> list[str]:
+    """The steps (keys of :func:`plan_steps`) that step ``key`` needs finished: the PCP
+    runs none; the DTI models and the residuals ``pcp-osl`` of their δ; PeRP also the two
+    DTI models; a curriculum variant at a later hold length its run at the first; the
+    scoring every other step."""
+    holds = tuple(holds)
+    steps = {k: (what, d) for k, what, d in plan_steps(holds)}
+    what, d = steps[key]
+    if what == "score":
+        return [k for k in steps if k != "score"]
+    if what in ("pcp", "pcp-osl"):
+        return []
+    deps = [f"{RESIDUAL_BASE}-d{d}"]
+    if what == "perp":
+        deps += [f"dti-{t}-d{d}" for t in _DTI]
+    if what in budget.curriculum and d != holds[0]:
+        deps.append(f"{what}-d{holds[0]}")
+    return deps
 
 
 def _curriculum_start(out: Path, state: dict, variant: str, d: int, holds, budget: ScratchBudget
@@ -235,15 +284,58 @@ def _save_state(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
+def _step_jobs(out: Path, state: dict, what: str, d: int, holds, budget: ScratchBudget) -> list:
+    """The training jobs of a step (none for the scoring)."""
+    if what in ("pcp", "pcp-osl"):
+        return _pcp_jobs(out, what, d, budget)
+    if what.startswith("dti-"):
+        return _dti_jobs(out, what[4:], d, budget)
+    if what == "score":
+        return []
+    return _residual_jobs(out, what, d, budget,
+                          _curriculum_start(out, state, what, d, holds, budget))
+
+
+def _finish_step(out: Path, what: str, d: int, runs: list[dict], holds, budget: ScratchBudget
+                 ) -> dict:
+    """What a step keeps of its jobs' runs (the best seed, shipped into ``out``)."""
+    if what in ("pcp", "pcp-osl"):
+        return _finish_pcp(out, what, d, runs)
+    if what.startswith("dti-"):
+        return _finish_dti(out, what[4:], d, runs)
+    if what == "score":
+        return _score(out, holds, budget, False)
+    return _finish_residual(out, what, d, runs)
+
+
 def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget = SHIPPED_BUDGET,
                      progress: bool = True,
-                     on_step: Callable[[str, int, int], None] | None = None) -> dict:
+                     on_step: Callable[[str, int, int], None] | None = None, *,
+                     executor: str = "serial", workers: int | None = None,
+                     address: str | None = None) -> dict:
     """Run (or resume) every step of :func:`plan_steps` into ``out``; returns the state
     (``done``: per step its result and ``seconds``; the ``score`` step holds ``ours`` and
     ``shipped``: ``{policy: {"δ": {"cf", "mu", "sigma"}}}``). ``on_step(key, i, n)`` is
-    called before each step runs."""
+    called before each step runs.
+
+    The training runs are :class:`~carp_bench.training.jobs.TrainJob` s run by
+    :func:`~carp_bench.training.jobs.run_jobs` on ``executor`` (``serial``, ``local`` or
+    ``ray``; ``workers``, ``address`` as in :func:`carp_bench.executors.map_unordered`).
+    Serially the steps run one at a time in plan order. Otherwise each round runs, at
+    once, the jobs (seeds) of every step whose dependencies
+    (:func:`step_dependencies`) are done: every hold length's PCP runs, then the DTI
+    models and residuals that need only ``pcp-osl``, and so on; a step's ``seconds`` is
+    then its share of its round's wall time. Each job writes its own folder under
+    ``out/runs`` (a finished one is not trained again), so the results are the serial
+    run's whichever executor runs them, and an interrupted run resumes with the same call.
+    """
     from tqdm.auto import tqdm
 
+    from carp_bench.executors import EXECUTORS
+    from carp_bench.training.jobs import run_jobs
+
+    if executor not in EXECUTORS:
+        raise ValueError(f"executor={executor!r} is invalid; allowed: {list(EXECUTORS)}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     holds = tuple(int(d) for d in holds)
@@ -253,29 +345,34 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     state_path = out / "progress.json"
     state = _load_state(state_path, header)
     steps = plan_steps(holds)
+    index = {key: i for i, (key, _, _) in enumerate(steps)}
     bar = tqdm(total=len(steps), initial=sum(k in state["done"] for k, _, _ in steps),
                desc="from scratch", unit="step", disable=not progress)
     try:
-        for i, (key, what, d) in enumerate(steps):
-            if key in state["done"]:
-                continue
-            if on_step is not None:
-                on_step(key, i, len(steps))
-            bar.set_postfix_str(key)
+        remaining = [s for s in steps if s[0] not in state["done"]]
+        while remaining:
+            ready = [s for s in remaining
+                     if all(dep in state["done"] for dep in step_dependencies(s[0], holds, budget))]
+            if executor == "serial" or ready[0][1] == "score":
+                ready = ready[:1]
+            for key, _, _ in ready:
+                if on_step is not None:
+                    on_step(key, index[key], len(steps))
+            bar.set_postfix_str(", ".join(key for key, _, _ in ready))
             start = time.perf_counter()
-            if what in ("pcp", "pcp-osl"):
-                result = _train_pcp(out, what, d, budget, False)
-            elif what.startswith("dti-"):
-                result = _train_dti(out, what[4:], d, budget, False)
-            elif what == "score":
-                result = _score(out, holds, budget, False)
-            else:
-                result = _train_residual(out, what, d, budget, False,
-                                         _curriculum_start(out, state, what, d, holds, budget))
-            result["seconds"] = round(time.perf_counter() - start, 1)
-            state["done"][key] = result
+            jobs = {key: _step_jobs(out, state, what, d, holds, budget) for key, what, d in ready}
+            runs = run_jobs([j for js in jobs.values() for j in js], executor, workers, address,
+                            progress=False)
+            summaries = iter(r["summary"] for r in runs)
+            per_step = {key: [next(summaries) for _ in js] for key, js in jobs.items()}
+            for key, what, d in ready:
+                state["done"][key] = _finish_step(out, what, d, per_step[key], holds, budget)
+            share = round((time.perf_counter() - start) / len(ready), 1)
+            for key, _, _ in ready:
+                state["done"][key]["seconds"] = share
             _save_state(state_path, state)
-            bar.update(1)
+            bar.update(len(ready))
+            remaining = [s for s in remaining if s not in ready]
     finally:
         bar.close()
     return state

@@ -158,11 +158,13 @@ def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[
 
 def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="shipped", *,
                         episodes: int | None = None, json_path: str | Path | None = None,
-                        ship: bool = False, progress: bool = True) -> Reproduction:
+                        ship: bool = False, executor: str = "serial", workers: int | None = None,
+                        address: str | None = None, progress: bool = True) -> Reproduction:
     """Table 1 trained from scratch into ``out`` (or resumed there), then scored:
     :func:`~carp_bench.experiments.from_scratch.run_from_scratch` with ``budget`` (a
     :class:`~carp_bench.experiments.from_scratch.ScratchBudget`, or ``"shipped"`` /
-    ``"tiny"``; ``episodes`` overrides its scored episodes). ``data``: the run's state
+    ``"tiny"``; ``episodes`` overrides its scored episodes) and ``executor`` /
+    ``workers`` / ``address`` for its training runs. ``data``: the run's state
     (``progress.json``); ``json_path`` gets it too. ``ship`` (maintainers) then makes
     the run's policies the package's shipped baselines."""
     from carp_bench.experiments.from_scratch import BUDGETS, run_from_scratch, ship_from_scratch
@@ -179,7 +181,8 @@ def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="s
         budget = dataclasses.replace(budget, score_episodes=episodes)
     out, holds = Path(out), tuple(holds)
     start = time.time()
-    state = run_from_scratch(out, holds, budget, progress=progress)
+    state = run_from_scratch(out, holds, budget, progress=progress, executor=executor,
+                             workers=workers, address=address)
     score = state["done"]["score"]
     rows = []
     for name, per in score["ours"].items():
@@ -213,12 +216,14 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
               policies: Sequence[str] = TABLE1_POLICIES, from_scratch: bool = False,
               out: str | Path | None = None, budget="shipped", ship: bool = False,
               json_path: str | Path | None = None, markdown_path: str | Path | None = None,
-              write_readmes: bool = False, progress: bool = True) -> Reproduction:
+              write_readmes: bool = False, executor: str = "serial",
+              workers: int | None = None, address: str | None = None,
+              progress: bool = True) -> Reproduction:
     """What ``carp-bench reproduce TABLE`` does, by the table's name (:data:`TABLES`):
 
     * ``table1``: :func:`reproduce_table1_report` (``episodes``, ``seed``, ``holds``,
       ``policies``); with ``from_scratch``, :func:`from_scratch_report` into ``out``
-      (needed) with ``budget`` and ``ship``
+      (needed) with ``budget``, ``executor``, ``workers``, ``address`` and ``ship``
       (``episodes`` other than 100 overrides the budget's scored episodes);
     * ``per-offset``, ``transfer``, ``targets``: from the results under ``leaderboard_dir``
       (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`).
@@ -231,7 +236,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
         if table != "table1" or out is None:
             raise ValueError("--from-scratch needs `reproduce table1` and --out DIR")
         return from_scratch_report(out, holds, budget, episodes=None if episodes == 100 else episodes,
-                                   json_path=json_path, ship=ship, progress=progress)
+                                   json_path=json_path, ship=ship, executor=executor,
+                                   workers=workers, address=address, progress=progress)
     if table == "transfer":
         return transfer_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":

@@ -1,0 +1,168 @@
+"""``carp-bench train`` from Python: train a learned baseline (PCP, RP, TA-RP, PeRP) or the
+DTI models at one or more hold lengths and seeds, each run an independent
+:class:`~carp_bench.training.jobs.TrainJob` on any executor.
+
+Example::
+
+    from carp_bench.experiments.train import train
+    report = train("pcp", hold_steps=[50, 100], seeds=[0, 1], updates=40, executor="ray",
+                   resume=True)
+    for hold, best in report.best.items():
+        print(hold, best["path"], best["validation"]["cf"]["mean"])
+
+The default budget is the shipped baselines' (:data:`~carp_bench.experiments.from_scratch.SHIPPED_BUDGET`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+__all__ = ["WHAT", "TrainReport", "train", "train_jobs"]
+
+#: What ``train`` trains.
+WHAT = ("pcp", "pcp-osl", "rp", "ta-rp", "perp", "dti")
+
+
+@dataclass(frozen=True)
+class TrainReport:
+    """What :func:`train` did. ``jobs``: its :class:`~carp_bench.training.jobs.TrainJob` s,
+    in (hold length, trait, seed) order; ``runs``: one entry per job, as
+    :func:`~carp_bench.training.jobs.run_job` returns it (``key``, ``path``, ``ran``: false
+    for a run found finished, ``summary``: the trainer's); ``best``: per hold length, the
+    summary of the run with the best validation CF (RL only); ``shipped`` and
+    ``exported``: the folders written into the package's baselines and under ``out``."""
+
+    what: str
+    jobs: tuple
+    runs: tuple[dict, ...]
+    best: dict
+    shipped: tuple[Path, ...] = ()
+    exported: tuple[Path, ...] = ()
+
+
+def _shipped_updates(what: str, hold_steps: int, started_from: bool) -> int:
+    """The shipped baselines' training budget, in updates, of ``what`` at ``hold_steps``
+    (a share of it for a run ``started_from`` another run's policy, as in the curriculum)."""
+    from carp_bench.experiments.from_scratch import SHIPPED_BUDGET
+
+    if what in ("pcp", "pcp-osl"):
+        return SHIPPED_BUDGET.pcp_updates
+    return SHIPPED_BUDGET.updates(what, hold_steps, started_from)
+
+
+def _given(**options) -> dict:
+    """The options given (not None or 0): the others keep the config's default."""
+    return {k: v for k, v in options.items() if v}
+
+
+def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
+               scenario: str = "carp/Ring-v0", updates: int | None = None,
+               timesteps: int | None = None, num_envs: int | None = None,
+               algo: str | None = None, backend: str = "numpy", base: str | None = None,
+               start_from: str | None = None, trait: str = "both", epochs: int | None = None,
+               episodes_per_value: int | None = None, run_dir: str | Path = "runs",
+               resume: bool = False, tensorboard: bool = False) -> list:
+    """The :class:`~carp_bench.training.jobs.TrainJob` s of :func:`train` (arguments as
+    there), in (hold length, trait, seed) order."""
+    from carp_bench.scenarios import get_scenario
+    from carp_bench.training.configs import PCP_OSL_SPREAD_MPS, DTIConfig, PCPConfig, ResidualConfig
+    from carp_bench.training.jobs import TrainJob
+
+    if what not in WHAT:
+        raise ValueError(f"what={what!r} is invalid; allowed: {list(WHAT)}")
+    if not hold_steps or not seeds:
+        raise ValueError("hold_steps and seeds need one value or more each")
+    root = str(run_dir)
+    jobs = []
+    for hold in hold_steps:
+        if what == "dti":
+            if trait not in ("reaction", "offset", "both"):
+                raise ValueError(f"trait={trait!r} is invalid; allowed: ['reaction', 'offset', "
+                                 "'both']")
+            for t in (["reaction", "offset"] if trait == "both" else [trait]):
+                for seed in seeds:
+                    cfg = DTIConfig(trait=t, hold_steps=hold, seed=seed, base_path=base,
+                                    **_given(epochs=epochs, episodes_per_value=episodes_per_value))
+                    jobs.append(TrainJob(cfg, root, resume=resume))
+            continue
+        for seed in seeds:
+            kw = dict(hold_steps=hold, seed=seed, backend=backend, scenario=scenario,
+                      **_given(num_envs=num_envs, algo=algo))
+            if what == "pcp":
+                cfg = PCPConfig(**kw)
+            elif what == "pcp-osl":
+                cfg = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS, **kw)
+            else:
+                cfg = ResidualConfig(variant=what, base_path=base, start_from=start_from, **kw)
+            holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
+            n = updates or _shipped_updates(what, cfg.hold_steps, start_from is not None)
+            cfg.total_timesteps = timesteps or n * cfg.num_envs * holds
+            jobs.append(TrainJob(cfg, root, resume=resume, tensorboard=tensorboard))
+    return jobs
+
+
+def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
+          scenario: str = "carp/Ring-v0", updates: int | None = None,
+          timesteps: int | None = None, num_envs: int | None = None, algo: str | None = None,
+          backend: str = "numpy", base: str | None = None, start_from: str | None = None,
+          trait: str = "both", epochs: int | None = None, episodes_per_value: int | None = None,
+          run_dir: str | Path = "runs", resume: bool = False, tensorboard: bool = False,
+          ship: bool = False, out: str | Path | None = None, executor: str = "serial",
+          workers: int | None = None, address: str | None = None,
+          progress: bool = True) -> TrainReport:
+    """What ``carp-bench train WHAT`` does: one run per hold length and seed (and, for
+    ``dti``, per ``trait``: ``reaction``, ``offset`` or ``both``) into
+    ``run_dir/<name>/d<δ>/seed<k>/``, on ``executor`` (``serial``, ``local``, ``ray``;
+    ``workers``, ``address`` as in :func:`carp_bench.executors.map_unordered`), with the
+    same weights on each.
+
+    RL budget: ``timesteps`` (holds, summed over rings) or ``updates`` (of one episode
+    per ring; default the shipped baselines' for the δ, a share of it with
+    ``start_from``). ``base`` is the base PCP's folder of a residual or of the DTI data
+    (default the shipped ``pcp-osl``); ``start_from`` the ``checkpoint.zip`` a residual
+    starts from. ``resume``: a run that finished with the same config is not trained
+    again, an interrupted one continues from its checkpoint (without it every run
+    starts afresh).
+
+    Afterwards, per hold length: the best seed on validation CF is chosen (RL);
+    ``ship`` copies it (every DTI model) into the package's shipped baselines
+    (carp/Ring-v0 only; one seed for ``dti``); ``out`` also writes it as a
+    self-contained folder ``out/d<δ>/`` (RL), what a ``trained`` submission takes.
+    """
+    import shutil
+
+    from carp_bench.baselines import SHIPPED_SCENARIO
+    from carp_bench.training.jobs import run_jobs
+    from carp_bench.training.rl import export_self_contained, select_best
+    from carp_bench.training.rl import ship as ship_run
+
+    if ship and what != "dti" and scenario != SHIPPED_SCENARIO:
+        raise ValueError(f"--ship is for {SHIPPED_SCENARIO} only (got --scenario {scenario}); "
+                         "use --out DIR for a trained folder")
+    if ship and what == "dti" and len(seeds) > 1:
+        raise ValueError(f"--ship of dti takes one seed (got {list(seeds)}); allowed: --seed K")
+    jobs = train_jobs(what, hold_steps, seeds, scenario=scenario, updates=updates,
+                      timesteps=timesteps, num_envs=num_envs, algo=algo, backend=backend,
+                      base=base, start_from=start_from, trait=trait, epochs=epochs,
+                      episodes_per_value=episodes_per_value, run_dir=run_dir, resume=resume,
+                      tensorboard=tensorboard)
+    runs = run_jobs(jobs, executor, workers, address, progress=progress)
+    best, shipped, exported = {}, [], []
+    for job, run in zip(jobs, runs):
+        if what == "dti" and ship:
+            dest = ship_run(job.path, job.name, job.config.hold_steps)
+            shutil.copy2(job.path / "latents.safetensors", dest / "latents.safetensors")
+            shipped.append(dest)
+    if what != "dti":
+        for hold in hold_steps:
+            chosen = select_best([r["summary"] for j, r in zip(jobs, runs)
+                                  if j.config.hold_steps == hold])
+            best[hold] = chosen
+            if ship:
+                shipped.append(ship_run(Path(chosen["path"]), what, hold))
+            if out is not None:
+                exported.append(export_self_contained(Path(chosen["path"]), Path(out) / f"d{hold}",
+                                                      Path(base) if base else None))
+    return TrainReport(what, tuple(jobs), tuple(runs), best, tuple(shipped), tuple(exported))
