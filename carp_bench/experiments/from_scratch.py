@@ -46,7 +46,7 @@ from carp_bench.baselines import RESIDUAL_BASE
 from carp_bench.scenarios import get_scenario
 
 __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
-           "step_dependencies",
+           "step_dependencies", "plan_rounds",
            "run_from_scratch", "ship_from_scratch", "LEARNED", "REFERENCES"]
 
 #: The learned baselines of Table 1, and the references scored beside them.
@@ -284,6 +284,27 @@ def _save_state(path: Path, state: dict) -> None:
     tmp.replace(path)
 
 
+def plan_rounds(holds, budget: ScratchBudget = SHIPPED_BUDGET, done=(), together: bool = True
+                ) -> list[list[tuple[str, str, int]]]:
+    """The steps of :func:`plan_steps` not in ``done``, in rounds: each round the steps
+    whose dependencies (:func:`step_dependencies`) are done or in earlier rounds, in plan
+    order. ``together=False``: one step a round, in plan order (a serial run); the
+    scoring is always a round of its own."""
+    holds = tuple(holds)
+    finished = set(done)
+    remaining = [s for s in plan_steps(holds) if s[0] not in finished]
+    rounds = []
+    while remaining:
+        ready = [s for s in remaining
+                 if all(dep in finished for dep in step_dependencies(s[0], holds, budget))]
+        if not together or ready[0][1] == "score":
+            ready = ready[:1]
+        rounds.append(ready)
+        finished.update(key for key, _, _ in ready)
+        remaining = [s for s in remaining if s not in ready]
+    return rounds
+
+
 def _step_jobs(out: Path, state: dict, what: str, d: int, holds, budget: ScratchBudget) -> list:
     """The training jobs of a step (none for the scoring)."""
     if what in ("pcp", "pcp-osl"):
@@ -349,12 +370,7 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     bar = tqdm(total=len(steps), initial=sum(k in state["done"] for k, _, _ in steps),
                desc="from scratch", unit="step", disable=not progress)
     try:
-        remaining = [s for s in steps if s[0] not in state["done"]]
-        while remaining:
-            ready = [s for s in remaining
-                     if all(dep in state["done"] for dep in step_dependencies(s[0], holds, budget))]
-            if executor == "serial" or ready[0][1] == "score":
-                ready = ready[:1]
+        for ready in plan_rounds(holds, budget, state["done"], together=executor != "serial"):
             for key, _, _ in ready:
                 if on_step is not None:
                     on_step(key, index[key], len(steps))
@@ -372,7 +388,6 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
                 state["done"][key]["seconds"] = share
             _save_state(state_path, state)
             bar.update(len(ready))
-            remaining = [s for s in remaining if s not in ready]
     finally:
         bar.close()
     return state
