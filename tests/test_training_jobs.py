@@ -115,3 +115,26 @@ def test_from_scratch_rounds_run_every_step_after_what_it_needs():
     assert [r[0] for r in serial] == plan_steps(holds) and {len(r) for r in serial} == {1}
     later = plan_rounds(holds, SHIPPED_BUDGET, done={k for k in position if k != "score"})
     assert [[k for k, _, _ in r] for r in later] == [["score"]]
+
+
+def test_train_makes_one_job_per_road_hold_length_and_seed(tmp_path):
+    from carp_bench.experiments.train import train, train_jobs
+
+    roads = ["carp/Ring-v0", "carp/Ring22-v0"]
+    jobs = train_jobs("pcp", [50, 100], [0, 1], scenario=roads, updates=1, run_dir=tmp_path)
+    assert [(j.config.scenario, j.config.hold_steps, j.config.seed) for j in jobs] == [
+        (r, h, s) for r in roads for h in (50, 100) for s in (0, 1)]
+    # several roads: each road's runs in a folder of its own, so they cannot collide
+    assert {j.path.parent.parent.parent for j in jobs} == {tmp_path / r for r in roads}
+    (one,) = train_jobs("rp", [70], [3], updates=2, num_envs=4, run_dir=tmp_path)
+    assert one.path == tmp_path / "rp" / "d70" / "seed3"
+    assert one.config.total_timesteps == 2 * 4 * 43  # updates x rings x holds an episode
+    dti = train_jobs("dti", [50], [0], trait="both", epochs=3, run_dir=tmp_path)
+    assert [j.key for j in dti] == ["dti-reaction/d50/seed0", "dti-offset/d50/seed0"]
+    assert {j.config.epochs for j in dti} == {3}
+    with pytest.raises(ValueError, match="what='sac' is invalid; allowed:"):
+        train_jobs("sac")
+    with pytest.raises(ValueError, match="--ship is for carp/Ring-v0 only"):
+        train("pcp", scenario=roads, ship=True)
+    with pytest.raises(ValueError, match="one or more distinct scenario ids"):
+        train_jobs("pcp", scenario=["carp/Ring-v0", "carp/Ring-v0"])

@@ -67,8 +67,12 @@ def _backend(text: str) -> str:
 
 
 def add_scenario(p: argparse.ArgumentParser, default: str = "carp/Ring-v0",
-                 help: str = "registered scenario id (see `carp-bench list`)") -> None:
-    p.add_argument("--scenario", type=_scenario_id, default=default, help=help)
+                 help: str = "registered scenario id (see `carp-bench list`)",
+                 many: bool = False) -> None:
+    """``--scenario``: a registered scenario id (one, or ``many``: a list, ``default``
+    then the list of that one id)."""
+    p.add_argument("--scenario", type=_scenario_id, nargs="+" if many else None,
+                   default=[default] if many else default, help=help)
 
 
 def add_seed(p: argparse.ArgumentParser, default: int = 0,

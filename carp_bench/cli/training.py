@@ -57,8 +57,10 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="also write the result as a self-contained folder OUT/d<δ>/ (base "
                         "PCP inside): what `carp-bench evaluate --trained` and a leaderboard "
                         "submission of kind trained take")
-    add_scenario(p, help="scenario of the training rings (pcp, rp, ta-rp, perp)")
-    add_executor(p, default="serial", what="the runs (seeds, hold lengths, DTI traits)")
+    add_scenario(p, help="scenario(s) of the training rings (pcp, rp, ta-rp, perp); with "
+                         "several, one run per road too, each road's under "
+                         "RUN_DIR/<scenario id>/ (and OUT/<scenario id>/)", many=True)
+    add_executor(p, default="serial", what="the runs (seeds, hold lengths, roads, DTI traits)")
     add_progress(p)
 
 
@@ -85,12 +87,15 @@ def _run_train(args) -> int:
                   f"{run['path']}{again}")
             continue
         v = res["validation"]["cf"]
-        print(f"{args.what} δ={hold} seed={job.config.seed}: {res['seconds']:.0f} s, "
+        road = f" on {job.config.scenario}" if len(args.scenario) > 1 else ""
+        print(f"{args.what} δ={hold}{road} seed={job.config.seed}: {res['seconds']:.0f} s, "
               f"{res['timesteps']} holds; validation CF {v['mean']:.2f} ± {v['std']:.2f}; "
               f"{res['path']}{again}")
     if len(seeds) > 1:
-        for hold, best in report.best.items():
-            print(f"best seed{f' at δ={hold}' if len(report.best) > 1 else ''}: {best['path']}")
+        for (road, hold), best in report.best.items():
+            where = f" at δ={hold}" if len(args.hold_steps) > 1 else ""
+            where += f" on {road}" if len(args.scenario) > 1 else ""
+            print(f"best seed{where}: {best['path']}")
     for dest in report.shipped:
         print(f"shipped to {dest}")
     for dest in report.exported:

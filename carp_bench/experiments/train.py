@@ -7,8 +7,8 @@ Example::
     from carp_bench.experiments.train import train
     report = train("pcp", hold_steps=[50, 100], seeds=[0, 1], updates=40, executor="ray",
                    resume=True)
-    for hold, best in report.best.items():
-        print(hold, best["path"], best["validation"]["cf"]["mean"])
+    for (road, hold), best in report.best.items():
+        print(road, hold, best["path"], best["validation"]["cf"]["mean"])
 
 The default budget is the shipped baselines' (:data:`~carp_bench.experiments.from_scratch.SHIPPED_BUDGET`).
 """
@@ -28,10 +28,10 @@ WHAT = ("pcp", "pcp-osl", "rp", "ta-rp", "perp", "dti")
 @dataclass(frozen=True)
 class TrainReport:
     """What :func:`train` did. ``jobs``: its :class:`~carp_bench.training.jobs.TrainJob` s,
-    in (hold length, trait, seed) order; ``runs``: one entry per job, as
+    in (road, hold length, trait, seed) order; ``runs``: one entry per job, as
     :func:`~carp_bench.training.jobs.run_job` returns it (``key``, ``path``, ``ran``: false
-    for a run found finished, ``summary``: the trainer's); ``best``: per hold length, the
-    summary of the run with the best validation CF (RL only); ``shipped`` and
+    for a run found finished, ``summary``: the trainer's); ``best``: per ``(scenario id,
+    hold length)``, the summary of the run with the best validation CF (RL only); ``shipped`` and
     ``exported``: the folders written into the package's baselines and under ``out``."""
 
     what: str
@@ -52,35 +52,63 @@ def _shipped_updates(what: str, hold_steps: int, started_from: bool) -> int:
     return SHIPPED_BUDGET.updates(what, hold_steps, started_from)
 
 
+def _roads(scenario) -> dict:
+    """``{scenario id: scenario as given}`` of ``scenario`` (an id, a Scenario, or a list
+    of either; a Scenario travels to the workers as it is, registered or not)."""
+    from carp_bench.scenarios import get_scenario
+
+    many = scenario if isinstance(scenario, (list, tuple)) else [scenario]
+    roads = {get_scenario(s).id: s for s in many}
+    if not roads or len(roads) != len(many):
+        raise ValueError(f"scenario={scenario!r} is invalid; allowed: one or more distinct "
+                         "scenario ids")
+    return roads
+
+
+def _road(job) -> str:
+    from carp_bench.scenarios import get_scenario
+
+    return get_scenario(job.config.scenario).id
+
+
+def _per_road(folder, road: str, roads: dict) -> Path:
+    """``folder``, or ``folder/<scenario id>`` when there are several roads."""
+    return Path(folder) / road if len(roads) > 1 else Path(folder)
+
+
 def _given(**options) -> dict:
     """The options given (not None or 0): the others keep the config's default."""
     return {k: v for k, v in options.items() if v}
 
 
 def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
-               scenario: str = "carp/Ring-v0", updates: int | None = None,
+               scenario: str | Sequence[str] = "carp/Ring-v0", updates: int | None = None,
                timesteps: int | None = None, num_envs: int | None = None,
                algo: str | None = None, backend: str = "numpy", base: str | None = None,
                start_from: str | None = None, trait: str = "both", epochs: int | None = None,
                episodes_per_value: int | None = None, run_dir: str | Path = "runs",
                resume: bool = False, tensorboard: bool = False) -> list:
     """The :class:`~carp_bench.training.jobs.TrainJob` s of :func:`train` (arguments as
-    there), in (hold length, trait, seed) order."""
+    there), in (road, hold length, trait, seed) order."""
     from carp_bench.scenarios import get_scenario
     from carp_bench.training.configs import PCP_OSL_SPREAD_MPS, DTIConfig, PCPConfig, ResidualConfig
     from carp_bench.training.jobs import TrainJob
 
     if what not in WHAT:
         raise ValueError(f"what={what!r} is invalid; allowed: {list(WHAT)}")
+    roads = _roads(scenario)
     if not hold_steps or not seeds:
         raise ValueError("hold_steps and seeds need one value or more each")
-    root = str(run_dir)
     jobs = []
-    for hold in hold_steps:
+    for road, hold in ((road, hold) for road in roads for hold in hold_steps):
+        root = str(_per_road(run_dir, road, roads))
+        given = roads[road]
         if what == "dti":
             if trait not in ("reaction", "offset", "both"):
                 raise ValueError(f"trait={trait!r} is invalid; allowed: ['reaction', 'offset', "
                                  "'both']")
+            if len(roads) > 1:
+                raise ValueError("dti trains on carp/Ring-v0's DTI data; allowed: one scenario")
             for t in (["reaction", "offset"] if trait == "both" else [trait]):
                 for seed in seeds:
                     cfg = DTIConfig(trait=t, hold_steps=hold, seed=seed, base_path=base,
@@ -88,7 +116,7 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
                     jobs.append(TrainJob(cfg, root, resume=resume))
             continue
         for seed in seeds:
-            kw = dict(hold_steps=hold, seed=seed, backend=backend, scenario=scenario,
+            kw = dict(hold_steps=hold, seed=seed, backend=backend, scenario=given,
                       **_given(num_envs=num_envs, algo=algo))
             if what == "pcp":
                 cfg = PCPConfig(**kw)
@@ -104,7 +132,7 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
 
 
 def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
-          scenario: str = "carp/Ring-v0", updates: int | None = None,
+          scenario: str | Sequence[str] = "carp/Ring-v0", updates: int | None = None,
           timesteps: int | None = None, num_envs: int | None = None, algo: str | None = None,
           backend: str = "numpy", base: str | None = None, start_from: str | None = None,
           trait: str = "both", epochs: int | None = None, episodes_per_value: int | None = None,
@@ -112,9 +140,10 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
           ship: bool = False, out: str | Path | None = None, executor: str = "serial",
           workers: int | None = None, address: str | None = None,
           progress: bool = True) -> TrainReport:
-    """What ``carp-bench train WHAT`` does: one run per hold length and seed (and, for
-    ``dti``, per ``trait``: ``reaction``, ``offset`` or ``both``) into
-    ``run_dir/<name>/d<δ>/seed<k>/``, on ``executor`` (``serial``, ``local``, ``ray``;
+    """What ``carp-bench train WHAT`` does: one run per road (``scenario``: an id or
+    several), hold length and seed (and, for ``dti``, per ``trait``: ``reaction``,
+    ``offset`` or ``both``) into ``run_dir/<name>/d<δ>/seed<k>/`` (with several roads,
+    ``run_dir/<scenario id>/<name>/...``), on ``executor`` (``serial``, ``local``, ``ray``;
     ``workers``, ``address`` as in :func:`carp_bench.executors.map_unordered`), with the
     same weights on each.
 
@@ -126,10 +155,11 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     again, an interrupted one continues from its checkpoint (without it every run
     starts afresh).
 
-    Afterwards, per hold length: the best seed on validation CF is chosen (RL);
+    Afterwards, per road and hold length: the best seed on validation CF is chosen (RL);
     ``ship`` copies it (every DTI model) into the package's shipped baselines
     (carp/Ring-v0 only; one seed for ``dti``); ``out`` also writes it as a
-    self-contained folder ``out/d<δ>/`` (RL), what a ``trained`` submission takes.
+    self-contained folder ``out/d<δ>/`` (``out/<scenario id>/d<δ>/`` with several roads;
+    RL), what a ``trained`` submission takes.
     """
     import shutil
 
@@ -138,9 +168,10 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     from carp_bench.training.rl import export_self_contained, select_best
     from carp_bench.training.rl import ship as ship_run
 
-    if ship and what != "dti" and scenario != SHIPPED_SCENARIO:
-        raise ValueError(f"--ship is for {SHIPPED_SCENARIO} only (got --scenario {scenario}); "
-                         "use --out DIR for a trained folder")
+    roads = _roads(scenario)
+    if ship and what != "dti" and list(roads) != [SHIPPED_SCENARIO]:
+        raise ValueError(f"--ship is for {SHIPPED_SCENARIO} only (got --scenario "
+                         f"{' '.join(roads)}); use --out DIR for a trained folder")
     if ship and what == "dti" and len(seeds) > 1:
         raise ValueError(f"--ship of dti takes one seed (got {list(seeds)}); allowed: --seed K")
     jobs = train_jobs(what, hold_steps, seeds, scenario=scenario, updates=updates,
@@ -156,13 +187,14 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
             shutil.copy2(job.path / "latents.safetensors", dest / "latents.safetensors")
             shipped.append(dest)
     if what != "dti":
-        for hold in hold_steps:
+        for road, hold in ((road, hold) for road in roads for hold in hold_steps):
             chosen = select_best([r["summary"] for j, r in zip(jobs, runs)
-                                  if j.config.hold_steps == hold])
-            best[hold] = chosen
+                                  if (_road(j), j.config.hold_steps) == (road, hold)])
+            best[road, hold] = chosen
             if ship:
                 shipped.append(ship_run(Path(chosen["path"]), what, hold))
             if out is not None:
-                exported.append(export_self_contained(Path(chosen["path"]), Path(out) / f"d{hold}",
-                                                      Path(base) if base else None))
+                exported.append(export_self_contained(
+                    Path(chosen["path"]), _per_road(out, road, roads) / f"d{hold}",
+                    Path(base) if base else None))
     return TrainReport(what, tuple(jobs), tuple(runs), best, tuple(shipped), tuple(exported))
