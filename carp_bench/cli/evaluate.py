@@ -59,6 +59,9 @@ def _run_evaluate(args) -> int:
     from carp_bench.scenarios import get_scenario
 
     scenario = get_scenario(args.scenario)
+    # the traits not fixed are the ones each episode's own seed draws (as when none is)
+    traits = fixed_traits(episode_seeds(args.seed, args.episodes),
+                          reaction_time_s=args.reaction_time, offset_mps=args.offset)
     rows, results = [], []
     for hold in args.hold_steps:
         options = {"speed_mps": args.speed} if args.speed is not None else {}
@@ -68,9 +71,6 @@ def _run_evaluate(args) -> int:
             policy = load_trained(args.policy, hold, scenario)
         else:
             policy = make_policy(args.policy, scenario, hold, **options)
-        # the traits not fixed are the ones the episode's own seed draws
-        traits = fixed_traits(episode_seeds(args.seed, args.episodes),
-                              reaction_time_s=args.reaction_time, offset_mps=args.offset)
         res = evaluate(policy, scenario, hold, args.episodes, args.seed, traits=traits,
                        backend=args.backend, progress=not args.no_progress)
         rows.append(summary_row(args.policy, hold, res.summary))
