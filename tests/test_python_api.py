@@ -207,3 +207,20 @@ def test_evaluate_cli_fixes_the_traits_fixed_traits_gives(tmp_path, short_ring):
     expected = fixed_traits(episode_seeds(7, 6), reaction_time_s=3.0)
     assert recorded == [{"reaction_time_s": t[0].reaction_time_s, "offset_mps": t[0].offset_mps}
                         for t in expected]
+
+
+def test_run_penetration_writes_what_the_cli_writes(tmp_path, capsys, short_ring):
+    from carp_bench.experiments.penetration import format_sweep, run_penetration
+
+    short = short_ring()  # Ring-v0's 40 vehicles, 400 steps an episode: the files are the point
+    run = run_penetration(["osl", "idm"], [0.025, 0.5], tmp_path / "api", hold_steps=100,
+                          episodes=2, scenario=short.id, executor="serial", progress=False)
+    assert [(r["policy"], r["rate"]) for r in run.rows] == [
+        ("idm", 0.025), ("idm", 0.5), ("osl", 0.025), ("osl", 0.5)]
+    assert len(run.records) == 8 and run.png.stat().st_size > 10_000
+    assert main(["penetration", "--policy", "osl,idm", "--rates", "0.025,0.5", "--episodes", "2",
+                 "--hold-steps", "100", "--executor", "serial", "--scenario", short.id,
+                 "--out", str(tmp_path / "cli"), "--no-progress"]) == 0
+    assert format_sweep(run.rows) in capsys.readouterr().out
+    for name in ("penetration.csv", "episodes.csv"):
+        assert (tmp_path / "cli" / name).read_text() == (tmp_path / "api" / name).read_text()
