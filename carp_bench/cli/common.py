@@ -68,8 +68,12 @@ def _backend(text: str) -> str:
 
 
 def add_scenario(p: argparse.ArgumentParser, default: str = "carp/Ring-v0",
-                 help: str = "registered scenario id (see `carp-bench list`)") -> None:
-    p.add_argument("--scenario", type=_scenario_id, default=default, help=help)
+                 help: str = "registered scenario id (see `carp-bench list`)",
+                 many: bool = False) -> None:
+    """``--scenario``: a registered scenario id (one, or ``many``: a list, ``default``
+    then the list of that one id)."""
+    p.add_argument("--scenario", type=_scenario_id, nargs="+" if many else None,
+                   default=[default] if many else default, help=help)
 
 
 def add_seed(p: argparse.ArgumentParser, default: int = 0,
@@ -97,14 +101,17 @@ def add_backend(p: argparse.ArgumentParser) -> None:
                         "reference), sumo, traci, highway (see carp_bench.world)")
 
 
-def add_executor(p: argparse.ArgumentParser) -> None:
-    """``--executor``, ``--workers`` and ``--address``: where batches of episodes run."""
+def add_executor(p: argparse.ArgumentParser, default: str = "local",
+                 what: str = "batches of episodes") -> None:
+    """``--executor``, ``--workers`` and ``--address``: where ``what`` runs
+    (:func:`carp_bench.executors.map_unordered`); ``default`` is ``--executor``'s."""
     from carp_bench.executors import EXECUTORS
 
-    p.add_argument("--executor", choices=EXECUTORS, default="local",
-                   help="local: worker processes on this machine (default, one per core); "
-                        "ray: Ray tasks (a local Ray instance, or --address); serial: this "
-                        "process")
+    marks = {name: " (default)" if name == default else "" for name in EXECUTORS}
+    p.add_argument("--executor", choices=EXECUTORS, default=default,
+                   help=f"where {what} run: local: worker processes on this machine{marks['local']}"
+                        f" (one per core); ray: Ray tasks (a local Ray instance, or --address)"
+                        f"{marks['ray']}; serial: this process{marks['serial']}")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes (default: cores)")
     p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
