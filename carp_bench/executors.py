@@ -244,7 +244,9 @@ def _ray(fn, items, workers: int | None, address: str | None):
     try:
         import ray
     except ImportError as err:  # pragma: no cover - depends on the install
-        raise ValueError("executor='ray' needs Ray: pip install 'carp-bench[ray]'") from err
+        from carp_bench.extras import install_hint
+
+        raise ValueError(f"executor='ray' needs Ray: {install_hint('ray')}") from err
     started = False
     if not ray.is_initialized():
         kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)

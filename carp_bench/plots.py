@@ -17,7 +17,9 @@ def _pyplot():
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
     except ImportError as err:  # pragma: no cover - depends on the install
-        raise ImportError("plots need matplotlib: pip install 'carp-bench[viz]'") from err
+        from carp_bench.extras import MissingExtraError, install_hint
+
+        raise MissingExtraError(f"plots need matplotlib: {install_hint('viz')}") from err
     return plt
 
 

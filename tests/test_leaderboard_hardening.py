@@ -533,3 +533,74 @@ def test_the_torch_safetensors_example_loads_and_scores(tmp_path):
 
     advice = loaded.make_policy(get_scenario(RING), 50).advise(np.zeros((4, 3), np.float32))
     assert advice.shape == (4,) and np.all(np.abs(advice - 7.5) < 1.0)
+
+
+# ---------------------------------------------------------------------- invisible characters
+#: Format characters (Unicode category Cf): invisible, so a name or an author holding one
+#: reads exactly like another's on the board.
+FORMAT_CHARACTERS = ["\u200b", "\u200c", "\u200d", "\u2060", "\u200e", "\u200f", "\u061c",
+                     "\ufeff", "\u00ad", "\u2062", "\U000e0041"]
+
+
+def _with(ch: str) -> list:
+    """``(manifest changes, field named in the error)`` with ``ch`` inside each field a
+    submitter controls."""
+    return [
+        ({"name": f"ml{ch}p"}, "name"),
+        ({"authors": ["Test User", f"Eve{ch}"]}, "authors[1]"),
+        ({"authors": f"Test{ch} User"}, "authors[0]"),
+        ({"contact": f"test{ch}@example.org"}, "contact"),
+        ({"scenario": f"test/Tiny{ch}-v0"}, "scenario"),
+        ({"description": f"An MLP{ch}."}, "description"),
+        ({"url": f"https://example.org/{ch}x"}, "url"),
+        ({"kind": f"safetensors{ch}"}, "kind"),
+        ({"policy": {"file": f"policy{ch}.safetensors", "activation": "tanh"}}, "policy.file"),
+        ({"policy": {"file": "policy.safetensors", "activation": f"tanh{ch}"}},
+         "policy.activation"),
+        ({"policy": {"file": "policy.safetensors", "output": f"argmax{ch}"}}, "policy.output"),
+        ({"policy": {"file": "policy.safetensors", f"file{ch}": "x"}}, "policy key"),
+        ({"policy": {"50": {"file": f"p{ch}.safetensors"}}}, "policy['50'].file"),
+        ({"kind": "builtin", "policy": {"name": f"osl{ch}"}}, "policy.name"),
+        ({"kind": "builtin", "policy": {"name": "osl", "options": {"label": f"x{ch}"}}},
+         "policy.options.label"),
+        ({"kind": "builtin", "policy": {"name": "osl", "options": {f"k{ch}": 1}}},
+         "policy.options key"),
+        ({"kind": "builtin", "policy": {"name": "osl", "options": {"a": [1, {"b": f"{ch}"}]}}},
+         "policy.options.a[1].b"),
+        ({"kind": "entry_point", "policy": {"entry_point": f"mod:make{ch}"}},
+         "policy.entry_point"),
+        ({"kind": "entry_point", "policy": {"entry_point": "mod:make", "path": f".{ch}"}},
+         "policy.path"),
+        ({"kind": "trained", "policy": {"path": f"d50{ch}"}}, "policy.path"),
+    ]
+
+
+@pytest.mark.parametrize("ch", FORMAT_CHARACTERS, ids=lambda c: f"U+{ord(c):04X}")
+def test_format_characters_are_refused_in_every_submitter_field(tmp_path, ch):
+    import unicodedata
+
+    assert unicodedata.category(ch) == "Cf"
+    root = safetensors_submission(tmp_path / "m")
+    valid = json.loads((root / "manifest.json").read_text())
+    for i, (change, field) in enumerate(_with(ch)):
+        case = tmp_path / f"case{i}"
+        case.mkdir()
+        shutil.copy(root / "policy.safetensors", case / "policy.safetensors")
+        (case / "manifest.json").write_text(json.dumps({**valid, **change}))
+        with pytest.raises(SubmissionError) as err:
+            load_submission(case, trust_code=True)
+        message = str(err.value)
+        assert field in message and f"U+{ord(ch):04X}" in message and "allowed" in message, (
+            change, message)
+        assert ch not in message, message  # the error shows the character escaped
+
+
+def test_text_that_only_looks_unusual_is_still_accepted(tmp_path):
+    """Letters with combining marks (category Mn), right-to-left scripts and emoji are
+    text, not format characters."""
+    root = safetensors_submission(tmp_path / "m")
+    manifest = {**json.loads((root / "manifest.json").read_text()),
+                "authors": ["Zoe\u0308 Mu\u0301ller", "\u0645\u062d\u0645\u062f"],
+                "description": "A policy \U0001f697 that advises 8 m/s."}
+    (root / "manifest.json").write_text(json.dumps(manifest))
+    assert load_submission(root).manifest["authors"][1] == "\u0645\u062d\u0645\u062f"

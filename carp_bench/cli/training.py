@@ -43,7 +43,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
     p.add_argument("--backend", choices=["numpy", "numba"], default="numpy",
                    help="world of the training rings: numpy (the reference) or numba (faster; "
-                        "pip install 'carp-bench[fast]')")
+                        "the fast extra)")
     p.add_argument("--trait", choices=["reaction", "offset", "both"], default="both",
                    help="dti: which model(s)")
     p.add_argument("--epochs", type=int, default=None, help="dti: epochs")

@@ -2,7 +2,9 @@
 and the user-study toolkit (runner and analysis).
 
 Modules (pygame, statsmodels and matplotlib are imported only where needed; install them
-with ``pip install "carp-bench[human]"``):
+with the ``human`` extra: ``pip install ".[human]"`` in a clone, ``pip install
+"carp-bench[human]"`` from an index; :func:`carp_bench.extras.install_hint` names the form
+for this install):
 
 * :mod:`~carp_bench.human.speedometer`: the paper's speedometer (green band, red line).
 * :mod:`~carp_bench.human.view`: the drive window (ring, road ahead, speedometer).

@@ -16,7 +16,8 @@
       "description": "...", "url": "..." # optional: <= 500 chars; an http(s) URL
     }
 
-Every text field is one line without control or bidi-override characters; no other
+Every text field is one line without control, bidi-override or other invisible format
+characters (Unicode category Cf, e.g. zero-width spaces); no other
 top-level field is allowed. The full contract for a submitter (observation layout and
 units, output, limits, torch -> ONNX and safetensors examples) is ``SUBMITTING.md``.
 
@@ -68,6 +69,7 @@ import hashlib
 import importlib
 import json
 import re
+import unicodedata
 import sys
 import zipfile
 from dataclasses import dataclass
@@ -132,6 +134,23 @@ def shorten(value, limit: int = 80) -> str:
 _BAD_CHARS = re.compile("[\x00-\x1f\x7f-\x9f\u2028\u2029\u202a-\u202e\u2066-\u2069"
                         "\ufeff]")
 _URL = re.compile(r"https?://[^\s/?#]+[^\s]*", re.IGNORECASE)
+
+
+def _format_character(value: str) -> str | None:
+    """The first format character (Unicode category Cf: zero-width space, joiners, word
+    joiner, direction marks, the byte-order mark, ...) of ``value``, or None. They are
+    invisible, so a text holding one can look exactly like another."""
+    return next((ch for ch in value if unicodedata.category(ch) == "Cf"), None)
+
+
+def _check_no_format_character(value: str, field: str) -> None:
+    ch = _format_character(value)
+    if ch is not None:
+        raise SubmissionError(
+            f"{field}={shorten(value, 60)} holds the invisible format character "
+            f"U+{ord(ch):04X} ({unicodedata.name(ch, 'unnamed')}); allowed: text without "
+            "format characters (Unicode category Cf: zero-width spaces and joiners, "
+            "direction marks, byte-order marks)")
 _EMAIL = re.compile(r"[^@\s]+@[^@\s]+\.[^@\s]+")
 
 
@@ -152,6 +171,7 @@ def _text(value, field: str, limit_key: str | None = None, what: str = "a string
         raise SubmissionError(f"{field}={shorten(value, 60)} holds the control character "
                               f"U+{ord(bad.group()):04X}; allowed: {what} on one line, without "
                               "control or bidi-override characters")
+    _check_no_format_character(value, field)
     return value
 
 
@@ -361,6 +381,9 @@ def _check_manifest(m: dict, root: Path) -> None:
         raise SubmissionError(f"manifest has the unknown field(s) "
                               f"{shorten(unknown, 120)}; allowed: "
                               f"{list(REQUIRED_FIELDS + OPTIONAL_FIELDS)}")
+    for key in ("name", "kind"):  # before their patterns, so the error names the character
+        if isinstance(m[key], str):
+            _check_no_format_character(m[key], key)
     if not isinstance(m["name"], str) or not _NAME.fullmatch(m["name"]):
         raise SubmissionError(f"name={shorten(m['name'], 60)} is invalid; allowed: letters, "
                               "digits, '_', '.', '-' (1-64 characters, starting with a letter "
@@ -400,6 +423,8 @@ def _check_manifest(m: dict, root: Path) -> None:
         raise SubmissionError("policy is invalid; allowed: an object such as {\"file\": "
                               "\"policy.onnx\"} (or one per hold length)")
     policy = m["policy"]
+    for key in policy:
+        _check_no_format_character(str(key), f"policy key {str(key)!r}")
     if all(str(k).isdigit() for k in policy):  # one entry per hold length
         missing = [h for h in holds if str(h) not in policy]
         if missing or not all(isinstance(v, dict) for v in policy.values()):
@@ -422,6 +447,7 @@ _SPEC_KEYS = {"onnx": ("file",), "safetensors": ("file", "activation", "output")
 def _check_policy_spec(spec: dict, kind: str, field: str) -> None:
     from carp_bench.mlp import ACTIVATIONS, ADVICE_OUTPUTS
 
+    _check_texts_within(spec, field)  # every key and string, options' included
     unknown = sorted(str(k) for k in spec if k not in _SPEC_KEYS[kind])
     if unknown:
         raise SubmissionError(f"{field} has the unknown key(s) {shorten(unknown, 100)}; "
@@ -445,6 +471,22 @@ def _check_policy_spec(spec: dict, kind: str, field: str) -> None:
         if len(json.dumps(spec["options"])) > 10_000:
             raise SubmissionError(f"{field}.options is longer than 10000 characters as JSON; "
                                   "allowed: a few keyword arguments (put data in a file)")
+
+
+def _check_texts_within(value, field: str) -> None:
+    """No format character in any key or string inside the JSON value ``value`` (walked
+    without recursion, however deeply it nests)."""
+    stack = [(value, field)]
+    while stack:
+        item, where = stack.pop()
+        if isinstance(item, str):
+            _check_no_format_character(item, where)
+        elif isinstance(item, dict):
+            for key, inner in item.items():
+                _check_no_format_character(str(key), f"{where} key {str(key)!r}")
+                stack.append((inner, f"{where}.{key}"))
+        elif isinstance(item, list):
+            stack.extend((inner, f"{where}[{i}]") for i, inner in enumerate(item))
 
 
 def _check_sizes(root: Path) -> list[Path]:
@@ -707,8 +749,10 @@ class OnnxAdvisor(Advisor):
         try:
             import onnxruntime as ort
         except ImportError as err:  # pragma: no cover - depends on the install
-            raise SubmissionError("ONNX policies need onnxruntime: pip install "
-                                  "'carp-bench[leaderboard]'") from err
+            from carp_bench.extras import install_hint
+
+            raise SubmissionError("ONNX policies need onnxruntime: "
+                                  f"{install_hint('leaderboard')}") from err
         if _is_pickle(path):
             raise SubmissionError(f"{path.name} {PICKLE_MESSAGE}")
         opts = ort.SessionOptions()
