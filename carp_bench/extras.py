@@ -39,7 +39,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "train": ("torch", "stable_baselines3", "sb3_contrib", "supersuit", "safetensors",
               "tensorboard"),
     "viz": ("matplotlib",),
-    "leaderboard": ("onnx", "onnxruntime", "safetensors", "onnxscript"),
+    "leaderboard": ("onnx", "onnxruntime", "safetensors", "onnxscript", "matplotlib"),
     "ray": ("ray",),
     "dev": ("pytest", "pytest_timeout", "xdist"),
     "human": ("pygame", "statsmodels", "pandas", "matplotlib"),
@@ -49,7 +49,8 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
 }
 
 #: Simulation backend -> the extra it needs (backends not named need none).
-BACKEND_EXTRAS: dict[str, str] = {"sumo": "sumo", "traci": "sumo", "highway": "highway"}
+BACKEND_EXTRAS: dict[str, str] = {"sumo": "sumo", "traci": "sumo", "highway": "highway",
+                                  "numba": "fast"}
 
 
 class MissingExtraError(ImportError):

@@ -8,8 +8,9 @@
 :func:`build_parser` builds the parser from the explicit list :data:`COMMAND_MODULES`
 (each module's ``COMMANDS``, see :class:`carp_bench.cli.common.Command`); :func:`main`
 registers the built-in policies (:func:`carp_bench.load_builtin_policies`), parses and
-runs. A ``ValueError`` or ``TypeError`` from a command is printed as
-``carp-bench: error: ...`` with exit status 2; Ctrl-C as ``carp-bench: interrupted``
+runs. A ``ValueError``, ``TypeError`` or :class:`~carp_bench.extras.MissingExtraError`
+(a command checks the extras it needs before its work starts) from a command is printed
+as ``carp-bench: error: ...`` with exit status 2; Ctrl-C as ``carp-bench: interrupted``
 with exit status 130 (SIGTERM exits with 143), after the command has stopped its workers.
 """
 
@@ -57,10 +58,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     from carp_bench.baselines import load_builtin_policies
 
     load_builtin_policies()
+    from carp_bench.extras import MissingExtraError
+
     args = build_parser().parse_args(argv)
     try:
         return args._run(args)
-    except (ValueError, TypeError) as err:
+    except (ValueError, TypeError, MissingExtraError) as err:
         print(f"carp-bench: error: {err}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: the command has stopped its workers and kept its files

@@ -59,10 +59,29 @@ def _scenario_id(text: str) -> str:
 
 
 def _backend(text: str) -> str:
+    from carp_bench.extras import MissingExtraError, require_backend
     from carp_bench.world import BACKENDS
 
     if text not in BACKENDS:
         raise argparse.ArgumentTypeError(f"{text!r} is unknown; allowed: {sorted(BACKENDS)}")
+    try:  # checked as the arguments are read: before any work
+        require_backend(text, f"--backend {text}")
+    except MissingExtraError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
+def _executor(text: str) -> str:
+    from carp_bench.executors import EXECUTORS
+    from carp_bench.extras import MissingExtraError, require_extras
+
+    if text not in EXECUTORS:
+        raise argparse.ArgumentTypeError(f"{text!r} is unknown; allowed: {list(EXECUTORS)}")
+    if text == "ray":
+        try:
+            require_extras("ray", for_what="--executor ray")
+        except MissingExtraError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
     return text
 
 
@@ -99,7 +118,7 @@ def add_executor(p: argparse.ArgumentParser) -> None:
     """``--executor``, ``--workers`` and ``--address``: where batches of episodes run."""
     from carp_bench.executors import EXECUTORS
 
-    p.add_argument("--executor", choices=EXECUTORS, default="local",
+    p.add_argument("--executor", type=_executor, choices=EXECUTORS, default="local",
                    help="local: worker processes on this machine (default, one per core); "
                         "ray: Ray tasks (a local Ray instance, or --address); serial: this "
                         "process")

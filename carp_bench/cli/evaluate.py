@@ -134,6 +134,10 @@ def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
 def _run_osl_sweep(args) -> int:
     from carp_bench.evaluation import osl_sweep
 
+    if args.plot:
+        from carp_bench.extras import require_extras
+
+        require_extras("viz", for_what="carp-bench osl-sweep --plot")
     curve = osl_sweep(args.scenario, args.hold_steps, args.speeds, args.episodes, args.seed,
                       backend=args.backend, progress=not args.no_progress)
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])

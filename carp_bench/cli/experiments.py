@@ -53,6 +53,9 @@ def _run_reproduce(args) -> int:
     from carp_bench.experiments.table1 import claims, format_table1, reproduce_table1, write_readmes
 
     if args.from_scratch:
+        from carp_bench.extras import require_extras
+
+        require_extras("train", for_what="carp-bench reproduce --from-scratch")
         return _run_from_scratch(args)
     if args.table == "transfer":
         from carp_bench.experiments.transfer import format_transfer_table, transfer_table
@@ -203,6 +206,9 @@ def _configure_penetration(p: argparse.ArgumentParser) -> None:
 
 
 def _run_penetration(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("viz", for_what="carp-bench penetration (its plot)")
     from carp_bench.experiments.penetration import (
         penetration_sweep, plot_sweep, summarise_sweep, write_csv,
     )

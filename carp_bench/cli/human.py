@@ -142,6 +142,9 @@ def _devices(args, kind: str, seed: int):
 
 
 def _run_drive(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("human", for_what="carp-bench drive")
     from carp_bench.human.policies import make_advisor
     from carp_bench.human.questionnaires import (QuestionnaireAborted, ScriptedAnswers, ask,
                                                  plausible_answers, score_answers)
@@ -194,6 +197,9 @@ def _run_drive(args) -> int:
 
 
 def _run_study(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("human", for_what=f"carp-bench study {args.study_command}")
     if args.study_command == "analyze":
         return _run_analyze(args)
     from carp_bench.human.questionnaires import ScriptedAnswers, plausible_answers

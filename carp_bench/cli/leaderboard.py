@@ -178,6 +178,11 @@ def _summary_lines(result: dict) -> list[str]:
 def _run_submit(args) -> int:
     from tqdm.auto import tqdm
 
+    from carp_bench.extras import require_extras
+
+    if not (args.no_render or args.episodes or args.hold_steps or args.step_budget_s):
+        require_extras("viz", for_what="carp-bench submit (re-rendering the board's CF "
+                                       "plots; --no-render skips them)")
     from carp_bench.leaderboard.protocol import get_protocol
     from carp_bench.leaderboard.render import render_board
     from carp_bench.leaderboard.scorer import check_protocol, plan, result_path, resumable, score
@@ -315,8 +320,12 @@ def _configure_leaderboard(p: argparse.ArgumentParser) -> None:
 
 
 def _run_leaderboard(args) -> int:
+    from carp_bench.extras import require_extras
     from carp_bench.leaderboard.render import render_board
 
+    if not args.no_plot:
+        require_extras("viz", for_what="carp-bench leaderboard (its CF plots; --no-plot "
+                                       "skips them)")
     print(_board_summary(render_board(args.leaderboard_dir, plot=not args.no_plot)))
     return 0
 
@@ -380,6 +389,10 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
 
 
 def _run_export(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras(*(("train", "leaderboard") if args.format == "onnx" else ("train",)),
+                   for_what=f"carp-bench export-sb3 --format {args.format}")
     from carp_bench.leaderboard.export import export_sb3
 
     out = export_sb3(args.model, args.out_dir, name=args.name, authors=args.authors,

@@ -35,6 +35,9 @@ def _configure(p: argparse.ArgumentParser) -> None:
 
 
 def _run(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("viz", for_what="carp-bench plot")
     if args.figure == "dti-latents":
         from carp_bench.baselines import baseline_dir
         from carp_bench.training.dti import plot_latents

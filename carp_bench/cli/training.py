@@ -69,6 +69,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("train", for_what="carp-bench train")
     from carp_bench.training.configs import (
         PCP_OSL_SPREAD_MPS, DTIConfig, PCPConfig, ResidualConfig,
     )
@@ -167,6 +170,9 @@ def _configure_train_shared(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train_shared(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("train", for_what="carp-bench train-shared")
     from carp_bench.training.shared import SharedAdvisorConfig, train_shared_advisor
 
     cfg = SharedAdvisorConfig(penetration=args.penetration, hold_steps=args.hold_steps,
