@@ -5,10 +5,12 @@ import os
 import sys
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+import carp_bench
 from carp_bench.cli import main
 from carp_bench.evaluation import episode_seeds, evaluate
 from carp_bench.policies import ConstantAdvice, make_policy
@@ -170,3 +172,54 @@ def test_dti_split_that_leaves_a_trait_value_untrained_is_refused():
     _check_split(cfg, data, np.array([True, False, True, False]))  # both values trained
     with pytest.raises(NotEnoughData, match=r"took every episode of trait value\(s\) \[2.0\]"):
         _check_split(cfg, data, np.array([False, False, True, True]))
+
+
+def _all_parsers():
+    """``(name, parser)`` of every ``carp-bench`` command and sub-command."""
+    import argparse
+
+    from carp_bench.cli import build_parser
+
+    todo, out = [("carp-bench", build_parser())], []
+    while todo:
+        name, parser = todo.pop()
+        out.append((name, parser))
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                todo += [(f"{name} {n}", p) for n, p in action.choices.items()]
+    return out
+
+
+def test_every_commands_help_shows_its_options_defaults():
+    from carp_bench.cli.common import default_text
+
+    parsers = _all_parsers()
+    assert len(parsers) >= 17  # the top level, 14 commands, study run / analyze
+    shown = 0
+    for name, parser in parsers:
+        text = " ".join(parser.format_help().split())
+        for action in parser._actions:
+            default = default_text(action)
+            if default is None:
+                continue
+            help_line = " ".join((action.help or "").split())
+            assert f"{help_line} (default: {default})" in text, (name, action.dest, default)
+            shown += 1
+    assert shown > 50  # most options have a default to show
+
+
+def test_help_names_commands_that_exist(tmp_path, capsys):
+    """``train --help`` says how to score a trained folder: that command scores one."""
+    import re
+
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--trained" not in text
+    command = re.search(r"score it with `carp-bench (evaluate OUT --hold-steps δ)`", text).group(1)
+    out = tmp_path / "OUT"
+    shutil.copytree(Path(carp_bench.__file__).parent / "_baselines" / "pcp" / "d50", out / "d50")
+    argv = command.replace("OUT", str(out)).replace("δ", "50").split()
+    assert main(argv + ["--episodes", "2", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert re.search(rf"{re.escape(str(out))} +50 +2 ", printed), printed

@@ -21,7 +21,7 @@ import sys
 from typing import Sequence
 
 from carp_bench.cli import evaluate, experiments, human, leaderboard, plot, training
-from carp_bench.cli.common import Command
+from carp_bench.cli.common import Command, HelpFormatter
 
 __all__ = ["main", "build_parser", "COMMAND_MODULES", "commands"]
 
@@ -38,7 +38,7 @@ def build_parser() -> argparse.ArgumentParser:
     from carp_bench import __version__
 
     parser = argparse.ArgumentParser(
-        prog="carp-bench", formatter_class=argparse.RawDescriptionHelpFormatter,
+        prog="carp-bench", formatter_class=HelpFormatter,
         description="Score, train and compare advisors for cooperative advisory driving "
                     "(`carp-bench COMMAND --help` for each command's arguments and an example).",
         epilog="examples:\n" + "\n".join(f"  {c.example.splitlines()[0]}" for c in commands()))
@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(cmd.name, help=cmd.help,
                            description=cmd.description or cmd.help[:1].upper() + cmd.help[1:] + ".",
                            epilog="example:\n  " + cmd.example.replace("\n", "\n  "),
-                           formatter_class=argparse.RawDescriptionHelpFormatter)
+                           formatter_class=HelpFormatter)
         cmd.configure(p)
         p.set_defaults(_run=cmd.run)
     return parser

@@ -4,12 +4,13 @@ meaning and one validation each) and the CLI's result tables."""
 from __future__ import annotations
 
 import argparse
+import textwrap
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from carp_bench.tables import format_table
 
-__all__ = ["Command", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
+__all__ = ["Command", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
            "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int",
            "summary_row", "summary_columns", "TABLE_METRICS", "format_table"]
 
@@ -29,6 +30,38 @@ class Command:
     configure: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
     description: str | None = None
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The help layout of every ``carp-bench`` parser: descriptions and examples as
+    written, and each option's default after its help, ``(default: 50)``
+    (:func:`default_text`). An option whose default is None, False or empty has no such
+    note; its help says what happens without it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = default_text(action)
+        if shown is None or "%(default)" in text:
+            return text
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        # wrapped at spaces only: ids and options such as carp/Ring-v0 or --hold-steps
+        # stay whole (argparse's wrapper also breaks after hyphens)
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+
+def default_text(action: argparse.Action) -> str | None:
+    """How ``--help`` shows ``action``'s default: as typed on the command line (a list
+    of several values space-separated), or None where there is nothing to show (None,
+    False, an empty string or list, a flag, ``--help`` itself)."""
+    value = action.default
+    if (value is None or value is False or value is argparse.SUPPRESS or action.nargs == 0
+            or (isinstance(value, (str, list, tuple)) and not value)):
+        return None
+    if isinstance(value, (list, tuple)):
+        return " ".join(str(v) for v in value)
+    return str(value)
 
 
 def _int_type(minimum: int, what: str):
@@ -111,7 +144,7 @@ def add_episodes(p: argparse.ArgumentParser, default: int | None,
 
 def add_backend(p: argparse.ArgumentParser) -> None:
     p.add_argument("--backend", type=_backend, default="numpy",
-                   help="simulation backend (numpy, numba, sumo, traci; see carp_bench.world)")
+                   help="simulation backend (numpy, numba, sumo, traci, highway; see carp_bench.world)")
 
 
 def add_executor(p: argparse.ArgumentParser) -> None:
@@ -119,7 +152,7 @@ def add_executor(p: argparse.ArgumentParser) -> None:
     from carp_bench.executors import EXECUTORS
 
     p.add_argument("--executor", type=_executor, choices=EXECUTORS, default="local",
-                   help="local: worker processes on this machine (default, one per core); "
+                   help="local: worker processes on this machine (one per core); "
                         "ray: Ray tasks (a local Ray instance, or --address); serial: this "
                         "process")
     p.add_argument("--workers", type=positive_int, default=None,

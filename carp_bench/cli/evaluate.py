@@ -121,7 +121,7 @@ def evaluate_json(args, scenario_id: str, results: list[dict]) -> dict:
 def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
     add_hold_steps(p, 50)
     add_episodes(p, 10, help="episodes per speed")
-    p.add_argument("--speeds", type=_speeds, default=_speeds("4:14:0.25"),
+    p.add_argument("--speeds", type=_speeds, default="4:14:0.25",
                    help="START:STOP:STEP or a comma list [m/s]")
     p.add_argument("--json", type=Path, default=None, help="write the curve here")
     p.add_argument("--plot", type=Path, default=None, help="PNG of the curve (needs matplotlib)")

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Sequence
 
-from carp_bench.cli.common import Command, add_hold_steps, add_scenario, add_seed
+from carp_bench.cli.common import Command, HelpFormatter, add_hold_steps, add_scenario, add_seed
 
 __all__ = ["COMMANDS"]
 
@@ -74,7 +74,7 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
 def _configure_drive(p: argparse.ArgumentParser) -> None:
     p.description = "Drive the advised vehicle yourself, with the advice on a speedometer."
     p.epilog = _DRIVE_EXAMPLE
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.formatter_class = HelpFormatter
     p.add_argument("--policy", required=True, help="advisor (a registered policy, e.g. rp, perp)")
     add_hold_steps(p, 100)
     add_scenario(p)
@@ -93,12 +93,12 @@ def _configure_drive(p: argparse.ArgumentParser) -> None:
 def _configure_study(p: argparse.ArgumentParser) -> None:
     p.description = "Run a within-subject user study, or analyse one."
     p.epilog = _STUDY_EXAMPLE
-    p.formatter_class = argparse.RawDescriptionHelpFormatter
+    p.formatter_class = HelpFormatter
     sub = p.add_subparsers(dest="study_command", required=True)
     r = sub.add_parser("run", help="run (or resume) one participant's session",
                        description="Run one participant's trials in counterbalanced order, "
                        "with questionnaires and breaks; resumes where it stopped.",
-                       epilog=_RUN_EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       epilog=_RUN_EXAMPLE, formatter_class=HelpFormatter)
     r.add_argument("--participant", required=True, help="participant id ending in a number, e.g. P07")
     r.add_argument("--design", type=Path, required=True, help="study design (TOML)")
     r.add_argument("--out", type=Path, default=None, help="study folder (default runs/study/<name>)")
@@ -107,7 +107,7 @@ def _configure_study(p: argparse.ArgumentParser) -> None:
     a = sub.add_parser("analyze", help="result tables, rm-ANOVA and figures of a study",
                        description="The paper's result tables (policy x δ), a repeated-measures "
                        "ANOVA on CF, order effects and figures.",
-                       epilog=_ANALYZE_EXAMPLE, formatter_class=argparse.RawDescriptionHelpFormatter)
+                       epilog=_ANALYZE_EXAMPLE, formatter_class=HelpFormatter)
     a.add_argument("dir", type=Path, metavar="DIR", help="study folder (with results.csv)")
     a.add_argument("--out", type=Path, default=None, help="output folder (default DIR/analysis)")
     a.add_argument("--alpha", type=float, default=0.05, help="significance level")

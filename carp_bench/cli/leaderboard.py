@@ -40,7 +40,8 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                         "the scenario's own, e.g. carp/Ring-v0/leaderboard; "
                         "carp/Ring-v0/history-leaderboard allows observe_history); its "
                         "results go to its own board")
-    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
+                   help="the board's folder: result files, README.md, plots")
     p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
     p.add_argument("--episodes", type=int, default=None,
                    help="score only the first N protocol episodes (a trial run, not ranked)")
@@ -315,8 +316,10 @@ def _up_to_date(out: Path, submission_hash: str, protocol_hash: str) -> bool:
 
 def _configure_leaderboard(p: argparse.ArgumentParser) -> None:
     p.description = "Render LEADERBOARD_DIR/README.md and the CF plots from the result files."
-    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
-    p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
+                   help="the board's folder: result files, README.md, plots")
+    p.add_argument("--no-plot", action="store_true",
+                   help="do not draw the CF plots (links the ones already there)")
 
 
 def _run_leaderboard(args) -> int:
@@ -336,7 +339,8 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
                      "in one set of workers).")
     p.add_argument("files", nargs="*", type=Path,
                    help="result files (default: every one under --leaderboard-dir)")
-    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
+                   help="the board's folder: result files, README.md, plots")
     p.add_argument("--submission", type=Path, default=None,
                    help="the submission directory (default: the path recorded in the result)")
     p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
@@ -374,18 +378,20 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.description = ("Export a Stable-Baselines3 model (your own: loading it unpickles it) "
                      "to a safe submission directory.")
     p.add_argument("model", type=Path, help="SB3 .zip")
-    p.add_argument("out_dir", type=Path)
-    p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx")
-    p.add_argument("--name", required=True)
-    p.add_argument("--authors", nargs="+", required=True)
-    p.add_argument("--contact", required=True)
+    p.add_argument("out_dir", type=Path, help="the submission directory to write")
+    p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx",
+                   help="the policy file's format")
+    p.add_argument("--name", required=True, help="the submission's name on the board")
+    p.add_argument("--authors", nargs="+", required=True, help="one or more names")
+    p.add_argument("--contact", required=True, help="an e-mail address or an http(s) URL")
     add_scenario(p)
     p.add_argument("--hold-steps", type=int, nargs="+", default=None,
                    help="hold lengths the exported policy is scored at (default: the "
                         "scenario's protocol's, e.g. 50 70 100)")
     p.add_argument("--algo", default=None, help="PPO, A2C, DQN, TRPO (default: try each)")
-    p.add_argument("--observe-traits", action="store_true")
-    p.add_argument("--description", default="")
+    p.add_argument("--observe-traits", action="store_true",
+                   help="the model observes the true driver traits (privileged)")
+    p.add_argument("--description", default="", help="one line about the method")
 
 
 def _run_export(args) -> int:

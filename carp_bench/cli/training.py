@@ -40,7 +40,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "carp_bench/experiments/from_scratch.py)")
     p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
     p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
-    p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
+    p.add_argument("--algo", choices=["trpo", "ppo"], default=None,
+                   help="RL algorithm (default: the variant's: trpo for pcp, ppo for the residuals)")
     p.add_argument("--backend", choices=["numpy", "numba"], default="numpy",
                    help="world of the training rings: numpy (the reference) or numba (faster; "
                         "the fast extra)")
@@ -54,7 +55,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="rp, ta-rp, perp: the checkpoint.zip of a run of the same variant (e.g. at "
                         "another δ) whose policy this run starts from")
     p.add_argument("--run-dir", type=Path, default=Path("runs"),
-                   help="checkpoints and logs (default runs/, gitignored)")
+                   help="checkpoints and logs (runs/ is gitignored)")
     p.add_argument("--resume", action="store_true", help="continue from the run's checkpoint")
     p.add_argument("--tensorboard", action="store_true", help="write TensorBoard logs")
     p.add_argument("--ship", action="store_true",
@@ -62,8 +63,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "only: the shipped weights are the ring's)")
     p.add_argument("--out", type=Path, default=None,
                    help="also write the result as a self-contained folder OUT/d<δ>/ (base "
-                        "PCP inside): what `carp-bench evaluate --trained` and a leaderboard "
-                        "submission of kind trained take")
+                        "PCP inside): score it with `carp-bench evaluate OUT --hold-steps δ`, "
+                        "submit it with `carp-bench submit OUT` (which writes its manifest, "
+                        "of kind trained, if it has none)")
     add_scenario(p, help="scenario of the training rings (pcp, rp, ta-rp, perp)")
     add_progress(p)
 
