@@ -388,7 +388,7 @@ def export_self_contained(run: Path, dest: Path, base_dir: Path | None = None,
     """Copy a run's policy to ``dest`` with the base PCP (a residual's; ``base_dir``, default
     the shipped one of its δ) and DTI models (``dti_dirs`` by trait) inside it, named
     relative to it in ``config.json``: a complete, hashable folder that ``carp-bench
-    evaluate --trained`` and a leaderboard submission of kind ``trained`` take."""
+    evaluate DEST`` scores and a leaderboard submission of kind ``trained`` takes."""
     dest = Path(dest)
     dest.mkdir(parents=True, exist_ok=True)
     for f in ("policy.safetensors", "config.json", "summary.json"):
