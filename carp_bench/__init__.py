@@ -9,7 +9,18 @@
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+def _version() -> str:
+    """The installed distribution's version (pyproject.toml's ``version``, the one
+    source); ``"0+unknown"`` when carp-bench runs from a checkout pip has not installed."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("carp-bench")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+__version__ = _version()
 
 from carp_bench.scenarios import (Scenario, get_scenario, on_register, register_scenario,
                                   scenario_ids)
