@@ -223,3 +223,46 @@ def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):
     assert (out / "penetration.png").stat().st_size > 10_000
     assert len((out / "episodes.csv").read_text().splitlines()) == 1 + 8
     assert "mean ego CF" in capsys.readouterr().out
+
+
+def _sweep_rows(rates, policies=("osl", "idm")):
+    """Summary rows of a sweep (:func:`summarise_sweep`'s keys), made up for a plot."""
+    from carp_bench.experiments.penetration import figures
+
+    rows = []
+    for p, policy in enumerate(policies):
+        for rate in rates:
+            row = {"policy": policy, "rate": rate}
+            for key in figures():
+                row.update({f"{key}_mean": 1.0 + p + rate, f"{key}_ci_low": 0.5 + p,
+                            f"{key}_ci_high": 1.5 + p + rate})
+            rows.append(row)
+    return rows
+
+
+@pytest.mark.parametrize("rates", [
+    [0.025, 0.1, 0.5],                        # `carp-bench penetration --help`'s example
+    [0.025, 0.05, 0.1, 0.25, 0.5, 1.0],       # the default
+    [round(0.01 + 0.005 * i, 3) for i in range(19)],   # a dense sweep: thinned
+    [0.3],
+])
+def test_the_sweep_plot_labels_its_rates_without_overlap(rates):
+    pytest.importorskip("matplotlib")
+    from carp_bench.experiments.penetration import sweep_figure
+    from carp_bench.plots import _pyplot
+
+    fig = sweep_figure(_sweep_rows(rates), "title")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    for ax in fig.axes:
+        labels = [t for t in ax.get_xticklabels() if t.get_visible() and t.get_text()]
+        texts = [t.get_text() for t in labels]
+        assert texts[0] == f"{min(rates):g}" and texts[-1] == f"{max(rates):g}", texts
+        assert set(texts) <= {f"{r:g}" for r in rates}, texts
+        boxes = sorted((t.get_window_extent(renderer) for t in labels), key=lambda b: b.x0)
+        for left, right in zip(boxes, boxes[1:]):
+            assert left.x1 + 2 <= right.x0, texts  # at least 2 px apart
+        assert not [t for t in ax.xaxis.get_minorticklabels() if t.get_text()]
+    if len(rates) <= 6:  # few rates: every one labelled
+        assert len(texts) == len(rates)
+    _pyplot().close(fig)

@@ -27,7 +27,8 @@ import numpy as np
 from carp_bench.scenarios import Scenario
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
-           "summarise_sweep", "write_csv", "plot_sweep", "figures", "FIGURES"]
+           "summarise_sweep", "write_csv", "plot_sweep", "sweep_figure", "rate_ticks", "figures",
+           "FIGURES"]
 
 def figures(measures_emissions: bool = False) -> dict[str, str]:
     """The per-episode figures the sweep reports, key -> label (labels from the metrics
@@ -194,14 +195,26 @@ def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
 
 def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     """A panel per figure against the penetration rate (log axis), mean with 95 % CI
-    bands; with the SUMO backend also fuel per km."""
-    from carp_bench.plots import _pyplot, save_figure
+    bands; with the SUMO backend also fuel per km. Written to ``path`` (PNG)."""
+    from carp_bench.plots import save_figure
+
+    return save_figure(sweep_figure(rows, title), path, dpi=90)
+
+
+def sweep_figure(rows: Sequence[dict], title: str = ""):
+    """The matplotlib figure of :func:`plot_sweep`. The x ticks are the swept rates,
+    written as typed (``0.025``), thinned where they would crowd (:func:`rate_ticks`)."""
+    from matplotlib.ticker import FixedLocator, FuncFormatter, NullLocator
+
+    from carp_bench.plots import _pyplot
 
     plt = _pyplot()
     shown = {key: label for key, label in figures(measures_emissions=True).items()
              if any(f"{key}_mean" in r for r in rows)}
     fig, axes = plt.subplots(1, len(shown), figsize=(4.2 * len(shown), 3.6))
+    axes = np.atleast_1d(axes)
     policies = list(dict.fromkeys(r["policy"] for r in rows))
+    ticks = rate_ticks([r["rate"] for r in rows])
     for ax, (key, label) in zip(axes, shown.items()):
         for policy in policies:
             rs = sorted((r for r in rows if r["policy"] == policy and f"{key}_mean" in r),
@@ -212,6 +225,11 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
             ax.fill_between(x, [r[f"{key}_ci_low"] for r in rs],
                             [r[f"{key}_ci_high"] for r in rs], alpha=0.2)
         ax.set_xscale("log")
+        # the log axis's own labels (3x10^-2, 4x10^-2, ... on minor ticks) overlap for
+        # rates within about a decade: label the swept rates instead
+        ax.xaxis.set_major_locator(FixedLocator(ticks))
+        ax.xaxis.set_major_formatter(FuncFormatter(lambda value, _: f"{value:g}"))
+        ax.xaxis.set_minor_locator(NullLocator())
         ax.set_xlabel("penetration rate")
         ax.set_ylabel(label)
         ax.grid(alpha=0.3)
@@ -219,4 +237,26 @@ def plot_sweep(rows: Sequence[dict], path: str | Path, title: str = "") -> Path:
     if title:
         fig.suptitle(title)
     fig.tight_layout()
-    return save_figure(fig, path, dpi=90)
+    return fig
+
+
+def rate_ticks(rates: Sequence[float], max_ticks: int = 7) -> list[float]:
+    """The rates to label on a log axis: every distinct rate, sorted, less those closer
+    (in log distance) to the previous label than ``1 / (max_ticks - 1)`` of the span; the
+    smallest and the largest are always labelled."""
+    values = sorted({float(r) for r in rates})
+    if len(values) <= 2:
+        return values
+    logs = np.log10(values)
+    gap = (logs[-1] - logs[0]) / (max_ticks - 1)
+    kept = [0]
+    for i in range(1, len(values)):
+        if logs[i] - logs[kept[-1]] >= gap - 1e-9:
+            kept.append(i)
+    last = len(values) - 1
+    if kept[-1] != last:  # the largest replaces a label too close to it
+        if len(kept) > 1 and logs[last] - logs[kept[-1]] < gap:
+            kept[-1] = last
+        else:
+            kept.append(last)
+    return [values[i] for i in kept]
