@@ -155,14 +155,20 @@ def _findable(name: str) -> bool:
         return False
 
 
-def require_extras(*extras: str, for_what: str) -> None:
-    """Raise :class:`MissingExtraError` unless every module of ``extras`` is installed.
+def require_extras(*extras: str, for_what: str, modules: tuple[str, ...] | None = None) -> None:
+    """Raise :class:`MissingExtraError` unless every module of ``extras`` is installed
+    (with ``modules``: those of them, the ones the work needs).
 
     Call it before long work starts. ``for_what`` names the work in the message, e.g.
     ``"carp-bench penetration's plot"``; the message lists the missing modules, the
     extras and the :func:`install_hint` for this install.
     """
     missing = missing_modules(*extras)
+    if modules is not None:
+        unknown = [m for m in modules if m not in {n for e in extras for n in _modules(e)}]
+        if unknown:
+            raise ValueError(f"modules={unknown!r} are not modules of the extras {extras}")
+        missing = [m for m in missing if m in modules]
     if missing:
         names = ", ".join(repr(e) for e in extras)
         raise MissingExtraError(

@@ -1,5 +1,8 @@
 """Bad input gets a clear error naming the parameter and the allowed values."""
 
+import re
+import sys
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -116,14 +119,17 @@ def test_bad_scenario_definition():
         Scenario(id="test/Crowded-v0", num_vehicles=100)
 
 
-def test_render_mode_human_needs_a_backend_with_a_gui():
-    with pytest.raises(ValueError, match="render_mode='human' is invalid for backend='numpy'; "
-                                         "allowed: \\[None, 'rgb_array'\\]; 'human' is the "
-                                         "simulator's GUI, on a backend with one: "
-                                         "\\['highway', 'sumo', 'traci'\\]"):
+def test_render_mode_human_needs_pygame_on_a_backend_without_a_gui(monkeypatch):
+    from carp_bench.extras import MissingExtraError, install_hint
+
+    assert gym.make("carp/Ring-v0", render_mode="human").unwrapped.render_mode == "human"
+    monkeypatch.setitem(sys.modules, "pygame", None)  # as on an install without it
+    with pytest.raises(MissingExtraError, match=re.escape(
+            "render_mode='human' on backend='numpy' (a pygame window) needs pygame (the "
+            f"'human' extra), which is not installed: {install_hint('human')}")):
         gym.make("carp/Ring-v0", render_mode="human")
     with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numpy'; "
-                                         "allowed: \\[None, 'rgb_array'\\]"):
+                                         "allowed: \\[None, 'rgb_array', 'human'\\]"):
         carp_bench.parallel_env(render_mode="ansi")
 
 

@@ -9,6 +9,7 @@ import os
 import select
 import shutil
 import subprocess
+import sys
 import time
 import types
 import warnings
@@ -61,17 +62,11 @@ def _short(scenario_id: str):
 
 def _env_fn(make, backend: str, **kwargs):
     """``make(backend=backend, **kwargs, render_mode=...)`` for the PettingZoo tests that
-    make envs one after another.
-
-    PettingZoo's ``render_test`` first opens the env with ``render_mode="human"`` only to
-    read its metadata; where the backend has no "human" mode (numpy) that probe gets
-    ``render_mode=None``, and every mode the instance then lists is rendered and checked.
-    With libsumo (one simulation per process) the env made before is closed first; the
-    checkers here drop it unclosed."""
+    make envs one after another (``render_test`` calls it with each render mode, "human"
+    first, as its docs show). With libsumo (one simulation per process) the env made
+    before is closed first; the checkers here drop it unclosed."""
 
     def env_fn(render_mode=None, **more):
-        if render_mode == "human" and "human" not in render_modes(backend):
-            render_mode = None
         if backend == "sumo":
             _close_live()
         env = make(render_mode=render_mode, backend=backend, **kwargs, **more)
@@ -83,7 +78,7 @@ def _env_fn(make, backend: str, **kwargs):
 
 @pytest.fixture(scope="module")
 def display():
-    """A display for sumo-gui ("human" mode): ``$DISPLAY`` if set, else a private Xvfb
+    """A display for the "human" windows (sumo-gui, pygame): ``$DISPLAY`` if set, else a private Xvfb
     server for this module; None when neither can be had."""
     if os.environ.get("DISPLAY"):
         yield os.environ["DISPLAY"]
@@ -109,6 +104,9 @@ def display():
         yield os.environ["DISPLAY"]
     finally:
         os.environ.pop("DISPLAY", None)
+        pygame = sys.modules.get("pygame")
+        if pygame is not None:  # a window left open would end this process with the server
+            pygame.display.quit()
         server.terminate()
         server.wait(5)
 
@@ -132,7 +130,8 @@ def _read_display_number(fd: int, timeout_s: float) -> str | None:
 def _needs_display(backend: str, display) -> None:
     if "human" in render_modes(backend) and display is None:
         pytest.skip(f"backend={backend!r} has a 'human' render mode (a sumo-gui or pygame "
-                    "window), which needs a display (no $DISPLAY, no Xvfb)")
+                    "window), which needs a display (no $DISPLAY, and no Xvfb to start: "
+                    "apt-get install xvfb)")
 
 
 _LIVE: list = []
@@ -246,14 +245,27 @@ def test_max_cycles_is_validated(bad):
         carp_bench.advisors_parallel_env(max_cycles=bad)
 
 
-def test_render_modes_are_per_instance_and_human_needs_a_gui_backend():
-    assert carp_bench.parallel_env().metadata["render_modes"] == ["rgb_array"]
-    assert gym.make("carp/Ring-v0").unwrapped.metadata["render_modes"] == ["rgb_array"]
-    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numpy'; "
-                                         r"allowed: \[None, 'rgb_array'\]"):
-        carp_bench.parallel_env(render_mode="human")
-    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid"):
+def test_render_modes_are_per_instance_and_human_is_on_every_backend():
+    for backend in BACKENDS:
+        assert render_modes(backend) == ["rgb_array", "human"]
+    assert carp_bench.parallel_env().metadata["render_modes"] == ["rgb_array", "human"]
+    assert gym.make("carp/Ring-v0").unwrapped.metadata["render_modes"] == ["rgb_array", "human"]
+    # made with "human" but never reset: no window opens (render_test makes one to read
+    # its metadata only)
+    env = carp_bench.parallel_env(render_mode="human")
+    assert env._window is not None and not env._window.is_open
+    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid for backend='numpy'; "
+                                         r"allowed: \[None, 'rgb_array', 'human'\]"):
         carp_bench.advisors_parallel_env(render_mode="ansi")
+
+
+def test_render_test_passes_as_pettingzoos_docs_call_it(display):
+    """``render_test`` exactly as PettingZoo's docs show it, on the default env (the
+    default backend): "human" opens a pygame window of the ring."""
+    if display is None:
+        pytest.skip("no display for the 'human' window (no $DISPLAY, and no Xvfb to start: "
+                    "apt-get install xvfb)")
+    render_test(lambda render_mode=None: carp_bench.env(render_mode=render_mode))
 
 
 def test_rgb_array_is_the_ring_from_above_with_the_advised_vehicle_highlighted():

@@ -254,14 +254,15 @@ def test_gui_follows_supports_gui(registries):
     register_backend("toy", "toy_backend:ToyRingWorld")
     register_backend("toy-gui", "toy_backend:GuiToyRingWorld")
     assert render_gui(None, "toy") is False
-    with pytest.raises(ValueError, match="needs a backend that supports one; allowed: "
-                                         "\\['highway', 'sumo', 'toy-gui', 'traci'\\]; "
-                                         "got backend='toy'"):
-        render_gui("human", "toy")
+    # "human" on a backend without a GUI: the view's pygame window, not the world's GUI
+    assert render_gui("human", "toy") is False and render_gui("human", "toy-gui") is True
+    view = gym.make("carp/Ring-v0", scenario=short_ring(), backend="toy", render_mode="human")
+    assert not getattr(view.unwrapped.core.world, "gui", False)
+    assert view.unwrapped._window is not None
     with pytest.raises(ValueError, match="gui=True needs a backend that supports a GUI"):
         make_world("toy", short_ring(), gui=True)
     env = gym.make("carp/Ring-v0", scenario=short_ring(), backend="toy-gui", render_mode="human")
-    assert env.unwrapped.core.world.gui is True
+    assert env.unwrapped.core.world.gui is True and env.unwrapped._window is None
     assert gym.make("carp/Ring-v0", backend="toy-gui").unwrapped.core.world.gui is False
 
 

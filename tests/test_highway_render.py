@@ -139,8 +139,8 @@ def test_bad_render_modes_still_name_the_allowed_ones():
     with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid"):
         carp_bench.parallel_env(scenario="carp/RingTwoLane-v0", backend="highway",
                                 render_mode="ansi")
-    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numpy'"):
-        gym.make("carp/RingTwoLane-v0", render_mode="human")
+    # "human" is on every backend now: numpy's is the view's pygame window
+    assert gym.make("carp/RingTwoLane-v0", render_mode="human").unwrapped._window is not None
 
 
 def test_human_without_a_display_says_what_it_needs(monkeypatch):

@@ -16,7 +16,8 @@ from pettingzoo import ParallelEnv
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
-from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
+from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
+                                    render_modes)
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
                                     check_max_cycles)
@@ -25,7 +26,7 @@ from carp_bench.scenarios import get_scenario
 __all__ = ["CarpRingAdvisorsParallelEnv"]
 
 
-class CarpRingAdvisorsParallelEnv(ParallelEnv):
+class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
     """## Description
     ``k`` advised vehicles on the ring, each with an advisor agent ``advisor_j``; their
     drivers are the simulated drivers of SPEC section 4 (own traits each). One ``step`` is
@@ -48,8 +49,9 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
 
     ## Rendering
     As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`: ``"rgb_array"`` on every
-    backend, ``"human"`` (sumo-gui, highway's pygame window) on a backend with a GUI;
-    ``metadata["render_modes"]`` is this instance's.
+    backend, ``"human"`` on every backend (the simulator's GUI where the backend has one,
+    else a pygame window of the ``"rgb_array"`` picture, redrawn after every reset and
+    step); ``metadata["render_modes"]`` is this instance's.
 
     ## Arguments
     As :class:`~carp_bench.envs.parallel.CarpRingParallelEnv`, less the driver options;
@@ -58,8 +60,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
     ``observe_previous_advice=True`` appends (last) the advisor's advice in force / 35 (0
     before the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
     observation; ``max_cycles`` (holds after which every agent is truncated, int >= 1;
-    None: the horizon); ``render_mode`` (None, "rgb_array", or "human" with a GUI
-    backend).
+    None: the horizon); ``render_mode`` (None, "rgb_array" or "human").
     """
 
     #: Class-level: every render mode some backend has; each instance's ``metadata``
@@ -96,6 +97,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         self._agent_set = frozenset(self.possible_agents)
         self.agents: list[str] = []
         self.render_mode = render_mode
+        self._window = human_window(render_mode, backend, f"carp-bench {self.scenario.id}")
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
         self.observe_previous_advice = bool(observe_previous_advice)
@@ -119,6 +121,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"))
         self.agents = list(self.possible_agents)
         self._cycles = 0
+        self._draw()
         return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}
 
     def step(self, actions: dict):
@@ -144,6 +147,7 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         truncations = dict.fromkeys(agents, truncated)
         if ended:
             self.agents = []
+        self._draw()
         return observations, rewards, terminations, truncations, infos
 
     def _observations(self) -> dict:
@@ -169,10 +173,15 @@ class CarpRingAdvisorsParallelEnv(ParallelEnv):
         """``render_mode="rgb_array"``: ring 0's picture, as
         :meth:`~carp_bench.envs.parallel.CarpRingParallelEnv.render`'s (``(256, 256, 3)``,
         or the backend's own shape: :func:`carp_bench.envs.render.frame_shape`);
-        otherwise None (``"human"``: the GUI is live)."""
+        otherwise None (``"human"``: the ring is shown live, in the backend's GUI or a
+        pygame window of this picture, redrawn after every reset and step and by this
+        call)."""
         if self.render_mode != "rgb_array":
+            if self.render_mode == "human":
+                self._draw()
             return None
         return self.core.frame(0)
 
     def close(self) -> None:
+        self._close_window()
         self.core.close()

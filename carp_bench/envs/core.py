@@ -87,14 +87,14 @@ RENDER_MODES = (None, "human")
 
 
 def render_gui(render_mode, backend: str) -> bool:
-    """Whether ``render_mode`` asks for the simulator's GUI; ``ValueError`` if it is not
-    allowed (``"human"`` needs a backend whose class ``supports_gui``)."""
+    """Whether ``render_mode`` asks for the simulator's own GUI (``gui=True``):
+    ``"human"`` on a backend whose class ``supports_gui`` (sumo-gui, highway's window).
+    On any other backend ``"human"`` is the view's pygame window
+    (:class:`carp_bench.envs.render.RingWindow`, drawn by the view after its steps, not
+    by the core) and this is False. ``ValueError`` for a mode not in :data:`RENDER_MODES`."""
     if render_mode not in RENDER_MODES:
         raise ValueError(f"render_mode={render_mode!r} is invalid; allowed: {list(RENDER_MODES)}")
-    if render_mode == "human" and not backend_class(backend).supports_gui:
-        raise ValueError(f"render_mode='human' shows the simulator's GUI and needs a backend "
-                         f"that supports one; allowed: {gui_backends()}; got backend={backend!r}")
-    return render_mode == "human"
+    return render_mode == "human" and bool(backend_class(backend).supports_gui)
 
 
 def resolve_traits(driver_traits, num_advised: int,

@@ -9,15 +9,17 @@ from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
-from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
+from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
+                                    render_modes)
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
 
 
-class _AdvisorView:
-    """What the single and the vector env share: one RingCore, holds, observations."""
+class _AdvisorView(LiveView):
+    """What the single and the vector env share: one RingCore, holds, observations, the
+    ``"human"`` window."""
 
     def _setup(self, num_envs: int, scenario, hold_steps, reward, driver_traits,
                observe_traits, advice_levels, backend, trait_distribution, record,
@@ -30,6 +32,7 @@ class _AdvisorView:
                              record=record, gui=gui, observe_history=observe_history)
         self.render_mode = render_mode
         self.scenario = self.core.scenario
+        self._window = human_window(render_mode, backend, f"carp-bench {self.scenario.id}")
         self.hold_steps = self.core.hold_steps
         self.observe_traits = bool(observe_traits)
         self.observe_history = self.core.observe_history
@@ -119,9 +122,11 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     observation), ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
     ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
     trajectory, see :meth:`trajectory`), ``render_mode`` (None; "rgb_array": a picture of
-    the ring, on every backend (see :meth:`render`); or "human": the simulator's GUI shows
-    the ring live, which needs a backend with one, ``"sumo"``, ``"traci"`` (sumo-gui) or
-    ``"highway"`` (a pygame window), and a display). ``metadata["render_modes"]``
+    the ring, on every backend (see :meth:`render`); or "human", on every backend: the ring
+    live, in the simulator's GUI on a backend with one (``"sumo"``, ``"traci"``: sumo-gui;
+    ``"highway"``: its pygame window), elsewhere in a pygame window of the "rgb_array"
+    picture (pygame from the ``human`` extra); a display either way, see
+    :mod:`carp_bench.envs.render`). ``metadata["render_modes"]``
     lists what this instance's backend can do; ``metadata["render_fps"]`` is steps (holds)
     per second of simulated time.
 
@@ -151,8 +156,11 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         highlighted: ``(256, 256, 3)`` from above, or the backend's own where it draws one
         (highway: highway-env's, ``(150, 600, 3)``; see
         :func:`carp_bench.envs.render.frame_shape`).
-        ``"human"``: the backend's GUI shows the ring live (sumo-gui, or highway's pygame
-        window), and this returns None; so does ``render_mode=None``."""
+        ``"human"``: the ring is shown live (the backend's GUI, or a pygame window of this
+        picture, redrawn after every reset and step and by this call), and this returns
+        None; so does ``render_mode=None``."""
+        if self.render_mode == "human":
+            self._draw()
         return self._frame(0) if self.render_mode == "rgb_array" else None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -164,6 +172,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         info = self._info(0, None, None)
         if warm is not None:
             info["warmup"] = {k: v[:, 0] for k, v in warm.items()}
+        self._draw()
         return self._observe(0), info
 
     def step(self, action):
@@ -175,6 +184,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         terms = core.run_hold(self._advice)  # the one ring
         terminated = core.collided.item(0)
         truncated = core.done.item(0) and not terminated
+        self._draw()
         return (self._observe(0), terms["reward"].item(0, 0), terminated, truncated,
                 self._info(0, terms, advice))
 
@@ -183,6 +193,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         return self.core.trajectory(0)
 
     def close(self) -> None:
+        self._close_window()
         self.core.close()
 
 
@@ -235,11 +246,14 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
                         ring_traits=options.get("ring_traits"))
         self._needs_reset[:] = False
         infos = self._batch_infos([self._info(b, None, None) for b in rings])
+        self._draw()
         return self._observe(), infos
 
     def step(self, actions):
         # decode_batch validates the actions; their speeds need no second check
-        return self._advise(self.codec.decode_batch(actions, self.num_envs))
+        out = self._advise(self.codec.decode_batch(actions, self.num_envs))
+        self._draw()
+        return out
 
     def advise(self, advice_mps):
         """:meth:`step` with advised speeds ``(num_envs,)`` [m/s] instead of actions.
@@ -256,7 +270,9 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         if bad.any():
             raise ValueError(f"advice_mps={float(advice[bad][0])!r} is invalid; allowed: a speed in "
                              f"[0, {self.scenario.max_advice_mps}] m/s, or NaN for no advice")
-        return self._advise(advice)
+        out = self._advise(advice)
+        self._draw()
+        return out
 
     def _advise(self, advice: np.ndarray):
         """:meth:`advise` with speeds ``(num_envs,)`` already checked."""
@@ -332,10 +348,14 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
     def render(self) -> tuple[np.ndarray, ...] | None:
         """``render_mode="rgb_array"``: one picture per env, each as
         :class:`RingAdvisorEnv`'s (``(256, 256, 3)`` ``uint8``, or the backend's own
-        shape, :func:`carp_bench.envs.render.frame_shape`); otherwise None."""
+        shape, :func:`carp_bench.envs.render.frame_shape`); otherwise None (``"human"``:
+        env 0's ring is shown live, as :class:`RingAdvisorEnv`'s)."""
         if self.render_mode != "rgb_array":
+            if self.render_mode == "human":
+                self._draw()
             return None
         return tuple(self._frame(b) for b in range(self.num_envs))
 
     def close_extras(self, **kwargs) -> None:
+        self._close_window()
         self.core.close()

@@ -10,7 +10,8 @@ from pettingzoo import ParallelEnv
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
-from carp_bench.envs.render import ALL_RENDER_MODES, check_render_mode, render_modes
+from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
+                                    render_modes)
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
 from carp_bench.envs.spaces import (
@@ -49,7 +50,7 @@ class SimulatedDriverPolicy:
         return self._core.drivers.act(observation, self._act_index, self._act_slice)
 
 
-class CarpRingParallelEnv(ParallelEnv):
+class CarpRingParallelEnv(LiveView, ParallelEnv):
     """## Description
     A ring road (default ``carp/Ring-v0``: 40 vehicles on 641 m) where ``num_advised``
     vehicles each have an **advisor** agent (``advisor_j``), which advises a speed, and a
@@ -105,15 +106,17 @@ class CarpRingParallelEnv(ParallelEnv):
     (:func:`carp_bench.envs.render.ring_frame`), or the backend's own where it draws one
     (``"highway"``: highway-env's renderer following the first advised vehicle, its
     advice and speed written on it, ``(150, 600, 3)``); the shape is
-    :func:`carp_bench.envs.render.frame_shape`. ``render_mode="human"``: the simulator's
-    GUI shows the ring live, on a backend that has one (``"sumo"``, ``"traci"``: sumo-gui;
-    ``"highway"``: a pygame window of the ``rgb_array`` picture, redrawn every step).
-    ``metadata["render_modes"]`` lists what this instance's backend can do.
+    :func:`carp_bench.envs.render.frame_shape`. ``render_mode="human"`` (every backend):
+    the ring live, in the simulator's GUI on a backend that has one (``"sumo"``,
+    ``"traci"``: sumo-gui; ``"highway"``: its pygame window), elsewhere in a pygame window
+    of the ``rgb_array`` picture, redrawn after ``reset()`` and every ``step()`` (see
+    :mod:`carp_bench.envs.render`). ``metadata["render_modes"]`` lists what this
+    instance's backend can do.
 
     ## Arguments
     ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1) or
     ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
-    one), ``reward``, ``render_mode`` (None, "rgb_array", or "human" with a GUI backend),
+    one), ``reward``, ``render_mode`` (None, "rgb_array" or "human"),
     ``max_cycles`` (steps of 0.1 s after which every agent is truncated, int >= 1; None:
     the scenario's horizon),
     ``driver_traits`` (None = sampled per episode; one DriverTraits for all drivers; or
@@ -159,6 +162,7 @@ class CarpRingParallelEnv(ParallelEnv):
         self.possible_agents = self.advisors + self.driver_agents
         self.agents: list[str] = []
         self.render_mode = render_mode
+        self._window = human_window(render_mode, backend, f"carp-bench {self.scenario.id}")
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / self.scenario.step_s}
         self._advisor_obs_space = advisor_observation_space(self.observe_traits,
@@ -213,6 +217,7 @@ class CarpRingParallelEnv(ParallelEnv):
         if warm is not None:
             for info in infos.values():
                 info["warmup"] = {key: value[:, 0] for key, value in warm.items()}
+        self._draw()
         return self._observations(), infos
 
     def step(self, actions: dict):
@@ -250,6 +255,8 @@ class CarpRingParallelEnv(ParallelEnv):
         truncations = dict.fromkeys(self.agents, truncated)
         if ended:
             self.agents = []
+        if self._window is not None:
+            self._draw()
         return observations, rewards, terminations, truncations, infos
 
     # -------------------------------------------------------------- helpers
@@ -299,9 +306,12 @@ class CarpRingParallelEnv(ParallelEnv):
         highlighted: ``(256, 256, 3)`` from above, or the backend's own where it draws one
         (highway: highway-env's, ``(150, 600, 3)``; see
         :func:`carp_bench.envs.render.frame_shape`).
-        ``"human"``: the backend's GUI shows the ring live (sumo-gui, or highway's pygame
-        window), and this returns None; so does ``render_mode=None``."""
+        ``"human"``: the ring is shown live (the backend's GUI, or a pygame window of this
+        picture, redrawn after every reset and step and by this call), and this returns
+        None; so does ``render_mode=None``."""
         if self.render_mode != "rgb_array":
+            if self.render_mode == "human":
+                self._draw()
             return None
         return self.core.frame(0)
 
@@ -315,4 +325,5 @@ class CarpRingParallelEnv(ParallelEnv):
         return self.core.trajectory(0)
 
     def close(self) -> None:
+        self._close_window()
         self.core.close()
