@@ -187,3 +187,12 @@ def test_a_command_checks_its_extras_before_it_starts(tmp_path, case):
     assert blocked[0] in done.stderr and install_hint(*needed) in done.stderr, done.stderr
     assert done.stdout == ""  # nothing ran: no table, no "wrote"
     assert not untouched.exists()
+
+
+def test_require_extras_can_ask_for_some_modules_of_an_extra(monkeypatch):
+    monkeypatch.setitem(sys.modules, "statsmodels", None)
+    require_extras("human", for_what="a drive", modules=("pygame",))  # statsmodels not needed
+    with pytest.raises(MissingExtraError, match=r"^an analysis needs statsmodels \(the 'human'"):
+        require_extras("human", for_what="an analysis", modules=("statsmodels", "pandas"))
+    with pytest.raises(ValueError, match=r"modules=\['torch'\] are not modules of the extras"):
+        require_extras("human", for_what="x", modules=("torch",))

@@ -144,7 +144,7 @@ def _devices(args, kind: str, seed: int):
 def _run_drive(args) -> int:
     from carp_bench.extras import require_extras
 
-    require_extras("human", for_what="carp-bench drive")
+    require_extras("human", for_what="carp-bench drive", modules=("pygame",))
     from carp_bench.human.policies import make_advisor
     from carp_bench.human.questionnaires import (QuestionnaireAborted, ScriptedAnswers, ask,
                                                  plausible_answers, score_answers)
@@ -199,9 +199,11 @@ def _run_drive(args) -> int:
 def _run_study(args) -> int:
     from carp_bench.extras import require_extras
 
-    require_extras("human", for_what=f"carp-bench study {args.study_command}")
     if args.study_command == "analyze":
+        needed = ("statsmodels", "pandas") + (() if args.no_figures else ("matplotlib",))
+        require_extras("human", for_what="carp-bench study analyze", modules=needed)
         return _run_analyze(args)
+    require_extras("human", for_what="carp-bench study run", modules=("pygame",))
     from carp_bench.human.questionnaires import ScriptedAnswers, plausible_answers
     from carp_bench.human.study import load_design, participant_number, run_study
     from carp_bench.human.view import open_window
