@@ -26,7 +26,7 @@ import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
 from carp_bench.scenarios import get_scenario, scenario_ids
-from carp_bench.world import scenario_backends
+from carp_bench.world import backend_class, scenario_backends
 
 
 def _runnable_backends() -> list[str]:
@@ -127,11 +127,18 @@ def _read_display_number(fd: int, timeout_s: float) -> str | None:
     return text.decode().strip() or None
 
 
-def _needs_display(backend: str, display) -> None:
-    if "human" in render_modes(backend) and display is None:
-        pytest.skip(f"backend={backend!r} has a 'human' render mode (a sumo-gui or pygame "
-                    "window), which needs a display (no $DISPLAY, and no Xvfb to start: "
-                    "apt-get install xvfb)")
+def _needs_display(backend: str, display, monkeypatch) -> None:
+    """A display for ``backend``'s "human" window: without one, the view's own pygame
+    window (a backend with no GUI of its own) draws into memory (SDL's dummy driver, as
+    a user may ask for), and a simulator's GUI (sumo-gui, highway's window) is skipped."""
+    if display is not None:
+        return
+    if not backend_class(backend).supports_gui:
+        monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+        return
+    pytest.skip(f"backend={backend!r} shows its simulator's GUI in 'human' mode (sumo-gui "
+                "or a pygame window), which needs a display (no $DISPLAY, and no Xvfb to "
+                "start: apt-get install xvfb)")
 
 
 _LIVE: list = []
@@ -165,9 +172,9 @@ def _one_env_checkers_ran_on_libsumo(backend: str) -> bool:
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES)
-def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display):
+def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display, monkeypatch):
     _skip_two_at_once(backend)
-    _needs_display(backend, display)
+    _needs_display(backend, display, monkeypatch)
     env = gym.make(scenario_id, scenario=_short(scenario_id), hold_steps=HOLD,
                    backend=backend).unwrapped
     assert env.metadata["render_modes"] == render_modes(backend)
@@ -178,7 +185,7 @@ def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, displa
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES)
-def test_pettingzoo_checkers(scenario_id, backend, display):
+def test_pettingzoo_checkers(scenario_id, backend, display, monkeypatch):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD)
     env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
                                                                      backend, **kw)
@@ -186,7 +193,7 @@ def test_pettingzoo_checkers(scenario_id, backend, display):
         api_test(env(), num_cycles=60)
         parallel_api_test(parallel(), num_cycles=60)
         max_cycles_test(types.SimpleNamespace(env=env, parallel_env=parallel))
-        _needs_display(backend, display)
+        _needs_display(backend, display, monkeypatch)
         render_test(env)
     _skip_two_at_once(backend)
     seed_test(env, num_cycles=20)
@@ -198,7 +205,8 @@ def _advisors_aec(**kwargs):
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES)
-def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display):
+def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display,
+                                                  monkeypatch):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD, num_advised=2)
     aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
                      _env_fn(carp_bench.advisors_parallel_env, backend, **kw))
@@ -212,7 +220,7 @@ def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display)
         assert all(trunc.values()) and not any(term.values()) and env.agents == []
         assert infos["advisor_0"]["metrics"]["steps"] == 2 * HOLD  # two holds
         env.close()
-        _needs_display(backend, display)
+        _needs_display(backend, display, monkeypatch)
         render_test(aec)
     _skip_two_at_once(backend)
     seed_test(aec, num_cycles=5)

@@ -158,8 +158,8 @@ def test_ring_frame_draws_a_circle_per_lane_and_each_vehicle_on_its_own():
 
     def dot_row(lane):  # one vehicle at the top of the ring (position 0)
         img = ring_frame(np.array([0.0]), 1000.0, speeds_mps=np.array([0.0]),
-                         lanes=np.array([lane]), num_lanes=3)
-        red = (img == (214, 39, 40)).all(axis=2)
+                         lanes=np.array([lane]), num_lanes=3, legend=False)
+        red = (img == (214, 39, 40)).all(axis=2)  # the legend's bar starts in this red too
         return np.flatnonzero(red.any(axis=1)).mean()
 
     assert dot_row(2) - dot_row(0) == pytest.approx(2 * 256 / 32, abs=1.0)

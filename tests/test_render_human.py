@@ -24,12 +24,14 @@ SHORT = get_scenario("carp/Ring-v0").replace(warmup_steps=5, horizon_steps=30)
 
 
 @pytest.fixture
-def screen(display):  # noqa: F811
+def screen(display, monkeypatch):  # noqa: F811
     if display is None:
         pytest.skip("no display for the 'human' window (no $DISPLAY, and no Xvfb to start: "
                     "apt-get install xvfb)")
-    if os.environ.get("SDL_VIDEODRIVER") in ("dummy", "offscreen"):
-        pytest.skip("SDL_VIDEODRIVER draws into memory here, not into the display")
+    # a headless test before this one in the process may have chosen SDL's dummy driver
+    # (carp_bench.human.view.open_window sets it): this one draws onto the display
+    pygame.display.quit()
+    monkeypatch.delenv("SDL_VIDEODRIVER", raising=False)
     yield display
     pygame.display.quit()  # before the module's Xvfb stops: X would end the process
 
