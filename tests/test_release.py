@@ -48,6 +48,23 @@ def _shipped_files() -> set[str]:
     return out
 
 
+def _has_build_requirements() -> bool:
+    """Whether this environment satisfies pyproject's ``[build-system] requires``."""
+    import importlib.metadata
+
+    from packaging.requirements import Requirement
+
+    for text in PYPROJECT["build-system"]["requires"]:
+        requirement = Requirement(text)
+        try:
+            installed = importlib.metadata.version(requirement.name)
+        except importlib.metadata.PackageNotFoundError:
+            return False
+        if installed not in requirement.specifier:
+            return False
+    return True
+
+
 def test_version_is_single_sourced_from_pyproject():
     import importlib.metadata
 
@@ -70,7 +87,11 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_readme_command(tmp_path
     shutil.copytree(REPO / "carp_bench", src / "carp_bench",
                     ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     dist = tmp_path / "dist"
-    _run([sys.executable, "-m", "build", "--no-isolation", "--outdir", dist, src], tmp_path)
+    # the build requirements from this environment where it has them (offline), else in
+    # build's isolated environment (from the registry or pip's cache)
+    isolation = ["--no-isolation"] if _has_build_requirements() else []
+    _run([sys.executable, "-m", "build", *isolation, "--outdir", dist, src], tmp_path,
+         timeout=600)
     wheel = dist / f"carp_bench-{VERSION}-py3-none-any.whl"
     assert wheel.is_file() and (dist / f"carp_bench-{VERSION}.tar.gz").is_file(), \
         sorted(os.listdir(dist))
