@@ -42,11 +42,15 @@ def test_the_modules_of_each_extra_are_those_its_requirements_install():
         names = [_requirement_name(r) for r in requirements]
         assert len(names) == len(EXTRA_MODULES[extra]), extra
         for name, module in zip(names, EXTRA_MODULES[extra]):
-            assert module in provides.get(name, set()), (extra, name, module)
+            if name in provides:  # (an extra not installed here cannot be checked)
+                assert module in provides[name], (extra, name, module)
+    assert sum(_requirement_name(r) in provides for reqs in declared.values()
+               for r in reqs) > 10
 
 
 def test_missing_modules_and_require_extras(monkeypatch):
-    assert missing_modules("viz", "human") == []
+    if missing_modules("viz", "human"):
+        pytest.skip("needs the viz and human extras installed")
     require_extras("viz", "human", for_what="this test")  # installed: no error
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as an import of it would fail
     monkeypatch.setitem(sys.modules, "pandas", None)
@@ -130,8 +134,10 @@ def test_python_m_carp_bench_extras_lists_every_extra():
     out = subprocess.run([sys.executable, "-m", "carp_bench.extras"], capture_output=True,
                          text=True, check=True, cwd=REPO).stdout
     for extra in (*EXTRA_MODULES, "all"):
-        assert re.search(rf"^  {extra} +installed +{re.escape(install_hint(extra))}$", out,
-                         re.M), out
+        missing = missing_modules(extra)
+        state = "installed" if not missing else f"missing {', '.join(missing)}"
+        assert re.search(rf"^  {extra} +{re.escape(state)} +{re.escape(install_hint(extra))}$",
+                         out, re.M), out
 
 
 # ---------------------------------------------------------------------- commands check first

@@ -65,14 +65,18 @@ def _has_build_requirements() -> bool:
     return True
 
 
-def test_version_is_single_sourced_from_pyproject():
+def test_version_is_single_sourced_from_pyproject(capsys):
     import importlib.metadata
 
     import carp_bench
+    from carp_bench.cli import main
 
     assert re.fullmatch(r"\d+\.\d+\.\d+", VERSION)
     assert carp_bench.__version__ == importlib.metadata.version("carp-bench")
     assert '__version__ = "' not in (REPO / "carp_bench" / "__init__.py").read_text()
+    with pytest.raises(SystemExit):
+        main(["--version"])
+    assert capsys.readouterr().out == f"carp-bench {carp_bench.__version__}\n"
 
 
 @pytest.mark.slow
