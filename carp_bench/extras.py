@@ -10,7 +10,10 @@ the distribution's ``direct_url.json`` (PEP 610); an install from an index has n
 Running from a checkout that is not installed at all, the hint names the checkout.
 
     >>> require_extras("viz", for_what="the penetration plot")   # doctest: +SKIP
-    MissingExtraError: the penetration plot needs matplotlib (the 'viz' extra): pip install "/home/me/carp-bench[viz]"
+    Traceback (most recent call last):
+    ...
+    carp_bench.extras.MissingExtraError: the penetration plot needs matplotlib (the 'viz'
+    extra), which is not installed: pip install "/home/me/carp-bench[viz]"
 
 ``python -m carp_bench.extras`` prints every extra, whether it is installed, and its hint.
 """
