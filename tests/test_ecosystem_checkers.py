@@ -9,6 +9,7 @@ import os
 import select
 import shutil
 import subprocess
+import sys
 import time
 import types
 import warnings
@@ -25,7 +26,7 @@ import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
 from carp_bench.scenarios import get_scenario, scenario_ids
-from carp_bench.world import scenario_backends
+from carp_bench.world import backend_class, scenario_backends
 
 
 def _runnable_backends() -> list[str]:
@@ -61,17 +62,11 @@ def _short(scenario_id: str):
 
 def _env_fn(make, backend: str, **kwargs):
     """``make(backend=backend, **kwargs, render_mode=...)`` for the PettingZoo tests that
-    make envs one after another.
-
-    PettingZoo's ``render_test`` first opens the env with ``render_mode="human"`` only to
-    read its metadata; where the backend has no "human" mode (numpy) that probe gets
-    ``render_mode=None``, and every mode the instance then lists is rendered and checked.
-    With libsumo (one simulation per process) the env made before is closed first; the
-    checkers here drop it unclosed."""
+    make envs one after another (``render_test`` calls it with each render mode, "human"
+    first, as its docs show). With libsumo (one simulation per process) the env made
+    before is closed first; the checkers here drop it unclosed."""
 
     def env_fn(render_mode=None, **more):
-        if render_mode == "human" and "human" not in render_modes(backend):
-            render_mode = None
         if backend == "sumo":
             _close_live()
         env = make(render_mode=render_mode, backend=backend, **kwargs, **more)
@@ -83,7 +78,7 @@ def _env_fn(make, backend: str, **kwargs):
 
 @pytest.fixture(scope="module")
 def display():
-    """A display for sumo-gui ("human" mode): ``$DISPLAY`` if set, else a private Xvfb
+    """A display for the "human" windows (sumo-gui, pygame): ``$DISPLAY`` if set, else a private Xvfb
     server for this module; None when neither can be had."""
     if os.environ.get("DISPLAY"):
         yield os.environ["DISPLAY"]
@@ -109,6 +104,9 @@ def display():
         yield os.environ["DISPLAY"]
     finally:
         os.environ.pop("DISPLAY", None)
+        pygame = sys.modules.get("pygame")
+        if pygame is not None:  # a window left open would end this process with the server
+            pygame.display.quit()
         server.terminate()
         server.wait(5)
 
@@ -129,10 +127,18 @@ def _read_display_number(fd: int, timeout_s: float) -> str | None:
     return text.decode().strip() or None
 
 
-def _needs_display(backend: str, display) -> None:
-    if "human" in render_modes(backend) and display is None:
-        pytest.skip(f"backend={backend!r} has a 'human' render mode (a sumo-gui or pygame "
-                    "window), which needs a display (no $DISPLAY, no Xvfb)")
+def _needs_display(backend: str, display, monkeypatch) -> None:
+    """A display for ``backend``'s "human" window: without one, the view's own pygame
+    window (a backend with no GUI of its own) draws into memory (SDL's dummy driver, as
+    a user may ask for), and a simulator's GUI (sumo-gui, highway's window) is skipped."""
+    if display is not None:
+        return
+    if not backend_class(backend).supports_gui:
+        monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+        return
+    pytest.skip(f"backend={backend!r} shows its simulator's GUI in 'human' mode (sumo-gui "
+                "or a pygame window), which needs a display (no $DISPLAY, and no Xvfb to "
+                "start: apt-get install xvfb)")
 
 
 _LIVE: list = []
@@ -166,9 +172,9 @@ def _one_env_checkers_ran_on_libsumo(backend: str) -> bool:
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES)
-def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display):
+def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display, monkeypatch):
     _skip_two_at_once(backend)
-    _needs_display(backend, display)
+    _needs_display(backend, display, monkeypatch)
     env = gym.make(scenario_id, scenario=_short(scenario_id), hold_steps=HOLD,
                    backend=backend).unwrapped
     assert env.metadata["render_modes"] == render_modes(backend)
@@ -179,7 +185,7 @@ def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, displa
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES)
-def test_pettingzoo_checkers(scenario_id, backend, display):
+def test_pettingzoo_checkers(scenario_id, backend, display, monkeypatch):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD)
     env, parallel = _env_fn(carp_bench.env, backend, **kw), _env_fn(carp_bench.parallel_env,
                                                                      backend, **kw)
@@ -187,7 +193,7 @@ def test_pettingzoo_checkers(scenario_id, backend, display):
         api_test(env(), num_cycles=60)
         parallel_api_test(parallel(), num_cycles=60)
         max_cycles_test(types.SimpleNamespace(env=env, parallel_env=parallel))
-        _needs_display(backend, display)
+        _needs_display(backend, display, monkeypatch)
         render_test(env)
     _skip_two_at_once(backend)
     seed_test(env, num_cycles=20)
@@ -199,7 +205,8 @@ def _advisors_aec(**kwargs):
 
 
 @pytest.mark.parametrize("scenario_id,backend", CASES)
-def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display):
+def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display,
+                                                  monkeypatch):
     kw = dict(scenario=_short(scenario_id), hold_steps=HOLD, num_advised=2)
     aec, parallel = (_env_fn(_advisors_aec, backend, **kw),
                      _env_fn(carp_bench.advisors_parallel_env, backend, **kw))
@@ -213,7 +220,7 @@ def test_pettingzoo_checkers_on_the_advisors_view(scenario_id, backend, display)
         assert all(trunc.values()) and not any(term.values()) and env.agents == []
         assert infos["advisor_0"]["metrics"]["steps"] == 2 * HOLD  # two holds
         env.close()
-        _needs_display(backend, display)
+        _needs_display(backend, display, monkeypatch)
         render_test(aec)
     _skip_two_at_once(backend)
     seed_test(aec, num_cycles=5)
@@ -246,14 +253,27 @@ def test_max_cycles_is_validated(bad):
         carp_bench.advisors_parallel_env(max_cycles=bad)
 
 
-def test_render_modes_are_per_instance_and_human_needs_a_gui_backend():
-    assert carp_bench.parallel_env().metadata["render_modes"] == ["rgb_array"]
-    assert gym.make("carp/Ring-v0").unwrapped.metadata["render_modes"] == ["rgb_array"]
-    with pytest.raises(ValueError, match=r"render_mode='human' is invalid for backend='numba'; "
-                                         r"allowed: \[None, 'rgb_array'\]"):
-        carp_bench.parallel_env(render_mode="human")
-    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid"):
+def test_render_modes_are_per_instance_and_human_is_on_every_backend():
+    for backend in BACKENDS:
+        assert render_modes(backend) == ["rgb_array", "human"]
+    assert carp_bench.parallel_env().metadata["render_modes"] == ["rgb_array", "human"]
+    assert gym.make("carp/Ring-v0").unwrapped.metadata["render_modes"] == ["rgb_array", "human"]
+    # made with "human" but never reset: no window opens (render_test makes one to read
+    # its metadata only)
+    env = carp_bench.parallel_env(render_mode="human")
+    assert env._window is not None and not env._window.is_open
+    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid for backend='numpy'; "
+                                         r"allowed: \[None, 'rgb_array', 'human'\]"):
         carp_bench.advisors_parallel_env(render_mode="ansi")
+
+
+def test_render_test_passes_as_pettingzoos_docs_call_it(display):
+    """``render_test`` exactly as PettingZoo's docs show it, on the default env (the
+    default backend): "human" opens a pygame window of the ring."""
+    if display is None:
+        pytest.skip("no display for the 'human' window (no $DISPLAY, and no Xvfb to start: "
+                    "apt-get install xvfb)")
+    render_test(lambda render_mode=None: carp_bench.env(render_mode=render_mode))
 
 
 def test_rgb_array_is_the_ring_from_above_with_the_advised_vehicle_highlighted():

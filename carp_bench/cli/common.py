@@ -4,13 +4,14 @@ meaning and one validation each) and the CLI's result tables."""
 from __future__ import annotations
 
 import argparse
+import textwrap
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
 from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.tables import format_table
 
-__all__ = ["Command", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
+__all__ = ["Command", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
            "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int",
            "summary_row", "summary_columns", "TABLE_METRICS", "format_table"]
 
@@ -30,6 +31,38 @@ class Command:
     configure: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
     description: str | None = None
+
+
+class HelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """The help layout of every ``carp-bench`` parser: descriptions and examples as
+    written, and each option's default after its help, ``(default: 50)``
+    (:func:`default_text`). An option whose default is None, False or empty has no such
+    note; its help says what happens without it."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        shown = default_text(action)
+        if shown is None or "%(default)" in text:
+            return text
+        return f"{text} (default: {shown.replace('%', '%%')})"
+
+    def _split_lines(self, text: str, width: int) -> list[str]:
+        # wrapped at spaces only: ids and options such as carp/Ring-v0 or --hold-steps
+        # stay whole (argparse's wrapper also breaks after hyphens)
+        return textwrap.wrap(" ".join(text.split()), width, break_on_hyphens=False)
+
+
+def default_text(action: argparse.Action) -> str | None:
+    """How ``--help`` shows ``action``'s default: as typed on the command line (a list
+    of several values space-separated), or None where there is nothing to show (None,
+    False, an empty string or list, a flag, ``--help`` itself)."""
+    value = action.default
+    if (value is None or value is False or value is argparse.SUPPRESS or action.nargs == 0
+            or (isinstance(value, (str, list, tuple)) and not value)):
+        return None
+    if isinstance(value, (list, tuple)):
+        return " ".join(str(v) for v in value)
+    return str(value)
 
 
 def _int_type(minimum: int, what: str):
@@ -60,10 +93,29 @@ def _scenario_id(text: str) -> str:
 
 
 def _backend(text: str) -> str:
+    from carp_bench.extras import MissingExtraError, require_backend
     from carp_bench.world import BACKENDS
 
     if text not in BACKENDS:
         raise argparse.ArgumentTypeError(f"{text!r} is unknown; allowed: {sorted(BACKENDS)}")
+    try:  # checked as the arguments are read: before any work
+        require_backend(text, f"--backend {text}")
+    except MissingExtraError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+    return text
+
+
+def _executor(text: str) -> str:
+    from carp_bench.executors import EXECUTORS
+    from carp_bench.extras import MissingExtraError, require_extras
+
+    if text not in EXECUTORS:
+        raise argparse.ArgumentTypeError(f"{text!r} is unknown; allowed: {list(EXECUTORS)}")
+    if text == "ray":
+        try:
+            require_extras("ray", for_what="--executor ray")
+        except MissingExtraError as err:
+            raise argparse.ArgumentTypeError(str(err)) from None
     return text
 
 
@@ -107,11 +159,10 @@ def add_executor(p: argparse.ArgumentParser, default: str = "local",
     (:func:`carp_bench.executors.map_unordered`); ``default`` is ``--executor``'s."""
     from carp_bench.executors import EXECUTORS
 
-    marks = {name: " (default)" if name == default else "" for name in EXECUTORS}
-    p.add_argument("--executor", choices=EXECUTORS, default=default,
-                   help=f"where {what} run: local: worker processes on this machine{marks['local']}"
-                        f" (one per core); ray: Ray tasks (a local Ray instance, or --address)"
-                        f"{marks['ray']}; serial: this process{marks['serial']}")
+    p.add_argument("--executor", type=_executor, choices=EXECUTORS, default=default,
+                   help=f"where {what} run: local: worker processes on this machine (one "
+                        "per core); ray: Ray tasks (a local Ray instance, or --address); "
+                        "serial: this process")
     p.add_argument("--workers", type=positive_int, default=None,
                    help="worker processes (default: cores)")
     p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")

@@ -108,7 +108,7 @@ def evaluate_json(args, scenario_id: str, results: list[dict]) -> dict:
 def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
     add_hold_steps(p, 50)
     add_episodes(p, 10, help="episodes per speed")
-    p.add_argument("--speeds", type=_speeds, default=_speeds("4:14:0.25"),
+    p.add_argument("--speeds", type=_speeds, default="4:14:0.25",
                    help="START:STOP:STEP or a comma list [m/s]")
     p.add_argument("--json", type=Path, default=None, help="write the curve here")
     p.add_argument("--plot", type=Path, default=None, help="PNG of the curve (needs matplotlib)")
@@ -121,6 +121,10 @@ def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
 def _run_osl_sweep(args) -> int:
     from carp_bench.evaluation import osl_sweep
 
+    if args.plot:
+        from carp_bench.extras import require_extras
+
+        require_extras("viz", for_what="carp-bench osl-sweep --plot")
     curve = osl_sweep(args.scenario, args.hold_steps, args.speeds, args.episodes, args.seed,
                       backend=args.backend, progress=not args.no_progress)
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])

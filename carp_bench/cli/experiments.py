@@ -52,6 +52,10 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
 def _run_reproduce(args) -> int:
     from carp_bench.experiments.reproduce import reproduce
 
+    if args.from_scratch:
+        from carp_bench.extras import require_extras
+
+        require_extras("train", for_what="carp-bench reproduce --from-scratch")
     rep = reproduce(args.table, leaderboard_dir=args.leaderboard_dir, holds=args.hold_steps,
                     episodes=args.episodes, seed=args.seed, policies=args.policies,
                     from_scratch=args.from_scratch, out=args.out, budget=args.budget,
@@ -73,7 +77,7 @@ def _rates(text: str) -> list[float]:
 def _configure_penetration(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="osl,idm",
                    help="comma list of policy names (see `carp-bench list`)")
-    p.add_argument("--rates", type=_rates, default=_rates("0.025,0.05,0.1,0.25,0.5,1.0"),
+    p.add_argument("--rates", type=_rates, default="0.025,0.05,0.1,0.25,0.5,1.0",
                    help="comma list of penetration rates in (0, 1]")
     add_hold_steps(p, 50)
     add_episodes(p, 20, help="episodes per (policy, rate)")
@@ -87,6 +91,9 @@ def _configure_penetration(p: argparse.ArgumentParser) -> None:
 
 
 def _run_penetration(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("viz", for_what="carp-bench penetration (its plot)")
     from carp_bench.experiments.penetration import format_sweep, run_penetration
 
     policies = [p.strip() for p in args.policy.split(",") if p.strip()]

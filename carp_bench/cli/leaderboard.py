@@ -40,7 +40,8 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                         "the scenario's own, e.g. carp/Ring-v0/leaderboard; "
                         "carp/Ring-v0/history-leaderboard allows observe_history); its "
                         "results go to its own board")
-    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
+                   help="the board's folder: result files, README.md, plots")
     p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
     p.add_argument("--episodes", type=int, default=None,
                    help="score only the first N protocol episodes (a trial run, not ranked)")
@@ -80,6 +81,11 @@ def _summary_lines(result: dict) -> list[str]:
 def _run_submit(args) -> int:
     from tqdm.auto import tqdm
 
+    from carp_bench.extras import require_extras
+
+    if not (args.no_render or args.episodes or args.hold_steps or args.step_budget_s):
+        require_extras("viz", for_what="carp-bench submit (re-rendering the board's CF "
+                                       "plots; --no-render skips them)")
     from carp_bench.leaderboard.board import submit
 
     fresh_board = not args.leaderboard_dir.is_dir()
@@ -154,13 +160,19 @@ def _board_summary(summary: dict) -> str:
 
 def _configure_leaderboard(p: argparse.ArgumentParser) -> None:
     p.description = "Render LEADERBOARD_DIR/README.md and the CF plots from the result files."
-    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
-    p.add_argument("--no-plot", action="store_true")
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
+                   help="the board's folder: result files, README.md, plots")
+    p.add_argument("--no-plot", action="store_true",
+                   help="do not draw the CF plots (links the ones already there)")
 
 
 def _run_leaderboard(args) -> int:
+    from carp_bench.extras import require_extras
     from carp_bench.leaderboard.render import render_board
 
+    if not args.no_plot:
+        require_extras("viz", for_what="carp-bench leaderboard (its CF plots; --no-plot "
+                                       "skips them)")
     print(_board_summary(render_board(args.leaderboard_dir, plot=not args.no_plot)))
     return 0
 
@@ -171,7 +183,8 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
                      "in one set of workers).")
     p.add_argument("files", nargs="*", type=Path,
                    help="result files (default: every one under --leaderboard-dir)")
-    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR)
+    p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
+                   help="the board's folder: result files, README.md, plots")
     p.add_argument("--submission", type=Path, default=None,
                    help="the submission directory (default: the path recorded in the result)")
     p.add_argument("--no-rescore", action="store_true", help="skip re-running the protocol")
@@ -209,21 +222,27 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.description = ("Export a Stable-Baselines3 model (your own: loading it unpickles it) "
                      "to a safe submission directory.")
     p.add_argument("model", type=Path, help="SB3 .zip")
-    p.add_argument("out_dir", type=Path)
-    p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx")
-    p.add_argument("--name", required=True)
-    p.add_argument("--authors", nargs="+", required=True)
-    p.add_argument("--contact", required=True)
+    p.add_argument("out_dir", type=Path, help="the submission directory to write")
+    p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx",
+                   help="the policy file's format")
+    p.add_argument("--name", required=True, help="the submission's name on the board")
+    p.add_argument("--authors", nargs="+", required=True, help="one or more names")
+    p.add_argument("--contact", required=True, help="an e-mail address or an http(s) URL")
     add_scenario(p)
     p.add_argument("--hold-steps", type=int, nargs="+", default=None,
                    help="hold lengths the exported policy is scored at (default: the "
                         "scenario's protocol's, e.g. 50 70 100)")
     p.add_argument("--algo", default=None, help="PPO, A2C, DQN, TRPO (default: try each)")
-    p.add_argument("--observe-traits", action="store_true")
-    p.add_argument("--description", default="")
+    p.add_argument("--observe-traits", action="store_true",
+                   help="the model observes the true driver traits (privileged)")
+    p.add_argument("--description", default="", help="one line about the method")
 
 
 def _run_export(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras(*(("train", "leaderboard") if args.format == "onnx" else ("train",)),
+                   for_what=f"carp-bench export-sb3 --format {args.format}")
     from carp_bench.leaderboard.export import export_sb3
 
     out = export_sb3(args.model, args.out_dir, name=args.name, authors=args.authors,

@@ -32,7 +32,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "carp_bench/experiments/from_scratch.py)")
     p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
     p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
-    p.add_argument("--algo", choices=["trpo", "ppo"], default=None)
+    p.add_argument("--algo", choices=["trpo", "ppo"], default=None,
+                   help="RL algorithm (default: the variant's: trpo for pcp, ppo for the residuals)")
     p.add_argument("--backend", choices=["numpy", "numba"], default=DEFAULT_BACKEND,
                    help="world of the training rings: numba (compiled, the default) or numpy "
                         "(the reference: the same trajectories, rewards to ~1e-15)")
@@ -56,8 +57,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "only: the shipped weights are the ring's)")
     p.add_argument("--out", type=Path, default=None,
                    help="also write the result as a self-contained folder OUT/d<δ>/ (base "
-                        "PCP inside): what `carp-bench evaluate --trained` and a leaderboard "
-                        "submission of kind trained take")
+                        "PCP inside): score it with `carp-bench evaluate OUT --hold-steps δ`, "
+                        "submit it with `carp-bench submit OUT` (which writes its manifest, "
+                        "of kind trained, if it has none)")
     add_scenario(p, help="scenario(s) of the training rings (pcp, rp, ta-rp, perp); with "
                          "several, one run per road too, each road's under "
                          "RUN_DIR/<scenario id>/ (and OUT/<scenario id>/)", many=True)
@@ -66,6 +68,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("train", for_what="carp-bench train")
     from carp_bench.experiments.train import train
 
     seeds = [args.seed] if args.what == "dti" or not args.seeds else args.seeds
@@ -122,6 +127,9 @@ def _configure_train_shared(p: argparse.ArgumentParser) -> None:
 
 
 def _run_train_shared(args) -> int:
+    from carp_bench.extras import require_extras
+
+    require_extras("train", for_what="carp-bench train-shared")
     from carp_bench.training.shared import SharedAdvisorConfig, train_shared_advisor
 
     cfg = SharedAdvisorConfig(penetration=args.penetration, hold_steps=args.hold_steps,
