@@ -125,10 +125,10 @@ def test_render_mode_human_needs_pygame_on_a_backend_without_a_gui(monkeypatch):
     assert gym.make("carp/Ring-v0", render_mode="human").unwrapped.render_mode == "human"
     monkeypatch.setitem(sys.modules, "pygame", None)  # as on an install without it
     with pytest.raises(MissingExtraError, match=re.escape(
-            "render_mode='human' on backend='numpy' (a pygame window) needs pygame (the "
+            "render_mode='human' on backend='numba' (a pygame window) needs pygame (the "
             f"'human' extra), which is not installed: {install_hint('human')}")):
         gym.make("carp/Ring-v0", render_mode="human")
-    with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numpy'; "
+    with pytest.raises(ValueError, match="render_mode='ansi' is invalid for backend='numba'; "
                                          "allowed: \\[None, 'rgb_array', 'human'\\]"):
         carp_bench.parallel_env(render_mode="ansi")
 

@@ -262,7 +262,7 @@ def test_render_modes_are_per_instance_and_human_is_on_every_backend():
     # its metadata only)
     env = carp_bench.parallel_env(render_mode="human")
     assert env._window is not None and not env._window.is_open
-    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid for backend='numpy'; "
+    with pytest.raises(ValueError, match=r"render_mode='ansi' is invalid for backend='numba'; "
                                          r"allowed: \[None, 'rgb_array', 'human'\]"):
         carp_bench.advisors_parallel_env(render_mode="ansi")
 

@@ -56,7 +56,7 @@ from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.accumulator import EpisodeAccumulator
 from carp_bench.validation import positive_int
-from carp_bench.world import RingSimulation, backend_class, gui_backends, make_world
+from carp_bench.world import RingSimulation, backend_class, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",
            "resolve_traits", "render_gui", "RENDER_MODES"]
