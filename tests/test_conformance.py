@@ -87,7 +87,8 @@ def assert_conform(reference, compiled):
     for i, (a, b) in enumerate(zip(ref_states, states)):
         assert a.keys() == b.keys()
         for name in a:
-            assert np.array_equal(a[name], b[name]), f"{name} differs after hold {i - 1}"
+            when = "the warm-up" if i == 0 else f"hold {i - 1}"
+            assert np.array_equal(a[name], b[name]), f"{name} differs after {when}"
     for i, (a, b) in enumerate(zip(ref_terms, terms)):
         for name in ("reward", "ego_speed", "speed_term", "headway_term", "action_term"):
             np.testing.assert_allclose(b[name], a[name], rtol=SUM_RTOL, atol=1e-12,
