@@ -47,8 +47,11 @@ from carp_bench.world import backend_class
 __all__ = ["RingVecEnv", "IDEAL_DRIVER"]
 
 #: The most memory the noise of one batch's whole episodes may take for ``prefetch`` to be
-#: on by default (each ring draws ``(warmup + horizon) x N`` normals at its reset).
-PREFETCH_MAX_BYTES = 256 * 2**20
+#: on by default (each ring draws ``(warmup + horizon) x N`` normals at its reset; the
+#: training core and its standby each hold one batch: 0.7 GiB for 64 rings of
+#: carp/Highway-v0, whose rollouts then draw no noise and whose warm-ups run while SB3
+#: updates, 82 % -> 69 % of an RP run's wall time in bench_peers).
+PREFETCH_MAX_BYTES = 1 * 2**30
 
 #: A driver that follows the advice at once, exactly: reaction 0 s, no offset, no noise.
 IDEAL_DRIVER = TraitDistribution(reaction_times_s=(0.0,), offsets_mps=(0.0,),
