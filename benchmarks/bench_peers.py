@@ -380,9 +380,10 @@ def training_shares(updates: int, scenario: str = RING.id,
             wall = prof["wall_s"]
             env_all = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
             shares[backend, how] = env_all / wall
-            print(f"  RP training on {scenario}, {_label(backend)}: {prof['decisions']:,} "
-                  f"decisions in {wall:.1f} s ({how}); env share {env_all / wall:.0%}",
-                  flush=True)
+            REPORT.line([f"RP training on {scenario}, {_label(backend)} ({how})",
+                         f"{prof['decisions']:,} decisions in {wall:.1f} s",
+                         f"env share {env_all / wall:.0%}"])
+            REPORT.training.append((f"{scenario}, {_label(backend)}, {how}", prof))
             for name, value in prof["parts"].items():
                 print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
     return shares
@@ -404,6 +405,71 @@ def submit_time() -> float:
         return time.perf_counter() - start
 
 
+# --------------------------------------------------------------------------- the report
+class Report:
+    """What a run prints, kept as data for ``--json`` (the docs' performance page is made
+    from that file, not typed): sections of rows of cells, the targets, the training
+    breakdowns."""
+
+    def __init__(self) -> None:
+        self.sections: list[dict] = []
+        self.targets: list[list[str]] = []
+        self.training: list[tuple[str, dict]] = []
+
+    def title(self, text: str) -> None:
+        print(text, flush=True)
+        self.sections.append({"title": text, "rows": []})
+
+    def line(self, cells: list[str], indent: int = 0, text: str | None = None) -> None:
+        """Print ``text`` (default: the cells, aligned) and keep the cells."""
+        if text is None:
+            name, *rest = cells
+            text = f"  {'  ' * indent}{name:<{44 - 2 * indent}} " + " ".join(
+                f"{c:>14}" if i == 0 else c for i, c in enumerate(rest))
+        print(text, flush=True)
+        if not self.sections:
+            self.sections.append({"title": "", "rows": []})
+        self.sections[-1]["rows"].append({"indent": indent, "cells": cells})
+
+    def as_json(self, command: str) -> dict:
+        import platform
+        import subprocess as sp
+
+        import numba
+
+        commit = sp.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                        text=True, cwd=Path(__file__).parent).stdout.strip() or "unknown"
+        columns = ["part"] + [label for label, _ in self.training]
+        parts: dict[str, list[str]] = {}
+        walls = []
+        for _, prof in self.training:
+            walls.append(f"{prof['wall_s']:.1f} s ({prof['decisions']:,} decisions)")
+            for name, value in prof["parts"].items():
+                parts.setdefault(name, []).append(f"{value:.2f} s ({value / prof['wall_s']:.0%})")
+        return {
+            "about": "Figures of python benchmarks/bench_peers.py (one run; B = rings; "
+                     "ring-steps/s = rings x 0.1 s steps per second), the issue targets of "
+                     "the default backend checked against them, and the training "
+                     "breakdowns (RP with its recipe, 64 rings). Written by the script "
+                     "(--json), not typed.",
+            "measured": time.strftime("%Y-%m-%d"),
+            "commit": commit,
+            "machine": (f"{os.cpu_count()} CPU cores, {platform.system()} "
+                        f"{platform.machine()}, Python {platform.python_version()}, numpy "
+                        f"{np.__version__}, numba {numba.__version__}"),
+            "command": command,
+            "bench_peers": self.sections,
+            "targets": {"columns": ["target", "figure (this run)", "holds?"],
+                        "rows": self.targets},
+            "training_profile": {"command": command, "columns": columns,
+                                 "rows": [["wall time"] + walls]
+                                 + [[name] + values for name, values in parts.items()]},
+        }
+
+
+REPORT = Report()
+
+
 # --------------------------------------------------------------------------- roads of lanes
 HIGHWAY = "carp/Highway-v0"
 
@@ -413,16 +479,16 @@ def highway_figures(repeats: int, train_updates: int) -> dict:
     (the same road: 180 vehicles, 3 lanes, lane changes), best of ``repeats`` taken in
     turn; and the env's share of RP training there on the default backend."""
     sc = get_scenario(HIGHWAY)
-    print(f"{HIGHWAY}: {sc.num_vehicles} vehicles, {sc.num_lanes} lanes, "
-          f"{sc.ring_length_m} m; one whole episode (reset, {sc.warmup_steps} warm-up + "
-          f"{sc.horizon_steps} steps) via gymnasium.make, seconds")
+    REPORT.title(f"{HIGHWAY}: {sc.num_vehicles} vehicles, {sc.num_lanes} lanes, "
+                 f"{sc.ring_length_m:g} m; one whole episode (reset, {sc.warmup_steps} "
+                 f"warm-up + {sc.horizon_steps} steps) via gymnasium.make, seconds")
     times = {b: float("inf") for b in (DEFAULT_BACKEND, "numpy", "sumo")}
     for _ in range(repeats):
         for b in times:
             times[b] = min(times[b], episode_time(b, HIGHWAY))
     for b, t in times.items():
-        print(f"  {'episode, backend=' + _label(b):<44} {t:>14.3f} s{'':<15}"
-              f"{times['numpy'] / t:8.2f}x numpy's, {times['sumo'] / t:8.2f}x libsumo's")
+        REPORT.line([f"episode, backend={_label(b)}", f"{t:.3f} s",
+                     f"{times['numpy'] / t:.2f}x numpy's, {times['sumo'] / t:.2f}x libsumo's"])
     shares = training_shares(train_updates, HIGHWAY, backends=(DEFAULT_BACKEND,))
     return {"highway_numpy": times["numpy"] / times[DEFAULT_BACKEND],
             "highway_sumo": times["sumo"] / times[DEFAULT_BACKEND],
@@ -450,6 +516,9 @@ def print_targets(figures: dict) -> None:
         shown = f"{value:.0%}" if key.endswith("share") else f"{value:.2f}x"
         need = (f">= {line:g}x" if at_least else f"<= {line:.0%}")
         print(f"  {what:<56} {shown:>9}  (target {need}: {'met' if met else 'MISSED'})")
+        REPORT.targets.append([f"{what} {need.replace('>=', '≥').replace('<=', '≤')}",
+                               f"{shown} ({_label(DEFAULT_BACKEND)})",
+                               "yes" if met else "no"])
 
 
 # --------------------------------------------------------------------------- main
@@ -463,7 +532,22 @@ def main() -> None:
                         help="only the env's share of an RP training run")
     parser.add_argument("--highway-only", action="store_true",
                         help="only the carp/Highway-v0 figures and their targets")
+    parser.add_argument("--json", type=Path, default=None,
+                        help="also write the figures to this file (docs/data/performance.json "
+                             "is the docs' performance page)")
     args = parser.parse_args()
+    try:
+        run(args)
+    finally:
+        if args.json is not None and REPORT.sections:
+            import json
+            args.json.write_text(json.dumps(REPORT.as_json(
+                "python benchmarks/bench_peers.py " + " ".join(sys.argv[1:])), indent=1,
+                ensure_ascii=False) + "\n")
+            print(f"wrote {args.json}")
+
+
+def run(args) -> None:
     if args.training_only:
         world_hold(1, 0.01, "numba")  # compile / load the numba kernel
         training_shares(args.train_updates)
@@ -481,15 +565,18 @@ def main() -> None:
           f"best of {R}; one run, one machine ({os.cpu_count()} cores)")
 
     def row(name: str, value: float, unit: str, ref: float | None = None, ref_name: str = ""):
-        ratio = f"{value / ref:8.2f}x {ref_name}" if ref else ""
-        print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio}")
+        indent = len(name) - len(name.lstrip())
+        cells = [name.strip(), f"{value:,.0f} {unit}"]
+        if ref:
+            cells.append(f"{value / ref:.2f}x {ref_name}")
+        REPORT.line(cells, indent // 2)
 
     def view_row(name: str, value: float, unit: str, ratio: float, ref_name: str):
         # a view's rate (its best window) and its median window-pair ratio to its world
         # (three decimals: the targets' lines are at 0.85 and 0.95)
-        print(f"  {name:<44} {value:>14,.0f} {unit:<16} {ratio:8.3f}x {ref_name} (paired)")
+        REPORT.line([name, f"{value:,.0f} {unit}", f"{ratio:.3f}x {ref_name} (paired)"])
 
-    print("one ring (B = 1), ring-steps/s")
+    REPORT.title("one ring (B = 1), ring-steps/s")
     libsumo, kernel1 = paired(lambda: sumo_world("sumo", s), lambda: bare_kernel(1, s), R)
     traci = best(lambda: sumo_world("traci", s), R)
     w1, w1n = paired(lambda: world_hold(1, s), lambda: world_hold(1, s, "numba"), R)
@@ -512,7 +599,7 @@ def main() -> None:
         view_row(f"PettingZoo view (one step per call), {backend}", pz, "ring-steps/s",
                  ratio, "world/step")
 
-    print("batches, vehicle-steps/s")
+    REPORT.title("batches, vehicle-steps/s")
     for B in (64, 1024):
         # noise is drawn every 256 steps (5 holds): long windows average over the draws
         s = (1 if B == 64 else 3) * base_s
@@ -530,40 +617,43 @@ def main() -> None:
             view_row(f"B={B} vector env, {backend}", v * N, "veh-steps/s", ratio, "its world")
 
     s = base_s
-    print("one whole episode (reset, 900 warm-up + 3000 steps) via gymnasium.make, seconds")
+    REPORT.title("one whole episode (reset, 900 warm-up + 3000 steps) via gymnasium.make, "
+                 "seconds")
     times = {b: float("inf") for b in ("numpy", "numba", "sumo", "traci")}
     for _ in range(R):  # alternately, as paired() does
         for b in times:
             times[b] = min(times[b], episode_time(b))
     loop = RING.total_steps / libsumo  # libsumo moving the same ring as many steps
     for b, t in times.items():
-        print(f"  {'episode, backend=' + _label(b):<44} {t:>14.3f} s{'':<15}"
-              f"{times['sumo'] / t:8.2f}x libsumo's episode, {loop / t:8.2f}x the libsumo loop")
+        REPORT.line([f"episode, backend={_label(b)}", f"{t:.3f} s",
+                     f"{times['sumo'] / t:.2f}x libsumo's episode, {loop / t:.2f}x the "
+                     "libsumo loop"])
     targets = {"ring_episode": loop / times[DEFAULT_BACKEND]}
 
-    print("highway-env highway-fast-v0 (IDLE action)")
+    REPORT.title("highway-env highway-fast-v0 (IDLE action)")
     hw, ours = paired(lambda: highway(s)[0], lambda: gym_view(1, s), R)
     hw_steps = hw
     hw_sim = hw / 1.0  # one env step = 1 s (policy_frequency 1 Hz)
-    print(f"  {'highway-fast-v0 env steps/s':<44} {hw_steps:>14,.1f}")
-    print(f"  {'highway-fast-v0 simulated s per wall s':<44} {hw_sim:>14,.1f}")
+    REPORT.line(["highway-fast-v0 env steps/s", f"{hw_steps:,.1f}"])
+    REPORT.line(["highway-fast-v0 simulated s per wall s", f"{hw_sim:,.1f}"])
     ours = ours * RING.step_s  # ring-steps/s x 0.1 s
-    print(f"  {'carp Gymnasium env simulated s per wall s':<44} {ours:>14,.1f} "
-          f"{ours / hw_sim:8.2f}x highway-fast (numpy)")
+    REPORT.line(["carp Gymnasium env simulated s per wall s", f"{ours:,.1f}",
+                 f"{ours / hw_sim:.2f}x highway-fast (numpy)"])
 
-    print("training: advisor decisions/s through RingVecEnv, 64 rings")
+    REPORT.title("training: advisor decisions/s through RingVecEnv, 64 rings")
     for head in ("pcp", "rp"):
         for backend in ("numpy", "numba"):
             d = best(lambda: vec_decisions(head, s, backend), R)
-            print(f"  {head + ' head, ' + backend:<44} {d:>14,.0f} decisions/s")
+            REPORT.line([f"{head} head, {_label(backend)}", f"{d:,.0f} decisions/s"])
     training_shares(args.train_updates)
     targets["batch"] = batch_ratio
     targets.update(highway_figures(R, args.train_updates))
 
     if not args.no_submit:
         t = submit_time()
-        print(f"leaderboard: carp-bench submit --builtin osl (whole protocol, fresh process): "
-              f"{t:.1f} s")
+        REPORT.title("leaderboard")
+        REPORT.line(["carp-bench submit --builtin osl (whole protocol, fresh process)",
+                     f"{t:.1f} s"])
     print_targets(targets)
 
 
