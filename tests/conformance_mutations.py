@@ -24,7 +24,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 #: (execution, term, file, old text, new text): each old text occurs once in its file.
 MUTATIONS = [
-    ("compiled", "IDM (humans, MOBIL)", "carp_bench/envs/kernel_lanes.py",
+    ("compiled", "IDM (humans, MOBIL)", "carp_bench/envs/kernel.py",
      "extra = v * p.T + (v * dv) / p.two_sqrt_ab", "extra = v * p.T * 1.0001 + (v * dv) / p.two_sqrt_ab"),
     ("compiled", "safety rule (hard bound)", "carp_bench/envs/kernel.py",
      "hard = (gap - p.hard_gap_m) / p.step_s", "hard = (gap - 30 * p.hard_gap_m) / p.step_s"),
@@ -35,13 +35,13 @@ MUTATIONS = [
     ("compiled", "Euler update (lanes)", "carp_bench/envs/kernel.py",
      "x[b, i] = _wrap_position(x[b, i] + vi * dt, L)",
      "x[b, i] = _wrap_position(x[b, i] + vi * dt * 1.000001, L)"),
-    ("compiled", "MOBIL incentive", "carp_bench/envs/kernel_lanes.py",
+    ("compiled", "MOBIL incentive", "carp_bench/envs/kernel.py",
      "pays = safe and gain > p.min_accel_gain", "pays = safe and gain > 0.5 * p.min_accel_gain"),
-    ("compiled", "MOBIL safety", "carp_bench/envs/kernel_lanes.py",
+    ("compiled", "MOBIL safety", "carp_bench/envs/kernel.py",
      "accepted = n_after >= -p.max_braking_imposed", "accepted = n_after >= -3 * p.max_braking_imposed"),
-    ("compiled", "merge lane: yielding", "carp_bench/envs/kernel_lanes.py",
+    ("compiled", "merge lane: yielding", "carp_bench/envs/kernel.py",
      "if a > 0.0 and a < best:", "if a > 4.0 and a < best:"),
-    ("compiled", "merge lane: ramp", "carp_bench/envs/kernel_lanes.py",
+    ("compiled", "merge lane: ramp", "carp_bench/envs/kernel.py",
      "if _npmod(x[i] - p.merge_start, L)", "if _npmod(x[i] - p.merge_start - 20.0, L)"),
     ("compiled", "running sum of speeds", "carp_bench/envs/kernel.py",
      "acc.sum_v[b] += s1", "acc.sum_v[b] += s1 * (1.0 + 1e-9)"),

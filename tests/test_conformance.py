@@ -132,3 +132,26 @@ def test_per_step_commands_records_and_history_conform(road):
         a, b = ref.trajectory(ring), fast.trajectory(ring)
         for name in ("positions_m", "speeds_mps", "advice_mps"):
             assert np.array_equal(a[name], b[name], equal_nan=True), name
+
+
+def test_everything_the_kernel_calls_lives_in_its_module():
+    # numba caches _hold_kernel with the compiled code of every function it calls, and
+    # invalidates that cache when kernel.py changes, not when another file does: a callee
+    # defined elsewhere could be changed and the cached kernel run its old code
+    import types
+
+    from carp_bench.envs import kernel
+
+    seen, todo = set(), ["_hold_kernel"]
+    while todo:
+        name = todo.pop()
+        fn = getattr(kernel, name)
+        fn = getattr(fn, "py_func", fn)
+        assert isinstance(fn, types.FunctionType) and fn.__module__ == kernel.__name__, name
+        seen.add(name)
+        for used in fn.__code__.co_names:
+            target = kernel.__dict__.get(used)
+            target = getattr(target, "py_func", target)
+            if isinstance(target, types.FunctionType) and used not in seen:
+                todo.append(used)
+    assert set(kernel._CALLEES) == seen - {"_hold_kernel"}
