@@ -583,20 +583,20 @@ def run(args) -> None:
     row("bare numpy IDM kernel f64", kernel1, "ring-steps/s", libsumo, "libsumo")
     row("libsumo (SUMO moves the ring)", libsumo, "ring-steps/s")
     row("TraCI (SUMO moves the ring)", traci, "ring-steps/s", libsumo, "libsumo")
-    row("world with drivers, numpy (default)", w1, "ring-steps/s", libsumo, "libsumo")
-    row("world with drivers, numba", w1n, "ring-steps/s", libsumo, "libsumo")
+    row("world with drivers, numpy", w1, "ring-steps/s", libsumo, "libsumo")
+    row("world with drivers, numba (default)", w1n, "ring-steps/s", libsumo, "libsumo")
     row("  ... numba vs bare numpy kernel", w1n, "ring-steps/s", kernel1, "kernel")
     # the views: each beside its own world, in alternate windows of the same steps
     # (view_over_world); the ratio is the median of the window pairs'
     for backend in ("numpy", "numba"):
         calls = 128 if backend == "numba" else 16  # holds per window: ~10 ms / ~0.1 s
         _, g, ratio = view_over_world(*world_and_view_calls(1, backend), calls, 5 * R, HOLD)
-        view_row(f"Gymnasium view, {backend}", g, "ring-steps/s", ratio, "its world")
+        view_row(f"Gymnasium view, {_label(backend)}", g, "ring-steps/s", ratio, "its world")
     for backend in ("numpy", "numba"):
         ws, pz, ratio = view_over_world(*world_step_and_pettingzoo_calls(backend)[:2], 800,
                                         5 * R, 1)
-        row(f"world one step per call, {backend}", ws, "ring-steps/s", libsumo, "libsumo")
-        view_row(f"PettingZoo view (one step per call), {backend}", pz, "ring-steps/s",
+        row(f"world one step per call, {_label(backend)}", ws, "ring-steps/s", libsumo, "libsumo")
+        view_row(f"PettingZoo view (one step per call), {_label(backend)}", pz, "ring-steps/s",
                  ratio, "world/step")
 
     REPORT.title("batches, vehicle-steps/s")
@@ -614,7 +614,7 @@ def run(args) -> None:
             calls, rounds = 16, (5 if B == 64 else 2) * R  # holds per window, windows
             _, v, ratio = view_over_world(*world_and_view_calls(B, backend), calls, rounds,
                                           B * HOLD)
-            view_row(f"B={B} vector env, {backend}", v * N, "veh-steps/s", ratio, "its world")
+            view_row(f"B={B} vector env, {_label(backend)}", v * N, "veh-steps/s", ratio, "its world")
 
     s = base_s
     REPORT.title("one whole episode (reset, 900 warm-up + 3000 steps) via gymnasium.make, "
