@@ -1,0 +1,70 @@
+"""The site's generated pages: made from the package's data at every build.
+
+At ``builder-inited`` (before Sphinx looks for source files) this extension writes
+``docs/_generated/``: one page per registered scenario (:mod:`.scenarios`), one page per
+leaderboard board built from the result files (:mod:`.boards`), and the Markdown
+fragments of the measured figures that hand-written pages ``{include}`` (:mod:`.figures`:
+Table 1, CF per offset, the targets, performance, the test suite). Nothing under
+``_generated/`` is committed, so no number on a page can go stale: a re-run of an
+experiment changes its JSON, and the next build shows it.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+from carp_docs import boards, figures, scenarios
+from carp_docs.util import REPO
+
+__all__ = ["setup", "generate"]
+
+
+def generate(docs_dir: Path, leaderboard_dir: Path | None = None) -> list[Path]:
+    """Write every generated page and picture under ``docs_dir/_generated``; return them."""
+    out = Path(docs_dir) / "_generated"
+    out.mkdir(exist_ok=True)
+    written = []
+    written += scenarios.generate(out / "scenarios")
+    written += boards.generate(out / "boards", leaderboard_dir or REPO / "leaderboards")
+    written += figures.generate(out)
+    stale = {p for p in out.rglob("*") if p.is_file()} - {Path(p) for p in written}
+    for path in stale:  # a scenario or board that is gone leaves no page behind
+        path.unlink()
+    return written
+
+
+def _on_builder_inited(app) -> None:
+    lb = app.config.carp_leaderboard_dir
+    generate(Path(app.srcdir), Path(lb) if lb else None)
+
+
+_HEADING = re.compile(r"^(\s*)#{1,4} (.+?)\s*$")
+
+
+def markdown_headings(app, what, name, obj, options, lines) -> None:
+    """Docstrings in the style of Gymnasium's env docs mark sections with Markdown
+    headings (``## Version History``); reST reads those as text. Each becomes a rubric,
+    set off by blank lines, so the section's list that follows is a list."""
+    out = []
+    for line in lines:
+        m = _HEADING.match(line)
+        if m:
+            if out and out[-1].strip():
+                out.append("")
+            out += [f"{m.group(1)}.. rubric:: {m.group(2)}", ""]
+        else:
+            out.append(line)
+    lines[:] = out
+
+
+def setup(app):
+    # Where the boards' result files are read from (default: the repository's
+    # leaderboards/); the tests point it at a copy with planted results.
+    app.add_config_value("carp_leaderboard_dir", "", "env")
+    app.connect("builder-inited", _on_builder_inited)
+    app.connect("autodoc-process-docstring", markdown_headings)
+    app.add_js_file("sortable.js")
+    app.add_css_file("carp.css")
+    return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}
+

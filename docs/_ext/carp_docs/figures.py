@@ -1,0 +1,155 @@
+"""Markdown fragments of the measured figures, from committed JSON, for pages to include.
+
+* ``table1.md``: our Table 1 beside the paper's (``baselines/table1.json``, written by
+  ``carp-bench reproduce table1``) and the paper's claims checked on it;
+* ``per_offset.md``: CF per driver offset, from the ``carp/Ring-v0`` board's results;
+* ``targets.md``: the learned baselines against the rules with the same information,
+  from the same results;
+* ``performance.md`` and ``test_suite.md``: the dated measurements in ``docs/data/``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from carp_docs.util import REPO, md_cell, write_if_changed
+
+__all__ = ["generate", "table1", "per_offset", "targets", "performance", "suite_times", "extras"]
+
+DATA = REPO / "docs" / "data"
+
+
+def _int_keys(ours: dict) -> dict:
+    return {name: {int(h): s for h, s in per.items()} for name, per in ours.items()}
+
+
+def table1(path: Path = REPO / "baselines" / "table1.json") -> str:
+    from carp_bench.experiments.table1 import format_table1
+
+    data = json.loads(Path(path).read_text())
+    ours = _int_keys(data["ours"])
+    out = [f"*Generated from `baselines/table1.json` ({data.get('episodes', '?')} episodes per "
+           f"cell, run seed {data.get('seed', '?')}).*", "", format_table1(ours, markdown=True), ""]
+    claims = data.get("claims") or []
+    if claims:
+        out += ["The paper's claims on this table, RP against each PCP:", "",
+                "| δ | PCP | RP vs PCP, mean CF | ≥ 8 %? | CF std RP vs PCP | steadier? | "
+                "RP − OSL | > 0? |", "|---|---|---|---|---|---|---|---|"]
+        yes = {True: "yes", False: "no"}
+        for c in claims:
+            out.append(f"| {c['hold']} | `{c['pcp']}` | {c['rp_vs_pcp_pct']:+.1f} % | "
+                       f"{yes[c['rp_gain_ok']]} | {c['rp_std']:.2f} vs {c['pcp_std']:.2f} | "
+                       f"{yes[c['spread_ok']]} | {c['rp_vs_osl']:+.2f} | {yes[c['osl_ok']]} |")
+        out.append("")
+    return "\n".join(out)
+
+
+def _ring_results(leaderboard_dir: Path):
+    from carp_bench.leaderboard.render import load_results
+
+    return load_results(leaderboard_dir)
+
+
+def per_offset(results) -> str:
+    from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
+
+    ours = cf_by_offset(results)
+    if not ours:
+        return "*No results on the carp/Ring-v0 board yet.*\n"
+    return ("*Generated from the carp/Ring-v0 board's result files (100 protocol episodes per "
+            "δ, 14–15 per offset); mean ± std, the paper's per-intent figure in parentheses "
+            "where it has one.*\n\n" + format_cf_by_offset(ours) + "\n")
+
+
+def targets(results) -> str:
+    from carp_bench.experiments.targets import check_targets, format_targets
+
+    rows = check_targets(results)
+    if not rows:
+        return "*No results on the carp/Ring-v0 board yet.*\n"
+    held = sum(r["holds"] for r in rows)
+    return (f"*Generated from the carp/Ring-v0 board's result files: {held} of {len(rows)} "
+            "targets hold.*\n\n" + format_targets(rows, markdown=True) + "\n")
+
+
+def _md_table(columns, rows) -> list[str]:
+    return (["| " + " | ".join(md_cell(c) for c in columns) + " |", "|" + "---|" * len(columns)]
+            + ["| " + " | ".join(c for c in row) + " |" for row in rows] + [""])
+
+
+def performance(path: Path = DATA / "performance.json") -> str:
+    data = json.loads(Path(path).read_text())
+    out = [f"*Measured on {data['measured']} at commit `{data['commit']}` on "
+           f"{data['machine']}.* {data['about']}", "", f"`{data['command']}`:", ""]
+    for section in data["bench_peers"]:
+        out += [f"**{section['title']}**", ""]
+        if section["rows"]:
+            out += ["| measurement | figure | beside |", "|---|---:|---|"]
+            for row in section["rows"]:
+                cells = row["cells"] + [""] * (3 - len(row["cells"]))
+                label = "  " * row["indent"] + cells[0]
+                out.append(f"| {md_cell(label)} | {md_cell(cells[1])} | {md_cell(cells[2])} |")
+            out.append("")
+    out += ["**Targets.** Each target against the run above (unless its row says "
+            "otherwise).", ""] + _md_table(data["targets"]["columns"], data["targets"]["rows"])
+    prof = data["training_profile"]
+    out += [f"**Training profile** (`{prof['command']}`):", ""]
+    out += _md_table(prof["columns"], prof["rows"])
+    return "\n".join(out)
+
+
+def suite_times(path: Path = DATA / "test_suite.json") -> str:
+    data = json.loads(Path(path).read_text())
+    out = [data["about"], "", f"*Machine: {data['machine']}. Targets: fast suite "
+           f"{data['targets']['fast suite']}, whole suite {data['targets']['whole suite']}.*", "",
+           "| measured | release | run | where | time | passed | skipped | note |",
+           "|---|---|---|---|---:|---:|---:|---|"]
+    for r in data["runs"]:
+        out.append(f"| {r['measured']} | {r['release']} | `{md_cell(r['run'])}` | "
+                   f"{md_cell(r['where'])} | {r['seconds']} s | {r['passed']} | {r['skipped']} | "
+                   f"{md_cell(r.get('note', ''))} |")
+    return "\n".join(out + [""])
+
+
+#: What each extra of pyproject.toml is for (an extra missing here shows its packages only).
+EXTRAS = {
+    "sumo": "`backend=\"sumo\"` (libsumo) and `backend=\"traci\"`: the rings on a real SUMO",
+    "train": "training the baselines (Stable-Baselines3, sb3-contrib, SuperSuit, torch)",
+    "viz": "figures: speed-time diagrams, the boards' CI plots, the penetration plot",
+    "leaderboard": "scoring ONNX submissions (onnxruntime) and exporting torch models to ONNX",
+    "ray": "`--executor ray`: episodes on a local Ray or a cluster",
+    "human": "a person drives (pygame window, speedometer), questionnaires, study analysis",
+    "highway": "`backend=\"highway\"`: highway-env's road and lane changes as a reference",
+    "bench": "the benchmark scripts' peers (highway-env's highway-fast-v0)",
+    "fast": "kept for older install lines: numba (now a core dependency)",
+    "dev": "the test suite (pytest, pytest-xdist, pytest-timeout)",
+    "docs": "building this site and its browser tests (Sphinx, Furo, MyST, selenium)",
+    "all": "every extra above",
+}
+
+
+def extras(path: Path = REPO / "pyproject.toml") -> str:
+    """The extras table, read from ``pyproject.toml``."""
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+
+    project = tomllib.loads(Path(path).read_text())["project"]
+    out = ["*Read from the package's `pyproject.toml`.*", "",
+           "| extra | for | installs |", "|---|---|---|",
+           f"| (core) | every scenario and backend but SUMO and highway-env, the shipped "
+           f"baselines, the CLI | {', '.join(f'`{d}`' for d in project['dependencies'])} |"]
+    for name, deps in project["optional-dependencies"].items():
+        what = EXTRAS.get(name, "")
+        out.append(f"| `{name}` | {md_cell(what)} | {', '.join(f'`{d}`' for d in deps)} |")
+    return "\n".join(out + [""])
+
+
+def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[Path]:
+    results = _ring_results(leaderboard_dir)
+    parts = {"extras.md": extras(), "table1.md": table1(), "per_offset.md": per_offset(results),
+             "targets.md": targets(results), "performance.md": performance(),
+             "test_suite.md": suite_times()}
+    return [write_if_changed(out / name, text) for name, text in parts.items()]
