@@ -1,4 +1,5 @@
-"""Markdown fragments of the measured figures, from committed JSON, for pages to include.
+"""Markdown fragments of the measured figures, from committed JSON, for pages to include
+(``_generated/fragments/``, which Sphinx reads only through the pages that include them).
 
 * ``table1.md``: our Table 1 beside the paper's (``baselines/table1.json``, written by
   ``carp-bench reproduce table1``) and the paper's claims checked on it;
@@ -152,4 +153,4 @@ def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[P
     parts = {"extras.md": extras(), "table1.md": table1(), "per_offset.md": per_offset(results),
              "targets.md": targets(results), "performance.md": performance(),
              "test_suite.md": suite_times()}
-    return [write_if_changed(out / name, text) for name, text in parts.items()]
+    return [write_if_changed(out / "fragments" / name, text) for name, text in parts.items()]
