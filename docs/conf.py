@@ -44,6 +44,7 @@ autodoc_inherit_docstrings = False  # only the package's own docstrings
 html_theme = "furo"
 html_title = f"carp-bench {release}"
 html_static_path = ["_static"]
+html_favicon = "_static/favicon.svg"
 html_show_sourcelink = False
 html_theme_options = {
     "navigation_with_keys": True,

@@ -270,3 +270,13 @@ def test_the_search_index_holds_every_scenario_page(site):
     index = (site.html / "searchindex.js").read_text()
     for sid in carp_bench.scenario_ids():
         assert f"_generated/scenarios/{slug(sid)}" in index, sid
+
+
+@pytest.mark.slow
+@SITE
+def test_the_code_on_the_generated_scenario_pages_runs(site, tmp_path):
+    pages = sorted((DOCS / "_generated" / "scenarios").glob("*_*.md"))
+    blocks = [b for page in pages for b in code_blocks(page.read_text())]
+    assert len(blocks) == len(pages) >= 5
+    proc = run_blocks(blocks, tmp_path)
+    assert proc.returncode == 0, f"{proc.stdout[-3000:]}\n{proc.stderr[-4000:]}"

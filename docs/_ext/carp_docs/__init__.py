@@ -11,6 +11,7 @@ experiment changes its JSON, and the next build shows it.
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 
@@ -58,12 +59,58 @@ def markdown_headings(app, what, name, obj, options, lines) -> None:
     lines[:] = out
 
 
+#: Files of the repository that are pages of this site, as their page (relative to docs/).
+PAGES_OF_FILES = {"SUBMITTING.md": "submitting.md", "ARCHITECTURE.md": "architecture.md",
+                  "CHANGELOG.md": "changelog.md", "leaderboards/README.md": "_generated/boards/index.md"}
+_LINK = re.compile(r"\]\((?![a-z][a-z0-9+.-]*:|#)([^)\s]+)\)")
+
+
+def repository_url() -> str:
+    """The project's home (``[project.urls] Homepage`` of pyproject.toml)."""
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    data = tomllib.loads((REPO / "pyproject.toml").read_text())
+    return data["project"]["urls"]["Homepage"].rstrip("/")
+
+
+def rewrite_included_links(app, relative_path, parent_docname, content) -> None:
+    """A repository file included in a page (SUBMITTING.md, ARCHITECTURE.md, ...) links
+    relative to the repository root: a link to a file that is a page of this site goes to
+    that page, any other to the file in the repository's web view."""
+    path = Path(relative_path)
+    if path.parts and path.parts[0] == "_generated" or path.suffix != ".md":
+        return
+    base = (Path(app.srcdir) / path).resolve().parent
+    parent_dir = (Path(app.srcdir) / parent_docname).parent
+    url = repository_url()
+
+    def fix(m: re.Match) -> str:
+        target, _, anchor = m.group(1).partition("#")
+        try:
+            rel = (base / target).resolve().relative_to(REPO).as_posix()
+        except ValueError:
+            return m.group(0)
+        if rel.startswith("docs/"):
+            return m.group(0)
+        page = PAGES_OF_FILES.get(rel)
+        if page is not None:
+            to = Path(os.path.relpath(Path(app.srcdir) / page, parent_dir)).as_posix()
+        else:
+            to = f"{url}/blob/main/{rel}"
+        return f"]({to}{'#' + anchor if anchor else ''})"
+
+    content[0] = _LINK.sub(fix, content[0])
+
+
 def setup(app):
     # Where the boards' result files are read from (default: the repository's
     # leaderboards/); the tests point it at a copy with planted results.
     app.add_config_value("carp_leaderboard_dir", "", "env")
     app.connect("builder-inited", _on_builder_inited)
     app.connect("autodoc-process-docstring", markdown_headings)
+    app.connect("include-read", rewrite_included_links)
     app.add_js_file("sortable.js")
     app.add_css_file("carp.css")
     return {"version": "1", "parallel_read_safe": True, "parallel_write_safe": True}
