@@ -142,7 +142,9 @@ def test_gymnasium_style_docstring_headings_become_rubrics():
 
 def test_the_static_files_need_no_network():
     for path in (DOCS / "_static").iterdir():
-        assert not re.search(r"https?://", path.read_text()), path.name
+        # an SVG names its XML namespace by URL; nothing else may point off the machine
+        text = path.read_text().replace('xmlns="http://www.w3.org/2000/svg"', "")
+        assert not re.search(r"https?://", text), path.name
 
 
 def test_measured_figures_are_dated():

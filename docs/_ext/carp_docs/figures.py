@@ -21,6 +21,11 @@ __all__ = ["generate", "table1", "per_offset", "targets", "performance", "suite_
 DATA = REPO / "docs" / "data"
 
 
+def _nbsp(table: str) -> str:
+    """``mean ± std`` kept on one line in a table cell."""
+    return table.replace(" ± ", "\u00a0±\u00a0")
+
+
 def _int_keys(ours: dict) -> dict:
     return {name: {int(h): s for h, s in per.items()} for name, per in ours.items()}
 
@@ -31,7 +36,7 @@ def table1(path: Path = REPO / "baselines" / "table1.json") -> str:
     data = json.loads(Path(path).read_text())
     ours = _int_keys(data["ours"])
     out = [f"*Generated from `baselines/table1.json` ({data.get('episodes', '?')} episodes per "
-           f"cell, run seed {data.get('seed', '?')}).*", "", format_table1(ours, markdown=True), ""]
+           f"cell, run seed {data.get('seed', '?')}).*", "", _nbsp(format_table1(ours, markdown=True)), ""]
     claims = data.get("claims") or []
     if claims:
         out += ["The paper's claims on this table, RP against each PCP:", "",
@@ -60,7 +65,7 @@ def per_offset(results) -> str:
         return "*No results on the carp/Ring-v0 board yet.*\n"
     return ("*Generated from the carp/Ring-v0 board's result files (100 protocol episodes per "
             "δ, 14–15 per offset); mean ± std, the paper's per-intent figure in parentheses "
-            "where it has one.*\n\n" + format_cf_by_offset(ours) + "\n")
+            "where it has one.*\n\n" + _nbsp(format_cf_by_offset(ours)) + "\n")
 
 
 def targets(results) -> str:
@@ -71,7 +76,7 @@ def targets(results) -> str:
         return "*No results on the carp/Ring-v0 board yet.*\n"
     held = sum(r["holds"] for r in rows)
     return (f"*Generated from the carp/Ring-v0 board's result files: {held} of {len(rows)} "
-            "targets hold.*\n\n" + format_targets(rows, markdown=True) + "\n")
+            "targets hold.*\n\n" + _nbsp(format_targets(rows, markdown=True)) + "\n")
 
 
 def _md_table(columns, rows) -> list[str]:
