@@ -179,6 +179,7 @@ class _Links(HTMLParser):
         super().__init__()
         self.links: list[str] = []
         self.ids: set[str] = set()
+        self.resources: list[str] = []  # what the page loads: scripts, styles, images
 
     def handle_starttag(self, tag, attrs):
         attrs = dict(attrs)
@@ -186,6 +187,10 @@ class _Links(HTMLParser):
             self.ids.add(attrs["id"])
         if tag == "a" and attrs.get("name"):
             self.ids.add(attrs["name"])
+        if tag in ("script", "img", "iframe", "source") and attrs.get("src"):
+            self.resources.append(attrs["src"])
+        if tag == "link" and attrs.get("href") and attrs.get("rel") in ("stylesheet", "preload", "icon"):
+            self.resources.append(attrs["href"])
         for key in ("href", "src"):
             if attrs.get(key) and not (tag == "link" and attrs.get("rel") == "preload"):
                 self.links.append(attrs[key])
@@ -252,6 +257,14 @@ def test_no_internal_link_is_broken(site):
                 if unquote(parts.fragment) not in ids:
                     broken.append(f"{page.relative_to(html)} -> {link} (no such anchor)")
     assert not broken, "\n".join(broken[:40])
+
+
+@pytest.mark.slow
+@SITE
+def test_the_site_loads_nothing_from_the_network(site):
+    remote = [f"{page.relative_to(site.html)}: {url}" for page in site.html.rglob("*.html")
+              for url in _parse(page).resources if urlsplit(url).scheme or url.startswith("//")]
+    assert not remote, "\n".join(remote[:20])
 
 
 @pytest.mark.slow
