@@ -93,6 +93,16 @@ class Site:
 
 _SITE: Site | None = None
 
+#: What a build needs (the ``docs`` extra), by import name.
+BUILD_MODULES = ("sphinx", "furo", "myst_parser", "sphinx_copybutton")
+
+
+def missing_build_modules() -> list[str]:
+    """The modules of :data:`BUILD_MODULES` that are not installed."""
+    import importlib.util
+
+    return [m for m in BUILD_MODULES if importlib.util.find_spec(m) is None]
+
 
 def built_site() -> Site:
     """Build the docs once per process with warnings as errors (``-W``), from a copy of
@@ -101,6 +111,13 @@ def built_site() -> Site:
     if _SITE is not None:
         return _SITE
     import time
+
+    import pytest
+
+    missing = missing_build_modules()
+    if missing:
+        pytest.skip(f"the docs extra is not installed (missing {', '.join(missing)}): "
+                    'pip install ".[docs]"')
 
     root = Path(tempfile.mkdtemp(prefix="carp-docs-"))
     boards = root / "leaderboards"
