@@ -34,10 +34,10 @@ def _console_errors(web) -> list[str]:
             if e["level"] in ("SEVERE", "ERROR")]
 
 
-def _wait(web, script: str, timeout: float = 15.0):
+def _wait(web, script: str, *args, timeout: float = 15.0):
     end = time.monotonic() + timeout
     while True:
-        value = web.execute_script(script)
+        value = web.execute_script(script, *args)
         if value or time.monotonic() > end:
             return value
         time.sleep(0.05)
@@ -75,8 +75,14 @@ def _column(web, table, index: int) -> list[str]:
 
 
 def _click(web, element) -> None:
-    """A user's click: the element scrolled into view first (a board table scrolls sideways)."""
-    web.execute_script("arguments[0].scrollIntoView({block: 'center', inline: 'center'})", element)
+    """A user's click: the element scrolled into view first (a board table scrolls
+    sideways; the theme scrolls smoothly, so wait until the element is the one under its
+    centre)."""
+    web.execute_script("arguments[0].scrollIntoView({block: 'center', inline: 'center', "
+                       "behavior: 'instant'})", element)
+    _wait(web, "const r = arguments[0].getBoundingClientRect();"
+               "const hit = document.elementFromPoint(r.left + r.width / 2, r.top + r.height / 2);"
+               "return hit !== null && arguments[0].contains(hit);", element)
     element.click()
 
 
