@@ -41,17 +41,21 @@ def code_blocks(markdown: str) -> list[tuple[str, str]]:
             if m.group(1) in ("python", "bash")]
 
 
-def block_script(blocks) -> str:
-    """One bash script that runs the blocks in order, stopping at the first that fails
-    (each python block in its own interpreter; the blocks share the folder)."""
-    lines = ["set -euo pipefail"]
-    for i, (lang, code) in enumerate(blocks):
-        lines.append(f"echo '### block {i} ({lang})'")
-        if lang == "python":
-            lines += [f"python - <<'CARP_DOCS_PY_{i}'", code.rstrip("\n"), f"CARP_DOCS_PY_{i}"]
-        else:
-            lines += [code.rstrip("\n")]
-    return "\n".join(lines) + "\n"
+#: Runs the blocks of one page in order: each python block in a fresh namespace of this
+#: one interpreter (as ``python -`` would, the folder first on the import path; modules
+#: imported by one block stay imported, which saves the start-up of a heavy import per
+#: block), each bash block in ``bash -euo pipefail``; stops at the first that fails.
+_RUNNER = """
+import json, os, subprocess, sys
+sys.path.insert(0, os.getcwd())
+for i, (lang, code) in enumerate(json.load(open(sys.argv[1]))):
+    print(f"### block {i} ({lang})", flush=True)
+    if lang == "python":
+        exec(compile(code, f"<block {i}>", "exec"), {"__name__": "__main__"})
+    else:
+        subprocess.run(["bash", "-euo", "pipefail", "-c", code], check=True)
+    sys.stdout.flush()
+"""
 
 
 def run_blocks(blocks, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -64,10 +68,10 @@ def run_blocks(blocks, cwd: Path, timeout: float = 300) -> subprocess.CompletedP
     env.setdefault("MPLBACKEND", "Agg")
     env["SDL_VIDEODRIVER"] = "dummy"
     env["SDL_AUDIODRIVER"] = "dummy"
-    script = cwd / "blocks.sh"
-    script.write_text(block_script(blocks))
-    return subprocess.run(["bash", str(script)], cwd=cwd, env=env, capture_output=True,
-                          text=True, timeout=timeout)
+    (cwd / "blocks.json").write_text(json.dumps(blocks))
+    (cwd / "run_blocks.py").write_text(_RUNNER)
+    return subprocess.run([sys.executable, "-u", "run_blocks.py", "blocks.json"], cwd=cwd,
+                          env=env, capture_output=True, text=True, timeout=timeout)
 
 
 def planted_result(leaderboard_dir: Path) -> Path:
