@@ -16,7 +16,7 @@ from pathlib import Path
 
 from carp_docs.util import REPO, md_cell, write_if_changed
 
-__all__ = ["generate", "table1", "per_offset", "targets", "performance", "suite_times", "extras"]
+__all__ = ["generate", "table1", "per_offset", "targets", "transfer", "performance", "suite_times", "extras"]
 
 DATA = REPO / "docs" / "data"
 
@@ -77,6 +77,17 @@ def targets(results) -> str:
     held = sum(r["holds"] for r in rows)
     return (f"*Generated from the carp/Ring-v0 board's result files: {held} of {len(rows)} "
             "targets hold.*\n\n" + _nbsp(format_targets(rows, markdown=True)) + "\n")
+
+
+def transfer(results) -> str:
+    """Every policy on every road: IQM CF at δ = 50 from each road's own board."""
+    from carp_bench.experiments.transfer import format_transfer_table, transfer_table
+
+    table = transfer_table(results)
+    if not table:
+        return "*No results on the roads' boards yet.*\n"
+    return ("*Generated from the boards' result files (`carp-bench reproduce transfer`).*\n\n"
+            + _nbsp(format_transfer_table(table, markdown=True)) + "\n")
 
 
 def _md_table(columns, rows) -> list[str]:
@@ -156,6 +167,6 @@ def extras(path: Path = REPO / "pyproject.toml") -> str:
 def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[Path]:
     results = _ring_results(leaderboard_dir)
     parts = {"extras.md": extras(), "table1.md": table1(), "per_offset.md": per_offset(results),
-             "targets.md": targets(results), "performance.md": performance(),
+             "targets.md": targets(results), "transfer.md": transfer(results), "performance.md": performance(),
              "test_suite.md": suite_times()}
     return [write_if_changed(out / "fragments" / name, text) for name, text in parts.items()]
