@@ -55,7 +55,7 @@ def _reader_pages():
 @pytest.mark.parametrize("path", list(_reader_pages()), ids=lambda p: str(p.relative_to(REPO)))
 def test_pages_name_nothing_a_reader_does_not_have(path):
     text = path.read_text()
-    for pattern in (r"\bSPEC\b", r"\bissue \d+", r"#\d{1,4}\b(?![\w-])", r"/work/"):
+    for pattern in (r"\bSPEC\b", r"\bissue \d+", r"\bDecision \d", r"#\d{1,4}\b(?![\w-])", r"/work/"):
         hit = re.search(pattern, text)
         assert hit is None, f"{path.name}: {hit.group(0)!r} at {text[:hit.start()].count(chr(10)) + 1}"
 
@@ -257,6 +257,20 @@ def test_no_internal_link_is_broken(site):
                 if unquote(parts.fragment) not in ids:
                     broken.append(f"{page.relative_to(html)} -> {link} (no such anchor)")
     assert not broken, "\n".join(broken[:40])
+
+
+@pytest.mark.slow
+@SITE
+def test_no_page_cites_notes_a_reader_does_not_have(site):
+    import html as htmllib
+
+    hits = []
+    for page in site.html.rglob("*.html"):
+        text = re.sub(r"(?s)<script.*?</script>", " ", page.read_text())
+        text = htmllib.unescape(re.sub(r"<[^>]+>", " ", text))
+        for m in re.finditer(r"\bSPEC\b|\bissue \d+|/work/", text):
+            hits.append(f"{page.relative_to(site.html)}: ...{text[max(0, m.start() - 60):m.end() + 20]}...")
+    assert not hits, "\n".join(hits[:20])
 
 
 @pytest.mark.slow

@@ -41,6 +41,18 @@ def _on_builder_inited(app) -> None:
 
 
 _HEADING = re.compile(r"^(\s*)#{1,4} (.+?)\s*$")
+#: The package's docstrings cite the design notes the code was written from ("SPEC section
+#: 4", "SPEC Decision 2") and the project's tracker ("issue 10"); a reader of the site has
+#: neither, so the first become a link to the task page and the second go.
+_SPEC = re.compile(r"\bSPEC(?:'s)?(?:\s+(?:sections?|Decision|§)\s*\d+(?:\s+and\s+\d+)?)?")
+_ISSUE = re.compile(r"\s*\(?\bissue \d+(?:'s)?(?: targets)?\)?")
+
+
+def cited_notes(app, what, name, obj, options, lines) -> None:
+    """Docstrings' citations of notes a reader does not have, made readable (above)."""
+    for i, line in enumerate(lines):
+        line = _SPEC.sub(":doc:`the task definition </task>`", line)
+        lines[i] = _ISSUE.sub("", line)
 
 
 def markdown_headings(app, what, name, obj, options, lines) -> None:
@@ -110,6 +122,7 @@ def setup(app):
     app.add_config_value("carp_leaderboard_dir", "", "env")
     app.connect("builder-inited", _on_builder_inited)
     app.connect("autodoc-process-docstring", markdown_headings)
+    app.connect("autodoc-process-docstring", cited_notes)
     app.connect("include-read", rewrite_included_links)
     app.add_js_file("sortable.js")
     app.add_css_file("carp.css")
