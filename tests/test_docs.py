@@ -102,6 +102,32 @@ def test_board_html_escapes_every_field_a_submitter_controls(tmp_path):
     assert table.count("<tr>") == 1 + len(rows)
 
 
+def test_board_rows_carry_their_marks_and_an_incomplete_result_no_rank(tmp_path):
+    import shutil
+
+    from carp_docs import boards
+    from carp_bench.leaderboard.render import load_results, ranked
+
+    lb = tmp_path / "lb"
+    shutil.copytree(REPO / "leaderboards" / "carp" / "Ring-v0", lb / "carp" / "Ring-v0",
+                    ignore=shutil.ignore_patterns("history", "*.png"))
+    path = planted_result(lb)
+    data = json.loads(path.read_text())
+    data["results"]["50"]["aggregates"]["complete"] = False
+    data["submission"]["name"] = "half-done"
+    path.write_text(json.dumps(data))
+    rows = ranked(load_results(lb), "carp/Ring-v0", 50)
+    html = boards.ranked_table(rows, "carp/Ring-v0", 50, None)
+    body = html.split("<tbody>")[1]
+    cells = [row.split("</td>") for row in body.split("<tr>")[1:]]
+    by_name = {next(c for c in row if 'href="#result-' in c).rsplit(">", 2)[-2].split("<")[0]: row
+               for row in cells}
+    assert list(by_name)[-1] == "half-done"  # ranked below every complete result
+    assert by_name["half-done"][0].endswith(">–") and "⚠ incomplete" in by_name["half-done"][-2]
+    assert "🔑 privileged" in by_name["ta-rp"][-2] and "🔑" not in by_name["idm"][-2]
+    assert [row[0].rsplit(">", 1)[-1] for row in cells[:-1]] == [str(i) for i in range(1, len(cells))]
+
+
 def test_a_board_id_that_is_not_an_id_gets_no_page():
     from carp_docs.boards import BOARD_ID
 
