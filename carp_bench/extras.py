@@ -49,6 +49,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "fast": ("numba",),
     "bench": ("highway_env",),
     "highway": ("highway_env",),
+    "docs": ("sphinx", "furo", "myst_parser", "sphinx_copybutton", "selenium"),
 }
 
 #: Simulation backend -> the extra it needs (backends not named need none).

@@ -133,7 +133,7 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_readme_command(tmp_path
     # the README's first command, its scoring part
     done = _run([venv / "bin" / "carp-bench", "evaluate", "osl", "--scenario", "carp/Ring-v0",
                  "--hold-steps", "50", "--episodes", "2", "--seed", "0", "--no-progress"], cwd)
-    assert "carp/Ring-v0  backend=numpy  seed=0" in done.stdout, done.stdout
+    assert "carp/Ring-v0  backend=numba  seed=0" in done.stdout, done.stdout
     row = re.search(r"^osl +50 +2 +(\d+\.\d+) ", done.stdout, re.M)
     assert row and 0 < float(row.group(1)) < 20, done.stdout
     # a shipped baseline's weights, from the wheel's package data
