@@ -1,5 +1,5 @@
 """Planted changes: does ``tests/test_conformance.py`` catch a change to any single term
-of either execution? (Run by hand: ``python tests/conformance_mutations.py [-j 2]``.)
+of either execution? (Run by hand: ``python tests/conformance_mutations.py [-j 2] [-k TERM]``.)
 
 Each mutation below changes one term in one execution (the compiled kernel or the
 numpy reference) of a copy of the package in a temporary folder; the conformance test
@@ -36,9 +36,9 @@ MUTATIONS = [
      "x[b, i] = _wrap_position(x[b, i] + vi * dt, L)",
      "x[b, i] = _wrap_position(x[b, i] + vi * dt * 1.000001, L)"),
     ("compiled", "MOBIL incentive", "carp_bench/envs/kernel.py",
-     "pays = safe and gain > p.min_accel_gain", "pays = safe and gain > 0.5 * p.min_accel_gain"),
+     "pays = gain > p.min_accel_gain", "pays = gain > 0.5 * p.min_accel_gain"),
     ("compiled", "MOBIL safety", "carp_bench/envs/kernel.py",
-     "accepted = n_after >= -p.max_braking_imposed", "accepted = n_after >= -3 * p.max_braking_imposed"),
+     "if not (n_after >= -p.max_braking_imposed or", "if not (n_after >= -3 * p.max_braking_imposed or"),
     ("compiled", "merge lane: yielding", "carp_bench/envs/kernel.py",
      "if a > 0.0 and a < best:", "if a > 4.0 and a < best:"),
     ("compiled", "merge lane: ramp", "carp_bench/envs/kernel.py",
@@ -109,14 +109,16 @@ def run_one(mutation) -> tuple[bool, str]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("-j", type=int, default=1, help="mutations run at once")
+    parser.add_argument("-k", default="", help="only the mutations whose term contains this")
     args = parser.parse_args()
+    chosen = [m for m in MUTATIONS if args.k in m[1]]
     with ThreadPoolExecutor(args.j) as pool:
-        outcomes = list(pool.map(run_one, MUTATIONS))
+        outcomes = list(pool.map(run_one, chosen))
     survived = 0
-    for (execution, term, rel, _, _), (caught, what) in zip(MUTATIONS, outcomes):
+    for (execution, term, rel, _, _), (caught, what) in zip(chosen, outcomes):
         survived += not caught
         print(f"{'caught' if caught else 'MISSED':<7} {execution:<9} {term:<28} {rel}: {what}")
-    print(f"{len(MUTATIONS) - survived} of {len(MUTATIONS)} planted changes caught")
+    print(f"{len(chosen) - survived} of {len(chosen)} planted changes caught")
     return 1 if survived else 0
 
 
