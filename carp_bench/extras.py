@@ -62,13 +62,23 @@ class MissingExtraError(ImportError):
     the install hint (:func:`install_hint`). The CLI prints it and exits with status 2."""
 
 
+def _installed_distribution():
+    """The installed distribution of carp-bench, or None: the first of the name on
+    ``sys.path`` that an installer wrote (its ``INSTALLER`` file, which pip writes). A
+    build's ``carp_bench.egg-info`` left in a checkout (``pip install .`` writes one
+    there) has none, and comes first on ``sys.path`` when the checkout is the working
+    folder: it would hide the installed one behind it."""
+    for dist in importlib.metadata.distributions(name=DISTRIBUTION):
+        if dist.read_text("INSTALLER"):
+            return dist
+    return None
+
+
 def _direct_url() -> dict | None:
-    """The distribution's ``direct_url.json`` (PEP 610), or None: installed from an
-    index, or not installed."""
-    try:
-        text = importlib.metadata.distribution(DISTRIBUTION).read_text("direct_url.json")
-    except importlib.metadata.PackageNotFoundError:
-        return None
+    """The installed distribution's ``direct_url.json`` (PEP 610), or None: installed
+    from an index, or not installed."""
+    dist = _installed_distribution()
+    text = dist.read_text("direct_url.json") if dist is not None else None
     if not text:
         return None
     try:
@@ -79,11 +89,7 @@ def _direct_url() -> dict | None:
 
 
 def _installed() -> bool:
-    try:
-        importlib.metadata.distribution(DISTRIBUTION)
-    except importlib.metadata.PackageNotFoundError:
-        return False
-    return True
+    return _installed_distribution() is not None
 
 
 def _checkout_root() -> Path | None:

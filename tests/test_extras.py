@@ -75,6 +75,7 @@ def _fake_install(tmp_path: Path, monkeypatch, direct_url: dict | None) -> None:
     info = site / "carp_bench-9.9.dist-info"
     info.mkdir(parents=True)
     (info / "METADATA").write_text("Metadata-Version: 2.1\nName: carp-bench\nVersion: 9.9\n")
+    (info / "INSTALLER").write_text("pip\n")  # (pip writes it; a build's egg-info has none)
     if direct_url is not None:
         (info / "direct_url.json").write_text(json.dumps(direct_url))
     monkeypatch.syspath_prepend(str(site))
@@ -98,6 +99,12 @@ def _fake_install(tmp_path: Path, monkeypatch, direct_url: dict | None) -> None:
 def test_the_hint_names_the_form_that_works_for_the_install(tmp_path, monkeypatch, direct_url,
                                                              kind, hint):
     _fake_install(tmp_path, monkeypatch, direct_url)
+    # a build's egg-info (no INSTALLER) in front of it, as a checkout's after `pip install .`
+    leftover = tmp_path / "checkout" / "carp_bench.egg-info"
+    leftover.mkdir(parents=True)
+    (leftover / "PKG-INFO").write_text("Metadata-Version: 2.1\nName: carp-bench\nVersion: 0.0\n")
+    monkeypatch.syspath_prepend(str(leftover.parent))
+    importlib.invalidate_caches()
     assert install_source()[0] == kind
     assert install_hint("viz") == hint
     assert install_hint("train", "leaderboard").endswith("[train,leaderboard]\"" if kind != "url"
@@ -106,10 +113,7 @@ def test_the_hint_names_the_form_that_works_for_the_install(tmp_path, monkeypatc
 
 
 def test_a_checkout_that_pip_has_not_installed_names_the_checkout(monkeypatch):
-    def not_installed(name):
-        raise importlib.metadata.PackageNotFoundError(name)
-
-    monkeypatch.setattr(importlib.metadata, "distribution", not_installed)
+    monkeypatch.setattr(importlib.metadata, "distributions", lambda **kwargs: iter(()))
     assert install_source() == ("path", str(Path(extras.__file__).resolve().parents[1]))
     assert install_hint("human") == f'pip install "{REPO}[human]"'
 
