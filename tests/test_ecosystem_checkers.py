@@ -43,10 +43,11 @@ def _runnable_backends() -> list[str]:
 
 
 BACKENDS = _runnable_backends()
-# every scenario on every backend here that can simulate its lanes; the TraCI cases are
-# marked slow (a socket round trip to a SUMO process per call: integration tests, still
-# run by the whole suite and CI)
-CASES = [pytest.param(s, b, id=f"{s}-{b}", marks=[pytest.mark.slow] if b == "traci" else [])
+# every scenario on every backend here that can simulate its lanes; the SUMO cases (TraCI:
+# a socket round trip to a SUMO process per call; libsumo: a SUMO in the process) are
+# marked slow: integration tests with a real SUMO, still run by the whole suite and CI
+CASES = [pytest.param(s, b, id=f"{s}-{b}",
+                      marks=[pytest.mark.slow] if b in ("traci", "sumo") else [])
          for s in scenario_ids() for b in BACKENDS if b in scenario_backends(s)]
 
 

@@ -186,6 +186,7 @@ def _cases(out: Path) -> list:
     ]
 
 
+@pytest.mark.slow  # a fresh interpreter per command: integration tests (whole suite, CI)
 @pytest.mark.parametrize("case", range(13), ids=lambda i: _cases(Path("x"))[i][0][0]
                          + "-" + _cases(Path("x"))[i][1][0])
 def test_a_command_checks_its_extras_before_it_starts(tmp_path, case):

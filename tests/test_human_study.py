@@ -215,6 +215,7 @@ def test_a_changed_design_is_refused_on_resume(finished_study, tmp_path):
         _run(changed, out)
 
 
+@pytest.mark.slow  # a study process killed and resumed (whole suite, CI)
 def test_the_runner_resumes_after_a_kill(design_file, tmp_path):
     out = tmp_path / "study"
     cmd = [sys.executable, "-m", "carp_bench", "study", "run", "--participant",

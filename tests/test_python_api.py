@@ -15,12 +15,16 @@ from carp_bench.leaderboard.scorer import dumps_aggregates
 REPO = Path(__file__).resolve().parents[1]
 BOARD = REPO / "leaderboards"
 TRIAL = dict(episodes=2, hold_steps=[50], executor="serial")
+#: each runs a command's whole path (a submit, a reproduce, a sweep) both ways: integration
+#: tests, in the whole suite and CI
+SLOW = pytest.mark.slow
 
 
 def _quiet(*_):
     pass
 
 
+@SLOW
 def test_submit_writes_the_manifest_and_result_the_cli_writes(tmp_path, monkeypatch, capsys):
     from carp_bench.leaderboard.board import submit
 
@@ -43,6 +47,7 @@ def test_submit_writes_the_manifest_and_result_the_cli_writes(tmp_path, monkeypa
     assert dumps_aggregates(cli) == dumps_aggregates(outcome.result)
 
 
+@SLOW
 def test_only_missing_skips_an_up_to_date_result_as_the_cli_does(tmp_path, monkeypatch, capsys):
     from carp_bench.leaderboard.board import submit
 
@@ -67,6 +72,7 @@ def test_only_missing_skips_an_up_to_date_result_as_the_cli_does(tmp_path, monke
     assert not third.outcomes[0].skipped and len(third.outcomes[0].result["episodes"]) == 3
 
 
+@SLOW
 def test_submit_resumes_a_partial_run_and_matches_an_uninterrupted_one(tmp_path, monkeypatch):
     """An interrupted run (one batch of two scored) resumes: the batch is kept, not scored
     again, and the result is the one an uninterrupted run writes."""
@@ -119,6 +125,7 @@ def test_submit_refuses_before_scoring_anything(tmp_path, monkeypatch):
                log=_quiet, **TRIAL)
 
 
+@SLOW
 def test_an_incomplete_result_gives_status_1(tmp_path, monkeypatch):
     from carp_bench.leaderboard.board import submit
     from carp_bench.leaderboard.submission import write_manifest
@@ -145,6 +152,7 @@ def test_an_incomplete_result_gives_status_1(tmp_path, monkeypatch):
     assert json.loads((tmp_path / "broken.json").read_text())["complete"] is False
 
 
+@SLOW
 @pytest.mark.parametrize("table", ["per-offset", "transfer", "targets"])
 def test_reproduce_gives_the_cli_report(table, capsys, tmp_path):
     from carp_bench.experiments.reproduce import reproduce
@@ -194,6 +202,7 @@ def test_fixed_traits_keep_what_the_episode_seed_draws(short_ring):
     assert len(many[0]) == 3
 
 
+@SLOW
 def test_evaluate_cli_fixes_the_traits_fixed_traits_gives(tmp_path, short_ring):
     from carp_bench.envs.seeding import episode_seeds
     from carp_bench.evaluation import fixed_traits
@@ -209,6 +218,7 @@ def test_evaluate_cli_fixes_the_traits_fixed_traits_gives(tmp_path, short_ring):
                         for t in expected]
 
 
+@SLOW
 def test_run_penetration_writes_what_the_cli_writes(tmp_path, capsys, short_ring):
     from carp_bench.experiments.penetration import format_sweep, run_penetration
 

@@ -57,6 +57,7 @@ class _Counting:
         self.window.close()
 
 
+@pytest.mark.slow  # a real window on a virtual display: integration tests (whole suite, CI)
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("view", ["gym", "vector", "parallel", "advisors"])
 def test_the_view_draws_the_ring_after_reset_and_each_step(screen, backend, view):
@@ -107,6 +108,7 @@ def _check_draws(env, view: str) -> None:
     assert not counter.window.is_open
 
 
+@pytest.mark.slow  # a fresh interpreter without a display (whole suite, CI)
 def test_without_a_display_the_window_says_how_to_get_one(tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY",
                                                             "SDL_VIDEODRIVER")}

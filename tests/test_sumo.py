@@ -281,6 +281,7 @@ def test_emissions_present_and_positive():
 
 
 # ---------------------------------------------------------------------- TraCI
+@pytest.mark.slow  # two SUMO processes over TraCI (whole suite, CI)
 def test_traci_two_worlds_in_one_process_and_batches():
     sc = short()
     _, v_np, m_np = run_episode("numpy", seed=7, scenario=sc, batch_size=2)
@@ -571,6 +572,7 @@ def _assert_same(a, b):
         np.testing.assert_array_equal(la, lb)
 
 
+@pytest.mark.slow  # an episode on each SUMO (whole suite, CI)
 def test_the_same_seed_gives_the_same_episode_on_libsumo_and_traci():
     # 100 steps from the initial queues: the released queues change lanes (17 times here)
     (a, changes), (b, _) = _trajectory("sumo", 5, 100), _trajectory("sumo", 5, 100)
