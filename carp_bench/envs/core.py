@@ -123,8 +123,10 @@ class RingCore:
     Arguments are validated here once for every view; see the env docstrings.
     ``observe_history=True`` keeps each advised vehicle's last ``hold_steps`` steps (PC
     state after the step, advice in force) for :meth:`observation`; it costs nothing when
-    off, and when on the holds take the numpy path even on a ``fused_hold`` backend (the
-    compiled hold does not record per-step states).
+    off. ``record=True`` keeps every vehicle's position and speed at every step
+    (:meth:`trajectory`). Both are recorded by whichever execution runs the world's steps:
+    on a ``fused_hold`` world (the default backend, numba) every step (warm-up, hold,
+    single step) runs compiled (:mod:`carp_bench.envs.kernel`), elsewhere numpy.
 
     ``threads``: how many threads a compiled hold (and warm-up) may split its rings over
     (``None``: ``$CARP_BENCH_THREADS``, else ``min(2, os.cpu_count())``); the results are

@@ -120,8 +120,9 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     50), ``reward`` ("pc" | "rp"), ``driver_traits`` (None = sampled, or a
     :class:`~carp_bench.behaviour.DriverTraits`), ``observe_traits`` (bool),
     ``observe_history`` (bool, default False: the last hold's per-step states in the
-    observation), ``advice_levels`` (int or None), ``backend`` ("numpy"; "sumo"/"traci" with the
-    ``sumo`` extra), ``trait_distribution`` (custom trait sets), ``record`` (keep the
+    observation), ``advice_levels`` (int or None), ``backend`` ("numba", the default: the
+    compiled model; "numpy", the reference: the same trajectories; "sumo"/"traci" with the
+    ``sumo`` extra; "highway"), ``trait_distribution`` (custom trait sets), ``record`` (keep the
     trajectory, see :meth:`trajectory`), ``render_mode`` (None; "rgb_array": a picture of
     the ring, on every backend (see :meth:`render`); or "human", on every backend: the ring
     live, in the simulator's GUI on a backend with one (``"sumo"``, ``"traci"``: sumo-gui;
