@@ -78,3 +78,16 @@ def short_ring(monkeypatch):
         return sc
 
     return make
+
+
+@pytest.fixture
+def headless_human(monkeypatch):
+    """``render_mode="human"`` without a screen: where no ``$DISPLAY`` is set, SDL draws
+    the views' pygame window into its dummy driver (the window's code runs, nothing is
+    shown). For checkers that make the env in every render mode it advertises
+    (Gymnasium's ``check_env`` on an env with a spec), which would otherwise depend on a
+    display some other test left behind."""
+    import os
+
+    if not os.environ.get("DISPLAY"):
+        monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")

@@ -71,7 +71,7 @@ def test_advisor_may_skip_action_between_holds():
         env.step({"advisor_0": 3})
 
 
-def test_gymnasium_check_env_and_sb3_check_env():
+def test_gymnasium_check_env_and_sb3_check_env(headless_human):
     for kwargs in (dict(), dict(hold_steps=70, reward="rp"), dict(observe_traits=True),
                    dict(advice_levels=None)):
         gym_check_env(gym.make("carp/Ring-v0", scenario=RING, **kwargs).unwrapped)

@@ -70,8 +70,8 @@ class RingVecEnv(VecEnv):
     ``trait_distribution`` (``None`` = SPEC's sampled traits; :data:`IDEAL_DRIVER`),
     ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``),
     ``backend`` (the world: ``"numba"``, the default, runs each hold compiled;
-    ``"numpy"``, the reference: the same trajectories, metrics to ~1e-15), ``prefetch`` (make the next
-    episodes in a background thread, see the module docstring; ``None``: on for a
+    ``"numpy"``, the reference: the same trajectories, metrics to ~1e-15), ``prefetch``
+    (make the next episodes in a background thread, see the module docstring; ``None``: on for a
     compiled backend on a machine of two cores or more whose batch's episode noise fits
     in :data:`PREFETCH_MAX_BYTES`).
     """
