@@ -71,9 +71,9 @@ class RingVecEnv(VecEnv):
     ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``),
     ``backend`` (the world: ``"numba"``, the default, runs each hold compiled;
     ``"numpy"``, the reference: the same trajectories, metrics to ~1e-15), ``prefetch``
-    (make the next episodes in a background thread, see the module docstring; ``None``: on for a
-    compiled backend on a machine of two cores or more whose batch's episode noise fits
-    in :data:`PREFETCH_MAX_BYTES`).
+    (make the next episodes in a background thread, see the module docstring; ``None``:
+    on for a compiled backend on a machine of two cores or more whose batch's episode
+    noise fits in :data:`PREFETCH_MAX_BYTES`).
     """
 
     render_mode = None
