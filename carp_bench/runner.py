@@ -44,11 +44,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import DriverTraits
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import Scenario, get_scenario
-from carp_bench.world import SimulationError
+from carp_bench.world import DEFAULT_BACKEND, SimulationError
 
 __all__ = ["EpisodeSpec", "run_episodes", "PolicyCallFailed", "direct_call",
            "allows_no_advice", "REASON_CHARS"]

@@ -6,10 +6,10 @@ from __future__ import annotations
 import argparse
 import textwrap
 from dataclasses import dataclass
-from typing import Callable, Sequence
+from typing import Callable
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.tables import format_table
+from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["Command", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
            "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int",

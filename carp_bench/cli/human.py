@@ -13,10 +13,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
-from typing import Sequence
 
 from carp_bench.cli.common import Command, HelpFormatter, add_hold_steps, add_scenario, add_seed
 

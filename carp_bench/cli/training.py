@@ -9,11 +9,11 @@ import time
 from dataclasses import asdict
 from pathlib import Path
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.cli.common import (
     Command, add_executor, add_hold_steps, add_progress, add_scenario, add_seed,
     nonnegative_int, positive_int,
 )
+from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["COMMANDS"]
 

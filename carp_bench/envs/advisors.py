@@ -13,7 +13,6 @@ import functools
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
@@ -23,6 +22,7 @@ from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
                                     check_max_cycles)
 from carp_bench.scenarios import get_scenario
+from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["CarpRingAdvisorsParallelEnv"]
 

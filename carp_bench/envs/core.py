@@ -33,7 +33,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import (
     DEFAULT_TRAITS,
     DRIVER_OBS_DIM,
@@ -45,8 +44,7 @@ from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
 from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, DriverArrays, EpisodeArrays,
                                     FusedState, RecordArrays, SumArrays, WorldArrays,
-                                    default_threads,
-                                    kernel_params, run_fused_hold)
+                                    default_threads, kernel_params, run_fused_hold)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -56,7 +54,7 @@ from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.accumulator import EpisodeAccumulator
 from carp_bench.validation import positive_int
-from carp_bench.world import RingSimulation, backend_class, make_world
+from carp_bench.world import DEFAULT_BACKEND, RingSimulation, backend_class, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",
            "resolve_traits", "render_gui", "RENDER_MODES"]
@@ -208,6 +206,8 @@ class RingCore:
         #: 0's picture is redrawn into the backend's window after the reset and every step.
         self._live = bool(gui) and type(self.world).frame_shape is not None
         self._fused_state: FusedState | None = None  # made on first use after a reset
+        #: the compiled execution's constants (fixed for the core's life)
+        self._kernel_params = kernel_params(sc, self.weights, self.reward)
         #: how many times :meth:`reset` has run (views rebuild what depends on traits)
         self.resets = 0
         self._trait_dicts: tuple = (None, {})  # (resets when made, ring -> its dicts)
@@ -559,7 +559,7 @@ class RingCore:
                               self.advice, self.prev_advice),
                 self._noise, self._noise_t, DriverArrays(**self.drivers.kernel_arrays()),
                 SumArrays(**self.accumulator.kernel_arrays()),
-                self._record_arrays(), kernel_params(self.scenario, self.weights, self.reward),
+                self._record_arrays(), self._kernel_params,
                 self._refill_noise, self.drivers.refill)
         return self._fused_state
 
@@ -579,10 +579,7 @@ class RingCore:
         what the kernel computed of its new state (the views read it next, for free)."""
         terms, gaps, pc = run_fused_hold(self._compiled_state(), advice_before, steps,
                                          self.threads, warmup, commands)
-        if self.scenario.num_lanes == 1:
-            self.world.state_changed(gaps=gaps, advisor_obs=pc)
-        else:
-            self.world.state_changed(advisor_obs=pc)
+        self.world.state_changed(gaps=gaps, advisor_obs=pc)
         return terms
 
     def _refill_noise(self, b: int) -> None:

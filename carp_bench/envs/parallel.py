@@ -7,7 +7,6 @@ import functools
 import numpy as np
 from pettingzoo import ParallelEnv
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore, render_gui
 from carp_bench.envs.placement import resolve_num_advised
@@ -24,6 +23,7 @@ from carp_bench.envs.spaces import (
     driver_action_space,
     driver_observation_space,
 )
+from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["CarpRingParallelEnv", "SimulatedDriverPolicy"]
 

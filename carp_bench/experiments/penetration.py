@@ -17,15 +17,14 @@ vehicles, collisions, and with the SUMO backend fuel per km. The CSV has one row
 from __future__ import annotations
 
 import csv
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.scenarios import Scenario
+from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
            "summarise_sweep", "write_csv", "plot_sweep", "sweep_figure", "rate_ticks", "figures",

@@ -18,11 +18,11 @@ import threading
 import time
 from typing import Sequence
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.leaderboard.protocol import ProtocolEpisode
 from carp_bench.runner import EpisodeSpec, PolicyCallFailed
 from carp_bench.runner import run_episodes as _run
 from carp_bench.scenarios import Scenario
+from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["run_episodes", "simulate_episode", "budgeted_call", "PolicyCallFailed"]
 

@@ -35,14 +35,13 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.baselines import ResidualObserver, offset_indices, residual_advice
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.kernel import thread_pool
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import get_scenario
-from carp_bench.world import backend_class
+from carp_bench.world import DEFAULT_BACKEND, backend_class
 
 __all__ = ["RingVecEnv", "IDEAL_DRIVER"]
 

@@ -172,8 +172,12 @@ class RingSimulation(abc.ABC):
     def state_changed(self, **known: np.ndarray) -> None:
         """The state was changed in place from outside (the compiled execution writes
         :meth:`kernel_arrays`): forget what was derived from it, and take ``known``
-        (name -> array: ``gaps``, ``advisor_obs``) as derived from the new state."""
-        self._derived = dict(known) if known else None
+        (name -> array: ``gaps``, ``advisor_obs``) as derived from the new state. On
+        several lanes ``gaps`` is left out: there the gaps are derived with their leaders
+        (:meth:`_lane_leaders`), and are computed again when asked for."""
+        if self.multilane:
+            known.pop("gaps", None)
+        self._derived = known or None
 
     def derived(self, name: str, compute):
         """``compute()``, computed once per state and kept under ``name`` (read-only

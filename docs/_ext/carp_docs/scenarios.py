@@ -161,7 +161,7 @@ def scenario_page(scenario_id: str, ids, board_pages: dict[str, str]) -> str:
             "entries a step: `(v_ego, v_leader, h_leader, advice in force)`, normalised as "
             "above (the advice by v_max).", ""]
     out += ["## Action", ""] + _table(("`advice_levels`", "space", "advice"), [
-        ("36 (default)", "`Discrete(36)`", f"action i advises i m/s (0 … 35)"),
+        ("36 (default)", "`Discrete(36)`", "action i advises i m/s (0 … 35)"),
         ("n", "`Discrete(n)`", f"`linspace(0, {sc.max_advice_mps:g}, n)[i]` m/s"),
         ("`None`", f"`Box(0, {sc.max_advice_mps:g}, (1,))`", "the speed itself, m/s"),
     ])
