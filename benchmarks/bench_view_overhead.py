@@ -32,7 +32,6 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_peers import HOLD, TIMING, world_step_and_pettingzoo_calls  # noqa: E402
 
-from carp_bench.envs import kernel  # noqa: E402
 from carp_bench.envs.core import RingCore  # noqa: E402
 from carp_bench.envs.gym_env import RingAdvisorEnv  # noqa: E402
 from carp_bench.envs.spaces import check_action_dict, decode_driver_action  # noqa: E402
@@ -124,10 +123,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=30)
     parser.add_argument("--calls", type=int, default=400)
     args = parser.parse_args()
-    if kernel.available():
-        gymnasium(args.rounds, args.calls)
-    else:
-        print("Gymnasium view, numba: skipped (numba is not installed: the fast extra)")
+    gymnasium(args.rounds, args.calls)
     pettingzoo(args.rounds, args.calls)
     in_place(args.rounds, args.calls)
 

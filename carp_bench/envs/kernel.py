@@ -69,7 +69,7 @@ from carp_bench.behaviour.safety import HARD_MIN_GAP_M
 from carp_bench.validation import positive_int
 from carp_bench.behaviour.lanes import decision_period_steps
 
-__all__ = ["available", "run_fused_hold", "FusedState", "kernel_params", "KernelParams",
+__all__ = ["run_fused_hold", "FusedState", "kernel_params", "KernelParams",
            "IDMConsts", "WorldArrays", "DriverArrays", "SumArrays", "EpisodeArrays", "RecordArrays",
            "default_threads", "ring_ranges", "THREADS_ENV"]
 
@@ -79,12 +79,6 @@ TERMS = ("reward", "ego_speed", "speed_term", "headway_term", "action_term")
 #: Steps per noise block by default; the same as the numpy path's (core and driver). The
 #: kernel reads the width from the blocks' arrays (``RingCore(noise_steps=...)``).
 NOISE_BLOCK = 256
-
-
-def available() -> bool:
-    """Whether numba is installed, so the fused hold can run."""
-    import importlib.util
-    return importlib.util.find_spec("numba") is not None
 
 
 # ------------------------------------------------------------------------ named records

@@ -134,14 +134,6 @@ def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None
     return updates * num_envs * (n_steps or get_scenario(_SCENARIO).holds(hold_steps))
 
 
-def _backend(budget: ScratchBudget) -> str:
-    from carp_bench.envs import kernel
-
-    if budget.backend == "numba" and not kernel.available():  # the ``fast`` extra is missing
-        return "numpy"
-    return budget.backend
-
-
 def _pcp_jobs(out: Path, name: str, d: int, budget: ScratchBudget) -> list:
     from carp_bench.training.configs import PCP_OSL_SPREAD_MPS, PCPConfig
     from carp_bench.training.jobs import TrainJob
@@ -152,7 +144,7 @@ def _pcp_jobs(out: Path, name: str, d: int, budget: ScratchBudget) -> list:
     for seed in seeds:
         cfg = PCPConfig(hold_steps=d, seed=seed, num_envs=budget.num_envs,
                         eval_episodes=budget.validation_episodes, init_spread_mps=spread,
-                        backend=_backend(budget))
+                        backend=budget.backend)
         cfg.total_timesteps = _timesteps(budget.pcp_updates, cfg.num_envs, d, cfg.n_steps)
         jobs.append(TrainJob(cfg, str(out / "runs")))
     return jobs
@@ -198,7 +190,7 @@ def _residual_jobs(out: Path, variant: str, d: int, budget: ScratchBudget,
         cfg = ResidualConfig(variant=variant, hold_steps=d, seed=seed, num_envs=budget.num_envs,
                              base_path=str(out / RESIDUAL_BASE / f"d{d}"),
                              dti_paths=_dti_dirs(out, variant, d),
-                             eval_episodes=budget.validation_episodes, backend=_backend(budget),
+                             eval_episodes=budget.validation_episodes, backend=budget.backend,
                              start_from=str(start_from) if start_from else None)
         updates = budget.updates(variant, d, started_from=start_from is not None)
         cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
