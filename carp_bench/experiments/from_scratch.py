@@ -252,7 +252,7 @@ def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:
             policy = (load_trained(out / name, d) if name in LEARNED
                       else make_policy(name, "carp/Ring-v0", d))
             s = evaluate(policy, "carp/Ring-v0", d, budget.score_episodes, 0,
-                         progress=progress).summary
+                         backend="numpy", progress=progress).summary  # as Table 1
             ours.setdefault(name, {})[str(d)] = {k: s[k] for k in ("cf", "mu", "sigma")}
     shipped = reproduce_table1(budget.score_episodes, 0, tuple(holds), LEARNED, progress=False)
     shipped = {n: {str(d): {k: v[k] for k in ("cf", "mu", "sigma")} for d, v in per.items()}

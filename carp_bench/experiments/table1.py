@@ -91,7 +91,8 @@ def _pm(mean: float, std: float) -> str:
 def reproduce_table1(episodes: int = 100, seed: int = 0, holds=HOLDS,
                      policies=TABLE1_POLICIES, progress: bool = True) -> dict:
     """Score every baseline at each hold length; ``{policy: {delta: summary}}`` plus the
-    timing of each evaluation."""
+    timing of each evaluation. On the numpy backend, the reference (as the committed
+    ``baselines/table1.json`` was scored), whatever the default backend is."""
     from carp_bench.evaluation import evaluate
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
@@ -102,7 +103,7 @@ def reproduce_table1(episodes: int = 100, seed: int = 0, holds=HOLDS,
         for d in holds:
             t = time.time()
             res = evaluate(make_policy(name, scenario, d), scenario, d, episodes, seed,
-                           progress=progress)
+                           backend="numpy", progress=progress)
             s = res.summary
             out.setdefault(name, {})[d] = {k: s[k] for k in ("cf", "mu", "sigma")}
             out[name][d]["seconds"] = time.time() - t
