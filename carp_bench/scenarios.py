@@ -41,6 +41,7 @@ __all__ = [
     "get_scenario",
     "scenario_ids",
     "USAGE_FIELDS",
+    "ADVISED_FOLLOWING",
 ]
 
 #: Fields of :class:`Scenario` that only matter on a road of more than one lane; left out of
@@ -50,7 +51,9 @@ LANE_FIELDS: tuple[str, ...] = ("num_lanes", "lane_change", "merge_lane_m", "ram
 
 #: Fields of :class:`Scenario` that describe how the benchmark uses a scenario (its OSL
 #: baseline, its leaderboard), not the simulated world; not part of a protocol's hash.
-USAGE_FIELDS: tuple[str, ...] = ("osl_speed_mps", "protocol_id")
+USAGE_FIELDS: tuple[str, ...] = ("osl_speed_mps", "best_constant_mps", "protocol_id")
+#: How an advised vehicle carries out its driver's command (:attr:`Scenario.advised_following`).
+ADVISED_FOLLOWING: tuple[str, ...] = ("track", "idm")
 
 
 def _require(condition: bool, name: str, value, allowed: str) -> None:
@@ -150,6 +153,15 @@ class Scenario:
     # standstill margin, chosen so that an IDM human never triggers it (tested).
     ego_safety_tau_s: float = 0.5
     ego_safety_margin_m: float = 1.0
+    #: How an advised vehicle carries out its driver's command [SPEC section 11]:
+    #: ``"track"`` (version 0, the paper-fidelity rule): it moves toward the command
+    #: within ``ego_max_accel_mps2`` / ``ego_max_decel_mps2`` and never faster than the
+    #: Krauss safe speed (``ego_safety_tau_s``, ``ego_safety_margin_m``), which lets it
+    #: follow at about 0.56 s; ``"idm"`` (version 1): it is an IDM vehicle with the
+    #: humans' parameters and acceleration noise whose desired speed is the command, and
+    #: brakes at most at ``ego_max_decel_mps2``; in both the hard bound keeps it from
+    #: ever closing its gap (:mod:`carp_bench.behaviour.safety`).
+    advised_following: str = "track"
     #: Number of lanes (1: the paper's single-lane ring).
     num_lanes: int = 1
     #: How humans change lanes when ``num_lanes > 1`` (unused on one lane).
@@ -170,6 +182,10 @@ class Scenario:
     #: drivers; see README). ``None``: not known; the ``osl`` and ``followerstopper``
     #: policies then need an explicit speed.
     osl_speed_mps: float | None = None
+    #: The best constant advice for the board's score (mean ego CF over the hold lengths),
+    #: found by ``carp-bench constant-sweep`` on the scenario's development protocol
+    #: [m/s]; the ``best-constant`` null of every board. ``None``: not known.
+    best_constant_mps: float | None = None
     #: Id of the scenario's leaderboard protocol (the ``id`` inside its protocol file,
     #: e.g. ``"carp/Ring-v0/leaderboard"``); ``None``: the scenario has no board.
     protocol_id: str | None = None
@@ -217,13 +233,15 @@ class Scenario:
         _require(len(self.hold_steps_allowed) >= 1
                  and all(isinstance(h, int) and h >= 1 for h in self.hold_steps_allowed),
                  "hold_steps_allowed", self.hold_steps_allowed, "a tuple of ints >= 1")
-        if self.osl_speed_mps is not None:
-            _require(isinstance(self.osl_speed_mps, (int, float))
-                     and not isinstance(self.osl_speed_mps, bool)
-                     and math.isfinite(self.osl_speed_mps)
-                     and 0 <= self.osl_speed_mps <= self.max_advice_mps,
-                     "osl_speed_mps", self.osl_speed_mps,
-                     f"None or a speed in [0, max_advice_mps={self.max_advice_mps}] m/s")
+        for name in ("osl_speed_mps", "best_constant_mps"):
+            value = getattr(self, name)
+            if value is not None:
+                _require(isinstance(value, (int, float)) and not isinstance(value, bool)
+                         and math.isfinite(value) and 0 <= value <= self.max_advice_mps,
+                         name, value,
+                         f"None or a speed in [0, max_advice_mps={self.max_advice_mps}] m/s")
+        _require(self.advised_following in ADVISED_FOLLOWING, "advised_following",
+                 self.advised_following, f"one of {list(ADVISED_FOLLOWING)}")
         _require(self.protocol_id is None or (isinstance(self.protocol_id, str)
                                               and bool(self.protocol_id)),
                  "protocol_id", self.protocol_id, "None or a non-empty protocol id")
@@ -261,11 +279,14 @@ class Scenario:
 
     def simulation_dict(self) -> dict:
         """Every field as plain data (``dataclasses.asdict``) less :data:`USAGE_FIELDS`
-        (and :data:`LANE_FIELDS` on one lane, where they decide nothing): what decides the
-        simulated episodes, and what a protocol's hash covers."""
+        (and :data:`LANE_FIELDS` on one lane, where they decide nothing, and
+        ``advised_following`` at version 0's ``"track"``): what decides the simulated
+        episodes, and what a protocol's hash covers."""
         data = dataclasses.asdict(self)
         for name in USAGE_FIELDS + (LANE_FIELDS if self.num_lanes == 1 else ()):
             del data[name]
+        if self.advised_following == "track":  # version 0's rule: the hashes published
+            del data["advised_following"]       # before the field existed stay valid
         return data
 
     def replace(self, **changes) -> "Scenario":
@@ -347,6 +368,29 @@ register_scenario(
             "Sugiyama et al. (2008)'s experiment: 22 vehicles on a 230 m ring, otherwise "
             "as carp/Ring-v0."
         ),
+    )
+)
+# Version 1 (SPEC section 11): the advised vehicle carries out its driver's command with
+# the humans' own car-following (IDM whose desired speed is the command), so advising a
+# high speed no longer buys a short headway; everything else as version 0.
+register_scenario(
+    _REGISTRY["carp/Ring-v0"].replace(
+        id="carp/Ring-v1",
+        advised_following="idm",
+        description=(
+            "carp/Ring-v0 with the version-1 driver: the advised vehicle is an IDM vehicle "
+            "with the humans' parameters whose desired speed is its driver's command "
+            "(SPEC section 11), so it keeps a human's headway whatever it is advised."
+        ),
+        protocol_id="carp/Ring-v1/leaderboard",
+    )
+)
+register_scenario(
+    _REGISTRY["carp/Ring22-v0"].replace(
+        id="carp/Ring22-v1",
+        advised_following="idm",
+        description=("carp/Ring22-v0 (Sugiyama's 22 vehicles on 230 m) with the version-1 "
+                     "driver of carp/Ring-v1."),
     )
 )
 register_scenario(

@@ -37,12 +37,20 @@ __all__ = [
     "TraitDistribution",
     "SimulatedDriver",
     "DRIVER_OBS_DIM",
+    "OFFSET_ORDER_MPS",
+    "stratified_traits",
 ]
 
 REACTION_TIMES_S: tuple[float, ...] = (2.0, 3.0, 4.0, 5.0, 6.0)
 OFFSETS_MPS: tuple[float, ...] = (-7.5, -5.0, -2.5, 0.0, 2.5, 5.0, 7.5)
 INSTRUCTION_NOISE_STD_MPS: float = 1.0
 DRIVER_OBS_DIM = 5
+#: Order in which episode ``i`` of a stratified episode list (a board's, a development
+#: protocol's) cycles through the offsets (``i % 7``): symmetric pairs first, so a count
+#: of episodes that is not a multiple of 7 keeps the mean offset at 0 whenever the
+#: remainder is even.
+OFFSET_ORDER_MPS: tuple[float, ...] = (-7.5, 7.5, -5.0, 5.0, -2.5, 2.5, 0.0)
+assert sorted(OFFSET_ORDER_MPS) == sorted(OFFSETS_MPS)
 
 #: Steps of noise drawn at once per driver; only speeds things up, never changes values.
 _NOISE_BLOCK = 256
@@ -131,6 +139,16 @@ class TraitDistribution:
 
 
 DEFAULT_TRAITS = TraitDistribution()
+
+
+def stratified_traits(n: int, reaction_times_s: Sequence[float] = REACTION_TIMES_S,
+                      offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS) -> list[DriverTraits]:
+    """The traits of a stratified episode list: episode ``i`` has reaction time
+    ``reaction_times_s[i % 5]`` and offset ``offset_order_mps[i % 7]`` (5 and 7 are
+    coprime, so every 35 consecutive episodes hold each pair once)."""
+    return [DriverTraits(reaction_time_s=float(reaction_times_s[i % len(reaction_times_s)]),
+                         offset_mps=float(offset_order_mps[i % len(offset_order_mps)]))
+            for i in range(int(n))]
 
 
 class SimulatedDriver:

@@ -56,7 +56,7 @@ from importlib import resources
 from pathlib import Path
 from typing import Sequence
 
-from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
+from carp_bench.behaviour.driver import OFFSET_ORDER_MPS, REACTION_TIMES_S, DriverTraits
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 from carp_bench.validation import positive_int
@@ -66,11 +66,6 @@ __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "strat
            "scenario_protocols", "known_protocols", "board_of", "board_protocols"]
 
 PROTOCOL_FORMAT = "carp-bench-protocol/1"
-#: Order in which episode ``i`` cycles through the offsets (``i % 7``): symmetric pairs
-#: first, so a count of episodes that is not a multiple of 7 keeps the mean offset at 0
-#: whenever the remainder is even.
-OFFSET_ORDER_MPS: tuple[float, ...] = (-7.5, 7.5, -5.0, 5.0, -2.5, 2.5, 0.0)
-assert sorted(OFFSET_ORDER_MPS) == sorted(OFFSETS_MPS)
 
 
 @dataclass(frozen=True)
