@@ -119,7 +119,7 @@ def test_the_compiled_execution_is_the_numpy_model_on_every_road(road):
         assert (states[-1]["lane_changes"] > states[1]["lane_changes"]).any()
 
 
-@pytest.mark.parametrize("road", ["carp/Ring-v0", "carp/Merge-v0"])
+@pytest.mark.parametrize("road", ["carp/Ring-v0", "carp/Ring-v1", "carp/Merge-v0"])
 def test_per_step_commands_records_and_history_conform(road):
     # the PettingZoo view's path (one step per call, commands given, some rings only),
     # with the trajectories recorded and the advisors' history kept

@@ -100,7 +100,7 @@ def test_protocol_lookup_goes_through_the_scenario(registries, tmp_path):
     with pytest.raises(ValueError, match="is for scenario 'carp/Ring-v0', but scenario "
                                          "'toy/SmallRing-v0' names it"):
         get_protocol(TOY_ID)
-    assert protocol_ids() == ["carp/Highway-v0", "carp/Merge-v0", "carp/Ring-v0",
+    assert protocol_ids() == ["carp/Highway-v0", "carp/Merge-v0", "carp/Ring-v0", "carp/Ring-v1",
                               "carp/RingTwoLane-v0"]  # not the toy that names Ring-v0's
     assert get_scenario("carp/Ring22-v0").protocol_id is None
     with pytest.raises(ValueError, match="names no protocol"):

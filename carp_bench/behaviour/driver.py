@@ -9,8 +9,12 @@ A driver has three traits, fixed for an episode:
 * intentional offset ``m`` [m/s] in {-7.5, -5, -2.5, 0, 2.5, 5, 7.5}.
 
 Commanded speed ``a_driver(t) = advice(t - sigma) + m + k``, clipped to ``[0, v_max]``.
-The command then goes through the safety rule (:mod:`carp_bench.behaviour.safety`), which
-the environment applies to every driver, simulated or not.
+The vehicle carries the command out by the scenario's rule
+(:mod:`carp_bench.behaviour.safety`), which the environment applies to every driver,
+simulated or not. Driving as a human before advice reaches it, the driver commands, on
+version 0 (``advised_following="track"``), the speed an IDM human would drive next; on
+version 1 (``"idm"``, where the command is the desired speed of the vehicle's IDM), the
+humans' desired speed, so the vehicle then drives exactly as a human.
 
 The driver observes ``(v_ego / v_max, v_leader / v_max, h_leader / h_max, advice / v_max,
 advice_active)``: advice in force as of the previous step (``advice_active`` is 0 when
@@ -249,7 +253,10 @@ class SimulatedDriver:
         self._t[pick] += 1
         following = delayed + self.offset_mps[pick] + self.noise_std_mps[pick] * z[:, 0]
         waiting = np.isnan(delayed)  # no advice has reached these drivers yet
-        if waiting.any():  # only then is the human speed needed (the same numbers either way)
+        if waiting.any() and sc.advised_following == "idm":
+            # version 1: the command is a desired speed; a human's is the humans' own
+            following = np.where(waiting, sc.idm.desired_speed_mps, following)
+        elif waiting.any():  # only then is the human speed needed (the same numbers)
             speed = obs[:, 0] * sc.v_max_mps
             leader = obs[:, 1] * sc.v_max_mps
             gap = obs[:, 2] * sc.h_max_m

@@ -20,8 +20,11 @@ __all__ = ["idm_acceleration", "idm_next_speed"]
 _MIN_GAP_FOR_IDM_M = 1e-3
 
 
-def idm_acceleration(speed_mps, leader_speed_mps, gap_m, params: IDMParams) -> np.ndarray:
-    """IDM acceleration [m/s^2] of a follower with speed ``speed_mps`` behind a leader."""
+def idm_acceleration(speed_mps, leader_speed_mps, gap_m, params: IDMParams,
+                     desired_speed_mps=None) -> np.ndarray:
+    """IDM acceleration [m/s^2] of a follower with speed ``speed_mps`` behind a leader;
+    ``desired_speed_mps`` (an array or a number > 0) replaces ``params``' desired speed
+    (version 1's advised vehicle: its driver's command)."""
     v = np.asarray(speed_mps, dtype=float)
     dv = v - leader_speed_mps
     desired_gap = params.min_gap_m + np.maximum(
@@ -31,7 +34,7 @@ def idm_acceleration(speed_mps, leader_speed_mps, gap_m, params: IDMParams) -> n
         + v * dv / (2.0 * math.sqrt(params.max_accel_mps2 * params.comfort_decel_mps2)),
     )
     gap = np.maximum(gap_m, _MIN_GAP_FOR_IDM_M)
-    ratio = v / params.desired_speed_mps
+    ratio = v / (params.desired_speed_mps if desired_speed_mps is None else desired_speed_mps)
     if params.exponent == 4.0:  # the usual exponent: two multiplications, not a power
         ratio = ratio * ratio
         free = ratio * ratio

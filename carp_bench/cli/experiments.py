@@ -17,12 +17,16 @@ __all__ = ["COMMANDS"]
 def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
-    p.add_argument("table", choices=["table1", "per-offset", "transfer", "targets"],
+    from carp_bench.experiments.reproduce import TABLES
+
+    p.add_argument("table", choices=list(TABLES),
                    help="table1: score every baseline; per-offset: CF per driver offset from "
                         "the leaderboard's results, beside the paper's per-intent table; "
                         "transfer: every policy on every road, from the scenarios' boards; "
                         "targets: do the learned baselines beat the rules with the same "
-                        "information, from the carp/Ring-v0 board")
+                        "information, from the carp/Ring-v0 board; version1: does advising a "
+                        "high speed beat no advice (version 0) or not (version 1), paired, "
+                        "with the headways")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
                    help="per-offset, transfer, targets: where the results are")
     p.add_argument("--from-scratch", action="store_true",

@@ -541,11 +541,13 @@ class RingCore:
             every = active.all()
         sc, w = self.scenario, self.world
         v, lead, gaps = w.speeds_mps, w.leader_speeds_mps, w.gaps_m
-        next_v = idm_next_speed(v, lead, gaps, sc.idm, sc.step_s,
-                                sc.accel_noise_std_mps2 * self._human_noise(active))
+        noise = sc.accel_noise_std_mps2 * self._human_noise(active)
+        next_v = idm_next_speed(v, lead, gaps, sc.idm, sc.step_s, noise)
         if ego_commands is not None:
+            # version 1's advised vehicle takes the humans' draw at its place (version 0's
+            # rule has no noise: the draw is made and not used, as before)
             ego_next = advised_next_speed(ego_commands, self._ego(v), self._ego(lead),
-                                          self._ego(gaps), sc)
+                                          self._ego(gaps), sc, self._ego(noise))
             next_v[self._rows, self.ego_idx] = ego_next
         w.step(next_v, None if every else active)
 

@@ -11,18 +11,18 @@ agents), with the trajectories and the advisors' history recorded here when the 
 records them. Within one call, for each ring and step, it does what the numpy execution
 does with a dozen array calls, term by term:
 
-==============================  ===========================================  ==============
+==============================  ===========================================  ========================================
 term                            numpy execution                              here
-==============================  ===========================================  ==============
+==============================  ===========================================  ========================================
 simulated driver                ``behaviour.driver.SimulatedDriver.act``     ``_driver_command``
 IDM + noise (humans)            ``behaviour.idm.idm_next_speed``             ``_idm_next``
-safety rule (advised vehicles)  ``behaviour.safety.advised_next_speed``      ``_advised_next``
+advised vehicles (v0, v1)       ``behaviour.safety.advised_next_speed``      ``_advised_next``, ``_advised_next_idm``
 Euler update, gaps, collisions  ``world.numpy_world.NumpyRingWorld.step``    ``_hold_kernel``
 leaders, merge lane, MOBIL      ``behaviour.lanes``                          ``_change_lanes``
 running sums                    ``scoring.accumulator.EpisodeAccumulator``   ``_hold_kernel``
 reward terms                    ``envs.core.RingCore.step``                  ``_hold_kernel``
 history, recorded trajectories  ``envs.core.RingCore._log_history/_record``  ``_hold_kernel``
-==============================  ===========================================  ==============
+==============================  ===========================================  ========================================
 
 Every elementwise operation is the numpy execution's, in the same order, so positions,
 speeds, lanes, lane changes, the speed log, the history and the recorded trajectories
@@ -65,7 +65,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from carp_bench.behaviour.idm import _MIN_GAP_FOR_IDM_M
-from carp_bench.behaviour.safety import HARD_MIN_GAP_M
+from carp_bench.behaviour.safety import HARD_MIN_GAP_M, MIN_DESIRED_SPEED_MPS
 from carp_bench.validation import positive_int
 from carp_bench.behaviour.lanes import decision_period_steps
 
@@ -92,7 +92,7 @@ KernelParams = namedtuple("KernelParams", [
     "ring_length_m", "vehicle_length_m", "step_s", "accel_noise_std_mps2", "v_max_mps",
     "inv_v_max", "inv_h_max", "h_max_m", "ego_decel_dt", "ego_accel_dt", "neg_b_tau",
     "b_tau_sq", "two_b", "safety_margin_m", "hard_gap_m", "w_speed", "neg_w_headway_over_n",
-    "w_action", "reward_rp", "horizon_steps",
+    "w_action", "reward_rp", "horizon_steps", "idm_following", "min_desired_speed",
     # roads of several lanes (the lanes section below)
     "num_lanes", "merge", "merge_start", "merge_end", "ramp_on", "politeness",
     "min_accel_gain", "max_braking_imposed", "min_lane_speed", "period"])
@@ -145,6 +145,7 @@ def kernel_params(scenario, weights, reward: str) -> tuple:
         hard_gap_m=HARD_MIN_GAP_M, w_speed=weights.speed,
         neg_w_headway_over_n=-weights.headway / sc.num_vehicles, w_action=weights.action,
         reward_rp=reward == "rp", horizon_steps=sc.horizon_steps,
+        idm_following=sc.advised_following == "idm", min_desired_speed=MIN_DESIRED_SPEED_MPS,
         num_lanes=sc.num_lanes, merge=merge,
         merge_start=float(sc.merge_lane_m[0]) if merge else 0.0,
         merge_end=float(sc.merge_lane_m[1]) if merge else 0.0,
@@ -216,6 +217,11 @@ def _ring_mod(d, L):
 def _idm_accel(v, lead, gap, p, quartic):
     # carp_bench.behaviour.idm.idm_acceleration, term by term in numpy's order.
     # p: v0, T, a, s0, exponent, two_sqrt_ab, dt, min_gap (IDMConsts); quartic: exponent 4
+    return _idm_accel_to(v, lead, gap, p, p.v0, quartic)
+
+
+def _idm_accel_to(v, lead, gap, p, v0, quartic):
+    # _idm_accel with the desired speed v0 (idm_acceleration's desired_speed_mps)
     dv = v - lead
     extra = v * p.T + (v * dv) / p.two_sqrt_ab
     if extra < 0.0:
@@ -223,7 +229,7 @@ def _idm_accel(v, lead, gap, p, quartic):
     desired = p.s0 + extra
     if gap < p.min_gap:
         gap = p.min_gap
-    ratio = v / p.v0
+    ratio = v / v0
     if quartic:  # the usual exponent, 4: two multiplications, as the numpy path
         r2 = ratio * ratio
         free = r2 * r2
@@ -620,6 +626,22 @@ def _advised_next(command, v, lead_v, gap, p):
     return tracked if tracked < safe else safe
 
 
+def _advised_next_idm(command, v, lead_v, gap, p, pi, noise, quartic):
+    # carp_bench.behaviour.safety.advised_next_speed on version 1 ("idm"): an IDM vehicle
+    # whose desired speed is the command, braking at most at b, never above the hard bound
+    lo = v - p.ego_decel_dt
+    if lo < 0.0:
+        lo = 0.0
+    v0 = command if command > p.min_desired_speed or command != command else p.min_desired_speed
+    moved = v + (_idm_accel_to(v, lead_v, gap, pi, v0, quartic) + noise) * p.step_s
+    if moved < lo:  # np.maximum: NaN kept
+        moved = lo
+    bound = (gap - p.hard_gap_m) / p.step_s  # the hard bound
+    if bound < moved or bound != bound:  # np.minimum: NaN kept
+        moved = bound
+    return moved if moved > 0.0 or moved != moved else 0.0
+
+
 def _driver_command(di, e_v, lead_v, gap, a_seen, drv, ctl, p, pi):
     # carp_bench.behaviour.driver.SimulatedDriver.act for driver di, from the float32
     # observation the PettingZoo view would hand out
@@ -640,7 +662,9 @@ def _driver_command(di, e_v, lead_v, gap, a_seen, drv, ctl, p, pi):
     z0 = drv.block[di, tt % WD, 0]
     z1 = drv.block[di, tt % WD, 1]
     drv.t[di] = tt + 1
-    if delayed != delayed:  # no advice has reached the driver: it drives as a human
+    if delayed != delayed and p.idm_following:  # version 1: a human's desired speed
+        c = pi.v0
+    elif delayed != delayed:  # no advice has reached the driver: it drives as a human
         c = _idm_next(o0 * p.v_max_mps, o1 * p.v_max_mps, o2 * p.h_max_m, pi,
                       p.accel_noise_std_mps2 * z1, pi.exponent == 4.0)
     else:
@@ -729,11 +753,15 @@ def _hold_kernel(b0, b1, w, ep, ctl, drv, acc, hold, rec, p, pi, warmup, externa
                 nv[N - 1] = _idm_next(v[b, N - 1], v[b, 0], g[N - 1], pi,
                                       astd * ctl.block[b, nj, N - 1], quartic)
             ctl.t[b] += 1
-            # 3. advised vehicles: the safety rule's speed toward the command
+            # 3. advised vehicles: the command carried out by the scenario's rule
             for j in range(0 if warmup else k):
                 e = ep.ego_idx[b, j]
                 lv = s.lead_v[e] if s is not None else v[b, e + 1 if e + 1 < N else 0]
-                nv[e] = _advised_next(cmd[j], v[b, e], lv, g[e], p)
+                if p.idm_following:
+                    nv[e] = _advised_next_idm(cmd[j], v[b, e], lv, g[e], p, pi,
+                                              astd * ctl.block[b, nj, e], quartic)
+                else:
+                    nv[e] = _advised_next(cmd[j], v[b, e], lv, g[e], p)
             # 4. the update, the new gaps (on several lanes after the lane changes), the
             # sums: on one lane in one pass (vehicle i's move gives vehicle i - 1's gap)
             hit = False
@@ -859,12 +887,13 @@ _COMPILED = None
 #: numba's cache of ``_hold_kernel`` holds their compiled code too and is invalidated by
 #: a change of this file only (``tests/test_conformance.py`` checks that nothing the
 #: kernel calls is defined elsewhere).
-_CALLEES = ("_npmod", "_ring_mod", "_idm_accel", "_gains_finite", "_after", "_lane_leaders",
+_CALLEES = ("_npmod", "_ring_mod", "_idm_accel_to", "_idm_accel", "_gains_finite", "_after", "_lane_leaders",
             "_scan_lane", "_nearest", "_lane_gaps", "_leaders", "_undo_overlaps", "_mobil",
             "_take_the_ramp", "_set_lanes", "_change_lanes", "_wrap_position", "_clip",
-            "_idm_next", "_advised_next", "_driver_command", "_record_state")
+            "_idm_next", "_advised_next", "_advised_next_idm", "_driver_command",
+            "_record_state")
 #: Compiled with IEEE division (see :func:`_kernel`).
-_IEEE = ("_idm_accel", "_idm_next")
+_IEEE = ("_idm_accel_to", "_idm_accel", "_idm_next", "_advised_next_idm")
 
 
 def _kernel():

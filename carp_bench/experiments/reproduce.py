@@ -24,10 +24,10 @@ from typing import Sequence
 from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
 __all__ = ["TABLES", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
-           "transfer_report", "targets_report", "from_scratch_report"]
+           "transfer_report", "targets_report", "from_scratch_report", "version1_report"]
 
 #: The tables :func:`reproduce` knows, as ``carp-bench reproduce`` names them.
-TABLES = ("table1", "per-offset", "transfer", "targets")
+TABLES = ("table1", "per-offset", "transfer", "targets", "version1")
 
 
 @dataclass(frozen=True)
@@ -96,6 +96,22 @@ def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence
             "board's episodes (disjoint from training and selection):\n\n" + table
             + f"\n\n{sum(r['holds'] for r in rows)} of {len(rows)} targets hold")
     return Reproduction("targets", text, rows, _write(markdown_path, table + "\n"))
+
+
+def version1_report(episodes: int = 60, hold_steps: int = 50,
+                    scenarios: Sequence[str] = ("carp/Ring-v0", "carp/Ring-v1"),
+                    speeds: Sequence[float] = (35.0, 20.0)) -> Reproduction:
+    """Can the score be bought by advising a high speed? Constant advice against ``idm``,
+    paired, with the advised vehicle's and the humans' median time headways, on each
+    scenario's development episodes (:func:`~carp_bench.experiments.version1.buy_the_score`).
+    ``data``: one result per scenario."""
+    from carp_bench.experiments.version1 import buy_the_score, format_buy_the_score
+
+    data = [buy_the_score(sc, speeds, hold_steps, episodes) for sc in scenarios]
+    text = (f"Constant advice against no advice (idm), paired over {episodes} development "
+            f"episodes at δ = {hold_steps} (stream 'search'); headways are medians over the "
+            "horizon's steps above 1 m/s:\n\n" + format_buy_the_score(data))
+    return Reproduction("version1", text, data)
 
 
 def per_offset_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
@@ -226,7 +242,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
       (needed) with ``budget``, ``executor``, ``workers``, ``address`` and ``ship``
       (``episodes`` other than 100 overrides the budget's scored episodes);
     * ``per-offset``, ``transfer``, ``targets``: from the results under ``leaderboard_dir``
-      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`).
+      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`);
+    * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``).
 
     ``json_path`` and ``markdown_path`` are written where the table has them.
     """
@@ -242,6 +259,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
         return transfer_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":
         return targets_report(leaderboard_dir, holds, markdown_path)
+    if table == "version1":
+        return version1_report(episodes, holds[0])
     if table == "per-offset":
         return per_offset_report(leaderboard_dir, holds, policies, markdown_path)
     return reproduce_table1_report(episodes, seed, holds, policies, json_path=json_path,
