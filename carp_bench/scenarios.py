@@ -377,6 +377,10 @@ register_scenario(
     _REGISTRY["carp/Ring-v0"].replace(
         id="carp/Ring-v1",
         advised_following="idm",
+        # OSL sweep on the development protocol (stream "sweep", 40 episodes, offset-0
+        # drivers, δ = 50): all-vehicle mean speed 6.88 m/s at 7.75 m/s, paired -0.06 at
+        # 7.5 and -0.15 at 8.0 (idm: 6.28 from 10 m/s up)
+        osl_speed_mps=7.75,
         description=(
             "carp/Ring-v0 with the version-1 driver: the advised vehicle is an IDM vehicle "
             "with the humans' parameters whose desired speed is its driver's command "
