@@ -42,6 +42,7 @@ __all__ = [
     "scenario_ids",
     "USAGE_FIELDS",
     "ADVISED_FOLLOWING",
+    "DEFAULT_SCENARIO",
 ]
 
 #: Fields of :class:`Scenario` that only matter on a road of more than one lane; left out of
@@ -52,6 +53,9 @@ LANE_FIELDS: tuple[str, ...] = ("num_lanes", "lane_change", "merge_lane_m", "ram
 #: Fields of :class:`Scenario` that describe how the benchmark uses a scenario (its OSL
 #: baseline, its leaderboard), not the simulated world; not part of a protocol's hash.
 USAGE_FIELDS: tuple[str, ...] = ("osl_speed_mps", "best_constant_mps", "protocol_id")
+#: The scenario every command, function and example uses unless told otherwise: version 1
+#: of the paper's ring (SPEC section 11; ``carp/Ring-v0`` is the paper-fidelity version).
+DEFAULT_SCENARIO = "carp/Ring-v1"
 #: How an advised vehicle carries out its driver's command (:attr:`Scenario.advised_following`).
 ADVISED_FOLLOWING: tuple[str, ...] = ("track", "idm")
 

@@ -8,6 +8,7 @@ import textwrap
 from dataclasses import dataclass
 from typing import Callable
 
+from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.tables import format_table
 from carp_bench.world import DEFAULT_BACKEND
 
@@ -119,7 +120,7 @@ def _executor(text: str) -> str:
     return text
 
 
-def add_scenario(p: argparse.ArgumentParser, default: str = "carp/Ring-v0",
+def add_scenario(p: argparse.ArgumentParser, default: str = DEFAULT_SCENARIO,
                  help: str = "registered scenario id (see `carp-bench list`)",
                  many: bool = False) -> None:
     """``--scenario``: a registered scenario id (one, or ``many``: a list, ``default``

@@ -51,7 +51,7 @@ from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           with_traits)
 from carp_bench.envs.placement import advised_indices, initial_queue, validate_placement
 from carp_bench.envs.seeding import episode_streams
-from carp_bench.scenarios import Scenario, get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 from carp_bench.scoring.accumulator import EpisodeAccumulator
 from carp_bench.validation import positive_int
 from carp_bench.world import DEFAULT_BACKEND, RingSimulation, backend_class, make_world
@@ -135,7 +135,7 @@ class RingCore:
     horizon_steps`` draws a whole episode's at its reset.
     """
 
-    def __init__(self, scenario: str | Scenario = "carp/Ring-v0", *, batch_size: int = 1,
+    def __init__(self, scenario: str | Scenario = DEFAULT_SCENARIO, *, batch_size: int = 1,
                  num_advised: int = 1, hold_steps: int = 50, reward: str = "pc",
                  placement: str = "even", backend: str = DEFAULT_BACKEND,
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,

@@ -46,6 +46,7 @@ from typing import Callable, Sequence
 
 from carp_bench.leaderboard.protocol import Protocol
 from carp_bench.leaderboard.submission import Submission
+from carp_bench.scenarios import DEFAULT_SCENARIO
 
 __all__ = ["DEFAULT_LEADERBOARD_DIR", "TRIAL_DIR", "BoardJob", "SubmitOutcome", "SubmitReport",
            "builtin_submission_dir", "builtin_manifest", "trained_manifest", "up_to_date",
@@ -241,7 +242,7 @@ class SubmitReport:
 
 
 def plan_submissions(paths: Sequence[str | Path] = (), builtin: Sequence[str] = (), *,
-                     scenario: str = "carp/Ring-v0", protocol: str | None = None,
+                     scenario: str = DEFAULT_SCENARIO, protocol: str | None = None,
                      leaderboard_dir: str | Path = DEFAULT_LEADERBOARD_DIR,
                      out: str | Path | None = None, episodes: int | None = None,
                      hold_steps: Sequence[int] | None = None,
@@ -326,7 +327,7 @@ def score_job(job: BoardJob, *, only_missing: bool = False, resume: bool = True,
 
 
 def submit(paths: Sequence[str | Path] = (), builtin: Sequence[str] = (), *,
-           scenario: str = "carp/Ring-v0", protocol: str | None = None,
+           scenario: str = DEFAULT_SCENARIO, protocol: str | None = None,
            leaderboard_dir: str | Path = DEFAULT_LEADERBOARD_DIR, out: str | Path | None = None,
            episodes: int | None = None, hold_steps: Sequence[int] | None = None,
            step_budget_s: float | None = None, replace: bool = False,

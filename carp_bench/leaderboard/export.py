@@ -26,7 +26,7 @@ import numpy as np
 
 from carp_bench.leaderboard.submission import write_manifest
 from carp_bench.mlp import MLP, mlp_from_sb3, mlp_to_onnx, save_mlp
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 
 __all__ = ["sb3_policy_to_mlp", "export_sb3", "load_sb3"]
 
@@ -68,7 +68,7 @@ def sb3_policy_to_mlp(model, max_advice_mps: float) -> MLP:
 
 
 def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, authors: Sequence[str],
-               contact: str, scenario: str = "carp/Ring-v0",
+               contact: str, scenario: str = DEFAULT_SCENARIO,
                hold_steps: Sequence[int] | None = None,
                fmt: str = "onnx", algo: str | None = None, observe_traits: bool = False,
                description: str = "") -> Path:
