@@ -15,9 +15,12 @@ worker process call it, and so should a script that makes built-in policies by n
 * ``oracle-offset`` and ``adaptive-offset``: the reference advisors of SPEC section 10
   (constant advice ``v* - m`` from the true offset; the same from an estimate of it).
 
-The learned ones are shipped inside the package under ``carp_bench/_baselines/<name>/
-d<hold_steps>/`` (``policy.safetensors`` + ``config.json``), so a pip-installed user can
-score them by name. Inference is plain numpy: no torch needed to evaluate. The policies'
+The learned ones are shipped inside the package, per scenario they were trained on
+(:data:`SHIPPED_SCENARIOS`): ``carp_bench/_baselines/<name>/d<hold_steps>/`` for
+``carp/Ring-v0`` and ``carp_bench/_baselines/<Name-vN>/<name>/d<hold_steps>/`` for another
+(``Ring-v1/``), each ``policy.safetensors`` + ``config.json``, so a pip-installed user can
+score them by name. On a scenario with its own shipped weights a name means those; on
+another, ``weights_of=`` names the scenario whose weights to score there (a transfer). Inference is plain numpy: no torch needed to evaluate. The policies'
 weights are safetensors files (no pickles) in the one MLP format of :mod:`carp_bench.mlp`,
 the leaderboard's safetensors kind: a PCP's has ``output="argmax"`` over its speed levels
 (it is a valid leaderboard submission by itself), a residual's ``output="logits"`` over
@@ -46,6 +49,7 @@ __all__ = [
     "ResidualAdvisor", "FollowerStopper", "PISaturation", "residual_offsets",
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
+    "SHIPPED_SCENARIOS", "shipped_root",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies", "pcp_speeds",
     "OracleOffset", "AdaptiveOffset", "load_trained", "offset_indices", "residual_indices",
     "PCP_NAMES", "RESIDUAL_BASE",
@@ -60,7 +64,10 @@ PCP_NAMES = ("pcp", "pcp-osl")
 #: gives a constant advice of 17-33 m/s, and a residual of at most 10 m/s below it cannot
 #: reach the advice the drivers need (README, "Why the residuals sit on pcp-osl").
 RESIDUAL_BASE = "pcp-osl"
+#: The scenario the first shipped weights were trained on (the paper's ring).
 SHIPPED_SCENARIO = "carp/Ring-v0"
+#: Every scenario with shipped weights (each under its own folder, :func:`baseline_dir`).
+SHIPPED_SCENARIOS = ("carp/Ring-v0", "carp/Ring-v1")
 RESIDUAL_VARIANTS = ("rp", "ta-rp", "perp")
 #: The two DTI models PeRP observes, in the order their latents are appended.
 DTI_TRAITS = ("reaction", "offset")
@@ -487,10 +494,19 @@ class AdaptiveOffset(Advisor):
 
 
 # ---------------------------------------------------------------------------- shipped
-def baseline_dir(name: str, hold_steps: int) -> Path:
-    """Folder of a shipped baseline inside the installed package."""
-    root = resources.files("carp_bench") / "_baselines" / name / f"d{int(hold_steps)}"
-    return Path(str(root))
+def shipped_root(scenario: str = SHIPPED_SCENARIO) -> Path:
+    """The folder of the weights shipped for ``scenario`` (one of
+    :data:`SHIPPED_SCENARIOS`) inside the installed package."""
+    if scenario not in SHIPPED_SCENARIOS:
+        raise ValueError(f"scenario={scenario!r} has no shipped weights; allowed: "
+                         f"{list(SHIPPED_SCENARIOS)}")
+    root = Path(str(resources.files("carp_bench") / "_baselines"))
+    return root if scenario == SHIPPED_SCENARIO else root / scenario.split("/", 1)[1]
+
+
+def baseline_dir(name: str, hold_steps: int, scenario: str = SHIPPED_SCENARIO) -> Path:
+    """Folder of a shipped baseline inside the installed package (trained on ``scenario``)."""
+    return shipped_root(scenario) / name / f"d{int(hold_steps)}"
 
 
 def _weights_of_dir(path: Path) -> tuple[Path, dict]:
@@ -501,23 +517,36 @@ def _weights_of_dir(path: Path) -> tuple[Path, dict]:
     return weights, json.loads((path / "config.json").read_text())
 
 
-def load_dti(trait: str, hold_steps: int, path: str | Path | None = None) -> LSTMEncoder:
-    """A DTI encoder (``trait`` in reaction, offset): shipped, or from ``path``."""
-    folder = Path(path) if path is not None else baseline_dir(f"dti-{trait}", hold_steps)
+def load_dti(trait: str, hold_steps: int, path: str | Path | None = None,
+             scenario: str = SHIPPED_SCENARIO) -> LSTMEncoder:
+    """A DTI encoder (``trait`` in reaction, offset): shipped (for ``scenario``), or from
+    ``path``."""
+    folder = (Path(path) if path is not None
+              else baseline_dir(f"dti-{trait}", hold_steps, scenario))
     return LSTMEncoder(load_safetensors(_weights_of_dir(folder)[0])[0])
 
 
-def _check_weights_of(name: str, scenario: Scenario, weights_of) -> None:
-    """The shipped weights were trained on :data:`SHIPPED_SCENARIO`; on another scenario
-    they are used only when asked for by ``weights_of=SHIPPED_SCENARIO`` (a transfer)."""
-    if weights_of not in (None, SHIPPED_SCENARIO):
-        raise ValueError(f"weights_of={weights_of!r} is invalid; allowed: None or "
-                         f"{SHIPPED_SCENARIO!r} (the scenario the shipped weights were trained on)")
-    if scenario.id != SHIPPED_SCENARIO and weights_of is None:
-        raise ValueError(f"shipped {name} weights exist for {SHIPPED_SCENARIO} only; pass "
-                         f"path= to weights trained on {scenario.id}, or "
-                         f"weights_of={SHIPPED_SCENARIO!r} to score the ring's weights on "
-                         f"{scenario.id} (a transfer)")
+def shipped_for(name: str, hold_steps: int | None = None) -> list[str]:
+    """The scenarios with shipped weights of ``name`` (at ``hold_steps``, if given)."""
+    return [sc for sc in SHIPPED_SCENARIOS
+            if (shipped_root(sc) / name).is_dir()
+            and (hold_steps is None or (shipped_root(sc) / name / f"d{int(hold_steps)}").is_dir())]
+
+
+def _check_weights_of(name: str, scenario: Scenario, weights_of) -> str:
+    """The scenario whose shipped weights of ``name`` to use on ``scenario``: its own where
+    they ship; another's only when asked for by ``weights_of`` (a transfer)."""
+    shipped = shipped_for(name)
+    if weights_of is not None:
+        if weights_of not in shipped:
+            raise ValueError(f"weights_of={weights_of!r} is invalid; allowed: None or one of "
+                             f"{shipped} (the scenarios shipped {name} weights were trained on)")
+        return weights_of
+    if scenario.id not in shipped:
+        raise ValueError(f"shipped {name} weights exist for {shipped} only; pass path= to "
+                         f"weights trained on {scenario.id}, or weights_of= one of {shipped} "
+                         f"to score those weights on {scenario.id} (a transfer)")
+    return scenario.id
 
 
 def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED_SCENARIO,
@@ -525,14 +554,16 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     """The learned baseline ``name`` for ``hold_steps``: shipped, or from a folder ``path``
     holding ``policy.safetensors`` and ``config.json`` (what training writes).
 
-    The shipped weights on a scenario other than ``carp/Ring-v0`` need
-    ``weights_of="carp/Ring-v0"``: the same weights, observing through that scenario's own
-    normalisers (``h_max_m``, ``v_max_mps``), as the README's transfer table scores them.
+    The shipped weights are those trained on ``scenario`` (:data:`SHIPPED_SCENARIOS`); on
+    a scenario without its own, ``weights_of="carp/Ring-v0"`` (or another shipped
+    scenario) scores those weights there, observing through the scenario's own
+    normalisers (``h_max_m``, ``v_max_mps``), as the transfer table scores them.
     """
     scenario = get_scenario(scenario)
+    trained_on = SHIPPED_SCENARIO
     if path is None:
-        _check_weights_of(name, scenario, weights_of)
-    folder = Path(path) if path is not None else baseline_dir(name, hold_steps)
+        trained_on = _check_weights_of(name, scenario, weights_of)
+    folder = Path(path) if path is not None else baseline_dir(name, hold_steps, trained_on)
     weights, config = _weights_of_dir(folder)
     net = load_mlp(weights)
     if name in PCP_NAMES or config.get("kind") == "pcp":
@@ -541,13 +572,14 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
             advisor.name = name
         return advisor
     base_path = config.get("base_path")
-    base_dir = (folder / base_path) if base_path else baseline_dir(RESIDUAL_BASE, hold_steps)
+    base_dir = ((folder / base_path) if base_path
+                else baseline_dir(RESIDUAL_BASE, hold_steps, trained_on))
     base = load_mlp(_weights_of_dir(base_dir.resolve())[0])
     dti = []
     if config["variant"] == "perp":
         dti_paths = config.get("dti_paths") or {}
         dti = [load_dti(t, hold_steps, (folder / dti_paths[t]).resolve() if t in dti_paths
-                        else None) for t in DTI_TRAITS]
+                        else None, trained_on) for t in DTI_TRAITS]
     observer = ResidualObserver(base, scenario, config["variant"], dti,
                                 config.get("dti_window", 8))
     return ResidualAdvisor(net, observer, config.get("n_actions", 10),
@@ -640,9 +672,10 @@ SHARED_ADVISOR_NAME = "shared-p10"
 
 
 def _shared_policy(scenario, hold_steps, path=None, weights_of=None, **_):
+    trained_on = SHIPPED_SCENARIO
     if not path:
-        _check_weights_of("shared", get_scenario(scenario), weights_of)
-    folder = Path(path) if path else baseline_dir(SHARED_ADVISOR_NAME, hold_steps)
+        trained_on = _check_weights_of(SHARED_ADVISOR_NAME, get_scenario(scenario), weights_of)
+    folder = Path(path) if path else baseline_dir(SHARED_ADVISOR_NAME, hold_steps, trained_on)
     if not (folder / "policy.safetensors").is_file():
         raise ValueError(f"no shared advisor for hold_steps={hold_steps} at {folder}; train "
                          "one with `carp-bench train-shared --hold-steps ...`")

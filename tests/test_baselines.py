@@ -298,7 +298,7 @@ def test_evaluate_cli_scores_a_shipped_baseline(tmp_path, capsys):
     from carp_bench.policies import Advisor
 
     out = tmp_path / "pcp.json"
-    assert main(["evaluate", "pcp-osl", "--hold-steps", "50", "--episodes", "3", "--seed", "5",
+    assert main(["evaluate", "pcp-osl", "--scenario", "carp/Ring-v0", "--hold-steps", "50", "--episodes", "3", "--seed", "5",
                  "--json", str(out), "--no-progress"]) == 0
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())

@@ -88,7 +88,7 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
     fields of an existing manifest are kept. None (and a message) if it can be made for
     none. Raises ``ValueError`` for a name no policy is registered under.
     """
-    from carp_bench.baselines import LEARNED_BASELINES, SHIPPED_SCENARIO
+    from carp_bench.baselines import LEARNED_BASELINES, SHARED_ADVISOR_NAME, shipped_for
     from carp_bench.leaderboard.submission import write_manifest
     from carp_bench.policies import make_policy, policy_names
     from carp_bench.scenarios import get_scenario
@@ -96,9 +96,13 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
     if name not in policy_names():
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
     sc = get_scenario(scenario_id)
-    # the shipped learned baselines off their ring: its weights, scored as a transfer
-    transfer = sc.id != SHIPPED_SCENARIO and name in (*LEARNED_BASELINES, "shared")
-    options = {"weights_of": SHIPPED_SCENARIO} if transfer else {}
+    # a shipped learned baseline on a road it has no weights for: the first scenario's
+    # weights it has, scored as a transfer
+    folder = SHARED_ADVISOR_NAME if name == "shared" else name
+    shipped = shipped_for(folder) if name in (*LEARNED_BASELINES, "shared") else []
+    transfer = bool(shipped) and sc.id not in shipped
+    weights_of = shipped[0] if transfer else None
+    options = {"weights_of": weights_of} if transfer else {}
     holds, reasons, privileged, history = [], [], False, False
     for h in sc.hold_steps_allowed:
         try:
@@ -119,7 +123,7 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
         contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
         kind="builtin", policy={"name": name, **({"options": options} if options else {})},
         description=f"The built-in policy {name!r}" + (
-            f" with its {SHIPPED_SCENARIO} weights (a transfer)." if transfer else "."))
+            f" with its {weights_of} weights (a transfer)." if transfer else "."))
     if (fields.get("hold_steps") != holds or not path.exists()
             or bool(fields.get("observe_traits", False)) != privileged
             or bool(fields.get("observe_history", False)) != history):
