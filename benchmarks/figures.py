@@ -102,7 +102,7 @@ def main() -> None:
                        "carp/Ring-v0, no advice (idm): stop-and-go waves")
     speed_time_diagram(episode(osl), OUT / "speed_time_osl.png",
                        f"carp/Ring-v0, constant advice {osl} m/s (osl), offset-0 driver")
-    curve = osl_sweep("carp/Ring-v0", 50, list(np.arange(4.0, 14.01, 0.25)), 10, 0)
+    curve = osl_sweep("carp/Ring-v0", 50, list(np.arange(4.0, 14.01, 0.25)), 10)
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])
     plot_osl_curve(curve, best, OUT / "osl_sweep.png", "OSL sweep, carp/Ring-v0")
     roads()

@@ -18,6 +18,13 @@ either: stream ``name`` of scenario ``id`` is ``SeedSequence([root, STREAMS[name
 The root of scenario ``id`` is ``zlib.crc32(b"carp-bench/development/" + id)``
 (:func:`development_seed_root`): public, and the same on every machine.
 
+Training rings. A training run's rings are not a fixed list: ring ``i`` of run seed ``k``
+draws its episodes one after another from :func:`training_seeder`, a generator seeded
+``[root, STREAMS["training"], k, i]`` whose every draw is ``DEV_SEED_OFFSET + s`` with
+``s`` uniform in ``[0, 2**32)``. Streams that belong to one run (a DTI dataset of run
+seed ``k``) are ``SeedSequence([root, STREAMS[name], k])`` (``run=k`` of
+:func:`development_seeds`).
+
 Traits are stratified as on a board (:func:`~carp_bench.behaviour.driver.stratified_traits`),
 so a development score has the board's design.
 """
@@ -29,11 +36,13 @@ import zlib
 import numpy as np
 
 from carp_bench.behaviour.driver import DriverTraits, stratified_traits
+from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.validation import positive_int
 
 __all__ = ["DEV_SEED_OFFSET", "STREAMS", "development_seed_root", "development_seeds",
-           "development_episodes", "is_development_seed"]
+           "development_episodes", "is_development_seed", "DevelopmentSeeder",
+           "training_seeder"]
 
 #: Every development seed is at least this; every board seed is below it.
 DEV_SEED_OFFSET = 2**32
@@ -53,11 +62,22 @@ def _stream(stream: str) -> int:
     return STREAMS[stream]
 
 
-def development_seeds(scenario: str | Scenario, n: int, stream: str = "validation") -> list[int]:
+def _run(run: int | None) -> list[int]:
+    if run is None:
+        return []
+    if isinstance(run, bool) or not isinstance(run, (int, np.integer)) or run < 0:
+        raise ValueError(f"run={run!r} is invalid; allowed: an int >= 0 or None")
+    return [int(run)]
+
+
+def development_seeds(scenario: str | Scenario, n: int, stream: str = "validation", *,
+                      run: int | None = None) -> list[int]:
     """``n`` episode seeds of ``scenario``'s development protocol, stream ``stream``
-    (each in ``[DEV_SEED_OFFSET, 2 * DEV_SEED_OFFSET)``)."""
+    (each in ``[DEV_SEED_OFFSET, 2 * DEV_SEED_OFFSET)``). ``run`` (an int >= 0) gives
+    that run's own episodes of the stream, ``SeedSequence([root, stream, run])`` (a DTI
+    dataset of run seed ``run``); ``None``: the stream's shared list."""
     n = positive_int(n, "episodes")
-    ss = np.random.SeedSequence([development_seed_root(scenario), _stream(stream)])
+    ss = np.random.SeedSequence([development_seed_root(scenario), _stream(stream), *_run(run)])
     return [DEV_SEED_OFFSET + int(s) for s in ss.generate_state(n)]
 
 
@@ -71,3 +91,30 @@ def development_episodes(scenario: str | Scenario, n: int, stream: str = "valida
 def is_development_seed(seed: int) -> bool:
     """Whether ``seed`` lies in the development (and training) range."""
     return DEV_SEED_OFFSET <= int(seed) < 2 * DEV_SEED_OFFSET
+
+
+class DevelopmentSeeder(EpisodeSeeder):
+    """An :class:`~carp_bench.envs.seeding.EpisodeSeeder` whose unseeded draws are
+    development seeds: ``DEV_SEED_OFFSET + s``, ``s`` uniform in ``[0, 2**32)``. An
+    explicit seed is used as it is (and reseeds the generator), as by any seeder;
+    :attr:`state` saves and restores it (a resumed training run draws the same seeds)."""
+
+    SPACE = 2**32
+
+    def __call__(self, seed: int | None = None) -> int:
+        if seed is not None:
+            return super().__call__(seed)
+        return DEV_SEED_OFFSET + int(self._rng.integers(self.SPACE))
+
+    def peek(self) -> int:
+        probe = DevelopmentSeeder(0)
+        probe.state = self.state
+        return probe()
+
+
+def training_seeder(scenario: str | Scenario, run_seed: int, ring: int) -> DevelopmentSeeder:
+    """The episode seeds of ring ``ring`` of a training run of run seed ``run_seed`` on
+    ``scenario``: stream ``"training"``, a generator seeded
+    ``[root, STREAMS["training"], run_seed, ring]`` (the same run seed, the same episodes)."""
+    run_seed, ring = _run(run_seed)[0], _run(ring)[0]
+    return DevelopmentSeeder([development_seed_root(scenario), STREAMS["training"], run_seed, ring])

@@ -120,17 +120,25 @@ def _progress(total: int, enabled: bool, desc: str):
 
 def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
               speeds_mps: Sequence[float] = tuple(np.arange(4.0, 14.01, 0.25)),
-              episodes: int = 10, seed: int = 0, backend: str = DEFAULT_BACKEND,
+              episodes: int = 10, seed: int | None = None, backend: str = DEFAULT_BACKEND,
               progress: bool = True) -> list[dict]:
     """Score constant advice at each speed; the OSL is the one with the highest all-vehicle
     mean speed.
 
     Drivers have offset 0 (the advice is followed up to instruction noise), reaction times
     cycling through the spec's set, so the sweep measures the advice, not the offsets.
-    Every speed sees the same episode seeds.
+    Every speed sees the same episode seeds: with ``seed=None`` (the default) the
+    development protocol's stream ``"sweep"`` of ``scenario``
+    (:func:`~carp_bench.development.development_seeds`), since the OSL speed is a choice
+    and no board episode may steer it; an int ``seed`` is a run seed the caller chose
+    (:func:`~carp_bench.envs.seeding.episode_seeds`).
     """
     from carp_bench.behaviour.driver import REACTION_TIMES_S
+    from carp_bench.development import development_seeds
     from carp_bench.policies import ConstantAdvice
+
+    seeds = (development_seeds(scenario, episodes, "sweep") if seed is None
+             else episode_seeds(seed, episodes))
 
     traits = [DriverTraits(reaction_time_s=REACTION_TIMES_S[i % len(REACTION_TIMES_S)])
               for i in range(episodes)]
@@ -138,7 +146,7 @@ def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
     bar = _progress(len(speeds_mps), progress, "osl sweep")
     bar.unit = "speed"
     for speed in speeds_mps:
-        res = evaluate(ConstantAdvice(float(speed)), scenario, hold_steps, episodes, seed,
+        res = evaluate(ConstantAdvice(float(speed)), scenario, hold_steps, seeds=seeds,
                        traits=traits, backend=backend, progress=False)
         bar.update(1)
         s = res.summary

@@ -114,7 +114,8 @@ def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plot", type=Path, default=None, help="PNG of the curve (needs matplotlib)")
     add_scenario(p)
     add_backend(p)
-    add_seed(p)
+    add_seed(p, default=None, help="run seed of the episodes; default: the scenario's "
+             "development protocol (stream 'sweep'), never a board's episodes")
     add_progress(p)
 
 
@@ -132,8 +133,9 @@ def _run_osl_sweep(args) -> int:
              "sys": f"{c['system_mean_speed_mps']:.3f} ± {c['system_mean_speed_std']:.3f}",
              "cf": f"{c['cf']:.2f}", "mu": f"{c['mu']:.2f}", "sigma": f"{c['sigma']:.2f}",
              "best": "<- best" if c is best else ""} for c in curve]
+    source = ("the development protocol" if args.seed is None else f"run seed {args.seed}")
     print(f"OSL sweep on {args.scenario}, δ={args.hold_steps}, {args.episodes} episodes per "
-          "speed, offset-0 drivers")
+          f"speed ({source}), offset-0 drivers")
     print(format_table(rows, [("speed", "advice [m/s]"), ("sys", "all-vehicle μ [m/s]"),
                               ("cf", "ego CF"), ("mu", "ego μ"), ("sigma", "ego σ"),
                               ("best", "")]))

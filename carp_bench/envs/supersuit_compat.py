@@ -41,11 +41,20 @@ def _sb3_wrapper_base():
 class SeededSB3VecEnv(_sb3_wrapper_base()):  # type: ignore[misc]
     """SuperSuit's SB3 adapter with seeding and truncation done right (see module doc)."""
 
-    def __init__(self, venv, seed: int = 0) -> None:
+    def __init__(self, venv, seed: int = 0, seeders=None) -> None:
         super().__init__(venv)
-        self._next_seed: int | None = int(seed)
+        self._seeders = seeders
+        self._next_seed: int | None = None
+        self.seed(seed)
 
     def seed(self, seed: int | None = None):
+        """Seed the next reset: copy ``i`` starts on episode seed ``seed + i``; or, with
+        ``seeders`` (a function of the run seed giving one EpisodeSeeder per copy), every
+        copy draws all its episodes from its seeder of run seed ``seed``."""
+        if self._seeders is not None and seed is not None:
+            for copy, seeder in zip(self.venv.vec_envs, self._seeders(int(seed))):
+                copy.par_env._seeder = seeder
+            return [seed] * self.num_envs
         self._next_seed = None if seed is None else int(seed)
         return [None if seed is None else seed + i for i in range(self.num_envs)]
 
@@ -68,10 +77,19 @@ class SeededSB3VecEnv(_sb3_wrapper_base()):  # type: ignore[misc]
         return observations, np.asarray(rewards, dtype=np.float32), dones, infos
 
 
-def shared_advisor_vec_env(num_copies: int = 1, seed: int = 0, **env_kwargs) -> SeededSB3VecEnv:
+def shared_advisor_vec_env(num_copies: int = 1, seed: int = 0, *, seeders=None,
+                           **env_kwargs) -> SeededSB3VecEnv:
     """An SB3 VecEnv with ``num_copies x k`` entries: every advised vehicle of
     ``num_copies`` rings (``env_kwargs`` go to :class:`CarpRingAdvisorsParallelEnv`,
-    e.g. ``penetration=0.1``)."""
+    e.g. ``penetration=0.1``).
+
+    Episodes: copy ``i`` starts on episode seed ``seed + i`` and draws the later ones from
+    it; or, with ``seeders`` (a function of a run seed giving one
+    :class:`~carp_bench.envs.seeding.EpisodeSeeder` per copy), copy ``i`` draws every
+    episode, the first included, from ``seeders(seed)[i]``, and ``seed(k)`` (SB3 calls it
+    with the model's seed) restarts them as ``seeders(k)`` (training draws development
+    seeds this way).
+    """
     num_copies = positive_int(num_copies, "num_copies")  # before the optional import
     import supersuit as ss
 
@@ -80,4 +98,4 @@ def shared_advisor_vec_env(num_copies: int = 1, seed: int = 0, **env_kwargs) -> 
     env = CarpRingAdvisorsParallelEnv(**env_kwargs)
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     vec = ss.concat_vec_envs_v1(vec, num_copies, num_cpus=0, base_class="gymnasium")
-    return SeededSB3VecEnv(vec, seed=seed)
+    return SeededSB3VecEnv(vec, seed=seed, seeders=seeders)

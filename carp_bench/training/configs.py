@@ -33,7 +33,8 @@ class RLConfig:
     hold_steps: int = 50
     """Hold length delta [simulation steps of 0.1 s]; the paper's: 50, 70, 100."""
     seed: int = 0
-    """Run seed: network init, SB3 sampling, and the episode seeds of the training rings."""
+    """Run seed: network init, SB3 sampling, and the episode seeds of the training rings
+    (the development protocol's stream ``"training"``, never a board's)."""
     scenario: str = "carp/Ring-v0"
     """Registered scenario id."""
     algo: str = "trpo"
@@ -87,8 +88,8 @@ class RLConfig:
     leader as IDM does; README), because R_PC = v_ego rewards speed within a hold while
     the benefit of damping waves is delayed and collective."""
     eval_episodes: int = 20
-    """Validation episodes scored after training (seeds disjoint from
-    ``carp-bench reproduce``'s), used to pick the best PCP seed."""
+    """Validation episodes scored after training (the development protocol's stream
+    ``"validation"``, traits stratified), used to pick the best seed."""
 
 
 @dataclass
@@ -219,7 +220,8 @@ class DTIConfig:
     hold_steps: int = 50
     """Hold length of the PCP advice in the dataset."""
     seed: int = 0
-    """Dataset episode seeds, split and network init."""
+    """Dataset episodes (the development protocol's stream ``"dti"``, this run's),
+    split and network init."""
     scenario: str = "carp/Ring-v0"
     """Registered scenario id."""
     base_path: str | None = None

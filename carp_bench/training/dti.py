@@ -31,6 +31,7 @@ from carp_bench.baselines import (
     save_safetensors,
 )
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
+from carp_bench.development import development_seeds
 from carp_bench.mlp import load_mlp
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import DTIConfig, config_to_json
@@ -82,7 +83,9 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
                      batch_size: int = 140) -> dict[str, np.ndarray]:
     """``{"windows" (N, T, 4), "labels" (N,), "episodes" (N,)}`` under the PCP's advice
     plus a per-episode residual (``cfg.advice_residual_mps``), simulated by
-    :func:`carp_bench.runner.run_episodes` in batches of ``batch_size``."""
+    :func:`carp_bench.runner.run_episodes` in batches of ``batch_size``. The episodes are
+    the development protocol's stream ``"dti"`` of ``cfg.scenario``, run ``cfg.seed``
+    (:func:`~carp_bench.development.development_seeds`), never a board's."""
     from carp_bench.runner import EpisodeSpec, run_episodes
 
     scenario = get_scenario(cfg.scenario)
@@ -91,7 +94,7 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
         base = PCPAdvisor(load_mlp(folder / "policy.safetensors"), scenario)
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)
-    seeds = np.random.SeedSequence([cfg.seed, 7]).generate_state(len(labels))
+    seeds = development_seeds(scenario, len(labels), "dti", run=cfg.seed)
     spread = int(round(cfg.advice_residual_mps))
     residuals = np.random.default_rng([cfg.seed, 17]).integers(-spread, spread + 1, len(labels))
     windows, ys, eps = [], [], []

@@ -30,10 +30,11 @@ from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_jso
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
 
 __all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate",
-           "VALIDATION_SEED", "select_best", "algo_class"]
+           "VALIDATION_STREAM", "select_best", "algo_class"]
 
-#: Run seed of validation episodes (``carp-bench reproduce`` uses seed 0).
-VALIDATION_SEED = 10_000
+#: The development stream of the validation episodes (:mod:`carp_bench.development`;
+#: until version 1 they were run seed 10 000's, seeds below 2**32 like a board's).
+VALIDATION_STREAM = "validation"
 
 
 def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
@@ -59,7 +60,9 @@ def baseline_name(cfg: PCPConfig | ResidualConfig) -> str:
 
 
 def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEnv:
-    """The training VecEnv of a config."""
+    """The training VecEnv of a config: its rings draw their episodes from the development
+    protocol's stream ``"training"`` of ``cfg.scenario``, run seed ``cfg.seed +
+    seed_offset`` (:func:`~carp_bench.development.training_seeder`)."""
     if isinstance(cfg, PCPConfig):
         if cfg.driver not in ("ideal", "simulated"):
             raise ValueError(f"driver={cfg.driver!r} is invalid; allowed: ['ideal', 'simulated']")
@@ -324,12 +327,17 @@ def advisor_from_run(path: Path, cfg) -> PCPAdvisor | ResidualAdvisor:
 
 
 def validate(advisor, cfg, episodes: int | None = None) -> dict:
-    """Score ``advisor`` on validation episodes (sampled traits; seeds disjoint from the
-    reproduction's)."""
+    """Score ``advisor`` on ``episodes`` (default ``cfg.eval_episodes``) validation episodes:
+    the development protocol's stream ``"validation"`` of ``cfg.scenario``, traits
+    stratified as on a board (:func:`~carp_bench.development.development_episodes`), so
+    no board episode steers the choice of a run."""
+    from carp_bench.development import development_episodes
     from carp_bench.evaluation import evaluate
 
-    res = evaluate(advisor, cfg.scenario, cfg.hold_steps, episodes or cfg.eval_episodes,
-                   VALIDATION_SEED, progress=False)
+    seeds, traits = development_episodes(cfg.scenario, episodes or cfg.eval_episodes,
+                                         VALIDATION_STREAM)
+    res = evaluate(advisor, cfg.scenario, cfg.hold_steps, seeds=seeds,
+                   traits=traits, progress=False)
     s = res.summary
     return {k: s[k] for k in ("cf", "mu", "sigma")}
 
@@ -379,7 +387,9 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
 
 
 def select_best(runs: list[dict]) -> dict:
-    """The run with the highest validation mean CF (the paper keeps the best of 5 seeds)."""
+    """The run with the highest validation mean CF (the paper keeps the best of 5 seeds):
+    each run's ``validation``, scored by :func:`validate` on the development protocol's
+    stream ``"validation"``, never on a board."""
     return max(runs, key=lambda r: r["validation"]["cf"]["mean"])
 
 

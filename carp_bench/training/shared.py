@@ -43,7 +43,8 @@ class SharedAdvisorConfig:
     n_copies: int = 8
     #: Total samples (one sample = one advisor's hold).
     total_timesteps: int = 96_000
-    #: Seed of the policy initialisation and of the episode seeds.
+    #: Seed of the policy initialisation and of the episodes (the development protocol's
+    #: stream ``"training"``).
     seed: int = 0
     #: Algorithm: "trpo" (sb3-contrib, as the paper's PCP) or "ppo".
     algo: str = "trpo"
@@ -71,9 +72,17 @@ class SharedAdvisorConfig:
 
 
 def _make_env(cfg: SharedAdvisorConfig, seed: int):
+    """The training env: copy ``i`` draws its episodes from the development protocol's
+    stream ``"training"`` of ``cfg.scenario``, run seed ``seed``
+    (:func:`~carp_bench.development.training_seeder` ``(scenario, seed, i)``)."""
+    from carp_bench.development import training_seeder
     from carp_bench.envs.supersuit_compat import shared_advisor_vec_env
 
-    return shared_advisor_vec_env(num_copies=cfg.n_copies, seed=seed, scenario=cfg.scenario,
+    def seeders(run_seed: int) -> list:
+        return [training_seeder(cfg.scenario, run_seed, i) for i in range(cfg.n_copies)]
+
+    return shared_advisor_vec_env(num_copies=cfg.n_copies, seed=seed, seeders=seeders,
+                                  scenario=cfg.scenario,
                                   penetration=cfg.penetration, hold_steps=cfg.hold_steps,
                                   reward=cfg.reward, observe_previous_advice=True)
 

@@ -39,7 +39,7 @@ from carp_bench.baselines import ResidualObserver, offset_indices, residual_advi
 from carp_bench.behaviour.driver import TraitDistribution
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.kernel import thread_pool
-from carp_bench.envs.seeding import EpisodeSeeder
+from carp_bench.development import training_seeder
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import DEFAULT_BACKEND, backend_class
 
@@ -67,7 +67,9 @@ class RingVecEnv(VecEnv):
     ``Box(-n, n, (1,))``, the residual in units of ``eps_mps`` rounded to the nearest
     integer: the same action set),
     ``trait_distribution`` (``None`` = SPEC's sampled traits; :data:`IDEAL_DRIVER`),
-    ``seed`` (episode seeds of ring ``i`` come from a generator seeded ``(seed, i)``),
+    ``seed`` (the run seed: ring ``i`` draws its episodes from the development protocol's
+    stream ``"training"``, :func:`~carp_bench.development.training_seeder` ``(scenario,
+    seed, i)``, every seed in ``[2**32, 2**33)`` where no board seed lies),
     ``backend`` (the world: ``"numba"``, the default, runs each hold compiled;
     ``"numpy"``, the reference: the same trajectories, metrics to ~1e-15), ``prefetch``
     (make the next episodes in a background thread, see the module docstring; ``None``:
@@ -115,7 +117,7 @@ class RingVecEnv(VecEnv):
                          spaces.Box(-n_actions, n_actions, shape=(1,), dtype=np.float32))
         self.action_head = action_head
         super().__init__(num_envs, obs_space, act_space)
-        self._seeders = [EpisodeSeeder((int(seed), i)) for i in range(num_envs)]
+        self._seeders = [training_seeder(sc, int(seed), i) for i in range(num_envs)]
         self._actions = np.zeros(num_envs, dtype=np.int64)
         self._a_pc = np.zeros(num_envs)
         self._returns = np.zeros(num_envs)
@@ -290,5 +292,6 @@ class RingVecEnv(VecEnv):
 
     def seed(self, seed=None):
         if seed is not None:
-            self._seeders = [EpisodeSeeder((int(seed), i)) for i in range(self.num_envs)]
+            self._seeders = [training_seeder(self.scenario, int(seed), i)
+                             for i in range(self.num_envs)]
         return [seed] * self.num_envs
