@@ -391,6 +391,9 @@ def test_every_view_draws_episode_seeds_through_the_seeder():
             seeds.append(int(env.core.seeds[0]))
         assert seeds == expected(7, 2)
 
+    # the training env: each ring its own seeder of the development protocol's stream
+    from carp_bench.development import training_seeder
+
     sb3 = RingVecEnv(num_envs=2, scenario=sc, seed=3)
     sb3.reset()
-    assert list(sb3.core.seeds) == [expected((3, 0), 1)[0], expected((3, 1), 1)[0]]
+    assert list(sb3.core.seeds) == [training_seeder(sc, 3, ring)() for ring in (0, 1)]

@@ -84,21 +84,24 @@ def test_results_of_other_boards_and_missing_policies_are_left_out():
 
 
 def test_the_boards_episodes_are_disjoint_from_training_and_selection_seeds():
-    """The targets are read from the board's episodes: none of them is an episode a shipped
-    baseline was trained or selected on (training rings of run seeds 0-4, 64 rings, up to
-    400 episodes each; the 20 validation episodes; the DTI datasets of 7 x 40 episodes)."""
-    import numpy as np
-
-    from carp_bench.envs.seeding import EpisodeSeeder, episode_seeds
+    """The targets are read from the board's episodes: none of them is an episode a
+    baseline is trained or selected on. Those come from the development protocol
+    (training rings of run seeds 0-4, 64 rings, 400 episodes each; the validation, sweep
+    and DTI streams), whose every seed lies in [2**32, 2**33), above every board seed.
+    ``tests/test_development.py`` checks that the training paths draw nothing else."""
+    from carp_bench.development import development_seeds, is_development_seed, training_seeder
     from carp_bench.leaderboard.protocol import get_protocol
-    from carp_bench.training.rl import VALIDATION_SEED
 
-    used = set(episode_seeds(VALIDATION_SEED, 20))
+    used = set()
+    for stream in ("validation", "sweep"):
+        used.update(development_seeds("carp/Ring-v0", 100, stream))
     for run_seed in range(5):
         for ring in range(64):
-            seeder = EpisodeSeeder((run_seed, ring))
+            seeder = training_seeder("carp/Ring-v0", run_seed, ring)
             used.update(seeder() for _ in range(400))
-        used.update(int(s) for s in np.random.SeedSequence([run_seed, 7]).generate_state(7 * 40))
+        used.update(development_seeds("carp/Ring-v0", 7 * 40, "dti", run=run_seed))
+    assert all(is_development_seed(s) for s in used)
     board = {e.seed for e in get_protocol("carp/Ring-v0").episodes}
     assert len(board) == len(get_protocol("carp/Ring-v0").episodes)
     assert not board & used
+    assert not any(is_development_seed(s) for s in board)

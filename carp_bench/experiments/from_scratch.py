@@ -3,7 +3,9 @@
 ``carp-bench reproduce table1 --from-scratch --out DIR`` runs, for each hold length δ:
 
 1. the PCP by the paper's recipe, one run per seed of :attr:`ScratchBudget.pcp_seeds`, the
-   best on validation episodes kept (``DIR/pcp/d<δ>/``);
+   best on validation episodes kept (``DIR/pcp/d<δ>/``; every run's rings, its
+   validation and the DTI data of step 3 are the development protocol's episodes,
+   :mod:`carp_bench.development`, never a board's);
 2. ``pcp-osl``, the PCP started at the OSL speed, the same way (``DIR/pcp-osl/d<δ>/``): the
    residuals' base (see :data:`carp_bench.baselines.RESIDUAL_BASE`);
 3. the two DTI models (reaction time, offset) on episodes under ``pcp-osl``'s advice

@@ -1,10 +1,16 @@
 """Do the learned baselines beat the rules with the same information? (issue 10's targets)
 
 Read from the carp/Ring-v0 board's results (``leaderboards/carp/Ring-v0/*.json``): its
-episodes (run seed root of the protocol, 100 per δ, traits stratified) are disjoint from
-every seed of training and selection (training rings draw theirs from
-``EpisodeSeeder((run_seed, ring))``, validation uses run seed 10 000; a test checks the
-board's seeds against both). For each hold length δ:
+episodes (run seed root of the protocol, 100 per δ, traits stratified) are the test set,
+read only to score. Training and selection read the scenario's development protocol
+(:mod:`carp_bench.development`, SPEC section 13): the training rings' stream
+(:func:`~carp_bench.development.training_seeder`), the validation episodes that pick a
+seed, the OSL sweep's and the DTI datasets', every seed in ``[2**32, 2**33)`` where no
+board seed lies (``tests/test_development.py`` fails if a training or selection path
+draws any other). The weights shipped before version 1 were trained and picked on
+episodes of the old rule (rings from ``EpisodeSeeder((run_seed, ring))``, validation run
+seed 10 000: seeds below 2**32, disjoint from the board's but not from its range). For
+each hold length δ:
 
 * **TA-RP vs oracle-offset** (both see the true traits): TA-RP's mean CF at least the
   oracle's minus 0.1, and at every offset at least the oracle's minus 0.3;
