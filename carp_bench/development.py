@@ -62,12 +62,15 @@ def _stream(stream: str) -> int:
     return STREAMS[stream]
 
 
+def _index(value, name: str) -> int:
+    """``value`` as an int >= 0 (a run seed, a ring), else a ValueError naming ``name``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"{name}={value!r} is invalid; allowed: an int >= 0")
+    return int(value)
+
+
 def _run(run: int | None) -> list[int]:
-    if run is None:
-        return []
-    if isinstance(run, bool) or not isinstance(run, (int, np.integer)) or run < 0:
-        raise ValueError(f"run={run!r} is invalid; allowed: an int >= 0 or None")
-    return [int(run)]
+    return [] if run is None else [_index(run, "run")]
 
 
 def development_seeds(scenario: str | Scenario, n: int, stream: str = "validation", *,
@@ -116,5 +119,5 @@ def training_seeder(scenario: str | Scenario, run_seed: int, ring: int) -> Devel
     """The episode seeds of ring ``ring`` of a training run of run seed ``run_seed`` on
     ``scenario``: stream ``"training"``, a generator seeded
     ``[root, STREAMS["training"], run_seed, ring]`` (the same run seed, the same episodes)."""
-    run_seed, ring = _run(run_seed)[0], _run(ring)[0]
+    run_seed, ring = _index(run_seed, "run_seed"), _index(ring, "ring")
     return DevelopmentSeeder([development_seed_root(scenario), STREAMS["training"], run_seed, ring])

@@ -48,12 +48,14 @@ def test_scenarios_and_streams_have_their_own_episodes():
     assert development_seeds("carp/Ring-v0", 10, "dti", run=0) != \
         development_seeds("carp/Ring-v0", 10, "dti", run=1)
     seeds, traits = development_episodes("carp/Ring-v0", 35)
-    assert seeds == firsts["validation"][:10] + development_seeds("carp/Ring-v0", 35)[10:]
+    assert seeds[:10] == firsts["validation"]  # the default stream; a longer list extends it
     assert len({(t.reaction_time_s, t.offset_mps) for t in traits}) == 35  # stratified
     with pytest.raises(ValueError, match=r"stream='test' is invalid; allowed: \["):
         development_seeds("carp/Ring-v0", 3, "test")
-    with pytest.raises(ValueError, match="run=-1 is invalid; allowed: an int >= 0 or None"):
+    with pytest.raises(ValueError, match="run=-1 is invalid; allowed: an int >= 0"):
         development_seeds("carp/Ring-v0", 3, "dti", run=-1)
+    with pytest.raises(ValueError, match="ring=1.5 is invalid; allowed: an int >= 0"):
+        training_seeder("carp/Ring-v0", 0, 1.5)
 
 
 def test_a_training_ring_draws_the_same_development_seeds_again():

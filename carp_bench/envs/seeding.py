@@ -47,8 +47,8 @@ class EpisodeSeeder:
     ``seeder(seed)`` returns ``seed`` when it is given, and reseeds the generator with it;
     ``seeder(None)`` (or ``seeder()``) draws a seed in ``[0, SEED_SPACE)`` from the
     generator. ``entropy`` seeds the generator before any explicit seed (``None``: fresh
-    OS entropy), e.g. ``EpisodeSeeder((run_seed, ring))`` for ring ``ring`` of an SB3
-    vector env.
+    OS entropy), e.g. ``EpisodeSeeder((run_seed, ring))``. (A training ring draws
+    development seeds instead: :func:`carp_bench.development.training_seeder`.)
     """
 
     SPACE = SEED_SPACE
