@@ -1,5 +1,5 @@
 """The development protocol of a scenario: the episodes that training, selection and
-recipe choices read (SPEC section 13).
+recipe choices read.
 
 A board's episodes are the test set: they are read only to score. Everything that steers
 a choice (a training run's rings, the validation that picks a seed, the sweeps that find
