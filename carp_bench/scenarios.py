@@ -54,7 +54,7 @@ LANE_FIELDS: tuple[str, ...] = ("num_lanes", "lane_change", "merge_lane_m", "ram
 #: baseline, its leaderboard), not the simulated world; not part of a protocol's hash.
 USAGE_FIELDS: tuple[str, ...] = ("osl_speed_mps", "best_constant_mps", "protocol_id")
 #: The scenario every command, function and example uses unless told otherwise: version 1
-#: of the paper's ring (SPEC section 11; ``carp/Ring-v0`` is the paper-fidelity version).
+#: of the paper's ring (``carp/Ring-v0`` is the paper-fidelity version).
 DEFAULT_SCENARIO = "carp/Ring-v1"
 #: How an advised vehicle carries out its driver's command (:attr:`Scenario.advised_following`).
 ADVISED_FOLLOWING: tuple[str, ...] = ("track", "idm")
@@ -157,7 +157,7 @@ class Scenario:
     # standstill margin, chosen so that an IDM human never triggers it (tested).
     ego_safety_tau_s: float = 0.5
     ego_safety_margin_m: float = 1.0
-    #: How an advised vehicle carries out its driver's command [SPEC section 11]:
+    #: How an advised vehicle carries out its driver's command:
     #: ``"track"`` (version 0, the paper-fidelity rule): it moves toward the command
     #: within ``ego_max_accel_mps2`` / ``ego_max_decel_mps2`` and never faster than the
     #: Krauss safe speed (``ego_safety_tau_s``, ``ego_safety_margin_m``), which lets it
@@ -388,7 +388,7 @@ register_scenario(
         description=(
             "carp/Ring-v0 with the version-1 driver: the advised vehicle is an IDM vehicle "
             "with the humans' parameters whose desired speed is its driver's command "
-            "(SPEC section 11), so it keeps a human's headway whatever it is advised."
+            "(version 1 of the driver), so it keeps a human's headway whatever it is advised."
         ),
         protocol_id="carp/Ring-v1/leaderboard",
     )

@@ -3,7 +3,7 @@ collision.
 
 A scenario's :attr:`~carp_bench.scenarios.Scenario.advised_following` picks the rule.
 
-Version 1, ``"idm"`` (SPEC section 11): the advised vehicle is an IDM vehicle with the
+Version 1, ``"idm"``: the advised vehicle is an IDM vehicle with the
 humans' parameters and acceleration noise whose desired speed is the command (floored at
 :data:`MIN_DESIRED_SPEED_MPS`, since IDM divides by it), so it keeps a human's headway
 whatever it is told: ``v' = max(v + (a_IDM(v0 = command) + noise) dt, v - b dt, 0)``

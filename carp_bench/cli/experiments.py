@@ -42,6 +42,7 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     add_episodes(p, 100)
     add_seed(p)
     add_hold_steps(p, list(HOLDS), many=True)
+    add_scenario(p, help="--from-scratch: the one-lane ring every step trains and scores on")
     p.add_argument("--policies", nargs="+", default=list(TABLE1_POLICIES),
                    help="rows of the table (policy names)")
     p.add_argument("--json", type=Path, default=None, help="write the table and claims here")
@@ -65,7 +66,8 @@ def _run_reproduce(args) -> int:
                     from_scratch=args.from_scratch, out=args.out, budget=args.budget,
                     ship=args.ship, json_path=args.json, markdown_path=args.markdown,
                     write_readmes=args.write_readmes, executor=args.executor,
-                    workers=args.workers, address=args.address, progress=not args.no_progress)
+                    workers=args.workers, address=args.address, progress=not args.no_progress,
+                    scenario=args.scenario)
     print(rep.text)
     return 0
 

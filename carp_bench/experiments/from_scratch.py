@@ -45,7 +45,7 @@ from pathlib import Path
 from typing import Callable
 
 from carp_bench.baselines import RESIDUAL_BASE
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 
 __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_steps",
            "step_dependencies", "plan_rounds",
@@ -55,8 +55,6 @@ __all__ = ["ScratchBudget", "SHIPPED_BUDGET", "TINY_BUDGET", "BUDGETS", "plan_st
 LEARNED = ("pcp", "pcp-osl", "ta-rp", "rp", "perp")
 REFERENCES = ("osl", "idm", "oracle-offset", "adaptive-offset")
 _DTI = ("reaction", "offset")
-#: Table 1's road: every step trains and scores on it.
-_SCENARIO = "carp/Ring-v0"
 
 
 @dataclass(frozen=True)
@@ -69,7 +67,7 @@ class ScratchBudget:
     #: ``pcp`` seeds (the paper's 5); the best on validation CF is kept.
     pcp_seeds: tuple[int, ...] = (0, 1, 2, 3, 4)
     #: ``pcp-osl`` seeds; the best on validation CF is kept.
-    pcp_osl_seeds: tuple[int, ...] = (0, 1)
+    pcp_osl_seeds: tuple[int, ...] = (0, 1, 2)
     #: RP training, in updates at delta = 50 (see :meth:`updates`).
     rp_updates: int = 300
     #: TA-RP and PeRP training (PPO + gSDE, offset head), in updates at delta = 50 (see
@@ -85,8 +83,10 @@ class ScratchBudget:
     curriculum: tuple[str, ...] = ("ta-rp",)
     #: Share of :meth:`updates` that a run started from the first hold length trains.
     curriculum_share: float = 0.5
-    #: Residual seeds (RP, TA-RP, PeRP); the best on validation CF is kept.
-    residual_seeds: tuple[int, ...] = (0,)
+    #: Residual seeds (RP, TA-RP, PeRP); the best on validation CF is kept, and every
+    #: seed is scored (a claim about the recipe is the mean over seeds). The weights
+    #: shipped for carp/Ring-v0 were made with one seed, (0,).
+    residual_seeds: tuple[int, ...] = (0, 1, 2)
     #: World of the training rings: ``numba`` (the same trajectories as numpy, about 3x
     #: faster; needs the ``fast`` extra, else numpy is used) or ``numpy``.
     backend: str = "numba"
@@ -101,13 +101,14 @@ class ScratchBudget:
     #: Scored episodes per (policy, δ): Table 1's 100.
     score_episodes: int = 100
 
-    def updates(self, variant: str, hold_steps: int, started_from: bool = False) -> int:
+    def updates(self, variant: str, hold_steps: int, started_from: bool = False,
+                scenario: str = DEFAULT_SCENARIO) -> int:
         """A residual's updates at ``hold_steps``: as many as give the advisor decisions of
         its budget at delta = 50 (an update is one episode per ring, ``Scenario.holds``
         decisions), so a longer hold does not mean less training; ``curriculum_share`` of
         that for a run ``started_from`` another run's policy."""
         base = self.rp_updates if variant == "rp" else self.informed_updates
-        ring = get_scenario(_SCENARIO)
+        ring = get_scenario(scenario)
         updates = max(1, round(base * ring.holds(50) / ring.holds(hold_steps)))
         return max(1, round(updates * self.curriculum_share)) if started_from else updates
 
@@ -132,11 +133,12 @@ def plan_steps(holds) -> list[tuple[str, str, int]]:
     return steps
 
 
-def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None) -> int:
-    return updates * num_envs * (n_steps or get_scenario(_SCENARIO).holds(hold_steps))
+def _timesteps(updates: int, num_envs: int, hold_steps: int, n_steps: int | None,
+               scenario: str) -> int:
+    return updates * num_envs * (n_steps or get_scenario(scenario).holds(hold_steps))
 
 
-def _pcp_jobs(out: Path, name: str, d: int, budget: ScratchBudget) -> list:
+def _pcp_jobs(out: Path, name: str, d: int, budget: ScratchBudget, scenario: str) -> list:
     from carp_bench.training.configs import PCP_OSL_SPREAD_MPS, PCPConfig
     from carp_bench.training.jobs import TrainJob
 
@@ -146,8 +148,9 @@ def _pcp_jobs(out: Path, name: str, d: int, budget: ScratchBudget) -> list:
     for seed in seeds:
         cfg = PCPConfig(hold_steps=d, seed=seed, num_envs=budget.num_envs,
                         eval_episodes=budget.validation_episodes, init_spread_mps=spread,
-                        backend=budget.backend)
-        cfg.total_timesteps = _timesteps(budget.pcp_updates, cfg.num_envs, d, cfg.n_steps)
+                        backend=budget.backend, scenario=scenario)
+        cfg.total_timesteps = _timesteps(budget.pcp_updates, cfg.num_envs, d, cfg.n_steps,
+                                         scenario)
         jobs.append(TrainJob(cfg, str(out / "runs")))
     return jobs
 
@@ -160,12 +163,13 @@ def _finish_pcp(out: Path, name: str, d: int, runs: list[dict]) -> dict:
     return {"best": Path(best["path"]).name, "validation_cf": best["validation"]["cf"]}
 
 
-def _dti_jobs(out: Path, trait: str, d: int, budget: ScratchBudget) -> list:
+def _dti_jobs(out: Path, trait: str, d: int, budget: ScratchBudget, scenario: str) -> list:
     from carp_bench.training.configs import DTIConfig
     from carp_bench.training.jobs import TrainJob
 
     cfg = DTIConfig(trait=trait, hold_steps=d, base_path=str(out / RESIDUAL_BASE / f"d{d}"),
-                    episodes_per_value=budget.dti_episodes_per_value, epochs=budget.dti_epochs)
+                    episodes_per_value=budget.dti_episodes_per_value, epochs=budget.dti_epochs,
+                    scenario=scenario)
     return [TrainJob(cfg, str(out / "runs"))]  # into runs/dti-<trait>/d<δ>/seed0
 
 
@@ -182,7 +186,7 @@ def _dti_dirs(out: Path, variant: str, d: int) -> dict[str, str]:
     return {t: str(out / f"dti-{t}" / f"d{d}") for t in _DTI} if variant == "perp" else {}
 
 
-def _residual_jobs(out: Path, variant: str, d: int, budget: ScratchBudget,
+def _residual_jobs(out: Path, variant: str, d: int, budget: ScratchBudget, scenario: str,
                    start_from: Path | None = None) -> list:
     from carp_bench.training.configs import ResidualConfig
     from carp_bench.training.jobs import TrainJob
@@ -193,9 +197,11 @@ def _residual_jobs(out: Path, variant: str, d: int, budget: ScratchBudget,
                              base_path=str(out / RESIDUAL_BASE / f"d{d}"),
                              dti_paths=_dti_dirs(out, variant, d),
                              eval_episodes=budget.validation_episodes, backend=budget.backend,
-                             start_from=str(start_from) if start_from else None)
-        updates = budget.updates(variant, d, started_from=start_from is not None)
-        cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps)
+                             start_from=str(start_from) if start_from else None,
+                             scenario=scenario)
+        updates = budget.updates(variant, d, started_from=start_from is not None,
+                                 scenario=scenario)
+        cfg.total_timesteps = _timesteps(updates, cfg.num_envs, d, cfg.n_steps, scenario)
         jobs.append(TrainJob(cfg, str(out / "runs")))
     return jobs
 
@@ -241,8 +247,8 @@ def _curriculum_start(out: Path, state: dict, variant: str, d: int, holds, budge
     return out / "runs" / variant / f"d{holds[0]}" / best / "checkpoint.zip"
 
 
-def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:
-    from carp_bench.baselines import load_builtin_policies, load_trained
+def _score(out: Path, holds, budget: ScratchBudget, progress: bool, scenario: str) -> dict:
+    from carp_bench.baselines import load_builtin_policies, load_trained, shipped_for
     from carp_bench.evaluation import evaluate
     from carp_bench.experiments.table1 import reproduce_table1
     from carp_bench.policies import make_policy
@@ -251,12 +257,15 @@ def _score(out: Path, holds, budget: ScratchBudget, progress: bool) -> dict:
     ours: dict = {}
     for name in LEARNED + REFERENCES:
         for d in holds:
-            policy = (load_trained(out / name, d) if name in LEARNED
-                      else make_policy(name, "carp/Ring-v0", d))
-            s = evaluate(policy, "carp/Ring-v0", d, budget.score_episodes, 0,
+            policy = (load_trained(out / name, d, scenario) if name in LEARNED
+                      else make_policy(name, scenario, d))
+            s = evaluate(policy, scenario, d, budget.score_episodes, 0,
                          backend="numpy", progress=progress).summary  # as Table 1
             ours.setdefault(name, {})[str(d)] = {k: s[k] for k in ("cf", "mu", "sigma")}
-    shipped = reproduce_table1(budget.score_episodes, 0, tuple(holds), LEARNED, progress=False)
+    # beside the weights shipped for this scenario, where there are any
+    shipped = (reproduce_table1(budget.score_episodes, 0, tuple(holds), LEARNED,
+                                progress=False, scenario=scenario)
+               if all(scenario in shipped_for(n) for n in LEARNED) else {})
     shipped = {n: {str(d): {k: v[k] for k in ("cf", "mu", "sigma")} for d, v in per.items()}
                for n, per in shipped.items()}
     return {"ours": ours, "shipped": shipped}
@@ -299,27 +308,28 @@ def plan_rounds(holds, budget: ScratchBudget = SHIPPED_BUDGET, done=(), together
     return rounds
 
 
-def _step_jobs(out: Path, state: dict, what: str, d: int, holds, budget: ScratchBudget) -> list:
+def _step_jobs(out: Path, state: dict, what: str, d: int, holds, budget: ScratchBudget,
+               scenario: str) -> list:
     """The training jobs of a step (none for the scoring)."""
     if what in ("pcp", "pcp-osl"):
-        return _pcp_jobs(out, what, d, budget)
+        return _pcp_jobs(out, what, d, budget, scenario)
     if what.startswith("dti-"):
-        return _dti_jobs(out, what[4:], d, budget)
+        return _dti_jobs(out, what[4:], d, budget, scenario)
     if what == "score":
         return []
-    return _residual_jobs(out, what, d, budget,
+    return _residual_jobs(out, what, d, budget, scenario,
                           _curriculum_start(out, state, what, d, holds, budget))
 
 
-def _finish_step(out: Path, what: str, d: int, runs: list[dict], holds, budget: ScratchBudget
-                 ) -> dict:
+def _finish_step(out: Path, what: str, d: int, runs: list[dict], holds, budget: ScratchBudget,
+                 scenario: str) -> dict:
     """What a step keeps of its jobs' runs (the best seed, shipped into ``out``)."""
     if what in ("pcp", "pcp-osl"):
         return _finish_pcp(out, what, d, runs)
     if what.startswith("dti-"):
         return _finish_dti(out, what[4:], d, runs)
     if what == "score":
-        return _score(out, holds, budget, False)
+        return _score(out, holds, budget, False, scenario)
     return _finish_residual(out, what, d, runs)
 
 
@@ -327,8 +337,9 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
                      progress: bool = True,
                      on_step: Callable[[str, int, int], None] | None = None, *,
                      executor: str = "serial", workers: int | None = None,
-                     address: str | None = None) -> dict:
-    """Run (or resume) every step of :func:`plan_steps` into ``out``; returns the state
+                     address: str | None = None, scenario: str = DEFAULT_SCENARIO) -> dict:
+    """Run (or resume) every step of :func:`plan_steps` into ``out``, training and
+    scoring on ``scenario`` (a one-lane ring); returns the state
     (``done``: per step its result and ``seconds``; the ``score`` step holds ``ours`` and
     ``shipped``: ``{policy: {"δ": {"cf", "mu", "sigma"}}}``). ``on_step(key, i, n)`` is
     called before each step runs.
@@ -356,7 +367,8 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     holds = tuple(int(d) for d in holds)
     # As progress.json stores it (tuples become lists), so a resume compares like with like.
     header = json.loads(json.dumps({"format": "carp-bench-from-scratch/1", "holds": holds,
-                                    "budget": dataclasses.asdict(budget)}))
+                                    "budget": dataclasses.asdict(budget),
+                                    "scenario": get_scenario(scenario).id}))
     state_path = out / "progress.json"
     state = _load_state(state_path, header)
     steps = plan_steps(holds)
@@ -370,13 +382,15 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
                     on_step(key, index[key], len(steps))
             bar.set_postfix_str(", ".join(key for key, _, _ in ready))
             start = time.perf_counter()
-            jobs = {key: _step_jobs(out, state, what, d, holds, budget) for key, what, d in ready}
+            jobs = {key: _step_jobs(out, state, what, d, holds, budget, scenario)
+                    for key, what, d in ready}
             runs = run_jobs([j for js in jobs.values() for j in js], executor, workers, address,
                             progress=False)
             summaries = iter(r["summary"] for r in runs)
             per_step = {key: [next(summaries) for _ in js] for key, js in jobs.items()}
             for key, what, d in ready:
-                state["done"][key] = _finish_step(out, what, d, per_step[key], holds, budget)
+                state["done"][key] = _finish_step(out, what, d, per_step[key], holds, budget,
+                                                  scenario)
             share = round((time.perf_counter() - start) / len(ready), 1)
             for key, _, _ in ready:
                 state["done"][key]["seconds"] = share
@@ -387,11 +401,12 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     return state
 
 
-def ship_from_scratch(out: str | Path, holds=(50, 70, 100), dest_root: Path | None = None
-                      ) -> list[Path]:
+def ship_from_scratch(out: str | Path, holds=(50, 70, 100), dest_root: Path | None = None,
+                      scenario: str = "carp/Ring-v0") -> list[Path]:
     """Make a finished run's policies the package's shipped baselines (a maintainer's
     step, never part of ``--from-scratch`` itself): every learned baseline and DTI model of
-    ``out`` is copied to ``dest_root`` (default ``carp_bench/_baselines/``), its weights
+    ``out`` is copied to ``dest_root`` (default: the folder of ``scenario``'s shipped
+    weights, :func:`~carp_bench.baselines.shipped_root`), its weights
     rewritten in the current MLP layout (:mod:`carp_bench.mlp`; a PCP with its speed
     levels, ``output="argmax"``) with the same numbers, and a residual's config pointed at
     the shipped ``pcp-osl`` and DTI models (``base_path: null``, ``dti_paths: {}``; what it
@@ -400,11 +415,13 @@ def ship_from_scratch(out: str | Path, holds=(50, 70, 100), dest_root: Path | No
 
     import numpy as np
 
+    from carp_bench.baselines import shipped_root
     from carp_bench.mlp import load_mlp, save_mlp
     from carp_bench.scenarios import get_scenario
     from carp_bench.training.rl import ship
 
     out = Path(out)
+    dest_root = Path(dest_root) if dest_root is not None else shipped_root(scenario)
     state = json.loads((out / "progress.json").read_text())
     missing = [k for k, _, d in plan_steps(holds) if d in holds and k not in state["done"]]
     if missing:
@@ -420,7 +437,7 @@ def ship_from_scratch(out: str | Path, holds=(50, 70, 100), dest_root: Path | No
             else:
                 mlp = load_mlp(src / "policy.safetensors")
                 if name in ("pcp", "pcp-osl") and mlp.output == "logits":
-                    levels = np.linspace(0.0, get_scenario("carp/Ring-v0").max_advice_mps, mlp.n_out)
+                    levels = np.linspace(0.0, get_scenario(scenario).max_advice_mps, mlp.n_out)
                     mlp = dc.replace(mlp, output="argmax", advice_levels_mps=levels)
                 save_mlp(mlp, dest / "policy.safetensors")
                 config = json.loads((dest / "config.json").read_text())

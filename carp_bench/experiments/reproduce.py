@@ -175,12 +175,14 @@ def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[
 def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="shipped", *,
                         episodes: int | None = None, json_path: str | Path | None = None,
                         ship: bool = False, executor: str = "serial", workers: int | None = None,
-                        address: str | None = None, progress: bool = True) -> Reproduction:
+                        address: str | None = None, progress: bool = True,
+                        scenario: str | None = None) -> Reproduction:
     """Table 1 trained from scratch into ``out`` (or resumed there), then scored:
     :func:`~carp_bench.experiments.from_scratch.run_from_scratch` with ``budget`` (a
     :class:`~carp_bench.experiments.from_scratch.ScratchBudget`, or ``"shipped"`` /
     ``"tiny"``; ``episodes`` overrides its scored episodes) and ``executor`` /
-    ``workers`` / ``address`` for its training runs. ``data``: the run's state
+    ``workers`` / ``address`` for its training runs, on ``scenario`` (default: the
+    default scenario, :data:`~carp_bench.scenarios.DEFAULT_SCENARIO`). ``data``: the run's state
     (``progress.json``); ``json_path`` gets it too. ``ship`` (maintainers) then makes
     the run's policies the package's shipped baselines."""
     from carp_bench.experiments.from_scratch import BUDGETS, run_from_scratch, ship_from_scratch
@@ -195,10 +197,13 @@ def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="s
         budget = BUDGETS[budget]
     if episodes is not None and episodes != budget.score_episodes:
         budget = dataclasses.replace(budget, score_episodes=episodes)
+    from carp_bench.scenarios import DEFAULT_SCENARIO
+
+    scenario = scenario or DEFAULT_SCENARIO
     out, holds = Path(out), tuple(holds)
     start = time.time()
     state = run_from_scratch(out, holds, budget, progress=progress, executor=executor,
-                             workers=workers, address=address)
+                             workers=workers, address=address, scenario=scenario)
     score = state["done"]["score"]
     rows = []
     for name, per in score["ours"].items():
@@ -211,7 +216,7 @@ def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="s
                                      if shipped else "-"),
                          "paper": f"{paper[0][0]:.2f} ± {paper[0][1]:.2f}" if paper else "-"})
     train_s = sum(v["seconds"] for k, v in state["done"].items() if k != "score")
-    lines = [f"Table 1 from scratch in {out} ({label} budget; trained in {train_s / 60:.1f} "
+    lines = [f"Table 1 on {scenario} from scratch in {out} ({label} budget; trained in {train_s / 60:.1f} "
              f"min, scored in {score['seconds']:.0f} s; this call {time.time() - start:.0f} s). "
              f"Mean CF ± std over {budget.score_episodes} episodes (run seed 0):",
              format_table(rows, [("policy", "policy"), ("hold", "δ"),
@@ -221,7 +226,7 @@ def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="s
              f"--hold-steps {' '.join(map(str, holds))}"]
     written = _write(json_path, json.dumps(state, indent=1))
     if ship:
-        shipped_to = ship_from_scratch(out, holds)
+        shipped_to = ship_from_scratch(out, holds, scenario=scenario)
         lines += [f"shipped {dest}" for dest in shipped_to]
         written += tuple(shipped_to)
     return Reproduction("table1", "\n".join(lines), state, written)
@@ -234,7 +239,7 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
               json_path: str | Path | None = None, markdown_path: str | Path | None = None,
               write_readmes: bool = False, executor: str = "serial",
               workers: int | None = None, address: str | None = None,
-              progress: bool = True) -> Reproduction:
+              progress: bool = True, scenario: str | None = None) -> Reproduction:
     """What ``carp-bench reproduce TABLE`` does, by the table's name (:data:`TABLES`):
 
     * ``table1``: :func:`reproduce_table1_report` (``episodes``, ``seed``, ``holds``,
@@ -254,7 +259,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
             raise ValueError("--from-scratch needs `reproduce table1` and --out DIR")
         return from_scratch_report(out, holds, budget, episodes=None if episodes == 100 else episodes,
                                    json_path=json_path, ship=ship, executor=executor,
-                                   workers=workers, address=address, progress=progress)
+                                   workers=workers, address=address, progress=progress,
+                                   scenario=scenario)
     if table == "transfer":
         return transfer_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":

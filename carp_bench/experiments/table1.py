@@ -89,15 +89,17 @@ def _pm(mean: float, std: float) -> str:
 
 
 def reproduce_table1(episodes: int = 100, seed: int = 0, holds=HOLDS,
-                     policies=TABLE1_POLICIES, progress: bool = True) -> dict:
-    """Score every baseline at each hold length; ``{policy: {delta: summary}}`` plus the
-    timing of each evaluation. On the numpy backend, the reference (as the committed
+                     policies=TABLE1_POLICIES, progress: bool = True,
+                     scenario: str = "carp/Ring-v0") -> dict:
+    """Score every baseline at each hold length on ``scenario`` (the paper's ring,
+    version 0, by default); ``{policy: {delta: summary}}`` plus the timing of each
+    evaluation. On the numpy backend, the reference (as the committed
     ``baselines/table1.json`` was scored), whatever the default backend is."""
     from carp_bench.evaluation import evaluate
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
 
-    scenario = get_scenario("carp/Ring-v0")
+    scenario = get_scenario(scenario)
     out: dict = {}
     for name in policies:
         for d in holds:

@@ -1,6 +1,6 @@
 """Version 0 against version 1: can the score be bought by advising a high speed?
 
-SPEC section 11: on version 0 an advised vehicle follows its leader at a headway of about
+On version 0 an advised vehicle follows its leader at a headway of about
 0.56 s where the IDM humans keep 1.5 s, so advising the maximum speed beats no advice
 without damping any wave; on version 1 the advised vehicle carries its command out with
 the humans' own car-following, and constant advice at or above the humans' desired speed
