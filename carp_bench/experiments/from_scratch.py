@@ -115,6 +115,7 @@ class ScratchBudget:
 
 SHIPPED_BUDGET = ScratchBudget()
 TINY_BUDGET = ScratchBudget(pcp_updates=1, pcp_seeds=(0,), pcp_osl_seeds=(0,), rp_updates=1,
+                            residual_seeds=(0, 1),
                             informed_updates=1, num_envs=4, validation_episodes=2,
                             dti_episodes_per_value=6, dti_epochs=1, score_episodes=2,
                             backend="numpy")
