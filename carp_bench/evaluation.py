@@ -26,7 +26,7 @@ from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.scoring.metrics import summarise
 from carp_bench.world import DEFAULT_BACKEND
 
-__all__ = ["evaluate", "osl_sweep", "EvaluationResult", "fixed_traits"]
+__all__ = ["evaluate", "osl_sweep", "constant_sweep", "EvaluationResult", "fixed_traits"]
 
 
 @dataclass
@@ -118,6 +118,26 @@ def _progress(total: int, enabled: bool, desc: str):
                 leave=False)
 
 
+def _sweep_runs(scenario: Scenario, speeds_mps: Sequence[float], hold_steps: Sequence[int],
+                seeds: Sequence[int], traits: Sequence[DriverTraits], backend: str,
+                progress: bool, desc: str) -> list[dict[int, EvaluationResult]]:
+    """Score constant advice at each speed, at each hold length, on the same episodes
+    (``seeds``, ``traits``): one ``{hold: EvaluationResult}`` per speed, in order. The one
+    sweep loop of :func:`osl_sweep` and :func:`constant_sweep`."""
+    from carp_bench.policies import ConstantAdvice
+
+    runs = []
+    bar = _progress(len(speeds_mps) * len(hold_steps), progress, desc)
+    bar.unit = "run"
+    for speed in speeds_mps:
+        runs.append({h: evaluate(ConstantAdvice(float(speed)), scenario, h, seeds=seeds,
+                                 traits=traits, backend=backend, progress=False)
+                     for h in hold_steps})
+        bar.update(len(hold_steps))
+    bar.close()
+    return runs
+
+
 def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
               speeds_mps: Sequence[float] = tuple(np.arange(4.0, 14.01, 0.25)),
               episodes: int = 10, seed: int = 0, backend: str = DEFAULT_BACKEND,
@@ -130,21 +150,103 @@ def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
     Every speed sees the same episode seeds.
     """
     from carp_bench.behaviour.driver import REACTION_TIMES_S
-    from carp_bench.policies import ConstantAdvice
 
     traits = [DriverTraits(reaction_time_s=REACTION_TIMES_S[i % len(REACTION_TIMES_S)])
               for i in range(episodes)]
+    runs = _sweep_runs(get_scenario(scenario), speeds_mps, [hold_steps],
+                       episode_seeds(seed, episodes), traits, backend, progress, "osl sweep")
     curve = []
-    bar = _progress(len(speeds_mps), progress, "osl sweep")
-    bar.unit = "speed"
-    for speed in speeds_mps:
-        res = evaluate(ConstantAdvice(float(speed)), scenario, hold_steps, episodes, seed,
-                       traits=traits, backend=backend, progress=False)
-        bar.update(1)
-        s = res.summary
+    for speed, by_hold in zip(speeds_mps, runs):
+        s = by_hold[hold_steps].summary
         curve.append({"speed_mps": float(speed),
                       "system_mean_speed_mps": s["system_mean_speed_mps"]["mean"],
                       "system_mean_speed_std": s["system_mean_speed_mps"]["std"],
                       "cf": s["cf"]["mean"], "mu": s["mu"]["mean"], "sigma": s["sigma"]["mean"]})
-    bar.close()
     return curve
+
+
+def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
+                   hold_steps: Sequence[int] | None = None, episodes: int = 35, *,
+                   stream: str = "sweep", backend: str = DEFAULT_BACKEND,
+                   progress: bool = True) -> dict:
+    """Find the best constant advice for the board's score: the ``best-constant`` null
+    (SPEC section 11; :attr:`~carp_bench.scenarios.Scenario.best_constant_mps`).
+
+    Each speed [m/s] in ``speeds_mps`` is scored as constant advice on ``episodes``
+    episodes of the scenario's development protocol, stream ``stream``
+    (:func:`carp_bench.development.development_episodes`: development seeds, which no
+    board has, and traits stratified as on a board), the same episodes at every speed and
+    hold length. An episode's score is the board's: the ego's CF, its mean over
+    ``hold_steps`` (default: the hold lengths of the scenario's board protocol, or the
+    scenario's allowed ones where it has no board). The best speed has the highest mean
+    score (ties: the first in ``speeds_mps``); the runner-up the second highest.
+
+    Returns a dict: ``scenario``, ``hold_steps``, ``episodes``, ``stream``, ``backend``,
+    ``seeds`` (the seeds the episodes ran with, from their records), ``curve`` (one entry
+    per speed in order: ``speed_mps``, ``score`` and ``score_std`` (mean and std over
+    episodes of the per-episode score), ``cf_by_hold`` ``{hold: mean CF}``, the mean
+    ``mu`` and ``sigma`` over episodes and hold lengths, and ``scores``, the per-episode
+    scores), ``best_speed_mps``, ``runner_up_speed_mps`` (None with one speed) and
+    ``paired_difference`` (best − runner-up over the same episodes: ``mean``,
+    ``std_err``, ``ci95`` as ``[lo, hi]`` by the normal approximation; None with one
+    speed). Raises ``ValueError`` for an empty ``speeds_mps`` and ``RuntimeError`` if an
+    episode fails (a constant advisor cannot, so the simulation did).
+    """
+    from carp_bench.development import development_episodes
+
+    sc = get_scenario(scenario)
+    speeds = [float(v) for v in speeds_mps]
+    if not speeds:
+        raise ValueError("speeds_mps is empty; allowed: at least one speed [m/s]")
+    if hold_steps is None:
+        hold_steps = _board_holds(sc)
+    holds = [validate_hold_steps(h, sc) for h in hold_steps]
+    if not holds:
+        raise ValueError("hold_steps is empty; allowed: at least one of "
+                         f"{list(sc.hold_steps_allowed)}")
+    seeds, traits = development_episodes(sc, episodes, stream)
+    runs = _sweep_runs(sc, speeds, holds, seeds, traits, backend, progress,
+                       f"constant sweep {sc.id}")
+    curve, ran = [], None
+    for speed, by_hold in zip(speeds, runs):
+        per_hold = {}
+        for h, res in by_hold.items():
+            failed = [e for e in res.episodes if e["status"] != "ok"]
+            if failed:
+                raise RuntimeError(f"constant advice {speed:g} m/s, δ={h}: episode "
+                                   f"{failed[0]['episode']} failed: {failed[0]['reason']}")
+            per_hold[h] = res.episodes
+        ran = [int(e["seed"]) for e in per_hold[holds[0]]]
+        cf = np.array([[e["cf"] for e in per_hold[h]] for h in holds])  # (holds, episodes)
+        scores = cf.mean(axis=0)
+        curve.append({"speed_mps": speed, "score": float(scores.mean()),
+                      "score_std": float(scores.std(ddof=1)) if len(scores) > 1 else 0.0,
+                      "cf_by_hold": {h: float(c.mean()) for h, c in zip(holds, cf)},
+                      "mu": float(np.mean([e["mu"] for h in holds for e in per_hold[h]])),
+                      "sigma": float(np.mean([e["sigma"] for h in holds for e in per_hold[h]])),
+                      "scores": [float(x) for x in scores]})
+    order = sorted(range(len(curve)), key=lambda i: (-curve[i]["score"], i))
+    best = curve[order[0]]
+    runner = curve[order[1]] if len(order) > 1 else None
+    paired = None
+    if runner is not None:
+        d = np.asarray(best["scores"]) - np.asarray(runner["scores"])
+        se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
+        paired = {"mean": float(d.mean()), "std_err": se,
+                  "ci95": [float(d.mean() - 1.96 * se), float(d.mean() + 1.96 * se)]}
+    return {"scenario": sc.id, "hold_steps": holds, "episodes": len(seeds), "stream": stream,
+            "backend": backend, "seeds": ran, "curve": curve,
+            "best_speed_mps": best["speed_mps"],
+            "runner_up_speed_mps": runner["speed_mps"] if runner else None,
+            "paired_difference": paired}
+
+
+def _board_holds(scenario: Scenario) -> list[int]:
+    """The hold lengths the scenario's board scores (its protocol's), or the scenario's
+    allowed ones where it has no board (yet)."""
+    from carp_bench.leaderboard.protocol import get_protocol
+
+    try:
+        return list(get_protocol(scenario).hold_steps)
+    except ValueError:  # no protocol, or one not written yet
+        return list(scenario.hold_steps_allowed)

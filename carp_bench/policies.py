@@ -14,8 +14,14 @@ import numpy as np
 
 from carp_bench.scenarios import Scenario, get_scenario
 
-__all__ = ["Advisor", "ConstantAdvice", "NoAdvice", "make_policy", "register_policy",
-           "policy_names", "osl_speed", "register_reference_policies"]
+__all__ = ["Advisor", "ConstantAdvice", "BestConstant", "NoAdvice", "NULL_POLICIES",
+           "make_policy", "register_policy", "policy_names", "osl_speed",
+           "best_constant_speed", "register_reference_policies"]
+
+#: The nulls of every board (SPEC section 11): no advice, and the best constant advice for
+#: the board's score. A board marks their rows; an advisor is worth something only where
+#: it beats both.
+NULL_POLICIES: tuple[str, ...] = ("idm", "best-constant")
 
 
 class Advisor:
@@ -61,6 +67,15 @@ class ConstantAdvice(Advisor):
         return {"name": self.name, "speed_mps": self.speed_mps}
 
 
+class BestConstant(ConstantAdvice):
+    """The ``best-constant`` null: the same speed at every hold, the one that scores best
+    on the board's score (ego CF, mean over the hold lengths) among constant advice, found
+    by ``carp-bench constant-sweep`` on the scenario's development protocol
+    (:attr:`~carp_bench.scenarios.Scenario.best_constant_mps`)."""
+
+    name = "best-constant"
+
+
 class NoAdvice(Advisor):
     """The ``idm`` reference: no advice at all, the ego drives as a human."""
 
@@ -93,26 +108,49 @@ def make_policy(name: str, scenario: str | Scenario, hold_steps: int, **options)
     return _POLICIES[name](scenario=get_scenario(scenario), hold_steps=hold_steps, **options)
 
 
+def _scenario_speed(scenario: Scenario, speed_mps: float | None, field: str, what: str,
+                    command: str) -> float:
+    """``speed_mps`` if given, else the scenario's ``field`` [m/s]; ``ValueError`` naming
+    the field and the command that finds it when neither is known."""
+    if speed_mps is not None:
+        return float(speed_mps)
+    value = getattr(scenario, field)
+    if value is None:
+        raise ValueError(f"no {what} is known for scenario {scenario.id!r} (its {field} is "
+                         f"None); pass --speed (speed_mps=...), or find one with "
+                         f"`carp-bench {command} --scenario {scenario.id}`")
+    return float(value)
+
+
 def osl_speed(scenario: Scenario, speed_mps: float | None = None) -> float:
     """``speed_mps`` if given, else the scenario's :attr:`~Scenario.osl_speed_mps` [m/s].
 
     Raises ``ValueError`` when neither is known.
     """
-    if speed_mps is not None:
-        return float(speed_mps)
-    if scenario.osl_speed_mps is None:
-        raise ValueError(f"no OSL speed is known for scenario {scenario.id!r} (its "
-                         "osl_speed_mps is None); pass --speed, or find one with "
-                         "`carp-bench osl-sweep`")
-    return float(scenario.osl_speed_mps)
+    return _scenario_speed(scenario, speed_mps, "osl_speed_mps", "OSL speed", "osl-sweep")
+
+
+def best_constant_speed(scenario: Scenario, speed_mps: float | None = None) -> float:
+    """``speed_mps`` if given, else the scenario's :attr:`~Scenario.best_constant_mps`
+    [m/s] (the best constant advice for the board's score, from ``carp-bench
+    constant-sweep``). Raises ``ValueError`` when neither is known."""
+    return _scenario_speed(scenario, speed_mps, "best_constant_mps",
+                           "best constant advice", "constant-sweep")
 
 
 def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None, **_) -> Advisor:
     return ConstantAdvice(osl_speed(scenario, speed_mps))
 
 
+def _best_constant(scenario: Scenario, hold_steps: int, speed_mps: float | None = None,
+                   **_) -> Advisor:
+    return BestConstant(best_constant_speed(scenario, speed_mps))
+
+
 def register_reference_policies() -> None:
-    """Register ``osl`` (constant advice at the scenario's OSL speed) and ``idm`` (no
-    advice). :func:`carp_bench.baselines.load_builtin_policies` calls this."""
+    """Register ``osl`` (constant advice at the scenario's OSL speed), ``best-constant``
+    (constant advice at the scenario's best constant advice for the board's score) and
+    ``idm`` (no advice). :func:`carp_bench.baselines.load_builtin_policies` calls this."""
     register_policy("osl", _osl)
+    register_policy("best-constant", _best_constant)
     register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())

@@ -1,5 +1,5 @@
-"""``carp-bench evaluate | osl-sweep | list``: score a policy, find the OSL speed, list
-what is registered."""
+"""``carp-bench evaluate | osl-sweep | constant-sweep | list``: score a policy, find the
+OSL speed and the best constant advice, list what is registered."""
 
 from __future__ import annotations
 
@@ -150,6 +150,58 @@ def _run_osl_sweep(args) -> int:
     return 0
 
 
+def _configure_constant_sweep(p: argparse.ArgumentParser) -> None:
+    add_hold_steps(p, None, many=True,
+                   help="hold lengths δ whose mean CF is the score (default: the board's)")
+    add_episodes(p, 70, help="development episodes per speed and hold length")
+    p.add_argument("--speeds", type=_speeds, default="0:35:1",
+                   help="START:STOP:STEP or a comma list [m/s]")
+    from carp_bench.development import STREAMS
+
+    p.add_argument("--stream", default="sweep", choices=sorted(STREAMS),
+                   help="the development protocol's stream of episodes")
+    p.add_argument("--json", type=Path, default=None, help="write the sweep here")
+    add_scenario(p)
+    add_backend(p)
+    add_progress(p)
+
+
+def _run_constant_sweep(args) -> int:
+    from carp_bench.evaluation import constant_sweep
+
+    res = constant_sweep(args.scenario, args.speeds, args.hold_steps, args.episodes,
+                         stream=args.stream, backend=args.backend,
+                         progress=not args.no_progress)
+    holds = res["hold_steps"]
+    rows = [{"speed": f"{c['speed_mps']:.2f}",
+             "score": f"{c['score']:.3f} ± {c['score_std']:.3f}",
+             **{f"cf{h}": f"{c['cf_by_hold'][h]:.3f}" for h in holds},
+             "mu": f"{c['mu']:.2f}", "sigma": f"{c['sigma']:.2f}",
+             "best": ("<- best" if c["speed_mps"] == res["best_speed_mps"] else
+                      "runner-up" if c["speed_mps"] == res["runner_up_speed_mps"] else "")}
+            for c in res["curve"]]
+    print(f"constant sweep on {res['scenario']}, development stream {res['stream']!r}, "
+          f"{res['episodes']} episodes per speed, δ ∈ {holds}, backend {res['backend']}; "
+          "score: ego CF, mean over δ (± std over episodes)")
+    print(format_table(rows, [("speed", "advice [m/s]"), ("score", "score")]
+                       + [(f"cf{h}", f"CF δ={h}") for h in holds]
+                       + [("mu", "ego μ"), ("sigma", "ego σ"), ("best", "")]))
+    best = max(c["score"] for c in res["curve"])
+    line = f"best constant advice: {res['best_speed_mps']:g} m/s (score {best:.3f})"
+    d = res["paired_difference"]
+    if d is not None:
+        lo, hi = d["ci95"]
+        line += (f"; minus the runner-up {res['runner_up_speed_mps']:g} m/s, paired over the "
+                 f"same episodes: {d['mean']:+.3f} ± {d['std_err']:.3f} (95 % CI "
+                 f"[{lo:+.3f}, {hi:+.3f}])")
+    print(line)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(res, indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
 def _run_list(args) -> int:
     from carp_bench.policies import policy_names
     from carp_bench.scenarios import get_scenario, scenario_ids
@@ -169,6 +221,10 @@ COMMANDS = (
     Command("osl-sweep", "find the best constant advice (OSL) by sweep",
             "carp-bench osl-sweep --speeds 6:9:0.5 --episodes 10 --plot osl.png",
             _configure_osl_sweep, _run_osl_sweep),
+    Command("constant-sweep", "find the best constant advice for the board's score "
+            "(the best-constant null) on the development protocol",
+            "carp-bench constant-sweep --scenario carp/Ring-v0 --speeds 0:35:1 --episodes 70",
+            _configure_constant_sweep, _run_constant_sweep),
     Command("list", "list the registered scenarios and policies", "carp-bench list",
             lambda p: None, _run_list),
 )
