@@ -19,12 +19,26 @@ from carp_bench.leaderboard.protocol import board_of
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
-           "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK", "HISTORY_MARK"]
+           "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK", "HISTORY_MARK", "NULL_MARK",
+           "is_null"]
 
 #: After the name of a policy that observes the true traits (TA-RP, oracle-offset).
 PRIVILEGED_MARK = " 🔑 privileged"
 #: After the name of a policy that observes the last hold's per-step states.
 HISTORY_MARK = " ⏱ history"
+#: After the name of a null (:data:`carp_bench.policies.NULL_POLICIES`: ``idm``,
+#: ``best-constant``), the rows an advisor must beat to be worth anything.
+NULL_MARK = " ∅ null"
+
+
+def is_null(result: dict) -> bool:
+    """Whether a result is one of a board's nulls: the built-in ``idm`` or
+    ``best-constant`` (their names are reserved for the built-ins, so no other submission
+    carries one)."""
+    from carp_bench.policies import NULL_POLICIES
+
+    sub = result.get("submission", {})
+    return sub.get("kind") == "builtin" and sub.get("name") in NULL_POLICIES
 
 #: The board's metric columns: (metric name, how shown). ``"pm"``: mean ± std; ``"iqm"``:
 #: IQM [CI]; ``"count"``: the count. Headings and decimals come from the metrics table.
@@ -221,7 +235,12 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
            "(reaction time, offset), which no real advisor has; such a policy is a yardstick "
            "(SPEC section 10), ranked with the others but not comparable to them. "
            f"{HISTORY_MARK.strip()}: the policy observes the ego's state at every 0.1 s step of "
-           "the last hold (allowed only on a board whose protocol allows it).", ""]
+           "the last hold (allowed only on a board whose protocol allows it). "
+           f"{NULL_MARK.strip()}: a null every board carries (SPEC section 11): `idm` (no "
+           "advice) and `best-constant` (the constant advice with the best mean CF over the "
+           "board's hold lengths, found by `carp-bench constant-sweep` on the scenario's "
+           "development protocol, not on the board's episodes); an advisor is worth "
+           "something only where it beats both.", ""]
     for sc in scenarios:
         mine = [r for r in results if board_of(r) == sc]
         proto = next((r["protocol"] for r in mine if r["protocol"].get("published")), None)
@@ -250,7 +269,8 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 sub = r["submission"]
                 name = (f"[{_md(sub['name'])}]({_link_target(r['_path'])})" if "_path" in r
                         else _md(sub["name"]))
-                flag = PRIVILEGED_MARK if sub.get("observe_traits") else ""
+                flag = NULL_MARK if is_null(r) else ""
+                flag += PRIVILEGED_MARK if sub.get("observe_traits") else ""
                 flag += HISTORY_MARK if sub.get("observe_history") else ""
                 flag += "" if a["complete"] else " ⚠ incomplete"
                 if a.get("sigma_floored"):
@@ -330,7 +350,8 @@ def plot_cf_intervals(results: Sequence[dict], scenario: str, path: str | Path) 
                     label="IQM" if y == 0 else None)
             ax.plot(a["cf"]["mean"], y, "o", color="tab:red", ms=4,
                     label="mean" if y == 0 else None)
-        ax.set_yticks(range(len(rows)), [r["submission"]["name"] for r, _ in rows])
+        ax.set_yticks(range(len(rows)), [r["submission"]["name"] + (" (null)" if is_null(r) else "")
+                                         for r, _ in rows])
         ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
         ax.set_title(f"δ = {hold}")
         ax.set_xlabel("CF (higher is better)")

@@ -39,10 +39,12 @@ def _td(text: str, value) -> str:
 
 def _marks(result: dict, agg: dict, current_hash: str | None) -> list[tuple[str, str]]:
     """``(css class, text)`` of the marks after a policy's name."""
-    from carp_bench.leaderboard.render import HISTORY_MARK, PRIVILEGED_MARK
+    from carp_bench.leaderboard.render import HISTORY_MARK, NULL_MARK, PRIVILEGED_MARK, is_null
 
     sub = result["submission"]
     marks = []
+    if is_null(result):
+        marks.append(("null", NULL_MARK.strip()))
     if sub.get("observe_traits"):
         marks.append(("privileged", PRIVILEGED_MARK.strip()))
     if sub.get("observe_history"):
@@ -200,6 +202,8 @@ def board_html(results, board: str, protocol, leaderboard_dir: Path, out: Path) 
                           "the last hold. The episodes are those of the scenario's own board, "
                           "so a policy that ignores the history scores the same here.", ""]
     out_lines += ["Ranked by mean CF (ties: IQM); click a column's heading to sort by it. "
+                  "∅ null: `idm` (no advice) or `best-constant` (the best constant "
+                  "advice, found on the development protocol); an advisor must beat both. "
                   "🔑 privileged: observes the driver's true traits (a yardstick, not "
                   "comparable); ⏱ history: observes the last hold's per-step states; "
                   "⚠ incomplete: some episodes failed (ranked below the complete results).", ""]

@@ -117,6 +117,8 @@ def scenario_page(scenario_id: str, ids, board_pages: dict[str, str]) -> str:
         ("hold lengths δ", ", ".join(f"{h} steps ({h * sc.step_s:g} s)"
                                      for h in sc.hold_steps_allowed)),
         ("OSL speed", "not known" if sc.osl_speed_mps is None else f"{sc.osl_speed_mps:g} m/s"),
+        ("best constant advice (the best-constant null)", "not known" if sc.best_constant_mps
+         is None else f"{sc.best_constant_mps:g} m/s"),
     ])
     human_rows = [("desired speed v0", f"{idm.desired_speed_mps:g} m/s"),
                   ("time headway T", f"{idm.time_headway_s:g} s"),
