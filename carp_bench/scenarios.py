@@ -355,6 +355,8 @@ register_scenario(
         ),
         # The paper's network gave 8.65 m/s; this ring's sweep peaks at 7.5 m/s.
         osl_speed_mps=7.5,
+        # `carp-bench constant-sweep` 0:35:1 x70, then 14:16:0.25 x140: CF 5.75 at 15 (+0.065 ± 0.024 over 14)
+        best_constant_mps=15.0,
         protocol_id="carp/Ring-v0/leaderboard",
     )
 )
@@ -399,6 +401,8 @@ register_scenario(
         # OSL sweep, 1-13 m/s: slow advice (others pass the advised vehicle in the other
         # lane) gives the best all-vehicle mean speed, 6.11 m/s at 3 m/s vs 5.77 at 10.
         osl_speed_mps=3.0,
+        # `carp-bench constant-sweep` 0:35:1 x70 (19), then 15:23:1 x140: CF 5.01 at 18, flat 16-21 (+0.004 ± 0.034)
+        best_constant_mps=18.0,
         protocol_id="carp/RingTwoLane-v0/leaderboard",
         num_lanes=2,
         num_vehicles=88,
@@ -417,6 +421,8 @@ register_scenario(
         # OSL sweep, 2-13 m/s: 7.78 m/s all-vehicle mean speed at 8 m/s, within noise of
         # 7-10 m/s (7.72-7.76).
         osl_speed_mps=8.0,
+        # `carp-bench constant-sweep` 0:35:1 x70: CF 7.654 at 25, flat from 24 up (+0.001 ± 0.013 over 27)
+        best_constant_mps=25.0,
         protocol_id="carp/Highway-v0/leaderboard",
         num_lanes=3,
         num_vehicles=180,
@@ -435,6 +441,8 @@ register_scenario(
         # OSL sweep, 4-30 m/s: the all-vehicle mean speed is flat from 14 m/s up (a
         # constant advice cannot help at a merge); 16 m/s is the sweep's best.
         osl_speed_mps=16.0,
+        # `carp-bench constant-sweep` 0:35:1 x70: CF 4.965 at 24, flat from 22 up (+0.001 ± 0.006 over 27)
+        best_constant_mps=24.0,
         protocol_id="carp/Merge-v0/leaderboard",
         num_lanes=2,
         num_vehicles=30,

@@ -59,6 +59,17 @@ TRIAL_DIR = Path("runs") / "leaderboard"
 Log = Callable[[str], None] | None
 
 
+#: The manifest descriptions of the nulls (:data:`carp_bench.policies.NULL_POLICIES`),
+#: the same on every board.
+NULL_DESCRIPTIONS = {
+    "idm": "Null: no advice, the ego drives as a human (IDM with noise).",
+    "best-constant": "Null: constant advice at the scenario's best_constant_mps, the best "
+                     "constant advice for the board's score (ego CF, mean over the board's "
+                     "hold lengths), found by `carp-bench constant-sweep` on the scenario's "
+                     "development protocol (SPEC sections 11 and 13).",
+}
+
+
 def _say(log: Log, text: str) -> None:
     if log is not None:
         log(text)
@@ -117,8 +128,8 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
         name=name, authors=["carp-bench developers"],
         contact="https://github.com/carp-bench/carp-bench/issues", scenario=sc.id,
         kind="builtin", policy={"name": name, **({"options": options} if options else {})},
-        description=f"The built-in policy {name!r}" + (
-            f" with its {SHIPPED_SCENARIO} weights (a transfer)." if transfer else "."))
+        description=NULL_DESCRIPTIONS.get(name, f"The built-in policy {name!r}" + (
+            f" with its {SHIPPED_SCENARIO} weights (a transfer)." if transfer else ".")))
     if (fields.get("hold_steps") != holds or not path.exists()
             or bool(fields.get("observe_traits", False)) != privileged
             or bool(fields.get("observe_history", False)) != history):
