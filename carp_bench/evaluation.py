@@ -177,8 +177,9 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     (:func:`carp_bench.development.development_episodes`: development seeds, which no
     board has, and traits stratified as on a board), the same episodes at every speed and
     hold length. An episode's score is the board's: the ego's CF, its mean over
-    ``hold_steps`` (default: the hold lengths of the scenario's board protocol, or the
-    scenario's allowed ones where it has no board). The best speed has the highest mean
+    ``hold_steps`` (give the board's,
+    :func:`carp_bench.leaderboard.protocol.board_hold_steps`, as ``carp-bench
+    constant-sweep`` does; default: the scenario's allowed ones). The best speed has the highest mean
     score (ties: the first in ``speeds_mps``); the runner-up the second highest.
 
     Returns a dict: ``scenario``, ``hold_steps``, ``episodes``, ``stream``, ``backend``,
@@ -199,7 +200,7 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     if not speeds:
         raise ValueError("speeds_mps is empty; allowed: at least one speed [m/s]")
     if hold_steps is None:
-        hold_steps = _board_holds(sc)
+        hold_steps = sc.hold_steps_allowed
     holds = [validate_hold_steps(h, sc) for h in hold_steps]
     if not holds:
         raise ValueError("hold_steps is empty; allowed: at least one of "
@@ -240,13 +241,3 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
             "runner_up_speed_mps": runner["speed_mps"] if runner else None,
             "paired_difference": paired}
 
-
-def _board_holds(scenario: Scenario) -> list[int]:
-    """The hold lengths the scenario's board scores (its protocol's), or the scenario's
-    allowed ones where it has no board (yet)."""
-    from carp_bench.leaderboard.protocol import get_protocol
-
-    try:
-        return list(get_protocol(scenario).hold_steps)
-    except ValueError:  # no protocol, or one not written yet
-        return list(scenario.hold_steps_allowed)

@@ -68,14 +68,12 @@ def test_a_constant_sweep_picks_the_argmax_of_its_own_table_on_development_seeds
     assert all(is_development_seed(s) for s in res["seeds"])
 
 
-def test_the_constant_sweep_scores_the_boards_hold_lengths_by_default():
-    from carp_bench.evaluation import _board_holds
-    from carp_bench.leaderboard.protocol import get_protocol
-    from carp_bench.scenarios import get_scenario
+def test_the_boards_score_averages_over_its_protocols_hold_lengths():
+    from carp_bench.leaderboard.protocol import board_hold_steps, get_protocol
 
-    highway = get_scenario("carp/Highway-v0")
-    assert _board_holds(highway) == list(get_protocol(highway).hold_steps) == [50]
-    assert _board_holds(get_scenario("carp/Ring22-v0")) == [50, 70, 100]  # no board
+    assert board_hold_steps("carp/Highway-v0") == list(get_protocol("carp/Highway-v0").hold_steps)
+    assert board_hold_steps("carp/Highway-v0") == [50]
+    assert board_hold_steps("carp/Ring22-v0") == [50, 70, 100]  # no board
 
 
 def test_constant_sweep_cli_prints_the_table_and_the_paired_difference(capsys, short_ring):

@@ -168,8 +168,10 @@ def _configure_constant_sweep(p: argparse.ArgumentParser) -> None:
 
 def _run_constant_sweep(args) -> int:
     from carp_bench.evaluation import constant_sweep
+    from carp_bench.leaderboard.protocol import board_hold_steps
 
-    res = constant_sweep(args.scenario, args.speeds, args.hold_steps, args.episodes,
+    holds = args.hold_steps or board_hold_steps(args.scenario)
+    res = constant_sweep(args.scenario, args.speeds, holds, args.episodes,
                          stream=args.stream, backend=args.backend,
                          progress=not args.no_progress)
     holds = res["hold_steps"]

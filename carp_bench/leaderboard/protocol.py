@@ -63,7 +63,8 @@ from carp_bench.validation import positive_int
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
            "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT",
-           "scenario_protocols", "known_protocols", "board_of", "board_protocols"]
+           "scenario_protocols", "known_protocols", "board_of", "board_protocols",
+           "board_hold_steps"]
 
 PROTOCOL_FORMAT = "carp-bench-protocol/1"
 
@@ -318,6 +319,17 @@ def get_protocol(scenario: str | Scenario, protocol_id: str | None = None) -> Pr
         raise ValueError(f"scenario {sc.id!r} {why}; scenarios with a protocol: "
                          f"{protocol_ids()}")
     return protocol_from_dict(data)
+
+
+def board_hold_steps(scenario: str | Scenario) -> list[int]:
+    """The hold lengths the scenario's own board scores (its protocol's), or all the
+    scenario allows where it has no protocol (yet): the hold lengths of the board's score,
+    over which ``carp-bench constant-sweep`` averages."""
+    sc = get_scenario(scenario)
+    try:
+        return list(get_protocol(sc).hold_steps)
+    except ValueError:  # no protocol, or one not written yet
+        return list(sc.hold_steps_allowed)
 
 
 def board_of(result: dict) -> str:
