@@ -125,6 +125,7 @@ def test_board_rows_carry_their_marks_and_an_incomplete_result_no_rank(tmp_path)
     assert list(by_name)[-1] == "half-done"  # ranked below every complete result
     assert by_name["half-done"][0].endswith(">–") and "⚠ incomplete" in by_name["half-done"][-2]
     assert "🔑 privileged" in by_name["ta-rp"][-2] and "🔑" not in by_name["idm"][-2]
+    assert "∅ null" in by_name["idm"][-2] and "∅ null" not in by_name["ta-rp"][-2]
     assert [row[0].rsplit(">", 1)[-1] for row in cells[:-1]] == [str(i) for i in range(1, len(cells))]
 
 
