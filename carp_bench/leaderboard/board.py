@@ -66,7 +66,7 @@ NULL_DESCRIPTIONS = {
     "best-constant": "Null: constant advice at the scenario's best_constant_mps, the best "
                      "constant advice for the board's score (ego CF, mean over the board's "
                      "hold lengths), found by `carp-bench constant-sweep` on the scenario's "
-                     "development protocol (SPEC sections 11 and 13).",
+                     "development protocol, not on the board's episodes.",
 }
 
 
