@@ -138,9 +138,10 @@ def test_no_training_or_selection_path_draws_a_board_seed(monkeypatch, tmp_path)
 
     boards = _board_seeds()
     spy = _SeedSpy(monkeypatch, skip=("carp_bench.experiments.from_scratch", "_score"))
-    state = run_from_scratch(tmp_path / "out", (100,), TINY_BUDGET, progress=False)
+    state = run_from_scratch(tmp_path / "out", (100,), TINY_BUDGET, progress=False,
+                             scenario="carp/Ring-v1")
     assert "score" in state["done"]
-    validation = development_seeds("carp/Ring-v0", TINY_BUDGET.validation_episodes)
+    validation = development_seeds("carp/Ring-v1", TINY_BUDGET.validation_episodes)
     assert set(validation) <= set(spy.seeds)  # validate() read the validation stream
     _assert_development(spy.seeds, boards)
 
