@@ -387,6 +387,10 @@ register_scenario(
         # drivers, δ = 50): all-vehicle mean speed 6.88 m/s at 7.75 m/s, paired -0.06 at
         # 7.5 and -0.15 at 8.0 (idm: 6.28 from 10 m/s up)
         osl_speed_mps=7.75,
+        # carp-bench constant-sweep --scenario carp/Ring-v1 (development stream "sweep",
+        # 70 episodes, 0:35:1 m/s): mean ego CF 5.650 at 15 m/s, +0.069 ± 0.029 over the
+        # runner-up 14 m/s; advice from 20 m/s up is no advice (5.47-5.49)
+        best_constant_mps=15.0,
         description=(
             "carp/Ring-v0 with the version-1 driver: the advised vehicle is an IDM vehicle "
             "with the humans' parameters whose desired speed is its driver's command "
