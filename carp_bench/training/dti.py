@@ -242,8 +242,10 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
     import torch
     from tqdm.auto import tqdm
 
+    from carp_bench.training.rl import deterministic_torch
+
     check_enough_data(cfg)
-    torch.set_num_threads(1)
+    deterministic_torch()
     torch.manual_seed(cfg.seed)
     t0 = time.time()
     data = generate_dataset(cfg, base)

@@ -30,7 +30,8 @@ from carp_bench.training.configs import PCPConfig, ResidualConfig, config_to_jso
 from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
 
 __all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate",
-           "VALIDATION_STREAM", "select_best", "algo_class"]
+           "VALIDATION_STREAM", "select_best", "algo_class", "deterministic_torch",
+           "weight_differences"]
 
 #: The development stream of the validation episodes (:mod:`carp_bench.development`;
 #: until version 1 they were run seed 10 000's, seeds below 2**32 like a board's).
@@ -158,11 +159,18 @@ class _Progress(BaseCallback):
         self.bar.close()
 
 
-def _one_torch_thread() -> None:
+def deterministic_torch() -> None:
+    """Put torch in the state every trainer runs in: one intra-op thread (tiny nets: ~4x
+    faster than torch's default on a shared 2-core box, and a reduction split over
+    threads adds in another order: 2 threads changed a tiny run's weights by ~1e-7 after
+    2 updates) and deterministic algorithms where torch has a choice (on the CPU it has
+    almost none; a CUDA op without one only warns). With it, and every generator seeded
+    from the config, a run gives the same weights to the bit on the same machine
+    (``tests/test_training_determinism.py``; docs: Reproduction)."""
     import torch
 
-    # Tiny nets: one thread is ~4x faster than torch's default on a shared 2-core box.
     torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True, warn_only=True)
 
 
 def algo_class(cfg):
@@ -181,16 +189,17 @@ def algo_class(cfg):
 def _model(cfg, env, tensorboard: str | None):
     import torch
 
-    _one_torch_thread()
+    deterministic_torch()
     holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
     common = dict(learning_rate=cfg.learning_rate, n_steps=holds,
                   batch_size=cfg.batch_size, gamma=cfg.gamma, gae_lambda=cfg.gae_lambda,
-                  seed=cfg.seed, verbose=0, tensorboard_log=tensorboard,
+                  seed=cfg.seed, verbose=0, tensorboard_log=tensorboard, device="cpu",
                   policy_kwargs=dict(net_arch=dict(pi=list(cfg.net_arch), vf=list(cfg.net_arch)),
                                      activation_fn=torch.nn.Tanh))
     if _offset_head(cfg):
         common.update(use_sde=cfg.use_sde, sde_sample_freq=-1)
         common["policy_kwargs"]["log_std_init"] = cfg.log_std_init
+    # device: SB3's "auto" would train on a GPU where there is one, with other numbers
     algo = algo_class(cfg)
     own = (dict(target_kl=cfg.target_kl, n_critic_updates=cfg.n_critic_updates)
            if cfg.algo == "trpo" else dict(ent_coef=cfg.ent_coef))
@@ -352,8 +361,8 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
     tb = str(run / "tb") if tensorboard else None
     ckpt = run / "checkpoint.zip"
     if resume and ckpt.is_file():
-        _one_torch_thread()
-        model = algo_class(cfg).load(ckpt, env=env, tensorboard_log=tb)
+        deterministic_torch()
+        model = algo_class(cfg).load(ckpt, env=env, tensorboard_log=tb, device="cpu")
         _restore(model, env, run / _RESUME_STATE)
     else:
         model = _model(cfg, env, tb)
@@ -384,6 +393,49 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
                "history": callback.history, "timesteps": int(model.num_timesteps)}
     (run / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def weight_differences(run_a: Path, run_b: Path) -> dict[str, float]:
+    """Every tensor of two runs' folders that is not the same to the bit, with its largest
+    absolute difference (``inf`` where the shapes differ or one run lacks it); empty for
+    identical runs. Compared: the exported ``policy.safetensors`` and, where there is one,
+    ``checkpoint.zip``'s policy and optimiser states (SB3's ``policy`` and
+    ``policy.optimizer``, Adam's moments included), so two runs that agree here continue
+    alike too. A DTI model's folder has ``policy.safetensors`` only."""
+    import torch
+    from stable_baselines3.common.save_util import load_from_zip_file
+
+    from carp_bench.baselines import load_safetensors
+
+    def tensors(run: Path) -> dict[str, np.ndarray]:
+        out = {f"policy.safetensors/{k}": v
+               for k, v in load_safetensors(Path(run) / "policy.safetensors")[0].items()}
+        if (Path(run) / "checkpoint.zip").is_file():
+            _, params, _ = load_from_zip_file(Path(run) / "checkpoint.zip", device="cpu")
+
+            def walk(prefix: str, obj) -> None:
+                if isinstance(obj, dict):
+                    for k, v in obj.items():
+                        walk(f"{prefix}/{k}", v)
+                elif isinstance(obj, (list, tuple)):
+                    for i, v in enumerate(obj):
+                        walk(f"{prefix}/{i}", v)
+                elif isinstance(obj, (torch.Tensor, int, float)):
+                    out[prefix] = np.asarray(obj.detach() if isinstance(obj, torch.Tensor) else obj)
+
+            for name, state in params.items():
+                walk(f"checkpoint.zip/{name}", state)
+        return out
+
+    a, b = tensors(run_a), tensors(run_b)
+    diffs = {}
+    for name in sorted(set(a) | set(b)):
+        if name not in a or name not in b or a[name].shape != b[name].shape:
+            diffs[name] = float("inf")
+        elif not np.array_equal(a[name], b[name]):
+            diffs[name] = float(np.max(np.abs(a[name].astype(np.float64)
+                                              - b[name].astype(np.float64))))
+    return diffs
 
 
 def select_best(runs: list[dict]) -> dict:

@@ -91,13 +91,12 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
                          progress: bool = True):
     """Train; returns ``(model, history)`` where ``history`` is the mean (unscaled) reward
     of each rollout. With ``out_dir``, exports the greedy policy there."""
-    import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from carp_bench.training.rl import _ScaledReward
+    from carp_bench.training.rl import _ScaledReward, deterministic_torch
 
-    torch.set_num_threads(1)
+    deterministic_torch()
     scale = cfg.reward_scale
     env = _ScaledReward(_make_env(cfg, cfg.seed), scale)
     history: list[float] = []
