@@ -78,7 +78,12 @@ def test_a_pcp_run_is_the_same_in_another_process_and_on_any_world_thread_count(
     cfg = _config("pcp")
     runs = [_train_elsewhere(cfg, tmp_path / f"run{i}", CARP_BENCH_THREADS=str(threads))
             for i, threads in enumerate((2, 2, 1))]
-    assert json.loads((runs[0] / "summary.json").read_text())["timesteps"] == cfg.total_timesteps
+    import torch
+
+    summary = json.loads((runs[0] / "summary.json").read_text())
+    assert summary["timesteps"] == cfg.total_timesteps
+    assert summary["platform"]["torch"] == torch.__version__  # what the weights depend on
+    assert summary["platform"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert weight_differences(runs[0], runs[1]) == {}
     assert weight_differences(runs[0], runs[2]) == {}
 

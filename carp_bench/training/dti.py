@@ -242,7 +242,7 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
     import torch
     from tqdm.auto import tqdm
 
-    from carp_bench.training.rl import deterministic_torch
+    from carp_bench.training.rl import deterministic_torch, training_platform
 
     check_enough_data(cfg)
     deterministic_torch()
@@ -300,8 +300,8 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
                       "episode": data["episodes"][test]})
     config = json.loads(config_to_json(cfg))
     config.update(kind="dti", accuracy=acc, history=history, train_seconds=round(seconds, 1),
-                  dataset_seconds=round(t_data, 1), base_path=None,
-                  trained_base_path=cfg.base_path)
+                  dataset_seconds=round(t_data, 1), platform=training_platform(),
+                  base_path=None, trained_base_path=cfg.base_path)
     (out / "config.json").write_text(json.dumps(config, indent=1))
     return config
 

@@ -31,7 +31,7 @@ from carp_bench.training.vec_env import IDEAL_DRIVER, RingVecEnv
 
 __all__ = ["baseline_name", "make_env", "train_rl", "export_policy", "run_path", "validate",
            "VALIDATION_STREAM", "select_best", "algo_class", "deterministic_torch",
-           "weight_differences"]
+           "weight_differences", "training_platform"]
 
 #: The development stream of the validation episodes (:mod:`carp_bench.development`;
 #: until version 1 they were run seed 10 000's, seeds below 2**32 like a board's).
@@ -390,9 +390,27 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
     advisor = advisor_from_run(run, cfg)
     val = validate(advisor, cfg) if cfg.eval_episodes else {}
     summary = {"path": str(run), "seconds": seconds, "validation": val,
-               "history": callback.history, "timesteps": int(model.num_timesteps)}
+               "history": callback.history, "timesteps": int(model.num_timesteps),
+               "platform": training_platform()}
     (run / "summary.json").write_text(json.dumps(summary, indent=1))
     return summary
+
+
+def training_platform() -> dict:
+    """What a run's weights depend on besides its config, recorded with it: the versions
+    of torch, SB3, sb3-contrib and numpy, and the kernels torch picked for this CPU
+    (``torch_cpu_capability``: ``AVX512``, ``AVX2`` or ``DEFAULT``). Two runs of one config
+    whose platforms differ need not have the same weights (docs: Reproduction)."""
+    import platform
+
+    import sb3_contrib
+    import stable_baselines3
+    import torch
+
+    return {"torch": torch.__version__, "stable_baselines3": stable_baselines3.__version__,
+            "sb3_contrib": sb3_contrib.__version__, "numpy": np.__version__,
+            "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "machine": platform.machine()}
 
 
 def weight_differences(run_a: Path, run_b: Path) -> dict[str, float]:
