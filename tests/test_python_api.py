@@ -174,7 +174,7 @@ def test_reproduce_refuses_what_the_cli_refuses(tmp_path):
         reproduce("table2")
     with pytest.raises(ValueError, match="--from-scratch needs `reproduce table1` and --out"):
         reproduce("table1", from_scratch=True)
-    with pytest.raises(ValueError, match="no published carp/Ring-v0 results under"):
+    with pytest.raises(ValueError, match="no published board results under"):
         reproduce("targets", leaderboard_dir=tmp_path)
 
 

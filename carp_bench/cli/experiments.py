@@ -23,8 +23,8 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                    help="table1: score every baseline; per-offset: CF per driver offset from "
                         "the leaderboard's results, beside the paper's per-intent table; "
                         "transfer: every policy on every road, from the scenarios' boards; "
-                        "targets: do the learned baselines beat the rules with the same "
-                        "information, from the carp/Ring-v0 board; version1: does advising a "
+                        "targets: do the learned baselines beat the nulls and the rules with "
+                        "the same information, per board, with paired CIs; version1: does advising a "
                         "high speed beat no advice (version 0) or not (version 1), paired, "
                         "with the headways")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
@@ -42,7 +42,11 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     add_episodes(p, 100)
     add_seed(p)
     add_hold_steps(p, list(HOLDS), many=True)
-    add_scenario(p, help="--from-scratch: the one-lane ring every step trains and scores on")
+    add_scenario(p, default=None,
+                 help="--from-scratch: the one-lane ring every step trains and scores on "
+                      "(default: the default scenario); targets: that scenario's boards only "
+                      "(default: every board with published results); recipes: the board "
+                      "protocol the run's every seed is scored on (default: the run's)")
     p.add_argument("--policies", nargs="+", default=list(TABLE1_POLICIES),
                    help="rows of the table (policy names)")
     p.add_argument("--json", type=Path, default=None, help="write the table and claims here")

@@ -84,18 +84,57 @@ def transfer_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequenc
 
 
 def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
-                   markdown_path: str | Path | None = None) -> Reproduction:
-    """Whether the learned baselines beat the rules with the same information, on the
-    carp/Ring-v0 board's episodes. ``data``: the rows of
-    :func:`~carp_bench.experiments.targets.check_targets`."""
-    from carp_bench.experiments.targets import check_targets, format_targets
+                   markdown_path: str | Path | None = None, scenario: str | None = None
+                   ) -> Reproduction:
+    """Whether the learned baselines beat the rules with the same information and the
+    nulls, on each board's episodes: every board under ``leaderboard_dir`` with published
+    results (a scenario's own and its variants, e.g. ``carp/Ring-v0/history``), or those of
+    ``scenario``. Per board, the headline targets
+    (:func:`~carp_bench.experiments.targets.check_targets`) and every learned result
+    against ``idm``, ``best-constant`` and its same-information rule with a paired 95 % CI
+    and a verdict (:func:`~carp_bench.leaderboard.verdicts.policy_verdicts`). ``data``:
+    ``{board: {"targets": rows, "verdicts": rows}}``, boards in the README's order."""
+    from carp_bench.experiments.targets import check_targets, format_targets, format_verdicts
+    from carp_bench.leaderboard.protocol import board_of
+    from carp_bench.leaderboard.render import board_order
+    from carp_bench.leaderboard.verdicts import policy_verdicts
 
-    rows = check_targets(_board_results(leaderboard_dir, ring_only=True), tuple(holds))
-    table = format_targets(rows, markdown=markdown_path is not None)
-    text = ("The learned baselines against the rules with the same information, on the "
-            "board's episodes (disjoint from training and selection):\n\n" + table
-            + f"\n\n{sum(r['holds'] for r in rows)} of {len(rows)} targets hold")
-    return Reproduction("targets", text, rows, _write(markdown_path, table + "\n"))
+    results = [r for r in _board_results(leaderboard_dir, ring_only=False)
+               if r["protocol"].get("published")]
+    boards = board_order({board_of(r) for r in results})
+    if scenario is not None:
+        boards = [b for b in boards if b == scenario or b.startswith(scenario + "/")]
+    if not boards:
+        raise ValueError(f"no published {scenario or 'board'} results under {leaderboard_dir}"
+                         + ("" if scenario is None else "; allowed: a scenario with a board "
+                            f"there ({board_order({board_of(r) for r in results})})"))
+    md = markdown_path is not None
+    data, texts, tables = {}, [], []
+    for board in boards:
+        targets = check_targets(results, tuple(holds), board)
+        verdicts = policy_verdicts(results, board, tuple(holds))
+        data[board] = {"targets": targets, "verdicts": verdicts}
+        if not targets and not verdicts:
+            continue
+        part = [f"## {board}" if md else f"{board}:", ""]
+        if targets:
+            paired = [r for r in targets if r["ci_holds"] is not None]
+            part += ["The headline targets:", "", format_targets(targets, markdown=md), "",
+                     f"{sum(r['holds'] for r in targets)} of {len(targets)} targets hold on the "
+                     f"means; {sum(r['ci_holds'] for r in paired)} of the {len(paired)} with a "
+                     "paired difference hold with its CI", ""]
+        if verdicts:
+            part += ["Every learned result against the nulls and the rule with its "
+                     "information (verdict from the paired 95 % CI: beats = above 0):", "",
+                     format_verdicts(verdicts, markdown=md), "",
+                     f"{sum(r['beats'] for r in verdicts)} of {len(verdicts)} comparisons beat "
+                     "the reference", ""]
+        tables.append("\n".join(part))
+    text = ("The learned baselines against the rules with the same information and the "
+            "nulls, on each board's episodes (disjoint from training and selection):\n\n"
+            + "\n".join(tables))
+    return Reproduction("targets", text.rstrip("\n"), data,
+                        _write(markdown_path, "\n".join(tables).rstrip("\n") + "\n"))
 
 
 def version1_report(episodes: int = 60, hold_steps: int = 50,
@@ -264,7 +303,7 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
     if table == "transfer":
         return transfer_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":
-        return targets_report(leaderboard_dir, holds, markdown_path)
+        return targets_report(leaderboard_dir, holds, markdown_path, scenario)
     if table == "version1":
         return version1_report(episodes, holds[0])
     if table == "per-offset":
