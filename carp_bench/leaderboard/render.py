@@ -6,7 +6,10 @@ board ``carp/Ring-v0/history``; :attr:`~carp_bench.leaderboard.protocol.Protocol
 Reads every result file under the leaderboard directory; ranks, per board and hold
 length, the results of the published protocol by mean CF (ties: IQM); results of a
 reduced protocol are left out, incomplete ones are shown but marked and ranked below the
-complete ones. Pure text formatting over the loaded results; the plot is separate.
+complete ones. A learned baseline that does not beat a null or the rule with its
+information on the board's episodes is labelled (:func:`~carp_bench.leaderboard.verdicts.board_labels`,
+computed here from the board's results). Text formatting over the loaded results; the
+plot is separate.
 """
 
 from __future__ import annotations
@@ -16,11 +19,12 @@ from pathlib import Path
 from typing import Sequence
 
 from carp_bench.leaderboard.protocol import board_of
+from carp_bench.leaderboard.verdicts import NULL_LABEL, RULE_LABEL, board_labels
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
            "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK", "HISTORY_MARK", "NULL_MARK",
-           "is_null"]
+           "is_null", "NULL_LABEL", "RULE_LABEL"]
 
 #: After the name of a policy that observes the true traits (TA-RP, oracle-offset).
 PRIVILEGED_MARK = " 🔑 privileged"
@@ -240,7 +244,13 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
            "advice) and `best-constant` (the constant advice with the best mean CF over the "
            "board's hold lengths, found by `carp-bench constant-sweep` on the scenario's "
            "development protocol, not on the board's episodes); an advisor is worth "
-           "something only where it beats both.", ""]
+           "something only where it beats both. "
+           f"{NULL_LABEL} / {RULE_LABEL}: a learned baseline whose paired 95 % CI "
+           "of CF minus the reference's over this board's episodes (at that δ) does not lie "
+           "above 0, against a null or against the rule that sees what it sees "
+           "(`oracle-offset` for a policy that observes the traits, else `adaptive-offset`; "
+           "SPEC section 10); computed from the results on the board each time it is "
+           "rendered (`carp-bench reproduce targets` prints the intervals).", ""]
     for sc in scenarios:
         mine = [r for r in results if board_of(r) == sc]
         proto = next((r["protocol"] for r in mine if r["protocol"].get("published")), None)
@@ -265,6 +275,7 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                     "|---:|---|" + "".join("---:|" if how == "count" else "---|"
                                             for _, how in BOARD_COLUMNS) + "---:|---|"]
             current = protocols[sc].hash if sc in protocols else None
+            labels = board_labels(mine, sc, hold)  # from this board's own results
             for rank, (r, a) in enumerate(rows, 1):
                 sub = r["submission"]
                 name = (f"[{_md(sub['name'])}]({_link_target(r['_path'])})" if "_path" in r
@@ -272,6 +283,7 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                 flag = NULL_MARK if is_null(r) else ""
                 flag += PRIVILEGED_MARK if sub.get("observe_traits") else ""
                 flag += HISTORY_MARK if sub.get("observe_history") else ""
+                flag += "".join(" " + label for label in labels.get(sub["name"], ()))
                 flag += "" if a["complete"] else " ⚠ incomplete"
                 if a.get("sigma_floored"):
                     flag += f" (σ floored at 0.01 m/s in {a['sigma_floored']} episodes)"

@@ -37,8 +37,10 @@ def _td(text: str, value) -> str:
     return f'<td data-value="{esc(value)}">{esc(text)}</td>'
 
 
-def _marks(result: dict, agg: dict, current_hash: str | None) -> list[tuple[str, str]]:
-    """``(css class, text)`` of the marks after a policy's name."""
+def _marks(result: dict, agg: dict, current_hash: str | None, labels=()) -> list[tuple[str, str]]:
+    """``(css class, text)`` of the marks after a policy's name; ``labels``: the verdict
+    labels of a learned baseline that does not beat a reference on the board
+    (:func:`carp_bench.leaderboard.verdicts.board_labels`)."""
     from carp_bench.leaderboard.render import HISTORY_MARK, NULL_MARK, PRIVILEGED_MARK, is_null
 
     sub = result["submission"]
@@ -49,6 +51,7 @@ def _marks(result: dict, agg: dict, current_hash: str | None) -> list[tuple[str,
         marks.append(("privileged", PRIVILEGED_MARK.strip()))
     if sub.get("observe_history"):
         marks.append(("history", HISTORY_MARK.strip()))
+    marks += [("not-beaten", label) for label in labels]
     if not agg["complete"]:
         marks.append(("incomplete", "⚠ incomplete"))
     if agg.get("sigma_floored"):
@@ -72,8 +75,10 @@ def _anchor(result: dict) -> str:
 
 def ranked_table(rows, board: str, hold: int, current_hash: str | None) -> str:
     """The ranked board at one hold length as an HTML table, one row per result."""
+    from carp_bench.leaderboard.verdicts import board_labels
     from carp_bench.scoring.metrics import metric
 
+    labels = board_labels([r for r, _ in rows], board, hold)
     head = [_th("rank", "num"), _th("policy", "text"), _th("authors", "text")]
     for name, shown in COLUMNS:
         label = metric(name).label
@@ -82,7 +87,7 @@ def ranked_table(rows, board: str, hold: int, current_hash: str | None) -> str:
     body = []
     for rank, (r, a) in enumerate(rows, 1):
         sub = r["submission"]
-        marks = _marks(r, a, current_hash)
+        marks = _marks(r, a, current_hash, labels.get(sub["name"], ()))
         cells = [_td(str(rank) if a["complete"] else "–", rank if a["complete"] else 10_000 + rank),
                  f'<td data-value="{esc(sub["name"], 100)}"><a href="#{_anchor(r)}">'
                  f'{esc(sub["name"], 100)}</a></td>',
@@ -206,6 +211,9 @@ def board_html(results, board: str, protocol, leaderboard_dir: Path, out: Path) 
                   "advice, found on the development protocol); an advisor must beat both. "
                   "🔑 privileged: observes the driver's true traits (a yardstick, not "
                   "comparable); ⏱ history: observes the last hold's per-step states; "
+                  "✗ does not beat a null / the rule with its information: a learned "
+                  "baseline whose paired 95 % CI against that reference on this board's "
+                  "episodes does not lie above 0 (computed from the board's results); "
                   "⚠ incomplete: some episodes failed (ranked below the complete results).", ""]
     written_plot = None
     if holds:
