@@ -148,10 +148,10 @@ def add_episodes(p: argparse.ArgumentParser, default: int | None,
     p.add_argument("--episodes", type=positive_int, default=default, help=help)
 
 
-def add_backend(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--backend", type=_backend, default=DEFAULT_BACKEND,
-                   help="simulation backend: numba (compiled, the default), numpy (the "
-                        "reference), sumo, traci, highway (see carp_bench.world)")
+def add_backend(p: argparse.ArgumentParser, default: str | None = DEFAULT_BACKEND,
+                help: str = "simulation backend: numba (compiled, the default), numpy (the "
+                            "reference), sumo, traci, highway (see carp_bench.world)") -> None:
+    p.add_argument("--backend", type=_backend, default=default, help=help)
 
 
 def add_executor(p: argparse.ArgumentParser, default: str = "local",

@@ -26,13 +26,17 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                         "targets: do the learned baselines beat the nulls and the rules with "
                         "the same information, per board, with paired CIs; version1: does advising a "
                         "high speed beat no advice (version 0) or not (version 1), paired, "
-                        "with the headways")
+                        "with the headways; recipes: every training seed of a from-scratch "
+                        "run (--out) on the board protocol's episodes, mean and spread over "
+                        "seeds, the shipped seed, and each recipe's verdict")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
                    help="per-offset, transfer, targets: where the results are")
     p.add_argument("--from-scratch", action="store_true",
                    help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
                         "--out only; an interrupted run resumes with the same command")
-    p.add_argument("--out", type=Path, default=None, help="--from-scratch: the run's directory")
+    p.add_argument("--out", type=Path, default=None,
+                   help="--from-scratch, recipes: the from-scratch run's directory (recipes "
+                        "only reads it)")
     p.add_argument("--ship", action="store_true",
                    help="--from-scratch, maintainers: afterwards make the run's policies the "
                         "package's shipped baselines (writes into carp_bench/_baselines/)")
@@ -53,6 +57,10 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.add_argument("--markdown", type=Path, default=None, help="write the table as Markdown")
     p.add_argument("--write-readmes", action="store_true",
                    help="write each shipped baseline's README with these scores")
+    add_backend(p, default=None,
+                help="recipes: the world the seeds are scored in (default: numba, the "
+                     "compiled default, whose metrics equal the protocol's numpy to 1e-12; "
+                     "numpy: as the protocol, several times slower)")
     add_executor(p, default="serial",
                  what="--from-scratch: the training runs (seeds, hold lengths, DTI models)")
     add_progress(p)
@@ -71,7 +79,7 @@ def _run_reproduce(args) -> int:
                     ship=args.ship, json_path=args.json, markdown_path=args.markdown,
                     write_readmes=args.write_readmes, executor=args.executor,
                     workers=args.workers, address=args.address, progress=not args.no_progress,
-                    scenario=args.scenario)
+                    scenario=args.scenario, backend=args.backend)
     print(rep.text)
     return 0
 
@@ -122,6 +130,7 @@ COMMANDS = (
             "carp-bench reproduce per-offset    # CF per driver offset, from the board\n"
             "carp-bench reproduce transfer --hold-steps 50   # every policy on every road\n"
             "carp-bench reproduce table1 --from-scratch --out runs/scratch   # train, then score\n"
+            "carp-bench reproduce recipes --out runs/scratch   # every training seed, scored\n"
             "carp-bench reproduce table1 --from-scratch --out runs/scratch --executor ray "
             "--address HOST:6379",
             _configure_reproduce, _run_reproduce),

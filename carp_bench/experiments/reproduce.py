@@ -24,10 +24,11 @@ from typing import Sequence
 from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
 __all__ = ["TABLES", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
-           "transfer_report", "targets_report", "from_scratch_report", "version1_report"]
+           "transfer_report", "targets_report", "from_scratch_report", "version1_report",
+           "recipes_report"]
 
 #: The tables :func:`reproduce` knows, as ``carp-bench reproduce`` names them.
-TABLES = ("table1", "per-offset", "transfer", "targets", "version1")
+TABLES = ("table1", "per-offset", "transfer", "targets", "version1", "recipes")
 
 
 @dataclass(frozen=True)
@@ -135,6 +136,46 @@ def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence
             + "\n".join(tables))
     return Reproduction("targets", text.rstrip("\n"), data,
                         _write(markdown_path, "\n".join(tables).rstrip("\n") + "\n"))
+
+
+def recipes_report(out: str | Path, scenario: str | None = None,
+                   holds: Sequence[int] | None = None, episodes: int | None = None,
+                   backend: str | None = None, margin: float | None = None, *,
+                   json_path: str | Path | None = None, markdown_path: str | Path | None = None,
+                   progress: bool = True) -> Reproduction:
+    """Every training seed of the from-scratch run in ``out`` scored on the board
+    protocol's episodes of ``scenario`` (default: the run's), the mean and spread over
+    seeds, the shipped seed, and the recipe's verdict against the nulls and the rule with
+    its information (:mod:`carp_bench.experiments.recipes`). ``backend``: default the
+    compiled default backend; ``margin`` overrides every target's margin. ``data``:
+    ``{"scores": score_recipes(...), "rows": recipe_table(...)}``; ``json_path`` gets it."""
+    from carp_bench.experiments.recipes import format_recipes, recipe_table, score_recipes
+    from carp_bench.world import DEFAULT_BACKEND
+
+    start = time.time()
+    scores = score_recipes(out, scenario, holds, episodes, backend or DEFAULT_BACKEND,
+                           progress=progress)
+    rows = recipe_table(scores, margin)
+    md = markdown_path is not None
+    first, second = format_recipes(rows, markdown=md)
+    comparisons = [c for r in rows for c in r["comparisons"]]
+    same = ("the compiled execution, whose metrics equal the protocol's numpy to 1e-12, "
+            "tests/test_conformance.py" if scores["backend"] != "numpy" else "as the protocol")
+    lines = [f"Every training seed of {out} on the first {len(scores['episodes'])} of the "
+             f"{scores['protocol_episodes']} episodes of the board protocol "
+             f"{scores['protocol']} (their seeds and traits), backend {scores['backend']} "
+             f"({same}); {time.time() - start:.0f} s. The shipped "
+             "seed was chosen on the development protocol's validation episodes "
+             "(progress.json), not on these.", "", first, "",
+             "A target holds for the recipe only if the 95 % t interval over training seeds "
+             "of the paired difference (seed's CF minus the reference's, over the same "
+             "episodes) lies above the margin:", "", second, "",
+             f"{sum(c['holds'] for c in comparisons)} of {len(comparisons)} hold for the recipe"]
+    lines += [f"skipped {why}" for why in scores["skipped"]]
+    data = {"scores": scores, "rows": rows}
+    written = _write(json_path, json.dumps(data, indent=1))
+    written += _write(markdown_path, first + "\n\n" + second + "\n")
+    return Reproduction("recipes", "\n".join(lines), data, written)
 
 
 def version1_report(episodes: int = 60, hold_steps: int = 50,
@@ -278,7 +319,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
               json_path: str | Path | None = None, markdown_path: str | Path | None = None,
               write_readmes: bool = False, executor: str = "serial",
               workers: int | None = None, address: str | None = None,
-              progress: bool = True, scenario: str | None = None) -> Reproduction:
+              progress: bool = True, scenario: str | None = None,
+              backend: str | None = None) -> Reproduction:
     """What ``carp-bench reproduce TABLE`` does, by the table's name (:data:`TABLES`):
 
     * ``table1``: :func:`reproduce_table1_report` (``episodes``, ``seed``, ``holds``,
@@ -286,8 +328,12 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
       (needed) with ``budget``, ``executor``, ``workers``, ``address`` and ``ship``
       (``episodes`` other than 100 overrides the budget's scored episodes);
     * ``per-offset``, ``transfer``, ``targets``: from the results under ``leaderboard_dir``
-      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`);
-    * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``).
+      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`; targets
+      of ``scenario``'s boards only where it is given);
+    * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``);
+    * ``recipes``: :func:`recipes_report` of the from-scratch run in ``out`` (needed), on
+      ``scenario``'s board protocol (default: the run's), ``holds`` the run has, the first
+      ``episodes`` (100: all), on ``backend`` (default: the compiled default).
 
     ``json_path`` and ``markdown_path`` are written where the table has them.
     """
@@ -300,6 +346,12 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
                                    json_path=json_path, ship=ship, executor=executor,
                                    workers=workers, address=address, progress=progress,
                                    scenario=scenario)
+    if table == "recipes":
+        if out is None:
+            raise ValueError("`reproduce recipes` needs --out DIR (a from-scratch run)")
+        return recipes_report(out, scenario, holds, None if episodes == 100 else episodes,
+                              backend, json_path=json_path, markdown_path=markdown_path,
+                              progress=progress)
     if table == "transfer":
         return transfer_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":

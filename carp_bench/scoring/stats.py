@@ -6,6 +6,8 @@
 * :func:`stratified_bootstrap_ci` - percentile confidence interval of a statistic, the
   resamples drawn with replacement *within* each stratum (here: each (reaction time,
   offset) pair of the protocol), so every resample keeps the protocol's trait design.
+* :func:`t_interval` - the Student t confidence interval of a mean over a few values
+  (here: the training seeds of a recipe), with the sample std (ddof 1).
 * :func:`aggregate` - every figure of one (submission, hold length): mean and population
   std over episodes, IQM with its CI, per-trait rows, collisions and advice smoothness;
   which metric gets which statistic is the metrics table's
@@ -23,7 +25,7 @@ import numpy as np
 
 from carp_bench.scoring.metrics import summary_metrics
 
-__all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "aggregate"]
+__all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "t_quantile", "t_interval", "aggregate"]
 
 
 def iqm(values, axis: int = -1) -> np.ndarray | float:
@@ -71,6 +73,61 @@ def stratified_bootstrap_ci(values, strata, statistic: Callable = iqm, reps: int
     alpha = (1.0 - confidence) / 2.0
     lo, hi = np.quantile(stats, [alpha, 1.0 - alpha])
     return float(lo), float(hi)
+
+
+def t_quantile(p: float, df: int) -> float:
+    """The ``p``-quantile of Student's t distribution with ``df`` degrees of freedom.
+
+    The CDF is the integral of the density from 0 (Simpson's rule on 4001 points of
+    ``u = atan(t / sqrt(df))``, where the integrand is smooth and bounded) plus 1/2, and
+    the quantile its root by bisection: within 1e-11 of the exact value for ``df >= 1``,
+    ``p`` in ``(0, 1)``.
+    """
+    import math
+
+    if not 0 < p < 1:
+        raise ValueError(f"p={p!r} is invalid; allowed: in (0, 1)")
+    if int(df) != df or df < 1:
+        raise ValueError(f"df={df!r} is invalid; allowed: an integer >= 1")
+    if p < 0.5:
+        return -t_quantile(1.0 - p, df)
+    nu = float(df)
+    # With t = sqrt(nu) tan(u), f(t) dt = c cos(u)^(nu - 1) du on u in (-pi/2, pi/2).
+    c = math.exp(math.lgamma((nu + 1) / 2) - math.lgamma(nu / 2)) / math.sqrt(math.pi)
+
+    def cdf(t: float) -> float:
+        u = np.linspace(0.0, math.atan(t / math.sqrt(nu)), 4001)
+        f = np.cos(u) ** (nu - 1)
+        h = u[1] - u[0]
+        return 0.5 + c * h / 3 * (f[0] + f[-1] + 4 * f[1:-1:2].sum() + 2 * f[2:-1:2].sum())
+
+    lo, hi = 0.0, 1.0
+    while cdf(hi) < p:
+        hi *= 2.0
+    for _ in range(100):
+        mid = (lo + hi) / 2
+        lo, hi = (mid, hi) if cdf(mid) < p else (lo, mid)
+        if hi - lo < 1e-12:
+            break
+    return (lo + hi) / 2
+
+
+def t_interval(values, confidence: float = 0.95) -> dict:
+    """``{"n", "mean", "std", "low", "high"}`` of ``values`` ``(n,)``: the mean, the sample
+    std (ddof 1) and the Student t interval ``mean ± t(n - 1) std / sqrt(n)``; ``std``,
+    ``low`` and ``high`` are ``None`` for fewer than 2 values (no spread to speak of)."""
+    x = np.asarray(values, dtype=float)
+    if x.ndim != 1 or x.size == 0:
+        raise ValueError("values must be 1-d with at least one value")
+    if not 0 < confidence < 1:
+        raise ValueError(f"confidence={confidence!r} is invalid; allowed: in (0, 1)")
+    mean = float(x.mean())
+    if x.size < 2:
+        return {"n": 1, "mean": mean, "std": None, "low": None, "high": None}
+    std = float(x.std(ddof=1))
+    half = t_quantile(0.5 + confidence / 2, x.size - 1) * std / np.sqrt(x.size)
+    return {"n": int(x.size), "mean": mean, "std": std, "low": mean - float(half),
+            "high": mean + float(half)}
 
 
 def _summary(x: np.ndarray, strata: np.ndarray, reps: int, confidence: float, seed: int) -> dict:
