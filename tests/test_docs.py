@@ -129,6 +129,34 @@ def test_board_rows_carry_their_marks_and_an_incomplete_result_no_rank(tmp_path)
     assert [row[0].rsplit(">", 1)[-1] for row in cells[:-1]] == [str(i) for i in range(1, len(cells))]
 
 
+def test_board_pages_label_the_learned_results_that_do_not_beat_a_reference():
+    """A board page's marks carry the verdict labels exactly where the board's own results
+    say a learned baseline does not beat a null or the rule with its information (as the
+    README does, ``tests/test_targets.py``)."""
+    from carp_docs import boards
+
+    from carp_bench.leaderboard.protocol import board_of
+    from carp_bench.leaderboard.render import _holds, load_results, ranked
+    from carp_bench.leaderboard.verdicts import NULL_LABEL, RULE_LABEL, policy_verdicts
+
+    results = load_results(REPO / "leaderboards")
+    labelled = 0
+    for board in sorted({board_of(r) for r in results}):
+        verdicts = policy_verdicts(results, board)
+        for hold in _holds([r for r in results if board_of(r) == board], board):
+            rows = ranked(results, board, hold)
+            html = boards.ranked_table(rows, board, hold, None)
+            for r, _ in rows:
+                name = r["submission"]["name"]
+                failed = {v["role"] for v in verdicts
+                          if v["policy"] == name and v["hold"] == hold and not v["beats"]}
+                row = next(row for row in html.split("<tr>")[1:] if f">{name}</a>" in row)
+                assert (RULE_LABEL in row) == ("rule" in failed), (board, hold, name)
+                assert (NULL_LABEL in row) == ("null" in failed), (board, hold, name)
+                labelled += bool(failed)
+    assert labelled
+
+
 def test_a_board_id_that_is_not_an_id_gets_no_page():
     from carp_docs.boards import BOARD_ID
 

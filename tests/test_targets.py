@@ -105,3 +105,129 @@ def test_the_boards_episodes_are_disjoint_from_training_and_selection_seeds():
     assert len(board) == len(get_protocol("carp/Ring-v0").episodes)
     assert not board & used
     assert not any(is_development_seed(s) for s in board)
+
+
+# ---------------------------------------------------------------- per-policy verdicts (issue 26)
+from pathlib import Path  # noqa: E402
+
+BOARDS = Path(__file__).resolve().parents[1] / "leaderboards"
+
+
+def _board_rows(board: str):
+    from carp_bench.leaderboard.render import load_results
+    from carp_bench.leaderboard.verdicts import policy_verdicts
+
+    results = load_results(BOARDS)
+    return results, policy_verdicts(results, board)
+
+
+def test_every_learned_result_of_the_ring_board_meets_the_nulls_and_its_rule():
+    """On the committed carp/Ring-v0 board every learned baseline is judged at every δ
+    against both nulls and the rule with its information (oracle-offset for TA-RP, which
+    sees the traits; adaptive-offset for the others), and each verdict is what its own
+    paired interval says."""
+    from carp_bench.experiments.targets import paired_difference
+    from carp_bench.leaderboard.protocol import board_of
+
+    results, rows = _board_rows("carp/Ring-v0")
+    by_name = {r["submission"]["name"]: r for r in results if board_of(r) == "carp/Ring-v0"}
+    assert {r["policy"] for r in rows} == {"pcp", "pcp-osl", "rp", "ta-rp", "perp"}
+    for r in rows:
+        assert r["paired"] == paired_difference(by_name[r["policy"]], by_name[r["reference"]],
+                                                r["hold"])
+        mean, low, high = r["paired"]
+        assert low <= mean <= high
+        assert r["verdict"] == ("beats" if low > 0 else "below" if high < 0 else "tie")
+        assert r["beats"] == (low > 0)
+    pairs = {(r["policy"], r["hold"], r["reference"]) for r in rows}
+    for policy in ("pcp", "pcp-osl", "rp", "ta-rp", "perp"):
+        rule = "oracle-offset" if policy == "ta-rp" else "adaptive-offset"
+        assert {(policy, d, ref) for d in (50, 70, 100)
+                for ref in ("idm", "best-constant", rule)} <= pairs
+    # What the board's data say: RP does not beat the best constant advice at any δ
+    rp_constant = [r for r in rows if r["policy"] == "rp" and r["reference"] == "best-constant"]
+    assert len(rp_constant) == 3 and not any(r["beats"] for r in rp_constant)
+
+
+def test_the_report_covers_every_board_and_prints_the_verdicts_with_their_intervals():
+    from carp_bench.experiments.reproduce import targets_report
+    from carp_bench.leaderboard.verdicts import policy_verdicts
+
+    rep = targets_report(BOARDS)
+    assert {"carp/Ring-v0", "carp/Highway-v0", "carp/Merge-v0", "carp/RingTwoLane-v0"} <= set(rep.data)
+    rows = rep.data["carp/Ring-v0"]["verdicts"]
+    # the headline: RP above both nulls is a target now, judged on the means and with the CI
+    headline = {(t["policy"], t["reference"], t["kind"], t["hold"]): t
+                for t in rep.data["carp/Ring-v0"]["targets"]}
+    for d in (50, 70, 100):
+        t = headline["rp", "best-constant", "mean", d]
+        assert t["ci_holds"] == (t["paired"][1] > 0)
+    table = rep.text.split("carp/Ring-v0:")[1].split("Every learned result")[1].split("\ncarp/")[0]
+    for r in rows:
+        line = next(line for line in table.splitlines()
+                    if line.startswith(r["policy"]) and f"  {r['hold']}  " in line
+                    and f"{r['reference']} (" in line)
+        assert "{:+.2f} [{:+.2f}, {:+.2f}]".format(*r["paired"]) in line
+        assert line.rstrip().endswith(r["verdict"])
+    only = targets_report(BOARDS, scenario="carp/Merge-v0")
+    assert list(only.data) == ["carp/Merge-v0"]
+    assert only.data["carp/Merge-v0"]["verdicts"] == policy_verdicts(
+        [r for r in _board_rows("carp/Merge-v0")[0]], "carp/Merge-v0", (50, 70, 100))
+
+
+def test_the_board_labels_exactly_the_learned_results_that_do_not_beat_a_reference():
+    """The README's rows carry the label exactly where the verdict from the board's own
+    results fails: the rule's label where the rule is not beaten, the null's where a null
+    is not (the docs pages: ``tests/test_docs.py``)."""
+    from carp_bench.leaderboard.protocol import board_of
+    from carp_bench.leaderboard.render import (
+        NULL_LABEL, RULE_LABEL, _holds, load_results, ranked, render_markdown,
+    )
+    from carp_bench.leaderboard.verdicts import policy_verdicts
+
+    results = load_results(BOARDS)
+    readme = render_markdown(results)
+    checked = 0
+    for board in sorted({board_of(r) for r in results}):
+        rows = policy_verdicts(results, board)
+        section = readme.split(f"\n## {board}\n")[1].split("\n## ")[0]
+        for hold in _holds([r for r in results if board_of(r) == board], board):
+            table = section.split(f"### δ = {hold}\n")[1].split("\n\n")[0]
+            for r, _ in ranked(results, board, hold):
+                name = r["submission"]["name"]
+                mine = [v for v in rows if v["policy"] == name and v["hold"] == hold]
+                failed = {v["role"] for v in mine if not v["beats"]}
+                line = next(line for line in table.splitlines() if f"[{name}](" in line)
+                assert (RULE_LABEL in line) == ("rule" in failed), (board, hold, name)
+                assert (NULL_LABEL in line) == ("null" in failed), (board, hold, name)
+                checked += bool(failed)
+    assert checked  # some learned result on the committed boards is labelled
+
+
+def test_a_learned_result_that_beats_every_reference_carries_no_label():
+    from carp_bench.leaderboard.verdicts import NULL_LABEL, RULE_LABEL, board_labels
+
+    def result(name, cfs, **sub):
+        return {"submission": {"name": name, "kind": "builtin", **sub}, "board": "carp/Ring-v0",
+                "scenario": "carp/Ring-v0", "protocol": {"published": True},
+                "results": {"50": {"aggregates": {"cf": {"mean": sum(cfs) / len(cfs)}}}},
+                "episodes": [{"seed": i, "hold_steps": 50, "cf": c, "status": "ok"}
+                             for i, c in enumerate(cfs)]}
+
+    base = [5.0, 5.2, 4.9, 5.1, 5.3, 5.0]
+    refs = [result("idm", base), result("best-constant", [c + 0.1 for c in base]),
+            result("adaptive-offset", [c + 0.5 for c in base]),
+            result("oracle-offset", [c + 0.5 for c in base], observe_traits=True)]
+    good = result("perp", [c + 0.6 + 0.01 * i for i, c in enumerate(base)])
+    meh = result("rp", [c + 0.3 + 0.01 * i for i, c in enumerate(base)])
+    privileged = result("ta-rp", [c + 0.4 for c in base], observe_traits=True)
+    labels = board_labels(refs + [good, meh, privileged], "carp/Ring-v0", 50)
+    assert "perp" not in labels  # beats idm, best-constant and adaptive-offset
+    assert labels["rp"] == [f"{RULE_LABEL} (adaptive-offset)"]  # above the nulls only
+    assert labels["ta-rp"] == [f"{RULE_LABEL} (oracle-offset)"]
+    assert not {"idm", "best-constant", "adaptive-offset", "oracle-offset"} & set(labels)
+    below_null = result("pcp", [c - 0.2 for c in base])
+    assert board_labels(refs + [below_null], "carp/Ring-v0", 50)["pcp"] == [
+        f"{NULL_LABEL} (idm, best-constant)", f"{RULE_LABEL} (adaptive-offset)"]
+    # with no reference on the board there is nothing to judge, and no label
+    assert board_labels([meh], "carp/Ring-v0", 50) == {}
