@@ -259,7 +259,8 @@ def _board_of(result: dict) -> str:
 
 
 def generate(out: Path, leaderboard_dir: Path) -> list[Path]:
-    """Write ``out/<board slug>.md`` (and its plot) for every board, and ``out/index.md``."""
+    """Write ``out/<board slug>.md`` (and its plot) for every board (each with results and
+    each known board protocol), and ``out/index.md``."""
     from carp_bench.leaderboard.protocol import board_protocols
     from carp_bench.leaderboard.render import board_order, load_results, ranked, _holds
 
@@ -267,8 +268,10 @@ def generate(out: Path, leaderboard_dir: Path) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     results = load_results(leaderboard_dir)
     known = board_protocols()
-    # A board's id becomes a page name and heading: only well-formed ids get a page.
-    boards = [b for b in board_order({_board_of(r) for r in results}) if BOARD_ID.fullmatch(b)]
+    # A board's id becomes a page name and heading: only well-formed ids get a page. Every
+    # known board protocol gets one, with results or not yet (the scenario pages link it).
+    boards = [b for b in board_order({_board_of(r) for r in results} | set(known))
+              if BOARD_ID.fullmatch(b)]
     written = []
     index = ["# Leaderboards", "",
              "One page per board, built from the result files when the site is built. Each "
