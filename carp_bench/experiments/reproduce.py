@@ -303,7 +303,9 @@ def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="s
                                  ("ours", "CF (from scratch)"), ("shipped", "CF (shipped)"),
                                  ("paper", "CF (paper)")]),
              f"evaluate or submit a trained one: carp-bench evaluate {out / 'rp'} "
-             f"--hold-steps {' '.join(map(str, holds))}"]
+             f"--hold-steps {' '.join(map(str, holds))}",
+             f"every training seed on the board's episodes: carp-bench reproduce recipes "
+             f"--out {out}"]
     written = _write(json_path, json.dumps(state, indent=1))
     if ship:
         shipped_to = ship_from_scratch(out, holds, scenario=scenario)
