@@ -13,10 +13,11 @@ about the recipe (SPEC section 13, issue 26) needs every seed:
   through the one runner (:func:`carp_bench.evaluation.evaluate`). The protocol names the
   numpy backend; the compiled default backend gives the same metrics to 1e-12
   (``tests/test_conformance.py``) several times faster, and the output says which ran.
-  A residual's run folder names the base PCP it was trained on only by an absolute path
-  (``trained_base_path``), so each seed is loaded from a self-contained copy in a
-  temporary folder (:func:`~carp_bench.training.rl.export_self_contained`) with the run's
-  own base (``DIR/pcp-osl/d<δ>``) and DTI models (``DIR/dti-*/d<δ>``); ``DIR`` is only read.
+  A residual's run folder is not self-contained (its config names the base PCP it was
+  trained on only as ``trained_base_path``), so each seed is loaded from a copy of its
+  weights and config in a temporary folder, pointed at the run's own base
+  (``DIR/pcp-osl/d<δ>``) and DTI models (``DIR/dti-*/d<δ>``); ``DIR`` is only read, and
+  scoring needs no training extra.
 * :func:`recipe_table` summarises them per (policy, δ): each seed's mean CF, the mean
   over seeds, the std across seeds and a 95 % Student t interval over seeds
   (:func:`~carp_bench.scoring.stats.t_interval`), the seed that shipped (read from
@@ -32,6 +33,7 @@ about the recipe (SPEC section 13, issue 26) needs every seed:
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Sequence
@@ -85,17 +87,24 @@ def seed_folders(out: str | Path, holds: Sequence[int] | None = None) -> dict:
 
 
 def _load_seed(out: Path, name: str, d: int, run: Path, scratch: Path, scenario: str):
-    """A seed's policy: a PCP from its run folder as it is; a residual from a
-    self-contained copy under ``scratch`` with the run's base PCP and DTI models."""
+    """A seed's policy: a PCP from its run folder as it is; a residual from a copy of its
+    weights and config under ``scratch`` whose config names the run's own base PCP
+    (``out/pcp-osl/d<δ>``) and DTI models (``out/dti-*/d<δ>``) by absolute path (the run
+    folder's config names them only as ``trained_*``, and its ``base_path`` would load
+    the package's shipped base instead)."""
     from carp_bench.baselines import RESIDUAL_BASE, load_trained
     from carp_bench.experiments.from_scratch import _dti_dirs
-    from carp_bench.training.rl import export_self_contained
 
     if name in ("pcp", "pcp-osl"):
         return load_trained(run, d, scenario)
     dest = scratch / name / f"d{d}" / run.name
-    export_self_contained(run, dest, out / RESIDUAL_BASE / f"d{d}", _dti_dirs(out, name, d))
-    return load_trained(dest, d, scenario, within=dest)
+    dest.mkdir(parents=True)
+    shutil.copy2(run / "policy.safetensors", dest / "policy.safetensors")
+    config = json.loads((run / "config.json").read_text())
+    config["base_path"] = str((out / RESIDUAL_BASE / f"d{d}").resolve())
+    config["dti_paths"] = {t: str(Path(f).resolve()) for t, f in _dti_dirs(out, name, d).items()}
+    (dest / "config.json").write_text(json.dumps(config, indent=1))
+    return load_trained(dest, d, scenario)
 
 
 def _as_result(name: str) -> dict:
