@@ -9,7 +9,9 @@ Example::
     from carp_bench.experiments.reproduce import reproduce
     rep = reproduce("targets", leaderboard_dir="leaderboards")
     print(rep.text)
-    rows = rep.data        # one row per target: policy, reference, paired CI, holds
+    ring = rep.data["carp/Ring-v0"]
+    ring["targets"]        # the headline targets: policy, reference, paired CI, holds
+    ring["verdicts"]       # every learned result vs the nulls and its rule: paired CI, verdict
 """
 
 from __future__ import annotations
