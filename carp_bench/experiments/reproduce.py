@@ -9,7 +9,9 @@ Example::
     from carp_bench.experiments.reproduce import reproduce
     rep = reproduce("targets", leaderboard_dir="leaderboards")
     print(rep.text)
-    rows = rep.data        # one row per target: policy, reference, paired CI, holds
+    ring = rep.data["carp/Ring-v0"]
+    ring["targets"]        # the headline targets: policy, reference, paired CI, holds
+    ring["verdicts"]       # every learned result vs the nulls and its rule: paired CI, verdict
 """
 
 from __future__ import annotations
@@ -24,10 +26,11 @@ from typing import Sequence
 from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
 __all__ = ["TABLES", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
-           "transfer_report", "targets_report", "from_scratch_report", "version1_report"]
+           "transfer_report", "targets_report", "from_scratch_report", "version1_report",
+           "recipes_report"]
 
 #: The tables :func:`reproduce` knows, as ``carp-bench reproduce`` names them.
-TABLES = ("table1", "per-offset", "transfer", "targets", "version1")
+TABLES = ("table1", "per-offset", "transfer", "targets", "version1", "recipes")
 
 
 @dataclass(frozen=True)
@@ -84,18 +87,97 @@ def transfer_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequenc
 
 
 def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
-                   markdown_path: str | Path | None = None) -> Reproduction:
-    """Whether the learned baselines beat the rules with the same information, on the
-    carp/Ring-v0 board's episodes. ``data``: the rows of
-    :func:`~carp_bench.experiments.targets.check_targets`."""
-    from carp_bench.experiments.targets import check_targets, format_targets
+                   markdown_path: str | Path | None = None, scenario: str | None = None
+                   ) -> Reproduction:
+    """Whether the learned baselines beat the rules with the same information and the
+    nulls, on each board's episodes: every board under ``leaderboard_dir`` with published
+    results (a scenario's own and its variants, e.g. ``carp/Ring-v0/history``), or those of
+    ``scenario``. Per board, the headline targets
+    (:func:`~carp_bench.experiments.targets.check_targets`) and every learned result
+    against ``idm``, ``best-constant`` and its same-information rule with a paired 95 % CI
+    and a verdict (:func:`~carp_bench.leaderboard.verdicts.policy_verdicts`). ``data``:
+    ``{board: {"targets": rows, "verdicts": rows}}``, boards in the README's order."""
+    from carp_bench.experiments.targets import check_targets, format_targets, format_verdicts
+    from carp_bench.leaderboard.protocol import board_of
+    from carp_bench.leaderboard.render import board_order
+    from carp_bench.leaderboard.verdicts import policy_verdicts
 
-    rows = check_targets(_board_results(leaderboard_dir, ring_only=True), tuple(holds))
-    table = format_targets(rows, markdown=markdown_path is not None)
-    text = ("The learned baselines against the rules with the same information, on the "
-            "board's episodes (disjoint from training and selection):\n\n" + table
-            + f"\n\n{sum(r['holds'] for r in rows)} of {len(rows)} targets hold")
-    return Reproduction("targets", text, rows, _write(markdown_path, table + "\n"))
+    results = [r for r in _board_results(leaderboard_dir, ring_only=False)
+               if r["protocol"].get("published")]
+    boards = board_order({board_of(r) for r in results})
+    if scenario is not None:
+        boards = [b for b in boards if b == scenario or b.startswith(scenario + "/")]
+    if not boards:
+        raise ValueError(f"no published {scenario or 'board'} results under {leaderboard_dir}"
+                         + ("" if scenario is None else "; allowed: a scenario with a board "
+                            f"there ({board_order({board_of(r) for r in results})})"))
+    md = markdown_path is not None
+    data, texts, tables = {}, [], []
+    for board in boards:
+        targets = check_targets(results, tuple(holds), board)
+        verdicts = policy_verdicts(results, board, tuple(holds))
+        data[board] = {"targets": targets, "verdicts": verdicts}
+        if not targets and not verdicts:
+            continue
+        part = [f"## {board}" if md else f"{board}:", ""]
+        if targets:
+            paired = [r for r in targets if r["ci_holds"] is not None]
+            part += ["The headline targets:", "", format_targets(targets, markdown=md), "",
+                     f"{sum(r['holds'] for r in targets)} of {len(targets)} targets hold on the "
+                     f"means; {sum(r['ci_holds'] for r in paired)} of the {len(paired)} with a "
+                     "paired difference hold with its CI", ""]
+        if verdicts:
+            part += ["Every learned result against the nulls and the rule with its "
+                     "information (verdict from the paired 95 % CI: beats = above 0):", "",
+                     format_verdicts(verdicts, markdown=md), "",
+                     f"{sum(r['beats'] for r in verdicts)} of {len(verdicts)} comparisons beat "
+                     "the reference", ""]
+        tables.append("\n".join(part))
+    text = ("The learned baselines against the rules with the same information and the "
+            "nulls, on each board's episodes (disjoint from training and selection):\n\n"
+            + "\n".join(tables))
+    return Reproduction("targets", text.rstrip("\n"), data,
+                        _write(markdown_path, "\n".join(tables).rstrip("\n") + "\n"))
+
+
+def recipes_report(out: str | Path, scenario: str | None = None,
+                   holds: Sequence[int] | None = None, episodes: int | None = None,
+                   backend: str | None = None, margin: float | None = None, *,
+                   json_path: str | Path | None = None, markdown_path: str | Path | None = None,
+                   progress: bool = True) -> Reproduction:
+    """Every training seed of the from-scratch run in ``out`` scored on the board
+    protocol's episodes of ``scenario`` (default: the run's), the mean and spread over
+    seeds, the shipped seed, and the recipe's verdict against the nulls and the rule with
+    its information (:mod:`carp_bench.experiments.recipes`). ``backend``: default the
+    compiled default backend; ``margin`` overrides every target's margin. ``data``:
+    ``{"scores": score_recipes(...), "rows": recipe_table(...)}``; ``json_path`` gets it."""
+    from carp_bench.experiments.recipes import format_recipes, recipe_table, score_recipes
+    from carp_bench.world import DEFAULT_BACKEND
+
+    start = time.time()
+    scores = score_recipes(out, scenario, holds, episodes, backend or DEFAULT_BACKEND,
+                           progress=progress)
+    rows = recipe_table(scores, margin)
+    md = markdown_path is not None
+    first, second = format_recipes(rows, markdown=md)
+    comparisons = [c for r in rows for c in r["comparisons"]]
+    same = ("the compiled execution, whose metrics equal the protocol's numpy to 1e-12, "
+            "tests/test_conformance.py" if scores["backend"] != "numpy" else "as the protocol")
+    lines = [f"Every training seed of {out} on the first {len(scores['episodes'])} of the "
+             f"{scores['protocol_episodes']} episodes of the board protocol "
+             f"{scores['protocol']} (their seeds and traits), backend {scores['backend']} "
+             f"({same}); {time.time() - start:.0f} s. The shipped "
+             "seed was chosen on the development protocol's validation episodes "
+             "(progress.json), not on these.", "", first, "",
+             "A target holds for the recipe only if the 95 % t interval over training seeds "
+             "of the paired difference (seed's CF minus the reference's, over the same "
+             "episodes) lies above the margin:", "", second, "",
+             f"{sum(c['holds'] for c in comparisons)} of {len(comparisons)} hold for the recipe"]
+    lines += [f"skipped {why}" for why in scores["skipped"]]
+    data = {"scores": scores, "rows": rows}
+    written = _write(json_path, json.dumps(data, indent=1))
+    written += _write(markdown_path, first + "\n\n" + second + "\n")
+    return Reproduction("recipes", "\n".join(lines), data, written)
 
 
 def version1_report(episodes: int = 60, hold_steps: int = 50,
@@ -223,7 +305,9 @@ def from_scratch_report(out: str | Path, holds: Sequence[int] = HOLDS, budget="s
                                  ("ours", "CF (from scratch)"), ("shipped", "CF (shipped)"),
                                  ("paper", "CF (paper)")]),
              f"evaluate or submit a trained one: carp-bench evaluate {out / 'rp'} "
-             f"--hold-steps {' '.join(map(str, holds))}"]
+             f"--hold-steps {' '.join(map(str, holds))}",
+             f"every training seed on the board's episodes: carp-bench reproduce recipes "
+             f"--out {out}"]
     written = _write(json_path, json.dumps(state, indent=1))
     if ship:
         shipped_to = ship_from_scratch(out, holds, scenario=scenario)
@@ -239,7 +323,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
               json_path: str | Path | None = None, markdown_path: str | Path | None = None,
               write_readmes: bool = False, executor: str = "serial",
               workers: int | None = None, address: str | None = None,
-              progress: bool = True, scenario: str | None = None) -> Reproduction:
+              progress: bool = True, scenario: str | None = None,
+              backend: str | None = None) -> Reproduction:
     """What ``carp-bench reproduce TABLE`` does, by the table's name (:data:`TABLES`):
 
     * ``table1``: :func:`reproduce_table1_report` (``episodes``, ``seed``, ``holds``,
@@ -247,8 +332,12 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
       (needed) with ``budget``, ``executor``, ``workers``, ``address`` and ``ship``
       (``episodes`` other than 100 overrides the budget's scored episodes);
     * ``per-offset``, ``transfer``, ``targets``: from the results under ``leaderboard_dir``
-      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`);
-    * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``).
+      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`; targets
+      of ``scenario``'s boards only where it is given);
+    * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``);
+    * ``recipes``: :func:`recipes_report` of the from-scratch run in ``out`` (needed), on
+      ``scenario``'s board protocol (default: the run's), ``holds`` the run has, the first
+      ``episodes`` (100: all), on ``backend`` (default: the compiled default).
 
     ``json_path`` and ``markdown_path`` are written where the table has them.
     """
@@ -261,10 +350,16 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
                                    json_path=json_path, ship=ship, executor=executor,
                                    workers=workers, address=address, progress=progress,
                                    scenario=scenario)
+    if table == "recipes":
+        if out is None:
+            raise ValueError("`reproduce recipes` needs --out DIR (a from-scratch run)")
+        return recipes_report(out, scenario, holds, None if episodes == 100 else episodes,
+                              backend, json_path=json_path, markdown_path=markdown_path,
+                              progress=progress)
     if table == "transfer":
         return transfer_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":
-        return targets_report(leaderboard_dir, holds, markdown_path)
+        return targets_report(leaderboard_dir, holds, markdown_path, scenario)
     if table == "version1":
         return version1_report(episodes, holds[0])
     if table == "per-offset":
