@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -16,19 +14,15 @@ from carp_bench.scoring.stats import t_interval, t_quantile
 
 #: A finished tiny run on carp/Ring-v1 (δ = 100) where the machine keeps one; otherwise
 #: the fixture trains one (TINY_BUDGET, about a minute).
-TINY_RUN = Path("/work/runs/tiny_v1")
 EPISODES = 6
 
 
 @pytest.fixture(scope="module")
 def tiny_copy(tmp_path_factory):
-    out = tmp_path_factory.mktemp("recipes") / "tiny"
-    if (TINY_RUN / "progress.json").is_file():
-        shutil.copytree(TINY_RUN, out)
-    else:
-        from carp_bench.experiments.from_scratch import TINY_BUDGET, run_from_scratch
+    from carp_bench.experiments.from_scratch import TINY_BUDGET, run_from_scratch
 
-        run_from_scratch(out, (100,), TINY_BUDGET, progress=False, scenario="carp/Ring-v1")
+    out = tmp_path_factory.mktemp("recipes") / "tiny"
+    run_from_scratch(out, (100,), TINY_BUDGET, progress=False, scenario="carp/Ring-v1")
     return out
 
 
