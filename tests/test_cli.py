@@ -47,13 +47,29 @@ def test_evaluate_json_has_one_shape_whatever_the_number_of_hold_lengths(tmp_pat
                      "--json", str(out), "--no-progress"]) == 0
         data = json.loads(out.read_text())
         shapes[len(holds)] = data
-        assert set(data) == {"format", "scenario", "backend", "seed", "runs", "episodes"}
+        assert set(data) == {"format", "scenario", "scenarios", "backend", "seed", "runs",
+                             "episodes"}
         assert data["format"] == "carp-bench-evaluate/1"
         assert all(r["policy"]["name"] == "osl" for r in data["runs"])
         assert [r["hold_steps"] for r in data["runs"]] == [int(h) for h in holds]
-        assert all(set(r) == {"hold_steps", "policy", "summary", "episodes"} for r in data["runs"])
+        assert all(set(r) == {"scenario", "hold_steps", "policy", "summary", "episodes"}
+                   for r in data["runs"])
         assert [e["hold_steps"] for e in data["episodes"]] == [int(h) for h in holds for _ in "ab"]
     assert shapes[1]["runs"][0]["summary"].keys() == shapes[2]["runs"][1]["summary"].keys()
+
+
+def test_evaluate_scores_several_scenarios_one_table_each(tmp_path, capsys, short_ring):
+    a, b = short_ring(horizon=300), short_ring(horizon=400)
+    out = tmp_path / "two.json"
+    assert main(["evaluate", "idm", "--hold-steps", "50", "--episodes", "2", "--scenario",
+                 b.id, a.id, "--json", str(out), "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert printed.index(b.id) < printed.index(a.id)  # in the order given
+    data = json.loads(out.read_text())
+    assert data["scenarios"] == [b.id, a.id] and data["scenario"] == b.id
+    assert [r["scenario"] for r in data["runs"]] == [b.id, a.id]
+    # each scenario's episodes are its own (their horizons differ)
+    assert len({e["cf"] for e in data["episodes"]}) == 4
 
 
 def _evaluate_json(tmp_path, *args) -> dict:

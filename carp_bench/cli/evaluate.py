@@ -46,7 +46,8 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", type=Path, default=None,
                    help="write the summaries and per-episode records here (one shape for any "
                         "number of hold lengths: runs[] and episodes[])")
-    add_scenario(p)
+    add_scenario(p, many=True, help="registered scenario id(s) (see `carp-bench list`); "
+                 "several: one table each, in the order given")
     add_backend(p)
     add_seed(p)
     add_progress(p)
@@ -58,32 +59,33 @@ def _run_evaluate(args) -> int:
     from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
 
-    scenario = get_scenario(args.scenario)
     # the traits not fixed are the ones each episode's own seed draws (as when none is)
     traits = fixed_traits(episode_seeds(args.seed, args.episodes),
                           reaction_time_s=args.reaction_time, offset_mps=args.offset)
-    rows, results = [], []
-    for hold in args.hold_steps:
-        options = {"speed_mps": args.speed} if args.speed is not None else {}
-        if Path(args.policy).is_dir():
-            from carp_bench.baselines import load_trained
+    results = []
+    for i, scenario in enumerate(get_scenario(s) for s in args.scenario):
+        rows = []
+        for hold in args.hold_steps:
+            options = {"speed_mps": args.speed} if args.speed is not None else {}
+            if Path(args.policy).is_dir():
+                from carp_bench.baselines import load_trained
 
-            policy = load_trained(args.policy, hold, scenario)
-        else:
-            policy = make_policy(args.policy, scenario, hold, **options)
-        res = evaluate(policy, scenario, hold, args.episodes, args.seed, traits=traits,
-                       backend=args.backend, progress=not args.no_progress)
-        rows.append(summary_row(args.policy, hold, res.summary))
-        results.append(res.to_dict())
-    print(f"{scenario.id}  backend={args.backend}  seed={args.seed}")
-    print(format_table(rows, summary_columns()))
+                policy = load_trained(args.policy, hold, scenario)
+            else:
+                policy = make_policy(args.policy, scenario, hold, **options)
+            res = evaluate(policy, scenario, hold, args.episodes, args.seed, traits=traits,
+                           backend=args.backend, progress=not args.no_progress)
+            rows.append(summary_row(args.policy, hold, res.summary))
+            results.append(res.to_dict())
+        print(("\n" if i else "") + f"{scenario.id}  backend={args.backend}  seed={args.seed}")
+        print(format_table(rows, summary_columns()))
     failed = [e for r in results for e in r["episodes"] if e["status"] != "ok"]
     if failed:
         print(f"{len(failed)} episode(s) failed, e.g. episode {failed[0]['episode']} "
               f"(δ={failed[0]['hold_steps']}): {failed[0]['reason']}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(evaluate_json(args, scenario.id, results), indent=1))
+        args.json.write_text(json.dumps(evaluate_json(args, results), indent=1))
         print(f"wrote {args.json}")
     return 0
 
@@ -92,16 +94,18 @@ def _run_evaluate(args) -> int:
 EVALUATE_FORMAT = "carp-bench-evaluate/1"
 
 
-def evaluate_json(args, scenario_id: str, results: list[dict]) -> dict:
-    """What ``evaluate --json`` writes, one shape whatever the number of hold lengths:
-    ``format``, ``scenario``, ``backend``, ``seed``, ``runs`` (one per hold length, in the order given: ``hold_steps``, ``policy`` (its
-    ``describe()``), ``summary``, ``episodes`` (how many)) and ``episodes`` (every
-    record of every run, each with its ``hold_steps``)."""
-    return {"format": EVALUATE_FORMAT, "scenario": scenario_id, "backend": args.backend,
-            "seed": args.seed,
-            "runs": [{"hold_steps": r["hold_steps"], "policy": r["policy"],
-                      "summary": r["summary"], "episodes": len(r["episodes"])}
-                     for r in results],
+def evaluate_json(args, results: list[dict]) -> dict:
+    """What ``evaluate --json`` writes, one shape whatever the number of scenarios and hold
+    lengths: ``format``, ``scenario`` (the first given), ``scenarios`` (all, in order),
+    ``backend``, ``seed``, ``runs`` (one per scenario and hold length, in the order
+    given: ``scenario``, ``hold_steps``, ``policy`` (its ``describe()``), ``summary``,
+    ``episodes`` (how many)) and ``episodes`` (every record of every run, each with its
+    ``hold_steps``; those of scenario ``s`` are the runs' with ``scenario == s``, in order)."""
+    return {"format": EVALUATE_FORMAT, "scenario": args.scenario[0],
+            "scenarios": list(args.scenario), "backend": args.backend, "seed": args.seed,
+            "runs": [{"scenario": r["scenario"], "hold_steps": r["hold_steps"],
+                      "policy": r["policy"], "summary": r["summary"],
+                      "episodes": len(r["episodes"])} for r in results],
             "episodes": [e for r in results for e in r["episodes"]]}
 
 
