@@ -214,9 +214,11 @@ def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[
                             policies: Sequence[str] = TABLE1_POLICIES, *,
                             json_path: str | Path | None = None,
                             markdown_path: str | Path | None = None,
-                            write_readmes: bool = False, progress: bool = True) -> Reproduction:
+                            write_readmes: bool = False, progress: bool = True,
+                            scenario: str = "carp/Ring-v0") -> Reproduction:
     """Score every baseline (``policies``) at each hold length on ``episodes`` episodes of
-    run seed ``seed`` and check the paper's claims on the table. ``data``: ``{"ours":
+    run seed ``seed`` of ``scenario`` (a shipped baseline: the weights trained there) and
+    check the paper's claims on the table. ``data``: ``{"ours":
     {policy: {δ: {"cf", "mu", "sigma", "seconds"}}}, "claims": [...]}``. ``json_path``
     gets the table and claims, ``markdown_path`` the table in Markdown;
     ``write_readmes`` rewrites each shipped baseline's README with these scores."""
@@ -224,8 +226,9 @@ def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[
 
     holds = tuple(holds)
     t = time.time()
-    ours = reproduce_table1(episodes, seed, holds, policies, progress=progress)
-    lines = [f"Table 1 on carp/Ring-v0 (numpy backend): CF / μ / σ, mean ± std over "
+    ours = reproduce_table1(episodes, seed, holds, policies, progress=progress,
+                            scenario=scenario)
+    lines = [f"Table 1 on {scenario} (numpy backend): CF / μ / σ, mean ± std over "
              f"{episodes} episodes (run seed {seed}, sampled traits), ours beside the "
              "paper's (SUMO)", format_table1(ours, holds)]
     checks = []
@@ -245,10 +248,11 @@ def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[
     lines.append(f"\n{time.time() - t:.0f} s")
     written = _write(json_path, json.dumps(
         {"ours": {k: {str(d): v for d, v in per.items()} for k, per in ours.items()},
-         "claims": checks, "episodes": episodes, "seed": seed}, indent=1))
+         "claims": checks, "episodes": episodes, "seed": seed, "scenario": scenario},
+        indent=1))
     written += _write(markdown_path, format_table1(ours, holds, markdown=True) + "\n")
     if write_readmes:
-        paths = readmes(ours, holds, episodes, seed)
+        paths = readmes(ours, holds, episodes, seed, scenario)
         lines += [f"wrote {p}" for p in paths]
         written += tuple(paths)
     return Reproduction("table1", "\n".join(lines), {"ours": ours, "claims": checks}, written)
@@ -366,4 +370,4 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
         return per_offset_report(leaderboard_dir, holds, policies, markdown_path)
     return reproduce_table1_report(episodes, seed, holds, policies, json_path=json_path,
                                    markdown_path=markdown_path, write_readmes=write_readmes,
-                                   progress=progress)
+                                   progress=progress, scenario=scenario or "carp/Ring-v0")

@@ -213,26 +213,28 @@ def _start_from(config: dict) -> str:
     return " --start-from " + "/".join(["runs", *Path(start).parts[-4:]])
 
 
-def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -> list[Path]:
-    """A README per shipped baseline (what it is, how it was trained, its scores)."""
+def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0,
+                  scenario: str = "carp/Ring-v0") -> list[Path]:
+    """A README per shipped baseline of ``scenario`` (what it is, how it was trained, its
+    scores)."""
     from carp_bench.baselines import baseline_dir
 
     written = []
     for name, (title, what, command) in _DESCRIPTIONS.items():
-        root = baseline_dir(name, holds[0]).parent
+        root = baseline_dir(name, holds[0], scenario).parent
         lines = [f"# {name}: {title}", "", what, "",
                  "Weights: `d<δ>/policy.safetensors` (numpy-loadable, no pickles); config and "
                  "training record: `d<δ>/config.json`.", "", "## Training", "",
                  "| δ | command | wall time (2 shared cores) |", "|---|---|---|"]
         for d in holds:
-            cfg_path = baseline_dir(name, d) / "config.json"
+            cfg_path = baseline_dir(name, d, scenario) / "config.json"
             config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
             secs = config.get("train_seconds")
             run = command.format(d=d, updates=_updates(config)) + _start_from(config)
             lines.append(f"| {d} | `{run}` | "
                          f"{'-' if secs is None else f'{secs / 60:.1f} min'} |")
         if name in ours:
-            lines += ["", f"## Scores on carp/Ring-v0 ({episodes} episodes, run seed {seed}, "
+            lines += ["", f"## Scores on {scenario} ({episodes} episodes, run seed {seed}, "
                       "sampled traits; `carp-bench reproduce table1`)", "",
                       "| δ | CF | μ [m/s] | σ [m/s] | paper CF / μ / σ |", "|---|---|---|---|---|"]
             for d in holds:
@@ -247,7 +249,7 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0) -
                       "| δ | nearest centroid | logistic regression | chance | test windows |",
                       "|---|---|---|---|---|"]
             for d in holds:
-                cfg_path = baseline_dir(name, d) / "config.json"
+                cfg_path = baseline_dir(name, d, scenario) / "config.json"
                 if cfg_path.is_file():
                     a = json.loads(cfg_path.read_text())["accuracy"]
                     lines.append(f"| {d} | {a['nearest_centroid']:.3f} | "
