@@ -22,7 +22,7 @@ from carp_bench.envs.core import validate_hold_steps
 from carp_bench.envs.seeding import episode_seeds, episode_streams
 from carp_bench.policies import Advisor
 from carp_bench.runner import EpisodeSpec, run_episodes
-from carp_bench.scenarios import Scenario, get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 from carp_bench.scoring.metrics import summarise
 from carp_bench.world import DEFAULT_BACKEND
 
@@ -46,7 +46,7 @@ class EvaluationResult:
                 "backend": self.backend, "summary": self.summary, "episodes": self.episodes}
 
 
-def evaluate(policy: Advisor, scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
+def evaluate(policy: Advisor, scenario: str | Scenario = DEFAULT_SCENARIO, hold_steps: int = 50,
              episodes: int = 20, seed: int = 0, *, seeds: Sequence[int] | None = None,
              traits: Sequence[DriverTraits | None] | DriverTraits | None = None,
              backend: str = DEFAULT_BACKEND, batch_size: int | None = None,
@@ -138,7 +138,7 @@ def _sweep_runs(scenario: Scenario, speeds_mps: Sequence[float], hold_steps: Seq
     return runs
 
 
-def osl_sweep(scenario: str | Scenario = "carp/Ring-v0", hold_steps: int = 50,
+def osl_sweep(scenario: str | Scenario = DEFAULT_SCENARIO, hold_steps: int = 50,
               speeds_mps: Sequence[float] = tuple(np.arange(4.0, 14.01, 0.25)),
               episodes: int = 10, seed: int | None = None, backend: str = DEFAULT_BACKEND,
               progress: bool = True) -> list[dict]:

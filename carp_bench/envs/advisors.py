@@ -21,7 +21,7 @@ from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mod
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
                                     check_max_cycles)
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["CarpRingAdvisorsParallelEnv"]
@@ -69,7 +69,7 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
     metadata = {"name": "carp_ring_advisors_v0", "render_modes": list(ALL_RENDER_MODES),
                 "is_parallelizable": True}
 
-    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
+    def __init__(self, scenario=DEFAULT_SCENARIO, hold_steps: int = 50,
                  num_advised: int | None = None, penetration: float | None = None,
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, placement: str = "even",

@@ -14,6 +14,7 @@ from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mod
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 from carp_bench.world import DEFAULT_BACKEND
+from carp_bench.scenarios import DEFAULT_SCENARIO
 
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
 
@@ -140,7 +141,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     #: Class-level: every render mode some backend has (each instance's lists its own).
     metadata = {"render_modes": list(ALL_RENDER_MODES)}
 
-    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50, reward: str = "pc",
+    def __init__(self, scenario=DEFAULT_SCENARIO, hold_steps: int = 50, reward: str = "pc",
                  driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
                  backend: str = DEFAULT_BACKEND, trait_distribution: TraitDistribution | None = None,
                  record: bool = False, render_mode: str | None = None,
@@ -213,7 +214,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
 
     metadata = {"render_modes": list(ALL_RENDER_MODES), "autoreset_mode": AutoresetMode.NEXT_STEP}
 
-    def __init__(self, num_envs: int = 1, scenario="carp/Ring-v0", hold_steps: int = 50,
+    def __init__(self, num_envs: int = 1, scenario=DEFAULT_SCENARIO, hold_steps: int = 50,
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, backend: str = DEFAULT_BACKEND,
                  trait_distribution: TraitDistribution | None = None, record: bool = False,

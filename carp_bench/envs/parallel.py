@@ -13,7 +13,7 @@ from carp_bench.envs.placement import resolve_num_advised
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
 from carp_bench.envs.seeding import EpisodeSeeder
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
     advisor_observation_space,
@@ -134,7 +134,7 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
     metadata = {"name": "carp_ring_v0", "render_modes": list(ALL_RENDER_MODES),
                 "is_parallelizable": True}
 
-    def __init__(self, scenario="carp/Ring-v0", hold_steps: int = 50,
+    def __init__(self, scenario=DEFAULT_SCENARIO, hold_steps: int = 50,
                  num_advised: int | None = None, reward: str = "pc", driver_traits=None,
                  observe_traits: bool = False, advice_levels: int | None = 36,
                  placement: str = "even", backend: str = DEFAULT_BACKEND,

@@ -23,7 +23,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from carp_bench.scenarios import Scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
@@ -107,7 +107,7 @@ def run_penetration_task(task: PenetrationTask) -> list[dict]:
 
 
 def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_steps: int = 50,
-                      episodes: int = 20, seed: int = 0, scenario: str = "carp/Ring-v0",
+                      episodes: int = 20, seed: int = 0, scenario: str = DEFAULT_SCENARIO,
                       placement: str = "even", backend: str = DEFAULT_BACKEND,
                       executor: str = "local", workers: int | None = None,
                       address: str | None = None, chunk: int = 10,
@@ -276,7 +276,7 @@ class PenetrationRun:
 
 def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | Path,
                     hold_steps: int = 50, episodes: int = 20, seed: int = 0,
-                    scenario: str = "carp/Ring-v0", placement: str = "even",
+                    scenario: str = DEFAULT_SCENARIO, placement: str = "even",
                     backend: str = DEFAULT_BACKEND, executor: str = "local",
                     workers: int | None = None,
                     address: str | None = None, progress: bool = True) -> PenetrationRun:

@@ -112,7 +112,7 @@ def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence
                          + ("" if scenario is None else "; allowed: a scenario with a board "
                             f"there ({board_order({board_of(r) for r in results})})"))
     md = markdown_path is not None
-    data, texts, tables = {}, [], []
+    data, tables = {}, []
     for board in boards:
         targets = check_targets(results, tuple(holds), board)
         verdicts = policy_verdicts(results, board, tuple(holds))

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
+from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["WHAT", "TrainReport", "train", "train_jobs"]
@@ -84,7 +85,7 @@ def _given(**options) -> dict:
 
 
 def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
-               scenario: str | Sequence[str] = "carp/Ring-v0", updates: int | None = None,
+               scenario: str | Sequence[str] = DEFAULT_SCENARIO, updates: int | None = None,
                timesteps: int | None = None, num_envs: int | None = None,
                algo: str | None = None, backend: str = DEFAULT_BACKEND,
                base: str | None = None,
@@ -135,7 +136,7 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
 
 
 def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
-          scenario: str | Sequence[str] = "carp/Ring-v0", updates: int | None = None,
+          scenario: str | Sequence[str] = DEFAULT_SCENARIO, updates: int | None = None,
           timesteps: int | None = None, num_envs: int | None = None, algo: str | None = None,
           backend: str = DEFAULT_BACKEND, base: str | None = None,
           start_from: str | None = None,

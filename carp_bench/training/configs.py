@@ -14,6 +14,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["PCP_OSL_SPREAD_MPS", "RESIDUAL_RECIPES", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
@@ -35,7 +36,7 @@ class RLConfig:
     seed: int = 0
     """Run seed: network init, SB3 sampling, and the episode seeds of the training rings
     (the development protocol's stream ``"training"``, never a board's)."""
-    scenario: str = "carp/Ring-v0"
+    scenario: str = DEFAULT_SCENARIO
     """Registered scenario id."""
     algo: str = "trpo"
     """``trpo`` (sb3-contrib; the paper's) or ``ppo`` (stable-baselines3)."""
@@ -222,7 +223,7 @@ class DTIConfig:
     seed: int = 0
     """Dataset episodes (the development protocol's stream ``"dti"``, this run's),
     split and network init."""
-    scenario: str = "carp/Ring-v0"
+    scenario: str = DEFAULT_SCENARIO
     """Registered scenario id."""
     base_path: str | None = None
     """Folder of the PCP giving the advice; ``None`` = the shipped ``pcp-osl`` of this

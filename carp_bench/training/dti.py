@@ -19,7 +19,6 @@ and multinomial logistic regression, both in numpy).
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import time
 from pathlib import Path

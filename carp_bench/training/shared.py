@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from carp_bench.scenarios import DEFAULT_SCENARIO
+
 __all__ = ["SharedAdvisorConfig", "train_shared_advisor"]
 
 
@@ -67,7 +69,7 @@ class SharedAdvisorConfig:
     net_arch: tuple[int, ...] = (64, 64)
     #: Rewards are multiplied by this before learning (keeps value targets near 1).
     reward_scale: float = 0.1
-    scenario: str = "carp/Ring-v0"
+    scenario: str = DEFAULT_SCENARIO
     extra: dict = field(default_factory=dict)
 
 

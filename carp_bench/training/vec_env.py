@@ -37,10 +37,10 @@ from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from carp_bench.baselines import ResidualObserver, offset_indices, residual_advice
 from carp_bench.behaviour.driver import TraitDistribution
+from carp_bench.development import training_seeder
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.kernel import thread_pool
-from carp_bench.development import training_seeder
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 from carp_bench.world import DEFAULT_BACKEND, backend_class
 
 __all__ = ["RingVecEnv", "IDEAL_DRIVER"]
@@ -79,7 +79,7 @@ class RingVecEnv(VecEnv):
 
     render_mode = None
 
-    def __init__(self, num_envs: int = 64, scenario="carp/Ring-v0", hold_steps: int = 50,
+    def __init__(self, num_envs: int = 64, scenario=DEFAULT_SCENARIO, hold_steps: int = 50,
                  reward: str = "pc", observer: ResidualObserver | None = None,
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
                  action_head: str = "logits",
