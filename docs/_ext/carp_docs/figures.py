@@ -16,7 +16,7 @@ from pathlib import Path
 
 from carp_docs.util import REPO, md_cell, write_if_changed
 
-__all__ = ["generate", "table1", "per_offset", "targets", "transfer", "performance", "suite_times", "extras"]
+__all__ = ["generate", "table1", "per_offset", "targets", "recipes", "transfer", "performance", "suite_times", "extras"]
 
 DATA = REPO / "docs" / "data"
 
@@ -33,9 +33,13 @@ def _int_keys(ours: dict) -> dict:
 def table1(path: Path = REPO / "baselines" / "table1.json") -> str:
     from carp_bench.experiments.table1 import format_table1
 
-    data = json.loads(Path(path).read_text())
+    path = Path(path)
+    if not path.is_file():
+        return f"*`{path.relative_to(REPO)}` is not written yet (`carp-bench reproduce table1`).*\n"
+    data = json.loads(path.read_text())
     ours = _int_keys(data["ours"])
-    out = [f"*Generated from `baselines/table1.json` ({data.get('episodes', '?')} episodes per "
+    out = [f"*Generated from `{path.relative_to(REPO)}` on {data.get('scenario', 'carp/Ring-v0')} "
+           f"({data.get('episodes', '?')} episodes per "
            f"cell, run seed {data.get('seed', '?')}).*", "", _nbsp(format_table1(ours, markdown=True)), ""]
     claims = data.get("claims") or []
     if claims:
@@ -57,26 +61,41 @@ def _ring_results(leaderboard_dir: Path):
     return load_results(leaderboard_dir)
 
 
-def per_offset(results) -> str:
+def per_offset(results, scenario: str = "carp/Ring-v0") -> str:
     from carp_bench.experiments.table1 import cf_by_offset, format_cf_by_offset
 
-    ours = cf_by_offset(results)
+    ours = cf_by_offset(results, scenario=scenario)
     if not ours:
-        return "*No results on the carp/Ring-v0 board yet.*\n"
-    return ("*Generated from the carp/Ring-v0 board's result files (100 protocol episodes per "
+        return f"*No results on the {scenario} board yet.*\n"
+    return (f"*Generated from the {scenario} board's result files (100 protocol episodes per "
             "δ, 14–15 per offset); mean ± std, the paper's per-intent figure in parentheses "
             "where it has one.*\n\n" + _nbsp(format_cf_by_offset(ours)) + "\n")
 
 
-def targets(results) -> str:
+def targets(results, scenario: str = "carp/Ring-v0") -> str:
     from carp_bench.experiments.targets import check_targets, format_targets
 
-    rows = check_targets(results)
+    rows = check_targets(results, scenario=scenario)
     if not rows:
-        return "*No results on the carp/Ring-v0 board yet.*\n"
+        return f"*No results on the {scenario} board yet.*\n"
     held = sum(r["holds"] for r in rows)
-    return (f"*Generated from the carp/Ring-v0 board's result files: {held} of {len(rows)} "
+    return (f"*Generated from the {scenario} board's result files: {held} of {len(rows)} "
             "targets hold.*\n\n" + _nbsp(format_targets(rows, markdown=True)) + "\n")
+
+
+def recipes(path: Path = REPO / "baselines" / "recipes_ring-v1.json") -> str:
+    """Every training seed of the from-scratch run the version-1 weights were shipped from,
+    scored on the board's episodes (``carp-bench reproduce recipes --json``)."""
+    from carp_bench.experiments.recipes import format_recipes
+
+    path = Path(path)
+    if not path.is_file():
+        return f"*`{path.relative_to(REPO)}` is not written yet (`carp-bench reproduce recipes`).*\n"
+    data = json.loads(path.read_text())
+    first, second = format_recipes(data["rows"], markdown=True)
+    return (f"*Generated from `{path.relative_to(REPO)}` (`carp-bench reproduce recipes`: "
+            "every training seed scored on the board protocol's episodes).*\n\n"
+            + _nbsp(first) + "\n\n" + _nbsp(second) + "\n")
 
 
 def transfer(results) -> str:
@@ -167,6 +186,9 @@ def extras(path: Path = REPO / "pyproject.toml") -> str:
 def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[Path]:
     results = _ring_results(leaderboard_dir)
     parts = {"extras.md": extras(), "table1.md": table1(), "per_offset.md": per_offset(results),
-             "targets.md": targets(results), "transfer.md": transfer(results), "performance.md": performance(),
+             "targets.md": targets(results),
+             "table1_v1.md": table1(REPO / "baselines" / "table1_ring-v1.json"),
+             "per_offset_v1.md": per_offset(results, "carp/Ring-v1"),
+             "targets_v1.md": targets(results, "carp/Ring-v1"), "recipes_v1.md": recipes(), "transfer.md": transfer(results), "performance.md": performance(),
              "test_suite.md": suite_times()}
     return [write_if_changed(out / "fragments" / name, text) for name, text in parts.items()]
