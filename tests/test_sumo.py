@@ -111,13 +111,15 @@ def test_network_lengths_sum_exactly_and_are_cached():
         assert build_ring_network(sc).net_file.stat().st_mtime_ns == mtime  # reused
 
 
-@pytest.mark.slow  # a whole episode on each of two backends
 # ---------------------------------------------------------------------- parity
-def test_parity_with_numpy_over_a_full_episode():
-    """Same seed, constant advice, simulated driver: 3900 steps of all 40 vehicles."""
-    x_np, v_np, m_np = run_episode("numpy", seed=3)
-    x_sumo, v_sumo, m_sumo = run_episode("sumo", seed=3)
-    sc = get_scenario("carp/Ring-v0")
+@pytest.mark.slow  # a whole episode on each of two backends
+@pytest.mark.parametrize("road", ["carp/Ring-v0", "carp/Ring-v1"])
+def test_parity_with_numpy_over_a_full_episode(road):
+    """Same seed, constant advice, simulated driver: 3900 steps of all 40 vehicles, on
+    both versions of the ring (each its own rule for the advised vehicle)."""
+    x_np, v_np, m_np = run_episode("numpy", seed=3, scenario=road)
+    x_sumo, v_sumo, m_sumo = run_episode("sumo", seed=3, scenario=road)
+    sc = get_scenario(road)
     assert v_np.shape == v_sumo.shape == (sc.total_steps, 1, sc.num_vehicles)
     assert np.abs(v_np - v_sumo).max() < 1e-3
     assert ring_distance(x_np, x_sumo, sc.ring_length_m).max() < 1e-3
