@@ -77,13 +77,25 @@ def test_pedals_go_through_the_envs_safety_rule(rp_trial):
     x, v = log.positions_m.astype(float), log.speeds_mps.astype(float)
     gaps = ring_gaps(x, sc.ring_length_m, sc.vehicle_length_m)
     leader = (ego + 1) % sc.num_vehicles
+    implied = []  # version 1: the acceleration noise the rule added, step by step
     for t in range(log.steps_done):
         command = pm.command_mps(Pedals(log.throttle[t], log.brake[t]), float(v[t, ego]), sc)
         assert command == pytest.approx(log.command_mps[t], abs=1e-5)  # float32, as the env takes it
         expected = advised_next_speed(log.command_mps[t], v[t, ego], v[t, leader], gaps[t, ego], sc)
-        assert v[t + 1, ego] == pytest.approx(float(expected), abs=1e-4)  # float32 state
-    # the participant really pressed both pedals, and the safety rule is not idle code here:
-    assert log.throttle.max() == 1.0 and log.brake.max() > 0
+        if sc.advised_following == "track":  # version 0's rule has no noise: exactly
+            assert v[t + 1, ego] == pytest.approx(float(expected), abs=1e-4)  # float32 state
+        elif v[t + 1, ego] > v[t, ego] - sc.ego_max_decel_mps2 * sc.step_s + 1e-3:
+            # version 1: the humans' IDM with the command as desired speed, plus their
+            # acceleration noise (drawn inside; here it is what the log implies)
+            implied.append((v[t + 1, ego] - float(expected)) / sc.step_s)
+    if sc.advised_following == "idm":
+        implied = np.array(implied)
+        assert len(implied) > 100
+        assert abs(implied.mean()) < 0.05 and 0.15 < implied.std() < 0.25  # N(0, 0.2^2)
+    # the participant really pressed the pedals, and the rule is not idle code here (on
+    # version 0 its brake too; on version 1 the rule's IDM is what the noise check read)
+    assert log.throttle.max() == 1.0
+    assert log.brake.max() > 0 or sc.advised_following == "idm"
 
 
 @SHARES_RP_TRIAL

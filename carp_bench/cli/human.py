@@ -75,7 +75,7 @@ def _configure_drive(p: argparse.ArgumentParser) -> None:
     p.formatter_class = HelpFormatter
     p.add_argument("--policy", required=True, help="advisor (a registered policy, e.g. rp, perp)")
     add_hold_steps(p, 100)
-    add_scenario(p, default="carp/Ring-v0")  # the shipped advisors it drives with
+    add_scenario(p)
     p.add_argument("--trial-s", type=float, default=300.0, help="advised driving [s]")
     p.add_argument("--warmup-s", type=float, default=30.0, help="driving without advice first [s]")
     add_seed(p, help="traffic seed")

@@ -3,7 +3,7 @@
 A design is a TOML file (every key optional except ``policies`` and ``hold_steps``)::
 
     name = "carp-user-study"
-    scenario = "carp/Ring-v0"
+    scenario = "carp/Ring-v1"            # default: carp_bench.scenarios.DEFAULT_SCENARIO
     policies = ["pcp", "rp", "perp"]     # registered policies (carp-bench list)
     hold_steps = [50, 70, 100]           # delta [steps]; conditions = policies x hold_steps
     trial_s = 300                        # advised driving per trial [s]
@@ -55,7 +55,7 @@ import numpy as np
 from carp_bench.human.policies import check_policy_name
 from carp_bench.human.questionnaires import ALL_ITEMS, COMMENTS_KEY, score_answers
 from carp_bench.human.speedometer import UNITS
-from carp_bench.scenarios import get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 
 __all__ = ["PAPER_DESIGN_TOML", "StudyDesign", "PracticeTrial", "PlannedTrial", "load_design", "balanced_latin_square",
            "participant_number", "schedule", "run_study", "write_results_csv", "RESULT_COLUMNS",
@@ -64,7 +64,8 @@ __all__ = ["PAPER_DESIGN_TOML", "StudyDesign", "PracticeTrial", "PlannedTrial", 
 COUNTERBALANCING = ("latin", "random")
 
 #: The paper's study: PCP, RP and PeRP at delta = 50, 70, 100 (9 trials of at most 5
-#: minutes, breaks after every 3), a practice drive with a policy it did not evaluate.
+#: minutes, breaks after every 3), a practice drive with a policy it did not evaluate; on
+#: the paper's configuration, carp/Ring-v0 (a study of version 1 names carp/Ring-v1).
 PAPER_DESIGN_TOML = """\
 name = "carp-user-study"
 scenario = "carp/Ring-v0"
@@ -101,7 +102,7 @@ class StudyDesign:
     policies: tuple[str, ...]
     hold_steps: tuple[int, ...]
     name: str = "carp-user-study"
-    scenario: str = "carp/Ring-v0"
+    scenario: str = DEFAULT_SCENARIO
     trial_s: float = 300.0
     warmup_s: float = 30.0
     break_every: int = 3

@@ -40,7 +40,7 @@ import numpy as np
 
 from carp_bench.human.input import PedalMap, Pedals, SeenState
 from carp_bench.human.policies import dti_latents
-from carp_bench.scenarios import Scenario, get_scenario
+from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 from carp_bench.scoring import ego_metrics
 
 __all__ = ["TrialConfig", "TrialLog", "TrialAborted", "StepClock", "AdviceWorker", "run_trial",
@@ -63,7 +63,7 @@ class TrialConfig:
 
     policy: str  # a registered policy name
     hold_steps: int  # delta [steps]
-    scenario: str = "carp/Ring-v0"
+    scenario: str = DEFAULT_SCENARIO
     trial_s: float = 300.0  # advised driving [s] (the paper: at most 5 minutes)
     warmup_s: float = 30.0  # visible driving without advice before it [s]
     seed: int = 0  # episode seed of the env
