@@ -80,10 +80,8 @@ def builtin_submission_dir(root: str | Path, name: str, scenario_id: str) -> Pat
     """Where the built-in policy ``name``'s manifest for ``scenario_id`` lives:
     ``submissions/NAME`` for ``carp/Ring-v0`` (where they were first published; their
     results name that path), ``submissions/<scenario id>/NAME`` for every other."""
-    from carp_bench.leaderboard.render import FIRST_BOARD
-
     base = Path(root) / "submissions"
-    return base / name if scenario_id == FIRST_BOARD else base / scenario_id / name
+    return base / name if scenario_id == "carp/Ring-v0" else base / scenario_id / name
 
 
 def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = print

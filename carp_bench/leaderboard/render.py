@@ -20,6 +20,7 @@ from typing import Sequence
 
 from carp_bench.leaderboard.protocol import board_of
 from carp_bench.leaderboard.verdicts import NULL_LABEL, RULE_LABEL, board_labels
+from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
@@ -207,14 +208,20 @@ def _variant_paragraph(protocol) -> str:
     return text
 
 
-#: The board every user starts from (the paper's ring) comes first; the rest by id.
-FIRST_BOARD = "carp/Ring-v0"
+#: The board every user starts from (the default scenario, version 1 of the paper's
+#: ring) comes first, then the paper's version 0; the rest by id.
+FIRST_BOARD = DEFAULT_SCENARIO
+_LEADING_BOARDS = (FIRST_BOARD, "carp/Ring-v0")
 
 
 def board_order(boards) -> list[str]:
-    """Boards in the order the README shows them: ``carp/Ring-v0`` and its variants first,
-    then the others by id."""
-    return sorted(boards, key=lambda b: (not b.startswith(FIRST_BOARD + "/") and b != FIRST_BOARD, b))
+    """Boards in the order the README shows them: the default scenario's (``carp/Ring-v1``)
+    and its variants first, then ``carp/Ring-v0``'s, then the others by id."""
+    def key(b):
+        lead = [i for i, first in enumerate(_LEADING_BOARDS) if b == first or b.startswith(first + "/")]
+        return (lead[0] if lead else len(_LEADING_BOARDS), b)
+
+    return sorted(boards, key=key)
 
 
 def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None,
