@@ -16,7 +16,7 @@ from pathlib import Path
 
 from carp_docs.util import REPO, md_cell, write_if_changed
 
-__all__ = ["generate", "table1", "per_offset", "targets", "recipes", "transfer", "performance", "suite_times", "extras"]
+__all__ = ["generate", "table1", "per_offset", "targets", "recipes", "from_scratch_time", "transfer", "performance", "suite_times", "extras"]
 
 DATA = REPO / "docs" / "data"
 
@@ -148,6 +148,18 @@ def suite_times(path: Path = DATA / "test_suite.json") -> str:
     return "\n".join(out + [""])
 
 
+def from_scratch_time(path: Path = DATA / "from_scratch_ring-v1.json") -> str:
+    """The timed from-scratch run the version-1 weights were shipped from."""
+    data = json.loads(Path(path).read_text())
+    steps = "; ".join(f"{k} {v:.0f} s" for k, v in data["steps"].items() if v is not None)
+    first, second = data["segments_s"]
+    return (f"*Measured on {data['measured']} at commit `{data['commit']}` on {data['machine']}.* "
+            f"{data['about']}\n\n`{data['command']}`: **{data['total_s'] / 60:.1f} min** of wall "
+            f"time in all ({first / 60:.1f} min until the interruption, {second / 60:.1f} min "
+            f"resumed). Each step's share of its round, as `progress.json` records it for the "
+            f"resumed run: {steps}.\n")
+
+
 #: What each extra of pyproject.toml is for (an extra missing here shows its packages only).
 EXTRAS = {
     "sumo": "`backend=\"sumo\"` (libsumo) and `backend=\"traci\"`: the rings on a real SUMO",
@@ -189,6 +201,7 @@ def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[P
              "targets.md": targets(results),
              "table1_v1.md": table1(REPO / "baselines" / "table1_ring-v1.json"),
              "per_offset_v1.md": per_offset(results, "carp/Ring-v1"),
-             "targets_v1.md": targets(results, "carp/Ring-v1"), "recipes_v1.md": recipes(), "transfer.md": transfer(results), "performance.md": performance(),
+             "targets_v1.md": targets(results, "carp/Ring-v1"), "recipes_v1.md": recipes(),
+             "from_scratch_v1.md": from_scratch_time(), "transfer.md": transfer(results), "performance.md": performance(),
              "test_suite.md": suite_times()}
     return [write_if_changed(out / "fragments" / name, text) for name, text in parts.items()]
