@@ -114,3 +114,19 @@ def test_highway_env_agrees_with_the_numpy_backend(highway_stats):
     remaining differences: highway-env takes the last acceptable side lane, not the better
     one, and a vehicle decides again only when its (continuous) change is done."""
     _assert_agree(lane_statistics("numpy", TWO_LANE, SEEDS), highway_stats)
+
+
+def test_version_1_on_highway_env_is_the_numpy_backends_ring():
+    # the version-1 rule lives in the core; on one lane highway-env moves the vehicles to
+    # the core's speeds, so the ring is numpy's to the bit (400 steps, commands given)
+    sc = get_scenario("carp/Ring-v1").replace(warmup_steps=100, horizon_steps=300)
+    states = {}
+    for backend in ("numpy", "highway"):
+        core = RingCore(sc, backend=backend)
+        core.reset(np.arange(1), np.array([7]))
+        for _ in range(300):
+            core.step(np.full((1, 1), 12.0))
+        states[backend] = core.world.positions_m.copy(), core.world.speeds_mps.copy()
+    np.testing.assert_array_equal(states["numpy"][0], states["highway"][0])
+    np.testing.assert_array_equal(states["numpy"][1], states["highway"][1])
+    assert np.ptp(states["numpy"][1]) > 1.0  # the traffic is not trivially uniform
