@@ -71,14 +71,19 @@ def _ego_speeds(core):
 
 
 @pytest.mark.slow  # whole episodes
-def test_offset_shifts_the_mean_speed(run_core):
-    means = {}
+@pytest.mark.parametrize("road", ["carp/Ring-v0", "carp/Ring-v1"])
+def test_offset_shifts_the_mean_speed(run_core, road):
+    means, tops = {}, {}
     for m in (-5.0, 0.0):
-        core = run_core(seed=3, advice=8.0, driver_traits=DriverTraits(offset_mps=m))
-        means[m] = _ego_speeds(core).mean()
-    # Advice 8 m/s: the -5 m/s driver commands about 3 m/s.
+        core = run_core(seed=3, advice=8.0, driver_traits=DriverTraits(offset_mps=m),
+                        scenario=road)
+        means[m], tops[m] = _ego_speeds(core).mean(), _ego_speeds(core).max()
+    # Advice 8 m/s: the -5 m/s driver commands about 3 m/s (instruction noise 1 m/s).
     assert means[-5.0] < means[0.0] - 3.0
-    assert means[-5.0] == pytest.approx(3.0, abs=0.5)
+    if road == "carp/Ring-v0":  # tracked: it drives about the command
+        assert means[-5.0] == pytest.approx(3.0, abs=0.5)
+    else:  # version 1: the command is an IDM desired speed, approached from below
+        assert 1.5 < means[-5.0] < 3.0 and tops[-5.0] < 3.0 + 1.0
 
 
 def test_reaction_time_delays_the_response(run_core):

@@ -34,14 +34,14 @@ def test_submit_writes_the_manifest_and_result_the_cli_writes(tmp_path, monkeypa
                  "--episodes", "2", "--hold-steps", "50", "--executor", "serial",
                  "--no-progress"]) == 0
     printed = capsys.readouterr().out
-    manifest = "submissions/osl/manifest.json"
+    manifest = "submissions/carp/Ring-v1/osl/manifest.json"  # the default scenario's
     assert (tmp_path / "api" / manifest).read_text() == (tmp_path / "cli" / manifest).read_text()
     (outcome,) = report.outcomes
     # a reduced protocol's result goes under ./runs/leaderboard, not onto the board
-    assert outcome.out == Path("runs/leaderboard/carp/Ring-v0/osl.json")
+    assert outcome.out == Path("runs/leaderboard/carp/Ring-v1/osl.json")
     assert not outcome.ranked and outcome.complete and report.status == 0
     assert report.board is None  # nothing ranked: the board is not re-rendered
-    assert "(reduced protocol carp/Ring-v0/leaderboard@1+" in printed
+    assert "(reduced protocol carp/Ring-v1/leaderboard@1+" in printed
     cli = json.loads(outcome.out.read_text())  # the CLI's run wrote the same file after
     assert cli["episodes"] == outcome.result["episodes"]
     assert dumps_aggregates(cli) == dumps_aggregates(outcome.result)

@@ -118,7 +118,7 @@ def test_from_scratch_on_ray_gives_the_serial_weights(ray_cluster, tmp_path):
     printed = _cli(tmp_path, ray_cluster["env"], "reproduce", "table1", "--from-scratch",
                    "--budget", "tiny", "--hold-steps", "100", "--out", "on-ray",
                    "--executor", "ray", "--address", ray_cluster["address"])
-    assert "Table 1 from scratch in on-ray (tiny budget" in printed
+    assert "Table 1 on carp/Ring-v1 from scratch in on-ray (tiny budget" in printed
     ray_state = json.loads((tmp_path / "on-ray" / "progress.json").read_text())
     weights = _weights(tmp_path / "serial")
     # PCP, pcp-osl, RP, TA-RP, PeRP (with their base and DTI copies), two DTI models
