@@ -126,8 +126,10 @@ def test_from_scratch_on_ray_gives_the_serial_weights(ray_cluster, tmp_path):
     assert _without_times(ray_state) == _without_times(serial)  # validation, best seed, scores
     jobs = sorted(p.parent.relative_to(tmp_path / "on-ray" / "runs").as_posix()
                   for p in (tmp_path / "on-ray" / "runs").rglob("job.json"))
-    assert jobs == ["dti-offset/d100/seed0", "dti-reaction/d100/seed0", "pcp-osl/d100/seed0",
-                    "pcp/d100/seed0", "perp/d100/seed0", "rp/d100/seed0", "ta-rp/d100/seed0"]
+    residuals = [f"{v}/d100/seed{k}" for v in ("perp", "rp", "ta-rp")
+                 for k in TINY_BUDGET.residual_seeds]
+    assert jobs == sorted(["dti-offset/d100/seed0", "dti-reaction/d100/seed0",
+                           "pcp-osl/d100/seed0", "pcp/d100/seed0", *residuals])
 
 
 @pytest.mark.xdist_group("ray")
