@@ -129,12 +129,13 @@ class SlowAdvisor(Advisor):
 
 def test_a_slow_advisor_never_blocks_the_loop(surface):
     cfg = TrialConfig("osl", 10, trial_s=4.0, warmup_s=1.0, speedup=math.inf, advice_budget_s=0.02)
-    start = time.perf_counter()
-    log = run_trial(cfg, SlowAdvisor(), KeyboardInput(),
-                    participant=ScriptedParticipant(seed=2))
-    wall = time.perf_counter() - start
+    slow = SlowAdvisor()
+    log = run_trial(cfg, slow, KeyboardInput(), participant=ScriptedParticipant(seed=2))
     holds = cfg.trial_steps // cfg.hold_steps
-    assert wall < 0.25 * holds / 2  # far less than waiting for every advice
+    # the loop did not wait: while a call was in flight later holds found it busy and
+    # asked nothing (waiting for every advice would call once per hold, every one "ok");
+    # structural, not a wall-clock bound, so a loaded machine cannot fail it
+    assert slow.calls < holds and "busy" in list(log.hold_status)
     statuses = list(log.hold_status[1:])
     assert statuses.count("ok") == 0 and set(statuses) <= {"late", "busy"}
     assert log.metrics["late_holds"] == holds
