@@ -43,7 +43,8 @@ class RLConfig:
     backend: str = DEFAULT_BACKEND
     """World backend of the training rings: ``numba`` (the default: each hold in one
     compiled call) or ``numpy`` (the reference; the same trajectories, rewards equal to
-    ~1e-15, so a run is not bit-identical to numpy's). Validation always runs on numpy."""
+    ~1e-15: the float32 rewards SB3 sees usually absorb that, and the tiny runs checked
+    gave the same weights, but nothing guarantees it). Validation always runs on numpy."""
     num_envs: int = 64
     """Rings stepped as one batch by :class:`~carp_bench.training.vec_env.RingVecEnv`
     (one numpy call steps them all). CHANGED from the paper's (unstated, one SUMO process
