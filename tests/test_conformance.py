@@ -119,6 +119,17 @@ def test_the_compiled_execution_is_the_numpy_model_on_every_road(road):
         assert (states[-1]["lane_changes"] > states[1]["lane_changes"]).any()
 
 
+@pytest.mark.slow  # three more roads; the registered ones above run in the fast suite
+@pytest.mark.parametrize("road", [r for r in ROADS if get_scenario(r).num_lanes > 1
+                                  and get_scenario(r).advised_following == "track"])
+def test_the_version_1_rule_conforms_on_the_roads_of_several_lanes(road):
+    # no road of several lanes has a version 1 yet; its rule must already be one model there
+    sc = short(road).replace(advised_following="idm")
+    reference, compiled = run("numpy", sc), run("numba", sc)
+    assert_conform(reference, compiled)
+    assert (reference[0][-1]["lane_changes"] > reference[0][1]["lane_changes"]).any()
+
+
 @pytest.mark.parametrize("road", ["carp/Ring-v0", "carp/Ring-v1", "carp/Merge-v0"])
 def test_per_step_commands_records_and_history_conform(road):
     # the PettingZoo view's path (one step per call, commands given, some rings only),
