@@ -545,9 +545,10 @@ class RingCore:
         next_v = idm_next_speed(v, lead, gaps, sc.idm, sc.step_s, noise)
         if ego_commands is not None:
             # version 1's advised vehicle takes the humans' draw at its place (version 0's
-            # rule has no noise: the draw is made and not used, as before)
+            # rule has no noise: the draw is made and not used, as before, and not gathered)
+            ego_noise = self._ego(noise) if sc.advised_following == "idm" else 0.0
             ego_next = advised_next_speed(ego_commands, self._ego(v), self._ego(lead),
-                                          self._ego(gaps), sc, self._ego(noise))
+                                          self._ego(gaps), sc, ego_noise)
             next_v[self._rows, self.ego_idx] = ego_next
         w.step(next_v, None if every else active)
 

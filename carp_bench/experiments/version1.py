@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from carp_bench.scenarios import get_scenario
+from carp_bench.world.base import ring_gaps
 
 __all__ = ["HEADWAY_MIN_SPEED_MPS", "time_headways", "buy_the_score", "format_buy_the_score"]
 
@@ -43,7 +44,7 @@ def time_headways(trajectory: dict, scenario) -> tuple[np.ndarray, np.ndarray]:
     w = trajectory["warmup_steps"]
     x = trajectory["positions_m"][w + 1:].astype(float)
     v = trajectory["speeds_mps"][w + 1:].astype(float)
-    gap = np.mod(np.roll(x, -1, axis=1) - x, sc.ring_length_m) - sc.vehicle_length_m
+    gap = ring_gaps(x, sc.ring_length_m, sc.vehicle_length_m)
     moving = v > HEADWAY_MIN_SPEED_MPS
     advised = np.zeros(x.shape[1], bool)
     advised[trajectory["advised_vehicles"]] = True

@@ -56,7 +56,8 @@ from importlib import resources
 from pathlib import Path
 from typing import Sequence
 
-from carp_bench.behaviour.driver import OFFSET_ORDER_MPS, REACTION_TIMES_S, DriverTraits
+from carp_bench.behaviour.driver import (OFFSET_ORDER_MPS, REACTION_TIMES_S, DriverTraits,
+                                         stratified_traits)
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 from carp_bench.validation import positive_int
@@ -198,10 +199,9 @@ def stratified_episodes(seed_root: int, n: int,
                         offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS) -> list[ProtocolEpisode]:
     """The episode list of the module docstring (how the published data was made)."""
     seeds = episode_seeds(int(seed_root), int(n))
-    return [ProtocolEpisode(index=i, seed=seeds[i],
-                            reaction_time_s=float(reaction_times_s[i % len(reaction_times_s)]),
-                            offset_mps=float(offset_order_mps[i % len(offset_order_mps)]))
-            for i in range(int(n))]
+    traits = stratified_traits(n, reaction_times_s, offset_order_mps)
+    return [ProtocolEpisode(index=i, seed=seeds[i], reaction_time_s=t.reaction_time_s,
+                            offset_mps=t.offset_mps) for i, t in enumerate(traits)]
 
 
 def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol:
