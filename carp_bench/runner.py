@@ -95,7 +95,7 @@ def allows_no_advice(policy) -> bool:
 
 
 def run_episodes(policy, scenario: str | Scenario, hold_steps: int,
-                 episodes: Sequence[EpisodeSpec], *, num_advised: int = 1,
+                 episodes: Sequence[EpisodeSpec], *, num_advised: int | None = None,
                  placement: str = "even", backend: str = DEFAULT_BACKEND,
                  batch_size: int | None = None, call: PolicyCaller = direct_call,
                  on_hold: Callable[[int], None] | None = None,
@@ -107,8 +107,12 @@ def run_episodes(policy, scenario: str | Scenario, hold_steps: int,
     most the backend's ``max_batch_size``); ``on_hold(n)`` is called after every hold with
     the number of rings that advanced; given a list, ``trajectories`` gets each episode's
     recorded trajectory (:meth:`RingCore.trajectory`; ``None`` for a failed one).
+    ``num_advised``: advised vehicles per episode (default: the scenario's
+    :attr:`~carp_bench.scenarios.Scenario.num_advised`).
     """
     scenario = get_scenario(scenario)
+    if num_advised is None:
+        num_advised = scenario.num_advised
     limit = _max_batch_size(backend)
     size = len(episodes) if batch_size is None else batch_size
     size = max(1, min(size, limit) if limit is not None else size)

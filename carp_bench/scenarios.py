@@ -42,6 +42,7 @@ __all__ = [
     "scenario_ids",
     "USAGE_FIELDS",
     "ADVISED_FOLLOWING",
+    "VERSION0_DEFAULTS",
     "DEFAULT_SCENARIO",
 ]
 
@@ -58,6 +59,11 @@ USAGE_FIELDS: tuple[str, ...] = ("osl_speed_mps", "best_constant_mps", "protocol
 DEFAULT_SCENARIO = "carp/Ring-v1"
 #: How an advised vehicle carries out its driver's command (:attr:`Scenario.advised_following`).
 ADVISED_FOLLOWING: tuple[str, ...] = ("track", "idm")
+#: Fields that version 0 did not have, with the value that is version 0's behaviour: at
+#: that value a field is left out of :meth:`Scenario.simulation_dict`, so every protocol
+#: hash (and published result) of version 0 stays what it was before the field existed.
+VERSION0_DEFAULTS: dict[str, object] = {"advised_following": "track",
+                                        "advised_change_lanes": False, "num_advised": 1}
 
 
 def _require(condition: bool, name: str, value, allowed: str) -> None:
@@ -166,6 +172,17 @@ class Scenario:
     #: brakes at most at ``ego_max_decel_mps2``; in both the hard bound keeps it from
     #: ever closing its gap (:mod:`carp_bench.behaviour.safety`).
     advised_following: str = "track"
+    #: Advised vehicles the environments, the runner and the board use unless told
+    #: otherwise (the road's default penetration; version 1 of a road of several lanes
+    #: advises several, :func:`carp_bench.envs.placement.advised_indices` spreads them
+    #: evenly round the road and over its lanes). Every advised vehicle has its own driver
+    #: with its own sampled traits.
+    num_advised: int = 1
+    #: Whether advised drivers change lanes as the humans do (the same MOBIL, evaluated
+    #: with the humans' IDM; version 1 of a road of several through lanes); ``False``: they
+    #: keep the lane they start in (version 0: the advice is a speed). Only on a road of
+    #: several lanes without a merge lane (a merge road's through road is one lane).
+    advised_change_lanes: bool = False
     #: Number of lanes (1: the paper's single-lane ring).
     num_lanes: int = 1
     #: How humans change lanes when ``num_lanes > 1`` (unused on one lane).
@@ -246,6 +263,13 @@ class Scenario:
                          f"None or a speed in [0, max_advice_mps={self.max_advice_mps}] m/s")
         _require(self.advised_following in ADVISED_FOLLOWING, "advised_following",
                  self.advised_following, f"one of {list(ADVISED_FOLLOWING)}")
+        _require(isinstance(self.num_advised, int) and not isinstance(self.num_advised, bool)
+                 and 1 <= self.num_advised <= self.num_vehicles, "num_advised",
+                 self.num_advised, f"an int in [1, num_vehicles={self.num_vehicles}]")
+        _require(isinstance(self.advised_change_lanes, bool) and (
+            not self.advised_change_lanes or (self.num_lanes > 1 and self.merge_lane_m is None)),
+            "advised_change_lanes", self.advised_change_lanes,
+            "False, or True on a road of num_lanes >= 2 without a merge lane")
         _require(self.protocol_id is None or (isinstance(self.protocol_id, str)
                                               and bool(self.protocol_id)),
                  "protocol_id", self.protocol_id, "None or a non-empty protocol id")
@@ -283,14 +307,15 @@ class Scenario:
 
     def simulation_dict(self) -> dict:
         """Every field as plain data (``dataclasses.asdict``) less :data:`USAGE_FIELDS`
-        (and :data:`LANE_FIELDS` on one lane, where they decide nothing, and
-        ``advised_following`` at version 0's ``"track"``): what decides the simulated
+        (and :data:`LANE_FIELDS` on one lane, where they decide nothing, and the fields of
+        :data:`VERSION0_DEFAULTS` at version 0's value): what decides the simulated
         episodes, and what a protocol's hash covers."""
         data = dataclasses.asdict(self)
         for name in USAGE_FIELDS + (LANE_FIELDS if self.num_lanes == 1 else ()):
             del data[name]
-        if self.advised_following == "track":  # version 0's rule: the hashes published
-            del data["advised_following"]       # before the field existed stay valid
+        for name, value in VERSION0_DEFAULTS.items():
+            if data[name] == value:  # the hashes published before the field stay valid
+                del data[name]
         return data
 
     def replace(self, **changes) -> "Scenario":

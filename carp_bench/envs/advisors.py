@@ -79,8 +79,9 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
                  observe_history: bool = False) -> None:
         check_render_mode(render_mode, backend)
         self.max_cycles = check_max_cycles(max_cycles)
-        num_advised = resolve_num_advised(num_advised, penetration,
-                                          get_scenario(scenario).num_vehicles)
+        sc = get_scenario(scenario)
+        num_advised = resolve_num_advised(num_advised, penetration, sc.num_vehicles,
+                                          sc.num_advised)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
                              hold_steps=hold_steps, reward=reward, placement=placement,
                              backend=backend, driver_traits=driver_traits,

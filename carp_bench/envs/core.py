@@ -136,7 +136,7 @@ class RingCore:
     """
 
     def __init__(self, scenario: str | Scenario = DEFAULT_SCENARIO, *, batch_size: int = 1,
-                 num_advised: int = 1, hold_steps: int = 50, reward: str = "pc",
+                 num_advised: int | None = None, hold_steps: int = 50, reward: str = "pc",
                  placement: str = "even", backend: str = DEFAULT_BACKEND,
                  driver_traits=None, trait_distribution: TraitDistribution | None = None,
                  reward_weights: RewardWeights = RewardWeights(), record: bool = False,
@@ -149,6 +149,8 @@ class RingCore:
         if reward not in REWARDS:
             raise ValueError(f"reward={reward!r} is invalid; allowed: {list(REWARDS)}")
         validate_placement(placement)
+        if num_advised is None:  # the road's default penetration
+            num_advised = sc.num_advised
         if (isinstance(num_advised, bool) or not isinstance(num_advised, (int, np.integer))
                 or not 1 <= num_advised <= sc.num_vehicles):
             raise ValueError(f"num_advised={num_advised!r} is invalid; allowed: an int in "
@@ -256,9 +258,10 @@ class RingCore:
         self._ego_flat = self._rows * N + self.ego_idx
         if sc.num_lanes == 1:
             self.world.reset(rings, positions, np.zeros((len(rings), N)))
-        else:  # advised vehicles keep their lane: their advice is a speed
+        else:  # version 0: advised vehicles keep their lane (their advice is a speed)
             keep = np.zeros((len(rings), N), dtype=bool)
-            keep[np.arange(len(rings))[:, None], self.ego_idx[rings]] = True
+            if not sc.advised_change_lanes:
+                keep[np.arange(len(rings))[:, None], self.ego_idx[rings]] = True
             self.world.reset(rings, positions, np.zeros((len(rings), N)), lanes=lanes,
                              lane_keeping=keep)
         self._noise_t[rings] = 0

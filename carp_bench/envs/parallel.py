@@ -115,8 +115,8 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
     instance's backend can do.
 
     ## Arguments
-    ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default 1) or
-    ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
+    ``scenario``, ``hold_steps`` (default 50), ``num_advised`` (default: the scenario's
+    ``num_advised``, 1 on every version-0 road and on the rings) or ``penetration`` (fraction of vehicles advised, rounded to the nearest count, at least
     one), ``reward``, ``render_mode`` (None, "rgb_array" or "human"),
     ``max_cycles`` (steps of 0.1 s after which every agent is truncated, int >= 1; None:
     the scenario's horizon),
@@ -141,8 +141,9 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
                  render_mode: str | None = None, penetration: float | None = None,
                  max_cycles: int | None = None, observe_history: bool = False) -> None:
-        num_advised = resolve_num_advised(num_advised, penetration,
-                                          get_scenario(scenario).num_vehicles)
+        sc = get_scenario(scenario)
+        num_advised = resolve_num_advised(num_advised, penetration, sc.num_vehicles,
+                                          sc.num_advised)
         check_render_mode(render_mode, backend)
         self.max_cycles = check_max_cycles(max_cycles)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,

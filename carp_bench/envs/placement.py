@@ -49,16 +49,17 @@ def validate_placement(placement) -> str:
     return placement
 
 
-def resolve_num_advised(num_advised, penetration, num_vehicles: int) -> int:
+def resolve_num_advised(num_advised, penetration, num_vehicles: int, default: int = 1) -> int:
     """The number of advised vehicles from ``num_advised`` or ``penetration``.
 
     ``penetration`` is the fraction of vehicles advised, in ``(0, 1]``; it is rounded to
     the nearest count (halves up) and never below one vehicle: on ``carp/Ring-v0``'s 40
     vehicles 0.025 -> 1, 0.05 -> 2, 0.1 -> 4, 0.25 -> 10, 0.5 -> 20, 1.0 -> 40. Give one of
-    the two; with neither, one vehicle is advised.
+    the two; with neither, ``default`` vehicles are advised (the road's
+    :attr:`~carp_bench.scenarios.Scenario.num_advised`).
     """
     if penetration is None:
-        return 1 if num_advised is None else num_advised
+        return default if num_advised is None else num_advised
     if num_advised is not None:
         raise ValueError("give num_advised or penetration, not both "
                          f"(num_advised={num_advised!r}, penetration={penetration!r})")

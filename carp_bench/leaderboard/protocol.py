@@ -60,6 +60,7 @@ from carp_bench.behaviour.driver import (OFFSET_ORDER_MPS, REACTION_TIMES_S, Dri
                                          stratified_traits)
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
+from carp_bench.scoring.metrics import metric, metric_names
 from carp_bench.validation import positive_int
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
@@ -78,10 +79,24 @@ class ProtocolEpisode:
     seed: int
     reaction_time_s: float
     offset_mps: float
+    #: With several advised vehicles (the scenario's ``num_advised``): the traits of the
+    #: 2nd, 3rd, ... one as ``(reaction_time_s, offset_mps)`` pairs; the fields above are
+    #: the first one's.
+    more_traits: tuple[tuple[float, float], ...] = ()
 
     @property
-    def traits(self) -> DriverTraits:
-        return DriverTraits(reaction_time_s=self.reaction_time_s, offset_mps=self.offset_mps)
+    def traits(self) -> DriverTraits | list[DriverTraits]:
+        """The driver's traits; a list, one per advised vehicle, with :attr:`more_traits`."""
+        first = DriverTraits(reaction_time_s=self.reaction_time_s, offset_mps=self.offset_mps)
+        if not self.more_traits:
+            return first
+        return [first] + [DriverTraits(reaction_time_s=r, offset_mps=o)
+                          for r, o in self.more_traits]
+
+    @property
+    def traits_pairs(self) -> list[tuple[float, float]]:
+        """``(reaction_time_s, offset_mps)`` of every advised vehicle's driver, in order."""
+        return [(self.reaction_time_s, self.offset_mps), *self.more_traits]
 
     @property
     def stratum(self) -> str:
@@ -90,7 +105,9 @@ class ProtocolEpisode:
 
     def as_dict(self) -> dict:
         return {"index": self.index, "seed": self.seed, "reaction_time_s": self.reaction_time_s,
-                "offset_mps": self.offset_mps}
+                "offset_mps": self.offset_mps,
+                **({"more_traits": [list(t) for t in self.more_traits]} if self.more_traits
+                   else {})}
 
 
 @dataclass(frozen=True)
@@ -119,6 +136,11 @@ class Protocol:
     #: Whether a submission may observe the ego's last hold of per-step states (SPEC
     #: section 10; off in the paper's protocol).
     observe_history: bool = False
+    #: The metric the board ranks by (a metric of :mod:`carp_bench.scoring.metrics`
+    #: aggregated with a CI): ``"cf"``, the advised vehicle's CF (the rings), or
+    #: ``"system_cf"``, the all-vehicle score of the penetration tasks (version 1 of the
+    #: roads of several lanes). Written only when it is not ``"cf"``.
+    score: str = "cf"
 
     def __post_init__(self) -> None:
         if not self.hold_steps or any(not 1 <= h <= self.scenario.horizon_steps
@@ -133,9 +155,32 @@ class Protocol:
         if not self.step_time_budget_s > 0:
             raise ValueError(f"step_time_budget_s={self.step_time_budget_s!r} is invalid; "
                              "allowed: a number > 0")
+        if (self.score not in metric_names() or metric(self.score).aggregation != "iqm_ci"
+                or not metric(self.score).higher_is_better):
+            raise ValueError(f"score={self.score!r} is invalid; allowed: a metric aggregated "
+                             f"with a CI whose higher values are better, e.g. 'cf' or 'system_cf'")
+        k = self.scenario.num_advised
+        if any(len(e.more_traits) != k - 1 for e in self.episodes):
+            raise ValueError(f"every episode needs the traits of the scenario's num_advised={k} "
+                             f"advised vehicles (more_traits of length {k - 1})")
         if self.variant and not all(c.isalnum() or c in "-_." for c in self.variant):
             raise ValueError(f"variant={self.variant!r} is invalid; allowed: letters, digits, "
                              "'-', '_', '.' (a folder name)")
+
+    @property
+    def extra_metrics(self) -> tuple[str, ...]:
+        """Metrics aggregated beyond the summary ones: the :attr:`score` when it is not one,
+        and ``advised_cf`` with several advised vehicles."""
+        extra = () if metric(self.score).summary else (self.score,)
+        return extra + (("advised_cf",) if self.scenario.num_advised > 1 else ())
+
+    def aggregate(self, records: Sequence[dict]) -> dict:
+        """The aggregates of one hold length's records under this protocol's bootstrap
+        (:func:`carp_bench.scoring.stats.aggregate`, with :attr:`extra_metrics`)."""
+        from carp_bench.scoring.stats import aggregate
+
+        return aggregate(records, reps=self.bootstrap_reps, confidence=self.confidence,
+                         seed=self.bootstrap_seed, extra=self.extra_metrics)
 
     @property
     def board(self) -> str:
@@ -162,6 +207,7 @@ class Protocol:
                 "modified": list(self.modified),
                 **({"variant": self.variant} if self.variant else {}),
                 **({"observe_history": True} if self.observe_history else {}),
+                **({"score": self.score} if self.score != "cf" else {}),
                 "episodes": [e.as_dict() for e in self.episodes]}
 
     @property
@@ -196,12 +242,23 @@ class Protocol:
 
 def stratified_episodes(seed_root: int, n: int,
                         reaction_times_s: Sequence[float] = REACTION_TIMES_S,
-                        offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS) -> list[ProtocolEpisode]:
-    """The episode list of the module docstring (how the published data was made)."""
+                        offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS,
+                        num_advised: int = 1) -> list[ProtocolEpisode]:
+    """The episode list of the module docstring (how the published data was made).
+
+    With ``num_advised`` ``k > 1`` the stratified sequence runs over the ``n k`` drivers:
+    advised vehicle ``j`` of episode ``i`` is driver ``i k + j`` of the sequence, so every
+    episode mixes drivers of many kinds and the whole list is balanced as the sequence is
+    (with ``k`` coprime to 35, as 6 and 18 are, the first drivers of 35 consecutive
+    episodes again hold each (reaction time, offset) pair once: the bootstrap's strata)."""
     seeds = episode_seeds(int(seed_root), int(n))
-    traits = stratified_traits(n, reaction_times_s, offset_order_mps)
-    return [ProtocolEpisode(index=i, seed=seeds[i], reaction_time_s=t.reaction_time_s,
-                            offset_mps=t.offset_mps) for i, t in enumerate(traits)]
+    k = int(num_advised)
+    traits = stratified_traits(n * k, reaction_times_s, offset_order_mps)
+    return [ProtocolEpisode(index=i, seed=seeds[i], reaction_time_s=traits[i * k].reaction_time_s,
+                            offset_mps=traits[i * k].offset_mps,
+                            more_traits=tuple((t.reaction_time_s, t.offset_mps)
+                                              for t in traits[i * k + 1:(i + 1) * k]))
+            for i in range(int(n))]
 
 
 def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol:
@@ -215,14 +272,17 @@ def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol
         hold_steps=tuple(int(h) for h in data["hold_steps"]),
         episodes=tuple(ProtocolEpisode(index=int(e["index"]), seed=int(e["seed"]),
                                        reaction_time_s=float(e["reaction_time_s"]),
-                                       offset_mps=float(e["offset_mps"]))
+                                       offset_mps=float(e["offset_mps"]),
+                                       more_traits=tuple((float(r), float(o)) for r, o
+                                                         in e.get("more_traits", ())))
                        for e in data["episodes"]),
         batch_size=int(data["batch_size"]), step_time_budget_s=float(data["step_time_budget_s"]),
         bootstrap_reps=int(data["bootstrap_reps"]), bootstrap_seed=int(data["bootstrap_seed"]),
         confidence=float(data["confidence"]), backend=data["backend"],
         seed_root=data.get("seed_root"), description=data.get("description", ""),
         modified=tuple(data.get("modified", ())), variant=data.get("variant", ""),
-        observe_history=bool(data.get("observe_history", False)))
+        observe_history=bool(data.get("observe_history", False)),
+        score=data.get("score", "cf"))
 
 
 #: Protocol files given to :func:`register_protocol_file`, by protocol id.
@@ -353,7 +413,8 @@ def board_protocols() -> dict[str, Protocol]:
 
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,
-                        episodes: int = 100, hold_steps: Sequence[int] | None = None) -> dict:
+                        episodes: int = 100, hold_steps: Sequence[int] | None = None,
+                        score: str = "cf", description: str | None = None) -> dict:
     """The data of a published protocol file (used once to write it; kept for review).
 
     ``hold_steps``: the hold lengths scored (default: all the scenario allows). Its id is
@@ -363,9 +424,12 @@ def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 202
     sc = get_scenario(scenario_id)
     p = Protocol(id=sc.protocol_id or f"{scenario_id}/leaderboard", version=version, scenario=sc,
                  hold_steps=tuple(hold_steps or sc.hold_steps_allowed),
-                 episodes=tuple(stratified_episodes(seed_root, episodes)), seed_root=seed_root,
-                 description=(f"{episodes} episodes per hold length, the same at every hold "
-                              "length; traits stratified: reaction time i % 5, offset i % 7 "
-                              "in the order (-7.5, 7.5, -5, 5, -2.5, 2.5, 0); see "
-                              "carp_bench/leaderboard/protocol.py"))
+                 episodes=tuple(stratified_episodes(seed_root, episodes,
+                                                    num_advised=sc.num_advised)),
+                 seed_root=seed_root, score=score,
+                 description=description or (
+                     f"{episodes} episodes per hold length, the same at every hold "
+                     "length; traits stratified: reaction time i % 5, offset i % 7 "
+                     "in the order (-7.5, 7.5, -5, 5, -2.5, 2.5, 0); see "
+                     "carp_bench/leaderboard/protocol.py"))
     return p.to_dict()

@@ -27,7 +27,6 @@ from typing import Callable, Iterator, Sequence
 
 from carp_bench.leaderboard.executors import Task, run_tasks
 from carp_bench.leaderboard.protocol import Protocol, board_of, get_protocol
-from carp_bench.scoring.stats import aggregate
 from carp_bench.leaderboard.submission import Submission, SubmissionError, load_submission
 from carp_bench.validation import positive_int
 
@@ -186,9 +185,7 @@ def assemble(sub: Submission, protocol: Protocol, chunks: dict[str, dict],
         first = min((k for k, c in chunks.items() if c["records"][0]["hold_steps"] == h))
         per_hold[str(h)] = {
             "policy": chunks[first]["policy"],
-            "aggregates": aggregate([r for r in records if r["hold_steps"] == h],
-                                    reps=protocol.bootstrap_reps, confidence=protocol.confidence,
-                                    seed=protocol.bootstrap_seed)}
+            "aggregates": protocol.aggregate([r for r in records if r["hold_steps"] == h])}
     complete = all(v["aggregates"]["complete"] for v in per_hold.values())
     # a variant protocol's fields are written only for it, so that the scorer writes the
     # results of the scenario's own protocol as it did before variants existed
@@ -324,9 +321,7 @@ def protocol_of_result(result: dict) -> Protocol:
 
 def recompute_aggregates(result: dict, protocol: Protocol) -> dict:
     """Aggregates per hold length recomputed from the result's own records."""
-    return {str(h): aggregate([r for r in result["episodes"] if r["hold_steps"] == h],
-                              reps=protocol.bootstrap_reps, confidence=protocol.confidence,
-                              seed=protocol.bootstrap_seed)
+    return {str(h): protocol.aggregate([r for r in result["episodes"] if r["hold_steps"] == h])
             for h in result["hold_steps"]}
 
 
@@ -618,8 +613,7 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
     for r in result["episodes"]:
         ep = (protocol.episodes[r["episode"]] if 0 <= r["episode"] < len(protocol.episodes)
               else None)
-        if ep is None or r["seed"] != ep.seed or r["traits"] != {
-                "reaction_time_s": ep.reaction_time_s, "offset_mps": ep.offset_mps}:
+        if ep is None or r["seed"] != ep.seed or _recorded_traits(r) != ep.traits_pairs:
             report.add("episode seeds and traits are the protocol's", False,
                        f"episode {r['episode']} at hold {r['hold_steps']}")
             break
@@ -654,6 +648,15 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
                      f"{sum(len(t.episodes) for t in tasks)} in all")
     return _Rescoring(result["episodes"], tasks, f"re-scored records match ({'; '.join(parts)})",
                       False)
+
+
+def _recorded_traits(record: dict) -> list[tuple]:
+    """Every advised driver's ``(reaction_time_s, offset_mps)`` in an episode record."""
+    advised = record.get("advised") or [record]
+    try:
+        return [(a["traits"]["reaction_time_s"], a["traits"]["offset_mps"]) for a in advised]
+    except (KeyError, TypeError):
+        return []
 
 
 def _compare(report: VerifyReport, rescoring: _Rescoring, chunks: list[dict], tol: float) -> None:

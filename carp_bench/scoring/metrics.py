@@ -22,8 +22,9 @@ Order matters: the bootstrap of the ``i``-th ``"iqm_ci"`` summary metric draws f
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -44,7 +45,10 @@ class Metric:
     (``collided`` -> ``collisions``); ``total`` whether aggregates also give the sum over
     episodes; ``per_trait`` whether the board's per-trait rows show it; ``digits`` the
     decimals tables print; ``higher_is_better`` the direction (None: neither);
-    ``emissions`` whether only a backend that ``measures_emissions`` records it.
+    ``emissions`` whether only a backend that ``measures_emissions`` records it;
+    ``derive`` a function of an episode record that computes the metric from the record's
+    other figures (a *derived* metric is never stored in a record, so adding one changes no
+    published record; :meth:`value` reads either kind).
     """
 
     name: str
@@ -59,6 +63,20 @@ class Metric:
     digits: int = 2
     higher_is_better: bool | None = None
     emissions: bool = False
+    derive: Callable[[Mapping], float] | None = None
+
+    def value(self, record: Mapping):
+        """This metric of one episode record: the record's own figure, or :attr:`derive`'s."""
+        return self.derive(record) if self.derive is not None else record[self.name]
+
+    def in_record(self, record: Mapping) -> bool:
+        """Whether ``record`` has (or can derive) this metric."""
+        return all(k in record for k in self.needs) if self.derive is not None else self.name in record
+
+    @property
+    def needs(self) -> tuple[str, ...]:
+        """The record keys a derived metric reads (see :data:`DERIVED_FROM`)."""
+        return DERIVED_FROM.get(self.name, (self.name,))
 
     def __post_init__(self) -> None:
         if self.aggregation not in AGGREGATIONS:
@@ -79,6 +97,26 @@ class Metric:
         if isinstance(stat, dict):
             return f"{stat['mean']:.{self.digits}f} ± {stat['std']:.{self.digits}f}"
         return str(stat)
+
+
+def system_cf(record: Mapping) -> float:
+    """The system score: CF over every vehicle and step of the horizon, ``mu_all -
+    log10(max(sigma_all, 0.01 m/s))`` with ``mu_all`` / ``sigma_all`` the mean and population
+    std of all vehicles' speeds over all horizon steps [m/s]."""
+    return float(record["system_mean_speed_mps"]
+                 - math.log10(max(record["system_speed_std_mps"], 0.01)))
+
+
+def advised_cf(record: Mapping) -> float:
+    """The mean of the advised vehicles' CFs (the record's ``advised`` list with several;
+    its ``cf`` with one)."""
+    advised = record.get("advised")
+    return float(sum(a["cf"] for a in advised) / len(advised)) if advised else float(record["cf"])
+
+
+#: The record keys each derived metric reads.
+DERIVED_FROM: dict[str, tuple[str, ...]] = {
+    "system_cf": ("system_mean_speed_mps", "system_speed_std_mps"), "advised_cf": ("cf",)}
 
 
 METRICS: tuple[Metric, ...] = (
@@ -130,6 +168,16 @@ METRICS: tuple[Metric, ...] = (
     Metric("ego_fuel_per_km_mg", "mg/km", "fuel per km, advised vehicle [mg/km]", "mean_std",
            summary=False, emissions=True, higher_is_better=False,
            description="ego_fuel_mg over the distance the advised vehicle drove"),
+    # Derived from the figures above (never stored in a record); the score of the boards
+    # of the penetration tasks (a protocol's ``score``).
+    Metric("system_cf", "1", "system score", "iqm_ci", summary=False, higher_is_better=True,
+           derive=system_cf,
+           description="CF of all vehicles over the horizon: all-vehicle mean speed minus "
+                       "log10 of the std of all vehicles' speeds over all steps (floored at "
+                       "0.01 m/s); the score of the roads of several lanes (version 1)"),
+    Metric("advised_cf", "1", "advised CF", "iqm_ci", summary=False, higher_is_better=True,
+           derive=advised_cf,
+           description="mean CF of the advised vehicles (each over its own speeds)"),
 )
 
 _BY_NAME = {m.name: m for m in METRICS}

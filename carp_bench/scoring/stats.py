@@ -23,7 +23,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from carp_bench.scoring.metrics import summary_metrics
+from carp_bench.scoring.metrics import metric, summary_metrics
 
 __all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "t_quantile", "t_interval", "aggregate"]
 
@@ -140,7 +140,7 @@ def _summary(x: np.ndarray, strata: np.ndarray, reps: int, confidence: float, se
 
 
 def aggregate(records: Sequence[Mapping], *, reps: int = 2000, confidence: float = 0.95,
-              seed: int = 0) -> dict:
+              seed: int = 0, extra: Sequence[str] = ()) -> dict:
     """The aggregates of one hold length from its per-episode records.
 
     A record has ``status`` ("ok" or "failed"), ``traits`` (``reaction_time_s``,
@@ -149,7 +149,9 @@ def aggregate(records: Sequence[Mapping], *, reps: int = 2000, confidence: float
     statistics; failed ones are counted. Per metric, by its aggregation: ``"iqm_ci"`` mean,
     std, median, IQM and its CI (the ``i``-th such metric bootstrapped with seed
     ``seed + i``); ``"mean_std"`` mean and std (and ``total``, the sum, where the metric
-    asks for it); ``"count"`` the number of true values.
+    asks for it); ``"count"`` the number of true values. ``extra``: names of further
+    metrics (not summary ones, e.g. a protocol's derived score ``system_cf``) aggregated
+    the same way after them, bootstrapped with the seeds that follow.
     """
     ok = [r for r in records if r["status"] == "ok"]
     out: dict = {"episodes": len(records), "episodes_ok": len(ok),
@@ -161,10 +163,10 @@ def aggregate(records: Sequence[Mapping], *, reps: int = 2000, confidence: float
     strata = np.array([f"{r['traits']['reaction_time_s']:g}/{r['traits']['offset_mps']:g}"
                        for r in ok])
     bootstrapped = 0
-    for m in summary_metrics():
+    for m in summary_metrics() + tuple(metric(name) for name in extra):
         key = m.aggregate_key
         if m.aggregation == "iqm_ci":
-            x = np.array([r[m.name] for r in ok], dtype=float)
+            x = np.array([m.value(r) for r in ok], dtype=float)
             # A distinct stream per metric, derived from the protocol's seed.
             out[key] = _summary(x, strata, reps, confidence, seed + bootstrapped)
             bootstrapped += 1
