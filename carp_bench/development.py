@@ -35,7 +35,7 @@ import zlib
 
 import numpy as np
 
-from carp_bench.behaviour.driver import DriverTraits, stratified_traits
+from carp_bench.behaviour.driver import DriverTraits, stratified_drivers, stratified_traits
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.validation import positive_int
@@ -85,10 +85,14 @@ def development_seeds(scenario: str | Scenario, n: int, stream: str = "validatio
 
 
 def development_episodes(scenario: str | Scenario, n: int, stream: str = "validation"
-                         ) -> tuple[list[int], list[DriverTraits]]:
+                         ) -> tuple[list[int], list]:
     """``(seeds, traits)`` of ``n`` development episodes: the seeds of
-    :func:`development_seeds`, the traits stratified as on a board."""
-    return development_seeds(scenario, n, stream), stratified_traits(n)
+    :func:`development_seeds`, the traits stratified as on a board (one ``DriverTraits``
+    per episode; on a scenario of several advised vehicles a list of ``num_advised`` per
+    episode, :func:`~carp_bench.behaviour.driver.stratified_drivers`)."""
+    k = get_scenario(scenario).num_advised
+    traits = stratified_traits(n) if k == 1 else stratified_drivers(n, k)
+    return development_seeds(scenario, n, stream), traits
 
 
 def is_development_seed(seed: int) -> bool:

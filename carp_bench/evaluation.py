@@ -23,7 +23,7 @@ from carp_bench.envs.seeding import episode_seeds, episode_streams
 from carp_bench.policies import Advisor
 from carp_bench.runner import EpisodeSpec, run_episodes
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
-from carp_bench.scoring.metrics import summarise
+from carp_bench.scoring.metrics import metric, summarise
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["evaluate", "osl_sweep", "constant_sweep", "EvaluationResult", "fixed_traits"]
@@ -176,7 +176,7 @@ def osl_sweep(scenario: str | Scenario = DEFAULT_SCENARIO, hold_steps: int = 50,
 def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
                    hold_steps: Sequence[int] | None = None, episodes: int = 35, *,
                    stream: str = "sweep", backend: str = DEFAULT_BACKEND,
-                   progress: bool = True) -> dict:
+                   progress: bool = True, score: str = "cf") -> dict:
     """Find the best constant advice for the board's score: the ``best-constant`` null
     (SPEC section 11; :attr:`~carp_bench.scenarios.Scenario.best_constant_mps`).
 
@@ -184,7 +184,9 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     episodes of the scenario's development protocol, stream ``stream``
     (:func:`carp_bench.development.development_episodes`: development seeds, which no
     board has, and traits stratified as on a board), the same episodes at every speed and
-    hold length. An episode's score is the board's: the ego's CF, its mean over
+    hold length. An episode's score is the board's (``score``, a metric name: ``"cf"``,
+    the ego's CF, or ``"system_cf"`` on the penetration tasks; give the board's,
+    :func:`carp_bench.leaderboard.protocol.board_score`), its mean over
     ``hold_steps`` (give the board's,
     :func:`carp_bench.leaderboard.protocol.board_hold_steps`, as ``carp-bench
     constant-sweep`` does; default: the scenario's allowed ones). The best speed has the highest mean
@@ -213,6 +215,7 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     if not holds:
         raise ValueError("hold_steps is empty; allowed: at least one of "
                          f"{list(sc.hold_steps_allowed)}")
+    m = metric(score)
     seeds, traits = development_episodes(sc, episodes, stream)
     runs = _sweep_runs(sc, speeds, holds, seeds, traits, backend, progress,
                        f"constant sweep {sc.id}")
@@ -226,7 +229,7 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
                                    f"{failed[0]['episode']} failed: {failed[0]['reason']}")
             per_hold[h] = res.episodes
         ran = [int(e["seed"]) for e in per_hold[holds[0]]]
-        cf = np.array([[e["cf"] for e in per_hold[h]] for h in holds])  # (holds, episodes)
+        cf = np.array([[m.value(e) for e in per_hold[h]] for h in holds])  # (holds, episodes)
         scores = cf.mean(axis=0)
         curve.append({"speed_mps": speed, "score": float(scores.mean()),
                       "score_std": float(scores.std(ddof=1)) if len(scores) > 1 else 0.0,
@@ -243,7 +246,8 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
         paired = {"mean": float(d.mean()), "std_err": se,
                   "ci95": [float(d.mean() - 1.96 * se), float(d.mean() + 1.96 * se)]}
-    return {"scenario": sc.id, "hold_steps": holds, "episodes": len(seeds), "stream": stream,
+    return {"scenario": sc.id, "score": score, "hold_steps": holds, "episodes": len(seeds),
+            "stream": stream,
             "backend": backend, "seeds": ran, "curve": curve,
             "best_speed_mps": best["speed_mps"],
             "runner_up_speed_mps": runner["speed_mps"] if runner else None,

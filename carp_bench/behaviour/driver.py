@@ -155,6 +155,18 @@ def stratified_traits(n: int, reaction_times_s: Sequence[float] = REACTION_TIMES
             for i in range(int(n))]
 
 
+def stratified_drivers(n: int, num_advised: int = 1,
+                       reaction_times_s: Sequence[float] = REACTION_TIMES_S,
+                       offset_order_mps: Sequence[float] = OFFSET_ORDER_MPS
+                       ) -> list[list[DriverTraits]]:
+    """The traits of ``n`` stratified episodes of ``num_advised`` drivers each: the
+    :func:`stratified_traits` sequence over all ``n k`` drivers, advised vehicle ``j`` of
+    episode ``i`` its ``(i k + j)``-th entry. One list of ``k`` traits per episode."""
+    k = int(num_advised)
+    drivers = stratified_traits(int(n) * k, reaction_times_s, offset_order_mps)
+    return [drivers[i * k:(i + 1) * k] for i in range(int(n))]
+
+
 class SimulatedDriver:
     """A batch of ``n`` simulated drivers, each with its traits and its own generator.
 

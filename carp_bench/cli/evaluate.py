@@ -158,7 +158,8 @@ def _run_osl_sweep(args) -> int:
 
 def _configure_constant_sweep(p: argparse.ArgumentParser) -> None:
     add_hold_steps(p, None, many=True,
-                   help="hold lengths δ whose mean CF is the score (default: the board's)")
+                   help="hold lengths δ whose mean board score (CF, or the system score of a "
+                        "penetration task) is the score (default: the board's)")
     add_episodes(p, 70, help="development episodes per speed and hold length")
     p.add_argument("--speeds", type=_speeds, default="0:35:1",
                    help="START:STOP:STEP or a comma list [m/s]")
@@ -174,12 +175,15 @@ def _configure_constant_sweep(p: argparse.ArgumentParser) -> None:
 
 def _run_constant_sweep(args) -> int:
     from carp_bench.evaluation import constant_sweep
-    from carp_bench.leaderboard.protocol import board_hold_steps
+    from carp_bench.leaderboard.protocol import board_hold_steps, board_score
+    from carp_bench.scoring.metrics import metric
 
     holds = args.hold_steps or board_hold_steps(args.scenario)
+    score = board_score(args.scenario)
     res = constant_sweep(args.scenario, args.speeds, holds, args.episodes,
                          stream=args.stream, backend=args.backend,
-                         progress=not args.no_progress)
+                         progress=not args.no_progress, score=score)
+    label = "ego CF" if score == "cf" else metric(score).label
     holds = res["hold_steps"]
     rows = [{"speed": f"{c['speed_mps']:.2f}",
              "score": f"{c['score']:.3f} ± {c['score_std']:.3f}",
@@ -190,9 +194,9 @@ def _run_constant_sweep(args) -> int:
             for c in res["curve"]]
     print(f"constant sweep on {res['scenario']}, development stream {res['stream']!r}, "
           f"{res['episodes']} episodes per speed, δ ∈ {holds}, backend {res['backend']}; "
-          "score: ego CF, mean over δ (± std over episodes)")
+          f"score: the board's, {label}, mean over δ (± std over episodes)")
     print(format_table(rows, [("speed", "advice [m/s]"), ("score", "score")]
-                       + [(f"cf{h}", f"CF δ={h}") for h in holds]
+                       + [(f"cf{h}", f"{label} δ={h}") for h in holds]
                        + [("mu", "ego μ"), ("sigma", "ego σ"), ("best", "")]))
     best = max(c["score"] for c in res["curve"])
     line = f"best constant advice: {res['best_speed_mps']:g} m/s (score {best:.3f})"

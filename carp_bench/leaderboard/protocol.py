@@ -57,7 +57,7 @@ from pathlib import Path
 from typing import Sequence
 
 from carp_bench.behaviour.driver import (OFFSET_ORDER_MPS, REACTION_TIMES_S, DriverTraits,
-                                         stratified_traits)
+                                         stratified_drivers)
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 from carp_bench.scoring.metrics import metric, metric_names
@@ -66,7 +66,7 @@ from carp_bench.validation import positive_int
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
            "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT",
            "scenario_protocols", "known_protocols", "board_of", "board_protocols",
-           "board_hold_steps"]
+           "board_hold_steps", "board_score"]
 
 PROTOCOL_FORMAT = "carp-bench-protocol/1"
 
@@ -252,13 +252,11 @@ def stratified_episodes(seed_root: int, n: int,
     (with ``k`` coprime to 35, as 6 and 18 are, the first drivers of 35 consecutive
     episodes again hold each (reaction time, offset) pair once: the bootstrap's strata)."""
     seeds = episode_seeds(int(seed_root), int(n))
-    k = int(num_advised)
-    traits = stratified_traits(n * k, reaction_times_s, offset_order_mps)
-    return [ProtocolEpisode(index=i, seed=seeds[i], reaction_time_s=traits[i * k].reaction_time_s,
-                            offset_mps=traits[i * k].offset_mps,
-                            more_traits=tuple((t.reaction_time_s, t.offset_mps)
-                                              for t in traits[i * k + 1:(i + 1) * k]))
-            for i in range(int(n))]
+    per_episode = stratified_drivers(n, num_advised, reaction_times_s, offset_order_mps)
+    return [ProtocolEpisode(index=i, seed=seeds[i], reaction_time_s=t[0].reaction_time_s,
+                            offset_mps=t[0].offset_mps,
+                            more_traits=tuple((d.reaction_time_s, d.offset_mps) for d in t[1:]))
+            for i, t in enumerate(per_episode)]
 
 
 def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol:
@@ -410,6 +408,13 @@ def board_protocols() -> dict[str, Protocol]:
                 continue
             out[p.board] = p
     return out
+
+
+def board_score(board: str) -> str:
+    """The metric ``board`` (a scenario id, or ``<scenario id>/<variant>``) ranks by: its
+    protocol's :attr:`Protocol.score` (``"cf"`` for a board without a known protocol)."""
+    protocol = board_protocols().get(board)
+    return protocol.score if protocol is not None else "cf"
 
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,

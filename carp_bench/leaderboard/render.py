@@ -18,13 +18,14 @@ import json
 from pathlib import Path
 from typing import Sequence
 
-from carp_bench.leaderboard.protocol import board_of
+from carp_bench.leaderboard.protocol import board_of, board_score
 from carp_bench.leaderboard.verdicts import NULL_LABEL, RULE_LABEL, board_labels
 from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.scoring.metrics import metric
 
 __all__ = ["load_results", "render_markdown", "plot_cf_intervals", "render_leaderboard",
-           "render_board", "BOARD_COLUMNS", "PRIVILEGED_MARK", "HISTORY_MARK", "NULL_MARK",
+           "render_board", "BOARD_COLUMNS", "SYSTEM_BOARD_COLUMNS", "board_score",
+           "board_columns", "PRIVILEGED_MARK", "HISTORY_MARK", "NULL_MARK",
            "is_null", "NULL_LABEL", "RULE_LABEL"]
 
 #: After the name of a policy that observes the true traits (TA-RP, oracle-offset).
@@ -52,6 +53,17 @@ BOARD_COLUMNS: tuple[tuple[str, str], ...] = (
     ("cf", "pm"), ("cf", "iqm"), ("mu", "pm"), ("sigma", "pm"),
     ("system_mean_speed_mps", "pm"), ("collided", "count"),
     ("advice_mean_abs_change_mps", "pm"), ("advice_jumps", "pm"))
+#: The columns of a board ranked by the system score (the penetration tasks): the score,
+#: the advised vehicles' mean CF beside it, the traffic's speed and spread.
+SYSTEM_BOARD_COLUMNS: tuple[tuple[str, str], ...] = (
+    ("system_cf", "pm"), ("system_cf", "iqm"), ("advised_cf", "pm"),
+    ("system_mean_speed_mps", "pm"), ("system_speed_spread_mps", "pm"), ("collided", "count"),
+    ("advice_mean_abs_change_mps", "pm"), ("advice_jumps", "pm"))
+
+
+def board_columns(score: str) -> tuple[tuple[str, str], ...]:
+    """The metric columns of a board ranked by ``score``."""
+    return BOARD_COLUMNS if score == "cf" else SYSTEM_BOARD_COLUMNS
 
 
 #: Characters with a meaning in Markdown or HTML, escaped with a backslash in a cell.
@@ -155,19 +167,22 @@ def _iqm(stat: dict | None) -> str:
     return f"{stat['iqm']:.2f} [{lo:.2f}, {hi:.2f}]"
 
 
-def ranked(results: Sequence[dict], board: str, hold: int) -> list[tuple[dict, dict]]:
+def ranked(results: Sequence[dict], board: str, hold: int,
+           score: str | None = None) -> list[tuple[dict, dict]]:
     """``(result, aggregates)`` of the published-protocol results of ``board`` (a scenario
-    id, or ``<scenario id>/<variant>``) at ``hold``, best first."""
+    id, or ``<scenario id>/<variant>``) at ``hold``, best first by mean ``score`` (default:
+    :func:`board_score`; ties: its IQM)."""
+    score = score or board_score(board)
     rows = []
     for r in results:
         if board_of(r) != board or not r["protocol"].get("published", False):
             continue
         entry = r["results"].get(str(hold))
-        if entry is None or "cf" not in entry["aggregates"]:
+        if entry is None or score not in entry["aggregates"]:
             continue
         rows.append((r, entry["aggregates"]))
-    return sorted(rows, key=lambda ra: (not ra[1]["complete"], -ra[1]["cf"]["mean"],
-                                        -ra[1]["cf"]["iqm"], ra[0]["submission"]["name"]))
+    return sorted(rows, key=lambda ra: (not ra[1]["complete"], -ra[1][score]["mean"],
+                                        -ra[1][score]["iqm"], ra[0]["submission"]["name"]))
 
 
 def _holds(results: Sequence[dict], board: str) -> list[int]:
@@ -192,6 +207,17 @@ def protocol_paragraph(protocol) -> str:
             f"policy call may take {protocol.step_time_budget_s:g} s; the CI uses "
             f"{protocol.bootstrap_reps} bootstrap resamples drawn within each (reaction time, "
             "offset) pair. The protocol is data: `carp_bench/leaderboard/protocols/`.")
+
+
+def _score_paragraph(protocol, score: str) -> str:
+    """How a board ranked by another score than the advised vehicle's CF reads."""
+    m = metric(score)
+    k = protocol.scenario.num_advised if protocol is not None else None
+    return (f"**Ranked by the {m.label}**, the score this board's protocol names: {m.description}. "
+            + (f"{k} vehicles are advised in every episode, each with its own driver; "
+               if k else "")
+            + f"{metric('advised_cf').label}: {metric('advised_cf').description}. The nulls, "
+            "the labels and the plot use the same score.")
 
 
 def _variant_paragraph(protocol) -> str:
@@ -270,17 +296,21 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
             if protocols[sc].variant:
                 out += [_variant_paragraph(protocols[sc]), ""]
             out += [protocol_paragraph(protocols[sc]), ""]
+        score = board_score(sc)
+        columns = board_columns(score)
+        if score != "cf":
+            out += [_score_paragraph(protocols.get(sc), score), ""]
         if sc in plots:
-            out += [f"![CF with 95 % CI]({_link_target(plots[sc])})", ""]
+            out += [f"![{metric(score).label} with 95 % CI]({_link_target(plots[sc])})", ""]
         for hold in _holds(mine, sc):
-            rows = ranked(mine, sc, hold)
+            rows = ranked(mine, sc, hold, score)
             if not rows:
                 continue
             out += [f"### δ = {hold}", "",
-                    "| rank | policy | " + " | ".join(_heading(n, how) for n, how in BOARD_COLUMNS)
+                    "| rank | policy | " + " | ".join(_heading(n, how) for n, how in columns)
                     + " | episodes | authors |",
                     "|---:|---|" + "".join("---:|" if how == "count" else "---|"
-                                            for _, how in BOARD_COLUMNS) + "---:|---|"]
+                                            for _, how in columns) + "---:|---|"]
             current = protocols[sc].hash if sc in protocols else None
             labels = board_labels(mine, sc, hold)  # from this board's own results
             for rank, (r, a) in enumerate(rows, 1):
@@ -298,9 +328,11 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
                     flag += " ⚠ stale: scored under another version of the scenario; re-submit"
                 out.append(
                     f"| {rank if a['complete'] else '–'} | {name}{flag} | "
-                    + " | ".join(_cell(a, n, how) for n, how in BOARD_COLUMNS) + " | "
+                    + " | ".join(_cell(a, n, how) for n, how in columns) + " | "
                     f"{a['episodes_ok']} / {a['episodes']} | {_authors(sub.get('authors'))} |")
             out.append("")
+            if score != "cf":  # the per-trait CF of one driver among many says little
+                continue
             for trait, label, unit in (("offset_mps", "offset", "m/s"),
                                        ("reaction_time_s", "reaction time", "s")):
                 values = sorted({row[trait] for _, a in rows for row in a["per_trait"][trait]})
@@ -351,10 +383,12 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
 
 
 def plot_cf_intervals(results: Sequence[dict], scenario: str, path: str | Path) -> Path:
-    """IQM CF with its 95 % CI (bars) and mean CF (dots), per policy and hold length."""
+    """IQM of the board's score (:func:`board_score`: CF, or the system score) with its
+    95 % CI (bars) and its mean (dots), per policy and hold length."""
     from carp_bench.plots import _pyplot, save_figure
 
     plt = _pyplot()
+    score = board_score(scenario)
     holds = _holds(results, scenario)
     n_rows = max(1, max(len(ranked(results, scenario, h)) for h in holds))
     fig, axes = plt.subplots(1, len(holds), figsize=(4.2 * len(holds), 1.6 + 0.45 * n_rows),
@@ -362,18 +396,18 @@ def plot_cf_intervals(results: Sequence[dict], scenario: str, path: str | Path) 
     for ax, hold in zip(axes[0], holds):
         rows = ranked(results, scenario, hold)[::-1]
         for y, (r, a) in enumerate(rows):
-            lo, hi = a["cf"]["iqm_ci"]
+            lo, hi = a[score]["iqm_ci"]
             ax.plot([lo, hi], [y, y], color="tab:blue", lw=4, solid_capstyle="butt",
                     label="IQM 95 % CI" if y == 0 else None)
-            ax.plot(a["cf"]["iqm"], y, "|", color="navy", ms=12, mew=2,
+            ax.plot(a[score]["iqm"], y, "|", color="navy", ms=12, mew=2,
                     label="IQM" if y == 0 else None)
-            ax.plot(a["cf"]["mean"], y, "o", color="tab:red", ms=4,
+            ax.plot(a[score]["mean"], y, "o", color="tab:red", ms=4,
                     label="mean" if y == 0 else None)
         ax.set_yticks(range(len(rows)), [r["submission"]["name"] + (" (null)" if is_null(r) else "")
                                          for r, _ in rows])
         ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
         ax.set_title(f"δ = {hold}")
-        ax.set_xlabel("CF (higher is better)")
+        ax.set_xlabel(f"{metric(score).label} (higher is better)")
         ax.grid(axis="x", alpha=0.3)
     handles, labels = axes[0][0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="lower center", ncol=3, fontsize=8, frameon=False)

@@ -43,17 +43,21 @@ RULE_LABEL = "✗ does not beat the rule with its information"
 NULL_LABEL = "✗ does not beat a null"
 
 
-def paired_difference(policy: dict, reference: dict, hold: int):
+def paired_difference(policy: dict, reference: dict, hold: int, score: str = "cf"):
     """``(mean, low, high)``: the mean over the episodes both results played at ``hold``
-    (matched by episode seed; failed episodes left out) of policy CF minus reference CF,
-    with a 95 % percentile bootstrap interval over episodes; ``None`` when they share no
-    scored episode."""
+    (matched by episode seed; failed episodes left out) of the policy's ``score`` (a metric
+    name: ``"cf"``, or a board's ``"system_cf"``) minus the reference's, with a 95 %
+    percentile bootstrap interval over episodes; ``None`` when they share no scored
+    episode."""
     import numpy as np
 
+    from carp_bench.scoring.metrics import metric
     from carp_bench.scoring.stats import stratified_bootstrap_ci
 
+    m = metric(score)
+
     def cf(result):
-        return {e["seed"]: e["cf"] for e in result.get("episodes", [])
+        return {e["seed"]: m.value(e) for e in result.get("episodes", [])
                 if e.get("hold_steps") == hold and e.get("status", "ok") == "ok"}
 
     a, b = cf(policy), cf(reference)
@@ -116,9 +120,13 @@ def policy_verdicts(results: Sequence[dict], board: str, holds: Sequence[int] | 
     """One row per (learned result, hold length, reference) of ``board``'s published
     results, where both played that hold length: ``policy``, ``hold``, ``reference``,
     ``role`` (``"null"`` or ``"rule"``), ``privileged`` (the policy observes the true
-    traits), ``policy_cf`` / ``reference_cf`` (mean CF over the board's episodes),
+    traits), ``score`` (the board's, :func:`~carp_bench.leaderboard.protocol.board_score`),
+    ``policy_cf`` / ``reference_cf`` (the mean of that score over the board's episodes),
     ``paired`` (:func:`paired_difference`), ``verdict`` (:func:`verdict`) and ``beats``
     (the verdict is ``"beats"``). Sorted by policy, hold, then nulls before the rule."""
+    from carp_bench.leaderboard.protocol import board_score
+
+    score = board_score(board)
     by_name = _published(results, board)
     rows = []
     for name in sorted(by_name):
@@ -128,18 +136,18 @@ def policy_verdicts(results: Sequence[dict], board: str, holds: Sequence[int] | 
         for hold in sorted(int(h) for h in result["results"]):
             if holds is not None and hold not in holds:
                 continue
-            mine = result["results"][str(hold)]["aggregates"].get("cf")
+            mine = result["results"][str(hold)]["aggregates"].get(score)
             for reference, role in references_of(result):
                 other = by_name.get(reference)
                 theirs = None if other is None else other["results"].get(str(hold))
-                if theirs is None or mine is None or "cf" not in theirs["aggregates"]:
+                if theirs is None or mine is None or score not in theirs["aggregates"]:
                     continue
-                paired = paired_difference(result, other, hold)
+                paired = paired_difference(result, other, hold, score)
                 v = verdict(paired)
                 rows.append({"policy": name, "hold": hold, "reference": reference, "role": role,
                              "privileged": bool(result["submission"].get("observe_traits")),
-                             "policy_cf": mine["mean"],
-                             "reference_cf": theirs["aggregates"]["cf"]["mean"],
+                             "score": score, "policy_cf": mine["mean"],
+                             "reference_cf": theirs["aggregates"][score]["mean"],
                              "paired": paired, "verdict": v, "beats": v == "beats"})
     return rows
 
