@@ -120,17 +120,20 @@ def _progress(total: int, enabled: bool, desc: str):
 
 def _sweep_runs(scenario: Scenario, speeds_mps: Sequence[float], hold_steps: Sequence[int],
                 seeds: Sequence[int], traits: Sequence[DriverTraits], backend: str,
-                progress: bool, desc: str) -> list[dict[int, EvaluationResult]]:
-    """Score constant advice at each speed, at each hold length, on the same episodes
-    (``seeds``, ``traits``): one ``{hold: EvaluationResult}`` per speed, in order. The one
-    sweep loop of :func:`osl_sweep` and :func:`constant_sweep`."""
+                progress: bool, desc: str, oracle: bool = False) -> list[dict[int, EvaluationResult]]:
+    """Score constant advice at each speed (with ``oracle``: the ``oracle-offset``
+    reference at that ``v*``), at each hold length, on the same episodes (``seeds``,
+    ``traits``): one ``{hold: EvaluationResult}`` per speed, in order. The one sweep loop
+    of :func:`osl_sweep` and :func:`constant_sweep`."""
+    from carp_bench.baselines import OracleOffset
     from carp_bench.policies import ConstantAdvice
 
     runs = []
     bar = _progress(len(speeds_mps) * len(hold_steps), progress, desc)
     bar.unit = "run"
     for speed in speeds_mps:
-        runs.append({h: evaluate(ConstantAdvice(float(speed)), scenario, h, seeds=seeds,
+        policy = OracleOffset(scenario, float(speed)) if oracle else ConstantAdvice(float(speed))
+        runs.append({h: evaluate(policy, scenario, h, seeds=seeds,
                                  traits=traits, backend=backend, progress=False)
                      for h in hold_steps})
         bar.update(len(hold_steps))
@@ -176,7 +179,7 @@ def osl_sweep(scenario: str | Scenario = DEFAULT_SCENARIO, hold_steps: int = 50,
 def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
                    hold_steps: Sequence[int] | None = None, episodes: int = 35, *,
                    stream: str = "sweep", backend: str = DEFAULT_BACKEND,
-                   progress: bool = True, score: str = "cf") -> dict:
+                   progress: bool = True, score: str = "cf", oracle: bool = False) -> dict:
     """Find the best constant advice for the board's score: the ``best-constant`` null
     (SPEC section 11; :attr:`~carp_bench.scenarios.Scenario.best_constant_mps`).
 
@@ -202,6 +205,11 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     ``std_err``, ``ci95`` as ``[lo, hi]`` by the normal approximation; None with one
     speed). Raises ``ValueError`` for an empty ``speeds_mps`` and ``RuntimeError`` if an
     episode fails (a constant advisor cannot, so the simulation did).
+
+    ``oracle=True`` sweeps the privileged reference instead: ``oracle-offset`` with each
+    speed as its ``v*`` (the advice ``v* - m`` for a driver of true offset ``m``), which is
+    how the ``v*`` of a penetration task's reference is chosen for the board's score
+    (the scenario's ``osl_speed_mps`` there).
     """
     from carp_bench.development import development_episodes
 
@@ -218,7 +226,7 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     m = metric(score)
     seeds, traits = development_episodes(sc, episodes, stream)
     runs = _sweep_runs(sc, speeds, holds, seeds, traits, backend, progress,
-                       f"constant sweep {sc.id}")
+                       f"{'oracle' if oracle else 'constant'} sweep {sc.id}", oracle)
     curve, ran = [], None
     for speed, by_hold in zip(speeds, runs):
         per_hold = {}
@@ -246,7 +254,8 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
         se = float(d.std(ddof=1) / np.sqrt(len(d))) if len(d) > 1 else float("nan")
         paired = {"mean": float(d.mean()), "std_err": se,
                   "ci95": [float(d.mean() - 1.96 * se), float(d.mean() + 1.96 * se)]}
-    return {"scenario": sc.id, "score": score, "hold_steps": holds, "episodes": len(seeds),
+    return {"scenario": sc.id, "score": score, "oracle": bool(oracle), "hold_steps": holds,
+            "episodes": len(seeds),
             "stream": stream,
             "backend": backend, "seeds": ran, "curve": curve,
             "best_speed_mps": best["speed_mps"],

@@ -495,3 +495,72 @@ register_scenario(
         ),
     )
 )
+# Version 1 of the roads of several lanes (SPEC section 12): penetration tasks. The
+# version-1 driver of carp/Ring-v1, several advised vehicles spread round the road and
+# over its lanes, each with its own driver, changing lanes by the humans' MOBIL; their
+# boards rank by the system score (protocol "score": "system_cf"). The penetrations were
+# chosen on the development protocol so that the privileged reference (oracle-offset,
+# v* swept for the system score) beats both nulls: 9 of 88 on the two-lane ring left it
+# level with the best constant advice, 18 (20 %) put it ahead; on the highway 18 of 180
+# (10 %) did, 36 did less; the merge road needs 6 of 30 (20 %) and its reference's margin
+# is small (the merge's capacity, not a wave, limits it).
+register_scenario(
+    _REGISTRY["carp/RingTwoLane-v0"].replace(
+        id="carp/RingTwoLane-v1",
+        protocol_id="carp/RingTwoLane-v1/leaderboard",
+        # The privileged reference's v*: `carp-bench constant-sweep --oracle` 5:15:1 x70 on
+        # the development stream "sweep" (δ = 50; constant advice does the same at every δ),
+        # by the board's system score: 5.446 at 7 m/s (+0.118 ± 0.027 over 8)
+        osl_speed_mps=7.0,
+        # `carp-bench constant-sweep` 6:26:2 x70, the same episodes: 5.228 at 12 m/s (+0.057 ± 0.043 over 14)
+        best_constant_mps=12.0,
+        advised_following="idm",
+        num_advised=18,
+        advised_change_lanes=True,
+        description=(
+            "carp/RingTwoLane-v0 as a penetration task: 18 of its 88 vehicles (20 %) are "
+            "advised, spread round the ring and over both lanes, each with its own driver "
+            "(the version-1 driver of carp/Ring-v1) and changing lanes by the humans' MOBIL."
+        ),
+    )
+)
+register_scenario(
+    _REGISTRY["carp/Highway-v0"].replace(
+        id="carp/Highway-v1",
+        protocol_id="carp/Highway-v1/leaderboard",
+        # The privileged reference's v*: `carp-bench constant-sweep --oracle` 5:15:1 x70 on
+        # the development stream "sweep" (δ = 50; constant advice does the same at every δ),
+        # by the board's system score: 7.036 at 10 m/s (+0.016 ± 0.019 over 9)
+        osl_speed_mps=10.0,
+        # `carp-bench constant-sweep` 6:26:2 x70, the same episodes: 6.921 at 14 m/s (+0.034 ± 0.030 over 16)
+        best_constant_mps=14.0,
+        advised_following="idm",
+        num_advised=18,
+        advised_change_lanes=True,
+        description=(
+            "carp/Highway-v0 as a penetration task: 18 of its 180 vehicles (10 %) are "
+            "advised, spread along the road and over its three lanes, each with its own "
+            "driver (the version-1 driver of carp/Ring-v1) and changing lanes by the "
+            "humans' MOBIL."
+        ),
+    )
+)
+register_scenario(
+    _REGISTRY["carp/Merge-v0"].replace(
+        id="carp/Merge-v1",
+        protocol_id="carp/Merge-v1/leaderboard",
+        # The privileged reference's v*: `carp-bench constant-sweep --oracle` 5:15:1 x70 on
+        # the development stream "sweep" (δ = 50; constant advice does the same at every δ),
+        # by the board's system score: 4.807 at 12 m/s (+0.000 ± 0.002 over 11)
+        osl_speed_mps=12.0,
+        # `carp-bench constant-sweep` 6:26:2 x70, the same episodes: 4.781 at 20 m/s (+0.001 ± 0.003 over 18)
+        best_constant_mps=20.0,
+        advised_following="idm",
+        num_advised=6,
+        description=(
+            "carp/Merge-v0 as a penetration task: 6 of its 30 vehicles (20 %) are advised, "
+            "spread round the through road (one lane, so they keep it; none takes the "
+            "ramp), each with its own driver (the version-1 driver of carp/Ring-v1)."
+        ),
+    )
+)

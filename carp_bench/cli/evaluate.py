@@ -167,6 +167,9 @@ def _configure_constant_sweep(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--stream", default="sweep", choices=sorted(STREAMS),
                    help="the development protocol's stream of episodes")
+    p.add_argument("--oracle", action="store_true",
+                   help="sweep the privileged reference oracle-offset's v* instead of constant "
+                        "advice (how a penetration task's reference speed is chosen)")
     p.add_argument("--json", type=Path, default=None, help="write the sweep here")
     add_scenario(p)
     add_backend(p)
@@ -182,7 +185,7 @@ def _run_constant_sweep(args) -> int:
     score = board_score(args.scenario)
     res = constant_sweep(args.scenario, args.speeds, holds, args.episodes,
                          stream=args.stream, backend=args.backend,
-                         progress=not args.no_progress, score=score)
+                         progress=not args.no_progress, score=score, oracle=args.oracle)
     label = "ego CF" if score == "cf" else metric(score).label
     holds = res["hold_steps"]
     rows = [{"speed": f"{c['speed_mps']:.2f}",
@@ -192,14 +195,15 @@ def _run_constant_sweep(args) -> int:
              "best": ("<- best" if c["speed_mps"] == res["best_speed_mps"] else
                       "runner-up" if c["speed_mps"] == res["runner_up_speed_mps"] else "")}
             for c in res["curve"]]
-    print(f"constant sweep on {res['scenario']}, development stream {res['stream']!r}, "
+    print(f"{'oracle-offset v*' if args.oracle else 'constant'} sweep on {res['scenario']}, development stream {res['stream']!r}, "
           f"{res['episodes']} episodes per speed, δ ∈ {holds}, backend {res['backend']}; "
           f"score: the board's, {label}, mean over δ (± std over episodes)")
     print(format_table(rows, [("speed", "advice [m/s]"), ("score", "score")]
                        + [(f"cf{h}", f"{label} δ={h}") for h in holds]
                        + [("mu", "ego μ"), ("sigma", "ego σ"), ("best", "")]))
     best = max(c["score"] for c in res["curve"])
-    line = f"best constant advice: {res['best_speed_mps']:g} m/s (score {best:.3f})"
+    what = "best oracle-offset v*" if args.oracle else "best constant advice"
+    line = f"{what}: {res['best_speed_mps']:g} m/s (score {best:.3f})"
     d = res["paired_difference"]
     if d is not None:
         lo, hi = d["ci95"]

@@ -59,21 +59,26 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
 
 
 def _summary_lines(result: dict) -> list[str]:
-    """The result's table: per hold length, the CLI's metrics (from the metrics table) and
-    the IQM of CF with its confidence interval."""
+    """The result's table: per hold length, the board's score (CF, or the system score of a
+    penetration task, :func:`~carp_bench.leaderboard.protocol.board_score`) with the IQM
+    and its confidence interval, then the CLI's metrics (from the metrics table)."""
+    from carp_bench.leaderboard.protocol import board_of, board_score
     from carp_bench.scoring.metrics import metric
 
-    names = ("cf", "mu", "sigma", "collided", "advice_jumps")
+    score = board_score(board_of(result))
+    names = ((score, "mu", "sigma", "collided", "advice_jumps") if score == "cf" else
+             (score, "advised_cf", "system_mean_speed_mps", "collided", "advice_jumps"))
     rows = []
     for h in result["hold_steps"]:
         a = result["results"][str(h)]["aggregates"]
         row = {"h": str(h), "n": f"{a['episodes_ok']}/{a['episodes']}"}
-        if "cf" in a:
-            lo, hi = a["cf"]["iqm_ci"]
-            row["iqm"] = f"{a['cf']['iqm']:.2f} [{lo:.2f}, {hi:.2f}]"
+        if score in a:
+            lo, hi = a[score]["iqm_ci"]
+            row["iqm"] = f"{a[score]['iqm']:.2f} [{lo:.2f}, {hi:.2f}]"
             row.update((n, metric(n).format(a.get(metric(n).aggregate_key))) for n in names)
         rows.append(row)
-    columns = [("h", "δ"), ("cf", metric("cf").label), ("iqm", "IQM CF [95% CI]")]
+    label = "CF" if score == "cf" else metric(score).label
+    columns = [("h", "δ"), (score, metric(score).label), ("iqm", f"IQM {label} [95% CI]")]
     columns += [(n, metric(n).label) for n in names[1:]] + [("n", "episodes ok")]
     return [format_table(rows, columns)]
 

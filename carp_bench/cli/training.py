@@ -121,8 +121,12 @@ def _configure_train_shared(p: argparse.ArgumentParser) -> None:
     p.add_argument("--copies", type=positive_int, default=d.n_copies,
                    help="rings simulated side by side")
     add_seed(p, d.seed, help="seed of the policy initialisation and the episode seeds")
+    p.add_argument("--reward", choices=("pc", "rp"), default=d.reward,
+                   help="each advisor's reward: its own vehicle's speed (pc) or R_RP, whose "
+                        "speed term is every vehicle's mean speed (rp)")
     p.add_argument("--out", type=Path, default=None,
                    help="export folder (default: runs/shared-p<rate>/d<hold>)")
+    add_scenario(p)
     add_progress(p)
 
 
@@ -134,7 +138,7 @@ def _run_train_shared(args) -> int:
 
     cfg = SharedAdvisorConfig(penetration=args.penetration, hold_steps=args.hold_steps,
                               total_timesteps=args.timesteps, n_copies=args.copies,
-                              seed=args.seed)
+                              seed=args.seed, scenario=args.scenario, reward=args.reward)
     out = args.out or Path("runs") / f"shared-p{round(args.penetration * 100)}" / f"d{args.hold_steps}"
     start = time.perf_counter()
     _, history = train_shared_advisor(cfg, out, progress=not args.no_progress)

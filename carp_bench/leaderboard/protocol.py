@@ -419,7 +419,8 @@ def board_score(board: str) -> str:
 
 def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 20260,
                         episodes: int = 100, hold_steps: Sequence[int] | None = None,
-                        score: str = "cf", description: str | None = None) -> dict:
+                        score: str = "cf", description: str | None = None,
+                        backend: str = "numpy") -> dict:
     """The data of a published protocol file (used once to write it; kept for review).
 
     ``hold_steps``: the hold lengths scored (default: all the scenario allows). Its id is
@@ -431,7 +432,7 @@ def write_protocol_file(scenario_id: str, version: int = 1, seed_root: int = 202
                  hold_steps=tuple(hold_steps or sc.hold_steps_allowed),
                  episodes=tuple(stratified_episodes(seed_root, episodes,
                                                     num_advised=sc.num_advised)),
-                 seed_root=seed_root, score=score,
+                 seed_root=seed_root, score=score, backend=backend,
                  description=description or (
                      f"{episodes} episodes per hold length, the same at every hold "
                      "length; traits stratified: reaction time i % 5, offset i % 7 "

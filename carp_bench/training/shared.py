@@ -145,6 +145,7 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
                        "rollout_rewards": [round(r, 4) for r in history],
                        "command": f"carp-bench train-shared --penetration {cfg.penetration} "
                                   f"--hold-steps {cfg.hold_steps} --seed {cfg.seed} "
-                                  f"--timesteps {cfg.total_timesteps}"})
+                                  f"--timesteps {cfg.total_timesteps} --scenario {cfg.scenario} "
+                                  f"--reward {cfg.reward}"})
     env.close()
     return model, history
