@@ -192,6 +192,25 @@ def _holds(results: Sequence[dict], board: str) -> list[int]:
 def protocol_paragraph(protocol) -> str:
     """What a published protocol fixes, in words (episodes, traits, batching, bootstrap)."""
     eps = protocol.episodes
+    k = protocol.scenario.num_advised
+    if k > 1:
+        pairs = [p for e in eps for p in e.traits_pairs]
+        rts = sorted({r for r, _ in pairs})
+        offs = sorted({o for _, o in pairs})
+        return (f"{len(eps)} episodes per hold length (δ ∈ {{{', '.join(map(str, protocol.hold_steps))}}}), "
+                f"the same seeds and driver traits at every δ, {k} advised vehicles each. "
+                f"Traits are stratified over all {len(pairs)} drivers: advised vehicle j of "
+                f"episode i is driver i·{k} + j of the sequence whose n-th driver has the "
+                "(n mod 5)-th reaction time (2, 3, 4, 5, 6 s) and the (n mod 7)-th offset in "
+                "the order (−7.5, +7.5, −5, +5, −2.5, +2.5, 0 m/s); drivers per reaction time "
+                + ", ".join(f"{r:g} s: {sum(p[0] == r for p in pairs)}" for r in rts)
+                + "; per offset [m/s] "
+                + ", ".join(f"{o:+g}: {sum(p[1] == o for p in pairs)}" for o in offs)
+                + f". Episodes run in batches of {protocol.batch_size} rings; a policy call "
+                f"(all the batch's advised vehicles) may take {protocol.step_time_budget_s:g} s; "
+                f"the CI uses {protocol.bootstrap_reps} bootstrap resamples drawn within each "
+                "first driver's (reaction time, offset) pair. The protocol is data: "
+                "`carp_bench/leaderboard/protocols/`.")
     rt = sorted({e.reaction_time_s for e in eps})
     off = sorted({e.offset_mps for e in eps})
     rt_counts = ", ".join(f"{r:g} s: {sum(e.reaction_time_s == r for e in eps)}" for r in rt)
