@@ -121,9 +121,10 @@ def _configure_train_shared(p: argparse.ArgumentParser) -> None:
     p.add_argument("--copies", type=positive_int, default=d.n_copies,
                    help="rings simulated side by side")
     add_seed(p, d.seed, help="seed of the policy initialisation and the episode seeds")
-    p.add_argument("--reward", choices=("pc", "rp"), default=d.reward,
-                   help="each advisor's reward: its own vehicle's speed (pc) or R_RP, whose "
-                        "speed term is every vehicle's mean speed (rp)")
+    p.add_argument("--reward", choices=("pc", "rp", "system"), default=d.reward,
+                   help="each advisor's reward: its own vehicle's speed (pc), R_RP, whose "
+                        "speed term is every vehicle's mean speed (rp), or the hold's system "
+                        "score, the penetration tasks' board score (system)")
     p.add_argument("--out", type=Path, default=None,
                    help="export folder (default: runs/shared-p<rate>/d<hold>)")
     add_scenario(p)

@@ -41,7 +41,10 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
 
     ## Rewards
     Each advisor's reward averaged over the hold: ``R_PC`` of its own vehicle or ``R_RP``
-    (system speed and headway terms shared, its own advice-change penalty).
+    (system speed and headway terms shared, its own advice-change penalty); or, with
+    ``reward="system"``, the hold's system score ``mu - log10(max(sigma, 0.01))`` of all
+    vehicles' speeds over the hold's steps, shared by every advisor (the board score of
+    the penetration tasks, per hold).
 
     ## Episode End
     All agents are truncated together at the horizon, or after ``max_cycles`` holds when

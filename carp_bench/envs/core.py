@@ -59,7 +59,7 @@ from carp_bench.world import DEFAULT_BACKEND, RingSimulation, backend_class, mak
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",
            "resolve_traits", "render_gui", "RENDER_MODES"]
 
-REWARDS = ("pc", "rp")
+REWARDS = ("pc", "rp", "system")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
 HOLD_TERMS = KERNEL_TERMS
 _NOISE_BLOCK = 256  # steps of human noise drawn at once per ring (speed only)
@@ -404,14 +404,16 @@ class RingCore:
         if rings is None:
             rings = self._all_rings
         steps = np.where(rings & ~self.done, self.remaining_in_hold(), 0)
+        sums = self._system_sums()
         if self.world.fused_hold:
             # the whole hold in one compiled call (carp_bench.envs.kernel)
             before = self.advice.copy()
             self.set_advice(advice_mps, rings)
             terms = self._run_compiled(before, steps)
             self._show()
-            return terms
+            return self._with_system_reward(terms, sums, steps)
         shape = (self.batch_size, self.num_advised)
+        before_sums = sums
         sums = {name: np.zeros(shape) for name in HOLD_TERMS}
         taken = np.zeros(self.batch_size)
         for s in range(int(steps.max(initial=0))):
@@ -431,7 +433,31 @@ class RingCore:
                     total[active] += terms[name][active]
         self._show()
         divisor = np.maximum(taken, 1)[:, None]
-        return {name: total / divisor for name, total in sums.items()}
+        return self._with_system_reward({name: total / divisor for name, total in sums.items()},
+                                        before_sums, taken)
+
+    def _system_sums(self):
+        """The all-vehicle speed sums so far (``reward="system"``; else None)."""
+        if self.reward != "system":
+            return None
+        arrays = self.accumulator.kernel_arrays()
+        return arrays["sum_v"].copy(), arrays["sum_v2"].copy()
+
+    def _with_system_reward(self, terms: dict, before, steps) -> dict:
+        """``reward="system"``: each advisor's reward is the system score of the steps just
+        run, ``mu - log10(max(sigma, 0.01))`` with ``mu`` / ``sigma`` the mean and std of
+        all vehicles' speeds over those steps [m/s] (the board's score, per hold; shared by
+        every advised vehicle of the ring; 0 for a ring that did not step)."""
+        if before is None:
+            return terms
+        arrays = self.accumulator.kernel_arrays()
+        count = np.maximum(np.asarray(steps, dtype=float), 1.0) * self.scenario.num_vehicles
+        mean = (arrays["sum_v"] - before[0]) / count
+        var = np.maximum((arrays["sum_v2"] - before[1]) / count - mean * mean, 0.0)
+        score = mean - np.log10(np.maximum(np.sqrt(var), 0.01))
+        score = np.where(np.asarray(steps) > 0, score, 0.0)
+        terms["reward"] = np.broadcast_to(score[:, None], terms["reward"].shape).copy()
+        return terms
 
     # ------------------------------------------------------------------ step
     def set_advice(self, advice_mps: np.ndarray, rings: np.ndarray) -> None:
@@ -460,7 +486,9 @@ class RingCore:
         (the kernel with these commands); otherwise the numpy step. A live window
         (``gui``) is redrawn after it.
         """
-        terms = self._step(commands, active)
+        sums = self._system_sums()
+        stepping = (~self.done if active is None else active & ~self.done).astype(float)
+        terms = self._with_system_reward(self._step(commands, active), sums, stepping)
         self._show()
         return terms
 
@@ -525,7 +553,7 @@ class RingCore:
         completed with ``rp``, ``pc`` and ``reward``; kept as ``last_terms``, the GUI shown."""
         terms["rp"] = terms["speed_term"] + terms["headway_term"] + terms["action_term"]
         terms["pc"] = terms["ego_speed"]
-        terms["reward"] = terms[self.reward]
+        terms["reward"] = terms[self.reward if self.reward != "system" else "pc"]  # system: set by the caller
         self.last_terms = terms
         return terms
 

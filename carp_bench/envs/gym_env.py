@@ -103,7 +103,9 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     The mean over the hold's simulation steps of ``R_PC = v_ego`` [m/s] (``reward="pc"``)
     or ``R_RP = mean_i(v_i) - mean_i(h_i) - 0.5 |a_t - a_{t-delta}|`` (``reward="rp"``;
     the headway term is constant on a single-lane ring, SPEC Decision 2, and the first
-    hold has no change penalty). ``info["reward_terms"]`` has each term.
+    hold has no change penalty), or the hold's system score ``mu - log10(max(sigma, 0.01))``
+    with ``mu`` / ``sigma`` the mean and std of all vehicles' speeds over the hold's steps
+    (``reward="system"``). ``info["reward_terms"]`` has each term.
 
     ## Starting State
     ``reset`` places the vehicles as a queue at rest (seeded random gaps of 2.5-3.5 m) and

@@ -87,7 +87,10 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
     ## Rewards
     Each advisor gets ``R_PC = v_ego`` [m/s] of its vehicle (``reward="pc"``) or ``R_RP =
     mean_i(v_i) - mean_i(h_i) - 0.5 |a_t - a_{t-delta}|`` with its own advice change
-    (``reward="rp"``). Drivers share their advisor's reward (the team is cooperative).
+    (``reward="rp"``), or the step's system score ``mean_i(v_i) - log10(max(std_i(v_i),
+    0.01))`` over all vehicles, shared by every advisor (``reward="system"``: the board
+    score of the penetration tasks, step by step). Drivers share their advisor's reward
+    (the team is cooperative).
     ``infos[agent]["reward_terms"]`` has each term of the step.
 
     ## Starting State
