@@ -649,13 +649,15 @@ class SharedAdvisor(Advisor):
 
     def __init__(self, pcp: PCPAdvisor) -> None:
         self.net, self.speeds, self.config = pcp.net, pcp.speeds, pcp.config
+        #: trained observing the true traits too (``observe_traits``): privileged
+        self.observe_traits = bool(self.config.get("observe_traits", False))
         self._last = np.zeros(0)
 
     def reset(self, num_envs: int) -> None:
         self._last = np.zeros(num_envs)
 
     def advise(self, observations):
-        obs = np.asarray(observations, dtype=np.float32)[:, :3]
+        obs = np.asarray(observations, dtype=np.float32)[:, :5 if self.observe_traits else 3]
         if self._last.shape != (len(obs),):
             self._last = np.zeros(len(obs))
         x = np.concatenate([obs, (self._last / self.speeds[-1])[:, None]], axis=1)

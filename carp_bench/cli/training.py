@@ -125,6 +125,8 @@ def _configure_train_shared(p: argparse.ArgumentParser) -> None:
                    help="each advisor's reward: its own vehicle's speed (pc), R_RP, whose "
                         "speed term is every vehicle's mean speed (rp), or the hold's system "
                         "score, the penetration tasks' board score (system)")
+    p.add_argument("--observe-traits", action="store_true",
+                   help="the advisor also observes its driver's true traits (privileged)")
     p.add_argument("--out", type=Path, default=None,
                    help="export folder (default: runs/shared-p<rate>/d<hold>)")
     add_scenario(p)
@@ -139,7 +141,8 @@ def _run_train_shared(args) -> int:
 
     cfg = SharedAdvisorConfig(penetration=args.penetration, hold_steps=args.hold_steps,
                               total_timesteps=args.timesteps, n_copies=args.copies,
-                              seed=args.seed, scenario=args.scenario, reward=args.reward)
+                              seed=args.seed, scenario=args.scenario, reward=args.reward,
+                              observe_traits=args.observe_traits)
     out = args.out or Path("runs") / f"shared-p{round(args.penetration * 100)}" / f"d{args.hold_steps}"
     start = time.perf_counter()
     _, history = train_shared_advisor(cfg, out, progress=not args.no_progress)

@@ -105,12 +105,15 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
     if name not in policy_names():
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()}")
     sc = get_scenario(scenario_id)
-    # a shipped learned baseline on a road it has no weights for: the first scenario's
-    # weights it has, scored as a transfer
+    # a shipped learned baseline on a road it has no weights for: the weights it has of a
+    # scenario of the road's version (carp/Ring-v1's on a version-1 road), else the first
+    # scenario's, scored as a transfer
     folder = SHARED_ADVISOR_NAME if name == "shared" else name
     shipped = shipped_for(folder) if name in (*LEARNED_BASELINES, "shared") else []
     transfer = bool(shipped) and sc.id not in shipped
-    weights_of = shipped[0] if transfer else None
+    version = sc.id.rsplit("-v", 1)[1]
+    weights_of = (next((s for s in shipped if s.rsplit("-v", 1)[1] == version), shipped[0])
+                  if transfer else None)
     options = {"weights_of": weights_of} if transfer else {}
     holds, reasons, privileged, history = [], [], False, False
     for h in sc.hold_steps_allowed:

@@ -70,6 +70,9 @@ class SharedAdvisorConfig:
     #: Rewards are multiplied by this before learning (keeps value targets near 1).
     reward_scale: float = 0.1
     scenario: str = DEFAULT_SCENARIO
+    #: Whether the advisor also observes its driver's true traits (normalised, as TA-RP
+    #: does): a privileged advisor, marked so on a board.
+    observe_traits: bool = False
     extra: dict = field(default_factory=dict)
 
 
@@ -86,7 +89,8 @@ def _make_env(cfg: SharedAdvisorConfig, seed: int):
     return shared_advisor_vec_env(num_copies=cfg.n_copies, seed=seed, seeders=seeders,
                                   scenario=cfg.scenario,
                                   penetration=cfg.penetration, hold_steps=cfg.hold_steps,
-                                  reward=cfg.reward, observe_previous_advice=True)
+                                  reward=cfg.reward, observe_previous_advice=True,
+                                  observe_traits=cfg.observe_traits)
 
 
 def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = None,
@@ -146,6 +150,7 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
                        "command": f"carp-bench train-shared --penetration {cfg.penetration} "
                                   f"--hold-steps {cfg.hold_steps} --seed {cfg.seed} "
                                   f"--timesteps {cfg.total_timesteps} --scenario {cfg.scenario} "
-                                  f"--reward {cfg.reward}"})
+                                  f"--reward {cfg.reward}"
+                                  + (" --observe-traits" if cfg.observe_traits else "")})
     env.close()
     return model, history
