@@ -28,9 +28,11 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                         "high speed beat no advice (version 0) or not (version 1), paired, "
                         "with the headways; recipes: every training seed of a from-scratch "
                         "run (--out) on the board protocol's episodes, mean and spread over "
-                        "seeds, the shipped seed, and each recipe's verdict")
+                        "seeds, the shipped seed, and each recipe's verdict; tasks: every "
+                        "policy on the penetration tasks (version 1 of the roads of several "
+                        "lanes) against both nulls, paired, on the system score")
     p.add_argument("--leaderboard-dir", type=Path, default=Path("leaderboards"),
-                   help="per-offset, transfer, targets: where the results are")
+                   help="per-offset, transfer, targets, tasks: where the results are")
     p.add_argument("--from-scratch", action="store_true",
                    help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
                         "--out only; an interrupted run resumes with the same command")

@@ -41,6 +41,9 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="dti: which model(s)")
     p.add_argument("--epochs", type=int, default=None, help="dti: epochs")
     p.add_argument("--episodes-per-value", type=int, default=None, help="dti: dataset size")
+    p.add_argument("--reward", choices=["rp", "system"], default="rp",
+                   help="rp, ta-rp, perp: R_RP (the paper's) or the hold's system score (the "
+                        "penetration tasks' board score)")
     p.add_argument("--base", type=str, default=None,
                    help="folder of the base PCP (default: the shipped one of this delta)")
     p.add_argument("--start-from", type=str, default=None,
@@ -76,7 +79,7 @@ def _run_train(args) -> int:
     seeds = [args.seed] if args.what == "dti" or not args.seeds else args.seeds
     report = train(args.what, args.hold_steps, seeds, scenario=args.scenario,
                    updates=args.updates, timesteps=args.timesteps, num_envs=args.num_envs,
-                   algo=args.algo, backend=args.backend, base=args.base,
+                   algo=args.algo, backend=args.backend, base=args.base, reward=args.reward,
                    start_from=args.start_from, trait=args.trait, epochs=args.epochs,
                    episodes_per_value=args.episodes_per_value, run_dir=args.run_dir,
                    resume=args.resume, tensorboard=args.tensorboard, ship=args.ship,
@@ -92,10 +95,12 @@ def _run_train(args) -> int:
                   f"{acc['logistic_regression']:.3f} (chance {acc['chance']:.3f}); "
                   f"{run['path']}{again}")
             continue
-        v = res["validation"]["cf"]
+        v = res["validation"].get("system_cf", res["validation"]["cf"])
         road = f" on {job.config.scenario}" if len(args.scenario) > 1 else ""
         print(f"{args.what} δ={hold}{road} seed={job.config.seed}: {res['seconds']:.0f} s, "
-              f"{res['timesteps']} holds; validation CF {v['mean']:.2f} ± {v['std']:.2f}; "
+              f"{res['timesteps']} holds; validation "
+              f"{'system score' if 'system_cf' in res['validation'] else 'CF'} "
+              f"{v['mean']:.2f} ± {v['std']:.2f}; "
               f"{res['path']}{again}")
     if len(seeds) > 1:
         for (road, hold), best in report.best.items():

@@ -27,10 +27,10 @@ from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
 __all__ = ["TABLES", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
            "transfer_report", "targets_report", "from_scratch_report", "version1_report",
-           "recipes_report"]
+           "recipes_report", "tasks_report"]
 
 #: The tables :func:`reproduce` knows, as ``carp-bench reproduce`` names them.
-TABLES = ("table1", "per-offset", "transfer", "targets", "version1", "recipes")
+TABLES = ("table1", "per-offset", "transfer", "targets", "version1", "recipes", "tasks")
 
 
 @dataclass(frozen=True)
@@ -68,22 +68,44 @@ def _write(path: str | Path | None, text: str) -> tuple[Path, ...]:
 
 def transfer_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
                     markdown_path: str | Path | None = None) -> Reproduction:
-    """Every policy on every road, from the boards' published results, one table per hold
-    length (Markdown tables where ``markdown_path`` is given, also written there).
-    ``data``: ``{δ: transfer_table}`` (:func:`~carp_bench.experiments.transfer.transfer_table`)."""
-    from carp_bench.experiments.transfer import format_transfer_table, transfer_table
+    """Every policy on every road, from the boards' published results, one table per
+    version and hold length, version 1 first
+    (:data:`~carp_bench.experiments.transfer.TRANSFER_VERSIONS`; Markdown tables where
+    ``markdown_path`` is given, also written there). ``data``: ``{version: {δ:
+    transfer_table}}`` (:func:`~carp_bench.experiments.transfer.transfer_table`)."""
+    from carp_bench.experiments.transfer import (TRANSFER_VERSIONS, format_transfer_table,
+                                                 transfer_table)
 
     results = _board_results(leaderboard_dir, ring_only=False)
     texts, data = [], {}
-    for hold in holds:
-        table = transfer_table(results, hold)
-        if not table:
-            raise ValueError(f"no published results at δ={hold} under {leaderboard_dir}")
-        data[hold] = table
-        texts.append(format_transfer_table(table, hold, markdown=markdown_path is not None))
+    for version, scenarios in TRANSFER_VERSIONS.items():
+        for hold in holds:
+            table = transfer_table(results, hold, scenarios)
+            if not table:
+                raise ValueError(f"no published results at δ={hold} under {leaderboard_dir} "
+                                 f"for version {version}")
+            data.setdefault(version, {})[hold] = table
+            texts.append(f"Version {version}. "
+                         + format_transfer_table(table, hold, scenarios,
+                                                 markdown=markdown_path is not None))
     written = _write(markdown_path, "\n\n".join(texts) + "\n")
     return Reproduction("transfer", "".join(t + "\n\n" for t in texts).rstrip("\n") + "\n",
                         data, written)
+
+
+def tasks_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
+                 markdown_path: str | Path | None = None) -> Reproduction:
+    """The penetration tasks' headroom: every policy on each version-1 road of several
+    lanes against ``idm`` and ``best-constant``, paired over the board's episodes
+    (:func:`~carp_bench.experiments.tasks.headroom_rows`). ``data``: the rows."""
+    from carp_bench.experiments.tasks import format_headroom, headroom_rows
+
+    rows = headroom_rows(_board_results(leaderboard_dir, ring_only=False), holds)
+    if not rows:
+        raise ValueError(f"no published results of the penetration tasks under {leaderboard_dir}")
+    text = format_headroom(rows, markdown=markdown_path is not None)
+    written = _write(markdown_path, text + "\n")
+    return Reproduction("tasks", format_headroom(rows) + "\n", rows, written)
 
 
 def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
@@ -335,8 +357,9 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
       ``policies``); with ``from_scratch``, :func:`from_scratch_report` into ``out``
       (needed) with ``budget``, ``executor``, ``workers``, ``address`` and ``ship``
       (``episodes`` other than 100 overrides the budget's scored episodes);
-    * ``per-offset``, ``transfer``, ``targets``: from the results under ``leaderboard_dir``
-      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`; targets
+    * ``per-offset``, ``transfer``, ``targets``, ``tasks``: from the results under ``leaderboard_dir``
+      (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`,
+      :func:`tasks_report`; targets
       of ``scenario``'s boards only where it is given);
     * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``);
     * ``recipes``: :func:`recipes_report` of the from-scratch run in ``out`` (needed), on
@@ -362,6 +385,8 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
                               progress=progress)
     if table == "transfer":
         return transfer_report(leaderboard_dir, holds, markdown_path)
+    if table == "tasks":
+        return tasks_report(leaderboard_dir, holds, markdown_path)
     if table == "targets":
         return targets_report(leaderboard_dir, holds, markdown_path, scenario)
     if table == "version1":

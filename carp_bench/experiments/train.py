@@ -88,7 +88,7 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
                scenario: str | Sequence[str] = DEFAULT_SCENARIO, updates: int | None = None,
                timesteps: int | None = None, num_envs: int | None = None,
                algo: str | None = None, backend: str = DEFAULT_BACKEND,
-               base: str | None = None,
+               base: str | None = None, reward: str = "rp",
                start_from: str | None = None, trait: str = "both", epochs: int | None = None,
                episodes_per_value: int | None = None, run_dir: str | Path = "runs",
                resume: bool = False, tensorboard: bool = False) -> list:
@@ -127,10 +127,13 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
             elif what == "pcp-osl":
                 cfg = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS, **kw)
             else:
-                cfg = ResidualConfig(variant=what, base_path=base, start_from=start_from, **kw)
-            holds = cfg.n_steps or get_scenario(cfg.scenario).holds(cfg.hold_steps)
+                cfg = ResidualConfig(variant=what, base_path=base, start_from=start_from,
+                                     reward=reward, **kw)
+            sc = get_scenario(cfg.scenario)
+            holds = cfg.n_steps or sc.holds(cfg.hold_steps)
             n = updates or _shipped_updates(what, cfg.hold_steps, start_from is not None)
-            cfg.total_timesteps = timesteps or n * cfg.num_envs * holds
+            # an update is one episode of every entry: every advised vehicle of every ring
+            cfg.total_timesteps = timesteps or n * cfg.num_envs * sc.num_advised * holds
             jobs.append(TrainJob(cfg, root, resume=resume, tensorboard=tensorboard))
     return jobs
 
@@ -138,7 +141,7 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
 def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
           scenario: str | Sequence[str] = DEFAULT_SCENARIO, updates: int | None = None,
           timesteps: int | None = None, num_envs: int | None = None, algo: str | None = None,
-          backend: str = DEFAULT_BACKEND, base: str | None = None,
+          backend: str = DEFAULT_BACKEND, base: str | None = None, reward: str = "rp",
           start_from: str | None = None,
           trait: str = "both", epochs: int | None = None, episodes_per_value: int | None = None,
           run_dir: str | Path = "runs", resume: bool = False, tensorboard: bool = False,
@@ -181,7 +184,7 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
         raise ValueError(f"--ship of dti takes one seed (got {list(seeds)}); allowed: --seed K")
     jobs = train_jobs(what, hold_steps, seeds, scenario=scenario, updates=updates,
                       timesteps=timesteps, num_envs=num_envs, algo=algo, backend=backend,
-                      base=base, start_from=start_from, trait=trait, epochs=epochs,
+                      base=base, reward=reward, start_from=start_from, trait=trait, epochs=epochs,
                       episodes_per_value=episodes_per_value, run_dir=run_dir, resume=resume,
                       tensorboard=tensorboard)
     runs = run_jobs(jobs, executor, workers, address, progress=progress)

@@ -148,6 +148,9 @@ class ResidualConfig(RLConfig):
     variant: str = "rp"
     """``rp``, ``ta-rp`` (observes the normalised true traits) or ``perp`` (observes the
     two DTI latents)."""
+    reward: str = "rp"
+    """``rp`` (``R_RP``, the paper's) or ``system`` (the hold's system score, shared by the
+    advised vehicles of a ring: the board score of the penetration tasks)."""
     n_actions: int = 10
     """Offsets {-n, ..., n} x eps (SPEC section 3: n = 10)."""
     eps_mps: float = 1.0
@@ -209,6 +212,8 @@ class ResidualConfig(RLConfig):
         if self.action_head not in ("logits", "offset"):
             raise ValueError(f"action_head={self.action_head!r} is invalid; allowed: "
                              "['logits', 'offset']")
+        if self.reward not in ("rp", "system"):
+            raise ValueError(f"reward={self.reward!r} is invalid; allowed: ['rp', 'system']")
 
 
 @dataclass

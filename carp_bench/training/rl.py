@@ -71,7 +71,7 @@ def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEn
                           advice_levels=cfg.advice_levels,
                           trait_distribution=IDEAL_DRIVER if cfg.driver == "ideal" else None,
                           seed=cfg.seed + seed_offset, backend=cfg.backend)
-    return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward="rp",
+    return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward=cfg.reward,
                       observer=_observer(cfg), n_actions=cfg.n_actions, eps_mps=cfg.eps_mps,
                       action_head=cfg.action_head, seed=cfg.seed + seed_offset,
                       backend=cfg.backend)
@@ -348,7 +348,19 @@ def validate(advisor, cfg, episodes: int | None = None) -> dict:
     res = evaluate(advisor, cfg.scenario, cfg.hold_steps, seeds=seeds,
                    traits=traits, progress=False)
     s = res.summary
-    return {k: s[k] for k in ("cf", "mu", "sigma")}
+    out = {k: s[k] for k in ("cf", "mu", "sigma")}
+    if get_scenario(cfg.scenario).num_advised > 1:  # a penetration task: its board's score
+        from carp_bench.scoring.metrics import metric
+
+        x = np.array([metric("system_cf").value(e) for e in res.episodes if e["status"] == "ok"])
+        out["system_cf"] = {"mean": float(x.mean()), "std": float(x.std())}
+    return out
+
+
+def validation_score(validation: dict) -> float:
+    """The number seeds are chosen by: the mean validation system score on a penetration
+    task, else the mean validation CF."""
+    return validation.get("system_cf", validation["cf"])["mean"]
 
 
 def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = False,
@@ -460,7 +472,7 @@ def select_best(runs: list[dict]) -> dict:
     """The run with the highest validation mean CF (the paper keeps the best of 5 seeds):
     each run's ``validation``, scored by :func:`validate` on the development protocol's
     stream ``"validation"``, never on a board."""
-    return max(runs, key=lambda r: r["validation"]["cf"]["mean"])
+    return max(runs, key=lambda r: validation_score(r["validation"]))
 
 
 def export_self_contained(run: Path, dest: Path, base_dir: Path | None = None,

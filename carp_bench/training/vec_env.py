@@ -58,9 +58,15 @@ IDEAL_DRIVER = TraitDistribution(reaction_times_s=(0.0,), offsets_mps=(0.0,),
 
 
 class RingVecEnv(VecEnv):
-    """``num_envs`` advisor envs of one scenario for SB3 (see the module docstring).
+    """The advisors of ``num_envs`` rings of one scenario for SB3 (see the module docstring).
 
-    Arguments: ``scenario``, ``hold_steps``, ``reward`` ("pc" | "rp"), ``observer`` (a
+    Every advised vehicle of every ring is one entry of the VecEnv: with ``k`` advised
+    vehicles a ring (``num_advised``, default the scenario's: 1 on the rings, several on
+    the penetration tasks) the VecEnv has ``num_envs x k`` entries, entry ``b k + j`` the
+    ``j``-th advised vehicle of ring ``b``; they share the policy (a shared advisor) and
+    their ring's episode (its rings end together, as every ring does).
+
+    Arguments: ``scenario``, ``hold_steps``, ``reward`` ("pc" | "rp" | "system"), ``observer`` (a
     :class:`ResidualObserver` for residual policies; ``None`` = the PCP head),
     ``advice_levels`` (PCP head), ``n_actions`` / ``eps_mps`` (residual head),
     ``action_head`` (residuals: ``"logits"``, ``Discrete(2 n + 1)``; or ``"offset"``,
@@ -84,15 +90,18 @@ class RingVecEnv(VecEnv):
                  advice_levels: int = 36, n_actions: int = 10, eps_mps: float = 1.0,
                  action_head: str = "logits",
                  trait_distribution: TraitDistribution | None = None, seed: int = 0,
-                 backend: str = DEFAULT_BACKEND, prefetch: bool | None = None) -> None:
+                 backend: str = DEFAULT_BACKEND, prefetch: bool | None = None,
+                 num_advised: int | None = None) -> None:
         self.scenario = sc = get_scenario(scenario)
+        self.rings = rings = int(num_envs)
+        self.num_advised = k = sc.num_advised if num_advised is None else int(num_advised)
         episode_steps = sc.warmup_steps + sc.horizon_steps
         if prefetch is None:
-            noise_bytes = int(num_envs) * episode_steps * sc.num_vehicles * 8
+            noise_bytes = rings * episode_steps * sc.num_vehicles * 8
             prefetch = (bool(getattr(backend_class(backend), "fused_hold", False))
                         and (os.cpu_count() or 1) > 1 and noise_bytes <= PREFETCH_MAX_BYTES)
         self.prefetch = bool(prefetch)
-        args = dict(batch_size=num_envs, hold_steps=hold_steps, reward=reward,
+        args = dict(batch_size=rings, num_advised=k, hold_steps=hold_steps, reward=reward,
                     trait_distribution=trait_distribution, backend=backend)
         if self.prefetch:  # a whole episode's noise at its reset: the rollout draws none
             args["noise_steps"] = episode_steps
@@ -116,47 +125,56 @@ class RingVecEnv(VecEnv):
             act_space = (spaces.Discrete(2 * n_actions + 1) if action_head == "logits" else
                          spaces.Box(-n_actions, n_actions, shape=(1,), dtype=np.float32))
         self.action_head = action_head
-        super().__init__(num_envs, obs_space, act_space)
-        self._seeders = [training_seeder(sc, int(seed), i) for i in range(num_envs)]
-        self._actions = np.zeros(num_envs, dtype=np.int64)
-        self._a_pc = np.zeros(num_envs)
-        self._returns = np.zeros(num_envs)
-        self._lengths = np.zeros(num_envs, dtype=np.int64)
-        # normalised traits per ring, refreshed when a ring resets (not every step)
-        self._trait_obs = np.zeros((num_envs, 2))
+        entries = rings * k
+        super().__init__(entries, obs_space, act_space)
+        self._seeders = [training_seeder(sc, int(seed), i) for i in range(rings)]
+        self._actions = np.zeros(entries, dtype=np.int64)
+        self._a_pc = np.zeros(entries)
+        self._returns = np.zeros(entries)
+        self._lengths = np.zeros(entries, dtype=np.int64)
+        # normalised traits per entry, refreshed when its ring resets (not every step)
+        self._trait_obs = np.zeros((entries, 2))
         self._t0 = time.time()
 
     # ------------------------------------------------------------------ helpers
     def _traits(self) -> np.ndarray:
         return self._trait_obs
 
+    def _entries(self, ring_mask: np.ndarray) -> np.ndarray:
+        """A bool mask of rings ``(num_envs,)`` as one of entries ``(num_envs x k,)``."""
+        return np.repeat(ring_mask, self.num_advised)
+
     def _observe(self, rings: np.ndarray | None = None) -> np.ndarray:
-        pc = self.core.advisor_obs()[:, 0, :].astype(np.float32)
+        """Every entry's observation; ``rings``: a bool mask of the rings whose observers
+        advance (default all)."""
+        pc = self.core.advisor_obs().reshape(-1, 3).astype(np.float32)
         if self.observer is None:
             return pc
-        obs, a_pc = self.observer.observe(pc, self._traits(), rings)
-        if rings is None:
+        entries = None if rings is None else self._entries(rings)
+        obs, a_pc = self.observer.observe(pc, self._traits(), entries)
+        if entries is None:
             self._a_pc = a_pc
         else:
-            self._a_pc[rings] = a_pc[rings]
+            self._a_pc[entries] = a_pc[entries]
         return obs
 
     def _reset_rings(self, rings: np.ndarray, seeds=None) -> None:
         if seeds is None:
             seeds = [self._seeders[b]() for b in rings]
         seeds = [int(s) for s in seeds]
-        every = len(rings) == self.num_envs
+        every = len(rings) == self.rings
         if not (every and self._take_prefetched(seeds)):
             self.core.reset(rings, seeds)
         if every and self.prefetch:
             self._prefetch_next()
-        traits = self.core.traits
+        traits, k = self.core.traits, self.num_advised
         for b in rings:
-            self._trait_obs[b] = np.clip(traits[b][0].normalised(), 0.0, 1.0)
+            for j in range(k):
+                self._trait_obs[b * k + j] = np.clip(traits[b][j].normalised(), 0.0, 1.0)
         if self.observer is not None:
-            mask = np.zeros(self.num_envs, dtype=bool)
+            mask = np.zeros(self.rings, dtype=bool)
             mask[rings] = True
-            self.observer.reset(self.num_envs, mask)
+            self.observer.reset(self.num_envs, self._entries(mask))
 
     def _wait_prefetched(self) -> list[int] | None:
         """The seeds of the episodes the standby core has made (None: none asked for),
@@ -186,7 +204,7 @@ class RingVecEnv(VecEnv):
 
         def make() -> list[int]:
             standby.threads = 1  # beside the policy update, not against the rollout's two
-            standby.reset(np.arange(self.num_envs), seeds)
+            standby.reset(np.arange(self.rings), seeds)
             return seeds
 
         self._pending = (os.getpid(), thread_pool("prefetch", 1).submit(make))
@@ -202,8 +220,9 @@ class RingVecEnv(VecEnv):
         return residual_advice(self._a_pc, a, self.scenario, self.n_actions, self.eps_mps)
 
     def _run_hold(self, advice: np.ndarray) -> np.ndarray:
-        """Mean reward of one hold per ring (the engine's hold loop, as every env uses)."""
-        return self.core.run_hold(advice[:, None])["reward"][:, 0]
+        """Mean reward of one hold per entry (the engine's hold loop, as every env uses)."""
+        k = self.num_advised
+        return self.core.run_hold(advice.reshape(-1, k))["reward"].reshape(-1)
 
     # ------------------------------------------------------------------ VecEnv API
     def reset(self):
@@ -214,7 +233,7 @@ class RingVecEnv(VecEnv):
         observations."""
         if self.observer is not None:
             self.observer.reset(self.num_envs)
-        self._reset_rings(np.arange(self.num_envs), seeds)
+        self._reset_rings(np.arange(self.rings), seeds)
         self._returns[:] = 0.0
         self._lengths[:] = 0
         self.reset_infos = [{} for _ in range(self.num_envs)]
@@ -231,9 +250,9 @@ class RingVecEnv(VecEnv):
     def restore_episodes(self, state: dict) -> np.ndarray:
         """Restart every ring on the episode of :meth:`episode_state` (its seed, from its
         first hold) and put the seeders back; returns the first observations."""
-        if len(state["seeds"]) != self.num_envs:
+        if len(state["seeds"]) != self.rings:
             raise ValueError(f"state has {len(state['seeds'])} rings; allowed: "
-                             f"num_envs={self.num_envs}")
+                             f"num_envs={self.rings}")
         for seeder, bits in zip(self._seeders, state["seeders"]):
             seeder.state = bits
         return self._start_all(state["seeds"])
@@ -248,25 +267,29 @@ class RingVecEnv(VecEnv):
         reward = self._run_hold(advice)
         self._returns += reward
         self._lengths += 1
-        core = self.core
-        done = core.done.copy()
+        core, k = self.core, self.num_advised
+        ring_done = core.done.copy()
+        done = self._entries(ring_done)
         infos: list[dict] = [{} for _ in range(self.num_envs)]
         obs = self._observe()
-        if done.any():
-            rings = np.flatnonzero(done)
+        if ring_done.any():
+            rings = np.flatnonzero(ring_done)
             for b in rings:
-                infos[b]["terminal_observation"] = obs[b].copy()
-                infos[b]["TimeLimit.truncated"] = not bool(core.collided[b])
-                infos[b]["episode"] = {"r": float(self._returns[b]), "l": int(self._lengths[b]),
-                                       "t": round(time.time() - self._t0, 6)}
-                m = core.episode_metrics(b)[0]
-                infos[b]["metrics"] = {k: m[k] for k in ("cf", "mu", "sigma",
-                                                          "system_mean_speed_mps")}
-            self._returns[rings] = 0.0
-            self._lengths[rings] = 0
+                metrics = core.episode_metrics(b)
+                for j in range(k):
+                    e = b * k + j
+                    infos[e]["terminal_observation"] = obs[e].copy()
+                    infos[e]["TimeLimit.truncated"] = not bool(core.collided[b])
+                    infos[e]["episode"] = {"r": float(self._returns[e]),
+                                           "l": int(self._lengths[e]),
+                                           "t": round(time.time() - self._t0, 6)}
+                    infos[e]["metrics"] = {name: metrics[j][name] for name in (
+                        "cf", "mu", "sigma", "system_mean_speed_mps", "system_speed_std_mps")}
+            self._returns[done] = 0.0
+            self._lengths[done] = 0
             self._reset_rings(rings)
-            fresh = self._observe(done)
-            obs[rings] = fresh[rings]
+            fresh = self._observe(ring_done)
+            obs[done] = fresh[done]
         return obs, reward.astype(np.float32), done, infos
 
     def close(self) -> None:
@@ -293,5 +316,5 @@ class RingVecEnv(VecEnv):
     def seed(self, seed=None):
         if seed is not None:
             self._seeders = [training_seeder(self.scenario, int(seed), i)
-                             for i in range(self.num_envs)]
+                             for i in range(self.rings)]
         return [seed] * self.num_envs

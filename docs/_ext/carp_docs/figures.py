@@ -16,7 +16,7 @@ from pathlib import Path
 
 from carp_docs.util import REPO, md_cell, write_if_changed
 
-__all__ = ["generate", "table1", "per_offset", "targets", "recipes", "from_scratch_time", "transfer", "performance", "suite_times", "extras"]
+__all__ = ["generate", "table1", "per_offset", "targets", "recipes", "from_scratch_time", "transfer", "tasks", "performance", "suite_times", "extras"]
 
 DATA = REPO / "docs" / "data"
 
@@ -99,14 +99,33 @@ def recipes(path: Path = REPO / "baselines" / "recipes_ring-v1.json") -> str:
 
 
 def transfer(results) -> str:
-    """Every policy on every road: IQM CF at δ = 50 from each road's own board."""
-    from carp_bench.experiments.transfer import format_transfer_table, transfer_table
+    """Every policy on every road: the IQM of each board's score at δ = 50 from each road's
+    own board, one table per version (version 1 first)."""
+    from carp_bench.experiments.transfer import (TRANSFER_VERSIONS, format_transfer_table,
+                                                 transfer_table)
 
-    table = transfer_table(results)
-    if not table:
+    parts = []
+    for version, scenarios in TRANSFER_VERSIONS.items():
+        table = transfer_table(results, 50, scenarios)
+        if table:
+            parts.append(f"**Version {version}.** "
+                         + _nbsp(format_transfer_table(table, 50, scenarios, markdown=True)))
+    if not parts:
         return "*No results on the roads' boards yet.*\n"
     return ("*Generated from the boards' result files (`carp-bench reproduce transfer`).*\n\n"
-            + _nbsp(format_transfer_table(table, markdown=True)) + "\n")
+            + "\n\n".join(parts) + "\n")
+
+
+def tasks(results) -> str:
+    """The penetration tasks' headroom table, from their boards."""
+    from carp_bench.experiments.tasks import format_headroom, headroom_rows
+
+    rows = headroom_rows(results, (50,))
+    if not rows:
+        return "*No results on the penetration tasks' boards yet.*\n"
+    return ("*Generated from the boards' result files (`carp-bench reproduce tasks`; "
+            "δ = 50, the other hold lengths there).*\n\n" + _nbsp(format_headroom(rows, markdown=True))
+            + "\n")
 
 
 def _md_table(columns, rows) -> list[str]:
@@ -202,6 +221,7 @@ def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[P
              "table1_v1.md": table1(REPO / "baselines" / "table1_ring-v1.json"),
              "per_offset_v1.md": per_offset(results, "carp/Ring-v1"),
              "targets_v1.md": targets(results, "carp/Ring-v1"), "recipes_v1.md": recipes(),
-             "from_scratch_v1.md": from_scratch_time(), "transfer.md": transfer(results), "performance.md": performance(),
+             "from_scratch_v1.md": from_scratch_time(), "transfer.md": transfer(results), "tasks_v1.md": tasks(results),
+             "performance.md": performance(),
              "test_suite.md": suite_times()}
     return [write_if_changed(out / "fragments" / name, text) for name, text in parts.items()]
