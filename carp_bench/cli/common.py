@@ -178,12 +178,19 @@ def add_progress(p: argparse.ArgumentParser) -> None:
 TABLE_METRICS = ("cf", "mu", "sigma", "system_mean_speed_mps", "advice_jumps", "collided")
 
 
-def summary_columns() -> list[tuple[str, str]]:
-    """``(key, heading)`` of the CLI's summary table (:func:`summary_row`)."""
+#: The columns that lead the summary table of a penetration task (several advised vehicles).
+TASK_METRICS = ("system_cf", "advised_cf")
+
+
+def summary_columns(task: bool = False) -> list[tuple[str, str]]:
+    """``(key, heading)`` of the CLI's summary table (:func:`summary_row`); with ``task``
+    (a scenario of several advised vehicles) the system score and the advised vehicles'
+    mean CF first."""
     from carp_bench.scoring.metrics import metric
 
+    names = (TASK_METRICS if task else ()) + TABLE_METRICS
     return ([("policy", "policy"), ("hold", "δ"), ("n", "episodes")]
-            + [(name, metric(name).label) for name in TABLE_METRICS] + [("failed", "failed")])
+            + [(name, metric(name).label) for name in names] + [("failed", "failed")])
 
 
 def summary_row(label: str, hold_steps: int, summary: dict) -> dict:
@@ -193,7 +200,7 @@ def summary_row(label: str, hold_steps: int, summary: dict) -> dict:
 
     row = {"policy": label, "hold": str(hold_steps), "n": str(summary["episodes"]),
            "failed": str(summary.get("failed", 0))}
-    for name in TABLE_METRICS:
+    for name in TASK_METRICS + TABLE_METRICS:
         m = metric(name)
         row[name] = m.format(summary.get(m.aggregate_key))
     return row

@@ -78,7 +78,7 @@ def _run_evaluate(args) -> int:
             rows.append(summary_row(args.policy, hold, res.summary))
             results.append(res.to_dict())
         print(("\n" if i else "") + f"{scenario.id}  backend={args.backend}  seed={args.seed}")
-        print(format_table(rows, summary_columns()))
+        print(format_table(rows, summary_columns(scenario.num_advised > 1)))
     failed = [e for r in results for e in r["episodes"] if e["status"] != "ok"]
     if failed:
         print(f"{len(failed)} episode(s) failed, e.g. episode {failed[0]['episode']} "

@@ -219,11 +219,12 @@ def summarise(episodes: Sequence[Mapping]) -> dict:
     failed = [e for e in episodes if e.get("status", "ok") != "ok"]
     episodes = [e for e in episodes if e.get("status", "ok") == "ok"]
     out["failed"] = len(failed)
-    for m in summary_metrics():
+    several = any("advised" in e for e in episodes)  # a penetration task: its scores too
+    for m in summary_metrics() + ((metric("system_cf"), metric("advised_cf")) if several else ()):
         if m.aggregation == "count":
             out[m.aggregate_key] = int(sum(bool(e.get(m.name)) for e in episodes))
             continue
-        values = np.array([e[m.name] for e in episodes if m.name in e], dtype=float)
+        values = np.array([m.value(e) for e in episodes if m.in_record(e)], dtype=float)
         if values.size:
             out[m.aggregate_key] = {"mean": float(values.mean()), "std": float(values.std())}
     return out
