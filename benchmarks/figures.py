@@ -11,7 +11,13 @@
   highway-env's renderer (its ``rgb_array`` frame) after the warm-up and 6 holds (300
   steps) of constant OSL advice, the advised vehicle green, its speed and advice written on it.
 
-``python benchmarks/figures.py roads`` makes only the last three kinds;
+* ``speed_time_<Road>-v1.png`` for each penetration task: one board episode (δ = 50,
+  episode 0, re-simulated from its seed) without advice (``idm``) and under the board's
+  best learned advisor (the learned result with the highest mean system score there),
+  stacked on one time axis, so the waves with and without advice can be compared.
+
+``python benchmarks/figures.py roads`` makes only the roads' kinds; ``python
+benchmarks/figures.py tasks`` only the penetration tasks';
 ``python benchmarks/figures.py highway`` only the last (it needs carp-bench[highway]).
 """
 
@@ -66,6 +72,40 @@ def roads() -> None:
     Image.fromarray(np.concatenate(frames, axis=1)).save(OUT / "roads.png", optimize=True)
 
 
+TASKS = ("carp/RingTwoLane-v1", "carp/Highway-v1", "carp/Merge-v1")
+
+
+def tasks(leaderboard_dir: Path = Path(__file__).parents[1] / "leaderboards",
+          hold: int = 50, episode_index: int = 0) -> None:
+    """Each penetration task's board episode without advice and under its best learned
+    advisor (see the module docstring)."""
+    import json
+
+    from carp_bench.leaderboard.diagrams import resimulate
+    from carp_bench.leaderboard.verdicts import is_learned
+    from carp_bench.plots import speed_time_comparison
+    from carp_bench.scoring.metrics import metric
+
+    OUT.mkdir(exist_ok=True)
+    for sid in TASKS:
+        board = leaderboard_dir / sid
+        results = {p: json.loads(p.read_text()) for p in sorted(board.glob("*.json"))}
+        learned = [(r["results"][str(hold)]["aggregates"]["system_cf"]["mean"], p)
+                   for p, r in results.items() if is_learned(r) and str(hold) in r["results"]]
+        best = max(learned)[1]
+        panels = []
+        for path in (board / "idm.json", best):
+            record, fresh, trajectory, _ = resimulate(path, episode_index, hold)
+            name = results[path]["submission"]["name"]
+            assert fresh["system_mean_speed_mps"] == record["system_mean_speed_mps"], path
+            panels.append((trajectory, f"{name}: system score {metric('system_cf').value(record):.2f} "
+                                       f"(all vehicles: mean speed {record['system_mean_speed_mps']:.2f} "
+                                       f"m/s, std {record['system_speed_std_mps']:.2f} m/s)"))
+        speed_time_comparison(panels, OUT / f"speed_time_{sid.split('/')[1]}.png",
+                              f"{sid}, board episode {episode_index}, δ = {hold}: no advice "
+                              "against the best learned advisor on the board")
+
+
 def highway_render(holds: int = 6, seed: int = 0) -> None:
     """highway-env's picture of carp/RingTwoLane-v0 on backend highway (seed ``seed``)
     after the warm-up and ``holds`` holds of 50 steps of 0.1 s of constant advice at
@@ -89,6 +129,10 @@ def main() -> None:
 
     if sys.argv[1:] == ["highway"]:
         highway_render()
+        print(f"wrote figures to {OUT}")
+        return
+    if sys.argv[1:] == ["tasks"]:
+        tasks()
         print(f"wrote figures to {OUT}")
         return
     if sys.argv[1:] == ["roads"]:

@@ -7,7 +7,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["speed_time_diagram", "plot_osl_curve", "save_figure"]
+__all__ = ["speed_time_diagram", "speed_time_comparison", "plot_osl_curve", "save_figure"]
 
 
 def _pyplot():
@@ -32,33 +32,56 @@ def save_figure(fig, path: str | Path, dpi: int, **savefig_kwargs) -> Path:
     return path
 
 
-def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> Path:
-    """The paper's speed-time diagram: every vehicle's speed over time (others in black,
-    advised vehicles in red, advice in blue, the end of warm-up dashed)."""
-    plt = _pyplot()
+def _draw_speed_time(ax, trajectory: dict, title: str = "") -> None:
+    """One speed-time diagram on ``ax`` (see :func:`speed_time_diagram`)."""
     dt = trajectory["step_s"]
     warm = trajectory["warmup_steps"]
     every = max(1, int(round(0.5 / dt)))  # one sample per 0.5 s keeps the file small
     speeds = np.asarray(trajectory["speeds_mps"])[::every]
     t = np.arange(len(speeds)) * dt * every
     advised = set(int(i) for i in trajectory.get("advised_vehicles", []))
-    fig, ax = plt.subplots(figsize=(10, 4))
     for i in range(speeds.shape[1]):
         if i not in advised:
             ax.plot(t, speeds[:, i], color="0.15", lw=0.4, alpha=0.5)
+    label = "advised vehicle" if len(advised) == 1 else f"advised vehicles ({len(advised)})"
     for j, i in enumerate(sorted(advised)):
-        ax.plot(t, speeds[:, i], color="red", lw=1.2, label="advised vehicle" if j == 0 else None)
+        ax.plot(t, speeds[:, i], color="red", lw=1.2 if len(advised) == 1 else 0.6,
+                label=label if j == 0 else None)
     advice = np.asarray(trajectory.get("advice_mps", np.zeros((0, 1))))
-    if advice.size:
+    if advice.size and not np.isnan(advice).all():
         ta = (warm + 1 + np.arange(len(advice))) * dt
-        ax.step(ta, advice[:, 0], where="post", color="blue", lw=1.2, label="advice")
+        ax.step(ta, advice[:, 0], where="post", color="blue", lw=1.2,
+                label="advice" if advice.shape[1] == 1 else "advice (first advised vehicle)")
     ax.axvline(warm * dt, color="goldenrod", ls="--", lw=1.2, label="end of warm-up")
     ax.set_xlabel("time [s]")
     ax.set_ylabel("speed [m/s]")
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
+
+
+def speed_time_diagram(trajectory: dict, path: str | Path, title: str = "") -> Path:
+    """The paper's speed-time diagram: every vehicle's speed over time (others in black,
+    advised vehicles in red, advice in blue, the end of warm-up dashed)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(10, 4))
+    _draw_speed_time(ax, trajectory, title)
     fig.tight_layout()
     return save_figure(fig, path, dpi=90)
+
+
+def speed_time_comparison(panels: Sequence[tuple[dict, str]], path: str | Path,
+                          title: str = "") -> Path:
+    """Speed-time diagrams of one episode under several policies, stacked on one time and
+    speed axis: ``panels`` is ``(trajectory, panel title)`` per policy."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(len(panels), 1, figsize=(10, 3.2 * len(panels)), sharex=True,
+                             sharey=True, squeeze=False)
+    for ax, (trajectory, name) in zip(axes[:, 0], panels):
+        _draw_speed_time(ax, trajectory, name)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    return save_figure(fig, path, dpi=65)
 
 
 def plot_osl_curve(curve: Sequence[dict], best: dict, path: str | Path, title: str = "") -> Path:

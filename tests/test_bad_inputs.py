@@ -86,7 +86,7 @@ def test_bad_vector_actions():
     (dict(hold_steps=0), "hold_steps=0 is invalid; allowed: an int in \\[1, 3000\\]"),
     (dict(hold_steps=50.0), "hold_steps=50.0 is invalid"),
     (dict(hold_steps=3001), "hold_steps=3001 is invalid"),
-    (dict(reward="speed"), "reward='speed' is invalid; allowed: \\['pc', 'rp'\\]"),
+    (dict(reward="speed"), "reward='speed' is invalid; allowed: \\['pc', 'rp', 'system'\\]"),
     (dict(num_advised=0), "num_advised=0 is invalid; allowed: an int in \\[1, 40\\]"),
     (dict(num_advised=41), "num_advised=41 is invalid"),
     (dict(placement="clustered"), "placement='clustered' is invalid; allowed: \\['even'"),
