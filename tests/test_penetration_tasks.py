@@ -187,3 +187,59 @@ def test_the_board_shows_the_score_and_the_advised_cf_beside_it():
     header = next(line for line in section.splitlines() if line.startswith("| rank"))
     assert "system score" in header and "advised CF" in header
     assert not math.isnan(float(section.split("| 1 |", 1)[1].split("|")[1].split("±")[0]))
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_the_system_reward_is_the_system_score_of_the_steps_just_run(backend):
+    from carp_bench.envs.core import RingCore
+
+    core = RingCore("carp/RingTwoLane-v1", batch_size=2, reward="system", backend=backend,
+                    record=True)
+    core.reset([0, 1], [2**32 + 5, 2**32 + 6])
+    terms = core.run_hold(np.full((2, 18), 8.0))
+    v = core.trajectory(0)["speeds_mps"][core.scenario.warmup_steps + 1:].astype(float)
+    assert v.shape == (50, 88)
+    expected = v.mean() - math.log10(v.std())
+    assert terms["reward"].shape == (2, 18)
+    np.testing.assert_allclose(terms["reward"][0], expected, rtol=0, atol=1e-5)  # float32 record
+    assert terms["reward"][0, 0] != terms["reward"][1, 0]  # each ring its own
+    step = core.step(np.full((2, 18), 8.0))
+    now = core.world.speeds_mps[1]
+    np.testing.assert_allclose(step["reward"][1], now.mean() - math.log10(now.std()), atol=1e-12)
+
+
+def test_the_training_vec_env_has_an_entry_per_advised_vehicle():
+    from carp_bench.training.vec_env import RingVecEnv
+
+    env = RingVecEnv(2, "carp/Merge-v1", hold_steps=50, reward="system", prefetch=False)
+    try:
+        assert (env.rings, env.num_advised, env.num_envs) == (2, 6, 12)
+        obs = env.reset()
+        assert obs.shape == (12, 3)
+        traits = np.array([[t.reaction_time_s, t.offset_mps] for ring in env.core.traits
+                           for t in ring])
+        assert len({tuple(t) for t in traits}) > 1  # every advised vehicle its own driver
+        done, rewards, steps = np.zeros(12, bool), None, 0
+        while not done.any():
+            obs, rewards, done, infos = env.step(np.zeros(12, dtype=np.int64) + 10)
+            steps += 1
+        assert steps == env.scenario.holds(50) and done.all()
+        # a ring's advised vehicles share its system reward; each entry has its own metrics
+        assert np.allclose(rewards[:6], rewards[0]) and not np.allclose(rewards[0], rewards[6])
+        cfs = [info["metrics"]["cf"] for info in infos[:6]]
+        assert len(set(cfs)) > 1 and all("terminal_observation" in i for i in infos)
+    finally:
+        env.close()
+
+
+def test_evaluate_summarises_a_task_by_its_scores():
+    from carp_bench.evaluation import evaluate
+    from carp_bench.policies import ConstantAdvice
+    from carp_bench.scoring.metrics import metric
+
+    res = evaluate(ConstantAdvice(14.0), "carp/Merge-v1", 50, episodes=2, seed=1, progress=False)
+    s = res.summary
+    values = [metric("system_cf").value(e) for e in res.episodes]
+    assert s["system_cf"]["mean"] == pytest.approx(np.mean(values))
+    assert s["advised_cf"]["mean"] == pytest.approx(
+        np.mean([np.mean([a["cf"] for a in e["advised"]]) for e in res.episodes]))
