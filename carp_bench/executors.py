@@ -7,7 +7,7 @@ function runs on the same items whichever executor runs it, so the results are e
 * ``local`` (default): a pool of spawned processes, one per core (each runs one thread of
   BLAS/torch, since the pool already uses every core);
 * ``ray``: Ray tasks on the cluster at ``address``, or on a local Ray instance started
-  (and shut down) here.
+  (and shut down) here; :func:`executor_session` keeps one Ray session for several calls.
 
 Stopping. The ``local`` pool never outlives the generator: when the caller stops early
 (Ctrl-C's ``KeyboardInterrupt``, an exception, ``close()``), and on ``SIGTERM`` (turned
@@ -31,8 +31,8 @@ from typing import Callable, Iterable, Iterator, TypeVar
 
 from carp_bench.validation import positive_int
 
-__all__ = ["EXECUTORS", "map_unordered", "default_workers", "THREAD_VARS", "STOP_GRACE_S",
-           "ORPHAN_CHECK_S"]
+__all__ = ["EXECUTORS", "map_unordered", "executor_session", "default_workers", "THREAD_VARS",
+           "STOP_GRACE_S", "ORPHAN_CHECK_S"]
 
 #: Seconds a stopped worker gets to exit after ``SIGTERM`` before ``SIGKILL``.
 STOP_GRACE_S = 2.0
@@ -240,22 +240,49 @@ def _signal_worker(proc, sig: int) -> None:
         os.kill(pid, sig)
 
 
-def _ray(fn, items, workers: int | None, address: str | None):
+def _import_ray():
     try:
         import ray
     except ImportError as err:  # pragma: no cover - depends on the install
         from carp_bench.extras import install_hint
 
         raise ValueError(f"executor='ray' needs Ray: {install_hint('ray')}") from err
-    started = False
-    if not ray.is_initialized():
-        kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
-        if address:
-            ray.init(address=address, **kwargs)
-        else:
-            ray.init(num_cpus=workers or default_workers(),
-                     runtime_env={"env_vars": {v: "1" for v in THREAD_VARS}}, **kwargs)
-        started = True
+    return ray
+
+
+def _ray_init(workers: int | None, address: str | None) -> bool:
+    """Connect to the cluster at ``address`` (or start a local Ray instance of ``workers``
+    CPUs) unless Ray is initialized already; whether this call did."""
+    ray = _import_ray()
+    if ray.is_initialized():
+        return False
+    kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        ray.init(num_cpus=workers or default_workers(),
+                 runtime_env={"env_vars": {v: "1" for v in THREAD_VARS}}, **kwargs)
+    return True
+
+
+@contextlib.contextmanager
+def executor_session(executor: str, workers: int | None = None, address: str | None = None):
+    """Around several :func:`map_unordered` calls with the same arguments: with
+    ``executor="ray"``, one Ray session (connected, or started, here and shut down at the
+    end, unless Ray was initialized already) serves them all, so that its worker
+    processes, and what they imported, serve every call; otherwise nothing. Each call
+    alone would start and shut down its own."""
+    started = executor == "ray" and _ray_init(workers, address)
+    try:
+        yield
+    finally:
+        if started:
+            _import_ray().shutdown()
+
+
+def _ray(fn, items, workers: int | None, address: str | None):
+    ray = _import_ray()
+    started = _ray_init(workers, address)
     try:
         remote = ray.remote(num_cpus=1, max_retries=0)(fn)
         pending = [remote.remote(item) for item in items]

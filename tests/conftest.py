@@ -8,15 +8,18 @@ from carp_bench.envs.core import RingCore
 
 
 def pytest_addoption(parser, pluginmanager):
-    """Without pytest-xdist (not installed, or ``-p no:xdist``), the ``--numprocesses``
-    and ``--dist`` that pyproject.toml's addopts pass are taken and ignored, so ``pytest``
-    still runs, in this one process (the dev extra installs pytest-xdist)."""
+    """Without pytest-xdist (not installed, or ``-p no:xdist``), the ``--numprocesses``,
+    ``--dist`` and ``--no-loadscope-reorder`` that pyproject.toml's addopts pass are taken
+    and ignored, so ``pytest`` still runs, in this one process (the dev extra installs
+    pytest-xdist)."""
     if pluginmanager.hasplugin("xdist"):
         return
     group = parser.getgroup("xdist", "pytest-xdist is not loaded: these are ignored")
     group.addoption("--numprocesses", dest="numprocesses", default=None,
                     help="ignored (no pytest-xdist): the tests run in this process")
     group.addoption("--dist", dest="dist", default="no",
+                    help="ignored (no pytest-xdist)")
+    group.addoption("--no-loadscope-reorder", dest="loadscopereorder", action="store_false",
                     help="ignored (no pytest-xdist)")
 
 
@@ -32,6 +35,38 @@ def pytest_configure(config):
 
         for var in THREAD_VARS:
             os.environ.setdefault(var, str(max(1, default_workers() // workers)))
+
+
+#: The xdist groups that take longest (a minute or more of one worker, together), by name
+#: or name prefix, longest first: ``ray`` (the Ray tests, one cluster at a time),
+#: ``tiny-scratch`` (the session's tiny run from scratch and its users),
+#: ``committed-rescore-`` (a share of the committed results' re-scoring each), ``docs``
+#: (the site's one build and the tests that read it).
+LONG_GROUPS = ("ray", "tiny-scratch", "committed-rescore-", "docs")
+
+
+def _group_rank(item) -> int:
+    """Where ``item`` goes in the order of :func:`pytest_collection_modifyitems`."""
+    marker = item.get_closest_marker("xdist_group")
+    if marker is not None:
+        name = str(marker.args[0] if marker.args else marker.kwargs.get("name", ""))
+        for rank, prefix in enumerate(LONG_GROUPS):
+            if name.startswith(prefix):
+                return rank
+    return len(LONG_GROUPS) + (item.get_closest_marker("slow") is None)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_collection_modifyitems(config, items):
+    """In an xdist worker: the tests of :data:`LONG_GROUPS` first (in that order), then
+    the other slow tests, then the rest, each part in collection order. Under
+    ``--dist=loadgroup`` with ``--no-loadscope-reorder`` (pyproject.toml's addopts) the
+    workers take the work units (a group, or one test outside any) in this order, as each
+    runs low: the long ones start first, and the short ones fill in at the end, so that
+    neither worker is left with a long test while the other has nothing to do. (Every
+    worker collects, and sorts, the same way.)"""
+    if "PYTEST_XDIST_WORKER" in os.environ:
+        items.sort(key=_group_rank)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -91,3 +126,14 @@ def headless_human(monkeypatch):
 
     if not os.environ.get("DISPLAY"):
         monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+
+
+@pytest.fixture(scope="session")
+def tiny_scratch(tmp_path_factory):
+    """The session's one tiny run from scratch on carp/Ring-v1 at δ = 100, interrupted
+    and resumed, and what it saw and left (:func:`scratch_run.tiny_scratch_run`): trained
+    once and shared by the modules that check such a run, across xdist workers too. Read
+    its folder; copy it before writing."""
+    from scratch_run import tiny_scratch_run
+
+    return tiny_scratch_run(tmp_path_factory)

@@ -3,10 +3,10 @@ and the only source of the episodes that training, selection and sweeps read."""
 
 from __future__ import annotations
 
-import sys
-
 import numpy as np
 import pytest
+
+from scratch_run import SeedSpy
 
 from carp_bench.development import (
     DEV_SEED_OFFSET, STREAMS, development_episodes, development_seed_root, development_seeds,
@@ -73,37 +73,6 @@ def test_a_training_ring_draws_the_same_development_seeds_again():
     assert a(7) == 7  # an explicit seed is used as it is
 
 
-class _SeedSpy:
-    """Records the seed of every episode whose streams are made (the one place every
-    episode of every view, runner and training env gets its randomness), except those
-    drawn inside ``skip`` (function names of ``module``: the scoring of a finished run)."""
-
-    def __init__(self, monkeypatch, skip: tuple[str, str] | None = None) -> None:
-        from carp_bench.envs import seeding
-
-        self.seeds: list[int] = []
-        self.original = seeding.episode_streams
-        self.skip = skip
-        for name, module in list(sys.modules.items()):
-            if name.startswith("carp_bench") and \
-                    getattr(module, "episode_streams", None) is self.original:
-                monkeypatch.setattr(module, "episode_streams", self)
-
-    def _skipped(self) -> bool:
-        frame = sys._getframe(2)
-        while frame is not None and self.skip is not None:
-            if (frame.f_code.co_name == self.skip[1]
-                    and frame.f_globals.get("__name__") == self.skip[0]):
-                return True
-            frame = frame.f_back
-        return False
-
-    def __call__(self, seed, num_advised):
-        if not self._skipped():
-            self.seeds.append(int(seed))
-        return self.original(seed, num_advised)
-
-
 def _assert_development(seeds: list[int], boards: dict[str, set[int]]) -> None:
     assert seeds
     outside = sorted({s for s in seeds if not is_development_seed(s)})
@@ -118,7 +87,7 @@ def test_the_spy_sees_a_board_episode(monkeypatch):
     from carp_bench.evaluation import evaluate
     from carp_bench.policies import ConstantAdvice
 
-    spy = _SeedSpy(monkeypatch)
+    spy = SeedSpy(monkeypatch)
     seed = get_protocol("carp/Ring-v0").episodes[0].seed
     evaluate(ConstantAdvice(8.0), "carp/Ring-v0", 100, seeds=[seed], backend="numpy",
              progress=False)
@@ -126,26 +95,26 @@ def test_the_spy_sees_a_board_episode(monkeypatch):
 
 
 @pytest.mark.slow
-def test_no_training_or_selection_path_draws_a_board_seed(monkeypatch, tmp_path):
+@pytest.mark.xdist_group("tiny-scratch")  # the session's tiny run: with its other users
+def test_no_training_or_selection_path_draws_a_board_seed(tiny_scratch, monkeypatch):
     """A tiny from-scratch run (PCP and pcp-osl with validation and select_best, the DTI
     data and models, RP, TA-RP and PeRP), the OSL sweep and the shared advisor's training
     draw only development seeds. Only the from-scratch run's last step, the scoring of
     what it trained on Table 1's episodes, reads other episodes: it is a score, not a
-    choice."""
+    choice. (The session's tiny run, tests/scratch_run.py, is trained with the spy on; the
+    spy leaves out the seeds of that scoring.)"""
     from carp_bench.evaluation import osl_sweep
-    from carp_bench.experiments.from_scratch import TINY_BUDGET, run_from_scratch
+    from carp_bench.experiments.from_scratch import TINY_BUDGET
     from carp_bench.training.shared import SharedAdvisorConfig, train_shared_advisor
 
     boards = _board_seeds()
-    spy = _SeedSpy(monkeypatch, skip=("carp_bench.experiments.from_scratch", "_score"))
-    state = run_from_scratch(tmp_path / "out", (100,), TINY_BUDGET, progress=False,
-                             scenario="carp/Ring-v1")
-    assert "score" in state["done"]
+    state = tiny_scratch["state"]
+    assert "score" in state["done"] and state["scenario"] == "carp/Ring-v1"
     validation = development_seeds("carp/Ring-v1", TINY_BUDGET.validation_episodes)
-    assert set(validation) <= set(spy.seeds)  # validate() read the validation stream
-    _assert_development(spy.seeds, boards)
+    assert set(validation) <= set(tiny_scratch["seeds"])  # validate() read the validation stream
+    _assert_development(tiny_scratch["seeds"], boards)
 
-    spy.seeds.clear()
+    spy = SeedSpy(monkeypatch)
     osl_sweep("carp/Ring-v0", 100, [6.0, 9.0], episodes=2, backend="numpy", progress=False)
     assert spy.seeds == development_seeds("carp/Ring-v0", 2, "sweep") * 2
     _assert_development(spy.seeds, boards)

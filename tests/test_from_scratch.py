@@ -1,8 +1,6 @@
 """Table 1 from scratch: the pipeline's order, its resume, and that it writes only into DIR."""
 
-import hashlib
 import json
-import os
 import shutil
 from pathlib import Path
 
@@ -10,16 +8,6 @@ import numpy as np
 import pytest
 
 from carp_bench.experiments.from_scratch import TINY_BUDGET, plan_steps, run_from_scratch
-
-PACKAGE = Path(__file__).resolve().parents[1] / "carp_bench"
-
-
-def _tree_digest(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        if p.is_file() and "__pycache__" not in p.parts:
-            h.update(str(p.relative_to(root)).encode() + p.read_bytes())
-    return h.hexdigest()
 
 
 def test_steps_come_in_dependency_order():
@@ -32,10 +20,6 @@ def test_steps_come_in_dependency_order():
         assert base < keys.index(f"dti-offset-d{d}") < perp
         assert base < keys.index(f"rp-d{d}") and base < keys.index(f"ta-rp-d{d}")
     assert keys[-1] == "score"
-
-
-class Interrupt(Exception):
-    pass
 
 
 def test_residual_budgets_give_every_hold_length_the_same_decisions():
@@ -74,39 +58,18 @@ def test_the_curriculum_starts_a_later_hold_from_the_first_holds_best_run(tmp_pa
     assert _curriculum_start(tmp_path, state, "ta-rp", 50, holds, SHIPPED_BUDGET) is None
 
 
-@pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory):
-    """One tiny run from scratch (δ = 100), interrupted before its RP step and resumed,
-    from an empty working directory: what each step saw and left, for the tests below
-    (the run trains PCP, two DTI models, RP, TA-RP and PeRP: it is done once)."""
-    root = tmp_path_factory.mktemp("scratch")
-    work = root / "cwd"
-    work.mkdir()
-    out = root / "scratch"
-    shipped_before = _tree_digest(PACKAGE / "_baselines")
-
-    def stop_at_rp(key, i, n):
-        if key == "rp-d100":
-            raise Interrupt
-
-    run = {"work": work, "out": out, "shipped_before": shipped_before, "started": []}
-    with pytest.MonkeyPatch.context() as mp:
-        mp.chdir(work)
-        try:
-            run_from_scratch(out, (100,), TINY_BUDGET, progress=False, on_step=stop_at_rp)
-        except Interrupt:
-            run["interrupted"] = True
-        run["state_after_interrupt"] = json.loads((out / "progress.json").read_text())
-        run["pcp_weights"] = (out / "pcp" / "d100" / "policy.safetensors").read_bytes()
-        run["state"] = run_from_scratch(out, (100,), TINY_BUDGET, progress=False,
-                                        on_step=lambda key, i, n: run["started"].append(key))
-        run["cwd_after"] = os.listdir(work)
-    run["shipped_after"] = _tree_digest(PACKAGE / "_baselines")
-    return run
+@pytest.fixture
+def tiny_run(tiny_scratch):
+    """The session's tiny run from scratch (δ = 100), interrupted before its RP step and
+    resumed, from an empty working directory: what each step saw and left, for the tests
+    below (the run trains PCP, two DTI models, RP, TA-RP and PeRP: it is done once, in
+    tests/scratch_run.py, and shared with the other modules that check such a run)."""
+    return {**tiny_scratch, "out": Path(tiny_scratch["out"])}
 
 
-#: The tests of one module-scoped run go to one xdist worker, so that it runs once.
-SHARES_TINY_RUN = pytest.mark.xdist_group("from-scratch-tiny-run")
+#: The tests of the shared run go to one xdist worker with those of test_recipes.py and
+#: test_development.py (the first to need it trains it; the others wait for it otherwise).
+SHARES_TINY_RUN = pytest.mark.xdist_group("tiny-scratch")
 
 
 @SHARES_TINY_RUN
@@ -119,7 +82,8 @@ def test_tiny_run_resumes_after_an_interrupt_and_writes_only_into_dir(tiny_run):
                                    "dti-offset-d100"]
     # the finished steps are not run again, the rest are
     assert tiny_run["started"] == ["rp-d100", "ta-rp-d100", "perp-d100", "score"]
-    assert (out / "pcp" / "d100" / "policy.safetensors").read_bytes() == tiny_run["pcp_weights"]
+    assert (out / "pcp" / "d100" / "policy.safetensors").read_bytes() == \
+        Path(tiny_run["pcp_after_interrupt"]).read_bytes()
     ours = tiny_run["state"]["done"]["score"]["ours"]
     assert set(ours) == {"pcp", "pcp-osl", "ta-rp", "rp", "perp", "osl", "idm",
                          "oracle-offset", "adaptive-offset"}

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,18 +13,17 @@ import pytest
 from carp_bench.experiments.recipes import recipe_table, score_recipes
 from carp_bench.scoring.stats import t_interval, t_quantile
 
-#: A finished tiny run on carp/Ring-v1 (δ = 100) where the machine keeps one; otherwise
-#: the fixture trains one (TINY_BUDGET, about a minute).
 EPISODES = 6
+#: The tests of the session's tiny run go to one xdist worker (with test_from_scratch.py's
+#: and test_development.py's), so that it is trained once and nobody waits for it.
+SHARES_TINY_RUN = pytest.mark.xdist_group("tiny-scratch")
 
 
 @pytest.fixture(scope="module")
-def tiny_copy(tmp_path_factory):
-    from carp_bench.experiments.from_scratch import TINY_BUDGET, run_from_scratch
-
-    out = tmp_path_factory.mktemp("recipes") / "tiny"
-    run_from_scratch(out, (100,), TINY_BUDGET, progress=False, scenario="carp/Ring-v1")
-    return out
+def tiny_copy(tiny_scratch):
+    """A finished tiny run on carp/Ring-v1 (δ = 100): the session's (TINY_BUDGET,
+    tests/scratch_run.py), which these tests only read."""
+    return Path(tiny_scratch["out"])
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +34,7 @@ def scores(tiny_copy):
     return scored
 
 
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_every_seed_is_scored_on_the_board_protocols_episodes(tiny_copy, scores):
     from carp_bench.baselines import load_trained
@@ -61,6 +62,7 @@ def test_every_seed_is_scored_on_the_board_protocols_episodes(tiny_copy, scores)
     assert {"idm", "adaptive-offset", "oracle-offset"} <= set(scores["references"])
 
 
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_the_recipe_table_is_the_arithmetic_of_its_seeds(scores):
     rows = {r["policy"]: r for r in recipe_table(scores)}
@@ -86,6 +88,7 @@ def test_the_recipe_table_is_the_arithmetic_of_its_seeds(scores):
             assert c["mean"] == pytest.approx(row["mean"] - ref.mean())
 
 
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_the_verdict_flips_when_the_margin_moves(scores):
     for row in recipe_table(scores):
@@ -138,6 +141,7 @@ def test_the_t_interval_and_quantile():
         assert t_quantile(0.975, df) == pytest.approx(scipy_stats.t.ppf(0.975, df), abs=1e-9)
 
 
+@SHARES_TINY_RUN
 @pytest.mark.slow
 def test_the_cli_prints_the_recipes_with_the_backend(tiny_copy, capsys):
     from carp_bench.cli import main

@@ -111,29 +111,6 @@ def _without_times(state: dict) -> dict:
 
 @pytest.mark.xdist_group("ray")  # one Ray cluster at a time on this machine
 @pytest.mark.slow
-def test_from_scratch_on_ray_gives_the_serial_weights(ray_cluster, tmp_path):
-    from carp_bench.experiments.from_scratch import TINY_BUDGET, run_from_scratch
-
-    serial = run_from_scratch(tmp_path / "serial", (100,), TINY_BUDGET, progress=False)
-    printed = _cli(tmp_path, ray_cluster["env"], "reproduce", "table1", "--from-scratch",
-                   "--budget", "tiny", "--hold-steps", "100", "--out", "on-ray",
-                   "--executor", "ray", "--address", ray_cluster["address"])
-    assert "Table 1 on carp/Ring-v1 from scratch in on-ray (tiny budget" in printed
-    ray_state = json.loads((tmp_path / "on-ray" / "progress.json").read_text())
-    weights = _weights(tmp_path / "serial")
-    # PCP, pcp-osl, RP, TA-RP, PeRP (with their base and DTI copies), two DTI models
-    assert len(weights) >= 14 and _weights(tmp_path / "on-ray") == weights
-    assert _without_times(ray_state) == _without_times(serial)  # validation, best seed, scores
-    jobs = sorted(p.parent.relative_to(tmp_path / "on-ray" / "runs").as_posix()
-                  for p in (tmp_path / "on-ray" / "runs").rglob("job.json"))
-    residuals = [f"{v}/d100/seed{k}" for v in ("perp", "rp", "ta-rp")
-                 for k in TINY_BUDGET.residual_seeds]
-    assert jobs == sorted(["dti-offset/d100/seed0", "dti-reaction/d100/seed0",
-                           "pcp-osl/d100/seed0", "pcp/d100/seed0", *residuals])
-
-
-@pytest.mark.xdist_group("ray")
-@pytest.mark.slow
 def test_train_on_ray_gives_the_serial_weights_and_a_rerun_trains_only_what_is_missing(
         ray_cluster, tmp_path):
     from carp_bench.experiments.train import train
@@ -160,3 +137,31 @@ def test_train_on_ray_gives_the_serial_weights_and_a_rerun_trains_only_what_is_m
         "pcp δ=100 seed=0:")
     assert (runs / "seed0" / "job.json").stat().st_mtime_ns == kept  # seed 0 did not run
     assert _weights(runs) == before  # seed 1 trained again, to the same weights
+
+
+# After the test above: by then the session's tiny run (trained in the other xdist worker
+# meanwhile) is there to compare with.
+@pytest.mark.xdist_group("ray")
+@pytest.mark.slow
+def test_from_scratch_on_ray_gives_the_serial_weights(ray_cluster, tiny_scratch, tmp_path):
+    """The serial run is the session's tiny run (tests/scratch_run.py): the same budget,
+    hold length and scenario, run serially in one process (interrupted once and resumed:
+    the same jobs, each run once)."""
+    from carp_bench.experiments.from_scratch import TINY_BUDGET
+
+    serial, serial_out = tiny_scratch["state"], Path(tiny_scratch["out"])
+    printed = _cli(tmp_path, ray_cluster["env"], "reproduce", "table1", "--from-scratch",
+                   "--budget", "tiny", "--hold-steps", "100", "--out", "on-ray",
+                   "--executor", "ray", "--address", ray_cluster["address"])
+    assert "Table 1 on carp/Ring-v1 from scratch in on-ray (tiny budget" in printed
+    ray_state = json.loads((tmp_path / "on-ray" / "progress.json").read_text())
+    weights = _weights(serial_out)
+    # PCP, pcp-osl, RP, TA-RP, PeRP (with their base and DTI copies), two DTI models
+    assert len(weights) >= 14 and _weights(tmp_path / "on-ray") == weights
+    assert _without_times(ray_state) == _without_times(serial)  # validation, best seed, scores
+    jobs = sorted(p.parent.relative_to(tmp_path / "on-ray" / "runs").as_posix()
+                  for p in (tmp_path / "on-ray" / "runs").rglob("job.json"))
+    residuals = [f"{v}/d100/seed{k}" for v in ("perp", "rp", "ta-rp")
+                 for k in TINY_BUDGET.residual_seeds]
+    assert jobs == sorted(["dti-offset/d100/seed0", "dti-reaction/d100/seed0",
+                           "pcp-osl/d100/seed0", "pcp/d100/seed0", *residuals])

@@ -358,7 +358,7 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     """
     from tqdm.auto import tqdm
 
-    from carp_bench.executors import EXECUTORS
+    from carp_bench.executors import EXECUTORS, executor_session
     from carp_bench.training.jobs import run_jobs
 
     if executor not in EXECUTORS:
@@ -377,26 +377,30 @@ def run_from_scratch(out: str | Path, holds=(50, 70, 100), budget: ScratchBudget
     bar = tqdm(total=len(steps), initial=sum(k in state["done"] for k, _, _ in steps),
                desc="from scratch", unit="step", disable=not progress)
     try:
-        for ready in plan_rounds(holds, budget, state["done"], together=executor != "serial"):
-            for key, _, _ in ready:
-                if on_step is not None:
-                    on_step(key, index[key], len(steps))
-            bar.set_postfix_str(", ".join(key for key, _, _ in ready))
-            start = time.perf_counter()
-            jobs = {key: _step_jobs(out, state, what, d, holds, budget, scenario)
-                    for key, what, d in ready}
-            runs = run_jobs([j for js in jobs.values() for j in js], executor, workers, address,
-                            progress=False)
-            summaries = iter(r["summary"] for r in runs)
-            per_step = {key: [next(summaries) for _ in js] for key, js in jobs.items()}
-            for key, what, d in ready:
-                state["done"][key] = _finish_step(out, what, d, per_step[key], holds, budget,
-                                                  scenario)
-            share = round((time.perf_counter() - start) / len(ready), 1)
-            for key, _, _ in ready:
-                state["done"][key]["seconds"] = share
-            _save_state(state_path, state)
-            bar.update(len(ready))
+        # one Ray session for every round: its worker processes, and what they imported,
+        # serve them all (each round's run_jobs would otherwise start and stop its own)
+        with executor_session(executor, workers, address):
+            rounds = plan_rounds(holds, budget, state["done"], together=executor != "serial")
+            for ready in rounds:
+                for key, _, _ in ready:
+                    if on_step is not None:
+                        on_step(key, index[key], len(steps))
+                bar.set_postfix_str(", ".join(key for key, _, _ in ready))
+                start = time.perf_counter()
+                jobs = {key: _step_jobs(out, state, what, d, holds, budget, scenario)
+                        for key, what, d in ready}
+                runs = run_jobs([j for js in jobs.values() for j in js], executor, workers,
+                                address, progress=False)
+                summaries = iter(r["summary"] for r in runs)
+                per_step = {key: [next(summaries) for _ in js] for key, js in jobs.items()}
+                for key, what, d in ready:
+                    state["done"][key] = _finish_step(out, what, d, per_step[key], holds, budget,
+                                                      scenario)
+                share = round((time.perf_counter() - start) / len(ready), 1)
+                for key, _, _ in ready:
+                    state["done"][key]["seconds"] = share
+                _save_state(state_path, state)
+                bar.update(len(ready))
     finally:
         bar.close()
     return state
