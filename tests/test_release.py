@@ -118,12 +118,16 @@ def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_readme_command(tmp_path
     assert "numba" in parsed(core)
 
     # a plain venv (no system site-packages) outside the checkout: the wheel without
-    # dependencies, then the core dependencies it declares, from the registry or pip's cache
+    # dependencies, then the core dependencies it declares, from the registry or pip's cache.
+    # This environment's pip installs into it (``pip --python``), so the venv is made
+    # without a pip of its own (ensurepip's install of one took a third of this test's
+    # set-up; the venv's packages are the same, pip aside).
     venv = tmp_path / "venv"
-    _run([sys.executable, "-m", "venv", venv], tmp_path)
+    _run([sys.executable, "-m", "venv", "--without-pip", venv], tmp_path)
     python = venv / "bin" / "python"
-    _run([python, "-m", "pip", "install", "--quiet", "--no-deps", wheel], tmp_path)
-    _run([python, "-m", "pip", "install", "--quiet", *core], tmp_path, timeout=600)
+    pip = [sys.executable, "-m", "pip", "--python", python, "install", "--quiet"]
+    _run([*pip, "--no-deps", wheel], tmp_path)
+    _run([*pip, *core], tmp_path, timeout=600)
     cwd = tmp_path / "elsewhere"
     cwd.mkdir()
     where = _run([python, "-c", "import carp_bench; print(carp_bench.__file__); "
