@@ -129,11 +129,11 @@ def headless_human(monkeypatch):
 
 
 @pytest.fixture(scope="session")
-def tiny_scratch(tmp_path_factory):
+def tiny_scratch(tmp_path_factory, pytestconfig):
     """The session's one tiny run from scratch on carp/Ring-v1 at δ = 100, interrupted
     and resumed, and what it saw and left (:func:`scratch_run.tiny_scratch_run`): trained
     once and shared by the modules that check such a run, across xdist workers too. Read
     its folder; copy it before writing."""
     from scratch_run import tiny_scratch_run
 
-    return tiny_scratch_run(tmp_path_factory)
+    return tiny_scratch_run(tmp_path_factory, pytestconfig)

@@ -120,7 +120,7 @@ def _train(root: Path) -> dict:
 _RUN: dict | None = None
 
 
-def tiny_scratch_run(tmp_path_factory) -> dict:
+def tiny_scratch_run(tmp_path_factory, config) -> dict:
     """The session's tiny run from scratch, trained on the first call (see the module's
     docstring). A dict: ``out`` (the run's folder: read it, do not write into it),
     ``interrupted`` (whether the interrupt before RP stopped the first call),
@@ -136,11 +136,13 @@ def tiny_scratch_run(tmp_path_factory) -> dict:
         import fcntl
     except ImportError:  # (not on Windows: there each worker trains its own)
         fcntl = None
-    if "PYTEST_XDIST_WORKER" not in os.environ or fcntl is None:
+    # the id xdist gives this session's workers (the same in each, another each session)
+    session = getattr(config, "workerinput", {}).get("testrunuid")
+    if session is None or fcntl is None:
         _RUN = json.loads(json.dumps(_train(tmp_path_factory.mktemp("tiny-scratch"))))
         return _RUN
-    # the session's folder, above each worker's own (pytest-N/popen-gwK)
-    root = tmp_path_factory.getbasetemp().parent / "tiny-scratch"
+    # the session's folder, above each worker's own (pytest-N/popen-gwK, or --basetemp's)
+    root = tmp_path_factory.getbasetemp().parent / f"tiny-scratch-{session}"
     record = root / "run.json"
     with open(str(root) + ".lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
