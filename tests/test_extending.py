@@ -100,8 +100,9 @@ def test_protocol_lookup_goes_through_the_scenario(registries, tmp_path):
     with pytest.raises(ValueError, match="is for scenario 'carp/Ring-v0', but scenario "
                                          "'toy/SmallRing-v0' names it"):
         get_protocol(TOY_ID)
-    assert protocol_ids() == ["carp/Highway-v0", "carp/Merge-v0", "carp/Ring-v0", "carp/Ring-v1",
-                              "carp/RingTwoLane-v0"]  # not the toy that names Ring-v0's
+    assert protocol_ids() == ["carp/Highway-v0", "carp/Highway-v1", "carp/Merge-v0",
+                              "carp/Merge-v1", "carp/Ring-v0", "carp/Ring-v1",
+                              "carp/RingTwoLane-v0", "carp/RingTwoLane-v1"]  # not the toy
     assert get_scenario("carp/Ring22-v0").protocol_id is None
     with pytest.raises(ValueError, match="names no protocol"):
         get_protocol("carp/Ring22-v0")
@@ -344,7 +345,12 @@ def test_every_recorded_metric_is_in_the_table(registries):
         while not core.done.all():
             core.run_hold(np.full((1, 1), 7.0))
         recorded[backend] = set(core.episode_metrics(0)[0]) - {"seed", "traits", "vehicle_index"}
-    assert recorded["numpy"] | recorded["toy"] == set(table)
+    # every stored metric is recorded; the derived ones (the system score, the advised
+    # vehicles' CF) are computed from recorded figures, never stored
+    derived = {n for n, m in table.items() if m.derive is not None}
+    assert derived == {"system_cf", "advised_cf"}
+    assert recorded["numpy"] | recorded["toy"] == set(table) - derived
+    assert not derived & (recorded["numpy"] | recorded["toy"])
     # the emission metrics are exactly those only a backend measuring emissions records
     assert recorded["toy"] - recorded["numpy"] == {n for n, m in table.items() if m.emissions}
 
