@@ -16,7 +16,7 @@ TRAFFIC_TOLERANCES = (("end_mean", 1.0), ("mean", 1.0), ("end_spread", 1.5),
 
 def lane_statistics(backend: str, scenario, seeds, horizon: int = 300) -> dict[str, np.ndarray]:
     """:func:`carp_bench.experiments.lanes.traffic_statistics` (per seed, at the end of the
-    warm-up and over ``horizon`` steps with one advised vehicle at 9 m/s)."""
+    warm-up and over ``horizon`` steps with every advised vehicle at 9 m/s)."""
     return traffic_statistics(scenario, backend, seeds, horizon_steps=horizon)
 
 
@@ -25,12 +25,31 @@ def seed_means(ref: dict, other: dict) -> dict[str, tuple[float, float]]:
     return {k: (float(ref[k].mean()), float(other[k].mean())) for k in ref}
 
 
-def assert_same_traffic(m: dict[str, tuple[float, float]]) -> None:
+def assert_same_traffic(m: dict[str, tuple[float, float]],
+                        horizon_lc_below: float | None = 0.3) -> None:
     """The seed means of :data:`TRAFFIC_TOLERANCES` agree, and after the warm-up both
-    backends change lanes rarely (below 0.3 changes per vehicle and minute)."""
+    backends change lanes rarely (below ``horizon_lc_below`` changes per vehicle and
+    minute; ``None``: not asserted, for a road where the advice makes vehicles change
+    lanes, whose test asserts its own bound on the lane-change rates)."""
     for key, tol in TRAFFIC_TOLERANCES:
         assert abs(m[key][0] - m[key][1]) <= tol, (key, m)
-    assert m["lc_rate"][0] < 0.3 and m["lc_rate"][1] < 0.3, m
+    if horizon_lc_below is not None:
+        assert m["lc_rate"][0] < horizon_lc_below and m["lc_rate"][1] < horizon_lc_below, m
+
+
+def assert_advised_change_lanes(stats: dict[str, np.ndarray]) -> None:
+    """On a road whose advised vehicles change lanes (version 1): in every seed some
+    advised vehicle ends the warm-up in another lane than it started in, and over the
+    seeds' horizons (the advice in force) some advised vehicle changes lanes."""
+    assert (stats["warm_advised_moved"] > 0).all(), stats["warm_advised_moved"]
+    assert stats["advised_lc_rate"].sum() > 0, stats["advised_lc_rate"]
+
+
+def assert_advised_keep_lanes(stats: dict[str, np.ndarray]) -> None:
+    """On a road whose advised vehicles keep their lane (version 0): none moved, in the
+    warm-up or the horizon, while the humans changed lanes."""
+    assert (stats["warm_advised_moved"] == 0).all() and (stats["advised_lc_rate"] == 0).all()
+    assert (stats["warm_lc_rate"] > 0).all()
 
 
 def step_the_env_a_little(env, seed: int = 3, steps: int = 4) -> None:

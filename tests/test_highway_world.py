@@ -13,7 +13,8 @@ import carp_bench  # noqa: F401  (registers the Gymnasium ids)
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, scenario_backends, make_world
-from lane_agreement import (assert_same_traffic, lane_statistics, seed_means,
+from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lanes,
+                            assert_same_traffic, lane_statistics, seed_means,
                             step_the_env_a_little)
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
@@ -114,6 +115,64 @@ def test_highway_env_agrees_with_the_numpy_backend(highway_stats):
     remaining differences: highway-env takes the last acceptable side lane, not the better
     one, and a vehicle decides again only when its (continuous) change is done."""
     _assert_agree(lane_statistics("numpy", TWO_LANE, SEEDS), highway_stats)
+
+
+HIGHWAY = get_scenario("carp/Highway-v0")
+RING_V1 = get_scenario("carp/RingTwoLane-v1")
+#: Shares the module fixtures of carp/RingTwoLane-v1 (one worker computes them).
+SHARES_RING_V1 = pytest.mark.xdist_group("highway-ring-v1")
+
+
+@pytest.mark.slow
+def test_highway_env_agrees_with_the_numpy_backend_on_three_lanes():
+    """carp/Highway-v0 (180 vehicles, 3 lanes, 1000 m), seeds 0-3: the tolerances of the
+    two-lane ring hold on three lanes too (measured: mean speeds 8.27 vs 8.42 m/s over
+    the horizon, spreads 5.09 vs 4.85, standstill 0.097 vs 0.078; warm-up lane changes
+    0.488 vs 0.509 per vehicle and minute), and the one advised vehicle of version 0
+    keeps its lane on both."""
+    ref, hw = (lane_statistics(b, HIGHWAY, SEEDS) for b in ("numpy", "highway"))
+    _assert_agree(ref, hw)
+    assert_advised_keep_lanes(ref)
+    assert_advised_keep_lanes(hw)
+
+
+RING_V1_SEEDS = np.arange(6)
+
+
+@pytest.fixture(scope="module")
+def ring_v1_stats():
+    """``{backend: statistics}`` of carp/RingTwoLane-v1 (18 advised vehicles, held at
+    9 m/s), seeds 0-5, on numpy and highway-env."""
+    return {b: lane_statistics(b, RING_V1, RING_V1_SEEDS) for b in ("numpy", "highway")}
+
+
+@pytest.mark.slow
+@SHARES_RING_V1
+def test_highway_env_agrees_with_the_numpy_backend_on_version_1(ring_v1_stats):
+    """carp/RingTwoLane-v1 (advised vehicles drive the humans' IDM and change lanes by
+    MOBIL): the speeds, spreads and standstill agree within the tolerances, and so do the
+    lane-change rates, in the warm-up and over the horizon (within a factor 2; measured
+    0.366 vs 0.359 and 0.311 vs 0.337 per vehicle and minute). The horizon's rate is not
+    "rare" as on version 0: the 18 advised vehicles drive IDM toward the advice, 9 m/s,
+    instead of the humans' 30 m/s, and the humans behind them overtake (on numpy, 8 seeds:
+    0.295 changes per vehicle and minute; 0.011 with the advice at 30 m/s)."""
+    m = seed_means(ring_v1_stats["numpy"], ring_v1_stats["highway"])
+    assert_same_traffic(m, horizon_lc_below=None)
+    assert 0.5 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 2.0, m
+    assert 0.5 <= m["lc_rate"][1] / m["lc_rate"][0] <= 2.0, m
+
+
+@pytest.mark.slow
+@SHARES_RING_V1
+def test_advised_vehicles_change_lanes_on_version_1_in_highway_env(ring_v1_stats):
+    """The core's all-False ``lane_keeping`` of version 1 reaches highway-env: advised
+    vehicles are built with ``enable_lane_change=True`` and its MOBIL moves them, about
+    as often as numpy's (measured: 35 % vs 41 % of them in another lane after the
+    warm-up)."""
+    ref, hw = ring_v1_stats["numpy"], ring_v1_stats["highway"]
+    assert_advised_change_lanes(hw)
+    assert_advised_change_lanes(ref)
+    assert 0.5 <= hw["warm_advised_moved"].mean() / ref["warm_advised_moved"].mean() <= 2.0
 
 
 def test_version_1_on_highway_env_is_the_numpy_backends_ring():
