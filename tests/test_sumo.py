@@ -23,7 +23,8 @@ from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, make_world, scenario_backends
 from carp_bench.world.sumo_world import SimulationError
-from lane_agreement import (assert_same_traffic, lane_statistics, seed_means,
+from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lanes,
+                            assert_same_traffic, lane_statistics, seed_means,
                             step_the_env_a_little)
 
 try:
@@ -655,3 +656,62 @@ def test_sumo_lane_changes_agree_with_the_numpy_backend_where_they_do():
                    lane_statistics("sumo", TWO_LANE, seeds))
     assert_same_traffic(m)
     assert 0.3 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 0.8, m
+
+
+@pytest.mark.slow
+def test_sumo_agrees_with_the_numpy_backend_on_three_lanes():
+    """carp/Highway-v0 (180 vehicles, 3 lanes, 1000 m), seeds 0-3, by the same
+    tolerances: measured mean speeds 8.27 vs 7.91 m/s over the horizon, spreads 5.09 vs
+    6.03 m/s, standstill 0.097 vs 0.170 (SUMO's traffic a little more stop-and-go here,
+    inside the two-lane ring's tolerances). The warm-up's lane-change rate differs as on
+    the ring, SUMO's 0.35 times numpy's (0.172 vs 0.488), so the band of the ring's test;
+    the one advised vehicle of version 0 keeps its lane (lane-change mode 0)."""
+    ref, sumo = (lane_statistics(b, get_scenario("carp/Highway-v0"), np.arange(4))
+                 for b in ("numpy", "sumo"))
+    m = seed_means(ref, sumo)
+    assert_same_traffic(m)
+    assert 0.3 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 0.8, m
+    assert_advised_keep_lanes(sumo)
+
+
+#: Shares the module fixture of carp/RingTwoLane-v1 (one worker computes it; libsumo's
+#: one simulation per process is free again after each seed: each world is closed).
+SHARES_RING_V1 = pytest.mark.xdist_group("sumo-ring-v1")
+
+
+@pytest.fixture(scope="module")
+def ring_v1_stats():
+    """``{backend: statistics}`` of carp/RingTwoLane-v1 (18 advised vehicles held at
+    9 m/s), seeds 0-5, on numpy and libsumo."""
+    sc = get_scenario("carp/RingTwoLane-v1")
+    return {b: lane_statistics(b, sc, np.arange(6)) for b in ("numpy", "sumo")}
+
+
+@pytest.mark.slow
+@SHARES_RING_V1
+def test_sumo_agrees_with_the_numpy_backend_on_version_1(ring_v1_stats):
+    """carp/RingTwoLane-v1 (advised vehicles drive the humans' IDM and change lanes):
+    speeds, spreads and standstill within the tolerances. Lane changes: as on version 0
+    LC2013 changes less than MOBIL, in the warm-up (measured 0.159 vs 0.366 per vehicle
+    and minute) and over the horizon (0.091 vs 0.311), where on version 1 MOBIL's rate is
+    not "rare": the 18 advised vehicles drive IDM toward the advice, 9 m/s, instead of the
+    humans' 30 m/s, and the humans behind them overtake (numpy, 8 seeds: 0.295; 0.011
+    with the advice at 30 m/s). So both rates are asserted as measured, SUMO's between
+    0.2 and 0.8 times numpy's, not called agreement."""
+    m = seed_means(ring_v1_stats["numpy"], ring_v1_stats["sumo"])
+    assert_same_traffic(m, horizon_lc_below=None)
+    assert 0.3 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 0.8, m
+    assert 0.2 <= m["lc_rate"][1] / m["lc_rate"][0] <= 0.8, m
+
+
+@pytest.mark.slow
+@SHARES_RING_V1
+def test_advised_vehicles_change_lanes_on_version_1_in_sumo(ring_v1_stats):
+    """The core's all-False ``lane_keeping`` of version 1 reaches SUMO: advised vehicles
+    get the humans' lane-change mode, and LC2013 moves them, less often than numpy's
+    MOBIL as it does the humans (measured: 26 % vs 41 % of them in another lane after
+    the warm-up)."""
+    ref, sumo = ring_v1_stats["numpy"], ring_v1_stats["sumo"]
+    assert_advised_change_lanes(sumo)
+    assert_advised_change_lanes(ref)
+    assert 0.3 <= sumo["warm_advised_moved"].mean() / ref["warm_advised_moved"].mean() <= 1.0
