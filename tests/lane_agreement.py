@@ -37,12 +37,24 @@ def assert_same_traffic(m: dict[str, tuple[float, float]],
         assert m["lc_rate"][0] < horizon_lc_below and m["lc_rate"][1] < horizon_lc_below, m
 
 
-def assert_advised_change_lanes(stats: dict[str, np.ndarray]) -> None:
-    """On a road whose advised vehicles change lanes (version 1): in every seed some
-    advised vehicle ends the warm-up in another lane than it started in, and over the
-    seeds' horizons (the advice in force) some advised vehicle changes lanes."""
-    assert (stats["warm_advised_moved"] > 0).all(), stats["warm_advised_moved"]
-    assert stats["advised_lc_rate"].sum() > 0, stats["advised_lc_rate"]
+def assert_ratios(m: dict[str, tuple[float, float]], **bands: tuple[float, float]) -> None:
+    """For each ``statistic=(low, high)``: the second backend's seed mean is between
+    ``low`` and ``high`` times the first's (for rates that differ, as measured)."""
+    for key, (low, high) in bands.items():
+        assert low <= m[key][1] / m[key][0] <= high, (key, m)
+
+
+def assert_advised_change_lanes(ref: dict[str, np.ndarray], other: dict[str, np.ndarray],
+                                moved_ratio: tuple[float, float]) -> None:
+    """On a road whose advised vehicles change lanes (version 1), on both backends: in
+    every seed some advised vehicle ends the warm-up in another lane than it started in,
+    and over the seeds' horizons (the advice in force) some advised vehicle changes
+    lanes; the share of advised vehicles moved in the warm-up on ``other`` is within
+    ``moved_ratio`` (low, high) times that on ``ref``."""
+    for stats in (ref, other):
+        assert (stats["warm_advised_moved"] > 0).all(), stats["warm_advised_moved"]
+        assert stats["advised_lc_rate"].sum() > 0, stats["advised_lc_rate"]
+    assert_ratios(seed_means(ref, other), warm_advised_moved=moved_ratio)
 
 
 def assert_advised_keep_lanes(stats: dict[str, np.ndarray]) -> None:

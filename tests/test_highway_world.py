@@ -14,7 +14,7 @@ from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, scenario_backends, make_world
 from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lanes,
-                            assert_same_traffic, lane_statistics, seed_means,
+                            assert_ratios, assert_same_traffic, lane_statistics, seed_means,
                             step_the_env_a_little)
 
 pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
@@ -158,8 +158,7 @@ def test_highway_env_agrees_with_the_numpy_backend_on_version_1(ring_v1_stats):
     0.295 changes per vehicle and minute; 0.011 with the advice at 30 m/s)."""
     m = seed_means(ring_v1_stats["numpy"], ring_v1_stats["highway"])
     assert_same_traffic(m, horizon_lc_below=None)
-    assert 0.5 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 2.0, m
-    assert 0.5 <= m["lc_rate"][1] / m["lc_rate"][0] <= 2.0, m
+    assert_ratios(m, warm_lc_rate=(0.5, 2.0), lc_rate=(0.5, 2.0))
 
 
 @pytest.mark.slow
@@ -169,10 +168,7 @@ def test_advised_vehicles_change_lanes_on_version_1_in_highway_env(ring_v1_stats
     vehicles are built with ``enable_lane_change=True`` and its MOBIL moves them, about
     as often as numpy's (measured: 35 % vs 41 % of them in another lane after the
     warm-up)."""
-    ref, hw = ring_v1_stats["numpy"], ring_v1_stats["highway"]
-    assert_advised_change_lanes(hw)
-    assert_advised_change_lanes(ref)
-    assert 0.5 <= hw["warm_advised_moved"].mean() / ref["warm_advised_moved"].mean() <= 2.0
+    assert_advised_change_lanes(ring_v1_stats["numpy"], ring_v1_stats["highway"], (0.5, 2.0))
 
 
 def test_version_1_on_highway_env_is_the_numpy_backends_ring():

@@ -24,7 +24,7 @@ from carp_bench.scenarios import get_scenario
 from carp_bench.world import backend_class, make_world, scenario_backends
 from carp_bench.world.sumo_world import SimulationError
 from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lanes,
-                            assert_same_traffic, lane_statistics, seed_means,
+                            assert_ratios, assert_same_traffic, lane_statistics, seed_means,
                             step_the_env_a_little)
 
 try:
@@ -700,8 +700,7 @@ def test_sumo_agrees_with_the_numpy_backend_on_version_1(ring_v1_stats):
     0.2 and 0.8 times numpy's, not called agreement."""
     m = seed_means(ring_v1_stats["numpy"], ring_v1_stats["sumo"])
     assert_same_traffic(m, horizon_lc_below=None)
-    assert 0.3 <= m["warm_lc_rate"][1] / m["warm_lc_rate"][0] <= 0.8, m
-    assert 0.2 <= m["lc_rate"][1] / m["lc_rate"][0] <= 0.8, m
+    assert_ratios(m, warm_lc_rate=(0.3, 0.8), lc_rate=(0.2, 0.8))
 
 
 @pytest.mark.slow
@@ -711,7 +710,4 @@ def test_advised_vehicles_change_lanes_on_version_1_in_sumo(ring_v1_stats):
     get the humans' lane-change mode, and LC2013 moves them, less often than numpy's
     MOBIL as it does the humans (measured: 26 % vs 41 % of them in another lane after
     the warm-up)."""
-    ref, sumo = ring_v1_stats["numpy"], ring_v1_stats["sumo"]
-    assert_advised_change_lanes(sumo)
-    assert_advised_change_lanes(ref)
-    assert 0.3 <= sumo["warm_advised_moved"].mean() / ref["warm_advised_moved"].mean() <= 1.0
+    assert_advised_change_lanes(ring_v1_stats["numpy"], ring_v1_stats["sumo"], (0.3, 1.0))
