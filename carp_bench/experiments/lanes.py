@@ -84,12 +84,19 @@ def _start_lanes(sc, seeds: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         core.close()
 
 
+def _lane_changes(world) -> np.ndarray:
+    """Each ring's lane changes since its reset ``(B,)`` (none on one lane)."""
+    if not world.multilane:
+        return np.zeros(world.batch_size, dtype=np.int64)
+    return world.lane_changes.copy()
+
+
 def _statistics(core, seeds: np.ndarray, horizon_steps: int,
                 advice_mps: float) -> dict[str, np.ndarray]:
     sc, w, k = core.scenario, core.world, core.num_advised
     rows = np.arange(len(seeds))[:, None]
-    start_lanes, start_ego = _start_lanes(sc, seeds)
     try:
+        start_lanes, start_ego = _start_lanes(sc, seeds)
         core.reset(np.arange(len(seeds)), seeds)
         if not np.array_equal(core.ego_idx, start_ego):
             raise RuntimeError("the advised vehicles of a reset without a warm-up are "
@@ -98,10 +105,10 @@ def _statistics(core, seeds: np.ndarray, horizon_steps: int,
         v = w.speeds_mps
         stats = {"end_mean": v.mean(1), "end_spread": v.std(1),
                  "end_stopped": (v < 0.5).mean(1),
-                 "warm_lc_rate": w.lane_changes / sc.num_vehicles
+                 "warm_lc_rate": _lane_changes(w) / sc.num_vehicles
                  / (sc.warmup_steps * sc.step_s / 60),
                  "warm_advised_moved": (w.lanes[rows, ego] != start_lanes[rows, ego]).mean(1)}
-        warm_changes = w.lane_changes.copy()
+        warm_changes = _lane_changes(w)
         advised_lanes = w.lanes[rows, ego].copy()
         advised_changes = np.zeros(len(seeds))
         commands = np.full((len(seeds), k), advice_mps)
@@ -121,7 +128,7 @@ def _statistics(core, seeds: np.ndarray, horizon_steps: int,
         minutes = horizon_steps * sc.step_s / 60
         stats.update(mean=np.mean(mean, 0), spread=np.mean(spread, 0),
                      stopped=np.mean(stopped, 0),
-                     lc_rate=(w.lane_changes - warm_changes) / sc.num_vehicles / minutes,
+                     lc_rate=(_lane_changes(w) - warm_changes) / sc.num_vehicles / minutes,
                      advised_lc_rate=advised_changes / k / minutes)
     finally:
         core.close()
@@ -168,7 +175,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         k = sc.num_advised
         print(f"\n{sc.id}, seeds 0-{len(seeds) - 1}, {horizon} horizon steps with "
               f"{k} advised vehicle{'s' if k > 1 else ''} at {args.advice:g} m/s\n")
-        print(format_statistics(results), "\n", flush=True)
+        print(format_statistics(results) + "\n", flush=True)
 
 
 if __name__ == "__main__":
