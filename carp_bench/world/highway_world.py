@@ -40,8 +40,9 @@ takes the last one MOBIL accepts (not the better of the two); a vehicle below 1 
 starts a change; while a change is under way the vehicle takes no new decision, and
 aborts it when another vehicle changing into the same lane is less than its desired gap
 ahead. The humans decide one after another in index order, each on the state left by
-those before it (highway-env's ``Road.act``). Advised vehicles (``lane_keeping``) are
-built with ``enable_lane_change=False``.
+those before it (highway-env's ``Road.act``). The vehicles of reset's ``lane_keeping``
+(version 0's advised vehicles) are built with ``enable_lane_change=False``; the others,
+version 1's advised vehicles among them, decide by the same MOBIL as the humans.
 
 Reported lane. A change is continuous in highway-env: the vehicle steers over with
 highway-env's lateral controller (``ControlledVehicle.steering_control`` and the

@@ -29,21 +29,22 @@ gap check. Teleports are disabled (``--time-to-teleport -1``).
 Several lanes (``scenario.num_lanes > 1``). The humans' lane changes are SUMO's own,
 by its default model LC2013 (lane-change mode :data:`HUMAN_LANE_CHANGE_MODE`: strategic,
 cooperative and speed-gain changes, no keep-right changes; parameters
-:data:`LC2013_PARAMS`); advised vehicles (reset's ``lane_keeping``) get lane-change mode
-0. Speeds stay imposed as above, so LC2013 only picks lanes: SUMO's car-following model,
-which it consults for the speeds it anticipates in each lane and for the gaps it deems
-safe, is SUMO's IDM with the humans' IDM parameters and desired speed
-(``desiredMaxSpeed``). Changes are instantaneous (no sublane model, no
+:data:`LC2013_PARAMS`); the vehicles of reset's ``lane_keeping`` (version 0's advised
+vehicles) get lane-change mode 0, the others (version 1's advised vehicles among them)
+the humans' mode and parameters. Speeds stay imposed as above, so LC2013 only picks
+lanes: SUMO's car-following model, which it consults for the speeds it anticipates in
+each lane and for the gaps it deems safe, is SUMO's IDM with the humans' IDM parameters
+and desired speed (``desiredMaxSpeed``). Changes are instantaneous (no sublane model, no
 ``--lanechange.duration``) and happen in SUMO's step after the move, as in the numpy
 world. Initial lanes come from reset's ``lanes`` (``departLane``; SUMO's lane 0 is the
 rightmost); :attr:`~RingSimulation.lanes` is ``vehicle.getLaneIndex`` after each step and
 ``lane_changes`` ``(B,)`` counts each ring's changes since its reset. The lanes of an
 edge have one length, so the lanes share the longitudinal coordinate as in the numpy
-world. No merge lane (``supports_merge_lane = False``). Measured on
-carp/RingTwoLane-v0 (``tests/test_sumo.py``): speeds, spreads and standstill
-fractions as with the numpy world's MOBIL, but about half as many lane changes (almost
-all as the initial queues are released; LC2013, unlike ``LaneChangeParams.min_speed_mps``,
-also changes lanes below 1 m/s).
+world. No merge lane (``supports_merge_lane = False``). Measured on carp/RingTwoLane-v0,
+carp/Highway-v0 and carp/RingTwoLane-v1 (``tests/test_sumo.py``): speeds, spreads and
+standstill fractions as with the numpy world's MOBIL, but a third to a half as many
+lane changes in the warm-up (almost all as the initial queues are released; LC2013,
+unlike ``LaneChangeParams.min_speed_mps``, also changes lanes below 1 m/s).
 
 Network. A ring of four edges of ``num_lanes`` lanes whose lengths (set explicitly, not
 from the drawn shape) sum to exactly ``ring_length_m``, without internal junction lanes, built
