@@ -169,11 +169,14 @@ def test_a_tasks_board_is_ranked_by_the_system_score(sid):
 @pytest.mark.parametrize("sid", TASKS)
 def test_the_privileged_reference_shows_headroom_on_the_boards_episodes(sid):
     """SPEC section 12: a road is a task only where the privileged reference beats the
-    nulls with a paired 95 % CI above 0 on the board's episodes, at every hold length."""
+    nulls with a paired 95 % CI above 0 on the board's episodes, at the board's hold length."""
     from carp_bench.leaderboard.verdicts import paired_difference
 
+    from carp_bench.leaderboard.protocol import board_hold_steps
+
     board = _board(sid)
-    for hold in (50, 70, 100):
+    assert board_hold_steps(sid) == [50]  # the hold-length comparison is the ring's
+    for hold in board_hold_steps(sid):
         for null in ("idm", "best-constant"):
             mean, low, high = paired_difference(board["oracle-offset"], board[null], hold,
                                                 "system_cf")

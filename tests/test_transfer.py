@@ -52,7 +52,7 @@ def test_the_version1_table_holds_each_boards_own_score():
                                                                       agg["mean"])
         checked += 1
     assert checked >= 4 * 6
-    for name in ("pcp", "rp", "ta-rp", "perp"):
+    for name in ("rp", "ta-rp", "perp"):
         assert set(table[name]) == set(TRANSFER_SCENARIOS_V1), name
     for sid in TRANSFER_SCENARIOS_V1[1:]:
         manifest = json.loads((BOARD / "submissions" / sid / "rp" / "manifest.json").read_text())

@@ -98,6 +98,7 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
     none. Raises ``ValueError`` for a name no policy is registered under.
     """
     from carp_bench.baselines import LEARNED_BASELINES, SHARED_ADVISOR_NAME, shipped_for
+    from carp_bench.leaderboard.protocol import board_hold_steps
     from carp_bench.leaderboard.submission import write_manifest
     from carp_bench.policies import make_policy, policy_names
     from carp_bench.scenarios import get_scenario
@@ -116,7 +117,7 @@ def builtin_manifest(name: str, scenario_id: str, root: str | Path, log: Log = p
                   if transfer else None)
     options = {"weights_of": weights_of} if transfer else {}
     holds, reasons, privileged, history = [], [], False, False
-    for h in sc.hold_steps_allowed:
+    for h in board_hold_steps(sc.id):  # the board's (a penetration task's: δ = 50 only)
         try:
             policy = make_policy(name, sc, h, **options)
         except Exception as err:  # whatever the factory raises: the policy is not ready

@@ -124,7 +124,7 @@ def tasks(results) -> str:
     if not rows:
         return "*No results on the penetration tasks' boards yet.*\n"
     return ("*Generated from the boards' result files (`carp-bench reproduce tasks`; "
-            "δ = 50, the other hold lengths there).*\n\n" + _nbsp(format_headroom(rows, markdown=True))
+            "δ = 50, the task boards' hold length).*\n\n" + _nbsp(format_headroom(rows, markdown=True))
             + "\n")
 
 
