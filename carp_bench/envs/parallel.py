@@ -53,7 +53,7 @@ class SimulatedDriverPolicy:
 
 class CarpRingParallelEnv(LiveView, ParallelEnv):
     """## Description
-    A ring road (default ``carp/Ring-v0``: 40 vehicles on 641 m) where ``num_advised``
+    A ring road (default ``carp/Ring-v1``: 40 vehicles on 641 m) where ``num_advised``
     vehicles each have an **advisor** agent (``advisor_j``), which advises a speed, and a
     **driver** agent (``driver_j``), which turns the advice into the speed it commands.
     All other vehicles are IDM humans with acceleration noise. One ``step`` is one
