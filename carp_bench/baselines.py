@@ -40,7 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.mlp import MLP, load_mlp, save_safetensors
+from carp_bench.mlp import MLP, load_mlp, save_mlp, save_safetensors
 from carp_bench.policies import Advisor, osl_speed, register_policy, register_reference_policies
 from carp_bench.scenarios import Scenario, get_scenario
 
@@ -52,7 +52,7 @@ __all__ = [
     "SHIPPED_SCENARIOS", "shipped_root",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies", "pcp_speeds",
     "OracleOffset", "AdaptiveOffset", "load_trained", "offset_indices", "residual_indices",
-    "PCP_NAMES", "RESIDUAL_BASE",
+    "PCP_NAMES", "RESIDUAL_BASE", "constant_pcp", "write_constant_base",
 ]
 
 #: The learned baselines shipped with the package, and the scenario they were trained on.
@@ -91,6 +91,30 @@ def pcp_speeds(net: MLP, scenario: Scenario) -> np.ndarray:
     if net.output == "argmax":
         return np.asarray(net.advice_levels_mps, dtype=np.float64)
     return np.linspace(0.0, get_scenario(scenario).max_advice_mps, net.n_out)
+
+
+def constant_pcp(speed_mps: float, scenario: Scenario) -> MLP:
+    """A PCP net that advises ``speed_mps`` at every state: one ``argmax`` level, zero
+    weights. A residual's base where the road's reference speed ``v*`` is a better start
+    than a PCP trained on another road (the version-1 roads' residuals: their offsets
+    then correct each driver's offset around the road's ``v*``)."""
+    sc = get_scenario(scenario)
+    speed = float(speed_mps)
+    if not 0.0 <= speed <= sc.max_advice_mps:
+        raise ValueError(f"speed_mps={speed_mps!r} is invalid; allowed: a speed in "
+                         f"[0, {sc.max_advice_mps}] m/s (the scenario's max_advice_mps)")
+    return MLP(weights=(np.zeros((1, 3)),), biases=(np.zeros(1),), activation="tanh",
+               output="argmax", advice_levels_mps=np.array([speed]))
+
+
+def write_constant_base(speed_mps: float, scenario: Scenario, root: str | Path) -> Path:
+    """Write :func:`constant_pcp` as a base folder ``root/constant-<speed>``
+    (``policy.safetensors``, what a residual's ``base_path`` names); returns the folder."""
+    net = constant_pcp(speed_mps, scenario)
+    dest = Path(root) / f"constant-{float(speed_mps):g}"
+    dest.mkdir(parents=True, exist_ok=True)
+    save_mlp(net, dest / "policy.safetensors")
+    return dest
 
 
 class LSTMEncoder:

@@ -46,6 +46,10 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "penetration tasks' board score)")
     p.add_argument("--base", type=str, default=None,
                    help="folder of the base PCP (default: the shipped one of this delta)")
+    p.add_argument("--base-speed", type=float, default=None,
+                   help="rp, ta-rp, perp: the base is constant advice of this speed [m/s] "
+                        "(a one-level PCP written under RUN_DIR/bases/; e.g. a road's "
+                        "reference speed v*) instead of --base")
     p.add_argument("--start-from", type=str, default=None,
                    help="rp, ta-rp, perp: the checkpoint.zip of a run of the same variant (e.g. at "
                         "another δ) whose policy this run starts from")
@@ -77,9 +81,20 @@ def _run_train(args) -> int:
     from carp_bench.experiments.train import train
 
     seeds = [args.seed] if args.what == "dti" or not args.seeds else args.seeds
+    base = args.base
+    if args.base_speed is not None:
+        if base is not None or args.what not in ("rp", "ta-rp", "perp"):
+            raise SystemExit("--base-speed is for rp, ta-rp and perp, without --base")
+        from carp_bench.baselines import write_constant_base
+
+        try:
+            base = str(write_constant_base(args.base_speed, args.scenario[0],
+                                           args.run_dir / "bases"))
+        except ValueError as err:
+            raise SystemExit(f"--base-speed: {err}") from None
     report = train(args.what, args.hold_steps, seeds, scenario=args.scenario,
                    updates=args.updates, timesteps=args.timesteps, num_envs=args.num_envs,
-                   algo=args.algo, backend=args.backend, base=args.base, reward=args.reward,
+                   algo=args.algo, backend=args.backend, base=base, reward=args.reward,
                    start_from=args.start_from, trait=args.trait, epochs=args.epochs,
                    episodes_per_value=args.episodes_per_value, run_dir=args.run_dir,
                    resume=args.resume, tensorboard=args.tensorboard, ship=args.ship,

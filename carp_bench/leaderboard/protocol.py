@@ -310,11 +310,20 @@ def register_protocol_file(path: str | Path, *, overwrite: bool = False) -> str:
     return pid
 
 
+#: The package's protocol files, parsed, by (file name, size, mtime): read once per file
+#: version, not on every lookup (a v1 protocol holds every advised driver's traits).
+_PARSED: dict[tuple[str, int, int], dict] = {}
+
+
 def _builtin() -> dict[str, dict]:
     out = {}
     for entry in resources.files("carp_bench.leaderboard").joinpath("protocols").iterdir():
         if entry.name.endswith(".json"):
-            data = json.loads(entry.read_text())
+            stat = Path(str(entry)).stat()
+            key = (entry.name, stat.st_size, stat.st_mtime_ns)
+            data = _PARSED.get(key)
+            if data is None:
+                data = _PARSED[key] = json.loads(entry.read_text())
             out[data["id"]] = data
     return out
 

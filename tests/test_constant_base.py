@@ -1,0 +1,40 @@
+"""A residual's constant base (``--base-speed``): a one-level PCP that advises one speed."""
+
+import numpy as np
+import pytest
+
+from carp_bench.baselines import (PCPAdvisor, ResidualObserver, constant_pcp, pcp_speeds,
+                                  write_constant_base)
+from carp_bench.mlp import load_mlp
+from carp_bench.scenarios import get_scenario
+
+SCENARIO = "carp/RingTwoLane-v1"
+
+
+def test_the_constant_base_advises_its_speed_at_every_state(tmp_path):
+    sc = get_scenario(SCENARIO)
+    v_star = sc.osl_speed_mps
+    folder = write_constant_base(v_star, sc, tmp_path)
+    net = load_mlp(folder / "policy.safetensors")
+    rng = np.random.default_rng(0)
+    obs = rng.uniform(0.0, 1.0, size=(50, 3))
+    advice = PCPAdvisor(net, sc).advise(obs)
+    assert np.array_equal(advice, np.full(50, v_star))
+    # a residual over it: observation (PC state, v*/v_max); the base's advice is v*
+    observer = ResidualObserver(net, sc, "ta-rp")
+    assert np.array_equal(observer.base_advice(obs), np.full(50, v_star))
+    assert pcp_speeds(net, sc).tolist() == [v_star]
+
+
+@pytest.mark.parametrize("speed", [-1.0, 1e3, float("nan")])
+def test_a_constant_base_outside_the_advice_range_is_refused(speed):
+    with pytest.raises(ValueError, match="speed_mps=.*allowed: a speed in"):
+        constant_pcp(speed, SCENARIO)
+
+
+def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
+    from carp_bench.cli import main
+
+    with pytest.raises(SystemExit, match="--base-speed is for rp, ta-rp and perp, without --base"):
+        main(["train", "ta-rp", "--base-speed", "7", "--base", str(tmp_path),
+              "--run-dir", str(tmp_path), "--scenario", SCENARIO])
