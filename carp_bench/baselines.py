@@ -108,12 +108,17 @@ def constant_pcp(speed_mps: float, scenario: Scenario) -> MLP:
 
 
 def write_constant_base(speed_mps: float, scenario: Scenario, root: str | Path) -> Path:
-    """Write :func:`constant_pcp` as a base folder ``root/constant-<speed>``
-    (``policy.safetensors``, what a residual's ``base_path`` names); returns the folder."""
+    """Write :func:`constant_pcp` as a PCP folder ``root/constant-<speed>``
+    (``policy.safetensors`` and ``config.json``, of kind ``pcp``: what a residual's
+    ``base_path`` names, and a policy folder that ``carp-bench evaluate`` scores as
+    constant advice); returns the folder."""
     net = constant_pcp(speed_mps, scenario)
     dest = Path(root) / f"constant-{float(speed_mps):g}"
     dest.mkdir(parents=True, exist_ok=True)
     save_mlp(net, dest / "policy.safetensors")
+    config = {"kind": "pcp", "constant_advice_mps": float(speed_mps),
+              "scenario": get_scenario(scenario).id, "advice_levels": 1}
+    (dest / "config.json").write_text(json.dumps(config, indent=1))
     return dest
 
 
@@ -615,7 +620,8 @@ def load_trained(folder: str | Path, hold_steps: int, scenario: str | Scenario =
     """A learned policy from a folder that training wrote: ``folder/d<hold_steps>/`` (or
     ``folder`` itself) holding ``policy.safetensors`` and ``config.json``, as ``carp-bench
     train`` and ``carp-bench reproduce table1 --from-scratch`` write them. The config says
-    which baseline it is (``kind`` pcp, or a residual ``variant``).
+    which baseline it is (``kind`` pcp, or a residual ``variant``); a PCP of the shared
+    trainer (``carp-bench train-shared --out``) loads as the :class:`SharedAdvisor`.
 
     With ``within``, every file the policy loads (its weights, a residual's base PCP and
     DTI encoders, given in the config relative to the folder) must lie inside ``within``:
@@ -637,7 +643,16 @@ def load_trained(folder: str | Path, hold_steps: int, scenario: str | Scenario =
                          f"variant in {list(RESIDUAL_VARIANTS)}")
     if within is not None:
         _check_within(folder, config, name, config_path, Path(within))
+    if name == "pcp" and _is_shared(config):  # the shared trainer's: it sees its own advice
+        return SharedAdvisor(load_baseline(SHARED_ADVISOR_NAME, hold_steps, scenario,
+                                           path=folder))
     return load_baseline(name, hold_steps, scenario, path=folder)
+
+
+def _is_shared(config: dict) -> bool:
+    """Was this PCP trained by the shared trainer (``carp-bench train-shared``, which
+    writes ``"advisor": "shared"``; its earlier files are known by their ``penetration``)?"""
+    return config.get("advisor") == "shared" or "penetration" in config
 
 
 def _check_within(folder: Path, config: dict, name: str, config_path: Path, within: Path) -> None:

@@ -38,3 +38,21 @@ def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
     with pytest.raises(SystemExit, match="--base-speed is for rp, ta-rp and perp, without --base"):
         main(["train", "ta-rp", "--base-speed", "7", "--base", str(tmp_path),
               "--run-dir", str(tmp_path), "--scenario", SCENARIO])
+
+
+def test_a_shared_advisors_folder_loads_as_the_shared_advisor():
+    """``load_trained`` (a ``trained`` submission's loader) of a folder the shared trainer
+    wrote gives the shared advisor, which sees its own advice in force, not a plain PCP."""
+    from carp_bench.baselines import (SHARED_ADVISOR_NAME, SharedAdvisor, baseline_dir,
+                                      load_builtin_policies, load_trained)
+    from carp_bench.policies import make_policy
+
+    load_builtin_policies()
+    folder = baseline_dir(SHARED_ADVISOR_NAME, 50)
+    loaded = load_trained(folder, 50, "carp/Ring-v0")
+    assert isinstance(loaded, SharedAdvisor)
+    shipped = make_policy("shared", "carp/Ring-v0", 50)
+    rng = np.random.default_rng(1)
+    for _ in range(5):  # the advice depends on the advice before it: a sequence
+        obs = rng.uniform(0.0, 1.0, size=(8, 3)).astype(np.float32)
+        assert np.array_equal(loaded.advise(obs), shipped.advise(obs))

@@ -305,6 +305,19 @@ def _rescore_share(path: Path) -> int:
     return _committed_results().index(path) % _rescore_shares()
 
 
+def _by_rescored_hold(paths: list[Path]) -> dict[int, list[Path]]:
+    """The results by the one hold length of theirs re-scored here: the i-th committed
+    result of a board re-scores its (i mod n)-th, so every hold length of every board is
+    re-scored by some result (each result's other hold lengths are checked without
+    re-scoring, and by `carp-bench verify` in full)."""
+    out: dict[int, list[Path]] = {}
+    for path in paths:
+        holds = read(path)["hold_steps"]
+        mates = sorted(p for p in _committed_results() if p.parent == path.parent)
+        out.setdefault(holds[mates.index(path) % len(holds)], []).append(path)
+    return out
+
+
 @pytest.fixture(scope="module")
 def committed_reports():
     """``committed_reports(path)``: the committed result verified with the first episode
@@ -325,10 +338,14 @@ def committed_reports():
             shown = []
             with pytest.MonkeyPatch.context() as mp:
                 mp.chdir(REPO)
-                done = verify_many(paths, rescore=True, executor="local", workers=workers,
-                                   sample=1, episodes_per_batch=1, on_report=shown.append)
+                done = []
+                for hold, mine in _by_rescored_hold(paths).items():
+                    done += verify_many(mine, rescore=True, executor="local", workers=workers,
+                                        sample=1, episodes_per_batch=1, hold_steps=[hold],
+                                        on_report=shown.append)
             assert shown == done  # each shown once, in order
-            reports.update(zip(paths, done))
+            reports.update(zip([p for mine in _by_rescored_hold(paths).values() for p in mine],
+                               done))
         return reports[path]
 
     return report_of
@@ -342,7 +359,7 @@ def test_committed_results_verify_with_rescore(path, committed_reports):
     report = committed_reports(path)
     assert report.path == str(path)
     assert report.ok, str(report)
-    assert "the first 1 episode(s) of each" in str(report)
+    assert "the first 1 episode(s) of each" in str(report) and "only" in str(report)
     assert "bit-identical" in str(report) or "within" in str(report)
 
 
@@ -350,6 +367,17 @@ def test_verify_sample_spot_checks_a_spread_of_batches(mlp_sub, reference):
     report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
                     sample=1)
     assert report.ok and "(1 of 2 batches)" in str(report), str(report)
+
+
+def test_verify_hold_steps_rescores_only_those_and_refuses_others(mlp_sub, reference):
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    hold_steps=[50])
+    assert report.ok and "(2 of 2 batches; δ = 50 only)" in str(report), str(report)
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    hold_steps=[70])
+    assert not report.ok
+    assert "hold lengths to re-score are the result's" in str(report)
+    assert "hold_steps=[70]; allowed: one or more of [50]" in str(report)
 
 
 # ---------------------------------------------------------------------- CLI, board, diagrams

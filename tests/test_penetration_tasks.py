@@ -183,6 +183,35 @@ def test_the_privileged_reference_shows_headroom_on_the_boards_episodes(sid):
             assert low > 0, (sid, hold, null, mean, low, high)
 
 
+def test_the_tasks_report_lists_every_advisor_trained_on_a_task_road_with_its_cost():
+    """`carp-bench reproduce tasks` ends with the advisors trained on the task roads
+    themselves: each trained submission whose config names its own road, with the samples
+    and the training time its config recorded (a transfer, trained elsewhere, is not one)."""
+    from carp_bench.experiments.reproduce import tasks_report
+    from carp_bench.experiments.tasks import trained_rows
+
+    rows = trained_rows(BOARDS / "submissions")
+    mine = {}
+    for sid in TASKS:
+        for manifest in sorted((BOARDS / "submissions" / sid).glob("*/manifest.json")):
+            m = json.loads(manifest.read_text())
+            config_path = manifest.parent / "d50" / "config.json"
+            if m["kind"] == "trained" and config_path.is_file():
+                config = json.loads(config_path.read_text())
+                if config["scenario"] == sid:
+                    mine[(sid, m["name"])] = config
+    assert {(r["board"], r["policy"]) for r in rows} == set(mine)
+    assert ("carp/Highway-v1", "shared-own") in mine  # the penetration trainer's, shipped
+    for r in rows:
+        config = mine[(r["board"], r["policy"])]
+        assert r["train_s"] == config["train_seconds"]
+        assert r["samples"] == config.get("timesteps", config.get("total_timesteps"))
+    text = tasks_report(BOARDS, holds=(50,)).text
+    trained = text.split("Advisors trained on the task roads themselves", 1)[1]
+    for r in rows:
+        assert r["policy"] in trained and f"{r['train_s']:.0f} s" in trained
+
+
 def test_the_board_shows_the_score_and_the_advised_cf_beside_it():
     text = (BOARDS / "README.md").read_text()
     section = text.split("## carp/Highway-v1", 1)[1].split("\n## ", 1)[0]

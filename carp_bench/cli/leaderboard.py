@@ -200,6 +200,9 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
                         "batch, or the --sample ones) and compare them with their stored "
                         "records (a quicker spot check; an episode's record does not depend "
                         "on the batch it shares). Default: every episode")
+    p.add_argument("--hold-steps", type=positive_int, nargs="+", default=None, metavar="δ",
+                   help="re-score only the batches of these hold lengths (each one of every "
+                        "file's). Default: all of a file's")
     _add_executor(p)
 
 
@@ -216,7 +219,7 @@ def _run_verify(args) -> int:
                           rescore=not args.no_rescore, executor=args.executor,
                           workers=args.workers, address=args.address, sample=args.sample,
                           episodes_per_batch=args.episodes_per_batch,
-                          on_report=lambda report: print(report, flush=True))
+                          hold_steps=args.hold_steps, on_report=lambda report: print(report, flush=True))
     failed = sum(not r.ok for r in reports)
     print(f"{len(reports)} result file(s) checked in {time.perf_counter() - start:.1f} s"
           + (f"; {failed} FAILED" if failed else ": all OK"))

@@ -98,14 +98,23 @@ def tasks_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[i
     """The penetration tasks' headroom: every policy on each version-1 road of several
     lanes against ``idm`` and ``best-constant``, paired over the board's episodes
     (:func:`~carp_bench.experiments.tasks.headroom_rows`). ``data``: the rows."""
-    from carp_bench.experiments.tasks import format_headroom, headroom_rows
+    from carp_bench.experiments.tasks import (format_headroom, format_trained, headroom_rows,
+                                              trained_rows)
 
     rows = headroom_rows(_board_results(leaderboard_dir, ring_only=False), holds)
     if not rows:
         raise ValueError(f"no published results of the penetration tasks under {leaderboard_dir}")
-    text = format_headroom(rows, markdown=markdown_path is not None)
-    written = _write(markdown_path, text + "\n")
-    return Reproduction("tasks", format_headroom(rows) + "\n", rows, written)
+    trained = trained_rows(Path(leaderboard_dir) / "submissions")
+
+    def text(markdown: bool) -> str:
+        out = format_headroom(rows, markdown=markdown)
+        if trained:
+            out += ("\n\nAdvisors trained on the task roads themselves (🔑 observes the true "
+                    "traits):\n\n" + format_trained(trained, markdown=markdown))
+        return out + "\n"
+
+    written = _write(markdown_path, text(True))
+    return Reproduction("tasks", text(False), rows, written)
 
 
 def targets_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,

@@ -13,9 +13,12 @@ Read from the boards' result files (``carp-bench reproduce tasks``).
 
 from __future__ import annotations
 
+import json
+from pathlib import Path
 from typing import Sequence
 
-__all__ = ["TASK_SCENARIOS", "headroom_rows", "format_headroom"]
+__all__ = ["TASK_SCENARIOS", "headroom_rows", "format_headroom", "trained_rows",
+           "format_trained"]
 
 #: The penetration tasks, in the README's order.
 TASK_SCENARIOS: tuple[str, ...] = ("carp/RingTwoLane-v1", "carp/Highway-v1", "carp/Merge-v1")
@@ -74,3 +77,59 @@ def format_headroom(rows: Sequence[dict], markdown: bool = False) -> str:
                    "(🔑 observes the true traits)\n\n"
                    + (markdown_table if markdown else format_table)(table, columns))
     return "\n\n".join(out)
+
+
+def trained_rows(submissions_dir: str | Path,
+                 scenarios: Sequence[str] = TASK_SCENARIOS) -> list[dict]:
+    """One row per advisor trained on a task road itself (a ``trained`` submission under
+    ``submissions_dir/<scenario id>/``, at δ = 50): ``board``, ``policy``, ``what`` (the
+    trainer and its base), ``privileged``, ``samples`` (advisor holds trained on),
+    ``train_s`` (the training's wall time [s], as its config recorded it) and ``command``
+    where the config keeps it."""
+    rows = []
+    for board in scenarios:
+        root = Path(submissions_dir) / board
+        for manifest_path in sorted(root.glob("*/manifest.json")):
+            manifest = json.loads(manifest_path.read_text())
+            if manifest.get("kind") != "trained" or manifest.get("scenario") != board:
+                continue
+            folder = manifest_path.parent / manifest["policy"]["50"]["path"]
+            config = json.loads((folder / "config.json").read_text())
+            if config.get("scenario") != board:
+                continue  # trained elsewhere: the transfer table's, not this one's
+            rows.append({"board": board, "policy": manifest["name"], "what": _trainer(folder, config),
+                         "privileged": bool(manifest.get("observe_traits")
+                                            or config.get("observe_traits")),
+                         "samples": int(config.get("timesteps", config.get("total_timesteps", 0))),
+                         "train_s": float(config["train_seconds"]),
+                         "command": config.get("command", "")})
+    return rows
+
+
+def _trainer(folder: Path, config: dict) -> str:
+    """What trained the policy of ``config``, and over which base."""
+    if config.get("kind") == "pcp":
+        return (f"shared advisor ({config.get('algo', '').upper()}, reward "
+                f"{config.get('reward')}, {config.get('n_copies')} rings)")
+    base_config = folder / (config.get("base_path") or "base") / "config.json"
+    base = json.loads(base_config.read_text()) if base_config.is_file() else {}
+    if "constant_advice_mps" in base:
+        over = f"over constant {base['constant_advice_mps']:g} m/s (the road's v*)"
+    else:
+        over = f"over {base.get('scenario', 'the ring')}'s pcp-osl"
+    start = " fine-tuned from a ring run" if config.get("start_from") else ""
+    name = {"rp": "RP", "ta-rp": "TA-RP", "perp": "PeRP"}.get(config["variant"], config["variant"])
+    return (f"{name} ({config.get('algo', '').upper()}, reward "
+            f"{config.get('reward')}, {config.get('num_envs')} rings) {over}{start}")
+
+
+def format_trained(rows: Sequence[dict], markdown: bool = False) -> str:
+    """The rows as one table (text, or Markdown)."""
+    from carp_bench.tables import format_table, markdown_table
+
+    columns = [("board", "road"), ("policy", "policy"), ("what", "trained as"),
+               ("samples", "samples (advisor holds)"), ("time", "training time")]
+    table = [{"board": r["board"], "policy": r["policy"] + (" 🔑" if r["privileged"] else ""),
+              "what": r["what"], "samples": f"{r['samples']:,}",
+              "time": f"{r['train_s']:.0f} s ({r['train_s'] / 60:.1f} min)"} for r in rows]
+    return (markdown_table if markdown else format_table)(table, columns)

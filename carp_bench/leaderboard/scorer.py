@@ -379,7 +379,8 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
            rescore: bool = True, executor: str = "local", workers: int | None = None,
            address: str | None = None, protocol: Protocol | None = None,
            tol: float = 1e-9, sample: int | None = None,
-           episodes_per_batch: int | None = None) -> VerifyReport:
+           episodes_per_batch: int | None = None,
+           hold_steps: Sequence[int] | None = None) -> VerifyReport:
     """Check a result file: format, protocol, submission hash, aggregates, and (with
     ``rescore``) that scoring the submission again gives the same records.
 
@@ -390,20 +391,22 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
     of ``n`` rings, and compares them with their stored records: a quicker spot check,
     sound because an episode's record is decided by its seed, its traits and the policy
     alone, whatever batch it shares (each ring draws from its own episode seed). A policy
-    whose advice depends on the other rings of its batch fails it.
+    whose advice depends on the other rings of its batch fails it. ``hold_steps`` re-scores
+    only the batches of these hold lengths (each one of the result's).
     Numbers must agree to ``tol`` (relative); the report says whether they are
     bit-identical (expected on the same platform and versions).
     """
     return verify_many([path], submission=submission, trust_code=trust_code, rescore=rescore,
                        executor=executor, workers=workers, address=address, protocol=protocol,
-                       tol=tol, sample=sample, episodes_per_batch=episodes_per_batch)[0]
+                       tol=tol, sample=sample, episodes_per_batch=episodes_per_batch,
+                       hold_steps=hold_steps)[0]
 
 
 def verify_many(paths: Sequence[str | Path], *, submission: str | Path | None = None,
                 trust_code: bool = False, rescore: bool = True, executor: str = "local",
                 workers: int | None = None, address: str | None = None,
                 protocol: Protocol | None = None, tol: float = 1e-9, sample: int | None = None,
-                episodes_per_batch: int | None = None,
+                episodes_per_batch: int | None = None, hold_steps: Sequence[int] | None = None,
                 on_report: Callable[[VerifyReport], None] | None = None) -> list[VerifyReport]:
     """:func:`verify` of each file of ``paths`` (the same arguments for every file), one
     report per file in order. The re-scoring of all the files runs as one set of tasks,
@@ -412,7 +415,8 @@ def verify_many(paths: Sequence[str | Path], *, submission: str | Path | None = 
     is called with each report, in order, as soon as it and those before it are done."""
     positive_int(episodes_per_batch, "episodes_per_batch", none_means="for every episode")
     checked = [_checked(Path(p), submission=submission, trust_code=trust_code, rescore=rescore,
-                        protocol=protocol, sample=sample, episodes_per_batch=episodes_per_batch)
+                        protocol=protocol, sample=sample, episodes_per_batch=episodes_per_batch,
+                        hold_steps=hold_steps)
                for p in paths]
     reports = [report for report, _ in checked]
     done = [rescoring is None for _, rescoring in checked]
@@ -595,7 +599,7 @@ _MISSING = object()
 
 def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *, submission,
                    trust_code, rescore, protocol, sample,
-                   episodes_per_batch) -> _Rescoring | None:
+                   episodes_per_batch, hold_steps=None) -> _Rescoring | None:
     """The checks of :func:`verify` on a result whose structure is sound, but the
     re-scoring: that is returned (None where there is none to run)."""
     try:
@@ -638,10 +642,20 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
         return None
     _check_scorable(sub, protocol)
     every = plan(sub, protocol)
-    if sample is None and episodes_per_batch is None:
+    if sample is None and episodes_per_batch is None and hold_steps is None:
         return _Rescoring(result["episodes"], every, "re-scored records match", True)
     tasks = every if sample is None else _sample_tasks(every, sample)
-    parts = [f"{len(tasks)} of {len(every)} batches"]
+    parts = []
+    if hold_steps is not None:
+        wanted = {int(h) for h in hold_steps}
+        if not wanted or not wanted <= {int(h) for h in result["hold_steps"]}:
+            report.add("hold lengths to re-score are the result's", False,
+                       f"hold_steps={sorted(wanted)}; allowed: one or more of "
+                       f"{result['hold_steps']}")
+            return None
+        tasks = [t for t in tasks if t.hold_steps in wanted]
+        parts.append(f"δ = {', '.join(str(h) for h in sorted(wanted))} only")
+    parts.insert(0, f"{len(tasks)} of {len(every)} batches")
     if episodes_per_batch is not None:
         tasks = [replace(t, episodes=t.episodes[:episodes_per_batch]) for t in tasks]
         parts.append(f"the first {episodes_per_batch} episode(s) of each, "

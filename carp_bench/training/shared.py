@@ -145,7 +145,7 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
         from carp_bench.training.rl import export_policy
 
         export_policy(model, Path(out_dir), cfg,
-                      {"kind": "pcp", "algo": cfg.algo, "train_seconds": round(elapsed, 1),
+                      {"kind": "pcp", "advisor": "shared", "algo": cfg.algo, "train_seconds": round(elapsed, 1),
                        "rollout_rewards": [round(r, 4) for r in history],
                        "command": f"carp-bench train-shared --penetration {cfg.penetration} "
                                   f"--hold-steps {cfg.hold_steps} --seed {cfg.seed} "

@@ -128,6 +128,19 @@ def tasks(results) -> str:
             + "\n")
 
 
+def tasks_trained(leaderboard_dir: Path) -> str:
+    """The advisors trained on the task roads themselves: trainer, samples, training time
+    (from each submission's config)."""
+    from carp_bench.experiments.tasks import format_trained, trained_rows
+
+    rows = trained_rows(leaderboard_dir / "submissions")
+    if not rows:
+        return "*No advisor trained on the task roads is on their boards yet.*\n"
+    return ("*Generated from the task boards' trained submissions (their `config.json`: the "
+            "samples and the wall time of the training run, on the development machine, "
+            "2 cores).*\n\n" + _nbsp(format_trained(rows, markdown=True)) + "\n")
+
+
 def _md_table(columns, rows) -> list[str]:
     return (["| " + " | ".join(md_cell(c) for c in columns) + " |", "|" + "---|" * len(columns)]
             + ["| " + " | ".join(c for c in row) + " |" for row in rows] + [""])
@@ -222,6 +235,7 @@ def generate(out: Path, leaderboard_dir: Path = REPO / "leaderboards") -> list[P
              "per_offset_v1.md": per_offset(results, "carp/Ring-v1"),
              "targets_v1.md": targets(results, "carp/Ring-v1"), "recipes_v1.md": recipes(),
              "from_scratch_v1.md": from_scratch_time(), "transfer.md": transfer(results), "tasks_v1.md": tasks(results),
+             "tasks_trained.md": tasks_trained(leaderboard_dir),
              "performance.md": performance(),
              "test_suite.md": suite_times()}
     return [write_if_changed(out / "fragments" / name, text) for name, text in parts.items()]
