@@ -128,7 +128,7 @@ def format_trained(rows: Sequence[dict], markdown: bool = False) -> str:
     from carp_bench.tables import format_table, markdown_table
 
     columns = [("board", "road"), ("policy", "policy"), ("what", "trained as"),
-               ("samples", "samples (advisor holds)"), ("time", "training time")]
+               ("samples", "samples (advisor holds)"), ("time", "training time (the run kept)")]
     table = [{"board": r["board"], "policy": r["policy"] + (" 🔑" if r["privileged"] else ""),
               "what": r["what"], "samples": f"{r['samples']:,}",
               "time": f"{r['train_s']:.0f} s ({r['train_s'] / 60:.1f} min)"} for r in rows]
