@@ -183,6 +183,22 @@ def test_the_privileged_reference_shows_headroom_on_the_boards_episodes(sid):
             assert low > 0, (sid, hold, null, mean, low, high)
 
 
+@pytest.mark.parametrize("sid", TASKS)
+def test_a_learned_advisor_beats_both_nulls_on_the_boards_episodes(sid):
+    """The tasks' acceptance: on each road, at least one learned advisor beats `idm` and
+    `best-constant` on the board's score with a paired 95 % CI above 0 (the headroom
+    table's verdict, from the board's result files)."""
+    from carp_bench.experiments.tasks import headroom_rows
+
+    results = [json.loads(p.read_text()) for p in sorted((BOARDS / sid).glob("*.json"))]
+    rows = headroom_rows(results, (50,), (sid,))
+    winners = [r["policy"] for r in rows if r["learned"] and r["beats_nulls"]]
+    assert winners, [(r["policy"], r["vs_best_constant"]) for r in rows if r["learned"]]
+    for r in rows:
+        if r["policy"] in winners:
+            assert r["vs_idm"][1] > 0 and r["vs_best_constant"][1] > 0
+
+
 def test_the_tasks_report_lists_every_advisor_trained_on_a_task_road_with_its_cost():
     """`carp-bench reproduce tasks` ends with the advisors trained on the task roads
     themselves: each trained submission whose config names its own road, with the samples
