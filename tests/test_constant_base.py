@@ -56,3 +56,22 @@ def test_a_shared_advisors_folder_loads_as_the_shared_advisor():
     for _ in range(5):  # the advice depends on the advice before it: a sequence
         obs = rng.uniform(0.0, 1.0, size=(8, 3)).astype(np.float32)
         assert np.array_equal(loaded.advise(obs), shipped.advise(obs))
+
+
+def test_a_residual_trains_at_its_own_penetration_and_refuses_a_bad_one(tmp_path):
+    """``train_num_advised``: the training rings advise K vehicles (K entries each), not
+    the scenario's; a bad K names the field."""
+    from carp_bench.training.configs import ResidualConfig
+    from carp_bench.training.rl import make_env
+
+    base = write_constant_base(7.0, SCENARIO, tmp_path)
+    cfg = ResidualConfig(variant="ta-rp", scenario=SCENARIO, num_envs=2, base_path=str(base),
+                         reward="system", train_num_advised=3)
+    env = make_env(cfg)
+    try:
+        assert env.num_envs == 2 * 3 and env.num_advised == 3
+        assert get_scenario(SCENARIO).num_advised == 18  # the board's stays
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match=r"train_num_advised=0 is invalid; allowed: None or an int >= 1"):
+        ResidualConfig(variant="ta-rp", scenario=SCENARIO, train_num_advised=0)

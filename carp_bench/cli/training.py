@@ -50,6 +50,12 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="rp, ta-rp, perp: the base is constant advice of this speed [m/s] "
                         "(a one-level PCP written under RUN_DIR/bases/; e.g. a road's "
                         "reference speed v*) instead of --base")
+    p.add_argument("--train-num-advised", type=positive_int, default=None, metavar="K",
+                   help="rp, ta-rp, perp: advised vehicles per training ring (default: the "
+                        "scenario's; validation runs the scenario's own)")
+    p.add_argument("--log-std-init", type=float, default=None,
+                   help="rp, ta-rp, perp: initial log std of the exploration (default: the "
+                        "variant's recipe)")
     p.add_argument("--start-from", type=str, default=None,
                    help="rp, ta-rp, perp: the checkpoint.zip of a run of the same variant (e.g. at "
                         "another δ) whose policy this run starts from")
@@ -99,7 +105,8 @@ def _run_train(args) -> int:
                    episodes_per_value=args.episodes_per_value, run_dir=args.run_dir,
                    resume=args.resume, tensorboard=args.tensorboard, ship=args.ship,
                    out=args.out, executor=args.executor, workers=args.workers,
-                   address=args.address, progress=not args.no_progress)
+                   address=args.address, progress=not args.no_progress,
+                   train_num_advised=args.train_num_advised, log_std_init=args.log_std_init)
     for job, run in zip(report.jobs, report.runs):
         res, again = run["summary"], "" if run["ran"] else " (finished before: not trained again)"
         hold = job.config.hold_steps

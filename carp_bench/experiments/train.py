@@ -91,7 +91,9 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
                base: str | None = None, reward: str = "rp",
                start_from: str | None = None, trait: str = "both", epochs: int | None = None,
                episodes_per_value: int | None = None, run_dir: str | Path = "runs",
-               resume: bool = False, tensorboard: bool = False) -> list:
+               resume: bool = False, tensorboard: bool = False,
+               train_num_advised: int | None = None,
+               log_std_init: float | None = None) -> list:
     """The :class:`~carp_bench.training.jobs.TrainJob` s of :func:`train` (arguments as
     there), in (road, hold length, trait, seed) order."""
     from carp_bench.scenarios import get_scenario
@@ -128,12 +130,14 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
                 cfg = PCPConfig(init_spread_mps=PCP_OSL_SPREAD_MPS, **kw)
             else:
                 cfg = ResidualConfig(variant=what, base_path=base, start_from=start_from,
-                                     reward=reward, **kw)
+                                     reward=reward, train_num_advised=train_num_advised,
+                                     log_std_init=log_std_init, **kw)
             sc = get_scenario(cfg.scenario)
             holds = cfg.n_steps or sc.holds(cfg.hold_steps)
             n = updates or _shipped_updates(what, cfg.hold_steps, start_from is not None)
             # an update is one episode of every entry: every advised vehicle of every ring
-            cfg.total_timesteps = timesteps or n * cfg.num_envs * sc.num_advised * holds
+            k = getattr(cfg, "train_num_advised", None) or sc.num_advised
+            cfg.total_timesteps = timesteps or n * cfg.num_envs * k * holds
             jobs.append(TrainJob(cfg, root, resume=resume, tensorboard=tensorboard))
     return jobs
 
@@ -147,7 +151,8 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
           run_dir: str | Path = "runs", resume: bool = False, tensorboard: bool = False,
           ship: bool = False, out: str | Path | None = None, executor: str = "serial",
           workers: int | None = None, address: str | None = None,
-          progress: bool = True) -> TrainReport:
+          progress: bool = True, train_num_advised: int | None = None,
+          log_std_init: float | None = None) -> TrainReport:
     """What ``carp-bench train WHAT`` does: one run per road (``scenario``: an id or
     several), hold length and seed (and, for ``dti``, per ``trait``: ``reaction``,
     ``offset`` or ``both``) into ``run_dir/<name>/d<δ>/seed<k>/`` (with several roads,
@@ -186,7 +191,8 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
                       timesteps=timesteps, num_envs=num_envs, algo=algo, backend=backend,
                       base=base, reward=reward, start_from=start_from, trait=trait, epochs=epochs,
                       episodes_per_value=episodes_per_value, run_dir=run_dir, resume=resume,
-                      tensorboard=tensorboard)
+                      tensorboard=tensorboard, train_num_advised=train_num_advised,
+                      log_std_init=log_std_init)
     runs = run_jobs(jobs, executor, workers, address, progress=progress)
     best, shipped, exported = {}, [], []
     for job, run in zip(jobs, runs):

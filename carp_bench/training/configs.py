@@ -158,6 +158,13 @@ class ResidualConfig(RLConfig):
     base_path: str | None = None
     """Folder with the base PCP (``policy.safetensors``); ``None`` = the shipped
     ``pcp-osl`` of this hold length (``baselines.RESIDUAL_BASE``)."""
+    train_num_advised: int | None = None
+    """Advised vehicles per training ring; ``None`` = the scenario's ``num_advised`` (its
+    board's). ADDED for the penetration tasks: every advisor of a ring shares the ring's
+    system reward, so with fewer of them each one's own effect on it is larger and less
+    hidden by the others' exploration (on ``carp/RingTwoLane-v1``, TA-RP trained at 6 of
+    its 18 learnt the drivers' offsets where at 18 it stayed below ``best-constant``).
+    Validation always runs the scenario's own penetration."""
     dti_paths: dict[str, str] = field(default_factory=dict)
     """PeRP: folders of the DTI encoders by trait (``reaction``, ``offset``); missing ones
     = the shipped DTI models of this hold length."""
@@ -212,6 +219,10 @@ class ResidualConfig(RLConfig):
         if self.action_head not in ("logits", "offset"):
             raise ValueError(f"action_head={self.action_head!r} is invalid; allowed: "
                              "['logits', 'offset']")
+        if self.train_num_advised is not None and not (
+                isinstance(self.train_num_advised, int) and self.train_num_advised >= 1):
+            raise ValueError(f"train_num_advised={self.train_num_advised!r} is invalid; "
+                             "allowed: None or an int >= 1")
         if self.reward not in ("rp", "system"):
             raise ValueError(f"reward={self.reward!r} is invalid; allowed: ['rp', 'system']")
 

@@ -74,7 +74,7 @@ def make_env(cfg: PCPConfig | ResidualConfig, seed_offset: int = 0) -> RingVecEn
     return RingVecEnv(cfg.num_envs, cfg.scenario, cfg.hold_steps, reward=cfg.reward,
                       observer=_observer(cfg), n_actions=cfg.n_actions, eps_mps=cfg.eps_mps,
                       action_head=cfg.action_head, seed=cfg.seed + seed_offset,
-                      backend=cfg.backend)
+                      backend=cfg.backend, num_advised=cfg.train_num_advised)
 
 
 class _Progress(BaseCallback):
