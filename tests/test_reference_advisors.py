@@ -78,11 +78,15 @@ def test_policies_that_observe_true_traits_are_marked_privileged_on_the_board(tm
         sub = load_submission(builtin_manifest(name, "carp/Ring-v0", tmp_path))
         assert sub.observe_traits is privileged, name
     # ... and the committed board marks exactly those policies
-    board = render_markdown(load_results(Path(__file__).resolve().parents[1] / "leaderboards"))
+    results = load_results(Path(__file__).resolve().parents[1] / "leaderboards")
+    board = render_markdown(results)
     rows = [line for line in board.splitlines() if line.startswith("| ") and "](carp/" in line]
     marked = {line.split("[")[1].split("]")[0] for line in rows if PRIVILEGED_MARK in line}
     listed = {line.split("[")[1].split("]")[0] for line in rows}
-    assert marked == {"ta-rp", "oracle-offset"} and {"rp", "perp", "adaptive-offset"} <= listed
+    privileged = {r["submission"]["name"] for r in results if r["submission"].get("observe_traits")}
+    assert marked == privileged and {"rp", "perp", "adaptive-offset"} <= listed - marked
+    # the built-ins above, and the road-trained TA-RPs (trained submissions that say so)
+    assert {"ta-rp", "oracle-offset", "ta-rp-own", "ta-rp-merge"} <= marked
 
 
 def test_cf_by_offset_agrees_with_each_results_overall_cf():

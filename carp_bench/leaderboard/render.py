@@ -143,17 +143,35 @@ def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> li
             continue
         if isinstance(data, dict) and str(data.get("format", "")).startswith("carp-bench-result/"):
             data["_path"] = path.relative_to(root).as_posix()
-            try:  # a result that cannot be rendered alone is left out, not the whole board
-                render_markdown([data])
-                plot_rows = [ranked([data], board_of(data), h) for h in data["hold_steps"]]
-                for rows in plot_rows:
-                    for _, a in rows:
-                        [float(x) for x in (a["cf"]["iqm"], a["cf"]["mean"], *a["cf"]["iqm_ci"])]
-            except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
-                skipped.append((data["_path"], f"{type(err).__name__}: {str(err)[:100]}"))
+            why = _unrenderable(path, data)
+            if why is not None:
+                skipped.append((data["_path"], why))
                 continue
             out.append(data)
     return out
+
+
+#: Why a result file cannot be rendered alone (None: it can), by (path, size, mtime): a
+#: file is checked once per version, not on every load of its board.
+_RENDER_CHECKS: dict[tuple[str, int, int], str | None] = {}
+
+
+def _unrenderable(path: Path, data: dict) -> str | None:
+    """Why ``data`` (the result at ``path``) cannot be rendered alone, or None."""
+    stat = path.stat()
+    key = (str(path.resolve()), stat.st_size, stat.st_mtime_ns)
+    if key not in _RENDER_CHECKS:
+        try:  # a result that cannot be rendered alone is left out, not the whole board
+            render_markdown([data])
+            plot_rows = [ranked([data], board_of(data), h) for h in data["hold_steps"]]
+            for rows in plot_rows:
+                for _, a in rows:
+                    [float(x) for x in (a["cf"]["iqm"], a["cf"]["mean"], *a["cf"]["iqm_ci"])]
+            why = None
+        except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
+            why = f"{type(err).__name__}: {str(err)[:100]}"
+        _RENDER_CHECKS[key] = why
+    return _RENDER_CHECKS[key]
 
 
 def _pm(stat: dict | None, digits: int = 2) -> str:

@@ -25,6 +25,7 @@ from the board's own results whenever the board is rendered, never kept by hand.
 
 from __future__ import annotations
 
+import functools
 from typing import Sequence
 
 __all__ = ["LEARNED_POLICIES", "PAIRED_RESAMPLES", "paired_difference", "is_learned",
@@ -52,7 +53,6 @@ def paired_difference(policy: dict, reference: dict, hold: int, score: str = "cf
     import numpy as np
 
     from carp_bench.scoring.metrics import metric
-    from carp_bench.scoring.stats import stratified_bootstrap_ci
 
     m = metric(score)
 
@@ -64,7 +64,20 @@ def paired_difference(policy: dict, reference: dict, hold: int, score: str = "cf
     seeds = sorted(set(a) & set(b))
     if not seeds:
         return None
-    diff = np.array([a[k] - b[k] for k in seeds])
+    diff = np.array([a[k] - b[k] for k in seeds], dtype=np.float64)
+    return _mean_and_interval(diff.tobytes())
+
+
+@functools.lru_cache(maxsize=4096)
+def _mean_and_interval(diff_bytes: bytes) -> tuple[float, float, float]:
+    """:func:`paired_difference`'s numbers of the differences ``diff_bytes`` (float64): a
+    pure function of them (a seeded bootstrap), so a board's rendering, its verdicts and
+    its tables each pair two results at one hold length once."""
+    import numpy as np
+
+    from carp_bench.scoring.stats import stratified_bootstrap_ci
+
+    diff = np.frombuffer(diff_bytes, dtype=np.float64)
     low, high = stratified_bootstrap_ci(diff, np.zeros(len(diff)), statistic=np.mean,
                                         reps=PAIRED_RESAMPLES, seed=0)
     return float(diff.mean()), float(low), float(high)
