@@ -119,8 +119,11 @@ def _trainer(folder: Path, config: dict) -> str:
         over = f"over {base.get('scenario', 'the ring')}'s pcp-osl"
     start = " fine-tuned from a ring run" if config.get("start_from") else ""
     name = {"rp": "RP", "ta-rp": "TA-RP", "perp": "PeRP"}.get(config["variant"], config["variant"])
+    rings = f"{config.get('num_envs')} rings"
+    if config.get("train_num_advised"):
+        rings += f" of {config['train_num_advised']} advised"
     return (f"{name} ({config.get('algo', '').upper()}, reward "
-            f"{config.get('reward')}, {config.get('num_envs')} rings) {over}{start}")
+            f"{config.get('reward')}, {rings}) {over}{start}")
 
 
 def format_trained(rows: Sequence[dict], markdown: bool = False) -> str:
