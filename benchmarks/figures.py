@@ -72,22 +72,20 @@ def roads() -> None:
     Image.fromarray(np.concatenate(frames, axis=1)).save(OUT / "roads.png", optimize=True)
 
 
-TASKS = ("carp/RingTwoLane-v1", "carp/Highway-v1", "carp/Merge-v1")
-
-
 def tasks(leaderboard_dir: Path = Path(__file__).parents[1] / "leaderboards",
           hold: int = 50, episode_index: int = 0) -> None:
     """Each penetration task's board episode without advice and under its best learned
     advisor (see the module docstring)."""
     import json
 
+    from carp_bench.experiments.tasks import TASK_SCENARIOS
     from carp_bench.leaderboard.diagrams import resimulate
     from carp_bench.leaderboard.verdicts import is_learned
     from carp_bench.plots import speed_time_comparison
     from carp_bench.scoring.metrics import metric
 
     OUT.mkdir(exist_ok=True)
-    for sid in TASKS:
+    for sid in TASK_SCENARIOS:
         board = leaderboard_dir / sid
         results = {p: json.loads(p.read_text()) for p in sorted(board.glob("*.json"))}
         learned = [(r["results"][str(hold)]["aggregates"]["system_cf"]["mean"], p)

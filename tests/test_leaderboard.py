@@ -311,9 +311,10 @@ def _by_rescored_hold(paths: list[Path]) -> dict[int, list[Path]]:
     re-scored by some result (each result's other hold lengths are checked without
     re-scoring, and by `carp-bench verify` in full)."""
     out: dict[int, list[Path]] = {}
+    committed = _committed_results()
     for path in paths:
         holds = read(path)["hold_steps"]
-        mates = sorted(p for p in _committed_results() if p.parent == path.parent)
+        mates = [p for p in committed if p.parent == path.parent]
         out.setdefault(holds[mates.index(path) % len(holds)], []).append(path)
     return out
 
@@ -338,14 +339,14 @@ def committed_reports():
             shown = []
             with pytest.MonkeyPatch.context() as mp:
                 mp.chdir(REPO)
-                done = []
+                done, order = [], []
                 for hold, mine in _by_rescored_hold(paths).items():
                     done += verify_many(mine, rescore=True, executor="local", workers=workers,
                                         sample=1, episodes_per_batch=1, hold_steps=[hold],
                                         on_report=shown.append)
+                    order += mine
             assert shown == done  # each shown once, in order
-            reports.update(zip([p for mine in _by_rescored_hold(paths).values() for p in mine],
-                               done))
+            reports.update(zip(order, done))
         return reports[path]
 
     return report_of

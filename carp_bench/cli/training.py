@@ -87,26 +87,19 @@ def _run_train(args) -> int:
     from carp_bench.experiments.train import train
 
     seeds = [args.seed] if args.what == "dti" or not args.seeds else args.seeds
-    base = args.base
-    if args.base_speed is not None:
-        if base is not None or args.what not in ("rp", "ta-rp", "perp"):
-            raise SystemExit("--base-speed is for rp, ta-rp and perp, without --base")
-        from carp_bench.baselines import write_constant_base
-
-        try:
-            base = str(write_constant_base(args.base_speed, args.scenario[0],
-                                           args.run_dir / "bases"))
-        except ValueError as err:
-            raise SystemExit(f"--base-speed: {err}") from None
+    if args.base_speed is not None and (args.base is not None
+                                        or args.what not in ("rp", "ta-rp", "perp")):
+        raise SystemExit("--base-speed is for rp, ta-rp and perp, without --base")
     report = train(args.what, args.hold_steps, seeds, scenario=args.scenario,
                    updates=args.updates, timesteps=args.timesteps, num_envs=args.num_envs,
-                   algo=args.algo, backend=args.backend, base=base, reward=args.reward,
+                   algo=args.algo, backend=args.backend, base=args.base, reward=args.reward,
                    start_from=args.start_from, trait=args.trait, epochs=args.epochs,
                    episodes_per_value=args.episodes_per_value, run_dir=args.run_dir,
                    resume=args.resume, tensorboard=args.tensorboard, ship=args.ship,
                    out=args.out, executor=args.executor, workers=args.workers,
                    address=args.address, progress=not args.no_progress,
-                   train_num_advised=args.train_num_advised, log_std_init=args.log_std_init)
+                   train_num_advised=args.train_num_advised, log_std_init=args.log_std_init,
+                   base_speed=args.base_speed)
     for job, run in zip(report.jobs, report.runs):
         res, again = run["summary"], "" if run["ran"] else " (finished before: not trained again)"
         hold = job.config.hold_steps

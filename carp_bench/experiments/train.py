@@ -152,7 +152,7 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
           ship: bool = False, out: str | Path | None = None, executor: str = "serial",
           workers: int | None = None, address: str | None = None,
           progress: bool = True, train_num_advised: int | None = None,
-          log_std_init: float | None = None) -> TrainReport:
+          log_std_init: float | None = None, base_speed: float | None = None) -> TrainReport:
     """What ``carp-bench train WHAT`` does: one run per road (``scenario``: an id or
     several), hold length and seed (and, for ``dti``, per ``trait``: ``reaction``,
     ``offset`` or ``both``) into ``run_dir/<name>/d<δ>/seed<k>/`` (with several roads,
@@ -163,8 +163,12 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     RL budget: ``timesteps`` (holds, summed over rings) or ``updates`` (of one episode
     per ring; default the shipped baselines' for the δ, a share of it with
     ``start_from``). ``base`` is the base PCP's folder of a residual or of the DTI data
-    (default the shipped ``pcp-osl``); ``start_from`` the ``checkpoint.zip`` a residual
-    starts from. ``resume``: a run that finished with the same config is not trained
+    (default the shipped ``pcp-osl``); ``base_speed`` [m/s], instead of ``base``, makes a
+    residual's base constant advice of that speed (a one-level PCP written to
+    ``run_dir/bases/``, :func:`~carp_bench.baselines.write_constant_base`);
+    ``train_num_advised`` the advised vehicles of a residual's training rings (default
+    the scenario's) and ``log_std_init`` its initial exploration (default the variant's
+    recipe); ``start_from`` the ``checkpoint.zip`` a residual starts from. ``resume``: a run that finished with the same config is not trained
     again, an interrupted one continues from its checkpoint (without it every run
     starts afresh).
 
@@ -187,6 +191,13 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
                          f"{' '.join(roads)}); use --out DIR for a trained folder")
     if ship and what == "dti" and len(seeds) > 1:
         raise ValueError(f"--ship of dti takes one seed (got {list(seeds)}); allowed: --seed K")
+    if base_speed is not None:  # the residual's base: constant advice (a one-level PCP)
+        if base is not None or what not in ("rp", "ta-rp", "perp"):
+            raise ValueError("base_speed is for rp, ta-rp and perp, without base")
+        from carp_bench.baselines import write_constant_base
+
+        base = str(write_constant_base(base_speed, next(iter(roads.values())),
+                                       Path(run_dir) / "bases"))
     jobs = train_jobs(what, hold_steps, seeds, scenario=scenario, updates=updates,
                       timesteps=timesteps, num_envs=num_envs, algo=algo, backend=backend,
                       base=base, reward=reward, start_from=start_from, trait=trait, epochs=epochs,
