@@ -44,7 +44,7 @@ EXTRA_MODULES: dict[str, tuple[str, ...]] = {
     "viz": ("matplotlib",),
     "leaderboard": ("onnx", "onnxruntime", "safetensors", "onnxscript", "matplotlib"),
     "ray": ("ray",),
-    "dev": ("pytest", "pytest_timeout", "xdist", "build"),
+    "dev": ("pytest", "pytest_timeout", "xdist", "build", "flit_core"),
     "human": ("pygame", "statsmodels", "pandas", "matplotlib"),
     "fast": ("numba",),
     "bench": ("highway_env",),

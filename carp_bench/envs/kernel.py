@@ -904,13 +904,17 @@ def _kernel():
         import numba
 
         jit = numba.njit(cache=True, nogil=True)
+        # the callees are called from compiled code only: no Python or C entry point of
+        # their own (building those took about 0.6 s of the first compile on one lane)
+        inner = dict(cache=True, nogil=True, no_cpython_wrapper=True, no_cfunc_wrapper=True)
         # IEEE division (no zero check, which numba's default adds and which keeps a loop
         # from vectorizing): the IDM's divisors, v0, 2 sqrt(ab) and the gap (at least
         # 1 mm), are never 0, so it changes no number
-        ieee = numba.njit(cache=True, nogil=True, error_model="numpy")
+        ieee = numba.njit(error_model="numpy", **inner)
+        callee = numba.njit(**inner)
         g = globals()
         for name in _CALLEES:  # the callees first: numba binds a global when it compiles
-            g[name] = (ieee if name in _IEEE else jit)(g[name])
+            g[name] = (ieee if name in _IEEE else callee)(g[name])
         _COMPILED = jit(_hold_kernel)
     return _COMPILED
 
