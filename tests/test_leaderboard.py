@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -222,6 +223,14 @@ def test_verify_cli_takes_episodes_per_batch(mlp_sub, reference, capsys):
     assert "--sample: '0' is invalid; allowed: an int >= 1" in capsys.readouterr().err
     with pytest.raises(ValueError, match="episodes_per_batch=0 is invalid"):
         verify(reference, submission=mlp_sub, protocol=tiny_protocol(), episodes_per_batch=0)
+    with pytest.raises(SystemExit):
+        main(args + ["--backend", "sumo"])
+    assert "--backend: invalid choice: 'sumo' (choose from numpy, numba)" in \
+        capsys.readouterr().err.replace("'numpy'", "numpy").replace("'numba'", "numba")
+    from carp_bench.cli.leaderboard import _RESCORE_BACKENDS
+    from carp_bench.leaderboard.scorer import RESCORE_BACKENDS
+
+    assert _RESCORE_BACKENDS == RESCORE_BACKENDS
 
 
 def test_verify_many_reports_each_file_as_verify_does(mlp_sub, reference, tmp_path):
@@ -270,8 +279,9 @@ def test_verify_many_keeps_a_rescoring_that_raises_to_its_own_file(mlp_sub, refe
     assert [Path(r).resolve() == other.resolve() for r in ran].count(True) == 2
 
 
-def _committed_results():
-    return sorted(p for p in BOARD.rglob("*.json") if "submissions" not in p.parts)
+@functools.cache
+def _committed_results() -> tuple[Path, ...]:
+    return tuple(sorted(p for p in BOARD.rglob("*.json") if "submissions" not in p.parts))
 
 
 def test_committed_board_holds_osl_and_idm():
@@ -319,18 +329,42 @@ def _by_rescored_hold(paths: list[Path]) -> dict[int, list[Path]]:
     return out
 
 
+def _bit_identical_witnesses() -> set[Path]:
+    """The results re-scored on their protocol's own backend, to the bit: for each board
+    and hold length, the first result that re-scores that hold length. The others re-score
+    on the compiled execution (``backend="numba"``), which gives the same trajectories and
+    sums that may differ in the last bits (tests/test_conformance.py holds the two
+    executions together on every term): the same check of each result's records, for a
+    tenth of the time on the boards that score on numpy."""
+    seen, out = set(), set()
+    for hold, paths in _by_rescored_hold(list(_committed_results())).items():
+        for path in paths:
+            if (path.parent, hold) not in seen:
+                seen.add((path.parent, hold))
+                out.add(path)
+    return out
+
+
+#: The tolerance (relative, absolute below 1) of a re-score on the compiled execution of
+#: a result scored on numpy: the conformance test's bound on the sums over vehicles.
+COMPILED_TOL = 1e-12
+
+
 @pytest.fixture(scope="module")
 def committed_reports():
     """``committed_reports(path)``: the committed result verified with the first episode
     of the first batch per hold length re-scored (the same every time), alone, against its
-    stored record. The results of a share (all of them, outside xdist) are verified
-    together, in one pool of workers (the cores this xdist worker may take: 1 under
-    ``-n auto``, so in this process); `carp-bench verify` without --sample and
-    --episodes-per-batch re-scores every batch in full."""
+    stored record: on the protocol's backend for the witnesses of
+    :func:`_bit_identical_witnesses`, on the compiled one for the others. The results of a
+    share (all of them, outside xdist) are verified together, in one pool of workers (the
+    cores this xdist worker may take: 1 under ``-n auto``, so in this process);
+    `carp-bench verify` without --sample and --episodes-per-batch re-scores every batch in
+    full, on the protocol's backend."""
     from carp_bench.executors import default_workers
     from carp_bench.leaderboard.scorer import verify_many
 
     workers = max(1, default_workers() // _rescore_shares())
+    witnesses = _bit_identical_witnesses()
     reports: dict[Path, object] = {}
 
     def report_of(path: Path):
@@ -341,15 +375,27 @@ def committed_reports():
                 mp.chdir(REPO)
                 done, order = [], []
                 for hold, mine in _by_rescored_hold(paths).items():
-                    done += verify_many(mine, rescore=True, executor="local", workers=workers,
-                                        sample=1, episodes_per_batch=1, hold_steps=[hold],
-                                        on_report=shown.append)
-                    order += mine
+                    for own in (True, False):
+                        part = [p for p in mine if (p in witnesses) == own]
+                        done += verify_many(part, rescore=True, executor="local",
+                                            workers=workers, sample=1, episodes_per_batch=1,
+                                            hold_steps=[hold], on_report=shown.append,
+                                            **({} if own else {"backend": "numba",
+                                                               "tol": COMPILED_TOL}))
+                        order += part
             assert shown == done  # each shown once, in order
             reports.update(zip(order, done))
         return reports[path]
 
     return report_of
+
+
+def test_every_board_and_hold_length_has_a_bit_identical_witness():
+    witnesses = _bit_identical_witnesses()
+    for path in _committed_results():
+        for hold in read(path)["hold_steps"]:
+            assert any(w.parent == path.parent and hold in _by_rescored_hold([w]) for w in
+                       witnesses), (path, hold)
 
 
 @pytest.mark.slow
@@ -361,13 +407,41 @@ def test_committed_results_verify_with_rescore(path, committed_reports):
     assert report.path == str(path)
     assert report.ok, str(report)
     assert "the first 1 episode(s) of each" in str(report) and "only" in str(report)
-    assert "bit-identical" in str(report) or "within" in str(report)
+    if path in _bit_identical_witnesses():  # on the protocol's backend, to the bit
+        assert "bit-identical" in str(report) and "on backend=" not in str(report), str(report)
+    elif read(path)["protocol"]["backend"] == "numba":  # the compiled one is the protocol's
+        assert "bit-identical" in str(report) and "on backend=" not in str(report), str(report)
+    else:
+        assert "on backend=numba, not the protocol's numpy" in str(report), str(report)
 
 
 def test_verify_sample_spot_checks_a_spread_of_batches(mlp_sub, reference):
     report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
                     sample=1)
     assert report.ok and "(1 of 2 batches)" in str(report), str(report)
+
+
+def test_verify_on_the_compiled_execution_agrees_with_a_numpy_result(mlp_sub, reference,
+                                                                     tmp_path):
+    from carp_bench.leaderboard.scorer import recompute_aggregates
+
+    assert tiny_protocol().backend == "numpy"
+    report = verify(reference, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    backend="numba", tol=1e-12)
+    assert report.ok and "on backend=numba, not the protocol's numpy" in str(report), str(report)
+    # a forged record (aggregates made to match) is caught there too, by a 1e-9 change
+    data = read(reference)
+    data["episodes"][1]["mu"] *= 1 + 1e-9
+    for h, agg in recompute_aggregates(data, tiny_protocol()).items():
+        data["results"][h]["aggregates"] = agg
+    bad = tmp_path / "forged.json"
+    bad.write_text(dumps_result(data))
+    report = verify(bad, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                    backend="numba", tol=1e-12)
+    assert [n for n, ok, _ in report.checks if not ok] == [
+        "re-scored records match on backend=numba, not the protocol's numpy"], str(report)
+    with pytest.raises(ValueError, match=r"backend='sumo'.*allowed.*'numpy', 'numba'"):
+        verify(reference, submission=mlp_sub, protocol=tiny_protocol(), backend="sumo")
 
 
 def test_verify_hold_steps_rescores_only_those_and_refuses_others(mlp_sub, reference):

@@ -14,6 +14,7 @@ from carp_bench.cli.common import (Command, add_executor, add_progress, add_scen
 __all__ = ["COMMANDS"]
 
 _DEFAULT_DIR = Path("leaderboards")  # leaderboard.board.DEFAULT_LEADERBOARD_DIR, not imported here
+_RESCORE_BACKENDS = ("numpy", "numba")  # leaderboard.scorer.RESCORE_BACKENDS, not imported here
 
 
 def _add_executor(p: argparse.ArgumentParser) -> None:
@@ -203,6 +204,10 @@ def _configure_verify(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold-steps", type=positive_int, nargs="+", default=None, metavar="δ",
                    help="re-score only the batches of these hold lengths (each one of every "
                         "file's). Default: all of a file's")
+    p.add_argument("--backend", choices=_RESCORE_BACKENDS, default=None,
+                   help="re-score on this execution of the model instead of the protocol's "
+                        "(numba: a numpy board in a fraction of the time; the records then "
+                        "agree to a relative 1e-9, not necessarily to the bit)")
     _add_executor(p)
 
 
@@ -219,7 +224,8 @@ def _run_verify(args) -> int:
                           rescore=not args.no_rescore, executor=args.executor,
                           workers=args.workers, address=args.address, sample=args.sample,
                           episodes_per_batch=args.episodes_per_batch,
-                          hold_steps=args.hold_steps, on_report=lambda report: print(report, flush=True))
+                          hold_steps=args.hold_steps, backend=args.backend,
+                          on_report=lambda report: print(report, flush=True))
     failed = sum(not r.ok for r in reports)
     print(f"{len(reports)} result file(s) checked in {time.perf_counter() - start:.1f} s"
           + (f"; {failed} FAILED" if failed else ": all OK"))

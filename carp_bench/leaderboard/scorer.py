@@ -375,12 +375,18 @@ def _find_submission(result: dict, result_file: Path) -> Path:
     raise SubmissionError(f"submission {rel} of {result_file} not found; pass --submission PATH")
 
 
+#: The backends ``verify(backend=...)`` may re-score on: the two executions of the model
+#: (the numpy reference and the compiled one), which give the same trajectories.
+RESCORE_BACKENDS = ("numpy", "numba")
+
+
 def verify(path: str | Path, *, submission: str | Path | None = None, trust_code: bool = False,
            rescore: bool = True, executor: str = "local", workers: int | None = None,
            address: str | None = None, protocol: Protocol | None = None,
            tol: float = 1e-9, sample: int | None = None,
            episodes_per_batch: int | None = None,
-           hold_steps: Sequence[int] | None = None) -> VerifyReport:
+           hold_steps: Sequence[int] | None = None,
+           backend: str | None = None) -> VerifyReport:
     """Check a result file: format, protocol, submission hash, aggregates, and (with
     ``rescore``) that scoring the submission again gives the same records.
 
@@ -392,14 +398,18 @@ def verify(path: str | Path, *, submission: str | Path | None = None, trust_code
     sound because an episode's record is decided by its seed, its traits and the policy
     alone, whatever batch it shares (each ring draws from its own episode seed). A policy
     whose advice depends on the other rings of its batch fails it. ``hold_steps`` re-scores
-    only the batches of these hold lengths (each one of the result's).
+    only the batches of these hold lengths (each one of the result's). ``backend``
+    re-scores on this execution of the model instead of the protocol's (one of
+    :data:`RESCORE_BACKENDS`): ``"numba"`` re-scores a ``numpy`` board in a fraction of
+    the time, with the same trajectories to the bit and sums over vehicles that may differ
+    in their last bits (so the records agree to ``tol``, not necessarily to the bit).
     Numbers must agree to ``tol`` (relative); the report says whether they are
-    bit-identical (expected on the same platform and versions).
+    bit-identical (expected on the same platform and versions, on the protocol's backend).
     """
     return verify_many([path], submission=submission, trust_code=trust_code, rescore=rescore,
                        executor=executor, workers=workers, address=address, protocol=protocol,
                        tol=tol, sample=sample, episodes_per_batch=episodes_per_batch,
-                       hold_steps=hold_steps)[0]
+                       hold_steps=hold_steps, backend=backend)[0]
 
 
 def verify_many(paths: Sequence[str | Path], *, submission: str | Path | None = None,
@@ -407,16 +417,21 @@ def verify_many(paths: Sequence[str | Path], *, submission: str | Path | None = 
                 workers: int | None = None, address: str | None = None,
                 protocol: Protocol | None = None, tol: float = 1e-9, sample: int | None = None,
                 episodes_per_batch: int | None = None, hold_steps: Sequence[int] | None = None,
-                on_report: Callable[[VerifyReport], None] | None = None) -> list[VerifyReport]:
+                on_report: Callable[[VerifyReport], None] | None = None,
+                backend: str | None = None) -> list[VerifyReport]:
     """:func:`verify` of each file of ``paths`` (the same arguments for every file), one
     report per file in order. The re-scoring of all the files runs as one set of tasks,
     so one pool of local workers (or one Ray session) serves every file, instead of one
     each that waits on its last batch before the next file starts. ``on_report(report)``
     is called with each report, in order, as soon as it and those before it are done."""
     positive_int(episodes_per_batch, "episodes_per_batch", none_means="for every episode")
+    if backend is not None and backend not in RESCORE_BACKENDS:
+        raise ValueError(f"backend={backend!r} cannot re-score a result; allowed: None (the "
+                         f"protocol's) or one of {list(RESCORE_BACKENDS)}, the executions "
+                         "of the model")
     checked = [_checked(Path(p), submission=submission, trust_code=trust_code, rescore=rescore,
                         protocol=protocol, sample=sample, episodes_per_batch=episodes_per_batch,
-                        hold_steps=hold_steps)
+                        hold_steps=hold_steps, backend=backend)
                for p in paths]
     reports = [report for report, _ in checked]
     done = [rescoring is None for _, rescoring in checked]
@@ -599,7 +614,7 @@ _MISSING = object()
 
 def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *, submission,
                    trust_code, rescore, protocol, sample,
-                   episodes_per_batch, hold_steps=None) -> _Rescoring | None:
+                   episodes_per_batch, hold_steps=None, backend=None) -> _Rescoring | None:
     """The checks of :func:`verify` on a result whose structure is sound, but the
     re-scoring: that is returned (None where there is none to run)."""
     try:
@@ -642,8 +657,12 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
         return None
     _check_scorable(sub, protocol)
     every = plan(sub, protocol)
+    on = ""
+    if backend is not None and backend != protocol.backend:
+        every = [replace(t, backend=backend) for t in every]
+        on = f" on backend={backend}, not the protocol's {protocol.backend}"
     if sample is None and episodes_per_batch is None and hold_steps is None:
-        return _Rescoring(result["episodes"], every, "re-scored records match", True)
+        return _Rescoring(result["episodes"], every, "re-scored records match" + on, True)
     tasks = every if sample is None else _sample_tasks(every, sample)
     parts = []
     if hold_steps is not None:
@@ -660,8 +679,8 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
         tasks = [replace(t, episodes=t.episodes[:episodes_per_batch]) for t in tasks]
         parts.append(f"the first {episodes_per_batch} episode(s) of each, "
                      f"{sum(len(t.episodes) for t in tasks)} in all")
-    return _Rescoring(result["episodes"], tasks, f"re-scored records match ({'; '.join(parts)})",
-                      False)
+    return _Rescoring(result["episodes"], tasks,
+                      f"re-scored records match{on} ({'; '.join(parts)})", False)
 
 
 def _recorded_traits(record: dict) -> list[tuple]:
