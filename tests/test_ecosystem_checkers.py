@@ -1,6 +1,7 @@
 """Gymnasium's and PettingZoo's own checkers, with their default arguments, on every
-registered scenario and every backend that runs here (short warm-ups, holds and horizons,
-so it stays fast: the API does not depend on their lengths)."""
+registered scenario and every backend that runs here (the SUMO ones on each road's newest
+version; short warm-ups, holds and horizons, so it stays fast: the API does not depend on
+their lengths)."""
 
 from __future__ import annotations
 
@@ -43,12 +44,31 @@ def _runnable_backends() -> list[str]:
 
 
 BACKENDS = _runnable_backends()
-# every scenario on every backend here that can simulate its lanes; the SUMO cases (TraCI:
-# a socket round trip to a SUMO process per call; libsumo: a SUMO in the process) are
-# marked slow: integration tests with a real SUMO, still run by the whole suite and CI
+#: The SUMO backends (TraCI: a socket round trip to a SUMO process per call; libsumo: a
+#: SUMO in the process).
+SUMO_BACKENDS = ("traci", "sumo")
+
+
+def _latest_versions() -> set[str]:
+    """Each road's newest version (``carp/Ring-v1`` of ``carp/Ring-v0`` and ``-v1``)."""
+    newest: dict[str, str] = {}
+    for sid in scenario_ids():
+        road, version = sid.rsplit("-v", 1)
+        if road not in newest or int(version) > int(newest[road].rsplit("-v", 1)[1]):
+            newest[road] = sid
+    return set(newest.values())
+
+
+# every scenario on every backend here that can simulate its lanes, but on the SUMO
+# backends each road once, at its newest version: a road's versions differ in how the
+# drivers drive, not in its SUMO network, spaces or API, which the checkers test (the
+# versions' SUMO episodes are held to the numpy world's in tests/test_sumo.py). The SUMO
+# cases are marked slow: integration tests with a real SUMO, still run by the whole suite
+# and CI.
 CASES = [pytest.param(s, b, id=f"{s}-{b}",
-                      marks=[pytest.mark.slow] if b in ("traci", "sumo") else [])
-         for s in scenario_ids() for b in BACKENDS if b in scenario_backends(s)]
+                      marks=[pytest.mark.slow] if b in SUMO_BACKENDS else [])
+         for s in scenario_ids() for b in BACKENDS if b in scenario_backends(s)
+         and (b not in SUMO_BACKENDS or s in _latest_versions())]
 
 
 #: the hold length the checkers run with: episodes of three holds, as with δ = 50 and a
