@@ -259,6 +259,25 @@ def stratified_episodes(seed_root: int, n: int,
             for i, t in enumerate(per_episode)]
 
 
+#: Protocols built from the known files' data, by protocol id: ``(data, scenario,
+#: protocol)``, reused while the id still maps to that very data dict (a file's new
+#: version, or a registration, parses to another) and the scenario is equal (Protocol is
+#: frozen, so one object serves every caller). A board's pages look protocols up
+#: thousands of times.
+_BUILT: dict[str, tuple[dict, Scenario, Protocol]] = {}
+
+
+def _protocol_of(data: dict, scenario: Scenario | None = None) -> Protocol:
+    """:func:`protocol_from_dict` of a known file's ``data``, built once per file version."""
+    scenario = scenario or get_scenario(data["scenario"])
+    cached = _BUILT.get(data["id"])
+    if cached is not None and cached[0] is data and cached[1] == scenario:
+        return cached[2]
+    protocol = protocol_from_dict(data, scenario)
+    _BUILT[data["id"]] = (data, scenario, protocol)
+    return protocol
+
+
 def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol:
     """Inverse of :meth:`Protocol.to_dict`."""
     if data.get("format") != PROTOCOL_FORMAT:
@@ -361,8 +380,11 @@ def known_protocols() -> list[str]:
 
 def scenario_protocols(scenario: str | Scenario) -> list[str]:
     """Ids of the protocols of ``scenario``: its own first, then its variants, sorted."""
-    sc = get_scenario(scenario)
-    mine = sorted(pid for pid, d in _known().items() if d["scenario"] == sc.id)
+    return _protocols_of(get_scenario(scenario), _known())
+
+
+def _protocols_of(sc: Scenario, known: dict[str, dict]) -> list[str]:
+    mine = sorted(pid for pid, d in known.items() if d["scenario"] == sc.id)
     return sorted(mine, key=lambda pid: pid != sc.protocol_id)
 
 
@@ -377,7 +399,7 @@ def get_protocol(scenario: str | Scenario, protocol_id: str | None = None) -> Pr
         if data is None or data["scenario"] != sc.id:
             raise ValueError(f"protocol={protocol_id!r} is not a protocol of {sc.id!r}; "
                              f"allowed: {scenario_protocols(sc)}")
-        return protocol_from_dict(data, sc)
+        return _protocol_of(data, sc)
     data = _protocol_data(sc, _known())
     if data is None:
         why = ("names no protocol (protocol_id=None)" if sc.protocol_id is None else
@@ -385,7 +407,7 @@ def get_protocol(scenario: str | Scenario, protocol_id: str | None = None) -> Pr
                "(see register_protocol_file)")
         raise ValueError(f"scenario {sc.id!r} {why}; scenarios with a protocol: "
                          f"{protocol_ids()}")
-    return protocol_from_dict(data)
+    return _protocol_of(data)
 
 
 def board_hold_steps(scenario: str | Scenario) -> list[int]:
@@ -408,13 +430,12 @@ def board_of(result: dict) -> str:
 def board_protocols() -> dict[str, Protocol]:
     """Every known protocol of a registered scenario, by its board
     (:attr:`Protocol.board`)."""
+    known = _known()  # (read once: a board's pages call this for every result)
     out = {}
     for sid in scenario_ids():
-        for pid in scenario_protocols(sid):
-            try:
-                p = get_protocol(sid, pid)
-            except ValueError:  # a scenario naming a protocol of another scenario
-                continue
+        sc = get_scenario(sid)
+        for pid in _protocols_of(sc, known):  # (each a protocol of this very scenario)
+            p = _protocol_of(known[pid], sc)
             out[p.board] = p
     return out
 
