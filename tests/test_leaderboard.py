@@ -323,13 +323,21 @@ def _by_rescored_hold(paths: list[Path]) -> dict[int, list[Path]]:
     out: dict[int, list[Path]] = {}
     committed = _committed_results()
     for path in paths:
-        holds = read(path)["hold_steps"]
+        holds = _committed_meta(path)[0]
         mates = [p for p in committed if p.parent == path.parent]
         out.setdefault(holds[mates.index(path) % len(holds)], []).append(path)
     return out
 
 
-def _bit_identical_witnesses() -> set[Path]:
+@functools.cache
+def _committed_meta(path: Path) -> tuple[tuple[int, ...], str]:
+    """A committed result's hold lengths and its protocol's backend (each file read once)."""
+    result = read(path)
+    return tuple(result["hold_steps"]), result["protocol"]["backend"]
+
+
+@functools.cache
+def _bit_identical_witnesses() -> frozenset[Path]:
     """The results re-scored on their protocol's own backend, to the bit: for each board
     and hold length, the first result that re-scores that hold length. The others re-score
     on the compiled execution (``backend="numba"``), which gives the same trajectories and
@@ -342,7 +350,7 @@ def _bit_identical_witnesses() -> set[Path]:
             if (path.parent, hold) not in seen:
                 seen.add((path.parent, hold))
                 out.add(path)
-    return out
+    return frozenset(out)
 
 
 #: The tolerance (relative, absolute below 1) of a re-score on the compiled execution of
@@ -393,7 +401,7 @@ def committed_reports():
 def test_every_board_and_hold_length_has_a_bit_identical_witness():
     witnesses = _bit_identical_witnesses()
     for path in _committed_results():
-        for hold in read(path)["hold_steps"]:
+        for hold in _committed_meta(path)[0]:
             assert any(w.parent == path.parent and hold in _by_rescored_hold([w]) for w in
                        witnesses), (path, hold)
 
@@ -409,7 +417,7 @@ def test_committed_results_verify_with_rescore(path, committed_reports):
     assert "the first 1 episode(s) of each" in str(report) and "only" in str(report)
     if path in _bit_identical_witnesses():  # on the protocol's backend, to the bit
         assert "bit-identical" in str(report) and "on backend=" not in str(report), str(report)
-    elif read(path)["protocol"]["backend"] == "numba":  # the compiled one is the protocol's
+    elif _committed_meta(path)[1] == "numba":  # the compiled one is the protocol's
         assert "bit-identical" in str(report) and "on backend=" not in str(report), str(report)
     else:
         assert "on backend=numba, not the protocol's numpy" in str(report), str(report)
