@@ -206,6 +206,7 @@ def test_measured_figures_are_dated():
     for name in ("performance.json", "test_suite.json"):
         data = json.loads((DOCS / "data" / name).read_text())
         dates = [data["measured"]] if "measured" in data else [r["measured"] for r in data["runs"]]
+        dates += [r["measured"] for r in data.get("first_command", {}).get("runs", [])]
         assert dates and all(re.fullmatch(r"\d{4}-\d{2}-\d{2}", d) for d in dates), name
         assert data["machine"]
 

@@ -177,6 +177,13 @@ def suite_times(path: Path = DATA / "test_suite.json") -> str:
         out.append(f"| {r['measured']} | {r['release']} | `{md_cell(r['run'])}` | "
                    f"{md_cell(r['where'])} | {r['seconds']} s | {r['passed']} | {r['skipped']} | "
                    f"{md_cell(r.get('note', ''))} |")
+    first = data.get("first_command")
+    if first:
+        out += ["", first["about"], "", f"*Target: {first['target']}.*", "",
+                "| measured | commit | where | time | note |", "|---|---|---|---:|---|"]
+        for r in first["runs"]:
+            out.append(f"| {r['measured']} | {r['commit']} | {md_cell(r['where'])} | "
+                       f"{r['seconds']} s | {md_cell(r.get('note', ''))} |")
     return "\n".join(out + [""])
 
 
