@@ -70,14 +70,15 @@ def _constant_base(tmp_path: Path) -> Path:
     return folder
 
 
-@pytest.mark.slow  # three trainings in fresh interpreters
+@pytest.mark.slow  # two trainings in fresh interpreters
 def test_a_pcp_run_is_the_same_in_another_process_and_on_any_world_thread_count(tmp_path):
-    """TRPO (whose update draws from torch's generator) on the compiled world: run twice
-    with two world threads, then with one."""
+    """TRPO (whose update draws from torch's generator) on the compiled world: run in one
+    process with two world threads, then in another with one (both must hold: the
+    processes and the thread counts differ at once)."""
     pytest.importorskip("numba")
     cfg = _config("pcp")
     runs = [_train_elsewhere(cfg, tmp_path / f"run{i}", CARP_BENCH_THREADS=str(threads))
-            for i, threads in enumerate((2, 2, 1))]
+            for i, threads in enumerate((2, 1))]
     import torch
 
     summary = json.loads((runs[0] / "summary.json").read_text())
@@ -85,7 +86,6 @@ def test_a_pcp_run_is_the_same_in_another_process_and_on_any_world_thread_count(
     assert summary["platform"]["torch"] == torch.__version__  # what the weights depend on
     assert summary["platform"]["torch_cpu_capability"] == torch.backends.cpu.get_cpu_capability()
     assert weight_differences(runs[0], runs[1]) == {}
-    assert weight_differences(runs[0], runs[2]) == {}
 
 
 @pytest.mark.slow  # two trainings in fresh interpreters
