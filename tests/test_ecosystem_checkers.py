@@ -65,10 +65,11 @@ def _latest_versions() -> set[str]:
 # versions' SUMO episodes are held to the numpy world's in tests/test_sumo.py). The SUMO
 # cases are marked slow: integration tests with a real SUMO, still run by the whole suite
 # and CI.
+LATEST = _latest_versions()
 CASES = [pytest.param(s, b, id=f"{s}-{b}",
                       marks=[pytest.mark.slow] if b in SUMO_BACKENDS else [])
          for s in scenario_ids() for b in BACKENDS if b in scenario_backends(s)
-         and (b not in SUMO_BACKENDS or s in _latest_versions())]
+         and (b not in SUMO_BACKENDS or s in LATEST)]
 
 
 #: the hold length the checkers run with: episodes of three holds, as with δ = 50 and a

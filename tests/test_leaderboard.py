@@ -383,13 +383,13 @@ def committed_reports():
                 mp.chdir(REPO)
                 done, order = [], []
                 for hold, mine in _by_rescored_hold(paths).items():
-                    for own in (True, False):
-                        part = [p for p in mine if (p in witnesses) == own]
+                    own = [p for p in mine if p in witnesses]  # the protocol's backend
+                    compiled = [p for p in mine if p not in witnesses]
+                    for part, on in ((own, {}), (compiled, {"backend": "numba",
+                                                            "tol": COMPILED_TOL})):
                         done += verify_many(part, rescore=True, executor="local",
                                             workers=workers, sample=1, episodes_per_batch=1,
-                                            hold_steps=[hold], on_report=shown.append,
-                                            **({} if own else {"backend": "numba",
-                                                               "tol": COMPILED_TOL}))
+                                            hold_steps=[hold], on_report=shown.append, **on)
                         order += part
             assert shown == done  # each shown once, in order
             reports.update(zip(order, done))

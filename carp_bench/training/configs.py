@@ -160,11 +160,12 @@ class ResidualConfig(RLConfig):
     ``pcp-osl`` of this hold length (``baselines.RESIDUAL_BASE``)."""
     train_num_advised: int | None = None
     """Advised vehicles per training ring; ``None`` = the scenario's ``num_advised`` (its
-    board's). ADDED for the penetration tasks: every advisor of a ring shares the ring's
-    system reward, so with fewer of them each one's own effect on it is larger and less
-    hidden by the others' exploration (on ``carp/RingTwoLane-v1``, TA-RP trained at 6 of
-    its 18 learnt the drivers' offsets where at 18 it stayed below ``best-constant``).
-    Validation always runs the scenario's own penetration."""
+    board's). For the penetration tasks: every advisor of a ring shares the ring's system
+    reward, so with fewer of them each one's own effect on it is larger and less hidden by
+    the others' exploration (on ``carp/RingTwoLane-v1``, on the development protocol's
+    validation episodes, TA-RP trained at 6 of its 18 learnt the drivers' offsets where at
+    18 it stayed below ``best-constant``). Validation always runs the scenario's own
+    penetration."""
     dti_paths: dict[str, str] = field(default_factory=dict)
     """PeRP: folders of the DTI encoders by trait (``reaction``, ``offset``); missing ones
     = the shipped DTI models of this hold length."""
