@@ -75,3 +75,7 @@ def test_a_residual_trains_at_its_own_penetration_and_refuses_a_bad_one(tmp_path
         env.close()
     with pytest.raises(ValueError, match=r"train_num_advised=0 is invalid; allowed: None or an int >= 1"):
         ResidualConfig(variant="ta-rp", scenario=SCENARIO, train_num_advised=0)
+    with pytest.raises(ValueError, match=r"train_num_advised=True is invalid"):
+        ResidualConfig(variant="ta-rp", scenario=SCENARIO, train_num_advised=True)
+    cfg = ResidualConfig(variant="ta-rp", scenario=SCENARIO, train_num_advised=np.int64(3))
+    assert cfg.train_num_advised == 3 and type(cfg.train_num_advised) is int  # JSON-able

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from carp_bench.scenarios import DEFAULT_SCENARIO
+from carp_bench.validation import positive_int
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["PCP_OSL_SPREAD_MPS", "RESIDUAL_RECIPES", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
@@ -220,10 +221,13 @@ class ResidualConfig(RLConfig):
         if self.action_head not in ("logits", "offset"):
             raise ValueError(f"action_head={self.action_head!r} is invalid; allowed: "
                              "['logits', 'offset']")
-        if self.train_num_advised is not None and not (
-                isinstance(self.train_num_advised, int) and self.train_num_advised >= 1):
-            raise ValueError(f"train_num_advised={self.train_num_advised!r} is invalid; "
-                             "allowed: None or an int >= 1")
+        if self.train_num_advised is not None:  # (positive_int: no bool, numpy ints as int)
+            try:
+                self.train_num_advised = positive_int(self.train_num_advised,
+                                                      "train_num_advised")
+            except ValueError:
+                raise ValueError(f"train_num_advised={self.train_num_advised!r} is invalid; "
+                                 "allowed: None or an int >= 1") from None
         if self.reward not in ("rp", "system"):
             raise ValueError(f"reward={self.reward!r} is invalid; allowed: ['rp', 'system']")
 
