@@ -102,7 +102,7 @@ def constant_pcp(speed_mps: float, scenario: Scenario) -> MLP:
     speed = float(speed_mps)
     if not 0.0 <= speed <= sc.max_advice_mps:
         raise ValueError(f"speed_mps={speed_mps!r} is invalid; allowed: a speed in "
-                         f"[0, {sc.max_advice_mps}] m/s (the scenario's max_advice_mps)")
+                         f"[0, {sc.max_advice_mps}] m/s ({sc.id}'s max_advice_mps)")
     return MLP(weights=(np.zeros((1, 3)),), biases=(np.zeros(1),), activation="tanh",
                output="argmax", advice_levels_mps=np.array([speed]))
 

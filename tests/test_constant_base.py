@@ -40,6 +40,23 @@ def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
               "--run-dir", str(tmp_path), "--scenario", SCENARIO])
 
 
+def test_train_refuses_a_base_speed_outside_any_roads_advice_range(tmp_path):
+    """With several roads, ``base_speed`` is one base for all of them: a speed that one
+    road's ``max_advice_mps`` does not allow is refused, naming that road, before a run
+    starts (not trained there with its advice clipped)."""
+    import dataclasses
+
+    from carp_bench.experiments.train import train
+
+    slow = dataclasses.replace(get_scenario("carp/Ring-v1"), id="test/SlowRing-v1",
+                               max_advice_mps=8.0, best_constant_mps=None, osl_speed_mps=None)
+    with pytest.raises(ValueError, match=r"speed_mps=10\.0 is invalid; allowed: a speed in "
+                                         r"\[0, 8\.0\] m/s \(test/SlowRing-v1's max_advice_mps\)"):
+        train("ta-rp", [50], [0], scenario=["carp/Ring-v1", slow], base_speed=10.0,
+              run_dir=tmp_path, updates=1, num_envs=2, progress=False)
+    assert not any(tmp_path.iterdir())  # nothing written, nothing trained
+
+
 def test_a_shared_advisors_folder_loads_as_the_shared_advisor():
     """``load_trained`` (a ``trained`` submission's loader) of a folder the shared trainer
     wrote gives the shared advisor, which sees its own advice in force, not a plain PCP."""

@@ -165,7 +165,9 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     ``start_from``). ``base`` is the base PCP's folder of a residual or of the DTI data
     (default the shipped ``pcp-osl``); ``base_speed`` [m/s], instead of ``base``, makes a
     residual's base constant advice of that speed (a one-level PCP written to
-    ``run_dir/bases/``, :func:`~carp_bench.baselines.write_constant_base`);
+    ``run_dir/bases/``, :func:`~carp_bench.baselines.write_constant_base`; one base for
+    every road, so the speed must lie in every road's advice range, else ``ValueError``
+    before anything trains);
     ``train_num_advised`` the advised vehicles of a residual's training rings (default
     the scenario's) and ``log_std_init`` its initial exploration (default the variant's
     recipe); ``start_from`` the ``checkpoint.zip`` a residual starts from. ``resume``: a run that finished with the same config is not trained
@@ -194,8 +196,10 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     if base_speed is not None:  # the residual's base: constant advice (a one-level PCP)
         if base is not None or what not in ("rp", "ta-rp", "perp"):
             raise ValueError("base_speed is for rp, ta-rp and perp, without base")
-        from carp_bench.baselines import write_constant_base
+        from carp_bench.baselines import constant_pcp, write_constant_base
 
+        for given in roads.values():  # one base serves every road: in each one's range
+            constant_pcp(base_speed, given)
         base = str(write_constant_base(base_speed, next(iter(roads.values())),
                                        Path(run_dir) / "bases"))
     jobs = train_jobs(what, hold_steps, seeds, scenario=scenario, updates=updates,
