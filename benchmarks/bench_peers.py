@@ -257,13 +257,31 @@ def highway(seconds: float) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------- training
-def _rp_env(num_envs: int, backend: str, scenario: str = RING.id):
-    """RP's training VecEnv as ``train_rl`` builds it (its recipe's action head)."""
+def _rp_env(num_envs: int, backend: str, scenario: str = RING.id, recipe: dict | None = None):
+    """RP's training VecEnv as ``train_rl`` builds it (its recipe's action head), with
+    ``recipe``'s fields (a shipped config's) over the defaults."""
     from carp_bench.training.configs import ResidualConfig
     from carp_bench.training.rl import make_env
-    cfg = ResidualConfig(scenario=scenario, hold_steps=HOLD, num_envs=num_envs,
-                         backend=backend)
+    cfg = ResidualConfig(**{"scenario": scenario, "hold_steps": HOLD, "num_envs": num_envs,
+                            **(recipe or {}), "backend": backend})
     return cfg, make_env(cfg)
+
+
+#: The penetration task whose training share is shown beside Highway-v0's, and the
+#: shipped advisor whose recipe it trains with (8 rings of 9 advised vehicles).
+TASK, TASK_ADVISOR = "carp/Highway-v1", "rp-own"
+#: The fields of that advisor's config that make its training VecEnv and learner.
+RECIPE_FIELDS = ("num_envs", "train_num_advised", "reward", "log_std_init", "algo",
+                 "learning_rate", "gae_lambda", "batch_size", "n_actions", "eps_mps",
+                 "action_head", "use_sde", "reward_scale", "variant")
+
+
+def shipped_recipe(scenario: str = TASK, advisor: str = TASK_ADVISOR) -> dict:
+    """The training recipe of a shipped road-trained advisor, read from its config."""
+    import json
+    root = Path(__file__).resolve().parents[1] / "leaderboards" / "submissions"
+    config = json.loads((root / scenario / advisor / f"d{HOLD}" / "config.json").read_text())
+    return {k: config[k] for k in RECIPE_FIELDS if config.get(k) is not None}
 
 
 def vec_decisions(head: str, seconds: float, backend: str) -> float:
@@ -285,25 +303,27 @@ def vec_decisions(head: str, seconds: float, backend: str) -> float:
     return 64 * calls / elapsed
 
 
-def _rp_model(backend: str, scenario: str = RING.id):
-    """RP's training env (64 rings) and its recipe's model, as ``train_rl`` builds them,
-    after one update (untimed: the numba kernels compiled, the first episodes started,
-    as in the steady state of a long run); and the decisions of one PPO update (one
-    episode of every ring). Continue with ``model.learn(..., reset_num_timesteps=False)``."""
+def _rp_model(backend: str, scenario: str = RING.id, recipe: dict | None = None):
+    """RP's training env (64 rings, or ``recipe``'s) and its recipe's model, as
+    ``train_rl`` builds them, after one update (untimed: the numba kernels compiled, the
+    first episodes started, as in the steady state of a long run); and the decisions of
+    one PPO update (one episode of every advised vehicle of every ring). Continue with
+    ``model.learn(..., reset_num_timesteps=False)``."""
     from carp_bench.training.rl import _model, _ScaledReward
-    cfg, env = _rp_env(64, backend, scenario)
-    n_steps = get_scenario(scenario).holds(HOLD)
+    cfg, env = _rp_env(64, backend, scenario, recipe)
+    per_update = get_scenario(scenario).holds(HOLD) * env.num_envs
     wrapped = _ScaledReward(env, cfg.reward_scale)
     model = _model(cfg, wrapped, None)
-    model.learn(total_timesteps=n_steps * 64)
-    return cfg, env, model, n_steps * 64
+    model.learn(total_timesteps=per_update)
+    return cfg, env, model, per_update
 
 
-def training_timers(updates: int, backend: str, scenario: str = RING.id) -> dict:
+def training_timers(updates: int, backend: str, scenario: str = RING.id,
+                    recipe: dict | None = None) -> dict:
     """The env's share of an RP training run's wall time without a profiler:
     ``time.perf_counter`` around the VecEnv's ``reset`` and ``step_wait`` (and, inside
     them, the world's holds, the resets and the observations) while ``model.learn`` runs."""
-    cfg, env, model, per_update = _rp_model(backend, scenario)
+    cfg, env, model, per_update = _rp_model(backend, scenario, recipe)
     spent: dict[str, float] = {}
 
     def timed(obj, name: str, part: str) -> None:
@@ -339,10 +359,11 @@ def training_timers(updates: int, backend: str, scenario: str = RING.id) -> dict
     return {"wall_s": wall, "parts": parts, "decisions": updates * per_update}
 
 
-def training_profile(updates: int, backend: str, scenario: str = RING.id) -> dict:
-    """cProfile an RP training run (its recipe's learner, 64 rings); the env's share of
-    its wall time."""
-    cfg, env, model, per_update = _rp_model(backend, scenario)
+def training_profile(updates: int, backend: str, scenario: str = RING.id,
+                     recipe: dict | None = None) -> dict:
+    """cProfile an RP training run (its recipe's learner, 64 rings, or ``recipe``'s); the
+    env's share of its wall time."""
+    cfg, env, model, per_update = _rp_model(backend, scenario, recipe)
     prof = cProfile.Profile()
     start = time.perf_counter()
     prof.enable()
@@ -369,21 +390,24 @@ def training_profile(updates: int, backend: str, scenario: str = RING.id) -> dic
 
 
 def training_shares(updates: int, scenario: str = RING.id,
-                    backends=("numpy", DEFAULT_BACKEND)) -> dict:
-    """Print the env's share of an RP training run on ``scenario``, with cProfile and
-    with timers only; returns the shares by (backend, how)."""
+                    backends=("numpy", DEFAULT_BACKEND), recipe: dict | None = None,
+                    recipe_name: str = "") -> dict:
+    """Print the env's share of an RP training run on ``scenario`` (RP's recipe, 64
+    rings; or ``recipe``, named ``recipe_name``), with cProfile and with timers only;
+    returns the shares by (backend, how)."""
     shares = {}
+    what = f"{scenario}{f' ({recipe_name})' if recipe_name else ''}"
     for backend in backends:
         for how, measure in (("cProfile on", training_profile), ("timers, no profiler",
                                                                  training_timers)):
-            prof = measure(updates, backend, scenario)
+            prof = measure(updates, backend, scenario, recipe)
             wall = prof["wall_s"]
             env_all = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
             shares[backend, how] = env_all / wall
-            REPORT.line([f"RP training on {scenario}, {_label(backend)} ({how})",
+            REPORT.line([f"RP training on {what}, {_label(backend)} ({how})",
                          f"{prof['decisions']:,} decisions in {wall:.1f} s",
                          f"env share {env_all / wall:.0%}"])
-            REPORT.training.append((f"{scenario}, {_label(backend)}, {how}", prof))
+            REPORT.training.append((f"{what}, {_label(backend)}, {how}", prof))
             for name, value in prof["parts"].items():
                 print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
     return shares
@@ -450,7 +474,8 @@ class Report:
             "about": "Figures of python benchmarks/bench_peers.py (one run; B = rings; "
                      "ring-steps/s = rings x 0.1 s steps per second), the issue targets of "
                      "the default backend checked against them, and the training "
-                     "breakdowns (RP with its recipe, 64 rings). Written by the script "
+                     "breakdowns (RP with its recipe, 64 rings; on carp/Highway-v1 also with "
+                     "the shipped rp-own's recipe). Written by the script "
                      "(--json), not typed.",
             "measured": time.strftime("%Y-%m-%d"),
             "commit": commit,
@@ -490,6 +515,12 @@ def highway_figures(repeats: int, train_updates: int) -> dict:
         REPORT.line([f"episode, backend={_label(b)}", f"{t:.3f} s",
                      f"{times['numpy'] / t:.2f}x numpy's, {times['sumo'] / t:.2f}x libsumo's"])
     shares = training_shares(train_updates, HIGHWAY, backends=(DEFAULT_BACKEND,))
+    # beside it, not a target: a penetration task's training, with its shipped advisor's
+    # recipe (fewer rings of more advised vehicles: the world's steps serve more decisions)
+    recipe = shipped_recipe()
+    rings, k = recipe["num_envs"], recipe.get("train_num_advised")
+    training_shares(train_updates, TASK, backends=(DEFAULT_BACKEND,), recipe=recipe,
+                    recipe_name=f"{TASK_ADVISOR}'s recipe: {rings} rings of {k} advised")
     return {"highway_numpy": times["numpy"] / times[DEFAULT_BACKEND],
             "highway_sumo": times["sumo"] / times[DEFAULT_BACKEND],
             "highway_share": max(shares.values())}

@@ -86,10 +86,10 @@ def test_numba_backend_through_gymnasium():
 
 
 # --------------------------------------------------------------------------- threads
-def _threaded_episode(threads, B, k, hold, reward):
+def _threaded_episode(threads, B, k, hold, reward, scenario="carp/Ring-v0"):
     """One episode with the hold's rings split over ``threads`` (every hold, however
-    short: the test lowers MIN_THREADED_STEPS), as _episode runs it, plus the warm-up."""
-    core = RingCore("carp/Ring-v0", batch_size=B, num_advised=k, hold_steps=hold,
+    short: the test lowers MIN_THREADED_WORK), as _episode runs it, plus the warm-up."""
+    core = RingCore(scenario, batch_size=B, num_advised=k, hold_steps=hold,
                     reward=reward, backend="numba", threads=threads)
     core.reset(np.arange(B), np.arange(B) + 10)
     warm = (core.world.positions_m.copy(), core.world.speeds_mps.copy())
@@ -108,23 +108,29 @@ def _threaded_episode(threads, B, k, hold, reward):
     return core, warm, holds
 
 
-@pytest.mark.parametrize("B,k,hold,reward", [(5, 1, 50, "rp"), (3, 2, 70, "pc")])
-def test_threaded_hold_equals_one_thread_to_the_bit(monkeypatch, B, k, hold, reward):
+@pytest.mark.parametrize("B,k,hold,reward,scenario", [
+    (5, 1, 50, "rp", "carp/Ring-v0"), (3, 2, 70, "pc", "carp/Ring-v0"),
+    (3, 9, 50, "system", "carp/Highway-v1"),  # lanes, MOBIL: each thread its own scratch
+    (3, 2, 50, "rp", "carp/Merge-v1")])  # the merge lane and its ramp
+def test_threaded_hold_equals_one_thread_to_the_bit(monkeypatch, B, k, hold, reward, scenario):
     from carp_bench.envs import kernel
-    monkeypatch.setattr(kernel, "MIN_THREADED_STEPS", 1)
+    monkeypatch.setattr(kernel, "MIN_THREADED_WORK", 1)
     used = []
     pool = kernel._pool
     monkeypatch.setattr(kernel, "_pool", lambda n: used.append(n) or pool(n))
-    one, warm1, holds1 = _threaded_episode(1, B, k, hold, reward)
+    one, warm1, holds1 = _threaded_episode(1, B, k, hold, reward, scenario)
     assert not used
     for threads in (2, 3):
-        many, warm, holds = _threaded_episode(threads, B, k, hold, reward)
+        many, warm, holds = _threaded_episode(threads, B, k, hold, reward, scenario)
         assert used and max(used) == threads - 1
         used.clear()
         for a, b in zip(warm1, warm):
             assert np.array_equal(a, b)
         assert np.array_equal(one.world.positions_m, many.world.positions_m)
         assert np.array_equal(one.world.speeds_mps, many.world.speeds_mps)
+        assert np.array_equal(one.world.lanes, many.world.lanes)
+        assert np.array_equal(one.world.kernel_arrays()["lane_changes"],
+                              many.world.kernel_arrays()["lane_changes"])
         assert np.array_equal(one.ego_speed_log, many.ego_speed_log)
         assert (one.t == many.t).all() and (one.done == many.done).all()
         assert len(holds1) == len(holds)
@@ -138,18 +144,32 @@ def test_threaded_hold_equals_one_thread_to_the_bit(monkeypatch, B, k, hold, rew
 
 def test_ring_ranges_cover_the_batch_with_equal_work(monkeypatch):
     from carp_bench.envs import kernel
-    monkeypatch.setattr(kernel, "MIN_THREADED_STEPS", 10)
+    monkeypatch.setattr(kernel, "MIN_THREADED_WORK", 10)
     assert kernel.ring_ranges(np.full(8, 50), 1) == [(0, 8)]
     assert kernel.ring_ranges(np.full(8, 50), 2) == [(0, 4), (4, 8)]
     assert kernel.ring_ranges(np.full(7, 50), 2) in ([(0, 3), (3, 7)], [(0, 4), (4, 7)])
     assert kernel.ring_ranges(np.array([50, 0, 50, 50, 50]), 2) == [(0, 3), (3, 5)]
     assert kernel.ring_ranges(np.array([0, 0, 0, 50]), 2) == [(0, 4)]  # one ring has work
     assert kernel.ring_ranges(np.full(4, 4), 2) == [(0, 4)]  # too little work to split
+    assert kernel.ring_ranges(np.full(4, 4), 2, vehicles=5) == [(0, 2), (2, 4)]  # the work
     for steps in (np.arange(13) % 4 * 10, np.full(3, 900), np.array([900, 1, 1, 1])):
         ranges = kernel.ring_ranges(steps, 3)
         assert ranges[0][0] == 0 and ranges[-1][1] == len(steps)
         assert all(a < b for a, b in ranges)
         assert all(r[1] == s[0] for r, s in zip(ranges, ranges[1:]))
+
+
+def test_the_work_that_splits_a_hold_is_counted_in_vehicle_steps():
+    """A hold of 8 rings of 50 steps stays on one thread on carp/Ring-v0 (40 vehicles) and
+    splits on carp/Highway-v1 (180: a penetration task's training batch)."""
+    from carp_bench.envs import kernel
+    from carp_bench.scenarios import get_scenario
+
+    steps = np.full(8, 50)
+    ring, highway = (get_scenario(s).num_vehicles for s in ("carp/Ring-v0", "carp/Highway-v1"))
+    assert kernel.ring_ranges(steps, 2, ring) == [(0, 8)]
+    assert kernel.ring_ranges(steps, 2, highway) == [(0, 4), (4, 8)]
+    assert kernel.ring_ranges(steps[:1], 2, highway) == [(0, 1)]  # one ring: one thread
 
 
 def test_thread_count_from_the_argument_or_the_environment(monkeypatch):

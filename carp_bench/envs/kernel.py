@@ -957,7 +957,7 @@ def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarr
     With ``commands`` ``(B, k)`` [m/s] the advised vehicles follow them instead of the
     simulated drivers (one step, for :meth:`RingCore.step`).
 
-    With ``threads`` > 1 and enough work (:data:`MIN_THREADED_STEPS`), the rings are
+    With ``threads`` > 1 and enough work (:data:`MIN_THREADED_WORK`), the rings are
     split into contiguous ranges of about equal steps, each run (kernel and its rings'
     noise draws) in its own thread (:func:`ring_ranges`); every ring's numbers are the
     same as in one thread, since a ring touches only its own arrays and generators."""
@@ -988,7 +988,7 @@ def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarr
                 ctl.drv_fresh[i] = True
             ctl.drv_need[b0 * k:b1 * k] = False
 
-    ranges = ring_ranges(hold.steps_left, threads)
+    ranges = ring_ranges(hold.steps_left, threads, st.num_vehicles)
     if len(ranges) == 1:
         run(0, B)
     else:
@@ -1007,11 +1007,14 @@ def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarr
 
 
 # --------------------------------------------------------------------------- threads
-#: Ring-steps a thread must get before a hold is split over threads: below it, handing
-#: a range to another thread costs more than it saves (benchmarks/bench_threads.py on
-#: 2 cores, quiet: 50-step holds on two threads 1.01x one at 300 ring-steps a thread,
-#: 1.17x at 400, 1.35x at 500, 1.67x at 1,600; 0.47x at 50).
-MIN_THREADED_STEPS = 400
+#: Work (vehicle-steps: ring-steps times the road's vehicles) a thread must get before a
+#: hold is split over threads: below it, handing a range to another thread costs more
+#: than it saves (benchmarks/bench_threads.py on 2 cores, quiet, carp/Ring-v0's 40
+#: vehicles: 50-step holds on two threads 1.01x one at 300 ring-steps a thread, 1.17x at
+#: 400, 1.35x at 500, 1.67x at 1,600; 0.47x at 50). Counted in vehicle-steps, not
+#: ring-steps, so that the 8 rings of 180 vehicles of a penetration task's training split
+#: too (their 50-step holds on two threads: see docs/performance.md).
+MIN_THREADED_WORK = 400 * 40
 #: The environment variable that sets the default thread count of the compiled hold.
 THREADS_ENV = "CARP_BENCH_THREADS"
 
@@ -1025,15 +1028,16 @@ def default_threads() -> int:
     return positive_int(int(value) if value.isdigit() else value, THREADS_ENV)
 
 
-def ring_ranges(steps: np.ndarray, threads: int) -> list[tuple[int, int]]:
+def ring_ranges(steps: np.ndarray, threads: int, vehicles: int = 1) -> list[tuple[int, int]]:
     """Contiguous ring ranges ``[(b0, b1), ...]`` covering ``0..B``, one per thread, of
     about equal total ``steps``; one range (no threads) when ``threads`` is 1 or there
-    is less than :data:`MIN_THREADED_STEPS` of work per thread."""
+    is less than :data:`MIN_THREADED_WORK` of work (``steps`` times the rings'
+    ``vehicles``) per thread."""
     B = len(steps)
     if threads <= 1 or B <= 1:  # (the usual one ring: no sums to take)
         return [(0, B)]
     total = int(steps.sum())
-    n = min(threads, int(np.count_nonzero(steps)), total // MIN_THREADED_STEPS)
+    n = min(threads, int(np.count_nonzero(steps)), total * vehicles // MIN_THREADED_WORK)
     if n <= 1:
         return [(0, B)]
     cum = np.cumsum(steps)
