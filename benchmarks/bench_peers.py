@@ -271,7 +271,8 @@ def _rp_env(num_envs: int, backend: str, scenario: str = RING.id, recipe: dict |
 #: shipped advisor whose recipe it trains with (8 rings of 9 advised vehicles).
 TASK, TASK_ADVISOR = "carp/Highway-v1", "rp-own"
 #: The fields of that advisor's config that make its training VecEnv and learner (its
-#: base, a constant-advice PCP, is left out: the default base is the same one-MLP cost).
+#: base, a constant-advice PCP, is left out: the default base, a trained PCP, costs at
+#: least as much a decision).
 RECIPE_FIELDS = ("num_envs", "train_num_advised", "reward", "log_std_init", "algo",
                  "learning_rate", "gae_lambda", "batch_size", "n_actions", "eps_mps",
                  "action_head", "use_sde", "reward_scale", "variant")
