@@ -257,33 +257,36 @@ def highway(seconds: float) -> tuple[float, float]:
 
 
 # --------------------------------------------------------------------------- training
-def _rp_env(num_envs: int, backend: str, scenario: str = RING.id, recipe: dict | None = None):
-    """RP's training VecEnv as ``train_rl`` builds it (its recipe's action head), with
-    ``recipe``'s fields (a shipped config's) over the defaults."""
+def _rp_env(num_envs: int, backend: str, scenario: str = RING.id, recipe=None):
+    """RP's training VecEnv as ``train_rl`` builds it, on ``backend``: RP's recipe with
+    ``num_envs`` rings on ``scenario``, or the ResidualConfig ``recipe`` (a shipped
+    advisor's, :func:`shipped_recipe`)."""
+    from dataclasses import replace
+
     from carp_bench.training.configs import ResidualConfig
     from carp_bench.training.rl import make_env
-    cfg = ResidualConfig(**{"scenario": scenario, "hold_steps": HOLD, "num_envs": num_envs,
-                            **(recipe or {}), "backend": backend})
+    if recipe is None:
+        recipe = ResidualConfig(scenario=scenario, hold_steps=HOLD, num_envs=num_envs)
+    cfg = replace(recipe, backend=backend)
     return cfg, make_env(cfg)
 
 
 #: The penetration task whose training share is shown beside Highway-v0's, and the
 #: shipped advisor whose recipe it trains with (8 rings of 9 advised vehicles).
 TASK, TASK_ADVISOR = "carp/Highway-v1", "rp-own"
-#: The fields of that advisor's config that make its training VecEnv and learner (its
-#: base, a constant-advice PCP, is left out: the default base, a trained PCP, costs at
-#: least as much a decision).
-RECIPE_FIELDS = ("num_envs", "train_num_advised", "reward", "log_std_init", "algo",
-                 "learning_rate", "gae_lambda", "batch_size", "n_actions", "eps_mps",
-                 "action_head", "use_sde", "reward_scale", "variant")
 
 
-def shipped_recipe(scenario: str = TASK, advisor: str = TASK_ADVISOR) -> dict:
-    """The training recipe of a shipped road-trained advisor, read from its config."""
+def shipped_recipe(scenario: str = TASK, advisor: str = TASK_ADVISOR):
+    """The ResidualConfig a shipped road-trained advisor was trained with (its committed
+    ``config.json``), but for its base: a constant-advice PCP there, the default base here
+    (a trained PCP, which costs at least as much a decision)."""
     import json
+    from dataclasses import replace
+
+    from carp_bench.training.configs import ResidualConfig, config_from_dict
     root = Path(__file__).resolve().parents[1] / "leaderboards" / "submissions"
     config = json.loads((root / scenario / advisor / f"d{HOLD}" / "config.json").read_text())
-    return {k: config[k] for k in RECIPE_FIELDS if config.get(k) is not None}
+    return replace(config_from_dict(ResidualConfig, config), base_path=None)
 
 
 def vec_decisions(head: str, seconds: float, backend: str) -> float:
@@ -305,7 +308,7 @@ def vec_decisions(head: str, seconds: float, backend: str) -> float:
     return 64 * calls / elapsed
 
 
-def _rp_model(backend: str, scenario: str = RING.id, recipe: dict | None = None):
+def _rp_model(backend: str, scenario: str = RING.id, recipe=None):
     """RP's training env (64 rings, or ``recipe``'s) and its recipe's model, as
     ``train_rl`` builds them, after one update (untimed: the numba kernels compiled, the
     first episodes started, as in the steady state of a long run); and the decisions of
@@ -313,7 +316,7 @@ def _rp_model(backend: str, scenario: str = RING.id, recipe: dict | None = None)
     ``model.learn(..., reset_num_timesteps=False)``."""
     from carp_bench.training.rl import _model, _ScaledReward
     cfg, env = _rp_env(64, backend, scenario, recipe)
-    per_update = get_scenario(scenario).holds(HOLD) * env.num_envs
+    per_update = get_scenario(cfg.scenario).holds(cfg.hold_steps) * env.num_envs
     wrapped = _ScaledReward(env, cfg.reward_scale)
     model = _model(cfg, wrapped, None)
     model.learn(total_timesteps=per_update)
@@ -321,7 +324,7 @@ def _rp_model(backend: str, scenario: str = RING.id, recipe: dict | None = None)
 
 
 def training_timers(updates: int, backend: str, scenario: str = RING.id,
-                    recipe: dict | None = None) -> dict:
+                    recipe=None) -> dict:
     """The env's share of an RP training run's wall time without a profiler:
     ``time.perf_counter`` around the VecEnv's ``reset`` and ``step_wait`` (and, inside
     them, the world's holds, the resets and the observations) while ``model.learn`` runs."""
@@ -362,7 +365,7 @@ def training_timers(updates: int, backend: str, scenario: str = RING.id,
 
 
 def training_profile(updates: int, backend: str, scenario: str = RING.id,
-                     recipe: dict | None = None) -> dict:
+                     recipe=None) -> dict:
     """cProfile an RP training run (its recipe's learner, 64 rings, or ``recipe``'s); the
     env's share of its wall time."""
     cfg, env, model, per_update = _rp_model(backend, scenario, recipe)
@@ -392,7 +395,7 @@ def training_profile(updates: int, backend: str, scenario: str = RING.id,
 
 
 def training_shares(updates: int, scenario: str = RING.id,
-                    backends=("numpy", DEFAULT_BACKEND), recipe: dict | None = None,
+                    backends=("numpy", DEFAULT_BACKEND), recipe=None,
                     recipe_name: str = "") -> dict:
     """Print the env's share of an RP training run on ``scenario`` (RP's recipe, 64
     rings; or ``recipe``, named ``recipe_name``), with cProfile and with timers only;
@@ -520,7 +523,7 @@ def highway_figures(repeats: int, train_updates: int) -> dict:
     # beside it, not a target: a penetration task's training, with its shipped advisor's
     # recipe (fewer rings of more advised vehicles: the world's steps serve more decisions)
     recipe = shipped_recipe()
-    rings, k = recipe["num_envs"], recipe.get("train_num_advised")
+    rings, k = recipe.num_envs, recipe.train_num_advised
     training_shares(train_updates, TASK, backends=(DEFAULT_BACKEND,), recipe=recipe,
                     recipe_name=f"{TASK_ADVISOR}'s recipe: {rings} rings of {k} advised")
     return {"highway_numpy": times["numpy"] / times[DEFAULT_BACKEND],

@@ -145,15 +145,15 @@ def test_threaded_hold_equals_one_thread_to_the_bit(monkeypatch, B, k, hold, rew
 def test_ring_ranges_cover_the_batch_with_equal_work(monkeypatch):
     from carp_bench.envs import kernel
     monkeypatch.setattr(kernel, "MIN_THREADED_WORK", 10)
-    assert kernel.ring_ranges(np.full(8, 50), 1) == [(0, 8)]
-    assert kernel.ring_ranges(np.full(8, 50), 2) == [(0, 4), (4, 8)]
-    assert kernel.ring_ranges(np.full(7, 50), 2) in ([(0, 3), (3, 7)], [(0, 4), (4, 7)])
-    assert kernel.ring_ranges(np.array([50, 0, 50, 50, 50]), 2) == [(0, 3), (3, 5)]
-    assert kernel.ring_ranges(np.array([0, 0, 0, 50]), 2) == [(0, 4)]  # one ring has work
-    assert kernel.ring_ranges(np.full(4, 4), 2) == [(0, 4)]  # too little work to split
+    assert kernel.ring_ranges(np.full(8, 50), 1, 1) == [(0, 8)]
+    assert kernel.ring_ranges(np.full(8, 50), 2, 1) == [(0, 4), (4, 8)]
+    assert kernel.ring_ranges(np.full(7, 50), 2, 1) in ([(0, 3), (3, 7)], [(0, 4), (4, 7)])
+    assert kernel.ring_ranges(np.array([50, 0, 50, 50, 50]), 2, 1) == [(0, 3), (3, 5)]
+    assert kernel.ring_ranges(np.array([0, 0, 0, 50]), 2, 1) == [(0, 4)]  # one ring has work
+    assert kernel.ring_ranges(np.full(4, 4), 2, 1) == [(0, 4)]  # too little work to split
     assert kernel.ring_ranges(np.full(4, 4), 2, vehicles=5) == [(0, 2), (2, 4)]  # the work
     for steps in (np.arange(13) % 4 * 10, np.full(3, 900), np.array([900, 1, 1, 1])):
-        ranges = kernel.ring_ranges(steps, 3)
+        ranges = kernel.ring_ranges(steps, 3, 1)
         assert ranges[0][0] == 0 and ranges[-1][1] == len(steps)
         assert all(a < b for a, b in ranges)
         assert all(r[1] == s[0] for r, s in zip(ranges, ranges[1:]))

@@ -415,9 +415,9 @@ def test_committed_results_verify_with_rescore(path, committed_reports):
     assert report.path == str(path)
     assert report.ok, str(report)
     assert "the first 1 episode(s) of each" in str(report) and "only" in str(report)
-    if path in _bit_identical_witnesses():  # on the protocol's backend, to the bit
-        assert "bit-identical" in str(report) and "on backend=" not in str(report), str(report)
-    elif _committed_meta(path)[1] == "numba":  # the compiled one is the protocol's
+    # a witness, or a result whose protocol is the compiled one: on the protocol's backend,
+    # to the bit
+    if path in _bit_identical_witnesses() or _committed_meta(path)[1] == "numba":
         assert "bit-identical" in str(report) and "on backend=" not in str(report), str(report)
     else:
         assert "on backend=numba, not the protocol's numpy" in str(report), str(report)

@@ -1013,7 +1013,8 @@ def run_fused_hold(state: FusedState, advice_before: np.ndarray, steps: np.ndarr
 #: vehicles: 50-step holds on two threads 1.01x one at 300 ring-steps a thread, 1.17x at
 #: 400, 1.35x at 500, 1.67x at 1,600; 0.47x at 50). Counted in vehicle-steps, not
 #: ring-steps, so that the 8 rings of 180 vehicles of a penetration task's training split
-#: too (their 50-step holds on two threads: see docs/performance.md).
+#: too (``benchmarks/bench_threads.py --scenario carp/Highway-v1 --advised 9``: 1.66x
+#: one thread at 4 rings, 1.74x at 8).
 MIN_THREADED_WORK = 400 * 40
 #: The environment variable that sets the default thread count of the compiled hold.
 THREADS_ENV = "CARP_BENCH_THREADS"
@@ -1028,11 +1029,11 @@ def default_threads() -> int:
     return positive_int(int(value) if value.isdigit() else value, THREADS_ENV)
 
 
-def ring_ranges(steps: np.ndarray, threads: int, vehicles: int = 1) -> list[tuple[int, int]]:
+def ring_ranges(steps: np.ndarray, threads: int, vehicles: int) -> list[tuple[int, int]]:
     """Contiguous ring ranges ``[(b0, b1), ...]`` covering ``0..B``, one per thread, of
     about equal total ``steps``; one range (no threads) when ``threads`` is 1 or there
     is less than :data:`MIN_THREADED_WORK` of work (``steps`` times the rings'
-    ``vehicles``) per thread."""
+    ``vehicles``: a ring of many vehicles is more work a step) per thread."""
     B = len(steps)
     if threads <= 1 or B <= 1:  # (the usual one ring: no sums to take)
         return [(0, B)]

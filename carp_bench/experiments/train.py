@@ -170,9 +170,9 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     before anything trains);
     ``train_num_advised`` the advised vehicles of a residual's training rings (default
     the scenario's) and ``log_std_init`` its initial exploration (default the variant's
-    recipe); ``start_from`` the ``checkpoint.zip`` a residual starts from. ``resume``: a run that finished with the same config is not trained
-    again, an interrupted one continues from its checkpoint (without it every run
-    starts afresh).
+    recipe); ``start_from`` the ``checkpoint.zip`` a residual starts from. ``resume``: a
+    run that finished with the same config is not trained again, an interrupted one
+    continues from its checkpoint (without it every run starts afresh).
 
     Afterwards, per road and hold length: the best seed on validation CF is chosen (RL);
     ``ship`` copies it (every DTI model) into the package's shipped baselines
