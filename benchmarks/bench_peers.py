@@ -18,8 +18,9 @@ the least disturbed), and every ratio divides two figures of the same run:
   draws, so the ratio (the median over the pairs) is the view's own cost, and the rate is
   the view's best window.
 * ``carp/Highway-v0``: one whole episode on the default backend, numpy and libsumo, and
-  the env's share of RP training there (the issue targets of the default backend are
-  printed last, each with its figure; ``--highway-only``: just these).
+  the env's share of RP training there, with what its world cost a vehicle-step and
+  what the target's share would let it cost (``share_budget``) (the issue targets of the
+  default backend are printed last, each with its figure; ``--highway-only``: just these).
 * ``libsumo`` / ``traci``: SUMO moving the same ring (the ``sumo`` / ``traci`` backends'
   ``world.step`` with given speeds, then the gaps), one ring; and one whole episode
   (reset + 900 warm-up + 3000 steps, constant advice) through ``gymnasium.make`` on each
@@ -31,7 +32,8 @@ the least disturbed), and every ratio divides two figures of the same run:
   time over ``--train-updates`` updates of 64 rings x 60 holds after one untimed update
   (the steady state of a long run), twice: from cProfile (which inflates Python-heavy
   parts) and from ``time.perf_counter`` around the VecEnv's calls (no profiler), each
-  with the breakdown (``--training-only``: just these).
+  with the breakdown, and on the default backend what its world cost a vehicle-step
+  (``share_budget``) (``--training-only``: just these).
 * ``leaderboard``: wall time of ``carp-bench submit --builtin osl`` (the whole protocol,
   fresh process) into a temporary directory (``--no-submit`` skips it).
 
@@ -361,7 +363,11 @@ def training_timers(updates: int, backend: str, scenario: str = RING.id,
              "SB3: rollout policy (obs_as_tensor, forward)"]
     parts = {name: spent.pop(name, 0.0) for name in first}
     parts.update(spent)  # the update
-    return {"wall_s": wall, "parts": parts, "decisions": updates * per_update}
+    # the holds' vehicle-steps (a ring's hold serves its advised vehicles' decisions)
+    ring_holds = updates * per_update * cfg.num_envs // env.num_envs
+    vehicle_steps = ring_holds * cfg.hold_steps * get_scenario(cfg.scenario).num_vehicles
+    return {"wall_s": wall, "parts": parts, "decisions": updates * per_update,
+            "vehicle_steps": vehicle_steps}
 
 
 def training_profile(updates: int, backend: str, scenario: str = RING.id,
@@ -399,8 +405,8 @@ def training_shares(updates: int, scenario: str = RING.id,
                     recipe_name: str = "") -> dict:
     """Print the env's share of an RP training run on ``scenario`` (RP's recipe, 64
     rings; or ``recipe``, named ``recipe_name``), with cProfile and with timers only;
-    returns the shares by (backend, how)."""
-    shares = {}
+    returns the shares by (backend, how), and the timers run's figures."""
+    shares, timers = {}, None
     what = f"{scenario}{f' ({recipe_name})' if recipe_name else ''}"
     for backend in backends:
         for how, measure in (("cProfile on", training_profile), ("timers, no profiler",
@@ -415,7 +421,27 @@ def training_shares(updates: int, scenario: str = RING.id,
             REPORT.training.append((f"{what}, {_label(backend)}, {how}", prof))
             for name, value in prof["parts"].items():
                 print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
-    return shares
+            if how.startswith("timers"):
+                timers = prof
+    return shares, timers
+
+
+def share_budget(prof: dict, line: float = 0.25) -> None:
+    """Print, from a ``training_timers`` run, what its world cost a vehicle-step of its
+    holds (wall time, on the threads it ran on) and what the env's share ``line`` would
+    let it cost, everything else of the run (the rest of the env, SB3) as it was."""
+    env = prof["parts"]["env: all (VecEnv.reset + step_wait)"]
+    world = prof["parts"]["env: world (RingCore.run_hold)"]
+    rest = prof["wall_s"] - env
+    allowed = line / (1.0 - line) * rest - (env - world)  # the world's seconds at the line
+    steps = prof["vehicle_steps"]
+    have = world / steps * 1e9
+    need = (f"{allowed / steps * 1e9:.1f} ns: {have / (allowed / steps * 1e9):.1f}x less"
+            if allowed > 0 else "less than nothing")
+    from carp_bench.envs.kernel import default_threads
+    REPORT.line([f"... its world, a vehicle-step ({steps / 1e6:.0f} M in its holds, "
+                 f"{default_threads()} threads)", f"{have:.1f} ns",
+                 f"a share of {line:.0%} needs {need}"], indent=1)
 
 
 def _label(backend: str) -> str:
@@ -519,7 +545,8 @@ def highway_figures(repeats: int, train_updates: int) -> dict:
     for b, t in times.items():
         REPORT.line([f"episode, backend={_label(b)}", f"{t:.3f} s",
                      f"{times['numpy'] / t:.2f}x numpy's, {times['sumo'] / t:.2f}x libsumo's"])
-    shares = training_shares(train_updates, HIGHWAY, backends=(DEFAULT_BACKEND,))
+    shares, timers = training_shares(train_updates, HIGHWAY, backends=(DEFAULT_BACKEND,))
+    share_budget(timers)
     # beside it, not a target: a penetration task's training, with its shipped advisor's
     # recipe (fewer rings of more advised vehicles: the world's steps serve more decisions)
     recipe = shipped_recipe()
@@ -586,7 +613,7 @@ def main() -> None:
 def run(args) -> None:
     if args.training_only:
         world_hold(1, 0.01, "numba")  # compile / load the numba kernel
-        training_shares(args.train_updates)
+        share_budget(training_shares(args.train_updates)[1])
         return
     if args.highway_only:
         episode_time(DEFAULT_BACKEND, HIGHWAY)  # compile / load the kernel
@@ -681,7 +708,7 @@ def run(args) -> None:
         for backend in ("numpy", "numba"):
             d = best(lambda: vec_decisions(head, s, backend), R)
             REPORT.line([f"{head} head, {_label(backend)}", f"{d:,.0f} decisions/s"])
-    training_shares(args.train_updates)
+    share_budget(training_shares(args.train_updates)[1])  # the one-lane ring's, to compare
     targets["batch"] = batch_ratio
     targets.update(highway_figures(R, args.train_updates))
 
