@@ -436,12 +436,13 @@ def share_budget(prof: dict, line: float = 0.25) -> None:
     allowed = line / (1.0 - line) * rest - (env - world)  # the world's seconds at the line
     steps = prof["vehicle_steps"]
     have = world / steps * 1e9
-    need = (f"{allowed / steps * 1e9:.1f} ns: {have / (allowed / steps * 1e9):.1f}x less"
-            if allowed > 0 else "less than nothing")
+    allows = allowed / steps * 1e9
+    need = ("nothing" if allowed <= 0 else f"{allows:.1f} ns"
+            + (f": {have / allows:.1f}x less than it costs" if have > allows else ""))
     from carp_bench.envs.kernel import default_threads
     REPORT.line([f"... its world, a vehicle-step ({steps / 1e6:.0f} M in its holds, "
                  f"{default_threads()} threads)", f"{have:.1f} ns",
-                 f"a share of {line:.0%} needs {need}"], indent=1)
+                 f"a share of {line:.0%} allows {need}"], indent=1)
 
 
 def _label(backend: str) -> str:
