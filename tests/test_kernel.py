@@ -286,3 +286,44 @@ def test_a_fused_step_takes_the_commands_the_numpy_step_takes():
     assert (cores["numpy"].world.speeds_mps == cores["numba"].world.speeds_mps).all()
     with pytest.raises(ValueError, match=r"commands has shape \(3, 1\); allowed: \(2, 1\)"):
         cores["numba"].step(np.full((3, 1), 8.0))
+
+
+def _one_ring(threads: int, scenario: str = "carp/Highway-v0") -> RingCore:
+    # blocks of 16 steps: a hold of 50 steps asks for three or four of them
+    return RingCore(scenario, hold_steps=50, threads=threads, noise_steps=16)
+
+
+def _holds(core: RingCore, n: int, seed: int | None = None) -> list[np.ndarray]:
+    """Reset (when given a seed), then ``n`` holds at 8 m/s: the speeds after each."""
+    if seed is not None:
+        core.reset([0], [seed])
+    out = []
+    for _ in range(n):
+        core.run_hold(np.full((1, core.num_advised), 8.0))
+        out.append(np.concatenate([core.world.speeds_mps[0], core.world.positions_m[0]]))
+    return out
+
+
+def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand():
+    """A compiled ring with a second thread draws its next block of noise in the
+    background (kernel.NoiseAhead); with one thread it draws each block when the kernel
+    asks. Same speeds and positions after every hold, across a reset mid-episode (the
+    block drawn ahead from the old episode's generator is not used), in a pickled copy
+    and in a forked child, each continuing from where the original was."""
+    import multiprocessing
+    import pickle
+
+    ahead, plain = _one_ring(2), _one_ring(1)
+    assert ahead._ahead is not None and plain._ahead is None
+    reference = _holds(plain, 6, seed=3) + _holds(plain, 6, seed=4)
+    got = _holds(ahead, 6, seed=3) + _holds(ahead, 6, seed=4)
+    assert [g.tolist() for g in got] == [r.tolist() for r in reference]
+    # from the middle of an episode: a copy, a fork, and the original go on the same way
+    again = _holds(plain, 3, seed=5) + _holds(plain, 4)
+    assert _holds(ahead, 3, seed=5)[-1].tolist() == again[2].tolist()
+    copy = pickle.loads(pickle.dumps(ahead))
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(1) as pool:
+        forked = pool.apply(_holds, (ahead, 4))
+    for got in (forked, _holds(copy, 4), _holds(ahead, 4)):
+        assert [g.tolist() for g in got] == [a.tolist() for a in again[3:]]

@@ -43,8 +43,9 @@ from carp_bench.behaviour.driver import (
 from carp_bench.behaviour.idm import idm_next_speed
 from carp_bench.behaviour.safety import advised_next_speed
 from carp_bench.envs.kernel import (TERMS as KERNEL_TERMS, DriverArrays, EpisodeArrays,
-                                    FusedState, RecordArrays, SumArrays, WorldArrays,
-                                    default_threads, kernel_params, run_fused_hold)
+                                    FusedState, NoiseAhead, RecordArrays, SumArrays,
+                                    WorldArrays, default_threads, kernel_params,
+                                    run_fused_hold)
 from carp_bench.envs.render import ring_frame
 from carp_bench.envs.observations import (HISTORY_STEP_DIM, advisor_observation,
                                           driver_observation, history_step, with_history,
@@ -187,6 +188,9 @@ class RingCore:
         self._rngs: list[np.random.Generator | None] = [None] * B
         self._noise = np.zeros((B, self.noise_steps, N))
         self._noise_t = np.zeros(B, dtype=np.int64)
+        #: one compiled ring with a second thread to spare: its noise is drawn a block ahead
+        self._ahead = (NoiseAhead(self._noise[0].shape)
+                       if B == 1 and self.threads > 1 and self.world.fused_hold else None)
         self._rows = np.arange(B)[:, None]
         #: ego_idx as indices into a flattened (B, N) array: one take, not a 2-D gather
         self._ego_flat = self._rows * N + self.ego_idx
@@ -248,6 +252,8 @@ class RingCore:
             seed = int(seed)
             streams = episode_streams(seed, k)
             rng = streams.world
+            if self._ahead is not None:
+                self._ahead.drop()
             self._rngs[b] = rng
             positions[r], lanes[r] = initial_queue(sc, rng)
             traits = fixed or [self.trait_distribution.sample(streams.traits) for _ in range(k)]
@@ -617,8 +623,12 @@ class RingCore:
         return terms
 
     def _refill_noise(self, b: int) -> None:
-        """Draw ring ``b``'s next block of the humans' noise from its generator."""
-        self._rngs[b].standard_normal(out=self._noise[b])
+        """Draw ring ``b``'s next block of the humans' noise from its generator (drawn
+        ahead, the same numbers, for one compiled ring: :class:`~carp_bench.envs.kernel.NoiseAhead`)."""
+        if self._ahead is not None:
+            self._ahead.next_block(self._rngs[b], self._noise[b])
+        else:
+            self._rngs[b].standard_normal(out=self._noise[b])
 
     def _human_noise(self, active: np.ndarray) -> np.ndarray:
         j = self._noise_t % self.noise_steps
@@ -693,4 +703,6 @@ class RingCore:
             self.frame(0)
 
     def close(self) -> None:
+        if self._ahead is not None:
+            self._ahead.drop()
         self.world.close()

@@ -41,7 +41,9 @@ public ``kernel_arrays()``), gathered once per reset by :class:`FusedState`.
 Random numbers are still drawn in Python, by the same generators in the same order: the
 kernel stops a ring when its next step needs a fresh block of noise (every 256 steps, or
 ``RingCore(noise_steps=...)``), the caller draws it, and the kernel goes on
-(:func:`run_fused_hold`).
+(:func:`run_fused_hold`); for a batch of one ring with a second thread to use, the block
+is drawn ahead, in the background, while the kernel runs on the one before
+(:class:`NoiseAhead`).
 
 Rings are independent (each has its own arrays' rows and its own generators), so a hold
 with enough work is split into contiguous ranges of rings, each run (kernel and draws) in
@@ -59,6 +61,7 @@ from __future__ import annotations
 
 import math
 import os
+import weakref
 from collections import namedtuple
 from concurrent.futures import ThreadPoolExecutor
 
@@ -71,7 +74,7 @@ from carp_bench.behaviour.lanes import decision_period_steps
 
 __all__ = ["run_fused_hold", "FusedState", "kernel_params", "KernelParams",
            "IDMConsts", "WorldArrays", "DriverArrays", "SumArrays", "EpisodeArrays", "RecordArrays",
-           "default_threads", "ring_ranges", "THREADS_ENV"]
+           "default_threads", "ring_ranges", "THREADS_ENV", "NoiseAhead"]
 
 
 #: The reward terms in the kernel's ``sums``, in RingCore.HOLD_TERMS' order.
@@ -1073,3 +1076,64 @@ def thread_pool(name: str, workers: int) -> ThreadPoolExecutor:
 def _pool(workers: int) -> ThreadPoolExecutor:
     """The hold's worker threads (:func:`thread_pool` ``"hold"``)."""
     return thread_pool("hold", workers)
+
+
+# --------------------------------------------------------------------------- noise ahead
+class NoiseAhead:
+    """One ring's humans' noise drawn a block ahead, in a background thread, while the
+    kernel runs on the block before it. A hold of one ring runs in one thread, so without
+    this the kernel waits for each block's draws (on ``carp/Highway-v0`` about a quarter
+    of an episode) and the second core idles; RingCore uses it for a batch of one compiled
+    ring when it may use two threads (``threads``).
+
+    :meth:`next_block` fills the ring's block with its generator's next normals, the
+    block drawn ahead when there is one, then starts drawing the block after it: the
+    generator draws its blocks in the same order as when each is drawn on demand, and is
+    used for nothing else meanwhile, so the numbers are the same. A block drawn ahead for
+    a generator is used only with that generator (an episode's; a reset brings another),
+    and is waited for before a fork and a pickle, so a child or a copy holds a whole one.
+    """
+
+    def __init__(self, shape: tuple[int, ...]) -> None:
+        self._block = np.empty(shape)
+        self._rng = None  # the generator the block ahead is (being) drawn from
+        self._future = None
+
+    def next_block(self, rng: np.random.Generator, out: np.ndarray) -> None:
+        """Fill ``out`` with ``rng``'s next block of standard normals and start the next."""
+        self.wait()
+        if self._rng is rng:
+            out[...] = self._block
+        else:
+            rng.standard_normal(out=out)
+        self._rng = rng
+        self._future = thread_pool("noise", 1).submit(rng.standard_normal, out=self._block)
+        _AHEAD.add(self)
+
+    def wait(self) -> None:
+        """Until the block ahead, if one is being drawn, is there."""
+        if self._future is not None:
+            self._future.result()
+            self._future = None
+
+    def drop(self) -> None:
+        """Forget the block ahead (its episode is over)."""
+        self.wait()
+        self._rng = None
+
+    def __getstate__(self) -> dict:
+        self.wait()
+        return {**self.__dict__, "_future": None}
+
+
+#: The NoiseAhead objects that may have a draw in flight, waited for before a fork.
+_AHEAD: "weakref.WeakSet[NoiseAhead]" = weakref.WeakSet()
+
+
+def _wait_for_draws_ahead() -> None:
+    for ahead in list(_AHEAD):
+        ahead.wait()
+
+
+if hasattr(os, "register_at_fork"):  # (POSIX; elsewhere a child starts anew)
+    os.register_at_fork(before=_wait_for_draws_ahead)
