@@ -310,7 +310,7 @@ def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand():
     asks. Same speeds and positions after every hold, across a reset mid-episode (the
     block drawn ahead from the old episode's generator is not used), in a pickled copy
     and in a forked child, each continuing from where the original was."""
-    import multiprocessing
+    import os
     import pickle
 
     ahead, plain = _one_ring(2), _one_ring(1)
@@ -322,8 +322,17 @@ def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand():
     again = _holds(plain, 3, seed=5) + _holds(plain, 4)
     assert _holds(ahead, 3, seed=5)[-1].tolist() == again[2].tolist()
     copy = pickle.loads(pickle.dumps(ahead))
-    ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(1) as pool:
-        forked = pool.apply(_holds, (ahead, 4))
+    read, write = os.pipe()
+    pid = os.fork()  # (a bare fork: the child runs the holds, hands them over and exits)
+    if pid == 0:
+        try:
+            with os.fdopen(write, "wb") as out:
+                pickle.dump(_holds(ahead, 4), out)
+        finally:
+            os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as got:
+        forked = pickle.load(got)
+    assert os.waitpid(pid, 0)[1] == 0
     for got in (forked, _holds(copy, 4), _holds(ahead, 4)):
         assert [g.tolist() for g in got] == [a.tolist() for a in again[3:]]
