@@ -294,7 +294,8 @@ def _one_ring(threads: int, scenario: str = "carp/Highway-v0") -> RingCore:
 
 
 def _holds(core: RingCore, n: int, seed: int | None = None) -> list[np.ndarray]:
-    """Reset (when given a seed), then ``n`` holds at 8 m/s: the speeds after each."""
+    """Reset (when given a seed), then ``n`` holds at 8 m/s: the speeds and positions
+    after each."""
     if seed is not None:
         core.reset([0], [seed])
     out = []
