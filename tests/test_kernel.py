@@ -305,24 +305,47 @@ def _holds(core: RingCore, n: int, seed: int | None = None) -> list[np.ndarray]:
     return out
 
 
-def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand():
+class _LatePool:
+    """A thread pool whose tasks start 5 ms late: a block drawn ahead is still being drawn
+    when a hold returns (and the test copies or forks the core)."""
+
+    def __init__(self, pool) -> None:
+        self.pool = pool
+
+    def submit(self, fn, *args, **kwargs):
+        import time
+
+        def late():
+            time.sleep(0.005)
+            return fn(*args, **kwargs)
+
+        return self.pool.submit(late)
+
+
+def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand(monkeypatch):
     """A compiled ring with a second thread draws its next block of noise in the
     background (kernel.NoiseAhead); with one thread it draws each block when the kernel
     asks. Same speeds and positions after every hold, across a reset mid-episode (the
     block drawn ahead from the old episode's generator is not used), in a pickled copy
-    and in a forked child, each continuing from where the original was."""
+    and in a forked child, each continuing from where the original was, with the draw
+    ahead still running when the copy and the fork are made."""
     import os
     import pickle
 
+    from carp_bench.envs import kernel
+    pools = kernel.thread_pool
+    monkeypatch.setattr(kernel, "thread_pool", lambda name, n: _LatePool(pools(name, n))
+                        if name == "noise" else pools(name, n))
     ahead, plain = _one_ring(2), _one_ring(1)
     assert ahead._ahead is not None and plain._ahead is None
     reference = _holds(plain, 6, seed=3) + _holds(plain, 6, seed=4)
     got = _holds(ahead, 6, seed=3) + _holds(ahead, 6, seed=4)
     assert [g.tolist() for g in got] == [r.tolist() for r in reference]
-    # from the middle of an episode: a copy, a fork, and the original go on the same way
+    # from the middle of an episode, each made while a draw ahead runs: a fork, a copy,
+    # and the original go on the same way
     again = _holds(plain, 3, seed=5) + _holds(plain, 4)
+    rest = [a.tolist() for a in again[3:]]
     assert _holds(ahead, 3, seed=5)[-1].tolist() == again[2].tolist()
-    copy = pickle.loads(pickle.dumps(ahead))
     read, write = os.pipe()
     pid = os.fork()  # (a bare fork: the child runs the holds, hands them over and exits)
     if pid == 0:
@@ -335,5 +358,8 @@ def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand():
     with os.fdopen(read, "rb") as got:
         forked = pickle.load(got)
     assert os.waitpid(pid, 0)[1] == 0
-    for got in (forked, _holds(copy, 4), _holds(ahead, 4)):
-        assert [g.tolist() for g in got] == [a.tolist() for a in again[3:]]
+    assert [g.tolist() for g in forked] == rest
+    assert _holds(ahead, 3, seed=5)[-1].tolist() == again[2].tolist()
+    copy = pickle.loads(pickle.dumps(ahead))
+    for got in (_holds(copy, 4), _holds(ahead, 4)):
+        assert [g.tolist() for g in got] == rest

@@ -706,3 +706,9 @@ class RingCore:
         if self._ahead is not None:
             self._ahead.drop()
         self.world.close()
+
+    def __getstate__(self) -> dict:
+        # a copy (pickle, deepcopy) reads the generators' states: never during a draw ahead
+        if self._ahead is not None:
+            self._ahead.wait()
+        return self.__dict__
