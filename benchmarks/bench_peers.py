@@ -58,6 +58,7 @@ import numpy as np
 
 import carp_bench
 from carp_bench.envs.core import RingCore
+from carp_bench.envs.kernel import default_threads
 from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import DEFAULT_BACKEND
@@ -439,7 +440,6 @@ def share_budget(prof: dict, line: float = 0.25) -> None:
     allows = allowed / steps * 1e9
     need = ("nothing" if allowed <= 0 else f"{allows:.1f} ns"
             + (f": {have / allows:.1f}x less than it costs" if have > allows else ""))
-    from carp_bench.envs.kernel import default_threads
     REPORT.line([f"... its world, a vehicle-step ({steps / 1e6:.0f} M in its holds, "
                  f"{default_threads()} threads)", f"{have:.1f} ns",
                  f"a share of {line:.0%} allows {need}"], indent=1)

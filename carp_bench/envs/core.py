@@ -252,9 +252,7 @@ class RingCore:
             seed = int(seed)
             streams = episode_streams(seed, k)
             rng = streams.world
-            if self._ahead is not None:
-                self._ahead.drop()
-            self._rngs[b] = rng
+            self._rngs[b] = rng  # (a block drawn ahead from the last one is not used)
             positions[r], lanes[r] = initial_queue(sc, rng)
             traits = fixed or [self.trait_distribution.sample(streams.traits) for _ in range(k)]
             self.traits[b] = list(traits)

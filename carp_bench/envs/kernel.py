@@ -1091,13 +1091,15 @@ class NoiseAhead:
     generator draws its blocks in the same order as when each is drawn on demand, and is
     used for nothing else meanwhile, so the numbers are the same. A block drawn ahead for
     a generator is used only with that generator (an episode's; a reset brings another),
-    and is waited for before a fork and a pickle, so a child or a copy holds a whole one.
+    and is waited for before a fork and a pickle (of this object, and of its RingCore,
+    which reads the generator's state), so a child or a copy holds a whole one.
     """
 
     def __init__(self, shape: tuple[int, ...]) -> None:
         self._block = np.empty(shape)
         self._rng = None  # the generator the block ahead is (being) drawn from
         self._future = None
+        _AHEAD.add(self)  # (waited for before a fork)
 
     def next_block(self, rng: np.random.Generator, out: np.ndarray) -> None:
         """Fill ``out`` with ``rng``'s next block of standard normals and start the next."""
@@ -1108,7 +1110,6 @@ class NoiseAhead:
             rng.standard_normal(out=out)
         self._rng = rng
         self._future = thread_pool("noise", 1).submit(rng.standard_normal, out=self._block)
-        _AHEAD.add(self)
 
     def wait(self) -> None:
         """Until the block ahead, if one is being drawn, is there."""
@@ -1126,7 +1127,7 @@ class NoiseAhead:
         return {**self.__dict__, "_future": None}
 
 
-#: The NoiseAhead objects that may have a draw in flight, waited for before a fork.
+#: The live NoiseAhead objects (each may have a draw in flight), waited for before a fork.
 _AHEAD: "weakref.WeakSet[NoiseAhead]" = weakref.WeakSet()
 
 
