@@ -30,13 +30,25 @@ from carp_bench.scenarios import get_scenario, scenario_ids
 from carp_bench.world import backend_class, scenario_backends
 
 
+def _sumo_found() -> bool:
+    """Whether the TraCI backend finds its ``sumo`` executable the way it looks for it
+    (the wheel's, not only one on ``$PATH``: a venv need not be activated)."""
+    from carp_bench.world.sumo_world import sumo_binary
+
+    try:
+        sumo_binary("sumo")
+    except (ImportError, FileNotFoundError):
+        return False
+    return True
+
+
 def _runnable_backends() -> list[str]:
     out = ["numpy"]
     if importlib.util.find_spec("numba") is not None:
         out.append("numba")
     if importlib.util.find_spec("libsumo") is not None:
         out.append("sumo")
-    if importlib.util.find_spec("traci") is not None and shutil.which("sumo"):
+    if importlib.util.find_spec("traci") is not None and _sumo_found():
         out.append("traci")
     if importlib.util.find_spec("highway_env") is not None:
         out.append("highway")
