@@ -42,20 +42,22 @@ def _sumo_found() -> bool:
     return True
 
 
-def _runnable_backends() -> list[str]:
-    out = ["numpy"]
-    if importlib.util.find_spec("numba") is not None:
-        out.append("numba")
-    if importlib.util.find_spec("libsumo") is not None:
-        out.append("sumo")
-    if importlib.util.find_spec("traci") is not None and _sumo_found():
-        out.append("traci")
-    if importlib.util.find_spec("highway_env") is not None:
-        out.append("highway")
-    return out
+def _missing(backend: str) -> str | None:
+    """Why ``backend`` cannot run here (an extra not installed), or None."""
+    module, extra = {"numba": ("numba", ""), "sumo": ("libsumo", "[sumo]"),
+                     "traci": ("traci", "[sumo]"),
+                     "highway": ("highway_env", "[highway]")}.get(backend, (None, ""))
+    if module is not None and importlib.util.find_spec(module) is None:
+        return f"backend={backend!r} needs {module}: pip install 'carp-bench{extra}'"
+    if backend == "traci" and not _sumo_found():
+        return "backend='traci' needs the sumo executable: pip install 'carp-bench[sumo]'"
+    return None
 
 
-BACKENDS = _runnable_backends()
+#: Every backend; the checkers' cases of one that cannot run here skip, saying why.
+ALL_BACKENDS = ("numpy", "numba", "sumo", "traci", "highway")
+MISSING = {b: _missing(b) for b in ALL_BACKENDS}
+BACKENDS = [b for b in ALL_BACKENDS if MISSING[b] is None]
 #: The SUMO backends (TraCI: a socket round trip to a SUMO process per call; libsumo: a
 #: SUMO in the process).
 SUMO_BACKENDS = ("traci", "sumo")
@@ -71,16 +73,17 @@ def _latest_versions() -> set[str]:
     return set(newest.values())
 
 
-# every scenario on every backend here that can simulate its lanes, but on the SUMO
-# backends each road once, at its newest version: a road's versions differ in how the
-# drivers drive, not in its SUMO network, spaces or API, which the checkers test (the
-# versions' SUMO episodes are held to the numpy world's in tests/test_sumo.py). The SUMO
-# cases are marked slow: integration tests with a real SUMO, still run by the whole suite
-# and CI.
+# every scenario on every backend that can simulate its lanes (skipped, saying why, where
+# the backend's extra is not installed), but on the SUMO backends each road once, at its
+# newest version: a road's versions differ in how the drivers drive, not in its SUMO
+# network, spaces or API, which the checkers test (the versions' SUMO episodes are held
+# to the numpy world's in tests/test_sumo.py). The SUMO cases are marked slow: integration
+# tests with a real SUMO, still run by the whole suite and CI.
 LATEST = _latest_versions()
 CASES = [pytest.param(s, b, id=f"{s}-{b}",
-                      marks=[pytest.mark.slow] if b in SUMO_BACKENDS else [])
-         for s in scenario_ids() for b in BACKENDS if b in scenario_backends(s)
+                      marks=([pytest.mark.slow] if b in SUMO_BACKENDS else [])
+                      + ([pytest.mark.skip(reason=MISSING[b])] if MISSING[b] else []))
+         for s in scenario_ids() for b in ALL_BACKENDS if b in scenario_backends(s)
          and (b not in SUMO_BACKENDS or s in LATEST)]
 
 
