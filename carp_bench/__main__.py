@@ -1,7 +1,5 @@
 """``python -m carp_bench`` is the ``carp-bench`` command."""
 
-import sys
+from carp_bench.cli import console_main
 
-from carp_bench.cli import main
-
-sys.exit(main())
+console_main()

@@ -1,5 +1,6 @@
 """The carp-bench command: evaluate, osl-sweep, list."""
 
+import gc
 import json
 import os
 import sys
@@ -147,6 +148,22 @@ SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shu
 def test_console_script():
     out = subprocess.run([SCRIPT, "list"], capture_output=True, text=True, check=True)
     assert "carp/Ring-v0" in out.stdout and "osl" in out.stdout
+
+
+def test_console_main_exits_with_mains_status_and_the_survivors_frozen():
+    """``console_main`` (the script's and ``python -m carp_bench``'s entry) exits with
+    ``main``'s status, the garbage collected and what is alive frozen for the shutdown."""
+    probe = ("import atexit, gc, sys\n"
+             "from carp_bench.cli import console_main\n"
+             "atexit.register(lambda: print('frozen:', gc.get_freeze_count() > 0))\n"
+             "console_main(sys.argv[1:])\n")
+    for argv, status in ((["list"], 0), (["evaluate", "osl", "--hold-steps", "5000"], 2)):
+        done = subprocess.run([sys.executable, "-c", probe, *argv], capture_output=True,
+                              text=True, timeout=120)
+        assert done.returncode == status, done.stderr[-2000:]
+        assert done.stdout.rstrip().endswith("frozen: True"), done.stdout[-500:]
+    frozen = gc.get_freeze_count()
+    assert main(["list"]) == 0 and gc.get_freeze_count() == frozen  # main freezes nothing
 
 
 def test_every_command_has_a_help_line_and_an_example(capsys):
