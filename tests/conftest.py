@@ -1,3 +1,4 @@
+import gc
 import os
 
 import numpy as np
@@ -35,6 +36,17 @@ def pytest_configure(config):
 
         for var in THREAD_VARS:
             os.environ.setdefault(var, str(max(1, default_workers() // workers)))
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """The session's last step in each test process (the xdist workers and the one that
+    reports): collect the garbage once, then freeze what is still alive (``gc.freeze``),
+    as ``carp_bench.cli.console_main`` does. The interpreter's shutdown then does not walk
+    every object the tests left loaded (torch, numba, SUMO, the parsed boards): from the
+    last test's end to the run's exit took 2.9-3.2 s of the fast suite, 1.1 s with this."""
+    gc.collect()
+    gc.freeze()
 
 
 #: The xdist groups that take longest (a minute or more of one worker, together), by name
