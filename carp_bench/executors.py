@@ -22,7 +22,9 @@ which then stops them) and exits by itself if its parent dies (checked every
 
 from __future__ import annotations
 
+import atexit
 import contextlib
+import gc
 import os
 import signal
 import threading
@@ -32,7 +34,7 @@ from typing import Callable, Iterable, Iterator, TypeVar
 from carp_bench.validation import positive_int
 
 __all__ = ["EXECUTORS", "map_unordered", "executor_session", "default_workers", "THREAD_VARS",
-           "STOP_GRACE_S", "ORPHAN_CHECK_S"]
+           "STOP_GRACE_S", "ORPHAN_CHECK_S", "freeze_for_exit"]
 
 #: Seconds a stopped worker gets to exit after ``SIGTERM`` before ``SIGKILL``.
 STOP_GRACE_S = 2.0
@@ -52,7 +54,20 @@ def default_workers() -> int:
     return max(1, min(cores or 1, 8))
 
 
+def freeze_for_exit() -> None:
+    """For a process about to exit: collect the garbage once (its finalizers run), then
+    freeze what is still alive (``gc.freeze``), so the interpreter's shutdown does not
+    walk every object the process loaded (torch, numba, the scenarios) in its own
+    collections. Python does not promise to finalize objects alive at exit, so nothing
+    may depend on that. The ``carp-bench`` command calls it before it exits, a ``local``
+    worker at its exit (the pool's shutdown waits for the workers), the test suite at the
+    end of each test process."""
+    gc.collect()
+    gc.freeze()
+
+
 def _worker_init(parent_pid: int | None = None) -> None:
+    atexit.register(freeze_for_exit)
     for var in THREAD_VARS:
         os.environ.setdefault(var, "1")
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent decides when a worker stops

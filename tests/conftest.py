@@ -1,4 +1,3 @@
-import gc
 import os
 
 import numpy as np
@@ -41,12 +40,13 @@ def pytest_configure(config):
 @pytest.hookimpl(trylast=True)
 def pytest_unconfigure(config):
     """The session's last step in each test process (the xdist workers and the one that
-    reports): collect the garbage once, then freeze what is still alive (``gc.freeze``),
-    as ``carp_bench.cli.console_main`` does. The interpreter's shutdown then does not walk
-    every object the tests left loaded (torch, numba, SUMO, the parsed boards): from the
-    last test's end to the run's exit took 2.9-3.2 s of the fast suite, 1.1 s with this."""
-    gc.collect()
-    gc.freeze()
+    reports): :func:`carp_bench.executors.freeze_for_exit`, so the interpreter's shutdown
+    does not walk every object the tests left loaded (torch, numba, SUMO, the parsed
+    boards): from the last test's end to the run's exit took 2.9-3.2 s of the fast suite,
+    1.1 s with this."""
+    from carp_bench.executors import freeze_for_exit
+
+    freeze_for_exit()
 
 
 #: The xdist groups that take longest (a minute or more of one worker, together), by name

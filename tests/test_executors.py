@@ -46,3 +46,21 @@ def test_bad_executor_and_workers_name_the_parameter():
         list(map_unordered(_square, [1], "threads"))
     with pytest.raises(ValueError, match="workers=0 is invalid"):
         list(map_unordered(_square, [1], "local", workers=0))
+
+
+def test_a_local_worker_freezes_what_is_alive_when_it_exits():
+    """A ``local`` worker's exit functions end with ``freeze_for_exit`` (the pool's
+    shutdown waits for its workers' exits), run here in a throwaway process."""
+    import subprocess
+    import sys
+
+    probe = ("import atexit, gc\n"
+             "from carp_bench import executors\n"
+             "executors._worker_init(None)\n"
+             "before = gc.get_freeze_count()\n"
+             "atexit._run_exitfuncs()\n"
+             "print(before == 0, gc.get_freeze_count() > 0)\n")
+    done = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          timeout=60)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert done.stdout.split() == ["True", "True"], done.stdout

@@ -17,12 +17,12 @@ with exit status 130 (SIGTERM exits with 143), after the command has stopped its
 from __future__ import annotations
 
 import argparse
-import gc
 import sys
 from typing import NoReturn, Sequence
 
 from carp_bench.cli import evaluate, experiments, human, leaderboard, plot, training
 from carp_bench.cli.common import Command, HelpFormatter
+from carp_bench.executors import freeze_for_exit
 
 __all__ = ["main", "console_main", "build_parser", "COMMAND_MODULES", "commands"]
 
@@ -74,16 +74,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def console_main(argv: Sequence[str] | None = None) -> NoReturn:
     """The ``carp-bench`` executable and ``python -m carp_bench``: :func:`main`, then exit
-    with its status.
-
-    Before the interpreter shuts down, the garbage is collected once (its finalizers run,
-    an unreferenced world's ``close`` included) and what is still alive is frozen
-    (``gc.freeze``), so the shutdown's own collections do not walk every object the
-    command loaded (torch, numba, the scenarios): they took 0.3 s of an ``evaluate``'s
-    exit, now 0.1 s. Python does not promise to finalize objects alive at exit, so nothing
-    depends on that. Called from Python, use :func:`main`, which returns.
-    """
+    with its status, what is alive frozen first
+    (:func:`carp_bench.executors.freeze_for_exit`: the shutdown's collections took 0.3 s
+    of an ``evaluate``'s exit, now 0.1 s). Called from Python, use :func:`main`, which
+    returns."""
     code = main(argv)
-    gc.collect()
-    gc.freeze()
+    freeze_for_exit()
     sys.exit(code)
