@@ -5,6 +5,7 @@ import pytest
 
 import carp_bench
 from carp_bench.envs.core import RingCore
+from carp_bench.executors import freeze_for_exit
 
 
 def pytest_addoption(parser, pluginmanager):
@@ -44,8 +45,6 @@ def pytest_unconfigure(config):
     does not walk every object the tests left loaded (torch, numba, SUMO, the parsed
     boards): from the last test's end to the run's exit took 2.9-3.2 s of the fast suite,
     1.1 s with this."""
-    from carp_bench.executors import freeze_for_exit
-
     freeze_for_exit()
 
 

@@ -5,7 +5,6 @@ their lengths)."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import select
 import shutil
@@ -27,7 +26,8 @@ import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
 from carp_bench.scenarios import get_scenario, scenario_ids
-from carp_bench.world import backend_class, scenario_backends
+from carp_bench.extras import MissingExtraError, require_backend
+from carp_bench.world import backend_class, backend_names, scenario_backends
 
 
 def _sumo_found() -> bool:
@@ -43,19 +43,20 @@ def _sumo_found() -> bool:
 
 
 def _missing(backend: str) -> str | None:
-    """Why ``backend`` cannot run here (an extra not installed), or None."""
-    module, extra = {"numba": ("numba", ""), "sumo": ("libsumo", "[sumo]"),
-                     "traci": ("traci", "[sumo]"),
-                     "highway": ("highway_env", "[highway]")}.get(backend, (None, ""))
-    if module is not None and importlib.util.find_spec(module) is None:
-        return f"backend={backend!r} needs {module}: pip install 'carp-bench{extra}'"
+    """Why ``backend`` cannot run here (the package's own message for an extra not
+    installed), or None."""
+    try:
+        require_backend(backend)
+    except MissingExtraError as err:
+        return str(err)
     if backend == "traci" and not _sumo_found():
         return "backend='traci' needs the sumo executable: pip install 'carp-bench[sumo]'"
     return None
 
 
-#: Every backend; the checkers' cases of one that cannot run here skip, saying why.
-ALL_BACKENDS = ("numpy", "numba", "sumo", "traci", "highway")
+#: Every registered backend; the checkers' cases of one that cannot run here skip,
+#: saying why.
+ALL_BACKENDS = tuple(backend_names())
 MISSING = {b: _missing(b) for b in ALL_BACKENDS}
 BACKENDS = [b for b in ALL_BACKENDS if MISSING[b] is None]
 #: The SUMO backends (TraCI: a socket round trip to a SUMO process per call; libsumo: a
