@@ -25,8 +25,8 @@ from pettingzoo.utils.conversions import parallel_to_aec
 import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
-from carp_bench.scenarios import get_scenario, scenario_ids
 from carp_bench.extras import MissingExtraError, require_backend
+from carp_bench.scenarios import get_scenario, scenario_ids
 from carp_bench.world import backend_class, backend_names, scenario_backends
 
 
