@@ -363,3 +363,34 @@ def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand(monkeypatch):
     copy = pickle.loads(pickle.dumps(ahead))
     for got in (_holds(copy, 4), _holds(ahead, 4)):
         assert [g.tolist() for g in got] == rest
+
+
+def test_the_fork_hook_reads_the_set_of_draws_again_when_another_thread_changed_it(
+        monkeypatch):
+    """A fork's hook waits for every draw ahead; when another thread adds to the set while
+    the hook reads it (``RuntimeError: Set changed size during iteration``), it reads the
+    set again rather than letting the fork fail or skipping a draw."""
+    from carp_bench.envs import kernel
+
+    waited = []
+
+    class Ahead:
+        def __init__(self, name):
+            self.name = name
+
+        def wait(self):
+            waited.append(self.name)
+
+    class ChangingSet:
+        reads = 0
+
+        def __iter__(self):
+            ChangingSet.reads += 1
+            yield Ahead("a")
+            if ChangingSet.reads == 1:
+                raise RuntimeError("Set changed size during iteration")
+            yield Ahead("b")
+
+    monkeypatch.setattr(kernel, "_AHEAD", ChangingSet())
+    kernel._wait_for_draws_ahead()
+    assert ChangingSet.reads == 2 and waited == ["a", "b"]

@@ -1132,7 +1132,13 @@ _AHEAD: "weakref.WeakSet[NoiseAhead]" = weakref.WeakSet()
 
 
 def _wait_for_draws_ahead() -> None:
-    for ahead in list(_AHEAD):
+    while True:
+        try:
+            aheads = list(_AHEAD)
+            break
+        except RuntimeError:  # another thread made a core while the set was read: again
+            continue
+    for ahead in aheads:
         ahead.wait()
 
 
