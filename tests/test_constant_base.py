@@ -1,5 +1,7 @@
 """A residual's constant base (``--base-speed``): a one-level PCP that advises one speed."""
 
+import re
+
 import numpy as np
 import pytest
 
@@ -33,11 +35,20 @@ def test_a_constant_base_outside_the_advice_range_is_refused(speed):
 
 
 def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
+    """Refused by ``train`` itself, before any work; the command prints its error and
+    exits with status 2, as for every other bad argument."""
     from carp_bench.cli import main
+    from carp_bench.experiments.train import train
 
-    with pytest.raises(SystemExit, match="--base-speed is for rp, ta-rp and perp, without --base"):
-        main(["train", "ta-rp", "--base-speed", "7", "--base", str(tmp_path),
-              "--run-dir", str(tmp_path), "--scenario", SCENARIO])
+    refused = "base_speed (--base-speed) is for rp, ta-rp and perp, without base (--base)"
+    for what, base in (("ta-rp", str(tmp_path)), ("pcp", None)):
+        with pytest.raises(ValueError, match=re.escape(refused)):
+            train(what, [50], [0], base=base, base_speed=7.0, run_dir=tmp_path / "py",
+                  scenario=SCENARIO, progress=False)
+    assert main(["train", "ta-rp", "--base-speed", "7", "--base", str(tmp_path),
+                 "--run-dir", str(tmp_path), "--scenario", SCENARIO]) == 2
+    assert f"carp-bench: error: {refused}" in capsys.readouterr().err
+    assert not (tmp_path / "py").exists() and not (tmp_path / "bases").exists()
 
 
 def test_train_refuses_a_base_speed_outside_any_roads_advice_range(tmp_path):

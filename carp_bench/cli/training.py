@@ -87,9 +87,6 @@ def _run_train(args) -> int:
     from carp_bench.experiments.train import train
 
     seeds = [args.seed] if args.what == "dti" or not args.seeds else args.seeds
-    if args.base_speed is not None and (args.base is not None
-                                        or args.what not in ("rp", "ta-rp", "perp")):
-        raise SystemExit("--base-speed is for rp, ta-rp and perp, without --base")
     report = train(args.what, args.hold_steps, seeds, scenario=args.scenario,
                    updates=args.updates, timesteps=args.timesteps, num_envs=args.num_envs,
                    algo=args.algo, backend=args.backend, base=args.base, reward=args.reward,

@@ -195,7 +195,8 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
         raise ValueError(f"--ship of dti takes one seed (got {list(seeds)}); allowed: --seed K")
     if base_speed is not None:  # the residual's base: constant advice (a one-level PCP)
         if base is not None or what not in ("rp", "ta-rp", "perp"):
-            raise ValueError("base_speed is for rp, ta-rp and perp, without base")
+            raise ValueError("base_speed (--base-speed) is for rp, ta-rp and perp, without "
+                             "base (--base)")
         from carp_bench.baselines import constant_pcp, write_constant_base
 
         for given in roads.values():  # one base serves every road: in each one's range
