@@ -346,23 +346,42 @@ def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand(monkeypatch):
     again = _holds(plain, 3, seed=5) + _holds(plain, 4)
     rest = [a.tolist() for a in again[3:]]
     assert _holds(ahead, 3, seed=5)[-1].tolist() == again[2].tolist()
-    read, write = os.pipe()
-    pid = os.fork()  # (a bare fork: the child runs the holds, hands them over and exits)
-    if pid == 0:
-        try:
-            with os.fdopen(write, "wb") as out:
-                pickle.dump(_holds(ahead, 4), out)
-        finally:
-            os._exit(0)
-    os.close(write)
-    with os.fdopen(read, "rb") as got:
-        forked = pickle.load(got)
-    assert os.waitpid(pid, 0)[1] == 0
-    assert [g.tolist() for g in forked] == rest
+    assert [g.tolist() for g in _forked_holds(ahead, 4)] == rest
     assert _holds(ahead, 3, seed=5)[-1].tolist() == again[2].tolist()
     copy = pickle.loads(pickle.dumps(ahead))
     for got in (_holds(copy, 4), _holds(ahead, 4)):
         assert [g.tolist() for g in got] == rest
+    # a copy's own draws ahead are waited for before a fork too
+    _holds(copy, 3, seed=5)
+    assert [g.tolist() for g in _forked_holds(copy, 4)] == rest
+
+
+def _forked_holds(core: RingCore, n: int, timeout_s: float = 60.0) -> list[np.ndarray]:
+    """``_holds(core, n)`` in a forked child (a bare fork: the child runs the holds, hands
+    them over through a pipe and exits); a child that does not answer in ``timeout_s``
+    (waiting forever on a draw that was in flight at the fork) is killed and fails."""
+    import os
+    import pickle
+    import select
+    import signal
+
+    read, write = os.pipe()
+    pid = os.fork()
+    if pid == 0:
+        try:
+            with os.fdopen(write, "wb") as out:
+                pickle.dump(_holds(core, n), out)
+        finally:
+            os._exit(0)
+    os.close(write)
+    with os.fdopen(read, "rb") as got:
+        if not select.select([got], [], [], timeout_s)[0]:
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail(f"the forked child gave no holds in {timeout_s} s")
+        forked = pickle.load(got)
+    assert os.waitpid(pid, 0)[1] == 0
+    return forked
 
 
 def test_the_fork_hook_reads_the_set_of_draws_again_when_another_thread_changed_it(

@@ -1126,6 +1126,10 @@ class NoiseAhead:
         self.wait()
         return {**self.__dict__, "_future": None}
 
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        _AHEAD.add(self)  # a copy's own draws ahead are waited for before a fork too
+
 
 #: The live NoiseAhead objects (each may have a draw in flight), waited for before a fork.
 _AHEAD: "weakref.WeakSet[NoiseAhead]" = weakref.WeakSet()
