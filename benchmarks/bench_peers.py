@@ -403,10 +403,11 @@ def training_profile(updates: int, backend: str, scenario: str = RING.id,
 
 def training_shares(updates: int, scenario: str = RING.id,
                     backends=("numpy", DEFAULT_BACKEND), recipe=None,
-                    recipe_name: str = "") -> dict:
+                    recipe_name: str = "") -> tuple[dict, dict | None]:
     """Print the env's share of an RP training run on ``scenario`` (RP's recipe, 64
     rings; or ``recipe``, named ``recipe_name``), with cProfile and with timers only;
-    returns the shares by (backend, how), and the timers run's figures."""
+    returns the shares by (backend, how), and the default backend's timers run (None
+    without it)."""
     shares, timers = {}, None
     what = f"{scenario}{f' ({recipe_name})' if recipe_name else ''}"
     for backend in backends:
@@ -422,7 +423,7 @@ def training_shares(updates: int, scenario: str = RING.id,
             REPORT.training.append((f"{what}, {_label(backend)}, {how}", prof))
             for name, value in prof["parts"].items():
                 print(f"    {name:<46} {value:7.2f} s {value / wall:6.0%}")
-            if how.startswith("timers"):
+            if how.startswith("timers") and backend == DEFAULT_BACKEND:
                 timers = prof
     return shares, timers
 
