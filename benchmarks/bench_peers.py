@@ -317,11 +317,12 @@ def _rp_model(backend: str, scenario: str = RING.id, recipe=None):
     first episodes started, as in the steady state of a long run); and the decisions of
     one PPO update (one episode of every advised vehicle of every ring). Continue with
     ``model.learn(..., reset_num_timesteps=False)``."""
-    from carp_bench.training.rl import _model, _ScaledReward
+    from carp_bench.training.rl import _model, _ScaledReward, quiet_logger
     cfg, env = _rp_env(64, backend, scenario, recipe)
     per_update = get_scenario(cfg.scenario).holds(cfg.hold_steps) * env.num_envs
     wrapped = _ScaledReward(env, cfg.reward_scale)
     model = _model(cfg, wrapped, None)
+    quiet_logger(model)  # as train_rl does
     model.learn(total_timesteps=per_update)
     return cfg, env, model, per_update
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import gymnasium as gym
@@ -432,6 +433,28 @@ def test_a_residual_run_can_start_from_another_runs_checkpoint(tmp_path):
         _start_from(_model(rp, make_env(rp), None), ckpt)
     with pytest.raises(ValueError, match="start_from="):
         _start_from(model, tmp_path / "missing.zip")
+
+
+def test_training_and_resuming_leave_nothing_in_the_temp_directory(tmp_path, monkeypatch):
+    """SB3's default logger makes an empty ``SB3-<date>`` folder in the temp directory at
+    every ``learn``; a run and its resume make none there, and with ``tensorboard`` the
+    logs go into the run."""
+    import tempfile
+
+    from carp_bench.training.rl import train_rl
+
+    temp = tmp_path / "temp"
+    temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    cfg = PCPConfig(hold_steps=100, scenario=TINY, num_envs=2, total_timesteps=2 * 6,
+                    eval_episodes=0, batch_size=12, checkpoint_every=1)
+    train_rl(cfg, tmp_path / "runs", progress=False)
+    train_rl(dataclasses.replace(cfg, total_timesteps=4 * 6), tmp_path / "runs",
+             resume=True, progress=False)
+    assert list(temp.glob("SB3-*")) == []
+    train_rl(cfg, tmp_path / "tb", tensorboard=True, progress=False)
+    assert list(temp.glob("SB3-*")) == []
+    assert list((tmp_path / "tb").rglob("events.out.tfevents.*"))
 
 
 @pytest.mark.slow  # trains (twice)

@@ -173,6 +173,17 @@ def deterministic_torch() -> None:
     torch.use_deterministic_algorithms(True, warn_only=True)
 
 
+def quiet_logger(model, tensorboard: str | None = None) -> None:
+    """Without ``tensorboard``, give ``model`` a logger that writes nowhere. SB3's own
+    (``verbose=0``, no ``tensorboard_log``) writes nowhere too, but its ``configure``
+    first makes an empty folder ``SB3-<date>`` in the system's temp directory at every
+    ``learn``: one per training run, resume and benchmark, never removed."""
+    if tensorboard is None:
+        from stable_baselines3.common.logger import Logger
+
+        model.set_logger(Logger(folder=None, output_formats=[]))
+
+
 def algo_class(cfg):
     """The SB3 class of ``cfg.algo`` (``trpo``: sb3-contrib's TRPO; ``ppo``: SB3's PPO)."""
     if cfg.algo == "trpo":
@@ -380,6 +391,7 @@ def train_rl(cfg: PCPConfig | ResidualConfig, run_dir: Path, *, resume: bool = F
         model = _model(cfg, env, tb)
         if getattr(cfg, "start_from", None):
             _start_from(model, Path(cfg.start_from))
+    quiet_logger(model, tb)
     done_steps = model.num_timesteps
     callback = _Progress(cfg.total_timesteps, run, cfg.checkpoint_every, cfg.reward_scale,
                          progress, exact=cfg.n_steps is None)

@@ -100,7 +100,7 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from carp_bench.training.rl import _ScaledReward, deterministic_torch
+    from carp_bench.training.rl import _ScaledReward, deterministic_torch, quiet_logger
 
     deterministic_torch()
     scale = cfg.reward_scale
@@ -138,6 +138,7 @@ def train_shared_advisor(cfg: SharedAdvisorConfig, out_dir: str | Path | None = 
         model = PPO("MlpPolicy", env, n_epochs=cfg.n_epochs, **common)
     else:
         raise ValueError(f"algo={cfg.algo!r} is invalid; allowed: ['trpo', 'ppo']")
+    quiet_logger(model)
     start = time.perf_counter()
     model.learn(total_timesteps=cfg.total_timesteps, callback=Rollouts())
     elapsed = time.perf_counter() - start
