@@ -159,10 +159,13 @@ def missing_modules(*extras: str) -> list[str]:
 
 
 def _findable(name: str) -> bool:
+    # a module or package with a file; a bare folder of that name on sys.path (a
+    # namespace package: a checkout's build/, say, in the working directory) is not one
     try:
-        return importlib.util.find_spec(name) is not None
+        spec = importlib.util.find_spec(name)
     except (ImportError, ValueError):  # a broken package, or sys.modules[name] = None
         return False
+    return spec is not None and spec.origin is not None
 
 
 def require_extras(*extras: str, for_what: str, modules: tuple[str, ...] | None = None) -> None:

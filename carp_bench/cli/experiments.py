@@ -111,9 +111,6 @@ def _configure_penetration(p: argparse.ArgumentParser) -> None:
 
 
 def _run_penetration(args) -> int:
-    from carp_bench.extras import require_extras
-
-    require_extras("viz", for_what="carp-bench penetration (its plot)")
     from carp_bench.experiments.penetration import format_sweep, run_penetration
 
     policies = [p.strip() for p in args.policy.split(",") if p.strip()]

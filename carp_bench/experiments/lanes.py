@@ -147,7 +147,9 @@ def format_statistics(per_backend: dict[str, dict[str, np.ndarray]]) -> str:
 
 def main(argv: Sequence[str] | None = None) -> None:
     """Print a table of :func:`traffic_statistics` per scenario, a column per backend
-    that simulates it (``traci`` left out), with the seconds each backend took."""
+    that simulates it (``traci`` left out), with the seconds each backend took. A backend
+    whose extra is not installed is left out too, with a line that says how to add it."""
+    from carp_bench.extras import MissingExtraError, require_backend
     from carp_bench.scenarios import get_scenario
     from carp_bench.validation import positive_int
     from carp_bench.world import scenario_backends
@@ -170,6 +172,11 @@ def main(argv: Sequence[str] | None = None) -> None:
         for backend in scenario_backends(sc):
             if backend == "traci":
                 continue  # the same SUMO as "sumo", over a socket
+            try:
+                require_backend(backend)
+            except MissingExtraError as exc:
+                print(f"{sc.id} on {backend}: left out ({exc})", flush=True)
+                continue
             results[backend] = traffic_statistics(sc, backend, seeds, horizon, args.advice)
             print(f"{sc.id} on {backend}: {float(results[backend]['wall_s']):.1f} s", flush=True)
         k = sc.num_advised

@@ -282,7 +282,12 @@ def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | 
                     address: str | None = None, progress: bool = True) -> PenetrationRun:
     """What ``carp-bench penetration`` does: :func:`penetration_sweep` (arguments as
     there), then ``out/episodes.csv`` (every episode), ``out/penetration.csv`` (the
-    summary rows) and ``out/penetration.png`` (:func:`plot_sweep`)."""
+    summary rows) and ``out/penetration.png`` (:func:`plot_sweep`). The plot needs the
+    ``viz`` extra: without it, :class:`~carp_bench.extras.MissingExtraError` before any
+    episode runs."""
+    from carp_bench.extras import require_extras
+
+    require_extras("viz", for_what="carp-bench penetration (its plot)")
     records = penetration_sweep(policies, rates, hold_steps, episodes, seed, scenario,
                                 placement, backend, executor, workers, address,
                                 progress=progress)

@@ -46,15 +46,15 @@ _windows = 0  # GUI worlds with the pygame window open (one window per process)
 
 def _import_graphics():
     os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
-    try:
-        import pygame
-        from highway_env.road.graphics import RoadGraphics, WorldSurface
-        from highway_env.road.lane import LineType, StraightLane
-        from highway_env.road.road import Road, RoadNetwork
-        from highway_env.vehicle.graphics import VehicleGraphics
-    except ImportError as exc:
-        raise ImportError("drawing backend='highway' needs highway-env and pygame: pip "
-                          "install 'carp-bench[highway]'") from exc
+    from carp_bench.extras import require_backend
+
+    require_backend("highway", "drawing backend='highway'")  # (highway-env brings pygame)
+    import pygame
+    from highway_env.road.graphics import RoadGraphics, WorldSurface
+    from highway_env.road.lane import LineType, StraightLane
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.graphics import VehicleGraphics
+
     return pygame, RoadGraphics, WorldSurface, LineType, StraightLane, Road, RoadNetwork, \
         VehicleGraphics
 

@@ -82,14 +82,14 @@ _SETTLED_M = 1e-3  # closer than this to the lane centre, with no heading: done 
 
 
 def _import_highway_env():
-    try:
-        from highway_env.road.lane import StraightLane
-        from highway_env.road.road import Road, RoadNetwork
-        from highway_env.vehicle.behavior import IDMVehicle
-        from highway_env.vehicle.kinematics import Vehicle
-    except ImportError as exc:
-        raise ImportError("backend='highway' needs highway-env: pip install "
-                          "'carp-bench[highway]'") from exc
+    from carp_bench.extras import require_backend
+
+    require_backend("highway")
+    from highway_env.road.lane import StraightLane
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.vehicle.behavior import IDMVehicle
+    from highway_env.vehicle.kinematics import Vehicle
+
     return StraightLane, Road, RoadNetwork, IDMVehicle, Vehicle
 
 

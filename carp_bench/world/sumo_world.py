@@ -175,11 +175,11 @@ def sumo_binary(name: str) -> str:
     Looked up with ``sumolib.checkBinary`` (``<NAME>_BINARY``, ``$SUMO_HOME/bin``, then the
     ``eclipse-sumo`` wheel's ``bin``); no reliance on ``$PATH``.
     """
-    try:
-        import sumolib
-    except ImportError as exc:  # pragma: no cover - depends on the install
-        raise ImportError("the SUMO backends need the SUMO wheels: pip install "
-                          "'carp-bench[sumo]'") from exc
+    from carp_bench.extras import install_hint, require_extras
+
+    require_extras("sumo", for_what="the SUMO backends", modules=("sumolib",))
+    import sumolib
+
     binary = sumolib.checkBinary(name)
     if not os.path.isfile(binary):
         try:  # the eclipse-sumo wheel, explicitly
@@ -192,7 +192,7 @@ def sumo_binary(name: str) -> str:
             pass
         raise FileNotFoundError(
             f"SUMO executable {name!r} not found (sumolib.checkBinary gave {binary!r}); "
-            f"install the pinned wheels: pip install 'carp-bench[sumo]'")
+            f"install the pinned wheels: {install_hint('sumo')}")
     return binary
 
 
