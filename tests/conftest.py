@@ -6,6 +6,7 @@ import pytest
 import carp_bench
 from carp_bench.envs.core import RingCore
 from carp_bench.executors import freeze_for_exit
+from needs import missing_reason, skip_without
 
 
 def pytest_addoption(parser, pluginmanager):
@@ -36,6 +37,17 @@ def pytest_configure(config):
 
         for var in THREAD_VARS:
             os.environ.setdefault(var, str(max(1, default_workers() // workers)))
+
+
+def pytest_runtest_setup(item):
+    """A test marked ``needs(extra, ...)`` (itself, its class or its module; with
+    ``modules=(...)``, only those of the extras' modules) skips where a module of those
+    extras cannot be found, naming the missing modules and the ``pip
+    install`` that adds them (``tests/needs.py``)."""
+    for mark in item.iter_markers(name="needs"):
+        why = missing_reason(*mark.args, **mark.kwargs)
+        if why is not None:
+            pytest.skip(why)
 
 
 @pytest.hookimpl(trylast=True)
@@ -144,7 +156,9 @@ def tiny_scratch(tmp_path_factory, pytestconfig):
     """The session's one tiny run from scratch on carp/Ring-v1 at δ = 100, interrupted
     and resumed, and what it saw and left (:func:`scratch_run.tiny_scratch_run`): trained
     once and shared by the modules that check such a run, across xdist workers too. Read
-    its folder; copy it before writing."""
+    its folder; copy it before writing. Its users skip without the 'train' extra."""
     from scratch_run import tiny_scratch_run
+
+    skip_without("train")
 
     return tiny_scratch_run(tmp_path_factory, pytestconfig)

@@ -27,6 +27,19 @@ EXECUTED_PAGES = ("index.md", "quickstart.md", "tutorials/train_sb3.md",
                   "tutorials/submit_onnx.md", "tutorials/penetration_sweep.md",
                   "tutorials/human_study.md", "tutorials/extend.md")
 
+#: A page's own line of what it needs: "Needs the `train` extra", "Needs the `leaderboard`
+#: and `train` extras" (its first paragraph).
+_NEEDS = re.compile(r"^Needs the ((?:`\w+`(?:, | and )?)+) extras?\b", re.M)
+
+
+def page_extras(page: str) -> tuple[str, ...]:
+    """The extras a page says it needs (its "Needs the `...` extra" line), in its order."""
+    text = (DOCS / page).read_text()
+    first = text.split("\n\n", 2)[:2]
+    match = _NEEDS.search("\n\n".join(first))
+    return tuple(re.findall(r"`(\w+)`", match.group(1))) if match else ()
+
+
 _FENCE = re.compile(r"^```([^\s`]*)[^\n]*\n(.*?)^```\s*$", re.M | re.S)
 
 #: Text a submitter could plant in a result's fields to inject markup into a board page.

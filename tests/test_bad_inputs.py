@@ -10,7 +10,6 @@ import pytest
 import carp_bench
 from carp_bench.envs.gym_env import RingAdvisorVectorEnv
 from carp_bench.envs.seeding import episode_seeds
-from carp_bench.envs.supersuit_compat import shared_advisor_vec_env
 
 
 @pytest.fixture
@@ -119,6 +118,7 @@ def test_bad_scenario_definition():
         Scenario(id="test/Crowded-v0", num_vehicles=100)
 
 
+@pytest.mark.needs("human", modules=("pygame",))
 def test_render_mode_human_needs_pygame_on_a_backend_without_a_gui(monkeypatch):
     from carp_bench.extras import MissingExtraError, install_hint
 
@@ -140,10 +140,17 @@ def test_penetration_and_num_advised_are_exclusive():
         carp_bench.advisors_parallel_env(penetration=1.5)
 
 
+def _shared_advisor_vec_env(**kwargs):
+    from carp_bench.envs.supersuit_compat import shared_advisor_vec_env  # (SuperSuit, SB3)
+
+    return shared_advisor_vec_env(**kwargs)
+
+
 @pytest.mark.parametrize("make", [
     lambda bad: RingAdvisorVectorEnv(num_envs=bad),  # the world's batch_size
     lambda bad: episode_seeds(0, bad),
-    lambda bad: shared_advisor_vec_env(num_copies=bad),
+    pytest.param(lambda bad: _shared_advisor_vec_env(num_copies=bad),
+                 marks=pytest.mark.needs("train"), id="shared_advisor_vec_env"),
 ])
 @pytest.mark.parametrize("bad", [0, True, 2.0, None])
 def test_counts_share_one_check(make, bad):

@@ -183,6 +183,7 @@ def test_every_command_has_a_help_line_and_an_example(capsys):
         assert "example:" in text and f"carp-bench {cmd.name}" in text.split("example:")[-1], cmd.name
 
 
+@pytest.mark.needs("train")
 def test_train_dti_with_too_little_data_says_so(tmp_path, capsys):
     """One episode per trait value cannot give a held-out accuracy (it reported 0.000):
     refused before any simulation, naming the argument and what is allowed."""

@@ -34,6 +34,7 @@ def test_a_constant_base_outside_the_advice_range_is_refused(speed):
         constant_pcp(speed, SCENARIO)
 
 
+@pytest.mark.needs("train")
 def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
     """Refused by ``train`` itself, before any work; the command prints its error and
     exits with status 2, as for every other bad argument."""
@@ -51,6 +52,7 @@ def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
     assert not (tmp_path / "py").exists() and not (tmp_path / "bases").exists()
 
 
+@pytest.mark.needs("train")
 def test_train_refuses_a_base_speed_outside_any_roads_advice_range(tmp_path):
     """With several roads, ``base_speed`` is one base for all of them: a speed that one
     road's ``max_advice_mps`` does not allow is refused, naming that road, before a run
@@ -86,6 +88,7 @@ def test_a_shared_advisors_folder_loads_as_the_shared_advisor():
         assert np.array_equal(loaded.advise(obs), shipped.advise(obs))
 
 
+@pytest.mark.needs("train")
 def test_a_residual_trains_at_its_own_penetration_and_refuses_a_bad_one(tmp_path):
     """``train_num_advised``: the training rings advise K vehicles (K entries each), not
     the scenario's; a bad K names the field."""

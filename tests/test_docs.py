@@ -14,7 +14,8 @@ from urllib.parse import unquote, urlsplit
 import pytest
 
 from docs_site import (DOCS, EXECUTED_PAGES, PLANTED_AUTHORS, PLANTED_DESCRIPTION, PLANTED_NAME,
-                       REPO, built_site, code_blocks, planted_result, run_blocks)
+                       REPO, built_site, code_blocks, page_extras, planted_result,
+                       run_blocks)
 
 SITE = pytest.mark.xdist_group("docs")
 
@@ -214,13 +215,25 @@ def test_measured_figures_are_dated():
 # --- the code on the pages ----------------------------------------------------------------
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", EXECUTED_PAGES)
+@pytest.mark.parametrize("page", [
+    pytest.param(page, marks=pytest.mark.needs(*page_extras(page))) if page_extras(page)
+    else page for page in EXECUTED_PAGES])
 def test_the_code_on_a_page_runs(page, tmp_path):
     blocks = code_blocks((DOCS / page).read_text())
     assert blocks, f"{page} has no code to run"
     proc = run_blocks(blocks, tmp_path)
     assert proc.returncode == 0, f"{page}:\n{proc.stdout[-3000:]}\n{proc.stderr[-4000:]}"
     assert proc.stdout.count("### block") == len(blocks)
+
+
+def test_a_page_says_the_extras_it_needs_and_its_code_is_run_with_them():
+    """The first paragraph's "Needs the `...` extra(s)" of a page whose code runs: the
+    extras its run skips without (naming what is missing)."""
+    assert {page: page_extras(page) for page in EXECUTED_PAGES if page_extras(page)} == {
+        "tutorials/train_sb3.md": ("train",),
+        "tutorials/submit_onnx.md": ("leaderboard", "train"),
+        "tutorials/penetration_sweep.md": ("viz",),
+        "tutorials/human_study.md": ("human",)}
 
 
 def test_code_blocks_are_found_in_order():

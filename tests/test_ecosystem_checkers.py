@@ -28,6 +28,7 @@ from carp_bench.envs.render import render_modes, ring_frame
 from carp_bench.extras import MissingExtraError, require_backend
 from carp_bench.scenarios import get_scenario, scenario_ids
 from carp_bench.world import backend_class, backend_names, scenario_backends
+from needs import skip_without
 
 
 def _sumo_found() -> bool:
@@ -168,7 +169,10 @@ def _read_display_number(fd: int, timeout_s: float) -> str | None:
 def _needs_display(backend: str, display, monkeypatch) -> None:
     """A display for ``backend``'s "human" window: without one, the view's own pygame
     window (a backend with no GUI of its own) draws into memory (SDL's dummy driver, as
-    a user may ask for), and a simulator's GUI (sumo-gui, highway's window) is skipped."""
+    a user may ask for), and a simulator's GUI (sumo-gui, highway's window) is skipped.
+    That pygame window needs pygame (the 'human' extra)."""
+    if not backend_class(backend).supports_gui:
+        skip_without("human", modules=("pygame",))
     if display is not None:
         return
     if not backend_class(backend).supports_gui:
@@ -291,6 +295,7 @@ def test_max_cycles_is_validated(bad):
         carp_bench.advisors_parallel_env(max_cycles=bad)
 
 
+@pytest.mark.needs("human", modules=("pygame",))
 def test_render_modes_are_per_instance_and_human_is_on_every_backend():
     for backend in BACKENDS:
         assert render_modes(backend) == ["rgb_array", "human"]
@@ -305,6 +310,7 @@ def test_render_modes_are_per_instance_and_human_is_on_every_backend():
         carp_bench.advisors_parallel_env(render_mode="ansi")
 
 
+@pytest.mark.needs("human", modules=("pygame",))
 def test_render_test_passes_as_pettingzoos_docs_call_it(display):
     """``render_test`` exactly as PettingZoo's docs show it, on the default env (the
     default backend): "human" opens a pygame window of the ring."""

@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from pettingzoo.test import api_test, parallel_api_test
-from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import carp_bench
 from carp_bench.envs.gym_env import RingAdvisorEnv, RingAdvisorVectorEnv
@@ -71,7 +70,10 @@ def test_advisor_may_skip_action_between_holds():
         env.step({"advisor_0": 3})
 
 
+@pytest.mark.needs("train")
 def test_gymnasium_check_env_and_sb3_check_env(headless_human):
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
     for kwargs in (dict(), dict(hold_steps=70, reward="rp"), dict(observe_traits=True),
                    dict(advice_levels=None)):
         gym_check_env(gym.make("carp/Ring-v0", scenario=RING, **kwargs).unwrapped)

@@ -254,6 +254,7 @@ def test_max_batch_size_makes_penetration_tasks_run_one_episode_at_a_time(regist
                                                           if k != "backend"}
 
 
+@pytest.mark.needs("human", modules=("pygame",))
 def test_gui_follows_supports_gui(registries):
     register_backend("toy", "toy_backend:ToyRingWorld")
     register_backend("toy-gui", "toy_backend:GuiToyRingWorld")
@@ -369,6 +370,7 @@ def test_episode_streams_are_the_documented_split():
         episode_streams(-1, 1)
 
 
+@pytest.mark.needs("train")
 def test_every_view_draws_episode_seeds_through_the_seeder():
     import carp_bench
     from carp_bench.training.vec_env import RingVecEnv

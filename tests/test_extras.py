@@ -25,6 +25,7 @@ def _requirement_name(requirement: str) -> str:
     return re.match(r"[A-Za-z0-9_.\-]+", requirement).group().lower().replace("_", "-")
 
 
+@pytest.mark.needs("all")
 def test_the_modules_of_each_extra_are_those_its_requirements_install():
     """Each extra of pyproject.toml, requirement by requirement, against the top-level
     modules the installed distributions provide (every extra is installed here)."""
@@ -48,9 +49,8 @@ def test_the_modules_of_each_extra_are_those_its_requirements_install():
                for r in reqs) > 10
 
 
+@pytest.mark.needs("viz", "human")
 def test_missing_modules_and_require_extras(monkeypatch):
-    if missing_modules("viz", "human"):
-        pytest.skip("needs the viz and human extras installed")
     require_extras("viz", "human", for_what="this test")  # installed: no error
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as an import of it would fail
     monkeypatch.setitem(sys.modules, "pandas", None)
@@ -200,6 +200,7 @@ def test_a_command_checks_its_extras_before_it_starts(tmp_path, case):
     assert not untouched.exists()
 
 
+@pytest.mark.needs("human", modules=("pygame",))
 def test_require_extras_can_ask_for_some_modules_of_an_extra(monkeypatch):
     monkeypatch.setitem(sys.modules, "statsmodels", None)
     require_extras("human", for_what="a drive", modules=("pygame",))  # statsmodels not needed
@@ -207,3 +208,19 @@ def test_require_extras_can_ask_for_some_modules_of_an_extra(monkeypatch):
         require_extras("human", for_what="an analysis", modules=("statsmodels", "pandas"))
     with pytest.raises(ValueError, match=r"modules=\['torch'\] are not modules of the extras"):
         require_extras("human", for_what="x", modules=("torch",))
+
+
+def test_a_bare_folder_of_a_modules_name_is_not_that_module_installed(tmp_path, monkeypatch):
+    """A folder named like a module, on the import path (a checkout's ``build/`` in the
+    working directory, beside a missing ``build`` package) is a namespace package to
+    Python, not the distribution: the module stays missing until it has a file."""
+    import importlib
+
+    monkeypatch.setitem(EXTRA_MODULES, "probe", ("carp_probe_module",))
+    monkeypatch.syspath_prepend(str(tmp_path))
+    (tmp_path / "carp_probe_module").mkdir()
+    importlib.invalidate_caches()
+    assert missing_modules("probe") == ["carp_probe_module"]
+    (tmp_path / "carp_probe_module" / "__init__.py").write_text("")
+    importlib.invalidate_caches()
+    assert missing_modules("probe") == []

@@ -31,3 +31,18 @@ def test_main_prints_a_table_per_scenario_with_the_backends_that_simulate_it(cap
     header = next(line for line in merge.splitlines() if line.startswith("statistic"))
     assert header.split()[-2:] == ["numba", "numpy"]  # no merge lane on highway or SUMO
     assert all(what in merge for what in STATISTICS.values())
+
+
+def test_main_leaves_out_a_backend_whose_extra_is_missing_and_says_how_to_add_it(
+        capsys, monkeypatch):
+    import sys
+
+    for module in ("highway_env", "libsumo"):  # as if not installed (their find_spec fails)
+        monkeypatch.setitem(sys.modules, module, None)
+    main(["carp/Ring-v1", "--seeds", "1", "--horizon-steps", "10"])
+    out = capsys.readouterr().out
+    assert ("carp/Ring-v1 on highway: left out (backend='highway' needs highway_env (the "
+            "'highway' extra), which is not installed: pip install ") in out
+    assert "carp/Ring-v1 on sumo: left out (backend='sumo' needs libsumo" in out
+    header = next(line for line in out.splitlines() if line.startswith("statistic"))
+    assert header.split()[-2:] == ["numba", "numpy"]

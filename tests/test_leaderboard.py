@@ -464,6 +464,7 @@ def test_verify_hold_steps_rescores_only_those_and_refuses_others(mlp_sub, refer
 
 
 # ---------------------------------------------------------------------- CLI, board, diagrams
+@pytest.mark.needs("viz")
 def test_cli_submit_verify_leaderboard_and_plots(tmp_path, monkeypatch, capsys):
     from carp_bench.cli import main
 

@@ -60,6 +60,7 @@ def _ring_onnx(root: Path, name: str, seed: int = 0) -> Path:
 
 
 # ---------------------------------------------------------------------- impersonation
+@pytest.mark.needs("leaderboard")
 @pytest.mark.parametrize("name", ["osl", "OSL", "pcp"])
 def test_a_builtin_name_is_reserved_for_the_builtin(tmp_path, name):
     """Before: a manifest saying "name": "osl" replaced the baseline's osl.json."""
@@ -81,6 +82,7 @@ def test_a_builtin_cannot_pose_as_another_builtin(tmp_path):
         check_board_entry(load_submission(root), tmp_path / "osl.json")
 
 
+@pytest.mark.needs("leaderboard")
 def test_a_taken_name_needs_replace(tmp_path):
     """A board entry of another submission is replaced only with --replace; the same
     submission re-submitted needs nothing."""
@@ -101,6 +103,7 @@ def test_a_taken_name_needs_replace(tmp_path):
     assert json.loads(out.read_text())["submission"]["name"] == "mine"
 
 
+@pytest.mark.needs("leaderboard")
 def test_a_name_differing_only_in_case_is_taken(tmp_path):
     from carp_bench.leaderboard.submission import check_board_entry
 
@@ -261,6 +264,7 @@ def _onnx_graph(path: Path, out_dim: int | None, out_type: int | None = None,
     onnx.save(helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)]), str(path))
 
 
+@pytest.mark.needs("leaderboard")
 def test_onnx_logits_are_refused_at_load_time(tmp_path):
     """Before: an ONNX model outputting (B, 36) logits was accepted and every episode
     then failed."""
@@ -274,6 +278,7 @@ def test_onnx_logits_are_refused_at_load_time(tmp_path):
     assert "shape (1, 36)" in message and "m/s" in message and "(B,) or (B, 1)" in message
 
 
+@pytest.mark.needs("leaderboard")
 def test_onnx_integer_output_and_float64_input_are_refused(tmp_path):
     from onnx import TensorProto
 
@@ -287,6 +292,7 @@ def test_onnx_integer_output_and_float64_input_are_refused(tmp_path):
             load_submission(root)
 
 
+@pytest.mark.needs("leaderboard")
 def test_onnx_fixed_batch_dimension_is_refused(tmp_path):
     """A graph exported with a fixed batch of 4 cannot advise a batch of 25 rings."""
     import onnx
@@ -302,6 +308,7 @@ def test_onnx_fixed_batch_dimension_is_refused(tmp_path):
         load_submission(root)
 
 
+@pytest.mark.needs("leaderboard")
 def test_a_good_onnx_passes_the_probe(tmp_path):
     root = tmp_path / "good"
     root.mkdir()
@@ -412,6 +419,7 @@ def test_pickle_hint_gives_the_full_export_command():
         assert flag in PICKLE_MESSAGE
 
 
+@pytest.mark.needs("train")
 def test_export_sb3_defaults_to_the_protocols_hold_lengths(tmp_path):
     from stable_baselines3 import PPO
 
@@ -446,6 +454,7 @@ def test_result_records_the_submission_relative_to_the_board(tmp_path, monkeypat
     assert report.ok, str(report)
 
 
+@pytest.mark.needs("leaderboard")
 def test_submit_outside_a_checkout_says_where_it_writes(tmp_path):
     sub = _ring_onnx(tmp_path / "sub", "mine")
     done = _cli("submit", str(sub), "--episodes", "1", "--hold-steps", "50", "--executor",

@@ -80,6 +80,7 @@ def test_stratified_ci_by_hand():
         assert lo < out[key]["iqm"] < hi, key
 
 
+@pytest.mark.needs("train", "leaderboard")
 def test_onnx_from_trained_sb3_model_matches_sb3_and_scores(tmp_path, protocol):
     """Train a tiny PPO, save it, export it (as a user would), check and score it."""
     from stable_baselines3 import PPO
@@ -113,6 +114,7 @@ def test_onnx_from_trained_sb3_model_matches_sb3_and_scores(tmp_path, protocol):
         load_submission(st).make_policy(tiny_scenario(), 50).advise(obs), policy.advise(obs))
 
 
+@pytest.mark.needs("leaderboard")
 def test_onnx_and_safetensors_of_one_mlp_score_the_same(tmp_path, protocol):
     from carp_bench.mlp import mlp_to_onnx, save_mlp
     from test_leaderboard_support import random_mlp
@@ -184,7 +186,9 @@ def test_sb3_zip_is_refused(tmp_path):
         load_submission(root)
 
 
-@pytest.mark.parametrize("kind,file", [("onnx", "policy.onnx"), ("safetensors", "p.safetensors")])
+@pytest.mark.parametrize("kind,file", [
+    pytest.param("onnx", "policy.onnx", marks=pytest.mark.needs("leaderboard")),
+    ("safetensors", "p.safetensors")])
 def test_corrupt_file_is_refused(tmp_path, kind, file):
     root = tmp_path / "bad"
     root.mkdir()
@@ -310,6 +314,7 @@ def test_policy_returning_wrong_shape_fails(tmp_path, protocol):
         "returned shape (1, 2)" in result["episodes"][0]["reason"]
 
 
+@pytest.mark.needs("train")
 @pytest.mark.parametrize("algo,levels", [("DQN", 36), ("A2C", 36), ("PPO", None)])
 def test_exported_mlp_advises_what_the_sb3_model_would(algo, levels):
     import stable_baselines3 as sb3

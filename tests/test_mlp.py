@@ -147,6 +147,7 @@ def test_the_legacy_pi_layout_is_read_as_tanh_logits(tmp_path):
         load_submission(sub).make_policy(tiny_scenario(), 50)
 
 
+@pytest.mark.needs("leaderboard")
 def test_logits_advise_no_speed_and_levels_belong_to_argmax(tmp_path):
     logits = mlp_from_layers([(np.ones((21, 3)), np.zeros(21))], output="logits")
     with pytest.raises(ValueError, match="advises no speed"):

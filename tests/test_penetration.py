@@ -71,6 +71,7 @@ def _rollout(env, steps):
     return np.array(obs)
 
 
+@pytest.mark.needs("train")
 def test_supersuit_copies_get_distinct_seeds_and_runs_reproduce(short_ring):
     # Ring-v0's ring with a 100-step warm-up: the seeding is the point, not the warm-up
     ring = short_ring(horizon=500)
@@ -85,6 +86,7 @@ def test_supersuit_copies_get_distinct_seeds_and_runs_reproduce(short_ring):
     np.testing.assert_array_equal(_rollout(env, 3), a)
 
 
+@pytest.mark.needs("train")
 def test_supersuit_truncation_reaches_sb3_as_truncation(short_ring):
     # Ring-v0's ring with a horizon of 5 holds: the horizon's end is the point, not its length
     env = _vec(scenario=short_ring(horizon=500))
@@ -99,6 +101,7 @@ def test_supersuit_truncation_reaches_sb3_as_truncation(short_ring):
     assert not dones.any()
 
 
+@pytest.mark.needs("train")
 def test_black_death_is_not_in_the_pipeline_and_why(short_ring):
     """The installed black_death_v3 ends an episode only when every agent is terminated
     AND truncated; a pipeline using it would never see the horizon."""
@@ -123,6 +126,7 @@ def test_black_death_is_not_in_the_pipeline_and_why(short_ring):
     assert not any("black_death" in name for name in layers), layers
 
 
+@pytest.mark.needs("train")
 @pytest.mark.slow
 def test_supersuit_pipeline_trains_a_shared_advisor_with_a_learning_signal():
     from carp_bench.training.shared import SharedAdvisorConfig, train_shared_advisor
@@ -208,6 +212,7 @@ def test_sweep_policy_options_must_name_a_swept_policy():
                           executor="serial", progress=False)
 
 
+@pytest.mark.needs("viz")
 def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):
     from carp_bench.cli import main
 

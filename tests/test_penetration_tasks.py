@@ -256,6 +256,7 @@ def test_the_system_reward_is_the_system_score_of_the_steps_just_run(backend):
     np.testing.assert_allclose(step["reward"][1], now.mean() - math.log10(now.std()), atol=1e-12)
 
 
+@pytest.mark.needs("train")
 def test_the_training_vec_env_has_an_entry_per_advised_vehicle():
     from carp_bench.training.vec_env import RingVecEnv
 

@@ -3,12 +3,13 @@ number: the same observations, rewards, dones and infos, episode after episode."
 
 import numpy as np
 import pytest
+from needs import module_needs
 
-from carp_bench.envs.core import RingCore
-from carp_bench.scenarios import get_scenario
-from carp_bench.training.vec_env import RingVecEnv
+module_needs("train")  # RingVecEnv is SB3's VecEnv
 
-pytest.importorskip("numba")
+from carp_bench.envs.core import RingCore  # noqa: E402
+from carp_bench.scenarios import get_scenario  # noqa: E402
+from carp_bench.training.vec_env import RingVecEnv  # noqa: E402
 
 SHORT = get_scenario("carp/Ring-v0").replace(id="test/Prefetch-v0", warmup_steps=120,
                                              horizon_steps=200)

@@ -218,6 +218,7 @@ def test_evaluate_cli_fixes_the_traits_fixed_traits_gives(tmp_path, short_ring):
                         for t in expected]
 
 
+@pytest.mark.needs("viz")
 @SLOW
 def test_run_penetration_writes_what_the_cli_writes(tmp_path, capsys, short_ring):
     from carp_bench.experiments.penetration import format_sweep, run_penetration

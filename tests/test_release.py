@@ -15,6 +15,7 @@ from email.parser import Parser
 from pathlib import Path
 
 import pytest
+from needs import skip_without
 
 REPO = Path(__file__).resolve().parents[1]
 PYPROJECT = tomllib.loads((REPO / "pyproject.toml").read_text())
@@ -81,7 +82,7 @@ def test_version_is_single_sourced_from_pyproject(capsys):
 
 @pytest.mark.slow
 def test_the_wheel_installs_in_a_fresh_venv_and_runs_the_readme_command(tmp_path):
-    pytest.importorskip("build", reason="python -m build needs the build package (dev extra)")
+    skip_without("dev", modules=("build",))  # python -m build
     # build from a copy of the sources, so that no egg-info or build/ lands in the checkout
     # (an egg-info on sys.path would stand in for the installed distribution's metadata)
     src = tmp_path / "src"
