@@ -151,6 +151,21 @@ def headless_human(monkeypatch):
         monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _sb3_logs_in_the_sessions_temp(tmp_path_factory):
+    """stable-baselines3's default logger makes a folder at every ``learn``, in
+    ``$SB3_LOGDIR`` or else the system's temp directory (where nothing removes it): the
+    tests that train SB3 models themselves, and the subprocesses they start, make theirs
+    in this session's temp directory (pytest keeps the last few)."""
+    old = os.environ.get("SB3_LOGDIR")
+    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3-logs"))
+    yield
+    if old is None:
+        os.environ.pop("SB3_LOGDIR", None)
+    else:
+        os.environ["SB3_LOGDIR"] = old
+
+
 @pytest.fixture(scope="session")
 def tiny_scratch(tmp_path_factory, pytestconfig):
     """The session's one tiny run from scratch on carp/Ring-v1 at δ = 100, interrupted

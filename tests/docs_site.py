@@ -8,6 +8,7 @@ worker runs them all and the site is built once.
 
 from __future__ import annotations
 
+import atexit
 import copy
 import json
 import os
@@ -137,6 +138,7 @@ def built_site() -> Site:
                     'pip install ".[docs]"')
 
     root = Path(tempfile.mkdtemp(prefix="carp-docs-"))
+    atexit.register(shutil.rmtree, root, True)  # (37 MB a build, left behind before)
     boards = root / "leaderboards"
     shutil.copytree(REPO / "leaderboards", boards)
     planted_result(boards)

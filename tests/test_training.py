@@ -446,6 +446,7 @@ def test_training_and_resuming_leave_nothing_in_the_temp_directory(tmp_path, mon
     temp = tmp_path / "temp"
     temp.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(temp))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)  # (the suite's conftest sets one)
     cfg = PCPConfig(hold_steps=100, scenario=TINY, num_envs=2, total_timesteps=2 * 6,
                     eval_episodes=0, batch_size=12, checkpoint_every=1)
     train_rl(cfg, tmp_path / "runs", progress=False)

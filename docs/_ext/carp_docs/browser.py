@@ -10,7 +10,9 @@ from __future__ import annotations
 import contextlib
 import functools
 import http.server
+import os
 import shutil
+import tempfile
 import threading
 from pathlib import Path
 
@@ -59,7 +61,9 @@ def find_chromium() -> tuple[str | None, str | None, str]:
 
 @contextlib.contextmanager
 def chromium(width: int = 1280, height: int = 900):
-    """A headless Chromium (selenium WebDriver) that records the browser console."""
+    """A headless Chromium (selenium WebDriver) that records the browser console. Its
+    temporary files (the profile, the single-instance socket's folder, which Chromium
+    leaves behind) go into a folder of their own, removed when it quits."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -73,8 +77,11 @@ def chromium(width: int = 1280, height: int = 900):
                 "--no-first-run", "--disable-background-networking"):
         options.add_argument(arg)
     options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
-    web = webdriver.Chrome(service=Service(executable_path=driver), options=options)
-    try:
-        yield web
-    finally:
-        web.quit()
+    with tempfile.TemporaryDirectory(prefix="carp-chromium-",
+                                     ignore_cleanup_errors=True) as scratch:
+        service = Service(executable_path=driver, env={**os.environ, "TMPDIR": scratch})
+        web = webdriver.Chrome(service=service, options=options)
+        try:
+            yield web
+        finally:
+            web.quit()
