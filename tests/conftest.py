@@ -157,13 +157,9 @@ def _sb3_logs_in_the_sessions_temp(tmp_path_factory):
     ``$SB3_LOGDIR`` or else the system's temp directory (where nothing removes it): the
     tests that train SB3 models themselves, and the subprocesses they start, make theirs
     in this session's temp directory (pytest keeps the last few)."""
-    old = os.environ.get("SB3_LOGDIR")
-    os.environ["SB3_LOGDIR"] = str(tmp_path_factory.mktemp("sb3-logs"))
-    yield
-    if old is None:
-        os.environ.pop("SB3_LOGDIR", None)
-    else:
-        os.environ["SB3_LOGDIR"] = old
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("SB3_LOGDIR", str(tmp_path_factory.mktemp("sb3-logs")))
+        yield
 
 
 @pytest.fixture(scope="session")

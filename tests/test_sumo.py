@@ -46,13 +46,9 @@ ADVICE_MPS = 8.0
 
 @pytest.fixture(scope="module", autouse=True)
 def _private_cache(tmp_path_factory):
-    old = os.environ.get("CARP_BENCH_CACHE")
-    os.environ["CARP_BENCH_CACHE"] = str(tmp_path_factory.mktemp("carp-cache"))
-    yield
-    if old is None:
-        os.environ.pop("CARP_BENCH_CACHE", None)
-    else:
-        os.environ["CARP_BENCH_CACHE"] = old
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setenv("CARP_BENCH_CACHE", str(tmp_path_factory.mktemp("carp-cache")))
+        yield
 
 
 def short(scenario_id="carp/Ring-v0", warmup=100, horizon=100):
