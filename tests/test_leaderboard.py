@@ -578,3 +578,30 @@ def test_a_worker_rewrites_a_cached_copy_of_a_submission_that_holds_other_files(
     expected = run_task(dataclasses.replace(task, files=None))["records"]
     assert run_task(task)["records"] == expected
     assert load_submission(stale).hash == task.submission_hash
+
+
+def test_a_worker_that_loses_the_race_to_write_a_submissions_copy_leaves_no_files(
+        mlp_sub, tmp_path, monkeypatch):
+    """Two workers writing the same submission's copy at once: the one whose rename
+    fails (the other's copy is there) uses that copy and removes its own."""
+    import dataclasses
+    import tempfile
+    from pathlib import Path
+
+    from carp_bench.leaderboard.executors import _bundle, _materialise
+    from carp_bench.leaderboard.scorer import plan
+    from carp_bench.leaderboard.submission import load_submission
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path / "tmp"))
+    task = plan(load_submission(mlp_sub), tiny_protocol())[0]
+    task = dataclasses.replace(task, files=_bundle(task))
+    rename = Path.rename
+
+    def the_other_worker_first(self, target):
+        shutil.copytree(self, target)  # the other worker's copy lands first
+        return rename(self, target)  # and this one's rename fails: the folder is not empty
+
+    monkeypatch.setattr(Path, "rename", the_other_worker_first)
+    root = Path(_materialise(task))
+    assert load_submission(root).hash == task.submission_hash
+    assert sorted(p.name for p in root.parent.iterdir()) == [task.submission_hash]

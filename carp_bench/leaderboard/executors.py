@@ -57,8 +57,8 @@ def _materialise(task: Task, fresh: bool = False) -> str:
             path.write_bytes(data)
         try:
             tmp.rename(root)
-        except OSError:  # another worker got there first
-            pass
+        except OSError:  # another worker got there first: its copy serves, drop this one
+            shutil.rmtree(tmp, ignore_errors=True)
     return str(root)
 
 
