@@ -26,6 +26,7 @@ from carp_bench.world.sumo_world import SimulationError
 from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lanes,
                             assert_ratios, assert_same_traffic, lane_statistics, seed_means,
                             step_the_env_a_little)
+from test_ecosystem_checkers import display  # noqa: F401  (the checkers' Xvfb fixture)
 
 try:
     import libsumo  # noqa: F401
@@ -392,10 +393,14 @@ def test_gui_without_display_is_a_clear_error(monkeypatch):
         SumoRingWorld(get_scenario("carp/Ring-v0"), gui=True)
 
 
-@pytest.mark.skipif(not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")),
-                    reason="sumo-gui needs a display (try xvfb-run)")
-def test_gui_runs_where_a_display_exists():
+@pytest.mark.slow  # a real sumo-gui, on a display
+def test_gui_runs_where_a_display_exists(display):
+    """sumo-gui, on ``$DISPLAY`` or a private Xvfb (the checkers' ``display`` fixture)."""
     from carp_bench.world.sumo_world import SumoRingWorld
+
+    if display is None and not os.environ.get("WAYLAND_DISPLAY"):
+        pytest.skip("sumo-gui needs a display (no $DISPLAY, and no Xvfb to start: "
+                    "apt-get install xvfb)")
 
     sc = short(warmup=20, horizon=50)
     world = SumoRingWorld(sc, gui=True)
