@@ -122,11 +122,8 @@ def test_every_install_hint_in_the_package_and_the_docs_comes_from_the_helper():
     """No hard-coded ``pip install 'carp-bench[...]'`` in the package's messages (it fails
     for a clone), and the docs a user of a clone reads give the clone's form first."""
     hard_coded = re.compile(r"""pip install ['"]?carp-bench\[""")
-    # carp_bench/world/'s backends still raise their own ImportErrors (TODO: install_hint
-    # there too); the CLI checks a backend's extra itself (common.py's --backend)
     offenders = [str(p.relative_to(REPO)) for p in (REPO / "carp_bench").rglob("*.py")
-                 if hard_coded.search(p.read_text()) and p.parent.name != "world"
-                 and p.name != "extras.py"]
+                 if hard_coded.search(p.read_text()) and p.name != "extras.py"]
     assert offenders == []
     for doc in ("SUBMITTING.md", "carp_bench/human/README.md"):
         text = (REPO / doc).read_text()

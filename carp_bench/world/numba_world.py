@@ -28,9 +28,7 @@ class NumbaRingWorld(NumpyRingWorld):
     supports_merge_lane = True
 
     def __init__(self, scenario, batch_size: int = 1) -> None:
-        try:
-            import numba  # noqa: F401
-        except ImportError as exc:
-            raise ImportError("backend='numba' needs numba: pip install numba "
-                              "(or carp-bench[fast])") from exc
+        from carp_bench.extras import require_backend
+
+        require_backend("numba")  # (a core dependency; missing only from a broken install)
         super().__init__(scenario, batch_size)
