@@ -167,3 +167,23 @@ def test_a_count_that_may_be_none_says_what_none_means():
     assert positive_int(np.int64(3), "n") == 3 and type(positive_int(np.int64(3), "n")) is int
     with pytest.raises(ValueError, match=r"^n=0 is invalid; allowed: an int >= 1, or None for all$"):
         positive_int(0, "n", none_means="for all")
+
+
+def test_the_gymnasium_view_refuses_a_penetration_task_and_advises_one_vehicle_when_asked():
+    """The Gymnasium view advises one vehicle: a road whose task advises several is
+    refused (it was made with one advised vehicle, silently another task), naming the
+    view that advises them all; ``num_advised=1`` asks for one advised vehicle there."""
+    with pytest.raises(ValueError, match=re.escape(
+            "carp/Highway-v1 is a task of 18 advised vehicles (its num_advised), and the "
+            "Gymnasium view advises one: use carp_bench.advisors_parallel_env(scenario="
+            "'carp/Highway-v1')")):
+        gym.make("carp/Highway-v1")
+    with pytest.raises(ValueError, match="^carp/Merge-v1 is a task of 6 advised vehicles"):
+        gym.make_vec("carp/Merge-v1", num_envs=2)
+    env = gym.make("carp/RingTwoLane-v1", num_advised=1).unwrapped
+    assert env.core.num_advised == 1 and env.scenario.num_advised == 18
+    assert gym.make("carp/Ring-v1").unwrapped.core.num_advised == 1  # its own is one
+    for bad in (0, 2, True, 1.0, "1"):
+        with pytest.raises(ValueError, match=re.escape(
+                f"num_advised={bad!r} is invalid for the Gymnasium view; allowed: None")):
+            gym.make("carp/Ring-v1", num_advised=bad)

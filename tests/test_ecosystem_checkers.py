@@ -217,8 +217,13 @@ def _one_env_checkers_ran_on_libsumo(backend: str) -> bool:
 def test_gymnasium_check_env_with_default_arguments(scenario_id, backend, display, monkeypatch):
     _skip_two_at_once(backend)
     _needs_display(backend, display, monkeypatch)
-    env = gym.make(scenario_id, scenario=_short(scenario_id), hold_steps=HOLD,
-                   backend=backend).unwrapped
+    kw = dict(scenario=_short(scenario_id), hold_steps=HOLD, backend=backend)
+    if get_scenario(scenario_id).num_advised > 1:  # a penetration task: not this view's
+        with pytest.raises(ValueError, match=rf"^{scenario_id} is a task of \d+ advised "
+                                             r"vehicles .* carp_bench.advisors_parallel_env"):
+            gym.make(scenario_id, **kw)
+        kw["num_advised"] = 1  # one advised vehicle on its road
+    env = gym.make(scenario_id, **kw).unwrapped
     assert env.metadata["render_modes"] == render_modes(backend)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # not even a warning

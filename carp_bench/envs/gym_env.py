@@ -14,9 +14,32 @@ from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mod
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
 from carp_bench.world import DEFAULT_BACKEND
-from carp_bench.scenarios import DEFAULT_SCENARIO
+from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
+
+
+def one_advised(scenario: Scenario, num_advised: int | None) -> None:
+    """Check that a Gymnasium view may be made of ``scenario``: it advises one vehicle.
+    ``num_advised=None`` (the default) takes the road's own
+    :attr:`~carp_bench.scenarios.Scenario.num_advised`, so a penetration task (several
+    advised vehicles) is refused, not made with one advised vehicle silently: its view is
+    :func:`carp_bench.advisors_parallel_env`. ``num_advised=1`` asks for one advised
+    vehicle on any road. ``ValueError`` otherwise, naming the parameter."""
+    if num_advised is None:
+        if scenario.num_advised != 1:
+            raise ValueError(
+                f"{scenario.id} is a task of {scenario.num_advised} advised vehicles (its "
+                "num_advised), and the Gymnasium view advises one: use "
+                f"carp_bench.advisors_parallel_env(scenario={scenario.id!r}) (an agent per "
+                "advisor; carp_bench.envs.supersuit_compat.shared_advisor_vec_env trains one "
+                "shared advisor with SB3), or pass num_advised=1 for one advised vehicle on "
+                "this road (another task)")
+    elif (isinstance(num_advised, bool) or not isinstance(num_advised, (int, np.integer))
+          or num_advised != 1):
+        raise ValueError(f"num_advised={num_advised!r} is invalid for the Gymnasium view; "
+                         "allowed: None (the road's own, which must be 1) or 1 (several: "
+                         "carp_bench.advisors_parallel_env)")
 
 
 class _AdvisorView(LiveView):
@@ -25,7 +48,9 @@ class _AdvisorView(LiveView):
 
     def _setup(self, num_envs: int, scenario, hold_steps, reward, driver_traits,
                observe_traits, advice_levels, backend, trait_distribution, record,
-               render_mode=None, observe_history: bool = False) -> None:
+               render_mode=None, observe_history: bool = False,
+               num_advised: int | None = None) -> None:
+        one_advised(get_scenario(scenario), num_advised)
         check_render_mode(render_mode, backend)
         gui = render_gui("human" if render_mode == "human" else None, backend)
         self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
@@ -133,11 +158,16 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     picture (pygame from the ``human`` extra); a display either way, see
     :mod:`carp_bench.envs.render`). ``metadata["render_modes"]``
     lists what this instance's backend can do; ``metadata["render_fps"]`` is steps (holds)
-    per second of simulated time.
+    per second of simulated time. ``num_advised`` (None: the road's own, which must be 1;
+    or 1): this view advises one vehicle, so a penetration task of several advised
+    vehicles (``carp/RingTwoLane-v1``, ``carp/Highway-v1``, ``carp/Merge-v1``) raises
+    ``ValueError`` pointing to its view, :func:`carp_bench.advisors_parallel_env`, unless
+    ``num_advised=1`` asks for one advised vehicle on that road.
 
     ## Version History
     * v0: initial release (``observe_history`` added later, off by default: the default
-      observation is unchanged).
+      observation is unchanged; ``num_advised`` added later: a penetration task is refused
+      instead of being made with one advised vehicle).
     """
 
     #: Class-level: every render mode some backend has (each instance's lists its own).
@@ -147,10 +177,10 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
                  driver_traits=None, observe_traits: bool = False, advice_levels: int | None = 36,
                  backend: str = DEFAULT_BACKEND, trait_distribution: TraitDistribution | None = None,
                  record: bool = False, render_mode: str | None = None,
-                 observe_history: bool = False) -> None:
+                 observe_history: bool = False, num_advised: int | None = None) -> None:
         self._setup(1, scenario, hold_steps, reward, driver_traits, observe_traits,
                     advice_levels, backend, trait_distribution, record, render_mode,
-                    observe_history)
+                    observe_history, num_advised)
         self.observation_space = self._single_obs_space
         self.action_space = self.codec.space
         self._seeder = EpisodeSeeder()
@@ -220,10 +250,11 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
                  reward: str = "pc", driver_traits=None, observe_traits: bool = False,
                  advice_levels: int | None = 36, backend: str = DEFAULT_BACKEND,
                  trait_distribution: TraitDistribution | None = None, record: bool = False,
-                 render_mode: str | None = None, observe_history: bool = False) -> None:
+                 render_mode: str | None = None, observe_history: bool = False,
+                 num_advised: int | None = None) -> None:
         self._setup(num_envs, scenario, hold_steps, reward, driver_traits, observe_traits,
                     advice_levels, backend, trait_distribution, record, render_mode,
-                    observe_history)
+                    observe_history, num_advised)
         self.num_envs = self.core.batch_size
         self.single_observation_space = self._single_obs_space
         self.single_action_space = self.codec.space

@@ -27,10 +27,16 @@ def _png(frame) -> bytes:
 
 
 def picture(scenario_id: str) -> bytes:
-    """The ``rgb_array`` frame right after ``reset(seed=0)`` (the warm-up just ended), PNG."""
-    from carp_bench.envs.gym_env import RingAdvisorEnv
+    """The ``rgb_array`` frame right after ``reset(seed=0)`` (the warm-up just ended), PNG:
+    of the Gymnasium view, or of the advisors' PettingZoo view on a road of several
+    advised vehicles (so that every one of them is drawn)."""
+    from carp_bench.scenarios import get_scenario
 
-    env = RingAdvisorEnv(scenario=scenario_id, render_mode="rgb_array")
+    if get_scenario(scenario_id).num_advised > 1:
+        from carp_bench.envs.carp_ring_v0 import advisors_parallel_env as make
+    else:
+        from carp_bench.envs.gym_env import RingAdvisorEnv as make
+    env = make(scenario=scenario_id, render_mode="rgb_array")
     try:
         env.reset(seed=0)
         return _png(env.render())
@@ -84,27 +90,43 @@ def _table(header: tuple[str, ...], rows) -> list[str]:
 def scenario_page(scenario_id: str, ids, board_pages: dict[str, str]) -> str:
     """The page of one scenario as MyST Markdown (the picture is ``<slug>.png`` beside it)."""
     from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S
+    from carp_bench.behaviour.safety import HARD_MIN_GAP_M
     from carp_bench.scenarios import get_scenario
 
     sc = get_scenario(scenario_id)
     lanes = sc.num_lanes
     idm = sc.idm
+    k = sc.num_advised
+    advised = ("the advised vehicle black with a yellow ring" if k == 1 else
+               f"the {k} advised vehicles black with a yellow ring")
     out = [f"# {scenario_id}", "", sc.description or "", ""]
     out += [f"```{{image}} {slug(scenario_id)}.png", f":alt: {scenario_id} from above at the end "
             "of the warm-up", ":width: 320px", "```", "",
             "*From above at the end of the warm-up (episode seed 0; the env's "
-            "`render_mode=\"rgb_array\"`): vehicles coloured by speed, the advised vehicle "
-            "black with a yellow ring.*", ""]
-    out += ["```python", "import gymnasium as gym", "import carp_bench  # registers the ids", "",
-            f'env = gym.make("{scenario_id}", hold_steps={sc.hold_steps_allowed[0]})',
-            "obs, info = env.reset(seed=0)", "```", ""]
+            f"`render_mode=\"rgb_array\"`): vehicles coloured by speed, {advised}.*", ""]
+    if k == 1:
+        out += ["```python", "import gymnasium as gym",
+                "import carp_bench  # registers the ids", "",
+                f'env = gym.make("{scenario_id}", hold_steps={sc.hold_steps_allowed[0]})',
+                "obs, info = env.reset(seed=0)", "```", ""]
+    else:  # a penetration task: an agent per advisor (the Gymnasium view advises one)
+        out += [f"A task of {k} advised vehicles, so its view is the advisors' PettingZoo env, "
+                "an agent per advisor (`gym.make` refuses it: the Gymnasium view advises one "
+                "vehicle, and `num_advised=1` asks for that on this road):", "",
+                "```python", "import carp_bench", "",
+                f'env = carp_bench.advisors_parallel_env(scenario="{scenario_id}", '
+                f"hold_steps={sc.hold_steps_allowed[0]})",
+                "observations, infos = env.reset(seed=0)  # advisor_0 ... "
+                f"advisor_{k - 1}", "```", ""]
     merge = ("none" if sc.merge_lane_m is None else
              f"the last lane from {sc.merge_lane_m[0]:g} m to {sc.merge_lane_m[1]:g} m "
              f"({sc.ramp_share:.0%} of the humans take it every lap)")
     out += ["## The road", ""] + _table(("quantity", "value"), [
         ("lanes", f"{lanes}" + (" (closed ring, no lane changes)" if lanes == 1 else
                                 " (periodic: every lane is the ring's length; humans change "
-                                "lanes by MOBIL, advised vehicles keep theirs)")),
+                                "lanes by MOBIL, " + (
+                                    "and so do the advised vehicles)" if sc.advised_change_lanes
+                                    else "advised vehicles keep theirs)"))),
         ("ring length", f"{sc.ring_length_m:g} m"),
         ("merge lane", merge),
         ("vehicles", f"{sc.num_vehicles} ({sc.vehicle_length_m:g} m long)"),
@@ -135,19 +157,37 @@ def scenario_page(scenario_id: str, ids, board_pages: dict[str, str]) -> str:
                        ("lane-change decisions", f"one every {lc.decision_interval_s:g} s, none "
                                                  f"below {lc.min_speed_mps:g} m/s")]
     out += ["## Human drivers (IDM)", ""] + _table(("parameter", "value"), human_rows)
-    out += ["## The advised vehicle and its driver", "",
-            "The advisor's advice reaches the simulated driver after its reaction time; the "
-            "driver commands `advice(t − reaction) + offset + noise`; the vehicle moves toward "
-            "the command within its limits and never faster than a safe speed behind its "
-            "leader (see [the task](../../task.md)).", ""] + _table(("quantity", "value"), [
+    track = sc.advised_following == "track"
+    carried = ("the vehicle moves toward the command within its limits, and never faster "
+               "than a safe speed behind its leader" if track else
+               "the vehicle drives as an IDM vehicle with the humans' parameters and noise "
+               "whose desired speed is the command (so it keeps a human's headway), brakes at "
+               "most at its limit, and never goes faster than the speed that cannot close its "
+               "gap in one step")
+    out += ["## The advised vehicle and its driver" if k == 1 else
+            "## The advised vehicles and their drivers", "",
+            ("The advisor's advice reaches the simulated driver" if k == 1 else
+             "Each advised vehicle has its own advisor and simulated driver, with its own "
+             "traits. The advice reaches the driver") + " after its reaction time; the "
+            f"driver commands `advice(t − reaction) + offset + noise`; {carried} (see "
+            "[the task](../../task.md)).",
+            ""] + _table(("quantity", "value"), [
+        ("advised vehicles", f"{k} of {sc.num_vehicles}" + (
+            "" if k == 1 else ", spread evenly round the road" + (
+                " and over its lanes" if lanes > 1 and sc.merge_lane_m is None else ""))),
         ("reaction time", ", ".join(f"{r:g}" for r in REACTION_TIMES_S) + " s (one per episode)"),
         ("intentional offset", ", ".join(f"{o:+g}" for o in OFFSETS_MPS) + " m/s (one per episode)"),
         ("instruction noise", "N(0, 1) m/s, every step"),
+    ] + ([
         ("acceleration / deceleration limits", f"{sc.ego_max_accel_mps2:g} / "
                                                f"{sc.ego_max_decel_mps2:g} m/s²"),
         ("safe-speed rule", f"Krauss, τ = {sc.ego_safety_tau_s:g} s, "
                             f"{sc.ego_safety_margin_m:g} m standstill margin"),
-    ])
+    ] if track else [
+        ("acceleration / braking", f"IDM's (a = {idm.max_accel_mps2:g} m/s², with the humans' "
+                                   f"noise) / at most {sc.ego_max_decel_mps2:g} m/s²"),
+        ("safe-speed rule", f"none but the hard bound (gap − {HARD_MIN_GAP_M:g} m) / dt"),
+    ]))
     out += ["## Observation", "",
             "`Box(0, 1, (3,), float32)` by default; each entry is clipped to [0, 1].", ""]
     out += _table(("index", "quantity", "normalised by", "unit"), [
@@ -174,6 +214,8 @@ def scenario_page(scenario_id: str, ids, board_pages: dict[str, str]) -> str:
     out += ["## Reward", ""] + _table(("`reward=`", "per step", "unit"), [
         ("`\"pc\"` (default)", "R_PC = v_ego", "m/s"),
         ("`\"rp\"`", "R_RP = mean_i(v_i) − mean_i(h_i) − 0.5·|a_t − a_{t−δ}|", "m/s, m"),
+        ("`\"system\"`", "the hold's system score μ_all − log10(max(σ_all, 0.01)), over "
+                        "every vehicle's speeds", "m/s"),
     ])
     out += [f"The headway term `mean_i(h_i)` is {gap}. The Gymnasium view averages the "
             "reward over the hold; each term is in `info[\"reward_terms\"]`.", ""]
