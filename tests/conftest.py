@@ -6,7 +6,7 @@ import pytest
 import carp_bench
 from carp_bench.envs.core import RingCore
 from carp_bench.executors import freeze_for_exit
-from needs import missing_reason, skip_without
+from needs import skip_without
 
 
 def pytest_addoption(parser, pluginmanager):
@@ -45,9 +45,7 @@ def pytest_runtest_setup(item):
     extras cannot be found, naming the missing modules and the ``pip
     install`` that adds them (``tests/needs.py``)."""
     for mark in item.iter_markers(name="needs"):
-        why = missing_reason(*mark.args, **mark.kwargs)
-        if why is not None:
-            pytest.skip(why)
+        skip_without(*mark.args, **mark.kwargs)
 
 
 @pytest.hookimpl(trylast=True)
