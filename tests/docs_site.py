@@ -115,13 +115,6 @@ _SITE: Site | None = None
 BUILD_MODULES = ("sphinx", "furo", "myst_parser", "sphinx_copybutton")
 
 
-def missing_build_modules() -> list[str]:
-    """The modules of :data:`BUILD_MODULES` that are not installed."""
-    import importlib.util
-
-    return [m for m in BUILD_MODULES if importlib.util.find_spec(m) is None]
-
-
 def built_site() -> Site:
     """Build the docs once per process with warnings as errors (``-W``), from a copy of
     the boards with :func:`planted_result` added; raise with Sphinx's output if it fails."""
@@ -130,12 +123,9 @@ def built_site() -> Site:
         return _SITE
     import time
 
-    import pytest
+    from needs import skip_without
 
-    missing = missing_build_modules()
-    if missing:
-        pytest.skip(f"the docs extra is not installed (missing {', '.join(missing)}): "
-                    'pip install ".[docs]"')
+    skip_without("docs", modules=BUILD_MODULES)
 
     root = Path(tempfile.mkdtemp(prefix="carp-docs-"))
     atexit.register(shutil.rmtree, root, True)  # (37 MB a build, left behind before)

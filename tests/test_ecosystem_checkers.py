@@ -25,7 +25,7 @@ from pettingzoo.utils.conversions import parallel_to_aec
 import carp_bench
 from carp_bench.envs import carp_ring_v0
 from carp_bench.envs.render import render_modes, ring_frame
-from carp_bench.extras import MissingExtraError, require_backend
+from carp_bench.extras import MissingExtraError, install_hint, require_backend
 from carp_bench.scenarios import get_scenario, scenario_ids
 from carp_bench.world import backend_class, backend_names, scenario_backends
 from needs import skip_without
@@ -51,7 +51,7 @@ def _missing(backend: str) -> str | None:
     except MissingExtraError as err:
         return str(err)
     if backend == "traci" and not _sumo_found():
-        return "backend='traci' needs the sumo executable: pip install 'carp-bench[sumo]'"
+        return f"backend='traci' needs the sumo executable: {install_hint('sumo')}"
     return None
 
 

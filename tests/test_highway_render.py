@@ -4,8 +4,6 @@ picture of ring 0 (the advised vehicle green, the advice in force written on it)
 
 from __future__ import annotations
 
-import importlib.util
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -15,9 +13,7 @@ from carp_bench.envs.render import frame_shape, render_modes
 from carp_bench.scenarios import get_scenario
 from carp_bench.world import make_world
 
-pytestmark = pytest.mark.skipif(
-    importlib.util.find_spec("highway_env") is None or importlib.util.find_spec("pygame") is None,
-    reason="highway-env and pygame are not installed (carp-bench[highway])")
+pytestmark = pytest.mark.needs("highway", "human", modules=("highway_env", "pygame"))
 
 SHORT = get_scenario("carp/RingTwoLane-v0").replace(warmup_steps=100, horizon_steps=300)
 GREY, WHITE = (100, 100, 100), (255, 255, 255)  # highway-env's ground and lane lines

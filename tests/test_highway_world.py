@@ -3,8 +3,6 @@ agreement with the numpy backend (the point of a reference backend)."""
 
 from __future__ import annotations
 
-import importlib.util
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -17,8 +15,7 @@ from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lan
                             assert_ratios, assert_same_traffic, lane_statistics, seed_means,
                             step_the_env_a_little)
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("highway_env") is None,
-                                reason="highway-env is not installed (carp-bench[highway])")
+pytestmark = pytest.mark.needs("highway")
 
 TWO_LANE = get_scenario("carp/RingTwoLane-v0")
 

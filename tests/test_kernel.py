@@ -6,8 +6,6 @@ import pytest
 from carp_bench.envs.core import RingCore
 from carp_bench.scenarios import get_scenario
 
-pytest.importorskip("numba")
-
 
 def _episode(backend, B, k, hold, reward, skip_first, scenario="carp/Ring-v0"):
     core = RingCore(scenario, batch_size=B, num_advised=k, hold_steps=hold,

@@ -61,8 +61,6 @@ class _Counting:
 @pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("view", ["gym", "vector", "parallel", "advisors"])
 def test_the_view_draws_the_ring_after_reset_and_each_step(screen, backend, view):
-    if backend == "numba":
-        pytest.importorskip("numba")
     make = {"gym": lambda: gym.make("carp/Ring-v0", scenario=SHORT, hold_steps=5,
                                     backend=backend, render_mode="human").unwrapped,
             "vector": lambda: gym.make_vec("carp/Ring-v0", num_envs=2, scenario=SHORT,

@@ -28,18 +28,7 @@ from lane_agreement import (assert_advised_change_lanes, assert_advised_keep_lan
                             step_the_env_a_little)
 from test_ecosystem_checkers import display  # noqa: F401  (the checkers' Xvfb fixture)
 
-try:
-    import libsumo  # noqa: F401
-
-    HAVE_LIBSUMO = True
-except ImportError:  # pragma: no cover - depends on the install
-    HAVE_LIBSUMO = False
-
-pytestmark = [
-    pytest.mark.sumo,
-    pytest.mark.skipif(not HAVE_LIBSUMO, reason="libsumo is not importable; "
-                       "pip install 'carp-bench[sumo]' to run the SUMO tests"),
-]
+pytestmark = [pytest.mark.sumo, pytest.mark.needs("sumo")]
 
 TRAITS = DriverTraits(reaction_time_s=3.0, offset_mps=2.5)
 ADVICE_MPS = 8.0
@@ -464,7 +453,6 @@ def _fail_sumo_step(monkeypatch, at_call: int, message: str) -> None:
 @pytest.mark.sumo
 def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
     """A SUMO failure fails that episode with the reason; the others are scored."""
-    pytest.importorskip("libsumo")
     from carp_bench.evaluation import evaluate
     from carp_bench.policies import ConstantAdvice
 
@@ -482,7 +470,6 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
 
 @pytest.mark.sumo
 def test_penetration_sweep_reports_fuel_with_sumo(tmp_path, short_ring):
-    pytest.importorskip("libsumo")
     from carp_bench.experiments.penetration import penetration_sweep, plot_sweep, summarise_sweep
 
     ring22 = short_ring("carp/Ring22-v0", warmup=100, horizon=200)  # looked up by id
@@ -497,7 +484,6 @@ def test_penetration_sweep_reports_fuel_with_sumo(tmp_path, short_ring):
 
 @pytest.mark.sumo
 def test_leaderboard_runner_records_a_simulator_failure_and_goes_on(monkeypatch):
-    pytest.importorskip("libsumo")
     from carp_bench.leaderboard.protocol import ProtocolEpisode
     from carp_bench.leaderboard.runner import run_episodes
     from carp_bench.policies import ConstantAdvice

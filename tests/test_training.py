@@ -305,7 +305,6 @@ def test_configs_document_every_field():
 def test_training_rings_can_run_on_the_numba_backend():
     """``backend`` in a training config reaches the VecEnv's world, and the compiled world
     hands the trainer the same observations and rewards as the numpy reference."""
-    pytest.importorskip("numba")
     from carp_bench.training.configs import PCPConfig
     from carp_bench.training.rl import make_env
 

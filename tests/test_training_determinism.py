@@ -75,7 +75,6 @@ def test_a_pcp_run_is_the_same_in_another_process_and_on_any_world_thread_count(
     """TRPO (whose update draws from torch's generator) on the compiled world: run in one
     process with two world threads, then in another with one (both must hold: the
     processes and the thread counts differ at once)."""
-    pytest.importorskip("numba")
     cfg = _config("pcp")
     runs = [_train_elsewhere(cfg, tmp_path / f"run{i}", CARP_BENCH_THREADS=str(threads))
             for i, threads in enumerate((2, 1))]
@@ -93,7 +92,6 @@ def test_a_pcp_run_is_the_same_in_another_process_and_on_any_world_thread_count(
 def test_a_ppo_residual_run_is_the_same_in_another_process(tmp_path):
     """PPO with gSDE (the residuals' learner: noise drawn before each rollout, the offset
     head), and a check that the comparison sees a change: another training seed."""
-    pytest.importorskip("numba")
     cfg = _config("rp", _constant_base(tmp_path))
     a, b = (_train_elsewhere(cfg, tmp_path / f"run{i}") for i in range(2))
     assert weight_differences(a, b) == {}

@@ -9,8 +9,7 @@ from carp_bench.scenarios import get_scenario
 
 SHORT = get_scenario("carp/Ring-v0").replace(id="test/ViewStep-v0", warmup_steps=60,
                                              horizon_steps=250)
-BACKENDS = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(
-    __import__("importlib").util.find_spec("numba") is None, reason="needs numba"))]
+BACKENDS = ["numpy", "numba"]
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
