@@ -19,7 +19,7 @@ from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 __all__ = ["RingAdvisorEnv", "RingAdvisorVectorEnv"]
 
 
-def one_advised(scenario: Scenario, num_advised: int | None) -> None:
+def _check_one_advised(scenario: Scenario, num_advised: int | None) -> None:
     """Check that a Gymnasium view may be made of ``scenario``: it advises one vehicle.
     ``num_advised=None`` (the default) takes the road's own
     :attr:`~carp_bench.scenarios.Scenario.num_advised`, so a penetration task (several
@@ -50,7 +50,8 @@ class _AdvisorView(LiveView):
                observe_traits, advice_levels, backend, trait_distribution, record,
                render_mode=None, observe_history: bool = False,
                num_advised: int | None = None) -> None:
-        one_advised(get_scenario(scenario), num_advised)
+        scenario = get_scenario(scenario)
+        _check_one_advised(scenario, num_advised)
         check_render_mode(render_mode, backend)
         gui = render_gui("human" if render_mode == "human" else None, backend)
         self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
