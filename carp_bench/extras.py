@@ -7,7 +7,8 @@ carp-bench was installed from a folder, a clone or a wheel file (``pip install -
 ``pip install "carp-bench[extra] @ git+URL"`` from a VCS URL, and
 ``pip install "carp-bench[extra]"`` from a package index. pip records the first three in
 the distribution's ``direct_url.json`` (PEP 610); an install from an index has none.
-Running from a checkout that is not installed at all, the hint names the checkout.
+Running a checkout's code (from its folder, or on ``PYTHONPATH``) that is not what pip
+installed, or that pip has not installed at all, the hint names the checkout.
 
     >>> require_extras("viz", for_what="the penetration plot")   # doctest: +SKIP
     Traceback (most recent call last):
@@ -88,10 +89,6 @@ def _direct_url() -> dict | None:
     return data if isinstance(data, dict) and isinstance(data.get("url"), str) else None
 
 
-def _installed() -> bool:
-    return _installed_distribution() is not None
-
-
 def _checkout_root() -> Path | None:
     """The folder with ``pyproject.toml`` above the imported package (running from a
     checkout that pip has not installed), or None."""
@@ -103,8 +100,19 @@ def install_source() -> tuple[str, str]:
     """What carp-bench was installed from: ``("path", PATH)`` (a folder, a clone or a
     wheel file), ``("editable", PATH)`` (``pip install -e PATH``), ``("url", REQ)`` (a
     VCS or archive URL, as pip takes it after ``@``, e.g. ``git+https://...``), or
-    ``("index", "carp-bench")``. Running from
-    a checkout that pip has not installed: ``("path", the checkout)``."""
+    ``("index", "carp-bench")``. Running from a checkout (the imported package lies in a
+    folder with ``pyproject.toml``) that is not the installed distribution's source, or
+    that pip has not installed: ``("path", the checkout)``, the code that runs."""
+    kind, source = _recorded_source()
+    root = _checkout_root()
+    if root is not None and not (kind in ("path", "editable") and Path(source).resolve() == root):
+        return "path", str(root)
+    return kind, source
+
+
+def _recorded_source() -> tuple[str, str]:
+    """What the installed distribution's metadata says it was installed from (the forms of
+    :func:`install_source`), ``("index", "carp-bench")`` when it says nothing."""
     direct = _direct_url()
     if direct is not None:
         url = direct["url"]
@@ -116,8 +124,6 @@ def install_source() -> tuple[str, str]:
             editable = bool((direct.get("dir_info") or {}).get("editable"))
             return "editable" if editable else "path", url2pathname(unquote(parsed.path))
         return "url", url
-    if not _installed() and (root := _checkout_root()) is not None:
-        return "path", str(root)
     return "index", DISTRIBUTION
 
 

@@ -99,6 +99,7 @@ def _fake_install(tmp_path: Path, monkeypatch, direct_url: dict | None) -> None:
 def test_the_hint_names_the_form_that_works_for_the_install(tmp_path, monkeypatch, direct_url,
                                                              kind, hint):
     _fake_install(tmp_path, monkeypatch, direct_url)
+    monkeypatch.setattr(extras, "_checkout_root", lambda: None)  # imported from site-packages
     # a build's egg-info (no INSTALLER) in front of it, as a checkout's after `pip install .`
     leftover = tmp_path / "checkout" / "carp_bench.egg-info"
     leftover.mkdir(parents=True)
@@ -116,6 +117,25 @@ def test_a_checkout_that_pip_has_not_installed_names_the_checkout(monkeypatch):
     monkeypatch.setattr(importlib.metadata, "distributions", lambda **kwargs: iter(()))
     assert install_source() == ("path", str(Path(extras.__file__).resolve().parents[1]))
     assert install_hint("human") == f'pip install "{REPO}[human]"'
+
+
+@pytest.mark.parametrize("direct_url", [
+    {"url": "file:///srv/another-clone", "dir_info": {"editable": True}},
+    {"url": "file:///srv/another-clone", "dir_info": {}},
+    None,
+], ids=["another-editable-clone", "another-clone", "index"])
+def test_running_a_checkout_that_is_not_the_installed_one_names_the_checkout(
+        tmp_path, monkeypatch, direct_url):
+    """The code that runs is this checkout's (the tests import it from here), while pip
+    installed carp-bench from elsewhere: the hint installs what runs, not the other one."""
+    _fake_install(tmp_path, monkeypatch, direct_url)
+    assert install_source() == ("path", str(REPO))
+    assert install_hint("viz") == f'pip install "{REPO}[viz]"'
+
+
+def test_running_the_checkout_that_pip_installed_editable_keeps_it_editable(tmp_path, monkeypatch):
+    _fake_install(tmp_path, monkeypatch, {"url": REPO.as_uri(), "dir_info": {"editable": True}})
+    assert install_hint("viz") == f'pip install -e "{REPO}[viz]"'
 
 
 def test_every_install_hint_in_the_package_and_the_docs_comes_from_the_helper():
