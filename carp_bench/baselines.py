@@ -49,7 +49,7 @@ __all__ = [
     "ResidualAdvisor", "FollowerStopper", "PISaturation", "residual_offsets",
     "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
-    "SHIPPED_SCENARIOS", "shipped_root",
+    "SHIPPED_SCENARIOS", "shipped_root", "weights_scenario",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies", "pcp_speeds",
     "OracleOffset", "AdaptiveOffset", "load_trained", "offset_indices", "residual_indices",
     "PCP_NAMES", "RESIDUAL_BASE", "constant_pcp", "write_constant_base",
@@ -533,6 +533,15 @@ def shipped_root(scenario: str = SHIPPED_SCENARIO) -> Path:
     return root if scenario == SHIPPED_SCENARIO else root / scenario.split("/", 1)[1]
 
 
+def weights_scenario(scenario: str) -> str:
+    """The shipped scenario whose weights stand in for a residual's base PCP and DTI models
+    on ``scenario`` when a config names none (``base_path`` / ``dti_paths`` unset):
+    ``scenario`` itself where weights ship for it (:data:`SHIPPED_SCENARIOS`), else
+    :data:`SHIPPED_SCENARIO` (the paper's ring, a transfer). Training and loading both
+    resolve an unset base this way, so a run folder loads the base it was trained on."""
+    return scenario if scenario in SHIPPED_SCENARIOS else SHIPPED_SCENARIO
+
+
 def baseline_dir(name: str, hold_steps: int, scenario: str = SHIPPED_SCENARIO) -> Path:
     """Folder of a shipped baseline inside the installed package (trained on ``scenario``)."""
     return shipped_root(scenario) / name / f"d{int(hold_steps)}"
@@ -589,11 +598,12 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     normalisers (``h_max_m``, ``v_max_mps``), as the transfer table scores them.
     """
     scenario = get_scenario(scenario)
-    trained_on = SHIPPED_SCENARIO
     if path is None:
         trained_on = _check_weights_of(name, scenario, weights_of)
     folder = Path(path) if path is not None else baseline_dir(name, hold_steps, trained_on)
     weights, config = _weights_of_dir(folder)
+    if path is not None:  # a trained folder: an unset base is that of the road it trained on
+        trained_on = weights_scenario(str(config.get("scenario", SHIPPED_SCENARIO)))
     net = load_mlp(weights)
     if name in PCP_NAMES or config.get("kind") == "pcp":
         advisor = PCPAdvisor(net, scenario, config)

@@ -378,3 +378,35 @@ def test_shipped_residuals_sit_on_pcp_osl(name):
     obs = np.random.default_rng(3).uniform(0, 0.4, (64, 3)).astype(np.float32)
     np.testing.assert_array_equal(residual.observer.base_advice(obs), base.advise(obs))
     assert base.name == "pcp-osl" and make_policy("pcp", RING, 50).name == "pcp"
+
+
+def _dti_latents(observer, n=5):
+    windows = np.random.default_rng(4).uniform(0, 1, (n, observer.dti_window, 4))
+    return [enc.encode(windows) for enc in observer.dti]
+
+
+@pytest.mark.parametrize("scenario", ["carp/Ring-v0", "carp/Ring-v1"])
+@pytest.mark.parametrize("name", ["rp", "perp"])
+def test_a_residual_loaded_by_its_folder_sits_on_the_base_of_the_road_it_trained_on(name,
+                                                                                    scenario):
+    """A shipped residual's config leaves its base PCP and DTI models unset (the shipped
+    ones of its road); loaded by name or from its folder, they are the same: its road's
+    ``pcp-osl`` and DTI models, never the other ring's."""
+    from carp_bench.baselines import load_dti, load_trained, weights_scenario
+
+    obs = _obs(64, seed=5)
+    by_name = make_policy(name, scenario, 50)
+    by_folder = load_trained(baseline_dir(name, 50, scenario), 50, scenario)
+    own_base = make_policy("pcp-osl", scenario, 50).advise(obs)
+    other = "carp/Ring-v1" if scenario == "carp/Ring-v0" else "carp/Ring-v0"
+    assert not np.array_equal(make_policy("pcp-osl", other, 50).advise(obs), own_base)
+    for policy in (by_name, by_folder):
+        np.testing.assert_array_equal(policy.observer.base_advice(obs), own_base)
+    if name == "perp":
+        own = [load_dti(t, 50, scenario=scenario) for t in ("reaction", "offset")]
+        for got, want in zip(_dti_latents(by_folder.observer),
+                             _dti_latents(ResidualObserver(by_folder.observer.base, scenario,
+                                                           "perp", own))):
+            np.testing.assert_array_equal(got, want)
+    assert weights_scenario(scenario) == scenario
+    assert weights_scenario("carp/Highway-v0") == "carp/Ring-v0"  # no weights of its own

@@ -494,3 +494,25 @@ def test_a_resumed_run_is_the_run_that_was_never_stopped(tmp_path, what):
             for r in ("whole", "stopped"))
     for name, tensor in a.policy.state_dict().items():
         assert torch.equal(tensor, b.policy.state_dict()[name]), name
+
+
+@pytest.mark.parametrize("scenario,shipped", [("carp/Ring-v0", "carp/Ring-v0"),
+                                              ("carp/Ring-v1", "carp/Ring-v1"),
+                                              ("carp/Ring22-v0", "carp/Ring-v0")])
+def test_a_residual_trains_over_the_shipped_base_of_its_road_when_none_is_given(scenario,
+                                                                                shipped):
+    """Training with no base (``base_path`` unset) observes the shipped ``pcp-osl`` and DTI
+    models of the road trained on where they ship, else the paper's ring's: the base that
+    loading the run's folder resolves (``weights_scenario``)."""
+    from carp_bench.baselines import load_dti
+    from carp_bench.policies import make_policy
+    from carp_bench.training.rl import _observer
+
+    observer = _observer(ResidualConfig(variant="perp", scenario=scenario, hold_steps=50))
+    obs = np.random.default_rng(6).uniform(0, 0.4, (32, 3)).astype(np.float32)
+    want = make_policy("pcp-osl", shipped, 50).advise(obs)
+    np.testing.assert_array_equal(observer.base_advice(obs), want)
+    windows = np.random.default_rng(7).uniform(0, 1, (3, observer.dti_window, 4))
+    for enc, trait in zip(observer.dti, ("reaction", "offset")):
+        np.testing.assert_array_equal(enc.encode(windows),
+                                      load_dti(trait, 50, scenario=shipped).encode(windows))

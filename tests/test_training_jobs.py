@@ -132,6 +132,11 @@ def test_train_makes_one_job_per_road_hold_length_and_seed(tmp_path):
     dti = train_jobs("dti", [50], [0], trait="both", epochs=3, run_dir=tmp_path)
     assert [j.key for j in dti] == ["dti-reaction/d50/seed0", "dti-offset/d50/seed0"]
     assert {j.config.epochs for j in dti} == {3}
+    assert {j.config.scenario for j in dti} == {"carp/Ring-v1"}  # the default road's data
+    on_v0 = train_jobs("dti", [50], [0], trait="offset", scenario="carp/Ring-v0", run_dir=tmp_path)
+    assert [j.config.scenario for j in on_v0] == ["carp/Ring-v0"]  # --scenario is its data
+    with pytest.raises(ValueError, match="--ship is for carp/Ring-v0 only"):
+        train("dti", ship=True)  # (the default road's models would go to Ring-v0's folder)
     with pytest.raises(ValueError, match="what='sac' is invalid; allowed:"):
         train_jobs("sac")
     with pytest.raises(ValueError, match="--ship is for carp/Ring-v0 only"):

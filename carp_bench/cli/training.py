@@ -45,7 +45,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="rp, ta-rp, perp: R_RP (the paper's) or the hold's system score (the "
                         "penetration tasks' board score)")
     p.add_argument("--base", type=str, default=None,
-                   help="folder of the base PCP (default: the shipped one of this delta)")
+                   help="folder of the base PCP (default: the shipped pcp-osl of this "
+                        "delta, trained on the road, or on carp/Ring-v0 where none ships)")
     p.add_argument("--base-speed", type=float, default=None,
                    help="rp, ta-rp, perp: the base is constant advice of this speed [m/s] "
                         "(a one-level PCP written under RUN_DIR/bases/; e.g. a road's "

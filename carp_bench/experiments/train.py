@@ -114,10 +114,12 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
                 raise ValueError(f"trait={trait!r} is invalid; allowed: ['reaction', 'offset', "
                                  "'both']")
             if len(roads) > 1:
-                raise ValueError("dti trains on carp/Ring-v0's DTI data; allowed: one scenario")
+                raise ValueError(f"dti trains on one scenario's DTI data (got --scenario "
+                                 f"{' '.join(roads)}); allowed: one scenario")
             for t in (["reaction", "offset"] if trait == "both" else [trait]):
                 for seed in seeds:
                     cfg = DTIConfig(trait=t, hold_steps=hold, seed=seed, base_path=base,
+                                    scenario=given,
                                     **_given(epochs=epochs, episodes_per_value=episodes_per_value))
                     jobs.append(TrainJob(cfg, root, resume=resume))
             continue
@@ -163,7 +165,8 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     RL budget: ``timesteps`` (holds, summed over rings) or ``updates`` (of one episode
     per ring; default the shipped baselines' for the δ, a share of it with
     ``start_from``). ``base`` is the base PCP's folder of a residual or of the DTI data
-    (default the shipped ``pcp-osl``); ``base_speed`` [m/s], instead of ``base``, makes a
+    (default the shipped ``pcp-osl`` of the road, or of ``carp/Ring-v0`` on a road without
+    shipped weights: :func:`~carp_bench.baselines.weights_scenario`); ``base_speed`` [m/s], instead of ``base``, makes a
     residual's base constant advice of that speed (a one-level PCP written to
     ``run_dir/bases/``, :func:`~carp_bench.baselines.write_constant_base`; one base for
     every road, so the speed must lie in every road's advice range, else ``ValueError``
@@ -188,7 +191,7 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
     from carp_bench.training.rl import ship as ship_run
 
     roads = _roads(scenario)
-    if ship and what != "dti" and list(roads) != [SHIPPED_SCENARIO]:
+    if ship and list(roads) != [SHIPPED_SCENARIO]:
         raise ValueError(f"--ship is for {SHIPPED_SCENARIO} only (got --scenario "
                          f"{' '.join(roads)}); use --out DIR for a trained folder")
     if ship and what == "dti" and len(seeds) > 1:

@@ -158,7 +158,9 @@ class ResidualConfig(RLConfig):
     """Offset step epsilon [m/s] (the paper's 1)."""
     base_path: str | None = None
     """Folder with the base PCP (``policy.safetensors``); ``None`` = the shipped
-    ``pcp-osl`` of this hold length (``baselines.RESIDUAL_BASE``)."""
+    ``pcp-osl`` of this hold length (``baselines.RESIDUAL_BASE``) trained on ``scenario``,
+    or on ``carp/Ring-v0`` where none ships (``baselines.weights_scenario``); the DTI
+    models of ``dti_paths`` left out come from the same place."""
     train_num_advised: int | None = None
     """Advised vehicles per training ring; ``None`` = the scenario's ``num_advised`` (its
     board's). For the penetration tasks: every advisor of a ring shares the ring's system
@@ -249,7 +251,8 @@ class DTIConfig:
     """Registered scenario id."""
     base_path: str | None = None
     """Folder of the PCP giving the advice; ``None`` = the shipped ``pcp-osl`` of this
-    delta (the residuals' base, so PeRP's encoders see the advice they will see)."""
+    delta trained on ``scenario`` (or on ``carp/Ring-v0`` where none ships): the residuals'
+    base, so PeRP's encoders see the advice they will see."""
     advice_residual_mps: float = 8.0
     """Each dataset episode's advice is the base PCP's plus a constant residual drawn
     uniformly from the integers in ``[-R, R]`` m/s (seeded per episode). ADDED; 0 is the

@@ -27,7 +27,7 @@ import numpy as np
 
 from carp_bench.baselines import (
     RESIDUAL_BASE, HoldHistory, LSTMEncoder, PCPAdvisor, baseline_dir, load_safetensors,
-    save_safetensors,
+    save_safetensors, weights_scenario,
 )
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
 from carp_bench.development import development_seeds
@@ -89,7 +89,8 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
 
     scenario = get_scenario(cfg.scenario)
     if base is None:
-        folder = Path(cfg.base_path) if cfg.base_path else baseline_dir(RESIDUAL_BASE, cfg.hold_steps)
+        folder = (Path(cfg.base_path) if cfg.base_path
+                  else baseline_dir(RESIDUAL_BASE, cfg.hold_steps, weights_scenario(cfg.scenario)))
         base = PCPAdvisor(load_mlp(folder / "policy.safetensors"), scenario)
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)

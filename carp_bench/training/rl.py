@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from carp_bench.baselines import (
     PCPAdvisor, ResidualAdvisor, ResidualObserver, baseline_dir, load_dti, DTI_TRAITS,
-    RESIDUAL_BASE, offset_indices,
+    RESIDUAL_BASE, SHIPPED_SCENARIO, offset_indices, weights_scenario,
 )
 from carp_bench.mlp import load_mlp, mlp_from_sb3, save_mlp
 from carp_bench.policies import osl_speed
@@ -44,11 +44,13 @@ def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
 
 def _observer(cfg: ResidualConfig) -> ResidualObserver:
     scenario = get_scenario(cfg.scenario)
-    base_dir = Path(cfg.base_path) if cfg.base_path else baseline_dir(RESIDUAL_BASE, cfg.hold_steps)
+    shipped = weights_scenario(cfg.scenario)  # where an unset base or DTI model comes from
+    base_dir = (Path(cfg.base_path) if cfg.base_path
+                else baseline_dir(RESIDUAL_BASE, cfg.hold_steps, shipped))
     base = load_mlp(base_dir / "policy.safetensors")
     dti = []
     if cfg.variant == "perp":
-        dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t)) for t in DTI_TRAITS]
+        dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t), shipped) for t in DTI_TRAITS]
     return ResidualObserver(base, scenario, cfg.variant, dti, cfg.dti_window)
 
 
@@ -500,7 +502,9 @@ def export_self_contained(run: Path, dest: Path, base_dir: Path | None = None,
             shutil.copy2(Path(run) / f, dest / f)
     config = json.loads((dest / "config.json").read_text())
     if config.get("kind") != "pcp":
-        base = Path(base_dir) if base_dir else baseline_dir(RESIDUAL_BASE, int(config["hold_steps"]))
+        base = (Path(base_dir) if base_dir else baseline_dir(
+            RESIDUAL_BASE, int(config["hold_steps"]),
+            weights_scenario(str(config.get("scenario", SHIPPED_SCENARIO)))))
         _copy_dir(base, dest / "base")
         config["base_path"] = "base"
         config["dti_paths"] = {}
