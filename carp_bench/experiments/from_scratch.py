@@ -88,7 +88,7 @@ class ScratchBudget:
     #: shipped for carp/Ring-v0 were made with one seed, (0,).
     residual_seeds: tuple[int, ...] = (0, 1, 2)
     #: World of the training rings: ``numba`` (the same trajectories as numpy, about 3x
-    #: faster; needs the ``fast`` extra, else numpy is used) or ``numpy``.
+    #: faster) or ``numpy``.
     backend: str = "numba"
     #: Rings per training batch.
     num_envs: int = 64
