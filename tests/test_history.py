@@ -233,6 +233,17 @@ def test_history_submission_is_refused_on_a_protocol_without_it(tmp_path):
         get_protocol("carp/Ring-v0", "carp/Merge-v0/leaderboard")
 
 
+def test_a_policy_that_observes_the_traits_undeclared_is_refused_at_load(tmp_path):
+    """The board marks a policy privileged by its manifest's ``observe_traits``: a built-in
+    oracle (or any policy whose ``observe_traits`` is true) under a manifest that does not
+    declare it would rank unmarked beside the advisors it is a yardstick for."""
+    with pytest.raises(SubmissionError, match='observes the driver.s true traits.*allowed: '
+                                              '"observe_traits": true'):
+        load_submission(_builtin_sub(tmp_path / "u", "oracle-offset"))
+    declared = load_submission(_builtin_sub(tmp_path / "d", "oracle-offset", observe_traits=True))
+    assert declared.observe_traits and declared.obs_dim(50) == 5
+
+
 def test_history_submission_scores_on_a_history_protocol_and_renders_on_its_board(tmp_path):
     protocol = replace(tiny_protocol(), id="test/TinyRing-v0/history", variant="history",
                        observe_history=True)

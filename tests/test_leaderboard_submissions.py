@@ -232,6 +232,8 @@ def test_bad_manifest_values_are_refused(tmp_path):
     root = safetensors_submission(tmp_path / "m")
     good = json.loads((root / "manifest.json").read_text())
     for change, match in (({"name": "../evil"}, "name="), ({"hold_steps": [50.5]}, "hold_steps="),
+                          ({"hold_steps": [50, 60]}, r"hold_steps=\[50, 60\] is invalid: \[60\] is "
+                                                     r"not a hold length of .*allowed: a list of"),
                           ({"kind": "exe"}, "kind="), ({"authors": []}, "authors")):
         manifest = {**good, **change}
         (root / "manifest.json").write_text(json.dumps(manifest))
@@ -387,3 +389,18 @@ def test_a_builtins_hash_covers_its_shipped_weights_but_not_their_readmes(tmp_pa
     weights = shipped / "pcp-osl" / "d50" / "policy.safetensors"  # the residual's base
     weights.write_bytes(weights.read_bytes() + b" ")
     assert sub._builtin_hash("files", {"name": "rp"}) != before
+
+
+@pytest.mark.parametrize("target", ["outside", "inside"])
+def test_a_symbolic_link_in_a_submission_is_refused(tmp_path, target):
+    """A link could bring files from outside into the submission and its hash (a link to
+    ``/etc/passwd`` was taken); even one to a file inside is refused: plain files only."""
+    root = safetensors_submission(tmp_path / "s")
+    outside = tmp_path / "secret.txt"
+    outside.write_text("not the submitter's")
+    (root / "notes.txt").symlink_to(outside if target == "outside" else root / "manifest.json")
+    with pytest.raises(SubmissionError, match=r"notes.txt in .* is a symbolic link; allowed: "
+                                              r"plain files and folders only"):
+        load_submission(root)
+    (root / "notes.txt").unlink()
+    assert load_submission(root).name  # the same folder without the link loads

@@ -315,6 +315,13 @@ class Submission:
                 policy.observe_traits = True
             except AttributeError:
                 pass
+        elif getattr(policy, "observe_traits", False) and not self.observe_traits:
+            # the board marks a policy that observes the true traits privileged, by the
+            # manifest's field: one that does so undeclared would rank as an advisor's
+            raise SubmissionError(
+                f"the {kind} policy of {self.name!r} observes the driver's true traits (its "
+                "observe_traits is true) but the manifest does not declare it; allowed: "
+                "\"observe_traits\": true in manifest.json (the board marks it privileged)")
         if self.observe_history and not getattr(policy, "observe_history", False):
             try:
                 policy.observe_history = True
@@ -495,6 +502,11 @@ def _check_sizes(root: Path) -> list[Path]:
     files = []
     total = 0
     for p in root.rglob("*"):
+        if p.is_symlink():
+            raise SubmissionError(
+                f"{p.relative_to(root)} in {root} is a symbolic link; allowed: plain files and "
+                "folders only (a link can point outside the submission, and its hash would "
+                "then cover files that are not part of it)")
         if "__pycache__" in p.parts or p.suffix == ".pyc" or not p.is_file():
             continue
         files.append(p)
@@ -545,14 +557,19 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
     if manifest["kind"] == "builtin":
         digest = _builtin_hash(digest, manifest["policy"])
     sub = Submission(root=root, manifest=manifest, hash=digest, trust_code=bool(trust_code))
+    from carp_bench.scenarios import get_scenario
+
+    try:
+        scenario = get_scenario(sub.scenario_id)
+    except ValueError as err:
+        raise SubmissionError(str(err)) from None
+    unknown = [h for h in sub.hold_steps if h not in scenario.hold_steps_allowed]
+    if unknown:  # (a protocol scores some of the allowed ones; none scores these)
+        raise SubmissionError(f"hold_steps={list(sub.hold_steps)} is invalid: {unknown} is not a "
+                              f"hold length of {scenario.id}; allowed: a list of "
+                              f"{list(scenario.hold_steps_allowed)}")
     if sub.kind in ("onnx", "safetensors", "builtin", "trained"):
         # Open every policy file now, so a corrupt one is refused before any episode runs.
-        from carp_bench.scenarios import get_scenario
-
-        try:
-            scenario = get_scenario(sub.scenario_id)
-        except ValueError as err:
-            raise SubmissionError(str(err)) from None
         if sub.kind == "builtin":
             _import_policy_modules()
         for h in sub.hold_steps:
