@@ -126,6 +126,23 @@ def test_interrupted_run_resumes_without_losing_batches(mlp_sub, reference, tmp_
     assert out.read_bytes() == reference.read_bytes()
 
 
+def test_resume_scores_again_a_batch_whose_records_were_edited(mlp_sub, reference, tmp_path):
+    """A partial batch whose CF is not its records' own μ − log10(σ) (edited after the
+    interruption) is not taken: it and the batches after it are scored again."""
+    out = tmp_path / "mlp.json"
+    partial = tmp_path / "mlp.json.partial.jsonl"
+    score(mlp_sub, tiny_protocol(), executor="serial", out=out, stop_after=1)
+    header, chunk = partial.read_text().splitlines()
+    chunk = json.loads(chunk)
+    chunk["records"][0]["cf"] = 9.99
+    partial.write_text(header + "\n" + json.dumps(chunk) + "\n")
+    ran = []
+    score(mlp_sub, tiny_protocol(), executor="serial", out=out,
+          on_chunk=lambda chunk, done, total: ran.append(chunk["key"]))
+    assert ran == ["h50-e0000", "h50-e0003"]
+    assert out.read_bytes() == reference.read_bytes()
+
+
 def test_resume_ignores_a_partial_run_of_another_submission(mlp_sub, tmp_path):
     out = tmp_path / "mlp.json"
     partial = tmp_path / "mlp.json.partial.jsonl"
@@ -168,13 +185,27 @@ def test_verify_fails_on_a_tampered_result(mlp_sub, reference, tmp_path, tamper)
 def test_verify_with_rescore_catches_edited_records_with_consistent_aggregates(
         mlp_sub, reference, tmp_path):
     from carp_bench.leaderboard.scorer import recompute_aggregates
+    from carp_bench.scoring import congestion_factor
 
     data = read(reference)
     data["episodes"][0]["cf"] += 1.0
     for h, agg in recompute_aggregates(data, tiny_protocol()).items():
-        data["results"][h]["aggregates"] = agg  # a careful forger
+        data["results"][h]["aggregates"] = agg
     bad = tmp_path / "forged.json"
     bad.write_text(dumps_result(data))
+    # a CF that is not its record's own μ − log10(σ) fails before any re-scoring
+    for rescore in (False, True):
+        report = verify(bad, submission=mlp_sub, protocol=tiny_protocol(), executor="serial",
+                        rescore=rescore)
+        assert [n for n, ok, _ in report.checks if not ok] == [
+            "each record's CF is μ − log10(max(σ, 0.01))"], str(report)
+    record = data["episodes"][0]  # a careful forger: μ too, so that the record holds together
+    record["mu"] += 1.0
+    record["cf"] = congestion_factor(record["mu"], record["sigma"])[0]
+    for h, agg in recompute_aggregates(data, tiny_protocol()).items():
+        data["results"][h]["aggregates"] = agg
+    bad.write_text(dumps_result(data))
+    assert verify(bad, submission=mlp_sub, protocol=tiny_protocol(), rescore=False).ok
     report = verify(bad, submission=mlp_sub, protocol=tiny_protocol(), executor="serial")
     assert not report.ok
     assert [n for n, ok, _ in report.checks if not ok] == ["re-scored records match"]
@@ -197,8 +228,12 @@ def test_verify_episodes_per_batch_catches_a_tampered_episode_record(mlp_sub, re
     recomputed to match, fails the re-score check."""
     from carp_bench.leaderboard.scorer import recompute_aggregates
 
+    from carp_bench.scoring import congestion_factor
+
     data = read(reference)
-    data["episodes"][episode]["mu"] += 0.25
+    record = data["episodes"][episode]
+    record["mu"] += 0.25
+    record["cf"] = congestion_factor(record["mu"], record["sigma"])[0]  # holding together
     for h, agg in recompute_aggregates(data, tiny_protocol()).items():
         data["results"][h]["aggregates"] = agg  # a careful forger
     bad = tmp_path / "forged.json"
@@ -208,7 +243,7 @@ def test_verify_episodes_per_batch_catches_a_tampered_episode_record(mlp_sub, re
     assert not report.ok
     assert [n for n, ok, _ in report.checks if not ok] == [
         "re-scored records match (2 of 2 batches; the first 1 episode(s) of each, 2 in all)"]
-    assert f"[{episode // 3}].mu" in str(report), str(report)
+    assert f"[{episode // 3}].cf by 0.25" in str(report), str(report)
 
 
 def test_verify_cli_takes_episodes_per_batch(mlp_sub, reference, capsys):
@@ -438,8 +473,12 @@ def test_verify_on_the_compiled_execution_agrees_with_a_numpy_result(mlp_sub, re
                     backend="numba", tol=1e-12)
     assert report.ok and "on backend=numba, not the protocol's numpy" in str(report), str(report)
     # a forged record (aggregates made to match) is caught there too, by a 1e-9 change
+    from carp_bench.scoring import congestion_factor
+
     data = read(reference)
-    data["episodes"][1]["mu"] *= 1 + 1e-9
+    forged = data["episodes"][1]
+    forged["mu"] *= 1 + 1e-9
+    forged["cf"] = congestion_factor(forged["mu"], forged["sigma"])[0]  # holding together
     for h, agg in recompute_aggregates(data, tiny_protocol()).items():
         data["results"][h]["aggregates"] = agg
     bad = tmp_path / "forged.json"

@@ -236,6 +236,40 @@ def test_a_malformed_result_file_is_skipped_not_fatal(tmp_path):
     assert summary["results"] == 1 and summary["skipped"][0][0] == f"{RING}/bad.json"
 
 
+def test_a_board_ranks_no_forged_renamed_or_unreadable_result_and_says_why(tmp_path, capsys):
+    """Before: a copy of a result with its mean CF raised by 1 ranked first, a copy under
+    another file name ranked the submission twice, a truncated file was left out without a
+    word, and a non-UTF-8 file or a deeply nested one stopped the render."""
+    from carp_bench.cli import main
+    from carp_bench.leaderboard.render import render_board
+
+    (tmp_path / RING).mkdir(parents=True)
+    for name in ("osl", "idm"):
+        shutil.copy(BOARD / RING / f"{name}.json", tmp_path / RING / f"{name}.json")
+    forged = json.loads((BOARD / RING / "best-constant.json").read_text())
+    forged["results"]["50"]["aggregates"]["cf"]["mean"] += 1.0
+    (tmp_path / RING / "best-constant.json").write_text(json.dumps(forged))
+    shutil.copy(BOARD / RING / "osl.json", tmp_path / RING / "osl-again.json")
+    (tmp_path / RING / "cut.json").write_text((BOARD / RING / "idm.json").read_text()[:500])
+    (tmp_path / RING / "pickle.json").write_bytes(b"\x80\x04\x95not json")
+    (tmp_path / RING / "deep.json").write_text("[" * 100000 + "]" * 100000)
+    summary = render_board(tmp_path, plot=False)
+    why = dict(summary["skipped"])
+    assert summary["results"] == 2 and len(why) == 5, why
+    assert "cf aggregates are not those of its records" in why[f"{RING}/best-constant.json"]
+    assert "not its submission's name, 'osl'.json" in why[f"{RING}/osl-again.json"]
+    for bad in ("cut", "pickle", "deep"):
+        assert why[f"{RING}/{bad}.json"].startswith("not readable JSON"), why
+    readme = (tmp_path / "README.md").read_text()
+    assert "osl.json" in readme  # (a ranked row links its file)
+    assert "best-constant.json" not in readme and "osl-again.json" not in readme
+    main(["leaderboard", "--leaderboard-dir", str(tmp_path), "--no-plot"])
+    printed = capsys.readouterr().out
+    assert f"skipped {RING}/deep.json (cannot be rendered: not readable JSON" in printed
+    assert main(["verify", str(tmp_path / RING / "deep.json"), "--no-rescore"]) == 1
+    assert "[FAIL] readable JSON: RecursionError" in capsys.readouterr().out
+
+
 # ---------------------------------------------------------------------- wrong outputs
 def _onnx_graph(path: Path, out_dim: int | None, out_type: int | None = None,
                 in_type: int | None = None) -> None:

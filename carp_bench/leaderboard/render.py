@@ -128,26 +128,34 @@ def _authors(authors) -> str:
 def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> list[dict]:
     """Every result file under ``leaderboard_dir`` (submissions/ excluded), sorted by path.
 
-    A file that is not a result, or a result too malformed to render (missing or mistyped
-    fields), is left out; its path and why go to ``skipped`` when a list is given.
+    Left out, with its path and why in ``skipped`` when a list is given: a file that is
+    not readable JSON or not a result; a result too malformed to render (missing or
+    mistyped fields); and a result that does not hold together, by checks cheap enough
+    for every render (:func:`_inconsistent`; ``carp-bench verify`` checks everything).
     """
     root = Path(leaderboard_dir)
     out = []
     skipped = skipped if skipped is not None else []
     for path in sorted(root.rglob("*.json")):
-        if "submissions" in path.relative_to(root).parts:
+        rel = path.relative_to(root)
+        if "submissions" in rel.parts:
             continue
         try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError:
+            data = json.loads(path.read_bytes().decode("utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as err:
+            skipped.append((rel.as_posix(), f"not readable JSON ({type(err).__name__}: "
+                                            f"{str(err)[:100]})"))
             continue
-        if isinstance(data, dict) and str(data.get("format", "")).startswith("carp-bench-result/"):
-            data["_path"] = path.relative_to(root).as_posix()
-            why = _unrenderable(path, data)
-            if why is not None:
-                skipped.append((data["_path"], why))
-                continue
-            out.append(data)
+        if not (isinstance(data, dict)
+                and str(data.get("format", "")).startswith("carp-bench-result/")):
+            skipped.append((rel.as_posix(), "not a carp-bench result (its format field)"))
+            continue
+        data["_path"] = rel.as_posix()
+        why = _unrenderable(path, data)
+        if why is not None:
+            skipped.append((data["_path"], why))
+            continue
+        out.append(data)
     return out
 
 
@@ -167,11 +175,41 @@ def _unrenderable(path: Path, data: dict) -> str | None:
             for rows in plot_rows:
                 for _, a in rows:
                     [float(x) for x in (a["cf"]["iqm"], a["cf"]["mean"], *a["cf"]["iqm_ci"])]
-            why = None
+            why = _inconsistent(path, data)
         except (KeyError, TypeError, ValueError, AttributeError, IndexError) as err:
             why = f"{type(err).__name__}: {str(err)[:100]}"
         _RENDER_CHECKS[key] = why
     return _RENDER_CHECKS[key]
+
+
+def _inconsistent(path: Path, data: dict) -> str | None:
+    """Why the result ``data`` (at ``path``) does not hold together, or None, by checks
+    cheap enough for every render: its file is ``<submission name>.json`` (what ``submit``
+    writes; a copy or a renamed file would rank one submission twice), and at each hold
+    length the episode counts and the ranked score's mean, std, median and IQM are those
+    of its own records (a hand-edited aggregate is caught; a forged record only by
+    re-scoring, ``carp-bench verify``)."""
+    from carp_bench.scoring.stats import point_summary
+
+    name = data["submission"]["name"]
+    if path.name != f"{name}.json":
+        return (f"its file is not its submission's name, {name!r}.json (a copy or a renamed "
+                "result)")
+    score = metric(board_score(board_of(data)))
+    for hold in data["hold_steps"]:
+        records = [r for r in data["episodes"] if r["hold_steps"] == hold]
+        ok = [r for r in records if r["status"] == "ok"]
+        aggregates = data["results"][str(hold)]["aggregates"]
+        if (aggregates["episodes"], aggregates["episodes_ok"]) != (len(records), len(ok)):
+            return (f"δ={hold}: its aggregates count {aggregates['episodes']} episodes "
+                    f"({aggregates['episodes_ok']} ok), its records {len(records)} ({len(ok)})")
+        if ok:
+            want = point_summary([score.value(r) for r in ok])
+            got = {k: aggregates[score.aggregate_key][k] for k in want}
+            if got != want:
+                return (f"δ={hold}: its {score.name} aggregates are not those of its records "
+                        "(edited by hand?)")
+    return None
 
 
 def _pm(stat: dict | None, digits: int = 2) -> str:

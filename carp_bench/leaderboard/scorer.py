@@ -142,6 +142,8 @@ def _load_partial(path: Path, header: dict) -> dict[str, dict]:
             chunk = json.loads(line)
         except json.JSONDecodeError:  # a line cut short by the interruption
             break
+        if not isinstance(chunk, dict) or any(_cf_inconsistent(r) for r in chunk.get("records", ())):
+            break  # not what a run wrote (edited?): this batch and the rest are scored again
         done[chunk["key"]] = chunk
     return done
 
@@ -486,8 +488,8 @@ def _checked(path: Path, **kw) -> tuple[VerifyReport, _Rescoring | None]:
     try:
         text = path.read_text()
         result = json.loads(text)
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        report.add("readable JSON", False, str(err))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        report.add("readable JSON", False, f"{type(err).__name__}: {_short(str(err), 200)}")
         return report, None
     if not isinstance(result, dict):
         report.add("format", False, f"a JSON {type(result).__name__}, not a result object")
@@ -643,6 +645,10 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
     diffs = _numbers_differ(recorded, recomputed, 0.0)
     report.add("aggregates match the records", not diffs,
                "bit-identical" if not diffs else f"{len(diffs)} differ, first {diffs[0][0]}")
+    wrong = [r for r in result["episodes"] if _cf_inconsistent(r)]
+    report.add("each record's CF is μ − log10(max(σ, 0.01))", not wrong,
+               "" if not wrong else f"{len(wrong)} records are not, first episode "
+                                    f"{wrong[0].get('episode')} at hold {wrong[0].get('hold_steps')}")
     report.add("canonical text", dumps_result(result) == text,
                "" if dumps_result(result) == text else "file was edited by hand or by another tool")
     try:
@@ -681,6 +687,20 @@ def _verify_checks(result: dict, text: str, path: Path, report: VerifyReport, *,
                      f"{sum(len(t.episodes) for t in tasks)} in all")
     return _Rescoring(result["episodes"], tasks,
                       f"re-scored records match{on} ({'; '.join(parts)})", False)
+
+
+def _cf_inconsistent(record) -> bool:
+    """Whether an ok episode record's CF (or an advised vehicle's in it) is not
+    ``μ − log10(max(σ, 0.01))`` of its own μ and σ, to the bit, as scoring writes it."""
+    from carp_bench.scoring import congestion_factor
+
+    try:
+        if record["status"] != "ok":
+            return False
+        return any(congestion_factor(a["mu"], a["sigma"])[0] != a["cf"]
+                   for a in (record, *(record.get("advised") or ())))
+    except (KeyError, TypeError, ValueError, AttributeError):
+        return True
 
 
 def _recorded_traits(record: dict) -> list[tuple]:

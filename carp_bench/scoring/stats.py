@@ -25,7 +25,7 @@ import numpy as np
 
 from carp_bench.scoring.metrics import metric, summary_metrics
 
-__all__ = ["iqm", "mean_std", "stratified_bootstrap_ci", "t_quantile", "t_interval", "aggregate"]
+__all__ = ["iqm", "mean_std", "point_summary", "stratified_bootstrap_ci", "t_quantile", "t_interval", "aggregate"]
 
 
 def iqm(values, axis: int = -1) -> np.ndarray | float:
@@ -130,10 +130,15 @@ def t_interval(values, confidence: float = 0.95) -> dict:
             "high": mean + float(half)}
 
 
+def point_summary(values) -> dict[str, float]:
+    """``{"mean", "std", "iqm", "median"}`` of ``values``: an ``"iqm_ci"`` metric's
+    aggregates but its bootstrap CI."""
+    x = np.asarray(values, dtype=float)
+    return {**mean_std(x), "iqm": iqm(x), "median": float(np.median(x))}
+
+
 def _summary(x: np.ndarray, strata: np.ndarray, reps: int, confidence: float, seed: int) -> dict:
-    out = mean_std(x)
-    out["iqm"] = iqm(x)
-    out["median"] = float(np.median(x))
+    out = point_summary(x)
     lo, hi = stratified_bootstrap_ci(x, strata, iqm, reps, confidence, seed)
     out["iqm_ci"] = [lo, hi]
     return out
