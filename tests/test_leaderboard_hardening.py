@@ -257,7 +257,8 @@ def test_a_board_ranks_no_forged_renamed_or_unreadable_result_and_says_why(tmp_p
     why = dict(summary["skipped"])
     assert summary["results"] == 2 and len(why) == 5, why
     assert "cf aggregates are not those of its records" in why[f"{RING}/best-constant.json"]
-    assert "not its submission's name, 'osl'.json" in why[f"{RING}/osl-again.json"]
+    assert why[f"{RING}/osl-again.json"] == (f"another result of submission 'osl' on this board, "
+                                             f"{RING}/osl.json, is ranked")
     for bad in ("cut", "pickle", "deep"):
         assert why[f"{RING}/{bad}.json"].startswith("not readable JSON"), why
     readme = (tmp_path / "README.md").read_text()

@@ -130,8 +130,10 @@ def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> li
 
     Left out, with its path and why in ``skipped`` when a list is given: a file that is
     not readable JSON or not a result; a result too malformed to render (missing or
-    mistyped fields); and a result that does not hold together, by checks cheap enough
-    for every render (:func:`_inconsistent`; ``carp-bench verify`` checks everything).
+    mistyped fields); a result that does not hold together, by checks cheap enough for
+    every render (:func:`_inconsistent`; ``carp-bench verify`` checks everything); and a
+    second result of one submission name on one board (a copy would rank it twice): the
+    one in ``<name>.json``, where ``submit`` writes it, is kept, else the first by path.
     """
     root = Path(leaderboard_dir)
     out = []
@@ -156,7 +158,29 @@ def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> li
             skipped.append((data["_path"], why))
             continue
         out.append(data)
-    return out
+    return _one_per_name(out, skipped)
+
+
+def _one_per_name(results: list[dict], skipped: list) -> list[dict]:
+    """``results`` with one result per (board, submission name, without case): the one
+    whose file is ``<name>.json``, else the first by path; the others go to ``skipped``."""
+    from carp_bench.leaderboard.submission import shorten
+
+    by_name: dict[tuple[str, str], list[dict]] = {}
+    for r in results:
+        by_name.setdefault((board_of(r), str(r["submission"]["name"]).casefold()), []).append(r)
+    dropped = set()
+    for same in by_name.values():
+        if len(same) > 1:
+            kept = next((r for r in same if r["_path"].rsplit("/", 1)[-1]
+                         == f"{r['submission']['name']}.json"), same[0])
+            for r in same:
+                if r is not kept:
+                    dropped.add(id(r))
+                    skipped.append((r["_path"], f"another result of submission "
+                                                f"{shorten(r['submission']['name'], 60)} on "
+                                                f"this board, {kept['_path']}, is ranked"))
+    return [r for r in results if id(r) not in dropped]
 
 
 #: Why a result file cannot be rendered alone (None: it can), by (path, size, mtime): a
@@ -184,17 +208,11 @@ def _unrenderable(path: Path, data: dict) -> str | None:
 
 def _inconsistent(path: Path, data: dict) -> str | None:
     """Why the result ``data`` (at ``path``) does not hold together, or None, by checks
-    cheap enough for every render: its file is ``<submission name>.json`` (what ``submit``
-    writes; a copy or a renamed file would rank one submission twice), and at each hold
-    length the episode counts and the ranked score's mean, std, median and IQM are those
-    of its own records (a hand-edited aggregate is caught; a forged record only by
-    re-scoring, ``carp-bench verify``)."""
+    cheap enough for every render: at each hold length the episode counts and the ranked
+    score's mean, std, median and IQM are those of its own records (a hand-edited
+    aggregate is caught; a forged record only by re-scoring, ``carp-bench verify``)."""
     from carp_bench.scoring.stats import point_summary
 
-    name = data["submission"]["name"]
-    if path.name != f"{name}.json":
-        return (f"its file is not its submission's name, {name!r}.json (a copy or a renamed "
-                "result)")
     score = metric(board_score(board_of(data)))
     for hold in data["hold_steps"]:
         records = [r for r in data["episodes"] if r["hold_steps"] == hold]
