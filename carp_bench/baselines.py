@@ -684,7 +684,7 @@ def _check_within(folder: Path, config: dict, name: str, config_path: Path, with
 
 
 def _learned(name: str):
-    def factory(scenario, hold_steps, path=None, weights_of=None, **_):
+    def factory(scenario, hold_steps, path=None, weights_of=None):
         return load_baseline(name, hold_steps, scenario, path, weights_of)
 
     return factory
@@ -722,7 +722,7 @@ class SharedAdvisor(Advisor):
 SHARED_ADVISOR_NAME = "shared-p10"
 
 
-def _shared_policy(scenario, hold_steps, path=None, weights_of=None, **_):
+def _shared_policy(scenario, hold_steps, path=None, weights_of=None):
     trained_on = SHIPPED_SCENARIO
     if not path:
         trained_on = _check_weights_of(SHARED_ADVISOR_NAME, get_scenario(scenario), weights_of)
@@ -745,17 +745,17 @@ def load_builtin_policies() -> None:
     register_reference_policies()
     for name in LEARNED_BASELINES:
         register_policy(name, _learned(name))
-    register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None, **_:
+    register_policy("followerstopper", lambda scenario, hold_steps, speed_mps=None:
                     FollowerStopper(scenario, osl_speed(get_scenario(scenario), speed_mps)))
-    register_policy("pi-saturation", lambda scenario, hold_steps, **_:
+    register_policy("pi-saturation", lambda scenario, hold_steps:
                     PISaturation(scenario, hold_steps))
     register_policy("shared", _shared_policy)
-    register_policy("oracle-offset", lambda scenario, hold_steps, speed_mps=None, **_:
+    register_policy("oracle-offset", lambda scenario, hold_steps, speed_mps=None:
                     OracleOffset(scenario, osl_speed(get_scenario(scenario), speed_mps)))
-    register_policy("adaptive-offset", lambda scenario, hold_steps, speed_mps=None, **_:
+    register_policy("adaptive-offset", lambda scenario, hold_steps, speed_mps=None:
                     AdaptiveOffset(scenario, osl_speed(get_scenario(scenario), speed_mps)))
     from carp_bench.history_advisor import ReactionOffset
 
-    register_policy("reaction-offset", lambda scenario, hold_steps, speed_mps=None, **_:
+    register_policy("reaction-offset", lambda scenario, hold_steps, speed_mps=None:
                     ReactionOffset(scenario, hold_steps,
                                    osl_speed(get_scenario(scenario), speed_mps)))

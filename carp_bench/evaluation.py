@@ -118,6 +118,12 @@ def _progress(total: int, enabled: bool, desc: str):
                 leave=False)
 
 
+def shorten_list(values: Sequence[float], n: int = 5) -> str:
+    """``values`` as ``[a, b, ...]`` (at most ``n`` shown), for a message."""
+    shown = ", ".join(f"{v:g}" for v in values[:n])
+    return f"[{shown}{', ...' if len(values) > n else ''}]"
+
+
 def _sweep_runs(scenario: Scenario, speeds_mps: Sequence[float], hold_steps: Sequence[int],
                 seeds: Sequence[int], traits: Sequence[DriverTraits], backend: str,
                 progress: bool, desc: str, oracle: bool = False) -> list[dict[int, EvaluationResult]]:
@@ -128,6 +134,12 @@ def _sweep_runs(scenario: Scenario, speeds_mps: Sequence[float], hold_steps: Seq
     from carp_bench.baselines import OracleOffset
     from carp_bench.policies import ConstantAdvice
 
+    if not len(speeds_mps):
+        raise ValueError("speeds_mps is empty; allowed: at least one speed [m/s]")
+    outside = [float(v) for v in speeds_mps if not 0.0 <= float(v) <= scenario.max_advice_mps]
+    if outside:  # (advice above the range would be clipped to it: another speed scored)
+        raise ValueError(f"speeds_mps has {shorten_list(outside)} outside {scenario.id}'s advice "
+                         f"range; allowed: speeds in [0, {scenario.max_advice_mps:g}] m/s")
     runs = []
     bar = _progress(len(speeds_mps) * len(hold_steps), progress, desc)
     bar.unit = "run"
@@ -215,8 +227,6 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
 
     sc = get_scenario(scenario)
     speeds = [float(v) for v in speeds_mps]
-    if not speeds:
-        raise ValueError("speeds_mps is empty; allowed: at least one speed [m/s]")
     if hold_steps is None:
         hold_steps = sc.hold_steps_allowed
     holds = [validate_hold_steps(h, sc) for h in hold_steps]

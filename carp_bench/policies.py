@@ -8,6 +8,7 @@ calls :meth:`Advisor.reset` at the start of each batch of episodes.
 
 from __future__ import annotations
 
+import inspect
 from typing import Callable
 
 import numpy as np
@@ -16,7 +17,7 @@ from carp_bench.scenarios import Scenario, get_scenario
 
 __all__ = ["Advisor", "ConstantAdvice", "BestConstant", "NoAdvice", "NULL_POLICIES",
            "make_policy", "register_policy", "policy_names", "osl_speed",
-           "best_constant_speed", "register_reference_policies"]
+           "best_constant_speed", "register_reference_policies", "policy_options"]
 
 #: The nulls of every board (SPEC section 11): no advice, and the best constant advice for
 #: the board's score. A board marks their rows; an advisor is worth something only where
@@ -101,11 +102,30 @@ def policy_names() -> list[str]:
 
 def make_policy(name: str, scenario: str | Scenario, hold_steps: int, **options) -> Advisor:
     """The policy registered as ``name`` for this scenario (an id or a :class:`Scenario`)
-    and hold length."""
+    and hold length, with ``options`` (its factory's keyword arguments, e.g.
+    ``speed_mps``). ``ValueError`` for an unknown name, and for an option the factory does
+    not take (unless it takes ``**kwargs``): an option silently dropped would score
+    another policy than the one asked for."""
     if name not in _POLICIES:
         raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()} (the "
                          "built-in policies are registered by carp_bench.load_builtin_policies())")
-    return _POLICIES[name](scenario=get_scenario(scenario), hold_steps=hold_steps, **options)
+    factory = _POLICIES[name]
+    allowed = policy_options(name)
+    if allowed is not None and set(options) - set(allowed):
+        unknown = sorted(set(options) - set(allowed))
+        raise ValueError(f"options {unknown} are invalid for policy {name!r}; allowed: "
+                         f"{list(allowed) or 'none'}")
+    return factory(scenario=get_scenario(scenario), hold_steps=hold_steps, **options)
+
+
+def policy_options(name: str) -> tuple[str, ...] | None:
+    """The options the policy registered as ``name`` takes (its factory's keyword
+    arguments besides ``scenario`` and ``hold_steps``), or None when its factory takes
+    any (``**kwargs``)."""
+    params = inspect.signature(_POLICIES[name]).parameters.values()
+    if any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params):
+        return None
+    return tuple(p.name for p in params if p.name not in ("scenario", "hold_steps"))
 
 
 def _scenario_speed(scenario: Scenario, speed_mps: float | None, field: str, what: str,
@@ -113,7 +133,11 @@ def _scenario_speed(scenario: Scenario, speed_mps: float | None, field: str, wha
     """``speed_mps`` if given, else the scenario's ``field`` [m/s]; ``ValueError`` naming
     the field and the command that finds it when neither is known."""
     if speed_mps is not None:
-        return float(speed_mps)
+        speed = float(speed_mps)
+        if not 0.0 <= speed <= scenario.max_advice_mps:  # (NaN too)
+            raise ValueError(f"speed_mps={speed_mps!r} is invalid; allowed: a speed in [0, "
+                             f"{scenario.max_advice_mps:g}] m/s ({scenario.id}'s advice range)")
+        return speed
     value = getattr(scenario, field)
     if value is None:
         raise ValueError(f"no {what} is known for scenario {scenario.id!r} (its {field} is "
@@ -138,12 +162,12 @@ def best_constant_speed(scenario: Scenario, speed_mps: float | None = None) -> f
                            "best constant advice", "constant-sweep")
 
 
-def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None, **_) -> Advisor:
+def _osl(scenario: Scenario, hold_steps: int, speed_mps: float | None = None) -> Advisor:
     return ConstantAdvice(osl_speed(scenario, speed_mps))
 
 
-def _best_constant(scenario: Scenario, hold_steps: int, speed_mps: float | None = None,
-                   **_) -> Advisor:
+def _best_constant(scenario: Scenario, hold_steps: int,
+                   speed_mps: float | None = None) -> Advisor:
     return BestConstant(best_constant_speed(scenario, speed_mps))
 
 
@@ -153,4 +177,4 @@ def register_reference_policies() -> None:
     ``idm`` (no advice). :func:`carp_bench.baselines.load_builtin_policies` calls this."""
     register_policy("osl", _osl)
     register_policy("best-constant", _best_constant)
-    register_policy("idm", lambda scenario, hold_steps, **_: NoAdvice())
+    register_policy("idm", lambda scenario, hold_steps: NoAdvice())

@@ -24,11 +24,15 @@ def _speeds(text: str) -> list[float]:
             start, stop, step = (float(x) for x in text.split(":"))
             if step <= 0:
                 raise ValueError
-            return [float(x) for x in np.arange(start, stop + step / 2, step)]
+            speeds = [float(x) for x in np.arange(start, stop + step / 2, step)]
+            if not speeds:
+                raise ValueError
+            return speeds
         return [float(x) for x in text.split(",")]
     except ValueError:
         raise argparse.ArgumentTypeError(
-            f"--speeds {text!r} is invalid; allowed: START:STOP:STEP or a comma list") from None
+            f"--speeds {text!r} is invalid; allowed: START:STOP:STEP (START <= STOP, STEP > 0) "
+            "or a comma list") from None
 
 
 def _configure_evaluate(p: argparse.ArgumentParser) -> None:
@@ -56,7 +60,7 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
 def _run_evaluate(args) -> int:
     from carp_bench.envs.seeding import episode_seeds
     from carp_bench.evaluation import evaluate, fixed_traits
-    from carp_bench.policies import make_policy
+    from carp_bench.policies import make_policy, policy_names, policy_options
     from carp_bench.scenarios import get_scenario
 
     # the traits not fixed are the ones each episode's own seed draws (as when none is)
@@ -65,6 +69,12 @@ def _run_evaluate(args) -> int:
     results = []
     for i, scenario in enumerate(get_scenario(s) for s in args.scenario):
         rows = []
+        if args.speed is not None and not Path(args.policy).is_dir():
+            takes = policy_options(args.policy) if args.policy in policy_names() else ()
+            if takes is not None and "speed_mps" not in takes:
+                raise ValueError(f"--speed is invalid for policy {args.policy!r}, which takes no "
+                                 "speed; allowed: --speed with one of "
+                                 f"{[n for n in policy_names() if 'speed_mps' in (policy_options(n) or ())]}")
         for hold in args.hold_steps:
             options = {"speed_mps": args.speed} if args.speed is not None else {}
             if Path(args.policy).is_dir():
@@ -130,6 +140,9 @@ def _run_osl_sweep(args) -> int:
         from carp_bench.extras import require_extras
 
         require_extras("viz", for_what="carp-bench osl-sweep --plot")
+        if args.plot.suffix.lower() not in (".png", ".pdf", ".svg"):
+            raise ValueError(f"--plot {str(args.plot)!r} is invalid; allowed: a .png, .pdf or "
+                             ".svg file")
     curve = osl_sweep(args.scenario, args.hold_steps, args.speeds, args.episodes, args.seed,
                       backend=args.backend, progress=not args.no_progress)
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])
