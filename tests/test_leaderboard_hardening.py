@@ -648,3 +648,43 @@ def test_text_that_only_looks_unusual_is_still_accepted(tmp_path):
                 "description": "A policy \U0001f697 that advises 8 m/s."}
     (root / "manifest.json").write_text(json.dumps(manifest))
     assert load_submission(root).manifest["authors"][1] == "\u0645\u062d\u0645\u062f"
+
+
+def test_export_sb3_checks_the_manifest_and_the_folder_before_it_writes(tmp_path):
+    """Before: it wrote manifests that ``submit`` then refused (a name ``../x`` or a
+    built-in's, a contact ``nope``), overwrote a submission folder, and a missing model
+    said ``No such file or directory: 'missing.zip.zip'`` once per algorithm."""
+    from stable_baselines3 import PPO
+
+    from carp_bench.envs.gym_env import RingAdvisorEnv
+    from carp_bench.leaderboard.export import export_sb3
+    from carp_bench.leaderboard.submission import load_submission
+
+    model = PPO("MlpPolicy", RingAdvisorEnv(scenario=RING, hold_steps=50), n_steps=16,
+                batch_size=16, seed=0, device="cpu", policy_kwargs={"net_arch": [8]})
+    model.save(tmp_path / "ppo.zip")
+    kw = dict(name="mine", authors=["T"], contact="t@example.org", scenario=RING)
+    for change, message in (({"name": "../x"}, "name="), ({"name": "OSL"}, "name='OSL' is reserved "
+                             "for the built-in policy 'osl'; allowed: a name of your own"),
+                            ({"contact": "nope"}, "contact=")):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            export_sb3(tmp_path / "ppo.zip", tmp_path / "bad", **{**kw, **change})
+        assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="model_path='.*missing.zip' is not a file"):
+        export_sb3(tmp_path / "missing.zip", tmp_path / "bad", **kw)
+    out = export_sb3(tmp_path / "ppo.zip", tmp_path / "sub", **kw)
+    assert load_submission(out).name == "mine"
+    with pytest.raises(ValueError, match=r"already holds a submission .*overwrite=True"):
+        export_sb3(tmp_path / "ppo.zip", tmp_path / "sub", **{**kw, "name": "other"})
+    assert load_submission(out).name == "mine"
+    export_sb3(tmp_path / "ppo.zip", tmp_path / "sub", **{**kw, "name": "other"}, overwrite=True)
+    assert load_submission(out).name == "other"
+
+
+def test_submit_refuses_a_protocol_of_another_road_before_it_writes_a_manifest(tmp_path):
+    from carp_bench.leaderboard.board import plan_submissions
+
+    with pytest.raises(ValueError, match=r"not a protocol of 'carp/Ring-v1'"):
+        plan_submissions(builtin=["reaction-offset"], scenario="carp/Ring-v1",
+                         protocol="carp/Ring-v0/history-leaderboard", leaderboard_dir=tmp_path)
+    assert not any(tmp_path.iterdir())

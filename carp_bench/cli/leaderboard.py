@@ -250,6 +250,8 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.add_argument("--observe-traits", action="store_true",
                    help="the model observes the true driver traits (privileged)")
     p.add_argument("--description", default="", help="one line about the method")
+    p.add_argument("--overwrite", action="store_true",
+                   help="write into OUT_DIR even if it already holds a submission")
 
 
 def _run_export(args) -> int:
@@ -262,7 +264,7 @@ def _run_export(args) -> int:
     out = export_sb3(args.model, args.out_dir, name=args.name, authors=args.authors,
                      contact=args.contact, scenario=args.scenario, hold_steps=args.hold_steps,
                      fmt=args.format, algo=args.algo, observe_traits=args.observe_traits,
-                     description=args.description)
+                     description=args.description, overwrite=args.overwrite)
     print(f"wrote {out / 'manifest.json'}; score it with `carp-bench submit {out}`")
     return 0
 
@@ -272,7 +274,8 @@ COMMANDS = (
             "carp-bench submit path/to/my-submission\n"
             "carp-bench submit --builtin osl --builtin rp\n"
             "carp-bench submit my-sub --episodes 20 --hold-steps 50   # a trial run, not ranked\n"
-            "carp-bench submit --builtin reaction-offset --protocol carp/Ring-v0/history-leaderboard",
+            "carp-bench submit --builtin reaction-offset --scenario carp/Ring-v0 \\\n"
+            "    --protocol carp/Ring-v0/history-leaderboard",
             _configure_submit, _run_submit),
     Command("leaderboard", "render leaderboards/README.md and the CF plots from the results",
             "carp-bench leaderboard --leaderboard-dir leaderboards",

@@ -285,6 +285,8 @@ def plan_submissions(paths: Sequence[str | Path] = (), builtin: Sequence[str] = 
     names = [n for b in builtin for n in (policy_names() if b == "all" else [b])]
     optional = {n for n in names if "all" in builtin and n not in builtin}
     paths = [Path(p) for p in paths]
+    if names and protocol is not None:
+        get_protocol(scenario, protocol)  # a protocol of another road: before any manifest
     for n in dict.fromkeys(names):
         sub_dir = builtin_manifest(n, scenario, root, log)
         if sub_dir is not None:

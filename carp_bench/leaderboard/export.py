@@ -71,15 +71,27 @@ def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, author
                contact: str, scenario: str = DEFAULT_SCENARIO,
                hold_steps: Sequence[int] | None = None,
                fmt: str = "onnx", algo: str | None = None, observe_traits: bool = False,
-               description: str = "") -> Path:
+               description: str = "", overwrite: bool = False) -> Path:
     """Write a submission directory (manifest + policy file) from an SB3 model.
 
     ``hold_steps`` [simulation steps]: the hold lengths the policy is scored at; default
     the scenario's protocol's (all of them, e.g. 50, 70, 100), else the scenario's allowed
-    ones. One network serves every hold length.
+    ones. One network serves every hold length. The manifest's fields are checked as
+    ``carp-bench submit`` checks them (and a built-in's name refused) before anything is
+    written; a folder that already holds a submission is refused unless ``overwrite``.
     """
+    from carp_bench.leaderboard.submission import (SubmissionError, check_manifest_fields,
+                                                   reserved_names)
+
     if fmt not in ("onnx", "safetensors"):
         raise ValueError(f"format={fmt!r} is invalid; allowed: 'onnx', 'safetensors'")
+    if not Path(model_path).is_file():
+        raise ValueError(f"model_path={str(model_path)!r} is not a file; allowed: an SB3 model "
+                         "saved with model.save (a .zip)")
+    out = Path(out_dir)
+    if (out / "manifest.json").exists() and not overwrite:
+        raise ValueError(f"{out} already holds a submission (manifest.json); allowed: another "
+                         "folder, or overwrite=True (--overwrite)")
     sc = get_scenario(scenario)
     if hold_steps is None:
         try:
@@ -93,18 +105,22 @@ def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, author
     if mlp.obs_dim != expected:
         raise ValueError(f"the model observes {mlp.obs_dim} values; the advisor observation has "
                          f"{expected} (observe_traits={observe_traits})")
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    if fmt == "onnx":
-        mlp_to_onnx(mlp, out / "policy.onnx")
-        policy = {"file": "policy.onnx"}
-    else:
-        save_mlp(mlp, out / "policy.safetensors")
-        policy = {"file": "policy.safetensors", "activation": mlp.activation, "output": mlp.output}
+    policy = ({"file": "policy.onnx"} if fmt == "onnx" else
+              {"file": "policy.safetensors", "activation": mlp.activation, "output": mlp.output})
     fields = dict(name=name, authors=list(authors), contact=contact, scenario=sc.id,
                   hold_steps=[int(h) for h in hold_steps], kind=fmt, policy=policy,
                   observe_traits=bool(observe_traits))
     if description:
         fields["description"] = description
+    check_manifest_fields(fields, out)
+    if isinstance(name, str) and name.casefold() in reserved_names():
+        raise SubmissionError(f"name={name!r} is reserved for the built-in policy "
+                              f"{reserved_names()[name.casefold()]!r}; allowed: a name of your "
+                              "own")
+    out.mkdir(parents=True, exist_ok=True)
+    if fmt == "onnx":
+        mlp_to_onnx(mlp, out / "policy.onnx")
+    else:
+        save_mlp(mlp, out / "policy.safetensors")
     write_manifest(out, **fields)
     return out

@@ -83,7 +83,8 @@ from carp_bench.scenarios import Scenario
 __all__ = ["Submission", "SubmissionError", "load_submission", "KINDS", "REQUIRED_FIELDS",
            "OPTIONAL_FIELDS", "write_manifest", "submission_hash", "PICKLE_MESSAGE",
            "MAX_SUBMISSION_BYTES", "MAX_SUBMISSION_FILES", "MAX_MANIFEST_BYTES",
-           "OUTPUT_CONTRACT", "check_board_entry", "reserved_names", "shorten"]
+           "OUTPUT_CONTRACT", "check_board_entry", "reserved_names", "shorten",
+           "check_manifest_fields"]
 
 KINDS = ("onnx", "safetensors", "entry_point", "builtin", "trained")
 REQUIRED_FIELDS = ("name", "authors", "contact", "scenario", "hold_steps", "kind", "policy")
@@ -376,9 +377,11 @@ class Submission:
         return policy
 
 
-def _check_manifest(m: dict, root: Path) -> None:
-    """Validate every submitter-controlled field (types, lengths, characters, URL schemes);
-    each error names the field and the allowed values."""
+def check_manifest_fields(m: dict, root: Path) -> None:
+    """Validate every submitter-controlled field of the manifest ``m`` of the submission
+    at ``root`` (types, lengths, characters, URL schemes), as :func:`load_submission`
+    does, without reading a file; each error (:class:`SubmissionError`) names the field
+    and the allowed values."""
     missing = [k for k in REQUIRED_FIELDS if k not in m]
     if missing:
         raise SubmissionError(f"{root / 'manifest.json'} lacks the field(s) {missing}; "
@@ -548,7 +551,7 @@ def load_submission(path: str | Path, trust_code: bool = False) -> Submission:
         raise SubmissionError(f"{manifest_path} is not valid JSON: {shorten(str(err), 200)}") from None
     if not isinstance(manifest, dict):
         raise SubmissionError(f"{manifest_path} must hold a JSON object")
-    _check_manifest(manifest, root)
+    check_manifest_fields(manifest, root)
     if manifest["kind"] != "entry_point":
         for p in _files(root):
             if _is_pickle(p):
