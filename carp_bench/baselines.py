@@ -600,6 +600,12 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     scenario = get_scenario(scenario)
     if path is None:
         trained_on = _check_weights_of(name, scenario, weights_of)
+        if not baseline_dir(name, hold_steps, trained_on).is_dir():
+            holds = sorted(int(d.name[1:]) for d in (shipped_root(trained_on) / name).glob("d*"))
+            raise ValueError(f"hold_steps={hold_steps!r} has no shipped {name} weights (trained on "
+                             f"{trained_on}); allowed: hold_steps in {holds}, or path= a folder "
+                             f"trained at that hold length (carp-bench train {name} "
+                             f"--hold-steps {hold_steps} --out DIR)")
     folder = Path(path) if path is not None else baseline_dir(name, hold_steps, trained_on)
     weights, config = _weights_of_dir(folder)
     if path is not None:  # a trained folder: an unset base is that of the road it trained on

@@ -273,7 +273,13 @@ def _ray_init(workers: int | None, address: str | None) -> bool:
         return False
     kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
     if address:
-        ray.init(address=address, **kwargs)
+        try:
+            ray.init(address=address, **kwargs)
+        except ConnectionError as err:
+            raise ValueError(f"address={address!r}: no Ray cluster answered there "
+                             f"({str(err)[:200]}); allowed: the address of a running cluster "
+                             "(`ray start --head` prints it), or no address for a local Ray "
+                             "instance") from None
     else:
         ray.init(num_cpus=workers or default_workers(),
                  runtime_env={"env_vars": {v: "1" for v in THREAD_VARS}}, **kwargs)

@@ -261,6 +261,14 @@ def test_shipped_baselines_load_and_reproduce_recorded_actions(name, hold):
     assert ((advice >= 0) & (advice <= RING.max_advice_mps)).all()
 
 
+def test_a_hold_length_without_shipped_weights_names_those_that_ship():
+    """A hold length the road allows but no shipped weights were trained at: the error
+    says which hold lengths ship and how to train one (not a missing-file error)."""
+    with pytest.raises(ValueError, match=r"hold_steps=60 has no shipped rp weights .*allowed: "
+                                         rf"hold_steps in \[{', '.join(map(str, HOLDS))}\]"):
+        load_baseline("rp", 60, RING)
+
+
 @pytest.mark.parametrize("hold", HOLDS)
 @pytest.mark.parametrize("trait", ["reaction", "offset"])
 def test_shipped_dti_models(trait, hold):

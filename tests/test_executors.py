@@ -64,3 +64,12 @@ def test_a_local_worker_freezes_what_is_alive_when_it_exits():
                           timeout=60)
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.split() == ["True", "True"], done.stdout
+
+
+def test_a_ray_address_where_no_cluster_answers_names_the_parameter():
+    """``address`` of a cluster that is not there is a ``ValueError`` naming ``address``
+    (Ray's own ``ConnectionError`` said neither which argument nor what to pass)."""
+    pytest.importorskip("ray", reason="the ray extra is not installed")
+    with pytest.raises(ValueError, match=r"address='127\.0\.0\.1:1': no Ray cluster answered "
+                                         r"there .*allowed: the address of a running cluster"):
+        list(map_unordered(_square, [1], "ray", address="127.0.0.1:1"))

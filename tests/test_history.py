@@ -220,8 +220,16 @@ def test_history_submission_is_refused_on_a_protocol_without_it(tmp_path):
     assert sub.observe_history and sub.obs_dim(50) == 3 + 4 * 50
     paper = tiny_protocol()
     for call in (check_protocol, plan):
-        with pytest.raises(SubmissionError, match=r"observe_history=true.*allowed: protocol in"):
+        with pytest.raises(SubmissionError, match=r"observe_history=true.*allowed: no protocol of "
+                                                 r".*history-leaderboard"):
             call(sub, paper)
+    # on a road with a history protocol, the message names it
+    ring = get_protocol("carp/Ring-v0")
+    fields = {**manifest_fields("ring-test", "builtin", {"name": "reaction-offset"}),
+              "scenario": "carp/Ring-v0", "observe_history": True}
+    ring_sub = load_submission(write_manifest(tmp_path / "ring", **fields))
+    with pytest.raises(SubmissionError, match=r"allowed: protocol in \['carp/Ring-v0/history-"):
+        check_protocol(ring_sub, ring)
     # a history policy whose manifest does not declare it is refused at load
     with pytest.raises(SubmissionError, match='allowed: "observe_history": true'):
         load_submission(_builtin_sub(tmp_path / "u", "reaction-offset"))

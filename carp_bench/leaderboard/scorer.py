@@ -84,15 +84,20 @@ def check_protocol(sub: Submission, protocol: Protocol) -> None:
     """Refuse a submission the protocol does not allow: one that observes the history
     on a protocol without ``observe_history`` (SPEC section 10)."""
     if sub.observe_history and not protocol.observe_history:
-        from carp_bench.leaderboard.protocol import scenario_protocols
+        from carp_bench.leaderboard.protocol import board_protocols, scenario_protocols
 
         sc = protocol.scenario
         allowed = [pid for pid in scenario_protocols(sc) if get_protocol(sc, pid).observe_history]
+        if allowed:
+            where = f"protocol in {allowed} (carp-bench submit --protocol ID)"
+        else:
+            others = sorted(p.full_id for p in board_protocols().values() if p.observe_history)
+            where = (f"no protocol of {sc.id} allows it (those that do: {others}, each with a "
+                     "manifest for its own road)")
         raise SubmissionError(
             f"submission {sub.name!r} declares observe_history=true, which protocol "
-            f"{protocol.full_id!r} does not allow (the paper's protocol shows the advisor the "
-            f"PC state at hold boundaries only); allowed: protocol in {allowed} (carp-bench "
-            "submit --protocol ID), or observe_history=false")
+            f"{protocol.full_id!r} does not allow (it shows the advisor the PC state at hold "
+            f"boundaries only); allowed: {where}, or observe_history=false")
 
 
 def _check_scorable(sub: Submission, protocol: Protocol) -> None:
