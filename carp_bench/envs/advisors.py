@@ -14,13 +14,13 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.core import RingCore, check_bool, check_options, render_gui
 from carp_bench.envs.placement import resolve_num_advised
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
-from carp_bench.envs.seeding import EpisodeSeeder
+from carp_bench.envs.seeding import EpisodeSeeder, check_seed
 from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
-                                    check_max_cycles)
+                                    check_agent, check_max_cycles)
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 from carp_bench.world import DEFAULT_BACKEND
 
@@ -64,7 +64,8 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
     ``observe_previous_advice=True`` appends (last) the advisor's advice in force / 35 (0
     before the first hold), which makes ``R_RP``'s advice-change penalty predictable from the
     observation; ``max_cycles`` (holds after which every agent is truncated, int >= 1;
-    None: the horizon); ``render_mode`` (None, "rgb_array" or "human").
+    None: the horizon); ``render_mode`` (None, "rgb_array" or "human"). ``reset`` takes
+    the parallel view's ``seed``, and ``options`` with ``driver_traits`` only.
     """
 
     #: Class-level: every render mode some backend has; each instance's ``metadata``
@@ -80,6 +81,8 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
                  observe_previous_advice: bool = False,
                  render_mode: str | None = None, max_cycles: int | None = None,
                  observe_history: bool = False) -> None:
+        observe_traits = check_bool(observe_traits, "observe_traits")
+        observe_previous_advice = check_bool(observe_previous_advice, "observe_previous_advice")
         check_render_mode(render_mode, backend)
         self.max_cycles = check_max_cycles(max_cycles)
         sc = get_scenario(scenario)
@@ -95,7 +98,7 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = self.core.num_advised
-        self.observe_traits = bool(observe_traits)
+        self.observe_traits = observe_traits
         self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self.possible_agents = [f"advisor_{j}" for j in range(self.num_advised)]
@@ -105,7 +108,7 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
         self._window = human_window(render_mode, backend, f"carp-bench {self.scenario.id}")
         self.metadata = {**type(self).metadata, "render_modes": render_modes(backend),
                          "render_fps": 1.0 / (self.hold_steps * self.scenario.step_s)}
-        self.observe_previous_advice = bool(observe_previous_advice)
+        self.observe_previous_advice = observe_previous_advice
         base = advisor_observation_space(self.observe_traits, self.core.history_steps)
         if self.observe_previous_advice:
             base = type(base)(0.0, 1.0, shape=(base.shape[0] + 1,), dtype=np.float32)
@@ -114,14 +117,20 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
 
     @functools.lru_cache(maxsize=None)
     def observation_space(self, agent):
+        check_agent(agent, self.possible_agents)
         return self._obs_space
 
     @functools.lru_cache(maxsize=None)
     def action_space(self, agent):
+        check_agent(agent, self.possible_agents)
         return self.codec.space
 
+    #: The keys ``reset(options=...)`` takes.
+    RESET_OPTIONS = ("driver_traits",)
+
     def reset(self, seed: int | None = None, options: dict | None = None):
-        options = options or {}
+        seed = check_seed(seed)
+        options = check_options(options, self.RESET_OPTIONS, warn_unknown=True)
         episode_seed = self._seeder(seed)
         self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"))
         self.agents = list(self.possible_agents)
@@ -130,7 +139,8 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
         return self._observations(), {a: self._info(j, None) for j, a in enumerate(self.agents)}
 
     def step(self, actions: dict):
-        check_action_dict(actions, self.possible_agents, self.agents, self._agent_set)
+        check_action_dict(actions, self.possible_agents, self.agents, self._agent_set,
+                          self._closed, self.core.resets > 0)
         missing = [a for a in self.agents if a not in actions]
         if missing:
             raise ValueError(f"actions lack {missing}; every advisor acts every step (one hold)")
@@ -187,6 +197,9 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
             return None
         return self.core.frame(0)
 
+    _closed = False
+
     def close(self) -> None:
+        self._closed = True
         self._close_window()
         self.core.close()

@@ -29,7 +29,9 @@ Order within one simulation step (all rings at once):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import warnings
+from collections.abc import Mapping
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -58,7 +60,7 @@ from carp_bench.validation import positive_int
 from carp_bench.world import DEFAULT_BACKEND, RingSimulation, backend_class, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",
-           "resolve_traits", "render_gui", "RENDER_MODES"]
+           "check_bool", "check_options", "resolve_traits", "render_gui", "RENDER_MODES"]
 
 REWARDS = ("pc", "rp", "system")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
@@ -86,6 +88,36 @@ def validate_hold_steps(hold_steps, scenario: Scenario) -> int:
     return int(hold_steps)
 
 
+def check_bool(value, name: str) -> bool:
+    """``value`` of a boolean option as a bool: ``True`` or ``False`` (a numpy bool too).
+    Anything else is a ``ValueError`` naming ``name``, never read by its truth value (the
+    string ``"False"`` would be true)."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ValueError(f"{name}={value!r} is invalid; allowed: True or False")
+
+
+def check_options(options, allowed: tuple[str, ...], warn_unknown: bool = False) -> Mapping:
+    """``options`` of a view's ``reset``: None (returned as ``{}``) or a dict whose keys are
+    among ``allowed``; a ``ValueError`` naming the allowed keys otherwise: an unknown key
+    is refused, never ignored silently. ``warn_unknown``: an unknown key is ignored with a
+    ``UserWarning`` naming it instead (the PettingZoo views: PettingZoo's own API tests
+    reset with an option no env knows, ``{"options": 1}``). The values are checked where
+    they are read."""
+    if options is None:
+        return {}
+    if not isinstance(options, Mapping):
+        raise ValueError(f"options={options!r} is invalid; allowed: None or a dict with keys "
+                         f"among {list(allowed)}")
+    unknown = [key for key in options if key not in allowed]
+    if unknown:
+        message = f"options has unknown keys {unknown}; allowed keys: {list(allowed)}"
+        if not warn_unknown:
+            raise ValueError(message)
+        warnings.warn(f"{message} (the unknown ones are ignored)", UserWarning, stacklevel=3)
+    return options
+
+
 RENDER_MODES = (None, "human")
 
 
@@ -100,16 +132,34 @@ def render_gui(render_mode, backend: str) -> bool:
     return render_mode == "human" and bool(backend_class(backend).supports_gui)
 
 
-def resolve_traits(driver_traits, num_advised: int,
-                   distribution: TraitDistribution) -> list[DriverTraits] | None:
-    """``None`` (sample per episode), or ``num_advised`` validated traits."""
+_TRAIT_FIELDS = [f.name for f in fields(DriverTraits)]
+
+
+def resolve_traits(driver_traits, num_advised: int, distribution: TraitDistribution,
+                   name: str = "driver_traits") -> list[DriverTraits] | None:
+    """``None`` (sample per episode), or ``num_advised`` validated traits: ``driver_traits``
+    is one :class:`DriverTraits` (or a dict of its fields) for every advised vehicle, or a
+    sequence of ``num_advised`` of them. ``ValueError`` naming ``name`` otherwise."""
     if driver_traits is None:
         return None
-    if isinstance(driver_traits, dict):
-        driver_traits = DriverTraits(**driver_traits)
-    if isinstance(driver_traits, DriverTraits):
-        driver_traits = [driver_traits] * num_advised
-    traits = [DriverTraits(**t) if isinstance(t, dict) else t for t in driver_traits]
+    allowed = ("None, a DriverTraits (or a dict of its fields "
+               f"{_TRAIT_FIELDS}), or a sequence of num_advised={num_advised} of them")
+
+    def one(t) -> DriverTraits:
+        if isinstance(t, DriverTraits):
+            return t
+        if isinstance(t, Mapping):
+            unknown = [key for key in t if key not in _TRAIT_FIELDS]
+            if not unknown:
+                return DriverTraits(**t)
+        raise ValueError(f"{name}={driver_traits!r} is invalid; allowed: {allowed}")
+
+    if isinstance(driver_traits, (DriverTraits, Mapping)):
+        traits = [one(driver_traits)] * num_advised
+    elif isinstance(driver_traits, (str, bytes)) or not hasattr(driver_traits, "__iter__"):
+        raise ValueError(f"{name}={driver_traits!r} is invalid; allowed: {allowed}")
+    else:
+        traits = [one(t) for t in driver_traits]
     if len(traits) != num_advised:
         raise ValueError(f"driver_traits has {len(traits)} entries; allowed: one DriverTraits "
                          f"or a sequence of num_advised={num_advised}")
@@ -164,8 +214,9 @@ class RingCore:
         self.trait_distribution = trait_distribution or DEFAULT_TRAITS
         self.driver_traits = resolve_traits(driver_traits, k, self.trait_distribution)
         self.weights = reward_weights
-        self.record = bool(record)
-        options = {"gui": True} if gui else {}
+        self.record = check_bool(record, "record")
+        observe_history = check_bool(observe_history, "observe_history")  # before the world
+        options = {"gui": True} if check_bool(gui, "gui") else {}
         self.world = world if world is not None else make_world(backend, sc, batch_size, **options)
         self.backend = self.world.name
         self.batch_size = B = self.world.batch_size
@@ -203,7 +254,7 @@ class RingCore:
         self._all_rings = np.ones(B, dtype=bool)
         self._one_step = np.ones(B, dtype=np.int64)  # a fused step: one step for each ring
         self._update_action_term()
-        self.observe_history = bool(observe_history)
+        self.observe_history = observe_history
         #: the last hold_steps steps of each advised vehicle, (B, k, hold_steps, 4): step
         #: ``t`` (0-based, of the horizon) in slot ``t % hold_steps``; None when off
         self._history = (np.zeros((B, k, self.hold_steps, HISTORY_STEP_DIM))
@@ -234,8 +285,12 @@ class RingCore:
         if len(seeds) != len(rings):
             raise ValueError("one seed per reset ring is required")
         sc, k, N = self.scenario, self.num_advised, self.scenario.num_vehicles
-        self.resets += 1
         if ring_traits is not None:
+            if (isinstance(ring_traits, (str, bytes, Mapping, DriverTraits))
+                    or not hasattr(ring_traits, "__len__")):
+                raise ValueError(f"ring_traits={ring_traits!r} is invalid; allowed: None or a "
+                                 f"sequence of one entry per reset ring ({len(rings)}), each "
+                                 "None (sampled) or a driver_traits value")
             if len(ring_traits) != len(rings):
                 raise ValueError(f"ring_traits has {len(ring_traits)} entries; allowed: one "
                                  f"per reset ring ({len(rings)})")
@@ -245,6 +300,7 @@ class RingCore:
             fixed = (resolve_traits(driver_traits, k, self.trait_distribution)
                      if driver_traits is not None else self.driver_traits)
             per_ring = [fixed] * len(rings)
+        self.resets += 1  # (after the checks: a refused reset is none)
         positions = np.zeros((len(rings), N))
         lanes = np.zeros((len(rings), N), dtype=np.intp)
         for r, (b, seed) in enumerate(zip(rings, seeds)):

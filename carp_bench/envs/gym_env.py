@@ -8,11 +8,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.core import RingCore, check_bool, check_options, render_gui
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
-from carp_bench.envs.seeding import EpisodeSeeder
-from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space
+from carp_bench.envs.seeding import MAX_SEED, EpisodeSeeder, check_seed
+from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space, refuse_step
+from carp_bench.validation import positive_int
 from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 
@@ -50,8 +51,10 @@ class _AdvisorView(LiveView):
                observe_traits, advice_levels, backend, trait_distribution, record,
                render_mode=None, observe_history: bool = False,
                num_advised: int | None = None) -> None:
+        num_envs = positive_int(num_envs, "num_envs")  # the name the caller gave it
         scenario = get_scenario(scenario)
         _check_one_advised(scenario, num_advised)
+        observe_traits = check_bool(observe_traits, "observe_traits")  # (the rest: RingCore's)
         check_render_mode(render_mode, backend)
         gui = render_gui("human" if render_mode == "human" else None, backend)
         self.core = RingCore(scenario, batch_size=num_envs, num_advised=1,
@@ -62,7 +65,7 @@ class _AdvisorView(LiveView):
         self.scenario = self.core.scenario
         self._window = human_window(render_mode, backend, f"carp-bench {self.scenario.id}")
         self.hold_steps = self.core.hold_steps
-        self.observe_traits = bool(observe_traits)
+        self.observe_traits = observe_traits
         self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self._single_obs_space = advisor_observation_space(self.observe_traits,
@@ -137,7 +140,9 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     ``reset`` places the vehicles as a queue at rest (seeded random gaps of 2.5-3.5 m) and
     runs the 900-step warm-up with every vehicle on IDM, which ends in stop-and-go waves.
     Driver traits are sampled uniformly per episode unless ``driver_traits`` fixes them
-    (or ``reset(options={"driver_traits": ...})``).
+    (or ``reset(options={"driver_traits": ...})``). ``reset``'s ``seed``: None or an int in
+    ``[0, 2**63 - 1]``; its ``options``: None or a dict of ``driver_traits`` and
+    ``record_warmup`` (a bool); anything else raises ``ValueError``.
 
     ## Episode End
     Truncation after the 3000-step horizon; termination on a collision (which the
@@ -199,12 +204,17 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
             self._draw()
         return self._frame(0) if self.render_mode == "rgb_array" else None
 
+    #: The keys ``reset(options=...)`` takes.
+    RESET_OPTIONS = ("driver_traits", "record_warmup")
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)
+        options = check_options(options, self.RESET_OPTIONS)
+        record_warmup = check_bool(options.get("record_warmup", False), "record_warmup")
         super().reset(seed=seed)  # seeds self.np_random, as Gymnasium specifies
-        options = options or {}
         episode_seed = self._seeder(seed)
         warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
-                               record_warmup=bool(options.get("record_warmup", False)))
+                               record_warmup=record_warmup)
         info = self._info(0, None, None)
         if warm is not None:
             info["warmup"] = {k: v[:, 0] for k, v in warm.items()}
@@ -213,8 +223,8 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
 
     def step(self, action):
         core = self.core
-        if core.done.item(0):
-            raise RuntimeError("step() called after the episode ended; call reset()")
+        if core.done.item(0) or self._closed:
+            raise refuse_step(self._closed, core.resets > 0)
         advice = self.codec.decode(action)  # validated here, once
         self._advice[0, 0] = advice
         terms = core.run_hold(self._advice)  # the one ring
@@ -228,7 +238,10 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
         """The recorded episode (``record=True``): positions, speeds, advice."""
         return self.core.trajectory(0)
 
+    _closed = False
+
     def close(self) -> None:
+        self._closed = True
         self._close_window()
         self.core.close()
 
@@ -242,7 +255,8 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
     ``NEXT_STEP``: the step after an episode ends resets that env (its action is ignored,
     reward 0). ``reset(seed=s)`` seeds env ``i`` with ``s + i`` (or ``seed`` may be a list
     of ``num_envs`` episode seeds); later episodes draw their seeds from per-env generators
-    seeded the same way. ``reset(options={"ring_traits": [...]})`` fixes traits per env.
+    seeded the same way. ``reset(options={"ring_traits": [...]})`` fixes traits per env
+    (the options: ``driver_traits`` and ``ring_traits``; another key raises ``ValueError``).
     """
 
     metadata = {"render_modes": list(ALL_RENDER_MODES), "autoreset_mode": AutoresetMode.NEXT_STEP}
@@ -267,15 +281,37 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
     def _next_seeds(self, rings: np.ndarray) -> np.ndarray:
         return np.array([self._seeders[b]() for b in rings])
 
+    #: The keys ``reset(options=...)`` takes.
+    RESET_OPTIONS = ("driver_traits", "ring_traits")
+
+    def _check_seeds(self, seed) -> list[int] | None:
+        """``reset``'s ``seed``: None, an int ``s`` (env ``i`` gets ``s + i``) or a sequence
+        of ``num_envs`` ints, each an episode seed :func:`check_seed` allows."""
+        n = self.num_envs
+        if seed is None:
+            return None
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, (bool, np.bool_)):
+            first = check_seed(seed, high=MAX_SEED - (n - 1))
+            return [first + i for i in range(n)]
+        if isinstance(seed, (str, bytes, dict)) or not hasattr(seed, "__len__"):
+            raise ValueError(f"seed={seed!r} is invalid; allowed: None, an int in [0, 2**63 - "
+                             f"{n}] (env i gets seed + i) or num_envs={n} ints in "
+                             "[0, 2**63 - 1]")
+        if len(seed) != n:
+            raise ValueError(f"seed has {len(seed)} entries; allowed: an int or "
+                             f"num_envs={n} ints")
+        seeds = []
+        for i, s in enumerate(seed):
+            if s is None:  # (check_seed allows None: one env cannot draw its own here)
+                raise ValueError(f"seed[{i}]=None is invalid; allowed: an int in [0, 2**63 - 1]")
+            seeds.append(check_seed(s, f"seed[{i}]"))
+        return seeds
+
     def reset(self, *, seed=None, options: dict | None = None):
-        options = options or {}
+        seeds = self._check_seeds(seed)
+        options = check_options(options, self.RESET_OPTIONS)
         rings = np.arange(self.num_envs)
-        if seed is not None:
-            seeds = ([seed + i for i in rings] if isinstance(seed, (int, np.integer))
-                     else [int(s) for s in seed])
-            if len(seeds) != self.num_envs:
-                raise ValueError(f"seed has {len(seeds)} entries; allowed: an int or "
-                                 f"num_envs={self.num_envs} ints")
+        if seeds is not None:
             seeds = [self._seeders[b](s) for b, s in zip(rings, seeds)]
         else:
             seeds = self._next_seeds(rings)
@@ -286,7 +322,12 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         self._draw()
         return self._observe(), infos
 
+    def _check_running(self) -> None:
+        if self.closed or self.core.resets == 0:
+            raise refuse_step(self.closed, self.core.resets > 0)
+
     def step(self, actions):
+        self._check_running()
         # decode_batch validates the actions; their speeds need no second check
         out = self._advise(self.codec.decode_batch(actions, self.num_envs))
         self._draw()
@@ -299,6 +340,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         human until advice reaches it). Used by the evaluation harness, whose policies
         output speeds. Speeds outside ``[0, max_advice]`` raise ``ValueError``.
         """
+        self._check_running()
         advice = np.asarray(advice_mps, dtype=float).reshape(-1)
         if advice.shape != (self.num_envs,):
             raise ValueError(f"advice_mps has shape {np.shape(advice_mps)}; allowed: "

@@ -8,16 +8,17 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, render_gui
+from carp_bench.envs.core import RingCore, check_bool, check_options, render_gui
 from carp_bench.envs.placement import resolve_num_advised
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
-from carp_bench.envs.seeding import EpisodeSeeder
+from carp_bench.envs.seeding import EpisodeSeeder, check_seed
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 from carp_bench.envs.spaces import (
     AdviceCodec,
     advisor_observation_space,
     check_action_dict,
+    check_agent,
     check_max_cycles,
     decode_driver_action,
     driver_action_space,
@@ -69,8 +70,8 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
     Advisor: ``Discrete(36)`` (action ``i`` advises ``i`` m/s; see ``advice_levels``). It is
     read only at hold boundaries, every ``hold_steps`` steps, when
     ``infos[advisor]["advice_due"]`` was True in the previous return; at other steps the
-    advisor's action may be omitted and is ignored. Driver: ``Box(0, 35, (1,))``, the
-    commanded speed [m/s], required every step. The vehicle then moves toward the command
+    advisor's action may be omitted, and one given is checked but not read. Driver:
+    ``Box(0, 35, (1,))``, the commanded speed [m/s], required every step. The vehicle then moves toward the command
     under the safety rule (it never collides). Invalid actions raise ``ValueError``.
 
     ## Observation Spaces
@@ -97,6 +98,9 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
     As the Gymnasium view: a queue at rest, then the 900-step warm-up (inside ``reset``;
     ``options={"record_warmup": True}`` puts it in ``infos[agent]["warmup"]``), ending in
     stop-and-go waves. Before advice reaches a simulated driver it drives as a human.
+    ``reset``'s ``seed``: None or an int in ``[0, 2**63 - 1]``; its ``options``: None or a
+    dict of ``driver_traits`` and ``record_warmup`` (a bool); another key is ignored with a
+    ``UserWarning`` (PettingZoo's API tests pass one no env knows).
 
     ## Episode End
     All agents are truncated after the 3000-step horizon, or after ``max_cycles`` steps
@@ -147,6 +151,7 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
         sc = get_scenario(scenario)
         num_advised = resolve_num_advised(num_advised, penetration, sc.num_vehicles,
                                           sc.num_advised)
+        observe_traits = check_bool(observe_traits, "observe_traits")
         check_render_mode(render_mode, backend)
         self.max_cycles = check_max_cycles(max_cycles)
         self.core = RingCore(scenario, batch_size=1, num_advised=num_advised,
@@ -159,7 +164,7 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
         self.scenario = self.core.scenario
         self.hold_steps = self.core.hold_steps
         self.num_advised = k = self.core.num_advised
-        self.observe_traits = bool(observe_traits)
+        self.observe_traits = observe_traits
         self.observe_history = self.core.observe_history
         self.codec = AdviceCodec(self.scenario, advice_levels)
         self.advisors = [f"advisor_{j}" for j in range(k)]
@@ -201,8 +206,7 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
         return self.codec.space if agent.startswith("advisor") else self._driver_act_space
 
     def _check_agent(self, agent) -> None:
-        if agent not in self.possible_agents:
-            raise ValueError(f"agent={agent!r} is unknown; allowed: {self.possible_agents}")
+        check_agent(agent, self.possible_agents)
 
     def simulated_driver(self, agent: str) -> SimulatedDriverPolicy:
         """The simulated driver of ``agent`` (a driver agent) as a policy object."""
@@ -211,11 +215,16 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
         return self._policies[agent]
 
     # -------------------------------------------------------------- API
+    #: The keys ``reset(options=...)`` takes.
+    RESET_OPTIONS = ("driver_traits", "record_warmup")
+
     def reset(self, seed: int | None = None, options: dict | None = None):
-        options = options or {}
+        seed = check_seed(seed)
+        options = check_options(options, self.RESET_OPTIONS, warn_unknown=True)
+        record_warmup = check_bool(options.get("record_warmup", False), "record_warmup")
         episode_seed = self._seeder(seed)
         warm = self.core.reset([0], [episode_seed], driver_traits=options.get("driver_traits"),
-                               record_warmup=bool(options.get("record_warmup", False)))
+                               record_warmup=record_warmup)
         self.agents = list(self.possible_agents)
         self._cycles = 0
         infos = self._infos(None)
@@ -226,8 +235,9 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
         return self._observations(), infos
 
     def step(self, actions: dict):
-        check_action_dict(actions, self.possible_agents, self.agents, self._agent_set)
         core = self.core
+        check_action_dict(actions, self.possible_agents, self.agents, self._agent_set,
+                          self._closed, core.resets > 0)
         due = self._due
         keys = actions.keys()
         if due:
@@ -237,6 +247,11 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
                                  "act when infos[advisor]['advice_due'] is True")
             advice = np.array([[self.codec.decode(actions[a], self._action_names[a])
                                 for a in self.advisors]])
+        elif len(keys) > self.num_advised:  # (more keys than drivers: some advisor's)
+            # an advisor's action given between holds is not read, but must still be valid
+            for a in self.advisors:
+                if a in actions:
+                    self.codec.decode(actions[a], self._action_names[a])
         if not keys >= self._driver_set:
             missing = [d for d in self.driver_agents if d not in actions]
             raise ValueError(f"actions lack {missing}; drivers act every step (use "
@@ -329,6 +344,9 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
         """The recorded episode (``record=True``)."""
         return self.core.trajectory(0)
 
+    _closed = False
+
     def close(self) -> None:
+        self._closed = True
         self._close_window()
         self.core.close()

@@ -26,10 +26,28 @@ import numpy as np
 
 from carp_bench.validation import positive_int
 
-__all__ = ["SEED_SPACE", "episode_seeds", "EpisodeSeeder", "EpisodeStreams", "episode_streams"]
+__all__ = ["SEED_SPACE", "MAX_SEED", "check_seed", "episode_seeds", "EpisodeSeeder",
+           "EpisodeStreams", "episode_streams"]
 
 #: Unseeded resets draw their episode seed uniformly from ``[0, SEED_SPACE)``.
 SEED_SPACE = 2**31 - 1
+#: The largest episode seed a view's ``reset(seed=...)`` takes: the core keeps each ring's
+#: seed as an int64 (``RingCore.seeds``, ``info["seed"]``).
+MAX_SEED = 2**63 - 1
+
+
+def check_seed(seed, name: str = "seed", *, high: int = MAX_SEED) -> int | None:
+    """``seed`` of a ``reset(seed=...)``: None (the next seed is drawn), or an int (a numpy
+    integer too, not a bool) in ``[0, high]``, returned as an int. Otherwise a
+    ``ValueError`` naming ``name`` and the allowed values."""
+    if seed is None:
+        return None
+    if (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
+            or not 0 <= seed <= high):
+        limit = f"2**63 - {2**63 - high}" if 0 <= MAX_SEED - high < 2**32 else str(high)
+        raise ValueError(f"{name}={seed!r} is invalid; allowed: None or an int in [0, {limit}] "
+                         "(an episode seed must be a non-negative int64)")
+    return int(seed)
 
 
 def episode_seeds(seed: int, n: int) -> list[int]:

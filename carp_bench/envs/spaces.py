@@ -13,9 +13,9 @@ from carp_bench.envs.observations import DRIVER_OBS_DIM, TRAIT_OBS_DIM, advisor_
 from carp_bench.scenarios import Scenario
 from carp_bench.validation import positive_int
 
-__all__ = ["check_action_dict", "AdviceCodec", "advisor_observation_space",
-           "driver_observation_space", "driver_action_space", "decode_driver_action",
-           "TRAIT_OBS_DIM", "check_max_cycles"]
+__all__ = ["check_action_dict", "check_agent", "refuse_step", "AdviceCodec",
+           "advisor_observation_space", "driver_observation_space", "driver_action_space",
+           "decode_driver_action", "TRAIT_OBS_DIM", "check_max_cycles"]
 
 
 def advisor_observation_space(observe_traits: bool, history_steps: int = 0) -> spaces.Box:
@@ -37,11 +37,29 @@ def driver_action_space(scenario: Scenario) -> spaces.Box:
     return spaces.Box(0.0, scenario.v_max_mps, shape=(1,), dtype=np.float32)
 
 
-def check_action_dict(actions, possible_agents, live_agents, agent_set: frozenset) -> None:
+def refuse_step(closed: bool, reset_yet: bool) -> RuntimeError:
+    """The error of a ``step()`` that cannot run, saying why: the env is closed, it was
+    never reset, or its episode ended."""
+    if closed:
+        return RuntimeError("step() called after close(): the env is closed; make a new one")
+    if not reset_yet:
+        return RuntimeError("step() called before reset(); call reset() first")
+    return RuntimeError("step() called after the episode ended; call reset()")
+
+
+def check_agent(agent, possible_agents) -> None:
+    """``ValueError`` unless ``agent`` is one of ``possible_agents``."""
+    if agent not in possible_agents:
+        raise ValueError(f"agent={agent!r} is unknown; allowed: {list(possible_agents)}")
+
+
+def check_action_dict(actions, possible_agents, live_agents, agent_set: frozenset,
+                      closed: bool = False, reset_yet: bool = True) -> None:
     """The checks every PettingZoo view makes of ``step(actions)`` before decoding
-    (``agent_set``: ``frozenset(possible_agents)``, made once by the view)."""
-    if not live_agents:
-        raise RuntimeError("step() called after the episode ended; call reset()")
+    (``agent_set``: ``frozenset(possible_agents)``, made once by the view; ``closed`` and
+    ``reset_yet`` say why an env without live agents cannot step)."""
+    if not live_agents or closed:
+        raise refuse_step(closed, reset_yet)
     if not isinstance(actions, dict):
         raise TypeError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
     if not actions.keys() <= agent_set:  # a subset test: no set is built
