@@ -316,8 +316,7 @@ class PCPAdvisor(Advisor):
         return self.speeds[self.net.act(np.asarray(observations)[:, :3])]
 
     def describe(self):
-        return {"name": self.name, "hold_steps": self.config.get("hold_steps"),
-                "seed": self.config.get("seed")}
+        return _describe_learned(self)
 
 
 class ResidualAdvisor(Advisor):
@@ -348,8 +347,15 @@ class ResidualAdvisor(Advisor):
         return advice
 
     def describe(self):
-        return {"name": self.name, "hold_steps": self.config.get("hold_steps"),
-                "seed": self.config.get("seed")}
+        return _describe_learned(self)
+
+
+def _describe_learned(policy) -> dict:
+    """A learned advisor's ``describe()``: its name, hold length, training seed and the
+    road its weights were trained on (``trained_on``; another road than the one scored is
+    a transfer)."""
+    return {"name": policy.name, "hold_steps": policy.config.get("hold_steps"),
+            "seed": policy.config.get("seed"), "trained_on": policy.config.get("scenario")}
 
 
 def _pc_state(obs: np.ndarray, scenario: Scenario):
@@ -583,7 +589,9 @@ def _check_weights_of(name: str, scenario: Scenario, weights_of) -> str:
     if scenario.id not in shipped:
         raise ValueError(f"shipped {name} weights exist for {shipped} only; pass path= to "
                          f"weights trained on {scenario.id}, or weights_of= one of {shipped} "
-                         f"to score those weights on {scenario.id} (a transfer)")
+                         f"to score those weights on {scenario.id} (a transfer); on the "
+                         "command line: a trained folder as the policy, or --weights-of "
+                         "SCENARIO")
     return scenario.id
 
 

@@ -265,6 +265,21 @@ def _import_ray():
     return ray
 
 
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A ``ConnectionError`` at once when ``address`` is ``HOST:PORT`` (``ray://`` too) and
+    nothing listens there: ``ray.init`` would retry its connection for a minute or more
+    before it failed. Other forms (``"auto"``) are left to Ray."""
+    import socket
+
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
+    if not sep or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=timeout_s).close()
+    except OSError as err:
+        raise ConnectionError(f"nothing listens at {host}:{port}: {err}") from None
+
+
 def _ray_init(workers: int | None, address: str | None) -> bool:
     """Connect to the cluster at ``address`` (or start a local Ray instance of ``workers``
     CPUs) unless Ray is initialized already; whether this call did."""
@@ -274,6 +289,7 @@ def _ray_init(workers: int | None, address: str | None) -> bool:
     kwargs = dict(include_dashboard=False, log_to_driver=False, configure_logging=False)
     if address:
         try:
+            _check_reachable(address)
             ray.init(address=address, **kwargs)
         except ConnectionError as err:
             raise ValueError(f"address={address!r}: no Ray cluster answered there "

@@ -311,7 +311,8 @@ def test_evaluate_cli_scores_a_shipped_baseline(tmp_path, capsys):
     printed = capsys.readouterr().out
     data = json.loads(out.read_text())
     config = json.loads((baseline_dir("pcp-osl", 50) / "config.json").read_text())
-    assert data["runs"][0]["policy"] == {"name": "pcp-osl", "hold_steps": 50, "seed": config["seed"]}
+    assert data["runs"][0]["policy"] == {"name": "pcp-osl", "hold_steps": 50, "seed": config["seed"],
+                                          "trained_on": "carp/Ring-v0"}
     tensors, _ = _read_safetensors_by_hand(baseline_dir("pcp-osl", 50) / "policy.safetensors")
 
     class HandPCP(Advisor):

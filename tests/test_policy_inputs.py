@@ -3,6 +3,8 @@ allowed, before an episode runs (found by trying to break the CLI)."""
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from carp_bench.baselines import load_builtin_policies
@@ -38,8 +40,8 @@ def test_a_constant_speed_outside_the_advice_range_is_refused(speed):
 def test_evaluate_refuses_speed_for_a_policy_that_takes_none(capsys):
     assert main(["evaluate", "idm", "--speed", "8", "--episodes", "1", "--no-progress"]) == 2
     err = capsys.readouterr().err
-    assert "--speed is invalid for policy 'idm', which takes no speed; allowed: --speed with " \
-           "one of ['adaptive-offset', 'best-constant', 'followerstopper'" in err
+    assert "--speed is invalid for policy 'idm', which does not take it; allowed: --speed " \
+           "with one of ['adaptive-offset', 'best-constant', 'followerstopper'" in err
 
 
 def test_sweeps_refuse_speeds_outside_the_advice_range_before_they_run():
@@ -66,3 +68,32 @@ def test_sweep_arguments_are_checked_before_the_sweep(args, message, capsys, mon
         rc = stop.code
     assert rc == 2
     assert message in capsys.readouterr().err
+
+
+def test_evaluate_scores_a_transfer_with_weights_of_and_says_whose_weights(tmp_path, capsys):
+    """``--weights-of`` is the command line's ``weights_of=``: the weights shipped for one
+    road scored on another, recorded as such (``trained_on``); a policy that takes no
+    weights refuses it, and a road without its own weights says how to ask for them."""
+    out = tmp_path / "t.json"
+    assert main(["evaluate", "rp", "--scenario", "carp/Ring-v0", "--weights-of", "carp/Ring-v1",
+                 "--episodes", "1", "--no-progress", "--json", str(out)]) == 0
+    policy = json.loads(out.read_text())["runs"][0]["policy"]
+    assert policy["name"] == "rp" and policy["trained_on"] == "carp/Ring-v1"
+    assert main(["evaluate", "osl", "--weights-of", "carp/Ring-v1", "--episodes", "1"]) == 2
+    assert ("--weights-of is invalid for policy 'osl', which does not take it; allowed: "
+            "--weights-of with one of ['pcp', 'pcp-osl', 'perp', 'rp'") in capsys.readouterr().err
+    assert main(["evaluate", "rp", "--scenario", "carp/Merge-v0", "--episodes", "1"]) == 2
+    assert "on the command line: a trained folder as the policy, or --weights-of" \
+        in capsys.readouterr().err
+
+
+def test_a_task_table_heads_the_ego_metrics_as_the_first_advised_vehicles():
+    """On a road of several advised vehicles a record's ``cf``, ``mu`` … are its first
+    advised vehicle's: a plain "CF" column beside "advised CF" read as the task's score."""
+    from carp_bench.cli.common import summary_columns
+
+    task = dict(summary_columns(task=True))
+    assert task["cf"] == "CF (1st advised)" and task["mu"].endswith("(1st advised)")
+    assert "1st" not in task["system_cf"] + task["advised_cf"] + task["collided"]
+    assert "1st" not in task["system_mean_speed_mps"]
+    assert dict(summary_columns(task=False))["cf"] == "CF"

@@ -185,12 +185,18 @@ TASK_METRICS = ("system_cf", "advised_cf")
 def summary_columns(task: bool = False) -> list[tuple[str, str]]:
     """``(key, heading)`` of the CLI's summary table (:func:`summary_row`); with ``task``
     (a scenario of several advised vehicles) the system score and the advised vehicles'
-    mean CF first."""
+    mean CF first, and the ego metrics headed as the first advised vehicle's (which they
+    are: a record's ``cf``, ``mu`` … are its; every vehicle's are in its ``advised``)."""
     from carp_bench.scoring.metrics import metric
+
+    def heading(name: str) -> str:  # a task's ego metrics are its first advised vehicle's
+        own = task and name in TABLE_METRICS and name not in ("collided",) \
+            and not name.startswith("system_")
+        return metric(name).label + (" (1st advised)" if own else "")
 
     names = (TASK_METRICS if task else ()) + TABLE_METRICS
     return ([("policy", "policy"), ("hold", "δ"), ("n", "episodes")]
-            + [(name, metric(name).label) for name in names] + [("failed", "failed")])
+            + [(name, heading(name)) for name in names] + [("failed", "failed")])
 
 
 def summary_row(label: str, hold_steps: int, summary: dict) -> dict:

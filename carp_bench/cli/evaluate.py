@@ -41,6 +41,9 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
     add_hold_steps(p, [50], many=True)
     add_episodes(p, 20)
     p.add_argument("--speed", type=float, default=None, help="osl: the constant advice [m/s]")
+    p.add_argument("--weights-of", default=None, metavar="SCENARIO",
+                   help="a learned baseline: score the weights shipped for SCENARIO on "
+                        "--scenario (a transfer; default: the road's own)")
     p.add_argument("--offset", type=float, default=None,
                    help="fix every driver's intentional offset [m/s] (default: sampled; "
                         "the other traits stay those each episode's seed draws)")
@@ -57,26 +60,41 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
     add_progress(p)
 
 
+def _check_takes(policy: str, value, option: str, flag: str) -> None:
+    """``ValueError`` when ``flag`` (``value`` not None) is given for a policy whose factory
+    does not take ``option``, or for a trained folder, which takes none: an option dropped
+    silently would score another policy than the one asked for."""
+    from carp_bench.policies import policy_names, policy_options
+
+    if value is None:
+        return
+    folder = Path(policy).is_dir()
+    takes = () if folder else policy_options(policy) if policy in policy_names() else None
+    if takes is not None and option not in takes:
+        those = [n for n in policy_names() if option in (policy_options(n) or ())]
+        what = f"the trained folder {policy!r}" if folder else f"policy {policy!r}"
+        raise ValueError(f"{flag} is invalid for {what}, which does not take it; allowed: "
+                         f"{flag} with one of {those}")
+
+
 def _run_evaluate(args) -> int:
     from carp_bench.envs.seeding import episode_seeds
     from carp_bench.evaluation import evaluate, fixed_traits
-    from carp_bench.policies import make_policy, policy_names, policy_options
+    from carp_bench.policies import make_policy
     from carp_bench.scenarios import get_scenario
 
     # the traits not fixed are the ones each episode's own seed draws (as when none is)
     traits = fixed_traits(episode_seeds(args.seed, args.episodes),
                           reaction_time_s=args.reaction_time, offset_mps=args.offset)
+    _check_takes(args.policy, args.speed, "speed_mps", "--speed")
+    _check_takes(args.policy, args.weights_of, "weights_of", "--weights-of")
     results = []
     for i, scenario in enumerate(get_scenario(s) for s in args.scenario):
         rows = []
-        if args.speed is not None and not Path(args.policy).is_dir():
-            takes = policy_options(args.policy) if args.policy in policy_names() else ()
-            if takes is not None and "speed_mps" not in takes:
-                raise ValueError(f"--speed is invalid for policy {args.policy!r}, which takes no "
-                                 "speed; allowed: --speed with one of "
-                                 f"{[n for n in policy_names() if 'speed_mps' in (policy_options(n) or ())]}")
         for hold in args.hold_steps:
             options = {"speed_mps": args.speed} if args.speed is not None else {}
+            if args.weights_of is not None:
+                options["weights_of"] = args.weights_of
             if Path(args.policy).is_dir():
                 from carp_bench.baselines import load_trained
 
