@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["positive_int"]
+__all__ = ["positive_int", "check_bool"]
 
 
 def positive_int(value, name: str, *, none_means: str | None = None) -> int | None:
@@ -21,3 +21,12 @@ def positive_int(value, name: str, *, none_means: str | None = None) -> int | No
         allowed = "an int >= 1" + (f", or None {none_means}" if none_means else "")
         raise ValueError(f"{name}={value!r} is invalid; allowed: {allowed}")
     return int(value)
+
+
+def check_bool(value, name: str) -> bool:
+    """``value`` of a boolean option as a bool: ``True`` or ``False`` (a numpy bool too).
+    Anything else is a ``ValueError`` naming ``name``, never read by its truth value (the
+    string ``"False"`` would be true)."""
+    if isinstance(value, (bool, np.bool_)):
+        return bool(value)
+    raise ValueError(f"{name}={value!r} is invalid; allowed: True or False")

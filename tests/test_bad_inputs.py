@@ -187,3 +187,47 @@ def test_the_gymnasium_view_refuses_a_penetration_task_and_advises_one_vehicle_w
         with pytest.raises(ValueError, match=re.escape(
                 f"num_advised={bad!r} is invalid for the Gymnasium view; allowed: None")):
             gym.make("carp/Ring-v1", num_advised=bad)
+
+
+def test_flags_and_seeds_outside_the_views_are_checked_not_read_by_truth_value(tmp_path):
+    """The string "false" is true: the trainer's vector env, the SB3 export, a protocol
+    file and the SuperSuit wrapper's seed took ``bool(...)`` / ``int(...)`` of what they
+    were given (``prefetch="no"`` prefetched, a seed of 1.5 ran seed 1)."""
+    from dataclasses import replace
+
+    from carp_bench.leaderboard.export import export_sb3
+    from carp_bench.leaderboard.protocol import get_protocol, protocol_from_dict
+
+    protocol = get_protocol("carp/Ring-v0")
+    with pytest.raises(ValueError, match=r"observe_history='false' is invalid; allowed: True "
+                                         r"or False"):
+        protocol_from_dict({**protocol.to_dict(), "observe_history": "false"})
+    with pytest.raises(ValueError, match="observe_history=1 is invalid"):
+        replace(protocol, observe_history=1)
+    model = tmp_path / "ppo.zip"
+    model.write_bytes(b"not read: the flag is checked first")
+    with pytest.raises(ValueError, match=r"observe_traits='false' is invalid; allowed: True"):
+        export_sb3(model, tmp_path / "sub", name="x", authors=["T"], contact="t@example.org",
+                   observe_traits="false")
+    assert not (tmp_path / "sub").exists()
+
+
+@pytest.mark.needs("train")
+def test_the_trainers_vector_envs_check_their_counts_flags_and_seeds():
+    from carp_bench.envs.supersuit_compat import shared_advisor_vec_env
+    from carp_bench.training.vec_env import RingVecEnv
+
+    for kwargs, match in (({"num_envs": 2.5}, r"num_envs=2\.5 is invalid; allowed: an int >= 1"),
+                          ({"num_envs": 0}, r"num_envs=0 is invalid"),
+                          ({"num_advised": "2"}, r"num_advised='2' is invalid"),
+                          ({"prefetch": "no"}, r"prefetch='no' is invalid; allowed: True")):
+        with pytest.raises(ValueError, match=match):
+            RingVecEnv(**{"num_envs": 2, **kwargs})
+    vec = shared_advisor_vec_env(1, scenario="carp/Ring-v0")
+    try:
+        with pytest.raises(ValueError, match=r"seed=1\.5 is invalid; allowed: None or an int"):
+            vec.seed(1.5)
+        with pytest.raises(ValueError, match=r"seed=-1 is invalid"):
+            vec.reset(seed=-1)
+    finally:
+        vec.close()

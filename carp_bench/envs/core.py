@@ -56,11 +56,11 @@ from carp_bench.envs.placement import advised_indices, initial_queue, validate_p
 from carp_bench.envs.seeding import episode_streams
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 from carp_bench.scoring.accumulator import EpisodeAccumulator
-from carp_bench.validation import positive_int
+from carp_bench.validation import check_bool, positive_int
 from carp_bench.world import DEFAULT_BACKEND, RingSimulation, backend_class, make_world
 
 __all__ = ["RingCore", "RewardWeights", "REWARDS", "HOLD_TERMS", "validate_hold_steps",
-           "check_bool", "check_options", "resolve_traits", "render_gui", "RENDER_MODES"]
+           "check_options", "resolve_traits", "render_gui", "RENDER_MODES"]
 
 REWARDS = ("pc", "rp", "system")
 #: Reward terms averaged over a hold by :meth:`RingCore.run_hold` ("reward" is the chosen one).
@@ -86,15 +86,6 @@ def validate_hold_steps(hold_steps, scenario: Scenario) -> int:
             f"[1, {scenario.horizon_steps}] (the paper's: {list(scenario.hold_steps_allowed)})"
         )
     return int(hold_steps)
-
-
-def check_bool(value, name: str) -> bool:
-    """``value`` of a boolean option as a bool: ``True`` or ``False`` (a numpy bool too).
-    Anything else is a ``ValueError`` naming ``name``, never read by its truth value (the
-    string ``"False"`` would be true)."""
-    if isinstance(value, (bool, np.bool_)):
-        return bool(value)
-    raise ValueError(f"{name}={value!r} is invalid; allowed: True or False")
 
 
 def check_options(options, allowed: tuple[str, ...], warn_unknown: bool = False) -> Mapping:

@@ -8,12 +8,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, check_bool, check_options, render_gui
+from carp_bench.envs.core import RingCore, check_options, render_gui
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
 from carp_bench.envs.seeding import MAX_SEED, EpisodeSeeder, check_seed
 from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space, refuse_step
-from carp_bench.validation import positive_int
+from carp_bench.validation import check_bool, positive_int
 from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 

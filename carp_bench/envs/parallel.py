@@ -8,7 +8,7 @@ import numpy as np
 from pettingzoo import ParallelEnv
 
 from carp_bench.behaviour.driver import TraitDistribution
-from carp_bench.envs.core import RingCore, check_bool, check_options, render_gui
+from carp_bench.envs.core import RingCore, check_options, render_gui
 from carp_bench.envs.placement import resolve_num_advised
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
@@ -24,6 +24,7 @@ from carp_bench.envs.spaces import (
     driver_action_space,
     driver_observation_space,
 )
+from carp_bench.validation import check_bool
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["CarpRingParallelEnv", "SimulatedDriverPolicy"]

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from carp_bench.envs.seeding import check_seed
 from carp_bench.validation import positive_int
 
 __all__ = ["shared_advisor_vec_env", "SeededSB3VecEnv"]
@@ -51,16 +52,17 @@ class SeededSB3VecEnv(_sb3_wrapper_base()):  # type: ignore[misc]
         """Seed the next reset: copy ``i`` starts on episode seed ``seed + i``; or, with
         ``seeders`` (a function of the run seed giving one EpisodeSeeder per copy), every
         copy draws all its episodes from its seeder of run seed ``seed``."""
+        seed = check_seed(seed)
         if self._seeders is not None and seed is not None:
-            for copy, seeder in zip(self.venv.vec_envs, self._seeders(int(seed))):
+            for copy, seeder in zip(self.venv.vec_envs, self._seeders(seed)):
                 copy.par_env._seeder = seeder
             return [seed] * self.num_envs
-        self._next_seed = None if seed is None else int(seed)
+        self._next_seed = seed
         return [None if seed is None else seed + i for i in range(self.num_envs)]
 
     def reset(self, seed: int | None = None, options=None):
         if seed is not None:
-            self._next_seed = int(seed)
+            self._next_seed = check_seed(seed)
         observations, self.reset_infos = self.venv.reset(seed=self._next_seed)
         self._next_seed = None  # later episodes follow from the seeded generators
         return observations

@@ -27,6 +27,7 @@ import numpy as np
 from carp_bench.leaderboard.submission import write_manifest
 from carp_bench.mlp import MLP, mlp_from_sb3, mlp_to_onnx, save_mlp
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
+from carp_bench.validation import check_bool
 
 __all__ = ["sb3_policy_to_mlp", "export_sb3", "load_sb3"]
 
@@ -83,6 +84,7 @@ def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, author
     from carp_bench.leaderboard.submission import (SubmissionError, check_manifest_fields,
                                                    reserved_names)
 
+    observe_traits = check_bool(observe_traits, "observe_traits")
     if fmt not in ("onnx", "safetensors"):
         raise ValueError(f"format={fmt!r} is invalid; allowed: 'onnx', 'safetensors'")
     if not Path(model_path).is_file():
@@ -109,7 +111,7 @@ def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, author
               {"file": "policy.safetensors", "activation": mlp.activation, "output": mlp.output})
     fields = dict(name=name, authors=list(authors), contact=contact, scenario=sc.id,
                   hold_steps=[int(h) for h in hold_steps], kind=fmt, policy=policy,
-                  observe_traits=bool(observe_traits))
+                  observe_traits=observe_traits)
     if description:
         fields["description"] = description
     check_manifest_fields(fields, out)

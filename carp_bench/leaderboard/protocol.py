@@ -61,7 +61,7 @@ from carp_bench.behaviour.driver import (OFFSET_ORDER_MPS, REACTION_TIMES_S, Dri
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 from carp_bench.scoring.metrics import metric, metric_names
-from carp_bench.validation import positive_int
+from carp_bench.validation import check_bool, positive_int
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
            "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT",
@@ -152,6 +152,7 @@ class Protocol:
         if [e.index for e in self.episodes] != list(range(len(self.episodes))):
             raise ValueError("protocol episodes must be indexed 0, 1, ..., n-1")
         positive_int(self.batch_size, "batch_size")
+        check_bool(self.observe_history, "observe_history")
         if not self.step_time_budget_s > 0:
             raise ValueError(f"step_time_budget_s={self.step_time_budget_s!r} is invalid; "
                              "allowed: a number > 0")
@@ -298,7 +299,7 @@ def protocol_from_dict(data: dict, scenario: Scenario | None = None) -> Protocol
         confidence=float(data["confidence"]), backend=data["backend"],
         seed_root=data.get("seed_root"), description=data.get("description", ""),
         modified=tuple(data.get("modified", ())), variant=data.get("variant", ""),
-        observe_history=bool(data.get("observe_history", False)),
+        observe_history=data.get("observe_history", False),
         score=data.get("score", "cf"))
 
 

@@ -41,6 +41,7 @@ from carp_bench.development import training_seeder
 from carp_bench.envs.core import RingCore
 from carp_bench.envs.kernel import thread_pool
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
+from carp_bench.validation import check_bool, positive_int
 from carp_bench.world import DEFAULT_BACKEND, backend_class
 
 __all__ = ["RingVecEnv", "IDEAL_DRIVER"]
@@ -93,14 +94,15 @@ class RingVecEnv(VecEnv):
                  backend: str = DEFAULT_BACKEND, prefetch: bool | None = None,
                  num_advised: int | None = None) -> None:
         self.scenario = sc = get_scenario(scenario)
-        self.rings = rings = int(num_envs)
-        self.num_advised = k = sc.num_advised if num_advised is None else int(num_advised)
+        self.rings = rings = positive_int(num_envs, "num_envs")
+        self.num_advised = k = (sc.num_advised if num_advised is None
+                                else positive_int(num_advised, "num_advised"))
         episode_steps = sc.warmup_steps + sc.horizon_steps
         if prefetch is None:
             noise_bytes = rings * episode_steps * sc.num_vehicles * 8
             prefetch = (bool(getattr(backend_class(backend), "fused_hold", False))
                         and (os.cpu_count() or 1) > 1 and noise_bytes <= PREFETCH_MAX_BYTES)
-        self.prefetch = bool(prefetch)
+        self.prefetch = check_bool(prefetch, "prefetch")  # (None: chosen above)
         args = dict(batch_size=rings, num_advised=k, hold_steps=hold_steps, reward=reward,
                     trait_distribution=trait_distribution, backend=backend)
         if self.prefetch:  # a whole episode's noise at its reset: the rollout draws none
