@@ -4,8 +4,10 @@ meaning and one validation each) and the CLI's result tables."""
 from __future__ import annotations
 
 import argparse
+import math
 import textwrap
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Callable
 
 from carp_bench.scenarios import DEFAULT_SCENARIO
@@ -13,7 +15,8 @@ from carp_bench.tables import format_table
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["Command", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
-           "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int",
+           "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int", "finite_float",
+           "output_file", "output_dir", "write_output",
            "summary_row", "summary_columns", "TABLE_METRICS", "format_table"]
 
 
@@ -82,6 +85,67 @@ def _int_type(minimum: int, what: str):
 
 positive_int = _int_type(1, "an int >= 1")
 nonnegative_int = _int_type(0, "an int >= 0")
+
+
+def finite_float(text: str) -> float:
+    """An argparse type: a finite number (``nan`` and ``inf`` are refused)."""
+    try:
+        value = float(text)
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"{text!r} is invalid; allowed: a finite number")
+    return value
+
+
+finite_float.__name__ = "float"
+
+
+def _blocking_ancestor(path: Path) -> Path | None:
+    """The first ancestor of ``path`` that exists but is not a folder (no folder can be
+    made under it), or None."""
+    for parent in path.parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def output_file(text: str) -> Path:
+    """An argparse type for a file a command writes (``--json``, ``--markdown``,
+    ``--plot``): refused as the arguments are read, before any work, when it is a folder
+    or sits under a file; its missing folders are made when it is written. A run must not
+    end in a traceback after its work with nothing saved."""
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder; allowed: a file path")
+    blocking = _blocking_ancestor(path)
+    if blocking is not None:
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be written: {str(blocking)!r} is a "
+                                         "file, not a folder; allowed: a file path under a "
+                                         "folder (missing folders are made)")
+    return path
+
+
+def output_dir(text: str) -> Path:
+    """An argparse type for a folder a command writes into (``--out`` of a sweep, a
+    training run, a study): refused before any work when it is an existing file or sits
+    under one; it is made when written."""
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"{text!r} is a file; allowed: a folder (made if "
+                                         "missing)")
+    blocking = _blocking_ancestor(path)
+    if blocking is not None:
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be made: {str(blocking)!r} is a "
+                                         "file, not a folder; allowed: a folder path")
+    return path
+
+
+def write_output(path: Path, text: str) -> Path:
+    """Write ``text`` to ``path`` (an :func:`output_file`), making its folders."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
 
 
 def _scenario_id(text: str) -> str:

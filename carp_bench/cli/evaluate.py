@@ -11,7 +11,7 @@ import numpy as np
 
 from carp_bench.cli.common import (
     Command, add_backend, add_episodes, add_hold_steps, add_progress, add_scenario, add_seed,
-    format_table, summary_columns, summary_row,
+    format_table, output_file, summary_columns, summary_row, write_output,
 )
 
 __all__ = ["COMMANDS"]
@@ -50,7 +50,7 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reaction-time", type=float, default=None,
                    help="fix every driver's reaction time [s] (default: sampled; the other "
                         "traits stay those each episode's seed draws)")
-    p.add_argument("--json", type=Path, default=None,
+    p.add_argument("--json", type=output_file, default=None,
                    help="write the summaries and per-episode records here (one shape for any "
                         "number of hold lengths: runs[] and episodes[])")
     add_scenario(p, many=True, help="registered scenario id(s) (see `carp-bench list`); "
@@ -112,8 +112,7 @@ def _run_evaluate(args) -> int:
         print(f"{len(failed)} episode(s) failed, e.g. episode {failed[0]['episode']} "
               f"(δ={failed[0]['hold_steps']}): {failed[0]['reason']}")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(evaluate_json(args, results), indent=1))
+        write_output(args.json, json.dumps(evaluate_json(args, results), indent=1))
         print(f"wrote {args.json}")
     return 0
 
@@ -142,8 +141,8 @@ def _configure_osl_sweep(p: argparse.ArgumentParser) -> None:
     add_episodes(p, 10, help="episodes per speed")
     p.add_argument("--speeds", type=_speeds, default="4:14:0.25",
                    help="START:STOP:STEP or a comma list [m/s]")
-    p.add_argument("--json", type=Path, default=None, help="write the curve here")
-    p.add_argument("--plot", type=Path, default=None, help="PNG of the curve (needs matplotlib)")
+    p.add_argument("--json", type=output_file, default=None, help="write the curve here")
+    p.add_argument("--plot", type=output_file, default=None, help="PNG of the curve (needs matplotlib)")
     add_scenario(p)
     add_backend(p)
     add_seed(p, default=None, help="run seed of the episodes; default: the scenario's "
@@ -177,8 +176,9 @@ def _run_osl_sweep(args) -> int:
     print(f"best constant advice: {best['speed_mps']:.2f} m/s "
           f"(all-vehicle mean speed {best['system_mean_speed_mps']:.3f} m/s)")
     if args.json:
-        args.json.write_text(json.dumps({"curve": curve, "best_speed_mps": best["speed_mps"]},
-                                        indent=1))
+        write_output(args.json, json.dumps({"curve": curve, "best_speed_mps": best["speed_mps"]},
+                                           indent=1))
+        print(f"wrote {args.json}")
     if args.plot:
         from carp_bench.plots import plot_osl_curve
 
@@ -201,7 +201,7 @@ def _configure_constant_sweep(p: argparse.ArgumentParser) -> None:
     p.add_argument("--oracle", action="store_true",
                    help="sweep the privileged reference oracle-offset's v* instead of constant "
                         "advice (how a penetration task's reference speed is chosen)")
-    p.add_argument("--json", type=Path, default=None, help="write the sweep here")
+    p.add_argument("--json", type=output_file, default=None, help="write the sweep here")
     add_scenario(p)
     add_backend(p)
     add_progress(p)
@@ -243,8 +243,7 @@ def _run_constant_sweep(args) -> int:
                  f"[{lo:+.3f}, {hi:+.3f}])")
     print(line)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(res, indent=1))
+        write_output(args.json, json.dumps(res, indent=1))
         print(f"wrote {args.json}")
     return 0
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from carp_bench.cli.common import (
     Command, add_backend, add_episodes, add_executor, add_hold_steps, add_progress,
-    add_scenario, add_seed,
+    add_scenario, add_seed, output_dir, output_file,
 )
 
 __all__ = ["COMMANDS"]
@@ -36,7 +36,7 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.add_argument("--from-scratch", action="store_true",
                    help="table1: train every baseline first (PCP seeds, DTI, residuals), into "
                         "--out only; an interrupted run resumes with the same command")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=output_dir, default=None,
                    help="--from-scratch, recipes: the from-scratch run's directory (recipes "
                         "only reads it)")
     p.add_argument("--ship", action="store_true",
@@ -55,8 +55,8 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                       "protocol the run's every seed is scored on (default: the run's)")
     p.add_argument("--policies", nargs="+", default=list(TABLE1_POLICIES),
                    help="rows of the table (policy names)")
-    p.add_argument("--json", type=Path, default=None, help="write the table and claims here")
-    p.add_argument("--markdown", type=Path, default=None, help="write the table as Markdown")
+    p.add_argument("--json", type=output_file, default=None, help="write the table and claims here")
+    p.add_argument("--markdown", type=output_file, default=None, help="write the table as Markdown")
     p.add_argument("--write-readmes", action="store_true",
                    help="write each shipped baseline's README with these scores")
     add_backend(p, default=None,
@@ -66,10 +66,39 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     add_executor(p, default="serial",
                  what="--from-scratch: the training runs (seeds, hold lengths, DTI models)")
     add_progress(p)
+    p.set_defaults(reproduce_parser=p)  # (its defaults tell the options given)
+
+
+#: ``carp-bench reproduce``'s options by the argument of ``reproduce()`` each sets.
+_REPRODUCE_OPTIONS = {"leaderboard_dir": "--leaderboard-dir", "out": "--out", "ship": "--ship",
+                      "budget": "--budget", "episodes": "--episodes", "seed": "--seed",
+                      "holds": "--hold-steps", "scenario": "--scenario",
+                      "policies": "--policies", "json_path": "--json",
+                      "markdown_path": "--markdown", "write_readmes": "--write-readmes",
+                      "backend": "--backend", "executor": "--executor",
+                      "workers": "--workers", "address": "--address"}
+
+
+def _check_reproduce_options(args) -> None:
+    """Refuse an option the table does not read (it would be ignored, silently)."""
+    from carp_bench.experiments.reproduce import TABLE_ARGUMENTS, table_arguments
+
+    reads = table_arguments(args.table, args.from_scratch)
+    what = f"reproduce {args.table}" + (" --from-scratch" if args.from_scratch else "")
+    for name, flag in _REPRODUCE_OPTIONS.items():
+        dest = {"holds": "hold_steps", "json_path": "json", "markdown_path": "markdown"}.get(
+            name, name)
+        if name in reads or getattr(args, dest) == args.reproduce_parser.get_default(dest):
+            continue
+        those = [t for t, names in TABLE_ARGUMENTS.items() if name in names]
+        raise ValueError(f"{flag} is not read by `{what}` (it would be ignored); allowed: "
+                         f"{flag} with {those}")
 
 
 def _run_reproduce(args) -> int:
     from carp_bench.experiments.reproduce import reproduce
+
+    _check_reproduce_options(args)
 
     if args.from_scratch:
         from carp_bench.extras import require_extras
@@ -106,7 +135,7 @@ def _configure_penetration(p: argparse.ArgumentParser) -> None:
     p.add_argument("--placement", default="even", help="even, random or platoon")
     add_backend(p)
     add_executor(p)
-    p.add_argument("--out", type=Path, required=True, help="directory for the CSV and PNG")
+    p.add_argument("--out", type=output_dir, required=True, help="directory for the CSV and PNG")
     add_progress(p)
 
 

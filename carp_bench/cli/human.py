@@ -16,7 +16,8 @@ import math
 import time
 from pathlib import Path
 
-from carp_bench.cli.common import Command, HelpFormatter, add_hold_steps, add_scenario, add_seed
+from carp_bench.cli.common import (Command, HelpFormatter, add_hold_steps, add_scenario,
+                                   add_seed, finite_float, output_dir, output_file)
 
 __all__ = ["COMMANDS"]
 
@@ -61,9 +62,9 @@ def _add_input_args(p: argparse.ArgumentParser) -> None:
                    help="no window (SDL dummy video driver); needs --input scripted")
     p.add_argument("--speedup", type=_speedup, default=1.0,
                    help="clock speed-up: 1 is real time, inf as fast as possible (tests, demos)")
-    p.add_argument("--scripted-offset", type=float, default=1.0,
+    p.add_argument("--scripted-offset", type=finite_float, default=1.0,
                    help="scripted participant: habitual offset from the advice [m/s]")
-    p.add_argument("--scripted-reaction-s", type=float, default=1.0,
+    p.add_argument("--scripted-reaction-s", type=finite_float, default=1.0,
                    help="scripted participant: reaction time to new advice [s]")
     p.add_argument("--scripted-seed", type=int, default=None,
                    help="scripted participant: seed of its wandering and answers")
@@ -83,7 +84,7 @@ def _configure_drive(p: argparse.ArgumentParser) -> None:
     p.add_argument("--band", type=float, default=1.0, help="green band half-width [m/s]")
     p.add_argument("--questionnaire", action="store_true",
                    help="ask TLX, SUS and the likelihood item after the drive")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=output_file, default=None,
                    help="trial log (.npz; default runs/drive/<policy>-d<δ>-<time>.npz)")
     _add_input_args(p)
 
@@ -99,7 +100,7 @@ def _configure_study(p: argparse.ArgumentParser) -> None:
                        epilog=_RUN_EXAMPLE, formatter_class=HelpFormatter)
     r.add_argument("--participant", required=True, help="participant id ending in a number, e.g. P07")
     r.add_argument("--design", type=Path, required=True, help="study design (TOML)")
-    r.add_argument("--out", type=Path, default=None, help="study folder (default runs/study/<name>)")
+    r.add_argument("--out", type=output_dir, default=None, help="study folder (default runs/study/<name>)")
     r.add_argument("--no-wait", action="store_true", help="do not wait for Enter between trials")
     _add_input_args(r)
     a = sub.add_parser("analyze", help="result tables, rm-ANOVA and figures of a study",
@@ -107,7 +108,7 @@ def _configure_study(p: argparse.ArgumentParser) -> None:
                        "ANOVA on CF, order effects and figures.",
                        epilog=_ANALYZE_EXAMPLE, formatter_class=HelpFormatter)
     a.add_argument("dir", type=Path, metavar="DIR", help="study folder (with results.csv)")
-    a.add_argument("--out", type=Path, default=None, help="output folder (default DIR/analysis)")
+    a.add_argument("--out", type=output_dir, default=None, help="output folder (default DIR/analysis)")
     a.add_argument("--alpha", type=float, default=0.05, help="significance level")
     a.add_argument("--no-figures", action="store_true", help="tables and tests only")
 

@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 from carp_bench.cli.common import (Command, add_executor, add_progress, add_scenario, format_table,
-                                   positive_int)
+                                   output_dir, output_file, positive_int)
 
 __all__ = ["COMMANDS"]
 
@@ -43,7 +43,7 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                         "results go to its own board")
     p.add_argument("--leaderboard-dir", type=Path, default=_DEFAULT_DIR,
                    help="the board's folder: result files, README.md, plots")
-    p.add_argument("--out", type=Path, default=None, help="result file (one submission only)")
+    p.add_argument("--out", type=output_file, default=None, help="result file (one submission only)")
     p.add_argument("--episodes", type=int, default=None,
                    help="score only the first N protocol episodes (a trial run, not ranked)")
     p.add_argument("--hold-steps", type=int, nargs="+", default=None,
@@ -236,7 +236,7 @@ def _configure_export(p: argparse.ArgumentParser) -> None:
     p.description = ("Export a Stable-Baselines3 model (your own: loading it unpickles it) "
                      "to a safe submission directory.")
     p.add_argument("model", type=Path, help="SB3 .zip")
-    p.add_argument("out_dir", type=Path, help="the submission directory to write")
+    p.add_argument("out_dir", type=output_dir, help="the submission directory to write")
     p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx",
                    help="the policy file's format")
     p.add_argument("--name", required=True, help="the submission's name on the board")

@@ -4,11 +4,10 @@ seed with the trajectory recorded), or the DTI latent spaces."""
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from carp_bench.cli.common import Command, positive_int
+from carp_bench.cli.common import Command, output_file, positive_int
 from carp_bench.leaderboard.diagrams import DIAGRAMS
 
 __all__ = ["COMMANDS", "FIGURES"]
@@ -25,7 +24,7 @@ def _configure(p: argparse.ArgumentParser) -> None:
                    help="speed-time, position-time: protocol episode index")
     p.add_argument("--hold-steps", type=positive_int, default=None,
                    help="hold length δ (default: the result's first; dti-latents: 50)")
-    p.add_argument("--out", type=Path, default=None, help="PNG path")
+    p.add_argument("--out", type=output_file, default=None, help="PNG path")
     p.add_argument("--submission", type=Path, default=None,
                    help="the result's submission directory (default: the recorded path)")
     p.add_argument("--trust-code", action="store_true",
@@ -42,8 +41,18 @@ def _run(args) -> int:
         from carp_bench.baselines import baseline_dir
         from carp_bench.training.dti import plot_latents
 
+        given = [flag for flag, value in (("RESULT", args.result), ("--episode", args.episode),
+                                          ("--submission", args.submission)) if value is not None]
+        if given:
+            raise ValueError(f"plot dti-latents takes no {', '.join(given)} (they are the "
+                             f"episode diagrams'); allowed: --hold-steps, --path, --out")
         hold = args.hold_steps or 50
         folders = args.path or [baseline_dir(f"dti-{t}", hold) for t in ("reaction", "offset")]
+        if args.path is None and not all(Path(f).is_dir() for f in folders):
+            shipped = sorted(int(d.name[1:]) for d in baseline_dir("dti-reaction", 50).parent.glob("d*"))
+            raise ValueError(f"--hold-steps {hold} has no shipped DTI models; allowed: "
+                             f"--hold-steps in {shipped}, or --path REACTION OFFSET (folders "
+                             "that carp-bench train dti wrote)")
         out = plot_latents(folders, hold, args.out or Path(f"dti-latents-d{hold}.png"))
         print(f"wrote {out}")
         return 0
@@ -52,8 +61,9 @@ def _run(args) -> int:
     if missing:
         raise ValueError(f"plot {args.figure} needs: {', '.join(missing)}")
     from carp_bench.leaderboard.diagrams import episode_diagram, records_agree
+    from carp_bench.leaderboard.render import read_result
 
-    result = json.loads(args.result.read_text())
+    result = read_result(args.result)
     hold = args.hold_steps or result["hold_steps"][0]
     out = args.out or Path(f"{result['submission']['name']}_{args.figure}_d{hold}_ep{args.episode}.png")
     png, record, fresh = episode_diagram(args.figure, args.result, args.episode, out, hold,

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from carp_bench.cli.common import (
     Command, add_executor, add_hold_steps, add_progress, add_scenario, add_seed,
-    nonnegative_int, positive_int,
+    finite_float, nonnegative_int, output_dir, positive_int,
 )
 from carp_bench.world import DEFAULT_BACKEND
 
@@ -25,13 +25,13 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     add_seed(p, help="run seed (one run)")
     p.add_argument("--seeds", type=nonnegative_int, nargs="+", default=None,
                    help="several seeds; the best on validation CF is kept (and shipped)")
-    p.add_argument("--updates", type=int, default=None,
+    p.add_argument("--updates", type=positive_int, default=None,
                    help="RL budget in updates of one episode per ring (sets total timesteps; "
                         "default: the shipped baselines' budget for this δ, a share of it "
                         "with --start-from; ScratchBudget in "
                         "carp_bench/experiments/from_scratch.py)")
-    p.add_argument("--timesteps", type=int, default=None, help="RL budget in holds")
-    p.add_argument("--num-envs", type=int, default=None, help="rings per batch (default 64)")
+    p.add_argument("--timesteps", type=positive_int, default=None, help="RL budget in holds")
+    p.add_argument("--num-envs", type=positive_int, default=None, help="rings per batch (default 64)")
     p.add_argument("--algo", choices=["trpo", "ppo"], default=None,
                    help="RL algorithm (default: the variant's: trpo for pcp, ppo for the residuals)")
     p.add_argument("--backend", choices=["numpy", "numba"], default=DEFAULT_BACKEND,
@@ -39,8 +39,8 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                         "(the reference: the same trajectories, rewards to ~1e-15)")
     p.add_argument("--trait", choices=["reaction", "offset", "both"], default="both",
                    help="dti: which model(s)")
-    p.add_argument("--epochs", type=int, default=None, help="dti: epochs")
-    p.add_argument("--episodes-per-value", type=int, default=None, help="dti: dataset size")
+    p.add_argument("--epochs", type=positive_int, default=None, help="dti: epochs")
+    p.add_argument("--episodes-per-value", type=positive_int, default=None, help="dti: dataset size")
     p.add_argument("--reward", choices=["rp", "system"], default="rp",
                    help="rp, ta-rp, perp: R_RP (the paper's) or the hold's system score (the "
                         "penetration tasks' board score)")
@@ -54,7 +54,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--train-num-advised", type=positive_int, default=None, metavar="K",
                    help="rp, ta-rp, perp: advised vehicles per training ring (default: the "
                         "scenario's; validation runs the scenario's own)")
-    p.add_argument("--log-std-init", type=float, default=None,
+    p.add_argument("--log-std-init", type=finite_float, default=None,
                    help="rp, ta-rp, perp: initial log std of the exploration (default: the "
                         "variant's recipe)")
     p.add_argument("--start-from", type=str, default=None,
@@ -69,7 +69,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ship", action="store_true",
                    help="copy the result into the package's shipped baselines (carp/Ring-v0 "
                         "only: the shipped weights are the ring's)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=output_dir, default=None,
                    help="also write the result as a self-contained folder OUT/d<δ>/ (base "
                         "PCP inside): score it with `carp-bench evaluate OUT --hold-steps δ`, "
                         "submit it with `carp-bench submit OUT` (which writes its manifest, "
@@ -145,7 +145,7 @@ def _configure_train_shared(p: argparse.ArgumentParser) -> None:
                         "score, the penetration tasks' board score (system)")
     p.add_argument("--observe-traits", action="store_true",
                    help="the advisor also observes its driver's true traits (privileged)")
-    p.add_argument("--out", type=Path, default=None,
+    p.add_argument("--out", type=output_dir, default=None,
                    help="export folder (default: runs/shared-p<rate>/d<hold>)")
     add_scenario(p)
     add_progress(p)

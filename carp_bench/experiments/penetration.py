@@ -288,12 +288,16 @@ def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | 
     from carp_bench.extras import require_extras
 
     require_extras("viz", for_what="carp-bench penetration (its plot)")
+    out = Path(out)
+    try:  # before the sweep: a folder that cannot be made must not cost its episodes
+        out.mkdir(parents=True, exist_ok=True)
+    except (FileExistsError, NotADirectoryError):
+        raise ValueError(f"out={str(out)!r} is not a folder and cannot be made (a file is in "
+                         "the way); allowed: a folder path") from None
     records = penetration_sweep(policies, rates, hold_steps, episodes, seed, scenario,
                                 placement, backend, executor, workers, address,
                                 progress=progress)
     rows = summarise_sweep(records)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
     episodes_csv = write_csv(records, out / "episodes.csv")
     csv_path = write_csv(rows, out / "penetration.csv")
     png = plot_sweep(rows, out / "penetration.png",
@@ -303,7 +307,8 @@ def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | 
 
 def format_sweep(rows: Sequence[dict]) -> str:
     """The summary rows as the CLI's table: per (policy, rate) the advised vehicles, the
-    all-vehicle mean speed and speed spread, the mean ego CF (each with its 95 % CI) and
+    all-vehicle mean speed and speed std (σ over every vehicle and step, the board's
+    "all-vehicle σ", not its "speed spread"), the mean ego CF (each with its 95 % CI) and
     collisions per episode."""
     from carp_bench.tables import format_table
 
@@ -316,5 +321,5 @@ def format_sweep(rows: Sequence[dict]) -> str:
               "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
     return format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
                                 ("speed", "all-vehicle μ [m/s] (95% CI)"),
-                                ("spread", "speed spread [m/s]"), ("cf", "mean ego CF"),
+                                ("spread", "all-vehicle σ [m/s]"), ("cf", "mean ego CF"),
                                 ("coll", "collisions/ep")])

@@ -17,6 +17,7 @@ Example::
 from __future__ import annotations
 
 import dataclasses
+import dataclasses
 import json
 import time
 from dataclasses import dataclass
@@ -25,12 +26,36 @@ from typing import Sequence
 
 from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 
-__all__ = ["TABLES", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
+__all__ = ["TABLES", "TABLE_ARGUMENTS", "table_arguments", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
            "transfer_report", "targets_report", "from_scratch_report", "version1_report",
            "recipes_report", "tasks_report"]
 
 #: The tables :func:`reproduce` knows, as ``carp-bench reproduce`` names them.
 TABLES = ("table1", "per-offset", "transfer", "targets", "version1", "recipes", "tasks")
+
+
+#: The arguments of :func:`reproduce` each table reads (``"table1 --from-scratch"``: with
+#: ``from_scratch``), besides ``table`` and ``progress``; ``carp-bench reproduce`` refuses
+#: an option the table would ignore. ``json_path`` is every table's: a table without a JSON
+#: of its own writes its ``data``.
+TABLE_ARGUMENTS = {
+    "table1": ("holds", "episodes", "seed", "policies", "json_path", "markdown_path",
+               "write_readmes", "scenario"),
+    "table1 --from-scratch": ("out", "holds", "budget", "episodes", "json_path", "ship",
+                              "executor", "workers", "address", "scenario"),
+    "per-offset": ("leaderboard_dir", "holds", "policies", "json_path", "markdown_path"),
+    "transfer": ("leaderboard_dir", "holds", "json_path", "markdown_path"),
+    "targets": ("leaderboard_dir", "holds", "json_path", "markdown_path", "scenario"),
+    "tasks": ("leaderboard_dir", "holds", "json_path", "markdown_path"),
+    "version1": ("episodes", "holds", "json_path"),
+    "recipes": ("out", "scenario", "holds", "episodes", "backend", "json_path",
+                "markdown_path"),
+}
+
+
+def table_arguments(table: str, from_scratch: bool = False) -> tuple[str, ...]:
+    """The arguments of :func:`reproduce` that ``table`` reads (:data:`TABLE_ARGUMENTS`)."""
+    return TABLE_ARGUMENTS[f"{table} --from-scratch" if from_scratch else table]
 
 
 @dataclass(frozen=True)
@@ -62,8 +87,10 @@ def _board_results(leaderboard_dir: str | Path, ring_only: bool) -> list[dict]:
 def _write(path: str | Path | None, text: str) -> tuple[Path, ...]:
     if path is None:
         return ()
-    Path(path).write_text(text)
-    return (Path(path),)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return (path,)
 
 
 def transfer_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
@@ -370,12 +397,15 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
       (:func:`per_offset_report`, :func:`transfer_report`, :func:`targets_report`,
       :func:`tasks_report`; targets
       of ``scenario``'s boards only where it is given);
-    * ``version1``: :func:`version1_report` (``episodes``, the first of ``holds``);
+    * ``version1``: :func:`version1_report` (``episodes``, one hold length: ``holds`` of
+      one value, or the default, whose first, 50, it runs);
     * ``recipes``: :func:`recipes_report` of the from-scratch run in ``out`` (needed), on
       ``scenario``'s board protocol (default: the run's), ``holds`` the run has, the first
       ``episodes`` (100: all), on ``backend`` (default: the compiled default).
 
-    ``json_path`` and ``markdown_path`` are written where the table has them.
+    ``json_path`` is written by every table (those without a JSON of their own write
+    ``{"table", "data"}``), ``markdown_path`` where the table has one
+    (:data:`TABLE_ARGUMENTS` lists what each table reads).
     """
     if table not in TABLES:
         raise ValueError(f"table={table!r} is invalid; allowed: {list(TABLES)}")
@@ -392,16 +422,26 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
         return recipes_report(out, scenario, holds, None if episodes == 100 else episodes,
                               backend, json_path=json_path, markdown_path=markdown_path,
                               progress=progress)
-    if table == "transfer":
-        return transfer_report(leaderboard_dir, holds, markdown_path)
-    if table == "tasks":
-        return tasks_report(leaderboard_dir, holds, markdown_path)
-    if table == "targets":
-        return targets_report(leaderboard_dir, holds, markdown_path, scenario)
-    if table == "version1":
-        return version1_report(episodes, holds[0])
-    if table == "per-offset":
-        return per_offset_report(leaderboard_dir, holds, policies, markdown_path)
+    if table in ("transfer", "tasks", "targets", "version1", "per-offset"):
+        if table == "transfer":
+            rep = transfer_report(leaderboard_dir, holds, markdown_path)
+        elif table == "tasks":
+            rep = tasks_report(leaderboard_dir, holds, markdown_path)
+        elif table == "targets":
+            rep = targets_report(leaderboard_dir, holds, markdown_path, scenario)
+        elif table == "version1":
+            if len(holds) != 1 and tuple(holds) != tuple(HOLDS):
+                raise ValueError(f"holds={list(holds)!r} (--hold-steps) is invalid for "
+                                 "version1, which runs at one hold length; allowed: one value "
+                                 "(default 50)")
+            rep = version1_report(episodes, holds[0])
+        else:
+            rep = per_offset_report(leaderboard_dir, holds, policies, markdown_path)
+        if json_path is None:  # these tables have no JSON of their own: their data
+            return rep
+        written = _write(json_path, json.dumps({"table": table, "data": rep.data}, indent=1))
+        return dataclasses.replace(rep, text=rep.text + "".join(f"\nwrote {p}" for p in written),
+                                   written=rep.written + written)
     return reproduce_table1_report(episodes, seed, holds, policies, json_path=json_path,
                                    markdown_path=markdown_path, write_readmes=write_readmes,
                                    progress=progress, scenario=scenario or "carp/Ring-v0")

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Sequence
 
 from carp_bench.scenarios import DEFAULT_SCENARIO
+from carp_bench.validation import positive_int
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["WHAT", "TrainReport", "train", "train_jobs"]
@@ -80,8 +81,9 @@ def _per_road(folder, road: str, roads: dict) -> Path:
 
 
 def _given(**options) -> dict:
-    """The options given (not None or 0): the others keep the config's default."""
-    return {k: v for k, v in options.items() if v}
+    """The options given (not None): the others keep the config's default (which checks
+    them: 0 is refused, not read as "the default")."""
+    return {k: v for k, v in options.items() if v is not None}
 
 
 def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (0,), *,
@@ -103,6 +105,8 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
     if what not in WHAT:
         raise ValueError(f"what={what!r} is invalid; allowed: {list(WHAT)}")
     roads = _roads(scenario)
+    positive_int(updates, "updates", none_means="(the shipped recipe's budget)")
+    positive_int(timesteps, "timesteps", none_means="(from updates)")
     if not hold_steps or not seeds:
         raise ValueError("hold_steps and seeds need one value or more each")
     jobs = []
@@ -136,10 +140,11 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
                                      log_std_init=log_std_init, **kw)
             sc = get_scenario(cfg.scenario)
             holds = cfg.n_steps or sc.holds(cfg.hold_steps)
-            n = updates or _shipped_updates(what, cfg.hold_steps, start_from is not None)
+            n = updates if updates is not None else _shipped_updates(what, cfg.hold_steps, start_from is not None)
             # an update is one episode of every entry: every advised vehicle of every ring
             k = getattr(cfg, "train_num_advised", None) or sc.num_advised
-            cfg.total_timesteps = timesteps or n * cfg.num_envs * k * holds
+            cfg.total_timesteps = (timesteps if timesteps is not None
+                                   else n * cfg.num_envs * k * holds)
             jobs.append(TrainJob(cfg, root, resume=resume, tensorboard=tensorboard))
     return jobs
 

@@ -205,6 +205,9 @@ class ScriptedParticipant:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name}={value!r} is invalid; allowed: a number >= 0")
+        if not (math.isfinite(self.offset_mps) and abs(self.offset_mps) <= 35.0):
+            raise ValueError(f"offset_mps={self.offset_mps!r} is invalid; allowed: a number of "
+                             "m/s in [-35, 35]")
         self._rng = np.random.default_rng(self.seed)
 
     def target_mps(self, seen: SeenState) -> float:

@@ -12,7 +12,6 @@ with recording on and checks its metrics against the record.
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 
@@ -30,8 +29,10 @@ def resimulate(result_file: str | Path, episode: int, hold_steps: int | None = N
     from carp_bench.leaderboard.scorer import _find_submission, protocol_of_result
     from carp_bench.leaderboard.submission import load_submission
 
+    from carp_bench.leaderboard.render import read_result
+
     path = Path(result_file)
-    result = json.loads(path.read_text())
+    result = read_result(path)
     hold = int(hold_steps) if hold_steps is not None else result["hold_steps"][0]
     if hold not in result["hold_steps"]:
         raise ValueError(f"hold_steps={hold} is invalid; allowed: {result['hold_steps']}")

@@ -125,6 +125,34 @@ def _authors(authors) -> str:
     return ", ".join(_md(str(a)[:100]) for a in authors[:20])
 
 
+def _read_result(path: Path) -> dict:
+    """The result document in ``path``; ``ValueError`` saying why it is none: not readable
+    JSON (missing, not UTF-8, truncated, nested too deep) or not a carp-bench result."""
+    try:
+        data = json.loads(path.read_bytes().decode("utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as err:
+        raise ValueError(f"not readable JSON ({type(err).__name__}: {str(err)[:100]})") from None
+    if not (isinstance(data, dict)
+            and str(data.get("format", "")).startswith("carp-bench-result/")):
+        raise ValueError("not a carp-bench result (its format field)")
+    return data
+
+
+def read_result(path: str | Path) -> dict:
+    """The result file at ``path`` (what ``carp-bench submit`` writes), checked as a board
+    checks it before it renders it; ``ValueError`` naming the file and why otherwise."""
+    path = Path(path)
+    try:
+        data = _read_result(path)
+        why = _unrenderable(path, data)
+    except ValueError as err:
+        why = str(err)
+    if why is not None:
+        raise ValueError(f"result file {str(path)!r} is invalid: {why}; allowed: a result file "
+                         "that carp-bench submit wrote (carp-bench verify checks one)")
+    return data
+
+
 def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> list[dict]:
     """Every result file under ``leaderboard_dir`` (submissions/ excluded), sorted by path.
 
@@ -143,14 +171,9 @@ def load_results(leaderboard_dir: str | Path, skipped: list | None = None) -> li
         if "submissions" in rel.parts:
             continue
         try:
-            data = json.loads(path.read_bytes().decode("utf-8"))
-        except (OSError, UnicodeDecodeError, ValueError, RecursionError) as err:
-            skipped.append((rel.as_posix(), f"not readable JSON ({type(err).__name__}: "
-                                            f"{str(err)[:100]})"))
-            continue
-        if not (isinstance(data, dict)
-                and str(data.get("format", "")).startswith("carp-bench-result/")):
-            skipped.append((rel.as_posix(), "not a carp-bench result (its format field)"))
+            data = _read_result(path)
+        except ValueError as err:
+            skipped.append((rel.as_posix(), str(err)))
             continue
         data["_path"] = rel.as_posix()
         why = _unrenderable(path, data)

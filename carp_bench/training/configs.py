@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -93,6 +94,15 @@ class RLConfig:
     eval_episodes: int = 20
     """Validation episodes scored after training (the development protocol's stream
     ``"validation"``, traits stratified), used to pick the best seed."""
+
+    def __post_init__(self) -> None:
+        for name in ("hold_steps", "num_envs", "total_timesteps", "batch_size",
+                     "checkpoint_every"):
+            setattr(self, name, positive_int(getattr(self, name), name))
+        e = self.eval_episodes
+        if isinstance(e, bool) or not isinstance(e, int) or e < 0:
+            raise ValueError(f"eval_episodes={e!r} is invalid; allowed: an int >= 0 (0: no "
+                             "validation)")
 
 
 @dataclass
@@ -213,6 +223,7 @@ class ResidualConfig(RLConfig):
     discretised-Gaussian start of ``RLConfig.init_spread_mps`` centred on 0."""
 
     def __post_init__(self) -> None:
+        super().__post_init__()
         recipe = RESIDUAL_RECIPES.get(self.variant)
         if recipe is None:
             raise ValueError(f"variant={self.variant!r} is invalid; allowed: "
@@ -232,6 +243,11 @@ class ResidualConfig(RLConfig):
                                  "allowed: None or an int >= 1") from None
         if self.reward not in ("rp", "system"):
             raise ValueError(f"reward={self.reward!r} is invalid; allowed: ['rp', 'system']")
+        v = self.log_std_init
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                              or not math.isfinite(v)):
+            raise ValueError(f"log_std_init={v!r} is invalid; allowed: None (the variant's "
+                             "recipe) or a finite number (the log of a std in m/s)")
 
 
 @dataclass
@@ -295,6 +311,8 @@ class DTIConfig:
     a test episode is seen in training)."""
 
     def __post_init__(self) -> None:
+        for name in ("hold_steps", "epochs", "episodes_per_value"):
+            setattr(self, name, positive_int(getattr(self, name), name))
         r = self.advice_residual_mps
         if isinstance(r, bool) or not isinstance(r, (int, float)) or not 0.0 <= r <= 35.0:
             raise ValueError(f"advice_residual_mps={r!r} is invalid; allowed: a number of m/s "

@@ -306,17 +306,40 @@ def train_dti(cfg: DTIConfig, out: Path, progress: bool = True,
     return config
 
 
+def _latents_model(folder, trait: str, hold_steps: int) -> tuple[dict, dict]:
+    """``(latents, accuracy)`` of the DTI model in ``folder``, checked to be the ``trait``
+    model of ``hold_steps`` as its ``config.json`` records (a swapped or another hold
+    length's folder would draw a figure titled wrong); ``ValueError`` naming the folder."""
+    folder = Path(folder)
+    try:
+        config = json.loads((folder / "config.json").read_text())
+        accuracy = config["accuracy"]
+        data, _ = load_safetensors(folder / "latents.safetensors")
+    except (OSError, ValueError, KeyError, TypeError) as err:
+        raise ValueError(f"{str(folder)!r} is not a trained DTI model folder ({type(err).__name__}: "
+                         f"{str(err)[:120]}); allowed: a folder of config.json (with its "
+                         "accuracy) and latents.safetensors, as carp-bench train dti writes"
+                         ) from None
+    recorded = (config.get("trait"), config.get("hold_steps"))
+    if recorded != (trait, hold_steps):
+        raise ValueError(f"{str(folder)!r} holds the DTI model of trait={recorded[0]!r} at "
+                         f"hold_steps={recorded[1]!r}; allowed: the {trait!r} model at "
+                         f"hold_steps={hold_steps} (the reaction folder first, then the offset "
+                         "one, of the --hold-steps drawn)")
+    return data, accuracy
+
+
 def plot_latents(folders, hold_steps: int, out: str | Path) -> Path:
     """Scatter the held-out latents of the two DTI models (reaction time, offset) coloured
     by the true trait, with their classification accuracy; ``folders`` are the two model
     folders (each with ``latents.safetensors`` and ``config.json``)."""
     from carp_bench.plots import _pyplot, save_figure
 
+    models = [_latents_model(folder, trait, hold_steps)
+              for trait, folder in zip(("reaction", "offset"), folders)]
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.6))
-    for ax, trait, folder in zip(axes, ("reaction", "offset"), folders):
-        data, _ = load_safetensors(Path(folder) / "latents.safetensors")
-        acc = json.loads((Path(folder) / "config.json").read_text())["accuracy"]
+    for ax, trait, (data, acc) in zip(axes, ("reaction", "offset"), models):
         z, y = data["latent"], data["label"]
         values = sorted(set(y.tolist()))
         cmap = plt.get_cmap("viridis", len(values))

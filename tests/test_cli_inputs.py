@@ -1,0 +1,130 @@
+"""Command-line options are checked as they are read, before the work: an output path
+that cannot be written, an option the command would ignore, a budget of 0, a NaN
+(found by trying to break the CLI; each case ran its work and then failed, or ran
+another job than the one asked for)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from carp_bench.cli import main
+
+R = Path(__file__).resolve().parents[1] / "carp_bench" / "_baselines"
+
+
+def _error(capsys, argv) -> str:
+    """The error a command exits with, status 2: argparse's (an option's type refused it,
+    as the arguments are read) or the command's own."""
+    try:
+        status = main(argv)
+    except SystemExit as exit_:
+        status = exit_.code
+    assert status == 2
+    return capsys.readouterr().err
+
+
+def test_an_output_that_cannot_be_written_is_refused_before_the_work(tmp_path, capsys):
+    a_file = tmp_path / "a_file"
+    a_file.write_text("")
+    assert "argument --out: " + repr(str(a_file)) + " is a file; allowed: a folder" in _error(
+        capsys, ["penetration", "--policy", "osl", "--rates", "0.1", "--out", str(a_file)])
+    assert "is a file, not a folder" in _error(
+        capsys, ["osl-sweep", "--json", str(a_file / "x.json")])
+    assert "argument --out: " + repr(str(tmp_path)) + " is a folder; allowed: a file path" in \
+        _error(capsys, ["drive", "--policy", "osl", "--headless", "--out", str(tmp_path)])
+    assert "argument --markdown: " in _error(
+        capsys, ["reproduce", "per-offset", "--markdown", str(tmp_path)])
+
+
+def test_a_json_output_makes_its_folders(tmp_path, capsys):
+    out = tmp_path / "new" / "deeper" / "curve.json"
+    assert main(["osl-sweep", "--speeds", "7:7:1", "--episodes", "1", "--no-progress",
+                 "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["best_speed_mps"] == 7.0
+    assert f"wrote {out}" in capsys.readouterr().out
+
+
+def test_reproduce_refuses_what_a_table_would_ignore_and_writes_every_tables_json(
+        tmp_path, capsys, monkeypatch):
+    err = _error(capsys, ["reproduce", "version1", "--markdown", str(tmp_path / "v1.md")])
+    assert "--markdown is not read by `reproduce version1` (it would be ignored); allowed: " \
+           "--markdown with ['table1', 'per-offset'" in err
+    assert "--budget is not read by `reproduce table1`" in _error(
+        capsys, ["reproduce", "table1", "--budget", "tiny"])
+    assert "--address is not read by `reproduce transfer`" in _error(
+        capsys, ["reproduce", "transfer", "--address", "1.2.3.4:6379"])
+    assert "holds=[70, 100] (--hold-steps) is invalid for version1" in _error(
+        capsys, ["reproduce", "version1", "--hold-steps", "70", "100"])
+    monkeypatch.chdir(Path(__file__).resolve().parents[1])  # the committed boards
+    out = tmp_path / "po" / "per-offset.json"
+    assert main(["reproduce", "per-offset", "--json", str(out)]) == 0
+    written = json.loads(out.read_text())
+    assert written["table"] == "per-offset" and written["data"]
+    assert f"wrote {out}" in capsys.readouterr().out
+
+
+def test_training_budgets_of_zero_are_refused_not_read_as_the_default(capsys):
+    from carp_bench.experiments.train import train_jobs
+    from carp_bench.training.configs import DTIConfig, PCPConfig, ResidualConfig
+
+    for flag in ("--updates", "--timesteps", "--num-envs"):
+        assert f"argument {flag}: '0' is invalid; allowed: an int >= 1" in _error(
+            capsys, ["train", "pcp", flag, "0"])
+    assert "argument --epochs: '-1' is invalid" in _error(capsys, ["train", "dti", "--epochs", "-1"])
+    assert "argument --log-std-init: 'nan' is invalid; allowed: a finite number" in _error(
+        capsys, ["train", "rp", "--log-std-init", "nan"])
+    with pytest.raises(ValueError, match=r"updates=0 is invalid; allowed: an int >= 1, or None"):
+        train_jobs("pcp", updates=0)
+    for make, match in ((lambda: PCPConfig(num_envs=0), "num_envs=0 is invalid"),
+                        (lambda: PCPConfig(total_timesteps=-5), "total_timesteps=-5 is invalid"),
+                        (lambda: ResidualConfig(log_std_init=math.nan), "log_std_init=nan is"),
+                        (lambda: DTIConfig(epochs=0), "epochs=0 is invalid"),
+                        (lambda: DTIConfig(episodes_per_value=0), "episodes_per_value=0 is")):
+        with pytest.raises(ValueError, match=match):
+            make()
+    assert PCPConfig(eval_episodes=0).eval_episodes == 0  # no validation: allowed
+
+
+def test_plot_names_a_bad_result_file_and_refuses_mismatched_dti_folders(tmp_path, capsys):
+    pytest.importorskip("matplotlib", reason="the viz extra draws the figures")
+    empty = tmp_path / "empty.json"
+    empty.write_text("{}")
+    for path, why in ((tmp_path / "nope.json", "not readable JSON (FileNotFoundError"),
+                      (empty, "not a carp-bench result (its format field)")):
+        assert f"result file {str(path)!r} is invalid: {why}" in _error(
+            capsys, ["plot", "speed-time", str(path), "--episode", "1"])
+    swapped = ["plot", "dti-latents", "--path", str(R / "dti-offset" / "d50"),
+               str(R / "dti-reaction" / "d50"), "--out", str(tmp_path / "x.png")]
+    assert "holds the DTI model of trait='offset' at hold_steps=50; allowed: the 'reaction' " \
+           "model at hold_steps=50" in _error(capsys, swapped)
+    assert "--hold-steps 37 has no shipped DTI models; allowed: --hold-steps in [50, 70, 100]" \
+        in _error(capsys, ["plot", "dti-latents", "--hold-steps", "37"])
+    assert "plot dti-latents takes no RESULT" in _error(
+        capsys, ["plot", "dti-latents", str(empty)])
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_a_scripted_participant_refuses_a_nan_offset(capsys):
+    from carp_bench.human.input import ScriptedParticipant
+
+    assert "argument --scripted-offset: 'nan' is invalid; allowed: a finite number" in _error(
+        capsys, ["drive", "--policy", "osl", "--headless", "--scripted-offset", "nan"])
+    with pytest.raises(ValueError, match=r"offset_mps=nan is invalid; allowed: a number of m/s "
+                                         r"in \[-35, 35\]"):
+        ScriptedParticipant(offset_mps=math.nan)
+
+
+def test_the_penetration_table_heads_the_all_vehicle_std_as_such():
+    """Its column is ``system_speed_std_mps``, the board's "all-vehicle σ"; headed "speed
+    spread" it read as the board's other column of that name."""
+    from carp_bench.experiments.penetration import format_sweep
+
+    row = {"policy": "osl", "rate": 0.1, "num_advised": 4, "collisions_mean": 0.0}
+    for key in ("system_mean_speed_mps", "system_speed_std_mps", "ego_cf_mean"):
+        row.update({f"{key}_mean": 1.0, f"{key}_ci_low": 0.5, f"{key}_ci_high": 1.5})
+    table = format_sweep([row])
+    assert "all-vehicle σ [m/s]" in table and "speed spread" not in table
