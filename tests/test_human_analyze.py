@@ -93,3 +93,36 @@ def test_analyze_a_synthetic_study_folder(tmp_path):
     assert (tmp_path / "analysis" / "cf_by_condition.png").stat().st_size > 5000
     with pytest.raises(ValueError, match=r"DIR '.*nowhere' is invalid; allowed: a study folder"):
         analyze_study(tmp_path / "nowhere")
+
+
+def _study_csv(tmp_path, df):
+    path = tmp_path / "results.csv"
+    df.to_csv(path, index=False)
+    return path
+
+
+def test_a_cell_that_is_not_a_number_or_out_of_range_is_named_with_its_row(tmp_path):
+    """Before: "could not convert string to float: 'abc'" (no column, no row), and a SUS
+    of 250 averaged in."""
+    df = synthetic_results(participants=4, seed=1)
+    for column, value, shown, allowed in (("cf", "abc", "'abc'", "a finite number"),
+                                          ("sus", 250, r"'250(\.0)?'", r"a number in \[0, 100\]"),
+                                          ("hold_steps", "fifty", "'fifty'", "a finite number")):
+        bad = df.astype({column: object}).copy()
+        bad.loc[2, column] = value
+        with pytest.raises(ValueError, match=rf"column '{column}', line 4 holds {shown}; "
+                                             rf"allowed: {allowed}"):
+            analyze_study(_study_csv(tmp_path, bad), figures=False)
+
+
+def test_missing_cfs_and_a_single_value_are_said_not_hidden(tmp_path):
+    df = synthetic_results(participants=4, seed=2)
+    df.loc[0, "cf"] = np.nan
+    report = analyze_study(_study_csv(tmp_path, df), figures=False)
+    first = df.iloc[0]
+    assert report["trials_without_cf"] == [f"{first.participant} {first.trial}"]
+    assert "1 trial(s) have no CF and are left out of the CF statistics" in report["markdown"]
+    assert "Left out of the ANOVA" in report["markdown"]
+    one = synthetic_results(participants=1, policies=("osl", "idm"), hold_steps=(50,), seed=3)
+    text = analyze_study(_study_csv(tmp_path, one), figures=False)["markdown"]
+    assert "(one value)" in text and "nan" not in text

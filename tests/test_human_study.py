@@ -240,3 +240,40 @@ def test_the_runner_resumes_after_a_kill(design_file, tmp_path):
         assert (pdir / name).read_bytes() == data
     assert sorted(p.name for p in pdir.glob("trial_*.json")) == [f"trial_{i:02d}.json" for i in range(5)]
     assert len(_rows(out)) == 5
+
+
+def test_a_design_whose_trials_cannot_run_is_refused_at_load(tmp_path):
+    """Before: a hold longer than a trial was refused only when that trial started (its
+    plan written, so a fixed design could not resume), by a message naming neither
+    trial_s nor warmup_s; a string of policies read as one policy per letter."""
+    base = {"policies": ["osl", "idm"], "hold_steps": [50], "practice": False}
+    cases = (({"trial_s": 2, "warmup_s": 0},
+              r"design\.hold_steps\[0\] with design\.trial_s and design\.warmup_s: "
+              r"hold_steps=50 does not fit the trial: warmup_s=0 and trial_s=2 make 20 steps"),
+             ({"practice": {"hold_steps": 0}}, r"design\.practice\.hold_steps with "),
+             ({"practice": {"trial_s": -2}}, r"design\.practice\.hold_steps with .*trial_s=-2"),
+             ({"policies": "osl"}, r"design\.policies='osl' is invalid; allowed: a list"),
+             ({"hold_steps": 50}, r"design\.hold_steps=50 is invalid; allowed: a list"),
+             ({"seed": -1}, r"design\.seed=-1 is invalid; allowed: an int >= 0"),
+             ({"name": 5}, r"design\.name=5 is invalid"))
+    for change, match in cases:
+        with pytest.raises(ValueError, match=match):
+            design_from_dict({**base, **change})
+    assert design_from_dict({**base, "trial_s": 5, "warmup_s": 0}).trial_s == 5
+
+
+def test_a_damaged_trial_file_is_named(tmp_path):
+    from carp_bench.human.study import RESULT_COLUMNS, read_study_json
+    from carp_bench.human.trial import TrialLog
+
+    log = tmp_path / "trial_01.npz"
+    log.write_text("not an archive")
+    with pytest.raises(ValueError, match=rf"{log} is not a readable trial log \(not a \.npz "
+                                         r"archive\); allowed: a \.npz that carp-bench drive"):
+        TrialLog.load(log)
+    record = tmp_path / "trial_01.json"
+    record.write_text('{"cf": \x01}')
+    with pytest.raises(ValueError, match=rf"{record} is not readable JSON .*remove it, and its "
+                                         r"\.npz, to run that trial again"):
+        read_study_json(record)
+    assert len(RESULT_COLUMNS) == len(set(RESULT_COLUMNS))  # one likelihood column

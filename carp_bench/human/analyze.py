@@ -40,9 +40,48 @@ def load_results(path, include_practice: bool = False):
         raise ValueError(f"DIR {str(path)!r} is invalid; allowed: a study folder with "
                          "results.csv (written by `carp-bench study run`), or the CSV itself")
     df = pd.read_csv(csv_path)
+    _check_columns(df, csv_path)
     if not include_practice and "practice" in df:
         df = df[~df["practice"].astype(str).str.lower().isin(["true", "1"])]
     return df.reset_index(drop=True)
+
+
+def _ranges() -> dict[str, tuple[float, float]]:
+    """The allowed range of each numeric column of ``results.csv`` that has one (the
+    questionnaire items and scores); the other numeric columns are any finite number."""
+    from carp_bench.human.questionnaires import ALL_ITEMS
+
+    out = {item.key: (item.low, item.high) for item in ALL_ITEMS}
+    out.update(tlx_raw=(0, 20), tlx_raw_100=(0, 100), sus=(0, 100))
+    return out
+
+
+#: The numeric columns of ``results.csv`` without a range of their own.
+NUMERIC_COLUMNS = ("hold_steps", "seed", "cf", "mu", "sigma", "advice_mean_abs_change_mps",
+                   "advice_jumps", "system_mean_speed_mps", "late_holds")
+
+
+def _check_columns(df, csv_path) -> None:
+    """``ValueError`` naming the column, the row and the value of a cell that is not a
+    number, or a questionnaire answer or score outside its range (an empty cell is a
+    missing value: the tables leave it out and say so)."""
+    import pandas as pd
+
+    ranges = _ranges()
+    for column in [c for c in (*NUMERIC_COLUMNS, *ranges) if c in df]:
+        raw = df[column]
+        values = pd.to_numeric(raw, errors="coerce")
+        bad = raw.notna() & (values.isna() | ~np.isfinite(values.astype(float)))
+        low, high = ranges.get(column, (-math.inf, math.inf))
+        bad |= values.notna() & ((values < low) | (values > high))
+        if bad.any():
+            i = int(np.flatnonzero(bad.to_numpy())[0])
+            allowed = (f"a number in [{low:g}, {high:g}]" if column in ranges
+                       else "a finite number")
+            raise ValueError(f"{csv_path}: column {column!r}, line {i + 2} holds "
+                             f"{str(raw.iloc[i])!r}; allowed: {allowed}, or an empty cell for "
+                             "a missing value")
+        df[column] = values
 
 
 def mean_ci(values, level: float = 0.95) -> dict:
@@ -119,8 +158,13 @@ def _format(table, columns, labels) -> str:
                     cells.append("-")
                     continue
                 r0 = r.iloc[0]
-                cells.append(f"{r0[c + '_mean']:.2f} ± {r0[c + '_std']:.2f} "
-                             f"[{r0[c + '_ci_low']:.2f}, {r0[c + '_ci_high']:.2f}]")
+                if math.isnan(r0[c + "_mean"]):
+                    cells.append("-")
+                elif math.isnan(r0[c + "_std"]):  # one value: no spread, no interval
+                    cells.append(f"{r0[c + '_mean']:.2f} (one value)")
+                else:
+                    cells.append(f"{r0[c + '_mean']:.2f} ± {r0[c + '_std']:.2f} "
+                                 f"[{r0[c + '_ci_low']:.2f}, {r0[c + '_ci_high']:.2f}]")
         lines.append(f"| {policy} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -344,6 +388,11 @@ def analyze_study(study_dir, out_dir=None, alpha: float = 0.05, figures: bool = 
              f"{report['participants']} participants, {len(df)} trials", "",
              "## CF, μ, σ per policy and hold length (mean ± std [95 % CI])", "",
              format_condition_table(cond), ""]
+    no_cf = df[df["cf"].isna()]
+    if len(no_cf):
+        report["trials_without_cf"] = [f"{r.participant} {r.trial}" for r in no_cf.itertuples()]
+        lines += [f"{len(no_cf)} trial(s) have no CF and are left out of the CF statistics: "
+                  + ", ".join(report["trials_without_cf"]), ""]
     if quest is not None:
         report["questionnaires"] = quest.to_dict("records")
         lines += ["## Raw TLX (0-20, lower is better), SUS (0-100), likelihood (1-5)", "",
@@ -359,6 +408,9 @@ def analyze_study(study_dir, out_dir=None, alpha: float = 0.05, figures: bool = 
             lines.append(f"| {idx} | {row['F']:.2f} | {row['df_num']:.0f}, {row['df_den']:.0f} "
                          f"| {row['p']:.3g} | {'yes' if row['p'] < alpha else 'no'} |")
         lines.append("")
+        if anova.attrs["dropped"]:
+            lines += [f"Left out of the ANOVA (a condition without a CF): "
+                      f"{', '.join(map(str, anova.attrs['dropped']))}.", ""]
     except ValueError as err:
         report["anova_error"] = str(err)
         lines += [f"rm-ANOVA not run: {err}", ""]
@@ -371,13 +423,19 @@ def analyze_study(study_dir, out_dir=None, alpha: float = 0.05, figures: bool = 
                   f"{order['slope_per_position']:+.3f} per position, p = {order['slope_p']:.3g}", ""]
     except ValueError as err:
         report["order_error"] = str(err)
+        lines += [f"Order effects not tested: {err}", ""]
     if figures:
         figs = [plot_conditions(cond, out_dir / "cf_by_condition.png")]
         latents = {}
         for npz in sorted(study_dir.glob("participants/*/trial_*.npz")):
             if ".aborted-" in npz.name:
                 continue
-            log = _trial_arrays(npz)
+            try:
+                log = _trial_arrays(npz)
+            except ValueError as err:  # a damaged log costs its figure, not the analysis
+                report.setdefault("figures_not_drawn", []).append(str(err))
+                lines += [f"Figure not drawn: {err}", ""]
+                continue
             figs.append(plot_trial(log, out_dir / "trials" / f"{npz.parent.name}_{npz.stem}.png"))
             if log.latents.size and not np.isnan(log.latents).all():
                 latents[f"{npz.parent.name} {npz.stem} δ={log.meta['hold_steps']}"] = log

@@ -55,6 +55,7 @@ import numpy as np
 from carp_bench.human.policies import check_policy_name
 from carp_bench.human.questionnaires import ALL_ITEMS, COMMENTS_KEY, score_answers
 from carp_bench.human.speedometer import UNITS
+from carp_bench.human.trial import TrialConfig
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 
 __all__ = ["PAPER_DESIGN_TOML", "StudyDesign", "PracticeTrial", "PlannedTrial", "load_design", "balanced_latin_square",
@@ -114,8 +115,17 @@ class StudyDesign:
     practice: PracticeTrial | None = field(default_factory=PracticeTrial)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "policies", tuple(self.policies))
-        object.__setattr__(self, "hold_steps", tuple(self.hold_steps))
+        for key in ("policies", "hold_steps"):
+            value = getattr(self, key)
+            if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
+                raise ValueError(f"design.{key}={value!r} is invalid; allowed: a list, e.g. "
+                                 + ('["pcp", "rp", "perp"]' if key == "policies"
+                                    else "[50, 70, 100]"))
+            object.__setattr__(self, key, tuple(value))
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"design.name={self.name!r} is invalid; allowed: a non-empty string")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise ValueError(f"design.seed={self.seed!r} is invalid; allowed: an int >= 0")
         if not self.policies:
             raise ValueError("design.policies is empty; allowed: one or more registered policies")
         for i, p in enumerate(self.policies):
@@ -145,6 +155,18 @@ class StudyDesign:
         if isinstance(self.break_every, bool) or not isinstance(self.break_every, int) or self.break_every < 0:
             raise ValueError(f"design.break_every={self.break_every!r} is invalid; allowed: an "
                              "int >= 0 (0: no breaks)")
+        trials = [(f"design.hold_steps[{i}]", "design", h, self.trial_s, self.warmup_s)
+                  for i, h in enumerate(self.hold_steps)]
+        if self.practice is not None:
+            pr = self.practice
+            trials.append(("design.practice.hold_steps", "design.practice", pr.hold_steps,
+                           pr.trial_s, pr.warmup_s))
+        for where, prefix, hold, trial_s, warmup_s in trials:
+            try:  # each trial's settings, checked as the trial will check them
+                TrialConfig("idm", hold, self.scenario, trial_s, warmup_s)
+            except ValueError as err:
+                raise ValueError(f"{where} with {prefix}.trial_s and {prefix}.warmup_s: "
+                                 f"{err}") from None
         if self.practice is not None:
             check_policy_name(self.practice.policy, "design.practice.policy")
             if self.practice.policy in self.policies:
@@ -282,12 +304,12 @@ def schedule(design: StudyDesign, participant: str) -> list[PlannedTrial]:
     return out
 
 
-RESULT_COLUMNS = (["study", "participant", "trial", "position", "practice", "policy",
-                   "hold_steps", "seed", "cf", "mu", "sigma", "sigma_floored",
-                   "advice_mean_abs_change_mps", "advice_jumps", "system_mean_speed_mps",
-                   "late_holds", "collided", "tlx_raw", "tlx_raw_100", "sus", "likelihood"]
-                  + [i.key for i in ALL_ITEMS] + [COMMENTS_KEY, "log", "started_unix_s",
-                                                   "finished_unix_s"])
+RESULT_COLUMNS = list(dict.fromkeys(  # (the likelihood item is its own score: one column)
+    ["study", "participant", "trial", "position", "practice", "policy", "hold_steps", "seed",
+     "cf", "mu", "sigma", "sigma_floored", "advice_mean_abs_change_mps", "advice_jumps",
+     "system_mean_speed_mps", "late_holds", "collided", "tlx_raw", "tlx_raw_100", "sus",
+     "likelihood"]
+    + [i.key for i in ALL_ITEMS] + [COMMENTS_KEY, "log", "started_unix_s", "finished_unix_s"]))
 
 
 def _write_json(path: Path, payload: dict) -> None:
@@ -296,12 +318,24 @@ def _write_json(path: Path, payload: dict) -> None:
     os.replace(tmp, path)
 
 
+def read_study_json(path: Path) -> dict:
+    """A JSON file of a study folder (a plan, a finished trial's record); ``ValueError``
+    naming the file when it is not readable JSON: a damaged file is named, not hidden
+    behind a parser's message."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, UnicodeDecodeError, ValueError) as err:
+        raise ValueError(f"{path} is not readable JSON ({type(err).__name__}: "
+                         f"{str(err)[:100]}); allowed: the file as the study wrote it (remove "
+                         "it, and its .npz, to run that trial again)") from None
+
+
 def write_results_csv(out_dir: str | Path) -> Path:
     """Rebuild ``results.csv`` from every participant's finished trials."""
     out_dir = Path(out_dir)
     rows = []
     for path in sorted(out_dir.glob("participants/*/trial_*.json")):
-        rec = json.loads(path.read_text())
+        rec = read_study_json(path)
         row = {c: rec.get(c, "") for c in RESULT_COLUMNS}
         row.update({k: rec["metrics"].get(k, "") for k in RESULT_COLUMNS if k in rec["metrics"]})
         row.update({k: v for k, v in rec.get("answers", {}).items() if k in RESULT_COLUMNS})
@@ -369,7 +403,7 @@ def run_study(design: StudyDesign, participant: str, out_dir: str | Path, *, sur
     """
     from carp_bench.human.policies import make_advisor
     from carp_bench.human.questionnaires import ask
-    from carp_bench.human.trial import TrialAborted, TrialConfig, TrialLog, run_trial
+    from carp_bench.human.trial import TrialAborted, TrialLog, run_trial
     from carp_bench.human.view import DriveView
 
     out_dir = Path(out_dir)
@@ -379,7 +413,7 @@ def run_study(design: StudyDesign, participant: str, out_dir: str | Path, *, sur
     payload = _plan_payload(design, participant, plan)
     plan_path = pdir / "plan.json"
     if plan_path.exists():
-        old = json.loads(plan_path.read_text())
+        old = read_study_json(plan_path)
         if old != json.loads(json.dumps(payload)):
             raise ValueError(f"--design differs from the one {participant} started with "
                              f"({plan_path}); allowed: the same design to resume, or a new --out")
@@ -392,7 +426,7 @@ def run_study(design: StudyDesign, participant: str, out_dir: str | Path, *, sur
         rec_path = pdir / f"{trial.stem}.json"
         log_path = pdir / f"{trial.stem}.npz"
         if rec_path.exists():
-            records.append(json.loads(rec_path.read_text()))
+            records.append(read_study_json(rec_path))
             continue
         label = "practice" if trial.practice else "advice"
         config = TrialConfig(trial.policy, trial.hold_steps, design.scenario, trial.trial_s,

@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import zipfile
 from concurrent.futures import ThreadPoolExecutor, TimeoutError as FutureTimeout
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -86,6 +87,12 @@ class TrialConfig:
                              f"(the paper's: {list(self.base_scenario.hold_steps_allowed)})")
         if not (isinstance(self.speedup, (int, float)) and self.speedup > 0):
             raise ValueError(f"speedup={self.speedup!r} is invalid; allowed: a number > 0 or inf")
+        steps = self.env_scenario.horizon_steps
+        if self.hold_steps > steps:  # (the env would refuse it only once the trial starts)
+            raise ValueError(f"hold_steps={self.hold_steps} does not fit the trial: warmup_s="
+                             f"{self.warmup_s:g} and trial_s={self.trial_s:g} make "
+                             f"{steps} steps of {self.base_scenario.step_s:g} s; allowed: "
+                             f"hold_steps <= {steps}, or a longer trial_s / warmup_s")
 
     @property
     def base_scenario(self) -> Scenario:
@@ -218,11 +225,19 @@ class TrialLog:
 
     @classmethod
     def load(cls, path: str | Path) -> "TrialLog":
-        with np.load(path, allow_pickle=False) as f:
-            header = json.loads(str(f["header"]))
-            arrays = {k: f[k] for k in cls.ARRAYS}
-        return cls(meta=header["meta"], metrics=header["metrics"],
-                   env_metrics=header["env_metrics"], **arrays)
+        """The log saved at ``path``; ``ValueError`` naming the file when it is not one
+        (damaged, truncated, another file), never numpy's advice to unpickle it."""
+        try:
+            with np.load(path, allow_pickle=False) as f:
+                header = json.loads(str(f["header"]))
+                arrays = {k: f[k] for k in cls.ARRAYS}
+            return cls(meta=header["meta"], metrics=header["metrics"],
+                       env_metrics=header["env_metrics"], **arrays)
+        except (OSError, ValueError, KeyError, TypeError, EOFError, zipfile.BadZipFile) as err:
+            why = ("not a .npz archive" if "pickle" in str(err)  # numpy's guess for any
+                   else f"{type(err).__name__}: {str(err)[:80]}")  # other bytes
+            raise ValueError(f"{path} is not a readable trial log ({why}); allowed: a .npz "
+                             "that carp-bench drive or study run wrote") from None
 
 
 def metrics_from_log(log: TrialLog) -> dict:
