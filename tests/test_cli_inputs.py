@@ -128,3 +128,12 @@ def test_the_penetration_table_heads_the_all_vehicle_std_as_such():
         row.update({f"{key}_mean": 1.0, f"{key}_ci_low": 0.5, f"{key}_ci_high": 1.5})
     table = format_sweep([row])
     assert "all-vehicle σ [m/s]" in table and "speed spread" not in table
+
+
+def test_a_paired_interval_of_one_episode_is_refused_not_printed_as_nan(capsys):
+    """Before: "+0.162 ± nan (95 % CI [+nan, +nan])" and numpy's degrees-of-freedom
+    warning."""
+    assert "episodes=1 is invalid with several speeds: the paired difference" in _error(
+        capsys, ["constant-sweep", "--speeds", "6:7:1", "--episodes", "1", "--hold-steps", "50"])
+    assert "episodes=1 is invalid: a paired difference needs two episodes" in _error(
+        capsys, ["reproduce", "version1", "--episodes", "1"])

@@ -46,7 +46,7 @@ def test_evaluate_refuses_speed_for_a_policy_that_takes_none(capsys):
 
 def test_sweeps_refuse_speeds_outside_the_advice_range_before_they_run():
     for sweep in (lambda s: osl_sweep("carp/Ring-v1", 50, s, episodes=1, progress=False),
-                  lambda s: constant_sweep("carp/Ring-v1", s, [50], episodes=1, progress=False)):
+                  lambda s: constant_sweep("carp/Ring-v1", s, [50], episodes=2, progress=False)):
         with pytest.raises(ValueError, match=r"speeds_mps has \[40\] outside carp/Ring-v1's "
                                              r"advice range; allowed: speeds in \[0, 35\] m/s"):
             sweep([20.0, 40.0])
