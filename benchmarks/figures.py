@@ -123,17 +123,22 @@ def highway_render(holds: int = 6, seed: int = 0) -> None:
 
 
 def main() -> None:
-    import sys
+    import argparse
 
-    if sys.argv[1:] == ["highway"]:
+    parser = argparse.ArgumentParser(description="Regenerate the README's figures into "
+                                                 "benchmarks/figures/ (all of them by default).")
+    parser.add_argument("only", nargs="?", choices=["highway", "tasks", "roads"],
+                        help="make only these figures (see the module docstring)")
+    only = parser.parse_args().only
+    if only == "highway":
         highway_render()
         print(f"wrote figures to {OUT}")
         return
-    if sys.argv[1:] == ["tasks"]:
+    if only == "tasks":
         tasks()
         print(f"wrote figures to {OUT}")
         return
-    if sys.argv[1:] == ["roads"]:
+    if only == "roads":
         roads()
         highway_render()
         print(f"wrote figures to {OUT}")

@@ -126,3 +126,15 @@ def test_missing_cfs_and_a_single_value_are_said_not_hidden(tmp_path):
     one = synthetic_results(participants=1, policies=("osl", "idm"), hold_steps=(50,), seed=3)
     text = analyze_study(_study_csv(tmp_path, one), figures=False)["markdown"]
     assert "(one value)" in text and "nan" not in text
+
+
+def test_order_effects_without_variance_within_positions_are_not_reported_as_infinite():
+    """Two participants in a balanced 2-condition design: each position's residuals mirror
+    each other, so F was inf and p 0 ("significant"); now the test says it cannot run."""
+    from carp_bench.human.analyze import order_effects
+
+    df = synthetic_results(participants=2, policies=("osl", "idm"), hold_steps=(50,), seed=0)
+    with pytest.raises(ValueError, match="order effects cannot be tested: the residuals do not "
+                                         "vary within a position"):
+        order_effects(df)
+    assert np.isfinite(order_effects(synthetic_results(participants=4, seed=0))["F"])

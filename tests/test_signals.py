@@ -136,8 +136,12 @@ def test_sigint_and_sigterm_stop_every_worker_keep_the_partial_file_and_resume(t
         what = f"try {attempt} ({sig.name} after {fire - start_try:.2f} s): rc {proc.returncode}"
         assert proc.returncode in (0, 130, 143, -signal.SIGINT, -signal.SIGTERM), what + err
         assert "Traceback" not in err or proc.returncode < 0, what + err
-        if out.exists():  # finished before the signal: the result, and no partial file
-            assert proc.returncode == 0 and not partial.exists(), what
+        if out.exists():  # finished before the signal: the whole result
+            # (a signal in the moment after the result was written, while the command
+            # printed or exited, still ends it as interrupted: the result stands, and the
+            # partial file may be left beside it only then)
+            assert proc.returncode != 0 or not partial.exists(), what
+            partial.unlink(missing_ok=True)
             completed += 1
             resumed += before > 0
             _assert_same_result(out, reference)

@@ -49,7 +49,8 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     add_seed(p)
     add_hold_steps(p, list(HOLDS), many=True)
     add_scenario(p, default=None,
-                 help="--from-scratch: the one-lane ring every step trains and scores on "
+                 help="table1: the ring scored (default: carp/Ring-v0, the paper's); "
+                      "--from-scratch: the one-lane ring every step trains and scores on "
                       "(default: the default scenario); targets: that scenario's boards only "
                       "(default: every board with published results); recipes: the board "
                       "protocol the run's every seed is scored on (default: the run's)")

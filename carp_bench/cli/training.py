@@ -174,7 +174,7 @@ def _run_train_shared(args) -> int:
 COMMANDS = (
     Command("train", "train a learned baseline (pcp, rp, ta-rp, perp) or the DTI models",
             "carp-bench train pcp --hold-steps 50 --seeds 0 1 --updates 60\n"
-            "carp-bench train rp --hold-steps 50 --seed 0 --updates 80 --ship\n"
+            "carp-bench train rp --scenario carp/Ring-v0 --hold-steps 50 --seed 0 --updates 80 --ship\n"
             "carp-bench train dti --trait offset --hold-steps 50\n"
             "carp-bench train pcp --hold-steps 50 70 100 --seeds 0 1 2 --executor ray --resume",
             _configure_train, _run_train),

@@ -164,18 +164,18 @@ _DESCRIPTIONS = {
            "exploration drawn once per episode (initial log std -0.5), one output rounded "
            "to the 21 offsets (ResidualConfig.action_head='offset'); the same number of "
            "advisor decisions at every hold length.",
-           "carp-bench train rp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
+           "carp-bench train rp --hold-steps {d} --seed {seed} --updates {updates} --backend numba --ship"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
               "(offset + 7.5) / 15): an oracle. Learner as RP's, initial log std -1; at "
               "delta = 70 and 100 it starts from its delta = 50 policy (a curriculum over "
               "hold lengths) and trains half the decisions.",
-              "carp-bench train ta-rp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
+              "carp-bench train ta-rp --hold-steps {d} --seed {seed} --updates {updates} --backend numba --ship"),
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
              "(dti-reaction, dti-offset) over the last 8 hold-boundary observations. Learner "
              "as RP's, initial log std -1.5 at delta = 50 and 70, -1 at 100 (RESIDUAL_RECIPES).",
-             "carp-bench train perp --hold-steps {d} --seed 0 --updates {updates} --backend numba --ship"),
+             "carp-bench train perp --hold-steps {d} --seed {seed} --updates {updates} --backend numba --ship"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
                      "(PC state, previous advice) of drivers under the shipped pcp-osl's advice "
@@ -213,6 +213,28 @@ def _start_from(config: dict) -> str:
     return " --start-from " + "/".join(["runs", *Path(start).parts[-4:]])
 
 
+def training_rows(name: str, command: str, holds, scenario: str) -> list[str]:
+    """The rows of a shipped baseline's README "Training" table: per hold length the
+    ``carp-bench train`` command (``command``, the :data:`_DESCRIPTIONS` template, filled
+    from the weights' ``config.json``: the seed kept, the updates, ``--start-from``) on
+    ``scenario``, and its wall time. ``--ship`` only for ``carp/Ring-v0``, the one road it
+    ships to; another road's weights are shipped from a from-scratch run."""
+    from carp_bench.baselines import baseline_dir
+
+    rows = []
+    for d in holds:
+        cfg_path = baseline_dir(name, d, scenario) / "config.json"
+        config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
+        secs = config.get("train_seconds")
+        run = command.format(d=d, updates=_updates(config), seed=config.get("seed", 0))
+        head, rest = run.split(" --hold-steps", 1)
+        run = f"{head} --scenario {scenario} --hold-steps{rest}" + _start_from(config)
+        if scenario != "carp/Ring-v0":
+            run = run.replace(" --ship", "")
+        rows.append(f"| {d} | `{run}` | {'-' if secs is None else f'{secs / 60:.1f} min'} |")
+    return rows
+
+
 def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0,
                   scenario: str = "carp/Ring-v0") -> list[Path]:
     """A README per shipped baseline of ``scenario`` (what it is, how it was trained, its
@@ -226,13 +248,7 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0,
                  "Weights: `d<δ>/policy.safetensors` (numpy-loadable, no pickles); config and "
                  "training record: `d<δ>/config.json`.", "", "## Training", "",
                  "| δ | command | wall time (2 shared cores) |", "|---|---|---|"]
-        for d in holds:
-            cfg_path = baseline_dir(name, d, scenario) / "config.json"
-            config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
-            secs = config.get("train_seconds")
-            run = command.format(d=d, updates=_updates(config)) + _start_from(config)
-            lines.append(f"| {d} | `{run}` | "
-                         f"{'-' if secs is None else f'{secs / 60:.1f} min'} |")
+        lines += training_rows(name, command, holds, scenario)
         if name in ours:
             lines += ["", f"## Scores on {scenario} ({episodes} episodes, run seed {seed}, "
                       "sampled traits; `carp-bench reproduce table1`)", "",

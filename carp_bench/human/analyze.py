@@ -230,6 +230,12 @@ def order_effects(df, dv: str = "cf") -> dict:
     if len(groups) < 2 or min(len(g) for g in groups) < 2:
         raise ValueError("order effects need two or more trial positions with two or more "
                          "trials each (two or more participants)")
+    within = sum(float(((g - g.mean()) ** 2).sum()) for g in groups)
+    if within <= 1e-12 * max(1.0, float((resid ** 2).sum())):
+        # (two participants in a balanced design: the residuals of one position mirror
+        # each other, so there is no variance within positions and F is infinite)
+        raise ValueError("order effects cannot be tested: the residuals do not vary within "
+                         "a position (too few participants for this design)")
     f, p = stats.f_oneway(*groups)
     lin = stats.linregress(d["position"].to_numpy(float), resid.to_numpy())
     return {"F": float(f), "p": float(p), "positions": len(groups),

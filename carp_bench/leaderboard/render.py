@@ -489,8 +489,10 @@ def render_markdown(results: Sequence[dict], plots: dict[str, str] | None = None
             "speed-time|position-time RESULT --episode N` re-simulates an episode from its seed.",
             "",
             "A baseline registered in the package (`carp_bench.policies.register_policy`) is "
-            "added with one command: `carp-bench submit --builtin NAME` (writes "
-            "`leaderboards/submissions/NAME/manifest.json`, scores it, re-renders this page); "
+            "added with one command: `carp-bench submit --builtin NAME --scenario ID` (writes "
+            "`leaderboards/submissions/SCENARIO/NAME/manifest.json`, or "
+            "`leaderboards/submissions/NAME/manifest.json` for `carp/Ring-v0`; scores it on "
+            "that scenario's board, `carp/Ring-v1` without `--scenario`; re-renders this page); "
             "`carp-bench submit --builtin all --only-missing` adds every registered policy that "
             "loads and has no up-to-date result (learned baselines appear once their weights "
             "ship).",
