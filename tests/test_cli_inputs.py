@@ -55,8 +55,8 @@ def test_reproduce_refuses_what_a_table_would_ignore_and_writes_every_tables_jso
            "--markdown with ['table1', 'per-offset'" in err
     assert "--budget is not read by `reproduce table1`" in _error(
         capsys, ["reproduce", "table1", "--budget", "tiny"])
-    assert "--address is not read by `reproduce transfer`" in _error(
-        capsys, ["reproduce", "transfer", "--address", "1.2.3.4:6379"])
+    assert "--seed is not read by `reproduce transfer`" in _error(
+        capsys, ["reproduce", "transfer", "--seed", "3"])
     assert "holds=[70, 100] (--hold-steps) is invalid for version1" in _error(
         capsys, ["reproduce", "version1", "--hold-steps", "70", "100"])
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # the committed boards
@@ -137,3 +137,15 @@ def test_a_paired_interval_of_one_episode_is_refused_not_printed_as_nan(capsys):
         capsys, ["constant-sweep", "--speeds", "6:7:1", "--episodes", "1", "--hold-steps", "50"])
     assert "episodes=1 is invalid: a paired difference needs two episodes" in _error(
         capsys, ["reproduce", "version1", "--episodes", "1"])
+
+
+def test_executor_options_the_executor_does_not_read_are_refused(tmp_path, capsys):
+    """Before: ``penetration --executor serial --workers 3 --address 1.2.3.4:6379`` ran
+    serially, both options ignored."""
+    sweep = ["penetration", "--policy", "osl", "--rates", "0.1", "--episodes", "1",
+             "--out", str(tmp_path / "p")]
+    assert "--address is for --executor ray (got --executor local)" in _error(
+        capsys, sweep + ["--address", "1.2.3.4:6379"])
+    assert "--workers is for --executor local or ray (got --executor serial" in _error(
+        capsys, sweep + ["--executor", "serial", "--workers", "3"])
+    assert not (tmp_path / "p").exists()

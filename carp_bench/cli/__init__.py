@@ -21,7 +21,7 @@ import sys
 from typing import NoReturn, Sequence
 
 from carp_bench.cli import evaluate, experiments, human, leaderboard, plot, training
-from carp_bench.cli.common import Command, HelpFormatter
+from carp_bench.cli.common import Command, HelpFormatter, check_executor_options
 from carp_bench.executors import freeze_for_exit
 
 __all__ = ["main", "console_main", "build_parser", "COMMAND_MODULES", "commands"]
@@ -63,6 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     args = build_parser().parse_args(argv)
     try:
+        check_executor_options(args)
         return args._run(args)
     except (ValueError, TypeError, MissingExtraError) as err:
         print(f"carp-bench: error: {err}", file=sys.stderr)

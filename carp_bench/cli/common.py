@@ -233,6 +233,21 @@ def add_executor(p: argparse.ArgumentParser, default: str = "local",
     p.add_argument("--address", default=None, help="Ray cluster address (with --executor ray)")
 
 
+def check_executor_options(args: argparse.Namespace) -> None:
+    """``ValueError`` when ``--address`` or ``--workers`` is given with an executor that
+    does not read it (``--address``: ray only; ``--workers``: not serial): it would be
+    ignored, silently. Commands without :func:`add_executor` pass."""
+    executor = getattr(args, "executor", None)
+    if executor is None:
+        return
+    if getattr(args, "address", None) and executor != "ray":
+        raise ValueError(f"--address is for --executor ray (got --executor {executor}); "
+                         "allowed: --executor ray --address HOST:PORT, or no --address")
+    if getattr(args, "workers", None) is not None and executor == "serial":
+        raise ValueError("--workers is for --executor local or ray (got --executor serial, "
+                         "which runs in this process); allowed: --executor local --workers N")
+
+
 def add_progress(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-progress", action="store_true", help="hide progress bars")
 
