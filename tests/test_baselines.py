@@ -419,3 +419,19 @@ def test_a_residual_loaded_by_its_folder_sits_on_the_base_of_the_road_it_trained
             np.testing.assert_array_equal(got, want)
     assert weights_scenario(scenario) == scenario
     assert weights_scenario("carp/Highway-v0") == "carp/Ring-v0"  # no weights of its own
+
+
+@pytest.mark.parametrize("scenario", ["carp/Ring-v0", "carp/Ring-v1"])
+def test_each_shipped_readme_trains_with_the_command_its_weights_record(scenario):
+    """The README's Training rows are :func:`~carp_bench.experiments.table1.training_rows`
+    of the weights' own configs: the road, the seed kept, ``--ship`` only where it ships
+    (the rows said ``--ship`` on carp/Ring-v1, which refuses it, and seed 0 for weights of
+    seed 2)."""
+    from carp_bench.experiments.table1 import _DESCRIPTIONS, training_rows
+
+    for name, (_, _, command) in _DESCRIPTIONS.items():
+        readme = (baseline_dir(name, HOLDS[0], scenario).parent / "README.md").read_text()
+        rows = training_rows(name, command, HOLDS, scenario)
+        assert all(row in readme.split("\n") for row in rows), name
+        assert all(f"--scenario {scenario} " in row for row in rows)
+        assert all(("--ship" in row) == (scenario == "carp/Ring-v0") for row in rows)

@@ -149,3 +149,18 @@ def test_executor_options_the_executor_does_not_read_are_refused(tmp_path, capsy
     assert "--workers is for --executor local or ray (got --executor serial" in _error(
         capsys, sweep + ["--executor", "serial", "--workers", "3"])
     assert not (tmp_path / "p").exists()
+
+
+@pytest.mark.needs("train")
+def test_an_export_folder_around_the_run_folder_is_refused_before_training(tmp_path):
+    """``train rp --out runs/rp`` (the tutorial's line) exported ``runs/rp/d50/`` around
+    the run's own ``runs/rp/d50/seed0/`` checkpoints, and ``submit runs/rp`` refused them
+    as pickles, after the training."""
+    from carp_bench.experiments.train import train
+
+    runs = tmp_path / "runs"
+    with pytest.raises(ValueError, match=r"would put the exported folder .*d50 around the run "
+                                         r"folder .*seed0 .*allowed: an --out outside"):
+        train("rp", (50,), (0,), updates=1, num_envs=2, run_dir=runs, out=runs / "rp",
+              progress=False)
+    assert not (runs / "rp").exists()

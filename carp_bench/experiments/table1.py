@@ -153,7 +153,8 @@ _DESCRIPTIONS = {
             "carp-bench train pcp --hold-steps {d} --seeds 0 1 2 3 4 --updates 40 --backend numba --ship"),
     "pcp-osl": ("Piecewise-constant policy started at the OSL speed (the residuals' base)",
                 "As pcp, but the initial policy is a discretised Gaussian (std 2 m/s) around "
-                "the scenario's OSL speed; the best of seeds 0 and 1 is shipped. RP, TA-RP, "
+                "the scenario's OSL speed; the best of seeds 0 and 1 (carp/Ring-v0; 0, 1 and 2 on "
+                "the rings shipped from a from-scratch run) is shipped. RP, TA-RP, "
                 "PeRP and the DTI data are built on it (README: why the residuals sit on "
                 "pcp-osl).",
                 "carp-bench train pcp-osl --hold-steps {d} --seeds 0 1 --updates 40 --backend numba --ship"),
@@ -229,8 +230,13 @@ def training_rows(name: str, command: str, holds, scenario: str) -> list[str]:
         run = command.format(d=d, updates=_updates(config), seed=config.get("seed", 0))
         head, rest = run.split(" --hold-steps", 1)
         run = f"{head} --scenario {scenario} --hold-steps{rest}" + _start_from(config)
-        if scenario != "carp/Ring-v0":
+        if scenario != "carp/Ring-v0":  # shipped from a from-scratch run: its budget's seeds
+            from carp_bench.experiments.from_scratch import ScratchBudget
+
             run = run.replace(" --ship", "")
+            if name == "pcp-osl":
+                seeds = " ".join(map(str, ScratchBudget().pcp_osl_seeds))
+                run = run.replace("--seeds 0 1 ", f"--seeds {seeds} ")
         rows.append(f"| {d} | `{run}` | {'-' if secs is None else f'{secs / 60:.1f} min'} |")
     return rows
 

@@ -217,6 +217,14 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
                       episodes_per_value=episodes_per_value, run_dir=run_dir, resume=resume,
                       tensorboard=tensorboard, train_num_advised=train_num_advised,
                       log_std_init=log_std_init)
+    if out is not None:  # before the training: an export folder must not hold a run
+        for job in jobs:
+            folder = (_per_road(out, _road(job), roads) / f"d{job.config.hold_steps}").resolve()
+            if job.path.resolve().is_relative_to(folder):
+                raise ValueError(f"out={str(out)!r} would put the exported folder {folder} "
+                                 f"around the run folder {job.path} (its checkpoints, which "
+                                 "a submission refuses); allowed: an --out outside "
+                                 f"--run-dir {str(run_dir)!r}'s runs, e.g. my-{what}")
     runs = run_jobs(jobs, executor, workers, address, progress=progress)
     best, shipped, exported = {}, [], []
     for job, run in zip(jobs, runs):
