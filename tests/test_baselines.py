@@ -427,11 +427,13 @@ def test_each_shipped_readme_trains_with_the_command_its_weights_record(scenario
     of the weights' own configs: the road, the seed kept, ``--ship`` only where it ships
     (the rows said ``--ship`` on carp/Ring-v1, which refuses it, and seed 0 for weights of
     seed 2)."""
+    from carp_bench.experiments.from_scratch import ScratchBudget
     from carp_bench.experiments.table1 import _DESCRIPTIONS, training_rows
 
+    seeds = None if scenario == "carp/Ring-v0" else ScratchBudget().pcp_osl_seeds
     for name, (_, _, command) in _DESCRIPTIONS.items():
         readme = (baseline_dir(name, HOLDS[0], scenario).parent / "README.md").read_text()
-        rows = training_rows(name, command, HOLDS, scenario)
+        rows = training_rows(name, command, HOLDS, scenario, seeds)
         assert all(row in readme.split("\n") for row in rows), name
         assert all(f"--scenario {scenario} " in row for row in rows)
         assert all(("--ship" in row) == (scenario == "carp/Ring-v0") for row in rows)

@@ -310,7 +310,11 @@ def reproduce_table1_report(episodes: int = 100, seed: int = 0, holds: Sequence[
         indent=1))
     written += _write(markdown_path, format_table1(ours, holds, markdown=True) + "\n")
     if write_readmes:
-        paths = readmes(ours, holds, episodes, seed, scenario)
+        from carp_bench.experiments.from_scratch import ScratchBudget
+
+        # off carp/Ring-v0 the weights come from a from-scratch run: its budget's seeds
+        seeds = None if scenario == "carp/Ring-v0" else ScratchBudget().pcp_osl_seeds
+        paths = readmes(ours, holds, episodes, seed, scenario, seeds)
         lines += [f"wrote {p}" for p in paths]
         written += tuple(paths)
     return Reproduction("table1", "\n".join(lines), {"ours": ours, "claims": checks}, written)

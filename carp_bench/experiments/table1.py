@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Sequence
 
 from carp_bench.tables import format_table, markdown_table
 
@@ -214,12 +215,14 @@ def _start_from(config: dict) -> str:
     return " --start-from " + "/".join(["runs", *Path(start).parts[-4:]])
 
 
-def training_rows(name: str, command: str, holds, scenario: str) -> list[str]:
+def training_rows(name: str, command: str, holds, scenario: str,
+                  pcp_osl_seeds: Sequence[int] | None = None) -> list[str]:
     """The rows of a shipped baseline's README "Training" table: per hold length the
     ``carp-bench train`` command (``command``, the :data:`_DESCRIPTIONS` template, filled
     from the weights' ``config.json``: the seed kept, the updates, ``--start-from``) on
     ``scenario``, and its wall time. ``--ship`` only for ``carp/Ring-v0``, the one road it
-    ships to; another road's weights are shipped from a from-scratch run."""
+    ships to; another road's weights are shipped from a from-scratch run, whose
+    ``pcp_osl_seeds`` (its budget's) replace the template's two."""
     from carp_bench.baselines import baseline_dir
 
     rows = []
@@ -230,21 +233,19 @@ def training_rows(name: str, command: str, holds, scenario: str) -> list[str]:
         run = command.format(d=d, updates=_updates(config), seed=config.get("seed", 0))
         head, rest = run.split(" --hold-steps", 1)
         run = f"{head} --scenario {scenario} --hold-steps{rest}" + _start_from(config)
-        if scenario != "carp/Ring-v0":  # shipped from a from-scratch run: its budget's seeds
-            from carp_bench.experiments.from_scratch import ScratchBudget
-
+        if scenario != "carp/Ring-v0":
             run = run.replace(" --ship", "")
-            if name == "pcp-osl":
-                seeds = " ".join(map(str, ScratchBudget().pcp_osl_seeds))
-                run = run.replace("--seeds 0 1 ", f"--seeds {seeds} ")
+        if name == "pcp-osl" and pcp_osl_seeds is not None:
+            run = run.replace("--seeds 0 1 ", f"--seeds {' '.join(map(str, pcp_osl_seeds))} ")
         rows.append(f"| {d} | `{run}` | {'-' if secs is None else f'{secs / 60:.1f} min'} |")
     return rows
 
 
 def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0,
-                  scenario: str = "carp/Ring-v0") -> list[Path]:
+                  scenario: str = "carp/Ring-v0",
+                  pcp_osl_seeds: Sequence[int] | None = None) -> list[Path]:
     """A README per shipped baseline of ``scenario`` (what it is, how it was trained, its
-    scores)."""
+    scores); ``pcp_osl_seeds``: see :func:`training_rows`."""
     from carp_bench.baselines import baseline_dir
 
     written = []
@@ -254,7 +255,7 @@ def write_readmes(ours: dict, holds=HOLDS, episodes: int = 100, seed: int = 0,
                  "Weights: `d<δ>/policy.safetensors` (numpy-loadable, no pickles); config and "
                  "training record: `d<δ>/config.json`.", "", "## Training", "",
                  "| δ | command | wall time (2 shared cores) |", "|---|---|---|"]
-        lines += training_rows(name, command, holds, scenario)
+        lines += training_rows(name, command, holds, scenario, pcp_osl_seeds)
         if name in ours:
             lines += ["", f"## Scores on {scenario} ({episodes} episodes, run seed {seed}, "
                       "sampled traits; `carp-bench reproduce table1`)", "",
