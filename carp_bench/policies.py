@@ -107,8 +107,9 @@ def make_policy(name: str, scenario: str | Scenario, hold_steps: int, **options)
     not take (unless it takes ``**kwargs``): an option silently dropped would score
     another policy than the one asked for."""
     if name not in _POLICIES:
-        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()} (the "
-                         "built-in policies are registered by carp_bench.load_builtin_policies())")
+        raise ValueError(f"policy={name!r} is unknown; allowed: {policy_names()} (carp-bench "
+                         "list prints them; in Python, carp_bench.load_builtin_policies() "
+                         "registers the built-in ones)")
     factory = _POLICIES[name]
     allowed = policy_options(name)
     if allowed is not None and set(options) - set(allowed):
