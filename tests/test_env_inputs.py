@@ -253,6 +253,9 @@ def test_a_step_after_close_says_the_env_is_closed(view):
     with pytest.raises(RuntimeError, match=re.escape(
             "step() called after close(): the env is closed; make a new one")):
         _step(view, env)
+    with pytest.raises(RuntimeError, match=re.escape(
+            "reset() called after close(): the env is closed; make a new one")):
+        env.reset(seed=0)
     env.close()  # closing again is fine
 
 

@@ -20,7 +20,7 @@ from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mod
                                     render_modes)
 from carp_bench.envs.seeding import EpisodeSeeder, check_seed
 from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_action_dict,
-                                    check_agent, check_max_cycles)
+                                    check_agent, check_max_cycles, check_open)
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
 from carp_bench.validation import check_bool
 from carp_bench.world import DEFAULT_BACKEND
@@ -130,6 +130,7 @@ class CarpRingAdvisorsParallelEnv(LiveView, ParallelEnv):
     RESET_OPTIONS = ("driver_traits",)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        check_open(self._closed)
         seed = check_seed(seed)
         options = check_options(options, self.RESET_OPTIONS, warn_unknown=True)
         episode_seed = self._seeder(seed)

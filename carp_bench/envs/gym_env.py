@@ -12,7 +12,8 @@ from carp_bench.envs.core import RingCore, check_options, render_gui
 from carp_bench.envs.render import (ALL_RENDER_MODES, LiveView, check_render_mode, human_window,
                                     render_modes)
 from carp_bench.envs.seeding import MAX_SEED, EpisodeSeeder, check_seed
-from carp_bench.envs.spaces import AdviceCodec, advisor_observation_space, refuse_step
+from carp_bench.envs.spaces import (AdviceCodec, advisor_observation_space, check_open,
+                                    refuse_step)
 from carp_bench.validation import check_bool, positive_int
 from carp_bench.world import DEFAULT_BACKEND
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
@@ -208,6 +209,7 @@ class RingAdvisorEnv(_AdvisorView, gym.Env):
     RESET_OPTIONS = ("driver_traits", "record_warmup")
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        check_open(self._closed)
         seed = check_seed(seed)
         options = check_options(options, self.RESET_OPTIONS)
         record_warmup = check_bool(options.get("record_warmup", False), "record_warmup")
@@ -308,6 +310,7 @@ class RingAdvisorVectorEnv(_AdvisorView, VectorEnv):
         return seeds
 
     def reset(self, *, seed=None, options: dict | None = None):
+        check_open(self.closed)
         seeds = self._check_seeds(seed)
         options = check_options(options, self.RESET_OPTIONS)
         rings = np.arange(self.num_envs)

@@ -19,6 +19,7 @@ from carp_bench.envs.spaces import (
     advisor_observation_space,
     check_action_dict,
     check_agent,
+    check_open,
     check_max_cycles,
     decode_driver_action,
     driver_action_space,
@@ -220,6 +221,7 @@ class CarpRingParallelEnv(LiveView, ParallelEnv):
     RESET_OPTIONS = ("driver_traits", "record_warmup")
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        check_open(self._closed)
         seed = check_seed(seed)
         options = check_options(options, self.RESET_OPTIONS, warn_unknown=True)
         record_warmup = check_bool(options.get("record_warmup", False), "record_warmup")

@@ -13,7 +13,7 @@ from carp_bench.envs.observations import DRIVER_OBS_DIM, TRAIT_OBS_DIM, advisor_
 from carp_bench.scenarios import Scenario
 from carp_bench.validation import positive_int
 
-__all__ = ["check_action_dict", "check_agent", "refuse_step", "AdviceCodec",
+__all__ = ["check_action_dict", "check_agent", "check_open", "refuse_step", "AdviceCodec",
            "advisor_observation_space", "driver_observation_space", "driver_action_space",
            "decode_driver_action", "TRAIT_OBS_DIM", "check_max_cycles"]
 
@@ -45,6 +45,12 @@ def refuse_step(closed: bool, reset_yet: bool) -> RuntimeError:
     if not reset_yet:
         return RuntimeError("step() called before reset(); call reset() first")
     return RuntimeError("step() called after the episode ended; call reset()")
+
+
+def check_open(closed: bool) -> None:
+    """``RuntimeError`` for a ``reset()`` of a closed env: its simulation is gone."""
+    if closed:
+        raise RuntimeError("reset() called after close(): the env is closed; make a new one")
 
 
 def check_agent(agent, possible_agents) -> None:
