@@ -47,7 +47,7 @@ from carp_bench.scenarios import Scenario, get_scenario
 __all__ = [
     "LSTMEncoder", "HoldHistory", "ResidualObserver", "PCPAdvisor",
     "ResidualAdvisor", "FollowerStopper", "PISaturation", "residual_offsets",
-    "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir",
+    "residual_advice", "load_safetensors", "save_safetensors", "baseline_dir", "shipped_holds",
     "load_baseline", "RESIDUAL_VARIANTS", "LEARNED_BASELINES", "SHIPPED_SCENARIO",
     "SHIPPED_SCENARIOS", "shipped_root", "weights_scenario",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies", "pcp_speeds",
@@ -570,6 +570,11 @@ def load_dti(trait: str, hold_steps: int, path: str | Path | None = None,
     return LSTMEncoder(load_safetensors(_weights_of_dir(folder)[0])[0])
 
 
+def shipped_holds(name: str, scenario: str = SHIPPED_SCENARIO) -> list[int]:
+    """The hold lengths [steps] that ``name``'s weights for ``scenario`` ship at, sorted."""
+    return sorted(int(d.name[1:]) for d in (shipped_root(scenario) / name).glob("d*"))
+
+
 def shipped_for(name: str, hold_steps: int | None = None) -> list[str]:
     """The scenarios with shipped weights of ``name`` (at ``hold_steps``, if given)."""
     return [sc for sc in SHIPPED_SCENARIOS
@@ -609,7 +614,7 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
     if path is None:
         trained_on = _check_weights_of(name, scenario, weights_of)
         if not baseline_dir(name, hold_steps, trained_on).is_dir():
-            holds = sorted(int(d.name[1:]) for d in (shipped_root(trained_on) / name).glob("d*"))
+            holds = shipped_holds(name, trained_on)
             raise ValueError(f"hold_steps={hold_steps!r} has no shipped {name} weights (trained on "
                              f"{trained_on}); allowed: hold_steps in {holds}, or path= a folder "
                              f"trained at that hold length (carp-bench train {name} "

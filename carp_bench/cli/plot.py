@@ -38,7 +38,7 @@ def _run(args) -> int:
 
     require_extras("viz", for_what="carp-bench plot")
     if args.figure == "dti-latents":
-        from carp_bench.baselines import baseline_dir
+        from carp_bench.baselines import baseline_dir, shipped_holds
         from carp_bench.training.dti import plot_latents
 
         given = [flag for flag, value in (("RESULT", args.result), ("--episode", args.episode),
@@ -49,7 +49,7 @@ def _run(args) -> int:
         hold = args.hold_steps or 50
         folders = args.path or [baseline_dir(f"dti-{t}", hold) for t in ("reaction", "offset")]
         if args.path is None and not all(Path(f).is_dir() for f in folders):
-            shipped = sorted(int(d.name[1:]) for d in baseline_dir("dti-reaction", 50).parent.glob("d*"))
+            shipped = shipped_holds("dti-reaction")
             raise ValueError(f"--hold-steps {hold} has no shipped DTI models; allowed: "
                              f"--hold-steps in {shipped}, or --path REACTION OFFSET (folders "
                              "that carp-bench train dti wrote)")
