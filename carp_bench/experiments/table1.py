@@ -151,14 +151,14 @@ _DESCRIPTIONS = {
             "speeds 0..35 m/s, MLP 2x64 tanh, from SB3's default (near-uniform) initial "
             "policy; the best of seeds 0-4 on 20 validation episodes (sampled traits) is "
             "shipped. It settles on one high constant advice (README: the PCP's advice).",
-            "carp-bench train pcp --hold-steps {d} --seeds 0 1 2 3 4 --updates 40 --backend numba --ship"),
+            "carp-bench train pcp --scenario {scenario} --hold-steps {d} --seeds 0 1 2 3 4 --updates 40 --backend numba{ship}"),
     "pcp-osl": ("Piecewise-constant policy started at the OSL speed (the residuals' base)",
                 "As pcp, but the initial policy is a discretised Gaussian (std 2 m/s) around "
                 "the scenario's OSL speed; the best of seeds 0 and 1 (carp/Ring-v0; 0, 1 and 2 on "
                 "the rings shipped from a from-scratch run) is shipped. RP, TA-RP, "
                 "PeRP and the DTI data are built on it (README: why the residuals sit on "
                 "pcp-osl).",
-                "carp-bench train pcp-osl --hold-steps {d} --seeds 0 1 --updates 40 --backend numba --ship"),
+                "carp-bench train pcp-osl --scenario {scenario} --hold-steps {d} --seeds {seeds} --updates 40 --backend numba{ship}"),
     "rp": ("Residual policy (RP)",
            "R_RP over the frozen shipped pcp-osl of the same hold length, simulated driver "
            "with sampled traits; observation (PC state, a_PC / v_max); the 21 offsets "
@@ -166,18 +166,18 @@ _DESCRIPTIONS = {
            "exploration drawn once per episode (initial log std -0.5), one output rounded "
            "to the 21 offsets (ResidualConfig.action_head='offset'); the same number of "
            "advisor decisions at every hold length.",
-           "carp-bench train rp --hold-steps {d} --seed {seed} --updates {updates} --backend numba --ship"),
+           "carp-bench train rp --scenario {scenario} --hold-steps {d} --seed {seed} --updates {updates} --backend numba{ship}"),
     "ta-rp": ("Trait-aware residual policy (TA-RP)",
               "As RP, and it also observes the driver's true traits (reaction time / 6 s, "
               "(offset + 7.5) / 15): an oracle. Learner as RP's, initial log std -1; at "
               "delta = 70 and 100 it starts from its delta = 50 policy (a curriculum over "
               "hold lengths) and trains half the decisions.",
-              "carp-bench train ta-rp --hold-steps {d} --seed {seed} --updates {updates} --backend numba --ship"),
+              "carp-bench train ta-rp --scenario {scenario} --hold-steps {d} --seed {seed} --updates {updates} --backend numba{ship}"),
     "perp": ("Personalised residual policy (PeRP)",
              "As RP, and it also observes the latent means of the two shipped DTI encoders "
              "(dti-reaction, dti-offset) over the last 8 hold-boundary observations. Learner "
              "as RP's, initial log std -1.5 at delta = 50 and 70, -1 at 100 (RESIDUAL_RECIPES).",
-             "carp-bench train perp --hold-steps {d} --seed {seed} --updates {updates} --backend numba --ship"),
+             "carp-bench train perp --scenario {scenario} --hold-steps {d} --seed {seed} --updates {updates} --backend numba{ship}"),
     "dti-reaction": ("Driver Trait Inference, reaction time",
                      "LSTM VAE (hidden 32, latent 2) on windows of 8 hold-boundary features "
                      "(PC state, previous advice) of drivers under the shipped pcp-osl's advice "
@@ -186,11 +186,11 @@ _DESCRIPTIONS = {
                      "reaction time varies (2..6 s, equal counts), offset fixed at 0. The "
                      "latent's first coordinate is also fitted to the standardised true trait "
                      "(DTIConfig.beta_trait = 1; the paper's VAE is unsupervised).",
-                     "carp-bench train dti --trait reaction --hold-steps {d} --ship"),
+                     "carp-bench train dti --trait reaction --scenario {scenario} --hold-steps {d}{ship}"),
     "dti-offset": ("Driver Trait Inference, intentional offset",
                    "As dti-reaction, with the offset varying (-7.5..7.5 m/s, equal counts) "
                    "and the reaction time fixed at 4 s.",
-                   "carp-bench train dti --trait offset --hold-steps {d} --ship"),
+                   "carp-bench train dti --trait offset --scenario {scenario} --hold-steps {d}{ship}"),
 }
 
 
@@ -222,21 +222,19 @@ def training_rows(name: str, command: str, holds, scenario: str,
     from the weights' ``config.json``: the seed kept, the updates, ``--start-from``) on
     ``scenario``, and its wall time. ``--ship`` only for ``carp/Ring-v0``, the one road it
     ships to; another road's weights are shipped from a from-scratch run, whose
-    ``pcp_osl_seeds`` (its budget's) replace the template's two."""
+    ``pcp_osl_seeds`` (its budget's) ``pcp-osl`` lists (default: 0 and 1, carp/Ring-v0's)."""
     from carp_bench.baselines import baseline_dir
 
+    seeds = " ".join(map(str, pcp_osl_seeds if pcp_osl_seeds is not None else (0, 1)))
     rows = []
     for d in holds:
         cfg_path = baseline_dir(name, d, scenario) / "config.json"
         config = json.loads(cfg_path.read_text()) if cfg_path.is_file() else {}
         secs = config.get("train_seconds")
-        run = command.format(d=d, updates=_updates(config), seed=config.get("seed", 0))
-        head, rest = run.split(" --hold-steps", 1)
-        run = f"{head} --scenario {scenario} --hold-steps{rest}" + _start_from(config)
-        if scenario != "carp/Ring-v0":
-            run = run.replace(" --ship", "")
-        if name == "pcp-osl" and pcp_osl_seeds is not None:
-            run = run.replace("--seeds 0 1 ", f"--seeds {' '.join(map(str, pcp_osl_seeds))} ")
+        run = command.format(d=d, updates=_updates(config), seed=config.get("seed", 0),
+                             scenario=scenario, seeds=seeds,
+                             ship=" --ship" if scenario == "carp/Ring-v0" else "")
+        run += _start_from(config)
         rows.append(f"| {d} | `{run}` | {'-' if secs is None else f'{secs / 60:.1f} min'} |")
     return rows
 
