@@ -87,8 +87,7 @@ def _check_reproduce_options(args) -> None:
     reads = table_arguments(args.table, args.from_scratch)
     what = f"reproduce {args.table}" + (" --from-scratch" if args.from_scratch else "")
     for name, flag in _REPRODUCE_OPTIONS.items():
-        dest = {"holds": "hold_steps", "json_path": "json", "markdown_path": "markdown"}.get(
-            name, name)
+        dest = flag.removeprefix("--").replace("-", "_")  # argparse's dest of the flag
         if name in reads or getattr(args, dest) == args.reproduce_parser.get_default(dest):
             continue
         those = [t for t, names in TABLE_ARGUMENTS.items() if name in names]
