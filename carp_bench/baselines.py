@@ -52,7 +52,7 @@ __all__ = [
     "SHIPPED_SCENARIOS", "shipped_root", "weights_scenario",
     "DTI_TRAITS", "SharedAdvisor", "SHARED_ADVISOR_NAME", "load_builtin_policies", "pcp_speeds",
     "OracleOffset", "AdaptiveOffset", "load_trained", "offset_indices", "residual_indices",
-    "PCP_NAMES", "RESIDUAL_BASE", "constant_pcp", "write_constant_base",
+    "PCP_NAMES", "RESIDUAL_BASE", "constant_pcp", "write_constant_base", "load_residual_base",
 ]
 
 #: The learned baselines shipped with the package, and the scenario they were trained on.
@@ -568,6 +568,22 @@ def load_dti(trait: str, hold_steps: int, path: str | Path | None = None,
     folder = (Path(path) if path is not None
               else baseline_dir(f"dti-{trait}", hold_steps, scenario))
     return LSTMEncoder(load_safetensors(_weights_of_dir(folder)[0])[0])
+
+
+def load_residual_base(hold_steps: int, scenario: str = SHIPPED_SCENARIO,
+                       path: str | Path | None = None) -> MLP:
+    """The base PCP that a residual advisor (RP, TA-RP, PeRP) adds to: the
+    ``policy.safetensors`` of the folder ``path`` (a trained PCP's), else the shipped
+    ``pcp-osl`` of ``hold_steps`` for ``scenario`` (a road's whose weights it is).
+    ``ValueError`` naming ``base_path`` when ``path`` holds none."""
+    if path is None:
+        return load_mlp(baseline_dir(RESIDUAL_BASE, hold_steps, scenario) / "policy.safetensors")
+    try:
+        return load_mlp(Path(path) / "policy.safetensors")
+    except ValueError as err:
+        raise ValueError(f"base_path={str(path)!r} holds no base PCP ({err}); allowed: the "
+                         "folder of a trained PCP (its policy.safetensors), e.g. a run of "
+                         "carp-bench train pcp-osl") from None
 
 
 def shipped_holds(name: str, scenario: str = SHIPPED_SCENARIO) -> list[int]:

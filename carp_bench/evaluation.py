@@ -237,7 +237,7 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     if len(speeds) > 1 and not (isinstance(episodes, int) and episodes >= 2):
         raise ValueError(f"episodes={episodes!r} is invalid with several speeds: the paired "
                          "difference of the best and the runner-up needs two episodes or more "
-                         "for its interval; allowed: episodes >= 2 (--episodes)")
+                         "for its interval; allowed: 2 episodes or more")
     seeds, traits = development_episodes(sc, episodes, stream)
     runs = _sweep_runs(sc, speeds, holds, seeds, traits, backend, progress,
                        f"{'oracle' if oracle else 'constant'} sweep {sc.id}", oracle)

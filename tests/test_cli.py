@@ -138,7 +138,7 @@ def test_cli_errors_are_clear(capsys):
         main(["evaluate", "osl", "--scenario", "carp/Nope-v0"])
     assert "scenario='carp/Nope-v0' is unknown; registered scenarios:" in capsys.readouterr().err
     assert main(["evaluate", "osl", "--hold-steps", "5000", "--no-progress"]) == 2
-    assert "hold_steps=5000 is invalid; allowed: an int in [1, 3000]" in capsys.readouterr().err
+    assert "--hold-steps 5000 is invalid; allowed: an int in [1, 3000]" in capsys.readouterr().err
 
 
 SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shutil.which("carp-bench")
@@ -191,7 +191,7 @@ def test_train_dti_with_too_little_data_says_so(tmp_path, capsys):
                    "--epochs", "1", "--run-dir", str(tmp_path), "--no-progress"])
     captured = capsys.readouterr()
     assert status == 2 and "accuracy" not in captured.out
-    assert ("episodes_per_value=1 (--episodes-per-value) is too little data for dti-offset: "
+    assert ("--episodes-per-value 1 is too little data for dti-offset: "
             "each of its 7 trait values needs episodes") in captured.err
     assert "allowed: an int >= 2" in captured.err
     assert not any(tmp_path.iterdir())  # nothing trained, nothing written

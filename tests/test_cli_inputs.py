@@ -57,7 +57,7 @@ def test_reproduce_refuses_what_a_table_would_ignore_and_writes_every_tables_jso
         capsys, ["reproduce", "table1", "--budget", "tiny"])
     assert "--seed is not read by `reproduce transfer`" in _error(
         capsys, ["reproduce", "transfer", "--seed", "3"])
-    assert "holds=[70, 100] (--hold-steps) is invalid for version1" in _error(
+    assert "--hold-steps [70, 100] is invalid for version1" in _error(
         capsys, ["reproduce", "version1", "--hold-steps", "70", "100"])
     monkeypatch.chdir(Path(__file__).resolve().parents[1])  # the committed boards
     out = tmp_path / "po" / "per-offset.json"
@@ -99,8 +99,8 @@ def test_plot_names_a_bad_result_file_and_refuses_mismatched_dti_folders(tmp_pat
             capsys, ["plot", "speed-time", str(path), "--episode", "1"])
     swapped = ["plot", "dti-latents", "--path", str(R / "dti-offset" / "d50"),
                str(R / "dti-reaction" / "d50"), "--out", str(tmp_path / "x.png")]
-    assert "holds the DTI model of trait='offset' at hold_steps=50; allowed: the 'reaction' " \
-           "model at hold_steps=50" in _error(capsys, swapped)
+    assert "holds the DTI model of trait='offset' at δ = 50; allowed: the 'reaction' " \
+           "model at δ = 50" in _error(capsys, swapped)
     assert "--hold-steps 37 has no shipped DTI models; allowed: --hold-steps in [50, 70, 100]" \
         in _error(capsys, ["plot", "dti-latents", "--hold-steps", "37"])
     assert "plot dti-latents takes no RESULT" in _error(
@@ -133,9 +133,9 @@ def test_the_penetration_table_heads_the_all_vehicle_std_as_such():
 def test_a_paired_interval_of_one_episode_is_refused_not_printed_as_nan(capsys):
     """Before: "+0.162 ± nan (95 % CI [+nan, +nan])" and numpy's degrees-of-freedom
     warning."""
-    assert "episodes=1 is invalid with several speeds: the paired difference" in _error(
+    assert "--episodes 1 is invalid with several speeds: the paired difference" in _error(
         capsys, ["constant-sweep", "--speeds", "6:7:1", "--episodes", "1", "--hold-steps", "50"])
-    assert "episodes=1 is invalid: a paired difference needs two episodes" in _error(
+    assert "--episodes 1 is invalid: a paired difference needs two episodes" in _error(
         capsys, ["reproduce", "version1", "--episodes", "1"])
 
 
@@ -164,3 +164,56 @@ def test_an_export_folder_around_the_run_folder_is_refused_before_training(tmp_p
         train("rp", (50,), (0,), updates=1, num_envs=2, run_dir=runs, out=runs / "rp",
               progress=False)
     assert not (runs / "rp").exists()
+
+
+@pytest.mark.parametrize("argv,said", [
+    (["evaluate", "osl", "--speed", "nan", "--episodes", "1"], "--speed nan is invalid"),
+    (["evaluate", "oracle-offset", "--reaction-time", "-1", "--episodes", "1"],
+     "--reaction-time -1.0 is invalid; allowed: a number >= 0"),
+    (["submit", "--builtin", "osl", "--episodes", "0"], "--episodes 0 is invalid; allowed: 1..100"),
+    (["submit", "--builtin", "osl", "--step-budget-s", "-1"],
+     "--step-budget-s -1.0 is invalid; allowed: a number > 0"),
+    (["train-shared", "--penetration", "2"], "--penetration 2.0 is invalid; allowed: a fraction"),
+    (["train", "rp", "--base-speed", "nan"], "--base-speed nan is invalid"),
+    (["train", "rp", "--base", "/nonexistent/base"],
+     "--base '/nonexistent/base' holds no base PCP"),
+    (["train", "rp", "--start-from", "/nonexistent/checkpoint.zip"],
+     "--start-from '/nonexistent/checkpoint.zip' is not a file"),
+    (["drive", "--policy", "osl", "--headless", "--input", "scripted", "--band", "-1"],
+     "--band -1.0 is invalid; allowed: a number > 0"),
+    (["drive", "--policy", "osl", "--headless", "--input", "scripted", "--trial-s", "10",
+      "--warmup-s", "0", "--hold-steps", "200"],
+     "--hold-steps 200 does not fit the trial: --warmup-s 0 and --trial-s 10 make 100 steps"),
+])
+def test_a_refused_value_is_named_by_the_flag_that_set_it(argv, said, capsys, tmp_path):
+    """The package's checks name their Python parameters (``speed_mps=nan``); the command
+    line names the flag the user typed instead, the parameter's own or the one that feeds it
+    (the parameters checked once, where they are used)."""
+    if argv[0] in ("train", "train-shared", "submit"):
+        argv = argv + ["--out", str(tmp_path / "out")]
+    err = _error(capsys, argv)
+    assert said in err
+    assert "_mps=" not in err and "_s=" not in err and "base_path" not in err
+
+
+def test_only_a_flags_own_parameter_is_renamed():
+    from carp_bench.cli.common import in_cli_words
+
+    flags = {"trial_s": "--trial-s", "overwrite": "--overwrite!", "holds": "--hold-steps"}
+    assert in_cli_words("trial_s=-1.0 is invalid", flags) == "--trial-s -1.0 is invalid"
+    assert in_cli_words("holds=[7] is invalid", flags) == "--hold-steps [7] is invalid"
+    assert in_cli_words("or overwrite=True", flags) == "or --overwrite"
+    for kept in ("design.trial_s=3 is invalid", "--trial-s=3 is invalid", "my_trial_s=3",
+                 "trial_s is the trial's length"):
+        assert in_cli_words(kept, flags) == kept
+
+
+def test_every_argument_a_table_reads_has_its_flag():
+    """``reproduce`` refuses an option that the table would ignore by the argument each
+    option feeds; an argument without a flag would never be checked."""
+    from carp_bench.cli import build_parser
+    from carp_bench.experiments.reproduce import TABLE_ARGUMENTS
+
+    args = build_parser().parse_args(["reproduce", "table1"])
+    arguments = {name for names in TABLE_ARGUMENTS.values() for name in names}
+    assert arguments <= set(args._flag_of), arguments - set(args._flag_of)

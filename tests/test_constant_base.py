@@ -41,14 +41,17 @@ def test_train_refuses_base_speed_beside_base(tmp_path, capsys):
     from carp_bench.cli import main
     from carp_bench.experiments.train import train
 
-    refused = "base_speed (--base-speed) is for rp, ta-rp and perp, without base (--base)"
-    for what, base in (("ta-rp", str(tmp_path)), ("pcp", None)):
-        with pytest.raises(ValueError, match=re.escape(refused)):
+    allowed = "allowed: a base speed for rp, ta-rp and perp, without a base folder"
+    for what, base, why in (("ta-rp", str(tmp_path), "ta-rp with a base folder"),
+                            ("pcp", None, "pcp")):
+        with pytest.raises(ValueError, match=re.escape(f"base_speed=7.0 is invalid for {why}; "
+                                                       f"{allowed}")):
             train(what, [50], [0], base=base, base_speed=7.0, run_dir=tmp_path / "py",
                   scenario=SCENARIO, progress=False)
     assert main(["train", "ta-rp", "--base-speed", "7", "--base", str(tmp_path),
                  "--run-dir", str(tmp_path), "--scenario", SCENARIO]) == 2
-    assert f"carp-bench: error: {refused}" in capsys.readouterr().err
+    assert (f"carp-bench: error: --base-speed 7.0 is invalid for ta-rp with a base folder; "
+            f"{allowed}") in capsys.readouterr().err
     assert not (tmp_path / "py").exists() and not (tmp_path / "bases").exists()
 
 

@@ -64,7 +64,7 @@ def test_unknown_joystick_index(capsys):
     (["drive", "--policy", "ta-rp"], "observes the driver's true traits"),
     (["drive", "--policy", "rp", "--headless", "--input", "keyboard"],
      "--input keyboard needs a window and a person; allowed with --headless: --input scripted"),
-    (["drive", "--policy", "rp", "--units", "knots", "--headless"], "units='knots' is invalid"),
+    (["drive", "--policy", "rp", "--units", "knots", "--headless"], "--units 'knots' is invalid"),
     (["study", "analyze", "/nonexistent/study"], "DIR '/nonexistent/study' is invalid"),
 ])
 def test_bad_input_names_the_parameter(argv, message, capsys):

@@ -10,7 +10,8 @@
 registers the built-in policies (:func:`carp_bench.load_builtin_policies`), parses and
 runs. A ``ValueError``, ``TypeError`` or :class:`~carp_bench.extras.MissingExtraError`
 (a command checks the extras it needs before its work starts) from a command is printed
-as ``carp-bench: error: ...`` with exit status 2; Ctrl-C as ``carp-bench: interrupted``
+as ``carp-bench: error: ...`` with exit status 2, each ``parameter=value`` in it of a
+parameter that a flag sets written as that flag (:func:`~carp_bench.cli.common.in_cli_words`); Ctrl-C as ``carp-bench: interrupted``
 with exit status 130 (SIGTERM exits with 143), after the command has stopped its workers.
 """
 
@@ -21,7 +22,8 @@ import sys
 from typing import NoReturn, Sequence
 
 from carp_bench.cli import evaluate, experiments, human, leaderboard, plot, training
-from carp_bench.cli.common import Command, HelpFormatter, check_executor_options
+from carp_bench.cli.common import (Command, CommandParser, HelpFormatter, check_executor_options,
+                                   in_cli_words)
 from carp_bench.executors import freeze_for_exit
 
 __all__ = ["main", "console_main", "build_parser", "COMMAND_MODULES", "commands"]
@@ -38,7 +40,7 @@ def commands() -> list[Command]:
 def build_parser() -> argparse.ArgumentParser:
     from carp_bench import __version__
 
-    parser = argparse.ArgumentParser(
+    parser = CommandParser(
         prog="carp-bench", formatter_class=HelpFormatter,
         description="Score, train and compare advisors for cooperative advisory driving "
                     "(`carp-bench COMMAND --help` for each command's arguments and an example).",
@@ -66,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_executor_options(args)
         return args._run(args)
     except (ValueError, TypeError, MissingExtraError) as err:
-        print(f"carp-bench: error: {err}", file=sys.stderr)
+        print(f"carp-bench: error: {in_cli_words(str(err), args._flag_of)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: the command has stopped its workers and kept its files
         print("carp-bench: interrupted", file=sys.stderr)

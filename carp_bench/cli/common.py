@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
@@ -14,7 +15,7 @@ from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.tables import format_table
 from carp_bench.world import DEFAULT_BACKEND
 
-__all__ = ["Command", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
+__all__ = ["Command", "CommandParser", "in_cli_words", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
            "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int", "finite_float",
            "output_file", "output_dir", "write_output",
            "summary_row", "summary_columns", "TABLE_METRICS", "format_table"]
@@ -35,6 +36,52 @@ class Command:
     configure: Callable[[argparse.ArgumentParser], None]
     run: Callable[[argparse.Namespace], int]
     description: str | None = None
+
+
+class CommandParser(argparse.ArgumentParser):
+    """The parser of ``carp-bench`` and of each of its commands (their subcommands' too):
+    an ``ArgumentParser`` that knows which flag sets each parameter of the package, so that
+    an error the package raises names the flag the user typed (:func:`in_cli_words`).
+
+    An option's parameter is its ``dest`` (``--trial-s`` sets ``trial_s``); where the
+    package calls it otherwise, ``add_argument(..., feeds="speed_mps")`` says so.
+    """
+
+    def __init__(self, *args, **kwargs):
+        #: Parameter name -> the flag that sets it (filled by :meth:`add_argument`, which
+        #: the base class's ``__init__`` already calls for ``--help``); a switch's flag
+        #: (``--overwrite``, no value) ends in ``"!"``.
+        self.flag_of: dict[str, str] = {}
+        super().__init__(*args, **kwargs)
+        self.set_defaults(_flag_of=self.flag_of)  # the parser that ran the command's, last
+
+    def add_argument(self, *args, feeds: str | None = None, **kwargs):
+        action = super().add_argument(*args, **kwargs)
+        if action.option_strings:
+            flag = max(action.option_strings, key=len) + ("!" if action.nargs == 0 else "")
+            self.flag_of[action.dest] = flag
+            if feeds is not None:
+                self.flag_of[feeds] = flag
+        return action
+
+
+def in_cli_words(message: str, flag_of: dict[str, str]) -> str:
+    """``message`` (an error the package raised) with each ``parameter=value`` of a
+    parameter that a flag sets (:attr:`CommandParser.flag_of`) written as typed:
+    ``trial_s=-1.0 is invalid`` becomes ``--trial-s -1.0 is invalid``, a switch's
+    ``overwrite=True`` becomes ``--overwrite``. A name within another (``--policy=``,
+    ``design.trial_s=``, a study design's field) is not a flag's and is left as it is."""
+    if not flag_of:
+        return message
+    names = "|".join(re.escape(n) for n in sorted(flag_of, key=len, reverse=True))
+
+    def typed(m: re.Match) -> str:
+        flag, value = flag_of[m.group(1)], m.group(2) or ""
+        if flag.endswith("!"):
+            return flag[:-1] if value else f"{flag[:-1]} "
+        return f"{flag} {value}"
+
+    return re.sub(rf"(?<![\w.-])({names})=(True\b)?", typed, message)
 
 
 class HelpFormatter(argparse.RawDescriptionHelpFormatter):
@@ -199,12 +246,14 @@ def add_seed(p: argparse.ArgumentParser, default: int = 0,
 
 
 def add_hold_steps(p: argparse.ArgumentParser, default, many: bool = False,
-                   help: str | None = None) -> None:
-    """``--hold-steps``: the hold length δ in simulation steps (one, or ``many``)."""
+                   help: str | None = None, **feeds) -> None:
+    """``--hold-steps``: the hold length δ in simulation steps (one, or ``many``);
+    ``feeds="holds"`` where the command passes it on under that name
+    (:class:`CommandParser`)."""
     help = help or ("hold length(s) δ in simulation steps (e.g. 50 70 100)" if many
                     else "hold length δ in simulation steps")
     p.add_argument("--hold-steps", type=positive_int, nargs="+" if many else None,
-                   default=default, help=help)
+                   default=default, help=help, **feeds)
 
 
 def add_episodes(p: argparse.ArgumentParser, default: int | None,

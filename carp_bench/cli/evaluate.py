@@ -40,14 +40,14 @@ def _configure_evaluate(p: argparse.ArgumentParser) -> None:
                                    "baseline (d<δ>/policy.safetensors + config.json)")
     add_hold_steps(p, [50], many=True)
     add_episodes(p, 20)
-    p.add_argument("--speed", type=float, default=None, help="osl: the constant advice [m/s]")
+    p.add_argument("--speed", type=float, feeds="speed_mps", default=None, help="osl: the constant advice [m/s]")
     p.add_argument("--weights-of", default=None, metavar="SCENARIO",
                    help="a learned baseline: score the weights shipped for SCENARIO on "
                         "--scenario (a transfer; default: the road's own)")
-    p.add_argument("--offset", type=float, default=None,
+    p.add_argument("--offset", type=float, feeds="offset_mps", default=None,
                    help="fix every driver's intentional offset [m/s] (default: sampled; "
                         "the other traits stay those each episode's seed draws)")
-    p.add_argument("--reaction-time", type=float, default=None,
+    p.add_argument("--reaction-time", type=float, feeds="reaction_time_s", default=None,
                    help="fix every driver's reaction time [s] (default: sampled; the other "
                         "traits stay those each episode's seed draws)")
     p.add_argument("--json", type=output_file, default=None,

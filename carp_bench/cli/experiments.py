@@ -47,7 +47,7 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                         "smoke run")
     add_episodes(p, 100)
     add_seed(p)
-    add_hold_steps(p, list(HOLDS), many=True)
+    add_hold_steps(p, list(HOLDS), many=True, feeds="holds")
     add_scenario(p, default=None,
                  help="table1: the ring scored (default: carp/Ring-v0, the paper's); "
                       "--from-scratch: the one-lane ring every step trains and scores on "
@@ -56,8 +56,10 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
                       "protocol the run's every seed is scored on (default: the run's)")
     p.add_argument("--policies", nargs="+", default=list(TABLE1_POLICIES),
                    help="rows of the table (policy names)")
-    p.add_argument("--json", type=output_file, default=None, help="write the table and claims here")
-    p.add_argument("--markdown", type=output_file, default=None, help="write the table as Markdown")
+    p.add_argument("--json", type=output_file, default=None, feeds="json_path",
+                   help="write the table and claims here")
+    p.add_argument("--markdown", type=output_file, default=None, feeds="markdown_path",
+                   help="write the table as Markdown")
     p.add_argument("--write-readmes", action="store_true",
                    help="write each shipped baseline's README with these scores")
     add_backend(p, default=None,
@@ -70,25 +72,20 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     p.set_defaults(reproduce_parser=p)  # (its defaults tell the options given)
 
 
-#: ``carp-bench reproduce``'s options by the argument of ``reproduce()`` each sets.
-_REPRODUCE_OPTIONS = {"leaderboard_dir": "--leaderboard-dir", "out": "--out", "ship": "--ship",
-                      "budget": "--budget", "episodes": "--episodes", "seed": "--seed",
-                      "holds": "--hold-steps", "scenario": "--scenario",
-                      "policies": "--policies", "json_path": "--json",
-                      "markdown_path": "--markdown", "write_readmes": "--write-readmes",
-                      "backend": "--backend", "executor": "--executor",
-                      "workers": "--workers", "address": "--address"}
-
-
 def _check_reproduce_options(args) -> None:
-    """Refuse an option the table does not read (it would be ignored, silently)."""
+    """Refuse an option the table does not read (it would be ignored, silently). An
+    option's argument of :func:`~carp_bench.experiments.reproduce.reproduce` is the one
+    it ``feeds`` (:class:`~carp_bench.cli.common.CommandParser`)."""
     from carp_bench.experiments.reproduce import TABLE_ARGUMENTS, table_arguments
 
     reads = table_arguments(args.table, args.from_scratch)
     what = f"reproduce {args.table}" + (" --from-scratch" if args.from_scratch else "")
-    for name, flag in _REPRODUCE_OPTIONS.items():
+    arguments = {name for names in TABLE_ARGUMENTS.values() for name in names}
+    for name, flag in args._flag_of.items():
+        flag = flag.rstrip("!")  # (a switch's)
         dest = flag.removeprefix("--").replace("-", "_")  # argparse's dest of the flag
-        if name in reads or getattr(args, dest) == args.reproduce_parser.get_default(dest):
+        if (name not in arguments or name in reads
+                or getattr(args, dest) == args.reproduce_parser.get_default(dest)):
             continue
         those = [t for t, names in TABLE_ARGUMENTS.items() if name in names]
         raise ValueError(f"{flag} is not read by `{what}` (it would be ignored); allowed: "

@@ -81,7 +81,7 @@ def _configure_drive(p: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup-s", type=float, default=30.0, help="driving without advice first [s]")
     add_seed(p, help="traffic seed")
     p.add_argument("--units", default="mph", help="speedometer units: mps, kmh, mph")
-    p.add_argument("--band", type=float, default=1.0, help="green band half-width [m/s]")
+    p.add_argument("--band", type=float, feeds="band_halfwidth_mps", default=1.0, help="green band half-width [m/s]")
     p.add_argument("--questionnaire", action="store_true",
                    help="ask TLX, SUS and the likelihood item after the drive")
     p.add_argument("--out", type=output_file, default=None,

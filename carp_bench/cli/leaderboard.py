@@ -48,7 +48,7 @@ def _configure_submit(p: argparse.ArgumentParser) -> None:
                    help="score only the first N protocol episodes (a trial run, not ranked)")
     p.add_argument("--hold-steps", type=int, nargs="+", default=None,
                    help="score only these hold lengths (not ranked)")
-    p.add_argument("--step-budget-s", type=float, default=None,
+    p.add_argument("--step-budget-s", type=float, feeds="step_time_budget_s", default=None,
                    help="override the per-call time budget (not ranked)")
     p.add_argument("--replace", action="store_true",
                    help="replace a board entry of the same name that holds a different "

@@ -44,10 +44,10 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reward", choices=["rp", "system"], default="rp",
                    help="rp, ta-rp, perp: R_RP (the paper's) or the hold's system score (the "
                         "penetration tasks' board score)")
-    p.add_argument("--base", type=str, default=None,
+    p.add_argument("--base", type=str, feeds="base_path", default=None,
                    help="folder of the base PCP (default: the shipped pcp-osl of this "
                         "delta, trained on the road, or on carp/Ring-v0 where none ships)")
-    p.add_argument("--base-speed", type=float, default=None,
+    p.add_argument("--base-speed", type=float, feeds="speed_mps", default=None,
                    help="rp, ta-rp, perp: the base is constant advice of this speed [m/s] "
                         "(a one-level PCP written under RUN_DIR/bases/; e.g. a road's "
                         "reference speed v*) instead of --base")

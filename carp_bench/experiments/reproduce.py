@@ -435,7 +435,7 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
             rep = targets_report(leaderboard_dir, holds, markdown_path, scenario)
         elif table == "version1":
             if len(holds) != 1 and tuple(holds) != tuple(HOLDS):
-                raise ValueError(f"holds={list(holds)!r} (--hold-steps) is invalid for "
+                raise ValueError(f"holds={list(holds)!r} is invalid for "
                                  "version1, which runs at one hold length; allowed: one value "
                                  "(default 50)")
             rep = version1_report(episodes, holds[0])

@@ -203,8 +203,9 @@ def train(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int] = (
         raise ValueError(f"--ship of dti takes one seed (got {list(seeds)}); allowed: --seed K")
     if base_speed is not None:  # the residual's base: constant advice (a one-level PCP)
         if base is not None or what not in ("rp", "ta-rp", "perp"):
-            raise ValueError("base_speed (--base-speed) is for rp, ta-rp and perp, without "
-                             "base (--base)")
+            raise ValueError(f"base_speed={base_speed!r} is invalid for {what}"
+                             f"{' with a base folder' if base is not None else ''}; allowed: "
+                             "a base speed for rp, ta-rp and perp, without a base folder")
         from carp_bench.baselines import constant_pcp, write_constant_base
 
         for given in roads.values():  # one base serves every road: in each one's range

@@ -68,8 +68,7 @@ def buy_the_score(scenario: str, speeds: Sequence[float] = (35.0,), hold_steps: 
     sc = get_scenario(scenario)
     if not (isinstance(episodes, int) and episodes >= 2):
         raise ValueError(f"episodes={episodes!r} is invalid: a paired difference needs two "
-                         "episodes or more for its interval; allowed: episodes >= 2 "
-                         "(--episodes)")
+                         "episodes or more for its interval; allowed: 2 episodes or more")
     seeds, traits = development_episodes(sc, episodes, "search")
     specs = [EpisodeSpec(index=i, seed=s, traits=t) for i, (s, t) in enumerate(zip(seeds, traits))]
 

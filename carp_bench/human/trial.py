@@ -92,7 +92,7 @@ class TrialConfig:
             raise ValueError(f"hold_steps={self.hold_steps} does not fit the trial: warmup_s="
                              f"{self.warmup_s:g} and trial_s={self.trial_s:g} make "
                              f"{steps} steps of {self.base_scenario.step_s:g} s; allowed: "
-                             f"hold_steps <= {steps}, or a longer trial_s / warmup_s")
+                             f"a hold of at most {steps} steps, or a longer trial or warm-up")
 
     @property
     def base_scenario(self) -> Scenario:

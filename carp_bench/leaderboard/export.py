@@ -93,7 +93,7 @@ def export_sb3(model_path: str | Path, out_dir: str | Path, *, name: str, author
     out = Path(out_dir)
     if (out / "manifest.json").exists() and not overwrite:
         raise ValueError(f"{out} already holds a submission (manifest.json); allowed: another "
-                         "folder, or overwrite=True (--overwrite)")
+                         "folder, or overwrite=True")
     sc = get_scenario(scenario)
     if hold_steps is None:
         try:

@@ -26,12 +26,11 @@ from pathlib import Path
 import numpy as np
 
 from carp_bench.baselines import (
-    RESIDUAL_BASE, HoldHistory, LSTMEncoder, PCPAdvisor, baseline_dir, load_safetensors,
+    HoldHistory, LSTMEncoder, PCPAdvisor, load_residual_base, load_safetensors,
     save_safetensors, weights_scenario,
 )
 from carp_bench.behaviour.driver import OFFSETS_MPS, REACTION_TIMES_S, DriverTraits
 from carp_bench.development import development_seeds
-from carp_bench.mlp import load_mlp
 from carp_bench.scenarios import get_scenario
 from carp_bench.training.configs import DTIConfig, config_to_json
 
@@ -89,9 +88,8 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
 
     scenario = get_scenario(cfg.scenario)
     if base is None:
-        folder = (Path(cfg.base_path) if cfg.base_path
-                  else baseline_dir(RESIDUAL_BASE, cfg.hold_steps, weights_scenario(cfg.scenario)))
-        base = PCPAdvisor(load_mlp(folder / "policy.safetensors"), scenario)
+        base = PCPAdvisor(load_residual_base(cfg.hold_steps, weights_scenario(cfg.scenario),
+                                             cfg.base_path or None), scenario)
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)
     seeds = development_seeds(scenario, len(labels), "dti", run=cfg.seed)
@@ -137,7 +135,7 @@ def check_enough_data(cfg: DTIConfig) -> None:
     per_value = cfg.episodes_per_value
     if isinstance(per_value, bool) or not isinstance(per_value, int) or per_value < 2:
         raise NotEnoughData(
-            f"episodes_per_value={per_value!r} (--episodes-per-value) is too little data for "
+            f"episodes_per_value={per_value!r} is too little data for "
             f"dti-{cfg.trait}: each of "
             f"its {n_values} trait values needs episodes to train on and to hold out; allowed: "
             "an int >= 2 (the default is 40)")
@@ -153,7 +151,7 @@ def _check_split(cfg: DTIConfig, data: dict, test: np.ndarray) -> None:
     missing = sorted(set(labels[test].tolist()) - set(labels[~test].tolist()))
     if missing:
         raise NotEnoughData(
-            f"episodes_per_value={cfg.episodes_per_value} (--episodes-per-value) is too little "
+            f"episodes_per_value={cfg.episodes_per_value} is too little "
             f"data for dti-{cfg.trait}: the held-out {cfg.test_fraction:.0%} of the episodes took every "
             f"episode of trait value(s) {missing}, so nothing could learn them; allowed: more "
             "episodes per value (--episodes-per-value; the default is 40)")
@@ -323,9 +321,9 @@ def _latents_model(folder, trait: str, hold_steps: int) -> tuple[dict, dict]:
     recorded = (config.get("trait"), config.get("hold_steps"))
     if recorded != (trait, hold_steps):
         raise ValueError(f"{str(folder)!r} holds the DTI model of trait={recorded[0]!r} at "
-                         f"hold_steps={recorded[1]!r}; allowed: the {trait!r} model at "
-                         f"hold_steps={hold_steps} (the reaction folder first, then the offset "
-                         "one, of the --hold-steps drawn)")
+                         f"δ = {recorded[1]!r}; allowed: the {trait!r} model at δ = "
+                         f"{hold_steps} (the reaction folder first, then the offset one, of "
+                         "the hold length drawn)")
     return data, accuracy
 
 

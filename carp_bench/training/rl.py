@@ -21,7 +21,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from carp_bench.baselines import (
     PCPAdvisor, ResidualAdvisor, ResidualObserver, baseline_dir, load_dti, DTI_TRAITS,
-    RESIDUAL_BASE, SHIPPED_SCENARIO, offset_indices, weights_scenario,
+    RESIDUAL_BASE, SHIPPED_SCENARIO, load_residual_base, offset_indices, weights_scenario,
 )
 from carp_bench.mlp import load_mlp, mlp_from_sb3, save_mlp
 from carp_bench.policies import osl_speed
@@ -45,9 +45,7 @@ def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
 def _observer(cfg: ResidualConfig) -> ResidualObserver:
     scenario = get_scenario(cfg.scenario)
     shipped = weights_scenario(cfg.scenario)  # where an unset base or DTI model comes from
-    base_dir = (Path(cfg.base_path) if cfg.base_path
-                else baseline_dir(RESIDUAL_BASE, cfg.hold_steps, shipped))
-    base = load_mlp(base_dir / "policy.safetensors")
+    base = load_residual_base(cfg.hold_steps, shipped, cfg.base_path or None)
     dti = []
     if cfg.variant == "perp":
         dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t), shipped) for t in DTI_TRAITS]
