@@ -1,10 +1,20 @@
-"""Plain-text and Markdown tables of result rows (what the CLI and the experiments print)."""
+"""Plain-text and Markdown tables of result rows (what the CLI and the experiments print),
+and the one way they are written to a file (:func:`write_output`)."""
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Sequence
 
-__all__ = ["format_table", "markdown_table"]
+__all__ = ["format_table", "markdown_table", "write_output"]
+
+
+def write_output(path: str | Path, text: str) -> Path:
+    """Write ``text`` (a table, or its JSON) to ``path``, making its missing folders."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
 
 
 def format_table(rows: Sequence[dict], columns: Sequence[tuple[str, str]]) -> str:

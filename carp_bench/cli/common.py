@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Callable
 
 from carp_bench.scenarios import DEFAULT_SCENARIO
-from carp_bench.tables import format_table
+from carp_bench.tables import format_table, write_output
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["Command", "CommandParser", "in_cli_words", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
@@ -185,13 +185,6 @@ def output_dir(text: str) -> Path:
     if blocking is not None:
         raise argparse.ArgumentTypeError(f"{text!r} cannot be made: {str(blocking)!r} is a "
                                          "file, not a folder; allowed: a folder path")
-    return path
-
-
-def write_output(path: Path, text: str) -> Path:
-    """Write ``text`` to ``path`` (an :func:`output_file`), making its folders."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
     return path
 
 

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Sequence
 
 from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
+from carp_bench.tables import write_output
 
 __all__ = ["TABLES", "TABLE_ARGUMENTS", "table_arguments", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
            "transfer_report", "targets_report", "from_scratch_report", "version1_report",
@@ -85,12 +86,8 @@ def _board_results(leaderboard_dir: str | Path, ring_only: bool) -> list[dict]:
 
 
 def _write(path: str | Path | None, text: str) -> tuple[Path, ...]:
-    if path is None:
-        return ()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    return (path,)
+    """``(path,)`` once ``text`` is written there; ``()`` for no path."""
+    return () if path is None else (write_output(path, text),)
 
 
 def transfer_report(leaderboard_dir: str | Path = "leaderboards", holds: Sequence[int] = HOLDS,
