@@ -144,12 +144,14 @@ def test_cli_errors_are_clear(capsys):
 SCRIPT = shutil.which("carp-bench", path=os.path.dirname(sys.executable)) or shutil.which("carp-bench")
 
 
+@pytest.mark.slow  # a fresh interpreter (whole suite, CI)
 @pytest.mark.skipif(SCRIPT is None, reason="console script not installed (pip install .)")
 def test_console_script():
     out = subprocess.run([SCRIPT, "list"], capture_output=True, text=True, check=True)
     assert "carp/Ring-v0" in out.stdout and "osl" in out.stdout
 
 
+@pytest.mark.slow  # a fresh interpreter (whole suite, CI)
 def test_console_main_exits_with_mains_status_and_the_survivors_frozen():
     """``console_main`` (the script's and ``python -m carp_bench``'s entry) exits with
     ``main``'s status, the garbage collected and what is alive frozen for the shutdown."""

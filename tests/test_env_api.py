@@ -80,6 +80,7 @@ def test_gymnasium_check_env_and_sb3_check_env(headless_human):
     sb3_check_env(gym.make("carp/Ring-v0", scenario=RING, hold_steps=100), warn=True)
 
 
+@pytest.mark.slow  # a fresh interpreter (whole suite, CI)
 def test_make_without_prior_import():
     code = ("import gymnasium as gym; e = gym.make('carp_bench:carp/Ring-v0', hold_steps=70); "
             "o, _ = e.reset(seed=0); print(e.observation_space.shape, e.unwrapped.hold_steps)")

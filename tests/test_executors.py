@@ -19,12 +19,14 @@ def _square(x: int) -> int:
     return x * x
 
 
+@pytest.mark.slow  # worker processes (whole suite, CI)
 def test_local_and_serial_give_the_same_results():
     items = list(range(7))
     assert (sorted(map_unordered(_square, items, "local", workers=2))
             == sorted(map_unordered(_square, items, "serial")) == [x * x for x in items])
 
 
+@pytest.mark.slow  # worker processes (whole suite, CI)
 def test_stopping_early_leaves_no_worker_and_no_manager_for_the_exit_hook():
     """Closing the generator mid-run stops the workers at once (not after their 5 s
     items) and ends the pool's manager thread, so interpreter exit neither waits on it
@@ -48,6 +50,7 @@ def test_bad_executor_and_workers_name_the_parameter():
         list(map_unordered(_square, [1], "local", workers=0))
 
 
+@pytest.mark.slow  # a fresh interpreter (whole suite, CI)
 def test_a_local_worker_freezes_what_is_alive_when_it_exits():
     """A ``local`` worker's exit functions end with ``freeze_for_exit`` (the pool's
     shutdown waits for its workers' exits), run here in a throwaway process."""

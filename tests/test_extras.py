@@ -151,6 +151,7 @@ def test_every_install_hint_in_the_package_and_the_docs_comes_from_the_helper():
         assert re.search(r"""pip install ['"]?\.\[""", text), doc
 
 
+@pytest.mark.slow  # a fresh interpreter (whole suite, CI)
 def test_python_m_carp_bench_extras_lists_every_extra():
     out = subprocess.run([sys.executable, "-m", "carp_bench.extras"], capture_output=True,
                          text=True, check=True, cwd=REPO).stdout

@@ -5,6 +5,7 @@ agreement itself is tested in ``tests/test_highway_world.py`` and ``tests/test_s
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from carp_bench.experiments.lanes import STATISTICS, main, traffic_statistics
 
@@ -22,6 +23,7 @@ def test_every_advised_vehicle_is_held_and_the_compiled_backend_gives_numpys_num
     assert (v0["warm_advised_moved"] == 0).all() and (v0["warm_lc_rate"] > 0).all()
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_main_prints_a_table_per_scenario_with_the_backends_that_simulate_it(capsys):
     main(["carp/Merge-v1", "carp/Ring-v1", "--seeds", "2", "--horizon-steps", "20"])
     out = capsys.readouterr().out

@@ -103,6 +103,7 @@ def test_scoring_twice_is_byte_identical(mlp_sub, reference, tmp_path):
     assert reference.read_bytes() == out.read_bytes()
 
 
+@pytest.mark.slow  # worker processes (whole suite, CI)
 def test_local_processes_give_the_same_result(mlp_sub, reference, tmp_path):
     # Written beside the reference (a sibling folder), so the recorded submission path,
     # relative to the result's folder, is the same too.
@@ -503,6 +504,7 @@ def test_verify_hold_steps_rescores_only_those_and_refuses_others(mlp_sub, refer
 
 
 # ---------------------------------------------------------------------- CLI, board, diagrams
+@pytest.mark.slow  # the whole submit path through the CLI (whole suite, CI)
 @pytest.mark.needs("viz")
 def test_cli_submit_verify_leaderboard_and_plots(tmp_path, monkeypatch, capsys):
     from carp_bench.cli import main

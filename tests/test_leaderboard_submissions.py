@@ -296,6 +296,7 @@ def test_policy_sleeping_past_the_budget_fails(tmp_path):
     assert result["episodes"][0]["reason"] == "advise() exceeded the time budget of 0.1 s per call"
 
 
+@pytest.mark.slow  # worker processes (whole suite, CI)
 def test_policy_sleeping_past_the_budget_in_worker_processes(tmp_path):
     protocol = tiny_protocol(episodes=2, batch_size=1, budget_s=0.1)
     root = entry_point_submission(tmp_path / "s", "sleeper2", "ep_sleeper2", """

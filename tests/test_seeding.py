@@ -108,6 +108,7 @@ for sid in ("carp/RingTwoLane-v0", "carp/Merge-v0", "carp/Highway-v0"):
 """
 
 
+@pytest.mark.slow  # a fresh interpreter (whole suite, CI)
 def test_roads_of_several_lanes_are_identical_across_processes():
     """gymnasium.make of each multi-lane road, seeded, in this process and in a fresh one:
     the same observations, rewards, lanes and lane changes under the same random advice."""

@@ -80,6 +80,7 @@ def ring_distance(a, b, length):
 
 
 # ---------------------------------------------------------------------- network
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_network_lengths_sum_exactly_and_are_cached():
     import sumolib
 
@@ -119,6 +120,7 @@ def test_parity_with_numpy_over_a_full_episode(road):
     assert np.ptp(v_sumo[-1]) > 1.0  # the traffic is not trivially uniform
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_reset_places_vehicles_exactly_and_moves_with_semi_implicit_euler():
     from carp_bench.world.sumo_world import SumoRingWorld
 
@@ -140,6 +142,7 @@ def test_reset_places_vehicles_exactly_and_moves_with_semi_implicit_euler():
 
 
 # ---------------------------------------------------------------------- one per process
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_second_live_libsumo_world_is_a_clear_error():
     from carp_bench.world.sumo_world import SumoRingWorld
 
@@ -165,6 +168,7 @@ def _child_steps(queue):
         queue.put(w.positions_m.copy())
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_forked_child_gets_its_own_libsumo():
     import multiprocessing
 
@@ -213,6 +217,7 @@ _DETERMINISM_SCRIPT = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_same_seed_same_trajectory_across_processes():
     """The script's digest in this process (whose libsumo has no other simulation open:
     the tests close theirs) and in a fresh one."""
@@ -230,6 +235,7 @@ def test_same_seed_same_trajectory_across_processes():
 
 
 # ---------------------------------------------------------------------- other scenario
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_ring22_builds_and_runs_like_numpy():
     sc = short("carp/Ring22-v0", warmup=300, horizon=300)
     x_np, v_np, _ = run_episode("numpy", seed=5, scenario=sc)
@@ -242,6 +248,7 @@ def test_ring22_builds_and_runs_like_numpy():
 
 
 # ---------------------------------------------------------------------- emissions
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_emissions_present_and_positive():
     sc = short(warmup=100, horizon=200)
     core = RingCore(sc, backend="sumo", driver_traits=TRAITS)
@@ -300,6 +307,7 @@ def test_traci_two_worlds_in_one_process_and_batches():
     assert [m["cf"] for m in m_traci] == pytest.approx([m["cf"] for m in m_np], abs=1e-9)
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_traci_and_libsumo_coexist():
     from carp_bench.world.sumo_world import SumoRingWorld, TraciRingWorld
 
@@ -314,6 +322,7 @@ def test_traci_and_libsumo_coexist():
 
 
 # ---------------------------------------------------------------------- failures, checks
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_sumo_reports_collisions_itself():
     from carp_bench.world.sumo_world import SumoRingWorld
 
@@ -330,6 +339,7 @@ def test_sumo_reports_collisions_itself():
         assert w.collisions()[0]
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_sumo_failure_raises_simulation_error_and_reset_recovers():
     from carp_bench.world.sumo_world import SumoRingWorld
 
@@ -359,6 +369,7 @@ def test_sumo_failure_raises_simulation_error_and_reset_recovers():
                 w.step(np.full((1, 40), 30.0))
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_routes_are_renewed_so_vehicles_loop_forever():
     from carp_bench.world.sumo_world import SumoRingWorld
 
@@ -406,6 +417,7 @@ def test_gui_runs_where_a_display_exists(display):
 
 
 # ---------------------------------------------------------------------- vector envs
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_async_vector_env_with_libsumo_matches_numpy():
     gymnasium = pytest.importorskip("gymnasium")
     import carp_bench  # noqa: F401  (registers the Gymnasium ids)
@@ -450,6 +462,7 @@ def _fail_sumo_step(monkeypatch, at_call: int, message: str) -> None:
     monkeypatch.setattr(SumoRingWorld, "step", flaky)
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 @pytest.mark.sumo
 def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
     """A SUMO failure fails that episode with the reason; the others are scored."""
@@ -468,6 +481,7 @@ def test_evaluate_flags_a_failed_sumo_episode_and_goes_on(monkeypatch):
     assert res.summary["cf"]["mean"] == pytest.approx(second["cf"])
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 @pytest.mark.sumo
 def test_penetration_sweep_reports_fuel_with_sumo(tmp_path, short_ring):
     from carp_bench.experiments.penetration import penetration_sweep, plot_sweep, summarise_sweep
@@ -482,6 +496,7 @@ def test_penetration_sweep_reports_fuel_with_sumo(tmp_path, short_ring):
     assert plot_sweep(rows, tmp_path / "p.png").stat().st_size > 5_000
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 @pytest.mark.sumo
 def test_leaderboard_runner_records_a_simulator_failure_and_goes_on(monkeypatch):
     from carp_bench.leaderboard.protocol import ProtocolEpisode
@@ -515,6 +530,7 @@ def test_capabilities_and_the_merge_lane_is_refused():
         make_world("sumo", get_scenario("carp/Merge-v0"))
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_the_network_has_the_lanes_and_the_single_lane_key_is_unchanged():
     import sumolib
 
@@ -534,6 +550,7 @@ def test_the_network_has_the_lanes_and_the_single_lane_key_is_unchanged():
     assert build_ring_network(one).net_file != build_ring_network(TWO_LANE).net_file
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_the_gymnasium_env_runs_on_sumo_with_two_lanes():
     step_the_env_a_little(gym.make("carp/RingTwoLane-v0", backend="sumo",
                                    scenario=TWO_LANE.replace(warmup_steps=100,
@@ -574,6 +591,7 @@ def test_the_same_seed_gives_the_same_episode_on_libsumo_and_traci():
     assert traci_changes[0] == changes[0]
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
     # a 20 s warm-up: the released queues change lanes in their first 10 s
     sc = TWO_LANE.replace(warmup_steps=200)
@@ -596,6 +614,7 @@ def test_advised_vehicles_keep_their_lane_humans_change_and_nobody_collides():
             core.close()
 
 
+@pytest.mark.slow  # a real SUMO (whole suite, CI)
 def test_bad_lanes_are_refused_and_lanes_are_placed_as_asked():
     N = TWO_LANE.num_vehicles
     world = make_world("sumo", TWO_LANE)

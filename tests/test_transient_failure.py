@@ -6,6 +6,8 @@ import json
 import textwrap
 import time
 
+import pytest
+
 from carp_bench.cli import main
 from carp_bench.leaderboard.submission import write_manifest
 
@@ -32,6 +34,7 @@ FLAKY = textwrap.dedent('''
     ''')
 
 
+@pytest.mark.slow  # the whole submit path through the CLI (whole suite, CI)
 def test_submit_records_a_transient_failure_and_exits_non_zero(tmp_path, monkeypatch, capsys):
     root = tmp_path / "flaky"
     root.mkdir()
