@@ -40,7 +40,7 @@ from typing import Sequence
 
 import numpy as np
 
-from carp_bench.mlp import MLP, load_mlp, save_mlp, save_safetensors
+from carp_bench.mlp import MLP, load_mlp, load_safetensors, save_mlp, save_safetensors
 from carp_bench.policies import Advisor, osl_speed, register_policy, register_reference_policies
 from carp_bench.scenarios import Scenario, get_scenario
 
@@ -73,17 +73,6 @@ RESIDUAL_VARIANTS = ("rp", "ta-rp", "perp")
 DTI_TRAITS = ("reaction", "offset")
 
 # ---------------------------------------------------------------------------- safetensors
-def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
-    """``(tensors, metadata)`` of a safetensors file, as numpy arrays (no pickle, no torch)."""
-    from safetensors import safe_open
-
-    try:
-        with safe_open(str(path), framework="numpy") as f:
-            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
-    except Exception as err:  # safetensors raises its own error types
-        raise ValueError(f"{path} is not a readable safetensors file: {err}") from None
-
-
 # ---------------------------------------------------------------------------- networks
 def pcp_speeds(net: MLP, scenario: Scenario) -> np.ndarray:
     """The speed [m/s] of each action of a PCP net: its ``advice_levels_mps`` (``output=

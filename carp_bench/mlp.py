@@ -47,13 +47,14 @@ speed [m/s] ``(batch,)``.
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
 
 import numpy as np
 
-__all__ = ["MLP", "ACTIVATIONS", "OUTPUTS", "ADVICE_OUTPUTS", "FORMAT", "save_mlp", "load_mlp",
+__all__ = ["MLP", "ACTIVATIONS", "OUTPUTS", "ADVICE_OUTPUTS", "FORMAT", "save_mlp", "load_mlp", "load_safetensors",
            "save_safetensors", "mlp_from_layers", "mlp_from_sb3", "mlp_to_onnx"]
 
 ACTIVATIONS = ("tanh", "relu")
@@ -171,6 +172,39 @@ def save_safetensors(path: str | Path, tensors: dict[str, np.ndarray],
     return path
 
 
+#: The first bytes of the files a model is often saved as instead: a pickle (protocol 2-5:
+#: ``pickle.dump``, an old torch ``.pt``) and a zip (``torch.save``, an SB3 ``model.zip``,
+#: pickles inside). A file that safetensors cannot read and that starts so is said to look
+#: like one (it is never unpickled).
+_LOOKS_LIKE = ((re.compile(rb"\x80[\x02-\x05]"), "a pickle (a renamed .pkl or .pt?)"),
+               (re.compile(rb"PK\x03\x04"), "a zip archive (torch.save or an SB3 model.zip, "
+                                           "pickles inside)"))
+
+
+def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
+    """``(tensors, metadata)`` of a safetensors file, as numpy arrays (no pickle, no torch);
+    ``ValueError`` naming the file and why it is none: missing, unreadable, or a pickle or
+    zip renamed (recognised by its first bytes; never unpickled)."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="numpy") as f:
+            return {k: f.get_tensor(k) for k in f.keys()}, dict(f.metadata() or {})
+    except Exception as err:  # safetensors raises its own error types
+        why = str(err)
+        try:
+            with open(path, "rb") as f:
+                head = f.read(4)
+            why = next((f"its first bytes are those of {what}" for magic, what in _LOOKS_LIKE
+                        if magic.match(head)), why)
+        except OSError:
+            pass
+        raise ValueError(f"{str(path)!r} is not a readable safetensors file: {why}; allowed: "
+                         "a safetensors file (safetensors.numpy.save_file, or "
+                         "carp-bench export-sb3 for an SB3 model)") from None
+
+
 def save_mlp(mlp: MLP, path: str | Path) -> Path:
     """Write ``mlp`` in the layout above (float32)."""
     tensors = {}
@@ -196,15 +230,8 @@ def load_mlp(path: str | Path, activation: str | None = None,
     """Read an MLP in the layout above (or the legacy one); ``ValueError`` says what is
     wrong. ``activation`` / ``output``, when given (a manifest's), must agree with the
     file's metadata, and stand in for it where the file has none."""
-    from safetensors import safe_open
-
     path = Path(path)
-    try:
-        with safe_open(str(path), framework="numpy") as f:
-            meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except Exception as err:  # safetensors raises its own error types
-        raise ValueError(f"{path.name} is not a readable safetensors file: {err}") from None
+    tensors, meta = load_safetensors(path)
     tensors, meta = _legacy_layout(tensors, meta) or (tensors, meta)
     for key, given in (("activation", activation), ("output", output)):
         if given is not None and meta.get(key, given) != given:

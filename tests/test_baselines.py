@@ -119,6 +119,29 @@ def test_safetensors_files_follow_the_format(tmp_path):
         load_safetensors(bad)
 
 
+def test_a_pickle_or_zip_renamed_safetensors_is_named_for_what_it_looks_like(tmp_path):
+    """Refused unread (safetensors cannot parse it; nothing is unpickled), saying what its
+    first bytes are: the usual mistake is a torch or SB3 file renamed."""
+    import pickle
+    import zipfile
+
+    from carp_bench.mlp import load_mlp
+
+    pickled = tmp_path / "policy.safetensors"
+    pickled.write_bytes(pickle.dumps({"layers.0.weight": [1.0]}, protocol=4))
+    with pytest.raises(ValueError, match=r"policy.safetensors' is not a readable safetensors "
+                                         r"file: its first bytes are those of a pickle"):
+        load_mlp(pickled)
+    zipped = tmp_path / "model.safetensors"
+    with zipfile.ZipFile(zipped, "w") as z:
+        z.writestr("policy.pth", b"\x80\x04")
+    with pytest.raises(ValueError, match="those of a zip archive"):
+        load_mlp(zipped)
+    with pytest.raises(ValueError, match="No such file") as missing:
+        load_mlp(tmp_path / "nothing.safetensors")
+    assert "first bytes" not in str(missing.value)
+
+
 def _torch_logits(tensors, obs):
     """SB3's MlpPolicy action head written out in torch: Linear, Tanh, ..., Linear."""
     torch = pytest.importorskip("torch")
