@@ -1,4 +1,7 @@
 import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -44,8 +47,60 @@ def pytest_runtest_setup(item):
     ``modules=(...)``, only those of the extras' modules) skips where a module of those
     extras cannot be found, naming the missing modules and the ``pip
     install`` that adds them (``tests/needs.py``)."""
+    _STARTED.clear()
     for mark in item.iter_markers(name="needs"):
         skip_without(*mark.args, **mark.kwargs)
+
+
+# ---------------------------------------------------------------- the fast suite's rule
+#: What a test of the fast suite (``-m "not slow"``) may not start, as the ``slow``
+#: marker's rule says (pyproject.toml): a real SUMO (libsumo, or a SUMO program: ``sumo``,
+#: ``sumo-gui``, ``netconvert``) or a fresh interpreter (Python, ``carp-bench``). What
+#: the test and its fixtures' setup started, by name; a test not marked slow that started
+#: any fails, saying so.
+_STARTED: list[str] = []
+_SUMO_PROGRAMS = ("sumo", "sumo-gui", "netconvert")
+_popen_init = subprocess.Popen.__init__
+
+
+def _watched_popen_init(self, args, *rest, **kwargs):
+    first = args if isinstance(args, (str, bytes, os.PathLike)) else (args[0] if args else "")
+    name = Path(os.fsdecode(first).split(" ")[0]).name
+    if name in _SUMO_PROGRAMS:
+        _STARTED.append(f"a real SUMO ({name})")
+    elif name == Path(sys.executable).name or name.startswith("python") or name == "carp-bench":
+        _STARTED.append(f"a fresh interpreter ({name})")
+    _popen_init(self, args, *rest, **kwargs)
+
+
+def _watch_sumo_world():
+    """``SumoRingWorld._open``, which starts every libsumo and TraCI simulation, noted too
+    (the module imports SUMO only when a world starts one)."""
+    from carp_bench.world.sumo_world import SumoRingWorld
+
+    opened = SumoRingWorld._open
+
+    def _open(self, b, options):
+        _STARTED.append("a real SUMO (SumoRingWorld)")
+        return opened(self, b, options)
+
+    _open.__wrapped__ = opened
+    SumoRingWorld._open = _open
+
+
+subprocess.Popen.__init__ = _watched_popen_init
+_watch_sumo_world()
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item):
+    result = yield
+    if _STARTED and item.get_closest_marker("slow") is None:
+        started = ", ".join(sorted(set(_STARTED)))
+        raise AssertionError(f"{item.nodeid} started {started} but is not marked slow: the "
+                             "fast suite (-m 'not slow') starts no SUMO and no fresh "
+                             "interpreter; mark it @pytest.mark.slow (pyproject.toml's rule)")
+    return result
 
 
 @pytest.hookimpl(trylast=True)
