@@ -621,9 +621,10 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
         if not baseline_dir(name, hold_steps, trained_on).is_dir():
             holds = shipped_holds(name, trained_on)
             raise ValueError(f"hold_steps={hold_steps!r} has no shipped {name} weights (trained on "
-                             f"{trained_on}); allowed: hold_steps in {holds}, or path= a folder "
-                             f"trained at that hold length (carp-bench train {name} "
-                             f"--hold-steps {hold_steps} --out DIR)")
+                             f"{trained_on}); allowed: a hold length in {holds}, or weights "
+                             f"trained at this one (carp-bench train {name} --hold-steps "
+                             f"{hold_steps} --out DIR; then the folder DIR/d{hold_steps}: the path "
+                             "of load_baseline in Python, the policy on the command line)")
     folder = Path(path) if path is not None else baseline_dir(name, hold_steps, trained_on)
     weights, config = _weights_of_dir(folder)
     if path is not None:  # a trained folder: an unset base is that of the road it trained on

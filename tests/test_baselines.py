@@ -288,7 +288,7 @@ def test_a_hold_length_without_shipped_weights_names_those_that_ship():
     """A hold length the road allows but no shipped weights were trained at: the error
     says which hold lengths ship and how to train one (not a missing-file error)."""
     with pytest.raises(ValueError, match=r"hold_steps=60 has no shipped rp weights .*allowed: "
-                                         rf"hold_steps in \[{', '.join(map(str, HOLDS))}\]"):
+                                         rf"a hold length in \[{', '.join(map(str, HOLDS))}\]"):
         load_baseline("rp", 60, RING)
 
 
