@@ -126,7 +126,7 @@ def test_osl_sweep_prints_the_curve(capsys, short_ring):
 
 def test_cli_errors_are_clear(capsys):
     assert main(["evaluate", "nonexistent", "--no-progress"]) == 2
-    assert "policy='nonexistent' is unknown; allowed: [" in capsys.readouterr().err
+    assert "policy 'nonexistent' is unknown; allowed: [" in capsys.readouterr().err
     assert main(["evaluate", "osl", "--scenario", "carp/Ring22-v0", "--no-progress"]) == 2
     assert "no OSL speed is known" in capsys.readouterr().err
     # the shared arguments are validated by the parser, naming the allowed values

@@ -174,6 +174,11 @@ def test_an_export_folder_around_the_run_folder_is_refused_before_training(tmp_p
     (["submit", "--builtin", "osl", "--step-budget-s", "-1"],
      "--step-budget-s -1.0 is invalid; allowed: a number > 0"),
     (["train-shared", "--penetration", "2"], "--penetration 2.0 is invalid; allowed: a fraction"),
+    (["penetration", "--policy", "osl", "--rates", "2"], "--rates 2.0 is invalid"),
+    (["train", "rp", "--train-num-advised", "99"], "--train-num-advised 99 is invalid"),
+    (["submit", "--builtin", "nosuch"], "--builtin 'nosuch' is unknown"),
+    (["export-sb3", "/nonexistent/model.zip", "--name", "x", "--authors", "A", "--contact",
+      "a@example.org"], "model '/nonexistent/model.zip' is not a file"),
     (["train", "rp", "--base-speed", "nan"], "--base-speed nan is invalid"),
     (["train", "rp", "--base", "/nonexistent/base"],
      "--base '/nonexistent/base' holds no base PCP"),
@@ -189,11 +194,13 @@ def test_a_refused_value_is_named_by_the_flag_that_set_it(argv, said, capsys, tm
     """The package's checks name their Python parameters (``speed_mps=nan``); the command
     line names the flag the user typed instead, the parameter's own or the one that feeds it
     (the parameters checked once, where they are used)."""
-    if argv[0] in ("train", "train-shared", "submit"):
+    if argv[0] in ("train", "train-shared", "submit", "penetration"):
         argv = argv + ["--out", str(tmp_path / "out")]
+    elif argv[0] == "export-sb3":
+        argv = argv[:2] + [str(tmp_path / "out")] + argv[2:]
     err = _error(capsys, argv)
     assert said in err
-    assert "_mps=" not in err and "_s=" not in err and "base_path" not in err
+    assert "=" not in err.split(" is ")[0], err  # no parameter=value left
 
 
 def test_only_a_flags_own_parameter_is_renamed():

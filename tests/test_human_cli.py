@@ -60,7 +60,7 @@ def test_unknown_joystick_index(capsys):
 
 
 @pytest.mark.parametrize("argv,message", [
-    (["drive", "--policy", "warp"], "--policy='warp' is unknown; allowed: ["),
+    (["drive", "--policy", "warp"], "--policy 'warp' is unknown; allowed: ["),
     (["drive", "--policy", "ta-rp"], "observes the driver's true traits"),
     (["drive", "--policy", "rp", "--headless", "--input", "keyboard"],
      "--input keyboard needs a window and a person; allowed with --headless: --input scripted"),

@@ -44,7 +44,8 @@ class CommandParser(argparse.ArgumentParser):
     an error the package raises names the flag the user typed (:func:`in_cli_words`).
 
     An option's parameter is its ``dest`` (``--trial-s`` sets ``trial_s``); where the
-    package calls it otherwise, ``add_argument(..., feeds="speed_mps")`` says so.
+    package calls it otherwise, ``add_argument(..., feeds="speed_mps")`` says so. A
+    positional argument is named as the usage line names it (its metavar, else its dest).
     """
 
     def __init__(self, *args, **kwargs):
@@ -59,9 +60,12 @@ class CommandParser(argparse.ArgumentParser):
         action = super().add_argument(*args, **kwargs)
         if action.option_strings:
             flag = max(action.option_strings, key=len) + ("!" if action.nargs == 0 else "")
+        else:
+            flag = action.metavar if isinstance(action.metavar, str) else action.dest
+        if action.dest != "help":
             self.flag_of[action.dest] = flag
-            if feeds is not None:
-                self.flag_of[feeds] = flag
+        if feeds is not None:
+            self.flag_of[feeds] = flag
         return action
 
 

@@ -154,7 +154,7 @@ def _run_drive(args) -> int:
                          args.seed, speedup=args.speedup, band_halfwidth_mps=args.band,
                          units=args.units)
     view_check = DriveView(config.env_scenario, args.units, args.band)  # validates units, band
-    advisor = make_advisor(args.policy, args.scenario, args.hold_steps, "--policy")
+    advisor = make_advisor(args.policy, args.scenario, args.hold_steps)
     kind = _input_kind(args)
     surface = open_window(args.headless)
     import pygame

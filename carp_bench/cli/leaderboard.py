@@ -26,7 +26,7 @@ def _add_executor(p: argparse.ArgumentParser) -> None:
 def _configure_submit(p: argparse.ArgumentParser) -> None:
     p.description = "Score submissions under their scenario's protocol and write the results."
     p.add_argument("paths", nargs="*", type=Path, help="submission directories")
-    p.add_argument("--builtin", action="append", default=[], metavar="NAME",
+    p.add_argument("--builtin", action="append", feeds="policy", default=[], metavar="NAME",
                    help="score the registered policy NAME (writes its manifest under "
                         "LEADERBOARD_DIR/submissions/NAME for carp/Ring-v0, "
                         "LEADERBOARD_DIR/submissions/SCENARIO/NAME for another, if "
@@ -235,7 +235,7 @@ def _run_verify(args) -> int:
 def _configure_export(p: argparse.ArgumentParser) -> None:
     p.description = ("Export a Stable-Baselines3 model (your own: loading it unpickles it) "
                      "to a safe submission directory.")
-    p.add_argument("model", type=Path, help="SB3 .zip")
+    p.add_argument("model", type=Path, feeds="model_path", help="SB3 .zip")
     p.add_argument("out_dir", type=output_dir, help="the submission directory to write")
     p.add_argument("--format", choices=("onnx", "safetensors"), default="onnx",
                    help="the policy file's format")

@@ -51,7 +51,7 @@ def _configure_train(p: argparse.ArgumentParser) -> None:
                    help="rp, ta-rp, perp: the base is constant advice of this speed [m/s] "
                         "(a one-level PCP written under RUN_DIR/bases/; e.g. a road's "
                         "reference speed v*) instead of --base")
-    p.add_argument("--train-num-advised", type=positive_int, default=None, metavar="K",
+    p.add_argument("--train-num-advised", type=positive_int, feeds="num_advised", default=None, metavar="K",
                    help="rp, ta-rp, perp: advised vehicles per training ring (default: the "
                         "scenario's; validation runs the scenario's own)")
     p.add_argument("--log-std-init", type=finite_float, default=None,
