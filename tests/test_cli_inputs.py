@@ -166,6 +166,31 @@ def test_an_export_folder_around_the_run_folder_is_refused_before_training(tmp_p
     assert not (runs / "rp").exists()
 
 
+def test_an_output_this_user_cannot_write_is_refused_before_the_work(tmp_path, capsys,
+                                                                    monkeypatch):
+    """(Permissions are taken from ``os.access``, made to say no here: the tests may run as
+    root, whom the file system lets write anywhere.)"""
+    import os
+
+    import carp_bench.cli.common as common
+
+    locked, kept = tmp_path / "locked", tmp_path / "kept.json"
+    locked.mkdir()
+    kept.write_text("{}")
+    real = os.access
+    monkeypatch.setattr(common.os, "access", lambda p, mode: real(p, mode) and Path(p) not in
+                        (locked, kept))
+    sweep = ["penetration", "--policy", "osl", "--rates", "0.1"]
+    assert f"argument --out: {str(locked)!r} is a folder this user cannot write to" in _error(
+        capsys, sweep + ["--out", str(locked)])
+    assert f"{str(locked)!r} is a folder this user cannot write to" in _error(
+        capsys, sweep + ["--out", str(locked / "new" / "sweep")])
+    assert f"argument --json: {str(kept)!r} is a file this user cannot write to" in _error(
+        capsys, ["osl-sweep", "--json", str(kept)])
+    assert f"{str(locked)!r} is a folder this user cannot write to; allowed: a file path" in \
+        _error(capsys, ["osl-sweep", "--json", str(locked / "curve.json")])
+
+
 @pytest.mark.parametrize("argv,said", [
     (["evaluate", "osl", "--speed", "nan", "--episodes", "1"], "--speed nan is invalid"),
     (["evaluate", "oracle-offset", "--reaction-time", "-1", "--episodes", "1"],

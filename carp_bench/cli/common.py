@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import textwrap
 from dataclasses import dataclass
@@ -152,43 +153,55 @@ def finite_float(text: str) -> float:
 finite_float.__name__ = "float"
 
 
-def _blocking_ancestor(path: Path) -> Path | None:
-    """The first ancestor of ``path`` that exists but is not a folder (no folder can be
-    made under it), or None."""
+def _blocking_ancestor(path: Path) -> tuple[Path, str] | None:
+    """The first ancestor of ``path`` that exists, with why nothing can be made under it
+    (a file, not a folder; a folder this user may not write to), or None."""
     for parent in path.parents:
         if parent.exists():
-            return None if parent.is_dir() else parent
+            if not parent.is_dir():
+                return parent, "is a file, not a folder"
+            if not os.access(parent, os.W_OK | os.X_OK):
+                return parent, "is a folder this user cannot write to"
+            return None
     return None
 
 
 def output_file(text: str) -> Path:
     """An argparse type for a file a command writes (``--json``, ``--markdown``,
-    ``--plot``): refused as the arguments are read, before any work, when it is a folder
-    or sits under a file; its missing folders are made when it is written. A run must not
-    end in a traceback after its work with nothing saved."""
+    ``--plot``): refused as the arguments are read, before any work, when it is a folder,
+    sits under a file, or this user may not write it or its nearest existing folder; its
+    missing folders are made when it is written. A run must not end in a traceback after
+    its work with nothing saved."""
     path = Path(text)
     if path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a folder; allowed: a file path")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise argparse.ArgumentTypeError(f"{text!r} is a file this user cannot write to; "
+                                         "allowed: a writable file path")
     blocking = _blocking_ancestor(path)
     if blocking is not None:
-        raise argparse.ArgumentTypeError(f"{text!r} cannot be written: {str(blocking)!r} is a "
-                                         "file, not a folder; allowed: a file path under a "
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be written: {str(blocking[0])!r} "
+                                         f"{blocking[1]}; allowed: a file path under a "
                                          "folder (missing folders are made)")
     return path
 
 
 def output_dir(text: str) -> Path:
     """An argparse type for a folder a command writes into (``--out`` of a sweep, a
-    training run, a study): refused before any work when it is an existing file or sits
-    under one; it is made when written."""
+    training run, a study): refused before any work when it is an existing file, sits
+    under one, or this user may not write to it or its nearest existing folder; it is
+    made when written."""
     path = Path(text)
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a file; allowed: a folder (made if "
                                          "missing)")
+    if path.is_dir() and not os.access(path, os.W_OK | os.X_OK):
+        raise argparse.ArgumentTypeError(f"{text!r} is a folder this user cannot write to; "
+                                         "allowed: a writable folder (made if missing)")
     blocking = _blocking_ancestor(path)
     if blocking is not None:
-        raise argparse.ArgumentTypeError(f"{text!r} cannot be made: {str(blocking)!r} is a "
-                                         "file, not a folder; allowed: a folder path")
+        raise argparse.ArgumentTypeError(f"{text!r} cannot be made: {str(blocking[0])!r} "
+                                         f"{blocking[1]}; allowed: a folder path")
     return path
 
 
