@@ -123,7 +123,8 @@ def test_the_penetration_table_heads_the_all_vehicle_std_as_such():
     spread" it read as the board's other column of that name."""
     from carp_bench.experiments.penetration import format_sweep
 
-    row = {"policy": "osl", "rate": 0.1, "num_advised": 4, "collisions_mean": 0.0}
+    row = {"policy": "osl", "rate": 0.1, "num_advised": 4, "episodes": 2, "failed": 0,
+           "collisions_mean": 0.0}
     for key in ("system_mean_speed_mps", "system_speed_std_mps", "ego_cf_mean"):
         row.update({f"{key}_mean": 1.0, f"{key}_ci_low": 0.5, f"{key}_ci_high": 1.5})
     table = format_sweep([row])

@@ -230,6 +230,26 @@ def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):
     assert "mean ego CF" in capsys.readouterr().out
 
 
+def test_the_sweep_table_invents_no_interval_for_one_episode_or_none(tmp_path):
+    """One episode has no interval; a (policy, rate) whose every episode failed has no
+    figures and printing its row crashed the command after its work; both show as such,
+    with the failures counted."""
+    from carp_bench.experiments.penetration import (figures, format_sweep, summarise_sweep,
+                                                    write_csv)
+
+    one = {"policy": "osl", "rate": 0.1, "num_advised": 4, "episode": 0, "status": "ok",
+           "backend": "numpy", **{key: 2.5 for key in figures()}}
+    lost = [{"policy": "idm", "rate": 0.1, "num_advised": 4, "episode": e, "status": "failed",
+             "backend": "numpy", "reason": "injected"} for e in (0, 1)]
+    rows = summarise_sweep([one, *lost])
+    lines = format_sweep(rows).splitlines()
+    assert lines[0].split()[-1] == "failed"
+    idm, osl = lines[2], lines[3]
+    assert idm.split()[:3] == ["idm", "0.1", "4"] and idm.count("–") == 4 and idm.split()[-1] == "2"
+    assert osl.count("2.50 (one episode)") == 3 and "[" not in osl and osl.split()[-1] == "0"
+    assert write_csv(rows, tmp_path / "p.csv").read_text().count("\n") == 3
+
+
 def _sweep_rows(rates, policies=("osl", "idm")):
     """Summary rows of a sweep (:func:`summarise_sweep`'s keys), made up for a plot."""
     from carp_bench.experiments.penetration import figures

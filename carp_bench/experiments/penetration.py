@@ -309,17 +309,26 @@ def format_sweep(rows: Sequence[dict]) -> str:
     """The summary rows as the CLI's table: per (policy, rate) the advised vehicles, the
     all-vehicle mean speed and speed std (σ over every vehicle and step, the board's
     "all-vehicle σ", not its "speed spread"), the mean ego CF (each with its 95 % CI) and
-    collisions per episode."""
+    collisions per episode, and the episodes that failed. A figure of one episode has no
+    interval ("(one episode)"); a (policy, rate) whose every episode failed has no figures
+    ("–")."""
     from carp_bench.tables import format_table
 
     def cell(row, key, digits=2):
-        return (f"{row[key + '_mean']:.{digits}f} [{row[key + '_ci_low']:.{digits}f}, "
+        if f"{key}_mean" not in row:
+            return "–"
+        mean = f"{row[key + '_mean']:.{digits}f}"
+        if row["episodes"] < 2:
+            return f"{mean} (one episode)"
+        return (f"{mean} [{row[key + '_ci_low']:.{digits}f}, "
                 f"{row[key + '_ci_high']:.{digits}f}]")
 
     table = [{"policy": r["policy"], "rate": f"{r['rate']:g}", "k": str(r["num_advised"]),
               "speed": cell(r, "system_mean_speed_mps"), "spread": cell(r, "system_speed_std_mps"),
-              "cf": cell(r, "ego_cf_mean"), "coll": f"{r['collisions_mean']:.2f}"} for r in rows]
+              "cf": cell(r, "ego_cf_mean"),
+              "coll": f"{r['collisions_mean']:.2f}" if "collisions_mean" in r else "–",
+              "failed": str(r["failed"])} for r in rows]
     return format_table(table, [("policy", "policy"), ("rate", "rate"), ("k", "advised"),
                                 ("speed", "all-vehicle μ [m/s] (95% CI)"),
                                 ("spread", "all-vehicle σ [m/s]"), ("cf", "mean ego CF"),
-                                ("coll", "collisions/ep")])
+                                ("coll", "collisions/ep"), ("failed", "failed")])
