@@ -230,9 +230,10 @@ def test_a_refused_value_is_named_by_the_flag_that_set_it(argv, said, capsys, tm
 
 
 def test_only_a_flags_own_parameter_is_renamed():
-    from carp_bench.cli.common import in_cli_words
+    from carp_bench.cli.common import Flag, in_cli_words
 
-    flags = {"trial_s": "--trial-s", "overwrite": "--overwrite!", "holds": "--hold-steps"}
+    flags = {"trial_s": Flag("--trial-s"), "overwrite": Flag("--overwrite", switch=True),
+             "holds": Flag("--hold-steps")}
     assert in_cli_words("trial_s=-1.0 is invalid", flags) == "--trial-s -1.0 is invalid"
     assert in_cli_words("holds=[7] is invalid", flags) == "--hold-steps [7] is invalid"
     assert in_cli_words("or overwrite=True", flags) == "or --overwrite"

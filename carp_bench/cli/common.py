@@ -16,7 +16,7 @@ from carp_bench.scenarios import DEFAULT_SCENARIO
 from carp_bench.tables import format_table, write_output
 from carp_bench.world import DEFAULT_BACKEND
 
-__all__ = ["Command", "CommandParser", "in_cli_words", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
+__all__ = ["Command", "CommandParser", "Flag", "in_cli_words", "HelpFormatter", "default_text", "add_scenario", "add_seed", "add_hold_steps", "add_episodes",
            "add_backend", "add_executor", "add_progress", "positive_int", "nonnegative_int", "finite_float",
            "output_file", "output_dir", "write_output",
            "summary_row", "summary_columns", "TABLE_METRICS", "format_table"]
@@ -39,6 +39,15 @@ class Command:
     description: str | None = None
 
 
+@dataclass(frozen=True)
+class Flag:
+    """How the command line sets a parameter: ``text`` as typed (``--trial-s``, or a
+    positional's name), and whether it is a ``switch`` (no value: ``--overwrite``)."""
+
+    text: str
+    switch: bool = False
+
+
 class CommandParser(argparse.ArgumentParser):
     """The parser of ``carp-bench`` and of each of its commands (their subcommands' too):
     an ``ArgumentParser`` that knows which flag sets each parameter of the package, so that
@@ -51,18 +60,17 @@ class CommandParser(argparse.ArgumentParser):
 
     def __init__(self, *args, **kwargs):
         #: Parameter name -> the flag that sets it (filled by :meth:`add_argument`, which
-        #: the base class's ``__init__`` already calls for ``--help``); a switch's flag
-        #: (``--overwrite``, no value) ends in ``"!"``.
-        self.flag_of: dict[str, str] = {}
+        #: the base class's ``__init__`` already calls for ``--help``).
+        self.flag_of: dict[str, Flag] = {}
         super().__init__(*args, **kwargs)
         self.set_defaults(_flag_of=self.flag_of)  # the parser that ran the command's, last
 
     def add_argument(self, *args, feeds: str | None = None, **kwargs):
         action = super().add_argument(*args, **kwargs)
         if action.option_strings:
-            flag = max(action.option_strings, key=len) + ("!" if action.nargs == 0 else "")
+            flag = Flag(max(action.option_strings, key=len), switch=action.nargs == 0)
         else:
-            flag = action.metavar if isinstance(action.metavar, str) else action.dest
+            flag = Flag(action.metavar if isinstance(action.metavar, str) else action.dest)
         if action.dest != "help":
             self.flag_of[action.dest] = flag
         if feeds is not None:
@@ -70,7 +78,7 @@ class CommandParser(argparse.ArgumentParser):
         return action
 
 
-def in_cli_words(message: str, flag_of: dict[str, str]) -> str:
+def in_cli_words(message: str, flag_of: dict[str, Flag]) -> str:
     """``message`` (an error the package raised) with each ``parameter=value`` of a
     parameter that a flag sets (:attr:`CommandParser.flag_of`) written as typed:
     ``trial_s=-1.0 is invalid`` becomes ``--trial-s -1.0 is invalid``, a switch's
@@ -82,9 +90,9 @@ def in_cli_words(message: str, flag_of: dict[str, str]) -> str:
 
     def typed(m: re.Match) -> str:
         flag, value = flag_of[m.group(1)], m.group(2) or ""
-        if flag.endswith("!"):
-            return flag[:-1] if value else f"{flag[:-1]} "
-        return f"{flag} {value}"
+        if flag.switch and value:
+            return flag.text
+        return f"{flag.text} {value}"
 
     return re.sub(rf"(?<![\w.-])({names})=(True\b)?", typed, message)
 

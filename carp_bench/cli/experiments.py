@@ -81,8 +81,8 @@ def _check_reproduce_options(args) -> None:
     reads = table_arguments(args.table, args.from_scratch)
     what = f"reproduce {args.table}" + (" --from-scratch" if args.from_scratch else "")
     arguments = {name for names in TABLE_ARGUMENTS.values() for name in names}
-    for name, flag in args._flag_of.items():
-        flag = flag.rstrip("!")  # (a switch's)
+    for name, typed in args._flag_of.items():
+        flag = typed.text
         dest = flag.removeprefix("--").replace("-", "_")  # argparse's dest of the flag
         if (name not in arguments or name in reads
                 or getattr(args, dest) == args.reproduce_parser.get_default(dest)):
