@@ -232,8 +232,9 @@ def test_a_refused_value_is_named_by_the_flag_that_set_it(argv, said, capsys, tm
 def test_only_a_flags_own_parameter_is_renamed():
     from carp_bench.cli.common import Flag, in_cli_words
 
-    flags = {"trial_s": Flag("--trial-s"), "overwrite": Flag("--overwrite", switch=True),
-             "holds": Flag("--hold-steps")}
+    flags = {"trial_s": Flag("--trial-s", "trial_s"),
+             "overwrite": Flag("--overwrite", "overwrite", switch=True),
+             "holds": Flag("--hold-steps", "hold_steps")}
     assert in_cli_words("trial_s=-1.0 is invalid", flags) == "--trial-s -1.0 is invalid"
     assert in_cli_words("holds=[7] is invalid", flags) == "--hold-steps [7] is invalid"
     assert in_cli_words("or overwrite=True", flags) == "or --overwrite"
@@ -250,4 +251,4 @@ def test_every_argument_a_table_reads_has_its_flag():
 
     args = build_parser().parse_args(["reproduce", "table1"])
     arguments = {name for names in TABLE_ARGUMENTS.values() for name in names}
-    assert arguments <= set(args._flag_of), arguments - set(args._flag_of)
+    assert arguments <= set(args._parser.flag_of), arguments - set(args._parser.flag_of)

@@ -68,7 +68,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         check_executor_options(args)
         return args._run(args)
     except (ValueError, TypeError, MissingExtraError) as err:
-        print(f"carp-bench: error: {in_cli_words(str(err), args._flag_of)}", file=sys.stderr)
+        print(f"carp-bench: error: {in_cli_words(str(err), args._parser.flag_of)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C: the command has stopped its workers and kept its files
         print("carp-bench: interrupted", file=sys.stderr)

@@ -42,9 +42,11 @@ class Command:
 @dataclass(frozen=True)
 class Flag:
     """How the command line sets a parameter: ``text`` as typed (``--trial-s``, or a
-    positional's name), and whether it is a ``switch`` (no value: ``--overwrite``)."""
+    positional's name), the ``dest`` argparse stores it under, and whether it is a
+    ``switch`` (no value: ``--overwrite``)."""
 
     text: str
+    dest: str
     switch: bool = False
 
 
@@ -63,14 +65,17 @@ class CommandParser(argparse.ArgumentParser):
         #: the base class's ``__init__`` already calls for ``--help``).
         self.flag_of: dict[str, Flag] = {}
         super().__init__(*args, **kwargs)
-        self.set_defaults(_flag_of=self.flag_of)  # the parser that ran the command's, last
+        # ``args._parser``: the parser of the command that ran (a subparser's default is
+        # set last), for its flags and its defaults
+        self.set_defaults(_parser=self)
 
     def add_argument(self, *args, feeds: str | None = None, **kwargs):
         action = super().add_argument(*args, **kwargs)
         if action.option_strings:
-            flag = Flag(max(action.option_strings, key=len), switch=action.nargs == 0)
+            flag = Flag(max(action.option_strings, key=len), action.dest, action.nargs == 0)
         else:
-            flag = Flag(action.metavar if isinstance(action.metavar, str) else action.dest)
+            flag = Flag(action.metavar if isinstance(action.metavar, str) else action.dest,
+                        action.dest)
         if action.dest != "help":
             self.flag_of[action.dest] = flag
         if feeds is not None:

@@ -69,7 +69,6 @@ def _configure_reproduce(p: argparse.ArgumentParser) -> None:
     add_executor(p, default="serial",
                  what="--from-scratch: the training runs (seeds, hold lengths, DTI models)")
     add_progress(p)
-    p.set_defaults(reproduce_parser=p)  # (its defaults tell the options given)
 
 
 def _check_reproduce_options(args) -> None:
@@ -81,15 +80,13 @@ def _check_reproduce_options(args) -> None:
     reads = table_arguments(args.table, args.from_scratch)
     what = f"reproduce {args.table}" + (" --from-scratch" if args.from_scratch else "")
     arguments = {name for names in TABLE_ARGUMENTS.values() for name in names}
-    for name, typed in args._flag_of.items():
-        flag = typed.text
-        dest = flag.removeprefix("--").replace("-", "_")  # argparse's dest of the flag
+    for name, flag in args._parser.flag_of.items():
         if (name not in arguments or name in reads
-                or getattr(args, dest) == args.reproduce_parser.get_default(dest)):
+                or getattr(args, flag.dest) == args._parser.get_default(flag.dest)):
             continue
         those = [t for t, names in TABLE_ARGUMENTS.items() if name in names]
-        raise ValueError(f"{flag} is not read by `{what}` (it would be ignored); allowed: "
-                         f"{flag} with {those}")
+        raise ValueError(f"{flag.text} is not read by `{what}` (it would be ignored); "
+                         f"allowed: {flag.text} with {those}")
 
 
 def _run_reproduce(args) -> int:
