@@ -38,7 +38,7 @@ import numpy as np
 from carp_bench.behaviour.driver import DriverTraits, stratified_drivers, stratified_traits
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import Scenario, get_scenario
-from carp_bench.validation import positive_int
+from carp_bench.validation import nonnegative_int, positive_int
 
 __all__ = ["DEV_SEED_OFFSET", "STREAMS", "development_seed_root", "development_seeds",
            "development_episodes", "is_development_seed", "DevelopmentSeeder",
@@ -62,15 +62,8 @@ def _stream(stream: str) -> int:
     return STREAMS[stream]
 
 
-def _index(value, name: str) -> int:
-    """``value`` as an int >= 0 (a run seed, a ring), else a ValueError naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
-        raise ValueError(f"{name}={value!r} is invalid; allowed: an int >= 0")
-    return int(value)
-
-
 def _run(run: int | None) -> list[int]:
-    return [] if run is None else [_index(run, "run")]
+    return [] if run is None else [nonnegative_int(run, "run")]
 
 
 def development_seeds(scenario: str | Scenario, n: int, stream: str = "validation", *,
@@ -123,5 +116,5 @@ def training_seeder(scenario: str | Scenario, run_seed: int, ring: int) -> Devel
     """The episode seeds of ring ``ring`` of a training run of run seed ``run_seed`` on
     ``scenario``: stream ``"training"``, a generator seeded
     ``[root, STREAMS["training"], run_seed, ring]`` (the same run seed, the same episodes)."""
-    run_seed, ring = _index(run_seed, "run_seed"), _index(ring, "ring")
+    run_seed, ring = nonnegative_int(run_seed, "run_seed"), nonnegative_int(ring, "ring")
     return DevelopmentSeeder([development_seed_root(scenario), STREAMS["training"], run_seed, ring])

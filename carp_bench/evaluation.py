@@ -24,6 +24,7 @@ from carp_bench.policies import Advisor
 from carp_bench.runner import EpisodeSpec, run_episodes
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 from carp_bench.scoring.metrics import metric, summarise
+from carp_bench.validation import paired_episodes
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["evaluate", "osl_sweep", "constant_sweep", "EvaluationResult", "fixed_traits"]
@@ -234,10 +235,9 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
         raise ValueError("hold_steps is empty; allowed: at least one of "
                          f"{list(sc.hold_steps_allowed)}")
     m = metric(score)
-    if len(speeds) > 1 and not (isinstance(episodes, int) and episodes >= 2):
-        raise ValueError(f"episodes={episodes!r} is invalid with several speeds: the paired "
-                         "difference of the best and the runner-up needs two episodes or more "
-                         "for its interval; allowed: 2 episodes or more")
+    if len(speeds) > 1:
+        paired_episodes(episodes, " with several speeds: the paired difference of the best "
+                                  "and the runner-up needs two episodes or more for its interval")
     seeds, traits = development_episodes(sc, episodes, stream)
     runs = _sweep_runs(sc, speeds, holds, seeds, traits, backend, progress,
                        f"{'oracle' if oracle else 'constant'} sweep {sc.id}", oracle)

@@ -7,7 +7,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["positive_int", "check_bool"]
+__all__ = ["positive_int", "nonnegative_int", "paired_episodes", "check_bool"]
+
+
+def _int_at_least(value, minimum: int) -> bool:
+    """Whether ``value`` is an int or a numpy integer (not a bool) of at least ``minimum``."""
+    return (not isinstance(value, bool) and isinstance(value, (int, np.integer))
+            and value >= minimum)
 
 
 def positive_int(value, name: str, *, none_means: str | None = None) -> int | None:
@@ -17,10 +23,27 @@ def positive_int(value, name: str, *, none_means: str | None = None) -> int | No
     values."""
     if value is None and none_means is not None:
         return None
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+    if not _int_at_least(value, 1):
         allowed = "an int >= 1" + (f", or None {none_means}" if none_means else "")
         raise ValueError(f"{name}={value!r} is invalid; allowed: {allowed}")
     return int(value)
+
+
+def nonnegative_int(value, name: str, *, note: str = "") -> int:
+    """``value`` (an int or a numpy integer, not a bool) as an int >= 0, else a
+    ``ValueError`` naming ``name``; ``note`` follows the allowed values (``" (0: no
+    breaks)"``)."""
+    if not _int_at_least(value, 0):
+        raise ValueError(f"{name}={value!r} is invalid; allowed: an int >= 0{note}")
+    return int(value)
+
+
+def paired_episodes(episodes, why: str) -> int:
+    """``episodes`` of a paired difference with an interval: two or more (one episode has
+    no spread, its interval would be ``± nan``); ``why`` says which difference."""
+    if not _int_at_least(episodes, 2):
+        raise ValueError(f"episodes={episodes!r} is invalid{why}; allowed: 2 episodes or more")
+    return int(episodes)
 
 
 def check_bool(value, name: str) -> bool:

@@ -24,7 +24,7 @@ from typing import NamedTuple, Sequence
 
 import numpy as np
 
-from carp_bench.validation import positive_int
+from carp_bench.validation import nonnegative_int, positive_int
 
 __all__ = ["SEED_SPACE", "MAX_SEED", "check_seed", "episode_seeds", "EpisodeSeeder",
            "EpisodeStreams", "episode_streams"]
@@ -53,8 +53,7 @@ def check_seed(seed, name: str = "seed", *, high: int = MAX_SEED) -> int | None:
 def episode_seeds(seed: int, n: int) -> list[int]:
     """``n`` episode seeds derived from the run seed ``seed`` (both ints; ``seed >= 0``,
     ``n >= 1``), each in ``[0, 2**32)``."""
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed={seed!r} is invalid; allowed: an int >= 0")
+    nonnegative_int(seed, "seed")
     n = positive_int(n, "episodes")
     return [int(s) for s in np.random.SeedSequence(int(seed)).generate_state(n)]
 

@@ -25,6 +25,7 @@ from typing import Sequence
 import numpy as np
 
 from carp_bench.scenarios import get_scenario
+from carp_bench.validation import paired_episodes
 from carp_bench.world.base import ring_gaps
 
 __all__ = ["HEADWAY_MIN_SPEED_MPS", "time_headways", "buy_the_score", "format_buy_the_score"]
@@ -66,9 +67,8 @@ def buy_the_score(scenario: str, speeds: Sequence[float] = (35.0,), hold_steps: 
 
     carp_bench.load_builtin_policies()
     sc = get_scenario(scenario)
-    if not (isinstance(episodes, int) and episodes >= 2):
-        raise ValueError(f"episodes={episodes!r} is invalid: a paired difference needs two "
-                         "episodes or more for its interval; allowed: 2 episodes or more")
+    paired_episodes(episodes, ": a paired difference needs two episodes or more for its "
+                              "interval")
     seeds, traits = development_episodes(sc, episodes, "search")
     specs = [EpisodeSpec(index=i, seed=s, traits=t) for i, (s, t) in enumerate(zip(seeds, traits))]
 

@@ -57,6 +57,7 @@ from carp_bench.human.questionnaires import ALL_ITEMS, COMMENTS_KEY, score_answe
 from carp_bench.human.speedometer import UNITS
 from carp_bench.human.trial import TrialConfig
 from carp_bench.scenarios import DEFAULT_SCENARIO, get_scenario
+from carp_bench.validation import nonnegative_int
 
 __all__ = ["PAPER_DESIGN_TOML", "StudyDesign", "PracticeTrial", "PlannedTrial", "load_design", "balanced_latin_square",
            "participant_number", "schedule", "run_study", "write_results_csv", "RESULT_COLUMNS",
@@ -124,8 +125,7 @@ class StudyDesign:
             object.__setattr__(self, key, tuple(value))
         if not isinstance(self.name, str) or not self.name:
             raise ValueError(f"design.name={self.name!r} is invalid; allowed: a non-empty string")
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
-            raise ValueError(f"design.seed={self.seed!r} is invalid; allowed: an int >= 0")
+        nonnegative_int(self.seed, "design.seed")
         if not self.policies:
             raise ValueError("design.policies is empty; allowed: one or more registered policies")
         for i, p in enumerate(self.policies):
@@ -152,9 +152,7 @@ class StudyDesign:
                 raise ValueError(f"design.{name}={v!r} is invalid; allowed: a number >= 0")
         if not self.trial_s > 0:
             raise ValueError(f"design.trial_s={self.trial_s!r} is invalid; allowed: seconds > 0")
-        if isinstance(self.break_every, bool) or not isinstance(self.break_every, int) or self.break_every < 0:
-            raise ValueError(f"design.break_every={self.break_every!r} is invalid; allowed: an "
-                             "int >= 0 (0: no breaks)")
+        nonnegative_int(self.break_every, "design.break_every", note=" (0: no breaks)")
         trials = [(f"design.hold_steps[{i}]", "design", h, self.trial_s, self.warmup_s)
                   for i, h in enumerate(self.hold_steps)]
         if self.practice is not None:

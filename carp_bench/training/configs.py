@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from carp_bench.scenarios import DEFAULT_SCENARIO
-from carp_bench.validation import positive_int
+from carp_bench.validation import nonnegative_int, positive_int
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["PCP_OSL_SPREAD_MPS", "RESIDUAL_RECIPES", "RLConfig", "PCPConfig", "ResidualConfig", "DTIConfig", "config_from_dict",
@@ -99,10 +99,8 @@ class RLConfig:
         for name in ("hold_steps", "num_envs", "total_timesteps", "batch_size",
                      "checkpoint_every"):
             setattr(self, name, positive_int(getattr(self, name), name))
-        e = self.eval_episodes
-        if isinstance(e, bool) or not isinstance(e, int) or e < 0:
-            raise ValueError(f"eval_episodes={e!r} is invalid; allowed: an int >= 0 (0: no "
-                             "validation)")
+        self.eval_episodes = nonnegative_int(self.eval_episodes, "eval_episodes",
+                                             note=" (0: no validation)")
 
 
 @dataclass
