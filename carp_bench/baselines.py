@@ -562,10 +562,11 @@ def load_dti(trait: str, hold_steps: int, path: str | Path | None = None,
 def load_residual_base(hold_steps: int, scenario: str = SHIPPED_SCENARIO,
                        path: str | Path | None = None) -> MLP:
     """The base PCP that a residual advisor (RP, TA-RP, PeRP) adds to: the
-    ``policy.safetensors`` of the folder ``path`` (a trained PCP's), else the shipped
-    ``pcp-osl`` of ``hold_steps`` for ``scenario`` (a road's whose weights it is).
-    ``ValueError`` naming ``base_path`` when ``path`` holds none."""
-    if path is None:
+    ``policy.safetensors`` of the folder ``path`` (a trained PCP's), else (None or empty,
+    a config's unset ``base_path``) the shipped ``pcp-osl`` of ``hold_steps`` for
+    ``scenario`` (a road's whose weights it is). ``ValueError`` naming ``base_path`` when
+    ``path`` holds none."""
+    if not path:
         return load_mlp(baseline_dir(RESIDUAL_BASE, hold_steps, scenario) / "policy.safetensors")
     try:
         return load_mlp(Path(path) / "policy.safetensors")

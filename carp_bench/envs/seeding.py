@@ -44,7 +44,7 @@ def check_seed(seed, name: str = "seed", *, high: int = MAX_SEED) -> int | None:
         return None
     if (isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer))
             or not 0 <= seed <= high):
-        limit = f"2**63 - {2**63 - high}" if 0 <= MAX_SEED - high < 2**32 else str(high)
+        limit = f"2**63 - {MAX_SEED + 1 - high}"  # (high: MAX_SEED, or a little less)
         raise ValueError(f"{name}={seed!r} is invalid; allowed: None or an int in [0, {limit}] "
                          "(an episode seed must be a non-negative int64)")
     return int(seed)

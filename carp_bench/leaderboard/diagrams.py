@@ -25,11 +25,10 @@ DIAGRAMS = ("speed-time", "position-time")
 def resimulate(result_file: str | Path, episode: int, hold_steps: int | None = None,
                submission: str | Path | None = None, trust_code: bool = False):
     """``(record, fresh_record, trajectory, ring_length_m)`` of one episode of a result."""
+    from carp_bench.leaderboard.render import read_result
     from carp_bench.leaderboard.runner import PolicyCallFailed, simulate_episode
     from carp_bench.leaderboard.scorer import _find_submission, protocol_of_result
     from carp_bench.leaderboard.submission import load_submission
-
-    from carp_bench.leaderboard.render import read_result
 
     path = Path(result_file)
     result = read_result(path)

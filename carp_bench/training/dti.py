@@ -89,7 +89,7 @@ def generate_dataset(cfg: DTIConfig, base: PCPAdvisor | None = None,
     scenario = get_scenario(cfg.scenario)
     if base is None:
         base = PCPAdvisor(load_residual_base(cfg.hold_steps, weights_scenario(cfg.scenario),
-                                             cfg.base_path or None), scenario)
+                                             cfg.base_path), scenario)
     values = trait_values(cfg.trait)
     labels = np.repeat(np.asarray(values), cfg.episodes_per_value)
     seeds = development_seeds(scenario, len(labels), "dti", run=cfg.seed)

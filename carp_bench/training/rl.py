@@ -45,7 +45,7 @@ def run_path(run_dir: Path, name: str, hold_steps: int, seed: int) -> Path:
 def _observer(cfg: ResidualConfig) -> ResidualObserver:
     scenario = get_scenario(cfg.scenario)
     shipped = weights_scenario(cfg.scenario)  # where an unset base or DTI model comes from
-    base = load_residual_base(cfg.hold_steps, shipped, cfg.base_path or None)
+    base = load_residual_base(cfg.hold_steps, shipped, cfg.base_path)
     dti = []
     if cfg.variant == "perp":
         dti = [load_dti(t, cfg.hold_steps, cfg.dti_paths.get(t), shipped) for t in DTI_TRAITS]
