@@ -35,7 +35,7 @@ import zlib
 
 import numpy as np
 
-from carp_bench.behaviour.driver import DriverTraits, stratified_drivers, stratified_traits
+from carp_bench.behaviour.driver import stratified_drivers, stratified_traits
 from carp_bench.envs.seeding import EpisodeSeeder
 from carp_bench.scenarios import Scenario, get_scenario
 from carp_bench.validation import nonnegative_int, positive_int

@@ -14,8 +14,7 @@ import pytest
 import carp_bench
 from carp_bench.cli import main
 from carp_bench.evaluation import episode_seeds, evaluate
-from carp_bench.policies import ConstantAdvice, make_policy
-from carp_bench.scenarios import get_scenario
+from carp_bench.policies import ConstantAdvice
 
 
 def test_evaluate_writes_per_episode_records(tmp_path, capsys, short_ring):

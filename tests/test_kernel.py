@@ -327,7 +327,6 @@ def test_one_rings_noise_drawn_ahead_is_the_noise_drawn_on_demand(monkeypatch):
     block drawn ahead from the old episode's generator is not used), in a pickled copy
     and in a forked child, each continuing from where the original was, with the draw
     ahead still running when the copy and the fork are made."""
-    import os
     import pickle
 
     from carp_bench.envs import kernel

@@ -16,7 +16,7 @@ import pytest
 
 from carp_bench.leaderboard.submission import (MAX_SUBMISSION_BYTES, PICKLE_MESSAGE,
                                                SubmissionError, load_submission, write_manifest)
-from test_leaderboard_support import (manifest_fields, onnx_submission, random_mlp,
+from test_leaderboard_support import (manifest_fields, onnx_submission,
                                       safetensors_submission, tiny_protocol)
 
 REPO = Path(__file__).resolve().parents[1]

@@ -12,7 +12,7 @@ from carp_bench.leaderboard.scorer import score
 from carp_bench.leaderboard.submission import (PICKLE_MESSAGE, SubmissionError, load_submission,
                                                write_manifest)
 from test_leaderboard_support import (entry_point_submission, first_observation, manifest_fields,
-                                      onnx_submission, safetensors_submission, tiny_protocol,
+                                      safetensors_submission, tiny_protocol,
                                       tiny_scenario)
 
 

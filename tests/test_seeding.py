@@ -1,6 +1,5 @@
 """Same seed, same numbers: whole episodes, across processes."""
 
-import hashlib
 import subprocess
 import sys
 
