@@ -6,7 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["format_table", "markdown_table", "write_output"]
+__all__ = ["format_table", "markdown_table", "mean_pm", "write_output"]
+
+
+def mean_pm(mean: float, std: float, n: int | None = None, digits: int = 2) -> str:
+    """A cell ``"mean ± std"`` with ``digits`` decimals; the mean alone when it is of one
+    value (``n == 1``), whose std of 0 says nothing about the spread across episodes."""
+    if n == 1:
+        return f"{mean:.{digits}f}"
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def write_output(path: str | Path, text: str) -> Path:

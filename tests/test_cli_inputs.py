@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -190,6 +191,18 @@ def test_an_output_this_user_cannot_write_is_refused_before_the_work(tmp_path, c
         capsys, ["osl-sweep", "--json", str(kept)])
     assert f"{str(locked)!r} is a folder this user cannot write to; allowed: a file path" in \
         _error(capsys, ["osl-sweep", "--json", str(locked / "curve.json")])
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, a folder "
+                    "where no file can be made whoever runs the test")
+def test_an_output_where_the_file_system_makes_no_file_is_refused_before_the_work(capsys):
+    """``os.access`` says yes to root everywhere, /proc included, so a file is tried
+    (another user is refused by ``os.access`` already)."""
+    why = "(where no file can be made|this user cannot write to)"
+    assert re.search(f"argument --json: '/proc/x.json' cannot be written: '/proc' is a folder "
+                     f"{why}", _error(capsys, ["osl-sweep", "--json", "/proc/x.json"]))
+    assert re.search(f"argument --out: '/proc' is a folder {why}", _error(
+        capsys, ["penetration", "--policy", "osl", "--rates", "0.1", "--out", "/proc"]))
 
 
 @pytest.mark.parametrize("argv,said", [

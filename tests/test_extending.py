@@ -327,6 +327,16 @@ def test_metrics_table_api():
     assert metric("advice_jumps").format({"mean": 1.26, "std": 0.5}) == "1.3 ± 0.5"
     assert metric("cf").format({"mean": 1.0, "std": 0.25}) == "1.00 ± 0.25"
     assert metric("collided").format(0) == "0" and metric("cf").format(None) == "–"
+    # one episode has no spread across episodes: its value alone, not "± 0.00"
+    assert metric("cf").format({"mean": 1.0, "std": 0.0}, 1) == "1.00"
+    assert metric("cf").format({"mean": 1.0, "std": 0.25}, 2) == "1.00 ± 0.25"
+    from carp_bench.cli.common import summary_row
+
+    one = {"episodes": 3, "failed": 2, "cf": {"mean": 5.0, "std": 0.0},
+           "mu": {"mean": 4.0, "std": 0.0}}
+    row = summary_row("osl", 50, one)
+    assert (row["cf"], row["mu"], row["n"], row["failed"]) == ("5.00", "4.00", "3", "2")
+    assert summary_row("osl", 50, {**one, "failed": 0})["cf"] == "5.00 ± 0.00"
     assert metric_names() == [m.name for m in METRICS]
     with pytest.raises(ValueError, match="metric='speed' is unknown; allowed: \\['cf', 'mu'"):
         metric("speed")

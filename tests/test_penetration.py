@@ -234,8 +234,10 @@ def test_the_sweep_table_invents_no_interval_for_one_episode_or_none(tmp_path):
     """One episode has no interval; a (policy, rate) whose every episode failed has no
     figures and printing its row crashed the command after its work; both show as such,
     with the failures counted."""
+    import csv
+
     from carp_bench.experiments.penetration import (figures, format_sweep, summarise_sweep,
-                                                    write_csv)
+                                                    sweep_columns, write_csv)
 
     one = {"policy": "osl", "rate": 0.1, "num_advised": 4, "episode": 0, "status": "ok",
            "backend": "numpy", **{key: 2.5 for key in figures()}}
@@ -248,6 +250,13 @@ def test_the_sweep_table_invents_no_interval_for_one_episode_or_none(tmp_path):
     assert idm.split()[:3] == ["idm", "0.1", "4"] and idm.count("–") == 4 and idm.split()[-1] == "2"
     assert osl.count("2.50 (one episode)") == 3 and "[" not in osl and osl.split()[-1] == "0"
     assert write_csv(rows, tmp_path / "p.csv").read_text().count("\n") == 3
+    # the CSV keeps every column, and a blank where there is no CI, not [2.5, 2.5]
+    with write_csv(rows, tmp_path / "q.csv", sweep_columns()).open() as f:
+        table = list(csv.DictReader(f))
+    assert list(table[0]) == sweep_columns()
+    osl_row = next(r for r in table if r["policy"] == "osl")
+    assert osl_row["ego_cf_mean_mean"] == "2.5" and osl_row["ego_cf_mean_ci_low"] == ""
+    assert "ego_cf_mean_ci_low" not in rows[1] and rows[1]["episodes"] == 1
 
 
 def _sweep_rows(rates, policies=("osl", "idm")):

@@ -7,6 +7,7 @@ import argparse
 import math
 import os
 import re
+import tempfile
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
@@ -166,16 +167,30 @@ def finite_float(text: str) -> float:
 finite_float.__name__ = "float"
 
 
+def _cannot_make_files_in(folder: Path) -> str | None:
+    """Why no file can be made in the existing ``folder``, or None: this user may not write
+    to it (``os.access``), or the file system refuses a file there (``/proc``, a read-only
+    mount: tried with a temporary file that is removed at once, since root passes every
+    ``os.access`` check)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return "is a folder this user cannot write to"
+    try:
+        with tempfile.TemporaryFile(dir=folder):
+            pass
+    except OSError as err:
+        return f"is a folder where no file can be made ({err.strerror or err})"
+    return None
+
+
 def _blocking_ancestor(path: Path) -> tuple[Path, str] | None:
     """The first ancestor of ``path`` that exists, with why nothing can be made under it
-    (a file, not a folder; a folder this user may not write to), or None."""
+    (a file, not a folder; a folder where no file can be made), or None."""
     for parent in path.parents:
         if parent.exists():
             if not parent.is_dir():
                 return parent, "is a file, not a folder"
-            if not os.access(parent, os.W_OK | os.X_OK):
-                return parent, "is a folder this user cannot write to"
-            return None
+            why = _cannot_make_files_in(parent)
+            return None if why is None else (parent, why)
     return None
 
 
@@ -208,9 +223,10 @@ def output_dir(text: str) -> Path:
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a file; allowed: a folder (made if "
                                          "missing)")
-    if path.is_dir() and not os.access(path, os.W_OK | os.X_OK):
-        raise argparse.ArgumentTypeError(f"{text!r} is a folder this user cannot write to; "
-                                         "allowed: a writable folder (made if missing)")
+    why = _cannot_make_files_in(path) if path.is_dir() else None
+    if why is not None:
+        raise argparse.ArgumentTypeError(f"{text!r} {why}; allowed: a writable folder (made "
+                                         "if missing)")
     blocking = _blocking_ancestor(path)
     if blocking is not None:
         raise argparse.ArgumentTypeError(f"{text!r} cannot be made: {str(blocking[0])!r} "
@@ -352,12 +368,14 @@ def summary_columns(task: bool = False) -> list[tuple[str, str]]:
 
 def summary_row(label: str, hold_steps: int, summary: dict) -> dict:
     """One row of :func:`summary_columns` from :func:`carp_bench.scoring.metrics.summarise`
-    (or the leaderboard's aggregates, which share the keys)."""
+    (or the leaderboard's aggregates, which share the keys); a figure of one episode that
+    did not fail is its value alone, with no ``± std``."""
     from carp_bench.scoring.metrics import metric
 
+    ok = summary["episodes"] - summary.get("failed", 0)
     row = {"policy": label, "hold": str(hold_steps), "n": str(summary["episodes"]),
            "failed": str(summary.get("failed", 0))}
     for name in TASK_METRICS + TABLE_METRICS:
         m = metric(name)
-        row[name] = m.format(summary.get(m.aggregate_key))
+        row[name] = m.format(summary.get(m.aggregate_key), ok)
     return row

@@ -13,6 +13,7 @@ from carp_bench.cli.common import (
     Command, add_backend, add_episodes, add_hold_steps, add_progress, add_scenario, add_seed,
     format_table, output_file, summary_columns, summary_row, write_output,
 )
+from carp_bench.tables import mean_pm
 
 __all__ = ["COMMANDS"]
 
@@ -164,7 +165,8 @@ def _run_osl_sweep(args) -> int:
                       backend=args.backend, progress=not args.no_progress)
     best = max(curve, key=lambda c: c["system_mean_speed_mps"])
     rows = [{"speed": f"{c['speed_mps']:.2f}",
-             "sys": f"{c['system_mean_speed_mps']:.3f} ± {c['system_mean_speed_std']:.3f}",
+             "sys": mean_pm(c["system_mean_speed_mps"], c["system_mean_speed_std"],
+                            args.episodes, 3),
              "cf": f"{c['cf']:.2f}", "mu": f"{c['mu']:.2f}", "sigma": f"{c['sigma']:.2f}",
              "best": "<- best" if c is best else ""} for c in curve]
     source = ("the development protocol" if args.seed is None else f"run seed {args.seed}")
@@ -220,7 +222,7 @@ def _run_constant_sweep(args) -> int:
     label = "ego CF" if score == "cf" else metric(score).label
     holds = res["hold_steps"]
     rows = [{"speed": f"{c['speed_mps']:.2f}",
-             "score": f"{c['score']:.3f} ± {c['score_std']:.3f}",
+             "score": mean_pm(c["score"], c["score_std"], res["episodes"], 3),
              **{f"cf{h}": f"{c['cf_by_hold'][h]:.3f}" for h in holds},
              "mu": f"{c['mu']:.2f}", "sigma": f"{c['sigma']:.2f}",
              "best": ("<- best" if c["speed_mps"] == res["best_speed_mps"] else

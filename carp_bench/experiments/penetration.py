@@ -24,10 +24,10 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario
-from carp_bench.world import DEFAULT_BACKEND
+from carp_bench.world import DEFAULT_BACKEND, backend_class
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
-           "summarise_sweep", "write_csv", "plot_sweep", "sweep_figure", "rate_ticks", "figures",
+           "summarise_sweep", "sweep_columns", "write_csv", "plot_sweep", "sweep_figure", "rate_ticks", "figures",
            "FIGURES", "PenetrationRun", "run_penetration", "format_sweep"]
 
 def figures(measures_emissions: bool = False) -> dict[str, str]:
@@ -76,7 +76,6 @@ def run_penetration_task(task: PenetrationTask) -> list[dict]:
     from carp_bench.policies import make_policy
     from carp_bench.runner import EpisodeSpec, run_episodes
     from carp_bench.scenarios import get_scenario
-    from carp_bench.world import backend_class
 
     load_builtin_policies()  # a worker process knows the same policies as its parent
     scenario = get_scenario(task.scenario)
@@ -157,9 +156,10 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
 
 def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) -> list[dict]:
     """One row per (policy, rate): mean and 95 % bootstrap CI of each figure over the
-    episodes that did not fail (``failed`` counts the others)."""
+    episodes that did not fail (``failed`` counts the others). A figure of one episode has
+    its mean and no CI (no ``_ci_low`` / ``_ci_high``: a blank cell in the CSV, no band in
+    the plot), not the zero-width interval a bootstrap of one value gives."""
     from carp_bench.scoring.stats import stratified_bootstrap_ci
-    from carp_bench.world import backend_class
 
     rows = []
     keys = sorted({(r["policy"], r["rate"]) for r in records})
@@ -173,18 +173,28 @@ def summarise_sweep(records: Sequence[dict], reps: int = 2000, seed: int = 0) ->
             continue
         for key in figures(backend_class(group[0]["backend"]).measures_emissions):
             x = np.array([r[key] for r in group], dtype=float)
-            lo, hi = stratified_bootstrap_ci(x, np.zeros(len(x)), statistic=np.mean,
-                                             reps=reps, seed=seed)
             row[f"{key}_mean"] = float(x.mean())
-            row[f"{key}_ci_low"] = lo
-            row[f"{key}_ci_high"] = hi
+            if len(x) > 1:
+                row[f"{key}_ci_low"], row[f"{key}_ci_high"] = stratified_bootstrap_ci(
+                    x, np.zeros(len(x)), statistic=np.mean, reps=reps, seed=seed)
         rows.append(row)
     return rows
 
 
-def write_csv(rows: Sequence[dict], path: str | Path) -> Path:
+def sweep_columns(measures_emissions: bool = False) -> list[str]:
+    """The columns of ``penetration.csv`` (:func:`summarise_sweep`'s keys), the same
+    whichever rows have one episode (no CI) or none that did not fail (no figures)."""
+    return (["policy", "rate", "num_advised", "episodes", "failed"]
+            + [f"{key}_{part}" for key in figures(measures_emissions)
+               for part in ("mean", "ci_low", "ci_high")])
+
+
+def write_csv(rows: Sequence[dict], path: str | Path,
+              columns: Sequence[str] | None = None) -> Path:
+    """``rows`` as CSV, floats to 6 significant digits; ``columns`` in order (a row's
+    missing keys are blank cells), or every key of the rows in their first order."""
     path = Path(path)
-    columns = list(dict.fromkeys(k for row in rows for k in row))
+    columns = list(columns or dict.fromkeys(k for row in rows for k in row))
     with path.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=columns)
         writer.writeheader()
@@ -222,8 +232,8 @@ def sweep_figure(rows: Sequence[dict], title: str = ""):
             x = np.array([r["rate"] for r in rs])
             y = np.array([r[f"{key}_mean"] for r in rs])
             ax.plot(x, y, marker="o", ms=3, label=policy)
-            ax.fill_between(x, [r[f"{key}_ci_low"] for r in rs],
-                            [r[f"{key}_ci_high"] for r in rs], alpha=0.2)
+            ax.fill_between(x, [r.get(f"{key}_ci_low", np.nan) for r in rs],
+                            [r.get(f"{key}_ci_high", np.nan) for r in rs], alpha=0.2)
         ax.set_xscale("log")
         # the log axis's own labels (3x10^-2, 4x10^-2, ... on minor ticks) overlap for
         # rates within about a decade: label the swept rates instead
@@ -299,7 +309,8 @@ def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | 
                                 progress=progress)
     rows = summarise_sweep(records)
     episodes_csv = write_csv(records, out / "episodes.csv")
-    csv_path = write_csv(rows, out / "penetration.csv")
+    csv_path = write_csv(rows, out / "penetration.csv",
+                         sweep_columns(backend_class(backend).measures_emissions))
     png = plot_sweep(rows, out / "penetration.png",
                      f"{scenario}, δ={hold_steps}, {episodes} episodes, {placement} placement")
     return PenetrationRun(records, rows, csv_path, episodes_csv, png)

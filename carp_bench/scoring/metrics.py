@@ -88,14 +88,17 @@ class Metric:
         """The key of this metric in ``summarise``'s and ``aggregate``'s output."""
         return self.key or self.name
 
-    def format(self, stat) -> str:
+    def format(self, stat, n: int | None = None) -> str:
         """A table cell for this metric's aggregate ``stat`` (``summarise``'s or
-        ``aggregate``'s value): ``"mean ± std"`` with :attr:`digits` decimals, a count as
-        an integer, ``"–"`` when missing."""
+        ``aggregate``'s value) over ``n`` episodes (when known): ``"mean ± std"`` with
+        :attr:`digits` decimals, the mean alone over one episode
+        (:func:`carp_bench.tables.mean_pm`), a count as an integer, ``"–"`` when missing."""
+        from carp_bench.tables import mean_pm
+
         if stat is None or stat == {}:
             return "–"
         if isinstance(stat, dict):
-            return f"{stat['mean']:.{self.digits}f} ± {stat['std']:.{self.digits}f}"
+            return mean_pm(stat["mean"], stat["std"], n, self.digits)
         return str(stat)
 
 
