@@ -212,6 +212,27 @@ def test_sweep_policy_options_must_name_a_swept_policy():
                           executor="serial", progress=False)
 
 
+def test_a_sweep_refuses_a_rate_or_a_policy_given_twice(tmp_path, capsys):
+    """Swept twice, a (policy, rate) ran its episodes twice and summarised them as twice
+    as many, with an interval narrowed by copies; refused before any episode runs, and
+    named by its flag on the command line."""
+    from carp_bench.cli import main
+    from carp_bench.experiments.penetration import penetration_sweep
+
+    with pytest.raises(ValueError, match=r"rates=\[0.1, 0.25, 0.1\] has 0.1 more than once; "
+                                         r"allowed: each rate once"):
+        penetration_sweep(["osl"], [0.1, 0.25, 0.1], episodes=1, executor="serial",
+                          progress=False)
+    with pytest.raises(ValueError, match=r"policies=\['osl', 'idm', 'osl'\] has osl more "
+                                         r"than once; allowed: each policy once"):
+        penetration_sweep(["osl", "idm", "osl"], [0.1], episodes=1, executor="serial",
+                          progress=False)
+    assert main(["penetration", "--policy", "osl,osl", "--rates", "0.1", "--out",
+                 str(tmp_path / "sweep")]) == 2
+    assert "error: --policy ['osl', 'osl'] has osl more than once" in capsys.readouterr().err
+    assert not (tmp_path / "sweep" / "episodes.csv").exists()
+
+
 @pytest.mark.needs("viz")
 def test_sweep_cli_writes_csv_and_png(tmp_path, capsys, short_ring):
     from carp_bench.cli import main

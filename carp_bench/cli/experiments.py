@@ -118,7 +118,7 @@ def _rates(text: str) -> list[float]:
 
 
 def _configure_penetration(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--policy", default="osl,idm",
+    p.add_argument("--policy", default="osl,idm", feeds="policies",
                    help="comma list of policy names (see `carp-bench list`)")
     p.add_argument("--rates", type=_rates, feeds="penetration", default="0.025,0.05,0.1,0.25,0.5,1.0",
                    help="comma list of penetration rates in (0, 1]")

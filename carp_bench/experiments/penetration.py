@@ -134,6 +134,12 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
         resolve_num_advised(None, rate, sc.num_vehicles)  # validates the rate
     if not policies:
         raise ValueError("policies is empty; allowed: one or more policy names")
+    for name, each, values in (("rates", "rate", [float(r) for r in rates]),
+                               ("policies", "policy", list(policies))):
+        twice = sorted({v for v in values if values.count(v) > 1}, key=values.index)
+        if twice:  # a (policy, rate) swept twice runs the same episodes twice, as if new
+            raise ValueError(f"{name}={values} has {', '.join(map(str, twice))} more than "
+                             f"once; allowed: each {each} once")
     policy_options = dict(policy_options or {})
     unknown = sorted(set(policy_options) - set(policies))
     if unknown:
