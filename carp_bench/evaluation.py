@@ -24,7 +24,7 @@ from carp_bench.policies import Advisor
 from carp_bench.runner import EpisodeSpec, run_episodes
 from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario, get_scenario
 from carp_bench.scoring.metrics import metric, summarise
-from carp_bench.validation import paired_episodes
+from carp_bench.validation import distinct, paired_episodes
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["evaluate", "osl_sweep", "constant_sweep", "EvaluationResult", "fixed_traits"]
@@ -230,7 +230,8 @@ def constant_sweep(scenario: str | Scenario, speeds_mps: Sequence[float],
     speeds = [float(v) for v in speeds_mps]
     if hold_steps is None:
         hold_steps = sc.hold_steps_allowed
-    holds = [validate_hold_steps(h, sc) for h in hold_steps]
+    holds = distinct([validate_hold_steps(h, sc) for h in hold_steps], "hold_steps",
+                     "hold length")  # the score is the mean over them
     if not holds:
         raise ValueError("hold_steps is empty; allowed: at least one of "
                          f"{list(sc.hold_steps_allowed)}")

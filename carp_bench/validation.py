@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["positive_int", "nonnegative_int", "paired_episodes", "check_bool"]
+__all__ = ["positive_int", "nonnegative_int", "paired_episodes", "check_bool", "distinct"]
 
 
 def _int_at_least(value, minimum: int) -> bool:
@@ -53,3 +53,17 @@ def check_bool(value, name: str) -> bool:
     if isinstance(value, (bool, np.bool_)):
         return bool(value)
     raise ValueError(f"{name}={value!r} is invalid; allowed: True or False")
+
+
+def distinct(values, name: str, each: str) -> list:
+    """``values`` (hold lengths, seeds, rates, policies ...) as a list, else a
+    ``ValueError`` naming ``name`` and the values given more than once: a run of each value
+    given twice repeats the same episodes or training run, and a summary over them counts
+    the copies as new (a mean over hold lengths weighs a repeated one twice, an interval
+    narrows; two training jobs of one seed write the same folder)."""
+    values = [v.item() if isinstance(v, np.generic) else v for v in values]
+    twice = list(dict.fromkeys(v for i, v in enumerate(values) if v in values[:i]))
+    if twice:
+        raise ValueError(f"{name}={values!r} has {', '.join(map(repr, twice))} more than "
+                         f"once; allowed: each {each} once")
+    return values

@@ -193,6 +193,40 @@ def test_an_output_this_user_cannot_write_is_refused_before_the_work(tmp_path, c
         _error(capsys, ["osl-sweep", "--json", str(locked / "curve.json")])
 
 
+@pytest.mark.parametrize("argv,flag,twice", [
+    (["evaluate", "osl", "--hold-steps", "50", "70", "50"], "--hold-steps [50, 70, 50]", "50"),
+    (["evaluate", "osl", "--scenario", "carp/Ring-v0", "carp/Ring-v0"],
+     "--scenario ['carp/Ring-v0', 'carp/Ring-v0']", "'carp/Ring-v0'"),
+    (["constant-sweep", "--hold-steps", "50", "50", "--episodes", "2"], "--hold-steps [50, 50]",
+     "50"),
+    (["submit", "--builtin", "osl", "--hold-steps", "70", "70"], "--hold-steps [70, 70]", "70"),
+    (["reproduce", "table1", "--hold-steps", "100", "100"], "--hold-steps [100, 100]", "100"),
+    (["train", "pcp", "--seeds", "3", "3"], "--seeds [3, 3]", "3"),
+    (["train", "rp", "--hold-steps", "50", "50"], "--hold-steps [50, 50]", "50"),
+    (["penetration", "--rates", "0.1,0.25,0.1", "--out", "unused"], "--rates [0.1, 0.25, 0.1]",
+     "0.1"),
+])
+def test_a_value_given_twice_is_refused_before_the_work(argv, flag, twice, capsys, tmp_path,
+                                                        monkeypatch):
+    """A hold length, seed, rate or scenario given twice ran the same episodes (or the same
+    training job, into the same folder) twice, and a summary counted the copies as new."""
+    monkeypatch.chdir(tmp_path)
+    said = _error(capsys, argv)
+    assert f"error: {flag} has {twice} more than once; allowed: each " in said
+    assert list(tmp_path.iterdir()) == []  # nothing trained, scored or written
+
+
+def test_distinct_names_every_repeated_value_once_in_order():
+    import numpy as np
+
+    from carp_bench.validation import distinct
+
+    assert distinct(np.array([70, 50]), "holds", "hold length") == [70, 50]
+    with pytest.raises(ValueError, match=r"^holds=\[50, 70, 50, 70, 50\] has 50, 70 more than "
+                                         r"once; allowed: each hold length once$"):
+        distinct(np.array([50, 70, 50, 70, 50]), "holds", "hold length")
+
+
 @pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, a folder "
                     "where no file can be made whoever runs the test")
 def test_an_output_where_the_file_system_makes_no_file_is_refused_before_the_work(capsys):

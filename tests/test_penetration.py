@@ -223,13 +223,13 @@ def test_a_sweep_refuses_a_rate_or_a_policy_given_twice(tmp_path, capsys):
                                          r"allowed: each rate once"):
         penetration_sweep(["osl"], [0.1, 0.25, 0.1], episodes=1, executor="serial",
                           progress=False)
-    with pytest.raises(ValueError, match=r"policies=\['osl', 'idm', 'osl'\] has osl more "
+    with pytest.raises(ValueError, match=r"policies=\['osl', 'idm', 'osl'\] has 'osl' more "
                                          r"than once; allowed: each policy once"):
         penetration_sweep(["osl", "idm", "osl"], [0.1], episodes=1, executor="serial",
                           progress=False)
     assert main(["penetration", "--policy", "osl,osl", "--rates", "0.1", "--out",
                  str(tmp_path / "sweep")]) == 2
-    assert "error: --policy ['osl', 'osl'] has osl more than once" in capsys.readouterr().err
+    assert "error: --policy ['osl', 'osl'] has 'osl' more than once" in capsys.readouterr().err
     assert not (tmp_path / "sweep" / "episodes.csv").exists()
 
 

@@ -141,5 +141,11 @@ def test_train_makes_one_job_per_road_hold_length_and_seed(tmp_path):
         train_jobs("sac")
     with pytest.raises(ValueError, match="--ship is for carp/Ring-v0 only"):
         train("pcp", scenario=roads, ship=True)
-    with pytest.raises(ValueError, match="one or more distinct scenario ids"):
+    with pytest.raises(ValueError, match="scenario=\\['carp/Ring-v0', 'carp/Ring-v0'\\] has "
+                                         "'carp/Ring-v0' more than once; allowed: each "
+                                         "scenario once"):
         train_jobs("pcp", scenario=["carp/Ring-v0", "carp/Ring-v0"])
+    with pytest.raises(ValueError, match="seeds=\\[0, 1, 0\\] has 0 more than once"):
+        train_jobs("pcp", [50], [0, 1, 0], run_dir=tmp_path)  # two jobs, one folder
+    with pytest.raises(ValueError, match="scenario=\\[\\] is invalid; allowed: one or more"):
+        train_jobs("pcp", scenario=[])

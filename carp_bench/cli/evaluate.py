@@ -14,6 +14,7 @@ from carp_bench.cli.common import (
     format_table, output_file, summary_columns, summary_row, write_output,
 )
 from carp_bench.tables import mean_pm
+from carp_bench.validation import distinct
 
 __all__ = ["COMMANDS"]
 
@@ -87,6 +88,8 @@ def _run_evaluate(args) -> int:
     # the traits not fixed are the ones each episode's own seed draws (as when none is)
     traits = fixed_traits(episode_seeds(args.seed, args.episodes),
                           reaction_time_s=args.reaction_time, offset_mps=args.offset)
+    distinct(args.scenario, "scenario", "scenario")  # the same tables again, and JSON runs
+    distinct(args.hold_steps, "hold_steps", "hold length")
     _check_takes(args.policy, args.speed, "speed_mps", "--speed")
     _check_takes(args.policy, args.weights_of, "weights_of", "--weights-of")
     results = []

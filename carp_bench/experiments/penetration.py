@@ -27,8 +27,10 @@ from carp_bench.scenarios import DEFAULT_SCENARIO, Scenario
 from carp_bench.world import DEFAULT_BACKEND, backend_class
 
 __all__ = ["PenetrationTask", "run_penetration_task", "penetration_sweep",
-           "summarise_sweep", "sweep_columns", "write_csv", "plot_sweep", "sweep_figure", "rate_ticks", "figures",
-           "FIGURES", "PenetrationRun", "run_penetration", "format_sweep"]
+           "penetration_tasks", "run_sweep_tasks", "summarise_sweep", "sweep_columns",
+           "write_csv", "plot_sweep", "sweep_figure", "rate_ticks", "figures", "FIGURES",
+           "PenetrationRun", "run_penetration", "format_sweep"]
+
 
 def figures(measures_emissions: bool = False) -> dict[str, str]:
     """The per-episode figures the sweep reports, key -> label (labels from the metrics
@@ -117,14 +119,27 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
     ``scenario`` is a registered id or a :class:`~carp_bench.scenarios.Scenario` (the
     tasks carry it, so the workers need not have it registered); ``policy_options`` maps
     a policy name to its ``make_policy`` options, e.g. ``{"perp": {"weights_of":
-    "carp/Ring-v0"}}`` to run the ring's shipped weights on another scenario."""
-    from tqdm.auto import tqdm
+    "carp/Ring-v0"}}`` to run the ring's shipped weights on another scenario. The tasks
+    are :func:`penetration_tasks`'s (every argument checked before any episode runs),
+    run by :func:`run_sweep_tasks`."""
+    tasks = penetration_tasks(policies, rates, hold_steps, episodes, seed, scenario,
+                              placement, backend, chunk, policy_options)
+    return run_sweep_tasks(tasks, executor, workers, address, progress)
 
+
+def penetration_tasks(policies: Sequence[str], rates: Sequence[float], hold_steps: int = 50,
+                      episodes: int = 20, seed: int = 0, scenario: str = DEFAULT_SCENARIO,
+                      placement: str = "even", backend: str = DEFAULT_BACKEND,
+                      chunk: int = 10,
+                      policy_options: Mapping[str, Mapping] | None = None
+                      ) -> list[PenetrationTask]:
+    """The tasks of :func:`penetration_sweep` (arguments as there), ``chunk`` episodes
+    each, in (policy, rate, episode) order; a ``ValueError`` for a bad argument."""
     from carp_bench.envs.core import validate_hold_steps
     from carp_bench.envs.placement import PLACEMENTS, resolve_num_advised
     from carp_bench.envs.seeding import episode_seeds
-    from carp_bench.executors import map_unordered
     from carp_bench.scenarios import get_scenario
+    from carp_bench.validation import distinct
 
     sc = get_scenario(scenario)
     validate_hold_steps(hold_steps, sc)
@@ -134,22 +149,30 @@ def penetration_sweep(policies: Sequence[str], rates: Sequence[float], hold_step
         resolve_num_advised(None, rate, sc.num_vehicles)  # validates the rate
     if not policies:
         raise ValueError("policies is empty; allowed: one or more policy names")
-    for name, each, values in (("rates", "rate", [float(r) for r in rates]),
-                               ("policies", "policy", list(policies))):
-        twice = sorted({v for v in values if values.count(v) > 1}, key=values.index)
-        if twice:  # a (policy, rate) swept twice runs the same episodes twice, as if new
-            raise ValueError(f"{name}={values} has {', '.join(map(str, twice))} more than "
-                             f"once; allowed: each {each} once")
+    distinct([float(r) for r in rates], "rates", "rate")
+    distinct(policies, "policies", "policy")
     policy_options = dict(policy_options or {})
     unknown = sorted(set(policy_options) - set(policies))
     if unknown:
         raise ValueError(f"policy_options names {unknown}, not among the policies; allowed: "
                          f"{list(policies)}")
     seeds = episode_seeds(seed, episodes)
-    tasks = [PenetrationTask(p, sc, hold_steps, float(r), placement,
-                             tuple(seeds[i:i + chunk]), i, backend,
-                             tuple(sorted(policy_options.get(p, {}).items())))
-             for p in policies for r in rates for i in range(0, len(seeds), chunk)]
+    return [PenetrationTask(p, sc, hold_steps, float(r), placement,
+                            tuple(seeds[i:i + chunk]), i, backend,
+                            tuple(sorted(policy_options.get(p, {}).items())))
+            for p in policies for r in rates for i in range(0, len(seeds), chunk)]
+
+
+def run_sweep_tasks(tasks: Sequence[PenetrationTask], executor: str = "local",
+                    workers: int | None = None, address: str | None = None,
+                    progress: bool = True) -> list[dict]:
+    """Every episode record of ``tasks`` (:func:`penetration_tasks`) run on ``executor``
+    (as in :func:`carp_bench.executors.map_unordered`), sorted by (policy, rate,
+    episode)."""
+    from tqdm.auto import tqdm
+
+    from carp_bench.executors import map_unordered
+
     records: list[dict] = []
     with tqdm(total=len(tasks) * 1, desc="penetration sweep", unit="task",
               disable=not progress) as bar:
@@ -305,14 +328,14 @@ def run_penetration(policies: Sequence[str], rates: Sequence[float], out: str | 
 
     require_extras("viz", for_what="carp-bench penetration (its plot)")
     out = Path(out)
+    tasks = penetration_tasks(policies, rates, hold_steps, episodes, seed, scenario,
+                              placement, backend)  # a refused argument makes no folder
     try:  # before the sweep: a folder that cannot be made must not cost its episodes
         out.mkdir(parents=True, exist_ok=True)
     except (FileExistsError, NotADirectoryError):
         raise ValueError(f"out={str(out)!r} is not a folder and cannot be made (a file is in "
                          "the way); allowed: a folder path") from None
-    records = penetration_sweep(policies, rates, hold_steps, episodes, seed, scenario,
-                                placement, backend, executor, workers, address,
-                                progress=progress)
+    records = run_sweep_tasks(tasks, executor, workers, address, progress)
     rows = summarise_sweep(records)
     episodes_csv = write_csv(records, out / "episodes.csv")
     csv_path = write_csv(rows, out / "penetration.csv",

@@ -25,6 +25,7 @@ from typing import Sequence
 
 from carp_bench.experiments.table1 import HOLDS, TABLE1_POLICIES
 from carp_bench.tables import write_output
+from carp_bench.validation import distinct
 
 __all__ = ["TABLES", "TABLE_ARGUMENTS", "table_arguments", "Reproduction", "reproduce", "reproduce_table1_report", "per_offset_report",
            "transfer_report", "targets_report", "from_scratch_report", "version1_report",
@@ -409,6 +410,7 @@ def reproduce(table: str, *, leaderboard_dir: str | Path = "leaderboards",
     """
     if table not in TABLES:
         raise ValueError(f"table={table!r} is invalid; allowed: {list(TABLES)}")
+    distinct(holds, "holds", "hold length")
     if from_scratch:
         if table != "table1" or out is None:
             raise ValueError("--from-scratch needs `reproduce table1` and --out DIR")

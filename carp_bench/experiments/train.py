@@ -20,7 +20,7 @@ from pathlib import Path
 from typing import Sequence
 
 from carp_bench.scenarios import DEFAULT_SCENARIO
-from carp_bench.validation import positive_int
+from carp_bench.validation import distinct, positive_int
 from carp_bench.world import DEFAULT_BACKEND
 
 __all__ = ["WHAT", "TrainReport", "train", "train_jobs"]
@@ -62,11 +62,10 @@ def _roads(scenario) -> dict:
     from carp_bench.scenarios import get_scenario
 
     many = scenario if isinstance(scenario, (list, tuple)) else [scenario]
-    roads = {get_scenario(s).id: s for s in many}
-    if not roads or len(roads) != len(many):
-        raise ValueError(f"scenario={scenario!r} is invalid; allowed: one or more distinct "
-                         "scenario ids")
-    return roads
+    if not many:
+        raise ValueError(f"scenario={scenario!r} is invalid; allowed: one or more scenario ids")
+    ids = distinct([get_scenario(s).id for s in many], "scenario", "scenario")
+    return dict(zip(ids, many))
 
 
 def _road(job) -> str:
@@ -109,6 +108,8 @@ def train_jobs(what: str, hold_steps: Sequence[int] = (50,), seeds: Sequence[int
     positive_int(timesteps, "timesteps", none_means="(from updates)")
     if not hold_steps or not seeds:
         raise ValueError("hold_steps and seeds need one value or more each")
+    distinct(hold_steps, "hold_steps", "hold length")  # two jobs of one would share a folder
+    distinct(seeds, "seeds", "seed")
     jobs = []
     for road, hold in ((road, hold) for road in roads for hold in hold_steps):
         root = str(_per_road(run_dir, road, roads))

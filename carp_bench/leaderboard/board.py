@@ -285,8 +285,8 @@ def plan_submissions(paths: Sequence[str | Path] = (), builtin: Sequence[str] = 
     names = [n for b in builtin for n in (policy_names() if b == "all" else [b])]
     optional = {n for n in names if "all" in builtin and n not in builtin}
     paths = [Path(p) for p in paths]
-    if names and protocol is not None:
-        get_protocol(scenario, protocol)  # a protocol of another road: before any manifest
+    if names:  # a protocol of another road, a reduction it refuses: before any manifest
+        get_protocol(scenario, protocol).subset(episodes, hold_steps, step_budget_s)
     for n in dict.fromkeys(names):
         sub_dir = builtin_manifest(n, scenario, root, log)
         if sub_dir is not None:

@@ -61,7 +61,7 @@ from carp_bench.behaviour.driver import (OFFSET_ORDER_MPS, REACTION_TIMES_S, Dri
 from carp_bench.envs.seeding import episode_seeds
 from carp_bench.scenarios import Scenario, get_scenario, scenario_ids
 from carp_bench.scoring.metrics import metric, metric_names
-from carp_bench.validation import check_bool, positive_int
+from carp_bench.validation import check_bool, distinct, positive_int
 
 __all__ = ["Protocol", "ProtocolEpisode", "get_protocol", "protocol_ids", "stratified_episodes",
            "register_protocol_file", "OFFSET_ORDER_MPS", "PROTOCOL_FORMAT",
@@ -231,6 +231,7 @@ class Protocol:
             bad = [h for h in hold_steps if h not in self.hold_steps]
             if bad:
                 raise ValueError(f"hold_steps={bad} is invalid; allowed: {list(self.hold_steps)}")
+            distinct(hold_steps, "hold_steps", "hold length")  # the aggregates average them
             changes["hold_steps"] = tuple(int(h) for h in hold_steps)
             marks.append("hold_steps=" + ",".join(str(h) for h in hold_steps))
         if step_time_budget_s is not None and step_time_budget_s != self.step_time_budget_s:
