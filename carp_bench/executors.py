@@ -12,7 +12,8 @@ function runs on the same items whichever executor runs it, so the results are e
 Stopping. The ``local`` pool never outlives the generator: when the caller stops early
 (Ctrl-C's ``KeyboardInterrupt``, an exception, ``close()``), and on ``SIGTERM`` (turned
 into ``SystemExit(143)`` while the pool runs, where this is the main thread and SIGTERM
-has its default action), every worker and what it started is terminated (``SIGTERM``,
+has its default action; both raised within :data:`SIGNAL_POLL_S` of the signal, by the
+loop that waits for results), every worker and what it started is terminated (``SIGTERM``,
 then ``SIGKILL`` after :data:`STOP_GRACE_S`) instead of waiting for the running items;
 further SIGINT/SIGTERM are ignored until that is done.
 Each worker is its own process group (so a terminal's Ctrl-C reaches the parent only,
@@ -38,6 +39,8 @@ __all__ = ["EXECUTORS", "map_unordered", "executor_session", "default_workers", 
 
 #: Seconds a stopped worker gets to exit after ``SIGTERM`` before ``SIGKILL``.
 STOP_GRACE_S = 2.0
+#: Seconds between the pool's looks at whether a SIGINT or SIGTERM came while it waited.
+SIGNAL_POLL_S = 0.1
 #: Seconds between a worker's checks that its parent is still alive.
 ORPHAN_CHECK_S = 0.5
 
@@ -119,15 +122,16 @@ def _local(fn, items, workers: int):
     finished = False
     before = set(mp.active_children())
     # around the clean-up too: a second signal cannot cut it short
-    with _stop_signals_once() as deferred:
+    with _stop_signals_once() as stop_if_signalled:
         try:
             pool = ProcessPoolExecutor(max_workers=min(workers, len(items)),
                                        mp_context=mp.get_context("spawn"),
                                        initializer=_worker_init, initargs=(os.getpid(),))
-            with deferred():  # submit() spawns the workers
-                pending = {pool.submit(fn, item) for item in items}
+            pending = {pool.submit(fn, item) for item in items}
             while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                stop_if_signalled()
+                done, pending = wait(pending, timeout=SIGNAL_POLL_S,
+                                     return_when=FIRST_COMPLETED)
                 for fut in done:
                     yield fut.result()
             finished = True
@@ -138,7 +142,7 @@ def _local(fn, items, workers: int):
                     if finished:
                         pool.shutdown(wait=True)
                         shut = True
-                finally:  # stopped early, or a signal cut the shutdown short
+                finally:  # stopped early: an exception, a signal, close()
                     if not shut:
                         _stop(pool, [p for p in mp.active_children() if p not in before])
             for v, value in saved.items():
@@ -151,54 +155,48 @@ def _local(fn, items, workers: int):
 @contextlib.contextmanager
 def _stop_signals_once():
     """While inside (on the main thread, for the signals left at their defaults): the first
-    SIGINT raises ``KeyboardInterrupt`` and the first SIGTERM ``SystemExit(143)``, so the
-    ``finally`` blocks run and stop the workers; any later SIGINT or SIGTERM is ignored
-    until they have (``timeout -s INT`` sends two at once: to the process, then to its
-    group), so the clean-up is never cut short. Elsewhere nothing changes.
+    SIGINT or SIGTERM is recorded, and the yielded ``stop_if_signalled()`` raises it, as
+    ``KeyboardInterrupt`` or ``SystemExit(143)``, so the ``finally`` blocks run and stop the
+    workers; a signal no call raised is raised when the block ends without an exception
+    (the run finished: it stops there). Any later SIGINT or SIGTERM is ignored until then
+    (``timeout -s INT`` sends two at once: to the process, then to its group), so the
+    clean-up is never cut short. Elsewhere nothing changes.
 
-    It yields ``deferred``: inside ``with deferred():`` the first signal is raised only
-    when the block ends. Around spawning the workers: a spawned worker reads its start data
-    from the parent after the parent's ``fork_exec`` returns, where Python runs a pending
-    signal handler; raised there, the data is never written, and the worker prints an
-    ``EOFError`` traceback (seen about once in 15 SIGTERMs during a pool's start-up)."""
+    The handler itself never raises. Python runs it in whatever the main thread runs at
+    that moment: in a garbage-collection callback (a ``multiprocessing`` ``Finalize``
+    during the pool's shutdown) the exception was printed as "Exception ignored" and lost,
+    so the run went on to exit 0 with a traceback; while ``submit()`` spawned a worker
+    (which reads its start data from the parent after ``fork_exec`` returns) the data was
+    never written and the worker printed an ``EOFError`` traceback. Raised by the caller's
+    own frame, it is neither."""
     if threading.current_thread() is not threading.main_thread():
-        yield contextlib.nullcontext
+        yield lambda: None
         return
     fired = []
-    holding = []
+    raised = []
 
-    def _raise(signum):
-        if signum == signal.SIGINT:
-            raise KeyboardInterrupt
-        raise SystemExit(128 + signum)
+    def _record(signum, frame):
+        if not fired:
+            fired.append(signum)
 
-    def _once(signum, frame):
-        if fired:
-            return  # already stopping
-        fired.append(signum)
-        if not holding:
-            _raise(signum)
-
-    @contextlib.contextmanager
-    def deferred():
-        holding.append(True)
-        try:
-            yield
-        finally:
-            holding.pop()
-        if fired and not holding:
-            _raise(fired[0])
+    def stop_if_signalled():
+        if fired and not raised:
+            raised.append(True)
+            if fired[0] == signal.SIGINT:
+                raise KeyboardInterrupt
+            raise SystemExit(128 + fired[0])
 
     previous = {}
     for sig, default in ((signal.SIGINT, signal.default_int_handler),
                          (signal.SIGTERM, signal.SIG_DFL)):
         if signal.getsignal(sig) is default:
-            previous[sig] = signal.signal(sig, _once)
+            previous[sig] = signal.signal(sig, _record)
     try:
-        yield deferred
+        yield stop_if_signalled
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+    stop_if_signalled()
 
 
 def _stop(pool, children) -> None:

@@ -22,7 +22,10 @@ from carp_bench.human.view import DriveView, open_window
 from carp_bench.policies import Advisor
 from carp_bench.world.base import ring_gaps
 
-FAST = dict(trial_s=30.0, warmup_s=5.0, speedup=math.inf)
+#: As fast as possible, and advice never late: the default budget (0.03 s, a real trial's)
+#: made PeRP's calls (its DTI models) late on a loaded machine, and the latents of late
+#: holds are not logged; the tests of lateness set their own budgets.
+FAST = dict(trial_s=30.0, warmup_s=5.0, speedup=math.inf, advice_budget_s=10.0)
 
 
 @pytest.fixture(scope="module")
