@@ -156,7 +156,9 @@ def test_late_advice_keeps_the_previous_advice(surface):
                 time.sleep(0.3)
             return np.full(len(observations), 5.0 + self.calls)
 
-    cfg = TrialConfig("osl", 10, trial_s=6.0, warmup_s=1.0, speedup=10.0, advice_budget_s=0.03)
+    # a budget that an instant call meets on a loaded machine too (0.03 s, a real trial's,
+    # could be missed by the first call there), and a slow call well past it
+    cfg = TrialConfig("osl", 10, trial_s=6.0, warmup_s=1.0, speedup=10.0, advice_budget_s=0.1)
     log = run_trial(cfg, SometimesSlow(), KeyboardInput(), participant=ScriptedParticipant())
     status = list(log.hold_status)
     assert status[:3] == ["none", "ok", "late"]
