@@ -12,8 +12,9 @@ function runs on the same items whichever executor runs it, so the results are e
 Stopping. The ``local`` pool never outlives the generator: when the caller stops early
 (Ctrl-C's ``KeyboardInterrupt``, an exception, ``close()``), and on ``SIGTERM`` (turned
 into ``SystemExit(143)`` while the pool runs, where this is the main thread and SIGTERM
-has its default action; both raised within :data:`SIGNAL_POLL_S` of the signal, by the
-loop that waits for results), every worker and what it started is terminated (``SIGTERM``,
+has its default action; both raised by the loop that waits for results: within
+:data:`SIGNAL_POLL_S` while it waits, else when the caller asks for the next result),
+every worker and what it started is terminated (``SIGTERM``,
 then ``SIGKILL`` after :data:`STOP_GRACE_S`) instead of waiting for the running items;
 further SIGINT/SIGTERM are ignored until that is done.
 Each worker is its own process group (so a terminal's Ctrl-C reaches the parent only,
