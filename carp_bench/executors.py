@@ -14,9 +14,9 @@ Stopping. The ``local`` pool never outlives the generator: when the caller stops
 into ``SystemExit(143)`` while the pool runs, where this is the main thread and SIGTERM
 has its default action; both raised by the loop that waits for results: within
 :data:`SIGNAL_POLL_S` while it waits, else when the caller asks for the next result),
-every worker and what it started is terminated (``SIGTERM``,
-then ``SIGKILL`` after :data:`STOP_GRACE_S`) instead of waiting for the running items;
-further SIGINT/SIGTERM are ignored until that is done.
+every worker and what it started is terminated (``SIGTERM``, then ``SIGKILL`` after
+:data:`STOP_GRACE_S`) instead of waiting for the running items; further SIGINT/SIGTERM
+are ignored until that is done.
 Each worker is its own process group (so a terminal's Ctrl-C reaches the parent only,
 which then stops them) and exits by itself if its parent dies (checked every
 :data:`ORPHAN_CHECK_S`), so even a parent killed with ``SIGKILL`` leaves no worker behind.
