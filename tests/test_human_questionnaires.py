@@ -6,8 +6,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
 
 import pytest
 
-from carp_bench.human.questionnaires import (ALL_ITEMS, LIKELIHOOD_ITEM, SUS_ITEMS, TLX_ITEMS,
-                                             QuestionnaireForm, ScriptedAnswers, ask,
+from carp_bench.human.questionnaires import (ALL_ITEMS, LIKELIHOOD_ITEM, SCORE_RANGES,
+                                             SUS_ITEMS, TLX_ITEMS, QuestionnaireForm, ScriptedAnswers, ask,
                                              plausible_answers, raw_tlx, score_answers,
                                              sus_score, validate_answers)
 
@@ -46,6 +46,15 @@ def test_score_answers_combines_all():
     answers = {**TLX, **_sus([4, 2, 5, 1, 4, 2, 5, 1, 4, 2]), "likelihood": 4}
     assert score_answers(answers) == {"tlx_raw": 9.0, "tlx_raw_100": 45.0, "sus": 85.0,
                                       "likelihood": 4}
+
+
+def test_the_score_ranges_are_the_scores_least_and_greatest():
+    """The ranges a study's CSV is checked against (``SCORE_RANGES``) are what the
+    scoring gives for the least and the greatest answers."""
+    least = {**dict.fromkeys(TLX, 0), **_sus([1, 5] * 5), "likelihood": 1}
+    greatest = {**dict.fromkeys(TLX, 20), **_sus([5, 1] * 5), "likelihood": 5}
+    low, high = score_answers(least), score_answers(greatest)
+    assert {k: (low[k], high[k]) for k in SCORE_RANGES} == SCORE_RANGES
 
 
 @pytest.mark.parametrize("key,value,allowed", [

@@ -49,11 +49,9 @@ def load_results(path, include_practice: bool = False):
 def _ranges() -> dict[str, tuple[float, float]]:
     """The allowed range of each numeric column of ``results.csv`` that has one (the
     questionnaire items and scores); the other numeric columns are any finite number."""
-    from carp_bench.human.questionnaires import ALL_ITEMS
+    from carp_bench.human.questionnaires import ALL_ITEMS, SCORE_RANGES
 
-    out = {item.key: (item.low, item.high) for item in ALL_ITEMS}
-    out.update(tlx_raw=(0, 20), tlx_raw_100=(0, 100), sus=(0, 100))
-    return out
+    return {**{item.key: (item.low, item.high) for item in ALL_ITEMS}, **SCORE_RANGES}
 
 
 #: The numeric columns of ``results.csv`` without a range of their own.

@@ -27,6 +27,7 @@ import numpy as np
 from carp_bench.human.fonts import font
 
 __all__ = ["Item", "TLX_ITEMS", "SUS_ITEMS", "LIKELIHOOD_ITEM", "ALL_ITEMS", "COMMENTS_KEY",
+           "TLX_TO_100", "SCORE_RANGES",
            "validate_answers", "raw_tlx", "sus_score", "score_answers", "QuestionnaireForm",
            "ScriptedAnswers", "ask", "QuestionnaireAborted", "plausible_answers"]
 
@@ -80,6 +81,14 @@ ALL_ITEMS = TLX_ITEMS + SUS_ITEMS + (LIKELIHOOD_ITEM,)
 COMMENTS_KEY = "comments"
 _BY_KEY = {item.key: item for item in ALL_ITEMS}
 
+#: Raw TLX (0-20, the scales' range) on the 0-100 scale many studies report.
+TLX_TO_100 = 5.0
+#: The range of each score :func:`score_answers` adds to the items (the likelihood item
+#: keeps its own): the TLX scales' (their mean), five times that, and SUS's 0-100.
+SCORE_RANGES = {"tlx_raw": (TLX_ITEMS[0].low, TLX_ITEMS[0].high),
+                "tlx_raw_100": (TLX_TO_100 * TLX_ITEMS[0].low, TLX_TO_100 * TLX_ITEMS[0].high),
+                "sus": (0.0, 100.0)}
+
 
 def validate_answers(answers: dict, items=ALL_ITEMS) -> dict:
     """``answers`` with every item present as an int in its range; else a ValueError
@@ -124,7 +133,7 @@ def score_answers(answers: dict) -> dict:
     """``{"tlx_raw", "tlx_raw_100", "sus", "likelihood"}`` of a full set of answers."""
     a = validate_answers(answers)
     tlx = raw_tlx(a)
-    return {"tlx_raw": tlx, "tlx_raw_100": 5.0 * tlx, "sus": sus_score(a),
+    return {"tlx_raw": tlx, "tlx_raw_100": TLX_TO_100 * tlx, "sus": sus_score(a),
             "likelihood": a["likelihood"]}
 
 
