@@ -296,6 +296,33 @@ def test_policy_sleeping_past_the_budget_fails(tmp_path):
     assert result["episodes"][0]["reason"] == "advise() exceeded the time budget of 0.1 s per call"
 
 
+def test_a_call_that_swallows_the_first_alarm_is_cut_off_by_the_next(tmp_path):
+    """The first alarm's exception can be lost (raised in a garbage-collection callback,
+    Python prints it as ignored; a bare ``except:`` in the policy): the call went on to
+    its end, 5 s here; the alarm repeats, so the next one cuts it off."""
+    protocol = tiny_protocol(episodes=2, batch_size=2, budget_s=0.1)
+    root = entry_point_submission(tmp_path / "s", "swallower", "ep_swallower", """
+        try:
+            time.sleep(5.0)
+        except BaseException:  # the first alarm, lost
+            pass
+        time.sleep(5.0)
+        return np.full(len(obs), 8.0)
+        """)
+    import signal
+    import time
+
+    handler = signal.getsignal(signal.SIGALRM)
+    start = time.perf_counter()
+    result = score(root, protocol, executor="serial", trust_code=True)
+    assert time.perf_counter() - start < 4.0  # cut off by the second alarm, not slept out
+    assert _statuses(result) == ["failed", "failed"]
+    assert result["episodes"][0]["reason"] == "advise() exceeded the time budget of 0.1 s per call"
+    # disarmed after the call, its handler put back: no later alarm
+    assert signal.getitimer(signal.ITIMER_REAL) == (0.0, 0.0)
+    assert signal.getsignal(signal.SIGALRM) is handler
+
+
 @pytest.mark.slow  # worker processes (whole suite, CI)
 def test_policy_sleeping_past_the_budget_in_worker_processes(tmp_path):
     protocol = tiny_protocol(episodes=2, batch_size=1, budget_s=0.1)

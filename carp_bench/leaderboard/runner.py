@@ -7,12 +7,14 @@ the run) and writes the records; this module adds the time budget: a policy call
 
 The budget is enforced with ``SIGALRM`` where the runner is on a process's main thread
 (local worker processes, Ray workers, the CLI), so a policy that hangs is cut off at the
-budget; elsewhere the call is timed and failed afterwards.
+budget; elsewhere the call is timed and failed afterwards. The alarm repeats every
+:data:`ALARM_REPEAT_S` until the call ends: an exception raised by the first can be lost
+(raised inside a garbage-collection callback, Python prints it as "ignored" and goes on;
+a policy's bare ``except:`` swallows it), and the next one cuts the call off.
 """
 
 from __future__ import annotations
 
-import contextlib
 import signal
 import threading
 import time
@@ -24,7 +26,11 @@ from carp_bench.runner import run_episodes as _run
 from carp_bench.scenarios import Scenario
 from carp_bench.world import DEFAULT_BACKEND
 
-__all__ = ["run_episodes", "simulate_episode", "budgeted_call", "PolicyCallFailed"]
+__all__ = ["run_episodes", "simulate_episode", "budgeted_call", "PolicyCallFailed",
+           "ALARM_REPEAT_S"]
+
+#: Seconds between the alarms after the first, at the budget, while a call goes on.
+ALARM_REPEAT_S = 0.1
 
 
 class _BudgetExceeded(BaseException):
@@ -32,33 +38,17 @@ class _BudgetExceeded(BaseException):
     policy does not swallow it)."""
 
 
-@contextlib.contextmanager
-def _alarm(budget_s: float):
-    usable = (hasattr(signal, "setitimer") and threading.current_thread() is threading.main_thread())
-    if not usable:
-        yield
-        return
-
-    def _handler(signum, frame):
-        raise _BudgetExceeded()
-
-    previous = signal.signal(signal.SIGALRM, _handler)
-    signal.setitimer(signal.ITIMER_REAL, budget_s)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, previous)
-
-
 def budgeted_call(budget_s: float):
     """A :data:`carp_bench.runner.PolicyCaller` that fails a call taking over ``budget_s``."""
+    usable = hasattr(signal, "setitimer")
 
     def call(fn, args, what: str, hold: int):
         over = PolicyCallFailed(f"{what} exceeded the time budget of {budget_s:g} s per call", hold)
         start = time.perf_counter()
         try:
-            with _alarm(budget_s):
+            if usable and threading.current_thread() is threading.main_thread():
+                out = _with_alarm(fn, args, budget_s)
+            else:
                 out = fn(*args)
         except _BudgetExceeded:
             raise over from None
@@ -69,6 +59,27 @@ def budgeted_call(budget_s: float):
         return out
 
     return call
+
+
+def _with_alarm(fn, args, budget_s: float):
+    """``fn(*args)`` with ``SIGALRM`` raising :class:`_BudgetExceeded` at ``budget_s`` and
+    every :data:`ALARM_REPEAT_S` after, until it ends. One frame, no context manager: the
+    first thing the ``finally`` does is disarm the handler, so no alarm raises once the
+    call has ended, whichever way."""
+    armed = [True]
+
+    def _handler(signum, frame):
+        if armed[0]:
+            raise _BudgetExceeded()
+
+    previous = signal.signal(signal.SIGALRM, _handler)
+    signal.setitimer(signal.ITIMER_REAL, budget_s, ALARM_REPEAT_S)
+    try:
+        return fn(*args)
+    finally:
+        armed[0] = False
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
 
 
 def _specs(episodes: Sequence[ProtocolEpisode]) -> list[EpisodeSpec]:
