@@ -76,3 +76,41 @@ def test_a_ray_address_where_no_cluster_answers_names_the_parameter():
     with pytest.raises(ValueError, match=r"address='127\.0\.0\.1:1': no Ray cluster answered "
                                          r"there .*allowed: the address of a running cluster"):
         list(map_unordered(_square, [1], "ray", address="127.0.0.1:1"))
+
+
+def test_a_signal_is_recorded_by_the_handler_and_raised_by_the_caller_once():
+    """The handler never raises (raised inside a garbage-collection callback during the
+    pool's shutdown, the exception was printed as ignored and lost): the first SIGTERM is
+    raised by ``stop_if_signalled()``, or when the block ends; a second one is ignored;
+    outside the block SIGTERM's own handler is back. (SIGTERM, not SIGINT: a shell without
+    job control starts its background jobs with SIGINT ignored, and the block leaves an
+    ignored signal alone.)"""
+    import os
+    import signal
+    import threading
+
+    from carp_bench.executors import _stop_signals_once
+
+    if threading.current_thread() is not threading.main_thread():
+        pytest.skip("signals reach the main thread only, and this test runs elsewhere")
+    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+        pytest.skip("SIGTERM has a handler of this process's own, which the block leaves be")
+    reached = []
+    with pytest.raises(SystemExit) as stopped:
+        with _stop_signals_once() as stop_if_signalled:
+            stop_if_signalled()  # nothing yet
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)  # a second one: ignored
+            time.sleep(0.01)  # the handler has run by now, and raised nothing
+            reached.append("after the signals")
+            stop_if_signalled()
+            reached.append("not reached")
+    assert reached == ["after the signals"] and stopped.value.code == 143
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    # a signal that no call raised is raised as the block ends
+    with pytest.raises(SystemExit):
+        with _stop_signals_once():
+            os.kill(os.getpid(), signal.SIGTERM)
+            time.sleep(0.01)
+            reached.append("the block's end")
+    assert reached[-1] == "the block's end"
