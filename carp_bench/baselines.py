@@ -636,10 +636,9 @@ def load_baseline(name: str, hold_steps: int, scenario: str | Scenario = SHIPPED
         if name in PCP_NAMES:  # pcp or pcp-osl; a trained folder keeps "pcp"
             advisor.name = name
         return advisor
-    base_path = config.get("base_path")
-    base_dir = ((folder / base_path) if base_path
-                else baseline_dir(RESIDUAL_BASE, hold_steps, trained_on))
-    base = load_mlp(_weights_of_dir(base_dir.resolve())[0])
+    base_path = config.get("base_path")  # relative to the folder; unset: the road's shipped
+    base = load_residual_base(hold_steps, trained_on,
+                              (folder / base_path).resolve() if base_path else None)
     dti = []
     if config["variant"] == "perp":
         dti_paths = config.get("dti_paths") or {}
