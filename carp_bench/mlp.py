@@ -47,7 +47,6 @@ speed [m/s] ``(batch,)``.
 
 from __future__ import annotations
 
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -176,9 +175,10 @@ def save_safetensors(path: str | Path, tensors: dict[str, np.ndarray],
 #: ``pickle.dump``, an old torch ``.pt``) and a zip (``torch.save``, an SB3 ``model.zip``,
 #: pickles inside). A file that safetensors cannot read and that starts so is said to look
 #: like one (it is never unpickled).
-_LOOKS_LIKE = ((re.compile(rb"\x80[\x02-\x05]"), "a pickle (a renamed .pkl or .pt?)"),
-               (re.compile(rb"PK\x03\x04"), "a zip archive (torch.save or an SB3 model.zip, "
-                                           "pickles inside)"))
+_LOOKS_LIKE = (((b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05"),
+                "a pickle (a renamed .pkl or .pt?)"),
+               ((b"PK\x03\x04",), "a zip archive (torch.save or an SB3 model.zip, pickles "
+                                  "inside)"))
 
 
 def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, str]]:
@@ -197,7 +197,7 @@ def load_safetensors(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str,
             with open(path, "rb") as f:
                 head = f.read(4)
             why = next((f"its first bytes are those of {what}" for magic, what in _LOOKS_LIKE
-                        if magic.match(head)), why)
+                        if head.startswith(magic)), why)
         except OSError:
             pass
         raise ValueError(f"{str(path)!r} is not a readable safetensors file: {why}; allowed: "

@@ -223,10 +223,12 @@ def output_dir(text: str) -> Path:
     if path.exists() and not path.is_dir():
         raise argparse.ArgumentTypeError(f"{text!r} is a file; allowed: a folder (made if "
                                          "missing)")
-    why = _cannot_make_files_in(path) if path.is_dir() else None
-    if why is not None:
-        raise argparse.ArgumentTypeError(f"{text!r} {why}; allowed: a writable folder (made "
-                                         "if missing)")
+    if path.is_dir():  # it exists: only it need take files
+        why = _cannot_make_files_in(path)
+        if why is not None:
+            raise argparse.ArgumentTypeError(f"{text!r} {why}; allowed: a writable folder "
+                                             "(made if missing)")
+        return path
     blocking = _blocking_ancestor(path)
     if blocking is not None:
         raise argparse.ArgumentTypeError(f"{text!r} cannot be made: {str(blocking[0])!r} "
