@@ -28,6 +28,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from carp_bench.tables import mean_pm
+
 __all__ = ["Metric", "METRICS", "AGGREGATIONS", "metric", "metric_names", "summary_metrics",
            "summarise"]
 
@@ -93,8 +95,6 @@ class Metric:
         ``aggregate``'s value) over ``n`` episodes (when known): ``"mean ± std"`` with
         :attr:`digits` decimals, the mean alone over one episode
         (:func:`carp_bench.tables.mean_pm`), a count as an integer, ``"–"`` when missing."""
-        from carp_bench.tables import mean_pm
-
         if stat is None or stat == {}:
             return "–"
         if isinstance(stat, dict):
