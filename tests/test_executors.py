@@ -93,24 +93,28 @@ def test_a_signal_is_recorded_by_the_handler_and_raised_by_the_caller_once():
 
     if threading.current_thread() is not threading.main_thread():
         pytest.skip("signals reach the main thread only, and this test runs elsewhere")
-    if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
-        pytest.skip("SIGTERM has a handler of this process's own, which the block leaves be")
+    # the block takes SIGTERM over only at its default action; another test in this
+    # worker (Ray's init) may have left a handler of its own: put back at the end
+    earlier = signal.signal(signal.SIGTERM, signal.SIG_DFL)
     reached = []
-    with pytest.raises(SystemExit) as stopped:
-        with _stop_signals_once() as stop_if_signalled:
-            stop_if_signalled()  # nothing yet
-            os.kill(os.getpid(), signal.SIGTERM)
-            os.kill(os.getpid(), signal.SIGTERM)  # a second one: ignored
-            time.sleep(0.01)  # the handler has run by now, and raised nothing
-            reached.append("after the signals")
-            stop_if_signalled()
-            reached.append("not reached")
-    assert reached == ["after the signals"] and stopped.value.code == 143
-    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
-    # a signal that no call raised is raised as the block ends
-    with pytest.raises(SystemExit):
-        with _stop_signals_once():
-            os.kill(os.getpid(), signal.SIGTERM)
-            time.sleep(0.01)
-            reached.append("the block's end")
-    assert reached[-1] == "the block's end"
+    try:
+        with pytest.raises(SystemExit) as stopped:
+            with _stop_signals_once() as stop_if_signalled:
+                stop_if_signalled()  # nothing yet
+                os.kill(os.getpid(), signal.SIGTERM)
+                os.kill(os.getpid(), signal.SIGTERM)  # a second one: ignored
+                time.sleep(0.01)  # the handler has run by now, and raised nothing
+                reached.append("after the signals")
+                stop_if_signalled()
+                reached.append("not reached")
+        assert reached == ["after the signals"] and stopped.value.code == 143
+        assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+        # a signal that no call raised is raised as the block ends
+        with pytest.raises(SystemExit):
+            with _stop_signals_once():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.01)
+                reached.append("the block's end")
+        assert reached[-1] == "the block's end"
+    finally:
+        signal.signal(signal.SIGTERM, earlier)
